@@ -1,0 +1,175 @@
+"""Training data: a BOP split cached once in the internal camera, then cheap augmented batches.
+
+The 2 cores must run the network, not JPEG decoding. ``build_cache`` decodes every image of a split
+once, warps it (and its visible masks) to the internal camera and writes uint8 ``.npy`` memmaps under
+a cache folder keyed by the dataset path, split, size and K_int. The warp ``K_int·K⁻¹`` keeps every
+pixel's viewing ray, so the poses are unchanged. A training batch is then a few affine warps and
+lookup tables per image (``TrainBatches``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from export.augment import AugmentConfig, geometric, photometric
+from export.targets import Instance, assign_targets
+from flightpose.bop import BopDataset
+from flightpose.camera import internal_warp, project, warp_image
+from flightpose.geometry import bbox_corners
+
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ObjectModel:
+    obj_id: int
+    keypoints: np.ndarray  # (8, 3) mm, geometry.bbox_corners of the mesh
+    diameter: float  # mm, models_info.json
+    vertices: np.ndarray  # (N, 3) mm, for ADD
+
+
+def load_objects(root: str | Path, obj_ids) -> list[ObjectModel]:
+    ds = BopDataset(root)
+    out = []
+    for obj_id in sorted(obj_ids):
+        v = ds.load_mesh(obj_id).vertices
+        out.append(ObjectModel(obj_id, bbox_corners(v), ds.diameter(obj_id), v))
+    return out
+
+
+def cache_key(root: str | Path, split: str, size_wh, K_int) -> str:
+    root = Path(root).resolve()
+    lst = root / f"{split}.txt"
+    st = lst.stat() if lst.is_file() else None
+    ident = {"v": CACHE_VERSION, "root": str(root), "split": split, "size": list(size_wh),
+             "K_int": np.round(np.asarray(K_int, np.float64), 6).tolist(),
+             "list": None if st is None else [st.st_size, st.st_mtime_ns]}
+    return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def build_cache(root: str | Path, split: str, size_wh: tuple[int, int], K_int: np.ndarray,
+                cache_dir: str | Path, workers: int = 2, limit: int | None = None) -> Path:
+    """Decode + warp a split once; return the cache folder (reused when it is already complete)."""
+    K_int = np.asarray(K_int, np.float64)
+    out = Path(cache_dir) / f"{Path(root).name}-{split}-{size_wh[0]}x{size_wh[1]}-{cache_key(root, split, size_wh, K_int)}"
+    if (out / "meta.json").is_file():
+        return out
+    records = BopDataset(root).split(split)
+    by_image: dict[Path, list] = defaultdict(list)
+    for r in records:
+        by_image[r.image_path].append(r)
+    images = sorted(by_image)[:limit]
+    if not images:
+        raise ValueError(f"{root}/{split}.txt: expected at least one image, found none")
+    n, slots = len(images), max(len(by_image[p]) for p in images)
+    w, h = size_wh
+    tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    mm = np.lib.format.open_memmap
+    img_mm = mm(tmp / "images.npy", "w+", np.uint8, (n, h, w, 3))
+    mask_mm = mm(tmp / "masks.npy", "w+", np.uint8, (n, h, w))  # 0 none, g+1 instance slot g
+    R = np.zeros((n, slots, 3, 3))
+    t = np.zeros((n, slots, 3))
+    obj = np.full((n, slots), -1, np.int64)
+
+    def load(i: int):
+        recs = by_image[images[i]]
+        image = cv2.imread(str(images[i]), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ValueError(f"{images[i]}: expected an image OpenCV can decode, found undecodable data")
+        M = internal_warp(recs[0].K, K_int)
+        img_mm[i] = warp_image(image, M, size_wh)
+        labels = np.zeros((h, w), np.uint8)
+        for g, r in enumerate(recs):
+            m = warp_image(r.load_mask().astype(np.uint8), M, size_wh, border_value=0,
+                           interpolation=cv2.INTER_NEAREST)
+            labels[m > 0] = g + 1
+            R[i, g], t[i, g], obj[i, g] = r.R, r.t_mm, r.obj_id
+        mask_mm[i] = labels
+
+    with ThreadPoolExecutor(max(1, workers)) as pool:  # cv2 releases the GIL
+        list(tqdm(pool.map(load, range(n)), total=n, desc=f"cache {split} {w}x{h}", leave=False))
+    img_mm.flush()
+    mask_mm.flush()
+    np.save(tmp / "R.npy", R)
+    np.save(tmp / "t.npy", t)
+    np.save(tmp / "obj_id.npy", obj)
+    meta = {"version": CACHE_VERSION, "root": str(Path(root).resolve()), "split": split, "size": [w, h],
+            "K_int": K_int.tolist(), "count": n, "images": [str(p) for p in images],
+            "obj_ids": sorted({int(o) for o in obj.ravel() if o >= 0})}
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+    try:
+        tmp.rename(out)
+    except OSError:  # another process finished the same cache first
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+class CachedSplit:
+    """A cache folder opened read-only (memmaps: pages load on demand, shared between processes)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.meta = json.loads((self.path / "meta.json").read_text())
+        self.images = np.load(self.path / "images.npy", mmap_mode="r")
+        self.masks = np.load(self.path / "masks.npy", mmap_mode="r")
+        self.R = np.load(self.path / "R.npy")
+        self.t = np.load(self.path / "t.npy")
+        self.obj_id = np.load(self.path / "obj_id.npy")
+        self.K_int = np.asarray(self.meta["K_int"])
+        self.size = tuple(self.meta["size"])
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+class TrainBatches(torch.utils.data.Dataset):
+    """Item ``it`` is the whole batch of iteration ``it``: indices and augmentation are drawn from a
+    generator seeded by (seed, rank, it), so a resumed run sees exactly the batches it would have."""
+
+    def __init__(self, split: CachedSplit, objects: list[ObjectModel], batch_size: int, strides, reference_sizes,
+                 augment: AugmentConfig | None, seed: int = 0, rank: int = 0, quota_alpha: float = 10.0,
+                 quota_lam: float = 1.0, length: int = 10**9):
+        self.split, self.batch_size, self.augment = split, batch_size, augment
+        self.strides, self.reference_sizes = tuple(strides), tuple(reference_sizes)
+        self.seed, self.rank, self.alpha, self.lam, self.length = seed, rank, quota_alpha, quota_lam, length
+        self.class_of = {o.obj_id: c for c, o in enumerate(objects)}
+        self.objects = objects
+
+    def __len__(self) -> int:
+        return self.length
+
+    def sample(self, i: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        s, K = self.split, self.split.K_int
+        image, masks = np.array(s.images[i]), np.array(s.masks[i])
+        slots = [g for g in range(s.obj_id.shape[1]) if s.obj_id[i, g] >= 0 and s.obj_id[i, g] in self.class_of]
+        classes = [self.class_of[int(s.obj_id[i, g])] for g in slots]
+        poses = [(s.R[i, g], s.t[i, g]) for g in slots]
+        kps = [self.objects[c].keypoints for c in classes]
+        if self.augment is not None and self.augment.geometric:
+            image, masks, poses = geometric(rng, image, masks, poses, kps, K, self.augment)
+        if self.augment is not None:
+            image = photometric(rng, image, self.augment)
+        instances = [Instance(c, masks == g + 1, project(kp, R, t, K), kp @ np.asarray(R).T + np.asarray(t))
+                     for g, c, (R, t), kp in zip(slots, classes, poses, kps, strict=True)]
+        targets = assign_targets(instances, s.size, self.strides, self.reference_sizes, rng, self.alpha, self.lam)
+        return {"image": image, **targets}
+
+    def __getitem__(self, it: int) -> dict[str, torch.Tensor]:
+        rng = np.random.default_rng([self.seed, self.rank, int(it)])
+        idx = rng.integers(0, len(self.split), self.batch_size)
+        samples = [self.sample(int(i), rng) for i in idx]
+        return {k: torch.from_numpy(np.stack([smp[k] for smp in samples])) for k in samples[0]}

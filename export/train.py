@@ -1,0 +1,335 @@
+"""Train a WDR model: ``flightpose train --config FILE [--resume] [--out DIR] [--set KEY=VALUE ...]``
+(or ``python -m export.train``; ``torchrun --nproc-per-node N -m export.train ...`` for many GPUs).
+
+One loop, top to bottom: config → data cache → model → optimiser → (resume) → iterate: batch,
+loss, backward, clip, step, log, validate, checkpoint. The config is a TOML file of the keys of
+``TrainConfig``; every default is the paper's (METHOD.md, "Training").
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from export.augment import AugmentConfig
+from export.data import CachedSplit, TrainBatches, build_cache, load_objects
+from export.losses import pixel_loss, ray_projection_loss, sigmoid_focal_loss
+from export.network import WDRNet, normalize_bgr_uint8
+from flightpose.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    # data
+    data: str = "data/swisscube"  # BOP root
+    train_split: str = "training"
+    val_split: str = "validation"
+    cache_dir: str = "cache"
+    input_size: tuple[int, int] = SWISSCUBE_INTERNAL_SIZE  # (w, h) of the internal camera
+    internal_K: tuple | None = None  # default: SwissCube's K_int scaled to input_size
+    # model
+    backbone: str = "darknet53"
+    backbone_width: float = 1.0
+    levels: tuple[str, ...] = ("P3", "P4", "P5", "P6", "P7")
+    fpn_channels: int = 256
+    head_channels: int = 256
+    head_depth: int = 4
+    gn_groups: int = 32
+    # targets and losses
+    quota_alpha: float = 10.0
+    quota_lam: float = 1.0
+    pose_loss: str = "3d"  # "3d" (paper) or "2d" (ablation)
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    cls_weight: float = 0.01
+    reg_weight: float = 0.1
+    smooth_l1_beta: float = 0.02
+    # optimiser and schedule
+    lr: float = 0.01  # for a batch of 8; scaled linearly with batch_size
+    momentum: float = 0.9
+    nesterov: bool = True
+    weight_decay: float = 1e-4
+    warmup_iters: int = 1000
+    warmup_factor: float = 1.0 / 3.0
+    lr_steps: tuple[float, ...] = (2.0 / 3.0, 0.9)  # fractions of max_iters
+    lr_gamma: float = 0.1
+    clip_grad_norm: float = 5.0
+    max_iters: int = 300_000
+    batch_size: int = 8  # global (split over ranks)
+    # augmentation
+    augment_geometric: bool = True
+    shift: float = 0.1
+    scale: float = 0.1
+    rotation_deg: float = 180.0
+    augment_photometric: bool = True
+    exposure: bool = True
+    gamma: bool = True
+    noise: bool = True
+    blur: bool = True
+    # run
+    out_dir: str = "runs/paper"
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda
+    threads: int = 0  # torch intra-op threads; 0 = all cores
+    workers: int = 0  # loader processes; 0 = in the training process
+    log_interval: int = 20
+    eval_interval: int = 5000
+    eval_max_images: int = 200
+    checkpoint_interval: int = 1000
+
+    def K_int(self) -> np.ndarray:
+        if self.internal_K is not None:
+            return np.asarray(self.internal_K, np.float64).reshape(3, 3)
+        return scale_intrinsics(SWISSCUBE_K_INT, self.input_size[0] / SWISSCUBE_INTERNAL_SIZE[0])
+
+    def augment(self) -> AugmentConfig:
+        return AugmentConfig(geometric=self.augment_geometric, shift=self.shift, scale=self.scale,
+                             rotation_deg=self.rotation_deg, exposure=self.exposure and self.augment_photometric,
+                             gamma=self.gamma and self.augment_photometric,
+                             noise=self.noise and self.augment_photometric,
+                             blur=self.blur and self.augment_photometric)
+
+
+def load_config(path: str | Path | None, overrides: list[str] = ()) -> TrainConfig:
+    """TOML file (flat keys of TrainConfig) plus ``KEY=VALUE`` overrides (VALUE in TOML syntax)."""
+    values = tomllib.loads(Path(path).read_text()) if path else {}
+    for item in overrides:
+        key, _, text = item.partition("=")
+        try:
+            values[key.strip()] = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            values[key.strip()] = text  # a bare string
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    for key, value in values.items():
+        if key not in fields:
+            raise ValueError(f"{path}: unknown key {key!r}; expected one of {sorted(fields)}")
+        if isinstance(value, list):
+            values[key] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+    return TrainConfig(**values)
+
+
+def build_model(cfg: TrainConfig, num_classes: int) -> WDRNet:
+    return WDRNet(cfg.backbone, num_classes, cfg.levels, cfg.backbone_width, cfg.fpn_channels,
+                  cfg.head_channels, cfg.head_depth, cfg.gn_groups)
+
+
+def learning_rate(cfg: TrainConfig, it: int) -> float:
+    """Linear warm-up, then ×lr_gamma at each fraction of lr_steps (the base lr scaled by batch / 8)."""
+    lr = cfg.lr * cfg.batch_size / 8.0
+    if it < cfg.warmup_iters:
+        a = it / cfg.warmup_iters
+        lr *= cfg.warmup_factor * (1 - a) + a
+    return lr * cfg.lr_gamma ** sum(it >= int(f * cfg.max_iters) for f in cfg.lr_steps)
+
+
+def compute_loss(net, batch, cfg: TrainConfig, K_int: torch.Tensor, diameters: torch.Tensor):
+    """Objectness focal loss + pose loss over positive cells, each summed, then averaged over images."""
+    images = batch["image"]
+    outputs = net(normalize_bgr_uint8(images))
+    model = net.module if hasattr(net, "module") else net
+    decoded = model.decode_all(outputs, cfg.input_size)
+    logits = torch.cat([lg for lg, _ in decoded], 1)  # (B, N, C)
+    corners = torch.cat([c for _, c in decoded], 1)  # (B, N, C, 8, 2)
+    labels = batch["labels"]
+    cls = sigmoid_focal_loss(logits.flatten(0, 1), labels.flatten(), cfg.focal_alpha, cfg.focal_gamma)
+    b, n = torch.nonzero(labels > 0, as_tuple=True)
+    c = labels[b, n] - 1
+    pred = corners[b, n, c]
+    if cfg.pose_loss == "3d":
+        reg = ray_projection_loss(pred, batch["corners_cam"][b, n], K_int, diameters[c], cfg.smooth_l1_beta)
+    else:
+        reg = pixel_loss(pred, batch["corners_px"][b, n])
+    count = images.shape[0]
+    return (cfg.cls_weight * cls + cfg.reg_weight * reg) / count, cls.detach() / count, reg.detach() / count
+
+
+@torch.no_grad()
+def evaluate(net: WDRNet, split: CachedSplit, objects, cfg: TrainConfig, device, max_images: int = 200,
+             batch_size: int = 8) -> dict:
+    """ADD-0.1d etc. on a cached split through the runtime's fusion (flightpose.fusion.fuse)."""
+    from flightpose.fusion import LevelPrediction, fuse
+    from flightpose.metrics import wdr_accuracy
+
+    was_training = net.training
+    net.eval()
+    K_int = split.K_int
+    n = min(len(split), max_images) if max_images else len(split)
+    per_class: dict[int, tuple[list, list, list, list]] = {}
+    class_of = {o.obj_id: c for c, o in enumerate(objects)}
+    for start in range(0, n, batch_size):
+        images = torch.from_numpy(np.array(split.images[start:start + batch_size])).to(device)
+        decoded = net.decode_all(net(normalize_bgr_uint8(images)), cfg.input_size)
+        probs = [(torch.sigmoid(lg).cpu().numpy(), c.cpu().numpy()) for lg, c in decoded]
+        for i in range(images.shape[0]):
+            for g in range(split.obj_id.shape[1]):
+                obj = int(split.obj_id[start + i, g])
+                if obj not in class_of:
+                    continue
+                c = class_of[obj]
+                levels = [LevelPrediction(p[i, :, c], k[i, :, c]) for p, k in probs]
+                est = fuse(levels, objects[c].keypoints, K_int, net.reference_sizes)
+                lists = per_class.setdefault(c, ([], [], [], []))
+                lists[0].append(est.R if est.ok else None)
+                lists[1].append(est.t if est.ok else None)
+                lists[2].append(split.R[start + i, g])
+                lists[3].append(split.t[start + i, g])
+    net.train(was_training)
+    result = {}
+    for c, (Re, te, Rg, tg) in sorted(per_class.items()):
+        table = wdr_accuracy(Re, te, Rg, tg, objects[c].vertices, objects[c].diameter)
+        table["detected"] = 100.0 * sum(r is not None for r in Re) / max(1, len(Re))
+        result[f"obj_{objects[c].obj_id:06d}"] = table
+    return result
+
+
+def format_eval(result: dict) -> str:
+    lines = []
+    for name, table in result.items():
+        row = table.get("add_0.1d", {})
+        cells = " ".join(f"{k} {'-' if row.get(k) is None else f'{row[k]:.1f}'}" for k in ("near", "medium", "far", "all"))
+        lines.append(f"{name} ADD-0.1d {cells}  (detected {table['detected']:.1f} %)")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="flightpose train", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", help="TOML file of TrainConfig keys (defaults: the paper's)")
+    ap.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt")
+    ap.add_argument("--out", help="run folder (overrides out_dir)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config, args.set + ([f"out_dir={json.dumps(args.out)}"] if args.out else []))
+
+    # ---- distributed / device ------------------------------------------------------------------
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    use_cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if use_cuda else "gloo")
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}" if use_cuda else "cpu")
+    if use_cuda:
+        torch.cuda.set_device(device)
+    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+    torch.manual_seed(cfg.seed + rank)
+    master = rank == 0
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.batch_size % world:
+        raise ValueError(f"batch_size: expected a multiple of WORLD_SIZE={world}, found {cfg.batch_size}")
+
+    # ---- data: one-time caches of the splits in the internal camera -------------------------------
+    K_int = cfg.K_int()
+    if master:
+        train_path = build_cache(cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir, cfg.threads or 2)
+        val_ok = (Path(cfg.data) / f"{cfg.val_split}.txt").is_file()
+        val_path = build_cache(cfg.data, cfg.val_split, cfg.input_size, K_int, cfg.cache_dir) if val_ok else None
+    if world > 1:
+        torch.distributed.barrier()
+        train_path = build_cache(cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir)
+    train_split = CachedSplit(train_path)
+    val_split = CachedSplit(val_path) if master and val_path else None
+    objects = load_objects(cfg.data, train_split.meta["obj_ids"])
+
+    # ---- model and optimiser --------------------------------------------------------------------
+    net = build_model(cfg, len(objects)).to(device)
+    optimizer = torch.optim.SGD(net.parameters(), lr=learning_rate(cfg, 0), momentum=cfg.momentum,
+                                nesterov=cfg.nesterov, weight_decay=cfg.weight_decay)
+    start = 0
+    ckpt_path = out / "ckpt.pt"
+    if args.resume:
+        if not ckpt_path.is_file():
+            raise FileNotFoundError(f"{ckpt_path}: --resume needs a checkpoint here; found none")
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+        net.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        start = ckpt["iter"]
+    model = net
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if use_cuda else None)
+    K_t = torch.as_tensor(K_int, dtype=torch.float32, device=device)
+    diameters = torch.tensor([o.diameter for o in objects], dtype=torch.float32, device=device)
+
+    batches = TrainBatches(train_split, objects, cfg.batch_size // world, model.strides, model.reference_sizes,
+                           cfg.augment(), cfg.seed, rank, cfg.quota_alpha, cfg.quota_lam)
+    if cfg.workers > 0:
+        loader = iter(torch.utils.data.DataLoader(
+            batches, batch_size=None, sampler=range(start, cfg.max_iters), num_workers=cfg.workers,
+            pin_memory=use_cuda, prefetch_factor=4, persistent_workers=False))
+    else:
+        loader = (batches[it] for it in range(start, cfg.max_iters))
+
+    def save(it: int):
+        state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "iter": it,
+                 "config": dataclasses.asdict(cfg), "num_classes": len(objects),
+                 "objects": [{"obj_id": o.obj_id, "keypoints_mm": o.keypoints.tolist(), "diameter_mm": o.diameter}
+                             for o in objects],
+                 "dataset": {"root": str(Path(cfg.data).resolve()), "train_split": cfg.train_split,
+                             "train_images": len(train_split), "val_split": cfg.val_split}}
+        torch.save(state, out / "ckpt.tmp")
+        os.replace(out / "ckpt.tmp", ckpt_path)
+
+    # ---- the loop ---------------------------------------------------------------------------------
+    log = (out / "log.jsonl").open("a") if master else None
+    if master:
+        from tqdm import tqdm
+        bar = tqdm(total=cfg.max_iters, initial=start, desc="train", dynamic_ncols=True)
+        log.write(json.dumps({"event": "start", "iter": start, "config": dataclasses.asdict(cfg),
+                              "params": sum(p.numel() for p in model.parameters()), "world": world,
+                              "device": str(device), "train_images": len(train_split)}) + "\n")
+    net.train()
+    t_last = time.perf_counter()
+    for it in range(start, cfg.max_iters):
+        batch = {k: v.to(device, non_blocking=True) for k, v in next(loader).items()}
+        t_data = time.perf_counter()
+        lr = learning_rate(cfg, it)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        loss, cls, reg = compute_loss(net, batch, cfg, K_t, diameters)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip_grad_norm)
+        optimizer.step()
+        if use_cuda:
+            torch.cuda.synchronize()
+        t_step = time.perf_counter()
+        if not master:
+            t_last = t_step
+            continue
+        bar.update(1)
+        if it % cfg.log_interval == 0 or it == cfg.max_iters - 1:
+            rec = {"iter": it, "loss": loss.item(), "cls": cls.item(), "reg": reg.item(), "lr": lr,
+                   "grad_norm": float(grad_norm), "data_ms": 1e3 * (t_data - t_last),
+                   "step_ms": 1e3 * (t_step - t_data), "time": time.time()}
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            bar.set_postfix(loss=f"{rec['loss']:.4f}", data_ms=f"{rec['data_ms']:.0f}", step_ms=f"{rec['step_ms']:.0f}")
+        done = it + 1
+        if done % cfg.checkpoint_interval == 0 or done == cfg.max_iters:
+            save(done)
+        if val_split is not None and (done % cfg.eval_interval == 0 or done == cfg.max_iters):
+            result = evaluate(model, val_split, objects, cfg, device, cfg.eval_max_images)
+            log.write(json.dumps({"iter": done, "eval": result}) + "\n")
+            log.flush()
+            tqdm.write(f"[iter {done}] {cfg.val_split}: " + format_eval(result))
+        t_last = time.perf_counter()
+    if master:
+        bar.close()
+        log.close()
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

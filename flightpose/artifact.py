@@ -1,0 +1,156 @@
+"""The artifact contract: what an exported model file must carry (DESIGN.md, "The artifact contract").
+
+One ONNX file, static input shape:
+
+- input ``image``: uint8 ``[1, H, W, 3]``, BGR, already warped to the internal camera. The graph
+  does BGR→RGB, /255, mean/std and NHWC→NCHW itself.
+- outputs, for each level name ``L`` of ``levels`` in order:
+  ``scores_L`` float32 ``[1, H_L·W_L, C]`` (sigmoid objectness probabilities) and
+  ``corners_L`` float32 ``[1, H_L·W_L, C, 8, 2]`` (decoded (u, v) pixels in the internal image);
+  cell index ``i·W_L + j``, cell centre ``(j·σ + σ/2, i·σ + σ/2)``.
+
+Everything else the runtime needs is in ``metadata_props`` under ``flightpose.<field>``, each value
+a JSON document. The runtime trusts nothing else and refuses a file that lacks a key, naming it.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+FORMAT_VERSION = 1
+PREFIX = "flightpose."
+INPUT_NAME = "image"
+
+
+def score_output(level: str) -> str:
+    return f"scores_{level}"
+
+
+def corner_output(level: str) -> str:
+    return f"corners_{level}"
+
+
+class MetadataError(ValueError):
+    """An artifact's metadata is missing a key or holds a malformed value."""
+
+    def __init__(self, key: str, problem: str, source: str = "model"):
+        self.key, self.problem, self.source = key, problem, source
+        super().__init__(f"{source}: metadata key '{PREFIX}{key}' {problem}")
+
+
+class FusionDefaults(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    objectness_threshold: float = Field(0.3, gt=0.0, lt=1.0)
+    alpha: float = Field(10.0, gt=0.0)
+    lam: float = Field(1.0, ge=0.0)
+
+
+class Normalization(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    order: str = "RGB"  # channel order the mean/std apply to; the input is always BGR
+
+
+class ArtifactMetadata(BaseModel):
+    """Every fact the runtime needs about a model, as the exporter writes it."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    format_version: int
+    object_name: str
+    class_names: list[str]
+    keypoints_mm: list[tuple[float, float, float]]
+    diameter_mm: float = Field(gt=0.0)
+    internal_K: list[tuple[float, float, float]]
+    input_size: tuple[int, int]  # (width, height)
+    levels: list[str]
+    strides: list[int]
+    reference_sizes: list[float]
+    fusion: FusionDefaults
+    normalization: Normalization
+    backbone: str
+    train_config: dict[str, Any]
+    dataset: dict[str, Any]
+    eval_summary: dict[str, Any]
+
+    @field_validator("format_version")
+    @classmethod
+    def _known_version(cls, v: int) -> int:
+        if v != FORMAT_VERSION:
+            raise ValueError(f"expected format version {FORMAT_VERSION}, found {v}")
+        return v
+
+    @field_validator("keypoints_mm")
+    @classmethod
+    def _eight_keypoints(cls, v):
+        if len(v) != 8:
+            raise ValueError(f"expected 8 keypoints, found {len(v)}")
+        return v
+
+    @field_validator("internal_K")
+    @classmethod
+    def _k(cls, v):
+        if len(v) != 3 or not np.all(np.isfinite(np.asarray(v))) or v[0][0] <= 0 or v[1][1] <= 0:
+            raise ValueError("expected a finite 3x3 matrix with positive focal lengths")
+        return v
+
+    @field_validator("input_size")
+    @classmethod
+    def _size(cls, v):
+        if min(v) <= 0:
+            raise ValueError(f"expected positive (width, height), found {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _levels_agree(self):
+        n = len(self.levels)
+        if n == 0 or len(self.strides) != n or len(self.reference_sizes) != n:
+            raise ValueError(f"levels, strides and reference_sizes must have the same non-zero length, found "
+                             f"{n}, {len(self.strides)}, {len(self.reference_sizes)}")
+        if not self.class_names:
+            raise ValueError("class_names: expected at least one class")
+        return self
+
+    # ---- convenient numpy views -------------------------------------------------------------
+    @property
+    def K_int(self) -> np.ndarray:
+        return np.asarray(self.internal_K, dtype=np.float64)
+
+    @property
+    def keypoints(self) -> np.ndarray:
+        return np.asarray(self.keypoints_mm, dtype=np.float64)
+
+    def level_shape(self, k: int) -> tuple[int, int]:
+        """(rows, cols) of level k's grid for the static input size."""
+        w, h = self.input_size
+        s = self.strides[k]
+        return (h + s - 1) // s, (w + s - 1) // s
+
+    # ---- (de)serialisation into ONNX metadata_props -----------------------------------------
+    def to_props(self) -> dict[str, str]:
+        data = self.model_dump(mode="json")
+        return {PREFIX + key: json.dumps(value, sort_keys=True) for key, value in data.items()}
+
+    @classmethod
+    def from_props(cls, props: dict[str, str], source: str = "model") -> ArtifactMetadata:
+        values: dict[str, Any] = {}
+        for key in cls.model_fields:
+            full = PREFIX + key
+            if full not in props:
+                raise MetadataError(key, "is missing", source)
+            try:
+                values[key] = json.loads(props[full])
+            except json.JSONDecodeError as exc:
+                raise MetadataError(key, f"is not valid JSON ({exc.msg})", source) from None
+        try:
+            return cls.model_validate(values)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            key = str(err["loc"][0]) if err["loc"] else "?"
+            raise MetadataError(key, f"is malformed: {err['msg']} (found {str(err.get('input'))[:80]})",
+                                source) from None

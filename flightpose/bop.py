@@ -1,0 +1,585 @@
+"""Reader for datasets in BOP format, as SwissCube ships them (METHOD.md, "SwissCube data layout").
+
+    root/
+      models/obj_000001.ply, models_info.json, swisscube_bbox.json (optional)
+      training.txt, validation.txt, testing.txt   image paths relative to the list file
+      seq_XXXXXX/000000/rgb/NNNNNN.jpg
+                       mask_visib/NNNNNN_GGGGGG.png   (255 = visible, G = index in scene_gt)
+                       scene_gt.json, scene_camera.json, scene_gt_info.json
+
+Every malformed file raises BopFormatError (a ValueError) naming the file, the entry and what was
+expected against what was found. numpy + OpenCV only (the flight image has nothing else).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SPLITS = ("training", "validation", "testing")
+
+
+class BopFormatError(ValueError):
+    """A dataset file is missing or malformed: `path`, `entry` (key / line / element), expected, found."""
+
+    def __init__(self, path: str | Path, entry: str, expected: str, found: Any):
+        self.path = Path(path)
+        self.entry = entry
+        self.expected = expected
+        self.found = found
+        found_text = found if isinstance(found, str) else repr(found)
+        if len(found_text) > 120:
+            found_text = found_text[:117] + "..."
+        super().__init__(f"{self.path}: {entry}: expected {expected}, found {found_text}")
+
+
+class BopMissingFileError(BopFormatError, FileNotFoundError):
+    """A file the layout requires does not exist."""
+
+    def __init__(self, path: str | Path, entry: str = "file"):
+        super().__init__(path, entry, "an existing file", "no such file")
+
+
+class PlyFormatError(BopFormatError):
+    """A PLY mesh cannot be parsed."""
+
+
+# --------------------------------------------------------------------------------------------- JSON
+
+
+def _load_json(path: Path) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise BopMissingFileError(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise BopFormatError(path, f"line {exc.lineno} column {exc.colno}", "valid JSON", exc.msg) from None
+    except UnicodeDecodeError as exc:
+        raise BopFormatError(path, f"byte {exc.start}", "UTF-8 text", "undecodable bytes") from None
+
+
+def _image_keyed(path: Path, data: Any) -> dict[int, Any]:
+    """A per-image JSON object; keys "12" and "000012" both mean image 12."""
+    if not isinstance(data, dict):
+        raise BopFormatError(path, "top level", "an object keyed by image id", type(data).__name__)
+    out: dict[int, Any] = {}
+    for key, value in data.items():
+        if not re.fullmatch(r"\d+", key):
+            raise BopFormatError(path, f"key {key!r}", "an integer image id such as \"12\" or \"000012\"", key)
+        image_id = int(key)
+        if image_id in out:
+            raise BopFormatError(path, f"key {key!r}", f"one entry per image id {image_id}", "a duplicate")
+        out[image_id] = value
+    return out
+
+
+def _float_array(path: Path, entry: str, value: Any, n: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise BopFormatError(path, entry, f"{n} numbers", value) from None
+    if arr.shape != (n,):
+        raise BopFormatError(path, entry, f"{n} numbers", f"shape {arr.shape}" if arr.ndim else value)
+    if not np.all(np.isfinite(arr)):
+        raise BopFormatError(path, entry, f"{n} finite numbers", value)
+    return arr
+
+
+def _int_field(path: Path, entry: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
+        raise BopFormatError(path, entry, "an integer", value)
+    return int(value)
+
+
+@dataclass(frozen=True)
+class GtInstance:
+    """One entry of scene_gt.json: model-to-camera pose (X_cam = R X_model + t), t in mm."""
+    obj_id: int
+    R: np.ndarray = field(repr=False)
+    t_mm: np.ndarray
+
+
+def load_scene_gt(path: str | Path) -> dict[int, list[GtInstance]]:
+    """scene_gt.json: {image_id: [{cam_R_m2c: 9 floats row-major, cam_t_m2c: 3 floats mm, obj_id}]}."""
+    path = Path(path)
+    out: dict[int, list[GtInstance]] = {}
+    for image_id, entries in _image_keyed(path, _load_json(path)).items():
+        if not isinstance(entries, list):
+            raise BopFormatError(path, f"image {image_id}", "a list of ground-truth objects", type(entries).__name__)
+        instances = []
+        for g, e in enumerate(entries):
+            where = f"image {image_id} object {g}"
+            if not isinstance(e, dict):
+                raise BopFormatError(path, where, "an object", type(e).__name__)
+            for k in ("cam_R_m2c", "cam_t_m2c", "obj_id"):
+                if k not in e:
+                    raise BopFormatError(path, f"{where} {k}", f"key {k!r}", f"keys {sorted(e)}")
+            R = _float_array(path, f"{where} cam_R_m2c", e["cam_R_m2c"], 9).reshape(3, 3)
+            t = _float_array(path, f"{where} cam_t_m2c", e["cam_t_m2c"], 3)
+            if abs(np.linalg.det(R) - 1.0) > 1e-2 or np.abs(R @ R.T - np.eye(3)).max() > 1e-2:
+                raise BopFormatError(path, f"{where} cam_R_m2c", "a rotation matrix (R Rᵀ = I, det 1)",
+                                     f"det {np.linalg.det(R):.4f}")
+            instances.append(GtInstance(_int_field(path, f"{where} obj_id", e["obj_id"]), R, t))
+        out[image_id] = instances
+    return out
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    K: np.ndarray
+    depth_scale: float | None = None
+
+
+def load_scene_camera(path: str | Path) -> dict[int, CameraInfo]:
+    """scene_camera.json: {image_id: {cam_K: 9 floats row-major, depth_scale?}}."""
+    path = Path(path)
+    out: dict[int, CameraInfo] = {}
+    for image_id, e in _image_keyed(path, _load_json(path)).items():
+        if not isinstance(e, dict) or "cam_K" not in e:
+            raise BopFormatError(path, f"image {image_id}", "an object with key 'cam_K'",
+                                 sorted(e) if isinstance(e, dict) else type(e).__name__)
+        K = _float_array(path, f"image {image_id} cam_K", e["cam_K"], 9).reshape(3, 3)
+        if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+            raise BopFormatError(path, f"image {image_id} cam_K", "fx, fy > 0 and last row (0, 0, 1)", K.ravel().tolist())
+        ds = e.get("depth_scale")
+        out[image_id] = CameraInfo(K, None if ds is None else float(ds))
+    return out
+
+
+@dataclass(frozen=True)
+class VisibInfo:
+    """One entry of scene_gt_info.json (bbox as x, y, w, h in pixels)."""
+    bbox_obj: tuple[int, int, int, int] | None
+    bbox_visib: tuple[int, int, int, int] | None
+    px_count_all: int | None
+    px_count_visib: int | None
+    visib_fract: float | None
+
+
+def load_scene_gt_info(path: str | Path) -> dict[int, list[VisibInfo]]:
+    """scene_gt_info.json: {image_id: [{bbox_obj, bbox_visib, px_count_all, px_count_visib, visib_fract, ...}]}."""
+    path = Path(path)
+    out: dict[int, list[VisibInfo]] = {}
+    for image_id, entries in _image_keyed(path, _load_json(path)).items():
+        if not isinstance(entries, list):
+            raise BopFormatError(path, f"image {image_id}", "a list of per-object entries", type(entries).__name__)
+        infos = []
+        for g, e in enumerate(entries):
+            where = f"image {image_id} object {g}"
+            if not isinstance(e, dict):
+                raise BopFormatError(path, where, "an object", type(e).__name__)
+
+            def bbox(key):
+                if key not in e:
+                    return None
+                return tuple(int(v) for v in _float_array(path, f"{where} {key}", e[key], 4))
+
+            def count(key):
+                return None if key not in e else _int_field(path, f"{where} {key}", e[key])
+
+            vf = e.get("visib_fract")
+            if vf is not None and (isinstance(vf, bool) or not isinstance(vf, (int, float)) or not 0 <= vf <= 1):
+                raise BopFormatError(path, f"{where} visib_fract", "a number in [0, 1]", vf)
+            infos.append(VisibInfo(bbox("bbox_obj"), bbox("bbox_visib"), count("px_count_all"),
+                                   count("px_count_visib"), None if vf is None else float(vf)))
+        out[image_id] = infos
+    return out
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """One entry of models_info.json (mm)."""
+    obj_id: int
+    diameter: float
+    min_xyz: np.ndarray | None
+    size_xyz: np.ndarray | None
+    raw: dict = field(repr=False)
+
+
+def load_models_info(path: str | Path) -> dict[int, ModelInfo]:
+    """models_info.json: {obj_id: {diameter, min_x, min_y, min_z, size_x, size_y, size_z, symmetries_*}}."""
+    path = Path(path)
+    out: dict[int, ModelInfo] = {}
+    data = _load_json(path)
+    if not isinstance(data, dict):
+        raise BopFormatError(path, "top level", "an object keyed by obj_id", type(data).__name__)
+    for key, e in data.items():
+        if not re.fullmatch(r"\d+", key):
+            raise BopFormatError(path, f"key {key!r}", "an integer obj_id", key)
+        if not isinstance(e, dict):
+            raise BopFormatError(path, f"obj {key}", "an object", type(e).__name__)
+        d = e.get("diameter")
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not np.isfinite(d) or d <= 0:
+            raise BopFormatError(path, f"obj {key} diameter", "a positive number (mm)", d)
+        axes = "xyz"
+        mins = [e.get(f"min_{a}") for a in axes]
+        sizes = [e.get(f"size_{a}") for a in axes]
+        min_xyz = None if any(v is None for v in mins) else _float_array(path, f"obj {key} min_xyz", mins, 3)
+        size_xyz = None if any(v is None for v in sizes) else _float_array(path, f"obj {key} size_xyz", sizes, 3)
+        out[int(key)] = ModelInfo(int(key), float(d), min_xyz, size_xyz, e)
+    return out
+
+
+def load_bbox_corners(path: str | Path) -> list[np.ndarray]:
+    """swisscube_bbox.json: one list of 8 corners (x, y, z in mm) per mesh, meshes in sorted file order.
+
+    A single (8, 3) list (one object) is accepted too. Returns a list of (8, 3) float64 arrays.
+    Note: the file keeps its own corner order (the authors wrote trimesh's); geometry.bbox_corners
+    computes the runtime's order from the mesh.
+    """
+    path = Path(path)
+    data = _load_json(path)
+    try:
+        arr = np.asarray(data, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise BopFormatError(path, "top level", "a list of 8x3 corner lists", "a ragged or non-numeric list") from None
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3 or arr.shape[1:] != (8, 3) or arr.shape[0] == 0:
+        raise BopFormatError(path, "top level", "shape (n_objects, 8, 3)", f"shape {np.shape(data)}")
+    if not np.all(np.isfinite(arr)):
+        raise BopFormatError(path, "top level", "finite corner coordinates", "NaN or infinity")
+    return [a for a in arr]
+
+
+# ---------------------------------------------------------------------------------------------- PLY
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+
+
+@dataclass(frozen=True)
+class PlyMesh:
+    """A triangle mesh: vertices (N, 3) float64 mm, faces (M, 3) int64 or None, colors (N, 3) uint8 RGB or None."""
+    vertices: np.ndarray
+    faces: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    normals: np.ndarray | None = None
+
+
+@dataclass
+class _Element:
+    name: str
+    count: int
+    props: list[tuple[str, str, str | None]] = field(default_factory=list)  # (name, dtype, list count dtype)
+
+
+def _parse_ply_header(path: Path, raw: bytes) -> tuple[str, list[_Element], int]:
+    end = raw.find(b"end_header")
+    if not raw.startswith(b"ply") or end < 0:
+        raise PlyFormatError(path, "header", "'ply' magic ... 'end_header'", raw[:20])
+    nl = raw.find(b"\n", end)
+    body_start = len(raw) if nl < 0 else nl + 1
+    fmt = None
+    elements: list[_Element] = []
+    for n, line in enumerate(raw[:end].decode("ascii", "replace").splitlines()[1:], start=2):
+        tok = line.split()
+        if not tok or tok[0] in ("comment", "obj_info"):
+            continue
+        where = f"header line {n}"
+        if tok[0] == "format":
+            if len(tok) < 2 or tok[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
+                raise PlyFormatError(path, where, "format ascii | binary_little_endian | binary_big_endian", line)
+            fmt = tok[1]
+        elif tok[0] == "element":
+            if len(tok) != 3 or not tok[2].isdigit():
+                raise PlyFormatError(path, where, "'element NAME COUNT'", line)
+            elements.append(_Element(tok[1], int(tok[2])))
+        elif tok[0] == "property":
+            if not elements:
+                raise PlyFormatError(path, where, "a property after an element", line)
+            if len(tok) == 5 and tok[1] == "list" and tok[2] in _PLY_TYPES and tok[3] in _PLY_TYPES:
+                elements[-1].props.append((tok[4], _PLY_TYPES[tok[3]], _PLY_TYPES[tok[2]]))
+            elif len(tok) == 3 and tok[1] in _PLY_TYPES:
+                elements[-1].props.append((tok[2], _PLY_TYPES[tok[1]], None))
+            else:
+                raise PlyFormatError(path, where, "'property TYPE NAME' or 'property list TYPE TYPE NAME'", line)
+        else:
+            raise PlyFormatError(path, where, "format / element / property / comment", line)
+    if fmt is None:
+        raise PlyFormatError(path, "header", "a 'format' line", "none")
+    return fmt, elements, body_start
+
+
+def _read_binary_element(path: Path, el: _Element, buf: bytes, pos: int, order: str) -> tuple[dict, int]:
+    if all(c is None for _, _, c in el.props):
+        dtype = np.dtype([(name, order + dt) for name, dt, _ in el.props])
+        need = dtype.itemsize * el.count
+        if pos + need > len(buf):
+            raise PlyFormatError(path, f"element {el.name}", f"{el.count} rows ({need} bytes)",
+                                 f"{len(buf) - pos} bytes left")
+        arr = np.frombuffer(buf, dtype=dtype, count=el.count, offset=pos)
+        return {name: arr[name] for name, _, _ in el.props}, pos + need
+    if len(el.props) == 1 and el.count > 0:
+        # The common face layout: one list property. Try the fixed-length fast path first.
+        name, dt, cdt = el.props[0]
+        csize = np.dtype(cdt).itemsize
+        if pos + csize > len(buf):
+            raise PlyFormatError(path, f"element {el.name}", f"{el.count} rows", "end of file")
+        k = int(np.frombuffer(buf, order + cdt, 1, pos)[0])
+        row = np.dtype([("n", order + cdt), ("v", order + dt, (k,))])
+        if pos + row.itemsize * el.count <= len(buf):
+            arr = np.frombuffer(buf, row, el.count, pos)
+            if np.all(arr["n"] == k):
+                return {name: arr["v"].astype(np.int64)}, pos + row.itemsize * el.count
+    out: dict[str, list] = {name: [] for name, _, _ in el.props}
+    for r in range(el.count):
+        for name, dt, cdt in el.props:
+            try:
+                if cdt is None:
+                    out[name].append(np.frombuffer(buf, order + dt, 1, pos)[0])
+                    pos += np.dtype(dt).itemsize
+                else:
+                    k = int(np.frombuffer(buf, order + cdt, 1, pos)[0])
+                    pos += np.dtype(cdt).itemsize
+                    out[name].append(np.frombuffer(buf, order + dt, k, pos).astype(np.int64))
+                    pos += k * np.dtype(dt).itemsize
+            except ValueError:
+                raise PlyFormatError(path, f"element {el.name} row {r}", "a complete row", "end of file") from None
+    return {name: (out[name] if cdt is not None else np.asarray(out[name], dt)) for name, dt, cdt in el.props}, pos
+
+
+def _read_ascii_elements(path: Path, elements: list[_Element], text: str) -> dict[str, dict]:
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    data: dict[str, dict] = {}
+    i = 0
+    for el in elements:
+        if i + el.count > len(lines):
+            raise PlyFormatError(path, f"element {el.name}", f"{el.count} rows", f"{len(lines) - i} rows left")
+        rows = lines[i:i + el.count]
+        i += el.count
+        if all(c is None for _, _, c in el.props):
+            try:
+                arr = np.array([r.split() for r in rows], dtype=np.float64).reshape(el.count, len(el.props))
+            except ValueError:
+                bad = next((j for j, r in enumerate(rows) if len(r.split()) != len(el.props)), 0)
+                raise PlyFormatError(path, f"element {el.name} row {bad}", f"{len(el.props)} numbers",
+                                     rows[bad]) from None
+            data[el.name] = {name: arr[:, j].astype(dt) for j, (name, dt, _) in enumerate(el.props)}
+            continue
+        cols: dict[str, list] = {name: [] for name, _, _ in el.props}
+        for r, row in enumerate(rows):
+            tok = row.split()
+            p = 0
+            try:
+                for name, dt, cdt in el.props:
+                    if cdt is None:
+                        cols[name].append(float(tok[p]))
+                        p += 1
+                    else:
+                        k = int(tok[p])
+                        vals = tok[p + 1:p + 1 + k]
+                        if len(vals) != k:
+                            raise IndexError
+                        cols[name].append(np.array(vals, dtype=np.int64))
+                        p += 1 + k
+            except (IndexError, ValueError):
+                raise PlyFormatError(path, f"element {el.name} row {r}", "values matching the header", row) from None
+        data[el.name] = {name: (cols[name] if cdt is not None else np.asarray(cols[name], dt))
+                         for name, dt, cdt in el.props}
+    return data
+
+
+def _triangles(path: Path, polygons) -> np.ndarray:
+    if isinstance(polygons, np.ndarray) and polygons.ndim == 2:
+        if polygons.shape[1] == 3:
+            return polygons.astype(np.int64)
+        polygons = list(polygons)
+    tris = []
+    for f, poly in enumerate(polygons):
+        if len(poly) < 3:
+            raise PlyFormatError(path, f"face {f}", "at least 3 vertex indices", len(poly))
+        tris.extend((poly[0], poly[j], poly[j + 1]) for j in range(1, len(poly) - 1))  # fan
+    return np.asarray(tris, np.int64).reshape(-1, 3)
+
+
+def load_ply(path: str | Path) -> PlyMesh:
+    """Read a PLY mesh (ASCII, binary little- or big-endian) with numpy.
+
+    Returns vertices (x, y, z), faces as triangles (polygons fan-triangulated), optional vertex colours
+    (red, green, blue) and normals (nx, ny, nz). Units are the file's (BOP: mm).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise BopMissingFileError(path)
+    raw = path.read_bytes()
+    fmt, elements, body = _parse_ply_header(path, raw)
+    if fmt == "ascii":
+        data = _read_ascii_elements(path, elements, raw[body:].decode("ascii", "replace"))
+    else:
+        order = "<" if fmt == "binary_little_endian" else ">"
+        data, pos = {}, body
+        for el in elements:
+            data[el.name], pos = _read_binary_element(path, el, raw, pos, order)
+    vertex = data.get("vertex")
+    if vertex is None or not all(k in vertex for k in "xyz"):
+        raise PlyFormatError(path, "element vertex", "properties x, y, z", sorted(vertex or {}))
+    vertices = np.stack([np.asarray(vertex[k], np.float64) for k in "xyz"], axis=1)
+    if not np.all(np.isfinite(vertices)):
+        raise PlyFormatError(path, "element vertex", "finite coordinates", "NaN or infinity")
+    colors = normals = faces = None
+    if all(k in vertex for k in ("red", "green", "blue")):
+        colors = np.stack([np.asarray(vertex[k]) for k in ("red", "green", "blue")], axis=1)
+        colors = (colors * 255 if colors.dtype.kind == "f" and colors.max(initial=0) <= 1.0 else colors)
+        colors = np.clip(colors, 0, 255).astype(np.uint8)
+    if all(k in vertex for k in ("nx", "ny", "nz")):
+        normals = np.stack([np.asarray(vertex[k], np.float64) for k in ("nx", "ny", "nz")], axis=1)
+    face = data.get("face")
+    if face:
+        key = "vertex_indices" if "vertex_indices" in face else ("vertex_index" if "vertex_index" in face else None)
+        if key is None:
+            raise PlyFormatError(path, "element face", "a list property vertex_indices", sorted(face))
+        faces = _triangles(path, face[key])
+        if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+            raise PlyFormatError(path, "element face", f"vertex indices in [0, {len(vertices) - 1}]",
+                                 f"[{faces.min()}, {faces.max()}]")
+    return PlyMesh(vertices, faces, colors, normals)
+
+
+# ------------------------------------------------------------------------------------------ dataset
+
+
+def load_mask(path: str | Path) -> np.ndarray:
+    """A mask_visib PNG as a bool (H, W) array (True where visible: value > 127, BOP writes 255)."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise BopMissingFileError(path)
+    mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if mask is None:
+        raise BopFormatError(path, "image", "a PNG OpenCV can decode", "undecodable data")
+    if mask.ndim != 2:
+        raise BopFormatError(path, "image", "a single-channel mask", f"shape {mask.shape}")
+    return mask > 127
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One ground-truth object in one image of a split."""
+    image_path: Path
+    mask_path: Path
+    K: np.ndarray = field(repr=False)
+    R: np.ndarray = field(repr=False)
+    t_mm: np.ndarray
+    obj_id: int
+    scene_id: str        # scene directory relative to the dataset root, e.g. "seq_000000/000000"
+    image_id: int        # frame number in the scene (key of scene_gt.json)
+    gt_index: int        # index of the object in scene_gt.json[image_id]
+    visib: VisibInfo | None = None
+
+    @property
+    def depth_mm(self) -> float:
+        return float(self.t_mm[2])
+
+    def load_mask(self) -> np.ndarray:
+        return load_mask(self.mask_path)
+
+
+class BopDataset:
+    """A BOP dataset root. `split(name)` parses the list file and the scene files it points into."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise BopMissingFileError(self.root, "dataset root")
+        self._scenes: dict[Path, tuple] = {}
+
+    @property
+    def models_dir(self) -> Path:
+        return self.root / "models"
+
+    def model_path(self, obj_id: int = 1) -> Path:
+        return self.models_dir / f"obj_{obj_id:06d}.ply"
+
+    def load_mesh(self, obj_id: int = 1) -> PlyMesh:
+        return load_ply(self.model_path(obj_id))
+
+    @cached_property
+    def models_info(self) -> dict[int, ModelInfo]:
+        return load_models_info(self.models_dir / "models_info.json")
+
+    def diameter(self, obj_id: int = 1) -> float:
+        info = self.models_info
+        if obj_id not in info:
+            raise BopFormatError(self.models_dir / "models_info.json", f"obj {obj_id}", "an entry", f"obj_ids {sorted(info)}")
+        return info[obj_id].diameter
+
+    def bbox_corners(self) -> list[np.ndarray]:
+        return load_bbox_corners(self.root / "swisscube_bbox.json")
+
+    def list_file(self, split: str) -> Path:
+        return self.root / f"{split}.txt"
+
+    def image_paths(self, split: str) -> list[Path]:
+        """Image paths of a split list file, resolved relative to the list file's directory."""
+        return [p for p, _ in self._list_entries(split)]
+
+    def _list_entries(self, split: str) -> list[tuple[Path, int]]:
+        path = self.list_file(split)
+        if not path.is_file():
+            raise BopMissingFileError(path, f"split {split!r}")
+        out = []
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+            line = line.strip()
+            if line and not line.startswith("#"):
+                out.append((path.parent / line, n))
+        return out
+
+    def _scene(self, scene_dir: Path):
+        if scene_dir not in self._scenes:
+            gt = load_scene_gt(scene_dir / "scene_gt.json")
+            cam = load_scene_camera(scene_dir / "scene_camera.json")
+            info_path = scene_dir / "scene_gt_info.json"
+            info = load_scene_gt_info(info_path) if info_path.is_file() else {}
+            self._scenes[scene_dir] = (gt, cam, info)
+        return self._scenes[scene_dir]
+
+    def split(self, name: str = "testing", obj_id: int | None = None) -> list[FrameRecord]:
+        """One FrameRecord per ground-truth object of each listed image (optionally of one obj_id)."""
+        list_path = self.list_file(name)
+        records: list[FrameRecord] = []
+        for image_path, line_no in self._list_entries(name):
+            where = f"line {line_no}"
+            if not re.fullmatch(r"\d+", image_path.stem) or image_path.parent.name not in ("rgb", "gray"):
+                raise BopFormatError(list_path, where, "a path like SCENE/rgb/NNNNNN.jpg", str(image_path))
+            if not image_path.is_file():
+                raise BopFormatError(list_path, where, "an existing image file", f"missing {image_path}")
+            scene_dir = image_path.parent.parent
+            image_id = int(image_path.stem)
+            gt, cam, info = self._scene(scene_dir)
+            if image_id not in gt:
+                raise BopFormatError(scene_dir / "scene_gt.json", f"image {image_id}", "an entry (listed in "
+                                     f"{list_path.name} {where})", "none")
+            if image_id not in cam:
+                raise BopFormatError(scene_dir / "scene_camera.json", f"image {image_id}", "an entry (listed in "
+                                     f"{list_path.name} {where})", "none")
+            infos = info.get(image_id)
+            if infos is not None and len(infos) != len(gt[image_id]):
+                raise BopFormatError(scene_dir / "scene_gt_info.json", f"image {image_id}",
+                                     f"{len(gt[image_id])} entries (as scene_gt.json)", len(infos))
+            try:
+                scene_id = scene_dir.relative_to(self.root).as_posix()
+            except ValueError:
+                scene_id = scene_dir.as_posix()
+            for g, inst in enumerate(gt[image_id]):
+                if obj_id is not None and inst.obj_id != obj_id:
+                    continue
+                records.append(FrameRecord(
+                    image_path=image_path,
+                    mask_path=scene_dir / "mask_visib" / f"{image_id:06d}_{g:06d}.png",
+                    K=cam[image_id].K, R=inst.R, t_mm=inst.t_mm, obj_id=inst.obj_id,
+                    scene_id=scene_id, image_id=image_id, gt_index=g,
+                    visib=None if infos is None else infos[g]))
+        return records

@@ -1,0 +1,323 @@
+"""`flightpose eval`: the flight pipeline (ONNX artifact + runtime fusion) over a BOP split.
+
+Prints the METHOD.md table (ADD at 0.05/0.1/0.2/0.5 d and REP at 2/5/10/20 px per near / medium /
+far / all), the true ADI and the SPEED score; `--per-level` adds the paper's single-level table
+(L1..L5: each level fused alone) next to the fusion; `--plot` draws accuracy against depth; `--json`
+writes the same numbers. `evaluate()` is the reusable entry point (training validation, CI floors).
+
+Protocol (metrics.wdr_accuracy): ADD over 1,000 mesh vertices drawn with replacement (seed fixed),
+divided by the diameter from models_info.json; near / medium / far are equal thirds of the
+ground-truth depth range of the evaluated frames; a frame without a pose fails every threshold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from flightpose import metrics
+from flightpose.bop import BopDataset, BopFormatError
+from flightpose.fusion import FusionConfig, fuse, to_sensor
+from flightpose.geometry import matrix_to_quaternion
+
+BIN_KEYS = (*metrics.DEPTH_BIN_NAMES, "all")
+PER_LEVEL_KEY = "add_0.1d"
+
+
+def _subset(n: int, limit: int | None) -> np.ndarray:
+    """`limit` indices spread evenly over range(n) (covers every sequence and depth), or all."""
+    if limit is None or limit >= n:
+        return np.arange(n)
+    if limit <= 0:
+        return np.arange(0)
+    return np.unique(np.round(np.linspace(0, n - 1, limit)).astype(np.int64))
+
+
+def _progress(iterable, total: int, enabled: bool):
+    if not enabled:
+        return iterable
+    try:
+        from tqdm import tqdm  # optional: not a runtime dependency
+    except ImportError:
+        return iterable
+    return tqdm(iterable, total=total, desc="eval", file=sys.stderr, leave=False)
+
+
+def _frame_errors(R, t, rec, pts) -> dict[str, float | None]:
+    if R is None:
+        return dict(add_mm=None, adi_mm=None, rep_px=None, rot_deg=None, trans_mm=None, e_q=None, e_t=None)
+    e_q, e_t = metrics.speed_errors(matrix_to_quaternion(R), t, matrix_to_quaternion(rec.R), rec.t_mm)
+    return dict(add_mm=metrics.add(R, t, rec.R, rec.t_mm, pts), adi_mm=metrics.adi(R, t, rec.R, rec.t_mm, pts),
+                rep_px=metrics.rep(R, t, rec.R, rec.t_mm, pts, rec.K),
+                rot_deg=metrics.rotation_error_deg(R, rec.R), trans_mm=metrics.translation_error(t, rec.t_mm),
+                e_q=float(e_q[0]), e_t=float(e_t[0]))
+
+
+def _column(frames: list[dict], key: str, scale: float = 1.0) -> np.ndarray:
+    return np.array([np.nan if f[key] is None else f[key] / scale for f in frames], np.float64)
+
+
+def _speed_by_bin(frames: list[dict], labels: np.ndarray) -> dict[str, float | None]:
+    score = _column(frames, "e_q") + _column(frames, "e_t")
+    out: dict[str, float | None] = {}
+    for i, name in enumerate(BIN_KEYS):
+        sel = np.ones(len(frames), bool) if name == "all" else labels == i
+        s = score[sel]
+        s = s[np.isfinite(s)]
+        out[name] = float(s.mean()) if s.size else None
+    return out
+
+
+def _detected_by_bin(frames: list[dict], labels: np.ndarray) -> dict[str, float | None]:
+    ok = np.array([f["status"] == "ok" for f in frames], bool)
+    out: dict[str, float | None] = {}
+    for i, name in enumerate(BIN_KEYS):
+        sel = np.ones(len(frames), bool) if name == "all" else labels == i
+        out[name] = 100.0 * float(ok[sel].mean()) if sel.any() else None
+    return out
+
+
+def summarize(frames: list[dict], diameter: float, depth_bins: str = "thirds") -> dict[str, Any]:
+    """Accuracy tables from per-frame errors (the `frames` list that `evaluate` returns)."""
+    depths = np.array([f["depth_mm"] for f in frames], np.float64)
+    if depth_bins == "thirds":
+        labels, edges = metrics.depth_bins_equal_thirds(depths)
+    elif depth_bins == "fixed":
+        labels, edges = metrics.depth_bins_fixed(depths, diameter)
+    else:
+        raise ValueError(f"depth_bins: expected 'thirds' or 'fixed', found {depth_bins!r}")
+    add_d, rep_px = _column(frames, "add_mm", diameter), _column(frames, "rep_px")
+    out: dict[str, Any] = metrics.accuracy_table(add_d, rep_px, labels)
+    out.update(metrics.binned_accuracy(_column(frames, "adi_mm", diameter), labels, metrics.ADD_THRESHOLDS_D,
+                                       "adi_{:g}d"))
+    out["speed"] = _speed_by_bin(frames, labels)
+    out["detected"] = _detected_by_bin(frames, labels)
+    out["depth_bins"] = "equal_thirds" if depth_bins == "thirds" else "fixed_1_4_7_10_d"
+    out["depth_edges_mm"] = [float(e) for e in edges]
+    out["n_frames"] = len(frames)
+    out["n_per_bin"] = {name: int((labels == i).sum()) for i, name in enumerate(metrics.DEPTH_BIN_NAMES)}
+    return out
+
+
+def evaluate(model, dataset_root: str | Path, split: str = "testing", *, per_level: bool = False,
+             limit: int | None = None, threads: int = 2, fusion_config: FusionConfig | None = None,
+             obj_id: int = 1, class_index: int = 0, n_points: int = 1000, seed: int = 0,
+             depth_bins: str = "thirds", progress: bool = False) -> dict[str, Any]:
+    """Run the flight pipeline over a BOP split and score it with flightpose.metrics.
+
+    `model`: an artifact path or a loaded `flightpose.model.FlightModel`. Each listed image is read
+    with cv2.imread and passed to `pipeline.Estimator(model, fusion_config).estimate(image, K)`; the
+    sensor-camera pose is compared with scene_gt.json on `n_points` vertices of
+    models/obj_{obj_id:06d}.ply (drawn with replacement, `seed`), ADD divided by the diameter of
+    models_info.json. Returns {"add_0.1d": {"near", "medium", "far", "all"}, ..., "rep_5px", ...,
+    "adi_0.1d" (true ADI), "speed" (mean e_q + e_t over frames with a pose), "detected" (% frames with
+    a pose), "per_level" ({level: {"add_0.1d": {...}}}, with per_level), "n_frames", "frames"
+    (per-frame errors), ...}. Accuracies are percentages; an empty bin is None.
+    """
+    from flightpose.model import load_model
+    from flightpose.pipeline import Estimator
+
+    if isinstance(model, (str, Path)):
+        model_path = str(model)
+        model = load_model(model, threads=threads)
+    else:
+        model_path = getattr(model, "path", None)
+    dataset = BopDataset(dataset_root)
+    records = dataset.split(split, obj_id=obj_id)
+    records = [records[i] for i in _subset(len(records), limit)]
+    if not records:
+        raise BopFormatError(dataset.list_file(split), "images", f"at least one image of obj_id {obj_id}", "none")
+    diameter = dataset.diameter(obj_id)
+    pts = metrics.sample_vertices(dataset.load_mesh(obj_id).vertices, n_points, seed)
+    md = model.metadata
+    K_int, keypoints = md.K_int, md.keypoints
+    estimator = Estimator(model, fusion_config=fusion_config, class_index=class_index)
+    config = estimator.config  # the artifact's fusion defaults unless overridden
+
+    frames: list[dict] = []
+    level_frames: dict[str, list[dict]] = {name: [] for name in md.levels} if per_level else {}
+    cache: dict[Path, tuple] = {}  # one pipeline run per image, whatever its number of instances
+    started = time.perf_counter()
+    for rec in _progress(records, len(records), progress):
+        if rec.image_path not in cache:
+            image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
+            if image is None:
+                raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
+            estimate, _times = estimator.estimate(image, rec.K)
+            singles = []
+            if per_level:
+                outputs, M = estimator.estimate_outputs(image, rec.K)
+                levels = model.levels_for_class(outputs, class_index)
+                for k in range(len(levels)):
+                    # The level alone: all α cells of the quota go to it (one reference size).
+                    est_k = fuse([levels[k]], keypoints, K_int, [md.reference_sizes[k]], config)
+                    singles.append(to_sensor(est_k, M, K_int, rec.K, keypoints))
+            cache[rec.image_path] = (estimate, singles)
+        estimate, singles = cache[rec.image_path]
+        rel = rec.image_path.relative_to(dataset.root).as_posix() if rec.image_path.is_relative_to(dataset.root) \
+            else str(rec.image_path)
+        base = dict(image=rel, gt_index=rec.gt_index, depth_mm=rec.depth_mm)
+        ok = estimate.ok
+        frames.append({**base, "status": estimate.status, "score": float(estimate.score),
+                       **_frame_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts)})
+        for name, est_k in zip(md.levels, singles):
+            level_frames[name].append({**base, "status": est_k.status, **_frame_errors(
+                est_k.R if est_k.ok else None, est_k.t if est_k.ok else None, rec, pts)})
+    elapsed = time.perf_counter() - started
+
+    result = summarize(frames, diameter, depth_bins)
+    if per_level:
+        per = {}
+        for name, lf in level_frames.items():
+            s = summarize(lf, diameter, depth_bins)  # same frames, so the same depth bins
+            per[name] = {PER_LEVEL_KEY: s[PER_LEVEL_KEY], "detected": s["detected"]}
+        per["fusion"] = {PER_LEVEL_KEY: result[PER_LEVEL_KEY], "detected": result["detected"]}
+        result["per_level"] = per
+        result["level_frames"] = level_frames
+    result.update(split=split, dataset=str(Path(dataset_root)), model=model_path,
+                  model_sha256=getattr(model, "sha256", None), diameter_mm=diameter, n_points=n_points, seed=seed,
+                  fusion={"objectness_threshold": config.objectness_threshold, "alpha": config.alpha,
+                          "lam": config.lam},
+                  seconds_per_frame=elapsed / max(1, len(cache)), frames=frames)
+    return result
+
+
+# ---------------------------------------------------------------------------------------- reporting
+
+def _fmt(v: float | None, digits: int = 1) -> str:
+    return "   -  " if v is None else f"{v:6.{digits}f}"
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """The METHOD.md table as text, percentages per near / medium / far / all."""
+    e = result["depth_edges_mm"]
+    d = result["diameter_mm"]
+    head = f"{'':22s}" + "".join(f"{k:>8s}" for k in BIN_KEYS)
+    n = result["n_per_bin"]
+    lines = [f"{result['n_frames']} frames of {result.get('split', '?')}; depth bins "
+             f"({result['depth_bins']}): near {e[0] / d:.2f}-{e[1] / d:.2f} d ({n['near']}), "
+             f"medium -{e[2] / d:.2f} d ({n['medium']}), far -{e[3] / d:.2f} d ({n['far']})",
+             head]
+
+    def row(label, values, digits=1):
+        lines.append(f"{label:22s}" + "".join(f"  {_fmt(values[k], digits)}" for k in BIN_KEYS))
+
+    for th in metrics.ADD_THRESHOLDS_D:
+        row(f"ADD-{th:g}d %", result[f"add_{th:g}d"])
+    for th in metrics.REP_THRESHOLDS_PX:
+        row(f"REP-{th:g}px %", result[f"rep_{th:g}px"])
+    row("ADI-0.1d % (true ADI)", result["adi_0.1d"])
+    row("SPEED (detected)", result["speed"], 3)
+    row("detected %", result["detected"])
+    if "per_level" in result:
+        lines += ["", f"single level vs fusion, {PER_LEVEL_KEY.replace('add_', 'ADD-')} % (paper: L1..L5)", head]
+        for i, (name, v) in enumerate(result["per_level"].items()):
+            label = name if name == "fusion" else f"L{i + 1} ({name})"
+            row(label, v[PER_LEVEL_KEY])
+    return "\n".join(lines)
+
+
+def plot_accuracy_vs_depth(result: dict[str, Any], path: str | Path, n_bins: int = 10) -> Path:
+    """Accuracy (ADD-0.1d, REP-5px; single levels dashed) against ground-truth depth in diameters."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = result["diameter_mm"]
+
+    def curve(frames, key, threshold, scale):
+        depth = np.array([f["depth_mm"] for f in frames]) / d
+        err = _column(frames, key, scale)
+        edges = np.linspace(depth.min(), depth.max() + 1e-9, n_bins + 1)
+        idx = np.clip(np.digitize(depth, edges) - 1, 0, n_bins - 1)
+        centres = 0.5 * (edges[1:] + edges[:-1])
+        acc = [100.0 * float((np.nan_to_num(err[idx == b], nan=np.inf) < threshold).mean()) if (idx == b).any()
+               else np.nan for b in range(n_bins)]
+        counts = np.bincount(idx, minlength=n_bins)
+        return centres, np.array(acc), counts, edges
+
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    frames = result["frames"]
+    x, add_acc, counts, edges = curve(frames, "add_mm", 0.1, d)
+    _, rep_acc, _, _ = curve(frames, "rep_px", 5.0, 1.0)
+    ax2 = ax.twinx()
+    ax2.bar(x, counts, width=np.diff(edges) * 0.9, color="0.85", zorder=0)
+    ax2.set_ylabel("frames per bin")
+    ax.set_zorder(ax2.get_zorder() + 1)
+    ax.patch.set_visible(False)
+    ax.plot(x, add_acc, "o-", color="C0", lw=2, label="ADD-0.1d (fusion)")
+    ax.plot(x, rep_acc, "s-", color="C1", lw=2, label="REP-5px (fusion)")
+    for i, name in enumerate(result.get("level_frames", {})):
+        _, acc, _, _ = curve(result["level_frames"][name], "add_mm", 0.1, d)
+        ax.plot(x, acc, "--", color=f"C{i + 2}", lw=1, label=f"ADD-0.1d {name} alone")
+    for e in result["depth_edges_mm"][1:-1]:
+        ax.axvline(e / d, color="0.5", ls=":", lw=1)
+    ax.set_xlabel("ground-truth depth (object diameters)")
+    ax.set_ylabel("accuracy (%)")
+    ax.set_ylim(-2, 102)
+    ax.set_title(f"{result.get('split', '')}: accuracy against depth ({result['n_frames']} frames)")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="flightpose eval", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", required=True, help="the ONNX artifact")
+    p.add_argument("--data", required=True, help="BOP dataset root (holds testing.txt, models/, seq_*/)")
+    p.add_argument("--split", default="testing", help="list file name without .txt (default: testing)")
+    p.add_argument("--json", metavar="OUT", help="write the numbers (and per-frame errors) as JSON")
+    p.add_argument("--plot", metavar="PNG", help="plot accuracy against depth (needs matplotlib)")
+    p.add_argument("--per-level", action="store_true", help="also fuse each level alone (paper's L1..L5)")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: 2)")
+    p.add_argument("--limit", type=int, metavar="N", help="N frames spread evenly over the split")
+    p.add_argument("--bins", choices=("thirds", "fixed"), default="thirds",
+                   help="near/medium/far: equal thirds of the depth range (published) or 1-4-7-10 d")
+    p.add_argument("--obj-id", type=int, default=1, help="BOP obj_id of the target (default: 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the 1,000 ADD vertices (default: 0)")
+    p.add_argument("--no-frames", action="store_true", help="leave the per-frame errors out of the JSON")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from flightpose.artifact import MetadataError
+
+    try:
+        result = evaluate(args.model, args.data, args.split, per_level=args.per_level, limit=args.limit,
+                          threads=args.threads, obj_id=args.obj_id, seed=args.seed, depth_bins=args.bins,
+                          progress=sys.stderr.isatty())
+    except (BopFormatError, MetadataError, FileNotFoundError) as exc:
+        print(f"flightpose eval: error: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(result))
+    if args.plot:
+        try:
+            print(f"plot: {plot_accuracy_vs_depth(result, args.plot)}")
+        except ImportError:
+            print("flightpose eval: --plot needs matplotlib (pip install matplotlib)", file=sys.stderr)
+            return 2
+    if args.json:
+        out = {k: v for k, v in result.items() if not (args.no_frames and k in ("frames", "level_frames"))}
+        Path(args.json).write_text(json.dumps(out, indent=1))
+        print(f"json: {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

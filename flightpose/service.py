@@ -1,0 +1,498 @@
+"""``flightpose serve``: the onboard pose service (DESIGN.md, "The runtime path of one frame").
+
+Two threads. The receiver drains the frame socket into a one-slot buffer (newest frame wins, the
+replaced ones are counted); the estimator, in the main thread, takes the newest frame and runs
+validate → decode → warp → ONNX session → fusion → sensor camera, then publishes one message on the
+PUB socket. Only the estimator thread touches the PUB socket (ZeroMQ sockets are not thread-safe).
+
+Times: every deadline and stage time is measured on ``time.monotonic_ns`` from the moment the
+receiver took the frame off the socket; the pose carries the frame's own capture stamp, untouched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import glob
+import json
+import os
+import resource
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zmq
+
+from flightpose import protocol as P
+from flightpose import telemetry as T
+
+NS_PER_MS = 1_000_000
+LATENCY_WINDOW = 1024
+
+
+# ---- structured logs ----------------------------------------------------------------------------
+
+def log(level: str, event: str, text: str = "", **fields: Any) -> None:
+    """One JSON object per line on stderr."""
+    record = {"ts": round(time.time(), 6), "level": level, "component": "serve", "event": event, "text": text}
+    record.update(fields)
+    try:
+        sys.stderr.write(json.dumps(record, default=str) + "\n")
+        sys.stderr.flush()
+    except (OSError, ValueError):  # stderr closed: logging must never take the service down
+        pass
+
+
+# ---- thread budget ------------------------------------------------------------------------------
+
+def limit_threads(n: int) -> dict[str, Any]:
+    """Bound OpenCV's and BLAS's pools to ``n`` (ORT's is bounded by the session options).
+
+    The estimator calls OpenCV, numpy and ORT one after the other from one thread, so with each pool at
+    ``n`` (the calling thread included) at most ``n`` threads compute at any moment.
+    """
+    import cv2
+
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(n)  # for libraries loaded from here on
+    cv2.setNumThreads(n)
+    blas = "unchanged"
+    # numpy is already loaded, so its bundled OpenBLAS must be told directly.
+    libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "libscipy_openblas*"))
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+            for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                         "openblas_set_num_threads"):
+                if hasattr(lib, name):
+                    getattr(lib, name)(ctypes.c_int(n))
+                    blas = f"openblas={n}"
+                    break
+        except OSError:
+            continue
+    return {"onnxruntime_intra_op": n, "opencv": cv2.getNumThreads(), "blas": blas}
+
+
+def resident_bytes() -> tuple[int, int]:
+    """(current RSS, peak RSS) in bytes."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    try:
+        with open("/proc/self/statm") as f:
+            rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        rss = peak
+    return rss, peak
+
+
+# ---- configuration ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    frames: str = "tcp://*:5555"
+    out: str = "tcp://*:5556"
+    budget_ms: float = 200.0
+    threads: int = 2
+    health_period_s: float = 1.0
+    rcvhwm: int = 4
+    sndhwm: int = 1000
+    stage_budget_ms: dict[str, float] = field(default_factory=dict)  # overrides of budget_share × budget
+
+    def __post_init__(self):
+        if not self.budget_ms > 0:
+            raise ValueError(f"budget_ms: expected > 0, found {self.budget_ms}")
+        if self.threads < 1:
+            raise ValueError(f"threads: expected ≥ 1, found {self.threads}")
+        if not self.health_period_s > 0:
+            raise ValueError(f"health_period_s: expected > 0, found {self.health_period_s}")
+        unknown = set(self.stage_budget_ms) - set(T.STAGE_NAMES)
+        if unknown:
+            raise ValueError(f"stage_budget_ms: unknown stages {sorted(unknown)}, expected {T.STAGE_NAMES}")
+
+    def stage_budgets(self) -> dict[str, float]:
+        return {s.name: float(self.stage_budget_ms.get(s.name, s.budget_share * self.budget_ms)) for s in T.STAGES}
+
+
+def attach(sock: zmq.Socket, endpoint: str) -> str:
+    """Bind (default, or ``@endpoint``) or connect (``>endpoint``); returns the endpoint in use."""
+    if endpoint.startswith(">"):
+        sock.connect(endpoint[1:])
+        return endpoint[1:]
+    sock.bind(endpoint.removeprefix("@"))
+    return sock.getsockopt_string(zmq.LAST_ENDPOINT)
+
+
+# ---- the one-slot buffer and the receiver -------------------------------------------------------
+
+class LatestFrame:
+    """A one-slot buffer: ``put`` replaces what is there (returns True if it replaced a frame)."""
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._item = None
+
+    def put(self, item) -> bool:
+        with self._cond:
+            replaced = self._item is not None
+            self._item = item
+            self._cond.notify()
+            return replaced
+
+    def take(self, timeout: float):
+        with self._cond:
+            if self._item is None and timeout > 0:
+                self._cond.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+
+class Receiver(threading.Thread):
+    """Drains the frame socket, keeps the newest frame; counts received and superseded frames."""
+
+    DRAIN_MAX = 256  # messages per drain round, so the stop flag is looked at regularly
+
+    def __init__(self, sock: zmq.Socket, slot: LatestFrame, counters: T.Counters, stop: threading.Event):
+        super().__init__(name="flightpose-receiver", daemon=True)
+        self.sock, self.slot, self.counters, self.stop = sock, slot, counters, stop
+        self.error: BaseException | None = None
+
+    def run(self):
+        try:
+            poller = zmq.Poller()
+            poller.register(self.sock, zmq.POLLIN)
+            while not self.stop.is_set():
+                if not poller.poll(50):
+                    continue
+                newest, n = None, 0
+                while n < self.DRAIN_MAX:
+                    try:
+                        parts = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
+                    except zmq.Again:
+                        break
+                    newest = (time.monotonic_ns(), parts)
+                    n += 1
+                if newest is None:
+                    continue
+                self.counters.inc("frames_received", n)
+                superseded = n - 1 + int(self.slot.put(newest))
+                if superseded:
+                    self.counters.inc("frames_superseded", superseded)
+        except zmq.ContextTerminated:
+            pass
+        except BaseException as exc:  # surfaced by the estimator loop, which stops the service
+            self.error = exc
+        finally:
+            self.sock.close(linger=0)
+
+
+# ---- the service --------------------------------------------------------------------------------
+
+class Service:
+    """Owns the sockets, the receiver thread and the estimator loop."""
+
+    def __init__(self, model, estimator, config: ServiceConfig, context: zmq.Context | None = None):
+        self.model, self.estimator, self.config = model, estimator, config
+        self.ctx = context or zmq.Context.instance()
+        self.counters = T.Counters()
+        self.throttle = T.EventThrottle()
+        self.rejections: dict[str, int] = {}
+        self.stage_budget = config.stage_budgets()
+        self.stage_max = dict.fromkeys(T.STAGE_NAMES, 0.0)
+        self.stage_misses = dict.fromkeys(T.STAGE_NAMES, 0)
+        self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.stop_event = threading.Event()
+        self.slot = LatestFrame()
+        self.started_ns = time.monotonic_ns()
+        self.health_seq = 0
+        self.state = "running"
+        self.sha256 = str(getattr(model, "sha256", ""))
+        meta = getattr(model, "metadata", None)
+        self.model_name = str(getattr(meta, "object_name", ""))
+        self.thread_info: dict[str, Any] = {}
+        self._superseded_seen = 0
+
+        frames = self.ctx.socket(zmq.SUB)
+        frames.setsockopt(zmq.RCVHWM, config.rcvhwm)
+        frames.setsockopt(zmq.MAXMSGSIZE, P.MAX_MESSAGE_BYTES)
+        frames.setsockopt(zmq.LINGER, 0)
+        frames.setsockopt(zmq.SUBSCRIBE, b"")
+        out = self.ctx.socket(zmq.PUB)
+        out.setsockopt(zmq.SNDHWM, config.sndhwm)
+        out.setsockopt(zmq.LINGER, 1000)
+        try:
+            self.frames_endpoint = attach(frames, config.frames)
+            self.out_endpoint = attach(out, config.out)
+        except zmq.ZMQError:
+            frames.close(linger=0)
+            out.close(linger=0)
+            raise
+        self.pub = out
+        self.receiver = Receiver(frames, self.slot, self.counters, self.stop_event)
+
+    # -- publishing (estimator thread only) --
+    def _publish(self, topic: bytes, message) -> None:
+        self.pub.send_multipart([topic, P.pack(message)])
+
+    def event(self, name: str, text: str) -> None:
+        ev = T.EVENT_BY_NAME[name]
+        send, suppressed = self.throttle.admit(name)
+        if not send:
+            self.counters.inc("events_throttled")
+            return
+        level = {"FATAL": "critical", "WARNING_HI": "error", "WARNING_LO": "warning"}.get(ev.severity, "info")
+        log(level, name, text, event_id=ev.id, severity=ev.severity, throttled=suppressed)
+        msg = P.EventMessage(id=ev.id, name=ev.name, severity=ev.severity, text=text, throttled=suppressed,
+                             stamp=P.Stamp.from_ns(time.time_ns()))
+        self._publish(P.EVENT_TOPIC, msg)
+        self.counters.inc("event_messages")
+
+    def health(self, final: bool = False) -> P.HealthMessage:
+        lat = np.asarray(self.latencies, dtype=np.float64)
+        if lat.size:
+            p50, p90, p99 = (float(v) for v in np.percentile(lat, [50, 90, 99]))
+            stats = P.LatencyStats(count=int(lat.size), p50=p50, p90=p90, p99=p99, max=float(lat.max()))
+        else:
+            stats = P.LatencyStats()
+        rss, peak = resident_bytes()
+        counters = self.counters.snapshot()
+        msg = P.HealthMessage(
+            seq=self.health_seq, stamp=P.Stamp.from_ns(time.time_ns()),
+            uptime_s=(time.monotonic_ns() - self.started_ns) / 1e9, final=final, state=self.state,
+            counters=counters, rejections=dict(self.rejections), latency_ms=stats,
+            deadline_misses=counters["deadline_misses"], stage_max_ms=dict(self.stage_max),
+            stage_budget_ms=dict(self.stage_budget), stage_misses=dict(self.stage_misses),
+            budget_ms=self.config.budget_ms, threads=self.config.threads, rss_bytes=rss, rss_peak_bytes=peak,
+            model_sha256=self.sha256, model_name=self.model_name)
+        self._publish(P.HEALTH_TOPIC, msg)
+        self.health_seq += 1
+        self.counters.inc("health_messages")
+        return msg
+
+    # -- one frame --
+    def _answer(self, msg: P.PoseMessage) -> None:
+        self._publish(P.POSE_TOPIC, msg)
+        self.counters.inc("pose_messages")
+
+    def _reject(self, err: P.ProtocolError, header: P.FrameHeader | None, times: dict[str, float]) -> None:
+        self.counters.inc("frames_rejected")
+        self.rejections[err.reason.value] = self.rejections.get(err.reason.value, 0) + 1
+        frame_id = header.frame_id if header is not None else err.frame_id
+        self._answer(P.PoseMessage(frame_id=frame_id, stamp=header.stamp if header is not None else None,
+                                   status="rejected", reason=err.reason, detail=err.text,
+                                   timings_ms=P.StageTimes(**times), model_sha256=self.sha256))
+        self.event("FRAME_REJECTED", f"frame {frame_id}: {err.reason.value}: {err.text}")
+
+    def handle(self, item) -> None:
+        """Answer one frame taken from the slot (exactly one pose message, or a stale drop)."""
+        t_recv, parts = item
+        t0 = time.monotonic_ns()
+        times = {"queue": (t0 - t_recv) / NS_PER_MS}
+        header = None
+        try:
+            head, pixels = P.split_frame(parts)
+            header = P.decode_header(head)
+        except P.ProtocolError as err:
+            self.counters.inc("frames_accepted")
+            times["parse"] = (time.monotonic_ns() - t0) / NS_PER_MS
+            self._reject(err, None, times)
+            return
+        deadline = float(header.deadline_ms or self.config.budget_ms)
+        if times["queue"] > deadline:
+            self.counters.inc("frames_stale")
+            self.event("FRAME_STALE", f"frame {header.frame_id}: {times['queue']:.1f} ms old at dequeue, "
+                                      f"deadline {deadline:g} ms: dropped")
+            return
+        self.counters.inc("frames_accepted")
+        t1 = time.monotonic_ns()
+        times["parse"] = (t1 - t0) / NS_PER_MS
+        try:
+            image = P.decode_pixels(header, pixels)
+        except P.ProtocolError as err:
+            times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
+            self._reject(err, header, times)
+            return
+        t2 = time.monotonic_ns()
+        times["decode"] = (t2 - t1) / NS_PER_MS
+        try:
+            estimate, stage = self.estimator.estimate(image, header.intrinsics)
+        except Exception as exc:  # one bad frame must not stop the service; it is answered and logged
+            self.counters.inc("estimator_errors")
+            self.event("ESTIMATOR_ERROR", f"frame {header.frame_id}: {type(exc).__name__}: {exc}")
+            self._reject(P.ProtocolError(P.RejectReason.internal_error, f"{type(exc).__name__}: {exc}",
+                                         header.frame_id), header, times)
+            return
+        for name in ("warp", "session", "fusion"):
+            times[name] = _stage_ms(stage, name)
+        times["total"] = (time.monotonic_ns() - t_recv) / NS_PER_MS
+        late = times["total"] > deadline
+        ok = estimate.status == "ok"
+        msg = P.PoseMessage(
+            frame_id=header.frame_id, stamp=header.stamp, status=estimate.status,
+            quaternion=[float(v) for v in estimate.quaternion] if ok else None,
+            translation_m=[float(v) * 1e-3 for v in estimate.t] if ok else None,
+            covariance=P.covariance_to_wire(estimate.covariance) if ok else None,
+            score=float(estimate.score), inliers=int(estimate.inliers),
+            correspondences=int(estimate.correspondences),
+            reprojection_rms_px=P.finite_or_none(float(estimate.reprojection_rms_px)),
+            timings_ms=P.StageTimes(**times), deadline_ms=deadline, late=late, verdict="late" if late else "met",
+            model_sha256=self.sha256)
+        self._answer(msg)
+        self.latencies.append((time.monotonic_ns() - t_recv) / NS_PER_MS)
+        self.counters.inc(f"poses_{estimate.status}")
+        self._account(header.frame_id, times, deadline, late)
+
+    def _account(self, frame_id: int, times: dict[str, float], deadline: float, late: bool) -> None:
+        over = []
+        for name, value in times.items():
+            self.stage_max[name] = max(self.stage_max[name], value)
+            budget = deadline if name == "total" else self.stage_budget[name]
+            if value > budget:
+                self.stage_misses[name] += 1
+                if name != "total":
+                    over.append(f"{name} {value:.1f}/{budget:.1f} ms")
+        if over:
+            self.counters.inc("stage_overruns", len(over))
+            self.event("STAGE_OVERRUN", f"frame {frame_id}: " + ", ".join(over))
+        if late:
+            self.counters.inc("deadline_misses")
+            self.event("DEADLINE_MISS", f"frame {frame_id}: {times['total']:.1f} ms, deadline {deadline:g} ms "
+                                        f"(session {times.get('session', 0):.1f} ms)")
+        superseded = self.counters["frames_superseded"]
+        if superseded > self._superseded_seen:
+            self.event("FRAMES_SUPERSEDED", f"{superseded - self._superseded_seen} frames replaced by newer "
+                                            f"ones before the estimator took them ({superseded} in all)")
+            self._superseded_seen = superseded
+
+    # -- lifecycle --
+    def request_stop(self) -> None:
+        self.stop_event.set()
+
+    def run(self, max_seconds: float | None = None) -> None:
+        """Serve until :meth:`request_stop` (or ``max_seconds``); then drain and send the final health."""
+        self.event("SERVICE_STARTED",
+                   f"model {self.model_name} sha256 {self.sha256[:16]}… frames {self.frames_endpoint} "
+                   f"out {self.out_endpoint} budget {self.config.budget_ms:g} ms threads {self.config.threads}")
+        self.receiver.start()
+        period_ns = int(self.config.health_period_s * 1e9)
+        next_health = time.monotonic_ns() + period_ns
+        end = None if max_seconds is None else time.monotonic_ns() + int(max_seconds * 1e9)
+        try:
+            while not self.stop_event.is_set():
+                if self.receiver.error is not None:
+                    raise RuntimeError(f"receiver thread failed: {self.receiver.error!r}")
+                now = time.monotonic_ns()
+                item = self.slot.take(timeout=min(0.05, max(0.0, (next_health - now) / 1e9)))
+                if item is not None:
+                    self.handle(item)
+                now = time.monotonic_ns()
+                if now >= next_health:
+                    self.health()
+                    next_health = max(next_health + period_ns, now)
+                if end is not None and now >= end:
+                    self.stop_event.set()
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        self.stop_event.set()
+        self.state = "draining"
+        self.event("SERVICE_STOPPING", "draining: answering the frame in the slot, then the final health")
+        self.receiver.join(timeout=2.0)
+        item = self.slot.take(timeout=0)
+        if item is not None:
+            self.handle(item)
+        self.health(final=True)
+        log("info", "SERVICE_STOPPED", "final health sent", counters=self.counters.snapshot())
+        self.pub.close(linger=1000)
+
+
+def _stage_ms(stage, name: str) -> float:
+    """A stage time from the Estimator's StageTimes, in ms."""
+    if isinstance(stage, dict):
+        value = stage.get(name, stage.get(f"{name}_ms", 0.0))
+    else:
+        value = getattr(stage, f"{name}_ms", None)
+        if value is None:
+            value = getattr(stage, name, 0.0)
+    return float(value)
+
+
+# ---- the command --------------------------------------------------------------------------------
+
+def parse_stage_budgets(text: str) -> dict[str, float]:
+    out = {}
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        name, _, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected STAGE=MS, found {item!r}") from None
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="flightpose serve",
+                                description="Serve poses over ZeroMQ: frames in on a SUB socket, pose/event/health "
+                                            "out on one PUB socket (docs/protocol.md).")
+    p.add_argument("--model", required=True, help="the ONNX artifact (models/cube.onnx)")
+    p.add_argument("--frames", default="tcp://*:5555",
+                   help="frame endpoint, bound (prefix '>' to connect) [%(default)s]")
+    p.add_argument("--out", default="tcp://*:5556", help="pose/event/health PUB endpoint, bound [%(default)s]")
+    p.add_argument("--budget-ms", type=float, default=200.0,
+                   help="end-to-end deadline per frame from receipt, unless the header sets one [%(default)s]")
+    p.add_argument("--stage-budgets", type=parse_stage_budgets, default={},
+                   help="per-stage budgets, e.g. session=120,fusion=40 (default: shares of --budget-ms)")
+    p.add_argument("--threads", type=int, default=2, help="compute threads for ORT, OpenCV and BLAS [%(default)s]")
+    p.add_argument("--health-period", type=float, default=1.0, help="seconds between health messages [%(default)s]")
+    p.add_argument("--max-seconds", type=float, default=None, help=argparse.SUPPRESS)  # tests and benches
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        config = ServiceConfig(frames=args.frames, out=args.out, budget_ms=args.budget_ms, threads=args.threads,
+                               health_period_s=args.health_period, stage_budget_ms=args.stage_budgets)
+    except ValueError as exc:
+        print(f"flightpose serve: error: {exc}", file=sys.stderr)
+        return 2
+    thread_info = limit_threads(config.threads)
+    try:
+        from flightpose.model import load_model
+        from flightpose.pipeline import Estimator
+
+        model = load_model(args.model, threads=config.threads)
+        estimator = Estimator(model)
+    except Exception as exc:  # one line naming the file and the problem; no service without a model
+        log("critical", "MODEL_LOAD_FAILED", f"cannot load model {args.model}: {type(exc).__name__}: {exc}",
+            event_id=T.EVENT_BY_NAME["MODEL_LOAD_FAILED"].id, severity="FATAL")
+        return 2
+    try:
+        service = Service(model, estimator, config)
+    except zmq.ZMQError as exc:
+        log("critical", "ENDPOINT_FAILED", f"cannot open {config.frames} / {config.out}: {exc}",
+            event_id=T.EVENT_BY_NAME["ENDPOINT_FAILED"].id, severity="FATAL")
+        return 2
+    service.thread_info = thread_info
+    log("info", "ENDPOINTS", "listening", frames=service.frames_endpoint, out=service.out_endpoint,
+        threads=thread_info, sha256=service.sha256)
+
+    def on_signal(signum, _frame):
+        log("info", "SIGNAL", f"received {signal.Signals(signum).name}")
+        service.request_stop()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        service.run(max_seconds=args.max_seconds)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,320 @@
+"""The service's dictionary: every event, counter and stage, declared once (F´ style).
+
+The service raises events and bumps counters only by the names declared here (an undeclared name is
+a KeyError), and docs/protocol.md is written from these tables and the message models of
+:mod:`flightpose.protocol`::
+
+    python -m flightpose.telemetry --write-docs docs/protocol.md    # regenerate
+    python -m flightpose.telemetry --check-docs docs/protocol.md    # non-zero exit when stale
+"""
+
+from __future__ import annotations
+
+import argparse
+import enum
+import sys
+import threading
+import time
+import types
+import typing
+from dataclasses import dataclass
+
+from pydantic import BaseModel
+
+from flightpose import protocol as P
+
+
+@dataclass(frozen=True)
+class EventDef:
+    id: int
+    name: str
+    severity: str  # an F´ severity, protocol.Severity
+    meaning: str
+    throttle: int = 0  # at most this many sent per throttle_window_s (0: never throttled)
+    throttle_window_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class CounterDef:
+    name: str
+    unit: str
+    meaning: str
+
+
+@dataclass(frozen=True)
+class StageDef:
+    name: str
+    meaning: str
+    budget_share: float  # default stage budget as a share of the end-to-end budget
+
+
+EVENTS: tuple[EventDef, ...] = (
+    EventDef(1, "SERVICE_STARTED", "ACTIVITY_HI", "the service is up: model, sha256, endpoints, budget, threads"),
+    EventDef(2, "SERVICE_STOPPING", "ACTIVITY_HI", "SIGINT/SIGTERM received: draining, final health follows"),
+    EventDef(3, "FRAME_REJECTED", "WARNING_LO", "a frame was answered with status rejected (reason in text)",
+             throttle=5),
+    EventDef(4, "DEADLINE_MISS", "WARNING_HI", "a result was published after its deadline (marked late)",
+             throttle=1),
+    EventDef(5, "STAGE_OVERRUN", "WARNING_LO", "a stage took longer than its own budget", throttle=1),
+    EventDef(6, "FRAME_STALE", "WARNING_LO",
+             "a frame was older than its deadline when the estimator took it: dropped, not answered",
+             throttle=1),
+    EventDef(7, "FRAMES_SUPERSEDED", "ACTIVITY_LO",
+             "newer frames replaced ones the estimator had not taken yet (overrun / cycle slip)",
+             throttle=1, throttle_window_s=5.0),
+    EventDef(8, "ESTIMATOR_ERROR", "WARNING_HI", "the estimator raised on a frame (answered internal_error)",
+             throttle=1),
+    EventDef(9, "MODEL_LOAD_FAILED", "FATAL", "start-up: the model file is missing or invalid; exit code 2"),
+    EventDef(10, "ENDPOINT_FAILED", "FATAL", "start-up: an endpoint could not be bound/connected; exit code 2"),
+)
+
+COUNTERS: tuple[CounterDef, ...] = (
+    CounterDef("frames_received", "frames", "messages taken off the frame socket by the receiver thread"),
+    CounterDef("frames_superseded", "frames",
+               "replaced in the one-slot buffer by a newer frame before the estimator took them"),
+    CounterDef("frames_stale", "frames", "older than their deadline when taken by the estimator: dropped"),
+    CounterDef("frames_accepted", "frames", "taken by the estimator and answered (one pose message each)"),
+    CounterDef("frames_rejected", "frames", "accepted frames answered with status rejected"),
+    CounterDef("poses_ok", "frames", "answered with status ok"),
+    CounterDef("poses_no_target", "frames", "answered with status no_target"),
+    CounterDef("poses_too_few_inliers", "frames", "answered with status too_few_inliers"),
+    CounterDef("poses_pnp_failed", "frames", "answered with status pnp_failed"),
+    CounterDef("deadline_misses", "frames", "answers published late (after their deadline)"),
+    CounterDef("stage_overruns", "stages", "stage executions over their stage budget (all stages)"),
+    CounterDef("estimator_errors", "frames", "frames on which the estimator raised"),
+    CounterDef("pose_messages", "messages", "messages published on topic pose"),
+    CounterDef("event_messages", "messages", "messages published on topic event"),
+    CounterDef("events_throttled", "events", "events suppressed by their throttle"),
+    CounterDef("health_messages", "messages", "messages published on topic health (before this one)"),
+)
+
+STAGES: tuple[StageDef, ...] = (
+    StageDef("queue", "receipt → taken by the estimator (one-slot buffer)", 0.10),
+    StageDef("parse", "header parse and validation", 0.05),
+    StageDef("decode", "pixel decode (raw view or cv2.imdecode)", 0.15),
+    StageDef("warp", "warp to the internal camera", 0.10),
+    StageDef("session", "ONNX Runtime session run", 0.60),
+    StageDef("fusion", "fusion, RANSAC-PnP, back to the sensor camera", 0.25),
+    StageDef("total", "receipt → ready to publish: the end-to-end budget", 1.00),
+)
+
+EVENT_BY_NAME = {e.name: e for e in EVENTS}
+STAGE_NAMES = tuple(s.name for s in STAGES)
+
+
+class Counters:
+    """The declared counters; thread-safe (the receiver and estimator threads both count)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._values = {c.name: 0 for c in COUNTERS}
+
+    def inc(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            if name not in self._values:
+                raise KeyError(f"counter {name!r} is not declared in flightpose.telemetry.COUNTERS")
+            self._values[name] += n
+
+    def __getitem__(self, name: str) -> int:
+        return self._values[name]
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._values)
+
+
+class EventThrottle:
+    """Per-event throttle: at most ``throttle`` sends per window; suppressed ones are counted and
+    reported in the ``throttled`` field of the next one sent."""
+
+    def __init__(self, clock=time.monotonic):
+        self._clock = clock
+        self._window: dict[str, tuple[float, int]] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def admit(self, name: str) -> tuple[bool, int]:
+        """(send?, suppressed count to report) for one occurrence of event ``name``."""
+        ev = EVENT_BY_NAME[name]
+        if ev.throttle <= 0:
+            return True, 0
+        now = self._clock()
+        start, sent = self._window.get(name, (now, 0))
+        if now - start >= ev.throttle_window_s:
+            start, sent = now, 0
+        if sent >= ev.throttle:
+            self._window[name] = (start, sent)
+            self._suppressed[name] = self._suppressed.get(name, 0) + 1
+            return False, 0
+        self._window[name] = (start, sent + 1)
+        return True, self._suppressed.pop(name, 0)
+
+
+# ---- docs/protocol.md ---------------------------------------------------------------------------
+
+def _type_name(annotation) -> str:
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        names = [_type_name(a) for a in args if a is not type(None)]
+        return " \\| ".join(names) + (" \\| null" if type(None) in args else "")
+    if origin is typing.Literal:
+        return "string: " + ", ".join(f"`{a}`" for a in args)
+    if origin is list:
+        return f"array of {_type_name(args[0])}"
+    if origin is dict:
+        return f"map {_type_name(args[0])} → {_type_name(args[1])}"
+    if isinstance(annotation, type) and issubclass(annotation, enum.Enum):
+        return "string: " + ", ".join(f"`{m.value}`" for m in annotation)
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return f"map ({annotation.__name__})"
+    return {int: "int", float: "float", str: "string", bool: "bool"}.get(annotation, str(annotation))
+
+
+def _message_table(model: type[BaseModel], inbound: bool) -> list[str]:
+    doc = " ".join((model.__doc__ or "").split())
+    if inbound:
+        doc += " Fields marked optional may be absent or null; unknown fields are rejected (header_invalid)."
+    else:
+        doc += " Every field is always present (null where not applicable)."
+    head = "| field | type | unit | required | meaning |" if inbound else "| field | type | unit | meaning |"
+    lines = [f"### {model.__name__}", "", doc, "", head, "|---|---|---|---|---|" if inbound else "|---|---|---|---|"]
+    for name, field in model.model_fields.items():
+        unit = (field.json_schema_extra or {}).get("unit", "") or "–"
+        required = (" yes |" if field.is_required() else " optional |") if inbound else ""
+        lines.append(f"| `{field.alias or name}` | {_type_name(field.annotation)} | {unit} |{required} "
+                     f"{field.description} |")
+    return lines + [""]
+
+
+_INTRO = f"""# flightpose wire protocol, version {P.PROTOCOL_VERSION}
+
+Generated by `python -m flightpose.telemetry --write-docs docs/protocol.md` from
+`flightpose/protocol.py` (messages) and `flightpose/telemetry.py` (events, counters, stages). Do not
+edit by hand; `tests/test_protocol.py` fails when this file is stale.
+
+## Transport
+
+- ZeroMQ over TCP (or ipc). Every body is **msgpack** (maps with string keys; `null` for absent
+  optional fields; numbers as msgpack int/float). No pickle anywhere.
+- **Frames in**: the service's frame socket is a **SUB** subscribed to everything (default
+  `--frames tcp://*:5555`, bound; prefix an endpoint with `>` to connect instead, `@` to force bind).
+  The camera publishes (PUB, or XPUB to learn when the service has subscribed). A frame is either
+  - multipart `[b"frame", header, pixels]`, or
+  - one part `header ‖ pixels`: the msgpack header immediately followed by the pixel bytes (for
+    `ZMQ_CONFLATE` links, which keep only one part).
+  `header` is a msgpack map, a **FrameHeader** below; `pixels` is the raw image (row-major, no
+  padding: `height × width × channels` bytes) or a JPEG/PNG file.
+- Limits: socket `RCVHWM` 4 messages; `MAXMSGSIZE` {P.MAX_MESSAGE_BYTES} bytes per message part (a peer
+  sending more is disconnected by ZeroMQ); header at most {P.MAX_HEADER_BYTES} bytes; sides at most
+  {P.MAX_SIDE} px and at most {P.MAX_PIXELS} pixels.
+- **Newest frame wins**: a receiver thread drains the socket into a one-slot buffer; a frame replaced
+  there before the estimator took it is counted (`frames_superseded`) and not answered. A frame older
+  than its deadline when the estimator takes it is dropped and counted (`frames_stale`), not answered.
+  **Every other frame (accepted) gets exactly one message on topic `pose`**: a pose, an estimator
+  outcome without pose (`no_target`, `too_few_inliers`, `pnp_failed`), or `rejected` with a `reason`.
+  `frames_received = frames_superseded + frames_stale + frames_accepted` once the service is idle.
+- **Out**: one **PUB** socket (default `--out tcp://*:5556`, bound), multipart `[topic, body]` with
+  topic `pose`, `event` or `health` (subscribe by prefix) and body a msgpack map below.
+- Shutdown on SIGINT/SIGTERM: stop receiving, answer the frame already taken and the one in the slot,
+  publish a final `health` with `final = true`, exit 0.
+
+## Conventions
+
+- Pose: the target's pose in the **camera optical frame** (x right, y down, z forward), model→camera:
+  `X_cam = R · X_model + t`. Translation in **metres**, rotation as a unit quaternion **(w, x, y, z)**
+  with w ≥ 0.
+- Covariance: 6×6 row-major over (x, y, z, rot_x, rot_y, rot_z) as ROS `PoseWithCovariance`;
+  translation m², rotation a small left perturbation `exp([δθ]×)·R` about the camera axes, rad².
+- Time: a pose carries the **capture stamp of its frame, unchanged** (ROS convention), in the frame's
+  own time base. Deadlines, stage times and latencies are measured on the service's **monotonic**
+  clock from the moment the receiver thread took the frame off the socket; they never mix with
+  capture stamps. Event and health stamps are the service's wall clock (`unix`).
+- Deadline: `deadline_ms` of the header, else `--budget-ms`. A result past it is still published,
+  with `late = true`, `verdict = "late"`, counted in `deadline_misses`, and raises `DEADLINE_MISS`.
+  Each stage also has its own budget (a share of the deadline, table below); an overrun bumps
+  `stage_misses[stage]` and raises `STAGE_OVERRUN`. High-water marks are in every health message.
+
+## Messages
+"""
+
+_CLIENT = '''## A minimal client (Python, msgpack + pyzmq only)
+
+```python
+import time, msgpack, numpy as np, zmq
+ctx = zmq.Context()
+frames = ctx.socket(zmq.PUB); frames.connect("tcp://127.0.0.1:5555")
+out = ctx.socket(zmq.SUB); out.connect("tcp://127.0.0.1:5556")
+out.setsockopt(zmq.SUBSCRIBE, b"")              # pose, event and health
+time.sleep(0.5)                                  # PUB/SUB: let the subscriptions arrive
+img = np.zeros((512, 512, 3), np.uint8)          # BGR
+t = time.time_ns()
+header = {"protocol": 1, "frame_id": 7, "stamp": {"sec": t // 10**9, "nanosec": t % 10**9, "base": "unix"},
+          "width": 512, "height": 512, "encoding": "bgr8",
+          "K": [[607.573, 0, 256], [0, 607.573, 256], [0, 0, 1]]}
+frames.send_multipart([b"frame", msgpack.packb(header), img.tobytes()])
+while True:
+    topic, body = out.recv_multipart()
+    msg = msgpack.unpackb(body)
+    if topic == b"pose" and msg["frame_id"] == 7:
+        print(msg["status"], msg["quaternion"], msg["translation_m"], msg["late"])
+        break
+```
+'''
+
+
+def render_docs() -> str:
+    lines = [_INTRO]
+    for model, inbound in ((P.FrameHeader, True), (P.Stamp, True), (P.PoseMessage, False),
+                           (P.StageTimes, False), (P.EventMessage, False), (P.HealthMessage, False),
+                           (P.LatencyStats, False)):
+        lines += _message_table(model, inbound)
+    lines += ["## Encodings", "", "| encoding | payload |", "|---|---|",
+              "| `mono8` | `height × width` bytes, one channel |",
+              "| `rgb8` | `height × width × 3` bytes, R, G, B |",
+              "| `bgr8` | `height × width × 3` bytes, B, G, R (OpenCV order) |",
+              "| `jpeg` | a JPEG file of `width × height` |", "| `png` | a PNG file of `width × height` |", "",
+              "## Known cameras (`camera_id`)", "", "| camera_id | width | height | K |", "|---|---|---|---|"]
+    for cam, (K, w, h) in P.KNOWN_CAMERAS.items():
+        lines.append(f"| `{cam}` | {w} | {h} | `{K}` |")
+    lines += ["", "## Reject reasons (`reason` of a `rejected` pose message)", "", "| reason | meaning |",
+              "|---|---|"]
+    lines += [f"| `{r}` | {m} |" for r, m in P.REJECT_REASONS.items()]
+    lines += ["", "## Events (topic `event`, also logged to stderr as JSON lines)", "",
+              "| id | name | severity | throttle | meaning |", "|---|---|---|---|---|"]
+    for e in EVENTS:
+        thr = f"{e.throttle} per {e.throttle_window_s:g} s" if e.throttle else "none"
+        lines.append(f"| {e.id} | `{e.name}` | {e.severity} | {thr} | {e.meaning} |")
+    lines += ["", "## Counters (`counters` of a health message)", "", "| name | unit | meaning |", "|---|---|---|"]
+    lines += [f"| `{c.name}` | {c.unit} | {c.meaning} |" for c in COUNTERS]
+    lines += ["", "## Stages (`timings_ms`, `stage_max_ms`, `stage_budget_ms`, `stage_misses`)", "",
+              "| stage | default budget (share of the deadline) | meaning |", "|---|---|---|"]
+    lines += [f"| `{s.name}` | {s.budget_share:.0%} | {s.meaning} |" for s in STAGES]
+    lines += ["", _CLIENT]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m flightpose.telemetry", description=__doc__.splitlines()[0])
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument("--write-docs", metavar="PATH", help="write the protocol document")
+    group.add_argument("--check-docs", metavar="PATH", help="exit 1 if the document is not current")
+    args = parser.parse_args(argv)
+    text = render_docs()
+    if args.write_docs:
+        with open(args.write_docs, "w", encoding="utf-8") as f:
+            f.write(text)
+        return 0
+    try:
+        with open(args.check_docs, encoding="utf-8") as f:
+            current = f.read() == text
+    except FileNotFoundError:
+        current = False
+    if not current:
+        print(f"{args.check_docs} is stale: run python -m flightpose.telemetry --write-docs {args.check_docs}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,198 @@
+"""A z-buffered triangle rasterizer in numpy: exact visibility, Blinn-Phong shading, anti-aliased edges.
+
+Pixel convention (the same as ``flightpose.camera.scale_intrinsics``): pixel (row i, column k) covers
+[k, k+1) × [i, i+1) and its centre is (k + 0.5, i + 0.5). The visible mask is the z-buffer sampled at
+pixel centres, so "pixel centre inside a front triangle of the projected mesh" reproduces it exactly.
+
+Anti-aliasing: the object's crop is rasterized on a grid of half-pixel spacing that contains every
+pixel centre *and* every pixel corner; colours are brought back to pixels with the separable tent
+filter (1/4, 1/2, 1/4). The filter is centred on the pixel centre, so the anti-aliased image has no
+sub-pixel shift against the mask and the pose.
+
+Only the crop the object covers is rasterized, per triangle over its own bounding box, with
+barycentrics vectorised over that box; ``1/z`` is affine in the image, so depth interpolation is exact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from .target import TargetModel
+
+#: Triangles with a vertex closer than this (mm) are not drawn (the target never comes that close).
+NEAR_MM = 1.0
+
+
+@dataclass(frozen=True)
+class Lights:
+    """Lighting in the camera frame. Directions point from the target towards the source.
+
+    Irradiances are linear BGR, in units where a white Lambertian face under irradiance 1 facing the
+    source has radiance 1 (before exposure).
+    """
+    sun_dir: np.ndarray
+    sun_irradiance: np.ndarray
+    earth_dir: np.ndarray
+    earth_irradiance: np.ndarray
+    ambient: np.ndarray
+
+
+class TargetLayer(NamedTuple):
+    """The rendered object inside its crop box (x0, y0, x1, y1), pixels [x0, x1) × [y0, y1)."""
+    box: tuple[int, int, int, int]
+    color: np.ndarray   # (h, w, 3) float32 linear radiance, premultiplied by coverage
+    alpha: np.ndarray   # (h, w) float32 coverage in [0, 1]
+    mask: np.ndarray    # (h, w) bool, pixel centre covered by the object
+
+
+class Raster(NamedTuple):
+    """Half-pixel grid of the crop: sample (i, j) sits at pixel coords (x0 + j/2, y0 + i/2)."""
+    box: tuple[int, int, int, int]
+    face_id: np.ndarray  # (2h+1, 2w+1) int32, -1 where empty
+    inv_z: np.ndarray    # (2h+1, 2w+1) float32, 1/z of the nearest surface (0 where empty)
+
+
+def _empty_raster() -> Raster:
+    return Raster((0, 0, 0, 0), np.full((1, 1), -1, np.int32), np.zeros((1, 1), np.float32))
+
+
+def rasterize(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int, height: int,
+              face_normals_cam: np.ndarray | None = None) -> Raster:
+    """Z-buffer the front-facing triangles of a mesh given in camera coordinates (mm)."""
+    V = np.asarray(vertices_cam, np.float64)
+    z = V[:, 2]
+    tri = V[faces]                                       # (M, 3, 3)
+    ok = (z[faces] > NEAR_MM).all(axis=1)
+    if face_normals_cam is None:
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    else:
+        n = face_normals_cam
+    ok &= np.einsum("ij,ij->i", n, tri.mean(axis=1)) < 0   # front-facing (towards the camera)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    zs = np.where(z > NEAR_MM, z, 1.0)
+    u = fx * V[:, 0] / zs + cx
+    v = fy * V[:, 1] / zs + cy
+    keep = np.flatnonzero(ok)
+    if len(keep) == 0:
+        return _empty_raster()
+    fu, fv = u[faces[keep]], v[faces[keep]]
+    x0 = int(np.clip(np.floor(fu.min()) - 1, 0, width))
+    x1 = int(np.clip(np.ceil(fu.max()) + 1, 0, width))
+    y0 = int(np.clip(np.floor(fv.min()) - 1, 0, height))
+    y1 = int(np.clip(np.ceil(fv.max()) + 1, 0, height))
+    if x1 <= x0 or y1 <= y0:
+        return _empty_raster()
+    gw, gh = 2 * (x1 - x0) + 1, 2 * (y1 - y0) + 1
+    zbuf = np.zeros((gh, gw), np.float32)
+    fid = np.full((gh, gw), -1, np.int32)
+    # Half-pixel grid coordinates of the vertices.
+    GX, GY = 2.0 * (fu - x0), 2.0 * (fv - y0)
+    IZ = 1.0 / z[faces[keep]]
+    jlo = np.clip(np.ceil(GX.min(1)), 0, gw).astype(int)
+    jhi = np.clip(np.floor(GX.max(1)) + 1, 0, gw).astype(int)
+    ilo = np.clip(np.ceil(GY.min(1)), 0, gh).astype(int)
+    ihi = np.clip(np.floor(GY.max(1)) + 1, 0, gh).astype(int)
+    # Per triangle: barycentric coordinates as affine functions lambda_k = A_k x + B_k y + C_k.
+    x_0, x_1, x_2 = GX.T
+    y_0, y_1, y_2 = GY.T
+    area = (x_1 - x_0) * (y_2 - y_0) - (x_2 - x_0) * (y_1 - y_0)
+    good = np.abs(area) > 1e-9
+    area = np.where(good, area, 1.0)
+    A = np.stack([y_1 - y_2, y_2 - y_0, y_0 - y_1], 1) / area[:, None]
+    B = np.stack([x_2 - x_1, x_0 - x_2, x_1 - x_0], 1) / area[:, None]
+    C = np.stack([x_1 * y_2 - x_2 * y_1, x_2 * y_0 - x_0 * y_2, x_0 * y_1 - x_1 * y_0], 1) / area[:, None]
+    # 1/z = sum_k lambda_k / z_k, also affine.
+    Az, Bz, Cz = (A * IZ).sum(1), (B * IZ).sum(1), (C * IZ).sum(1)
+    xs_all = np.arange(gw, dtype=np.float32)
+    ys_all = np.arange(gh, dtype=np.float32)
+    for k in np.flatnonzero(good & (jhi > jlo) & (ihi > ilo)):
+        ja, jb, ia, ib = jlo[k], jhi[k], ilo[k], ihi[k]
+        xs, ys = xs_all[ja:jb], ys_all[ia:ib]
+        a, b, c = A[k].astype(np.float32), B[k].astype(np.float32), C[k].astype(np.float32)
+        lam = np.minimum(np.minimum((a[0] * xs)[None, :] + (b[0] * ys + c[0])[:, None],
+                                    (a[1] * xs)[None, :] + (b[1] * ys + c[1])[:, None]),
+                         (a[2] * xs)[None, :] + (b[2] * ys + c[2])[:, None])
+        iz = (np.float32(Az[k]) * xs)[None, :] + (np.float32(Bz[k]) * ys + np.float32(Cz[k]))[:, None]
+        zb = zbuf[ia:ib, ja:jb]
+        win = (lam >= 0) & (iz > zb)
+        zb[win] = iz[win]
+        fid[ia:ib, ja:jb][win] = keep[k]
+    return Raster((x0, y0, x1, y1), fid, zbuf)
+
+
+def _tent_downsample(a: np.ndarray) -> np.ndarray:
+    """(2h+1, 2w+1, ...) half-pixel samples → (h, w, ...) pixels, weights (1/4, 1/2, 1/4) per axis."""
+    a = 0.25 * a[0:-1:2] + 0.5 * a[1::2] + 0.25 * a[2::2]
+    return 0.25 * a[:, 0:-1:2] + 0.5 * a[:, 1::2] + 0.25 * a[:, 2::2]
+
+
+def surface_materials(model: TargetModel, face: np.ndarray, X_model: np.ndarray) -> np.ndarray:
+    """Material index per sample: the face's, or the panel's material map at the model point."""
+    mat = model.face_material[face]
+    panel = model.face_panel[face]
+    for p_index in np.unique(panel[panel >= 0]):
+        p = model.panels[p_index]
+        sel = np.flatnonzero(panel == p_index)
+        texel = 0.5  # mm, target.PANEL_TEXEL_MM
+        rows, cols = p.material_map.shape
+        col = np.clip(((X_model[sel, p.a_axis] - p.origin[0]) / texel).astype(np.int64), 0, cols - 1)
+        row = np.clip(((X_model[sel, p.b_axis] - p.origin[1]) / texel).astype(np.int64), 0, rows - 1)
+        mat[sel] = p.material_map[row, col]
+    return mat
+
+
+def render_target(model: TargetModel, R: np.ndarray, t_mm: np.ndarray, K: np.ndarray, width: int,
+                  height: int, lights: Lights) -> TargetLayer:
+    """Rasterize and shade the target at pose (R, t) (model → camera, mm) in a width × height image."""
+    R = np.asarray(R, np.float64)
+    t = np.asarray(t_mm, np.float64).reshape(3)
+    Vc = model.vertices @ R.T + t
+    normals_cam = model.face_normals @ R.T
+    ras = rasterize(Vc, model.faces, K, width, height, normals_cam)
+    x0, y0, x1, y1 = ras.box
+    h, w = y1 - y0, x1 - x0
+    if h <= 0 or w <= 0:
+        z = np.zeros((0, 0), np.float32)
+        return TargetLayer(ras.box, np.zeros((0, 0, 3), np.float32), z, z.astype(bool))
+    fid = ras.face_id
+    idx = np.flatnonzero(fid >= 0)
+    face = fid.ravel()[idx]
+    gi, gj = np.divmod(idx, fid.shape[1])
+    # Camera-frame point of each sample: X = ray / (1/z), ray = ((u - cx)/fx, (v - cy)/fy, 1).
+    inv_z = ras.inv_z.ravel()[idx].astype(np.float64)
+    u = x0 + 0.5 * gj
+    v = y0 + 0.5 * gi
+    X = np.empty((len(idx), 3))
+    X[:, 0] = (u - K[0, 2]) / K[0, 0] / inv_z
+    X[:, 1] = (v - K[1, 2]) / K[1, 1] / inv_z
+    X[:, 2] = 1.0 / inv_z
+    mat = surface_materials(model, face, (X - t) @ R)
+    albedo = np.array([m.albedo for m in model.materials], np.float32)[mat]
+    ks = np.array([m.specular for m in model.materials], np.float32)[mat]
+    shin = np.array([m.shininess for m in model.materials], np.float32)[mat]
+    n = normals_cam[face].astype(np.float32)
+    view = (-X / np.linalg.norm(X, axis=1, keepdims=True)).astype(np.float32)
+    Ls = np.asarray(lights.sun_dir, np.float32)
+    Le = np.asarray(lights.earth_dir, np.float32)
+    ndl = n @ Ls
+    diffuse_sun = np.maximum(ndl, 0.0)
+    diffuse_earth = np.maximum(n @ Le, 0.0)
+    half = view + Ls
+    half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-6)
+    ndh = np.maximum(np.einsum("ij,ij->i", n, half), 0.0)
+    # Blinn-Phong with the normalisation (s + 8) / 8π, so shiny surfaces give bright, small glints.
+    spec = ks * (shin + 8.0) / (8.0 * np.pi) * np.power(ndh, shin) * (ndl > 0)
+    radiance = albedo * (diffuse_sun[:, None] * np.asarray(lights.sun_irradiance, np.float32)
+                         + diffuse_earth[:, None] * np.asarray(lights.earth_irradiance, np.float32)
+                         + np.asarray(lights.ambient, np.float32))
+    radiance += (spec * diffuse_sun)[:, None] * np.asarray(lights.sun_irradiance, np.float32)
+    grid = np.zeros((fid.size, 3), np.float32)
+    grid[idx] = radiance
+    cover = (fid >= 0).astype(np.float32)
+    color = _tent_downsample(grid.reshape(fid.shape + (3,)))
+    alpha = _tent_downsample(cover)
+    mask = fid[1::2, 1::2] >= 0
+    return TargetLayer(ras.box, np.ascontiguousarray(color), np.ascontiguousarray(alpha), mask)
