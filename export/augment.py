@@ -35,8 +35,12 @@ class AugmentConfig:
     blur_sigma_max: float = 1.5  # pixels
 
 
-def random_affine(rng: np.random.Generator, size_wh: tuple[int, int], principal_point: tuple[float, float],
-                  cfg: AugmentConfig) -> np.ndarray:
+def random_affine(
+    rng: np.random.Generator,
+    size_wh: tuple[int, int],
+    principal_point: tuple[float, float],
+    cfg: AugmentConfig,
+) -> np.ndarray:
     """M (2, 3) = shift ∘ (scale · rotation about the principal point)."""
     angle = math.radians(rng.uniform(-cfg.rotation_deg, cfg.rotation_deg))
     s = rng.uniform(1.0 - cfg.scale, 1.0 + cfg.scale)
@@ -46,8 +50,9 @@ def random_affine(rng: np.random.Generator, size_wh: tuple[int, int], principal_
     return np.hstack([A, (c - A @ c + shift)[:, None]])
 
 
-def refit_pose(keypoints: np.ndarray, image_points: np.ndarray, K: np.ndarray,
-               R0: np.ndarray, t0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def refit_pose(
+    keypoints: np.ndarray, image_points: np.ndarray, K: np.ndarray, R0: np.ndarray, t0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """The pose whose projection of ``keypoints`` best matches ``image_points``: EPnP, then LM."""
     obj = np.asarray(keypoints, np.float64).reshape(-1, 1, 3)
     img = np.asarray(image_points, np.float64).reshape(-1, 1, 2)
@@ -58,8 +63,15 @@ def refit_pose(keypoints: np.ndarray, image_points: np.ndarray, K: np.ndarray,
     return cv2.Rodrigues(rvec)[0], tvec.ravel()
 
 
-def geometric(rng: np.random.Generator, image: np.ndarray, masks: np.ndarray, poses: list, keypoints: list,
-              K_int: np.ndarray, cfg: AugmentConfig):
+def geometric(
+    rng: np.random.Generator,
+    image: np.ndarray,
+    masks: np.ndarray,
+    poses: list,
+    keypoints: list,
+    K_int: np.ndarray,
+    cfg: AugmentConfig,
+):
     """Warp image (H, W, 3) and label map ``masks`` (H, W) by one random affine; re-fit every pose.
 
     poses: list of (R, t); keypoints: per pose (8, 3). Returns (image, masks, poses).

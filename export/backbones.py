@@ -24,6 +24,7 @@ def register(name: str):
     def wrap(fn):
         _REGISTRY[name] = fn
         return fn
+
     return wrap
 
 
@@ -44,13 +45,22 @@ def _ch(c: float, divisor: int = 8) -> int:
 
 # ---- Darknet ----------------------------------------------------------------------------------
 
+
 class ConvBNAct(nn.Sequential):
-    def __init__(self, c_in: int, c_out: int, k: int = 3, stride: int = 1, groups: int = 1,
-                 act: str = "leaky"):
-        acts = {"leaky": lambda: nn.LeakyReLU(0.1, inplace=True), "relu": lambda: nn.ReLU(inplace=True),
-                "relu6": lambda: nn.ReLU6(inplace=True), "none": nn.Identity}
-        super().__init__(nn.Conv2d(c_in, c_out, k, stride, k // 2, groups=groups, bias=False),
-                         nn.BatchNorm2d(c_out), acts[act]())
+    def __init__(
+        self, c_in: int, c_out: int, k: int = 3, stride: int = 1, groups: int = 1, act: str = "leaky"
+    ):
+        acts = {
+            "leaky": lambda: nn.LeakyReLU(0.1, inplace=True),
+            "relu": lambda: nn.ReLU(inplace=True),
+            "relu6": lambda: nn.ReLU6(inplace=True),
+            "none": nn.Identity,
+        }
+        super().__init__(
+            nn.Conv2d(c_in, c_out, k, stride, k // 2, groups=groups, bias=False),
+            nn.BatchNorm2d(c_out),
+            acts[act](),
+        )
 
 
 class DarknetResidual(nn.Module):
@@ -96,13 +106,16 @@ def darknet_lite(width: float = 1.0, units: Sequence[int] = (1, 1, 2, 2, 1)) -> 
 
 # ---- MobileNetV2 --------------------------------------------------------------------------------
 
+
 class InvertedResidual(nn.Module):
     def __init__(self, c_in: int, c_out: int, stride: int, expand: int):
         super().__init__()
         hidden = c_in * expand
         layers = [] if expand == 1 else [ConvBNAct(c_in, hidden, 1, act="relu6")]
-        layers += [ConvBNAct(hidden, hidden, 3, stride, groups=hidden, act="relu6"),
-                   ConvBNAct(hidden, c_out, 1, act="none")]
+        layers += [
+            ConvBNAct(hidden, hidden, 3, stride, groups=hidden, act="relu6"),
+            ConvBNAct(hidden, c_out, 1, act="none"),
+        ]
         self.block = nn.Sequential(*layers)
         self.residual = stride == 1 and c_in == c_out
 
@@ -112,8 +125,15 @@ class InvertedResidual(nn.Module):
 
 class MobileNetV2(nn.Module):
     # (expansion, channels, repeats, stride) as in the paper; C3/C4/C5 end the stride-8/16/32 parts
-    SETTINGS = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1),
-                (6, 160, 3, 2), (6, 320, 1, 1))
+    SETTINGS = (
+        (1, 16, 1, 1),
+        (6, 24, 2, 2),
+        (6, 32, 3, 2),
+        (6, 64, 4, 2),
+        (6, 96, 3, 1),
+        (6, 160, 3, 2),
+        (6, 320, 1, 1),
+    )
 
     def __init__(self, width: float = 1.0):
         super().__init__()
@@ -154,5 +174,7 @@ if __name__ == "__main__":  # python -m export.backbones: parameter counts
     for name in list_backbones():
         m = create_backbone(name)
         c3, c4, c5 = m(torch.zeros(1, 3, 64, 64))
-        print(f"{name:14s} {count_parameters(m) / 1e6:7.2f} M  C3-C5 {m.out_channels} "
-              f"{tuple(c3.shape[2:])} {tuple(c5.shape[2:])}")
+        print(
+            f"{name:14s} {count_parameters(m) / 1e6:7.2f} M  C3-C5 {m.out_channels} "
+            f"{tuple(c3.shape[2:])} {tuple(c5.shape[2:])}"
+        )

@@ -53,17 +53,32 @@ def cache_key(root: str | Path, split: str, size_wh, K_int) -> str:
     root = Path(root).resolve()
     lst = root / f"{split}.txt"
     st = lst.stat() if lst.is_file() else None
-    ident = {"v": CACHE_VERSION, "root": str(root), "split": split, "size": list(size_wh),
-             "K_int": np.round(np.asarray(K_int, np.float64), 6).tolist(),
-             "list": None if st is None else [st.st_size, st.st_mtime_ns]}
+    ident = {
+        "v": CACHE_VERSION,
+        "root": str(root),
+        "split": split,
+        "size": list(size_wh),
+        "K_int": np.round(np.asarray(K_int, np.float64), 6).tolist(),
+        "list": None if st is None else [st.st_size, st.st_mtime_ns],
+    }
     return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def build_cache(root: str | Path, split: str, size_wh: tuple[int, int], K_int: np.ndarray,
-                cache_dir: str | Path, workers: int = 2, limit: int | None = None) -> Path:
+def build_cache(
+    root: str | Path,
+    split: str,
+    size_wh: tuple[int, int],
+    K_int: np.ndarray,
+    cache_dir: str | Path,
+    workers: int = 2,
+    limit: int | None = None,
+) -> Path:
     """Decode + warp a split once; return the cache folder (reused when it is already complete)."""
     K_int = np.asarray(K_int, np.float64)
-    out = Path(cache_dir) / f"{Path(root).name}-{split}-{size_wh[0]}x{size_wh[1]}-{cache_key(root, split, size_wh, K_int)}"
+    out = (
+        Path(cache_dir)
+        / f"{Path(root).name}-{split}-{size_wh[0]}x{size_wh[1]}-{cache_key(root, split, size_wh, K_int)}"
+    )
     if (out / "meta.json").is_file():
         return out
     records = BopDataset(root).split(split)
@@ -94,8 +109,9 @@ def build_cache(root: str | Path, split: str, size_wh: tuple[int, int], K_int: n
         img_mm[i] = warp_image(image, M, size_wh)
         labels = np.zeros((h, w), np.uint8)
         for g, r in enumerate(recs):
-            m = warp_image(r.load_mask().astype(np.uint8), M, size_wh, border_value=0,
-                           interpolation=cv2.INTER_NEAREST)
+            m = warp_image(
+                r.load_mask().astype(np.uint8), M, size_wh, border_value=0, interpolation=cv2.INTER_NEAREST
+            )
             labels[m > 0] = g + 1
             R[i, g], t[i, g], obj[i, g] = r.R, r.t_mm, r.obj_id
         mask_mm[i] = labels
@@ -107,9 +123,16 @@ def build_cache(root: str | Path, split: str, size_wh: tuple[int, int], K_int: n
     np.save(tmp / "R.npy", R)
     np.save(tmp / "t.npy", t)
     np.save(tmp / "obj_id.npy", obj)
-    meta = {"version": CACHE_VERSION, "root": str(Path(root).resolve()), "split": split, "size": [w, h],
-            "K_int": K_int.tolist(), "count": n, "images": [str(p) for p in images],
-            "obj_ids": sorted({int(o) for o in obj.ravel() if o >= 0})}
+    meta = {
+        "version": CACHE_VERSION,
+        "root": str(Path(root).resolve()),
+        "split": split,
+        "size": [w, h],
+        "K_int": K_int.tolist(),
+        "count": n,
+        "images": [str(p) for p in images],
+        "obj_ids": sorted({int(o) for o in obj.ravel() if o >= 0}),
+    }
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
     try:
         tmp.rename(out)
@@ -140,9 +163,20 @@ class TrainBatches(torch.utils.data.Dataset):
     """Item ``it`` is the whole batch of iteration ``it``: indices and augmentation are drawn from a
     generator seeded by (seed, rank, it), so a resumed run sees exactly the batches it would have."""
 
-    def __init__(self, split: CachedSplit, objects: list[ObjectModel], batch_size: int, strides, reference_sizes,
-                 augment: AugmentConfig | None, seed: int = 0, rank: int = 0, quota_alpha: float = 10.0,
-                 quota_lam: float = 1.0, length: int = 10**9):
+    def __init__(
+        self,
+        split: CachedSplit,
+        objects: list[ObjectModel],
+        batch_size: int,
+        strides,
+        reference_sizes,
+        augment: AugmentConfig | None,
+        seed: int = 0,
+        rank: int = 0,
+        quota_alpha: float = 10.0,
+        quota_lam: float = 1.0,
+        length: int = 10**9,
+    ):
         self.split, self.batch_size, self.augment = split, batch_size, augment
         self.strides, self.reference_sizes = tuple(strides), tuple(reference_sizes)
         self.seed, self.rank, self.alpha, self.lam, self.length = seed, rank, quota_alpha, quota_lam, length
@@ -155,7 +189,9 @@ class TrainBatches(torch.utils.data.Dataset):
     def sample(self, i: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         s, K = self.split, self.split.K_int
         image, masks = np.array(s.images[i]), np.array(s.masks[i])
-        slots = [g for g in range(s.obj_id.shape[1]) if s.obj_id[i, g] >= 0 and s.obj_id[i, g] in self.class_of]
+        slots = [
+            g for g in range(s.obj_id.shape[1]) if s.obj_id[i, g] >= 0 and s.obj_id[i, g] in self.class_of
+        ]
         classes = [self.class_of[int(s.obj_id[i, g])] for g in slots]
         poses = [(s.R[i, g], s.t[i, g]) for g in slots]
         kps = [self.objects[c].keypoints for c in classes]
@@ -163,9 +199,13 @@ class TrainBatches(torch.utils.data.Dataset):
             image, masks, poses = geometric(rng, image, masks, poses, kps, K, self.augment)
         if self.augment is not None:
             image = photometric(rng, image, self.augment)
-        instances = [Instance(c, masks == g + 1, project(kp, R, t, K), kp @ np.asarray(R).T + np.asarray(t))
-                     for g, c, (R, t), kp in zip(slots, classes, poses, kps, strict=True)]
-        targets = assign_targets(instances, s.size, self.strides, self.reference_sizes, rng, self.alpha, self.lam)
+        instances = [
+            Instance(c, masks == g + 1, project(kp, R, t, K), kp @ np.asarray(R).T + np.asarray(t))
+            for g, c, (R, t), kp in zip(slots, classes, poses, kps, strict=True)
+        ]
+        targets = assign_targets(
+            instances, s.size, self.strides, self.reference_sizes, rng, self.alpha, self.lam
+        )
         return {"image": image, **targets}
 
     def __getitem__(self, it: int) -> dict[str, torch.Tensor]:

@@ -12,8 +12,9 @@ import torch
 import torch.nn.functional as F
 
 
-def sigmoid_focal_loss(logits: torch.Tensor, labels: torch.Tensor, alpha: float = 0.25,
-                       gamma: float = 2.0) -> torch.Tensor:
+def sigmoid_focal_loss(
+    logits: torch.Tensor, labels: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0
+) -> torch.Tensor:
     """Focal loss (Lin et al. 2017) summed over non-ignored cells.
 
     ``FL = −α_t (1 − p_t)^γ log p_t``; logits (N, C), labels (N,) with −1 ignore, 0 background, c+1 class c.
@@ -28,8 +29,13 @@ def sigmoid_focal_loss(logits: torch.Tensor, labels: torch.Tensor, alpha: float 
     return (a_t * (1 - p_t) ** gamma * ce).sum()
 
 
-def ray_projection_loss(corners_px: torch.Tensor, corners_cam: torch.Tensor, K_int: torch.Tensor,
-                        diameter: torch.Tensor, beta: float = 0.02) -> torch.Tensor:
+def ray_projection_loss(
+    corners_px: torch.Tensor,
+    corners_cam: torch.Tensor,
+    K_int: torch.Tensor,
+    diameter: torch.Tensor,
+    beta: float = 0.02,
+) -> torch.Tensor:
     """3D loss (paper eq. 3–7), summed over cells: for each predicted corner pixel û, the ray
     v = K⁻¹[û, 1]; the true camera-frame corner X projected onto it, X̂ = v vᵀX / (vᵀv); then
     SmoothL1_β(X̂/d, X/d), mean over the 24 coordinates of a cell.

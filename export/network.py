@@ -73,19 +73,35 @@ class FPN(nn.Module):
         return [out[name] for name in self.levels]
 
 
+def gn_groups_for(channels: int, groups: int) -> int:
+    """The largest divisor of ``channels`` up to ``groups`` that leaves ≥ 2 channels per group: with one
+    channel per group a 1×1 level (P7 of a small input) at batch 1 would normalise to a constant."""
+    return max(g for g in range(1, min(groups, max(1, channels // 2)) + 1) if channels % g == 0)
+
+
 def _tower(c_in: int, channels: int, depth: int, groups: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(depth):
-        layers += [nn.Conv2d(c_in if i == 0 else channels, channels, 3, padding=1),
-                   nn.GroupNorm(math.gcd(groups, channels), channels), nn.ReLU(inplace=True)]
+        layers += [
+            nn.Conv2d(c_in if i == 0 else channels, channels, 3, padding=1),
+            nn.GroupNorm(gn_groups_for(channels, groups), channels),
+            nn.ReLU(inplace=True),
+        ]
     return nn.Sequential(*layers)
 
 
 class Head(nn.Module):
     """Two towers (objectness, pose) of ``depth`` × [3×3 conv, GroupNorm, ReLU], shared by all levels."""
 
-    def __init__(self, in_channels: int, num_classes: int, channels: int = 256, depth: int = 4,
-                 gn_groups: int = 32, num_levels: int = 5):
+    def __init__(
+        self,
+        in_channels: int,
+        num_classes: int,
+        channels: int = 256,
+        depth: int = 4,
+        gn_groups: int = 32,
+        num_levels: int = 5,
+    ):
         super().__init__()
         self.num_classes = num_classes
         self.cls_tower = _tower(in_channels, channels, depth, gn_groups)
@@ -113,13 +129,23 @@ class Head(nn.Module):
 class WDRNet(nn.Module):
     """Backbone + FPN + head. ``forward(x)`` → list over levels of (logits, offsets) (undecoded)."""
 
-    def __init__(self, backbone: str = "darknet53", num_classes: int = 1, levels: Sequence[str] = ALL_LEVELS,
-                 backbone_width: float = 1.0, fpn_channels: int = 256, head_channels: int = 256,
-                 head_depth: int = 4, gn_groups: int = 32):
+    def __init__(
+        self,
+        backbone: str = "darknet53",
+        num_classes: int = 1,
+        levels: Sequence[str] = ALL_LEVELS,
+        backbone_width: float = 1.0,
+        fpn_channels: int = 256,
+        head_channels: int = 256,
+        head_depth: int = 4,
+        gn_groups: int = 32,
+    ):
         super().__init__()
         bad = [name for name in levels if name not in LEVEL_STRIDES]
         if bad or not levels:
-            raise ValueError(f"levels: expected a non-empty subset of {list(ALL_LEVELS)}, found {list(levels)}")
+            raise ValueError(
+                f"levels: expected a non-empty subset of {list(ALL_LEVELS)}, found {list(levels)}"
+            )
         self.levels = tuple(sorted(levels, key=ALL_LEVELS.index))
         self.strides = tuple(LEVEL_STRIDES[name] for name in self.levels)
         self.reference_sizes = tuple(reference_size(s) for s in self.strides)
@@ -137,7 +163,9 @@ class WDRNet(nn.Module):
         decoded = []
         for (logits, off), stride, ref in zip(outputs, self.strides, self.reference_sizes, strict=True):
             rows, cols = level_grid(input_size, stride)
-            decoded.append((logits, decode(off, cell_centres(rows, cols, stride, off.device, off.dtype), ref)))
+            decoded.append(
+                (logits, decode(off, cell_centres(rows, cols, stride, off.device, off.dtype), ref))
+            )
         return decoded
 
 
@@ -160,12 +188,15 @@ class DeployModel(nn.Module):
         super().__init__()
         self.net = net
         self.input_size = tuple(input_size)
-        for k, (name, stride) in enumerate(zip(net.levels, net.strides, strict=True)):
+        for k, (_name, stride) in enumerate(zip(net.levels, net.strides, strict=True)):
             rows, cols = level_grid(self.input_size, stride)
             self.register_buffer(f"centres{k}", cell_centres(rows, cols, stride), persistent=False)
 
     def forward(self, image: torch.Tensor):
         outs = []
         for k, (logits, off) in enumerate(self.net(normalize_bgr_uint8(image))):
-            outs += [torch.sigmoid(logits), decode(off, getattr(self, f"centres{k}"), self.net.reference_sizes[k])]
+            outs += [
+                torch.sigmoid(logits),
+                decode(off, getattr(self, f"centres{k}"), self.net.reference_sizes[k]),
+            ]
         return tuple(outs)

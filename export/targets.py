@@ -39,9 +39,15 @@ def centre_pixels(input_size: tuple[int, int], stride: int) -> tuple[np.ndarray,
     return np.minimum(y, h - 1), np.minimum(x, w - 1), inside
 
 
-def assign_targets(instances: Sequence[Instance], input_size: tuple[int, int], strides: Sequence[int],
-                   reference_sizes: Sequence[float], rng: np.random.Generator, alpha: float = 10.0,
-                   lam: float = 1.0) -> dict[str, np.ndarray]:
+def assign_targets(
+    instances: Sequence[Instance],
+    input_size: tuple[int, int],
+    strides: Sequence[int],
+    reference_sizes: Sequence[float],
+    rng: np.random.Generator,
+    alpha: float = 10.0,
+    lam: float = 1.0,
+) -> dict[str, np.ndarray]:
     """Dense per-cell targets over all levels concatenated (level order, then row-major cells).
 
     Returns ``labels`` (N,) int64 (−1 ignore, 0 background, c+1 positive of class c),

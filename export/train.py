@@ -11,12 +11,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import sys
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -94,11 +93,16 @@ class TrainConfig:
         return scale_intrinsics(SWISSCUBE_K_INT, self.input_size[0] / SWISSCUBE_INTERNAL_SIZE[0])
 
     def augment(self) -> AugmentConfig:
-        return AugmentConfig(geometric=self.augment_geometric, shift=self.shift, scale=self.scale,
-                             rotation_deg=self.rotation_deg, exposure=self.exposure and self.augment_photometric,
-                             gamma=self.gamma and self.augment_photometric,
-                             noise=self.noise and self.augment_photometric,
-                             blur=self.blur and self.augment_photometric)
+        return AugmentConfig(
+            geometric=self.augment_geometric,
+            shift=self.shift,
+            scale=self.scale,
+            rotation_deg=self.rotation_deg,
+            exposure=self.exposure and self.augment_photometric,
+            gamma=self.gamma and self.augment_photometric,
+            noise=self.noise and self.augment_photometric,
+            blur=self.blur and self.augment_photometric,
+        )
 
 
 def load_config(path: str | Path | None, overrides: list[str] = ()) -> TrainConfig:
@@ -120,8 +124,16 @@ def load_config(path: str | Path | None, overrides: list[str] = ()) -> TrainConf
 
 
 def build_model(cfg: TrainConfig, num_classes: int) -> WDRNet:
-    return WDRNet(cfg.backbone, num_classes, cfg.levels, cfg.backbone_width, cfg.fpn_channels,
-                  cfg.head_channels, cfg.head_depth, cfg.gn_groups)
+    return WDRNet(
+        cfg.backbone,
+        num_classes,
+        cfg.levels,
+        cfg.backbone_width,
+        cfg.fpn_channels,
+        cfg.head_channels,
+        cfg.head_depth,
+        cfg.gn_groups,
+    )
 
 
 def learning_rate(cfg: TrainConfig, it: int) -> float:
@@ -155,8 +167,15 @@ def compute_loss(net, batch, cfg: TrainConfig, K_int: torch.Tensor, diameters: t
 
 
 @torch.no_grad()
-def evaluate(net: WDRNet, split: CachedSplit, objects, cfg: TrainConfig, device, max_images: int = 200,
-             batch_size: int = 8) -> dict:
+def evaluate(
+    net: WDRNet,
+    split: CachedSplit,
+    objects,
+    cfg: TrainConfig,
+    device,
+    max_images: int = 200,
+    batch_size: int = 8,
+) -> dict:
     """ADD-0.1d etc. on a cached split through the runtime's fusion (flightpose.fusion.fuse)."""
     from flightpose.fusion import LevelPrediction, fuse
     from flightpose.metrics import wdr_accuracy
@@ -168,7 +187,7 @@ def evaluate(net: WDRNet, split: CachedSplit, objects, cfg: TrainConfig, device,
     per_class: dict[int, tuple[list, list, list, list]] = {}
     class_of = {o.obj_id: c for c, o in enumerate(objects)}
     for start in range(0, n, batch_size):
-        images = torch.from_numpy(np.array(split.images[start:start + batch_size])).to(device)
+        images = torch.from_numpy(np.array(split.images[start : start + batch_size])).to(device)
         decoded = net.decode_all(net(normalize_bgr_uint8(images)), cfg.input_size)
         probs = [(torch.sigmoid(lg).cpu().numpy(), c.cpu().numpy()) for lg, c in decoded]
         for i in range(images.shape[0]):
@@ -197,7 +216,9 @@ def format_eval(result: dict) -> str:
     lines = []
     for name, table in result.items():
         row = table.get("add_0.1d", {})
-        cells = " ".join(f"{k} {'-' if row.get(k) is None else f'{row[k]:.1f}'}" for k in ("near", "medium", "far", "all"))
+        cells = " ".join(
+            f"{k} {'-' if row.get(k) is None else f'{row[k]:.1f}'}" for k in ("near", "medium", "far", "all")
+        )
         lines.append(f"{name} ADD-0.1d {cells}  (detected {table['detected']:.1f} %)")
     return "\n".join(lines)
 
@@ -231,9 +252,13 @@ def main(argv: list[str] | None = None) -> int:
     # ---- data: one-time caches of the splits in the internal camera -------------------------------
     K_int = cfg.K_int()
     if master:
-        train_path = build_cache(cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir, cfg.threads or 2)
+        train_path = build_cache(
+            cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir, cfg.threads or 2
+        )
         val_ok = (Path(cfg.data) / f"{cfg.val_split}.txt").is_file()
-        val_path = build_cache(cfg.data, cfg.val_split, cfg.input_size, K_int, cfg.cache_dir) if val_ok else None
+        val_path = (
+            build_cache(cfg.data, cfg.val_split, cfg.input_size, K_int, cfg.cache_dir) if val_ok else None
+        )
     if world > 1:
         torch.distributed.barrier()
         train_path = build_cache(cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir)
@@ -243,8 +268,13 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- model and optimiser --------------------------------------------------------------------
     net = build_model(cfg, len(objects)).to(device)
-    optimizer = torch.optim.SGD(net.parameters(), lr=learning_rate(cfg, 0), momentum=cfg.momentum,
-                                nesterov=cfg.nesterov, weight_decay=cfg.weight_decay)
+    optimizer = torch.optim.SGD(
+        net.parameters(),
+        lr=learning_rate(cfg, 0),
+        momentum=cfg.momentum,
+        nesterov=cfg.nesterov,
+        weight_decay=cfg.weight_decay,
+    )
     start = 0
     ckpt_path = out / "ckpt.pt"
     if args.resume:
@@ -260,22 +290,51 @@ def main(argv: list[str] | None = None) -> int:
     K_t = torch.as_tensor(K_int, dtype=torch.float32, device=device)
     diameters = torch.tensor([o.diameter for o in objects], dtype=torch.float32, device=device)
 
-    batches = TrainBatches(train_split, objects, cfg.batch_size // world, model.strides, model.reference_sizes,
-                           cfg.augment(), cfg.seed, rank, cfg.quota_alpha, cfg.quota_lam)
+    batches = TrainBatches(
+        train_split,
+        objects,
+        cfg.batch_size // world,
+        model.strides,
+        model.reference_sizes,
+        cfg.augment(),
+        cfg.seed,
+        rank,
+        cfg.quota_alpha,
+        cfg.quota_lam,
+    )
     if cfg.workers > 0:
-        loader = iter(torch.utils.data.DataLoader(
-            batches, batch_size=None, sampler=range(start, cfg.max_iters), num_workers=cfg.workers,
-            pin_memory=use_cuda, prefetch_factor=4, persistent_workers=False))
+        loader = iter(
+            torch.utils.data.DataLoader(
+                batches,
+                batch_size=None,
+                sampler=range(start, cfg.max_iters),
+                num_workers=cfg.workers,
+                pin_memory=use_cuda,
+                prefetch_factor=4,
+                persistent_workers=False,
+            )
+        )
     else:
         loader = (batches[it] for it in range(start, cfg.max_iters))
 
     def save(it: int):
-        state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "iter": it,
-                 "config": dataclasses.asdict(cfg), "num_classes": len(objects),
-                 "objects": [{"obj_id": o.obj_id, "keypoints_mm": o.keypoints.tolist(), "diameter_mm": o.diameter}
-                             for o in objects],
-                 "dataset": {"root": str(Path(cfg.data).resolve()), "train_split": cfg.train_split,
-                             "train_images": len(train_split), "val_split": cfg.val_split}}
+        state = {
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "iter": it,
+            "config": dataclasses.asdict(cfg),
+            "num_classes": len(objects),
+            "objects": [
+                {"obj_id": o.obj_id, "keypoints_mm": o.keypoints.tolist(), "diameter_mm": o.diameter}
+                for o in objects
+            ],
+            "dataset": {
+                "root": str(Path(cfg.data).resolve()),
+                "train_split": cfg.train_split,
+                "train_images": len(train_split),
+                "val_split": cfg.val_split,
+            },
+        }
         torch.save(state, out / "ckpt.tmp")
         os.replace(out / "ckpt.tmp", ckpt_path)
 
@@ -283,10 +342,22 @@ def main(argv: list[str] | None = None) -> int:
     log = (out / "log.jsonl").open("a") if master else None
     if master:
         from tqdm import tqdm
+
         bar = tqdm(total=cfg.max_iters, initial=start, desc="train", dynamic_ncols=True)
-        log.write(json.dumps({"event": "start", "iter": start, "config": dataclasses.asdict(cfg),
-                              "params": sum(p.numel() for p in model.parameters()), "world": world,
-                              "device": str(device), "train_images": len(train_split)}) + "\n")
+        log.write(
+            json.dumps(
+                {
+                    "event": "start",
+                    "iter": start,
+                    "config": dataclasses.asdict(cfg),
+                    "params": sum(p.numel() for p in model.parameters()),
+                    "world": world,
+                    "device": str(device),
+                    "train_images": len(train_split),
+                }
+            )
+            + "\n"
+        )
     net.train()
     t_last = time.perf_counter()
     for it in range(start, cfg.max_iters):
@@ -308,12 +379,22 @@ def main(argv: list[str] | None = None) -> int:
             continue
         bar.update(1)
         if it % cfg.log_interval == 0 or it == cfg.max_iters - 1:
-            rec = {"iter": it, "loss": loss.item(), "cls": cls.item(), "reg": reg.item(), "lr": lr,
-                   "grad_norm": float(grad_norm), "data_ms": 1e3 * (t_data - t_last),
-                   "step_ms": 1e3 * (t_step - t_data), "time": time.time()}
+            rec = {
+                "iter": it,
+                "loss": loss.item(),
+                "cls": cls.item(),
+                "reg": reg.item(),
+                "lr": lr,
+                "grad_norm": float(grad_norm),
+                "data_ms": 1e3 * (t_data - t_last),
+                "step_ms": 1e3 * (t_step - t_data),
+                "time": time.time(),
+            }
             log.write(json.dumps(rec) + "\n")
             log.flush()
-            bar.set_postfix(loss=f"{rec['loss']:.4f}", data_ms=f"{rec['data_ms']:.0f}", step_ms=f"{rec['step_ms']:.0f}")
+            bar.set_postfix(
+                loss=f"{rec['loss']:.4f}", data_ms=f"{rec['data_ms']:.0f}", step_ms=f"{rec['step_ms']:.0f}"
+            )
         done = it + 1
         if done % cfg.checkpoint_interval == 0 or done == cfg.max_iters:
             save(done)

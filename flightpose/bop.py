@@ -72,7 +72,7 @@ def _image_keyed(path: Path, data: Any) -> dict[int, Any]:
     out: dict[int, Any] = {}
     for key, value in data.items():
         if not re.fullmatch(r"\d+", key):
-            raise BopFormatError(path, f"key {key!r}", "an integer image id such as \"12\" or \"000012\"", key)
+            raise BopFormatError(path, f"key {key!r}", 'an integer image id such as "12" or "000012"', key)
         image_id = int(key)
         if image_id in out:
             raise BopFormatError(path, f"key {key!r}", f"one entry per image id {image_id}", "a duplicate")
@@ -101,6 +101,7 @@ def _int_field(path: Path, entry: str, value: Any) -> int:
 @dataclass(frozen=True)
 class GtInstance:
     """One entry of scene_gt.json: model-to-camera pose (X_cam = R X_model + t), t in mm."""
+
     obj_id: int
     R: np.ndarray = field(repr=False)
     t_mm: np.ndarray
@@ -112,7 +113,9 @@ def load_scene_gt(path: str | Path) -> dict[int, list[GtInstance]]:
     out: dict[int, list[GtInstance]] = {}
     for image_id, entries in _image_keyed(path, _load_json(path)).items():
         if not isinstance(entries, list):
-            raise BopFormatError(path, f"image {image_id}", "a list of ground-truth objects", type(entries).__name__)
+            raise BopFormatError(
+                path, f"image {image_id}", "a list of ground-truth objects", type(entries).__name__
+            )
         instances = []
         for g, e in enumerate(entries):
             where = f"image {image_id} object {g}"
@@ -124,8 +127,12 @@ def load_scene_gt(path: str | Path) -> dict[int, list[GtInstance]]:
             R = _float_array(path, f"{where} cam_R_m2c", e["cam_R_m2c"], 9).reshape(3, 3)
             t = _float_array(path, f"{where} cam_t_m2c", e["cam_t_m2c"], 3)
             if abs(np.linalg.det(R) - 1.0) > 1e-2 or np.abs(R @ R.T - np.eye(3)).max() > 1e-2:
-                raise BopFormatError(path, f"{where} cam_R_m2c", "a rotation matrix (R Rᵀ = I, det 1)",
-                                     f"det {np.linalg.det(R):.4f}")
+                raise BopFormatError(
+                    path,
+                    f"{where} cam_R_m2c",
+                    "a rotation matrix (R Rᵀ = I, det 1)",
+                    f"det {np.linalg.det(R):.4f}",
+                )
             instances.append(GtInstance(_int_field(path, f"{where} obj_id", e["obj_id"]), R, t))
         out[image_id] = instances
     return out
@@ -143,11 +150,17 @@ def load_scene_camera(path: str | Path) -> dict[int, CameraInfo]:
     out: dict[int, CameraInfo] = {}
     for image_id, e in _image_keyed(path, _load_json(path)).items():
         if not isinstance(e, dict) or "cam_K" not in e:
-            raise BopFormatError(path, f"image {image_id}", "an object with key 'cam_K'",
-                                 sorted(e) if isinstance(e, dict) else type(e).__name__)
+            raise BopFormatError(
+                path,
+                f"image {image_id}",
+                "an object with key 'cam_K'",
+                sorted(e) if isinstance(e, dict) else type(e).__name__,
+            )
         K = _float_array(path, f"image {image_id} cam_K", e["cam_K"], 9).reshape(3, 3)
         if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
-            raise BopFormatError(path, f"image {image_id} cam_K", "fx, fy > 0 and last row (0, 0, 1)", K.ravel().tolist())
+            raise BopFormatError(
+                path, f"image {image_id} cam_K", "fx, fy > 0 and last row (0, 0, 1)", K.ravel().tolist()
+            )
         ds = e.get("depth_scale")
         out[image_id] = CameraInfo(K, None if ds is None else float(ds))
     return out
@@ -156,6 +169,7 @@ def load_scene_camera(path: str | Path) -> dict[int, CameraInfo]:
 @dataclass(frozen=True)
 class VisibInfo:
     """One entry of scene_gt_info.json (bbox as x, y, w, h in pixels)."""
+
     bbox_obj: tuple[int, int, int, int] | None
     bbox_visib: tuple[int, int, int, int] | None
     px_count_all: int | None
@@ -164,31 +178,47 @@ class VisibInfo:
 
 
 def load_scene_gt_info(path: str | Path) -> dict[int, list[VisibInfo]]:
-    """scene_gt_info.json: {image_id: [{bbox_obj, bbox_visib, px_count_all, px_count_visib, visib_fract, ...}]}."""
+    """scene_gt_info.json: {image_id: [{bbox_obj, bbox_visib, px_count_all, px_count_visib, visib_fract}]}.
+
+    Bounding boxes are (x, y, w, h) pixels; other keys (px_count_valid, ...) are ignored.
+    """
     path = Path(path)
     out: dict[int, list[VisibInfo]] = {}
     for image_id, entries in _image_keyed(path, _load_json(path)).items():
         if not isinstance(entries, list):
-            raise BopFormatError(path, f"image {image_id}", "a list of per-object entries", type(entries).__name__)
+            raise BopFormatError(
+                path, f"image {image_id}", "a list of per-object entries", type(entries).__name__
+            )
         infos = []
         for g, e in enumerate(entries):
             where = f"image {image_id} object {g}"
             if not isinstance(e, dict):
                 raise BopFormatError(path, where, "an object", type(e).__name__)
 
-            def bbox(key):
-                if key not in e:
-                    return None
-                return tuple(int(v) for v in _float_array(path, f"{where} {key}", e[key], 4))
-
-            def count(key):
-                return None if key not in e else _int_field(path, f"{where} {key}", e[key])
-
+            bbox = {
+                key: None
+                if key not in e
+                else tuple(int(v) for v in _float_array(path, f"{where} {key}", e[key], 4))
+                for key in ("bbox_obj", "bbox_visib")
+            }
+            count = {
+                key: None if key not in e else _int_field(path, f"{where} {key}", e[key])
+                for key in ("px_count_all", "px_count_visib")
+            }
             vf = e.get("visib_fract")
-            if vf is not None and (isinstance(vf, bool) or not isinstance(vf, (int, float)) or not 0 <= vf <= 1):
+            if vf is not None and (
+                isinstance(vf, bool) or not isinstance(vf, (int, float)) or not 0 <= vf <= 1
+            ):
                 raise BopFormatError(path, f"{where} visib_fract", "a number in [0, 1]", vf)
-            infos.append(VisibInfo(bbox("bbox_obj"), bbox("bbox_visib"), count("px_count_all"),
-                                   count("px_count_visib"), None if vf is None else float(vf)))
+            infos.append(
+                VisibInfo(
+                    bbox["bbox_obj"],
+                    bbox["bbox_visib"],
+                    count["px_count_all"],
+                    count["px_count_visib"],
+                    None if vf is None else float(vf),
+                )
+            )
         out[image_id] = infos
     return out
 
@@ -196,6 +226,7 @@ def load_scene_gt_info(path: str | Path) -> dict[int, list[VisibInfo]]:
 @dataclass(frozen=True)
 class ModelInfo:
     """One entry of models_info.json (mm)."""
+
     obj_id: int
     diameter: float
     min_xyz: np.ndarray | None
@@ -222,7 +253,9 @@ def load_models_info(path: str | Path) -> dict[int, ModelInfo]:
         mins = [e.get(f"min_{a}") for a in axes]
         sizes = [e.get(f"size_{a}") for a in axes]
         min_xyz = None if any(v is None for v in mins) else _float_array(path, f"obj {key} min_xyz", mins, 3)
-        size_xyz = None if any(v is None for v in sizes) else _float_array(path, f"obj {key} size_xyz", sizes, 3)
+        size_xyz = (
+            None if any(v is None for v in sizes) else _float_array(path, f"obj {key} size_xyz", sizes, 3)
+        )
         out[int(key)] = ModelInfo(int(key), float(d), min_xyz, size_xyz, e)
     return out
 
@@ -239,7 +272,9 @@ def load_bbox_corners(path: str | Path) -> list[np.ndarray]:
     try:
         arr = np.asarray(data, dtype=np.float64)
     except (TypeError, ValueError):
-        raise BopFormatError(path, "top level", "a list of 8x3 corner lists", "a ragged or non-numeric list") from None
+        raise BopFormatError(
+            path, "top level", "a list of 8x3 corner lists", "a ragged or non-numeric list"
+        ) from None
     if arr.ndim == 2:
         arr = arr[None]
     if arr.ndim != 3 or arr.shape[1:] != (8, 3) or arr.shape[0] == 0:
@@ -252,16 +287,29 @@ def load_bbox_corners(path: str | Path) -> list[np.ndarray]:
 # ---------------------------------------------------------------------------------------------- PLY
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
 @dataclass(frozen=True)
 class PlyMesh:
-    """A triangle mesh: vertices (N, 3) float64 mm, faces (M, 3) int64 or None, colors (N, 3) uint8 RGB or None."""
+    """A triangle mesh: vertices (N, 3) float64 mm; faces (M, 3) int64, colors (N, 3) uint8 RGB, or None."""
+
     vertices: np.ndarray
     faces: np.ndarray | None = None
     colors: np.ndarray | None = None
@@ -290,7 +338,9 @@ def _parse_ply_header(path: Path, raw: bytes) -> tuple[str, list[_Element], int]
         where = f"header line {n}"
         if tok[0] == "format":
             if len(tok) < 2 or tok[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
-                raise PlyFormatError(path, where, "format ascii | binary_little_endian | binary_big_endian", line)
+                raise PlyFormatError(
+                    path, where, "format ascii | binary_little_endian | binary_big_endian", line
+                )
             fmt = tok[1]
         elif tok[0] == "element":
             if len(tok) != 3 or not tok[2].isdigit():
@@ -304,7 +354,9 @@ def _parse_ply_header(path: Path, raw: bytes) -> tuple[str, list[_Element], int]
             elif len(tok) == 3 and tok[1] in _PLY_TYPES:
                 elements[-1].props.append((tok[2], _PLY_TYPES[tok[1]], None))
             else:
-                raise PlyFormatError(path, where, "'property TYPE NAME' or 'property list TYPE TYPE NAME'", line)
+                raise PlyFormatError(
+                    path, where, "'property TYPE NAME' or 'property list TYPE TYPE NAME'", line
+                )
         else:
             raise PlyFormatError(path, where, "format / element / property / comment", line)
     if fmt is None:
@@ -317,8 +369,9 @@ def _read_binary_element(path: Path, el: _Element, buf: bytes, pos: int, order: 
         dtype = np.dtype([(name, order + dt) for name, dt, _ in el.props])
         need = dtype.itemsize * el.count
         if pos + need > len(buf):
-            raise PlyFormatError(path, f"element {el.name}", f"{el.count} rows ({need} bytes)",
-                                 f"{len(buf) - pos} bytes left")
+            raise PlyFormatError(
+                path, f"element {el.name}", f"{el.count} rows ({need} bytes)", f"{len(buf) - pos} bytes left"
+            )
         arr = np.frombuffer(buf, dtype=dtype, count=el.count, offset=pos)
         return {name: arr[name] for name, _, _ in el.props}, pos + need
     if len(el.props) == 1 and el.count > 0:
@@ -346,8 +399,12 @@ def _read_binary_element(path: Path, el: _Element, buf: bytes, pos: int, order: 
                     out[name].append(np.frombuffer(buf, order + dt, k, pos).astype(np.int64))
                     pos += k * np.dtype(dt).itemsize
             except ValueError:
-                raise PlyFormatError(path, f"element {el.name} row {r}", "a complete row", "end of file") from None
-    return {name: (out[name] if cdt is not None else np.asarray(out[name], dt)) for name, dt, cdt in el.props}, pos
+                raise PlyFormatError(
+                    path, f"element {el.name} row {r}", "a complete row", "end of file"
+                ) from None
+    return {
+        name: (out[name] if cdt is not None else np.asarray(out[name], dt)) for name, dt, cdt in el.props
+    }, pos
 
 
 def _read_ascii_elements(path: Path, elements: list[_Element], text: str) -> dict[str, dict]:
@@ -356,16 +413,19 @@ def _read_ascii_elements(path: Path, elements: list[_Element], text: str) -> dic
     i = 0
     for el in elements:
         if i + el.count > len(lines):
-            raise PlyFormatError(path, f"element {el.name}", f"{el.count} rows", f"{len(lines) - i} rows left")
-        rows = lines[i:i + el.count]
+            raise PlyFormatError(
+                path, f"element {el.name}", f"{el.count} rows", f"{len(lines) - i} rows left"
+            )
+        rows = lines[i : i + el.count]
         i += el.count
         if all(c is None for _, _, c in el.props):
             try:
                 arr = np.array([r.split() for r in rows], dtype=np.float64).reshape(el.count, len(el.props))
             except ValueError:
                 bad = next((j for j, r in enumerate(rows) if len(r.split()) != len(el.props)), 0)
-                raise PlyFormatError(path, f"element {el.name} row {bad}", f"{len(el.props)} numbers",
-                                     rows[bad]) from None
+                raise PlyFormatError(
+                    path, f"element {el.name} row {bad}", f"{len(el.props)} numbers", rows[bad]
+                ) from None
             data[el.name] = {name: arr[:, j].astype(dt) for j, (name, dt, _) in enumerate(el.props)}
             continue
         cols: dict[str, list] = {name: [] for name, _, _ in el.props}
@@ -373,21 +433,25 @@ def _read_ascii_elements(path: Path, elements: list[_Element], text: str) -> dic
             tok = row.split()
             p = 0
             try:
-                for name, dt, cdt in el.props:
+                for name, _dt, cdt in el.props:
                     if cdt is None:
                         cols[name].append(float(tok[p]))
                         p += 1
                     else:
                         k = int(tok[p])
-                        vals = tok[p + 1:p + 1 + k]
+                        vals = tok[p + 1 : p + 1 + k]
                         if len(vals) != k:
                             raise IndexError
                         cols[name].append(np.array(vals, dtype=np.int64))
                         p += 1 + k
             except (IndexError, ValueError):
-                raise PlyFormatError(path, f"element {el.name} row {r}", "values matching the header", row) from None
-        data[el.name] = {name: (cols[name] if cdt is not None else np.asarray(cols[name], dt))
-                         for name, dt, cdt in el.props}
+                raise PlyFormatError(
+                    path, f"element {el.name} row {r}", "values matching the header", row
+                ) from None
+        data[el.name] = {
+            name: (cols[name] if cdt is not None else np.asarray(cols[name], dt))
+            for name, dt, cdt in el.props
+        }
     return data
 
 
@@ -431,19 +495,27 @@ def load_ply(path: str | Path) -> PlyMesh:
     colors = normals = faces = None
     if all(k in vertex for k in ("red", "green", "blue")):
         colors = np.stack([np.asarray(vertex[k]) for k in ("red", "green", "blue")], axis=1)
-        colors = (colors * 255 if colors.dtype.kind == "f" and colors.max(initial=0) <= 1.0 else colors)
+        colors = colors * 255 if colors.dtype.kind == "f" and colors.max(initial=0) <= 1.0 else colors
         colors = np.clip(colors, 0, 255).astype(np.uint8)
     if all(k in vertex for k in ("nx", "ny", "nz")):
         normals = np.stack([np.asarray(vertex[k], np.float64) for k in ("nx", "ny", "nz")], axis=1)
     face = data.get("face")
     if face:
-        key = "vertex_indices" if "vertex_indices" in face else ("vertex_index" if "vertex_index" in face else None)
+        key = (
+            "vertex_indices"
+            if "vertex_indices" in face
+            else ("vertex_index" if "vertex_index" in face else None)
+        )
         if key is None:
             raise PlyFormatError(path, "element face", "a list property vertex_indices", sorted(face))
         faces = _triangles(path, face[key])
         if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
-            raise PlyFormatError(path, "element face", f"vertex indices in [0, {len(vertices) - 1}]",
-                                 f"[{faces.min()}, {faces.max()}]")
+            raise PlyFormatError(
+                path,
+                "element face",
+                f"vertex indices in [0, {len(vertices) - 1}]",
+                f"[{faces.min()}, {faces.max()}]",
+            )
     return PlyMesh(vertices, faces, colors, normals)
 
 
@@ -468,15 +540,16 @@ def load_mask(path: str | Path) -> np.ndarray:
 @dataclass(frozen=True)
 class FrameRecord:
     """One ground-truth object in one image of a split."""
+
     image_path: Path
     mask_path: Path
     K: np.ndarray = field(repr=False)
     R: np.ndarray = field(repr=False)
     t_mm: np.ndarray
     obj_id: int
-    scene_id: str        # scene directory relative to the dataset root, e.g. "seq_000000/000000"
-    image_id: int        # frame number in the scene (key of scene_gt.json)
-    gt_index: int        # index of the object in scene_gt.json[image_id]
+    scene_id: str  # scene directory relative to the dataset root, e.g. "seq_000000/000000"
+    image_id: int  # frame number in the scene (key of scene_gt.json)
+    gt_index: int  # index of the object in scene_gt.json[image_id]
     visib: VisibInfo | None = None
 
     @property
@@ -513,7 +586,9 @@ class BopDataset:
     def diameter(self, obj_id: int = 1) -> float:
         info = self.models_info
         if obj_id not in info:
-            raise BopFormatError(self.models_dir / "models_info.json", f"obj {obj_id}", "an entry", f"obj_ids {sorted(info)}")
+            raise BopFormatError(
+                self.models_dir / "models_info.json", f"obj {obj_id}", "an entry", f"obj_ids {sorted(info)}"
+            )
         return info[obj_id].diameter
 
     def bbox_corners(self) -> list[np.ndarray]:
@@ -560,15 +635,27 @@ class BopDataset:
             image_id = int(image_path.stem)
             gt, cam, info = self._scene(scene_dir)
             if image_id not in gt:
-                raise BopFormatError(scene_dir / "scene_gt.json", f"image {image_id}", "an entry (listed in "
-                                     f"{list_path.name} {where})", "none")
+                raise BopFormatError(
+                    scene_dir / "scene_gt.json",
+                    f"image {image_id}",
+                    f"an entry (listed in {list_path.name} {where})",
+                    "none",
+                )
             if image_id not in cam:
-                raise BopFormatError(scene_dir / "scene_camera.json", f"image {image_id}", "an entry (listed in "
-                                     f"{list_path.name} {where})", "none")
+                raise BopFormatError(
+                    scene_dir / "scene_camera.json",
+                    f"image {image_id}",
+                    f"an entry (listed in {list_path.name} {where})",
+                    "none",
+                )
             infos = info.get(image_id)
             if infos is not None and len(infos) != len(gt[image_id]):
-                raise BopFormatError(scene_dir / "scene_gt_info.json", f"image {image_id}",
-                                     f"{len(gt[image_id])} entries (as scene_gt.json)", len(infos))
+                raise BopFormatError(
+                    scene_dir / "scene_gt_info.json",
+                    f"image {image_id}",
+                    f"{len(gt[image_id])} entries (as scene_gt.json)",
+                    len(infos),
+                )
             try:
                 scene_id = scene_dir.relative_to(self.root).as_posix()
             except ValueError:
@@ -576,10 +663,18 @@ class BopDataset:
             for g, inst in enumerate(gt[image_id]):
                 if obj_id is not None and inst.obj_id != obj_id:
                     continue
-                records.append(FrameRecord(
-                    image_path=image_path,
-                    mask_path=scene_dir / "mask_visib" / f"{image_id:06d}_{g:06d}.png",
-                    K=cam[image_id].K, R=inst.R, t_mm=inst.t_mm, obj_id=inst.obj_id,
-                    scene_id=scene_id, image_id=image_id, gt_index=g,
-                    visib=None if infos is None else infos[g]))
+                records.append(
+                    FrameRecord(
+                        image_path=image_path,
+                        mask_path=scene_dir / "mask_visib" / f"{image_id:06d}_{g:06d}.png",
+                        K=cam[image_id].K,
+                        R=inst.R,
+                        t_mm=inst.t_mm,
+                        obj_id=inst.obj_id,
+                        scene_id=scene_id,
+                        image_id=image_id,
+                        gt_index=g,
+                        visib=None if infos is None else infos[g],
+                    )
+                )
         return records

@@ -55,10 +55,15 @@ def _frame_errors(R, t, rec, pts) -> dict[str, float | None]:
     if R is None:
         return dict(add_mm=None, adi_mm=None, rep_px=None, rot_deg=None, trans_mm=None, e_q=None, e_t=None)
     e_q, e_t = metrics.speed_errors(matrix_to_quaternion(R), t, matrix_to_quaternion(rec.R), rec.t_mm)
-    return dict(add_mm=metrics.add(R, t, rec.R, rec.t_mm, pts), adi_mm=metrics.adi(R, t, rec.R, rec.t_mm, pts),
-                rep_px=metrics.rep(R, t, rec.R, rec.t_mm, pts, rec.K),
-                rot_deg=metrics.rotation_error_deg(R, rec.R), trans_mm=metrics.translation_error(t, rec.t_mm),
-                e_q=float(e_q[0]), e_t=float(e_t[0]))
+    return dict(
+        add_mm=metrics.add(R, t, rec.R, rec.t_mm, pts),
+        adi_mm=metrics.adi(R, t, rec.R, rec.t_mm, pts),
+        rep_px=metrics.rep(R, t, rec.R, rec.t_mm, pts, rec.K),
+        rot_deg=metrics.rotation_error_deg(R, rec.R),
+        trans_mm=metrics.translation_error(t, rec.t_mm),
+        e_q=float(e_q[0]),
+        e_t=float(e_t[0]),
+    )
 
 
 def _column(frames: list[dict], key: str, scale: float = 1.0) -> np.ndarray:
@@ -96,8 +101,11 @@ def summarize(frames: list[dict], diameter: float, depth_bins: str = "thirds") -
         raise ValueError(f"depth_bins: expected 'thirds' or 'fixed', found {depth_bins!r}")
     add_d, rep_px = _column(frames, "add_mm", diameter), _column(frames, "rep_px")
     out: dict[str, Any] = metrics.accuracy_table(add_d, rep_px, labels)
-    out.update(metrics.binned_accuracy(_column(frames, "adi_mm", diameter), labels, metrics.ADD_THRESHOLDS_D,
-                                       "adi_{:g}d"))
+    out.update(
+        metrics.binned_accuracy(
+            _column(frames, "adi_mm", diameter), labels, metrics.ADD_THRESHOLDS_D, "adi_{:g}d"
+        )
+    )
     out["speed"] = _speed_by_bin(frames, labels)
     out["detected"] = _detected_by_bin(frames, labels)
     out["depth_bins"] = "equal_thirds" if depth_bins == "thirds" else "fixed_1_4_7_10_d"
@@ -107,10 +115,22 @@ def summarize(frames: list[dict], diameter: float, depth_bins: str = "thirds") -
     return out
 
 
-def evaluate(model, dataset_root: str | Path, split: str = "testing", *, per_level: bool = False,
-             limit: int | None = None, threads: int = 2, fusion_config: FusionConfig | None = None,
-             obj_id: int = 1, class_index: int = 0, n_points: int = 1000, seed: int = 0,
-             depth_bins: str = "thirds", progress: bool = False) -> dict[str, Any]:
+def evaluate(
+    model,
+    dataset_root: str | Path,
+    split: str = "testing",
+    *,
+    per_level: bool = False,
+    limit: int | None = None,
+    threads: int = 2,
+    fusion_config: FusionConfig | None = None,
+    obj_id: int = 1,
+    class_index: int = 0,
+    n_points: int = 1000,
+    seed: int = 0,
+    depth_bins: str = "thirds",
+    progress: bool = False,
+) -> dict[str, Any]:
     """Run the flight pipeline over a BOP split and score it with flightpose.metrics.
 
     `model`: an artifact path or a loaded `flightpose.model.FlightModel`. Each listed image is read
@@ -134,7 +154,9 @@ def evaluate(model, dataset_root: str | Path, split: str = "testing", *, per_lev
     records = dataset.split(split, obj_id=obj_id)
     records = [records[i] for i in _subset(len(records), limit)]
     if not records:
-        raise BopFormatError(dataset.list_file(split), "images", f"at least one image of obj_id {obj_id}", "none")
+        raise BopFormatError(
+            dataset.list_file(split), "images", f"at least one image of obj_id {obj_id}", "none"
+        )
     diameter = dataset.diameter(obj_id)
     pts = metrics.sample_vertices(dataset.load_mesh(obj_id).vertices, n_points, seed)
     md = model.metadata
@@ -150,7 +172,9 @@ def evaluate(model, dataset_root: str | Path, split: str = "testing", *, per_lev
         if rec.image_path not in cache:
             image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
             if image is None:
-                raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
+                raise BopFormatError(
+                    rec.image_path, "image", "an image OpenCV can decode", "undecodable data"
+                )
             estimate, _times = estimator.estimate(image, rec.K)
             singles = []
             if per_level:
@@ -162,15 +186,29 @@ def evaluate(model, dataset_root: str | Path, split: str = "testing", *, per_lev
                     singles.append(to_sensor(est_k, M, K_int, rec.K, keypoints))
             cache[rec.image_path] = (estimate, singles)
         estimate, singles = cache[rec.image_path]
-        rel = rec.image_path.relative_to(dataset.root).as_posix() if rec.image_path.is_relative_to(dataset.root) \
+        rel = (
+            rec.image_path.relative_to(dataset.root).as_posix()
+            if rec.image_path.is_relative_to(dataset.root)
             else str(rec.image_path)
+        )
         base = dict(image=rel, gt_index=rec.gt_index, depth_mm=rec.depth_mm)
         ok = estimate.ok
-        frames.append({**base, "status": estimate.status, "score": float(estimate.score),
-                       **_frame_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts)})
-        for name, est_k in zip(md.levels, singles):
-            level_frames[name].append({**base, "status": est_k.status, **_frame_errors(
-                est_k.R if est_k.ok else None, est_k.t if est_k.ok else None, rec, pts)})
+        frames.append(
+            {
+                **base,
+                "status": estimate.status,
+                "score": float(estimate.score),
+                **_frame_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
+            }
+        )
+        for name, est_k in zip(md.levels, singles, strict=False):
+            level_frames[name].append(
+                {
+                    **base,
+                    "status": est_k.status,
+                    **_frame_errors(est_k.R if est_k.ok else None, est_k.t if est_k.ok else None, rec, pts),
+                }
+            )
     elapsed = time.perf_counter() - started
 
     result = summarize(frames, diameter, depth_bins)
@@ -182,15 +220,27 @@ def evaluate(model, dataset_root: str | Path, split: str = "testing", *, per_lev
         per["fusion"] = {PER_LEVEL_KEY: result[PER_LEVEL_KEY], "detected": result["detected"]}
         result["per_level"] = per
         result["level_frames"] = level_frames
-    result.update(split=split, dataset=str(Path(dataset_root)), model=model_path,
-                  model_sha256=getattr(model, "sha256", None), diameter_mm=diameter, n_points=n_points, seed=seed,
-                  fusion={"objectness_threshold": config.objectness_threshold, "alpha": config.alpha,
-                          "lam": config.lam},
-                  seconds_per_frame=elapsed / max(1, len(cache)), frames=frames)
+    result.update(
+        split=split,
+        dataset=str(Path(dataset_root)),
+        model=model_path,
+        model_sha256=getattr(model, "sha256", None),
+        diameter_mm=diameter,
+        n_points=n_points,
+        seed=seed,
+        fusion={
+            "objectness_threshold": config.objectness_threshold,
+            "alpha": config.alpha,
+            "lam": config.lam,
+        },
+        seconds_per_frame=elapsed / max(1, len(cache)),
+        frames=frames,
+    )
     return result
 
 
 # ---------------------------------------------------------------------------------------- reporting
+
 
 def _fmt(v: float | None, digits: int = 1) -> str:
     return "   -  " if v is None else f"{v:6.{digits}f}"
@@ -202,10 +252,12 @@ def format_table(result: dict[str, Any]) -> str:
     d = result["diameter_mm"]
     head = f"{'':22s}" + "".join(f"{k:>8s}" for k in BIN_KEYS)
     n = result["n_per_bin"]
-    lines = [f"{result['n_frames']} frames of {result.get('split', '?')}; depth bins "
-             f"({result['depth_bins']}): near {e[0] / d:.2f}-{e[1] / d:.2f} d ({n['near']}), "
-             f"medium -{e[2] / d:.2f} d ({n['medium']}), far -{e[3] / d:.2f} d ({n['far']})",
-             head]
+    lines = [
+        f"{result['n_frames']} frames of {result.get('split', '?')}; depth bins "
+        f"({result['depth_bins']}): near {e[0] / d:.2f}-{e[1] / d:.2f} d ({n['near']}), "
+        f"medium -{e[2] / d:.2f} d ({n['medium']}), far -{e[3] / d:.2f} d ({n['far']})",
+        head,
+    ]
 
     def row(label, values, digits=1):
         lines.append(f"{label:22s}" + "".join(f"  {_fmt(values[k], digits)}" for k in BIN_KEYS))
@@ -218,7 +270,11 @@ def format_table(result: dict[str, Any]) -> str:
     row("SPEED (detected)", result["speed"], 3)
     row("detected %", result["detected"])
     if "per_level" in result:
-        lines += ["", f"single level vs fusion, {PER_LEVEL_KEY.replace('add_', 'ADD-')} % (paper: L1..L5)", head]
+        lines += [
+            "",
+            f"single level vs fusion, {PER_LEVEL_KEY.replace('add_', 'ADD-')} % (paper: L1..L5)",
+            head,
+        ]
         for i, (name, v) in enumerate(result["per_level"].items()):
             label = name if name == "fusion" else f"L{i + 1} ({name})"
             row(label, v[PER_LEVEL_KEY])
@@ -240,8 +296,12 @@ def plot_accuracy_vs_depth(result: dict[str, Any], path: str | Path, n_bins: int
         edges = np.linspace(depth.min(), depth.max() + 1e-9, n_bins + 1)
         idx = np.clip(np.digitize(depth, edges) - 1, 0, n_bins - 1)
         centres = 0.5 * (edges[1:] + edges[:-1])
-        acc = [100.0 * float((np.nan_to_num(err[idx == b], nan=np.inf) < threshold).mean()) if (idx == b).any()
-               else np.nan for b in range(n_bins)]
+        acc = [
+            100.0 * float((np.nan_to_num(err[idx == b], nan=np.inf) < threshold).mean())
+            if (idx == b).any()
+            else np.nan
+            for b in range(n_bins)
+        ]
         counts = np.bincount(idx, minlength=n_bins)
         return centres, np.array(acc), counts, edges
 
@@ -275,9 +335,13 @@ def plot_accuracy_vs_depth(result: dict[str, Any], path: str | Path, n_bins: int
 
 # --------------------------------------------------------------------------------------------- CLI
 
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flightpose eval", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="flightpose eval",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--model", required=True, help="the ONNX artifact")
     p.add_argument("--data", required=True, help="BOP dataset root (holds testing.txt, models/, seq_*/)")
     p.add_argument("--split", default="testing", help="list file name without .txt (default: testing)")
@@ -286,8 +350,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-level", action="store_true", help="also fuse each level alone (paper's L1..L5)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: 2)")
     p.add_argument("--limit", type=int, metavar="N", help="N frames spread evenly over the split")
-    p.add_argument("--bins", choices=("thirds", "fixed"), default="thirds",
-                   help="near/medium/far: equal thirds of the depth range (published) or 1-4-7-10 d")
+    p.add_argument(
+        "--bins",
+        choices=("thirds", "fixed"),
+        default="thirds",
+        help="near/medium/far: equal thirds of the depth range (published) or 1-4-7-10 d",
+    )
     p.add_argument("--obj-id", type=int, default=1, help="BOP obj_id of the target (default: 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the 1,000 ADD vertices (default: 0)")
     p.add_argument("--no-frames", action="store_true", help="leave the per-frame errors out of the JSON")
@@ -297,12 +365,22 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from flightpose.artifact import MetadataError
+    from flightpose.model import ModelError
 
     try:
-        result = evaluate(args.model, args.data, args.split, per_level=args.per_level, limit=args.limit,
-                          threads=args.threads, obj_id=args.obj_id, seed=args.seed, depth_bins=args.bins,
-                          progress=sys.stderr.isatty())
-    except (BopFormatError, MetadataError, FileNotFoundError) as exc:
+        result = evaluate(
+            args.model,
+            args.data,
+            args.split,
+            per_level=args.per_level,
+            limit=args.limit,
+            threads=args.threads,
+            obj_id=args.obj_id,
+            seed=args.seed,
+            depth_bins=args.bins,
+            progress=sys.stderr.isatty(),
+        )
+    except (BopFormatError, MetadataError, ModelError, FileNotFoundError) as exc:
         print(f"flightpose eval: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(result))

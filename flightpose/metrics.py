@@ -63,13 +63,13 @@ def adi(R_est, t_est, R_gt, t_gt, pts) -> float:
     rows = max(1, _ADI_CHUNK_BYTES // (8 * max(1, len(est))))
     total = 0.0
     for start in range(0, len(gt), rows):
-        g = gt[start:start + rows]
+        g = gt[start : start + rows]
         # ||g - e||^2 = |g|^2 - 2 g.e + |e|^2, clipped at 0 against rounding.
         d2 = (g * g).sum(axis=1)[:, None] - 2.0 * (g @ est.T) + est_sq[None, :]
         nearest = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
         # Rounding in the expansion can exceed the exact corresponding distance by ~1e-12 relative;
         # the corresponding point is a candidate, so cap by it to keep ADI <= ADD exactly.
-        own = np.linalg.norm(g - est[start:start + rows], axis=1)
+        own = np.linalg.norm(g - est[start : start + rows], axis=1)
         total += float(np.minimum(nearest, own).sum())
     return total / len(gt)
 
@@ -95,8 +95,9 @@ def translation_error(t_est, t_gt) -> float:
     return float(np.linalg.norm(np.asarray(t_est, np.float64).ravel() - np.asarray(t_gt, np.float64).ravel()))
 
 
-def speed_errors(q_est, t_est, q_gt, t_gt, rot_threshold_deg: float = 0.0,
-                 trans_threshold: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def speed_errors(
+    q_est, t_est, q_gt, t_gt, rot_threshold_deg: float = 0.0, trans_threshold: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-pose SPEED errors (e_q in radians, e_t relative), for one pose or a batch (N, 4)/(N, 3).
 
     e_q = 2 arccos |<q̂, q>|   (q̂, q normalised, (w, x, y, z); the sign of a quaternion is free)
@@ -118,8 +119,9 @@ def speed_errors(q_est, t_est, q_gt, t_gt, rot_threshold_deg: float = 0.0,
     return e_q, e_t
 
 
-def speed_score(q_est, t_est, q_gt, t_gt, rot_threshold_deg: float = 0.0,
-                trans_threshold: float = 0.0) -> float:
+def speed_score(
+    q_est, t_est, q_gt, t_gt, rot_threshold_deg: float = 0.0, trans_threshold: float = 0.0
+) -> float:
     """SPEED score (ESA / Stanford pose challenges): mean over poses of e_q + e_t.
 
     e_q = 2 arccos |<q̂, q>| (radians), e_t = || t̂ - t || / || t ||; see `speed_errors`.
@@ -158,7 +160,9 @@ def depth_bins_equal_thirds(depths) -> tuple[np.ndarray, np.ndarray]:
     return labels, edges
 
 
-def depth_bins_fixed(depths, diameter: float, edges_d: Sequence[float] = FIXED_DEPTH_EDGES_D) -> tuple[np.ndarray, np.ndarray]:
+def depth_bins_fixed(
+    depths, diameter: float, edges_d: Sequence[float] = FIXED_DEPTH_EDGES_D
+) -> tuple[np.ndarray, np.ndarray]:
     """Near / medium / far with fixed edges in object diameters (default 1-4, 4-7, 7-10 d).
 
     Bin i holds edges[i] <= d < edges[i+1] (the last bin includes its upper edge). Depths outside
@@ -174,7 +178,9 @@ def depth_bins_fixed(depths, diameter: float, edges_d: Sequence[float] = FIXED_D
     return labels.astype(np.int64), edges
 
 
-def binned_accuracy(errors, labels, thresholds: Sequence[float], key_format: str) -> dict[str, dict[str, float | None]]:
+def binned_accuracy(
+    errors, labels, thresholds: Sequence[float], key_format: str
+) -> dict[str, dict[str, float | None]]:
     """Percentage of errors strictly below each threshold, per depth bin and over all poses.
 
     `errors` (N,) with NaN (or inf) for a missing prediction, which fails every threshold.
@@ -198,8 +204,13 @@ def binned_accuracy(errors, labels, thresholds: Sequence[float], key_format: str
     return table
 
 
-def accuracy_table(add_d, rep_px, labels, add_thresholds_d: Sequence[float] = ADD_THRESHOLDS_D,
-                   rep_thresholds_px: Sequence[float] = REP_THRESHOLDS_PX) -> dict[str, dict[str, float | None]]:
+def accuracy_table(
+    add_d,
+    rep_px,
+    labels,
+    add_thresholds_d: Sequence[float] = ADD_THRESHOLDS_D,
+    rep_thresholds_px: Sequence[float] = REP_THRESHOLDS_PX,
+) -> dict[str, dict[str, float | None]]:
     """The METHOD.md table: ADD at 0.05/0.1/0.2/0.5 d and REP at 2/5/10/20 px, per near/medium/far/all.
 
     `add_d` (N,) ADD divided by the diameter, `rep_px` (N,) REP in pixels, NaN where the prediction
@@ -210,10 +221,17 @@ def accuracy_table(add_d, rep_px, labels, add_thresholds_d: Sequence[float] = AD
     return table
 
 
-def wdr_accuracy(R_est: Sequence[np.ndarray | None], t_est: Sequence[np.ndarray | None],
-                 R_gt: Sequence[np.ndarray], t_gt: Sequence[np.ndarray], vertices, diameter: float,
-                 n_points: int = 1000, seed: int = 0,
-                 thresholds_d: Sequence[float] = ADD_THRESHOLDS_D) -> dict[str, dict[str, float | None]]:
+def wdr_accuracy(
+    R_est: Sequence[np.ndarray | None],
+    t_est: Sequence[np.ndarray | None],
+    R_gt: Sequence[np.ndarray],
+    t_gt: Sequence[np.ndarray],
+    vertices,
+    diameter: float,
+    n_points: int = 1000,
+    seed: int = 0,
+    thresholds_d: Sequence[float] = ADD_THRESHOLDS_D,
+) -> dict[str, dict[str, float | None]]:
     """The WDR / SwissCube accuracy protocol, the one behind every published SwissCube number.
 
     The paper and its code call this "ADI-0.1d", but it is ADD (corresponding points, no
@@ -227,9 +245,12 @@ def wdr_accuracy(R_est: Sequence[np.ndarray | None], t_est: Sequence[np.ndarray 
     if not (len(R_est) == len(t_est) == len(R_gt) == len(t_gt)):
         raise ValueError("wdr_accuracy: R_est, t_est, R_gt, t_gt must have one entry per pose")
     pts = sample_vertices(vertices, n_points, seed)
-    errors = np.array([
-        np.nan if (Re is None or te is None) else add(Re, te, Rg, tg, pts) / diameter
-        for Re, te, Rg, tg in zip(R_est, t_est, R_gt, t_gt)
-    ], np.float64)
+    errors = np.array(
+        [
+            np.nan if (Re is None or te is None) else add(Re, te, Rg, tg, pts) / diameter
+            for Re, te, Rg, tg in zip(R_est, t_est, R_gt, t_gt, strict=True)
+        ],
+        np.float64,
+    )
     labels, _ = depth_bins_equal_thirds([np.asarray(t, np.float64).ravel()[2] for t in t_gt])
     return binned_accuracy(errors, labels, thresholds_d, "add_{:g}d")

@@ -43,10 +43,9 @@ class Estimator:
         self._warp_cache: tuple[bytes, np.ndarray] | None = None
 
     def warp(self, image: np.ndarray, K_sensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        K_sensor = validate_intrinsics(K_sensor)
-        key = K_sensor.tobytes()
-        if self._warp_cache is None or self._warp_cache[0] != key:  # one camera: compute M once
-            self._warp_cache = (key, internal_warp(K_sensor, self.K_int))
+        key = np.asarray(K_sensor, dtype=np.float64).tobytes()
+        if self._warp_cache is None or self._warp_cache[0] != key:  # one camera: check and compute M once
+            self._warp_cache = (key, internal_warp(validate_intrinsics(K_sensor), self.K_int))
         M = self._warp_cache[1]
         if image.ndim == 2:
             import cv2

@@ -80,8 +80,10 @@ REJECT_REASONS: dict[str, str] = {
     "header_invalid": "a header field is missing or of the wrong type",
     "unknown_encoding": "`encoding` is not one of mono8, rgb8, bgr8, jpeg, png",
     "absurd_size": f"width or height outside 1..{MAX_SIDE}, or more than {MAX_PIXELS} pixels",
-    "bad_intrinsics": "K is not 3×3, holds NaN/inf, has a non-positive focal length or a last row ≠ [0, 0, 1], "
-                      "or neither K nor camera_id is given",
+    "bad_intrinsics": (
+        "K is not 3×3, holds NaN/inf, has a non-positive focal length or a last row ≠ [0, 0, 1], "
+        "or neither K nor camera_id is given"
+    ),
     "unknown_camera": "`camera_id` is not a known camera",
     "payload_size": "a raw payload's size is not width × height × channels",
     "decode_failed": "a JPEG/PNG payload that cv2.imdecode cannot read (corrupt, truncated, empty)",
@@ -134,28 +136,52 @@ class FrameHeader(_Message):
     """The header of one camera frame (msgpack map, in)."""
 
     protocol: int = _f(f"protocol version, must be {PROTOCOL_VERSION}")
-    frame_id: int = _f("the sender's frame counter, echoed in the answer", ge=0, lt=2 ** 63)
+    frame_id: int = _f("the sender's frame counter, echoed in the answer", ge=0, lt=2**63)
     stamp: Stamp = _f("capture time of the image (mid-exposure), echoed in the pose")
     width: int = _f("image width", "px", ge=1, le=MAX_SIDE)
     height: int = _f("image height", "px", ge=1, le=MAX_SIDE)
     encoding: Encoding = _f("pixel encoding: " + ", ".join(e.value for e in Encoding))
     K: list[list[float]] | None = _f(
         "3×3 row-major intrinsics of the sensor image (fx, 0, cx; 0, fy, cy; 0, 0, 1); "
-        "required unless camera_id is given", "px", default=None)
-    camera_id: str | None = _f("a known camera (" + ", ".join(KNOWN_CAMERAS) + ") instead of K",
-                               default=None, max_length=64)
+        "required unless camera_id is given",
+        "px",
+        default=None,
+    )
+    camera_id: str | None = _f(
+        "a known camera (" + ", ".join(KNOWN_CAMERAS) + ") instead of K", default=None, max_length=64
+    )
     gt_R: list[list[float]] | None = _f(
-        "ground-truth rotation model→camera (3×3 row-major), simulation and replay only", default=None)
-    gt_t_m: list[float] | None = _f("ground-truth translation model→camera, simulation and replay only",
-                                    "m", default=None)
-    deadline_ms: float | None = _f("this frame's end-to-end budget from receipt (overrides --budget-ms)",
-                                   "ms", default=None, gt=0.0, le=60_000.0)
+        "ground-truth rotation model→camera (3×3 row-major), simulation and replay only", default=None
+    )
+    gt_t_m: list[float] | None = _f(
+        "ground-truth translation model→camera, simulation and replay only", "m", default=None
+    )
+    deadline_ms: float | None = _f(
+        "this frame's end-to-end budget from receipt (overrides --budget-ms)",
+        "ms",
+        default=None,
+        gt=0.0,
+        le=60_000.0,
+    )
 
     @field_validator("K")
     @classmethod
     def _valid_K(cls, v):
-        if v is not None:
-            validate_intrinsics(np.asarray(v, dtype=np.float64))
+        if v is None:
+            return v
+        # the common case checked in plain Python (this runs per frame); camera.validate_intrinsics words
+        # the error when something is wrong
+        if (
+            len(v) == 3
+            and all(len(r) == 3 for r in v)
+            and all(math.isfinite(x) for r in v for x in r)
+            and v[0][0] > 0
+            and v[1][1] > 0
+            and v[2] == [0.0, 0.0, 1.0]
+            and v[1][0] == 0.0
+        ):
+            return v
+        validate_intrinsics(np.asarray(v, dtype=np.float64) if len({len(r) for r in v}) == 1 else np.zeros(0))
         return v
 
     @model_validator(mode="after")
@@ -165,13 +191,17 @@ class FrameHeader(_Message):
         if self.K is None and self.camera_id is None:
             raise ValueError("bad_intrinsics: expected K or camera_id, found neither")
         if self.K is None and self.camera_id not in KNOWN_CAMERAS:
-            raise ValueError(f"unknown_camera: expected one of {sorted(KNOWN_CAMERAS)}, found {self.camera_id!r}")
+            raise ValueError(
+                f"unknown_camera: expected one of {sorted(KNOWN_CAMERAS)}, found {self.camera_id!r}"
+            )
         return self
 
     @property
     def intrinsics(self) -> np.ndarray:
         """K as a float64 3×3 array (from K or the known camera)."""
-        return np.asarray(self.K if self.K is not None else KNOWN_CAMERAS[self.camera_id][0], dtype=np.float64)
+        return np.asarray(
+            self.K if self.K is not None else KNOWN_CAMERAS[self.camera_id][0], dtype=np.float64
+        )
 
 
 PoseStatus = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "rejected"]
@@ -197,8 +227,10 @@ class PoseMessage(_Message):
     protocol: int = _f("protocol version", default=PROTOCOL_VERSION)
     frame_id: int | None = _f("the frame's id; null only when the header could not be read", default=None)
     stamp: Stamp | None = _f("the frame's capture time, unchanged (null when unreadable)", default=None)
-    status: PoseStatus = _f("ok, no_target, too_few_inliers, pnp_failed (the estimator's outcome) or "
-                            "rejected (bad input, see reason)")
+    status: PoseStatus = _f(
+        "ok, no_target, too_few_inliers, pnp_failed (the estimator's outcome) or "
+        "rejected (bad input, see reason)"
+    )
     reason: RejectReason | None = _f("why the frame was rejected (rejected only)", default=None)
     detail: str = _f("a human-readable explanation (rejected only)", default="")
     quaternion: list[float] | None = _f("rotation model→camera, (w, x, y, z), w ≥ 0; ok only", default=None)
@@ -206,18 +238,24 @@ class PoseMessage(_Message):
     covariance: list[float] | None = _f(
         "6×6 row-major covariance over (x, y, z, rot_x, rot_y, rot_z) as in ROS PoseWithCovariance: "
         "translation in m², rotation a small-angle left perturbation exp([δθ]×)·R about the camera "
-        "axes in rad²; ok only", "m², rad²", default=None)
+        "axes in rad²; ok only",
+        "m², rad²",
+        default=None,
+    )
     score: float = _f("objectness probability of the most confident cell", default=0.0)
     inliers: int = _f("RANSAC-PnP inlier correspondences", default=0)
     correspondences: int = _f("2D-3D correspondences given to PnP", default=0)
-    reprojection_rms_px: float | None = _f("RMS reprojection error of the inliers in the sensor image",
-                                           "px", default=None)
+    reprojection_rms_px: float | None = _f(
+        "RMS reprojection error of the inliers in the sensor image", "px", default=None
+    )
     timings_ms: StageTimes = _f("per-stage times", "ms", default_factory=StageTimes)
-    deadline_ms: float | None = _f("the budget this frame was held to (end to end, from receipt)", "ms",
-                                   default=None)
+    deadline_ms: float | None = _f(
+        "the budget this frame was held to (end to end, from receipt)", "ms", default=None
+    )
     late: bool = _f("true when timings_ms.total exceeded deadline_ms (published anyway)", default=False)
-    verdict: Verdict = _f("budget verdict: met, late, or n/a (rejected before the budget applied)",
-                          default="n/a")
+    verdict: Verdict = _f(
+        "budget verdict: met, late, or n/a (rejected before the budget applied)", default="n/a"
+    )
     model_sha256: str = _f("sha256 of the ONNX file that produced the pose", default="")
 
 
@@ -232,8 +270,9 @@ class EventMessage(_Message):
     name: str = _f("event name")
     severity: Severity = _f("F´ severity")
     text: str = _f("what happened, with the values")
-    throttled: int = _f("occurrences of this event suppressed by its throttle since the last one sent",
-                        default=0)
+    throttled: int = _f(
+        "occurrences of this event suppressed by its throttle since the last one sent", default=0
+    )
     stamp: Stamp = _f("when the service raised it (unix base)")
 
 
@@ -273,6 +312,7 @@ class HealthMessage(_Message):
 
 # ---- codec --------------------------------------------------------------------------------------
 
+
 def pack(message: BaseModel) -> bytes:
     """msgpack bytes of a message (field names as in the docs, enums as strings)."""
     return msgpack.packb(message.model_dump(mode="json", by_alias=True), use_bin_type=True)
@@ -282,8 +322,9 @@ def unpack(body: bytes | memoryview) -> dict[str, Any]:
     return msgpack.unpackb(body, raw=False)
 
 
-def encode_frame(header: FrameHeader, pixels: bytes | memoryview | np.ndarray,
-                 single_part: bool = False) -> list[bytes | memoryview]:
+def encode_frame(
+    header: FrameHeader, pixels: bytes | memoryview | np.ndarray, single_part: bool = False
+) -> list[bytes | memoryview]:
     """The parts of a frame message; numpy pixels are sent without a copy."""
     if isinstance(pixels, np.ndarray):
         pixels = memoryview(np.ascontiguousarray(pixels)).cast("B")
@@ -301,24 +342,34 @@ def split_frame(parts: list) -> tuple[memoryview, memoryview]:
     if len(views) == 1:
         blob = views[0]
         unpacker = msgpack.Unpacker(raw=False, max_buffer_size=len(blob) or 1)
-        unpacker.feed(blob[:MAX_HEADER_BYTES + 16])
+        unpacker.feed(blob[: MAX_HEADER_BYTES + 16])
         try:
             unpacker.skip()
-        except (msgpack.OutOfData, ValueError, msgpack.ExtraData, msgpack.FormatError,
-                msgpack.StackError) as exc:
+        except (
+            msgpack.OutOfData,
+            ValueError,
+            msgpack.ExtraData,
+            msgpack.FormatError,
+            msgpack.StackError,
+        ) as exc:
             raise ProtocolError(RejectReason.header_not_msgpack, f"single-part frame: {exc!r}") from None
         n = unpacker.tell()
         return blob[:n], blob[n:]
     topic = bytes(views[0][:16]) if views else b""
-    raise ProtocolError(RejectReason.multipart,
-                        f"expected [b'frame', header, pixels] or one part, found {len(views)} parts "
-                        f"(first {topic!r})")
+    raise ProtocolError(
+        RejectReason.multipart,
+        f"expected [b'frame', header, pixels] or one part, found {len(views)} parts (first {topic!r})",
+    )
 
 
 _REASON_BY_PREFIX = {r.value + ":": r for r in RejectReason}
-_REASON_BY_FIELD = {"width": RejectReason.absurd_size, "height": RejectReason.absurd_size,
-                    "K": RejectReason.bad_intrinsics, "encoding": RejectReason.unknown_encoding,
-                    "protocol": RejectReason.protocol_version}
+_REASON_BY_FIELD = {
+    "width": RejectReason.absurd_size,
+    "height": RejectReason.absurd_size,
+    "K": RejectReason.bad_intrinsics,
+    "encoding": RejectReason.unknown_encoding,
+    "protocol": RejectReason.protocol_version,
+}
 
 
 def decode_header(raw: bytes | memoryview) -> FrameHeader:
@@ -328,14 +379,19 @@ def decode_header(raw: bytes | memoryview) -> FrameHeader:
     try:
         data = msgpack.unpackb(raw, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several types (ExtraData, ValueError, UnpackValueError…)
-        raise ProtocolError(RejectReason.header_not_msgpack, f"{type(exc).__name__}: {exc}") from None
+        raise ProtocolError(
+            RejectReason.header_not_msgpack, f"{type(exc).__name__}: {exc or 'unreadable'}"
+        ) from None
     if not isinstance(data, dict):
         raise ProtocolError(RejectReason.header_not_msgpack, f"expected a map, found {type(data).__name__}")
     fid = data.get("frame_id")
-    frame_id = fid if isinstance(fid, int) and not isinstance(fid, bool) and 0 <= fid < 2 ** 63 else None
+    frame_id = fid if isinstance(fid, int) and not isinstance(fid, bool) and 0 <= fid < 2**63 else None
     if data.get("protocol") != PROTOCOL_VERSION:
-        raise ProtocolError(RejectReason.protocol_version,
-                            f"expected protocol {PROTOCOL_VERSION}, found {data.get('protocol')!r}", frame_id)
+        raise ProtocolError(
+            RejectReason.protocol_version,
+            f"expected protocol {PROTOCOL_VERSION}, found {data.get('protocol')!r}",
+            frame_id,
+        )
     try:
         return FrameHeader.model_validate(data)
     except ValidationError as exc:
@@ -344,9 +400,11 @@ def decode_header(raw: bytes | memoryview) -> FrameHeader:
         msg = err["msg"].removeprefix("Value error, ")
         reason = next((r for p, r in _REASON_BY_PREFIX.items() if msg.startswith(p)), None)
         if reason is not None:
-            msg = msg[len(reason.value) + 1:].strip()
+            msg = msg[len(reason.value) + 1 :].strip()
         else:
-            reason = _REASON_BY_FIELD.get(str(err["loc"][0]) if err["loc"] else "", RejectReason.header_invalid)
+            reason = _REASON_BY_FIELD.get(
+                str(err["loc"][0]) if err["loc"] else "", RejectReason.header_invalid
+            )
         if reason is RejectReason.bad_intrinsics:
             msg = msg.removeprefix("intrinsics: ")
         found = f" (found {str(err.get('input'))[:60]})" if loc else ""
@@ -363,9 +421,11 @@ def decode_pixels(header: FrameHeader, payload: memoryview | bytes) -> np.ndarra
         c = RAW_CHANNELS[enc]
         expected = w * h * c
         if len(payload) != expected:
-            raise ProtocolError(RejectReason.payload_size,
-                                f"{enc.value} {w}x{h}x{c} needs {expected} bytes, found {len(payload)}",
-                                header.frame_id)
+            raise ProtocolError(
+                RejectReason.payload_size,
+                f"{enc.value} {w}x{h}x{c} needs {expected} bytes, found {len(payload)}",
+                header.frame_id,
+            )
         image = np.frombuffer(payload, dtype=np.uint8)
         if c == 1:
             return image.reshape(h, w)
@@ -375,12 +435,17 @@ def decode_pixels(header: FrameHeader, payload: memoryview | bytes) -> np.ndarra
         raise ProtocolError(RejectReason.decode_failed, f"empty {enc.value} payload", header.frame_id)
     image = cv2.imdecode(np.frombuffer(payload, dtype=np.uint8), cv2.IMREAD_COLOR)
     if image is None:
-        raise ProtocolError(RejectReason.decode_failed,
-                            f"cv2.imdecode could not read {len(payload)} bytes as {enc.value}", header.frame_id)
+        raise ProtocolError(
+            RejectReason.decode_failed,
+            f"cv2.imdecode could not read {len(payload)} bytes as {enc.value}",
+            header.frame_id,
+        )
     if image.shape[:2] != (h, w):
-        raise ProtocolError(RejectReason.size_mismatch,
-                            f"header says {w}x{h}, {enc.value} is {image.shape[1]}x{image.shape[0]}",
-                            header.frame_id)
+        raise ProtocolError(
+            RejectReason.size_mismatch,
+            f"header says {w}x{h}, {enc.value} is {image.shape[1]}x{image.shape[0]}",
+            header.frame_id,
+        )
     return image
 
 

@@ -37,6 +37,7 @@ LATENCY_WINDOW = 1024
 
 # ---- structured logs ----------------------------------------------------------------------------
 
+
 def log(level: str, event: str, text: str = "", **fields: Any) -> None:
     """One JSON object per line on stderr."""
     record = {"ts": round(time.time(), 6), "level": level, "component": "serve", "event": event, "text": text}
@@ -49,6 +50,7 @@ def log(level: str, event: str, text: str = "", **fields: Any) -> None:
 
 
 # ---- thread budget ------------------------------------------------------------------------------
+
 
 def limit_threads(n: int) -> dict[str, Any]:
     """Bound OpenCV's and BLAS's pools to ``n`` (ORT's is bounded by the session options).
@@ -63,12 +65,17 @@ def limit_threads(n: int) -> dict[str, Any]:
     cv2.setNumThreads(n)
     blas = "unchanged"
     # numpy is already loaded, so its bundled OpenBLAS must be told directly.
-    libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "libscipy_openblas*"))
+    libs = glob.glob(
+        os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "libscipy_openblas*")
+    )
     for path in libs:
         try:
             lib = ctypes.CDLL(path)
-            for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                         "openblas_set_num_threads"):
+            for name in (
+                "scipy_openblas_set_num_threads64_",
+                "scipy_openblas_set_num_threads",
+                "openblas_set_num_threads",
+            ):
                 if hasattr(lib, name):
                     getattr(lib, name)(ctypes.c_int(n))
                     blas = f"openblas={n}"
@@ -90,6 +97,7 @@ def resident_bytes() -> tuple[int, int]:
 
 
 # ---- configuration ------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class ServiceConfig:
@@ -114,7 +122,9 @@ class ServiceConfig:
             raise ValueError(f"stage_budget_ms: unknown stages {sorted(unknown)}, expected {T.STAGE_NAMES}")
 
     def stage_budgets(self) -> dict[str, float]:
-        return {s.name: float(self.stage_budget_ms.get(s.name, s.budget_share * self.budget_ms)) for s in T.STAGES}
+        return {
+            s.name: float(self.stage_budget_ms.get(s.name, s.budget_share * self.budget_ms)) for s in T.STAGES
+        }
 
 
 def attach(sock: zmq.Socket, endpoint: str) -> str:
@@ -127,6 +137,7 @@ def attach(sock: zmq.Socket, endpoint: str) -> str:
 
 
 # ---- the one-slot buffer and the receiver -------------------------------------------------------
+
 
 class LatestFrame:
     """A one-slot buffer: ``put`` replaces what is there (returns True if it replaced a frame)."""
@@ -191,6 +202,7 @@ class Receiver(threading.Thread):
 
 # ---- the service --------------------------------------------------------------------------------
 
+
 class Service:
     """Owns the sockets, the receiver thread and the estimator loop."""
 
@@ -245,8 +257,14 @@ class Service:
             return
         level = {"FATAL": "critical", "WARNING_HI": "error", "WARNING_LO": "warning"}.get(ev.severity, "info")
         log(level, name, text, event_id=ev.id, severity=ev.severity, throttled=suppressed)
-        msg = P.EventMessage(id=ev.id, name=ev.name, severity=ev.severity, text=text, throttled=suppressed,
-                             stamp=P.Stamp.from_ns(time.time_ns()))
+        msg = P.EventMessage(
+            id=ev.id,
+            name=ev.name,
+            severity=ev.severity,
+            text=text,
+            throttled=suppressed,
+            stamp=P.Stamp.from_ns(time.time_ns()),
+        )
         self._publish(P.EVENT_TOPIC, msg)
         self.counters.inc("event_messages")
 
@@ -260,13 +278,25 @@ class Service:
         rss, peak = resident_bytes()
         counters = self.counters.snapshot()
         msg = P.HealthMessage(
-            seq=self.health_seq, stamp=P.Stamp.from_ns(time.time_ns()),
-            uptime_s=(time.monotonic_ns() - self.started_ns) / 1e9, final=final, state=self.state,
-            counters=counters, rejections=dict(self.rejections), latency_ms=stats,
-            deadline_misses=counters["deadline_misses"], stage_max_ms=dict(self.stage_max),
-            stage_budget_ms=dict(self.stage_budget), stage_misses=dict(self.stage_misses),
-            budget_ms=self.config.budget_ms, threads=self.config.threads, rss_bytes=rss, rss_peak_bytes=peak,
-            model_sha256=self.sha256, model_name=self.model_name)
+            seq=self.health_seq,
+            stamp=P.Stamp.from_ns(time.time_ns()),
+            uptime_s=(time.monotonic_ns() - self.started_ns) / 1e9,
+            final=final,
+            state=self.state,
+            counters=counters,
+            rejections=dict(self.rejections),
+            latency_ms=stats,
+            deadline_misses=counters["deadline_misses"],
+            stage_max_ms=dict(self.stage_max),
+            stage_budget_ms=dict(self.stage_budget),
+            stage_misses=dict(self.stage_misses),
+            budget_ms=self.config.budget_ms,
+            threads=self.config.threads,
+            rss_bytes=rss,
+            rss_peak_bytes=peak,
+            model_sha256=self.sha256,
+            model_name=self.model_name,
+        )
         self._publish(P.HEALTH_TOPIC, msg)
         self.health_seq += 1
         self.counters.inc("health_messages")
@@ -281,9 +311,17 @@ class Service:
         self.counters.inc("frames_rejected")
         self.rejections[err.reason.value] = self.rejections.get(err.reason.value, 0) + 1
         frame_id = header.frame_id if header is not None else err.frame_id
-        self._answer(P.PoseMessage(frame_id=frame_id, stamp=header.stamp if header is not None else None,
-                                   status="rejected", reason=err.reason, detail=err.text,
-                                   timings_ms=P.StageTimes(**times), model_sha256=self.sha256))
+        self._answer(
+            P.PoseMessage(
+                frame_id=frame_id,
+                stamp=header.stamp if header is not None else None,
+                status="rejected",
+                reason=err.reason,
+                detail=err.text,
+                timings_ms=P.StageTimes(**times),
+                model_sha256=self.sha256,
+            )
+        )
         self.event("FRAME_REJECTED", f"frame {frame_id}: {err.reason.value}: {err.text}")
 
     def handle(self, item) -> None:
@@ -303,8 +341,11 @@ class Service:
         deadline = float(header.deadline_ms or self.config.budget_ms)
         if times["queue"] > deadline:
             self.counters.inc("frames_stale")
-            self.event("FRAME_STALE", f"frame {header.frame_id}: {times['queue']:.1f} ms old at dequeue, "
-                                      f"deadline {deadline:g} ms: dropped")
+            self.event(
+                "FRAME_STALE",
+                f"frame {header.frame_id}: {times['queue']:.1f} ms old at dequeue, "
+                f"deadline {deadline:g} ms: dropped",
+            )
             return
         self.counters.inc("frames_accepted")
         t1 = time.monotonic_ns()
@@ -322,8 +363,13 @@ class Service:
         except Exception as exc:  # one bad frame must not stop the service; it is answered and logged
             self.counters.inc("estimator_errors")
             self.event("ESTIMATOR_ERROR", f"frame {header.frame_id}: {type(exc).__name__}: {exc}")
-            self._reject(P.ProtocolError(P.RejectReason.internal_error, f"{type(exc).__name__}: {exc}",
-                                         header.frame_id), header, times)
+            self._reject(
+                P.ProtocolError(
+                    P.RejectReason.internal_error, f"{type(exc).__name__}: {exc}", header.frame_id
+                ),
+                header,
+                times,
+            )
             return
         for name in ("warp", "session", "fusion"):
             times[name] = _stage_ms(stage, name)
@@ -331,15 +377,22 @@ class Service:
         late = times["total"] > deadline
         ok = estimate.status == "ok"
         msg = P.PoseMessage(
-            frame_id=header.frame_id, stamp=header.stamp, status=estimate.status,
+            frame_id=header.frame_id,
+            stamp=header.stamp,
+            status=estimate.status,
             quaternion=[float(v) for v in estimate.quaternion] if ok else None,
             translation_m=[float(v) * 1e-3 for v in estimate.t] if ok else None,
             covariance=P.covariance_to_wire(estimate.covariance) if ok else None,
-            score=float(estimate.score), inliers=int(estimate.inliers),
+            score=float(estimate.score),
+            inliers=int(estimate.inliers),
             correspondences=int(estimate.correspondences),
             reprojection_rms_px=P.finite_or_none(float(estimate.reprojection_rms_px)),
-            timings_ms=P.StageTimes(**times), deadline_ms=deadline, late=late, verdict="late" if late else "met",
-            model_sha256=self.sha256)
+            timings_ms=P.StageTimes(**times),
+            deadline_ms=deadline,
+            late=late,
+            verdict="late" if late else "met",
+            model_sha256=self.sha256,
+        )
         self._answer(msg)
         self.latencies.append((time.monotonic_ns() - t_recv) / NS_PER_MS)
         self.counters.inc(f"poses_{estimate.status}")
@@ -359,12 +412,18 @@ class Service:
             self.event("STAGE_OVERRUN", f"frame {frame_id}: " + ", ".join(over))
         if late:
             self.counters.inc("deadline_misses")
-            self.event("DEADLINE_MISS", f"frame {frame_id}: {times['total']:.1f} ms, deadline {deadline:g} ms "
-                                        f"(session {times.get('session', 0):.1f} ms)")
+            self.event(
+                "DEADLINE_MISS",
+                f"frame {frame_id}: {times['total']:.1f} ms, deadline {deadline:g} ms "
+                f"(session {times.get('session', 0):.1f} ms)",
+            )
         superseded = self.counters["frames_superseded"]
         if superseded > self._superseded_seen:
-            self.event("FRAMES_SUPERSEDED", f"{superseded - self._superseded_seen} frames replaced by newer "
-                                            f"ones before the estimator took them ({superseded} in all)")
+            self.event(
+                "FRAMES_SUPERSEDED",
+                f"{superseded - self._superseded_seen} frames replaced by newer "
+                f"ones before the estimator took them ({superseded} in all)",
+            )
             self._superseded_seen = superseded
 
     # -- lifecycle --
@@ -373,9 +432,11 @@ class Service:
 
     def run(self, max_seconds: float | None = None) -> None:
         """Serve until :meth:`request_stop` (or ``max_seconds``); then drain and send the final health."""
-        self.event("SERVICE_STARTED",
-                   f"model {self.model_name} sha256 {self.sha256[:16]}… frames {self.frames_endpoint} "
-                   f"out {self.out_endpoint} budget {self.config.budget_ms:g} ms threads {self.config.threads}")
+        self.event(
+            "SERVICE_STARTED",
+            f"model {self.model_name} sha256 {self.sha256[:16]}… frames {self.frames_endpoint} "
+            f"out {self.out_endpoint} budget {self.config.budget_ms:g} ms threads {self.config.threads}",
+        )
         self.receiver.start()
         period_ns = int(self.config.health_period_s * 1e9)
         next_health = time.monotonic_ns() + period_ns
@@ -411,17 +472,14 @@ class Service:
 
 
 def _stage_ms(stage, name: str) -> float:
-    """A stage time from the Estimator's StageTimes, in ms."""
-    if isinstance(stage, dict):
-        value = stage.get(name, stage.get(f"{name}_ms", 0.0))
-    else:
-        value = getattr(stage, f"{name}_ms", None)
-        if value is None:
-            value = getattr(stage, name, 0.0)
-    return float(value)
+    """A stage time from the Estimator's StageTimes (seconds; ``as_ms()`` where it has one), in ms."""
+    if hasattr(stage, "as_ms"):
+        return float(stage.as_ms().get(name, 0.0))
+    return float(getattr(stage, name, 0.0)) * 1e3
 
 
 # ---- the command --------------------------------------------------------------------------------
+
 
 def parse_stage_budgets(text: str) -> dict[str, float]:
     out = {}
@@ -435,19 +493,36 @@ def parse_stage_budgets(text: str) -> dict[str, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flightpose serve",
-                                description="Serve poses over ZeroMQ: frames in on a SUB socket, pose/event/health "
-                                            "out on one PUB socket (docs/protocol.md).")
+    p = argparse.ArgumentParser(
+        prog="flightpose serve",
+        description="Serve poses over ZeroMQ: frames in on a SUB socket, pose/event/health "
+        "out on one PUB socket (docs/protocol.md).",
+    )
     p.add_argument("--model", required=True, help="the ONNX artifact (models/cube.onnx)")
-    p.add_argument("--frames", default="tcp://*:5555",
-                   help="frame endpoint, bound (prefix '>' to connect) [%(default)s]")
-    p.add_argument("--out", default="tcp://*:5556", help="pose/event/health PUB endpoint, bound [%(default)s]")
-    p.add_argument("--budget-ms", type=float, default=200.0,
-                   help="end-to-end deadline per frame from receipt, unless the header sets one [%(default)s]")
-    p.add_argument("--stage-budgets", type=parse_stage_budgets, default={},
-                   help="per-stage budgets, e.g. session=120,fusion=40 (default: shares of --budget-ms)")
-    p.add_argument("--threads", type=int, default=2, help="compute threads for ORT, OpenCV and BLAS [%(default)s]")
-    p.add_argument("--health-period", type=float, default=1.0, help="seconds between health messages [%(default)s]")
+    p.add_argument(
+        "--frames", default="tcp://*:5555", help="frame endpoint, bound (prefix '>' to connect) [%(default)s]"
+    )
+    p.add_argument(
+        "--out", default="tcp://*:5556", help="pose/event/health PUB endpoint, bound [%(default)s]"
+    )
+    p.add_argument(
+        "--budget-ms",
+        type=float,
+        default=200.0,
+        help="end-to-end deadline per frame from receipt, unless the header sets one [%(default)s]",
+    )
+    p.add_argument(
+        "--stage-budgets",
+        type=parse_stage_budgets,
+        default={},
+        help="per-stage budgets, e.g. session=120,fusion=40 (default: shares of --budget-ms)",
+    )
+    p.add_argument(
+        "--threads", type=int, default=2, help="compute threads for ORT, OpenCV and BLAS [%(default)s]"
+    )
+    p.add_argument(
+        "--health-period", type=float, default=1.0, help="seconds between health messages [%(default)s]"
+    )
     p.add_argument("--max-seconds", type=float, default=None, help=argparse.SUPPRESS)  # tests and benches
     return p
 
@@ -455,8 +530,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        config = ServiceConfig(frames=args.frames, out=args.out, budget_ms=args.budget_ms, threads=args.threads,
-                               health_period_s=args.health_period, stage_budget_ms=args.stage_budgets)
+        config = ServiceConfig(
+            frames=args.frames,
+            out=args.out,
+            budget_ms=args.budget_ms,
+            threads=args.threads,
+            health_period_s=args.health_period,
+            stage_budget_ms=args.stage_budgets,
+        )
     except ValueError as exc:
         print(f"flightpose serve: error: {exc}", file=sys.stderr)
         return 2
@@ -468,18 +549,36 @@ def main(argv: list[str] | None = None) -> int:
         model = load_model(args.model, threads=config.threads)
         estimator = Estimator(model)
     except Exception as exc:  # one line naming the file and the problem; no service without a model
-        log("critical", "MODEL_LOAD_FAILED", f"cannot load model {args.model}: {type(exc).__name__}: {exc}",
-            event_id=T.EVENT_BY_NAME["MODEL_LOAD_FAILED"].id, severity="FATAL")
+        log(
+            "critical",
+            "MODEL_LOAD_FAILED",
+            f"cannot load model {args.model}: {exc}",
+            error=type(exc).__name__,
+            event_id=T.EVENT_BY_NAME["MODEL_LOAD_FAILED"].id,
+            severity="FATAL",
+        )
         return 2
     try:
         service = Service(model, estimator, config)
     except zmq.ZMQError as exc:
-        log("critical", "ENDPOINT_FAILED", f"cannot open {config.frames} / {config.out}: {exc}",
-            event_id=T.EVENT_BY_NAME["ENDPOINT_FAILED"].id, severity="FATAL")
+        log(
+            "critical",
+            "ENDPOINT_FAILED",
+            f"cannot open {config.frames} / {config.out}: {exc}",
+            event_id=T.EVENT_BY_NAME["ENDPOINT_FAILED"].id,
+            severity="FATAL",
+        )
         return 2
     service.thread_info = thread_info
-    log("info", "ENDPOINTS", "listening", frames=service.frames_endpoint, out=service.out_endpoint,
-        threads=thread_info, sha256=service.sha256)
+    log(
+        "info",
+        "ENDPOINTS",
+        "listening",
+        frames=service.frames_endpoint,
+        out=service.out_endpoint,
+        threads=thread_info,
+        sha256=service.sha256,
+    )
 
     def on_signal(signum, _frame):
         log("info", "SIGNAL", f"received {signal.Signals(signum).name}")

@@ -49,29 +49,60 @@ class StageDef:
 
 
 EVENTS: tuple[EventDef, ...] = (
-    EventDef(1, "SERVICE_STARTED", "ACTIVITY_HI", "the service is up: model, sha256, endpoints, budget, threads"),
+    EventDef(
+        1, "SERVICE_STARTED", "ACTIVITY_HI", "the service is up: model, sha256, endpoints, budget, threads"
+    ),
     EventDef(2, "SERVICE_STOPPING", "ACTIVITY_HI", "SIGINT/SIGTERM received: draining, final health follows"),
-    EventDef(3, "FRAME_REJECTED", "WARNING_LO", "a frame was answered with status rejected (reason in text)",
-             throttle=5),
-    EventDef(4, "DEADLINE_MISS", "WARNING_HI", "a result was published after its deadline (marked late)",
-             throttle=1),
+    EventDef(
+        3,
+        "FRAME_REJECTED",
+        "WARNING_LO",
+        "a frame was answered with status rejected (reason in text)",
+        throttle=5,
+    ),
+    EventDef(
+        4,
+        "DEADLINE_MISS",
+        "WARNING_HI",
+        "a result was published after its deadline (marked late)",
+        throttle=1,
+    ),
     EventDef(5, "STAGE_OVERRUN", "WARNING_LO", "a stage took longer than its own budget", throttle=1),
-    EventDef(6, "FRAME_STALE", "WARNING_LO",
-             "a frame was older than its deadline when the estimator took it: dropped, not answered",
-             throttle=1),
-    EventDef(7, "FRAMES_SUPERSEDED", "ACTIVITY_LO",
-             "newer frames replaced ones the estimator had not taken yet (overrun / cycle slip)",
-             throttle=1, throttle_window_s=5.0),
-    EventDef(8, "ESTIMATOR_ERROR", "WARNING_HI", "the estimator raised on a frame (answered internal_error)",
-             throttle=1),
+    EventDef(
+        6,
+        "FRAME_STALE",
+        "WARNING_LO",
+        "a frame was older than its deadline when the estimator took it: dropped, not answered",
+        throttle=1,
+    ),
+    EventDef(
+        7,
+        "FRAMES_SUPERSEDED",
+        "ACTIVITY_LO",
+        "newer frames replaced ones the estimator had not taken yet (overrun / cycle slip)",
+        throttle=1,
+        throttle_window_s=5.0,
+    ),
+    EventDef(
+        8,
+        "ESTIMATOR_ERROR",
+        "WARNING_HI",
+        "the estimator raised on a frame (answered internal_error)",
+        throttle=1,
+    ),
     EventDef(9, "MODEL_LOAD_FAILED", "FATAL", "start-up: the model file is missing or invalid; exit code 2"),
-    EventDef(10, "ENDPOINT_FAILED", "FATAL", "start-up: an endpoint could not be bound/connected; exit code 2"),
+    EventDef(
+        10, "ENDPOINT_FAILED", "FATAL", "start-up: an endpoint could not be bound/connected; exit code 2"
+    ),
 )
 
 COUNTERS: tuple[CounterDef, ...] = (
     CounterDef("frames_received", "frames", "messages taken off the frame socket by the receiver thread"),
-    CounterDef("frames_superseded", "frames",
-               "replaced in the one-slot buffer by a newer frame before the estimator took them"),
+    CounterDef(
+        "frames_superseded",
+        "frames",
+        "replaced in the one-slot buffer by a newer frame before the estimator took them",
+    ),
     CounterDef("frames_stale", "frames", "older than their deadline when taken by the estimator: dropped"),
     CounterDef("frames_accepted", "frames", "taken by the estimator and answered (one pose message each)"),
     CounterDef("frames_rejected", "frames", "accepted frames answered with status rejected"),
@@ -151,6 +182,7 @@ class EventThrottle:
 
 # ---- docs/protocol.md ---------------------------------------------------------------------------
 
+
 def _type_name(annotation) -> str:
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
@@ -177,12 +209,21 @@ def _message_table(model: type[BaseModel], inbound: bool) -> list[str]:
     else:
         doc += " Every field is always present (null where not applicable)."
     head = "| field | type | unit | required | meaning |" if inbound else "| field | type | unit | meaning |"
-    lines = [f"### {model.__name__}", "", doc, "", head, "|---|---|---|---|---|" if inbound else "|---|---|---|---|"]
+    lines = [
+        f"### {model.__name__}",
+        "",
+        doc,
+        "",
+        head,
+        "|---|---|---|---|---|" if inbound else "|---|---|---|---|",
+    ]
     for name, field in model.model_fields.items():
         unit = (field.json_schema_extra or {}).get("unit", "") or "–"
         required = (" yes |" if field.is_required() else " optional |") if inbound else ""
-        lines.append(f"| `{field.alias or name}` | {_type_name(field.annotation)} | {unit} |{required} "
-                     f"{field.description} |")
+        lines.append(
+            f"| `{field.alias or name}` | {_type_name(field.annotation)} | {unit} |{required} "
+            f"{field.description} |"
+        )
     return lines + [""]
 
 
@@ -237,7 +278,7 @@ edit by hand; `tests/test_protocol.py` fails when this file is stale.
 ## Messages
 """
 
-_CLIENT = '''## A minimal client (Python, msgpack + pyzmq only)
+_CLIENT = """## A minimal client (Python, msgpack + pyzmq only)
 
 ```python
 import time, msgpack, numpy as np, zmq
@@ -259,42 +300,81 @@ while True:
         print(msg["status"], msg["quaternion"], msg["translation_m"], msg["late"])
         break
 ```
-'''
+"""
 
 
 def render_docs() -> str:
     lines = [_INTRO]
-    for model, inbound in ((P.FrameHeader, True), (P.Stamp, True), (P.PoseMessage, False),
-                           (P.StageTimes, False), (P.EventMessage, False), (P.HealthMessage, False),
-                           (P.LatencyStats, False)):
+    for model, inbound in (
+        (P.FrameHeader, True),
+        (P.Stamp, True),
+        (P.PoseMessage, False),
+        (P.StageTimes, False),
+        (P.EventMessage, False),
+        (P.HealthMessage, False),
+        (P.LatencyStats, False),
+    ):
         lines += _message_table(model, inbound)
-    lines += ["## Encodings", "", "| encoding | payload |", "|---|---|",
-              "| `mono8` | `height × width` bytes, one channel |",
-              "| `rgb8` | `height × width × 3` bytes, R, G, B |",
-              "| `bgr8` | `height × width × 3` bytes, B, G, R (OpenCV order) |",
-              "| `jpeg` | a JPEG file of `width × height` |", "| `png` | a PNG file of `width × height` |", "",
-              "## Known cameras (`camera_id`)", "", "| camera_id | width | height | K |", "|---|---|---|---|"]
+    lines += [
+        "## Encodings",
+        "",
+        "| encoding | payload |",
+        "|---|---|",
+        "| `mono8` | `height × width` bytes, one channel |",
+        "| `rgb8` | `height × width × 3` bytes, R, G, B |",
+        "| `bgr8` | `height × width × 3` bytes, B, G, R (OpenCV order) |",
+        "| `jpeg` | a JPEG file of `width × height` |",
+        "| `png` | a PNG file of `width × height` |",
+        "",
+        "## Known cameras (`camera_id`)",
+        "",
+        "| camera_id | width | height | K |",
+        "|---|---|---|---|",
+    ]
     for cam, (K, w, h) in P.KNOWN_CAMERAS.items():
         lines.append(f"| `{cam}` | {w} | {h} | `{K}` |")
-    lines += ["", "## Reject reasons (`reason` of a `rejected` pose message)", "", "| reason | meaning |",
-              "|---|---|"]
+    lines += [
+        "",
+        "## Reject reasons (`reason` of a `rejected` pose message)",
+        "",
+        "| reason | meaning |",
+        "|---|---|",
+    ]
     lines += [f"| `{r}` | {m} |" for r, m in P.REJECT_REASONS.items()]
-    lines += ["", "## Events (topic `event`, also logged to stderr as JSON lines)", "",
-              "| id | name | severity | throttle | meaning |", "|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Events (topic `event`, also logged to stderr as JSON lines)",
+        "",
+        "| id | name | severity | throttle | meaning |",
+        "|---|---|---|---|---|",
+    ]
     for e in EVENTS:
         thr = f"{e.throttle} per {e.throttle_window_s:g} s" if e.throttle else "none"
         lines.append(f"| {e.id} | `{e.name}` | {e.severity} | {thr} | {e.meaning} |")
-    lines += ["", "## Counters (`counters` of a health message)", "", "| name | unit | meaning |", "|---|---|---|"]
+    lines += [
+        "",
+        "## Counters (`counters` of a health message)",
+        "",
+        "| name | unit | meaning |",
+        "|---|---|---|",
+    ]
     lines += [f"| `{c.name}` | {c.unit} | {c.meaning} |" for c in COUNTERS]
-    lines += ["", "## Stages (`timings_ms`, `stage_max_ms`, `stage_budget_ms`, `stage_misses`)", "",
-              "| stage | default budget (share of the deadline) | meaning |", "|---|---|---|"]
+    lines += [
+        "",
+        "## Stages (`timings_ms`, `stage_max_ms`, `stage_budget_ms`, `stage_misses`)",
+        "",
+        "| stage | default budget (share of the deadline) | meaning |",
+        "|---|---|---|",
+    ]
     lines += [f"| `{s.name}` | {s.budget_share:.0%} | {s.meaning} |" for s in STAGES]
     lines += ["", _CLIENT]
     return "\n".join(lines).rstrip() + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m flightpose.telemetry", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m flightpose.telemetry", description=__doc__.splitlines()[0]
+    )
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--write-docs", metavar="PATH", help="write the protocol document")
     group.add_argument("--check-docs", metavar="PATH", help="exit 1 if the document is not current")
@@ -310,8 +390,10 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError:
         current = False
     if not current:
-        print(f"{args.check_docs} is stale: run python -m flightpose.telemetry --write-docs {args.check_docs}",
-              file=sys.stderr)
+        print(
+            f"{args.check_docs} is stale: run python -m flightpose.telemetry --write-docs {args.check_docs}",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

@@ -5,9 +5,9 @@ Pixel convention (the same as ``flightpose.camera.scale_intrinsics``): pixel (ro
 pixel centres, so "pixel centre inside a front triangle of the projected mesh" reproduces it exactly.
 
 Anti-aliasing: the object's crop is rasterized on a grid of half-pixel spacing that contains every
-pixel centre *and* every pixel corner; colours are brought back to pixels with the separable tent
-filter (1/4, 1/2, 1/4). The filter is centred on the pixel centre, so the anti-aliased image has no
-sub-pixel shift against the mask and the pose.
+pixel centre *and* every pixel corner; the coverage is brought back to pixels with the separable tent
+filter (1/4, 1/2, 1/4). The filter is centred on the pixel centre, so the anti-aliased silhouette has
+no sub-pixel shift against the mask and the pose. Shading is computed once per pixel.
 
 Only the crop the object covers is rasterized, per triangle over its own bounding box, with
 barycentrics vectorised over that box; ``1/z`` is affine in the image, so depth interpolation is exact.
@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .target import TargetModel
+from .target import PANEL_TEXEL_MM, TargetModel
 
 #: Triangles with a vertex closer than this (mm) are not drawn (the target never comes that close).
 NEAR_MM = 1.0
@@ -133,20 +133,32 @@ def surface_materials(model: TargetModel, face: np.ndarray, X_model: np.ndarray)
     """Material index per sample: the face's, or the panel's material map at the model point."""
     mat = model.face_material[face]
     panel = model.face_panel[face]
-    for p_index in np.unique(panel[panel >= 0]):
+    present = np.flatnonzero(np.bincount(face, minlength=len(model.faces)))
+    for p_index in np.unique(model.face_panel[present]):
+        if p_index < 0:
+            continue
         p = model.panels[p_index]
         sel = np.flatnonzero(panel == p_index)
-        texel = 0.5  # mm, target.PANEL_TEXEL_MM
         rows, cols = p.material_map.shape
-        col = np.clip(((X_model[sel, p.a_axis] - p.origin[0]) / texel).astype(np.int64), 0, cols - 1)
-        row = np.clip(((X_model[sel, p.b_axis] - p.origin[1]) / texel).astype(np.int64), 0, rows - 1)
+        col = np.clip(((X_model[sel, p.a_axis] - p.origin[0]) / PANEL_TEXEL_MM).astype(np.int64), 0, cols - 1)
+        row = np.clip(((X_model[sel, p.b_axis] - p.origin[1]) / PANEL_TEXEL_MM).astype(np.int64), 0, rows - 1)
         mat[sel] = p.material_map[row, col]
     return mat
 
 
+#: Where to look for a covered sample when a pixel's centre is empty (edge pixels): its 8 neighbours
+#: on the half-pixel grid, as offsets from the centre sample.
+_NEIGHBOURS = ((0, -1), (0, 1), (-1, 0), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1))
+
+
 def render_target(model: TargetModel, R: np.ndarray, t_mm: np.ndarray, K: np.ndarray, width: int,
                   height: int, lights: Lights) -> TargetLayer:
-    """Rasterize and shade the target at pose (R, t) (model → camera, mm) in a width × height image."""
+    """Rasterize and shade the target at pose (R, t) (model → camera, mm) in a width × height image.
+
+    Each pixel is shaded once, at its centre sample (or, on the silhouette, at a covered neighbour
+    sample) and weighted by its tent-filtered coverage: the silhouette is anti-aliased, the shading is
+    per pixel. Lambert terms are constant over a flat face; the Blinn-Phong term is per pixel.
+    """
     R = np.asarray(R, np.float64)
     t = np.asarray(t_mm, np.float64).reshape(3)
     Vc = model.vertices @ R.T + t
@@ -158,41 +170,45 @@ def render_target(model: TargetModel, R: np.ndarray, t_mm: np.ndarray, K: np.nda
         z = np.zeros((0, 0), np.float32)
         return TargetLayer(ras.box, np.zeros((0, 0, 3), np.float32), z, z.astype(bool))
     fid = ras.face_id
-    idx = np.flatnonzero(fid >= 0)
+    covered = fid >= 0
+    alpha = _tent_downsample(covered.astype(np.float32))
+    mask = covered[1::2, 1::2]
+    # Representative sample per pixel (flat index into the half-pixel grid), -1 where none.
+    gw = fid.shape[1]
+    ci, cj = np.mgrid[1:2 * h:2, 1:2 * w:2]
+    rep = np.where(mask, ci * gw + cj, -1)
+    for di, dj in _NEIGHBOURS:
+        todo = (rep < 0) & covered[1 + di::2, 1 + dj::2][:h, :w]
+        rep[todo] = ((ci + di) * gw + cj + dj)[todo]
+    pix = np.flatnonzero(rep >= 0)
+    idx = rep.ravel()[pix]
     face = fid.ravel()[idx]
-    gi, gj = np.divmod(idx, fid.shape[1])
+    gi, gj = np.divmod(idx, gw)
     # Camera-frame point of each sample: X = ray / (1/z), ray = ((u - cx)/fx, (v - cy)/fy, 1).
-    inv_z = ras.inv_z.ravel()[idx].astype(np.float64)
-    u = x0 + 0.5 * gj
-    v = y0 + 0.5 * gi
-    X = np.empty((len(idx), 3))
-    X[:, 0] = (u - K[0, 2]) / K[0, 0] / inv_z
-    X[:, 1] = (v - K[1, 2]) / K[1, 1] / inv_z
-    X[:, 2] = 1.0 / inv_z
-    mat = surface_materials(model, face, (X - t) @ R)
+    z = 1.0 / ras.inv_z.ravel()[idx]
+    X = np.empty((len(idx), 3), np.float32)
+    X[:, 0] = (x0 + 0.5 * gj - K[0, 2]) / K[0, 0] * z
+    X[:, 1] = (y0 + 0.5 * gi - K[1, 2]) / K[1, 1] * z
+    X[:, 2] = z
+    mat = surface_materials(model, face, (X - t.astype(np.float32)) @ R.astype(np.float32))
     albedo = np.array([m.albedo for m in model.materials], np.float32)[mat]
     ks = np.array([m.specular for m in model.materials], np.float32)[mat]
     shin = np.array([m.shininess for m in model.materials], np.float32)[mat]
-    n = normals_cam[face].astype(np.float32)
-    view = (-X / np.linalg.norm(X, axis=1, keepdims=True)).astype(np.float32)
     Ls = np.asarray(lights.sun_dir, np.float32)
     Le = np.asarray(lights.earth_dir, np.float32)
-    ndl = n @ Ls
-    diffuse_sun = np.maximum(ndl, 0.0)
-    diffuse_earth = np.maximum(n @ Le, 0.0)
-    half = view + Ls
+    E_sun = np.asarray(lights.sun_irradiance, np.float32)
+    # Per face (flat): Lambert terms.
+    nf = normals_cam.astype(np.float32)
+    ndl_f = np.maximum(nf @ Ls, 0.0)
+    E_earth = np.asarray(lights.earth_irradiance, np.float32)
+    irr_f = (ndl_f[:, None] * E_sun + np.maximum(nf @ Le, 0.0)[:, None] * E_earth
+             + np.asarray(lights.ambient, np.float32))
+    # Per pixel: Blinn-Phong, normalised by (s + 8) / 8π so that shiny surfaces give small bright glints.
+    half = Ls - X / np.linalg.norm(X, axis=1, keepdims=True)
     half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-6)
-    ndh = np.maximum(np.einsum("ij,ij->i", n, half), 0.0)
-    # Blinn-Phong with the normalisation (s + 8) / 8π, so shiny surfaces give bright, small glints.
-    spec = ks * (shin + 8.0) / (8.0 * np.pi) * np.power(ndh, shin) * (ndl > 0)
-    radiance = albedo * (diffuse_sun[:, None] * np.asarray(lights.sun_irradiance, np.float32)
-                         + diffuse_earth[:, None] * np.asarray(lights.earth_irradiance, np.float32)
-                         + np.asarray(lights.ambient, np.float32))
-    radiance += (spec * diffuse_sun)[:, None] * np.asarray(lights.sun_irradiance, np.float32)
-    grid = np.zeros((fid.size, 3), np.float32)
-    grid[idx] = radiance
-    cover = (fid >= 0).astype(np.float32)
-    color = _tent_downsample(grid.reshape(fid.shape + (3,)))
-    alpha = _tent_downsample(cover)
-    mask = fid[1::2, 1::2] >= 0
-    return TargetLayer(ras.box, np.ascontiguousarray(color), np.ascontiguousarray(alpha), mask)
+    ndh = np.maximum(np.einsum("ij,ij->i", nf[face], half), 0.0)
+    spec = ks * (shin + 8.0) / np.float32(8.0 * np.pi) * np.power(ndh, shin) * ndl_f[face]
+    radiance = albedo * irr_f[face] + spec[:, None] * E_sun
+    color = np.zeros((h * w, 3), np.float32)
+    color[pix] = radiance * alpha.ravel()[pix, None]
+    return TargetLayer(ras.box, color.reshape(h, w, 3), np.ascontiguousarray(alpha), mask)

@@ -29,6 +29,8 @@ BODY_SIZE_MM = (97.4, 97.4, 113.5)
 OBJ_ID = 1
 #: Material-map resolution on the panels (mm per texel).
 PANEL_TEXEL_MM = 0.5
+#: Body-face grid of the written PLY (denser vertices for ADD; same surface as the rendered mesh).
+PLY_SUBDIVISIONS = 4
 
 
 @dataclass(frozen=True)
@@ -147,7 +149,7 @@ def box(center, size) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cylinder(center, radius: float, height: float, segments: int = 16):
-    """A closed cylinder along +z from ``center`` (base) up by ``height``; returns (v, side faces, cap faces)."""
+    """A closed cylinder along +z from ``center`` (its base), ``height`` tall: (v, side faces, top cap)."""
     c = np.asarray(center, float)
     ang = 2 * np.pi * np.arange(segments) / segments
     ring = np.stack([radius * np.cos(ang), radius * np.sin(ang), np.zeros(segments)], 1)
@@ -193,7 +195,8 @@ def _panel_maps(half: np.ndarray) -> tuple[Panel, ...]:
                 m[(np.abs(A + 25) < 8) & (np.abs(B - 44) < 6)] = _M["marking_yellow"]
                 m[(A - 30) ** 2 + (B + 46) ** 2 < 16] = _M["marking_white"]
             elif key == (0, -1.0):   # -X: white "L"
-                lshape = ((np.abs(A - 15) < 3) & (np.abs(B - 40) < 10)) | ((np.abs(A - 22) < 10) & (np.abs(B - 32) < 3))
+                lshape = (((np.abs(A - 15) < 3) & (np.abs(B - 40) < 10))
+                          | ((np.abs(A - 22) < 10) & (np.abs(B - 32) < 3)))
                 m[lshape] = _M["marking_white"]
             elif key == (1, 1.0):    # +Y: red triangle
                 m[(B > -50) & (B < -38) & (np.abs(A - 20) < (B + 50) * 0.8)] = _M["marking_red"]
@@ -208,8 +211,12 @@ def _panel_maps(half: np.ndarray) -> tuple[Panel, ...]:
 
 
 @lru_cache(maxsize=1)
-def build_swisscube(subdivisions: int = 4) -> TargetModel:
-    """The SwissCube-like target (cached: the mesh is immutable)."""
+def build_swisscube(subdivisions: int = 1) -> TargetModel:
+    """The SwissCube-like target (cached: the mesh is immutable).
+
+    ``subdivisions`` splits each body face into a grid; it changes the vertex set (what ADD samples)
+    but not the surface. The renderer uses 1 (fewest triangles); the PLY is written with 4.
+    """
     half = np.asarray(BODY_SIZE_MM) / 2
     panels = _panel_maps(half)
     mb = _MeshBuilder()
@@ -232,7 +239,7 @@ def build_swisscube(subdivisions: int = 4) -> TargetModel:
         v, f = box(c, s)
         mb.add(v, f, material=_M["tape_antenna"])
     # Payload lens on +Z, off centre: barrel and glass.
-    v, side, caps = cylinder((14.0, -12.0, half[2] - 1.0), 13.0, 7.0, segments=20)
+    v, side, caps = cylinder((14.0, -12.0, half[2] - 1.0), 13.0, 7.0, segments=12)
     mb.add(v, side, material=_M["anodised_black"])
     mb.add(v, caps, material=_M["lens_glass"])
     # Umbilical connector on -Y.
@@ -294,9 +301,10 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 def write_models(out_dir: str | Path, model: TargetModel | None = None) -> None:
     """Write models/obj_000001.ply, models/models_info.json and swisscube_bbox.json under out_dir."""
-    model = model or build_swisscube()
+    model = model or build_swisscube(PLY_SUBDIVISIONS)
     out = Path(out_dir)
     write_atomic(out / "models" / f"obj_{OBJ_ID:06d}.ply", ply_bytes(model))
-    write_atomic(out / "models" / "models_info.json", (json.dumps(models_info(model), indent=2) + "\n").encode())
+    info = json.dumps(models_info(model), indent=2) + "\n"
+    write_atomic(out / "models" / "models_info.json", info.encode())
     corners = [[round(float(c), 6) for c in row] for row in model.corners]
     write_atomic(out / "swisscube_bbox.json", (json.dumps(corners) + "\n").encode())

@@ -52,8 +52,15 @@ def write_ply(path, vertices, faces=None, colors=None, binary: bool = False) -> 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     vertices = np.asarray(vertices, np.float32)
-    header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", "comment flightpose test",
-              f"element vertex {len(vertices)}", "property float x", "property float y", "property float z"]
+    header = [
+        "ply",
+        f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
+        "comment flightpose test",
+        f"element vertex {len(vertices)}",
+        "property float x",
+        "property float y",
+        "property float z",
+    ]
     if colors is not None:
         header += ["property uchar red", "property uchar green", "property uchar blue"]
     if faces is not None:
@@ -82,7 +89,7 @@ def write_ply(path, vertices, faces=None, colors=None, binary: bool = False) -> 
             if colors is not None:
                 row += " " + " ".join(str(int(c)) for c in colors[i])
             lines.append(row)
-        for f in (faces if faces is not None else []):
+        for f in faces if faces is not None else []:
             lines.append(f"{len(f)} " + " ".join(str(int(i)) for i in f))
         path.write_bytes(head + ("\n".join(lines) + "\n").encode("ascii"))
     return path
@@ -92,13 +99,18 @@ def _rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
-_FACE_COLOURS = np.array([[200, 80, 60], [60, 200, 80], [80, 60, 200],
-                          [200, 200, 60], [60, 200, 200], [200, 60, 200]], np.uint8)
+_FACE_COLOURS = np.array(
+    [[200, 80, 60], [60, 200, 80], [80, 60, 200], [200, 200, 60], [60, 200, 200], [200, 60, 200]], np.uint8
+)
 
 
 def render_box(vertices, faces, R, t, K, size_wh) -> tuple[np.ndarray, np.ndarray]:
@@ -131,10 +143,21 @@ class BopTree:
         return [f for f in self.frames if f["split"] == split]
 
 
-def write_bop_tree(root, n_scenes: int = 2, frames_per_scene: int = 3, size_wh=(128, 128),
-                   diagonal_fov_deg: float = 100.0, depth_range_d=(1.5, 10.0), obj_id: int = 1,
-                   padded_keys: bool = False, binary_ply: bool = True, splits=("testing",),
-                   subdivisions: int = 2, seed: int = 0, jpeg_quality: int = 95) -> BopTree:
+def write_bop_tree(
+    root,
+    n_scenes: int = 2,
+    frames_per_scene: int = 3,
+    size_wh=(128, 128),
+    diagonal_fov_deg: float = 100.0,
+    depth_range_d=(1.5, 10.0),
+    obj_id: int = 1,
+    padded_keys: bool = False,
+    binary_ply: bool = True,
+    splits=("testing",),
+    subdivisions: int = 2,
+    seed: int = 0,
+    jpeg_quality: int = 95,
+) -> BopTree:
     """Write a tiny BOP tree under `root`: one box object, `n_scenes` sequences seq_XXXXXX/000000.
 
     Frames get random rotations and depths spread evenly over `depth_range_d` (in diameters), the
@@ -149,8 +172,17 @@ def write_bop_tree(root, n_scenes: int = 2, frames_per_scene: int = 3, size_wh=(
     colors = np.tile(np.array([[180, 180, 180]], np.uint8), (len(vertices), 1))
     write_ply(root / "models" / f"obj_{obj_id:06d}.ply", vertices, faces, colors, binary=binary_ply)
     mn = vertices.min(axis=0)
-    info = {str(obj_id): {"diameter": diameter, "min_x": mn[0], "min_y": mn[1], "min_z": mn[2],
-                          "size_x": BOX_SIZE_MM[0], "size_y": BOX_SIZE_MM[1], "size_z": BOX_SIZE_MM[2]}}
+    info = {
+        str(obj_id): {
+            "diameter": diameter,
+            "min_x": mn[0],
+            "min_y": mn[1],
+            "min_z": mn[2],
+            "size_x": BOX_SIZE_MM[0],
+            "size_y": BOX_SIZE_MM[1],
+            "size_z": BOX_SIZE_MM[2],
+        }
+    }
     (root / "models" / "models_info.json").write_text(json.dumps(info, indent=2))
     (root / "swisscube_bbox.json").write_text(json.dumps([corners.tolist()]))
 
@@ -181,13 +213,37 @@ def write_bop_tree(root, n_scenes: int = 2, frames_per_scene: int = 3, size_wh=(
             gt[key] = [{"cam_R_m2c": R.ravel().tolist(), "cam_t_m2c": t.tolist(), "obj_id": obj_id}]
             cam[key] = {"cam_K": K.ravel().tolist(), "depth_scale": 1.0}
             ys, xs = np.nonzero(mask)
-            bbox = [int(xs.min()), int(ys.min()), int(np.ptp(xs) + 1), int(np.ptp(ys) + 1)] if len(xs) else [-1] * 4
+            bbox = (
+                [int(xs.min()), int(ys.min()), int(np.ptp(xs) + 1), int(np.ptp(ys) + 1)]
+                if len(xs)
+                else [-1] * 4
+            )
             n_vis = int((mask > 0).sum())
-            gt_info[key] = [{"bbox_obj": bbox, "bbox_visib": bbox, "px_count_all": n_vis,
-                             "px_count_valid": n_vis, "px_count_visib": n_vis, "visib_fract": 1.0}]
+            gt_info[key] = [
+                {
+                    "bbox_obj": bbox,
+                    "bbox_visib": bbox,
+                    "px_count_all": n_vis,
+                    "px_count_valid": n_vis,
+                    "px_count_visib": n_vis,
+                    "visib_fract": 1.0,
+                }
+            ]
             lists[split].append(f"{scene_rel}/rgb/{i:06d}.jpg")
-            tree.frames.append(dict(image_path=image_path, mask_path=mask_path, K=K, R=R, t_mm=t, obj_id=obj_id,
-                                    scene_id=scene_rel, image_id=i, split=split, mask=mask > 0))
+            tree.frames.append(
+                dict(
+                    image_path=image_path,
+                    mask_path=mask_path,
+                    K=K,
+                    R=R,
+                    t_mm=t,
+                    obj_id=obj_id,
+                    scene_id=scene_rel,
+                    image_id=i,
+                    split=split,
+                    mask=mask > 0,
+                )
+            )
         (scene / "scene_gt.json").write_text(json.dumps(gt, indent=1))
         (scene / "scene_camera.json").write_text(json.dumps(cam, indent=1))
         (scene / "scene_gt_info.json").write_text(json.dumps(gt_info, indent=1))
@@ -196,8 +252,17 @@ def write_bop_tree(root, n_scenes: int = 2, frames_per_scene: int = 3, size_wh=(
     return tree
 
 
-def write_constant_model(path, R, t, K_int, size_wh=(128, 128), strides=(8, 16, 32), silent_levels=(),
-                         keypoints=None, diameter: float | None = None) -> Path:
+def write_constant_model(
+    path,
+    R,
+    t,
+    K_int,
+    size_wh=(128, 128),
+    strides=(8, 16, 32),
+    silent_levels=(),
+    keypoints=None,
+    diameter: float | None = None,
+) -> Path:
     """A real ONNX artifact (flightpose metadata) whose network ignores the image and predicts one
     fixed pose: every cell's corners are the projection of `keypoints` under (R, t) in K_int; the
     cell nearest the projected centre scores 0.9, all others 0.01; levels in `silent_levels` (indices)
@@ -218,7 +283,7 @@ def write_constant_model(path, R, t, K_int, size_wh=(128, 128), strides=(8, 16, 
     levels = [f"P{3 + k}" for k in range(len(strides))]
     nodes, outputs = [], []
     image_in = helper.make_tensor_value_info("image", TensorProto.UINT8, [1, h, w, 3])
-    for k, (name, s) in enumerate(zip(levels, strides)):
+    for k, (name, s) in enumerate(zip(levels, strides, strict=True)):
         rows, cols = (h + s - 1) // s, (w + s - 1) // s
         scores = np.full((1, rows * cols, 1), 0.01, np.float32)
         if k not in silent_levels:
@@ -233,11 +298,23 @@ def write_constant_model(path, R, t, K_int, size_wh=(128, 128), strides=(8, 16, 
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     md = ArtifactMetadata(
-        format_version=FORMAT_VERSION, object_name="box", class_names=["box"],
-        keypoints_mm=keypoints.tolist(), diameter_mm=diameter or float(np.linalg.norm(np.ptp(keypoints, axis=0))),
-        internal_K=K_int.tolist(), input_size=(w, h), levels=levels, strides=list(strides),
-        reference_sizes=[4.0 * s for s in strides], fusion={"objectness_threshold": 0.3, "alpha": 10.0, "lam": 1.0},
-        normalization={}, backbone="constant", train_config={}, dataset={}, eval_summary={})
+        format_version=FORMAT_VERSION,
+        object_name="box",
+        class_names=["box"],
+        keypoints_mm=keypoints.tolist(),
+        diameter_mm=diameter or float(np.linalg.norm(np.ptp(keypoints, axis=0))),
+        internal_K=K_int.tolist(),
+        input_size=(w, h),
+        levels=levels,
+        strides=list(strides),
+        reference_sizes=[4.0 * s for s in strides],
+        fusion={"objectness_threshold": 0.3, "alpha": 10.0, "lam": 1.0},
+        normalization={},
+        backbone="constant",
+        train_config={},
+        dataset={},
+        eval_summary={},
+    )
     for key, value in md.to_props().items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=key, value=value))
     onnx.checker.check_model(model)

@@ -5,8 +5,18 @@ import json
 import numpy as np
 import pytest
 
-from flightpose.bop import (BopDataset, BopFormatError, BopMissingFileError, PlyFormatError, load_bbox_corners,
-                            load_models_info, load_ply, load_scene_camera, load_scene_gt, load_scene_gt_info)
+from flightpose.bop import (
+    BopDataset,
+    BopFormatError,
+    BopMissingFileError,
+    PlyFormatError,
+    load_bbox_corners,
+    load_models_info,
+    load_ply,
+    load_scene_camera,
+    load_scene_gt,
+    load_scene_gt_info,
+)
 
 try:
     from tests.bop_fixture import box_mesh, write_bop_tree, write_ply
@@ -16,14 +26,15 @@ except ImportError:  # tests/ is not a package: pytest puts it on sys.path itsel
 
 @pytest.mark.parametrize("padded", [False, True])
 def test_round_trip(tmp_path, padded):
-    tree = write_bop_tree(tmp_path, n_scenes=3, frames_per_scene=2, padded_keys=padded,
-                          splits=("training", "testing"))
+    tree = write_bop_tree(
+        tmp_path, n_scenes=3, frames_per_scene=2, padded_keys=padded, splits=("training", "testing")
+    )
     ds = BopDataset(tmp_path)
     for split in ("training", "testing"):
         records = ds.split(split)
         expected = tree.split_frames(split)
         assert len(records) == len(expected) > 0
-        for r, e in zip(records, expected):
+        for r, e in zip(records, expected, strict=True):
             assert r.image_path == e["image_path"] and r.image_path.is_file()
             assert r.mask_path == e["mask_path"]
             np.testing.assert_allclose(r.K, e["K"])
@@ -58,11 +69,13 @@ def test_ply_ascii_and_binary(tmp_path, binary):
 
 
 def test_ply_quads_are_triangulated_and_extra_elements_skipped(tmp_path):
-    text = ("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
-            "property float nx\nproperty float ny\nproperty float nz\n"
-            "element face 1\nproperty list uchar int vertex_indices\nelement edge 1\nproperty int vertex1\n"
-            "property int vertex2\nend_header\n"
-            "0 0 0 0 0 1\n1 0 0 0 0 1\n1 1 0 0 0 1\n0 1 0 0 0 1\n4 0 1 2 3\n0 1\n")
+    text = (
+        "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+        "property float nx\nproperty float ny\nproperty float nz\n"
+        "element face 1\nproperty list uchar int vertex_indices\nelement edge 1\nproperty int vertex1\n"
+        "property int vertex2\nend_header\n"
+        "0 0 0 0 0 1\n1 0 0 0 0 1\n1 1 0 0 0 1\n0 1 0 0 0 1\n4 0 1 2 3\n0 1\n"
+    )
     (tmp_path / "q.ply").write_text(text)
     mesh = load_ply(tmp_path / "q.ply")
     assert mesh.faces.tolist() == [[0, 1, 2], [0, 2, 3]]
@@ -94,12 +107,20 @@ def test_scene_gt_errors_name_file_entry_expected_and_found(tmp_path):
     root, scene = _tree(tmp_path)
     gt = scene / "scene_gt.json"
     _edit_json(gt, lambda d: d["1"][0].__setitem__("cam_t_m2c", [1.0, 2.0]))
-    err = _raises(BopFormatError, lambda: load_scene_gt(gt), "scene_gt.json", "image 1 object 0 cam_t_m2c",
-                  "expected 3 numbers", "found shape (2,)")
+    err = _raises(
+        BopFormatError,
+        lambda: load_scene_gt(gt),
+        "scene_gt.json",
+        "image 1 object 0 cam_t_m2c",
+        "expected 3 numbers",
+        "found shape (2,)",
+    )
     assert err.path == gt and err.entry == "image 1 object 0 cam_t_m2c"
     _edit_json(gt, lambda d: d["1"][0].pop("cam_t_m2c"))
     _raises(BopFormatError, lambda: load_scene_gt(gt), "image 1 object 0 cam_t_m2c", "key 'cam_t_m2c'")
-    _edit_json(gt, lambda d: d.__setitem__("0", [{"cam_R_m2c": [2] * 9, "cam_t_m2c": [0, 0, 1], "obj_id": 1}]))
+    _edit_json(
+        gt, lambda d: d.__setitem__("0", [{"cam_R_m2c": [2] * 9, "cam_t_m2c": [0, 0, 1], "obj_id": 1}])
+    )
     _raises(BopFormatError, lambda: load_scene_gt(gt), "image 0 object 0 cam_R_m2c", "rotation matrix")
     gt.write_text('{"1": [], "000001": []}')
     _raises(BopFormatError, lambda: load_scene_gt(gt), "key '000001'", "duplicate")
@@ -113,16 +134,22 @@ def test_other_file_errors(tmp_path):
     root, scene = _tree(tmp_path)
     cam = scene / "scene_camera.json"
     _edit_json(cam, lambda d: d["0"].__setitem__("cam_K", [0, 0, 0, 0, 0, 0, 0, 0, 1]))
-    _raises(BopFormatError, lambda: load_scene_camera(cam), "scene_camera.json", "image 0 cam_K", "fx, fy > 0")
+    _raises(
+        BopFormatError, lambda: load_scene_camera(cam), "scene_camera.json", "image 0 cam_K", "fx, fy > 0"
+    )
     info = scene / "scene_gt_info.json"
     _edit_json(info, lambda d: d["1"][0].__setitem__("visib_fract", 1.5))
     _raises(BopFormatError, lambda: load_scene_gt_info(info), "image 1 object 0 visib_fract", "[0, 1]", "1.5")
     mi = root / "models" / "models_info.json"
     _edit_json(mi, lambda d: d["1"].__setitem__("diameter", -3))
-    _raises(BopFormatError, lambda: load_models_info(mi), "models_info.json", "obj 1 diameter", "positive", "-3")
+    _raises(
+        BopFormatError, lambda: load_models_info(mi), "models_info.json", "obj 1 diameter", "positive", "-3"
+    )
     bb = root / "swisscube_bbox.json"
     bb.write_text(json.dumps([[[0, 0, 0]] * 7]))
-    _raises(BopFormatError, lambda: load_bbox_corners(bb), "swisscube_bbox.json", "(n_objects, 8, 3)", "(1, 7, 3)")
+    _raises(
+        BopFormatError, lambda: load_bbox_corners(bb), "swisscube_bbox.json", "(n_objects, 8, 3)", "(1, 7, 3)"
+    )
     _raises(BopMissingFileError, lambda: load_scene_gt(scene / "nope.json"), "nope.json", "no such file")
     assert issubclass(BopMissingFileError, FileNotFoundError)
 
@@ -135,7 +162,13 @@ def test_split_errors(tmp_path):
     _raises(BopFormatError, lambda: BopDataset(root).split("testing"), "testing.txt", "line 2", "missing")
     (root / "testing.txt").write_text("seq_000000/000000/rgb/000000.jpg\nseq_000000/000000/rgb/000001.jpg\n")
     _edit_json(scene / "scene_gt.json", lambda d: d.pop("1"))
-    _raises(BopFormatError, lambda: BopDataset(root).split("testing"), "scene_gt.json", "image 1", "testing.txt line 2")
+    _raises(
+        BopFormatError,
+        lambda: BopDataset(root).split("testing"),
+        "scene_gt.json",
+        "image 1",
+        "testing.txt line 2",
+    )
 
 
 def test_ply_errors(tmp_path):
@@ -145,14 +178,24 @@ def test_ply_errors(tmp_path):
     _raises(PlyFormatError, lambda: load_ply(tmp_path / "short.ply"), "short.ply", "element face")
     (tmp_path / "magic.ply").write_bytes(b"obj\n" + good)
     _raises(PlyFormatError, lambda: load_ply(tmp_path / "magic.ply"), "magic.ply", "header", "'ply' magic")
-    (tmp_path / "type.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty quad x\nend_header\n0\n")
+    (tmp_path / "type.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty quad x\nend_header\n0\n"
+    )
     _raises(PlyFormatError, lambda: load_ply(tmp_path / "type.ply"), "header line 4", "property quad x")
-    (tmp_path / "rows.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
-                                       "property float z\nend_header\n0 0 0\n1 1\n")
-    _raises(PlyFormatError, lambda: load_ply(tmp_path / "rows.ply"), "element vertex row 1", "3 numbers", "1 1")
-    (tmp_path / "idx.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                                      "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
-                                      "end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+    (tmp_path / "rows.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n0 0 0\n1 1\n"
+    )
+    _raises(
+        PlyFormatError, lambda: load_ply(tmp_path / "rows.ply"), "element vertex row 1", "3 numbers", "1 1"
+    )
+    (tmp_path / "idx.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+        "end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n"
+    )
     _raises(PlyFormatError, lambda: load_ply(tmp_path / "idx.ply"), "element face", "[0, 2]", "[0, 7]")
-    (tmp_path / "noxyz.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float u\nend_header\n0\n")
+    (tmp_path / "noxyz.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float u\nend_header\n0\n"
+    )
     _raises(PlyFormatError, lambda: load_ply(tmp_path / "noxyz.ply"), "element vertex", "x, y, z")

@@ -45,12 +45,15 @@ def test_adi_by_hand():
     assert m.add(I, [6, 0, 0], I, Z, pts) == pytest.approx(6.0)
 
 
-def test_adi_chunked_matches_dense_on_10k_points(monkeypatch):
+def test_adi_chunked_matches_dense(monkeypatch):
     rng = np.random.default_rng(1)
     pts = rng.normal(size=(10_000, 3)) * 50
     R, t = rot_z(7), np.array([1.0, -2.0, 3.0])
+    big = m.adi(R, t, I, Z, pts)  # 10k x 10k distances, in bounded chunks
+    assert 0 < big <= m.add(R, t, I, Z, pts)
+    pts = pts[:2000]
     full = m.adi(R, t, I, Z, pts)
-    monkeypatch.setattr(m, "_ADI_CHUNK_BYTES", 8 * 10_000 * 97)  # 97 rows per chunk, ragged tail
+    monkeypatch.setattr(m, "_ADI_CHUNK_BYTES", 8 * 2000 * 97)  # 97 rows per chunk, ragged tail
     assert m.adi(R, t, I, Z, pts) == pytest.approx(full, rel=1e-12)
     small = pts[:300]
     gt, est = small, small @ R.T + t
@@ -81,9 +84,13 @@ def test_speed_score_by_hand():
     assert m.speed_score(-q_est, t_est, q_gt, t_gt) == pytest.approx(a + 0.05)  # sign of q is free
     # SPEED+: thresholds above both errors zero them; below, they stay.
     assert m.speed_score(q_est, t_est, q_gt, t_gt, rot_threshold_deg=11, trans_threshold=0.06) == 0.0
-    assert m.speed_score(q_est, t_est, q_gt, t_gt, rot_threshold_deg=9, trans_threshold=0.06) == pytest.approx(a)
+    assert m.speed_score(
+        q_est, t_est, q_gt, t_gt, rot_threshold_deg=9, trans_threshold=0.06
+    ) == pytest.approx(a)
     # batch: mean of per-pose scores
-    batch = m.speed_score(np.stack([q_est, q_gt]), np.stack([t_est, t_gt]), np.stack([q_gt, q_gt]), np.stack([t_gt, t_gt]))
+    batch = m.speed_score(
+        np.stack([q_est, q_gt]), np.stack([t_est, t_gt]), np.stack([q_gt, q_gt]), np.stack([t_gt, t_gt])
+    )
     assert batch == pytest.approx((a + 0.05) / 2)
 
 
@@ -114,7 +121,16 @@ def test_accuracy_table_missing_counts_as_failure_and_empty_bin_is_none():
     rep_px = [1.0, np.nan, 30.0, 6.0]
     labels = [0, 0, 1, 1]
     t = m.accuracy_table(add_d, rep_px, labels)
-    assert set(t) == {"add_0.05d", "add_0.1d", "add_0.2d", "add_0.5d", "rep_2px", "rep_5px", "rep_10px", "rep_20px"}
+    assert set(t) == {
+        "add_0.05d",
+        "add_0.1d",
+        "add_0.2d",
+        "add_0.5d",
+        "rep_2px",
+        "rep_5px",
+        "rep_10px",
+        "rep_20px",
+    }
     assert t["add_0.05d"] == {"near": 50.0, "medium": 0.0, "far": None, "all": 25.0}
     assert t["add_0.2d"] == {"near": 50.0, "medium": 50.0, "far": None, "all": 50.0}
     assert t["add_0.5d"]["all"] == 75.0
@@ -139,8 +155,6 @@ def test_wdr_accuracy_is_add_not_adi():
     assert "ADI" in m.wdr_accuracy.__doc__ and "ADD" in m.wdr_accuracy.__doc__
 
 
-
-
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.integers(1, 60), st.floats(1e-3, 1e3))
 def test_adi_never_exceeds_add(seed, n, scale):
@@ -149,9 +163,13 @@ def test_adi_never_exceeds_add(seed, n, scale):
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     w, x, y, z = q
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    R = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     t = rng.normal(size=3) * scale
     t_gt = rng.normal(size=3) * scale
     assert m.adi(R, t, I, t_gt, pts) <= m.add(R, t, I, t_gt, pts)

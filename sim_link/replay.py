@@ -1,0 +1,368 @@
+"""``flightpose replay``: a recording into the service, the poses back, accuracy and latency out.
+
+Timing (service-notes §4.2, rosbag2 ``rosbag2_playback_time.md``): frame k goes out at
+``start + (t_k - t_0) / rate`` on the monotonic clock (``t`` the recording's log_time), however
+long the service takes: a service slower than the stream loses frames (the camera link's PUB drops
+at its high-water mark, the service keeps the newest) and the report counts them; the replayer never
+waits for it. ``--lockstep`` instead sends the next frame once the answer to the last one is in (or
+after ``--answer-timeout``), for deterministic accuracy runs. ``--loop`` starts over at the end and
+shifts t_0 by the recording's length. Every send gets its own ``frame_id`` (the replay sequence
+number) and keeps the recorded capture stamp.
+
+Report: ADD-0.1d (and the rest of the `flightpose eval` table) per near / medium / far / all against
+the recorded ground truth, scored by ``flightpose.evaluate.summarize`` on the recording's target mesh,
+so the numbers are those of `flightpose eval` on the same frames; latency from each frame's scheduled
+send time to its pose (so a stalled service shows in the tail, no coordinated omission) p50 / p90 /
+p99 / max; frames sent, poses received, rejected, dropped (sent and never answered), late (the
+service's deadline verdict), and the send jitter of the replayer itself.
+
+    flightpose replay rec.mcap --to tcp://127.0.0.1:5555 --poses tcp://127.0.0.1:5556 --rate 1 --json r.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import zmq
+
+from flightpose import protocol as P
+from sim_link.recording import Frame, Recording, RecordingError, Target
+
+NS = 1_000_000_000
+
+
+def schedule(frames: Iterable[Frame], rate: float = 1.0, loop: bool = False,
+             start_ns: int | None = None) -> Iterator[tuple[int, Frame, int]]:
+    """(replay sequence number, frame, target send time on ``time.monotonic_ns``) by the rosbag2 rule
+    target = start + (t - t0) / rate; with ``loop``, each pass shifts t0 by the recording's length
+    (plus one mean frame gap, so the last and first frames do not coincide)."""
+    if not rate > 0:
+        raise ValueError(f"rate: expected > 0, found {rate}")
+    frames = iter(frames)
+    cache: list[Frame] = []
+    start = time.monotonic_ns() if start_ns is None else start_ns
+    seq, offset, t0 = 0, 0, None
+    source: Iterable[Frame] = frames
+    while True:
+        for f in source:
+            if t0 is None:
+                t0 = f.t_ns
+            if loop and source is frames:
+                cache.append(f)
+            yield seq, f, start + int((f.t_ns - t0 + offset) / rate)
+            seq += 1
+        if not loop or not cache:
+            return
+        span = cache[-1].t_ns - cache[0].t_ns
+        offset += span + (span // (len(cache) - 1) if len(cache) > 1 else NS)
+        source = cache
+
+
+def connect_poses(ctx: zmq.Context, endpoint: str, timeout_s: float = 5.0) -> zmq.Socket:
+    """A SUB to the service's ``pose`` topic, returned once its connection is up (or raise)."""
+    sock = ctx.socket(zmq.SUB)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.RCVHWM, 100_000)
+    sock.setsockopt(zmq.SUBSCRIBE, P.POSE_TOPIC)
+    monitor = sock.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED)
+    try:
+        sock.connect(endpoint)
+        if not monitor.poll(int(timeout_s * 1000)):
+            sock.close(linger=0)
+            raise ConnectionError(f"no service answering on {endpoint} within {timeout_s:g} s")
+        monitor.recv_multipart()
+    finally:
+        sock.disable_monitor()
+        monitor.close(linger=0)
+    time.sleep(0.05)  # the subscription travels after the handshake; let it reach the service's PUB
+    return sock
+
+
+@dataclass
+class Send:
+    seq: int
+    index: int  # position of the frame in the recording (one pass)
+    scheduled_ns: int
+    sent_ns: int
+
+
+@dataclass
+class ReplayRun:
+    """What a replay did: every send, every answer (by frame_id), and how long it took."""
+
+    mode: str
+    rate: float
+    sends: list[Send] = field(default_factory=list)
+    answers: dict[int, tuple[int, dict[str, Any]]] = field(default_factory=dict)
+    foreign: int = 0  # pose messages for frame ids this replay did not send
+    duration_s: float = 0.0
+
+
+def run_replay(frames: list[Frame], link, poses: zmq.Socket, rate: float = 1.0, lockstep: bool = False,
+               loop: bool = False, max_sends: int | None = None, duration_s: float | None = None,
+               answer_timeout_s: float = 10.0, drain_s: float = 2.0,
+               on_answer: Callable[[Send, dict[str, Any], int], None] | None = None,
+               stop: Callable[[], bool] | None = None) -> ReplayRun:
+    """Send ``frames`` through ``link`` (a ``CameraLink``) and collect the answers on ``poses``."""
+    run = ReplayRun("lockstep" if lockstep else "timed", rate)
+    by_seq: dict[int, Send] = {}
+    started = time.monotonic_ns()
+    index = {id(f): i for i, f in enumerate(frames)}
+
+    def take(timeout_ms: int) -> None:
+        while poses.poll(timeout_ms, zmq.POLLIN):
+            parts = poses.recv_multipart()
+            now = time.monotonic_ns()
+            timeout_ms = 0
+            if len(parts) != 2 or parts[0] != P.POSE_TOPIC:
+                continue
+            msg = msgpack.unpackb(parts[1], raw=False)
+            fid = msg.get("frame_id")
+            send = by_seq.get(fid)
+            if send is None or fid in run.answers:
+                run.foreign += 1
+                continue
+            run.answers[fid] = (now, msg)
+            if on_answer is not None:
+                on_answer(send, msg, now)
+
+    end = None if duration_s is None else started + int(duration_s * NS)
+    for seq, frame, target in schedule(frames, rate, loop and not lockstep, start_ns=started):
+        if (max_sends is not None and seq >= max_sends) or (stop and stop()):
+            break
+        if lockstep:
+            target = time.monotonic_ns()
+        else:
+            while (left := target - time.monotonic_ns()) > 2_000_000:
+                take(left // 1_000_000 - 1)  # collect answers while waiting; poll wakes up ±1 ms
+            if left > 0:
+                time.sleep(left / NS)
+        if end is not None and time.monotonic_ns() >= end:
+            break
+        link.send(frame, seq)
+        send = Send(seq, index[id(frame)], target, time.monotonic_ns())
+        by_seq[seq] = send
+        run.sends.append(send)
+        if lockstep:
+            deadline = time.monotonic_ns() + int(answer_timeout_s * NS)
+            while seq not in run.answers and (left := deadline - time.monotonic_ns()) > 0:
+                take(max(1, left // 1_000_000))
+        else:
+            take(0)
+    deadline = time.monotonic_ns() + int(drain_s * NS)
+    while len(run.answers) < len(run.sends) and (left := deadline - time.monotonic_ns()) > 0:
+        take(max(1, left // 1_000_000))
+    run.duration_s = (time.monotonic_ns() - started) / NS
+    return run
+
+
+# ---- the report ---------------------------------------------------------------------------------
+
+def _pct(values: list[float]) -> dict[str, float | None]:
+    a = np.asarray(values, np.float64)
+    if a.size == 0:
+        return {"p50": None, "p90": None, "p99": None, "max": None, "mean": None}
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(a.max()), "mean": float(a.mean())}
+
+
+def pose_from_message(msg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(R, t_mm) of an ``ok`` pose message, else None."""
+    from flightpose.geometry import quaternion_to_matrix
+
+    if msg.get("status") != "ok" or msg.get("quaternion") is None or msg.get("translation_m") is None:
+        return None
+    return quaternion_to_matrix(np.asarray(msg["quaternion"], np.float64)), \
+        np.asarray(msg["translation_m"], np.float64) * 1e3
+
+
+def build_report(run: ReplayRun, frames: list[Frame], target: Target | None, n_points: int = 1000,
+                 seed: int = 0) -> dict[str, Any]:
+    """Counters, latency and (with a target and ground truth) the `flightpose eval` accuracy tables."""
+    from types import SimpleNamespace
+
+    from flightpose import metrics
+    from flightpose.evaluate import _frame_errors, summarize
+
+    per_frame, latencies, jitter = [], [], []
+    pts = metrics.sample_vertices(target.vertices_mm, n_points, seed) if target is not None else None
+    counts = {"sent": len(run.sends), "received": len(run.answers), "rejected": 0, "dropped": 0, "late": 0}
+    for s in run.sends:
+        frame = frames[s.index]
+        jitter.append((s.sent_ns - s.scheduled_ns) / 1e6)
+        answer = run.answers.get(s.seq)
+        row: dict[str, Any] = {"seq": s.seq, "index": s.index, "status": "dropped", "latency_ms": None}
+        if answer is None:
+            counts["dropped"] += 1
+        else:
+            recv_ns, msg = answer
+            row["status"] = msg.get("status")
+            row["latency_ms"] = (recv_ns - s.scheduled_ns) / 1e6
+            row["service_total_ms"] = (msg.get("timings_ms") or {}).get("total")
+            row["late"] = bool(msg.get("late"))
+            latencies.append(row["latency_ms"])
+            counts["rejected"] += row["status"] == "rejected"
+            counts["late"] += row["late"]
+        if frame.truth is not None:
+            t = frame.truth
+            row.update(image=t.source, gt_index=t.gt_index, depth_mm=float(t.t_mm[2]),
+                       score=float(answer[1].get("score", 0.0)) if answer else 0.0)
+            if pts is not None:
+                pose = pose_from_message(answer[1]) if answer else None
+                rec = SimpleNamespace(R=t.R, t_mm=t.t_mm, K=np.asarray(frame.header.get("K") or
+                                                                       P.KNOWN_CAMERAS[frame.header["camera_id"]][0]))
+                row.update(_frame_errors(*(pose if pose else (None, None)), rec, pts))
+        per_frame.append(row)
+    report: dict[str, Any] = {
+        "mode": run.mode, "rate": run.rate, "duration_s": run.duration_s, **counts,
+        "foreign_poses": run.foreign,
+        "latency_ms": _pct(latencies), "send_jitter_ms": _pct(jitter),
+        "statuses": {k: sum(1 for r in per_frame if r["status"] == k) for k in sorted({r["status"] for r in per_frame})},
+    }
+    scored = [r for r in per_frame if "add_mm" in r]
+    if target is not None and scored:
+        acc = summarize(scored, target.diameter_mm)
+        acc.update(split="replay", diameter_mm=target.diameter_mm, target=target.name)
+        report["accuracy"] = acc
+    else:
+        report["accuracy"] = None
+    report["frames"] = per_frame
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    from flightpose.evaluate import format_table
+
+    lines = []
+    if report.get("accuracy"):
+        lines += [format_table(report["accuracy"]), ""]
+    else:
+        lines += ["accuracy: not scored (the recording has no target mesh or no ground truth)", ""]
+    lat, jit = report["latency_ms"], report["send_jitter_ms"]
+
+    def ms(v):
+        return "   -  " if v is None else f"{v:7.1f}"
+
+    lines += [f"{report['mode']} replay at rate {report['rate']:g}, {report['duration_s']:.1f} s",
+              f"latency capture→pose ms   p50 {ms(lat['p50'])}  p90 {ms(lat['p90'])}  p99 {ms(lat['p99'])}  "
+              f"max {ms(lat['max'])}",
+              f"frames   sent {report['sent']}  received {report['received']}  rejected {report['rejected']}  "
+              f"dropped {report['dropped']}  late {report['late']}",
+              f"replayer send jitter ms  p50 {ms(jit['p50'])}  max {ms(jit['max'])}"]
+    return "\n".join(lines)
+
+
+def plot_report(report: dict[str, Any], path: str | Path) -> Path:
+    """Latency per frame (dropped frames marked) and ADD/d against the true range."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = report["frames"]
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), dpi=110)
+    seq = [r["seq"] for r in rows if r["latency_ms"] is not None]
+    a1.plot(seq, [r["latency_ms"] for r in rows if r["latency_ms"] is not None], ".-", lw=0.8, label="capture→pose")
+    dropped = [r["seq"] for r in rows if r["status"] == "dropped"]
+    if dropped:
+        a1.plot(dropped, [0] * len(dropped), "rx", label=f"dropped ({len(dropped)})")
+    a1.set_xlabel("replay frame")
+    a1.set_ylabel("latency (ms)")
+    a1.legend(fontsize=8)
+    acc = report.get("accuracy")
+    if acc:
+        d = acc["diameter_mm"]
+        x = [r["depth_mm"] / d for r in rows if "add_mm" in r]
+        y = [np.nan if r["add_mm"] is None else r["add_mm"] / d for r in rows if "add_mm" in r]
+        a2.semilogy(x, y, "o", ms=3)
+        a2.axhline(0.1, color="0.4", ls="--", lw=1, label="0.1 d")
+        a2.set_xlabel("true range (diameters)")
+        a2.set_ylabel("ADD / d")
+        a2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return Path(path)
+
+
+# ---- the command --------------------------------------------------------------------------------
+
+def replay(frames: list[Frame], target: Target | None, to: str, poses: str, *, rate: float = 1.0,
+           lockstep: bool = False, loop: bool = False, duration_s: float | None = None,
+           max_sends: int | None = None, connect_timeout_s: float = 5.0, answer_timeout_s: float = 10.0,
+           drain_s: float = 2.0, on_answer=None, stop=None, context: zmq.Context | None = None) -> dict[str, Any]:
+    """Connect to a running service, replay, and return the report (``build_report``)."""
+    from sim_link.camera_link import CameraLink
+
+    ctx = context or zmq.Context.instance()
+    sub = connect_poses(ctx, poses, connect_timeout_s)
+    try:
+        with CameraLink(to, ctx) as link:
+            if not link.wait_for_subscriber(connect_timeout_s):
+                raise ConnectionError(f"no service subscribed to frames on {link.endpoint} within "
+                                      f"{connect_timeout_s:g} s")
+            run = run_replay(frames, link, sub, rate, lockstep, loop, max_sends, duration_s, answer_timeout_s,
+                             drain_s, on_answer, stop)
+    finally:
+        sub.close(linger=0)
+    return build_report(run, frames, target)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="flightpose replay",
+                                description="Replay a recording into `flightpose serve` and report accuracy and latency.")
+    p.add_argument("recording", help="REC.mcap (flightpose record / bop2mcap)")
+    p.add_argument("--to", default="tcp://127.0.0.1:5555",
+                   help="the service's frame endpoint (connect; '@…' binds) [%(default)s]")
+    p.add_argument("--poses", default="tcp://127.0.0.1:5556", help="the service's PUB endpoint [%(default)s]")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--rate", type=float, default=1.0, help="time scale R: 2 plays twice as fast [%(default)s]")
+    mode.add_argument("--lockstep", action="store_true", help="next frame when the last one's pose is in")
+    p.add_argument("--loop", action="store_true", help="start over at the end (until --duration or Ctrl-C)")
+    p.add_argument("--duration", type=float, help="stop sending after S seconds")
+    p.add_argument("--answer-timeout", type=float, default=10.0, help="lock-step: seconds to wait per pose")
+    p.add_argument("--json", metavar="OUT", help="write the report (with per-frame rows) as JSON")
+    p.add_argument("--plot", metavar="PNG", help="plot latency per frame and ADD against range")
+    args = p.parse_args(argv)
+    try:
+        rec = Recording(args.recording)
+        frames = list(rec.frames())
+    except RecordingError as exc:
+        print(f"flightpose replay: error: {exc}", file=sys.stderr)
+        return 2
+    if not frames:
+        print(f"flightpose replay: error: {args.recording}: no frames on /camera/frames", file=sys.stderr)
+        return 2
+    stopping: list[int] = []
+    previous = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        report = replay(frames, rec.target, args.to, args.poses, rate=args.rate, lockstep=args.lockstep,
+                        loop=args.loop, duration_s=args.duration, answer_timeout_s=args.answer_timeout,
+                        stop=lambda: bool(stopping))
+    except (ConnectionError, ValueError) as exc:
+        print(f"flightpose replay: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    print(format_report(report))
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1, default=float))
+        print(f"json: {args.json}")
+    if args.plot:
+        print(f"plot: {plot_report(report, args.plot)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""`flightpose eval` gives the numbers its own metrics functions give (issue 4, item 8).
+
+The artifact is a real ONNX file (tests/bop_fixture.write_constant_model) that predicts one fixed pose:
+the pose of frame 0. So frame 0 is right, every other frame is wrong, and the expected table is known
+by hand as well as through flightpose.metrics.
+"""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from flightpose import metrics
+from flightpose.bop import BopDataset
+from flightpose.evaluate import evaluate, main
+from flightpose.geometry import matrix_to_quaternion
+from flightpose.model import load_model
+from flightpose.pipeline import Estimator
+
+try:
+    from tests.bop_fixture import write_bop_tree, write_constant_model
+except ImportError:  # tests/ is not a package: pytest puts it on sys.path itself
+    from bop_fixture import write_bop_tree, write_constant_model
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bop")
+    tree = write_bop_tree(root, n_scenes=2, frames_per_scene=3)
+    f0 = tree.frames[0]
+    # Internal camera at a different focal length and size than the sensor: the warp is exercised.
+    K_int = np.array([[0.8 * f0["K"][0, 0], 0, 48.0], [0, 0.8 * f0["K"][1, 1], 48.0], [0, 0, 1]])
+    model_path = write_constant_model(
+        root / "constant.onnx",
+        f0["R"],
+        f0["t_mm"],
+        K_int,
+        size_wh=(96, 96),
+        strides=(8, 16, 32),
+        silent_levels=(2,),
+    )
+    return tree, model_path
+
+
+def test_eval_matches_metrics_functions(tiny):
+    tree, model_path = tiny
+    model = load_model(model_path, threads=1)
+    result = evaluate(model, tree.root, "testing", per_level=True)
+
+    # The same numbers, straight from the metrics functions.
+    ds = BopDataset(tree.root)
+    records = ds.split("testing")
+    pts = metrics.sample_vertices(ds.load_mesh(1).vertices, 1000, seed=0)
+    d = ds.diameter(1)
+    est = Estimator(model)
+    R_est, t_est, add_d, adi_d, rep_px, speed = [], [], [], [], [], []
+    for r in records:
+        pose, _ = est.estimate(cv2.imread(str(r.image_path)), r.K)
+        assert pose.ok
+        R_est.append(pose.R)
+        t_est.append(pose.t)
+        add_d.append(metrics.add(pose.R, pose.t, r.R, r.t_mm, pts) / d)
+        adi_d.append(metrics.adi(pose.R, pose.t, r.R, r.t_mm, pts) / d)
+        rep_px.append(metrics.rep(pose.R, pose.t, r.R, r.t_mm, pts, r.K))
+        speed.append(
+            metrics.speed_score(matrix_to_quaternion(pose.R), pose.t, matrix_to_quaternion(r.R), r.t_mm)
+        )
+    labels, edges = metrics.depth_bins_equal_thirds([r.t_mm[2] for r in records])
+    table = metrics.accuracy_table(add_d, rep_px, labels)
+    for key, row in table.items():
+        for b, v in row.items():
+            assert result[key][b] == pytest.approx(v), (key, b)
+    wdr = metrics.wdr_accuracy(
+        R_est, t_est, [r.R for r in records], [r.t_mm for r in records], ds.load_mesh(1).vertices, d
+    )
+    for key, row in wdr.items():
+        assert result[key] == pytest.approx(row)
+    adi_table = metrics.binned_accuracy(adi_d, labels, metrics.ADD_THRESHOLDS_D, "adi_{:g}d")
+    assert result["adi_0.1d"] == pytest.approx(adi_table["adi_0.1d"])
+    assert result["speed"]["all"] == pytest.approx(np.mean(speed))
+    assert result["depth_edges_mm"] == pytest.approx(edges.tolist())
+    assert result["n_frames"] == 6 and result["n_per_bin"] == {"near": 2, "medium": 2, "far": 2}
+
+    # And by hand: only frame 0 (near) has the model's pose.
+    assert add_d[0] < 1e-6 and min(add_d[1:]) > 0.5
+    assert result["add_0.1d"] == pytest.approx({"near": 50.0, "medium": 0.0, "far": 0.0, "all": 100 / 6})
+    assert result["rep_2px"]["all"] == pytest.approx(100 / 6)
+    # Per level: P3 and P4 alone see the target, P5 is silent -> no pose -> a failure everywhere.
+    per = result["per_level"]
+    assert list(per) == ["P3", "P4", "P5", "fusion"]
+    assert per["P3"]["add_0.1d"]["near"] == 50.0 and per["P5"]["add_0.1d"]["all"] == 0.0
+    assert per["P5"]["detected"]["all"] == 0.0 and per["fusion"]["add_0.1d"] == result["add_0.1d"]
+
+
+def test_missing_prediction_is_a_failure(tiny, tmp_path):
+    tree, _ = tiny
+    f0 = tree.frames[0]
+    silent = write_constant_model(
+        tmp_path / "silent.onnx", f0["R"], f0["t_mm"], f0["K"], silent_levels=(0, 1, 2)
+    )
+    result = evaluate(silent, tree.root, limit=3)
+    assert result["n_frames"] == 3
+    assert result["add_0.5d"]["all"] == 0.0 and result["rep_20px"]["all"] == 0.0
+    assert result["detected"]["all"] == 0.0 and result["speed"]["all"] is None
+    assert [f["status"] for f in result["frames"]] == ["no_target"] * 3
+
+
+def test_cli_prints_table_and_writes_json_and_plot(tiny, tmp_path, capsys):
+    tree, model_path = tiny
+    out, png = tmp_path / "eval.json", tmp_path / "eval.png"
+    rc = main(
+        [
+            "--model",
+            str(model_path),
+            "--data",
+            str(tree.root),
+            "--json",
+            str(out),
+            "--plot",
+            str(png),
+            "--per-level",
+            "--threads",
+            "1",
+        ]
+    )
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "ADD-0.1d %" in text and "REP-5px %" in text and "ADI-0.1d" in text and "SPEED" in text
+    assert "L3 (P5)" in text and "fusion" in text
+    data = json.loads(out.read_text())
+    assert set(data["add_0.1d"]) == {"near", "medium", "far", "all"}
+    for key in (
+        "add_0.05d",
+        "add_0.2d",
+        "add_0.5d",
+        "rep_2px",
+        "rep_5px",
+        "rep_10px",
+        "rep_20px",
+        "adi_0.1d",
+        "speed",
+        "per_level",
+        "n_frames",
+    ):
+        assert key in data
+    assert data["add_0.1d"]["near"] == 50.0 and len(data["frames"]) == 6
+    assert cv2.imread(str(png)) is not None
+
+
+def test_cli_errors_name_the_file(tiny, capsys):
+    tree, model_path = tiny
+    assert main(["--model", str(model_path), "--data", str(tree.root), "--split", "validation"]) == 2
+    assert "validation.txt" in capsys.readouterr().err
+    assert main(["--model", str(tree.root / "nope.onnx"), "--data", str(tree.root)]) == 2
+    assert "nope.onnx" in capsys.readouterr().err

@@ -1,0 +1,81 @@
+"""Backbone registry, FPN levels, head initialisation and the decoding formula."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from export.augment import AugmentConfig, photometric, random_affine, refit_pose
+from export.backbones import create_backbone, list_backbones
+from export.network import WDRNet, cell_centres, decode
+from flightpose.camera import SWISSCUBE_K_INT, project, warp_points
+from flightpose.geometry import bbox_corners, random_rotation
+
+
+@pytest.mark.parametrize("name", ["darknet_lite", "mobilenetv2"])
+def test_backbones_hand_back_c3_c5_at_strides_8_16_32(name):
+    bb = create_backbone(name, width=0.5).eval()
+    feats = bb(torch.zeros(1, 3, 64, 96))
+    assert [tuple(f.shape[2:]) for f in feats] == [(8, 12), (4, 6), (2, 3)]
+    assert tuple(f.shape[1] for f in feats) == bb.out_channels
+
+
+def test_registry_names_and_unknown_backbone():
+    assert {"darknet53", "darknet_lite", "mobilenetv2"} <= set(list_backbones())
+    with pytest.raises(KeyError, match="darknet53"):
+        create_backbone("resnet9000")
+
+
+def test_darknet53_is_the_papers_size():
+    n = sum(p.numel() for p in WDRNet("darknet53").parameters())
+    assert 49e6 < n < 52e6  # METHOD.md: about 51.5 M
+
+
+@pytest.mark.parametrize("levels", [("P3", "P4", "P5"), ("P3", "P4", "P5", "P6", "P7"), ("P4", "P6")])
+def test_levels_are_selectable_and_head_is_initialised(levels):
+    net = WDRNet(
+        "darknet_lite",
+        num_classes=2,
+        levels=levels,
+        backbone_width=0.5,
+        fpn_channels=16,
+        head_channels=16,
+        head_depth=2,
+        gn_groups=8,
+    ).eval()
+    out = net(torch.zeros(1, 3, 256, 256))
+    assert len(out) == len(levels)
+    for (logits, off), name in zip(out, levels, strict=False):
+        cells = (256 // {"P3": 8, "P4": 16, "P5": 32, "P6": 64, "P7": 128}[name]) ** 2
+        assert logits.shape == (1, cells, 2) and off.shape == (1, cells, 2, 8, 2)
+    assert net.head.objectness.bias.detach().numpy() == pytest.approx(-math.log(99), abs=1e-4)
+
+
+def test_decode_is_offset_times_reference_size_plus_cell_centre():
+    centres = cell_centres(2, 3, 16)
+    assert centres[4].tolist() == [1 * 16 + 8, 1 * 16 + 8] and centres[2].tolist() == [40, 8]
+    off = torch.zeros(1, 6, 1, 8, 2)
+    off[0, 5, 0, 3] = torch.tensor([0.5, -0.25])
+    px = decode(off, centres, 64.0)
+    assert px[0, 5, 0, 3].tolist() == [40 + 32, 24 - 16]
+
+
+def test_rotation_about_the_principal_point_refits_the_pose_exactly():
+    rng = np.random.default_rng(0)
+    kp = bbox_corners(np.array([[-50.0, -50.0, -50.0], [50.0, 50.0, 50.0]]))
+    cfg = AugmentConfig(shift=0.0, scale=0.0)
+    for _ in range(5):
+        R, t = random_rotation(rng), np.array([40.0, -30.0, 600.0])
+        M = random_affine(rng, (512, 512), (256.0, 256.0), cfg)
+        target = warp_points(project(kp, R, t, SWISSCUBE_K_INT), M)
+        R2, t2 = refit_pose(kp, target, SWISSCUBE_K_INT, R, t)
+        assert np.abs(project(kp, R2, t2, SWISSCUBE_K_INT) - target).max() < 1e-3
+        assert np.linalg.norm(t2) == pytest.approx(np.linalg.norm(t), rel=1e-4)  # a rotation about the axis
+
+
+def test_photometric_switches():
+    image = np.random.default_rng(0).integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    off = AugmentConfig(exposure=False, gamma=False, noise=False, blur=False)
+    assert np.array_equal(photometric(np.random.default_rng(1), image, off), image)
+    assert not np.array_equal(photometric(np.random.default_rng(1), image, AugmentConfig()), image)

@@ -1,0 +1,158 @@
+"""Train → checkpoint → resume → export → runtime loader, on a tiny generated BOP tree (real files,
+real torch steps, real onnxruntime sessions)."""
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from export import onnx_export, train
+from flightpose.artifact import MetadataError
+from flightpose.model import ModelError, load_model
+from tests.bop_fixture import write_bop_tree
+
+TINY = [
+    "input_size=[64, 64]",
+    'backbone="darknet_lite"',
+    "backbone_width=0.5",
+    "fpn_channels=16",
+    "head_channels=16",
+    "head_depth=1",
+    "gn_groups=8",
+    "warmup_iters=3",
+    "lr=0.04",
+    "lr_steps=[]",
+    "threads=2",
+    "log_interval=1",
+    "eval_interval=1000",
+    "eval_max_images=4",
+    "checkpoint_interval=10",
+    "augment_photometric=false",
+    "rotation_deg=20.0",
+]
+
+
+def _log(out):
+    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bop")
+    write_bop_tree(
+        root,
+        n_scenes=3,
+        frames_per_scene=4,
+        size_wh=(128, 128),
+        splits=("training", "training", "validation"),
+        depth_range_d=(1.5, 4.0),
+    )
+    return root
+
+
+def _settings(tree, tmp):
+    return TINY + [f'data="{tree}"', f'cache_dir="{tmp / "cache"}"']
+
+
+@pytest.fixture(scope="module")
+def run(tree, tmp_path_factory):
+    """30 iterations in one go, and the same run as 10 + resume to 30."""
+    tmp = tmp_path_factory.mktemp("runs")
+    base = _settings(tree, tmp)
+
+    def args(out, n):
+        return [a for s in base + [f"max_iters={n}"] for a in ("--set", s)] + ["--out", str(out)]
+
+    assert train.main(args(tmp / "full", 30)) == 0
+    assert train.main(args(tmp / "split", 10)) == 0
+    assert train.main(args(tmp / "split", 30) + ["--resume"]) == 0
+    return tmp
+
+
+def test_training_lowers_the_loss(run):
+    losses = [r["loss"] for r in _log(run / "full") if "loss" in r]
+    assert len(losses) == 30
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
+
+
+def test_resume_continues_the_same_run(run):
+    full = {r["iter"]: r["loss"] for r in _log(run / "full") if "loss" in r}
+    split_log = _log(run / "split")
+    starts = [r["iter"] for r in split_log if r.get("event") == "start"]
+    assert starts == [0, 10]
+    resumed = {r["iter"]: r["loss"] for r in split_log if "loss" in r and r["iter"] >= 10}
+    assert sorted(resumed) == list(range(10, 30))
+    # same batches (seeded by iteration), same weights and optimiser state: the same losses
+    np.testing.assert_allclose(
+        [resumed[i] for i in range(10, 13)], [full[i] for i in range(10, 13)], rtol=1e-3
+    )
+    assert torch.load(run / "split" / "ckpt.pt", weights_only=False)["iter"] == 30
+
+
+def test_validation_reports_add_by_depth(run):
+    evals = [r["eval"] for r in _log(run / "full") if "eval" in r]
+    assert evals and set(evals[-1]["obj_000001"]["add_0.1d"]) == {"near", "medium", "far", "all"}
+
+
+@pytest.fixture(scope="module")
+def artifact(run, tree):
+    out = run / "model.onnx"
+    assert (
+        onnx_export.main(
+            [str(run / "full" / "ckpt.pt"), "--out", str(out), "--data", str(tree), "--parity-images", "3"]
+        )
+        == 0
+    )
+    return out
+
+
+def test_exported_artifact_loads_in_the_runtime(artifact, tree):
+    onnx.checker.check_model(onnx.load(str(artifact)), full_check=True)
+    model = load_model(artifact, threads=2)
+    meta = model.metadata
+    assert model.input_size == (64, 64) and meta.levels == ["P3", "P4", "P5", "P6", "P7"]
+    assert meta.strides == [8, 16, 32, 64, 128] and meta.reference_sizes == [32, 64, 128, 256, 512]
+    assert meta.backbone == "darknet_lite" and meta.train_config["max_iters"] == 30
+    assert meta.diameter_mm == pytest.approx(np.linalg.norm([100, 100, 100]))
+    outs = model.run(np.full((64, 64, 3), 128, np.uint8))
+    assert [o.scores.shape for o in outs] == [(64, 1), (16, 1), (4, 1), (1, 1), (1, 1)]
+    assert outs[0].corners.shape == (64, 1, 8, 2)
+
+
+def test_artifact_without_a_key_is_refused_naming_it(artifact, tmp_path):
+    m = onnx.load(str(artifact))
+    kept = [p for p in m.metadata_props if p.key != "flightpose.diameter_mm"]
+    del m.metadata_props[:]
+    m.metadata_props.extend(kept)
+    broken = tmp_path / "broken.onnx"
+    onnx.save(m, str(broken))
+    with pytest.raises((MetadataError, ModelError), match="diameter_mm"):
+        load_model(broken, threads=1)
+
+
+def test_parity_check_fails_on_a_different_network(run, artifact):
+    net, cfg, _ = onnx_export.load_checkpoint(run / "full" / "ckpt.pt")
+    with torch.no_grad():
+        net.head.scales.mul_(1.01)  # every corner moves by ~1 % of its offset
+    images = np.random.default_rng(0).integers(0, 256, (1, 64, 64, 3), dtype=np.uint8)
+    with pytest.raises(onnx_export.ExportError, match="parity"):
+        onnx_export.parity_check(artifact, net, cfg.input_size, images)
+
+
+def test_int8_artifact_keeps_the_contract(run, artifact, tree):
+    from export.quantize import quantize_artifact
+
+    _, cfg, _ = onnx_export.load_checkpoint(run / "full" / "ckpt.pt")
+    q = quantize_artifact(artifact, run / "model_int8.onnx", tree, "training", cfg, count=4)
+    model = load_model(q, threads=2)
+    assert model.metadata == load_model(artifact, threads=2).metadata
+    assert any(n.op_type == "QuantizeLinear" for n in onnx.load(str(q)).graph.node)
+
+
+def test_build_test_model_is_a_valid_artifact(tmp_path):
+    path = onnx_export.build_test_model(tmp_path / "t.onnx", input_size=(96, 64))
+    model = load_model(path, threads=1)
+    assert model.input_size == (96, 64)
+    assert model.run(np.zeros((64, 96, 3), np.uint8))[0].corners.shape == (96, 1, 8, 2)

@@ -1,0 +1,212 @@
+"""Hardware-in-the-loop (issue 7): recordings, replay timing, lock-step, and replay accuracy == eval.
+
+Real parts: MCAP files in tmp dirs, ZeroMQ sockets on 127.0.0.1, the real service (in a thread) with
+a real ONNX session (tests/bop_fixture.write_constant_model: predicts the pose of frame 0, so the
+accuracy is neither 0 nor 100 and a mismatch between the two paths shows).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zmq
+
+from flightpose import protocol as P
+from sim_link.camera_link import CameraLink, approach_trajectory
+from sim_link.recording import Frame, Recording, RecordingWriter, Target, Truth, bop_frames, header_map
+from sim_link.replay import build_report, connect_poses, replay, run_replay, schedule
+
+try:
+    from tests.bop_fixture import write_bop_tree, write_constant_model
+except ImportError:  # tests/ is not a package: pytest puts it on sys.path itself
+    from bop_fixture import write_bop_tree, write_constant_model
+
+
+def _frames(n: int, gaps_ms, size=(32, 24), seed=0) -> list[Frame]:
+    rng = np.random.default_rng(seed)
+    w, h = size
+    t, out = 1_000_000_000, []
+    for i in range(n):
+        img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        R = approach_trajectory(1, 100.0, seed=i)[0][0]
+        tr = np.array([1.0, -2.0, 500.0 + i])
+        header = P.FrameHeader(protocol=P.PROTOCOL_VERSION, frame_id=i, stamp=P.Stamp.from_ns(t, P.TimeBase.sim),
+                               width=w, height=h, encoding="bgr8", K=[[50.0, 0, 16], [0, 50.0, 12], [0, 0, 1]],
+                               gt_R=R.tolist(), gt_t_m=(tr * 1e-3).tolist())
+        out.append(Frame(t, header_map(header), img.tobytes(), Truth(R, tr, 1, f"f{i}", 0)))
+        t += int(gaps_ms[i % len(gaps_ms)] * 1e6)
+    return out
+
+
+def test_recording_round_trip_is_identical(tmp_path):
+    frames = _frames(12, [33.3, 50.0, 41.7])
+    target = Target("box", 1, 173.2, np.random.default_rng(1).normal(size=(50, 3)) * 40)
+    path = tmp_path / "rec.mcap"
+    with RecordingWriter(path, {"source": "test"}) as w:
+        w.set_target(target)
+        for f in frames:
+            w.add_frame(f)
+        w.add_pose(P.pack(P.PoseMessage(frame_id=3, stamp=P.Stamp.from_ns(7), status="no_target")), 123)
+    rec = Recording(path)
+    back = list(rec.frames())
+    assert len(back) == len(frames) == len(rec)
+    for a, b in zip(frames, back, strict=True):
+        assert a.t_ns == b.t_ns and a.header == b.header and a.pixels == b.pixels
+        assert np.array_equal(a.truth.R, b.truth.R) and np.array_equal(a.truth.t_mm, b.truth.t_mm)
+        assert a.truth.source == b.truth.source
+        # and what goes on the wire is what the protocol decodes
+        head, pix = P.split_frame(b.wire())
+        assert P.decode_header(head).frame_id == a.header["frame_id"] and bytes(pix) == a.pixels
+    assert rec.target.name == "box" and np.array_equal(rec.target.vertices_mm, target.vertices_mm)
+    assert rec.metadata == {"source": "test"}
+    (t_pose, pose), = rec.poses()
+    assert t_pose == 123 and pose["frame_id"] == 3 and pose["status"] == "no_target"
+
+
+def test_schedule_follows_rosbag2_rule():
+    frames = _frames(4, [100.0, 50.0])
+    it = schedule(frames, rate=2.0, loop=True, start_ns=0)
+    got = [next(it) for _ in range(6)]
+    assert [g[0] for g in got] == list(range(6))
+    # t - t0 = 0, 100, 150, 250 ms -> /2; the second pass starts one mean gap (250/3 ms) later
+    assert [g[2] / 1e6 for g in got[:4]] == pytest.approx([0, 50, 75, 125])
+    assert got[4][2] / 1e6 == pytest.approx((250 + 250 / 3) / 2, abs=1e-3)
+    assert got[4][1] is frames[0]
+    with pytest.raises(ValueError):
+        next(schedule(frames, rate=0))
+
+
+def _subscriber(ctx, endpoint, stop, got):
+    sock = ctx.socket(zmq.SUB)
+    sock.setsockopt(zmq.SUBSCRIBE, b"")
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.bind(endpoint)
+    got.append(sock.getsockopt_string(zmq.LAST_ENDPOINT))
+    while not stop.is_set():
+        if sock.poll(20):
+            parts = sock.recv_multipart()
+            got.append((time.monotonic_ns(), P.decode_header(P.split_frame(parts)[0]).frame_id))
+    sock.close(linger=0)
+
+
+def test_replay_at_rate_1_keeps_recorded_gaps():
+    frames = _frames(25, [20.0, 45.0, 30.0, 60.0])
+    ctx = zmq.Context()
+    stop, got = threading.Event(), []
+    th = threading.Thread(target=_subscriber, args=(ctx, "tcp://127.0.0.1:*", stop, got), daemon=True)
+    th.start()
+    while not got:
+        time.sleep(0.01)
+    # a poses socket with nothing on it: the replayer only sends and listens
+    dummy = ctx.socket(zmq.SUB)
+    dummy.setsockopt(zmq.LINGER, 0)
+    try:
+        with CameraLink(got[0], ctx) as link:
+            assert link.wait_for_subscriber(5.0)
+            run = run_replay(frames, link, dummy, rate=1.0, drain_s=0.0)
+        time.sleep(0.1)
+    finally:
+        stop.set()
+        th.join(5)
+        dummy.close(linger=0)
+        ctx.term()
+    received = got[1:]
+    assert [fid for _, fid in received] == list(range(25))  # nothing lost, in order
+    recorded = np.diff([f.t_ns for f in frames]) / 1e6
+    arrived = np.diff([t for t, _ in received]) / 1e6
+    assert np.median(np.abs(arrived - recorded)) < 5.0, (recorded, arrived)
+    assert abs(run.duration_s - (frames[-1].t_ns - frames[0].t_ns) / 1e9) < 0.5
+    report = build_report(run, frames, None)
+    assert report["sent"] == 25 and report["dropped"] == 25  # no service: nothing answered, nothing hidden
+
+
+# ---- through the real service -------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def bop_and_model(tmp_path_factory):
+    root = tmp_path_factory.mktemp("hil_bop")
+    tree = write_bop_tree(root, n_scenes=2, frames_per_scene=4)
+    f0 = tree.frames[0]
+    K_int = np.array([[0.8 * f0["K"][0, 0], 0, 48.0], [0, 0.8 * f0["K"][1, 1], 48.0], [0, 0, 1]])
+    model = write_constant_model(root / "constant.onnx", f0["R"], f0["t_mm"], K_int, size_wh=(96, 96))
+    return tree, model
+
+
+@pytest.fixture()
+def service(bop_and_model):
+    from flightpose.model import load_model
+    from flightpose.pipeline import Estimator
+    from flightpose.service import Service, ServiceConfig
+
+    _, model_path = bop_and_model
+    model = load_model(model_path, threads=2)
+    ctx = zmq.Context()
+    svc = Service(model, Estimator(model), ServiceConfig(frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*",
+                                                         health_period_s=0.5, budget_ms=500.0), ctx)
+    th = threading.Thread(target=svc.run, kwargs={"max_seconds": 60}, daemon=True)
+    th.start()
+    yield svc, ctx
+    svc.request_stop()
+    th.join(10)
+    ctx.term()
+
+
+def test_lockstep_loses_no_frame(bop_and_model, service):
+    tree, _ = bop_and_model
+    svc, ctx = service
+    frames, target = bop_frames(tree.root, "testing", rate_hz=1000.0)  # 1 ms apart: far faster than served
+    report = replay(frames * 3, target, svc.frames_endpoint, svc.out_endpoint, lockstep=True, context=ctx)
+    assert report["sent"] == report["received"] == 24
+    assert report["dropped"] == 0 and report["rejected"] == 0
+    assert [r["seq"] for r in report["frames"]] == list(range(24))
+
+
+def test_replay_accuracy_matches_eval(bop_and_model, service, tmp_path):
+    from flightpose.evaluate import evaluate
+
+    tree, model_path = bop_and_model
+    svc, ctx = service
+    path = tmp_path / "bop.mcap"
+    from sim_link.recording import bop_main
+
+    assert bop_main(["--data", str(tree.root), "--out", str(path), "--rate", "20"]) == 0
+    rec = Recording(path)
+    frames = list(rec.frames())
+    report = replay(frames, rec.target, svc.frames_endpoint, svc.out_endpoint, lockstep=True, context=ctx)
+    expected = evaluate(model_path, tree.root, "testing", threads=2)
+    acc = report["accuracy"]
+    assert report["dropped"] == 0 and acc["n_frames"] == expected["n_frames"] == 8
+    for key in ("add_0.05d", "add_0.1d", "add_0.2d", "add_0.5d", "rep_2px", "rep_5px", "rep_10px",
+                "rep_20px", "adi_0.1d", "detected"):
+        assert acc[key] == expected[key], key
+    assert acc["add_0.1d"]["all"] == pytest.approx(100 / 8)  # frame 0 only: the test can fail
+    for mine, theirs in zip(report["frames"], expected["frames"], strict=True):
+        assert mine["image"] == theirs["image"] and mine["status"] == theirs["status"]
+        # the wire carries a quaternion and metres: equal to rounding (arccos near 0 amplifies it)
+        for k, tol in (("add_mm", 1e-9), ("rep_px", 1e-9), ("trans_mm", 1e-9), ("rot_deg", 1e-4)):
+            assert mine[k] == pytest.approx(theirs[k], rel=1e-9, abs=tol), k
+
+
+def test_faster_than_service_drops_instead_of_stalling(bop_and_model, service):
+    tree, _ = bop_and_model
+    svc, ctx = service
+    frames, target = bop_frames(tree.root, "testing", rate_hz=2000.0)
+    t0 = time.monotonic()
+    report = replay(frames * 25, target, svc.frames_endpoint, svc.out_endpoint, rate=1.0, drain_s=1.0,
+                    context=ctx)
+    assert time.monotonic() - t0 < 5.0
+    assert report["sent"] == 200
+    assert report["dropped"] > 0 and report["received"] + report["dropped"] == 200
+    assert report["latency_ms"]["p50"] is not None
+
+
+def test_connect_poses_times_out_without_service():
+    ctx = zmq.Context()
+    try:
+        with pytest.raises(ConnectionError, match="no service"):
+            connect_poses(ctx, "tcp://127.0.0.1:9", timeout_s=0.2)
+    finally:
+        ctx.term()

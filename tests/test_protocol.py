@@ -1,0 +1,224 @@
+"""The wire protocol: models, codec, pixel decoding, and the generated docs/protocol.md."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flightpose import protocol as P
+from flightpose import telemetry as T
+
+ROOT = Path(__file__).resolve().parents[1]
+K = [[152.0, 0.0, 64.0], [0.0, 152.0, 48.0], [0.0, 0.0, 1.0]]
+
+
+def hdr(**changes) -> dict:
+    h = {
+        "protocol": 1,
+        "frame_id": 9,
+        "stamp": {"sec": 1_700_000_000, "nanosec": 5, "base": "spacecraft"},
+        "width": 128,
+        "height": 96,
+        "encoding": "bgr8",
+        "K": K,
+    }
+    h.update(changes)
+    return h
+
+
+def reason_of(raw: bytes) -> tuple[str, int | None]:
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_header(raw)
+    return info.value.reason.value, info.value.frame_id
+
+
+def test_header_round_trip_keeps_every_field():
+    h = P.FrameHeader.model_validate(hdr(gt_R=np.eye(3).tolist(), gt_t_m=[0.0, 0.1, 2.0], deadline_ms=50.0))
+    back = P.decode_header(P.pack(h))
+    assert back == h and back.stamp.to_ns() == 1_700_000_000 * 10**9 + 5 and back.stamp.base == "spacecraft"
+    np.testing.assert_array_equal(back.intrinsics, np.asarray(K))
+
+
+def test_known_camera_replaces_K():
+    h = P.decode_header(msgpack.packb(hdr(K=None, camera_id="swisscube")))
+    assert h.intrinsics[0, 0] == pytest.approx(607.573)
+    assert reason_of(msgpack.packb(hdr(K=None, camera_id="hubble"))) == ("unknown_camera", 9)
+    assert reason_of(msgpack.packb(hdr(K=None))) == ("bad_intrinsics", 9)
+
+
+@pytest.mark.parametrize(
+    "raw, reason, frame_id",
+    [
+        (msgpack.packb(hdr())[:20], "header_not_msgpack", None),
+        (b"\xc1", "header_not_msgpack", None),
+        (msgpack.packb([1, 2, 3]), "header_not_msgpack", None),
+        (msgpack.packb(hdr(protocol=2)), "protocol_version", 9),
+        (msgpack.packb({k: v for k, v in hdr().items() if k != "protocol"}), "protocol_version", 9),
+        (msgpack.packb(hdr(encoding="yuyv")), "unknown_encoding", 9),
+        (msgpack.packb(hdr(width=0)), "absurd_size", 9),
+        (msgpack.packb(hdr(height=10**9)), "absurd_size", 9),
+        (msgpack.packb(hdr(width=8000, height=8000)), "absurd_size", 9),
+        (msgpack.packb(hdr(K=[[float("nan"), 0, 64], [0, 152, 48], [0, 0, 1]])), "bad_intrinsics", 9),
+        (msgpack.packb(hdr(K=[[float("inf"), 0, 64], [0, 152, 48], [0, 0, 1]])), "bad_intrinsics", 9),
+        (msgpack.packb(hdr(K=[[-152.0, 0, 64], [0, 152, 48], [0, 0, 1]])), "bad_intrinsics", 9),
+        (msgpack.packb(hdr(K=[[152.0, 0], [0, 152, 48], [0, 0, 1]])), "bad_intrinsics", 9),
+        (msgpack.packb(hdr(frame_id="seven")), "header_invalid", None),
+        (msgpack.packb(hdr(frame_id=-1)), "header_invalid", None),
+        (msgpack.packb(hdr(stamp=None)), "header_invalid", 9),
+        (msgpack.packb(hdr(surprise=1)), "header_invalid", 9),
+        (msgpack.packb(hdr(deadline_ms=float("nan"))), "header_invalid", 9),
+        (msgpack.packb(hdr(camera_id="x" * 70_000)), "header_too_large", None),
+    ],
+)
+def test_bad_headers_name_their_reason_and_frame_id(raw, reason, frame_id):
+    assert reason_of(raw) == (reason, frame_id)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.binary(max_size=300))
+def test_arbitrary_bytes_only_ever_raise_protocol_error(raw):
+    try:
+        P.decode_header(raw)
+    except P.ProtocolError as err:
+        assert err.reason in P.RejectReason and err.text
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.dictionaries(
+        st.sampled_from(list(hdr()) + ["x"]),
+        st.one_of(
+            st.none(),
+            st.integers(-5, 10**12),
+            st.floats(),
+            st.text(max_size=5),
+            st.lists(st.floats(), max_size=4),
+        ),
+        max_size=9,
+    )
+)
+def test_arbitrary_maps_only_ever_raise_protocol_error(fields):
+    try:
+        P.decode_header(msgpack.packb({**hdr(), **fields}))
+    except P.ProtocolError as err:
+        assert err.reason in P.RejectReason
+
+
+def test_raw_payloads_decode_without_copy_and_check_their_size():
+    h = P.decode_header(msgpack.packb(hdr()))
+    img = np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    parts = P.encode_frame(h, img)
+    head, pixels = P.split_frame(parts)
+    out = P.decode_pixels(P.decode_header(head), pixels)
+    assert np.shares_memory(out, img)  # a view of the received buffer, not a copy
+    np.testing.assert_array_equal(out, img)
+    mono = P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="mono8"))), img[..., 0].tobytes())
+    np.testing.assert_array_equal(mono, img[..., 0])
+    rgb = P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="rgb8"))), img[..., ::-1].tobytes())
+    np.testing.assert_array_equal(rgb, img)
+    for n in (0, img.size - 1, img.size + 1, img.size // 3):
+        with pytest.raises(P.ProtocolError) as info:
+            P.decode_pixels(h, img.tobytes()[:n] if n <= img.size else img.tobytes() + b"\0")
+        assert info.value.reason is P.RejectReason.payload_size and info.value.frame_id == 9
+
+
+def test_single_part_frames_split_after_the_header():
+    h = P.decode_header(msgpack.packb(hdr(encoding="mono8")))
+    img = np.arange(96 * 128, dtype=np.uint32).astype(np.uint8).reshape(96, 128)
+    (blob,) = P.encode_frame(h, img, single_part=True)
+    head, pixels = P.split_frame([blob])
+    np.testing.assert_array_equal(P.decode_pixels(P.decode_header(head), pixels), img)
+    with pytest.raises(P.ProtocolError) as info:
+        P.split_frame([b"\xdc\xff"])  # a truncated array header
+    assert info.value.reason is P.RejectReason.header_not_msgpack
+    with pytest.raises(P.ProtocolError) as info:
+        P.split_frame([b"frame", b"x"])
+    assert info.value.reason is P.RejectReason.multipart
+
+
+def test_compressed_payloads_decode_and_corrupt_ones_are_rejected():
+    img = np.random.default_rng(1).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    png = cv2.imencode(".png", img)[1].tobytes()
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    np.testing.assert_array_equal(
+        P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="png"))), png), img
+    )
+    h = P.decode_header(msgpack.packb(hdr(encoding="jpeg")))
+    assert P.decode_pixels(h, jpg).shape == (96, 128, 3)
+    for bad in (b"", jpg[:40], b"\xff\xd8\xff" + bytes(200), bytes(1000)):
+        with pytest.raises(P.ProtocolError) as info:
+            P.decode_pixels(h, bad)
+        assert info.value.reason is P.RejectReason.decode_failed
+    small = P.decode_header(msgpack.packb(hdr(encoding="jpeg", width=64)))
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_pixels(small, jpg)
+    assert info.value.reason is P.RejectReason.size_mismatch
+
+
+def test_covariance_goes_to_ros_order_and_metres():
+    cov = np.diag([1.0, 2.0, 3.0, 1e6, 4e6, 9e6])  # rot rad², trans mm²
+    wire = np.asarray(P.covariance_to_wire(cov)).reshape(6, 6)
+    np.testing.assert_allclose(np.diag(wire), [1.0, 4.0, 9.0, 1.0, 2.0, 3.0])
+    cov[0, 3] = cov[3, 0] = 1e3  # rot_x–t_x, rad·mm
+    assert np.asarray(P.covariance_to_wire(cov)).reshape(6, 6)[3, 0] == pytest.approx(1.0)
+    assert P.covariance_to_wire(np.full((6, 6), np.nan)) is None
+
+
+def test_output_messages_pack_to_plain_msgpack():
+    pose = P.PoseMessage(
+        frame_id=1,
+        stamp=P.Stamp.from_ns(10**9 + 7),
+        status="rejected",
+        reason=P.RejectReason.payload_size,
+        detail="short",
+    )
+    back = msgpack.unpackb(P.pack(pose))
+    assert back["reason"] == "payload_size" and back["stamp"] == {"sec": 1, "nanosec": 7, "base": "unix"}
+    assert set(back) == set(P.PoseMessage.model_fields) and set(back["timings_ms"]) == set(T.STAGE_NAMES)
+
+
+def test_every_declaration_is_unique_and_complete():
+    assert len({e.id for e in T.EVENTS}) == len(T.EVENTS) and len({e.name for e in T.EVENTS}) == len(T.EVENTS)
+    assert {e.severity for e in T.EVENTS} <= set(P.Severity.__args__)
+    assert len({c.name for c in T.COUNTERS}) == len(T.COUNTERS)
+    assert set(T.STAGE_NAMES) == set(P.StageTimes.model_fields)
+    assert all(c.unit and c.meaning for c in T.COUNTERS) and all(P.REJECT_REASONS.values())
+    counters = T.Counters()
+    counters.inc("frames_received", 3)
+    assert counters["frames_received"] == 3
+    with pytest.raises(KeyError, match="not declared"):
+        counters.inc("frames_recieved")
+
+
+def test_event_throttle_suppresses_and_reports_the_count():
+    now = [0.0]
+    th = T.EventThrottle(clock=lambda: now[0])
+    assert th.admit("DEADLINE_MISS") == (True, 0)
+    assert th.admit("DEADLINE_MISS") == (False, 0) and th.admit("DEADLINE_MISS") == (False, 0)
+    now[0] = 1.5
+    assert th.admit("DEADLINE_MISS") == (True, 2)
+    assert all(th.admit("SERVICE_STARTED")[0] for _ in range(10))  # not throttled
+
+
+def test_protocol_doc_is_current_and_lists_every_declaration():
+    doc = (ROOT / "docs" / "protocol.md").read_text(encoding="utf-8")
+    assert doc == T.render_docs(), "run: python -m flightpose.telemetry --write-docs docs/protocol.md"
+    assert T.main(["--check-docs", str(ROOT / "docs" / "protocol.md")]) == 0
+    for name in [e.name for e in T.EVENTS] + [c.name for c in T.COUNTERS] + list(P.REJECT_REASONS):
+        assert f"`{name}`" in doc
+    for model in (P.FrameHeader, P.PoseMessage, P.EventMessage, P.HealthMessage):
+        for field in model.model_fields:
+            assert f"| `{field}` |" in doc
+
+
+def test_doc_check_fails_on_a_stale_file(tmp_path):
+    stale = tmp_path / "protocol.md"
+    stale.write_text(T.render_docs().replace("metres", "feet"))
+    assert T.main(["--check-docs", str(stale)]) == 1
+    assert T.main(["--write-docs", str(stale)]) == 0 and T.main(["--check-docs", str(stale)]) == 0

@@ -1,0 +1,566 @@
+"""`flightpose serve` over real ZeroMQ sockets on loopback with real ONNX sessions.
+
+Two models: a *target* model, an ONNX graph of the artifact contract whose outputs are the exact
+corner projections of a known pose (so the pose on the wire can be checked to the millimetre), and
+the exporter's small random network (`export.onnx_export.build_test_model`) for the latency figures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from flightpose.artifact import ArtifactMetadata
+from flightpose.camera import project, scale_intrinsics
+from flightpose.geometry import matrix_to_quaternion, rodrigues_to_matrix
+from flightpose.model import load_model
+from flightpose.pipeline import Estimator
+from flightpose.service import Service, ServiceConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZE = 128
+K_INT = np.array([[76.0, 0.0, 64.0], [0.0, 76.0, 64.0], [0.0, 0.0, 1.0]])
+K_SENSOR = scale_intrinsics(K_INT, 2.0)  # 256 × 256 sensor images
+KEYPOINTS = np.array([[x, y, z] for x in (-50.0, 50.0) for y in (-50.0, 50.0) for z in (-50.0, 50.0)])
+R_TRUE = rodrigues_to_matrix(np.array([0.2, -0.1, 0.3]))
+T_TRUE = np.array([10.0, -20.0, 400.0])  # mm
+LEVELS, STRIDES, REFS = ["P3", "P4"], [8, 16], [32.0, 64.0]
+TIMEOUT = 10.0
+
+
+def build_target_model(path: Path) -> Path:
+    """An artifact whose confident cells all predict the corners of (R_TRUE, T_TRUE), plus 0.2 px noise."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    corners = project(KEYPOINTS, R_TRUE, T_TRUE, K_INT).astype(np.float32)
+    nodes = [
+        helper.make_node("Cast", ["image"], ["f"], to=TensorProto.FLOAT),
+        helper.make_node("ReduceMean", ["f"], ["m"], keepdims=0),
+        helper.make_node("Mul", ["m", "zero"], ["z"]),
+    ]  # 0 × mean(image): keeps the input in the graph
+    inits = [numpy_helper.from_array(np.zeros((), np.float32), "zero")]
+    outputs = []
+    for k, (lv, s) in enumerate(zip(LEVELS, STRIDES, strict=True)):
+        n = (SIZE // s) ** 2
+        scores = np.full((1, n, 1), 0.01, np.float32)
+        scores[0, : 4 + k, 0] = 0.9
+        pts = np.broadcast_to(corners, (1, n, 1, 8, 2)) + rng.normal(0, 0.2, (1, n, 1, 8, 2)).astype(
+            np.float32
+        )
+        for name, arr in ((f"scores_{lv}", scores), (f"corners_{lv}", pts.astype(np.float32))):
+            inits.append(numpy_helper.from_array(arr, name + "_c"))
+            nodes.append(helper.make_node("Add", [name + "_c", "z"], [name]))
+            outputs.append(helper.make_tensor_value_info(name, TensorProto.FLOAT, list(arr.shape)))
+    graph = helper.make_graph(
+        nodes,
+        "target",
+        [helper.make_tensor_value_info("image", TensorProto.UINT8, [1, SIZE, SIZE, 3])],
+        outputs,
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    meta = ArtifactMetadata(
+        format_version=1,
+        object_name="testcube",
+        class_names=["testcube"],
+        keypoints_mm=KEYPOINTS.tolist(),
+        diameter_mm=173.2,
+        internal_K=K_INT.tolist(),
+        input_size=(SIZE, SIZE),
+        levels=LEVELS,
+        strides=STRIDES,
+        reference_sizes=REFS,
+        fusion={"objectness_threshold": 0.3, "alpha": 10.0, "lam": 1.0},
+        normalization={},
+        backbone="constant",
+        train_config={},
+        dataset={},
+        eval_summary={},
+    )
+    for key, value in meta.to_props().items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def target_model(tmp_path_factory) -> Path:
+    return build_target_model(tmp_path_factory.mktemp("models") / "target.onnx")
+
+
+def header(frame_id: int, encoding: str = "bgr8", width: int = 256, height: int = 256, **extra) -> dict:
+    t = 1_700_000_000_123_456_789 + frame_id
+    h = {
+        "protocol": 1,
+        "frame_id": frame_id,
+        "stamp": {"sec": t // 10**9, "nanosec": t % 10**9, "base": "unix"},
+        "width": width,
+        "height": height,
+        "encoding": encoding,
+        "K": K_SENSOR.tolist(),
+    }
+    h.update(extra)
+    return h
+
+
+IMAGE = np.random.default_rng(1).integers(0, 255, (256, 256, 3), dtype=np.uint8)
+
+
+class Client:
+    """A camera (XPUB, so it knows when the service has subscribed) and a pose/event/health subscriber."""
+
+    def __init__(self, frames: str, out: str):
+        self.ctx = zmq.Context()
+        self.pending: list[tuple[bytes, dict]] = []
+        self.tx = self.ctx.socket(zmq.XPUB)
+        self.tx.setsockopt(zmq.LINGER, 0)
+        self.tx.connect(frames)
+        assert self.tx.poll(int(TIMEOUT * 1000)), "the service never subscribed to the frame socket"
+        self.tx.recv()
+        self.rx = self.ctx.socket(zmq.SUB)
+        self.rx.setsockopt(zmq.LINGER, 0)
+        self.rx.setsockopt(zmq.SUBSCRIBE, b"")
+        self.rx.connect(out)
+        self.next(b"health")  # proves the subscription is live before any frame is sent
+
+    def send(self, hdr: dict | bytes, pixels: bytes | np.ndarray = IMAGE) -> None:
+        head = hdr if isinstance(hdr, bytes) else msgpack.packb(hdr)
+        self.tx.send_multipart(
+            [b"frame", head, pixels.tobytes() if isinstance(pixels, np.ndarray) else pixels]
+        )
+
+    def next(self, topic: bytes, timeout: float = TIMEOUT, where=lambda m: True) -> dict:
+        """The first message on ``topic`` matching ``where``, earlier unclaimed ones first."""
+        for i, (t, msg) in enumerate(self.pending):
+            if t == topic and where(msg):
+                del self.pending[i]
+                return msg
+        end = time.monotonic() + timeout
+        while (left := end - time.monotonic()) > 0:
+            if not self.rx.poll(int(left * 1000) + 1):
+                break
+            t, body = self.rx.recv_multipart()
+            msg = msgpack.unpackb(body)
+            if t == topic and where(msg):
+                return msg
+            self.pending.append((t, msg))
+        raise AssertionError(f"no {topic!r} message within {timeout} s")
+
+    def drain(self, seconds: float) -> list[tuple[bytes, dict]]:
+        out, end = self.pending, time.monotonic() + seconds
+        self.pending = []
+        while (left := end - time.monotonic()) > 0:
+            if self.rx.poll(int(left * 1000) + 1):
+                t, body = self.rx.recv_multipart()
+                out.append((t, msgpack.unpackb(body)))
+        return out
+
+    def close(self):
+        self.ctx.destroy(linger=0)
+
+
+class Running:
+    """A Service on ephemeral loopback ports, run in a thread, with a connected client."""
+
+    def __init__(self, model_path: Path, estimator_wrap=None, **config):
+        self.model = load_model(model_path, threads=2)
+        est = Estimator(self.model)
+        cfg = {"frames": "tcp://127.0.0.1:*", "out": "tcp://127.0.0.1:*", "health_period_s": 0.2, **config}
+        self.ctx = zmq.Context()
+        self.service = Service(
+            self.model, estimator_wrap(est) if estimator_wrap else est, ServiceConfig(**cfg), context=self.ctx
+        )
+        self.thread = threading.Thread(target=self.service.run, kwargs={"max_seconds": 55.0}, daemon=True)
+        self.thread.start()
+        self.client = Client(self.service.frames_endpoint, self.service.out_endpoint)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.service.request_stop()
+        self.thread.join(timeout=TIMEOUT)
+        assert not self.thread.is_alive(), "the service did not stop"
+        self.client.close()
+        self.ctx.destroy(linger=0)
+
+
+def test_frames_in_poses_out_with_ids_and_stamps(target_model):
+    jpeg = cv2.imencode(".jpg", IMAGE)[1].tobytes()
+    png = cv2.imencode(".png", IMAGE)[1].tobytes()
+    cases = [
+        ("bgr8", IMAGE),
+        ("rgb8", IMAGE[..., ::-1].copy()),
+        ("mono8", IMAGE[..., 0].copy()),
+        ("jpeg", jpeg),
+        ("png", png),
+    ]
+    with Running(target_model) as r:
+        for fid, (enc, pixels) in enumerate(cases, start=100):
+            hdr = header(fid, enc)
+            r.client.send(hdr, pixels)
+            msg = r.client.next(b"pose")
+            assert msg["frame_id"] == fid, enc
+            assert msg["stamp"] == hdr["stamp"], enc
+            assert msg["status"] == "ok", (enc, msg)
+            np.testing.assert_allclose(msg["translation_m"], T_TRUE * 1e-3, atol=2e-3)
+            q = np.asarray(msg["quaternion"])
+            assert abs(abs(float(q @ matrix_to_quaternion(R_TRUE))) - 1.0) < 1e-3
+            cov = np.asarray(msg["covariance"]).reshape(6, 6)
+            assert np.allclose(cov, cov.T) and np.all(np.diag(cov) > 0) and np.all(np.diag(cov)[:3] < 1e-3)
+            assert msg["verdict"] == "met" and not msg["late"] and msg["deadline_ms"] == 200.0
+            t = msg["timings_ms"]
+            assert t["session"] > 0 and t["total"] >= t["session"] + t["fusion"] + t["warp"]
+            assert msg["model_sha256"] == r.model.sha256 and msg["inliers"] >= 6
+        h = r.client.next(b"health", where=lambda m: m["counters"]["frames_accepted"] == len(cases))
+        assert h["counters"]["poses_ok"] == len(cases) and h["counters"]["pose_messages"] == len(cases)
+        assert h["latency_ms"]["count"] == len(cases) and h["model_sha256"] == r.model.sha256
+        assert h["stage_max_ms"]["session"] > 0 and h["rss_bytes"] > 0
+
+
+def _bad_inputs() -> list[tuple[str, list[bytes], str, int | None]]:
+    good = msgpack.packb(header(7))
+    jpeg = cv2.imencode(".jpg", IMAGE)[1].tobytes()
+    nan_k = K_SENSOR.tolist()
+    nan_k[0][0] = float("nan")
+    return [
+        ("truncated header", [b"frame", good[: len(good) // 2], IMAGE.tobytes()], "header_not_msgpack", None),
+        ("not msgpack", [b"frame", b"\xc1\xc1 not msgpack", IMAGE.tobytes()], "header_not_msgpack", None),
+        ("wrong topic", [b"camera", good, IMAGE.tobytes()], "multipart", None),
+        (
+            "wrong version",
+            [b"frame", msgpack.packb(header(11, protocol=99)), IMAGE.tobytes()],
+            "protocol_version",
+            11,
+        ),
+        ("short payload", [b"frame", msgpack.packb(header(12)), IMAGE.tobytes()[:-1]], "payload_size", 12),
+        (
+            "corrupt jpeg",
+            [b"frame", msgpack.packb(header(13, "jpeg")), jpeg[: len(jpeg) // 3]],
+            "decode_failed",
+            13,
+        ),
+        (
+            "garbage jpeg",
+            [b"frame", msgpack.packb(header(14, "jpeg")), b"\xff\xd8" + b"\x00" * 500],
+            "decode_failed",
+            14,
+        ),
+        (
+            "absurd size",
+            [b"frame", msgpack.packb(header(15, width=100_000, height=100_000)), b""],
+            "absurd_size",
+            15,
+        ),
+        (
+            "NaN intrinsics",
+            [b"frame", msgpack.packb(header(16, K=nan_k)), IMAGE.tobytes()],
+            "bad_intrinsics",
+            16,
+        ),
+        (
+            "unknown encoding",
+            [b"frame", msgpack.packb(header(17, "yuv422")), IMAGE.tobytes()],
+            "unknown_encoding",
+            17,
+        ),
+        (
+            "jpeg of another size",
+            [b"frame", msgpack.packb(header(18, "jpeg", width=200)), jpeg],
+            "size_mismatch",
+            18,
+        ),
+    ]
+
+
+def test_every_bad_input_is_rejected_with_its_reason_and_the_next_frame_is_served(target_model):
+    cases = _bad_inputs()
+    with Running(target_model) as r:
+        for i, (name, parts, reason, fid) in enumerate(cases):
+            r.client.tx.send_multipart(parts)
+            msg = r.client.next(b"pose")
+            assert (msg["status"], msg["reason"], msg["frame_id"]) == ("rejected", reason, fid), (name, msg)
+            assert msg["detail"], name
+            good = 1000 + i
+            r.client.send(header(good))
+            msg = r.client.next(b"pose")
+            assert (msg["frame_id"], msg["status"]) == (good, "ok"), name
+        h = r.client.next(b"health", where=lambda m: m["counters"]["frames_accepted"] == 2 * len(cases))
+        assert h["counters"]["frames_rejected"] == len(cases)
+        expected: dict[str, int] = {}
+        for _, _, reason, _ in cases:
+            expected[reason] = expected.get(reason, 0) + 1
+        assert h["rejections"] == expected
+        ev = r.client.next(b"event", where=lambda m: m["name"] == "FRAME_REJECTED", timeout=1.0)
+        assert ev["id"] == 3 and ev["severity"] == "WARNING_LO"
+
+
+def test_burst_faster_than_the_service_drops_stale_frames_and_counts_them(target_model):
+    n = 60
+    with Running(target_model) as r:
+        big = np.random.default_rng(2).integers(0, 255, (256, 256, 3), dtype=np.uint8)
+        for fid in range(n):  # as fast as the socket takes them
+            r.client.send(header(fid), big)
+        got = r.client.drain(1.5)
+        poses = [m for t, m in got if t == b"pose"]
+        events = [m for t, m in got if t == b"event"]
+        h = r.client.next(b"health")
+        c = h["counters"]
+        ids = [m["frame_id"] for m in poses]
+        assert len(ids) == len(set(ids)) == c["frames_accepted"] == c["pose_messages"]
+        assert c["frames_received"] == c["frames_superseded"] + c["frames_stale"] + c["frames_accepted"]
+        assert c["frames_received"] <= n and c["frames_superseded"] + c["frames_stale"] > 0
+        assert len(ids) < n and ids == sorted(ids)  # never a backlog served in order
+        assert n - 1 in ids  # newest frame wins
+        assert [e["id"] for e in events if e["name"] == "FRAMES_SUPERSEDED"][:1] == [7]
+
+
+class _Slow:
+    """The real estimator, 30 ms slower: to make deadlines fail on purpose."""
+
+    def __init__(self, est):
+        self.est = est
+
+    def estimate(self, image, K):
+        time.sleep(0.03)
+        return self.est.estimate(image, K)
+
+
+def test_late_results_are_published_marked_and_stale_frames_dropped(target_model):
+    with Running(target_model, estimator_wrap=_Slow, budget_ms=10.0) as r:
+        r.client.send(header(1))
+        msg = r.client.next(b"pose")
+        assert msg["frame_id"] == 1 and msg["status"] == "ok" and msg["late"] and msg["verdict"] == "late"
+        assert msg["timings_ms"]["total"] > 10.0
+        ev = r.client.next(b"event", where=lambda m: m["name"] == "DEADLINE_MISS")
+        assert ev["id"] == 4 and ev["severity"] == "WARNING_HI" and "frame 1" in ev["text"]
+        r.client.send(header(2, deadline_ms=1e-6))  # older than its deadline as soon as it is dequeued
+        ev = r.client.next(b"event", where=lambda m: m["name"] == "FRAME_STALE")
+        assert "frame 2" in ev["text"]
+        r.client.send(header(3, deadline_ms=5000.0))
+        msg = r.client.next(b"pose")
+        assert msg["frame_id"] == 3 and not msg["late"] and msg["deadline_ms"] == 5000.0
+        h = r.client.next(b"health", where=lambda m: m["counters"]["frames_accepted"] == 2)
+        assert h["counters"]["frames_stale"] == 1 and h["deadline_misses"] == 1
+        assert h["stage_misses"]["total"] == 1 and h["stage_max_ms"]["total"] > 30.0
+
+
+def _serve(args: list[str]) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.Popen(
+        [sys.executable, "-m", "flightpose.service", *args],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
+
+
+def test_sigterm_drains_sends_final_health_and_exits_0(target_model):
+    proc = _serve(
+        [
+            "--model",
+            str(target_model),
+            "--frames",
+            "tcp://127.0.0.1:*",
+            "--out",
+            "tcp://127.0.0.1:*",
+            "--health-period",
+            "0.2",
+            "--max-seconds",
+            "50",
+        ]
+    )
+    try:
+        endpoints = None
+        end = time.monotonic() + 30
+        while endpoints is None and time.monotonic() < end:
+            line = proc.stderr.readline()
+            assert line, "the service exited before listening"
+            rec = json.loads(line)  # every stderr line is a JSON record
+            if rec["event"] == "ENDPOINTS":
+                endpoints = rec
+        client = Client(endpoints["frames"], endpoints["out"])
+        client.send(header(5))
+        assert client.next(b"pose")["frame_id"] == 5
+        proc.send_signal(signal.SIGTERM)
+        final = client.next(b"health", where=lambda m: m["final"])
+        assert final["state"] == "draining" and final["counters"]["frames_accepted"] == 1
+        assert proc.wait(timeout=TIMEOUT) == 0
+        rest = [json.loads(x) for x in proc.stderr.read().splitlines()]
+        assert {"SIGNAL", "SERVICE_STOPPING", "SERVICE_STOPPED"} <= {x["event"] for x in rest}
+        client.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.parametrize("kind", ["missing", "garbage"])
+def test_missing_or_invalid_model_fails_at_start_up_with_one_line(tmp_path, kind, capsys):
+    from flightpose.service import main
+
+    path = tmp_path / "cube.onnx"
+    if kind == "garbage":
+        path.write_bytes(b"not an onnx file")
+    assert main(["--model", str(path), "--frames", "tcp://127.0.0.1:*", "--out", "tcp://127.0.0.1:*"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1
+    rec = json.loads(lines[0])
+    assert rec["event"] == "MODEL_LOAD_FAILED" and str(path) in rec["text"]
+
+
+def test_health_command_prints_latest_health_or_fails_on_timeout(target_model, capsys):
+    from flightpose.health import main
+
+    with Running(target_model) as r:
+        assert main(["--connect", r.service.out_endpoint, "--timeout", "5"]) == 0
+        msg = json.loads(capsys.readouterr().out)
+        assert msg["model_sha256"] == r.model.sha256 and msg["protocol"] == 1
+    with zmq.Context() as ctx, ctx.socket(zmq.PUB) as silent:
+        port = silent.bind_to_random_port("tcp://127.0.0.1")
+        assert main(["--connect", f"tcp://127.0.0.1:{port}", "--timeout", "0.3"]) == 1
+    assert "no health message" in capsys.readouterr().err
+
+
+# A client written from docs/protocol.md alone: plain msgpack + pyzmq, run in its own interpreter
+# so that nothing of flightpose can be imported by accident. It reads the field tables of the doc and
+# checks that every message it receives has exactly the documented fields.
+DOC_CLIENT = r"""
+import re, sys, time, msgpack, numpy as np, zmq
+frames_ep, out_ep, doc_path = sys.argv[1:4]
+doc = open(doc_path, encoding="utf-8").read()
+fields = {}
+for name, body in re.findall(r"^### (\w+)\n(.*?)(?=^##)", doc, re.S | re.M):
+    fields[name] = {m for m in re.findall(r"^\| `(\w+)` \|", body, re.M)}
+ctx = zmq.Context()
+tx = ctx.socket(zmq.XPUB); tx.connect(frames_ep); assert tx.poll(10000); tx.recv()
+rx = ctx.socket(zmq.SUB); rx.setsockopt(zmq.SUBSCRIBE, b""); rx.connect(out_ep)
+seen = {}
+def pump(want, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not want(seen):
+        if rx.poll(100):
+            topic, body = rx.recv_multipart()
+            msg = msgpack.unpackb(body)
+            kind = {b"pose": "PoseMessage", b"event": "EventMessage", b"health": "HealthMessage"}[topic]
+            assert set(msg) == fields[kind], (kind, set(msg) ^ fields[kind])
+            if kind == "PoseMessage":
+                assert set(msg["timings_ms"]) == fields["StageTimes"]
+                kind += ":" + msg["status"]
+            if kind == "HealthMessage":
+                assert set(msg["latency_ms"]) == fields["LatencyStats"]
+                assert set(msg["stamp"]) == fields["Stamp"]
+            seen[kind] = msg
+pump(lambda s: "HealthMessage" in s)
+K = [[152.0, 0.0, 128.0], [0.0, 152.0, 128.0], [0.0, 0.0, 1.0]]
+t = time.time_ns()
+header = {"protocol": 1, "frame_id": 42, "stamp": {"sec": t // 10**9, "nanosec": t % 10**9, "base": "unix"},
+          "width": 256, "height": 256, "encoding": "mono8", "K": K}
+tx.send_multipart([b"frame", msgpack.packb(header), np.zeros((256, 256), np.uint8).tobytes()])
+pump(lambda s: "PoseMessage:ok" in s)
+tx.send_multipart([b"frame", msgpack.packb({**header, "frame_id": 43}), b"short"])
+pump(lambda s: "PoseMessage:rejected" in s and "EventMessage" in s)
+ok, bad = seen["PoseMessage:ok"], seen["PoseMessage:rejected"]
+assert ok["frame_id"] == 42 and ok["stamp"] == header["stamp"] and len(ok["quaternion"]) == 4
+assert len(ok["translation_m"]) == 3 and len(ok["covariance"]) == 36
+assert bad["frame_id"] == 43 and bad["reason"] == "payload_size"
+assert seen["EventMessage"]["severity"] in re.findall(r"\| \d+ \| `\w+` \| (\w+) \|", doc)
+assert not any(m.startswith("flightpose") for m in sys.modules)
+print("decoded", sorted(seen))
+"""
+
+
+def test_a_client_written_from_the_docs_decodes_every_message(target_model):
+    with Running(target_model) as r:
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                DOC_CLIENT,
+                r.service.frames_endpoint,
+                r.service.out_endpoint,
+                str(ROOT / "docs" / "protocol.md"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=40,
+            env=env,
+            cwd="/",
+        )
+        assert out.returncode == 0, out.stderr[-3000:]
+        assert "PoseMessage:ok" in out.stdout and "PoseMessage:rejected" in out.stdout
+
+
+@pytest.fixture(scope="module")
+def random_model(tmp_path_factory) -> Path:
+    onnx_export = pytest.importorskip("export.onnx_export")
+    return onnx_export.build_test_model(
+        tmp_path_factory.mktemp("models") / "random.onnx", input_size=(128, 128), seed=0
+    )
+
+
+def test_end_to_end_latency_is_within_25_percent_of_session_plus_fusion(random_model):
+    """Receipt → publication in the service vs the bare session + fusion, one run, 2 threads."""
+    from flightpose.fusion import fuse
+
+    n, warm = 70, 10
+    with Running(random_model, threads=2) as r:
+        est = r.service.estimator
+        K = scale_intrinsics(r.model.metadata.K_int, 2.0)
+        img = np.random.default_rng(3).integers(0, 255, (256, 256, 3), dtype=np.uint8)
+        internal, _ = est.warp(img, K)
+        inner, bare, stages = [], [], []
+        for fid in range(n):  # bare and served runs interleaved, so both see the same machine load
+            t0 = time.perf_counter()
+            preds = r.model.levels_for_class(r.model.run(internal), 0)
+            fuse(preds, est.keypoints, est.K_int, est.reference_sizes, est.config)
+            bare.append((time.perf_counter() - t0) * 1e3)
+            r.client.send(header(fid, K=K.tolist()), img)
+            msg = r.client.next(b"pose")
+            assert msg["frame_id"] == fid and msg["status"] != "rejected"
+            inner.append(msg["timings_ms"]["session"] + msg["timings_ms"]["fusion"])
+            stages.append(msg["timings_ms"])
+            end = time.monotonic() + TIMEOUT  # the service stamps publication after send returns: let it,
+            while len(r.service.latencies) <= fid and time.monotonic() < end:  # before the next bare run
+                time.sleep(0.0005)
+        e2e_all = np.asarray(r.service.latencies)[warm:]  # receipt → after the pose is sent, per frame
+    e2e, bare_p50, in_service = (float(np.median(x)) for x in (e2e_all, bare[warm:], inner[warm:]))
+    # the service's own cost per frame (receive, hand-over, parse, decode, message, publish): paired per
+    # frame, so that load from other processes on the machine cancels out
+    own = float(
+        np.median(
+            [
+                e - (t["warp"] + t["session"] + t["fusion"])
+                for e, t in zip(e2e_all, stages[warm:], strict=True)
+            ]
+        )
+    )
+    warp = float(np.median([t["warp"] for t in stages[warm:]]))
+    print(
+        f"\nlatency p50 over {n - warm} frames, 2 threads: end-to-end {e2e:.3f} ms (p90 "
+        f"{np.percentile(e2e_all, 90):.3f}); session+fusion in service {in_service:.3f} ms; "
+        f"bare session+fusion "
+        f"{bare_p50:.3f} ms; ratio e2e/bare {e2e / bare_p50:.3f}; service's own overhead {own:.3f} ms "
+        f"({own / bare_p50:.1%}), warp {warp:.3f} ms; stage p50 ms "
+        + ", ".join(f"{k} {np.median([t[k] for t in stages[warm:]]):.3f}" for k in stages[0])
+    )
+    assert own <= 0.25 * bare_p50, (own, bare_p50)
+    assert e2e <= 1.5 * bare_p50, (e2e, bare_p50)  # the warp stage included

@@ -1,0 +1,49 @@
+"""sim_link.scene: pose statistics of the sampler (no rendering), eclipse handling, the approach script."""
+
+import numpy as np
+
+from flightpose.camera import intrinsics_from_fov
+from sim_link.scene import SceneConfig, SceneSampler, approach_sequence, in_earth_shadow, render_frame
+
+D = SceneConfig().diameter_mm
+
+
+def test_depths_of_1000_frames_cover_1d_to_10d():
+    sampler = SceneSampler(SceneConfig(), seed=0)
+    z = np.array([t[2] for i in range(10) for _, t in sampler.poses(100, 0, i)])
+    assert len(z) == 1000
+    assert z.min() >= 1.0 * D - 1e-6 and z.max() <= 10.0 * D + 1e-6
+    tenths = np.histogram(z / D, bins=10, range=(1, 10))[0]
+    assert tenths.min() > 0, tenths
+
+
+def test_motion_is_smooth_and_attitudes_spread():
+    sampler = SceneSampler(SceneConfig(), seed=1)
+    for i in range(8):
+        poses = sampler.poses(30, 0, i)
+        for (Ra, ta), (Rb, tb) in zip(poses, poses[1:], strict=False):
+            angle = np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1)))
+            assert angle < 5.0
+            assert np.linalg.norm(tb - ta) < 0.1 * ta[2]
+    # Uniform on SO(3): the mean rotation matrix of many sequences' first frames is near zero.
+    Rs = [sampler.poses(1, 1, i)[0][0] for i in range(60)]
+    assert np.abs(np.mean(Rs, axis=0)).max() < 0.3
+
+
+def test_frames_in_earth_shadow_are_dropped():
+    assert in_earth_shadow(np.array([0, 0, 7000.0]), np.array([0, 0, 1.0]))       # the Sun behind the Earth
+    assert not in_earth_shadow(np.array([0, 0, 7000.0]), np.array([0, 0, -1.0]))  # the Sun behind us
+    for s in SceneSampler(SceneConfig(), seed=2).sequence(50, 0, 0):
+        assert not in_earth_shadow(s.earth_center_cam_km, s.sun_dir_cam)
+
+
+def test_approach_goes_from_10d_to_1d_and_renders():
+    cfg = SceneConfig().with_size(128)
+    states = approach_sequence(12, seed=3, config=cfg)
+    z = np.array([s.t_mm[2] for s in states])
+    np.testing.assert_allclose([z[0], z[-1]], [10 * D, 1 * D])
+    assert np.all(np.diff(z) < 0)
+    image, mask, R, t, K = render_frame(states[-1], cfg)
+    assert image.shape == (128, 128, 3) and image.dtype == np.uint8 and mask.shape == (128, 128)
+    np.testing.assert_allclose(K, intrinsics_from_fov(128, 128, 100.0))
+    assert mask.sum() > 0 and image[mask].mean() > image[~mask].mean()

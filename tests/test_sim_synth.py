@@ -1,0 +1,100 @@
+"""sim_link.synth: a generated tree is a BOP dataset the runtime reads; deterministic; resumable."""
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from flightpose.bop import BopDataset
+from flightpose.camera import intrinsics_from_fov, project
+from sim_link.synth import SynthConfigError, generate, main, write_preview
+from tests.test_sim_render import projected_silhouette
+
+ARGS = dict(train_scenes=2, test_scenes=1, val_scenes=1, frames=4, size=96, seed=7, progress=False)
+
+
+def _digest(root):
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth") / "set"
+    generate(root, workers=1, **ARGS)
+    return root
+
+
+def test_bop_reader_loads_the_tree(tree):
+    ds = BopDataset(tree)
+    for split, n in (("training", 8), ("validation", 4), ("testing", 4)):
+        records = ds.split(split)
+        assert len(records) == n
+        assert records[0].image_path.as_posix().endswith(f"{split}/seq_000000/000000/rgb/000000.jpg")
+    assert (tree / "training.txt").read_text().splitlines()[0] == "training/seq_000000/000000/rgb/000000.jpg"
+    mesh = ds.load_mesh(1)
+    assert abs(ds.diameter(1) - 178.46) < 0.1
+    d = ds.diameter(1)
+    K = intrinsics_from_fov(96, 96, 100.0)
+    checked = 0
+    for r in ds.split("training") + ds.split("testing"):
+        np.testing.assert_allclose(r.K, K)
+        assert 1.0 * d - 1e-6 <= r.depth_mm <= 10.0 * d + 1e-6
+        mask = r.load_mask()
+        ref = projected_silhouette(mesh.vertices, mesh.faces, r.R, r.t_mm, r.K, 96, 96)
+        uv = project(ds.bbox_corners()[0], r.R, r.t_mm, r.K)
+        ys, xs = np.nonzero(mask)
+        assert len(xs) == r.visib.px_count_visib > 0
+        # The mask lies inside the projected box corners.
+        assert (xs + 0.5 >= uv[:, 0].min()).all() and (xs + 0.5 <= uv[:, 0].max()).all()
+        assert (ys + 0.5 >= uv[:, 1].min()).all() and (ys + 0.5 <= uv[:, 1].max()).all()
+        x, y, w, h = r.visib.bbox_visib
+        assert (x, y, x + w - 1, y + h - 1) == (xs.min(), ys.min(), xs.max(), ys.max())
+        truncated = uv[:, 0].min() < 0 or uv[:, 1].min() < 0 or uv[:, 0].max() > 96 or uv[:, 1].max() > 96
+        if not truncated:
+            assert (mask & ref).sum() / (mask | ref).sum() >= 0.98
+            checked += 1
+    assert checked >= 4
+    gt = json.loads((tree / "training/seq_000001/000000/scene_gt.json").read_text())
+    assert sorted(gt, key=int) == ["0", "1", "2", "3"] and gt["0"][0]["obj_id"] == 1
+
+
+def test_same_seed_same_files_whatever_the_workers(tree, tmp_path):
+    other = tmp_path / "set"
+    generate(other, workers=2, **ARGS)
+    assert _digest(other) == _digest(tree)
+    images = [p for p in _digest(tree) if p.endswith(".jpg")]
+    assert len(images) == 16
+
+
+def test_interrupted_run_resumes(tree, tmp_path):
+    part = tmp_path / "set"
+    generate(part, workers=1, **ARGS)
+    seq0 = part / "training/seq_000000/000000"
+    seq1 = part / "training/seq_000001/000000"
+    untouched = (seq0 / "rgb/000000.jpg").stat().st_mtime_ns
+    # What a kill mid-sequence leaves: no marker, a truncated image, a temp file, no scene json.
+    (part / ".synth/done/training_seq_000001").unlink()
+    (seq1 / "rgb/000002.jpg").write_bytes(b"\xff\xd8 truncated")
+    (seq1 / "rgb/.000003.jpg.tmp").write_bytes(b"partial")
+    (seq1 / "scene_gt.json").unlink()
+    (part / "testing.txt").unlink()
+    summary = generate(part, workers=1, **ARGS)
+    assert summary["rendered"] == 1 and summary["skipped"] == 3
+    assert _digest(part) == _digest(tree)
+    assert (seq0 / "rgb/000000.jpg").stat().st_mtime_ns == untouched
+
+
+def test_resume_with_other_content_is_refused(tree):
+    with pytest.raises(SynthConfigError, match="seed"):
+        generate(tree, **{**ARGS, "seed": 8})
+
+
+def test_cli_and_preview(tmp_path):
+    assert main(["--out", str(tmp_path / "cli"), "--train-scenes", "1", "--frames", "2", "--size", "64",
+                 "--workers", "1", "--no-progress"]) == 0
+    assert len(BopDataset(tmp_path / "cli").split("training")) == 2
+    import cv2
+    sheet = cv2.imread(str(write_preview(tmp_path / "sheet.png", size=64, tile=32)))
+    assert sheet.shape == (128, 128, 3) and sheet.mean() > 1
