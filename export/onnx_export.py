@@ -81,7 +81,7 @@ def parity_check(
     corner_tol: float = CORNER_TOLERANCE_PX,
     score_tol: float = SCORE_TOLERANCE,
 ) -> dict:
-    """Run onnxruntime and torch (float64 reference off the same weights) on ``images`` (N, H, W, 3)
+    """Run onnxruntime and torch (the same DeployModel, float32) on ``images`` (N, H, W, 3)
     uint8; raise ExportError if corners differ by more than ``corner_tol`` px or probabilities by more
     than ``score_tol``. Returns the worst differences."""
     import onnxruntime as ort

@@ -55,6 +55,7 @@ class TrainConfig:
     reg_weight: float = 0.1
     smooth_l1_beta: float = 0.02
     # optimiser and schedule
+    optimizer: str = "sgd"  # "sgd" (paper: Nesterov) or "adamw" (from-scratch training on a small budget)
     lr: float = 0.01  # for a batch of 8; scaled linearly with batch_size
     momentum: float = 0.9
     nesterov: bool = True
@@ -268,13 +269,18 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- model and optimiser --------------------------------------------------------------------
     net = build_model(cfg, len(objects)).to(device)
-    optimizer = torch.optim.SGD(
-        net.parameters(),
-        lr=learning_rate(cfg, 0),
-        momentum=cfg.momentum,
-        nesterov=cfg.nesterov,
-        weight_decay=cfg.weight_decay,
-    )
+    if cfg.optimizer == "sgd":
+        optimizer = torch.optim.SGD(
+            net.parameters(),
+            lr=learning_rate(cfg, 0),
+            momentum=cfg.momentum,
+            nesterov=cfg.nesterov,
+            weight_decay=cfg.weight_decay,
+        )
+    elif cfg.optimizer == "adamw":
+        optimizer = torch.optim.AdamW(net.parameters(), lr=learning_rate(cfg, 0), weight_decay=cfg.weight_decay)
+    else:
+        raise ValueError(f"optimizer: expected 'sgd' or 'adamw', found {cfg.optimizer!r}")
     start = 0
     ckpt_path = out / "ckpt.pt"
     if args.resume:

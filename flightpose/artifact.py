@@ -110,8 +110,10 @@ class ArtifactMetadata(BaseModel):
     def _levels_agree(self):
         n = len(self.levels)
         if n == 0 or len(self.strides) != n or len(self.reference_sizes) != n:
-            raise ValueError(f"levels, strides and reference_sizes must have the same non-zero length, found "
-                             f"{n}, {len(self.strides)}, {len(self.reference_sizes)}")
+            raise ValueError(
+                f"levels, strides and reference_sizes must have the same non-zero length, found "
+                f"{n}, {len(self.strides)}, {len(self.reference_sizes)}"
+            )
         if not self.class_names:
             raise ValueError("class_names: expected at least one class")
         return self
@@ -152,5 +154,6 @@ class ArtifactMetadata(BaseModel):
         except ValidationError as exc:
             err = exc.errors()[0]
             key = str(err["loc"][0]) if err["loc"] else "?"
-            raise MetadataError(key, f"is malformed: {err['msg']} (found {str(err.get('input'))[:80]})",
-                                source) from None
+            raise MetadataError(
+                key, f"is malformed: {err['msg']} (found {str(err.get('input'))[:80]})", source
+            ) from None

@@ -63,17 +63,29 @@ def invert_affine(M: np.ndarray) -> np.ndarray:
     return cv2.invertAffineTransform(np.asarray(M, dtype=np.float64))
 
 
-def warp_image(image: np.ndarray, M: np.ndarray, size_wh: tuple[int, int],
-               border_value: int = BORDER_GRAY, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+def warp_image(
+    image: np.ndarray,
+    M: np.ndarray,
+    size_wh: tuple[int, int],
+    border_value: int = BORDER_GRAY,
+    interpolation: int = cv2.INTER_LINEAR,
+) -> np.ndarray:
     """Warp ``image`` by the 2×3 affine ``M`` into an image of ``size_wh`` (bilinear, gray border)."""
     channels = 1 if image.ndim == 2 else image.shape[2]
     border = (border_value,) * channels if channels > 1 else border_value
-    return cv2.warpAffine(image, np.asarray(M, dtype=np.float64), tuple(int(v) for v in size_wh),
-                          flags=interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+    return cv2.warpAffine(
+        image,
+        np.asarray(M, dtype=np.float64),
+        tuple(int(v) for v in size_wh),
+        flags=interpolation,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=border,
+    )
 
 
-def warp_to_internal(image: np.ndarray, K: np.ndarray, K_int: np.ndarray,
-                     size_wh: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def warp_to_internal(
+    image: np.ndarray, K: np.ndarray, K_int: np.ndarray, size_wh: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
     """Warp a sensor image to the internal camera; returns the warped image and its affine M."""
     M = internal_warp(K, K_int)
     return warp_image(image, M, size_wh), M

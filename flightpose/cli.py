@@ -21,6 +21,7 @@ VERBS: dict[str, tuple[str, str, str | None, str]] = {
     "record": ("sim_link.recording", "record_main", "hil", "record a live frame stream to MCAP"),
     "bop2mcap": ("sim_link.recording", "bop_main", "hil", "turn a BOP split into an MCAP recording"),
     "replay": ("sim_link.replay", "main", "hil", "replay a recording into the service and report"),
+    "camera": ("sim_link.camera_link", "main", None, "publish frames as a flight camera (live render or recording)"),
 }
 
 _EXTRA_PACKAGES = {"train": ("torch", "tqdm"), "hil": ("mcap",)}
@@ -50,8 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     if extra:
         for package in _EXTRA_PACKAGES[extra]:
             if importlib.util.find_spec(package) is None:
-                print(f"flightpose {verb}: needs the '{extra}' extra ({package} is missing): "
-                      f"pip install 'flightpose[{extra}]'", file=sys.stderr)
+                print(
+                    f"flightpose {verb}: needs the '{extra}' extra ({package} is missing): "
+                    f"pip install 'flightpose[{extra}]'",
+                    file=sys.stderr,
+                )
                 return 2
     func = getattr(importlib.import_module(module_name), func_name)
     try:

@@ -51,7 +51,7 @@ def _progress(iterable, total: int, enabled: bool):
     return tqdm(iterable, total=total, desc="eval", file=sys.stderr, leave=False)
 
 
-def _frame_errors(R, t, rec, pts) -> dict[str, float | None]:
+def frame_errors(R, t, rec, pts) -> dict[str, float | None]:
     if R is None:
         return dict(add_mm=None, adi_mm=None, rep_px=None, rot_deg=None, trans_mm=None, e_q=None, e_t=None)
     e_q, e_t = metrics.speed_errors(matrix_to_quaternion(R), t, matrix_to_quaternion(rec.R), rec.t_mm)
@@ -198,7 +198,7 @@ def evaluate(
                 **base,
                 "status": estimate.status,
                 "score": float(estimate.score),
-                **_frame_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
+                **frame_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
             }
         )
         for name, est_k in zip(md.levels, singles, strict=False):
@@ -206,7 +206,7 @@ def evaluate(
                 {
                     **base,
                     "status": est_k.status,
-                    **_frame_errors(est_k.R if est_k.ok else None, est_k.t if est_k.ok else None, rec, pts),
+                    **frame_errors(est_k.R if est_k.ok else None, est_k.t if est_k.ok else None, rec, pts),
                 }
             )
     elapsed = time.perf_counter() - started

@@ -87,8 +87,9 @@ class PoseEstimate:
         return matrix_to_quaternion(self.R) if self.ok else np.full(4, np.nan)
 
 
-def select_cells(levels: Sequence[LevelPrediction], reference_sizes: Sequence[float],
-                 config: FusionConfig) -> tuple[list[np.ndarray], float, float]:
+def select_cells(
+    levels: Sequence[LevelPrediction], reference_sizes: Sequence[float], config: FusionConfig
+) -> tuple[list[np.ndarray], float, float]:
     """Steps 1–3: the indices of the cells kept per level, the size estimate S and the best score."""
     tau = config.objectness_threshold
     best_score, best_level, best_cell = -1.0, -1, -1
@@ -117,8 +118,9 @@ def select_cells(levels: Sequence[LevelPrediction], reference_sizes: Sequence[fl
     return kept, size, best_score
 
 
-def pose_covariance(keypoints: np.ndarray, image_points: np.ndarray, R: np.ndarray, t: np.ndarray,
-                    K: np.ndarray) -> tuple[np.ndarray, float]:
+def pose_covariance(
+    keypoints: np.ndarray, image_points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray
+) -> tuple[np.ndarray, float]:
     """Covariance of (δθ, δt) from the Gauss-Newton normal matrix: ``Σ = σ² (JᵀJ)⁻¹``.
 
     ``σ² = Σ r² / (2n − 6)`` is the residual variance per image coordinate; ``J`` is the Jacobian of
@@ -132,13 +134,13 @@ def pose_covariance(keypoints: np.ndarray, image_points: np.ndarray, R: np.ndarr
     proj = np.stack([fx * X[:, 0] / Z + K[0, 2], fy * X[:, 1] / Z + K[1, 2]], axis=1)
     residuals = image_points - proj
     n = len(keypoints)
-    rms = float(np.sqrt(np.mean(np.sum(residuals ** 2, axis=1))))
+    rms = float(np.sqrt(np.mean(np.sum(residuals**2, axis=1))))
     # d(u,v)/dX, (n, 2, 3)
     dpi = np.zeros((n, 2, 3))
     dpi[:, 0, 0] = fx / Z
-    dpi[:, 0, 2] = -fx * X[:, 0] / Z ** 2
+    dpi[:, 0, 2] = -fx * X[:, 0] / Z**2
     dpi[:, 1, 1] = fy / Z
-    dpi[:, 1, 2] = -fy * X[:, 1] / Z ** 2
+    dpi[:, 1, 2] = -fy * X[:, 1] / Z**2
     # dX/dδθ = −[P]×, dX/dδt = I
     skew = np.zeros((n, 3, 3))
     skew[:, 0, 1], skew[:, 0, 2] = -P[:, 2], P[:, 1]
@@ -146,7 +148,7 @@ def pose_covariance(keypoints: np.ndarray, image_points: np.ndarray, R: np.ndarr
     skew[:, 2, 0], skew[:, 2, 1] = -P[:, 1], P[:, 0]
     J = np.concatenate([dpi @ -skew, dpi], axis=2).reshape(2 * n, 6)
     dof = max(2 * n - 6, 1)
-    sigma2 = float(np.sum(residuals ** 2)) / dof
+    sigma2 = float(np.sum(residuals**2)) / dof
     try:
         cov = sigma2 * np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
@@ -154,21 +156,31 @@ def pose_covariance(keypoints: np.ndarray, image_points: np.ndarray, R: np.ndarr
     return 0.5 * (cov + cov.T), rms
 
 
-def fuse(levels: Sequence[LevelPrediction], keypoints: np.ndarray, K_int: np.ndarray,
-         reference_sizes: Sequence[float], config: FusionConfig = FusionConfig()) -> PoseEstimate:
+def fuse(
+    levels: Sequence[LevelPrediction],
+    keypoints: np.ndarray,
+    K_int: np.ndarray,
+    reference_sizes: Sequence[float],
+    config: FusionConfig = FusionConfig(),
+) -> PoseEstimate:
     """Fuse per-level corner predictions into one pose in the internal camera (steps 1–5)."""
     if len(levels) != len(reference_sizes):
-        raise ValueError(f"levels: expected {len(reference_sizes)} (one per reference size), found {len(levels)}")
+        raise ValueError(
+            f"levels: expected {len(reference_sizes)} (one per reference size), found {len(levels)}"
+        )
     kept, size, best = select_cells(levels, reference_sizes, config)
     cells = tuple(int(len(c)) for c in kept)
     if best <= 0.0:
         return PoseEstimate(status="no_target", cells_per_level=cells)
     keypoints = np.asarray(keypoints, dtype=np.float64)
     image_points = np.concatenate(
-        [levels[k].corners[idx].reshape(-1, 2) for k, idx in enumerate(kept) if len(idx)]).astype(np.float64)
+        [levels[k].corners[idx].reshape(-1, 2) for k, idx in enumerate(kept) if len(idx)]
+    ).astype(np.float64)
     object_points = np.tile(keypoints, (len(image_points) // 8, 1))
     n = len(image_points)
-    common = dict(status="pnp_failed", score=best, correspondences=n, cells_per_level=cells, object_size_px=size)
+    common = dict(
+        status="pnp_failed", score=best, correspondences=n, cells_per_level=cells, object_size_px=size
+    )
     if not np.all(np.isfinite(image_points)):
         return PoseEstimate(**common)
     K_int = np.asarray(K_int, dtype=np.float64)
@@ -184,17 +196,28 @@ def fuse(levels: Sequence[LevelPrediction], keypoints: np.ndarray, K_int: np.nda
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))) or t[2] <= 0:
         return PoseEstimate(**common)
     cov, rms = pose_covariance(object_points[inl], image_points[inl], R, t, K_int)
-    return PoseEstimate(status="ok", R=R, t=t, score=best, inliers=int(len(inl)), correspondences=n,
-                        reprojection_rms_px=rms, cells_per_level=cells, object_size_px=size, covariance=cov)
+    return PoseEstimate(
+        status="ok",
+        R=R,
+        t=t,
+        score=best,
+        inliers=int(len(inl)),
+        correspondences=n,
+        reprojection_rms_px=rms,
+        cells_per_level=cells,
+        object_size_px=size,
+        covariance=cov,
+    )
 
 
 def _inliers(object_points, image_points, K, rvec, tvec, threshold):
     proj = cv2.projectPoints(object_points, rvec, tvec, K, None)[0].reshape(-1, 2)
-    return np.flatnonzero(np.sum((proj - image_points) ** 2, axis=1) < threshold ** 2)
+    return np.flatnonzero(np.sum((proj - image_points) ** 2, axis=1) < threshold**2)
 
 
-def _robust_pnp(object_points: np.ndarray, image_points: np.ndarray, K: np.ndarray,
-                config: FusionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def _robust_pnp(
+    object_points: np.ndarray, image_points: np.ndarray, K: np.ndarray, config: FusionConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """RANSAC-PnP over all correspondences, with each cell's own 8-point pose as extra hypotheses.
 
     The paper runs cv2.solvePnPRansac alone. Its minimal samples are drawn from correspondences
@@ -208,8 +231,15 @@ def _robust_pnp(object_points: np.ndarray, image_points: np.ndarray, K: np.ndarr
     candidates = []
     try:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            object_points, image_points, K, None, flags=flag, reprojectionError=config.ransac_threshold_px,
-            iterationsCount=config.ransac_iterations, confidence=config.ransac_confidence)
+            object_points,
+            image_points,
+            K,
+            None,
+            flags=flag,
+            reprojectionError=config.ransac_threshold_px,
+            iterationsCount=config.ransac_iterations,
+            confidence=config.ransac_confidence,
+        )
         if ok and inl is not None:
             candidates.append((rvec, tvec))
     except cv2.error:
@@ -236,8 +266,9 @@ def _robust_pnp(object_points: np.ndarray, image_points: np.ndarray, K: np.ndarr
     return best[0], best[1], best_inl
 
 
-def to_sensor(estimate: PoseEstimate, M: np.ndarray, K_int: np.ndarray, K_sensor: np.ndarray,
-              keypoints: np.ndarray) -> PoseEstimate:
+def to_sensor(
+    estimate: PoseEstimate, M: np.ndarray, K_int: np.ndarray, K_sensor: np.ndarray, keypoints: np.ndarray
+) -> PoseEstimate:
     """Map a pose found in the internal camera back to the sensor camera.
 
     When ``M`` is the internal warp ``(K_int·K⁻¹)[:2]`` every pixel keeps its viewing ray, so the pose
@@ -256,8 +287,16 @@ def to_sensor(estimate: PoseEstimate, M: np.ndarray, K_int: np.ndarray, K_sensor
     internal_px = project(keypoints, estimate.R, estimate.t, K_int)
     sensor_px = warp_points(internal_px, invert_affine(M))
     rvec0 = cv2.Rodrigues(estimate.R)[0]
-    ok, rvec, tvec = cv2.solvePnP(keypoints, sensor_px, K_sensor, None, rvec0, estimate.t.reshape(3, 1).copy(),
-                                  useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    ok, rvec, tvec = cv2.solvePnP(
+        keypoints,
+        sensor_px,
+        K_sensor,
+        None,
+        rvec0,
+        estimate.t.reshape(3, 1).copy(),
+        useExtrinsicGuess=True,
+        flags=cv2.SOLVEPNP_ITERATIVE,
+    )
     if not ok:
         return _replace(estimate, status="pnp_failed")
     R, t = rodrigues_to_matrix(rvec), tvec.ravel()

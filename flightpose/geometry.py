@@ -47,11 +47,13 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     """Quaternion (w, x, y, z), normalised here, → rotation matrix."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def rodrigues_to_matrix(rvec: np.ndarray) -> np.ndarray:
@@ -64,10 +66,14 @@ def matrix_to_rodrigues(R: np.ndarray) -> np.ndarray:
     return cv2.Rodrigues(np.asarray(R, dtype=np.float64))[0].ravel()
 
 
-def compose(R_a: np.ndarray, t_a: np.ndarray, R_b: np.ndarray, t_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def compose(
+    R_a: np.ndarray, t_a: np.ndarray, R_b: np.ndarray, t_b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """The pose a∘b: first b, then a (``X ↦ R_a (R_b X + t_b) + t_a``)."""
     R_a, R_b = np.asarray(R_a, dtype=np.float64), np.asarray(R_b, dtype=np.float64)
-    return R_a @ R_b, R_a @ np.asarray(t_b, dtype=np.float64).ravel() + np.asarray(t_a, dtype=np.float64).ravel()
+    return R_a @ R_b, R_a @ np.asarray(t_b, dtype=np.float64).ravel() + np.asarray(
+        t_a, dtype=np.float64
+    ).ravel()
 
 
 def invert(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -69,15 +69,20 @@ class FlightModel:
             raise ModelError(f"{self.path}: model file not found")
         self.sha256 = file_sha256(self.path)
         try:
-            self.session = ort.InferenceSession(str(self.path), sess_options=session_options(threads),
-                                                providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(
+                str(self.path), sess_options=session_options(threads), providers=["CPUExecutionProvider"]
+            )
         except Exception as exc:  # onnxruntime raises several unrelated types
-            raise ModelError(f"{self.path}: not a loadable ONNX model ({str(exc).splitlines()[0][:200]})") from None
+            raise ModelError(
+                f"{self.path}: not a loadable ONNX model ({str(exc).splitlines()[0][:200]})"
+            ) from None
         props = self.session.get_modelmeta().custom_metadata_map
         self.metadata = ArtifactMetadata.from_props(props, source=str(self.path))
         self.threads = threads
         self._check_io()
-        self._outputs = [name for lv in self.metadata.levels for name in (score_output(lv), corner_output(lv))]
+        self._outputs = [
+            name for lv in self.metadata.levels for name in (score_output(lv), corner_output(lv))
+        ]
         w, h = self.metadata.input_size
         blank = np.full((1, h, w, 3), 128, dtype=np.uint8)
         for _ in range(warmup):  # first runs allocate the arena and pick kernels
@@ -87,11 +92,14 @@ class FlightModel:
         inputs = self.session.get_inputs()
         w, h = self.metadata.input_size
         if len(inputs) != 1 or inputs[0].name != INPUT_NAME:
-            raise ModelError(f"{self.path}: expected one input named '{INPUT_NAME}', found "
-                             f"{[i.name for i in inputs]}")
+            raise ModelError(
+                f"{self.path}: expected one input named '{INPUT_NAME}', found {[i.name for i in inputs]}"
+            )
         if inputs[0].type != "tensor(uint8)" or list(inputs[0].shape) != [1, h, w, 3]:
-            raise ModelError(f"{self.path}: input '{INPUT_NAME}': expected uint8 [1, {h}, {w}, 3], found "
-                             f"{inputs[0].type} {inputs[0].shape}")
+            raise ModelError(
+                f"{self.path}: input '{INPUT_NAME}': expected uint8 [1, {h}, {w}, 3], found "
+                f"{inputs[0].type} {inputs[0].shape}"
+            )
         names = {o.name for o in self.session.get_outputs()}
         for lv in self.metadata.levels:
             for name in (score_output(lv), corner_output(lv)):
@@ -106,10 +114,13 @@ class FlightModel:
         """Run the network on one internal-camera BGR image (H, W, 3) uint8."""
         w, h = self.metadata.input_size
         if image_internal.shape != (h, w, 3) or image_internal.dtype != np.uint8:
-            raise ValueError(f"image: expected uint8 ({h}, {w}, 3), found {image_internal.dtype} "
-                             f"{image_internal.shape}")
+            raise ValueError(
+                f"image: expected uint8 ({h}, {w}, 3), found {image_internal.dtype} {image_internal.shape}"
+            )
         out = self.session.run(self._outputs, {INPUT_NAME: image_internal[None]})
-        return [LevelOutput(lv, out[2 * k][0], out[2 * k + 1][0]) for k, lv in enumerate(self.metadata.levels)]
+        return [
+            LevelOutput(lv, out[2 * k][0], out[2 * k + 1][0]) for k, lv in enumerate(self.metadata.levels)
+        ]
 
     @staticmethod
     def levels_for_class(outputs: list[LevelOutput], c: int = 0) -> list[LevelPrediction]:
@@ -141,8 +152,12 @@ def model_card(model: FlightModel) -> str:
 
 
 def info_main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="flightpose info", description="Print the model card of an artifact.")
-    parser.add_argument("model", nargs="?", default="models/cube.onnx", help="ONNX artifact (default: %(default)s)")
+    parser = argparse.ArgumentParser(
+        prog="flightpose info", description="Print the model card of an artifact."
+    )
+    parser.add_argument(
+        "model", nargs="?", default="models/cube.onnx", help="ONNX artifact (default: %(default)s)"
+    )
     parser.add_argument("--json", action="store_true", help="print the metadata as JSON")
     args = parser.parse_args(argv)
     try:

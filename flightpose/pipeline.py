@@ -34,8 +34,9 @@ class Estimator:
     def __init__(self, model: FlightModel, fusion_config: FusionConfig | None = None, class_index: int = 0):
         self.model = model
         m = model.metadata
-        self.config = fusion_config or FusionConfig(objectness_threshold=m.fusion.objectness_threshold,
-                                                    alpha=m.fusion.alpha, lam=m.fusion.lam)
+        self.config = fusion_config or FusionConfig(
+            objectness_threshold=m.fusion.objectness_threshold, alpha=m.fusion.alpha, lam=m.fusion.lam
+        )
         self.K_int = m.K_int
         self.keypoints = m.keypoints
         self.reference_sizes = tuple(m.reference_sizes)
@@ -53,8 +54,9 @@ class Estimator:
             image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
         return warp_image(image, M, self.model.input_size), M
 
-    def estimate(self, image: np.ndarray, K_sensor: np.ndarray, levels: list[int] | None = None
-                 ) -> tuple[PoseEstimate, StageTimes]:
+    def estimate(
+        self, image: np.ndarray, K_sensor: np.ndarray, levels: list[int] | None = None
+    ) -> tuple[PoseEstimate, StageTimes]:
         """Pose of the target in the sensor camera for one BGR (or mono) image and its intrinsics.
 
         ``levels`` restricts fusion to those pyramid levels (the paper's per-level ablation): the
@@ -71,7 +73,9 @@ class Estimator:
         if levels is not None:
             preds, refs = [preds[k] for k in levels], [refs[k] for k in levels]
         est = fuse(preds, self.keypoints, self.K_int, refs, self.config)
-        est = to_sensor(est, M, self.K_int, np.asarray(K_sensor, dtype=np.float64).reshape(3, 3), self.keypoints)
+        est = to_sensor(
+            est, M, self.K_int, np.asarray(K_sensor, dtype=np.float64).reshape(3, 3), self.keypoints
+        )
         t3 = time.perf_counter()
         times.warp, times.session, times.fusion = t1 - t0, t2 - t1, t3 - t2
         return est, times

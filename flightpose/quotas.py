@@ -7,8 +7,9 @@ from collections.abc import Sequence
 import numpy as np
 
 
-def level_quotas(size: float, reference_sizes: Sequence[float], alpha: float = 10.0,
-                 lam: float = 1.0) -> np.ndarray:
+def level_quotas(
+    size: float, reference_sizes: Sequence[float], alpha: float = 10.0, lam: float = 1.0
+) -> np.ndarray:
     """Cells per pyramid level for an object of 2D size ``size`` (pixels): paper eq. 1–2.
 
     ``Δ_k = |log2(S / s_k)|``, ``N_k = round(α · exp(−λ Δ_k²) / Σ_j exp(−λ Δ_j²))``. With α = 10,
@@ -20,7 +21,7 @@ def level_quotas(size: float, reference_sizes: Sequence[float], alpha: float = 1
         raise ValueError(f"reference_sizes: expected positive sizes, found {list(reference_sizes)}")
     size = max(float(size), 1e-6)
     delta = np.abs(np.log2(size / s))
-    logits = -lam * delta ** 2
+    logits = -lam * delta**2
     w = np.exp(logits - logits.max())  # stable for large λ
     # round half away from zero, as the authors' code does with Python round on positives
     return np.floor(alpha * w / w.sum() + 0.5).astype(np.int64)

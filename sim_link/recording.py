@@ -59,15 +59,25 @@ class Truth:
     gt_index: int = 0
 
     def to_map(self) -> dict[str, Any]:
-        return {"R": np.asarray(self.R, np.float64).tolist(), "t_mm": np.asarray(self.t_mm, np.float64).tolist(),
-                "obj_id": int(self.obj_id), "source": self.source, "gt_index": int(self.gt_index)}
+        return {
+            "R": np.asarray(self.R, np.float64).tolist(),
+            "t_mm": np.asarray(self.t_mm, np.float64).tolist(),
+            "obj_id": int(self.obj_id),
+            "source": self.source,
+            "gt_index": int(self.gt_index),
+        }
 
     @classmethod
     def from_map(cls, m: dict[str, Any] | None) -> Truth | None:
         if m is None:
             return None
-        return cls(np.asarray(m["R"], np.float64).reshape(3, 3), np.asarray(m["t_mm"], np.float64).reshape(3),
-                   int(m.get("obj_id", 1)), str(m.get("source", "")), int(m.get("gt_index", 0)))
+        return cls(
+            np.asarray(m["R"], np.float64).reshape(3, 3),
+            np.asarray(m["t_mm"], np.float64).reshape(3),
+            int(m.get("obj_id", 1)),
+            str(m.get("source", "")),
+            int(m.get("gt_index", 0)),
+        )
 
 
 @dataclass(frozen=True)
@@ -102,13 +112,25 @@ class Target:
 
     def to_bytes(self) -> bytes:
         v = np.ascontiguousarray(self.vertices_mm, dtype="<f8")
-        return msgpack.packb({"name": self.name, "obj_id": self.obj_id, "diameter_mm": float(self.diameter_mm),
-                              "n_vertices": len(v), "vertices_mm_f64le": v.tobytes()}, use_bin_type=True)
+        return msgpack.packb(
+            {
+                "name": self.name,
+                "obj_id": self.obj_id,
+                "diameter_mm": float(self.diameter_mm),
+                "n_vertices": len(v),
+                "vertices_mm_f64le": v.tobytes(),
+            },
+            use_bin_type=True,
+        )
 
     @classmethod
     def from_bytes(cls, data: bytes) -> Target:
         m = msgpack.unpackb(data, raw=False)
-        v = np.frombuffer(m["vertices_mm_f64le"], dtype="<f8").reshape(int(m["n_vertices"]), 3).astype(np.float64)
+        v = (
+            np.frombuffer(m["vertices_mm_f64le"], dtype="<f8")
+            .reshape(int(m["n_vertices"]), 3)
+            .astype(np.float64)
+        )
         return cls(str(m["name"]), int(m["obj_id"]), float(m["diameter_mm"]), v)
 
 
@@ -119,17 +141,28 @@ def header_map(header: P.FrameHeader) -> dict[str, Any]:
 
 def _frame_schema() -> bytes:
     schema = {
-        "title": FRAME_SCHEMA, "type": "object", "required": ["header", "pixels"],
+        "title": FRAME_SCHEMA,
+        "type": "object",
+        "required": ["header", "pixels"],
         "description": "one camera frame of the flightpose frame protocol (docs/protocol.md), msgpack",
         "properties": {
             "header": P.FrameHeader.model_json_schema(),
-            "pixels": {"type": "string", "contentEncoding": "binary",
-                       "description": "the payload as on the wire: raw mono8/rgb8/bgr8 or a JPEG/PNG file"},
-            "truth": {"type": ["object", "null"], "description": "ground truth, model→camera, mm",
-                      "properties": {"R": {"type": "array", "description": "3×3 row-major"},
-                                     "t_mm": {"type": "array", "description": "translation (mm)"},
-                                     "obj_id": {"type": "integer"}, "source": {"type": "string"},
-                                     "gt_index": {"type": "integer"}}},
+            "pixels": {
+                "type": "string",
+                "contentEncoding": "binary",
+                "description": "the payload as on the wire: raw mono8/rgb8/bgr8 or a JPEG/PNG file",
+            },
+            "truth": {
+                "type": ["object", "null"],
+                "description": "ground truth, model→camera, mm",
+                "properties": {
+                    "R": {"type": "array", "description": "3×3 row-major"},
+                    "t_mm": {"type": "array", "description": "translation (mm)"},
+                    "obj_id": {"type": "integer"},
+                    "source": {"type": "string"},
+                    "gt_index": {"type": "integer"},
+                },
+            },
         },
     }
     return json.dumps(schema).encode()
@@ -147,29 +180,41 @@ class RecordingWriter:
         self._writer = Writer(self._file, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="flightpose")
         frame_schema = self._writer.register_schema(FRAME_SCHEMA, "jsonschema", _frame_schema())
-        pose_schema = self._writer.register_schema(POSE_SCHEMA, "jsonschema",
-                                                   json.dumps(P.PoseMessage.model_json_schema()).encode())
-        self._frames = self._writer.register_channel(FRAMES_TOPIC, "msgpack", frame_schema,
-                                                     {"protocol": str(P.PROTOCOL_VERSION)})
-        self._poses = self._writer.register_channel(POSES_TOPIC, "msgpack", pose_schema,
-                                                    {"protocol": str(P.PROTOCOL_VERSION)})
+        pose_schema = self._writer.register_schema(
+            POSE_SCHEMA, "jsonschema", json.dumps(P.PoseMessage.model_json_schema()).encode()
+        )
+        self._frames = self._writer.register_channel(
+            FRAMES_TOPIC, "msgpack", frame_schema, {"protocol": str(P.PROTOCOL_VERSION)}
+        )
+        self._poses = self._writer.register_channel(
+            POSES_TOPIC, "msgpack", pose_schema, {"protocol": str(P.PROTOCOL_VERSION)}
+        )
         self._seq = {self._frames: 0, self._poses: 0}
         self.n_frames = self.n_poses = 0
         if metadata:
             self._writer.add_metadata("flightpose", {str(k): str(v) for k, v in metadata.items()})
 
     def _add(self, channel: int, log_time_ns: int, data: bytes, publish_time_ns: int | None) -> None:
-        self._writer.add_message(channel, log_time=int(log_time_ns), data=data,
-                                 publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
-                                 sequence=self._seq[channel])
+        self._writer.add_message(
+            channel,
+            log_time=int(log_time_ns),
+            data=data,
+            publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+            sequence=self._seq[channel],
+        )
         self._seq[channel] += 1
 
     def add_frame(self, frame: Frame) -> None:
         stamp = frame.header.get("stamp") or {}
         publish = int(stamp.get("sec", 0)) * 1_000_000_000 + int(stamp.get("nanosec", 0)) if stamp else None
-        data = msgpack.packb({"header": frame.header, "pixels": bytes(frame.pixels),
-                              "truth": frame.truth.to_map() if frame.truth is not None else None},
-                             use_bin_type=True)
+        data = msgpack.packb(
+            {
+                "header": frame.header,
+                "pixels": bytes(frame.pixels),
+                "truth": frame.truth.to_map() if frame.truth is not None else None,
+            },
+            use_bin_type=True,
+        )
         self._add(self._frames, frame.t_ns, data, publish)
         self.n_frames += 1
 
@@ -219,7 +264,9 @@ class Recording:
                     if md.name == "flightpose":
                         self.metadata.update(md.metadata)
             except Exception as exc:  # mcap raises its own error types for a damaged or foreign file
-                raise RecordingError(f"{self.path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from None
+                raise RecordingError(
+                    f"{self.path}: not a readable MCAP file ({type(exc).__name__}: {exc})"
+                ) from None
         if header.profile != PROFILE:
             raise RecordingError(f"{self.path}: MCAP profile: expected {PROFILE!r}, found {header.profile!r}")
 
@@ -227,7 +274,9 @@ class Recording:
         from mcap.reader import make_reader
 
         with open(self.path, "rb") as f:
-            for _schema, _channel, message in make_reader(f).iter_messages(topics=[topic], log_time_order=True):
+            for _schema, _channel, message in make_reader(f).iter_messages(
+                topics=[topic], log_time_order=True
+            ):
                 yield message
 
     def frames(self) -> Iterator[Frame]:
@@ -246,8 +295,15 @@ class Recording:
 
 # ---- BOP split → recording ----------------------------------------------------------------------
 
-def bop_frames(data_dir: str | Path, split: str = "testing", rate_hz: float = 10.0, limit: int | None = None,
-               obj_id: int = 1, t0_ns: int = 0) -> tuple[list[Frame], Target]:
+
+def bop_frames(
+    data_dir: str | Path,
+    split: str = "testing",
+    rate_hz: float = 10.0,
+    limit: int | None = None,
+    obj_id: int = 1,
+    t0_ns: int = 0,
+) -> tuple[list[Frame], Target]:
     """The frames of a BOP split as the camera link sends them (image file bytes unchanged, so the
     service decodes exactly what ``flightpose eval`` reads), ``rate_hz`` apart on a sim timeline, and
     the target. ``limit`` picks the same evenly spread frames as ``flightpose eval --limit``."""
@@ -270,20 +326,35 @@ def bop_frames(data_dir: str | Path, split: str = "testing", rate_hz: float = 10
         if image is None:
             raise RecordingError(f"{rec.image_path}: not an image OpenCV can decode")
         t = t0_ns + i * period
-        header = P.FrameHeader(protocol=P.PROTOCOL_VERSION, frame_id=i, stamp=P.Stamp.from_ns(t, P.TimeBase.sim),
-                               width=image.shape[1], height=image.shape[0], encoding=encoding,
-                               K=np.asarray(rec.K, np.float64).tolist(), gt_R=np.asarray(rec.R).tolist(),
-                               gt_t_m=(np.asarray(rec.t_mm, np.float64) * 1e-3).tolist())
-        rel = rec.image_path.relative_to(ds.root).as_posix() if rec.image_path.is_relative_to(ds.root) \
+        header = P.FrameHeader(
+            protocol=P.PROTOCOL_VERSION,
+            frame_id=i,
+            stamp=P.Stamp.from_ns(t, P.TimeBase.sim),
+            width=image.shape[1],
+            height=image.shape[0],
+            encoding=encoding,
+            K=np.asarray(rec.K, np.float64).tolist(),
+            gt_R=np.asarray(rec.R).tolist(),
+            gt_t_m=(np.asarray(rec.t_mm, np.float64) * 1e-3).tolist(),
+        )
+        rel = (
+            rec.image_path.relative_to(ds.root).as_posix()
+            if rec.image_path.is_relative_to(ds.root)
             else str(rec.image_path)
+        )
         frames.append(Frame(t, header_map(header), data, Truth(rec.R, rec.t_mm, obj_id, rel, rec.gt_index)))
-    target = Target(f"obj_{obj_id:06d}", obj_id, ds.diameter(obj_id), np.asarray(ds.load_mesh(obj_id).vertices,
-                                                                                  np.float64))
+    target = Target(
+        f"obj_{obj_id:06d}",
+        obj_id,
+        ds.diameter(obj_id),
+        np.asarray(ds.load_mesh(obj_id).vertices, np.float64),
+    )
     return frames, target
 
 
-def write_recording(path: str | Path, frames, target: Target | None = None,
-                    metadata: dict[str, str] | None = None) -> Path:
+def write_recording(
+    path: str | Path, frames, target: Target | None = None, metadata: dict[str, str] | None = None
+) -> Path:
     with RecordingWriter(path, metadata) as w:
         if target is not None:
             w.set_target(target)
@@ -293,13 +364,19 @@ def write_recording(path: str | Path, frames, target: Target | None = None,
 
 
 def bop_main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="flightpose bop2mcap",
-                                description="Turn a BOP split (simulated or the real SwissCube) into an MCAP recording.")
+    p = argparse.ArgumentParser(
+        prog="flightpose bop2mcap",
+        description="Turn a BOP split (simulated or the real SwissCube) into an MCAP recording.",
+    )
     p.add_argument("--data", required=True, help="BOP dataset root (holds SPLIT.txt, models/, seq_*/)")
     p.add_argument("--split", default="testing", help="list file name without .txt [%(default)s]")
     p.add_argument("--out", required=True, help="the recording to write (REC.mcap)")
-    p.add_argument("--rate", type=float, default=10.0, help="frame rate of the recording's timeline, Hz [%(default)s]")
-    p.add_argument("--limit", type=int, metavar="N", help="N frames spread evenly over the split (as eval --limit)")
+    p.add_argument(
+        "--rate", type=float, default=10.0, help="frame rate of the recording's timeline, Hz [%(default)s]"
+    )
+    p.add_argument(
+        "--limit", type=int, metavar="N", help="N frames spread evenly over the split (as eval --limit)"
+    )
     p.add_argument("--obj-id", type=int, default=1, help="BOP obj_id of the target [%(default)s]")
     args = p.parse_args(argv)
     from flightpose.bop import BopFormatError
@@ -309,17 +386,31 @@ def bop_main(argv: list[str] | None = None) -> int:
     except (BopFormatError, RecordingError, ValueError) as exc:
         print(f"flightpose bop2mcap: error: {exc}", file=sys.stderr)
         return 2
-    write_recording(args.out, frames, target, {"source": f"bop:{Path(args.data).resolve()}:{args.split}",
-                                               "rate_hz": f"{args.rate:g}"})
-    print(f"{args.out}: {len(frames)} frames of {args.split} at {args.rate:g} Hz "
-          f"({len(frames) / args.rate:.1f} s), target {target.name} d={target.diameter_mm:.2f} mm")
+    write_recording(
+        args.out,
+        frames,
+        target,
+        {"source": f"bop:{Path(args.data).resolve()}:{args.split}", "rate_hz": f"{args.rate:g}"},
+    )
+    print(
+        f"{args.out}: {len(frames)} frames of {args.split} at {args.rate:g} Hz "
+        f"({len(frames) / args.rate:.1f} s), target {target.name} d={target.diameter_mm:.2f} mm"
+    )
     return 0
 
 
 # ---- live stream → recording --------------------------------------------------------------------
 
-def record_stream(connect: str, out: str | Path, duration_s: float | None = None, poses: str | None = None,
-                  stop=None, context=None, target: Target | None = None) -> tuple[int, int]:
+
+def record_stream(
+    connect: str,
+    out: str | Path,
+    duration_s: float | None = None,
+    poses: str | None = None,
+    stop=None,
+    context=None,
+    target: Target | None = None,
+) -> tuple[int, int]:
     """Subscribe to a frame stream (and the service's poses) and write what arrives until
     ``duration_s`` or ``stop()``; returns (frames, poses) written. Frames that cannot be split or
     whose header is not msgpack are skipped (they are not a recordable frame)."""
@@ -365,8 +456,10 @@ def record_stream(connect: str, out: str | Path, duration_s: float | None = None
                         continue
                     truth = None
                     if header.get("gt_R") is not None and header.get("gt_t_m") is not None:
-                        truth = Truth(np.asarray(header["gt_R"], np.float64),
-                                      np.asarray(header["gt_t_m"], np.float64) * 1e3)
+                        truth = Truth(
+                            np.asarray(header["gt_R"], np.float64),
+                            np.asarray(header["gt_t_m"], np.float64) * 1e3,
+                        )
                     w.add_frame(Frame(now, header, bytes(pixels), truth))
             return w.n_frames, w.n_poses
     finally:
@@ -375,9 +468,12 @@ def record_stream(connect: str, out: str | Path, duration_s: float | None = None
 
 
 def record_main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="flightpose record",
-                                description="Record a live frame stream (and the service's poses) to MCAP.")
-    p.add_argument("--connect", required=True, help="the camera's bound PUB endpoint, e.g. tcp://127.0.0.1:5560")
+    p = argparse.ArgumentParser(
+        prog="flightpose record", description="Record a live frame stream (and the service's poses) to MCAP."
+    )
+    p.add_argument(
+        "--connect", required=True, help="the camera's bound PUB endpoint, e.g. tcp://127.0.0.1:5560"
+    )
     p.add_argument("--out", required=True, help="the recording to write (REC.mcap)")
     p.add_argument("--duration", type=float, help="seconds to record (default: until Ctrl-C)")
     p.add_argument("--poses", help="the service's PUB endpoint, to record its poses too")
@@ -385,8 +481,9 @@ def record_main(argv: list[str] | None = None) -> int:
     stopping = []
     previous = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        n_frames, n_poses = record_stream(args.connect, args.out, args.duration, args.poses,
-                                          stop=lambda: bool(stopping))
+        n_frames, n_poses = record_stream(
+            args.connect, args.out, args.duration, args.poses, stop=lambda: bool(stopping)
+        )
     finally:
         for s, h in previous.items():
             signal.signal(s, h)

@@ -41,8 +41,9 @@ from sim_link.recording import Frame, Recording, RecordingError, Target
 NS = 1_000_000_000
 
 
-def schedule(frames: Iterable[Frame], rate: float = 1.0, loop: bool = False,
-             start_ns: int | None = None) -> Iterator[tuple[int, Frame, int]]:
+def schedule(
+    frames: Iterable[Frame], rate: float = 1.0, loop: bool = False, start_ns: int | None = None
+) -> Iterator[tuple[int, Frame, int]]:
     """(replay sequence number, frame, target send time on ``time.monotonic_ns``) by the rosbag2 rule
     target = start + (t - t0) / rate; with ``loop``, each pass shifts t0 by the recording's length
     (plus one mean frame gap, so the last and first frames do not coincide)."""
@@ -77,13 +78,13 @@ def connect_poses(ctx: zmq.Context, endpoint: str, timeout_s: float = 5.0) -> zm
     monitor = sock.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED)
     try:
         sock.connect(endpoint)
-        if not monitor.poll(int(timeout_s * 1000)):
-            sock.close(linger=0)
-            raise ConnectionError(f"no service answering on {endpoint} within {timeout_s:g} s")
-        monitor.recv_multipart()
+        up = bool(monitor.poll(int(timeout_s * 1000)))
     finally:
         sock.disable_monitor()
         monitor.close(linger=0)
+    if not up:
+        sock.close(linger=0)
+        raise ConnectionError(f"no service answering on {endpoint} within {timeout_s:g} s")
     time.sleep(0.05)  # the subscription travels after the handshake; let it reach the service's PUB
     return sock
 
@@ -104,20 +105,31 @@ class ReplayRun:
     rate: float
     sends: list[Send] = field(default_factory=list)
     answers: dict[int, tuple[int, dict[str, Any]]] = field(default_factory=dict)
+    frames: list[Frame] = field(default_factory=list)  # the distinct frames sent, in first-send order
     foreign: int = 0  # pose messages for frame ids this replay did not send
     duration_s: float = 0.0
 
 
-def run_replay(frames: list[Frame], link, poses: zmq.Socket, rate: float = 1.0, lockstep: bool = False,
-               loop: bool = False, max_sends: int | None = None, duration_s: float | None = None,
-               answer_timeout_s: float = 10.0, drain_s: float = 2.0,
-               on_answer: Callable[[Send, dict[str, Any], int], None] | None = None,
-               stop: Callable[[], bool] | None = None) -> ReplayRun:
-    """Send ``frames`` through ``link`` (a ``CameraLink``) and collect the answers on ``poses``."""
+def run_replay(
+    frames: Iterable[Frame],
+    link,
+    poses: zmq.Socket,
+    rate: float = 1.0,
+    lockstep: bool = False,
+    loop: bool = False,
+    max_sends: int | None = None,
+    duration_s: float | None = None,
+    answer_timeout_s: float = 10.0,
+    drain_s: float = 2.0,
+    on_answer: Callable[[Send, Frame, dict[str, Any], int], None] | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> ReplayRun:
+    """Send ``frames`` (a list, or a live renderer's iterator) through ``link`` (a ``CameraLink``) and
+    collect the answers on ``poses``."""
     run = ReplayRun("lockstep" if lockstep else "timed", rate)
     by_seq: dict[int, Send] = {}
     started = time.monotonic_ns()
-    index = {id(f): i for i, f in enumerate(frames)}
+    index: dict[int, int] = {}  # id(frame) -> position in run.frames (frames may come from a live renderer)
 
     def take(timeout_ms: int) -> None:
         while poses.poll(timeout_ms, zmq.POLLIN):
@@ -134,10 +146,10 @@ def run_replay(frames: list[Frame], link, poses: zmq.Socket, rate: float = 1.0, 
                 continue
             run.answers[fid] = (now, msg)
             if on_answer is not None:
-                on_answer(send, msg, now)
+                on_answer(send, run.frames[send.index], msg, now)
 
     end = None if duration_s is None else started + int(duration_s * NS)
-    for seq, frame, target in schedule(frames, rate, loop and not lockstep, start_ns=started):
+    for seq, frame, target in schedule(frames, rate, loop, start_ns=started):
         if (max_sends is not None and seq >= max_sends) or (stop and stop()):
             break
         if lockstep:
@@ -149,6 +161,9 @@ def run_replay(frames: list[Frame], link, poses: zmq.Socket, rate: float = 1.0, 
                 time.sleep(left / NS)
         if end is not None and time.monotonic_ns() >= end:
             break
+        if id(frame) not in index:
+            index[id(frame)] = len(run.frames)
+            run.frames.append(frame)
         link.send(frame, seq)
         send = Send(seq, index[id(frame)], target, time.monotonic_ns())
         by_seq[seq] = send
@@ -168,12 +183,19 @@ def run_replay(frames: list[Frame], link, poses: zmq.Socket, rate: float = 1.0, 
 
 # ---- the report ---------------------------------------------------------------------------------
 
+
 def _pct(values: list[float]) -> dict[str, float | None]:
     a = np.asarray(values, np.float64)
     if a.size == 0:
         return {"p50": None, "p90": None, "p99": None, "max": None, "mean": None}
     p50, p90, p99 = np.percentile(a, [50, 90, 99])
-    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(a.max()), "mean": float(a.mean())}
+    return {
+        "p50": float(p50),
+        "p90": float(p90),
+        "p99": float(p99),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+    }
 
 
 def pose_from_message(msg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
@@ -182,23 +204,25 @@ def pose_from_message(msg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | No
 
     if msg.get("status") != "ok" or msg.get("quaternion") is None or msg.get("translation_m") is None:
         return None
-    return quaternion_to_matrix(np.asarray(msg["quaternion"], np.float64)), \
-        np.asarray(msg["translation_m"], np.float64) * 1e3
+    return quaternion_to_matrix(np.asarray(msg["quaternion"], np.float64)), np.asarray(
+        msg["translation_m"], np.float64
+    ) * 1e3
 
 
-def build_report(run: ReplayRun, frames: list[Frame], target: Target | None, n_points: int = 1000,
-                 seed: int = 0) -> dict[str, Any]:
+def build_report(
+    run: ReplayRun, target: Target | None, n_points: int = 1000, seed: int = 0
+) -> dict[str, Any]:
     """Counters, latency and (with a target and ground truth) the `flightpose eval` accuracy tables."""
     from types import SimpleNamespace
 
     from flightpose import metrics
-    from flightpose.evaluate import _frame_errors, summarize
+    from flightpose.evaluate import frame_errors, summarize
 
     per_frame, latencies, jitter = [], [], []
     pts = metrics.sample_vertices(target.vertices_mm, n_points, seed) if target is not None else None
     counts = {"sent": len(run.sends), "received": len(run.answers), "rejected": 0, "dropped": 0, "late": 0}
     for s in run.sends:
-        frame = frames[s.index]
+        frame = run.frames[s.index]
         jitter.append((s.sent_ns - s.scheduled_ns) / 1e6)
         answer = run.answers.get(s.seq)
         row: dict[str, Any] = {"seq": s.seq, "index": s.index, "status": "dropped", "latency_ms": None}
@@ -215,19 +239,32 @@ def build_report(run: ReplayRun, frames: list[Frame], target: Target | None, n_p
             counts["late"] += row["late"]
         if frame.truth is not None:
             t = frame.truth
-            row.update(image=t.source, gt_index=t.gt_index, depth_mm=float(t.t_mm[2]),
-                       score=float(answer[1].get("score", 0.0)) if answer else 0.0)
+            row.update(
+                image=t.source,
+                gt_index=t.gt_index,
+                depth_mm=float(t.t_mm[2]),
+                score=float(answer[1].get("score", 0.0)) if answer else 0.0,
+            )
             if pts is not None:
                 pose = pose_from_message(answer[1]) if answer else None
-                rec = SimpleNamespace(R=t.R, t_mm=t.t_mm, K=np.asarray(frame.header.get("K") or
-                                                                       P.KNOWN_CAMERAS[frame.header["camera_id"]][0]))
-                row.update(_frame_errors(*(pose if pose else (None, None)), rec, pts))
+                rec = SimpleNamespace(
+                    R=t.R,
+                    t_mm=t.t_mm,
+                    K=np.asarray(frame.header.get("K") or P.KNOWN_CAMERAS[frame.header["camera_id"]][0]),
+                )
+                row.update(frame_errors(*(pose if pose else (None, None)), rec, pts))
         per_frame.append(row)
     report: dict[str, Any] = {
-        "mode": run.mode, "rate": run.rate, "duration_s": run.duration_s, **counts,
+        "mode": run.mode,
+        "rate": run.rate,
+        "duration_s": run.duration_s,
+        **counts,
         "foreign_poses": run.foreign,
-        "latency_ms": _pct(latencies), "send_jitter_ms": _pct(jitter),
-        "statuses": {k: sum(1 for r in per_frame if r["status"] == k) for k in sorted({r["status"] for r in per_frame})},
+        "latency_ms": _pct(latencies),
+        "send_jitter_ms": _pct(jitter),
+        "statuses": {
+            k: sum(1 for r in per_frame if r["status"] == k) for k in sorted({r["status"] for r in per_frame})
+        },
     }
     scored = [r for r in per_frame if "add_mm" in r]
     if target is not None and scored:
@@ -253,12 +290,15 @@ def format_report(report: dict[str, Any]) -> str:
     def ms(v):
         return "   -  " if v is None else f"{v:7.1f}"
 
-    lines += [f"{report['mode']} replay at rate {report['rate']:g}, {report['duration_s']:.1f} s",
-              f"latency capture→pose ms   p50 {ms(lat['p50'])}  p90 {ms(lat['p90'])}  p99 {ms(lat['p99'])}  "
-              f"max {ms(lat['max'])}",
-              f"frames   sent {report['sent']}  received {report['received']}  rejected {report['rejected']}  "
-              f"dropped {report['dropped']}  late {report['late']}",
-              f"replayer send jitter ms  p50 {ms(jit['p50'])}  max {ms(jit['max'])}"]
+    how = "lock-step replay" if report["mode"] == "lockstep" else f"timed replay at rate {report['rate']:g}"
+    lines += [
+        f"{how}, {report['duration_s']:.1f} s",
+        f"latency capture→pose ms   p50 {ms(lat['p50'])}  p90 {ms(lat['p90'])}  p99 {ms(lat['p99'])}  "
+        f"max {ms(lat['max'])}",
+        f"frames   sent {report['sent']}  received {report['received']}  rejected {report['rejected']}  "
+        f"dropped {report['dropped']}  late {report['late']}",
+        f"replayer send jitter ms  p50 {ms(jit['p50'])}  max {ms(jit['max'])}",
+    ]
     return "\n".join(lines)
 
 
@@ -272,7 +312,13 @@ def plot_report(report: dict[str, Any], path: str | Path) -> Path:
     rows = report["frames"]
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), dpi=110)
     seq = [r["seq"] for r in rows if r["latency_ms"] is not None]
-    a1.plot(seq, [r["latency_ms"] for r in rows if r["latency_ms"] is not None], ".-", lw=0.8, label="capture→pose")
+    a1.plot(
+        seq,
+        [r["latency_ms"] for r in rows if r["latency_ms"] is not None],
+        ".-",
+        lw=0.8,
+        label="capture→pose",
+    )
     dropped = [r["seq"] for r in rows if r["status"] == "dropped"]
     if dropped:
         a1.plot(dropped, [0] * len(dropped), "rx", label=f"dropped ({len(dropped)})")
@@ -297,10 +343,25 @@ def plot_report(report: dict[str, Any], path: str | Path) -> Path:
 
 # ---- the command --------------------------------------------------------------------------------
 
-def replay(frames: list[Frame], target: Target | None, to: str, poses: str, *, rate: float = 1.0,
-           lockstep: bool = False, loop: bool = False, duration_s: float | None = None,
-           max_sends: int | None = None, connect_timeout_s: float = 5.0, answer_timeout_s: float = 10.0,
-           drain_s: float = 2.0, on_answer=None, stop=None, context: zmq.Context | None = None) -> dict[str, Any]:
+
+def replay(
+    frames: Iterable[Frame],
+    target: Target | None,
+    to: str,
+    poses: str,
+    *,
+    rate: float = 1.0,
+    lockstep: bool = False,
+    loop: bool = False,
+    duration_s: float | None = None,
+    max_sends: int | None = None,
+    connect_timeout_s: float = 5.0,
+    answer_timeout_s: float = 10.0,
+    drain_s: float = 2.0,
+    on_answer=None,
+    stop=None,
+    context: zmq.Context | None = None,
+) -> dict[str, Any]:
     """Connect to a running service, replay, and return the report (``build_report``)."""
     from sim_link.camera_link import CameraLink
 
@@ -309,24 +370,44 @@ def replay(frames: list[Frame], target: Target | None, to: str, poses: str, *, r
     try:
         with CameraLink(to, ctx) as link:
             if not link.wait_for_subscriber(connect_timeout_s):
-                raise ConnectionError(f"no service subscribed to frames on {link.endpoint} within "
-                                      f"{connect_timeout_s:g} s")
-            run = run_replay(frames, link, sub, rate, lockstep, loop, max_sends, duration_s, answer_timeout_s,
-                             drain_s, on_answer, stop)
+                raise ConnectionError(
+                    f"no service subscribed to frames on {link.endpoint} within {connect_timeout_s:g} s"
+                )
+            run = run_replay(
+                frames,
+                link,
+                sub,
+                rate,
+                lockstep,
+                loop,
+                max_sends,
+                duration_s,
+                answer_timeout_s,
+                drain_s,
+                on_answer,
+                stop,
+            )
     finally:
         sub.close(linger=0)
-    return build_report(run, frames, target)
+    return build_report(run, target)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="flightpose replay",
-                                description="Replay a recording into `flightpose serve` and report accuracy and latency.")
+    p = argparse.ArgumentParser(
+        prog="flightpose replay",
+        description="Replay a recording into `flightpose serve` and report accuracy and latency.",
+    )
     p.add_argument("recording", help="REC.mcap (flightpose record / bop2mcap)")
-    p.add_argument("--to", default="tcp://127.0.0.1:5555",
-                   help="the service's frame endpoint (connect; '@…' binds) [%(default)s]")
+    p.add_argument(
+        "--to",
+        default="tcp://127.0.0.1:5555",
+        help="the service's frame endpoint (connect; '@…' binds) [%(default)s]",
+    )
     p.add_argument("--poses", default="tcp://127.0.0.1:5556", help="the service's PUB endpoint [%(default)s]")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--rate", type=float, default=1.0, help="time scale R: 2 plays twice as fast [%(default)s]")
+    mode.add_argument(
+        "--rate", type=float, default=1.0, help="time scale R: 2 plays twice as fast [%(default)s]"
+    )
     mode.add_argument("--lockstep", action="store_true", help="next frame when the last one's pose is in")
     p.add_argument("--loop", action="store_true", help="start over at the end (until --duration or Ctrl-C)")
     p.add_argument("--duration", type=float, help="stop sending after S seconds")
@@ -346,9 +427,18 @@ def main(argv: list[str] | None = None) -> int:
     stopping: list[int] = []
     previous = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        report = replay(frames, rec.target, args.to, args.poses, rate=args.rate, lockstep=args.lockstep,
-                        loop=args.loop, duration_s=args.duration, answer_timeout_s=args.answer_timeout,
-                        stop=lambda: bool(stopping))
+        report = replay(
+            frames,
+            rec.target,
+            args.to,
+            args.poses,
+            rate=args.rate,
+            lockstep=args.lockstep,
+            loop=args.loop,
+            duration_s=args.duration,
+            answer_timeout_s=args.answer_timeout,
+            stop=lambda: bool(stopping),
+        )
     except (ConnectionError, ValueError) as exc:
         print(f"flightpose replay: error: {exc}", file=sys.stderr)
         return 2

@@ -87,8 +87,10 @@ def test_fusion_meets_1_degree_and_1_percent_where_the_image_resolves_it():
 
 def test_no_cell_above_threshold_is_no_target():
     rng = np.random.default_rng(1)
-    levels = [LevelPrediction(rng.uniform(0, 0.29, 16).astype(np.float32), rng.uniform(0, 512, (16, 8, 2)))
-              for _ in STRIDES]
+    levels = [
+        LevelPrediction(rng.uniform(0, 0.29, 16).astype(np.float32), rng.uniform(0, 512, (16, 8, 2)))
+        for _ in STRIDES
+    ]
     est = fuse(levels, CORNERS, SWISSCUBE_K_INT, REFS)
     assert est.status == "no_target" and not est.ok and np.all(np.isnan(est.quaternion))
 
@@ -149,8 +151,10 @@ def test_covariance_matches_the_scatter_of_the_estimates():
     zs, sig = [], []
     for s in range(60):
         rng = np.random.default_rng(200 + s)
-        noisy = [LevelPrediction(lv.scores, lv.corners + rng.normal(0, 1.5, lv.corners.shape).astype(np.float32))
-                 for lv in levels]
+        noisy = [
+            LevelPrediction(lv.scores, lv.corners + rng.normal(0, 1.5, lv.corners.shape).astype(np.float32))
+            for lv in levels
+        ]
         est = fuse(noisy, CORNERS, SWISSCUBE_K_INT, REFS, FusionConfig(refine=True))
         zs.append(est.t[2])
         sig.append(np.sqrt(est.covariance[5, 5]))
@@ -174,8 +178,11 @@ def test_pose_is_the_same_in_the_sensor_camera_after_the_internal_warp():
     M2[:, 2] += [7.0, -3.0]
     shifted = to_sensor(est, M2, SWISSCUBE_K_INT, K, CORNERS)
     assert shifted.ok
-    np.testing.assert_allclose(project(CORNERS, shifted.R, shifted.t, SWISSCUBE_K_INT) - [7, -3] / M2[0, 0] * 0,
-                               project(CORNERS, shifted.R, shifted.t, SWISSCUBE_K_INT), atol=1e-6)
+    np.testing.assert_allclose(
+        project(CORNERS, shifted.R, shifted.t, SWISSCUBE_K_INT) - [7, -3] / M2[0, 0] * 0,
+        project(CORNERS, shifted.R, shifted.t, SWISSCUBE_K_INT),
+        atol=1e-6,
+    )
 
 
 def test_fusion_is_fast():

@@ -6,17 +6,44 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flightpose.camera import (SWISSCUBE_K_INT, internal_warp, intrinsics_from_fov, invert_affine, project,
-                               scale_intrinsics, validate_intrinsics, warp_points, warp_to_internal)
-from flightpose.geometry import (bbox_corners, compose, invert, matrix_to_quaternion, matrix_to_rodrigues,
-                                 quaternion_to_matrix, random_rotation, rodrigues_to_matrix, rotation_angle_deg)
+from flightpose.camera import (
+    SWISSCUBE_K_INT,
+    internal_warp,
+    intrinsics_from_fov,
+    invert_affine,
+    project,
+    scale_intrinsics,
+    validate_intrinsics,
+    warp_points,
+    warp_to_internal,
+)
+from flightpose.geometry import (
+    bbox_corners,
+    compose,
+    invert,
+    matrix_to_quaternion,
+    matrix_to_rodrigues,
+    quaternion_to_matrix,
+    random_rotation,
+    rodrigues_to_matrix,
+    rotation_angle_deg,
+)
 from flightpose.quotas import level_quotas, object_size
 
 REFS = (32, 64, 128, 256, 512)
 
 
-@pytest.mark.parametrize("size,expected", [(16, [10, 0, 0, 0, 0]), (32, [7, 3, 0, 0, 0]), (64, [2, 6, 2, 0, 0]),
-                                           (128, [0, 2, 6, 2, 0]), (256, [0, 0, 2, 6, 2]), (512, [0, 0, 0, 3, 7])])
+@pytest.mark.parametrize(
+    "size,expected",
+    [
+        (16, [10, 0, 0, 0, 0]),
+        (32, [7, 3, 0, 0, 0]),
+        (64, [2, 6, 2, 0, 0]),
+        (128, [0, 2, 6, 2, 0]),
+        (256, [0, 0, 2, 6, 2]),
+        (512, [0, 0, 0, 3, 7]),
+    ],
+)
 def test_level_quotas_match_the_method_table(size, expected):
     assert level_quotas(size, REFS).tolist() == expected
 
@@ -51,7 +78,9 @@ def test_warp_to_internal_keeps_rays_and_moves_points_with_the_image():
     # a 3D point projects through K then M exactly where K_int projects it
     R, t = random_rotation(np.random.default_rng(0)), np.array([10.0, -20.0, 900.0])
     p = np.array([[30.0, 40.0, 50.0]])
-    np.testing.assert_allclose(warp_points(project(p, R, t, K), M), project(p, R, t, SWISSCUBE_K_INT), atol=1e-9)
+    np.testing.assert_allclose(
+        warp_points(project(p, R, t, K), M), project(p, R, t, SWISSCUBE_K_INT), atol=1e-9
+    )
     np.testing.assert_allclose(warp_points(warp_points(p[:, :2], M), invert_affine(M)), p[:, :2], atol=1e-9)
     assert internal_warp(SWISSCUBE_K_INT, SWISSCUBE_K_INT) == pytest.approx(np.eye(3)[:2])
     # border is gray
@@ -71,7 +100,9 @@ def test_rotation_parameterisations_round_trip(q):
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
     np.testing.assert_allclose(quaternion_to_matrix(matrix_to_quaternion(R)), R, atol=1e-9)
     assert matrix_to_quaternion(R)[0] >= 0
-    np.testing.assert_allclose(rodrigues_to_matrix(matrix_to_rodrigues(R)), R, atol=1e-5)  # cv2 rounds tiny angles
+    np.testing.assert_allclose(
+        rodrigues_to_matrix(matrix_to_rodrigues(R)), R, atol=1e-5
+    )  # cv2 rounds tiny angles
 
 
 def test_quaternion_convention_is_w_first_hamilton():
@@ -98,7 +129,9 @@ def test_object_size():
 
 
 def test_importing_flightpose_loads_no_torch_nor_ground_side():
-    code = ("import sys, flightpose, flightpose.fusion, flightpose.model, flightpose.pipeline, flightpose.cli;"
-            "bad = [m for m in ('torch', 'export', 'sim_link') if m in sys.modules]; print(bad); sys.exit(bool(bad))")
+    code = (
+        "import sys, flightpose, flightpose.fusion, flightpose.model, flightpose.pipeline, flightpose.cli;"
+        "bad = [m for m in ('torch', 'export', 'sim_link') if m in sys.modules]; print(bad); sys.exit(bool(bad))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr

@@ -15,7 +15,8 @@ import pytest
 import zmq
 
 from flightpose import protocol as P
-from sim_link.camera_link import CameraLink, approach_trajectory
+from flightpose.geometry import random_rotation
+from sim_link.camera_link import CameraLink
 from sim_link.recording import Frame, Recording, RecordingWriter, Target, Truth, bop_frames, header_map
 from sim_link.replay import build_report, connect_poses, replay, run_replay, schedule
 
@@ -31,11 +32,19 @@ def _frames(n: int, gaps_ms, size=(32, 24), seed=0) -> list[Frame]:
     t, out = 1_000_000_000, []
     for i in range(n):
         img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
-        R = approach_trajectory(1, 100.0, seed=i)[0][0]
+        R = random_rotation(rng)
         tr = np.array([1.0, -2.0, 500.0 + i])
-        header = P.FrameHeader(protocol=P.PROTOCOL_VERSION, frame_id=i, stamp=P.Stamp.from_ns(t, P.TimeBase.sim),
-                               width=w, height=h, encoding="bgr8", K=[[50.0, 0, 16], [0, 50.0, 12], [0, 0, 1]],
-                               gt_R=R.tolist(), gt_t_m=(tr * 1e-3).tolist())
+        header = P.FrameHeader(
+            protocol=P.PROTOCOL_VERSION,
+            frame_id=i,
+            stamp=P.Stamp.from_ns(t, P.TimeBase.sim),
+            width=w,
+            height=h,
+            encoding="bgr8",
+            K=[[50.0, 0, 16], [0, 50.0, 12], [0, 0, 1]],
+            gt_R=R.tolist(),
+            gt_t_m=(tr * 1e-3).tolist(),
+        )
         out.append(Frame(t, header_map(header), img.tobytes(), Truth(R, tr, 1, f"f{i}", 0)))
         t += int(gaps_ms[i % len(gaps_ms)] * 1e6)
     return out
@@ -62,7 +71,7 @@ def test_recording_round_trip_is_identical(tmp_path):
         assert P.decode_header(head).frame_id == a.header["frame_id"] and bytes(pix) == a.pixels
     assert rec.target.name == "box" and np.array_equal(rec.target.vertices_mm, target.vertices_mm)
     assert rec.metadata == {"source": "test"}
-    (t_pose, pose), = rec.poses()
+    ((t_pose, pose),) = rec.poses()
     assert t_pose == 123 and pose["frame_id"] == 3 and pose["status"] == "no_target"
 
 
@@ -119,11 +128,12 @@ def test_replay_at_rate_1_keeps_recorded_gaps():
     arrived = np.diff([t for t, _ in received]) / 1e6
     assert np.median(np.abs(arrived - recorded)) < 5.0, (recorded, arrived)
     assert abs(run.duration_s - (frames[-1].t_ns - frames[0].t_ns) / 1e9) < 0.5
-    report = build_report(run, frames, None)
+    report = build_report(run, None)
     assert report["sent"] == 25 and report["dropped"] == 25  # no service: nothing answered, nothing hidden
 
 
 # ---- through the real service -------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def bop_and_model(tmp_path_factory):
@@ -144,8 +154,14 @@ def service(bop_and_model):
     _, model_path = bop_and_model
     model = load_model(model_path, threads=2)
     ctx = zmq.Context()
-    svc = Service(model, Estimator(model), ServiceConfig(frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*",
-                                                         health_period_s=0.5, budget_ms=500.0), ctx)
+    svc = Service(
+        model,
+        Estimator(model),
+        ServiceConfig(
+            frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*", health_period_s=0.5, budget_ms=500.0
+        ),
+        ctx,
+    )
     th = threading.Thread(target=svc.run, kwargs={"max_seconds": 60}, daemon=True)
     th.start()
     yield svc, ctx
@@ -179,8 +195,18 @@ def test_replay_accuracy_matches_eval(bop_and_model, service, tmp_path):
     expected = evaluate(model_path, tree.root, "testing", threads=2)
     acc = report["accuracy"]
     assert report["dropped"] == 0 and acc["n_frames"] == expected["n_frames"] == 8
-    for key in ("add_0.05d", "add_0.1d", "add_0.2d", "add_0.5d", "rep_2px", "rep_5px", "rep_10px",
-                "rep_20px", "adi_0.1d", "detected"):
+    for key in (
+        "add_0.05d",
+        "add_0.1d",
+        "add_0.2d",
+        "add_0.5d",
+        "rep_2px",
+        "rep_5px",
+        "rep_10px",
+        "rep_20px",
+        "adi_0.1d",
+        "detected",
+    ):
         assert acc[key] == expected[key], key
     assert acc["add_0.1d"]["all"] == pytest.approx(100 / 8)  # frame 0 only: the test can fail
     for mine, theirs in zip(report["frames"], expected["frames"], strict=True):
@@ -195,8 +221,9 @@ def test_faster_than_service_drops_instead_of_stalling(bop_and_model, service):
     svc, ctx = service
     frames, target = bop_frames(tree.root, "testing", rate_hz=2000.0)
     t0 = time.monotonic()
-    report = replay(frames * 25, target, svc.frames_endpoint, svc.out_endpoint, rate=1.0, drain_s=1.0,
-                    context=ctx)
+    report = replay(
+        frames * 25, target, svc.frames_endpoint, svc.out_endpoint, rate=1.0, drain_s=1.0, context=ctx
+    )
     assert time.monotonic() - t0 < 5.0
     assert report["sent"] == 200
     assert report["dropped"] > 0 and report["received"] + report["dropped"] == 200
@@ -210,3 +237,87 @@ def test_connect_poses_times_out_without_service():
             connect_poses(ctx, "tcp://127.0.0.1:9", timeout_s=0.2)
     finally:
         ctx.term()
+
+
+def test_record_a_live_stream(tmp_path):
+    """The camera link binds; `flightpose record` listens in; what it wrote is what was sent."""
+    from sim_link.recording import record_stream
+
+    frames = _frames(8, [15.0])
+    ctx = zmq.Context()
+    out = tmp_path / "live.mcap"
+    try:
+        with CameraLink("@tcp://127.0.0.1:*", ctx) as link:
+            result = []
+            th = threading.Thread(
+                target=lambda: result.append(
+                    record_stream(
+                        link.endpoint, out, duration_s=2.0, context=ctx, stop=lambda: len(result) > 0
+                    )
+                )
+            )
+            th.start()
+            assert link.wait_for_subscriber(5.0)
+            run_replay(frames, link, _null_sub(ctx), rate=1.0, drain_s=0.0)
+            time.sleep(0.2)
+            result.append("stop")
+            th.join(5)
+    finally:
+        ctx.term()
+    assert result[-1] == (8, 0)
+    back = list(Recording(out).frames())
+    assert [f.pixels for f in back] == [f.pixels for f in frames]
+    assert [f.header["frame_id"] for f in back] == list(range(8))
+    assert all(np.allclose(b.truth.t_mm, a.truth.t_mm) for a, b in zip(frames, back, strict=True))
+    gaps = np.diff([f.t_ns for f in back]) / 1e6  # log_time is the receipt time
+    assert np.median(np.abs(gaps - 15.0)) < 5.0
+
+
+def _null_sub(ctx):
+    sock = ctx.socket(zmq.SUB)
+    sock.setsockopt(zmq.LINGER, 0)
+    return sock
+
+
+def test_approach_frames_carry_truth():
+    from sim_link.camera_link import approach_frames
+
+    frames = list(approach_frames(3, rate_hz=10.0, size=128, t0_ns=0))
+    h = P.decode_header(P.split_frame(frames[0].wire())[0])
+    assert h.encoding == "bgr8" and (h.width, h.height) == (128, 128)
+    assert len(frames[0].pixels) == 128 * 128 * 3
+    assert [f.t_ns for f in frames] == [0, 100_000_000, 200_000_000]
+    d = 178.4829
+    assert frames[0].truth.t_mm[2] / d == pytest.approx(10.0, rel=1e-3)
+    assert frames[-1].truth.t_mm[2] / d == pytest.approx(1.0, rel=1e-3)
+    assert np.allclose(np.asarray(h.gt_t_m) * 1e3, frames[0].truth.t_mm)
+
+
+def test_demo_runs_and_exits_0(bop_and_model, capsys, tmp_path):
+    from sim_link.demo import main
+
+    assert main(["--model", str(tmp_path / "missing.onnx")]) == 2
+    assert "not found" in capsys.readouterr().err
+    _, model_path = bop_and_model
+    assert (
+        main(
+            ["--model", str(model_path), "--frames", "6", "--rate", "10", "--json", str(tmp_path / "d.json")]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "frame    1/6" in out and "ADD-0.1d" in out and "sent 6" in out
+    assert "service exit code 0" in out
+
+
+def test_recorded_bad_frame_is_replayed_and_reported_rejected(bop_and_model, service):
+    tree, _ = bop_and_model
+    svc, ctx = service
+    frames, target = bop_frames(tree.root, "testing", rate_hz=100.0, limit=2)
+    bad = Frame(frames[-1].t_ns + 10_000_000, frames[0].header, frames[0].pixels[:100], frames[0].truth)
+    report = replay([*frames, bad], target, svc.frames_endpoint, svc.out_endpoint, lockstep=True, context=ctx)
+    assert report["sent"] == report["received"] == 3 and report["rejected"] == 1
+    assert [r["status"] for r in report["frames"]][-1] == "rejected"
+    assert report["accuracy"]["n_frames"] == 3 and report["accuracy"]["detected"]["all"] == pytest.approx(
+        200 / 3
+    )

@@ -1,0 +1,246 @@
+"""Ship a trained model: export FP32 and INT8, evaluate both through the flight pipeline, measure
+their latency, fix the CI accuracy floor, and write the model card.
+
+    python -m export.ship --checkpoint runs/flight/ckpt.pt --data data/cube512 --out models
+
+Writes OUT/cube.onnx, OUT/cube_int8.onnx, OUT/cube.md (the card), OUT/cube_accuracy.png,
+OUT/cube_eval.json (every number of the card) and OUT/cube_floor.json (the CI set and its figures,
+read by tests/test_model_floor.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from flightpose.evaluate import evaluate, format_table, plot_accuracy_vs_depth
+from flightpose.model import load_model
+
+#: The CI accuracy-floor set: seeded, never trained on (the training set uses another seed).
+FLOOR_SET = {"train_scenes": 0, "test_scenes": 10, "frames": 10, "size": 512, "seed": 2026}
+FLOOR_TOLERANCE_POINTS = 5.0
+
+
+def render_floor_set(root: str | Path) -> Path:
+    from sim_link.synth import generate
+
+    generate(
+        root,
+        FLOOR_SET["train_scenes"],
+        FLOOR_SET["test_scenes"],
+        frames=FLOOR_SET["frames"],
+        size=FLOOR_SET["size"],
+        seed=FLOOR_SET["seed"],
+        workers=1,
+        progress=False,
+    )
+    return Path(root)
+
+
+def network_latency_ms(
+    paths: list[Path], threads: int = 2, runs: int = 200, warmup: int = 20
+) -> dict[str, dict]:
+    """Session latency of each model, interleaved run by run so that load on the machine hits all alike."""
+    models = [load_model(p, threads=threads) for p in paths]
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (m.input_size[1], m.input_size[0], 3), dtype=np.uint8) for m in models]
+    for _ in range(warmup):
+        for m, im in zip(models, images, strict=True):
+            m.run(im)
+    times: list[list[float]] = [[] for _ in models]
+    for _ in range(runs):
+        for k, (m, im) in enumerate(zip(models, images, strict=True)):
+            t0 = time.perf_counter()
+            m.run(im)
+            times[k].append((time.perf_counter() - t0) * 1e3)
+    return {
+        p.name: {
+            "p50": statistics.median(t),
+            "p90": float(np.percentile(t, 90)),
+            "min": min(t),
+            "runs": runs,
+            "threads": threads,
+        }
+        for p, t in zip(paths, times, strict=True)
+    }
+
+
+def set_eval_summary(path: Path, summary: dict) -> None:
+    model = onnx.load(str(path))
+    for prop in model.metadata_props:
+        if prop.key == "flightpose.eval_summary":
+            prop.value = json.dumps(summary, sort_keys=True)
+    onnx.save(model, str(path))
+
+
+def _row(result: dict, key: str) -> dict:
+    return result.get(key) or {}
+
+
+def card(meta: dict, fp32: dict, int8: dict, lat: dict, floor: dict, training: dict) -> str:
+    def cells(d):
+        return " | ".join(
+            "–" if d.get(b) is None else f"{d[b]:.1f}" for b in ("near", "medium", "far", "all")
+        )
+
+    keys = [k for k in fp32 if k.startswith("add_") or k.startswith("rep_")]
+    table = ["| metric | near | medium | far | all |", "|---|---|---|---|---|"]
+    table += [f"| {k} | {cells(fp32[k])} |" for k in keys]
+    table += [
+        f"| adi_0.1d (true ADI) | {cells(_row(fp32, 'adi_0.1d'))} |",
+        f"| detected (%) | {cells(_row(fp32, 'detected'))} |",
+    ]
+    levels = ["| fused from | near | medium | far | all |", "|---|---|---|---|---|"]
+    for name, res in (fp32.get("per_level") or {}).items():
+        levels.append(f"| {name} | {cells(res['add_0.1d'])} |")
+    side = [
+        "| ADD-0.1d | near | medium | far | all |",
+        "|---|---|---|---|---|",
+        f"| FP32 cube.onnx | {cells(fp32['add_0.1d'])} |",
+        f"| INT8 cube_int8.onnx | {cells(int8['add_0.1d'])} |",
+    ]
+    lat_rows = ["| model | p50 ms | p90 ms | min ms |", "|---|---|---|---|"]
+    lat_rows += [f"| {n} | {v['p50']:.2f} | {v['p90']:.2f} | {v['min']:.2f} |" for n, v in lat.items()]
+    return "\n".join(
+        [
+            "# cube.onnx — the flight model for a SwissCube-like 1U CubeSat",
+            "",
+            "Written by `python -m export.ship`; every number below is in `cube_eval.json`.",
+            "",
+            "## Data",
+            f"- Training set: `{training['synth_command']}` — {training['train_frames']} training frames "
+            f"({training['train_sequences']} sequences), validation and test sequences held out (never trained on).",
+            f"- Evaluated on the held-out `testing` split: {fp32['n_frames']} frames, depths 1–10 d, bins = equal thirds "
+            "of the observed depth range (the published protocol).",
+            "",
+            "## Model and training",
+            f"- Backbone `{meta['backbone']}`, input {meta['input_size'][0]}×{meta['input_size'][1]} (internal camera "
+            f"fx = {meta['internal_K'][0][0]:.4f}), levels {', '.join(meta['levels'])}, strides {meta['strides']}.",
+            f"- Recipe `configs/flight.toml` with {training['overrides']}; {training['iterations']} iterations at batch "
+            f"{meta['train_config'].get('batch_size')}, {training['wall_time']} on the 2 CPU cores of the development machine.",
+            f"- Command: `{training['train_command']}`",
+            "",
+            "## Accuracy, FP32, held-out test split (ADD in % of frames below k·d; REP in % below k px)",
+            *table,
+            "",
+            "## Each level alone vs the fusion (ADD-0.1d)",
+            *levels,
+            "",
+            "## FP32 vs INT8 (static QDQ, calibrated on training images)",
+            *side,
+            "",
+            f"## Network latency, onnxruntime, {next(iter(lat.values()))['threads']} threads, "
+            f"{next(iter(lat.values()))['runs']} interleaved runs",
+            *lat_rows,
+            "",
+            "## CI accuracy floor",
+            f"`tests/test_model_floor.py` renders the seeded set {json.dumps(FLOOR_SET)} ({floor['n_frames']} frames) and "
+            f"fails if ADD-0.1d (all) drops more than {FLOOR_TOLERANCE_POINTS:g} points below: "
+            f"FP32 {floor['fp32']:.1f}, INT8 {floor['int8']:.1f}.",
+            "",
+            "![accuracy vs depth](cube_accuracy.png)",
+            "",
+            "## Against the bar of issue 5 (authors' released weights on real SwissCube: 92.4 / 84.2 / 61.3 / 78.8)",
+            training.get("gap", ""),
+            "",
+        ]
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m export.ship", description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True, help="the BOP tree trained on (its testing split is held out)")
+    ap.add_argument("--out", default="models")
+    ap.add_argument("--name", default="cube")
+    ap.add_argument(
+        "--training-json", help="JSON with synth_command, train_command, overrides, wall_time, gap"
+    )
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fp32_path, int8_path = out / f"{args.name}.onnx", out / f"{args.name}_int8.onnx"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "export.onnx_export",
+            args.checkpoint,
+            "--out",
+            str(fp32_path),
+            "--data",
+            args.data,
+            "--int8",
+            "--calib",
+            args.data,
+            "--calib-images",
+            "128",
+        ],
+        check=True,
+    )
+    results = {}
+    for path in (fp32_path, int8_path):
+        res = evaluate(
+            path, args.data, "testing", per_level=True, threads=args.threads, progress=True, limit=args.limit
+        )
+        results[path.name] = res
+        print(path.name, "\n" + format_table(res))
+    plot_accuracy_vs_depth(results[fp32_path.name], out / f"{args.name}_accuracy.png")
+    with tempfile.TemporaryDirectory() as tmp:
+        floor_root = render_floor_set(tmp)
+        floor = {"set": FLOOR_SET, "tolerance_points": FLOOR_TOLERANCE_POINTS}
+        for key, path in (("fp32", fp32_path), ("int8", int8_path)):
+            res = evaluate(path, floor_root, "testing", threads=args.threads)
+            floor[key], floor["n_frames"] = res["add_0.1d"]["all"], res["n_frames"]
+    lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
+    slim = {
+        name: {k: v for k, v in r.items() if k not in ("frames", "level_frames")}
+        for name, r in results.items()
+    }
+    summary = {
+        "split": "testing",
+        "n_frames": results[fp32_path.name]["n_frames"],
+        "add_0.1d": results[fp32_path.name]["add_0.1d"],
+        "int8_add_0.1d": results[int8_path.name]["add_0.1d"],
+    }
+    for path in (fp32_path, int8_path):
+        set_eval_summary(path, summary)
+    training = json.loads(Path(args.training_json).read_text()) if args.training_json else {}
+    meta = load_model(fp32_path, threads=1, warmup=0).metadata.model_dump(mode="json")
+    training.setdefault("iterations", meta["dataset"].get("iterations"))
+    for key in (
+        "synth_command",
+        "train_command",
+        "overrides",
+        "wall_time",
+        "train_frames",
+        "train_sequences",
+    ):
+        training.setdefault(key, "?")
+    (out / f"{args.name}_eval.json").write_text(
+        json.dumps({"eval": slim, "latency_ms": lat, "floor": floor}, indent=1, sort_keys=True)
+    )
+    (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
+    (out / f"{args.name}.md").write_text(
+        card(meta, results[fp32_path.name], results[int8_path.name], lat, floor, training)
+    )
+    print(
+        f"wrote {out}/{args.name}.md; floor FP32 {floor['fp32']:.1f} INT8 {floor['int8']:.1f}; latency "
+        + ", ".join(f"{n} {v['p50']:.2f} ms" for n, v in lat.items())
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,348 @@
+"""``flightpose bench``: does the flight pipeline fit the compute budget? (MLPerf SingleStream spirit)
+
+One camera, one frame at a time: the next frame goes in when the last pose is out. The model loads
+and runs ``--warmup`` frames outside the clock (the first one's latency is reported on its own), then
+every timed frame goes through the real path: JPEG decode → warp to the internal camera → ONNX
+session → fusion (→ sensor camera). Reported per stage and end to end: p50 / p90 (the MLPerf
+SingleStream headline) / p95 / p99 / max, mean and std, FPS, the peak RSS, the CPU model, cores and
+thread settings, library versions. ``--vs M2`` loads a second model in the same process and
+interleaves the two frame by frame (same frames, same machine state), then prints M2 / M ratios.
+
+Frames: synthetic SwissCube-camera images (1024², the known camera ``swisscube``), the model's own
+keypoint box drawn at ranges from 1.5 to 9 diameters and encoded as JPEG, made here with OpenCV, so
+bench needs nothing but the artifact. Never imports torch, export/ or sim_link/.
+
+    flightpose bench --model models/cube.onnx --threads 2 --json out.json
+    flightpose bench --model models/cube.onnx --vs models/cube_int8.onnx --frames 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flightpose.protocol import KNOWN_CAMERAS
+
+STAGES = ("decode", "warp", "session", "fusion", "end_to_end")
+CAMERA_ID = "swisscube"
+
+
+# ---- frames -------------------------------------------------------------------------------------
+
+
+def _box_faces() -> list[list[int]]:
+    """The 6 faces of a geometry.bbox_corners box (index 4*bx + 2*by + bz), corners in cyclic order."""
+    faces = []
+    for axis in range(3):
+        u, v = [a for a in range(3) if a != axis]
+        for side in (0, 1):
+            quad = []
+            for bu, bv in ((0, 0), (1, 0), (1, 1), (0, 1)):
+                b = [0, 0, 0]
+                b[axis], b[u], b[v] = side, bu, bv
+                quad.append(4 * b[0] + 2 * b[1] + b[2])
+            faces.append(quad)
+    return faces
+
+
+def synthetic_frames(
+    keypoints_mm: np.ndarray, n: int = 8, seed: int = 0, quality: int = 90
+) -> tuple[list[bytes], np.ndarray]:
+    """``n`` JPEG frames of the SwissCube camera showing the box of ``keypoints_mm`` (flat-shaded
+    faces over a dark, noisy sky) at ranges 1.5 … 9 diameters; returns (jpeg bytes, K)."""
+    import cv2
+
+    from flightpose.camera import project
+    from flightpose.geometry import random_rotation
+
+    K_list, w, h = KNOWN_CAMERAS[CAMERA_ID]
+    K = np.asarray(K_list, np.float64)
+    kp = np.asarray(keypoints_mm, np.float64)
+    diameter = float(np.linalg.norm(kp.max(0) - kp.min(0)))
+    rng = np.random.default_rng(seed)
+    shades = rng.integers(60, 230, size=(6, 3))
+    out = []
+    for i, d in enumerate(np.linspace(1.5, 9.0, n)):
+        R = random_rotation(rng)
+        z = d * diameter
+        t = np.array([rng.uniform(-0.15, 0.15) * z, rng.uniform(-0.15, 0.15) * z, z])
+        img = rng.normal(10.0, 3.0, (h, w, 3)).clip(0, 255).astype(np.uint8)
+        uv = project(kp, R, t, K)
+        depth = (kp @ R.T + t)[:, 2]
+        faces = _box_faces()
+        for f in sorted(range(6), key=lambda k: -depth[faces[k]].mean()):  # painter's algorithm
+            poly = np.round(uv[faces[f]] * 16).astype(np.int32)
+            cv2.fillConvexPoly(img, poly, tuple(int(c) for c in shades[f]), cv2.LINE_AA, shift=4)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if not ok:
+            raise RuntimeError(f"frame {i}: JPEG encoding failed")
+        out.append(buf.tobytes())
+    return out, K
+
+
+# ---- measurement --------------------------------------------------------------------------------
+
+
+class Runner:
+    """One model through the flight pipeline; ``step(jpeg)`` times one frame, stage by stage (ms)."""
+
+    def __init__(self, path: str, threads: int):
+        from flightpose.model import load_model
+        from flightpose.pipeline import Estimator
+
+        t0 = time.perf_counter()
+        self.model = load_model(path, threads=threads)  # includes the session's own blank warm-up runs
+        self.load_s = time.perf_counter() - t0
+        self.estimator = Estimator(self.model)
+        self.path = path
+        self.samples: dict[str, list[float]] = {s: [] for s in STAGES}
+        self.first_ms: float | None = None
+        self.statuses: dict[str, int] = {}
+
+    def step(self, jpeg: bytes, K: np.ndarray, record: bool = True) -> float:
+        import cv2
+
+        t0 = time.perf_counter()
+        image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        t1 = time.perf_counter()
+        estimate, st = self.estimator.estimate(image, K)
+        t2 = time.perf_counter()
+        total = (t2 - t0) * 1e3
+        if self.first_ms is None:
+            self.first_ms = total
+        if record:
+            for name, value in (
+                ("decode", (t1 - t0) * 1e3),
+                ("warp", st.warp * 1e3),
+                ("session", st.session * 1e3),
+                ("fusion", st.fusion * 1e3),
+                ("end_to_end", total),
+            ):
+                self.samples[name].append(value)
+            self.statuses[estimate.status] = self.statuses.get(estimate.status, 0) + 1
+        return total
+
+    def summary(self, wall_s: float) -> dict[str, Any]:
+        m = self.model
+        n = len(self.samples["end_to_end"])
+        return {
+            "model": {
+                "path": str(self.path),
+                "sha256": m.sha256,
+                "object": m.metadata.object_name,
+                "backbone": m.metadata.backbone,
+                "input_size": list(m.input_size),
+                "levels": list(m.metadata.levels),
+                "file_bytes": Path(self.path).stat().st_size,
+            },
+            "load_s": self.load_s,
+            "first_frame_ms": self.first_ms,
+            "frames": n,
+            "fps": n / wall_s if wall_s > 0 else None,
+            "fps_from_mean_latency": 1000.0 / float(np.mean(self.samples["end_to_end"])) if n else None,
+            "latency_ms": {s: stats(v) for s, v in self.samples.items()},
+            "statuses": self.statuses,
+        }
+
+
+def stats(values: list[float]) -> dict[str, float | None]:
+    a = np.asarray(values, np.float64)
+    if a.size == 0:
+        return dict.fromkeys(("p50", "p90", "p95", "p99", "max", "mean", "std"))
+    p50, p90, p95, p99 = np.percentile(a, [50, 90, 95, 99])
+    return {
+        "p50": float(p50),
+        "p90": float(p90),
+        "p95": float(p95),
+        "p99": float(p99),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+        "std": float(a.std()),
+    }
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith(("model name", "hardware", "cpu model")):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def system_info(threads: int, thread_info: dict[str, Any]) -> dict[str, Any]:
+    import cv2
+    import onnxruntime as ort
+
+    from flightpose.model import available_cores
+
+    return {
+        "cpu": cpu_model(),
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "cores_usable": available_cores(),
+        "threads": {
+            "requested": threads,
+            **thread_info,
+            "onnxruntime_inter_op": 1,
+            "spinning": False,
+            "execution_mode": "sequential",
+            "graph_optimization": "all",
+        },
+        "versions": {
+            "python": platform.python_version(),
+            "onnxruntime": ort.__version__,
+            "numpy": np.__version__,
+            "opencv": cv2.__version__,
+        },
+    }
+
+
+def bench(
+    model: str,
+    threads: int = 2,
+    frames: int | None = 200,
+    duration_s: float | None = None,
+    warmup: int = 10,
+    vs: str | None = None,
+    n_images: int = 8,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Run the benchmark and return the JSON document (see ``main``)."""
+    from flightpose.service import limit_threads
+
+    thread_info = limit_threads(threads)
+    runners = [Runner(model, threads)] + ([Runner(vs, threads)] if vs else [])
+    images, K = synthetic_frames(runners[0].model.metadata.keypoints, n_images, seed)
+    for k in range(warmup):  # outside the clock (MLPerf: the SUT signals readiness after warm-up)
+        for r in runners:
+            r.step(images[k % len(images)], K, record=False)
+    walls = [0.0] * len(runners)
+    start = time.perf_counter()
+    i = 0
+    while True:
+        if frames is not None and i >= frames:
+            break
+        if duration_s is not None and time.perf_counter() - start >= duration_s and i > 0:
+            break
+        for j, r in enumerate(runners):  # interleaved frame by frame: both see the same machine state
+            walls[j] += r.step(images[i % len(images)], K) / 1e3
+        i += 1
+    elapsed = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    results = [r.summary(w) for r, w in zip(runners, walls, strict=True)]
+    doc: dict[str, Any] = {
+        "scenario": "SingleStream",
+        "warmup_frames": warmup,
+        "timed_frames": i,
+        "wall_s": elapsed,
+        "frames_source": f"synthetic: {n_images} JPEG frames of camera '{CAMERA_ID}' "
+        f"({KNOWN_CAMERAS[CAMERA_ID][1]}x{KNOWN_CAMERAS[CAMERA_ID][2]}), seed {seed}",
+        "rss_peak_bytes": peak,
+        "system": system_info(threads, thread_info),
+        "results": results,
+    }
+    if vs:
+        a, b = results
+        doc["ratios"] = {
+            "vs_over_model": {
+                **{
+                    f"{s}_{q}": _ratio(b["latency_ms"][s][q], a["latency_ms"][s][q])
+                    for s in ("end_to_end", "session")
+                    for q in ("p50", "p90", "p99", "mean")
+                },
+                "fps": _ratio(b["fps"], a["fps"]),
+            }
+        }
+    return doc
+
+
+def _ratio(x, y):
+    return None if x is None or not y else float(x) / float(y)
+
+
+# ---- output -------------------------------------------------------------------------------------
+
+
+def format_bench(doc: dict[str, Any]) -> str:
+    s = doc["system"]
+    th = s["threads"]
+    lines = [
+        f"flightpose bench: {doc['scenario']}, {doc['timed_frames']} timed frames after "
+        f"{doc['warmup_frames']} warm-up, {doc['wall_s']:.1f} s",
+        f"cpu {s['cpu']} ({s['cores_usable']} of {s['cpu_count']} cores usable); threads: onnxruntime intra "
+        f"{th['onnxruntime_intra_op']} inter 1, spinning off; opencv {th['opencv']}; blas {th['blas']}",
+        f"frames {doc['frames_source']}",
+    ]
+    for r in doc["results"]:
+        m = r["model"]
+        lines += [
+            "",
+            f"model {m['path']}  sha256 {m['sha256'][:16]}…  {m['backbone']}  input "
+            f"{m['input_size'][0]}x{m['input_size'][1]}  loaded in {r['load_s']:.2f} s, first frame "
+            f"{r['first_frame_ms']:.1f} ms",
+            f"  {'stage (ms)':<12}" + "".join(f"{q:>8}" for q in ("p50", "p90", "p95", "p99", "max", "mean")),
+        ]
+        for stage in STAGES:
+            v = r["latency_ms"][stage]
+            lines.append(
+                f"  {stage:<12}"
+                + "".join(f"{v[q]:8.2f}" for q in ("p50", "p90", "p95", "p99", "max", "mean"))
+            )
+        status = ", ".join(f"{k} {v}" for k, v in sorted(r["statuses"].items()))
+        lines.append(f"  FPS {r['fps']:.2f}   poses: {status}")
+    lines.append(f"peak RSS {doc['rss_peak_bytes'] / 2**20:.0f} MiB (process, all models)")
+    if "ratios" in doc:
+        rt = doc["ratios"]["vs_over_model"]
+        lines += [
+            "",
+            "ratios (--vs / --model): " + "  ".join(f"{k} {v:.3f}" for k, v in rt.items() if v is not None),
+        ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="flightpose bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default="models/cube.onnx", help="the ONNX artifact [%(default)s]")
+    p.add_argument("--threads", type=int, default=2, help="compute threads (ORT, OpenCV, BLAS) [%(default)s]")
+    n = p.add_mutually_exclusive_group()
+    n.add_argument("--frames", type=int, help="timed frames [200]")
+    n.add_argument("--duration", type=float, help="timed seconds instead of a frame count")
+    p.add_argument("--warmup", type=int, default=10, help="untimed frames first [%(default)s]")
+    p.add_argument(
+        "--vs", metavar="M2", help="a second model, interleaved frame by frame; prints M2/M ratios"
+    )
+    p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    args = p.parse_args(argv)
+    if args.threads < 1 or (args.frames is not None and args.frames < 1) or args.warmup < 0:
+        print("flightpose bench: error: --threads and --frames must be ≥ 1, --warmup ≥ 0", file=sys.stderr)
+        return 2
+    from flightpose.artifact import MetadataError
+    from flightpose.model import ModelError
+
+    frames = args.frames if args.frames is not None or args.duration is not None else 200
+    try:
+        doc = bench(args.model, args.threads, frames, args.duration, args.warmup, args.vs)
+    except (ModelError, MetadataError) as exc:
+        print(f"flightpose bench: error: {exc}", file=sys.stderr)
+        return 2
+    print(format_bench(doc))
+    if args.json:
+        Path(args.json).write_text(json.dumps(doc, indent=1))
+        print(f"json: {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""``flightpose demo``: the whole system in one command, no argument needed.
+
+Starts ``flightpose serve`` (a subprocess, as on the flight computer) with models/cube.onnx on
+loopback ports, points the simulated camera at it on the scripted approach (10 d → 1 d, the Earth in
+view, 512² SwissCube optics, rendered live), prints one line a second (frame, true range, pose
+error, latency), stops the service with SIGTERM, and ends with the replay report: the `flightpose
+eval` accuracy table for the frames served and the latency / drop counters.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+DEFAULT_MODEL = "models/cube.onnx"
+
+
+def start_service(
+    model: str, threads: int, log_path: Path, timeout_s: float = 60.0
+) -> tuple[subprocess.Popen, str, str]:
+    """`flightpose serve` on ephemeral loopback ports; returns (process, frames endpoint, out endpoint)
+    once it logs its ENDPOINTS line. Its structured log goes to ``log_path``."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "flightpose.cli",
+        "serve",
+        "--model",
+        model,
+        "--threads",
+        str(threads),
+        "--frames",
+        "tcp://127.0.0.1:*",
+        "--out",
+        "tcp://127.0.0.1:*",
+        "--health-period",
+        "1",
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        bufsize=1,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    log = open(log_path, "w")
+    endpoints: list[str] = []
+    ready = threading.Event()
+
+    def pump():  # the service's stderr, into the log file; the ENDPOINTS line tells where it listens
+        for line in proc.stderr:
+            log.write(line)
+            log.flush()
+            if not ready.is_set():
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue
+                if rec.get("event") == "ENDPOINTS":
+                    endpoints[:] = [rec["frames"], rec["out"]]
+                    ready.set()
+                elif rec.get("level") == "critical":
+                    endpoints[:] = ["error", rec.get("text", "")]
+                    ready.set()
+        log.close()
+        ready.set()
+
+    threading.Thread(target=pump, name="serve-log", daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while not ready.wait(0.1):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            break
+    if len(endpoints) != 2 or endpoints[0] == "error":
+        reason = endpoints[1] if endpoints else f"no ENDPOINTS line within {timeout_s:g} s"
+        stop_service(proc)
+        raise RuntimeError(f"the service did not start: {reason} (log: {log_path})")
+    return proc, endpoints[0], endpoints[1]
+
+
+def stop_service(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return proc.wait()
+
+
+class LiveLine:
+    """One status line a second: frame, true range, pose error, latency, drops so far."""
+
+    def __init__(self, n_frames: int, target, period_s: float = 1.0):
+        from flightpose import metrics
+
+        self.n, self.target, self.period = n_frames, target, period_s
+        self.pts = metrics.sample_vertices(target.vertices_mm, 1000, 0)
+        self.last = 0.0
+        self.answered = 0
+
+    def __call__(self, send, frame, msg, recv_ns) -> None:
+        from flightpose import metrics
+        from sim_link.replay import pose_from_message
+
+        self.answered += 1
+        now = time.monotonic()
+        if now - self.last < self.period and send.seq != self.n - 1:
+            return
+        self.last = now
+        truth = frame.truth
+        d = self.target.diameter_mm
+        pose = pose_from_message(msg)
+        if pose is None:
+            err = f"{msg.get('status', '?'):<16}"
+        else:
+            add_d = metrics.add(pose[0], pose[1], truth.R, truth.t_mm, self.pts) / d
+            rot = metrics.rotation_error_deg(pose[0], truth.R)
+            err = f"ADD {add_d:5.3f} d rot {rot:5.1f}°"
+        latency = (recv_ns - send.scheduled_ns) / 1e6
+        dropped = send.seq + 1 - self.answered
+        print(
+            f"frame {send.seq + 1:4d}/{self.n}  range {truth.t_mm[2] / d:5.2f} d  {err}  "
+            f"latency {latency:6.1f} ms  dropped {dropped}",
+            flush=True,
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="flightpose demo", description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default=DEFAULT_MODEL, help="the ONNX artifact [%(default)s]")
+    p.add_argument("--frames", type=int, default=60, help="frames of the approach [%(default)s]")
+    p.add_argument("--rate", type=float, default=5.0, help="camera frame rate, Hz [%(default)s]")
+    p.add_argument("--threads", type=int, default=2, help="service compute threads [%(default)s]")
+    p.add_argument("--encoding", choices=("bgr8", "jpeg"), default="bgr8", help="camera pixel encoding")
+    p.add_argument("--json", metavar="OUT", help="write the report as JSON")
+    args = p.parse_args(argv)
+    if not Path(args.model).is_file():
+        print(
+            f"flightpose demo: error: model {args.model} not found; build the shipped model first "
+            f"(README) or pass --model M",
+            file=sys.stderr,
+        )
+        return 2
+    if args.frames < 1 or not args.rate > 0:
+        print("flightpose demo: error: --frames must be ≥ 1 and --rate > 0", file=sys.stderr)
+        return 2
+    from sim_link.camera_link import DEMO_SIZE, approach_frames, approach_target
+    from sim_link.replay import format_report, replay
+
+    log_path = Path(tempfile.gettempdir()) / f"flightpose-demo-serve-{os.getpid()}.log"
+    print(
+        f"flightpose demo: starting `flightpose serve --model {args.model} --threads {args.threads}` "
+        f"(log {log_path})",
+        flush=True,
+    )
+    try:
+        proc, frames_ep, out_ep = start_service(args.model, args.threads, log_path)
+    except RuntimeError as exc:
+        print(f"flightpose demo: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        print(f"service up: frames in on {frames_ep}, poses out on {out_ep}", flush=True)
+        print(
+            f"camera: {args.frames} frames of a scripted approach from 10 d to 1 d, {DEMO_SIZE}x{DEMO_SIZE} "
+            f"{args.encoding} at {args.rate:g} Hz, rendered live; one line a second:",
+            flush=True,
+        )
+        target = approach_target()
+        frames = approach_frames(args.frames, args.rate, encoding=args.encoding)
+        first = next(frames)  # the renderer's first frame builds its caches: not on the camera's clock
+        report = replay(
+            itertools.chain([first], frames),
+            target,
+            frames_ep,
+            out_ep,
+            rate=1.0,
+            on_answer=LiveLine(args.frames, target),
+            connect_timeout_s=10.0,
+        )
+    except (ConnectionError, RuntimeError) as exc:
+        print(f"flightpose demo: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        code = stop_service(proc)
+    print()
+    print(format_report(report))
+    print(f"service exit code {code}; its log: {log_path}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1, default=float))
+        print(f"json: {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

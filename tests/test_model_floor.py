@@ -1,0 +1,39 @@
+"""The shipped models' accuracy floor (issue 5): a seeded, never-trained-on set rendered here,
+evaluated through the flight pipeline, against the figures the model card states."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MODELS = ROOT / "models"
+FLOOR = MODELS / "cube_floor.json"
+
+pytestmark = pytest.mark.skipif(not FLOOR.exists(), reason="no shipped model yet (models/cube_floor.json)")
+
+
+@pytest.fixture(scope="module")
+def floor_set(tmp_path_factory):
+    from export.ship import FLOOR_SET, render_floor_set
+
+    floor = json.loads(FLOOR.read_text())
+    assert floor["set"] == FLOOR_SET, "models/cube_floor.json was made for another set: re-run export.ship"
+    return render_floor_set(tmp_path_factory.mktemp("floor")), floor
+
+
+@pytest.mark.parametrize("name,key", [("cube.onnx", "fp32"), ("cube_int8.onnx", "int8")])
+def test_shipped_model_keeps_its_accuracy(floor_set, name, key):
+    from flightpose.evaluate import evaluate
+
+    root, floor = floor_set
+    result = evaluate(MODELS / name, root, "testing", threads=2)
+    got, card = result["add_0.1d"]["all"], floor[key]
+    assert result["n_frames"] == floor["n_frames"]
+    assert got >= card - floor["tolerance_points"], f"{name}: ADD-0.1d all {got:.1f} < card {card:.1f} - 5"
+
+
+def test_card_quotes_the_floor():
+    card = (MODELS / "cube.md").read_text()
+    floor = json.loads(FLOOR.read_text())
+    assert f"FP32 {floor['fp32']:.1f}" in card and f"INT8 {floor['int8']:.1f}" in card
