@@ -176,17 +176,25 @@ class TrainBatches(torch.utils.data.Dataset):
         quota_alpha: float = 10.0,
         quota_lam: float = 1.0,
         length: int = 10**9,
+        curriculum_iters: int = 0,
+        curriculum_max_depth_mm: float = float("inf"),
     ):
         self.split, self.batch_size, self.augment = split, batch_size, augment
         self.strides, self.reference_sizes = tuple(strides), tuple(reference_sizes)
         self.seed, self.rank, self.alpha, self.lam, self.length = seed, rank, quota_alpha, quota_lam, length
         self.class_of = {o.obj_id: c for c, o in enumerate(objects)}
         self.objects = objects
+        self.curriculum_iters = curriculum_iters
+        depth = np.where(split.obj_id >= 0, split.t[:, :, 2], np.inf).min(axis=1)
+        self.curriculum_pool = np.flatnonzero(depth < curriculum_max_depth_mm)
+        if curriculum_iters > 0 and self.curriculum_pool.size == 0:
+            raise ValueError(f"curriculum_max_depth: no training image has a target nearer than "
+                             f"{curriculum_max_depth_mm:.0f} mm")
 
     def __len__(self) -> int:
         return self.length
 
-    def sample(self, i: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def sample(self, i: int, rng: np.random.Generator, augment: bool = True) -> dict[str, np.ndarray]:
         s, K = self.split, self.split.K_int
         image, masks = np.array(s.images[i]), np.array(s.masks[i])
         slots = [
@@ -195,9 +203,9 @@ class TrainBatches(torch.utils.data.Dataset):
         classes = [self.class_of[int(s.obj_id[i, g])] for g in slots]
         poses = [(s.R[i, g], s.t[i, g]) for g in slots]
         kps = [self.objects[c].keypoints for c in classes]
-        if self.augment is not None and self.augment.geometric:
+        if augment and self.augment is not None and self.augment.geometric:
             image, masks, poses = geometric(rng, image, masks, poses, kps, K, self.augment)
-        if self.augment is not None:
+        if augment and self.augment is not None:
             image = photometric(rng, image, self.augment)
         instances = [
             Instance(c, masks == g + 1, project(kp, R, t, K), kp @ np.asarray(R).T + np.asarray(t))
@@ -210,6 +218,10 @@ class TrainBatches(torch.utils.data.Dataset):
 
     def __getitem__(self, it: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, self.rank, int(it)])
-        idx = rng.integers(0, len(self.split), self.batch_size)
-        samples = [self.sample(int(i), rng) for i in idx]
+        warm = int(it) < self.curriculum_iters  # curriculum phase: near targets, no augmentation
+        if warm:
+            idx = self.curriculum_pool[rng.integers(0, len(self.curriculum_pool), self.batch_size)]
+        else:
+            idx = rng.integers(0, len(self.split), self.batch_size)
+        samples = [self.sample(int(i), rng, augment=not warm) for i in idx]
         return {k: torch.from_numpy(np.stack([smp[k] for smp in samples])) for k in samples[0]}

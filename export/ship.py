@@ -46,6 +46,15 @@ def render_floor_set(root: str | Path) -> Path:
     return Path(root)
 
 
+def floor_errors(result: dict) -> dict[str, float]:
+    """Median errors over the floor set (a missed frame counts as infinitely wrong): they keep the
+    floor test able to fail even where ADD-0.1d is low."""
+    rot = [np.inf if f["rot_deg"] is None else f["rot_deg"] for f in result["frames"]]
+    te = [np.inf if f["e_t"] is None else f["e_t"] for f in result["frames"]]
+    return {"rot_deg_median": float(np.median(rot)), "e_t_median": float(np.median(te)),
+            "detected": float(result["detected"]["all"])}
+
+
 def network_latency_ms(
     paths: list[Path], threads: int = 2, runs: int = 200, warmup: int = 20
 ) -> dict[str, dict]:
@@ -203,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         for key, path in (("fp32", fp32_path), ("int8", int8_path)):
             res = evaluate(path, floor_root, "testing", threads=args.threads)
             floor[key], floor["n_frames"] = res["add_0.1d"]["all"], res["n_frames"]
+            floor[f"{key}_errors"] = floor_errors(res)
     lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
     slim = {
         name: {k: v for k, v in r.items() if k not in ("frames", "level_frames")}

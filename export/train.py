@@ -68,6 +68,13 @@ class TrainConfig:
     max_iters: int = 300_000
     batch_size: int = 8  # global (split over ranks)
     # augmentation
+    # Curriculum: for the first `curriculum_iters` iterations train only on images whose target is
+    # nearer than `curriculum_max_depth_d` diameters, without augmentation. Measured here: from
+    # scratch, on the full 1–10 d range, the corner regression stays collapsed on the object centre
+    # for thousands of iterations (far targets, whose attitude is ambiguous at low resolution, dominate
+    # the 3D loss); on near targets alone it starts learning within ~100 iterations.
+    curriculum_iters: int = 0
+    curriculum_max_depth_d: float = 4.0
     augment_geometric: bool = True
     shift: float = 0.1
     scale: float = 0.1
@@ -307,6 +314,8 @@ def main(argv: list[str] | None = None) -> int:
         rank,
         cfg.quota_alpha,
         cfg.quota_lam,
+        curriculum_iters=cfg.curriculum_iters,
+        curriculum_max_depth_mm=cfg.curriculum_max_depth_d * objects[0].diameter,
     )
     if cfg.workers > 0:
         loader = iter(

@@ -49,7 +49,9 @@ class FusionConfig:
     # least-squares one, which the covariance below assumes (measured: 92 % vs 99.5 % of poses inside
     # their 99.9 % ellipsoid) and costs ~0.5 ms.
     refine: bool = True
-    cell_hypotheses: bool = True  # also score each cell's own 8-point pose (False: the paper's RANSAC alone)
+    # Pose hypotheses scored by inlier count: "cells" (each kept cell's own 8-point pose; exhaustive,
+    # deterministic), "ransac" (the paper: cv2.solvePnPRansac alone) or "both".
+    hypotheses: Literal["cells", "ransac", "both"] = "cells"
     min_inliers: int = 6
 
     def __post_init__(self):
@@ -57,6 +59,8 @@ class FusionConfig:
             raise ValueError(f"objectness_threshold: expected (0, 1), found {self.objectness_threshold}")
         if self.pnp_method not in _PNP_FLAGS:
             raise ValueError(f"pnp_method: expected one of {sorted(_PNP_FLAGS)}, found {self.pnp_method!r}")
+        if self.hypotheses not in ("cells", "ransac", "both"):
+            raise ValueError(f"hypotheses: expected 'cells', 'ransac' or 'both', found {self.hypotheses!r}")
         if self.min_inliers < 4:
             raise ValueError(f"min_inliers: expected at least 4, found {self.min_inliers}")
 
@@ -218,33 +222,34 @@ def _inliers(object_points, image_points, K, rvec, tvec, threshold):
 def _robust_pnp(
     object_points: np.ndarray, image_points: np.ndarray, K: np.ndarray, config: FusionConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """RANSAC-PnP over all correspondences, with each cell's own 8-point pose as extra hypotheses.
+    """Robust PnP: score pose hypotheses by their inliers over all correspondences, refit the best.
 
-    The paper runs cv2.solvePnPRansac alone. Its minimal samples are drawn from correspondences
-    of only 8 distinct 3D points (the same corner predicted by several cells), so many samples are
-    degenerate and a frame with a few wrong cells can end with a poor model. Every cell carries a
-    complete, well-conditioned 8-point set, so its EPnP pose is a strong hypothesis; scoring those
-    (≤ α of them) next to the RANSAC model by inlier count costs little and removes that failure.
-    The winner is re-fitted on its inliers.
+    The paper runs cv2.solvePnPRansac. Its minimal samples are drawn from correspondences of only 8
+    distinct 3D points (the same corner predicted by several cells), so many samples are degenerate:
+    a frame with a few wrong cells can end with a poor model, and 100 iterations cost ~3.5 ms. Every
+    cell carries a complete, well-conditioned 8-point set, so its own EPnP pose is a strong
+    hypothesis; scoring those (≤ α of them, ~0.1 ms each) is exhaustive, deterministic and faster.
+    ``config.hypotheses`` picks "cells", the paper's "ransac", or "both".
     """
     flag = _PNP_FLAGS[config.pnp_method]
     candidates = []
-    try:
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            object_points,
-            image_points,
-            K,
-            None,
-            flags=flag,
-            reprojectionError=config.ransac_threshold_px,
-            iterationsCount=config.ransac_iterations,
-            confidence=config.ransac_confidence,
-        )
-        if ok and inl is not None:
-            candidates.append((rvec, tvec))
-    except cv2.error:
-        pass
-    if config.cell_hypotheses:
+    if config.hypotheses in ("ransac", "both"):
+        try:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(
+                object_points,
+                image_points,
+                K,
+                None,
+                flags=flag,
+                reprojectionError=config.ransac_threshold_px,
+                iterationsCount=config.ransac_iterations,
+                confidence=config.ransac_confidence,
+            )
+            if ok and inl is not None:
+                candidates.append((rvec, tvec))
+        except cv2.error:
+            pass
+    if config.hypotheses in ("cells", "both"):
         for c in range(len(object_points) // 8):
             sl = slice(8 * c, 8 * c + 8)
             ok, rvec, tvec = cv2.solvePnP(object_points[sl], image_points[sl], K, None, flags=flag)

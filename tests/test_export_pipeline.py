@@ -156,3 +156,25 @@ def test_build_test_model_is_a_valid_artifact(tmp_path):
     model = load_model(path, threads=1)
     assert model.input_size == (96, 64)
     assert model.run(np.zeros((64, 96, 3), np.uint8))[0].corners.shape == (96, 1, 8, 2)
+
+
+def test_curriculum_draws_near_unaugmented_images_first(tree, tmp_path):
+    from export.augment import AugmentConfig
+    from export.data import CachedSplit, TrainBatches, build_cache, load_objects
+    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+
+    split = CachedSplit(build_cache(tree, "training", (64, 64), scale_intrinsics(SWISSCUBE_K_INT, 0.125), tmp_path))
+    objects = load_objects(tree, split.meta["obj_ids"])
+    depth = split.t[:, 0, 2]
+    cut = float(np.median(depth))
+    batches = TrainBatches(split, objects, 4, (8, 16), (32, 64), AugmentConfig(), curriculum_iters=3,
+                           curriculum_max_depth_mm=cut)
+    near = {i for i in range(len(split)) if depth[i] < cut}
+    assert near and batches.curriculum_pool.tolist() == sorted(near)
+    cached = np.asarray(split.images)
+    for it in range(3):  # warm phase: exact cached images of near targets only
+        for image in batches[it]["image"].numpy():
+            hits = [i for i in range(len(split)) if np.array_equal(cached[i], image)]
+            assert hits and set(hits) <= near
+    augmented = batches[3]["image"].numpy()
+    assert not any(np.array_equal(cached[i], im) for im in augmented for i in range(len(split)))

@@ -118,12 +118,16 @@ def test_selection_follows_the_level_quotas():
 
 
 @pytest.mark.parametrize("method", ["epnp", "sqpnp"])
-def test_methods_and_refinement(method):
+@pytest.mark.parametrize("hypotheses", ["cells", "ransac", "both"])
+def test_methods_hypotheses_and_refinement(method, hypotheses):
     rng = np.random.default_rng(4)
     levels, R, t = simulate(rng, 4.0, 1.0)
     for refine in (False, True):  # the paper (False) and ours
-        est = fuse(levels, CORNERS, SWISSCUBE_K_INT, REFS, FusionConfig(pnp_method=method, refine=refine))
+        cfg = FusionConfig(pnp_method=method, refine=refine, hypotheses=hypotheses)
+        est = fuse(levels, CORNERS, SWISSCUBE_K_INT, REFS, cfg)
         assert est.ok and rotation_angle_deg(est.R, R) < 2.0
+    with pytest.raises(ValueError, match="hypotheses"):
+        FusionConfig(hypotheses="magic")
 
 
 def _mean_sigma(depth, noise, seeds=20):

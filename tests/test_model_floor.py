@@ -31,6 +31,13 @@ def test_shipped_model_keeps_its_accuracy(floor_set, name, key):
     got, card = result["add_0.1d"]["all"], floor[key]
     assert result["n_frames"] == floor["n_frames"]
     assert got >= card - floor["tolerance_points"], f"{name}: ADD-0.1d all {got:.1f} < card {card:.1f} - 5"
+    # the median errors may not grow by more than half of the card's (nor detection drop 5 points)
+    from export.ship import floor_errors
+
+    now, then = floor_errors(result), floor[f"{key}_errors"]
+    assert now["rot_deg_median"] <= 1.5 * then["rot_deg_median"] + 0.5, (now, then)
+    assert now["e_t_median"] <= 1.5 * then["e_t_median"] + 0.005, (now, then)
+    assert now["detected"] >= then["detected"] - 5.0, (now, then)
 
 
 def test_card_quotes_the_floor():
