@@ -255,13 +255,20 @@ def _robust_pnp(
             ok, rvec, tvec = cv2.solvePnP(object_points[sl], image_points[sl], K, None, flags=flag)
             if ok and tvec[2, 0] > 0:
                 candidates.append((rvec, tvec))
-    best, best_inl = None, np.empty(0, dtype=np.int64)
-    for rvec, tvec in candidates:
-        inl = _inliers(object_points, image_points, K, rvec, tvec, config.ransac_threshold_px)
-        if len(inl) > len(best_inl):
-            best, best_inl = (rvec, tvec), inl
-    if best is None:
+    if not candidates:
         return None
+    # all hypotheses scored in one pass: (H, n) squared reprojection errors
+    Rs = np.stack([cv2.Rodrigues(rvec)[0] for rvec, _ in candidates])
+    ts = np.stack([tvec.reshape(3) for _, tvec in candidates])
+    X = np.einsum("hij,nj->hni", Rs, object_points) + ts[:, None, :]
+    z = np.where(X[..., 2] > 1e-9, X[..., 2], np.nan)
+    u = K[0, 0] * X[..., 0] / z + K[0, 2]
+    v = K[1, 1] * X[..., 1] / z + K[1, 2]
+    err2 = (u - image_points[:, 0]) ** 2 + (v - image_points[:, 1]) ** 2
+    counts = np.sum(err2 < config.ransac_threshold_px**2, axis=1)  # NaN (behind the camera) counts as out
+    h = int(np.argmax(counts))  # first of the best, as the loop it replaces
+    best = candidates[h]
+    best_inl = np.flatnonzero(err2[h] < config.ransac_threshold_px**2)
     if len(best_inl) >= 6:
         ok, rvec, tvec = cv2.solvePnP(object_points[best_inl], image_points[best_inl], K, None, flags=flag)
         if ok and tvec[2, 0] > 0:
