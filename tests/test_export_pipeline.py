@@ -163,12 +163,15 @@ def test_curriculum_draws_near_unaugmented_images_first(tree, tmp_path):
     from export.data import CachedSplit, TrainBatches, build_cache, load_objects
     from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
 
-    split = CachedSplit(build_cache(tree, "training", (64, 64), scale_intrinsics(SWISSCUBE_K_INT, 0.125), tmp_path))
+    split = CachedSplit(
+        build_cache(tree, "training", (64, 64), scale_intrinsics(SWISSCUBE_K_INT, 0.125), tmp_path)
+    )
     objects = load_objects(tree, split.meta["obj_ids"])
     depth = split.t[:, 0, 2]
     cut = float(np.median(depth))
-    batches = TrainBatches(split, objects, 4, (8, 16), (32, 64), AugmentConfig(), curriculum_iters=3,
-                           curriculum_max_depth_mm=cut)
+    batches = TrainBatches(
+        split, objects, 4, (8, 16), (32, 64), AugmentConfig(), curriculum_iters=3, curriculum_max_depth_mm=cut
+    )
     near = {i for i in range(len(split)) if depth[i] < cut}
     assert near and batches.curriculum_pool.tolist() == sorted(near)
     cached = np.asarray(split.images)
@@ -178,3 +181,11 @@ def test_curriculum_draws_near_unaugmented_images_first(tree, tmp_path):
             assert hits and set(hits) <= near
     augmented = batches[3]["image"].numpy()
     assert not any(np.array_equal(cached[i], im) for im in augmented for i in range(len(split)))
+
+
+def test_diagnose_reports_spread_and_collapsed_reference(run, capsys):
+    from export import diagnose
+
+    assert diagnose.main([str(run / "full" / "ckpt.pt"), "--split", "training", "--every", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "spread ratio" in out and "collapsed" in out
