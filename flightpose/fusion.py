@@ -12,7 +12,7 @@ No valid pose is an explicit status, never a guess.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, NamedTuple
 
 import cv2
@@ -294,7 +294,7 @@ def to_sensor(
     K_sensor = np.asarray(K_sensor, dtype=np.float64)
     if np.allclose(M, internal_warp(K_sensor, K_int), rtol=1e-9, atol=1e-9):
         scale = np.sqrt(abs(np.linalg.det(M[:, :2])))
-        return _replace(estimate, reprojection_rms_px=estimate.reprojection_rms_px / scale)
+        return replace(estimate, reprojection_rms_px=estimate.reprojection_rms_px / scale)
     keypoints = np.asarray(keypoints, dtype=np.float64)
     internal_px = project(keypoints, estimate.R, estimate.t, K_int)
     sensor_px = warp_points(internal_px, invert_affine(M))
@@ -310,12 +310,6 @@ def to_sensor(
         flags=cv2.SOLVEPNP_ITERATIVE,
     )
     if not ok:
-        return _replace(estimate, status="pnp_failed")
+        return replace(estimate, status="pnp_failed")
     R, t = rodrigues_to_matrix(rvec), tvec.ravel()
-    return _replace(estimate, R=R, t=t)
-
-
-def _replace(estimate: PoseEstimate, **changes) -> PoseEstimate:
-    from dataclasses import replace
-
-    return replace(estimate, **changes)
+    return replace(estimate, R=R, t=t)
