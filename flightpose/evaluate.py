@@ -255,7 +255,7 @@ def format_table(result: dict[str, Any]) -> str:
     lines = [
         f"{result['n_frames']} frames of {result.get('split', '?')}; depth bins "
         f"({result['depth_bins']}): near {e[0] / d:.2f}-{e[1] / d:.2f} d ({n['near']}), "
-        f"medium -{e[2] / d:.2f} d ({n['medium']}), far -{e[3] / d:.2f} d ({n['far']})",
+        f"medium {e[1] / d:.2f}-{e[2] / d:.2f} d ({n['medium']}), far {e[2] / d:.2f}-{e[3] / d:.2f} d ({n['far']})",
         head,
     ]
 

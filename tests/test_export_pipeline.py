@@ -2,6 +2,7 @@
 real torch steps, real onnxruntime sessions)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -189,3 +190,32 @@ def test_diagnose_reports_spread_and_collapsed_reference(run, capsys):
     assert diagnose.main([str(run / "full" / "ckpt.pt"), "--split", "training", "--every", "1"]) == 0
     out = capsys.readouterr().out
     assert "spread ratio" in out and "collapsed" in out
+
+
+def test_torchrun_two_processes_train_one_model(tree, tmp_path):
+    """`torchrun --nproc-per-node 2` (gloo on CPU): the global batch is split over the ranks, rank 0
+    alone writes the log and the checkpoint, and the run resumes under DDP."""
+    import os
+    import subprocess
+    import sys
+
+    base = [s for s in _settings(tree, tmp_path) if not s.startswith("threads")] + ["threads=1", "batch_size=4"]
+
+    def launch(n, *extra):
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+               "-m", "export.train", "--out", str(tmp_path / "ddp"), *extra]
+        cmd += [a for s in base + [f"max_iters={n}", "checkpoint_interval=4"] for a in ("--set", s)]
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+        assert done.returncode == 0, done.stderr[-3000:]
+
+    launch(4)
+    launch(6, "--resume")
+    log = _log(tmp_path / "ddp")
+    starts = [r for r in log if r.get("event") == "start"]
+    assert [r["iter"] for r in starts] == [0, 4] and all(r["world"] == 2 for r in starts)
+    iters = [r["iter"] for r in log if "loss" in r]
+    assert iters == list(range(6))  # one line per iteration: only rank 0 logs
+    assert all(np.isfinite(r["loss"]) for r in log if "loss" in r)
+    ckpt = torch.load(tmp_path / "ddp" / "ckpt.pt", weights_only=False)
+    assert ckpt["iter"] == 6 and not any(k.startswith("module.") for k in ckpt["model"])
