@@ -199,11 +199,25 @@ def test_torchrun_two_processes_train_one_model(tree, tmp_path):
     import subprocess
     import sys
 
-    base = [s for s in _settings(tree, tmp_path) if not s.startswith("threads")] + ["threads=1", "batch_size=4"]
+    base = [s for s in _settings(tree, tmp_path) if not s.startswith("threads")] + [
+        "threads=1",
+        "batch_size=4",
+    ]
 
     def launch(n, *extra):
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-               "-m", "export.train", "--out", str(tmp_path / "ddp"), *extra]
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc-per-node",
+            "2",
+            "-m",
+            "export.train",
+            "--out",
+            str(tmp_path / "ddp"),
+            *extra,
+        ]
         cmd += [a for s in base + [f"max_iters={n}", "checkpoint_interval=4"] for a in ("--set", s)]
         env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
