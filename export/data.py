@@ -188,8 +188,10 @@ class TrainBatches(torch.utils.data.Dataset):
         depth = np.where(split.obj_id >= 0, split.t[:, :, 2], np.inf).min(axis=1)
         self.curriculum_pool = np.flatnonzero(depth < curriculum_max_depth_mm)
         if curriculum_iters > 0 and self.curriculum_pool.size == 0:
-            raise ValueError(f"curriculum_max_depth: no training image has a target nearer than "
-                             f"{curriculum_max_depth_mm:.0f} mm")
+            raise ValueError(
+                f"curriculum_max_depth: no training image has a target nearer than "
+                f"{curriculum_max_depth_mm:.0f} mm"
+            )
 
     def __len__(self) -> int:
         return self.length

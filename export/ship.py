@@ -51,8 +51,11 @@ def floor_errors(result: dict) -> dict[str, float]:
     floor test able to fail even where ADD-0.1d is low."""
     rot = [np.inf if f["rot_deg"] is None else f["rot_deg"] for f in result["frames"]]
     te = [np.inf if f["e_t"] is None else f["e_t"] for f in result["frames"]]
-    return {"rot_deg_median": float(np.median(rot)), "e_t_median": float(np.median(te)),
-            "detected": float(result["detected"]["all"])}
+    return {
+        "rot_deg_median": float(np.median(rot)),
+        "e_t_median": float(np.median(te)),
+        "detected": float(result["detected"]["all"]),
+    }
 
 
 def network_latency_ms(

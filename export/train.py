@@ -185,14 +185,16 @@ def evaluate(
     batch_size: int = 8,
 ) -> dict:
     """ADD-0.1d etc. on a cached split through the runtime's fusion (flightpose.fusion.fuse)."""
+    from flightpose.camera import project
     from flightpose.fusion import LevelPrediction, fuse
-    from flightpose.metrics import wdr_accuracy
+    from flightpose.metrics import DEPTH_BIN_NAMES, depth_bins_equal_thirds, wdr_accuracy
 
     was_training = net.training
     net.eval()
     K_int = split.K_int
     n = min(len(split), max_images) if max_images else len(split)
     per_class: dict[int, tuple[list, list, list, list]] = {}
+    corner_rows: dict[int, list] = {}  # per class: (depth, best cell's corner error, collapsed error)
     class_of = {o.obj_id: c for c, o in enumerate(objects)}
     for start in range(0, n, batch_size):
         images = torch.from_numpy(np.array(split.images[start : start + batch_size])).to(device)
@@ -205,6 +207,12 @@ def evaluate(
                     continue
                 c = class_of[obj]
                 levels = [LevelPrediction(p[i, :, c], k[i, :, c]) for p, k in probs]
+                scores = np.concatenate([lv.scores for lv in levels])
+                best = np.concatenate([lv.corners for lv in levels])[int(np.argmax(scores))]
+                true = project(objects[c].keypoints, split.R[start + i, g], split.t[start + i, g], K_int)
+                corner_rows.setdefault(c, []).append(
+                    (split.t[start + i, g, 2], np.abs(best - true).mean(), np.abs(true - true.mean(0)).mean())
+                )
                 est = fuse(levels, objects[c].keypoints, K_int, net.reference_sizes)
                 lists = per_class.setdefault(c, ([], [], [], []))
                 lists[0].append(est.R if est.ok else None)
@@ -216,6 +224,13 @@ def evaluate(
     for c, (Re, te, Rg, tg) in sorted(per_class.items()):
         table = wdr_accuracy(Re, te, Rg, tg, objects[c].vertices, objects[c].diameter)
         table["detected"] = 100.0 * sum(r is not None for r in Re) / max(1, len(Re))
+        rows = np.asarray(corner_rows[c], np.float64)
+        labels, _ = depth_bins_equal_thirds(rows[:, 0])
+        for key, col in (("corner_error_px", 1), ("collapsed_error_px", 2)):
+            table[key] = {
+                name: (float(rows[labels == b, col].mean()) if (labels == b).any() else None)
+                for b, name in enumerate(DEPTH_BIN_NAMES)
+            } | {"all": float(rows[:, col].mean())}
         result[f"obj_{objects[c].obj_id:06d}"] = table
     return result
 
@@ -227,7 +242,15 @@ def format_eval(result: dict) -> str:
         cells = " ".join(
             f"{k} {'-' if row.get(k) is None else f'{row[k]:.1f}'}" for k in ("near", "medium", "far", "all")
         )
-        lines.append(f"{name} ADD-0.1d {cells}  (detected {table['detected']:.1f} %)")
+        line = f"{name} ADD-0.1d {cells}  (detected {table['detected']:.1f} %)"
+        if "corner_error_px" in table:  # best cell's corners vs the collapsed (all-at-centre) prediction
+            pairs = " ".join(
+                f"{k} {table['corner_error_px'][k]:.1f}/{table['collapsed_error_px'][k]:.1f}"
+                for k in ("near", "medium", "far", "all")
+                if table["corner_error_px"].get(k) is not None
+            )
+            line += f"; corner error / collapsed px: {pairs}"
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -285,7 +308,9 @@ def main(argv: list[str] | None = None) -> int:
             weight_decay=cfg.weight_decay,
         )
     elif cfg.optimizer == "adamw":
-        optimizer = torch.optim.AdamW(net.parameters(), lr=learning_rate(cfg, 0), weight_decay=cfg.weight_decay)
+        optimizer = torch.optim.AdamW(
+            net.parameters(), lr=learning_rate(cfg, 0), weight_decay=cfg.weight_decay
+        )
     else:
         raise ValueError(f"optimizer: expected 'sgd' or 'adamw', found {cfg.optimizer!r}")
     start = 0

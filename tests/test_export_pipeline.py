@@ -95,6 +95,13 @@ def test_resume_continues_the_same_run(run):
 def test_validation_reports_add_by_depth(run):
     evals = [r["eval"] for r in _log(run / "full") if "eval" in r]
     assert evals and set(evals[-1]["obj_000001"]["add_0.1d"]) == {"near", "medium", "far", "all"}
+    table = evals[-1]["obj_000001"]
+    # the collapse diagnostic: the best cell's corner error next to the all-at-centre prediction's
+    assert (
+        set(table["corner_error_px"]) == set(table["collapsed_error_px"]) == {"near", "medium", "far", "all"}
+    )
+    assert table["collapsed_error_px"]["all"] > 1.0 and np.isfinite(table["corner_error_px"]["all"])
+    assert "corner error / collapsed px" in train.format_eval(evals[-1])
 
 
 @pytest.fixture(scope="module")

@@ -521,7 +521,9 @@ def random_model(tmp_path_factory) -> Path:
 def light_model(tmp_path_factory) -> Path:
     """A random model at the flight input size (256²): the issue's "light model"."""
     onnx_export = pytest.importorskip("export.onnx_export")
-    return onnx_export.build_test_model(tmp_path_factory.mktemp("models") / "light.onnx", input_size=(256, 256))
+    return onnx_export.build_test_model(
+        tmp_path_factory.mktemp("models") / "light.onnx", input_size=(256, 256)
+    )
 
 
 def _latency_run(model_path):
@@ -582,4 +584,3 @@ def test_end_to_end_latency_is_within_25_percent_of_session_plus_fusion(light_mo
         if own <= 0.25 * bare_p50 and e2e <= 1.5 * bare_p50:  # the second bound includes the warp stage
             return
     pytest.fail(f"service overhead above 25 % of session + fusion in 3 runs (own, bare, e2e ms): {runs}")
-

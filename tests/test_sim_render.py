@@ -7,8 +7,13 @@ from flightpose.geometry import bbox_corners, random_rotation
 from sim_link.render import Lights, rasterize, render_target
 from sim_link.target import build_swisscube
 
-LIGHTS = Lights(np.array([0, 0, -1.0]), np.ones(3, np.float32), np.array([0, 1.0, 0]),
-                np.full(3, 0.1, np.float32), np.full(3, 0.01, np.float32))
+LIGHTS = Lights(
+    np.array([0, 0, -1.0]),
+    np.ones(3, np.float32),
+    np.array([0, 1.0, 0]),
+    np.full(3, 0.1, np.float32),
+    np.full(3, 0.01, np.float32),
+)
 
 
 def projected_silhouette(vertices, faces, R, t, K, w, h):
@@ -33,7 +38,7 @@ def test_zbuffer_keeps_the_nearest_surface():
     big = np.array([[-50, -50, 500.0], [50, -50, 500.0], [0, 50, 500.0]])
     small = np.array([[-10, -10, 300.0], [10, -10, 300.0], [0, 10, 300.0]])
     v = np.concatenate([small, big])
-    faces = np.array([[0, 2, 1], [3, 5, 4]])          # both face the camera (normals towards -z)
+    faces = np.array([[0, 2, 1], [3, 5, 4]])  # both face the camera (normals towards -z)
     ras = rasterize(v, faces, K, 64, 64)
     fid = ras.face_id[1::2, 1::2]
     assert (fid == 0).sum() > 0 and (fid == 1).sum() > (fid == 0).sum()

@@ -31,7 +31,7 @@ def test_motion_is_smooth_and_attitudes_spread():
 
 
 def test_frames_in_earth_shadow_are_dropped():
-    assert in_earth_shadow(np.array([0, 0, 7000.0]), np.array([0, 0, 1.0]))       # the Sun behind the Earth
+    assert in_earth_shadow(np.array([0, 0, 7000.0]), np.array([0, 0, 1.0]))  # the Sun behind the Earth
     assert not in_earth_shadow(np.array([0, 0, 7000.0]), np.array([0, 0, -1.0]))  # the Sun behind us
     for s in SceneSampler(SceneConfig(), seed=2).sequence(50, 0, 0):
         assert not in_earth_shadow(s.earth_center_cam_km, s.sun_dir_cam)

@@ -15,8 +15,11 @@ ARGS = dict(train_scenes=2, test_scenes=1, val_scenes=1, frames=4, size=96, seed
 
 
 def _digest(root):
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -92,9 +95,26 @@ def test_resume_with_other_content_is_refused(tree):
 
 
 def test_cli_and_preview(tmp_path):
-    assert main(["--out", str(tmp_path / "cli"), "--train-scenes", "1", "--frames", "2", "--size", "64",
-                 "--workers", "1", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "--out",
+                str(tmp_path / "cli"),
+                "--train-scenes",
+                "1",
+                "--frames",
+                "2",
+                "--size",
+                "64",
+                "--workers",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert len(BopDataset(tmp_path / "cli").split("training")) == 2
     import cv2
+
     sheet = cv2.imread(str(write_preview(tmp_path / "sheet.png", size=64, tile=32)))
     assert sheet.shape == (128, 128, 3) and sheet.mean() > 1
