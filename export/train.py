@@ -69,10 +69,10 @@ class TrainConfig:
     batch_size: int = 8  # global (split over ranks)
     # augmentation
     # Curriculum: for the first `curriculum_iters` iterations train only on images whose target is
-    # nearer than `curriculum_max_depth_d` diameters, without augmentation. Measured here: from
-    # scratch, on the full 1–10 d range, the corner regression stays collapsed on the object centre
-    # for thousands of iterations (far targets, whose attitude is ambiguous at low resolution, dominate
-    # the 3D loss); on near targets alone it starts learning within ~100 iterations.
+    # nearer than `curriculum_max_depth_d` diameters, without augmentation. Measured here (models/cube.md):
+    # from scratch, on the full 1–10 d range, the corner regression stays collapsed on the object
+    # centre for thousands of iterations; on near targets alone the loss falls within ~100 iterations,
+    # but by fitting the training images: held-out sequences stay at (or above) the collapsed error.
     curriculum_iters: int = 0
     curriculum_max_depth_d: float = 4.0
     augment_geometric: bool = True
@@ -94,6 +94,9 @@ class TrainConfig:
     eval_interval: int = 5000
     eval_max_images: int = 200
     checkpoint_interval: int = 1000
+    # Stop cleanly (checkpoint, exit 0, resumable with --resume) once this process has trained this many
+    # minutes; 0 = no limit. The lr schedule still follows max_iters.
+    time_limit_min: float = 0.0
 
     def K_int(self) -> np.ndarray:
         if self.internal_K is not None:
@@ -399,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
             + "\n"
         )
     net.train()
-    t_last = time.perf_counter()
+    t_last = t_begin = time.perf_counter()
     for it in range(start, cfg.max_iters):
         batch = {k: v.to(device, non_blocking=True) for k, v in next(loader).items()}
         t_data = time.perf_counter()
@@ -414,36 +417,52 @@ def main(argv: list[str] | None = None) -> int:
         if use_cuda:
             torch.cuda.synchronize()
         t_step = time.perf_counter()
-        if not master:
-            t_last = t_step
-            continue
-        bar.update(1)
-        if it % cfg.log_interval == 0 or it == cfg.max_iters - 1:
-            rec = {
-                "iter": it,
-                "loss": loss.item(),
-                "cls": cls.item(),
-                "reg": reg.item(),
-                "lr": lr,
-                "grad_norm": float(grad_norm),
-                "data_ms": 1e3 * (t_data - t_last),
-                "step_ms": 1e3 * (t_step - t_data),
-                "time": time.time(),
-            }
-            log.write(json.dumps(rec) + "\n")
-            log.flush()
-            bar.set_postfix(
-                loss=f"{rec['loss']:.4f}", data_ms=f"{rec['data_ms']:.0f}", step_ms=f"{rec['step_ms']:.0f}"
-            )
         done = it + 1
-        if done % cfg.checkpoint_interval == 0 or done == cfg.max_iters:
-            save(done)
-        if val_split is not None and (done % cfg.eval_interval == 0 or done == cfg.max_iters):
-            result = evaluate(model, val_split, objects, cfg, device, cfg.eval_max_images)
-            log.write(json.dumps({"iter": done, "eval": result}) + "\n")
-            log.flush()
-            tqdm.write(f"[iter {done}] {cfg.val_split}: " + format_eval(result))
+        if master:
+            bar.update(1)
+            if it % cfg.log_interval == 0 or it == cfg.max_iters - 1:
+                rec = {
+                    "iter": it,
+                    "loss": loss.item(),
+                    "cls": cls.item(),
+                    "reg": reg.item(),
+                    "lr": lr,
+                    "grad_norm": float(grad_norm),
+                    "data_ms": 1e3 * (t_data - t_last),
+                    "step_ms": 1e3 * (t_step - t_data),
+                    "time": time.time(),
+                }
+                log.write(json.dumps(rec) + "\n")
+                log.flush()
+                bar.set_postfix(
+                    loss=f"{rec['loss']:.4f}",
+                    data_ms=f"{rec['data_ms']:.0f}",
+                    step_ms=f"{rec['step_ms']:.0f}",
+                )
+            if done % cfg.checkpoint_interval == 0 or done == cfg.max_iters:
+                save(done)
+            if val_split is not None and (done % cfg.eval_interval == 0 or done == cfg.max_iters):
+                result = evaluate(model, val_split, objects, cfg, device, cfg.eval_max_images)
+                log.write(json.dumps({"iter": done, "eval": result}) + "\n")
+                log.flush()
+                tqdm.write(f"[iter {done}] {cfg.val_split}: " + format_eval(result))
         t_last = time.perf_counter()
+        if cfg.time_limit_min > 0 and done < cfg.max_iters and done % cfg.log_interval == 0:
+            stop = torch.tensor(float(t_last - t_begin > 60.0 * cfg.time_limit_min), device=device)
+            if world > 1:  # every rank stops at the same iteration: rank 0's clock decides
+                torch.distributed.broadcast(stop, 0)
+            if stop.item():
+                if master:
+                    save(done)
+                    log.write(
+                        json.dumps({"event": "time_limit", "iter": done, "minutes": cfg.time_limit_min})
+                    )
+                    log.write("\n")
+                    tqdm.write(
+                        f"time limit of {cfg.time_limit_min:g} min reached at iteration {done}; "
+                        f"checkpoint {ckpt_path} (continue with --resume)"
+                    )
+                break
     if master:
         bar.close()
         log.close()

@@ -201,7 +201,8 @@ def test_diagnose_reports_spread_and_collapsed_reference(run, capsys):
 
 def test_torchrun_two_processes_train_one_model(tree, tmp_path):
     """`torchrun --nproc-per-node 2` (gloo on CPU): the global batch is split over the ranks, rank 0
-    alone writes the log and the checkpoint, and the run resumes under DDP."""
+    alone writes the log and the checkpoint, the run resumes under DDP, and a time limit stops every
+    rank at the same iteration with a resumable checkpoint."""
     import os
     import subprocess
     import sys
@@ -232,11 +233,13 @@ def test_torchrun_two_processes_train_one_model(tree, tmp_path):
 
     launch(4)
     launch(6, "--resume")
+    launch(50, "--resume", "--set", "time_limit_min=1e-6")  # rank 0's clock stops both ranks at once
     log = _log(tmp_path / "ddp")
     starts = [r for r in log if r.get("event") == "start"]
-    assert [r["iter"] for r in starts] == [0, 4] and all(r["world"] == 2 for r in starts)
+    assert [r["iter"] for r in starts] == [0, 4, 6] and all(r["world"] == 2 for r in starts)
     iters = [r["iter"] for r in log if "loss" in r]
-    assert iters == list(range(6))  # one line per iteration: only rank 0 logs
+    assert iters == list(range(7))  # one line per iteration: only rank 0 logs
     assert all(np.isfinite(r["loss"]) for r in log if "loss" in r)
+    assert [r["iter"] for r in log if r.get("event") == "time_limit"] == [7]
     ckpt = torch.load(tmp_path / "ddp" / "ckpt.pt", weights_only=False)
-    assert ckpt["iter"] == 6 and not any(k.startswith("module.") for k in ckpt["model"])
+    assert ckpt["iter"] == 7 and not any(k.startswith("module.") for k in ckpt["model"])
