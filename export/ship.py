@@ -131,7 +131,8 @@ def card(meta: dict, fp32: dict, int8: dict, lat: dict, floor: dict, training: d
             "## Data",
             f"- Training set: `{training['synth_command']}` — {training['train_frames']} training frames "
             f"({training['train_sequences']} sequences), validation and test sequences held out (never trained on).",
-            f"- Evaluated on the held-out `testing` split: {fp32['n_frames']} frames, depths 1–10 d, bins = equal thirds "
+            f"- Evaluated on the held-out `testing` split of `{Path(str(fp32.get('dataset', '?'))).name}`: "
+            f"{fp32['n_frames']} frames, depths 1–10 d, bins = equal thirds "
             "of the observed depth range (the published protocol).",
             "",
             "## Model and training",
