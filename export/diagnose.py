@@ -20,6 +20,7 @@ import torch
 from export.data import CachedSplit, build_cache, load_objects
 from export.network import normalize_bgr_uint8
 from export.onnx_export import load_checkpoint
+from export.train import best_cell_corner_errors
 from flightpose.camera import project
 
 
@@ -29,18 +30,10 @@ def corner_diagnosis(net, cfg, split: CachedSplit, keypoints: np.ndarray, diamet
         for i in range(0, len(split), every):
             image = torch.from_numpy(np.array(split.images[i]))[None]
             decoded = net.decode_all(net(normalize_bgr_uint8(image)), cfg.input_size)
-            logits = torch.cat([lg for lg, _ in decoded], 1)[0, :, 0]
-            corners = torch.cat([c for _, c in decoded], 1)[0, :, 0]
-            pred = corners[int(torch.argmax(logits))].numpy()
+            logits = torch.cat([lg for lg, _ in decoded], 1)[0, :, 0].numpy()
+            corners = torch.cat([c for _, c in decoded], 1)[0, :, 0].numpy()
             true = project(keypoints, split.R[i, 0], split.t[i, 0], split.K_int)
-            rows.append(
-                (
-                    split.t[i, 0, 2] / diameter,
-                    np.ptp(pred, 0).mean() / np.ptp(true, 0).mean(),
-                    np.abs(pred - true).mean(),
-                    np.abs(true - true.mean(0)).mean(),
-                )
-            )
+            rows.append((split.t[i, 0, 2] / diameter, *best_cell_corner_errors(logits, corners, true)))
     return np.array(rows)
 
 

@@ -177,6 +177,21 @@ def compute_loss(net, batch, cfg: TrainConfig, K_int: torch.Tensor, diameters: t
     return (cfg.cls_weight * cls + cfg.reg_weight * reg) / count, cls.detach() / count, reg.detach() / count
 
 
+def best_cell_corner_errors(
+    scores: np.ndarray, corners: np.ndarray, true: np.ndarray
+) -> tuple[float, float, float]:
+    """The collapse diagnostic for one image: the most confident cell's corners (scores (N,), corners
+    (N, 8, 2), all levels concatenated) against the true ones (8, 2). Returns the spread ratio
+    (predicted / true extent; ~0 when every corner sits on the centre), the mean corner error and the
+    error of the collapsed prediction (every corner at the true centroid), in pixels."""
+    pred = corners[int(np.argmax(scores))]
+    return (
+        float(np.ptp(pred, 0).mean() / np.ptp(true, 0).mean()),
+        float(np.abs(pred - true).mean()),
+        float(np.abs(true - true.mean(0)).mean()),
+    )
+
+
 @torch.no_grad()
 def evaluate(
     net: WDRNet,
@@ -210,12 +225,13 @@ def evaluate(
                     continue
                 c = class_of[obj]
                 levels = [LevelPrediction(p[i, :, c], k[i, :, c]) for p, k in probs]
-                scores = np.concatenate([lv.scores for lv in levels])
-                best = np.concatenate([lv.corners for lv in levels])[int(np.argmax(scores))]
                 true = project(objects[c].keypoints, split.R[start + i, g], split.t[start + i, g], K_int)
-                corner_rows.setdefault(c, []).append(
-                    (split.t[start + i, g, 2], np.abs(best - true).mean(), np.abs(true - true.mean(0)).mean())
+                _, err, collapsed = best_cell_corner_errors(
+                    np.concatenate([lv.scores for lv in levels]),
+                    np.concatenate([lv.corners for lv in levels]),
+                    true,
                 )
+                corner_rows.setdefault(c, []).append((split.t[start + i, g, 2], err, collapsed))
                 est = fuse(levels, objects[c].keypoints, K_int, net.reference_sizes)
                 lists = per_class.setdefault(c, ([], [], [], []))
                 lists[0].append(est.R if est.ok else None)
