@@ -4,8 +4,8 @@ their latency, fix the CI accuracy floor, and write the model card.
     python -m export.ship --checkpoint runs/flight/ckpt.pt --data data/cube512 --out models
 
 Writes OUT/cube.onnx, OUT/cube_int8.onnx, OUT/cube.md (the card), OUT/cube_accuracy.png,
-OUT/cube_eval.json (every number of the card) and OUT/cube_floor.json (the CI set and its figures,
-read by tests/test_model_floor.py).
+OUT/cube_learning.png (with --training-log), OUT/cube_eval.json (every number of the card) and
+OUT/cube_floor.json (the CI set and its figures, read by tests/test_model_floor.py).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
+from export.curve import curve_rows, format_rows, plot_learning_curve, read_log
 from flightpose.evaluate import evaluate, format_table, plot_accuracy_vs_depth
 from flightpose.model import load_model
 
@@ -98,7 +99,7 @@ def _row(result: dict, key: str) -> dict:
     return result.get(key) or {}
 
 
-def card(meta: dict, fp32: dict, int8: dict, lat: dict, floor: dict, training: dict) -> str:
+def card(meta: dict, fp32: dict, int8: dict, lat: dict, floor: dict, training: dict, curve: str = "") -> str:
     def cells(d):
         return " | ".join(
             "–" if d.get(b) is None else f"{d[b]:.1f}" for b in ("near", "medium", "far", "all")
@@ -162,6 +163,17 @@ def card(meta: dict, fp32: dict, int8: dict, lat: dict, floor: dict, training: d
             "",
             "![accuracy vs depth](cube_accuracy.png)",
             "",
+            *(
+                [
+                    "## Learning curve (validation split, from the training log: `python -m export.curve`)",
+                    curve,
+                    "",
+                    "![learning curve](cube_learning.png)",
+                    "",
+                ]
+                if curve
+                else []
+            ),
             "## Against the bar of issue 5 (authors' released weights on real SwissCube: 92.4 / 84.2 / 61.3 / 78.8)",
             training.get("gap", ""),
             "",
@@ -177,6 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", default="cube")
     ap.add_argument(
         "--training-json", help="JSON with synth_command, train_command, overrides, wall_time, gap"
+    )
+    ap.add_argument(
+        "--training-log",
+        nargs="+",
+        default=[],
+        help="the run's log.jsonl files, oldest first: adds the learning curve (table and PNG) to the card",
     )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
@@ -246,8 +264,14 @@ def main(argv: list[str] | None = None) -> int:
         json.dumps({"eval": slim, "latency_ms": lat, "floor": floor}, indent=1, sort_keys=True)
     )
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
+    curve = ""
+    if args.training_log:
+        evals, lrs = read_log(args.training_log)
+        rows = curve_rows(evals)
+        plot_learning_curve(rows, lrs, out / f"{args.name}_learning.png")
+        curve = format_rows(rows)
     (out / f"{args.name}.md").write_text(
-        card(meta, results[fp32_path.name], results[int8_path.name], lat, floor, training)
+        card(meta, results[fp32_path.name], results[int8_path.name], lat, floor, training, curve)
     )
     print(
         f"wrote {out}/{args.name}.md; floor FP32 {floor['fp32']:.1f} INT8 {floor['int8']:.1f}; latency "

@@ -243,3 +243,27 @@ def test_torchrun_two_processes_train_one_model(tree, tmp_path):
     assert [r["iter"] for r in log if r.get("event") == "time_limit"] == [7]
     ckpt = torch.load(tmp_path / "ddp" / "ckpt.pt", weights_only=False)
     assert ckpt["iter"] == 7 and not any(k.startswith("module.") for k in ckpt["model"])
+
+
+def test_learning_curve_reads_a_resumed_run(run, tmp_path, capsys):
+    from export import curve
+
+    # the split run validated at 10 (end of the first leg) and at 30 (end of the resumed one)
+    evals, lrs = curve.read_log([run / "split" / "log.jsonl"])
+    rows = curve.curve_rows(evals)
+    assert [r["iter"] for r in rows] == [10, 30]
+    assert rows[-1]["collapsed_all"] > 1.0 and rows[-1]["add_0.1d"] is not None
+    assert [i for i, _ in lrs] == list(range(30))
+    png = tmp_path / "curve.png"
+    assert curve.main([str(run / "split" / "log.jsonl"), "--out", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert "| 30 |" in capsys.readouterr().out
+    # a later log overrides the same iteration of an earlier one
+    later = tmp_path / "later.jsonl"
+    later.write_text(json.dumps({"iter": 30, "eval": {"obj_000001": {"add_0.1d": {"all": 77.0}}}}) + "\n")
+    rows = curve.curve_rows(curve.read_log([run / "split" / "log.jsonl", later])[0])
+    assert rows[-1]["add_0.1d"] == 77.0 and rows[0]["iter"] == 10
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"iter": 1}\nnot json\n')
+    with pytest.raises(ValueError, match=r"bad.jsonl:2: not a JSON line"):
+        curve.read_log([bad])
