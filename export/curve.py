@@ -58,8 +58,8 @@ def curve_rows(evals: list[tuple[int, dict]], obj: str | None = None) -> list[di
 
 
 def format_rows(rows: list[dict]) -> str:
-    def cell(v, fmt="{:.1f}"):
-        return "-" if v is None else fmt.format(v)
+    def cell(v):
+        return "-" if v is None else f"{v:.1f}"
 
     head = "| iteration | " + " | ".join(f"{b} px (collapsed)" for b in BINS) + " | ADD-0.1d | ADD-0.5d |"
     lines = [head, "|" + "---|" * (len(BINS) + 3)]

@@ -199,6 +199,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
     args = ap.parse_args(argv)
+    # read the training log before minutes of export and evaluation: a bad one fails here
+    evals, lrs = read_log(args.training_log) if args.training_log else ([], [])
+    rows = curve_rows(evals)
+    if args.training_log and not rows:
+        raise ValueError(f"{', '.join(args.training_log)}: no validation events ('eval') to plot")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     fp32_path, int8_path = out / f"{args.name}.onnx", out / f"{args.name}_int8.onnx"
@@ -266,8 +271,6 @@ def main(argv: list[str] | None = None) -> int:
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
     curve = ""
     if args.training_log:
-        evals, lrs = read_log(args.training_log)
-        rows = curve_rows(evals)
         plot_learning_curve(rows, lrs, out / f"{args.name}_learning.png")
         curve = format_rows(rows)
     (out / f"{args.name}.md").write_text(
