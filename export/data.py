@@ -9,6 +9,7 @@ lookup tables per image (``TrainBatches``).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -26,10 +27,10 @@ from tqdm import tqdm
 from export.augment import AugmentConfig, geometric, photometric
 from export.targets import Instance, assign_targets
 from flightpose.bop import BopDataset
-from flightpose.camera import internal_warp, project, warp_image
+from flightpose.camera import VirtualCamera, internal_warp, project, virtual_camera, warp_image
 from flightpose.geometry import bbox_corners
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: per-entry camera K and view kind (wide / fovea)
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,38 @@ def load_objects(root: str | Path, obj_ids) -> list[ObjectModel]:
     return out
 
 
-def cache_key(root: str | Path, split: str, size_wh, K_int) -> str:
+@dataclass(frozen=True)
+class FoveaViews:
+    """How the cache makes fovea views (the close pass of "detect wide, estimate close").
+
+    Per image, ``count`` virtual cameras (``flightpose.camera.virtual_camera``) pointed at the target
+    with the errors a wide pass makes: the centre off by a normal offset of ``centre_jitter`` × the
+    fovea width (each axis) and the zoom off by a log-normal factor of σ ``zoom_jitter``.
+    """
+
+    count: int = 0
+    fill: float = 0.6
+    centre_jitter: float = 0.06
+    zoom_jitter: float = 0.15
+    seed: int = 0
+
+    def cameras(self, i: int, t_mm: np.ndarray, diameter: float, size_wh) -> list[VirtualCamera]:
+        rng = np.random.default_rng([self.seed, int(i)])
+        t = np.asarray(t_mm, np.float64)
+        out = []
+        for _ in range(self.count):
+            cam = virtual_camera(t, diameter, size_wh, self.fill)
+            # an estimate of the target off by (dx, dy) fovea pixels and a zoom factor
+            dx, dy = rng.normal(0.0, self.centre_jitter * size_wh[0], 2)
+            zoom = float(np.exp(rng.normal(0.0, self.zoom_jitter)))
+            f = cam.K_v[0, 0]
+            ray = cam.R_v.T @ np.array([dx / f, dy / f, 1.0])
+            est = ray / np.linalg.norm(ray) * np.linalg.norm(t) * zoom
+            out.append(virtual_camera(est, diameter, size_wh, self.fill))
+        return out
+
+
+def cache_key(root: str | Path, split: str, size_wh, K_int, fovea: FoveaViews | None = None) -> str:
     root = Path(root).resolve()
     lst = root / f"{split}.txt"
     st = lst.stat() if lst.is_file() else None
@@ -61,6 +93,8 @@ def cache_key(root: str | Path, split: str, size_wh, K_int) -> str:
         "K_int": np.round(np.asarray(K_int, np.float64), 6).tolist(),
         "list": None if st is None else [st.st_size, st.st_mtime_ns],
     }
+    if fovea is not None and fovea.count:
+        ident["fovea"] = dataclasses.asdict(fovea)
     return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -72,13 +106,17 @@ def build_cache(
     cache_dir: str | Path,
     workers: int = 2,
     limit: int | None = None,
+    fovea: FoveaViews | None = None,
 ) -> Path:
-    """Decode + warp a split once; return the cache folder (reused when it is already complete)."""
+    """Decode + warp a split once; return the cache folder (reused when it is already complete).
+
+    Each image gives one entry in the internal camera (view 0, "wide") and, with ``fovea``, its
+    ``fovea.count`` fovea views (view 1) resampled from the full-resolution image by virtual cameras;
+    every entry keeps its own camera K and the pose in that camera."""
     K_int = np.asarray(K_int, np.float64)
-    out = (
-        Path(cache_dir)
-        / f"{Path(root).name}-{split}-{size_wh[0]}x{size_wh[1]}-{cache_key(root, split, size_wh, K_int)}"
-    )
+    fovea = fovea if fovea is not None and fovea.count > 0 else None
+    key = cache_key(root, split, size_wh, K_int, fovea)
+    out = Path(cache_dir) / f"{Path(root).name}-{split}-{size_wh[0]}x{size_wh[1]}-{key}"
     if (out / "meta.json").is_file():
         return out
     records = BopDataset(root).split(split)
@@ -88,8 +126,10 @@ def build_cache(
     images = sorted(by_image)[:limit]
     if not images:
         raise ValueError(f"{root}/{split}.txt: expected at least one image, found none")
-    n, slots = len(images), max(len(by_image[p]) for p in images)
+    per = 1 + (fovea.count if fovea else 0)  # entries per image
+    n, slots = len(images) * per, max(len(by_image[p]) for p in images)
     w, h = size_wh
+    bop = BopDataset(root)
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -99,30 +139,42 @@ def build_cache(
     R = np.zeros((n, slots, 3, 3))
     t = np.zeros((n, slots, 3))
     obj = np.full((n, slots), -1, np.int64)
+    Ks = np.zeros((n, 3, 3))
+    view = np.zeros(n, np.int64)
 
     def load(i: int):
         recs = by_image[images[i]]
         image = cv2.imread(str(images[i]), cv2.IMREAD_COLOR)
         if image is None:
             raise ValueError(f"{images[i]}: expected an image OpenCV can decode, found undecodable data")
-        M = internal_warp(recs[0].K, K_int)
-        img_mm[i] = warp_image(image, M, size_wh)
-        labels = np.zeros((h, w), np.uint8)
-        for g, r in enumerate(recs):
-            m = warp_image(
-                r.load_mask().astype(np.uint8), M, size_wh, border_value=0, interpolation=cv2.INTER_NEAREST
-            )
-            labels[m > 0] = g + 1
-            R[i, g], t[i, g], obj[i, g] = r.R, r.t_mm, r.obj_id
-        mask_mm[i] = labels
+        raw_masks = [r.load_mask().astype(np.uint8) for r in recs]
+        K = np.asarray(recs[0].K, np.float64)
+        # (entry index, 3×3 map sensor → entry pixels, entry K, rotation sensor → entry frame)
+        entries = [(i * per, np.vstack([internal_warp(K, K_int), [0, 0, 1]]), K_int, np.eye(3), 0)]
+        if fovea:
+            main = recs[0]
+            for v, cam in enumerate(fovea.cameras(i, main.t_mm, bop.diameter(main.obj_id), size_wh)):
+                entries.append((i * per + 1 + v, cam.homography(K), cam.K_v, cam.R_v, 1))
+        for e, H, K_e, R_v, kind in entries:
+            img_mm[e] = warp_image(image, H, size_wh)
+            labels = np.zeros((h, w), np.uint8)
+            for g, (r, raw) in enumerate(zip(recs, raw_masks, strict=True)):
+                m = warp_image(raw, H, size_wh, border_value=0, interpolation=cv2.INTER_NEAREST)
+                labels[m > 0] = g + 1
+                R[e, g], t[e, g], obj[e, g] = R_v @ r.R, R_v @ r.t_mm, r.obj_id
+            mask_mm[e] = labels
+            Ks[e], view[e] = K_e, kind
 
     with ThreadPoolExecutor(max(1, workers)) as pool:  # cv2 releases the GIL
-        list(tqdm(pool.map(load, range(n)), total=n, desc=f"cache {split} {w}x{h}", leave=False))
+        n_img = len(images)
+        list(tqdm(pool.map(load, range(n_img)), total=n_img, desc=f"cache {split} {w}x{h}", leave=False))
     img_mm.flush()
     mask_mm.flush()
     np.save(tmp / "R.npy", R)
     np.save(tmp / "t.npy", t)
     np.save(tmp / "obj_id.npy", obj)
+    np.save(tmp / "K.npy", Ks)
+    np.save(tmp / "view.npy", view)
     meta = {
         "version": CACHE_VERSION,
         "root": str(Path(root).resolve()),
@@ -131,6 +183,8 @@ def build_cache(
         "K_int": K_int.tolist(),
         "count": n,
         "images": [str(p) for p in images],
+        "entries_per_image": per,
+        "fovea": dataclasses.asdict(fovea) if fovea else None,
         "obj_ids": sorted({int(o) for o in obj.ravel() if o >= 0}),
     }
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
@@ -153,6 +207,8 @@ class CachedSplit:
         self.t = np.load(self.path / "t.npy")
         self.obj_id = np.load(self.path / "obj_id.npy")
         self.K_int = np.asarray(self.meta["K_int"])
+        self.K = np.load(self.path / "K.npy")  # (n, 3, 3): each entry's own camera
+        self.view = np.load(self.path / "view.npy")  # (n,): 0 wide (internal camera), 1 fovea
         self.size = tuple(self.meta["size"])
 
     def __len__(self) -> int:
@@ -178,6 +234,7 @@ class TrainBatches(torch.utils.data.Dataset):
         length: int = 10**9,
         curriculum_iters: int = 0,
         curriculum_max_depth_mm: float = float("inf"),
+        fovea_fraction: float | None = None,
     ):
         self.split, self.batch_size, self.augment = split, batch_size, augment
         self.strides, self.reference_sizes = tuple(strides), tuple(reference_sizes)
@@ -185,6 +242,14 @@ class TrainBatches(torch.utils.data.Dataset):
         self.class_of = {o.obj_id: c for c, o in enumerate(objects)}
         self.objects = objects
         self.curriculum_iters = curriculum_iters
+        # the wide / fovea mixture: None draws entries uniformly, p draws a fovea entry with probability p
+        self.pools = (np.flatnonzero(split.view == 0), np.flatnonzero(split.view == 1))
+        if fovea_fraction is not None and fovea_fraction > 0 and self.pools[1].size == 0:
+            raise ValueError(
+                f"fovea_fraction: {fovea_fraction} asks for fovea views, but cache {split.path} has none "
+                "(set fovea_views > 0)"
+            )
+        self.fovea_fraction = fovea_fraction
         depth = np.where(split.obj_id >= 0, split.t[:, :, 2], np.inf).min(axis=1)
         self.curriculum_pool = np.flatnonzero(depth < curriculum_max_depth_mm)
         if curriculum_iters > 0 and self.curriculum_pool.size == 0:
@@ -197,7 +262,7 @@ class TrainBatches(torch.utils.data.Dataset):
         return self.length
 
     def sample(self, i: int, rng: np.random.Generator, augment: bool = True) -> dict[str, np.ndarray]:
-        s, K = self.split, self.split.K_int
+        s, K = self.split, self.split.K[i]
         image, masks = np.array(s.images[i]), np.array(s.masks[i])
         slots = [
             g for g in range(s.obj_id.shape[1]) if s.obj_id[i, g] >= 0 and s.obj_id[i, g] in self.class_of
@@ -216,14 +281,23 @@ class TrainBatches(torch.utils.data.Dataset):
         targets = assign_targets(
             instances, s.size, self.strides, self.reference_sizes, rng, self.alpha, self.lam
         )
-        return {"image": image, **targets}
+        return {"image": image, "K": K.astype(np.float32), **targets}
 
     def __getitem__(self, it: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, self.rank, int(it)])
         warm = int(it) < self.curriculum_iters  # curriculum phase: near targets, no augmentation
         if warm:
             idx = self.curriculum_pool[rng.integers(0, len(self.curriculum_pool), self.batch_size)]
-        else:
+        elif self.fovea_fraction is None:
             idx = rng.integers(0, len(self.split), self.batch_size)
+        else:
+            wide, close = self.pools
+            n_close = int((rng.random(self.batch_size) < self.fovea_fraction).sum()) if close.size else 0
+            idx = np.concatenate(
+                [
+                    close[rng.integers(0, max(1, close.size), n_close)],
+                    wide[rng.integers(0, wide.size, self.batch_size - n_close)],
+                ]
+            )
         samples = [self.sample(int(i), rng, augment=not warm) for i in idx]
         return {k: torch.from_numpy(np.stack([smp[k] for smp in samples])) for k in samples[0]}

@@ -40,10 +40,12 @@ def ray_projection_loss(
     v = K⁻¹[û, 1]; the true camera-frame corner X projected onto it, X̂ = v vᵀX / (vᵀv); then
     SmoothL1_β(X̂/d, X/d), mean over the 24 coordinates of a cell.
 
-    corners_px (P, 8, 2) pixels, corners_cam (P, 8, 3) mm, K_int (3, 3), diameter (P,) mm.
+    corners_px (P, 8, 2) pixels, corners_cam (P, 8, 3) mm, K_int (3, 3) or one camera per cell
+    (P, 3, 3) (fovea views each have their own), diameter (P,) mm.
     """
     ones = torch.ones_like(corners_px[..., :1])
-    rays = torch.cat([corners_px, ones], dim=-1) @ torch.linalg.inv(K_int).T.to(corners_px.dtype)
+    K_inv = torch.linalg.inv(K_int).to(corners_px.dtype)
+    rays = torch.cat([corners_px, ones], dim=-1) @ K_inv.transpose(-1, -2)
     scale = (rays * corners_cam).sum(-1, keepdim=True) / (rays * rays).sum(-1, keepdim=True)
     d = diameter.view(-1, 1, 1).to(corners_px.dtype)
     per = F.smooth_l1_loss((scale * rays) / d, corners_cam / d, beta=beta, reduction="none")

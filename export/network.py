@@ -139,6 +139,7 @@ class WDRNet(nn.Module):
         head_channels: int = 256,
         head_depth: int = 4,
         gn_groups: int = 32,
+        pretrained: bool = False,
     ):
         super().__init__()
         bad = [name for name in levels if name not in LEVEL_STRIDES]
@@ -150,7 +151,8 @@ class WDRNet(nn.Module):
         self.strides = tuple(LEVEL_STRIDES[name] for name in self.levels)
         self.reference_sizes = tuple(reference_size(s) for s in self.strides)
         self.num_classes = num_classes
-        self.backbone = create_backbone(backbone, width=backbone_width)
+        extra = {"pretrained": True} if pretrained else {}
+        self.backbone = create_backbone(backbone, width=backbone_width, **extra)
         self.fpn = FPN(self.backbone.out_channels, fpn_channels, self.levels)
         self.head = Head(fpn_channels, num_classes, head_channels, head_depth, gn_groups, len(self.levels))
 

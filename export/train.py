@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from export.augment import AugmentConfig
-from export.data import CachedSplit, TrainBatches, build_cache, load_objects
+from export.data import CachedSplit, FoveaViews, TrainBatches, build_cache, load_objects
 from export.losses import pixel_loss, ray_projection_loss, sigmoid_focal_loss
 from export.network import WDRNet, normalize_bgr_uint8
 from flightpose.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
@@ -37,8 +37,18 @@ class TrainConfig:
     cache_dir: str = "cache"
     input_size: tuple[int, int] = SWISSCUBE_INTERNAL_SIZE  # (w, h) of the internal camera
     internal_K: tuple | None = None  # default: SwissCube's K_int scaled to input_size
+    # fovea views ("detect wide, estimate close"): per training image, this many virtual-camera views
+    # that make the target's diameter span `fovea_fill` of the input width, centred and zoomed with the
+    # errors of a wide pass (normal centre offset × width, log-normal zoom); `fovea_fraction` of each
+    # batch is drawn from them (None: uniformly over all entries). 0 views: the single wide pass.
+    fovea_views: int = 0
+    fovea_fill: float = 0.6
+    fovea_centre_jitter: float = 0.06
+    fovea_zoom_jitter: float = 0.15
+    fovea_fraction: float | None = None
     # model
     backbone: str = "darknet53"
+    pretrained: bool = False  # ImageNet weights shipped in a package (efficientnet_lite0)
     backbone_width: float = 1.0
     levels: tuple[str, ...] = ("P3", "P4", "P5", "P6", "P7")
     fpn_channels: int = 256
@@ -103,6 +113,11 @@ class TrainConfig:
             return np.asarray(self.internal_K, np.float64).reshape(3, 3)
         return scale_intrinsics(SWISSCUBE_K_INT, self.input_size[0] / SWISSCUBE_INTERNAL_SIZE[0])
 
+    def fovea(self) -> FoveaViews:
+        return FoveaViews(
+            self.fovea_views, self.fovea_fill, self.fovea_centre_jitter, self.fovea_zoom_jitter, self.seed
+        )
+
     def augment(self) -> AugmentConfig:
         return AugmentConfig(
             geometric=self.augment_geometric,
@@ -144,6 +159,7 @@ def build_model(cfg: TrainConfig, num_classes: int) -> WDRNet:
         cfg.head_channels,
         cfg.head_depth,
         cfg.gn_groups,
+        pretrained=cfg.pretrained,
     )
 
 
@@ -156,7 +172,7 @@ def learning_rate(cfg: TrainConfig, it: int) -> float:
     return lr * cfg.lr_gamma ** sum(it >= int(f * cfg.max_iters) for f in cfg.lr_steps)
 
 
-def compute_loss(net, batch, cfg: TrainConfig, K_int: torch.Tensor, diameters: torch.Tensor):
+def compute_loss(net, batch, cfg: TrainConfig, diameters: torch.Tensor):
     """Objectness focal loss + pose loss over positive cells, each summed, then averaged over images."""
     images = batch["image"]
     outputs = net(normalize_bgr_uint8(images))
@@ -170,7 +186,8 @@ def compute_loss(net, batch, cfg: TrainConfig, K_int: torch.Tensor, diameters: t
     c = labels[b, n] - 1
     pred = corners[b, n, c]
     if cfg.pose_loss == "3d":
-        reg = ray_projection_loss(pred, batch["corners_cam"][b, n], K_int, diameters[c], cfg.smooth_l1_beta)
+        K = batch["K"][b]  # each image's own camera (internal or a fovea view's)
+        reg = ray_projection_loss(pred, batch["corners_cam"][b, n], K, diameters[c], cfg.smooth_l1_beta)
     else:
         reg = pixel_loss(pred, batch["corners_px"][b, n])
     count = images.shape[0]
@@ -209,48 +226,52 @@ def evaluate(
 
     was_training = net.training
     net.eval()
-    K_int = split.K_int
     n = min(len(split), max_images) if max_images else len(split)
-    per_class: dict[int, tuple[list, list, list, list]] = {}
-    corner_rows: dict[int, list] = {}  # per class: (depth, best cell's corner error, collapsed error)
+    # an even spread over the split's entries (a cache with fovea views interleaves them per image)
+    order = np.unique(np.linspace(0, len(split) - 1, n).round().astype(np.int64))
+    per_class: dict[tuple[int, int], tuple[list, list, list, list]] = {}
+    corner_rows: dict[tuple[int, int], list] = {}  # per class: (depth, best cell's corner error, collapsed error)
     class_of = {o.obj_id: c for c, o in enumerate(objects)}
-    for start in range(0, n, batch_size):
-        images = torch.from_numpy(np.array(split.images[start : start + batch_size])).to(device)
+    for start in range(0, len(order), batch_size):
+        rows = order[start : start + batch_size]
+        images = torch.from_numpy(np.array(split.images[rows])).to(device)
         decoded = net.decode_all(net(normalize_bgr_uint8(images)), cfg.input_size)
         probs = [(torch.sigmoid(lg).cpu().numpy(), c.cpu().numpy()) for lg, c in decoded]
-        for i in range(images.shape[0]):
+        for i, e in enumerate(rows):
+            K_e, view = split.K[e], int(split.view[e])
             for g in range(split.obj_id.shape[1]):
-                obj = int(split.obj_id[start + i, g])
+                obj = int(split.obj_id[e, g])
                 if obj not in class_of:
                     continue
                 c = class_of[obj]
                 levels = [LevelPrediction(p[i, :, c], k[i, :, c]) for p, k in probs]
-                true = project(objects[c].keypoints, split.R[start + i, g], split.t[start + i, g], K_int)
+                true = project(objects[c].keypoints, split.R[e, g], split.t[e, g], K_e)
                 _, err, collapsed = best_cell_corner_errors(
                     np.concatenate([lv.scores for lv in levels]),
                     np.concatenate([lv.corners for lv in levels]),
                     true,
                 )
-                corner_rows.setdefault(c, []).append((split.t[start + i, g, 2], err, collapsed))
-                est = fuse(levels, objects[c].keypoints, K_int, net.reference_sizes)
-                lists = per_class.setdefault(c, ([], [], [], []))
+                corner_rows.setdefault((c, view), []).append((split.t[e, g, 2], err, collapsed))
+                est = fuse(levels, objects[c].keypoints, K_e, net.reference_sizes)
+                lists = per_class.setdefault((c, view), ([], [], [], []))
                 lists[0].append(est.R if est.ok else None)
                 lists[1].append(est.t if est.ok else None)
-                lists[2].append(split.R[start + i, g])
-                lists[3].append(split.t[start + i, g])
+                lists[2].append(split.R[e, g])
+                lists[3].append(split.t[e, g])
     net.train(was_training)
     result = {}
-    for c, (Re, te, Rg, tg) in sorted(per_class.items()):
+    for (c, view), (Re, te, Rg, tg) in sorted(per_class.items()):
         table = wdr_accuracy(Re, te, Rg, tg, objects[c].vertices, objects[c].diameter)
         table["detected"] = 100.0 * sum(r is not None for r in Re) / max(1, len(Re))
-        rows = np.asarray(corner_rows[c], np.float64)
+        rows = np.asarray(corner_rows[(c, view)], np.float64)
         labels, _ = depth_bins_equal_thirds(rows[:, 0])
         for key, col in (("corner_error_px", 1), ("collapsed_error_px", 2)):
             table[key] = {
                 name: (float(rows[labels == b, col].mean()) if (labels == b).any() else None)
                 for b, name in enumerate(DEPTH_BIN_NAMES)
             } | {"all": float(rows[:, col].mean())}
-        result[f"obj_{objects[c].obj_id:06d}"] = table
+        # wide entries under the object's name (as before fovea views existed), fovea views beside them
+        result[f"obj_{objects[c].obj_id:06d}" + ("" if view == 0 else "/fovea")] = table
     return result
 
 
@@ -303,15 +324,19 @@ def main(argv: list[str] | None = None) -> int:
     K_int = cfg.K_int()
     if master:
         train_path = build_cache(
-            cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir, cfg.threads or 2
+            cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir, cfg.threads or 2, fovea=cfg.fovea()
         )
         val_ok = (Path(cfg.data) / f"{cfg.val_split}.txt").is_file()
         val_path = (
-            build_cache(cfg.data, cfg.val_split, cfg.input_size, K_int, cfg.cache_dir) if val_ok else None
+            build_cache(cfg.data, cfg.val_split, cfg.input_size, K_int, cfg.cache_dir, fovea=cfg.fovea())
+            if val_ok
+            else None
         )
     if world > 1:
         torch.distributed.barrier()
-        train_path = build_cache(cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir)
+        train_path = build_cache(
+            cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir, fovea=cfg.fovea()
+        )
     train_split = CachedSplit(train_path)
     val_split = CachedSplit(val_path) if master and val_path else None
     objects = load_objects(cfg.data, train_split.meta["obj_ids"])
@@ -344,7 +369,6 @@ def main(argv: list[str] | None = None) -> int:
     model = net
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if use_cuda else None)
-    K_t = torch.as_tensor(K_int, dtype=torch.float32, device=device)
     diameters = torch.tensor([o.diameter for o in objects], dtype=torch.float32, device=device)
 
     batches = TrainBatches(
@@ -360,6 +384,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg.quota_lam,
         curriculum_iters=cfg.curriculum_iters,
         curriculum_max_depth_mm=cfg.curriculum_max_depth_d * objects[0].diameter,
+        fovea_fraction=cfg.fovea_fraction,
     )
     if cfg.workers > 0:
         loader = iter(
@@ -425,7 +450,7 @@ def main(argv: list[str] | None = None) -> int:
         lr = learning_rate(cfg, it)
         for group in optimizer.param_groups:
             group["lr"] = lr
-        loss, cls, reg = compute_loss(net, batch, cfg, K_t, diameters)
+        loss, cls, reg = compute_loss(net, batch, cfg, diameters)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip_grad_norm)

@@ -8,6 +8,7 @@ lines and the pose of the object is unchanged: only the camera model changes.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -63,6 +64,48 @@ def invert_affine(M: np.ndarray) -> np.ndarray:
     return cv2.invertAffineTransform(np.asarray(M, dtype=np.float64))
 
 
+def pixel_centre_matrix(H: np.ndarray) -> np.ndarray:
+    """A 3×3 map between pixel-edge coordinates (this project's K: pixel k covers [k, k+1)) rewritten
+    for OpenCV's warp functions, whose integer coordinates are pixel centres: ``T⁻¹·H·T``, T = +0.5."""
+    T = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+    Ti = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+    return Ti @ np.asarray(H, dtype=np.float64) @ T
+
+
+def _shrink_first(image: np.ndarray, H: np.ndarray, size_wh, interpolation: int):
+    """Where ``H`` shrinks the image by more than 1.5×, area-filter the part of the source the output
+    sees down to about the output's scale first (bilinear sampling alone aliases small, far targets).
+    Returns (source, H from the source's pixel-edge coordinates)."""
+    if interpolation != cv2.INTER_LINEAR:
+        return image, H
+    scale = math.sqrt(abs(np.linalg.det(H[:2, :2]))) if abs(H[2, 0]) + abs(H[2, 1]) < 1e-12 else None
+    h_src, w_src = image.shape[:2]
+    w, h = (int(v) for v in size_wh)
+    outline = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], np.float64) @ np.linalg.inv(H).T
+    if np.any(outline[:, 2] <= 1e-9):
+        x0, y0, x1, y1 = 0, 0, w_src, h_src
+    else:
+        xy = outline[:, :2] / outline[:, 2:3]
+        x0, y0 = (max(0, int(math.floor(v)) - 2) for v in xy.min(0))
+        x1, y1 = min(w_src, int(math.ceil(xy[:, 0].max())) + 2), min(h_src, int(math.ceil(xy[:, 1].max())) + 2)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return image, H
+    if scale is None:  # a homography: its scale where the output's centre comes from
+        c = np.linalg.inv(H) @ np.array([w / 2, h / 2, 1.0])
+        J = np.array([[1e-3, 0, 0], [0, 1e-3, 0]]) + c / c[2]
+        pts = np.array([c / c[2], *(np.append(j[:2], 1.0) for j in J)])
+        q = pts @ H.T
+        q = q[:, :2] / q[:, 2:3]
+        scale = math.sqrt(abs(np.linalg.det(np.stack([q[1] - q[0], q[2] - q[0]]) / 1e-3)))
+    if scale > 1 / 1.5:
+        return image, H
+    nw, nh = max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale))
+    small = cv2.resize(image[y0:y1, x0:x1], (nw, nh), interpolation=cv2.INTER_AREA)
+    sx, sy = nw / (x1 - x0), nh / (y1 - y0)
+    A = np.array([[sx, 0.0, -x0 * sx], [0.0, sy, -y0 * sy], [0.0, 0.0, 1.0]])  # source → small (edges)
+    return small, H @ np.linalg.inv(A)
+
+
 def warp_image(
     image: np.ndarray,
     M: np.ndarray,
@@ -70,16 +113,22 @@ def warp_image(
     border_value: int = BORDER_GRAY,
     interpolation: int = cv2.INTER_LINEAR,
 ) -> np.ndarray:
-    """Warp ``image`` by the 2×3 affine ``M`` into an image of ``size_wh`` (bilinear, gray border)."""
+    """Warp ``image`` by the 2×3 affine or 3×3 homography ``M`` (pixel-edge coordinates, as K) into an
+    image of ``size_wh``: bilinear (area-filtered first where it shrinks more than 1.5×), gray border."""
     channels = 1 if image.ndim == 2 else image.shape[2]
     border = (border_value,) * channels if channels > 1 else border_value
-    return cv2.warpAffine(
-        image,
-        np.asarray(M, dtype=np.float64),
-        tuple(int(v) for v in size_wh),
-        flags=interpolation,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=border,
+    H = np.asarray(M, dtype=np.float64)
+    if H.shape == (2, 3):
+        H = np.vstack([H, [0.0, 0.0, 1.0]])
+    src, H = _shrink_first(image, H, size_wh, interpolation)
+    H = pixel_centre_matrix(H)
+    size = tuple(int(v) for v in size_wh)
+    if abs(H[2, 0]) + abs(H[2, 1]) < 1e-12 and abs(H[2, 2] - 1.0) < 1e-12:
+        return cv2.warpAffine(
+            src, H[:2], size, flags=interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=border
+        )
+    return cv2.warpPerspective(
+        src, H, size, flags=interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=border
     )
 
 
@@ -103,3 +152,75 @@ def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> 
     X = X + np.asarray(t, dtype=np.float64).reshape(1, 3)
     x = X @ np.asarray(K, dtype=np.float64).T
     return x[:, :2] / x[:, 2:3]
+
+
+# ---- the virtual camera of the fovea pass ("detect wide, estimate close", DESIGN.md) -------------
+
+
+@dataclass(frozen=True)
+class VirtualCamera:
+    """A camera at the sensor's centre of projection, turned by ``R_v`` (sensor frame → virtual
+    frame) so its optical axis points at the target, with intrinsics ``K_v`` and image ``size``.
+
+    A sensor pixel x maps to the virtual image by ``H = K_v·R_v·K⁻¹`` (rays are kept: only the camera
+    turns and zooms), so a pose found in the virtual camera returns to the sensor exactly:
+    ``R = R_vᵀ·R_c``, ``t = R_vᵀ·t_c``.
+    """
+
+    R_v: np.ndarray
+    K_v: np.ndarray
+    size: tuple[int, int]  # (width, height)
+
+    def homography(self, K_sensor: np.ndarray) -> np.ndarray:
+        return self.K_v @ self.R_v @ np.linalg.inv(np.asarray(K_sensor, dtype=np.float64))
+
+    def view(self, image: np.ndarray, K_sensor: np.ndarray, **kwargs) -> np.ndarray:
+        """The fovea image resampled from the sensor image (area-filtered where it shrinks)."""
+        return warp_image(image, self.homography(K_sensor), self.size, **kwargs)
+
+    def pose_to_virtual(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.R_v @ R, self.R_v @ np.asarray(t, dtype=np.float64).reshape(3)
+
+    def pose_to_sensor(self, R_c: np.ndarray, t_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.R_v.T @ R_c, self.R_v.T @ np.asarray(t_c, dtype=np.float64).reshape(3)
+
+    def covariance_to_sensor(self, cov: np.ndarray) -> np.ndarray:
+        """A 6×6 covariance of (left rotation perturbation, t) in the virtual frame, in the sensor
+        frame: both blocks turn by R_vᵀ (``exp(δθ)`` on the left commutes as ``R_vᵀ·δθ``)."""
+        B = np.zeros((6, 6))
+        B[:3, :3] = B[3:, 3:] = self.R_v.T
+        return B @ np.asarray(cov, dtype=np.float64) @ B.T
+
+
+def look_at_rotation(direction: np.ndarray) -> np.ndarray:
+    """The smallest rotation R with ``R·d/‖d‖ = (0, 0, 1)`` (no roll about the new axis)."""
+    d = np.asarray(direction, dtype=np.float64).reshape(3)
+    n = np.linalg.norm(d)
+    if not np.isfinite(n) or n <= 0:
+        raise ValueError(f"direction: expected a finite non-zero vector, found {d.tolist()}")
+    a = d / n
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(a, z)
+    s, c = np.linalg.norm(axis), float(a @ z)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = axis / s
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
+
+
+def virtual_camera(
+    target_t: np.ndarray, diameter: float, size_wh: tuple[int, int], fill: float
+) -> VirtualCamera:
+    """The fovea camera for a target estimated at ``target_t`` (sensor frame, the units of
+    ``diameter``): its axis through the target's origin and a focal length that makes the target's
+    diameter span ``fill`` of the image width at that distance, ``f_v = fill·w·‖t‖/d``."""
+    if not 0.0 < fill <= 4.0:
+        raise ValueError(f"fill: expected a fraction of the image in (0, 4], found {fill}")
+    t = np.asarray(target_t, dtype=np.float64).reshape(3)
+    if not np.all(np.isfinite(t)) or t[2] <= 0:
+        raise ValueError(f"target_t: expected a finite point in front of the camera, found {t.tolist()}")
+    w, h = (int(v) for v in size_wh)
+    f = fill * w * float(np.linalg.norm(t)) / float(diameter)
+    K_v = np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
+    return VirtualCamera(look_at_rotation(t), K_v, (w, h))
