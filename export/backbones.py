@@ -188,7 +188,9 @@ class EfficientNetLite(nn.Module):
             state = torch.load(path, map_location="cpu", weights_only=True)
             missing, unexpected = net.load_state_dict(state, strict=False)
             if [k for k in missing if not k.startswith("_fc")] or unexpected:
-                raise ValueError(f"{path}: weights do not fit {name}: missing {missing}, unexpected {unexpected}")
+                raise ValueError(
+                    f"{path}: weights do not fit {name}: missing {missing}, unexpected {unexpected}"
+                )
         self.stem = nn.Sequential(net._conv_stem, net._bn0, nn.ReLU6(inplace=True))
         self.blocks = net._blocks
         self.drop_connect_rate = net._global_params.drop_connect_rate or 0.0

@@ -126,6 +126,7 @@ def make_metadata(
     eval_summary: dict | None = None,
     quota_alpha: float = 10.0,
     quota_lam: float = 1.0,
+    fovea: dict | None = None,
 ) -> ArtifactMetadata:
     return ArtifactMetadata(
         format_version=FORMAT_VERSION,
@@ -144,7 +145,19 @@ def make_metadata(
         train_config=train_config,
         dataset=dataset,
         eval_summary=eval_summary or {},
+        fovea=fovea,
     )
+
+
+def fovea_spec(cfg) -> dict | None:
+    """The artifact's ``fovea`` key for a run trained with fovea views (None: the wide pass only)."""
+    if getattr(cfg, "fovea_views", 0) <= 0:
+        return None
+    return {
+        "fill": cfg.fovea_fill,
+        "centre_jitter": cfg.fovea_centre_jitter,
+        "zoom_jitter": cfg.fovea_zoom_jitter,
+    }
 
 
 def load_checkpoint(path: str | Path):
@@ -162,7 +175,8 @@ def load_checkpoint(path: str | Path):
             if k in {f.name for f in dataclasses.fields(TrainConfig)}
         },
     )
-    net = build_model(cfg, ckpt["num_classes"])
+    # the checkpoint holds every weight: no ImageNet initialisation to load first
+    net = build_model(dataclasses.replace(cfg, pretrained=False), ckpt["num_classes"])
     net.load_state_dict(ckpt["model"])
     return net.eval(), cfg, ckpt
 
@@ -263,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         summary,
         cfg.quota_alpha,
         cfg.quota_lam,
+        fovea_spec(cfg),
     )
     out = export_graph(net, cfg.input_size, meta, args.out)
     images, source = parity_images(cfg, args.data, args.parity_images)

@@ -27,7 +27,7 @@ from flightpose.evaluate import evaluate, format_table, plot_accuracy_vs_depth
 from flightpose.model import load_model
 
 #: The CI accuracy-floor set: seeded, never trained on (the training set uses another seed).
-FLOOR_SET = {"train_scenes": 0, "test_scenes": 10, "frames": 10, "size": 512, "seed": 2026}
+FLOOR_SET = {"train_scenes": 0, "test_scenes": 10, "frames": 10, "size": 1024, "seed": 2026}
 FLOOR_TOLERANCE_POINTS = 5.0
 
 
@@ -99,7 +99,17 @@ def _row(result: dict, key: str) -> dict:
     return result.get(key) or {}
 
 
-def card(meta: dict, fp32: dict, int8: dict, lat: dict, floor: dict, training: dict, curve: str = "") -> str:
+def card(
+    meta: dict,
+    fp32: dict,
+    int8: dict,
+    lat: dict,
+    floor: dict,
+    training: dict,
+    curve: str = "",
+    wide: dict | None = None,
+    bench_doc: dict | None = None,
+) -> str:
     def cells(d):
         return " | ".join(
             "–" if d.get(b) is None else f"{d[b]:.1f}" for b in ("near", "medium", "far", "all")
@@ -121,6 +131,35 @@ def card(meta: dict, fp32: dict, int8: dict, lat: dict, floor: dict, training: d
         f"| FP32 cube.onnx | {cells(fp32['add_0.1d'])} |",
         f"| INT8 cube_int8.onnx | {cells(int8['add_0.1d'])} |",
     ]
+    passes = []
+    if wide is not None:  # the same network, one pass (wide) against both (wide → fovea)
+        passes = [
+            "## Wide pass alone vs both passes (FP32)",
+            "| pipeline | metric | near | medium | far | all |",
+            "|---|---|---|---|---|---|",
+        ]
+        for key in ("add_0.1d", "add_0.2d", "add_0.5d", "rep_5px", "detected"):
+            passes.append(f"| wide | {key} | {cells(_row(wide, key))} |")
+            passes.append(f"| wide → fovea | {key} | {cells(_row(fp32, key))} |")
+        passes.append("")
+    stages = []
+    if bench_doc is not None:
+        r = bench_doc["results"][0]
+        stages = [
+            f"## End-to-end latency per stage (`flightpose bench`, {bench_doc['timed_frames']} frames of "
+            f"{bench_doc['frames_source']}, {bench_doc['system']['threads']['onnxruntime_intra_op']} threads)",
+            "| stage | p50 ms | p90 ms | p99 ms |",
+            "|---|---|---|---|",
+        ]
+        for name, v in r["latency_ms"].items():
+            if v["p50"] is not None:
+                stages.append(f"| {name} | {v['p50']:.2f} | {v['p90']:.2f} | {v['p99']:.2f} |")
+        stages += [
+            "",
+            f"FPS {r['fps']:.1f}; pose from: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items())),
+            "",
+        ]
     lat_rows = ["| model | p50 ms | p90 ms | min ms |", "|---|---|---|---|"]
     lat_rows += [f"| {n} | {v['p50']:.2f} | {v['p90']:.2f} | {v['min']:.2f} |" for n, v in lat.items()]
     return "\n".join(
@@ -139,14 +178,15 @@ def card(meta: dict, fp32: dict, int8: dict, lat: dict, floor: dict, training: d
             "## Model and training",
             f"- Backbone `{meta['backbone']}`, input {meta['input_size'][0]}×{meta['input_size'][1]} (internal camera "
             f"fx = {meta['internal_K'][0][0]:.4f}), levels {', '.join(meta['levels'])}, strides {meta['strides']}.",
-            f"- Recipe `configs/flight.toml` with {training['overrides']}; {training['iterations']} iterations at batch "
+            f"- Recipe `{training.get('recipe', 'configs/flight.toml')}` with {training['overrides']}; {training['iterations']} iterations at batch "
             f"{meta['train_config'].get('batch_size')}, {training['wall_time']} on the 2 CPU cores of the development machine.",
             f"- Command: `{training['train_command']}`",
             "",
             "## Accuracy, FP32, held-out test split (ADD in % of frames below k·d; REP in % below k px)",
             *table,
             "",
-            "## Each level alone vs the fusion (ADD-0.1d)",
+            *passes,
+            "## Each level alone vs the fusion (ADD-0.1d; the whole pipeline with fusion restricted to the level)",
             *levels,
             "",
             "## FP32 vs INT8 (static QDQ, calibrated on training images)",
@@ -156,6 +196,7 @@ def card(meta: dict, fp32: dict, int8: dict, lat: dict, floor: dict, training: d
             f"{next(iter(lat.values()))['runs']} interleaved runs",
             *lat_rows,
             "",
+            *stages,
             "## CI accuracy floor",
             f"`tests/test_model_floor.py` renders the seeded set {json.dumps(FLOOR_SET)} ({floor['n_frames']} frames) and "
             f"fails if ADD-0.1d (all) drops more than {FLOOR_TOLERANCE_POINTS:g} points below: "
@@ -174,7 +215,8 @@ def card(meta: dict, fp32: dict, int8: dict, lat: dict, floor: dict, training: d
                 if curve
                 else []
             ),
-            "## Against the bar of issue 5 (authors' released weights on real SwissCube: 92.4 / 84.2 / 61.3 / 78.8)",
+            "## Against the accuracy goal (authors' released weights on real SwissCube: 92.4 / 84.2 / 61.3 / 78.8; "
+            "the paper's table: 65.2 / 48.7 / 31.9 / 47.9)",
             training.get("gap", ""),
             "",
         ]
@@ -232,6 +274,23 @@ def main(argv: list[str] | None = None) -> int:
         )
         results[path.name] = res
         print(path.name, "\n" + format_table(res))
+    two_pass = load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None
+    wide = None
+    if two_pass:  # the same artifact, wide pass alone: what the fovea pass adds
+        wide = evaluate(
+            fp32_path,
+            args.data,
+            "testing",
+            passes="wide",
+            threads=args.threads,
+            progress=True,
+            limit=args.limit,
+        )
+        print("wide pass alone\n" + format_table(wide))
+    from flightpose.bench import bench, format_bench
+
+    bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
+    print(format_bench(bench_doc))
     plot_accuracy_vs_depth(results[fp32_path.name], out / f"{args.name}_accuracy.png")
     with tempfile.TemporaryDirectory() as tmp:
         floor_root = render_floor_set(tmp)
@@ -243,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
     slim = {
         name: {k: v for k, v in r.items() if k not in ("frames", "level_frames")}
-        for name, r in results.items()
+        for name, r in (results | ({"wide_pass": wide} if wide else {})).items()
     }
     summary = {
         "split": "testing",
@@ -266,7 +325,9 @@ def main(argv: list[str] | None = None) -> int:
     ):
         training.setdefault(key, "?")
     (out / f"{args.name}_eval.json").write_text(
-        json.dumps({"eval": slim, "latency_ms": lat, "floor": floor}, indent=1, sort_keys=True)
+        json.dumps(
+            {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc}, indent=1, sort_keys=True
+        )
     )
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
     curve = ""
@@ -274,7 +335,17 @@ def main(argv: list[str] | None = None) -> int:
         plot_learning_curve(rows, lrs, out / f"{args.name}_learning.png")
         curve = format_rows(rows)
     (out / f"{args.name}.md").write_text(
-        card(meta, results[fp32_path.name], results[int8_path.name], lat, floor, training, curve)
+        card(
+            meta,
+            results[fp32_path.name],
+            results[int8_path.name],
+            lat,
+            floor,
+            training,
+            curve,
+            wide,
+            bench_doc,
+        )
     )
     print(
         f"wrote {out}/{args.name}.md; floor FP32 {floor['fp32']:.1f} INT8 {floor['int8']:.1f}; latency "

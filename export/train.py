@@ -230,7 +230,9 @@ def evaluate(
     # an even spread over the split's entries (a cache with fovea views interleaves them per image)
     order = np.unique(np.linspace(0, len(split) - 1, n).round().astype(np.int64))
     per_class: dict[tuple[int, int], tuple[list, list, list, list]] = {}
-    corner_rows: dict[tuple[int, int], list] = {}  # per class: (depth, best cell's corner error, collapsed error)
+    corner_rows: dict[
+        tuple[int, int], list
+    ] = {}  # per class: (depth, best cell's corner error, collapsed error)
     class_of = {o.obj_id: c for c, o in enumerate(objects)}
     for start in range(0, len(order), batch_size):
         rows = order[start : start + batch_size]
@@ -324,7 +326,13 @@ def main(argv: list[str] | None = None) -> int:
     K_int = cfg.K_int()
     if master:
         train_path = build_cache(
-            cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir, cfg.threads or 2, fovea=cfg.fovea()
+            cfg.data,
+            cfg.train_split,
+            cfg.input_size,
+            K_int,
+            cfg.cache_dir,
+            cfg.threads or 2,
+            fovea=cfg.fovea(),
         )
         val_ok = (Path(cfg.data) / f"{cfg.val_split}.txt").is_file()
         val_path = (

@@ -56,6 +56,17 @@ class Normalization(BaseModel):
     order: str = "RGB"  # channel order the mean/std apply to; the input is always BGR
 
 
+class FoveaSpec(BaseModel):
+    """Present when the network was trained for the fovea pass as well as the wide one: the same
+    network is run a second time on a virtual camera (flightpose.camera.virtual_camera) that makes the
+    target's diameter span ``fill`` of the input width."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    fill: float = Field(gt=0.0, le=4.0)
+    centre_jitter: float = Field(0.0, ge=0.0)  # the training views' jitter (documentation)
+    zoom_jitter: float = Field(0.0, ge=0.0)
+
+
 class ArtifactMetadata(BaseModel):
     """Every fact the runtime needs about a model, as the exporter writes it."""
 
@@ -77,6 +88,8 @@ class ArtifactMetadata(BaseModel):
     train_config: dict[str, Any]
     dataset: dict[str, Any]
     eval_summary: dict[str, Any]
+    # optional keys (an artifact without them is read as before they existed)
+    fovea: FoveaSpec | None = None
 
     @field_validator("format_version")
     @classmethod
@@ -144,6 +157,8 @@ class ArtifactMetadata(BaseModel):
         for key in cls.model_fields:
             full = PREFIX + key
             if full not in props:
+                if not cls.model_fields[key].is_required():
+                    continue
                 raise MetadataError(key, "is missing", source)
             try:
                 values[key] = json.loads(props[full])

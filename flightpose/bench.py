@@ -32,7 +32,17 @@ import numpy as np
 
 from flightpose.protocol import KNOWN_CAMERAS
 
-STAGES = ("decode", "warp", "session", "fusion", "end_to_end")
+STAGES = (
+    "decode",
+    "warp",
+    "session",
+    "fusion",
+    "fovea_warp",  # the fovea pass (two-pass artifacts): statistics over the frames it ran on
+    "fovea_session",
+    "fovea_fusion",
+    "end_to_end",
+)
+FOVEA_STAGES = ("fovea_warp", "fovea_session", "fovea_fusion")
 CAMERA_ID = "swisscube"
 
 
@@ -52,6 +62,19 @@ def _box_faces() -> list[list[int]]:
                 quad.append(4 * b[0] + 2 * b[1] + b[2])
             faces.append(quad)
     return faces
+
+
+def dataset_frames(root: str, split: str, n: int) -> list[tuple[bytes, np.ndarray]]:
+    """``n`` frames spread evenly over a BOP split: (the image file's bytes, its K)."""
+    from flightpose.bop import BopDataset
+
+    records = BopDataset(root).split(split)
+    if not records:
+        from flightpose.bop import BopFormatError
+
+        raise BopFormatError(Path(root) / f"{split}.txt", "images", "at least one image", "none")
+    idx = np.unique(np.linspace(0, len(records) - 1, min(n, len(records))).round().astype(int))
+    return [(Path(records[i].image_path).read_bytes(), np.asarray(records[i].K)) for i in idx]
 
 
 def synthetic_frames(
@@ -107,6 +130,7 @@ class Runner:
         self.samples: dict[str, list[float]] = {s: [] for s in STAGES}
         self.first_ms: float | None = None
         self.statuses: dict[str, int] = {}
+        self.pose_from: dict[str, int] = {}
 
     def step(self, jpeg: bytes, K: np.ndarray, record: bool = True) -> float:
         import cv2
@@ -120,15 +144,17 @@ class Runner:
         if self.first_ms is None:
             self.first_ms = total
         if record:
-            for name, value in (
-                ("decode", (t1 - t0) * 1e3),
-                ("warp", st.warp * 1e3),
-                ("session", st.session * 1e3),
-                ("fusion", st.fusion * 1e3),
-                ("end_to_end", total),
-            ):
-                self.samples[name].append(value)
+            ms = st.as_ms()
+            self.samples["decode"].append((t1 - t0) * 1e3)
+            for name in ("warp", "session", "fusion"):
+                self.samples[name].append(ms[name])
+            if st.pose_from == "fovea":
+                for name in FOVEA_STAGES:
+                    self.samples[name].append(ms[name])
+            self.samples["end_to_end"].append(total)
             self.statuses[estimate.status] = self.statuses.get(estimate.status, 0) + 1
+            key = st.pose_from + (f" (fovea skipped: {st.fovea_skipped})" if st.fovea_skipped else "")
+            self.pose_from[key] = self.pose_from.get(key, 0) + 1
         return total
 
     def summary(self, wall_s: float) -> dict[str, Any]:
@@ -151,6 +177,8 @@ class Runner:
             "fps_from_mean_latency": 1000.0 / float(np.mean(self.samples["end_to_end"])) if n else None,
             "latency_ms": {s: stats(v) for s, v in self.samples.items()},
             "statuses": self.statuses,
+            "passes": self.estimator.passes,
+            "pose_from": self.pose_from,
         }
 
 
@@ -218,16 +246,27 @@ def bench(
     vs: str | None = None,
     n_images: int = 8,
     seed: int = 0,
+    data: str | None = None,
+    split: str = "testing",
 ) -> dict[str, Any]:
     """Run the benchmark and return the JSON document (see ``main``)."""
     from flightpose.service import limit_threads
 
     thread_info = limit_threads(threads)
     runners = [Runner(model, threads)] + ([Runner(vs, threads)] if vs else [])
-    images, K = synthetic_frames(runners[0].model.metadata.keypoints, n_images, seed)
+    if data:
+        frames_list = dataset_frames(data, split, n_images)
+        source = f"{len(frames_list)} JPEG frames of {data}/{split}.txt, evenly spread"
+    else:
+        images, K = synthetic_frames(runners[0].model.metadata.keypoints, n_images, seed)
+        frames_list = [(jpeg, K) for jpeg in images]
+        source = (
+            f"synthetic: {n_images} JPEG frames of camera '{CAMERA_ID}' "
+            f"({KNOWN_CAMERAS[CAMERA_ID][1]}x{KNOWN_CAMERAS[CAMERA_ID][2]}), seed {seed}"
+        )
     for k in range(warmup):  # outside the clock (MLPerf: the SUT signals readiness after warm-up)
         for r in runners:
-            r.step(images[k % len(images)], K, record=False)
+            r.step(*frames_list[k % len(frames_list)], record=False)
     walls = [0.0] * len(runners)
     start = time.perf_counter()
     i = 0
@@ -237,7 +276,7 @@ def bench(
         if duration_s is not None and time.perf_counter() - start >= duration_s and i > 0:
             break
         for j, r in enumerate(runners):  # interleaved frame by frame: both see the same machine state
-            walls[j] += r.step(images[i % len(images)], K) / 1e3
+            walls[j] += r.step(*frames_list[i % len(frames_list)]) / 1e3
         i += 1
     elapsed = time.perf_counter() - start
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
@@ -247,8 +286,7 @@ def bench(
         "warmup_frames": warmup,
         "timed_frames": i,
         "wall_s": elapsed,
-        "frames_source": f"synthetic: {n_images} JPEG frames of camera '{CAMERA_ID}' "
-        f"({KNOWN_CAMERAS[CAMERA_ID][1]}x{KNOWN_CAMERAS[CAMERA_ID][2]}), seed {seed}",
+        "frames_source": source,
         "rss_peak_bytes": peak,
         "system": system_info(threads, thread_info),
         "results": results,
@@ -259,7 +297,7 @@ def bench(
             "vs_over_model": {
                 **{
                     f"{s}_{q}": _ratio(b["latency_ms"][s][q], a["latency_ms"][s][q])
-                    for s in ("end_to_end", "session")
+                    for s in ("end_to_end", "session", "fovea_session")
                     for q in ("p50", "p90", "p99", "mean")
                 },
                 "fps": _ratio(b["fps"], a["fps"]),
@@ -292,16 +330,20 @@ def format_bench(doc: dict[str, Any]) -> str:
             f"model {m['path']}  sha256 {m['sha256'][:16]}…  {m['backbone']}  input "
             f"{m['input_size'][0]}x{m['input_size'][1]}  loaded in {r['load_s']:.2f} s, first frame "
             f"{r['first_frame_ms']:.1f} ms",
-            f"  {'stage (ms)':<12}" + "".join(f"{q:>8}" for q in ("p50", "p90", "p95", "p99", "max", "mean")),
+            f"  {'stage (ms)':<14}" + "".join(f"{q:>8}" for q in ("p50", "p90", "p95", "p99", "max", "mean")),
         ]
         for stage in STAGES:
             v = r["latency_ms"][stage]
+            if v["p50"] is None:  # a stage that never ran (the fovea pass of a wide-only model)
+                continue
             lines.append(
-                f"  {stage:<12}"
+                f"  {stage:<14}"
                 + "".join(f"{v[q]:8.2f}" for q in ("p50", "p90", "p95", "p99", "max", "mean"))
             )
         status = ", ".join(f"{k} {v}" for k, v in sorted(r["statuses"].items()))
         lines.append(f"  FPS {r['fps']:.2f}   poses: {status}")
+        src = ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items()))
+        lines.append(f"  passes {r.get('passes', 'wide')}; pose from: {src}")
     lines.append(f"peak RSS {doc['rss_peak_bytes'] / 2**20:.0f} MiB (process, all models)")
     if "ratios" in doc:
         rt = doc["ratios"]["vs_over_model"]
@@ -323,18 +365,37 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--vs", metavar="M2", help="a second model, interleaved frame by frame; prints M2/M ratios"
     )
+    p.add_argument(
+        "--data",
+        metavar="DIR",
+        help="time real frames: JPEGs of a BOP split (e.g. one flightpose synth wrote) instead of the "
+        "synthetic box frames; needed to exercise the fovea pass, which runs only on a detected target",
+    )
+    p.add_argument("--split", default="testing", help="split of --data [%(default)s]")
+    p.add_argument("--images", type=int, default=8, help="distinct frames cycled through [%(default)s]")
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     args = p.parse_args(argv)
     if args.threads < 1 or (args.frames is not None and args.frames < 1) or args.warmup < 0:
         print("flightpose bench: error: --threads and --frames must be ≥ 1, --warmup ≥ 0", file=sys.stderr)
         return 2
     from flightpose.artifact import MetadataError
+    from flightpose.bop import BopFormatError
     from flightpose.model import ModelError
 
     frames = args.frames if args.frames is not None or args.duration is not None else 200
     try:
-        doc = bench(args.model, args.threads, frames, args.duration, args.warmup, args.vs)
-    except (ModelError, MetadataError) as exc:
+        doc = bench(
+            args.model,
+            args.threads,
+            frames,
+            args.duration,
+            args.warmup,
+            args.vs,
+            n_images=args.images,
+            data=args.data,
+            split=args.split,
+        )
+    except (ModelError, MetadataError, BopFormatError) as exc:
         print(f"flightpose bench: error: {exc}", file=sys.stderr)
         return 2
     print(format_bench(doc))

@@ -87,7 +87,10 @@ def _shrink_first(image: np.ndarray, H: np.ndarray, size_wh, interpolation: int)
     else:
         xy = outline[:, :2] / outline[:, 2:3]
         x0, y0 = (max(0, int(math.floor(v)) - 2) for v in xy.min(0))
-        x1, y1 = min(w_src, int(math.ceil(xy[:, 0].max())) + 2), min(h_src, int(math.ceil(xy[:, 1].max())) + 2)
+        x1, y1 = (
+            min(w_src, int(math.ceil(xy[:, 0].max())) + 2),
+            min(h_src, int(math.ceil(xy[:, 1].max())) + 2),
+        )
     if x1 - x0 < 2 or y1 - y0 < 2:
         return image, H
     if scale is None:  # a homography: its scale where the output's centre comes from

@@ -25,7 +25,7 @@ import numpy as np
 
 from flightpose import metrics
 from flightpose.bop import BopDataset, BopFormatError
-from flightpose.fusion import FusionConfig, fuse, to_sensor
+from flightpose.fusion import FusionConfig
 from flightpose.geometry import matrix_to_quaternion
 
 BIN_KEYS = (*metrics.DEPTH_BIN_NAMES, "all")
@@ -130,6 +130,7 @@ def evaluate(
     seed: int = 0,
     depth_bins: str = "thirds",
     progress: bool = False,
+    passes: str | None = None,
 ) -> dict[str, Any]:
     """Run the flight pipeline over a BOP split and score it with flightpose.metrics.
 
@@ -139,8 +140,10 @@ def evaluate(
     models/obj_{obj_id:06d}.ply (drawn with replacement, `seed`), ADD divided by the diameter of
     models_info.json. Returns {"add_0.1d": {"near", "medium", "far", "all"}, ..., "rep_5px", ...,
     "adi_0.1d" (true ADI), "speed" (mean e_q + e_t over frames with a pose), "detected" (% frames with
-    a pose), "per_level" ({level: {"add_0.1d": {...}}}, with per_level), "n_frames", "frames"
-    (per-frame errors), ...}. Accuracies are percentages; an empty bin is None.
+    a pose), "per_level" ({level: {"add_0.1d": {...}}}, with per_level: the whole pipeline, both
+    passes, with fusion restricted to that level), "n_frames", "frames" (per-frame errors), ...}.
+    Accuracies are percentages; an empty bin is None. `passes`: "wide", "fovea" or "both" (default:
+    what the artifact serves).
     """
     from flightpose.model import load_model
     from flightpose.pipeline import Estimator
@@ -160,8 +163,7 @@ def evaluate(
     diameter = dataset.diameter(obj_id)
     pts = metrics.sample_vertices(dataset.load_mesh(obj_id).vertices, n_points, seed)
     md = model.metadata
-    K_int, keypoints = md.K_int, md.keypoints
-    estimator = Estimator(model, fusion_config=fusion_config, class_index=class_index)
+    estimator = Estimator(model, fusion_config=fusion_config, class_index=class_index, passes=passes)
     config = estimator.config  # the artifact's fusion defaults unless overridden
 
     frames: list[dict] = []
@@ -175,17 +177,12 @@ def evaluate(
                 raise BopFormatError(
                     rec.image_path, "image", "an image OpenCV can decode", "undecodable data"
                 )
-            estimate, _times = estimator.estimate(image, rec.K)
+            estimate, times = estimator.estimate(image, rec.K)
             singles = []
-            if per_level:
-                outputs, M = estimator.estimate_outputs(image, rec.K)
-                levels = model.levels_for_class(outputs, class_index)
-                for k in range(len(levels)):
-                    # The level alone: all α cells of the quota go to it (one reference size).
-                    est_k = fuse([levels[k]], keypoints, K_int, [md.reference_sizes[k]], config)
-                    singles.append(to_sensor(est_k, M, K_int, rec.K, keypoints))
-            cache[rec.image_path] = (estimate, singles)
-        estimate, singles = cache[rec.image_path]
+            if per_level:  # the level alone: all α cells of the quota go to it (one reference size)
+                singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(len(md.levels))]
+            cache[rec.image_path] = (estimate, singles, times)
+        estimate, singles, times = cache[rec.image_path]
         rel = (
             rec.image_path.relative_to(dataset.root).as_posix()
             if rec.image_path.is_relative_to(dataset.root)
@@ -198,6 +195,7 @@ def evaluate(
                 **base,
                 "status": estimate.status,
                 "score": float(estimate.score),
+                "pose_from": times.pose_from,
                 **frame_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
             }
         )
@@ -225,6 +223,7 @@ def evaluate(
         dataset=str(Path(dataset_root)),
         model=model_path,
         model_sha256=getattr(model, "sha256", None),
+        passes=estimator.passes,
         diameter_mm=diameter,
         n_points=n_points,
         seed=seed,
@@ -348,6 +347,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="OUT", help="write the numbers (and per-frame errors) as JSON")
     p.add_argument("--plot", metavar="PNG", help="plot accuracy against depth (needs matplotlib)")
     p.add_argument("--per-level", action="store_true", help="also fuse each level alone (paper's L1..L5)")
+    p.add_argument(
+        "--passes",
+        choices=("wide", "fovea", "both"),
+        help="wide pass only, fovea pass (placed by the wide pose) alone, or both with the agreement "
+        "check (default: what the artifact serves: both when it was trained for the fovea pass)",
+    )
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: 2)")
     p.add_argument("--limit", type=int, metavar="N", help="N frames spread evenly over the split")
     p.add_argument(
@@ -379,8 +384,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             seed=args.seed,
             depth_bins=args.bins,
             progress=sys.stderr.isatty(),
+            passes=args.passes,
         )
-    except (BopFormatError, MetadataError, ModelError, FileNotFoundError) as exc:
+    except (BopFormatError, MetadataError, ModelError, FileNotFoundError, ValueError) as exc:
         print(f"flightpose eval: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(result))

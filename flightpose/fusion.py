@@ -22,7 +22,7 @@ from flightpose.camera import internal_warp, invert_affine, project, warp_points
 from flightpose.geometry import matrix_to_quaternion, rodrigues_to_matrix
 from flightpose.quotas import level_quotas, object_size
 
-Status = Literal["ok", "no_target", "too_few_inliers", "pnp_failed"]
+Status = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "passes_disagree"]
 
 _PNP_FLAGS = {"epnp": cv2.SOLVEPNP_EPNP, "sqpnp": cv2.SOLVEPNP_SQPNP}
 

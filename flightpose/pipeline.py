@@ -1,37 +1,91 @@
-"""One frame through the flight pipeline: warp → network → fusion → sensor camera."""
+"""One frame through the flight pipeline: detect wide, estimate close.
+
+The wide pass warps the whole sensor frame to the network's internal camera, runs the network and
+fuses its levels into a first pose. When the artifact was trained for it (``metadata.fovea``), the
+fovea pass points a virtual camera at that pose (``flightpose.camera.virtual_camera``), resamples the
+raw frame so the target fills the same-size input, runs the *same* network again, fuses in the virtual
+camera and turns the pose back to the sensor frame exactly. The fovea pose is the answer; the passes
+must agree within their covariances, or the frame gets the explicit ``passes_disagree`` result.
+A frame whose deadline leaves no room for the fovea pass gets the wide pose, marked.
+"""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Literal
 
+import cv2
 import numpy as np
 
-from flightpose.camera import internal_warp, validate_intrinsics, warp_image
+from flightpose.camera import VirtualCamera, internal_warp, validate_intrinsics, virtual_camera, warp_image
 from flightpose.fusion import FusionConfig, PoseEstimate, fuse, to_sensor
 from flightpose.model import FlightModel
+
+Passes = Literal["wide", "fovea", "both"]
+PASSES: tuple[str, ...] = ("wide", "fovea", "both")
 
 
 @dataclass
 class StageTimes:
-    """Seconds spent in each stage of one frame."""
+    """Seconds spent in each stage of one frame; ``pose_from`` says which pass gave the answer and
+    ``fovea_skipped`` why the fovea pass did not run (empty when it ran or was not asked for)."""
 
     warp: float = 0.0
     session: float = 0.0
     fusion: float = 0.0
+    fovea_warp: float = 0.0
+    fovea_session: float = 0.0
+    fovea_fusion: float = 0.0
+    pose_from: str = "wide"
+    fovea_skipped: str = ""
 
     @property
     def total(self) -> float:
-        return self.warp + self.session + self.fusion
+        return (
+            self.warp + self.session + self.fusion + self.fovea_warp + self.fovea_session + self.fovea_fusion
+        )
 
     def as_ms(self) -> dict[str, float]:
-        return {"warp": self.warp * 1e3, "session": self.session * 1e3, "fusion": self.fusion * 1e3}
+        names = ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion")
+        return {n: getattr(self, n) * 1e3 for n in names}
+
+
+@dataclass(frozen=True)
+class FoveaConfig:
+    """The fovea pass. ``fill`` defaults to what the artifact was trained for."""
+
+    fill: float | None = None
+    # Mahalanobis distance² between the passes' poses (6 dof, summed covariances) above which the
+    # frame gets ``passes_disagree``: χ²₆ at 1 − 1e-6, so only gross disagreement trips it (the wide
+    # pass's covariance is the looser of the two and the fovea view is built from it).
+    max_disagreement_chi2: float = 40.0
+    # a frame whose remaining budget is below this many times the fovea pass's running mean cost
+    # skips it (the wide pose is answered, marked)
+    deadline_margin: float = 1.2
+
+
+@dataclass
+class _RunningCost:
+    mean: float = 0.0
+    n: int = 0
+
+    def add(self, seconds: float) -> None:
+        self.n += 1
+        self.mean += (seconds - self.mean) / min(self.n, 20)  # ~20-frame exponential memory
 
 
 class Estimator:
     """The per-frame path shared by `serve`, `eval`, `bench` and `replay`."""
 
-    def __init__(self, model: FlightModel, fusion_config: FusionConfig | None = None, class_index: int = 0):
+    def __init__(
+        self,
+        model: FlightModel,
+        fusion_config: FusionConfig | None = None,
+        class_index: int = 0,
+        passes: Passes | None = None,
+        fovea_config: FoveaConfig | None = None,
+    ):
         self.model = model
         m = model.metadata
         self.config = fusion_config or FusionConfig(
@@ -39,48 +93,143 @@ class Estimator:
         )
         self.K_int = m.K_int
         self.keypoints = m.keypoints
+        self.diameter = float(m.diameter_mm)
         self.reference_sizes = tuple(m.reference_sizes)
         self.class_index = class_index
+        self.trained_for_fovea = m.fovea is not None
+        self.passes: str = passes or ("both" if self.trained_for_fovea else "wide")
+        if self.passes not in PASSES:
+            raise ValueError(f"passes: expected one of {list(PASSES)}, found {self.passes!r}")
+        if self.passes != "wide" and not self.trained_for_fovea:
+            raise ValueError(
+                f"passes: {self.passes!r} needs a model trained for the fovea pass; "
+                f"{model.path} has no 'flightpose.fovea' metadata (use passes='wide')"
+            )
+        fc = fovea_config or FoveaConfig()
+        fill = fc.fill if fc.fill is not None else (m.fovea.fill if m.fovea else 0.6)
+        self.fovea_config = replace(fc, fill=fill)
+        self.fovea_cost = _RunningCost()
         self._warp_cache: tuple[bytes, np.ndarray] | None = None
 
+    # ---- the wide pass ---------------------------------------------------------------------------
     def warp(self, image: np.ndarray, K_sensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         key = np.asarray(K_sensor, dtype=np.float64).tobytes()
         if self._warp_cache is None or self._warp_cache[0] != key:  # one camera: check and compute M once
             self._warp_cache = (key, internal_warp(validate_intrinsics(K_sensor), self.K_int))
         M = self._warp_cache[1]
-        if image.ndim == 2:
-            import cv2
+        return warp_image(_bgr(image), M, self.model.input_size), M
 
-            image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-        return warp_image(image, M, self.model.input_size), M
+    def _fuse(self, outputs, K: np.ndarray, levels: list[int] | None) -> PoseEstimate:
+        preds = self.model.levels_for_class(outputs, self.class_index)
+        refs = self.reference_sizes
+        if levels is not None:
+            preds, refs = [preds[k] for k in levels], [refs[k] for k in levels]
+        return fuse(preds, self.keypoints, K, refs, self.config)
+
+    # ---- the fovea pass --------------------------------------------------------------------------
+    def fovea_camera(self, t_mm: np.ndarray) -> VirtualCamera:
+        """The virtual camera pointed at a target estimated at ``t_mm`` (sensor frame)."""
+        return virtual_camera(t_mm, self.diameter, self.model.input_size, self.fovea_config.fill)
+
+    def fovea_outputs(self, image: np.ndarray, K_sensor: np.ndarray, cam: VirtualCamera):
+        """(fovea image, raw network outputs) for a virtual camera."""
+        view = cam.view(_bgr(image), np.asarray(K_sensor, dtype=np.float64).reshape(3, 3))
+        return view, self.model.run(view)
+
+    def fovea_to_sensor(self, est: PoseEstimate, cam: VirtualCamera, K_sensor: np.ndarray) -> PoseEstimate:
+        """A pose fused in the virtual camera, in the sensor camera (exact: only the camera turned)."""
+        if not est.ok:
+            return est
+        R, t = cam.pose_to_sensor(est.R, est.t)
+        return replace(
+            est,
+            R=R,
+            t=t,
+            covariance=cam.covariance_to_sensor(est.covariance),
+            reprojection_rms_px=est.reprojection_rms_px * float(K_sensor[0, 0]) / float(cam.K_v[0, 0]),
+        )
 
     def estimate(
-        self, image: np.ndarray, K_sensor: np.ndarray, levels: list[int] | None = None
+        self,
+        image: np.ndarray,
+        K_sensor: np.ndarray,
+        levels: list[int] | None = None,
+        passes: Passes | None = None,
+        budget_s: float | None = None,
     ) -> tuple[PoseEstimate, StageTimes]:
         """Pose of the target in the sensor camera for one BGR (or mono) image and its intrinsics.
 
         ``levels`` restricts fusion to those pyramid levels (the paper's per-level ablation): the
-        quotas are then shared among those levels alone, so one level gets all α cells.
+        quotas are then shared among those levels alone, so one level gets all α cells. ``passes``
+        overrides the estimator's default; ``budget_s`` is the time left for this call: the fovea pass
+        is skipped (``times.fovea_skipped = "deadline"``) when the wide pass leaves too little of it.
         """
+        passes = passes or self.passes
+        K_sensor = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
         times = StageTimes()
         t0 = time.perf_counter()
         internal, M = self.warp(image, K_sensor)
         t1 = time.perf_counter()
         outputs = self.model.run(internal)
         t2 = time.perf_counter()
-        preds = self.model.levels_for_class(outputs, self.class_index)
-        refs = self.reference_sizes
-        if levels is not None:
-            preds, refs = [preds[k] for k in levels], [refs[k] for k in levels]
-        est = fuse(preds, self.keypoints, self.K_int, refs, self.config)
-        est = to_sensor(
-            est, M, self.K_int, np.asarray(K_sensor, dtype=np.float64).reshape(3, 3), self.keypoints
-        )
+        wide = to_sensor(self._fuse(outputs, self.K_int, levels), M, self.K_int, K_sensor, self.keypoints)
         t3 = time.perf_counter()
         times.warp, times.session, times.fusion = t1 - t0, t2 - t1, t3 - t2
-        return est, times
+        if passes == "wide":
+            return wide, times
+        if not wide.ok:
+            times.fovea_skipped = "no_wide_pose"
+            return wide, times
+        if (
+            budget_s is not None
+            and budget_s - (t3 - t0) < self.fovea_config.deadline_margin * self.fovea_cost.mean
+        ):
+            times.fovea_skipped = "deadline"
+            return wide, times
+        close, ft = self.estimate_fovea(image, K_sensor, wide.t, levels)
+        times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
+        self.fovea_cost.add(sum(ft))
+        times.pose_from = "fovea"
+        if passes == "fovea" or not close.ok:
+            return close, times
+        d2 = pose_disagreement(wide, close)
+        if not np.isfinite(d2) or d2 > self.fovea_config.max_disagreement_chi2:
+            return replace(close, status="passes_disagree"), times
+        return close, times
+
+    def estimate_fovea(
+        self, image: np.ndarray, K_sensor: np.ndarray, t_mm: np.ndarray, levels: list[int] | None = None
+    ) -> tuple[PoseEstimate, tuple[float, float, float]]:
+        """The fovea pass alone around a target estimate (the wide pose, or a tracker's prediction)."""
+        t0 = time.perf_counter()
+        cam = self.fovea_camera(t_mm)
+        view = cam.view(_bgr(image), K_sensor)
+        t1 = time.perf_counter()
+        outputs = self.model.run(view)
+        t2 = time.perf_counter()
+        est = self.fovea_to_sensor(self._fuse(outputs, cam.K_v, levels), cam, K_sensor)
+        t3 = time.perf_counter()
+        return est, (t1 - t0, t2 - t1, t3 - t2)
 
     def estimate_outputs(self, image: np.ndarray, K_sensor: np.ndarray):
         """The raw network outputs and the warp, for callers that fuse several ways (per-level eval)."""
         internal, M = self.warp(image, K_sensor)
         return self.model.run(internal), M
+
+
+def pose_disagreement(a: PoseEstimate, b: PoseEstimate) -> float:
+    """Mahalanobis distance² between two poses of the same frame under their summed covariances
+    (order: rotation as a left perturbation log(R_b·R_aᵀ), then translation)."""
+    rvec = cv2.Rodrigues(b.R @ a.R.T)[0].ravel()
+    delta = np.concatenate([rvec, np.asarray(b.t) - np.asarray(a.t)])
+    cov = np.asarray(a.covariance) + np.asarray(b.covariance)
+    if not np.all(np.isfinite(cov)):
+        return float("nan")
+    try:
+        return float(delta @ np.linalg.solve(cov, delta))
+    except np.linalg.LinAlgError:
+        return float("nan")
+
+
+def _bgr(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image

@@ -1,0 +1,180 @@
+"""The two-pass Estimator (detect wide, estimate close): the fovea camera is placed by the wide pose,
+the fovea pose returns to the sensor frame exactly, the passes' agreement check, the deadline's skip.
+
+The network is an oracle (duck-typed FlightModel) that predicts the true corners, with noise, in
+whichever camera produced the image it is given: the internal camera for the wide pass, the virtual
+camera the Estimator chose for the fovea pass (recorded by wrapping ``Estimator.fovea_camera``)."""
+
+import cv2
+import numpy as np
+import pytest
+
+from flightpose.artifact import FORMAT_VERSION, ArtifactMetadata
+from flightpose.camera import SWISSCUBE_K_INT, intrinsics_from_fov, project, scale_intrinsics
+from flightpose.geometry import random_rotation, rodrigues_to_matrix
+from flightpose.model import LevelOutput
+from flightpose.pipeline import Estimator, FoveaConfig, pose_disagreement
+
+SIZE = (128, 128)
+STRIDES = (8, 16, 32)
+KP = np.array([[x, y, z] for x in (-50.0, 50.0) for y in (-50.0, 50.0) for z in (-50.0, 50.0)])
+DIAMETER = float(np.linalg.norm(np.ptp(KP, axis=0)))
+K_SENSOR = intrinsics_from_fov(1024, 1024, 100.0)
+K_INT = scale_intrinsics(SWISSCUBE_K_INT, SIZE[0] / 512)
+
+
+def metadata(fovea: bool) -> ArtifactMetadata:
+    return ArtifactMetadata(
+        format_version=FORMAT_VERSION,
+        object_name="box",
+        class_names=["box"],
+        keypoints_mm=KP.tolist(),
+        diameter_mm=DIAMETER,
+        internal_K=K_INT.tolist(),
+        input_size=SIZE,
+        levels=["P3", "P4", "P5"],
+        strides=list(STRIDES),
+        reference_sizes=[4.0 * s for s in STRIDES],
+        fusion={"objectness_threshold": 0.3, "alpha": 10.0, "lam": 1.0},
+        normalization={},
+        backbone="oracle",
+        train_config={},
+        dataset={},
+        eval_summary={},
+        fovea={"fill": 0.6} if fovea else None,
+    )
+
+
+class OracleModel:
+    """Predicts the corners of pose (R, t) in the camera of the current pass, plus pixel noise σ
+    (the fovea pass's pose may be replaced by ``fovea_pose`` to make the passes disagree)."""
+
+    def __init__(self, R, t, sigma_wide=0.6, sigma_fovea=0.3, seed=0, fovea=True):
+        self.metadata = metadata(fovea)
+        self.path = "oracle.onnx"
+        self.input_size = SIZE
+        self.R, self.t = R, t
+        self.sigma = (sigma_wide, sigma_fovea)
+        self.rng = np.random.default_rng(seed)
+        self.camera = None  # set by the Estimator wrapper before a fovea run
+        self.fovea_pose = None
+        self.calls = []
+
+    def run(self, image):
+        assert image.shape == (SIZE[1], SIZE[0], 3) and image.dtype == np.uint8
+        if self.camera is None:
+            K, (R, t), sigma = K_INT, (self.R, self.t), self.sigma[0]
+        else:
+            K, sigma = self.camera.K_v, self.sigma[1]
+            R, t = self.camera.pose_to_virtual(*(self.fovea_pose or (self.R, self.t)))
+        self.calls.append("fovea" if self.camera is not None else "wide")
+        uv = project(KP, R, t, K)
+        outs = []
+        for k, s in enumerate(STRIDES):
+            rows, cols = (SIZE[1] + s - 1) // s, (SIZE[0] + s - 1) // s
+            scores = np.full((rows * cols, 1), 0.01, np.float32)
+            c = uv.mean(0)
+            i, j = int(np.clip(c[1] // s, 0, rows - 1)), int(np.clip(c[0] // s, 0, cols - 1))
+            near = [
+                (a, b)
+                for a in (i - 1, i, i + 1)
+                for b in (j - 1, j, j + 1)
+                if 0 <= a < rows and 0 <= b < cols
+            ]
+            for a, b in near:
+                scores[a * cols + b, 0] = 0.9
+            corners = uv[None, None] + self.rng.normal(0, sigma, (rows * cols, 1, 8, 2))
+            outs.append(LevelOutput(f"P{3 + k}", scores, corners.astype(np.float32)))
+        self.camera = None
+        return outs
+
+    @staticmethod
+    def levels_for_class(outputs, c=0):
+        from flightpose.fusion import LevelPrediction
+
+        return [LevelPrediction(o.scores[:, c], o.corners[:, c]) for o in outputs]
+
+
+def estimator_for(model, **kw) -> Estimator:
+    est = Estimator(model, **kw)
+    original = est.fovea_camera
+
+    def spy(t_mm):
+        cam = original(t_mm)
+        model.camera = cam
+        return cam
+
+    est.fovea_camera = spy
+    return est
+
+
+def frame():
+    return np.full((1024, 1024, 3), 40, np.uint8)
+
+
+def errors(est, R, t):
+    rot = np.degrees(np.linalg.norm(cv2.Rodrigues(est.R @ R.T)[0]))
+    return rot, np.linalg.norm(est.t - t) / np.linalg.norm(t)
+
+
+def test_fovea_pass_returns_an_exact_sensor_pose_and_beats_the_wide_pass():
+    rng = np.random.default_rng(3)
+    wide_err, fovea_err = [], []
+    for n in range(40):
+        R = random_rotation(rng)
+        z = rng.uniform(3, 10) * DIAMETER
+        t = np.array([rng.uniform(-0.4, 0.4) * z, rng.uniform(-0.4, 0.4) * z, z])
+        model = OracleModel(R, t, seed=n)
+        est = estimator_for(model)
+        assert est.passes == "both"
+        pose, times = est.estimate(frame(), K_SENSOR)
+        assert model.calls == ["wide", "fovea"] and times.pose_from == "fovea"
+        assert pose.ok, pose.status
+        assert times.fovea_session > 0 and times.fovea_warp > 0
+        wide, _ = estimator_for(OracleModel(R, t, seed=n)).estimate(frame(), K_SENSOR, passes="wide")
+        wide_err.append(errors(wide, R, t)[1])
+        fovea_err.append(errors(pose, R, t)[1])
+    # the same pixel noise on a target zoomed to fill the fovea: a far better depth
+    assert np.median(fovea_err) < 0.5 * np.median(wide_err), (np.median(fovea_err), np.median(wide_err))
+
+
+def test_noise_free_fovea_pose_is_the_truth():
+    R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
+    t = np.array([400.0, -250.0, 1500.0])
+    model = OracleModel(R, t, sigma_wide=0.5, sigma_fovea=0.0)
+    pose, _ = estimator_for(model).estimate(frame(), K_SENSOR)
+    rot, te = errors(pose, R, t)
+    assert rot < 1e-5 and te < 1e-7  # the corners are float32, as the artifact outputs them
+
+
+def test_disagreeing_passes_give_the_explicit_no_pose_result():
+    R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
+    t = np.array([200.0, 100.0, 1200.0])
+    model = OracleModel(R, t)
+    model.fovea_pose = (rodrigues_to_matrix(np.array([0.0, 0.0, np.pi / 2])) @ R, t)  # a 90° flip
+    pose, times = estimator_for(model).estimate(frame(), K_SENSOR)
+    assert pose.status == "passes_disagree" and times.pose_from == "fovea"
+    # and agreeing passes stay well under the threshold
+    ok_pose, _ = estimator_for(OracleModel(R, t)).estimate(frame(), K_SENSOR)
+    wide, _ = estimator_for(OracleModel(R, t)).estimate(frame(), K_SENSOR, passes="wide")
+    assert ok_pose.ok and pose_disagreement(wide, ok_pose) < FoveaConfig().max_disagreement_chi2
+
+
+def test_deadline_skips_the_fovea_pass_and_marks_the_wide_pose():
+    R, t = np.eye(3), np.array([0.0, 0.0, 1000.0])
+    model = OracleModel(R, t)
+    est = estimator_for(model)
+    est.estimate(frame(), K_SENSOR, budget_s=10.0)  # learns what the fovea pass costs
+    model.calls.clear()
+    pose, times = est.estimate(frame(), K_SENSOR, budget_s=1e-6)
+    assert model.calls == ["wide"] and times.fovea_skipped == "deadline" and times.pose_from == "wide"
+    assert pose.ok  # the wide pose is answered
+    pose, times = est.estimate(frame(), K_SENSOR, budget_s=10.0)
+    assert times.pose_from == "fovea" and times.fovea_skipped == ""
+
+
+def test_wide_only_artifact_refuses_the_fovea_pass():
+    model = OracleModel(np.eye(3), np.array([0.0, 0.0, 1000.0]), fovea=False)
+    assert Estimator(model).passes == "wide"
+    with pytest.raises(ValueError, match="fovea"):
+        Estimator(model, passes="both")
