@@ -262,6 +262,7 @@ def write_constant_model(
     silent_levels=(),
     keypoints=None,
     diameter: float | None = None,
+    fovea_fill: float | None = None,
 ) -> Path:
     """A real ONNX artifact (flightpose metadata) whose network ignores the image and predicts one
     fixed pose: every cell's corners are the projection of `keypoints` under (R, t) in K_int; the
@@ -314,6 +315,7 @@ def write_constant_model(
         train_config={},
         dataset={},
         eval_summary={},
+        fovea=None if fovea_fill is None else {"fill": fovea_fill},
     )
     for key, value in md.to_props().items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=key, value=value))

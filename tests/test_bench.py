@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightpose.bench import STAGES, bench, main, synthetic_frames
+from flightpose.bench import FOVEA_STAGES, STAGES, bench, main, synthetic_frames
 
 try:
-    from tests.bop_fixture import write_constant_model
+    from tests.bop_fixture import write_bop_tree, write_constant_model
 except ImportError:  # tests/ is not a package: pytest puts it on sys.path itself
-    from bop_fixture import write_constant_model
+    from bop_fixture import write_bop_tree, write_constant_model
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -49,10 +49,14 @@ def test_json_has_the_figures(model, tmp_path, capsys):
     assert r["model"]["sha256"] and r["model"]["input_size"] == [128, 128]
     for stage in STAGES:
         v = r["latency_ms"][stage]
+        if stage in FOVEA_STAGES:  # a wide-only artifact never runs the fovea pass
+            assert v["p50"] is None and r["passes"] == "wide", stage
+            continue
         assert 0 <= v["p50"] <= v["p90"] <= v["p99"] <= v["max"], stage
     lat = r["latency_ms"]
     # end to end covers every stage of the same frames
-    assert lat["end_to_end"]["mean"] >= sum(lat[s]["mean"] for s in STAGES[:-1]) * 0.999
+    wide_stages = [s for s in STAGES[:-1] if s not in FOVEA_STAGES]
+    assert lat["end_to_end"]["mean"] >= sum(lat[s]["mean"] for s in wide_stages) * 0.999
     assert sum(r["statuses"].values()) == 12
     assert doc["rss_peak_bytes"] > 10 * 2**20
     s = doc["system"]
@@ -97,3 +101,39 @@ def test_bench_is_runtime_only(model):
         [sys.executable, "-c", code, str(model)], cwd=REPO, capture_output=True, text=True, timeout=60
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_two_pass_model_on_dataset_frames_times_the_fovea_stages(tmp_path):
+    """Real frames from a BOP tree (--data) and an artifact trained for the fovea pass: the fovea
+    stages are timed on the frames where the wide pass found the target, and end to end covers both."""
+    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+
+    root = write_bop_tree(tmp_path / "bop").root
+    two_pass = write_constant_model(
+        tmp_path / "two_pass.onnx",
+        np.eye(3),
+        np.array([0.0, 0.0, 900.0]),
+        scale_intrinsics(np.asarray(SWISSCUBE_K_INT), 0.25),
+        size_wh=(128, 128),
+        fovea_fill=0.6,
+    )
+    out = tmp_path / "b.json"
+    args = [
+        "--model",
+        str(two_pass),
+        "--data",
+        str(root),
+        "--frames",
+        "6",
+        "--warmup",
+        "1",
+        "--json",
+        str(out),
+    ]
+    assert main(args) == 0
+    (r,) = json.loads(out.read_text())["results"]
+    assert r["passes"] == "both" and r["pose_from"].get("fovea", 0) == 6
+    lat = r["latency_ms"]
+    for stage in STAGES:
+        assert 0 <= lat[stage]["p50"] <= lat[stage]["max"], stage
+    assert lat["end_to_end"]["mean"] >= sum(lat[s]["mean"] for s in STAGES[:-1]) * 0.999
