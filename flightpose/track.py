@@ -1,0 +1,571 @@
+"""Pose tracking: an error-state Kalman filter over the stream of fused poses (issue 12).
+
+State: the target's attitude ``R`` (model → camera), its position ``t`` (m, camera optical frame),
+its angular velocity ``ω`` (rad/s, camera axes) and its linear velocity ``v`` (m/s). Constant-velocity
+motion model::
+
+    R(s + dt) = exp([ω dt]×) · R(s)        t(s + dt) = t(s) + v dt
+
+driven by white angular and linear acceleration (spectral densities in :class:`TrackConfig`). The
+state lives on SO(3) × R³ × R³ × R³ rather than on SE(3) with a coupled twist: the model origin is the
+target's centre, so a tumbling target spins about ``t`` and the two motions are independent.
+
+Errors follow :class:`flightpose.fusion.PoseEstimate`'s covariance: a *left* rotation perturbation
+about the camera axes, ``R = exp([δθ]×) · R̄``, ordered (rotation, translation), so the fused pose's
+6×6 covariance is the measurement noise without any reordering — only its unit changes (fusion
+works in mm, the filter in m: :func:`measurement_from_mm`). The error state is (δθ, δt, δω, δv).
+
+Every measurement is gated by its Mahalanobis distance to the prediction (χ² with 6 dof). A gated-out
+measurement is counted and reported with its distance; after ``max_consecutive_rejections`` of them,
+or a gap longer than ``max_gap_s`` without an accepted one, the track is dropped and the filter
+re-acquires from the next measurement. A new track is *tentative* (mode ``acquisition``) until
+``confirm_updates`` consecutive measurements agree with it (mode ``tracking``): a single flipped pose
+can start a track but cannot confirm one. Time steps come from the capture stamps, so irregular rates
+and dropped frames are handled by ``dt``, not by frame counts.
+
+numpy only: this is the runtime wing (no torch, no export/, no sim_link/).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+Mode = Literal["acquisition", "tracking"]
+
+#: χ²(6) quantiles. 99.9 %: the default gate. A 90° flip at 1° of rotation noise is at ~8,000.
+CHI2_6DOF_999 = 22.4577
+#: Normal quantile of 97.5 %, for the two-sided 95 % NEES band.
+_Z_975 = 1.959964
+
+_I3 = np.eye(3)
+
+
+class TrackError(ValueError):
+    """A tracker input is malformed: names the field, the expected and the found value."""
+
+    def __init__(self, field_name: str, expected: str, found: object):
+        self.field = field_name
+        self.expected = expected
+        self.found = found
+        super().__init__(f"{field_name}: expected {expected}, found {found!r}")
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Filter parameters. Units: s, m, rad.
+
+    The process noise is white acceleration; over ``dt`` it adds, per axis, the covariance
+    ``q · [[dt³/3, dt²/2], [dt²/2, dt]]`` to (angle, rate) and to (position, velocity).
+    """
+
+    # q_ω, rad²/s³: the angular rate may wander by √(q_ω · 1 s) ≈ 0.6°/s in a second. A tumbling
+    # target is torque-free (ω nearly constant); what moves ω in the camera frame is the chaser's own
+    # attitude control, slow at these rates.
+    angular_accel_psd: float = 1e-4
+    # q_v, m²/s³: the relative velocity may wander by √(q_v · 1 s) = 5 mm/s in a second
+    # (proximity-operations thrusting is cm/s over minutes).
+    linear_accel_psd: float = 2.5e-5
+    # 1σ of the unknown rates when a track starts from one pose: covers 20°/s tumbles, 0.2 m/s closing.
+    initial_angular_rate_sigma: float = 0.35
+    initial_velocity_sigma: float = 0.2
+    # Gate on the squared Mahalanobis distance (χ², 6 dof); at 99.9 % one good pose in 1,000 is rejected.
+    gate_chi2: float = CHI2_6DOF_999
+    # Consecutive accepted measurements before a new track is confirmed (acquisition → tracking).
+    confirm_updates: int = 3
+    # N: consecutive gated-out measurements after which the track is dropped (the track is wrong,
+    # or the target moved in a way the model does not cover) and re-acquired.
+    max_consecutive_rejections: int = 5
+    # T: longest time without an accepted measurement before the track is dropped (s): 7 frames at
+    # 5 Hz, longer than N rejections take there, so each rule has its own case. Coasting longer on a
+    # constant-rate guess is not a track.
+    max_gap_s: float = 1.5
+
+    def __post_init__(self):
+        for name in (
+            "angular_accel_psd",
+            "linear_accel_psd",
+            "initial_angular_rate_sigma",
+            "initial_velocity_sigma",
+            "gate_chi2",
+            "max_gap_s",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise TrackError(name, "a finite number > 0", value)
+        for name in ("confirm_updates", "max_consecutive_rejections"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise TrackError(name, "an integer ≥ 1", value)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One fused pose: ``R`` model → camera, ``t`` in m, ``covariance`` 6×6 over (δθ rad, δt m)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    covariance: np.ndarray
+
+    def __post_init__(self):
+        R = np.asarray(self.R, dtype=np.float64)
+        t = np.asarray(self.t, dtype=np.float64).reshape(-1)
+        cov = np.asarray(self.covariance, dtype=np.float64)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+            raise TrackError("R", "a finite 3×3 rotation", R.shape if R.shape != (3, 3) else "non-finite")
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise TrackError("t", "3 finite numbers (m)", t.tolist())
+        if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+            raise TrackError(
+                "covariance", "a finite 6×6 matrix", cov.shape if cov.shape != (6, 6) else "non-finite"
+            )
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "covariance", 0.5 * (cov + cov.T))
+
+
+def measurement_from_mm(R: np.ndarray, t_mm: np.ndarray, covariance_mm: np.ndarray) -> Measurement:
+    """A fusion result (``PoseEstimate``: t in mm, covariance over (rad, mm)) as a filter measurement."""
+    scale = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3])
+    cov = np.asarray(covariance_mm, dtype=np.float64) * np.outer(scale, scale)
+    return Measurement(R, np.asarray(t_mm, dtype=np.float64) * 1e-3, cov)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The track's pose at a stamp, without a measurement: the window the foveated pass can use."""
+
+    stamp: float
+    mode: Mode
+    R: np.ndarray
+    t: np.ndarray  # m
+    covariance: np.ndarray  # 6×6 over (δθ rad, δt m), left perturbation as fusion's
+    angular_velocity: np.ndarray  # rad/s, camera axes
+    velocity: np.ndarray  # m/s
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """What one :meth:`Tracker.update` did. Pose fields are NaN when there is no track; the frame whose
+    rejection dropped the track keeps the prediction as its pose (mode already ``acquisition``)."""
+
+    stamp: float
+    mode: Mode
+    R: np.ndarray
+    t: np.ndarray  # m
+    covariance: np.ndarray  # 6×6 over (δθ rad, δt m)
+    angular_velocity: np.ndarray
+    velocity: np.ndarray
+    measured: bool  # a measurement came with this step
+    accepted: bool  # it was fused (or started a track)
+    gated_out: bool  # it was rejected by the gate (the pose is the prediction)
+    reacquired: bool  # a new track started from this measurement
+    mahalanobis: float  # √(yᵀ S⁻¹ y) of the measurement against the prediction; NaN when not gated
+    nis: float  # yᵀ S⁻¹ y, the normalised innovation squared (χ², 6 dof, when consistent)
+    dt: float  # s since the last accepted measurement; NaN when there was no track
+
+    @property
+    def has_track(self) -> bool:
+        return bool(np.isfinite(self.R[0, 0]))
+
+
+@dataclass
+class TrackStats:
+    """Counters over the tracker's lifetime."""
+
+    measurements: int = 0
+    accepted: int = 0
+    gated_out: int = 0
+    reacquisitions: int = 0  # tracks started (the first one included)
+    dropped_rejections: int = 0  # tracks dropped after N consecutive rejections
+    dropped_gaps: int = 0  # tracks dropped after a gap longer than T
+    confirmed: int = 0  # tentative tracks that reached "tracking"
+    max_gated_mahalanobis: float = 0.0
+    gated_mahalanobis: deque[float] = field(
+        default_factory=lambda: deque(maxlen=64), repr=False
+    )  # the last 64
+
+    def snapshot(self) -> dict[str, float | int]:
+        return {k: v for k, v in self.__dict__.items() if k != "gated_mahalanobis"}
+
+
+# ---------------------------------------------------------------------------------- SO(3) helpers
+
+
+def _skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """``exp([φ]×)``: axis-angle vector (rad) → rotation matrix (Rodrigues)."""
+    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    th2 = x * x + y * y + z * z
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    if th2 < 1e-12:  # second order is exact to 1e-18 here
+        return _I3 + K + 0.5 * (K @ K)
+    th = math.sqrt(th2)
+    return _I3 + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / th2) * (K @ K)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """``log(R)``: rotation matrix → axis-angle vector (rad), |φ| ≤ π, stable near 0 and near π."""
+    c = max(-1.0, min(1.0, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)))
+    s_vec = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # sin θ · axis
+    if c > 0.999999:  # θ < 0.08°: sin θ ≈ θ
+        return s_vec
+    th = math.acos(c)
+    if c > -0.99:
+        return (th / math.sin(th)) * s_vec
+    # Near π the antisymmetric part vanishes; the axis is in the symmetric part: (R + Rᵀ)/2 − c I = (1 − c) a aᵀ.
+    B = 0.5 * (R + R.T) - c * _I3
+    i = int(np.argmax(np.diag(B)))
+    a = B[:, i] / math.sqrt(max(B[i, i] * (1.0 - c), 1e-300))
+    a /= np.linalg.norm(a)
+    if float(a @ s_vec) < 0.0:
+        a = -a
+    return th * a
+
+
+def _left_jacobian(phi: np.ndarray) -> np.ndarray:
+    """J_l(φ): exp(φ + δ) ≈ exp(J_l(φ) δ) exp(φ)."""
+    th2 = float(phi @ phi)
+    K = _skew(phi)
+    if th2 < 1e-8:
+        return _I3 + 0.5 * K + (K @ K) / 6.0
+    th = math.sqrt(th2)
+    return _I3 + ((1.0 - math.cos(th)) / th2) * K + ((th - math.sin(th)) / (th2 * th)) * (K @ K)
+
+
+def pose_error(R_ref: np.ndarray, t_ref: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The 6-vector (δθ, δt) with ``R_ref = exp([δθ]×) R`` and ``t_ref = t + δt`` (the covariance's
+    convention): the error of an estimate (R, t) against a reference (truth)."""
+    return np.concatenate([so3_log(np.asarray(R_ref) @ np.asarray(R).T), np.asarray(t_ref) - np.asarray(t)])
+
+
+def nees(error: np.ndarray, covariance: np.ndarray) -> float:
+    """Normalised estimation error squared ``eᵀ P⁻¹ e`` (χ² with len(e) dof for a consistent filter)."""
+    try:
+        return float(error @ np.linalg.solve(covariance, error))
+    except np.linalg.LinAlgError:
+        return float("nan")
+
+
+def chi2_quantile(dof: float, z: float) -> float:
+    """χ²(dof) quantile at the normal quantile ``z`` (Wilson–Hilferty; < 0.5 % off from 6 dof up)."""
+    k = float(dof)
+    return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
+
+
+def nees_band(dof: int, n: int) -> tuple[float, float]:
+    """The two-sided 95 % band of the mean of ``n`` independent NEES values of ``dof`` dof each
+    (Bar-Shalom: ``[χ²_{n·dof}(2.5 %), χ²_{n·dof}(97.5 %)] / n``). Samples of one track are correlated
+    in time, so for a single sequence the band is indicative; use independent runs to test."""
+    k = dof * max(int(n), 1)
+    return chi2_quantile(k, -_Z_975) / max(int(n), 1), chi2_quantile(k, _Z_975) / max(int(n), 1)
+
+
+# ------------------------------------------------------------------------------ temporal measures
+
+
+@dataclass(frozen=True)
+class TemporalSums:
+    """Sums behind :func:`jitter` and :func:`lag_frames` for one sequence; ``+`` pools sequences
+    (pairs never straddle two sequences)."""
+
+    pairs: int = 0  # consecutive pairs with both estimates (jitter)
+    rot_sq: float = 0.0  # Σ ‖Δ̂ − Δ‖² over pairs, rad²
+    trans_sq: float = 0.0  # Σ ‖Δt̂ − Δt‖² over pairs, t's unit²
+    lag_num_rot: float = 0.0  # −Σ e·Δ (rotation)
+    lag_den_rot: float = 0.0  # Σ ‖Δ‖²
+    lag_num_trans: float = 0.0
+    lag_den_trans: float = 0.0
+
+    def __add__(self, other: TemporalSums) -> TemporalSums:
+        return TemporalSums(
+            *(a + b for a, b in zip(self.__dict__.values(), other.__dict__.values(), strict=True))
+        )
+
+    @property
+    def jitter_deg(self) -> float:
+        return math.degrees(math.sqrt(self.rot_sq / self.pairs)) if self.pairs else float("nan")
+
+    @property
+    def jitter_trans(self) -> float:
+        return math.sqrt(self.trans_sq / self.pairs) if self.pairs else float("nan")
+
+    @property
+    def lag_frames_rot(self) -> float:
+        return self.lag_num_rot / self.lag_den_rot if self.lag_den_rot > 0 else float("nan")
+
+    @property
+    def lag_frames_trans(self) -> float:
+        return self.lag_num_trans / self.lag_den_trans if self.lag_den_trans > 0 else float("nan")
+
+
+def temporal_sums(
+    R_est: Sequence[np.ndarray | None],
+    t_est: Sequence[np.ndarray | None],
+    R_true: Sequence[np.ndarray],
+    t_true: Sequence[np.ndarray],
+) -> TemporalSums:
+    """One time-ordered sequence of estimates (None: no pose at that frame) against its truth."""
+    pairs, rot2, tr2 = 0, 0.0, 0.0
+    num_r = den_r = num_t = den_t = 0.0
+    for k in range(1, len(R_true)):
+        if R_est[k] is None:
+            continue
+        d_true = so3_log(R_true[k] @ R_true[k - 1].T)
+        dt_true = np.asarray(t_true[k]) - np.asarray(t_true[k - 1])
+        if R_est[k - 1] is not None:
+            rot2 += float(np.sum((so3_log(R_est[k] @ R_est[k - 1].T) - d_true) ** 2))
+            tr2 += float(np.sum((np.asarray(t_est[k]) - np.asarray(t_est[k - 1]) - dt_true) ** 2))
+            pairs += 1
+        e_r = so3_log(R_est[k] @ R_true[k].T)  # estimate relative to truth: −Δ when one frame late
+        e_t = np.asarray(t_est[k]) - np.asarray(t_true[k])
+        num_r -= float(e_r @ d_true)
+        den_r += float(d_true @ d_true)
+        num_t -= float(e_t @ dt_true)
+        den_t += float(dt_true @ dt_true)
+    return TemporalSums(pairs, rot2, tr2, num_r, den_r, num_t, den_t)
+
+
+def jitter(
+    R_est: Sequence[np.ndarray | None],
+    t_est: Sequence[np.ndarray | None],
+    R_true: Sequence[np.ndarray],
+    t_true: Sequence[np.ndarray],
+) -> tuple[float, float, int]:
+    """Jitter of a pose sequence: RMS over consecutive pairs of the frame-to-frame change minus the
+    truth's, ``‖log(R̂ₖ₊₁ R̂ₖᵀ) − log(Rₖ₊₁ Rₖᵀ)‖`` (deg) and ``‖(t̂ₖ₊₁ − t̂ₖ) − (tₖ₊₁ − tₖ)‖`` (t's unit).
+
+    Pairs where either estimate is None are skipped. Returns (rotation deg, translation, pairs)."""
+    s = temporal_sums(R_est, t_est, R_true, t_true)
+    return s.jitter_deg, s.jitter_trans, s.pairs
+
+
+def lag_frames(
+    R_est: Sequence[np.ndarray | None],
+    t_est: Sequence[np.ndarray | None],
+    R_true: Sequence[np.ndarray],
+    t_true: Sequence[np.ndarray],
+) -> tuple[float, float]:
+    """How many frames an estimate trails the truth, least squares along the truth's motion:
+    ``−Σ eₖ·Δₖ / Σ ‖Δₖ‖²`` with eₖ the estimate's error against the truth at frame k and Δₖ the
+    truth's change from frame k−1 to k. An estimate equal to the truth m frames earlier gives ≈ m
+    (exactly m for constant velocity); noise averages out, slowly where the motion per frame is small
+    against the noise (translation at long range). Returns (rotation, translation); NaN when the truth
+    does not move or no frame has an estimate."""
+    s = temporal_sums(R_est, t_est, R_true, t_true)
+    return s.lag_frames_rot, s.lag_frames_trans
+
+
+# ----------------------------------------------------------------------------------- the filter
+
+_NAN3 = np.full(3, np.nan)
+_NAN33 = np.full((3, 3), np.nan)
+_NAN66 = np.full((6, 6), np.nan)
+
+
+class Tracker:
+    """The filter with its lifetime (one target, one camera stream). Not thread-safe."""
+
+    def __init__(self, config: TrackConfig = TrackConfig()):
+        self.config = config
+        self.stats = TrackStats()
+        q_w, q_v = config.angular_accel_psd, config.linear_accel_psd
+        # Q(dt) = dt³/3 · _q3 + dt²/2 · _q2 + dt · _q1 over (δθ, δt, δω, δv)
+        self._q3 = np.zeros((12, 12))
+        self._q2 = np.zeros((12, 12))
+        self._q1 = np.zeros((12, 12))
+        for pos, vel, q in ((0, 6, q_w), (3, 9, q_v)):
+            for a in range(3):
+                self._q3[pos + a, pos + a] = q
+                self._q2[pos + a, vel + a] = self._q2[vel + a, pos + a] = q
+                self._q1[vel + a, vel + a] = q
+        self._P0_rates = np.diag(
+            [config.initial_angular_rate_sigma**2] * 3 + [config.initial_velocity_sigma**2] * 3
+        )
+        self.reset()
+
+    # -- state --
+    def reset(self) -> None:
+        """Forget the track (the counters stay)."""
+        self._stamp: float | None = None  # stamp of the last accepted measurement
+        self._R = _NAN33
+        self._t = _NAN3
+        self._w = _NAN3
+        self._v = _NAN3
+        self._P = np.full((12, 12), np.nan)
+        self._mode: Mode = "acquisition"
+        self._hits = 0  # consecutive accepted measurements of the current track
+        self._misses = 0  # consecutive gated-out measurements
+
+    @property
+    def mode(self) -> Mode:
+        return self._mode
+
+    @property
+    def has_track(self) -> bool:
+        return self._stamp is not None
+
+    def _propagate(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Predicted (R, t, P) after ``dt`` from the last accepted state; ω and v are unchanged."""
+        phi = self._w * dt
+        Phi = so3_exp(phi)
+        F = np.eye(12)
+        F[0:3, 0:3] = Phi  # a left perturbation is carried by the rotation applied after it
+        F[0:3, 6:9] = _left_jacobian(phi) * dt
+        F[3:6, 9:12] = _I3 * dt
+        Q = (dt**3 / 3.0) * self._q3 + (dt**2 / 2.0) * self._q2 + dt * self._q1
+        P = F @ self._P @ F.T + Q
+        return Phi @ self._R, self._t + self._v * dt, 0.5 * (P + P.T)
+
+    def predict(self, stamp: float) -> Prediction | None:
+        """The track's pose and covariance at ``stamp`` (no update, no state change); None without a track."""
+        if self._stamp is None:
+            return None
+        stamp = _check_stamp(stamp)
+        R, t, P = self._propagate(max(stamp - self._stamp, 0.0))
+        return Prediction(stamp, self._mode, R, t, P[:6, :6].copy(), self._w.copy(), self._v.copy())
+
+    def _start(self, stamp: float, m: Measurement) -> None:
+        self._stamp = stamp
+        self._R, self._t = m.R.copy(), m.t.copy()
+        self._w, self._v = np.zeros(3), np.zeros(3)
+        P = np.zeros((12, 12))
+        P[:6, :6] = m.covariance
+        P[6:, 6:] = self._P0_rates
+        self._P = P
+        self._mode = "acquisition"
+        self._hits, self._misses = 1, 0
+        self.stats.accepted += 1
+        self.stats.reacquisitions += 1
+        if self.config.confirm_updates <= 1:
+            self._confirm()
+
+    def _confirm(self) -> None:
+        self._mode = "tracking"
+        self.stats.confirmed += 1
+
+    def _result(
+        self,
+        stamp: float,
+        pose: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+        *,
+        measured: bool,
+        accepted: bool = False,
+        gated_out: bool = False,
+        reacquired: bool = False,
+        nis: float = float("nan"),
+        dt: float = float("nan"),
+        rates: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> TrackResult:
+        """The result of a step: ``pose`` = (R, t, P) or None (no track); the mode is the tracker's now."""
+        d = math.sqrt(nis) if nis >= 0.0 else float("nan")  # NaN ≥ 0 is False
+        if pose is None:
+            return TrackResult(
+                stamp, "acquisition", _NAN33, _NAN3, _NAN66, _NAN3, _NAN3,
+                measured, accepted, gated_out, reacquired, d, nis, dt,
+            )  # fmt: skip
+        R, t, P = pose
+        w, v = rates if rates is not None else (self._w, self._v)
+        return TrackResult(
+            stamp, self._mode, R, t, P[:6, :6].copy(), w.copy(), v.copy(),
+            measured, accepted, gated_out, reacquired, d, nis, dt,
+        )  # fmt: skip
+
+    def update(self, stamp: float, measurement: Measurement | None) -> TrackResult:
+        """One frame: predict to ``stamp`` (s, the frame's capture time) and fuse ``measurement``
+        (None: the frame gave no pose; the result is the prediction).
+
+        A stamp earlier than the last accepted measurement's is an input error (a filter cannot fuse
+        the past into the present without retrodiction): :class:`TrackError`.
+        """
+        stamp = _check_stamp(stamp)
+        cfg = self.config
+        if self._stamp is not None:
+            dt = stamp - self._stamp
+            if dt < 0.0:
+                raise TrackError("stamp", f"≥ {self._stamp!r} (the last accepted measurement's)", stamp)
+            if dt > cfg.max_gap_s:  # coasting this long on a constant-rate guess is not a track
+                self.stats.dropped_gaps += 1
+                self.reset()
+        if measurement is None:
+            if self._stamp is None:
+                return self._result(stamp, None, measured=False)
+            dt = stamp - self._stamp
+            return self._result(stamp, self._propagate(dt), measured=False, dt=dt)
+
+        self.stats.measurements += 1
+        if self._stamp is None:
+            self._start(stamp, measurement)
+            return self._result(
+                stamp, (self._R, self._t, self._P), measured=True, accepted=True, reacquired=True
+            )
+
+        dt = stamp - self._stamp
+        R_bar, t_bar, P_bar = self._propagate(dt)
+        y = np.concatenate([so3_log(measurement.R @ R_bar.T), measurement.t - t_bar])
+        try:
+            S_inv = np.linalg.inv(P_bar[:6, :6] + measurement.covariance)
+            nis = float(y @ S_inv @ y)
+        except np.linalg.LinAlgError:
+            S_inv, nis = None, float("inf")
+        if not nis <= cfg.gate_chi2:  # NaN is out too
+            if self._mode == "acquisition":
+                # A tentative track that disagrees with a new pose has no claim to be the right
+                # one: restart from the newest.
+                self._start(stamp, measurement)
+                pose = (self._R, self._t, self._P)
+                return self._result(
+                    stamp, pose, measured=True, accepted=True, reacquired=True, nis=nis, dt=dt
+                )
+            self._misses += 1
+            self._hits = 0
+            st = self.stats
+            st.gated_out += 1
+            st.max_gated_mahalanobis = max(st.max_gated_mahalanobis, math.sqrt(nis))
+            st.gated_mahalanobis.append(math.sqrt(nis))
+            rates = (self._w, self._v)
+            if self._misses >= cfg.max_consecutive_rejections:
+                st.dropped_rejections += 1
+                self.reset()  # the next measurement starts a new track; this frame keeps the prediction
+            return self._result(
+                stamp, (R_bar, t_bar, P_bar), measured=True, gated_out=True, nis=nis, dt=dt, rates=rates
+            )
+
+        # Kalman update with H = [I₆ 0]: K = P̄ Hᵀ S⁻¹; Joseph form keeps P symmetric positive.
+        K = P_bar[:, :6] @ S_inv
+        dx = K @ y
+        IKH = np.eye(12)
+        IKH[:, :6] -= K
+        P = IKH @ P_bar @ IKH.T + K @ measurement.covariance @ K.T
+        # The reset of the error state to zero after exp(δθ) R̄ would transport P by
+        # (I − ½[δθ]×); δθ is a fraction of the noise, so that term is dropped (standard ESKF).
+        self._R = so3_exp(dx[0:3]) @ R_bar
+        self._t = t_bar + dx[3:6]
+        self._w = self._w + dx[6:9]
+        self._v = self._v + dx[9:12]
+        self._P = 0.5 * (P + P.T)
+        self._stamp = stamp
+        self._misses = 0
+        self._hits += 1
+        self.stats.accepted += 1
+        if self._mode == "acquisition" and self._hits >= cfg.confirm_updates:
+            self._confirm()
+        return self._result(stamp, (self._R, self._t, self._P), measured=True, accepted=True, nis=nis, dt=dt)
+
+
+def _check_stamp(stamp: float) -> float:
+    try:
+        s = float(stamp)
+    except (TypeError, ValueError):
+        raise TrackError("stamp", "a finite number of seconds", stamp) from None
+    if not math.isfinite(s):
+        raise TrackError("stamp", "a finite number of seconds", stamp)
+    return s

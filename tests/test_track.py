@@ -1,0 +1,461 @@
+"""The pose filter (flightpose/track.py, issue 12) on synthetic measurement streams.
+
+The truth is a known smooth trajectory: a 5°/s tumble about a fixed axis while the range closes from
+10 d (1.78 m) at 2 cm/s, sampled at 5 Hz. Each measurement is the truth perturbed by noise drawn from
+the covariance the measurement states (left rotation perturbation, order (rotation, translation),
+correlated, growing with depth like a PnP covariance). Everything is seeded; nothing depends on a model.
+"""
+
+import json
+import math
+import time
+
+import numpy as np
+import pytest
+
+from flightpose.track import (
+    CHI2_6DOF_999,
+    Measurement,
+    TrackConfig,
+    Tracker,
+    TrackError,
+    chi2_quantile,
+    jitter,
+    lag_frames,
+    measurement_from_mm,
+    nees,
+    nees_band,
+    pose_error,
+    so3_exp,
+    so3_log,
+    temporal_sums,
+)
+
+RATE_HZ = 5.0
+DT = 1.0 / RATE_HZ
+TUMBLE = math.radians(5.0)  # rad/s
+
+
+def _correlation(rng: np.random.Generator) -> np.ndarray:
+    A = rng.normal(size=(6, 6))
+    S = A @ A.T + 6.0 * np.eye(6)
+    d = np.sqrt(np.diag(S))
+    return S / np.outer(d, d)
+
+
+def _covariance(z: float, corr: np.ndarray) -> np.ndarray:
+    """A PnP-like covariance at depth z (m): ~1–2° of rotation, lateral mm, depth ∝ z²."""
+    s = np.array([math.radians(1.0 + z / 1.78)] * 3 + [0.001 + 0.003 * z] * 2 + [0.002 + 0.02 * z * z])
+    return corr * np.outer(s, s)
+
+
+def _truth(stamps, rng, process_noise: TrackConfig | None = None):
+    """The tumble + approach at `stamps`; with `process_noise`, plus a realisation of that config's
+    white-acceleration noise (the motion the filter's model describes exactly)."""
+    axis = rng.normal(size=3)
+    w = TUMBLE * axis / np.linalg.norm(axis)
+    R, t, v = so3_exp(rng.normal(size=3)), np.array([0.05, -0.03, 1.78]), np.array([0.002, 0.001, -0.02])
+    Rs, ts = [R], [t]
+    for dt in np.diff(stamps):
+        if process_noise is None:
+            R, t = so3_exp(w * dt) @ R, t + v * dt
+        else:
+            L = np.linalg.cholesky(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]))
+            ew = L @ rng.normal(size=(2, 3)) * math.sqrt(process_noise.angular_accel_psd)
+            ev = L @ rng.normal(size=(2, 3)) * math.sqrt(process_noise.linear_accel_psd)
+            R, w = so3_exp(w * dt + ew[0]) @ R, w + ew[1]
+            t, v = t + v * dt + ev[0], v + ev[1]
+        Rs.append(R)
+        ts.append(t)
+    return Rs, ts
+
+
+def _measure(R, t, corr, rng, noise_scale: float = 1.0) -> Measurement:
+    S = _covariance(float(t[2]), corr)
+    e = noise_scale * (np.linalg.cholesky(S) @ rng.normal(size=6))
+    return Measurement(so3_exp(e[:3]) @ R, t + e[3:], S)
+
+
+def _stream(seed: int, n: int = 300, process_noise=None, stamps=None):
+    rng = np.random.default_rng(seed)
+    corr = _correlation(rng)
+    stamps = np.arange(n) * DT if stamps is None else stamps
+    Rs, ts = _truth(stamps, rng, process_noise)
+    meas = [_measure(R, t, corr, rng) for R, t in zip(Rs, ts, strict=True)]
+    return stamps, Rs, ts, meas, corr, rng
+
+
+def _run(stamps, meas, config: TrackConfig | None = None):
+    tracker = Tracker(config or TrackConfig())
+    return tracker, [tracker.update(s, m) for s, m in zip(stamps, meas, strict=True)]
+
+
+# ------------------------------------------------------------------------------------ building blocks
+
+
+def test_so3_exp_log_round_trip_including_near_pi():
+    rng = np.random.default_rng(0)
+    for angle in (0.0, 1e-9, 1e-4, 0.3, 2.0, math.pi - 1e-3, math.pi - 1e-7):
+        axis = rng.normal(size=3)
+        phi = angle * axis / np.linalg.norm(axis)
+        R = so3_exp(phi)
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) == pytest.approx(1.0)
+        back = so3_log(R)
+        # at π, φ and −φ are the same rotation
+        assert np.allclose(back, phi, atol=1e-6) or (angle > 3 and np.allclose(back, -phi, atol=1e-6))
+    # a 180° flip about a body axis has a log of length π
+    assert np.linalg.norm(so3_log(np.diag([1.0, -1.0, -1.0]))) == pytest.approx(math.pi)
+
+
+def test_measurement_from_mm_converts_units_and_keeps_order():
+    cov_mm = np.diag([1e-4, 2e-4, 3e-4, 4.0, 9.0, 16.0])  # (rad², mm²) as PoseEstimate.covariance
+    cov_mm[0, 3] = cov_mm[3, 0] = 0.01  # rad·mm
+    m = measurement_from_mm(np.eye(3), [10.0, 20.0, 1780.0], cov_mm)
+    assert np.allclose(m.t, [0.01, 0.02, 1.78])
+    assert np.allclose(np.diag(m.covariance), [1e-4, 2e-4, 3e-4, 4e-6, 9e-6, 16e-6])
+    assert m.covariance[0, 3] == pytest.approx(1e-5)
+
+
+def test_errors_name_the_field():
+    with pytest.raises(TrackError, match="gate_chi2"):
+        TrackConfig(gate_chi2=0.0)
+    with pytest.raises(TrackError, match="confirm_updates"):
+        TrackConfig(confirm_updates=0)
+    with pytest.raises(TrackError, match="covariance"):
+        Measurement(np.eye(3), np.zeros(3), np.full((6, 6), np.nan))
+    tracker = Tracker()
+    m = Measurement(np.eye(3), [0, 0, 1.0], np.eye(6) * 1e-4)
+    tracker.update(1.0, m)
+    with pytest.raises(TrackError, match="stamp"):
+        tracker.update(0.5, m)  # older than the state: the filter cannot fuse the past
+    with pytest.raises(TrackError, match="stamp"):
+        tracker.update(float("nan"), m)
+
+
+def test_metrics_measure_what_they_say():
+    """jitter and lag on hand-made sequences: the truth itself, a copy late by 2 frames."""
+    _, Rs, ts, _, _, _ = _stream(1, n=50)
+    assert jitter(Rs, ts, Rs, ts)[:2] == pytest.approx((0.0, 0.0), abs=1e-9)
+    late_R, late_t = [None, None, *Rs[:-2]], [None, None, *ts[:-2]]
+    lag_r, lag_t = lag_frames(late_R, late_t, Rs, ts)
+    assert lag_r == pytest.approx(2.0, abs=1e-6) and lag_t == pytest.approx(2.0, abs=1e-6)
+    assert jitter(late_R, late_t, Rs, ts)[0] == pytest.approx(
+        0.0, abs=1e-9
+    )  # constant rate: a delay is smooth
+    # Wilson–Hilferty against the tabulated χ² quantiles
+    assert chi2_quantile(6, 3.090232) == pytest.approx(CHI2_6DOF_999, rel=0.015)
+    lo, hi = nees_band(6, 100)
+    assert lo == pytest.approx(5.34, abs=0.02) and hi == pytest.approx(6.70, abs=0.02)
+
+
+# ------------------------------------------------------------------------------------- consistency
+
+
+def test_nees_mean_inside_its_95_percent_band_at_irregular_rates():
+    """ANEES over 40 independent runs (stamps 0.1–0.4 s apart: irregular rate, dropped frames) inside
+    the χ² band; the same filter fed noise 1.5× what the measurements state is flagged."""
+    config = TrackConfig()
+    runs, n = 40, 60
+    good, bad = [], []
+    for seed in range(runs):
+        rng = np.random.default_rng(1000 + seed)
+        stamps = np.cumsum(rng.uniform(0.1, 0.4, n))
+        _, Rs, ts, meas, corr, rng = _stream(seed, stamps=stamps, process_noise=config)
+        _, results = _run(stamps, meas, config)
+        good.append(
+            [nees(pose_error(R, t, r.R, r.t), r.covariance) for R, t, r in zip(Rs, ts, results, strict=True)]
+        )
+        over = [_measure(R, t, corr, rng, noise_scale=1.5) for R, t in zip(Rs, ts, strict=True)]
+        _, results = _run(stamps, over, config)
+        bad.append(
+            [nees(pose_error(R, t, r.R, r.t), r.covariance) for R, t, r in zip(Rs, ts, results, strict=True)]
+        )
+    lo, hi = nees_band(6, runs)
+    anees = np.mean(np.array(good)[:, 5:])  # after the first few updates (prior on the rates)
+    assert lo < anees < hi, (lo, anees, hi)
+    assert np.mean(np.array(bad)[:, 5:]) > hi
+
+
+def test_deterministic_tumble_is_never_overconfident():
+    """On the exactly constant-rate trajectory the process noise is pessimistic: NEES below 6, never
+    above the band (overconfidence is the failure that matters downstream)."""
+    values = []
+    for seed in range(20):
+        stamps, Rs, ts, meas, _, _ = _stream(seed, n=60)
+        _, results = _run(stamps, meas)
+        values += [
+            nees(pose_error(R, t, r.R, r.t), r.covariance)
+            for R, t, r in zip(Rs[5:], ts[5:], results[5:], strict=True)
+        ]
+    assert np.mean(values) < nees_band(6, 20)[1]
+
+
+# ----------------------------------------------------------------------------------- smoothing, lag
+
+
+def test_jitter_three_times_lower_and_no_lag_on_a_5_deg_per_s_tumble():
+    stamps, Rs, ts, meas, _, _ = _stream(7, n=300)
+    _, results = _run(stamps, meas)
+    assert all(r.mode == "tracking" for r in results[3:])
+    raw_rot, raw_mm, _ = jitter([m.R for m in meas], [m.t for m in meas], Rs, ts)
+    trk_rot, trk_mm, pairs = jitter([r.R for r in results], [r.t for r in results], Rs, ts)
+    assert pairs == 299
+    assert trk_rot * 3 <= raw_rot, (trk_rot, raw_rot)
+    assert trk_mm * 3 <= raw_mm, (trk_mm, raw_mm)
+    # after convergence of the rate (2 s), the tumble is followed without lag beyond one frame
+    k0 = int(2.0 * RATE_HZ)
+    lag_r, _ = lag_frames([r.R for r in results][k0:], [r.t for r in results][k0:], Rs[k0:], ts[k0:])
+    assert abs(lag_r) <= 1.0, lag_r
+    rate = np.linalg.norm(results[-1].angular_velocity)
+    assert rate == pytest.approx(TUMBLE, rel=0.1)
+
+    # and the filtered pose is more accurate than the raw one
+    def rot_rms_deg(R_est, t_est):
+        e = [
+            pose_error(R, t, a, b)[:3]
+            for R, t, a, b in zip(Rs[k0:], ts[k0:], R_est[k0:], t_est[k0:], strict=True)
+        ]
+        return math.degrees(math.sqrt(np.mean(np.sum(np.square(e), axis=1))))
+
+    raw_err = rot_rms_deg([m.R for m in meas], [m.t for m in meas])
+    assert rot_rms_deg([r.R for r in results], [r.t for r in results]) < 0.5 * raw_err
+
+
+# -------------------------------------------------------------------------------- outliers and gaps
+
+
+def _flip(R: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A 90° or 180° turn about one of the body's axes: the CubeSat's near-symmetries."""
+    axis = np.zeros(3)
+    axis[rng.integers(3)] = 1.0
+    angle = math.pi / 2 * rng.choice([-1, 1]) if rng.random() < 0.5 else math.pi
+    return R @ so3_exp(angle * axis)
+
+
+def test_injected_flips_are_gated_out():
+    stamps, Rs, ts, meas, _, rng = _stream(3, n=1500)
+    flipped = set(int(k) for k in rng.choice(np.arange(5, 1500), size=150, replace=False))
+    stream = [
+        Measurement(_flip(m.R, rng), m.t, m.covariance) if k in flipped else m for k, m in enumerate(meas)
+    ]
+    tracker, results = _run(stamps, stream)
+    gated = [results[k].gated_out for k in sorted(flipped)]
+    assert np.mean(gated) >= 0.99, np.mean(gated)
+    good = [k for k in range(10, 1500) if k not in flipped]
+    assert np.mean([results[k].accepted for k in good]) >= 0.99
+    assert all(results[k].mahalanobis ** 2 > CHI2_6DOF_999 for k in flipped if results[k].gated_out)
+    assert tracker.stats.gated_out == sum(r.gated_out for r in results)
+    assert tracker.stats.max_gated_mahalanobis > 30.0
+    # the track itself stays on the truth
+    err = [
+        math.degrees(np.linalg.norm(pose_error(Rs[k], ts[k], results[k].R, results[k].t)[:3])) for k in good
+    ]
+    assert np.percentile(err, 99) < 3.0
+
+
+def test_a_track_started_from_a_flip_is_not_confirmed():
+    stamps, Rs, ts, meas, _, rng = _stream(4, n=20)
+    meas[0] = Measurement(_flip(meas[0].R, rng), meas[0].t, meas[0].covariance)
+    tracker, results = _run(stamps, meas)
+    assert results[0].mode == "acquisition" and results[1].reacquired  # the good pose restarts it
+    assert results[3].mode == "tracking"
+    assert math.degrees(np.linalg.norm(pose_error(Rs[-1], ts[-1], results[-1].R, results[-1].t)[:3])) < 3.0
+
+
+def test_reacquires_after_a_2_s_gap():
+    stamps, Rs, ts, meas, _, _ = _stream(5, n=80)
+    gap = (stamps >= 6.0) & (stamps < 8.0)  # 2 s without frames, then frames resume
+    keep = ~gap
+    tracker, results = _run(stamps[keep], [m for m, k in zip(meas, keep, strict=True) if k])
+    idx = np.flatnonzero(keep)
+    first = int(np.flatnonzero(stamps[keep] >= 8.0)[0])
+    assert results[first - 1].mode == "tracking"
+    assert results[first].reacquired and results[first].mode == "acquisition"
+    assert results[first + TrackConfig().confirm_updates - 1].mode == "tracking"
+    assert tracker.stats.dropped_gaps == 1
+    k = first + 10
+    assert (
+        math.degrees(np.linalg.norm(pose_error(Rs[idx[k]], ts[idx[k]], results[k].R, results[k].t)[:3])) < 3.0
+    )
+
+    # The same gap with frames that have no pose: the track coasts, then is dropped after max_gap_s.
+    tracker = Tracker()
+    coast = [tracker.update(s, None if g else m) for s, m, g in zip(stamps, meas, gap, strict=True)]
+    in_gap = np.flatnonzero(gap)
+    assert coast[in_gap[0]].has_track and not coast[in_gap[0]].measured
+    assert not coast[in_gap[-1]].has_track  # 2 s > max_gap_s: no track, not a stale guess
+    assert coast[in_gap[-1] + 1].reacquired
+
+
+def test_n_consecutive_rejections_drop_the_track_and_reacquire():
+    """The target's pose jumps 30° for good (a wrong track, or motion the model does not cover)."""
+    stamps, Rs, ts, meas, _, _ = _stream(6, n=40)
+    turn = so3_exp(np.radians([30.0, 0.0, 0.0]))
+    stream = [m if k < 20 else Measurement(turn @ m.R, m.t, m.covariance) for k, m in enumerate(meas)]
+    tracker, results = _run(stamps, stream)
+    n = TrackConfig().max_consecutive_rejections
+    assert all(r.gated_out for r in results[20 : 20 + n])
+    assert results[20 + n - 2].mode == "tracking" and results[20 + n - 1].mode == "acquisition"  # dropped
+    assert results[20 + n].reacquired
+    assert results[-1].mode == "tracking"
+    assert tracker.stats.dropped_rejections == 1
+    truth_after = turn @ Rs[-1]
+    assert math.degrees(np.linalg.norm(so3_log(truth_after @ results[-1].R.T))) < 3.0
+
+
+def test_predict_is_the_window_and_changes_nothing():
+    stamps, Rs, ts, meas, _, _ = _stream(8, n=30)
+    tracker, results = _run(stamps[:20], meas[:20])
+    before = tracker.predict(stamps[20])
+    again = tracker.predict(stamps[20])
+    assert np.array_equal(before.R, again.R) and np.array_equal(before.covariance, again.covariance)
+    assert before.mode == "tracking"
+    later = tracker.predict(stamps[20] + 1.0)
+    assert np.all(np.diag(later.covariance) > np.diag(before.covariance))  # uncertainty grows with dt
+    # the prediction is close to the truth (it bounds where the target is)
+    e = pose_error(Rs[20], ts[20], before.R, before.t)
+    assert nees(e, before.covariance) < CHI2_6DOF_999
+    # and it is what a gated-out measurement leaves as the pose
+    flipped = Measurement(meas[20].R @ so3_exp([math.pi, 0, 0]), meas[20].t, meas[20].covariance)
+    r = tracker.update(stamps[20], flipped)
+    assert r.gated_out and np.allclose(r.R, before.R) and np.allclose(r.t, before.t)
+    assert Tracker().predict(0.0) is None
+
+
+def test_step_costs_at_most_0_2_ms():
+    stamps, _, _, meas, _, _ = _stream(9, n=2000)
+    tracker = Tracker()
+    times = []
+    for s, m in zip(stamps, meas, strict=True):
+        t0 = time.perf_counter()
+        tracker.update(s, m)
+        times.append(time.perf_counter() - t0)
+    assert tracker.mode == "tracking"
+    median_ms = 1e3 * float(np.median(times[10:]))  # the median: what a loaded machine cannot inflate
+    print(f"track step: median {median_ms:.3f} ms over {len(times) - 10} steps")
+    assert median_ms <= 0.2
+
+
+# --------------------------------------------------------------------------------- eval --track
+
+
+def test_temporal_sums_pool_sequences():
+    a = _stream(11, n=30)
+    b = _stream(12, n=40)
+    sa = temporal_sums([m.R for m in a[3]], [m.t for m in a[3]], a[1], a[2])
+    sb = temporal_sums([m.R for m in b[3]], [m.t for m in b[3]], b[1], b[2])
+    pooled = sa + sb
+    assert pooled.pairs == 29 + 39
+    expected = math.degrees(math.sqrt((sa.rot_sq + sb.rot_sq) / 68))
+    assert pooled.jitter_deg == pytest.approx(expected)
+    assert pooled.jitter_deg != pytest.approx(sa.jitter_deg)
+
+
+@pytest.fixture(scope="module")
+def tiny_bop(tmp_path_factory):
+    try:
+        from tests.bop_fixture import write_bop_tree, write_constant_model
+    except ImportError:  # tests/ is not a package: pytest puts it on sys.path itself
+        from bop_fixture import write_bop_tree, write_constant_model
+
+    root = tmp_path_factory.mktemp("bop_track")
+    tree = write_bop_tree(root, n_scenes=2, frames_per_scene=4)
+    f0 = tree.frames[0]
+    model = write_constant_model(root / "constant.onnx", f0["R"], f0["t_mm"], f0["K"], size_wh=(128, 128))
+    return tree, model
+
+
+def test_eval_track_writes_tracked_tables(tiny_bop, tmp_path):
+    """The constant model predicts frame 0's pose everywhere: the filter sees a target at rest."""
+    from flightpose.evaluate import evaluate, main
+
+    tree, model = tiny_bop
+    result = evaluate(model, tree.root, "testing", track=True, threads=1)
+    tracked = result["tracked"]
+    raw_keys = {k for k in result if isinstance(result[k], dict) and set(result[k]) >= {"near", "all"}}
+    assert raw_keys >= {"add_0.1d", "rep_5px", "adi_0.1d", "speed", "detected"}
+    for key in raw_keys | {"n_frames", "n_per_bin", "depth_edges_mm", "depth_bins"}:
+        assert key in tracked, key
+    temporal = ("jitter_deg", "jitter_mm", "nees_mean", "lag_frames", "lag_frames_trans")
+    assert all(key in tracked for key in (*temporal, "gated_out")) and all(key in result for key in temporal)
+    assert tracked["n_frames"] == result["n_frames"] == 8 and tracked["n_per_bin"] == result["n_per_bin"]
+    assert tracked["n_sequences"] == 2 and tracked["detected"]["all"] == 100.0
+    assert isinstance(tracked["gated_out"], int) and tracked["gated_out"] >= 0
+    assert tracked["nees_mean"] > 0 and math.isfinite(tracked["nees_mean"])
+    # Frame 0 starts the track from its measurement: the same errors as the raw pose (exact here).
+    raw0, trk0 = result["frames"][0], result["tracked_frames"][0]
+    assert trk0["image"] == raw0["image"] and trk0["mode"] == "acquisition"
+    assert trk0["add_mm"] == pytest.approx(raw0["add_mm"], abs=1e-3) and raw0["add_mm"] < 1e-3
+    # Estimates (raw and filtered) at rest while the truth tumbles at random: the same jitter,
+    # the truth's own frame-to-frame change.
+    assert (
+        tracked["jitter_deg"] == pytest.approx(result["jitter_deg"], rel=0.05) and result["jitter_deg"] > 10
+    )
+
+    out = tmp_path / "r.json"
+    argv = [
+        "--model",
+        str(model),
+        "--data",
+        str(tree.root),
+        "--track",
+        "--track-rate-hz",
+        "10",
+        "--json",
+        str(out),
+    ]
+    assert main([*argv, "--threads", "1"]) == 0
+    data = json.loads(out.read_text())
+    assert data["tracked"]["rate_hz"] == 10.0 and "tracked_frames" in data
+    assert data["tracked"]["add_0.1d"].keys() == data["add_0.1d"].keys()
+
+
+# ------------------------------------------------------------------------------------ serve --track
+
+
+def test_serve_track_fields_on_a_stream(tmp_path):
+    """The service's pose filter over a 5 Hz stream with one flipped pose: the pose message fields."""
+    from types import SimpleNamespace
+
+    from flightpose import protocol as P
+    from flightpose.fusion import PoseEstimate
+    from flightpose.service import Service, ServiceConfig
+
+    config = ServiceConfig(frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*", track=True)
+    service = Service(SimpleNamespace(sha256="", metadata=None), None, config)  # real sockets, unused here
+    try:
+        stamps, Rs, ts, meas, _, rng = _stream(13, n=12)
+        fields = []
+        for k, (s, m) in enumerate(zip(stamps, meas, strict=True)):
+            R = _flip(m.R, rng) if k == 8 else m.R
+            cov_mm = m.covariance * np.outer([1, 1, 1, 1e3, 1e3, 1e3], [1, 1, 1, 1e3, 1e3, 1e3])
+            est = PoseEstimate(status="ok", R=R, t=m.t * 1e3, covariance=cov_mm)
+            ns = 1_700_000_000_000_000_000 + int(round(s * 1e9))
+            stamp = P.Stamp(sec=ns // 10**9, nanosec=ns % 10**9, base="sim")
+            fields.append(service._track_fields(SimpleNamespace(stamp=stamp, frame_id=k), est, 0))
+        no_pose = PoseEstimate(status="no_target")
+        ns = 1_700_000_000_000_000_000 + int(round((stamps[-1] + DT) * 1e9))
+        stamp = P.Stamp(sec=ns // 10**9, nanosec=ns % 10**9, base="sim")
+        coast = service._track_fields(SimpleNamespace(stamp=stamp, frame_id=99), no_pose, 0)
+    finally:
+        service.pub.close(linger=0)
+        service.receiver.sock.close(linger=0)
+    assert [f["mode"] for f in fields[:4]] == ["acquisition", "acquisition", "tracking", "tracking"]
+    assert [f["gated_out"] for f in fields] == [k == 8 for k in range(12)]
+    assert fields[8]["mahalanobis"] > 30 and fields[0]["mahalanobis"] is None
+    last = fields[-1]
+    assert len(last["filtered_quaternion"]) == 4 and len(last["filtered_covariance"]) == 36
+    # the wire's units and order: translation m (x, y, z first), rotation rad
+    cov = np.array(last["filtered_covariance"]).reshape(6, 6)
+    stated = np.diag(meas[-1].covariance)  # (rad², m²): the filtered variances are below, same units
+    assert np.all(np.diag(cov)[:3] < stated[3:]) and np.all(np.diag(cov)[:3] > 0.01 * stated[3:])
+    assert np.all(np.diag(cov)[3:] < stated[:3]) and np.all(np.diag(cov)[3:] > 0.01 * stated[:3])
+    assert np.allclose(last["filtered_translation_m"], ts[-1], atol=0.03)
+    # a frame without a pose is still answered by the track (its prediction), not gated
+    assert coast["mode"] == "tracking" and not coast["gated_out"] and coast["filtered_quaternion"]
+    # and the fields are the pose message's own
+    msg = P.PoseMessage(seq=0, status="no_target", **coast)
+    assert (
+        msg.mode == "tracking"
+        and P.unpack(P.pack(msg))["filtered_translation_m"] == coast["filtered_translation_m"]
+    )
