@@ -90,6 +90,9 @@ def quantize_artifact(
     """Quantize ``src`` with ``count`` images of ``calib_root/split`` warped to the model's camera."""
     from export.data import CachedSplit, build_cache
 
-    cached = CachedSplit(build_cache(calib_root, split, cfg.input_size, cfg.K_int(), cfg.cache_dir))
+    # a two-pass model is calibrated on both kinds of input it sees: wide views and fovea views
+    cached = CachedSplit(
+        build_cache(calib_root, split, cfg.input_size, cfg.K_int(), cfg.cache_dir, fovea=cfg.fovea())
+    )
     idx = np.sort(np.random.default_rng(seed).choice(len(cached), min(count, len(cached)), replace=False))
     return quantize_images(src, dst, np.array(cached.images[idx]))

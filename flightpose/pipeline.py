@@ -63,6 +63,14 @@ class FoveaConfig:
     # a frame whose remaining budget is below this many times the fovea pass's running mean cost
     # skips it (the wide pose is answered, marked)
     deadline_margin: float = 1.2
+    # fovea passes per frame: a second one re-centres and re-zooms on the first one's pose (for a
+    # wide pass whose depth is too far off for the zoom the network was trained on), at one more
+    # session's cost
+    iterations: int = 1
+
+    def __post_init__(self):
+        if self.iterations < 1:
+            raise ValueError(f"iterations: expected at least 1 fovea pass, found {self.iterations}")
 
 
 @dataclass
@@ -187,6 +195,11 @@ class Estimator:
             times.fovea_skipped = "deadline"
             return wide, times
         close, ft = self.estimate_fovea(image, K_sensor, wide.t, levels)
+        for _ in range(self.fovea_config.iterations - 1):
+            if not close.ok:
+                break
+            close, more = self.estimate_fovea(image, K_sensor, close.t, levels)
+            ft = tuple(a + b for a, b in zip(ft, more, strict=True))
         times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
         self.fovea_cost.add(sum(ft))
         times.pose_from = "fovea"

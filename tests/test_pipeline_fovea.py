@@ -178,3 +178,15 @@ def test_wide_only_artifact_refuses_the_fovea_pass():
     assert Estimator(model).passes == "wide"
     with pytest.raises(ValueError, match="fovea"):
         Estimator(model, passes="both")
+
+
+def test_a_second_fovea_pass_recentres_on_the_first():
+    R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
+    t = np.array([400.0, -250.0, 1500.0])
+    model = OracleModel(R, t, sigma_wide=3.0, sigma_fovea=0.0)
+    est = estimator_for(model, fovea_config=FoveaConfig(iterations=2))
+    pose, times = est.estimate(frame(), K_SENSOR)
+    assert model.calls == ["wide", "fovea", "fovea"] and pose.ok
+    assert errors(pose, R, t)[1] < 1e-7
+    with pytest.raises(ValueError, match="iterations"):
+        FoveaConfig(iterations=0)
