@@ -56,9 +56,10 @@ class FoveaConfig:
     """The fovea pass. ``fill`` defaults to what the artifact was trained for."""
 
     fill: float | None = None
-    # Mahalanobis distance² between the passes' poses (6 dof, summed covariances) above which the
-    # frame gets ``passes_disagree``: χ²₆ at 1 − 1e-6, so only gross disagreement trips it (the wide
-    # pass's covariance is the looser of the two and the fovea view is built from it).
+    # Mahalanobis distance² between the passes' positions (3 dof, summed covariances) above which the
+    # frame gets ``passes_disagree``; χ²₃ at 1 − 1e-8 is 40: only gross disagreement trips it (the
+    # covariances come from residuals that are not independent across cells, so the statistic runs
+    # larger than χ²₃).
     max_disagreement_chi2: float = 40.0
     # a frame whose remaining budget is below this many times the fovea pass's running mean cost
     # skips it (the wide pose is answered, marked)
@@ -231,12 +232,14 @@ class Estimator:
 
 
 def pose_disagreement(a: PoseEstimate, b: PoseEstimate) -> float:
-    """Mahalanobis distance² between two poses of the same frame under their summed covariances
-    (order: rotation as a left perturbation log(R_b·R_aᵀ), then translation)."""
-    rvec = cv2.Rodrigues(b.R @ a.R.T)[0].ravel()
-    delta = np.concatenate([rvec, np.asarray(b.t) - np.asarray(a.t)])
-    cov = np.asarray(a.covariance) + np.asarray(b.covariance)
-    if not np.all(np.isfinite(cov)):
+    """Mahalanobis distance² between two estimates' *positions* of the same target under their summed
+    translation covariances (3 dof). Attitude is not compared: the wide pass sees a far target over
+    a few pixels and may not resolve its attitude (a near-symmetric cube invites flips) while the fovea
+    pass, placed by the wide position, does; a position the passes disagree on means the fovea found
+    something else."""
+    delta = np.asarray(b.t, np.float64) - np.asarray(a.t, np.float64)
+    cov = np.asarray(a.covariance)[3:, 3:] + np.asarray(b.covariance)[3:, 3:]
+    if not np.all(np.isfinite(cov)) or not np.all(np.isfinite(delta)):
         return float("nan")
     try:
         return float(delta @ np.linalg.solve(cov, delta))

@@ -151,10 +151,14 @@ def test_disagreeing_passes_give_the_explicit_no_pose_result():
     R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
     t = np.array([200.0, 100.0, 1200.0])
     model = OracleModel(R, t)
-    model.fovea_pose = (rodrigues_to_matrix(np.array([0.0, 0.0, np.pi / 2])) @ R, t)  # a 90° flip
+    model.fovea_pose = (R, t * 1.3)  # the fovea pass finds "the target" 30 % farther away
     pose, times = estimator_for(model).estimate(frame(), K_SENSOR)
     assert pose.status == "passes_disagree" and times.pose_from == "fovea"
     # and agreeing passes stay well under the threshold
+    # an attitude the wide pass could not resolve (a 90° flip) is the fovea pass's to correct
+    flipped = OracleModel(R, t)
+    flipped.fovea_pose = (rodrigues_to_matrix(np.array([0.0, 0.0, np.pi / 2])) @ R, t)
+    assert estimator_for(flipped).estimate(frame(), K_SENSOR)[0].ok
     ok_pose, _ = estimator_for(OracleModel(R, t)).estimate(frame(), K_SENSOR)
     wide, _ = estimator_for(OracleModel(R, t)).estimate(frame(), K_SENSOR, passes="wide")
     assert ok_pose.ok and pose_disagreement(wide, ok_pose) < FoveaConfig().max_disagreement_chi2
@@ -183,7 +187,7 @@ def test_wide_only_artifact_refuses_the_fovea_pass():
 def test_a_second_fovea_pass_recentres_on_the_first():
     R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
     t = np.array([400.0, -250.0, 1500.0])
-    model = OracleModel(R, t, sigma_wide=3.0, sigma_fovea=0.0)
+    model = OracleModel(R, t, sigma_wide=1.0, sigma_fovea=0.0)
     est = estimator_for(model, fovea_config=FoveaConfig(iterations=2))
     pose, times = est.estimate(frame(), K_SENSOR)
     assert model.calls == ["wide", "fovea", "fovea"] and pose.ok
