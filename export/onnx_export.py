@@ -245,7 +245,13 @@ def parity_images(cfg, data: str | None, count: int, seed: int = 0) -> tuple[np.
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="flightpose export", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="flightpose export",
+        description="Freeze a training checkpoint into the flight ONNX artifact: the graph (uint8 BGR "
+        "input, normalisation, network, decoding) and the metadata the runtime needs "
+        "(flightpose/artifact.py; see it with `flightpose info`). onnxruntime must agree with torch on "
+        "real images, or nothing is written.",
+    )
     ap.add_argument("checkpoint", help="training checkpoint (OUT/ckpt.pt)")
     ap.add_argument("--out", required=True, help="ONNX file to write")
     ap.add_argument("--data", help="BOP root for the parity images (default: the training config's)")

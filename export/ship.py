@@ -141,6 +141,17 @@ def card(
         for key in ("add_0.1d", "add_0.2d", "add_0.5d", "rep_5px", "detected"):
             passes.append(f"| wide | {key} | {cells(_row(wide, key))} |")
             passes.append(f"| wide → fovea | {key} | {cells(_row(fp32, key))} |")
+        fp = wide.get("fovea_placement") or {}
+        if fp.get("n"):
+            tc = meta["train_config"]
+            passes += [
+                "",
+                f"Where the wide pass puts the fovea ({fp['n']} frames with a wide pose): centre off by "
+                f"{fp['centre_rms']:.3f} of the fovea width RMS per axis (p95 {fp['centre_p95']:.3f}), zoom "
+                f"off by a log-factor of std {fp['zoom_log_std']:.3f} (mean {fp['zoom_log_mean']:+.3f}, p95 "
+                f"|·| {fp['zoom_log_p95_abs']:.3f}); the training views were jittered by "
+                f"{tc.get('fovea_centre_jitter')} and {tc.get('fovea_zoom_jitter')}.",
+            ]
         passes.append("")
     stages = []
     if bench_doc is not None:
@@ -238,6 +249,10 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="the run's log.jsonl files, oldest first: adds the learning curve (table and PNG) to the card",
     )
+    ap.add_argument(
+        "--calib",
+        help="BOP root whose training split calibrates INT8 (default: --data; the training set's root)",
+    )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
     args = ap.parse_args(argv)
@@ -258,10 +273,10 @@ def main(argv: list[str] | None = None) -> int:
             "--out",
             str(fp32_path),
             "--data",
-            args.data,
+            args.calib or args.data,
             "--int8",
             "--calib",
-            args.data,
+            args.calib or args.data,
             "--calib-images",
             "128",
         ],
@@ -287,6 +302,11 @@ def main(argv: list[str] | None = None) -> int:
             limit=args.limit,
         )
         print("wide pass alone\n" + format_table(wide))
+        from flightpose.evaluate import fovea_placement_errors
+
+        fovea_meta = load_model(fp32_path, threads=1, warmup=0).metadata.fovea
+        wide["fovea_placement"] = fovea_placement_errors(wide["frames"], fovea_meta.fill, wide["diameter_mm"])
+        print("fovea placement errors of the wide pass:", wide["fovea_placement"])
     from flightpose.bench import bench, format_bench
 
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)

@@ -16,10 +16,12 @@ a JSON document. The runtime trusts nothing else and refuses a file that lacks a
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from flightpose.detection import NoTargetRule
 
 FORMAT_VERSION = 1
 PREFIX = "flightpose."
@@ -67,6 +69,9 @@ class FoveaSpec(BaseModel):
     zoom_jitter: float = Field(0.0, ge=0.0)
 
 
+InputMode = Literal["colour", "mono"]
+
+
 class ArtifactMetadata(BaseModel):
     """Every fact the runtime needs about a model, as the exporter writes it."""
 
@@ -90,6 +95,13 @@ class ArtifactMetadata(BaseModel):
     eval_summary: dict[str, Any]
     # optional keys (an artifact without them is read as before they existed)
     fovea: FoveaSpec | None = None
+    #: The camera modes the network was trained for: ``colour`` (bgr8, rgb8, a 3-channel JPEG/PNG) and/or
+    #: ``mono`` (mono8, a 1-channel JPEG/PNG, fed to the network as three equal channels). The service
+    #: rejects frames of any other mode (reason ``mode_not_supported``). Absent: colour only.
+    input_modes: tuple[InputMode, ...] = ("colour",)
+    #: The calibrated no-target decision (flightpose.detection.NoTargetRule: thresholds an ``ok`` pose must
+    #: meet, fitted by export.calibrate on the model's own outputs). Absent: no rule, poses as fusion gives them.
+    no_target: NoTargetRule | None = None
 
     @field_validator("format_version")
     @classmethod
@@ -117,6 +129,13 @@ class ArtifactMetadata(BaseModel):
     def _size(cls, v):
         if min(v) <= 0:
             raise ValueError(f"expected positive (width, height), found {v}")
+        return v
+
+    @field_validator("input_modes")
+    @classmethod
+    def _modes(cls, v):
+        if not v or len(set(v)) != len(v):
+            raise ValueError(f"expected one or more distinct modes of colour, mono, found {list(v)}")
         return v
 
     @model_validator(mode="after")

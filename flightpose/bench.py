@@ -3,10 +3,11 @@
 One camera, one frame at a time: the next frame goes in when the last pose is out. The model loads
 and runs ``--warmup`` frames outside the clock (the first one's latency is reported on its own), then
 every timed frame goes through the real path: JPEG decode → warp to the internal camera → ONNX
-session → fusion (→ sensor camera). Reported per stage and end to end: p50 / p90 (the MLPerf
-SingleStream headline) / p95 / p99 / max, mean and std, FPS, the peak RSS, the CPU model, cores and
-thread settings, library versions. ``--vs M2`` loads a second model in the same process and
-interleaves the two frame by frame (same frames, same machine state), then prints M2 / M ratios.
+session → fusion (→ sensor camera) → the pose filter's update (``track``). Reported per stage and
+end to end: p50 / p90 (the MLPerf SingleStream headline) / p95 / p99 / max, mean and std, FPS, the
+peak RSS, the CPU model, cores and thread settings, library versions. ``--vs M2`` loads a second
+model in the same process and interleaves the two frame by frame (same frames, same machine state),
+then prints M2 / M ratios.
 
 Frames: synthetic SwissCube-camera images (1024², the known camera ``swisscube``), the model's own
 keypoint box drawn at ranges from 1.5 to 9 diameters and encoded as JPEG, made here with OpenCV, so
@@ -31,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from flightpose.protocol import KNOWN_CAMERAS
+from flightpose.track import Tracker, TrackError, measurement_from_mm
 
 STAGES = (
     "decode",
@@ -40,6 +42,7 @@ STAGES = (
     "fovea_warp",  # the fovea pass (two-pass artifacts): statistics over the frames it ran on
     "fovea_session",
     "fovea_fusion",
+    "track",  # the pose filter's update on the frame's pose (flightpose.track), stamps at 5 Hz
     "end_to_end",
 )
 FOVEA_STAGES = ("fovea_warp", "fovea_session", "fovea_fusion")
@@ -131,6 +134,10 @@ class Runner:
         self.first_ms: float | None = None
         self.statuses: dict[str, int] = {}
         self.pose_from: dict[str, int] = {}
+        # Bench frames are independent poses, so most updates take the gate's rejection path;
+        # benchmarks/track_bench.py times the filter on a real stream.
+        self.tracker = Tracker()
+        self.track_stamp = 0.0
 
     def step(self, jpeg: bytes, K: np.ndarray, record: bool = True) -> float:
         import cv2
@@ -140,7 +147,9 @@ class Runner:
         t1 = time.perf_counter()
         estimate, st = self.estimator.estimate(image, K)
         t2 = time.perf_counter()
-        total = (t2 - t0) * 1e3
+        self._track(estimate)
+        t3 = time.perf_counter()
+        total = (t3 - t0) * 1e3
         if self.first_ms is None:
             self.first_ms = total
         if record:
@@ -148,6 +157,7 @@ class Runner:
             self.samples["decode"].append((t1 - t0) * 1e3)
             for name in ("warp", "session", "fusion"):
                 self.samples[name].append(ms[name])
+            self.samples["track"].append((t3 - t2) * 1e3)
             if st.pose_from == "fovea":
                 for name in FOVEA_STAGES:
                     self.samples[name].append(ms[name])
@@ -156,6 +166,16 @@ class Runner:
             key = st.pose_from + (f" (fovea skipped: {st.fovea_skipped})" if st.fovea_skipped else "")
             self.pose_from[key] = self.pose_from.get(key, 0) + 1
         return total
+
+    def _track(self, estimate) -> None:
+        m = None
+        if estimate.ok:
+            try:
+                m = measurement_from_mm(estimate.R, estimate.t, estimate.covariance)
+            except TrackError:
+                m = None
+        self.track_stamp += 0.2
+        self.tracker.update(self.track_stamp, m)
 
     def summary(self, wall_s: float) -> dict[str, Any]:
         m = self.model

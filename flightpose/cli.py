@@ -21,7 +21,13 @@ VERBS: dict[str, tuple[str, str, str | None, str]] = {
     "record": ("sim_link.recording", "record_main", "hil", "record a live frame stream to MCAP"),
     "bop2mcap": ("sim_link.recording", "bop_main", "hil", "turn a BOP split into an MCAP recording"),
     "replay": ("sim_link.replay", "main", "hil", "replay a recording into the service and report"),
-    "camera": ("sim_link.camera_link", "main", None, "publish frames as a flight camera (live render or recording)"),
+    "camera": (
+        "sim_link.camera_link",
+        "main",
+        None,
+        "publish frames as a flight camera (live render or recording)",
+    ),
+    "keys": ("flightpose.auth", "keys_main", None, "make a CURVE key pair for authenticated links"),
 }
 
 _EXTRA_PACKAGES = {"train": ("torch", "tqdm"), "hil": ("mcap",)}
@@ -35,7 +41,10 @@ def usage() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help", "help"):
+    if not argv:  # a verb is required: usage on stderr, as argparse does for a missing argument
+        print(f"flightpose: a verb is required\n\n{usage()}", file=sys.stderr)
+        return 2
+    if argv[0] in ("-h", "--help", "help"):
         print(usage())
         return 0
     if argv[0] == "--version":

@@ -66,6 +66,32 @@ def frame_errors(R, t, rec, pts) -> dict[str, float | None]:
     )
 
 
+def fovea_placement_errors(frames: list[dict], fill: float, diameter: float) -> dict[str, Any]:
+    """How far off a pass's poses would place the fovea (``virtual_camera(t, d, size, fill)``), in the
+    units the training views are jittered in: the target's centre offset as a fraction of the fovea
+    width (each axis; the angle between the estimated and the true direction × f_v / w) and the zoom
+    error log(‖t̂‖ / ‖t‖). ``frames`` are evaluate()'s per-frame records (with ``t_mm``)."""
+    off, zoom = [], []
+    for f in frames:
+        if f.get("t_mm") is None or f.get("t_true_mm") is None:
+            continue
+        t, g = np.asarray(f["t_mm"], np.float64), np.asarray(f["t_true_mm"], np.float64)
+        angle = float(np.arccos(np.clip(t @ g / (np.linalg.norm(t) * np.linalg.norm(g)), -1.0, 1.0)))
+        off.append(angle * fill * np.linalg.norm(t) / diameter / np.sqrt(2.0))  # per axis
+        zoom.append(float(np.log(np.linalg.norm(t) / np.linalg.norm(g))))
+    if not off:
+        return {"n": 0}
+    off_a, zoom_a = np.asarray(off), np.asarray(zoom)
+    return {
+        "n": len(off),
+        "centre_rms": float(np.sqrt(np.mean(off_a**2))),
+        "centre_p95": float(np.percentile(off_a, 95)),
+        "zoom_log_std": float(zoom_a.std()),
+        "zoom_log_mean": float(zoom_a.mean()),
+        "zoom_log_p95_abs": float(np.percentile(np.abs(zoom_a), 95)),
+    }
+
+
 def _column(frames: list[dict], key: str, scale: float = 1.0) -> np.ndarray:
     return np.array([np.nan if f[key] is None else f[key] / scale for f in frames], np.float64)
 
@@ -115,6 +141,127 @@ def summarize(frames: list[dict], diameter: float, depth_bins: str = "thirds") -
     return out
 
 
+def score_tracked(
+    records: Sequence,
+    estimates: Sequence,
+    pts: np.ndarray,
+    diameter: float,
+    *,
+    depth_bins: str = "thirds",
+    rate_hz: float = 5.0,
+    config=None,
+    images: Sequence[str] | None = None,
+) -> tuple[dict[str, Any], dict[str, Any], list[dict]]:
+    """`eval --track`: the pose filter (flightpose.track) over each sequence in time order.
+
+    `records[i]` (a BOP FrameRecord) and `estimates[i]` (its raw PoseEstimate: R, t in mm, 6×6
+    covariance over (rad, mm)) are one frame; how the estimates were produced does not matter here.
+    Sequences are (scene_id, gt_index); a frame's time is `rec.stamp` (s) where the reader gives one,
+    else `image_id / rate_hz` (BOP has no stamps; a missing image id is a dropped frame, which the
+    filter sees as a longer step). Returns (raw temporal scores, the tracked table: `summarize`'s keys
+    plus jitter_deg, jitter_mm, lag_frames, lag_frames_trans, nees_mean, nees_band, gated_out, ...,
+    and the tracked per-frame errors, in the order of `records` so both tables share depth bins;
+    `images` names them as the raw frames do).
+    """
+    from flightpose.track import (
+        TemporalSums,
+        TrackConfig,
+        Tracker,
+        TrackError,
+        measurement_from_mm,
+        nees,
+        nees_band,
+        pose_error,
+        temporal_sums,
+    )
+
+    if not (rate_hz > 0 and np.isfinite(rate_hz)):
+        raise ValueError(f"rate_hz: expected a finite number > 0, found {rate_hz}")
+    config = config or TrackConfig()
+    sequences: dict[tuple, list[int]] = {}
+    for i, rec in enumerate(records):
+        sequences.setdefault((rec.scene_id, rec.gt_index), []).append(i)
+
+    def stamp_of(rec) -> float:
+        s = getattr(rec, "stamp", None)
+        return float(s) if s is not None else rec.image_id / rate_hz
+
+    tracked: list[dict | None] = [None] * len(records)
+    raw_sums, trk_sums = TemporalSums(), TemporalSums()
+    raw_nees, trk_nees = [], []
+    gated = reacquired = tracking = 0
+    for idx in sequences.values():
+        idx = sorted(idx, key=lambda i: (stamp_of(records[i]), records[i].image_id))
+        tracker = Tracker(config)
+        R_true = [records[i].R for i in idx]
+        t_true = [records[i].t_mm * 1e-3 for i in idx]
+        raw_R, raw_t, trk_R, trk_t = [], [], [], []
+        for i, Rt, tt in zip(idx, R_true, t_true, strict=True):
+            rec, est = records[i], estimates[i]
+            m = None
+            if est.ok:
+                try:
+                    m = measurement_from_mm(est.R, est.t, est.covariance)
+                except TrackError:  # a pose without a usable covariance cannot be weighed
+                    m = None
+            raw_R.append(est.R if est.ok else None)
+            raw_t.append(est.t * 1e-3 if est.ok else None)
+            if m is not None:
+                raw_nees.append(nees(pose_error(Rt, tt, m.R, m.t), m.covariance))
+            r = tracker.update(stamp_of(rec), m)
+            gated += r.gated_out
+            reacquired += r.reacquired
+            tracking += r.mode == "tracking"
+            has = r.has_track
+            trk_R.append(r.R if has else None)
+            trk_t.append(r.t if has else None)
+            if has:
+                trk_nees.append(nees(pose_error(Rt, tt, r.R, r.t), r.covariance))
+            tracked[i] = {
+                "image": images[i] if images is not None else str(rec.image_path),
+                "gt_index": rec.gt_index,
+                "depth_mm": rec.depth_mm,
+                "status": "ok" if has else est.status,
+                "mode": r.mode,
+                "gated_out": bool(r.gated_out),
+                "mahalanobis": float(r.mahalanobis) if np.isfinite(r.mahalanobis) else None,
+                **frame_errors(r.R if has else None, r.t * 1e3 if has else None, rec, pts),
+            }
+        raw_sums = raw_sums + temporal_sums(raw_R, raw_t, R_true, t_true)
+        trk_sums = trk_sums + temporal_sums(trk_R, trk_t, R_true, t_true)
+
+    def temporal(sums, values) -> dict[str, Any]:
+        v = np.asarray([x for x in values if np.isfinite(x)])
+
+        def num(x: float) -> float | None:
+            return float(x) if np.isfinite(x) else None
+
+        return {
+            "jitter_deg": num(sums.jitter_deg),
+            "jitter_mm": num(sums.jitter_trans * 1e3),
+            "jitter_pairs": sums.pairs,
+            "lag_frames": num(sums.lag_frames_rot),
+            "lag_frames_trans": num(sums.lag_frames_trans),
+            "nees_mean": float(v.mean()) if v.size else None,
+            "nees_median": float(np.median(v)) if v.size else None,
+            # indicative: one sequence's NEES values are correlated in time (flightpose.track.nees_band)
+            "nees_band": list(nees_band(6, v.size)) if v.size else None,
+        }
+
+    frames = [f for f in tracked if f is not None]
+    table = summarize(frames, diameter, depth_bins)
+    table.update(temporal(trk_sums, trk_nees))
+    table.update(
+        gated_out=int(gated),
+        reacquisitions=int(reacquired),
+        tracking_pct=100.0 * tracking / max(1, len(frames)),
+        n_sequences=len(sequences),
+        rate_hz=float(rate_hz),
+        diameter_mm=diameter,
+    )
+    return temporal(raw_sums, raw_nees), table, frames
+
+
 def evaluate(
     model,
     dataset_root: str | Path,
@@ -131,6 +278,9 @@ def evaluate(
     depth_bins: str = "thirds",
     progress: bool = False,
     passes: str | None = None,
+    track: bool = False,
+    track_rate_hz: float = 5.0,
+    track_config=None,
 ) -> dict[str, Any]:
     """Run the flight pipeline over a BOP split and score it with flightpose.metrics.
 
@@ -143,7 +293,10 @@ def evaluate(
     a pose), "per_level" ({level: {"add_0.1d": {...}}}, with per_level: the whole pipeline, both
     passes, with fusion restricted to that level), "n_frames", "frames" (per-frame errors), ...}.
     Accuracies are percentages; an empty bin is None. `passes`: "wide", "fovea" or "both" (default:
-    what the artifact serves).
+    what the artifact serves). `track`: also run the pose filter over each sequence in time order
+    (`score_tracked`, at `track_rate_hz` where the dataset has no stamps, `track_config` a
+    flightpose.track.TrackConfig): the raw table gains the temporal scores, "tracked" holds the
+    filtered poses' table and "tracked_frames" their per-frame errors.
     """
     from flightpose.model import load_model
     from flightpose.pipeline import Estimator
@@ -167,6 +320,7 @@ def evaluate(
     config = estimator.config  # the artifact's fusion defaults unless overridden
 
     frames: list[dict] = []
+    estimates = []  # per record, in order: what `track` filters
     level_frames: dict[str, list[dict]] = {name: [] for name in md.levels} if per_level else {}
     cache: dict[Path, tuple] = {}  # one pipeline run per image, whatever its number of instances
     started = time.perf_counter()
@@ -190,12 +344,15 @@ def evaluate(
         )
         base = dict(image=rel, gt_index=rec.gt_index, depth_mm=rec.depth_mm)
         ok = estimate.ok
+        estimates.append(estimate)
         frames.append(
             {
                 **base,
                 "status": estimate.status,
                 "score": float(estimate.score),
                 "pose_from": times.pose_from,
+                "t_mm": [float(v) for v in estimate.t] if ok else None,
+                "t_true_mm": [float(v) for v in rec.t_mm],
                 **frame_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
             }
         )
@@ -218,6 +375,20 @@ def evaluate(
         per["fusion"] = {PER_LEVEL_KEY: result[PER_LEVEL_KEY], "detected": result["detected"]}
         result["per_level"] = per
         result["level_frames"] = level_frames
+    if track:
+        raw_temporal, tracked, tracked_frames = score_tracked(
+            records,
+            estimates,
+            pts,
+            diameter,
+            depth_bins=depth_bins,
+            rate_hz=track_rate_hz,
+            config=track_config,
+            images=[f["image"] for f in frames],
+        )
+        result.update(raw_temporal)
+        result["tracked"] = {**tracked, "split": split}
+        result["tracked_frames"] = tracked_frames
     result.update(
         split=split,
         dataset=str(Path(dataset_root)),
@@ -277,6 +448,33 @@ def format_table(result: dict[str, Any]) -> str:
         for i, (name, v) in enumerate(result["per_level"].items()):
             label = name if name == "fusion" else f"L{i + 1} ({name})"
             row(label, v[PER_LEVEL_KEY])
+    return "\n".join(lines)
+
+
+def format_temporal(result: dict[str, Any]) -> str:
+    """Raw against tracked: jitter, lag, NEES, gated-out measurements (`evaluate(..., track=True)`)."""
+    t = result["tracked"]
+
+    def cell(table, key, digits):
+        v = table.get(key)
+        if v is None:
+            return f"{'-':>10s}"
+        return f"{v:10.{digits}f}" if abs(v) < 1e5 else f"{v:10.3g}"  # NEES of a wrong pose is huge
+
+    keys = (
+        ("jitter_deg", "jitter rotation (deg)", 3),
+        ("jitter_mm", "jitter translation (mm)", 2),
+        ("lag_frames", "lag, rotation (frames)", 2),
+        ("lag_frames_trans", "lag, translation (frames)", 2),
+        ("nees_mean", "NEES mean (6 dof)", 2),
+        ("nees_median", "NEES median", 2),
+    )
+    lines = [f"{'':28s}{'raw':>10s}{'tracked':>10s}"]
+    lines += [f"{label:28s}{cell(result, key, d)}{cell(t, key, d)}" for key, label, d in keys]
+    lines.append(
+        f"gated out {t['gated_out']}, tracks started {t['reacquisitions']}, in tracking mode "
+        f"{t['tracking_pct']:.1f} % of {t['n_frames']} frames over {t['n_sequences']} sequences"
+    )
     return "\n".join(lines)
 
 
@@ -364,6 +562,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--obj-id", type=int, default=1, help="BOP obj_id of the target (default: 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the 1,000 ADD vertices (default: 0)")
     p.add_argument("--no-frames", action="store_true", help="leave the per-frame errors out of the JSON")
+    p.add_argument(
+        "--track",
+        action="store_true",
+        help="also filter each sequence in time order (flightpose.track): a 'tracked' table, jitter, "
+        "lag, NEES, gated-out poses (use without --limit: a subset is not a sequence)",
+    )
+    p.add_argument(
+        "--track-rate-hz",
+        type=float,
+        default=5.0,
+        help="frame rate that turns image ids into stamps when the dataset has none (default: 5)",
+    )
     return p
 
 
@@ -385,11 +595,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             depth_bins=args.bins,
             progress=sys.stderr.isatty(),
             passes=args.passes,
+            track=args.track,
+            track_rate_hz=args.track_rate_hz,
         )
     except (BopFormatError, MetadataError, ModelError, FileNotFoundError, ValueError) as exc:
         print(f"flightpose eval: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(result))
+    if "tracked" in result:
+        print(f"\ntracked (pose filter, {result['tracked']['rate_hz']:g} Hz nominal):")
+        print(format_table(result["tracked"]))
+        print(format_temporal(result))
     if args.plot:
         try:
             print(f"plot: {plot_accuracy_vs_depth(result, args.plot)}")
@@ -397,7 +613,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("flightpose eval: --plot needs matplotlib (pip install matplotlib)", file=sys.stderr)
             return 2
     if args.json:
-        out = {k: v for k, v in result.items() if not (args.no_frames and k in ("frames", "level_frames"))}
+        per_frame = ("frames", "level_frames", "tracked_frames")
+        out = {k: v for k, v in result.items() if not (args.no_frames and k in per_frame)}
         Path(args.json).write_text(json.dumps(out, indent=1))
         print(f"json: {args.json}")
     return 0

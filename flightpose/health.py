@@ -16,11 +16,25 @@ import zmq
 from flightpose.protocol import HEALTH_TOPIC
 
 
-def wait_for_health(endpoint: str, timeout_s: float, context: zmq.Context | None = None) -> dict | None:
-    """The first health message published after connecting (that is the latest), or None."""
+def wait_for_health(
+    endpoint: str,
+    timeout_s: float,
+    context: zmq.Context | None = None,
+    curve: tuple[str, str] | None = None,
+) -> dict | None:
+    """The first health message published after connecting (that is the latest), or None. ``curve``:
+    (the service's public key file, this client's secret key file) when the service runs CURVE."""
     ctx = context or zmq.Context.instance()
     sock = ctx.socket(zmq.SUB)
     sock.setsockopt(zmq.LINGER, 0)
+    if curve is not None:
+        from flightpose.auth import curve_client
+
+        try:
+            curve_client(sock, *curve)
+        except ValueError:
+            sock.close(linger=0)
+            raise
     sock.setsockopt(zmq.SUBSCRIBE, HEALTH_TOPIC)
     sock.setsockopt(zmq.MAXMSGSIZE, 1 << 20)
     try:
@@ -50,8 +64,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--timeout", type=float, default=5.0, help="seconds to wait for a health message [%(default)s]"
     )
+    p.add_argument("--curve-server-key", metavar="PUBLIC", help="CURVE: the service's public key file")
+    p.add_argument("--curve-key", metavar="SECRET", help="CURVE: this client's secret key file")
     args = p.parse_args(argv)
-    msg = wait_for_health(args.connect, args.timeout)
+    if (args.curve_server_key is None) != (args.curve_key is None):
+        print("flightpose health: error: --curve-server-key and --curve-key go together", file=sys.stderr)
+        return 2
+    curve = (args.curve_server_key, args.curve_key) if args.curve_key else None
+    try:
+        msg = wait_for_health(args.connect, args.timeout, curve=curve)
+    except ValueError as exc:  # auth.AuthError: a key file that cannot be used
+        print(f"flightpose health: error: {exc}", file=sys.stderr)
+        return 2
     if msg is None:
         print(
             f"flightpose health: no health message from {args.connect} within {args.timeout:g} s",

@@ -144,6 +144,7 @@ def model_card(model: FlightModel) -> str:
         f"levels       {', '.join(f'{n} (stride {s}, ref {r:g})' for n, s, r in zip(m.levels, m.strides, m.reference_sizes, strict=True))}",
         f"fusion       tau={m.fusion.objectness_threshold} alpha={m.fusion.alpha} lambda={m.fusion.lam}",
         f"normalize    mean={list(m.normalization.mean)} std={list(m.normalization.std)} ({m.normalization.order})",
+        f"modes        {', '.join(m.input_modes)} (camera modes `serve` accepts; others are rejected)",
         f"dataset      {json.dumps(m.dataset, sort_keys=True)}",
         f"train        {json.dumps(m.train_config, sort_keys=True)[:400]}",
         f"eval         {json.dumps(m.eval_summary, sort_keys=True)[:800]}",

@@ -11,7 +11,11 @@ Frames in (to the service's SUB socket), either of:
   ``ZMQ_CONFLATE`` links, which keep only one part of a message).
 
 Out (from the service's one PUB socket): multipart ``[topic, body]`` with topic ``pose``, ``event`` or
-``health`` and body a msgpack map (:class:`PoseMessage`, :class:`EventMessage`, :class:`HealthMessage`).
+``health`` and body a msgpack map (:class:`PoseMessage`, :class:`EventMessage`, :class:`HealthMessage`),
+each with a per-topic ``seq`` (0, 1, 2, … from start-up: a gap is a lost message).
+
+Versions: :data:`PROTOCOL_VERSION` changes whenever a field is added, removed or changes its type or
+meaning; a frame must carry exactly the service's version.
 
 docs/protocol.md is generated from this module and :mod:`flightpose.telemetry`; do not edit it by hand.
 """
@@ -20,16 +24,23 @@ from __future__ import annotations
 
 import math
 import os
+import struct
+import threading
+from collections.abc import Callable, Collection
 from enum import StrEnum
 from typing import Any, Literal
 
 import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from flightpose.camera import validate_intrinsics
 
-PROTOCOL_VERSION = 1
+#: 2: strict header types; ``seq`` on every message; the ``message_too_large`` and ``mode_not_supported``
+#: reasons; a compressed stream's own size checked before decoding. Also 2: the pose filter's fields on
+#: pose messages (``mode``, ``gated_out``, ``mahalanobis``, ``filtered_*``; null unless ``serve --track``).
+PROTOCOL_VERSION = 2
 
 FRAME_TOPIC = b"frame"
 POSE_TOPIC = b"pose"
@@ -40,9 +51,13 @@ OUT_TOPICS = (POSE_TOPIC, EVENT_TOPIC, HEALTH_TOPIC)
 #: Largest accepted image side and pixel count; anything larger is an "absurd size".
 MAX_SIDE = 8192
 MAX_PIXELS = 4096 * 4096
-#: Largest header (bytes); the transport limit (ZMQ_MAXMSGSIZE) is derived from these.
+#: Largest header (bytes), and the largest message part a valid frame needs (the largest raw image and
+#: header): a part over it is answered ``message_too_large``.
 MAX_HEADER_BYTES = 64 * 1024
 MAX_MESSAGE_BYTES = MAX_PIXELS * 3 + MAX_HEADER_BYTES
+#: ZMQ_MAXMSGSIZE of the frame socket: libzmq drops a part over it *and the connection* (no message
+#: reaches the service). Twice the application limit, so that a merely oversized frame is still answered.
+MAX_TRANSPORT_BYTES = 2 * MAX_MESSAGE_BYTES
 
 # OpenCV's own decompression-bomb guard reads this on its first decode; keep it at our limit.
 os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(MAX_PIXELS))
@@ -71,14 +86,22 @@ class TimeBase(StrEnum):
     none = "none"  # no meaningful time
 
 
-#: Why a frame was answered with ``status = rejected`` (the ``reason`` field), with the meaning.
+#: Why a frame was answered with ``status = rejected`` (the ``reason`` field), with the meaning: the one
+#: table of reasons (``RejectReason``, the ``reason`` field's type and docs/protocol.md are made from it).
 REJECT_REASONS: dict[str, str] = {
     "multipart": "the message is neither [b'frame', header, pixels] nor one header‖pixels part",
+    "message_too_large": (
+        f"a message part is over {MAX_MESSAGE_BYTES} bytes (the largest raw frame and header); parts over "
+        f"{MAX_TRANSPORT_BYTES} bytes never reach the service (see Transport)"
+    ),
     "header_not_msgpack": "the header is truncated, not msgpack, or not a map",
     "header_too_large": f"the header is over {MAX_HEADER_BYTES} bytes",
-    "protocol_version": f"`protocol` is absent or not {PROTOCOL_VERSION}",
-    "header_invalid": "a header field is missing or of the wrong type",
-    "unknown_encoding": "`encoding` is not one of mono8, rgb8, bgr8, jpeg, png",
+    "protocol_version": f"`protocol` is absent or not the integer {PROTOCOL_VERSION}",
+    "header_invalid": (
+        'a header field is missing, unknown, of the wrong type (no conversions: `1024.0` or `"1024"` is '
+        "not an int) or outside its limits"
+    ),
+    "unknown_encoding": "`encoding` is a string but not one of mono8, rgb8, bgr8, jpeg, png",
     "absurd_size": f"width or height outside 1..{MAX_SIDE}, or more than {MAX_PIXELS} pixels",
     "bad_intrinsics": (
         "K is not 3×3, holds NaN/inf, has a non-positive focal length or a last row ≠ [0, 0, 1], "
@@ -86,8 +109,18 @@ REJECT_REASONS: dict[str, str] = {
     ),
     "unknown_camera": "`camera_id` is not a known camera",
     "payload_size": "a raw payload's size is not width × height × channels",
-    "decode_failed": "a JPEG/PNG payload that cv2.imdecode cannot read (corrupt, truncated, empty)",
-    "size_mismatch": "a decoded JPEG/PNG whose dimensions differ from the header's width × height",
+    "mode_not_supported": (
+        "the frame's camera mode (mono: mono8 or a 1-channel JPEG/PNG; colour: rgb8, bgr8 or a 3-channel "
+        "JPEG/PNG) is not one the model was trained for (its `input_modes`, `flightpose info`)"
+    ),
+    "decode_failed": (
+        "a JPEG/PNG payload that is empty, of the other format, has no readable SOF / IHDR, or that "
+        "cv2.imdecode cannot read (corrupt, truncated)"
+    ),
+    "size_mismatch": (
+        "a JPEG/PNG whose own dimensions (its SOF / IHDR, read before decoding) differ from the header's "
+        "width × height; it is not decoded"
+    ),
     "internal_error": "the estimator raised an exception on this frame (logged); the service goes on",
 }
 RejectReason = StrEnum("RejectReason", {name: name for name in REJECT_REASONS})
@@ -101,10 +134,13 @@ KNOWN_CAMERAS: dict[str, tuple[list[list[float]], int, int]] = {
 
 
 class ProtocolError(ValueError):
-    """A frame that cannot be served; ``reason`` is a :class:`RejectReason`, ``frame_id`` if known."""
+    """A frame that cannot be served; ``reason`` is a :class:`RejectReason`; ``frame_id`` and ``stamp``
+    when the header held readable ones (echoed in the rejection)."""
 
-    def __init__(self, reason: RejectReason, text: str, frame_id: int | None = None):
-        self.reason, self.text, self.frame_id = reason, text, frame_id
+    def __init__(
+        self, reason: RejectReason, text: str, frame_id: int | None = None, stamp: Stamp | None = None
+    ):
+        self.reason, self.text, self.frame_id, self.stamp = reason, text, frame_id, stamp
         super().__init__(f"{reason.value}: {text}")
 
 
@@ -117,12 +153,27 @@ class _Message(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class Stamp(_Message):
+class _Inbound(_Message):
+    """What a client sends: strict types, as the doc writes them (an int is never a float or a string)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+
+def _string_enum(v: Any) -> Any:
+    """Enums are checked by value (strict mode would want the Python enum); only a string may be one."""
+    if not isinstance(v, str):
+        raise PydanticCustomError("string_type", "Input should be a valid string")
+    return v
+
+
+class Stamp(_Inbound):
     """A point in time on a named clock (ROS builtin_interfaces/Time plus an F´ time base)."""
 
     sec: int = _f("whole seconds since the epoch of `base`", "s")
-    nanosec: int = _f("nanoseconds within the second, 0 ≤ nanosec < 1e9", "ns", ge=0, lt=1_000_000_000)
-    base: TimeBase = _f("the clock: " + ", ".join(b.value for b in TimeBase))
+    nanosec: int = _f("nanoseconds within the second", "ns", ge=0, lt=1_000_000_000)
+    base: TimeBase = _f("the clock: " + ", ".join(b.value for b in TimeBase), strict=False)
+
+    _base_is_a_string = field_validator("base", mode="before")(_string_enum)
 
     @classmethod
     def from_ns(cls, ns: int, base: TimeBase = TimeBase.unix) -> Stamp:
@@ -132,7 +183,7 @@ class Stamp(_Message):
         return self.sec * 1_000_000_000 + self.nanosec
 
 
-class FrameHeader(_Message):
+class FrameHeader(_Inbound):
     """The header of one camera frame (msgpack map, in)."""
 
     protocol: int = _f(f"protocol version, must be {PROTOCOL_VERSION}")
@@ -140,7 +191,7 @@ class FrameHeader(_Message):
     stamp: Stamp = _f("capture time of the image (mid-exposure), echoed in the pose")
     width: int = _f("image width", "px", ge=1, le=MAX_SIDE)
     height: int = _f("image height", "px", ge=1, le=MAX_SIDE)
-    encoding: Encoding = _f("pixel encoding: " + ", ".join(e.value for e in Encoding))
+    encoding: Encoding = _f("pixel encoding: " + ", ".join(e.value for e in Encoding), strict=False)
     K: list[list[float]] | None = _f(
         "3×3 row-major intrinsics of the sensor image (fx, 0, cx; 0, fy, cy; 0, 0, 1); "
         "required unless camera_id is given",
@@ -163,6 +214,8 @@ class FrameHeader(_Message):
         gt=0.0,
         le=60_000.0,
     )
+
+    _encoding_is_a_string = field_validator("encoding", mode="before")(_string_enum)
 
     @field_validator("K")
     @classmethod
@@ -225,8 +278,11 @@ class PoseMessage(_Message):
     (x right, y down, z forward): X_cam = R · X_model + t."""
 
     protocol: int = _f("protocol version", default=PROTOCOL_VERSION)
+    seq: int = _f("pose message counter, from 0 at start-up, +1 per message: a gap is a lost message")
     frame_id: int | None = _f("the frame's id; null only when the header could not be read", default=None)
-    stamp: Stamp | None = _f("the frame's capture time, unchanged (null when unreadable)", default=None)
+    stamp: Stamp | None = _f(
+        "the frame's capture time, unchanged (null only when the header held no valid stamp)", default=None
+    )
     status: PoseStatus = _f(
         "ok, no_target, too_few_inliers, pnp_failed (the estimator's outcome) or "
         "rejected (bad input, see reason)"
@@ -248,7 +304,11 @@ class PoseMessage(_Message):
     reprojection_rms_px: float | None = _f(
         "RMS reprojection error of the inliers in the sensor image", "px", default=None
     )
-    timings_ms: StageTimes = _f("per-stage times", "ms", default_factory=StageTimes)
+    timings_ms: StageTimes = _f(
+        "per-stage times (a rejection too: the stages it went through, and its total)",
+        "ms",
+        default_factory=StageTimes,
+    )
     deadline_ms: float | None = _f(
         "the budget this frame was held to (end to end, from receipt)", "ms", default=None
     )
@@ -257,6 +317,30 @@ class PoseMessage(_Message):
         "budget verdict: met, late, or n/a (rejected before the budget applied)", default="n/a"
     )
     model_sha256: str = _f("sha256 of the ONNX file that produced the pose", default="")
+    # The pose filter (flightpose.track; `serve --track`, else all null). Filtered fields are present
+    # whenever a track exists, also when this frame gave no pose or was gated out (then: the prediction).
+    mode: Literal["acquisition", "tracking"] | None = _f(
+        "tracker mode after this frame: acquisition (no confirmed track) or tracking", default=None
+    )
+    gated_out: bool | None = _f(
+        "true when the measured pose was rejected by the filter's χ² gate (an outlier, e.g. a symmetry flip)",
+        default=None,
+    )
+    mahalanobis: float | None = _f(
+        "Mahalanobis distance of the measured pose from the filter's prediction (default gate 4.74: χ²₆ 99.9 %)",
+        default=None,
+    )
+    filtered_quaternion: list[float] | None = _f(
+        "filtered rotation model→camera at the frame's stamp, (w, x, y, z), w ≥ 0", default=None
+    )
+    filtered_translation_m: list[float] | None = _f(
+        "filtered translation model→camera (x, y, z) at the frame's stamp", "m", default=None
+    )
+    filtered_covariance: list[float] | None = _f(
+        "6×6 row-major covariance of the filtered pose, the same layout and units as covariance",
+        "m², rad²",
+        default=None,
+    )
 
 
 Severity = Literal["DIAGNOSTIC", "ACTIVITY_LO", "ACTIVITY_HI", "WARNING_LO", "WARNING_HI", "FATAL"]
@@ -266,7 +350,11 @@ class EventMessage(_Message):
     """A declared event (topic ``event``); ids and severities are in the events table below."""
 
     protocol: int = _f("protocol version", default=PROTOCOL_VERSION)
-    id: int = _f("event id, unique within the service")
+    seq: int = _f(
+        "event message counter, from 0 at start-up, +1 per message: tells occurrences apart, a gap is a "
+        "lost message"
+    )
+    id: int = _f("the event's type id (events table; every FRAME_REJECTED has the same id)")
     name: str = _f("event name")
     severity: Severity = _f("F´ severity")
     text: str = _f("what happened, with the values")
@@ -290,7 +378,7 @@ class HealthMessage(_Message):
     """Periodic housekeeping (topic ``health``), every --health-period seconds and once at shutdown."""
 
     protocol: int = _f("protocol version", default=PROTOCOL_VERSION)
-    seq: int = _f("health message counter, from 0")
+    seq: int = _f("health message counter, from 0 at start-up, +1 per message: a gap is a lost message")
     stamp: Stamp = _f("when it was sent (unix base)")
     uptime_s: float = _f("time since the service started (monotonic)", "s")
     final: bool = _f("true for the last message, sent while shutting down", default=False)
@@ -305,7 +393,7 @@ class HealthMessage(_Message):
     budget_ms: float = _f("the default end-to-end budget (--budget-ms)", "ms")
     threads: int = _f("compute threads (ORT intra-op, OpenCV, BLAS), --threads")
     rss_bytes: int = _f("resident set size of the process", "B")
-    rss_peak_bytes: int = _f("peak resident set size", "B")
+    rss_peak_bytes: int = _f("peak resident set size since start-up (≥ rss_bytes)", "B")
     model_sha256: str = _f("sha256 of the ONNX file in use")
     model_name: str = _f("the object the model was trained for")
 
@@ -363,17 +451,42 @@ def split_frame(parts: list) -> tuple[memoryview, memoryview]:
 
 
 _REASON_BY_PREFIX = {r.value + ":": r for r in RejectReason}
-_REASON_BY_FIELD = {
-    "width": RejectReason.absurd_size,
-    "height": RejectReason.absurd_size,
-    "K": RejectReason.bad_intrinsics,
-    "encoding": RejectReason.unknown_encoding,
-    "protocol": RejectReason.protocol_version,
-}
+_RANGE_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal"}
+
+
+def _reason_of(err: dict[str, Any]) -> tuple[RejectReason, str]:
+    """The reject reason of pydantic's first error and its message: a validator's own ``reason: …``
+    prefix, else by field and kind (out-of-range sides, an unknown encoding, bad K), else header_invalid
+    (missing, unknown, wrongly typed or out-of-range fields)."""
+    msg = err["msg"].removeprefix("Value error, ")
+    for prefix, reason in _REASON_BY_PREFIX.items():
+        if msg.startswith(prefix):
+            return reason, msg[len(prefix) :].strip()
+    field = str(err["loc"][0]) if err["loc"] else ""
+    kind = err["type"]
+    if field in ("width", "height") and kind in _RANGE_ERRORS:
+        return RejectReason.absurd_size, msg
+    if field == "encoding" and kind == "enum":
+        return RejectReason.unknown_encoding, msg
+    if field == "K" and kind == "value_error":
+        return RejectReason.bad_intrinsics, msg.removeprefix("intrinsics: ")
+    return RejectReason.header_invalid, msg
+
+
+def _readable_stamp(data: dict[str, Any]) -> Stamp | None:
+    """The header's stamp if it is valid on its own (echoed in a rejection), else None."""
+    stamp = data.get("stamp")
+    if not isinstance(stamp, dict):
+        return None
+    try:
+        return Stamp.model_validate(stamp)
+    except ValidationError:
+        return None
 
 
 def decode_header(raw: bytes | memoryview) -> FrameHeader:
-    """Validate a header; raise :class:`ProtocolError` naming the reason and the frame id if readable."""
+    """Validate a header; raise :class:`ProtocolError` naming the reason, and the frame id and stamp if
+    they are readable."""
     if len(raw) > MAX_HEADER_BYTES:
         raise ProtocolError(RejectReason.header_too_large, f"{len(raw)} bytes, limit {MAX_HEADER_BYTES}")
     try:
@@ -385,39 +498,168 @@ def decode_header(raw: bytes | memoryview) -> FrameHeader:
     if not isinstance(data, dict):
         raise ProtocolError(RejectReason.header_not_msgpack, f"expected a map, found {type(data).__name__}")
     fid = data.get("frame_id")
-    frame_id = fid if isinstance(fid, int) and not isinstance(fid, bool) and 0 <= fid < 2**63 else None
-    if data.get("protocol") != PROTOCOL_VERSION:
+    frame_id = fid if type(fid) is int and 0 <= fid < 2**63 else None
+    version = data.get("protocol")
+    if type(version) is not int or version != PROTOCOL_VERSION:  # 2.0 == 2 and True == 1 in Python
+        found = "absent" if "protocol" not in data else f"{version!r} ({type(version).__name__})"
         raise ProtocolError(
             RejectReason.protocol_version,
-            f"expected protocol {PROTOCOL_VERSION}, found {data.get('protocol')!r}",
+            f"protocol: expected the int {PROTOCOL_VERSION}, found {found}",
             frame_id,
+            _readable_stamp(data),
         )
     try:
         return FrameHeader.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
-        loc = ".".join(str(p) for p in err["loc"])
-        msg = err["msg"].removeprefix("Value error, ")
-        reason = next((r for p, r in _REASON_BY_PREFIX.items() if msg.startswith(p)), None)
-        if reason is not None:
-            msg = msg[len(reason.value) + 1 :].strip()
+        reason, msg = _reason_of(err)
+        loc = ".".join(str(p) for p in err["loc"]) or "header"
+        if err["type"] == "missing":
+            text = f"{loc}: required field is missing"
         else:
-            reason = _REASON_BY_FIELD.get(
-                str(err["loc"][0]) if err["loc"] else "", RejectReason.header_invalid
-            )
-        if reason is RejectReason.bad_intrinsics:
-            msg = msg.removeprefix("intrinsics: ")
-        found = f" (found {str(err.get('input'))[:60]})" if loc else ""
-        raise ProtocolError(reason, f"{loc or 'header'}: {msg}{found}", frame_id) from None
+            value = err.get("input")
+            found = f" (found {repr(value)[:60]}, a {type(value).__name__})" if err["loc"] else ""
+            text = f"{loc}: {msg}{found}"
+        raise ProtocolError(reason, text, frame_id, _readable_stamp(data)) from None
 
 
-def decode_pixels(header: FrameHeader, payload: memoryview | bytes) -> np.ndarray:
-    """The image as uint8, H×W (mono8) or H×W×3 (BGR): raw payloads are a read-only view, no copy
-    except rgb8 → BGR; JPEG/PNG go through cv2.imdecode. Raises :class:`ProtocolError`."""
+# ---- pixels -------------------------------------------------------------------------------------
+
+#: Camera modes (artifact ``input_modes``) and the encodings of each; a JPEG/PNG is mono or colour by
+#: the channels its own header declares.
+RAW_MODE = {Encoding.mono8: "mono", Encoding.rgb8: "colour", Encoding.bgr8: "colour"}
+COLOUR_ONLY = ("colour",)
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 1, 6: 3}  # colour type → channels decoded (alpha dropped)
+#: JPEG markers with a length but no SOF before it (APPn, DQT, DHT, COM, DRI …) that are looked at; a
+#: stream whose SOF comes later is refused (real encoders write it within the first ten).
+JPEG_MAX_SEGMENTS = 64
+_JPEG_SOF = {m for m in range(0xC0, 0xD0) if m not in (0xC4, 0xC8, 0xCC)}
+_JPEG_STANDALONE = {0x01, *range(0xD0, 0xD8)}
+
+
+def stream_geometry(encoding: Encoding, payload: memoryview | bytes) -> tuple[int, int, int]:
+    """(width, height, channels) a JPEG or PNG stream declares in its own header (the SOF segment, the
+    IHDR chunk): a few bytes read, nothing decoded. Raises :class:`ProtocolError` (decode_failed)."""
+    b = memoryview(payload).cast("B") if not isinstance(payload, bytes) else payload
+    n = len(b)
+
+    def fail(text: str) -> ProtocolError:
+        return ProtocolError(RejectReason.decode_failed, f"{encoding.value}: {text}")
+
+    if encoding is Encoding.png:
+        if n < 8 or bytes(b[:8]) != _PNG_MAGIC:
+            raise fail(f"not a PNG stream (starts with {bytes(b[:8])!r})")
+        if n < 26:
+            raise fail(f"truncated before the IHDR chunk ({n} bytes)")
+        length, kind, w, h, _depth, colour = struct.unpack_from(">I4sIIBB", b, 8)
+        if kind != b"IHDR" or length != 13:
+            raise fail(f"expected the IHDR chunk first, found {kind!r} of {length} bytes")
+        if colour not in _PNG_CHANNELS:
+            raise fail(f"IHDR colour type {colour} is not one of {sorted(_PNG_CHANNELS)}")
+        return w, h, _PNG_CHANNELS[colour]
+    if n < 4 or b[0] != 0xFF or b[1] != 0xD8:
+        raise fail(f"not a JPEG stream (starts with {bytes(b[:4])!r})")
+    i = 2
+    for _ in range(JPEG_MAX_SEGMENTS):
+        if i + 1 >= n:
+            break
+        if b[i] != 0xFF:
+            raise fail(f"expected a marker at byte {i}, found 0x{b[i]:02x}")
+        fill = i
+        while i < n and b[i] == 0xFF and i - fill < 16:  # fill bytes before a marker
+            i += 1
+        if i >= n:
+            break
+        marker = b[i]
+        i += 1
+        if marker in _JPEG_STANDALONE:
+            continue
+        if marker in (0xD9, 0xDA, 0xFF):
+            raise fail(f"no SOF segment before marker 0x{marker:02x} at byte {i - 1}")
+        if i + 2 > n:
+            break
+        (length,) = struct.unpack_from(">H", b, i)
+        if length < 2:
+            raise fail(f"segment 0x{marker:02x} at byte {i - 2} has length {length}")
+        if marker in _JPEG_SOF:
+            if i + 8 > n or length < 8:
+                break
+            _precision, h, w, components = struct.unpack_from(">BHHB", b, i + 2)
+            if w == 0 or h == 0:
+                raise fail(f"SOF declares {w}x{h} (a height defined later by DNL is not supported)")
+            if components not in (1, 3, 4):
+                raise fail(f"SOF declares {components} components, expected 1, 3 or 4")
+            return w, h, 1 if components == 1 else 3
+        i += length
+    raise fail(f"no SOF segment within the first {JPEG_MAX_SEGMENTS} segments and {min(i, n)} bytes")
+
+
+_quiet_lock = threading.Lock()
+_quiet_pipe: tuple[int, int] | None = None
+
+
+def imdecode_quiet(buf: np.ndarray, flags: int) -> tuple[np.ndarray | None, str]:
+    """cv2.imdecode with what libjpeg, libpng and OpenCV print on stderr during the call captured and
+    returned (they write to file descriptor 2 directly, bypassing any logging): (image or None, text).
+
+    File descriptor 2 points at a non-blocking pipe for the duration of the call (microseconds), so a
+    decoder that prints a lot loses the excess instead of blocking; nothing else of the service writes
+    to stderr from another thread meanwhile (the receiver thread never logs)."""
+    import cv2
+
+    global _quiet_pipe
+    with _quiet_lock:
+        if _quiet_pipe is None:
+            r, w = os.pipe()
+            os.set_blocking(r, False)
+            os.set_blocking(w, False)
+            _quiet_pipe = (r, w)
+        r, w = _quiet_pipe
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr at all (a daemon with fd 2 closed): nothing to keep clean
+            return cv2.imdecode(buf, flags), ""
+        try:
+            os.dup2(w, 2)
+            image = cv2.imdecode(buf, flags)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        chunks = []
+        while True:
+            try:
+                chunk = os.read(r, 65536)
+            except BlockingIOError:
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+    return image, b"".join(chunks).decode("utf-8", "replace").strip()
+
+
+def decode_pixels(
+    header: FrameHeader,
+    payload: memoryview | bytes,
+    modes: Collection[str] = COLOUR_ONLY,
+    on_message: Callable[[str], None] | None = None,
+) -> np.ndarray:
+    """The image as uint8, H×W (mono) or H×W×3 (BGR). Raw payloads are a read-only view, no copy except
+    rgb8 → BGR. A JPEG/PNG is checked against the header by its own SOF / IHDR before it is decoded (so a
+    small file that declares a huge image costs microseconds, not a decode), then goes through
+    cv2.imdecode; what the decoder prints on stderr goes to ``on_message`` instead. ``modes``: the camera
+    modes the model accepts (artifact ``input_modes``). Raises :class:`ProtocolError`."""
     import cv2
 
     w, h, enc = header.width, header.height, header.encoding
     if enc in RAW_CHANNELS:
+        if RAW_MODE[enc] not in modes:
+            raise ProtocolError(
+                RejectReason.mode_not_supported,
+                f"encoding: {enc.value} is {RAW_MODE[enc]}, the model takes {', '.join(modes)}",
+                header.frame_id,
+            )
         c = RAW_CHANNELS[enc]
         expected = w * h * c
         if len(payload) != expected:
@@ -433,11 +675,38 @@ def decode_pixels(header: FrameHeader, payload: memoryview | bytes) -> np.ndarra
         return cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if enc is Encoding.rgb8 else image
     if len(payload) == 0:
         raise ProtocolError(RejectReason.decode_failed, f"empty {enc.value} payload", header.frame_id)
-    image = cv2.imdecode(np.frombuffer(payload, dtype=np.uint8), cv2.IMREAD_COLOR)
+    try:
+        sw, sh, channels = stream_geometry(enc, payload)
+    except ProtocolError as err:
+        raise ProtocolError(err.reason, err.text, header.frame_id) from None
+    if (sw, sh) != (w, h):
+        over = (
+            f", over the limit of {MAX_SIDE} px a side and {MAX_PIXELS} pixels"
+            if max(sw, sh) > MAX_SIDE or sw * sh > MAX_PIXELS
+            else ""
+        )
+        own = "IHDR" if enc is Encoding.png else "SOF"
+        raise ProtocolError(
+            RejectReason.size_mismatch,
+            f"header says {w}x{h}, the {enc.value} stream's {own} says {sw}x{sh}{over}; not decoded",
+            header.frame_id,
+        )
+    mode = "mono" if channels == 1 else "colour"
+    if mode not in modes:
+        raise ProtocolError(
+            RejectReason.mode_not_supported,
+            f"the {enc.value} stream has {channels} channel(s), {mode}; the model takes {', '.join(modes)}",
+            header.frame_id,
+        )
+    flags = cv2.IMREAD_GRAYSCALE if channels == 1 else cv2.IMREAD_COLOR
+    image, chatter = imdecode_quiet(np.frombuffer(payload, dtype=np.uint8), flags)
+    if chatter and on_message is not None:
+        on_message(chatter)
     if image is None:
         raise ProtocolError(
             RejectReason.decode_failed,
-            f"cv2.imdecode could not read {len(payload)} bytes as {enc.value}",
+            f"cv2.imdecode could not read {len(payload)} bytes as {enc.value}"
+            + (f" ({chatter.splitlines()[-1][:120]})" if chatter else ""),
             header.frame_id,
         )
     if image.shape[:2] != (h, w):

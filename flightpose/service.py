@@ -7,6 +7,11 @@ PUB socket. Only the estimator thread touches the PUB socket (ZeroMQ sockets are
 
 Times: every deadline and stage time is measured on ``time.monotonic_ns`` from the moment the
 receiver took the frame off the socket; the pose carries the frame's own capture stamp, untouched.
+
+Loss: every published message carries its topic's ``seq``; what libzmq drops without a message (a
+connection that failed its handshake, a part over MAXMSGSIZE, which takes the connection with it) is
+seen on the sockets' monitors by the receiver thread and counted (``peers_refused``,
+``frame_link_drops``).
 """
 
 from __future__ import annotations
@@ -27,9 +32,12 @@ from typing import Any
 
 import numpy as np
 import zmq
+from zmq.utils.monitor import parse_monitor_message
 
 from flightpose import protocol as P
 from flightpose import telemetry as T
+from flightpose.geometry import matrix_to_quaternion
+from flightpose.track import Tracker, TrackError, measurement_from_mm
 
 NS_PER_MS = 1_000_000
 LATENCY_WINDOW = 1024
@@ -63,6 +71,9 @@ def limit_threads(n: int) -> dict[str, Any]:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(n)  # for libraries loaded from here on
     cv2.setNumThreads(n)
+    # OpenCV's own log lines are plain text on stderr (the log is JSON lines); decoder messages are
+    # captured around each decode (protocol.imdecode_quiet) and become DECODER_MESSAGE events
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     blas = "unchanged"
     # numpy is already loaded, so its bundled OpenBLAS must be told directly.
     libs = glob.glob(
@@ -86,14 +97,15 @@ def limit_threads(n: int) -> dict[str, Any]:
 
 
 def resident_bytes() -> tuple[int, int]:
-    """(current RSS, peak RSS) in bytes."""
+    """(current RSS, peak RSS) in bytes, peak ≥ current: the kernel's high-water mark (ru_maxrss) is
+    updated lazily and counts a little less than /proc/self/statm, so it can lag the current value."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     try:
         with open("/proc/self/statm") as f:
             rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
         rss = peak
-    return rss, peak
+    return rss, max(peak, rss)
 
 
 # ---- configuration ------------------------------------------------------------------------------
@@ -109,6 +121,11 @@ class ServiceConfig:
     rcvhwm: int = 4
     sndhwm: int = 1000
     stage_budget_ms: dict[str, float] = field(default_factory=dict)  # overrides of budget_share × budget
+    #: a part over it is answered message_too_large; ZMQ_MAXMSGSIZE is twice it (beyond, libzmq drops)
+    max_message_bytes: int = P.MAX_MESSAGE_BYTES
+    curve_key: str | None = None  # the service's secret key file: CURVE on both sockets
+    curve_clients: str | None = None  # directory of the allowed clients' public keys (*.key)
+    track: bool = False  # run the pose filter (flightpose.track) on each pose: mode and filtered fields
 
     def __post_init__(self):
         if not self.budget_ms > 0:
@@ -120,6 +137,13 @@ class ServiceConfig:
         unknown = set(self.stage_budget_ms) - set(T.STAGE_NAMES)
         if unknown:
             raise ValueError(f"stage_budget_ms: unknown stages {sorted(unknown)}, expected {T.STAGE_NAMES}")
+        if self.max_message_bytes < 1:
+            raise ValueError(f"max_message_bytes: expected ≥ 1, found {self.max_message_bytes}")
+        if (self.curve_key is None) != (self.curve_clients is None):
+            raise ValueError(
+                "curve_key, curve_clients: expected both (CURVE on) or neither (off), found "
+                f"{self.curve_key!r} and {self.curve_clients!r}"
+            )
 
     def stage_budgets(self) -> dict[str, float]:
         return {
@@ -161,22 +185,100 @@ class LatestFrame:
             return item
 
 
+#: Socket-monitor events the receiver watches: a failed handshake (refused peer), a connection's end.
+HANDSHAKE_FAILURES = (
+    zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+    | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+    | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+)
+MONITORED = HANDSHAKE_FAILURES | zmq.EVENT_DISCONNECTED
+
+
+class LinkWatch:
+    """One socket's monitor: counts refused peers and (for the frame socket) dropped links.
+
+    libzmq reports a failed handshake and then the connection's end (DISCONNECTED); a DISCONNECTED
+    with no failure before it ends a connection that had been established."""
+
+    def __init__(self, name: str, monitor: zmq.Socket, endpoint: str | None = None):
+        self.name, self.monitor = name, monitor
+        self.reconnect_to = endpoint  # a connecting frame socket: libzmq gives up after a protocol error
+        self._failed = 0
+
+    def read(self, counters: T.Counters, notes: deque, sock: zmq.Socket | None) -> None:
+        while True:
+            try:
+                msg = parse_monitor_message(self.monitor.recv_multipart(zmq.NOBLOCK))
+            except zmq.Again:
+                return
+            event, value = int(msg["event"]), int(msg["value"])
+            if event & HANDSHAKE_FAILURES:
+                self._failed += 1
+                counters.inc("peers_refused")
+                notes.append(("PEER_REFUSED", f"{self.name} socket: {_handshake_failure(event, value)}"))
+            elif event & zmq.EVENT_DISCONNECTED:
+                if self._failed:
+                    self._failed -= 1
+                elif self.name == "frame":
+                    counters.inc("frame_link_drops")
+                    text = "a frame connection ended (peer closed or restarted, or a part over MAXMSGSIZE)"
+                    if self.reconnect_to and sock is not None:
+                        # an oversized part is a protocol error, after which libzmq never reconnects
+                        try:
+                            sock.disconnect(self.reconnect_to)
+                        except zmq.ZMQError:  # already gone
+                            pass
+                        sock.connect(self.reconnect_to)
+                        text += f"; reconnected to {self.reconnect_to}"
+                    notes.append(("FRAME_LINK_DROPPED", text))
+
+
+def _handshake_failure(event: int, value: int) -> str:
+    if event & zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+        return f"the ZAP handler refused the client's key (status {value})"
+    if event & zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL:
+        try:
+            what = zmq.Event(value).name
+        except ValueError:
+            what = f"0x{value:x}"
+        return f"handshake protocol error {what} (no CURVE, or another server key)"
+    return f"handshake failed ({os.strerror(value) if value else 'the peer broke off'})"
+
+
 class Receiver(threading.Thread):
-    """Drains the frame socket, keeps the newest frame; counts received and superseded frames."""
+    """Drains the frame socket, keeps the newest frame; counts received and superseded frames, and
+    watches the sockets' monitors (``watches``) for refused peers and dropped links."""
 
     DRAIN_MAX = 256  # messages per drain round, so the stop flag is looked at regularly
 
-    def __init__(self, sock: zmq.Socket, slot: LatestFrame, counters: T.Counters, stop: threading.Event):
+    def __init__(
+        self,
+        sock: zmq.Socket,
+        slot: LatestFrame,
+        counters: T.Counters,
+        stop: threading.Event,
+        watches: tuple[LinkWatch, ...] = (),
+    ):
         super().__init__(name="flightpose-receiver", daemon=True)
         self.sock, self.slot, self.counters, self.stop = sock, slot, counters, stop
+        self.watches = watches
+        self.notes: deque[tuple[str, str]] = deque(maxlen=64)  # events for the estimator thread to raise
         self.error: BaseException | None = None
 
     def run(self):
         try:
             poller = zmq.Poller()
             poller.register(self.sock, zmq.POLLIN)
+            for w in self.watches:
+                poller.register(w.monitor, zmq.POLLIN)
             while not self.stop.is_set():
-                if not poller.poll(50):
+                ready = dict(poller.poll(50))
+                if not ready:
+                    continue
+                for w in self.watches:
+                    if w.monitor in ready:
+                        w.read(self.counters, self.notes, self.sock)
+                if self.sock not in ready:
                     continue
                 newest, n = None, 0
                 while n < self.DRAIN_MAX:
@@ -197,6 +299,8 @@ class Receiver(threading.Thread):
         except BaseException as exc:  # surfaced by the estimator loop, which stops the service
             self.error = exc
         finally:
+            for w in self.watches:
+                w.monitor.close(linger=0)
             self.sock.close(linger=0)
 
 
@@ -219,35 +323,60 @@ class Service:
         self.stop_event = threading.Event()
         self.slot = LatestFrame()
         self.started_ns = time.monotonic_ns()
-        self.health_seq = 0
+        self.seq = dict.fromkeys(P.OUT_TOPICS, 0)  # the next seq of each output topic
         self.state = "running"
         self.sha256 = str(getattr(model, "sha256", ""))
         meta = getattr(model, "metadata", None)
         self.model_name = str(getattr(meta, "object_name", ""))
+        self.input_modes = tuple(getattr(meta, "input_modes", P.COLOUR_ONLY))
         self.thread_info: dict[str, Any] = {}
         self._superseded_seen = 0
+        self.tracker = Tracker() if config.track else None
+        self._rss_peak = 0
 
+        self.curve = None
+        self.authenticator = None
+        if config.curve_key is not None:
+            from flightpose.auth import load_curve_keys, start_authenticator
+
+            self.curve = load_curve_keys(config.curve_key, config.curve_clients)  # AuthError names the file
         frames = self.ctx.socket(zmq.SUB)
         frames.setsockopt(zmq.RCVHWM, config.rcvhwm)
-        frames.setsockopt(zmq.MAXMSGSIZE, P.MAX_MESSAGE_BYTES)
+        frames.setsockopt(zmq.MAXMSGSIZE, 2 * config.max_message_bytes)
         frames.setsockopt(zmq.LINGER, 0)
         frames.setsockopt(zmq.SUBSCRIBE, b"")
         out = self.ctx.socket(zmq.PUB)
         out.setsockopt(zmq.SNDHWM, config.sndhwm)
         out.setsockopt(zmq.LINGER, 1000)
+        monitors = [frames.get_monitor_socket(MONITORED), out.get_monitor_socket(MONITORED)]
         try:
+            if self.curve is not None:
+                from flightpose.auth import curve_server
+
+                self.authenticator = start_authenticator(self.ctx, self.curve)
+                curve_server(frames, self.curve)
+                curve_server(out, self.curve)
             self.frames_endpoint = attach(frames, config.frames)
             self.out_endpoint = attach(out, config.out)
         except zmq.ZMQError:
-            frames.close(linger=0)
-            out.close(linger=0)
+            for sock in (*monitors, frames, out):
+                sock.close(linger=0)
+            if self.authenticator is not None:
+                self.authenticator.stop()
             raise
         self.pub = out
-        self.receiver = Receiver(frames, self.slot, self.counters, self.stop_event)
+        watches = (
+            LinkWatch("frame", monitors[0], self.frames_endpoint if config.frames.startswith(">") else None),
+            LinkWatch("output", monitors[1]),
+        )
+        self.receiver = Receiver(frames, self.slot, self.counters, self.stop_event, watches)
 
     # -- publishing (estimator thread only) --
     def _publish(self, topic: bytes, message) -> None:
-        self.pub.send_multipart([topic, P.pack(message)])
+        """Send and advance the topic's seq (each message is built with ``seq=self.seq[topic]``). Never
+        blocks: PUB drops a message for a subscriber more than SNDHWM behind, who sees the gap in seq."""
+        self.pub.send_multipart([topic, P.pack(message)], zmq.NOBLOCK)
+        self.seq[topic] += 1
 
     def event(self, name: str, text: str) -> None:
         ev = T.EVENT_BY_NAME[name]
@@ -258,6 +387,7 @@ class Service:
         level = {"FATAL": "critical", "WARNING_HI": "error", "WARNING_LO": "warning"}.get(ev.severity, "info")
         log(level, name, text, event_id=ev.id, severity=ev.severity, throttled=suppressed)
         msg = P.EventMessage(
+            seq=self.seq[P.EVENT_TOPIC],
             id=ev.id,
             name=ev.name,
             severity=ev.severity,
@@ -276,9 +406,10 @@ class Service:
         else:
             stats = P.LatencyStats()
         rss, peak = resident_bytes()
+        self._rss_peak = max(self._rss_peak, peak)
         counters = self.counters.snapshot()
         msg = P.HealthMessage(
-            seq=self.health_seq,
+            seq=self.seq[P.HEALTH_TOPIC],
             stamp=P.Stamp.from_ns(time.time_ns()),
             uptime_s=(time.monotonic_ns() - self.started_ns) / 1e9,
             final=final,
@@ -293,12 +424,11 @@ class Service:
             budget_ms=self.config.budget_ms,
             threads=self.config.threads,
             rss_bytes=rss,
-            rss_peak_bytes=peak,
+            rss_peak_bytes=self._rss_peak,
             model_sha256=self.sha256,
             model_name=self.model_name,
         )
         self._publish(P.HEALTH_TOPIC, msg)
-        self.health_seq += 1
         self.counters.inc("health_messages")
         return msg
 
@@ -307,14 +437,18 @@ class Service:
         self._publish(P.POSE_TOPIC, msg)
         self.counters.inc("pose_messages")
 
-    def _reject(self, err: P.ProtocolError, header: P.FrameHeader | None, times: dict[str, float]) -> None:
+    def _reject(
+        self, err: P.ProtocolError, header: P.FrameHeader | None, times: dict[str, float], t_recv: int
+    ) -> None:
         self.counters.inc("frames_rejected")
         self.rejections[err.reason.value] = self.rejections.get(err.reason.value, 0) + 1
         frame_id = header.frame_id if header is not None else err.frame_id
+        times["total"] = (time.monotonic_ns() - t_recv) / NS_PER_MS
         self._answer(
             P.PoseMessage(
+                seq=self.seq[P.POSE_TOPIC],
                 frame_id=frame_id,
-                stamp=header.stamp if header is not None else None,
+                stamp=header.stamp if header is not None else err.stamp,
                 status="rejected",
                 reason=err.reason,
                 detail=err.text,
@@ -333,10 +467,18 @@ class Service:
         try:
             head, pixels = P.split_frame(parts)
             header = P.decode_header(head)
+            largest = max(len(p) for p in parts)
+            if largest > self.config.max_message_bytes:
+                raise P.ProtocolError(
+                    P.RejectReason.message_too_large,
+                    f"a part of {largest} bytes, limit {self.config.max_message_bytes}",
+                    header.frame_id,
+                    header.stamp,
+                )
         except P.ProtocolError as err:
             self.counters.inc("frames_accepted")
             times["parse"] = (time.monotonic_ns() - t0) / NS_PER_MS
-            self._reject(err, None, times)
+            self._reject(err, None, times, t_recv)
             return
         deadline = float(header.deadline_ms or self.config.budget_ms)
         if times["queue"] > deadline:
@@ -351,10 +493,19 @@ class Service:
         t1 = time.monotonic_ns()
         times["parse"] = (t1 - t0) / NS_PER_MS
         try:
-            image = P.decode_pixels(header, pixels)
+            image = P.decode_pixels(
+                header, pixels, self.input_modes, lambda text: self._decoder_message(header.frame_id, text)
+            )
         except P.ProtocolError as err:
             times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
-            self._reject(err, header, times)
+            self._reject(err, header, times, t_recv)
+            return
+        except Exception as exc:  # a decoder that raises (cv2.error) is a payload it cannot read
+            times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
+            err = P.ProtocolError(
+                P.RejectReason.decode_failed, f"{type(exc).__name__}: {exc}", header.frame_id
+            )
+            self._reject(err, header, times, t_recv)
             return
         t2 = time.monotonic_ns()
         times["decode"] = (t2 - t1) / NS_PER_MS
@@ -369,6 +520,7 @@ class Service:
                 ),
                 header,
                 times,
+                t_recv,
             )
             return
         for name in ("warp", "session", "fusion"):
@@ -377,12 +529,14 @@ class Service:
         late = times["total"] > deadline
         ok = estimate.status == "ok"
         msg = P.PoseMessage(
+            seq=self.seq[P.POSE_TOPIC],
             frame_id=header.frame_id,
             stamp=header.stamp,
             status=estimate.status,
             quaternion=[float(v) for v in estimate.quaternion] if ok else None,
             translation_m=[float(v) * 1e-3 for v in estimate.t] if ok else None,
             covariance=P.covariance_to_wire(estimate.covariance) if ok else None,
+            **self._track_fields(header, estimate, t_recv),
             score=float(estimate.score),
             inliers=int(estimate.inliers),
             correspondences=int(estimate.correspondences),
@@ -397,6 +551,55 @@ class Service:
         self.latencies.append((time.monotonic_ns() - t_recv) / NS_PER_MS)
         self.counters.inc(f"poses_{estimate.status}")
         self._account(header.frame_id, times, deadline, late)
+
+    def _track_fields(self, header: P.FrameHeader, estimate, t_recv_ns: int) -> dict[str, Any]:
+        """The pose filter's fields of a pose message (none without ``--track``)."""
+        if self.tracker is None:
+            return {}
+        stamp = header.stamp
+        # A stamp on no meaningful clock cannot time the filter's steps; the receipt time can.
+        seconds = t_recv_ns * 1e-9 if stamp.base == P.TimeBase.none else stamp.sec + stamp.nanosec * 1e-9
+        m = None
+        if estimate.status == "ok":
+            try:
+                m = measurement_from_mm(estimate.R, estimate.t, estimate.covariance)
+            except TrackError:  # a pose without a usable covariance cannot be weighed: coast
+                m = None
+        try:
+            try:
+                r = self.tracker.update(seconds, m)
+            except TrackError:  # the camera's clock went back (a restart, a replay loop): a new stream
+                self.tracker.reset()
+                r = self.tracker.update(seconds, m)
+        except Exception as exc:  # the filter must not cost the frame its answer: publish it unfiltered
+            self.tracker.reset()
+            log("error", "TRACKER_ERROR", f"frame {header.frame_id}: {type(exc).__name__}: {exc}")
+            return {}
+        out: dict[str, Any] = {
+            "mode": r.mode,
+            "gated_out": bool(r.gated_out),
+            "mahalanobis": P.finite_or_none(float(r.mahalanobis)),
+        }
+        if r.has_track:
+            to_mm = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])  # the filter works in m, the wire helper in mm
+            cov_mm = r.covariance * np.outer(to_mm, to_mm)
+            out.update(
+                filtered_quaternion=[float(v) for v in matrix_to_quaternion(r.R)],
+                filtered_translation_m=[float(v) for v in r.t],
+                filtered_covariance=P.covariance_to_wire(cov_mm),
+            )
+        return out
+
+    def _decoder_message(self, frame_id: int, text: str) -> None:
+        self.counters.inc("decoder_messages")
+        self.event("DECODER_MESSAGE", f"frame {frame_id}: " + " | ".join(text.splitlines())[:400])
+
+    def _raise_link_notes(self) -> None:
+        """Events for what the receiver saw on the socket monitors (it must not publish itself)."""
+        notes = self.receiver.notes
+        while notes:
+            name, text = notes.popleft()
+            self.event(name, text)
 
     def _account(self, frame_id: int, times: dict[str, float], deadline: float, late: bool) -> None:
         over = []
@@ -435,7 +638,9 @@ class Service:
         self.event(
             "SERVICE_STARTED",
             f"model {self.model_name} sha256 {self.sha256[:16]}… frames {self.frames_endpoint} "
-            f"out {self.out_endpoint} budget {self.config.budget_ms:g} ms threads {self.config.threads}",
+            f"out {self.out_endpoint} budget {self.config.budget_ms:g} ms threads {self.config.threads} "
+            f"modes {','.join(self.input_modes)} curve "
+            + (f"on ({len(self.curve.clients)} client keys)" if self.curve else "off"),
         )
         self.receiver.start()
         period_ns = int(self.config.health_period_s * 1e9)
@@ -449,6 +654,8 @@ class Service:
                 item = self.slot.take(timeout=min(0.05, max(0.0, (next_health - now) / 1e9)))
                 if item is not None:
                     self.handle(item)
+                if self.receiver.notes:
+                    self._raise_link_notes()
                 now = time.monotonic_ns()
                 if now >= next_health:
                     self.health()
@@ -466,9 +673,12 @@ class Service:
         item = self.slot.take(timeout=0)
         if item is not None:
             self.handle(item)
+        self._raise_link_notes()
         self.health(final=True)
         log("info", "SERVICE_STOPPED", "final health sent", counters=self.counters.snapshot())
         self.pub.close(linger=1000)
+        if self.authenticator is not None:
+            self.authenticator.stop()
 
 
 def _stage_ms(stage, name: str) -> float:
@@ -523,6 +733,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--health-period", type=float, default=1.0, help="seconds between health messages [%(default)s]"
     )
+    p.add_argument(
+        "--curve-key",
+        metavar="SECRET",
+        help="CURVE on both sockets: the service's secret key file (flightpose keys); default off",
+    )
+    p.add_argument(
+        "--curve-clients",
+        metavar="DIR",
+        help="with --curve-key: the directory of the client public keys (*.key) allowed to connect",
+    )
+    p.add_argument(
+        "--track",
+        action="store_true",
+        help="filter the poses (flightpose.track): each pose message gains mode, filtered pose and "
+        "covariance, gated_out",
+    )
     p.add_argument("--max-seconds", type=float, default=None, help=argparse.SUPPRESS)  # tests and benches
     return p
 
@@ -537,6 +763,9 @@ def main(argv: list[str] | None = None) -> int:
             threads=args.threads,
             health_period_s=args.health_period,
             stage_budget_ms=args.stage_budgets,
+            curve_key=args.curve_key,
+            curve_clients=args.curve_clients,
+            track=args.track,
         )
     except ValueError as exc:
         print(f"flightpose serve: error: {exc}", file=sys.stderr)
@@ -558,8 +787,19 @@ def main(argv: list[str] | None = None) -> int:
             severity="FATAL",
         )
         return 2
+    from flightpose.auth import AuthError
+
     try:
         service = Service(model, estimator, config)
+    except AuthError as exc:
+        log(
+            "critical",
+            "AUTH_SETUP_FAILED",
+            f"cannot set up CURVE: {exc}",
+            event_id=T.EVENT_BY_NAME["AUTH_SETUP_FAILED"].id,
+            severity="FATAL",
+        )
+        return 2
     except zmq.ZMQError as exc:
         log(
             "critical",

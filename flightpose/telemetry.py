@@ -94,6 +94,39 @@ EVENTS: tuple[EventDef, ...] = (
     EventDef(
         10, "ENDPOINT_FAILED", "FATAL", "start-up: an endpoint could not be bound/connected; exit code 2"
     ),
+    EventDef(
+        11,
+        "PEER_REFUSED",
+        "WARNING_HI",
+        "a connection to the frame or output socket failed its handshake: no CURVE, another server key, "
+        "a client key not in the allow-list, or a peer that broke off (socket monitor)",
+        throttle=1,
+        throttle_window_s=5.0,
+    ),
+    EventDef(
+        12,
+        "FRAME_LINK_DROPPED",
+        "WARNING_LO",
+        "a frame-socket connection ended after its handshake: the camera closed or restarted, or it sent a "
+        "message part over MAXMSGSIZE, which libzmq drops with the connection (socket monitor); a "
+        "connecting frame socket is reconnected",
+        throttle=1,
+    ),
+    EventDef(
+        13,
+        "DECODER_MESSAGE",
+        "WARNING_LO",
+        "libjpeg, libpng or OpenCV printed a message while decoding a frame (captured from stderr; the "
+        "text is in the event)",
+        throttle=1,
+        throttle_window_s=5.0,
+    ),
+    EventDef(
+        14,
+        "AUTH_SETUP_FAILED",
+        "FATAL",
+        "start-up: the --curve-key file or the --curve-clients directory is missing or invalid; exit code 2",
+    ),
 )
 
 COUNTERS: tuple[CounterDef, ...] = (
@@ -117,6 +150,18 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef("event_messages", "messages", "messages published on topic event"),
     CounterDef("events_throttled", "events", "events suppressed by their throttle"),
     CounterDef("health_messages", "messages", "messages published on topic health (before this one)"),
+    CounterDef(
+        "peers_refused",
+        "connections",
+        "connection attempts to the frame or output socket that failed their handshake (PEER_REFUSED)",
+    ),
+    CounterDef(
+        "frame_link_drops",
+        "connections",
+        "frame-socket connections that ended after their handshake, oversized parts included "
+        "(FRAME_LINK_DROPPED)",
+    ),
+    CounterDef("decoder_messages", "messages", "decoder messages captured from stderr (DECODER_MESSAGE)"),
 )
 
 STAGES: tuple[StageDef, ...] = (
@@ -202,26 +247,54 @@ def _type_name(annotation) -> str:
     return {int: "int", float: "float", str: "string", bool: "bool"}.get(annotation, str(annotation))
 
 
+def _number(x) -> str:
+    if isinstance(x, int) and x >= 2**32 and x & (x - 1) == 0:
+        return f"2^{x.bit_length() - 1}"
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+def _limits(field) -> str:
+    """A field's declared bounds (pydantic ge/gt/le/lt/max_length) as text: what the service checks."""
+    words = {"ge": "≥", "gt": ">", "le": "≤", "lt": "<"}
+    parts = []
+    for m in field.metadata:
+        for attr, word in words.items():
+            if getattr(m, attr, None) is not None:
+                parts.append(f"{word} {_number(getattr(m, attr))}")
+        if getattr(m, "max_length", None) is not None:
+            parts.append(f"at most {m.max_length} characters")
+    return ", ".join(parts) or "–"
+
+
 def _message_table(model: type[BaseModel], inbound: bool) -> list[str]:
     doc = " ".join((model.__doc__ or "").split())
     if inbound:
-        doc += " Fields marked optional may be absent or null; unknown fields are rejected (header_invalid)."
+        doc += (
+            " Fields marked optional may be absent or null; unknown fields are rejected (header_invalid)."
+            ' Types are strict: an int is a msgpack integer (not `1024.0`, not `"1024"`, not `true`), a'
+            " float is a msgpack float or integer, a string is a msgpack str (not bin)."
+        )
     else:
         doc += " Every field is always present (null where not applicable)."
-    head = "| field | type | unit | required | meaning |" if inbound else "| field | type | unit | meaning |"
+    head = (
+        "| field | type | unit | required | limits | meaning |"
+        if inbound
+        else "| field | type | unit | meaning |"
+    )
     lines = [
         f"### {model.__name__}",
         "",
         doc,
         "",
         head,
-        "|---|---|---|---|---|" if inbound else "|---|---|---|---|",
+        "|---|---|---|---|---|---|" if inbound else "|---|---|---|---|",
     ]
     for name, field in model.model_fields.items():
         unit = (field.json_schema_extra or {}).get("unit", "") or "–"
         required = (" yes |" if field.is_required() else " optional |") if inbound else ""
+        limits = f" {_limits(field)} |" if inbound else ""
         lines.append(
-            f"| `{field.alias or name}` | {_type_name(field.annotation)} | {unit} |{required} "
+            f"| `{field.alias or name}` | {_type_name(field.annotation)} | {unit} |{required}{limits} "
             f"{field.description} |"
         )
     return lines + [""]
@@ -245,9 +318,13 @@ edit by hand; `tests/test_protocol.py` fails when this file is stale.
     `ZMQ_CONFLATE` links, which keep only one part).
   `header` is a msgpack map, a **FrameHeader** below; `pixels` is the raw image (row-major, no
   padding: `height × width × channels` bytes) or a JPEG/PNG file.
-- Limits: socket `RCVHWM` 4 messages; `MAXMSGSIZE` {P.MAX_MESSAGE_BYTES} bytes per message part (a peer
-  sending more is disconnected by ZeroMQ); header at most {P.MAX_HEADER_BYTES} bytes; sides at most
-  {P.MAX_SIDE} px and at most {P.MAX_PIXELS} pixels.
+- Limits: socket `RCVHWM` 4 messages; a message part over {P.MAX_MESSAGE_BYTES} bytes is answered
+  `message_too_large`; one over `MAXMSGSIZE` = {P.MAX_TRANSPORT_BYTES} bytes is dropped by ZeroMQ together
+  with the sender's connection (no answer: it is counted in `frame_link_drops` from the socket monitor,
+  and a connecting frame socket reconnects); header at most {P.MAX_HEADER_BYTES} bytes; sides at most
+  {P.MAX_SIDE} px and at most {P.MAX_PIXELS} pixels. A JPEG/PNG is checked by its own SOF / IHDR before
+  it is decoded: a stream whose dimensions differ from the header's is rejected (`size_mismatch`) in
+  microseconds, so the decoder never allocates more than the header's (bounded) image.
 - **Newest frame wins**: a receiver thread drains the socket into a one-slot buffer; a frame replaced
   there before the estimator took it is counted (`frames_superseded`) and not answered. A frame older
   than its deadline when the estimator takes it is dropped and counted (`frames_stale`), not answered.
@@ -256,6 +333,22 @@ edit by hand; `tests/test_protocol.py` fails when this file is stale.
   `frames_received = frames_superseded + frames_stale + frames_accepted` once the service is idle.
 - **Out**: one **PUB** socket (default `--out tcp://*:5556`, bound), multipart `[topic, body]` with
   topic `pose`, `event` or `health` (subscribe by prefix) and body a msgpack map below.
+- **Sequence numbers and loss**: every output message carries `seq`, counted per topic from 0 at
+  start-up (a restarted service starts again at 0, with a new `SERVICE_STARTED`); a gap in a topic's
+  `seq` is a message this subscriber lost. The service never blocks on its output: PUB drops messages
+  for a subscriber more than `SNDHWM` (1000) behind, and only that subscriber's `seq` shows it. An
+  event's `id` is its type (events table); `seq` tells two occurrences apart. What the service cannot
+  answer is counted in `health`: `frames_superseded`, `frames_stale`, `frame_link_drops` (a link that
+  ended, oversized parts included), `peers_refused` (failed handshakes). A frame the camera's own PUB
+  dropped before sending never reaches the service; the camera's `frame_id` gaps show it.
+- **Authentication (CURVE)**: off by default (loopback HIL). With `flightpose serve --curve-key
+  SECRET --curve-clients DIR` the service is a ZeroMQ CURVE server on both sockets, and a ZAP handler
+  admits only clients whose public key file (`*.key`) is in `DIR`. Keys are zmq.auth certificate
+  files made by `flightpose keys --out DIR NAME` (`NAME.key` public, `NAME.key_secret` secret). A
+  client (camera or consumer) sets `curve_serverkey` to the service's public key and its own pair
+  (`zmq.auth.load_certificate`). A peer without CURVE, with another server key or with a key not in
+  `DIR` never completes the handshake: nothing it sends is read, nothing is sent to it, and it is
+  counted in `peers_refused` and raises `PEER_REFUSED`. The allow-list is read at start-up.
 - Shutdown on SIGINT/SIGTERM: stop receiving, answer the frame already taken and the one in the slot,
   publish a final `health` with `final = true`, exit 0.
 
@@ -286,10 +379,13 @@ ctx = zmq.Context()
 frames = ctx.socket(zmq.PUB); frames.connect("tcp://127.0.0.1:5555")
 out = ctx.socket(zmq.SUB); out.connect("tcp://127.0.0.1:5556")
 out.setsockopt(zmq.SUBSCRIBE, b"")              # pose, event and health
+# with CURVE on (serve --curve-key …): before connecting, on both sockets,
+#   import zmq.auth; s.curve_serverkey = zmq.auth.load_certificate("service.key")[0]
+#   s.curve_publickey, s.curve_secretkey = zmq.auth.load_certificate("camera.key_secret")
 time.sleep(0.5)                                  # PUB/SUB: let the subscriptions arrive
 img = np.zeros((512, 512, 3), np.uint8)          # BGR
 t = time.time_ns()
-header = {"protocol": 1, "frame_id": 7, "stamp": {"sec": t // 10**9, "nanosec": t % 10**9, "base": "unix"},
+header = {"protocol": @VERSION@, "frame_id": 7, "stamp": {"sec": t // 10**9, "nanosec": t % 10**9, "base": "unix"},
           "width": 512, "height": 512, "encoding": "bgr8",
           "K": [[607.573, 0, 256], [0, 607.573, 256], [0, 0, 1]]}
 frames.send_multipart([b"frame", msgpack.packb(header), img.tobytes()])
@@ -300,7 +396,7 @@ while True:
         print(msg["status"], msg["quaternion"], msg["translation_m"], msg["late"])
         break
 ```
-"""
+""".replace("@VERSION@", str(P.PROTOCOL_VERSION))
 
 
 def render_docs() -> str:
@@ -316,15 +412,20 @@ def render_docs() -> str:
     ):
         lines += _message_table(model, inbound)
     lines += [
-        "## Encodings",
+        "## Encodings and camera modes",
         "",
-        "| encoding | payload |",
-        "|---|---|",
-        "| `mono8` | `height × width` bytes, one channel |",
-        "| `rgb8` | `height × width × 3` bytes, R, G, B |",
-        "| `bgr8` | `height × width × 3` bytes, B, G, R (OpenCV order) |",
-        "| `jpeg` | a JPEG file of `width × height` |",
-        "| `png` | a PNG file of `width × height` |",
+        "A model serves the camera modes it was trained for: its artifact's `input_modes` (`flightpose "
+        "info MODEL`; an artifact without the key is `colour` only). A frame of another mode is rejected "
+        "(`mode_not_supported`); a JPEG/PNG's mode is the channel count its own SOF / IHDR declares.",
+        "",
+        "| encoding | payload | mode |",
+        "|---|---|---|",
+        "| `mono8` | `height × width` bytes, one channel | mono |",
+        "| `rgb8` | `height × width × 3` bytes, R, G, B | colour |",
+        "| `bgr8` | `height × width × 3` bytes, B, G, R (OpenCV order) | colour |",
+        "| `jpeg` | a JPEG file of `width × height` (baseline, progressive; 1, 3 or 4 components) | mono if 1 "
+        "component, else colour |",
+        "| `png` | a PNG file of `width × height` | mono if grey (colour type 0 or 4), else colour |",
         "",
         "## Known cameras (`camera_id`)",
         "",

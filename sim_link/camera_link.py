@@ -157,7 +157,7 @@ def publish(
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m sim_link.camera_link",
+        prog="flightpose camera",
         description="A simulated flight camera publishing the frame protocol.",
     )
     p.add_argument(
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     with CameraLink(args.to) as link:
         if not link.wait_for_subscriber(10.0):
-            print(f"camera_link: no subscriber on {link.endpoint} within 10 s", file=sys.stderr)
+            print(f"flightpose camera: no subscriber on {link.endpoint} within 10 s", file=sys.stderr)
             return 1
         if args.source:
             from sim_link.recording import Recording
@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             n = publish(link, list(Recording(args.source).frames()), args.rate, args.loop)
         else:
             n = publish(link, approach_frames(args.frames, args.rate, encoding=args.encoding), 1.0)
-    print(f"camera_link: {n} frames sent to {link.endpoint}")
+    print(f"flightpose camera: {n} frames sent to {link.endpoint}")
     return 0
 
 

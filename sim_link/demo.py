@@ -1,10 +1,13 @@
 """``flightpose demo``: the whole system in one command, no argument needed.
 
 Starts ``flightpose serve`` (a subprocess, as on the flight computer) with models/cube.onnx on
-loopback ports, points the simulated camera at it on the scripted approach (10 d → 1 d, the Earth in
-view, 512² SwissCube optics, rendered live), prints one line a second (frame, true range, pose
-error, latency), stops the service with SIGTERM, and ends with the replay report: the `flightpose
-eval` accuracy table for the frames served and the latency / drop counters.
+loopback ports, points the simulated camera at it on the scripted approach (10 d → 1 d, d the
+target's diameter, 178.5 mm for SwissCube; the Earth in view, 512² SwissCube optics, each frame
+rendered live as the camera takes it), prints one line a second (frame, true range, pose error,
+latency), stops the service with SIGTERM, and ends with the report: the `flightpose eval` accuracy
+table for the frames served and the latency / drop counters. The service's log lives in a temporary
+directory removed at the end (its last lines are printed if the service fails); ``--log PATH`` keeps
+it.
 """
 
 from __future__ import annotations
@@ -83,7 +86,7 @@ def start_service(
     if len(endpoints) != 2 or endpoints[0] == "error":
         reason = endpoints[1] if endpoints else f"no ENDPOINTS line within {timeout_s:g} s"
         stop_service(proc)
-        raise RuntimeError(f"the service did not start: {reason} (log: {log_path})")
+        raise RuntimeError(f"the service did not start: {reason}")
     return proc, endpoints[0], endpoints[1]
 
 
@@ -143,6 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="service compute threads [%(default)s]")
     p.add_argument("--encoding", choices=("bgr8", "jpeg"), default="bgr8", help="camera pixel encoding")
     p.add_argument("--json", metavar="OUT", help="write the report as JSON")
+    p.add_argument(
+        "--log", metavar="PATH", help="keep the service's JSON-lines log there (default: not kept)"
+    )
     args = p.parse_args(argv)
     if not Path(args.model).is_file():
         print(
@@ -154,28 +160,42 @@ def main(argv: list[str] | None = None) -> int:
     if args.frames < 1 or not args.rate > 0:
         print("flightpose demo: error: --frames must be ≥ 1 and --rate > 0", file=sys.stderr)
         return 2
+    with tempfile.TemporaryDirectory(prefix="flightpose-demo-") as tmp:
+        log_path = Path(args.log) if args.log else Path(tmp) / "serve.log"
+        return _run(args, log_path, keep_log=bool(args.log))
+
+
+def _log_tail(path: Path, n: int = 15) -> str:
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    return "\n".join(lines[-n:])
+
+
+def _run(args, log_path: Path, keep_log: bool) -> int:
     from sim_link.camera_link import DEMO_SIZE, approach_frames, approach_target
     from sim_link.replay import format_report, replay
 
-    log_path = Path(tempfile.gettempdir()) / f"flightpose-demo-serve-{os.getpid()}.log"
     print(
-        f"flightpose demo: starting `flightpose serve --model {args.model} --threads {args.threads}` "
-        f"(log {log_path})",
+        f"flightpose demo: starting `flightpose serve --model {args.model} --threads {args.threads}`"
+        + (f" (log {log_path})" if keep_log else ""),
         flush=True,
     )
     try:
         proc, frames_ep, out_ep = start_service(args.model, args.threads, log_path)
     except RuntimeError as exc:
-        print(f"flightpose demo: error: {exc}", file=sys.stderr)
+        print(f"flightpose demo: error: {exc}\n{_log_tail(log_path)}", file=sys.stderr)
         return 2
     try:
         print(f"service up: frames in on {frames_ep}, poses out on {out_ep}", flush=True)
+        target = approach_target()
         print(
-            f"camera: {args.frames} frames of a scripted approach from 10 d to 1 d, {DEMO_SIZE}x{DEMO_SIZE} "
-            f"{args.encoding} at {args.rate:g} Hz, rendered live; one line a second:",
+            f"camera: {args.frames} frames rendered live, as the camera takes them, on a scripted approach "
+            f"from 10 d to 1 d (d = the target's diameter, {target.diameter_mm:.1f} mm), "
+            f"{DEMO_SIZE}x{DEMO_SIZE} {args.encoding} at {args.rate:g} Hz; one line a second:",
             flush=True,
         )
-        target = approach_target()
         frames = approach_frames(args.frames, args.rate, encoding=args.encoding)
         first = next(frames)  # the renderer's first frame builds its caches: not on the camera's clock
         report = replay(
@@ -188,13 +208,15 @@ def main(argv: list[str] | None = None) -> int:
             connect_timeout_s=10.0,
         )
     except (ConnectionError, RuntimeError) as exc:
-        print(f"flightpose demo: error: {exc}", file=sys.stderr)
+        print(f"flightpose demo: error: {exc}\n{_log_tail(log_path)}", file=sys.stderr)
         return 2
     finally:
         code = stop_service(proc)
+    if report.get("accuracy"):
+        report["accuracy"]["split"] = "the live-rendered approach"
     print()
-    print(format_report(report))
-    print(f"service exit code {code}; its log: {log_path}")
+    print(format_report(report, source=f"live-rendered camera at {args.rate:g} Hz"))
+    print(f"service exit code {code}" + (f"; its log: {log_path}" if keep_log else ""))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1, default=float))
         print(f"json: {args.json}")

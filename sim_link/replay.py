@@ -277,7 +277,9 @@ def build_report(
     return report
 
 
-def format_report(report: dict[str, Any]) -> str:
+def format_report(report: dict[str, Any], source: str | None = None) -> str:
+    """The report as text; ``source`` names where the frames came from when they were not replayed
+    from a recording (the demo's live-rendered camera)."""
     from flightpose.evaluate import format_table
 
     lines = []
@@ -291,13 +293,16 @@ def format_report(report: dict[str, Any]) -> str:
         return "   -  " if v is None else f"{v:7.1f}"
 
     how = "lock-step replay" if report["mode"] == "lockstep" else f"timed replay at rate {report['rate']:g}"
+    sender = "replayer"
+    if source is not None:
+        how, sender = source, "camera"
     lines += [
         f"{how}, {report['duration_s']:.1f} s",
         f"latency capture→pose ms   p50 {ms(lat['p50'])}  p90 {ms(lat['p90'])}  p99 {ms(lat['p99'])}  "
         f"max {ms(lat['max'])}",
         f"frames   sent {report['sent']}  received {report['received']}  rejected {report['rejected']}  "
         f"dropped {report['dropped']}  late {report['late']}",
-        f"replayer send jitter ms  p50 {ms(jit['p50'])}  max {ms(jit['max'])}",
+        f"{sender} send jitter ms  p50 {ms(jit['p50'])}  max {ms(jit['max'])}",
     ]
     return "\n".join(lines)
 

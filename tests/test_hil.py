@@ -7,8 +7,10 @@ accuracy is neither 0 nor 100 and a mismatch between the two paths shows).
 
 from __future__ import annotations
 
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -58,7 +60,9 @@ def test_recording_round_trip_is_identical(tmp_path):
         w.set_target(target)
         for f in frames:
             w.add_frame(f)
-        w.add_pose(P.pack(P.PoseMessage(frame_id=3, stamp=P.Stamp.from_ns(7), status="no_target")), 123)
+        w.add_pose(
+            P.pack(P.PoseMessage(seq=0, frame_id=3, stamp=P.Stamp.from_ns(7), status="no_target")), 123
+        )
     rec = Recording(path)
     back = list(rec.frames())
     assert len(back) == len(frames) == len(rec)
@@ -293,9 +297,14 @@ def test_approach_frames_carry_truth():
     assert np.allclose(np.asarray(h.gt_t_m) * 1e3, frames[0].truth.t_mm)
 
 
+def _demo_temp_files() -> set[str]:
+    return {p.name for p in Path(tempfile.gettempdir()).iterdir() if p.name.startswith("flightpose-demo")}
+
+
 def test_demo_runs_and_exits_0(bop_and_model, capsys, tmp_path):
     from sim_link.demo import main
 
+    before = _demo_temp_files()
     assert main(["--model", str(tmp_path / "missing.onnx")]) == 2
     assert "not found" in capsys.readouterr().err
     _, model_path = bop_and_model
@@ -308,6 +317,10 @@ def test_demo_runs_and_exits_0(bop_and_model, capsys, tmp_path):
     out = capsys.readouterr().out
     assert "frame    1/6" in out and "ADD-0.1d" in out and "sent 6" in out
     assert "service exit code 0" in out
+    assert "d = the target's diameter, 178.5 mm" in out  # what `d` is, before the first "range … d"
+    assert "frames rendered live" in out and "live-rendered camera at 10 Hz" in out
+    assert "replay" not in out  # the frames were rendered live, not replayed from a recording
+    assert _demo_temp_files() == before  # no log left behind
 
 
 def test_recorded_bad_frame_is_replayed_and_reported_rejected(bop_and_model, service):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import struct
+import time
 from pathlib import Path
 
 import cv2
@@ -20,7 +22,7 @@ K = [[152.0, 0.0, 64.0], [0.0, 152.0, 48.0], [0.0, 0.0, 1.0]]
 
 def hdr(**changes) -> dict:
     h = {
-        "protocol": 1,
+        "protocol": P.PROTOCOL_VERSION,
         "frame_id": 9,
         "stamp": {"sec": 1_700_000_000, "nanosec": 5, "base": "spacecraft"},
         "width": 128,
@@ -58,7 +60,8 @@ def test_known_camera_replaces_K():
         (msgpack.packb(hdr())[:20], "header_not_msgpack", None),
         (b"\xc1", "header_not_msgpack", None),
         (msgpack.packb([1, 2, 3]), "header_not_msgpack", None),
-        (msgpack.packb(hdr(protocol=2)), "protocol_version", 9),
+        (msgpack.packb(hdr(protocol=P.PROTOCOL_VERSION + 1)), "protocol_version", 9),
+        (msgpack.packb(hdr(protocol=1)), "protocol_version", 9),  # version 1 clients must upgrade
         (msgpack.packb({k: v for k, v in hdr().items() if k != "protocol"}), "protocol_version", 9),
         (msgpack.packb(hdr(encoding="yuyv")), "unknown_encoding", 9),
         (msgpack.packb(hdr(width=0)), "absurd_size", 9),
@@ -78,6 +81,56 @@ def test_known_camera_replaces_K():
 )
 def test_bad_headers_name_their_reason_and_frame_id(raw, reason, frame_id):
     assert reason_of(raw) == (reason, frame_id)
+
+
+def _without(field: str) -> dict:
+    return {k: v for k, v in hdr().items() if k != field}
+
+
+@pytest.mark.parametrize(
+    "header, reason",
+    [
+        (hdr(width="128"), "header_invalid"),  # the doc's types: an int is an int, not a string
+        (hdr(width=128.0), "header_invalid"),  # nor a float
+        (hdr(height=True), "header_invalid"),  # nor a bool
+        (hdr(frame_id=9.0), "header_invalid"),
+        (hdr(protocol=float(P.PROTOCOL_VERSION)), "protocol_version"),  # 2.0 == 2 in Python
+        (hdr(protocol=str(P.PROTOCOL_VERSION)), "protocol_version"),
+        (hdr(protocol=True), "protocol_version"),
+        (_without("width"), "header_invalid"),  # was absurd_size
+        (_without("encoding"), "header_invalid"),  # was unknown_encoding
+        (hdr(encoding=b"bgr8"), "header_invalid"),  # msgpack bin is not a string
+        (hdr(encoding=3), "header_invalid"),
+        (hdr(stamp={"sec": 1.0, "nanosec": 0, "base": "unix"}), "header_invalid"),
+        (hdr(deadline_ms=0), "header_invalid"),
+        (hdr(deadline_ms=60_000.5), "header_invalid"),
+        (hdr(deadline_ms=True), "header_invalid"),
+        (hdr(frame_id=2**63), "header_invalid"),
+    ],
+)
+def test_header_types_are_strict_and_missing_fields_are_header_invalid(header, reason):
+    assert reason_of(msgpack.packb(header))[0] == reason
+
+
+def test_header_types_accepted_as_the_doc_says():
+    h = P.decode_header(msgpack.packb(hdr(K=[[152, 0, 64], [0, 152, 48], [0, 0, 1]], deadline_ms=60_000)))
+    assert h.K[0][0] == 152.0 and h.deadline_ms == 60_000.0  # a msgpack integer is a valid float
+    assert P.decode_header(msgpack.packb(hdr(frame_id=2**63 - 1))).frame_id == 2**63 - 1
+
+
+def test_a_rejection_echoes_the_stamp_and_frame_id_when_readable():
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_header(msgpack.packb(hdr(protocol=1)))
+    err = info.value
+    assert err.reason is P.RejectReason.protocol_version and err.frame_id == 9
+    assert err.stamp is not None and err.stamp.to_ns() == 1_700_000_000 * 10**9 + 5
+    assert "expected the int" in err.text and "found 1 (int)" in err.text
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_header(msgpack.packb(hdr(width=128.0)))
+    assert info.value.stamp is not None and "width" in info.value.text and "float" in info.value.text
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_header(msgpack.packb(hdr(protocol=1, stamp={"sec": "x"})))
+    assert info.value.stamp is None
 
 
 @settings(max_examples=150, deadline=None)
@@ -118,7 +171,9 @@ def test_raw_payloads_decode_without_copy_and_check_their_size():
     out = P.decode_pixels(P.decode_header(head), pixels)
     assert np.shares_memory(out, img)  # a view of the received buffer, not a copy
     np.testing.assert_array_equal(out, img)
-    mono = P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="mono8"))), img[..., 0].tobytes())
+    mono = P.decode_pixels(
+        P.decode_header(msgpack.packb(hdr(encoding="mono8"))), img[..., 0].tobytes(), ("colour", "mono")
+    )
     np.testing.assert_array_equal(mono, img[..., 0])
     rgb = P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="rgb8"))), img[..., ::-1].tobytes())
     np.testing.assert_array_equal(rgb, img)
@@ -133,7 +188,7 @@ def test_single_part_frames_split_after_the_header():
     img = np.arange(96 * 128, dtype=np.uint32).astype(np.uint8).reshape(96, 128)
     (blob,) = P.encode_frame(h, img, single_part=True)
     head, pixels = P.split_frame([blob])
-    np.testing.assert_array_equal(P.decode_pixels(P.decode_header(head), pixels), img)
+    np.testing.assert_array_equal(P.decode_pixels(P.decode_header(head), pixels, ("mono",)), img)
     with pytest.raises(P.ProtocolError) as info:
         P.split_frame([b"\xdc\xff"])  # a truncated array header
     assert info.value.reason is P.RejectReason.header_not_msgpack
@@ -159,6 +214,101 @@ def test_compressed_payloads_decode_and_corrupt_ones_are_rejected():
     with pytest.raises(P.ProtocolError) as info:
         P.decode_pixels(small, jpg)
     assert info.value.reason is P.RejectReason.size_mismatch
+    with pytest.raises(P.ProtocolError) as info:  # a PNG sent as jpeg is not decoded as whatever it is
+        P.decode_pixels(h, png)
+    assert info.value.reason is P.RejectReason.decode_failed and "not a JPEG" in info.value.text
+
+
+def _set_jpeg_size(jpg: bytes, width: int, height: int) -> bytes:
+    """The JPEG with its SOF's dimensions replaced (the entropy-coded data left as it is)."""
+    out, i = bytearray(jpg), 2
+    while True:
+        marker, length = out[i + 1], struct.unpack(">H", out[i + 2 : i + 4])[0]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            out[i + 5 : i + 9] = struct.pack(">HH", height, width)
+            return bytes(out)
+        i += 2 + length
+
+
+def test_a_jpeg_declaring_a_huge_image_is_rejected_before_decoding():
+    """The decompression bomb: a 1024² JPEG whose SOF says 8000×8000, under a 1024×1024 header. Decoding
+    it took 300–700 ms and 190 MB; read from its SOF it is refused in microseconds."""
+    img = np.random.default_rng(0).integers(0, 255, (1024, 1024, 3), dtype=np.uint8)
+    bomb = _set_jpeg_size(cv2.imencode(".jpg", img)[1].tobytes(), 8000, 8000)
+    h = P.decode_header(msgpack.packb(hdr(encoding="jpeg", width=1024, height=1024)))
+    best = float("inf")
+    for _ in range(5):  # the best of five: a shared machine's scheduling is not the code's cost
+        t0 = time.perf_counter()
+        with pytest.raises(P.ProtocolError) as info:
+            P.decode_pixels(h, bomb)
+        best = min(best, time.perf_counter() - t0)
+    assert info.value.reason is P.RejectReason.size_mismatch and info.value.frame_id == 9
+    assert "8000x8000" in info.value.text and "over the limit" in info.value.text
+    assert best < 0.005, f"{best * 1e3:.2f} ms"
+    png = bytearray(cv2.imencode(".png", img[:96, :128])[1].tobytes())
+    png[16:24] = struct.pack(">II", 30000, 30000)  # IHDR width, height (its CRC no longer matches)
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="png"))), bytes(png))
+    assert info.value.reason is P.RejectReason.size_mismatch and "IHDR says 30000x30000" in info.value.text
+
+
+def test_stream_geometry_reads_sof_and_ihdr():
+    colour = np.random.default_rng(2).integers(0, 255, (40, 60, 3), dtype=np.uint8)
+    grey = colour[..., 0].copy()
+    jpeg, png = P.Encoding.jpeg, P.Encoding.png
+    assert P.stream_geometry(jpeg, cv2.imencode(".jpg", colour)[1].tobytes()) == (60, 40, 3)
+    assert P.stream_geometry(jpeg, cv2.imencode(".jpg", grey)[1].tobytes()) == (60, 40, 1)
+    progressive = cv2.imencode(".jpg", colour, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    assert P.stream_geometry(jpeg, progressive) == (60, 40, 3)
+    assert P.stream_geometry(png, cv2.imencode(".png", colour)[1].tobytes()) == (60, 40, 3)
+    assert P.stream_geometry(png, cv2.imencode(".png", grey)[1].tobytes()) == (60, 40, 1)
+    rgba = cv2.cvtColor(colour, cv2.COLOR_BGR2BGRA)
+    assert P.stream_geometry(png, cv2.imencode(".png", rgba)[1].tobytes()) == (60, 40, 3)
+    # an endless run of segments without a SOF is given up on after JPEG_MAX_SEGMENTS, quickly
+    com = b"\xff\xfe\x00\x04ab"
+    t0 = time.perf_counter()
+    with pytest.raises(P.ProtocolError) as info:
+        P.stream_geometry(jpeg, b"\xff\xd8" + com * 1_000_000)
+    assert (
+        info.value.reason is P.RejectReason.decode_failed and time.perf_counter() - t0 < 0.5
+    )  # a full scan would take seconds
+
+
+def test_mono_frames_are_rejected_unless_the_model_takes_mono():
+    grey = np.random.default_rng(3).integers(0, 255, (96, 128), dtype=np.uint8)
+    cases = [
+        ("mono8", grey.tobytes()),
+        ("jpeg", cv2.imencode(".jpg", grey)[1].tobytes()),
+        ("png", cv2.imencode(".png", grey)[1].tobytes()),
+    ]
+    for enc, payload in cases:
+        h = P.decode_header(msgpack.packb(hdr(encoding=enc)))
+        with pytest.raises(P.ProtocolError) as info:
+            P.decode_pixels(h, payload)  # the default: colour only, as an artifact without input_modes
+        assert info.value.reason is P.RejectReason.mode_not_supported and "mono" in info.value.text, enc
+        image = P.decode_pixels(h, payload, ("colour", "mono"))
+        assert image.shape == (96, 128), enc
+    colour = np.random.default_rng(4).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_pixels(P.decode_header(msgpack.packb(hdr())), colour.tobytes(), ("mono",))
+    assert info.value.reason is P.RejectReason.mode_not_supported
+
+
+def test_decoder_messages_are_captured_not_printed(capfd):
+    img = np.random.default_rng(5).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    jpg = bytearray(cv2.imencode(".jpg", img)[1].tobytes())
+    jpg[-300:-2] = bytes(298)  # zeroed entropy data: libjpeg warns "Corrupt JPEG data…" on stderr
+    png = cv2.imencode(".png", img)[1].tobytes()
+    got: list[str] = []
+    P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="jpeg"))), bytes(jpg), on_message=got.append)
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_pixels(
+            P.decode_header(msgpack.packb(hdr(encoding="png"))), png[: len(png) // 2], on_message=got.append
+        )
+    assert info.value.reason is P.RejectReason.decode_failed
+    out, err = capfd.readouterr()
+    assert err == "" and out == ""
+    assert any("JPEG" in m for m in got) and any("png" in m.lower() for m in got), got
 
 
 def test_covariance_goes_to_ros_order_and_metres():
@@ -172,6 +322,7 @@ def test_covariance_goes_to_ros_order_and_metres():
 
 def test_output_messages_pack_to_plain_msgpack():
     pose = P.PoseMessage(
+        seq=0,
         frame_id=1,
         stamp=P.Stamp.from_ns(10**9 + 7),
         status="rejected",
@@ -181,6 +332,8 @@ def test_output_messages_pack_to_plain_msgpack():
     back = msgpack.unpackb(P.pack(pose))
     assert back["reason"] == "payload_size" and back["stamp"] == {"sec": 1, "nanosec": 7, "base": "unix"}
     assert set(back) == set(P.PoseMessage.model_fields) and set(back["timings_ms"]) == set(T.STAGE_NAMES)
+    assert {"seq"} <= set(P.PoseMessage.model_fields) & set(P.EventMessage.model_fields)
+    assert "seq" in P.HealthMessage.model_fields and back["seq"] == 0
 
 
 def test_every_declaration_is_unique_and_complete():
@@ -215,6 +368,10 @@ def test_protocol_doc_is_current_and_lists_every_declaration():
     for model in (P.FrameHeader, P.PoseMessage, P.EventMessage, P.HealthMessage):
         for field in model.model_fields:
             assert f"| `{field}` |" in doc
+    assert f"# flightpose wire protocol, version {P.PROTOCOL_VERSION}" in doc
+    assert "| `frame_id` | int | – | yes | ≥ 0, < 2^63 |" in doc  # the limits the service checks
+    assert "| `deadline_ms` | float \\| null | ms | optional | > 0, ≤ 60000 |" in doc
+    assert "CURVE" in doc and "flightpose keys" in doc and "`seq`" in doc
 
 
 def test_doc_check_fails_on_a_stale_file(tmp_path):

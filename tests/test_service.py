@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 import zmq
 
+from flightpose import protocol as P
 from flightpose.artifact import ArtifactMetadata
 from flightpose.camera import project, scale_intrinsics
 from flightpose.geometry import matrix_to_quaternion, rodrigues_to_matrix
@@ -40,8 +41,9 @@ LEVELS, STRIDES, REFS = ["P3", "P4"], [8, 16], [32.0, 64.0]
 TIMEOUT = 10.0
 
 
-def build_target_model(path: Path) -> Path:
-    """An artifact whose confident cells all predict the corners of (R_TRUE, T_TRUE), plus 0.2 px noise."""
+def build_target_model(path: Path, input_modes: tuple[str, ...] | None = None) -> Path:
+    """An artifact whose confident cells all predict the corners of (R_TRUE, T_TRUE), plus 0.2 px noise.
+    ``input_modes`` None: an artifact without the key (colour only)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -91,8 +93,11 @@ def build_target_model(path: Path) -> Path:
         train_config={},
         dataset={},
         eval_summary={},
+        **({} if input_modes is None else {"input_modes": input_modes}),
     )
     for key, value in meta.to_props().items():
+        if input_modes is None and key == "flightpose.input_modes":
+            continue  # as an artifact written before the key existed
         model.metadata_props.add(key=key, value=value)
     onnx.save(model, str(path))
     return path
@@ -103,10 +108,15 @@ def target_model(tmp_path_factory) -> Path:
     return build_target_model(tmp_path_factory.mktemp("models") / "target.onnx")
 
 
+@pytest.fixture(scope="module")
+def mono_model(tmp_path_factory) -> Path:
+    return build_target_model(tmp_path_factory.mktemp("models") / "mono.onnx", ("colour", "mono"))
+
+
 def header(frame_id: int, encoding: str = "bgr8", width: int = 256, height: int = 256, **extra) -> dict:
     t = 1_700_000_000_123_456_789 + frame_id
     h = {
-        "protocol": 1,
+        "protocol": P.PROTOCOL_VERSION,
         "frame_id": frame_id,
         "stamp": {"sec": t // 10**9, "nanosec": t % 10**9, "base": "unix"},
         "width": width,
@@ -124,19 +134,39 @@ IMAGE = np.random.default_rng(1).integers(0, 255, (256, 256, 3), dtype=np.uint8)
 class Client:
     """A camera (XPUB, so it knows when the service has subscribed) and a pose/event/health subscriber."""
 
-    def __init__(self, frames: str, out: str):
+    def __init__(self, frames: str, out: str, tx: zmq.Socket | None = None, curve: tuple | None = None):
+        """``tx``: a camera socket already bound (the service connects to it); ``curve``: (the service's
+        public key file, this client's secret key file)."""
+        from flightpose.auth import curve_client
+
         self.ctx = zmq.Context()
         self.pending: list[tuple[bytes, dict]] = []
-        self.tx = self.ctx.socket(zmq.XPUB)
-        self.tx.setsockopt(zmq.LINGER, 0)
-        self.tx.connect(frames)
-        assert self.tx.poll(int(TIMEOUT * 1000)), "the service never subscribed to the frame socket"
-        self.tx.recv()
+        if tx is None:
+            self.tx = self.ctx.socket(zmq.XPUB)
+            self.tx.setsockopt(zmq.LINGER, 0)
+            self.tx.setsockopt(zmq.XPUB_VERBOSE, 1)  # every (re)subscription, see wait_subscribed
+            if curve:
+                curve_client(self.tx, *curve)
+            self.tx.connect(frames)
+        else:
+            self.tx = tx
+        self.wait_subscribed()
         self.rx = self.ctx.socket(zmq.SUB)
         self.rx.setsockopt(zmq.LINGER, 0)
         self.rx.setsockopt(zmq.SUBSCRIBE, b"")
+        if curve:
+            curve_client(self.rx, *curve)
         self.rx.connect(out)
         self.next(b"health")  # proves the subscription is live before any frame is sent
+
+    def wait_subscribed(self, timeout: float = TIMEOUT) -> None:
+        """Until the service's frame socket has (re)subscribed (XPUB hands its subscription over)."""
+        end = time.monotonic() + timeout
+        while (left := end - time.monotonic()) > 0:
+            assert self.tx.poll(int(left * 1000) + 1), "the service never subscribed to the frame socket"
+            if self.tx.recv()[:1] == b"\x01":
+                return
+        raise AssertionError("the service never subscribed to the frame socket")
 
     def send(self, hdr: dict | bytes, pixels: bytes | np.ndarray = IMAGE) -> None:
         head = hdr if isinstance(hdr, bytes) else msgpack.packb(hdr)
@@ -177,7 +207,7 @@ class Client:
 class Running:
     """A Service on ephemeral loopback ports, run in a thread, with a connected client."""
 
-    def __init__(self, model_path: Path, estimator_wrap=None, **config):
+    def __init__(self, model_path: Path, estimator_wrap=None, camera=None, curve=None, **config):
         self.model = load_model(model_path, threads=2)
         est = Estimator(self.model)
         cfg = {"frames": "tcp://127.0.0.1:*", "out": "tcp://127.0.0.1:*", "health_period_s": 0.2, **config}
@@ -187,7 +217,7 @@ class Running:
         )
         self.thread = threading.Thread(target=self.service.run, kwargs={"max_seconds": 55.0}, daemon=True)
         self.thread.start()
-        self.client = Client(self.service.frames_endpoint, self.service.out_endpoint)
+        self.client = Client(self.service.frames_endpoint, self.service.out_endpoint, camera, curve)
 
     def __enter__(self):
         return self
@@ -206,7 +236,6 @@ def test_frames_in_poses_out_with_ids_and_stamps(target_model):
     cases = [
         ("bgr8", IMAGE),
         ("rgb8", IMAGE[..., ::-1].copy()),
-        ("mono8", IMAGE[..., 0].copy()),
         ("jpeg", jpeg),
         ("png", png),
     ]
@@ -227,10 +256,38 @@ def test_frames_in_poses_out_with_ids_and_stamps(target_model):
             t = msg["timings_ms"]
             assert t["session"] > 0 and t["total"] >= t["session"] + t["fusion"] + t["warp"]
             assert msg["model_sha256"] == r.model.sha256 and msg["inliers"] >= 6
+            assert msg["seq"] == fid - 100  # the service's first pose message is seq 0
         h = r.client.next(b"health", where=lambda m: m["counters"]["frames_accepted"] == len(cases))
         assert h["counters"]["poses_ok"] == len(cases) and h["counters"]["pose_messages"] == len(cases)
         assert h["latency_ms"]["count"] == len(cases) and h["model_sha256"] == r.model.sha256
         assert h["stage_max_ms"]["session"] > 0 and h["rss_bytes"] > 0
+        assert h["rss_peak_bytes"] >= h["rss_bytes"]
+
+
+def test_resident_bytes_peak_is_never_below_current():
+    from flightpose.service import resident_bytes
+
+    block = np.ones(40_000_000 // 8)  # fresh pages: the kernel's high-water mark lags /proc/self/statm
+    rss, peak = resident_bytes()
+    assert peak >= rss > block.nbytes
+
+
+def test_mono_frames_are_rejected_by_a_colour_model_and_served_by_a_mono_one(target_model, mono_model):
+    grey = IMAGE[..., 0].copy()
+    cases = [("mono8", grey), ("jpeg", cv2.imencode(".jpg", grey)[1].tobytes())]
+    with Running(target_model) as r:  # an artifact without input_modes: colour only
+        for fid, (enc, pixels) in enumerate(cases):
+            r.client.send(header(fid, enc), pixels)
+            msg = r.client.next(b"pose")
+            assert (msg["frame_id"], msg["status"], msg["reason"]) == (fid, "rejected", "mode_not_supported")
+            assert "mono" in msg["detail"], msg["detail"]
+        r.client.send(header(9))
+        assert r.client.next(b"pose")["status"] == "ok"
+    with Running(mono_model) as r:
+        for fid, (enc, pixels) in enumerate(cases):
+            r.client.send(header(fid, enc), pixels)
+            msg = r.client.next(b"pose")
+            assert (msg["frame_id"], msg["status"]) == (fid, "ok"), msg
 
 
 def _bad_inputs() -> list[tuple[str, list[bytes], str, int | None]]:
@@ -285,6 +342,28 @@ def _bad_inputs() -> list[tuple[str, list[bytes], str, int | None]]:
             "size_mismatch",
             18,
         ),
+        (
+            "width as a float",
+            [b"frame", msgpack.packb(header(19, width=256.0)), IMAGE.tobytes()],
+            "header_invalid",
+            19,
+        ),
+        (
+            "no encoding",
+            [
+                b"frame",
+                msgpack.packb({k: v for k, v in header(20).items() if k != "encoding"}),
+                IMAGE.tobytes(),
+            ],
+            "header_invalid",
+            20,
+        ),
+        (
+            "protocol 2.0",
+            [b"frame", msgpack.packb(header(21, protocol=2.0)), IMAGE.tobytes()],
+            "protocol_version",
+            21,
+        ),
     ]
 
 
@@ -296,6 +375,10 @@ def test_every_bad_input_is_rejected_with_its_reason_and_the_next_frame_is_serve
             msg = r.client.next(b"pose")
             assert (msg["status"], msg["reason"], msg["frame_id"]) == ("rejected", reason, fid), (name, msg)
             assert msg["detail"], name
+            if fid is not None:  # a readable header's stamp is echoed, whatever the reason
+                assert msg["stamp"] == header(fid)["stamp"], (name, msg["stamp"])
+            t = msg["timings_ms"]  # a rejection reports the time it really took
+            assert t["total"] > 0 and t["total"] >= t["queue"] + t["parse"] + t["decode"] - 1e-6, (name, t)
             good = 1000 + i
             r.client.send(header(good))
             msg = r.client.next(b"pose")
@@ -308,6 +391,78 @@ def test_every_bad_input_is_rejected_with_its_reason_and_the_next_frame_is_serve
         assert h["rejections"] == expected
         ev = r.client.next(b"event", where=lambda m: m["name"] == "FRAME_REJECTED", timeout=1.0)
         assert ev["id"] == 3 and ev["severity"] == "WARNING_LO"
+        ev2 = r.client.next(b"event", where=lambda m: m["name"] == "FRAME_REJECTED", timeout=1.0)
+        assert ev2["id"] == ev["id"] and ev2["seq"] > ev["seq"]  # the same type, told apart by seq
+
+
+def test_every_topic_has_consecutive_sequence_numbers(target_model):
+    with Running(target_model) as r:
+        for fid in range(6):
+            r.client.send(header(fid) if fid % 2 else header(fid, width=255))  # every other one rejected
+            r.client.next(b"pose", where=lambda m, fid=fid: m["frame_id"] == fid)
+        got = r.client.drain(0.6)
+    by_topic: dict[bytes, list[int]] = {}
+    for topic, msg in got:
+        by_topic.setdefault(topic, []).append(msg["seq"])
+    poses = [m for t, m in got if t == b"pose"]
+    assert not poses  # each was claimed by next(); the pose seqs are checked below
+    for topic, seqs in by_topic.items():
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), (topic, seqs)
+    assert by_topic.get(b"health") and by_topic.get(b"event")
+
+
+def test_pose_seq_counts_every_pose_message(target_model):
+    with Running(target_model) as r:
+        seqs = []
+        for fid in range(5):
+            r.client.send(header(fid) if fid != 2 else header(fid, encoding="png"))
+            seqs.append(r.client.next(b"pose")["seq"])
+        assert seqs == [0, 1, 2, 3, 4]
+        h = r.client.next(b"health", where=lambda m: m["counters"]["pose_messages"] == 5)
+        assert h["counters"]["pose_messages"] == seqs[-1] + 1
+
+
+def test_decoder_chatter_becomes_a_counted_event_and_stderr_stays_json(target_model, capfd):
+    jpg = bytearray(cv2.imencode(".jpg", IMAGE)[1].tobytes())
+    jpg[-600:-2] = bytes(598)  # zeroed entropy-coded data: it decodes, and libjpeg complains on stderr
+    with Running(target_model) as r:
+        r.client.send(header(1, "jpeg"), bytes(jpg))
+        assert r.client.next(b"pose")["frame_id"] == 1
+        ev = r.client.next(b"event", where=lambda m: m["name"] == "DECODER_MESSAGE")
+        assert "frame 1" in ev["text"] and "JPEG" in ev["text"]
+        h = r.client.next(b"health", where=lambda m: m["counters"]["decoder_messages"] >= 1)
+        assert h["counters"]["decoder_messages"] == 1
+    err = capfd.readouterr().err
+    assert err and all(json.loads(line)["event"] for line in err.splitlines())  # JSON lines only
+
+
+def _bomb_jpeg() -> bytes:
+    """A 1024² JPEG whose SOF declares 8000 × 8000: full decoding costs 0.3–0.7 s and ~190 MB."""
+    import struct
+
+    img = np.random.default_rng(0).integers(0, 255, (1024, 1024, 3), dtype=np.uint8)
+    out, i = bytearray(cv2.imencode(".jpg", img)[1].tobytes()), 2
+    while not (0xC0 <= out[i + 1] <= 0xCF and out[i + 1] not in (0xC4, 0xC8, 0xCC)):
+        i += 2 + struct.unpack(">H", out[i + 2 : i + 4])[0]
+    out[i + 5 : i + 9] = struct.pack(">HH", 8000, 8000)
+    return bytes(out)
+
+
+def test_a_decompression_bomb_is_refused_in_microseconds_and_the_next_frame_is_served(target_model):
+    bomb = _bomb_jpeg()
+    with Running(target_model) as r:
+        decode = []
+        for k in range(3):
+            r.client.send(header(10 + k, "jpeg", width=1024, height=1024), bomb)
+            msg = r.client.next(b"pose")
+            assert (msg["status"], msg["reason"]) == ("rejected", "size_mismatch"), msg
+            assert "8000x8000" in msg["detail"]
+            decode.append(msg["timings_ms"]["decode"])
+            r.client.send(header(20 + k))  # the next valid frame: served, not dropped as stale
+            assert r.client.next(b"pose")["frame_id"] == 20 + k
+        assert min(decode) < 5.0, decode
+        h = r.client.next(b"health", where=lambda m: m["counters"]["frames_accepted"] == 6)
+        assert h["counters"]["frames_stale"] == 0 and h["rejections"] == {"size_mismatch": 3}
 
 
 def test_burst_faster_than_the_service_drops_stale_frames_and_counts_them(target_model):
@@ -432,7 +587,8 @@ def test_health_command_prints_latest_health_or_fails_on_timeout(target_model, c
     with Running(target_model) as r:
         assert main(["--connect", r.service.out_endpoint, "--timeout", "5"]) == 0
         msg = json.loads(capsys.readouterr().out)
-        assert msg["model_sha256"] == r.model.sha256 and msg["protocol"] == 1
+        assert msg["model_sha256"] == r.model.sha256 and msg["protocol"] == P.PROTOCOL_VERSION
+        assert msg["rss_peak_bytes"] >= msg["rss_bytes"]
     with zmq.Context() as ctx, ctx.socket(zmq.PUB) as silent:
         port = silent.bind_to_random_port("tcp://127.0.0.1")
         assert main(["--connect", f"tcp://127.0.0.1:{port}", "--timeout", "0.3"]) == 1
@@ -446,6 +602,7 @@ DOC_CLIENT = r"""
 import re, sys, time, msgpack, numpy as np, zmq
 frames_ep, out_ep, doc_path = sys.argv[1:4]
 doc = open(doc_path, encoding="utf-8").read()
+version = int(re.search(r"^# flightpose wire protocol, version (\d+)$", doc, re.M).group(1))
 fields = {}
 for name, body in re.findall(r"^### (\w+)\n(.*?)(?=^##)", doc, re.S | re.M):
     fields[name] = {m for m in re.findall(r"^\| `(\w+)` \|", body, re.M)}
@@ -471,9 +628,9 @@ def pump(want, timeout=10.0):
 pump(lambda s: "HealthMessage" in s)
 K = [[152.0, 0.0, 128.0], [0.0, 152.0, 128.0], [0.0, 0.0, 1.0]]
 t = time.time_ns()
-header = {"protocol": 1, "frame_id": 42, "stamp": {"sec": t // 10**9, "nanosec": t % 10**9, "base": "unix"},
-          "width": 256, "height": 256, "encoding": "mono8", "K": K}
-tx.send_multipart([b"frame", msgpack.packb(header), np.zeros((256, 256), np.uint8).tobytes()])
+header = {"protocol": version, "frame_id": 42, "stamp": {"sec": t // 10**9, "nanosec": t % 10**9, "base": "unix"},
+          "width": 256, "height": 256, "encoding": "bgr8", "K": K}
+tx.send_multipart([b"frame", msgpack.packb(header), np.zeros((256, 256, 3), np.uint8).tobytes()])
 pump(lambda s: "PoseMessage:ok" in s)
 tx.send_multipart([b"frame", msgpack.packb({**header, "frame_id": 43}), b"short"])
 pump(lambda s: "PoseMessage:rejected" in s and "EventMessage" in s)
@@ -481,6 +638,8 @@ ok, bad = seen["PoseMessage:ok"], seen["PoseMessage:rejected"]
 assert ok["frame_id"] == 42 and ok["stamp"] == header["stamp"] and len(ok["quaternion"]) == 4
 assert len(ok["translation_m"]) == 3 and len(ok["covariance"]) == 36
 assert bad["frame_id"] == 43 and bad["reason"] == "payload_size"
+assert bad["reason"] in re.findall(r"^\| `(\w+)` \|", doc.split("## Reject reasons")[1], re.M)
+assert bad["seq"] == ok["seq"] + 1  # per-topic sequence numbers, as the doc says
 assert seen["EventMessage"]["severity"] in re.findall(r"\| \d+ \| `\w+` \| (\w+) \|", doc)
 assert not any(m.startswith("flightpose") for m in sys.modules)
 print("decoded", sorted(seen))
@@ -584,3 +743,134 @@ def test_end_to_end_latency_is_within_25_percent_of_session_plus_fusion(light_mo
         if own <= 0.25 * bare_p50 and e2e <= 1.5 * bare_p50:  # the second bound includes the warp stage
             return
     pytest.fail(f"service overhead above 25 % of session + fusion in 3 runs (own, bare, e2e ms): {runs}")
+
+
+def _health_where(client: Client, cond, timeout: float = TIMEOUT) -> dict:
+    return client.next(b"health", timeout=timeout, where=cond)
+
+
+@pytest.mark.parametrize("mode", ["bind", "connect"])
+def test_oversized_parts_are_answered_or_counted_and_the_link_survives(target_model, mode):
+    """A part over the limit is answered message_too_large; one over MAXMSGSIZE (twice the limit) never
+    reaches the service, libzmq drops it with the connection: the socket monitor counts it, and a
+    connecting frame socket, which libzmq would leave dead after that protocol error, reconnects."""
+    limit = 300_000  # a 256² bgr8 frame is 196,608 bytes
+    camera, cam_ctx, cfg = None, None, {}
+    if mode == "connect":
+        cam_ctx = zmq.Context()
+        camera = cam_ctx.socket(zmq.XPUB)
+        camera.setsockopt(zmq.LINGER, 0)
+        camera.setsockopt(zmq.XPUB_VERBOSE, 1)
+        port = camera.bind_to_random_port("tcp://127.0.0.1")
+        cfg = {"frames": f">tcp://127.0.0.1:{port}"}
+    try:
+        with Running(target_model, camera=camera, max_message_bytes=limit, **cfg) as r:
+            r.client.send(header(1), bytes(limit + 1000))
+            msg = r.client.next(b"pose")
+            assert (msg["frame_id"], msg["status"], msg["reason"]) == (1, "rejected", "message_too_large")
+            assert msg["stamp"] == header(1)["stamp"]
+            r.client.send(header(2), bytes(2 * limit + 1000))  # over MAXMSGSIZE: no answer can come
+            h = _health_where(r.client, lambda m: m["counters"]["frame_link_drops"] >= 1)
+            assert h["counters"]["frame_link_drops"] == 1 and h["counters"]["frames_received"] == 1
+            ev = r.client.next(b"event", where=lambda m: m["name"] == "FRAME_LINK_DROPPED")
+            assert ev["severity"] == "WARNING_LO" and ("reconnected" in ev["text"]) == (mode == "connect")
+            r.client.wait_subscribed()  # the link is back (the camera reconnects, or the service does)
+            r.client.send(header(3))
+            msg = r.client.next(b"pose")
+            assert (msg["frame_id"], msg["status"]) == (3, "ok")
+            assert not any(m["frame_id"] == 2 for t, m in r.client.pending if t == b"pose")
+    finally:
+        if cam_ctx is not None:
+            cam_ctx.destroy(linger=0)
+
+
+def _keys(tmp_path: Path) -> dict[str, Path]:
+    from flightpose.auth import keys_main
+
+    assert keys_main(["--out", str(tmp_path / "service"), "service"]) == 0
+    assert keys_main(["--out", str(tmp_path / "clients"), "camera"]) == 0
+    assert keys_main(["--out", str(tmp_path / "other"), "stranger"]) == 0
+    return {
+        "server_public": tmp_path / "service" / "service.key",
+        "server_secret": tmp_path / "service" / "service.key_secret",
+        "clients": tmp_path / "clients",
+        "camera": tmp_path / "clients" / "camera.key_secret",
+        "stranger": tmp_path / "other" / "stranger.key_secret",
+    }
+
+
+def test_curve_lets_allowed_clients_in_and_refuses_and_counts_the_others(target_model, tmp_path):
+    from flightpose.auth import curve_client
+
+    k = _keys(tmp_path)
+    curve = {"curve_key": str(k["server_secret"]), "curve_clients": str(k["clients"])}
+    with Running(target_model, curve=(k["server_public"], k["camera"]), **curve) as r:
+        r.client.send(header(1))
+        assert r.client.next(b"pose")["frame_id"] == 1  # the allowed camera is served, encrypted
+        ctx = zmq.Context()
+        try:
+            intruders = []
+            for who in ("plain", "stranger"):  # no CURVE at all; CURVE with a key not in the allow-list
+                tx, rx = ctx.socket(zmq.PUB), ctx.socket(zmq.SUB)
+                rx.setsockopt(zmq.SUBSCRIBE, b"")
+                for sock in (tx, rx):
+                    sock.setsockopt(zmq.LINGER, 0)
+                    if who == "stranger":
+                        curve_client(sock, k["server_public"], k["stranger"])
+                tx.connect(r.service.frames_endpoint)
+                rx.connect(r.service.out_endpoint)
+                intruders.append((tx, rx))
+            h = _health_where(r.client, lambda m: m["counters"]["peers_refused"] >= 4)
+            for i, (tx, _) in enumerate(intruders):
+                tx.send_multipart([b"frame", msgpack.packb(header(100 + i)), IMAGE.tobytes()])
+            r.client.send(header(2))
+            assert r.client.next(b"pose")["frame_id"] == 2
+            time.sleep(0.3)
+            for _, rx in intruders:  # nothing reaches a refused subscriber
+                assert not rx.poll(0)
+            h = r.client.next(b"health")
+            assert h["counters"]["frames_received"] == 2 and h["counters"]["frames_accepted"] == 2
+            ev = r.client.next(b"event", where=lambda m: m["name"] == "PEER_REFUSED")
+            assert ev["severity"] == "WARNING_HI" and "socket" in ev["text"]
+        finally:
+            ctx.destroy(linger=0)
+        from flightpose.health import main as health_main
+
+        keys = ["--curve-server-key", str(k["server_public"]), "--curve-key", str(k["camera"])]
+        assert health_main(["--connect", r.service.out_endpoint, "--timeout", "5", *keys]) == 0
+        assert health_main(["--connect", r.service.out_endpoint, "--timeout", "0.5"]) == 1  # no keys
+
+
+def test_curve_setup_errors_name_the_file_and_exit_2(target_model, tmp_path, capsys):
+    from flightpose.service import main
+
+    k = _keys(tmp_path)
+    base = ["--model", str(target_model), "--frames", "tcp://127.0.0.1:*", "--out", "tcp://127.0.0.1:*"]
+    cases = [
+        (["--curve-key", str(k["server_public"]), "--curve-clients", str(k["clients"])], "secret key"),
+        (["--curve-key", str(tmp_path / "nope"), "--curve-clients", str(k["clients"])], "not found"),
+        (
+            ["--curve-key", str(k["server_secret"]), "--curve-clients", str(tmp_path / "service" / "x")],
+            "not found",
+        ),
+    ]
+    for extra, words in cases:
+        assert main(base + extra) == 2
+        rec = json.loads(capsys.readouterr().err.strip().splitlines()[-1])
+        assert rec["event"] == "AUTH_SETUP_FAILED" and words in rec["text"], rec
+    assert main(base + ["--curve-key", str(k["server_secret"])]) == 2  # both or neither
+    assert "curve_clients" in capsys.readouterr().err
+
+
+def test_keys_verb_makes_a_pair_and_never_overwrites(tmp_path, capsys):
+    import zmq.auth
+
+    from flightpose.cli import main
+
+    assert main(["keys", "--out", str(tmp_path / "k"), "camera"]) == 0
+    public, secret = tmp_path / "k" / "camera.key", tmp_path / "k" / "camera.key_secret"
+    pub, sec = zmq.auth.load_certificate(secret)
+    assert zmq.auth.load_certificate(public) == (pub, None) and len(pub) == 40 and len(sec) == 40
+    assert secret.stat().st_mode & 0o077 == 0
+    assert main(["keys", "--out", str(tmp_path / "k"), "camera"]) == 2
+    assert "not overwritten" in capsys.readouterr().err
