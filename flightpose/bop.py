@@ -560,6 +560,18 @@ class FrameRecord:
         return load_mask(self.mask_path)
 
 
+@dataclass(frozen=True)
+class ImageRecord:
+    """One listed image with all its ground-truth objects; ``objects`` is empty in a target-free frame
+    (scene_gt.json entry ``[]``), which ``BopDataset.split`` (one record per object) does not yield."""
+
+    image_path: Path
+    K: np.ndarray = field(repr=False)
+    scene_id: str
+    image_id: int
+    objects: tuple[GtInstance, ...] = ()
+
+
 class BopDataset:
     """A BOP dataset root. `split(name)` parses the list file and the scene files it points into."""
 
@@ -678,3 +690,31 @@ class BopDataset:
                     )
                 )
         return records
+
+    def images(self, name: str = "testing") -> list[ImageRecord]:
+        """One ImageRecord per listed image, with or without objects (target-free sets)."""
+        list_path = self.list_file(name)
+        out: list[ImageRecord] = []
+        for image_path, line_no in self._list_entries(name):
+            where = f"line {line_no}"
+            if not re.fullmatch(r"\d+", image_path.stem) or image_path.parent.name not in ("rgb", "gray"):
+                raise BopFormatError(list_path, where, "a path like SCENE/rgb/NNNNNN.jpg", str(image_path))
+            if not image_path.is_file():
+                raise BopFormatError(list_path, where, "an existing image file", f"missing {image_path}")
+            scene_dir = image_path.parent.parent
+            image_id = int(image_path.stem)
+            gt, cam, _info = self._scene(scene_dir)
+            for file, table in (("scene_gt.json", gt), ("scene_camera.json", cam)):
+                if image_id not in table:
+                    raise BopFormatError(
+                        scene_dir / file,
+                        f"image {image_id}",
+                        f"an entry (listed in {list_path.name} {where})",
+                        "none",
+                    )
+            try:
+                scene_id = scene_dir.relative_to(self.root).as_posix()
+            except ValueError:
+                scene_id = scene_dir.as_posix()
+            out.append(ImageRecord(image_path, cam[image_id].K, scene_id, image_id, tuple(gt[image_id])))
+        return out

@@ -1,0 +1,403 @@
+"""Target-free frames: what the camera sees when the target is not there, in the BOP layout.
+
+    OUT/models/obj_000001.ply, models/models_info.json, swisscube_bbox.json   (as sim_link.synth)
+    OUT/validation.txt, testing.txt                       (image paths relative to OUT)
+    OUT/<split>/seq_KKKKKK/000000/rgb/NNNNNN.jpg          (sequence K = kind K of KINDS)
+                                  scene_gt.json            {"N": []}: no object in the frame
+                                  scene_camera.json        {"N": {"cam_K": [...], "depth_scale": 1.0}}
+                                  scene_gt_info.json       {"N": []}
+    OUT/empty_kinds.json   {"kinds": [...], "scenes": {"<split>/seq_KKKKKK/000000": kind}}
+
+``flightpose.bop.BopDataset.images(split)`` reads the frames (``split()`` yields one record per
+object, so none here). The kinds, ``KINDS``, evenly over each split:
+
+- ``black``: even frames exactly 0 (the independent client's frame), odd ones a dark sensor frame
+  (read and shot noise through the gamma-2 curve);
+- ``grey``: a uniform level; even frames exact, odd ones through the sensor;
+- ``white``: a saturated or nearly saturated sensor (radiance 0.8–4 before exposure);
+- ``noise``: i.i.d. uniform bytes (the client's frame), Gaussian noise around a level, or heavy
+  sensor noise on a dark sky, in turn;
+- ``stars``: the star field alone (the Earth and the Sun well out of view);
+- ``earth_limb``: the Earth's limb and atmosphere crossing the view, lit by the Sun;
+- ``earth_full``: the Earth filling the whole view (camera near nadir);
+- ``sun_glare``: the Sun in or near the view (its glare), the Earth in view in a third of the frames.
+
+The backdrop and the sensor are sim_link.scene's (``render_backdrop``, ``apply_sensor``), with the
+sensor statistics of ``sample_sequence``. Deterministic: frame i of kind k of a split is a pure
+function of (seed, split, k, i, size); the same arguments give the same files byte for byte.
+Resumable: a kind's marker (``OUT/.empty/done/``) is written after its last file, and a rerun renders
+only the kinds without one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from flightpose.geometry import random_rotation
+
+from .scene import (
+    EARTH_RADIUS_KM,
+    FrameState,
+    SceneConfig,
+    _direction_at_angle,
+    _random_unit,
+    apply_sensor,
+    in_earth_shadow,
+    render_backdrop,
+)
+from .target import write_atomic, write_models
+
+KINDS = ("black", "grey", "white", "noise", "stars", "earth_limb", "earth_full", "sun_glare")
+SPLITS = ("validation", "testing")
+KINDS_FILE = "empty_kinds.json"
+JPEG_QUALITY = 95
+FORMAT_VERSION = 1
+
+
+class EmptySetError(ValueError):
+    """Arguments out of range, or an output folder that holds a set made with other arguments."""
+
+
+def _json_bytes(obj) -> bytes:
+    return (json.dumps(obj, indent=1) + "\n").encode()
+
+
+def frame_rng(seed: int, split: str, kind: str, index: int) -> np.random.Generator:
+    """The generator of frame ``index`` of ``kind`` in ``split``: a pure function of the four."""
+    key = [int(seed), 0xE3B7, SPLITS.index(split), KINDS.index(kind), int(index)]
+    return np.random.default_rng(np.random.SeedSequence(key))
+
+
+def _sensor(rng: np.random.Generator) -> dict:
+    """Exposure, blur and noise drawn as sim_link.scene.sample_sequence draws them."""
+    return dict(
+        exposure=0.9 * 2.0 ** rng.uniform(-1.0, 0.6),
+        blur_sigma_px=rng.uniform(0.0, 0.9) if rng.random() < 0.7 else 0.0,
+        read_noise=rng.uniform(0.0004, 0.002),
+        shot_noise=rng.uniform(0.0002, 0.0015),
+        noise_offset=(int(rng.integers(0, 64)), int(rng.integers(0, 64))),
+    )
+
+
+def _state(
+    rng: np.random.Generator,
+    cfg: SceneConfig,
+    earth_angle: float | None,
+    sun_angle: float | None,
+) -> FrameState:
+    """A FrameState with no target: the Earth's centre at ``earth_angle`` (rad) from the optical axis
+    (``None``: behind the camera) and the Sun at ``sun_angle`` (``None``: out of the view, not in the
+    Earth's shadow)."""
+    dist = EARTH_RADIUS_KM + rng.uniform(*cfg.altitude_km)
+    half_diag = math.radians(cfg.diagonal_fov_deg) / 2
+    if earth_angle is None:
+        rho = math.asin(EARTH_RADIUS_KM / dist)
+        earth_angle = rng.uniform(min(math.pi, rho + half_diag + math.radians(8)), math.pi)
+    earth = _direction_at_angle(rng, earth_angle) * dist
+    for _ in range(200):
+        if sun_angle is None:
+            sun = _random_unit(rng)
+            if sun[2] > math.cos(half_diag + math.radians(30)):  # keep the Sun's glare out of view
+                continue
+        else:
+            sun = _direction_at_angle(rng, sun_angle)
+        # the camera is outside the Earth's shadow; an Earth in view shows (part of) its day side
+        if in_earth_shadow(earth, sun) or float(-earth @ sun) / dist < -0.5:
+            if sun_angle is not None:
+                sun_angle = rng.uniform(0.0, sun_angle + 1e-3)
+            continue
+        break
+    stars = rng.standard_normal((cfg.n_stars, 3))
+    stars /= np.linalg.norm(stars, axis=1, keepdims=True)
+    flux = 10 ** (-0.4 * rng.uniform(0, 6.5, cfg.n_stars)) * 0.35
+    return FrameState(
+        R=np.eye(3),
+        t_mm=np.zeros(3),
+        earth_center_cam_km=earth,
+        earth_rotation=random_rotation(rng),
+        sun_dir_cam=sun,
+        stars_cam=stars,
+        star_flux=flux,
+        **_sensor(rng),
+    )
+
+
+def _through_sensor(radiance: np.ndarray, state: FrameState) -> np.ndarray:
+    return apply_sensor(np.ascontiguousarray(radiance, np.float32), state)
+
+
+def render_empty(kind: str, rng: np.random.Generator, index: int, cfg: SceneConfig) -> np.ndarray:
+    """One target-free (H, W, 3) uint8 BGR frame of ``kind`` (see the module docstring)."""
+    w, h = cfg.width, cfg.height
+    K = cfg.K
+    half_diag = math.radians(cfg.diagonal_fov_deg) / 2
+    if kind not in KINDS:
+        raise EmptySetError(f"kind: expected one of {list(KINDS)}, found {kind!r}")
+    if kind == "black":
+        if index % 2 == 0:
+            return np.zeros((h, w, 3), np.uint8)
+        return _through_sensor(np.zeros((h, w, 3), np.float32), _state(rng, cfg, None, None))
+    if kind == "grey":
+        level = rng.uniform(0.02, 0.7)  # radiance; after the gamma-2 curve 36-213 of 255
+        if index % 2 == 0:
+            return np.full((h, w, 3), int(round(255 * math.sqrt(level))), np.uint8)
+        state = _state(rng, cfg, None, None)._replace(exposure=1.0)
+        return _through_sensor(np.full((h, w, 3), level, np.float32), state)
+    if kind == "white":
+        state = _state(rng, cfg, None, None)._replace(exposure=1.0)
+        return _through_sensor(np.full((h, w, 3), rng.uniform(0.8, 4.0), np.float32), state)
+    if kind == "noise":
+        mode = index % 3
+        if mode == 0:  # i.i.d. uniform bytes
+            return rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        if mode == 1:  # Gaussian around a level, colour or mono
+            level, sigma = rng.uniform(20, 235), rng.uniform(5, 80)
+            shape = (h, w, 3) if rng.random() < 0.5 else (h, w, 1)
+            g = np.clip(level + sigma * rng.standard_normal(shape, dtype=np.float32), 0, 255)
+            return np.broadcast_to(g.astype(np.uint8), (h, w, 3)).copy()
+        # heavy sensor noise on a dark sky (a hot, high-gain sensor)
+        state = _state(rng, cfg, None, None)._replace(
+            read_noise=rng.uniform(0.01, 0.1), shot_noise=rng.uniform(0.01, 0.05), exposure=4.0
+        )
+        return _through_sensor(render_backdrop(state, K, w, h), state)
+    if kind == "stars":
+        state = _state(rng, cfg, None, None)
+        state = state._replace(exposure=state.exposure * 2.0 ** rng.uniform(0.0, 3.0))  # faint stars too
+        return _through_sensor(render_backdrop(state, K, w, h), state)
+    dist_hint = EARTH_RADIUS_KM + cfg.altitude_km[1]
+    rho_min = math.asin(EARTH_RADIUS_KM / dist_hint)  # the Earth's smallest angular radius
+    if kind == "earth_limb":
+        # the limb (at ρ from the Earth's centre) crosses the view: centre within ρ ± 0.8 half-FOV
+        angle = rng.uniform(rho_min - 0.8 * half_diag, rho_min + 0.8 * half_diag)
+        state = _state(rng, cfg, angle, None)
+        return _through_sensor(render_backdrop(state, K, w, h), state)
+    if kind == "earth_full":
+        angle = rng.uniform(0.0, max(rho_min - half_diag - math.radians(3), 0.0))
+        state = _state(rng, cfg, angle, None)
+        return _through_sensor(render_backdrop(state, K, w, h), state)
+    # sun_glare: the Sun within the view or up to 15° outside it
+    earth_angle = rng.uniform(0.0, rho_min + 0.8 * half_diag) if rng.random() < 1 / 3 else None
+    state = _state(rng, cfg, earth_angle, rng.uniform(0.0, half_diag + math.radians(15)))
+    radiance = render_backdrop(state, K, w, h)
+    if rng.random() < 0.5:  # stray light: a broad veiling halo around the Sun (lens and baffle scatter)
+        radiance += _halo(state.sun_dir_cam, K, w, h, rng.uniform(0.005, 0.3), rng.uniform(0.05, 0.4))
+    return _through_sensor(radiance, state)
+
+
+def _halo(sun: np.ndarray, K: np.ndarray, w: int, h: int, gain: float, width_rad: float) -> np.ndarray:
+    """Veiling glare ``gain / (1 + (θ / width)²)``, θ the angle from the Sun: (H, W, 3) float32."""
+    x = (np.arange(w, dtype=np.float32) + 0.5 - np.float32(K[0, 2])) / np.float32(K[0, 0])
+    y = (np.arange(h, dtype=np.float32) + 0.5 - np.float32(K[1, 2])) / np.float32(K[1, 1])
+    X, Y = np.meshgrid(x, y)
+    cos = (X * sun[0] + Y * sun[1] + sun[2]) / np.sqrt(X * X + Y * Y + 1)
+    theta = np.arccos(np.clip(cos, -1.0, 1.0))
+    g = np.float32(gain) / (1.0 + (theta / np.float32(width_rad)) ** 2)
+    return g[..., None] * np.array([0.93, 0.97, 1.0], np.float32)
+
+
+def frames_per_kind(frames: int) -> int:
+    """``frames`` per split spread evenly over the kinds (rounded up to a multiple of len(KINDS))."""
+    return -(-int(frames) // len(KINDS))
+
+
+def scene_dir(out: Path, split: str, kind: str) -> Path:
+    return out / split / f"seq_{KINDS.index(kind):06d}" / "000000"
+
+
+def render_kind(out_dir: str, split: str, kind: str, n: int, size: int, seed: int) -> int:
+    """Render and write the ``n`` frames of one kind of a split; returns ``n``."""
+    out = Path(out_dir)
+    cfg = SceneConfig().with_size(size)
+    scene = scene_dir(out, split, kind)
+    K = [float(x) for x in cfg.K.ravel()]
+    for i in range(n):
+        image = render_empty(kind, frame_rng(seed, split, kind, i), i, cfg)
+        ok, jpg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        if not ok:
+            raise RuntimeError(f"{scene}: OpenCV could not encode frame {i}")
+        write_atomic(scene / "rgb" / f"{i:06d}.jpg", jpg.tobytes())
+    ids = [str(i) for i in range(n)]
+    write_atomic(scene / "scene_gt.json", _json_bytes({i: [] for i in ids}))
+    write_atomic(scene / "scene_camera.json", _json_bytes({i: {"cam_K": K, "depth_scale": 1.0} for i in ids}))
+    write_atomic(scene / "scene_gt_info.json", _json_bytes({i: [] for i in ids}))
+    write_atomic(_marker(out, split, kind), b"")
+    return n
+
+
+def _marker(out: Path, split: str, kind: str) -> Path:
+    return out / ".empty" / "done" / f"{split}_{kind}"
+
+
+def _task(task) -> int:
+    return render_kind(*task)
+
+
+def _worker_init() -> None:
+    cv2.setNumThreads(1)
+
+
+def generate_empty(
+    out_dir,
+    frames: int = 1000,
+    size: int = 1024,
+    seed: int = 0,
+    workers: int = 1,
+    splits: tuple[str, ...] = SPLITS,
+    progress: bool = True,
+) -> dict:
+    """Write a target-free BOP tree: ``frames`` per split (evenly over KINDS) in each of ``splits``.
+
+    Returns {"frames": frames written per split, "per_kind": frames per kind and split, "splits"}.
+    A folder made with other (frames, size, seed) is refused (EmptySetError) rather than mixed.
+    """
+    out = Path(out_dir)
+    if frames < 1 or size < 16 or not splits or any(s not in SPLITS for s in splits):
+        raise EmptySetError(
+            f"expected frames >= 1, size >= 16, splits among {list(SPLITS)}; "
+            f"found frames {frames}, size {size}, splits {list(splits)}"
+        )
+    n = frames_per_kind(frames)
+    config = {"format_version": FORMAT_VERSION, "seed": int(seed), "per_kind": n, "size": int(size)}
+    cfg_path = out / ".empty" / "config.json"
+    if cfg_path.is_file() and json.loads(cfg_path.read_text()) != config:
+        raise EmptySetError(
+            f"{cfg_path}: this folder holds a set made with {json.loads(cfg_path.read_text())}; "
+            f"expected {config}. Use another --out."
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(cfg_path, _json_bytes(config))
+    write_models(out)
+    tasks = [
+        (str(out), split, kind, n, int(size), int(seed))
+        for split in splits
+        for kind in KINDS
+        if not _marker(out, split, kind).is_file()  # resumable: a kind written whole is kept
+    ]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks) * n, unit="frame", desc="empty", dynamic_ncols=True)
+    try:
+        if workers <= 1 or len(tasks) <= 1:
+            threads = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+            try:
+                for t in tasks:
+                    done = _task(t)
+                    if bar is not None:
+                        bar.update(done)
+            finally:
+                cv2.setNumThreads(threads)
+        else:
+            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+            with mp.get_context(method).Pool(min(workers, len(tasks)), initializer=_worker_init) as pool:
+                for done in pool.imap_unordered(_task, tasks, chunksize=1):
+                    if bar is not None:
+                        bar.update(done)
+    finally:
+        if bar is not None:
+            bar.close()
+    scenes = {}
+    for split in SPLITS:  # a split is listed once all its kinds are written (this run or an earlier one)
+        lines = []
+        if all(_marker(out, split, kind).is_file() for kind in KINDS):
+            for kind in KINDS:
+                rel = scene_dir(out, split, kind).relative_to(out).as_posix()
+                scenes[rel] = kind
+                lines += [f"{rel}/rgb/{i:06d}.jpg" for i in range(n)]
+        write_atomic(out / f"{split}.txt", ("\n".join(lines) + "\n" if lines else "").encode())
+    write_atomic(out / KINDS_FILE, _json_bytes({"kinds": list(KINDS), "scenes": scenes}))
+    return {"frames": n * len(KINDS), "per_kind": n, "splits": list(splits), "rendered": len(tasks)}
+
+
+def load_kinds(root: str | Path) -> dict[str, str]:
+    """{scene id ("testing/seq_000000/000000"): kind} from OUT/empty_kinds.json ({} when absent)."""
+    path = Path(root) / KINDS_FILE
+    if not path.is_file():
+        return {}
+    data = json.loads(path.read_text())
+    scenes = data.get("scenes") if isinstance(data, dict) else None
+    if not isinstance(scenes, dict):
+        raise EmptySetError(
+            f"{path}: scenes: expected an object of scene id -> kind, found {type(scenes).__name__}"
+        )
+    return {str(k): str(v) for k, v in scenes.items()}
+
+
+def write_preview(path, seed: int = 0, size: int = 1024, tile: int = 192, per_kind: int = 4) -> Path:
+    """A contact sheet: one row per kind, ``per_kind`` frames each (testing split), labelled."""
+    cfg = SceneConfig().with_size(size)
+    rows = []
+    for kind in KINDS:
+        tiles = []
+        for i in range(per_kind):
+            img = render_empty(kind, frame_rng(seed, "testing", kind, i), i, cfg)
+            img = cv2.resize(img, (tile, tile), interpolation=cv2.INTER_AREA)
+            cv2.putText(img, kind, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 200, 255), 1, cv2.LINE_AA)
+            tiles.append(img)
+        rows.append(np.hstack(tiles))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), np.vstack(rows)):
+        raise RuntimeError(f"{path}: OpenCV could not write the contact sheet")
+    return path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m sim_link.empty",
+        description=(
+            "Render a target-free set (black, grey, white, noise, stars, Earth limb, Earth filling the view, "
+            "Sun glare) in the BOP layout, for the no-target decision. Deterministic for a seed."
+        ),
+    )
+    p.add_argument("--out", type=Path, help="dataset root to write")
+    p.add_argument("--frames", type=int, default=1000, help="frames per split, evenly over the kinds")
+    p.add_argument("--size", type=int, default=1024, help="square image size; K scales with it (100° FOV)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--splits", default="validation,testing", help="comma-separated, of validation,testing")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
+    p.add_argument("--preview", type=Path, help="write a contact sheet PNG (one row per kind) here")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.out is None and args.preview is None:
+        build_parser().error("give --out DIR (a dataset), --preview PNG (a contact sheet), or both")
+    if args.out is not None:
+        try:
+            s = generate_empty(
+                args.out,
+                args.frames,
+                args.size,
+                args.seed,
+                args.workers,
+                tuple(x for x in args.splits.split(",") if x),
+                not args.no_progress,
+            )
+        except EmptySetError as exc:
+            print(f"sim_link.empty: {exc}", file=sys.stderr)
+            return 2
+        print(
+            f"sim_link.empty: {args.out}: {s['frames']} target-free frames per split "
+            f"({s['per_kind']} per kind) in {', '.join(s['splits'])}"
+        )
+    if args.preview is not None:
+        print(f"sim_link.empty: contact sheet {write_preview(args.preview, args.seed, args.size)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
