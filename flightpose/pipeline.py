@@ -39,6 +39,7 @@ class StageTimes:
     fovea_fusion: float = 0.0
     pose_from: str = "wide"
     fovea_skipped: str = ""
+    placed_by: str = ""  # what placed the fovea: "wide" (this frame's wide pass) or "track" (a prior)
 
     @property
     def total(self) -> float:
@@ -165,6 +166,7 @@ class Estimator:
         levels: list[int] | None = None,
         passes: Passes | None = None,
         budget_s: float | None = None,
+        prior_t_mm: np.ndarray | None = None,
     ) -> tuple[PoseEstimate, StageTimes]:
         """Pose of the target in the sensor camera for one BGR (or mono) image and its intrinsics.
 
@@ -172,10 +174,19 @@ class Estimator:
         quotas are then shared among those levels alone, so one level gets all α cells. ``passes``
         overrides the estimator's default; ``budget_s`` is the time left for this call: the fovea pass
         is skipped (``times.fovea_skipped = "deadline"``) when the wide pass leaves too little of it.
+        ``prior_t_mm`` (a confident track's predicted position, sensor frame) places the fovea without
+        a wide pass; if the fovea pass then finds no pose, the frame falls back to the wide pass.
         """
         passes = passes or self.passes
         K_sensor = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
         times = StageTimes()
+        if prior_t_mm is not None and passes != "wide":
+            close, ft = self.estimate_fovea(image, K_sensor, np.asarray(prior_t_mm, np.float64), levels)
+            if close.ok:
+                times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
+                times.pose_from, times.placed_by = "fovea", "track"
+                self.fovea_cost.add(sum(ft))
+                return close, times
         t0 = time.perf_counter()
         internal, M = self.warp(image, K_sensor)
         t1 = time.perf_counter()
@@ -203,7 +214,7 @@ class Estimator:
             ft = tuple(a + b for a, b in zip(ft, more, strict=True))
         times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
         self.fovea_cost.add(sum(ft))
-        times.pose_from = "fovea"
+        times.pose_from, times.placed_by = "fovea", "wide"
         if passes == "fovea" or not close.ok:
             return close, times
         d2 = pose_disagreement(wide, close)

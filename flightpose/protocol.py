@@ -40,6 +40,7 @@ from flightpose.camera import validate_intrinsics
 #: 2: strict header types; ``seq`` on every message; the ``message_too_large`` and ``mode_not_supported``
 #: reasons; a compressed stream's own size checked before decoding. Also 2: the pose filter's fields on
 #: pose messages (``mode``, ``gated_out``, ``mahalanobis``, ``filtered_*``; null unless ``serve --track``).
+#: Also 2: the fovea pass (``pose_from``, ``fovea_skipped``, ``timings_ms.fovea_*``, ``passes_disagree``).
 PROTOCOL_VERSION = 2
 
 FRAME_TOPIC = b"frame"
@@ -257,7 +258,8 @@ class FrameHeader(_Inbound):
         )
 
 
-PoseStatus = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "rejected"]
+PoseStatus = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "passes_disagree", "rejected"]
+PoseFrom = Literal["wide", "fovea"]
 Verdict = Literal["met", "late", "n/a"]
 
 
@@ -270,6 +272,17 @@ class StageTimes(_Message):
     warp: float = _f("warp to the internal camera", "ms", default=0.0)
     session: float = _f("ONNX Runtime session run", "ms", default=0.0)
     fusion: float = _f("multi-scale fusion + RANSAC-PnP + map back to the sensor camera", "ms", default=0.0)
+    fovea_warp: float = _f(
+        "the fovea pass: the virtual camera's resampling of the raw frame (0 when it did not run)",
+        "ms",
+        default=0.0,
+    )
+    fovea_session: float = _f(
+        "the fovea pass: ONNX Runtime session run (the same network)", "ms", default=0.0
+    )
+    fovea_fusion: float = _f(
+        "the fovea pass: fusion in the virtual camera, back to the sensor", "ms", default=0.0
+    )
     total: float = _f("receipt → message ready to publish (the budgeted time)", "ms", default=0.0)
 
 
@@ -284,8 +297,25 @@ class PoseMessage(_Message):
         "the frame's capture time, unchanged (null only when the header held no valid stamp)", default=None
     )
     status: PoseStatus = _f(
-        "ok, no_target, too_few_inliers, pnp_failed (the estimator's outcome) or "
+        "ok, no_target, too_few_inliers, pnp_failed, passes_disagree (the wide and fovea passes put the "
+        "target at positions their covariances cannot reconcile: no pose) — the estimator's outcome — or "
         "rejected (bad input, see reason)"
+    )
+    pose_from: PoseFrom | None = _f(
+        "which pass gave the pose: fovea (the close pass on a virtual camera pointed at the target) or "
+        "wide (the whole frame; a model without a fovea pass, or a frame whose fovea pass was skipped); "
+        "null on rejections",
+        default=None,
+    )
+    fovea_placed_by: Literal["wide", "track"] | None = _f(
+        "what pointed the fovea pass: this frame's wide pass, or the pose filter's prediction "
+        "(serve --track in tracking mode: the wide pass is skipped); null when the pose came from the wide pass",
+        default=None,
+    )
+    fovea_skipped: str = _f(
+        "why the fovea pass did not run: deadline (the budget left after the wide pass could not "
+        "afford it), no_wide_pose; empty when it ran or the model has none",
+        default="",
     )
     reason: RejectReason | None = _f("why the frame was rejected (rejected only)", default=None)
     detail: str = _f("a human-readable explanation (rejected only)", default="")

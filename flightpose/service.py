@@ -510,7 +510,10 @@ class Service:
         t2 = time.monotonic_ns()
         times["decode"] = (t2 - t1) / NS_PER_MS
         try:
-            estimate, stage = self.estimator.estimate(image, header.intrinsics)
+            left_s = (deadline - (time.monotonic_ns() - t_recv) / NS_PER_MS) / 1e3
+            estimate, stage = self.estimator.estimate(
+                image, header.intrinsics, budget_s=left_s, prior_t_mm=self._track_prior(header, t_recv)
+            )
         except Exception as exc:  # one bad frame must not stop the service; it is answered and logged
             self.counters.inc("estimator_errors")
             self.event("ESTIMATOR_ERROR", f"frame {header.frame_id}: {type(exc).__name__}: {exc}")
@@ -523,8 +526,11 @@ class Service:
                 t_recv,
             )
             return
-        for name in ("warp", "session", "fusion"):
+        for name in ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion"):
             times[name] = _stage_ms(stage, name)
+        pose_from, skipped = getattr(stage, "pose_from", "wide"), getattr(stage, "fovea_skipped", "")
+        if skipped == "deadline":
+            self.counters.inc("fovea_skipped_deadline")
         times["total"] = (time.monotonic_ns() - t_recv) / NS_PER_MS
         late = times["total"] > deadline
         ok = estimate.status == "ok"
@@ -533,6 +539,9 @@ class Service:
             frame_id=header.frame_id,
             stamp=header.stamp,
             status=estimate.status,
+            pose_from=pose_from,
+            fovea_placed_by=(getattr(stage, "placed_by", "") or None) if pose_from == "fovea" else None,
+            fovea_skipped=skipped,
             quaternion=[float(v) for v in estimate.quaternion] if ok else None,
             translation_m=[float(v) * 1e-3 for v in estimate.t] if ok else None,
             covariance=P.covariance_to_wire(estimate.covariance) if ok else None,
@@ -552,13 +561,28 @@ class Service:
         self.counters.inc(f"poses_{estimate.status}")
         self._account(header.frame_id, times, deadline, late)
 
+    @staticmethod
+    def _track_seconds(header: P.FrameHeader, t_recv_ns: int) -> float:
+        # A stamp on no meaningful clock cannot time the filter's steps; the receipt time can.
+        stamp = header.stamp
+        return t_recv_ns * 1e-9 if stamp.base == P.TimeBase.none else stamp.sec + stamp.nanosec * 1e-9
+
+    def _track_prior(self, header: P.FrameHeader, t_recv_ns: int):
+        """A confident track's predicted position (mm) for the fovea pass, so the frame can skip the
+        wide pass; None without --track, outside tracking mode, or for a model without a fovea pass."""
+        if self.tracker is None or self.tracker.mode != "tracking" or not self.estimator.trained_for_fovea:
+            return None
+        try:
+            pred = self.tracker.predict(self._track_seconds(header, t_recv_ns))
+        except Exception:  # a clock that went back: the update below resets the track
+            return None
+        return None if pred is None else np.asarray(pred.t, np.float64) * 1e3
+
     def _track_fields(self, header: P.FrameHeader, estimate, t_recv_ns: int) -> dict[str, Any]:
         """The pose filter's fields of a pose message (none without ``--track``)."""
         if self.tracker is None:
             return {}
-        stamp = header.stamp
-        # A stamp on no meaningful clock cannot time the filter's steps; the receipt time can.
-        seconds = t_recv_ns * 1e-9 if stamp.base == P.TimeBase.none else stamp.sec + stamp.nanosec * 1e-9
+        seconds = self._track_seconds(header, t_recv_ns)
         m = None
         if estimate.status == "ok":
             try:

@@ -143,6 +143,8 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef("poses_no_target", "frames", "answered with status no_target"),
     CounterDef("poses_too_few_inliers", "frames", "answered with status too_few_inliers"),
     CounterDef("poses_pnp_failed", "frames", "answered with status pnp_failed"),
+    CounterDef("poses_passes_disagree", "frames", "answered with status passes_disagree"),
+    CounterDef("fovea_skipped_deadline", "frames", "fovea pass skipped: the budget could not afford it"),
     CounterDef("deadline_misses", "frames", "answers published late (after their deadline)"),
     CounterDef("stage_overruns", "stages", "stage executions over their stage budget (all stages)"),
     CounterDef("estimator_errors", "frames", "frames on which the estimator raised"),
@@ -171,6 +173,9 @@ STAGES: tuple[StageDef, ...] = (
     StageDef("warp", "warp to the internal camera", 0.10),
     StageDef("session", "ONNX Runtime session run", 0.60),
     StageDef("fusion", "fusion, RANSAC-PnP, back to the sensor camera", 0.25),
+    StageDef("fovea_warp", "the fovea pass: virtual-camera resampling of the raw frame", 0.10),
+    StageDef("fovea_session", "the fovea pass: ONNX Runtime session run", 0.60),
+    StageDef("fovea_fusion", "the fovea pass: fusion in the virtual camera, back to the sensor", 0.25),
     StageDef("total", "receipt → ready to publish: the end-to-end budget", 1.00),
 )
 

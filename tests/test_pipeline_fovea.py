@@ -81,7 +81,8 @@ class OracleModel:
                 for b in (j - 1, j, j + 1)
                 if 0 <= a < rows and 0 <= b < cols
             ]
-            for a, b in near:
+            visible = 0 <= c[0] < SIZE[0] and 0 <= c[1] < SIZE[1] and np.all(np.asarray(t)[2:] > 0)
+            for a, b in near if visible else []:  # a target outside the view is not detected
                 scores[a * cols + b, 0] = 0.9
             corners = uv[None, None] + self.rng.normal(0, sigma, (rows * cols, 1, 8, 2))
             outs.append(LevelOutput(f"P{3 + k}", scores, corners.astype(np.float32)))
@@ -194,3 +195,17 @@ def test_a_second_fovea_pass_recentres_on_the_first():
     assert errors(pose, R, t)[1] < 1e-7
     with pytest.raises(ValueError, match="iterations"):
         FoveaConfig(iterations=0)
+
+
+def test_a_track_prior_places_the_fovea_without_a_wide_pass():
+    R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
+    t = np.array([400.0, -250.0, 1500.0])
+    model = OracleModel(R, t)
+    est = estimator_for(model)
+    pose, times = est.estimate(frame(), K_SENSOR, prior_t_mm=t + np.array([20.0, -10.0, 60.0]))
+    assert model.calls == ["fovea"] and pose.ok
+    assert times.pose_from == "fovea" and times.placed_by == "track" and times.session == 0.0
+    # a prior that points the fovea away from the target finds nothing there: back to the wide pass
+    model.calls.clear()
+    pose, times = est.estimate(frame(), K_SENSOR, prior_t_mm=np.array([-1500.0, 1500.0, 1500.0]))
+    assert model.calls[:2] == ["fovea", "wide"] and times.placed_by == "wide" and pose.ok

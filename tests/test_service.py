@@ -491,9 +491,9 @@ class _Slow:
     def __init__(self, est):
         self.est = est
 
-    def estimate(self, image, K):
+    def estimate(self, image, K, **kw):
         time.sleep(0.03)
-        return self.est.estimate(image, K)
+        return self.est.estimate(image, K, **kw)
 
 
 def test_late_results_are_published_marked_and_stale_frames_dropped(target_model):
@@ -874,3 +874,44 @@ def test_keys_verb_makes_a_pair_and_never_overwrites(tmp_path, capsys):
     assert secret.stat().st_mode & 0o077 == 0
     assert main(["keys", "--out", str(tmp_path / "k"), "camera"]) == 2
     assert "not overwritten" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def two_pass_model(tmp_path_factory) -> Path:
+    try:
+        from tests.bop_fixture import write_constant_model
+    except ImportError:  # tests/ is not a package: pytest puts it on sys.path itself
+        from bop_fixture import write_constant_model
+
+    K_int = scale_intrinsics(K_SENSOR, 0.5)  # 128² internal camera of the 256² sensor
+    return write_constant_model(
+        tmp_path_factory.mktemp("two_pass") / "two_pass.onnx", R_TRUE, T_TRUE, K_int, fovea_fill=0.6
+    )
+
+
+def test_a_two_pass_model_reports_the_fovea_pass_and_the_deadline_skips_it(two_pass_model):
+    """An artifact trained for the fovea pass: the pose says which pass gave it and what placed the
+    fovea, the fovea stages are timed; a frame whose budget cannot afford the fovea pass gets the wide
+    pose, marked, and counted."""
+
+    def thrifty(est):  # any budget is "too small" once the fovea pass's cost is known
+        from dataclasses import replace
+
+        est.fovea_config = replace(est.fovea_config, deadline_margin=1e9)
+        return est
+
+    with Running(two_pass_model, estimator_wrap=thrifty) as r:
+        r.client.send(header(1), IMAGE)
+        msg = r.client.next(b"pose")
+        assert msg["pose_from"] == "fovea" and msg["fovea_placed_by"] == "wide" and msg["fovea_skipped"] == ""
+        assert msg["status"] in ("ok", "passes_disagree"), msg
+        t = msg["timings_ms"]
+        assert t["fovea_session"] > 0 and t["fovea_warp"] > 0
+        assert t["total"] >= t["session"] + t["fovea_session"]
+        r.client.send(header(2), IMAGE)
+        msg = r.client.next(b"pose")
+        assert msg["pose_from"] == "wide" and msg["fovea_skipped"] == "deadline" and msg["status"] == "ok"
+        assert msg["fovea_placed_by"] is None and msg["timings_ms"]["fovea_session"] == 0.0
+        h = r.client.next(b"health", where=lambda m: m["counters"]["frames_accepted"] == 2)
+        assert h["counters"]["fovea_skipped_deadline"] == 1
+        assert h["stage_max_ms"]["fovea_session"] > 0
