@@ -109,6 +109,7 @@ def card(
     curve: str = "",
     wide: dict | None = None,
     bench_doc: dict | None = None,
+    no_target: dict | None = None,
 ) -> str:
     def cells(d):
         return " | ".join(
@@ -208,6 +209,20 @@ def card(
             *lat_rows,
             "",
             *stages,
+            *(
+                [
+                    "## No-target decision (fitted on validation frames and target-free frames; held out: "
+                    "the target-free testing split)",
+                    'The rule is in the artifact (`flightpose.no_target`); a filter gates on `status == "ok"`. '
+                    "`score` is one cell's objectness, not a confidence in the pose.",
+                    "```",
+                    no_target["text"],
+                    "```",
+                    "",
+                ]
+                if no_target
+                else []
+            ),
             "## CI accuracy floor",
             f"`tests/test_model_floor.py` renders the seeded set {json.dumps(FLOOR_SET)} ({floor['n_frames']} frames) and "
             f"fails if ADD-0.1d (all) drops more than {FLOOR_TOLERANCE_POINTS:g} points below: "
@@ -253,6 +268,11 @@ def main(argv: list[str] | None = None) -> int:
         "--calib",
         help="BOP root whose training split calibrates INT8 (default: --data; the training set's root)",
     )
+    ap.add_argument(
+        "--empty",
+        help="target-free BOP set (python -m sim_link.empty) whose validation split fits the no-target "
+        "rule and whose testing split checks it (default: rendered into a temporary folder, 1,000 a split)",
+    )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
     args = ap.parse_args(argv)
@@ -282,6 +302,19 @@ def main(argv: list[str] | None = None) -> int:
         ],
         check=True,
     )
+    # the calibrated no-target decision, fitted per artifact on validation data (issue 13)
+    from export.calibrate import fit_no_target_rule, format_report, render_empty_set, set_no_target_rule
+
+    empty_tmp = None if args.empty else tempfile.TemporaryDirectory()
+    empty_root = Path(args.empty) if args.empty else render_empty_set(Path(empty_tmp.name) / "empty", 1000)
+    no_target = {}
+    for path in (fp32_path, int8_path):
+        rule, rep = fit_no_target_rule(
+            path, args.calib or args.data, "validation", empty_root, threads=args.threads
+        )
+        set_no_target_rule(path, rule)
+        no_target[path.name] = {"rule": rule, "report": rep, "text": format_report(rep, "validation frames")}
+        print(path.name, "no-target rule\n" + no_target[path.name]["text"])
     results = {}
     for path in (fp32_path, int8_path):
         res = evaluate(
@@ -346,7 +379,10 @@ def main(argv: list[str] | None = None) -> int:
         training.setdefault(key, "?")
     (out / f"{args.name}_eval.json").write_text(
         json.dumps(
-            {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc}, indent=1, sort_keys=True
+            {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target},
+            indent=1,
+            sort_keys=True,
+            default=str,
         )
     )
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
@@ -365,6 +401,7 @@ def main(argv: list[str] | None = None) -> int:
             curve,
             wide,
             bench_doc,
+            no_target.get(fp32_path.name),
         )
     )
     print(

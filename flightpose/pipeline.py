@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from flightpose.camera import VirtualCamera, internal_warp, validate_intrinsics, virtual_camera, warp_image
+from flightpose.detection import NoTargetRule, apply_rule
 from flightpose.fusion import FusionConfig, PoseEstimate, fuse, to_sensor
 from flightpose.model import FlightModel
 
@@ -95,6 +96,7 @@ class Estimator:
         class_index: int = 0,
         passes: Passes | None = None,
         fovea_config: FoveaConfig | None = None,
+        no_target_rule: NoTargetRule | None | str = "artifact",
     ):
         self.model = model
         m = model.metadata
@@ -119,6 +121,10 @@ class Estimator:
         fill = fc.fill if fc.fill is not None else (m.fovea.fill if m.fovea else 0.6)
         self.fovea_config = replace(fc, fill=fill)
         self.fovea_cost = _RunningCost()
+        # the calibrated no-target decision the shipping step fitted (flightpose.detection); None: off
+        self.no_target_rule = (
+            NoTargetRule.from_metadata(m) if no_target_rule == "artifact" else no_target_rule
+        )
         self._warp_cache: tuple[bytes, np.ndarray] | None = None
 
     # ---- the wide pass ---------------------------------------------------------------------------
@@ -176,12 +182,19 @@ class Estimator:
         is skipped (``times.fovea_skipped = "deadline"``) when the wide pass leaves too little of it.
         ``prior_t_mm`` (a confident track's predicted position, sensor frame) places the fovea without
         a wide pass; if the fovea pass then finds no pose, the frame falls back to the wide pass.
+        The artifact's no-target rule decides the final answer (not applied to per-level ablations).
         """
+        est, times = self._estimate(image, K_sensor, levels, passes, budget_s, prior_t_mm)
+        return (apply_rule(self.no_target_rule, est) if levels is None else est), times
+
+    def _estimate(self, image, K_sensor, levels, passes, budget_s, prior_t_mm):
         passes = passes or self.passes
         K_sensor = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
         times = StageTimes()
         if prior_t_mm is not None and passes != "wide":
             close, ft = self.estimate_fovea(image, K_sensor, np.asarray(prior_t_mm, np.float64), levels)
+            if levels is None:  # a track-placed fovea pose the rule rejects falls back to the wide pass
+                close = apply_rule(self.no_target_rule, close)
             if close.ok:
                 times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
                 times.pose_from, times.placed_by = "fovea", "track"
