@@ -69,11 +69,22 @@ class FoveaConfig:
     # fovea passes per frame: a second one re-centres and re-zooms on the first one's pose (for a
     # wide pass whose depth is too far off for the zoom the network was trained on), at one more
     # session's cost
-    iterations: int = 1
+    iterations: int = 2
+    # The wide pass finds the target's direction well before it resolves its scale: a small target's
+    # predicted corners collapse towards their centre and PnP puts it 10–30× too far (measured on the
+    # 128² wide pass, models/cube.md). The distance that places the first fovea is therefore clamped to
+    # the operating range, in target diameters; the later passes re-zoom on the fovea's own pose.
+    min_distance_d: float = 1.0
+    max_distance_d: float = 10.0
 
     def __post_init__(self):
         if self.iterations < 1:
             raise ValueError(f"iterations: expected at least 1 fovea pass, found {self.iterations}")
+        if not 0.0 < self.min_distance_d <= self.max_distance_d:
+            raise ValueError(
+                f"min_distance_d, max_distance_d: expected 0 < min <= max, found "
+                f"{self.min_distance_d}, {self.max_distance_d}"
+            )
 
 
 @dataclass
@@ -147,6 +158,13 @@ class Estimator:
         """The virtual camera pointed at a target estimated at ``t_mm`` (sensor frame)."""
         return virtual_camera(t_mm, self.diameter, self.model.input_size, self.fovea_config.fill)
 
+    def placement(self, t_mm: np.ndarray) -> np.ndarray:
+        """Where the first fovea looks: the estimate's direction, its distance clamped to the range."""
+        t = np.asarray(t_mm, np.float64)
+        fc, d = self.fovea_config, self.diameter
+        dist = float(np.linalg.norm(t))
+        return t * (np.clip(dist, fc.min_distance_d * d, fc.max_distance_d * d) / dist)
+
     def fovea_outputs(self, image: np.ndarray, K_sensor: np.ndarray, cam: VirtualCamera):
         """(fovea image, raw network outputs) for a virtual camera."""
         view = cam.view(_bgr(image), np.asarray(K_sensor, dtype=np.float64).reshape(3, 3))
@@ -219,7 +237,7 @@ class Estimator:
         ):
             times.fovea_skipped = "deadline"
             return wide, times
-        close, ft = self.estimate_fovea(image, K_sensor, wide.t, levels)
+        close, ft = self.estimate_fovea(image, K_sensor, self.placement(wide.t), levels)
         for _ in range(self.fovea_config.iterations - 1):
             if not close.ok:
                 break

@@ -129,7 +129,8 @@ def test_fovea_pass_returns_an_exact_sensor_pose_and_beats_the_wide_pass():
         est = estimator_for(model)
         assert est.passes == "both"
         pose, times = est.estimate(frame(), K_SENSOR)
-        assert model.calls == ["wide", "fovea"] and times.pose_from == "fovea"
+        assert model.calls == ["wide"] + ["fovea"] * est.fovea_config.iterations
+        assert times.pose_from == "fovea"
         assert pose.ok, pose.status
         assert times.fovea_session > 0 and times.fovea_warp > 0
         wide, _ = estimator_for(OracleModel(R, t, seed=n)).estimate(frame(), K_SENSOR, passes="wide")
@@ -209,3 +210,19 @@ def test_a_track_prior_places_the_fovea_without_a_wide_pass():
     model.calls.clear()
     pose, times = est.estimate(frame(), K_SENSOR, prior_t_mm=np.array([-1500.0, 1500.0, 1500.0]))
     assert model.calls[:2] == ["fovea", "wide"] and times.placed_by == "wide" and pose.ok
+
+
+def test_the_first_fovea_is_placed_within_the_operating_range():
+    """A collapsed wide pass puts a far target 10–30× too far: the first fovea's distance is clamped."""
+    est = Estimator(OracleModel(np.eye(3), np.array([0.0, 0.0, 1000.0])))
+    d = DIAMETER
+    far = est.placement(np.array([30.0, -40.0, 80.0 * d]))
+    assert np.linalg.norm(far) == pytest.approx(10.0 * d)
+    assert far / np.linalg.norm(far) == pytest.approx(
+        np.array([30.0, -40.0, 80.0 * d]) / np.linalg.norm([30.0, -40.0, 80.0 * d])
+    )
+    near = np.array([0.0, 0.0, 3.0 * d])
+    assert est.placement(near) == pytest.approx(near)
+    assert np.linalg.norm(est.placement(np.array([0.0, 0.0, 0.2 * d]))) == pytest.approx(d)
+    with pytest.raises(ValueError, match="min_distance_d"):
+        FoveaConfig(min_distance_d=5.0, max_distance_d=2.0)
