@@ -154,6 +154,25 @@ def card(
                 f"{tc.get('fovea_centre_jitter')} and {tc.get('fovea_zoom_jitter')}.",
             ]
         passes.append("")
+    tracking = []
+    if fp32.get("tracked"):  # the pose filter over each test sequence in time order (issue 12)
+        tr = fp32["tracked"]
+
+        def num(d, k, fmt):
+            v = d.get(k)
+            return "–" if v is None else format(v, fmt)
+
+        tracking = [
+            f"## Raw vs tracked poses (flightpose.track over each test sequence at {tr.get('rate_hz', 5):g} Hz)",
+            "| poses | ADD-0.1d near | medium | far | all | ADD-0.5d all | jitter ° | jitter mm | NEES mean | gated out |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+            f"| raw | {cells(_row(fp32, 'add_0.1d'))} | {num(_row(fp32, 'add_0.5d'), 'all', '.1f')} | "
+            f"{num(fp32, 'jitter_deg', '.2f')} | {num(fp32, 'jitter_mm', '.1f')} | – | – |",
+            f"| tracked | {cells(_row(tr, 'add_0.1d'))} | {num(_row(tr, 'add_0.5d'), 'all', '.1f')} | "
+            f"{num(tr, 'jitter_deg', '.2f')} | {num(tr, 'jitter_mm', '.1f')} | {num(tr, 'nees_mean', '.1f')} "
+            f"(95 % band {tr.get('nees_band')}) | {tr.get('gated_out')} |",
+            "",
+        ]
     stages = []
     if bench_doc is not None:
         r = bench_doc["results"][0]
@@ -198,6 +217,7 @@ def card(
             *table,
             "",
             *passes,
+            *tracking,
             "## Each level alone vs the fusion (ADD-0.1d; the whole pipeline with fusion restricted to the level)",
             *levels,
             "",
@@ -318,7 +338,14 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for path in (fp32_path, int8_path):
         res = evaluate(
-            path, args.data, "testing", per_level=True, threads=args.threads, progress=True, limit=args.limit
+            path,
+            args.data,
+            "testing",
+            per_level=True,
+            threads=args.threads,
+            progress=True,
+            limit=args.limit,
+            track=path == fp32_path and args.limit is None,  # --limit breaks the sequences apart
         )
         results[path.name] = res
         print(path.name, "\n" + format_table(res))
