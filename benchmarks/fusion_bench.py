@@ -41,8 +41,10 @@ def main() -> None:
             est = fuse(levels, CORNERS, SWISSCUBE_K_INT, REFS, cfg)
             times.append((time.perf_counter() - t0) * 1e3)
             corr.append(est.correspondences)
-        print(f"{name:45s} median {statistics.median(times):.3f} ms  p90 {np.percentile(times, 90):.3f} ms  "
-              f"max {max(times):.3f} ms  ({statistics.median(corr):.0f} correspondences)")
+        print(
+            f"{name:45s} median {statistics.median(times):.3f} ms  p90 {np.percentile(times, 90):.3f} ms  "
+            f"max {max(times):.3f} ms  ({statistics.median(corr):.0f} correspondences)"
+        )
 
 
 if __name__ == "__main__":

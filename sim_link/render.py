@@ -33,6 +33,7 @@ class Lights:
     Irradiances are linear BGR, in units where a white Lambertian face under irradiance 1 facing the
     source has radiance 1 (before exposure).
     """
+
     sun_dir: np.ndarray
     sun_irradiance: np.ndarray
     earth_dir: np.ndarray
@@ -42,35 +43,43 @@ class Lights:
 
 class TargetLayer(NamedTuple):
     """The rendered object inside its crop box (x0, y0, x1, y1), pixels [x0, x1) × [y0, y1)."""
+
     box: tuple[int, int, int, int]
-    color: np.ndarray   # (h, w, 3) float32 linear radiance, premultiplied by coverage
-    alpha: np.ndarray   # (h, w) float32 coverage in [0, 1]
-    mask: np.ndarray    # (h, w) bool, pixel centre covered by the object
+    color: np.ndarray  # (h, w, 3) float32 linear radiance, premultiplied by coverage
+    alpha: np.ndarray  # (h, w) float32 coverage in [0, 1]
+    mask: np.ndarray  # (h, w) bool, pixel centre covered by the object
 
 
 class Raster(NamedTuple):
     """Half-pixel grid of the crop: sample (i, j) sits at pixel coords (x0 + j/2, y0 + i/2)."""
+
     box: tuple[int, int, int, int]
     face_id: np.ndarray  # (2h+1, 2w+1) int32, -1 where empty
-    inv_z: np.ndarray    # (2h+1, 2w+1) float32, 1/z of the nearest surface (0 where empty)
+    inv_z: np.ndarray  # (2h+1, 2w+1) float32, 1/z of the nearest surface (0 where empty)
 
 
 def _empty_raster() -> Raster:
     return Raster((0, 0, 0, 0), np.full((1, 1), -1, np.int32), np.zeros((1, 1), np.float32))
 
 
-def rasterize(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int, height: int,
-              face_normals_cam: np.ndarray | None = None) -> Raster:
+def rasterize(
+    vertices_cam: np.ndarray,
+    faces: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    face_normals_cam: np.ndarray | None = None,
+) -> Raster:
     """Z-buffer the front-facing triangles of a mesh given in camera coordinates (mm)."""
     V = np.asarray(vertices_cam, np.float64)
     z = V[:, 2]
-    tri = V[faces]                                       # (M, 3, 3)
+    tri = V[faces]  # (M, 3, 3)
     ok = (z[faces] > NEAR_MM).all(axis=1)
     if face_normals_cam is None:
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     else:
         n = face_normals_cam
-    ok &= np.einsum("ij,ij->i", n, tri.mean(axis=1)) < 0   # front-facing (towards the camera)
+    ok &= np.einsum("ij,ij->i", n, tri.mean(axis=1)) < 0  # front-facing (towards the camera)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     zs = np.where(z > NEAR_MM, z, 1.0)
     u = fx * V[:, 0] / zs + cx
@@ -112,9 +121,13 @@ def rasterize(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width:
         ja, jb, ia, ib = jlo[k], jhi[k], ilo[k], ihi[k]
         xs, ys = xs_all[ja:jb], ys_all[ia:ib]
         a, b, c = A[k].astype(np.float32), B[k].astype(np.float32), C[k].astype(np.float32)
-        lam = np.minimum(np.minimum((a[0] * xs)[None, :] + (b[0] * ys + c[0])[:, None],
-                                    (a[1] * xs)[None, :] + (b[1] * ys + c[1])[:, None]),
-                         (a[2] * xs)[None, :] + (b[2] * ys + c[2])[:, None])
+        lam = np.minimum(
+            np.minimum(
+                (a[0] * xs)[None, :] + (b[0] * ys + c[0])[:, None],
+                (a[1] * xs)[None, :] + (b[1] * ys + c[1])[:, None],
+            ),
+            (a[2] * xs)[None, :] + (b[2] * ys + c[2])[:, None],
+        )
         iz = (np.float32(Az[k]) * xs)[None, :] + (np.float32(Bz[k]) * ys + np.float32(Cz[k]))[:, None]
         zb = zbuf[ia:ib, ja:jb]
         win = (lam >= 0) & (iz > zb)
@@ -151,8 +164,15 @@ def surface_materials(model: TargetModel, face: np.ndarray, X_model: np.ndarray)
 _NEIGHBOURS = ((0, -1), (0, 1), (-1, 0), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1))
 
 
-def render_target(model: TargetModel, R: np.ndarray, t_mm: np.ndarray, K: np.ndarray, width: int,
-                  height: int, lights: Lights) -> TargetLayer:
+def render_target(
+    model: TargetModel,
+    R: np.ndarray,
+    t_mm: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    lights: Lights,
+) -> TargetLayer:
     """Rasterize and shade the target at pose (R, t) (model → camera, mm) in a width × height image.
 
     Each pixel is shaded once, at its centre sample (or, on the silhouette, at a covered neighbour
@@ -175,10 +195,10 @@ def render_target(model: TargetModel, R: np.ndarray, t_mm: np.ndarray, K: np.nda
     mask = covered[1::2, 1::2]
     # Representative sample per pixel (flat index into the half-pixel grid), -1 where none.
     gw = fid.shape[1]
-    ci, cj = np.mgrid[1:2 * h:2, 1:2 * w:2]
+    ci, cj = np.mgrid[1 : 2 * h : 2, 1 : 2 * w : 2]
     rep = np.where(mask, ci * gw + cj, -1)
     for di, dj in _NEIGHBOURS:
-        todo = (rep < 0) & covered[1 + di::2, 1 + dj::2][:h, :w]
+        todo = (rep < 0) & covered[1 + di :: 2, 1 + dj :: 2][:h, :w]
         rep[todo] = ((ci + di) * gw + cj + dj)[todo]
     pix = np.flatnonzero(rep >= 0)
     idx = rep.ravel()[pix]
@@ -201,8 +221,11 @@ def render_target(model: TargetModel, R: np.ndarray, t_mm: np.ndarray, K: np.nda
     nf = normals_cam.astype(np.float32)
     ndl_f = np.maximum(nf @ Ls, 0.0)
     E_earth = np.asarray(lights.earth_irradiance, np.float32)
-    irr_f = (ndl_f[:, None] * E_sun + np.maximum(nf @ Le, 0.0)[:, None] * E_earth
-             + np.asarray(lights.ambient, np.float32))
+    irr_f = (
+        ndl_f[:, None] * E_sun
+        + np.maximum(nf @ Le, 0.0)[:, None] * E_earth
+        + np.asarray(lights.ambient, np.float32)
+    )
     # Per pixel: Blinn-Phong, normalised by (s + 8) / 8π so that shiny surfaces give small bright glints.
     half = Ls - X / np.linalg.norm(X, axis=1, keepdims=True)
     half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-6)

@@ -43,15 +43,16 @@ SUN_IRRADIANCE_BGR = np.array([0.93, 0.97, 1.0], np.float32)
 @dataclass(frozen=True)
 class SceneConfig:
     """Camera, depth range and world statistics. Defaults reproduce SwissCube's set-up."""
+
     width: int = 1024
     height: int = 1024
     diagonal_fov_deg: float = 100.0
-    diameter_mm: float = 178.4829          # body diagonal; build_swisscube().diameter
+    diameter_mm: float = 178.4829  # body diagonal; build_swisscube().diameter
     depth_range_d: tuple[float, float] = (1.0, 10.0)
     p_earth_in_view: float = 0.5
     p_truncated_sequence: float = 0.15
     altitude_km: tuple[float, float] = (400.0, 800.0)
-    rotation_rate_deg: tuple[float, float] = (0.5, 3.0)      # per frame
+    rotation_rate_deg: tuple[float, float] = (0.5, 3.0)  # per frame
     depth_phase_rate: tuple[float, float] = (0.0015, 0.006)  # of the depth period per frame
     n_stars: int = 2500
 
@@ -66,13 +67,14 @@ class SceneConfig:
 
 class FrameState(NamedTuple):
     """Everything needed to render one frame, deterministically."""
-    R: np.ndarray                 # (3, 3) model → camera
-    t_mm: np.ndarray              # (3,)
+
+    R: np.ndarray  # (3, 3) model → camera
+    t_mm: np.ndarray  # (3,)
     earth_center_cam_km: np.ndarray
-    earth_rotation: np.ndarray    # (3, 3) camera → Earth-fixed, for the texture
-    sun_dir_cam: np.ndarray       # unit, towards the Sun
-    stars_cam: np.ndarray         # (N, 3) unit directions
-    star_flux: np.ndarray         # (N,)
+    earth_rotation: np.ndarray  # (3, 3) camera → Earth-fixed, for the texture
+    sun_dir_cam: np.ndarray  # unit, towards the Sun
+    stars_cam: np.ndarray  # (N, 3) unit directions
+    star_flux: np.ndarray  # (N,)
     exposure: float
     blur_sigma_px: float
     read_noise: float
@@ -81,8 +83,8 @@ class FrameState(NamedTuple):
 
 
 class RenderedFrame(NamedTuple):
-    image: np.ndarray   # (H, W, 3) uint8 BGR
-    mask: np.ndarray    # (H, W) bool visible mask
+    image: np.ndarray  # (H, W, 3) uint8 BGR
+    mask: np.ndarray  # (H, W) bool visible mask
     R: np.ndarray
     t_mm: np.ndarray
     K: np.ndarray
@@ -113,7 +115,7 @@ def _direction_at_angle(rng: np.random.Generator, angle: float) -> np.ndarray:
 
 def in_earth_shadow(earth_center_km: np.ndarray, sun_dir: np.ndarray) -> bool:
     """Cylindrical shadow test for a point at the origin (the target, metres from the camera)."""
-    c = -np.asarray(earth_center_km, float)       # the target relative to the Earth's centre
+    c = -np.asarray(earth_center_km, float)  # the target relative to the Earth's centre
     along = float(c @ sun_dir)
     return along < 0 and float(np.linalg.norm(c - along * sun_dir)) < EARTH_RADIUS_KM
 
@@ -157,7 +159,7 @@ class SceneSampler:
 def _sample_world(rng: np.random.Generator, cfg: SceneConfig, earth_in_view: bool):
     alt = rng.uniform(*cfg.altitude_km)
     dist = EARTH_RADIUS_KM + alt
-    rho = math.asin(EARTH_RADIUS_KM / dist)                # angular radius of the Earth
+    rho = math.asin(EARTH_RADIUS_KM / dist)  # angular radius of the Earth
     half_fov = math.radians(cfg.diagonal_fov_deg) / 2
     if earth_in_view:
         angle = rng.uniform(max(0.0, rho - math.radians(35)), rho + half_fov - math.radians(4))
@@ -175,13 +177,26 @@ def _sample_world(rng: np.random.Generator, cfg: SceneConfig, earth_in_view: boo
     stars = rng.standard_normal((cfg.n_stars, 3))
     stars /= np.linalg.norm(stars, axis=1, keepdims=True)
     flux = 10 ** (-0.4 * rng.uniform(0, 6.5, cfg.n_stars)) * 0.35
-    return dict(dist=dist, earth_dir=earth_dir, sun=sun, orbit_axis=orbit_axis, stars=stars, flux=flux,
-                earth_rot0=random_rotation(rng))
+    return dict(
+        dist=dist,
+        earth_dir=earth_dir,
+        sun=sun,
+        orbit_axis=orbit_axis,
+        stars=stars,
+        flux=flux,
+        earth_rot0=random_rotation(rng),
+    )
 
 
-def sample_sequence(rng: np.random.Generator, n_frames: int, cfg: SceneConfig = SceneConfig(),
-                    depth_path=None, center_path=None, earth_in_view: bool | None = None,
-                    depth_phase: float | None = None) -> list[FrameState]:
+def sample_sequence(
+    rng: np.random.Generator,
+    n_frames: int,
+    cfg: SceneConfig = SceneConfig(),
+    depth_path=None,
+    center_path=None,
+    earth_in_view: bool | None = None,
+    depth_phase: float | None = None,
+) -> list[FrameState]:
     """One sequence of smooth relative motion (see the module docstring for the distributions).
 
     ``depth_path(i) -> mm`` and ``center_path(i) -> (u, v)`` script the motion instead (approaches);
@@ -218,10 +233,10 @@ def sample_sequence(rng: np.random.Generator, n_frames: int, cfg: SceneConfig = 
     frames: list[FrameState] = []
     k = 0
     while len(frames) < n_frames:
-        if k > 4 * n_frames:   # an orbit arc spent in eclipse: start a fresh world, same motion
+        if k > 4 * n_frames:  # an orbit arc spent in eclipse: start a fresh world, same motion
             world = _sample_world(rng, cfg, earth_in_view)
             k = 0
-        Rc = _rotation_about(cam_axis, cam_rate * k)                    # camera → world
+        Rc = _rotation_about(cam_axis, cam_rate * k)  # camera → world
         Ro = _rotation_about(world["orbit_axis"], orbit_rate * k)
         earth_cam = Rc.T @ (Ro @ world["earth_dir"]) * world["dist"]
         sun_cam = Rc.T @ world["sun"]
@@ -245,12 +260,22 @@ def sample_sequence(rng: np.random.Generator, n_frames: int, cfg: SceneConfig = 
         t = z * np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0])
         R = _rotation_about(w_axis, w_rate * i) @ R0
         flicker = 2.0 ** (0.05 * math.sin(0.3 * i))
-        frames.append(FrameState(
-            R=R, t_mm=t, earth_center_cam_km=earth_cam,
-            earth_rotation=world["earth_rot0"] @ _rotation_about(earth_spin_axis, 0.0005 * k) @ Ro.T @ Rc,
-            sun_dir_cam=sun_cam, stars_cam=world["stars"] @ Rc, star_flux=world["flux"],
-            exposure=exposure * flicker, blur_sigma_px=blur, read_noise=read, shot_noise=shot,
-            noise_offset=(int(rng.integers(0, 64)), int(rng.integers(0, 64)))))
+        frames.append(
+            FrameState(
+                R=R,
+                t_mm=t,
+                earth_center_cam_km=earth_cam,
+                earth_rotation=world["earth_rot0"] @ _rotation_about(earth_spin_axis, 0.0005 * k) @ Ro.T @ Rc,
+                sun_dir_cam=sun_cam,
+                stars_cam=world["stars"] @ Rc,
+                star_flux=world["flux"],
+                exposure=exposure * flicker,
+                blur_sigma_px=blur,
+                read_noise=read,
+                shot_noise=shot,
+                noise_offset=(int(rng.integers(0, 64)), int(rng.integers(0, 64))),
+            )
+        )
         k += 1
     return frames
 
@@ -264,10 +289,13 @@ def approach_sequence(n_frames: int, seed: int = 0, config: SceneConfig = SceneC
     cx, cy = config.width / 2, config.height / 2
     amp = 0.12 * min(config.width, config.height)
     return sample_sequence(
-        rng, n_frames, config,
+        rng,
+        n_frames,
+        config,
         depth_path=lambda i: z_far + (z_near - z_far) * i / n,
         center_path=lambda i: (cx + amp * math.sin(0.05 * i), cy + 0.6 * amp * math.cos(0.037 * i)),
-        earth_in_view=True)
+        earth_in_view=True,
+    )
 
 
 # ------------------------------------------------------------------------------------------ backdrop
@@ -278,7 +306,7 @@ def _fractal_noise(rng: np.random.Generator, shape: tuple[int, int], octaves: in
     out = np.zeros(shape, np.float32)
     amp, total = 1.0, 0.0
     for o in range(octaves):
-        gh, gw = base * 2 ** o, 2 * base * 2 ** o
+        gh, gw = base * 2**o, 2 * base * 2**o
         g = rng.random((gh, gw)).astype(np.float32)
         g = np.concatenate([g, g[:, :1]], axis=1)  # wrap in longitude
         out += amp * cv2.resize(g, (w + w // gw, h), interpolation=cv2.INTER_CUBIC)[:, :w]
@@ -337,18 +365,19 @@ def backdrop_step(width: int, height: int) -> int:
 def render_backdrop(state: FrameState, K: np.ndarray, width: int, height: int) -> np.ndarray:
     """Earth (texture, clouds, terminator, atmosphere rim), Sun glare and stars: (H, W, 3) float32."""
     step = backdrop_step(width, height)
-    rays = _rays_cached(width, height, tuple(np.asarray(K, float).ravel()), step)   # (3, h, w)
+    rays = _rays_cached(width, height, tuple(np.asarray(K, float).ravel()), step)  # (3, h, w)
     hs, ws = rays.shape[1:]
     E = np.asarray(state.earth_center_cam_km, np.float64)
     sun = np.asarray(state.sun_dir_cam, np.float64)
     img = np.zeros((hs, ws, 3), np.float32)
     dist = float(np.linalg.norm(E))
     rho = math.asin(EARTH_RADIUS_KM / dist)
-    half_diag = math.atan(math.hypot(max(K[0, 2], width - K[0, 2]) / K[0, 0],
-                                     max(K[1, 2], height - K[1, 2]) / K[1, 1]))
+    half_diag = math.atan(
+        math.hypot(max(K[0, 2], width - K[0, 2]) / K[0, 0], max(K[1, 2], height - K[1, 2]) / K[1, 1])
+    )
     # Earth disk + 2° of atmosphere: only if it can reach the image.
     if math.acos(float(E[2]) / dist) < rho + half_diag + math.radians(2):
-        b = _dot(rays, E)                                # distance along the ray to the closest point
+        b = _dot(rays, E)  # distance along the ray to the closest point
         closest2 = np.maximum(np.float32(dist * dist) - b * b, np.float32(1.0))
         closest = np.sqrt(closest2)
         # Atmosphere: glow by the altitude of the ray's closest approach, lit by the Sun there.
@@ -360,7 +389,7 @@ def render_backdrop(state: FrameState, K: np.ndarray, width: int, height: int) -
         if hit.any():
             ii = np.flatnonzero(hit)
             rr = rays.reshape(3, -1)[:, ii].T
-            tt = b.ravel()[ii] - np.sqrt(np.float32(EARTH_RADIUS_KM ** 2) - closest2.ravel()[ii])
+            tt = b.ravel()[ii] - np.sqrt(np.float32(EARTH_RADIUS_KM**2) - closest2.ravel()[ii])
             n = (rr * tt[:, None] - E.astype(np.float32)) / np.float32(EARTH_RADIUS_KM)
             mu = n @ sun.astype(np.float32)
             lit = np.clip((mu + 0.03) / 0.25, 0, 1) * np.clip(mu, 0.0, 1.0) ** 0.8
@@ -373,12 +402,18 @@ def render_backdrop(state: FrameState, K: np.ndarray, width: int, height: int) -
             map_y = np.full(hs * ws, -1.0, np.float32)
             map_x[ii] = (lon / (2 * np.pi) + 0.5) * tw - 0.5
             map_y[ii] = np.clip((0.5 - lat / np.pi) * th - 0.5, 0, th - 1)
-            albedo = cv2.remap(tex, map_x.reshape(hs, ws), map_y.reshape(hs, ws), cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[ii]
+            albedo = cv2.remap(
+                tex,
+                map_x.reshape(hs, ws),
+                map_y.reshape(hs, ws),
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_WRAP,
+            ).reshape(-1, 3)[ii]
             grazing = 1.0 - np.clip(-(rr * n).sum(1), 0, 1)
-            haze = (0.03 + 0.5 * grazing ** 4) * np.clip(mu + 0.15, 0, 1)
-            surface = (albedo * (lit * SUN_IRRADIANCE_BGR[0])[:, None]
-                       + haze[:, None] * np.array([0.45, 0.3, 0.16], np.float32))
+            haze = (0.03 + 0.5 * grazing**4) * np.clip(mu + 0.15, 0, 1)
+            surface = albedo * (lit * SUN_IRRADIANCE_BGR[0])[:, None] + haze[:, None] * np.array(
+                [0.45, 0.3, 0.16], np.float32
+            )
             flat = img.reshape(-1, 3)
             flat[ii] = surface + flat[ii] * 0.3
     # Sun glare (the disk itself saturates; the glare falls off as a power law).
@@ -398,7 +433,7 @@ def _add_stars(img: np.ndarray, state: FrameState, K: np.ndarray, E: np.ndarray,
     front = S[:, 2] > 0.2
     S, flux = S[front], state.star_flux[front]
     b = S @ E
-    behind_earth = (b > 0) & (dist * dist - b * b < EARTH_RADIUS_KM ** 2 + 2.0 * EARTH_RADIUS_KM * 100)
+    behind_earth = (b > 0) & (dist * dist - b * b < EARTH_RADIUS_KM**2 + 2.0 * EARTH_RADIUS_KM * 100)
     S, flux = S[~behind_earth], flux[~behind_earth]
     u = K[0, 0] * S[:, 0] / S[:, 2] + K[0, 2] - 0.5
     v = K[1, 1] * S[:, 1] / S[:, 2] + K[1, 2] - 0.5
@@ -408,8 +443,12 @@ def _add_stars(img: np.ndarray, state: FrameState, K: np.ndarray, E: np.ndarray,
     fu, fv = (u - iu).astype(np.float32), (v - iv).astype(np.float32)
     flat = img.reshape(-1, 3)
     tint = np.array([1.0, 0.95, 0.9], np.float32)
-    for du, dv, wgt in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)),
-                        (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
+    for du, dv, wgt in (
+        (0, 0, (1 - fu) * (1 - fv)),
+        (1, 0, fu * (1 - fv)),
+        (0, 1, (1 - fu) * fv),
+        (1, 1, fu * fv),
+    ):
         np.add.at(flat, (iv + dv) * w + iu + du, (wgt * flux)[:, None] * tint)
 
 
@@ -423,8 +462,9 @@ def _noise_bank(height: int, width: int) -> np.ndarray:
     return rng.standard_normal((height + 64, width + 64, 3), dtype=np.float32)
 
 
-def apply_sensor(radiance: np.ndarray, state: FrameState,
-                 blur_box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+def apply_sensor(
+    radiance: np.ndarray, state: FrameState, blur_box: tuple[int, int, int, int] | None = None
+) -> np.ndarray:
     """Exposure, blur, shot + read noise, clipping and a gamma-2 tone curve: float32 radiance → uint8 BGR.
 
     The backdrop is already smooth (rendered at half resolution), so the optics blur is applied to
@@ -444,7 +484,7 @@ def apply_sensor(radiance: np.ndarray, state: FrameState,
                 s[y0:y1, x0:x1] = cv2.GaussianBlur(s[y0:y1, x0:x1], (0, 0), state.blur_sigma_px)
     sigma = cv2.sqrt(cv2.addWeighted(s, float(state.shot_noise), s, 0.0, float(state.read_noise) ** 2))
     oy, ox = state.noise_offset
-    s = cv2.add(s, cv2.multiply(sigma, _noise_bank(h, w)[oy:oy + h, ox:ox + w]))
+    s = cv2.add(s, cv2.multiply(sigma, _noise_bank(h, w)[oy : oy + h, ox : ox + w]))
     s = cv2.sqrt(cv2.max(s, 0.0))
     return cv2.convertScaleAbs(s, alpha=255.0)
 
@@ -452,8 +492,9 @@ def apply_sensor(radiance: np.ndarray, state: FrameState,
 # ------------------------------------------------------------------------------------------- a frame
 
 
-def render_frame(state: FrameState, config: SceneConfig = SceneConfig(),
-                 model: TargetModel | None = None) -> RenderedFrame:
+def render_frame(
+    state: FrameState, config: SceneConfig = SceneConfig(), model: TargetModel | None = None
+) -> RenderedFrame:
     """Render one frame: ``(bgr_image, visib_mask, R, t_mm, K)``."""
     model = model or build_swisscube()
     K = config.K
@@ -461,10 +502,13 @@ def render_frame(state: FrameState, config: SceneConfig = SceneConfig(),
     radiance = render_backdrop(state, K, w, h)
     earth_dir = np.asarray(state.earth_center_cam_km, float)
     earth_dir = earth_dir / np.linalg.norm(earth_dir)
-    lights = Lights(sun_dir=np.asarray(state.sun_dir_cam, float), sun_irradiance=SUN_IRRADIANCE_BGR,
-                    earth_dir=earth_dir,
-                    earth_irradiance=earthshine(state.earth_center_cam_km, state.sun_dir_cam),
-                    ambient=np.full(3, 0.004, np.float32))
+    lights = Lights(
+        sun_dir=np.asarray(state.sun_dir_cam, float),
+        sun_irradiance=SUN_IRRADIANCE_BGR,
+        earth_dir=earth_dir,
+        earth_irradiance=earthshine(state.earth_center_cam_km, state.sun_dir_cam),
+        ambient=np.full(3, 0.004, np.float32),
+    )
     layer = render_target(model, state.R, state.t_mm, K, w, h, lights)
     x0, y0, x1, y1 = layer.box
     mask = np.zeros((h, w), bool)

@@ -65,9 +65,14 @@ def gt_info(mask: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> di
     by0, by1 = int(np.ceil(v.min() - 0.5)), int(np.floor(v.max() - 0.5))
     ys, xs = np.nonzero(mask)
     n = int(len(xs))
-    return {"bbox_obj": [bx0, by0, bx1 - bx0 + 1, by1 - by0 + 1], "bbox_visib": _bbox_xywh(xs, ys),
-            "px_count_all": n, "px_count_valid": n, "px_count_visib": n,
-            "visib_fract": 1.0 if n > 0 else 0.0}
+    return {
+        "bbox_obj": [bx0, by0, bx1 - bx0 + 1, by1 - by0 + 1],
+        "bbox_visib": _bbox_xywh(xs, ys),
+        "px_count_all": n,
+        "px_count_valid": n,
+        "px_count_visib": n,
+        "visib_fract": 1.0 if n > 0 else 0.0,
+    }
 
 
 def sequence_dir(out: Path, split: str, index: int) -> Path:
@@ -94,8 +99,13 @@ def render_sequence(out_dir: str, split: str, index: int, frames: int, size: int
             raise RuntimeError(f"{scene}: OpenCV could not encode frame {i}")
         write_atomic(scene / "rgb" / f"{i:06d}.jpg", jpg.tobytes())
         write_atomic(scene / "mask_visib" / f"{i:06d}_000000.png", png.tobytes())
-        scene_gt[str(i)] = [{"cam_R_m2c": [float(x) for x in R.ravel()],
-                             "cam_t_m2c": [float(x) for x in t.ravel()], "obj_id": OBJ_ID}]
+        scene_gt[str(i)] = [
+            {
+                "cam_R_m2c": [float(x) for x in R.ravel()],
+                "cam_t_m2c": [float(x) for x in t.ravel()],
+                "obj_id": OBJ_ID,
+            }
+        ]
         scene_camera[str(i)] = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": 1.0}
         scene_info[str(i)] = [gt_info(mask, R, t, K)]
     write_atomic(scene / "scene_gt.json", _json_bytes(scene_gt))
@@ -120,13 +130,23 @@ def _check_config(out: Path, config: dict) -> None:
         if found != config:
             raise SynthConfigError(
                 f"{path}: this folder holds a set made with {found}; expected {config}. "
-                "Use another --out, or the same --seed/--frames/--size to resume.")
+                "Use another --out, or the same --seed/--frames/--size to resume."
+            )
     else:
         write_atomic(path, _json_bytes(config))
 
 
-def generate(out_dir, train_scenes: int, test_scenes: int, frames: int = 100, size: int = 1024, seed: int = 0,
-             workers: int = 1, val_scenes: int = 0, progress: bool = True) -> dict:
+def generate(
+    out_dir,
+    train_scenes: int,
+    test_scenes: int,
+    frames: int = 100,
+    size: int = 1024,
+    seed: int = 0,
+    workers: int = 1,
+    val_scenes: int = 0,
+    progress: bool = True,
+) -> dict:
     """Write (or complete) a BOP tree under out_dir.
 
     Returns {"rendered": sequences rendered now, "skipped": already complete, "frames": in the set}.
@@ -134,20 +154,33 @@ def generate(out_dir, train_scenes: int, test_scenes: int, frames: int = 100, si
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
     if min(counts.values()) < 0 or frames < 1 or size < 16:
-        raise ValueError("expected scene counts >= 0, frames >= 1, size >= 16; "
-                         f"found {counts}, frames {frames}, size {size}")
+        raise ValueError(
+            "expected scene counts >= 0, frames >= 1, size >= 16; "
+            f"found {counts}, frames {frames}, size {size}"
+        )
     out.mkdir(parents=True, exist_ok=True)
-    _check_config(out, {"format_version": FORMAT_VERSION, "seed": int(seed), "frames": int(frames),
-                        "size": int(size)})
+    _check_config(
+        out, {"format_version": FORMAT_VERSION, "seed": int(seed), "frames": int(frames), "size": int(size)}
+    )
     write_models(out)
-    tasks = [(str(out), split, i, int(frames), int(size), int(seed))
-             for split in SPLITS for i in range(counts[split]) if not _marker(out, split, i).is_file()]
+    tasks = [
+        (str(out), split, i, int(frames), int(size), int(seed))
+        for split in SPLITS
+        for i in range(counts[split])
+        if not _marker(out, split, i).is_file()
+    ]
     total = sum(counts.values())
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=total * frames, initial=(total - len(tasks)) * frames, unit="frame", desc="synth",
-                   dynamic_ncols=True)
+
+        bar = tqdm(
+            total=total * frames,
+            initial=(total - len(tasks)) * frames,
+            unit="frame",
+            desc="synth",
+            dynamic_ncols=True,
+        )
     try:
         if workers <= 1 or len(tasks) <= 1:
             threads = cv2.getNumThreads()
@@ -169,8 +202,9 @@ def generate(out_dir, train_scenes: int, test_scenes: int, frames: int = 100, si
         if bar is not None:
             bar.close()
     for split in SPLITS:
-        lines = [f"{split}/seq_{i:06d}/000000/rgb/{k:06d}.jpg"
-                 for i in range(counts[split]) for k in range(frames)]
+        lines = [
+            f"{split}/seq_{i:06d}/000000/rgb/{k:06d}.jpg" for i in range(counts[split]) for k in range(frames)
+        ]
         write_atomic(out / f"{split}.txt", ("\n".join(lines) + "\n" if lines else "").encode())
     return {"rendered": len(tasks), "skipped": total - len(tasks), "frames": total * frames}
 
@@ -187,13 +221,14 @@ def write_preview(path, seed: int = 0, size: int = 1024, tile: int = 256, n: int
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x9E7, k]))
         state = sample_sequence(rng, 1, cfg, depth_path=lambda i, z=z: z, earth_in_view=bool(k % 2 == 0))[0]
         image = cv2.resize(render_frame(state, cfg).image, (tile, tile), interpolation=cv2.INTER_AREA)
-        cv2.putText(image, f"{z / d:.1f} d", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            image, f"{z / d:.1f} d", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
+        )
         tiles.append(image)
     cols = int(np.ceil(np.sqrt(n)))
     while len(tiles) % cols:
         tiles.append(np.zeros_like(tiles[0]))
-    sheet = np.vstack([np.hstack(tiles[r * cols:(r + 1) * cols]) for r in range(len(tiles) // cols)])
+    sheet = np.vstack([np.hstack(tiles[r * cols : (r + 1) * cols]) for r in range(len(tiles) // cols)])
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), sheet):
@@ -220,14 +255,24 @@ def bench(frames: int = 60, size: int = 1024, seed: int = 0, repeats: int = 3) -
             times.append(time.perf_counter() - t0)
         per_frame.append(min(times))
     ms = np.array(per_frame) * 1e3
-    return {"size": size, "frames": frames, "median_ms": float(np.median(ms)), "mean_ms": float(ms.mean()),
-            "p90_ms": float(np.percentile(ms, 90)), "frames_per_s": float(1e3 / ms.mean())}
+    return {
+        "size": size,
+        "frames": frames,
+        "median_ms": float(np.median(ms)),
+        "mean_ms": float(ms.mean()),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "frames_per_s": float(1e3 / ms.mean()),
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flightpose synth", description=(
-        "Render a SwissCube-like wide-depth-range dataset (1 d to 10 d) in the BOP layout. "
-        "Deterministic for a seed; rerun the same command to resume an interrupted run."))
+    p = argparse.ArgumentParser(
+        prog="flightpose synth",
+        description=(
+            "Render a SwissCube-like wide-depth-range dataset (1 d to 10 d) in the BOP layout. "
+            "Deterministic for a seed; rerun the same command to resume an interrupted run."
+        ),
+    )
     p.add_argument("--out", type=Path, help="dataset root to write (created; resumed if it exists)")
     p.add_argument("--train-scenes", type=int, default=0, help="training sequences")
     p.add_argument("--val-scenes", type=int, default=0, help="validation sequences")
@@ -246,23 +291,34 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.bench:
         r = bench(args.bench, args.size, args.seed)
-        print(f"flightpose synth: render {r['size']}x{r['size']}, 1 core, {r['frames']} frames over 1-10 d: "
-              f"median {r['median_ms']:.1f} ms, mean {r['mean_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "
-              f"{r['frames_per_s']:.1f} frames/s")
+        print(
+            f"flightpose synth: render {r['size']}x{r['size']}, 1 core, {r['frames']} frames over 1-10 d: "
+            f"median {r['median_ms']:.1f} ms, mean {r['mean_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "
+            f"{r['frames_per_s']:.1f} frames/s"
+        )
         return 0
     if args.out is None and args.preview is None:
         build_parser().error("give --out DIR (a dataset), --preview PNG (a contact sheet), or both")
     if args.out is not None:
         try:
-            summary = generate(args.out, args.train_scenes, args.test_scenes, frames=args.frames,
-                               size=args.size,
-                               seed=args.seed, workers=args.workers, val_scenes=args.val_scenes,
-                               progress=not args.no_progress)
+            summary = generate(
+                args.out,
+                args.train_scenes,
+                args.test_scenes,
+                frames=args.frames,
+                size=args.size,
+                seed=args.seed,
+                workers=args.workers,
+                val_scenes=args.val_scenes,
+                progress=not args.no_progress,
+            )
         except SynthConfigError as exc:
             print(f"flightpose synth: {exc}", file=sys.stderr)
             return 2
-        print(f"flightpose synth: {args.out}: {summary['frames']} frames "
-              f"({summary['rendered']} sequences rendered, {summary['skipped']} already complete)")
+        print(
+            f"flightpose synth: {args.out}: {summary['frames']} frames "
+            f"({summary['rendered']} sequences rendered, {summary['skipped']} already complete)"
+        )
     if args.preview is not None:
         sheet = write_preview(args.preview, seed=args.seed, size=args.size)
         print(f"flightpose synth: contact sheet {sheet}")

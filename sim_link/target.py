@@ -36,6 +36,7 @@ PLY_SUBDIVISIONS = 4
 @dataclass(frozen=True)
 class Material:
     """Lambert + Blinn-Phong parameters. albedo is linear BGR in [0, 1]."""
+
     name: str
     albedo: tuple[float, float, float]
     specular: float
@@ -43,18 +44,18 @@ class Material:
 
 
 MATERIALS: tuple[Material, ...] = (
-    Material("aluminium_frame", (0.52, 0.53, 0.55), 0.45, 40.0),     # 0 bare rails
-    Material("solar_cell", (0.16, 0.05, 0.03), 0.85, 180.0),         # 1 cover glass over GaAs
-    Material("busbar", (0.60, 0.62, 0.65), 0.6, 60.0),               # 2 silver cell contacts
-    Material("pcb", (0.06, 0.12, 0.05), 0.15, 20.0),                 # 3 green solder mask
-    Material("marking_yellow", (0.05, 0.70, 0.85), 0.10, 10.0),      # 4
-    Material("marking_white", (0.85, 0.85, 0.85), 0.10, 10.0),       # 5
-    Material("marking_red", (0.06, 0.08, 0.75), 0.10, 10.0),         # 6
-    Material("kapton_gold", (0.05, 0.35, 0.70), 0.70, 50.0),         # 7 kapton / gold foil
-    Material("tape_antenna", (0.62, 0.62, 0.60), 0.55, 70.0),        # 8 steel measuring tape
-    Material("lens_glass", (0.03, 0.02, 0.02), 1.00, 400.0),         # 9 payload optics
-    Material("anodised_black", (0.04, 0.04, 0.04), 0.30, 30.0),      # 10 lens barrel
-    Material("connector_gold", (0.10, 0.45, 0.75), 0.80, 80.0),      # 11
+    Material("aluminium_frame", (0.52, 0.53, 0.55), 0.45, 40.0),  # 0 bare rails
+    Material("solar_cell", (0.16, 0.05, 0.03), 0.85, 180.0),  # 1 cover glass over GaAs
+    Material("busbar", (0.60, 0.62, 0.65), 0.6, 60.0),  # 2 silver cell contacts
+    Material("pcb", (0.06, 0.12, 0.05), 0.15, 20.0),  # 3 green solder mask
+    Material("marking_yellow", (0.05, 0.70, 0.85), 0.10, 10.0),  # 4
+    Material("marking_white", (0.85, 0.85, 0.85), 0.10, 10.0),  # 5
+    Material("marking_red", (0.06, 0.08, 0.75), 0.10, 10.0),  # 6
+    Material("kapton_gold", (0.05, 0.35, 0.70), 0.70, 50.0),  # 7 kapton / gold foil
+    Material("tape_antenna", (0.62, 0.62, 0.60), 0.55, 70.0),  # 8 steel measuring tape
+    Material("lens_glass", (0.03, 0.02, 0.02), 1.00, 400.0),  # 9 payload optics
+    Material("anodised_black", (0.04, 0.04, 0.04), 0.30, 30.0),  # 10 lens barrel
+    Material("connector_gold", (0.10, 0.45, 0.75), 0.80, 80.0),  # 11
 )
 _M = {m.name: i for i, m in enumerate(MATERIALS)}
 
@@ -62,24 +63,26 @@ _M = {m.name: i for i, m in enumerate(MATERIALS)}
 @dataclass(frozen=True)
 class Panel:
     """A body face: axis-aligned plane ``X[axis] = sign·half`` with a material map over (a, b)."""
+
     axis: int
     sign: float
     a_axis: int
     b_axis: int
-    origin: tuple[float, float]     # model coords (a, b) of texel (0, 0)
+    origin: tuple[float, float]  # model coords (a, b) of texel (0, 0)
     material_map: np.ndarray = field(repr=False)  # (rows along b, cols along a) uint8 material index
 
 
 @dataclass(frozen=True)
 class TargetModel:
     """A triangle mesh (mm) with, per triangle, a material index or a panel index (>= 0 wins)."""
-    vertices: np.ndarray          # (N, 3) float64
-    faces: np.ndarray             # (M, 3) int64, counter-clockwise seen from outside
-    face_material: np.ndarray     # (M,) int, index into MATERIALS (used where face_panel < 0)
-    face_panel: np.ndarray        # (M,) int, index into panels or -1
+
+    vertices: np.ndarray  # (N, 3) float64
+    faces: np.ndarray  # (M, 3) int64, counter-clockwise seen from outside
+    face_material: np.ndarray  # (M,) int, index into MATERIALS (used where face_panel < 0)
+    face_panel: np.ndarray  # (M,) int, index into panels or -1
     panels: tuple[Panel, ...]
     materials: tuple[Material, ...]
-    diameter: float               # body diagonal (mm), the d of the paper
+    diameter: float  # body diagonal (mm), the d of the paper
 
     @property
     def face_normals(self) -> np.ndarray:
@@ -111,8 +114,12 @@ class _MeshBuilder:
         self._n += len(vertices)
 
     def build(self):
-        return (np.concatenate(self.vertices), np.concatenate(self.faces),
-                np.concatenate(self.material), np.concatenate(self.panel))
+        return (
+            np.concatenate(self.vertices),
+            np.concatenate(self.faces),
+            np.concatenate(self.material),
+            np.concatenate(self.panel),
+        )
 
 
 def _grid_face(axis: int, sign: float, half: np.ndarray, n: int):
@@ -138,8 +145,17 @@ def _grid_face(axis: int, sign: float, half: np.ndarray, n: int):
 def box(center, size) -> tuple[np.ndarray, np.ndarray]:
     """A closed box: 8 vertices, 12 outward counter-clockwise triangles."""
     c, h = np.asarray(center, float), np.asarray(size, float) / 2
-    v = np.array([[(-1) ** (1 - (i >> 2 & 1)), (-1) ** (1 - (i >> 1 & 1)), (-1) ** (1 - (i & 1))]
-                  for i in range(8)], float) * h + c
+    v = (
+        np.array(
+            [
+                [(-1) ** (1 - (i >> 2 & 1)), (-1) ** (1 - (i >> 1 & 1)), (-1) ** (1 - (i & 1))]
+                for i in range(8)
+            ],
+            float,
+        )
+        * h
+        + c
+    )
     # vertex i = 4 bx + 2 by + bz
     quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
     f = []
@@ -172,8 +188,8 @@ def _panel_maps(half: np.ndarray) -> tuple[Panel, ...]:
             a, b = [i for i in range(3) if i != axis]
             wa, wb = 2 * half[a], 2 * half[b]
             cols, rows = int(math.ceil(wa / PANEL_TEXEL_MM)), int(math.ceil(wb / PANEL_TEXEL_MM))
-            xa = -half[a] + (np.arange(cols) + 0.5) * PANEL_TEXEL_MM   # model coord per column
-            xb = -half[b] + (np.arange(rows) + 0.5) * PANEL_TEXEL_MM   # per row
+            xa = -half[a] + (np.arange(cols) + 0.5) * PANEL_TEXEL_MM  # model coord per column
+            xb = -half[b] + (np.arange(rows) + 0.5) * PANEL_TEXEL_MM  # per row
             A, B = np.meshgrid(xa, xb)
             m = np.full((rows, cols), _M["pcb"], np.uint8)
             rail = 5.5
@@ -191,21 +207,22 @@ def _panel_maps(half: np.ndarray) -> tuple[Panel, ...]:
             m[edge] = _M["aluminium_frame"]
             # Distinct markings: each face is recognisable and none is mirror-symmetric.
             key = (axis, sign)
-            if key == (0, 1.0):      # +X: yellow square, upper left, and a small white dot
+            if key == (0, 1.0):  # +X: yellow square, upper left, and a small white dot
                 m[(np.abs(A + 25) < 8) & (np.abs(B - 44) < 6)] = _M["marking_yellow"]
                 m[(A - 30) ** 2 + (B + 46) ** 2 < 16] = _M["marking_white"]
-            elif key == (0, -1.0):   # -X: white "L"
-                lshape = (((np.abs(A - 15) < 3) & (np.abs(B - 40) < 10))
-                          | ((np.abs(A - 22) < 10) & (np.abs(B - 32) < 3)))
+            elif key == (0, -1.0):  # -X: white "L"
+                lshape = ((np.abs(A - 15) < 3) & (np.abs(B - 40) < 10)) | (
+                    (np.abs(A - 22) < 10) & (np.abs(B - 32) < 3)
+                )
                 m[lshape] = _M["marking_white"]
-            elif key == (1, 1.0):    # +Y: red triangle
+            elif key == (1, 1.0):  # +Y: red triangle
                 m[(B > -50) & (B < -38) & (np.abs(A - 20) < (B + 50) * 0.8)] = _M["marking_red"]
-            elif key == (1, -1.0):   # -Y: kapton strip along one side (connector sits here too)
+            elif key == (1, -1.0):  # -Y: kapton strip along one side (connector sits here too)
                 m[(np.abs(A + 30) < 6) & (np.abs(B) < 45)] = _M["kapton_gold"]
-            elif key == (2, 1.0):    # +Z (payload face): orange corner flag
+            elif key == (2, 1.0):  # +Z (payload face): orange corner flag
                 m[(A > 20) & (B > 20) & (A + B < 62) & ~edge] = _M["marking_yellow"]
-            else:                     # -Z (antenna face): gold foil disc, off centre
-                m[(A + 12) ** 2 + (B - 10) ** 2 < 22 ** 2] = _M["kapton_gold"]
+            else:  # -Z (antenna face): gold foil disc, off centre
+                m[(A + 12) ** 2 + (B - 10) ** 2 < 22**2] = _M["kapton_gold"]
             panels.append(Panel(axis, sign, a, b, (-half[a], -half[b]), m))
     return tuple(panels)
 
@@ -227,10 +244,14 @@ def build_swisscube(subdivisions: int = 1) -> TargetModel:
     # 0.6 mm thick steel tape, leaving the body 6 mm above the bottom face.
     z = -half[2] + 6.0
     tape_w, tape_t = 5.0, 0.6
-    for direction, length, offset in (((1, 0), 78.0, 28.0), ((-1, 0), 78.0, -28.0),
-                                      ((0, 1), 46.0, -28.0), ((0, -1), 46.0, 28.0)):
+    for direction, length, offset in (
+        ((1, 0), 78.0, 28.0),
+        ((-1, 0), 78.0, -28.0),
+        ((0, 1), 46.0, -28.0),
+        ((0, -1), 46.0, 28.0),
+    ):
         dx, dy = direction
-        root = half[0] - 8.0          # starts inside the body, so there is no gap at the root
+        root = half[0] - 8.0  # starts inside the body, so there is no gap at the root
         mid = root + length / 2
         if dx:
             c, s = (dx * mid, offset, z), (length, tape_w, tape_t)
@@ -276,13 +297,28 @@ def models_info(model: TargetModel) -> dict:
 
 def ply_bytes(model: TargetModel) -> bytes:
     """The mesh as a binary little-endian PLY: float x y z, uchar red green blue; int triangles."""
-    header = "\n".join([
-        "ply", "format binary_little_endian 1.0", "comment flightpose sim_link SwissCube-like target, mm",
-        f"element vertex {len(model.vertices)}", "property float x", "property float y", "property float z",
-        "property uchar red", "property uchar green", "property uchar blue",
-        f"element face {len(model.faces)}", "property list uchar int vertex_indices", "end_header", ""])
-    v = np.zeros(len(model.vertices), [("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                       ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    header = "\n".join(
+        [
+            "ply",
+            "format binary_little_endian 1.0",
+            "comment flightpose sim_link SwissCube-like target, mm",
+            f"element vertex {len(model.vertices)}",
+            "property float x",
+            "property float y",
+            "property float z",
+            "property uchar red",
+            "property uchar green",
+            "property uchar blue",
+            f"element face {len(model.faces)}",
+            "property list uchar int vertex_indices",
+            "end_header",
+            "",
+        ]
+    )
+    v = np.zeros(
+        len(model.vertices),
+        [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")],
+    )
     v["x"], v["y"], v["z"] = model.vertices.T
     v["red"], v["green"], v["blue"] = face_colors_rgb(model).T
     f = np.zeros(len(model.faces), [("n", "u1"), ("v", "<i4", (3,))])
