@@ -1,0 +1,45 @@
+"""The onboard runtime never imports the ground side (DESIGN.md, "Layout and the direction of imports"):
+every module of flightpose/ but cli.py (the top floor, which dispatches lazily) is parsed, and no
+import of torch, export or sim_link may appear anywhere in it, function-local imports included."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+RUNTIME = Path(__file__).resolve().parents[1] / "flightpose"
+FORBIDDEN = ("torch", "export", "sim_link")
+
+
+def imported_roots(tree: ast.AST) -> set[str]:
+    roots = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            roots |= {alias.name.split(".")[0] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            roots.add(node.module.split(".")[0])
+        elif isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", "")) in (
+            "import_module",
+            "__import__",
+        ):
+            if node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str):
+                roots.add(node.args[0].value.split(".")[0])
+    return roots
+
+
+MODULES = sorted(p for p in RUNTIME.glob("*.py") if p.name != "cli.py")
+
+
+def test_every_runtime_module_is_checked():
+    assert len(MODULES) >= 19 and RUNTIME / "pipeline.py" in MODULES, [p.name for p in MODULES]
+
+
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: p.name)
+def test_runtime_module_imports_no_ground_side(path):
+    bad = imported_roots(ast.parse(path.read_text(), str(path))) & set(FORBIDDEN)
+    assert not bad, f"{path.name} imports {sorted(bad)}"
+
+
+def test_the_checker_sees_function_local_and_dynamic_imports():
+    code = "def f():\n    import torch.nn\n    from sim_link import x\n    importlib.import_module('export.train')\n"
+    assert imported_roots(ast.parse(code)) >= {"torch", "sim_link", "export"}
