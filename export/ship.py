@@ -31,6 +31,14 @@ FLOOR_SET = {"train_scenes": 0, "test_scenes": 10, "frames": 10, "size": 1024, "
 FLOOR_TOLERANCE_POINTS = 5.0
 
 
+def floor_tolerance(card_pct: float) -> float:
+    """How far below the card a floor figure may fall: a quarter of it, at least 3 points, at most
+    FLOOR_TOLERANCE_POINTS (on 100 frames one frame is one point). Relative, so a card figure of a
+    few points still leaves a check that can fail (the ADD-0.5d figure carries it while ADD-0.1d is
+    low)."""
+    return float(min(FLOOR_TOLERANCE_POINTS, max(3.0, 0.25 * card_pct)))
+
+
 def render_floor_set(root: str | Path) -> Path:
     from sim_link.synth import generate
 
@@ -245,8 +253,11 @@ def card(
             ),
             "## CI accuracy floor",
             f"`tests/test_model_floor.py` renders the seeded set {json.dumps(FLOOR_SET)} ({floor['n_frames']} frames) and "
-            f"fails if ADD-0.1d (all) drops more than {FLOOR_TOLERANCE_POINTS:g} points below: "
-            f"FP32 {floor['fp32']:.1f}, INT8 {floor['int8']:.1f}.",
+            f"fails if ADD-0.1d or ADD-0.5d (all) drops below the figures here by more than a quarter of "
+            f"them (3 to {FLOOR_TOLERANCE_POINTS:g} points): "
+            f"FP32 {floor['fp32']:.1f}, INT8 {floor['int8']:.1f} (ADD-0.1d); FP32 "
+            f"{floor.get('fp32_add_0.5d', float('nan')):.1f}, INT8 {floor.get('int8_add_0.5d', float('nan')):.1f} "
+            "(ADD-0.5d); median rotation and translation errors may not grow by half.",
             "",
             "![accuracy vs depth](cube_accuracy.png)",
             "",
@@ -378,6 +389,7 @@ def main(argv: list[str] | None = None) -> int:
         for key, path in (("fp32", fp32_path), ("int8", int8_path)):
             res = evaluate(path, floor_root, "testing", threads=args.threads)
             floor[key], floor["n_frames"] = res["add_0.1d"]["all"], res["n_frames"]
+            floor[f"{key}_add_0.5d"] = res["add_0.5d"]["all"]
             floor[f"{key}_errors"] = floor_errors(res)
     lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
     slim = {

@@ -1,4 +1,4 @@
-"""The shipped models' accuracy floor (issue 5): a seeded, never-trained-on set rendered here,
+"""The shipped models' accuracy floor (issues 5, 15): a seeded, never-trained-on set rendered here,
 evaluated through the flight pipeline, against the figures the model card states."""
 
 import json
@@ -28,9 +28,12 @@ def test_shipped_model_keeps_its_accuracy(floor_set, name, key):
 
     root, floor = floor_set
     result = evaluate(MODELS / name, root, "testing", threads=2)
-    got, card = result["add_0.1d"]["all"], floor[key]
+    from export.ship import floor_tolerance
+
     assert result["n_frames"] == floor["n_frames"]
-    assert got >= card - floor["tolerance_points"], f"{name}: ADD-0.1d all {got:.1f} < card {card:.1f} - 5"
+    for metric, card in (("add_0.1d", floor[key]), ("add_0.5d", floor[f"{key}_add_0.5d"])):
+        got, tol = result[metric]["all"], floor_tolerance(card)
+        assert got >= card - tol, f"{name}: {metric} all {got:.1f} < card {card:.1f} - {tol:.1f}"
     # the median errors may not grow by more than half of the card's (nor detection drop 5 points)
     from export.ship import floor_errors
 
