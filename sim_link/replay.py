@@ -16,6 +16,17 @@ send time to its pose (so a stalled service shows in the tail, no coordinated om
 p99 / max; frames sent, poses received, rejected, dropped (sent and never answered), late (the
 service's deadline verdict), and the send jitter of the replayer itself.
 
+With ``flightpose serve --track`` the pose messages carry the filter's pose (``mode``,
+``filtered_quaternion``, ...) and the report gains a ``tracked`` section scored by the code of
+`flightpose eval --track` (``flightpose.evaluate.summarize`` / ``frame_errors``, ``flightpose.track``'s
+``temporal_sums``, ``nees``, ``nees_band``): the same accuracy table for the filtered poses, jitter and
+lag of the raw and the filtered poses (``tracked["raw"]`` holds the raw ones), NEES of each against
+the truth under its own covariance, measurements gated out and the share of pose messages in tracking
+mode; ``tracked_frames`` holds the filtered poses' per-frame errors. A sequence (what jitter and lag
+pair frames within) is a run of consecutive recording frames of one scene and instance: a loop's
+restart or another scene starts a new one, as `eval --track` scores each BOP sequence apart. Without
+``--track`` (every ``mode`` null) the report has neither.
+
     flightpose replay rec.mcap --to tcp://127.0.0.1:5555 --poses tcp://127.0.0.1:5556 --rate 1 --json r.json
 """
 
@@ -29,6 +40,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import msgpack
@@ -212,9 +224,8 @@ def pose_from_message(msg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | No
 def build_report(
     run: ReplayRun, target: Target | None, n_points: int = 1000, seed: int = 0
 ) -> dict[str, Any]:
-    """Counters, latency and (with a target and ground truth) the `flightpose eval` accuracy tables."""
-    from types import SimpleNamespace
-
+    """Counters, latency and (with a target and ground truth) the `flightpose eval` accuracy tables;
+    with a ``serve --track`` service also the ``tracked`` section (``tracked_report``)."""
     from flightpose import metrics
     from flightpose.evaluate import frame_errors, summarize
 
@@ -247,12 +258,7 @@ def build_report(
             )
             if pts is not None:
                 pose = pose_from_message(answer[1]) if answer else None
-                rec = SimpleNamespace(
-                    R=t.R,
-                    t_mm=t.t_mm,
-                    K=np.asarray(frame.header.get("K") or P.KNOWN_CAMERAS[frame.header["camera_id"]][0]),
-                )
-                row.update(frame_errors(*(pose if pose else (None, None)), rec, pts))
+                row.update(frame_errors(*(pose if pose else (None, None)), _truth_record(frame), pts))
         per_frame.append(row)
     report: dict[str, Any] = {
         "mode": run.mode,
@@ -273,8 +279,158 @@ def build_report(
         report["accuracy"] = acc
     else:
         report["accuracy"] = None
+    if any(msg.get("mode") is not None for _, msg in run.answers.values()):  # serve --track
+        report["tracked"], report["tracked_frames"] = tracked_report(run, target, pts)
     report["frames"] = per_frame
     return report
+
+
+def _truth_record(frame: Frame) -> SimpleNamespace:
+    """The frame's ground truth as `flightpose.evaluate.frame_errors` reads a BOP record."""
+    t = frame.truth
+    K = frame.header.get("K") or P.KNOWN_CAMERAS[frame.header["camera_id"]][0]
+    return SimpleNamespace(R=t.R, t_mm=t.t_mm, K=np.asarray(K, np.float64))
+
+
+def _wire_covariance(values) -> np.ndarray | None:
+    """A wire covariance (x, y, z [m], rot x, y, z [rad]; protocol.covariance_to_wire) in the filter's
+    order and units, (rot [rad], trans [m]), as flightpose.track.nees weighs a pose error."""
+    if values is None:
+        return None
+    cov = np.asarray(values, np.float64).reshape(6, 6)
+    order = [3, 4, 5, 0, 1, 2]
+    return cov[np.ix_(order, order)]
+
+
+def filtered_pose_from_message(msg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(R, t_mm) of the filter's pose in a pose message (``serve --track``), else None."""
+    from flightpose.geometry import quaternion_to_matrix
+
+    q, t = msg.get("filtered_quaternion"), msg.get("filtered_translation_m")
+    if q is None or t is None:
+        return None
+    return quaternion_to_matrix(np.asarray(q, np.float64)), np.asarray(t, np.float64) * 1e3
+
+
+def _temporal(sums, values: list[float]) -> dict[str, Any]:
+    """Jitter, lag and NEES of one pose stream, the keys and units of `flightpose eval --track`."""
+    from flightpose.track import nees_band
+
+    v = np.asarray([x for x in values if np.isfinite(x)], np.float64)
+
+    def num(x: float) -> float | None:
+        return float(x) if np.isfinite(x) else None
+
+    return {
+        "jitter_deg": num(sums.jitter_deg),
+        "jitter_mm": num(sums.jitter_trans * 1e3),
+        "jitter_pairs": sums.pairs,
+        "lag_frames": num(sums.lag_frames_rot),
+        "lag_frames_trans": num(sums.lag_frames_trans),
+        "nees_mean": float(v.mean()) if v.size else None,
+        "nees_median": float(np.median(v)) if v.size else None,
+        "nees_band": list(nees_band(6, v.size)) if v.size else None,  # indicative (correlated in time)
+        "nees_n": int(v.size),
+    }
+
+
+def tracked_report(
+    run: ReplayRun, target: Target | None, pts: np.ndarray | None
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The ``tracked`` section of a replay against a ``serve --track`` service, and its per-frame rows.
+
+    The filtered pose of each answer is scored as `flightpose eval --track` scores its own filter's:
+    ``summarize`` over ``frame_errors`` (a frame without a filtered pose fails every threshold, so
+    the table has the raw table's frames and depth bins), ``temporal_sums`` per sequence for jitter
+    and lag, ``nees(pose_error(truth, pose), covariance)`` for each pose under its own covariance
+    (the measured one's for ``raw``); ``gated_out`` and ``tracking_pct`` count the pose messages."""
+    from flightpose.evaluate import frame_errors, summarize
+    from flightpose.track import TemporalSums, nees, pose_error, temporal_sums
+
+    raw_sums, trk_sums = TemporalSums(), TemporalSums()
+    raw_nees: list[float] = []
+    trk_nees: list[float] = []
+    rows: list[dict[str, Any]] = []
+    gated = tracking = messages = n_sequences = 0
+    stream: dict[str, list] = {k: [] for k in ("raw_R", "raw_t", "trk_R", "trk_t", "R", "t")}
+    last: tuple | None = None  # (recording index, sequence key) of the previous frame with truth
+
+    def close_sequence() -> None:
+        nonlocal raw_sums, trk_sums
+        if stream["R"]:
+            raw_sums = raw_sums + temporal_sums(stream["raw_R"], stream["raw_t"], stream["R"], stream["t"])
+            trk_sums = trk_sums + temporal_sums(stream["trk_R"], stream["trk_t"], stream["R"], stream["t"])
+        for v in stream.values():
+            v.clear()
+
+    for s in run.sends:
+        frame = run.frames[s.index]
+        answer = run.answers.get(s.seq)
+        msg = answer[1] if answer is not None else {}
+        if answer is not None:
+            messages += 1
+            gated += bool(msg.get("gated_out"))
+            tracking += msg.get("mode") == "tracking"
+        if frame.truth is None:  # no truth: nothing to score, and the sequence is broken
+            close_sequence()
+            last = None
+            continue
+        truth = frame.truth
+        key = (truth.source.rsplit("/", 1)[0] if "/" in truth.source else "", truth.gt_index)
+        if last is None or s.index != last[0] + 1 or key != last[1]:
+            close_sequence()
+            n_sequences += 1
+        last = (s.index, key)
+        R_true, t_true = np.asarray(truth.R, np.float64), np.asarray(truth.t_mm, np.float64) * 1e-3
+        raw = pose_from_message(msg) if msg else None
+        trk = filtered_pose_from_message(msg) if msg else None
+        stream["R"].append(R_true)
+        stream["t"].append(t_true)
+        stream["raw_R"].append(raw[0] if raw else None)
+        stream["raw_t"].append(raw[1] * 1e-3 if raw else None)
+        stream["trk_R"].append(trk[0] if trk else None)
+        stream["trk_t"].append(trk[1] * 1e-3 if trk else None)
+        raw_cov, trk_cov = (
+            _wire_covariance(msg.get("covariance")),
+            _wire_covariance(msg.get("filtered_covariance")),
+        )
+        if raw is not None and raw_cov is not None:
+            raw_nees.append(nees(pose_error(R_true, t_true, raw[0], raw[1] * 1e-3), raw_cov))
+        e_trk = None
+        if trk is not None and trk_cov is not None:
+            e_trk = nees(pose_error(R_true, t_true, trk[0], trk[1] * 1e-3), trk_cov)
+            trk_nees.append(e_trk)
+        mahalanobis = msg.get("mahalanobis")
+        row: dict[str, Any] = {
+            "seq": s.seq,
+            "index": s.index,
+            "image": truth.source,
+            "gt_index": truth.gt_index,
+            "depth_mm": float(truth.t_mm[2]),
+            "status": "ok" if trk is not None else (msg.get("status") or "dropped"),
+            "mode": msg.get("mode"),
+            "gated_out": bool(msg.get("gated_out")),
+            "mahalanobis": mahalanobis,
+            "nees": e_trk if e_trk is not None and np.isfinite(e_trk) else None,
+        }
+        if pts is not None:
+            row.update(frame_errors(*(trk if trk else (None, None)), _truth_record(frame), pts))
+        rows.append(row)
+    close_sequence()
+
+    out: dict[str, Any] = {}
+    if target is not None and pts is not None and rows:
+        out.update(summarize(rows, target.diameter_mm))
+        out.update(split="replay", diameter_mm=target.diameter_mm, target=target.name)
+    out.update(_temporal(trk_sums, trk_nees))
+    out.update(
+        gated_out=int(gated),
+        tracking_pct=100.0 * tracking / max(1, messages),
+        n_messages=int(messages),
+        n_sequences=int(n_sequences),
+        raw=_temporal(raw_sums, raw_nees),
+    )
+    return out, rows
 
 
 def format_report(report: dict[str, Any], source: str | None = None) -> str:
@@ -287,6 +443,8 @@ def format_report(report: dict[str, Any], source: str | None = None) -> str:
         lines += [format_table(report["accuracy"]), ""]
     else:
         lines += ["accuracy: not scored (the recording has no target mesh or no ground truth)", ""]
+    if report.get("tracked"):
+        lines += [format_tracked(report["tracked"]), ""]
     lat, jit = report["latency_ms"], report["send_jitter_ms"]
 
     def ms(v):
@@ -304,6 +462,39 @@ def format_report(report: dict[str, Any], source: str | None = None) -> str:
         f"dropped {report['dropped']}  late {report['late']}",
         f"{sender} send jitter ms  p50 {ms(jit['p50'])}  max {ms(jit['max'])}",
     ]
+    return "\n".join(lines)
+
+
+def format_tracked(tracked: dict[str, Any]) -> str:
+    """The ``tracked`` section as text: the filtered poses' accuracy table (as `eval --track` prints
+    it), then raw against tracked jitter, lag and NEES, gated-out measurements and tracking share."""
+    from flightpose.evaluate import format_table
+
+    lines = ["tracked (the service's pose filter, serve --track):"]
+    if "n_per_bin" in tracked:
+        lines.append(format_table(tracked))
+    raw = tracked["raw"]
+
+    def cell(table, key, digits):
+        v = table.get(key)
+        if v is None:
+            return f"{'-':>10s}"
+        return f"{v:10.{digits}f}" if abs(v) < 1e5 else f"{v:10.3g}"  # NEES of a wrong pose is huge
+
+    keys = (
+        ("jitter_deg", "jitter rotation (deg)", 3),
+        ("jitter_mm", "jitter translation (mm)", 2),
+        ("lag_frames", "lag, rotation (frames)", 2),
+        ("lag_frames_trans", "lag, translation (frames)", 2),
+        ("nees_mean", "NEES mean (6 dof)", 2),
+        ("nees_median", "NEES median", 2),
+    )
+    lines.append(f"{'':28s}{'raw':>10s}{'tracked':>10s}")
+    lines += [f"{label:28s}{cell(raw, key, d)}{cell(tracked, key, d)}" for key, label, d in keys]
+    lines.append(
+        f"gated out {tracked['gated_out']}, in tracking mode {tracked['tracking_pct']:.1f} % of "
+        f"{tracked['n_messages']} pose messages; {tracked['n_sequences']} sequences"
+    )
     return "\n".join(lines)
 
 
