@@ -300,6 +300,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="flightpose train", description=__doc__.splitlines()[0])
     ap.add_argument("--config", help="TOML file of TrainConfig keys (defaults: the paper's)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt")
+    ap.add_argument(
+        "--init",
+        metavar="WEIGHTS",
+        help="start from these weights (a checkpoint or models/cube.pt; the architecture must match) with "
+        "a fresh optimiser and schedule",
+    )
     ap.add_argument("--out", help="run folder (overrides out_dir)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     args = ap.parse_args(argv)
@@ -367,6 +373,16 @@ def main(argv: list[str] | None = None) -> int:
         raise ValueError(f"optimizer: expected 'sgd' or 'adamw', found {cfg.optimizer!r}")
     start = 0
     ckpt_path = out / "ckpt.pt"
+    if args.init and not args.resume:
+        init = torch.load(args.init, map_location=device, weights_only=False)
+        state = init.get("model", init) if isinstance(init, dict) else init
+        try:
+            net.load_state_dict(state)
+        except RuntimeError as exc:
+            raise ValueError(
+                f"{args.init}: weights do not fit the model of this config "
+                f"({str(exc).splitlines()[0][:200]}); check backbone, levels and channels"
+            ) from None
     if args.resume:
         if not ckpt_path.is_file():
             raise FileNotFoundError(f"{ckpt_path}: --resume needs a checkpoint here; found none")

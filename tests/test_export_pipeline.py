@@ -267,3 +267,25 @@ def test_learning_curve_reads_a_resumed_run(run, tmp_path, capsys):
     bad.write_text('{"iter": 1}\nnot json\n')
     with pytest.raises(ValueError, match=r"bad.jsonl:2: not a JSON line"):
         curve.read_log([bad])
+
+
+def test_init_starts_from_shipped_weights_with_a_fresh_schedule(run, tree, tmp_path):
+    """``--init models/cube.pt``: the weights of a finished run (without its optimiser state), iteration 0,
+    and a first loss near the end of that run rather than a fresh model's."""
+    full = torch.load(run / "full" / "ckpt.pt", weights_only=False)
+    shipped = tmp_path / "cube.pt"
+    torch.save({k: v for k, v in full.items() if k != "optimizer"}, shipped)
+    settings = _settings(tree, tmp_path) + ["max_iters=2", "warmup_iters=0", "lr=0.0"]
+    args = [a for s in settings for a in ("--set", s)]
+    assert train.main(args + ["--out", str(tmp_path / "init"), "--init", str(shipped)]) == 0
+    assert train.main(args + ["--out", str(tmp_path / "fresh")]) == 0
+    start = [r for r in _log(tmp_path / "init") if r.get("event") == "start"][0]
+    assert start["iter"] == 0
+    first = lambda out: next(r["loss"] for r in _log(out) if "loss" in r)  # noqa: E731
+    trained = [r["loss"] for r in _log(run / "full") if "loss" in r]
+    assert first(tmp_path / "init") < 0.8 * first(tmp_path / "fresh")
+    assert first(tmp_path / "init") < 2.0 * np.mean(trained[-5:])
+    bad = tmp_path / "bad.pt"
+    torch.save({"model": {"nope": torch.zeros(1)}}, bad)
+    with pytest.raises(ValueError, match="do not fit"):
+        train.main(args + ["--out", str(tmp_path / "bad"), "--init", str(bad)])
