@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-BINS = ("near", "medium", "far")
+from flightpose.metrics import DEPTH_BIN_NAMES as BINS
 
 
 def read_log(paths: list[str | Path]) -> tuple[list[tuple[int, dict]], list[tuple[int, float]]]:

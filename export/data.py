@@ -28,6 +28,7 @@ from export.augment import AugmentConfig, geometric, photometric
 from export.targets import Instance, assign_targets
 from flightpose.bop import BopDataset
 from flightpose.camera import VirtualCamera, internal_warp, project, virtual_camera, warp_image
+from flightpose.fusion import FusionConfig
 from flightpose.geometry import bbox_corners
 
 CACHE_VERSION = 2  # 2: per-entry camera K and view kind (wide / fovea)
@@ -229,8 +230,8 @@ class TrainBatches(torch.utils.data.Dataset):
         augment: AugmentConfig | None,
         seed: int = 0,
         rank: int = 0,
-        quota_alpha: float = 10.0,
-        quota_lam: float = 1.0,
+        quota_alpha: float = FusionConfig().alpha,
+        quota_lam: float = FusionConfig().lam,
         length: int = 10**9,
         curriculum_iters: int = 0,
         curriculum_max_depth_mm: float = float("inf"),

@@ -15,6 +15,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from export.backbones import create_backbone
+from flightpose.geometry import NUM_KEYPOINTS
+from flightpose.grid import level_grid
 
 ALL_LEVELS = ("P3", "P4", "P5", "P6", "P7")
 LEVEL_STRIDES = {"P3": 8, "P4": 16, "P5": 32, "P6": 64, "P7": 128}
@@ -24,12 +26,6 @@ OBJECTNESS_PRIOR = 0.01  # bias −log((1−π)/π) = −4.595 (RetinaNet / FCOS
 def reference_size(stride: int) -> float:
     """s_k = 4·σ_k: 32, 64, 128, 256, 512 for P3..P7."""
     return 4.0 * stride
-
-
-def level_grid(input_size: tuple[int, int], stride: int) -> tuple[int, int]:
-    """(rows, cols) of a level's grid for an input of (width, height) (ceil, as strided convs give)."""
-    w, h = input_size
-    return (h + stride - 1) // stride, (w + stride - 1) // stride
 
 
 def cell_centres(rows: int, cols: int, stride: int, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -108,7 +104,7 @@ class Head(nn.Module):
         self.pose_tower = _tower(in_channels, channels, depth, gn_groups)
         c = channels if depth else in_channels
         self.objectness = nn.Conv2d(c, num_classes, 3, padding=1)
-        self.offsets = nn.Conv2d(c, 16 * num_classes, 3, padding=1)
+        self.offsets = nn.Conv2d(c, 2 * NUM_KEYPOINTS * num_classes, 3, padding=1)
         self.scales = nn.Parameter(torch.ones(num_levels))
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
@@ -122,8 +118,8 @@ class Head(nn.Module):
         logits = self.objectness(self.cls_tower(x)).permute(0, 2, 3, 1).reshape(b, h * w, self.num_classes)
         off = self.offsets(self.pose_tower(x)) * self.scales[k]
         # channels per class: x0..x7, y0..y7 → (B, C, 2, 8, H, W) → (B, H, W, C, 8, 2)
-        off = off.view(b, self.num_classes, 2, 8, h, w).permute(0, 4, 5, 1, 3, 2)
-        return logits, off.reshape(b, h * w, self.num_classes, 8, 2)
+        off = off.view(b, self.num_classes, 2, NUM_KEYPOINTS, h, w).permute(0, 4, 5, 1, 3, 2)
+        return logits, off.reshape(b, h * w, self.num_classes, NUM_KEYPOINTS, 2)
 
 
 class WDRNet(nn.Module):

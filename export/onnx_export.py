@@ -22,6 +22,7 @@ import torch
 
 from export.network import IMAGENET_MEAN, IMAGENET_STD, DeployModel, WDRNet
 from flightpose.artifact import FORMAT_VERSION, INPUT_NAME, ArtifactMetadata, corner_output, score_output
+from flightpose.fusion import FusionConfig
 
 CORNER_TOLERANCE_PX = 0.01
 SCORE_TOLERANCE = 1e-4
@@ -124,8 +125,8 @@ def make_metadata(
     train_config: dict,
     dataset: dict,
     eval_summary: dict | None = None,
-    quota_alpha: float = 10.0,
-    quota_lam: float = 1.0,
+    quota_alpha: float = FusionConfig().alpha,
+    quota_lam: float = FusionConfig().lam,
     fovea: dict | None = None,
 ) -> ArtifactMetadata:
     return ArtifactMetadata(
@@ -139,7 +140,11 @@ def make_metadata(
         levels=list(net.levels),
         strides=list(net.strides),
         reference_sizes=list(net.reference_sizes),
-        fusion={"objectness_threshold": 0.3, "alpha": quota_alpha, "lam": quota_lam},
+        fusion={
+            "objectness_threshold": FusionConfig().objectness_threshold,
+            "alpha": quota_alpha,
+            "lam": quota_lam,
+        },
         normalization={"mean": IMAGENET_MEAN, "std": IMAGENET_STD, "order": "RGB"},
         backbone=backbone,
         train_config=train_config,

@@ -13,6 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flightpose.fusion import FusionConfig
+from flightpose.geometry import NUM_KEYPOINTS
+from flightpose.grid import level_grid
 from flightpose.quotas import level_quotas, object_size
 
 IGNORE = -1
@@ -32,7 +35,7 @@ class Instance:
 def centre_pixels(input_size: tuple[int, int], stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Row and column of each cell centre's pixel, and whether it falls inside the image."""
     w, h = input_size
-    rows, cols = (h + stride - 1) // stride, (w + stride - 1) // stride
+    rows, cols = level_grid(input_size, stride)
     y = np.repeat(np.arange(rows) * stride + stride // 2, cols)
     x = np.tile(np.arange(cols) * stride + stride // 2, rows)
     inside = (x < w) & (y < h)
@@ -45,8 +48,8 @@ def assign_targets(
     strides: Sequence[int],
     reference_sizes: Sequence[float],
     rng: np.random.Generator,
-    alpha: float = 10.0,
-    lam: float = 1.0,
+    alpha: float = FusionConfig().alpha,
+    lam: float = FusionConfig().lam,
 ) -> dict[str, np.ndarray]:
     """Dense per-cell targets over all levels concatenated (level order, then row-major cells).
 
@@ -58,8 +61,8 @@ def assign_targets(
     offsets = np.concatenate([[0], np.cumsum(counts)])
     n = int(offsets[-1])
     labels = np.zeros(n, np.int64)
-    corners_cam = np.zeros((n, 8, 3), np.float32)
-    corners_px = np.zeros((n, 8, 2), np.float32)
+    corners_cam = np.zeros((n, NUM_KEYPOINTS, 3), np.float32)
+    corners_px = np.zeros((n, NUM_KEYPOINTS, 2), np.float32)
     positives = []
     for inst in instances:
         quotas = level_quotas(object_size(inst.corners_px), reference_sizes, alpha, lam)

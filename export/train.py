@@ -26,6 +26,8 @@ from export.data import CachedSplit, FoveaViews, TrainBatches, build_cache, load
 from export.losses import pixel_loss, ray_projection_loss, sigmoid_focal_loss
 from export.network import WDRNet, normalize_bgr_uint8
 from flightpose.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
+from flightpose.fusion import FusionConfig
+from flightpose.metrics import DEPTH_BIN_NAMES
 
 
 @dataclass(frozen=True)
@@ -56,8 +58,8 @@ class TrainConfig:
     head_depth: int = 4
     gn_groups: int = 32
     # targets and losses
-    quota_alpha: float = 10.0
-    quota_lam: float = 1.0
+    quota_alpha: float = FusionConfig().alpha
+    quota_lam: float = FusionConfig().lam
     pose_loss: str = "3d"  # "3d" (paper) or "2d" (ablation)
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
@@ -222,7 +224,7 @@ def evaluate(
     """ADD-0.1d etc. on a cached split through the runtime's fusion (flightpose.fusion.fuse)."""
     from flightpose.camera import project
     from flightpose.fusion import LevelPrediction, fuse
-    from flightpose.metrics import DEPTH_BIN_NAMES, depth_bins_equal_thirds, wdr_accuracy
+    from flightpose.metrics import depth_bins_equal_thirds, wdr_accuracy
 
     was_training = net.training
     net.eval()
@@ -282,13 +284,13 @@ def format_eval(result: dict) -> str:
     for name, table in result.items():
         row = table.get("add_0.1d", {})
         cells = " ".join(
-            f"{k} {'-' if row.get(k) is None else f'{row[k]:.1f}'}" for k in ("near", "medium", "far", "all")
+            f"{k} {'-' if row.get(k) is None else f'{row[k]:.1f}'}" for k in (*DEPTH_BIN_NAMES, "all")
         )
         line = f"{name} ADD-0.1d {cells}  (detected {table['detected']:.1f} %)"
         if "corner_error_px" in table:  # best cell's corners vs the collapsed (all-at-centre) prediction
             pairs = " ".join(
                 f"{k} {table['corner_error_px'][k]:.1f}/{table['collapsed_error_px'][k]:.1f}"
-                for k in ("near", "medium", "far", "all")
+                for k in (*DEPTH_BIN_NAMES, "all")
                 if table["corner_error_px"].get(k) is not None
             )
             line += f"; corner error / collapsed px: {pairs}"

@@ -22,6 +22,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from flightpose.detection import NoTargetRule
+from flightpose.fusion import FusionConfig
+from flightpose.geometry import NUM_KEYPOINTS
+from flightpose.grid import level_grid
 
 FORMAT_VERSION = 1
 PREFIX = "flightpose."
@@ -44,11 +47,14 @@ class MetadataError(ValueError):
         super().__init__(f"{source}: metadata key '{PREFIX}{key}' {problem}")
 
 
+_FUSION = FusionConfig()  # the one home of the τ/α/λ defaults
+
+
 class FusionDefaults(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
-    objectness_threshold: float = Field(0.3, gt=0.0, lt=1.0)
-    alpha: float = Field(10.0, gt=0.0)
-    lam: float = Field(1.0, ge=0.0)
+    objectness_threshold: float = Field(_FUSION.objectness_threshold, gt=0.0, lt=1.0)
+    alpha: float = Field(_FUSION.alpha, gt=0.0)
+    lam: float = Field(_FUSION.lam, ge=0.0)
 
 
 class Normalization(BaseModel):
@@ -113,8 +119,8 @@ class ArtifactMetadata(BaseModel):
     @field_validator("keypoints_mm")
     @classmethod
     def _eight_keypoints(cls, v):
-        if len(v) != 8:
-            raise ValueError(f"expected 8 keypoints, found {len(v)}")
+        if len(v) != NUM_KEYPOINTS:
+            raise ValueError(f"expected {NUM_KEYPOINTS} keypoints, found {len(v)}")
         return v
 
     @field_validator("internal_K")
@@ -161,9 +167,7 @@ class ArtifactMetadata(BaseModel):
 
     def level_shape(self, k: int) -> tuple[int, int]:
         """(rows, cols) of level k's grid for the static input size."""
-        w, h = self.input_size
-        s = self.strides[k]
-        return (h + s - 1) // s, (w + s - 1) // s
+        return level_grid(self.input_size, self.strides[k])
 
     # ---- (de)serialisation into ONNX metadata_props -----------------------------------------
     def to_props(self) -> dict[str, str]:

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from flightpose.geometry import NUM_KEYPOINTS
+
 SPLITS = ("training", "validation", "testing")
 
 
@@ -277,8 +279,10 @@ def load_bbox_corners(path: str | Path) -> list[np.ndarray]:
         ) from None
     if arr.ndim == 2:
         arr = arr[None]
-    if arr.ndim != 3 or arr.shape[1:] != (8, 3) or arr.shape[0] == 0:
-        raise BopFormatError(path, "top level", "shape (n_objects, 8, 3)", f"shape {np.shape(data)}")
+    if arr.ndim != 3 or arr.shape[1:] != (NUM_KEYPOINTS, 3) or arr.shape[0] == 0:
+        raise BopFormatError(
+            path, "top level", f"shape (n_objects, {NUM_KEYPOINTS}, 3)", f"shape {np.shape(data)}"
+        )
     if not np.all(np.isfinite(arr)):
         raise BopFormatError(path, "top level", "finite corner coordinates", "NaN or infinity")
     return [a for a in arr]

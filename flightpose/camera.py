@@ -157,6 +157,15 @@ def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> 
     return x[:, :2] / x[:, 2:3]
 
 
+def project_camera_points(X: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole projection of camera-frame points ``X`` (..., 3): ``u = fx·x/z + cx``, ``v = fy·y/z + cy``;
+    returns (..., 2) pixels. Skew is ignored. Not folded into :func:`project`: the two round differently
+    in the last bit, and each keeps the numbers its callers (datasets, caches, tests) were made with."""
+    u = K[0, 0] * X[..., 0] / X[..., 2] + K[0, 2]
+    v = K[1, 1] * X[..., 1] / X[..., 2] + K[1, 2]
+    return np.stack([u, v], axis=-1)
+
+
 # ---- the virtual camera of the fovea pass ("detect wide, estimate close", DESIGN.md) -------------
 
 

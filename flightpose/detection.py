@@ -43,6 +43,8 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from flightpose.geometry import NUM_KEYPOINTS
+
 if TYPE_CHECKING:
     from flightpose.fusion import PoseEstimate
 
@@ -101,7 +103,7 @@ def features(estimate: PoseEstimate) -> dict[str, float]:
         "inliers": float(estimate.inliers),
         "correspondences": float(n),
         "inlier_ratio": float(estimate.inliers) / n if n > 0 else math.nan,
-        "cells": float(n // 8),
+        "cells": float(n // NUM_KEYPOINTS),
         "levels_used": float(sum(1 for c in cells_per_level if c > 0)),
         "reprojection_rms_px": float(estimate.reprojection_rms_px),
         "translation_sigma_rel": sigma_t / depth if depth > 0 and math.isfinite(sigma_t) else math.nan,

@@ -18,8 +18,8 @@ from typing import Literal, NamedTuple
 import cv2
 import numpy as np
 
-from flightpose.camera import internal_warp, invert_affine, project, warp_points
-from flightpose.geometry import matrix_to_quaternion, rodrigues_to_matrix
+from flightpose.camera import internal_warp, invert_affine, project, project_camera_points, warp_points
+from flightpose.geometry import NUM_KEYPOINTS, matrix_to_quaternion, rodrigues_to_matrix
 from flightpose.quotas import level_quotas, object_size
 
 Status = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "passes_disagree"]
@@ -135,7 +135,7 @@ def pose_covariance(
     X = P + t
     Z = X[:, 2]
     fx, fy = K[0, 0], K[1, 1]
-    proj = np.stack([fx * X[:, 0] / Z + K[0, 2], fy * X[:, 1] / Z + K[1, 2]], axis=1)
+    proj = project_camera_points(X, K)
     residuals = image_points - proj
     n = len(keypoints)
     rms = float(np.sqrt(np.mean(np.sum(residuals**2, axis=1))))
@@ -180,7 +180,7 @@ def fuse(
     image_points = np.concatenate(
         [levels[k].corners[idx].reshape(-1, 2) for k, idx in enumerate(kept) if len(idx)]
     ).astype(np.float64)
-    object_points = np.tile(keypoints, (len(image_points) // 8, 1))
+    object_points = np.tile(keypoints, (len(image_points) // NUM_KEYPOINTS, 1))
     n = len(image_points)
     common = dict(
         status="pnp_failed", score=best, correspondences=n, cells_per_level=cells, object_size_px=size
@@ -250,8 +250,8 @@ def _robust_pnp(
         except cv2.error:
             pass
     if config.hypotheses in ("cells", "both"):
-        for c in range(len(object_points) // 8):
-            sl = slice(8 * c, 8 * c + 8)
+        for c in range(len(object_points) // NUM_KEYPOINTS):
+            sl = slice(NUM_KEYPOINTS * c, NUM_KEYPOINTS * (c + 1))
             ok, rvec, tvec = cv2.solvePnP(object_points[sl], image_points[sl], K, None, flags=flag)
             if ok and tvec[2, 0] > 0:
                 candidates.append((rvec, tvec))
@@ -261,10 +261,9 @@ def _robust_pnp(
     Rs = np.stack([cv2.Rodrigues(rvec)[0] for rvec, _ in candidates])
     ts = np.stack([tvec.reshape(3) for _, tvec in candidates])
     X = np.einsum("hij,nj->hni", Rs, object_points) + ts[:, None, :]
-    z = np.where(X[..., 2] > 1e-9, X[..., 2], np.nan)
-    u = K[0, 0] * X[..., 0] / z + K[0, 2]
-    v = K[1, 1] * X[..., 1] / z + K[1, 2]
-    err2 = (u - image_points[:, 0]) ** 2 + (v - image_points[:, 1]) ** 2
+    X[..., 2] = np.where(X[..., 2] > 1e-9, X[..., 2], np.nan)  # behind the camera: no projection
+    uv = project_camera_points(X, K)
+    err2 = (uv[..., 0] - image_points[:, 0]) ** 2 + (uv[..., 1] - image_points[:, 1]) ** 2
     counts = np.sum(err2 < config.ransac_threshold_px**2, axis=1)  # NaN (behind the camera) counts as out
     h = int(np.argmax(counts))  # first of the best, as the loop it replaces
     best = candidates[h]

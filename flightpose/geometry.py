@@ -9,6 +9,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+#: The keypoints are the corners of the object's 3D bounding box.
+NUM_KEYPOINTS = 8
+
 
 def bbox_corners(vertices: np.ndarray) -> np.ndarray:
     """The 8 corners of the axis-aligned 3D bounding box of ``vertices`` (N, 3).
@@ -17,8 +20,8 @@ def bbox_corners(vertices: np.ndarray) -> np.ndarray:
     """
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     lo, hi = v.min(axis=0), v.max(axis=0)
-    corners = np.empty((8, 3))
-    for i in range(8):
+    corners = np.empty((NUM_KEYPOINTS, 3))
+    for i in range(NUM_KEYPOINTS):
         bx, by, bz = (i >> 2) & 1, (i >> 1) & 1, i & 1
         corners[i] = [(lo, hi)[bx][0], (lo, hi)[by][1], (lo, hi)[bz][2]]
     return corners

@@ -15,6 +15,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from flightpose.camera import project
+
 ADD_THRESHOLDS_D = (0.05, 0.1, 0.2, 0.5)
 """ADD thresholds as fractions of the object diameter (METHOD.md, Evaluation)."""
 REP_THRESHOLDS_PX = (2, 5, 10, 20)
@@ -31,11 +33,6 @@ _ADI_CHUNK_BYTES = 64 * 1024 * 1024
 
 def _transform(R: np.ndarray, t: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return np.asarray(pts, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
-
-
-def _project(X_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
-    uvw = X_cam @ np.asarray(K, np.float64).T
-    return uvw[:, :2] / uvw[:, 2:3]
 
 
 def add(R_est, t_est, R_gt, t_gt, pts) -> float:
@@ -79,8 +76,8 @@ def rep(R_est, t_est, R_gt, t_gt, pts, K) -> float:
 
     e_REP = mean_{x in M} || π(K, R̂ x + t̂) - π(K, R x + t) ||_2,  π(K, X) = (K X)_{xy} / (K X)_z
     """
-    p_est = _project(_transform(R_est, t_est, pts), K)
-    p_gt = _project(_transform(R_gt, t_gt, pts), K)
+    p_est = project(pts, R_est, t_est, K)
+    p_gt = project(pts, R_gt, t_gt, K)
     return float(np.linalg.norm(p_est - p_gt, axis=1).mean())
 
 

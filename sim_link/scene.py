@@ -28,7 +28,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from flightpose.camera import intrinsics_from_fov
+from flightpose.camera import intrinsics_from_fov, project_camera_points
 from flightpose.geometry import random_rotation, rodrigues_to_matrix
 
 from .render import Lights, render_target
@@ -435,8 +435,7 @@ def _add_stars(img: np.ndarray, state: FrameState, K: np.ndarray, E: np.ndarray,
     b = S @ E
     behind_earth = (b > 0) & (dist * dist - b * b < EARTH_RADIUS_KM**2 + 2.0 * EARTH_RADIUS_KM * 100)
     S, flux = S[~behind_earth], flux[~behind_earth]
-    u = K[0, 0] * S[:, 0] / S[:, 2] + K[0, 2] - 0.5
-    v = K[1, 1] * S[:, 1] / S[:, 2] + K[1, 2] - 0.5
+    u, v = (project_camera_points(S, K) - 0.5).T  # − 0.5: the splat below puts pixel centres at integers
     ok = (u >= 0) & (v >= 0) & (u < w - 1) & (v < h - 1)
     u, v, flux = u[ok], v[ok], flux[ok].astype(np.float32)
     iu, iv = u.astype(np.int64), v.astype(np.int64)

@@ -26,6 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from flightpose.camera import project_camera_points
+
 from .render import NEAR_MM
 from .scene import SceneConfig, SceneSampler, render_frame
 from .target import OBJ_ID, build_swisscube, write_atomic, write_models
@@ -58,8 +60,7 @@ def gt_info(mask: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> di
     model = build_swisscube()
     X = model.vertices @ R.T + t
     X = X[X[:, 2] > NEAR_MM]
-    u = K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]
-    v = K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]
+    u, v = project_camera_points(X, K).T
     # Pixel k (centre k + 0.5) is inside [u_min, u_max] for k in [ceil(u_min - .5), floor(u_max - .5)].
     bx0, bx1 = int(np.ceil(u.min() - 0.5)), int(np.floor(u.max() - 0.5))
     by0, by1 = int(np.ceil(v.min() - 0.5)), int(np.floor(v.max() - 0.5))
