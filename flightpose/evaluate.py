@@ -451,9 +451,18 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def format_temporal(result: dict[str, Any]) -> str:
-    """Raw against tracked: jitter, lag, NEES, gated-out measurements (`evaluate(..., track=True)`)."""
-    t = result["tracked"]
+TEMPORAL_ROWS = (
+    ("jitter_deg", "jitter rotation (deg)", 3),
+    ("jitter_mm", "jitter translation (mm)", 2),
+    ("lag_frames", "lag, rotation (frames)", 2),
+    ("lag_frames_trans", "lag, translation (frames)", 2),
+    ("nees_mean", "NEES mean (6 dof)", 2),
+    ("nees_median", "NEES median", 2),
+)
+
+
+def temporal_rows(raw: dict[str, Any], tracked: dict[str, Any]) -> list[str]:
+    """The raw-against-tracked table lines (jitter, lag, NEES), shared by eval and replay reports."""
 
     def cell(table, key, digits):
         v = table.get(key)
@@ -461,16 +470,14 @@ def format_temporal(result: dict[str, Any]) -> str:
             return f"{'-':>10s}"
         return f"{v:10.{digits}f}" if abs(v) < 1e5 else f"{v:10.3g}"  # NEES of a wrong pose is huge
 
-    keys = (
-        ("jitter_deg", "jitter rotation (deg)", 3),
-        ("jitter_mm", "jitter translation (mm)", 2),
-        ("lag_frames", "lag, rotation (frames)", 2),
-        ("lag_frames_trans", "lag, translation (frames)", 2),
-        ("nees_mean", "NEES mean (6 dof)", 2),
-        ("nees_median", "NEES median", 2),
-    )
     lines = [f"{'':28s}{'raw':>10s}{'tracked':>10s}"]
-    lines += [f"{label:28s}{cell(result, key, d)}{cell(t, key, d)}" for key, label, d in keys]
+    return lines + [f"{label:28s}{cell(raw, k, d)}{cell(tracked, k, d)}" for k, label, d in TEMPORAL_ROWS]
+
+
+def format_temporal(result: dict[str, Any]) -> str:
+    """Raw against tracked: jitter, lag, NEES, gated-out measurements (`evaluate(..., track=True)`)."""
+    t = result["tracked"]
+    lines = temporal_rows(result, t)
     lines.append(
         f"gated out {t['gated_out']}, tracks started {t['reacquisitions']}, in tracking mode "
         f"{t['tracking_pct']:.1f} % of {t['n_frames']} frames over {t['n_sequences']} sequences"

@@ -468,29 +468,12 @@ def format_report(report: dict[str, Any], source: str | None = None) -> str:
 def format_tracked(tracked: dict[str, Any]) -> str:
     """The ``tracked`` section as text: the filtered poses' accuracy table (as `eval --track` prints
     it), then raw against tracked jitter, lag and NEES, gated-out measurements and tracking share."""
-    from flightpose.evaluate import format_table
+    from flightpose.evaluate import format_table, temporal_rows
 
     lines = ["tracked (the service's pose filter, serve --track):"]
     if "n_per_bin" in tracked:
         lines.append(format_table(tracked))
-    raw = tracked["raw"]
-
-    def cell(table, key, digits):
-        v = table.get(key)
-        if v is None:
-            return f"{'-':>10s}"
-        return f"{v:10.{digits}f}" if abs(v) < 1e5 else f"{v:10.3g}"  # NEES of a wrong pose is huge
-
-    keys = (
-        ("jitter_deg", "jitter rotation (deg)", 3),
-        ("jitter_mm", "jitter translation (mm)", 2),
-        ("lag_frames", "lag, rotation (frames)", 2),
-        ("lag_frames_trans", "lag, translation (frames)", 2),
-        ("nees_mean", "NEES mean (6 dof)", 2),
-        ("nees_median", "NEES median", 2),
-    )
-    lines.append(f"{'':28s}{'raw':>10s}{'tracked':>10s}")
-    lines += [f"{label:28s}{cell(raw, key, d)}{cell(tracked, key, d)}" for key, label, d in keys]
+    lines += temporal_rows(tracked["raw"], tracked)
     lines.append(
         f"gated out {tracked['gated_out']}, in tracking mode {tracked['tracking_pct']:.1f} % of "
         f"{tracked['n_messages']} pose messages; {tracked['n_sequences']} sequences"
