@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing as mp
 import os
 import sys
 from pathlib import Path
@@ -54,6 +53,7 @@ from .scene import (
     in_earth_shadow,
     render_backdrop,
 )
+from .synth import run_tasks
 from .target import write_atomic, write_models
 
 KINDS = ("black", "grey", "white", "noise", "stars", "earth_limb", "earth_full", "sun_glare")
@@ -241,10 +241,6 @@ def _task(task) -> int:
     return render_kind(*task)
 
 
-def _worker_init() -> None:
-    cv2.setNumThreads(1)
-
-
 def generate_empty(
     out_dir,
     frames: int = 1000,
@@ -287,26 +283,7 @@ def generate_empty(
         from tqdm import tqdm
 
         bar = tqdm(total=len(tasks) * n, unit="frame", desc="empty", dynamic_ncols=True)
-    try:
-        if workers <= 1 or len(tasks) <= 1:
-            threads = cv2.getNumThreads()
-            cv2.setNumThreads(1)
-            try:
-                for t in tasks:
-                    done = _task(t)
-                    if bar is not None:
-                        bar.update(done)
-            finally:
-                cv2.setNumThreads(threads)
-        else:
-            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-            with mp.get_context(method).Pool(min(workers, len(tasks)), initializer=_worker_init) as pool:
-                for done in pool.imap_unordered(_task, tasks, chunksize=1):
-                    if bar is not None:
-                        bar.update(done)
-    finally:
-        if bar is not None:
-            bar.close()
+    run_tasks(_task, tasks, workers, bar)
     scenes = {}
     for split in SPLITS:  # a split is listed once all its kinds are written (this run or an earlier one)
         lines = []

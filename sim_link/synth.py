@@ -124,6 +124,32 @@ def _worker_init() -> None:
     cv2.setNumThreads(1)  # one process per core
 
 
+def run_tasks(fn, tasks: list, workers: int, bar=None) -> None:
+    """Run ``fn`` over ``tasks`` (each returns its frame count) on ``workers`` processes, one OpenCV
+    thread each (in this process when one worker or one task suffices); ``bar`` (tqdm) is advanced
+    and closed."""
+    try:
+        if workers <= 1 or len(tasks) <= 1:
+            threads = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+            try:
+                for task in tasks:
+                    n = fn(task)
+                    if bar is not None:
+                        bar.update(n)
+            finally:
+                cv2.setNumThreads(threads)
+        else:
+            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+            with mp.get_context(method).Pool(min(workers, len(tasks)), initializer=_worker_init) as pool:
+                for n in pool.imap_unordered(fn, tasks, chunksize=1):
+                    if bar is not None:
+                        bar.update(n)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
 def _check_config(out: Path, config: dict) -> None:
     path = out / STATE_DIR / "config.json"
     if path.is_file():
@@ -182,26 +208,7 @@ def generate(
             desc="synth",
             dynamic_ncols=True,
         )
-    try:
-        if workers <= 1 or len(tasks) <= 1:
-            threads = cv2.getNumThreads()
-            cv2.setNumThreads(1)
-            try:
-                for task in tasks:
-                    n = _render_task(task)
-                    if bar is not None:
-                        bar.update(n)
-            finally:
-                cv2.setNumThreads(threads)
-        else:
-            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-            with mp.get_context(method).Pool(min(workers, len(tasks)), initializer=_worker_init) as pool:
-                for n in pool.imap_unordered(_render_task, tasks, chunksize=1):
-                    if bar is not None:
-                        bar.update(n)
-    finally:
-        if bar is not None:
-            bar.close()
+    run_tasks(_render_task, tasks, workers, bar)
     for split in SPLITS:
         lines = [
             f"{split}/seq_{i:06d}/000000/rgb/{k:06d}.jpg" for i in range(counts[split]) for k in range(frames)
