@@ -167,9 +167,10 @@ def fovea_spec(cfg) -> dict | None:
 
 def load_checkpoint(path: str | Path):
     """(net in eval mode, TrainConfig, checkpoint dict) from a training checkpoint."""
+    from export import checkpoint
     from export.train import TrainConfig, build_model, load_config
 
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = checkpoint.load(path)
     raw = dict(ckpt["config"])
     cfg = load_config(None, [])
     cfg = dataclasses.replace(

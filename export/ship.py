@@ -348,11 +348,9 @@ def main(argv: list[str] | None = None) -> int:
         print(path.name, "no-target rule\n" + no_target[path.name]["text"])
     # the weights the next training day starts from (flightpose train --init models/cube.pt): the
     # checkpoint without its optimiser state (which would triple the file)
-    import torch
+    from export import checkpoint
 
-    ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
-    weights = {k: v for k, v in ckpt.items() if k != "optimizer"}
-    torch.save(weights, out / f"{args.name}.pt")
+    checkpoint.save(out / f"{args.name}.pt", checkpoint.without_optimizer(checkpoint.load(args.checkpoint)))
     results = {}
     for path in (fp32_path, int8_path):
         res = evaluate(

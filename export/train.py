@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from export import checkpoint
 from export.augment import AugmentConfig
 from export.data import CachedSplit, FoveaViews, TrainBatches, build_cache, load_objects
 from export.losses import pixel_loss, ray_projection_loss, sigmoid_focal_loss
@@ -298,7 +299,22 @@ def format_eval(result: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+@dataclass
+class Run:
+    """Where this process trains: rank, world, device, and the run folder."""
+
+    world: int
+    rank: int
+    device: torch.device
+    use_cuda: bool
+    out: Path
+
+    @property
+    def master(self) -> bool:
+        return self.rank == 0
+
+
+def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, TrainConfig]:
     ap = argparse.ArgumentParser(prog="flightpose train", description=__doc__.splitlines()[0])
     ap.add_argument("--config", help="TOML file of TrainConfig keys (defaults: the paper's)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt")
@@ -312,8 +328,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     args = ap.parse_args(argv)
     cfg = load_config(args.config, args.set + ([f"out_dir={json.dumps(args.out)}"] if args.out else []))
+    return args, cfg
 
-    # ---- distributed / device ------------------------------------------------------------------
+
+def setup_run(cfg: TrainConfig) -> Run:
+    """torchrun's environment (one process when absent), the device, threads and seeds."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     use_cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
@@ -324,154 +343,156 @@ def main(argv: list[str] | None = None) -> int:
         torch.cuda.set_device(device)
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
     torch.manual_seed(cfg.seed + rank)
-    master = rank == 0
-    out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     if cfg.batch_size % world:
         raise ValueError(f"batch_size: expected a multiple of WORLD_SIZE={world}, found {cfg.batch_size}")
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return Run(world, rank, device, use_cuda, out)
 
-    # ---- data: one-time caches of the splits in the internal camera -------------------------------
-    K_int = cfg.K_int()
-    if master:
-        train_path = build_cache(
-            cfg.data,
-            cfg.train_split,
-            cfg.input_size,
-            K_int,
-            cfg.cache_dir,
-            cfg.threads or 2,
-            fovea=cfg.fovea(),
+
+def prepare_data(cfg: TrainConfig, run: Run) -> tuple[CachedSplit, CachedSplit | None, list]:
+    """The one-time caches of the splits (rank 0 builds them, the others wait and open them)."""
+
+    def cache(split: str, workers: int = 2) -> Path:
+        return build_cache(
+            cfg.data, split, cfg.input_size, cfg.K_int(), cfg.cache_dir, workers, fovea=cfg.fovea()
         )
-        val_ok = (Path(cfg.data) / f"{cfg.val_split}.txt").is_file()
-        val_path = (
-            build_cache(cfg.data, cfg.val_split, cfg.input_size, K_int, cfg.cache_dir, fovea=cfg.fovea())
-            if val_ok
-            else None
-        )
-    if world > 1:
+
+    val_path = None
+    if run.master:
+        train_path = cache(cfg.train_split, cfg.threads or 2)
+        if (Path(cfg.data) / f"{cfg.val_split}.txt").is_file():
+            val_path = cache(cfg.val_split)
+    if run.world > 1:
         torch.distributed.barrier()
-        train_path = build_cache(
-            cfg.data, cfg.train_split, cfg.input_size, K_int, cfg.cache_dir, fovea=cfg.fovea()
-        )
+        if not run.master:  # complete now: this only opens it
+            train_path = cache(cfg.train_split)
     train_split = CachedSplit(train_path)
-    val_split = CachedSplit(val_path) if master and val_path else None
-    objects = load_objects(cfg.data, train_split.meta["obj_ids"])
+    val_split = CachedSplit(val_path) if val_path else None
+    return train_split, val_split, load_objects(cfg.data, train_split.meta["obj_ids"])
 
-    # ---- model and optimiser --------------------------------------------------------------------
-    net = build_model(cfg, len(objects)).to(device)
+
+def build_optimizer(cfg: TrainConfig, net: torch.nn.Module) -> torch.optim.Optimizer:
     if cfg.optimizer == "sgd":
-        optimizer = torch.optim.SGD(
+        return torch.optim.SGD(
             net.parameters(),
             lr=learning_rate(cfg, 0),
             momentum=cfg.momentum,
             nesterov=cfg.nesterov,
             weight_decay=cfg.weight_decay,
         )
-    elif cfg.optimizer == "adamw":
-        optimizer = torch.optim.AdamW(
-            net.parameters(), lr=learning_rate(cfg, 0), weight_decay=cfg.weight_decay
-        )
-    else:
-        raise ValueError(f"optimizer: expected 'sgd' or 'adamw', found {cfg.optimizer!r}")
-    start = 0
-    ckpt_path = out / "ckpt.pt"
-    if args.init and not args.resume:
-        init = torch.load(args.init, map_location=device, weights_only=False)
-        state = init.get("model", init) if isinstance(init, dict) else init
-        try:
-            net.load_state_dict(state)
-        except RuntimeError as exc:
-            raise ValueError(
-                f"{args.init}: weights do not fit the model of this config "
-                f"({str(exc).splitlines()[0][:200]}); check backbone, levels and channels"
-            ) from None
-    if args.resume:
-        if not ckpt_path.is_file():
-            raise FileNotFoundError(f"{ckpt_path}: --resume needs a checkpoint here; found none")
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
-        net.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        start = ckpt["iter"]
-    model = net
-    if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if use_cuda else None)
-    diameters = torch.tensor([o.diameter for o in objects], dtype=torch.float32, device=device)
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(net.parameters(), lr=learning_rate(cfg, 0), weight_decay=cfg.weight_decay)
+    raise ValueError(f"optimizer: expected 'sgd' or 'adamw', found {cfg.optimizer!r}")
 
+
+def restore(args, run: Run, net, optimizer) -> int:
+    """--init (weights, fresh schedule) or --resume (everything, from OUT/ckpt.pt); the start iteration."""
+    if args.resume:
+        path = run.out / "ckpt.pt"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: --resume needs a checkpoint here; found none")
+        state = checkpoint.load(path, run.device)
+        net.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        return int(state["iter"])
+    if args.init:
+        checkpoint.warm_start(net, args.init, run.device)
+    return 0
+
+
+def make_loader(cfg: TrainConfig, run: Run, batches: TrainBatches, start: int):
+    """Batch ``it`` for it = start, …: in worker processes, or in this one (workers = 0)."""
+    if cfg.workers <= 0:
+        return (batches[it] for it in range(start, cfg.max_iters))
+    return iter(
+        torch.utils.data.DataLoader(
+            batches,
+            batch_size=None,
+            sampler=range(start, cfg.max_iters),
+            num_workers=cfg.workers,
+            pin_memory=run.use_cuda,
+            prefetch_factor=4,
+            persistent_workers=False,
+        )
+    )
+
+
+def checkpoint_state(cfg, model, optimizer, it: int, objects, train_split) -> dict:
+    return {
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "iter": it,
+        "config": dataclasses.asdict(cfg),
+        "num_classes": len(objects),
+        "objects": [
+            {"obj_id": o.obj_id, "keypoints_mm": o.keypoints.tolist(), "diameter_mm": o.diameter}
+            for o in objects
+        ],
+        "dataset": {
+            "root": str(Path(cfg.data).resolve()),
+            "train_split": cfg.train_split,
+            "train_images": len(train_split),
+            "val_split": cfg.val_split,
+        },
+    }
+
+
+def time_is_up(cfg: TrainConfig, run: Run, elapsed_s: float, done: int) -> bool:
+    """time_limit_min reached; under DDP rank 0's clock decides, so every rank stops at the same iteration."""
+    if cfg.time_limit_min <= 0 or done >= cfg.max_iters or done % cfg.log_interval:
+        return False
+    stop = torch.tensor(float(elapsed_s > 60.0 * cfg.time_limit_min), device=run.device)
+    if run.world > 1:
+        torch.distributed.broadcast(stop, 0)
+    return bool(stop.item())
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, cfg = parse_args(argv)
+    run = setup_run(cfg)
+    train_split, val_split, objects = prepare_data(cfg, run)
+    model = build_model(cfg, len(objects)).to(run.device)
+    optimizer = build_optimizer(cfg, model)
+    start = restore(args, run, model, optimizer)
+    net = model
+    if run.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[run.device.index] if run.use_cuda else None
+        )
+    diameters = torch.tensor([o.diameter for o in objects], dtype=torch.float32, device=run.device)
     batches = TrainBatches(
         train_split,
         objects,
-        cfg.batch_size // world,
+        cfg.batch_size // run.world,
         model.strides,
         model.reference_sizes,
         cfg.augment(),
         cfg.seed,
-        rank,
+        run.rank,
         cfg.quota_alpha,
         cfg.quota_lam,
         curriculum_iters=cfg.curriculum_iters,
         curriculum_max_depth_mm=cfg.curriculum_max_depth_d * objects[0].diameter,
         fovea_fraction=cfg.fovea_fraction,
     )
-    if cfg.workers > 0:
-        loader = iter(
-            torch.utils.data.DataLoader(
-                batches,
-                batch_size=None,
-                sampler=range(start, cfg.max_iters),
-                num_workers=cfg.workers,
-                pin_memory=use_cuda,
-                prefetch_factor=4,
-                persistent_workers=False,
-            )
-        )
-    else:
-        loader = (batches[it] for it in range(start, cfg.max_iters))
+    loader = make_loader(cfg, run, batches, start)
+    ckpt_path = run.out / "ckpt.pt"
+    log = TrainLog(run, cfg, start)
+    log.event(
+        "start",
+        iter=start,
+        config=dataclasses.asdict(cfg),
+        world=run.world,
+        device=str(run.device),
+        params=sum(p.numel() for p in model.parameters()),
+        train_images=len(train_split),
+    )
 
-    def save(it: int):
-        state = {
-            "model": model.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "iter": it,
-            "config": dataclasses.asdict(cfg),
-            "num_classes": len(objects),
-            "objects": [
-                {"obj_id": o.obj_id, "keypoints_mm": o.keypoints.tolist(), "diameter_mm": o.diameter}
-                for o in objects
-            ],
-            "dataset": {
-                "root": str(Path(cfg.data).resolve()),
-                "train_split": cfg.train_split,
-                "train_images": len(train_split),
-                "val_split": cfg.val_split,
-            },
-        }
-        torch.save(state, out / "ckpt.tmp")
-        os.replace(out / "ckpt.tmp", ckpt_path)
-
-    # ---- the loop ---------------------------------------------------------------------------------
-    log = (out / "log.jsonl").open("a") if master else None
-    if master:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.max_iters, initial=start, desc="train", dynamic_ncols=True)
-        log.write(
-            json.dumps(
-                {
-                    "event": "start",
-                    "iter": start,
-                    "config": dataclasses.asdict(cfg),
-                    "params": sum(p.numel() for p in model.parameters()),
-                    "world": world,
-                    "device": str(device),
-                    "train_images": len(train_split),
-                }
-            )
-            + "\n"
-        )
     net.train()
     t_last = t_begin = time.perf_counter()
     for it in range(start, cfg.max_iters):
-        batch = {k: v.to(device, non_blocking=True) for k, v in next(loader).items()}
+        batch = {k: v.to(run.device, non_blocking=True) for k, v in next(loader).items()}
         t_data = time.perf_counter()
         lr = learning_rate(cfg, it)
         for group in optimizer.param_groups:
@@ -481,61 +502,91 @@ def main(argv: list[str] | None = None) -> int:
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip_grad_norm)
         optimizer.step()
-        if use_cuda:
+        if run.use_cuda:
             torch.cuda.synchronize()
         t_step = time.perf_counter()
         done = it + 1
-        if master:
-            bar.update(1)
-            if it % cfg.log_interval == 0 or it == cfg.max_iters - 1:
-                rec = {
-                    "iter": it,
-                    "loss": loss.item(),
-                    "cls": cls.item(),
-                    "reg": reg.item(),
-                    "lr": lr,
-                    "grad_norm": float(grad_norm),
-                    "data_ms": 1e3 * (t_data - t_last),
-                    "step_ms": 1e3 * (t_step - t_data),
-                    "time": time.time(),
-                }
-                log.write(json.dumps(rec) + "\n")
-                log.flush()
-                bar.set_postfix(
-                    loss=f"{rec['loss']:.4f}",
-                    data_ms=f"{rec['data_ms']:.0f}",
-                    step_ms=f"{rec['step_ms']:.0f}",
-                )
+        if run.master:
+            log.step(it, loss, cls, reg, lr, grad_norm, t_data - t_last, t_step - t_data)
             if done % cfg.checkpoint_interval == 0 or done == cfg.max_iters:
-                save(done)
+                checkpoint.save(
+                    ckpt_path, checkpoint_state(cfg, model, optimizer, done, objects, train_split)
+                )
             if val_split is not None and (done % cfg.eval_interval == 0 or done == cfg.max_iters):
-                result = evaluate(model, val_split, objects, cfg, device, cfg.eval_max_images)
-                log.write(json.dumps({"iter": done, "eval": result}) + "\n")
-                log.flush()
-                tqdm.write(f"[iter {done}] {cfg.val_split}: " + format_eval(result))
+                log.validation(
+                    done, evaluate(model, val_split, objects, cfg, run.device, cfg.eval_max_images)
+                )
         t_last = time.perf_counter()
-        if cfg.time_limit_min > 0 and done < cfg.max_iters and done % cfg.log_interval == 0:
-            stop = torch.tensor(float(t_last - t_begin > 60.0 * cfg.time_limit_min), device=device)
-            if world > 1:  # every rank stops at the same iteration: rank 0's clock decides
-                torch.distributed.broadcast(stop, 0)
-            if stop.item():
-                if master:
-                    save(done)
-                    log.write(
-                        json.dumps({"event": "time_limit", "iter": done, "minutes": cfg.time_limit_min})
-                    )
-                    log.write("\n")
-                    tqdm.write(
-                        f"time limit of {cfg.time_limit_min:g} min reached at iteration {done}; "
-                        f"checkpoint {ckpt_path} (continue with --resume)"
-                    )
-                break
-    if master:
-        bar.close()
-        log.close()
-    if world > 1:
+        if time_is_up(cfg, run, t_last - t_begin, done):
+            if run.master:
+                checkpoint.save(
+                    ckpt_path, checkpoint_state(cfg, model, optimizer, done, objects, train_split)
+                )
+                log.event("time_limit", iter=done, minutes=cfg.time_limit_min)
+                log.say(
+                    f"time limit of {cfg.time_limit_min:g} min reached at iteration {done}; "
+                    f"checkpoint {ckpt_path} (continue with --resume)"
+                )
+            break
+    log.close()
+    if run.world > 1:
         torch.distributed.destroy_process_group()
     return 0
+
+
+class TrainLog:
+    """Rank 0's JSON-lines log (OUT/log.jsonl) and progress bar; silent on the other ranks."""
+
+    def __init__(self, run: Run, cfg: TrainConfig, start: int):
+        self.cfg, self.master = cfg, run.master
+        self.file = (run.out / "log.jsonl").open("a") if run.master else None
+        self.bar = None
+        if run.master:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=cfg.max_iters, initial=start, desc="train", dynamic_ncols=True)
+
+    def write(self, record: dict) -> None:
+        if self.file is not None:
+            self.file.write(json.dumps(record) + "\n")
+            self.file.flush()
+
+    def event(self, name: str, **fields) -> None:
+        self.write({"event": name, **fields})
+
+    def say(self, text: str) -> None:
+        if self.bar is not None:
+            self.bar.write(text)
+
+    def step(self, it, loss, cls, reg, lr, grad_norm, data_s, step_s) -> None:
+        self.bar.update(1)
+        if it % self.cfg.log_interval and it != self.cfg.max_iters - 1:
+            return
+        rec = {
+            "iter": it,
+            "loss": loss.item(),
+            "cls": cls.item(),
+            "reg": reg.item(),
+            "lr": lr,
+            "grad_norm": float(grad_norm),
+            "data_ms": 1e3 * data_s,
+            "step_ms": 1e3 * step_s,
+            "time": time.time(),
+        }
+        self.write(rec)
+        self.bar.set_postfix(
+            loss=f"{rec['loss']:.4f}", data_ms=f"{rec['data_ms']:.0f}", step_ms=f"{rec['step_ms']:.0f}"
+        )
+
+    def validation(self, done: int, result: dict) -> None:
+        self.write({"iter": done, "eval": result})
+        self.say(f"[iter {done}] {self.cfg.val_split}: " + format_eval(result))
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        if self.file is not None:
+            self.file.close()
 
 
 if __name__ == "__main__":
