@@ -95,6 +95,36 @@ def network_latency_ms(
     }
 
 
+def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int = 200) -> dict:
+    """ADD-0.1d + ADD-0.5d (all) on validation frames for 1 and 2 fovea passes; the second pass is
+    kept only when it gains more than one point (it costs one more session)."""
+    from flightpose.pipeline import FoveaConfig
+
+    scores = {}
+    for n in (1, 2):
+        res = evaluate(
+            model_path,
+            root,
+            "validation",
+            threads=threads,
+            limit=limit,
+            fovea_config=FoveaConfig(iterations=n),
+        )
+        scores[n] = {k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")} | {
+            "detected": res["detected"]["all"]
+        }
+    total = {n: v["add_0.1d"] + v["add_0.5d"] for n, v in scores.items()}
+    return {"scores": scores, "chosen": 2 if total[2] > total[1] + 1.0 else 1}
+
+
+def set_fovea_iterations(path: Path, iterations: int) -> None:
+    model = onnx.load(str(path))
+    for prop in model.metadata_props:
+        if prop.key == "flightpose.fovea":
+            prop.value = json.dumps({**json.loads(prop.value), "iterations": int(iterations)}, sort_keys=True)
+    onnx.save(model, str(path))
+
+
 def set_eval_summary(path: Path, summary: dict) -> None:
     model = onnx.load(str(path))
     for prop in model.metadata_props:
@@ -150,6 +180,17 @@ def card(
         for key in ("add_0.1d", "add_0.2d", "add_0.5d", "rep_5px", "detected"):
             passes.append(f"| wide | {key} | {cells(_row(wide, key))} |")
             passes.append(f"| wide → fovea | {key} | {cells(_row(fp32, key))} |")
+        fc = training.get("fovea_iterations")
+        if fc:
+            passes += [
+                "",
+                f"Fovea passes per frame: {fc['chosen']} (chosen on 200 validation frames; ADD-0.1d / ADD-0.5d "
+                "all: "
+                + "; ".join(
+                    f"{n} pass(es) {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}" for n, v in fc["scores"].items()
+                )
+                + "; a second pass is kept only when it gains more than a point).",
+            ]
         fp = wide.get("fovea_placement") or {}
         if fp.get("n"):
             tc = meta["train_config"]
@@ -333,6 +374,14 @@ def main(argv: list[str] | None = None) -> int:
         ],
         check=True,
     )
+    # how many fovea passes a frame gets: measured on validation frames (never the test split)
+    fovea_choice = None
+    if load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None:
+        choice = choose_fovea_iterations(fp32_path, args.calib or args.data, args.threads)
+        print("fovea passes per frame (validation):", choice)
+        fovea_choice = choice
+        for path in (fp32_path, int8_path):
+            set_fovea_iterations(path, choice["chosen"])
     # the calibrated no-target decision, fitted per artifact on validation data (issue 13)
     from export.calibrate import fit_no_target_rule, format_report, render_empty_set, set_no_target_rule
 
@@ -410,6 +459,8 @@ def main(argv: list[str] | None = None) -> int:
     for path in (fp32_path, int8_path):
         set_eval_summary(path, summary)
     training = json.loads(Path(args.training_json).read_text()) if args.training_json else {}
+    if fovea_choice is not None:
+        training["fovea_iterations"] = fovea_choice
     meta = load_model(fp32_path, threads=1, warmup=0).metadata.model_dump(mode="json")
     training.setdefault("iterations", meta["dataset"].get("iterations"))
     for key in (

@@ -73,6 +73,8 @@ class FoveaSpec(BaseModel):
     fill: float = Field(gt=0.0, le=4.0)
     centre_jitter: float = Field(0.0, ge=0.0)  # the training views' jitter (documentation)
     zoom_jitter: float = Field(0.0, ge=0.0)
+    # fovea passes per frame the shipping step measured best (the later ones re-centre on the former)
+    iterations: int = Field(2, ge=1, le=4)
 
 
 InputMode = Literal["colour", "mono"]

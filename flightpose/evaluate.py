@@ -281,6 +281,7 @@ def evaluate(
     track: bool = False,
     track_rate_hz: float = 5.0,
     track_config=None,
+    fovea_config=None,
 ) -> dict[str, Any]:
     """Run the flight pipeline over a BOP split and score it with flightpose.metrics.
 
@@ -316,7 +317,9 @@ def evaluate(
     diameter = dataset.diameter(obj_id)
     pts = metrics.sample_vertices(dataset.load_mesh(obj_id).vertices, n_points, seed)
     md = model.metadata
-    estimator = Estimator(model, fusion_config=fusion_config, class_index=class_index, passes=passes)
+    estimator = Estimator(
+        model, fusion_config=fusion_config, class_index=class_index, passes=passes, fovea_config=fovea_config
+    )
     config = estimator.config  # the artifact's fusion defaults unless overridden
 
     frames: list[dict] = []

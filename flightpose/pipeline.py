@@ -69,7 +69,7 @@ class FoveaConfig:
     # fovea passes per frame: a second one re-centres and re-zooms on the first one's pose (for a
     # wide pass whose depth is too far off for the zoom the network was trained on), at one more
     # session's cost
-    iterations: int = 2
+    iterations: int | None = None  # None: what the artifact says (flightpose.fovea.iterations)
     # The wide pass finds the target's direction well before it resolves its scale: a small target's
     # predicted corners collapse towards their centre and PnP puts it 10–30× too far (measured on the
     # 128² wide pass, models/cube.md). The distance that places the first fovea is therefore clamped to
@@ -78,7 +78,7 @@ class FoveaConfig:
     max_distance_d: float = 10.0
 
     def __post_init__(self):
-        if self.iterations < 1:
+        if self.iterations is not None and self.iterations < 1:
             raise ValueError(f"iterations: expected at least 1 fovea pass, found {self.iterations}")
         if not 0.0 < self.min_distance_d <= self.max_distance_d:
             raise ValueError(
@@ -130,7 +130,8 @@ class Estimator:
             )
         fc = fovea_config or FoveaConfig()
         fill = fc.fill if fc.fill is not None else (m.fovea.fill if m.fovea else 0.6)
-        self.fovea_config = replace(fc, fill=fill)
+        its = fc.iterations if fc.iterations is not None else (m.fovea.iterations if m.fovea else 1)
+        self.fovea_config = replace(fc, fill=fill, iterations=its)
         self.fovea_cost = _RunningCost()
         # the calibrated no-target decision the shipping step fitted (flightpose.detection); None: off
         self.no_target_rule = (
