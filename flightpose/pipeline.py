@@ -58,11 +58,12 @@ class FoveaConfig:
     """The fovea pass. ``fill`` defaults to what the artifact was trained for."""
 
     fill: float | None = None
-    # Mahalanobis distance² between the passes' positions (3 dof, summed covariances) above which the
-    # frame gets ``passes_disagree``; χ²₃ at 1 − 1e-8 is 40: only gross disagreement trips it (the
-    # covariances come from residuals that are not independent across cells, so the statistic runs
-    # larger than χ²₃).
-    max_disagreement_chi2: float = 40.0
+    # The passes disagree when the fovea pass finds the target more than this many wide-input pixels
+    # away from where the wide pass saw it (the bearing of its origin). Only the bearing is compared:
+    # the wide pass resolves where a small target is long before its distance or attitude (measured:
+    # its position errors of 0.5–3 px at 128², its distance 10–30× off while its corners collapse), so a
+    # distance or attitude the fovea pass corrects is no disagreement; a fovea pose elsewhere is.
+    max_bearing_px: float = 6.0
     # a frame whose remaining budget is below this many times the fovea pass's running mean cost
     # skips it (the wide pose is answered, marked)
     deadline_margin: float = 1.2
@@ -249,8 +250,8 @@ class Estimator:
         times.pose_from, times.placed_by = "fovea", "wide"
         if passes == "fovea" or not close.ok:
             return close, times
-        d2 = pose_disagreement(wide, close)
-        if not np.isfinite(d2) or d2 > self.fovea_config.max_disagreement_chi2:
+        off = bearing_offset_px(wide, close, self.K_int)
+        if not np.isfinite(off) or off > self.fovea_config.max_bearing_px:
             return replace(close, status="passes_disagree"), times
         return close, times
 
@@ -274,20 +275,15 @@ class Estimator:
         return self.model.run(internal), M
 
 
-def pose_disagreement(a: PoseEstimate, b: PoseEstimate) -> float:
-    """Mahalanobis distance² between two estimates' *positions* of the same target under their summed
-    translation covariances (3 dof). Attitude is not compared: the wide pass sees a far target over
-    a few pixels and may not resolve its attitude (a near-symmetric cube invites flips) while the fovea
-    pass, placed by the wide position, does; a position the passes disagree on means the fovea found
-    something else."""
-    delta = np.asarray(b.t, np.float64) - np.asarray(a.t, np.float64)
-    cov = np.asarray(a.covariance)[3:, 3:] + np.asarray(b.covariance)[3:, 3:]
-    if not np.all(np.isfinite(cov)) or not np.all(np.isfinite(delta)):
+def bearing_offset_px(a: PoseEstimate, b: PoseEstimate, K_int: np.ndarray) -> float:
+    """How far apart two estimates put the target's origin, as seen by the wide pass: the distance
+    between its projections in the internal camera, in pixels (both poses in the sensor frame, whose
+    rays the internal camera keeps)."""
+    ta, tb = np.asarray(a.t, np.float64), np.asarray(b.t, np.float64)
+    if not (np.all(np.isfinite(ta)) and np.all(np.isfinite(tb))) or ta[2] <= 0 or tb[2] <= 0:
         return float("nan")
-    try:
-        return float(delta @ np.linalg.solve(cov, delta))
-    except np.linalg.LinAlgError:
-        return float("nan")
+    f = float(K_int[0, 0])
+    return float(np.hypot(*(f * (ta[:2] / ta[2] - tb[:2] / tb[2]))))
 
 
 def _bgr(image: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from flightpose.artifact import FORMAT_VERSION, ArtifactMetadata
 from flightpose.camera import SWISSCUBE_K_INT, intrinsics_from_fov, project, scale_intrinsics
 from flightpose.geometry import random_rotation, rodrigues_to_matrix
 from flightpose.model import LevelOutput
-from flightpose.pipeline import Estimator, FoveaConfig, pose_disagreement
+from flightpose.pipeline import Estimator, FoveaConfig, bearing_offset_px
 
 SIZE = (128, 128)
 STRIDES = (8, 16, 32)
@@ -153,7 +153,7 @@ def test_disagreeing_passes_give_the_explicit_no_pose_result():
     R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
     t = np.array([200.0, 100.0, 1200.0])
     model = OracleModel(R, t)
-    model.fovea_pose = (R, t * 1.3)  # the fovea pass finds "the target" 30 % farther away
+    model.fovea_pose = (R, t + np.array([0.1, 0.0, 0.0]) * t[2])  # "the target" 7.6 wide px aside
     pose, times = estimator_for(model).estimate(frame(), K_SENSOR)
     assert pose.status == "passes_disagree" and times.pose_from == "fovea"
     # and agreeing passes stay well under the threshold
@@ -163,7 +163,11 @@ def test_disagreeing_passes_give_the_explicit_no_pose_result():
     assert estimator_for(flipped).estimate(frame(), K_SENSOR)[0].ok
     ok_pose, _ = estimator_for(OracleModel(R, t)).estimate(frame(), K_SENSOR)
     wide, _ = estimator_for(OracleModel(R, t)).estimate(frame(), K_SENSOR, passes="wide")
-    assert ok_pose.ok and pose_disagreement(wide, ok_pose) < FoveaConfig().max_disagreement_chi2
+    assert ok_pose.ok and bearing_offset_px(wide, ok_pose, K_INT) < FoveaConfig().max_bearing_px
+    # a distance the wide pass got wrong (its corners collapsed) is the fovea pass's to correct
+    farther = OracleModel(R, t)
+    farther.fovea_pose = (R, t * 1.6)
+    assert estimator_for(farther).estimate(frame(), K_SENSOR)[0].ok
 
 
 def test_deadline_skips_the_fovea_pass_and_marks_the_wide_pose():
