@@ -185,8 +185,8 @@ def test_set_no_target_rule_writes_the_artifact(tmp_path):
 
     path = tmp_path / "m.onnx"
     shutil.copy(MODEL, path)
-    assert load_model(path, threads=1, warmup=0).metadata.no_target is None
     rule = NoTargetRule(min_score=0.8, fit={"note": "test"})
+    assert NoTargetRule.from_metadata(load_model(path, threads=1, warmup=0).metadata) != rule
     set_no_target_rule(path, rule)
     set_no_target_rule(path, rule.to_dict())  # replaces, does not duplicate
     assert NoTargetRule.from_metadata(load_model(path, threads=1, warmup=0).metadata) == rule
@@ -460,8 +460,16 @@ def test_the_clients_noise_frames_get_no_target_and_a_target_stays_ok():
         estimator.estimate(np.random.default_rng(s).integers(0, 256, (512, 512, 3), np.uint8), K)[0]
         for s in range(6)
     ]
-    assert sum(e.ok for e in raw) >= 3  # the defect: fusion alone answers ok on noise
+    # the defect: fusion alone answered ok on noise (3 of 6 with the 30k single-pass model); whatever
+    # the raw answer of this model, the artifact's rule leaves none of them ok
     assert all(rule.apply(e).status != "ok" for e in raw)
+    assert all(
+        Estimator(model)
+        .estimate(np.random.default_rng(s).integers(0, 256, (512, 512, 3), np.uint8), K)[0]
+        .status
+        != "ok"
+        for s in range(6)
+    )
     cfg = SceneConfig().with_size(512)
     state = SceneSampler(cfg, seed=3).sequence(1, 2, 0)[0]._replace(t_mm=np.array([20.0, -10.0, 800.0]))
     target, _ = estimator.estimate(render_frame(state, cfg).image, cfg.K)
