@@ -637,33 +637,37 @@ class BopDataset:
             self._scenes[scene_dir] = (gt, cam, info)
         return self._scenes[scene_dir]
 
+    def _listed(self, list_path: Path, image_path: Path, line_no: int):
+        """A list file's entry checked against the scene files: (scene_dir, scene_id, image_id,
+        (scene_gt, scene_camera, scene_gt_info)); a malformed or dangling entry raises, naming it."""
+        where = f"line {line_no}"
+        if not re.fullmatch(r"\d+", image_path.stem) or image_path.parent.name not in ("rgb", "gray"):
+            raise BopFormatError(list_path, where, "a path like SCENE/rgb/NNNNNN.jpg", str(image_path))
+        if not image_path.is_file():
+            raise BopFormatError(list_path, where, "an existing image file", f"missing {image_path}")
+        scene_dir = image_path.parent.parent
+        image_id = int(image_path.stem)
+        tables = self._scene(scene_dir)
+        for file, table in (("scene_gt.json", tables[0]), ("scene_camera.json", tables[1])):
+            if image_id not in table:
+                raise BopFormatError(
+                    scene_dir / file,
+                    f"image {image_id}",
+                    f"an entry (listed in {list_path.name} {where})",
+                    "none",
+                )
+        try:
+            scene_id = scene_dir.relative_to(self.root).as_posix()
+        except ValueError:
+            scene_id = scene_dir.as_posix()
+        return scene_dir, scene_id, image_id, tables
+
     def split(self, name: str = "testing", obj_id: int | None = None) -> list[FrameRecord]:
         """One FrameRecord per ground-truth object of each listed image (optionally of one obj_id)."""
         list_path = self.list_file(name)
         records: list[FrameRecord] = []
         for image_path, line_no in self._list_entries(name):
-            where = f"line {line_no}"
-            if not re.fullmatch(r"\d+", image_path.stem) or image_path.parent.name not in ("rgb", "gray"):
-                raise BopFormatError(list_path, where, "a path like SCENE/rgb/NNNNNN.jpg", str(image_path))
-            if not image_path.is_file():
-                raise BopFormatError(list_path, where, "an existing image file", f"missing {image_path}")
-            scene_dir = image_path.parent.parent
-            image_id = int(image_path.stem)
-            gt, cam, info = self._scene(scene_dir)
-            if image_id not in gt:
-                raise BopFormatError(
-                    scene_dir / "scene_gt.json",
-                    f"image {image_id}",
-                    f"an entry (listed in {list_path.name} {where})",
-                    "none",
-                )
-            if image_id not in cam:
-                raise BopFormatError(
-                    scene_dir / "scene_camera.json",
-                    f"image {image_id}",
-                    f"an entry (listed in {list_path.name} {where})",
-                    "none",
-                )
+            scene_dir, scene_id, image_id, (gt, cam, info) = self._listed(list_path, image_path, line_no)
             infos = info.get(image_id)
             if infos is not None and len(infos) != len(gt[image_id]):
                 raise BopFormatError(
@@ -672,10 +676,6 @@ class BopDataset:
                     f"{len(gt[image_id])} entries (as scene_gt.json)",
                     len(infos),
                 )
-            try:
-                scene_id = scene_dir.relative_to(self.root).as_posix()
-            except ValueError:
-                scene_id = scene_dir.as_posix()
             for g, inst in enumerate(gt[image_id]):
                 if obj_id is not None and inst.obj_id != obj_id:
                     continue
@@ -700,25 +700,6 @@ class BopDataset:
         list_path = self.list_file(name)
         out: list[ImageRecord] = []
         for image_path, line_no in self._list_entries(name):
-            where = f"line {line_no}"
-            if not re.fullmatch(r"\d+", image_path.stem) or image_path.parent.name not in ("rgb", "gray"):
-                raise BopFormatError(list_path, where, "a path like SCENE/rgb/NNNNNN.jpg", str(image_path))
-            if not image_path.is_file():
-                raise BopFormatError(list_path, where, "an existing image file", f"missing {image_path}")
-            scene_dir = image_path.parent.parent
-            image_id = int(image_path.stem)
-            gt, cam, _info = self._scene(scene_dir)
-            for file, table in (("scene_gt.json", gt), ("scene_camera.json", cam)):
-                if image_id not in table:
-                    raise BopFormatError(
-                        scene_dir / file,
-                        f"image {image_id}",
-                        f"an entry (listed in {list_path.name} {where})",
-                        "none",
-                    )
-            try:
-                scene_id = scene_dir.relative_to(self.root).as_posix()
-            except ValueError:
-                scene_id = scene_dir.as_posix()
+            _scene_dir, scene_id, image_id, (gt, cam, _info) = self._listed(list_path, image_path, line_no)
             out.append(ImageRecord(image_path, cam[image_id].K, scene_id, image_id, tuple(gt[image_id])))
         return out

@@ -72,15 +72,26 @@ def pixel_centre_matrix(H: np.ndarray) -> np.ndarray:
     return Ti @ np.asarray(H, dtype=np.float64) @ T
 
 
+def _local_scale(H: np.ndarray, out_xy) -> float:
+    """Linear scale of the map ``H`` (source → output) where the output pixel ``out_xy`` comes from:
+    √|det J|, J = (H[:2,:2] − x'·H[2,:2]) / w (for an affine, √|det H[:2,:2]|)."""
+    src = np.linalg.inv(H) @ np.array([out_xy[0], out_xy[1], 1.0])
+    if abs(src[2]) < 1e-12:
+        return float("inf")
+    q = H @ (src / src[2])
+    J = (H[:2, :2] - np.outer(q[:2] / q[2], H[2, :2])) / q[2]
+    return math.sqrt(abs(np.linalg.det(J)))
+
+
 def _shrink_first(image: np.ndarray, H: np.ndarray, size_wh, interpolation: int):
-    """Where ``H`` shrinks the image by more than 1.5×, area-filter the part of the source the output
-    sees down to about the output's scale first (bilinear sampling alone aliases small, far targets).
-    Returns (source, H from the source's pixel-edge coordinates)."""
-    if interpolation != cv2.INTER_LINEAR:
-        return image, H
-    scale = math.sqrt(abs(np.linalg.det(H[:2, :2]))) if abs(H[2, 0]) + abs(H[2, 1]) < 1e-12 else None
-    h_src, w_src = image.shape[:2]
+    """Where ``H`` shrinks the image by more than 1.5× (at the output's centre), area-filter the part
+    of the source the output sees down to about the output's scale first (bilinear sampling alone
+    aliases small, far targets). Returns (source, H from the source's pixel-edge coordinates)."""
     w, h = (int(v) for v in size_wh)
+    scale = _local_scale(H, (w / 2, h / 2))
+    if interpolation != cv2.INTER_LINEAR or scale > 1 / 1.5:
+        return image, H
+    h_src, w_src = image.shape[:2]
     outline = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], np.float64) @ np.linalg.inv(H).T
     if np.any(outline[:, 2] <= 1e-9):
         x0, y0, x1, y1 = 0, 0, w_src, h_src
@@ -92,15 +103,6 @@ def _shrink_first(image: np.ndarray, H: np.ndarray, size_wh, interpolation: int)
             min(h_src, int(math.ceil(xy[:, 1].max())) + 2),
         )
     if x1 - x0 < 2 or y1 - y0 < 2:
-        return image, H
-    if scale is None:  # a homography: its scale where the output's centre comes from
-        c = np.linalg.inv(H) @ np.array([w / 2, h / 2, 1.0])
-        J = np.array([[1e-3, 0, 0], [0, 1e-3, 0]]) + c / c[2]
-        pts = np.array([c / c[2], *(np.append(j[:2], 1.0) for j in J)])
-        q = pts @ H.T
-        q = q[:, :2] / q[:, 2:3]
-        scale = math.sqrt(abs(np.linalg.det(np.stack([q[1] - q[0], q[2] - q[0]]) / 1e-3)))
-    if scale > 1 / 1.5:
         return image, H
     nw, nh = max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale))
     small = cv2.resize(image[y0:y1, x0:x1], (nw, nh), interpolation=cv2.INTER_AREA)

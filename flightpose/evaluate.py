@@ -141,6 +141,29 @@ def summarize(frames: list[dict], diameter: float, depth_bins: str = "thirds") -
     return out
 
 
+def temporal_scores(sums, nees_values) -> dict[str, Any]:
+    """Jitter, lag and NEES of one pose stream (``flightpose.track.temporal_sums`` over its sequences and
+    the per-frame NEES values), the keys and units of ``flightpose eval --track``."""
+    from flightpose.track import nees_band
+
+    v = np.asarray([x for x in nees_values if np.isfinite(x)], np.float64)
+
+    def num(x: float) -> float | None:
+        return float(x) if np.isfinite(x) else None
+
+    return {
+        "jitter_deg": num(sums.jitter_deg),
+        "jitter_mm": num(sums.jitter_trans * 1e3),
+        "jitter_pairs": sums.pairs,
+        "lag_frames": num(sums.lag_frames_rot),
+        "lag_frames_trans": num(sums.lag_frames_trans),
+        "nees_mean": float(v.mean()) if v.size else None,
+        "nees_median": float(np.median(v)) if v.size else None,
+        # indicative: one sequence's NEES values are correlated in time (flightpose.track.nees_band)
+        "nees_band": list(nees_band(6, v.size)) if v.size else None,
+    }
+
+
 def score_tracked(
     records: Sequence,
     estimates: Sequence,
@@ -170,7 +193,6 @@ def score_tracked(
         TrackError,
         measurement_from_mm,
         nees,
-        nees_band,
         pose_error,
         temporal_sums,
     )
@@ -230,27 +252,9 @@ def score_tracked(
         raw_sums = raw_sums + temporal_sums(raw_R, raw_t, R_true, t_true)
         trk_sums = trk_sums + temporal_sums(trk_R, trk_t, R_true, t_true)
 
-    def temporal(sums, values) -> dict[str, Any]:
-        v = np.asarray([x for x in values if np.isfinite(x)])
-
-        def num(x: float) -> float | None:
-            return float(x) if np.isfinite(x) else None
-
-        return {
-            "jitter_deg": num(sums.jitter_deg),
-            "jitter_mm": num(sums.jitter_trans * 1e3),
-            "jitter_pairs": sums.pairs,
-            "lag_frames": num(sums.lag_frames_rot),
-            "lag_frames_trans": num(sums.lag_frames_trans),
-            "nees_mean": float(v.mean()) if v.size else None,
-            "nees_median": float(np.median(v)) if v.size else None,
-            # indicative: one sequence's NEES values are correlated in time (flightpose.track.nees_band)
-            "nees_band": list(nees_band(6, v.size)) if v.size else None,
-        }
-
     frames = [f for f in tracked if f is not None]
     table = summarize(frames, diameter, depth_bins)
-    table.update(temporal(trk_sums, trk_nees))
+    table.update(temporal_scores(trk_sums, trk_nees))
     table.update(
         gated_out=int(gated),
         reacquisitions=int(reacquired),
@@ -259,7 +263,7 @@ def score_tracked(
         rate_hz=float(rate_hz),
         diameter_mm=diameter,
     )
-    return temporal(raw_sums, raw_nees), table, frames
+    return temporal_scores(raw_sums, raw_nees), table, frames
 
 
 def evaluate(

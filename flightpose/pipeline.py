@@ -167,11 +167,6 @@ class Estimator:
         dist = float(np.linalg.norm(t))
         return t * (np.clip(dist, fc.min_distance_d * d, fc.max_distance_d * d) / dist)
 
-    def fovea_outputs(self, image: np.ndarray, K_sensor: np.ndarray, cam: VirtualCamera):
-        """(fovea image, raw network outputs) for a virtual camera."""
-        view = cam.view(_bgr(image), np.asarray(K_sensor, dtype=np.float64).reshape(3, 3))
-        return view, self.model.run(view)
-
     def fovea_to_sensor(self, est: PoseEstimate, cam: VirtualCamera, K_sensor: np.ndarray) -> PoseEstimate:
         """A pose fused in the virtual camera, in the sensor camera (exact: only the camera turned)."""
         if not est.ok:

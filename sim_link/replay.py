@@ -314,24 +314,9 @@ def filtered_pose_from_message(msg: dict[str, Any]) -> tuple[np.ndarray, np.ndar
 
 def _temporal(sums, values: list[float]) -> dict[str, Any]:
     """Jitter, lag and NEES of one pose stream, the keys and units of `flightpose eval --track`."""
-    from flightpose.track import nees_band
+    from flightpose.evaluate import temporal_scores
 
-    v = np.asarray([x for x in values if np.isfinite(x)], np.float64)
-
-    def num(x: float) -> float | None:
-        return float(x) if np.isfinite(x) else None
-
-    return {
-        "jitter_deg": num(sums.jitter_deg),
-        "jitter_mm": num(sums.jitter_trans * 1e3),
-        "jitter_pairs": sums.pairs,
-        "lag_frames": num(sums.lag_frames_rot),
-        "lag_frames_trans": num(sums.lag_frames_trans),
-        "nees_mean": float(v.mean()) if v.size else None,
-        "nees_median": float(np.median(v)) if v.size else None,
-        "nees_band": list(nees_band(6, v.size)) if v.size else None,  # indicative (correlated in time)
-        "nees_n": int(v.size),
-    }
+    return {**temporal_scores(sums, values), "nees_n": int(np.isfinite(np.asarray(values, np.float64)).sum())}
 
 
 def tracked_report(
