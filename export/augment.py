@@ -33,6 +33,9 @@ class AugmentConfig:
     blur: bool = True
     blur_probability: float = 0.3
     blur_sigma_max: float = 1.5  # pixels
+    # A monochrome camera's frame as the runtime feeds it (the grey level in all three channels), so
+    # one artifact serves colour and mono sensors (issue 16: the card reports both on the same frames).
+    grayscale_probability: float = 0.0
 
 
 def random_affine(
@@ -88,7 +91,9 @@ def geometric(
 
 
 def photometric(rng: np.random.Generator, image: np.ndarray, cfg: AugmentConfig) -> np.ndarray:
-    """Exposure gain and gamma (one lookup table), Gaussian blur, additive Gaussian noise."""
+    """Grey conversion, exposure gain and gamma (one lookup table), Gaussian blur, additive noise."""
+    if cfg.grayscale_probability > 0 and rng.random() < cfg.grayscale_probability:
+        image = to_grayscale(image)
     if cfg.exposure or cfg.gamma:
         gain = rng.uniform(*cfg.exposure_range) if cfg.exposure else 1.0
         gamma = rng.uniform(*cfg.gamma_range) if cfg.gamma else 1.0
@@ -101,3 +106,12 @@ def photometric(rng: np.random.Generator, image: np.ndarray, cfg: AugmentConfig)
         noise = rng.standard_normal(image.shape, dtype=np.float32) * sigma
         image = np.clip(image.astype(np.float32) + noise, 0, 255).astype(np.uint8)
     return image
+
+
+def to_grayscale(image: np.ndarray) -> np.ndarray:
+    """The BT.601 luma of an RGB image, repeated in three channels (what a mono sensor's frame becomes)."""
+    if image.ndim == 2 or image.shape[2] == 1:
+        grey = image.reshape(image.shape[:2])
+    else:
+        grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    return cv2.merge([grey, grey, grey])

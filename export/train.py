@@ -97,6 +97,7 @@ class TrainConfig:
     gamma: bool = True
     noise: bool = True
     blur: bool = True
+    grayscale_probability: float = 0.0  # share of samples converted to grey (mono cameras)
     # run
     out_dir: str = "runs/paper"
     seed: int = 0
@@ -131,6 +132,7 @@ class TrainConfig:
             gamma=self.gamma and self.augment_photometric,
             noise=self.noise and self.augment_photometric,
             blur=self.blur and self.augment_photometric,
+            grayscale_probability=self.grayscale_probability if self.augment_photometric else 0.0,
         )
 
 

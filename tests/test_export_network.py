@@ -79,3 +79,17 @@ def test_photometric_switches():
     off = AugmentConfig(exposure=False, gamma=False, noise=False, blur=False)
     assert np.array_equal(photometric(np.random.default_rng(1), image, off), image)
     assert not np.array_equal(photometric(np.random.default_rng(1), image, AugmentConfig()), image)
+
+
+def test_grayscale_augmentation_feeds_a_mono_frame_as_the_runtime_does():
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    only_grey = AugmentConfig(exposure=False, gamma=False, noise=False, blur=False, grayscale_probability=1.0)
+    out = photometric(np.random.default_rng(1), image, only_grey)
+    assert out.shape == image.shape and out.dtype == np.uint8
+    assert np.array_equal(out[..., 0], out[..., 1]) and np.array_equal(out[..., 1], out[..., 2])
+    luma = 0.299 * image[..., 0] + 0.587 * image[..., 1] + 0.114 * image[..., 2]
+    assert np.abs(out[..., 0].astype(float) - luma).max() <= 1.0
+    # off by default: the draw sequence of earlier configs is unchanged
+    off = AugmentConfig(exposure=False, gamma=False, noise=False, blur=False)
+    assert np.array_equal(photometric(np.random.default_rng(1), image, off), image)
