@@ -286,6 +286,7 @@ def evaluate(
     track_rate_hz: float = 5.0,
     track_config=None,
     fovea_config=None,
+    mono: bool = False,
 ) -> dict[str, Any]:
     """Run the flight pipeline over a BOP split and score it with flightpose.metrics.
 
@@ -301,7 +302,9 @@ def evaluate(
     what the artifact serves). `track`: also run the pose filter over each sequence in time order
     (`score_tracked`, at `track_rate_hz` where the dataset has no stamps, `track_config` a
     flightpose.track.TrackConfig): the raw table gains the temporal scores, "tracked" holds the
-    filtered poses' table and "tracked_frames" their per-frame errors.
+    filtered poses' table and "tracked_frames" their per-frame errors. `mono`: each frame is read as
+    one grey channel (cv2.IMREAD_GRAYSCALE), as a monochrome camera delivers it, so the same frames
+    score colour and mono.
     """
     from flightpose.model import load_model
     from flightpose.pipeline import Estimator
@@ -333,7 +336,7 @@ def evaluate(
     started = time.perf_counter()
     for rec in _progress(records, len(records), progress):
         if rec.image_path not in cache:
-            image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
+            image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
             if image is None:
                 raise BopFormatError(
                     rec.image_path, "image", "an image OpenCV can decode", "undecodable data"
@@ -402,6 +405,7 @@ def evaluate(
         model=model_path,
         model_sha256=getattr(model, "sha256", None),
         passes=estimator.passes,
+        mono=mono,
         diameter_mm=diameter,
         n_points=n_points,
         seed=seed,
@@ -565,6 +569,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="wide pass only, fovea pass (placed by the wide pose) alone, or both with the agreement "
         "check (default: what the artifact serves: both when it was trained for the fovea pass)",
     )
+    p.add_argument(
+        "--mono",
+        action="store_true",
+        help="read every frame as one grey channel, as a monochrome camera sends it",
+    )
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: 2)")
     p.add_argument("--limit", type=int, metavar="N", help="N frames spread evenly over the split")
     p.add_argument(
@@ -611,6 +620,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             passes=args.passes,
             track=args.track,
             track_rate_hz=args.track_rate_hz,
+            mono=args.mono,
         )
     except (BopFormatError, MetadataError, ModelError, FileNotFoundError, ValueError) as exc:
         print(f"flightpose eval: error: {exc}", file=sys.stderr)

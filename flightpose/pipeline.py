@@ -64,6 +64,12 @@ class FoveaConfig:
     # its position errors of 0.5–3 px at 128², its distance 10–30× off while its corners collapse), so a
     # distance or attitude the fovea pass corrects is no disagreement; a fovea pose elsewhere is.
     max_bearing_px: float = 6.0
+    # ... or, for a near target, more than this many of its apparent diameters (seen from the fovea
+    # pose's distance): the wide pass's centre errs in proportion to the target's size on the image
+    # (measured on validation, models/cube.md: correct fovea poses up to 0.56 apparent diameters
+    # from the wide bearing at 1 d, i.e. 38 px, while every wrong pose was within 0.4 of it). The
+    # gate asks "the same object?", so a fovea pose inside the wide target's silhouette passes.
+    max_bearing_diameters: float = 0.75
     # a frame whose remaining budget is below this many times the fovea pass's running mean cost
     # skips it (the wide pose is answered, marked)
     deadline_margin: float = 1.2
@@ -238,17 +244,29 @@ class Estimator:
         for _ in range(self.fovea_config.iterations - 1):
             if not close.ok:
                 break
-            close, more = self.estimate_fovea(image, K_sensor, close.t, levels)
+            again, more = self.estimate_fovea(image, K_sensor, close.t, levels)
             ft = tuple(a + b for a, b in zip(ft, more, strict=True))
+            if not again.ok:  # a re-zoom that loses the target keeps the pass that found it
+                break
+            close = again
         times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
         self.fovea_cost.add(sum(ft))
         times.pose_from, times.placed_by = "fovea", "wide"
         if passes == "fovea" or not close.ok:
             return close, times
-        off = bearing_offset_px(wide, close, self.K_int)
-        if not np.isfinite(off) or off > self.fovea_config.max_bearing_px:
+        if not self.same_target(wide, close):
             return replace(close, status="passes_disagree"), times
         return close, times
+
+    def same_target(self, wide: PoseEstimate, close: PoseEstimate) -> bool:
+        """Whether the fovea pose is the target the wide pass saw: their bearings within the larger of
+        ``max_bearing_px`` and ``max_bearing_diameters`` of the target's apparent size (wide input px)."""
+        off = bearing_offset_px(wide, close, self.K_int)
+        if not np.isfinite(off):
+            return False
+        fc = self.fovea_config
+        apparent_px = float(self.K_int[0, 0]) * self.diameter / float(np.linalg.norm(close.t))
+        return off <= max(fc.max_bearing_px, fc.max_bearing_diameters * apparent_px)
 
     def estimate_fovea(
         self, image: np.ndarray, K_sensor: np.ndarray, t_mm: np.ndarray, levels: list[int] | None = None

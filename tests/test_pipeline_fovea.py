@@ -153,7 +153,8 @@ def test_disagreeing_passes_give_the_explicit_no_pose_result():
     R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
     t = np.array([200.0, 100.0, 1200.0])
     model = OracleModel(R, t)
-    model.fovea_pose = (R, t + np.array([0.1, 0.0, 0.0]) * t[2])  # "the target" 7.6 wide px aside
+    # "the target" 0.8 d aside (8.7 wide px): in view of the fovea (±0.83 d) but beyond 0.75 of its size
+    model.fovea_pose = (R, t + np.array([0.8 * DIAMETER, 0.0, 0.0]))
     pose, times = estimator_for(model).estimate(frame(), K_SENSOR)
     assert pose.status == "passes_disagree" and times.pose_from == "fovea"
     # and agreeing passes stay well under the threshold
@@ -230,3 +231,40 @@ def test_the_first_fovea_is_placed_within_the_operating_range():
     assert np.linalg.norm(est.placement(np.array([0.0, 0.0, 0.2 * d]))) == pytest.approx(d)
     with pytest.raises(ValueError, match="min_distance_d"):
         FoveaConfig(min_distance_d=5.0, max_distance_d=2.0)
+
+
+def test_a_near_target_may_be_its_own_size_off_the_wide_bearing_but_not_beyond():
+    """The gate asks "the same object?": for a near target the wide centre errs by a share of its
+    apparent size, far more than the fixed pixel floor (max_bearing_px)."""
+    R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
+    t = np.array([30.0, -20.0, 350.0])  # ~2 d: ~38 wide px across
+    apparent_px = K_INT[0, 0] * DIAMETER / np.linalg.norm(t)
+    for aside_d, same in ((0.5, True), (0.8, False)):  # the fovea view spans ±0.83 d at fill 0.6
+        model = OracleModel(R, t)
+        model.fovea_pose = (R, t + np.array([aside_d * DIAMETER, 0.0, 0.0]))
+        est = estimator_for(model)
+        pose, _ = est.estimate(frame(), K_SENSOR)
+        wide, _ = estimator_for(OracleModel(R, t)).estimate(frame(), K_SENSOR, passes="wide")
+        off = bearing_offset_px(wide, pose, K_INT)
+        assert off > FoveaConfig().max_bearing_px  # the fixed floor alone would reject both
+        assert (pose.status == "ok") is same, (aside_d, off, apparent_px, pose.status)
+
+
+class LosesItOnTheSecondFovea(OracleModel):
+    """Finds the target in the wide pass and the first fovea pass, sees nothing in the second."""
+
+    def run(self, image):
+        second = self.camera is not None and self.calls.count("fovea") == 1
+        outs = super().run(image)
+        if second:
+            outs = [LevelOutput(o.name, np.full_like(o.scores, 0.01), o.corners) for o in outs]
+        return outs
+
+
+def test_a_second_fovea_pass_that_loses_the_target_keeps_the_first():
+    R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
+    t = np.array([400.0, -250.0, 1500.0])
+    model = LosesItOnTheSecondFovea(R, t, sigma_wide=1.0, sigma_fovea=0.0)
+    pose, times = estimator_for(model, fovea_config=FoveaConfig(iterations=2)).estimate(frame(), K_SENSOR)
+    assert model.calls == ["wide", "fovea", "fovea"]
+    assert pose.ok and times.pose_from == "fovea" and errors(pose, R, t)[1] < 1e-7
