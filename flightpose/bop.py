@@ -1,11 +1,15 @@
-"""Reader for datasets in BOP format, as SwissCube ships them (METHOD.md, "SwissCube data layout").
+"""The BOP format, as SwissCube ships it (METHOD.md, "SwissCube data layout"): its names and its reader.
 
     root/
       models/obj_000001.ply, models_info.json, swisscube_bbox.json (optional)
       training.txt, validation.txt, testing.txt   image paths relative to the list file
-      seq_XXXXXX/000000/rgb/NNNNNN.jpg
-                       mask_visib/NNNNNN_GGGGGG.png   (255 = visible, G = index in scene_gt)
-                       scene_gt.json, scene_camera.json, scene_gt_info.json
+      <split>/seq_XXXXXX/000000/rgb/NNNNNN.jpg
+                               mask_visib/NNNNNN_GGGGGG.png   (255 = visible, G = index in scene_gt)
+                               scene_gt.json, scene_camera.json, scene_gt_info.json
+
+The layout is defined once, here ("layout": SPLITS and the path functions); the reader below and the
+writers in sim_link (synth, empty) all go through it. The reader follows the list files, so a tree that
+places its scenes elsewhere reads the same.
 
 Every malformed file raises BopFormatError (a ValueError) naming the file, the entry and what was
 expected against what was found. numpy + OpenCV only (the flight image has nothing else).
@@ -24,7 +28,72 @@ import numpy as np
 
 from flightpose.geometry import NUM_KEYPOINTS
 
+# ------------------------------------------------------------------------------------------- layout
+
+# The split list files. sim_link.synth seeds sequence i of a split by the split's index here, so the
+# order is part of every generated set's content.
 SPLITS = ("training", "validation", "testing")
+_IMAGE_DIRS = ("rgb", "gray")  # BOP's colour and greyscale image folders; SwissCube has rgb
+
+
+def list_file_path(root: str | Path, split: str) -> Path:
+    """root/<split>.txt: one image path a line, relative to root."""
+    return Path(root) / f"{split}.txt"
+
+
+def list_file_bytes(root: str | Path, image_paths) -> bytes:
+    """The text of a list file at ``root`` naming ``image_paths`` (in order): POSIX paths relative to
+    root, one a line, a final newline; no bytes at all for no image."""
+    lines = [Path(p).relative_to(root).as_posix() for p in image_paths]
+    return ("\n".join(lines) + "\n" if lines else "").encode()
+
+
+def sequence_dir(root: str | Path, split: str, sequence: int) -> Path:
+    """root/<split>/seq_XXXXXX/000000: the one BOP scene of SwissCube sequence ``sequence``."""
+    return Path(root) / split / f"seq_{int(sequence):06d}" / "000000"
+
+
+def scene_dir_of(image_path: str | Path) -> Path:
+    """The scene directory an image lies in (SCENE/rgb/NNNNNN.jpg -> SCENE)."""
+    return Path(image_path).parent.parent
+
+
+def rgb_path(scene_dir: str | Path, image_id: int) -> Path:
+    return Path(scene_dir) / "rgb" / f"{int(image_id):06d}.jpg"
+
+
+def mask_visib_path(scene_dir: str | Path, image_id: int, gt_index: int) -> Path:
+    """The visible-part mask of object ``gt_index`` (its index in scene_gt.json) in image ``image_id``."""
+    return Path(scene_dir) / "mask_visib" / f"{int(image_id):06d}_{int(gt_index):06d}.png"
+
+
+def scene_gt_path(scene_dir: str | Path) -> Path:
+    return Path(scene_dir) / "scene_gt.json"
+
+
+def scene_camera_path(scene_dir: str | Path) -> Path:
+    return Path(scene_dir) / "scene_camera.json"
+
+
+def scene_gt_info_path(scene_dir: str | Path) -> Path:
+    return Path(scene_dir) / "scene_gt_info.json"
+
+
+def models_dir(root: str | Path) -> Path:
+    return Path(root) / "models"
+
+
+def model_ply_path(root: str | Path, obj_id: int) -> Path:
+    return models_dir(root) / f"obj_{int(obj_id):06d}.ply"
+
+
+def models_info_path(root: str | Path) -> Path:
+    return models_dir(root) / "models_info.json"
+
+
+def bbox_corners_path(root: str | Path) -> Path:
+    """root/swisscube_bbox.json: SwissCube's own file of the 8 box corners (optional in the reader)."""
+    return Path(root) / "swisscube_bbox.json"
 
 
 class BopFormatError(ValueError):
@@ -587,31 +656,31 @@ class BopDataset:
 
     @property
     def models_dir(self) -> Path:
-        return self.root / "models"
+        return models_dir(self.root)
 
     def model_path(self, obj_id: int = 1) -> Path:
-        return self.models_dir / f"obj_{obj_id:06d}.ply"
+        return model_ply_path(self.root, obj_id)
 
     def load_mesh(self, obj_id: int = 1) -> PlyMesh:
         return load_ply(self.model_path(obj_id))
 
     @cached_property
     def models_info(self) -> dict[int, ModelInfo]:
-        return load_models_info(self.models_dir / "models_info.json")
+        return load_models_info(models_info_path(self.root))
 
     def diameter(self, obj_id: int = 1) -> float:
         info = self.models_info
         if obj_id not in info:
             raise BopFormatError(
-                self.models_dir / "models_info.json", f"obj {obj_id}", "an entry", f"obj_ids {sorted(info)}"
+                models_info_path(self.root), f"obj {obj_id}", "an entry", f"obj_ids {sorted(info)}"
             )
         return info[obj_id].diameter
 
     def bbox_corners(self) -> list[np.ndarray]:
-        return load_bbox_corners(self.root / "swisscube_bbox.json")
+        return load_bbox_corners(bbox_corners_path(self.root))
 
     def list_file(self, split: str) -> Path:
-        return self.root / f"{split}.txt"
+        return list_file_path(self.root, split)
 
     def image_paths(self, split: str) -> list[Path]:
         """Image paths of a split list file, resolved relative to the list file's directory."""
@@ -630,9 +699,9 @@ class BopDataset:
 
     def _scene(self, scene_dir: Path):
         if scene_dir not in self._scenes:
-            gt = load_scene_gt(scene_dir / "scene_gt.json")
-            cam = load_scene_camera(scene_dir / "scene_camera.json")
-            info_path = scene_dir / "scene_gt_info.json"
+            gt = load_scene_gt(scene_gt_path(scene_dir))
+            cam = load_scene_camera(scene_camera_path(scene_dir))
+            info_path = scene_gt_info_path(scene_dir)
             info = load_scene_gt_info(info_path) if info_path.is_file() else {}
             self._scenes[scene_dir] = (gt, cam, info)
         return self._scenes[scene_dir]
@@ -641,17 +710,17 @@ class BopDataset:
         """A list file's entry checked against the scene files: (scene_dir, scene_id, image_id,
         (scene_gt, scene_camera, scene_gt_info)); a malformed or dangling entry raises, naming it."""
         where = f"line {line_no}"
-        if not re.fullmatch(r"\d+", image_path.stem) or image_path.parent.name not in ("rgb", "gray"):
+        if not re.fullmatch(r"\d+", image_path.stem) or image_path.parent.name not in _IMAGE_DIRS:
             raise BopFormatError(list_path, where, "a path like SCENE/rgb/NNNNNN.jpg", str(image_path))
         if not image_path.is_file():
             raise BopFormatError(list_path, where, "an existing image file", f"missing {image_path}")
-        scene_dir = image_path.parent.parent
+        scene_dir = scene_dir_of(image_path)
         image_id = int(image_path.stem)
         tables = self._scene(scene_dir)
-        for file, table in (("scene_gt.json", tables[0]), ("scene_camera.json", tables[1])):
+        for file, table in ((scene_gt_path(scene_dir), tables[0]), (scene_camera_path(scene_dir), tables[1])):
             if image_id not in table:
                 raise BopFormatError(
-                    scene_dir / file,
+                    file,
                     f"image {image_id}",
                     f"an entry (listed in {list_path.name} {where})",
                     "none",
@@ -671,7 +740,7 @@ class BopDataset:
             infos = info.get(image_id)
             if infos is not None and len(infos) != len(gt[image_id]):
                 raise BopFormatError(
-                    scene_dir / "scene_gt_info.json",
+                    scene_gt_info_path(scene_dir),
                     f"image {image_id}",
                     f"{len(gt[image_id])} entries (as scene_gt.json)",
                     len(infos),
@@ -682,7 +751,7 @@ class BopDataset:
                 records.append(
                     FrameRecord(
                         image_path=image_path,
-                        mask_path=scene_dir / "mask_visib" / f"{image_id:06d}_{g:06d}.png",
+                        mask_path=mask_visib_path(scene_dir, image_id, g),
                         K=cam[image_id].K,
                         R=inst.R,
                         t_mm=inst.t_mm,

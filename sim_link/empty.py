@@ -41,6 +41,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from flightpose import bop
 from flightpose.geometry import random_rotation
 
 from .scene import (
@@ -57,7 +58,7 @@ from .synth import run_tasks
 from .target import write_atomic, write_models
 
 KINDS = ("black", "grey", "white", "noise", "stars", "earth_limb", "earth_full", "sun_glare")
-SPLITS = ("validation", "testing")
+SPLITS = ("validation", "testing")  # of flightpose.bop.SPLITS; the index here keys frame_rng
 KINDS_FILE = "empty_kinds.json"
 JPEG_QUALITY = 95
 FORMAT_VERSION = 1
@@ -210,7 +211,7 @@ def frames_per_kind(frames: int) -> int:
 
 
 def scene_dir(out: Path, split: str, kind: str) -> Path:
-    return out / split / f"seq_{KINDS.index(kind):06d}" / "000000"
+    return bop.sequence_dir(out, split, KINDS.index(kind))
 
 
 def render_kind(out_dir: str, split: str, kind: str, n: int, size: int, seed: int) -> int:
@@ -224,11 +225,13 @@ def render_kind(out_dir: str, split: str, kind: str, n: int, size: int, seed: in
         ok, jpg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         if not ok:
             raise RuntimeError(f"{scene}: OpenCV could not encode frame {i}")
-        write_atomic(scene / "rgb" / f"{i:06d}.jpg", jpg.tobytes())
+        write_atomic(bop.rgb_path(scene, i), jpg.tobytes())
     ids = [str(i) for i in range(n)]
-    write_atomic(scene / "scene_gt.json", _json_bytes({i: [] for i in ids}))
-    write_atomic(scene / "scene_camera.json", _json_bytes({i: {"cam_K": K, "depth_scale": 1.0} for i in ids}))
-    write_atomic(scene / "scene_gt_info.json", _json_bytes({i: [] for i in ids}))
+    write_atomic(bop.scene_gt_path(scene), _json_bytes({i: [] for i in ids}))
+    write_atomic(
+        bop.scene_camera_path(scene), _json_bytes({i: {"cam_K": K, "depth_scale": 1.0} for i in ids})
+    )
+    write_atomic(bop.scene_gt_info_path(scene), _json_bytes({i: [] for i in ids}))
     write_atomic(_marker(out, split, kind), b"")
     return n
 
@@ -286,13 +289,13 @@ def generate_empty(
     run_tasks(_task, tasks, workers, bar)
     scenes = {}
     for split in SPLITS:  # a split is listed once all its kinds are written (this run or an earlier one)
-        lines = []
+        images = []
         if all(_marker(out, split, kind).is_file() for kind in KINDS):
             for kind in KINDS:
-                rel = scene_dir(out, split, kind).relative_to(out).as_posix()
-                scenes[rel] = kind
-                lines += [f"{rel}/rgb/{i:06d}.jpg" for i in range(n)]
-        write_atomic(out / f"{split}.txt", ("\n".join(lines) + "\n" if lines else "").encode())
+                scene = scene_dir(out, split, kind)
+                scenes[scene.relative_to(out).as_posix()] = kind
+                images += [bop.rgb_path(scene, i) for i in range(n)]
+        write_atomic(bop.list_file_path(out, split), bop.list_file_bytes(out, images))
     write_atomic(out / KINDS_FILE, _json_bytes({"kinds": list(KINDS), "scenes": scenes}))
     return {"frames": n * len(KINDS), "per_kind": n, "splits": list(splits), "rendered": len(tasks)}
 

@@ -6,12 +6,24 @@
                                   mask_visib/NNNNNN_000000.png     (255 = visible)
                                   scene_gt.json, scene_camera.json, scene_gt_info.json
 
+Every path is flightpose.bop's (its layout functions), the reader's own definition.
+
 Deterministic: sequence i of a split is a pure function of (seed, split, i, frames, size), whichever
 worker renders it, so the same arguments give the same files byte for byte. Resumable: every file is
 written atomically (temporary file, then rename) and a sequence's completion marker
 (``OUT/.synth/done/<split>_seq_XXXXXX``) is written last; a rerun skips marked sequences and renders
 the others again from scratch. ``OUT/.synth/config.json`` records the arguments that fix the content
-(seed, frames, size) and a rerun with other values is refused rather than mixing two sets.
+(seed, frames, size) and a rerun with other values is refused rather than mixing two sets. A split's
+list file is written once every sequence of the split is complete.
+
+Shardable: ``shard=(K, N)`` (``--shard K/N``, K counted from 0) renders sequences K, K + N, K + 2N, ...
+of the whole plan (training, then validation, then testing), so N shards, run at once into one OUT,
+write together the same files as one run. The files every shard writes (models, swisscube_bbox.json,
+config.json, the list files) are the same bytes whichever shard writes them, each written atomically
+through temporary files of that shard's own; the list files come from the full plan and are written by
+whichever shard finds its split complete. Shards rendered into separate folders and merged afterwards:
+run the command once more without ``--shard`` on the merged folder; it renders nothing and writes
+the list files.
 """
 
 from __future__ import annotations
@@ -20,19 +32,20 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import shutil
 import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from flightpose import bop
 from flightpose.camera import project_camera_points
 
 from .render import NEAR_MM
 from .scene import SceneConfig, SceneSampler, render_frame
 from .target import OBJ_ID, build_swisscube, write_atomic, write_models
 
-SPLITS = ("training", "validation", "testing")
 FORMAT_VERSION = 1
 JPEG_QUALITY = 95
 STATE_DIR = ".synth"
@@ -76,10 +89,6 @@ def gt_info(mask: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> di
     }
 
 
-def sequence_dir(out: Path, split: str, index: int) -> Path:
-    return out / split / f"seq_{index:06d}" / "000000"
-
-
 def _marker(out: Path, split: str, index: int) -> Path:
     return out / STATE_DIR / "done" / f"{split}_seq_{index:06d}"
 
@@ -89,8 +98,8 @@ def render_sequence(out_dir: str, split: str, index: int, frames: int, size: int
     out = Path(out_dir)
     cfg = SceneConfig().with_size(size)
     sampler = SceneSampler(cfg, seed)
-    scene = sequence_dir(out, split, index)
-    states = sampler.sequence(frames, SPLITS.index(split), index)
+    scene = bop.sequence_dir(out, split, index)
+    states = sampler.sequence(frames, bop.SPLITS.index(split), index)
     scene_gt, scene_camera, scene_info = {}, {}, {}
     for i, state in enumerate(states):
         image, mask, R, t, K = render_frame(state, cfg)
@@ -98,8 +107,8 @@ def render_sequence(out_dir: str, split: str, index: int, frames: int, size: int
         ok2, png = cv2.imencode(".png", mask.astype(np.uint8) * 255)
         if not (ok and ok2):
             raise RuntimeError(f"{scene}: OpenCV could not encode frame {i}")
-        write_atomic(scene / "rgb" / f"{i:06d}.jpg", jpg.tobytes())
-        write_atomic(scene / "mask_visib" / f"{i:06d}_000000.png", png.tobytes())
+        write_atomic(bop.rgb_path(scene, i), jpg.tobytes())
+        write_atomic(bop.mask_visib_path(scene, i, 0), png.tobytes())
         scene_gt[str(i)] = [
             {
                 "cam_R_m2c": [float(x) for x in R.ravel()],
@@ -109,9 +118,9 @@ def render_sequence(out_dir: str, split: str, index: int, frames: int, size: int
         ]
         scene_camera[str(i)] = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": 1.0}
         scene_info[str(i)] = [gt_info(mask, R, t, K)]
-    write_atomic(scene / "scene_gt.json", _json_bytes(scene_gt))
-    write_atomic(scene / "scene_camera.json", _json_bytes(scene_camera))
-    write_atomic(scene / "scene_gt_info.json", _json_bytes(scene_info))
+    write_atomic(bop.scene_gt_path(scene), _json_bytes(scene_gt))
+    write_atomic(bop.scene_camera_path(scene), _json_bytes(scene_camera))
+    write_atomic(bop.scene_gt_info_path(scene), _json_bytes(scene_info))
     write_atomic(_marker(out, split, index), b"")
     return len(states)
 
@@ -150,7 +159,51 @@ def run_tasks(fn, tasks: list, workers: int, bar=None) -> None:
             bar.close()
 
 
-def _check_config(out: Path, config: dict) -> None:
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"K/N"`` -> (K, N): shard K of N, K counted from 0 (a Kubernetes job index, ``--array=0-(N-1)``
+    in Slurm). Raises ValueError naming the flag, the expected and the found value."""
+    k, sep, n = str(text).partition("/")
+    try:
+        shard = (int(k), int(n)) if sep else None
+    except ValueError:
+        shard = None
+    if shard is None or not 0 <= shard[0] < shard[1]:
+        raise ValueError(f"--shard: expected K/N with integers 0 <= K < N (e.g. 0/4 ... 3/4), found {text!r}")
+    return shard
+
+
+def _shard_tag(shard: tuple[int, int]) -> str:
+    return f"shard-{shard[0]}-of-{shard[1]}"
+
+
+def _write_shared(path: Path, data: bytes, shard: tuple[int, int]) -> None:
+    """Write a file every shard writes with the same bytes: atomically (temporary file, then rename),
+    through a temporary name of this shard's own, so shards running at once never share one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{_shard_tag(shard)}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _write_models(out: Path, shard: tuple[int, int]) -> None:
+    """target.write_models, staged in OUT/.synth/<shard>/ and renamed into the BOP paths (shards running
+    at once each write whole files of their own; the model files' bytes are target's)."""
+    stage = out / STATE_DIR / _shard_tag(shard)
+    write_models(stage)
+    for rel in (
+        bop.model_ply_path(Path(), OBJ_ID),
+        bop.models_info_path(Path()),
+        bop.bbox_corners_path(Path()),
+    ):
+        (out / rel).parent.mkdir(parents=True, exist_ok=True)
+        os.replace(stage / rel, out / rel)
+    left = sorted(p.relative_to(stage).as_posix() for p in stage.rglob("*") if p.is_file())
+    if left:
+        raise RuntimeError(f"{stage}: target.write_models wrote files the BOP layout does not name: {left}")
+    shutil.rmtree(stage)
+
+
+def _check_config(out: Path, config: dict, shard: tuple[int, int]) -> None:
     path = out / STATE_DIR / "config.json"
     if path.is_file():
         found = json.loads(path.read_text())
@@ -160,7 +213,7 @@ def _check_config(out: Path, config: dict) -> None:
                 "Use another --out, or the same --seed/--frames/--size to resume."
             )
     else:
-        write_atomic(path, _json_bytes(config))
+        _write_shared(path, _json_bytes(config), shard)
 
 
 def generate(
@@ -173,10 +226,14 @@ def generate(
     workers: int = 1,
     val_scenes: int = 0,
     progress: bool = True,
+    shard: tuple[int, int] = (0, 1),
 ) -> dict:
-    """Write (or complete) a BOP tree under out_dir.
+    """Write (or complete) a BOP tree under out_dir; with ``shard=(K, N)`` only sequences K, K + N, ...
+    of the plan (the dataset-level files and the complete splits' list files too, as every shard does).
 
-    Returns {"rendered": sequences rendered now, "skipped": already complete, "frames": in the set}.
+    Returns {"rendered": sequences rendered now, "skipped": already complete (both of this shard),
+    "frames": in the whole set, "shard_frames": in this shard, "listed": splits whose list file is
+    written (all once every shard is complete)}.
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
@@ -185,36 +242,52 @@ def generate(
             "expected scene counts >= 0, frames >= 1, size >= 16; "
             f"found {counts}, frames {frames}, size {size}"
         )
+    k, n = (int(x) for x in shard)
+    if not 0 <= k < n:
+        raise ValueError(f"shard: expected (K, N) with 0 <= K < N, found {tuple(shard)}")
     out.mkdir(parents=True, exist_ok=True)
     _check_config(
-        out, {"format_version": FORMAT_VERSION, "seed": int(seed), "frames": int(frames), "size": int(size)}
+        out,
+        {"format_version": FORMAT_VERSION, "seed": int(seed), "frames": int(frames), "size": int(size)},
+        (k, n),
     )
-    write_models(out)
+    _write_models(out, (k, n))
+    plan = [(split, i) for split in bop.SPLITS for i in range(counts[split])]
+    mine = plan[k::n]
     tasks = [
         (str(out), split, i, int(frames), int(size), int(seed))
-        for split in SPLITS
-        for i in range(counts[split])
+        for split, i in mine
         if not _marker(out, split, i).is_file()
     ]
-    total = sum(counts.values())
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(
-            total=total * frames,
-            initial=(total - len(tasks)) * frames,
+            total=len(mine) * frames,
+            initial=(len(mine) - len(tasks)) * frames,
             unit="frame",
-            desc="synth",
+            desc="synth" if n == 1 else f"synth {k}/{n}",
             dynamic_ncols=True,
         )
     run_tasks(_render_task, tasks, workers, bar)
-    for split in SPLITS:
-        lines = [
-            f"{split}/seq_{i:06d}/000000/rgb/{k:06d}.jpg" for i in range(counts[split]) for k in range(frames)
-        ]
-        write_atomic(out / f"{split}.txt", ("\n".join(lines) + "\n" if lines else "").encode())
-    return {"rendered": len(tasks), "skipped": total - len(tasks), "frames": total * frames}
+    listed = []
+    for split in bop.SPLITS:  # the other shards' sequences count: the last shard to finish lists a split
+        if all(_marker(out, split, i).is_file() for i in range(counts[split])):
+            images = [
+                bop.rgb_path(bop.sequence_dir(out, split, i), f)
+                for i in range(counts[split])
+                for f in range(frames)
+            ]
+            _write_shared(bop.list_file_path(out, split), bop.list_file_bytes(out, images), (k, n))
+            listed.append(split)
+    return {
+        "rendered": len(tasks),
+        "skipped": len(mine) - len(tasks),
+        "frames": len(plan) * frames,
+        "shard_frames": len(mine) * frames,
+        "listed": listed,
+    }
 
 
 def write_preview(path, seed: int = 0, size: int = 1024, tile: int = 256, n: int = 16) -> Path:
@@ -273,6 +346,13 @@ def bench(frames: int = 60, size: int = 1024, seed: int = 0, repeats: int = 3) -
     }
 
 
+def _shard_arg(text: str) -> tuple[int, int]:
+    try:
+        return parse_shard(text)
+    except ValueError as exc:  # argparse prefixes "argument --shard: "
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--shard: ")) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="flightpose synth",
@@ -289,6 +369,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=1024, help="square image size; K scales with it (100° FOV)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
+    p.add_argument(
+        "--shard",
+        type=_shard_arg,
+        default=(0, 1),
+        metavar="K/N",
+        help=(
+            "render only shard K of N (K from 0 to N-1: sequences K, K+N, ...); N shards into one --out "
+            "write the same files as one run"
+        ),
+    )
     p.add_argument("--preview", type=Path, help="also write a 16-frame near-to-far contact sheet PNG here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--bench", type=int, metavar="N", help="measure the single-core render speed on N frames")
@@ -319,14 +409,24 @@ def main(argv: list[str] | None = None) -> int:
                 workers=args.workers,
                 val_scenes=args.val_scenes,
                 progress=not args.no_progress,
+                shard=args.shard,
             )
         except SynthConfigError as exc:
             print(f"flightpose synth: {exc}", file=sys.stderr)
             return 2
+        k, n = args.shard
+        where = f"{args.out}:" if n == 1 else f"{args.out}: shard {k}/{n}: {summary['shard_frames']} of"
         print(
-            f"flightpose synth: {args.out}: {summary['frames']} frames "
+            f"flightpose synth: {where} {summary['frames']} frames "
             f"({summary['rendered']} sequences rendered, {summary['skipped']} already complete)"
         )
+        if n > 1:
+            waiting = [s for s in bop.SPLITS if s not in summary["listed"]]
+            print(
+                "flightpose synth: list files written: "
+                + (", ".join(summary["listed"]) or "none")
+                + (f"; {', '.join(waiting)} wait for the other shards" if waiting else "")
+            )
     if args.preview is not None:
         sheet = write_preview(args.preview, seed=args.seed, size=args.size)
         print(f"flightpose synth: contact sheet {sheet}")

@@ -6,16 +6,28 @@ import numpy as np
 import pytest
 
 from flightpose.bop import (
+    SPLITS,
     BopDataset,
     BopFormatError,
     BopMissingFileError,
     PlyFormatError,
+    bbox_corners_path,
+    list_file_bytes,
+    list_file_path,
     load_bbox_corners,
     load_models_info,
     load_ply,
     load_scene_camera,
     load_scene_gt,
     load_scene_gt_info,
+    mask_visib_path,
+    model_ply_path,
+    models_info_path,
+    rgb_path,
+    scene_camera_path,
+    scene_dir_of,
+    scene_gt_path,
+    sequence_dir,
 )
 
 try:
@@ -199,3 +211,42 @@ def test_ply_errors(tmp_path):
         "ply\nformat ascii 1.0\nelement vertex 1\nproperty float u\nend_header\n0\n"
     )
     _raises(PlyFormatError, lambda: load_ply(tmp_path / "noxyz.ply"), "element vertex", "x, y, z")
+
+
+def test_layout_functions_name_what_the_reader_reads(tmp_path):
+    """A tree written only through the layout functions (as sim_link writes) reads back, and every path
+    the reader hands out is the same functions' path."""
+    import cv2
+
+    assert SPLITS == ("training", "validation", "testing")
+    scene = sequence_dir(tmp_path, "validation", 3)
+    assert scene == tmp_path / "validation" / "seq_000003" / "000000"
+    image = rgb_path(scene, 7)
+    mask = np.zeros((8, 8), bool)
+    mask[2:5, 3:6] = True
+    for path, pixels in (
+        (image, np.full((8, 8, 3), 40, np.uint8)),
+        (mask_visib_path(scene, 7, 0), mask * 255),
+    ):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        assert cv2.imwrite(str(path), pixels.astype(np.uint8))
+    t = [10.0, -5.0, 500.0]
+    gt = {"7": [{"cam_R_m2c": np.eye(3).ravel().tolist(), "cam_t_m2c": t, "obj_id": 1}]}
+    scene_gt_path(scene).write_text(json.dumps(gt))
+    scene_camera_path(scene).write_text(json.dumps({"7": {"cam_K": [20, 0, 4, 0, 20, 4, 0, 0, 1]}}))
+    list_file_path(tmp_path, "validation").write_bytes(list_file_bytes(tmp_path, [image]))
+    assert (tmp_path / "validation.txt").read_text() == "validation/seq_000003/000000/rgb/000007.jpg\n"
+    assert list_file_bytes(tmp_path, []) == b""
+    models_info_path(tmp_path).parent.mkdir()
+    models_info_path(tmp_path).write_text(json.dumps({"1": {"diameter": 178.5}}))
+    bbox_corners_path(tmp_path).write_text(json.dumps(np.ones((8, 3)).tolist()))
+
+    ds = BopDataset(tmp_path)
+    (r,) = ds.split("validation")
+    assert (r.image_path, r.mask_path) == (image, mask_visib_path(scene, 7, 0))
+    assert scene_dir_of(r.image_path) == scene and r.scene_id == "validation/seq_000003/000000"
+    assert r.image_id == 7 and r.gt_index == 0 and r.t_mm.tolist() == t
+    assert np.array_equal(r.load_mask(), mask)
+    assert ds.list_file("validation") == list_file_path(tmp_path, "validation")
+    assert ds.model_path(2) == model_ply_path(tmp_path, 2) == tmp_path / "models" / "obj_000002.ply"
+    assert ds.diameter(1) == 178.5 and ds.bbox_corners()[0].shape == (8, 3)

@@ -2,13 +2,15 @@
 
 import hashlib
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from flightpose.bop import BopDataset
 from flightpose.camera import intrinsics_from_fov, project
-from sim_link.synth import SynthConfigError, generate, main, write_preview
+from sim_link.synth import SynthConfigError, generate, main, parse_shard, write_preview
 from tests.test_sim_render import projected_silhouette
 
 ARGS = dict(train_scenes=2, test_scenes=1, val_scenes=1, frames=4, size=96, seed=7, progress=False)
@@ -118,3 +120,54 @@ def test_cli_and_preview(tmp_path):
 
     sheet = cv2.imread(str(write_preview(tmp_path / "sheet.png", size=64, tile=32)))
     assert sheet.shape == (128, 128, 3) and sheet.mean() > 1
+
+
+def test_shards_into_one_folder_write_the_files_of_one_run(tree, tmp_path):
+    """Shard 0/2 then 1/2 into one folder: the same bytes as the unsharded run, list files included.
+    Plan order is training 0, 1, validation 0, testing 0, so shard 0 renders training 0 + validation 0."""
+    part = tmp_path / "set"
+    first = generate(part, workers=1, shard=(0, 2), **ARGS)
+    assert (first["rendered"], first["shard_frames"], first["frames"]) == (2, 8, 16)
+    assert first["listed"] == ["validation"]  # the one split that shard completes
+    assert not (part / "training.txt").exists() and not (part / "testing.txt").exists()
+    assert (part / "validation/seq_000000").is_dir() and not (part / "training/seq_000001").exists()
+    second = generate(part, workers=1, shard=(1, 2), **ARGS)
+    assert second["rendered"] == 2 and second["listed"] == ["training", "validation", "testing"]
+    assert _digest(part) == _digest(tree)
+
+
+def test_three_shards_at_once_from_the_command_line(tree, tmp_path):
+    """Three `--shard K/3` processes racing into one --out (a Slurm array, a Kubernetes indexed Job)."""
+    out = tmp_path / "set"
+    flags = ["--train-scenes", "2", "--val-scenes", "1", "--test-scenes", "1", "--frames", "4"]
+    flags += ["--size", "96", "--seed", "7", "--workers", "1", "--no-progress", "--out", str(out)]
+    shards = [
+        subprocess.Popen(
+            [sys.executable, "-m", "sim_link.synth", *flags, "--shard", f"{k}/3"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for k in range(3)
+    ]
+    results = [p.communicate(timeout=300) for p in shards]
+    assert [p.returncode for p in shards] == [0, 0, 0], [err for _, err in results]
+    assert any("list files written: training, validation, testing" in out_ for out_, _ in results)
+    assert _digest(out) == _digest(tree)
+
+
+@pytest.mark.parametrize("text", ["2/2", "-1/2", "0/0", "1", "a/3", "1/2/3", ""])
+def test_shard_flag_is_checked(text, tmp_path, capsys):
+    with pytest.raises(ValueError, match=r"--shard: expected K/N with integers 0 <= K < N"):
+        parse_shard(text)
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(tmp_path / "x"), f"--shard={text}"])  # "=": "-1/2" is not an option
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "argument --shard" in err and f"found {text!r}" in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_shard_values():
+    assert parse_shard("0/1") == (0, 1) and parse_shard("3/4") == (3, 4)
+    with pytest.raises(ValueError, match=r"shard: expected \(K, N\) with 0 <= K < N, found \(4, 4\)"):
+        generate("unused", shard=(4, 4), **ARGS)
