@@ -3,8 +3,9 @@
 One camera, one frame at a time: the next frame goes in when the last pose is out. The model loads
 and runs ``--warmup`` frames outside the clock (the first one's latency is reported on its own), then
 every timed frame goes through the real path: JPEG decode → warp to the internal camera → ONNX
-session → fusion (→ sensor camera) → the pose filter's update (``track``). Reported per stage and
-end to end: p50 / p90 (the MLPerf SingleStream headline) / p95 / p99 / max, mean and std, FPS, the
+session → fusion (→ sensor camera) → the pose filter's update (``track``). Reported per stage (the
+stages of ``telemetry.STAGES`` a frame from memory goes through) and end to end (``total``, as the
+wire names it): p50 / p90 (the MLPerf SingleStream headline) / p95 / p99 / max, mean and std, FPS, the
 peak RSS, the CPU model, cores and thread settings, library versions. ``--vs M2`` loads a second
 model in the same process and interleaves the two frame by frame (same frames, same machine state),
 then prints M2 / M ratios.
@@ -31,22 +32,21 @@ from typing import Any
 
 import numpy as np
 
+from flightpose import telemetry as T
+from flightpose.camera import SWISSCUBE_SENSOR
 from flightpose.protocol import KNOWN_CAMERAS
 from flightpose.track import Tracker, TrackError, measurement_from_mm
 
-STAGES = (
-    "decode",
-    "warp",
-    "session",
-    "fusion",
-    "fovea_warp",  # the fovea pass (two-pass artifacts): statistics over the frames it ran on
-    "fovea_session",
-    "fovea_fusion",
-    "track",  # the pose filter's update on the frame's pose (flightpose.track), stamps at 5 Hz
-    "end_to_end",
-)
-FOVEA_STAGES = ("fovea_warp", "fovea_session", "fovea_fusion")
-CAMERA_ID = "swisscube"
+#: The end-to-end stage, by its wire name (``timings_ms.total``, the last of ``telemetry.STAGES``).
+TOTAL = T.STAGES[-1].name
+#: The bench's columns: the service's stages (``telemetry.STAGES``) less the two a frame from memory
+#: skips (queue: no socket buffer; parse: no header), plus ``track``, the pose filter's update on the
+#: frame's pose (flightpose.track, stamps at 5 Hz), which the service runs after it stamps ``total``.
+#: Here ``total`` covers decode → track.
+STAGES = (*(s.name for s in T.STAGES if s.name not in ("queue", "parse", TOTAL)), "track", TOTAL)
+#: The fovea pass (two-pass artifacts): statistics over the frames it ran on.
+FOVEA_STAGES = tuple(s for s in STAGES if s.startswith("fovea_"))
+CAMERA_ID = SWISSCUBE_SENSOR.name
 
 
 # ---- frames -------------------------------------------------------------------------------------
@@ -153,15 +153,12 @@ class Runner:
         if self.first_ms is None:
             self.first_ms = total
         if record:
-            ms = st.as_ms()
             self.samples["decode"].append((t1 - t0) * 1e3)
-            for name in ("warp", "session", "fusion"):
-                self.samples[name].append(ms[name])
+            for name, v in st.as_ms().items():  # the estimator's stages, wide and fovea
+                if name not in FOVEA_STAGES or st.pose_from == "fovea":
+                    self.samples[name].append(v)
             self.samples["track"].append((t3 - t2) * 1e3)
-            if st.pose_from == "fovea":
-                for name in FOVEA_STAGES:
-                    self.samples[name].append(ms[name])
-            self.samples["end_to_end"].append(total)
+            self.samples[TOTAL].append(total)
             self.statuses[estimate.status] = self.statuses.get(estimate.status, 0) + 1
             key = st.pose_from + (f" (fovea skipped: {st.fovea_skipped})" if st.fovea_skipped else "")
             self.pose_from[key] = self.pose_from.get(key, 0) + 1
@@ -179,7 +176,7 @@ class Runner:
 
     def summary(self, wall_s: float) -> dict[str, Any]:
         m = self.model
-        n = len(self.samples["end_to_end"])
+        n = len(self.samples[TOTAL])
         return {
             "model": {
                 "path": str(self.path),
@@ -194,7 +191,7 @@ class Runner:
             "first_frame_ms": self.first_ms,
             "frames": n,
             "fps": n / wall_s if wall_s > 0 else None,
-            "fps_from_mean_latency": 1000.0 / float(np.mean(self.samples["end_to_end"])) if n else None,
+            "fps_from_mean_latency": 1000.0 / float(np.mean(self.samples[TOTAL])) if n else None,
             "latency_ms": {s: stats(v) for s, v in self.samples.items()},
             "statuses": self.statuses,
             "passes": self.estimator.passes,
@@ -317,7 +314,7 @@ def bench(
             "vs_over_model": {
                 **{
                     f"{s}_{q}": _ratio(b["latency_ms"][s][q], a["latency_ms"][s][q])
-                    for s in ("end_to_end", "session", "fovea_session")
+                    for s in (TOTAL, "session", "fovea_session")
                     for q in ("p50", "p90", "p99", "mean")
                 },
                 "fps": _ratio(b["fps"], a["fps"]),

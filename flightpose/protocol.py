@@ -35,7 +35,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
-from flightpose.camera import validate_intrinsics
+from flightpose.camera import SWISSCUBE_SENSOR, validate_intrinsics
 
 #: 2: strict header types; ``seq`` on every message; the ``message_too_large`` and ``mode_not_supported``
 #: reasons; a compressed stream's own size checked before decoding. Also 2: the pose filter's fields on
@@ -129,8 +129,9 @@ RejectReason = StrEnum("RejectReason", {name: name for name in REJECT_REASONS})
 
 #: Cameras a frame may name by ``camera_id`` instead of sending K: id → (K, width, height).
 KNOWN_CAMERAS: dict[str, tuple[list[list[float]], int, int]] = {
-    # SwissCube sensor: 1024², fx = fy = 607.573 px (twice the internal camera's 303.7865)
-    "swisscube": ([[607.573, 0.0, 512.0], [0.0, 607.573, 512.0], [0.0, 0.0, 1.0]], 1024, 1024),
+    # flightpose.camera's sensor definitions, K as published (SwissCube: fx = fy = 607.573 px)
+    c.name: (c.published_K.tolist(), c.width, c.height)
+    for c in (SWISSCUBE_SENSOR,)
 }
 
 

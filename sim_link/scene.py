@@ -28,7 +28,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from flightpose.camera import intrinsics_from_fov, project_camera_points
+from flightpose.camera import SWISSCUBE_SENSOR, intrinsics_from_fov, project_camera_points
 from flightpose.geometry import random_rotation, rodrigues_to_matrix
 
 from .render import Lights, render_target
@@ -42,12 +42,13 @@ SUN_IRRADIANCE_BGR = np.array([0.93, 0.97, 1.0], np.float32)
 
 @dataclass(frozen=True)
 class SceneConfig:
-    """Camera, depth range and world statistics. Defaults reproduce SwissCube's set-up."""
+    """Camera, depth range and world statistics. Defaults reproduce SwissCube's set-up: its sensor
+    (``flightpose.camera.SWISSCUBE_SENSOR``, rendered with the unrounded K) and its target."""
 
-    width: int = 1024
-    height: int = 1024
-    diagonal_fov_deg: float = 100.0
-    diameter_mm: float = 178.4829  # body diagonal; build_swisscube().diameter
+    width: int = SWISSCUBE_SENSOR.width
+    height: int = SWISSCUBE_SENSOR.height
+    diagonal_fov_deg: float = SWISSCUBE_SENSOR.diagonal_fov_deg
+    diameter_mm: float = build_swisscube().diameter  # body diagonal, the unit of depth_range_d
     depth_range_d: tuple[float, float] = (1.0, 10.0)
     p_earth_in_view: float = 0.5
     p_truncated_sequence: float = 0.15

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightpose.bench import FOVEA_STAGES, STAGES, bench, main, synthetic_frames
+from flightpose.bench import FOVEA_STAGES, STAGES, TOTAL, bench, main, synthetic_frames
 
 try:
     from tests.bop_fixture import write_bop_tree, write_constant_model
@@ -34,6 +34,21 @@ def model(tmp_path_factory):
     )
 
 
+def test_stages_are_the_services_by_their_wire_names():
+    """The bench's columns come from telemetry.STAGES (less queue and parse, which a frame from memory
+    skips, plus the pose filter's update), and the end-to-end one is the wire's timings_ms.total."""
+    from flightpose import protocol as P
+    from flightpose import telemetry as T
+    from flightpose.pipeline import StageTimes
+
+    assert TOTAL == "total" == list(P.StageTimes.model_fields)[-1]
+    wire = ("decode", "warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion")
+    assert STAGES == (*wire, "track", "total")  # the JSON's latency_ms keys
+    assert set(STAGES) - {"track"} == set(T.STAGE_NAMES) - {"queue", "parse"}
+    assert FOVEA_STAGES == ("fovea_warp", "fovea_session", "fovea_fusion")
+    assert set(StageTimes().as_ms()) <= set(STAGES)  # every stage the estimator times has a column
+
+
 def test_json_has_the_figures(model, tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert (
@@ -41,7 +56,7 @@ def test_json_has_the_figures(model, tmp_path, capsys):
         == 0
     )
     printed = capsys.readouterr().out
-    assert "end_to_end" in printed and "FPS" in printed and "peak RSS" in printed
+    assert "  total " in printed and "FPS" in printed and "peak RSS" in printed
     doc = json.loads(out.read_text())
     assert doc["scenario"] == "SingleStream" and doc["timed_frames"] == 12 and doc["warmup_frames"] == 2
     (r,) = doc["results"]
@@ -56,7 +71,7 @@ def test_json_has_the_figures(model, tmp_path, capsys):
     lat = r["latency_ms"]
     # end to end covers every stage of the same frames
     wide_stages = [s for s in STAGES[:-1] if s not in FOVEA_STAGES]
-    assert lat["end_to_end"]["mean"] >= sum(lat[s]["mean"] for s in wide_stages) * 0.999
+    assert lat["total"]["mean"] >= sum(lat[s]["mean"] for s in wide_stages) * 0.999
     assert sum(r["statuses"].values()) == 12
     assert doc["rss_peak_bytes"] > 10 * 2**20
     s = doc["system"]
@@ -70,9 +85,9 @@ def test_vs_interleaves_and_gives_ratios(model):
     a, b = doc["results"]
     assert a["frames"] == b["frames"] == 6
     ratios = doc["ratios"]["vs_over_model"]
-    assert set(ratios) >= {"end_to_end_p50", "end_to_end_p90", "session_p50", "fps"}
-    assert ratios["end_to_end_p50"] == pytest.approx(
-        b["latency_ms"]["end_to_end"]["p50"] / a["latency_ms"]["end_to_end"]["p50"]
+    assert set(ratios) >= {"total_p50", "total_p90", "session_p50", "fps"}
+    assert ratios["total_p50"] == pytest.approx(
+        b["latency_ms"]["total"]["p50"] / a["latency_ms"]["total"]["p50"]
     )
 
 
@@ -136,4 +151,4 @@ def test_two_pass_model_on_dataset_frames_times_the_fovea_stages(tmp_path):
     lat = r["latency_ms"]
     for stage in STAGES:
         assert 0 <= lat[stage]["p50"] <= lat[stage]["max"], stage
-    assert lat["end_to_end"]["mean"] >= sum(lat[s]["mean"] for s in STAGES[:-1]) * 0.999
+    assert lat["total"]["mean"] >= sum(lat[s]["mean"] for s in STAGES[:-1]) * 0.999

@@ -1,3 +1,4 @@
+import math
 import subprocess
 import sys
 
@@ -7,7 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flightpose.camera import (
+    SWISSCUBE_INTERNAL_SIZE,
     SWISSCUBE_K_INT,
+    SWISSCUBE_SENSOR,
     internal_warp,
     intrinsics_from_fov,
     invert_affine,
@@ -63,6 +66,29 @@ def test_swisscube_camera():
         validate_intrinsics(np.full((3, 3), np.nan))
     with pytest.raises(ValueError, match="3x3"):
         validate_intrinsics(np.eye(2))
+
+
+def test_one_swisscube_sensor_gives_the_numbers_each_part_had():
+    """K_int, the wire's known camera and the simulator's K all come from SWISSCUBE_SENSOR, and each is
+    the value it was written as before there was one definition (issue 15)."""
+    from flightpose.protocol import KNOWN_CAMERAS
+
+    k_int_before = [[303.7865, 0.0, 256.0], [0.0, 303.7865, 256.0], [0.0, 0.0, 1.0]]
+    wire_before = [[607.573, 0.0, 512.0], [0.0, 607.573, 512.0], [0.0, 0.0, 1.0]]
+    np.testing.assert_allclose(SWISSCUBE_K_INT, k_int_before, rtol=0, atol=1e-9)
+    assert SWISSCUBE_K_INT.tolist() == k_int_before  # to the bit: training targets, export metadata
+    assert SWISSCUBE_INTERNAL_SIZE == (512, 512)
+    K_wire, w, h = KNOWN_CAMERAS["swisscube"]
+    assert (K_wire, w, h) == (wire_before, 1024, 1024)  # the protocol table, docs/protocol.md
+    assert all(type(v) is float for row in K_wire for v in row)  # plain floats, as msgpack sees them
+    assert f"{K_wire}" == "[[607.573, 0.0, 512.0], [0.0, 607.573, 512.0], [0.0, 0.0, 1.0]]"  # the docs table
+    # the simulator renders with the unrounded lens: f = (diagonal / 2) / tan(fov / 2)
+    f = 0.5 * math.hypot(1024, 1024) / math.tan(math.radians(100.0) / 2.0)
+    assert SWISSCUBE_SENSOR.K.tolist() == [[f, 0.0, 512.0], [0.0, f, 512.0], [0.0, 0.0, 1.0]]
+    assert 0 < abs(SWISSCUBE_SENSOR.K[0, 0] - 607.573) < 1e-4  # published to 3 decimals
+    assert SWISSCUBE_SENSOR.size == (1024, 1024)
+    with pytest.raises(ValueError, match="aspect"):
+        SWISSCUBE_SENSOR.internal_camera((512, 256))
 
 
 def test_warp_to_internal_keeps_rays_and_moves_points_with_the_image():

@@ -2,8 +2,9 @@
 
 import numpy as np
 
-from flightpose.camera import intrinsics_from_fov
+from flightpose.camera import SWISSCUBE_SENSOR, intrinsics_from_fov
 from sim_link.scene import SceneConfig, SceneSampler, approach_sequence, in_earth_shadow, render_frame
+from sim_link.target import BODY_SIZE_MM, build_swisscube
 
 D = SceneConfig().diameter_mm
 
@@ -47,3 +48,13 @@ def test_approach_goes_from_10d_to_1d_and_renders():
     assert image.shape == (128, 128, 3) and image.dtype == np.uint8 and mask.shape == (128, 128)
     np.testing.assert_allclose(K, intrinsics_from_fov(128, 128, 100.0))
     assert mask.sum() > 0 and image[mask].mean() > image[~mask].mean()
+
+
+def test_the_scene_uses_the_swisscube_sensor_and_target():
+    """The default scene's camera is SWISSCUBE_SENSOR's unrounded lens, to the bit the 1024², 100° K
+    it always rendered with; its depth unit is the target model's diameter, not a copy of it."""
+    cfg = SceneConfig()
+    assert (cfg.width, cfg.height, cfg.diagonal_fov_deg) == (1024, 1024, 100.0)
+    assert cfg.K.tolist() == SWISSCUBE_SENSOR.K.tolist() == intrinsics_from_fov(1024, 1024, 100.0).tolist()
+    assert cfg.with_size(256).K.tolist() == intrinsics_from_fov(256, 256, 100.0).tolist()
+    assert D == build_swisscube().diameter == float(np.linalg.norm(BODY_SIZE_MM))
