@@ -32,8 +32,9 @@ BIN_KEYS = (*metrics.DEPTH_BIN_NAMES, "all")
 PER_LEVEL_KEY = "add_0.1d"
 
 
-def _subset(n: int, limit: int | None) -> np.ndarray:
-    """`limit` indices spread evenly over range(n) (covers every sequence and depth), or all."""
+def evenly_spaced(n: int, limit: int | None) -> np.ndarray:
+    """`limit` indices spread evenly over range(n) (covers every sequence and depth), or all: the frames
+    of `flightpose eval --limit` (and of `bop2mcap --limit`, so a replay scores the same ones)."""
     if limit is None or limit >= n:
         return np.arange(n)
     if limit <= 0:
@@ -51,19 +52,34 @@ def _progress(iterable, total: int, enabled: bool):
     return tqdm(iterable, total=total, desc="eval", file=sys.stderr, leave=False)
 
 
-def frame_errors(R, t, rec, pts) -> dict[str, float | None]:
+def frame_errors(
+    R: np.ndarray | None,
+    t_mm: np.ndarray | None,
+    R_true: np.ndarray,
+    t_true_mm: np.ndarray,
+    K: np.ndarray,
+    pts: np.ndarray,
+) -> dict[str, float | None]:
+    """The per-frame errors of an estimate (R, t_mm; R None: no pose, every error None) against the
+    truth (R_true, t_true_mm), on the model points `pts` (mm), REP in the camera K: add_mm, adi_mm,
+    rep_px, rot_deg, trans_mm and the SPEED terms e_q, e_t."""
     if R is None:
         return dict(add_mm=None, adi_mm=None, rep_px=None, rot_deg=None, trans_mm=None, e_q=None, e_t=None)
-    e_q, e_t = metrics.speed_errors(matrix_to_quaternion(R), t, matrix_to_quaternion(rec.R), rec.t_mm)
+    e_q, e_t = metrics.speed_errors(matrix_to_quaternion(R), t_mm, matrix_to_quaternion(R_true), t_true_mm)
     return dict(
-        add_mm=metrics.add(R, t, rec.R, rec.t_mm, pts),
-        adi_mm=metrics.adi(R, t, rec.R, rec.t_mm, pts),
-        rep_px=metrics.rep(R, t, rec.R, rec.t_mm, pts, rec.K),
-        rot_deg=metrics.rotation_error_deg(R, rec.R),
-        trans_mm=metrics.translation_error(t, rec.t_mm),
+        add_mm=metrics.add(R, t_mm, R_true, t_true_mm, pts),
+        adi_mm=metrics.adi(R, t_mm, R_true, t_true_mm, pts),
+        rep_px=metrics.rep(R, t_mm, R_true, t_true_mm, pts, K),
+        rot_deg=metrics.rotation_error_deg(R, R_true),
+        trans_mm=metrics.translation_error(t_mm, t_true_mm),
         e_q=float(e_q[0]),
         e_t=float(e_t[0]),
     )
+
+
+def _record_errors(R, t_mm, rec, pts) -> dict[str, float | None]:
+    """`frame_errors` against a BOP record's ground truth and camera."""
+    return frame_errors(R, t_mm, rec.R, rec.t_mm, rec.K, pts)
 
 
 def fovea_placement_errors(frames: list[dict], fill: float, diameter: float) -> dict[str, Any]:
@@ -164,6 +180,55 @@ def temporal_scores(sums, nees_values) -> dict[str, Any]:
     }
 
 
+def _stamp(rec, rate_hz: float) -> float:
+    """A frame's time (s): the reader's stamp where it gives one, else image_id / rate_hz."""
+    s = getattr(rec, "stamp", None)
+    return float(s) if s is not None else rec.image_id / rate_hz
+
+
+def _sequences(records: Sequence, rate_hz: float) -> list[list[int]]:
+    """Indices of `records` per sequence (scene_id, gt_index), each in time order."""
+    sequences: dict[tuple, list[int]] = {}
+    for i, rec in enumerate(records):
+        sequences.setdefault((rec.scene_id, rec.gt_index), []).append(i)
+    return [
+        sorted(idx, key=lambda i: (_stamp(records[i], rate_hz), records[i].image_id))
+        for idx in sequences.values()
+    ]
+
+
+def _filter_sequence(records: Sequence, estimates: Sequence, config, rate_hz: float) -> list[tuple]:
+    """One sequence through a fresh pose filter: (measurement or None, tracker result) per frame."""
+    from flightpose.track import Tracker, TrackError, measurement_from_mm
+
+    tracker = Tracker(config)
+    steps = []
+    for rec, est in zip(records, estimates, strict=True):
+        m = None
+        if est.ok:
+            try:
+                m = measurement_from_mm(est.R, est.t, est.covariance)
+            except TrackError:  # a pose without a usable covariance cannot be weighed
+                m = None
+        steps.append((m, tracker.update(_stamp(rec, rate_hz), m)))
+    return steps
+
+
+def _tracked_frame(rec, est, r, pts: np.ndarray, image: str) -> dict[str, Any]:
+    """The per-frame record of a filtered pose (tracker result `r`), as `evaluate` writes a raw one."""
+    has = r.has_track
+    return {
+        "image": image,
+        "gt_index": rec.gt_index,
+        "depth_mm": rec.depth_mm,
+        "status": "ok" if has else est.status,
+        "mode": r.mode,
+        "gated_out": bool(r.gated_out),
+        "mahalanobis": float(r.mahalanobis) if np.isfinite(r.mahalanobis) else None,
+        **_record_errors(r.R if has else None, r.t * 1e3 if has else None, rec, pts),
+    }
+
+
 def score_tracked(
     records: Sequence,
     estimates: Sequence,
@@ -186,71 +251,43 @@ def score_tracked(
     and the tracked per-frame errors, in the order of `records` so both tables share depth bins;
     `images` names them as the raw frames do).
     """
-    from flightpose.track import (
-        TemporalSums,
-        TrackConfig,
-        Tracker,
-        TrackError,
-        measurement_from_mm,
-        nees,
-        pose_error,
-        temporal_sums,
-    )
+    from flightpose.track import TemporalSums, TrackConfig, nees, pose_error, temporal_sums
 
     if not (rate_hz > 0 and np.isfinite(rate_hz)):
         raise ValueError(f"rate_hz: expected a finite number > 0, found {rate_hz}")
     config = config or TrackConfig()
-    sequences: dict[tuple, list[int]] = {}
-    for i, rec in enumerate(records):
-        sequences.setdefault((rec.scene_id, rec.gt_index), []).append(i)
-
-    def stamp_of(rec) -> float:
-        s = getattr(rec, "stamp", None)
-        return float(s) if s is not None else rec.image_id / rate_hz
-
+    sequences = _sequences(records, rate_hz)
     tracked: list[dict | None] = [None] * len(records)
     raw_sums, trk_sums = TemporalSums(), TemporalSums()
     raw_nees, trk_nees = [], []
     gated = reacquired = tracking = 0
-    for idx in sequences.values():
-        idx = sorted(idx, key=lambda i: (stamp_of(records[i]), records[i].image_id))
-        tracker = Tracker(config)
-        R_true = [records[i].R for i in idx]
-        t_true = [records[i].t_mm * 1e-3 for i in idx]
-        raw_R, raw_t, trk_R, trk_t = [], [], [], []
-        for i, Rt, tt in zip(idx, R_true, t_true, strict=True):
-            rec, est = records[i], estimates[i]
-            m = None
-            if est.ok:
-                try:
-                    m = measurement_from_mm(est.R, est.t, est.covariance)
-                except TrackError:  # a pose without a usable covariance cannot be weighed
-                    m = None
-            raw_R.append(est.R if est.ok else None)
-            raw_t.append(est.t * 1e-3 if est.ok else None)
-            if m is not None:
-                raw_nees.append(nees(pose_error(Rt, tt, m.R, m.t), m.covariance))
-            r = tracker.update(stamp_of(rec), m)
-            gated += r.gated_out
-            reacquired += r.reacquired
-            tracking += r.mode == "tracking"
-            has = r.has_track
-            trk_R.append(r.R if has else None)
-            trk_t.append(r.t if has else None)
-            if has:
-                trk_nees.append(nees(pose_error(Rt, tt, r.R, r.t), r.covariance))
-            tracked[i] = {
-                "image": images[i] if images is not None else str(rec.image_path),
-                "gt_index": rec.gt_index,
-                "depth_mm": rec.depth_mm,
-                "status": "ok" if has else est.status,
-                "mode": r.mode,
-                "gated_out": bool(r.gated_out),
-                "mahalanobis": float(r.mahalanobis) if np.isfinite(r.mahalanobis) else None,
-                **frame_errors(r.R if has else None, r.t * 1e3 if has else None, rec, pts),
-            }
+    for idx in sequences:
+        recs, ests = [records[i] for i in idx], [estimates[i] for i in idx]
+        steps = _filter_sequence(recs, ests, config, rate_hz)
+        truth = [(rec.R, rec.t_mm * 1e-3) for rec in recs]
+        R_true, t_true = [Rt for Rt, _ in truth], [tt for _, tt in truth]
+        raw_nees += [
+            nees(pose_error(Rt, tt, m.R, m.t), m.covariance)
+            for (m, _), (Rt, tt) in zip(steps, truth, strict=True)
+            if m is not None
+        ]
+        trk_nees += [
+            nees(pose_error(Rt, tt, r.R, r.t), r.covariance)
+            for (_, r), (Rt, tt) in zip(steps, truth, strict=True)
+            if r.has_track
+        ]
+        raw_R = [e.R if e.ok else None for e in ests]
+        raw_t = [e.t * 1e-3 if e.ok else None for e in ests]
+        trk_R = [r.R if r.has_track else None for _, r in steps]
+        trk_t = [r.t if r.has_track else None for _, r in steps]
         raw_sums = raw_sums + temporal_sums(raw_R, raw_t, R_true, t_true)
         trk_sums = trk_sums + temporal_sums(trk_R, trk_t, R_true, t_true)
+        gated += sum(r.gated_out for _, r in steps)
+        reacquired += sum(r.reacquired for _, r in steps)
+        tracking += sum(r.mode == "tracking" for _, r in steps)
+        for i, rec, est, (_, r) in zip(idx, recs, ests, steps, strict=True):
+            image = images[i] if images is not None else str(rec.image_path)
+            tracked[i] = _tracked_frame(rec, est, r, pts, image)
 
     frames = [f for f in tracked if f is not None]
     table = summarize(frames, diameter, depth_bins)
@@ -315,90 +352,33 @@ def evaluate(
     else:
         model_path = getattr(model, "path", None)
     dataset = BopDataset(dataset_root)
-    records = dataset.split(split, obj_id=obj_id)
-    records = [records[i] for i in _subset(len(records), limit)]
-    if not records:
-        raise BopFormatError(
-            dataset.list_file(split), "images", f"at least one image of obj_id {obj_id}", "none"
-        )
+    records = _split_records(dataset, split, obj_id, limit)
     diameter = dataset.diameter(obj_id)
     pts = metrics.sample_vertices(dataset.load_mesh(obj_id).vertices, n_points, seed)
-    md = model.metadata
+    levels = model.metadata.levels
     estimator = Estimator(
         model, fusion_config=fusion_config, class_index=class_index, passes=passes, fovea_config=fovea_config
     )
     config = estimator.config  # the artifact's fusion defaults unless overridden
 
-    frames: list[dict] = []
-    estimates = []  # per record, in order: what `track` filters
-    level_frames: dict[str, list[dict]] = {name: [] for name in md.levels} if per_level else {}
-    cache: dict[Path, tuple] = {}  # one pipeline run per image, whatever its number of instances
     started = time.perf_counter()
-    for rec in _progress(records, len(records), progress):
-        if rec.image_path not in cache:
-            image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
-            if image is None:
-                raise BopFormatError(
-                    rec.image_path, "image", "an image OpenCV can decode", "undecodable data"
-                )
-            estimate, times = estimator.estimate(image, rec.K)
-            singles = []
-            if per_level:  # the level alone: all α cells of the quota go to it (one reference size)
-                singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(len(md.levels))]
-            cache[rec.image_path] = (estimate, singles, times)
-        estimate, singles, times = cache[rec.image_path]
-        rel = (
-            rec.image_path.relative_to(dataset.root).as_posix()
-            if rec.image_path.is_relative_to(dataset.root)
-            else str(rec.image_path)
-        )
-        base = dict(image=rel, gt_index=rec.gt_index, depth_mm=rec.depth_mm)
-        ok = estimate.ok
-        estimates.append(estimate)
-        frames.append(
-            {
-                **base,
-                "status": estimate.status,
-                "score": float(estimate.score),
-                "pose_from": times.pose_from,
-                "t_mm": [float(v) for v in estimate.t] if ok else None,
-                "t_true_mm": [float(v) for v in rec.t_mm],
-                **frame_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
-            }
-        )
-        for name, est_k in zip(md.levels, singles, strict=False):
-            level_frames[name].append(
-                {
-                    **base,
-                    "status": est_k.status,
-                    **frame_errors(est_k.R if est_k.ok else None, est_k.t if est_k.ok else None, rec, pts),
-                }
-            )
+    runs, n_images = _run_pipeline(estimator, records, len(levels) if per_level else 0, mono, progress)
+    images = [_image_name(rec, dataset.root) for rec in records]
+    frames = [
+        _frame(rec, image, estimate, times, pts)
+        for rec, image, (estimate, _, times) in zip(records, images, runs, strict=True)
+    ]
+    level_frames = _level_frames(records, images, runs, levels, pts) if per_level else {}
     elapsed = time.perf_counter() - started
 
     result = summarize(frames, diameter, depth_bins)
     if per_level:
-        per = {}
-        for name, lf in level_frames.items():
-            s = summarize(lf, diameter, depth_bins)  # same frames, so the same depth bins
-            per[name] = {PER_LEVEL_KEY: s[PER_LEVEL_KEY], "detected": s["detected"]}
-        per["fusion"] = {PER_LEVEL_KEY: result[PER_LEVEL_KEY], "detected": result["detected"]}
-        result["per_level"] = per
+        result["per_level"] = _per_level_table(level_frames, result, diameter, depth_bins)
         result["level_frames"] = level_frames
     if track:
-        raw_temporal, tracked, tracked_frames = score_tracked(
-            records,
-            estimates,
-            pts,
-            diameter,
-            depth_bins=depth_bins,
-            rate_hz=track_rate_hz,
-            config=track_config,
-            images=[f["image"] for f in frames],
-        )
-        result.update(raw_temporal)
-        result["tracked"] = {**tracked, "split": split}
-        result["tracked_frames"] = tracked_frames
+        estimates = [estimate for estimate, _, _ in runs]
+        tracking = dict(depth_bins=depth_bins, rate_hz=track_rate_hz, config=track_config, images=images)
+        result.update(_tracked_sections(records, estimates, pts, diameter, split, **tracking))
     result.update(
         split=split,
         dataset=str(Path(dataset_root)),
@@ -409,15 +389,101 @@ def evaluate(
         diameter_mm=diameter,
         n_points=n_points,
         seed=seed,
-        fusion={
-            "objectness_threshold": config.objectness_threshold,
-            "alpha": config.alpha,
-            "lam": config.lam,
-        },
-        seconds_per_frame=elapsed / max(1, len(cache)),
+        fusion={k: getattr(config, k) for k in ("objectness_threshold", "alpha", "lam")},
+        seconds_per_frame=elapsed / max(1, n_images),
         frames=frames,
     )
     return result
+
+
+def _tracked_sections(records, estimates, pts, diameter, split, **tracking) -> dict[str, Any]:
+    """`evaluate(track=True)`'s additions: the raw temporal scores, "tracked" (`score_tracked`'s table
+    and the split) and "tracked_frames"; `tracking` are score_tracked's keyword arguments."""
+    raw_temporal, tracked, tracked_frames = score_tracked(records, estimates, pts, diameter, **tracking)
+    return {**raw_temporal, "tracked": {**tracked, "split": split}, "tracked_frames": tracked_frames}
+
+
+def _split_records(dataset: BopDataset, split: str, obj_id: int, limit: int | None) -> list:
+    """The split's records of `obj_id`, `limit` of them spread evenly (`evenly_spaced`); at least one."""
+    records = dataset.split(split, obj_id=obj_id)
+    records = [records[i] for i in evenly_spaced(len(records), limit)]
+    if not records:
+        raise BopFormatError(
+            dataset.list_file(split), "images", f"at least one image of obj_id {obj_id}", "none"
+        )
+    return records
+
+
+def _run_pipeline(
+    estimator, records: Sequence, n_levels: int, mono: bool, progress: bool
+) -> tuple[list[tuple], int]:
+    """(estimate, single-level estimates, stage times) per record, and the number of images run: one
+    pipeline run per image, whatever its number of instances. With `n_levels`, each level also alone
+    (all α cells of the quota go to it, one reference size: the paper's single-level rows)."""
+    cache: dict[Path, tuple] = {}
+    for rec in _progress(records, len(records), progress):
+        if rec.image_path in cache:
+            continue
+        image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
+        if image is None:
+            raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
+        estimate, times = estimator.estimate(image, rec.K)
+        singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(n_levels)]
+        cache[rec.image_path] = (estimate, singles, times)
+    return [cache[rec.image_path] for rec in records], len(cache)
+
+
+def _image_name(rec, root: Path) -> str:
+    """The record's image as the per-frame errors name it: relative to the dataset root where it can be."""
+    path = rec.image_path
+    return path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
+
+
+def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
+    """The per-frame record of the pipeline's pose: status, score, pass, translations, errors."""
+    ok = estimate.ok
+    return {
+        "image": image,
+        "gt_index": rec.gt_index,
+        "depth_mm": rec.depth_mm,
+        "status": estimate.status,
+        "score": float(estimate.score),
+        "pose_from": times.pose_from,
+        "t_mm": [float(v) for v in estimate.t] if ok else None,
+        "t_true_mm": [float(v) for v in rec.t_mm],
+        **_record_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
+    }
+
+
+def _level_frames(
+    records: Sequence, images: Sequence[str], runs: Sequence[tuple], levels: Sequence[str], pts: np.ndarray
+) -> dict[str, list[dict]]:
+    """The per-frame records of each level fused alone, by level name."""
+    out: dict[str, list[dict]] = {name: [] for name in levels}
+    for rec, image, (_, singles, _) in zip(records, images, runs, strict=True):
+        for name, est in zip(levels, singles, strict=False):
+            out[name].append(
+                {
+                    "image": image,
+                    "gt_index": rec.gt_index,
+                    "depth_mm": rec.depth_mm,
+                    "status": est.status,
+                    **_record_errors(est.R if est.ok else None, est.t if est.ok else None, rec, pts),
+                }
+            )
+    return out
+
+
+def _per_level_table(
+    level_frames: dict[str, list[dict]], fused: dict[str, Any], diameter: float, depth_bins: str
+) -> dict[str, dict]:
+    """ADD-0.1d and detection of each level alone, and of the fusion (`fused`, the summarized table)."""
+    per = {}
+    for name, frames in level_frames.items():
+        s = summarize(frames, diameter, depth_bins)  # same frames, so the same depth bins
+        per[name] = {PER_LEVEL_KEY: s[PER_LEVEL_KEY], "detected": s["detected"]}
+    per["fusion"] = {PER_LEVEL_KEY: fused[PER_LEVEL_KEY], "detected": fused["detected"]}
+    return per
 
 
 # ---------------------------------------------------------------------------------------- reporting

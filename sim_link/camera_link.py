@@ -4,7 +4,8 @@ Two sources: the live renderer on a scripted approach (``approach_frames``: the 
 ``scene.approach_sequence``, the range closing from 10 d to 1 d) or a recording (``sim_link.recording``). Every
 frame carries the capture stamp of the camera's timeline and, where the source knows it, the ground
 truth (``gt_R``, ``gt_t_m``). Frames go out at the source's own timing scaled by a rate, by the
-rosbag2 rule (``target = start + (t - t0) / rate`` on the monotonic clock), with ``sim_link.replay``.
+rosbag2 rule (``target = start + (t - t0) / rate`` on the monotonic clock, ``schedule``), which
+``sim_link.replay`` sends by as well.
 
 The link sends with an XPUB socket, which speaks PUB to subscribers and, unlike PUB, tells the sender
 when a subscriber has joined: the first frame is not lost to the slow-joiner race.
@@ -20,13 +21,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 import zmq
 
 from flightpose import protocol as P
 from sim_link.recording import Frame, Target, Truth, header_map
+
+NS = 1_000_000_000
 
 #: The demo camera: the SwissCube sensor at half resolution (512², 100° diagonal FOV, fx 303.79 px),
 #: which is the WDR internal camera, so the service's warp is the identity.
@@ -89,6 +92,34 @@ def approach_target() -> Target:
 # ---- the publisher ------------------------------------------------------------------------------
 
 
+def schedule(
+    frames: Iterable[Frame], rate: float = 1.0, loop: bool = False, start_ns: int | None = None
+) -> Iterator[tuple[int, Frame, int]]:
+    """(replay sequence number, frame, target send time on ``time.monotonic_ns``) by the rosbag2 rule
+    target = start + (t - t0) / rate; with ``loop``, each pass shifts t0 by the recording's length
+    (plus one mean frame gap, so the last and first frames do not coincide)."""
+    if not rate > 0:
+        raise ValueError(f"rate: expected > 0, found {rate}")
+    frames = iter(frames)
+    cache: list[Frame] = []
+    start = time.monotonic_ns() if start_ns is None else start_ns
+    seq, offset, t0 = 0, 0, None
+    source: Iterable[Frame] = frames
+    while True:
+        for f in source:
+            if t0 is None:
+                t0 = f.t_ns
+            if loop and source is frames:
+                cache.append(f)
+            yield seq, f, start + int((f.t_ns - t0 + offset) / rate)
+            seq += 1
+        if not loop or not cache:
+            return
+        span = cache[-1].t_ns - cache[0].t_ns
+        offset += span + (span // (len(cache) - 1) if len(cache) > 1 else NS)
+        source = cache
+
+
 class CameraLink:
     """The camera's frame socket. ``send(frame, frame_id)`` never blocks: a subscriber that does not
     keep up loses frames at its high-water mark (PUB semantics), as from a real camera."""
@@ -141,8 +172,6 @@ def publish(
     link: CameraLink, frames, rate: float = 1.0, loop: bool = False, max_frames: int | None = None
 ) -> int:
     """Open-loop camera: each frame at ``start + (t - t0) / rate`` (monotonic clock); returns frames sent."""
-    from sim_link.replay import schedule
-
     n = 0
     for seq, frame, target_ns in schedule(frames, rate, loop):
         if max_frames is not None and n >= max_frames:

@@ -92,6 +92,12 @@ class Frame:
     pixels: bytes
     truth: Truth | None = None
 
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """The sensor camera's K as a float64 3×3: the header's own, else its known camera's."""
+        K = self.header.get("K") or P.KNOWN_CAMERAS[self.header["camera_id"]][0]
+        return np.asarray(K, np.float64)
+
     def wire(self, frame_id: int | None = None) -> list[bytes]:
         """The multipart frame message, optionally renumbered (replay gives every send its own id)."""
         header = self.header if frame_id is None else {**self.header, "frame_id": int(frame_id)}
@@ -310,13 +316,13 @@ def bop_frames(
     import cv2
 
     from flightpose.bop import BopDataset
-    from flightpose.evaluate import _subset
+    from flightpose.evaluate import evenly_spaced
 
     if not rate_hz > 0:
         raise ValueError(f"rate: expected > 0, found {rate_hz}")
     ds = BopDataset(data_dir)
     records = ds.split(split, obj_id=obj_id)
-    records = [records[i] for i in _subset(len(records), limit)]
+    records = [records[i] for i in evenly_spaced(len(records), limit)]
     period = int(round(1e9 / rate_hz))
     frames = []
     for i, rec in enumerate(records):

@@ -1,7 +1,8 @@
 """``flightpose replay``: a recording into the service, the poses back, accuracy and latency out.
 
 Timing (service-notes §4.2, rosbag2 ``rosbag2_playback_time.md``): frame k goes out at
-``start + (t_k - t_0) / rate`` on the monotonic clock (``t`` the recording's log_time), however
+``start + (t_k - t_0) / rate`` on the monotonic clock (``t`` the recording's log_time; the camera
+link's ``schedule``, which its open-loop ``publish`` keeps to as well), however
 long the service takes: a service slower than the stream loses frames (the camera link's PUB drops
 at its high-water mark, the service keeps the newest) and the report counts them; the replayer never
 waits for it. ``--lockstep`` instead sends the next frame once the answer to the last one is in (or
@@ -37,10 +38,9 @@ import json
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import msgpack
@@ -48,37 +48,9 @@ import numpy as np
 import zmq
 
 from flightpose import protocol as P
+from flightpose.protocol import pose_from_message
+from sim_link.camera_link import NS, CameraLink, schedule
 from sim_link.recording import Frame, Recording, RecordingError, Target
-
-NS = 1_000_000_000
-
-
-def schedule(
-    frames: Iterable[Frame], rate: float = 1.0, loop: bool = False, start_ns: int | None = None
-) -> Iterator[tuple[int, Frame, int]]:
-    """(replay sequence number, frame, target send time on ``time.monotonic_ns``) by the rosbag2 rule
-    target = start + (t - t0) / rate; with ``loop``, each pass shifts t0 by the recording's length
-    (plus one mean frame gap, so the last and first frames do not coincide)."""
-    if not rate > 0:
-        raise ValueError(f"rate: expected > 0, found {rate}")
-    frames = iter(frames)
-    cache: list[Frame] = []
-    start = time.monotonic_ns() if start_ns is None else start_ns
-    seq, offset, t0 = 0, 0, None
-    source: Iterable[Frame] = frames
-    while True:
-        for f in source:
-            if t0 is None:
-                t0 = f.t_ns
-            if loop and source is frames:
-                cache.append(f)
-            yield seq, f, start + int((f.t_ns - t0 + offset) / rate)
-            seq += 1
-        if not loop or not cache:
-            return
-        span = cache[-1].t_ns - cache[0].t_ns
-        offset += span + (span // (len(cache) - 1) if len(cache) > 1 else NS)
-        source = cache
 
 
 def connect_poses(ctx: zmq.Context, endpoint: str, timeout_s: float = 5.0) -> zmq.Socket:
@@ -210,24 +182,13 @@ def _pct(values: list[float]) -> dict[str, float | None]:
     }
 
 
-def pose_from_message(msg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
-    """(R, t_mm) of an ``ok`` pose message, else None."""
-    from flightpose.geometry import quaternion_to_matrix
-
-    if msg.get("status") != "ok" or msg.get("quaternion") is None or msg.get("translation_m") is None:
-        return None
-    return quaternion_to_matrix(np.asarray(msg["quaternion"], np.float64)), np.asarray(
-        msg["translation_m"], np.float64
-    ) * 1e3
-
-
 def build_report(
     run: ReplayRun, target: Target | None, n_points: int = 1000, seed: int = 0
 ) -> dict[str, Any]:
     """Counters, latency and (with a target and ground truth) the `flightpose eval` accuracy tables;
     with a ``serve --track`` service also the ``tracked`` section (``tracked_report``)."""
     from flightpose import metrics
-    from flightpose.evaluate import frame_errors, summarize
+    from flightpose.evaluate import summarize
 
     per_frame, latencies, jitter = [], [], []
     pts = metrics.sample_vertices(target.vertices_mm, n_points, seed) if target is not None else None
@@ -257,8 +218,7 @@ def build_report(
                 score=float(answer[1].get("score", 0.0)) if answer else 0.0,
             )
             if pts is not None:
-                pose = pose_from_message(answer[1]) if answer else None
-                row.update(frame_errors(*(pose if pose else (None, None)), _truth_record(frame), pts))
+                row.update(_errors(pose_from_message(answer[1]) if answer else None, frame, pts))
         per_frame.append(row)
     report: dict[str, Any] = {
         "mode": run.mode,
@@ -285,31 +245,12 @@ def build_report(
     return report
 
 
-def _truth_record(frame: Frame) -> SimpleNamespace:
-    """The frame's ground truth as `flightpose.evaluate.frame_errors` reads a BOP record."""
-    t = frame.truth
-    K = frame.header.get("K") or P.KNOWN_CAMERAS[frame.header["camera_id"]][0]
-    return SimpleNamespace(R=t.R, t_mm=t.t_mm, K=np.asarray(K, np.float64))
+def _errors(pose: P.Pose | None, frame: Frame, pts: np.ndarray) -> dict[str, float | None]:
+    """`flightpose.evaluate.frame_errors` of a pose (mm; None: no pose) against the frame's truth."""
+    from flightpose.evaluate import frame_errors
 
-
-def _wire_covariance(values) -> np.ndarray | None:
-    """A wire covariance (x, y, z [m], rot x, y, z [rad]; protocol.covariance_to_wire) in the filter's
-    order and units, (rot [rad], trans [m]), as flightpose.track.nees weighs a pose error."""
-    if values is None:
-        return None
-    cov = np.asarray(values, np.float64).reshape(6, 6)
-    order = [3, 4, 5, 0, 1, 2]
-    return cov[np.ix_(order, order)]
-
-
-def filtered_pose_from_message(msg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
-    """(R, t_mm) of the filter's pose in a pose message (``serve --track``), else None."""
-    from flightpose.geometry import quaternion_to_matrix
-
-    q, t = msg.get("filtered_quaternion"), msg.get("filtered_translation_m")
-    if q is None or t is None:
-        return None
-    return quaternion_to_matrix(np.asarray(q, np.float64)), np.asarray(t, np.float64) * 1e3
+    R, t_mm = (pose.R, pose.t) if pose is not None else (None, None)
+    return frame_errors(R, t_mm, frame.truth.R, frame.truth.t_mm, frame.intrinsics, pts)
 
 
 def _temporal(sums, values: list[float]) -> dict[str, Any]:
@@ -329,7 +270,7 @@ def tracked_report(
     the table has the raw table's frames and depth bins), ``temporal_sums`` per sequence for jitter
     and lag, ``nees(pose_error(truth, pose), covariance)`` for each pose under its own covariance
     (the measured one's for ``raw``); ``gated_out`` and ``tracking_pct`` count the pose messages."""
-    from flightpose.evaluate import frame_errors, summarize
+    from flightpose.evaluate import summarize
     from flightpose.track import TemporalSums, nees, pose_error, temporal_sums
 
     raw_sums, trk_sums = TemporalSums(), TemporalSums()
@@ -367,23 +308,19 @@ def tracked_report(
             n_sequences += 1
         last = (s.index, key)
         R_true, t_true = np.asarray(truth.R, np.float64), np.asarray(truth.t_mm, np.float64) * 1e-3
-        raw = pose_from_message(msg) if msg else None
-        trk = filtered_pose_from_message(msg) if msg else None
+        raw = pose_from_message(msg, unit="m")  # the filter's units, as its temporal scores and NEES take
+        trk = pose_from_message(msg, unit="m", filtered=True)
         stream["R"].append(R_true)
         stream["t"].append(t_true)
-        stream["raw_R"].append(raw[0] if raw else None)
-        stream["raw_t"].append(raw[1] * 1e-3 if raw else None)
-        stream["trk_R"].append(trk[0] if trk else None)
-        stream["trk_t"].append(trk[1] * 1e-3 if trk else None)
-        raw_cov, trk_cov = (
-            _wire_covariance(msg.get("covariance")),
-            _wire_covariance(msg.get("filtered_covariance")),
-        )
-        if raw is not None and raw_cov is not None:
-            raw_nees.append(nees(pose_error(R_true, t_true, raw[0], raw[1] * 1e-3), raw_cov))
+        stream["raw_R"].append(raw.R if raw else None)
+        stream["raw_t"].append(raw.t if raw else None)
+        stream["trk_R"].append(trk.R if trk else None)
+        stream["trk_t"].append(trk.t if trk else None)
+        if raw is not None and raw.covariance is not None:
+            raw_nees.append(nees(pose_error(R_true, t_true, raw.R, raw.t), raw.covariance))
         e_trk = None
-        if trk is not None and trk_cov is not None:
-            e_trk = nees(pose_error(R_true, t_true, trk[0], trk[1] * 1e-3), trk_cov)
+        if trk is not None and trk.covariance is not None:
+            e_trk = nees(pose_error(R_true, t_true, trk.R, trk.t), trk.covariance)
             trk_nees.append(e_trk)
         mahalanobis = msg.get("mahalanobis")
         row: dict[str, Any] = {
@@ -399,7 +336,7 @@ def tracked_report(
             "nees": e_trk if e_trk is not None and np.isfinite(e_trk) else None,
         }
         if pts is not None:
-            row.update(frame_errors(*(trk if trk else (None, None)), _truth_record(frame), pts))
+            row.update(_errors(pose_from_message(msg, filtered=True), frame, pts))
         rows.append(row)
     close_sequence()
 
@@ -527,8 +464,6 @@ def replay(
     context: zmq.Context | None = None,
 ) -> dict[str, Any]:
     """Connect to a running service, replay, and return the report (``build_report``)."""
-    from sim_link.camera_link import CameraLink
-
     ctx = context or zmq.Context.instance()
     sub = connect_poses(ctx, poses, connect_timeout_s)
     try:

@@ -18,9 +18,9 @@ import zmq
 
 from flightpose import protocol as P
 from flightpose.geometry import random_rotation
-from sim_link.camera_link import CameraLink
+from sim_link.camera_link import CameraLink, schedule
 from sim_link.recording import Frame, Recording, RecordingWriter, Target, Truth, bop_frames, header_map
-from sim_link.replay import build_report, connect_poses, replay, run_replay, schedule
+from sim_link.replay import build_report, connect_poses, replay, run_replay
 
 try:
     from tests.bop_fixture import write_bop_tree, write_constant_model
@@ -90,6 +90,51 @@ def test_schedule_follows_rosbag2_rule():
     assert got[4][1] is frames[0]
     with pytest.raises(ValueError):
         next(schedule(frames, rate=0))
+
+
+def _sim_link_imports() -> dict[str, set[str]]:
+    """sim_link module → the sim_link modules it imports, function-local imports included."""
+    import ast
+
+    package = Path(__file__).resolve().parents[1] / "sim_link"
+    graph = {}
+    for path in sorted(package.glob("*.py")):
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
+            found |= {n.split(".")[1] for n in names if n.startswith("sim_link.")}
+        graph[path.stem] = found & {p.stem for p in package.glob("*.py")}
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Every import circle (as a path that comes back to its start), found by depth-first search."""
+    cycles, done = [], set()
+
+    def visit(node, path):
+        if node in path:
+            cycles.append(path[path.index(node) :] + [node])
+            return
+        if node in done:
+            return
+        for nxt in sorted(graph.get(node, ())):
+            visit(nxt, [*path, node])
+        done.add(node)
+
+    for node in sorted(graph):
+        visit(node, [])
+    return cycles
+
+
+def test_sim_link_has_no_import_circle():
+    graph = _sim_link_imports()
+    assert {"camera_link", "recording"} <= graph["replay"]  # the checker sees the real imports
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == [["a", "b", "c", "a"]]  # and finds a circle
+    assert _cycles(graph) == []
 
 
 def _subscriber(ctx, endpoint, stop, got):

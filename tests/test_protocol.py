@@ -320,6 +320,95 @@ def test_covariance_goes_to_ros_order_and_metres():
     assert P.covariance_to_wire(np.full((6, 6), np.nan)) is None
 
 
+def _pose_case(seed: int = 0):
+    """A fused pose (R, t mm, covariance over (rad, mm)) and a filtered one (R, t m, covariance (rad, m))."""
+    from flightpose.geometry import random_rotation
+
+    rng = np.random.default_rng(seed)
+    A, B = rng.normal(size=(6, 6)), rng.normal(size=(6, 6))
+    cov_mm = A @ A.T * np.outer([1e-2, 1e-2, 1e-2, 3.0, 3.0, 30.0], [1e-2, 1e-2, 1e-2, 3.0, 3.0, 30.0])
+    cov_m = B @ B.T * 1e-6
+    fused = (random_rotation(rng), np.array([12.3, -45.6, 789.01]) + rng.normal(size=3), cov_mm)
+    filtered = (random_rotation(rng), np.array([0.0123, -0.0456, 0.78901]) + 1e-3 * rng.normal(size=3), cov_m)
+    return fused, filtered
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_pose_message_puts_the_bytes_the_service_put_on_the_wire(seed):
+    """pose_message replaces the service's own conversions: the packed message is byte-identical to one
+    built as service.py built it (estimate quaternion and t·1e-3; the filter's t and mm-scaled covariance)."""
+    from flightpose.geometry import matrix_to_quaternion
+
+    (R, t_mm, cov_mm), (Rf, t_m, cov_m) = _pose_case(seed)
+    to_mm = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])
+    common = dict(seq=3, frame_id=4, stamp=P.Stamp.from_ns(10**9 + 5), status="ok", mode="tracking")
+    by_hand = P.PoseMessage(
+        **common,
+        quaternion=[float(v) for v in matrix_to_quaternion(R)],
+        translation_m=[float(v) * 1e-3 for v in t_mm],
+        covariance=P.covariance_to_wire(cov_mm),
+        filtered_quaternion=[float(v) for v in matrix_to_quaternion(Rf)],
+        filtered_translation_m=[float(v) for v in t_m],
+        filtered_covariance=P.covariance_to_wire(cov_m * np.outer(to_mm, to_mm)),
+    )
+    by_protocol = P.PoseMessage(
+        **common,
+        **P.pose_message(R, t_mm, cov_mm),
+        **P.pose_message(Rf, t_m, cov_m, unit="m", filtered=True),
+    )
+    assert P.pack(by_protocol) == P.pack(by_hand)
+    # the same pose in metres puts the same quaternion and (to rounding) the same numbers on the wire
+    in_m = P.pose_message(R, t_mm * 1e-3, cov_mm * np.outer(1 / to_mm, 1 / to_mm), unit="m")
+    assert in_m["quaternion"] == by_hand.quaternion
+    np.testing.assert_allclose(in_m["translation_m"], by_hand.translation_m, rtol=1e-14)
+    np.testing.assert_allclose(in_m["covariance"], by_hand.covariance, rtol=1e-12)
+
+
+def test_pose_message_without_pose_or_finite_covariance_is_null():
+    assert P.pose_message(None, None) == {"quaternion": None, "translation_m": None, "covariance": None}
+    assert set(P.pose_message(None, None, filtered=True)) == {
+        "filtered_quaternion",
+        "filtered_translation_m",
+        "filtered_covariance",
+    }
+    (R, t_mm, _), _ = _pose_case()
+    fields = P.pose_message(R, t_mm, np.full((6, 6), np.nan))
+    assert fields["covariance"] is None and len(fields["quaternion"]) == 4 and fields["quaternion"][0] >= 0
+    assert P.pose_message(R, t_mm)["covariance"] is None
+    with pytest.raises(ValueError, match="unit"):
+        P.pose_message(R, t_mm, unit="km")
+
+
+@pytest.mark.parametrize("unit", ["mm", "m"])
+def test_pose_from_message_reads_back_what_pose_message_wrote(unit):
+    (R, t_mm, cov_mm), (Rf, t_m, cov_m) = _pose_case(1)
+    to_mm = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])
+    msg = P.unpack(
+        P.pack(
+            P.PoseMessage(
+                seq=0,
+                status="ok",
+                **P.pose_message(R, t_mm, cov_mm),
+                **P.pose_message(Rf, t_m, cov_m, unit="m", filtered=True),
+            )
+        )
+    )
+    mm_to_unit = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0]) if unit == "mm" else 1 / to_mm  # (rot, trans)
+    pose, filtered = P.pose_from_message(msg, unit=unit), P.pose_from_message(msg, unit=unit, filtered=True)
+    np.testing.assert_allclose(pose.R, R, atol=1e-12)
+    np.testing.assert_allclose(pose.t, t_mm * mm_to_unit[3:], rtol=1e-14)
+    np.testing.assert_allclose(pose.covariance, cov_mm * np.outer(mm_to_unit, mm_to_unit), rtol=1e-12)
+    cov_f_mm = cov_m * np.outer(to_mm, to_mm)
+    np.testing.assert_allclose(filtered.R, Rf, atol=1e-12)
+    np.testing.assert_allclose(filtered.t, t_m * 1e3 * mm_to_unit[3:], rtol=1e-14)
+    np.testing.assert_allclose(filtered.covariance, cov_f_mm * np.outer(mm_to_unit, mm_to_unit), rtol=1e-12)
+    # the measured pose is an ok message's only; the filter's is there whatever the status
+    assert P.pose_from_message({**msg, "status": "no_target"}) is None
+    assert P.pose_from_message({**msg, "status": "no_target"}, filtered=True) is not None
+    assert P.pose_from_message({**msg, "covariance": None}).covariance is None
+    assert P.pose_from_message({}) is None and P.pose_from_message({}, filtered=True) is None
+
+
 def test_output_messages_pack_to_plain_msgpack():
     pose = P.PoseMessage(
         seq=0,
