@@ -57,6 +57,30 @@ def log(level: str, event: str, text: str = "", **fields: Any) -> None:
         pass
 
 
+def _log_event(ev: T.EventDef, text: str, fields: dict[str, Any], throttled: int = 0) -> None:
+    """An event's JSON line: its text, id, severity and throttle count, and its ``data`` fields."""
+    data = {name: fields[name] for name in ev.data}
+    log(
+        ev.severity.log_name,
+        ev.name,
+        text,
+        event_id=ev.id,
+        severity=ev.severity.value,
+        throttled=throttled,
+        **data,
+    )
+
+
+def log_event(name: str, /, **fields: Any) -> None:
+    """Log a declared stderr-only event (telemetry.EVENTS, ``published`` False) where there is no
+    service to raise it: start-up failures, the signal handler. EventError for an undeclared name,
+    fields that do not match, or a published event (raise that with :meth:`Service.event`)."""
+    ev = T.event_def(name)
+    if ev.published:
+        raise T.EventError(f"event {name} is published on topic event: raise it with Service.event")
+    _log_event(ev, ev.text(fields), fields)
+
+
 # ---- thread budget ------------------------------------------------------------------------------
 
 
@@ -145,6 +169,11 @@ class ServiceConfig:
                 f"{self.curve_key!r} and {self.curve_clients!r}"
             )
 
+    @property
+    def max_transport_bytes(self) -> int:
+        """ZMQ_MAXMSGSIZE: a part over it is dropped by libzmq with the sender's connection."""
+        return 2 * self.max_message_bytes
+
     def stage_budgets(self) -> dict[str, float]:
         return {
             s.name: float(self.stage_budget_ms.get(s.name, s.budget_share * self.budget_ms)) for s in T.STAGES
@@ -215,13 +244,13 @@ class LinkWatch:
             if event & HANDSHAKE_FAILURES:
                 self._failed += 1
                 counters.inc("peers_refused")
-                notes.append(("PEER_REFUSED", f"{self.name} socket: {_handshake_failure(event, value)}"))
+                notes.append(("PEER_REFUSED", {"socket": self.name, **_handshake_failure(event, value)}))
             elif event & zmq.EVENT_DISCONNECTED:
                 if self._failed:
                     self._failed -= 1
                 elif self.name == "frame":
                     counters.inc("frame_link_drops")
-                    text = "a frame connection ended (peer closed or restarted, or a part over MAXMSGSIZE)"
+                    fields = {}
                     if self.reconnect_to and sock is not None:
                         # an oversized part is a protocol error, after which libzmq never reconnects
                         try:
@@ -229,20 +258,20 @@ class LinkWatch:
                         except zmq.ZMQError:  # already gone
                             pass
                         sock.connect(self.reconnect_to)
-                        text += f"; reconnected to {self.reconnect_to}"
-                    notes.append(("FRAME_LINK_DROPPED", text))
+                        fields["endpoint"] = self.reconnect_to
+                    notes.append(("FRAME_LINK_DROPPED", fields))
 
 
-def _handshake_failure(event: int, value: int) -> str:
+def _handshake_failure(event: int, value: int) -> dict[str, Any]:
+    """PEER_REFUSED's fields for a failed handshake: the ZAP status, the protocol error, or the cause."""
     if event & zmq.EVENT_HANDSHAKE_FAILED_AUTH:
-        return f"the ZAP handler refused the client's key (status {value})"
+        return {"status": value}
     if event & zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL:
         try:
-            what = zmq.Event(value).name
+            return {"error": zmq.Event(value).name}
         except ValueError:
-            what = f"0x{value:x}"
-        return f"handshake protocol error {what} (no CURVE, or another server key)"
-    return f"handshake failed ({os.strerror(value) if value else 'the peer broke off'})"
+            return {"error": f"0x{value:x}"}
+    return {"cause": os.strerror(value) if value else "the peer broke off"}
 
 
 class Receiver(threading.Thread):
@@ -262,7 +291,7 @@ class Receiver(threading.Thread):
         super().__init__(name="flightpose-receiver", daemon=True)
         self.sock, self.slot, self.counters, self.stop = sock, slot, counters, stop
         self.watches = watches
-        self.notes: deque[tuple[str, str]] = deque(maxlen=64)  # events for the estimator thread to raise
+        self.notes: deque[tuple[str, dict]] = deque(maxlen=64)  # events (name, fields) for the estimator
         self.error: BaseException | None = None
 
     def run(self):
@@ -342,7 +371,7 @@ class Service:
             self.curve = load_curve_keys(config.curve_key, config.curve_clients)  # AuthError names the file
         frames = self.ctx.socket(zmq.SUB)
         frames.setsockopt(zmq.RCVHWM, config.rcvhwm)
-        frames.setsockopt(zmq.MAXMSGSIZE, 2 * config.max_message_bytes)
+        frames.setsockopt(zmq.MAXMSGSIZE, config.max_transport_bytes)
         frames.setsockopt(zmq.LINGER, 0)
         frames.setsockopt(zmq.SUBSCRIBE, b"")
         out = self.ctx.socket(zmq.PUB)
@@ -378,19 +407,24 @@ class Service:
         self.pub.send_multipart([topic, P.pack(message)], zmq.NOBLOCK)
         self.seq[topic] += 1
 
-    def event(self, name: str, text: str) -> None:
-        ev = T.EVENT_BY_NAME[name]
+    def event(self, name: str, /, **fields: Any) -> None:
+        """Raise the declared event ``name`` with its named fields (telemetry.EVENTS): its text filled
+        in, logged, and published on topic event unless it is stderr-only; subject to its throttle.
+        EventError for an undeclared name or fields that do not match its format."""
+        ev = T.event_def(name)
+        text = ev.text(fields)  # before the throttle: a wrong call fails every time, not when admitted
         send, suppressed = self.throttle.admit(name)
         if not send:
             self.counters.inc("events_throttled")
             return
-        level = {"FATAL": "critical", "WARNING_HI": "error", "WARNING_LO": "warning"}.get(ev.severity, "info")
-        log(level, name, text, event_id=ev.id, severity=ev.severity, throttled=suppressed)
+        _log_event(ev, text, fields, throttled=suppressed)
+        if not ev.published:
+            return
         msg = P.EventMessage(
             seq=self.seq[P.EVENT_TOPIC],
             id=ev.id,
             name=ev.name,
-            severity=ev.severity,
+            severity=ev.severity.value,
             text=text,
             throttled=suppressed,
             stamp=P.Stamp.from_ns(time.time_ns()),
@@ -456,14 +490,44 @@ class Service:
                 model_sha256=self.sha256,
             )
         )
-        self.event("FRAME_REJECTED", f"frame {frame_id}: {err.reason.value}: {err.text}")
+        self.event("FRAME_REJECTED", frame_id=frame_id, reason=err.reason.value, detail=err.text)
 
     def handle(self, item) -> None:
         """Answer one frame taken from the slot (exactly one pose message, or a stale drop)."""
         t_recv, parts = item
         t0 = time.monotonic_ns()
         times = {"queue": (t0 - t_recv) / NS_PER_MS}
-        header = None
+        framed = self._parse(parts, times, t0, t_recv)
+        if framed is None:
+            return
+        header, pixels = framed
+        deadline = float(header.deadline_ms or self.config.budget_ms)
+        if times["queue"] > deadline:
+            self.counters.inc("frames_stale")
+            self.event("FRAME_STALE", frame_id=header.frame_id, age_ms=times["queue"], deadline_ms=deadline)
+            return
+        self.counters.inc("frames_accepted")
+        t1 = time.monotonic_ns()
+        times["parse"] = (t1 - t0) / NS_PER_MS
+        image = self._decode(header, pixels, times, t1, t_recv)
+        if image is None:
+            return
+        times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
+        estimated = self._estimate(header, image, deadline, times, t_recv)
+        if estimated is None:
+            return
+        estimate, stage = estimated
+        if getattr(stage, "fovea_skipped", "") == "deadline":
+            self.counters.inc("fovea_skipped_deadline")
+        times["total"] = (time.monotonic_ns() - t_recv) / NS_PER_MS
+        late = times["total"] > deadline
+        self._answer(self._pose_message(header, estimate, stage, times, deadline, late, t_recv))
+        self.latencies.append((time.monotonic_ns() - t_recv) / NS_PER_MS)
+        self.counters.inc(f"poses_{estimate.status}")
+        self._account(header.frame_id, times, deadline, late)
+
+    def _parse(self, parts, times: dict[str, float], t0: int, t_recv: int):
+        """(header, pixels) of a frame's parts; None when the frame was rejected (and answered)."""
         try:
             head, pixels = P.split_frame(parts)
             header = P.decode_header(head)
@@ -479,36 +543,29 @@ class Service:
             self.counters.inc("frames_accepted")
             times["parse"] = (time.monotonic_ns() - t0) / NS_PER_MS
             self._reject(err, None, times, t_recv)
-            return
-        deadline = float(header.deadline_ms or self.config.budget_ms)
-        if times["queue"] > deadline:
-            self.counters.inc("frames_stale")
-            self.event(
-                "FRAME_STALE",
-                f"frame {header.frame_id}: {times['queue']:.1f} ms old at dequeue, "
-                f"deadline {deadline:g} ms: dropped",
-            )
-            return
-        self.counters.inc("frames_accepted")
-        t1 = time.monotonic_ns()
-        times["parse"] = (t1 - t0) / NS_PER_MS
+            return None
+        return header, pixels
+
+    def _decode(self, header: P.FrameHeader, pixels, times: dict[str, float], t1: int, t_recv: int):
+        """The frame's image; None when its payload was rejected (and answered)."""
         try:
-            image = P.decode_pixels(
+            return P.decode_pixels(
                 header, pixels, self.input_modes, lambda text: self._decoder_message(header.frame_id, text)
             )
         except P.ProtocolError as err:
             times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
             self._reject(err, header, times, t_recv)
-            return
         except Exception as exc:  # a decoder that raises (cv2.error) is a payload it cannot read
             times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
             err = P.ProtocolError(
                 P.RejectReason.decode_failed, f"{type(exc).__name__}: {exc}", header.frame_id
             )
             self._reject(err, header, times, t_recv)
-            return
-        t2 = time.monotonic_ns()
-        times["decode"] = (t2 - t1) / NS_PER_MS
+        return None
+
+    def _estimate(self, header: P.FrameHeader, image, deadline: float, times: dict[str, float], t_recv: int):
+        """(estimate, stage times) with the estimator's stages in ``times``; None when the estimator
+        raised (the frame is answered internal_error)."""
         try:
             left_s = (deadline - (time.monotonic_ns() - t_recv) / NS_PER_MS) / 1e3
             estimate, stage = self.estimator.estimate(
@@ -516,32 +573,37 @@ class Service:
             )
         except Exception as exc:  # one bad frame must not stop the service; it is answered and logged
             self.counters.inc("estimator_errors")
-            self.event("ESTIMATOR_ERROR", f"frame {header.frame_id}: {type(exc).__name__}: {exc}")
-            self._reject(
-                P.ProtocolError(
-                    P.RejectReason.internal_error, f"{type(exc).__name__}: {exc}", header.frame_id
-                ),
-                header,
-                times,
-                t_recv,
+            self.event("ESTIMATOR_ERROR", frame_id=header.frame_id, error=type(exc).__name__, detail=str(exc))
+            err = P.ProtocolError(
+                P.RejectReason.internal_error, f"{type(exc).__name__}: {exc}", header.frame_id
             )
-            return
+            self._reject(err, header, times, t_recv)
+            return None
         for name in ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion"):
             times[name] = _stage_ms(stage, name)
-        pose_from, skipped = getattr(stage, "pose_from", "wide"), getattr(stage, "fovea_skipped", "")
-        if skipped == "deadline":
-            self.counters.inc("fovea_skipped_deadline")
-        times["total"] = (time.monotonic_ns() - t_recv) / NS_PER_MS
-        late = times["total"] > deadline
+        return estimate, stage
+
+    def _pose_message(
+        self,
+        header: P.FrameHeader,
+        estimate,
+        stage,
+        times: dict[str, float],
+        deadline: float,
+        late: bool,
+        t_recv: int,
+    ) -> P.PoseMessage:
+        """The answer to an estimated frame (the pose filter, with --track, steps on it here)."""
+        pose_from = getattr(stage, "pose_from", "wide")
         ok = estimate.status == "ok"
-        msg = P.PoseMessage(
+        return P.PoseMessage(
             seq=self.seq[P.POSE_TOPIC],
             frame_id=header.frame_id,
             stamp=header.stamp,
             status=estimate.status,
             pose_from=pose_from,
             fovea_placed_by=(getattr(stage, "placed_by", "") or None) if pose_from == "fovea" else None,
-            fovea_skipped=skipped,
+            fovea_skipped=getattr(stage, "fovea_skipped", ""),
             quaternion=[float(v) for v in estimate.quaternion] if ok else None,
             translation_m=[float(v) * 1e-3 for v in estimate.t] if ok else None,
             covariance=P.covariance_to_wire(estimate.covariance) if ok else None,
@@ -556,10 +618,6 @@ class Service:
             verdict="late" if late else "met",
             model_sha256=self.sha256,
         )
-        self._answer(msg)
-        self.latencies.append((time.monotonic_ns() - t_recv) / NS_PER_MS)
-        self.counters.inc(f"poses_{estimate.status}")
-        self._account(header.frame_id, times, deadline, late)
 
     @staticmethod
     def _track_seconds(header: P.FrameHeader, t_recv_ns: int) -> float:
@@ -597,7 +655,7 @@ class Service:
                 r = self.tracker.update(seconds, m)
         except Exception as exc:  # the filter must not cost the frame its answer: publish it unfiltered
             self.tracker.reset()
-            log("error", "TRACKER_ERROR", f"frame {header.frame_id}: {type(exc).__name__}: {exc}")
+            self.event("TRACKER_ERROR", frame_id=header.frame_id, error=type(exc).__name__, detail=str(exc))
             return {}
         out: dict[str, Any] = {
             "mode": r.mode,
@@ -616,14 +674,14 @@ class Service:
 
     def _decoder_message(self, frame_id: int, text: str) -> None:
         self.counters.inc("decoder_messages")
-        self.event("DECODER_MESSAGE", f"frame {frame_id}: " + " | ".join(text.splitlines())[:400])
+        self.event("DECODER_MESSAGE", frame_id=frame_id, lines=text.splitlines())
 
     def _raise_link_notes(self) -> None:
         """Events for what the receiver saw on the socket monitors (it must not publish itself)."""
         notes = self.receiver.notes
         while notes:
-            name, text = notes.popleft()
-            self.event(name, text)
+            name, fields = notes.popleft()
+            self.event(name, **fields)
 
     def _account(self, frame_id: int, times: dict[str, float], deadline: float, late: bool) -> None:
         over = []
@@ -633,24 +691,22 @@ class Service:
             if value > budget:
                 self.stage_misses[name] += 1
                 if name != "total":
-                    over.append(f"{name} {value:.1f}/{budget:.1f} ms")
+                    over.append({"stage": name, "took_ms": value, "budget_ms": budget})
         if over:
             self.counters.inc("stage_overruns", len(over))
-            self.event("STAGE_OVERRUN", f"frame {frame_id}: " + ", ".join(over))
+            self.event("STAGE_OVERRUN", frame_id=frame_id, stages=over)
         if late:
             self.counters.inc("deadline_misses")
             self.event(
                 "DEADLINE_MISS",
-                f"frame {frame_id}: {times['total']:.1f} ms, deadline {deadline:g} ms "
-                f"(session {times.get('session', 0):.1f} ms)",
+                frame_id=frame_id,
+                total_ms=times["total"],
+                deadline_ms=deadline,
+                session_ms=times.get("session", 0),
             )
         superseded = self.counters["frames_superseded"]
         if superseded > self._superseded_seen:
-            self.event(
-                "FRAMES_SUPERSEDED",
-                f"{superseded - self._superseded_seen} frames replaced by newer "
-                f"ones before the estimator took them ({superseded} in all)",
-            )
+            self.event("FRAMES_SUPERSEDED", replaced=superseded - self._superseded_seen, total=superseded)
             self._superseded_seen = superseded
 
     # -- lifecycle --
@@ -661,10 +717,14 @@ class Service:
         """Serve until :meth:`request_stop` (or ``max_seconds``); then drain and send the final health."""
         self.event(
             "SERVICE_STARTED",
-            f"model {self.model_name} sha256 {self.sha256[:16]}… frames {self.frames_endpoint} "
-            f"out {self.out_endpoint} budget {self.config.budget_ms:g} ms threads {self.config.threads} "
-            f"modes {','.join(self.input_modes)} curve "
-            + (f"on ({len(self.curve.clients)} client keys)" if self.curve else "off"),
+            model=self.model_name,
+            sha256=self.sha256,
+            frames=self.frames_endpoint,
+            out=self.out_endpoint,
+            budget_ms=self.config.budget_ms,
+            threads=self.config.threads,
+            modes=self.input_modes,
+            **({"curve_clients": len(self.curve.clients)} if self.curve else {}),
         )
         self.receiver.start()
         period_ns = int(self.config.health_period_s * 1e9)
@@ -692,14 +752,14 @@ class Service:
     def shutdown(self) -> None:
         self.stop_event.set()
         self.state = "draining"
-        self.event("SERVICE_STOPPING", "draining: answering the frame in the slot, then the final health")
+        self.event("SERVICE_STOPPING")
         self.receiver.join(timeout=2.0)
         item = self.slot.take(timeout=0)
         if item is not None:
             self.handle(item)
         self._raise_link_notes()
         self.health(final=True)
-        log("info", "SERVICE_STOPPED", "final health sent", counters=self.counters.snapshot())
+        self.event("SERVICE_STOPPED", counters=self.counters.snapshot())
         self.pub.close(linger=1000)
         if self.authenticator is not None:
             self.authenticator.stop()
@@ -726,6 +786,9 @@ def parse_stage_budgets(text: str) -> dict[str, float]:
     return out
 
 
+DEFAULTS = ServiceConfig()  # the command's defaults are the configuration's
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="flightpose serve",
@@ -734,15 +797,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--model", required=True, help="the ONNX artifact (models/cube.onnx)")
     p.add_argument(
-        "--frames", default="tcp://*:5555", help="frame endpoint, bound (prefix '>' to connect) [%(default)s]"
+        "--frames",
+        default=DEFAULTS.frames,
+        help="frame endpoint, bound (prefix '>' to connect) [%(default)s]",
     )
-    p.add_argument(
-        "--out", default="tcp://*:5556", help="pose/event/health PUB endpoint, bound [%(default)s]"
-    )
+    p.add_argument("--out", default=DEFAULTS.out, help="pose/event/health PUB endpoint, bound [%(default)s]")
     p.add_argument(
         "--budget-ms",
         type=float,
-        default=200.0,
+        default=DEFAULTS.budget_ms,
         help="end-to-end deadline per frame from receipt, unless the header sets one [%(default)s]",
     )
     p.add_argument(
@@ -752,10 +815,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="per-stage budgets, e.g. session=120,fusion=40 (default: shares of --budget-ms)",
     )
     p.add_argument(
-        "--threads", type=int, default=2, help="compute threads for ORT, OpenCV and BLAS [%(default)s]"
+        "--threads",
+        type=int,
+        default=DEFAULTS.threads,
+        help="compute threads for ORT, OpenCV and BLAS [%(default)s]",
     )
     p.add_argument(
-        "--health-period", type=float, default=1.0, help="seconds between health messages [%(default)s]"
+        "--health-period",
+        type=float,
+        default=DEFAULTS.health_period_s,
+        help="seconds between health messages [%(default)s]",
     )
     p.add_argument(
         "--curve-key",
@@ -802,42 +871,21 @@ def main(argv: list[str] | None = None) -> int:
         model = load_model(args.model, threads=config.threads)
         estimator = Estimator(model)
     except Exception as exc:  # one line naming the file and the problem; no service without a model
-        log(
-            "critical",
-            "MODEL_LOAD_FAILED",
-            f"cannot load model {args.model}: {exc}",
-            error=type(exc).__name__,
-            event_id=T.EVENT_BY_NAME["MODEL_LOAD_FAILED"].id,
-            severity="FATAL",
-        )
+        log_event("MODEL_LOAD_FAILED", path=args.model, detail=str(exc), error=type(exc).__name__)
         return 2
     from flightpose.auth import AuthError
 
     try:
         service = Service(model, estimator, config)
     except AuthError as exc:
-        log(
-            "critical",
-            "AUTH_SETUP_FAILED",
-            f"cannot set up CURVE: {exc}",
-            event_id=T.EVENT_BY_NAME["AUTH_SETUP_FAILED"].id,
-            severity="FATAL",
-        )
+        log_event("AUTH_SETUP_FAILED", detail=str(exc))
         return 2
     except zmq.ZMQError as exc:
-        log(
-            "critical",
-            "ENDPOINT_FAILED",
-            f"cannot open {config.frames} / {config.out}: {exc}",
-            event_id=T.EVENT_BY_NAME["ENDPOINT_FAILED"].id,
-            severity="FATAL",
-        )
+        log_event("ENDPOINT_FAILED", frames=config.frames, out=config.out, detail=str(exc))
         return 2
     service.thread_info = thread_info
-    log(
-        "info",
+    log_event(
         "ENDPOINTS",
-        "listening",
         frames=service.frames_endpoint,
         out=service.out_endpoint,
         threads=thread_info,
@@ -845,7 +893,7 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     def on_signal(signum, _frame):
-        log("info", "SIGNAL", f"received {signal.Signals(signum).name}")
+        log_event("SIGNAL", signal=signal.Signals(signum).name)
         service.request_stop()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -1,8 +1,10 @@
 """The service's dictionary: every event, counter and stage, declared once (F´ style).
 
-The service raises events and bumps counters only by the names declared here (an undeclared name is
-a KeyError), and docs/protocol.md is written from these tables and the message models of
-:mod:`flightpose.protocol`::
+The service raises events and bumps counters only by the names declared here: an event by its name and
+the named fields of its format (``Service.event("FRAME_STALE", frame_id=…, age_ms=…, deadline_ms=…)``;
+an undeclared name, a missing or an extra field is an EventError), a counter by its name (an
+undeclared one is a KeyError). docs/protocol.md is written from these tables, the message models of
+:mod:`flightpose.protocol` and the defaults of ``flightpose.service.ServiceConfig``::
 
     python -m flightpose.telemetry --write-docs docs/protocol.md    # regenerate
     python -m flightpose.telemetry --check-docs docs/protocol.md    # non-zero exit when stale
@@ -11,27 +13,130 @@ a KeyError), and docs/protocol.md is written from these tables and the message m
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import enum
+import logging
+import string
 import sys
 import threading
 import time
 import types
 import typing
 from dataclasses import dataclass
+from typing import Any
 
 from pydantic import BaseModel
 
 from flightpose import protocol as P
 
 
+class Severity(enum.Enum):
+    """An F´ event severity (``protocol.Severity`` on the wire) with the Python log level of its
+    stderr line."""
+
+    DIAGNOSTIC = ("DIAGNOSTIC", logging.DEBUG)
+    ACTIVITY_LO = ("ACTIVITY_LO", logging.INFO)
+    ACTIVITY_HI = ("ACTIVITY_HI", logging.INFO)
+    WARNING_LO = ("WARNING_LO", logging.WARNING)
+    WARNING_HI = ("WARNING_HI", logging.ERROR)
+    FATAL = ("FATAL", logging.CRITICAL)
+
+    def __new__(cls, wire: str, log_level: int):
+        member = object.__new__(cls)
+        member._value_ = wire
+        member.log_level = log_level
+        return member
+
+    @property
+    def log_name(self) -> str:
+        """The ``level`` of the JSON log line: debug, info, warning, error or critical."""
+        return logging.getLevelName(self.log_level).lower()
+
+
+#: keys of every event's JSON log line (flightpose.service.log); no event field may take one
+LOG_KEYS = ("ts", "level", "component", "event", "text", "event_id", "severity", "throttled")
+
+
+class EventError(ValueError):
+    """An event raised by an undeclared name, or with fields that do not match its declaration."""
+
+
+def _format_fields(fmt: str) -> frozenset[str]:
+    """The named fields of a ``str.format`` string (``{name}``, ``{name:spec}``)."""
+    return frozenset(name for _, name, _, _ in string.Formatter().parse(fmt) if name is not None)
+
+
 @dataclass(frozen=True)
 class EventDef:
+    """One event, declared once (F´ Events.fppi): id, severity, and the format of its text.
+
+    ``format`` is ``str.format`` text with named fields; a tuple of formats is a choice, made by which
+    fields are given (exactly those of one format). ``lists``: {field: (item format, separator)} for a
+    list-valued field, whose items (a map filled by name, else a value filled into ``{}``) are joined
+    before the text is filled. ``data``: fields that go to the log line only, not into the text.
+    ``published`` False: the event is logged to stderr and never sent on topic ``event`` (start-up
+    failures, before there is a socket; lines that must not interleave with the estimator's sends).
+    """
+
     id: int
     name: str
-    severity: str  # an F´ severity, protocol.Severity
+    severity: Severity
+    format: str | tuple[str, ...]
     meaning: str
     throttle: int = 0  # at most this many sent per throttle_window_s (0: never throttled)
     throttle_window_s: float = 1.0
+    lists: dict[str, tuple[str, str]] = dataclasses.field(default_factory=dict)
+    data: tuple[str, ...] = ()
+    published: bool = True
+
+    def __post_init__(self):
+        names = set(self.data).union(*(_format_fields(f) for f in self.formats))
+        bad = sorted(n for n in names if not n.isidentifier())
+        clash = sorted(names & set(LOG_KEYS))
+        lists = sorted(set(self.lists) - names)
+        if bad or clash or lists:
+            raise ValueError(
+                f"event {self.name}: expected named fields that are not log keys {LOG_KEYS}, found "
+                f"not names {bad}, log keys {clash}, lists of no field {lists}"
+            )
+
+    @property
+    def formats(self) -> tuple[str, ...]:
+        return (self.format,) if isinstance(self.format, str) else self.format
+
+    def text(self, fields: dict[str, Any]) -> str:
+        """The event's text with ``fields`` filled in; EventError when they are not exactly the fields
+        of one of its formats (plus ``data``) or do not fit its format specs."""
+        given = set(fields)
+        choices = [_format_fields(f) | set(self.data) for f in self.formats]
+        if given not in choices:
+            expected = " or ".join(str(sorted(c)) for c in choices)
+            near = min(choices, key=lambda c: len(c ^ given))  # the format the caller most likely meant
+            raise EventError(
+                f"event {self.name}: expected fields {expected}, found {sorted(given)}: "
+                f"missing {sorted(near - given)}, extra {sorted(given - near)}"
+            )
+        fmt = self.formats[choices.index(given)]
+        try:
+            values = {k: self._join(k, v) for k, v in fields.items() if k not in self.data}
+            return fmt.format(**values)
+        except (KeyError, IndexError, TypeError, ValueError) as exc:
+            raise EventError(f"event {self.name}: the fields do not fit {fmt!r}: {exc!r}") from None
+
+    def _join(self, name: str, value: Any) -> Any:
+        if name not in self.lists:
+            return value
+        item, sep = self.lists[name]
+        wanted = _format_fields(item)
+        parts = []
+        for v in value:
+            if isinstance(v, dict):
+                if set(v) != wanted:
+                    raise KeyError(f"{name} items: expected keys {sorted(wanted)}, found {sorted(v)}")
+                parts.append(item.format(**v))
+            else:
+                parts.append(item.format(v))
+        return sep.join(parts)
 
 
 @dataclass(frozen=True)
@@ -48,37 +153,66 @@ class StageDef:
     budget_share: float  # default stage budget as a share of the end-to-end budget
 
 
+_STARTED = (
+    "model {model} sha256 {sha256:.16}… frames {frames} out {out} budget {budget_ms:g} ms threads {threads} "
+    "modes {modes} curve "
+)
+_LINK_ENDED = "a frame connection ended (peer closed or restarted, or a part over MAXMSGSIZE)"
+
 EVENTS: tuple[EventDef, ...] = (
     EventDef(
-        1, "SERVICE_STARTED", "ACTIVITY_HI", "the service is up: model, sha256, endpoints, budget, threads"
+        1,
+        "SERVICE_STARTED",
+        Severity.ACTIVITY_HI,
+        (_STARTED + "off", _STARTED + "on ({curve_clients} client keys)"),
+        "the service is up: model, sha256, endpoints, budget, threads",
+        lists={"modes": ("{}", ",")},
     ),
-    EventDef(2, "SERVICE_STOPPING", "ACTIVITY_HI", "SIGINT/SIGTERM received: draining, final health follows"),
+    EventDef(
+        2,
+        "SERVICE_STOPPING",
+        Severity.ACTIVITY_HI,
+        "draining: answering the frame in the slot, then the final health",
+        "SIGINT/SIGTERM received: draining, final health follows",
+    ),
     EventDef(
         3,
         "FRAME_REJECTED",
-        "WARNING_LO",
+        Severity.WARNING_LO,
+        "frame {frame_id}: {reason}: {detail}",
         "a frame was answered with status rejected (reason in text)",
         throttle=5,
     ),
     EventDef(
         4,
         "DEADLINE_MISS",
-        "WARNING_HI",
+        Severity.WARNING_HI,
+        "frame {frame_id}: {total_ms:.1f} ms, deadline {deadline_ms:g} ms (session {session_ms:.1f} ms)",
         "a result was published after its deadline (marked late)",
         throttle=1,
     ),
-    EventDef(5, "STAGE_OVERRUN", "WARNING_LO", "a stage took longer than its own budget", throttle=1),
+    EventDef(
+        5,
+        "STAGE_OVERRUN",
+        Severity.WARNING_LO,
+        "frame {frame_id}: {stages}",
+        "a stage took longer than its own budget",
+        throttle=1,
+        lists={"stages": ("{stage} {took_ms:.1f}/{budget_ms:.1f} ms", ", ")},
+    ),
     EventDef(
         6,
         "FRAME_STALE",
-        "WARNING_LO",
+        Severity.WARNING_LO,
+        "frame {frame_id}: {age_ms:.1f} ms old at dequeue, deadline {deadline_ms:g} ms: dropped",
         "a frame was older than its deadline when the estimator took it: dropped, not answered",
         throttle=1,
     ),
     EventDef(
         7,
         "FRAMES_SUPERSEDED",
-        "ACTIVITY_LO",
+        Severity.ACTIVITY_LO,
+        "{replaced} frames replaced by newer ones before the estimator took them ({total} in all)",
         "newer frames replaced ones the estimator had not taken yet (overrun / cycle slip)",
         throttle=1,
         throttle_window_s=5.0,
@@ -86,18 +220,37 @@ EVENTS: tuple[EventDef, ...] = (
     EventDef(
         8,
         "ESTIMATOR_ERROR",
-        "WARNING_HI",
+        Severity.WARNING_HI,
+        "frame {frame_id}: {error}: {detail}",
         "the estimator raised on a frame (answered internal_error)",
         throttle=1,
     ),
-    EventDef(9, "MODEL_LOAD_FAILED", "FATAL", "start-up: the model file is missing or invalid; exit code 2"),
     EventDef(
-        10, "ENDPOINT_FAILED", "FATAL", "start-up: an endpoint could not be bound/connected; exit code 2"
+        9,
+        "MODEL_LOAD_FAILED",
+        Severity.FATAL,
+        "cannot load model {path}: {detail}",
+        "start-up: the model file is missing or invalid; exit code 2",
+        data=("error",),
+        published=False,
+    ),
+    EventDef(
+        10,
+        "ENDPOINT_FAILED",
+        Severity.FATAL,
+        "cannot open {frames} / {out}: {detail}",
+        "start-up: an endpoint could not be bound/connected; exit code 2",
+        published=False,
     ),
     EventDef(
         11,
         "PEER_REFUSED",
-        "WARNING_HI",
+        Severity.WARNING_HI,
+        (
+            "{socket} socket: the ZAP handler refused the client's key (status {status})",
+            "{socket} socket: handshake protocol error {error} (no CURVE, or another server key)",
+            "{socket} socket: handshake failed ({cause})",
+        ),
         "a connection to the frame or output socket failed its handshake: no CURVE, another server key, "
         "a client key not in the allow-list, or a peer that broke off (socket monitor)",
         throttle=1,
@@ -106,7 +259,8 @@ EVENTS: tuple[EventDef, ...] = (
     EventDef(
         12,
         "FRAME_LINK_DROPPED",
-        "WARNING_LO",
+        Severity.WARNING_LO,
+        (_LINK_ENDED, _LINK_ENDED + "; reconnected to {endpoint}"),
         "a frame-socket connection ended after its handshake: the camera closed or restarted, or it sent a "
         "message part over MAXMSGSIZE, which libzmq drops with the connection (socket monitor); a "
         "connecting frame socket is reconnected",
@@ -115,17 +269,57 @@ EVENTS: tuple[EventDef, ...] = (
     EventDef(
         13,
         "DECODER_MESSAGE",
-        "WARNING_LO",
+        Severity.WARNING_LO,
+        "frame {frame_id}: {lines:.400}",
         "libjpeg, libpng or OpenCV printed a message while decoding a frame (captured from stderr; the "
         "text is in the event)",
         throttle=1,
         throttle_window_s=5.0,
+        lists={"lines": ("{}", " | ")},
     ),
     EventDef(
         14,
         "AUTH_SETUP_FAILED",
-        "FATAL",
+        Severity.FATAL,
+        "cannot set up CURVE: {detail}",
         "start-up: the --curve-key file or the --curve-clients directory is missing or invalid; exit code 2",
+        published=False,
+    ),
+    EventDef(
+        15,
+        "ENDPOINTS",
+        Severity.ACTIVITY_HI,
+        "listening",
+        "start-up: the sockets are open; the log line gives the endpoints in use (a `*` port resolved), "
+        "the thread pools and the model's sha256",
+        data=("frames", "out", "threads", "sha256"),
+        published=False,
+    ),
+    EventDef(
+        16,
+        "SIGNAL",
+        Severity.ACTIVITY_HI,
+        "received {signal}",
+        "SIGINT or SIGTERM arrived; SERVICE_STOPPING follows (logged from the signal handler, which "
+        "must not publish)",
+        published=False,
+    ),
+    EventDef(
+        17,
+        "SERVICE_STOPPED",
+        Severity.ACTIVITY_HI,
+        "final health sent",
+        "the final health is out (the last message published); the log line gives the counters",
+        data=("counters",),
+        published=False,
+    ),
+    EventDef(
+        18,
+        "TRACKER_ERROR",
+        Severity.WARNING_HI,
+        "frame {frame_id}: {error}: {detail}",
+        "the pose filter (--track) raised on a frame: the track is reset and the pose published unfiltered",
+        published=False,
     ),
 )
 
@@ -180,6 +374,16 @@ STAGES: tuple[StageDef, ...] = (
 )
 
 EVENT_BY_NAME = {e.name: e for e in EVENTS}
+
+
+def event_def(name: str) -> EventDef:
+    """The declaration of event ``name``; EventError when there is none."""
+    try:
+        return EVENT_BY_NAME[name]
+    except KeyError:
+        raise EventError(f"event {name!r} is not declared in flightpose.telemetry.EVENTS") from None
+
+
 STAGE_NAMES = tuple(s.name for s in STAGES)
 
 
@@ -305,26 +509,32 @@ def _message_table(model: type[BaseModel], inbound: bool) -> list[str]:
     return lines + [""]
 
 
-_INTRO = f"""# flightpose wire protocol, version {P.PROTOCOL_VERSION}
+def _intro() -> str:
+    """The document's head: transport and conventions, with the service's default limits."""
+    from flightpose.service import ServiceConfig  # function-local: the service imports this module
+
+    cfg = ServiceConfig()
+    return f"""# flightpose wire protocol, version {P.PROTOCOL_VERSION}
 
 Generated by `python -m flightpose.telemetry --write-docs docs/protocol.md` from
-`flightpose/protocol.py` (messages) and `flightpose/telemetry.py` (events, counters, stages). Do not
-edit by hand; `tests/test_protocol.py` fails when this file is stale.
+`flightpose/protocol.py` (messages), `flightpose/telemetry.py` (events, counters, stages) and the
+defaults of `flightpose.service.ServiceConfig` (endpoints, limits). Do not edit by hand;
+`tests/test_protocol.py` fails when this file is stale.
 
 ## Transport
 
 - ZeroMQ over TCP (or ipc). Every body is **msgpack** (maps with string keys; `null` for absent
   optional fields; numbers as msgpack int/float). No pickle anywhere.
 - **Frames in**: the service's frame socket is a **SUB** subscribed to everything (default
-  `--frames tcp://*:5555`, bound; prefix an endpoint with `>` to connect instead, `@` to force bind).
+  `--frames {cfg.frames}`, bound; prefix an endpoint with `>` to connect instead, `@` to force bind).
   The camera publishes (PUB, or XPUB to learn when the service has subscribed). A frame is either
   - multipart `[b"frame", header, pixels]`, or
   - one part `header ‖ pixels`: the msgpack header immediately followed by the pixel bytes (for
     `ZMQ_CONFLATE` links, which keep only one part).
   `header` is a msgpack map, a **FrameHeader** below; `pixels` is the raw image (row-major, no
   padding: `height × width × channels` bytes) or a JPEG/PNG file.
-- Limits: socket `RCVHWM` 4 messages; a message part over {P.MAX_MESSAGE_BYTES} bytes is answered
-  `message_too_large`; one over `MAXMSGSIZE` = {P.MAX_TRANSPORT_BYTES} bytes is dropped by ZeroMQ together
+- Limits: socket `RCVHWM` {cfg.rcvhwm} messages; a message part over {cfg.max_message_bytes} bytes is answered
+  `message_too_large`; one over `MAXMSGSIZE` = {cfg.max_transport_bytes} bytes is dropped by ZeroMQ together
   with the sender's connection (no answer: it is counted in `frame_link_drops` from the socket monitor,
   and a connecting frame socket reconnects); header at most {P.MAX_HEADER_BYTES} bytes; sides at most
   {P.MAX_SIDE} px and at most {P.MAX_PIXELS} pixels. A JPEG/PNG is checked by its own SOF / IHDR before
@@ -336,12 +546,12 @@ edit by hand; `tests/test_protocol.py` fails when this file is stale.
   **Every other frame (accepted) gets exactly one message on topic `pose`**: a pose, an estimator
   outcome without pose (`no_target`, `too_few_inliers`, `pnp_failed`), or `rejected` with a `reason`.
   `frames_received = frames_superseded + frames_stale + frames_accepted` once the service is idle.
-- **Out**: one **PUB** socket (default `--out tcp://*:5556`, bound), multipart `[topic, body]` with
+- **Out**: one **PUB** socket (default `--out {cfg.out}`, bound), multipart `[topic, body]` with
   topic `pose`, `event` or `health` (subscribe by prefix) and body a msgpack map below.
 - **Sequence numbers and loss**: every output message carries `seq`, counted per topic from 0 at
   start-up (a restarted service starts again at 0, with a new `SERVICE_STARTED`); a gap in a topic's
   `seq` is a message this subscriber lost. The service never blocks on its output: PUB drops messages
-  for a subscriber more than `SNDHWM` (1000) behind, and only that subscriber's `seq` shows it. An
+  for a subscriber more than `SNDHWM` ({cfg.sndhwm}) behind, and only that subscriber's `seq` shows it. An
   event's `id` is its type (events table); `seq` tells two occurrences apart. What the service cannot
   answer is counted in `health`: `frames_superseded`, `frames_stale`, `frame_link_drops` (a link that
   ended, oversized parts included), `peers_refused` (failed handshakes). A frame the camera's own PUB
@@ -368,13 +578,15 @@ edit by hand; `tests/test_protocol.py` fails when this file is stale.
   own time base. Deadlines, stage times and latencies are measured on the service's **monotonic**
   clock from the moment the receiver thread took the frame off the socket; they never mix with
   capture stamps. Event and health stamps are the service's wall clock (`unix`).
-- Deadline: `deadline_ms` of the header, else `--budget-ms`. A result past it is still published,
-  with `late = true`, `verdict = "late"`, counted in `deadline_misses`, and raises `DEADLINE_MISS`.
-  Each stage also has its own budget (a share of the deadline, table below); an overrun bumps
-  `stage_misses[stage]` and raises `STAGE_OVERRUN`. High-water marks are in every health message.
+- Deadline: `deadline_ms` of the header, else `--budget-ms` (default {cfg.budget_ms:g} ms). A result past
+  it is still published, with `late = true`, `verdict = "late"`, counted in `deadline_misses`, and
+  raises `DEADLINE_MISS`. Each stage also has its own budget (a share of the deadline, table below);
+  an overrun bumps `stage_misses[stage]` and raises `STAGE_OVERRUN`. High-water marks are in every
+  health message.
 
 ## Messages
 """
+
 
 _CLIENT = """## A minimal client (Python, msgpack + pyzmq only)
 
@@ -404,8 +616,50 @@ while True:
 """.replace("@VERSION@", str(P.PROTOCOL_VERSION))
 
 
+def _code(text: str) -> str:
+    return "`" + text.replace("|", "\\|") + "`"  # a pipe inside a table cell, even in code, is escaped
+
+
+def _event_text(e: EventDef) -> str:
+    """An event's text column: its format(s), list fields' items and log-only fields."""
+    parts = [" or ".join(_code(f) for f in e.formats)]
+    parts += [
+        f"`{name}`: {_code(item)} each, joined by {_code(sep)}" for name, (item, sep) in e.lists.items()
+    ]
+    if e.data:
+        parts.append("*log line also*: " + ", ".join(f"`{d}`" for d in e.data))
+    return "; ".join(parts)
+
+
+def _event_tables() -> list[str]:
+    lines = [
+        "",
+        "## Events (topic `event`, and every one a JSON line on stderr)",
+        "",
+        "An event is declared once (`flightpose/telemetry.py`): its id, severity and text, a format "
+        "with named fields (Python `str.format`). On topic `event` it is an **EventMessage** with the "
+        "filled-in text; events marked *stderr* are only logged (start-up failures, before there is a "
+        "socket, and lines that must not interleave with the published messages). Every event is one "
+        "JSON line on stderr: `ts`, `level` (from the severity, below), `component` (`serve`), `event` "
+        "(the name), `text`, `event_id`, `severity`, `throttled`, and the fields its row names "
+        "*log line also*.",
+        "",
+        "| id | name | severity | throttle | topic | text | meaning |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for e in EVENTS:
+        thr = f"{e.throttle} per {e.throttle_window_s:g} s" if e.throttle else "none"
+        where = "`event`" if e.published else "*stderr*"
+        lines.append(
+            f"| {e.id} | `{e.name}` | {e.severity.value} | {thr} | {where} | {_event_text(e)} | {e.meaning} |"
+        )
+    lines += ["", "| severity | log `level` |", "|---|---|"]
+    lines += [f"| {s.value} | {s.log_name} |" for s in Severity]
+    return lines
+
+
 def render_docs() -> str:
-    lines = [_INTRO]
+    lines = [_intro()]
     for model, inbound in (
         (P.FrameHeader, True),
         (P.Stamp, True),
@@ -447,16 +701,7 @@ def render_docs() -> str:
         "|---|---|",
     ]
     lines += [f"| `{r}` | {m} |" for r, m in P.REJECT_REASONS.items()]
-    lines += [
-        "",
-        "## Events (topic `event`, also logged to stderr as JSON lines)",
-        "",
-        "| id | name | severity | throttle | meaning |",
-        "|---|---|---|---|---|",
-    ]
-    for e in EVENTS:
-        thr = f"{e.throttle} per {e.throttle_window_s:g} s" if e.throttle else "none"
-        lines.append(f"| {e.id} | `{e.name}` | {e.severity} | {thr} | {e.meaning} |")
+    lines += _event_tables()
     lines += [
         "",
         "## Counters (`counters` of a health message)",

@@ -264,6 +264,73 @@ def test_frames_in_poses_out_with_ids_and_stamps(target_model):
         assert h["rss_peak_bytes"] >= h["rss_bytes"]
 
 
+def test_events_are_filled_from_the_table_and_a_wrong_call_raises_before_anything_is_sent(capsys):
+    """Service.event on real sockets: a declared event's message is byte for byte the EventMessage of
+    its filled-in text; an undeclared name, a missing or an extra field raises and sends nothing; a
+    stderr-only event is logged and never published."""
+    from types import SimpleNamespace
+
+    from flightpose import telemetry as T
+    from flightpose.service import log_event
+
+    ctx = zmq.Context()
+    try:
+        cfg = ServiceConfig(frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*")
+        service = Service(SimpleNamespace(sha256="ab" * 32), None, cfg, context=ctx)
+        rx = ctx.socket(zmq.SUB)
+        rx.setsockopt(zmq.SUBSCRIBE, P.EVENT_TOPIC)
+        rx.connect(service.out_endpoint)
+        end = time.monotonic() + TIMEOUT
+        while not rx.poll(50):  # PUB/SUB: publish until the subscription has arrived
+            assert time.monotonic() < end, "the event subscriber never joined"
+            service.event("SERVICE_STOPPING")
+        time.sleep(0.1)
+        while rx.poll(0):
+            rx.recv_multipart()
+        before = (dict(service.seq), service.counters.snapshot())
+        for name, fields in [
+            ("FRAME_STALLED", {"frame_id": 5}),
+            ("FRAME_STALE", {"frame_id": 5, "age_ms": 250.0}),
+            ("FRAME_STALE", {"frame_id": 5, "age_ms": 250.0, "deadline_ms": 200.0, "text": "by hand"}),
+        ]:
+            with pytest.raises(T.EventError):
+                service.event(name, **fields)
+        assert (dict(service.seq), service.counters.snapshot()) == before and not rx.poll(100)
+
+        service.event("FRAME_STALE", frame_id=5, age_ms=250.04, deadline_ms=200.0)
+        topic, body = rx.recv_multipart()
+        msg = msgpack.unpackb(body)
+        expected = P.EventMessage(
+            seq=before[0][P.EVENT_TOPIC],
+            id=6,
+            name="FRAME_STALE",
+            severity="WARNING_LO",
+            text="frame 5: 250.0 ms old at dequeue, deadline 200 ms: dropped",
+            throttled=0,
+            stamp=P.Stamp(**msg["stamp"]),
+        )
+        assert topic == P.EVENT_TOPIC and body == P.pack(expected)
+
+        capsys.readouterr()
+        service.event("TRACKER_ERROR", frame_id=5, error="ValueError", detail="singular")
+        assert not rx.poll(200) and service.seq[P.EVENT_TOPIC] == before[0][P.EVENT_TOPIC] + 1
+        rec = json.loads(capsys.readouterr().err.strip())
+        assert (rec["event"], rec["level"], rec["severity"], rec["event_id"]) == (
+            "TRACKER_ERROR",
+            "error",
+            "WARNING_HI",
+            18,
+        )
+        assert rec["text"] == "frame 5: ValueError: singular"
+        log_event("MODEL_LOAD_FAILED", path="m.onnx", detail="not found", error="FileNotFoundError")
+        rec = json.loads(capsys.readouterr().err.strip())
+        assert (rec["level"], rec["severity"], rec["error"]) == ("critical", "FATAL", "FileNotFoundError")
+        with pytest.raises(T.EventError, match="Service.event"):
+            log_event("FRAME_STALE", frame_id=5, age_ms=250.0, deadline_ms=200.0)  # a published event
+    finally:
+        ctx.destroy(linger=0)
+
+
 def test_resident_bytes_peak_is_never_below_current():
     from flightpose.service import resident_bytes
 
