@@ -427,7 +427,7 @@ def test_output_messages_pack_to_plain_msgpack():
 
 def test_every_declaration_is_unique_and_complete():
     assert len({e.id for e in T.EVENTS}) == len(T.EVENTS) and len({e.name for e in T.EVENTS}) == len(T.EVENTS)
-    assert {e.severity for e in T.EVENTS} <= set(P.Severity.__args__)
+    assert set(P.Severity.__args__) == {s.value for s in T.Severity}  # the wire's and the table's
     assert len({c.name for c in T.COUNTERS}) == len(T.COUNTERS)
     assert set(T.STAGE_NAMES) == set(P.StageTimes.model_fields)
     assert all(c.unit and c.meaning for c in T.COUNTERS) and all(P.REJECT_REASONS.values())
@@ -436,6 +436,120 @@ def test_every_declaration_is_unique_and_complete():
     assert counters["frames_received"] == 3
     with pytest.raises(KeyError, match="not declared"):
         counters.inc("frames_recieved")
+
+
+def _text(name: str, **fields) -> str:
+    return T.event_def(name).text(fields)
+
+
+def test_event_texts_are_filled_from_the_declarations_as_the_service_wrote_them():
+    """The texts on the wire are those the service composed by hand before the table had formats."""
+    exc, frame_id, total, deadline, session = ValueError("bad\ninput"), 7, 123.456, 100.0, 98.76
+    assert _text("ESTIMATOR_ERROR", frame_id=frame_id, error=type(exc).__name__, detail=str(exc)) == (
+        f"frame {frame_id}: {type(exc).__name__}: {exc}"
+    )
+    assert _text("DEADLINE_MISS", frame_id=7, total_ms=total, deadline_ms=deadline, session_ms=0) == (
+        f"frame 7: {total:.1f} ms, deadline {deadline:g} ms (session {0:.1f} ms)"
+    )
+    assert _text("FRAME_STALE", frame_id=None, age_ms=session, deadline_ms=12.5) == (
+        f"frame None: {session:.1f} ms old at dequeue, deadline {12.5:g} ms: dropped"
+    )
+    over = [("session", 130.04, 120.0), ("fusion", 51.26, 50.0)]
+    stages = [{"stage": n, "took_ms": v, "budget_ms": b} for n, v, b in over]
+    assert _text("STAGE_OVERRUN", frame_id=3, stages=stages) == "frame 3: " + ", ".join(
+        f"{n} {v:.1f}/{b:.1f} ms" for n, v, b in over
+    )
+    chatter = "Corrupt JPEG data: 598 extraneous bytes\n" * 30
+    assert _text("DECODER_MESSAGE", frame_id=1, lines=chatter.splitlines()) == (
+        "frame 1: " + " | ".join(chatter.splitlines())[:400]
+    )
+    assert _text("FRAMES_SUPERSEDED", replaced=3, total=10) == (
+        "3 frames replaced by newer ones before the estimator took them (10 in all)"
+    )
+    assert _text("FRAME_REJECTED", frame_id=2, reason="payload_size", detail="short") == (
+        "frame 2: payload_size: short"
+    )
+    sha, modes = "ab" * 32, ("colour", "mono")
+    started = dict(model="cube", sha256=sha, frames="tcp://*:1", out="tcp://*:2", budget_ms=200.0, threads=2)
+    head = f"model cube sha256 {sha[:16]}… frames tcp://*:1 out tcp://*:2 budget 200 ms threads 2 modes "
+    assert _text("SERVICE_STARTED", **started, modes=modes) == head + "colour,mono curve off"
+    assert _text("SERVICE_STARTED", **started, modes=modes[:1], curve_clients=3) == (
+        head + "colour curve on (3 client keys)"
+    )
+    ended = "a frame connection ended (peer closed or restarted, or a part over MAXMSGSIZE)"
+    assert _text("FRAME_LINK_DROPPED") == ended
+    assert _text("FRAME_LINK_DROPPED", endpoint="tcp://cam:5") == ended + "; reconnected to tcp://cam:5"
+    assert _text("PEER_REFUSED", socket="frame", status=400) == (
+        "frame socket: the ZAP handler refused the client's key (status 400)"
+    )
+    assert _text("PEER_REFUSED", socket="output", cause="the peer broke off") == (
+        "output socket: handshake failed (the peer broke off)"
+    )
+    assert _text("SERVICE_STOPPING") == "draining: answering the frame in the slot, then the final health"
+
+
+@pytest.mark.parametrize(
+    ("name", "fields", "words"),
+    [
+        ("FRAME_STALLED", {"frame_id": 1}, "not declared"),
+        ("FRAME_STALE", {"frame_id": 1, "age_ms": 3.0}, "missing ['deadline_ms']"),
+        (
+            "FRAME_STALE",
+            {"frame_id": 1, "age_ms": 3.0, "deadline_ms": 2.0, "late": True},
+            "extra ['late']",
+        ),
+        ("SERVICE_STOPPING", {"text": "by hand"}, "extra ['text']"),
+        ("PEER_REFUSED", {"socket": "frame", "status": 1, "cause": "x"}, "extra ['cause']"),
+        (
+            "DEADLINE_MISS",
+            {"frame_id": 1, "total_ms": "slow", "deadline_ms": 1.0, "session_ms": 0.0},
+            "do not fit",
+        ),
+        ("STAGE_OVERRUN", {"frame_id": 1, "stages": [{"stage": "session", "took_ms": 2.0}]}, "do not fit"),
+        ("MODEL_LOAD_FAILED", {"path": "m.onnx", "detail": "gone"}, "missing ['error']"),
+    ],
+)
+def test_an_undeclared_event_or_a_missing_extra_or_wrong_field_is_an_error(name, fields, words):
+    with pytest.raises(T.EventError) as info:
+        T.event_def(name).text(fields)
+    assert words in str(info.value) and name in str(info.value)
+
+
+def test_every_declared_format_is_well_formed():
+    for e in T.EVENTS:
+        assert e.meaning and e.formats and len(set(e.formats)) == len(e.formats)
+        choices = [T._format_fields(f) for f in e.formats]
+        assert len(set(choices)) == len(choices), f"{e.name}: two formats with the same fields"
+        assert e.published or e.throttle == 0, f"{e.name}: a stderr-only event is never throttled"
+    with pytest.raises(ValueError, match="log keys"):
+        T.EventDef(99, "X", T.Severity.ACTIVITY_LO, "by {level}", "a field that would overwrite a log key")
+    with pytest.raises(ValueError, match="not names"):
+        T.EventDef(99, "X", T.Severity.ACTIVITY_LO, "positional {}", "a field without a name")
+
+
+def test_severity_carries_its_log_level():
+    import logging
+
+    assert T.Severity.FATAL.log_level == logging.CRITICAL and T.Severity.FATAL.log_name == "critical"
+    assert T.Severity.WARNING_HI.log_name == "error" and T.Severity.WARNING_LO.log_name == "warning"
+    assert {T.Severity.ACTIVITY_HI.log_name, T.Severity.ACTIVITY_LO.log_name} == {"info"}
+    assert T.Severity("WARNING_LO") is T.Severity.WARNING_LO
+
+
+def test_the_doc_limits_are_the_service_defaults(monkeypatch):
+    import functools
+
+    from flightpose import service
+
+    cfg = service.ServiceConfig()
+    doc = T.render_docs()
+    assert f"`RCVHWM` {cfg.rcvhwm} messages" in doc and f"`SNDHWM` ({cfg.sndhwm})" in doc
+    assert f"`MAXMSGSIZE` = {cfg.max_transport_bytes} bytes" in doc and f"`--frames {cfg.frames}`" in doc
+    changed = functools.partial(service.ServiceConfig, rcvhwm=7, sndhwm=99, out="tcp://*:6000")
+    monkeypatch.setattr(service, "ServiceConfig", changed)
+    doc = T.render_docs()
+    assert "`RCVHWM` 7 messages" in doc and "`SNDHWM` (99)" in doc and "`--out tcp://*:6000`" in doc
+    assert "RCVHWM` 4" not in doc
 
 
 def test_event_throttle_suppresses_and_reports_the_count():
