@@ -137,6 +137,186 @@ def _row(result: dict, key: str) -> dict:
     return result.get(key) or {}
 
 
+def cells(d: dict) -> str:
+    return " | ".join("–" if d.get(b) is None else f"{d[b]:.1f}" for b in ("near", "medium", "far", "all"))
+
+
+def _num(d: dict, k: str, fmt: str) -> str:
+    v = d.get(k)
+    return "–" if v is None else format(v, fmt)
+
+
+def _accuracy_section(fp32: dict) -> list[str]:
+    keys = [k for k in fp32 if k.startswith("add_") or k.startswith("rep_")]
+    return [
+        "## Accuracy, FP32, held-out test split (ADD in % of frames below k·d; REP in % below k px)",
+        "| metric | near | medium | far | all |",
+        "|---|---|---|---|---|",
+        *[f"| {k} | {cells(fp32[k])} |" for k in keys],
+        f"| adi_0.1d (true ADI) | {cells(_row(fp32, 'adi_0.1d'))} |",
+        f"| detected (%) | {cells(_row(fp32, 'detected'))} |",
+        "",
+    ]
+
+
+def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -> list[str]:
+    """The same network, one pass (wide) against both (wide → fovea), and where the fovea goes."""
+    if wide is None:
+        return []
+    lines = [
+        "## Wide pass alone vs both passes (FP32)",
+        "| pipeline | metric | near | medium | far | all |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key in ("add_0.1d", "add_0.2d", "add_0.5d", "rep_5px", "detected"):
+        lines.append(f"| wide | {key} | {cells(_row(wide, key))} |")
+        lines.append(f"| wide → fovea | {key} | {cells(_row(fp32, key))} |")
+    fc = training.get("fovea_iterations")
+    if fc:
+        tried = "; ".join(
+            f"{n} pass(es) {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}" for n, v in fc["scores"].items()
+        )
+        lines += [
+            "",
+            f"Fovea passes per frame: {fc['chosen']} (chosen on 200 validation frames; ADD-0.1d / ADD-0.5d "
+            f"all: {tried}; a second pass is kept only when it gains more than a point).",
+        ]
+    fp = wide.get("fovea_placement") or {}
+    if fp.get("n"):
+        tc = meta["train_config"]
+        lines += [
+            "",
+            f"Where the wide pass puts the fovea ({fp['n']} frames with a wide pose): centre off by "
+            f"{fp['centre_rms']:.3f} of the fovea width RMS per axis (p95 {fp['centre_p95']:.3f}), zoom "
+            f"off by a log-factor of std {fp['zoom_log_std']:.3f} (mean {fp['zoom_log_mean']:+.3f}, p95 "
+            f"|·| {fp['zoom_log_p95_abs']:.3f}); the training views were jittered by "
+            f"{tc.get('fovea_centre_jitter')} and {tc.get('fovea_zoom_jitter')}.",
+        ]
+    return [*lines, ""]
+
+
+def _tracking_section(fp32: dict) -> list[str]:
+    """The pose filter over each test sequence in time order (issue 12)."""
+    tr = fp32.get("tracked")
+    if not tr:
+        return []
+    return [
+        f"## Raw vs tracked poses (flightpose.track over each test sequence at {tr.get('rate_hz', 5):g} Hz)",
+        "| poses | ADD-0.1d near | medium | far | all | ADD-0.5d all | jitter ° | jitter mm | NEES mean | gated out |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| raw | {cells(_row(fp32, 'add_0.1d'))} | {_num(_row(fp32, 'add_0.5d'), 'all', '.1f')} | "
+        f"{_num(fp32, 'jitter_deg', '.2f')} | {_num(fp32, 'jitter_mm', '.1f')} | – | – |",
+        f"| tracked | {cells(_row(tr, 'add_0.1d'))} | {_num(_row(tr, 'add_0.5d'), 'all', '.1f')} | "
+        f"{_num(tr, 'jitter_deg', '.2f')} | {_num(tr, 'jitter_mm', '.1f')} | {_num(tr, 'nees_mean', '.1f')} "
+        f"(95 % band {', '.join(f'{v:.2f}' for v in tr.get('nees_band') or [])}) | {tr.get('gated_out')} |",
+        "",
+    ]
+
+
+def _mono_section(fp32: dict, mono: dict | None) -> list[str]:
+    """One artifact for colour and monochrome sensors: the same test frames read both ways."""
+    if mono is None:
+        return []
+    lines = [
+        "## Colour vs mono (the same test frames, FP32; mono: read as one grey channel, `eval --mono`)",
+        "| frames | metric | near | medium | far | all |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key in ("add_0.1d", "add_0.5d", "detected"):
+        lines.append(f"| colour | {key} | {cells(_row(fp32, key))} |")
+        lines.append(f"| mono | {key} | {cells(_row(mono, key))} |")
+    return [*lines, ""]
+
+
+def _levels_and_int8_section(fp32: dict, int8: dict) -> list[str]:
+    levels = [f"| {name} | {cells(res['add_0.1d'])} |" for name, res in (fp32.get("per_level") or {}).items()]
+    return [
+        "## Each level alone vs the fusion (ADD-0.1d; the whole pipeline with fusion restricted to the level)",
+        "| fused from | near | medium | far | all |",
+        "|---|---|---|---|---|",
+        *levels,
+        "",
+        "## FP32 vs INT8 (static QDQ, calibrated on training images)",
+        "| ADD-0.1d | near | medium | far | all |",
+        "|---|---|---|---|---|",
+        f"| FP32 cube.onnx | {cells(fp32['add_0.1d'])} |",
+        f"| INT8 cube_int8.onnx | {cells(int8['add_0.1d'])} |",
+        "",
+    ]
+
+
+def _latency_section(lat: dict, bench_doc: dict | None) -> list[str]:
+    first = next(iter(lat.values()))
+    lines = [
+        f"## Network latency, onnxruntime, {first['threads']} threads, {first['runs']} interleaved runs",
+        "| model | p50 ms | p90 ms | min ms |",
+        "|---|---|---|---|",
+        *[f"| {n} | {v['p50']:.2f} | {v['p90']:.2f} | {v['min']:.2f} |" for n, v in lat.items()],
+        "",
+    ]
+    if bench_doc is None:
+        return lines
+    r = bench_doc["results"][0]
+    lines += [
+        f"## End-to-end latency per stage (`flightpose bench`, {bench_doc['timed_frames']} frames of "
+        f"{bench_doc['frames_source']}, {bench_doc['system']['threads']['onnxruntime_intra_op']} threads)",
+        "| stage | p50 ms | p90 ms | p99 ms |",
+        "|---|---|---|---|",
+    ]
+    for name, v in r["latency_ms"].items():
+        if v["p50"] is not None:
+            lines.append(f"| {name} | {v['p50']:.2f} | {v['p90']:.2f} | {v['p99']:.2f} |")
+    pose_from = ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items()))
+    return [*lines, "", f"FPS {r['fps']:.1f}; pose from: {pose_from}", ""]
+
+
+def _no_target_section(no_target: dict | None) -> list[str]:
+    if not no_target:
+        return []
+    return [
+        "## No-target decision (fitted on validation frames and target-free frames; held out: "
+        "the target-free testing split)",
+        'The rule is in the artifact (`flightpose.no_target`); a filter gates on `status == "ok"`. '
+        "`score` is one cell's objectness, not a confidence in the pose.",
+        "```",
+        no_target["text"],
+        "```",
+        "",
+    ]
+
+
+def _floor_section(floor: dict) -> list[str]:
+    return [
+        "## CI accuracy floor",
+        f"`tests/test_model_floor.py` renders the seeded set {json.dumps(FLOOR_SET)} ({floor['n_frames']} frames) "
+        f"and fails if ADD-0.1d or ADD-0.5d (all) drops below the figures here by more than a quarter of "
+        f"them (3 to {FLOOR_TOLERANCE_POINTS:g} points): "
+        f"FP32 {floor['fp32']:.1f}, INT8 {floor['int8']:.1f} (ADD-0.1d); FP32 "
+        f"{floor.get('fp32_add_0.5d', float('nan')):.1f}, INT8 {floor.get('int8_add_0.5d', float('nan')):.1f} "
+        "(ADD-0.5d); median rotation and translation errors may not grow by half.",
+        "",
+        "![accuracy vs depth](cube_accuracy.png)",
+        "",
+    ]
+
+
+def _curve_section(curve: str, ab: dict | None) -> list[str]:
+    lines = []
+    if curve:
+        lines += [
+            "## Learning curve (validation split, from the training log: `python -m export.curve`)",
+            curve,
+            "",
+            "![learning curve](cube_learning.png)",
+            "",
+        ]
+    if ab:
+        from export.ab import format_ab
+
+        lines += ["## A/B (`python -m export.ab`: one recipe, one budget, one seed)", format_ab(ab), ""]
+    return lines
+
+
 def card(
     meta: dict,
     fp32: dict,
@@ -148,100 +328,9 @@ def card(
     wide: dict | None = None,
     bench_doc: dict | None = None,
     no_target: dict | None = None,
+    mono: dict | None = None,
+    ab: dict | None = None,
 ) -> str:
-    def cells(d):
-        return " | ".join(
-            "–" if d.get(b) is None else f"{d[b]:.1f}" for b in ("near", "medium", "far", "all")
-        )
-
-    keys = [k for k in fp32 if k.startswith("add_") or k.startswith("rep_")]
-    table = ["| metric | near | medium | far | all |", "|---|---|---|---|---|"]
-    table += [f"| {k} | {cells(fp32[k])} |" for k in keys]
-    table += [
-        f"| adi_0.1d (true ADI) | {cells(_row(fp32, 'adi_0.1d'))} |",
-        f"| detected (%) | {cells(_row(fp32, 'detected'))} |",
-    ]
-    levels = ["| fused from | near | medium | far | all |", "|---|---|---|---|---|"]
-    for name, res in (fp32.get("per_level") or {}).items():
-        levels.append(f"| {name} | {cells(res['add_0.1d'])} |")
-    side = [
-        "| ADD-0.1d | near | medium | far | all |",
-        "|---|---|---|---|---|",
-        f"| FP32 cube.onnx | {cells(fp32['add_0.1d'])} |",
-        f"| INT8 cube_int8.onnx | {cells(int8['add_0.1d'])} |",
-    ]
-    passes = []
-    if wide is not None:  # the same network, one pass (wide) against both (wide → fovea)
-        passes = [
-            "## Wide pass alone vs both passes (FP32)",
-            "| pipeline | metric | near | medium | far | all |",
-            "|---|---|---|---|---|---|",
-        ]
-        for key in ("add_0.1d", "add_0.2d", "add_0.5d", "rep_5px", "detected"):
-            passes.append(f"| wide | {key} | {cells(_row(wide, key))} |")
-            passes.append(f"| wide → fovea | {key} | {cells(_row(fp32, key))} |")
-        fc = training.get("fovea_iterations")
-        if fc:
-            passes += [
-                "",
-                f"Fovea passes per frame: {fc['chosen']} (chosen on 200 validation frames; ADD-0.1d / ADD-0.5d "
-                "all: "
-                + "; ".join(
-                    f"{n} pass(es) {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}" for n, v in fc["scores"].items()
-                )
-                + "; a second pass is kept only when it gains more than a point).",
-            ]
-        fp = wide.get("fovea_placement") or {}
-        if fp.get("n"):
-            tc = meta["train_config"]
-            passes += [
-                "",
-                f"Where the wide pass puts the fovea ({fp['n']} frames with a wide pose): centre off by "
-                f"{fp['centre_rms']:.3f} of the fovea width RMS per axis (p95 {fp['centre_p95']:.3f}), zoom "
-                f"off by a log-factor of std {fp['zoom_log_std']:.3f} (mean {fp['zoom_log_mean']:+.3f}, p95 "
-                f"|·| {fp['zoom_log_p95_abs']:.3f}); the training views were jittered by "
-                f"{tc.get('fovea_centre_jitter')} and {tc.get('fovea_zoom_jitter')}.",
-            ]
-        passes.append("")
-    tracking = []
-    if fp32.get("tracked"):  # the pose filter over each test sequence in time order (issue 12)
-        tr = fp32["tracked"]
-
-        def num(d, k, fmt):
-            v = d.get(k)
-            return "–" if v is None else format(v, fmt)
-
-        tracking = [
-            f"## Raw vs tracked poses (flightpose.track over each test sequence at {tr.get('rate_hz', 5):g} Hz)",
-            "| poses | ADD-0.1d near | medium | far | all | ADD-0.5d all | jitter ° | jitter mm | NEES mean | gated out |",
-            "|---|---|---|---|---|---|---|---|---|---|",
-            f"| raw | {cells(_row(fp32, 'add_0.1d'))} | {num(_row(fp32, 'add_0.5d'), 'all', '.1f')} | "
-            f"{num(fp32, 'jitter_deg', '.2f')} | {num(fp32, 'jitter_mm', '.1f')} | – | – |",
-            f"| tracked | {cells(_row(tr, 'add_0.1d'))} | {num(_row(tr, 'add_0.5d'), 'all', '.1f')} | "
-            f"{num(tr, 'jitter_deg', '.2f')} | {num(tr, 'jitter_mm', '.1f')} | {num(tr, 'nees_mean', '.1f')} "
-            f"(95 % band {tr.get('nees_band')}) | {tr.get('gated_out')} |",
-            "",
-        ]
-    stages = []
-    if bench_doc is not None:
-        r = bench_doc["results"][0]
-        stages = [
-            f"## End-to-end latency per stage (`flightpose bench`, {bench_doc['timed_frames']} frames of "
-            f"{bench_doc['frames_source']}, {bench_doc['system']['threads']['onnxruntime_intra_op']} threads)",
-            "| stage | p50 ms | p90 ms | p99 ms |",
-            "|---|---|---|---|",
-        ]
-        for name, v in r["latency_ms"].items():
-            if v["p50"] is not None:
-                stages.append(f"| {name} | {v['p50']:.2f} | {v['p90']:.2f} | {v['p99']:.2f} |")
-        stages += [
-            "",
-            f"FPS {r['fps']:.1f}; pose from: "
-            + ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items())),
-            "",
-        ]
-    lat_rows = ["| model | p50 ms | p90 ms | min ms |", "|---|---|---|---|"]
-    lat_rows += [f"| {n} | {v['p50']:.2f} | {v['p90']:.2f} | {v['min']:.2f} |" for n, v in lat.items()]
     return "\n".join(
         [
             "# cube.onnx — the flight model for a SwissCube-like 1U CubeSat",
@@ -262,57 +351,15 @@ def card(
             f"{meta['train_config'].get('batch_size')}, {training['wall_time']} on the 2 CPU cores of the development machine.",
             f"- Command: `{training['train_command']}`",
             "",
-            "## Accuracy, FP32, held-out test split (ADD in % of frames below k·d; REP in % below k px)",
-            *table,
-            "",
-            *passes,
-            *tracking,
-            "## Each level alone vs the fusion (ADD-0.1d; the whole pipeline with fusion restricted to the level)",
-            *levels,
-            "",
-            "## FP32 vs INT8 (static QDQ, calibrated on training images)",
-            *side,
-            "",
-            f"## Network latency, onnxruntime, {next(iter(lat.values()))['threads']} threads, "
-            f"{next(iter(lat.values()))['runs']} interleaved runs",
-            *lat_rows,
-            "",
-            *stages,
-            *(
-                [
-                    "## No-target decision (fitted on validation frames and target-free frames; held out: "
-                    "the target-free testing split)",
-                    'The rule is in the artifact (`flightpose.no_target`); a filter gates on `status == "ok"`. '
-                    "`score` is one cell's objectness, not a confidence in the pose.",
-                    "```",
-                    no_target["text"],
-                    "```",
-                    "",
-                ]
-                if no_target
-                else []
-            ),
-            "## CI accuracy floor",
-            f"`tests/test_model_floor.py` renders the seeded set {json.dumps(FLOOR_SET)} ({floor['n_frames']} frames) and "
-            f"fails if ADD-0.1d or ADD-0.5d (all) drops below the figures here by more than a quarter of "
-            f"them (3 to {FLOOR_TOLERANCE_POINTS:g} points): "
-            f"FP32 {floor['fp32']:.1f}, INT8 {floor['int8']:.1f} (ADD-0.1d); FP32 "
-            f"{floor.get('fp32_add_0.5d', float('nan')):.1f}, INT8 {floor.get('int8_add_0.5d', float('nan')):.1f} "
-            "(ADD-0.5d); median rotation and translation errors may not grow by half.",
-            "",
-            "![accuracy vs depth](cube_accuracy.png)",
-            "",
-            *(
-                [
-                    "## Learning curve (validation split, from the training log: `python -m export.curve`)",
-                    curve,
-                    "",
-                    "![learning curve](cube_learning.png)",
-                    "",
-                ]
-                if curve
-                else []
-            ),
+            *_accuracy_section(fp32),
+            *_passes_section(fp32, wide, training, meta),
+            *_mono_section(fp32, mono),
+            *_tracking_section(fp32),
+            *_levels_and_int8_section(fp32, int8),
+            *_latency_section(lat, bench_doc),
+            *_no_target_section(no_target),
+            *_floor_section(floor),
+            *_curve_section(curve, ab),
             "## Against the accuracy goal (authors' released weights on real SwissCube: 92.4 / 84.2 / 61.3 / 78.8; "
             "the paper's table: 65.2 / 48.7 / 31.9 / 47.9)",
             training.get("gap", ""),
@@ -321,7 +368,7 @@ def card(
     )
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m export.ship", description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--data", required=True, help="the BOP tree trained on (its testing split is held out)")
@@ -345,61 +392,62 @@ def main(argv: list[str] | None = None) -> int:
         help="target-free BOP set (python -m sim_link.empty) whose validation split fits the no-target "
         "rule and whose testing split checks it (default: rendered into a temporary folder, 1,000 a split)",
     )
+    ap.add_argument("--ab", help="an A/B result (python -m export.ab's ab.json) for the card")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
-    args = ap.parse_args(argv)
-    # read the training log before minutes of export and evaluation: a bad one fails here
-    evals, lrs = read_log(args.training_log) if args.training_log else ([], [])
+    return ap.parse_args(argv)
+
+
+def read_curve(logs: list[str]) -> tuple[list[dict], list, str]:
+    """The learning curve's rows (the pass the artifact serves: the fovea table when it was logged),
+    the learning rates and the card's table (wide and fovea); read before minutes of export."""
+    evals, lrs = read_log(logs) if logs else ([], [])
     rows = curve_rows(evals)
-    if args.training_log and not rows:
-        raise ValueError(f"{', '.join(args.training_log)}: no validation events ('eval') to plot")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    fp32_path, int8_path = out / f"{args.name}.onnx", out / f"{args.name}_int8.onnx"
+    if logs and not rows:
+        raise ValueError(f"{', '.join(logs)}: no validation events ('eval') to plot")
+    if not rows:
+        return [], [], ""
+    fovea_obj = f"{rows[0]['object']}/fovea"
+    table = f"Wide pass (`{rows[0]['object']}`):\n\n{format_rows(rows)}"
+    if all(fovea_obj in tables for _, tables in evals):
+        rows = curve_rows(evals, fovea_obj)
+        table += f"\n\nFovea pass, what the artifact serves (`{fovea_obj}`):\n\n{format_rows(rows)}"
+    return rows, lrs, table
+
+
+def export_artifacts(args, fp32_path: Path, int8_path: Path) -> None:
     subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "export.onnx_export",
-            args.checkpoint,
-            "--out",
-            str(fp32_path),
-            "--data",
-            args.calib or args.data,
-            "--int8",
-            "--calib",
-            args.calib or args.data,
-            "--calib-images",
-            "128",
-        ],
+        [sys.executable, "-m", "export.onnx_export", args.checkpoint, "--out", str(fp32_path)]
+        + ["--data", args.calib or args.data, "--int8", "--calib", args.calib or args.data]
+        + ["--calib-images", "128"],
         check=True,
     )
-    # how many fovea passes a frame gets: measured on validation frames (never the test split)
-    fovea_choice = None
-    if load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None:
-        choice = choose_fovea_iterations(fp32_path, args.calib or args.data, args.threads)
-        print("fovea passes per frame (validation):", choice)
-        fovea_choice = choice
-        for path in (fp32_path, int8_path):
-            set_fovea_iterations(path, choice["chosen"])
-    # the calibrated no-target decision, fitted per artifact on validation data (issue 13)
+
+
+def fit_no_target(args, paths: tuple[Path, Path]) -> dict:
+    """The calibrated no-target decision, fitted per artifact on validation data (issue 13)."""
     from export.calibrate import fit_no_target_rule, format_report, render_empty_set, set_no_target_rule
 
-    empty_tmp = None if args.empty else tempfile.TemporaryDirectory()
-    empty_root = Path(args.empty) if args.empty else render_empty_set(Path(empty_tmp.name) / "empty", 1000)
-    no_target = {}
-    for path in (fp32_path, int8_path):
-        rule, rep = fit_no_target_rule(
-            path, args.calib or args.data, "validation", empty_root, threads=args.threads
-        )
-        set_no_target_rule(path, rule)
-        no_target[path.name] = {"rule": rule, "report": rep, "text": format_report(rep, "validation frames")}
-        print(path.name, "no-target rule\n" + no_target[path.name]["text"])
-    # the weights the next training day starts from (flightpose train --init models/cube.pt): the
-    # checkpoint without its optimiser state (which would triple the file)
-    from export import checkpoint
+    with tempfile.TemporaryDirectory() as tmp:
+        empty_root = Path(args.empty) if args.empty else render_empty_set(Path(tmp) / "empty", 1000)
+        no_target = {}
+        for path in paths:
+            rule, rep = fit_no_target_rule(
+                path, args.calib or args.data, "validation", empty_root, threads=args.threads
+            )
+            set_no_target_rule(path, rule)
+            no_target[path.name] = {
+                "rule": rule,
+                "report": rep,
+                "text": format_report(rep, "validation frames"),
+            }
+            print(path.name, "no-target rule\n" + no_target[path.name]["text"])
+    return no_target
 
-    checkpoint.save(out / f"{args.name}.pt", checkpoint.without_optimizer(checkpoint.load(args.checkpoint)))
+
+def evaluate_artifacts(args, fp32_path: Path, int8_path: Path) -> tuple[dict, dict | None, dict | None]:
+    """Both artifacts on the test split (per level; FP32 also tracked); FP32's wide pass alone and
+    mono frames (for a two-pass artifact / always)."""
     results = {}
     for path in (fp32_path, int8_path):
         res = evaluate(
@@ -414,29 +462,22 @@ def main(argv: list[str] | None = None) -> int:
         )
         results[path.name] = res
         print(path.name, "\n" + format_table(res))
-    two_pass = load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None
-    wide = None
-    if two_pass:  # the same artifact, wide pass alone: what the fovea pass adds
-        wide = evaluate(
-            fp32_path,
-            args.data,
-            "testing",
-            passes="wide",
-            threads=args.threads,
-            progress=True,
-            limit=args.limit,
-        )
-        print("wide pass alone\n" + format_table(wide))
-        from flightpose.evaluate import fovea_placement_errors
+    common = dict(threads=args.threads, progress=True, limit=args.limit)
+    mono = evaluate(fp32_path, args.data, "testing", mono=True, **common)
+    print("mono frames\n" + format_table(mono))
+    fovea_meta = load_model(fp32_path, threads=1, warmup=0).metadata.fovea
+    if fovea_meta is None:
+        return results, None, mono
+    wide = evaluate(fp32_path, args.data, "testing", passes="wide", **common)
+    print("wide pass alone\n" + format_table(wide))
+    from flightpose.evaluate import fovea_placement_errors
 
-        fovea_meta = load_model(fp32_path, threads=1, warmup=0).metadata.fovea
-        wide["fovea_placement"] = fovea_placement_errors(wide["frames"], fovea_meta.fill, wide["diameter_mm"])
-        print("fovea placement errors of the wide pass:", wide["fovea_placement"])
-    from flightpose.bench import bench, format_bench
+    wide["fovea_placement"] = fovea_placement_errors(wide["frames"], fovea_meta.fill, wide["diameter_mm"])
+    print("fovea placement errors of the wide pass:", wide["fovea_placement"])
+    return results, wide, mono
 
-    bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
-    print(format_bench(bench_doc))
-    plot_accuracy_vs_depth(results[fp32_path.name], out / f"{args.name}_accuracy.png")
+
+def measure_floor(args, fp32_path: Path, int8_path: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         floor_root = render_floor_set(tmp)
         floor = {"set": FLOOR_SET, "tolerance_points": FLOOR_TOLERANCE_POINTS}
@@ -445,19 +486,10 @@ def main(argv: list[str] | None = None) -> int:
             floor[key], floor["n_frames"] = res["add_0.1d"]["all"], res["n_frames"]
             floor[f"{key}_add_0.5d"] = res["add_0.5d"]["all"]
             floor[f"{key}_errors"] = floor_errors(res)
-    lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
-    slim = {
-        name: {k: v for k, v in r.items() if k not in ("frames", "level_frames")}
-        for name, r in (results | ({"wide_pass": wide} if wide else {})).items()
-    }
-    summary = {
-        "split": "testing",
-        "n_frames": results[fp32_path.name]["n_frames"],
-        "add_0.1d": results[fp32_path.name]["add_0.1d"],
-        "int8_add_0.1d": results[int8_path.name]["add_0.1d"],
-    }
-    for path in (fp32_path, int8_path):
-        set_eval_summary(path, summary)
+    return floor
+
+
+def training_facts(args, fp32_path: Path, fovea_choice: dict | None) -> tuple[dict, dict]:
     training = json.loads(Path(args.training_json).read_text()) if args.training_json else {}
     if fovea_choice is not None:
         training["fovea_iterations"] = fovea_choice
@@ -472,33 +504,66 @@ def main(argv: list[str] | None = None) -> int:
         "train_sequences",
     ):
         training.setdefault(key, "?")
+    return training, meta
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    rows, lrs, curve = read_curve(args.training_log)  # a bad log fails here, not after the export
+    ab = json.loads(Path(args.ab).read_text()) if args.ab else None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fp32_path, int8_path = out / f"{args.name}.onnx", out / f"{args.name}_int8.onnx"
+    export_artifacts(args, fp32_path, int8_path)
+    # how many fovea passes a frame gets: measured on validation frames (never the test split)
+    fovea_choice = None
+    if load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None:
+        fovea_choice = choose_fovea_iterations(fp32_path, args.calib or args.data, args.threads)
+        print("fovea passes per frame (validation):", fovea_choice)
+        for path in (fp32_path, int8_path):
+            set_fovea_iterations(path, fovea_choice["chosen"])
+    no_target = fit_no_target(args, (fp32_path, int8_path))
+    # the weights the next training day starts from (flightpose train --init models/cube.pt): the
+    # checkpoint without its optimiser state (which would triple the file)
+    from export import checkpoint
+
+    checkpoint.save(out / f"{args.name}.pt", checkpoint.without_optimizer(checkpoint.load(args.checkpoint)))
+    results, wide, mono = evaluate_artifacts(args, fp32_path, int8_path)
+    from flightpose.bench import bench, format_bench
+
+    bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
+    print(format_bench(bench_doc))
+    plot_accuracy_vs_depth(results[fp32_path.name], out / f"{args.name}_accuracy.png")
+    floor = measure_floor(args, fp32_path, int8_path)
+    lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
+    extra = {"wide_pass": wide} if wide else {}
+    slim = {
+        name: {k: v for k, v in r.items() if k not in ("frames", "level_frames", "tracked_frames")}
+        for name, r in (results | extra | {"mono": mono}).items()
+    }
+    summary = {
+        "split": "testing",
+        "n_frames": results[fp32_path.name]["n_frames"],
+        "add_0.1d": results[fp32_path.name]["add_0.1d"],
+        "int8_add_0.1d": results[int8_path.name]["add_0.1d"],
+        "mono_add_0.1d": mono["add_0.1d"],
+    }
+    for path in (fp32_path, int8_path):
+        set_eval_summary(path, summary)
+    training, meta = training_facts(args, fp32_path, fovea_choice)
+    everything = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
     (out / f"{args.name}_eval.json").write_text(
-        json.dumps(
-            {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target},
-            indent=1,
-            sort_keys=True,
-            default=str,
-        )
+        json.dumps(everything | {"ab": ab}, indent=1, sort_keys=True, default=str)
     )
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
-    curve = ""
-    if args.training_log:
+    if rows:
         plot_learning_curve(rows, lrs, out / f"{args.name}_learning.png")
-        curve = format_rows(rows)
-    (out / f"{args.name}.md").write_text(
-        card(
-            meta,
-            results[fp32_path.name],
-            results[int8_path.name],
-            lat,
-            floor,
-            training,
-            curve,
-            wide,
-            bench_doc,
-            no_target.get(fp32_path.name),
-        )
-    )
+    fp32 = results[fp32_path.name]
+    text = card(
+        meta, fp32, results[int8_path.name], lat, floor, training, curve, wide, bench_doc,
+        no_target.get(fp32_path.name), mono, ab,
+    )  # fmt: skip
+    (out / f"{args.name}.md").write_text(text)
     print(
         f"wrote {out}/{args.name}.md; floor FP32 {floor['fp32']:.1f} INT8 {floor['int8']:.1f}; latency "
         + ", ".join(f"{n} {v['p50']:.2f} ms" for n, v in lat.items())

@@ -36,7 +36,6 @@ from zmq.utils.monitor import parse_monitor_message
 
 from flightpose import protocol as P
 from flightpose import telemetry as T
-from flightpose.geometry import matrix_to_quaternion
 from flightpose.track import Tracker, TrackError, measurement_from_mm
 
 NS_PER_MS = 1_000_000
@@ -604,9 +603,7 @@ class Service:
             pose_from=pose_from,
             fovea_placed_by=(getattr(stage, "placed_by", "") or None) if pose_from == "fovea" else None,
             fovea_skipped=getattr(stage, "fovea_skipped", ""),
-            quaternion=[float(v) for v in estimate.quaternion] if ok else None,
-            translation_m=[float(v) * 1e-3 for v in estimate.t] if ok else None,
-            covariance=P.covariance_to_wire(estimate.covariance) if ok else None,
+            **P.pose_message(estimate.R if ok else None, estimate.t, estimate.covariance),
             **self._track_fields(header, estimate, t_recv),
             score=float(estimate.score),
             inliers=int(estimate.inliers),
@@ -663,13 +660,7 @@ class Service:
             "mahalanobis": P.finite_or_none(float(r.mahalanobis)),
         }
         if r.has_track:
-            to_mm = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])  # the filter works in m, the wire helper in mm
-            cov_mm = r.covariance * np.outer(to_mm, to_mm)
-            out.update(
-                filtered_quaternion=[float(v) for v in matrix_to_quaternion(r.R)],
-                filtered_translation_m=[float(v) for v in r.t],
-                filtered_covariance=P.covariance_to_wire(cov_mm),
-            )
+            out.update(P.pose_message(r.R, r.t, r.covariance, unit="m", filtered=True))  # the filter: m
         return out
 
     def _decoder_message(self, frame_id: int, text: str) -> None:
