@@ -370,8 +370,10 @@ def card(
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m export.ship", description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--data", required=True, help="the BOP tree trained on (its testing split is held out)")
+    ap.add_argument("--checkpoint", help="the trained checkpoint (required unless --recard)")
+    ap.add_argument(
+        "--data", help="the BOP tree trained on (its testing split is held out; required unless --recard)"
+    )
     ap.add_argument("--out", default="models")
     ap.add_argument("--name", default="cube")
     ap.add_argument(
@@ -395,7 +397,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--ab", help="an A/B result (python -m export.ab's ab.json) for the card")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
-    return ap.parse_args(argv)
+    ap.add_argument(
+        "--recard",
+        action="store_true",
+        help="only rewrite OUT/NAME.md from OUT/NAME_eval.json (with --training-json / --ab)",
+    )
+    args = ap.parse_args(argv)
+    if not args.recard and not (args.checkpoint and args.data):
+        ap.error("--checkpoint and --data are required (unless --recard)")
+    return args
 
 
 def read_curve(logs: list[str]) -> tuple[list[dict], list, str]:
@@ -507,8 +517,41 @@ def training_facts(args, fp32_path: Path, fovea_choice: dict | None) -> tuple[di
     return training, meta
 
 
+def write_card(out: Path, name: str, doc: dict) -> Path:
+    """OUT/NAME.md from the numbers in OUT/NAME_eval.json (``doc``) and the artifact's metadata."""
+    meta = load_model(out / f"{name}.onnx", threads=1, warmup=0).metadata.model_dump(mode="json")
+    ev = doc["eval"]
+    text = card(
+        meta, ev[f"{name}.onnx"], ev[f"{name}_int8.onnx"], doc["latency_ms"], doc["floor"], doc["training"],
+        doc.get("curve", ""), ev.get("wide_pass"), doc.get("bench"), (doc.get("no_target") or {}).get(f"{name}.onnx"),
+        ev.get("mono"), doc.get("ab"),
+    )  # fmt: skip
+    path = out / f"{name}.md"
+    path.write_text(text)
+    return path
+
+
+def recard(args) -> int:
+    """Rewrite the card from OUT/NAME_eval.json, with a new --training-json (its keys replace the
+    stored ones: the gap text) and/or --ab; evaluates nothing."""
+    out = Path(args.out)
+    path = out / f"{args.name}_eval.json"
+    doc = json.loads(path.read_text())
+    if "training" not in doc:
+        raise ValueError(f"{path}: no 'training' entry (written by an older export.ship): run a full ship")
+    if args.training_json:
+        doc["training"].update(json.loads(Path(args.training_json).read_text()))
+    if args.ab:
+        doc["ab"] = json.loads(Path(args.ab).read_text())
+    path.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
+    print(f"wrote {write_card(out, args.name, doc)} from {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.recard:
+        return recard(args)
     rows, lrs, curve = read_curve(args.training_log)  # a bad log fails here, not after the export
     ab = json.loads(Path(args.ab).read_text()) if args.ab else None
     out = Path(args.out)
@@ -550,20 +593,14 @@ def main(argv: list[str] | None = None) -> int:
     }
     for path in (fp32_path, int8_path):
         set_eval_summary(path, summary)
-    training, meta = training_facts(args, fp32_path, fovea_choice)
-    everything = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
-    (out / f"{args.name}_eval.json").write_text(
-        json.dumps(everything | {"ab": ab}, indent=1, sort_keys=True, default=str)
-    )
+    training, _ = training_facts(args, fp32_path, fovea_choice)
+    doc = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
+    doc |= {"ab": ab, "training": training, "curve": curve}
+    (out / f"{args.name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
     if rows:
         plot_learning_curve(rows, lrs, out / f"{args.name}_learning.png")
-    fp32 = results[fp32_path.name]
-    text = card(
-        meta, fp32, results[int8_path.name], lat, floor, training, curve, wide, bench_doc,
-        no_target.get(fp32_path.name), mono, ab,
-    )  # fmt: skip
-    (out / f"{args.name}.md").write_text(text)
+    write_card(out, args.name, doc)
     print(
         f"wrote {out}/{args.name}.md; floor FP32 {floor['fp32']:.1f} INT8 {floor['int8']:.1f}; latency "
         + ", ".join(f"{n} {v['p50']:.2f} ms" for n, v in lat.items())
