@@ -95,33 +95,48 @@ def network_latency_ms(
     }
 
 
+#: The fovea settings ship tries on validation: the fill of the view (the network was trained around
+#: the config's fovea_fill, zoom-jittered) and the passes per frame.
+FOVEA_FILLS = (0.5, 0.6, 0.7)
+FOVEA_PASSES = (1, 2)
+
+
 def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int = 200) -> dict:
-    """ADD-0.1d + ADD-0.5d (all) on validation frames for 1 and 2 fovea passes; the second pass is
-    kept only when it gains more than one point (it costs one more session)."""
+    """ADD-0.1d + ADD-0.5d (all) on validation frames for each fill × passes; the fewest passes whose
+    best fill is within one point of the best setting wins (a pass costs one more session), then the
+    best fill at that many passes."""
     from flightpose.pipeline import FoveaConfig
 
     scores = {}
-    for n in (1, 2):
-        res = evaluate(
-            model_path,
-            root,
-            "validation",
-            threads=threads,
-            limit=limit,
-            fovea_config=FoveaConfig(iterations=n),
-        )
-        scores[n] = {k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")} | {
-            "detected": res["detected"]["all"]
-        }
-    total = {n: v["add_0.1d"] + v["add_0.5d"] for n, v in scores.items()}
-    return {"scores": scores, "chosen": 2 if total[2] > total[1] + 1.0 else 1}
+    for n in FOVEA_PASSES:
+        for fill in FOVEA_FILLS:
+            res = evaluate(
+                model_path,
+                root,
+                "validation",
+                threads=threads,
+                limit=limit,
+                fovea_config=FoveaConfig(iterations=n, fill=fill),
+            )
+            scores[f"{n}@{fill:g}"] = {"passes": n, "fill": fill, "detected": res["detected"]["all"]} | {
+                k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")
+            }
+    total = {k: v["add_0.1d"] + v["add_0.5d"] for k, v in scores.items()}
+    best = max(total.values())
+    n = min(v["passes"] for k, v in scores.items() if total[k] >= best - 1.0)
+    key = max((k for k, v in scores.items() if v["passes"] == n), key=total.__getitem__)
+    return {"scores": scores, "chosen": n, "fill": scores[key]["fill"]}
 
 
-def set_fovea_iterations(path: Path, iterations: int) -> None:
+def set_fovea_iterations(path: Path, iterations: int, fill: float | None = None) -> None:
+    """The fovea settings the runtime reads (flightpose.fovea: iterations, and fill when given)."""
     model = onnx.load(str(path))
     for prop in model.metadata_props:
         if prop.key == "flightpose.fovea":
-            prop.value = json.dumps({**json.loads(prop.value), "iterations": int(iterations)}, sort_keys=True)
+            value = {**json.loads(prop.value), "iterations": int(iterations)}
+            if fill is not None:
+                value["fill"] = float(fill)
+            prop.value = json.dumps(value, sort_keys=True)
     onnx.save(model, str(path))
 
 
@@ -174,12 +189,14 @@ def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -
     fc = training.get("fovea_iterations")
     if fc:
         tried = "; ".join(
-            f"{n} pass(es) {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}" for n, v in fc["scores"].items()
+            f"{v.get('passes', k)} pass(es) at fill {v.get('fill', '?')}: {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}"
+            for k, v in fc["scores"].items()
         )
         lines += [
             "",
-            f"Fovea passes per frame: {fc['chosen']} (chosen on 200 validation frames; ADD-0.1d / ADD-0.5d "
-            f"all: {tried}; a second pass is kept only when it gains more than a point).",
+            f"Fovea: {fc['chosen']} pass(es) per frame at fill {fc.get('fill', meta.get('fovea', {}).get('fill'))} "
+            f"(chosen on 200 validation frames; ADD-0.1d / ADD-0.5d all: {tried}; the fewest passes within "
+            "a point of the best setting, then its best fill).",
         ]
     fp = wide.get("fovea_placement") or {}
     if fp.get("n"):
@@ -564,7 +581,7 @@ def main(argv: list[str] | None = None) -> int:
         fovea_choice = choose_fovea_iterations(fp32_path, args.calib or args.data, args.threads)
         print("fovea passes per frame (validation):", fovea_choice)
         for path in (fp32_path, int8_path):
-            set_fovea_iterations(path, fovea_choice["chosen"])
+            set_fovea_iterations(path, fovea_choice["chosen"], fovea_choice["fill"])
     no_target = fit_no_target(args, (fp32_path, int8_path))
     # the weights the next training day starts from (flightpose train --init models/cube.pt): the
     # checkpoint without its optimiser state (which would triple the file)
