@@ -238,23 +238,10 @@ class Soak:
         self.ctx.destroy(linger=0)
 
 
-def run(args: argparse.Namespace) -> dict:
-    frames, source = make_frames(args.model, args.data, args.split, args.images)
-    n = args.frames
-    rss_from = args.rss_from if n >= 2 * args.rss_from else max(1, n // 2)
-    every = max(1, n // 1000)
-    extra = ["--threads", str(args.threads), "--health-period", str(args.health_period)]
-    if args.budget_ms is not None:
-        extra += ["--budget-ms", str(args.budget_ms)]
-    t_start = time.monotonic()
-    try:
-        proc, frames_ep, out_ep = start_service(args.model, extra)
-    except (RuntimeError, json.JSONDecodeError) as exc:
-        raise SystemExit(f"cannot start the service: {exc}") from exc
-    start_s = time.monotonic() - t_start
-    report: dict = {
+def _base_report(args: argparse.Namespace, frames: list[dict], source: str, start_s: float) -> dict:
+    return {
         "model": args.model,
-        "frames_requested": n,
+        "frames_requested": args.frames,
         "frames_source": source,
         "distinct_images": len(frames),
         "jpeg_bytes_mean": int(np.mean([len(f["pixels"]) for f in frames])),
@@ -266,66 +253,64 @@ def run(args: argparse.Namespace) -> dict:
         "loadavg_start": [round(x, 2) for x in os.getloadavg()],
         "service_start_s": round(start_s, 2),
     }
-    rss: list[tuple[int, int]] = []  # (frames answered so far, VmRSS)
-    soak = None
-    sent = 0
-    outcome = {"answered": 0, "dropped": 0, "timeout": 0}
-    stopped_by = None
-    try:
-        soak = Soak(frames_ep, out_ep, proc.pid, args.timeout)
-        soak.wait_health()
-        cpu0 = cpu_seconds(proc.pid)
-        rss.append((0, proc_status(proc.pid).get("VmRSS", 0)))
-        t0 = time.perf_counter()
-        consecutive_timeouts = 0
-        for fid in range(n):
-            if time.monotonic() - t_start > args.max_seconds:
-                stopped_by = "max_seconds"
-                break
-            res = soak.one(fid, frames[fid % len(frames)])
-            sent = fid + 1
-            outcome[res] += 1
-            consecutive_timeouts = consecutive_timeouts + 1 if res == "timeout" else 0
-            if res == "timeout" and (proc.poll() is not None or consecutive_timeouts >= 3):
-                stopped_by = "service exited" if proc.poll() is not None else "3 timeouts in a row"
-                break
-            if sent % every == 0 or sent in (rss_from, n):
-                rss.append((sent, proc_status(proc.pid).get("VmRSS", 0)))
-            if args.progress and sent % max(1, n // 10) == 0:
-                el = time.perf_counter() - t0
-                print(
-                    f"soak: {sent}/{n} frames, {el:.0f} s, {sent / el:.1f} FPS, "
-                    f"VmRSS {rss[-1][1] / 2**20:.1f} MiB",
-                    file=sys.stderr,
-                    flush=True,
-                )
-        wall = time.perf_counter() - t0
-        cpu1 = cpu_seconds(proc.pid)
-        hwm = proc_status(proc.pid).get("VmHWM")
-        report["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
-        soak.drain(0.5, sent)  # a late duplicate would show here
-    finally:
-        t_term = time.monotonic()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        if soak is not None:
-            soak.drain(10.0, sent, until_final=True)
-        try:
-            code = proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            code = f"killed (no exit within 30 s of SIGTERM): {proc.wait()}"
-        exit_s = time.monotonic() - t_term
-        if soak is not None:
-            soak.drain(0.3, sent, until_final=True)
-            soak.close()
 
-    answered = sum(1 for v in soak.answers.values() if v >= 1)
-    duplicates = sum(v - 1 for v in soak.answers.values() if v > 1)
-    unanswered = sent - answered
-    fh = soak.final_health or {}
-    c = fh.get("counters", {})
-    svc_dropped = c.get("frames_stale", 0) + c.get("frames_superseded", 0)
+
+def _drive(args, soak: Soak, proc, frames: list[dict], t_start: float, rss_from: int, every: int) -> dict:
+    """Send the frames one in flight, sampling the service's VmRSS; stop early on the time limit,
+    on the service's exit or on 3 timeouts in a row."""
+    n = args.frames
+    soak.wait_health()
+    cpu0 = cpu_seconds(proc.pid)
+    rss: list[tuple[int, int]] = [(0, proc_status(proc.pid).get("VmRSS", 0))]  # (answered, VmRSS)
+    sent, consecutive_timeouts, stopped_by = 0, 0, None
+    t0 = time.perf_counter()
+    for fid in range(n):
+        if time.monotonic() - t_start > args.max_seconds:
+            stopped_by = "max_seconds"
+            break
+        res = soak.one(fid, frames[fid % len(frames)])
+        sent = fid + 1
+        consecutive_timeouts = consecutive_timeouts + 1 if res == "timeout" else 0
+        if res == "timeout" and (proc.poll() is not None or consecutive_timeouts >= 3):
+            stopped_by = "service exited" if proc.poll() is not None else "3 timeouts in a row"
+            break
+        if sent % every == 0 or sent in (rss_from, n):
+            rss.append((sent, proc_status(proc.pid).get("VmRSS", 0)))
+        if args.progress and sent % max(1, n // 10) == 0:
+            el = time.perf_counter() - t0
+            print(
+                f"soak: {sent}/{n} frames, {el:.0f} s, {sent / el:.1f} FPS, VmRSS {rss[-1][1] / 2**20:.1f} MiB",
+                file=sys.stderr,
+                flush=True,
+            )
+    wall = time.perf_counter() - t0
+    cpu1 = cpu_seconds(proc.pid)
+    cpu = round(cpu1 - cpu0, 2) if cpu0 is not None and cpu1 is not None else None
+    return {"sent": sent, "rss": rss, "wall": wall, "cpu_s": cpu, "hwm": proc_status(proc.pid).get("VmHWM"),
+            "stopped_by": stopped_by}  # fmt: skip
+
+
+def _stop(proc, soak: Soak | None, sent: int) -> tuple[int | str, float]:
+    """SIGTERM, collect the final health and poses, wait for the exit: (exit code, seconds)."""
+    t_term = time.monotonic()
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    if soak is not None:
+        soak.drain(10.0, sent, until_final=True)
+    try:
+        code = proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        code = f"killed (no exit within 30 s of SIGTERM): {proc.wait()}"
+    exit_s = time.monotonic() - t_term
+    if soak is not None:
+        soak.drain(0.3, sent, until_final=True)
+        soak.close()
+    return code, exit_s
+
+
+def _rss_summary(rss: list[tuple[int, int]], rss_from: int, every: int, sent: int, hwm) -> dict:
+    """Growth between the medians of the first and last windows after ``rss_from``, and the slope."""
     rss_at = dict(rss)
     p0, p1 = rss_at.get(rss_from), rss_at.get(sent)  # the point samples, reported
     w = max(every, (sent - rss_from) // 20)
@@ -339,25 +324,102 @@ def run(args: argparse.Namespace) -> dict:
         xs = np.array([k for k, _ in rss if k >= rss_from], float)
         slope = float(np.polyfit(xs, np.array(window, float), 1)[0]) * 1000 / 1024  # KiB per 1,000 frames
     growth = (r1 - r0) / r0 * 100 if r0 and r1 else None
+    return {
+        "source": "/proc/PID/status VmRSS of the service",
+        "from_frame": rss_from,
+        "window_frames": w,
+        "at_from_mib": _mib(r0),
+        "at_end_mib": _mib(r1),
+        "at_from_point_mib": _mib(p0),
+        "at_end_point_mib": _mib(p1),
+        "window_min_mib": _mib(min(window)) if window else None,
+        "at_start_mib": _mib(rss[0][1]) if rss else None,
+        "window_max_mib": _mib(max(window)) if window else None,
+        "growth_pct": _r(growth, 3),
+        "slope_kib_per_1000_frames": _r(slope, 1),
+        "vmhwm_mib": _mib(hwm),
+        "samples": [[k, v] for k, v in rss[:: max(1, len(rss) // 250)]],
+        "_growth": growth,
+    }
 
+
+def _final_health(soak: Soak) -> dict:
+    fh = soak.final_health or {}
+    c = fh.get("counters", {})
+    return {
+        "received": soak.final_health is not None,
+        "frames_received": c.get("frames_received"),
+        "frames_accepted": c.get("frames_accepted"),
+        "frames_stale": c.get("frames_stale"),
+        "frames_superseded": c.get("frames_superseded"),
+        "deadline_misses": fh.get("deadline_misses"),
+        "stage_overruns": c.get("stage_overruns"),
+        "frames_rejected": c.get("frames_rejected"),
+        "rejections": fh.get("rejections"),
+        "frame_link_drops": c.get("frame_link_drops"),
+        "pose_messages": c.get("pose_messages"),
+        "estimator_errors": c.get("estimator_errors"),
+        "rss_bytes": fh.get("rss_bytes"),
+        "rss_peak_bytes": fh.get("rss_peak_bytes"),
+        "latency_ms_last_1024": fh.get("latency_ms"),
+        "stage_max_ms": fh.get("stage_max_ms"),
+        "budget_ms": fh.get("budget_ms"),
+    }
+
+
+def _answers(soak: Soak, sent: int) -> dict:
+    answered = sum(1 for v in soak.answers.values() if v >= 1)
+    return {
+        "answered": answered,
+        "unanswered": sent - answered,
+        "duplicates": sum(v - 1 for v in soak.answers.values() if v > 1),
+        "unknown_frame_id": soak.unknown,
+        "dropped_by_service_seen": len(soak.dropped_frames),
+        "timeouts": len(soak.timeouts),
+        "timeout_frame_ids": soak.timeouts[:20],
+    }
+
+
+def run(args: argparse.Namespace) -> dict:
+    frames, source = make_frames(args.model, args.data, args.split, args.images)
+    n = args.frames
+    rss_from = args.rss_from if n >= 2 * args.rss_from else max(1, n // 2)
+    every = max(1, n // 1000)
+    extra = ["--threads", str(args.threads), "--health-period", str(args.health_period)]
+    if args.budget_ms is not None:
+        extra += ["--budget-ms", str(args.budget_ms)]
+    t_start = time.monotonic()
+    try:
+        proc, frames_ep, out_ep = start_service(args.model, extra)
+    except (RuntimeError, json.JSONDecodeError) as exc:
+        raise SystemExit(f"cannot start the service: {exc}") from exc
+    report = _base_report(args, frames, source, time.monotonic() - t_start)
+    soak, sent = None, 0
+    try:
+        soak = Soak(frames_ep, out_ep, proc.pid, args.timeout)
+        drive = _drive(args, soak, proc, frames, t_start, rss_from, every)
+        sent = drive["sent"]
+        report["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
+        soak.drain(0.5, sent)  # a late duplicate would show here
+    finally:
+        code, exit_s = _stop(proc, soak, sent)
+
+    answers = _answers(soak, sent)
+    fh = soak.final_health or {}
+    c = fh.get("counters", {})
+    rss = _rss_summary(drive["rss"], rss_from, every, sent, drive["hwm"])
+    growth = rss.pop("_growth")
+    wall = drive["wall"]
     report.update(
         {
             "model_sha256": fh.get("model_sha256"),
             "model_name": fh.get("model_name"),
             "frames_sent": sent,
-            "stopped_by": stopped_by,
+            "stopped_by": drive["stopped_by"],
             "wall_s": round(wall, 2),
-            "fps": round(answered / wall, 2) if wall > 0 else None,
-            "service_cpu_s": round(cpu1 - cpu0, 2) if cpu0 is not None and cpu1 is not None else None,
-            "answers": {
-                "answered": answered,
-                "unanswered": unanswered,
-                "duplicates": duplicates,
-                "unknown_frame_id": soak.unknown,
-                "dropped_by_service_seen": len(soak.dropped_frames),
-                "timeouts": len(soak.timeouts),
-                "timeout_frame_ids": soak.timeouts[:20],
-            },
+            "fps": round(answers["answered"] / wall, 2) if wall > 0 else None,
+            "service_cpu_s": drive["cpu_s"],
+            "answers": answers,
             "pose_seq": {
                 "first": soak.seqs[0] if soak.seqs else None,
                 "last": soak.seqs[-1] if soak.seqs else None,
@@ -370,60 +432,27 @@ def run(args: argparse.Namespace) -> dict:
                 "round_trip": {k: _r(v) for k, v in stats(soak.rtt_ms).items()},
                 "service_total": {k: _r(v) for k, v in stats(soak.total_ms).items()},
             },
-            "rss": {
-                "source": "/proc/PID/status VmRSS of the service",
-                "from_frame": rss_from,
-                "window_frames": w,
-                "at_from_mib": _mib(r0),
-                "at_end_mib": _mib(r1),
-                "at_from_point_mib": _mib(p0),
-                "at_end_point_mib": _mib(p1),
-                "window_min_mib": _mib(min(window)) if window else None,
-                "at_start_mib": _mib(rss[0][1]) if rss else None,
-                "window_max_mib": _mib(max(window)) if window else None,
-                "growth_pct": _r(growth, 3),
-                "slope_kib_per_1000_frames": _r(slope, 1),
-                "vmhwm_mib": _mib(hwm),
-                "samples": [[k, v] for k, v in rss[:: max(1, len(rss) // 250)]],
-            },
-            "final_health": {
-                "received": soak.final_health is not None,
-                "frames_received": c.get("frames_received"),
-                "frames_accepted": c.get("frames_accepted"),
-                "frames_stale": c.get("frames_stale"),
-                "frames_superseded": c.get("frames_superseded"),
-                "deadline_misses": fh.get("deadline_misses"),
-                "stage_overruns": c.get("stage_overruns"),
-                "frames_rejected": c.get("frames_rejected"),
-                "rejections": fh.get("rejections"),
-                "frame_link_drops": c.get("frame_link_drops"),
-                "pose_messages": c.get("pose_messages"),
-                "estimator_errors": c.get("estimator_errors"),
-                "rss_bytes": fh.get("rss_bytes"),
-                "rss_peak_bytes": fh.get("rss_peak_bytes"),
-                "latency_ms_last_1024": fh.get("latency_ms"),
-                "stage_max_ms": fh.get("stage_max_ms"),
-                "budget_ms": fh.get("budget_ms"),
-            },
+            "rss": rss,
+            "final_health": _final_health(soak),
             "events": dict(sorted(soak.events.items())),
             "health_samples": soak.healths[:: max(1, len(soak.healths) // 200)],
             "sigterm": {"exit": code, "seconds": round(exit_s, 2)},
         }
     )
-    checks = {
+    svc_dropped = c.get("frames_stale", 0) + c.get("frames_superseded", 0)
+    report["checks"] = {
         "completed": sent == n,
-        "answered_exactly_once": duplicates == 0
+        "answered_exactly_once": answers["duplicates"] == 0
         and soak.unknown == 0
-        and unanswered == svc_dropped
+        and answers["unanswered"] == svc_dropped
         and c.get("frames_received") == sent
-        and c.get("frames_accepted") == answered,
+        and c.get("frames_accepted") == answers["answered"],
         "pose_seq_consecutive": report["pose_seq"]["consecutive_from_0"],
         "rss_growth": growth is not None and growth <= args.rss_growth,
         "final_health": soak.final_health is not None,
         "sigterm_exit_0": code == 0,
     }
-    report["checks"] = checks
-    report["ok"] = all(checks.values())
+    report["ok"] = all(report["checks"].values())
     return report
 
 
