@@ -3,7 +3,7 @@
 ``python -m export.ab --config configs/fovea.toml --iters 2000 --out runs/ab \\
     --candidate lite0_pretrained pretrained=true \\
     --candidate lite0_scratch pretrained=false \\
-    --candidate darknet_lite backbone='"darknet_lite"' pretrained=false``
+    --candidate darknet_lite backbone='"darknet_lite"' pretrained=false [--set data='"DIR"']``
 
 Every candidate is one ``export.train`` run of the same config, data, seed and iteration budget,
 differing only by its ``KEY=VALUE`` overrides (TOML values, as ``flightpose train --set``); the one
@@ -132,6 +132,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="runs/ab", help="one run folder per candidate, ab.json, ab.md")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an override every candidate shares (e.g. data, cache_dir), before its own",
+    )
+    ap.add_argument(
         "--candidate",
         nargs="+",
         action="append",
@@ -143,13 +150,14 @@ def main(argv: list[str] | None = None) -> int:
     names = [c[0] for c in args.candidate]
     if len(set(names)) != len(names):
         ap.error(f"--candidate: names must be distinct, found {names}")
-    for c in args.candidate:
+    for c in [["--set", *args.set], *args.candidate]:
         bad = [kv for kv in c[1:] if "=" not in kv]
         if bad:
             ap.error(f"--candidate {c[0]}: expected KEY=VALUE overrides, found {bad}")
     if args.iters < 1:
         ap.error(f"--iters: expected at least 1, found {args.iters}")
-    doc = run_ab(args.config, args.iters, Path(args.out), [(c[0], c[1:]) for c in args.candidate], args.seed)
+    candidates = [(c[0], [*args.set, *c[1:]]) for c in args.candidate]
+    doc = run_ab(args.config, args.iters, Path(args.out), candidates, args.seed)
     print(format_ab(doc))
     return 0
 
