@@ -75,7 +75,9 @@ def score(tables: dict) -> dict:
     return row
 
 
-def run_ab(config: str, iters: int, out: Path, candidates: list[tuple[str, list[str]]], seed: int) -> dict:
+def run_ab(
+    config: str, iters: int, out: Path, candidates: list[tuple[str, list[str]]], seed: int, shared=()
+) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results = {}
     for name, overrides in candidates:
@@ -83,7 +85,7 @@ def run_ab(config: str, iters: int, out: Path, candidates: list[tuple[str, list[
         log = run_dir / "log.jsonl"
         tables = final_eval(log, iters)
         if tables is None:
-            cmd = train_command(config, iters, run_dir, overrides, seed)
+            cmd = train_command(config, iters, run_dir, [*shared, *overrides], seed)
             print(f"[ab] {name}: {' '.join(cmd)}", flush=True)
             started = time.perf_counter()
             subprocess.run(cmd, check=True)
@@ -92,7 +94,7 @@ def run_ab(config: str, iters: int, out: Path, candidates: list[tuple[str, list[
             if tables is None:
                 raise RuntimeError(f"{log}: no validation event at iteration {iters} after the run")
         results[name] = {"overrides": overrides, "step_ms": step_ms(log), **score(tables)}
-    doc = {"config": config, "iterations": iters, "seed": seed, "candidates": results}
+    doc = {"config": config, "iterations": iters, "seed": seed, "shared": list(shared), "candidates": results}
     (out / "ab.json").write_text(json.dumps(doc, indent=1))
     (out / "ab.md").write_text(format_ab(doc) + "\n")
     return doc
@@ -156,8 +158,8 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--candidate {c[0]}: expected KEY=VALUE overrides, found {bad}")
     if args.iters < 1:
         ap.error(f"--iters: expected at least 1, found {args.iters}")
-    candidates = [(c[0], [*args.set, *c[1:]]) for c in args.candidate]
-    doc = run_ab(args.config, args.iters, Path(args.out), candidates, args.seed)
+    candidates = [(c[0], c[1:]) for c in args.candidate]
+    doc = run_ab(args.config, args.iters, Path(args.out), candidates, args.seed, args.set)
     print(format_ab(doc))
     return 0
 
