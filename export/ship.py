@@ -212,8 +212,27 @@ def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -
     return [*lines, ""]
 
 
-def _tracking_section(fp32: dict) -> list[str]:
-    """The pose filter over each test sequence in time order (issue 12)."""
+def _covariance_line(covariance: dict | None) -> list[str]:
+    """One line on the artifact's covariance calibration (issue 14), from its fit report."""
+    if not covariance:
+        return []
+    rep, cal = covariance["report"], covariance["calibration"]
+    b, a = rep["before"], rep["after"]
+    scale = (
+        f"x{cal['scale_rotation']:.3g}"
+        if cal["model"] == "one_scale"
+        else f"x{cal['scale_rotation']:.3g} (rotation) / x{cal['scale_translation']:.3g} (translation)"
+    )
+    return [
+        f"The covariance is fusion's scaled {scale} (`flightpose.covariance`, fitted on {rep['ok']} validation "
+        f"poses): 6-DoF NEES median {b['median']:.1f} → {a['median']:.2f}, mean {b['mean']:.1f} → "
+        f"{a['mean']:.1f}, inside the χ²(6) 95 % bound {b['inside_95_pct']:.1f} → {a['inside_95_pct']:.1f} %.",
+        "",
+    ]
+
+
+def _tracking_section(fp32: dict, covariance: dict | None = None) -> list[str]:
+    """The pose filter over each test sequence in time order (issue 12), on the calibrated covariance."""
     tr = fp32.get("tracked")
     if not tr:
         return []
@@ -227,6 +246,7 @@ def _tracking_section(fp32: dict) -> list[str]:
         f"{_num(tr, 'jitter_deg', '.2f')} | {_num(tr, 'jitter_mm', '.1f')} | {_num(tr, 'nees_mean', '.1f')} "
         f"(95 % band {', '.join(f'{v:.2f}' for v in tr.get('nees_band') or [])}) | {tr.get('gated_out')} |",
         "",
+        *_covariance_line(covariance),
     ]
 
 
@@ -347,6 +367,7 @@ def card(
     no_target: dict | None = None,
     mono: dict | None = None,
     ab: dict | None = None,
+    covariance: dict | None = None,
 ) -> str:
     return "\n".join(
         [
@@ -371,7 +392,7 @@ def card(
             *_accuracy_section(fp32),
             *_passes_section(fp32, wide, training, meta),
             *_mono_section(fp32, mono),
-            *_tracking_section(fp32),
+            *_tracking_section(fp32, covariance),
             *_levels_and_int8_section(fp32, int8),
             *_latency_section(lat, bench_doc),
             *_no_target_section(no_target),
@@ -472,6 +493,25 @@ def fit_no_target(args, paths: tuple[Path, Path]) -> dict:
     return no_target
 
 
+def fit_covariance(args, paths: tuple[Path, Path]) -> dict:
+    """The calibrated pose covariance, fitted per artifact on validation poses (issue 14): before the
+    no-target rule, whose sigma features then see the covariance the runtime gives them."""
+    from export.calibrate import (
+        fit_covariance_calibration,
+        format_covariance_report,
+        set_covariance_calibration,
+    )
+
+    covariance = {}
+    for path in paths:
+        cal, rep = fit_covariance_calibration(path, args.calib or args.data, "validation", args.threads)
+        set_covariance_calibration(path, cal)
+        text = format_covariance_report(rep)
+        covariance[path.name] = {"calibration": cal, "report": rep, "text": text}
+        print(path.name, text)
+    return covariance
+
+
 def evaluate_artifacts(args, fp32_path: Path, int8_path: Path) -> tuple[dict, dict | None, dict | None]:
     """Both artifacts on the test split (per level; FP32 also tracked); FP32's wide pass alone and
     mono frames (for a two-pass artifact / always)."""
@@ -541,7 +581,7 @@ def write_card(out: Path, name: str, doc: dict) -> Path:
     text = card(
         meta, ev[f"{name}.onnx"], ev[f"{name}_int8.onnx"], doc["latency_ms"], doc["floor"], doc["training"],
         doc.get("curve", ""), ev.get("wide_pass"), doc.get("bench"), (doc.get("no_target") or {}).get(f"{name}.onnx"),
-        ev.get("mono"), doc.get("ab"),
+        ev.get("mono"), doc.get("ab"), (doc.get("covariance") or {}).get(f"{name}.onnx"),
     )  # fmt: skip
     path = out / f"{name}.md"
     path.write_text(text)
@@ -582,6 +622,7 @@ def main(argv: list[str] | None = None) -> int:
         print("fovea passes per frame (validation):", fovea_choice)
         for path in (fp32_path, int8_path):
             set_fovea_iterations(path, fovea_choice["chosen"], fovea_choice["fill"])
+    covariance = fit_covariance(args, (fp32_path, int8_path))  # validation poses only
     no_target = fit_no_target(args, (fp32_path, int8_path))
     # the weights the next training day starts from (flightpose train --init models/cube.pt): the
     # checkpoint without its optimiser state (which would triple the file)
@@ -612,7 +653,7 @@ def main(argv: list[str] | None = None) -> int:
         set_eval_summary(path, summary)
     training, _ = training_facts(args, fp32_path, fovea_choice)
     doc = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
-    doc |= {"ab": ab, "training": training, "curve": curve}
+    doc |= {"ab": ab, "training": training, "curve": curve, "covariance": covariance}
     (out / f"{args.name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
     if rows:

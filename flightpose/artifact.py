@@ -16,6 +16,7 @@ a JSON document. The runtime trusts nothing else and refuses a file that lacks a
 from __future__ import annotations
 
 import json
+import math
 from typing import Any, Literal
 
 import numpy as np
@@ -79,6 +80,50 @@ class FoveaSpec(BaseModel):
 
 InputMode = Literal["colour", "mono"]
 
+COVARIANCE_VERSION = 1
+
+
+class CovarianceCalibration(BaseModel):
+    """How much larger the pose errors are than fusion's covariance says: ``Σ_cal = D Σ D`` with
+    ``D = diag(√a, √a, √a, √b, √b, √b)``, a = ``scale_rotation``, b = ``scale_translation``, over
+    fusion's (δθ rad, left perturbation in the camera frame; δt mm). The rotation block scales by a,
+    the translation block by b, their cross terms by √(ab): Σ stays positive definite, and a scale per
+    block commutes with turning both blocks by one camera rotation (the fovea's virtual camera), so it
+    applies as well before as after the pose returns to the sensor frame. ``model`` says which fit
+    gave it: ``one_scale`` (a = b) or ``per_block``. Fitted by ``export.calibrate`` on validation
+    poses (``fitted_on``: the data; ``n``: the poses; ``nees``: the fit's before/after, documentation)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    version: int = COVARIANCE_VERSION
+    model: Literal["one_scale", "per_block"] = "one_scale"
+    scale_rotation: float
+    scale_translation: float
+    fitted_on: dict[str, Any] = Field(default_factory=dict)
+    n: int = 0
+    nees: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.version != COVARIANCE_VERSION:
+            raise ValueError(f"version: expected {COVARIANCE_VERSION}, found {self.version}")
+        for name in ("scale_rotation", "scale_translation"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"{name}: expected a finite number > 0, found {v}")
+        if self.model == "one_scale" and self.scale_rotation != self.scale_translation:
+            raise ValueError(
+                f"scale_rotation, scale_translation: expected equal scales for model 'one_scale', found "
+                f"{self.scale_rotation}, {self.scale_translation}"
+            )
+        if self.n < 0:
+            raise ValueError(f"n: expected the number of poses fitted on (>= 0), found {self.n}")
+        return self
+
+    def apply(self, covariance: np.ndarray) -> np.ndarray:
+        """The calibrated 6×6 covariance ``D Σ D`` (NaN stays NaN)."""
+        d = np.sqrt(np.array([self.scale_rotation] * 3 + [self.scale_translation] * 3))
+        return np.asarray(covariance, dtype=np.float64) * np.outer(d, d)
+
 
 class ArtifactMetadata(BaseModel):
     """Every fact the runtime needs about a model, as the exporter writes it."""
@@ -110,6 +155,9 @@ class ArtifactMetadata(BaseModel):
     #: The calibrated no-target decision (flightpose.detection.NoTargetRule: thresholds an ``ok`` pose must
     #: meet, fitted by export.calibrate on the model's own outputs). Absent: no rule, poses as fusion gives them.
     no_target: NoTargetRule | None = None
+    #: The calibrated pose covariance (``CovarianceCalibration``: fusion's 6×6 scaled per block, fitted by
+    #: export.calibrate on validation poses). Absent: the covariance as fusion gives it.
+    covariance: CovarianceCalibration | None = None
 
     @field_validator("format_version")
     @classmethod
@@ -194,6 +242,9 @@ class ArtifactMetadata(BaseModel):
         except ValidationError as exc:
             err = exc.errors()[0]
             key = str(err["loc"][0]) if err["loc"] else "?"
+            inner = ".".join(str(x) for x in err["loc"][1:])  # the field inside a document value
             raise MetadataError(
-                key, f"is malformed: {err['msg']} (found {str(err.get('input'))[:80]})", source
+                key,
+                f"is malformed: {inner + ': ' if inner else ''}{err['msg']} (found {str(err.get('input'))[:80]})",
+                source,
             ) from None

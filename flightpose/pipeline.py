@@ -18,6 +18,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from flightpose.artifact import CovarianceCalibration
 from flightpose.camera import VirtualCamera, internal_warp, validate_intrinsics, virtual_camera, warp_image
 from flightpose.detection import NoTargetRule, apply_rule
 from flightpose.fusion import FusionConfig, PoseEstimate, fuse, to_sensor
@@ -115,6 +116,7 @@ class Estimator:
         passes: Passes | None = None,
         fovea_config: FoveaConfig | None = None,
         no_target_rule: NoTargetRule | None | str = "artifact",
+        covariance_calibration: CovarianceCalibration | None | str = "artifact",
     ):
         self.model = model
         m = model.metadata
@@ -143,6 +145,10 @@ class Estimator:
         # the calibrated no-target decision the shipping step fitted (flightpose.detection); None: off
         self.no_target_rule = (
             NoTargetRule.from_metadata(m) if no_target_rule == "artifact" else no_target_rule
+        )
+        # the calibrated covariance the shipping step fitted (flightpose.artifact); None: fusion's own
+        self.covariance_calibration = (
+            getattr(m, "covariance", None) if covariance_calibration == "artifact" else covariance_calibration
         )
         self._warp_cache: tuple[bytes, np.ndarray] | None = None
 
@@ -186,6 +192,13 @@ class Estimator:
             reprojection_rms_px=est.reprojection_rms_px * float(K_sensor[0, 0]) / float(cam.K_v[0, 0]),
         )
 
+    def calibrated(self, est: PoseEstimate) -> PoseEstimate:
+        """A sensor-frame pose with the artifact's covariance calibration applied (once, where each pass
+        produces its pose, so before the no-target rule); unchanged without one or without a pose."""
+        if self.covariance_calibration is None or not est.ok:
+            return est
+        return replace(est, covariance=self.covariance_calibration.apply(est.covariance))
+
     def estimate(
         self,
         image: np.ndarray,
@@ -227,6 +240,7 @@ class Estimator:
         outputs = self.model.run(internal)
         t2 = time.perf_counter()
         wide = to_sensor(self._fuse(outputs, self.K_int, levels), M, self.K_int, K_sensor, self.keypoints)
+        wide = self.calibrated(wide)
         t3 = time.perf_counter()
         times.warp, times.session, times.fusion = t1 - t0, t2 - t1, t3 - t2
         if passes == "wide":
@@ -278,7 +292,7 @@ class Estimator:
         t1 = time.perf_counter()
         outputs = self.model.run(view)
         t2 = time.perf_counter()
-        est = self.fovea_to_sensor(self._fuse(outputs, cam.K_v, levels), cam, K_sensor)
+        est = self.calibrated(self.fovea_to_sensor(self._fuse(outputs, cam.K_v, levels), cam, K_sensor))
         t3 = time.perf_counter()
         return est, (t1 - t0, t2 - t1, t3 - t2)
 
