@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import json
 import os
 import sys
@@ -339,6 +340,11 @@ def setup_run(cfg: TrainConfig) -> Run:
     rank = int(os.environ.get("RANK", "0"))
     use_cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
     if world > 1:
+        # DDP's constructor imports torch._dynamo, which imports torch.distributed.nn.functional, whose
+        # collectives take `group=group.WORLD` as a default argument, evaluated at import: imported
+        # after init_process_group, those defaults hold the default group for good, and
+        # destroy_process_group cannot free it (see the end of main). Imported before, they hold None.
+        importlib.import_module("torch._dynamo")
         torch.distributed.init_process_group("nccl" if use_cuda else "gloo")
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}" if use_cuda else "cpu")
     if use_cuda:
@@ -532,6 +538,11 @@ def main(argv: list[str] | None = None) -> int:
             break
     log.close()
     if run.world > 1:
+        # The process group must be freed here, its worker threads joined, before the interpreter
+        # finalises: a gloo worker still releasing the last collective's tensors (the time limit's
+        # broadcast) would need the GIL then and be ended inside a destructor, "terminate called
+        # without an active exception" (SIGABRT). DDP's reducer holds the group: it goes first.
+        del net
         torch.distributed.destroy_process_group()
     return 0
 

@@ -202,7 +202,10 @@ def test_diagnose_reports_spread_and_collapsed_reference(run, capsys):
 def test_torchrun_two_processes_train_one_model(tree, tmp_path):
     """`torchrun --nproc-per-node 2` (gloo on CPU): the global batch is split over the ranks, rank 0
     alone writes the log and the checkpoint, the run resumes under DDP, and a time limit stops every
-    rank at the same iteration with a resumable checkpoint."""
+    rank at the same iteration with a resumable checkpoint. Each rank runs ``train.main`` as
+    ``python -m export.train`` does, then names the gloo threads still running: none may be, or they
+    outlive the interpreter, and a worker still releasing the last collective's tensors then aborts the
+    exit now and then ("terminate called without an active exception", SIGABRT)."""
     import os
     import subprocess
     import sys
@@ -211,6 +214,21 @@ def test_torchrun_two_processes_train_one_model(tree, tmp_path):
         "threads=1",
         "batch_size=4",
     ]
+    rank_main = tmp_path / "rank_main.py"
+    rank_main.write_text(
+        "import os, sys\n"
+        "from export import train\n"
+        "rc = train.main(sys.argv[1:])\n"
+        "names = []\n"
+        "for t in os.listdir('/proc/self/task'):\n"
+        "    try:\n"
+        "        names.append(open(f'/proc/self/task/{t}/comm').read().strip())\n"
+        "    except OSError:  # a thread that ended meanwhile\n"
+        "        pass\n"
+        "gloo = sorted(n for n in names if 'gloo' in n)\n"
+        "print(f'rank {os.environ[\"RANK\"]}: gloo threads after main: {gloo}', file=sys.stderr)\n"
+        "sys.exit(rc)\n"
+    )
 
     def launch(n, *extra):
         cmd = [
@@ -220,8 +238,7 @@ def test_torchrun_two_processes_train_one_model(tree, tmp_path):
             "--standalone",
             "--nproc-per-node",
             "2",
-            "-m",
-            "export.train",
+            str(rank_main),
             "--out",
             str(tmp_path / "ddp"),
             *extra,
@@ -230,6 +247,8 @@ def test_torchrun_two_processes_train_one_model(tree, tmp_path):
         env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
         assert done.returncode == 0, done.stderr[-3000:]
+        for rank in (0, 1):  # the process group was freed, its threads joined, before the exit
+            assert f"rank {rank}: gloo threads after main: []" in done.stderr, done.stderr[-3000:]
 
     launch(4)
     launch(6, "--resume")
