@@ -107,11 +107,12 @@ def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int
     best fill at that many passes."""
     from flightpose.pipeline import FoveaConfig
 
+    model = load_model(model_path, threads=threads)  # one session for the whole grid
     scores = {}
     for n in FOVEA_PASSES:
         for fill in FOVEA_FILLS:
             res = evaluate(
-                model_path,
+                model,
                 root,
                 "validation",
                 threads=threads,

@@ -148,7 +148,7 @@ class Estimator:
         )
         # the calibrated covariance the shipping step fitted (flightpose.artifact); None: fusion's own
         self.covariance_calibration = (
-            getattr(m, "covariance", None) if covariance_calibration == "artifact" else covariance_calibration
+            m.covariance if covariance_calibration == "artifact" else covariance_calibration
         )
         self._warp_cache: tuple[bytes, np.ndarray] | None = None
 
@@ -223,6 +223,7 @@ class Estimator:
 
     def _estimate(self, image, K_sensor, levels, passes, budget_s, prior_t_mm):
         passes = passes or self.passes
+        image = _bgr(image)  # once: a mono frame is then not converted again by every pass
         K_sensor = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
         times = StageTimes()
         if prior_t_mm is not None and passes != "wide":
