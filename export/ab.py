@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from export.curve import read_log
+from export.curve import detected_percent, read_log
 from flightpose.metrics import DEPTH_BIN_NAMES as BINS
 
 
@@ -70,7 +70,7 @@ def score(tables: dict) -> dict:
             "collapsed_px": {b: table.get("collapsed_error_px", {}).get(b) for b in (*BINS, "all")},
             "add_0.1d": table.get("add_0.1d", {}).get("all"),
             "add_0.5d": table.get("add_0.5d", {}).get("all"),
-            "detected": table.get("detected"),
+            "detected": detected_percent(table),
         }
     return row
 

@@ -38,6 +38,13 @@ def read_log(paths: list[str | Path]) -> tuple[list[tuple[int, dict]], list[tupl
     return sorted(evals.items()), sorted(lrs.items())
 
 
+def detected_percent(table: dict) -> float | None:
+    """A validation table's detection rate over all frames: today's tables carry it per depth bin
+    (``{"near": …, "all": …}``, as `flightpose eval`), logs written before 2026-12-14 as one number."""
+    detected = table.get("detected")
+    return detected.get("all") if isinstance(detected, dict) else detected
+
+
 def curve_rows(evals: list[tuple[int, dict]], obj: str | None = None) -> list[dict]:
     """One row per validation point of one object (the first in the log unless named)."""
     rows = []
@@ -52,7 +59,7 @@ def curve_rows(evals: list[tuple[int, dict]], obj: str | None = None) -> list[di
             row[f"collapsed_{b}"] = table.get("collapsed_error_px", {}).get(b)
         row["add_0.1d"] = table.get("add_0.1d", {}).get("all")
         row["add_0.5d"] = table.get("add_0.5d", {}).get("all")
-        row["detected"] = table.get("detected")
+        row["detected"] = detected_percent(table)
         rows.append(row)
     return rows
 

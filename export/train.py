@@ -24,6 +24,7 @@ import torch
 
 from export import checkpoint
 from export.augment import AugmentConfig
+from export.curve import detected_percent
 from export.data import CachedSplit, FoveaViews, TrainBatches, build_cache, load_objects
 from export.losses import pixel_loss, ray_projection_loss, sigmoid_focal_loss
 from export.network import WDRNet, normalize_bgr_uint8
@@ -225,21 +226,22 @@ def evaluate(
     max_images: int = 200,
     batch_size: int = 8,
 ) -> dict:
-    """ADD-0.1d etc. on a cached split through the runtime's fusion (flightpose.fusion.fuse)."""
+    """Validation on a cached split through the runtime's own path: the fusion (flightpose.fusion.fuse)
+    makes each pose, flightpose.evaluate scores it (``frame_errors`` per frame, ``summarize`` per
+    object and view: the same tables `flightpose eval` prints), plus the collapse diagnostic."""
     from flightpose.camera import project
+    from flightpose.evaluate import frame_errors, summarize
     from flightpose.fusion import LevelPrediction, fuse
-    from flightpose.metrics import depth_bins_equal_thirds, wdr_accuracy
+    from flightpose.metrics import depth_bins_equal_thirds, sample_vertices
 
     was_training = net.training
     net.eval()
     n = min(len(split), max_images) if max_images else len(split)
     # an even spread over the split's entries (a cache with fovea views interleaves them per image)
     order = np.unique(np.linspace(0, len(split) - 1, n).round().astype(np.int64))
-    per_class: dict[tuple[int, int], tuple[list, list, list, list]] = {}
-    corner_rows: dict[
-        tuple[int, int], list
-    ] = {}  # per class: (depth, best cell's corner error, collapsed error)
+    frames: dict[tuple[int, int], list[dict]] = {}  # per (class, view): evaluate's per-frame records
     class_of = {o.obj_id: c for c, o in enumerate(objects)}
+    points = [sample_vertices(o.vertices, 1000, 0) for o in objects]  # as flightpose eval samples
     for start in range(0, len(order), batch_size):
         rows = order[start : start + batch_size]
         images = torch.from_numpy(np.array(split.images[rows])).to(device)
@@ -248,36 +250,35 @@ def evaluate(
         for i, e in enumerate(rows):
             K_e, view = split.K[e], int(split.view[e])
             for g in range(split.obj_id.shape[1]):
-                obj = int(split.obj_id[e, g])
-                if obj not in class_of:
+                c = class_of.get(int(split.obj_id[e, g]))
+                if c is None:
                     continue
-                c = class_of[obj]
+                R_true, t_true = split.R[e, g], split.t[e, g]
                 levels = [LevelPrediction(p[i, :, c], k[i, :, c]) for p, k in probs]
-                true = project(objects[c].keypoints, split.R[e, g], split.t[e, g], K_e)
-                _, err, collapsed = best_cell_corner_errors(
+                _, corner_err, collapsed = best_cell_corner_errors(
                     np.concatenate([lv.scores for lv in levels]),
                     np.concatenate([lv.corners for lv in levels]),
-                    true,
+                    project(objects[c].keypoints, R_true, t_true, K_e),
                 )
-                corner_rows.setdefault((c, view), []).append((split.t[e, g, 2], err, collapsed))
                 est = fuse(levels, objects[c].keypoints, K_e, net.reference_sizes)
-                lists = per_class.setdefault((c, view), ([], [], [], []))
-                lists[0].append(est.R if est.ok else None)
-                lists[1].append(est.t if est.ok else None)
-                lists[2].append(split.R[e, g])
-                lists[3].append(split.t[e, g])
+                record = frame_errors(
+                    est.R if est.ok else None, est.t if est.ok else None, R_true, t_true, K_e, points[c]
+                )
+                record.update(
+                    status=est.status, depth_mm=float(t_true[2]), corner_px=corner_err, collapsed_px=collapsed
+                )
+                frames.setdefault((c, view), []).append(record)
     net.train(was_training)
     result = {}
-    for (c, view), (Re, te, Rg, tg) in sorted(per_class.items()):
-        table = wdr_accuracy(Re, te, Rg, tg, objects[c].vertices, objects[c].diameter)
-        table["detected"] = 100.0 * sum(r is not None for r in Re) / max(1, len(Re))
-        rows = np.asarray(corner_rows[(c, view)], np.float64)
-        labels, _ = depth_bins_equal_thirds(rows[:, 0])
-        for key, col in (("corner_error_px", 1), ("collapsed_error_px", 2)):
+    for (c, view), recs in sorted(frames.items()):
+        table = summarize(recs, objects[c].diameter)
+        labels, _ = depth_bins_equal_thirds(np.array([r["depth_mm"] for r in recs]))
+        for key, col in (("corner_error_px", "corner_px"), ("collapsed_error_px", "collapsed_px")):
+            values = np.array([r[col] for r in recs], np.float64)
             table[key] = {
-                name: (float(rows[labels == b, col].mean()) if (labels == b).any() else None)
+                name: (float(values[labels == b].mean()) if (labels == b).any() else None)
                 for b, name in enumerate(DEPTH_BIN_NAMES)
-            } | {"all": float(rows[:, col].mean())}
+            } | {"all": float(values.mean())}
         # wide entries under the object's name (as before fovea views existed), fovea views beside them
         result[f"obj_{objects[c].obj_id:06d}" + ("" if view == 0 else "/fovea")] = table
     return result
@@ -290,7 +291,7 @@ def format_eval(result: dict) -> str:
         cells = " ".join(
             f"{k} {'-' if row.get(k) is None else f'{row[k]:.1f}'}" for k in (*DEPTH_BIN_NAMES, "all")
         )
-        line = f"{name} ADD-0.1d {cells}  (detected {table['detected']:.1f} %)"
+        line = f"{name} ADD-0.1d {cells}  (detected {detected_percent(table):.1f} %)"
         if "corner_error_px" in table:  # best cell's corners vs the collapsed (all-at-centre) prediction
             pairs = " ".join(
                 f"{k} {table['corner_error_px'][k]:.1f}/{table['collapsed_error_px'][k]:.1f}"

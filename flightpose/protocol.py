@@ -43,6 +43,8 @@ from flightpose.geometry import matrix_to_quaternion, quaternion_to_matrix
 #: pose messages (``mode``, ``gated_out``, ``mahalanobis``, ``filtered_*``; null unless ``serve --track``).
 #: Also 2: the fovea pass (``pose_from``, ``fovea_skipped``, ``timings_ms.fovea_*``, ``passes_disagree``).
 PROTOCOL_VERSION = 2
+#: served frames the health message's latency percentiles are taken over (the service keeps this many)
+LATENCY_WINDOW = 1024
 
 FRAME_TOPIC = b"frame"
 POSE_TOPIC = b"pose"
@@ -399,7 +401,7 @@ class EventMessage(_Message):
 class LatencyStats(_Message):
     """Percentiles of end-to-end latency (receipt → publication) over the last frames."""
 
-    count: int = _f("frames in the window (last 1024 served frames)", default=0)
+    count: int = _f(f"frames in the window (last {LATENCY_WINDOW} served frames)", default=0)
     p50: float | None = _f("median", "ms", default=None)
     p90: float | None = _f("90th percentile", "ms", default=None)
     p99: float | None = _f("99th percentile", "ms", default=None)

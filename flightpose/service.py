@@ -39,7 +39,6 @@ from flightpose import telemetry as T
 from flightpose.track import Tracker, TrackError, measurement_from_mm
 
 NS_PER_MS = 1_000_000
-LATENCY_WINDOW = 1024
 
 
 # ---- structured logs ----------------------------------------------------------------------------
@@ -347,7 +346,7 @@ class Service:
         self.stage_budget = config.stage_budgets()
         self.stage_max = dict.fromkeys(T.STAGE_NAMES, 0.0)
         self.stage_misses = dict.fromkeys(T.STAGE_NAMES, 0)
-        self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.latencies: deque[float] = deque(maxlen=P.LATENCY_WINDOW)
         self.stop_event = threading.Event()
         self.slot = LatestFrame()
         self.started_ns = time.monotonic_ns()

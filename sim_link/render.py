@@ -20,6 +20,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from flightpose.camera import project_camera_points
+
 from .target import PANEL_TEXEL_MM, TargetModel
 
 #: Triangles with a vertex closer than this (mm) are not drawn (the target never comes that close).
@@ -80,10 +82,8 @@ def rasterize(
     else:
         n = face_normals_cam
     ok &= np.einsum("ij,ij->i", n, tri.mean(axis=1)) < 0  # front-facing (towards the camera)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    zs = np.where(z > NEAR_MM, z, 1.0)
-    u = fx * V[:, 0] / zs + cx
-    v = fy * V[:, 1] / zs + cy
+    zs = np.where(z > NEAR_MM, z, 1.0)  # behind the near plane: any finite value (those faces are culled)
+    u, v = project_camera_points(np.column_stack([V[:, 0], V[:, 1], zs]), K).T
     keep = np.flatnonzero(ok)
     if len(keep) == 0:
         return _empty_raster()

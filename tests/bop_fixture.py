@@ -11,12 +11,13 @@ masks as its silhouette, so a detector has something to see. Pure numpy + OpenCV
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from flightpose.camera import intrinsics_from_fov
 
 BOX_SIZE_MM = (100.0, 100.0, 100.0)
 
@@ -187,8 +188,7 @@ def write_bop_tree(
     (root / "swisscube_bbox.json").write_text(json.dumps([corners.tolist()]))
 
     w, h = size_wh
-    f = 0.5 * math.hypot(w, h) / math.tan(math.radians(diagonal_fov_deg) / 2.0)
-    K = np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
+    K = intrinsics_from_fov(w, h, diagonal_fov_deg)
     n_total = n_scenes * frames_per_scene
     depths = np.linspace(depth_range_d[0], depth_range_d[1], n_total) * diameter
     tree = BopTree(root, vertices, faces, diameter)
