@@ -199,17 +199,12 @@ def _sequences(records: Sequence, rate_hz: float) -> list[list[int]]:
 
 def _filter_sequence(records: Sequence, estimates: Sequence, config, rate_hz: float) -> list[tuple]:
     """One sequence through a fresh pose filter: (measurement or None, tracker result) per frame."""
-    from flightpose.track import Tracker, TrackError, measurement_from_mm
+    from flightpose.track import Tracker, measurement_from_estimate
 
     tracker = Tracker(config)
     steps = []
     for rec, est in zip(records, estimates, strict=True):
-        m = None
-        if est.ok:
-            try:
-                m = measurement_from_mm(est.R, est.t, est.covariance)
-            except TrackError:  # a pose without a usable covariance cannot be weighed
-                m = None
+        m = measurement_from_estimate(est)
         steps.append((m, tracker.update(_stamp(rec, rate_hz), m)))
     return steps
 
@@ -362,7 +357,9 @@ def evaluate(
     config = estimator.config  # the artifact's fusion defaults unless overridden
 
     started = time.perf_counter()
-    runs, n_images = _run_pipeline(estimator, records, len(levels) if per_level else 0, mono, progress)
+    # with track, a confirmed track places the fovea pass as it does in `serve --track` (closed loop)
+    loop = (track_rate_hz, track_config) if track and estimator.trained_for_fovea else None
+    runs, n_images = _run_pipeline(estimator, records, len(levels) if per_level else 0, mono, progress, loop)
     images = [_image_name(rec, dataset.root) for rec in records]
     frames = [
         _frame(rec, image, estimate, times, pts)
@@ -415,19 +412,34 @@ def _split_records(dataset: BopDataset, split: str, obj_id: int, limit: int | No
 
 
 def _run_pipeline(
-    estimator, records: Sequence, n_levels: int, mono: bool, progress: bool
+    estimator, records: Sequence, n_levels: int, mono: bool, progress: bool, loop: tuple | None = None
 ) -> tuple[list[tuple], int]:
     """(estimate, single-level estimates, stage times) per record, and the number of images run: one
     pipeline run per image, whatever its number of instances. With `n_levels`, each level also alone
-    (all α cells of the quota go to it, one reference size: the paper's single-level rows)."""
+    (all α cells of the quota go to it, one reference size: the paper's single-level rows).
+
+    `loop` = (rate_hz, TrackConfig or None): the closed loop of ``serve --track``. Each sequence runs
+    in time order beside its own pose filter, and a frame that finds the track confirmed has the
+    fovea placed by the track's prediction (no wide pass; ``placed_by`` "track"). The filter sees
+    the same stamps, sequences and poses as `score_tracked`, which then reproduces it exactly."""
+    from flightpose.track import TrackConfig, Tracker, measurement_from_estimate
+
     cache: dict[Path, tuple] = {}
-    for rec in _progress(records, len(records), progress):
+    order = [i for seq in _sequences(records, loop[0]) for i in seq] if loop else range(len(records))
+    tracker, sequence = None, None
+    for i in _progress(order, len(records), progress):
+        rec = records[i]
+        if loop and (rec.scene_id, rec.gt_index) != sequence:
+            tracker, sequence = Tracker(loop[1] or TrackConfig()), (rec.scene_id, rec.gt_index)
         if rec.image_path in cache:
             continue
         image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
         if image is None:
             raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
-        estimate, times = estimator.estimate(image, rec.K)
+        prior = tracker.fovea_prior_mm(_stamp(rec, loop[0])) if tracker else None
+        estimate, times = estimator.estimate(image, rec.K, prior_t_mm=prior)
+        if tracker:
+            tracker.update(_stamp(rec, loop[0]), measurement_from_estimate(estimate))
         singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(n_levels)]
         cache[rec.image_path] = (estimate, singles, times)
     return [cache[rec.image_path] for rec in records], len(cache)
@@ -449,6 +461,7 @@ def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
         "status": estimate.status,
         "score": float(estimate.score),
         "pose_from": times.pose_from,
+        "placed_by": times.placed_by,
         "t_mm": [float(v) for v in estimate.t] if ok else None,
         "t_true_mm": [float(v) for v in rec.t_mm],
         **_record_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
@@ -559,6 +572,11 @@ def format_temporal(result: dict[str, Any]) -> str:
         f"gated out {t['gated_out']}, tracks started {t['reacquisitions']}, in tracking mode "
         f"{t['tracking_pct']:.1f} % of {t['n_frames']} frames over {t['n_sequences']} sequences"
     )
+    by_track = sum(f.get("placed_by") == "track" for f in result.get("frames", []))
+    if by_track:  # the closed loop: those frames ran the fovea pass alone, placed by the track
+        lines.append(
+            f"fovea placed by the track (no wide pass) in {by_track} of {len(result['frames'])} frames"
+        )
     return "\n".join(lines)
 
 

@@ -36,7 +36,7 @@ from zmq.utils.monitor import parse_monitor_message
 
 from flightpose import protocol as P
 from flightpose import telemetry as T
-from flightpose.track import Tracker, TrackError, measurement_from_mm
+from flightpose.track import Tracker, TrackError, measurement_from_estimate
 
 NS_PER_MS = 1_000_000
 
@@ -624,25 +624,19 @@ class Service:
     def _track_prior(self, header: P.FrameHeader, t_recv_ns: int):
         """A confident track's predicted position (mm) for the fovea pass, so the frame can skip the
         wide pass; None without --track, outside tracking mode, or for a model without a fovea pass."""
-        if self.tracker is None or self.tracker.mode != "tracking" or not self.estimator.trained_for_fovea:
+        if self.tracker is None or not self.estimator.trained_for_fovea:
             return None
         try:
-            pred = self.tracker.predict(self._track_seconds(header, t_recv_ns))
+            return self.tracker.fovea_prior_mm(self._track_seconds(header, t_recv_ns))
         except Exception:  # a clock that went back: the update below resets the track
             return None
-        return None if pred is None else np.asarray(pred.t, np.float64) * 1e3
 
     def _track_fields(self, header: P.FrameHeader, estimate, t_recv_ns: int) -> dict[str, Any]:
         """The pose filter's fields of a pose message (none without ``--track``)."""
         if self.tracker is None:
             return {}
         seconds = self._track_seconds(header, t_recv_ns)
-        m = None
-        if estimate.status == "ok":
-            try:
-                m = measurement_from_mm(estimate.R, estimate.t, estimate.covariance)
-            except TrackError:  # a pose without a usable covariance cannot be weighed: coast
-                m = None
+        m = measurement_from_estimate(estimate)  # None: no pose, or none the filter can weigh (coast)
         try:
             try:
                 r = self.tracker.update(seconds, m)

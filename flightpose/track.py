@@ -136,6 +136,17 @@ def measurement_from_mm(R: np.ndarray, t_mm: np.ndarray, covariance_mm: np.ndarr
     return Measurement(R, np.asarray(t_mm, dtype=np.float64) * 1e-3, cov)
 
 
+def measurement_from_estimate(estimate) -> Measurement | None:
+    """A fused pose (``PoseEstimate``) as a filter measurement; None when it has no pose, or no
+    covariance the filter can weigh it by (the frame then coasts on the prediction)."""
+    if not estimate.ok:
+        return None
+    try:
+        return measurement_from_mm(estimate.R, estimate.t, estimate.covariance)
+    except TrackError:
+        return None
+
+
 @dataclass(frozen=True)
 class Prediction:
     """The track's pose at a stamp, without a measurement: the window the foveated pass can use."""
@@ -432,6 +443,15 @@ class Tracker:
         stamp = _check_stamp(stamp)
         R, t, P = self._propagate(max(stamp - self._stamp, 0.0))
         return Prediction(stamp, self._mode, R, t, P[:6, :6].copy(), self._w.copy(), self._v.copy())
+
+    def fovea_prior_mm(self, stamp: float) -> np.ndarray | None:
+        """Where a confirmed track (tracking mode) predicts the target at ``stamp``: its position in
+        mm, sensor frame, to place the fovea pass without a wide pass (``Estimator.estimate(...,
+        prior_t_mm=...)``); None while there is no confirmed track."""
+        if self._mode != "tracking":
+            return None
+        pred = self.predict(stamp)
+        return None if pred is None else np.asarray(pred.t, np.float64) * 1e3
 
     def _start(self, stamp: float, m: Measurement) -> None:
         self._stamp = stamp
