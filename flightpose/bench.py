@@ -14,8 +14,14 @@ Frames: synthetic SwissCube-camera images (1024², the known camera ``swisscube`
 keypoint box drawn at ranges from 1.5 to 9 diameters and encoded as JPEG, made here with OpenCV, so
 bench needs nothing but the artifact. Never imports torch, export/ or sim_link/.
 
+``--track --data DIR``: the frames are a split's first ``--images`` frames in time order (a camera's
+stream at 5 Hz), and the loop is ``serve --track``'s: once the pose filter has confirmed a track, its
+prediction places the fovea pass and the frame skips the wide pass (stage statistics are over the
+frames that ran each stage; ``pose from`` counts the track-placed frames).
+
     flightpose bench --model models/cube.onnx --threads 2 --json out.json
     flightpose bench --model models/cube.onnx --vs models/cube_int8.onnx --frames 300
+    flightpose bench --model models/cube.onnx --data data/cube1024 --track
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ import numpy as np
 from flightpose import telemetry as T
 from flightpose.camera import SWISSCUBE_SENSOR
 from flightpose.protocol import KNOWN_CAMERAS
-from flightpose.track import Tracker, TrackError, measurement_from_mm
+from flightpose.track import Tracker, measurement_from_estimate
 
 #: The end-to-end stage, by its wire name (``timings_ms.total``, the last of ``telemetry.STAGES``).
 TOTAL = T.STAGES[-1].name
@@ -80,6 +86,22 @@ def dataset_frames(root: str, split: str, n: int) -> list[tuple[bytes, np.ndarra
     return [(Path(records[i].image_path).read_bytes(), np.asarray(records[i].K)) for i in idx]
 
 
+def sequence_frames(root: str, split: str, n: int) -> list[tuple[bytes, np.ndarray]]:
+    """The first ``n`` frames of a BOP split in time order (scene by scene, image id within one): the
+    stream a camera sends, for ``--track``. A split with fewer frames gives what it has."""
+    from flightpose.bop import BopDataset, BopFormatError
+
+    records = sorted(BopDataset(root).split(split), key=lambda r: (r.scene_id, r.image_id, r.gt_index))
+    if not records:
+        raise BopFormatError(Path(root) / f"{split}.txt", "images", "at least one image", "none")
+    seen: dict[Path, np.ndarray] = {}  # one frame per image, whatever its number of instances
+    for rec in records:
+        seen.setdefault(rec.image_path, np.asarray(rec.K))
+        if len(seen) == n:
+            break
+    return [(Path(path).read_bytes(), K) for path, K in seen.items()]
+
+
 def synthetic_frames(
     keypoints_mm: np.ndarray, n: int = 8, seed: int = 0, quality: int = 90
 ) -> tuple[list[bytes], np.ndarray]:
@@ -121,7 +143,7 @@ def synthetic_frames(
 class Runner:
     """One model through the flight pipeline; ``step(jpeg)`` times one frame, stage by stage (ms)."""
 
-    def __init__(self, path: str, threads: int):
+    def __init__(self, path: str, threads: int, closed_loop: bool = False):
         from flightpose.model import load_model
         from flightpose.pipeline import Estimator
 
@@ -134,10 +156,16 @@ class Runner:
         self.first_ms: float | None = None
         self.statuses: dict[str, int] = {}
         self.pose_from: dict[str, int] = {}
-        # Bench frames are independent poses, so most updates take the gate's rejection path;
-        # benchmarks/track_bench.py times the filter on a real stream.
+        # Without closed_loop the frames are independent poses, so most updates take the gate's
+        # rejection path; with it (``--track``: a stream in time order) a confirmed track places the
+        # fovea pass without a wide pass, as ``serve --track`` does.
+        self.closed_loop = closed_loop and self.estimator.trained_for_fovea
         self.tracker = Tracker()
         self.track_stamp = 0.0
+
+    def new_stream(self) -> None:
+        """The frames start over (a cycle of ``--images``): the track of the last stream ends."""
+        self.tracker.reset()
 
     def step(self, jpeg: bytes, K: np.ndarray, record: bool = True) -> float:
         import cv2
@@ -145,34 +173,28 @@ class Runner:
         t0 = time.perf_counter()
         image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
         t1 = time.perf_counter()
-        estimate, st = self.estimator.estimate(image, K)
+        self.track_stamp += 0.2  # 5 Hz
+        prior = self.tracker.fovea_prior_mm(self.track_stamp) if self.closed_loop else None
+        estimate, st = self.estimator.estimate(image, K, prior_t_mm=prior)
         t2 = time.perf_counter()
-        self._track(estimate)
+        self.tracker.update(self.track_stamp, measurement_from_estimate(estimate))
         t3 = time.perf_counter()
         total = (t3 - t0) * 1e3
         if self.first_ms is None:
             self.first_ms = total
         if record:
             self.samples["decode"].append((t1 - t0) * 1e3)
-            for name, v in st.as_ms().items():  # the estimator's stages, wide and fovea
-                if name not in FOVEA_STAGES or st.pose_from == "fovea":
+            for name, v in st.as_ms().items():  # the estimator's stages, over the frames that ran them
+                ran = st.pose_from == "fovea" if name in FOVEA_STAGES else st.placed_by != "track"
+                if ran:
                     self.samples[name].append(v)
             self.samples["track"].append((t3 - t2) * 1e3)
             self.samples[TOTAL].append(total)
             self.statuses[estimate.status] = self.statuses.get(estimate.status, 0) + 1
             key = st.pose_from + (f" (fovea skipped: {st.fovea_skipped})" if st.fovea_skipped else "")
+            key += " (placed by the track)" if st.placed_by == "track" else ""
             self.pose_from[key] = self.pose_from.get(key, 0) + 1
         return total
-
-    def _track(self, estimate) -> None:
-        m = None
-        if estimate.ok:
-            try:
-                m = measurement_from_mm(estimate.R, estimate.t, estimate.covariance)
-            except TrackError:
-                m = None
-        self.track_stamp += 0.2
-        self.tracker.update(self.track_stamp, m)
 
     def summary(self, wall_s: float) -> dict[str, Any]:
         m = self.model
@@ -202,9 +224,10 @@ class Runner:
 def stats(values: list[float]) -> dict[str, float | None]:
     a = np.asarray(values, np.float64)
     if a.size == 0:
-        return dict.fromkeys(("p50", "p90", "p95", "p99", "max", "mean", "std"))
+        return dict.fromkeys(("p50", "p90", "p95", "p99", "max", "mean", "std")) | {"n": 0}
     p50, p90, p95, p99 = np.percentile(a, [50, 90, 95, 99])
     return {
+        "n": int(a.size),  # frames that ran the stage
         "p50": float(p50),
         "p90": float(p90),
         "p95": float(p95),
@@ -265,13 +288,22 @@ def bench(
     seed: int = 0,
     data: str | None = None,
     split: str = "testing",
+    track: bool = False,
 ) -> dict[str, Any]:
     """Run the benchmark and return the JSON document (see ``main``)."""
     from flightpose.service import limit_threads
 
+    if track and not data:
+        raise ValueError("track: expected --data (a BOP split's frames in time order), found none")
     thread_info = limit_threads(threads)
-    runners = [Runner(model, threads)] + ([Runner(vs, threads)] if vs else [])
-    if data:
+    runners = [Runner(model, threads, track)] + ([Runner(vs, threads, track)] if vs else [])
+    if track:
+        frames_list = sequence_frames(data, split, n_images)
+        source = (
+            f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt in time order, 5 Hz, "
+            "closed loop (a confirmed track places the fovea pass)"
+        )
+    elif data:
         frames_list = dataset_frames(data, split, n_images)
         source = f"{len(frames_list)} JPEG frames of {data}/{split}.txt, evenly spread"
     else:
@@ -293,6 +325,8 @@ def bench(
         if duration_s is not None and time.perf_counter() - start >= duration_s and i > 0:
             break
         for j, r in enumerate(runners):  # interleaved frame by frame: both see the same machine state
+            if i % len(frames_list) == 0:
+                r.new_stream()
             walls[j] += r.step(*frames_list[i % len(frames_list)]) / 1e3
         i += 1
     elapsed = time.perf_counter() - start
@@ -389,7 +423,13 @@ def main(argv: list[str] | None = None) -> int:
         "synthetic box frames; needed to exercise the fovea pass, which runs only on a detected target",
     )
     p.add_argument("--split", default="testing", help="split of --data [%(default)s]")
-    p.add_argument("--images", type=int, default=8, help="distinct frames cycled through [%(default)s]")
+    p.add_argument("--images", type=int, help="distinct frames cycled through [8; 100 with --track]")
+    p.add_argument(
+        "--track",
+        action="store_true",
+        help="the flight loop of serve --track: --data's frames as a stream in time order, and a confirmed "
+        "track places the fovea pass without a wide pass",
+    )
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     args = p.parse_args(argv)
     if args.threads < 1 or (args.frames is not None and args.frames < 1) or args.warmup < 0:
@@ -408,11 +448,12 @@ def main(argv: list[str] | None = None) -> int:
             args.duration,
             args.warmup,
             args.vs,
-            n_images=args.images,
+            n_images=args.images or (100 if args.track else 8),
             data=args.data,
             split=args.split,
+            track=args.track,
         )
-    except (ModelError, MetadataError, BopFormatError) as exc:
+    except (ModelError, MetadataError, BopFormatError, ValueError) as exc:
         print(f"flightpose bench: error: {exc}", file=sys.stderr)
         return 2
     print(format_bench(doc))

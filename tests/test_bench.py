@@ -152,3 +152,29 @@ def test_two_pass_model_on_dataset_frames_times_the_fovea_stages(tmp_path):
     for stage in STAGES:
         assert 0 <= lat[stage]["p50"] <= lat[stage]["max"], stage
     assert lat["total"]["mean"] >= sum(lat[s]["mean"] for s in STAGES[:-1]) * 0.999
+
+
+def test_track_runs_the_closed_loop_of_serve_track(tmp_path, capsys):
+    """--track: the split's frames as a stream in time order; once the filter confirms a track (3
+    poses), its prediction places the fovea pass and those frames skip the wide pass, so the wide
+    stages are timed over fewer frames than end to end; --track without --data is refused."""
+    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+
+    root = write_bop_tree(tmp_path / "bop", n_scenes=1, frames_per_scene=8).root
+    two_pass = write_constant_model(
+        tmp_path / "two_pass.onnx",
+        np.eye(3),
+        np.array([0.0, 0.0, 900.0]),
+        scale_intrinsics(np.asarray(SWISSCUBE_K_INT), 0.25),
+        size_wh=(128, 128),
+        fovea_fill=0.6,
+    )
+    doc = bench(str(two_pass), frames=8, warmup=1, data=str(root), n_images=8, track=True)
+    (r,) = doc["results"]
+    placed = r["pose_from"].get("fovea (placed by the track)", 0)
+    assert 3 <= placed <= 5, r["pose_from"]  # frames 4…8 of the stream: after 3 accepted poses
+    assert r["latency_ms"]["session"]["n"] == 8 - placed and r["latency_ms"]["total"]["n"] == 8
+    assert r["latency_ms"]["fovea_session"]["n"] == 8
+    assert "closed loop" in doc["frames_source"]
+    assert main(["--model", str(two_pass), "--track", "--frames", "2"]) == 2
+    assert "--data" in capsys.readouterr().err
