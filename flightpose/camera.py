@@ -248,9 +248,12 @@ class VirtualCamera:
     def covariance_to_sensor(self, cov: np.ndarray) -> np.ndarray:
         """A 6×6 covariance of (left rotation perturbation, t) in the virtual frame, in the sensor
         frame: both blocks turn by R_vᵀ (``exp(δθ)`` on the left commutes as ``R_vᵀ·δθ``)."""
+        cov = np.asarray(cov, dtype=np.float64)
+        if not np.all(np.isfinite(cov)):  # an unknown covariance stays unknown (0 · inf would be NaN)
+            return np.full((6, 6), np.inf)
         B = np.zeros((6, 6))
         B[:3, :3] = B[3:, 3:] = self.R_v.T
-        return B @ np.asarray(cov, dtype=np.float64) @ B.T
+        return B @ cov @ B.T
 
 
 def look_at_rotation(direction: np.ndarray) -> np.ndarray:

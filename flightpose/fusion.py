@@ -122,6 +122,11 @@ def select_cells(
     return kept, size, best_score
 
 
+#: 1 / the largest condition number of the PnP normal matrix JᵀJ with which a covariance is given.
+#: A well-posed pose of the 8 box corners is at 1e4–1e8 (mm against radians); 1e12 leaves 4 digits.
+MAX_CONDITION_INV = 1e-12
+
+
 def pose_covariance(
     keypoints: np.ndarray, image_points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray
 ) -> tuple[np.ndarray, float]:
@@ -153,10 +158,18 @@ def pose_covariance(
     J = np.concatenate([dpi @ -skew, dpi], axis=2).reshape(2 * n, 6)
     dof = max(2 * n - 6, 1)
     sigma2 = float(np.sum(residuals**2)) / dof
+    # Inverted through its eigenvalues, so Σ is positive definite by construction. Correspondences
+    # that do not fix all six degrees of freedom (the inliers of a near target that fill few corners:
+    # measured on held-out 1.1 d frames, 7–14 inliers, condition numbers past 1e17) leave JᵀJ
+    # singular to working precision; np.linalg.inv then returned variances of ±1e18, negative ones
+    # among them, which a pose filter took as a measurement. Such a pose has no covariance (inf).
     try:
-        cov = sigma2 * np.linalg.inv(J.T @ J)
+        w, V = np.linalg.eigh(J.T @ J)
     except np.linalg.LinAlgError:
-        cov = np.full((6, 6), np.inf)
+        return np.full((6, 6), np.inf), rms
+    if not (np.all(np.isfinite(w)) and w[0] > MAX_CONDITION_INV * w[-1] > 0):
+        return np.full((6, 6), np.inf), rms
+    cov = sigma2 * (V / w) @ V.T
     return 0.5 * (cov + cov.T), rms
 
 

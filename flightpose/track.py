@@ -124,9 +124,15 @@ class Measurement:
             raise TrackError(
                 "covariance", "a finite 6×6 matrix", cov.shape if cov.shape != (6, 6) else "non-finite"
             )
+        cov = 0.5 * (cov + cov.T)
+        eig = np.linalg.eigvalsh(cov)
+        if eig[0] < -1e-9 * abs(eig[-1]):  # a negative variance (beyond rounding) would corrupt the track
+            raise TrackError(
+                "covariance", "a positive semi-definite matrix", f"eigenvalues {eig[0]:.3g} … {eig[-1]:.3g}"
+            )
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)
-        object.__setattr__(self, "covariance", 0.5 * (cov + cov.T))
+        object.__setattr__(self, "covariance", cov)
 
 
 def measurement_from_mm(R: np.ndarray, t_mm: np.ndarray, covariance_mm: np.ndarray) -> Measurement:
