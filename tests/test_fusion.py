@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from flightpose.camera import SWISSCUBE_K_INT, project
-from flightpose.fusion import FusionConfig, LevelPrediction, fuse, select_cells, to_sensor
+from flightpose.fusion import FusionConfig, LevelPrediction, fuse, pose_covariance, select_cells, to_sensor
 from flightpose.geometry import bbox_corners, random_rotation, rotation_angle_deg
 from flightpose.quotas import level_quotas, object_size
 
@@ -197,3 +197,19 @@ def test_fusion_is_fast():
     for _ in range(50):
         fuse(levels, CORNERS, SWISSCUBE_K_INT, REFS)
     assert (time.perf_counter() - t0) / 50 < 0.02  # generous: shared CI machine
+
+
+def test_pose_covariance_is_positive_definite_or_unknown():
+    """Eight corners fix the pose: a positive definite Σ. Correspondences of two corners only (the
+    inliers of a near target that fill few corners) leave JᵀJ singular: Σ is unknown (inf), never
+    the ±1e18 variances, negative among them, that a plain inverse gives."""
+    rng = np.random.default_rng(3)
+    K = np.asarray(SWISSCUBE_K_INT, np.float64)
+    corners = bbox_corners(np.array([[-50.0, -50, -50], [50.0, 50, 50]]))
+    R, t = random_rotation(rng), np.array([10.0, -5.0, 600.0])
+    uv = project(corners, R, t, K) + rng.normal(0, 0.5, (8, 2))
+    cov, _ = pose_covariance(corners, uv, R, t, K)
+    assert np.all(np.isfinite(cov)) and np.linalg.eigvalsh(cov)[0] > 0
+    two = np.repeat(corners[:2], 4, axis=0)  # 8 correspondences of 2 distinct points: rank 4 of 6
+    cov, _ = pose_covariance(two, project(two, R, t, K) + rng.normal(0, 0.5, (8, 2)), R, t, K)
+    assert np.all(np.isinf(cov))

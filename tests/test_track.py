@@ -123,6 +123,10 @@ def test_errors_name_the_field():
         TrackConfig(confirm_updates=0)
     with pytest.raises(TrackError, match="covariance"):
         Measurement(np.eye(3), np.zeros(3), np.full((6, 6), np.nan))
+    indefinite = np.eye(6) * 1e-4
+    indefinite[5, 5] = -1e-4  # a negative variance: what an inverted near-singular JᵀJ gave
+    with pytest.raises(TrackError, match="positive semi-definite"):
+        Measurement(np.eye(3), [0, 0, 1.0], indefinite)
     tracker = Tracker()
     m = Measurement(np.eye(3), [0, 0, 1.0], np.eye(6) * 1e-4)
     tracker.update(1.0, m)
