@@ -23,7 +23,7 @@ import numpy as np
 import onnx
 
 from export.curve import curve_rows, format_rows, plot_learning_curve, read_log
-from flightpose.evaluate import evaluate, format_table, plot_accuracy_vs_depth
+from flightpose.evaluate import evaluate, format_table, format_temporal, plot_accuracy_vs_depth
 from flightpose.model import load_model
 
 #: The CI accuracy-floor set: seeded, never trained on (the training set uses another seed).
@@ -233,20 +233,46 @@ def _covariance_line(covariance: dict | None) -> list[str]:
 
 
 def _tracking_section(fp32: dict, covariance: dict | None = None) -> list[str]:
-    """The pose filter over each test sequence in time order (issue 12), on the calibrated covariance."""
-    tr = fp32.get("tracked")
+    """The pose filter over each test sequence in time order (issue 12), on the calibrated covariance:
+    ``serve``'s poses, and ``serve --track``'s loop (a confirmed track places the fovea pass): the
+    measurements it feeds the filter and the filtered poses. (Cards before 2026-12-14 filtered the
+    open-loop poses: ``tracked`` at the top level.)"""
+    loop = fp32.get("closed_loop") or {}
+    tr = loop.get("tracked") or fp32.get("tracked")
     if not tr:
         return []
+    raw = loop or fp32
+
+    def row(label, table, jitter_of, nees="–", gated="–"):
+        return (
+            f"| {label} | {cells(_row(table, 'add_0.1d'))} | {_num(_row(table, 'add_0.5d'), 'all', '.1f')} | "
+            f"{_num(jitter_of, 'jitter_deg', '.2f')} | {_num(jitter_of, 'jitter_mm', '.1f')} | {nees} | {gated} |"
+        )
+
+    band = ", ".join(f"{v:.2f}" for v in tr.get("nees_band") or [])
+    placed = loop.get("track_placed_frames")
     return [
         f"## Raw vs tracked poses (flightpose.track over each test sequence at {tr.get('rate_hz', 5):g} Hz)",
         "| poses | ADD-0.1d near | medium | far | all | ADD-0.5d all | jitter ° | jitter mm | NEES mean | gated out |",
         "|---|---|---|---|---|---|---|---|---|---|",
-        f"| raw | {cells(_row(fp32, 'add_0.1d'))} | {_num(_row(fp32, 'add_0.5d'), 'all', '.1f')} | "
-        f"{_num(fp32, 'jitter_deg', '.2f')} | {_num(fp32, 'jitter_mm', '.1f')} | – | – |",
-        f"| tracked | {cells(_row(tr, 'add_0.1d'))} | {_num(_row(tr, 'add_0.5d'), 'all', '.1f')} | "
-        f"{_num(tr, 'jitter_deg', '.2f')} | {_num(tr, 'jitter_mm', '.1f')} | {_num(tr, 'nees_mean', '.1f')} "
-        f"(95 % band {', '.join(f'{v:.2f}' for v in tr.get('nees_band') or [])}) | {tr.get('gated_out')} |",
+        *([row("serve (wide → fovea)", fp32, {})] if loop else []),
+        row("serve --track: measurements" if loop else "raw", raw, raw),
+        row(
+            "serve --track: tracked" if loop else "tracked",
+            tr,
+            tr,
+            f"{_num(tr, 'nees_mean', '.1f')} (95 % band {band})",
+            tr.get("gated_out"),
+        ),
         "",
+        *(
+            [
+                f"serve --track placed the fovea by the track (no wide pass) in {placed} of {tr.get('n_frames')} frames.",
+                "",
+            ]
+            if placed is not None
+            else []
+        ),
         *_covariance_line(covariance),
     ]
 
@@ -526,11 +552,15 @@ def evaluate_artifacts(args, fp32_path: Path, int8_path: Path) -> tuple[dict, di
             threads=args.threads,
             progress=True,
             limit=args.limit,
-            track=path == fp32_path and args.limit is None,  # --limit breaks the sequences apart
         )
         results[path.name] = res
         print(path.name, "\n" + format_table(res))
     common = dict(threads=args.threads, progress=True, limit=args.limit)
+    if args.limit is None:  # --limit breaks the sequences apart
+        # serve --track's loop (a confirmed track places the fovea pass): its measurements and poses
+        loop = evaluate(fp32_path, args.data, "testing", track=True, **common)
+        print("closed loop (serve --track)\n" + format_table(loop) + "\n" + format_temporal(loop))
+        results[fp32_path.name]["closed_loop"] = {k: v for k, v in loop.items() if not k.endswith("frames")}
     mono = evaluate(fp32_path, args.data, "testing", mono=True, **common)
     print("mono frames\n" + format_table(mono))
     fovea_meta = load_model(fp32_path, threads=1, warmup=0).metadata.fovea

@@ -376,6 +376,7 @@ def evaluate(
         estimates = [estimate for estimate, _, _ in runs]
         tracking = dict(depth_bins=depth_bins, rate_hz=track_rate_hz, config=track_config, images=images)
         result.update(_tracked_sections(records, estimates, pts, diameter, split, **tracking))
+        result["track_placed_frames"] = sum(times.placed_by == "track" for _, _, times in runs)
     result.update(
         split=split,
         dataset=str(Path(dataset_root)),
@@ -572,11 +573,9 @@ def format_temporal(result: dict[str, Any]) -> str:
         f"gated out {t['gated_out']}, tracks started {t['reacquisitions']}, in tracking mode "
         f"{t['tracking_pct']:.1f} % of {t['n_frames']} frames over {t['n_sequences']} sequences"
     )
-    by_track = sum(f.get("placed_by") == "track" for f in result.get("frames", []))
+    by_track = result.get("track_placed_frames")
     if by_track:  # the closed loop: those frames ran the fovea pass alone, placed by the track
-        lines.append(
-            f"fovea placed by the track (no wide pass) in {by_track} of {len(result['frames'])} frames"
-        )
+        lines.append(f"fovea placed by the track (no wide pass) in {by_track} of {result['n_frames']} frames")
     return "\n".join(lines)
 
 
