@@ -331,10 +331,12 @@ def evaluate(
     a pose), "per_level" ({level: {"add_0.1d": {...}}}, with per_level: the whole pipeline, both
     passes, with fusion restricted to that level), "n_frames", "frames" (per-frame errors), ...}.
     Accuracies are percentages; an empty bin is None. `passes`: "wide", "fovea" or "both" (default:
-    what the artifact serves). `track`: also run the pose filter over each sequence in time order
-    (`score_tracked`, at `track_rate_hz` where the dataset has no stamps, `track_config` a
-    flightpose.track.TrackConfig): the raw table gains the temporal scores, "tracked" holds the
-    filtered poses' table and "tracked_frames" their per-frame errors. `mono`: each frame is read as
+    what the artifact serves). `track`: the loop of ``serve --track``: each sequence in time order
+    beside a pose filter (at `track_rate_hz` where the dataset has no stamps, `track_config` a
+    flightpose.track.TrackConfig), a confirmed track placing the fovea pass of a two-pass artifact
+    (the frame skips the wide pass; "track_placed_frames" counts them); the raw table, now of the
+    poses the filter was fed, gains the temporal scores, "tracked" holds the filtered poses' table
+    (`score_tracked`) and "tracked_frames" their per-frame errors. `mono`: each frame is read as
     one grey channel (cv2.IMREAD_GRAYSCALE), as a monochrome camera delivers it, so the same frames
     score colour and mono.
     """
@@ -671,8 +673,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--track",
         action="store_true",
-        help="also filter each sequence in time order (flightpose.track): a 'tracked' table, jitter, "
-        "lag, NEES, gated-out poses (use without --limit: a subset is not a sequence)",
+        help="run serve --track's loop: each sequence in time order through the pose filter "
+        "(flightpose.track), a confirmed track placing the fovea pass (no wide pass); a 'tracked' table, "
+        "jitter, lag, NEES, gated-out poses (use without --limit: a subset is not a sequence)",
     )
     p.add_argument(
         "--track-rate-hz",
