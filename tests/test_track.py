@@ -414,6 +414,38 @@ def test_eval_track_writes_tracked_tables(tiny_bop, tmp_path):
     assert data["tracked"]["add_0.1d"].keys() == data["add_0.1d"].keys()
 
 
+def test_eval_track_runs_the_closed_loop_of_serve_track(tmp_path):
+    """A two-pass artifact: once the filter confirms a track (3 accepted poses), its prediction places
+    the fovea pass and the frame skips the wide pass, as serve --track does; the tracked table is the
+    same filter over the same poses (score_tracked reproduces the loop's filter)."""
+    try:
+        from tests.bop_fixture import write_bop_tree, write_constant_model
+    except ImportError:
+        from bop_fixture import write_bop_tree, write_constant_model
+    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+    from flightpose.evaluate import evaluate, format_temporal
+
+    tree = write_bop_tree(tmp_path / "bop", n_scenes=2, frames_per_scene=6)
+    two_pass = write_constant_model(
+        tmp_path / "two_pass.onnx",
+        np.eye(3),
+        np.array([0.0, 0.0, 900.0]),
+        scale_intrinsics(np.asarray(SWISSCUBE_K_INT), 0.25),
+        size_wh=(128, 128),
+        fovea_fill=0.6,
+    )
+    result = evaluate(two_pass, tree.root, "testing", track=True, threads=1)
+    placed = [f["placed_by"] for f in result["frames"]]
+    assert result["track_placed_frames"] == placed.count("track")
+    # per sequence of 6: frames 1–3 acquire (wide pass), then the confirmed track places the fovea
+    assert 2 <= placed.count("track") <= 6 and placed.count("wide") >= 6, placed
+    assert "placed by the track" in format_temporal(result)
+    open_loop = evaluate(two_pass, tree.root, "testing", threads=1)
+    assert "track_placed_frames" not in open_loop and {f["placed_by"] for f in open_loop["frames"]} == {
+        "wide"
+    }
+
+
 # ------------------------------------------------------------------------------------ serve --track
 
 
