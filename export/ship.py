@@ -309,7 +309,7 @@ def _levels_and_int8_section(fp32: dict, int8: dict) -> list[str]:
     ]
 
 
-def _latency_section(lat: dict, bench_doc: dict | None) -> list[str]:
+def _latency_section(lat: dict, bench_docs: list[dict]) -> list[str]:
     first = next(iter(lat.values()))
     lines = [
         f"## Network latency, onnxruntime, {first['threads']} threads, {first['runs']} interleaved runs",
@@ -318,20 +318,22 @@ def _latency_section(lat: dict, bench_doc: dict | None) -> list[str]:
         *[f"| {n} | {v['p50']:.2f} | {v['p90']:.2f} | {v['min']:.2f} |" for n, v in lat.items()],
         "",
     ]
-    if bench_doc is None:
-        return lines
-    r = bench_doc["results"][0]
-    lines += [
-        f"## End-to-end latency per stage (`flightpose bench`, {bench_doc['timed_frames']} frames of "
-        f"{bench_doc['frames_source']}, {bench_doc['system']['threads']['onnxruntime_intra_op']} threads)",
-        "| stage | p50 ms | p90 ms | p99 ms |",
-        "|---|---|---|---|",
-    ]
-    for name, v in r["latency_ms"].items():
-        if v["p50"] is not None:
-            lines.append(f"| {name} | {v['p50']:.2f} | {v['p90']:.2f} | {v['p99']:.2f} |")
-    pose_from = ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items()))
-    return [*lines, "", f"FPS {r['fps']:.1f}; pose from: {pose_from}", ""]
+    for doc in bench_docs:  # serve's path, then serve --track's loop (bench --track)
+        r = doc["results"][0]
+        lines += [
+            f"## End-to-end latency per stage (`flightpose bench{' --track' if 'closed loop' in doc['frames_source'] else ''}`, "
+            f"{doc['timed_frames']} frames of {doc['frames_source']}, "
+            f"{doc['system']['threads']['onnxruntime_intra_op']} threads)",
+            "| stage | p50 ms | p90 ms | p99 ms | frames |",
+            "|---|---|---|---|---|",
+        ]
+        for name, v in r["latency_ms"].items():
+            if v["p50"] is not None:
+                n = v.get("n", "")
+                lines.append(f"| {name} | {v['p50']:.2f} | {v['p90']:.2f} | {v['p99']:.2f} | {n} |")
+        pose_from = ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items()))
+        lines += ["", f"FPS {r['fps']:.1f}; pose from: {pose_from}", ""]
+    return lines
 
 
 def _no_target_section(no_target: dict | None) -> list[str]:
@@ -390,7 +392,7 @@ def card(
     training: dict,
     curve: str = "",
     wide: dict | None = None,
-    bench_doc: dict | None = None,
+    bench_docs: list[dict] = (),
     no_target: dict | None = None,
     mono: dict | None = None,
     ab: dict | None = None,
@@ -421,7 +423,7 @@ def card(
             *_mono_section(fp32, mono),
             *_tracking_section(fp32, covariance),
             *_levels_and_int8_section(fp32, int8),
-            *_latency_section(lat, bench_doc),
+            *_latency_section(lat, list(bench_docs)),
             *_no_target_section(no_target),
             *_floor_section(floor),
             *_curve_section(curve, ab),
@@ -611,7 +613,8 @@ def write_card(out: Path, name: str, doc: dict) -> Path:
     ev = doc["eval"]
     text = card(
         meta, ev[f"{name}.onnx"], ev[f"{name}_int8.onnx"], doc["latency_ms"], doc["floor"], doc["training"],
-        doc.get("curve", ""), ev.get("wide_pass"), doc.get("bench"), (doc.get("no_target") or {}).get(f"{name}.onnx"),
+        doc.get("curve", ""), ev.get("wide_pass"), [d for d in (doc.get("bench"), doc.get("bench_track")) if d],
+        (doc.get("no_target") or {}).get(f"{name}.onnx"),
         ev.get("mono"), doc.get("ab"), (doc.get("covariance") or {}).get(f"{name}.onnx"),
     )  # fmt: skip
     path = out / f"{name}.md"
@@ -665,6 +668,12 @@ def main(argv: list[str] | None = None) -> int:
 
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
     print(format_bench(bench_doc))
+    bench_track = None
+    if fovea_choice is not None:  # serve --track's loop: a confirmed track places the fovea pass
+        bench_track = bench(
+            str(fp32_path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True
+        )
+        print(format_bench(bench_track))
     plot_accuracy_vs_depth(results[fp32_path.name], out / f"{args.name}_accuracy.png")
     floor = measure_floor(args, fp32_path, int8_path)
     lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
@@ -684,6 +693,7 @@ def main(argv: list[str] | None = None) -> int:
         set_eval_summary(path, summary)
     training, _ = training_facts(args, fp32_path, fovea_choice)
     doc = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
+    doc["bench_track"] = bench_track
     doc |= {"ab": ab, "training": training, "curve": curve, "covariance": covariance}
     (out / f"{args.name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
