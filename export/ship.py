@@ -562,7 +562,9 @@ def evaluate_artifacts(args, fp32_path: Path, int8_path: Path) -> tuple[dict, di
         # serve --track's loop (a confirmed track places the fovea pass): its measurements and poses
         loop = evaluate(fp32_path, args.data, "testing", track=True, **common)
         print("closed loop (serve --track)\n" + format_table(loop) + "\n" + format_temporal(loop))
-        results[fp32_path.name]["closed_loop"] = {k: v for k, v in loop.items() if not k.endswith("frames")}
+        results[fp32_path.name]["closed_loop"] = {
+            k: v for k, v in loop.items() if k not in ("frames", "tracked_frames", "level_frames")
+        }
     mono = evaluate(fp32_path, args.data, "testing", mono=True, **common)
     print("mono frames\n" + format_table(mono))
     fovea_meta = load_model(fp32_path, threads=1, warmup=0).metadata.fovea
