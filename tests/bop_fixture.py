@@ -323,3 +323,14 @@ def write_constant_model(
     path = Path(path)
     onnx.save(model, str(path))
     return path
+
+
+def write_two_pass_model(path) -> Path:
+    """A constant artifact trained for the fovea pass (fill 0.6): 128² internal camera of the SwissCube
+    sensor, the target 900 mm straight ahead. The wide pass always finds it, so every frame runs both."""
+    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+
+    K_int = scale_intrinsics(np.asarray(SWISSCUBE_K_INT), 0.25)
+    return write_constant_model(
+        path, np.eye(3), np.array([0.0, 0.0, 900.0]), K_int, size_wh=(128, 128), fovea_fill=0.6
+    )

@@ -13,9 +13,9 @@ import pytest
 from flightpose.bench import FOVEA_STAGES, STAGES, TOTAL, bench, main, synthetic_frames
 
 try:
-    from tests.bop_fixture import write_bop_tree, write_constant_model
+    from tests.bop_fixture import write_bop_tree, write_constant_model, write_two_pass_model
 except ImportError:  # tests/ is not a package: pytest puts it on sys.path itself
-    from bop_fixture import write_bop_tree, write_constant_model
+    from bop_fixture import write_bop_tree, write_constant_model, write_two_pass_model
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -121,17 +121,8 @@ def test_bench_is_runtime_only(model):
 def test_two_pass_model_on_dataset_frames_times_the_fovea_stages(tmp_path):
     """Real frames from a BOP tree (--data) and an artifact trained for the fovea pass: the fovea
     stages are timed on the frames where the wide pass found the target, and end to end covers both."""
-    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
-
     root = write_bop_tree(tmp_path / "bop").root
-    two_pass = write_constant_model(
-        tmp_path / "two_pass.onnx",
-        np.eye(3),
-        np.array([0.0, 0.0, 900.0]),
-        scale_intrinsics(np.asarray(SWISSCUBE_K_INT), 0.25),
-        size_wh=(128, 128),
-        fovea_fill=0.6,
-    )
+    two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
     out = tmp_path / "b.json"
     args = [
         "--model",
@@ -158,17 +149,8 @@ def test_track_runs_the_closed_loop_of_serve_track(tmp_path, capsys):
     """--track: the split's frames as a stream in time order; once the filter confirms a track (3
     poses), its prediction places the fovea pass and those frames skip the wide pass, so the wide
     stages are timed over fewer frames than end to end; --track without --data is refused."""
-    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
-
     root = write_bop_tree(tmp_path / "bop", n_scenes=1, frames_per_scene=8).root
-    two_pass = write_constant_model(
-        tmp_path / "two_pass.onnx",
-        np.eye(3),
-        np.array([0.0, 0.0, 900.0]),
-        scale_intrinsics(np.asarray(SWISSCUBE_K_INT), 0.25),
-        size_wh=(128, 128),
-        fovea_fill=0.6,
-    )
+    two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
     doc = bench(str(two_pass), frames=8, warmup=1, data=str(root), n_images=8, track=True)
     (r,) = doc["results"]
     placed = r["pose_from"].get("fovea (placed by the track)", 0)

@@ -419,21 +419,13 @@ def test_eval_track_runs_the_closed_loop_of_serve_track(tmp_path):
     the fovea pass and the frame skips the wide pass, as serve --track does; the tracked table is the
     same filter over the same poses (score_tracked reproduces the loop's filter)."""
     try:
-        from tests.bop_fixture import write_bop_tree, write_constant_model
+        from tests.bop_fixture import write_bop_tree, write_two_pass_model
     except ImportError:
-        from bop_fixture import write_bop_tree, write_constant_model
-    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+        from bop_fixture import write_bop_tree, write_two_pass_model
     from flightpose.evaluate import evaluate, format_temporal
 
     tree = write_bop_tree(tmp_path / "bop", n_scenes=2, frames_per_scene=6)
-    two_pass = write_constant_model(
-        tmp_path / "two_pass.onnx",
-        np.eye(3),
-        np.array([0.0, 0.0, 900.0]),
-        scale_intrinsics(np.asarray(SWISSCUBE_K_INT), 0.25),
-        size_wh=(128, 128),
-        fovea_fill=0.6,
-    )
+    two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
     result = evaluate(two_pass, tree.root, "testing", track=True, threads=1)
     placed = [f["placed_by"] for f in result["frames"]]
     assert result["track_placed_frames"] == placed.count("track")
