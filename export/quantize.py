@@ -1,7 +1,7 @@
 """INT8 artifact: onnxruntime static quantization (QDQ), calibrated on dataset images.
 
-Convolutions are quantized (weights per channel, int8; activations uint8, MinMax calibration on
-internal-camera images of a BOP split). The uint8 input, the normalisation, the sigmoid and the
+Convolutions are quantized (weights per channel, int8; activations uint8, MinMax or percentile
+calibration on internal-camera images of a BOP split). The uint8 input, the normalisation, the sigmoid and the
 affine corner decoding stay in float; so do the two output convolutions of the head, whose offsets
 are multiplied by the reference size (up to 512 px) on the way out.
 """
@@ -48,11 +48,23 @@ def output_convs(model: onnx.ModelProto) -> list[str]:
     return sorted(found)
 
 
-def quantize_images(src: str | Path, dst: str | Path, images: np.ndarray) -> Path:
+#: Activation-range calibrations ship chooses between on validation: MinMax (the full observed
+#: range) and the 99.99th percentile of |activation| (clips the rare extremes, finer steps elsewhere).
+CALIBRATIONS = ("minmax", "percentile")
+
+
+def quantize_images(src: str | Path, dst: str | Path, images: np.ndarray, method: str = "minmax") -> Path:
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
+    if method not in CALIBRATIONS:
+        raise ValueError(f"method: expected one of {CALIBRATIONS}, found {method!r}")
     src, dst = Path(src), Path(dst)
+    calibration = dict(calibrate_method=CalibrationMethod.MinMax)
+    if method == "percentile":
+        calibration = dict(
+            calibrate_method=CalibrationMethod.Percentile, extra_options={"CalibPercentile": 99.99}
+        )
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
@@ -70,7 +82,7 @@ def quantize_images(src: str | Path, dst: str | Path, images: np.ndarray) -> Pat
             per_channel=True,
             op_types_to_quantize=["Conv"],
             nodes_to_exclude=output_convs(model),
-            calibrate_method=CalibrationMethod.MinMax,
+            **calibration,
         )
     # carry the artifact metadata over (quantize_static keeps the graph, not always the props)
     meta = {p.key: p.value for p in onnx.load(str(src)).metadata_props}
@@ -85,7 +97,14 @@ def quantize_images(src: str | Path, dst: str | Path, images: np.ndarray) -> Pat
 
 
 def quantize_artifact(
-    src: str | Path, dst: str | Path, calib_root: str | Path, split: str, cfg, count: int = 64, seed: int = 0
+    src: str | Path,
+    dst: str | Path,
+    calib_root: str | Path,
+    split: str,
+    cfg,
+    count: int = 64,
+    seed: int = 0,
+    method: str = "minmax",
 ) -> Path:
     """Quantize ``src`` with ``count`` images of ``calib_root/split`` warped to the model's camera."""
     from export.data import CachedSplit, build_cache
@@ -95,4 +114,4 @@ def quantize_artifact(
         build_cache(calib_root, split, cfg.input_size, cfg.K_int(), cfg.cache_dir, fovea=cfg.fovea())
     )
     idx = np.sort(np.random.default_rng(seed).choice(len(cached), min(count, len(cached)), replace=False))
-    return quantize_images(src, dst, np.array(cached.images[idx]))
+    return quantize_images(src, dst, np.array(cached.images[idx]), method)

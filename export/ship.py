@@ -129,6 +129,29 @@ def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int
     return {"scores": scores, "chosen": n, "fill": scores[key]["fill"]}
 
 
+def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int = 200) -> dict:
+    """The INT8 activation calibration, chosen on validation frames like the fovea settings: the exported
+    MinMax artifact against a percentile one (same 128 calibration images); ADD-0.1d + ADD-0.5d (all),
+    MinMax kept on a tie. The winner is left at ``int8_path``."""
+    from export.onnx_export import load_checkpoint
+    from export.quantize import quantize_artifact
+
+    _, cfg, _ = load_checkpoint(args.checkpoint)
+    calib = args.calib or args.data
+    candidate = int8_path.with_name(int8_path.stem + "_percentile.onnx")
+    quantize_artifact(fp32_path, candidate, calib, "training", cfg, 128, method="percentile")
+    scores = {}
+    for method, path in (("minmax", int8_path), ("percentile", candidate)):
+        res = evaluate(path, calib, "validation", threads=args.threads, limit=limit)
+        scores[method] = {k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")}
+    chosen = max(scores, key=lambda m: sum(scores[m].values()) + (1e-9 if m == "minmax" else 0.0))
+    if chosen == "percentile":
+        candidate.replace(int8_path)
+    else:
+        candidate.unlink()
+    return {"scores": scores, "chosen": chosen, "frames": limit}
+
+
 def set_fovea_iterations(path: Path, iterations: int, fill: float | None = None) -> None:
     """The fovea settings the runtime reads (flightpose.fovea: iterations, and fill when given)."""
     model = onnx.load(str(path))
@@ -292,7 +315,18 @@ def _mono_section(fp32: dict, mono: dict | None) -> list[str]:
     return [*lines, ""]
 
 
-def _levels_and_int8_section(fp32: dict, int8: dict) -> list[str]:
+def _int8_choice_line(choice: dict | None) -> list[str]:
+    if not choice:
+        return []
+    rows = "; ".join(f"{m} {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}" for m, v in choice["scores"].items())
+    return [
+        f"Activation calibration chosen on {choice['frames']} validation frames (ADD-0.1d / ADD-0.5d, all): "
+        f"{rows} → **{choice['chosen']}**.",
+        "",
+    ]
+
+
+def _levels_and_int8_section(fp32: dict, int8: dict, int8_choice: dict | None = None) -> list[str]:
     levels = [f"| {name} | {cells(res['add_0.1d'])} |" for name, res in (fp32.get("per_level") or {}).items()]
     return [
         "## Each level alone vs the fusion (ADD-0.1d; the whole pipeline with fusion restricted to the level)",
@@ -306,6 +340,7 @@ def _levels_and_int8_section(fp32: dict, int8: dict) -> list[str]:
         f"| FP32 cube.onnx | {cells(fp32['add_0.1d'])} |",
         f"| INT8 cube_int8.onnx | {cells(int8['add_0.1d'])} |",
         "",
+        *_int8_choice_line(int8_choice),
     ]
 
 
@@ -422,7 +457,7 @@ def card(
             *_passes_section(fp32, wide, training, meta),
             *_mono_section(fp32, mono),
             *_tracking_section(fp32, covariance),
-            *_levels_and_int8_section(fp32, int8),
+            *_levels_and_int8_section(fp32, int8, training.get("int8_calibration")),
             *_latency_section(lat, list(bench_docs)),
             *_no_target_section(no_target),
             *_floor_section(floor),
@@ -658,6 +693,10 @@ def main(argv: list[str] | None = None) -> int:
         print("fovea passes per frame (validation):", fovea_choice)
         for path in (fp32_path, int8_path):
             set_fovea_iterations(path, fovea_choice["chosen"], fovea_choice["fill"])
+    int8_choice = choose_int8_calibration(
+        args, fp32_path, int8_path
+    )  # after the fovea settings: it copies them
+    print("INT8 calibration (validation):", int8_choice)
     covariance = fit_covariance(args, (fp32_path, int8_path))  # validation poses only
     no_target = fit_no_target(args, (fp32_path, int8_path))
     # the weights the next training day starts from (flightpose train --init models/cube.pt): the
@@ -694,6 +733,7 @@ def main(argv: list[str] | None = None) -> int:
     for path in (fp32_path, int8_path):
         set_eval_summary(path, summary)
     training, _ = training_facts(args, fp32_path, fovea_choice)
+    training["int8_calibration"] = int8_choice
     doc = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
     doc["bench_track"] = bench_track
     doc |= {"ab": ab, "training": training, "curve": curve, "covariance": covariance}

@@ -157,6 +157,13 @@ def test_int8_artifact_keeps_the_contract(run, artifact, tree):
     model = load_model(q, threads=2)
     assert model.metadata == load_model(artifact, threads=2).metadata
     assert any(n.op_type == "QuantizeLinear" for n in onnx.load(str(q)).graph.node)
+    # the percentile calibration (a choice export.ship makes on validation) keeps it too
+    qp = quantize_artifact(
+        artifact, run / "model_int8_p.onnx", tree, "training", cfg, count=4, method="percentile"
+    )
+    assert load_model(qp, threads=1).metadata == model.metadata
+    with pytest.raises(ValueError, match="method"):
+        quantize_artifact(artifact, run / "bad.onnx", tree, "training", cfg, count=4, method="entropy")
 
 
 def test_build_test_model_is_a_valid_artifact(tmp_path):
