@@ -31,6 +31,12 @@ FLOOR_SET = {"train_scenes": 0, "test_scenes": 10, "frames": 10, "size": 1024, "
 FLOOR_TOLERANCE_POINTS = 5.0
 
 
+#: Training images the INT8 artifact is calibrated on (both calibration methods see the same ones).
+INT8_CALIB_IMAGES = 128
+#: evaluate()'s per-frame lists: the card's JSON keeps the tables, not these.
+PER_FRAME_KEYS = ("frames", "level_frames", "tracked_frames")
+
+
 def floor_tolerance(card_pct: float) -> float:
     """How far below the card a floor figure may fall: a quarter of it, at least 3 points, at most
     FLOOR_TOLERANCE_POINTS (on 100 frames one frame is one point). Relative, so a card figure of a
@@ -131,7 +137,7 @@ def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int
 
 def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int = 200) -> dict:
     """The INT8 activation calibration, chosen on validation frames like the fovea settings: the exported
-    MinMax artifact against a percentile one (same 128 calibration images); ADD-0.1d + ADD-0.5d (all),
+    MinMax artifact against a percentile one (the same INT8_CALIB_IMAGES calibration images); ADD-0.1d + ADD-0.5d (all),
     MinMax kept on a tie. The winner is left at ``int8_path``."""
     from export.onnx_export import load_checkpoint
     from export.quantize import quantize_artifact
@@ -139,12 +145,13 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int =
     _, cfg, _ = load_checkpoint(args.checkpoint)
     calib = args.calib or args.data
     candidate = int8_path.with_name(int8_path.stem + "_percentile.onnx")
-    quantize_artifact(fp32_path, candidate, calib, "training", cfg, 128, method="percentile")
+    quantize_artifact(fp32_path, candidate, calib, "training", cfg, INT8_CALIB_IMAGES, method="percentile")
     scores = {}
     for method, path in (("minmax", int8_path), ("percentile", candidate)):
         res = evaluate(path, calib, "validation", threads=args.threads, limit=limit)
         scores[method] = {k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")}
-    chosen = max(scores, key=lambda m: sum(scores[m].values()) + (1e-9 if m == "minmax" else 0.0))
+    total = {m: sum(v.values()) for m, v in scores.items()}
+    chosen = "percentile" if total["percentile"] > total["minmax"] else "minmax"
     if chosen == "percentile":
         candidate.replace(int8_path)
     else:
@@ -531,7 +538,7 @@ def export_artifacts(args, fp32_path: Path, int8_path: Path) -> None:
     subprocess.run(
         [sys.executable, "-m", "export.onnx_export", args.checkpoint, "--out", str(fp32_path)]
         + ["--data", args.calib or args.data, "--int8", "--calib", args.calib or args.data]
-        + ["--calib-images", "128"],
+        + ["--calib-images", str(INT8_CALIB_IMAGES)],
         check=True,
     )
 
@@ -597,9 +604,7 @@ def evaluate_artifacts(args, fp32_path: Path, int8_path: Path) -> tuple[dict, di
         # serve --track's loop (a confirmed track places the fovea pass): its measurements and poses
         loop = evaluate(fp32_path, args.data, "testing", track=True, **common)
         print("closed loop (serve --track)\n" + format_table(loop) + "\n" + format_temporal(loop))
-        results[fp32_path.name]["closed_loop"] = {
-            k: v for k, v in loop.items() if k not in ("frames", "tracked_frames", "level_frames")
-        }
+        results[fp32_path.name]["closed_loop"] = {k: v for k, v in loop.items() if k not in PER_FRAME_KEYS}
     mono = evaluate(fp32_path, args.data, "testing", mono=True, **common)
     print("mono frames\n" + format_table(mono))
     fovea_meta = load_model(fp32_path, threads=1, warmup=0).metadata.fovea
@@ -720,7 +725,7 @@ def main(argv: list[str] | None = None) -> int:
     lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
     extra = {"wide_pass": wide} if wide else {}
     slim = {
-        name: {k: v for k, v in r.items() if k not in ("frames", "level_frames", "tracked_frames")}
+        name: {k: v for k, v in r.items() if k not in PER_FRAME_KEYS}
         for name, r in (results | extra | {"mono": mono}).items()
     }
     summary = {

@@ -439,10 +439,11 @@ def _run_pipeline(
         image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
         if image is None:
             raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
-        prior = tracker.fovea_prior_mm(_stamp(rec, loop[0])) if tracker else None
+        stamp = _stamp(rec, loop[0]) if tracker else None
+        prior = tracker.fovea_prior_mm(stamp) if tracker else None
         estimate, times = estimator.estimate(image, rec.K, prior_t_mm=prior)
         if tracker:
-            tracker.update(_stamp(rec, loop[0]), measurement_from_estimate(estimate))
+            tracker.update(stamp, measurement_from_estimate(estimate))
         singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(n_levels)]
         cache[rec.image_path] = (estimate, singles, times)
     return [cache[rec.image_path] for rec in records], len(cache)
