@@ -57,24 +57,34 @@ class FoveaViews:
 
     Per image, ``count`` virtual cameras (``flightpose.camera.virtual_camera``) pointed at the target
     with the errors a wide pass makes: the centre off by a normal offset of ``centre_jitter`` × the
-    fovea width (each axis) and the zoom off by a log-normal factor of σ ``zoom_jitter``.
+    fovea width (each axis) and the zoom off by a log-normal factor of σ ``zoom_jitter``. Either may be
+    a sequence, one value per view (cycled): e.g. zoom (0.15, 0.5) gives each image one view as a
+    re-zoomed pass sees it and one as a first pass placed by a wide pose sees it.
     """
 
     count: int = 0
     fill: float = 0.6
-    centre_jitter: float = 0.06
-    zoom_jitter: float = 0.15
+    centre_jitter: float | tuple[float, ...] = 0.06
+    zoom_jitter: float | tuple[float, ...] = 0.15
     seed: int = 0
+
+    def jitter(self, view: int) -> tuple[float, float]:
+        """(centre, zoom) jitter of fovea view ``view``."""
+        def pick(v):
+            return float(v[view % len(v)]) if isinstance(v, (tuple, list)) else float(v)
+
+        return pick(self.centre_jitter), pick(self.zoom_jitter)
 
     def cameras(self, i: int, t_mm: np.ndarray, diameter: float, size_wh) -> list[VirtualCamera]:
         rng = np.random.default_rng([self.seed, int(i)])
         t = np.asarray(t_mm, np.float64)
         out = []
-        for _ in range(self.count):
+        for v in range(self.count):
+            centre_jitter, zoom_jitter = self.jitter(v)
             cam = virtual_camera(t, diameter, size_wh, self.fill)
             # an estimate of the target off by (dx, dy) fovea pixels and a zoom factor
-            dx, dy = rng.normal(0.0, self.centre_jitter * size_wh[0], 2)
-            zoom = float(np.exp(rng.normal(0.0, self.zoom_jitter)))
+            dx, dy = rng.normal(0.0, centre_jitter * size_wh[0], 2)
+            zoom = float(np.exp(rng.normal(0.0, zoom_jitter)))
             f = cam.K_v[0, 0]
             ray = cam.R_v.T @ np.array([dx / f, dy / f, 1.0])
             est = ray / np.linalg.norm(ray) * np.linalg.norm(t) * zoom

@@ -48,8 +48,8 @@ class TrainConfig:
     # batch is drawn from them (None: uniformly over all entries). 0 views: the single wide pass.
     fovea_views: int = 0
     fovea_fill: float = 0.6
-    fovea_centre_jitter: float = 0.06
-    fovea_zoom_jitter: float = 0.15
+    fovea_centre_jitter: float | tuple[float, ...] = 0.06  # a list: one value per view (cycled)
+    fovea_zoom_jitter: float | tuple[float, ...] = 0.15
     fovea_fraction: float | None = None
     # model
     backbone: str = "darknet53"

@@ -20,7 +20,7 @@ import math
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, NonNegativeFloat, field_validator, model_validator
 
 from flightpose.detection import NoTargetRule
 from flightpose.fusion import FusionConfig
@@ -72,8 +72,9 @@ class FoveaSpec(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     fill: float = Field(gt=0.0, le=4.0)
-    centre_jitter: float = Field(0.0, ge=0.0)  # the training views' jitter (documentation)
-    zoom_jitter: float = Field(0.0, ge=0.0)
+    # the training views' jitter (documentation): one value, or one per view of each training image
+    centre_jitter: NonNegativeFloat | tuple[NonNegativeFloat, ...] = 0.0
+    zoom_jitter: NonNegativeFloat | tuple[NonNegativeFloat, ...] = 0.0
     # fovea passes per frame the shipping step measured best (the later ones re-centre on the former)
     iterations: int = Field(2, ge=1, le=4)
 
