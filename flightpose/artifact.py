@@ -20,7 +20,15 @@ import math
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, NonNegativeFloat, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    NonNegativeFloat,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from flightpose.detection import NoTargetRule
 from flightpose.fusion import FusionConfig
@@ -77,6 +85,8 @@ class FoveaSpec(BaseModel):
     zoom_jitter: NonNegativeFloat | tuple[NonNegativeFloat, ...] = 0.0
     # fovea passes per frame the shipping step measured best (the later ones re-centre on the former)
     iterations: int = Field(2, ge=1, le=4)
+    # quarter-turn views of the final fovea pass fused in one PnP (flightpose.pipeline.FoveaConfig)
+    rotations: Literal[1, 2, 4] = 1
 
 
 InputMode = Literal["colour", "mono"]

@@ -656,6 +656,24 @@ def build_parser() -> argparse.ArgumentParser:
         "check (default: what the artifact serves: both when it was trained for the fovea pass)",
     )
     p.add_argument(
+        "--fovea-fill",
+        type=float,
+        metavar="F",
+        help="fraction of the fovea width the target's diameter spans (default: the artifact's)",
+    )
+    p.add_argument(
+        "--fovea-passes",
+        type=int,
+        metavar="N",
+        help="fovea passes per frame, each re-zoomed on the last (default: the artifact's)",
+    )
+    p.add_argument(
+        "--fovea-rotations",
+        type=int,
+        choices=(1, 2, 4),
+        help="quarter-turn views of the final fovea pass fused in one PnP (default: the artifact's)",
+    )
+    p.add_argument(
         "--mono",
         action="store_true",
         help="read every frame as one grey channel, as a monochrome camera sends it",
@@ -691,6 +709,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from flightpose.artifact import MetadataError
     from flightpose.model import ModelError
+    from flightpose.pipeline import FoveaConfig
 
     try:
         result = evaluate(
@@ -705,6 +724,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             depth_bins=args.bins,
             progress=sys.stderr.isatty(),
             passes=args.passes,
+            fovea_config=FoveaConfig(
+                fill=args.fovea_fill, iterations=args.fovea_passes, rotations=args.fovea_rotations
+            ),
             track=args.track,
             track_rate_hz=args.track_rate_hz,
             mono=args.mono,

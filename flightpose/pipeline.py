@@ -21,7 +21,7 @@ import numpy as np
 from flightpose.artifact import CovarianceCalibration
 from flightpose.camera import VirtualCamera, internal_warp, validate_intrinsics, virtual_camera, warp_image
 from flightpose.detection import NoTargetRule, apply_rule
-from flightpose.fusion import FusionConfig, PoseEstimate, fuse, to_sensor
+from flightpose.fusion import FusionConfig, LevelPrediction, PoseEstimate, fuse, to_sensor
 from flightpose.model import FlightModel
 
 Passes = Literal["wide", "fovea", "both"]
@@ -78,6 +78,11 @@ class FoveaConfig:
     # wide pass whose depth is too far off for the zoom the network was trained on), at one more
     # session's cost
     iterations: int | None = None  # None: what the artifact says (flightpose.fovea.iterations)
+    # Quarter-turn views of the final fovea pass: its image is also run turned by 180° (2) or by each
+    # quarter turn (4) — exact pixel permutations, inside the ±180° in-plane rotations the network was
+    # trained on — and every view's cells are mapped back and fused in ONE PnP (α per view). The
+    # views' corner errors are partly independent, so the fused pose is steadier than any one view's.
+    rotations: int | None = None  # None: what the artifact says (flightpose.fovea.rotations)
     # The wide pass finds the target's direction well before it resolves its scale: a small target's
     # predicted corners collapse towards their centre and PnP puts it 10–30× too far (measured on the
     # 128² wide pass, models/cube.md). The distance that places the first fovea is therefore clamped to
@@ -88,6 +93,8 @@ class FoveaConfig:
     def __post_init__(self):
         if self.iterations is not None and self.iterations < 1:
             raise ValueError(f"iterations: expected at least 1 fovea pass, found {self.iterations}")
+        if self.rotations is not None and self.rotations not in ROTATION_VIEWS:
+            raise ValueError(f"rotations: expected one of {sorted(ROTATION_VIEWS)}, found {self.rotations}")
         if not 0.0 < self.min_distance_d <= self.max_distance_d:
             raise ValueError(
                 f"min_distance_d, max_distance_d: expected 0 < min <= max, found "
@@ -140,7 +147,11 @@ class Estimator:
         fc = fovea_config or FoveaConfig()
         fill = fc.fill if fc.fill is not None else (m.fovea.fill if m.fovea else 0.6)
         its = fc.iterations if fc.iterations is not None else (m.fovea.iterations if m.fovea else 1)
-        self.fovea_config = replace(fc, fill=fill, iterations=its)
+        rot = fc.rotations if fc.rotations is not None else (m.fovea.rotations if m.fovea else 1)
+        w, h = model.input_size
+        if rot == 4 and w != h:
+            raise ValueError(f"rotations: 4 quarter-turn views need a square input, found {w}x{h}")
+        self.fovea_config = replace(fc, fill=fill, iterations=its, rotations=rot)
         self.fovea_cost = _RunningCost()
         # the calibrated no-target decision the shipping step fitted (flightpose.detection); None: off
         self.no_target_rule = (
@@ -160,12 +171,15 @@ class Estimator:
         M = self._warp_cache[1]
         return warp_image(_bgr(image), M, self.model.input_size), M
 
-    def _fuse(self, outputs, K: np.ndarray, levels: list[int] | None) -> PoseEstimate:
-        preds = self.model.levels_for_class(outputs, self.class_index)
+    def _fuse(self, outputs, K: np.ndarray, levels: list[int] | None, views: int = 1) -> PoseEstimate:
+        """Fuse a pass's outputs (a list of level outputs, or per-level predictions already merged
+        over ``views`` rotated views: each view keeps its own α cells)."""
+        preds = outputs if views > 1 else self.model.levels_for_class(outputs, self.class_index)
         refs = self.reference_sizes
         if levels is not None:
             preds, refs = [preds[k] for k in levels], [refs[k] for k in levels]
-        return fuse(preds, self.keypoints, K, refs, self.config)
+        config = self.config if views == 1 else replace(self.config, alpha=self.config.alpha * views)
+        return fuse(preds, self.keypoints, K, refs, config)
 
     # ---- the fovea pass --------------------------------------------------------------------------
     def fovea_camera(self, t_mm: np.ndarray) -> VirtualCamera:
@@ -227,7 +241,9 @@ class Estimator:
         K_sensor = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
         times = StageTimes()
         if prior_t_mm is not None and passes != "wide":
-            close, ft = self.estimate_fovea(image, K_sensor, np.asarray(prior_t_mm, np.float64), levels)
+            close, ft = self.estimate_fovea(
+                image, K_sensor, np.asarray(prior_t_mm, np.float64), levels, final=True
+            )
             if levels is None:  # a track-placed fovea pose the rule rejects falls back to the wide pass
                 close = apply_rule(self.no_target_rule, close)
             if close.ok:
@@ -255,11 +271,12 @@ class Estimator:
         ):
             times.fovea_skipped = "deadline"
             return wide, times
-        close, ft = self.estimate_fovea(image, K_sensor, self.placement(wide.t), levels)
-        for _ in range(self.fovea_config.iterations - 1):
+        n_passes = self.fovea_config.iterations
+        close, ft = self.estimate_fovea(image, K_sensor, self.placement(wide.t), levels, final=n_passes == 1)
+        for i in range(n_passes - 1):
             if not close.ok:
                 break
-            again, more = self.estimate_fovea(image, K_sensor, close.t, levels)
+            again, more = self.estimate_fovea(image, K_sensor, close.t, levels, final=i == n_passes - 2)
             ft = tuple(a + b for a, b in zip(ft, more, strict=True))
             if not again.ok:  # a re-zoom that loses the target keeps the pass that found it
                 break
@@ -284,23 +301,67 @@ class Estimator:
         return off <= max(fc.max_bearing_px, fc.max_bearing_diameters * apparent_px)
 
     def estimate_fovea(
-        self, image: np.ndarray, K_sensor: np.ndarray, t_mm: np.ndarray, levels: list[int] | None = None
+        self,
+        image: np.ndarray,
+        K_sensor: np.ndarray,
+        t_mm: np.ndarray,
+        levels: list[int] | None = None,
+        final: bool = True,
     ) -> tuple[PoseEstimate, tuple[float, float, float]]:
-        """The fovea pass alone around a target estimate (the wide pose, or a tracker's prediction)."""
+        """The fovea pass alone around a target estimate (the wide pose, or a tracker's prediction);
+        the ``final`` pass of a frame runs its ``rotations`` quarter-turn views."""
         t0 = time.perf_counter()
         cam = self.fovea_camera(t_mm)
         view = cam.view(_bgr(image), K_sensor)
         t1 = time.perf_counter()
-        outputs = self.model.run(view)
+        views = self.fovea_config.rotations if final else 1
+        outputs = self.model.run(view) if views == 1 else self._turned_levels(view, views)
         t2 = time.perf_counter()
-        est = self.calibrated(self.fovea_to_sensor(self._fuse(outputs, cam.K_v, levels), cam, K_sensor))
+        fused = self._fuse(outputs, cam.K_v, levels, views)
+        est = self.calibrated(self.fovea_to_sensor(fused, cam, K_sensor))
         t3 = time.perf_counter()
         return est, (t1 - t0, t2 - t1, t3 - t2)
+
+    def _turned_levels(self, view: np.ndarray, views: int) -> list[LevelPrediction]:
+        """Per level, the cells of ``view`` run turned by each of ``views`` evenly spaced quarter
+        turns, their corners mapped back to ``view``'s pixels (scores and corners concatenated)."""
+        size = self.model.input_size
+        per_view = []
+        for k in range(0, 4, 4 // views):
+            turned = np.ascontiguousarray(np.rot90(view, k)) if k else view
+            preds = self.model.levels_for_class(self.model.run(turned), self.class_index)
+            per_view.append(
+                [LevelPrediction(p.scores, unrotate_quarter_turns(p.corners, k, size)) for p in preds]
+            )
+        return [
+            LevelPrediction(
+                np.concatenate([p.scores for p in level]), np.concatenate([p.corners for p in level])
+            )
+            for level in zip(*per_view, strict=True)
+        ]
 
     def estimate_outputs(self, image: np.ndarray, K_sensor: np.ndarray):
         """The raw network outputs and the warp, for callers that fuse several ways (per-level eval)."""
         internal, M = self.warp(image, K_sensor)
         return self.model.run(internal), M
+
+
+#: the quarter-turn view counts of the fovea pass (FoveaConfig.rotations)
+ROTATION_VIEWS = (1, 2, 4)
+
+
+def unrotate_quarter_turns(points: np.ndarray, k: int, size_wh: tuple[int, int]) -> np.ndarray:
+    """Pixel-edge points (..., 2) of an image turned by ``np.rot90(image, k)`` (k quarter turns
+    counter-clockwise), in the unturned image of ``size_wh``. One turn takes the unturned (x, y) to
+    (y, w − x); so back: x = w − y', y = x'."""
+    w, h = size_wh
+    p = np.array(points, dtype=np.float64, copy=True)
+    for i in range(k % 4):
+        # undo the last remaining turn: it turned an image of width w (an even number of turns in) or h
+        width = w if (k - i) % 2 == 1 else h
+        x, y = p[..., 0].copy(), p[..., 1].copy()
+        p[..., 0], p[..., 1] = width - y, x
+    return p
 
 
 def bearing_offset_px(a: PoseEstimate, b: PoseEstimate, K_int: np.ndarray) -> float:

@@ -268,3 +268,76 @@ def test_a_second_fovea_pass_that_loses_the_target_keeps_the_first():
     pose, times = estimator_for(model, fovea_config=FoveaConfig(iterations=2)).estimate(frame(), K_SENSOR)
     assert model.calls == ["wide", "fovea", "fovea"]
     assert pose.ok and times.pose_from == "fovea" and errors(pose, R, t)[1] < 1e-7
+
+
+class TurnedViewOracle(OracleModel):
+    """The oracle for quarter-turned fovea views: it recomputes the unturned view of its camera from
+    the sensor frame, finds which ``np.rot90`` turn the image it is given is, and predicts the corners
+    in that turned image's pixels (one camera serves all the views of a pass)."""
+
+    def __init__(self, R, t, frame_bgr, **kw):
+        super().__init__(R, t, **kw)
+        self.frame = frame_bgr
+        self.turns = []
+        self.pass_camera = None
+
+    def run(self, image):
+        if self.camera is not None:
+            self.pass_camera = self.camera
+        if self.pass_camera is None:  # the wide pass (a frame's first run, before any fovea camera)
+            return super().run(image)
+        cam = self.pass_camera
+        reference = cam.view(self.frame, K_SENSOR)
+        k = next(k for k in range(4) if np.array_equal(np.ascontiguousarray(np.rot90(reference, k)), image))
+        self.turns.append(k)
+        self.camera = cam
+        outs = super().run(reference)
+        self.camera = None
+        turned = []
+        for o in outs:
+            c = o.corners.astype(np.float64)
+            for _ in range(k):  # (x, y) in an image of width w -> (y, w - x) in np.rot90 of it
+                c = np.stack([c[..., 1], SIZE[0] - c[..., 0]], axis=-1)
+            turned.append(LevelOutput(o.name, o.scores, c.astype(np.float32)))
+        return turned
+
+
+def textured_frame():
+    y, x = np.mgrid[0:1024, 0:1024]
+    grey = (40 + 60 * np.sin(x / 37.0) + 50 * np.cos(y / 23.0 + x / 91.0)).clip(0, 255).astype(np.uint8)
+    return np.dstack([grey, np.roll(grey, 7, 0), np.roll(grey, 13, 1)])
+
+
+def test_quarter_turned_views_map_back_exactly():
+    R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
+    t = np.array([400.0, -250.0, 1500.0])
+    img = textured_frame()
+    for rotations, turns in ((4, [0, 1, 2, 3]), (2, [0, 2])):
+        model = TurnedViewOracle(R, t, img, sigma_wide=0.5, sigma_fovea=0.0)
+        est = estimator_for(model, fovea_config=FoveaConfig(iterations=2, rotations=rotations))
+        pose, _ = est.estimate(img, K_SENSOR)
+        # the first pass runs one view, the final pass every turn
+        assert model.turns == [0] + turns, model.turns
+        rot, te = errors(pose, R, t)
+        assert pose.ok and rot < 1e-5 and te < 1e-7, (rotations, rot, te)
+        assert sum(pose.cells_per_level) > 10  # each view keeps its own alpha cells
+
+
+def test_quarter_turned_views_average_independent_corner_noise():
+    img = textured_frame()
+    rng = np.random.default_rng(5)
+    err = {1: [], 4: []}
+    for n in range(12):
+        R = random_rotation(rng)
+        z = rng.uniform(3, 9) * DIAMETER
+        t = np.array([rng.uniform(-0.3, 0.3) * z, rng.uniform(-0.3, 0.3) * z, z])
+        for rotations in err:
+            model = TurnedViewOracle(R, t, img, sigma_fovea=1.0, seed=n)
+            est = estimator_for(model, fovea_config=FoveaConfig(iterations=1, rotations=rotations))
+            err[rotations].append(errors(est.estimate(img, K_SENSOR)[0], R, t)[1])
+    assert np.median(err[4]) < 0.8 * np.median(err[1]), {k: np.median(v) for k, v in err.items()}
+
+
+def test_rotation_views_are_validated():
+    with pytest.raises(ValueError, match="rotations"):
+        FoveaConfig(rotations=3)
