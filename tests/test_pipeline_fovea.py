@@ -320,6 +320,8 @@ def test_quarter_turned_views_map_back_exactly():
         assert model.turns == [0] + turns, model.turns
         rot, te = errors(pose, R, t)
         assert pose.ok and rot < 1e-5 and te < 1e-7, (rotations, rot, te)
+        # every view's corners land on the same pose (a wrong turn back would leave views outliers)
+        assert pose.inliers == pose.correspondences, (pose.inliers, pose.correspondences)
         assert sum(pose.cells_per_level) > 10  # each view keeps its own alpha cells
 
 
