@@ -105,6 +105,8 @@ def network_latency_ms(
 #: the config's fovea_fill, zoom-jittered) and the passes per frame.
 FOVEA_FILLS = (0.5, 0.6, 0.7)
 FOVEA_PASSES = (1, 2)
+#: ... and then, at the chosen passes and fill, the quarter-turn views of the final pass
+FOVEA_ROTATIONS = (1, 2, 4)
 
 
 def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int = 200) -> dict:
@@ -114,25 +116,37 @@ def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int
     from flightpose.pipeline import FoveaConfig
 
     model = load_model(model_path, threads=threads)  # one session for the whole grid
-    scores = {}
-    for n in FOVEA_PASSES:
-        for fill in FOVEA_FILLS:
-            res = evaluate(
-                model,
-                root,
-                "validation",
-                threads=threads,
-                limit=limit,
-                fovea_config=FoveaConfig(iterations=n, fill=fill),
-            )
-            scores[f"{n}@{fill:g}"] = {"passes": n, "fill": fill, "detected": res["detected"]["all"]} | {
-                k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")
-            }
+
+    def score(n: int, fill: float, rotations: int) -> dict:
+        res = evaluate(
+            model,
+            root,
+            "validation",
+            threads=threads,
+            limit=limit,
+            fovea_config=FoveaConfig(iterations=n, fill=fill, rotations=rotations),
+        )
+        return {"passes": n, "fill": fill, "rotations": rotations, "detected": res["detected"]["all"]} | {
+            k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")
+        }
+
+    scores = {f"{n}@{fill:g}": score(n, fill, 1) for n in FOVEA_PASSES for fill in FOVEA_FILLS}
     total = {k: v["add_0.1d"] + v["add_0.5d"] for k, v in scores.items()}
     best = max(total.values())
     n = min(v["passes"] for k, v in scores.items() if total[k] >= best - 1.0)
     key = max((k for k, v in scores.items() if v["passes"] == n), key=total.__getitem__)
-    return {"scores": scores, "chosen": n, "fill": scores[key]["fill"]}
+    fill = scores[key]["fill"]
+    # the final pass's quarter-turn views, at those passes and fill: the fewest within a point of the best
+    turned = {1: scores[key]} | {r: score(n, fill, r) for r in FOVEA_ROTATIONS if r != 1}
+    t_total = {r: v["add_0.1d"] + v["add_0.5d"] for r, v in turned.items()}
+    rotations = min(r for r in turned if t_total[r] >= max(t_total.values()) - 1.0)
+    return {
+        "scores": scores,
+        "chosen": n,
+        "fill": fill,
+        "rotation_scores": {str(r): v for r, v in turned.items()},
+        "rotations": rotations,
+    }
 
 
 def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int = 200) -> dict:
@@ -159,14 +173,19 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int =
     return {"scores": scores, "chosen": chosen, "frames": limit}
 
 
-def set_fovea_iterations(path: Path, iterations: int, fill: float | None = None) -> None:
-    """The fovea settings the runtime reads (flightpose.fovea: iterations, and fill when given)."""
+def set_fovea_iterations(
+    path: Path, iterations: int, fill: float | None = None, rotations: int | None = None
+) -> None:
+    """The fovea settings the runtime reads (flightpose.fovea: iterations, and fill and the final
+    pass's quarter-turn views when given)."""
     model = onnx.load(str(path))
     for prop in model.metadata_props:
         if prop.key == "flightpose.fovea":
             value = {**json.loads(prop.value), "iterations": int(iterations)}
             if fill is not None:
                 value["fill"] = float(fill)
+            if rotations is not None:
+                value["rotations"] = int(rotations)
             prop.value = json.dumps(value, sort_keys=True)
     onnx.save(model, str(path))
 
@@ -229,6 +248,16 @@ def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -
             f"(chosen on 200 validation frames; ADD-0.1d / ADD-0.5d all: {tried}; the fewest passes within "
             "a point of the best setting, then its best fill).",
         ]
+        if fc.get("rotation_scores"):
+            turned = "; ".join(
+                f"{r} view(s): {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}"
+                for r, v in fc["rotation_scores"].items()
+            )
+            lines.append(
+                f"The final pass runs {fc['rotations']} quarter-turn view(s) of its image, every view's cells "
+                f"fused in one PnP (same frames, ADD-0.1d / ADD-0.5d all: {turned}; the fewest views within a "
+                "point of the best). Each view is one more session: the latency tables below are at this setting."
+            )
     fp = wide.get("fovea_placement") or {}
     if fp.get("n"):
         tc = meta["train_config"]
@@ -697,7 +726,9 @@ def main(argv: list[str] | None = None) -> int:
         fovea_choice = choose_fovea_iterations(fp32_path, args.calib or args.data, args.threads)
         print("fovea passes per frame (validation):", fovea_choice)
         for path in (fp32_path, int8_path):
-            set_fovea_iterations(path, fovea_choice["chosen"], fovea_choice["fill"])
+            set_fovea_iterations(
+                path, fovea_choice["chosen"], fovea_choice["fill"], fovea_choice["rotations"]
+            )
     int8_choice = choose_int8_calibration(
         args, fp32_path, int8_path
     )  # after the fovea settings: it copies them

@@ -143,14 +143,16 @@ def synthetic_frames(
 class Runner:
     """One model through the flight pipeline; ``step(jpeg)`` times one frame, stage by stage (ms)."""
 
-    def __init__(self, path: str, threads: int, closed_loop: bool = False):
+    def __init__(
+        self, path: str, threads: int, closed_loop: bool = False, fovea_rotations: int | None = None
+    ):
         from flightpose.model import load_model
-        from flightpose.pipeline import Estimator
+        from flightpose.pipeline import Estimator, FoveaConfig
 
         t0 = time.perf_counter()
         self.model = load_model(path, threads=threads)  # includes the session's own blank warm-up runs
         self.load_s = time.perf_counter() - t0
-        self.estimator = Estimator(self.model)
+        self.estimator = Estimator(self.model, fovea_config=FoveaConfig(rotations=fovea_rotations))
         self.path = path
         self.samples: dict[str, list[float]] = {s: [] for s in STAGES}
         self.first_ms: float | None = None
@@ -217,6 +219,12 @@ class Runner:
             "latency_ms": {s: stats(v) for s, v in self.samples.items()},
             "statuses": self.statuses,
             "passes": self.estimator.passes,
+            # the fovea settings the frames ran at (passes per frame, fill, final-pass views)
+            "fovea": {
+                k: getattr(self.estimator.fovea_config, k) for k in ("iterations", "fill", "rotations")
+            }
+            if self.estimator.passes != "wide"
+            else None,
             "pose_from": self.pose_from,
         }
 
@@ -289,14 +297,16 @@ def bench(
     data: str | None = None,
     split: str = "testing",
     track: bool = False,
+    fovea_rotations: int | None = None,
 ) -> dict[str, Any]:
-    """Run the benchmark and return the JSON document (see ``main``)."""
+    """Run the benchmark and return the JSON document (see ``main``); ``fovea_rotations`` overrides
+    the artifacts' quarter-turn views of the final fovea pass (both models with ``vs``)."""
     from flightpose.service import limit_threads
 
     if track and not data:
         raise ValueError("track: expected --data (a BOP split's frames in time order), found none")
     thread_info = limit_threads(threads)
-    runners = [Runner(model, threads, track)] + ([Runner(vs, threads, track)] if vs else [])
+    runners = [Runner(m, threads, track, fovea_rotations) for m in (model, vs) if m]
     if track:
         frames_list = sequence_frames(data, split, n_images)
         source = (
@@ -430,6 +440,12 @@ def main(argv: list[str] | None = None) -> int:
         help="the flight loop of serve --track: --data's frames as a stream in time order, and a confirmed "
         "track places the fovea pass without a wide pass",
     )
+    p.add_argument(
+        "--fovea-rotations",
+        type=int,
+        choices=(1, 2, 4),
+        help="quarter-turn views of the final fovea pass (one session each; default: the artifact's)",
+    )
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     args = p.parse_args(argv)
     if args.threads < 1 or (args.frames is not None and args.frames < 1) or args.warmup < 0:
@@ -452,6 +468,7 @@ def main(argv: list[str] | None = None) -> int:
             data=args.data,
             split=args.split,
             track=args.track,
+            fovea_rotations=args.fovea_rotations,
         )
     except (ModelError, MetadataError, BopFormatError, ValueError) as exc:
         print(f"flightpose bench: error: {exc}", file=sys.stderr)

@@ -787,6 +787,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default=DEFAULTS.out, help="pose/event/health PUB endpoint, bound [%(default)s]")
     p.add_argument(
+        "--fovea-rotations",
+        type=int,
+        choices=(1, 2, 4),
+        help="quarter-turn views of the final fovea pass, one session each: fewer for a tighter frame "
+        "budget (default: the artifact's, chosen on validation)",
+    )
+    p.add_argument(
         "--budget-ms",
         type=float,
         default=DEFAULTS.budget_ms,
@@ -850,10 +857,10 @@ def main(argv: list[str] | None = None) -> int:
     thread_info = limit_threads(config.threads)
     try:
         from flightpose.model import load_model
-        from flightpose.pipeline import Estimator
+        from flightpose.pipeline import Estimator, FoveaConfig
 
         model = load_model(args.model, threads=config.threads)
-        estimator = Estimator(model)
+        estimator = Estimator(model, fovea_config=FoveaConfig(rotations=args.fovea_rotations))
     except Exception as exc:  # one line naming the file and the problem; no service without a model
         log_event("MODEL_LOAD_FAILED", path=args.model, detail=str(exc), error=type(exc).__name__)
         return 2

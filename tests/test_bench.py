@@ -143,6 +143,27 @@ def test_two_pass_model_on_dataset_frames_times_the_fovea_stages(tmp_path):
     for stage in STAGES:
         assert 0 <= lat[stage]["p50"] <= lat[stage]["max"], stage
     assert lat["total"]["mean"] >= sum(lat[s]["mean"] for s in STAGES[:-1]) * 0.999
+    assert r["fovea"]["rotations"] == 1  # the artifact's (no override)
+    # an override of the final pass's quarter-turn views: each view is one more session run
+    calls = []
+    from flightpose import model as model_module
+
+    original = model_module.FlightModel.run
+
+    def counted(self, image):
+        calls.append(image.shape)
+        return original(self, image)
+
+    model_module.FlightModel.run = counted
+    try:
+        assert main(args + ["--fovea-rotations", "4"]) == 0
+    finally:
+        model_module.FlightModel.run = original
+    (r4,) = json.loads(out.read_text())["results"]
+    assert r4["fovea"]["rotations"] == 4
+    passes = r4["fovea"]["iterations"]
+    # per frame (1 warm-up + 6 timed): the wide pass, passes - 1 fovea passes, 4 views in the final one
+    assert len(calls) == 7 * (1 + passes - 1 + 4), (len(calls), passes)
 
 
 def test_track_runs_the_closed_loop_of_serve_track(tmp_path, capsys):
