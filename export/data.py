@@ -70,6 +70,7 @@ class FoveaViews:
 
     def jitter(self, view: int) -> tuple[float, float]:
         """(centre, zoom) jitter of fovea view ``view``."""
+
         def pick(v):
             return float(v[view % len(v)]) if isinstance(v, (tuple, list)) else float(v)
 

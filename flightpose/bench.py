@@ -220,9 +220,7 @@ class Runner:
             "statuses": self.statuses,
             "passes": self.estimator.passes,
             # the fovea settings the frames ran at (passes per frame, fill, final-pass views)
-            "fovea": {
-                k: getattr(self.estimator.fovea_config, k) for k in ("iterations", "fill", "rotations")
-            }
+            "fovea": {k: getattr(self.estimator.fovea_config, k) for k in ("iterations", "fill", "rotations")}
             if self.estimator.passes != "wide"
             else None,
             "pose_from": self.pose_from,
