@@ -53,7 +53,20 @@ def output_convs(model: onnx.ModelProto) -> list[str]:
 CALIBRATIONS = ("minmax", "percentile")
 
 
-def quantize_images(src: str | Path, dst: str | Path, images: np.ndarray, method: str = "minmax") -> Path:
+#: The operators quantized by default: the convolutions alone (each between its own Q/DQ pair), and
+#: "all" (``OP_TYPES_ALL``): the convolutions and the element-wise, padding and resampling operators
+#: between them, so activations stay 8-bit from one convolution to the next.
+OP_TYPES_CONV = ("Conv",)
+OP_TYPES_ALL = ("Conv", "Add", "Clip", "Relu", "Pad", "Mul", "Resize", "Concat", "MaxPool", "AveragePool")
+
+
+def quantize_images(
+    src: str | Path,
+    dst: str | Path,
+    images: np.ndarray,
+    method: str = "minmax",
+    op_types: tuple[str, ...] = OP_TYPES_CONV,
+) -> Path:
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -80,7 +93,7 @@ def quantize_images(src: str | Path, dst: str | Path, images: np.ndarray, method
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             per_channel=True,
-            op_types_to_quantize=["Conv"],
+            op_types_to_quantize=list(op_types),
             nodes_to_exclude=output_convs(model),
             **calibration,
         )
@@ -105,6 +118,7 @@ def quantize_artifact(
     count: int = 64,
     seed: int = 0,
     method: str = "minmax",
+    op_types: tuple[str, ...] = OP_TYPES_CONV,
 ) -> Path:
     """Quantize ``src`` with ``count`` images of ``calib_root/split`` warped to the model's camera."""
     from export.data import CachedSplit, build_cache
@@ -114,4 +128,4 @@ def quantize_artifact(
         build_cache(calib_root, split, cfg.input_size, cfg.K_int(), cfg.cache_dir, fovea=cfg.fovea())
     )
     idx = np.sort(np.random.default_rng(seed).choice(len(cached), min(count, len(cached)), replace=False))
-    return quantize_images(src, dst, np.array(cached.images[idx]), method)
+    return quantize_images(src, dst, np.array(cached.images[idx]), method, op_types)

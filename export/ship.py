@@ -150,26 +150,37 @@ def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int
 
 
 def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int = 200) -> dict:
-    """The INT8 activation calibration, chosen on validation frames like the fovea settings: the exported
-    MinMax artifact against a percentile one (the same INT8_CALIB_IMAGES calibration images); ADD-0.1d + ADD-0.5d (all),
-    MinMax kept on a tie. The winner is left at ``int8_path``."""
+    """The INT8 quantization, chosen on validation frames like the fovea settings: the activation
+    calibration (MinMax, or the 99.99th percentile) × the operators quantized (the convolutions alone,
+    as exported, or ``OP_TYPES_ALL``: activations stay 8-bit between convolutions, fewer Q/DQ pairs),
+    all from the same INT8_CALIB_IMAGES calibration images; ADD-0.1d + ADD-0.5d (all), the exported
+    MinMax-convolutions artifact kept on a tie, then the order below. The winner is left at ``int8_path``."""
     from export.onnx_export import load_checkpoint
-    from export.quantize import quantize_artifact
+    from export.quantize import OP_TYPES_ALL, OP_TYPES_CONV, quantize_artifact
 
     _, cfg, _ = load_checkpoint(args.checkpoint)
     calib = args.calib or args.data
-    candidate = int8_path.with_name(int8_path.stem + "_percentile.onnx")
-    quantize_artifact(fp32_path, candidate, calib, "training", cfg, INT8_CALIB_IMAGES, method="percentile")
+    paths = {"minmax": int8_path}
+    for method, ops, name in (
+        ("percentile", OP_TYPES_CONV, "percentile"),
+        ("minmax", OP_TYPES_ALL, "minmax+all"),
+        ("percentile", OP_TYPES_ALL, "percentile+all"),
+    ):
+        paths[name] = int8_path.with_name(f"{int8_path.stem}_{name.replace('+', '_')}.onnx")
+        quantize_artifact(
+            fp32_path, paths[name], calib, "training", cfg, INT8_CALIB_IMAGES, method, op_types=ops
+        )
     scores = {}
-    for method, path in (("minmax", int8_path), ("percentile", candidate)):
+    for name, path in paths.items():
         res = evaluate(path, calib, "validation", threads=args.threads, limit=limit)
-        scores[method] = {k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")}
+        scores[name] = {k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")}
     total = {m: sum(v.values()) for m, v in scores.items()}
-    chosen = "percentile" if total["percentile"] > total["minmax"] else "minmax"
-    if chosen == "percentile":
-        candidate.replace(int8_path)
-    else:
-        candidate.unlink()
+    chosen = max(paths, key=lambda m: (total[m], -list(paths).index(m)))  # first of the best
+    for name, path in paths.items():
+        if name == chosen and name != "minmax":
+            path.replace(int8_path)
+        elif name != "minmax":
+            path.unlink()
     return {"scores": scores, "chosen": chosen, "frames": limit}
 
 

@@ -162,6 +162,19 @@ def test_int8_artifact_keeps_the_contract(run, artifact, tree):
         artifact, run / "model_int8_p.onnx", tree, "training", cfg, count=4, method="percentile"
     )
     assert load_model(qp, threads=1).metadata == model.metadata
+    # ... and so does quantizing the operators between the convolutions (OP_TYPES_ALL): fewer Q/DQ
+    # pairs, the outputs' convolutions still float
+    from export.quantize import OP_TYPES_ALL
+
+    qa = quantize_artifact(
+        artifact, run / "model_int8_all.onnx", tree, "training", cfg, count=4, op_types=OP_TYPES_ALL
+    )
+    qa_model = load_model(qa, threads=1)
+    assert qa_model.metadata == model.metadata
+    n_q = sum(n.op_type == "QuantizeLinear" for n in onnx.load(str(qa)).graph.node)
+    assert n_q > 0
+    out = qa_model.run(np.zeros((*cfg.input_size[::-1], 3), np.uint8))
+    assert all(np.isfinite(o.corners).all() for o in out)
     with pytest.raises(ValueError, match="method"):
         quantize_artifact(artifact, run / "bad.onnx", tree, "training", cfg, count=4, method="entropy")
 
