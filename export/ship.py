@@ -168,7 +168,7 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int =
     ):
         paths[name] = int8_path.with_name(f"{int8_path.stem}_{name.replace('+', '_')}.onnx")
         quantize_artifact(
-            fp32_path, paths[name], calib, "training", cfg, INT8_CALIB_IMAGES, method, op_types=ops
+            fp32_path, paths[name], calib, "training", cfg, INT8_CALIB_IMAGES, method=method, op_types=ops
         )
     scores = {}
     for name, path in paths.items():
