@@ -231,6 +231,19 @@ def _accuracy_section(fp32: dict) -> list[str]:
         *[f"| {k} | {cells(fp32[k])} |" for k in keys],
         f"| adi_0.1d (true ADI) | {cells(_row(fp32, 'adi_0.1d'))} |",
         f"| detected (%) | {cells(_row(fp32, 'detected'))} |",
+        *(
+            [
+                f"| range bias (median, % of range) | {cells(fp32['range_error_pct']['median'])} |",
+                f"| range error (median abs., %) | {cells(fp32['range_error_pct']['median_abs'])} |",
+            ]
+            if fp32.get("range_error_pct")
+            else []
+        ),
+        *(
+            [f"| rotation error (median, °) | {cells(fp32['rotation_error_deg_median'])} |"]
+            if fp32.get("rotation_error_deg_median")
+            else []
+        ),
         "",
     ]
 

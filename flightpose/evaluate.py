@@ -132,6 +132,35 @@ def _detected_by_bin(frames: list[dict], labels: np.ndarray) -> dict[str, float 
     return out
 
 
+def _range_error_by_bin(frames: list[dict], labels: np.ndarray) -> dict[str, dict[str, float | None]]:
+    """The error of the estimated range (‖t‖) relative to the true one, % — median (its bias) and
+    median absolute — per bin over frames with a pose: the error along the line of sight, which
+    dominates the translation error of a monocular pose (0.1 d at 9 d is 1.1 % of range)."""
+    rel = np.array(
+        [
+            np.linalg.norm(f["t_mm"]) / np.linalg.norm(f["t_true_mm"]) - 1.0
+            if f.get("t_mm") is not None and f.get("t_true_mm") is not None
+            else np.nan
+            for f in frames
+        ],
+        np.float64,
+    )
+    return {
+        "median": _median_by_bin(100.0 * rel, labels),
+        "median_abs": _median_by_bin(100.0 * np.abs(rel), labels),
+    }
+
+
+def _median_by_bin(values: np.ndarray, labels: np.ndarray) -> dict[str, float | None]:
+    """Median of the finite ``values`` per depth bin and over all (None where a bin has none)."""
+    out: dict[str, float | None] = {}
+    for i, name in enumerate(BIN_KEYS):
+        v = values if name == "all" else values[labels == i]
+        v = v[np.isfinite(v)]
+        out[name] = float(np.median(v)) if v.size else None
+    return out
+
+
 def summarize(frames: list[dict], diameter: float, depth_bins: str = "thirds") -> dict[str, Any]:
     """Accuracy tables from per-frame errors (the `frames` list that `evaluate` returns)."""
     depths = np.array([f["depth_mm"] for f in frames], np.float64)
@@ -150,6 +179,9 @@ def summarize(frames: list[dict], diameter: float, depth_bins: str = "thirds") -
     )
     out["speed"] = _speed_by_bin(frames, labels)
     out["detected"] = _detected_by_bin(frames, labels)
+    if frames and all("t_true_mm" in f for f in frames):  # the pipeline's frames carry both translations
+        out["range_error_pct"] = _range_error_by_bin(frames, labels)
+    out["rotation_error_deg_median"] = _median_by_bin(_column(frames, "rot_deg"), labels)
     out["depth_bins"] = "equal_thirds" if depth_bins == "thirds" else "fixed_1_4_7_10_d"
     out["depth_edges_mm"] = [float(e) for e in edges]
     out["n_frames"] = len(frames)
@@ -533,6 +565,11 @@ def format_table(result: dict[str, Any]) -> str:
     row("ADI-0.1d % (true ADI)", result["adi_0.1d"])
     row("SPEED (detected)", result["speed"], 3)
     row("detected %", result["detected"])
+    if "range_error_pct" in result:
+        row("range bias % (median)", result["range_error_pct"]["median"], 2)
+        row("range |error| % (med)", result["range_error_pct"]["median_abs"], 2)
+    if "rotation_error_deg_median" in result:
+        row("rotation error (med °)", result["rotation_error_deg_median"], 2)
     if "per_level" in result:
         lines += [
             "",

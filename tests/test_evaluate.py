@@ -154,3 +154,31 @@ def test_cli_errors_name_the_file(tiny, capsys):
     assert "validation.txt" in capsys.readouterr().err
     assert main(["--model", str(tree.root / "nope.onnx"), "--data", str(tree.root)]) == 2
     assert "nope.onnx" in capsys.readouterr().err
+
+
+def test_summary_gives_the_range_error_along_the_line_of_sight():
+    from flightpose.evaluate import format_table, summarize
+
+    rng = np.random.default_rng(1)
+    frames = []
+    for k in range(30):
+        depth = 200.0 + 40.0 * k
+        t_true = np.array([0.1, -0.2, 1.0]) * depth
+        scale = 1.03 if k < 10 else 1.0 + rng.choice([-0.01, 0.01])  # near: 3 % long; else ±1 %
+        frames.append(
+            {
+                "depth_mm": depth,
+                "status": "ok",
+                "t_mm": list(t_true * scale),
+                "t_true_mm": list(t_true),
+                **dict(add_mm=1.0, adi_mm=1.0, rep_px=1.0, rot_deg=2.0 + k % 3, trans_mm=1.0, e_q=0.0, e_t=0.0),
+            }
+        )
+    frames.append({**frames[-1], "status": "no_target", "t_mm": None, "rot_deg": None, "add_mm": None})
+    out = summarize(frames, 100.0)
+    r = out["range_error_pct"]
+    assert r["median"]["near"] == pytest.approx(3.0) and r["median_abs"]["near"] == pytest.approx(3.0)
+    assert r["median_abs"]["far"] == pytest.approx(1.0)
+    assert out["rotation_error_deg_median"]["all"] == pytest.approx(3.0)
+    text = format_table({**out, "diameter_mm": 100.0})
+    assert "range bias %" in text and "rotation error" in text
