@@ -110,9 +110,10 @@ FOVEA_ROTATIONS = (1, 2, 4)
 
 
 def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int = 200) -> dict:
-    """ADD-0.1d + ADD-0.5d (all) on validation frames for each fill × passes; the fewest passes whose
-    best fill is within one point of the best setting wins (a pass costs one more session), then the
-    best fill at that many passes."""
+    """The fovea settings, on validation frames (ADD-0.1d + ADD-0.5d, all): the fill, as the best
+    total over fill × passes with one view; then, at that fill, passes × quarter-turn views of the final
+    pass together (the views change what a second pass is worth: it places the final pass more
+    precisely), and the setting with the fewest session runs per frame within one point of the best."""
     from flightpose.pipeline import FoveaConfig
 
     model = load_model(model_path, threads=threads)  # one session for the whole grid
@@ -130,22 +131,27 @@ def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int
             k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")
         }
 
+    def total(v: dict) -> float:
+        return v["add_0.1d"] + v["add_0.5d"]
+
     scores = {f"{n}@{fill:g}": score(n, fill, 1) for n in FOVEA_PASSES for fill in FOVEA_FILLS}
-    total = {k: v["add_0.1d"] + v["add_0.5d"] for k, v in scores.items()}
-    best = max(total.values())
-    n = min(v["passes"] for k, v in scores.items() if total[k] >= best - 1.0)
-    key = max((k for k, v in scores.items() if v["passes"] == n), key=total.__getitem__)
-    fill = scores[key]["fill"]
-    # the final pass's quarter-turn views, at those passes and fill: the fewest within a point of the best
-    turned = {1: scores[key]} | {r: score(n, fill, r) for r in FOVEA_ROTATIONS if r != 1}
-    t_total = {r: v["add_0.1d"] + v["add_0.5d"] for r, v in turned.items()}
-    rotations = min(r for r in turned if t_total[r] >= max(t_total.values()) - 1.0)
+    fill = max(scores.values(), key=total)["fill"]
+    grid = {(n, 1): scores[f"{n}@{fill:g}"] for n in FOVEA_PASSES}
+    grid |= {(n, r): score(n, fill, r) for n in FOVEA_PASSES for r in FOVEA_ROTATIONS if r != 1}
+    best = max(total(v) for v in grid.values())
+
+    def sessions(key: tuple[int, int]) -> int:  # wide + the passes before the final + its views
+        return 1 + (key[0] - 1) + key[1]
+
+    n, rotations = min((k for k, v in grid.items() if total(v) >= best - 1.0), key=lambda k: (sessions(k), k))
     return {
         "scores": scores,
         "chosen": n,
         "fill": fill,
-        "rotation_scores": {str(r): v for r, v in turned.items()},
+        "rotation_scores": {f"{k[0]}x{k[1]}": v for k, v in grid.items()},
         "rotations": rotations,
+        "frames": limit,
+        "data": str(root),
     }
 
 
@@ -266,22 +272,27 @@ def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -
             f"{v.get('passes', k)} pass(es) at fill {v.get('fill', '?')}: {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}"
             for k, v in fc["scores"].items()
         )
+        where = f"{fc.get('frames', 200)} validation frames" + (
+            f" of `{fc['data']}`" if fc.get("data") else ""
+        )
         lines += [
             "",
-            f"Fovea: {fc['chosen']} pass(es) per frame at fill {fc.get('fill', meta.get('fovea', {}).get('fill'))} "
-            f"(chosen on 200 validation frames; ADD-0.1d / ADD-0.5d all: {tried}; the fewest passes within "
-            "a point of the best setting, then its best fill).",
+            f"Fovea fill {fc.get('fill', meta.get('fovea', {}).get('fill'))}: the best ADD-0.1d + ADD-0.5d over "
+            f"fill × passes with one view, on {where} (ADD-0.1d / ADD-0.5d all: {tried}).",
         ]
         if fc.get("rotation_scores"):
             turned = "; ".join(
-                f"{r} view(s): {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}"
-                for r, v in fc["rotation_scores"].items()
+                f"{k} (passes × views): {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}"
+                for k, v in fc["rotation_scores"].items()
             )
             lines.append(
-                f"The final pass runs {fc['rotations']} quarter-turn view(s) of its image, every view's cells "
-                f"fused in one PnP (same frames, ADD-0.1d / ADD-0.5d all: {turned}; the fewest views within a "
-                "point of the best). Each view is one more session: the latency tables below are at this setting."
+                f"Then passes × quarter-turn views of the final pass at that fill (every view's cells fused in "
+                f"one PnP): {turned}. Chosen: **{fc['chosen']} pass(es), the final one in {fc['rotations']} "
+                "view(s)**, the fewest session runs per frame within a point of the best. Each view is one more "
+                "session: the latency tables below are at this setting."
             )
+        else:
+            lines.append(f"Chosen: {fc['chosen']} pass(es) per frame.")
     fp = wide.get("fovea_placement") or {}
     if fp.get("n"):
         tc = meta["train_config"]
@@ -556,6 +567,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="target-free BOP set (python -m sim_link.empty) whose validation split fits the no-target "
         "rule and whose testing split checks it (default: rendered into a temporary folder, 1,000 a split)",
     )
+    ap.add_argument(
+        "--select-data",
+        help="BOP root whose validation split chooses the fovea settings (default: --calib); a larger "
+        "set than the calibration root's makes the choice less noisy",
+    )
+    ap.add_argument(
+        "--select-frames", type=int, default=200, help="validation frames the fovea settings are chosen on"
+    )
     ap.add_argument("--ab", help="an A/B result (python -m export.ab's ab.json) for the card")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
@@ -747,7 +766,9 @@ def main(argv: list[str] | None = None) -> int:
     # how many fovea passes a frame gets: measured on validation frames (never the test split)
     fovea_choice = None
     if load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None:
-        fovea_choice = choose_fovea_iterations(fp32_path, args.calib or args.data, args.threads)
+        fovea_choice = choose_fovea_iterations(
+            fp32_path, args.select_data or args.calib or args.data, args.threads, args.select_frames
+        )
         print("fovea passes per frame (validation):", fovea_choice)
         for path in (fp32_path, int8_path):
             set_fovea_iterations(
