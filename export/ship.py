@@ -110,10 +110,11 @@ FOVEA_ROTATIONS = (1, 2, 4)
 
 
 def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int = 200) -> dict:
-    """The fovea settings, on validation frames (ADD-0.1d + ADD-0.5d, all): the fill, as the best
-    total over fill × passes with one view; then, at that fill, passes × quarter-turn views of the final
-    pass together (the views change what a second pass is worth: it places the final pass more
-    precisely), and the setting with the fewest session runs per frame within one point of the best."""
+    """The fovea settings, on validation frames (ADD-0.1d + ADD-0.5d, all), over the whole grid of
+    fill × passes × quarter-turn views of the final pass — they interact: the views change what a
+    second pass and each zoom are worth (ftC on 600 validation frames: 2 × 4 views 39.7 ADD-0.1d at
+    fill 0.6, 36.5 at 0.5, while one view preferred 0.5) — and the setting with the fewest session
+    runs per frame within one point of the best, then the best total."""
     from flightpose.pipeline import FoveaConfig
 
     model = load_model(model_path, threads=threads)  # one session for the whole grid
@@ -134,22 +135,26 @@ def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int
     def total(v: dict) -> float:
         return v["add_0.1d"] + v["add_0.5d"]
 
-    scores = {f"{n}@{fill:g}": score(n, fill, 1) for n in FOVEA_PASSES for fill in FOVEA_FILLS}
-    fill = max(scores.values(), key=total)["fill"]
-    grid = {(n, 1): scores[f"{n}@{fill:g}"] for n in FOVEA_PASSES}
-    grid |= {(n, r): score(n, fill, r) for n in FOVEA_PASSES for r in FOVEA_ROTATIONS if r != 1}
+    def sessions(v: dict) -> int:  # wide + the passes before the final one + the final one's views
+        return v["passes"] + v["rotations"]
+
+    grid = {
+        f"{n}x{r}@{fill:g}": score(n, fill, r)
+        for fill in FOVEA_FILLS
+        for n in FOVEA_PASSES
+        for r in FOVEA_ROTATIONS
+    }
     best = max(total(v) for v in grid.values())
-
-    def sessions(key: tuple[int, int]) -> int:  # wide + the passes before the final + its views
-        return 1 + (key[0] - 1) + key[1]
-
-    n, rotations = min((k for k, v in grid.items() if total(v) >= best - 1.0), key=lambda k: (sessions(k), k))
+    key = min(
+        (k for k, v in grid.items() if total(v) >= best - 1.0),
+        key=lambda k: (sessions(grid[k]), -total(grid[k])),
+    )
+    chosen = grid[key]
     return {
-        "scores": scores,
-        "chosen": n,
-        "fill": fill,
-        "rotation_scores": {f"{k[0]}x{k[1]}": v for k, v in grid.items()},
-        "rotations": rotations,
+        "scores": grid,
+        "chosen": chosen["passes"],
+        "fill": chosen["fill"],
+        "rotations": chosen["rotations"],
         "frames": limit,
         "data": str(root),
     }
@@ -268,31 +273,38 @@ def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -
         lines.append(f"| wide → fovea | {key} | {cells(_row(fp32, key))} |")
     fc = training.get("fovea_iterations")
     if fc:
-        tried = "; ".join(
-            f"{v.get('passes', k)} pass(es) at fill {v.get('fill', '?')}: {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}"
-            for k, v in fc["scores"].items()
-        )
         where = f"{fc.get('frames', 200)} validation frames" + (
             f" of `{fc['data']}`" if fc.get("data") else ""
         )
-        lines += [
-            "",
-            f"Fovea fill {fc.get('fill', meta.get('fovea', {}).get('fill'))}: the best ADD-0.1d + ADD-0.5d over "
-            f"fill × passes with one view, on {where} (ADD-0.1d / ADD-0.5d all: {tried}).",
-        ]
-        if fc.get("rotation_scores"):
-            turned = "; ".join(
-                f"{k} (passes × views): {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}"
-                for k, v in fc["rotation_scores"].items()
+        if "rotations" in fc:  # the grid fill × passes × views of the final pass
+            grid = [
+                f"| {v['fill']:g} | {v['passes']} | {v['rotations']} | {v['add_0.1d']:.1f} | {v['add_0.5d']:.1f} |"
+                for v in fc["scores"].values()
+            ]
+            lines += [
+                "",
+                f"Fovea settings, chosen on {where} (ADD-0.1d / ADD-0.5d, all): every view of the final pass is "
+                "its image turned by a quarter turn, all views' cells fused in one PnP.",
+                "",
+                "| fill | passes | views of the final pass | ADD-0.1d | ADD-0.5d |",
+                "|---|---|---|---|---|",
+                *grid,
+                "",
+                f"Chosen: **fill {fc['fill']:g}, {fc['chosen']} pass(es), the final one in {fc['rotations']} view(s)** — "
+                "the fewest session runs per frame within a point of the best ADD-0.1d + ADD-0.5d. Each view is "
+                "one more session: the latency tables below are at this setting.",
+            ]
+        else:  # cards written before the views
+            tried = "; ".join(
+                f"{v.get('passes', k)} pass(es) at fill {v.get('fill', '?')}: {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}"
+                for k, v in fc["scores"].items()
             )
-            lines.append(
-                f"Then passes × quarter-turn views of the final pass at that fill (every view's cells fused in "
-                f"one PnP): {turned}. Chosen: **{fc['chosen']} pass(es), the final one in {fc['rotations']} "
-                "view(s)**, the fewest session runs per frame within a point of the best. Each view is one more "
-                "session: the latency tables below are at this setting."
-            )
-        else:
-            lines.append(f"Chosen: {fc['chosen']} pass(es) per frame.")
+            lines += [
+                "",
+                f"Fovea: {fc['chosen']} pass(es) per frame at fill {fc.get('fill', meta.get('fovea', {}).get('fill'))} "
+                f"(chosen on {where}; ADD-0.1d / ADD-0.5d all: {tried}; the fewest passes within "
+                "a point of the best setting, then its best fill).",
+            ]
     fp = wide.get("fovea_placement") or {}
     if fp.get("n"):
         tc = meta["train_config"]
