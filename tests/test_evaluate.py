@@ -171,7 +171,9 @@ def test_summary_gives_the_range_error_along_the_line_of_sight():
                 "status": "ok",
                 "t_mm": list(t_true * scale),
                 "t_true_mm": list(t_true),
-                **dict(add_mm=1.0, adi_mm=1.0, rep_px=1.0, rot_deg=2.0 + k % 3, trans_mm=1.0, e_q=0.0, e_t=0.0),
+                **dict(
+                    add_mm=1.0, adi_mm=1.0, rep_px=1.0, rot_deg=2.0 + k % 3, trans_mm=1.0, e_q=0.0, e_t=0.0
+                ),
             }
         )
     frames.append({**frames[-1], "status": "no_target", "t_mm": None, "rot_deg": None, "add_mm": None})
