@@ -87,6 +87,33 @@ class FlightModel:
         blank = np.full((1, h, w, 3), 128, dtype=np.uint8)
         for _ in range(warmup):  # first runs allocate the arena and pick kernels
             self.session.run(self._outputs, {INPUT_NAME: blank})
+        self._warmup = warmup
+        self._lanes: list | None = None  # single-thread sessions for run_many (prepare_lanes)
+        self._pool = None
+
+    def prepare_lanes(self) -> None:
+        """Make ``threads`` single-thread sessions of the same file for `run_many` (once; nothing
+        with one thread). A small network gains little from a second intra-op thread: four 128² images
+        run 1.8× faster as two single-thread runs side by side than one after another on two threads
+        (measured, 13.3 vs 24.4 ms). The process still computes on at most ``threads`` threads."""
+        if self._lanes is not None or self.threads < 2:
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        import onnxruntime as ort
+
+        w, h = self.metadata.input_size
+        blank = np.full((1, h, w, 3), 128, dtype=np.uint8)
+        lanes = []
+        for _ in range(self.threads):
+            lane = ort.InferenceSession(
+                str(self.path), sess_options=session_options(1), providers=["CPUExecutionProvider"]
+            )
+            for _ in range(self._warmup):
+                lane.run(self._outputs, {INPUT_NAME: blank})
+            lanes.append(lane)
+        self._lanes = lanes
+        self._pool = ThreadPoolExecutor(max_workers=self.threads, thread_name_prefix="flightpose-lane")
 
     def _check_io(self) -> None:
         inputs = self.session.get_inputs()
@@ -112,12 +139,35 @@ class FlightModel:
 
     def run(self, image_internal: np.ndarray) -> list[LevelOutput]:
         """Run the network on one internal-camera BGR image (H, W, 3) uint8."""
+        self._check_image(image_internal)
+        return self._level_outputs(self.session.run(self._outputs, {INPUT_NAME: image_internal[None]}))
+
+    def run_many(self, images: list[np.ndarray]) -> list[list[LevelOutput]]:
+        """`run` on several images: split over the single-thread sessions side by side once
+        `prepare_lanes` made them, else one after another on the main session. Same outputs."""
+        if self._lanes is None or len(images) < 2:
+            return [self.run(image) for image in images]
+        for image in images:
+            self._check_image(image)
+        n = len(self._lanes)
+
+        def lane(j: int) -> list[tuple[int, list]]:
+            return [
+                (i, self._lanes[j].run(self._outputs, {INPUT_NAME: images[i][None]}))
+                for i in range(j, len(images), n)
+            ]
+
+        done = dict(pair for part in self._pool.map(lane, range(n)) for pair in part)
+        return [self._level_outputs(done[i]) for i in range(len(images))]
+
+    def _check_image(self, image_internal: np.ndarray) -> None:
         w, h = self.metadata.input_size
         if image_internal.shape != (h, w, 3) or image_internal.dtype != np.uint8:
             raise ValueError(
                 f"image: expected uint8 ({h}, {w}, 3), found {image_internal.dtype} {image_internal.shape}"
             )
-        out = self.session.run(self._outputs, {INPUT_NAME: image_internal[None]})
+
+    def _level_outputs(self, out: list) -> list[LevelOutput]:
         return [
             LevelOutput(lv, out[2 * k][0], out[2 * k + 1][0]) for k, lv in enumerate(self.metadata.levels)
         ]

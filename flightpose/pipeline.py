@@ -152,6 +152,8 @@ class Estimator:
         if rot == 4 and w != h:
             raise ValueError(f"rotations: 4 quarter-turn views need a square input, found {w}x{h}")
         self.fovea_config = replace(fc, fill=fill, iterations=its, rotations=rot)
+        if rot > 1 and hasattr(model, "prepare_lanes"):  # the views run side by side (FlightModel.run_many)
+            model.prepare_lanes()
         self.fovea_cost = _RunningCost()
         # the calibrated no-target decision the shipping step fitted (flightpose.detection); None: off
         self.no_target_rule = (
@@ -326,10 +328,13 @@ class Estimator:
         """Per level, the cells of ``view`` run turned by each of ``views`` evenly spaced quarter
         turns, their corners mapped back to ``view``'s pixels (scores and corners concatenated)."""
         size = self.model.input_size
+        turns = range(0, 4, 4 // views)
+        images = [np.ascontiguousarray(np.rot90(view, k)) if k else view for k in turns]
+        run_many = getattr(self.model, "run_many", None)
+        outputs = run_many(images) if run_many else [self.model.run(image) for image in images]
         per_view = []
-        for k in range(0, 4, 4 // views):
-            turned = np.ascontiguousarray(np.rot90(view, k)) if k else view
-            preds = self.model.levels_for_class(self.model.run(turned), self.class_index)
+        for k, out in zip(turns, outputs, strict=True):
+            preds = self.model.levels_for_class(out, self.class_index)
             per_view.append(
                 [LevelPrediction(p.scores, unrotate_quarter_turns(p.corners, k, size)) for p in preds]
             )

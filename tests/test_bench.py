@@ -150,15 +150,23 @@ def test_two_pass_model_on_dataset_frames_times_the_fovea_stages(tmp_path):
 
     original = model_module.FlightModel.run
 
+    original_many = model_module.FlightModel.run_many
+
     def counted(self, image):
         calls.append(image.shape)
         return original(self, image)
 
+    def counted_many(self, images):  # the views side by side on single-thread sessions
+        calls.extend(image.shape for image in images)
+        return original_many(self, images)
+
     model_module.FlightModel.run = counted
+    model_module.FlightModel.run_many = counted_many
     try:
         assert main(args + ["--fovea-rotations", "4"]) == 0
     finally:
         model_module.FlightModel.run = original
+        model_module.FlightModel.run_many = original_many
     (r4,) = json.loads(out.read_text())["results"]
     assert r4["fovea"]["rotations"] == 4
     passes = r4["fovea"]["iterations"]

@@ -179,6 +179,28 @@ def test_int8_artifact_keeps_the_contract(run, artifact, tree):
         quantize_artifact(artifact, run / "bad.onnx", tree, "training", cfg, count=4, method="entropy")
 
 
+def test_run_many_on_lanes_gives_the_sequential_outputs(tmp_path):
+    path = onnx_export.build_test_model(tmp_path / "t.onnx", input_size=(64, 64))
+    model = load_model(path, threads=2)
+    images = [np.random.default_rng(k).integers(0, 256, (64, 64, 3), dtype=np.uint8) for k in range(5)]
+    sequential = [model.run(im) for im in images]
+    model.prepare_lanes()
+    assert model._lanes is not None and len(model._lanes) == 2
+    side_by_side = model.run_many(images)
+    assert len(side_by_side) == len(images)
+    for seq, par in zip(sequential, side_by_side, strict=True):
+        for a, b in zip(seq, par, strict=True):
+            assert a.name == b.name
+            np.testing.assert_allclose(a.corners, b.corners, rtol=1e-5, atol=1e-4)
+            np.testing.assert_allclose(a.scores, b.scores, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(sequential[0][0].corners, sequential[1][0].corners)  # the images differ
+    with pytest.raises(ValueError, match="image"):
+        model.run_many([images[0], np.zeros((8, 8, 3), np.uint8)])
+    one = load_model(path, threads=1)
+    one.prepare_lanes()  # one thread: nothing to put side by side
+    assert one._lanes is None and len(one.run_many(images[:2])) == 2
+
+
 def test_build_test_model_is_a_valid_artifact(tmp_path):
     path = onnx_export.build_test_model(tmp_path / "t.onnx", input_size=(96, 64))
     model = load_model(path, threads=1)
