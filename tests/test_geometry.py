@@ -4,7 +4,7 @@ import sys
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from flightpose.camera import (
@@ -121,6 +121,7 @@ def test_bbox_corner_order():
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 1e-3))
+@example([-5.960464477539063e-08, 0.0, 0.0, 0.015625])  # a half turn less 7.6e-6 rad (cv2's pi branch)
 def test_rotation_parameterisations_round_trip(q):
     R = quaternion_to_matrix(np.array(q))
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
