@@ -25,6 +25,7 @@ import onnx
 from export.curve import curve_rows, format_rows, plot_learning_curve, read_log
 from flightpose.evaluate import evaluate, format_table, format_temporal, plot_accuracy_vs_depth
 from flightpose.model import load_model
+from flightpose.pipeline import ROTATION_VIEWS
 
 #: The CI accuracy-floor set: seeded, never trained on (the training set uses another seed).
 FLOOR_SET = {"train_scenes": 0, "test_scenes": 10, "frames": 10, "size": 1024, "seed": 2026}
@@ -101,15 +102,14 @@ def network_latency_ms(
     }
 
 
-#: The fovea settings ship tries on validation: the fill of the view (the network was trained around
-#: the config's fovea_fill, zoom-jittered) and the passes per frame.
+#: The fovea settings ship tries on validation, as one grid with the final pass's quarter-turn views
+#: (pipeline.ROTATION_VIEWS): the fill of the view (the network was trained around the config's
+#: fovea_fill, zoom-jittered) and the passes per frame.
 FOVEA_FILLS = (0.5, 0.6, 0.7)
 FOVEA_PASSES = (1, 2)
-#: ... and then, at the chosen passes and fill, the quarter-turn views of the final pass
-FOVEA_ROTATIONS = (1, 2, 4)
 
 
-def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int = 200) -> dict:
+def choose_fovea_settings(model_path: Path, root, threads: int = 2, limit: int = 200) -> dict:
     """The fovea settings, on validation frames (ADD-0.1d + ADD-0.5d, all), over the whole grid of
     fill × passes × quarter-turn views of the final pass — they interact: the views change what a
     second pass and each zoom are worth (ftC on 600 validation frames: 2 × 4 views 39.7 ADD-0.1d at
@@ -142,7 +142,7 @@ def choose_fovea_iterations(model_path: Path, root, threads: int = 2, limit: int
         f"{n}x{r}@{fill:g}": score(n, fill, r)
         for fill in FOVEA_FILLS
         for n in FOVEA_PASSES
-        for r in FOVEA_ROTATIONS
+        for r in ROTATION_VIEWS
     }
     best = max(total(v) for v in grid.values())
     key = min(
@@ -195,7 +195,7 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int =
     return {"scores": scores, "chosen": chosen, "frames": limit}
 
 
-def set_fovea_iterations(
+def set_fovea_settings(
     path: Path, iterations: int, fill: float | None = None, rotations: int | None = None
 ) -> None:
     """The fovea settings the runtime reads (flightpose.fovea: iterations, and fill and the final
@@ -778,14 +778,12 @@ def main(argv: list[str] | None = None) -> int:
     # how many fovea passes a frame gets: measured on validation frames (never the test split)
     fovea_choice = None
     if load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None:
-        fovea_choice = choose_fovea_iterations(
+        fovea_choice = choose_fovea_settings(
             fp32_path, args.select_data or args.calib or args.data, args.threads, args.select_frames
         )
         print("fovea passes per frame (validation):", fovea_choice)
         for path in (fp32_path, int8_path):
-            set_fovea_iterations(
-                path, fovea_choice["chosen"], fovea_choice["fill"], fovea_choice["rotations"]
-            )
+            set_fovea_settings(path, fovea_choice["chosen"], fovea_choice["fill"], fovea_choice["rotations"])
     int8_choice = choose_int8_calibration(
         args, fp32_path, int8_path
     )  # after the fovea settings: it copies them

@@ -414,6 +414,8 @@ def format_bench(doc: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from flightpose.pipeline import ROTATION_VIEWS
+
     p = argparse.ArgumentParser(prog="flightpose bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="models/cube.onnx", help="the ONNX artifact [%(default)s]")
     p.add_argument("--threads", type=int, default=2, help="compute threads (ORT, OpenCV, BLAS) [%(default)s]")
@@ -441,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--fovea-rotations",
         type=int,
-        choices=(1, 2, 4),
+        choices=ROTATION_VIEWS,
         help="quarter-turn views of the final fovea pass (one session each; default: the artifact's)",
     )
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")

@@ -675,6 +675,8 @@ def plot_accuracy_vs_depth(result: dict[str, Any], path: str | Path, n_bins: int
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from flightpose.pipeline import ROTATION_VIEWS
+
     p = argparse.ArgumentParser(
         prog="flightpose eval",
         description=__doc__.split("\n\n")[0],
@@ -707,7 +709,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--fovea-rotations",
         type=int,
-        choices=(1, 2, 4),
+        choices=ROTATION_VIEWS,
         help="quarter-turn views of the final fovea pass fused in one PnP (default: the artifact's)",
     )
     p.add_argument(

@@ -62,16 +62,12 @@ class FlightModel:
     """An ONNX pose network with its validated metadata and one bounded onnxruntime session."""
 
     def __init__(self, path: str | os.PathLike, threads: int = 2, warmup: int = 2):
-        import onnxruntime as ort
-
         self.path = Path(path)
         if not self.path.is_file():
             raise ModelError(f"{self.path}: model file not found")
         self.sha256 = file_sha256(self.path)
         try:
-            self.session = ort.InferenceSession(
-                str(self.path), sess_options=session_options(threads), providers=["CPUExecutionProvider"]
-            )
+            self.session = self._new_session(threads)
         except Exception as exc:  # onnxruntime raises several unrelated types
             raise ModelError(
                 f"{self.path}: not a loadable ONNX model ({str(exc).splitlines()[0][:200]})"
@@ -83,13 +79,24 @@ class FlightModel:
         self._outputs = [
             name for lv in self.metadata.levels for name in (score_output(lv), corner_output(lv))
         ]
-        w, h = self.metadata.input_size
-        blank = np.full((1, h, w, 3), 128, dtype=np.uint8)
-        for _ in range(warmup):  # first runs allocate the arena and pick kernels
-            self.session.run(self._outputs, {INPUT_NAME: blank})
         self._warmup = warmup
+        self._warm(self.session)
         self._lanes: list | None = None  # single-thread sessions for run_many (prepare_lanes)
         self._pool = None
+
+    def _new_session(self, threads: int):
+        import onnxruntime as ort
+
+        return ort.InferenceSession(
+            str(self.path), sess_options=session_options(threads), providers=["CPUExecutionProvider"]
+        )
+
+    def _warm(self, session) -> None:
+        """The first runs allocate the arena and pick kernels: ``warmup`` blank ones."""
+        w, h = self.metadata.input_size
+        blank = np.full((1, h, w, 3), 128, dtype=np.uint8)
+        for _ in range(self._warmup):
+            session.run(self._outputs, {INPUT_NAME: blank})
 
     def prepare_lanes(self) -> None:
         """Make ``threads`` single-thread sessions of the same file for `run_many` (once; nothing
@@ -100,18 +107,9 @@ class FlightModel:
             return
         from concurrent.futures import ThreadPoolExecutor
 
-        import onnxruntime as ort
-
-        w, h = self.metadata.input_size
-        blank = np.full((1, h, w, 3), 128, dtype=np.uint8)
-        lanes = []
-        for _ in range(self.threads):
-            lane = ort.InferenceSession(
-                str(self.path), sess_options=session_options(1), providers=["CPUExecutionProvider"]
-            )
-            for _ in range(self._warmup):
-                lane.run(self._outputs, {INPUT_NAME: blank})
-            lanes.append(lane)
+        lanes = [self._new_session(1) for _ in range(self.threads)]
+        for lane in lanes:
+            self._warm(lane)
         self._lanes = lanes
         self._pool = ThreadPoolExecutor(max_workers=self.threads, thread_name_prefix="flightpose-lane")
 

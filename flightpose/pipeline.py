@@ -152,7 +152,7 @@ class Estimator:
         if rot == 4 and w != h:
             raise ValueError(f"rotations: 4 quarter-turn views need a square input, found {w}x{h}")
         self.fovea_config = replace(fc, fill=fill, iterations=its, rotations=rot)
-        if rot > 1 and hasattr(model, "prepare_lanes"):  # the views run side by side (FlightModel.run_many)
+        if rot > 1:  # the views run side by side (FlightModel.run_many)
             model.prepare_lanes()
         self.fovea_cost = _RunningCost()
         # the calibrated no-target decision the shipping step fitted (flightpose.detection); None: off
@@ -173,10 +173,11 @@ class Estimator:
         M = self._warp_cache[1]
         return warp_image(_bgr(image), M, self.model.input_size), M
 
-    def _fuse(self, outputs, K: np.ndarray, levels: list[int] | None, views: int = 1) -> PoseEstimate:
-        """Fuse a pass's outputs (a list of level outputs, or per-level predictions already merged
-        over ``views`` rotated views: each view keeps its own α cells)."""
-        preds = outputs if views > 1 else self.model.levels_for_class(outputs, self.class_index)
+    def _fuse(
+        self, preds: list[LevelPrediction], K: np.ndarray, levels: list[int] | None, views: int = 1
+    ) -> PoseEstimate:
+        """Fuse a pass's per-level predictions (merged over ``views`` turned views: each view keeps
+        its own α cells)."""
         refs = self.reference_sizes
         if levels is not None:
             preds, refs = [preds[k] for k in levels], [refs[k] for k in levels]
@@ -258,7 +259,8 @@ class Estimator:
         t1 = time.perf_counter()
         outputs = self.model.run(internal)
         t2 = time.perf_counter()
-        wide = to_sensor(self._fuse(outputs, self.K_int, levels), M, self.K_int, K_sensor, self.keypoints)
+        preds = self.model.levels_for_class(outputs, self.class_index)
+        wide = to_sensor(self._fuse(preds, self.K_int, levels), M, self.K_int, K_sensor, self.keypoints)
         wide = self.calibrated(wide)
         t3 = time.perf_counter()
         times.warp, times.session, times.fusion = t1 - t0, t2 - t1, t3 - t2
@@ -317,9 +319,12 @@ class Estimator:
         view = cam.view(_bgr(image), K_sensor)
         t1 = time.perf_counter()
         views = self.fovea_config.rotations if final else 1
-        outputs = self.model.run(view) if views == 1 else self._turned_levels(view, views)
+        if views == 1:
+            preds = self.model.levels_for_class(self.model.run(view), self.class_index)
+        else:
+            preds = self._turned_levels(view, views)
         t2 = time.perf_counter()
-        fused = self._fuse(outputs, cam.K_v, levels, views)
+        fused = self._fuse(preds, cam.K_v, levels, views)
         est = self.calibrated(self.fovea_to_sensor(fused, cam, K_sensor))
         t3 = time.perf_counter()
         return est, (t1 - t0, t2 - t1, t3 - t2)
@@ -330,8 +335,7 @@ class Estimator:
         size = self.model.input_size
         turns = range(0, 4, 4 // views)
         images = [np.ascontiguousarray(np.rot90(view, k)) if k else view for k in turns]
-        run_many = getattr(self.model, "run_many", None)
-        outputs = run_many(images) if run_many else [self.model.run(image) for image in images]
+        outputs = self.model.run_many(images)
         per_view = []
         for k, out in zip(turns, outputs, strict=True):
             preds = self.model.levels_for_class(out, self.class_index)

@@ -774,6 +774,8 @@ DEFAULTS = ServiceConfig()  # the command's defaults are the configuration's
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from flightpose.pipeline import ROTATION_VIEWS
+
     p = argparse.ArgumentParser(
         prog="flightpose serve",
         description="Serve poses over ZeroMQ: frames in on a SUB socket, pose/event/health "
@@ -789,7 +791,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--fovea-rotations",
         type=int,
-        choices=(1, 2, 4),
+        choices=ROTATION_VIEWS,
         help="quarter-turn views of the final fovea pass, one session each: fewer for a tighter frame "
         "budget (default: the artifact's, chosen on validation)",
     )

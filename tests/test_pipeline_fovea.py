@@ -89,6 +89,12 @@ class OracleModel:
         self.camera = None
         return outs
 
+    def prepare_lanes(self):  # FlightModel's: nothing to put side by side here
+        pass
+
+    def run_many(self, images):  # FlightModel's, one after another (the turned-view oracle needs the order)
+        return [self.run(image) for image in images]
+
     @staticmethod
     def levels_for_class(outputs, c=0):
         from flightpose.fusion import LevelPrediction
