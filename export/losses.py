@@ -1,5 +1,5 @@
 """WDR losses (METHOD.md, "Training"): sigmoid focal objectness, the 3D ray-projection pose loss
-(paper eq. 3–7) and the 2D pixel loss kept for the ablation.
+(paper eq. 3–7), the 2D pixel loss kept for the ablation, and an optional range term.
 
 Reduction: each loss is summed over its cells (positives and background for the focal loss,
 positives for the pose losses) and the sum is averaged over the images of the batch, so a batch of 8
@@ -50,6 +50,29 @@ def ray_projection_loss(
     d = diameter.view(-1, 1, 1).to(corners_px.dtype)
     per = F.smooth_l1_loss((scale * rays) / d, corners_cam / d, beta=beta, reduction="none")
     return per.mean(dim=(1, 2)).sum()
+
+
+def range_loss(
+    corners_px: torch.Tensor, target_px: torch.Tensor, depth_d: torch.Tensor, beta: float = 0.02
+) -> torch.Tensor:
+    """The range a cell's corners imply, summed over cells (not in the paper; a lever of issue 14).
+
+    The ray loss measures each corner's error perpendicular to its ray, so a cell whose 8 corners
+    shrink or grow together about their centroid — a range error of ΔZ — costs only about
+    (ΔZ / Z) · d / 2 in it: at 9 d a 0.1 d range error (ADD-0.1d's whole tolerance) costs 0.006 d.
+    This term costs it in diameters along the line of sight: with s the RMS distance of the corners
+    from their centroid (pixels), ΔZ / d ≈ (Z / d) · log(s_true / s_pred), through SmoothL1_β.
+    It is blind to a shift or rotation of the corners in the image (the ray loss's part).
+
+    corners_px, target_px (P, 8, 2) pixels in the same camera; depth_d (P,) the target's depth in
+    diameters (the mean camera-frame z of its corners / d).
+    """
+    def spread_sq(x):
+        return ((x - x.mean(dim=1, keepdim=True)) ** 2).sum(-1).mean(-1)
+
+    log_ratio = 0.5 * (torch.log(spread_sq(target_px) + 1e-6) - torch.log(spread_sq(corners_px) + 1e-6))
+    err = depth_d.to(corners_px.dtype) * log_ratio
+    return F.smooth_l1_loss(err, torch.zeros_like(err), beta=beta, reduction="sum")
 
 
 def pixel_loss(corners_px: torch.Tensor, target_px: torch.Tensor) -> torch.Tensor:

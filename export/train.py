@@ -26,7 +26,7 @@ from export import checkpoint
 from export.augment import AugmentConfig
 from export.curve import detected_percent
 from export.data import CachedSplit, FoveaViews, TrainBatches, build_cache, load_objects
-from export.losses import pixel_loss, ray_projection_loss, sigmoid_focal_loss
+from export.losses import pixel_loss, range_loss, ray_projection_loss, sigmoid_focal_loss
 from export.network import WDRNet, normalize_bgr_uint8
 from flightpose.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
 from flightpose.fusion import FusionConfig
@@ -69,6 +69,9 @@ class TrainConfig:
     cls_weight: float = 0.01
     reg_weight: float = 0.1
     smooth_l1_beta: float = 0.02
+    # weight of `losses.range_loss` (the range each positive cell's corners imply, in diameters) added
+    # to the 3D pose loss; 0 = the paper's loss. The ray loss is nearly blind to range at far depths.
+    range_loss_weight: float = 0.0
     # optimiser and schedule
     optimizer: str = "sgd"  # "sgd" (paper: Nesterov) or "adamw" (from-scratch training on a small budget)
     lr: float = 0.01  # for a batch of 8; scaled linearly with batch_size
@@ -195,6 +198,11 @@ def compute_loss(net, batch, cfg: TrainConfig, diameters: torch.Tensor):
     if cfg.pose_loss == "3d":
         K = batch["K"][b]  # each image's own camera (internal or a fovea view's)
         reg = ray_projection_loss(pred, batch["corners_cam"][b, n], K, diameters[c], cfg.smooth_l1_beta)
+        if cfg.range_loss_weight:
+            depth_d = batch["corners_cam"][b, n][..., 2].mean(-1) / diameters[c]
+            reg = reg + cfg.range_loss_weight * range_loss(
+                pred, batch["corners_px"][b, n], depth_d, cfg.smooth_l1_beta
+            )
     else:
         reg = pixel_loss(pred, batch["corners_px"][b, n])
     count = images.shape[0]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from export.losses import pixel_loss, ray_projection_loss, sigmoid_focal_loss
+from export.losses import pixel_loss, range_loss, ray_projection_loss, sigmoid_focal_loss
 from flightpose.camera import SWISSCUBE_K_INT
 from flightpose.geometry import bbox_corners, random_rotation
 
@@ -69,6 +69,40 @@ def test_3d_loss_grows_with_the_error():
     small = _loss3d(_with_3d_error(X, 1.0, rng), X)
     large = _loss3d(_with_3d_error(X, 20.0, rng), X)
     assert 0 < small < large
+
+
+def _range(pred_px, true_px, depth_d):
+    return range_loss(
+        torch.tensor(pred_px[None]), torch.tensor(true_px[None]), torch.tensor([depth_d], dtype=torch.float64)
+    ).item()
+
+
+def test_range_loss_costs_a_range_error_in_diameters_where_the_ray_loss_barely_sees_it():
+    rng = np.random.default_rng(4)
+    R = random_rotation(rng)
+    beta = 0.02
+    ratios = []
+    for depth in (2.0, 5.0, 9.0):
+        t = np.array([0.02, -0.01, 1.0]) * depth * DIAMETER
+        X = _camera_corners(R, t)
+        true_px = _project(X)
+        far = _project(_camera_corners(R, t * (1 + 0.1 / depth)))  # 0.1 d further along the line of sight
+        # SmoothL1 in its linear part: |e| − β/2 with e ≈ 0.1 d (weak perspective: a few % off at 2 d)
+        assert _range(far, true_px, depth) == pytest.approx(0.1 - beta / 2, rel=0.05)
+        ratios.append(_loss3d(far, X) / _range(far, true_px, depth))
+        shifted = true_px + np.array([3.0, -2.0])  # a shift of the whole box: no range error
+        assert _range(shifted, true_px, depth) == pytest.approx(0.0, abs=1e-9)
+        assert _range(true_px, true_px, depth) == pytest.approx(0.0, abs=1e-12)
+    assert ratios[0] > ratios[1] > ratios[2] and ratios[2] < 0.01  # the ray loss loses sight of range
+
+
+def test_range_loss_gradient_pushes_a_shrunk_box_outwards():
+    true_px = _project(_camera_corners(np.eye(3), np.array([0.0, 0.0, 6 * DIAMETER])))
+    centre = true_px.mean(0)
+    pred = torch.tensor((centre + 0.95 * (true_px - centre))[None], requires_grad=True)
+    range_loss(pred, torch.tensor(true_px[None]), torch.tensor([6.0], dtype=torch.float64)).backward()
+    outward = ((pred.detach() - pred.detach().mean(1, keepdim=True)) * pred.grad).sum()
+    assert outward < 0  # descending the gradient moves the corners away from their centroid
 
 
 def test_focal_loss_skips_ignored_cells_and_rewards_confidence():
