@@ -67,6 +67,7 @@ def range_loss(
     corners_px, target_px (P, 8, 2) pixels in the same camera; depth_d (P,) the target's depth in
     diameters (the mean camera-frame z of its corners / d).
     """
+
     def spread_sq(x):
         return ((x - x.mean(dim=1, keepdim=True)) ** 2).sum(-1).mean(-1)
 
