@@ -293,7 +293,8 @@ class TrainBatches(torch.utils.data.Dataset):
         targets = assign_targets(
             instances, s.size, self.strides, self.reference_sizes, rng, self.alpha, self.lam
         )
-        return {"image": image, "K": K.astype(np.float32), **targets}
+        # fovea: whether the entry is a fovea view (1) or the wide internal-camera image (0)
+        return {"image": image, "K": K.astype(np.float32), "fovea": np.int64(s.view[i]), **targets}
 
     def __getitem__(self, it: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, self.rank, int(it)])

@@ -72,6 +72,12 @@ class TrainConfig:
     # weight of `losses.range_loss` (the range each positive cell's corners imply, in diameters) added
     # to the 3D pose loss; 0 = the paper's loss. The ray loss is nearly blind to range at far depths.
     range_loss_weight: float = 0.0
+    # which entries it applies to: "fovea" views only, or "all" (the wide images too). Measured
+    # (models/candidates/README.md, run ftE): on "all" the wide pass lost far targets (too few inliers
+    # in 29 of 112 far validation frames, vs 2-3): a far target spans ~8 px of the 128² wide image, where
+    # the log of the corners' spread is noise times the depth in diameters. The wide pass only has to
+    # find and bound the target; the fovea pass measures the range.
+    range_loss_views: str = "fovea"
     # optimiser and schedule
     optimizer: str = "sgd"  # "sgd" (paper: Nesterov) or "adamw" (from-scratch training on a small budget)
     lr: float = 0.01  # for a batch of 8; scaled linearly with batch_size
@@ -116,6 +122,10 @@ class TrainConfig:
     # Stop cleanly (checkpoint, exit 0, resumable with --resume) once this process has trained this many
     # minutes; 0 = no limit. The lr schedule still follows max_iters.
     time_limit_min: float = 0.0
+
+    def __post_init__(self):
+        if self.range_loss_views not in ("fovea", "all"):
+            raise ValueError(f"range_loss_views: expected 'fovea' or 'all', found {self.range_loss_views!r}")
 
     def K_int(self) -> np.ndarray:
         if self.internal_K is not None:
@@ -199,9 +209,14 @@ def compute_loss(net, batch, cfg: TrainConfig, diameters: torch.Tensor):
         K = batch["K"][b]  # each image's own camera (internal or a fovea view's)
         reg = ray_projection_loss(pred, batch["corners_cam"][b, n], K, diameters[c], cfg.smooth_l1_beta)
         if cfg.range_loss_weight:
+            keep = (
+                batch["fovea"][b] > 0
+                if cfg.range_loss_views == "fovea"
+                else torch.ones_like(b, dtype=torch.bool)
+            )
             depth_d = batch["corners_cam"][b, n][..., 2].mean(-1) / diameters[c]
             reg = reg + cfg.range_loss_weight * range_loss(
-                pred, batch["corners_px"][b, n], depth_d, cfg.smooth_l1_beta
+                pred[keep], batch["corners_px"][b, n][keep], depth_d[keep], cfg.smooth_l1_beta
             )
     else:
         reg = pixel_loss(pred, batch["corners_px"][b, n])
