@@ -350,3 +350,44 @@ def test_init_starts_from_shipped_weights_with_a_fresh_schedule(run, tree, tmp_p
     torch.save({"model": {"nope": torch.zeros(1)}}, bad)
     with pytest.raises(ValueError, match="do not fit"):
         train.main(args + ["--out", str(tmp_path / "bad"), "--init", str(bad)])
+
+
+def test_range_term_applies_to_the_views_it_is_configured_for():
+    """compute_loss: with range_loss_views="fovea" a batch of wide images costs exactly the ray loss;
+    with "all" (or a fovea batch) the range term adds to it; an unknown choice is refused by name."""
+    cfg = train.load_config(None, TINY + ["levels=['P3', 'P4', 'P5']"])
+    torch.manual_seed(0)
+    net = train.build_model(cfg, 1)
+    w, h = cfg.input_size
+    n = sum(((w + s - 1) // s) * ((h + s - 1) // s) for s in net.strides)
+    labels = torch.zeros(2, n, dtype=torch.int64)
+    labels[:, :3] = 1
+    K = torch.tensor(cfg.K_int(), dtype=torch.float32).expand(2, 3, 3).clone()
+    R, t = np.eye(3), np.array([0.0, 0.0, 400.0])
+    kp = np.array([[x, y, z] for x in (-50, 50) for y in (-50, 50) for z in (-50, 50)], np.float64)
+    cam = kp @ R.T + t
+    px = cam @ cfg.K_int().T
+    px = px[:, :2] / px[:, 2:]
+    batch = {
+        "image": torch.randint(0, 255, (2, h, w, 3), dtype=torch.uint8),
+        "K": K,
+        "labels": labels,
+        "corners_cam": torch.tensor(cam, dtype=torch.float32).expand(2, n, 8, 3).clone(),
+        "corners_px": torch.tensor(px, dtype=torch.float32).expand(2, n, 8, 2).clone(),
+        "fovea": torch.zeros(2, dtype=torch.int64),
+    }
+    d = torch.tensor([float(np.linalg.norm([100.0] * 3))])
+
+    def reg(**overrides):
+        from dataclasses import replace
+
+        with torch.no_grad():
+            return train.compute_loss(net, batch, replace(cfg, **overrides), d)[2].item()
+
+    plain = reg()
+    assert reg(range_loss_weight=0.1) == pytest.approx(plain)  # wide images: no range term
+    assert reg(range_loss_weight=0.1, range_loss_views="all") > plain
+    batch["fovea"][0] = 1
+    assert plain < reg(range_loss_weight=0.1) < reg(range_loss_weight=0.1, range_loss_views="all")
+    with pytest.raises(ValueError, match="range_loss_views"):
+        train.load_config(None, ['range_loss_views="wide"'])
