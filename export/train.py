@@ -207,17 +207,15 @@ def compute_loss(net, batch, cfg: TrainConfig, diameters: torch.Tensor):
     pred = corners[b, n, c]
     if cfg.pose_loss == "3d":
         K = batch["K"][b]  # each image's own camera (internal or a fovea view's)
-        reg = ray_projection_loss(pred, batch["corners_cam"][b, n], K, diameters[c], cfg.smooth_l1_beta)
+        true_cam = batch["corners_cam"][b, n]
+        reg = ray_projection_loss(pred, true_cam, K, diameters[c], cfg.smooth_l1_beta)
         if cfg.range_loss_weight:
-            keep = (
-                batch["fovea"][b] > 0
-                if cfg.range_loss_views == "fovea"
-                else torch.ones_like(b, dtype=torch.bool)
-            )
-            depth_d = batch["corners_cam"][b, n][..., 2].mean(-1) / diameters[c]
-            reg = reg + cfg.range_loss_weight * range_loss(
-                pred[keep], batch["corners_px"][b, n][keep], depth_d[keep], cfg.smooth_l1_beta
-            )
+            ranged, true_px = pred, batch["corners_px"][b, n]
+            depth_d = true_cam[..., 2].mean(-1) / diameters[c]
+            if cfg.range_loss_views == "fovea":
+                keep = batch["fovea"][b] > 0
+                ranged, true_px, depth_d = ranged[keep], true_px[keep], depth_d[keep]
+            reg = reg + cfg.range_loss_weight * range_loss(ranged, true_px, depth_d, cfg.smooth_l1_beta)
     else:
         reg = pixel_loss(pred, batch["corners_px"][b, n])
     count = images.shape[0]

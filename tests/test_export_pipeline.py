@@ -11,6 +11,9 @@ import torch
 
 from export import onnx_export, train
 from flightpose.artifact import MetadataError
+from flightpose.camera import project
+from flightpose.geometry import bbox_corners
+from flightpose.grid import level_grid
 from flightpose.model import ModelError, load_model
 from tests.bop_fixture import write_bop_tree
 
@@ -359,15 +362,14 @@ def test_range_term_applies_to_the_views_it_is_configured_for():
     torch.manual_seed(0)
     net = train.build_model(cfg, 1)
     w, h = cfg.input_size
-    n = sum(((w + s - 1) // s) * ((h + s - 1) // s) for s in net.strides)
+    n = int(sum(np.prod(level_grid(cfg.input_size, s)) for s in net.strides))
     labels = torch.zeros(2, n, dtype=torch.int64)
     labels[:, :3] = 1
     K = torch.tensor(cfg.K_int(), dtype=torch.float32).expand(2, 3, 3).clone()
     R, t = np.eye(3), np.array([0.0, 0.0, 400.0])
-    kp = np.array([[x, y, z] for x in (-50, 50) for y in (-50, 50) for z in (-50, 50)], np.float64)
+    kp = bbox_corners(np.array([[-50.0] * 3, [50.0] * 3]))
     cam = kp @ R.T + t
-    px = cam @ cfg.K_int().T
-    px = px[:, :2] / px[:, 2:]
+    px = project(kp, R, t, cfg.K_int())
     batch = {
         "image": torch.randint(0, 255, (2, h, w, 3), dtype=torch.uint8),
         "K": K,
