@@ -247,6 +247,8 @@ class TrainBatches(torch.utils.data.Dataset):
         curriculum_iters: int = 0,
         curriculum_max_depth_mm: float = float("inf"),
         fovea_fraction: float | None = None,
+        near_weight: float = 1.0,
+        near_depth_mm: float = 0.0,
     ):
         self.split, self.batch_size, self.augment = split, batch_size, augment
         self.strides, self.reference_sizes = tuple(strides), tuple(reference_sizes)
@@ -263,6 +265,11 @@ class TrainBatches(torch.utils.data.Dataset):
             )
         self.fovea_fraction = fovea_fraction
         depth = np.where(split.obj_id >= 0, split.t[:, :, 2], np.inf).min(axis=1)
+        # sampling weight per entry: near_weight for a target nearer than near_depth_mm, else 1
+        weight = np.where(depth < near_depth_mm, float(near_weight), 1.0)
+        self.near_weight = float(near_weight)
+        self.cumulative = [np.cumsum(weight[p]) for p in self.pools]  # per pool (wide, fovea)
+        self.cumulative_all = np.cumsum(weight)
         self.curriculum_pool = np.flatnonzero(depth < curriculum_max_depth_mm)
         if curriculum_iters > 0 and self.curriculum_pool.size == 0:
             raise ValueError(
@@ -296,21 +303,26 @@ class TrainBatches(torch.utils.data.Dataset):
         # fovea: whether the entry is a fovea view (1) or the wide internal-camera image (0)
         return {"image": image, "K": K.astype(np.float32), "fovea": np.int64(s.view[i]), **targets}
 
+    def _draw(self, rng: np.random.Generator, pool: int | None, n: int) -> np.ndarray:
+        """``n`` entry indices of ``pool`` (0 wide, 1 fovea, None all), uniform or near-weighted
+        (uniform draws keep the generator calls of runs before the weighting: same batches)."""
+        entries = np.arange(len(self.split)) if pool is None else self.pools[pool]
+        if self.near_weight == 1.0:
+            return entries[rng.integers(0, max(1, entries.size), n)]
+        cum = self.cumulative_all if pool is None else self.cumulative[pool]
+        return entries[np.searchsorted(cum, rng.random(n) * cum[-1], side="right")]
+
     def __getitem__(self, it: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, self.rank, int(it)])
         warm = int(it) < self.curriculum_iters  # curriculum phase: near targets, no augmentation
         if warm:
             idx = self.curriculum_pool[rng.integers(0, len(self.curriculum_pool), self.batch_size)]
         elif self.fovea_fraction is None:
-            idx = rng.integers(0, len(self.split), self.batch_size)
+            idx = self._draw(rng, None, self.batch_size)
         else:
-            wide, close = self.pools
-            n_close = int((rng.random(self.batch_size) < self.fovea_fraction).sum()) if close.size else 0
-            idx = np.concatenate(
-                [
-                    close[rng.integers(0, max(1, close.size), n_close)],
-                    wide[rng.integers(0, wide.size, self.batch_size - n_close)],
-                ]
+            n_close = (
+                int((rng.random(self.batch_size) < self.fovea_fraction).sum()) if self.pools[1].size else 0
             )
+            idx = np.concatenate([self._draw(rng, 1, n_close), self._draw(rng, 0, self.batch_size - n_close)])
         samples = [self.sample(int(i), rng, augment=not warm) for i in idx]
         return {k: torch.from_numpy(np.stack([smp[k] for smp in samples])) for k in samples[0]}

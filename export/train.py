@@ -99,6 +99,12 @@ class TrainConfig:
     # but by fitting the training images: held-out sequences stay at (or above) the collapsed error.
     curriculum_iters: int = 0
     curriculum_max_depth_d: float = 4.0
+    # Near weighting: entries whose target is nearer than `near_depth_d` diameters are drawn
+    # `near_weight` times as often (within the wide and the fovea pool alike; 1 = uniform). On validation
+    # the fovea pass fails most below 2 d, where the target overflows the frame (session 9: ADD-0.1d 6 %
+    # at 1-1.5 d, 36 % at 1.5-2 d, against 50-90 % at 2-4 d), and such entries are ~11 % of the data.
+    near_weight: float = 1.0
+    near_depth_d: float = 2.0
     augment_geometric: bool = True
     shift: float = 0.1
     scale: float = 0.1
@@ -126,6 +132,10 @@ class TrainConfig:
     def __post_init__(self):
         if self.range_loss_views not in ("fovea", "all"):
             raise ValueError(f"range_loss_views: expected 'fovea' or 'all', found {self.range_loss_views!r}")
+        if not self.near_weight > 0.0:
+            raise ValueError(f"near_weight: expected a sampling weight > 0, found {self.near_weight}")
+        if not self.near_depth_d > 0.0:
+            raise ValueError(f"near_depth_d: expected a depth > 0 diameters, found {self.near_depth_d}")
 
     def K_int(self) -> np.ndarray:
         if self.internal_K is not None:
@@ -505,6 +515,8 @@ def main(argv: list[str] | None = None) -> int:
         curriculum_iters=cfg.curriculum_iters,
         curriculum_max_depth_mm=cfg.curriculum_max_depth_d * objects[0].diameter,
         fovea_fraction=cfg.fovea_fraction,
+        near_weight=cfg.near_weight,
+        near_depth_mm=cfg.near_depth_d * objects[0].diameter,
     )
     loader = make_loader(cfg, run, batches, start)
     ckpt_path = run.out / "ckpt.pt"

@@ -403,6 +403,11 @@ def evaluate(
     elapsed = time.perf_counter() - started
 
     result = summarize(frames, diameter, depth_bins)
+    # frames whose fovea the wide pass's most confident cell placed (its levels gave no pose)
+    result["cell_placed_frames"] = sum(
+        times.pose_from == "fovea" and times.placed_by == "wide" and times.wide_status not in ("", "ok")
+        for _, _, times in runs
+    )
     if per_level:
         result["per_level"] = _per_level_table(level_frames, result, diameter, depth_bins)
         result["level_frames"] = level_frames
@@ -498,6 +503,7 @@ def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
         "score": float(estimate.score),
         "pose_from": times.pose_from,
         "placed_by": times.placed_by,
+        "wide_status": times.wide_status,
         "t_mm": [float(v) for v in estimate.t] if ok else None,
         "t_true_mm": [float(v) for v in rec.t_mm],
         **_record_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
@@ -713,6 +719,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="quarter-turn views of the final fovea pass fused in one PnP (default: the artifact's)",
     )
     p.add_argument(
+        "--no-cell-fallback",
+        action="store_true",
+        help="when the wide pass's levels give no pose, skip the fovea pass instead of placing it by the "
+        "wide pass's most confident cell (the default places it)",
+    )
+    p.add_argument(
         "--mono",
         action="store_true",
         help="read every frame as one grey channel, as a monochrome camera sends it",
@@ -764,7 +776,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress=sys.stderr.isatty(),
             passes=args.passes,
             fovea_config=FoveaConfig(
-                fill=args.fovea_fill, iterations=args.fovea_passes, rotations=args.fovea_rotations
+                fill=args.fovea_fill,
+                iterations=args.fovea_passes,
+                rotations=args.fovea_rotations,
+                cell_fallback=not args.no_cell_fallback,
             ),
             track=args.track,
             track_rate_hz=args.track_rate_hz,
@@ -774,6 +789,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"flightpose eval: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(result))
+    if result.get("cell_placed_frames"):
+        print(
+            f"fovea placed by the wide pass's most confident cell (its levels gave no pose) in "
+            f"{result['cell_placed_frames']} of {result['n_frames']} frames"
+        )
     if "tracked" in result:
         print(f"\ntracked (pose filter, {result['tracked']['rate_hz']:g} Hz nominal):")
         print(format_table(result["tracked"]))

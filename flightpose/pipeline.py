@@ -42,6 +42,9 @@ class StageTimes:
     pose_from: str = "wide"
     fovea_skipped: str = ""
     placed_by: str = ""  # what placed the fovea: "wide" (this frame's wide pass) or "track" (a prior)
+    # the wide pass's own outcome (fusion status): "ok", or why its levels gave no pose; a fovea placed
+    # by the wide pass's most confident cell (FoveaConfig.cell_fallback) has pose_from "fovea" here
+    wide_status: str = ""
 
     @property
     def total(self) -> float:
@@ -89,6 +92,11 @@ class FoveaConfig:
     # the operating range, in target diameters; the later passes re-zoom on the fovea's own pose.
     min_distance_d: float = 1.0
     max_distance_d: float = 10.0
+    # When the wide pass's levels give no pose although a cell is confident (too_few_inliers /
+    # pnp_failed: measured on validation, mostly targets nearer than 1.7 d, many truncated by the frame
+    # edge, whose confident cells' corners disagree), the fovea is placed by the most confident cell's
+    # own 8-corner pose instead, and the fovea pose must agree with that cell's bearing.
+    cell_fallback: bool = True
 
     def __post_init__(self):
         if self.iterations is not None and self.iterations < 1:
@@ -264,9 +272,18 @@ class Estimator:
         wide = self.calibrated(wide)
         t3 = time.perf_counter()
         times.warp, times.session, times.fusion = t1 - t0, t2 - t1, t3 - t2
+        times.wide_status = wide.status
         if passes == "wide":
             return wide, times
-        if not wide.ok:
+        cue = wide.t if wide.ok else None
+        if (
+            cue is None
+            and self.fovea_config.cell_fallback
+            and wide.status in ("too_few_inliers", "pnp_failed")
+        ):
+            cells = preds if levels is None else [preds[k] for k in levels]
+            cue = best_cell_position(cells, self.keypoints, self.K_int, self.config.objectness_threshold)
+        if cue is None:
             times.fovea_skipped = "no_wide_pose"
             return wide, times
         if (
@@ -276,7 +293,7 @@ class Estimator:
             times.fovea_skipped = "deadline"
             return wide, times
         n_passes = self.fovea_config.iterations
-        close, ft = self.estimate_fovea(image, K_sensor, self.placement(wide.t), levels, final=n_passes == 1)
+        close, ft = self.estimate_fovea(image, K_sensor, self.placement(cue), levels, final=n_passes == 1)
         for i in range(n_passes - 1):
             if not close.ok:
                 break
@@ -290,13 +307,14 @@ class Estimator:
         times.pose_from, times.placed_by = "fovea", "wide"
         if passes == "fovea" or not close.ok:
             return close, times
-        if not self.same_target(wide, close):
+        if not self.same_target(cue, close):
             return replace(close, status="passes_disagree"), times
         return close, times
 
-    def same_target(self, wide: PoseEstimate, close: PoseEstimate) -> bool:
-        """Whether the fovea pose is the target the wide pass saw: their bearings within the larger of
-        ``max_bearing_px`` and ``max_bearing_diameters`` of the target's apparent size (wide input px)."""
+    def same_target(self, wide: PoseEstimate | np.ndarray, close: PoseEstimate) -> bool:
+        """Whether the fovea pose is the target the wide pass saw (its pose, or the position its most
+        confident cell gave): their bearings within the larger of ``max_bearing_px`` and
+        ``max_bearing_diameters`` of the target's apparent size (wide input px)."""
         off = bearing_offset_px(wide, close, self.K_int)
         if not np.isfinite(off):
             return False
@@ -373,11 +391,42 @@ def unrotate_quarter_turns(points: np.ndarray, k: int, size_wh: tuple[int, int])
     return p
 
 
-def bearing_offset_px(a: PoseEstimate, b: PoseEstimate, K_int: np.ndarray) -> float:
-    """How far apart two estimates put the target's origin, as seen by the wide pass: the distance
-    between its projections in the internal camera, in pixels (both poses in the sensor frame, whose
-    rays the internal camera keeps)."""
-    ta, tb = np.asarray(a.t, np.float64), np.asarray(b.t, np.float64)
+def best_cell_position(
+    preds: list[LevelPrediction], keypoints: np.ndarray, K_int: np.ndarray, threshold: float
+) -> np.ndarray | None:
+    """Where the most confident cell of a pass puts the target, in the pass's camera, or None when no
+    cell is above ``threshold`` (or its corners are not numbers). The wide pass's fallback placement
+    of the fovea when its levels give no pose: the bearing of the cell's corner centroid and the
+    distance at which the keypoints' RMS spread about their centroid (s, mm) would project to the
+    corners' (s_px) — seen from a random direction a point set's projected RMS spread is √(2/3) of
+    its 3D one, so Z = f·√(2/3)·s / s_px. Not a pose: a cell's corners need not make one rigid box
+    (that is why fusion found none), but their centre and size place a view that the fovea re-zooms."""
+    best, corners = threshold, None
+    for p in preds:
+        if len(p.scores):
+            j = int(np.argmax(p.scores))
+            if float(p.scores[j]) > best:
+                best, corners = float(p.scores[j]), np.asarray(p.corners[j], np.float64).reshape(-1, 2)
+    if corners is None or not np.all(np.isfinite(corners)):
+        return None
+    kp = np.asarray(keypoints, np.float64)
+    s_mm = float(np.sqrt(np.mean(np.sum((kp - kp.mean(0)) ** 2, axis=1))))
+    centre = corners.mean(0)
+    s_px = float(np.sqrt(np.mean(np.sum((corners - centre) ** 2, axis=1))))
+    if s_px <= 0.0:
+        return None
+    K = np.asarray(K_int, np.float64)
+    z = float(K[0, 0]) * np.sqrt(2.0 / 3.0) * s_mm / s_px
+    ray = np.linalg.solve(K, np.array([centre[0], centre[1], 1.0]))
+    return ray * z
+
+
+def bearing_offset_px(a: PoseEstimate | np.ndarray, b: PoseEstimate | np.ndarray, K_int: np.ndarray) -> float:
+    """How far apart two estimates (poses, or positions) put the target's origin, as seen by the wide
+    pass: the distance between its projections in the internal camera, in pixels (both in the sensor
+    frame, whose rays the internal camera keeps)."""
+    ta = np.asarray(a.t if isinstance(a, PoseEstimate) else a, np.float64)
+    tb = np.asarray(b.t if isinstance(b, PoseEstimate) else b, np.float64)
     if not (np.all(np.isfinite(ta)) and np.all(np.isfinite(tb))) or ta[2] <= 0 or tb[2] <= 0:
         return float("nan")
     f = float(K_int[0, 0])

@@ -312,13 +312,14 @@ class PoseMessage(_Message):
         default=None,
     )
     fovea_placed_by: Literal["wide", "track"] | None = _f(
-        "what pointed the fovea pass: this frame's wide pass, or the pose filter's prediction "
+        "what pointed the fovea pass: this frame's wide pass (its pose; or, when its levels gave no pose, its "
+        "most confident cell's bearing and apparent size), or the pose filter's prediction "
         "(serve --track in tracking mode: the wide pass is skipped); null when the pose came from the wide pass",
         default=None,
     )
     fovea_skipped: str = _f(
         "why the fovea pass did not run: deadline (the budget left after the wide pass could not "
-        "afford it), no_wide_pose; empty when it ran or the model has none",
+        "afford it), no_wide_pose (the wide pass found no confident cell); empty when it ran or the model has none",
         default="",
     )
     reason: RejectReason | None = _f("why the frame was rejected (rejected only)", default=None)

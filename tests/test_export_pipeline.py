@@ -236,6 +236,37 @@ def test_curriculum_draws_near_unaugmented_images_first(tree, tmp_path):
     assert not any(np.array_equal(cached[i], im) for im in augmented for i in range(len(split)))
 
 
+def test_near_weighting_draws_near_entries_that_many_times_as_often(tree, tmp_path):
+    from export.augment import AugmentConfig
+    from export.data import CachedSplit, TrainBatches, build_cache, load_objects
+    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+
+    split = CachedSplit(
+        build_cache(tree, "training", (64, 64), scale_intrinsics(SWISSCUBE_K_INT, 0.125), tmp_path)
+    )
+    objects = load_objects(tree, split.meta["obj_ids"])
+    depth = split.t[:, 0, 2]
+    cut = float(np.median(depth))
+    near = depth < cut
+    args = (split, objects, 4, (8, 16), (32, 64), AugmentConfig())
+    uniform = TrainBatches(*args)
+    # weight 1 is the uniform draw, generator call for generator call (earlier runs' batches unchanged)
+    rng_a, rng_b = np.random.default_rng(4), np.random.default_rng(4)
+    assert uniform._draw(rng_a, None, 50).tolist() == rng_b.integers(0, len(split), 50).tolist()
+    weighted = TrainBatches(*args, near_weight=3.0, near_depth_mm=cut)
+    idx = weighted._draw(np.random.default_rng(0), None, 40000)
+    share = near[idx].mean()
+    expected = 3.0 * near.sum() / (3.0 * near.sum() + (~near).sum())
+    assert share == pytest.approx(expected, abs=0.01), (share, expected)
+    # within the near and the far entries each is drawn equally often
+    counts = np.bincount(idx, minlength=len(split))
+    for group in (near, ~near):
+        c = counts[group]
+        assert c.min() > 0.8 * c.mean() and c.max() < 1.2 * c.mean()
+    with pytest.raises(ValueError, match="near_weight"):
+        train.TrainConfig(near_weight=0.0)
+
+
 def test_diagnose_reports_spread_and_collapsed_reference(run, capsys):
     from export import diagnose
 

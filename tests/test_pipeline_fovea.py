@@ -349,3 +349,53 @@ def test_quarter_turned_views_average_independent_corner_noise():
 def test_rotation_views_are_validated():
     with pytest.raises(ValueError, match="rotations"):
         FoveaConfig(rotations=3)
+
+
+def test_a_wide_pass_without_a_pose_places_the_fovea_by_its_most_confident_cell():
+    """Confident wide cells whose corners do not make one rigid box (too_few_inliers, as near and
+    truncated targets give): the best cell's own pose points the fovea; without the fallback, none."""
+    R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
+    t = np.array([150.0, -100.0, 1.4 * DIAMETER])
+    for seed in range(5):
+        model = OracleModel(R, t, sigma_wide=25.0, sigma_fovea=0.3, seed=seed)
+        est = estimator_for(model)
+        wide, _ = est.estimate(frame(), K_SENSOR, passes="wide")
+        assert wide.status == "too_few_inliers", wide.status
+        pose, times = est.estimate(frame(), K_SENSOR)
+        assert pose.ok, pose.status
+        assert times.wide_status == "too_few_inliers" and times.pose_from == "fovea"
+        assert times.placed_by == "wide" and times.fovea_skipped == ""
+        assert errors(pose, R, t)[1] < 0.02
+        off = estimator_for(
+            OracleModel(R, t, sigma_wide=25.0, seed=seed), fovea_config=FoveaConfig(cell_fallback=False)
+        )
+        pose, times = off.estimate(frame(), K_SENSOR)
+        assert pose.status == "too_few_inliers" and times.fovea_skipped == "no_wide_pose"
+
+
+def test_the_best_cell_position_is_its_bearing_and_apparent_size():
+    from flightpose.fusion import LevelPrediction
+    from flightpose.pipeline import best_cell_position
+
+    rng = np.random.default_rng(5)
+    ratios = []
+    for _ in range(200):
+        R = random_rotation(rng)
+        t = np.array([rng.uniform(-300, 300), rng.uniform(-300, 300), rng.uniform(2, 9) * DIAMETER])
+        uv = project(KP, R, t, K_INT)
+        good = LevelPrediction(np.array([0.2, 0.95]), np.stack([uv + 7.0, uv]))
+        worse = LevelPrediction(np.array([0.9]), (uv + 30.0)[None])
+        found = best_cell_position([worse, good], KP, K_INT, 0.3)
+        # the bearing of the corners' centroid: the box centre's, to a tenth of its size off the axis
+        assert bearing_offset_px(found, t, K_INT) < 0.1 * K_INT[0, 0] * DIAMETER / t[2]
+        ratios.append(np.linalg.norm(found) / np.linalg.norm(t))
+    # the distance from the apparent size: unbiased over attitudes, within the fovea's zoom tolerance
+    assert abs(np.median(ratios) - 1.0) < 0.05 and 0.75 < min(ratios) and max(ratios) < 1.3, (
+        np.median(ratios),
+        min(ratios),
+        max(ratios),
+    )
+    # nothing above the threshold, or corners that are not numbers: no position
+    assert best_cell_position([worse, good], KP, K_INT, 0.96) is None
+    nan = LevelPrediction(np.array([0.99]), np.full((1, 8, 2), np.nan))
+    assert best_cell_position([nan, good], KP, K_INT, 0.3) is None
