@@ -681,7 +681,7 @@ def plot_accuracy_vs_depth(result: dict[str, Any], path: str | Path, n_bins: int
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flightpose.pipeline import ROTATION_VIEWS
+    from flightpose.pipeline import ROTATION_VIEWS, FoveaConfig
 
     p = argparse.ArgumentParser(
         prog="flightpose eval",
@@ -717,6 +717,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         choices=ROTATION_VIEWS,
         help="quarter-turn views of the final fovea pass fused in one PnP (default: the artifact's)",
+    )
+    p.add_argument(
+        "--fovea-perspective-depth",
+        type=float,
+        metavar="D",
+        default=FoveaConfig().perspective_depth_d,
+        help="nearer than D diameters the fovea fill shrinks so the box's nearest corners keep their size "
+        "there; 0: a constant fill (default: %(default)s)",
     )
     p.add_argument(
         "--no-cell-fallback",
@@ -780,6 +788,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 iterations=args.fovea_passes,
                 rotations=args.fovea_rotations,
                 cell_fallback=not args.no_cell_fallback,
+                perspective_depth_d=args.fovea_perspective_depth or None,
             ),
             track=args.track,
             track_rate_hz=args.track_rate_hz,

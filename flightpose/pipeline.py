@@ -97,12 +97,24 @@ class FoveaConfig:
     # edge, whose confident cells' corners disagree), the fovea is placed by the most confident cell's
     # own 8-corner pose instead, and the fovea pose must agree with that cell's bearing.
     cell_fallback: bool = True
+    # Perspective: a near target's nearest corners lie closer than its centre, so its box spans more
+    # than ``fill`` of the view (by Z / (Z − d/2): 1.6× at 1.5 d, 2× at 1 d) and its corners reach the
+    # view's edge. Nearer than ``perspective_depth_d`` diameters the fill shrinks so that the box's
+    # nearest-corner size stays what it is there: fill·(1 − d/2Z) / (1 − d/2Z_ref). None: constant fill.
+    # Measured on validation (trackval, shipped weights, 1–2.5 d): ADD-0.1d 30 % at a constant 0.5,
+    # 39 % with the rule at 4 d (detected 81 → 96 %), 64.0 → 66.4 % at 2.5–4.5 d.
+    perspective_depth_d: float | None = 4.0
 
     def __post_init__(self):
         if self.iterations is not None and self.iterations < 1:
             raise ValueError(f"iterations: expected at least 1 fovea pass, found {self.iterations}")
         if self.rotations is not None and self.rotations not in ROTATION_VIEWS:
             raise ValueError(f"rotations: expected one of {sorted(ROTATION_VIEWS)}, found {self.rotations}")
+        if self.perspective_depth_d is not None and not self.perspective_depth_d > 0.5:
+            raise ValueError(
+                f"perspective_depth_d: expected a distance above 0.5 diameters or None, found "
+                f"{self.perspective_depth_d}"
+            )
         if not 0.0 < self.min_distance_d <= self.max_distance_d:
             raise ValueError(
                 f"min_distance_d, max_distance_d: expected 0 < min <= max, found "
@@ -195,7 +207,16 @@ class Estimator:
     # ---- the fovea pass --------------------------------------------------------------------------
     def fovea_camera(self, t_mm: np.ndarray) -> VirtualCamera:
         """The virtual camera pointed at a target estimated at ``t_mm`` (sensor frame)."""
-        return virtual_camera(t_mm, self.diameter, self.model.input_size, self.fovea_config.fill)
+        return virtual_camera(t_mm, self.diameter, self.model.input_size, self.fovea_fill(t_mm))
+
+    def fovea_fill(self, t_mm: np.ndarray) -> float:
+        """The fill of a fovea placed at ``t_mm``: the configured one, shrunk for perspective nearer than
+        ``perspective_depth_d`` (FoveaConfig)."""
+        fc = self.fovea_config
+        if fc.perspective_depth_d is None:
+            return fc.fill
+        z = max(float(np.linalg.norm(t_mm)) / self.diameter, fc.min_distance_d)
+        return fc.fill * min(1.0, (1.0 - 0.5 / z) / (1.0 - 0.5 / fc.perspective_depth_d))
 
     def placement(self, t_mm: np.ndarray) -> np.ndarray:
         """Where the first fovea looks: the estimate's direction, its distance clamped to the range."""

@@ -399,3 +399,31 @@ def test_the_best_cell_position_is_its_bearing_and_apparent_size():
     assert best_cell_position([worse, good], KP, K_INT, 0.96) is None
     nan = LevelPrediction(np.array([0.99]), np.full((1, 8, 2), np.nan))
     assert best_cell_position([nan, good], KP, K_INT, 0.3) is None
+
+
+def test_a_near_fovea_shrinks_its_fill_so_the_nearest_corners_keep_their_size():
+    est = Estimator(OracleModel(np.eye(3), np.array([0.0, 0.0, 1000.0])))
+    fc, d = est.fovea_config, DIAMETER
+    assert fc.perspective_depth_d == 4.0
+    # beyond the reference distance: the artifact's fill
+    for z in (4.0, 6.5, 10.0, 30.0):
+        assert est.fovea_fill(np.array([0.0, 0.0, z * d])) == pytest.approx(fc.fill)
+
+    # nearer: the nearest corner's apparent size f·(d/2)/(Z − d/2) is the one at the reference distance
+    def nearest_corner_px(z):
+        fill = est.fovea_fill(np.array([0.3 * d, 0.0, z * d]) / np.linalg.norm([0.3, 0.0, z]) * z)
+        return fill * SIZE[0] * z / 2.0 / (z - 0.5)  # f_v = fill·w·Z/d, times (d/2)/(Z − d/2)
+
+    for z in (1.0, 1.5, 2.5, 3.9):
+        assert nearest_corner_px(z) == pytest.approx(nearest_corner_px(4.0))
+    # never below the operating range's nearest distance; off: constant
+    assert est.fovea_fill(np.array([0.0, 0.0, 0.3 * d])) == pytest.approx(
+        est.fovea_fill(np.array([0.0, 0.0, d]))
+    )
+    flat = Estimator(
+        OracleModel(np.eye(3), np.array([0.0, 0.0, 1000.0])),
+        fovea_config=FoveaConfig(perspective_depth_d=None),
+    )
+    assert flat.fovea_fill(np.array([0.0, 0.0, d])) == flat.fovea_config.fill
+    with pytest.raises(ValueError, match="perspective_depth_d"):
+        FoveaConfig(perspective_depth_d=0.4)
