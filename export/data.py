@@ -27,7 +27,14 @@ from tqdm import tqdm
 from export.augment import AugmentConfig, geometric, photometric
 from export.targets import Instance, assign_targets
 from flightpose.bop import BopDataset
-from flightpose.camera import VirtualCamera, internal_warp, project, virtual_camera, warp_image
+from flightpose.camera import (
+    VirtualCamera,
+    internal_warp,
+    perspective_fill,
+    project,
+    virtual_camera,
+    warp_image,
+)
 from flightpose.fusion import FusionConfig
 from flightpose.geometry import bbox_corners
 
@@ -67,6 +74,9 @@ class FoveaViews:
     centre_jitter: float | tuple[float, ...] = 0.06
     zoom_jitter: float | tuple[float, ...] = 0.15
     seed: int = 0
+    # the runtime's perspective rule (flightpose.camera.perspective_fill, FoveaConfig.perspective_depth_d):
+    # nearer than this many diameters a view's fill shrinks as the runtime's does; None: constant fill
+    perspective_depth_d: float | None = None
 
     def jitter(self, view: int) -> tuple[float, float]:
         """(centre, zoom) jitter of fovea view ``view``."""
@@ -89,7 +99,8 @@ class FoveaViews:
             f = cam.K_v[0, 0]
             ray = cam.R_v.T @ np.array([dx / f, dy / f, 1.0])
             est = ray / np.linalg.norm(ray) * np.linalg.norm(t) * zoom
-            out.append(virtual_camera(est, diameter, size_wh, self.fill))
+            fill = perspective_fill(self.fill, np.linalg.norm(est) / diameter, self.perspective_depth_d)
+            out.append(virtual_camera(est, diameter, size_wh, fill))
         return out
 
 
@@ -107,6 +118,8 @@ def cache_key(root: str | Path, split: str, size_wh, K_int, fovea: FoveaViews | 
     }
     if fovea is not None and fovea.count:
         ident["fovea"] = dataclasses.asdict(fovea)
+        if ident["fovea"]["perspective_depth_d"] is None:  # the caches made before the rule keep their key
+            del ident["fovea"]["perspective_depth_d"]
     return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
 
 

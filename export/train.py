@@ -51,6 +51,9 @@ class TrainConfig:
     fovea_centre_jitter: float | tuple[float, ...] = 0.06  # a list: one value per view (cycled)
     fovea_zoom_jitter: float | tuple[float, ...] = 0.15
     fovea_fraction: float | None = None
+    # the runtime's perspective rule for the views' fill nearer than this many diameters
+    # (flightpose.camera.perspective_fill; the runtime's default is 4.0); None: a constant fill
+    fovea_perspective_depth_d: float | None = None
     # model
     backbone: str = "darknet53"
     pretrained: bool = False  # ImageNet weights shipped in a package (efficientnet_lite0)
@@ -144,7 +147,12 @@ class TrainConfig:
 
     def fovea(self) -> FoveaViews:
         return FoveaViews(
-            self.fovea_views, self.fovea_fill, self.fovea_centre_jitter, self.fovea_zoom_jitter, self.seed
+            self.fovea_views,
+            self.fovea_fill,
+            self.fovea_centre_jitter,
+            self.fovea_zoom_jitter,
+            self.seed,
+            self.fovea_perspective_depth_d,
         )
 
     def augment(self) -> AugmentConfig:

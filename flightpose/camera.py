@@ -273,6 +273,18 @@ def look_at_rotation(direction: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
 
 
+def perspective_fill(fill: float, distance_d: float, reference_d: float | None, min_d: float = 1.0) -> float:
+    """The fovea fill for a target ``distance_d`` diameters away, shrunk for perspective nearer than
+    ``reference_d``: a near target's nearest corners lie closer than its centre, so its box spans more
+    than ``fill`` of the view (by Z / (Z − d/2)); the returned fill keeps the nearest-corner size
+    f·(d/2)/(Z − d/2) what it is at ``reference_d``: fill·(1 − d/2Z) / (1 − d/2Z_ref), Z at least
+    ``min_d``. ``reference_d`` None: ``fill`` unchanged. Shared by the runtime's fovea and training's."""
+    if reference_d is None:
+        return float(fill)
+    z = max(float(distance_d), float(min_d))
+    return float(fill) * min(1.0, (1.0 - 0.5 / z) / (1.0 - 0.5 / float(reference_d)))
+
+
 def virtual_camera(
     target_t: np.ndarray, diameter: float, size_wh: tuple[int, int], fill: float
 ) -> VirtualCamera:

@@ -19,7 +19,14 @@ import cv2
 import numpy as np
 
 from flightpose.artifact import CovarianceCalibration
-from flightpose.camera import VirtualCamera, internal_warp, validate_intrinsics, virtual_camera, warp_image
+from flightpose.camera import (
+    VirtualCamera,
+    internal_warp,
+    perspective_fill,
+    validate_intrinsics,
+    virtual_camera,
+    warp_image,
+)
 from flightpose.detection import NoTargetRule, apply_rule
 from flightpose.fusion import FusionConfig, LevelPrediction, PoseEstimate, fuse, to_sensor
 from flightpose.model import FlightModel
@@ -213,10 +220,8 @@ class Estimator:
         """The fill of a fovea placed at ``t_mm``: the configured one, shrunk for perspective nearer than
         ``perspective_depth_d`` (FoveaConfig)."""
         fc = self.fovea_config
-        if fc.perspective_depth_d is None:
-            return fc.fill
-        z = max(float(np.linalg.norm(t_mm)) / self.diameter, fc.min_distance_d)
-        return fc.fill * min(1.0, (1.0 - 0.5 / z) / (1.0 - 0.5 / fc.perspective_depth_d))
+        z = float(np.linalg.norm(t_mm)) / self.diameter
+        return perspective_fill(fc.fill, z, fc.perspective_depth_d, fc.min_distance_d)
 
     def placement(self, t_mm: np.ndarray) -> np.ndarray:
         """Where the first fovea looks: the estimate's direction, its distance clamped to the range."""

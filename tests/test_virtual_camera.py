@@ -140,3 +140,24 @@ def test_warp_image_keeps_the_pixel_edge_convention():
     out = warp_image(img, M, (16, 16), border_value=0)
     assert out[5, 5] == pytest.approx(1.0, abs=1e-6)
     assert out.sum() == pytest.approx(1.0, abs=1e-6)
+
+
+def test_training_views_shrink_their_fill_as_the_runtime_fovea_does():
+    """export.data.FoveaViews with the runtime's perspective rule: each view's focal length is the one
+    flightpose.camera.perspective_fill gives at the view's own (jittered) distance; without it the fill
+    is constant and the cache key is the one caches had before the rule."""
+    from export.data import FoveaViews, cache_key
+    from flightpose.camera import perspective_fill
+
+    d, size = 180.0, (128, 128)
+    t = np.array([40.0, -30.0, 1.3 * d])
+    flat = FoveaViews(count=2, fill=0.6, centre_jitter=0.0, zoom_jitter=0.2, seed=3)
+    near = FoveaViews(count=2, fill=0.6, centre_jitter=0.0, zoom_jitter=0.2, seed=3, perspective_depth_d=4.0)
+    for a, b in zip(flat.cameras(7, t, d, size), near.cameras(7, t, d, size), strict=True):
+        z = a.K_v[0, 0] / (0.6 * size[0])  # f_v = fill·w·Z/d: the view's distance in diameters
+        assert a.K_v[0, 0] == pytest.approx(0.6 * size[0] * z)
+        assert b.K_v[0, 0] == pytest.approx(perspective_fill(0.6, z, 4.0) * size[0] * z)
+        assert b.K_v[0, 0] < a.K_v[0, 0]
+    assert perspective_fill(0.6, 6.0, 4.0) == 0.6 and perspective_fill(0.6, 1.0, None) == 0.6
+    K = np.eye(3)
+    assert cache_key("x", "training", size, K, flat) != cache_key("x", "training", size, K, near)
