@@ -104,6 +104,10 @@ class FoveaConfig:
     # edge, whose confident cells' corners disagree), the fovea is placed by the most confident cell's
     # own 8-corner pose instead, and the fovea pose must agree with that cell's bearing.
     cell_fallback: bool = True
+    # ... only for a cell at least this confident: on validation the frames it recovered had objectness
+    # 0.98–0.99, while on target-free frames (Earth limb and disc) a fallback at 0.41 and 0.54 produced the
+    # only false poses the no-target rule let through (session 9's first ship run, 2 of 1,000)
+    cell_fallback_min_score: float = 0.85
     # Perspective: a near target's nearest corners lie closer than its centre, so its box spans more
     # than ``fill`` of the view (by Z / (Z − d/2): 1.6× at 1.5 d, 2× at 1 d) and its corners reach the
     # view's edge. Nearer than ``perspective_depth_d`` diameters the fill shrinks so that the box's
@@ -117,6 +121,10 @@ class FoveaConfig:
             raise ValueError(f"iterations: expected at least 1 fovea pass, found {self.iterations}")
         if self.rotations is not None and self.rotations not in ROTATION_VIEWS:
             raise ValueError(f"rotations: expected one of {sorted(ROTATION_VIEWS)}, found {self.rotations}")
+        if not 0.0 <= self.cell_fallback_min_score < 1.0:
+            raise ValueError(
+                f"cell_fallback_min_score: expected [0, 1), found {self.cell_fallback_min_score}"
+            )
         if self.perspective_depth_d is not None and not self.perspective_depth_d > 0.5:
             raise ValueError(
                 f"perspective_depth_d: expected a distance above 0.5 diameters or None, found "
@@ -308,7 +316,8 @@ class Estimator:
             and wide.status in ("too_few_inliers", "pnp_failed")
         ):
             cells = preds if levels is None else [preds[k] for k in levels]
-            cue = best_cell_position(cells, self.keypoints, self.K_int, self.config.objectness_threshold)
+            floor = max(self.config.objectness_threshold, self.fovea_config.cell_fallback_min_score)
+            cue = best_cell_position(cells, self.keypoints, self.K_int, floor)
         if cue is None:
             times.fovea_skipped = "no_wide_pose"
             return wide, times

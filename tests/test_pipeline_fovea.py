@@ -371,6 +371,12 @@ def test_a_wide_pass_without_a_pose_places_the_fovea_by_its_most_confident_cell(
         )
         pose, times = off.estimate(frame(), K_SENSOR)
         assert pose.status == "too_few_inliers" and times.fovea_skipped == "no_wide_pose"
+    # a cell below the fallback's confidence (the oracle's cells score 0.9) places nothing
+    unsure = estimator_for(
+        OracleModel(R, t, sigma_wide=25.0), fovea_config=FoveaConfig(cell_fallback_min_score=0.95)
+    )
+    pose, times = unsure.estimate(frame(), K_SENSOR)
+    assert pose.status == "too_few_inliers" and times.fovea_skipped == "no_wide_pose"
 
 
 def test_the_best_cell_position_is_its_bearing_and_apparent_size():
