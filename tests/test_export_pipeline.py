@@ -211,17 +211,23 @@ def test_build_test_model_is_a_valid_artifact(tmp_path):
     assert model.run(np.zeros((64, 96, 3), np.uint8))[0].corners.shape == (96, 1, 8, 2)
 
 
-def test_curriculum_draws_near_unaugmented_images_first(tree, tmp_path):
-    from export.augment import AugmentConfig
-    from export.data import CachedSplit, TrainBatches, build_cache, load_objects
+def _training_split(tree, tmp_path):
+    """The fixture's training split cached at 64², its objects, each entry's target depth and the median depth."""
+    from export.data import CachedSplit, build_cache, load_objects
     from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
 
     split = CachedSplit(
         build_cache(tree, "training", (64, 64), scale_intrinsics(SWISSCUBE_K_INT, 0.125), tmp_path)
     )
-    objects = load_objects(tree, split.meta["obj_ids"])
     depth = split.t[:, 0, 2]
-    cut = float(np.median(depth))
+    return split, load_objects(tree, split.meta["obj_ids"]), depth, float(np.median(depth))
+
+
+def test_curriculum_draws_near_unaugmented_images_first(tree, tmp_path):
+    from export.augment import AugmentConfig
+    from export.data import TrainBatches
+
+    split, objects, depth, cut = _training_split(tree, tmp_path)
     batches = TrainBatches(
         split, objects, 4, (8, 16), (32, 64), AugmentConfig(), curriculum_iters=3, curriculum_max_depth_mm=cut
     )
@@ -238,15 +244,9 @@ def test_curriculum_draws_near_unaugmented_images_first(tree, tmp_path):
 
 def test_near_weighting_draws_near_entries_that_many_times_as_often(tree, tmp_path):
     from export.augment import AugmentConfig
-    from export.data import CachedSplit, TrainBatches, build_cache, load_objects
-    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+    from export.data import TrainBatches
 
-    split = CachedSplit(
-        build_cache(tree, "training", (64, 64), scale_intrinsics(SWISSCUBE_K_INT, 0.125), tmp_path)
-    )
-    objects = load_objects(tree, split.meta["obj_ids"])
-    depth = split.t[:, 0, 2]
-    cut = float(np.median(depth))
+    split, objects, depth, cut = _training_split(tree, tmp_path)
     near = depth < cut
     args = (split, objects, 4, (8, 16), (32, 64), AugmentConfig())
     uniform = TrainBatches(*args)
