@@ -49,8 +49,8 @@ class StageTimes:
     pose_from: str = "wide"
     fovea_skipped: str = ""
     placed_by: str = ""  # what placed the fovea: "wide" (this frame's wide pass) or "track" (a prior)
-    # the wide pass's own outcome (fusion status): "ok", or why its levels gave no pose; a fovea placed
-    # by the wide pass's most confident cell (FoveaConfig.cell_fallback) has pose_from "fovea" here
+    # the wide pass's own outcome (fusion status): "ok", or why its levels gave no pose (then a fovea
+    # with placed_by "wide" was placed by its most confident cell, FoveaConfig.cell_fallback)
     wide_status: str = ""
 
     @property
@@ -101,17 +101,15 @@ class FoveaConfig:
     max_distance_d: float = 10.0
     # When the wide pass's levels give no pose although a cell is confident (too_few_inliers /
     # pnp_failed: measured on validation, mostly targets nearer than 1.7 d, many truncated by the frame
-    # edge, whose confident cells' corners disagree), the fovea is placed by the most confident cell's
-    # own 8-corner pose instead, and the fovea pose must agree with that cell's bearing.
+    # edge, whose confident cells' corners disagree), the fovea is placed by the most confident cell
+    # (best_cell_position: its corners' bearing and spread), and the fovea pose must agree with that bearing.
     cell_fallback: bool = True
     # ... only for a cell at least this confident: on validation the frames it recovered had objectness
     # 0.98–0.99, while on target-free frames (Earth limb and disc) a fallback at 0.41 and 0.54 produced the
     # only false poses the no-target rule let through (session 9's first ship run, 2 of 1,000)
     cell_fallback_min_score: float = 0.85
-    # Perspective: a near target's nearest corners lie closer than its centre, so its box spans more
-    # than ``fill`` of the view (by Z / (Z − d/2): 1.6× at 1.5 d, 2× at 1 d) and its corners reach the
-    # view's edge. Nearer than ``perspective_depth_d`` diameters the fill shrinks so that the box's
-    # nearest-corner size stays what it is there: fill·(1 − d/2Z) / (1 − d/2Z_ref). None: constant fill.
+    # Nearer than this many diameters the fill shrinks for perspective (flightpose.camera.perspective_fill:
+    # a near box's nearest corners keep the size they have there). None: constant fill.
     # Measured on validation (trackval, shipped weights, 1–2.5 d): ADD-0.1d 30 % at a constant 0.5,
     # 39 % with the rule at 4 d (detected 81 → 96 %), 64.0 → 66.4 % at 2.5–4.5 d.
     perspective_depth_d: float | None = 4.0
