@@ -164,23 +164,35 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int =
     """The INT8 quantization, chosen on validation frames like the fovea settings: the activation
     calibration (MinMax, or the 99.99th percentile) × the operators quantized (the convolutions alone,
     as exported, or ``OP_TYPES_ALL``: activations stay 8-bit between convolutions, fewer Q/DQ pairs),
-    all from the same INT8_CALIB_IMAGES calibration images; ADD-0.1d + ADD-0.5d (all), the exported
-    MinMax-convolutions artifact kept on a tie, then the order below. The winner is left at ``int8_path``."""
+    and a mixed-precision artifact (MinMax, ``OP_TYPES_ALL``) whose modules that move the confident
+    corners by ``SENSITIVE_PX`` or more when quantized alone stay in float (``export.quantize.sensitivity``,
+    probed on 48 validation views), all from the same INT8_CALIB_IMAGES calibration images;
+    ADD-0.1d + ADD-0.5d (all), the exported MinMax-convolutions artifact kept on a tie, then the order
+    below. The winner is left at ``int8_path``."""
     from export.onnx_export import load_checkpoint
-    from export.quantize import OP_TYPES_ALL, OP_TYPES_CONV, quantize_artifact
+    from export.quantize import (
+        OP_TYPES_ALL,
+        OP_TYPES_CONV,
+        SENSITIVE_PX,
+        cached_images,
+        quantize_images,
+        sensitivity,
+    )
 
     _, cfg, _ = load_checkpoint(args.checkpoint)
     calib = args.calib or args.data
+    images = cached_images(calib, "training", cfg, INT8_CALIB_IMAGES)
+    shifts = sensitivity(fp32_path, images, cached_images(calib, "validation", cfg, 48, seed=1))
+    float_modules = tuple(m for m, px in shifts.items() if px >= SENSITIVE_PX)
     paths = {"minmax": int8_path}
-    for method, ops, name in (
-        ("percentile", OP_TYPES_CONV, "percentile"),
-        ("minmax", OP_TYPES_ALL, "minmax+all"),
-        ("percentile", OP_TYPES_ALL, "percentile+all"),
+    for method, ops, name, keep in (
+        ("percentile", OP_TYPES_CONV, "percentile", ()),
+        ("minmax", OP_TYPES_ALL, "minmax+all", ()),
+        ("percentile", OP_TYPES_ALL, "percentile+all", ()),
+        ("minmax", OP_TYPES_ALL, "minmax+all+mixed", float_modules),
     ):
         paths[name] = int8_path.with_name(f"{int8_path.stem}_{name.replace('+', '_')}.onnx")
-        quantize_artifact(
-            fp32_path, paths[name], calib, "training", cfg, INT8_CALIB_IMAGES, method=method, op_types=ops
-        )
+        quantize_images(fp32_path, paths[name], images, method, ops, keep)
     scores = {}
     for name, path in paths.items():
         res = evaluate(path, calib, "validation", threads=args.threads, limit=limit)
@@ -192,7 +204,14 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int =
             path.replace(int8_path)
         elif name != "minmax":
             path.unlink()
-    return {"scores": scores, "chosen": chosen, "frames": limit}
+    return {
+        "scores": scores,
+        "chosen": chosen,
+        "frames": limit,
+        "sensitivity_px": shifts,
+        "sensitive_px": SENSITIVE_PX,
+        "float_modules": list(float_modules) if chosen.endswith("mixed") else [],
+    }
 
 
 def set_fovea_settings(
@@ -402,11 +421,28 @@ def _int8_choice_line(choice: dict | None) -> list[str]:
     if not choice:
         return []
     rows = "; ".join(f"{m} {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}" for m, v in choice["scores"].items())
-    return [
+    lines = [
         f"Activation calibration chosen on {choice['frames']} validation frames (ADD-0.1d / ADD-0.5d, all): "
         f"{rows} → **{choice['chosen']}**.",
         "",
     ]
+    shifts = choice.get("sensitivity_px")
+    if shifts:
+        worst = sorted(shifts.items(), key=lambda kv: -kv[1])
+        lines += [
+            "Sensitivity (each module quantized alone, median shift of the FP32-confident corners, px of the "
+            f"network input; ≥ {choice['sensitive_px']} px stays float in the mixed artifact): "
+            + ", ".join(f"{m} {px:.2f}" for m, px in worst[:8])
+            + (f"; the other {len(worst) - 8} ≤ {worst[8][1]:.2f}" if len(worst) > 8 else "")
+            + "."
+            + (
+                f" Float in the shipped INT8: {', '.join(choice['float_modules'])}."
+                if choice.get("float_modules")
+                else ""
+            ),
+            "",
+        ]
+    return lines
 
 
 def _levels_and_int8_section(fp32: dict, int8: dict, int8_choice: dict | None = None) -> list[str]:

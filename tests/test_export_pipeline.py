@@ -424,3 +424,95 @@ def test_range_term_applies_to_the_views_it_is_configured_for():
     assert plain < reg(range_loss_weight=0.1) < reg(range_loss_weight=0.1, range_loss_views="all")
     with pytest.raises(ValueError, match="range_loss_views"):
         train.load_config(None, ['range_loss_views="wide"'])
+
+
+def test_mixed_precision_keeps_the_sensitive_modules_float(run, artifact, tree):
+    """The decoding tail is float in every INT8 artifact; a module named in float_modules keeps its
+    convolutions' weights float; the sensitivity probe measures one shift per module."""
+    from export.quantize import (
+        cached_images,
+        corner_shift,
+        float_tail,
+        module_groups,
+        quantize_images,
+        sensitivity,
+    )
+
+    _, cfg, _ = onnx_export.load_checkpoint(run / "full" / "ckpt.pt")
+    model = onnx.load(str(artifact))
+    tail = set(float_tail(model))
+    convs = {n.name for n in model.graph.node if n.op_type == "Conv"}
+    # the output convolutions (objectness, offsets) and nothing upstream of them
+    assert {n for n in tail if n in convs} == {
+        n.name
+        for n in model.graph.node
+        if n.op_type == "Conv" and n.output[0] in _conv_outputs_to_heads(model)
+    }
+    assert any(n.op_type == "Sigmoid" for n in model.graph.node if n.name in tail)
+    groups = module_groups(model)
+    assert groups and all(m and not any(n in tail for n in names) for m, names in groups.items())
+
+    images = cached_images(tree, "training", cfg, 4)
+    keep = sorted(groups)[0]
+    q = quantize_images(artifact, run / "mixed.onnx", images, op_types=("Conv",), float_modules=(keep,))
+    qm = onnx.load(str(q))
+    dq_out = {n.output[0] for n in qm.graph.node if n.op_type == "DequantizeLinear"}
+    kept = [n for n in qm.graph.node if n.op_type == "Conv" and n.name in groups[keep]]
+    assert kept and all(n.input[1] not in dq_out for n in kept)  # float weights
+    quantized = [n for n in qm.graph.node if n.op_type == "Conv" and n.input[1] in dq_out]
+    assert quantized and not any(n.name in tail for n in quantized)
+    assert load_model(q, threads=1).metadata == load_model(artifact, threads=1).metadata
+
+    same = corner_shift(artifact, artifact, images)
+    assert same["all"]["median_px"] == 0.0 and same["all"]["cells"] > 0
+    shifts = sensitivity(artifact, images, images[:2], op_types=("Conv",), progress=False)
+    assert sorted(shifts) == sorted(groups) and all(np.isfinite(v) and v >= 0 for v in shifts.values())
+    with pytest.raises(ValueError, match="not modules"):
+        quantize_images(artifact, run / "bad.onnx", images, float_modules=("net/nowhere",))
+
+
+def _conv_outputs_to_heads(model):
+    """Outputs of the Conv nodes that reach a graph output through non-Conv data nodes only."""
+    consumers = {}
+    for n in model.graph.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    outputs = {o.name for o in model.graph.output}
+
+    def reaches(tensor, seen=()):
+        if tensor in outputs:
+            return True
+        return any(
+            c.op_type not in ("Conv", "Shape") and any(reaches(o, (*seen, tensor)) for o in c.output)
+            for c in consumers.get(tensor, [])
+            if tensor not in seen
+        )
+
+    return {n.output[0] for n in model.graph.node if n.op_type == "Conv" and reaches(n.output[0])}
+
+
+def test_model_card_names_the_sensitive_modules_and_the_float_ones():
+    from export.ship import _int8_choice_line
+
+    choice = {
+        "scores": {
+            "minmax": {"add_0.1d": 10.0, "add_0.5d": 50.0},
+            "minmax+all+mixed": {"add_0.1d": 45.0, "add_0.5d": 94.0},
+        },
+        "chosen": "minmax+all+mixed",
+        "frames": 200,
+        "sensitivity_px": {
+            "net/backbone/blocks.0": 1.2,
+            "net/head/pose_tower": 0.7,
+            "net/fpn/lateral.0": 0.07,
+        },
+        "sensitive_px": 0.3,
+        "float_modules": ["net/backbone/blocks.0", "net/head/pose_tower"],
+    }
+    text = "\n".join(_int8_choice_line(choice))
+    assert "**minmax+all+mixed**" in text
+    assert "net/backbone/blocks.0 1.20, net/head/pose_tower 0.70, net/fpn/lateral.0 0.07" in text
+    assert "Float in the shipped INT8: net/backbone/blocks.0, net/head/pose_tower." in text
+    # a card written before the sensitivity probe existed reads as before
+    old = {k: choice[k] for k in ("scores", "chosen", "frames")}
+    assert "Sensitivity" not in "\n".join(_int8_choice_line(old))
