@@ -167,8 +167,9 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int =
     and a mixed-precision artifact (MinMax, ``OP_TYPES_ALL``) whose modules that move the confident
     corners by ``SENSITIVE_PX`` or more when quantized alone stay in float (``export.quantize.sensitivity``,
     probed on 48 validation views), all from the same INT8_CALIB_IMAGES calibration images;
-    ADD-0.1d + ADD-0.5d (all), the exported MinMax-convolutions artifact kept on a tie, then the order
-    below. The winner is left at ``int8_path``."""
+    ADD-0.1d + ADD-0.5d (all) on ``--select-frames`` validation frames of ``--select-data`` (as the fovea
+    settings), the exported MinMax-convolutions artifact kept on a tie, then the order below. The winner
+    is left at ``int8_path``."""
     from export.onnx_export import load_checkpoint
     from export.quantize import (
         OP_TYPES_ALL,
@@ -193,9 +194,14 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int =
     ):
         paths[name] = int8_path.with_name(f"{int8_path.stem}_{name.replace('+', '_')}.onnx")
         quantize_images(fp32_path, paths[name], images, method, ops, keep)
+    # judged on the frames the fovea settings are chosen on: 200 frames of a few sequences told the
+    # variants apart by less than their noise (session 10: 48.5 all-INT8 vs 46.0 mixed on 200 frames;
+    # 51.5 vs 59.5 on trackval's 600, FP32 61.0)
+    select = getattr(args, "select_data", None) or calib
+    limit = getattr(args, "select_frames", None) or limit
     scores = {}
     for name, path in paths.items():
-        res = evaluate(path, calib, "validation", threads=args.threads, limit=limit)
+        res = evaluate(path, select, "validation", threads=args.threads, limit=limit)
         scores[name] = {k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")}
     total = {m: sum(v.values()) for m, v in scores.items()}
     chosen = max(paths, key=lambda m: (total[m], -list(paths).index(m)))  # first of the best
@@ -208,6 +214,7 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int =
         "scores": scores,
         "chosen": chosen,
         "frames": limit,
+        "data": str(select),
         "sensitivity_px": shifts,
         "sensitive_px": SENSITIVE_PX,
         "float_modules": list(float_modules) if chosen.endswith("mixed") else [],
@@ -422,7 +429,9 @@ def _int8_choice_line(choice: dict | None) -> list[str]:
         return []
     rows = "; ".join(f"{m} {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}" for m, v in choice["scores"].items())
     lines = [
-        f"Activation calibration chosen on {choice['frames']} validation frames (ADD-0.1d / ADD-0.5d, all): "
+        f"Activation calibration chosen on {choice['frames']} validation frames"
+        + (f" of `{choice['data']}`" if choice.get("data") else "")
+        + f" (ADD-0.1d / ADD-0.5d, all): "
         f"{rows} → **{choice['chosen']}**.",
         "",
     ]
@@ -617,11 +626,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     ap.add_argument(
         "--select-data",
-        help="BOP root whose validation split chooses the fovea settings (default: --calib); a larger "
-        "set than the calibration root's makes the choice less noisy",
+        help="BOP root whose validation split chooses the fovea settings and the INT8 variant (default: "
+        "--calib); a larger set than the calibration root's makes the choice less noisy",
     )
     ap.add_argument(
-        "--select-frames", type=int, default=200, help="validation frames the fovea settings are chosen on"
+        "--select-frames",
+        type=int,
+        default=200,
+        help="validation frames the fovea settings and the INT8 variant are chosen on",
     )
     ap.add_argument("--ab", help="an A/B result (python -m export.ab's ab.json) for the card")
     ap.add_argument("--threads", type=int, default=2)
