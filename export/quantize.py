@@ -177,11 +177,9 @@ def quantize_artifact(
     seed: int = 0,
     method: str = "minmax",
     op_types: tuple[str, ...] = OP_TYPES_CONV,
-    float_modules: tuple[str, ...] = (),
 ) -> Path:
     """Quantize ``src`` with ``count`` images of ``calib_root/split`` warped to the model's camera."""
-    images = cached_images(calib_root, split, cfg, count, seed)
-    return quantize_images(src, dst, images, method, op_types, float_modules)
+    return quantize_images(src, dst, cached_images(calib_root, split, cfg, count, seed), method, op_types)
 
 
 def corner_shift(fp32: str | Path, other: str | Path, images: np.ndarray, score: float = 0.5) -> dict:

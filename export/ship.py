@@ -160,7 +160,7 @@ def choose_fovea_settings(model_path: Path, root, threads: int = 2, limit: int =
     }
 
 
-def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int = 200) -> dict:
+def choose_int8_calibration(args, fp32_path: Path, int8_path: Path) -> dict:
     """The INT8 quantization, chosen on validation frames like the fovea settings: the activation
     calibration (MinMax, or the 99.99th percentile) × the operators quantized (the convolutions alone,
     as exported, or ``OP_TYPES_ALL``: activations stay 8-bit between convolutions, fewer Q/DQ pairs),
@@ -197,8 +197,7 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path, limit: int =
     # judged on the frames the fovea settings are chosen on: 200 frames of a few sequences told the
     # variants apart by less than their noise (session 10: 48.5 all-INT8 vs 46.0 mixed on 200 frames;
     # 51.5 vs 59.5 on trackval's 600, FP32 61.0)
-    select = getattr(args, "select_data", None) or calib
-    limit = getattr(args, "select_frames", None) or limit
+    select, limit = args.select_data or calib, args.select_frames
     scores = {}
     for name, path in paths.items():
         res = evaluate(path, select, "validation", threads=args.threads, limit=limit)
