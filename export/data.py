@@ -240,6 +240,79 @@ class CachedSplit:
         return len(self.images)
 
 
+class _StackedRows:
+    """Rows of several arrays read as one (the images or masks of joined caches): an int or an index
+    array picks rows, each from the cache that holds it, without copying the memmaps."""
+
+    def __init__(self, parts: list[np.ndarray]):
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(a) for a in parts])
+        self.shape = (int(self.offsets[-1]), *parts[0].shape[1:])
+        self.dtype = parts[0].dtype
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def _locate(self, i: int) -> tuple[np.ndarray, int]:
+        i = int(i)
+        if not -self.shape[0] <= i < self.shape[0]:
+            raise IndexError(f"row {i} of {self.shape[0]}")
+        i %= self.shape[0]
+        j = int(np.searchsorted(self.offsets, i, side="right")) - 1
+        return self.parts[j], i - int(self.offsets[j])
+
+    def __getitem__(self, index):
+        if np.isscalar(index) or (isinstance(index, np.ndarray) and index.ndim == 0):
+            part, k = self._locate(index)
+            return part[k]
+        rows = [self._locate(i) for i in np.asarray(index).ravel()]
+        return np.stack([part[k] for part, k in rows]) if rows else np.empty((0, *self.shape[1:]), self.dtype)
+
+
+class JoinedSplit:
+    """Several cached splits (the training split of each data root) as one: entries in order, every
+    entry with its own camera K and pose, so roots of any camera join as long as the caches share the
+    internal camera and the input size."""
+
+    def __init__(self, splits: list[CachedSplit]):
+        if not splits:
+            raise ValueError("JoinedSplit: expected at least one cached split, found none")
+        first = splits[0]
+        for s in splits[1:]:
+            if tuple(s.size) != tuple(first.size) or not np.allclose(s.K_int, first.K_int):
+                raise ValueError(
+                    f"{s.path}: expected input size {tuple(first.size)} and K_int {first.K_int.tolist()} "
+                    f"(as {first.path}), found {tuple(s.size)} and {s.K_int.tolist()}"
+                )
+        slots = max(s.obj_id.shape[1] for s in splits)
+
+        def padded(a: np.ndarray, fill) -> np.ndarray:
+            if a.shape[1] == slots:
+                return a
+            pad = np.full((a.shape[0], slots - a.shape[1], *a.shape[2:]), fill, a.dtype)
+            return np.concatenate([a, pad], axis=1)
+
+        self.parts = splits
+        self.path = first.path
+        self.size, self.K_int = first.size, first.K_int
+        self.images = _StackedRows([s.images for s in splits])
+        self.masks = _StackedRows([s.masks for s in splits])
+        self.R = np.concatenate([padded(s.R, 0.0) for s in splits])
+        self.t = np.concatenate([padded(s.t, 0.0) for s in splits])
+        self.obj_id = np.concatenate([padded(s.obj_id, -1) for s in splits])
+        self.K = np.concatenate([s.K for s in splits])
+        self.view = np.concatenate([s.view for s in splits])
+        self.meta = dict(first.meta) | {
+            "count": len(self.images),
+            "images": [im for s in splits for im in s.meta["images"]],
+            "obj_ids": sorted({int(o) for s in splits for o in s.meta["obj_ids"]}),
+            "joined": [str(s.path) for s in splits],
+        }
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
 class TrainBatches(torch.utils.data.Dataset):
     """Item ``it`` is the whole batch of iteration ``it``: indices and augmentation are drawn from a
     generator seeded by (seed, rank, it), so a resumed run sees exactly the batches it would have."""

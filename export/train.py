@@ -25,7 +25,7 @@ import torch
 from export import checkpoint
 from export.augment import AugmentConfig
 from export.curve import detected_percent
-from export.data import CachedSplit, FoveaViews, TrainBatches, build_cache, load_objects
+from export.data import CachedSplit, FoveaViews, JoinedSplit, TrainBatches, build_cache, load_objects
 from export.losses import pixel_loss, range_loss, ray_projection_loss, sigmoid_focal_loss
 from export.network import WDRNet, normalize_bgr_uint8
 from flightpose.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
@@ -37,6 +37,9 @@ from flightpose.metrics import DEPTH_BIN_NAMES
 class TrainConfig:
     # data
     data: str = "data/swisscube"  # BOP root
+    # further BOP roots whose training split joins data's (e.g. a near-range supplement rendered with
+    # `flightpose synth --depth-range 1 2.5`); data's validation split stays the one validated on
+    extra_data: tuple[str, ...] = ()
     train_split: str = "training"
     val_split: str = "validation"
     cache_dir: str = "cache"
@@ -133,6 +136,8 @@ class TrainConfig:
     time_limit_min: float = 0.0
 
     def __post_init__(self):
+        if isinstance(self.extra_data, str):  # `--set extra_data=ROOT`: one root
+            object.__setattr__(self, "extra_data", (self.extra_data,))
         if self.range_loss_views not in ("fovea", "all"):
             raise ValueError(f"range_loss_views: expected 'fovea' or 'all', found {self.range_loss_views!r}")
         if not self.near_weight > 0.0:
@@ -406,16 +411,25 @@ def prepare_data(cfg: TrainConfig, run: Run) -> tuple[CachedSplit, CachedSplit |
             cfg.data, split, cfg.input_size, cfg.K_int(), cfg.cache_dir, workers, fovea=cfg.fovea()
         )
 
+    def train_caches(workers: int = 2) -> list[Path]:
+        return [
+            build_cache(
+                root, cfg.train_split, cfg.input_size, cfg.K_int(), cfg.cache_dir, workers, fovea=cfg.fovea()
+            )
+            for root in (cfg.data, *cfg.extra_data)
+        ]
+
     val_path = None
     if run.master:
-        train_path = cache(cfg.train_split, cfg.threads or 2)
+        train_paths = train_caches(cfg.threads or 2)
         if (Path(cfg.data) / f"{cfg.val_split}.txt").is_file():
             val_path = cache(cfg.val_split)
     if run.world > 1:
         torch.distributed.barrier()
-        if not run.master:  # complete now: this only opens it
-            train_path = cache(cfg.train_split)
-    train_split = CachedSplit(train_path)
+        if not run.master:  # complete now: this only opens them
+            train_paths = train_caches()
+    parts = [CachedSplit(p) for p in train_paths]
+    train_split = parts[0] if len(parts) == 1 else JoinedSplit(parts)
     val_split = CachedSplit(val_path) if val_path else None
     return train_split, val_split, load_objects(cfg.data, train_split.meta["obj_ids"])
 
@@ -479,6 +493,7 @@ def checkpoint_state(cfg, model, optimizer, it: int, objects, train_split) -> di
         ],
         "dataset": {
             "root": str(Path(cfg.data).resolve()),
+            "extra_roots": [str(Path(r).resolve()) for r in cfg.extra_data],
             "train_split": cfg.train_split,
             "train_images": len(train_split),
             "val_split": cfg.val_split,

@@ -34,6 +34,7 @@ import multiprocessing as mp
 import os
 import shutil
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -93,10 +94,27 @@ def _marker(out: Path, split: str, index: int) -> Path:
     return out / STATE_DIR / "done" / f"{split}_seq_{index:06d}"
 
 
-def render_sequence(out_dir: str, split: str, index: int, frames: int, size: int, seed: int) -> int:
+def scene_config(size: int, depth_range_d: tuple[float, float] | None = None) -> SceneConfig:
+    """The scene set-up of a set: SwissCube's camera at ``size``², the depth range (in target diameters)
+    SwissCube's 1–10 d unless given."""
+    cfg = SceneConfig().with_size(size)
+    return (
+        cfg if depth_range_d is None else replace(cfg, depth_range_d=tuple(float(z) for z in depth_range_d))
+    )
+
+
+def render_sequence(
+    out_dir: str,
+    split: str,
+    index: int,
+    frames: int,
+    size: int,
+    seed: int,
+    depth_range_d: tuple[float, float] | None = None,
+) -> int:
     """Render and write one sequence; returns the number of frames written."""
     out = Path(out_dir)
-    cfg = SceneConfig().with_size(size)
+    cfg = scene_config(size, depth_range_d)
     sampler = SceneSampler(cfg, seed)
     scene = bop.sequence_dir(out, split, index)
     states = sampler.sequence(frames, bop.SPLITS.index(split), index)
@@ -227,6 +245,7 @@ def generate(
     val_scenes: int = 0,
     progress: bool = True,
     shard: tuple[int, int] = (0, 1),
+    depth_range_d: tuple[float, float] | None = None,
 ) -> dict:
     """Write (or complete) a BOP tree under out_dir; with ``shard=(K, N)`` only sequences K, K + N, ...
     of the plan (the dataset-level files and the complete splits' list files too, as every shard does).
@@ -234,6 +253,10 @@ def generate(
     Returns {"rendered": sequences rendered now, "skipped": already complete (both of this shard),
     "frames": in the whole set, "shard_frames": in this shard, "listed": splits whose list file is
     written (all once every shard is complete)}.
+
+    ``depth_range_d`` (near, far, in target diameters) renders another depth range than SwissCube's
+    1–10 d (e.g. a near-range supplement to train on, with the same camera and world); it is part of
+    the set's config.json, so a folder never mixes two ranges.
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
@@ -245,17 +268,23 @@ def generate(
     k, n = (int(x) for x in shard)
     if not 0 <= k < n:
         raise ValueError(f"shard: expected (K, N) with 0 <= K < N, found {tuple(shard)}")
+    config = {"format_version": FORMAT_VERSION, "seed": int(seed), "frames": int(frames), "size": int(size)}
+    if depth_range_d is not None:
+        lo, hi = (float(z) for z in depth_range_d)
+        if not 0.0 < lo < hi:
+            raise ValueError(f"depth_range_d: expected 0 < near < far (diameters), found {lo}, {hi}")
+        if (lo, hi) != SceneConfig().depth_range_d:  # the default range keeps the sets made before the key
+            config["depth_range_d"] = [lo, hi]
+            depth_range_d = (lo, hi)
+        else:
+            depth_range_d = None
     out.mkdir(parents=True, exist_ok=True)
-    _check_config(
-        out,
-        {"format_version": FORMAT_VERSION, "seed": int(seed), "frames": int(frames), "size": int(size)},
-        (k, n),
-    )
+    _check_config(out, config, (k, n))
     _write_models(out, (k, n))
     plan = [(split, i) for split in bop.SPLITS for i in range(counts[split])]
     mine = plan[k::n]
     tasks = [
-        (str(out), split, i, int(frames), int(size), int(seed))
+        (str(out), split, i, int(frames), int(size), int(seed), depth_range_d)
         for split, i in mine
         if not _marker(out, split, i).is_file()
     ]
@@ -379,6 +408,14 @@ def build_parser() -> argparse.ArgumentParser:
             "write the same files as one run"
         ),
     )
+    p.add_argument(
+        "--depth-range",
+        type=float,
+        nargs=2,
+        metavar=("NEAR", "FAR"),
+        help="depth range of the targets, in target diameters (default: SwissCube's 1 10); e.g. 1 2.5 "
+        "renders a near-range supplement with the same camera and world",
+    )
     p.add_argument("--preview", type=Path, help="also write a 16-frame near-to-far contact sheet PNG here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--bench", type=int, metavar="N", help="measure the single-core render speed on N frames")
@@ -410,6 +447,7 @@ def main(argv: list[str] | None = None) -> int:
                 val_scenes=args.val_scenes,
                 progress=not args.no_progress,
                 shard=args.shard,
+                depth_range_d=args.depth_range,
             )
         except SynthConfigError as exc:
             print(f"flightpose synth: {exc}", file=sys.stderr)

@@ -516,3 +516,45 @@ def test_model_card_names_the_sensitive_modules_and_the_float_ones():
     # a card written before the sensitivity probe existed reads as before
     old = {k: choice[k] for k in ("scores", "chosen", "frames")}
     assert "Sensitivity" not in "\n".join(_int8_choice_line(old))
+
+
+def test_extra_data_joins_the_training_splits_of_several_roots(tree, tmp_path):
+    """`extra_data`: a second root's training split joins data's, entry for entry (image, mask, camera,
+    pose), and a run trains on both and records the roots in its checkpoint."""
+    from export.data import CachedSplit, JoinedSplit, build_cache
+    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+
+    near = tmp_path / "near"
+    write_bop_tree(
+        near,
+        n_scenes=2,
+        frames_per_scene=3,
+        size_wh=(96, 96),
+        splits=("training",) * 2,
+        depth_range_d=(1.0, 1.5),
+        seed=7,
+    )
+    K_int = scale_intrinsics(SWISSCUBE_K_INT, 0.125)
+    parts = [CachedSplit(build_cache(r, "training", (64, 64), K_int, tmp_path / "c")) for r in (tree, near)]
+    joined = JoinedSplit(parts)
+    assert len(joined) == len(parts[0]) + len(parts[1])
+    n0 = len(parts[0])
+    for part, k in [(0, 0), (0, n0 - 1), (1, 0), (1, len(parts[1]) - 1)]:
+        e = k if part == 0 else n0 + k
+        assert np.array_equal(joined.images[e], parts[part].images[k])
+        assert np.array_equal(joined.masks[e], parts[part].masks[k])
+        assert np.array_equal(joined.K[e], parts[part].K[k]) and np.array_equal(joined.t[e], parts[part].t[k])
+    rows = np.array([1, n0, n0 + 1])
+    expected = np.stack([parts[0].images[1], parts[1].images[0], parts[1].images[1]])
+    assert np.array_equal(joined.images[rows], expected)
+    assert joined.t[n0:, 0, 2].max() < joined.t[:n0, 0, 2].max()  # the near root's targets are nearer
+    with pytest.raises(IndexError):
+        joined.images[len(joined)]
+
+    out = tmp_path / "run"
+    settings = _settings(tree, tmp_path) + ["max_iters=3", f'extra_data=["{near}"]']
+    assert train.main([a for s in settings for a in ("--set", s)] + ["--out", str(out)]) == 0
+    ckpt = torch.load(out / "ckpt.pt", weights_only=False)
+    assert ckpt["dataset"]["train_images"] == len(joined)
+    assert ckpt["dataset"]["extra_roots"] == [str(near.resolve())]
+    assert train.TrainConfig(extra_data=str(near)).extra_data == (str(near),)

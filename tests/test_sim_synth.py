@@ -171,3 +171,45 @@ def test_shard_values():
     assert parse_shard("0/1") == (0, 1) and parse_shard("3/4") == (3, 4)
     with pytest.raises(ValueError, match=r"shard: expected \(K, N\) with 0 <= K < N, found \(4, 4\)"):
         generate("unused", shard=(4, 4), **ARGS)
+
+
+def test_depth_range_renders_a_near_supplement_and_is_part_of_the_config(tree, tmp_path):
+    """`--depth-range 1 2.5`: every target inside that range, spread over it; the range is in config.json,
+    so the folder refuses a rerun with another range; the default range keeps the sets made before."""
+    near = tmp_path / "near"
+    assert (
+        main(
+            [
+                "--out",
+                str(near),
+                "--train-scenes",
+                "4",
+                "--frames",
+                "3",
+                "--size",
+                "96",
+                "--seed",
+                "3",
+                "--depth-range",
+                "1",
+                "2.5",
+                "--workers",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    ds = BopDataset(near)
+    d = ds.diameter(1)
+    z = np.array([r.depth_mm for r in ds.split("training")]) / d
+    assert len(z) == 12 and z.min() >= 1.0 - 1e-9 and z.max() <= 2.5 + 1e-9
+    assert z.max() - z.min() > 0.5  # spread over the range, not one depth
+    config = json.loads((near / ".synth/config.json").read_text())
+    assert config["depth_range_d"] == [1.0, 2.5]
+    with pytest.raises(SynthConfigError, match="depth_range_d"):
+        generate(near, 4, 0, frames=3, size=96, seed=3, progress=False)
+    assert "depth_range_d" not in json.loads((tree / ".synth/config.json").read_text())
+    assert generate(tree, workers=1, depth_range_d=(1.0, 10.0), **ARGS)["rendered"] == 0
+    with pytest.raises(ValueError, match="near < far"):
+        generate(tmp_path / "bad", 1, 0, frames=1, size=96, depth_range_d=(3.0, 2.0), progress=False)
