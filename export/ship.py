@@ -480,10 +480,12 @@ def _latency_section(lat: dict, bench_docs: list[dict]) -> list[str]:
         *[f"| {n} | {v['p50']:.2f} | {v['p90']:.2f} | {v['min']:.2f} |" for n, v in lat.items()],
         "",
     ]
-    for doc in bench_docs:  # serve's path, then serve --track's loop (bench --track)
+    for doc in bench_docs:  # serve's path, then serve --track's loop (bench --track), then raw frames
         r = doc["results"][0]
+        flags = " --track" if "closed loop" in doc["frames_source"] else ""
+        flags += f" --encoding {doc['encoding']}" if doc.get("encoding", "jpeg") != "jpeg" else ""
         lines += [
-            f"## End-to-end latency per stage (`flightpose bench{' --track' if 'closed loop' in doc['frames_source'] else ''}`, "
+            f"## End-to-end latency per stage (`flightpose bench{flags}`, "
             f"{doc['timed_frames']} frames of {doc['frames_source']}, "
             f"{doc['system']['threads']['onnxruntime_intra_op']} threads)",
             "| stage | p50 ms | p90 ms | p99 ms | frames |",
@@ -786,7 +788,7 @@ def write_card(out: Path, name: str, doc: dict) -> Path:
     ev = doc["eval"]
     text = card(
         meta, ev[f"{name}.onnx"], ev[f"{name}_int8.onnx"], doc["latency_ms"], doc["floor"], doc["training"],
-        doc.get("curve", ""), ev.get("wide_pass"), [d for d in (doc.get("bench"), doc.get("bench_track")) if d],
+        doc.get("curve", ""), ev.get("wide_pass"), [d for d in (doc.get("bench"), doc.get("bench_track"), doc.get("bench_track_raw")) if d],
         (doc.get("no_target") or {}).get(f"{name}.onnx"),
         ev.get("mono"), doc.get("ab"), (doc.get("covariance") or {}).get(f"{name}.onnx"),
     )  # fmt: skip
@@ -847,12 +849,18 @@ def main(argv: list[str] | None = None) -> int:
 
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
     print(format_bench(bench_doc))
-    bench_track = None
+    bench_track = bench_track_raw = None
     if fovea_choice is not None:  # serve --track's loop: a confirmed track places the fovea pass
         bench_track = bench(
             str(fp32_path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True
         )
         print(format_bench(bench_track))
+        # the same loop on raw frames, as a camera link delivers them (decode: the service's zero-copy view)
+        bench_track_raw = bench(
+            str(fp32_path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True,
+            encoding="bgr8",
+        )  # fmt: skip
+        print(format_bench(bench_track_raw))
     plot_accuracy_vs_depth(results[fp32_path.name], out / f"{args.name}_accuracy.png")
     floor = measure_floor(args, fp32_path, int8_path)
     lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
@@ -874,6 +882,7 @@ def main(argv: list[str] | None = None) -> int:
     training["int8_calibration"] = int8_choice
     doc = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
     doc["bench_track"] = bench_track
+    doc["bench_track_raw"] = bench_track_raw
     doc |= {"ab": ab, "training": training, "curve": curve, "covariance": covariance}
     (out / f"{args.name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))

@@ -2,8 +2,9 @@
 
 One camera, one frame at a time: the next frame goes in when the last pose is out. The model loads
 and runs ``--warmup`` frames outside the clock (the first one's latency is reported on its own), then
-every timed frame goes through the real path: JPEG decode → warp to the internal camera → ONNX
-session → fusion (→ sensor camera) → the pose filter's update (``track``). Reported per stage (the
+every timed frame goes through the real path: decode (the service's own ``protocol.decode_pixels``:
+cv2.imdecode for JPEG, a zero-copy view for raw ``--encoding bgr8`` / ``mono8`` frames — what a flight
+camera link delivers) → warp to the internal camera → ONNX session → fusion (→ sensor camera) → the pose filter's update (``track``). Reported per stage (the
 stages of ``telemetry.STAGES`` a frame from memory goes through) and end to end (``total``, as the
 wire names it): p50 / p90 (the MLPerf SingleStream headline) / p95 / p99 / max, mean and std, FPS, the
 peak RSS, the CPU model, cores and thread settings, library versions. ``--vs M2`` loads a second
@@ -22,6 +23,7 @@ frames that ran each stage; ``pose from`` counts the track-placed frames).
     flightpose bench --model models/cube.onnx --threads 2 --json out.json
     flightpose bench --model models/cube.onnx --vs models/cube_int8.onnx --frames 300
     flightpose bench --model models/cube.onnx --data data/cube1024 --track
+    flightpose bench --model models/cube.onnx --data data/cube1024 --track --encoding bgr8
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from flightpose import protocol as P
 from flightpose import telemetry as T
 from flightpose.camera import SWISSCUBE_SENSOR
 from flightpose.protocol import KNOWN_CAMERAS
@@ -137,6 +140,52 @@ def synthetic_frames(
     return out, K
 
 
+#: Frame encodings bench can send: the file's own JPEG bytes, or the raw pixels a camera link delivers.
+ENCODINGS = ("jpeg", "bgr8", "mono8")
+
+
+class Frame:
+    """One frame as the service receives it: its header (parsed outside the clock, as the service's
+    ``parse`` stage, which bench leaves out) and its payload bytes."""
+
+    __slots__ = ("header", "payload")
+
+    def __init__(self, header: P.FrameHeader, payload: bytes):
+        self.header, self.payload = header, payload
+
+
+def encode_frames(jpegs: list[tuple[bytes, np.ndarray]], encoding: str) -> list[tuple[Frame, np.ndarray]]:
+    """The frames (JPEG bytes, K) as payloads of ``encoding``: JPEG as they are, raw bgr8 / mono8
+    decoded once here, before the clock (a camera link sends pixels, not files)."""
+    import cv2
+
+    if encoding not in ENCODINGS:
+        raise ValueError(f"encoding: expected one of {list(ENCODINGS)}, found {encoding!r}")
+    out = []
+    for i, (jpeg, K) in enumerate(jpegs):
+        image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ValueError(f"frame {i}: expected a JPEG OpenCV can decode, found undecodable data")
+        h, w = image.shape[:2]
+        if encoding == "jpeg":
+            payload = jpeg
+        elif encoding == "bgr8":
+            payload = image.tobytes()
+        else:
+            payload = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).tobytes()
+        header = P.FrameHeader(
+            protocol=P.PROTOCOL_VERSION,
+            frame_id=i,
+            stamp=P.Stamp(sec=i // 5, nanosec=(i % 5) * 200_000_000, base="sim"),
+            width=w,
+            height=h,
+            encoding=encoding,
+            K=np.asarray(K, np.float64).tolist(),
+        )
+        out.append((Frame(header, payload), np.asarray(K, np.float64)))
+    return out
+
+
 # ---- measurement --------------------------------------------------------------------------------
 
 
@@ -164,16 +213,15 @@ class Runner:
         self.closed_loop = closed_loop and self.estimator.trained_for_fovea
         self.tracker = Tracker()
         self.track_stamp = 0.0
+        self.input_modes = tuple(self.model.metadata.input_modes)
 
     def new_stream(self) -> None:
         """The frames start over (a cycle of ``--images``): the track of the last stream ends."""
         self.tracker.reset()
 
-    def step(self, jpeg: bytes, K: np.ndarray, record: bool = True) -> float:
-        import cv2
-
+    def step(self, frame: Frame, K: np.ndarray, record: bool = True) -> float:
         t0 = time.perf_counter()
-        image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        image = P.decode_pixels(frame.header, frame.payload, self.input_modes)
         t1 = time.perf_counter()
         self.track_stamp += 0.2  # 5 Hz
         prior = self.tracker.fovea_prior_mm(self.track_stamp) if self.closed_loop else None
@@ -296,6 +344,7 @@ def bench(
     split: str = "testing",
     track: bool = False,
     fovea_rotations: int | None = None,
+    encoding: str = "jpeg",
 ) -> dict[str, Any]:
     """Run the benchmark and return the JSON document (see ``main``); ``fovea_rotations`` overrides
     the artifacts' quarter-turn views of the final fovea pass (both models with ``vs``)."""
@@ -321,6 +370,9 @@ def bench(
             f"synthetic: {n_images} JPEG frames of camera '{CAMERA_ID}' "
             f"({KNOWN_CAMERAS[CAMERA_ID][1]}x{KNOWN_CAMERAS[CAMERA_ID][2]}), seed {seed}"
         )
+    frames_list = encode_frames(frames_list, encoding)
+    if encoding != "jpeg":
+        source = source.replace("JPEG frames", f"frames (JPEG files sent as raw {encoding})", 1)
     for k in range(warmup):  # outside the clock (MLPerf: the SUT signals readiness after warm-up)
         for r in runners:
             r.step(*frames_list[k % len(frames_list)], record=False)
@@ -346,6 +398,7 @@ def bench(
         "timed_frames": i,
         "wall_s": elapsed,
         "frames_source": source,
+        "encoding": encoding,
         "rss_peak_bytes": peak,
         "system": system_info(threads, thread_info),
         "results": results,
@@ -446,6 +499,13 @@ def main(argv: list[str] | None = None) -> int:
         choices=ROTATION_VIEWS,
         help="quarter-turn views of the final fovea pass (one session each; default: the artifact's)",
     )
+    p.add_argument(
+        "--encoding",
+        choices=ENCODINGS,
+        default="jpeg",
+        help="how the frames arrive: the JPEG files as they are, or their raw pixels (bgr8, mono8), as a "
+        "camera link sends them; decode is then the service's zero-copy view [%(default)s]",
+    )
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     args = p.parse_args(argv)
     if args.threads < 1 or (args.frames is not None and args.frames < 1) or args.warmup < 0:
@@ -469,6 +529,7 @@ def main(argv: list[str] | None = None) -> int:
             split=args.split,
             track=args.track,
             fovea_rotations=args.fovea_rotations,
+            encoding=args.encoding,
         )
     except (ModelError, MetadataError, BopFormatError, ValueError) as exc:
         print(f"flightpose bench: error: {exc}", file=sys.stderr)

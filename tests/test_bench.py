@@ -189,3 +189,41 @@ def test_track_runs_the_closed_loop_of_serve_track(tmp_path, capsys):
     assert "closed loop" in doc["frames_source"]
     assert main(["--model", str(two_pass), "--track", "--frames", "2"]) == 2
     assert "--data" in capsys.readouterr().err
+
+
+def test_raw_encodings_go_through_the_services_decode(tmp_path, capsys):
+    """--encoding bgr8 / mono8: the same frames sent as raw pixels, decoded by protocol.decode_pixels
+    (the service's path) — the same poses as their JPEG files; a mono8 stream to a colour-only model is
+    refused as the service refuses it (mode_not_supported), naming the modes."""
+    from flightpose.bench import encode_frames
+
+    root = write_bop_tree(tmp_path / "bop", n_scenes=1, frames_per_scene=4).root
+    two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
+    docs = {
+        enc: bench(str(two_pass), frames=4, warmup=0, data=str(root), n_images=4, encoding=enc)
+        for enc in ("jpeg", "bgr8")
+    }
+    assert docs["bgr8"]["encoding"] == "bgr8" and "raw bgr8" in docs["bgr8"]["frames_source"]
+    a, b = (docs[e]["results"][0] for e in ("jpeg", "bgr8"))
+    assert a["statuses"] == b["statuses"] and a["pose_from"] == b["pose_from"]
+    frames = encode_frames([(p.read_bytes(), np.eye(3)) for p in sorted(root.rglob("*.jpg"))[:1]], "mono8")
+    ((frame, _),) = frames
+    assert frame.header.encoding == "mono8" and len(frame.payload) == frame.header.width * frame.header.height
+    code = main(
+        [
+            "--model",
+            str(two_pass),
+            "--data",
+            str(root),
+            "--encoding",
+            "mono8",
+            "--frames",
+            "1",
+            "--warmup",
+            "0",
+            "--images",
+            "1",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "mono8" in err and "colour" in err
