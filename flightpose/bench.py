@@ -16,8 +16,9 @@ keypoint box drawn at ranges from 1.5 to 9 diameters and encoded as JPEG, made h
 bench needs nothing but the artifact. Never imports torch, export/ or sim_link/.
 
 ``--track --data DIR``: the frames are a split's first ``--images`` frames in time order (a camera's
-stream at 5 Hz), and the loop is ``serve --track``'s: once the pose filter has confirmed a track, its
-prediction places the fovea pass and the frame skips the wide pass (stage statistics are over the
+stream at 5 Hz), and the loop is ``serve --track``'s: once the pose filter holds a track (from its first
+pose, ``TrackConfig.place_fovea_when_tentative``), its prediction places the fovea pass and the frame
+skips the wide pass (stage statistics are over the
 frames that ran each stage; ``pose from`` counts the track-placed frames).
 
     flightpose bench --model models/cube.onnx --threads 2 --json out.json
@@ -208,7 +209,7 @@ class Runner:
         self.statuses: dict[str, int] = {}
         self.pose_from: dict[str, int] = {}
         # Without closed_loop the frames are independent poses, so most updates take the gate's
-        # rejection path; with it (``--track``: a stream in time order) a confirmed track places the
+        # rejection path; with it (``--track``: a stream in time order) the track places the
         # fovea pass without a wide pass, as ``serve --track`` does.
         self.closed_loop = closed_loop and self.estimator.trained_for_fovea
         self.tracker = Tracker()
@@ -358,7 +359,7 @@ def bench(
         frames_list = sequence_frames(data, split, n_images)
         source = (
             f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt in time order, 5 Hz, "
-            "closed loop (a confirmed track places the fovea pass)"
+            "closed loop (the track places the fovea pass)"
         )
     elif data:
         frames_list = dataset_frames(data, split, n_images)

@@ -365,7 +365,7 @@ def evaluate(
     Accuracies are percentages; an empty bin is None. `passes`: "wide", "fovea" or "both" (default:
     what the artifact serves). `track`: the loop of ``serve --track``: each sequence in time order
     beside a pose filter (at `track_rate_hz` where the dataset has no stamps, `track_config` a
-    flightpose.track.TrackConfig), a confirmed track placing the fovea pass of a two-pass artifact
+    flightpose.track.TrackConfig), the track placing the fovea pass of a two-pass artifact
     (the frame skips the wide pass; "track_placed_frames" counts them); the raw table, now of the
     poses the filter was fed, gains the temporal scores, "tracked" holds the filtered poses' table
     (`score_tracked`) and "tracked_frames" their per-frame errors. `mono`: each frame is read as
@@ -391,7 +391,7 @@ def evaluate(
     config = estimator.config  # the artifact's fusion defaults unless overridden
 
     started = time.perf_counter()
-    # with track, a confirmed track places the fovea pass as it does in `serve --track` (closed loop)
+    # with track, the track places the fovea pass as it does in `serve --track` (closed loop)
     loop = (track_rate_hz, track_config) if track and estimator.trained_for_fovea else None
     runs, n_images = _run_pipeline(estimator, records, len(levels) if per_level else 0, mono, progress, loop)
     images = [_image_name(rec, dataset.root) for rec in records]
@@ -752,7 +752,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--track",
         action="store_true",
         help="run serve --track's loop: each sequence in time order through the pose filter "
-        "(flightpose.track), a confirmed track placing the fovea pass (no wide pass); a 'tracked' table, "
+        "(flightpose.track), the track placing the fovea pass (no wide pass); a 'tracked' table, "
         "jitter, lag, NEES, gated-out poses (use without --limit: a subset is not a sequence)",
     )
     p.add_argument(

@@ -85,6 +85,11 @@ class TrackConfig:
     # 5 Hz, longer than N rejections take there, so each rule has its own case. Coasting longer on a
     # constant-rate guess is not a track.
     max_gap_s: float = 1.5
+    # Whether a tentative track (acquisition: started, not yet confirmed) places the fovea pass too
+    # (fovea_prior_mm), from its last accepted pose. Only the position is used, and a fovea that finds no
+    # target falls back to the wide pass, so a wrong tentative track costs one fovea pass, not a pose;
+    # a right one saves the wide pass on the frames that confirm it (the frames that set the p99).
+    place_fovea_when_tentative: bool = True
 
     def __post_init__(self):
         for name in (
@@ -451,10 +456,10 @@ class Tracker:
         return Prediction(stamp, self._mode, R, t, P[:6, :6].copy(), self._w.copy(), self._v.copy())
 
     def fovea_prior_mm(self, stamp: float) -> np.ndarray | None:
-        """Where a confirmed track (tracking mode) predicts the target at ``stamp``: its position in
-        mm, sensor frame, to place the fovea pass without a wide pass (``Estimator.estimate(...,
-        prior_t_mm=...)``); None while there is no confirmed track."""
-        if self._mode != "tracking":
+        """Where the track predicts the target at ``stamp``: its position in mm, sensor frame, to place
+        the fovea pass without a wide pass (``Estimator.estimate(..., prior_t_mm=...)``); None without a
+        track, and for a tentative one unless ``TrackConfig.place_fovea_when_tentative``."""
+        if self._mode != "tracking" and not self.config.place_fovea_when_tentative:
             return None
         pred = self.predict(stamp)
         return None if pred is None else np.asarray(pred.t, np.float64) * 1e3

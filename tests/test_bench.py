@@ -175,15 +175,16 @@ def test_two_pass_model_on_dataset_frames_times_the_fovea_stages(tmp_path):
 
 
 def test_track_runs_the_closed_loop_of_serve_track(tmp_path, capsys):
-    """--track: the split's frames as a stream in time order; once the filter confirms a track (3
-    poses), its prediction places the fovea pass and those frames skip the wide pass, so the wide
+    """--track: the split's frames as a stream in time order; once the filter holds a track (from the
+    first pose), its prediction places the fovea pass and those frames skip the wide pass, so the wide
     stages are timed over fewer frames than end to end; --track without --data is refused."""
     root = write_bop_tree(tmp_path / "bop", n_scenes=1, frames_per_scene=8).root
     two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
     doc = bench(str(two_pass), frames=8, warmup=1, data=str(root), n_images=8, track=True)
     (r,) = doc["results"]
     placed = r["pose_from"].get("fovea (placed by the track)", 0)
-    assert 3 <= placed <= 5, r["pose_from"]  # frames 4…8 of the stream: after 3 accepted poses
+    # frames 2…8 of the stream: a tentative track (TrackConfig.place_fovea_when_tentative) places it too
+    assert placed == 7, r["pose_from"]
     assert r["latency_ms"]["session"]["n"] == 8 - placed and r["latency_ms"]["total"]["n"] == 8
     assert r["latency_ms"]["fovea_session"]["n"] == 8
     assert "closed loop" in doc["frames_source"]

@@ -426,12 +426,19 @@ def test_eval_track_runs_the_closed_loop_of_serve_track(tmp_path):
 
     tree = write_bop_tree(tmp_path / "bop", n_scenes=2, frames_per_scene=6)
     two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
-    result = evaluate(two_pass, tree.root, "testing", track=True, threads=1)
+    from flightpose.track import TrackConfig
+
+    confirmed_only = TrackConfig(place_fovea_when_tentative=False)
+    result = evaluate(two_pass, tree.root, "testing", track=True, threads=1, track_config=confirmed_only)
     placed = [f["placed_by"] for f in result["frames"]]
     assert result["track_placed_frames"] == placed.count("track")
     # per sequence of 6: frames 1–3 acquire (wide pass), then the confirmed track places the fovea
     assert 2 <= placed.count("track") <= 6 and placed.count("wide") >= 6, placed
     assert "placed by the track" in format_temporal(result)
+    # the default: a tentative track places it too, so only each sequence's first frame runs the wide pass
+    default = evaluate(two_pass, tree.root, "testing", track=True, threads=1)
+    placed = [f["placed_by"] for f in default["frames"]]
+    assert placed.count("wide") == 2 and placed.count("track") == 10, placed
     open_loop = evaluate(two_pass, tree.root, "testing", threads=1)
     assert "track_placed_frames" not in open_loop and {f["placed_by"] for f in open_loop["frames"]} == {
         "wide"
