@@ -241,6 +241,11 @@ class Estimator:
         if not est.ok:
             return est
         R, t = cam.pose_to_sensor(est.R, est.t)
+        if not in_front(t):
+            # in front of the virtual camera but not of the sensor: a virtual camera turned far off the
+            # axis (placed by a wrong cue) let PnP fit a box beside or behind the sensor — no pose, and
+            # no place to put the next fovea (measured: validation frame of run ftN, t_z = −2 mm)
+            return replace(est, status="pnp_failed")
         return replace(
             est,
             R=R,
@@ -283,6 +288,8 @@ class Estimator:
         image = _bgr(image)  # once: a mono frame is then not converted again by every pass
         K_sensor = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
         times = StageTimes()
+        if prior_t_mm is not None and not in_front(prior_t_mm):
+            prior_t_mm = None  # a track predicted behind the sensor places nothing: the wide pass looks
         if prior_t_mm is not None and passes != "wide":
             close, ft = self.estimate_fovea(
                 image, K_sensor, np.asarray(prior_t_mm, np.float64), levels, final=True
@@ -464,6 +471,12 @@ def bearing_offset_px(a: PoseEstimate | np.ndarray, b: PoseEstimate | np.ndarray
         return float("nan")
     f = float(K_int[0, 0])
     return float(np.hypot(*(f * (ta[:2] / ta[2] - tb[:2] / tb[2]))))
+
+
+def in_front(t_mm) -> bool:
+    """Whether a position is a finite point in front of the sensor camera (where a fovea can look)."""
+    t = np.asarray(t_mm, np.float64).reshape(-1)
+    return t.size == 3 and bool(np.all(np.isfinite(t))) and t[2] > 0.0
 
 
 def _bgr(image: np.ndarray) -> np.ndarray:

@@ -433,3 +433,26 @@ def test_a_near_fovea_shrinks_its_fill_so_the_nearest_corners_keep_their_size():
     assert flat.fovea_fill(np.array([0.0, 0.0, d])) == flat.fovea_config.fill
     with pytest.raises(ValueError, match="perspective_depth_d"):
         FoveaConfig(perspective_depth_d=0.4)
+
+
+def test_a_fovea_pose_beside_or_behind_the_sensor_is_no_pose_and_places_nothing():
+    """A virtual camera turned far off the axis can fit a box in front of itself but behind the sensor
+    (found on validation: t_z = −2 mm); that is no pose — not a place for the next fovea (which would
+    raise) — and a track predicted behind the sensor leaves the frame to the wide pass."""
+    from flightpose.camera import virtual_camera
+    from flightpose.fusion import PoseEstimate
+
+    R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
+    t = np.array([400.0, -250.0, 1500.0])
+    model = OracleModel(R, t)
+    est = estimator_for(model)
+    cam = virtual_camera(np.array([1500.0, 0.0, 300.0]), DIAMETER, SIZE, 0.6)  # ~79° off the axis
+    behind = cam.R_v @ np.array([900.0, 50.0, -20.0])  # its coordinates in the virtual camera
+    assert behind[2] > 0  # in front of the virtual camera
+    pose = est.fovea_to_sensor(PoseEstimate("ok", R, behind, covariance=np.eye(6)), cam, K_SENSOR)
+    assert pose.status == "pnp_failed"
+    ahead = cam.R_v @ np.array([900.0, 50.0, 200.0])
+    assert est.fovea_to_sensor(PoseEstimate("ok", R, ahead, covariance=np.eye(6)), cam, K_SENSOR).ok
+    model.calls.clear()
+    pose, times = est.estimate(frame(), K_SENSOR, prior_t_mm=np.array([100.0, 100.0, -5.0]))
+    assert model.calls[0] == "wide" and times.placed_by == "wide" and pose.ok
