@@ -365,7 +365,7 @@ def _covariance_line(covariance: dict | None) -> list[str]:
 
 def _tracking_section(fp32: dict, covariance: dict | None = None) -> list[str]:
     """The pose filter over each test sequence in time order (issue 12), on the calibrated covariance:
-    ``serve``'s poses, and ``serve --track``'s loop (a confirmed track places the fovea pass): the
+    ``serve``'s poses, and ``serve --track``'s loop (the track places the fovea pass): the
     measurements it feeds the filter and the filtered poses. (Cards before 2026-12-14 filtered the
     open-loop poses: ``tracked`` at the top level.)"""
     loop = fp32.get("closed_loop") or {}
@@ -734,7 +734,7 @@ def evaluate_artifacts(args, fp32_path: Path, int8_path: Path) -> tuple[dict, di
         print(path.name, "\n" + format_table(res))
     common = dict(threads=args.threads, progress=True, limit=args.limit)
     if args.limit is None:  # --limit breaks the sequences apart
-        # serve --track's loop (a confirmed track places the fovea pass): its measurements and poses
+        # serve --track's loop (the track places the fovea pass): its measurements and poses
         loop = evaluate(fp32_path, args.data, "testing", track=True, **common)
         print("closed loop (serve --track)\n" + format_table(loop) + "\n" + format_temporal(loop))
         results[fp32_path.name]["closed_loop"] = {k: v for k, v in loop.items() if k not in PER_FRAME_KEYS}
@@ -850,7 +850,7 @@ def main(argv: list[str] | None = None) -> int:
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
     print(format_bench(bench_doc))
     bench_track = bench_track_raw = None
-    if fovea_choice is not None:  # serve --track's loop: a confirmed track places the fovea pass
+    if fovea_choice is not None:  # serve --track's loop: the track places the fovea pass
         bench_track = bench(
             str(fp32_path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True
         )

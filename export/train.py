@@ -406,18 +406,13 @@ def setup_run(cfg: TrainConfig) -> Run:
 def prepare_data(cfg: TrainConfig, run: Run) -> tuple[CachedSplit, CachedSplit | None, list]:
     """The one-time caches of the splits (rank 0 builds them, the others wait and open them)."""
 
-    def cache(split: str, workers: int = 2) -> Path:
+    def cache(split: str, workers: int = 2, root: str = cfg.data) -> Path:
         return build_cache(
-            cfg.data, split, cfg.input_size, cfg.K_int(), cfg.cache_dir, workers, fovea=cfg.fovea()
+            root, split, cfg.input_size, cfg.K_int(), cfg.cache_dir, workers, fovea=cfg.fovea()
         )
 
-    def train_caches(workers: int = 2) -> list[Path]:
-        return [
-            build_cache(
-                root, cfg.train_split, cfg.input_size, cfg.K_int(), cfg.cache_dir, workers, fovea=cfg.fovea()
-            )
-            for root in (cfg.data, *cfg.extra_data)
-        ]
+    def train_caches(workers: int = 2) -> list[Path]:  # data's training split, then each extra root's
+        return [cache(cfg.train_split, workers, root) for root in (cfg.data, *cfg.extra_data)]
 
     val_path = None
     if run.master:

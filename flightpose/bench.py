@@ -4,12 +4,12 @@ One camera, one frame at a time: the next frame goes in when the last pose is ou
 and runs ``--warmup`` frames outside the clock (the first one's latency is reported on its own), then
 every timed frame goes through the real path: decode (the service's own ``protocol.decode_pixels``:
 cv2.imdecode for JPEG, a zero-copy view for raw ``--encoding bgr8`` / ``mono8`` frames — what a flight
-camera link delivers) → warp to the internal camera → ONNX session → fusion (→ sensor camera) → the pose filter's update (``track``). Reported per stage (the
-stages of ``telemetry.STAGES`` a frame from memory goes through) and end to end (``total``, as the
-wire names it): p50 / p90 (the MLPerf SingleStream headline) / p95 / p99 / max, mean and std, FPS, the
-peak RSS, the CPU model, cores and thread settings, library versions. ``--vs M2`` loads a second
-model in the same process and interleaves the two frame by frame (same frames, same machine state),
-then prints M2 / M ratios.
+camera link delivers) → warp to the internal camera → ONNX session → fusion (→ sensor camera) → the
+pose filter's update (``track``). Reported per stage (the stages of ``telemetry.STAGES`` a frame from
+memory goes through) and end to end (``total``, as the wire names it): p50 / p90 (the MLPerf
+SingleStream headline) / p95 / p99 / max, mean and std, FPS, the peak RSS, the CPU model, cores and
+thread settings, library versions. ``--vs M2`` loads a second model in the same process and
+interleaves the two frame by frame (same frames, same machine state), then prints M2 / M ratios.
 
 Frames: synthetic SwissCube-camera images (1024², the known camera ``swisscube``), the model's own
 keypoint box drawn at ranges from 1.5 to 9 diameters and encoded as JPEG, made here with OpenCV, so
@@ -18,8 +18,8 @@ bench needs nothing but the artifact. Never imports torch, export/ or sim_link/.
 ``--track --data DIR``: the frames are a split's first ``--images`` frames in time order (a camera's
 stream at 5 Hz), and the loop is ``serve --track``'s: once the pose filter holds a track (from its first
 pose, ``TrackConfig.place_fovea_when_tentative``), its prediction places the fovea pass and the frame
-skips the wide pass (stage statistics are over the
-frames that ran each stage; ``pose from`` counts the track-placed frames).
+skips the wide pass (stage statistics are over the frames that ran each stage; ``pose from`` counts the
+track-placed frames).
 
     flightpose bench --model models/cube.onnx --threads 2 --json out.json
     flightpose bench --model models/cube.onnx --vs models/cube_int8.onnx --frames 300

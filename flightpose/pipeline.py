@@ -467,7 +467,7 @@ def bearing_offset_px(a: PoseEstimate | np.ndarray, b: PoseEstimate | np.ndarray
     frame, whose rays the internal camera keeps)."""
     ta = np.asarray(a.t if isinstance(a, PoseEstimate) else a, np.float64)
     tb = np.asarray(b.t if isinstance(b, PoseEstimate) else b, np.float64)
-    if not (np.all(np.isfinite(ta)) and np.all(np.isfinite(tb))) or ta[2] <= 0 or tb[2] <= 0:
+    if not (in_front(ta) and in_front(tb)):
         return float("nan")
     f = float(K_int[0, 0])
     return float(np.hypot(*(f * (ta[:2] / ta[2] - tb[:2] / tb[2]))))
