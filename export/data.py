@@ -44,17 +44,26 @@ CACHE_VERSION = 2  # 2: per-entry camera K and view kind (wide / fovea)
 @dataclass(frozen=True)
 class ObjectModel:
     obj_id: int
-    keypoints: np.ndarray  # (8, 3) mm, geometry.bbox_corners of the mesh
+    keypoints: np.ndarray  # (8, 3) mm, geometry.bbox_corners of the mesh (scaled: scaled_keypoints)
     diameter: float  # mm, models_info.json
     vertices: np.ndarray  # (N, 3) mm, for ADD
 
 
-def load_objects(root: str | Path, obj_ids) -> list[ObjectModel]:
+def scaled_keypoints(corners: np.ndarray, scale: float) -> np.ndarray:
+    """The 8 box corners moved towards the box centre: ``c + scale·(p − c)``, c their mean; 1 = the
+    paper's corners (TrainConfig.keypoint_scale)."""
+    corners = np.asarray(corners, np.float64)
+    c = corners.mean(axis=0, keepdims=True)
+    return c + float(scale) * (corners - c)
+
+
+def load_objects(root: str | Path, obj_ids, keypoint_scale: float = 1.0) -> list[ObjectModel]:
     ds = BopDataset(root)
     out = []
     for obj_id in sorted(obj_ids):
         v = ds.load_mesh(obj_id).vertices
-        out.append(ObjectModel(obj_id, bbox_corners(v), ds.diameter(obj_id), v))
+        kp = bbox_corners(v) if keypoint_scale == 1.0 else scaled_keypoints(bbox_corners(v), keypoint_scale)
+        out.append(ObjectModel(obj_id, kp, ds.diameter(obj_id), v))
     return out
 
 

@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     net, cfg, _ = load_checkpoint(args.checkpoint)
     split = CachedSplit(build_cache(cfg.data, args.split, cfg.input_size, cfg.K_int(), cfg.cache_dir))
-    obj = load_objects(cfg.data, split.meta["obj_ids"])[0]
+    obj = load_objects(cfg.data, split.meta["obj_ids"], cfg.keypoint_scale)[0]
     rows = corner_diagnosis(net, cfg, split, obj.keypoints, obj.diameter, args.every)
     print(f"{args.checkpoint}: {args.split}, {len(rows)} images")
     for lo, hi in ((1, 4), (4, 7), (7, 10.5)):

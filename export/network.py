@@ -122,6 +122,22 @@ class Head(nn.Module):
         return logits, off.reshape(b, h * w, self.num_classes, NUM_KEYPOINTS, 2)
 
 
+@torch.no_grad()
+def rescale_keypoint_offsets(head: "Head", scale: float, reference_ratio: float) -> None:
+    """Re-express a trained head for keypoints ``c + scale·(p − c)`` (c the corners' mean) and reference
+    sizes ``reference_ratio`` times the old: per cell, the new corner pixels are the old ones' mean plus
+    ``scale`` times each one's offset from it — exact in the image for the corners the head predicted
+    (a warm start for new keypoints, TrainConfig.keypoint_scale). Decoding is affine in the offsets
+    (``u = o·s_k + c``), so the last conv's filters per class and axis become
+    ``((1 − scale)·mean_j W_j + scale·W_k) / reference_ratio``."""
+    if not (scale > 0 and reference_ratio > 0):
+        raise ValueError(f"scale, reference_ratio: expected > 0, found {scale}, {reference_ratio}")
+    for p in (head.offsets.weight, head.offsets.bias):
+        v = p.view(head.num_classes, 2, NUM_KEYPOINTS, *p.shape[1:])
+        mean = v.mean(dim=2, keepdim=True)
+        v.copy_(((1.0 - scale) * mean + scale * v) / reference_ratio)
+
+
 class WDRNet(nn.Module):
     """Backbone + FPN + head. ``forward(x)`` → list over levels of (logits, offsets) (undecoded)."""
 
@@ -136,6 +152,7 @@ class WDRNet(nn.Module):
         head_depth: int = 4,
         gn_groups: int = 32,
         pretrained: bool = False,
+        reference_scale: float = 1.0,
     ):
         super().__init__()
         bad = [name for name in levels if name not in LEVEL_STRIDES]
@@ -145,7 +162,9 @@ class WDRNet(nn.Module):
             )
         self.levels = tuple(sorted(levels, key=ALL_LEVELS.index))
         self.strides = tuple(LEVEL_STRIDES[name] for name in self.levels)
-        self.reference_sizes = tuple(reference_size(s) for s in self.strides)
+        # × the keypoints' scale (TrainConfig.keypoint_scale): the corner spread of a target, and so its
+        # levels (the ensemble-aware quotas), stays what it is with the paper's box corners
+        self.reference_sizes = tuple(reference_size(s) * float(reference_scale) for s in self.strides)
         self.num_classes = num_classes
         extra = {"pretrained": True} if pretrained else {}
         self.backbone = create_backbone(backbone, width=backbone_width, **extra)

@@ -66,6 +66,13 @@ class TrainConfig:
     head_channels: int = 256
     head_depth: int = 4
     gn_groups: int = 32
+    # The keypoints: the mesh's box corners moved towards the box centre, c + keypoint_scale·(p − c);
+    # 1 = the paper's corners. The reference sizes scale with them, so the ensemble-aware quotas see the
+    # same corner spread. Why: SwissCube's panels make the box corners lie 0.89 d from the centre, in
+    # empty space; at 1–1.5 d the nearest ones are 0.1–0.6 d from the camera (magnified 2–10×), and
+    # there the shipped weights fail (ADD-0.1d 9–16 %, rotation error 17–23°). A warm start from weights
+    # of another scale re-expresses the head (export.network.rescale_keypoint_offsets).
+    keypoint_scale: float = 1.0
     # targets and losses
     quota_alpha: float = FusionConfig().alpha
     quota_lam: float = FusionConfig().lam
@@ -140,6 +147,8 @@ class TrainConfig:
             object.__setattr__(self, "extra_data", (self.extra_data,))
         if self.range_loss_views not in ("fovea", "all"):
             raise ValueError(f"range_loss_views: expected 'fovea' or 'all', found {self.range_loss_views!r}")
+        if not 0.1 <= self.keypoint_scale <= 1.5:
+            raise ValueError(f"keypoint_scale: expected a factor in [0.1, 1.5], found {self.keypoint_scale}")
         if not self.near_weight > 0.0:
             raise ValueError(f"near_weight: expected a sampling weight > 0, found {self.near_weight}")
         if not self.near_depth_d > 0.0:
@@ -203,6 +212,7 @@ def build_model(cfg: TrainConfig, num_classes: int) -> WDRNet:
         cfg.head_depth,
         cfg.gn_groups,
         pretrained=cfg.pretrained,
+        reference_scale=cfg.keypoint_scale,
     )
 
 
@@ -426,7 +436,8 @@ def prepare_data(cfg: TrainConfig, run: Run) -> tuple[CachedSplit, CachedSplit |
     parts = [CachedSplit(p) for p in train_paths]
     train_split = parts[0] if len(parts) == 1 else JoinedSplit(parts)
     val_split = CachedSplit(val_path) if val_path else None
-    return train_split, val_split, load_objects(cfg.data, train_split.meta["obj_ids"])
+    objects = load_objects(cfg.data, train_split.meta["obj_ids"], cfg.keypoint_scale)
+    return train_split, val_split, objects
 
 
 def build_optimizer(cfg: TrainConfig, net: torch.nn.Module) -> torch.optim.Optimizer:
@@ -443,7 +454,7 @@ def build_optimizer(cfg: TrainConfig, net: torch.nn.Module) -> torch.optim.Optim
     raise ValueError(f"optimizer: expected 'sgd' or 'adamw', found {cfg.optimizer!r}")
 
 
-def restore(args, run: Run, net, optimizer) -> int:
+def restore(args, run: Run, net, optimizer, objects=None) -> int:
     """--init (weights, fresh schedule) or --resume (everything, from OUT/ckpt.pt); the start iteration."""
     if args.resume:
         path = run.out / "ckpt.pt"
@@ -454,7 +465,8 @@ def restore(args, run: Run, net, optimizer) -> int:
         optimizer.load_state_dict(state["optimizer"])
         return int(state["iter"])
     if args.init:
-        checkpoint.warm_start(net, args.init, run.device)
+        keypoints = None if objects is None else [o.keypoints for o in objects]
+        checkpoint.warm_start(net, args.init, run.device, keypoints)
     return 0
 
 
@@ -512,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
     train_split, val_split, objects = prepare_data(cfg, run)
     model = build_model(cfg, len(objects)).to(run.device)
     optimizer = build_optimizer(cfg, model)
-    start = restore(args, run, model, optimizer)
+    start = restore(args, run, model, optimizer, objects)
     net = model
     if run.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(

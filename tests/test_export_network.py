@@ -93,3 +93,65 @@ def test_grayscale_augmentation_feeds_a_mono_frame_as_the_runtime_does():
     # off by default: the draw sequence of earlier configs is unchanged
     off = AugmentConfig(exposure=False, gamma=False, noise=False, blur=False)
     assert np.array_equal(photometric(np.random.default_rng(1), image, off), image)
+
+
+def _small_net(reference_scale=1.0, seed=0):
+    torch.manual_seed(seed)
+    net = WDRNet(
+        "darknet_lite",
+        num_classes=2,
+        levels=("P3", "P4"),
+        backbone_width=0.25,
+        fpn_channels=8,
+        head_channels=8,
+        head_depth=1,
+        gn_groups=4,
+        reference_scale=reference_scale,
+    ).eval()
+    with torch.no_grad():  # a head that predicts distinct corners (the init's is near zero)
+        net.head.offsets.weight.normal_(0.0, 0.3)
+        net.head.offsets.bias.normal_(0.0, 0.5)
+    return net
+
+
+def _corners(net, x):
+    with torch.no_grad():
+        return [c for _, c in net.decode_all(net(x), (64, 64))]
+
+
+@pytest.mark.parametrize("scale", [0.6, 1.3])
+def test_keypoint_rescale_moves_each_cells_corners_towards_their_mean(scale):
+    from export.network import rescale_keypoint_offsets
+
+    x = torch.randn(1, 3, 64, 64)
+    old = _small_net()
+    new = _small_net(reference_scale=scale)
+    new.load_state_dict(old.state_dict())
+    assert new.reference_sizes == pytest.approx([r * scale for r in old.reference_sizes])
+    rescale_keypoint_offsets(new.head, scale, scale)
+    for a, b in zip(_corners(old, x), _corners(new, x), strict=True):
+        mean = a.mean(dim=3, keepdim=True)  # per cell and class, over the 8 corners
+        assert torch.allclose(b, mean + scale * (a - mean), atol=1e-3)
+        assert not torch.allclose(a, b, atol=1e-2)
+
+
+def test_warm_start_re_expresses_the_head_for_rescaled_keypoints_and_refuses_other_ones(tmp_path):
+    from export import checkpoint
+    from export.data import scaled_keypoints
+
+    kp = bbox_corners(np.array([[-118.7, -86.7, -56.75], [118.7, 86.7, 62.75]]))
+    old = _small_net()
+    path = checkpoint.save(
+        tmp_path / "w.pt", {"model": old.state_dict(), "objects": [{"keypoints_mm": kp.tolist()}] * 2}
+    )
+    x = torch.randn(1, 3, 64, 64)
+    new = _small_net(reference_scale=0.6, seed=1)
+    checkpoint.warm_start(new, path, keypoints=[scaled_keypoints(kp, 0.6)] * 2)
+    for a, b in zip(_corners(old, x), _corners(new, x), strict=True):
+        mean = a.mean(dim=3, keepdim=True)
+        assert torch.allclose(b, mean + 0.6 * (a - mean), atol=1e-3)
+    same = _small_net(seed=2)  # the same keypoints: the weights as saved
+    checkpoint.warm_start(same, path, keypoints=[kp] * 2)
+    assert torch.equal(same.head.offsets.weight, old.head.offsets.weight)
+    with pytest.raises(ValueError, match="not a rescaling"):
+        checkpoint.warm_start(_small_net(), path, keypoints=[kp + [5.0, 0.0, 0.0]] * 2)
