@@ -123,7 +123,7 @@ class Head(nn.Module):
 
 
 @torch.no_grad()
-def rescale_keypoint_offsets(head: "Head", scale: float, reference_ratio: float) -> None:
+def rescale_keypoint_offsets(head: Head, scale: float, reference_ratio: float) -> None:
     """Re-express a trained head for keypoints ``c + scale·(p − c)`` (c the corners' mean) and reference
     sizes ``reference_ratio`` times the old: per cell, the new corner pixels are the old ones' mean plus
     ``scale`` times each one's offset from it — exact in the image for the corners the head predicted
