@@ -258,6 +258,16 @@ def _num(d: dict, k: str, fmt: str) -> str:
     return "–" if v is None else format(v, fmt)
 
 
+def _keypoints_line(meta: dict) -> str:
+    scale = float(meta["train_config"].get("keypoint_scale", 1.0))
+    if scale == 1.0:
+        return "- Keypoints: the 8 corners of the mesh's 3D bounding box (the paper's)."
+    return (
+        f"- Keypoints: the 8 corners of the mesh's 3D bounding box moved to {scale:g}× their distance from its "
+        f"centre (`keypoint_scale`; reference sizes {scale:g}× with them): nearer the body, so less magnified at 1–2 d."
+    )
+
+
 def _accuracy_section(fp32: dict) -> list[str]:
     keys = [k for k in fp32 if k.startswith("add_") or k.startswith("rep_")]
     return [
@@ -484,8 +494,9 @@ def _latency_section(lat: dict, bench_docs: list[dict]) -> list[str]:
         r = doc["results"][0]
         flags = " --track" if "closed loop" in doc["frames_source"] else ""
         flags += f" --encoding {doc['encoding']}" if doc.get("encoding", "jpeg") != "jpeg" else ""
+        model = Path(str(r.get("model", {}).get("path", "?"))).name
         lines += [
-            f"## End-to-end latency per stage (`flightpose bench{flags}`, "
+            f"## End-to-end latency per stage (`flightpose bench --model {model}{flags}`, "
             f"{doc['timed_frames']} frames of {doc['frames_source']}, "
             f"{doc['system']['threads']['onnxruntime_intra_op']} threads)",
             "| stage | p50 ms | p90 ms | p99 ms | frames |",
@@ -578,6 +589,7 @@ def card(
             "## Model and training",
             f"- Backbone `{meta['backbone']}`, input {meta['input_size'][0]}×{meta['input_size'][1]} (internal camera "
             f"fx = {meta['internal_K'][0][0]:.4f}), levels {', '.join(meta['levels'])}, strides {meta['strides']}.",
+            _keypoints_line(meta),
             f"- Recipe `{training.get('recipe', 'configs/flight.toml')}` with {training['overrides']}; {training['iterations']} iterations at batch "
             f"{meta['train_config'].get('batch_size')}, {training['wall_time']} on the 2 CPU cores of the development machine.",
             f"- Command: `{training['train_command']}`",
@@ -782,13 +794,18 @@ def training_facts(args, fp32_path: Path, fovea_choice: dict | None) -> tuple[di
     return training, meta
 
 
+#: the eval JSON's bench documents, in the card's order: serve's path, serve --track's loop, the loop on
+#: raw frames, the same with the INT8 artifact
+BENCH_KEYS = ("bench", "bench_track", "bench_track_raw", "bench_track_raw_int8")
+
+
 def write_card(out: Path, name: str, doc: dict) -> Path:
     """OUT/NAME.md from the numbers in OUT/NAME_eval.json (``doc``) and the artifact's metadata."""
     meta = load_model(out / f"{name}.onnx", threads=1, warmup=0).metadata.model_dump(mode="json")
     ev = doc["eval"]
     text = card(
         meta, ev[f"{name}.onnx"], ev[f"{name}_int8.onnx"], doc["latency_ms"], doc["floor"], doc["training"],
-        doc.get("curve", ""), ev.get("wide_pass"), [d for d in (doc.get("bench"), doc.get("bench_track"), doc.get("bench_track_raw")) if d],
+        doc.get("curve", ""), ev.get("wide_pass"), [d for d in (doc.get(k) for k in BENCH_KEYS) if d],
         (doc.get("no_target") or {}).get(f"{name}.onnx"),
         ev.get("mono"), doc.get("ab"), (doc.get("covariance") or {}).get(f"{name}.onnx"),
     )  # fmt: skip
@@ -849,7 +866,7 @@ def main(argv: list[str] | None = None) -> int:
 
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
     print(format_bench(bench_doc))
-    bench_track = bench_track_raw = None
+    bench_track = bench_track_raw = bench_track_raw_int8 = None
     if fovea_choice is not None:  # serve --track's loop: the track places the fovea pass
         bench_track = bench(
             str(fp32_path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True
@@ -861,6 +878,12 @@ def main(argv: list[str] | None = None) -> int:
             encoding="bgr8",
         )  # fmt: skip
         print(format_bench(bench_track_raw))
+        # and with the INT8 artifact: the flight budget's other option (its accuracy: the card's INT8 rows)
+        bench_track_raw_int8 = bench(
+            str(int8_path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True,
+            encoding="bgr8",
+        )  # fmt: skip
+        print(format_bench(bench_track_raw_int8))
     plot_accuracy_vs_depth(results[fp32_path.name], out / f"{args.name}_accuracy.png")
     floor = measure_floor(args, fp32_path, int8_path)
     lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
@@ -883,6 +906,7 @@ def main(argv: list[str] | None = None) -> int:
     doc = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
     doc["bench_track"] = bench_track
     doc["bench_track_raw"] = bench_track_raw
+    doc["bench_track_raw_int8"] = bench_track_raw_int8
     doc |= {"ab": ab, "training": training, "curve": curve, "covariance": covariance}
     (out / f"{args.name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
