@@ -144,7 +144,7 @@ class ArtifactMetadata(BaseModel):
     format_version: int
     object_name: str
     class_names: list[str]
-    keypoints_mm: list[tuple[float, float, float]]
+    keypoints_mm: list[tuple[float, float, float]]  # the 8 the network regresses (box corners, maybe scaled)
     diameter_mm: float = Field(gt=0.0)
     internal_K: list[tuple[float, float, float]]
     input_size: tuple[int, int]  # (width, height)

@@ -9,7 +9,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-#: The keypoints are the corners of the object's 3D bounding box.
+#: The keypoints are the corners of the object's 3D bounding box (the paper's), or those corners moved towards the
+#: box centre (training's keypoint_scale); an artifact carries its own in its metadata.
 NUM_KEYPOINTS = 8
 
 
