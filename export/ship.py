@@ -541,7 +541,7 @@ def _floor_section(floor: dict) -> list[str]:
     ]
 
 
-def _curve_section(curve: str, ab: dict | None) -> list[str]:
+def _curve_section(curve: str, ab: dict | list[dict] | None) -> list[str]:
     lines = []
     if curve:
         lines += [
@@ -554,7 +554,11 @@ def _curve_section(curve: str, ab: dict | None) -> list[str]:
     if ab:
         from export.ab import format_ab
 
-        lines += ["## A/B (`python -m export.ab`: one recipe, one budget, one seed)", format_ab(ab), ""]
+        lines += ["## A/B (`python -m export.ab`: one recipe, one budget, one seed)"]
+        for doc in (
+            ab if isinstance(ab, list) else [ab]
+        ):  # one table per A/B (e.g. fovea regime, 256² full frame)
+            lines += [format_ab(doc), ""]
     return lines
 
 
@@ -570,7 +574,7 @@ def card(
     bench_docs: list[dict] = (),
     no_target: dict | None = None,
     mono: dict | None = None,
-    ab: dict | None = None,
+    ab: dict | list[dict] | None = None,
     covariance: dict | None = None,
 ) -> str:
     return "\n".join(
@@ -648,7 +652,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=200,
         help="validation frames the fovea settings and the INT8 variant are chosen on",
     )
-    ap.add_argument("--ab", help="an A/B result (python -m export.ab's ab.json) for the card")
+    ap.add_argument(
+        "--ab", nargs="+", help="A/B results (python -m export.ab's ab.json), one card table each"
+    )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
     ap.add_argument(
@@ -814,6 +820,11 @@ def write_card(out: Path, name: str, doc: dict) -> Path:
     return path
 
 
+def read_ab(paths: list[str]) -> list[dict]:
+    """The A/B documents of ``--ab`` (each python -m export.ab's ab.json)."""
+    return [json.loads(Path(p).read_text()) for p in paths]
+
+
 def recard(args) -> int:
     """Rewrite the card from OUT/NAME_eval.json, with a new --training-json (its keys replace the
     stored ones: the gap text) and/or --ab; evaluates nothing."""
@@ -825,7 +836,7 @@ def recard(args) -> int:
     if args.training_json:
         doc["training"].update(json.loads(Path(args.training_json).read_text()))
     if args.ab:
-        doc["ab"] = json.loads(Path(args.ab).read_text())
+        doc["ab"] = read_ab(args.ab)
     path.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     print(f"wrote {write_card(out, args.name, doc)} from {path}")
     return 0
@@ -836,7 +847,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.recard:
         return recard(args)
     rows, lrs, curve = read_curve(args.training_log)  # a bad log fails here, not after the export
-    ab = json.loads(Path(args.ab).read_text()) if args.ab else None
+    ab = read_ab(args.ab) if args.ab else None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     fp32_path, int8_path = out / f"{args.name}.onnx", out / f"{args.name}_int8.onnx"
