@@ -189,6 +189,8 @@ def model_card(model: FlightModel) -> str:
         f"backbone     {m.backbone}",
         f"input        uint8 BGR {m.input_size[0]}x{m.input_size[1]}, internal fx={m.K_int[0, 0]:.4f} "
         f"fy={m.K_int[1, 1]:.4f} cx={m.K_int[0, 2]:.1f} cy={m.K_int[1, 2]:.1f}",
+        f"keypoints    8, a box of {' x '.join(f'{v:.1f}' for v in np.ptp(m.keypoints, axis=0))} mm centred at "
+        f"({', '.join(f'{v:.1f}' for v in m.keypoints.mean(axis=0))}) mm",
         f"levels       {', '.join(f'{n} (stride {s}, ref {r:g})' for n, s, r in zip(m.levels, m.strides, m.reference_sizes, strict=True))}",
         f"fusion       tau={m.fusion.objectness_threshold} alpha={m.fusion.alpha} lambda={m.fusion.lam}",
         f"normalize    mean={list(m.normalization.mean)} std={list(m.normalization.std)} ({m.normalization.order})",
