@@ -66,9 +66,7 @@ def warm_start(net: torch.nn.Module, path: str | Path, device="cpu", keypoints=N
         return
     from export.network import rescale_keypoint_offsets
 
-    # the reference sizes follow the keypoint scale (WDRNet reference_scale = keypoint_scale), so they
-    # change by the same factor
-    rescale_keypoint_offsets(net.head, scale, scale)
+    rescale_keypoint_offsets(net.head, scale)
 
 
 def keypoint_scale_between(old: np.ndarray, new: np.ndarray, path: str | Path = "checkpoint") -> float:

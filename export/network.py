@@ -123,19 +123,19 @@ class Head(nn.Module):
 
 
 @torch.no_grad()
-def rescale_keypoint_offsets(head: Head, scale: float, reference_ratio: float) -> None:
+def rescale_keypoint_offsets(head: Head, scale: float) -> None:
     """Re-express a trained head for keypoints ``c + scale·(p − c)`` (c the corners' mean) and reference
-    sizes ``reference_ratio`` times the old: per cell, the new corner pixels are the old ones' mean plus
-    ``scale`` times each one's offset from it — exact in the image for the corners the head predicted
-    (a warm start for new keypoints, TrainConfig.keypoint_scale). Decoding is affine in the offsets
-    (``u = o·s_k + c``), so the last conv's filters per class and axis become
-    ``((1 − scale)·mean_j W_j + scale·W_k) / reference_ratio``."""
-    if not (scale > 0 and reference_ratio > 0):
-        raise ValueError(f"scale, reference_ratio: expected > 0, found {scale}, {reference_ratio}")
+    sizes ``scale`` times the old (they follow the keypoints: WDRNet ``reference_scale``): per cell, the
+    new corner pixels are the old ones' mean plus ``scale`` times each one's offset from it — exact in
+    the image for the corners the head predicted (a warm start for new keypoints,
+    TrainConfig.keypoint_scale). Decoding is affine in the offsets (``u = o·s_k + c``), so the last
+    conv's filters per class and axis become ``((1 − scale)·mean_j W_j + scale·W_k) / scale``."""
+    if not scale > 0:
+        raise ValueError(f"scale: expected > 0, found {scale}")
     for p in (head.offsets.weight, head.offsets.bias):
         v = p.view(head.num_classes, 2, NUM_KEYPOINTS, *p.shape[1:])
         mean = v.mean(dim=2, keepdim=True)
-        v.copy_(((1.0 - scale) * mean + scale * v) / reference_ratio)
+        v.copy_(((1.0 - scale) * mean + scale * v) / scale)
 
 
 class WDRNet(nn.Module):

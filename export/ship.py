@@ -555,9 +555,7 @@ def _curve_section(curve: str, ab: dict | list[dict] | None) -> list[str]:
         from export.ab import format_ab
 
         lines += ["## A/B (`python -m export.ab`: one recipe, one budget, one seed)"]
-        for doc in (
-            ab if isinstance(ab, list) else [ab]
-        ):  # one table per A/B (e.g. fovea regime, 256² full frame)
+        for doc in ab if isinstance(ab, list) else [ab]:  # one table per A/B (cards before 2026-12-15: one)
             lines += [format_ab(doc), ""]
     return lines
 
@@ -877,24 +875,19 @@ def main(argv: list[str] | None = None) -> int:
 
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
     print(format_bench(bench_doc))
-    bench_track = bench_track_raw = bench_track_raw_int8 = None
-    if fovea_choice is not None:  # serve --track's loop: the track places the fovea pass
-        bench_track = bench(
-            str(fp32_path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True
-        )
-        print(format_bench(bench_track))
-        # the same loop on raw frames, as a camera link delivers them (decode: the service's zero-copy view)
-        bench_track_raw = bench(
-            str(fp32_path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True,
-            encoding="bgr8",
-        )  # fmt: skip
-        print(format_bench(bench_track_raw))
-        # and with the INT8 artifact: the flight budget's other option (its accuracy: the card's INT8 rows)
-        bench_track_raw_int8 = bench(
-            str(int8_path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True,
-            encoding="bgr8",
-        )  # fmt: skip
-        print(format_bench(bench_track_raw_int8))
+    # serve --track's loop (the track places the fovea pass); then on raw frames, as a camera link delivers
+    # them (decode: the service's zero-copy view); then that with the INT8 artifact, the flight budget's
+    # other option (its accuracy: the card's INT8 rows)
+    tracked = {}
+    if fovea_choice is not None:
+        for key, path, encoding in zip(
+            BENCH_KEYS[1:], (fp32_path, fp32_path, int8_path), ("jpeg", "bgr8", "bgr8"), strict=True
+        ):
+            tracked[key] = bench(
+                str(path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True,
+                encoding=encoding,
+            )  # fmt: skip
+            print(format_bench(tracked[key]))
     plot_accuracy_vs_depth(results[fp32_path.name], out / f"{args.name}_accuracy.png")
     floor = measure_floor(args, fp32_path, int8_path)
     lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
@@ -915,9 +908,7 @@ def main(argv: list[str] | None = None) -> int:
     training, _ = training_facts(args, fp32_path, fovea_choice)
     training["int8_calibration"] = int8_choice
     doc = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
-    doc["bench_track"] = bench_track
-    doc["bench_track_raw"] = bench_track_raw
-    doc["bench_track_raw_int8"] = bench_track_raw_int8
+    doc |= {key: tracked.get(key) for key in BENCH_KEYS[1:]}
     doc |= {"ab": ab, "training": training, "curve": curve, "covariance": covariance}
     (out / f"{args.name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))

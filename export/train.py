@@ -454,7 +454,7 @@ def build_optimizer(cfg: TrainConfig, net: torch.nn.Module) -> torch.optim.Optim
     raise ValueError(f"optimizer: expected 'sgd' or 'adamw', found {cfg.optimizer!r}")
 
 
-def restore(args, run: Run, net, optimizer, objects=None) -> int:
+def restore(args, run: Run, net, optimizer, objects) -> int:
     """--init (weights, fresh schedule) or --resume (everything, from OUT/ckpt.pt); the start iteration."""
     if args.resume:
         path = run.out / "ckpt.pt"
@@ -465,8 +465,7 @@ def restore(args, run: Run, net, optimizer, objects=None) -> int:
         optimizer.load_state_dict(state["optimizer"])
         return int(state["iter"])
     if args.init:
-        keypoints = None if objects is None else [o.keypoints for o in objects]
-        checkpoint.warm_start(net, args.init, run.device, keypoints)
+        checkpoint.warm_start(net, args.init, run.device, [o.keypoints for o in objects])
     return 0
 
 

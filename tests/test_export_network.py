@@ -128,7 +128,7 @@ def test_keypoint_rescale_moves_each_cells_corners_towards_their_mean(scale):
     new = _small_net(reference_scale=scale)
     new.load_state_dict(old.state_dict())
     assert new.reference_sizes == pytest.approx([r * scale for r in old.reference_sizes])
-    rescale_keypoint_offsets(new.head, scale, scale)
+    rescale_keypoint_offsets(new.head, scale)
     for a, b in zip(_corners(old, x), _corners(new, x), strict=True):
         mean = a.mean(dim=3, keepdim=True)  # per cell and class, over the 8 corners
         assert torch.allclose(b, mean + scale * (a - mean), atol=1e-3)
