@@ -294,6 +294,39 @@ def _accuracy_section(fp32: dict) -> list[str]:
     ]
 
 
+def _heldout_section(heldout: dict | None) -> list[str]:
+    """Both artifacts on a second held-out test set: another seed, more sequences (issue 14 names both sets)."""
+    if not heldout:
+        return []
+    fp32, int8 = heldout["fp32"], heldout["int8"]
+    command = f" (`{heldout['command']}`)" if heldout.get("command") else ""
+    return [
+        f"## Accuracy on a second held-out test set: `{heldout['name']}`{command}",
+        f"{fp32['n_frames']} frames in {heldout['n_sequences']} sequences, depths 1–10 d, rendered with another "
+        "seed than the training and test sets (never trained on, never used to choose anything).",
+        "",
+        "| artifact | metric | near | medium | far | all |",
+        "|---|---|---|---|---|---|",
+        *[
+            f"| {name} | {k} | {cells(res[k])} |"
+            for name, res in (("FP32", fp32), ("INT8", int8))
+            for k in ("add_0.1d", "add_0.5d")
+        ],
+        f"| FP32 | detected (%) | {cells(_row(fp32, 'detected'))} |",
+        *(
+            [f"| FP32 | range bias (median, % of range) | {cells(fp32['range_error_pct']['median'])} |"]
+            if fp32.get("range_error_pct")
+            else []
+        ),
+        *(
+            [f"| FP32 | rotation error (median, °) | {cells(fp32['rotation_error_deg_median'])} |"]
+            if fp32.get("rotation_error_deg_median")
+            else []
+        ),
+        "",
+    ]
+
+
 def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -> list[str]:
     """The same network, one pass (wide) against both (wide → fovea), and where the fovea goes."""
     if wide is None:
@@ -574,6 +607,7 @@ def card(
     mono: dict | None = None,
     ab: dict | list[dict] | None = None,
     covariance: dict | None = None,
+    heldout: dict | None = None,
 ) -> str:
     return "\n".join(
         [
@@ -597,6 +631,7 @@ def card(
             f"- Command: `{training['train_command']}`",
             "",
             *_accuracy_section(fp32),
+            *_heldout_section(heldout),
             *_passes_section(fp32, wide, training, meta),
             *_mono_section(fp32, mono),
             *_tracking_section(fp32, covariance),
@@ -652,6 +687,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     ap.add_argument(
         "--ab", nargs="+", help="A/B results (python -m export.ab's ab.json), one card table each"
+    )
+    ap.add_argument(
+        "--heldout",
+        help="a second held-out BOP set (another seed, 1–10 d): both artifacts are evaluated on its testing split "
+        "and the card gets their table",
+    )
+    ap.add_argument(
+        "--heldout-command", help="the flightpose synth command that rendered --heldout (printed in the card)"
     )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
@@ -768,6 +811,26 @@ def evaluate_artifacts(args, fp32_path: Path, int8_path: Path) -> tuple[dict, di
     return results, wide, mono
 
 
+def evaluate_heldout(args, fp32_path: Path, int8_path: Path) -> dict | None:
+    """Both artifacts on ``--heldout``'s testing split (the tables, not the per-frame lists)."""
+    if not args.heldout:
+        return None
+    from flightpose.bop import BopDataset
+
+    root = Path(args.heldout)
+    records = BopDataset(root).split("testing")  # a missing or malformed split raises, naming the file
+    doc = {
+        "name": root.name,
+        "command": args.heldout_command,
+        "n_sequences": len({r.scene_id for r in records}),
+    }
+    for key, path in (("fp32", fp32_path), ("int8", int8_path)):
+        res = evaluate(path, root, "testing", threads=args.threads, progress=True, limit=args.limit)
+        print(f"{path.name} on {root.name}\n" + format_table(res))
+        doc[key] = {k: v for k, v in res.items() if k not in PER_FRAME_KEYS}
+    return doc
+
+
 def measure_floor(args, fp32_path: Path, int8_path: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         floor_root = render_floor_set(tmp)
@@ -811,7 +874,7 @@ def write_card(out: Path, name: str, doc: dict) -> Path:
         meta, ev[f"{name}.onnx"], ev[f"{name}_int8.onnx"], doc["latency_ms"], doc["floor"], doc["training"],
         doc.get("curve", ""), ev.get("wide_pass"), [d for d in (doc.get(k) for k in BENCH_KEYS) if d],
         (doc.get("no_target") or {}).get(f"{name}.onnx"),
-        ev.get("mono"), doc.get("ab"), (doc.get("covariance") or {}).get(f"{name}.onnx"),
+        ev.get("mono"), doc.get("ab"), (doc.get("covariance") or {}).get(f"{name}.onnx"), doc.get("heldout"),
     )  # fmt: skip
     path = out / f"{name}.md"
     path.write_text(text)
@@ -825,7 +888,7 @@ def read_ab(paths: list[str]) -> list[dict]:
 
 def recard(args) -> int:
     """Rewrite the card from OUT/NAME_eval.json, with a new --training-json (its keys replace the
-    stored ones: the gap text) and/or --ab; evaluates nothing."""
+    stored ones: the gap text) and/or --ab; evaluates nothing but --heldout (both shipped artifacts on it)."""
     out = Path(args.out)
     path = out / f"{args.name}_eval.json"
     doc = json.loads(path.read_text())
@@ -835,6 +898,8 @@ def recard(args) -> int:
         doc["training"].update(json.loads(Path(args.training_json).read_text()))
     if args.ab:
         doc["ab"] = read_ab(args.ab)
+    if args.heldout:
+        doc["heldout"] = evaluate_heldout(args, out / f"{args.name}.onnx", out / f"{args.name}_int8.onnx")
     path.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     print(f"wrote {write_card(out, args.name, doc)} from {path}")
     return 0
@@ -871,6 +936,7 @@ def main(argv: list[str] | None = None) -> int:
 
     checkpoint.save(out / f"{args.name}.pt", checkpoint.without_optimizer(checkpoint.load(args.checkpoint)))
     results, wide, mono = evaluate_artifacts(args, fp32_path, int8_path)
+    heldout = evaluate_heldout(args, fp32_path, int8_path)
     from flightpose.bench import bench, format_bench
 
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
@@ -909,7 +975,7 @@ def main(argv: list[str] | None = None) -> int:
     training["int8_calibration"] = int8_choice
     doc = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
     doc |= {key: tracked.get(key) for key in BENCH_KEYS[1:]}
-    doc |= {"ab": ab, "training": training, "curve": curve, "covariance": covariance}
+    doc |= {"ab": ab, "training": training, "curve": curve, "covariance": covariance, "heldout": heldout}
     (out / f"{args.name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
     if rows:

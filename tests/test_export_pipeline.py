@@ -11,6 +11,7 @@ import torch
 
 from export import onnx_export, train
 from flightpose.artifact import MetadataError
+from flightpose.bop import BopMissingFileError
 from flightpose.camera import project
 from flightpose.geometry import bbox_corners
 from flightpose.grid import level_grid
@@ -558,3 +559,29 @@ def test_extra_data_joins_the_training_splits_of_several_roots(tree, tmp_path):
     assert ckpt["dataset"]["train_images"] == len(joined)
     assert ckpt["dataset"]["extra_roots"] == [str(near.resolve())]
     assert train.TrainConfig(extra_data=str(near)).extra_data == (str(near),)
+
+
+def test_ship_evaluates_a_second_heldout_set_and_the_card_shows_it(tmp_path):
+    """`export.ship --heldout`: both artifacts on another set's testing split, its table in the card."""
+    import argparse
+
+    from export.ship import _heldout_section, evaluate_heldout
+
+    root = tmp_path / "heldout"
+    write_bop_tree(root, n_scenes=3, frames_per_scene=2, size_wh=(96, 96), splits=("testing",) * 3)
+    fp32 = onnx_export.build_test_model(tmp_path / "cube.onnx", input_size=(64, 64))
+    int8 = onnx_export.build_test_model(tmp_path / "cube_int8.onnx", input_size=(64, 64))
+    args = argparse.Namespace(
+        heldout=str(root), heldout_command="flightpose synth --seed 31", threads=1, limit=None
+    )
+    doc = evaluate_heldout(args, fp32, int8)
+    assert doc["name"] == "heldout" and doc["n_sequences"] == 3
+    assert doc["fp32"]["n_frames"] == doc["int8"]["n_frames"] == 6
+    assert "frames" not in doc["fp32"]  # the tables, not the per-frame lists
+    text = "\n".join(_heldout_section(doc))
+    assert "`heldout` (`flightpose synth --seed 31`)" in text
+    assert "6 frames in 3 sequences" in text
+    assert "| INT8 | add_0.1d |" in text
+    assert _heldout_section(None) == []
+    with pytest.raises(BopMissingFileError, match="testing"):
+        evaluate_heldout(argparse.Namespace(**{**vars(args), "heldout": str(tmp_path)}), fp32, int8)
