@@ -109,28 +109,40 @@ FOVEA_FILLS = (0.5, 0.6, 0.7)
 FOVEA_PASSES = (1, 2)
 
 
-def choose_fovea_settings(model_path: Path, root, threads: int = 2, limit: int = 200) -> dict:
+def pooled_validation(model, roots, threads: int, limit: int | None, **kwargs) -> dict:
+    """ADD-0.1d, ADD-0.5d and detection (all) over the validation splits of several roots, frame-weighted:
+    one set of a few sequences chose a setting the others disagreed with (session 13: trackval's 6 sequences
+    tied fill 0.5 and 0.6 at 69.0 ADD-0.1d, a 40-sequence 1–10 d set gave 57.0 and 60.8)."""
+    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
+    sums, frames = {"add_0.1d": 0.0, "add_0.5d": 0.0, "detected": 0.0}, 0
+    for root in roots:
+        res = evaluate(model, root, "validation", threads=threads, limit=limit, **kwargs)
+        frames += res["n_frames"]
+        for k in sums:
+            sums[k] += res[k]["all"] * res["n_frames"]
+    return {k: v / frames for k, v in sums.items()}
+
+
+def choose_fovea_settings(model_path: Path, roots, threads: int = 2, limit: int = 200) -> dict:
     """The fovea settings, on validation frames (ADD-0.1d + ADD-0.5d, all), over the whole grid of
     fill × passes × quarter-turn views of the final pass — they interact: the views change what a
     second pass and each zoom are worth (ftC on 600 validation frames: 2 × 4 views 39.7 ADD-0.1d at
     fill 0.6, 36.5 at 0.5, while one view preferred 0.5) — and the setting with the fewest session
-    runs per frame within one point of the best, then the best total."""
+    runs per frame within one point of the best, then the best total; over the validation splits of
+    ``roots`` (each at most ``limit`` frames), pooled frame-weighted."""
     from flightpose.pipeline import FoveaConfig
 
     model = load_model(model_path, threads=threads)  # one session for the whole grid
 
     def score(n: int, fill: float, rotations: int) -> dict:
-        res = evaluate(
+        res = pooled_validation(
             model,
-            root,
-            "validation",
-            threads=threads,
-            limit=limit,
+            roots,
+            threads,
+            limit,
             fovea_config=FoveaConfig(iterations=n, fill=fill, rotations=rotations),
         )
-        return {"passes": n, "fill": fill, "rotations": rotations, "detected": res["detected"]["all"]} | {
-            k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")
-        }
+        return {"passes": n, "fill": fill, "rotations": rotations} | res
 
     def total(v: dict) -> float:
         return v["add_0.1d"] + v["add_0.5d"]
@@ -156,7 +168,7 @@ def choose_fovea_settings(model_path: Path, root, threads: int = 2, limit: int =
         "fill": chosen["fill"],
         "rotations": chosen["rotations"],
         "frames": limit,
-        "data": str(root),
+        "data": [str(r) for r in ([roots] if isinstance(roots, (str, Path)) else roots)],
     }
 
 
@@ -197,11 +209,11 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path) -> dict:
     # judged on the frames the fovea settings are chosen on: 200 frames of a few sequences told the
     # variants apart by less than their noise (session 10: 48.5 all-INT8 vs 46.0 mixed on 200 frames;
     # 51.5 vs 59.5 on trackval's 600, FP32 61.0)
-    select, limit = args.select_data or calib, args.select_frames
+    select, limit = args.select_data or [calib], args.select_frames
     scores = {}
     for name, path in paths.items():
-        res = evaluate(path, select, "validation", threads=args.threads, limit=limit)
-        scores[name] = {k: res[k]["all"] for k in ("add_0.1d", "add_0.5d")}
+        res = pooled_validation(path, select, args.threads, limit)
+        scores[name] = {k: res[k] for k in ("add_0.1d", "add_0.5d")}
     total = {m: sum(v.values()) for m, v in scores.items()}
     chosen = max(paths, key=lambda m: (total[m], -list(paths).index(m)))  # first of the best
     for name, path in paths.items():
@@ -213,7 +225,7 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path) -> dict:
         "scores": scores,
         "chosen": chosen,
         "frames": limit,
-        "data": str(select),
+        "data": [str(r) for r in select],
         "sensitivity_px": shifts,
         "sensitive_px": SENSITIVE_PX,
         "float_modules": list(float_modules) if chosen.endswith("mixed") else [],
@@ -243,6 +255,13 @@ def set_eval_summary(path: Path, summary: dict) -> None:
         if prop.key == "flightpose.eval_summary":
             prop.value = json.dumps(summary, sort_keys=True)
     onnx.save(model, str(path))
+
+
+def data_names(data: str | list[str]) -> str:
+    """The selection roots as the card names them (one string in cards before 2026-12-15)."""
+    data = [data] if isinstance(data, str) else data
+    names = " + ".join(f"`{d}`" for d in data)
+    return names if len(data) == 1 else f"each of {names}"
 
 
 def _row(result: dict, key: str) -> dict:
@@ -342,7 +361,7 @@ def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -
     fc = training.get("fovea_iterations")
     if fc:
         where = f"{fc.get('frames', 200)} validation frames" + (
-            f" of `{fc['data']}`" if fc.get("data") else ""
+            f" of {data_names(fc['data'])}" if fc.get("data") else ""
         )
         if "rotations" in fc:  # the grid fill × passes × views of the final pass
             grid = [
@@ -472,7 +491,7 @@ def _int8_choice_line(choice: dict | None) -> list[str]:
     rows = "; ".join(f"{m} {v['add_0.1d']:.1f} / {v['add_0.5d']:.1f}" for m, v in choice["scores"].items())
     lines = [
         f"Activation calibration chosen on {choice['frames']} validation frames"
-        + (f" of `{choice['data']}`" if choice.get("data") else "")
+        + (f" of {data_names(choice['data'])}" if choice.get("data") else "")
         + f" (ADD-0.1d / ADD-0.5d, all): "
         f"{rows} → **{choice['chosen']}**.",
         "",
@@ -676,14 +695,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     ap.add_argument(
         "--select-data",
-        help="BOP root whose validation split chooses the fovea settings and the INT8 variant (default: "
-        "--calib); a larger set than the calibration root's makes the choice less noisy",
+        nargs="+",
+        help="BOP roots whose validation splits, pooled, choose the fovea settings and the INT8 variant "
+        "(default: --calib); more sequences than the calibration root's make the choice less noisy",
     )
     ap.add_argument(
         "--select-frames",
         type=int,
         default=200,
-        help="validation frames the fovea settings and the INT8 variant are chosen on",
+        help="validation frames of each --select-data root the fovea settings and the INT8 variant are chosen on",
     )
     ap.add_argument(
         "--ab", nargs="+", help="A/B results (python -m export.ab's ab.json), one card table each"
@@ -919,7 +939,7 @@ def main(argv: list[str] | None = None) -> int:
     fovea_choice = None
     if load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None:
         fovea_choice = choose_fovea_settings(
-            fp32_path, args.select_data or args.calib or args.data, args.threads, args.select_frames
+            fp32_path, args.select_data or [args.calib or args.data], args.threads, args.select_frames
         )
         print("fovea passes per frame (validation):", fovea_choice)
         for path in (fp32_path, int8_path):

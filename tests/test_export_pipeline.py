@@ -585,3 +585,29 @@ def test_ship_evaluates_a_second_heldout_set_and_the_card_shows_it(tmp_path):
     assert _heldout_section(None) == []
     with pytest.raises(BopMissingFileError, match="testing"):
         evaluate_heldout(argparse.Namespace(**{**vars(args), "heldout": str(tmp_path)}), fp32, int8)
+
+
+def test_ship_pools_the_selection_roots_frame_weighted(monkeypatch):
+    """`export.ship --select-data A B`: one score over both validation splits, each root's frames counted."""
+    from export import ship
+
+    tables = {  # root -> (frames, ADD-0.1d, ADD-0.5d, detected), as evaluate() reports them
+        "a": (600, 70.0, 96.0, 99.0),
+        "b": (200, 30.0, 80.0, 90.0),
+    }
+    calls = []
+
+    def fake_evaluate(model, root, split, threads, limit, **kwargs):
+        calls.append((root, split, limit, kwargs))
+        n, a1, a5, det = tables[root]
+        return {"n_frames": n, "add_0.1d": {"all": a1}, "add_0.5d": {"all": a5}, "detected": {"all": det}}
+
+    monkeypatch.setattr(ship, "evaluate", fake_evaluate)
+    pooled = ship.pooled_validation("m.onnx", ["a", "b"], threads=1, limit=600, fovea_config="cfg")
+    assert pooled == pytest.approx({"add_0.1d": 60.0, "add_0.5d": 92.0, "detected": 96.75})
+    assert calls == [
+        ("a", "validation", 600, {"fovea_config": "cfg"}),
+        ("b", "validation", 600, {"fovea_config": "cfg"}),
+    ]
+    assert ship.pooled_validation("m.onnx", "b", threads=1, limit=None)["add_0.1d"] == pytest.approx(30.0)
+    assert ship.data_names("a") == "`a`" and ship.data_names(["a", "b"]) == "each of `a` + `b`"
