@@ -296,21 +296,22 @@ def _accuracy_section(fp32: dict) -> list[str]:
         *[f"| {k} | {cells(fp32[k])} |" for k in keys],
         f"| adi_0.1d (true ADI) | {cells(_row(fp32, 'adi_0.1d'))} |",
         f"| detected (%) | {cells(_row(fp32, 'detected'))} |",
-        *(
-            [
-                f"| range bias (median, % of range) | {cells(fp32['range_error_pct']['median'])} |",
-                f"| range error (median abs., %) | {cells(fp32['range_error_pct']['median_abs'])} |",
-            ]
-            if fp32.get("range_error_pct")
-            else []
-        ),
-        *(
-            [f"| rotation error (median, °) | {cells(fp32['rotation_error_deg_median'])} |"]
-            if fp32.get("rotation_error_deg_median")
-            else []
-        ),
+        *_error_rows(fp32),
         "",
     ]
+
+
+def _error_rows(res: dict, lead: str = "") -> list[str]:
+    """The median range and rotation errors per bin (results that have them); ``lead``: the row's first cells."""
+    rows = []
+    if res.get("range_error_pct"):
+        rows += [
+            f"|{lead} range bias (median, % of range) | {cells(res['range_error_pct']['median'])} |",
+            f"|{lead} range error (median abs., %) | {cells(res['range_error_pct']['median_abs'])} |",
+        ]
+    if res.get("rotation_error_deg_median"):
+        rows.append(f"|{lead} rotation error (median, °) | {cells(res['rotation_error_deg_median'])} |")
+    return rows
 
 
 def _heldout_section(heldout: dict | None) -> list[str]:
@@ -332,16 +333,7 @@ def _heldout_section(heldout: dict | None) -> list[str]:
             for k in ("add_0.1d", "add_0.5d")
         ],
         f"| FP32 | detected (%) | {cells(_row(fp32, 'detected'))} |",
-        *(
-            [f"| FP32 | range bias (median, % of range) | {cells(fp32['range_error_pct']['median'])} |"]
-            if fp32.get("range_error_pct")
-            else []
-        ),
-        *(
-            [f"| FP32 | rotation error (median, °) | {cells(fp32['rotation_error_deg_median'])} |"]
-            if fp32.get("rotation_error_deg_median")
-            else []
-        ),
+        *_error_rows(fp32, " FP32 |"),
         "",
     ]
 
