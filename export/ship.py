@@ -109,13 +109,17 @@ FOVEA_FILLS = (0.5, 0.6, 0.7)
 FOVEA_PASSES = (1, 2)
 
 
+def as_roots(roots) -> list:
+    """One BOP root or several, as a list."""
+    return [roots] if isinstance(roots, (str, Path)) else list(roots)
+
+
 def pooled_validation(model, roots, threads: int, limit: int | None, **kwargs) -> dict:
     """ADD-0.1d, ADD-0.5d and detection (all) over the validation splits of several roots, frame-weighted:
     one set of a few sequences chose a setting the others disagreed with (session 13: trackval's 6 sequences
     tied fill 0.5 and 0.6 at 69.0 ADD-0.1d, a 40-sequence 1–10 d set gave 57.0 and 60.8)."""
-    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
     sums, frames = {"add_0.1d": 0.0, "add_0.5d": 0.0, "detected": 0.0}, 0
-    for root in roots:
+    for root in as_roots(roots):
         res = evaluate(model, root, "validation", threads=threads, limit=limit, **kwargs)
         frames += res["n_frames"]
         for k in sums:
@@ -168,7 +172,7 @@ def choose_fovea_settings(model_path: Path, roots, threads: int = 2, limit: int 
         "fill": chosen["fill"],
         "rotations": chosen["rotations"],
         "frames": limit,
-        "data": [str(r) for r in ([roots] if isinstance(roots, (str, Path)) else roots)],
+        "data": [str(r) for r in as_roots(roots)],
     }
 
 
