@@ -213,7 +213,7 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path) -> dict:
     # judged on the frames the fovea settings are chosen on: 200 frames of a few sequences told the
     # variants apart by less than their noise (session 10: 48.5 all-INT8 vs 46.0 mixed on 200 frames;
     # 51.5 vs 59.5 on trackval's 600, FP32 61.0)
-    select, limit = args.select_data or [calib], args.select_frames
+    select, limit = args.select_data, args.select_frames
     scores = {}
     for name, path in paths.items():
         res = pooled_validation(path, select, args.threads, limit)
@@ -263,7 +263,7 @@ def set_eval_summary(path: Path, summary: dict) -> None:
 
 def data_names(data: str | list[str]) -> str:
     """The selection roots as the card names them (one string in cards before 2026-12-15)."""
-    data = [data] if isinstance(data, str) else data
+    data = as_roots(data)
     names = " + ".join(f"`{d}`" for d in data)
     return names if len(data) == 1 else f"each of {names}"
 
@@ -720,8 +720,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="only rewrite OUT/NAME.md from OUT/NAME_eval.json (with --training-json / --ab)",
     )
     args = ap.parse_args(argv)
-    if not args.recard and not (args.checkpoint and args.data):
-        ap.error("--checkpoint and --data are required (unless --recard)")
+    if not args.recard:
+        if not (args.checkpoint and args.data):
+            ap.error("--checkpoint and --data are required (unless --recard)")
+        args.select_data = args.select_data or [args.calib or args.data]  # the fovea grid's and INT8's roots
     return args
 
 
@@ -934,9 +936,7 @@ def main(argv: list[str] | None = None) -> int:
     # how many fovea passes a frame gets: measured on validation frames (never the test split)
     fovea_choice = None
     if load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None:
-        fovea_choice = choose_fovea_settings(
-            fp32_path, args.select_data or [args.calib or args.data], args.threads, args.select_frames
-        )
+        fovea_choice = choose_fovea_settings(fp32_path, args.select_data, args.threads, args.select_frames)
         print("fovea passes per frame (validation):", fovea_choice)
         for path in (fp32_path, int8_path):
             set_fovea_settings(path, fovea_choice["chosen"], fovea_choice["fill"], fovea_choice["rotations"])
