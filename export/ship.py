@@ -641,8 +641,9 @@ def card(
             f"- Backbone `{meta['backbone']}`, input {meta['input_size'][0]}×{meta['input_size'][1]} (internal camera "
             f"fx = {meta['internal_K'][0][0]:.4f}), levels {', '.join(meta['levels'])}, strides {meta['strides']}.",
             _keypoints_line(meta),
-            f"- Recipe `{training.get('recipe', 'configs/flight.toml')}` with {training['overrides']}; {training['iterations']} iterations at batch "
-            f"{meta['train_config'].get('batch_size')}, {training['wall_time']} on the 2 CPU cores of the development machine.",
+            f"- Recipe `{training.get('recipe', 'configs/flight.toml')}`: {training['overrides']}. {training['iterations']} "
+            f"iterations at batch {meta['train_config'].get('batch_size')}, {training['wall_time']} on the 2 CPU cores of "
+            "the development machine.",
             f"- Command: `{training['train_command']}`",
             "",
             *_accuracy_section(fp32),
