@@ -229,7 +229,7 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path) -> dict:
         "scores": scores,
         "chosen": chosen,
         "frames": limit,
-        "data": [str(r) for r in select],
+        "data": [str(r) for r in as_roots(select)],
         "sensitivity_px": shifts,
         "sensitive_px": SENSITIVE_PX,
         "float_modules": list(float_modules) if chosen.endswith("mixed") else [],

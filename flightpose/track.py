@@ -71,10 +71,10 @@ class TrackConfig:
     # q_v, m²/s³: the relative velocity may wander by √(q_v · 1 s) = 5 cm/s in a second. The target's
     # own motion needs less (proximity-operations thrusting is cm/s over minutes; the simulated
     # approaches accelerate ~5 mm/s²), but the measured translations err in runs of frames (a range
-    # bias held over a stretch of the approach: lag-1 autocorrelation 0.6–0.7 on trackval and valwide)
-    # where this filter assumes independent errors: with
-    # 2.5e-5 (5 mm/s in a second) it grew confident on those runs and gated out, dropped and
-    # re-acquired the track, and the tracked poses fell below the measurements they filter. Chosen
+    # bias held over a stretch of the approach: lag-1 autocorrelation 0.6–0.7 on trackval and
+    # valwide) where this filter assumes independent errors: with 2.5e-5 (5 mm/s in a second) it grew
+    # confident on those runs and gated out, dropped and re-acquired the track, and the tracked poses
+    # fell below the measurements they filter. Chosen
     # on validation, serve --track's loop over the shipped artifact's poses, q_v swept 2.5e-5 … 2.5e-1
     # (models/candidates/README.md, session 14): tracked ADD-0.1d pooled over trackval + valwide 59.8
     # (2.5e-5), 61.6, 64.1 (2.5e-3), 64.8 (2.5e-2), 62.7 (2.5e-1). 2.5e-3 rather than the 0.7 more of
