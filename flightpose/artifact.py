@@ -34,6 +34,7 @@ from flightpose.detection import NoTargetRule
 from flightpose.fusion import FusionConfig
 from flightpose.geometry import NUM_KEYPOINTS
 from flightpose.grid import level_grid
+from flightpose.refine import RefineSpec
 
 FORMAT_VERSION = 1
 PREFIX = "flightpose."
@@ -169,6 +170,9 @@ class ArtifactMetadata(BaseModel):
     #: The calibrated pose covariance (``CovarianceCalibration``: fusion's 6×6 scaled per block, fitted by
     #: export.calibrate on validation poses). Absent: the covariance as fusion gives it.
     covariance: CovarianceCalibration | None = None
+    #: The target's mesh and what validation measured of it, for model-based refinement against the
+    #: full-resolution frame (flightpose.refine). Absent: the network's pose is the answer.
+    refine: RefineSpec | None = None
 
     @field_validator("format_version")
     @classmethod

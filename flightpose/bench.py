@@ -194,7 +194,12 @@ class Runner:
     """One model through the flight pipeline; ``step(jpeg)`` times one frame, stage by stage (ms)."""
 
     def __init__(
-        self, path: str, threads: int, closed_loop: bool = False, fovea_rotations: int | None = None
+        self,
+        path: str,
+        threads: int,
+        closed_loop: bool = False,
+        fovea_rotations: int | None = None,
+        refine: bool | None = None,
     ):
         from flightpose.model import load_model
         from flightpose.pipeline import Estimator, FoveaConfig
@@ -202,7 +207,9 @@ class Runner:
         t0 = time.perf_counter()
         self.model = load_model(path, threads=threads)  # includes the session's own blank warm-up runs
         self.load_s = time.perf_counter() - t0
-        self.estimator = Estimator(self.model, fovea_config=FoveaConfig(rotations=fovea_rotations))
+        self.estimator = Estimator(
+            self.model, fovea_config=FoveaConfig(rotations=fovea_rotations), refine=refine
+        )
         self.path = path
         self.samples: dict[str, list[float]] = {s: [] for s in STAGES}
         self.first_ms: float | None = None
@@ -236,7 +243,9 @@ class Runner:
         if record:
             self.samples["decode"].append((t1 - t0) * 1e3)
             for name, v in st.as_ms().items():  # the estimator's stages, over the frames that ran them
-                ran = st.pose_from == "fovea" if name in FOVEA_STAGES else st.placed_by != "track"
+                # the fovea and refinement stages over the frames that ran them; the wide pass's over
+                # the frames the track did not place
+                ran = v > 0.0 if name in (*FOVEA_STAGES, "refine") else st.placed_by != "track"
                 if ran:
                     self.samples[name].append(v)
             self.samples["track"].append((t3 - t2) * 1e3)
@@ -244,6 +253,7 @@ class Runner:
             self.statuses[estimate.status] = self.statuses.get(estimate.status, 0) + 1
             key = st.pose_from + (f" (fovea skipped: {st.fovea_skipped})" if st.fovea_skipped else "")
             key += " (placed by the track)" if st.placed_by == "track" else ""
+            key += f" (refine: {st.refine_skipped})" if st.refine_skipped else ""
             self.pose_from[key] = self.pose_from.get(key, 0) + 1
         return total
 
@@ -346,6 +356,7 @@ def bench(
     track: bool = False,
     fovea_rotations: int | None = None,
     encoding: str = "jpeg",
+    refine: bool | None = None,
 ) -> dict[str, Any]:
     """Run the benchmark and return the JSON document (see ``main``); ``fovea_rotations`` overrides
     the artifacts' quarter-turn views of the final fovea pass (both models with ``vs``)."""
@@ -354,7 +365,7 @@ def bench(
     if track and not data:
         raise ValueError("track: expected --data (a BOP split's frames in time order), found none")
     thread_info = limit_threads(threads)
-    runners = [Runner(m, threads, track, fovea_rotations) for m in (model, vs) if m]
+    runners = [Runner(m, threads, track, fovea_rotations, refine) for m in (model, vs) if m]
     if track:
         frames_list = sequence_frames(data, split, n_images)
         source = (
@@ -501,6 +512,11 @@ def main(argv: list[str] | None = None) -> int:
         help="quarter-turn views of the final fovea pass (one session each; default: the artifact's)",
     )
     p.add_argument(
+        "--refine",
+        choices=("on", "off"),
+        help="model-based refinement against the full frame (default: what the artifact says)",
+    )
+    p.add_argument(
         "--encoding",
         choices=ENCODINGS,
         default="jpeg",
@@ -530,6 +546,7 @@ def main(argv: list[str] | None = None) -> int:
             split=args.split,
             track=args.track,
             fovea_rotations=args.fovea_rotations,
+            refine={"on": True, "off": False}.get(args.refine),
             encoding=args.encoding,
         )
     except (ModelError, MetadataError, BopFormatError, ValueError) as exc:

@@ -351,6 +351,7 @@ def evaluate(
     track_config=None,
     fovea_config=None,
     mono: bool = False,
+    refine: bool | None = None,
 ) -> dict[str, Any]:
     """Run the flight pipeline over a BOP split and score it with flightpose.metrics.
 
@@ -370,7 +371,9 @@ def evaluate(
     poses the filter was fed, gains the temporal scores, "tracked" holds the filtered poses' table
     (`score_tracked`) and "tracked_frames" their per-frame errors. `mono`: each frame is read as
     one grey channel (cv2.IMREAD_GRAYSCALE), as a monochrome camera delivers it, so the same frames
-    score colour and mono.
+    score colour and mono. `refine`: model-based refinement against the full frame on (True) or off
+    (False); None: what the artifact says. The result's "refine" section counts the frames each path
+    answered, the refinement's score distribution and the frames it made worse than the network.
     """
     from flightpose.model import load_model
     from flightpose.pipeline import Estimator
@@ -386,7 +389,12 @@ def evaluate(
     pts = metrics.sample_vertices(dataset.load_mesh(obj_id).vertices, n_points, seed)
     levels = model.metadata.levels
     estimator = Estimator(
-        model, fusion_config=fusion_config, class_index=class_index, passes=passes, fovea_config=fovea_config
+        model,
+        fusion_config=fusion_config,
+        class_index=class_index,
+        passes=passes,
+        fovea_config=fovea_config,
+        refine=refine,
     )
     config = estimator.config  # the artifact's fusion defaults unless overridden
 
@@ -503,6 +511,10 @@ def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
         "score": float(estimate.score),
         "pose_from": times.pose_from,
         "placed_by": times.placed_by,
+        "refine_start": times.refine_start,
+        "refine_skipped": times.refine_skipped,
+        "refine_score": float(times.refine_score) if np.isfinite(times.refine_score) else None,
+        "refine_ms": times.refine * 1e3,
         "wide_status": times.wide_status,
         "t_mm": [float(v) for v in estimate.t] if ok else None,
         "t_true_mm": [float(v) for v in rec.t_mm],
@@ -737,6 +749,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="read every frame as one grey channel, as a monochrome camera sends it",
     )
+    p.add_argument(
+        "--refine",
+        choices=("on", "off"),
+        help="model-based refinement against the full frame: on, off (default: what the artifact says)",
+    )
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: 2)")
     p.add_argument("--limit", type=int, metavar="N", help="N frames spread evenly over the split")
     p.add_argument(
@@ -793,6 +810,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             track=args.track,
             track_rate_hz=args.track_rate_hz,
             mono=args.mono,
+            refine={"on": True, "off": False}.get(args.refine),
         )
     except (BopFormatError, MetadataError, ModelError, FileNotFoundError, ValueError) as exc:
         print(f"flightpose eval: error: {exc}", file=sys.stderr)

@@ -7,6 +7,12 @@ raw frame so the target fills the same-size input, runs the *same* network again
 camera and turns the pose back to the sensor frame exactly. The fovea pose is the answer; the passes
 must agree within their covariances, or the frame gets the explicit ``passes_disagree`` result.
 A frame whose deadline leaves no room for the fovea pass gets the wide pose, marked.
+
+Then, when the artifact carries the target's mesh (``metadata.refine``), the answer is refined against
+the full-resolution frame (``flightpose.refine``: the mesh's silhouette aligned to the image's edges).
+A refinement that converges gives the pose (``pose_from`` "refined", its own covariance); one that
+does not keeps the network's pose (``refine_skipped`` "not_converged"), and a deadline that cannot
+afford it skips it (``refine_skipped`` "deadline"). Every pose says which path produced it.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from flightpose.camera import (
 from flightpose.detection import NoTargetRule, apply_rule
 from flightpose.fusion import FusionConfig, LevelPrediction, PoseEstimate, fuse, to_sensor
 from flightpose.model import FlightModel
+from flightpose.refine import RefineConfig, Refiner
 
 Passes = Literal["wide", "fovea", "both"]
 PASSES: tuple[str, ...] = ("wide", "fovea", "both")
@@ -46,22 +53,30 @@ class StageTimes:
     fovea_warp: float = 0.0
     fovea_session: float = 0.0
     fovea_fusion: float = 0.0
-    pose_from: str = "wide"
+    refine: float = 0.0
+    pose_from: str = "wide"  # "wide", "fovea" or "refined"
     fovea_skipped: str = ""
     placed_by: str = ""  # what placed the fovea: "wide" (this frame's wide pass) or "track" (a prior)
     # the wide pass's own outcome (fusion status): "ok", or why its levels gave no pose (then a fovea
     # with placed_by "wide" was placed by its most confident cell, FoveaConfig.cell_fallback)
     wide_status: str = ""
+    # the refinement: the pass whose pose started it ("wide" or "fovea"; empty when it did not run),
+    # why its pose was not taken ("deadline", "not_converged"; empty when it was, or nothing was
+    # refined), its convergence score (the inlier fraction of the silhouette, NaN when it did not run)
+    refine_start: str = ""
+    refine_skipped: str = ""
+    refine_score: float = float("nan")
 
     @property
     def total(self) -> float:
-        return (
-            self.warp + self.session + self.fusion + self.fovea_warp + self.fovea_session + self.fovea_fusion
-        )
+        return sum(getattr(self, n) for n in STAGES)
 
     def as_ms(self) -> dict[str, float]:
-        names = ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion")
-        return {n: getattr(self, n) * 1e3 for n in names}
+        return {n: getattr(self, n) * 1e3 for n in STAGES}
+
+
+#: the per-frame stages of the estimator, in order (StageTimes' timed fields)
+STAGES = ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion", "refine")
 
 
 @dataclass(frozen=True)
@@ -137,12 +152,28 @@ class FoveaConfig:
 
 @dataclass
 class _RunningCost:
+    """A stage's running mean cost (~20-frame exponential memory). A stage skipped for the deadline
+    is not measured, so its estimate also decays on every skip (``skipped``): a cost learnt while the
+    computer was loaded does not keep the stage off for ever once the load is gone — after ~7 skips
+    in a row the estimate has halved, the stage runs again and is measured anew."""
+
     mean: float = 0.0
     n: int = 0
+    decay: float = 0.9
 
     def add(self, seconds: float) -> None:
         self.n += 1
-        self.mean += (seconds - self.mean) / min(self.n, 20)  # ~20-frame exponential memory
+        self.mean += (seconds - self.mean) / min(self.n, 20)
+
+    def skipped(self) -> None:
+        self.mean *= self.decay
+
+    def affordable(self, left_s: float | None, margin: float) -> bool:
+        """Whether ``left_s`` seconds afford the stage (always without a budget); counts a skip."""
+        if left_s is None or left_s >= margin * self.mean:
+            return True
+        self.skipped()
+        return False
 
 
 class Estimator:
@@ -157,6 +188,8 @@ class Estimator:
         fovea_config: FoveaConfig | None = None,
         no_target_rule: NoTargetRule | None | str = "artifact",
         covariance_calibration: CovarianceCalibration | None | str = "artifact",
+        refine: bool | None = None,
+        refine_config: RefineConfig | None = None,
     ):
         self.model = model
         m = model.metadata
@@ -197,6 +230,17 @@ class Estimator:
             m.covariance if covariance_calibration == "artifact" else covariance_calibration
         )
         self._warp_cache: tuple[bytes, np.ndarray] | None = None
+        # model-based refinement (flightpose.refine): None follows the artifact (its mesh, and whether
+        # the shipping step enabled it); True needs the artifact's mesh
+        spec = m.refine
+        if refine and spec is None:
+            raise ValueError(f"refine: {model.path} carries no 'flightpose.refine' mesh to refine with")
+        self.refiner = (
+            Refiner.from_spec(spec, refine_config)
+            if spec is not None and (refine if refine is not None else spec.enabled)
+            else None
+        )
+        self.refine_cost = _RunningCost()
 
     # ---- the wide pass ---------------------------------------------------------------------------
     def warp(self, image: np.ndarray, K_sensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -280,8 +324,35 @@ class Estimator:
         a wide pass; if the fovea pass then finds no pose, the frame falls back to the wide pass.
         The artifact's no-target rule decides the final answer (not applied to per-level ablations).
         """
+        started = time.perf_counter()
         est, times = self._estimate(image, K_sensor, levels, passes, budget_s, prior_t_mm)
-        return (apply_rule(self.no_target_rule, est) if levels is None else est), times
+        if levels is not None:  # a per-level ablation is the network's alone
+            return est, times
+        est = apply_rule(self.no_target_rule, est)
+        if self.refiner is not None and est.ok:
+            left = None if budget_s is None else budget_s - (time.perf_counter() - started)
+            est = self.refined(image, K_sensor, est, times, left)
+        return est, times
+
+    def refined(
+        self, image: np.ndarray, K_sensor: np.ndarray, est: PoseEstimate, times: StageTimes, left_s=None
+    ) -> PoseEstimate:
+        """The network's pose ``est`` refined against the full frame (``times`` records the stage): the
+        refined pose with its covariance when the refinement converged, else ``est`` unchanged."""
+        times.refine_start = times.pose_from
+        if not self.refine_cost.affordable(left_s, self.fovea_config.deadline_margin):
+            times.refine_skipped = "deadline"
+            return est
+        t0 = time.perf_counter()
+        res = self.refiner.refine(image, K_sensor, est.R, est.t, est.covariance)
+        times.refine = time.perf_counter() - t0
+        self.refine_cost.add(times.refine)
+        times.refine_score = res.score
+        if not res.converged:
+            times.refine_skipped = "not_converged"
+            return est
+        times.pose_from = "refined"
+        return replace(est, R=res.R, t=res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)
 
     def _estimate(self, image, K_sensor, levels, passes, budget_s, prior_t_mm):
         passes = passes or self.passes
@@ -326,10 +397,8 @@ class Estimator:
         if cue is None:
             times.fovea_skipped = "no_wide_pose"
             return wide, times
-        if (
-            budget_s is not None
-            and budget_s - (t3 - t0) < self.fovea_config.deadline_margin * self.fovea_cost.mean
-        ):
+        left = None if budget_s is None else budget_s - (t3 - t0)
+        if not self.fovea_cost.affordable(left, self.fovea_config.deadline_margin):
             times.fovea_skipped = "deadline"
             return wide, times
         n_passes = self.fovea_config.iterations

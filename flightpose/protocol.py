@@ -263,7 +263,7 @@ class FrameHeader(_Inbound):
 
 
 PoseStatus = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "passes_disagree", "rejected"]
-PoseFrom = Literal["wide", "fovea"]
+PoseFrom = Literal["wide", "fovea", "refined"]
 Verdict = Literal["met", "late", "n/a"]
 
 
@@ -287,6 +287,11 @@ class StageTimes(_Message):
     fovea_fusion: float = _f(
         "the fovea pass: fusion in the virtual camera, back to the sensor", "ms", default=0.0
     )
+    refine: float = _f(
+        "model-based refinement: the mesh's silhouette aligned to the full frame (0 when it did not run)",
+        "ms",
+        default=0.0,
+    )
     total: float = _f("receipt → message ready to publish (the budgeted time)", "ms", default=0.0)
 
 
@@ -306,9 +311,25 @@ class PoseMessage(_Message):
         "rejected (bad input, see reason)"
     )
     pose_from: PoseFrom | None = _f(
-        "which pass gave the pose: fovea (the close pass on a virtual camera pointed at the target) or "
-        "wide (the whole frame; a model without a fovea pass, or a frame whose fovea pass was skipped); "
-        "null on rejections",
+        "which path gave the pose: refined (the network's pose aligned to the full frame by the target's "
+        "mesh, when the artifact carries one and the refinement converged), fovea (the close pass on a "
+        "virtual camera pointed at the target) or wide (the whole frame; a model without a fovea pass, or "
+        "a frame whose fovea pass was skipped); each with its own covariance; null on rejections",
+        default=None,
+    )
+    refine_start: Literal["wide", "fovea"] | None = _f(
+        "the pass whose pose the refinement started from; null when the frame was not refined",
+        default=None,
+    )
+    refine_skipped: str = _f(
+        "why the refinement's pose was not taken: deadline (the budget left could not afford it), "
+        "not_converged (its score said it did not converge: the network's pose is answered); empty when "
+        "it was taken or the model carries no mesh",
+        default="",
+    )
+    refine_score: float | None = _f(
+        "the refinement's convergence score: the fraction of the silhouette found on image edges within "
+        "1 px (0–1); null when it did not run",
         default=None,
     )
     fovea_placed_by: Literal["wide", "track"] | None = _f(

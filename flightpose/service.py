@@ -517,6 +517,9 @@ class Service:
         estimate, stage = estimated
         if getattr(stage, "fovea_skipped", "") == "deadline":
             self.counters.inc("fovea_skipped_deadline")
+        self.counters.inc(f"poses_from_{getattr(stage, 'pose_from', 'wide')}")
+        if getattr(stage, "refine_skipped", ""):
+            self.counters.inc(f"refine_skipped_{stage.refine_skipped}")
         times["total"] = (time.monotonic_ns() - t_recv) / NS_PER_MS
         late = times["total"] > deadline
         self._answer(self._pose_message(header, estimate, stage, times, deadline, late, t_recv))
@@ -577,7 +580,7 @@ class Service:
             )
             self._reject(err, header, times, t_recv)
             return None
-        for name in ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion"):
+        for name in ESTIMATOR_STAGES:
             times[name] = _stage_ms(stage, name)
         return estimate, stage
 
@@ -600,8 +603,13 @@ class Service:
             stamp=header.stamp,
             status=estimate.status,
             pose_from=pose_from,
-            fovea_placed_by=(getattr(stage, "placed_by", "") or None) if pose_from == "fovea" else None,
+            fovea_placed_by=(getattr(stage, "placed_by", "") or None)
+            if "fovea" in (pose_from, getattr(stage, "refine_start", ""))
+            else None,
             fovea_skipped=getattr(stage, "fovea_skipped", ""),
+            refine_start=getattr(stage, "refine_start", "") or None,
+            refine_skipped=getattr(stage, "refine_skipped", ""),
+            refine_score=P.finite_or_none(float(getattr(stage, "refine_score", float("nan")))),
             **P.pose_message(estimate.R if ok else None, estimate.t, estimate.covariance),
             **self._track_fields(header, estimate, t_recv),
             score=float(estimate.score),
@@ -749,6 +757,10 @@ class Service:
             self.authenticator.stop()
 
 
+#: the estimator's timed stages (flightpose.pipeline.STAGES, which the service does not import at start)
+ESTIMATOR_STAGES = ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion", "refine")
+
+
 def _stage_ms(stage, name: str) -> float:
     """A stage time from the Estimator's StageTimes (seconds; ``as_ms()`` where it has one), in ms."""
     if hasattr(stage, "as_ms"):
@@ -788,6 +800,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="frame endpoint, bound (prefix '>' to connect) [%(default)s]",
     )
     p.add_argument("--out", default=DEFAULTS.out, help="pose/event/health PUB endpoint, bound [%(default)s]")
+    p.add_argument(
+        "--refine",
+        choices=("on", "off"),
+        help="refine the network's pose against the full frame with the target's mesh (default: what "
+        "the artifact says; 'on' needs an artifact that carries the mesh)",
+    )
     p.add_argument(
         "--fovea-rotations",
         type=int,
@@ -862,7 +880,11 @@ def main(argv: list[str] | None = None) -> int:
         from flightpose.pipeline import Estimator, FoveaConfig
 
         model = load_model(args.model, threads=config.threads)
-        estimator = Estimator(model, fovea_config=FoveaConfig(rotations=args.fovea_rotations))
+        estimator = Estimator(
+            model,
+            fovea_config=FoveaConfig(rotations=args.fovea_rotations),
+            refine={"on": True, "off": False}.get(args.refine),
+        )
     except Exception as exc:  # one line naming the file and the problem; no service without a model
         log_event("MODEL_LOAD_FAILED", path=args.model, detail=str(exc), error=type(exc).__name__)
         return 2

@@ -339,6 +339,11 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef("poses_pnp_failed", "frames", "answered with status pnp_failed"),
     CounterDef("poses_passes_disagree", "frames", "answered with status passes_disagree"),
     CounterDef("fovea_skipped_deadline", "frames", "fovea pass skipped: the budget could not afford it"),
+    CounterDef("poses_from_wide", "frames", "answered from the wide pass (no fovea pass, or it was skipped)"),
+    CounterDef("poses_from_fovea", "frames", "answered from the fovea pass (not refined)"),
+    CounterDef("poses_from_refined", "frames", "answered from the model-based refinement"),
+    CounterDef("refine_skipped_deadline", "frames", "refinement skipped: the budget could not afford it"),
+    CounterDef("refine_skipped_not_converged", "frames", "refinement ran but did not converge: network pose"),
     CounterDef("deadline_misses", "frames", "answers published late (after their deadline)"),
     CounterDef("stage_overruns", "stages", "stage executions over their stage budget (all stages)"),
     CounterDef("estimator_errors", "frames", "frames on which the estimator raised"),
@@ -370,6 +375,7 @@ STAGES: tuple[StageDef, ...] = (
     StageDef("fovea_warp", "the fovea pass: virtual-camera resampling of the raw frame", 0.10),
     StageDef("fovea_session", "the fovea pass: ONNX Runtime session run", 0.60),
     StageDef("fovea_fusion", "the fovea pass: fusion in the virtual camera, back to the sensor", 0.25),
+    StageDef("refine", "model-based refinement: the mesh's silhouette aligned to the full frame", 0.40),
     StageDef("total", "receipt → ready to publish: the end-to-end budget", 1.00),
 )
 

@@ -1,0 +1,122 @@
+"""The artifact's refinement key: the target's mesh for ``flightpose.refine``, with what validation
+measured of it (the edge-profile bias per apparent size, the covariance scale).
+
+    python -m export.refine_spec --model models/cube.onnx --data data/valwide [data/trackval]
+
+reads the mesh from the first root's ``models/obj_000001.ply``, measures the image edge's offset from
+the true silhouette on the roots' validation frames at their true poses (``fit_edge_bias``), and
+writes ``flightpose.refine`` into the artifact (``--covariance-scale`` from
+``python -m export.refine_calibrate``). Only validation splits: the test splits judge it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from flightpose.bop import BopDataset
+from flightpose.evaluate import evenly_spaced
+from flightpose.refine import EdgeModel, Refiner, _roi_pyramid
+
+#: apparent-extent bin edges (pixels of the finest level; ``Refiner.diameter``, the mesh's box diagonal)
+#: of the edge-bias table: steps of 7 %
+BIAS_BINS_PX = tuple(round(40.0 * 1.07**k, 1) for k in range(45))
+
+
+def edge_model_from_dataset(root: str | Path, obj_id: int = 1) -> EdgeModel:
+    mesh = BopDataset(root).load_mesh(obj_id)
+    return EdgeModel.from_mesh(mesh.vertices, mesh.faces)
+
+
+def edge_offsets_at_truth(refiner: Refiner, records, progress: bool = False) -> np.ndarray:
+    """Per frame, (apparent diameter in pixels of the finest level, median outward offset of the found
+    edges at the true pose, pixels of that level): rows of frames with at least ``min_points`` samples."""
+    rows = []
+    for rec in records:
+        image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
+        if image is None:
+            continue
+        K, R, t = np.asarray(rec.K, np.float64), rec.R, rec.t_mm
+        levels = refiner._levels(K, t)
+        box = refiner._roi(R, t, K, image.shape, levels)
+        if box is None:
+            continue
+        L = _roi_pyramid(image, K, box, levels, refiner.lut)[levels[-1]]
+        X, p, n, eid = refiner.silhouette(R, t, L.K, L.image.shape, refiner.config.step_px)
+        if len(p) < refiner.config.min_points:
+            continue
+        d, found, _ = refiner.search(L.image, p, n, eid)
+        if found.sum() < refiner.config.min_points:
+            continue
+        size = float(L.K[0, 0]) * refiner.diameter / float(t[2])
+        rows.append((size, float(np.median(d[found]))))
+    return np.asarray(rows, np.float64).reshape(-1, 2)
+
+
+def fit_edge_bias(offsets: np.ndarray, bins: Sequence[float] = BIAS_BINS_PX, min_frames: int = 8) -> list:
+    """The table (median size, median offset) per size bin with at least ``min_frames`` frames."""
+    table = []
+    for lo, hi in zip(bins[:-1], bins[1:], strict=True):
+        m = (offsets[:, 0] >= lo) & (offsets[:, 0] < hi)
+        if m.sum() >= min_frames:
+            table.append(
+                (round(float(np.median(offsets[m, 0])), 2), round(float(np.median(offsets[m, 1])), 4))
+            )
+    return table
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m export.refine_spec", description=__doc__.splitlines()[0])
+    p.add_argument("--model", required=True, help="the ONNX artifact to write flightpose.refine into")
+    p.add_argument("--data", nargs="+", required=True, help="BOP roots whose validation frames measure it")
+    p.add_argument("--split", default="validation", help="the roots' split to use (default: validation)")
+    p.add_argument("--limit", type=int, default=1000, help="frames per root, spread evenly (default: 1000)")
+    p.add_argument(
+        "--covariance-scale", type=float, default=1.0, help="factor on the refinement's covariance"
+    )
+    p.add_argument("--disabled", action="store_true", help="carry the key but do not refine by default")
+    p.add_argument("--json", metavar="OUT", help="also write the measured offsets and the table as JSON")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from export.calibrate import _set_metadata
+
+    model = edge_model_from_dataset(args.data[0])
+    refiner = Refiner(model)
+    offsets = []
+    for root in args.data:
+        records = BopDataset(root).split(args.split, obj_id=1)
+        records = [records[i] for i in evenly_spaced(len(records), args.limit)]
+        offsets.append(edge_offsets_at_truth(refiner, records))
+    offsets = np.concatenate(offsets)
+    table = fit_edge_bias(offsets)
+    roots = [Path(r).as_posix() for r in args.data]
+    spec = model.to_spec(
+        edge_bias=table,
+        covariance_scale=args.covariance_scale,
+        enabled=not args.disabled,
+        fitted_on={"data": roots, "split": args.split, "frames": int(len(offsets))},
+    )
+    _set_metadata(args.model, "refine", spec.model_dump(mode="json"))
+    print(
+        f"{args.model}: flightpose.refine written ({len(spec.vertices_mm)} vertices, {len(spec.faces)} faces)"
+    )
+    print(
+        "edge bias (apparent diameter px -> outward offset px): "
+        + ", ".join(f"{s:g}: {b:+.3f}" for s, b in table)
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps({"offsets": offsets.tolist(), "edge_bias": table}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

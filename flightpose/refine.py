@@ -1,0 +1,590 @@
+"""Model-based refinement: align the target's known mesh to the full-resolution image.
+
+The network's pose is good to a few degrees and ~1.5 % of range; the mesh and the image together
+hold far more. This module moves the pose until the mesh's projected outer silhouette lies on the
+image's edges — *moving edges* (RAPiD; Harris 1992; Drummond & Cipolla 2002; Comport et al. 2006,
+ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
+
+1. **Model** (``EdgeModel``, built at export from the mesh and carried by the artifact): the welded
+   mesh, its edges whose two faces meet at an angle (contour candidates), the face normals and, per
+   edge, the connected part it belongs to and that part's width (a thin part — a tape antenna — is
+   used only where it is wide enough on the image to have two separable edges).
+2. **Visibility** (per iteration): an edge is on the *contour generator* when one of its faces
+   faces the camera and the other does not; a point sampled on it is on the *outer silhouette* when
+   the filled projection of the whole mesh (``cv2.fillPoly``: the union of a closed mesh's triangles
+   is its silhouette) is empty just outside it and full just inside. Occluded contour points and
+   points where another part sticks out are dropped, so a hidden edge is never sampled.
+3. **Search** along each point's outward normal ``n`` on a 1-D profile of the linearised grey image
+   (the camera's response curve undone, so the optics blur is a symmetric kernel and a blurred step
+   peaks at the edge): the profile's derivative ``g(s)``, its local maxima of ``|g|`` weighted by a
+   prior ``exp(−s²/2r²)``, parabolic sub-pixel offset. Each model edge's *polarity* (the sign of
+   ``g``: target brighter or darker than what lies behind it) is voted by its points' peaks, and the
+   search is repeated keeping only peaks of that sign — a bright Earth behind one edge and black
+   space behind the next each get their own sign, and an edge of the other sign (a cloud, the rail's
+   inner edge) cannot capture the point.
+4. **Update**: residual ``d_i`` (the found edge's offset along ``n_i``), Jacobian
+   ``J_i = n_iᵀ · ∂π/∂X · [−[X − t]× | I]`` for the perturbation ``R ← exp([δθ]×) R``, ``t ← t + δt``
+   (the convention of ``flightpose.fusion``'s covariance), Tukey IRLS weights on ``d/σ`` with
+   ``σ = 1.4826·MAD``, and a Levenberg-Marquardt step ``(JᵀWJ + μ·diag(JᵀWJ)) δ = JᵀW d``.
+5. **Coarse to fine**: the image pyramid (2×2 area averages, exact in pixel-edge coordinates) from
+   a level where the target spans ~``coarse_px`` down to the finest level at which it spans at most
+   ``fine_px``; each level iterates until the pose moves less than ``stop_px``.
+6. **Score**: the fraction of the sampled silhouette found within ``inlier_px`` of its predicted
+   place (full-resolution pixels) with an edge above the noise. A low score means "not converged"
+   (a wrong basin, an unseen edge); the caller then tries hypotheses along range (the network's
+   largest error) and keeps the network's pose when none converges.
+7. **Covariance**: ``Σ = σ² (JᵀWJ)⁻¹`` with ``σ²`` the weighted residual variance — a lower bound,
+   since neighbouring samples share blur and noise; the artifact's refinement spec scales it to
+   what validation measured (``RefineSpec.covariance_scale``).
+
+Pixel convention: pixel-edge coordinates, pixel k covers [k, k+1) (``flightpose.camera``); OpenCV's
+samplers take pixel centres at integers, so positions are shifted by ½ where they are sampled.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from flightpose.geometry import matrix_to_rodrigues, rodrigues_to_matrix, rotation_angle_deg
+
+REFINE_VERSION = 1
+
+
+class RefineSpec(BaseModel):
+    """The artifact's ``flightpose.refine`` key: the target's mesh for model-based refinement, and
+    what the shipping step measured of it. Absent: the runtime does not refine."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    version: int = REFINE_VERSION
+    vertices_mm: list[tuple[float, float, float]]
+    faces: list[tuple[int, int, int]]
+    #: two faces meeting at more than this angle make a contour-candidate edge
+    crease_deg: float = Field(20.0, gt=0.0, lt=180.0)
+    #: the camera's response: stored value = 255·(linear)^(1/gamma); 1.0 for a linear camera
+    response_gamma: float = Field(2.0, gt=0.0)
+    #: the factor on the refinement's own covariance that makes it consistent (fitted on validation)
+    covariance_scale: float = Field(1.0, gt=0.0)
+    #: the image edge's offset outward of the silhouette at the pose (pixels of the level) against the
+    #: target's apparent diameter (pixels of the level), measured on validation frames at their true
+    #: poses: a narrow bright band at the edge (the frame's rails) under the optics blur moves the
+    #: derivative's peak outward; empty: none
+    edge_bias: list[tuple[float, float]] = Field(default_factory=list)
+    #: whether the runtime refines by default (the shipping step's measured choice)
+    enabled: bool = True
+    fitted_on: dict = Field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class EdgeModel:
+    """The welded mesh and its contour-candidate edges (see the module docstring, step 1)."""
+
+    vertices: np.ndarray  # (V, 3) mm
+    faces: np.ndarray  # (F, 3)
+    face_normals: np.ndarray  # (F, 3) unit, outward
+    edges: np.ndarray  # (E, 2) vertex indices
+    edge_faces: np.ndarray  # (E, 2) the two faces of each edge
+    edge_opposite: np.ndarray  # (E, 2) per face of the edge, its vertex off the edge
+    edge_width_mm: np.ndarray  # (E,) the width of the edge's connected part (second-smallest extent)
+    vertex_part: np.ndarray  # (V,) connected part of each vertex, 0..P-1
+    part_convex: np.ndarray  # (P,) bool: the part is convex (its silhouette is its vertices' hull)
+    response_gamma: float = 2.0
+
+    @classmethod
+    def from_mesh(
+        cls,
+        vertices: np.ndarray,
+        faces: np.ndarray,
+        crease_deg: float = 20.0,
+        weld_mm: float = 1e-3,
+        response_gamma: float = 2.0,
+    ) -> EdgeModel:
+        v = np.asarray(vertices, np.float64)
+        f = np.asarray(faces, np.int64).reshape(-1, 3)
+        # weld: vertices within weld_mm become one (the body's panels are separate grids)
+        keys = np.round(v / weld_mm).astype(np.int64)
+        _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        v, f = v[first], inverse.reshape(-1)[f]
+        nrm = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        area2 = np.linalg.norm(nrm, axis=1)
+        f, nrm = f[area2 > 1e-9], nrm[area2 > 1e-9] / area2[area2 > 1e-9, None]
+        # every directed half-edge (a, b) of face k, with the face's third vertex
+        he = np.concatenate([f[:, [0, 1, 2]], f[:, [1, 2, 0]], f[:, [2, 0, 1]]])
+        face_of = np.tile(np.arange(len(f)), 3)
+        lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
+        order = np.lexsort((face_of, hi, lo))
+        lo, hi, face_of, third = lo[order], hi[order], face_of[order], he[order, 2]
+        start = np.flatnonzero(np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])])
+        count = np.diff(np.r_[start, len(lo)])
+        # an edge of one face (an open border) pairs the face with itself: a contour candidate whenever
+        # that face is seen; an edge of more than two faces (parts touching) keeps its first two
+        second = np.where(count >= 2, start + 1, start)
+        f0, f1 = face_of[start], face_of[second]
+        cos = np.einsum("ij,ij->i", nrm[f0], nrm[f1])
+        keep = (count == 1) | (cos < math.cos(math.radians(crease_deg)))
+        edges = np.stack([lo[start], hi[start]], 1)[keep]
+        edge_faces = np.stack([f0, f1], 1)[keep]
+        edge_opposite = np.stack([third[start], third[second]], 1)[keep]
+        # connected parts (union-find over faces sharing a vertex) and their widths
+        parent = np.arange(len(v))
+
+        def root(i):
+            while parent[i] != i:
+                parent[i] = parent[parent[i]]
+                i = parent[i]
+            return i
+
+        for a, b, c in f:
+            ra, rb, rc = root(a), root(b), root(c)
+            parent[rb] = ra
+            parent[root(rc)] = ra
+        _, part = np.unique([root(i) for i in range(len(v))], return_inverse=True)
+        part = part.reshape(-1)
+        width = np.zeros(len(v))
+        convex = np.zeros(part.max() + 1, bool)
+        for p in range(part.max() + 1):
+            ext = np.sort(np.ptp(v[part == p], axis=0))
+            width[part == p] = ext[1]
+            # convex: every vertex of the part on the inner side of each of its face planes
+            pf = f[part[f[:, 0]] == p]
+            pn = nrm[part[f[:, 0]] == p]
+            off = np.einsum("fvk,fk->fv", v[part == p][None, :, :] - v[pf[:, 0]][:, None, :], pn)
+            convex[p] = bool(np.all(off <= 1e-6 * max(ext[-1], 1.0)))
+        return cls(
+            v,
+            f,
+            nrm,
+            edges,
+            edge_faces,
+            edge_opposite,
+            width[edges[:, 0]],
+            part,
+            convex,
+            float(response_gamma),
+        )
+
+    @classmethod
+    def from_spec(cls, spec: RefineSpec) -> EdgeModel:
+        return cls.from_mesh(
+            np.asarray(spec.vertices_mm), np.asarray(spec.faces), spec.crease_deg, 1e-3, spec.response_gamma
+        )
+
+    def to_spec(self, **kwargs) -> RefineSpec:
+        """This model as the artifact's refinement key (vertices to 1 µm)."""
+        return RefineSpec(
+            vertices_mm=np.round(self.vertices, 4).tolist(),
+            faces=self.faces.tolist(),
+            response_gamma=self.response_gamma,
+            **kwargs,
+        )
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Refinement settings (defaults measured on validation; see models/cube.md)."""
+
+    search_px: int = 6  # half-length of each search line, pixels of the level
+    sample_px: float = 1.0  # spacing of the samples along each search line, pixels of the level
+    step_px: float = 2.0  # sample spacing along the contour, pixels of the level (at most max_points)
+    max_points: int = 320
+    coarse_px: float = 48.0  # the coarsest level shows the target about this wide
+    fine_px: float = 400.0  # the finest level used shows it at most this wide (a near target: level 1+)
+    iterations: int = 6  # per level
+    stop_px: float = 0.03  # a step that moves no contour point more than this ends the level
+    outer_px: float = 1.5  # visibility test: mask probed this far outside / inside the point
+    min_width_px: float = 4.0  # a part narrower than this on the image gives no contour points
+    tukey_c: float = 4.685
+    min_sigma_px: float = 0.35
+    damping: float = 1e-3
+    noise_k: float = 3.0  # an edge is found when |g| exceeds this many noise deviations
+    inlier_px: float = 1.0  # a final point within this many full-resolution pixels is an inlier
+    min_score: float = 0.55  # converged: at least this inlier fraction ...
+    min_points: int = 24  # ... of at least this many silhouette points
+    max_rotation_deg: float = 20.0  # ... and the pose moved at most this far from its start
+    max_range_change: float = 0.2  # ... (fraction of range)
+    range_hypotheses: tuple[float, ...] = (0.94, 1.06, 0.88, 1.12)  # tried in turn when not converged
+    restarts: bool = True
+    # The start's covariance as a Gaussian prior (maximum a posteriori): a box's silhouette leaves some
+    # rotations nearly free (measured on validation: silhouette-only fits 8–18° off with good scores
+    # where the network was 2–4° off), and the prior holds those while the edges fix range and bearing.
+    # Neighbouring samples share blur and noise: each counts as 1/correlation of an independent one.
+    prior: bool = True
+    correlation: float = 4.0
+    # the prior when the start has no finite covariance: rotation (deg) and translation (fraction of range)
+    default_prior_deg: float = 4.0
+    default_prior_range: float = 0.02
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    R: np.ndarray
+    t: np.ndarray
+    score: float  # inlier fraction of the final silhouette samples
+    points: int  # silhouette samples at the finest level
+    converged: bool
+    covariance: np.ndarray  # 6×6 (δθ rad, δt mm), fusion's convention
+    rms_px: float  # weighted RMS of the inliers' residuals, full-resolution pixels
+    iterations: int
+    hypothesis: float = 1.0  # the range factor of the start that won
+    levels: tuple[int, ...] = field(default=())
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    return rodrigues_to_matrix(np.asarray(w, np.float64))
+
+
+class _Level:
+    """One pyramid level of the region of interest: linearised grey, smoothed; its K."""
+
+    def __init__(self, grey: np.ndarray, K: np.ndarray, scale: int):
+        self.image = grey
+        self.K = K
+        self.scale = scale  # full-resolution pixels per level pixel
+
+
+def _roi_pyramid(
+    image: np.ndarray, K: np.ndarray, box, levels: list[int], lut: np.ndarray
+) -> dict[int, _Level]:
+    """The ROI ``box`` (x0, y0, x1, y1, full-resolution pixels, multiples of the coarsest scale) at each
+    level: area-averaged (exact 2^l × 2^l blocks), grey, linearised, lightly smoothed."""
+    x0, y0, x1, y1 = box
+    crop = image[y0:y1, x0:x1]
+    out: dict[int, _Level] = {}
+    finest = min(levels)
+    s = 1 << finest
+    if s > 1:
+        crop = cv2.resize(crop, ((x1 - x0) // s, (y1 - y0) // s), interpolation=cv2.INTER_AREA)
+    grey = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
+    lin = cv2.LUT(grey, lut)
+    current, level = lin, finest
+    for lv in sorted(levels):
+        while level < lv:
+            current = cv2.resize(
+                current, (current.shape[1] // 2, current.shape[0] // 2), interpolation=cv2.INTER_AREA
+            )
+            level += 1
+        sc = 1 << lv
+        Kl = np.array(
+            [[K[0, 0] / sc, 0.0, (K[0, 2] - x0) / sc], [0.0, K[1, 1] / sc, (K[1, 2] - y0) / sc], [0, 0, 1.0]]
+        )
+        out[lv] = _Level(current, Kl, sc)
+    return out
+
+
+class Refiner:
+    """Refines poses of one target (an ``EdgeModel``) in full-resolution frames."""
+
+    def __init__(
+        self,
+        model: EdgeModel,
+        config: RefineConfig | None = None,
+        covariance_scale: float = 1.0,
+        edge_bias: list[tuple[float, float]] | tuple = (),
+    ):
+        self.model = model
+        self.config = config or RefineConfig()
+        self.covariance_scale = float(covariance_scale)
+        table = np.asarray(edge_bias, np.float64).reshape(-1, 2)
+        self.edge_bias = table[np.argsort(table[:, 0])] if len(table) else table
+        g = model.response_gamma
+        self.lut = ((np.arange(256, dtype=np.float32) / 255.0) ** np.float32(g)).astype(np.float32)
+        # the mesh's box diagonal (antennas included): the apparent extent that schedules the levels
+        self.diameter = float(np.linalg.norm(np.ptp(model.vertices, axis=0)))
+        c = self.config
+        n_half = int(round(c.search_px / c.sample_px))
+        self.offsets = (np.arange(-n_half, n_half + 1) * c.sample_px).astype(np.float32)
+
+    @classmethod
+    def from_spec(cls, spec: RefineSpec, config: RefineConfig | None = None) -> Refiner:
+        return cls(EdgeModel.from_spec(spec), config, spec.covariance_scale, spec.edge_bias)
+
+    def bias_px(self, K: np.ndarray, t: np.ndarray) -> float:
+        """The expected outward offset of the image edge (pixels of the level whose camera is ``K``)."""
+        if not len(self.edge_bias):
+            return 0.0
+        size = float(K[0, 0]) * self.diameter / max(float(t[2]), 1e-6)
+        return float(np.interp(size, self.edge_bias[:, 0], self.edge_bias[:, 1]))
+
+    # ---- the schedule ------------------------------------------------------------------------------
+    def _levels(self, K: np.ndarray, t: np.ndarray) -> list[int]:
+        size = float(K[0, 0]) * self.diameter / max(float(t[2]), 1e-6)  # apparent diameter, px
+        c = self.config
+        fine = max(0, math.ceil(math.log2(max(size / c.fine_px, 1.0))))
+        coarse = max(fine, int(math.floor(math.log2(max(size / c.coarse_px, 1.0)))))
+        return list(range(coarse, fine - 1, -1))
+
+    def _roi(self, R, t, K, shape, levels) -> tuple[int, int, int, int] | None:
+        X = self.model.vertices @ R.T + t
+        if np.any(X[:, 2] <= 1.0):
+            return None
+        uv = X[:, :2] / X[:, 2:3] * np.diag(K)[:2] + K[:2, 2]
+        lo, hi = uv.min(0), uv.max(0)
+        size = float(np.max(hi - lo))
+        margin = 0.25 * size + (self.config.search_px + 4) * (1 << max(levels))
+        h, w = shape[:2]
+        q = 1 << max(levels)
+        x0 = int(max(0, math.floor((lo[0] - margin) / q) * q))
+        y0 = int(max(0, math.floor((lo[1] - margin) / q) * q))
+        x1 = int(min(w // q * q, math.ceil((hi[0] + margin) / q) * q))
+        y1 = int(min(h // q * q, math.ceil((hi[1] + margin) / q) * q))
+        if x1 - x0 < 4 * q or y1 - y0 < 4 * q:
+            return None
+        return x0, y0, x1, y1
+
+    # ---- one iteration's pieces ------------------------------------------------------------------------
+    def silhouette(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float):
+        """Outer-silhouette samples at pose (R, t) in a camera K over an image of ``shape_hw``:
+        (X camera-frame points (N, 3), p pixels (N, 2), n outward unit normals (N, 2), edge ids (N,)).
+        """
+        m, c = self.model, self.config
+        Xc = m.vertices @ R.T + t
+        z = Xc[:, 2]
+        uv = Xc[:, :2] / z[:, None] * np.diag(K)[:2] + K[:2, 2]
+        nc = m.face_normals @ R.T
+        centroid = Xc[m.faces].mean(1)
+        front = np.einsum("ij,ij->i", nc, centroid) < 0.0
+        f0, f1 = m.edge_faces[:, 0], m.edge_faces[:, 1]
+        contour = front[f0] != front[f1]
+        contour |= (f0 == f1) & front[f0]
+        e = np.flatnonzero(contour)
+        if len(e):  # parts too narrow on the image to show two separable edges
+            zmid = 0.5 * (z[m.edges[e, 0]] + z[m.edges[e, 1]])
+            e = e[m.edge_width_mm[e] * K[0, 0] / zmid >= c.min_width_px]
+        empty = (np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64))
+        if len(e) == 0:
+            return empty
+        a, b = m.edges[e, 0], m.edges[e, 1]
+        pa, pb = uv[a], uv[b]
+        length = np.linalg.norm(pb - pa, axis=1)
+        total = float(length.sum())
+        step = max(step_px, total / c.max_points)
+        n_per = np.floor(length / step).astype(np.int64)
+        n_per = np.where(length >= 0.5 * step, np.maximum(n_per, 1), 0)
+        if n_per.sum() == 0:
+            return empty
+        idx = np.repeat(np.arange(len(e)), n_per)
+        first = np.repeat(np.cumsum(n_per) - n_per, n_per)
+        u = (np.arange(len(idx)) - first + 0.5) / n_per[idx]
+        X = Xc[a[idx]] + u[:, None] * (Xc[b[idx]] - Xc[a[idx]])
+        p = X[:, :2] / X[:, 2:3] * np.diag(K)[:2] + K[:2, 2]
+        d = (pb - pa)[idx] / np.maximum(length[idx], 1e-9)[:, None]
+        n = np.stack([-d[:, 1], d[:, 0]], 1)
+        # outward: away from the seen face's vertex off the edge
+        seen = np.where(front[f0[e]], 0, 1)
+        opp = uv[m.edge_opposite[e, seen]][idx]
+        flip = np.einsum("ij,ij->i", opp - pa[idx], n) > 0
+        n[flip] *= -1.0
+        # the outer silhouette: the mesh's filled projection empty just outside, full just inside
+        h, w = shape_hw
+        mask = self.mask(uv, (h, w))
+        out = p + c.outer_px * n
+        inn = p - c.outer_px * n
+        oi, ii = np.floor(out).astype(np.int64), np.floor(inn).astype(np.int64)
+        inside = (oi[:, 0] >= 0) & (oi[:, 0] < w) & (oi[:, 1] >= 0) & (oi[:, 1] < h)
+        inside &= (ii[:, 0] >= 0) & (ii[:, 0] < w) & (ii[:, 1] >= 0) & (ii[:, 1] < h)
+        keep = np.zeros(len(p), bool)
+        k = np.flatnonzero(inside)
+        keep[k] = (mask[oi[k, 1], oi[k, 0]] == 0) & (mask[ii[k, 1], ii[k, 0]] == 1)
+        return X[keep], p[keep], n[keep], e[idx[keep]]
+
+    def mask(self, uv: np.ndarray, shape_hw) -> np.ndarray:
+        """The filled projection of the mesh (vertices projected to ``uv``, pixel-edge coordinates): a
+        convex part's silhouette is its vertices' hull, any other part is filled triangle by triangle."""
+        m = self.model
+        mask = np.zeros(shape_hw, np.uint8)
+        q = np.round(uv * 16.0 - 8.0).astype(np.int32)  # 4 sub-pixel bits, pixel-centre convention
+        for p, convex in enumerate(m.part_convex):
+            if convex:
+                hull = cv2.convexHull(q[m.vertex_part == p])
+                cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+            else:
+                for tri in q[m.faces[m.vertex_part[m.faces[:, 0]] == p]]:
+                    cv2.fillConvexPoly(mask, tri, 1, lineType=cv2.LINE_8, shift=4)
+        return mask
+
+    def search(self, image: np.ndarray, p: np.ndarray, n: np.ndarray, edge_ids: np.ndarray):
+        """Per point, the signed offset along ``n`` of the image edge of its model edge's polarity,
+        and whether one stands above the noise: (d (N,), found (N,) bool, strength (N,))."""
+        s = self.offsets
+        pos = p[:, None, :] + s[None, :, None] * n[:, None, :] - 0.5
+        prof = cv2.remap(
+            image,
+            np.ascontiguousarray(pos[..., 0], np.float32),
+            np.ascontiguousarray(pos[..., 1], np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        g = 0.5 * (prof[:, 2:] - prof[:, :-2])  # at offsets s[1:-1], positive: brighter outward
+        mag = np.abs(g)
+        # the noise of the derivative, from the lines' outer ends (mostly what lies behind the target:
+        # black space, or the Earth, whose texture then raises the bar as it should)
+        noise = 1.4826 * float(np.median(mag[:, -3:])) + 1e-6
+        peak = np.zeros_like(mag, bool)
+        peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] >= mag[:, 2:])
+        r = float(self.config.search_px)
+        prior = np.exp(-0.5 * (s[1:-1] / r) ** 2)[None, :]
+        resp = np.where(peak, mag, 0.0) * prior
+        j = np.argmax(resp, axis=1)
+        rows = np.arange(len(p))
+        # each model edge's polarity: the strength-weighted vote of its points' peaks
+        sign_at = np.sign(g[rows, j]) * mag[rows, j]
+        vote = np.bincount(np.searchsorted(np.unique(edge_ids), edge_ids), weights=sign_at)
+        polarity = np.where(vote >= 0, 1.0, -1.0)[np.searchsorted(np.unique(edge_ids), edge_ids)]
+        resp = np.where(peak & (np.sign(g) == polarity[:, None]), mag, 0.0) * prior
+        j = np.argmax(resp, axis=1)
+        jj = np.clip(j, 1, g.shape[1] - 2)
+        a, b, c = mag[rows, jj - 1], mag[rows, jj], mag[rows, jj + 1]
+        den = a - 2.0 * b + c
+        frac = np.where(np.abs(den) > 1e-12, 0.5 * (a - c) / np.where(den == 0, 1, den), 0.0)
+        frac = np.where(j == jj, np.clip(frac, -0.5, 0.5), 0.0)
+        d = s[1:-1][j] + frac * self.config.sample_px
+        strength = mag[rows, j]
+        found = (resp[rows, j] > 0) & (strength > self.config.noise_k * noise)
+        return d.astype(np.float64), found, strength
+
+    @staticmethod
+    def jacobian(X: np.ndarray, t: np.ndarray, n: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """(N, 6): the derivative of each point's image position along its normal, ``n·∂π(X)/∂ξ``, for
+        ``R ← exp([δθ]×) R``, ``t ← t + δt`` (so ``∂X/∂δθ = −[X − t]×``, ``∂X/∂δt = I``)."""
+        fx, fy = K[0, 0], K[1, 1]
+        x, y, z = X[:, 0], X[:, 1], X[:, 2]
+        # n·∂π/∂X  (N, 3)
+        a = np.stack([n[:, 0] * fx / z, n[:, 1] * fy / z, -(n[:, 0] * fx * x + n[:, 1] * fy * y) / z**2], 1)
+        P = X - t
+        # a·(−[P]× δθ) = a·(δθ × P) = δθ·(P × a)
+        return np.concatenate([np.cross(P, a), a], axis=1)
+
+    def _weights(self, d: np.ndarray, found: np.ndarray) -> tuple[np.ndarray, float]:
+        c = self.config
+        if found.sum() < 6:
+            return np.zeros_like(d), float("nan")
+        df = d[found]
+        sigma = max(1.4826 * float(np.median(np.abs(df - np.median(df)))), c.min_sigma_px)
+        u = d / (c.tukey_c * sigma)
+        w = np.where(found & (np.abs(u) < 1.0), (1.0 - u**2) ** 2, 0.0)
+        return w, sigma
+
+    # ---- the refinement ------------------------------------------------------------------------------
+    def prior_information(self, t0: np.ndarray, covariance: np.ndarray | None) -> np.ndarray:
+        """The 6×6 information matrix of the start (the inverse of its covariance; a default one where
+        it has none)."""
+        c = self.config
+        if covariance is not None:
+            cov = np.asarray(covariance, np.float64)
+            if np.all(np.isfinite(cov)):
+                try:
+                    ev, V = np.linalg.eigh(0.5 * (cov + cov.T))
+                    if ev[0] > 0:
+                        return (V / ev) @ V.T
+                except np.linalg.LinAlgError:
+                    pass
+        s_rot = math.radians(c.default_prior_deg)
+        s_t = c.default_prior_range * float(np.linalg.norm(t0))
+        return np.diag([s_rot**-2] * 3 + [s_t**-2] * 3)
+
+    def refine(
+        self,
+        image: np.ndarray,
+        K: np.ndarray,
+        R0: np.ndarray,
+        t0: np.ndarray,
+        covariance: np.ndarray | None = None,
+    ) -> RefineResult:
+        """Refine the pose (R0, t0) (model → camera, mm; ``covariance`` its 6×6, fusion's convention)
+        against ``image`` (BGR or grey, uint8, the full frame of camera ``K``); with restarts along range
+        when the first start does not converge."""
+        K = np.asarray(K, np.float64).reshape(3, 3)
+        R0, t0 = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
+        info = self.prior_information(t0, covariance) if self.config.prior else None
+        best = self._refine_one(image, K, R0, t0, info)
+        if best.converged or not self.config.restarts:
+            return best
+        for factor in self.config.range_hypotheses:
+            res = replace(self._refine_one(image, K, R0, t0 * factor, info, prior_t=t0), hypothesis=factor)
+            if res.converged:
+                return res
+            if res.score > best.score:
+                best = res
+        return best
+
+    def _refine_one(self, image, K, R0, t0, info=None, prior_t=None) -> RefineResult:
+        """One start. ``info``: the prior's information matrix about (R0, ``prior_t`` or t0)."""
+        c = self.config
+        tp = t0 if prior_t is None else prior_t
+        failed = RefineResult(R0, t0, 0.0, 0, False, np.full((6, 6), np.inf), float("nan"), 0)
+        if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and t0[2] > 0):
+            return failed
+        levels = self._levels(K, t0)
+        box = self._roi(R0, t0, K, image.shape, levels)
+        if box is None:
+            return failed
+        pyramid = _roi_pyramid(image, K, box, levels, self.lut)
+        R, t = R0.copy(), t0.copy()
+        its = 0
+        for lv in levels:
+            L = pyramid[lv]
+            for _ in range(c.iterations):
+                X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape, c.step_px)
+                if len(p) < c.min_points:
+                    break
+                d, found, _ = self.search(L.image, p, n, eid)
+                d = d - self.bias_px(L.K, t)
+                w, sigma = self._weights(d, found)
+                J = self.jacobian(X, t, n, L.K)
+                H = J.T @ (J * w[:, None])
+                g = J.T @ (w * d)
+                if info is not None and np.isfinite(sigma):
+                    # MAP: edges as σ²·correlation px² each, plus the start's Gaussian prior
+                    s2 = sigma**2 * c.correlation
+                    e = np.concatenate([matrix_to_rodrigues(R @ R0.T), t - tp])
+                    H, g = H / s2 + info, g / s2 - info @ e
+                H[np.diag_indices(6)] *= 1.0 + c.damping
+                try:
+                    delta = np.linalg.solve(H + 1e-9 * np.eye(6), g)
+                except np.linalg.LinAlgError:
+                    break
+                if not np.all(np.isfinite(delta)):
+                    break
+                R = _exp_so3(delta[:3]) @ R
+                t = t + delta[3:]
+                its += 1
+                if float(np.max(np.abs(J @ delta))) < c.stop_px:
+                    break
+        # the final score and covariance, at the finest level
+        L = pyramid[levels[-1]]
+        X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape, c.step_px)
+        if len(p) < c.min_points:
+            return replace(failed, iterations=its, levels=tuple(levels))
+        d, found, _ = self.search(L.image, p, n, eid)
+        d = d - self.bias_px(L.K, t)
+        w, sigma = self._weights(d, found)
+        inlier = found & (np.abs(d) * L.scale <= c.inlier_px)
+        score = float(inlier.mean())
+        J = self.jacobian(X, t, n, L.K)
+        H = J.T @ (J * w[:, None])
+        wsum = float(w.sum())
+        cov = np.full((6, 6), np.inf)
+        rms = float("nan")
+        if wsum > 6:
+            s2 = float(np.sum(w * d**2)) / max(wsum - 6.0, 1.0)
+            rms = math.sqrt(s2) * L.scale
+            try:
+                ev, V = np.linalg.eigh(H)
+                if ev[0] > 1e-12 * ev[-1] > 0:
+                    cov = self.covariance_scale * s2 * (V / ev) @ V.T
+            except np.linalg.LinAlgError:
+                pass
+        moved_deg = rotation_angle_deg(R, R0)
+        range_change = abs(float(np.linalg.norm(t)) / float(np.linalg.norm(t0)) - 1.0)
+        converged = (
+            score >= c.min_score
+            and len(p) >= c.min_points
+            and moved_deg <= c.max_rotation_deg
+            and range_change <= c.max_range_change
+            and bool(np.all(np.isfinite(cov)))
+        )
+        return RefineResult(R, t, score, len(p), converged, cov, rms, its, levels=tuple(levels))
