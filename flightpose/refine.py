@@ -191,10 +191,11 @@ class RefineConfig:
     sample_px: float = 1.0  # spacing of the samples along each search line, pixels of the level
     step_px: float = 2.0  # sample spacing along the contour, pixels of the level (at most max_points)
     max_points: int = 320
-    coarse_px: float = 48.0  # the coarsest level shows the target about this wide
+    coarse_px: float = 80.0  # the coarsest level shows the target about this wide
     fine_px: float = 400.0  # the finest level used shows it at most this wide (a near target: level 1+)
-    iterations: int = 6  # per level
-    stop_px: float = 0.03  # a step that moves no contour point more than this ends the level
+    iterations: int = 5  # per level
+    resample_px: float = 1.0  # the silhouette is re-sampled once the pose has moved this far
+    stop_px: float = 0.05  # a step that moves no contour point more than this ends the level
     outer_px: float = 1.5  # visibility test: mask probed this far outside / inside the point
     min_width_px: float = 4.0  # a part narrower than this on the image gives no contour points
     tukey_c: float = 4.685
@@ -340,6 +341,28 @@ class Refiner:
         """Outer-silhouette samples at pose (R, t) in a camera K over an image of ``shape_hw``:
         (X camera-frame points (N, 3), p pixels (N, 2), n outward unit normals (N, 2), edge ids (N,)).
         """
+        samples = self.samples(R, t, K, shape_hw, step_px)
+        return (*self.project_samples(samples, R, t, K), samples[-1])
+
+    def project_samples(self, samples, R: np.ndarray, t: np.ndarray, K: np.ndarray):
+        """Model-frame samples (``samples``) at pose (R, t): camera points, pixels, outward normals. The
+        samples stay on the outer silhouette while the pose moves a little, so an iteration re-projects
+        them and re-draws visibility only when the pose has moved (``Refiner._refine_one``)."""
+        Xm, Am, Bm, Om, _ = samples
+        f, c = np.diag(K)[:2], K[:2, 2]
+        X = Xm @ R.T + t
+        P = np.stack([X, Am @ R.T + t, Bm @ R.T + t, Om @ R.T + t])
+        uv = P[..., :2] / P[..., 2:3] * f + c
+        p, pa, pb, po = uv
+        d = pb - pa
+        d /= np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
+        n = np.stack([-d[:, 1], d[:, 0]], 1)
+        n[np.einsum("ij,ij->i", po - pa, n) > 0] *= -1.0  # outward: away from the seen face's far vertex
+        return X, p, n
+
+    def samples(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float):
+        """The outer-silhouette samples at pose (R, t), in the model frame: (points (N, 3), their edges'
+        end points (N, 3) × 2, the seen face's vertex off the edge (N, 3), edge ids (N,))."""
         m, c = self.model, self.config
         Xc = m.vertices @ R.T + t
         z = Xc[:, 2]
@@ -354,7 +377,8 @@ class Refiner:
         if len(e):  # parts too narrow on the image to show two separable edges
             zmid = 0.5 * (z[m.edges[e, 0]] + z[m.edges[e, 1]])
             e = e[m.edge_width_mm[e] * K[0, 0] / zmid >= c.min_width_px]
-        empty = (np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64))
+        z3 = np.zeros((0, 3))
+        empty = (z3, z3, z3, z3, np.zeros(0, np.int64))
         if len(e) == 0:
             return empty
         a, b = m.edges[e, 0], m.edges[e, 1]
@@ -389,7 +413,15 @@ class Refiner:
         keep = np.zeros(len(p), bool)
         k = np.flatnonzero(inside)
         keep[k] = (mask[oi[k, 1], oi[k, 0]] == 0) & (mask[ii[k, 1], ii[k, 0]] == 1)
-        return X[keep], p[keep], n[keep], e[idx[keep]]
+        ka = idx[keep]
+        to_model = lambda Y: (Y - t) @ R  # noqa: E731
+        return (
+            to_model(X[keep]),
+            m.vertices[a[ka]],
+            m.vertices[b[ka]],
+            m.vertices[m.edge_opposite[e, seen][ka]],
+            e[ka],
+        )
 
     def mask(self, uv: np.ndarray, shape_hw) -> np.ndarray:
         """The filled projection of the mesh (vertices projected to ``uv``, pixel-edge coordinates): a
@@ -527,8 +559,12 @@ class Refiner:
         its = 0
         for lv in levels:
             L = pyramid[lv]
+            samples, moved = None, 0.0
             for _ in range(c.iterations):
-                X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape, c.step_px)
+                if samples is None or moved > c.resample_px:  # visibility re-drawn when the pose moved
+                    samples, moved = self.samples(R, t, L.K, L.image.shape, c.step_px), 0.0
+                X, p, n = self.project_samples(samples, R, t, L.K)
+                eid = samples[-1]
                 if len(p) < c.min_points:
                     break
                 d, found, _ = self.search(L.image, p, n, eid)
@@ -552,7 +588,9 @@ class Refiner:
                 R = _exp_so3(delta[:3]) @ R
                 t = t + delta[3:]
                 its += 1
-                if float(np.max(np.abs(J @ delta))) < c.stop_px:
+                step = float(np.max(np.abs(J @ delta)))
+                moved += step
+                if step < c.stop_px:
                     break
         # the final score and covariance, at the finest level
         L = pyramid[levels[-1]]

@@ -42,7 +42,7 @@ def test_stages_are_the_services_by_their_wire_names():
     from flightpose.pipeline import StageTimes
 
     assert TOTAL == "total" == list(P.StageTimes.model_fields)[-1]
-    wire = ("decode", "warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion")
+    wire = ("decode", "warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion", "refine")
     assert STAGES == (*wire, "track", "total")  # the JSON's latency_ms keys
     assert set(STAGES) - {"track"} == set(T.STAGE_NAMES) - {"queue", "parse"}
     assert FOVEA_STAGES == ("fovea_warp", "fovea_session", "fovea_fusion")
@@ -64,13 +64,13 @@ def test_json_has_the_figures(model, tmp_path, capsys):
     assert r["model"]["sha256"] and r["model"]["input_size"] == [128, 128]
     for stage in STAGES:
         v = r["latency_ms"][stage]
-        if stage in FOVEA_STAGES:  # a wide-only artifact never runs the fovea pass
+        if stage in (*FOVEA_STAGES, "refine"):  # a wide-only artifact without a mesh runs neither
             assert v["p50"] is None and r["passes"] == "wide", stage
             continue
         assert 0 <= v["p50"] <= v["p90"] <= v["p99"] <= v["max"], stage
     lat = r["latency_ms"]
     # end to end covers every stage of the same frames
-    wide_stages = [s for s in STAGES[:-1] if s not in FOVEA_STAGES]
+    wide_stages = [s for s in STAGES[:-1] if s not in (*FOVEA_STAGES, "refine")]
     assert lat["total"]["mean"] >= sum(lat[s]["mean"] for s in wide_stages) * 0.999
     assert sum(r["statuses"].values()) == 12
     assert doc["rss_peak_bytes"] > 10 * 2**20
@@ -140,9 +140,11 @@ def test_two_pass_model_on_dataset_frames_times_the_fovea_stages(tmp_path):
     (r,) = json.loads(out.read_text())["results"]
     assert r["passes"] == "both" and r["pose_from"].get("fovea", 0) == 6
     lat = r["latency_ms"]
-    for stage in STAGES:
+    ran = [s for s in STAGES if s != "refine"]  # the test artifact carries no mesh: nothing refined
+    assert lat["refine"]["p50"] is None
+    for stage in ran:
         assert 0 <= lat[stage]["p50"] <= lat[stage]["max"], stage
-    assert lat["total"]["mean"] >= sum(lat[s]["mean"] for s in STAGES[:-1]) * 0.999
+    assert lat["total"]["mean"] >= sum(lat[s]["mean"] for s in ran[:-1]) * 0.999
     assert r["fovea"]["rotations"] == 1  # the artifact's (no override)
     # an override of the final pass's quarter-turn views: each view is one more session run
     calls = []

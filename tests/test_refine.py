@@ -1,0 +1,161 @@
+"""Model-based refinement (flightpose.refine) on frames the simulator renders."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from flightpose.fusion import PoseEstimate
+from flightpose.geometry import rodrigues_to_matrix
+from flightpose.metrics import add
+from flightpose.refine import EdgeModel, RefineConfig, Refiner, RefineSpec, _exp_so3
+from sim_link.scene import SceneSampler, render_frame
+from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
+
+D = build_swisscube().diameter
+
+
+@pytest.fixture(scope="module")
+def refiner() -> Refiner:
+    mesh = build_swisscube(PLY_SUBDIVISIONS)  # the mesh a dataset's PLY holds
+    return Refiner(EdgeModel.from_mesh(mesh.vertices, mesh.faces))
+
+
+def _state(earth_behind: bool, depth_d: float):
+    """A frame of the simulator's world at ``depth_d`` diameters, the Earth behind the target or not."""
+    sampler = SceneSampler(seed=5)
+    for index in range(200):
+        for s in sampler.sequence(4, 2, index):
+            e = np.asarray(s.earth_center_cam_km, float)
+            t = np.asarray(s.t_mm, float)
+            cos = float(e @ t) / (np.linalg.norm(e) * np.linalg.norm(t))
+            behind = cos > math.cos(math.asin(6371.0 / np.linalg.norm(e)) * 0.8)
+            lit = float(np.asarray(s.sun_dir_cam) @ -t) > 0.0  # a sunlit side faces the camera
+            if behind == earth_behind and lit and abs(t[0]) < 0.3 * t[2] and abs(t[1]) < 0.3 * t[2]:
+                return s._replace(t_mm=t / np.linalg.norm(t) * depth_d * D, blur_sigma_px=0.5)
+    raise AssertionError("no such frame in 200 sequences")
+
+
+def _perturbed(R, t, deg=3.0, range_frac=0.01, lateral_frac=0.005):
+    axis = np.array([0.6, -0.48, 0.64])
+    R1 = rodrigues_to_matrix(axis / np.linalg.norm(axis) * math.radians(deg)) @ R
+    r = float(np.linalg.norm(t))
+    side = np.cross(t, [0.0, 1.0, 0.0])
+    t1 = t * (1.0 + range_frac) + side / np.linalg.norm(side) * lateral_frac * r
+    return R1, t1
+
+
+EARTH_LIMIT = pytest.mark.xfail(
+    strict=True,
+    reason="known limit: the grey edge search loses the grey rails against a blue-grey ocean (from the "
+    "truth it drifts to ~0.04 d, score ~0.5); a colour or region term is the open work",
+)
+
+
+@pytest.mark.parametrize(
+    "earth_behind", [False, pytest.param(True, marks=EARTH_LIMIT)], ids=["black", "earth"]
+)
+def test_converges_from_a_perturbed_pose_to_the_truth(refiner, earth_behind):
+    """From the true pose turned by 3°, 1 % further and 0.5 % to the side, to < 0.02 d (ADD)."""
+    frame = render_frame(_state(earth_behind, 3.0))
+    pts = build_swisscube(PLY_SUBDIVISIONS).vertices
+    R0, t0 = _perturbed(frame.R, frame.t_mm)
+    assert add(R0, t0, frame.R, frame.t_mm, pts) / D > 0.03  # the start is well outside the goal
+    res = refiner.refine(frame.image, frame.K, R0, t0)
+    assert res.converged, res
+    assert add(res.R, res.t, frame.R, frame.t_mm, pts) / D < 0.02
+    assert np.all(np.isfinite(res.covariance)) and np.all(np.linalg.eigvalsh(res.covariance) > 0)
+
+
+def test_the_jacobian_is_the_derivative_of_the_normal_offsets(refiner):
+    frame = render_frame(_state(False, 2.0))
+    R, t, K = frame.R, frame.t_mm, frame.K
+    X, p, n, _ = refiner.silhouette(R, t, K, frame.image.shape[:2], 2.0)
+    assert len(p) > 50
+    J = refiner.jacobian(X, t, n, K)
+    Xm = (X - t) @ R
+    for k in range(6):
+        step = np.zeros(6)
+        step[k] = 1e-6 if k < 3 else 1e-3
+        X2 = Xm @ (_exp_so3(step[:3]) @ R).T + t + step[3:]
+        p2 = X2[:, :2] / X2[:, 2:3] * np.diag(K)[:2] + K[:2, 2]
+        numeric = np.einsum("ij,ij->i", p2 - p, n) / step[k]
+        assert np.max(np.abs(numeric - J[:, k])) <= 1e-4 * np.max(np.abs(J[:, k]))
+
+
+def test_a_hidden_edge_is_never_sampled(refiner):
+    """Every sample lies on the rendered silhouette: the renderer's own mask is empty just outside it and
+    full just inside — a contour edge behind the body, or hidden by another part, gives no sample."""
+    for depth in (1.5, 4.0):
+        frame = render_frame(_state(False, depth))
+        _, p, n, _ = refiner.silhouette(frame.R, frame.t_mm, frame.K, frame.image.shape[:2], 1.0)
+        assert len(p) > 50
+        probe = refiner.config.outer_px  # how far out the silhouette test looks
+        out = np.floor(p + probe * n).astype(int)
+        inn = np.floor(p - probe * n).astype(int)
+        assert not frame.mask[out[:, 1], out[:, 0]].any()
+        assert frame.mask[inn[:, 1], inn[:, 0]].mean() > 0.97  # all but where a thin part ends
+    # the model: every edge of the mesh's hidden side at this pose has no sample
+    frame = render_frame(_state(False, 4.0))
+    model = refiner.model
+    X, p, n, eid = refiner.silhouette(frame.R, frame.t_mm, frame.K, frame.image.shape[:2], 1.0)
+    Xc = model.vertices @ frame.R.T + frame.t_mm
+    front = np.einsum("ij,ij->i", model.face_normals @ frame.R.T, Xc[model.faces].mean(1)) < 0
+    both_hidden = ~front[model.edge_faces[:, 0]] & ~front[model.edge_faces[:, 1]]
+    assert not both_hidden[eid].any()
+
+
+def test_a_frame_without_the_target_does_not_converge(refiner):
+    frame = render_frame(_state(False, 3.0))
+    black = np.zeros_like(frame.image)
+    res = refiner.refine(black, frame.K, frame.R, frame.t_mm)
+    assert not res.converged
+
+
+def test_the_pipeline_keeps_the_network_pose_when_the_refinement_does_not_converge(refiner):
+    """No harm: a refinement that does not converge leaves the network's pose and covariance as they
+    were, marked; one that converges replaces them, marked."""
+    from flightpose.pipeline import Estimator, StageTimes, _RunningCost
+
+    frame = render_frame(_state(False, 3.0))
+    R0, t0 = _perturbed(frame.R, frame.t_mm)
+    est = PoseEstimate("ok", R0, t0, covariance=np.eye(6))
+    stub = SimpleNamespace(
+        refiner=refiner, refine_cost=_RunningCost(), fovea_config=SimpleNamespace(deadline_margin=1.2)
+    )
+    times = StageTimes(pose_from="fovea")
+    kept = Estimator.refined(stub, np.zeros_like(frame.image), frame.K, est, times)
+    assert kept is est and times.refine_skipped == "not_converged" and times.pose_from == "fovea"
+    times = StageTimes(pose_from="fovea")
+    better = Estimator.refined(stub, frame.image, frame.K, est, times)
+    assert times.pose_from == "refined" and times.refine_start == "fovea" and not times.refine_skipped
+    assert not np.allclose(better.covariance, est.covariance)
+    # a deadline that cannot afford it skips it, marked, and the cost estimate decays meanwhile
+    stub.refine_cost.mean = 1.0
+    times = StageTimes(pose_from="fovea")
+    assert Estimator.refined(stub, frame.image, frame.K, est, times, left_s=0.5) is est
+    assert times.refine_skipped == "deadline" and stub.refine_cost.mean == pytest.approx(0.9)
+
+
+def test_the_spec_round_trips_through_the_artifact_metadata(refiner):
+    spec = refiner.model.to_spec(edge_bias=[(100.0, 0.2), (200.0, 0.0)])
+    again = RefineSpec.model_validate_json(spec.model_dump_json())
+    model = EdgeModel.from_spec(again)
+    assert np.allclose(model.vertices, refiner.model.vertices, atol=1e-4)
+    assert np.array_equal(model.edges, refiner.model.edges)
+    r = Refiner.from_spec(again, RefineConfig())
+    assert r.bias_px(np.diag([100.0 / r.diameter, 1.0, 1.0]), np.array([0.0, 0.0, 1.0])) == pytest.approx(0.2)
+
+
+def test_the_edge_model_finds_the_body_and_its_parts(refiner):
+    m = refiner.model
+    assert m.part_convex.all()  # body, four tapes, lens, connector: each convex
+    assert len(m.part_convex) == 7
+    # the body (the part of most vertices): its box edges are contour candidates, split where the
+    # panel grid meets them (4 segments each), and the coplanar grid inside a panel is not
+    body = int(np.argmax(np.bincount(m.vertex_part)))
+    on_body = m.vertex_part[m.edges[:, 0]] == body
+    assert on_body.sum() == 12 * PLY_SUBDIVISIONS
