@@ -121,7 +121,7 @@ class FoveaConfig:
     cell_fallback: bool = True
     # ... only for a cell at least this confident: on validation the frames it recovered had objectness
     # 0.98–0.99, while on target-free frames (Earth limb and disc) a fallback at 0.41 and 0.54 produced the
-    # only false poses the no-target rule let through (session 9's first ship run, 2 of 1,000)
+    # only false poses the no-target rule let through (2 of 1,000 target-free frames in a ship run)
     cell_fallback_min_score: float = 0.85
     # Nearer than this many diameters the fill shrinks for perspective (flightpose.camera.perspective_fill:
     # a near box's nearest corners keep the size they have there). None: constant fill.
@@ -288,7 +288,7 @@ class Estimator:
         if not in_front(t):
             # in front of the virtual camera but not of the sensor: a virtual camera turned far off the
             # axis (placed by a wrong cue) let PnP fit a box beside or behind the sensor — no pose, and
-            # no place to put the next fovea (measured: validation frame of run ftN, t_z = −2 mm)
+            # no place to put the next fovea (measured on a validation frame: t_z = −2 mm)
             return replace(est, status="pnp_failed")
         return replace(
             est,
