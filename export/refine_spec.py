@@ -22,7 +22,7 @@ import numpy as np
 
 from flightpose.bop import BopDataset
 from flightpose.evaluate import evenly_spaced
-from flightpose.refine import EdgeModel, Refiner, _roi_pyramid
+from flightpose.refine import EdgeModel, Refiner
 
 #: apparent-extent bin edges (pixels of the finest level; ``Refiner.diameter``, the mesh's box diagonal)
 #: of the edge-bias table: steps of 7 %
@@ -34,7 +34,7 @@ def edge_model_from_dataset(root: str | Path, obj_id: int = 1) -> EdgeModel:
     return EdgeModel.from_mesh(mesh.vertices, mesh.faces)
 
 
-def edge_offsets_at_truth(refiner: Refiner, records, progress: bool = False) -> np.ndarray:
+def edge_offsets_at_truth(refiner: Refiner, records) -> np.ndarray:
     """Per frame, (apparent diameter in pixels of the finest level, median outward offset of the found
     edges at the true pose, pixels of that level): rows of frames with at least ``min_points`` samples."""
     rows = []
@@ -42,20 +42,9 @@ def edge_offsets_at_truth(refiner: Refiner, records, progress: bool = False) -> 
         image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
         if image is None:
             continue
-        K, R, t = np.asarray(rec.K, np.float64), rec.R, rec.t_mm
-        levels = refiner._levels(K, t)
-        box = refiner._roi(R, t, K, image.shape, levels)
-        if box is None:
-            continue
-        L = _roi_pyramid(image, K, box, levels, refiner.lut)[levels[-1]]
-        X, p, n, eid = refiner.silhouette(R, t, L.K, L.image.shape, refiner.config.step_px)
-        if len(p) < refiner.config.min_points:
-            continue
-        d, found, _ = refiner.search(L.image, p, n, eid)
-        if found.sum() < refiner.config.min_points:
-            continue
-        size = float(L.K[0, 0]) * refiner.diameter / float(t[2])
-        rows.append((size, float(np.median(d[found]))))
+        seen = refiner.offsets_at(image, rec.K, rec.R, rec.t_mm)
+        if seen is not None and len(seen[1]) >= refiner.config.min_points:
+            rows.append((seen[0], float(np.median(seen[1]))))
     return np.asarray(rows, np.float64).reshape(-1, 2)
 
 

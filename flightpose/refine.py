@@ -464,8 +464,9 @@ class Refiner:
         rows = np.arange(len(p))
         # each model edge's polarity: the strength-weighted vote of its points' peaks
         sign_at = np.sign(g[rows, j]) * mag[rows, j]
-        vote = np.bincount(np.searchsorted(np.unique(edge_ids), edge_ids), weights=sign_at)
-        polarity = np.where(vote >= 0, 1.0, -1.0)[np.searchsorted(np.unique(edge_ids), edge_ids)]
+        _, edge_of = np.unique(edge_ids, return_inverse=True)
+        vote = np.bincount(edge_of.reshape(-1), weights=sign_at)
+        polarity = np.where(vote >= 0, 1.0, -1.0)[edge_of.reshape(-1)]
         resp = np.where(peak & (np.sign(g) == polarity[:, None]), mag, 0.0) * prior
         j = np.argmax(resp, axis=1)
         jj = np.clip(j, 1, g.shape[1] - 2)
@@ -499,6 +500,22 @@ class Refiner:
         u = d / (c.tukey_c * sigma)
         w = np.where(found & (np.abs(u) < 1.0), (1.0 - u**2) ** 2, 0.0)
         return w, sigma
+
+    def offsets_at(self, image: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray):
+        """At pose (R, t), the finest level's apparent extent (pixels of that level) and the found edges'
+        outward offsets (pixels of that level; no bias applied), or None when too little silhouette is
+        seen: what ``RefineSpec.edge_bias`` is measured from at true poses."""
+        K = np.asarray(K, np.float64).reshape(3, 3)
+        levels = self._levels(K, t)
+        box = self._roi(R, t, K, image.shape, levels)
+        if box is None:
+            return None
+        L = _roi_pyramid(image, K, box, levels, self.lut)[levels[-1]]
+        X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape, self.config.step_px)
+        if len(p) < self.config.min_points:
+            return None
+        d, found, _ = self.search(L.image, p, n, eid)
+        return float(L.K[0, 0]) * self.diameter / float(t[2]), d[found]
 
     # ---- the refinement ------------------------------------------------------------------------------
     def prior_information(self, t0: np.ndarray, covariance: np.ndarray | None) -> np.ndarray:
