@@ -1,4 +1,4 @@
-"""Fusion time per frame for ~10 kept cells / 80 correspondences (issue 2's benchmark, not a test).
+"""Fusion time per frame for ~10 kept cells / 80 correspondences (a benchmark, not a test).
 
     python benchmarks/fusion_bench.py [--frames 300]
 

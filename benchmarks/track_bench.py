@@ -1,4 +1,4 @@
-"""Pose-filter cost per frame (issue 12's benchmark, not a test): ``Tracker.update`` and ``predict``.
+"""Pose-filter cost per frame (a benchmark, not a test): ``Tracker.update`` and ``predict``.
 
     python benchmarks/track_bench.py [--frames 3000]
 

@@ -1,5 +1,5 @@
 """The ground side of learning: the WDR network, its targets and losses, training, and the frozen
-ONNX artifact (DESIGN.md). Imports flightpose; flightpose never imports this package.
+ONNX artifact (docs/design.md). Imports flightpose; flightpose never imports this package.
 
     export.backbones   create_backbone(name, width) -> C3, C4, C5 (darknet53, darknet_lite, mobilenetv2)
     export.network     WDRNet (FPN P3–P7 + shared head), decode, DeployModel (the exported graph)

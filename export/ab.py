@@ -1,4 +1,4 @@
-"""The A/B protocol (issue 16): candidates trained on a fixed budget, compared on validation.
+"""The A/B protocol: candidates trained on a fixed budget, compared on validation.
 
 ``python -m export.ab --config configs/fovea.toml --iters 2000 --out runs/ab \\
     --candidate lite0_pretrained pretrained=true \\

@@ -1,4 +1,4 @@
-"""Training augmentation (METHOD.md, "Training").
+"""Training augmentation (docs/method.md, "Training").
 
 Geometric (the paper's): shift ±10 %, scale ±10 % and in-plane rotation ±180° about the principal
 point of the internal camera, composed into ONE affine warp of the image and its mask; the pose label
@@ -34,7 +34,8 @@ class AugmentConfig:
     blur_probability: float = 0.3
     blur_sigma_max: float = 1.5  # pixels
     # A monochrome camera's frame as the runtime feeds it (the grey level in all three channels), so
-    # one artifact serves colour and mono sensors (issue 16: the card reports both on the same frames).
+    # one artifact serves colour and mono sensors (the card's colour vs mono table measures both on the
+    # same frames).
     grayscale_probability: float = 0.0
 
 

@@ -29,7 +29,7 @@ a held-out split, and target-frame detection per depth bin (fixed 1-4, 4-7, 7-10
 ``fit_no_target_rule`` is what the shipping step calls; ``set_no_target_rule`` writes the rule into
 an artifact's metadata (``flightpose.no_target``).
 
-The pose covariance (``fit_covariance_calibration``, issue 14): fusion's 6×6 covariance is the
+The pose covariance (``fit_covariance_calibration``): fusion's 6×6 covariance is the
 Gauss-Newton one of its inlier residuals, which takes every predicted corner for an independent
 measurement while the cells that predict one corner share much of their error, so it is far too
 small (NEES ~300 against 6). On validation poses the error in the covariance's own

@@ -39,7 +39,7 @@ def read_log(paths: list[str | Path]) -> tuple[list[tuple[int, dict]], list[tupl
 
 
 def detected_percent(table: dict) -> float | None:
-    """A validation table's detection rate over all frames: today's tables carry it per depth bin
+    """A validation table's detection rate over all frames: current tables carry it per depth bin
     (``{"near": …, "all": …}``, as `flightpose eval`), logs written before 2026-12-14 as one number."""
     detected = table.get("detected")
     return detected.get("all") if isinstance(detected, dict) else detected

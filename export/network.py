@@ -1,4 +1,4 @@
-"""The WDR network (METHOD.md, "Network"): backbone C3–C5 → FPN P3–P7 → shared two-tower head.
+"""The WDR network (docs/method.md, "Network"): backbone C3–C5 → FPN P3–P7 → shared two-tower head.
 
 Per level and cell, per class: one objectness logit and 16 offsets (x of the 8 corners, then y),
 times a learnable scale per level. ``decode`` turns offsets into internal-image pixels; it is the one

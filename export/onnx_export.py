@@ -1,4 +1,4 @@
-"""Freeze a trained WDR model into the flight artifact (DESIGN.md, "The artifact contract"):
+"""Freeze a trained WDR model into the flight artifact (docs/design.md, "The artifact contract"):
 ``flightpose export CHECKPOINT --out M.onnx [--int8 --calib DIR]``.
 
 The graph takes the internal-camera image as uint8 [1, H, W, 3] BGR (static shape) and does the

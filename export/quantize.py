@@ -8,12 +8,13 @@ decoded corner tensor is ~1 px at 128².
 
 Mixed precision: ``sensitivity`` quantizes one module at a time (an EfficientNet block, an FPN conv, a
 head tower) and measures how far that alone moves the decoded corners of the FP32-confident cells;
-``quantize_images(float_modules=...)`` keeps the most sensitive ones in float. Measured on the session-9
-weights (48 fovea and wide validation views, median corner shift, px at 128²): everything quantized 1.52;
-the decoding tail in float 1.42; block 0 of Lite0 alone 1.27, the stem alone 0.54, the pose tower alone
-0.63, any other block or FPN conv <= 0.2 (models/candidates/README.md, session 10). ``export.ship``
-chooses between the convolutions alone, every operator (``OP_TYPES_ALL``) and the mixed artifact on
-validation frames; the session-10 ship chose mixed: test ADD-0.1d 1.5 points under FP32, 1.50x faster.
+``quantize_images(float_modules=...)`` keeps the most sensitive ones in float. Measured on an earlier
+shipped model (48 fovea and wide validation views, median corner shift, px at 128²): everything quantized
+1.52; the decoding tail in float 1.42; block 0 of Lite0 alone 1.27, the stem alone 0.54, the pose tower
+alone 0.63, any other block or FPN conv <= 0.2 (models/candidates/README.md, "INT8 — why it fell to
+−16.5"). ``export.ship`` chooses between the convolutions alone, every operator (``OP_TYPES_ALL``) and
+the mixed artifact on validation frames; a later ship run chose mixed: test ADD-0.1d 1.5 points under
+FP32, 1.50x faster.
 """
 
 from __future__ import annotations

@@ -116,7 +116,7 @@ def as_roots(roots) -> list:
 
 def pooled_validation(model, roots, threads: int, limit: int | None, **kwargs) -> dict:
     """ADD-0.1d, ADD-0.5d and detection (all) over the validation splits of several roots, frame-weighted:
-    one set of a few sequences chose a setting the others disagreed with (session 13: trackval's 6 sequences
+    one set of a few sequences chose a setting the others disagreed with (measured: trackval's 6 sequences
     tied fill 0.5 and 0.6 at 69.0 ADD-0.1d, a 40-sequence 1–10 d set gave 57.0 and 60.8)."""
     sums, frames = {"add_0.1d": 0.0, "add_0.5d": 0.0, "detected": 0.0}, 0
     for root in as_roots(roots):
@@ -130,8 +130,8 @@ def pooled_validation(model, roots, threads: int, limit: int | None, **kwargs) -
 def choose_fovea_settings(model_path: Path, roots, threads: int = 2, limit: int = 200) -> dict:
     """The fovea settings, on validation frames (ADD-0.1d + ADD-0.5d, all), over the whole grid of
     fill × passes × quarter-turn views of the final pass — they interact: the views change what a
-    second pass and each zoom are worth (ftC on 600 validation frames: 2 × 4 views 39.7 ADD-0.1d at
-    fill 0.6, 36.5 at 0.5, while one view preferred 0.5) — and the setting with the fewest session
+    second pass and each zoom are worth (an earlier model on 600 validation frames: 2 × 4 views 39.7
+    ADD-0.1d at fill 0.6, 36.5 at 0.5, while one view preferred 0.5) — and the setting with the fewest session
     runs per frame within one point of the best, then the best total; over the validation splits of
     ``roots`` (each at most ``limit`` frames), pooled frame-weighted."""
     from flightpose.pipeline import FoveaConfig
@@ -211,7 +211,7 @@ def choose_int8_calibration(args, fp32_path: Path, int8_path: Path) -> dict:
         paths[name] = int8_path.with_name(f"{int8_path.stem}_{name.replace('+', '_')}.onnx")
         quantize_images(fp32_path, paths[name], images, method, ops, keep)
     # judged on the frames the fovea settings are chosen on: 200 frames of a few sequences told the
-    # variants apart by less than their noise (session 10: 48.5 all-INT8 vs 46.0 mixed on 200 frames;
+    # variants apart by less than their noise (one ship run: 48.5 all-INT8 vs 46.0 mixed on 200 frames;
     # 51.5 vs 59.5 on trackval's 600, FP32 61.0)
     select, limit = args.select_data, args.select_frames
     scores = {}
@@ -319,7 +319,8 @@ def _error_rows(res: dict, lead: str = "") -> list[str]:
 
 
 def _heldout_section(heldout: dict | None) -> list[str]:
-    """Both artifacts on a second held-out test set: another seed, more sequences (issue 14 names both sets)."""
+    """Both artifacts on a second held-out test set: another seed and more sequences, so that no card
+    figure rests on the 10 sequences of one split alone."""
     if not heldout:
         return []
     fp32, int8 = heldout["fp32"], heldout["int8"]
@@ -403,7 +404,7 @@ def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -
 
 
 def _covariance_line(covariance: dict | None) -> list[str]:
-    """One line on the artifact's covariance calibration (issue 14), from its fit report."""
+    """One line on the artifact's covariance calibration, from its fit report."""
     if not covariance:
         return []
     rep, cal = covariance["report"], covariance["calibration"]
@@ -422,7 +423,7 @@ def _covariance_line(covariance: dict | None) -> list[str]:
 
 
 def _tracking_section(fp32: dict, covariance: dict | None = None) -> list[str]:
-    """The pose filter over each test sequence in time order (issue 12), on the calibrated covariance:
+    """The pose filter over each test sequence in time order, on the calibrated covariance:
     ``serve``'s poses, and ``serve --track``'s loop (the track places the fovea pass): the
     measurements it feeds the filter and the filtered poses. (Cards before 2026-12-14 filtered the
     open-loop poses: ``tracked`` at the top level.)"""
@@ -755,7 +756,7 @@ def export_artifacts(args, fp32_path: Path, int8_path: Path) -> None:
 
 
 def fit_no_target(args, paths: tuple[Path, Path]) -> dict:
-    """The calibrated no-target decision, fitted per artifact on validation data (issue 13)."""
+    """The calibrated no-target decision, fitted per artifact on validation data."""
     from export.calibrate import fit_no_target_rule, format_report, render_empty_set, set_no_target_rule
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -776,7 +777,7 @@ def fit_no_target(args, paths: tuple[Path, Path]) -> dict:
 
 
 def fit_covariance(args, paths: tuple[Path, Path]) -> dict:
-    """The calibrated pose covariance, fitted per artifact on validation poses (issue 14): before the
+    """The calibrated pose covariance, fitted per artifact on validation poses: before the
     no-target rule, whose sigma features then see the covariance the runtime gives them."""
     from export.calibrate import (
         fit_covariance_calibration,

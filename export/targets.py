@@ -1,4 +1,4 @@
-"""Training targets by ensemble-aware sampling (METHOD.md, "Training"; paper eq. 1–2).
+"""Training targets by ensemble-aware sampling (docs/method.md, "Training"; paper eq. 1–2).
 
 For each object instance: S = object_size(projected corners); N_k = level_quotas(S) over the
 network's levels (the runtime's implementation, shared with fusion). Candidates at level k are the

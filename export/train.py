@@ -3,7 +3,7 @@
 
 One loop, top to bottom: config → data cache → model → optimiser → (resume) → iterate: batch,
 loss, backward, clip, step, log, validate, checkpoint. The config is a TOML file of the keys of
-``TrainConfig``; every default is the paper's (METHOD.md, "Training").
+``TrainConfig``; every default is the paper's (docs/method.md, "Training").
 """
 
 from __future__ import annotations
@@ -86,10 +86,10 @@ class TrainConfig:
     # to the 3D pose loss; 0 = the paper's loss. The ray loss is nearly blind to range at far depths.
     range_loss_weight: float = 0.0
     # which entries it applies to: "fovea" views only, or "all" (the wide images too). Measured
-    # (models/candidates/README.md, run ftE): on "all" the wide pass lost far targets (too few inliers
-    # in 29 of 112 far validation frames, vs 2-3): a far target spans ~8 px of the 128² wide image, where
-    # the log of the corners' spread is noise times the depth in diameters. The wide pass only has to
-    # find and bound the target; the fovea pass measures the range.
+    # (models/candidates/README.md, "a range term in the loss"): on "all" the wide pass lost far targets
+    # (too few inliers in 29 of 112 far validation frames, vs 2-3): a far target spans ~8 px of the 128²
+    # wide image, where the log of the corners' spread is noise times the depth in diameters. The wide
+    # pass only has to find and bound the target; the fovea pass measures the range.
     range_loss_views: str = "fovea"
     # optimiser and schedule
     optimizer: str = "sgd"  # "sgd" (paper: Nesterov) or "adamw" (from-scratch training on a small budget)
@@ -114,8 +114,9 @@ class TrainConfig:
     curriculum_max_depth_d: float = 4.0
     # Near weighting: entries whose target is nearer than `near_depth_d` diameters are drawn
     # `near_weight` times as often (within the wide and the fovea pool alike; 1 = uniform). On validation
-    # the fovea pass fails most below 2 d, where the target overflows the frame (session 9: ADD-0.1d 6 %
-    # at 1-1.5 d, 36 % at 1.5-2 d, against 50-90 % at 2-4 d), and such entries are ~11 % of the data.
+    # the fovea pass fails most below 2 d, where the target overflows the frame (600 trackval frames:
+    # ADD-0.1d 6 % at 1-1.5 d, 36 % at 1.5-2 d, against 50-90 % at 2-4 d), and such entries are ~11 % of
+    # the data.
     near_weight: float = 1.0
     near_depth_d: float = 2.0
     augment_geometric: bool = True

@@ -1,4 +1,4 @@
-"""The artifact contract: what an exported model file must carry (DESIGN.md, "The artifact contract").
+"""The artifact contract: what an exported model file must carry (docs/design.md, "The artifact contract").
 
 One ONNX file, static input shape:
 

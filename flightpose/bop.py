@@ -1,4 +1,4 @@
-"""The BOP format, as SwissCube ships it (METHOD.md, "SwissCube data layout"): its names and its reader.
+"""The BOP format, as SwissCube ships it (docs/method.md, "SwissCube data layout"): its names and its reader.
 
     root/
       models/obj_000001.ply, models_info.json, swisscube_bbox.json (optional)

@@ -1,7 +1,7 @@
 """Pinhole cameras and the warp to the network's internal camera.
 
 Every image is warped from its own intrinsics ``K`` to one fixed internal camera ``K_int`` with the
-affine ``M = K_int · K⁻¹`` (METHOD.md, "Network"). The warp is a pure scale-and-shift, so lines stay
+affine ``M = K_int · K⁻¹`` (docs/method.md, "Network"). The warp is a pure scale-and-shift, so lines stay
 lines and the pose of the object is unchanged: only the camera model changes.
 """
 
@@ -40,7 +40,7 @@ class SensorModel:
     centre and its focal length from the diagonal field of view (:func:`intrinsics_from_fov`). Pixel-edge
     convention, as every K of this project: pixel k covers [k, k+1), so the centre is (W/2, H/2).
 
-    Where the camera is written down (METHOD.md's SwissCube camera, the wire's known-camera table, the
+    Where the camera is written down (docs/method.md's SwissCube camera, the wire's known-camera table, the
     internal camera K_int derived from it), its focal length is the lens's rounded to
     ``published_focal_decimals`` decimals: :attr:`published_K`. The simulator renders with the unrounded
     :attr:`K`; the two differ by at most half a unit of the last decimal (3.2e-5 px for SwissCube).
@@ -78,7 +78,7 @@ class SensorModel:
         return scale_intrinsics(self.published_K, s)
 
 
-#: The SwissCube sensor (METHOD.md): 1024², 100° diagonal field of view; published fx = fy = 607.573 px.
+#: The SwissCube sensor (docs/method.md): 1024², 100° diagonal field of view; published fx = fy = 607.573 px.
 SWISSCUBE_SENSOR = SensorModel("swisscube", 1024, 1024, 100.0, published_focal_decimals=3)
 SWISSCUBE_INTERNAL_SIZE = (512, 512)  # (width, height)
 #: The SwissCube internal camera: 512 × 512, half the published focal length of the 1024² sensor.
@@ -215,7 +215,7 @@ def project_camera_points(X: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([u, v], axis=-1)
 
 
-# ---- the virtual camera of the fovea pass ("detect wide, estimate close", DESIGN.md) -------------
+# ---- the virtual camera of the fovea pass ("detect wide, estimate close", docs/design.md) --------
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Multi-scale fusion (METHOD.md, "Inference"): from per-level corner predictions to one pose.
+"""Multi-scale fusion (docs/method.md, "Inference"): from per-level corner predictions to one pose.
 
 1. keep cells with objectness above τ;
 2. estimate the object size S from the corner spread of the most confident cell;

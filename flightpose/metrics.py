@@ -18,7 +18,7 @@ import numpy as np
 from flightpose.camera import project
 
 ADD_THRESHOLDS_D = (0.05, 0.1, 0.2, 0.5)
-"""ADD thresholds as fractions of the object diameter (METHOD.md, Evaluation)."""
+"""ADD thresholds as fractions of the object diameter (docs/method.md, Evaluation)."""
 REP_THRESHOLDS_PX = (2, 5, 10, 20)
 """Reprojection thresholds in pixels of the evaluated camera."""
 DEPTH_BIN_NAMES = ("near", "medium", "far")
@@ -208,7 +208,7 @@ def accuracy_table(
     add_thresholds_d: Sequence[float] = ADD_THRESHOLDS_D,
     rep_thresholds_px: Sequence[float] = REP_THRESHOLDS_PX,
 ) -> dict[str, dict[str, float | None]]:
-    """The METHOD.md table: ADD at 0.05/0.1/0.2/0.5 d and REP at 2/5/10/20 px, per near/medium/far/all.
+    """The docs/method.md table: ADD at 0.05/0.1/0.2/0.5 d and REP at 2/5/10/20 px, per near/medium/far/all.
 
     `add_d` (N,) ADD divided by the diameter, `rep_px` (N,) REP in pixels, NaN where the prediction
     is missing (a failure). Keys "add_0.05d" ... "add_0.5d", "rep_2px" ... "rep_20px".

@@ -1,4 +1,4 @@
-"""Loading the frozen artifact under bounded resources (DESIGN.md, "The artifact contract")."""
+"""Loading the frozen artifact under bounded resources (docs/design.md, "The artifact contract")."""
 
 from __future__ import annotations
 

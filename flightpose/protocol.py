@@ -1,4 +1,4 @@
-"""The wire protocol of ``flightpose serve`` (DESIGN.md, "The wire protocol").
+"""The wire protocol of ``flightpose serve`` (docs/design.md, "The wire protocol").
 
 ZeroMQ carries the bytes, msgpack encodes them, the pydantic models below define them. Every
 message carries ``protocol`` (:data:`PROTOCOL_VERSION`); a frame of another version is rejected.

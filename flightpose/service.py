@@ -1,4 +1,4 @@
-"""``flightpose serve``: the onboard pose service (DESIGN.md, "The runtime path of one frame").
+"""``flightpose serve``: the onboard pose service (docs/design.md, "The runtime path of one frame").
 
 Two threads. The receiver drains the frame socket into a one-slot buffer (newest frame wins, the
 replaced ones are counted); the estimator, in the main thread, takes the newest frame and runs

@@ -1,4 +1,4 @@
-"""Pose tracking: an error-state Kalman filter over the stream of fused poses (issue 12).
+"""Pose tracking: an error-state Kalman filter over the stream of fused poses.
 
 State: the target's attitude ``R`` (model → camera), its position ``t`` (m, camera optical frame),
 its angular velocity ``ω`` (rad/s, camera axes) and its linear velocity ``v`` (m/s). Constant-velocity
@@ -76,9 +76,10 @@ class TrackConfig:
     # confident on those runs and gated out, dropped and re-acquired the track, and the tracked poses
     # fell below the measurements they filter. Chosen
     # on validation, serve --track's loop over the shipped artifact's poses, q_v swept 2.5e-5 … 2.5e-1
-    # (models/candidates/README.md, session 14): tracked ADD-0.1d pooled over trackval + valwide 59.8
-    # (2.5e-5), 61.6, 64.1 (2.5e-3), 64.8 (2.5e-2), 62.7 (2.5e-1). 2.5e-3 rather than the 0.7 more of
-    # 2.5e-2 (within the sweep's noise): it still cuts independent translation noise 3× (tests/test_track).
+    # (models/candidates/README.md, "The pose filter's process noise"): tracked ADD-0.1d pooled over
+    # trackval + valwide 59.8 (2.5e-5), 61.6, 64.1 (2.5e-3), 64.8 (2.5e-2), 62.7 (2.5e-1). 2.5e-3 rather
+    # than the 0.7 more of 2.5e-2 (within the sweep's noise): it still cuts independent translation noise
+    # 3× (tests/test_track).
     linear_accel_psd: float = 2.5e-3
     # 1σ of the unknown rates when a track starts from one pose: covers 20°/s tumbles, 0.2 m/s closing.
     initial_angular_rate_sigma: float = 0.35

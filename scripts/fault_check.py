@@ -1,4 +1,4 @@
-"""Fault checks of `flightpose serve` (issue 13): real processes and sockets on loopback, figures out.
+"""Fault checks of `flightpose serve`: real processes and sockets on loopback, figures out.
 
     python scripts/fault_check.py [--model models/cube.onnx] [--frames 60] [--blast 10000] [--json out.json]
 

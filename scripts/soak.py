@@ -1,4 +1,4 @@
-"""Soak of `flightpose serve` (issue 13): N frames at the service's maximum rate, one frame in flight.
+"""Soak of `flightpose serve`: N frames at the service's maximum rate, one frame in flight.
 
     python scripts/soak.py [--model models/cube.onnx] [--frames 20000] [--data DIR [--split testing]]
                            [--max-seconds 1800] [--timeout 10] [--json out.json]

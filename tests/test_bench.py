@@ -1,4 +1,4 @@
-"""`flightpose bench` (issue 7, item 5): its JSON figures, `--vs` ratios, and a runtime-only import set."""
+"""`flightpose bench`: its JSON figures, `--vs` ratios, and a runtime-only import set."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The calibrated pose covariance (issue 14): the error parametrisation fusion's covariance is defined
+"""The calibrated pose covariance: the error parametrisation fusion's covariance is defined
 in, the fit of its scale on synthetic errors, the artifact key, and the Estimator applying it."""
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ def test_registry_names_and_unknown_backbone():
 
 def test_darknet53_is_the_papers_size():
     n = sum(p.numel() for p in WDRNet("darknet53").parameters())
-    assert 49e6 < n < 52e6  # METHOD.md: about 51.5 M
+    assert 49e6 < n < 52e6  # docs/method.md: about 51.5 M
 
 
 @pytest.mark.parametrize("levels", [("P3", "P4", "P5"), ("P3", "P4", "P5", "P6", "P7"), ("P4", "P6")])

@@ -1,4 +1,4 @@
-"""Ensemble-aware sampling: N_k positives per level as METHOD.md's table, the rest of the mask ignored,
+"""Ensemble-aware sampling: N_k positives per level as docs/method.md's table, the rest of the mask ignored,
 background elsewhere."""
 
 import cv2

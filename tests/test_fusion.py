@@ -1,4 +1,4 @@
-"""Fusion recovers known poses from simulated multi-level predictions (issue 2)."""
+"""Fusion recovers known poses from simulated multi-level predictions."""
 
 import time
 
@@ -59,7 +59,7 @@ def _cases(n, noise_px, depths, seed):
 def test_fusion_recovers_known_poses_to_their_covariance_on_1000_seeded_cases():
     """1–10 d, 1–2 px noise, 30 % outlier cells, every tenth object truncated.
 
-    The issue's bar (1° and 1 % of depth at 1–2 px) is below the information limit at far range: a
+    A bar of 1° and 1 % of depth at 1–2 px is below the information limit at far range: a
     10 d SwissCube spans ~30 internal pixels, so 1.5 px of noise on ~56 inlier corners leaves ~1.3° of
     rotation uncertainty whatever the solver. What fusion must do is reach that limit: every pose
     within the 99.9 % ellipsoid of its own covariance (χ²₆ < 22.46), i.e. no gross failure, and a

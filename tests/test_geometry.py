@@ -70,7 +70,7 @@ def test_swisscube_camera():
 
 def test_one_swisscube_sensor_gives_the_numbers_each_part_had():
     """K_int, the wire's known camera and the simulator's K all come from SWISSCUBE_SENSOR, and each is
-    the value it was written as before there was one definition (issue 15)."""
+    the value it was written as before there was one definition."""
     from flightpose.protocol import KNOWN_CAMERAS
 
     k_int_before = [[303.7865, 0.0, 256.0], [0.0, 303.7865, 256.0], [0.0, 0.0, 1.0]]

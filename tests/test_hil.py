@@ -1,4 +1,4 @@
-"""Hardware-in-the-loop (issue 7): recordings, replay timing, lock-step, and replay accuracy == eval.
+"""Hardware-in-the-loop: recordings, replay timing, lock-step, and replay accuracy == eval.
 
 Real parts: MCAP files in tmp dirs, ZeroMQ sockets on 127.0.0.1, the real service (in a thread) with
 a real ONNX session (tests/bop_fixture.write_constant_model: predicts the pose of frame 0, so the

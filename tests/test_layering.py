@@ -1,4 +1,4 @@
-"""The onboard runtime never imports the ground side (DESIGN.md, "Layout and the direction of imports"):
+"""The onboard runtime never imports the ground side (docs/design.md, "Layout and the direction of imports"):
 every module of flightpose/ but cli.py (the top floor, which dispatches lazily) is parsed, and no
 import of torch, export or sim_link may appear anywhere in it, function-local imports included."""
 

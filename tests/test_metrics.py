@@ -1,4 +1,4 @@
-"""Pose metrics against hand-computed cases; ADI <= ADD always (issue 2, item 4)."""
+"""Pose metrics against hand-computed cases; ADI <= ADD always."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""The shipped models' accuracy floor (issues 5, 15): a seeded, never-trained-on set rendered here,
+"""The shipped models' accuracy floor: a seeded, never-trained-on set rendered here,
 evaluated through the flight pipeline, against the figures the model card states."""
 
 import json

@@ -440,7 +440,7 @@ SHIPPED_RULES = {
 
 @pytest.mark.skipif(not MODEL.is_file(), reason="models/cube.onnx is not in this checkout")
 def test_the_clients_noise_frames_get_no_target_and_a_target_stays_ok():
-    """Issue 13: uniform noise came back `ok` (score 0.60, 16 of 80 inliers)."""
+    """Uniform noise, which once came back `ok` (score 0.60, 16 of 80 inliers), gets no target."""
     from flightpose.camera import intrinsics_from_fov
     from flightpose.model import load_model
     from flightpose.pipeline import Estimator

@@ -1,4 +1,4 @@
-"""`flightpose replay` against `flightpose serve --track` (issue 12): the report's `tracked` section.
+"""`flightpose replay` against `flightpose serve --track`: the report's `tracked` section.
 
 Real parts: ZeroMQ on 127.0.0.1, the real service (in a thread) with the pose filter on, a real ONNX
 session and the real fusion. The model is tests/bop_fixture.write_constant_model (it predicts the pose

@@ -745,7 +745,7 @@ def random_model(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def light_model(tmp_path_factory) -> Path:
-    """A random model at the flight input size (256²): the issue's "light model"."""
+    """A random model at the flight input size (256²): the flight recipe's light model."""
     onnx_export = pytest.importorskip("export.onnx_export")
     return onnx_export.build_test_model(
         tmp_path_factory.mktemp("models") / "light.onnx", input_size=(256, 256)

@@ -1,4 +1,4 @@
-"""The pose filter (flightpose/track.py, issue 12) on synthetic measurement streams.
+"""The pose filter (flightpose/track.py) on synthetic measurement streams.
 
 The truth is a known smooth trajectory: a 5°/s tumble about a fixed axis while the range closes from
 10 d (1.78 m) at 2 cm/s, sampled at 5 Hz. Each measurement is the truth perturbed by noise drawn from
