@@ -40,8 +40,8 @@ class SensorModel:
     centre and its focal length from the diagonal field of view (:func:`intrinsics_from_fov`). Pixel-edge
     convention, as every K of this project: pixel k covers [k, k+1), so the centre is (W/2, H/2).
 
-    Where the camera is written down (docs/method.md's SwissCube camera, the wire's known-camera table, the
-    internal camera K_int derived from it), its focal length is the lens's rounded to
+    Where the camera is written down (docs/method.md, "The SwissCube camera"; the wire's known-camera table;
+    the internal camera K_int derived from it), its focal length is the lens's rounded to
     ``published_focal_decimals`` decimals: :attr:`published_K`. The simulator renders with the unrounded
     :attr:`K`; the two differ by at most half a unit of the last decimal (3.2e-5 px for SwissCube).
     """
@@ -78,7 +78,8 @@ class SensorModel:
         return scale_intrinsics(self.published_K, s)
 
 
-#: The SwissCube sensor (docs/method.md): 1024², 100° diagonal field of view; published fx = fy = 607.573 px.
+#: The SwissCube sensor (docs/method.md, "The SwissCube camera"): 1024², 100° diagonal field of view;
+#: published fx = fy = 607.573 px.
 SWISSCUBE_SENSOR = SensorModel("swisscube", 1024, 1024, 100.0, published_focal_decimals=3)
 SWISSCUBE_INTERNAL_SIZE = (512, 512)  # (width, height)
 #: The SwissCube internal camera: 512 × 512, half the published focal length of the 1024² sensor.
@@ -215,7 +216,7 @@ def project_camera_points(X: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([u, v], axis=-1)
 
 
-# ---- the virtual camera of the fovea pass ("detect wide, estimate close", docs/design.md) --------
+# ---- the virtual camera of the fovea pass (docs/design.md, "Detect wide, estimate close") --------
 
 
 @dataclass(frozen=True)

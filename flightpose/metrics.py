@@ -18,7 +18,7 @@ import numpy as np
 from flightpose.camera import project
 
 ADD_THRESHOLDS_D = (0.05, 0.1, 0.2, 0.5)
-"""ADD thresholds as fractions of the object diameter (docs/method.md, Evaluation)."""
+"""ADD thresholds as fractions of the object diameter (docs/method.md, "Evaluation")."""
 REP_THRESHOLDS_PX = (2, 5, 10, 20)
 """Reprojection thresholds in pixels of the evaluated camera."""
 DEPTH_BIN_NAMES = ("near", "medium", "far")

@@ -24,7 +24,7 @@ import numpy as np
 
 from flightpose.geometry import bbox_corners
 
-#: Body size (mm). 97.4 × 97.4 × 113.5 gives the SwissCube body diagonal, d = 178.46 mm (docs/method.md).
+#: Body size (mm). 97.4 × 97.4 × 113.5: body diagonal 178.48 mm, SwissCube's published d = 178.46 (docs/method.md).
 BODY_SIZE_MM = (97.4, 97.4, 113.5)
 OBJ_ID = 1
 #: Material-map resolution on the panels (mm per texel).
