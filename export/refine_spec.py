@@ -1,12 +1,15 @@
 """The artifact's refinement key: the target's mesh for ``flightpose.refine``, with what validation
-measured of it (the edge-profile bias per apparent size, the covariance scale).
+measured of it (the edge-profile bias per apparent size, the covariance scales).
 
-    python -m export.refine_spec --model models/cube.onnx --data data/valwide [data/trackval]
+    python -m export.refine_spec --model models/cube.onnx --data data/valwide [data/trackval] [--calibrate]
 
 reads the mesh from the first root's ``models/obj_000001.ply``, measures the image edge's offset from
 the true silhouette on the roots' validation frames at their true poses (``fit_edge_bias``), and
-writes ``flightpose.refine`` into the artifact (``--covariance-scale`` from
-``python -m export.refine_calibrate``). Only validation splits: the test splits judge it.
+writes ``flightpose.refine`` into the artifact. With ``--calibrate`` it then runs the artifact as it
+serves (network, its calibrated covariance, refinement) on the same frames and fits the refined poses'
+covariance scales (rotation block, translation block) so that their NEES is consistent
+(``export.calibrate.fit_covariance_scales``), and writes them too. Only validation splits: the test
+splits judge it.
 """
 
 from __future__ import annotations
@@ -60,6 +63,37 @@ def fit_edge_bias(offsets: np.ndarray, bins: Sequence[float] = BIAS_BINS_PX, min
     return table
 
 
+def calibrate_covariance(
+    model_path: str | Path, roots: Sequence[str | Path], split: str, limit: int | None, threads: int = 2
+) -> tuple[tuple[float, float], dict]:
+    """The refined poses' covariance scales: the artifact run as it serves (its refinement key's
+    scales must be 1, as ``main`` writes them first) over ``split`` of each root, the scales fitted on
+    every pose the refinement answered. Returns ((rotation, translation) scales, the fit's record)."""
+    from export.calibrate import covariance_rows, fit_covariance_scales
+    from flightpose.model import load_model
+    from flightpose.pipeline import Estimator
+
+    estimator = Estimator(load_model(model_path, threads=threads), refine=True)
+    rows = [row for root in roots for row in covariance_rows(estimator, root, split, limit)]
+    refined = [r for r in rows if r["status"] == "ok" and r["pose_from"] == "refined"]
+    if len(refined) < 10:
+        raise ValueError(
+            f"{split} of {list(roots)}: expected at least 10 refined poses to fit on, found {len(refined)}"
+        )
+    scales, chosen, info = fit_covariance_scales(
+        np.stack([r["error"] for r in refined]), np.stack([r["covariance"] for r in refined]), "auto"
+    )
+    fit = {
+        "data": [Path(r).as_posix() for r in roots],
+        "split": split,
+        "frames": len(rows),
+        "n": len(refined),
+        "model": chosen,
+        "nees": {k: info[k] for k in ("before", "after")},
+    }
+    return (float(scales[0]), float(scales[1])), fit
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m export.refine_spec", description=__doc__.splitlines()[0])
     p.add_argument("--model", required=True, help="the ONNX artifact to write flightpose.refine into")
@@ -67,8 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="validation", help="the roots' split to use (default: validation)")
     p.add_argument("--limit", type=int, default=1000, help="frames per root, spread evenly (default: 1000)")
     p.add_argument(
-        "--covariance-scale", type=float, default=1.0, help="factor on the refinement's covariance"
+        "--calibrate",
+        action="store_true",
+        help="also fit the refined poses' covariance scales on the frames (runs the network; ~0.1 s a frame)",
     )
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads for --calibrate (default: 2)")
     p.add_argument("--disabled", action="store_true", help="carry the key but do not refine by default")
     p.add_argument("--json", metavar="OUT", help="also write the measured offsets and the table as JSON")
     return p
@@ -90,7 +127,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     roots = [Path(r).as_posix() for r in args.data]
     spec = model.to_spec(
         edge_bias=table,
-        covariance_scale=args.covariance_scale,
         enabled=not args.disabled,
         fitted_on={"data": roots, "split": args.split, "frames": int(len(offsets))},
     )
@@ -102,6 +138,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         "edge bias (apparent diameter px -> outward offset px): "
         + ", ".join(f"{s:g}: {b:+.3f}" for s, b in table)
     )
+    if args.calibrate:
+        scales, fit = calibrate_covariance(args.model, args.data, args.split, args.limit, args.threads)
+        spec = spec.model_copy(update={"covariance_scales": scales, "covariance_fit": fit})
+        _set_metadata(args.model, "refine", spec.model_dump(mode="json"))
+        b, a = fit["nees"]["before"], fit["nees"]["after"]
+        print(
+            f"covariance scales (rotation, translation): {scales[0]:.4g}, {scales[1]:.4g} ({fit['model']}) "
+            f"on {fit['n']} refined poses; 6-DoF NEES median {b['median']:.3g} -> {a['median']:.3g} "
+            f"(chi2(6) median 5.35), inside 95 %: {b['inside_95_pct']:.1f} -> {a['inside_95_pct']:.1f} %"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps({"offsets": offsets.tolist(), "edge_bias": table}, indent=1))
     return 0

@@ -1,6 +1,6 @@
 """`flightpose eval`: the flight pipeline (ONNX artifact + runtime fusion) over a BOP split.
 
-Prints the METHOD.md table (ADD at 0.05/0.1/0.2/0.5 d and REP at 2/5/10/20 px per near / medium /
+Prints the docs/method.md table (ADD at 0.05/0.1/0.2/0.5 d and REP at 2/5/10/20 px per near / medium /
 far / all), the true ADI and the SPEED score; `--per-level` adds the paper's single-level table
 (L1..L5: each level fused alone) next to the fusion; `--plot` draws accuracy against depth; `--json`
 writes the same numbers. `evaluate()` is the reusable entry point (training validation, CI floors).
@@ -372,8 +372,9 @@ def evaluate(
     (`score_tracked`) and "tracked_frames" their per-frame errors. `mono`: each frame is read as
     one grey channel (cv2.IMREAD_GRAYSCALE), as a monochrome camera delivers it, so the same frames
     score colour and mono. `refine`: model-based refinement against the full frame on (True) or off
-    (False); None: what the artifact says. The result's "refine" section counts the frames each path
-    answered, the refinement's score distribution and the frames it made worse than the network.
+    (False); None: what the artifact says. The result's "paths" section (``path_report``) counts the
+    frames each path answered, the refinement's score distribution, the frames it made worse or better
+    than the network's pose, and each path's NEES.
     """
     from flightpose.model import load_model
     from flightpose.pipeline import Estimator
@@ -411,6 +412,7 @@ def evaluate(
     elapsed = time.perf_counter() - started
 
     result = summarize(frames, diameter, depth_bins)
+    result["paths"] = path_report(frames, diameter)
     # frames whose fovea the wide pass's most confident cell placed (its levels gave no pose)
     result["cell_placed_frames"] = sum(
         times.pose_from == "fovea" and times.placed_by == "wide" and times.wide_status not in ("", "ok")
@@ -518,8 +520,88 @@ def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
         "wide_status": times.wide_status,
         "t_mm": [float(v) for v in estimate.t] if ok else None,
         "t_true_mm": [float(v) for v in rec.t_mm],
+        # the pose's error against its covariance (6-DoF NEES: χ²(6) for a consistent covariance)
+        "nees": _nees(rec, estimate) if ok else None,
+        # the network's pose the refinement started from, scored the same way (None: not refined)
+        "network_add_mm": (
+            metrics.add(*times.refine_from, rec.R, rec.t_mm, pts) if times.refine_from is not None else None
+        ),
         **_record_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
     }
+
+
+def _nees(rec, estimate) -> float | None:
+    from flightpose.track import nees, pose_error
+
+    cov = np.asarray(estimate.covariance, np.float64)
+    if not np.all(np.isfinite(cov)):
+        return None
+    v = nees(pose_error(rec.R, rec.t_mm, estimate.R, estimate.t), cov)
+    return float(v) if np.isfinite(v) else None
+
+
+#: χ²(6) at 95 %: a consistent covariance has 95 % of its poses' NEES below it
+CHI2_6_95 = 12.592
+
+
+def path_report(frames: list[dict], diameter: float) -> dict[str, Any]:
+    """Which path answered each frame and how well each path's covariance holds, with what the
+    refinement did: {"pose_from": {path: frames}, "refine_skipped": {why: frames}, "refine_score":
+    quantiles of the refinement's score where it ran, "nees": {path: {n, median, mean, inside_95_pct}},
+    "made_worse" / "made_better": frames the refinement moved across ADD-0.1d from the network's pose
+    (and their % of the frames it answered)}."""
+    ok = [f for f in frames if f["status"] == "ok"]
+    counts = lambda key, rows: {
+        k: sum(f[key] == k for f in rows) for k in dict.fromkeys(f[key] for f in rows)
+    }  # noqa: E731
+    scores = np.array([f["refine_score"] for f in frames if f.get("refine_score") is not None], np.float64)
+    out: dict[str, Any] = {
+        "pose_from": counts("pose_from", ok),
+        "refine_skipped": counts("refine_skipped", [f for f in frames if f.get("refine_skipped")]),
+        "refine_score": (
+            {f"p{q}": float(np.percentile(scores, q)) for q in (10, 25, 50, 75, 90)} if scores.size else {}
+        ),
+        "nees": {},
+    }
+    for path in out["pose_from"]:
+        v = np.array([f["nees"] for f in ok if f["pose_from"] == path and f.get("nees") is not None])
+        if v.size:
+            out["nees"][path] = {
+                "n": int(v.size),
+                "median": float(np.median(v)),
+                "mean": float(v.mean()),
+                "inside_95_pct": float(100.0 * np.mean(v <= CHI2_6_95)),
+            }
+    refined = [f for f in ok if f["pose_from"] == "refined" and f.get("network_add_mm") is not None]
+    cut = 0.1 * diameter
+    worse = sum(f["network_add_mm"] < cut <= f["add_mm"] for f in refined)
+    better = sum(f["add_mm"] < cut <= f["network_add_mm"] for f in refined)
+    n = max(len(refined), 1)
+    out["made_worse"] = {"frames": worse, "pct": 100.0 * worse / n}
+    out["made_better"] = {"frames": better, "pct": 100.0 * better / n}
+    return out
+
+
+def format_paths(rep: dict[str, Any]) -> str:
+    """``path_report`` as text lines."""
+    lines = ["pose from: " + ", ".join(f"{k} {v}" for k, v in rep["pose_from"].items())]
+    if rep["refine_skipped"]:
+        lines.append(
+            "refinement not taken: " + ", ".join(f"{k} {v}" for k, v in rep["refine_skipped"].items())
+        )
+    if rep["refine_score"]:
+        lines.append("refine score " + " ".join(f"{k} {v:.2f}" for k, v in rep["refine_score"].items()))
+        lines.append(
+            f"refinement across ADD-0.1d: made better {rep['made_better']['frames']} "
+            f"({rep['made_better']['pct']:.1f} %), made worse {rep['made_worse']['frames']} "
+            f"({rep['made_worse']['pct']:.1f} %) of the frames it answered"
+        )
+    for path, v in rep["nees"].items():
+        lines.append(
+            f"NEES ({path}, 6 DoF, chi2(6) median 5.35): median {v['median']:.2f}, mean {v['mean']:.2f}, "
+            f"{v['inside_95_pct']:.1f} % <= 12.59 (of {v['n']})"
+        )
+    return "\n".join(lines)
 
 
 def _level_frames(
@@ -561,7 +643,7 @@ def _fmt(v: float | None, digits: int = 1) -> str:
 
 
 def format_table(result: dict[str, Any]) -> str:
-    """The METHOD.md table as text, percentages per near / medium / far / all."""
+    """The docs/method.md table as text, percentages per near / medium / far / all."""
     e = result["depth_edges_mm"]
     d = result["diameter_mm"]
     head = f"{'':22s}" + "".join(f"{k:>8s}" for k in BIN_KEYS)
@@ -816,6 +898,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"flightpose eval: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(result))
+    print(format_paths(result["paths"]))
     if result.get("cell_placed_frames"):
         print(
             f"fovea placed by the wide pass's most confident cell (its levels gave no pose) in "

@@ -5,14 +5,16 @@ fuses its levels into a first pose. When the artifact was trained for it (``meta
 fovea pass points a virtual camera at that pose (``flightpose.camera.virtual_camera``), resamples the
 raw frame so the target fills the same-size input, runs the *same* network again, fuses in the virtual
 camera and turns the pose back to the sensor frame exactly. The fovea pose is the answer; the passes
-must agree within their covariances, or the frame gets the explicit ``passes_disagree`` result.
-A frame whose deadline leaves no room for the fovea pass gets the wide pose, marked.
+must see the target in the same direction (``FoveaConfig.max_bearing_px`` / ``max_bearing_diameters``),
+or the frame gets the explicit ``passes_disagree`` result. A frame whose deadline leaves no room for
+the fovea pass gets the wide pose, marked.
 
 Then, when the artifact carries the target's mesh (``metadata.refine``), the answer is refined against
 the full-resolution frame (``flightpose.refine``: the mesh's silhouette aligned to the image's edges).
 A refinement that converges gives the pose (``pose_from`` "refined", its own covariance); one that
 does not keeps the network's pose (``refine_skipped`` "not_converged"), and a deadline that cannot
-afford it skips it (``refine_skipped`` "deadline"). Every pose says which path produced it.
+afford it skips it (``refine_skipped`` "deadline"); its restarts along range run only while the
+frame's deadline leaves the time its first start took. Every pose says which path produced it.
 """
 
 from __future__ import annotations
@@ -66,6 +68,9 @@ class StageTimes:
     refine_start: str = ""
     refine_skipped: str = ""
     refine_score: float = float("nan")
+    # the network's pose (R, t mm) the refinement started from (None when it did not run): what
+    # evaluation compares the refined pose with ("made worse")
+    refine_from: tuple | None = None
 
     @property
     def total(self) -> float:
@@ -343,8 +348,10 @@ class Estimator:
         if not self.refine_cost.affordable(left_s, self.fovea_config.deadline_margin):
             times.refine_skipped = "deadline"
             return est
+        times.refine_from = (est.R, est.t)
         t0 = time.perf_counter()
-        res = self.refiner.refine(image, K_sensor, est.R, est.t, est.covariance)
+        deadline = None if left_s is None else t0 + left_s
+        res = self.refiner.refine(image, K_sensor, est.R, est.t, est.covariance, deadline=deadline)
         times.refine = time.perf_counter() - t0
         self.refine_cost.add(times.refine)
         times.refine_score = res.score

@@ -14,6 +14,13 @@ ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
    the filled projection of the whole mesh (``cv2.fillPoly``: the union of a closed mesh's triangles
    is its silhouette) is empty just outside it and full just inside. Occluded contour points and
    points where another part sticks out are dropped, so a hidden edge is never sampled.
+   *Shading*: the image shows the outline of what is lit, not always the mesh's silhouette. Per flat
+   region (a box side: faces joined across non-crease edges) seen at the pose, its mean brightness
+   on the level's image (regions drawn far to near, ``cv2.fillConvexPoly``) against the background's
+   median: a region whose contrast is under ``unseen_contrast`` of the most contrasted region's is
+   *unseen* (an unlit side against black space). Its outer edges are not sampled — no image edge
+   lies there, and the fit would otherwise pull them onto the lit side's edge, turning and shrinking
+   the box — and its creases with seen regions are sampled instead, as the outline of the lit part.
 3. **Search** along each point's outward normal ``n`` on a 1-D profile of the linearised grey image
    (the camera's response curve undone, so the optics blur is a symmetric kernel and a blurred step
    peaks at the edge): the profile's derivative ``g(s)``, its local maxima of ``|g|`` weighted by a
@@ -33,9 +40,13 @@ ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
    place (full-resolution pixels) with an edge above the noise. A low score means "not converged"
    (a wrong basin, an unseen edge); the caller then tries hypotheses along range (the network's
    largest error) and keeps the network's pose when none converges.
-7. **Covariance**: ``Σ = σ² (JᵀWJ)⁻¹`` with ``σ²`` the weighted residual variance — a lower bound,
-   since neighbouring samples share blur and noise; the artifact's refinement spec scales it to
-   what validation measured (``RefineSpec.covariance_scale``).
+7. **Covariance** — the refined pose *fuses* the network's measurement with the edges', it does not
+   replace it: the estimate is the maximum a posteriori of the start's Gaussian (the network's pose
+   and calibrated covariance) and the edges, so its covariance is the posterior's,
+   ``Σ = (JᵀWJ / (c·σ²) + Σ₀⁻¹)⁻¹`` (``σ²`` the weighted residual variance, ``c`` the correlation of
+   neighbouring samples, which share blur and noise; ``Σ₀`` the start's covariance). The artifact's
+   refinement spec scales its rotation and translation blocks to what validation measured
+   (``RefineSpec.covariance_scales``, fitted by ``python -m export.refine_spec --calibrate``).
 
 Pixel convention: pixel-edge coordinates, pixel k covers [k, k+1) (``flightpose.camera``); OpenCV's
 samplers take pixel centres at integers, so positions are shifted by ½ where they are sampled.
@@ -44,6 +55,7 @@ samplers take pixel centres at integers, so positions are shifted by ½ where th
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -52,7 +64,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from flightpose.geometry import matrix_to_rodrigues, rodrigues_to_matrix, rotation_angle_deg
 
-REFINE_VERSION = 1
+REFINE_VERSION = 2
 
 
 class RefineSpec(BaseModel):
@@ -67,8 +79,11 @@ class RefineSpec(BaseModel):
     crease_deg: float = Field(20.0, gt=0.0, lt=180.0)
     #: the camera's response: stored value = 255·(linear)^(1/gamma); 1.0 for a linear camera
     response_gamma: float = Field(2.0, gt=0.0)
-    #: the factor on the refinement's own covariance that makes it consistent (fitted on validation)
-    covariance_scale: float = Field(1.0, gt=0.0)
+    #: the factors (rotation block, translation block) on the refined pose's covariance that make its
+    #: NEES consistent, Σ_cal = D Σ D with D = diag(√a ×3, √b ×3) (fitted on validation poses)
+    covariance_scales: tuple[float, float] = (1.0, 1.0)
+    #: how the scales were fitted: data, poses, NEES before and after (documentation)
+    covariance_fit: dict = Field(default_factory=dict)
     #: the image edge's offset outward of the silhouette at the pose (pixels of the level) against the
     #: target's apparent diameter (pixels of the level), measured on validation frames at their true
     #: poses: a narrow bright band at the edge (the frame's rails) under the optics blur moves the
@@ -92,6 +107,7 @@ class EdgeModel:
     edge_width_mm: np.ndarray  # (E,) the width of the edge's connected part (second-smallest extent)
     vertex_part: np.ndarray  # (V,) connected part of each vertex, 0..P-1
     part_convex: np.ndarray  # (P,) bool: the part is convex (its silhouette is its vertices' hull)
+    face_region: np.ndarray  # (F,) the flat region of each face: faces joined across non-crease edges
     response_gamma: float = 2.0
 
     @classmethod
@@ -126,6 +142,18 @@ class EdgeModel:
         f0, f1 = face_of[start], face_of[second]
         cos = np.einsum("ij,ij->i", nrm[f0], nrm[f1])
         keep = (count == 1) | (cos < math.cos(math.radians(crease_deg)))
+        # flat regions (a box side and its panel grid): faces joined across the edges that are no crease
+        region = np.arange(len(f))
+
+        def find(i):
+            while region[i] != i:
+                region[i] = region[region[i]]
+                i = region[i]
+            return i
+
+        for a, b in zip(f0[~keep], f1[~keep], strict=True):
+            region[find(a)] = find(b)
+        _, face_region = np.unique([find(i) for i in range(len(f))], return_inverse=True)
         edges = np.stack([lo[start], hi[start]], 1)[keep]
         edge_faces = np.stack([f0, f1], 1)[keep]
         edge_opposite = np.stack([third[start], third[second]], 1)[keep]
@@ -164,6 +192,7 @@ class EdgeModel:
             width[edges[:, 0]],
             part,
             convex,
+            face_region.reshape(-1),
             float(response_gamma),
         )
 
@@ -193,7 +222,7 @@ class RefineConfig:
     max_points: int = 320
     coarse_px: float = 80.0  # the coarsest level shows the target about this wide
     fine_px: float = 400.0  # the finest level used shows it at most this wide (a near target: level 1+)
-    iterations: int = 5  # per level
+    iterations: int = 8  # per level
     resample_px: float = 1.0  # the silhouette is re-sampled once the pose has moved this far
     stop_px: float = 0.05  # a step that moves no contour point more than this ends the level
     outer_px: float = 1.5  # visibility test: mask probed this far outside / inside the point
@@ -202,6 +231,17 @@ class RefineConfig:
     min_sigma_px: float = 0.35
     damping: float = 1e-3
     noise_k: float = 3.0  # an edge is found when |g| exceeds this many noise deviations
+    # Shading: a flat region (a box side) whose mean brightness differs from the background's by less
+    # than this fraction of the most contrasted seen region's is *unseen* (an unlit side against black
+    # space): its outer edges give no image edge, so they are not sampled; its creases with seen regions
+    # are, as the outline of what the image shows. None: geometry alone.
+    # Measured on validation (valwide, 200 frames from the network's poses): from the true pose, the
+    # frames beyond 4 d that the fit loses fall from 10 to 2 of 134; from the network's pose 107 → 109
+    # of 134 within ADD-0.1d at 5 → 8 iterations, on a second valwide subset 160 → 165 of 193 and on
+    # trackval 122 → 124 of 150.
+    unseen_contrast: float | None = 0.15
+    region_min_px: int = 6  # a region covering fewer pixels of the level is not judged
+    crease_min_cos: float = 0.1  # ... and a crease is sampled only where both faces are seen this well
     inlier_px: float = 1.0  # a final point within this many full-resolution pixels is an inlier
     min_score: float = 0.55  # converged: at least this inlier fraction ...
     min_points: int = 24  # ... of at least this many silhouette points
@@ -231,6 +271,7 @@ class RefineResult:
     rms_px: float  # weighted RMS of the inliers' residuals, full-resolution pixels
     iterations: int
     hypothesis: float = 1.0  # the range factor of the start that won
+    out_of_time: bool = False  # the deadline stopped the restarts before every hypothesis was tried
     levels: tuple[int, ...] = field(default=())
 
 
@@ -239,10 +280,10 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
 
 
 class _Level:
-    """One pyramid level of the region of interest: linearised grey, smoothed; its K."""
+    """One pyramid level of the region of interest: linearised grey; its K."""
 
-    def __init__(self, grey: np.ndarray, K: np.ndarray, scale: int):
-        self.image = grey
+    def __init__(self, image: np.ndarray, K: np.ndarray, scale: int):
+        self.image = image
         self.K = K
         self.scale = scale  # full-resolution pixels per level pixel
 
@@ -251,7 +292,9 @@ def _roi_pyramid(
     image: np.ndarray, K: np.ndarray, box, levels: list[int], lut: np.ndarray
 ) -> dict[int, _Level]:
     """The ROI ``box`` (x0, y0, x1, y1, full-resolution pixels, multiples of the coarsest scale) at each
-    level: area-averaged (exact 2^l × 2^l blocks), grey, linearised, lightly smoothed."""
+    level: area-averaged (exact 2^l × 2^l blocks), grey, linearised. (The three channels searched apart,
+    each profile's derivative projected on its edge's contrast direction, measured worse on validation
+    and against the Earth: a blue ocean moved the grey rail's edge more than it separated it.)"""
     x0, y0, x1, y1 = box
     crop = image[y0:y1, x0:x1]
     out: dict[int, _Level] = {}
@@ -283,12 +326,16 @@ class Refiner:
         self,
         model: EdgeModel,
         config: RefineConfig | None = None,
-        covariance_scale: float = 1.0,
+        covariance_scales: tuple[float, float] = (1.0, 1.0),
         edge_bias: list[tuple[float, float]] | tuple = (),
     ):
         self.model = model
         self.config = config or RefineConfig()
-        self.covariance_scale = float(covariance_scale)
+        a, b = (float(v) for v in covariance_scales)
+        if not (a > 0.0 and b > 0.0 and math.isfinite(a) and math.isfinite(b)):
+            raise ValueError(f"covariance_scales: expected two finite numbers > 0, found {covariance_scales}")
+        d = np.sqrt(np.array([a, a, a, b, b, b]))
+        self.covariance_factor = np.outer(d, d)
         table = np.asarray(edge_bias, np.float64).reshape(-1, 2)
         self.edge_bias = table[np.argsort(table[:, 0])] if len(table) else table
         g = model.response_gamma
@@ -301,7 +348,9 @@ class Refiner:
 
     @classmethod
     def from_spec(cls, spec: RefineSpec, config: RefineConfig | None = None) -> Refiner:
-        return cls(EdgeModel.from_spec(spec), config, spec.covariance_scale, spec.edge_bias)
+        if spec.version != REFINE_VERSION:
+            raise ValueError(f"flightpose.refine version: expected {REFINE_VERSION}, found {spec.version}")
+        return cls(EdgeModel.from_spec(spec), config, spec.covariance_scales, spec.edge_bias)
 
     def bias_px(self, K: np.ndarray, t: np.ndarray) -> float:
         """The expected outward offset of the image edge (pixels of the level whose camera is ``K``)."""
@@ -337,11 +386,11 @@ class Refiner:
         return x0, y0, x1, y1
 
     # ---- one iteration's pieces ------------------------------------------------------------------------
-    def silhouette(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float):
+    def silhouette(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float, image=None):
         """Outer-silhouette samples at pose (R, t) in a camera K over an image of ``shape_hw``:
         (X camera-frame points (N, 3), p pixels (N, 2), n outward unit normals (N, 2), edge ids (N,)).
         """
-        samples = self.samples(R, t, K, shape_hw, step_px)
+        samples = self.samples(R, t, K, shape_hw, step_px, image)
         return (*self.project_samples(samples, R, t, K), samples[-1])
 
     def project_samples(self, samples, R: np.ndarray, t: np.ndarray, K: np.ndarray):
@@ -360,9 +409,11 @@ class Refiner:
         n[np.einsum("ij,ij->i", po - pa, n) > 0] *= -1.0  # outward: away from the seen face's far vertex
         return X, p, n
 
-    def samples(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float):
+    def samples(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float, image=None):
         """The outer-silhouette samples at pose (R, t), in the model frame: (points (N, 3), their edges'
-        end points (N, 3) × 2, the seen face's vertex off the edge (N, 3), edge ids (N,))."""
+        end points (N, 3) × 2, the seen face's vertex off the edge (N, 3), edge ids (N,)). With the
+        level's ``image`` and ``RefineConfig.unseen_contrast``, the outline of what the image shows:
+        an unseen region's outer edges are left out and its creases with seen regions sampled."""
         m, c = self.model, self.config
         Xc = m.vertices @ R.T + t
         z = Xc[:, 2]
@@ -373,7 +424,21 @@ class Refiner:
         f0, f1 = m.edge_faces[:, 0], m.edge_faces[:, 1]
         contour = front[f0] != front[f1]
         contour |= (f0 == f1) & front[f0]
-        e = np.flatnonzero(contour)
+        seen_face = np.where(front[f0], f0, f1)
+        h, w = shape_hw
+        mask = self.mask(uv, (h, w))
+        outline = np.zeros(len(f0), bool)
+        if image is not None and c.unseen_contrast is not None:
+            unseen = self._unseen_regions(image, uv, Xc, front, mask)
+            if unseen is not None:
+                r0, r1 = m.face_region[f0], m.face_region[f1]
+                contour &= ~unseen[m.face_region[seen_face]]
+                facing = -np.einsum("ij,ij->i", nc, centroid) / np.linalg.norm(centroid, axis=1)
+                outline = (r0 != r1) & front[f0] & front[f1] & (unseen[r0] != unseen[r1])
+                outline &= (facing[f0] > c.crease_min_cos) & (facing[f1] > c.crease_min_cos)
+                seen_face = np.where(outline & unseen[r0], f1, seen_face)
+                seen_face = np.where(outline & unseen[r1], f0, seen_face)
+        e = np.flatnonzero(contour | outline)
         if len(e):  # parts too narrow on the image to show two separable edges
             zmid = 0.5 * (z[m.edges[e, 0]] + z[m.edges[e, 1]])
             e = e[m.edge_width_mm[e] * K[0, 0] / zmid >= c.min_width_px]
@@ -398,13 +463,12 @@ class Refiner:
         d = (pb - pa)[idx] / np.maximum(length[idx], 1e-9)[:, None]
         n = np.stack([-d[:, 1], d[:, 0]], 1)
         # outward: away from the seen face's vertex off the edge
-        seen = np.where(front[f0[e]], 0, 1)
+        seen = np.where(seen_face[e] == f0[e], 0, 1)
         opp = uv[m.edge_opposite[e, seen]][idx]
         flip = np.einsum("ij,ij->i", opp - pa[idx], n) > 0
         n[flip] *= -1.0
-        # the outer silhouette: the mesh's filled projection empty just outside, full just inside
-        h, w = shape_hw
-        mask = self.mask(uv, (h, w))
+        # the outer silhouette: the mesh's filled projection empty just outside, full just inside (an
+        # unseen region's crease: full inside, the unseen region outside)
         out = p + c.outer_px * n
         inn = p - c.outer_px * n
         oi, ii = np.floor(out).astype(np.int64), np.floor(inn).astype(np.int64)
@@ -412,7 +476,7 @@ class Refiner:
         inside &= (ii[:, 0] >= 0) & (ii[:, 0] < w) & (ii[:, 1] >= 0) & (ii[:, 1] < h)
         keep = np.zeros(len(p), bool)
         k = np.flatnonzero(inside)
-        keep[k] = (mask[oi[k, 1], oi[k, 0]] == 0) & (mask[ii[k, 1], ii[k, 0]] == 1)
+        keep[k] = ((mask[oi[k, 1], oi[k, 0]] == 0) | outline[e][idx[k]]) & (mask[ii[k, 1], ii[k, 0]] == 1)
         ka = idx[keep]
         to_model = lambda Y: (Y - t) @ R  # noqa: E731
         return (
@@ -422,6 +486,40 @@ class Refiner:
             m.vertices[m.edge_opposite[e, seen][ka]],
             e[ka],
         )
+
+    def _unseen_regions(self, image, uv, Xc, front, mask) -> np.ndarray | None:
+        """Per flat region, whether it is unseen at this pose: seen from the camera but as bright as
+        the background (``RefineConfig.unseen_contrast``); None when nothing can be judged."""
+        m, c = self.model, self.config
+        h, w = mask.shape
+        labels = np.zeros((h, w), np.uint8)
+        q = np.round(uv * 16.0 - 8.0).astype(np.int32)
+        faces = np.flatnonzero(front)
+        for fi in faces[np.argsort(-Xc[m.faces[faces]].mean(1)[:, 2])]:  # far to near: nearer on top
+            cv2.fillConvexPoly(labels, q[m.faces[fi]], int(m.face_region[fi]) + 1, cv2.LINE_8, 4)
+        n_regions = int(m.face_region.max()) + 1
+        lab = labels.reshape(-1)
+        px = np.bincount(lab, minlength=n_regions + 1)[1:]
+        pixels = image.reshape(h * w, -1)
+        mean = (
+            np.stack(
+                [
+                    np.bincount(lab, weights=pixels[:, k], minlength=n_regions + 1)[1:]
+                    for k in range(pixels.shape[1])
+                ],
+                1,
+            )
+            / np.maximum(px, 1)[:, None]
+        )
+        background = pixels[mask.reshape(-1) == 0]
+        if len(background) < 16:
+            return None
+        judged = px >= c.region_min_px
+        if not judged.any():
+            return None
+        contrast = np.linalg.norm(mean - np.median(background, axis=0), axis=1)
+        unseen = judged & (contrast < c.unseen_contrast * float(contrast[judged].max()))
+        return unseen
 
     def mask(self, uv: np.ndarray, shape_hw) -> np.ndarray:
         """The filled projection of the mesh (vertices projected to ``uv``, pixel-edge coordinates): a
@@ -451,22 +549,23 @@ class Refiner:
             borderMode=cv2.BORDER_REPLICATE,
         )
         g = 0.5 * (prof[:, 2:] - prof[:, :-2])  # at offsets s[1:-1], positive: brighter outward
+        r = float(self.config.search_px)
+        prior = np.exp(-0.5 * (s[1:-1] / r) ** 2)[None, :]
+        rows = np.arange(len(p))
+        _, edge_of = np.unique(edge_ids, return_inverse=True)
+        edge_of = edge_of.reshape(-1)
         mag = np.abs(g)
         # the noise of the derivative, from the lines' outer ends (mostly what lies behind the target:
         # black space, or the Earth, whose texture then raises the bar as it should)
         noise = 1.4826 * float(np.median(mag[:, -3:])) + 1e-6
         peak = np.zeros_like(mag, bool)
         peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] >= mag[:, 2:])
-        r = float(self.config.search_px)
-        prior = np.exp(-0.5 * (s[1:-1] / r) ** 2)[None, :]
         resp = np.where(peak, mag, 0.0) * prior
         j = np.argmax(resp, axis=1)
-        rows = np.arange(len(p))
         # each model edge's polarity: the strength-weighted vote of its points' peaks
         sign_at = np.sign(g[rows, j]) * mag[rows, j]
-        _, edge_of = np.unique(edge_ids, return_inverse=True)
-        vote = np.bincount(edge_of.reshape(-1), weights=sign_at)
-        polarity = np.where(vote >= 0, 1.0, -1.0)[edge_of.reshape(-1)]
+        vote = np.bincount(edge_of, weights=sign_at)
+        polarity = np.where(vote >= 0, 1.0, -1.0)[edge_of]
         resp = np.where(peak & (np.sign(g) == polarity[:, None]), mag, 0.0) * prior
         j = np.argmax(resp, axis=1)
         jj = np.clip(j, 1, g.shape[1] - 2)
@@ -511,7 +610,7 @@ class Refiner:
         if box is None:
             return None
         L = _roi_pyramid(image, K, box, levels, self.lut)[levels[-1]]
-        X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape, self.config.step_px)
+        X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape[:2], self.config.step_px, L.image)
         if len(p) < self.config.min_points:
             return None
         d, found, _ = self.search(L.image, p, n, eid)
@@ -542,17 +641,23 @@ class Refiner:
         R0: np.ndarray,
         t0: np.ndarray,
         covariance: np.ndarray | None = None,
+        deadline: float | None = None,
     ) -> RefineResult:
         """Refine the pose (R0, t0) (model → camera, mm; ``covariance`` its 6×6, fusion's convention)
         against ``image`` (BGR or grey, uint8, the full frame of camera ``K``); with restarts along range
-        when the first start does not converge."""
+        when the first start does not converge, each only while ``deadline`` (``time.perf_counter``
+        seconds) leaves the time the first start took."""
         K = np.asarray(K, np.float64).reshape(3, 3)
         R0, t0 = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
         info = self.prior_information(t0, covariance) if self.config.prior else None
+        started = time.perf_counter()
         best = self._refine_one(image, K, R0, t0, info)
         if best.converged or not self.config.restarts:
             return best
+        one = time.perf_counter() - started
         for factor in self.config.range_hypotheses:
+            if deadline is not None and time.perf_counter() + one > deadline:
+                return replace(best, out_of_time=True)
             res = replace(self._refine_one(image, K, R0, t0 * factor, info, prior_t=t0), hypothesis=factor)
             if res.converged:
                 return res
@@ -579,7 +684,7 @@ class Refiner:
             samples, moved = None, 0.0
             for _ in range(c.iterations):
                 if samples is None or moved > c.resample_px:  # visibility re-drawn when the pose moved
-                    samples, moved = self.samples(R, t, L.K, L.image.shape, c.step_px), 0.0
+                    samples, moved = self.samples(R, t, L.K, L.image.shape[:2], c.step_px, L.image), 0.0
                 X, p, n = self.project_samples(samples, R, t, L.K)
                 eid = samples[-1]
                 if len(p) < c.min_points:
@@ -611,7 +716,7 @@ class Refiner:
                     break
         # the final score and covariance, at the finest level
         L = pyramid[levels[-1]]
-        X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape, c.step_px)
+        X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape[:2], c.step_px, L.image)
         if len(p) < c.min_points:
             return replace(failed, iterations=its, levels=tuple(levels))
         d, found, _ = self.search(L.image, p, n, eid)
@@ -627,10 +732,13 @@ class Refiner:
         if wsum > 6:
             s2 = float(np.sum(w * d**2)) / max(wsum - 6.0, 1.0)
             rms = math.sqrt(s2) * L.scale
+            # the posterior's information: the edges' (each sample 1/correlation of an independent one)
+            # and, with the prior, the start's
+            info_post = H / (s2 * c.correlation) + (info if info is not None else 0.0)
             try:
-                ev, V = np.linalg.eigh(H)
+                ev, V = np.linalg.eigh(0.5 * (info_post + info_post.T))
                 if ev[0] > 1e-12 * ev[-1] > 0:
-                    cov = self.covariance_scale * s2 * (V / ev) @ V.T
+                    cov = self.covariance_factor * ((V / ev) @ V.T)
             except np.linalg.LinAlgError:
                 pass
         moved_deg = rotation_angle_deg(R, R0)

@@ -1,4 +1,4 @@
-"""`flightpose eval` gives the numbers its own metrics functions give (issue 4, item 8).
+"""`flightpose eval` gives the numbers its own metrics functions give.
 
 The artifact is a real ONNX file (tests/bop_fixture.write_constant_model) that predicts one fixed pose:
 the pose of frame 0. So frame 0 is right, every other frame is wrong, and the expected table is known
@@ -184,3 +184,30 @@ def test_summary_gives_the_range_error_along_the_line_of_sight():
     assert out["rotation_error_deg_median"]["all"] == pytest.approx(3.0)
     text = format_table({**out, "diameter_mm": 100.0})
     assert "range bias %" in text and "rotation error" in text
+
+
+def test_path_report_counts_paths_scores_nees_and_frames_made_worse():
+    from flightpose.evaluate import format_paths, path_report
+
+    def frame(path, add, net=None, score=None, nees=5.0, skipped="", status="ok"):
+        return dict(status=status, pose_from=path, add_mm=add, network_add_mm=net, refine_score=score,
+                    refine_skipped=skipped, nees=nees)  # fmt: skip
+
+    frames = [
+        frame("refined", 5.0, 30.0, 0.9, 4.0),  # made better (diameter 100: cut 10 mm)
+        frame("refined", 20.0, 5.0, 0.8, 20.0),  # made worse
+        frame("refined", 3.0, 4.0, 0.95, 6.0),
+        frame("fovea", 8.0, 8.0, 0.3, 9.0, "not_converged"),
+        frame("wide", None, None, None, None, status="no_target"),
+    ]
+    rep = path_report(frames, 100.0)
+    assert rep["pose_from"] == {"refined": 3, "fovea": 1}
+    assert rep["refine_skipped"] == {"not_converged": 1}
+    assert rep["made_better"] == {"frames": 1, "pct": pytest.approx(100 / 3)}
+    assert rep["made_worse"] == {"frames": 1, "pct": pytest.approx(100 / 3)}
+    assert rep["nees"]["refined"]["median"] == 6.0 and rep["nees"]["refined"][
+        "inside_95_pct"
+    ] == pytest.approx(200 / 3)
+    assert rep["refine_score"]["p50"] == pytest.approx(0.85)
+    text = format_paths(rep)
+    assert "made worse 1" in text and "NEES (refined" in text

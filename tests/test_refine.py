@@ -159,3 +159,122 @@ def test_the_edge_model_finds_the_body_and_its_parts(refiner):
     body = int(np.argmax(np.bincount(m.vertex_part)))
     on_body = m.vertex_part[m.edges[:, 0]] == body
     assert on_body.sum() == 12 * PLY_SUBDIVISIONS
+
+
+def _black_frames(n: int, seed: int = 11):
+    """``n`` simulator frames with black space behind a sunlit target, at 2–6 diameters."""
+    sampler, rng, out = SceneSampler(seed=seed), np.random.default_rng(seed), []
+    for index in range(400):
+        for s in sampler.sequence(4, 2, index)[:1]:
+            e, t = np.asarray(s.earth_center_cam_km, float), np.asarray(s.t_mm, float)
+            cos = float(e @ t) / (np.linalg.norm(e) * np.linalg.norm(t))
+            if (
+                cos > math.cos(math.asin(6371.0 / np.linalg.norm(e)))
+                or float(np.asarray(s.sun_dir_cam) @ -t) <= 0
+            ):
+                continue
+            depth = rng.uniform(2.0, 6.0) * D
+            out.append(render_frame(s._replace(t_mm=t / np.linalg.norm(t) * depth)))
+            if len(out) == n:
+                return out
+    raise AssertionError(f"only {len(out)} black-background frames in 400 sequences")
+
+
+def test_the_refined_covariance_is_the_posterior_and_calibrates_to_a_consistent_nees(refiner):
+    """The refined pose fuses the start's Gaussian with the edges: its covariance is below the start's.
+    Starts drawn from a stated covariance (2° per axis, 1 % of range per axis), scales fitted on half
+    of the frames (``export.calibrate.fit_covariance_scales``, as ``export.refine_spec --calibrate``
+    does): on the other half the 6-DoF NEES median is χ²(6)'s (5.35) within a factor of 3."""
+    from export.calibrate import fit_covariance_scales
+    from flightpose.track import nees, pose_error
+
+    rng = np.random.default_rng(4)
+    errors, covs = [], []
+    for frame in _black_frames(24):
+        r = float(np.linalg.norm(frame.t_mm))
+        cov0 = np.diag([math.radians(2.0) ** 2] * 3 + [(0.01 * r) ** 2] * 3)
+        e0 = rng.multivariate_normal(np.zeros(6), cov0)
+        R0, t0 = _exp_so3(-e0[:3]) @ frame.R, frame.t_mm - e0[3:]  # so that pose_error(truth, start) = e0
+        assert np.allclose(pose_error(frame.R, frame.t_mm, R0, t0), e0, atol=1e-9)
+        res = refiner.refine(frame.image, frame.K, R0, t0, cov0)
+        if not res.converged:
+            continue
+        assert np.all(np.linalg.eigvalsh(cov0 - res.covariance) > -1e-12 * np.abs(cov0).max())
+        errors.append(pose_error(frame.R, frame.t_mm, res.R, res.t))
+        covs.append(res.covariance)
+    assert len(errors) >= 18, len(errors)
+    E, C = np.array(errors), np.array(covs)
+    (a, b), _, _ = fit_covariance_scales(E[::2], C[::2], "per_block")
+    d = np.sqrt([a] * 3 + [b] * 3)
+    held = [nees(e, c * np.outer(d, d)) for e, c in zip(E[1::2], C[1::2], strict=True)]
+    assert 5.35 / 3 < np.median(held) < 5.35 * 3, (a, b, np.median(held))
+
+
+def test_restarts_stop_at_the_deadline(refiner):
+    """A start that does not converge tries the range hypotheses only while the deadline leaves the
+    time the first start took; the result says when it stopped for time."""
+    import time
+
+    frame = render_frame(_state(False, 3.0))
+    black = np.zeros_like(frame.image)
+    res = refiner.refine(black, frame.K, frame.R, frame.t_mm, deadline=time.perf_counter())
+    assert not res.converged and res.out_of_time and res.hypothesis == 1.0
+    res = refiner.refine(black, frame.K, frame.R, frame.t_mm)
+    assert not res.out_of_time
+
+
+def test_the_spec_refuses_another_version_and_bad_scales(refiner):
+    spec = refiner.model.to_spec(edge_bias=[])
+    with pytest.raises(ValueError, match="version"):
+        Refiner.from_spec(spec.model_copy(update={"version": 1}))
+    with pytest.raises(ValueError, match="covariance_scales"):
+        Refiner(refiner.model, covariance_scales=(0.0, 1.0))
+
+
+def test_an_unlit_side_is_outlined_by_its_creases_and_the_fit_still_converges(refiner):
+    """A body side as dark as the space behind it (painted out of a rendered frame) is judged unseen:
+    its outer edges are not sampled, its creases with the lit sides are; and the fit from a perturbed
+    pose still lands within 0.02 d (with the side's silhouette sampled, it would pull onto the crease)."""
+    import cv2
+
+    m = refiner.model
+    body = int(np.argmax(np.bincount(m.vertex_part)))
+
+    def look(frame):
+        R, t, K = frame.R, frame.t_mm, frame.K
+        Xc = m.vertices @ R.T + t
+        uv = Xc[:, :2] / Xc[:, 2:3] * np.diag(K)[:2] + K[:2, 2]
+        front = np.einsum("ij,ij->i", m.face_normals @ R.T, Xc[m.faces].mean(1)) < 0
+        sides = np.unique(m.face_region[front & (m.vertex_part[m.faces[:, 0]] == body)])
+
+        def unseen_in(image):
+            grey = refiner.lut[cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)]
+            return refiner._unseen_regions(grey, uv, Xc, front, refiner.mask(uv, grey.shape)), grey
+
+        return uv, front, sides, unseen_in
+
+    for frame in _black_frames(12, seed=3):
+        uv, front, sides, unseen_in = look(frame)
+        lit = [int(r) for r in sides if not unseen_in(frame.image)[0][r]]
+        if len(lit) >= 2:
+            break
+    else:
+        raise AssertionError("no frame with two lit sides")
+
+    def paint(image, region, value):
+        for tri in m.faces[front & (m.face_region == region)]:
+            cv2.fillConvexPoly(image, np.round(uv[tri] * 16 - 8).astype(np.int32), value, cv2.LINE_8, 4)
+        return image
+
+    px = {r: int(paint(np.zeros(frame.image.shape[:2], np.uint8), r, 1).sum()) for r in lit}
+    dark = min(px, key=px.get)  # the lit side that covers the fewest pixels goes dark
+    image = paint(frame.image.copy(), dark, (0, 0, 0))
+    unseen, grey = unseen_in(image)
+    assert unseen[dark] and not unseen[[r for r in lit if r != dark]].any()
+    eid = refiner.samples(frame.R, frame.t_mm, frame.K, grey.shape, 2.0, grey)[-1]
+    on_dark = (m.face_region[m.edge_faces[eid]] == dark).any(axis=1)
+    lit_too = np.isin(m.face_region[m.edge_faces[eid]], [r for r in lit if r != dark]).any(axis=1)
+    assert on_dark.any() and lit_too[on_dark].all()  # the dark side only through its creases with lit sides
+    R0, t0 = _perturbed(frame.R, frame.t_mm)
+    res = refiner.refine(image, frame.K, R0, t0)
+    assert res.converged and add(res.R, res.t, frame.R, frame.t_mm, m.vertices) / D < 0.02
