@@ -229,14 +229,17 @@ def _sequences(records: Sequence, rate_hz: float) -> list[list[int]]:
     ]
 
 
-def _filter_sequence(records: Sequence, estimates: Sequence, config, rate_hz: float) -> list[tuple]:
+def _filter_sequence(
+    records: Sequence, estimates: Sequence, config, rate_hz: float, measurements: Sequence | None = None
+) -> list[tuple]:
     """One sequence through a fresh pose filter: (measurement or None, tracker result) per frame."""
     from flightpose.track import Tracker, measurement_from_estimate
 
     tracker = Tracker(config)
     steps = []
-    for rec, est in zip(records, estimates, strict=True):
-        m = measurement_from_estimate(est)
+    for k, (rec, est) in enumerate(zip(records, estimates, strict=True)):
+        m = measurements[k] if measurements is not None and measurements[k] is not None else None
+        m = m if m is not None else measurement_from_estimate(est)
         steps.append((m, tracker.update(_stamp(rec, rate_hz), m)))
     return steps
 
@@ -266,6 +269,7 @@ def score_tracked(
     rate_hz: float = 5.0,
     config=None,
     images: Sequence[str] | None = None,
+    measurements: Sequence | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any], list[dict]]:
     """`eval --track`: the pose filter (flightpose.track) over each sequence in time order.
 
@@ -276,7 +280,8 @@ def score_tracked(
     filter sees as a longer step). Returns (raw temporal scores, the tracked table: `summarize`'s keys
     plus jitter_deg, jitter_mm, lag_frames, lag_frames_trans, nees_mean, nees_band, gated_out, ...,
     and the tracked per-frame errors, in the order of `records` so both tables share depth bins;
-    `images` names them as the raw frames do).
+    `images` names them as the raw frames do). `measurements[i]`: what the filter fuses of frame i where
+    it is not the estimate itself (``StageTimes.filter_measurement``; None: the estimate).
     """
     from flightpose.track import TemporalSums, TrackConfig, nees, pose_error, temporal_sums
 
@@ -290,7 +295,8 @@ def score_tracked(
     gated = reacquired = tracking = 0
     for idx in sequences:
         recs, ests = [records[i] for i in idx], [estimates[i] for i in idx]
-        steps = _filter_sequence(recs, ests, config, rate_hz)
+        given = [measurements[i] for i in idx] if measurements is not None else None
+        steps = _filter_sequence(recs, ests, config, rate_hz, given)
         truth = [(rec.R, rec.t_mm * 1e-3) for rec in recs]
         R_true, t_true = [Rt for Rt, _ in truth], [tt for _, tt in truth]
         raw_nees += [
@@ -352,6 +358,7 @@ def evaluate(
     fovea_config=None,
     mono: bool = False,
     refine: bool | None = None,
+    refine_config=None,
 ) -> dict[str, Any]:
     """Run the flight pipeline over a BOP split and score it with flightpose.metrics.
 
@@ -372,7 +379,8 @@ def evaluate(
     (`score_tracked`) and "tracked_frames" their per-frame errors. `mono`: each frame is read as
     one grey channel (cv2.IMREAD_GRAYSCALE), as a monochrome camera delivers it, so the same frames
     score colour and mono. `refine`: model-based refinement against the full frame on (True) or off
-    (False); None: what the artifact says. The result's "paths" section (``path_report``) counts the
+    (False); None: what the artifact says (`refine_config`: a flightpose.refine.RefineConfig). The
+    result's "paths" section (``path_report``) counts the
     frames each path answered, the refinement's score distribution, the frames it made worse or better
     than the network's pose, and each path's NEES.
     """
@@ -396,6 +404,7 @@ def evaluate(
         passes=passes,
         fovea_config=fovea_config,
         refine=refine,
+        refine_config=refine_config,
     )
     config = estimator.config  # the artifact's fusion defaults unless overridden
 
@@ -423,7 +432,14 @@ def evaluate(
         result["level_frames"] = level_frames
     if track:
         estimates = [estimate for estimate, _, _ in runs]
-        tracking = dict(depth_bins=depth_bins, rate_hz=track_rate_hz, config=track_config, images=images)
+        given = [getattr(times, "filter_measurement", None) for _, _, times in runs]
+        tracking = dict(
+            depth_bins=depth_bins,
+            rate_hz=track_rate_hz,
+            config=track_config,
+            images=images,
+            measurements=given,
+        )
         result.update(_tracked_sections(records, estimates, pts, diameter, split, **tracking))
         result["track_placed_frames"] = sum(times.placed_by == "track" for _, _, times in runs)
     result.update(
@@ -472,7 +488,7 @@ def _run_pipeline(
     in time order beside its own pose filter, and a frame that finds the track confirmed has the
     fovea placed by the track's prediction (no wide pass; ``placed_by`` "track"). The filter sees
     the same stamps, sequences and poses as `score_tracked`, which then reproduces it exactly."""
-    from flightpose.track import TrackConfig, Tracker, measurement_from_estimate
+    from flightpose.track import TrackConfig, Tracker
 
     cache: dict[Path, tuple] = {}
     order = [i for seq in _sequences(records, loop[0]) for i in seq] if loop else range(len(records))
@@ -488,12 +504,22 @@ def _run_pipeline(
             raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
         stamp = _stamp(rec, loop[0]) if tracker else None
         prior = tracker.fovea_prior_mm(stamp) if tracker else None
-        estimate, times = estimator.estimate(image, rec.K, prior_t_mm=prior)
+        pose = tracker.refine_prior_mm(stamp) if tracker else None
+        estimate, times = estimator.estimate(image, rec.K, prior_t_mm=prior, prior_pose=pose)
         if tracker:
-            tracker.update(stamp, measurement_from_estimate(estimate))
+            tracker.update(stamp, _filter_measurement(estimate, times))
         singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(n_levels)]
         cache[rec.image_path] = (estimate, singles, times)
     return [cache[rec.image_path] for rec in records], len(cache)
+
+
+def _filter_measurement(estimate, times):
+    """What the pose filter fuses of a frame: the estimator's own filter measurement where it gives
+    one (a refinement started from the filter's prediction), else the pose."""
+    from flightpose.track import measurement_from_estimate
+
+    m = getattr(times, "filter_measurement", None)
+    return m if m is not None else measurement_from_estimate(estimate)
 
 
 def _image_name(rec, root: Path) -> str:
@@ -551,9 +577,10 @@ def path_report(frames: list[dict], diameter: float) -> dict[str, Any]:
     "made_worse" / "made_better": frames the refinement moved across ADD-0.1d from the network's pose
     (and their % of the frames it answered)}."""
     ok = [f for f in frames if f["status"] == "ok"]
-    counts = lambda key, rows: {
-        k: sum(f[key] == k for f in rows) for k in dict.fromkeys(f[key] for f in rows)
-    }  # noqa: E731
+
+    def counts(key: str, rows: list[dict]) -> dict[str, int]:
+        return {k: sum(f[key] == k for f in rows) for k in dict.fromkeys(f[key] for f in rows)}
+
     scores = np.array([f["refine_score"] for f in frames if f.get("refine_score") is not None], np.float64)
     out: dict[str, Any] = {
         "pose_from": counts("pose_from", ok),

@@ -71,6 +71,9 @@ class StageTimes:
     # the network's pose (R, t mm) the refinement started from (None when it did not run): what
     # evaluation compares the refined pose with ("made worse")
     refine_from: tuple | None = None
+    # what a pose filter fuses of this frame when it differs from the pose (a refinement started from
+    # the filter's own prediction: a flightpose.track.EdgeInformation, the edges alone); None: the pose
+    filter_measurement: object | None = None
 
     @property
     def total(self) -> float:
@@ -318,6 +321,7 @@ class Estimator:
         passes: Passes | None = None,
         budget_s: float | None = None,
         prior_t_mm: np.ndarray | None = None,
+        prior_pose: tuple | None = None,
     ) -> tuple[PoseEstimate, StageTimes]:
         """Pose of the target in the sensor camera for one BGR (or mono) image and its intrinsics.
 
@@ -327,9 +331,19 @@ class Estimator:
         is skipped (``times.fovea_skipped = "deadline"``) when the wide pass leaves too little of it.
         ``prior_t_mm`` (a confident track's predicted position, sensor frame) places the fovea without
         a wide pass; if the fovea pass then finds no pose, the frame falls back to the wide pass.
-        The artifact's no-target rule decides the final answer (not applied to per-level ablations).
+        ``prior_pose`` = (R, t mm, 6×6 covariance over (rad, mm)), a confirmed track's prediction:
+        the refinement starts from it with no network pass at all (``refine_start`` "track"); when it
+        does not converge to a score of ``RefineConfig.track_min_score``, the fovea pass placed by the
+        prediction runs, then the wide pass, as without it. The filter's measurement of such a pose is
+        ``times.filter_measurement`` (the edges alone: ``flightpose.track.EdgeInformation``).
+        The artifact's no-target rule decides the network's answers (not applied to per-level ablations).
         """
         started = time.perf_counter()
+        if prior_pose is not None and self.refiner is not None and levels is None:
+            tracked = self._refine_from_track(image, K_sensor, prior_pose, budget_s)
+            if tracked is not None:
+                return tracked
+            prior_t_mm = np.asarray(prior_pose[1], np.float64)
         est, times = self._estimate(image, K_sensor, levels, passes, budget_s, prior_t_mm)
         if levels is not None:  # a per-level ablation is the network's alone
             return est, times
@@ -337,6 +351,33 @@ class Estimator:
         if self.refiner is not None and est.ok:
             left = None if budget_s is None else budget_s - (time.perf_counter() - started)
             est = self.refined(image, K_sensor, est, times, left)
+        return est, times
+
+    def _refine_from_track(self, image, K_sensor, prior_pose, budget_s):
+        """(estimate, times) of the refinement started from the track's prediction, or None when it
+        did not hold the target (the caller then runs the network)."""
+        from flightpose.track import edge_information_mm
+
+        R0, t0, cov0 = (np.asarray(v, np.float64) for v in prior_pose)
+        if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and in_front(t0)):
+            return None
+        image = _bgr(image)
+        K = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
+        times = StageTimes(refine_start="track", placed_by="track", refine_from=(R0, t0))
+        t_start = time.perf_counter()
+        deadline = None if budget_s is None else t_start + budget_s
+        res = self.refiner.refine(image, K, R0, t0, cov0, deadline=deadline)
+        times.refine = time.perf_counter() - t_start
+        times.refine_score = res.score
+        self.refine_cost.add(times.refine)
+        if not (res.converged and res.score >= self.refiner.config.track_min_score):
+            return None
+        m = edge_information_mm(res.R, res.t, res.information, cov0)
+        if m is None:
+            return None
+        times.pose_from = "refined"
+        times.filter_measurement = m
+        est = PoseEstimate("ok", res.R, res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)
         return est, times
 
     def refined(

@@ -317,8 +317,10 @@ class PoseMessage(_Message):
         "a frame whose fovea pass was skipped); each with its own covariance; null on rejections",
         default=None,
     )
-    refine_start: Literal["wide", "fovea"] | None = _f(
-        "the pass whose pose the refinement started from; null when the frame was not refined",
+    refine_start: Literal["wide", "fovea", "track"] | None = _f(
+        "the pose the refinement started from: the wide or the fovea pass's, or the pose filter's "
+        "prediction (serve --track in tracking mode: no network pass ran, score is 0); null when the frame "
+        "was not refined",
         default=None,
     )
     refine_skipped: str = _f(

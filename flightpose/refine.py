@@ -244,6 +244,11 @@ class RefineConfig:
     crease_min_cos: float = 0.1  # ... and a crease is sampled only where both faces are seen this well
     inlier_px: float = 1.0  # a final point within this many full-resolution pixels is an inlier
     min_score: float = 0.55  # converged: at least this inlier fraction ...
+    # a refinement started from a pose filter's prediction holds the target at this score or above
+    # (below it, the network runs: the fovea placed by the prediction, then the wide pass). Measured on
+    # validation, eval --track: trackval tracked ADD-0.1d 78.2 (the track placing the fovea) → 76.0
+    # (0.8), 79.0 (0.9), 79.8 (0.95, with more network passes); valwide 84.3 → 85.5 at 0.9.
+    track_min_score: float = 0.9
     min_points: int = 24  # ... of at least this many silhouette points
     max_rotation_deg: float = 20.0  # ... and the pose moved at most this far from its start
     max_range_change: float = 0.2  # ... (fraction of range)
@@ -272,6 +277,9 @@ class RefineResult:
     iterations: int
     hypothesis: float = 1.0  # the range factor of the start that won
     out_of_time: bool = False  # the deadline stopped the restarts before every hypothesis was tried
+    # the edges' own information about the pose (6×6, the covariance's convention and calibration),
+    # without the start's prior: what a filter whose prediction was the prior fuses (flightpose.track)
+    information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
     levels: tuple[int, ...] = field(default=())
 
 
@@ -728,17 +736,20 @@ class Refiner:
         H = J.T @ (J * w[:, None])
         wsum = float(w.sum())
         cov = np.full((6, 6), np.inf)
+        information = np.zeros((6, 6))
         rms = float("nan")
         if wsum > 6:
             s2 = float(np.sum(w * d**2)) / max(wsum - 6.0, 1.0)
             rms = math.sqrt(s2) * L.scale
             # the posterior's information: the edges' (each sample 1/correlation of an independent one)
             # and, with the prior, the start's
-            info_post = H / (s2 * c.correlation) + (info if info is not None else 0.0)
+            edges = H / (s2 * c.correlation)
+            info_post = edges + (info if info is not None else 0.0)
             try:
                 ev, V = np.linalg.eigh(0.5 * (info_post + info_post.T))
                 if ev[0] > 1e-12 * ev[-1] > 0:
                     cov = self.covariance_factor * ((V / ev) @ V.T)
+                    information = 0.5 * (edges + edges.T) / self.covariance_factor
             except np.linalg.LinAlgError:
                 pass
         moved_deg = rotation_angle_deg(R, R0)
@@ -750,4 +761,6 @@ class Refiner:
             and range_change <= c.max_range_change
             and bool(np.all(np.isfinite(cov)))
         )
-        return RefineResult(R, t, score, len(p), converged, cov, rms, its, levels=tuple(levels))
+        return RefineResult(
+            R, t, score, len(p), converged, cov, rms, its, levels=tuple(levels), information=information
+        )

@@ -569,8 +569,9 @@ class Service:
         raised (the frame is answered internal_error)."""
         try:
             left_s = (deadline - (time.monotonic_ns() - t_recv) / NS_PER_MS) / 1e3
+            prior_t, prior_pose = self._track_prior(header, t_recv)
             estimate, stage = self.estimator.estimate(
-                image, header.intrinsics, budget_s=left_s, prior_t_mm=self._track_prior(header, t_recv)
+                image, header.intrinsics, budget_s=left_s, prior_t_mm=prior_t, prior_pose=prior_pose
             )
         except Exception as exc:  # one bad frame must not stop the service; it is answered and logged
             self.counters.inc("estimator_errors")
@@ -611,7 +612,7 @@ class Service:
             refine_skipped=getattr(stage, "refine_skipped", ""),
             refine_score=P.finite_or_none(float(getattr(stage, "refine_score", float("nan")))),
             **P.pose_message(estimate.R if ok else None, estimate.t, estimate.covariance),
-            **self._track_fields(header, estimate, t_recv),
+            **self._track_fields(header, estimate, t_recv, getattr(stage, "filter_measurement", None)),
             score=float(estimate.score),
             inliers=int(estimate.inliers),
             correspondences=int(estimate.correspondences),
@@ -630,21 +631,28 @@ class Service:
         return t_recv_ns * 1e-9 if stamp.base == P.TimeBase.none else stamp.sec + stamp.nanosec * 1e-9
 
     def _track_prior(self, header: P.FrameHeader, t_recv_ns: int):
-        """A confident track's predicted position (mm) for the fovea pass, so the frame can skip the
-        wide pass; None without --track, outside tracking mode, or for a model without a fovea pass."""
-        if self.tracker is None or not self.estimator.trained_for_fovea:
-            return None
+        """(the track's predicted position (mm) for the fovea pass, so the frame can skip the wide pass;
+        its predicted pose (R, t mm, covariance) for the refinement to start from, so the frame can skip
+        the network): each None without --track, outside the mode that allows it (fovea_prior_mm,
+        refine_prior_mm), or for a model without a fovea pass (position) or a mesh (pose)."""
+        if self.tracker is None:
+            return None, None
         try:
-            return self.tracker.fovea_prior_mm(self._track_seconds(header, t_recv_ns))
+            stamp = self._track_seconds(header, t_recv_ns)
+            position = self.tracker.fovea_prior_mm(stamp) if self.estimator.trained_for_fovea else None
+            pose = self.tracker.refine_prior_mm(stamp) if self.estimator.refiner is not None else None
+            return position, pose
         except Exception:  # a clock that went back: the update below resets the track
-            return None
+            return None, None
 
-    def _track_fields(self, header: P.FrameHeader, estimate, t_recv_ns: int) -> dict[str, Any]:
-        """The pose filter's fields of a pose message (none without ``--track``)."""
+    def _track_fields(self, header: P.FrameHeader, estimate, t_recv_ns: int, given=None) -> dict[str, Any]:
+        """The pose filter's fields of a pose message (none without ``--track``); ``given``: what the
+        filter fuses of the frame where it is not the pose (``StageTimes.filter_measurement``)."""
         if self.tracker is None:
             return {}
         seconds = self._track_seconds(header, t_recv_ns)
-        m = measurement_from_estimate(estimate)  # None: no pose, or none the filter can weigh (coast)
+        # None: no pose, or none the filter can weigh (coast)
+        m = given if given is not None else measurement_from_estimate(estimate)
         try:
             try:
                 r = self.tracker.update(seconds, m)

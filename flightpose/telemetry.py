@@ -664,6 +664,37 @@ def _event_tables() -> list[str]:
     return lines
 
 
+#: when each path answers a frame (``pose_from``, ``refine_start``, ``fovea_placed_by``, the skips)
+_PATHS = [
+    "## Which path answers a frame",
+    "",
+    "Every pose says which path produced it and carries that path's covariance: the network's (fusion's, "
+    "scaled by the artifact's calibration fitted on validation) or the refinement's (the posterior of the "
+    "network's pose and the image edges, scaled by its own calibration, `export.refine_spec --calibrate`).",
+    "",
+    "| step | runs when | if it cannot |",
+    "|---|---|---|",
+    "| refinement from the track (`refine_start: track`) | `serve --track`, the track confirmed (`mode: "
+    "tracking`), the artifact carries a mesh: the prediction starts the refinement, no network pass runs "
+    "(`score` 0) | its score is under 0.9 (lost): the network runs, as the rows below |",
+    "| wide pass | every frame not answered above, unless the track places the fovea | no confident cell: "
+    "`no_target` (`fovea_skipped: no_wide_pose`) |",
+    "| fovea pass (`fovea_placed_by`: `wide` or `track`) | the artifact was trained for it; placed by the "
+    "wide pose (or its most confident cell) or by a track (confirmed, or tentative) | the time left after "
+    "the wide pass is under 1.2× its running cost: the wide pose is answered, `fovea_skipped: deadline`; "
+    "a track-placed fovea that finds nothing falls back to the wide pass |",
+    "| no-target rule | on the network's pose (wide or fovea) | the rule says no target: `no_target` |",
+    "| refinement (`refine_start`: `wide` or `fovea`) | the artifact carries a mesh and the pose is `ok` | "
+    "the time left is under 1.2× its running cost: `refine_skipped: deadline`; its score says it did not "
+    "converge: `refine_skipped: not_converged`; either way the network's pose is answered |",
+    "",
+    "The running costs decay (×0.9 a frame) while a stage is skipped, so a stage skipped under a burst "
+    "of load is tried again. The health message counts the frames each path answered "
+    "(`poses_from_*`, `refine_skipped_*`).",
+    "",
+]
+
+
 def render_docs() -> str:
     lines = [_intro()]
     for model, inbound in (
@@ -676,6 +707,7 @@ def render_docs() -> str:
         (P.LatencyStats, False),
     ):
         lines += _message_table(model, inbound)
+    lines += _PATHS
     lines += [
         "## Encodings and camera modes",
         "",

@@ -100,6 +100,10 @@ class TrackConfig:
     # target falls back to the wide pass, so a wrong tentative track costs one fovea pass, not a pose;
     # a right one saves the wide pass on the frames that confirm it (the frames that set the p99).
     place_fovea_when_tentative: bool = True
+    # In tracking mode the refinement starts from the prediction with no network pass (predict →
+    # refine → update; the network runs when the refinement loses the target). False: the track only
+    # places the fovea pass.
+    refine_from_prediction: bool = True
 
     def __post_init__(self):
         for name in (
@@ -166,6 +170,43 @@ def measurement_from_estimate(estimate) -> Measurement | None:
         return measurement_from_mm(estimate.R, estimate.t, estimate.covariance)
     except TrackError:
         return None
+
+
+@dataclass(frozen=True)
+class EdgeInformation:
+    """What the filter fuses of a refinement started from its own prediction (``refine_prior_mm``).
+
+    The refined pose (``R``, ``t`` m) is the maximum a posteriori of that prediction (the refinement's
+    prior, ``prior_covariance``, 6×6 over (rad, m)) and the image's edges, whose own information about
+    the pose is ``information`` (6×6, linearised at the result). Fusing the pose again with the
+    prediction would count the prediction twice; the filter fuses the edges alone, in information
+    form (the iterated EKF's update: ``Tracker.update``), so it lands on the refined pose with the
+    posterior covariance. Directions the edges leave free (a box's silhouette in some rotations) need
+    no variance: they carry no information."""
+
+    R: np.ndarray
+    t: np.ndarray
+    information: np.ndarray
+    prior_covariance: np.ndarray
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """The refined pose's covariance: the prediction's and the edges' information together."""
+        return np.linalg.inv(np.linalg.inv(self.prior_covariance) + self.information)
+
+
+def edge_information_mm(
+    R: np.ndarray, t_mm: np.ndarray, information_mm: np.ndarray, prior_covariance_mm
+) -> EdgeInformation | None:
+    """``EdgeInformation`` from the refinement's units (t mm, information and covariance over (rad, mm));
+    None when any of it is not finite."""
+    scale = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3])
+    info = np.asarray(information_mm, np.float64) / np.outer(scale, scale)
+    prior = np.asarray(prior_covariance_mm, np.float64) * np.outer(scale, scale)
+    R, t = np.asarray(R, np.float64), np.asarray(t_mm, np.float64).reshape(3) * 1e-3
+    if not all(np.all(np.isfinite(x)) for x in (R, t, info, prior)):
+        return None
+    return EdgeInformation(R, t, 0.5 * (info + info.T), 0.5 * (prior + prior.T))
 
 
 @dataclass(frozen=True)
@@ -474,6 +515,18 @@ class Tracker:
         pred = self.predict(stamp)
         return None if pred is None else np.asarray(pred.t, np.float64) * 1e3
 
+    def refine_prior_mm(self, stamp: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The prediction at ``stamp`` as the refinement's start and prior, (R, t mm, 6×6 covariance
+        over (rad, mm)) — ``Estimator.estimate(..., prior_pose=...)`` — in tracking mode when
+        ``TrackConfig.refine_from_prediction``; else None."""
+        if self._mode != "tracking" or not self.config.refine_from_prediction:
+            return None
+        pred = self.predict(stamp)
+        if pred is None:
+            return None
+        scale = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])
+        return pred.R, np.asarray(pred.t, np.float64) * 1e3, pred.covariance * np.outer(scale, scale)
+
     def _start(self, stamp: float, m: Measurement) -> None:
         self._stamp = stamp
         self._R, self._t = m.R.copy(), m.t.copy()
@@ -520,9 +573,12 @@ class Tracker:
             measured, accepted, gated_out, reacquired, d, nis, dt,
         )  # fmt: skip
 
-    def update(self, stamp: float, measurement: Measurement | None) -> TrackResult:
+    def update(self, stamp: float, measurement: Measurement | EdgeInformation | None) -> TrackResult:
         """One frame: predict to ``stamp`` (s, the frame's capture time) and fuse ``measurement``
-        (None: the frame gave no pose; the result is the prediction).
+        (None: the frame gave no pose; the result is the prediction). An ``EdgeInformation`` (a
+        refinement that started from this filter's prediction at ``stamp``) is fused in information
+        form: ``P⁺ = P̄ − P̄Hᵀ(I + IₑP̄ₚₚ)⁻¹IₑHP̄``, ``δx = P⁺Hᵀ(Iₑ + P̄ₚₚ⁻¹)(x̂ ⊖ x̄)``, whose pose part is
+        the refined pose itself; it is gated by how far that pose lies from the prediction.
 
         A stamp earlier than the last accepted measurement's is an input error (a filter cannot fuse
         the past into the present without retrodiction): :class:`TrackError`.
@@ -543,6 +599,8 @@ class Tracker:
             return self._result(stamp, self._propagate(dt), measured=False, dt=dt)
 
         self.stats.measurements += 1
+        if isinstance(measurement, EdgeInformation) and self._stamp is None:
+            measurement = Measurement(measurement.R, measurement.t, measurement.covariance)
         if self._stamp is None:
             self._start(stamp, measurement)
             return self._result(
@@ -552,8 +610,9 @@ class Tracker:
         dt = stamp - self._stamp
         R_bar, t_bar, P_bar = self._propagate(dt)
         y = np.concatenate([so3_log(measurement.R @ R_bar.T), measurement.t - t_bar])
+        edges = isinstance(measurement, EdgeInformation)
         try:
-            S_inv = np.linalg.inv(P_bar[:6, :6] + measurement.covariance)
+            S_inv = np.linalg.inv(P_bar[:6, :6] + (0.0 if edges else measurement.covariance))
             nis = float(y @ S_inv @ y)
         except np.linalg.LinAlgError:
             S_inv, nis = None, float("inf")
@@ -561,6 +620,8 @@ class Tracker:
             if self._mode == "acquisition":
                 # A tentative track that disagrees with a new pose has no claim to be the right
                 # one: restart from the newest.
+                if edges:
+                    measurement = Measurement(measurement.R, measurement.t, measurement.covariance)
                 self._start(stamp, measurement)
                 pose = (self._R, self._t, self._P)
                 return self._result(
@@ -580,12 +641,17 @@ class Tracker:
                 stamp, (R_bar, t_bar, P_bar), measured=True, gated_out=True, nis=nis, dt=dt, rates=rates
             )
 
-        # Kalman update with H = [I₆ 0]: K = P̄ Hᵀ S⁻¹; Joseph form keeps P symmetric positive.
-        K = P_bar[:, :6] @ S_inv
-        dx = K @ y
-        IKH = np.eye(12)
-        IKH[:, :6] -= K
-        P = IKH @ P_bar @ IKH.T + K @ measurement.covariance @ K.T
+        if edges:  # information form (see the docstring): no inverse of the edges' information needed
+            Ie, Ppp = measurement.information, P_bar[:6, :6]
+            P = P_bar - P_bar[:, :6] @ np.linalg.solve(np.eye(6) + Ie @ Ppp, Ie @ P_bar[:6, :])
+            dx = P[:, :6] @ ((Ie + np.linalg.inv(Ppp)) @ y)
+        else:
+            # Kalman update with H = [I₆ 0]: K = P̄ Hᵀ S⁻¹; Joseph form keeps P symmetric positive.
+            K = P_bar[:, :6] @ S_inv
+            dx = K @ y
+            IKH = np.eye(12)
+            IKH[:, :6] -= K
+            P = IKH @ P_bar @ IKH.T + K @ measurement.covariance @ K.T
         # The reset of the error state to zero after exp(δθ) R̄ would transport P by
         # (I − ½[δθ]×); δθ is a fraction of the noise, so that term is dropped (standard ESKF).
         self._R = so3_exp(dx[0:3]) @ R_bar

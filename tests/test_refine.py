@@ -278,3 +278,55 @@ def test_an_unlit_side_is_outlined_by_its_creases_and_the_fit_still_converges(re
     R0, t0 = _perturbed(frame.R, frame.t_mm)
     res = refiner.refine(image, frame.K, R0, t0)
     assert res.converged and add(res.R, res.t, frame.R, frame.t_mm, m.vertices) / D < 0.02
+
+
+def test_a_refinement_from_the_track_is_fused_as_the_edges_alone():
+    """The refinement started from the filter's prediction is the MAP of prediction and edges; the
+    filter fuses the edges' information alone (``EdgeInformation``), so its update lands on that MAP
+    with the posterior covariance — the prediction is not counted twice — even where the edges leave a
+    direction free."""
+    from flightpose.track import Measurement, Tracker, edge_information_mm, pose_error, so3_exp
+
+    rng = np.random.default_rng(2)
+    tracker = Tracker()
+    tracker.update(
+        0.0,
+        Measurement(so3_exp([0.3, -0.2, 0.1]), np.array([0.1, -0.05, 1.2]), np.diag([1e-4] * 3 + [1e-6] * 3)),
+    )
+    pred = tracker.predict(0.2)
+    mm = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])
+    P0 = pred.covariance * np.outer(mm, mm)
+    A = rng.normal(size=(6, 5))  # rank 5: one direction the edges leave free
+    info = A @ A.T / np.outer(mm, mm) * 1e5
+    z = np.array([4e-3, -2e-3, 3e-3, 0.8, -0.6, 1.6])  # where the edges alone put the pose
+    delta = np.linalg.solve(np.linalg.inv(P0) + info, info @ z)  # the MAP's step from the prediction
+    R_map, t_map = so3_exp(delta[:3]) @ pred.R, pred.t * 1e3 + delta[3:]
+    r = tracker.update(0.2, edge_information_mm(R_map, t_map, info, P0))
+    assert r.accepted and not r.gated_out
+    err = pose_error(R_map, t_map * 1e-3, r.R, r.t)
+    assert np.all(np.abs(err[:3]) < 1e-6) and np.all(np.abs(err[3:]) < 1e-7), err
+    posterior = np.linalg.inv(np.linalg.inv(P0) + info) / np.outer(mm, mm)
+    np.testing.assert_allclose(r.covariance, posterior, rtol=1e-6, atol=1e-15)
+
+
+def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back_when_lost(refiner):
+    from flightpose.pipeline import Estimator, _RunningCost
+
+    frame = render_frame(_state(False, 3.0))
+    R0, t0 = _perturbed(frame.R, frame.t_mm, deg=1.0, range_frac=0.005, lateral_frac=0.002)
+    cov0 = np.diag([math.radians(1.0) ** 2] * 3 + [(0.005 * np.linalg.norm(t0)) ** 2] * 3)
+    stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost())
+    est, times = Estimator._refine_from_track(stub, frame.image, frame.K, (R0, t0, cov0), None)
+    assert (
+        est.ok
+        and times.pose_from == "refined"
+        and times.refine_start == "track"
+        and times.placed_by == "track"
+    )
+    assert times.session == 0.0 and times.fovea_session == 0.0  # no network pass
+    assert add(est.R, est.t, frame.R, frame.t_mm, refiner.model.vertices) / D < 0.02
+    assert times.filter_measurement is not None
+    # a frame where the refinement loses the target: the caller runs the network
+    assert (
+        Estimator._refine_from_track(stub, np.zeros_like(frame.image), frame.K, (R0, t0, cov0), None) is None
+    )
