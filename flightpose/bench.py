@@ -45,7 +45,7 @@ from flightpose import protocol as P
 from flightpose import telemetry as T
 from flightpose.camera import SWISSCUBE_SENSOR
 from flightpose.protocol import KNOWN_CAMERAS
-from flightpose.track import Tracker, measurement_from_estimate
+from flightpose.track import Tracker, filter_measurement
 
 #: The end-to-end stage, by its wire name (``timings_ms.total``, the last of ``telemetry.STAGES``).
 TOTAL = T.STAGES[-1].name
@@ -233,9 +233,10 @@ class Runner:
         t1 = time.perf_counter()
         self.track_stamp += 0.2  # 5 Hz
         prior = self.tracker.fovea_prior_mm(self.track_stamp) if self.closed_loop else None
-        estimate, st = self.estimator.estimate(image, K, prior_t_mm=prior)
+        pose = self.tracker.refine_prior_mm(self.track_stamp) if self.closed_loop else None
+        estimate, st = self.estimator.estimate(image, K, prior_t_mm=prior, prior_pose=pose)
         t2 = time.perf_counter()
-        self.tracker.update(self.track_stamp, measurement_from_estimate(estimate))
+        self.tracker.update(self.track_stamp, filter_measurement(estimate, st))
         t3 = time.perf_counter()
         total = (t3 - t0) * 1e3
         if self.first_ms is None:

@@ -488,7 +488,7 @@ def _run_pipeline(
     in time order beside its own pose filter, and a frame that finds the track confirmed has the
     fovea placed by the track's prediction (no wide pass; ``placed_by`` "track"). The filter sees
     the same stamps, sequences and poses as `score_tracked`, which then reproduces it exactly."""
-    from flightpose.track import TrackConfig, Tracker
+    from flightpose.track import TrackConfig, Tracker, filter_measurement
 
     cache: dict[Path, tuple] = {}
     order = [i for seq in _sequences(records, loop[0]) for i in seq] if loop else range(len(records))
@@ -507,19 +507,10 @@ def _run_pipeline(
         pose = tracker.refine_prior_mm(stamp) if tracker else None
         estimate, times = estimator.estimate(image, rec.K, prior_t_mm=prior, prior_pose=pose)
         if tracker:
-            tracker.update(stamp, _filter_measurement(estimate, times))
+            tracker.update(stamp, filter_measurement(estimate, times))
         singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(n_levels)]
         cache[rec.image_path] = (estimate, singles, times)
     return [cache[rec.image_path] for rec in records], len(cache)
-
-
-def _filter_measurement(estimate, times):
-    """What the pose filter fuses of a frame: the estimator's own filter measurement where it gives
-    one (a refinement started from the filter's prediction), else the pose."""
-    from flightpose.track import measurement_from_estimate
-
-    m = getattr(times, "filter_measurement", None)
-    return m if m is not None else measurement_from_estimate(estimate)
 
 
 def _image_name(rec, root: Path) -> str:

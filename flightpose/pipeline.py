@@ -366,7 +366,9 @@ class Estimator:
         times = StageTimes(refine_start="track", placed_by="track", refine_from=(R0, t0))
         t_start = time.perf_counter()
         deadline = None if budget_s is None else t_start + budget_s
-        res = self.refiner.refine(image, K, R0, t0, cov0, deadline=deadline)
+        # one start: a track the refinement does not hold at once is handed to the network (the
+        # range hypotheses would cost up to 5 starts on the frames that then run the network too)
+        res = self.refiner.refine(image, K, R0, t0, cov0, deadline=deadline, restarts=False)
         times.refine = time.perf_counter() - t_start
         times.refine_score = res.score
         self.refine_cost.add(times.refine)

@@ -252,7 +252,9 @@ class RefineConfig:
     min_points: int = 24  # ... of at least this many silhouette points
     max_rotation_deg: float = 20.0  # ... and the pose moved at most this far from its start
     max_range_change: float = 0.2  # ... (fraction of range)
-    range_hypotheses: tuple[float, ...] = (0.94, 1.06, 0.88, 1.12)  # tried in turn when not converged
+    # tried in turn when not converged (measured on validation, 550 frames of valwide and trackval:
+    # these 4 hold 3 frames more than (0.94, 1.06), at 5 starts instead of 3 in the worst case)
+    range_hypotheses: tuple[float, ...] = (0.94, 1.06, 0.88, 1.12)
     restarts: bool = True
     # The start's covariance as a Gaussian prior (maximum a posteriori): a box's silhouette leaves some
     # rotations nearly free (measured on validation: silhouette-only fits 8–18° off with good scores
@@ -394,11 +396,13 @@ class Refiner:
         return x0, y0, x1, y1
 
     # ---- one iteration's pieces ------------------------------------------------------------------------
-    def silhouette(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float, image=None):
+    def silhouette(
+        self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float, image=None, cache=None
+    ):
         """Outer-silhouette samples at pose (R, t) in a camera K over an image of ``shape_hw``:
         (X camera-frame points (N, 3), p pixels (N, 2), n outward unit normals (N, 2), edge ids (N,)).
         """
-        samples = self.samples(R, t, K, shape_hw, step_px, image)
+        samples = self.samples(R, t, K, shape_hw, step_px, image, cache)
         return (*self.project_samples(samples, R, t, K), samples[-1])
 
     def project_samples(self, samples, R: np.ndarray, t: np.ndarray, K: np.ndarray):
@@ -417,11 +421,16 @@ class Refiner:
         n[np.einsum("ij,ij->i", po - pa, n) > 0] *= -1.0  # outward: away from the seen face's far vertex
         return X, p, n
 
-    def samples(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float, image=None):
+    def samples(
+        self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float, image=None, cache=None
+    ):
         """The outer-silhouette samples at pose (R, t), in the model frame: (points (N, 3), their edges'
         end points (N, 3) × 2, the seen face's vertex off the edge (N, 3), edge ids (N,)). With the
         level's ``image`` and ``RefineConfig.unseen_contrast``, the outline of what the image shows:
-        an unseen region's outer edges are left out and its creases with seen regions sampled."""
+        an unseen region's outer edges are left out and its creases with seen regions sampled; a
+        ``cache`` dict keeps that judgement for the next calls (one level of the refinement: the
+        pose moves by a pixel or two between them, the regions' brightness does not; measured on
+        validation: the refinement 2.6× faster, 3 of 550 frames fewer within ADD-0.1d)."""
         m, c = self.model, self.config
         Xc = m.vertices @ R.T + t
         z = Xc[:, 2]
@@ -437,7 +446,12 @@ class Refiner:
         mask = self.mask(uv, (h, w))
         outline = np.zeros(len(f0), bool)
         if image is not None and c.unseen_contrast is not None:
-            unseen = self._unseen_regions(image, uv, Xc, front, mask)
+            if cache is not None and "unseen" in cache:
+                unseen = cache["unseen"]
+            else:
+                unseen = self._unseen_regions(image, uv, Xc, front, mask)
+                if cache is not None:
+                    cache["unseen"] = unseen
             if unseen is not None:
                 r0, r1 = m.face_region[f0], m.face_region[f1]
                 contour &= ~unseen[m.face_region[seen_face]]
@@ -650,17 +664,18 @@ class Refiner:
         t0: np.ndarray,
         covariance: np.ndarray | None = None,
         deadline: float | None = None,
+        restarts: bool | None = None,
     ) -> RefineResult:
         """Refine the pose (R0, t0) (model → camera, mm; ``covariance`` its 6×6, fusion's convention)
         against ``image`` (BGR or grey, uint8, the full frame of camera ``K``); with restarts along range
         when the first start does not converge, each only while ``deadline`` (``time.perf_counter``
-        seconds) leaves the time the first start took."""
+        seconds) leaves the time the first start took (``restarts`` False: none; None: the config's)."""
         K = np.asarray(K, np.float64).reshape(3, 3)
         R0, t0 = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
         info = self.prior_information(t0, covariance) if self.config.prior else None
         started = time.perf_counter()
         best = self._refine_one(image, K, R0, t0, info)
-        if best.converged or not self.config.restarts:
+        if best.converged or not (self.config.restarts if restarts is None else restarts):
             return best
         one = time.perf_counter() - started
         for factor in self.config.range_hypotheses:
@@ -689,10 +704,11 @@ class Refiner:
         its = 0
         for lv in levels:
             L = pyramid[lv]
-            samples, moved = None, 0.0
+            samples, moved, cache = None, 0.0, {}
             for _ in range(c.iterations):
                 if samples is None or moved > c.resample_px:  # visibility re-drawn when the pose moved
-                    samples, moved = self.samples(R, t, L.K, L.image.shape[:2], c.step_px, L.image), 0.0
+                    samples = self.samples(R, t, L.K, L.image.shape[:2], c.step_px, L.image, cache)
+                    moved = 0.0
                 X, p, n = self.project_samples(samples, R, t, L.K)
                 eid = samples[-1]
                 if len(p) < c.min_points:
@@ -724,7 +740,7 @@ class Refiner:
                     break
         # the final score and covariance, at the finest level
         L = pyramid[levels[-1]]
-        X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape[:2], c.step_px, L.image)
+        X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape[:2], c.step_px, L.image, cache)
         if len(p) < c.min_points:
             return replace(failed, iterations=its, levels=tuple(levels))
         d, found, _ = self.search(L.image, p, n, eid)

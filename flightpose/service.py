@@ -36,7 +36,7 @@ from zmq.utils.monitor import parse_monitor_message
 
 from flightpose import protocol as P
 from flightpose import telemetry as T
-from flightpose.track import Tracker, TrackError, measurement_from_estimate
+from flightpose.track import Tracker, TrackError, filter_measurement
 
 NS_PER_MS = 1_000_000
 
@@ -612,7 +612,7 @@ class Service:
             refine_skipped=getattr(stage, "refine_skipped", ""),
             refine_score=P.finite_or_none(float(getattr(stage, "refine_score", float("nan")))),
             **P.pose_message(estimate.R if ok else None, estimate.t, estimate.covariance),
-            **self._track_fields(header, estimate, t_recv, getattr(stage, "filter_measurement", None)),
+            **self._track_fields(header, estimate, t_recv, stage),
             score=float(estimate.score),
             inliers=int(estimate.inliers),
             correspondences=int(estimate.correspondences),
@@ -645,14 +645,13 @@ class Service:
         except Exception:  # a clock that went back: the update below resets the track
             return None, None
 
-    def _track_fields(self, header: P.FrameHeader, estimate, t_recv_ns: int, given=None) -> dict[str, Any]:
-        """The pose filter's fields of a pose message (none without ``--track``); ``given``: what the
-        filter fuses of the frame where it is not the pose (``StageTimes.filter_measurement``)."""
+    def _track_fields(self, header: P.FrameHeader, estimate, t_recv_ns: int, stage=None) -> dict[str, Any]:
+        """The pose filter's fields of a pose message (none without ``--track``); ``stage``: the
+        estimator's record of the frame (what the filter fuses: ``flightpose.track.filter_measurement``)."""
         if self.tracker is None:
             return {}
         seconds = self._track_seconds(header, t_recv_ns)
-        # None: no pose, or none the filter can weigh (coast)
-        m = given if given is not None else measurement_from_estimate(estimate)
+        m = filter_measurement(estimate, stage)  # None: no pose, or none the filter can weigh (coast)
         try:
             try:
                 r = self.tracker.update(seconds, m)

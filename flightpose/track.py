@@ -209,6 +209,14 @@ def edge_information_mm(
     return EdgeInformation(R, t, 0.5 * (info + info.T), 0.5 * (prior + prior.T))
 
 
+def filter_measurement(estimate, times=None) -> Measurement | EdgeInformation | None:
+    """What the filter fuses of one frame: the estimator's own filter measurement where it gives one
+    (``StageTimes.filter_measurement``: a refinement started from this filter's prediction), else the
+    pose (``measurement_from_estimate``)."""
+    given = getattr(times, "filter_measurement", None)
+    return given if given is not None else measurement_from_estimate(estimate)
+
+
 @dataclass(frozen=True)
 class Prediction:
     """The track's pose at a stamp, without a measurement: the window the foveated pass can use."""
