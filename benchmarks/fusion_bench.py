@@ -23,7 +23,7 @@ from tests.test_fusion import CORNERS, REFS, simulate  # noqa: E402
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--frames", type=int, default=300, help="simulated frames (default: %(default)s)")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     cases = [simulate(rng, rng.uniform(1, 10), rng.uniform(1, 2))[0] for _ in range(args.frames)]

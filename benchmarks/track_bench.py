@@ -30,7 +30,9 @@ def _report(name: str, seconds: list[float]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=3000)
+    ap.add_argument(
+        "--frames", type=int, default=3000, help="steps of the synthetic stream (default: %(default)s)"
+    )
     args = ap.parse_args()
     stamps, _, _, meas, _, rng = _stream(0, n=args.frames)
     flips = rng.random(args.frames) < 0.1

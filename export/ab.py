@@ -129,10 +129,16 @@ def format_ab(doc: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m export.ab", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", required=True, help="the TOML recipe every candidate shares")
-    ap.add_argument("--iters", type=int, default=3000, help="the budget of every candidate (default 3000)")
-    ap.add_argument("--out", default="runs/ab", help="one run folder per candidate, ab.json, ab.md")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--config", required=True, help="the TOML recipe every candidate shares (required)")
+    ap.add_argument(
+        "--iters", type=int, default=3000, help="the budget of every candidate (default: %(default)s)"
+    )
+    ap.add_argument(
+        "--out", default="runs/ab", help="one run folder per candidate, ab.json, ab.md (default: %(default)s)"
+    )
+    ap.add_argument(
+        "--seed", type=int, default=0, help="training seed of every candidate (default: %(default)s)"
+    )
     ap.add_argument(
         "--set",
         action="append",
@@ -146,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         required=True,
         metavar=("NAME", "KEY=VALUE"),
-        help="a candidate's name and its config overrides (TOML values); repeat per candidate",
+        help="a candidate's name and its config overrides (TOML values); repeat per candidate (required)",
     )
     args = ap.parse_args(argv)
     names = [c[0] for c in args.candidate]

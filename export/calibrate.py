@@ -831,17 +831,26 @@ def _set_metadata(model_path: str | Path, field: str, doc: dict) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m export.calibrate", description=__doc__.splitlines()[0])
-    p.add_argument("--model", required=True, help="the ONNX artifact")
-    p.add_argument("--targets", required=True, help="BOP root with target frames")
-    p.add_argument("--split", default="validation", help="its split to use (default validation)")
-    p.add_argument("--limit", type=int, help="use N target images, spread evenly over the split")
-    p.add_argument("--empty", required=True, help="target-free set (python -m sim_link.empty)")
-    p.add_argument("--empty-split", default="validation", help="target-free split to fit on")
+    p.add_argument("--model", required=True, help="the ONNX artifact, e.g. models/cube.onnx (required)")
+    p.add_argument("--targets", required=True, help="BOP root with target frames (required)")
+    p.add_argument("--split", default="validation", help="its split to use (default: %(default)s)")
     p.add_argument(
-        "--holdout-split", default="testing", help="target-free split to report held out ('' none)"
+        "--limit", type=int, help="use N target images, spread evenly over the split (default: all)"
+    )
+    p.add_argument("--empty", required=True, help="target-free set, from python -m sim_link.empty (required)")
+    p.add_argument(
+        "--empty-split", default="validation", help="target-free split to fit on (default: %(default)s)"
     )
     p.add_argument(
-        "--max-false-rate", type=float, default=0.0, help="false poses allowed on the fit frames (default 0)"
+        "--holdout-split",
+        default="testing",
+        help="target-free split to report held out, '' for none (default: %(default)s)",
+    )
+    p.add_argument(
+        "--max-false-rate",
+        type=float,
+        default=0.0,
+        help="false poses allowed on the fit frames (default: %(default)s)",
     )
     p.add_argument(
         "--single", action="store_true", help="one threshold on one feature only (no pairs, no lines)"
@@ -852,8 +861,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the fitted rule JSON here")
     p.add_argument("--json", help="write the report JSON here")
     p.add_argument("--embed", action="store_true", help="also write the rule into --model's metadata")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default: %(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 

@@ -39,9 +39,11 @@ def corner_diagnosis(net, cfg, split: CachedSplit, keypoints: np.ndarray, diamet
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m export.diagnose", description=__doc__.splitlines()[0])
-    ap.add_argument("checkpoint")
-    ap.add_argument("--split", default="validation")
-    ap.add_argument("--every", type=int, default=10, help="every N-th image of the split")
+    ap.add_argument("checkpoint", help="training checkpoint (OUT/ckpt.pt)")
+    ap.add_argument("--split", default="validation", help="split of the training data (default: %(default)s)")
+    ap.add_argument(
+        "--every", type=int, default=10, help="every N-th image of the split (default: %(default)s)"
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     net, cfg, _ = load_checkpoint(args.checkpoint)

@@ -259,15 +259,24 @@ def main(argv: list[str] | None = None) -> int:
         "real images, or nothing is written.",
     )
     ap.add_argument("checkpoint", help="training checkpoint (OUT/ckpt.pt)")
-    ap.add_argument("--out", required=True, help="ONNX file to write")
+    ap.add_argument("--out", required=True, help="ONNX file to write, e.g. models/cube.onnx (required)")
     ap.add_argument("--data", help="BOP root for the parity images (default: the training config's)")
-    ap.add_argument("--parity-images", type=int, default=8)
-    ap.add_argument("--object-name", help="default: obj_NNNNNN of the first class")
+    ap.add_argument(
+        "--parity-images",
+        type=int,
+        default=8,
+        help="images onnxruntime and torch must agree on (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--object-name", help="the target's name in the metadata (default: obj_NNNNNN of the first class)"
+    )
     ap.add_argument("--eval-summary", help="JSON file whose content goes into eval_summary")
     ap.add_argument("--int8", action="store_true", help="also write OUT with _int8 (static QDQ quantization)")
     ap.add_argument("--calib", help="BOP root whose images calibrate the INT8 model (default: --data)")
-    ap.add_argument("--calib-split", default="training")
-    ap.add_argument("--calib-images", type=int, default=64)
+    ap.add_argument("--calib-split", default="training", help="split of --calib (default: %(default)s)")
+    ap.add_argument(
+        "--calib-images", type=int, default=64, help="INT8 calibration images (default: %(default)s)"
+    )
     args = ap.parse_args(argv)
 
     net, cfg, ckpt = load_checkpoint(args.checkpoint)

@@ -96,16 +96,24 @@ def calibrate_covariance(
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m export.refine_spec", description=__doc__.splitlines()[0])
-    p.add_argument("--model", required=True, help="the ONNX artifact to write flightpose.refine into")
-    p.add_argument("--data", nargs="+", required=True, help="BOP roots whose validation frames measure it")
-    p.add_argument("--split", default="validation", help="the roots' split to use (default: validation)")
-    p.add_argument("--limit", type=int, default=1000, help="frames per root, spread evenly (default: 1000)")
+    p.add_argument(
+        "--model", required=True, help="the ONNX artifact to write flightpose.refine into (required)"
+    )
+    p.add_argument(
+        "--data", nargs="+", required=True, help="BOP roots whose --split frames measure it (required)"
+    )
+    p.add_argument("--split", default="validation", help="the roots' split to use (default: %(default)s)")
+    p.add_argument(
+        "--limit", type=int, default=1000, help="frames per root, spread evenly (default: %(default)s)"
+    )
     p.add_argument(
         "--calibrate",
         action="store_true",
         help="also fit the refined poses' covariance scales on the frames (runs the network; ~0.1 s a frame)",
     )
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads for --calibrate (default: 2)")
+    p.add_argument(
+        "--threads", type=int, default=2, help="onnxruntime threads for --calibrate (default: %(default)s)"
+    )
     p.add_argument("--disabled", action="store_true", help="carry the key but do not refine by default")
     p.add_argument("--json", metavar="OUT", help="also write the measured offsets and the table as JSON")
     return p

@@ -671,8 +671,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--data", help="the BOP tree trained on (its testing split is held out; required unless --recard)"
     )
-    ap.add_argument("--out", default="models")
-    ap.add_argument("--name", default="cube")
+    ap.add_argument(
+        "--out", default="models", help="folder for the artifacts and the card (default: %(default)s)"
+    )
+    ap.add_argument(
+        "--name",
+        default="cube",
+        help="file stem: OUT/NAME.onnx, OUT/NAME_int8.onnx, OUT/NAME.md (default: %(default)s)",
+    )
     ap.add_argument(
         "--training-json", help="JSON with synth_command, train_command, overrides, wall_time, gap"
     )
@@ -701,7 +707,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--select-frames",
         type=int,
         default=200,
-        help="validation frames of each --select-data root the fovea settings and the INT8 variant are chosen on",
+        help="validation frames of each --select-data root the fovea settings and the INT8 variant are chosen on "
+        "(default: %(default)s)",
     )
     ap.add_argument(
         "--ab", nargs="+", help="A/B results (python -m export.ab's ab.json), one card table each"
@@ -714,8 +721,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--heldout-command", help="the flightpose synth command that rendered --heldout (printed in the card)"
     )
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--limit", type=int, help="evaluate N test frames only (a dry run of the shipping)")
+    ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default: %(default)s)")
+    ap.add_argument(
+        "--limit", type=int, help="evaluate N test frames only, a dry run of the shipping (default: all)"
+    )
     ap.add_argument(
         "--recard",
         action="store_true",

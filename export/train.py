@@ -383,8 +383,10 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, TrainConfig]
         help="start from these weights (a checkpoint or models/cube.pt; the architecture must match) with "
         "a fresh optimiser and schedule",
     )
-    ap.add_argument("--out", help="run folder (overrides out_dir)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    ap.add_argument("--out", help="run folder (default: the config's out_dir)")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (repeatable)"
+    )
     args = ap.parse_args(argv)
     cfg = load_config(args.config, args.set + ([f"out_dir={json.dumps(args.out)}"] if args.out else []))
     return args, cfg

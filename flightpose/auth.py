@@ -121,7 +121,9 @@ def keys_main(argv: list[str] | None = None) -> int:
         "(keep it; mode 0600). The service takes --curve-key SECRET --curve-clients DIR_OF_CLIENT_KEYS.",
     )
     p.add_argument("name", help="the key's name, e.g. service or camera")
-    p.add_argument("--out", required=True, metavar="DIR", help="directory for the two files (made if absent)")
+    p.add_argument(
+        "--out", required=True, metavar="DIR", help="directory for the two files, made if absent (required)"
+    )
     args = p.parse_args(argv)
     out = Path(args.out)
     if not args.name or "/" in args.name or args.name.startswith("."):

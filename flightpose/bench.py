@@ -483,12 +483,14 @@ def main(argv: list[str] | None = None) -> int:
     from flightpose.pipeline import ROTATION_VIEWS
 
     p = argparse.ArgumentParser(prog="flightpose bench", description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", default="models/cube.onnx", help="the ONNX artifact [%(default)s]")
-    p.add_argument("--threads", type=int, default=2, help="compute threads (ORT, OpenCV, BLAS) [%(default)s]")
+    p.add_argument("--model", default="models/cube.onnx", help="the ONNX artifact (default: %(default)s)")
+    p.add_argument(
+        "--threads", type=int, default=2, help="compute threads (ORT, OpenCV, BLAS) (default: %(default)s)"
+    )
     n = p.add_mutually_exclusive_group()
-    n.add_argument("--frames", type=int, help="timed frames [200]")
+    n.add_argument("--frames", type=int, help="timed frames (default: 200)")
     n.add_argument("--duration", type=float, help="timed seconds instead of a frame count")
-    p.add_argument("--warmup", type=int, default=10, help="untimed frames first [%(default)s]")
+    p.add_argument("--warmup", type=int, default=10, help="untimed frames first (default: %(default)s)")
     p.add_argument(
         "--vs", metavar="M2", help="a second model, interleaved frame by frame; prints M2/M ratios"
     )
@@ -498,8 +500,8 @@ def main(argv: list[str] | None = None) -> int:
         help="time real frames: JPEGs of a BOP split (e.g. one flightpose synth wrote) instead of the "
         "synthetic box frames; needed to exercise the fovea pass, which runs only on a detected target",
     )
-    p.add_argument("--split", default="testing", help="split of --data [%(default)s]")
-    p.add_argument("--images", type=int, help="distinct frames cycled through [8; 100 with --track]")
+    p.add_argument("--split", default="testing", help="split of --data (default: %(default)s)")
+    p.add_argument("--images", type=int, help="distinct frames cycled through (default: 8; 100 with --track)")
     p.add_argument(
         "--track",
         action="store_true",
@@ -522,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
         choices=ENCODINGS,
         default="jpeg",
         help="how the frames arrive: the JPEG files as they are, or their raw pixels (bgr8, mono8), as a "
-        "camera link sends them; decode is then the service's zero-copy view [%(default)s]",
+        "camera link sends them; decode is then the service's zero-copy view (default: %(default)s)",
     )
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     args = p.parse_args(argv)

@@ -800,9 +800,11 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--model", required=True, help="the ONNX artifact")
-    p.add_argument("--data", required=True, help="BOP dataset root (holds testing.txt, models/, seq_*/)")
-    p.add_argument("--split", default="testing", help="list file name without .txt (default: testing)")
+    p.add_argument("--model", required=True, help="the ONNX artifact, e.g. models/cube.onnx (required)")
+    p.add_argument(
+        "--data", required=True, help="BOP dataset root, holding testing.txt, models/, seq_*/ (required)"
+    )
+    p.add_argument("--split", default="testing", help="list file name without .txt (default: %(default)s)")
     p.add_argument("--json", metavar="OUT", help="write the numbers (and per-frame errors) as JSON")
     p.add_argument("--plot", metavar="PNG", help="plot accuracy against depth (needs matplotlib)")
     p.add_argument("--per-level", action="store_true", help="also fuse each level alone (paper's L1..L5)")
@@ -854,16 +856,22 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("on", "off"),
         help="model-based refinement against the full frame: on, off (default: what the artifact says)",
     )
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: 2)")
-    p.add_argument("--limit", type=int, metavar="N", help="N frames spread evenly over the split")
+    p.add_argument(
+        "--threads", type=int, default=2, help="onnxruntime intra-op threads (default: %(default)s)"
+    )
+    p.add_argument(
+        "--limit", type=int, metavar="N", help="N frames spread evenly over the split (default: all)"
+    )
     p.add_argument(
         "--bins",
         choices=("thirds", "fixed"),
         default="thirds",
-        help="near/medium/far: equal thirds of the depth range (published) or 1-4-7-10 d",
+        help="near/medium/far: equal thirds of the depth range (published) or 1-4-7-10 d (default: %(default)s)",
     )
-    p.add_argument("--obj-id", type=int, default=1, help="BOP obj_id of the target (default: 1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the 1,000 ADD vertices (default: 0)")
+    p.add_argument("--obj-id", type=int, default=1, help="BOP obj_id of the target (default: %(default)s)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the 1,000 ADD vertices (default: %(default)s)"
+    )
     p.add_argument("--no-frames", action="store_true", help="leave the per-frame errors out of the JSON")
     p.add_argument(
         "--track",
@@ -876,7 +884,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--track-rate-hz",
         type=float,
         default=5.0,
-        help="frame rate that turns image ids into stamps when the dataset has none (default: 5)",
+        help="frame rate that turns image ids into stamps when the dataset has none (default: %(default)s)",
     )
     return p
 

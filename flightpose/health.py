@@ -59,13 +59,22 @@ def wait_for_health(
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="flightpose health", description=__doc__.splitlines()[0])
     p.add_argument(
-        "--connect", default="tcp://127.0.0.1:5556", help="the service's PUB endpoint [%(default)s]"
+        "--connect", default="tcp://127.0.0.1:5556", help="the service's PUB endpoint (default: %(default)s)"
     )
     p.add_argument(
-        "--timeout", type=float, default=5.0, help="seconds to wait for a health message [%(default)s]"
+        "--timeout",
+        type=float,
+        default=5.0,
+        help="seconds to wait for a health message (default: %(default)s)",
     )
-    p.add_argument("--curve-server-key", metavar="PUBLIC", help="CURVE: the service's public key file")
-    p.add_argument("--curve-key", metavar="SECRET", help="CURVE: this client's secret key file")
+    p.add_argument(
+        "--curve-server-key",
+        metavar="PUBLIC",
+        help="CURVE: the service's public key file (default: no CURVE)",
+    )
+    p.add_argument(
+        "--curve-key", metavar="SECRET", help="CURVE: this client's secret key file (with --curve-server-key)"
+    )
     args = p.parse_args(argv)
     if (args.curve_server_key is None) != (args.curve_key is None):
         print("flightpose health: error: --curve-server-key and --curve-key go together", file=sys.stderr)

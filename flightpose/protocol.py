@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import struct
 import threading
 from collections.abc import Callable, Collection
@@ -32,7 +33,15 @@ from typing import Any, Literal, NamedTuple
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
 from flightpose.camera import SWISSCUBE_SENSOR, validate_intrinsics
@@ -42,6 +51,7 @@ from flightpose.geometry import matrix_to_quaternion, quaternion_to_matrix
 #: reasons; a compressed stream's own size checked before decoding. Also 2: the pose filter's fields on
 #: pose messages (``mode``, ``gated_out``, ``mahalanobis``, ``filtered_*``; null unless ``serve --track``).
 #: Also 2: the fovea pass (``pose_from``, ``fovea_skipped``, ``timings_ms.fovea_*``, ``passes_disagree``).
+#: Also 2: the optional ``k_convention`` of a frame header (absent: ``pixel_edge``, the meaning K always had).
 PROTOCOL_VERSION = 2
 #: served frames the health message's latency percentiles are taken over (the service keeps this many)
 LATENCY_WINDOW = 1024
@@ -90,6 +100,19 @@ class TimeBase(StrEnum):
     none = "none"  # no meaningful time
 
 
+class KConvention(StrEnum):
+    """The pixel coordinates a frame's K is written in (docs/protocol.md, "Conventions")."""
+
+    pixel_edge = "pixel_edge"  # this project's: pixel k covers [k, k+1), a W-px sensor's centre at W/2
+    pixel_centre = "pixel_centre"  # OpenCV's: pixel k's centre at k, the centre at (W - 1)/2
+
+
+#: What a K written in each convention needs to become pixel-edge K (added to cx and cy): a point at
+#: integer k in pixel-centre coordinates is the centre of pixel k, k + 0.5 in pixel-edge coordinates
+#: (flightpose.camera.pixel_centre_matrix: T = +0.5).
+K_CONVENTION_SHIFT = {KConvention.pixel_edge: 0.0, KConvention.pixel_centre: 0.5}
+
+
 #: Why a frame was answered with ``status = rejected`` (the ``reason`` field), with the meaning: the one
 #: table of reasons (``RejectReason``, the ``reason`` field's type and docs/protocol.md are made from it).
 REJECT_REASONS: dict[str, str] = {
@@ -99,11 +122,14 @@ REJECT_REASONS: dict[str, str] = {
         f"{MAX_TRANSPORT_BYTES} bytes never reach the service (see Transport)"
     ),
     "header_not_msgpack": "the header is truncated, not msgpack, or not a map",
-    "header_too_large": f"the header is over {MAX_HEADER_BYTES} bytes",
+    "header_too_large": (
+        f"the header is over {MAX_HEADER_BYTES} bytes (in a one-part frame: its msgpack map does not end "
+        f"within the part's first {MAX_HEADER_BYTES} bytes)"
+    ),
     "protocol_version": f"`protocol` is absent or not the integer {PROTOCOL_VERSION}",
     "header_invalid": (
-        'a header field is missing, unknown, of the wrong type (no conversions: `1024.0` or `"1024"` is '
-        "not an int) or outside its limits"
+        'a header field is missing, unknown, given twice, of the wrong type (no conversions: `1024.0` or `"1024"` '
+        "is not an int) or outside its limits, or `k_convention` is `pixel_centre` without K"
     ),
     "unknown_encoding": "`encoding` is a string but not one of mono8, rgb8, bgr8, jpeg, png",
     "absurd_size": f"width or height outside 1..{MAX_SIDE}, or more than {MAX_PIXELS} pixels",
@@ -198,7 +224,8 @@ class FrameHeader(_Inbound):
     height: int = _f("image height", "px", ge=1, le=MAX_SIDE)
     encoding: Encoding = _f("pixel encoding: " + ", ".join(e.value for e in Encoding), strict=False)
     K: list[list[float]] | None = _f(
-        "3×3 row-major intrinsics of the sensor image (fx, 0, cx; 0, fy, cy; 0, 0, 1); "
+        "3×3 row-major intrinsics of the sensor image (fx, 0, cx; 0, fy, cy; 0, 0, 1) in the pixel "
+        "convention `k_convention` names (pixel-edge unless it says otherwise, see Conventions); "
         "required unless camera_id is given",
         "px",
         default=None,
@@ -206,11 +233,22 @@ class FrameHeader(_Inbound):
     camera_id: str | None = _f(
         "a known camera (" + ", ".join(KNOWN_CAMERAS) + ") instead of K", default=None, max_length=64
     )
+    k_convention: KConvention = _f(
+        "the pixel convention of K: pixel_edge (absent or null: pixel k covers [k, k+1), a centred "
+        "1024-px sensor's cx is 512.0) or pixel_centre (OpenCV's calibration: pixel centres at integers, "
+        "cx 511.5; the service adds 0.5 to cx and cy on receipt). Applies to an explicit K only: a known "
+        "camera's K is pixel-edge, and pixel_centre without K is rejected (header_invalid)",
+        default=KConvention.pixel_edge,
+        strict=False,
+    )
     gt_R: list[list[float]] | None = _f(
-        "ground-truth rotation model→camera (3×3 row-major), simulation and replay only", default=None
+        "ground-truth rotation model→camera (3×3 row-major, 9 finite numbers), simulation and replay only",
+        default=None,
     )
     gt_t_m: list[float] | None = _f(
-        "ground-truth translation model→camera, simulation and replay only", "m", default=None
+        "ground-truth translation model→camera (x, y, z: 3 finite numbers), simulation and replay only",
+        "m",
+        default=None,
     )
     deadline_ms: float | None = _f(
         "this frame's end-to-end budget from receipt (overrides --budget-ms)",
@@ -218,9 +256,53 @@ class FrameHeader(_Inbound):
         default=None,
         gt=0.0,
         le=60_000.0,
+        allow_inf_nan=False,
     )
 
     _encoding_is_a_string = field_validator("encoding", mode="before")(_string_enum)
+
+    @field_validator("k_convention", mode="before")
+    @classmethod
+    def _k_convention_is_a_string(cls, v):
+        return KConvention.pixel_edge.value if v is None else _string_enum(v)
+
+    @field_validator("k_convention")
+    @classmethod
+    def _k_convention_needs_K(cls, v, info: ValidationInfo):
+        # a convention for a K that is not there: the known camera's K is pixel-edge, so a client that
+        # says pixel_centre believes something about K that is not so (camera_id and no K at all is left
+        # to the bad_intrinsics check below)
+        data = info.data
+        if v is KConvention.pixel_centre and data.get("K") is None and data.get("camera_id") is not None:
+            if "K" not in data:  # K itself failed: its own error comes first
+                return v
+            raise ValueError(
+                "expected pixel_edge or absent when K is not sent (it describes an explicit K; a known "
+                f"camera's K is pixel-edge already), found 'pixel_centre' with camera_id {data['camera_id']!r} "
+                "and no K"
+            )
+        return v
+
+    @field_validator("gt_R")
+    @classmethod
+    def _valid_gt_R(cls, v):
+        if v is None:
+            return v
+        shaped = len(v) == 3 and all(len(r) == 3 for r in v)
+        if shaped and all(math.isfinite(x) for r in v for x in r):
+            return v
+        found = (
+            f"non-finite values in {v}" if shaped else f"{len(v)} rows of {[len(r) for r in v][:8]} numbers"
+        )
+        raise ValueError(f"expected a 3×3 matrix of finite numbers, found {found[:120]}")
+
+    @field_validator("gt_t_m")
+    @classmethod
+    def _valid_gt_t_m(cls, v):
+        if v is None or (len(v) == 3 and all(math.isfinite(x) for x in v)):
+            return v
+        found = f"non-finite values in {v}" if len(v) == 3 else f"{len(v)} numbers {v}"
+        raise ValueError(f"expected 3 finite numbers (x, y, z), found {found[:120]}")
 
     @field_validator("K")
     @classmethod
@@ -245,21 +327,29 @@ class FrameHeader(_Inbound):
     @model_validator(mode="after")
     def _intrinsics_given(self):
         if self.width * self.height > MAX_PIXELS:
-            raise ValueError(f"absurd_size: {self.width}x{self.height} is more than {MAX_PIXELS} pixels")
+            raise ValueError(
+                f"absurd_size: width × height: expected at most {MAX_PIXELS} pixels, found "
+                f"{self.width}x{self.height} = {self.width * self.height}"
+            )
         if self.K is None and self.camera_id is None:
-            raise ValueError("bad_intrinsics: expected K or camera_id, found neither")
+            raise ValueError("bad_intrinsics: K: expected K or camera_id, found neither")
         if self.K is None and self.camera_id not in KNOWN_CAMERAS:
             raise ValueError(
-                f"unknown_camera: expected one of {sorted(KNOWN_CAMERAS)}, found {self.camera_id!r}"
+                f"unknown_camera: camera_id: expected one of {sorted(KNOWN_CAMERAS)}, found {self.camera_id!r}"
             )
         return self
 
     @property
     def intrinsics(self) -> np.ndarray:
-        """K as a float64 3×3 array (from K or the known camera)."""
-        return np.asarray(
-            self.K if self.K is not None else KNOWN_CAMERAS[self.camera_id][0], dtype=np.float64
-        )
+        """K as a float64 3×3 array in the pixel-edge convention, the estimator's (from K, converted from
+        ``k_convention``: cx, cy + 0.5 for pixel_centre; or the known camera's, pixel-edge already)."""
+        if self.K is None:
+            return np.asarray(KNOWN_CAMERAS[self.camera_id][0], dtype=np.float64)
+        K = np.asarray(self.K, dtype=np.float64)
+        shift = K_CONVENTION_SHIFT[self.k_convention]
+        if shift:
+            K = np.array([[1.0, 0.0, shift], [0.0, 1.0, shift], [0.0, 0.0, 1.0]]) @ K  # T · K (skew kept)
+        return K
 
 
 PoseStatus = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "passes_disagree", "rejected"]
@@ -488,17 +578,26 @@ def split_frame(parts: list) -> tuple[memoryview, memoryview]:
     if len(views) == 1:
         blob = views[0]
         unpacker = msgpack.Unpacker(raw=False, max_buffer_size=len(blob) or 1)
-        unpacker.feed(blob[: MAX_HEADER_BYTES + 16])
+        fed = min(len(blob), MAX_HEADER_BYTES + 16)  # a header just over the limit is measured, then refused
+        unpacker.feed(blob[:fed])
         try:
             unpacker.skip()
-        except (
-            msgpack.OutOfData,
-            ValueError,
-            msgpack.ExtraData,
-            msgpack.FormatError,
-            msgpack.StackError,
-        ) as exc:
-            raise ProtocolError(RejectReason.header_not_msgpack, f"single-part frame: {exc!r}") from None
+        except msgpack.OutOfData:
+            if fed < len(blob):  # the map goes on past what any valid header may take
+                raise ProtocolError(
+                    RejectReason.header_too_large,
+                    f"header: expected at most {MAX_HEADER_BYTES} bytes, found a msgpack map that does not "
+                    f"end within the first {fed} bytes of the {len(blob)}-byte single-part frame",
+                ) from None
+            raise ProtocolError(
+                RejectReason.header_not_msgpack,
+                f"header: expected a msgpack map followed by the pixels, found one truncated at {fed} bytes",
+            ) from None
+        except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
+            raise ProtocolError(
+                RejectReason.header_not_msgpack,
+                f"header: expected a msgpack map followed by the pixels, found {type(exc).__name__}: {exc}",
+            ) from None
         n = unpacker.tell()
         return blob[:n], blob[n:]
     topic = bytes(views[0][:16]) if views else b""
@@ -542,19 +641,75 @@ def _readable_stamp(data: dict[str, Any]) -> Stamp | None:
         return None
 
 
+_NAMED = re.compile(r"[\w.]+(?: × [\w.]+)?: expected ")
+
+
+def _detail(err: dict[str, Any], msg: str) -> str:
+    """A pydantic error as the detail "field: expected X, found Y" (``msg``: its message, less any reason
+    prefix); a validator's own message already says "expected …, found …"."""
+    if not err["loc"] and _NAMED.match(msg):  # a model validator's message names its own field(s)
+        return msg
+    loc = ".".join(str(p) for p in err["loc"]) or "header"
+    kind, value = err["type"], err.get("input")
+    if kind == "missing":
+        return f"{loc}: expected a value (a required field), found absent"
+    found = f"{repr(value)[:60]} ({type(value).__name__})"
+    if kind == "extra_forbidden":
+        return f"{loc}: expected only the fields of the protocol, found an unknown field = {found}"
+    if ", found " in msg or msg.startswith("found "):
+        return f"{loc}: {msg}"
+    for lead in ("Input should be ", "String should have ", "List should have ", "Input should have "):
+        if msg.startswith(lead):
+            msg = msg[len(lead) :]
+            if msg.startswith(("less", "greater")):
+                msg = "a value " + msg
+            break
+    else:
+        msg = msg[:1].lower() + msg[1:]
+    return f"{loc}: expected {msg}, found {found}"
+
+
+def _unpack_header(raw: bytes | memoryview) -> tuple[Any, tuple[str, int] | None]:
+    """(the unpacked header, None) or, when a map in it names a key twice, (the header with the last of
+    each, (the key as a path, "stamp.sec" in the stamp, and how often it occurs))."""
+    twice: list[tuple[dict, str, int]] = []
+
+    def pairs_hook(pairs: list[tuple[Any, Any]]) -> dict:
+        d = dict(pairs)
+        if len(d) != len(pairs) and not twice:  # linear: a 64 KiB header may hold ~20,000 keys
+            seen: set = set()
+            key = next(k for k, _ in pairs if k in seen or seen.add(k))
+            twice.append((d, key, sum(k == key for k, _ in pairs)))
+        return d
+
+    data = msgpack.unpackb(raw, raw=False, strict_map_key=True, object_pairs_hook=pairs_hook)
+    if not twice:
+        return data, None
+    inner, key, n = twice[0]
+    if isinstance(data, dict) and inner is not data:
+        key = next((f"{k}.{key}" for k, v in data.items() if v is inner), key)
+    return data, (str(key), n)
+
+
 def decode_header(raw: bytes | memoryview) -> FrameHeader:
     """Validate a header; raise :class:`ProtocolError` naming the reason, and the frame id and stamp if
-    they are readable."""
+    they are readable. A key given twice in a map is refused (header_invalid), not silently last-wins."""
     if len(raw) > MAX_HEADER_BYTES:
-        raise ProtocolError(RejectReason.header_too_large, f"{len(raw)} bytes, limit {MAX_HEADER_BYTES}")
+        raise ProtocolError(
+            RejectReason.header_too_large,
+            f"header: expected at most {MAX_HEADER_BYTES} bytes, found {len(raw)}",
+        )
     try:
-        data = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+        data, twice = _unpack_header(raw)
     except Exception as exc:  # msgpack raises several types (ExtraData, ValueError, UnpackValueError…)
         raise ProtocolError(
-            RejectReason.header_not_msgpack, f"{type(exc).__name__}: {exc or 'unreadable'}"
+            RejectReason.header_not_msgpack,
+            f"header: expected a msgpack map, found {type(exc).__name__}: {exc or 'unreadable bytes'}",
         ) from None
     if not isinstance(data, dict):
-        raise ProtocolError(RejectReason.header_not_msgpack, f"expected a map, found {type(data).__name__}")
+        raise ProtocolError(
+            RejectReason.header_not_msgpack, f"header: expected a msgpack map, found a {type(data).__name__}"
+        )
     fid = data.get("frame_id")
     frame_id = fid if type(fid) is int and 0 <= fid < 2**63 else None
     version = data.get("protocol")
@@ -566,19 +721,20 @@ def decode_header(raw: bytes | memoryview) -> FrameHeader:
             frame_id,
             _readable_stamp(data),
         )
+    if twice is not None:  # after the version: another version's header is that first
+        key, n = twice
+        raise ProtocolError(
+            RejectReason.header_invalid,
+            f"{key}: expected each key once in a map, found it {n} times",
+            None if key == "frame_id" else frame_id,
+            None if key == "stamp" or key.startswith("stamp.") else _readable_stamp(data),
+        )
     try:
         return FrameHeader.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         reason, msg = _reason_of(err)
-        loc = ".".join(str(p) for p in err["loc"]) or "header"
-        if err["type"] == "missing":
-            text = f"{loc}: required field is missing"
-        else:
-            value = err.get("input")
-            found = f" (found {repr(value)[:60]}, a {type(value).__name__})" if err["loc"] else ""
-            text = f"{loc}: {msg}{found}"
-        raise ProtocolError(reason, text, frame_id, _readable_stamp(data)) from None
+        raise ProtocolError(reason, _detail(err, msg), frame_id, _readable_stamp(data)) from None
 
 
 # ---- pixels -------------------------------------------------------------------------------------

@@ -536,7 +536,8 @@ class Service:
             if largest > self.config.max_message_bytes:
                 raise P.ProtocolError(
                     P.RejectReason.message_too_large,
-                    f"a part of {largest} bytes, limit {self.config.max_message_bytes}",
+                    f"message: expected parts of at most {self.config.max_message_bytes} bytes, found one of "
+                    f"{largest}",
                     header.frame_id,
                     header.stamp,
                 )
@@ -800,13 +801,17 @@ def build_parser() -> argparse.ArgumentParser:
         description="Serve poses over ZeroMQ: frames in on a SUB socket, pose/event/health "
         "out on one PUB socket (docs/protocol.md).",
     )
-    p.add_argument("--model", required=True, help="the ONNX artifact (models/cube.onnx)")
+    p.add_argument("--model", required=True, help="the ONNX artifact, e.g. models/cube.onnx (required)")
     p.add_argument(
         "--frames",
         default=DEFAULTS.frames,
-        help="frame endpoint, bound (prefix '>' to connect) [%(default)s]",
+        help="frame endpoint, bound; prefix '>' to connect instead, '@' to bind explicitly (default: %(default)s)",
     )
-    p.add_argument("--out", default=DEFAULTS.out, help="pose/event/health PUB endpoint, bound [%(default)s]")
+    p.add_argument(
+        "--out",
+        default=DEFAULTS.out,
+        help="pose/event/health PUB endpoint, bound; '>' and '@' as for --frames (default: %(default)s)",
+    )
     p.add_argument(
         "--refine",
         choices=("on", "off"),
@@ -824,7 +829,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--budget-ms",
         type=float,
         default=DEFAULTS.budget_ms,
-        help="end-to-end deadline per frame from receipt, unless the header sets one [%(default)s]",
+        help="end-to-end deadline per frame from receipt, unless the header sets one (default: %(default)s)",
     )
     p.add_argument(
         "--stage-budgets",
@@ -836,18 +841,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads",
         type=int,
         default=DEFAULTS.threads,
-        help="compute threads for ORT, OpenCV and BLAS [%(default)s]",
+        help="compute threads for ORT, OpenCV and BLAS (default: %(default)s)",
     )
     p.add_argument(
         "--health-period",
         type=float,
         default=DEFAULTS.health_period_s,
-        help="seconds between health messages [%(default)s]",
+        help="seconds between health messages (default: %(default)s)",
     )
     p.add_argument(
         "--curve-key",
         metavar="SECRET",
-        help="CURVE on both sockets: the service's secret key file (flightpose keys); default off",
+        help="CURVE on both sockets: the service's secret key file, from flightpose keys (default: no CURVE)",
     )
     p.add_argument(
         "--curve-clients",

@@ -478,6 +478,8 @@ def _limits(field) -> str:
                 parts.append(f"{word} {_number(getattr(m, attr))}")
         if getattr(m, "max_length", None) is not None:
             parts.append(f"at most {m.max_length} characters")
+        if getattr(m, "allow_inf_nan", None) is False:
+            parts.append("finite")
     return ", ".join(parts) or "–"
 
 
@@ -578,6 +580,15 @@ defaults of `flightpose.service.ServiceConfig` (endpoints, limits). Do not edit 
 - Pose: the target's pose in the **camera optical frame** (x right, y down, z forward), model→camera:
   `X_cam = R · X_model + t`. Translation in **metres**, rotation as a unit quaternion **(w, x, y, z)**
   with w ≥ 0.
+- Intrinsics `K`: **pixel-edge** coordinates, as every K of the service (the known cameras' too):
+  pixel k covers [k, k+1), so the principal point of a centred 1024-px sensor is `cx = 512.0`. A K
+  calibrated with OpenCV (`cv2.calibrateCamera`) puts pixel centres at integers (`cx = 511.5` for the
+  same sensor): send it with `k_convention: "pixel_centre"` and the service adds 0.5 to `cx` and `cy`
+  on receipt, or add 0.5 to `K[0][2]` and `K[1][2]` yourself and send it as it is (`pixel_edge`, the
+  default). `k_convention` applies to an explicit K only; with `camera_id` and no K it may be absent
+  or `pixel_edge`, and `pixel_centre` is rejected (`header_invalid`).
+- Header maps: a key given twice in a map (the header, or `stamp`) is rejected (`header_invalid`),
+  never resolved silently.
 - Covariance: 6×6 row-major over (x, y, z, rot_x, rot_y, rot_z) as ROS `PoseWithCovariance`;
   translation m², rotation a small left perturbation `exp([δθ]×)·R` about the camera axes, rad².
 - Time: a pose carries the **capture stamp of its frame, unchanged** (ROS convention), in the frame's

@@ -264,9 +264,17 @@ def check_bad_models(model: str) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default=str(ROOT / "models" / "cube.onnx"))
-    p.add_argument("--frames", type=int, default=60, help="frames per phase of checks 1 and 2")
-    p.add_argument("--blast", type=int, default=10000, help="rejected frames of check 3")
+    p.add_argument(
+        "--model",
+        default=str(ROOT / "models" / "cube.onnx"),
+        help="the ONNX artifact (default: the repository's models/cube.onnx)",
+    )
+    p.add_argument(
+        "--frames", type=int, default=60, help="frames per phase of checks 1 and 2 (default: %(default)s)"
+    )
+    p.add_argument(
+        "--blast", type=int, default=10000, help="rejected frames of check 3 (default: %(default)s)"
+    )
     p.add_argument("--json", help="write the figures as JSON")
     args = p.parse_args(argv)
     report: dict = {}

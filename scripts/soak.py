@@ -515,18 +515,32 @@ def format_report(r: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default=str(ROOT / "models" / "cube.onnx"), help="the ONNX artifact")
-    p.add_argument("--frames", type=int, default=20_000, help="frames to send [%(default)s]")
+    p.add_argument(
+        "--model",
+        default=str(ROOT / "models" / "cube.onnx"),
+        help="the ONNX artifact (default: the repository's models/cube.onnx)",
+    )
+    p.add_argument("--frames", type=int, default=20_000, help="frames to send (default: %(default)s)")
     p.add_argument("--data", metavar="DIR", help="send the JPEGs of a BOP split instead of synthetic frames")
-    p.add_argument("--split", default="testing", help="split of --data [%(default)s]")
-    p.add_argument("--images", type=int, default=8, help="distinct frames cycled through [%(default)s]")
-    p.add_argument("--threads", type=int, default=2, help="serve --threads [%(default)s]")
-    p.add_argument("--budget-ms", type=float, help="serve --budget-ms [the service's default]")
-    p.add_argument("--health-period", type=float, default=1.0, help="serve --health-period [%(default)s]")
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one answer [%(default)s]")
-    p.add_argument("--max-seconds", type=float, default=1800.0, help="stop sending after this [%(default)s]")
-    p.add_argument("--rss-from", type=int, default=1000, help="RSS baseline frame [%(default)s]")
-    p.add_argument("--rss-growth", type=float, default=5.0, help="allowed RSS growth, %% [%(default)s]")
+    p.add_argument("--split", default="testing", help="split of --data (default: %(default)s)")
+    p.add_argument(
+        "--images", type=int, default=8, help="distinct frames cycled through (default: %(default)s)"
+    )
+    p.add_argument("--threads", type=int, default=2, help="serve --threads (default: %(default)s)")
+    p.add_argument("--budget-ms", type=float, help="serve --budget-ms (default: the service's)")
+    p.add_argument(
+        "--health-period", type=float, default=1.0, help="serve --health-period (default: %(default)s)"
+    )
+    p.add_argument(
+        "--timeout", type=float, default=10.0, help="seconds to wait for one answer (default: %(default)s)"
+    )
+    p.add_argument(
+        "--max-seconds", type=float, default=1800.0, help="stop sending after this (default: %(default)s)"
+    )
+    p.add_argument("--rss-from", type=int, default=1000, help="RSS baseline frame (default: %(default)s)")
+    p.add_argument(
+        "--rss-growth", type=float, default=5.0, help="allowed RSS growth, %% (default: %(default)s)"
+    )
     p.add_argument("--progress", action="store_true", help="a progress line on stderr every 10 %%")
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     args = p.parse_args(argv)

@@ -192,19 +192,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--to",
         default="tcp://127.0.0.1:5555",
-        help="frame endpoint: connect (default, to `flightpose serve`), or '@tcp://*:PORT' to bind",
+        help="frame endpoint: connect, to `flightpose serve`, or '@tcp://*:PORT' to bind (default: %(default)s)",
     )
     p.add_argument(
         "--from", dest="source", metavar="REC.mcap", help="publish a recording instead of rendering"
     )
-    p.add_argument("--frames", type=int, default=60, help="frames of the rendered approach [%(default)s]")
+    p.add_argument(
+        "--frames", type=int, default=60, help="frames of the rendered approach (default: %(default)s)"
+    )
     p.add_argument(
         "--rate",
         type=float,
         default=5.0,
-        help="rendered: frames per second; recording: time scale R [%(default)s]",
+        help="rendered: frames per second; recording: time scale R (default: %(default)s)",
     )
-    p.add_argument("--encoding", choices=("bgr8", "jpeg"), default="bgr8", help="rendered frames' encoding")
+    p.add_argument(
+        "--encoding",
+        choices=("bgr8", "jpeg"),
+        default="bgr8",
+        help="rendered frames' encoding (default: %(default)s)",
+    )
     p.add_argument("--loop", action="store_true", help="recording: start over at the end")
     args = p.parse_args(argv)
     with CameraLink(args.to) as link:

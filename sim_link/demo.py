@@ -140,11 +140,16 @@ class LiveLine:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="flightpose demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", default=DEFAULT_MODEL, help="the ONNX artifact [%(default)s]")
-    p.add_argument("--frames", type=int, default=60, help="frames of the approach [%(default)s]")
-    p.add_argument("--rate", type=float, default=5.0, help="camera frame rate, Hz [%(default)s]")
-    p.add_argument("--threads", type=int, default=2, help="service compute threads [%(default)s]")
-    p.add_argument("--encoding", choices=("bgr8", "jpeg"), default="bgr8", help="camera pixel encoding")
+    p.add_argument("--model", default=DEFAULT_MODEL, help="the ONNX artifact (default: %(default)s)")
+    p.add_argument("--frames", type=int, default=60, help="frames of the approach (default: %(default)s)")
+    p.add_argument("--rate", type=float, default=5.0, help="camera frame rate, Hz (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=2, help="service compute threads (default: %(default)s)")
+    p.add_argument(
+        "--encoding",
+        choices=("bgr8", "jpeg"),
+        default="bgr8",
+        help="camera pixel encoding (default: %(default)s)",
+    )
     p.add_argument("--json", metavar="OUT", help="write the report as JSON")
     p.add_argument(
         "--log", metavar="PATH", help="keep the service's JSON-lines log there (default: not kept)"

@@ -342,10 +342,24 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("--out", type=Path, help="dataset root to write")
-    p.add_argument("--frames", type=int, default=1000, help="frames per split, evenly over the kinds")
-    p.add_argument("--size", type=int, default=1024, help="square image size; K scales with it (100° FOV)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--splits", default="validation,testing", help="comma-separated, of validation,testing")
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=1000,
+        help="frames per split, evenly over the kinds (default: %(default)s)",
+    )
+    p.add_argument(
+        "--size",
+        type=int,
+        default=1024,
+        help="square image size; K scales with it, 100° FOV (default: %(default)s)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the frames (default: %(default)s)")
+    p.add_argument(
+        "--splits",
+        default="validation,testing",
+        help="comma-separated, of validation,testing (default: %(default)s)",
+    )
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     p.add_argument("--preview", type=Path, help="write a contact sheet PNG (one row per kind) here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

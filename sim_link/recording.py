@@ -374,16 +374,24 @@ def bop_main(argv: list[str] | None = None) -> int:
         prog="flightpose bop2mcap",
         description="Turn a BOP split (simulated or the real SwissCube) into an MCAP recording.",
     )
-    p.add_argument("--data", required=True, help="BOP dataset root (holds SPLIT.txt, models/, seq_*/)")
-    p.add_argument("--split", default="testing", help="list file name without .txt [%(default)s]")
-    p.add_argument("--out", required=True, help="the recording to write (REC.mcap)")
     p.add_argument(
-        "--rate", type=float, default=10.0, help="frame rate of the recording's timeline, Hz [%(default)s]"
+        "--data", required=True, help="BOP dataset root, holding SPLIT.txt, models/, seq_*/ (required)"
+    )
+    p.add_argument("--split", default="testing", help="list file name without .txt (default: %(default)s)")
+    p.add_argument("--out", required=True, help="the recording to write, e.g. REC.mcap (required)")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=10.0,
+        help="frame rate of the recording's timeline, Hz (default: %(default)s)",
     )
     p.add_argument(
-        "--limit", type=int, metavar="N", help="N frames spread evenly over the split (as eval --limit)"
+        "--limit",
+        type=int,
+        metavar="N",
+        help="N frames spread evenly over the split, as eval --limit (default: all)",
     )
-    p.add_argument("--obj-id", type=int, default=1, help="BOP obj_id of the target [%(default)s]")
+    p.add_argument("--obj-id", type=int, default=1, help="BOP obj_id of the target (default: %(default)s)")
     args = p.parse_args(argv)
     from flightpose.bop import BopFormatError
 
@@ -478,11 +486,15 @@ def record_main(argv: list[str] | None = None) -> int:
         prog="flightpose record", description="Record a live frame stream (and the service's poses) to MCAP."
     )
     p.add_argument(
-        "--connect", required=True, help="the camera's bound PUB endpoint, e.g. tcp://127.0.0.1:5560"
+        "--connect",
+        required=True,
+        help="the camera's bound PUB endpoint, e.g. tcp://127.0.0.1:5560 (required)",
     )
-    p.add_argument("--out", required=True, help="the recording to write (REC.mcap)")
+    p.add_argument("--out", required=True, help="the recording to write, e.g. REC.mcap (required)")
     p.add_argument("--duration", type=float, help="seconds to record (default: until Ctrl-C)")
-    p.add_argument("--poses", help="the service's PUB endpoint, to record its poses too")
+    p.add_argument(
+        "--poses", help="the service's PUB endpoint, to record its poses too (default: frames only)"
+    )
     args = p.parse_args(argv)
     stopping = []
     previous = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}

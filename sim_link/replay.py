@@ -500,17 +500,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--to",
         default="tcp://127.0.0.1:5555",
-        help="the service's frame endpoint (connect; '@…' binds) [%(default)s]",
+        help="the service's frame endpoint: connect, or '@…' to bind (default: %(default)s)",
     )
-    p.add_argument("--poses", default="tcp://127.0.0.1:5556", help="the service's PUB endpoint [%(default)s]")
+    p.add_argument(
+        "--poses", default="tcp://127.0.0.1:5556", help="the service's PUB endpoint (default: %(default)s)"
+    )
     mode = p.add_mutually_exclusive_group()
     mode.add_argument(
-        "--rate", type=float, default=1.0, help="time scale R: 2 plays twice as fast [%(default)s]"
+        "--rate", type=float, default=1.0, help="time scale R: 2 plays twice as fast (default: %(default)s)"
     )
     mode.add_argument("--lockstep", action="store_true", help="next frame when the last one's pose is in")
     p.add_argument("--loop", action="store_true", help="start over at the end (until --duration or Ctrl-C)")
-    p.add_argument("--duration", type=float, help="stop sending after S seconds")
-    p.add_argument("--answer-timeout", type=float, default=10.0, help="lock-step: seconds to wait per pose")
+    p.add_argument(
+        "--duration", type=float, help="stop sending after S seconds (default: at the recording's end)"
+    )
+    p.add_argument(
+        "--answer-timeout",
+        type=float,
+        default=10.0,
+        help="lock-step: seconds to wait per pose (default: %(default)s)",
+    )
     p.add_argument("--json", metavar="OUT", help="write the report (with per-frame rows) as JSON")
     p.add_argument("--plot", metavar="PNG", help="plot latency per frame and ADD against range")
     args = p.parse_args(argv)

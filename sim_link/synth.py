@@ -391,12 +391,19 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("--out", type=Path, help="dataset root to write (created; resumed if it exists)")
-    p.add_argument("--train-scenes", type=int, default=0, help="training sequences")
-    p.add_argument("--val-scenes", type=int, default=0, help="validation sequences")
-    p.add_argument("--test-scenes", type=int, default=0, help="testing sequences")
-    p.add_argument("--frames", type=int, default=100, help="frames per sequence (SwissCube: 100)")
-    p.add_argument("--size", type=int, default=1024, help="square image size; K scales with it (100° FOV)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-scenes", type=int, default=0, help="training sequences (default: %(default)s)")
+    p.add_argument("--val-scenes", type=int, default=0, help="validation sequences (default: %(default)s)")
+    p.add_argument("--test-scenes", type=int, default=0, help="testing sequences (default: %(default)s)")
+    p.add_argument(
+        "--frames", type=int, default=100, help="frames per sequence, as SwissCube (default: %(default)s)"
+    )
+    p.add_argument(
+        "--size",
+        type=int,
+        default=1024,
+        help="square image size; K scales with it, 100° FOV (default: %(default)s)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenes (default: %(default)s)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     p.add_argument(
         "--shard",
@@ -405,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K/N",
         help=(
             "render only shard K of N (K from 0 to N-1: sequences K, K+N, ...); N shards into one --out "
-            "write the same files as one run"
+            "write the same files as one run (default: 0/1, everything)"
         ),
     )
     p.add_argument(

@@ -76,11 +76,112 @@ def test_known_camera_replaces_K():
         (msgpack.packb(hdr(stamp=None)), "header_invalid", 9),
         (msgpack.packb(hdr(surprise=1)), "header_invalid", 9),
         (msgpack.packb(hdr(deadline_ms=float("nan"))), "header_invalid", 9),
+        (msgpack.packb(hdr(deadline_ms=float("inf"))), "header_invalid", 9),
         (msgpack.packb(hdr(camera_id="x" * 70_000)), "header_too_large", None),
+        (msgpack.packb(hdr(gt_t_m=[0.0, 2.0])), "header_invalid", 9),
+        (msgpack.packb(hdr(gt_t_m=[0.0, 0.1, 2.0, 1.0])), "header_invalid", 9),
+        (msgpack.packb(hdr(gt_t_m=[0.0, float("nan"), 2.0])), "header_invalid", 9),
+        (msgpack.packb(hdr(gt_t_m=[0.0, 0.1, float("inf")])), "header_invalid", 9),
+        (msgpack.packb(hdr(gt_R=[[1.0, 0.0], [0.0, 1.0]])), "header_invalid", 9),
+        (msgpack.packb(hdr(gt_R=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])), "header_invalid", 9),
+        (
+            msgpack.packb(hdr(gt_R=[[1.0, 0.0, 0.0], [0.0, float("nan"), 0.0], [0.0, 0.0, 1.0]])),
+            "header_invalid",
+            9,
+        ),
     ],
 )
 def test_bad_headers_name_their_reason_and_frame_id(raw, reason, frame_id):
     assert reason_of(raw) == (reason, frame_id)
+
+
+def _detail_of(raw: bytes) -> str:
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_header(raw)
+    return info.value.text
+
+
+@pytest.mark.parametrize(
+    "header, field, found",
+    [
+        (hdr(gt_t_m=[0.0, 2.0]), "gt_t_m", "2 numbers"),
+        (hdr(gt_t_m=[0.0, float("nan"), 2.0]), "gt_t_m", "nan"),
+        (hdr(gt_R=[[1.0, 0.0], [0.0, 1.0]]), "gt_R", "2 rows"),
+        (hdr(gt_R=[[float("inf")] * 3] * 3), "gt_R", "inf"),
+        (hdr(deadline_ms=float("nan")), "deadline_ms", "nan"),
+        (hdr(deadline_ms=60_000.5), "deadline_ms", "60000.5"),
+        (hdr(width=128.0), "width", "128.0 (float)"),
+        (hdr(width=9000), "width", "9000 (int)"),
+        (hdr(encoding="yuyv"), "encoding", "'yuyv'"),
+        ({k: v for k, v in hdr().items() if k != "width"}, "width", "absent"),
+        (hdr(surprise=1), "surprise", "unknown field"),
+        (hdr(stamp={"sec": 1, "nanosec": 0, "base": "tai"}), "stamp.base", "'tai'"),
+        (hdr(K=[[152.0, 0.0], [0.0, 152.0, 48.0], [0.0, 0.0, 1.0]]), "K", "shape"),
+        (hdr(K=None, camera_id="hubble"), "camera_id", "'hubble'"),
+        (hdr(width=8000, height=8000), "width × height", "8000x8000"),
+        (hdr(k_convention="opencv"), "k_convention", "'opencv'"),
+    ],
+)
+def test_every_header_detail_reads_field_expected_found(header, field, found):
+    """The detail of a rejected header is "field: expected X, found Y" (the reject reasons table)."""
+    text = _detail_of(msgpack.packb(header))
+    assert text.startswith(f"{field}: expected "), text
+    assert ", found " in text and found in text.split(", found ", 1)[1], text
+
+
+def test_a_nan_deadline_is_told_a_finite_number_is_expected():
+    text = _detail_of(msgpack.packb(hdr(deadline_ms=float("nan"))))
+    assert text == "deadline_ms: expected a finite number, found nan (float)"
+    assert "60000" not in text  # not "should be ≤ 60000": NaN is not over the limit, it is no number
+    assert _detail_of(msgpack.packb(hdr(deadline_ms=float("-inf")))).endswith("found -inf (float)")
+
+
+def test_ground_truth_translation_is_checked_like_the_rotation():
+    ok = P.decode_header(msgpack.packb(hdr(gt_R=np.eye(3).tolist(), gt_t_m=[0.0, 0.1, 2])))
+    assert ok.gt_t_m == [0.0, 0.1, 2.0] and ok.gt_R == np.eye(3).tolist()
+    for bad in ([0.0, 2.0], [], [0.0, 0.1, float("nan")]):
+        text = _detail_of(msgpack.packb(hdr(gt_t_m=bad)))
+        assert text.startswith("gt_t_m: expected 3 finite numbers (x, y, z), found "), text
+    text = _detail_of(msgpack.packb(hdr(gt_R=[[1.0, 0.0], [0.0, 1.0]])))
+    assert text.startswith("gt_R: expected a 3×3 matrix of finite numbers, found 2 rows"), text
+
+
+def _with_key_twice(header: dict, key: str, value, inner: str | None = None) -> bytes:
+    """The msgpack header with ``key`` written a second time (in the ``inner`` map, e.g. the stamp):
+    msgpack.packb never writes that, a hand-rolled encoder may."""
+
+    def fixmap(d: dict, extra: tuple | None) -> bytes:
+        items = [msgpack.packb(k) + (v if isinstance(v, bytes) else msgpack.packb(v)) for k, v in d.items()]
+        if extra is not None:
+            items.append(msgpack.packb(extra[0]) + msgpack.packb(extra[1]))
+        assert len(items) < 16
+        return bytes([0x80 | len(items)]) + b"".join(items)
+
+    if inner is None:
+        return fixmap(header, (key, value))
+    return fixmap({**header, inner: fixmap(header[inner], (key, value))}, None)
+
+
+def test_a_key_given_twice_is_rejected_naming_it():
+    assert msgpack.unpackb(_with_key_twice(hdr(), "width", 64))["width"] == 64  # msgpack: the last wins
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_header(_with_key_twice(hdr(), "width", 64))
+    err = info.value
+    assert err.reason is P.RejectReason.header_invalid and err.frame_id == 9 and err.stamp is not None
+    assert err.text == "width: expected each key once in a map, found it 2 times"
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_header(_with_key_twice(hdr(), "width", 128))  # the same value twice: still ambiguous
+    assert info.value.reason is P.RejectReason.header_invalid
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_header(_with_key_twice(hdr(), "frame_id", 10))
+    assert info.value.frame_id is None and info.value.text.startswith("frame_id: expected each key once")
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_header(_with_key_twice(hdr(), "sec", 5, inner="stamp"))
+    err = info.value
+    assert err.reason is P.RejectReason.header_invalid and err.frame_id == 9 and err.stamp is None
+    assert err.text == "stamp.sec: expected each key once in a map, found it 2 times"
+    assert reason_of(_with_key_twice(hdr(protocol=1), "width", 64))[0] == "protocol_version"  # that first
+    assert P.decode_header(msgpack.packb(hdr())).width == 128  # one of each: served
 
 
 def _without(field: str) -> dict:
@@ -195,6 +296,43 @@ def test_single_part_frames_split_after_the_header():
     with pytest.raises(P.ProtocolError) as info:
         P.split_frame([b"frame", b"x"])
     assert info.value.reason is P.RejectReason.multipart
+
+
+def _header_of_size(n: int) -> bytes:
+    """A valid-looking msgpack header of exactly ``n`` bytes (a long camera_id)."""
+    length = n - len(msgpack.packb(hdr(camera_id="")))
+    raw = msgpack.packb(hdr(camera_id="x" * length))
+    raw = msgpack.packb(hdr(camera_id="x" * (length - (len(raw) - n))))  # less the string's length bytes
+    assert len(raw) == n, len(raw)
+    return raw
+
+
+@pytest.mark.parametrize("over", [1, 16, 17, 1000, 200_000])
+def test_a_header_over_the_limit_is_header_too_large_in_either_form(over):
+    """The doc: header_too_large is "the header is over MAX_HEADER_BYTES bytes", whatever the frame's
+    form; a one-part frame's header that runs past the limit is that, not header_not_msgpack."""
+    raw = _header_of_size(P.MAX_HEADER_BYTES + over)
+    pixels = bytes(128 * 96 * 3)
+    assert reason_of(raw)[0] == "header_too_large"  # multipart: the header part's own size
+    try:
+        head, _ = P.split_frame([raw + pixels])
+        P.decode_header(head)  # just over: split after the header, then measured
+    except P.ProtocolError as err:
+        assert err.reason is P.RejectReason.header_too_large, err
+        assert err.text.startswith(f"header: expected at most {P.MAX_HEADER_BYTES} bytes, found "), err.text
+    else:
+        raise AssertionError("a header over the limit was accepted")
+
+
+def test_a_header_at_the_limit_splits_and_a_short_truncated_one_is_not_msgpack():
+    raw = _header_of_size(P.MAX_HEADER_BYTES)
+    head, pixels = P.split_frame([raw + b"\x01\x02"])
+    assert bytes(head) == raw and bytes(pixels) == b"\x01\x02"
+    assert reason_of(bytes(head))[0] == "header_invalid"  # camera_id over 64 characters: read, not too large
+    with pytest.raises(P.ProtocolError) as info:
+        P.split_frame([msgpack.packb(hdr())[:-3]])  # ends before the map does, within the limit
+    assert info.value.reason is P.RejectReason.header_not_msgpack
+    assert info.value.text.startswith("header: expected a msgpack map"), info.value.text
 
 
 def test_compressed_payloads_decode_and_corrupt_ones_are_rejected():
@@ -573,7 +711,7 @@ def test_protocol_doc_is_current_and_lists_every_declaration():
             assert f"| `{field}` |" in doc
     assert f"# flightpose wire protocol, version {P.PROTOCOL_VERSION}" in doc
     assert "| `frame_id` | int | – | yes | ≥ 0, < 2^63 |" in doc  # the limits the service checks
-    assert "| `deadline_ms` | float \\| null | ms | optional | > 0, ≤ 60000 |" in doc
+    assert "| `deadline_ms` | float \\| null | ms | optional | > 0, ≤ 60000, finite |" in doc
     assert "CURVE" in doc and "flightpose keys" in doc and "`seq`" in doc
 
 

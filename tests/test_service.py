@@ -431,7 +431,62 @@ def _bad_inputs() -> list[tuple[str, list[bytes], str, int | None]]:
             "protocol_version",
             21,
         ),
+        (
+            "single-part frame with a header over 64 KiB",
+            [msgpack.packb(header(22, camera_id="x" * (P.MAX_HEADER_BYTES + 100))) + IMAGE.tobytes()],
+            "header_too_large",
+            None,
+        ),
+        (
+            "gt_t_m of 2 numbers",
+            [b"frame", msgpack.packb(header(23, gt_t_m=[0.0, 0.4])), IMAGE.tobytes()],
+            "header_invalid",
+            23,
+        ),
+        (
+            "gt_t_m with NaN",
+            [b"frame", msgpack.packb(header(24, gt_t_m=[0.0, float("nan"), 0.4])), IMAGE.tobytes()],
+            "header_invalid",
+            24,
+        ),
+        (
+            "NaN deadline",
+            [b"frame", msgpack.packb(header(25, deadline_ms=float("nan"))), IMAGE.tobytes()],
+            "header_invalid",
+            25,
+        ),
+        (
+            "width given twice",
+            [b"frame", _key_twice(header(26), "width", 128), IMAGE.tobytes()],
+            "header_invalid",
+            26,
+        ),
+        (
+            "unknown k_convention",
+            [b"frame", msgpack.packb(header(27, k_convention="opencv")), IMAGE.tobytes()],
+            "header_invalid",
+            27,
+        ),
     ]
+
+
+def _key_twice(hdr: dict, key: str, value) -> bytes:
+    """``hdr`` as msgpack with ``key`` written a second time (msgpack.packb never does; a hand-rolled
+    encoder may): the last one wins in a plain unpacker."""
+    one = msgpack.packb(hdr)
+    assert one[0] == 0x80 | len(hdr) and len(hdr) < 15  # a fixmap
+    return bytes([one[0] + 1]) + one[1:] + msgpack.packb(key) + msgpack.packb(value)
+
+
+#: what the service's reject details say for the cases above that are about a header field
+_DETAILS = {
+    "single-part frame with a header over 64 KiB": f"header: expected at most {P.MAX_HEADER_BYTES} bytes, found ",
+    "gt_t_m of 2 numbers": "gt_t_m: expected 3 finite numbers (x, y, z), found 2 numbers",
+    "gt_t_m with NaN": "gt_t_m: expected 3 finite numbers (x, y, z), found non-finite values",
+    "NaN deadline": "deadline_ms: expected a finite number, found nan (float)",
+    "width given twice": "width: expected each key once in a map, found it 2 times",
+    "unknown k_convention": "k_convention: expected 'pixel_edge' or 'pixel_centre', found 'opencv' (str)",
+}
 
 
 def test_every_bad_input_is_rejected_with_its_reason_and_the_next_frame_is_served(target_model):
@@ -442,6 +497,8 @@ def test_every_bad_input_is_rejected_with_its_reason_and_the_next_frame_is_serve
             msg = r.client.next(b"pose")
             assert (msg["status"], msg["reason"], msg["frame_id"]) == ("rejected", reason, fid), (name, msg)
             assert msg["detail"], name
+            if name in _DETAILS:
+                assert msg["detail"].startswith(_DETAILS[name]), (name, msg["detail"])
             if fid is not None:  # a readable header's stamp is echoed, whatever the reason
                 assert msg["stamp"] == header(fid)["stamp"], (name, msg["stamp"])
             t = msg["timings_ms"]  # a rejection reports the time it really took
@@ -460,6 +517,52 @@ def test_every_bad_input_is_rejected_with_its_reason_and_the_next_frame_is_serve
         assert ev["id"] == 3 and ev["severity"] == "WARNING_LO"
         ev2 = r.client.next(b"event", where=lambda m: m["name"] == "FRAME_REJECTED", timeout=1.0)
         assert ev2["id"] == ev["id"] and ev2["seq"] > ev["seq"]  # the same type, told apart by seq
+
+
+class _KRecorder:
+    """The real estimator, recording the K each frame gave it."""
+
+    def __init__(self, est):
+        self.est, self.seen = est, []
+
+    def __getattr__(self, name):
+        return getattr(self.est, name)
+
+    def estimate(self, image, K, **kw):
+        self.seen.append(np.array(K, dtype=np.float64))
+        return self.est.estimate(image, K, **kw)
+
+
+def test_a_pixel_centre_K_is_served_as_the_equivalent_pixel_edge_K(target_model):
+    """An OpenCV-calibrated K (pixel centres at integers: cx, cy 0.5 less) sent with k_convention
+    pixel_centre reaches the estimator as the pixel-edge K and gets the same answer; a known camera's K
+    with pixel_centre is rejected (k_convention describes an explicit K only)."""
+    recorders: list[_KRecorder] = []
+
+    def wrap(est):
+        recorders.append(_KRecorder(est))
+        return recorders[0]
+
+    k_centre = K_SENSOR - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+    with Running(target_model, estimator_wrap=wrap) as r:
+        r.client.send(header(40))  # K_SENSOR, pixel-edge by default
+        edge = r.client.next(b"pose")
+        r.client.send(header(41, K=k_centre.tolist(), k_convention="pixel_centre"))
+        centre = r.client.next(b"pose")
+        r.client.send(header(42, K=None, camera_id="swisscube", k_convention="pixel_centre"))
+        known = r.client.next(b"pose")
+    assert (edge["frame_id"], edge["status"]) == (40, "ok") and (centre["frame_id"], centre["status"]) == (
+        41,
+        "ok",
+    )
+    seen = recorders[0].seen
+    assert len(seen) == 2  # the third never reached the estimator
+    np.testing.assert_array_equal(seen[0], K_SENSOR)
+    np.testing.assert_array_equal(seen[1], K_SENSOR)  # converted on receipt: cx, cy + 0.5
+    for field in ("quaternion", "translation_m", "covariance", "reprojection_rms_px", "inliers"):
+        assert centre[field] == edge[field], field
+    assert (known["status"], known["reason"], known["frame_id"]) == ("rejected", "header_invalid", 42)
+    assert known["detail"].startswith("k_convention: expected pixel_edge or absent when K is not sent")
 
 
 def test_every_topic_has_consecutive_sequence_numbers(target_model):
