@@ -399,7 +399,7 @@ class Estimator:
         self.refine_cost.add(times.refine)
         times.refine_score = res.score
         if not res.converged:
-            times.refine_skipped = "not_converged"
+            times.refine_skipped = res.skipped or "not_converged"
             return est
         times.pose_from = "refined"
         return replace(est, R=res.R, t=res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)

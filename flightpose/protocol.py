@@ -415,7 +415,8 @@ class PoseMessage(_Message):
     )
     refine_skipped: str = _f(
         "why the refinement's pose was not taken: deadline (the budget left could not afford it), "
-        "not_converged (its score said it did not converge: the network's pose is answered); empty when "
+        "not_converged (its score said it did not converge: the network's pose is answered), too_small (the "
+        "target smaller on the image than the refinement was calibrated for); empty when "
         "it was taken or the model carries no mesh",
         default="",
     )

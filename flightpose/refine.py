@@ -249,6 +249,11 @@ class RefineConfig:
     # validation, eval --track: trackval tracked ADD-0.1d 78.2 (the track placing the fovea) → 76.0
     # (0.8), 79.0 (0.9), 79.8 (0.95, with more network passes); valwide 84.3 → 85.5 at 0.9.
     track_min_score: float = 0.9
+    # The edge bias is measured on validation for the apparent sizes validation holds; a target smaller
+    # than this fraction of the smallest (one table step: 7 %) is not refined. Measured on the demo's
+    # 512² camera, whose far and medium targets lie below the table: ADD-0.1d 46.7 (network) → 35.0
+    # refined without this rule (medium 50 → 10, far ADD-0.5d 80 → 45).
+    min_size_ratio: float = 0.93
     min_points: int = 24  # ... of at least this many silhouette points
     max_rotation_deg: float = 20.0  # ... and the pose moved at most this far from its start
     max_range_change: float = 0.2  # ... (fraction of range)
@@ -279,6 +284,9 @@ class RefineResult:
     iterations: int
     hypothesis: float = 1.0  # the range factor of the start that won
     out_of_time: bool = False  # the deadline stopped the restarts before every hypothesis was tried
+    # why it did not run: "too_small" (the target smaller on the image than the edge bias was measured
+    # for: RefineConfig.min_size_ratio); empty when it ran
+    skipped: str = ""
     # the edges' own information about the pose (6×6, the covariance's convention and calibration),
     # without the start's prior: what a filter whose prediction was the prior fuses (flightpose.track)
     information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
@@ -368,6 +376,14 @@ class Refiner:
             return 0.0
         size = float(K[0, 0]) * self.diameter / max(float(t[2]), 1e-6)
         return float(np.interp(size, self.edge_bias[:, 0], self.edge_bias[:, 1]))
+
+    def too_small(self, K: np.ndarray, t: np.ndarray) -> bool:
+        """Whether the target at ``t`` is smaller on the image of camera ``K`` than the edge bias was
+        measured for (``RefineConfig.min_size_ratio``; never without a table)."""
+        if not len(self.edge_bias) or not (np.all(np.isfinite(t)) and t[2] > 0):
+            return False
+        size = float(K[0, 0]) * self.diameter / float(t[2])
+        return size < self.config.min_size_ratio * float(self.edge_bias[0, 0])
 
     # ---- the schedule ------------------------------------------------------------------------------
     def _levels(self, K: np.ndarray, t: np.ndarray) -> list[int]:
@@ -672,6 +688,9 @@ class Refiner:
         seconds) leaves the time the first start took (``restarts`` False: none; None: the config's)."""
         K = np.asarray(K, np.float64).reshape(3, 3)
         R0, t0 = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
+        if self.too_small(K, t0):
+            nan6 = np.full((6, 6), np.inf)
+            return RefineResult(R0, t0, 0.0, 0, False, nan6, float("nan"), 0, skipped="too_small")
         info = self.prior_information(t0, covariance) if self.config.prior else None
         started = time.perf_counter()
         best = self._refine_one(image, K, R0, t0, info)

@@ -344,6 +344,11 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef("poses_from_refined", "frames", "answered from the model-based refinement"),
     CounterDef("refine_skipped_deadline", "frames", "refinement skipped: the budget could not afford it"),
     CounterDef("refine_skipped_not_converged", "frames", "refinement ran but did not converge: network pose"),
+    CounterDef(
+        "refine_skipped_too_small",
+        "frames",
+        "refinement not run: the target smaller than it was calibrated for",
+    ),
     CounterDef("deadline_misses", "frames", "answers published late (after their deadline)"),
     CounterDef("stage_overruns", "stages", "stage executions over their stage budget (all stages)"),
     CounterDef("estimator_errors", "frames", "frames on which the estimator raised"),
@@ -697,7 +702,8 @@ _PATHS = [
     "| no-target rule | on the network's pose (wide or fovea) | the rule says no target: `no_target` |",
     "| refinement (`refine_start`: `wide` or `fovea`) | the artifact carries a mesh and the pose is `ok` | "
     "the time left is under 1.2× its running cost: `refine_skipped: deadline`; its score says it did not "
-    "converge: `refine_skipped: not_converged`; either way the network's pose is answered |",
+    "converge: `refine_skipped: not_converged`; the target is smaller on the image than the refinement was "
+    "calibrated for: `refine_skipped: too_small`; each way the network's pose is answered |",
     "",
     "The running costs decay (×0.9 a frame) while a stage is skipped, so a stage skipped under a burst "
     "of load is tried again. The health message counts the frames each path answered "

@@ -330,3 +330,15 @@ def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back
     assert (
         Estimator._refine_from_track(stub, np.zeros_like(frame.image), frame.K, (R0, t0, cov0), None) is None
     )
+
+
+def test_a_target_smaller_than_the_calibration_is_not_refined(refiner):
+    """The edge bias holds for the apparent sizes it was measured on: a target smaller than the table's
+    smallest (by more than one step) is not refined, and says why."""
+    frame = render_frame(_state(False, 3.0))
+    size = float(frame.K[0, 0]) * refiner.diameter / float(frame.t_mm[2])
+    small = Refiner(refiner.model, edge_bias=[(2.0 * size, 0.1), (3.0 * size, 0.0)])
+    res = small.refine(frame.image, frame.K, frame.R, frame.t_mm)
+    assert not res.converged and res.skipped == "too_small" and res.iterations == 0
+    fits = Refiner(refiner.model, edge_bias=[(size, 0.0), (2.0 * size, 0.0)])
+    assert fits.refine(frame.image, frame.K, frame.R, frame.t_mm).converged
