@@ -425,7 +425,7 @@ def test_fit_on_the_shipped_model_end_to_end(empty_set, tmp_path, capsys):
 
 
 #: The rule `python -m export.calibrate` fitted for the shipped 30k-iteration models/cube.onnx (on
-#: /work/data/cube1024 testing, 300 frames, and 1,000 target-free validation frames); a model that
+#: data/cube1024 testing, 300 frames, and 1,000 target-free validation frames); a model that
 #: carries its own rule (flightpose.no_target) is tested with that one instead.
 SHIPPED_RULES = {
     "79e082373f13ae704e6030a5e301ca69aa850b054b8ab88a0c1acb264b59d1be": {
