@@ -66,7 +66,7 @@ from flightpose.detection import (
     features,
     transformed,
 )
-from flightpose.track import nees, pose_error
+from flightpose.track import CHI2_6DOF_95, nees, pose_error
 
 DEFAULT_MAX_FALSE_RATE = 0.001
 #: A target-frame pose counts as good when its depth is within this fraction of the true depth.
@@ -633,7 +633,7 @@ def set_no_target_rule(model_path: str | Path, rule: NoTargetRule | dict) -> Non
 #: χ² quantiles (exact to 6 digits: the closed-form CDFs of 3 and 6 dof, ``chi2_cdf``)
 CHI2_3_MEDIAN = 2.365974
 CHI2_6_MEDIAN = 5.348121
-CHI2_6_95 = 12.591587
+CHI2_6_95 = CHI2_6DOF_95
 #: per-block scales must lower the KS distance of the 6-DoF NEES to χ²(6) by this much to be chosen
 PER_BLOCK_MIN_GAIN = 0.02
 COVARIANCE_MODELS = ("auto", "one_scale", "per_block")

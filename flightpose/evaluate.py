@@ -557,16 +557,14 @@ def _nees(rec, estimate) -> float | None:
     return float(v) if np.isfinite(v) else None
 
 
-#: χ²(6) at 95 %: a consistent covariance has 95 % of its poses' NEES below it
-CHI2_6_95 = 12.592
-
-
 def path_report(frames: list[dict], diameter: float) -> dict[str, Any]:
     """Which path answered each frame and how well each path's covariance holds, with what the
     refinement did: {"pose_from": {path: frames}, "refine_skipped": {why: frames}, "refine_score":
     quantiles of the refinement's score where it ran, "nees": {path: {n, median, mean, inside_95_pct}},
     "made_worse" / "made_better": frames the refinement moved across ADD-0.1d from the network's pose
     (and their % of the frames it answered)}."""
+    from flightpose.track import CHI2_6DOF_95
+
     ok = [f for f in frames if f["status"] == "ok"]
 
     def counts(key: str, rows: list[dict]) -> dict[str, int]:
@@ -588,7 +586,7 @@ def path_report(frames: list[dict], diameter: float) -> dict[str, Any]:
                 "n": int(v.size),
                 "median": float(np.median(v)),
                 "mean": float(v.mean()),
-                "inside_95_pct": float(100.0 * np.mean(v <= CHI2_6_95)),
+                "inside_95_pct": float(100.0 * np.mean(v <= CHI2_6DOF_95)),
             }
     refined = [f for f in ok if f["pose_from"] == "refined" and f.get("network_add_mm") is not None]
     cut = 0.1 * diameter

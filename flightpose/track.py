@@ -40,6 +40,10 @@ Mode = Literal["acquisition", "tracking"]
 
 #: χ²(6) quantiles. 99.9 %: the default gate. A 90° flip at 1° of rotation noise is at ~8,000.
 CHI2_6DOF_999 = 22.4577
+#: χ²(6) at 95 %: a consistent covariance has 95 % of its poses' NEES below it
+CHI2_6DOF_95 = 12.591587
+#: (rad, mm) → (rad, m) per component of a 6-vector (δθ, δt): the fusion's units → the filter's
+_MM_TO_M = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3])
 #: Normal quantile of 97.5 %, for the two-sided 95 % NEES band.
 _Z_975 = 1.959964
 
@@ -156,8 +160,7 @@ class Measurement:
 
 def measurement_from_mm(R: np.ndarray, t_mm: np.ndarray, covariance_mm: np.ndarray) -> Measurement:
     """A fusion result (``PoseEstimate``: t in mm, covariance over (rad, mm)) as a filter measurement."""
-    scale = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3])
-    cov = np.asarray(covariance_mm, dtype=np.float64) * np.outer(scale, scale)
+    cov = np.asarray(covariance_mm, dtype=np.float64) * np.outer(_MM_TO_M, _MM_TO_M)
     return Measurement(R, np.asarray(t_mm, dtype=np.float64) * 1e-3, cov)
 
 
@@ -200,9 +203,9 @@ def edge_information_mm(
 ) -> EdgeInformation | None:
     """``EdgeInformation`` from the refinement's units (t mm, information and covariance over (rad, mm));
     None when any of it is not finite."""
-    scale = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3])
-    info = np.asarray(information_mm, np.float64) / np.outer(scale, scale)
-    prior = np.asarray(prior_covariance_mm, np.float64) * np.outer(scale, scale)
+    to_m = np.outer(_MM_TO_M, _MM_TO_M)
+    info = np.asarray(information_mm, np.float64) / to_m
+    prior = np.asarray(prior_covariance_mm, np.float64) * to_m
     R, t = np.asarray(R, np.float64), np.asarray(t_mm, np.float64).reshape(3) * 1e-3
     if not all(np.all(np.isfinite(x)) for x in (R, t, info, prior)):
         return None
@@ -532,8 +535,7 @@ class Tracker:
         pred = self.predict(stamp)
         if pred is None:
             return None
-        scale = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])
-        return pred.R, np.asarray(pred.t, np.float64) * 1e3, pred.covariance * np.outer(scale, scale)
+        return pred.R, np.asarray(pred.t, np.float64) * 1e3, pred.covariance / np.outer(_MM_TO_M, _MM_TO_M)
 
     def _start(self, stamp: float, m: Measurement) -> None:
         self._stamp = stamp
