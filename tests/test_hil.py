@@ -175,7 +175,9 @@ def test_replay_at_rate_1_keeps_recorded_gaps():
     assert [fid for _, fid in received] == list(range(25))  # nothing lost, in order
     recorded = np.diff([f.t_ns for f in frames]) / 1e6
     arrived = np.diff([t for t, _ in received]) / 1e6
-    assert np.median(np.abs(arrived - recorded)) < 5.0, (recorded, arrived)
+    # the pacing within a quarter of the typical gap: a loaded machine wakes late by a few ms (5.2 ms
+    # median was seen on a shared CI machine), while a replay that ignored the gaps would be ~37 ms off
+    assert np.median(np.abs(arrived - recorded)) < 0.25 * np.median(recorded), (recorded, arrived)
     assert abs(run.duration_s - (frames[-1].t_ns - frames[0].t_ns) / 1e9) < 0.5
     report = build_report(run, None)
     assert report["sent"] == 25 and report["dropped"] == 25  # no service: nothing answered, nothing hidden
@@ -319,7 +321,9 @@ def test_record_a_live_stream(tmp_path):
     assert [f.header["frame_id"] for f in back] == list(range(8))
     assert all(np.allclose(b.truth.t_mm, a.truth.t_mm) for a, b in zip(frames, back, strict=True))
     gaps = np.diff([f.t_ns for f in back]) / 1e6  # log_time is the receipt time
-    assert np.median(np.abs(gaps - 15.0)) < 5.0
+    assert (
+        np.median(np.abs(gaps - 15.0)) < 7.5
+    )  # half the gap: load delays receipt; no pacing would be 15 off
 
 
 def _null_sub(ctx):
