@@ -536,6 +536,7 @@ def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
         "refine_ms": times.refine * 1e3,
         "wide_status": times.wide_status,
         "t_mm": [float(v) for v in estimate.t] if ok else None,
+        "R": [float(v) for v in np.asarray(estimate.R).reshape(9)] if ok else None,
         "t_true_mm": [float(v) for v in rec.t_mm],
         # the pose's error against its covariance (6-DoF NEES: χ²(6) for a consistent covariance)
         "nees": _nees(rec, estimate) if ok else None,
@@ -884,7 +885,57 @@ def build_parser() -> argparse.ArgumentParser:
         default=5.0,
         help="frame rate that turns image ids into stamps when the dataset has none (default: %(default)s)",
     )
+    p.add_argument(
+        "--overlay",
+        metavar="DIR",
+        help="write frames with the estimated box (green within ADD-0.1d, orange outside, the true one "
+        "white), their status and errors, and DIR/contact_sheet.png near → far",
+    )
+    p.add_argument(
+        "--overlay-count",
+        type=int,
+        default=24,
+        metavar="N",
+        help="frames pictured with --overlay, spread evenly over the ranges (default: %(default)s)",
+    )
     return p
+
+
+def write_overlays(
+    result: dict[str, Any], dataset_root, split, obj_id, limit, directory, count
+) -> list[Path]:
+    """`flightpose eval --overlay`: ``count`` of the evaluated frames (spread over the ranges) pictured
+    with their estimated and true boxes (``flightpose.overlay``); the paths written."""
+    from flightpose import overlay
+
+    dataset = BopDataset(dataset_root)
+    records = _split_records(dataset, split, obj_id, limit)
+    frames = result["frames"]
+    if len(frames) != len(records):
+        raise ValueError(f"--overlay: expected {len(records)} per-frame rows, found {len(frames)}")
+    diameter = dataset.diameter(obj_id)
+    corners = overlay.box_corners(dataset.load_mesh(obj_id).vertices)
+    mono = bool(result.get("mono"))
+    shots = []
+    for i in overlay.pick([rec.depth_mm for rec in records], count):
+        rec, row = records[i], frames[i]
+        image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
+        R = np.asarray(row["R"], np.float64).reshape(3, 3) if row.get("R") is not None else None
+        t = np.asarray(row["t_mm"], np.float64) if row.get("t_mm") is not None else None
+        errors = {**row, "range_err": overlay.range_error(t, rec.t_mm)}
+        shots.append(
+            overlay.Shot(
+                image=image,
+                K=rec.K,
+                estimate=(R, t) if R is not None else None,
+                truth=(rec.R, rec.t_mm),
+                lines=overlay.error_lines(row["status"], row.get("pose_from", ""), errors, diameter),
+                depth_mm=float(rec.depth_mm),
+                name=row["image"],
+                good=None if row.get("add_mm") is None else row["add_mm"] < 0.1 * diameter,
+            )
+        )
+    return overlay.write(directory, shots, corners, diameter)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -938,6 +989,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ImportError:
             print("flightpose eval: --plot needs matplotlib (pip install matplotlib)", file=sys.stderr)
             return 2
+    if args.overlay:
+        written = write_overlays(
+            result, args.data, args.split, args.obj_id, args.limit, args.overlay, args.overlay_count
+        )
+        print(f"overlay: {len(written) - 1} frames and {written[-1]}" if written else "overlay: no frames")
     if args.json:
         per_frame = ("frames", "level_frames", "tracked_frames")
         out = {k: v for k, v in result.items() if not (args.no_frames and k in per_frame)}

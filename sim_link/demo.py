@@ -154,6 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--log", metavar="PATH", help="keep the service's JSON-lines log there (default: not kept)"
     )
+    from sim_link.replay import add_overlay_arguments
+
+    add_overlay_arguments(p)
     args = p.parse_args(argv)
     if not Path(args.model).is_file():
         print(
@@ -180,7 +183,7 @@ def _log_tail(path: Path, n: int = 15) -> str:
 
 def _run(args, log_path: Path, keep_log: bool) -> int:
     from sim_link.camera_link import DEMO_SIZE, approach_frames, approach_target
-    from sim_link.replay import format_report, replay
+    from sim_link.replay import OverlayCollector, format_report, print_overlays, replay
 
     print(
         f"flightpose demo: starting `flightpose serve --model {args.model} --threads {args.threads}`"
@@ -202,6 +205,7 @@ def _run(args, log_path: Path, keep_log: bool) -> int:
             flush=True,
         )
         frames = approach_frames(args.frames, args.rate, encoding=args.encoding)
+        collector = OverlayCollector(LiveLine(args.frames, target))
         first = next(frames)  # the renderer's first frame builds its caches: not on the camera's clock
         report = replay(
             itertools.chain([first], frames),
@@ -209,7 +213,7 @@ def _run(args, log_path: Path, keep_log: bool) -> int:
             frames_ep,
             out_ep,
             rate=1.0,
-            on_answer=LiveLine(args.frames, target),
+            on_answer=collector,
             connect_timeout_s=10.0,
         )
     except (ConnectionError, RuntimeError) as exc:
@@ -225,6 +229,8 @@ def _run(args, log_path: Path, keep_log: bool) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1, default=float))
         print(f"json: {args.json}")
+    if args.overlay:
+        print_overlays(collector.shots, target, args.overlay, args.overlay_count)
     return 0
 
 

@@ -491,6 +491,93 @@ def replay(
     return build_report(run, target)
 
 
+class OverlayCollector:
+    """An ``on_answer`` hook that keeps each answered frame and its message for ``write_overlays``,
+    calling ``then`` (another hook, e.g. the demo's live line) after."""
+
+    def __init__(self, then=None):
+        self.then = then
+        self.shots: list[tuple[Frame, dict[str, Any]]] = []
+
+    def __call__(self, send, frame, msg, recv_ns) -> None:
+        self.shots.append((frame, msg))
+        if self.then is not None:
+            self.then(send, frame, msg, recv_ns)
+
+
+def write_overlays(
+    answered: list[tuple[Frame, dict[str, Any]]], target: Target | None, directory, count: int = 24
+) -> list[Path]:
+    """``replay --overlay`` / ``demo --overlay``: ``count`` answered frames (spread over the true
+    depths, or the estimated ones without truth) pictured with the service's box and the true one
+    (``flightpose.overlay``); the paths written. Needs the target's mesh (a recording with a target)."""
+    from flightpose import metrics, overlay
+
+    if target is None:
+        raise ValueError("--overlay: the recording carries no target mesh to draw")
+    corners = overlay.box_corners(target.vertices_mm)
+    pts = metrics.sample_vertices(target.vertices_mm, 1000, 0)
+    d = target.diameter_mm
+    rows = []
+    for frame, msg in answered:
+        try:
+            header = P.FrameHeader.model_validate(frame.header)
+            image = np.array(P.decode_pixels(header, frame.pixels, modes=("colour", "mono")))
+        except (ValueError, P.ProtocolError):
+            continue  # a bad-input frame has no picture
+        pose = pose_from_message(msg)
+        truth = frame.truth
+        t = truth.t_mm if truth is not None else pose.t if pose is not None else None
+        rows.append((frame, msg, image, pose, float(t[2]) if t is not None else float("nan")))
+    shots = []
+    for i in overlay.pick([r[4] for r in rows], count):
+        frame, msg, image, pose, depth = rows[i]
+        truth = frame.truth
+        errors = None
+        if truth is not None:
+            errors = {
+                **_errors(pose, frame, pts),
+                "range_err": overlay.range_error(pose.t if pose else None, truth.t_mm),
+            }
+        good = None if not errors or errors.get("add_mm") is None else errors["add_mm"] < 0.1 * d
+        shots.append(
+            overlay.Shot(
+                image=image,
+                K=frame.intrinsics,
+                estimate=(pose.R, pose.t) if pose is not None else None,
+                truth=(truth.R, truth.t_mm) if truth is not None else None,
+                lines=overlay.error_lines(msg.get("status", "?"), msg.get("pose_from") or "", errors, d),
+                depth_mm=depth,
+                name=f"frame_{msg.get('frame_id')}",
+                good=good,
+            )
+        )
+    return overlay.write(directory, shots, corners, d)
+
+
+def add_overlay_arguments(p: argparse.ArgumentParser) -> None:
+    """``--overlay DIR`` and ``--overlay-count N``, as replay and demo take them."""
+    p.add_argument(
+        "--overlay",
+        metavar="DIR",
+        help="write answered frames with the service's box (green within ADD-0.1d, orange outside, the "
+        "true one white), their status and errors, and DIR/contact_sheet.png near → far",
+    )
+    p.add_argument(
+        "--overlay-count",
+        type=int,
+        default=24,
+        metavar="N",
+        help="frames pictured with --overlay, spread evenly over the ranges (default: %(default)s)",
+    )
+
+
+def print_overlays(answered, target, directory, count) -> None:
+    """Write the overlays and say where (``write_overlays``)."""
+    written = write_overlays(answered, target, directory, count)
+    print(f"overlay: {len(written) - 1} frames and {written[-1]}" if written else "overlay: no frames")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="flightpose replay",
@@ -522,6 +609,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--json", metavar="OUT", help="write the report (with per-frame rows) as JSON")
     p.add_argument("--plot", metavar="PNG", help="plot latency per frame and ADD against range")
+    add_overlay_arguments(p)
     args = p.parse_args(argv)
     try:
         rec = Recording(args.recording)
@@ -532,6 +620,12 @@ def main(argv: list[str] | None = None) -> int:
     if not frames:
         print(f"flightpose replay: error: {args.recording}: no frames on /camera/frames", file=sys.stderr)
         return 2
+    if args.overlay and rec.target is None:
+        print(
+            f"flightpose replay: error: --overlay: {args.recording} carries no target mesh", file=sys.stderr
+        )
+        return 2
+    collector = OverlayCollector() if args.overlay else None
     stopping: list[int] = []
     previous = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -545,6 +639,7 @@ def main(argv: list[str] | None = None) -> int:
             loop=args.loop,
             duration_s=args.duration,
             answer_timeout_s=args.answer_timeout,
+            on_answer=collector,
             stop=lambda: bool(stopping),
         )
     except (ConnectionError, ValueError) as exc:
@@ -559,6 +654,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"json: {args.json}")
     if args.plot:
         print(f"plot: {plot_report(report, args.plot)}")
+    if collector is not None:
+        print_overlays(collector.shots, rec.target, args.overlay, args.overlay_count)
     return 0
 
 

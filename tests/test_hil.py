@@ -242,8 +242,15 @@ def test_replay_accuracy_matches_eval(bop_and_model, service, tmp_path):
     assert bop_main(["--data", str(tree.root), "--out", str(path), "--rate", "20"]) == 0
     rec = Recording(path)
     frames = list(rec.frames())
-    report = replay(frames, rec.target, svc.frames_endpoint, svc.out_endpoint, lockstep=True, context=ctx)
+    from sim_link.replay import OverlayCollector, write_overlays
+
+    seen = OverlayCollector()
+    report = replay(
+        frames, rec.target, svc.frames_endpoint, svc.out_endpoint, lockstep=True, context=ctx, on_answer=seen
+    )
     expected = evaluate(model_path, tree.root, "testing", threads=2)
+    pictures = write_overlays(seen.shots, rec.target, tmp_path / "overlay", count=4)
+    assert len(seen.shots) == 8 and [p.suffix for p in pictures] == [".jpg"] * 4 + [".png"]
     acc = report["accuracy"]
     assert report["dropped"] == 0 and acc["n_frames"] == expected["n_frames"] == 8
     for key in (
@@ -359,11 +366,25 @@ def test_demo_runs_and_exits_0(bop_and_model, capsys, tmp_path):
     _, model_path = bop_and_model
     assert (
         main(
-            ["--model", str(model_path), "--frames", "6", "--rate", "10", "--json", str(tmp_path / "d.json")]
+            [
+                "--model",
+                str(model_path),
+                "--frames",
+                "6",
+                "--rate",
+                "10",
+                "--json",
+                str(tmp_path / "d.json"),
+                "--overlay",
+                str(tmp_path / "ov"),
+                "--overlay-count",
+                "3",
+            ]
         )
         == 0
     )
     out = capsys.readouterr().out
+    assert "overlay: 3 frames" in out and (tmp_path / "ov" / "contact_sheet.png").is_file()
     assert "frame    1/6" in out and "ADD-0.1d" in out and "sent 6" in out
     assert "service exit code 0" in out
     assert "d = the target's diameter, 178.5 mm" in out  # what `d` is, before the first "range … d"
