@@ -293,8 +293,9 @@ def _keypoints_line(meta: dict) -> str:
 
 def _accuracy_section(fp32: dict) -> list[str]:
     keys = [k for k in fp32 if k.startswith("add_") or k.startswith("rep_")]
+    path = "the served path: network → refinement" if fp32.get("refined") else "the network"
     return [
-        "## Accuracy, FP32, held-out test split (ADD in % of frames below k·d; REP in % below k px)",
+        f"## Accuracy, FP32, held-out test split ({path}; ADD in % of frames below k·d; REP in % below k px)",
         "| metric | near | medium | far | all |",
         "|---|---|---|---|---|",
         *[f"| {k} | {cells(fp32[k])} |" for k in keys],
@@ -341,6 +342,117 @@ def _heldout_section(heldout: dict | None) -> list[str]:
         *_error_rows(fp32, " FP32 |"),
         "",
     ]
+
+
+#: the refinement's accuracy goal (ADD-0.1d near / medium / far / all) and the authors' released weights
+#: on the real SwissCube test split, for the card's "against the goal" table
+GOAL_ADD_01D = {"near": 92.0, "medium": 86.0, "far": 75.0, "all": 84.0}
+AUTHORS_ADD_01D = {"near": 92.4, "medium": 84.2, "far": 61.3, "all": 78.8}
+PAPER_ADD_01D = {"near": 65.2, "medium": 48.7, "far": 31.9, "all": 47.9}
+
+
+def _paths_line(res: dict) -> str:
+    """Which path answered the frames of one evaluation and what the refinement did (its ``paths``)."""
+    rep = res.get("paths") or {}
+    if not rep:
+        return ""
+    parts = ["pose from " + ", ".join(f"{k} {v}" for k, v in rep["pose_from"].items())]
+    if rep.get("refine_skipped"):
+        parts.append(
+            "refinement not taken: " + ", ".join(f"{k} {v}" for k, v in rep["refine_skipped"].items())
+        )
+    if rep.get("refine_score"):
+        q = rep["refine_score"]
+        parts.append(f"refine score p10 / p50 / p90 {q['p10']:.2f} / {q['p50']:.2f} / {q['p90']:.2f}")
+        parts.append(
+            f"across ADD-0.1d the refinement made {rep['made_better']['pct']:.1f} % of the frames it answered "
+            f"better and {rep['made_worse']['pct']:.1f} % worse than the network's pose"
+        )
+    nees = rep.get("nees", {}).get("refined")
+    if nees:
+        parts.append(
+            f"refined poses' NEES median {nees['median']:.2f} (χ²(6): 5.35), {nees['inside_95_pct']:.1f} % "
+            "inside the 95 % bound"
+        )
+    return "; ".join(parts) + "."
+
+
+def _refine_section(fp32: dict, network: dict | None, heldout: dict | None, test_name: str) -> list[str]:
+    """The served path (network → refinement against the full frame) vs the network alone, per set."""
+    if not network:
+        return []
+    sets = [(f"`{test_name}` (test split)", fp32, network)]
+    if heldout and heldout.get("fp32_network"):
+        sets.append((f"`{heldout['name']}`", heldout["fp32"], heldout["fp32_network"]))
+    rows = []
+    for name, served, net in sets:
+        for label, res in (("network alone", net), ("served: refined", served)):
+            rows.append(
+                f"| {name} | {label} | {cells(res['add_0.1d'])} | {_num(res['add_0.05d'], 'all', '.1f')} | "
+                f"{_num(res['add_0.5d'], 'all', '.1f')} |"
+            )
+    return [
+        "## What the refinement adds (FP32; the network alone: `flightpose eval --refine off`)",
+        "The served path aligns the target's mesh to the full-resolution frame after the network "
+        "(`flightpose/refine.py`); where its score says it did not converge, the network's pose is answered.",
+        "",
+        "| set | pipeline | ADD-0.1d near | medium | far | all | ADD-0.05d all | ADD-0.5d all |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        *[f"- {name}: {_paths_line(served)}" for name, served, _ in sets if _paths_line(served)],
+        "",
+    ]
+
+
+def _goal_section(fp32: dict, int8: dict, heldout: dict | None, test_name: str) -> list[str]:
+    """The served path's ADD-0.1d against the goal and the published figures, with the verdict per set."""
+    rows = [
+        ("goal (the refinement's)", GOAL_ADD_01D),
+        ("the authors' released weights, real SwissCube", AUTHORS_ADD_01D),
+        ("the paper's table", PAPER_ADD_01D),
+        (f"served FP32, `{test_name}`", fp32["add_0.1d"]),
+        (f"served INT8, `{test_name}`", int8["add_0.1d"]),
+    ]
+    if heldout:
+        rows += [
+            (f"served FP32, `{heldout['name']}`", heldout["fp32"]["add_0.1d"]),
+            (f"served INT8, `{heldout['name']}`", heldout["int8"]["add_0.1d"]),
+        ]
+
+    def verdict(res: dict) -> str:
+        add = res["add_0.1d"]
+        missed = [b for b in GOAL_ADD_01D if add.get(b) is None or add[b] < GOAL_ADD_01D[b]]
+        return "met" if not missed else "missed in " + ", ".join(missed)
+
+    sets = [(test_name, fp32)] + ([(heldout["name"], heldout["fp32"])] if heldout else [])
+    return [
+        "## Against the accuracy goal (ADD-0.1d %)",
+        "| | near | medium | far | all |",
+        "|---|---|---|---|---|",
+        *[f"| {label} | {cells(res)} |" for label, res in rows],
+        "",
+        "Goal " + "; ".join(f"`{name}` FP32: {verdict(res)}" for name, res in sets) + ".",
+        "",
+    ]
+
+
+def _reproducibility_section(fp32: dict, heldout: dict | None) -> list[str]:
+    """What the numbers were computed with: library versions and a hash of each evaluated set."""
+    versions = fp32.get("versions")
+    if not versions:
+        return []
+    lines = [
+        "## Reproducibility",
+        "- Libraries: "
+        + ", ".join(f"{k} {v}" for k, v in versions.items())
+        + " (`constraints.txt` pins them).",
+        f"- `{Path(str(fp32.get('dataset', '?'))).name}` testing split: sha256 `{fp32.get('data_sha256')}` "
+        "(the images, their ground truth and cameras, in order: `flightpose.evaluate.data_fingerprint`).",
+    ]
+    if heldout and heldout["fp32"].get("data_sha256"):
+        lines.append(f"- `{heldout['name']}` testing split: sha256 `{heldout['fp32']['data_sha256']}`.")
+    return [*lines, ""]
 
 
 def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -> list[str]:
@@ -624,7 +736,9 @@ def card(
     ab: dict | list[dict] | None = None,
     covariance: dict | None = None,
     heldout: dict | None = None,
+    network: dict | None = None,
 ) -> str:
+    test_name = Path(str(fp32.get("dataset", "?"))).name
     return "\n".join(
         [
             "# cube.onnx — the flight model for a SwissCube-like 1U CubeSat",
@@ -649,6 +763,7 @@ def card(
             "",
             *_accuracy_section(fp32),
             *_heldout_section(heldout),
+            *_refine_section(fp32, network, heldout, test_name),
             *_passes_section(fp32, wide, training, meta),
             *_mono_section(fp32, mono),
             *_tracking_section(fp32, covariance),
@@ -657,10 +772,8 @@ def card(
             *_no_target_section(no_target),
             *_floor_section(floor),
             *_curve_section(curve, ab),
-            "## Against the accuracy goal (authors' released weights on real SwissCube: 92.4 / 84.2 / 61.3 / 78.8; "
-            "the paper's table: 65.2 / 48.7 / 31.9 / 47.9)",
-            training.get("gap", ""),
-            "",
+            *_goal_section(fp32, int8, heldout, test_name),
+            *_reproducibility_section(fp32, heldout),
         ]
     )
 
@@ -679,9 +792,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default="cube",
         help="file stem: OUT/NAME.onnx, OUT/NAME_int8.onnx, OUT/NAME.md (default: %(default)s)",
     )
-    ap.add_argument(
-        "--training-json", help="JSON with synth_command, train_command, overrides, wall_time, gap"
-    )
+    ap.add_argument("--training-json", help="JSON with synth_command, train_command, overrides, wall_time")
     ap.add_argument(
         "--training-log",
         nargs="+",
@@ -730,10 +841,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="only rewrite OUT/NAME.md from OUT/NAME_eval.json (with --training-json / --ab)",
     )
+    ap.add_argument(
+        "--reevaluate",
+        action="store_true",
+        help="measure the shipped artifacts in OUT again (test split of --data, --heldout, benches, floor) "
+        "and rewrite OUT/NAME_eval.json and the card; the export and what it fitted stay as they are",
+    )
     args = ap.parse_args(argv)
-    if not args.recard:
+    if args.reevaluate and not args.data:
+        ap.error("--reevaluate needs --data (the BOP tree whose testing split the card reports)")
+    if not (args.recard or args.reevaluate):
         if not (args.checkpoint and args.data):
-            ap.error("--checkpoint and --data are required (unless --recard)")
+            ap.error("--checkpoint and --data are required (unless --recard or --reevaluate)")
         args.select_data = args.select_data or [args.calib or args.data]  # the fovea grid's and INT8's roots
     return args
 
@@ -826,6 +945,11 @@ def evaluate_artifacts(args, fp32_path: Path, int8_path: Path) -> tuple[dict, di
         loop = evaluate(fp32_path, args.data, "testing", track=True, **common)
         print("closed loop (serve --track)\n" + format_table(loop) + "\n" + format_temporal(loop))
         results[fp32_path.name]["closed_loop"] = {k: v for k, v in loop.items() if k not in PER_FRAME_KEYS}
+    if load_model(fp32_path, threads=1, warmup=0).metadata.refine is not None:
+        # the network alone (no refinement against the image): what the refinement adds
+        net = evaluate(fp32_path, args.data, "testing", refine=False, **common)
+        print("network alone (refinement off)\n" + format_table(net))
+        results["network"] = net
     mono = evaluate(fp32_path, args.data, "testing", mono=True, **common)
     print("mono frames\n" + format_table(mono))
     fovea_meta = load_model(fp32_path, threads=1, warmup=0).metadata.fovea
@@ -857,6 +981,12 @@ def evaluate_heldout(args, fp32_path: Path, int8_path: Path) -> dict | None:
         res = evaluate(path, root, "testing", threads=args.threads, progress=True, limit=args.limit)
         print(f"{path.name} on {root.name}\n" + format_table(res))
         doc[key] = {k: v for k, v in res.items() if k not in PER_FRAME_KEYS}
+    if load_model(fp32_path, threads=1, warmup=0).metadata.refine is not None:
+        res = evaluate(
+            fp32_path, root, "testing", threads=args.threads, progress=True, limit=args.limit, refine=False
+        )
+        print(f"{fp32_path.name} on {root.name}, network alone\n" + format_table(res))
+        doc["fp32_network"] = {k: v for k, v in res.items() if k not in PER_FRAME_KEYS}
     return doc
 
 
@@ -895,6 +1025,52 @@ def training_facts(args, fp32_path: Path, fovea_choice: dict | None) -> tuple[di
 BENCH_KEYS = ("bench", "bench_track", "bench_track_raw", "bench_track_raw_int8")
 
 
+def measure(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> dict:
+    """Everything the card measures of two finished artifacts: both on the test split (and on
+    ``--heldout``), the benches (serve's path; with a fovea pass also serve --track's loop on JPEG and
+    raw frames, FP32 and INT8), the accuracy plot, the CI floor, the network latency; each artifact's
+    metadata gets the eval summary. Returns the eval JSON's measured entries."""
+    results, wide, mono = evaluate_artifacts(args, fp32_path, int8_path)
+    heldout = evaluate_heldout(args, fp32_path, int8_path)
+    from flightpose.bench import bench, format_bench
+
+    bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
+    print(format_bench(bench_doc))
+    # serve --track's loop (the track places the fovea pass); then on raw frames, as a camera link delivers
+    # them (decode: the service's zero-copy view); then that with the INT8 artifact, the flight budget's
+    # other option (its accuracy: the card's INT8 rows)
+    tracked = {}
+    if two_pass:
+        for key, path, encoding in zip(
+            BENCH_KEYS[1:], (fp32_path, fp32_path, int8_path), ("jpeg", "bgr8", "bgr8"), strict=True
+        ):
+            tracked[key] = bench(
+                str(path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True,
+                encoding=encoding,
+            )  # fmt: skip
+            print(format_bench(tracked[key]))
+    plot_accuracy_vs_depth(results[fp32_path.name], fp32_path.parent / f"{args.name}_accuracy.png")
+    floor = measure_floor(args, fp32_path, int8_path)
+    lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
+    extra = {"wide_pass": wide} if wide else {}
+    slim = {
+        name: {k: v for k, v in r.items() if k not in PER_FRAME_KEYS}
+        for name, r in (results | extra | {"mono": mono}).items()
+    }
+    summary = {
+        "split": "testing",
+        "n_frames": results[fp32_path.name]["n_frames"],
+        "add_0.1d": results[fp32_path.name]["add_0.1d"],
+        "int8_add_0.1d": results[int8_path.name]["add_0.1d"],
+        "mono_add_0.1d": mono["add_0.1d"],
+    }
+    for path in (fp32_path, int8_path):
+        set_eval_summary(path, summary)
+    return {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "heldout": heldout} | {
+        key: tracked.get(key) for key in BENCH_KEYS[1:]
+    }
+
+
 def write_card(out: Path, name: str, doc: dict) -> Path:
     """OUT/NAME.md from the numbers in OUT/NAME_eval.json (``doc``) and the artifact's metadata."""
     meta = load_model(out / f"{name}.onnx", threads=1, warmup=0).metadata.model_dump(mode="json")
@@ -904,6 +1080,7 @@ def write_card(out: Path, name: str, doc: dict) -> Path:
         doc.get("curve", ""), ev.get("wide_pass"), [d for d in (doc.get(k) for k in BENCH_KEYS) if d],
         (doc.get("no_target") or {}).get(f"{name}.onnx"),
         ev.get("mono"), doc.get("ab"), (doc.get("covariance") or {}).get(f"{name}.onnx"), doc.get("heldout"),
+        ev.get("network"),
     )  # fmt: skip
     path = out / f"{name}.md"
     path.write_text(text)
@@ -917,7 +1094,7 @@ def read_ab(paths: list[str]) -> list[dict]:
 
 def recard(args) -> int:
     """Rewrite the card from OUT/NAME_eval.json, with a new --training-json (its keys replace the
-    stored ones: the gap text) and/or --ab; evaluates nothing but --heldout (both shipped artifacts on it)."""
+    stored ones) and/or --ab; evaluates nothing but --heldout (both shipped artifacts on it)."""
     out = Path(args.out)
     path = out / f"{args.name}_eval.json"
     doc = json.loads(path.read_text())
@@ -938,6 +1115,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.recard:
         return recard(args)
+    if args.reevaluate:
+        return reevaluate(args)
     rows, lrs, curve = read_curve(args.training_log)  # a bad log fails here, not after the export
     ab = read_ab(args.ab) if args.ab else None
     out = Path(args.out)
@@ -962,57 +1141,49 @@ def main(argv: list[str] | None = None) -> int:
     from export import checkpoint
 
     checkpoint.save(out / f"{args.name}.pt", checkpoint.without_optimizer(checkpoint.load(args.checkpoint)))
-    results, wide, mono = evaluate_artifacts(args, fp32_path, int8_path)
-    heldout = evaluate_heldout(args, fp32_path, int8_path)
-    from flightpose.bench import bench, format_bench
-
-    bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
-    print(format_bench(bench_doc))
-    # serve --track's loop (the track places the fovea pass); then on raw frames, as a camera link delivers
-    # them (decode: the service's zero-copy view); then that with the INT8 artifact, the flight budget's
-    # other option (its accuracy: the card's INT8 rows)
-    tracked = {}
-    if fovea_choice is not None:
-        for key, path, encoding in zip(
-            BENCH_KEYS[1:], (fp32_path, fp32_path, int8_path), ("jpeg", "bgr8", "bgr8"), strict=True
-        ):
-            tracked[key] = bench(
-                str(path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True,
-                encoding=encoding,
-            )  # fmt: skip
-            print(format_bench(tracked[key]))
-    plot_accuracy_vs_depth(results[fp32_path.name], out / f"{args.name}_accuracy.png")
-    floor = measure_floor(args, fp32_path, int8_path)
-    lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
-    extra = {"wide_pass": wide} if wide else {}
-    slim = {
-        name: {k: v for k, v in r.items() if k not in PER_FRAME_KEYS}
-        for name, r in (results | extra | {"mono": mono}).items()
-    }
-    summary = {
-        "split": "testing",
-        "n_frames": results[fp32_path.name]["n_frames"],
-        "add_0.1d": results[fp32_path.name]["add_0.1d"],
-        "int8_add_0.1d": results[int8_path.name]["add_0.1d"],
-        "mono_add_0.1d": mono["add_0.1d"],
-    }
-    for path in (fp32_path, int8_path):
-        set_eval_summary(path, summary)
+    doc = measure(args, fp32_path, int8_path, two_pass=fovea_choice is not None)
     training, _ = training_facts(args, fp32_path, fovea_choice)
     training["int8_calibration"] = int8_choice
-    doc = {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "no_target": no_target}
-    doc |= {key: tracked.get(key) for key in BENCH_KEYS[1:]}
-    doc |= {"ab": ab, "training": training, "curve": curve, "covariance": covariance, "heldout": heldout}
-    (out / f"{args.name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
-    (out / f"{args.name}_floor.json").write_text(json.dumps(floor, indent=1, sort_keys=True))
+    doc |= {"no_target": no_target, "ab": ab, "training": training, "curve": curve, "covariance": covariance}
     if rows:
         plot_learning_curve(rows, lrs, out / f"{args.name}_learning.png")
-    write_card(out, args.name, doc)
+    return write_measured(out, args.name, doc)
+
+
+def write_measured(out: Path, name: str, doc: dict) -> int:
+    """OUT/NAME_eval.json, OUT/NAME_floor.json and the card from ``doc``."""
+    (out / f"{name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
+    (out / f"{name}_floor.json").write_text(json.dumps(doc["floor"], indent=1, sort_keys=True))
+    write_card(out, name, doc)
+    floor, lat = doc["floor"], doc["latency_ms"]
     print(
-        f"wrote {out}/{args.name}.md; floor FP32 {floor['fp32']:.1f} INT8 {floor['int8']:.1f}; latency "
+        f"wrote {out}/{name}.md; floor FP32 {floor['fp32']:.1f} INT8 {floor['int8']:.1f}; latency "
         + ", ".join(f"{n} {v['p50']:.2f} ms" for n, v in lat.items())
     )
     return 0
+
+
+def reevaluate(args) -> int:
+    """Measure the shipped artifacts in OUT again, as a full ship measures them after its export
+    (``measure``: the served path on the test split and ``--heldout``, the network alone, mono, tracked,
+    benches, floor, latency), keeping what the shipping fitted and recorded (training, learning curve,
+    A/B, no-target rule, covariance calibration) from OUT/NAME_eval.json; rewrites it and the card."""
+    out = Path(args.out)
+    path = out / f"{args.name}_eval.json"
+    doc = json.loads(path.read_text())
+    if "training" not in doc:
+        raise ValueError(f"{path}: no 'training' entry (written by an older export.ship): run a full ship")
+    fp32_path, int8_path = out / f"{args.name}.onnx", out / f"{args.name}_int8.onnx"
+    two_pass = load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None
+    keep = {k: doc.get(k) for k in ("no_target", "ab", "training", "curve", "covariance")}
+    stored = doc.get("heldout") or {}
+    if args.heldout and not args.heldout_command and stored.get("name") == Path(args.heldout).name:
+        args.heldout_command = stored.get("command")  # the same set: the command that rendered it
+    if args.training_json:
+        keep["training"].update(json.loads(Path(args.training_json).read_text()))
+    if args.ab:
+        keep["ab"] = read_ab(args.ab)
+    return write_measured(out, args.name, measure(args, fp32_path, int8_path, two_pass) | keep)
 
 
 if __name__ == "__main__":

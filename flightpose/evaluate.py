@@ -448,12 +448,15 @@ def evaluate(
         model=model_path,
         model_sha256=getattr(model, "sha256", None),
         passes=estimator.passes,
+        refined=estimator.refiner is not None,
         mono=mono,
         diameter_mm=diameter,
         n_points=n_points,
         seed=seed,
         fusion={k: getattr(config, k) for k in ("objectness_threshold", "alpha", "lam")},
         seconds_per_frame=elapsed / max(1, n_images),
+        data_sha256=data_fingerprint(records),
+        versions=library_versions(),
         frames=frames,
     )
     return result
@@ -464,6 +467,37 @@ def _tracked_sections(records, estimates, pts, diameter, split, **tracking) -> d
     and the split) and "tracked_frames"; `tracking` are score_tracked's keyword arguments."""
     raw_temporal, tracked, tracked_frames = score_tracked(records, estimates, pts, diameter, **tracking)
     return {**raw_temporal, "tracked": {**tracked, "split": split}, "tracked_frames": tracked_frames}
+
+
+def data_fingerprint(records: Sequence) -> str:
+    """SHA-256 over what an evaluation read: each record's image bytes, in order, with its ground truth
+    (R, t) and camera K. Two runs with the same fingerprint scored the same frames against the same
+    truth (a re-render that moved a pixel or a pose changes it)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    seen: set[Path] = set()
+    for rec in records:
+        if rec.image_path not in seen:
+            seen.add(rec.image_path)
+            h.update(Path(rec.image_path).read_bytes())
+        for a in (rec.R, rec.t_mm, rec.K):
+            h.update(np.ascontiguousarray(a, np.float64).tobytes())
+    return h.hexdigest()
+
+
+def library_versions() -> dict[str, str]:
+    """The versions of what computes a pose (an evaluation's numbers are theirs)."""
+    import platform
+
+    import onnxruntime
+
+    return {
+        "python": platform.python_version(),
+        "onnxruntime": onnxruntime.__version__,
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+    }
 
 
 def _split_records(dataset: BopDataset, split: str, obj_id: int, limit: int | None) -> list:

@@ -211,3 +211,28 @@ def test_path_report_counts_paths_scores_nees_and_frames_made_worse():
     assert rep["refine_score"]["p50"] == pytest.approx(0.85)
     text = format_paths(rep)
     assert "made worse 1" in text and "NEES (refined" in text
+
+
+def test_data_fingerprint_changes_with_an_image_or_a_pose(tiny, tmp_path):
+    """An evaluation records a hash of what it read: the same frames give the same hash, a changed image
+    byte or ground-truth pose another."""
+    import shutil
+
+    from flightpose.bop import BopDataset
+    from flightpose.evaluate import data_fingerprint
+
+    tree, _ = tiny
+    copy = tmp_path / "copy"
+    shutil.copytree(tree.root, copy)
+    records = BopDataset(copy).split("testing", obj_id=1)
+    first = data_fingerprint(records)
+    assert data_fingerprint(BopDataset(copy).split("testing", obj_id=1)) == first
+    image = records[0].image_path
+    data = bytearray(image.read_bytes())
+    data[-3] ^= 0xFF
+    image.write_bytes(bytes(data))
+    assert data_fingerprint(BopDataset(copy).split("testing", obj_id=1)) != first
+    from dataclasses import replace
+
+    moved = replace(records[0], t_mm=records[0].t_mm + 1.0)
+    assert data_fingerprint([moved]) != data_fingerprint(records[:1])

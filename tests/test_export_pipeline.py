@@ -611,3 +611,36 @@ def test_ship_pools_the_selection_roots_frame_weighted(monkeypatch):
     ]
     assert ship.pooled_validation("m.onnx", "b", threads=1, limit=None)["add_0.1d"] == pytest.approx(30.0)
     assert ship.data_names("a") == "`a`" and ship.data_names(["a", "b"]) == "each of `a` + `b`"
+
+
+def test_card_shows_what_the_refinement_adds_and_the_goal_verdict():
+    """The card's served-vs-network table per set, the paths line, the goal table's verdict per set and
+    the reproducibility lines, all from the eval JSON's entries."""
+    from export.ship import _goal_section, _refine_section, _reproducibility_section
+
+    def res(near, medium, far, all_, **extra):
+        table = {"near": near, "medium": medium, "far": far, "all": all_}
+        return {"add_0.1d": table, "add_0.05d": table, "add_0.5d": table, **extra}
+
+    paths = {
+        "pose_from": {"refined": 90, "fovea": 10},
+        "refine_skipped": {"not_converged": 10},
+        "refine_score": {"p10": 0.5, "p25": 0.8, "p50": 0.9, "p75": 0.95, "p90": 0.99},
+        "made_better": {"frames": 20, "pct": 22.2},
+        "made_worse": {"frames": 2, "pct": 2.2},
+        "nees": {"refined": {"n": 90, "median": 5.1, "mean": 9.0, "inside_95_pct": 80.0}},
+    }
+    served = res(93.0, 87.0, 76.0, 85.0, paths=paths, versions={"onnxruntime": "1.0"}, data_sha256="ab12")
+    network = res(60.0, 55.0, 40.0, 52.0)
+    heldout = {"name": "b", "fp32": res(90.0, 80.0, 70.0, 80.0), "int8": res(89.0, 80.0, 70.0, 79.5)}
+    heldout["fp32_network"] = res(61.0, 50.0, 41.0, 50.0)
+    text = "\n".join(_refine_section(served, network, heldout, "cube"))
+    assert "| `cube` (test split) | network alone | 60.0 | 55.0 | 40.0 | 52.0 |" in text
+    assert "| `cube` (test split) | served: refined | 93.0 | 87.0 | 76.0 | 85.0 |" in text
+    assert "| `b` | network alone | 61.0 | 50.0 | 41.0 | 50.0 |" in text
+    assert "pose from refined 90, fovea 10" in text and "2.2 % worse" in text and "80.0 % inside" in text
+    assert _refine_section(served, None, heldout, "cube") == []
+    goal = "\n".join(_goal_section(served, served, heldout, "cube"))
+    assert "`cube` FP32: met" in goal and "`b` FP32: missed in near, medium, far, all" in goal
+    repro = "\n".join(_reproducibility_section(served, None))
+    assert "onnxruntime 1.0" in repro and "sha256 `ab12`" in repro

@@ -190,13 +190,17 @@ def test_pose_is_the_same_in_the_sensor_camera_after_the_internal_warp():
 
 
 def test_fusion_is_fast():
+    """A fusion costs ~2-3 ms on the development machine: the median of 50 calls (a shared machine's
+    preemptions move the mean, not the median) must stay under 20 ms."""
     rng = np.random.default_rng(7)
     levels, _, _ = simulate(rng, 4.0, 1.0)
     fuse(levels, CORNERS, SWISSCUBE_K_INT, REFS)
-    t0 = time.perf_counter()
+    costs = []
     for _ in range(50):
+        t0 = time.perf_counter()
         fuse(levels, CORNERS, SWISSCUBE_K_INT, REFS)
-    assert (time.perf_counter() - t0) / 50 < 0.02  # generous: shared CI machine
+        costs.append(time.perf_counter() - t0)
+    assert float(np.median(costs)) < 0.02, f"median {1e3 * float(np.median(costs)):.2f} ms"
 
 
 def test_pose_covariance_is_positive_definite_or_unknown():
