@@ -30,7 +30,7 @@ VERBS: dict[str, tuple[str, str, str | None, str]] = {
     "keys": ("flightpose.auth", "keys_main", None, "make a CURVE key pair for authenticated links"),
 }
 
-_EXTRA_PACKAGES = {"train": ("torch", "tqdm"), "hil": ("mcap",)}
+_EXTRA_PACKAGES = {"train": ("torch", "tqdm"), "hil": ("mcap", "mcap_protobuf", "foxglove_schemas_protobuf")}
 
 
 def usage() -> str:

@@ -9,6 +9,12 @@ with its schema (JSON Schema) stored in the file:
   the wire's metres); ``source`` names the BOP image a frame came from.
 - ``/flightpose/poses`` — schema ``flightpose.PoseMessage``: the service's pose body, bytes unchanged.
 
+Beside them, the Foxglove view (``sim_link.foxglove``): the frames, the camera, the poses and the
+target's box (estimated and true) in Foxglove's protobuf schemas, so the file opens in Foxglove as it
+is. It duplicates each frame's pixels (``view=False`` / ``--no-view``: the msgpack channels alone);
+replay reads the msgpack channels, so a recording written before the view or without it replays the
+same.
+
 ``log_time`` is when the message was recorded (ns, unix epoch for live recordings, the capture stamp
 for converted datasets) and is what replay times frames by (rosbag2); ``publish_time`` is the
 frame's capture stamp (ns in its own time base); ``sequence`` counts per channel from 0.
@@ -177,7 +183,7 @@ def _frame_schema() -> bytes:
 class RecordingWriter:
     """Writes a recording; use as a context manager (the file is valid once closed)."""
 
-    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None):
+    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None, view: bool = True):
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -197,6 +203,11 @@ class RecordingWriter:
         )
         self._seq = {self._frames: 0, self._poses: 0}
         self.n_frames = self.n_poses = 0
+        self.view = None
+        if view:
+            from sim_link.foxglove import FoxgloveView
+
+            self.view = FoxgloveView(self._writer)
         if metadata:
             self._writer.add_metadata("flightpose", {str(k): str(v) for k, v in metadata.items()})
 
@@ -223,15 +234,28 @@ class RecordingWriter:
         )
         self._add(self._frames, frame.t_ns, data, publish)
         self.n_frames += 1
+        if self.view is not None:
+            try:
+                K = frame.intrinsics
+            except (KeyError, TypeError, ValueError):  # a recorded bad frame: no camera to draw with
+                K = None
+            self.view.frame(frame.header, frame.pixels, K, frame.truth, frame.t_ns)
 
     def add_pose(self, body: bytes, log_time_ns: int) -> None:
         """A pose message body (msgpack, as received from the service)."""
-        stamp = (msgpack.unpackb(body, raw=False) or {}).get("stamp") or {}
+        msg = msgpack.unpackb(body, raw=False) or {}
+        stamp = msg.get("stamp") or {}
         publish = int(stamp.get("sec", 0)) * 1_000_000_000 + int(stamp.get("nanosec", 0)) if stamp else None
         self._add(self._poses, log_time_ns, bytes(body), publish)
         self.n_poses += 1
+        if self.view is not None and isinstance(msg, dict):
+            self.view.pose(msg, log_time_ns)
 
     def set_target(self, target: Target) -> None:
+        if self.view is not None:
+            from flightpose.overlay import box_corners
+
+            self.view.corners = box_corners(target.vertices_mm)
         now = time.time_ns()
         self._writer.add_attachment(now, now, TARGET_ATTACHMENT, "application/msgpack", target.to_bytes())
 
@@ -359,9 +383,13 @@ def bop_frames(
 
 
 def write_recording(
-    path: str | Path, frames, target: Target | None = None, metadata: dict[str, str] | None = None
+    path: str | Path,
+    frames,
+    target: Target | None = None,
+    metadata: dict[str, str] | None = None,
+    view: bool = True,
 ) -> Path:
-    with RecordingWriter(path, metadata) as w:
+    with RecordingWriter(path, metadata, view=view) as w:
         if target is not None:
             w.set_target(target)
         for f in frames:
@@ -392,6 +420,12 @@ def bop_main(argv: list[str] | None = None) -> int:
         help="N frames spread evenly over the split, as eval --limit (default: all)",
     )
     p.add_argument("--obj-id", type=int, default=1, help="BOP obj_id of the target (default: %(default)s)")
+    p.add_argument(
+        "--no-view",
+        action="store_true",
+        help="leave out the Foxglove view channels (images, calibration, poses, boxes in Foxglove's "
+        "schemas), which double a recording's size; replay needs only the msgpack channels",
+    )
     args = p.parse_args(argv)
     from flightpose.bop import BopFormatError
 
@@ -405,6 +439,7 @@ def bop_main(argv: list[str] | None = None) -> int:
         frames,
         target,
         {"source": f"bop:{Path(args.data).resolve()}:{args.split}", "rate_hz": f"{args.rate:g}"},
+        view=not args.no_view,
     )
     print(
         f"{args.out}: {len(frames)} frames of {args.split} at {args.rate:g} Hz "
@@ -424,6 +459,7 @@ def record_stream(
     stop=None,
     context=None,
     target: Target | None = None,
+    view: bool = True,
 ) -> tuple[int, int]:
     """Subscribe to a frame stream (and the service's poses) and write what arrives until
     ``duration_s`` or ``stop()``; returns (frames, poses) written. Frames that cannot be split or
@@ -450,7 +486,7 @@ def record_stream(
         poller.register(s, zmq.POLLIN)
     end = None if duration_s is None else time.monotonic() + duration_s
     try:
-        with RecordingWriter(out, {"source": f"live:{connect}"}) as w:
+        with RecordingWriter(out, {"source": f"live:{connect}"}, view=view) as w:
             if target is not None:
                 w.set_target(target)
             while not (stop and stop()) and (end is None or time.monotonic() < end):
@@ -495,12 +531,23 @@ def record_main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--poses", help="the service's PUB endpoint, to record its poses too (default: frames only)"
     )
+    p.add_argument(
+        "--no-view",
+        action="store_true",
+        help="leave out the Foxglove view channels (images, calibration, poses, boxes in Foxglove's "
+        "schemas), which double a recording's size; replay needs only the msgpack channels",
+    )
     args = p.parse_args(argv)
     stopping = []
     previous = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         n_frames, n_poses = record_stream(
-            args.connect, args.out, args.duration, args.poses, stop=lambda: bool(stopping)
+            args.connect,
+            args.out,
+            args.duration,
+            args.poses,
+            stop=lambda: bool(stopping),
+            view=not args.no_view,
         )
     finally:
         for s, h in previous.items():
