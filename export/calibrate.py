@@ -69,6 +69,10 @@ from flightpose.detection import (
 from flightpose.track import CHI2_6DOF_95, nees, pose_error
 
 DEFAULT_MAX_FALSE_RATE = 0.001
+#: The edge evidence: good target detections it must keep, and the edge score under which a pose is
+#: unconfirmed (flightpose.refine.RefineConfig.min_score, the refinement's convergence bar)
+EDGE_RETAIN = 0.995
+EDGE_CONVERGED = 0.55
 #: A target-frame pose counts as good when its depth is within this fraction of the true depth.
 GOOD_DEPTH_ERROR = 0.25
 KINDS_FILE = "empty_kinds.json"  # sim_link.empty.KINDS_FILE (export does not import sim_link here)
@@ -378,16 +382,67 @@ def target_rows(estimator, root: str | Path, split: str, limit: int | None = Non
     records = [records[i] for i in _subset(len(records), limit)]
     rows = []
     for rec in _progress(records, progress, f"targets {split}"):
-        est, _ = estimator.estimate(_read(rec.image_path), rec.K)
+        est, times = estimator.estimate(_read(rec.image_path), rec.K)
         rows.append(
             {
                 "image": rec.image_path.as_posix(),
                 "gt_depth_mm": rec.depth_mm,
                 "status": est.status,
+                "edge_score": edge_score(times),
                 **features(est),
             }
         )
     return rows, ds.diameter(1)
+
+
+def edge_score(times) -> float:
+    """The refinement's edge score of a frame (``StageTimes.refine_score``), NaN where it did not run
+    (no mesh in the artifact, no pose to refine, skipped for the deadline or a target too small):
+    what ``NoTargetRule.confirm`` judges, as the pipeline does."""
+    if not times.refine_start or times.refine_skipped in ("deadline", "too_small"):
+        return math.nan
+    return float(times.refine_score)
+
+
+def fit_edge_confirmation(
+    rule: NoTargetRule,
+    target_rows: list[dict],
+    retain: float = EDGE_RETAIN,
+    min_edge_score: float = EDGE_CONVERGED,
+) -> tuple[NoTargetRule, dict[str, Any]]:
+    """The rule with its edge evidence (``NoTargetRule.confirm``) fitted on target frames only: a pose
+    whose refinement scored under ``min_edge_score`` (the refinement's own convergence bar) needs a
+    network score of at least the bar that keeps ``retain`` of the good detections (depth within
+    ``GOOD_DEPTH_ERROR``) the rule lets through; the cut sits halfway between the scores it separates.
+
+    The target-free fit frames take no part: the thresholds already hold them (no false pose), so they
+    cannot say how far to go. The bar is set by what the targets can spare, and how it does on kinds
+    of target-free frames it never saw is measured apart (``--heldout-empty``)."""
+    good = [r for r in target_rows if _passes(rule, r) and _depth_good(r)]
+    weak = sorted(
+        r["score"]
+        for r in good
+        if math.isfinite(r.get("edge_score", math.nan)) and r["edge_score"] < min_edge_score
+    )
+    spare = int(math.floor((1.0 - retain) * len(good) + 1e-9))
+    if len(weak) <= spare:  # every unconfirmed pose can go
+        bar = 1.0
+    else:
+        bar = _midpoint(weak[spare - 1], weak[spare]) if spare > 0 else weak[0]
+    fitted = rule.model_copy(
+        update={"min_edge_score": float(min_edge_score), "unconfirmed_min_score": float(bar)}
+    )
+    fitted = NoTargetRule.from_dict(fitted.to_dict())  # validated
+    lost = sum(1 for r in good if fitted.unconfirmed(r["score"], r.get("edge_score")))
+    return fitted, {
+        "good": len(good),
+        "unconfirmed_good": len(weak),
+        "spare": spare,
+        "lost_good": lost,
+        "retained_pct": 100.0 * (len(good) - lost) / len(good) if good else None,
+        "min_edge_score": float(min_edge_score),
+        "unconfirmed_min_score": float(bar),
+    }
 
 
 def _has_images(root: str | Path, split: str) -> bool:
@@ -413,12 +468,13 @@ def empty_rows(estimator, root: str | Path, split: str, limit: int | None = None
     images = [images[i] for i in _subset(len(images), limit)]
     rows = []
     for im in _progress(images, progress, f"empty {split}"):
-        est, _ = estimator.estimate(_read(im.image_path), im.K)
+        est, times = estimator.estimate(_read(im.image_path), im.K)
         rows.append(
             {
                 "image": im.image_path.as_posix(),
                 "kind": kinds.get(im.scene_id, im.scene_id),
                 "status": est.status,
+                "edge_score": edge_score(times),
                 **features(est),
             }
         )
@@ -429,7 +485,9 @@ def empty_rows(estimator, root: str | Path, split: str, limit: int | None = None
 
 
 def _passes(rule: NoTargetRule | None, row: dict) -> bool:
-    return row["status"] == "ok" and (rule is None or not rule.failed(row))
+    if row["status"] != "ok" or rule is None:
+        return row["status"] == "ok"
+    return not rule.failed(row) and not rule.unconfirmed(row["score"], row.get("edge_score"))
 
 
 def false_pose_table(rule: NoTargetRule, rows: list[dict]) -> dict[str, dict]:
@@ -531,6 +589,14 @@ def format_report(rep: dict, targets_label: str = "target frames") -> str:
             f"  {names[name]:<10}{r['n']:>6}  {_pct(r['before_pct'])}  {_pct(r['after_pct'])}  "
             f"{_pct(r['retained_pct'])}  {r['good']:>5}  {_pct(r['good_retained_pct']):>13}"
         )
+    e = rep.get("edge_fit")
+    if e:
+        lines.append(
+            f"edge evidence (fitted on the target frames): of {e['good']} good detections, "
+            f"{e['unconfirmed_good']} unconfirmed by their edges (edge score < {e['min_edge_score']:.2f}); "
+            f"a score of {e['unconfirmed_min_score']:.4f} keeps all but {e['lost_good']} "
+            f"({_pct(e['retained_pct']).strip()} retained)"
+        )
     g = rep["goal"]
     if g["false_pct_worst_split"] is not None:
         lines.append(
@@ -555,14 +621,20 @@ def measure_rule(
     limit: int | None = None,
     threads: int = 2,
     progress: bool = False,
+    heldout_empty: str | Path | None = None,
 ) -> dict:
-    """The report of a given rule (None: fusion alone) on a target split and target-free splits."""
+    """The report of a given rule (None: fusion alone) on a target split and target-free splits (and
+    the testing split of ``heldout_empty``, a set of other kinds)."""
     from flightpose.model import load_model
 
     rule = NoTargetRule() if rule is None else NoTargetRule.from_dict(rule)
     est = _raw_estimator(load_model(model_path, threads=threads))
     targets, diameter = target_rows(est, target_root, target_split, limit, progress)
     empties = {s: empty_rows(est, empty_root, s, progress=progress) for s in empty_splits}
+    if heldout_empty is not None:
+        empties[f"held-out kinds ({Path(heldout_empty).name} testing)"] = empty_rows(
+            est, heldout_empty, "testing", progress=progress
+        )
     return report(rule, targets, diameter, empties)
 
 
@@ -578,13 +650,18 @@ def fit_no_target_rule(
     config: FitConfig = FitConfig(),
     threads: int = 2,
     progress: bool = False,
+    edges: bool = False,
+    heldout_empty: str | Path | None = None,
 ) -> tuple[dict, dict]:
     """Fit the no-target rule of an artifact: (rule_dict for ArtifactMetadata.no_target, report).
 
     Runs the artifact on ``target_split`` of ``target_root`` (``limit`` images, spread evenly) and on
     ``empty_split`` of the target-free set ``empty_root`` (sim_link.empty), fits (``fit_rule``), and
     reports the fit split and, where the set has it, the held-out ``holdout_split`` of target-free
-    frames. The rule's ``fit`` field records the data and the rates it was fitted with.
+    frames. The rule's ``fit`` field records the data and the rates it was fitted with. ``edges``: the
+    rule also judges poses by the refinement's edge score (``fit_edge_confirmation``, on the target
+    frames). ``heldout_empty``: a target-free set of other kinds (``sim_link.empty --family novel``),
+    never fitted on: its testing split is reported beside the others.
     """
     from flightpose.model import load_model
 
@@ -592,16 +669,26 @@ def fit_no_target_rule(
     targets, diameter = target_rows(est, target_root, target_split, limit, progress)
     empties = {empty_split: empty_rows(est, empty_root, empty_split, progress=progress)}
     rule, fit = fit_rule(targets, empties[empty_split], config)
+    edge_fit = None
+    if edges:
+        rule, edge_fit = fit_edge_confirmation(rule, targets)
     if holdout_split and holdout_split != empty_split and _has_images(empty_root, holdout_split):
         empties[holdout_split] = empty_rows(est, empty_root, holdout_split, progress=progress)
+    if heldout_empty is not None:
+        empties[f"held-out kinds ({Path(heldout_empty).name} testing)"] = empty_rows(
+            est, heldout_empty, "testing", progress=progress
+        )
     rep = report(rule, targets, diameter, empties)
     rep["fit"] = {k: v for k, v in fit.items()}
+    if edge_fit is not None:
+        rep["edge_fit"] = edge_fit
     rep["config"] = asdict(config)
     provenance = {
         "max_false_rate": config.max_false_rate,
         "targets": {"root": Path(target_root).name, "split": target_split, "frames": len(targets)},
         "empty": {"root": Path(empty_root).name, "split": empty_split, "frames": len(empties[empty_split])},
         "false_pct": {s: t["all"]["after_pct"] for s, t in rep["empty"].items()},
+        **({"edges": edge_fit} if edge_fit is not None else {}),
         "detected_pct": {
             "before": rep["targets"]["all"]["before_pct"],
             "after": rep["targets"]["all"]["after_pct"],
@@ -858,6 +945,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--rule", help="measure this rule JSON instead of fitting one (on --split / --empty-split)"
     )
+    p.add_argument(
+        "--edges",
+        action="store_true",
+        help="also judge poses by the refinement's edge score: a pose the target's edges do not confirm "
+        "needs a higher network score, the bar set on the target frames to keep 99.5 %% of the good "
+        "detections (an artifact that refines)",
+    )
+    p.add_argument(
+        "--heldout-empty",
+        metavar="DIR",
+        help="a target-free set of kinds never fitted on (python -m sim_link.empty --family novel): "
+        "its testing split's false poses are reported per kind",
+    )
     p.add_argument("--out", help="write the fitted rule JSON here")
     p.add_argument("--json", help="write the report JSON here")
     p.add_argument("--embed", action="store_true", help="also write the rule into --model's metadata")
@@ -884,6 +984,7 @@ def main(argv: list[str] | None = None) -> int:
             limit=args.limit,
             threads=args.threads,
             progress=progress,
+            heldout_empty=args.heldout_empty,
         )
         rule_doc = rule.to_dict()
     else:
@@ -901,6 +1002,8 @@ def main(argv: list[str] | None = None) -> int:
             config=config,
             threads=args.threads,
             progress=progress,
+            edges=args.edges,
+            heldout_empty=args.heldout_empty,
         )
     print(format_report(rep, label))
     if args.out:

@@ -809,6 +809,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "rule and whose testing split checks it (default: rendered into a temporary folder, 1,000 a split)",
     )
     ap.add_argument(
+        "--heldout-empty",
+        help="a target-free set of kinds the no-target rule is not fitted on (python -m sim_link.empty "
+        "--family novel): its false poses per kind in the card",
+    )
+    ap.add_argument(
         "--select-data",
         nargs="+",
         help="BOP roots whose validation splits, pooled, choose the fovea settings and the INT8 variant "
@@ -847,7 +852,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="measure the shipped artifacts in OUT again (test split of --data, --heldout, benches, floor) "
         "and rewrite OUT/NAME_eval.json and the card; the export and what it fitted stay as they are",
     )
+    ap.add_argument(
+        "--bench-only",
+        action="store_true",
+        help="with --reevaluate: measure the benches and the network latency only (on an idle machine), "
+        "keeping the stored accuracy",
+    )
     args = ap.parse_args(argv)
+    if args.bench_only and not args.reevaluate:
+        ap.error("--bench-only goes with --reevaluate")
     if args.reevaluate and not args.data:
         ap.error("--reevaluate needs --data (the BOP tree whose testing split the card reports)")
     if not (args.recard or args.reevaluate):
@@ -891,8 +904,15 @@ def fit_no_target(args, paths: tuple[Path, Path]) -> dict:
         empty_root = Path(args.empty) if args.empty else render_empty_set(Path(tmp) / "empty", 1000)
         no_target = {}
         for path in paths:
+            refines = load_model(path, threads=1, warmup=0).metadata.refine is not None
             rule, rep = fit_no_target_rule(
-                path, args.calib or args.data, "validation", empty_root, threads=args.threads
+                path,
+                args.calib or args.data,
+                "validation",
+                empty_root,
+                threads=args.threads,
+                edges=refines,
+                heldout_empty=args.heldout_empty,
             )
             set_no_target_rule(path, rule)
             no_target[path.name] = {
@@ -1032,23 +1052,7 @@ def measure(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> dict:
     metadata gets the eval summary. Returns the eval JSON's measured entries."""
     results, wide, mono = evaluate_artifacts(args, fp32_path, int8_path)
     heldout = evaluate_heldout(args, fp32_path, int8_path)
-    from flightpose.bench import bench, format_bench
-
-    bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
-    print(format_bench(bench_doc))
-    # serve --track's loop (the track places the fovea pass); then on raw frames, as a camera link delivers
-    # them (decode: the service's zero-copy view); then that with the INT8 artifact, the flight budget's
-    # other option (its accuracy: the card's INT8 rows)
-    tracked = {}
-    if two_pass:
-        for key, path, encoding in zip(
-            BENCH_KEYS[1:], (fp32_path, fp32_path, int8_path), ("jpeg", "bgr8", "bgr8"), strict=True
-        ):
-            tracked[key] = bench(
-                str(path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True,
-                encoding=encoding,
-            )  # fmt: skip
-            print(format_bench(tracked[key]))
+    benches = measure_benches(args, fp32_path, int8_path, two_pass)
     plot_accuracy_vs_depth(results[fp32_path.name], fp32_path.parent / f"{args.name}_accuracy.png")
     floor = measure_floor(args, fp32_path, int8_path)
     lat = network_latency_ms([fp32_path, int8_path], threads=args.threads)
@@ -1066,9 +1070,30 @@ def measure(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> dict:
     }
     for path in (fp32_path, int8_path):
         set_eval_summary(path, summary)
-    return {"eval": slim, "latency_ms": lat, "floor": floor, "bench": bench_doc, "heldout": heldout} | {
-        key: tracked.get(key) for key in BENCH_KEYS[1:]
-    }
+    return {"eval": slim, "latency_ms": lat, "floor": floor, "heldout": heldout} | benches
+
+
+def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> dict:
+    """The card's benches, keyed as BENCH_KEYS: serve's path on --data's JPEG frames; with a fovea pass
+    also serve --track's loop on them, on their raw pixels, and that with the INT8 artifact."""
+    from flightpose.bench import bench, format_bench
+
+    bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
+    print(format_bench(bench_doc))
+    # serve --track's loop (the track places the fovea pass); then on raw frames, as a camera link delivers
+    # them (decode: the service's zero-copy view); then that with the INT8 artifact, the flight budget's
+    # other option (its accuracy: the card's INT8 rows)
+    tracked = {}
+    if two_pass:
+        for key, path, encoding in zip(
+            BENCH_KEYS[1:], (fp32_path, fp32_path, int8_path), ("jpeg", "bgr8", "bgr8"), strict=True
+        ):
+            tracked[key] = bench(
+                str(path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True,
+                encoding=encoding,
+            )  # fmt: skip
+            print(format_bench(tracked[key]))
+    return {"bench": bench_doc} | {key: tracked.get(key) for key in BENCH_KEYS[1:]}
 
 
 def write_card(out: Path, name: str, doc: dict) -> Path:
@@ -1183,6 +1208,11 @@ def reevaluate(args) -> int:
         keep["training"].update(json.loads(Path(args.training_json).read_text()))
     if args.ab:
         keep["ab"] = read_ab(args.ab)
+    if args.bench_only:  # the accuracy as stored; the benches (and the network latency) measured again
+        measured = {k: doc[k] for k in ("eval", "floor", "heldout") if k in doc}
+        measured |= measure_benches(args, fp32_path, int8_path, two_pass)
+        measured["latency_ms"] = network_latency_ms([fp32_path, int8_path], threads=args.threads)
+        return write_measured(out, args.name, measured | keep)
     return write_measured(out, args.name, measure(args, fp32_path, int8_path, two_pass) | keep)
 
 

@@ -191,6 +191,13 @@ class NoTargetRule(BaseModel):
     min_depth_mm: float | None = None
     max_depth_mm: float | None = None
     linear: LinearTerm | None = None
+    # The refinement's evidence, applied after it (``confirm``) to the poses the fields above let
+    # through: a pose the target's edges did not confirm (its refinement scored below
+    # ``min_edge_score``) is no target unless the network's score reaches ``unconfirmed_min_score``.
+    # A frame with no refinement (none in the artifact, skipped for the deadline or a target too small)
+    # has no such evidence and is not judged by it. None: not applied.
+    min_edge_score: float | None = None
+    unconfirmed_min_score: float | None = None
     fit: dict[str, Any] = Field(default_factory=dict)
 
     @model_validator(mode="after")
@@ -201,6 +208,15 @@ class NoTargetRule(BaseModel):
             v = getattr(self, name)
             if v is not None and not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number or null, found {v}")
+        for name in ("min_edge_score", "unconfirmed_min_score"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                raise ValueError(f"{name}: expected a number in [0, 1] or null, found {v}")
+        if (self.min_edge_score is None) != (self.unconfirmed_min_score is None):
+            raise ValueError(
+                "min_edge_score, unconfirmed_min_score: expected both or neither, found "
+                f"{self.min_edge_score}, {self.unconfirmed_min_score}"
+            )
         if self.min_depth_mm is not None and self.max_depth_mm is not None:
             if self.min_depth_mm >= self.max_depth_mm:
                 raise ValueError(
@@ -237,12 +253,36 @@ class NoTargetRule(BaseModel):
                 f"{w:.4g}·{'ln ' if f in self.linear.log else ''}{f}" for f, w in self.linear.weights.items()
             )
             parts.append(f"{terms} >= {self.linear.min:.4g}")
+        if self.confirms:
+            parts.append(
+                f"edge score >= {self.min_edge_score:.4g} or score >= {self.unconfirmed_min_score:.4g} "
+                "(after the refinement)"
+            )
         return ", ".join(parts) if parts else "none (every pose passes)"
 
     @property
     def empty(self) -> bool:
         """True when the rule applies nothing (every pose passes)."""
-        return not self.thresholds and self.linear is None
+        return not self.thresholds and self.linear is None and not self.confirms
+
+    @property
+    def confirms(self) -> bool:
+        """Whether the rule judges poses by the refinement's edge score too (``confirm``)."""
+        return self.min_edge_score is not None
+
+    def unconfirmed(self, score: float, edge_score: float | None) -> bool:
+        """Whether a pose of network ``score`` whose refinement scored ``edge_score`` (None or NaN: no
+        refinement ran) fails the edge evidence."""
+        if not self.confirms or edge_score is None or not math.isfinite(edge_score):
+            return False
+        return edge_score < self.min_edge_score and not score >= self.unconfirmed_min_score
+
+    def confirm(self, estimate: PoseEstimate, edge_score: float | None) -> PoseEstimate:
+        """After the refinement: an ``ok`` estimate whose edges did not confirm it (``unconfirmed``)
+        turned into ``no_target``, its pose cleared as ``apply`` clears it; others unchanged."""
+        if estimate.status != "ok" or not self.unconfirmed(float(estimate.score), edge_score):
+            return estimate
+        return _no_target(estimate)
 
     def verdict(self, estimate: PoseEstimate) -> tuple[Verdict, dict[str, float]]:
         """("ok" | "no_target", the features). Only an ``ok`` estimate can be ``ok``; any other
@@ -261,13 +301,7 @@ class NoTargetRule(BaseModel):
         """
         if estimate.status != "ok" or not self.failed(features(estimate)):
             return estimate
-        return replace(
-            estimate,
-            status="no_target",
-            R=np.full((3, 3), np.nan),
-            t=np.full(3, np.nan),
-            covariance=np.full((6, 6), np.nan),
-        )
+        return _no_target(estimate)
 
     # ---- data -------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -295,6 +329,18 @@ class NoTargetRule(BaseModel):
         if value is None:
             return None
         return cls.from_dict(value, source="model metadata 'flightpose.no_target'")
+
+
+def _no_target(estimate: PoseEstimate) -> PoseEstimate:
+    """``estimate`` as a ``no_target`` answer: its pose (R, t, covariance) cleared, as fusion's own
+    no-target answer has none; the scalar diagnostics (score, inliers, RMS, cells) kept for telemetry."""
+    return replace(
+        estimate,
+        status="no_target",
+        R=np.full((3, 3), np.nan),
+        t=np.full(3, np.nan),
+        covariance=np.full((6, 6), np.nan),
+    )
 
 
 def apply_rule(rule: NoTargetRule | None, estimate: PoseEstimate) -> PoseEstimate:

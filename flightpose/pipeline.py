@@ -351,6 +351,9 @@ class Estimator:
         if self.refiner is not None and est.ok:
             left = None if budget_s is None else budget_s - (time.perf_counter() - started)
             est = self.refined(image, K_sensor, est, times, left)
+            if self.no_target_rule is not None and self.no_target_rule.confirms:
+                ran = times.refine_skipped not in ("deadline", "too_small")
+                est = self.no_target_rule.confirm(est, times.refine_score if ran else None)
         return est, times
 
     def _refine_from_track(self, image, K_sensor, prior_pose, budget_s):

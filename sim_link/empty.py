@@ -58,6 +58,21 @@ from .synth import run_tasks
 from .target import write_atomic, write_models
 
 KINDS = ("black", "grey", "white", "noise", "stars", "earth_limb", "earth_full", "sun_glare")
+#: kinds the no-target rule is never fitted on (``--family novel``): its false-pose rate on kinds it
+#: never saw. A Sun disc of many sizes and places, the Sun at the frame's edge, a glare streak (sensor
+#: smear), lens-flare ghosts, the Moon, a second lit object, an Earth limb with bright, saturating
+#: clouds.
+NOVEL_KINDS = (
+    "sun_disc",
+    "sun_edge",
+    "glare_streak",
+    "lens_flare",
+    "moon",
+    "bright_object",
+    "earth_bright_clouds",
+)
+FAMILIES = {"fitted": KINDS, "novel": NOVEL_KINDS}
+ALL_KINDS = KINDS + NOVEL_KINDS  # a kind's index here keys its frames and its sequence folder
 SPLITS = ("validation", "testing")  # of flightpose.bop.SPLITS; the index here keys frame_rng
 KINDS_FILE = "empty_kinds.json"
 JPEG_QUALITY = 95
@@ -74,7 +89,7 @@ def _json_bytes(obj) -> bytes:
 
 def frame_rng(seed: int, split: str, kind: str, index: int) -> np.random.Generator:
     """The generator of frame ``index`` of ``kind`` in ``split``: a pure function of the four."""
-    key = [int(seed), 0xE3B7, SPLITS.index(split), KINDS.index(kind), int(index)]
+    key = [int(seed), 0xE3B7, SPLITS.index(split), ALL_KINDS.index(kind), int(index)]
     return np.random.default_rng(np.random.SeedSequence(key))
 
 
@@ -141,8 +156,10 @@ def render_empty(kind: str, rng: np.random.Generator, index: int, cfg: SceneConf
     w, h = cfg.width, cfg.height
     K = cfg.K
     half_diag = math.radians(cfg.diagonal_fov_deg) / 2
-    if kind not in KINDS:
-        raise EmptySetError(f"kind: expected one of {list(KINDS)}, found {kind!r}")
+    if kind not in ALL_KINDS:
+        raise EmptySetError(f"kind: expected one of {list(ALL_KINDS)}, found {kind!r}")
+    if kind in NOVEL_KINDS:
+        return _render_novel(kind, rng, cfg)
     if kind == "black":
         if index % 2 == 0:
             return np.zeros((h, w, 3), np.uint8)
@@ -194,6 +211,110 @@ def render_empty(kind: str, rng: np.random.Generator, index: int, cfg: SceneConf
     return _through_sensor(radiance, state)
 
 
+def _pixel_of(direction: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Where a camera-frame direction lands on the image (pixel-edge coordinates; any z > 0)."""
+    return direction[:2] / max(float(direction[2]), 1e-6) * np.diag(K)[:2] + K[:2, 2]
+
+
+def _disc(w: int, h: int, centre, radius: float, soft: float = 1.0) -> np.ndarray:
+    """(H, W) float32 coverage of a disc, its edge a ``soft``-pixel ramp."""
+    x = np.arange(w, dtype=np.float32) + 0.5 - np.float32(centre[0])
+    y = np.arange(h, dtype=np.float32) + 0.5 - np.float32(centre[1])
+    r = np.sqrt(x[None, :] ** 2 + y[:, None] ** 2)
+    return np.clip((np.float32(radius) - r) / np.float32(max(soft, 1e-3)) + 0.5, 0.0, 1.0)
+
+
+def _render_novel(kind: str, rng: np.random.Generator, cfg: SceneConfig) -> np.ndarray:
+    """One frame of a kind of ``NOVEL_KINDS`` (the module's ``render_empty`` dispatches here)."""
+    w, h, K = cfg.width, cfg.height, cfg.K
+    half_diag = math.radians(cfg.diagonal_fov_deg) / 2
+    half_side = math.atan(0.5 * w / float(K[0, 0]))  # the half-FOV across a side
+    dist_hint = EARTH_RADIUS_KM + cfg.altitude_km[1]
+    rho_min = math.asin(EARTH_RADIUS_KM / dist_hint)
+    if kind == "earth_bright_clouds":  # the limb in view, over-exposed 2-6x: clouds saturate
+        angle = rng.uniform(rho_min - 0.8 * half_diag, rho_min + 0.8 * half_diag)
+        state = _state(rng, cfg, angle, None)
+        state = state._replace(exposure=state.exposure * rng.uniform(2.0, 6.0))
+        return _through_sensor(render_backdrop(state, K, w, h), state)
+    if kind in ("sun_disc", "sun_edge", "glare_streak", "lens_flare"):
+        if kind == "sun_edge":  # the Sun's centre within ±4° of a side of the frame
+            sun_angle = half_side + math.radians(rng.uniform(-4.0, 4.0))
+        else:
+            sun_angle = rng.uniform(0.0, 0.9 * half_side)
+        earth_angle = rng.uniform(0.0, rho_min + 0.8 * half_diag) if rng.random() < 0.25 else None
+        state = _state(rng, cfg, earth_angle, sun_angle)
+        radiance = render_backdrop(state, K, w, h)
+        sun = state.sun_dir_cam
+        # the Sun's disc as the optics spread it: a core of many sizes and a halo
+        core = rng.uniform(0.004, 0.08)  # rad: ~3 to ~70 px at 1024²
+        radiance += _halo(sun, K, w, h, rng.uniform(0.5, 8.0), core)
+        if kind != "sun_edge" or rng.random() < 0.5:
+            radiance += _halo(sun, K, w, h, rng.uniform(0.01, 0.2), rng.uniform(0.1, 0.5))
+        if sun[2] > 0:
+            c = _pixel_of(sun, K)
+            if kind == "glare_streak":  # smear: a saturated column (frame transfer) and a diagonal streak
+                x0 = int(np.clip(round(c[0]), 0, w - 1))
+                band = max(1, int(rng.integers(1, 6)))
+                radiance[:, max(0, x0 - band) : x0 + band] += np.float32(rng.uniform(0.3, 3.0))
+                angle = rng.uniform(0.0, math.pi)
+                streak = np.zeros((h, w), np.float32)
+                d = np.array([math.cos(angle), math.sin(angle)]) * 2 * max(w, h)
+                p0, p1 = (c - d).astype(int), (c + d).astype(int)
+                cv2.line(
+                    streak,
+                    tuple(int(v) for v in p0),
+                    tuple(int(v) for v in p1),
+                    1.0,
+                    int(rng.integers(2, 12)),
+                )
+                radiance += cv2.GaussianBlur(streak, (0, 0), rng.uniform(1.0, 6.0))[..., None] * np.float32(
+                    rng.uniform(0.2, 1.5)
+                )
+            if kind == "lens_flare":  # ghosts along the line from the source through the image centre
+                centre = np.array([w / 2, h / 2])
+                for _ in range(int(rng.integers(3, 8))):
+                    at = centre + (centre - c) * rng.uniform(-1.2, 1.6)
+                    r = rng.uniform(6.0, 0.12 * w)
+                    ghost = _disc(w, h, at, r, soft=rng.uniform(1.0, 0.3 * r))
+                    tint = np.array(rng.uniform(0.5, 1.0, 3), np.float32)
+                    radiance += ghost[..., None] * tint * np.float32(rng.uniform(0.02, 0.3))
+        return _through_sensor(radiance, state)
+    state = _state(rng, cfg, None, None)
+    radiance = render_backdrop(state, K, w, h)
+    centre = np.array([rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h])
+    if kind == "moon":  # a textured, half-lit grey disc
+        r = rng.uniform(12.0, 0.25 * w)
+        disc = _disc(w, h, centre, r, soft=1.0)
+        texture = cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), max(1.0, r / 12))
+        light = np.array([math.cos(a := rng.uniform(0, 2 * math.pi)), math.sin(a)])
+        x = (np.arange(w, dtype=np.float32) + 0.5 - np.float32(centre[0])) / np.float32(r)
+        y = (np.arange(h, dtype=np.float32) + 0.5 - np.float32(centre[1])) / np.float32(r)
+        shade = np.clip(0.5 + 0.9 * (x[None, :] * light[0] + y[:, None] * light[1]), 0.0, 1.0)
+        albedo = np.float32(rng.uniform(0.08, 0.5)) * (1.0 + 0.6 * texture / (np.abs(texture).max() + 1e-6))
+        radiance += (disc * shade * albedo)[..., None] * np.array([0.95, 0.97, 1.0], np.float32)
+        return _through_sensor(radiance, state)
+    # bright_object: a lit convex polygon (a panel, a piece of debris) or a rod, flat-shaded faces
+    size = rng.uniform(8.0, 0.15 * w)
+    n = int(rng.integers(3, 9))
+    angles = np.sort(rng.uniform(0, 2 * math.pi, n))
+    stretch = rng.uniform(1.0, 6.0)
+    pts = np.stack([np.cos(angles) * size * stretch, np.sin(angles) * size], 1)
+    rot = rng.uniform(0, math.pi)
+    Rz = np.array([[math.cos(rot), -math.sin(rot)], [math.sin(rot), math.cos(rot)]])
+    poly = (pts @ Rz.T + centre).astype(np.int32)
+    layer = np.zeros((h, w), np.float32)
+    cv2.fillConvexPoly(layer, cv2.convexHull(poly), 1.0, cv2.LINE_AA)
+    if rng.random() < 0.5:  # a second facet, in another shade: a box corner's two lit sides
+        cut = poly.copy()
+        cut[: n // 2] = centre.astype(np.int32)
+        half = np.zeros((h, w), np.float32)
+        cv2.fillConvexPoly(half, cv2.convexHull(cut), 1.0, cv2.LINE_AA)
+        layer = np.maximum(layer * 0.55, half)
+    colour = np.array(rng.uniform(0.4, 1.0, 3), np.float32) * np.float32(rng.uniform(0.05, 1.5))
+    radiance += cv2.GaussianBlur(layer, (0, 0), 0.7)[..., None] * colour
+    return _through_sensor(radiance, state)
+
+
 def _halo(sun: np.ndarray, K: np.ndarray, w: int, h: int, gain: float, width_rad: float) -> np.ndarray:
     """Veiling glare ``gain / (1 + (θ / width)²)``, θ the angle from the Sun: (H, W, 3) float32."""
     x = (np.arange(w, dtype=np.float32) + 0.5 - np.float32(K[0, 2])) / np.float32(K[0, 0])
@@ -205,13 +326,13 @@ def _halo(sun: np.ndarray, K: np.ndarray, w: int, h: int, gain: float, width_rad
     return g[..., None] * np.array([0.93, 0.97, 1.0], np.float32)
 
 
-def frames_per_kind(frames: int) -> int:
-    """``frames`` per split spread evenly over the kinds (rounded up to a multiple of len(KINDS))."""
-    return -(-int(frames) // len(KINDS))
+def frames_per_kind(frames: int, kinds: tuple[str, ...] = KINDS) -> int:
+    """``frames`` per split spread evenly over ``kinds`` (rounded up to a multiple of their number)."""
+    return -(-int(frames) // len(kinds))
 
 
 def scene_dir(out: Path, split: str, kind: str) -> Path:
-    return bop.sequence_dir(out, split, KINDS.index(kind))
+    return bop.sequence_dir(out, split, ALL_KINDS.index(kind))
 
 
 def render_kind(out_dir: str, split: str, kind: str, n: int, size: int, seed: int) -> int:
@@ -252,8 +373,10 @@ def generate_empty(
     workers: int = 1,
     splits: tuple[str, ...] = SPLITS,
     progress: bool = True,
+    family: str = "fitted",
 ) -> dict:
-    """Write a target-free BOP tree: ``frames`` per split (evenly over KINDS) in each of ``splits``.
+    """Write a target-free BOP tree: ``frames`` per split (evenly over the kinds of ``family``: KINDS,
+    the ones the no-target rule is fitted on, or NOVEL_KINDS, held out from it) in each of ``splits``.
 
     Returns {"frames": frames written per split, "per_kind": frames per kind and split, "splits"}.
     A folder made with other (frames, size, seed) is refused (EmptySetError) rather than mixed.
@@ -264,8 +387,13 @@ def generate_empty(
             f"expected frames >= 1, size >= 16, splits among {list(SPLITS)}; "
             f"found frames {frames}, size {size}, splits {list(splits)}"
         )
-    n = frames_per_kind(frames)
+    if family not in FAMILIES:
+        raise EmptySetError(f"family: expected one of {list(FAMILIES)}, found {family!r}")
+    kinds = FAMILIES[family]
+    n = frames_per_kind(frames, kinds)
     config = {"format_version": FORMAT_VERSION, "seed": int(seed), "per_kind": n, "size": int(size)}
+    if family != "fitted":
+        config["family"] = family
     cfg_path = out / ".empty" / "config.json"
     if cfg_path.is_file() and json.loads(cfg_path.read_text()) != config:
         raise EmptySetError(
@@ -278,7 +406,7 @@ def generate_empty(
     tasks = [
         (str(out), split, kind, n, int(size), int(seed))
         for split in splits
-        for kind in KINDS
+        for kind in kinds
         if not _marker(out, split, kind).is_file()  # resumable: a kind written whole is kept
     ]
     bar = None
@@ -290,14 +418,14 @@ def generate_empty(
     scenes = {}
     for split in SPLITS:  # a split is listed once all its kinds are written (this run or an earlier one)
         images = []
-        if all(_marker(out, split, kind).is_file() for kind in KINDS):
-            for kind in KINDS:
+        if all(_marker(out, split, kind).is_file() for kind in kinds):
+            for kind in kinds:
                 scene = scene_dir(out, split, kind)
                 scenes[scene.relative_to(out).as_posix()] = kind
                 images += [bop.rgb_path(scene, i) for i in range(n)]
         write_atomic(bop.list_file_path(out, split), bop.list_file_bytes(out, images))
-    write_atomic(out / KINDS_FILE, _json_bytes({"kinds": list(KINDS), "scenes": scenes}))
-    return {"frames": n * len(KINDS), "per_kind": n, "splits": list(splits), "rendered": len(tasks)}
+    write_atomic(out / KINDS_FILE, _json_bytes({"kinds": list(kinds), "scenes": scenes}))
+    return {"frames": n * len(kinds), "per_kind": n, "splits": list(splits), "rendered": len(tasks)}
 
 
 def load_kinds(root: str | Path) -> dict[str, str]:
@@ -314,11 +442,13 @@ def load_kinds(root: str | Path) -> dict[str, str]:
     return {str(k): str(v) for k, v in scenes.items()}
 
 
-def write_preview(path, seed: int = 0, size: int = 1024, tile: int = 192, per_kind: int = 4) -> Path:
+def write_preview(
+    path, seed: int = 0, size: int = 1024, tile: int = 192, per_kind: int = 4, kinds=KINDS
+) -> Path:
     """A contact sheet: one row per kind, ``per_kind`` frames each (testing split), labelled."""
     cfg = SceneConfig().with_size(size)
     rows = []
-    for kind in KINDS:
+    for kind in kinds:
         tiles = []
         for i in range(per_kind):
             img = render_empty(kind, frame_rng(seed, "testing", kind, i), i, cfg)
@@ -361,6 +491,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated, of validation,testing (default: %(default)s)",
     )
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
+    p.add_argument(
+        "--family",
+        choices=tuple(FAMILIES),
+        default="fitted",
+        help="the kinds: fitted (those the no-target rule is fitted on) or novel (held out from it: "
+        "Sun discs, the Sun at the edge, glare streaks, lens flare, the Moon, a second lit object, "
+        "bright clouds) (default: %(default)s)",
+    )
     p.add_argument("--preview", type=Path, help="write a contact sheet PNG (one row per kind) here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -380,6 +518,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.workers,
                 tuple(x for x in args.splits.split(",") if x),
                 not args.no_progress,
+                args.family,
             )
         except EmptySetError as exc:
             print(f"sim_link.empty: {exc}", file=sys.stderr)
@@ -389,7 +528,8 @@ def main(argv: list[str] | None = None) -> int:
             f"({s['per_kind']} per kind) in {', '.join(s['splits'])}"
         )
     if args.preview is not None:
-        print(f"sim_link.empty: contact sheet {write_preview(args.preview, args.seed, args.size)}")
+        sheet = write_preview(args.preview, args.seed, args.size, kinds=FAMILIES[args.family])
+        print(f"sim_link.empty: contact sheet {sheet}")
     return 0
 
 

@@ -474,3 +474,100 @@ def test_the_clients_noise_frames_get_no_target_and_a_target_stays_ok():
     state = SceneSampler(cfg, seed=3).sequence(1, 2, 0)[0]._replace(t_mm=np.array([20.0, -10.0, 800.0]))
     target, _ = estimator.estimate(render_frame(state, cfg).image, cfg.K)
     assert target.ok and rule.apply(target).ok
+
+
+# ------------------------------------------------------------------------- the refinement's evidence
+
+
+def test_edges_that_do_not_confirm_a_weak_pose_make_it_no_target():
+    rule = NoTargetRule(min_score=0.5, min_edge_score=0.55, unconfirmed_min_score=0.97)
+    assert rule.confirms and not rule.empty and "edge score >= 0.55 or score >= 0.97" in rule.describe()
+    weak = estimate(score=0.95)
+    assert rule.confirm(weak, 0.9).status == "ok"  # confirmed by the edges
+    assert rule.confirm(estimate(score=0.98), 0.1).status == "ok"  # the network alone is sure enough
+    out = rule.confirm(weak, 0.1)
+    assert out.status == "no_target" and np.all(np.isnan(out.R)) and out.score == weak.score
+    for no_evidence in (None, float("nan")):  # no refinement ran: not judged by it
+        assert rule.confirm(weak, no_evidence).status == "ok"
+    assert NoTargetRule(min_score=0.5).confirm(weak, 0.0).status == "ok"  # a rule without the fields
+    assert rule.confirm(estimate(status="pnp_failed"), 0.0).status == "pnp_failed"
+    back = NoTargetRule.from_dict(json.loads(json.dumps(rule.to_dict())))
+    assert back == rule
+    with pytest.raises(NoTargetRuleError, match="both or neither"):
+        NoTargetRule.from_dict({"min_edge_score": 0.5})
+    with pytest.raises(NoTargetRuleError, match="unconfirmed_min_score"):
+        NoTargetRule.from_dict({"min_edge_score": 0.5, "unconfirmed_min_score": 1.5})
+
+
+def test_the_pipeline_judges_by_the_edges_only_where_the_refinement_ran():
+    """A pose the network finds (score 0.95 against a rule of 0.9) on a frame of noise: the refinement
+    scores its edges low and the edge evidence turns it into no_target; with the refinement skipped
+    for the deadline the same pose stays ok."""
+    from flightpose.pipeline import Estimator, StageTimes
+
+    class Stub(Estimator):
+        def __init__(self, rule, refine_skipped=""):
+            self.no_target_rule, self.refiner, self._skip = rule, object(), refine_skipped
+
+        def _estimate(self, image, K, levels, passes, budget_s, prior_t_mm):
+            return estimate(score=0.95), StageTimes(pose_from="fovea")
+
+        def refined(self, image, K, est, times, left_s=None):
+            times.refine_skipped = self._skip or "not_converged"
+            times.refine_score = 0.12 if not self._skip else float("nan")
+            return est
+
+    rule = NoTargetRule(min_score=0.9, min_edge_score=0.55, unconfirmed_min_score=0.97)
+    image, K = np.zeros((64, 64, 3), np.uint8), np.eye(3)
+    assert Stub(rule).estimate(image, K)[0].status == "no_target"
+    assert Stub(rule, "deadline").estimate(image, K)[0].status == "ok"
+    assert Stub(NoTargetRule(min_score=0.9)).estimate(image, K)[0].status == "ok"
+
+
+def test_novel_kinds_render_apart_from_the_fitted_ones(tmp_path):
+    """The held-out family: its own kinds and sequence folders; the fitted family's frames unchanged."""
+    from sim_link.empty import NOVEL_KINDS
+
+    fitted = tmp_path / "fitted"
+    generate_empty(fitted, frames=16, size=64, seed=3, workers=1, progress=False, splits=("testing",))
+    novel = tmp_path / "novel"
+    generate_empty(
+        novel, frames=14, size=64, seed=3, workers=1, progress=False, family="novel", splits=("testing",)
+    )
+    kinds = load_kinds(novel)
+    assert sorted(set(kinds.values())) == sorted(NOVEL_KINDS) and not set(kinds.values()) & set(KINDS)
+    assert not set(kinds) & set(load_kinds(fitted))  # sequence folders of their own
+    images = BopDataset(novel).images("testing")
+    assert len(images) == 14 and all(im.objects == () for im in images)
+    with pytest.raises(EmptySetError, match="family"):
+        generate_empty(tmp_path / "x", frames=4, size=64, family="other", progress=False)
+
+
+def test_edge_bar_keeps_the_share_of_good_detections_it_is_fitted_for():
+    """``fit_edge_confirmation``: on target frames only, the network-score bar for poses the edges do
+    not confirm loses at most (1 − retain) of the good detections, halfway between the scores it
+    separates; confirmed poses, bad-depth poses and frames without a refinement take no part."""
+    from export.calibrate import fit_edge_confirmation
+
+    def row(score, edge, depth=1000.0):
+        return {
+            "status": "ok",
+            "score": score,
+            "edge_score": edge,
+            "depth_mm": depth,
+            "gt_depth_mm": 1000.0,
+            **{k: v for k, v in features(estimate(score=score)).items() if k not in ("score", "depth_mm")},
+        }
+
+    confirmed = [row(0.95, 0.9) for _ in range(380)]
+    unconfirmed = [row(s, 0.2) for s in np.linspace(0.935, 0.995, 20)]
+    other = [row(0.94, float("nan")), row(0.94, 0.1, depth=3000.0)]  # no refinement; a wrong depth
+    base = NoTargetRule(min_score=0.93)
+    rule, info = fit_edge_confirmation(base, confirmed + unconfirmed + other, retain=0.995)
+    assert info["good"] == 401 and info["unconfirmed_good"] == 20 and info["spare"] == 2
+    assert info["lost_good"] == 2 and rule.min_edge_score == 0.55
+    s = np.linspace(0.935, 0.995, 20)
+    assert s[1] < rule.unconfirmed_min_score <= s[2]
+    assert not rule.unconfirmed(0.94, float("nan")) and rule.unconfirmed(s[0], 0.2)
+    everything, info = fit_edge_confirmation(base, confirmed + unconfirmed[:1], retain=0.99)
+    assert everything.unconfirmed_min_score == 1.0 and info["lost_good"] == 1  # all unconfirmed can go
