@@ -652,6 +652,7 @@ def fit_no_target_rule(
     progress: bool = False,
     edges: bool = False,
     heldout_empty: str | Path | None = None,
+    base_rule: NoTargetRule | None = None,
 ) -> tuple[dict, dict]:
     """Fit the no-target rule of an artifact: (rule_dict for ArtifactMetadata.no_target, report).
 
@@ -661,14 +662,19 @@ def fit_no_target_rule(
     frames. The rule's ``fit`` field records the data and the rates it was fitted with. ``edges``: the
     rule also judges poses by the refinement's edge score (``fit_edge_confirmation``, on the target
     frames). ``heldout_empty``: a target-free set of other kinds (``sim_link.empty --family novel``),
-    never fitted on: its testing split is reported beside the others.
+    never fitted on: its testing split is reported beside the others. ``base_rule``: keep its
+    thresholds (an artifact's shipped rule) and fit the edge evidence alone (with ``edges``).
     """
     from flightpose.model import load_model
 
     est = _raw_estimator(load_model(model_path, threads=threads))
     targets, diameter = target_rows(est, target_root, target_split, limit, progress)
     empties = {empty_split: empty_rows(est, empty_root, empty_split, progress=progress)}
-    rule, fit = fit_rule(targets, empties[empty_split], config)
+    if base_rule is None:
+        rule, fit = fit_rule(targets, empties[empty_split], config)
+    else:
+        rule = base_rule.model_copy(update={"min_edge_score": None, "unconfirmed_min_score": None})
+        fit = {"kept_thresholds": rule.thresholds, "thresholds_fit": base_rule.fit}
     edge_fit = None
     if edges:
         rule, edge_fit = fit_edge_confirmation(rule, targets)
@@ -684,6 +690,7 @@ def fit_no_target_rule(
         rep["edge_fit"] = edge_fit
     rep["config"] = asdict(config)
     provenance = {
+        **({"thresholds_fit": base_rule.fit} if base_rule is not None else {}),
         "max_false_rate": config.max_false_rate,
         "targets": {"root": Path(target_root).name, "split": target_split, "frames": len(targets)},
         "empty": {"root": Path(empty_root).name, "split": empty_split, "frames": len(empties[empty_split])},
@@ -916,6 +923,16 @@ def _set_metadata(model_path: str | Path, field: str, doc: dict) -> None:
     onnx.save(model, str(model_path))
 
 
+def _shipped_rule(model_path) -> NoTargetRule:
+    """The rule an artifact carries (``--edges-only``); an artifact without one is an error."""
+    from flightpose.model import load_model
+
+    rule = NoTargetRule.from_metadata(load_model(model_path, threads=1, warmup=0).metadata)
+    if rule is None:
+        raise SystemExit(f"python -m export.calibrate: {model_path} carries no no-target rule to keep")
+    return rule
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m export.calibrate", description=__doc__.splitlines()[0])
     p.add_argument("--model", required=True, help="the ONNX artifact, e.g. models/cube.onnx (required)")
@@ -951,6 +968,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="also judge poses by the refinement's edge score: a pose the target's edges do not confirm "
         "needs a higher network score, the bar set on the target frames to keep 99.5 %% of the good "
         "detections (an artifact that refines)",
+    )
+    p.add_argument(
+        "--edges-only",
+        action="store_true",
+        help="keep --model's shipped thresholds and fit the edge evidence alone (implies --edges)",
     )
     p.add_argument(
         "--heldout-empty",
@@ -1002,8 +1024,9 @@ def main(argv: list[str] | None = None) -> int:
             config=config,
             threads=args.threads,
             progress=progress,
-            edges=args.edges,
+            edges=args.edges or args.edges_only,
             heldout_empty=args.heldout_empty,
+            base_rule=_shipped_rule(args.model) if args.edges_only else None,
         )
     print(format_report(rep, label))
     if args.out:
