@@ -45,6 +45,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from flightpose.camera import SWISSCUBE_SENSOR, validate_intrinsics
+from flightpose.fusion import Status as EstimateStatus
 from flightpose.geometry import matrix_to_quaternion, quaternion_to_matrix
 
 #: 2: strict header types; ``seq`` on every message; the ``message_too_large`` and ``mode_not_supported``
@@ -352,7 +353,8 @@ class FrameHeader(_Inbound):
         return K
 
 
-PoseStatus = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "passes_disagree", "rejected"]
+#: the estimator's outcomes (flightpose.fusion.Status, one list) and the service's own ``rejected``
+PoseStatus = Literal[EstimateStatus, "rejected"]
 PoseFrom = Literal["wide", "fovea", "refined"]
 Verdict = Literal["met", "late", "n/a"]
 

@@ -720,3 +720,16 @@ def test_doc_check_fails_on_a_stale_file(tmp_path):
     stale.write_text(T.render_docs().replace("metres", "feet"))
     assert T.main(["--check-docs", str(stale)]) == 1
     assert T.main(["--write-docs", str(stale)]) == 0 and T.main(["--check-docs", str(stale)]) == 0
+
+
+def test_pose_statuses_are_the_estimators_one_list_and_each_is_counted():
+    """One list of outcomes (flightpose.fusion.Status): the wire's status adds the service's own
+    ``rejected`` to it, and the health message counts every outcome (``poses_<status>``)."""
+    import typing
+
+    from flightpose.fusion import Status
+    from flightpose.telemetry import COUNTERS
+
+    assert typing.get_args(P.PoseStatus) == (*typing.get_args(Status), "rejected")
+    counted = {c.name for c in COUNTERS}
+    assert {f"poses_{s}" for s in typing.get_args(Status)} <= counted
