@@ -668,8 +668,29 @@ def _latency_section(lat: dict, bench_docs: list[dict]) -> list[str]:
                 n = v.get("n", "")
                 lines.append(f"| {name} | {v['p50']:.2f} | {v['p90']:.2f} | {v['p99']:.2f} | {n} |")
         pose_from = ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items()))
-        lines += ["", f"FPS {r['fps']:.1f}; pose from: {pose_from}", ""]
+        lines += ["", f"FPS {r['fps']:.1f}; pose from: {pose_from}", *_budget_line(r), ""]
     return lines
+
+
+#: the flight budget of the default path: frames per second, p99 end to end (ms), and p99 as a multiple
+#: of the network session's own p50 (machines differ ~3× in network speed; the ratio does not)
+BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS = 60.0, 30.0, 5.0
+
+
+def _budget_line(r: dict) -> list[str]:
+    """One bench result against the flight budget (``BUDGET_*``)."""
+    total, session = r["latency_ms"].get("total") or {}, r["latency_ms"].get("session") or {}
+    if total.get("p99") is None or not session.get("p50"):
+        return []
+    ratio = total["p99"] / session["p50"]
+    met = r["fps"] >= BUDGET_FPS and total["p99"] <= BUDGET_P99_MS
+    return [
+        f"Flight budget (≥ {BUDGET_FPS:g} FPS and p99 ≤ {BUDGET_P99_MS:g} ms, or p99 ≤ {BUDGET_P99_SESSIONS:g}× "
+        f"the session's p50): {r['fps']:.1f} FPS, p99 {total['p99']:.1f} ms = {ratio:.1f}× the session's p50 "
+        f"{session['p50']:.2f} ms — "
+        + ("**met**" if met or ratio <= BUDGET_P99_SESSIONS else "**not met**")
+        + "."
+    ]
 
 
 def _no_target_section(no_target: dict | None) -> list[str]:
