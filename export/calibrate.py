@@ -569,12 +569,14 @@ def _pct(v: float | None) -> str:
 def format_report(rep: dict, targets_label: str = "target frames") -> str:
     """The report as the tables the CLI prints."""
     lines = [f"no-target rule: {rep['rule']}"]
-    for split, table in rep["empty"].items():
+    # the fit split, the held-out split, then other sets (a report read back from sorted JSON keeps this)
+    rank = {"validation": 0, "testing": 1}
+    for split, table in sorted(rep["empty"].items(), key=lambda kv: rank.get(kv[0], 2)):
         lines += [
             f"target-free frames, {split}: false poses (status ok) before -> after",
             f"  {'kind':<12}{'n':>6}  {'before':>16}  {'after':>16}",
         ]
-        for kind, r in table.items():
+        for kind, r in sorted(table.items(), key=lambda kv: kv[0] == "all"):  # "all" last
             lines.append(
                 f"  {kind:<12}{r['n']:>6}  {r['before']:>6} ({r['before_pct']:5.1f} %)  {r['after']:>6} ({r['after_pct']:5.2f} %)"
             )
@@ -584,7 +586,7 @@ def format_report(rep: dict, targets_label: str = "target frames") -> str:
         f"{'good':>5}  {'good retained':>13}   (good: depth within {100 * GOOD_DEPTH_ERROR:.0f} %)",
     ]
     names = {"near": "1-4 d", "medium": "4-7 d", "far": "7-10 d", "all": "all"}
-    for name, r in rep["targets"].items():
+    for name, r in sorted(rep["targets"].items(), key=lambda kv: list(names).index(kv[0])):
         lines.append(
             f"  {names[name]:<10}{r['n']:>6}  {_pct(r['before_pct'])}  {_pct(r['after_pct'])}  "
             f"{_pct(r['retained_pct'])}  {r['good']:>5}  {_pct(r['good_retained_pct']):>13}"

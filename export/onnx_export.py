@@ -113,6 +113,23 @@ def parity_check(
     return worst
 
 
+def portable(value):
+    """``value`` (a metadata document) with every absolute path made portable: relative to the working
+    directory where it lies inside it, else its last two parts (``/x/y/data/cube`` → ``data/cube``). An
+    artifact names the data and runs it came from, never the machine they were on."""
+    if isinstance(value, dict):
+        return {k: portable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(portable(v) for v in value)
+    if isinstance(value, str) and value.startswith("/") and len(value) > 1:
+        path = Path(value)
+        try:
+            return path.relative_to(Path.cwd()).as_posix()
+        except ValueError:
+            return Path(*path.parts[-2:]).as_posix() if len(path.parts) > 2 else path.name
+    return value
+
+
 def make_metadata(
     net: WDRNet,
     input_size,
@@ -147,8 +164,8 @@ def make_metadata(
         },
         normalization={"mean": IMAGENET_MEAN, "std": IMAGENET_STD, "order": "RGB"},
         backbone=backbone,
-        train_config=train_config,
-        dataset=dataset,
+        train_config=portable(train_config),
+        dataset=portable(dataset),
         eval_summary=eval_summary or {},
         fovea=fovea,
     )

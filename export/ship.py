@@ -868,6 +868,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="only rewrite OUT/NAME.md from OUT/NAME_eval.json (with --training-json / --ab)",
     )
     ap.add_argument(
+        "--no-target-json",
+        nargs=2,
+        metavar=("FP32_JSON", "INT8_JSON"),
+        help="with --recard: the no-target section from export.calibrate --json reports of the two artifacts",
+    )
+    ap.add_argument(
         "--reevaluate",
         action="store_true",
         help="measure the shipped artifacts in OUT again (test split of --data, --heldout, benches, floor) "
@@ -1138,6 +1144,26 @@ def read_ab(paths: list[str]) -> list[dict]:
     return [json.loads(Path(p).read_text()) for p in paths]
 
 
+def read_no_target(paths: list[str], name: str) -> dict:
+    """The card's no-target entries from ``python -m export.calibrate --json`` reports of the FP32 and
+    the INT8 artifact (in that order), e.g. after a refit with ``--edges-only --embed``."""
+    from export.calibrate import format_report
+
+    if len(paths) != 2:
+        raise ValueError(f"--no-target-json: expected two reports (FP32, INT8), found {len(paths)}")
+    out = {}
+    for artifact, path in zip((f"{name}.onnx", f"{name}_int8.onnx"), paths, strict=True):
+        rep = json.loads(Path(path).read_text())
+        if "rule_document" not in rep:
+            raise ValueError(f"{path}: rule_document: expected an export.calibrate fit report, found none")
+        out[artifact] = {
+            "rule": rep["rule_document"],
+            "report": rep,
+            "text": format_report(rep, "validation frames"),
+        }
+    return out
+
+
 def recard(args) -> int:
     """Rewrite the card from OUT/NAME_eval.json, with a new --training-json (its keys replace the
     stored ones) and/or --ab; evaluates nothing but --heldout (both shipped artifacts on it)."""
@@ -1150,6 +1176,8 @@ def recard(args) -> int:
         doc["training"].update(json.loads(Path(args.training_json).read_text()))
     if args.ab:
         doc["ab"] = read_ab(args.ab)
+    if args.no_target_json:
+        doc["no_target"] = read_no_target(args.no_target_json, args.name)
     if args.heldout:
         doc["heldout"] = evaluate_heldout(args, out / f"{args.name}.onnx", out / f"{args.name}_int8.onnx")
     path.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
@@ -1185,8 +1213,13 @@ def main(argv: list[str] | None = None) -> int:
     # the weights the next training day starts from (flightpose train --init models/cube.pt): the
     # checkpoint without its optimiser state (which would triple the file)
     from export import checkpoint
+    from export.onnx_export import portable
 
-    checkpoint.save(out / f"{args.name}.pt", checkpoint.without_optimizer(checkpoint.load(args.checkpoint)))
+    shipped = checkpoint.without_optimizer(checkpoint.load(args.checkpoint))
+    for key in ("config", "dataset"):  # the paths it names, without the machine's (as the artifact's)
+        if key in shipped:
+            shipped[key] = portable(shipped[key])
+    checkpoint.save(out / f"{args.name}.pt", shipped)
     doc = measure(args, fp32_path, int8_path, two_pass=fovea_choice is not None)
     training, _ = training_facts(args, fp32_path, fovea_choice)
     training["int8_calibration"] = int8_choice

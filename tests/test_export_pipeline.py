@@ -644,3 +644,43 @@ def test_card_shows_what_the_refinement_adds_and_the_goal_verdict():
     assert "`cube` FP32: met" in goal and "`b` FP32: missed in near, medium, far, all" in goal
     repro = "\n".join(_reproducibility_section(served, None))
     assert "onnxruntime 1.0" in repro and "sha256 `ab12`" in repro
+
+
+def test_artifact_metadata_names_no_machine_path(tmp_path, monkeypatch):
+    """``portable``: an absolute path in the training config or the dataset record becomes relative to
+    the working directory (inside it) or its last two parts (outside it); other values are unchanged."""
+    from export.onnx_export import portable
+
+    monkeypatch.chdir(tmp_path)
+    doc = {
+        "data": str(tmp_path / "data" / "cube"),
+        "cache_dir": "/elsewhere/machine/cache",
+        "roots": ["/a/b/data/extra", "relative/x"],
+        "lr": 0.001,
+        "name": "/",
+    }
+    assert portable(doc) == {
+        "data": "data/cube",
+        "cache_dir": "machine/cache",
+        "roots": ["data/extra", "relative/x"],
+        "lr": 0.001,
+        "name": "/",
+    }
+    models = Path(__file__).resolve().parents[1] / "models"
+
+    def absolute(x):
+        if isinstance(x, dict):
+            return [p for v in x.values() for p in absolute(v)]
+        if isinstance(x, list | tuple):
+            return [p for v in x for p in absolute(v)]
+        return [x] if isinstance(x, str) and x.startswith("/") and len(x) > 1 else []
+
+    for name in ("cube.onnx", "cube_int8.onnx"):
+        if (models / name).is_file():
+            meta = load_model(models / name, threads=1, warmup=0).metadata
+            assert not absolute([meta.train_config, meta.dataset]), name
+    if (models / "cube.pt").is_file():
+        from export import checkpoint
+
+        state = checkpoint.load(models / "cube.pt")
+        assert not absolute([state.get("config"), state.get("dataset")])
