@@ -464,9 +464,10 @@ def _passes_section(fp32: dict, wide: dict | None, training: dict, meta: dict) -
         "| pipeline | metric | near | medium | far | all |",
         "|---|---|---|---|---|---|",
     ]
+    then = " → refine" if fp32.get("refined") else ""  # both rows refined where the artifact refines
     for key in ("add_0.1d", "add_0.2d", "add_0.5d", "rep_5px", "detected"):
-        lines.append(f"| wide | {key} | {cells(_row(wide, key))} |")
-        lines.append(f"| wide → fovea | {key} | {cells(_row(fp32, key))} |")
+        lines.append(f"| wide{then if wide.get('refined') else ''} | {key} | {cells(_row(wide, key))} |")
+        lines.append(f"| wide → fovea{then} | {key} | {cells(_row(fp32, key))} |")
     fc = training.get("fovea_iterations")
     if fc:
         where = f"{fc.get('frames', 200)} validation frames" + (
@@ -557,7 +558,11 @@ def _tracking_section(fp32: dict, covariance: dict | None = None) -> list[str]:
         f"## Raw vs tracked poses (flightpose.track over each test sequence at {tr.get('rate_hz', 5):g} Hz)",
         "| poses | ADD-0.1d near | medium | far | all | ADD-0.5d all | jitter ° | jitter mm | NEES mean | gated out |",
         "|---|---|---|---|---|---|---|---|---|---|",
-        *([row("serve (wide → fovea)", fp32, {})] if loop else []),
+        *(
+            [row("serve (wide → fovea" + (" → refine)" if fp32.get("refined") else ")"), fp32, {})]
+            if loop
+            else []
+        ),
         row("serve --track: measurements" if loop else "raw", raw, raw),
         row(
             "serve --track: tracked" if loop else "tracked",
@@ -663,7 +668,10 @@ def _latency_section(lat: dict, bench_docs: list[dict]) -> list[str]:
             "| stage | p50 ms | p90 ms | p99 ms | frames |",
             "|---|---|---|---|---|",
         ]
-        for name, v in r["latency_ms"].items():
+        from flightpose.bench import STAGES
+
+        order = {name: i for i, name in enumerate(STAGES)}  # the pipeline's order (the JSON sorts keys)
+        for name, v in sorted(r["latency_ms"].items(), key=lambda kv: order.get(kv[0], len(order))):
             if v["p50"] is not None:
                 n = v.get("n", "")
                 lines.append(f"| {name} | {v['p50']:.2f} | {v['p90']:.2f} | {v['p99']:.2f} | {n} |")
