@@ -919,19 +919,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=5.0,
         help="frame rate that turns image ids into stamps when the dataset has none (default: %(default)s)",
     )
-    p.add_argument(
-        "--overlay",
-        metavar="DIR",
-        help="write frames with the estimated box (green within ADD-0.1d, orange outside, the true one "
-        "white), their status and errors, and DIR/contact_sheet.png near → far",
-    )
-    p.add_argument(
-        "--overlay-count",
-        type=int,
-        default=24,
-        metavar="N",
-        help="frames pictured with --overlay, spread evenly over the ranges (default: %(default)s)",
-    )
+    from flightpose import overlay
+
+    overlay.add_arguments(p)
     return p
 
 

@@ -219,6 +219,23 @@ def error_lines(status: str, path: str, errors: dict | None, diameter_mm: float)
     return lines
 
 
+def add_arguments(parser, whose: str = "the estimated box") -> None:
+    """``--overlay DIR`` and ``--overlay-count N`` on a command's parser (eval, replay, demo)."""
+    parser.add_argument(
+        "--overlay",
+        metavar="DIR",
+        help=f"write frames with {whose} (green within ADD-0.1d, orange outside, the true one white), "
+        "their status and errors, and DIR/contact_sheet.png near → far",
+    )
+    parser.add_argument(
+        "--overlay-count",
+        type=int,
+        default=24,
+        metavar="N",
+        help="frames pictured with --overlay, spread evenly over the depths (default: %(default)s)",
+    )
+
+
 def range_error(t_mm, t_true_mm) -> float | None:
     """Relative range error of an estimate (None without one)."""
     if t_mm is None:

@@ -557,19 +557,9 @@ def write_overlays(
 
 def add_overlay_arguments(p: argparse.ArgumentParser) -> None:
     """``--overlay DIR`` and ``--overlay-count N``, as replay and demo take them."""
-    p.add_argument(
-        "--overlay",
-        metavar="DIR",
-        help="write answered frames with the service's box (green within ADD-0.1d, orange outside, the "
-        "true one white), their status and errors, and DIR/contact_sheet.png near → far",
-    )
-    p.add_argument(
-        "--overlay-count",
-        type=int,
-        default=24,
-        metavar="N",
-        help="frames pictured with --overlay, spread evenly over the ranges (default: %(default)s)",
-    )
+    from flightpose import overlay
+
+    overlay.add_arguments(p, "the service's box")
 
 
 def print_overlays(answered, target, directory, count) -> None:

@@ -252,6 +252,25 @@ def write_bop_tree(
     return tree
 
 
+def tiny_tree_and_model(root, silent_levels=()) -> tuple:
+    """Two scenes of three frames and a constant model predicting frame 0's pose, its internal camera
+    at a different focal length and size than the sensor (so the warp is exercised)."""
+    root = Path(root)
+    tree = write_bop_tree(root, n_scenes=2, frames_per_scene=3)
+    f0 = tree.frames[0]
+    K_int = np.array([[0.8 * f0["K"][0, 0], 0, 48.0], [0, 0.8 * f0["K"][1, 1], 48.0], [0, 0, 1]])
+    model = write_constant_model(
+        root / "constant.onnx",
+        f0["R"],
+        f0["t_mm"],
+        K_int,
+        size_wh=(96, 96),
+        strides=(8, 16, 32),
+        silent_levels=silent_levels,
+    )
+    return tree, model
+
+
 def write_constant_model(
     path,
     R,

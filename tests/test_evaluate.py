@@ -19,28 +19,14 @@ from flightpose.model import load_model
 from flightpose.pipeline import Estimator
 
 try:
-    from tests.bop_fixture import write_bop_tree, write_constant_model
+    from tests.bop_fixture import tiny_tree_and_model, write_constant_model
 except ImportError:  # tests/ is not a package: pytest puts it on sys.path itself
-    from bop_fixture import write_bop_tree, write_constant_model
+    from bop_fixture import tiny_tree_and_model, write_constant_model
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("bop")
-    tree = write_bop_tree(root, n_scenes=2, frames_per_scene=3)
-    f0 = tree.frames[0]
-    # Internal camera at a different focal length and size than the sensor: the warp is exercised.
-    K_int = np.array([[0.8 * f0["K"][0, 0], 0, 48.0], [0, 0.8 * f0["K"][1, 1], 48.0], [0, 0, 1]])
-    model_path = write_constant_model(
-        root / "constant.onnx",
-        f0["R"],
-        f0["t_mm"],
-        K_int,
-        size_wh=(96, 96),
-        strides=(8, 16, 32),
-        silent_levels=(2,),
-    )
-    return tree, model_path
+    return tiny_tree_and_model(tmp_path_factory.mktemp("bop"), silent_levels=(2,))
 
 
 def test_eval_matches_metrics_functions(tiny):

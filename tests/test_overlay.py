@@ -9,9 +9,9 @@ from flightpose import overlay
 from flightpose.evaluate import main as eval_main
 
 try:
-    from tests.bop_fixture import write_bop_tree, write_constant_model
+    from tests.bop_fixture import tiny_tree_and_model
 except ImportError:  # tests/ is not a package: pytest puts it on sys.path itself
-    from bop_fixture import write_bop_tree, write_constant_model
+    from bop_fixture import tiny_tree_and_model
 
 K = np.array([[800.0, 0, 256.0], [0, 800.0, 256.0], [0, 0, 1]])
 
@@ -69,14 +69,7 @@ def test_write_names_frames_near_to_far_and_makes_a_contact_sheet(tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("bop")
-    tree = write_bop_tree(root, n_scenes=2, frames_per_scene=3)
-    f0 = tree.frames[0]
-    K_int = np.array([[0.8 * f0["K"][0, 0], 0, 48.0], [0, 0.8 * f0["K"][1, 1], 48.0], [0, 0, 1]])
-    model = write_constant_model(
-        root / "constant.onnx", f0["R"], f0["t_mm"], K_int, size_wh=(96, 96), strides=(8, 16, 32)
-    )
-    return tree, model
+    return tiny_tree_and_model(tmp_path_factory.mktemp("bop"))
 
 
 def test_eval_overlay_writes_the_frames_it_evaluated(tiny, tmp_path, capsys):
