@@ -56,6 +56,9 @@ class SceneConfig:
     rotation_rate_deg: tuple[float, float] = (0.5, 3.0)  # per frame
     depth_phase_rate: tuple[float, float] = (0.0015, 0.006)  # of the depth period per frame
     n_stars: int = 2500
+    # the sensor's read and shot noise as a multiple of what the scenes draw (0: noise-free frames, 2:
+    # twice the noise); scaled after the draw, so the same seed gives the same poses at every level
+    noise_scale: float = 1.0
 
     @property
     def K(self) -> np.ndarray:
@@ -228,8 +231,8 @@ def sample_sequence(
     # Sensor, per sequence (with a small per-frame exposure flicker).
     exposure = 0.9 * 2.0 ** rng.uniform(-1.0, 0.6)
     blur = rng.uniform(0.0, 0.9) if rng.random() < 0.7 else 0.0
-    read = rng.uniform(0.0004, 0.002)
-    shot = rng.uniform(0.0002, 0.0015)
+    read = rng.uniform(0.0004, 0.002) * cfg.noise_scale
+    shot = rng.uniform(0.0002, 0.0015) * cfg.noise_scale
 
     frames: list[FrameState] = []
     k = 0

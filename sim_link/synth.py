@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
 import shutil
@@ -94,13 +95,17 @@ def _marker(out: Path, split: str, index: int) -> Path:
     return out / STATE_DIR / "done" / f"{split}_seq_{index:06d}"
 
 
-def scene_config(size: int, depth_range_d: tuple[float, float] | None = None) -> SceneConfig:
+def scene_config(
+    size: int, depth_range_d: tuple[float, float] | None = None, noise_scale: float | None = None
+) -> SceneConfig:
     """The scene set-up of a set: SwissCube's camera at ``size``², the depth range (in target diameters)
-    SwissCube's 1–10 d unless given."""
+    SwissCube's 1–10 d unless given, the sensor noise the scenes draw unless scaled."""
     cfg = SceneConfig().with_size(size)
-    return (
-        cfg if depth_range_d is None else replace(cfg, depth_range_d=tuple(float(z) for z in depth_range_d))
-    )
+    if depth_range_d is not None:
+        cfg = replace(cfg, depth_range_d=tuple(float(z) for z in depth_range_d))
+    if noise_scale is not None:
+        cfg = replace(cfg, noise_scale=float(noise_scale))
+    return cfg
 
 
 def render_sequence(
@@ -111,10 +116,11 @@ def render_sequence(
     size: int,
     seed: int,
     depth_range_d: tuple[float, float] | None = None,
+    noise_scale: float | None = None,
 ) -> int:
     """Render and write one sequence; returns the number of frames written."""
     out = Path(out_dir)
-    cfg = scene_config(size, depth_range_d)
+    cfg = scene_config(size, depth_range_d, noise_scale)
     sampler = SceneSampler(cfg, seed)
     scene = bop.sequence_dir(out, split, index)
     states = sampler.sequence(frames, bop.SPLITS.index(split), index)
@@ -246,6 +252,7 @@ def generate(
     progress: bool = True,
     shard: tuple[int, int] = (0, 1),
     depth_range_d: tuple[float, float] | None = None,
+    noise_scale: float | None = None,
 ) -> dict:
     """Write (or complete) a BOP tree under out_dir; with ``shard=(K, N)`` only sequences K, K + N, ...
     of the plan (the dataset-level files and the complete splits' list files too, as every shard does).
@@ -256,7 +263,8 @@ def generate(
 
     ``depth_range_d`` (near, far, in target diameters) renders another depth range than SwissCube's
     1–10 d (e.g. a near-range supplement to train on, with the same camera and world); it is part of
-    the set's config.json, so a folder never mixes two ranges.
+    the set's config.json, so a folder never mixes two ranges. ``noise_scale`` scales the sensor's
+    read and shot noise (0: none; the same seed draws the same poses at every scale), also in config.json.
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
@@ -278,13 +286,20 @@ def generate(
             depth_range_d = (lo, hi)
         else:
             depth_range_d = None
+    if noise_scale is not None:
+        if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
+            raise ValueError(f"noise_scale: expected a finite number >= 0, found {noise_scale}")
+        if float(noise_scale) != 1.0:  # the default keeps the sets made before the key
+            config["noise_scale"] = float(noise_scale)
+        else:
+            noise_scale = None
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, config, (k, n))
     _write_models(out, (k, n))
     plan = [(split, i) for split in bop.SPLITS for i in range(counts[split])]
     mine = plan[k::n]
     tasks = [
-        (str(out), split, i, int(frames), int(size), int(seed), depth_range_d)
+        (str(out), split, i, int(frames), int(size), int(seed), depth_range_d, noise_scale)
         for split, i in mine
         if not _marker(out, split, i).is_file()
     ]
@@ -423,6 +438,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="depth range of the targets, in target diameters (default: SwissCube's 1 10); e.g. 1 2.5 "
         "renders a near-range supplement with the same camera and world",
     )
+    p.add_argument(
+        "--noise-scale",
+        type=float,
+        metavar="S",
+        help="the sensor's read and shot noise times S (default: 1, the scenes' own; 0: noise-free); the "
+        "same --seed gives the same poses at every S, so sets at several S measure what noise does",
+    )
     p.add_argument("--preview", type=Path, help="also write a 16-frame near-to-far contact sheet PNG here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--bench", type=int, metavar="N", help="measure the single-core render speed on N frames")
@@ -455,6 +477,7 @@ def main(argv: list[str] | None = None) -> int:
                 progress=not args.no_progress,
                 shard=args.shard,
                 depth_range_d=args.depth_range,
+                noise_scale=args.noise_scale,
             )
         except SynthConfigError as exc:
             print(f"flightpose synth: {exc}", file=sys.stderr)

@@ -213,3 +213,27 @@ def test_depth_range_renders_a_near_supplement_and_is_part_of_the_config(tree, t
     assert generate(tree, workers=1, depth_range_d=(1.0, 10.0), **ARGS)["rendered"] == 0
     with pytest.raises(ValueError, match="near < far"):
         generate(tmp_path / "bad", 1, 0, frames=1, size=96, depth_range_d=(3.0, 2.0), progress=False)
+
+
+def test_noise_scale_keeps_the_poses_and_scales_the_sensor_noise(tree, tmp_path):
+    """`--noise-scale S`: the same seed draws the same scenes (poses, cameras) at every S; S = 0 renders
+    noise-free frames, S = 3 noisier ones; S is in config.json (S = 1 keeps the sets made before)."""
+    import cv2
+
+    sets = {}
+    for s in (0.0, 1.0, 3.0):
+        out = tmp_path / f"noise{s:g}"
+        generate(out, 0, 1, frames=2, size=96, seed=5, workers=1, progress=False, noise_scale=s)
+        sets[s] = out
+    recs = {s: BopDataset(out).split("testing") for s, out in sets.items()}
+    for s in (0.0, 3.0):
+        for a, b in zip(recs[1.0], recs[s], strict=True):
+            assert np.array_equal(a.R, b.R) and np.array_equal(a.t_mm, b.t_mm) and np.array_equal(a.K, b.K)
+    grey = {s: cv2.imread(str(r[0].image_path), cv2.IMREAD_GRAYSCALE).astype(float) for s, r in recs.items()}
+    mask = cv2.imread(str(recs[1.0][0].mask_path), cv2.IMREAD_GRAYSCALE) == 0  # the sky around the target
+    rough = {s: float(np.std(np.diff(g, axis=1)[mask[:, 1:]])) for s, g in grey.items()}
+    assert rough[0.0] < rough[1.0] < rough[3.0], rough
+    assert json.loads((sets[0.0] / ".synth/config.json").read_text())["noise_scale"] == 0.0
+    assert "noise_scale" not in json.loads((sets[1.0] / ".synth/config.json").read_text())
+    with pytest.raises(ValueError, match="noise_scale"):
+        generate(tmp_path / "bad", 0, 1, frames=1, size=96, noise_scale=-1.0, progress=False)
