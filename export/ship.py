@@ -1242,6 +1242,10 @@ def write_measured(out: Path, name: str, doc: dict) -> int:
     (out / f"{name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     (out / f"{name}_floor.json").write_text(json.dumps(doc["floor"], indent=1, sort_keys=True))
     write_card(out, name, doc)
+    from export import readme
+
+    if (out / f"{name}_eval.json").resolve() == readme.EVAL_JSON:  # the shipped card: the README follows
+        readme.main([])
     floor, lat = doc["floor"], doc["latency_ms"]
     print(
         f"wrote {out}/{name}.md; floor FP32 {floor['fp32']:.1f} INT8 {floor['int8']:.1f}; latency "

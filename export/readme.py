@@ -1,0 +1,142 @@
+"""The README's measured tables, generated from the model card's numbers (``models/cube_eval.json``), so
+the README and the card cannot disagree.
+
+    python -m export.readme            # rewrite the generated blocks of README.md
+    python -m export.readme --check    # exit 1 when README.md is not what the JSON gives
+
+A block sits between ``<!-- generated: NAME -->`` and ``<!-- end: NAME -->``; everything else in the
+README is prose. Blocks: ``accuracy`` (the served path vs the network alone on the card's test sets)
+and ``latency`` (the card's benches, with the flight budget's ratio).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+EVAL_JSON = ROOT / "models" / "cube_eval.json"
+BINS = ("near", "medium", "far", "all")
+
+
+def _bins(table: dict) -> str:
+    return " / ".join("–" if table.get(b) is None else f"{table[b]:.1f}" for b in BINS)
+
+
+def _worse(res: dict) -> str:
+    pct = ((res.get("paths") or {}).get("made_worse") or {}).get("pct")
+    return "–" if pct is None else f"{pct:.1f} %"
+
+
+def accuracy_block(doc: dict, name: str = "cube") -> str:
+    """ADD-0.1d per bin, network alone vs served, on the test split and the held-out set."""
+    ev = doc["eval"]
+    served, network = ev[f"{name}.onnx"], ev.get("network")
+    rows = [(f"test split `{served.get('dataset', '?')}`", served, network, ev[f"{name}_int8.onnx"])]
+    held = doc.get("heldout")
+    if held:
+        rows.append(
+            (
+                f"`data/{held['name']}` ({held['n_sequences']} sequences)",
+                held["fp32"],
+                held.get("fp32_network"),
+                held["int8"],
+            )
+        )
+    lines = [
+        "| set | network alone | served: refined (FP32) | INT8 | made worse |",
+        "|---|---|---|---|---|",
+    ]
+    for label, res, net, int8 in rows:
+        lines.append(
+            f"| {label} | {_bins(net['add_0.1d']) if net else '–'} | **{_bins(res['add_0.1d'])}** | "
+            f"{_bins(int8['add_0.1d'])} | {_worse(res)} |"
+        )
+    return "\n".join(lines)
+
+
+def _p(stage: dict | None) -> str:
+    if not stage or stage.get("p50") is None:
+        return "–"
+    return f"{stage['p50']:.1f} / {stage['p99']:.1f}"
+
+
+def latency_block(doc: dict) -> str:
+    """The card's benches: per path the wide session, fovea sessions, refinement and total (p50 / p99
+    ms), FPS, and p99 in the session's p50 (the flight budget's ratio, 5 at most)."""
+    from export.ship import BENCH_KEYS
+
+    labels = {
+        "bench": "serve (JPEG)",
+        "bench_track": "serve --track (JPEG)",
+        "bench_track_raw": "serve --track (raw bgr8)",
+        "bench_track_raw_int8": "serve --track (raw bgr8), INT8",
+    }
+    lines = [
+        "| path | session (wide) | fovea sessions | refine | total | FPS | p99 / session p50 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key in BENCH_KEYS:
+        bench = doc.get(key)
+        if not bench:
+            continue
+        r = bench["results"][0]
+        lat = r["latency_ms"]
+        total, session = lat.get("total") or {}, lat.get("session") or {}
+        ratio = total["p99"] / session["p50"] if total.get("p99") and session.get("p50") else None
+        lines.append(
+            f"| {labels[key]} | {_p(session)} | {_p(lat.get('fovea_session'))} | {_p(lat.get('refine'))} | "
+            f"{_p(total)} | {r['fps']:.1f} | {'–' if ratio is None else f'{ratio:.1f}'} |"
+        )
+    return "\n".join(lines)
+
+
+BLOCKS = {"accuracy": accuracy_block, "latency": latency_block}
+
+
+def render(text: str, doc: dict) -> str:
+    """``text`` with every generated block rewritten from ``doc``; a block name it does not know, or a
+    block not closed, is an error naming it."""
+
+    def one(m: re.Match) -> str:
+        name = m.group(1)
+        if name not in BLOCKS:
+            raise ValueError(f"README block {name!r}: expected one of {sorted(BLOCKS)}")
+        return f"<!-- generated: {name} -->\n{BLOCKS[name](doc)}\n<!-- end: {name} -->"
+
+    out, n = re.subn(r"<!-- generated: (\w+) -->\n.*?<!-- end: \1 -->", one, text, flags=re.S)
+    opened = len(re.findall(r"<!-- generated: \w+ -->", text))
+    if opened != n:
+        raise ValueError(
+            f"README: {opened} generated blocks opened, {n} closed with their '<!-- end: NAME -->'"
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m export.readme", description=__doc__.splitlines()[0])
+    p.add_argument("--readme", type=Path, default=README, help="the README (default: %(default)s)")
+    p.add_argument("--json", type=Path, default=EVAL_JSON, help="the card's numbers (default: %(default)s)")
+    p.add_argument("--check", action="store_true", help="only check: exit 1 when the README is stale")
+    args = p.parse_args(argv)
+    text = args.readme.read_text()
+    new = render(text, json.loads(args.json.read_text()))
+    if args.check:
+        if new != text:
+            print(
+                f"{args.readme}: generated blocks differ from {args.json}: run python -m export.readme",
+                file=sys.stderr,
+            )
+            return 1
+        return 0
+    args.readme.write_text(new)
+    print(f"wrote the generated blocks of {args.readme} from {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
