@@ -909,20 +909,10 @@ def set_covariance_calibration(model_path: str | Path, calibration: CovarianceCa
 
 
 def _set_metadata(model_path: str | Path, field: str, doc: dict) -> None:
-    """Write (or replace) ``flightpose.<field>`` (a JSON document) in an artifact's metadata_props."""
-    import onnx
+    """``export.metadata.set_metadata`` (the one writer of an artifact's metadata)."""
+    from export.metadata import set_metadata
 
-    from flightpose.artifact import PREFIX
-
-    model = onnx.load(str(model_path))
-    key, value = PREFIX + field, json.dumps(doc, sort_keys=True)
-    for prop in model.metadata_props:
-        if prop.key == key:
-            prop.value = value
-            break
-    else:
-        model.metadata_props.add(key=key, value=value)
-    onnx.save(model, str(model_path))
+    set_metadata(model_path, field, doc)
 
 
 def _shipped_rule(model_path) -> NoTargetRule:

@@ -145,14 +145,10 @@ def quantize_images(
             **calibration,
         )
     # carry the artifact metadata over (quantize_static keeps the graph, not always the props)
-    meta = {p.key: p.value for p in onnx.load(str(src)).metadata_props}
-    q = onnx.load(str(dst))
-    del q.metadata_props[:]
-    for key, value in meta.items():
-        entry = q.metadata_props.add()
-        entry.key, entry.value = key, value
-    onnx.checker.check_model(q)
-    onnx.save(q, str(dst))
+    from export.metadata import copy_metadata
+
+    onnx.checker.check_model(onnx.load(str(dst)))
+    copy_metadata(src, dst)
     return dst
 
 

@@ -121,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from export.calibrate import _set_metadata
+    from export.metadata import set_metadata
 
     model = edge_model_from_dataset(args.data[0])
     refiner = Refiner(model)
@@ -138,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         enabled=not args.disabled,
         fitted_on={"data": roots, "split": args.split, "frames": int(len(offsets))},
     )
-    _set_metadata(args.model, "refine", spec.model_dump(mode="json"))
+    set_metadata(args.model, "refine", spec.model_dump(mode="json"))
     print(
         f"{args.model}: flightpose.refine written ({len(spec.vertices_mm)} vertices, {len(spec.faces)} faces)"
     )
@@ -149,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.calibrate:
         scales, fit = calibrate_covariance(args.model, args.data, args.split, args.limit, args.threads)
         spec = spec.model_copy(update={"covariance_scales": scales, "covariance_fit": fit})
-        _set_metadata(args.model, "refine", spec.model_dump(mode="json"))
+        set_metadata(args.model, "refine", spec.model_dump(mode="json"))
         b, a = fit["nees"]["before"], fit["nees"]["after"]
         print(
             f"covariance scales (rotation, translation): {scales[0]:.4g}, {scales[1]:.4g} ({fit['model']}) "

@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import onnx
 
 from export.curve import curve_rows, format_rows, plot_learning_curve, read_log
 from flightpose.evaluate import evaluate, format_table, format_temporal, plot_accuracy_vs_depth
@@ -240,25 +239,25 @@ def set_fovea_settings(
     path: Path, iterations: int, fill: float | None = None, rotations: int | None = None
 ) -> None:
     """The fovea settings the runtime reads (flightpose.fovea: iterations, and fill and the final
-    pass's quarter-turn views when given)."""
-    model = onnx.load(str(path))
-    for prop in model.metadata_props:
-        if prop.key == "flightpose.fovea":
-            value = {**json.loads(prop.value), "iterations": int(iterations)}
-            if fill is not None:
-                value["fill"] = float(fill)
-            if rotations is not None:
-                value["rotations"] = int(rotations)
-            prop.value = json.dumps(value, sort_keys=True)
-    onnx.save(model, str(path))
+    pass's quarter-turn views when given); an artifact without a fovea pass is an error."""
+    from export.metadata import get_metadata, set_metadata
+
+    value = get_metadata(path, "fovea")
+    if value is None:
+        raise ValueError(f"{path}: flightpose.fovea: expected the fovea pass's settings, found none")
+    value = {**value, "iterations": int(iterations)}
+    if fill is not None:
+        value["fill"] = float(fill)
+    if rotations is not None:
+        value["rotations"] = int(rotations)
+    set_metadata(path, "fovea", value)
 
 
 def set_eval_summary(path: Path, summary: dict) -> None:
-    model = onnx.load(str(path))
-    for prop in model.metadata_props:
-        if prop.key == "flightpose.eval_summary":
-            prop.value = json.dumps(summary, sort_keys=True)
-    onnx.save(model, str(path))
+    """The headline accuracy the artifact carries (flightpose.eval_summary, ``flightpose info``)."""
+    from export.metadata import set_metadata
+
+    set_metadata(path, "eval_summary", summary)
 
 
 def data_names(data: str | list[str]) -> str:

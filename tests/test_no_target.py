@@ -192,6 +192,22 @@ def test_set_no_target_rule_writes_the_artifact(tmp_path):
     assert NoTargetRule.from_metadata(load_model(path, threads=1, warmup=0).metadata) == rule
 
 
+def test_the_metadata_writer_refuses_what_the_runtime_would_refuse(tmp_path):
+    """export.metadata.set_metadata validates the whole set with the runtime's reader before it writes:
+    a malformed document raises naming the field, and the file keeps its previous metadata."""
+    from export.metadata import get_metadata, set_metadata
+    from export.ship import set_fovea_settings
+
+    path = tmp_path / "m.onnx"
+    shutil.copy(MODEL, path)
+    before = path.read_bytes()
+    with pytest.raises(MetadataError):
+        set_metadata(path, "diameter_mm", "not a number")
+    assert path.read_bytes() == before
+    set_fovea_settings(path, 1, rotations=2)
+    assert get_metadata(path, "fovea")["iterations"] == 1 and get_metadata(path, "fovea")["rotations"] == 2
+
+
 # ------------------------------------------------------------------------------------ the empty set
 
 
