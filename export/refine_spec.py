@@ -8,7 +8,7 @@ the true silhouette on the roots' validation frames at their true poses (``fit_e
 writes ``flightpose.refine`` into the artifact. With ``--calibrate`` it then runs the artifact as it
 serves (network, its calibrated covariance, refinement) on the same frames and fits the refined poses'
 covariance scales (rotation block, translation block) so that their NEES is consistent
-(``export.calibrate.fit_covariance_scales``), and writes them too. Only validation splits: the test
+(``export.covariance.fit_covariance_scales``), and writes them too. Only validation splits: the test
 splits judge it.
 """
 
@@ -69,7 +69,7 @@ def calibrate_covariance(
     """The refined poses' covariance scales: the artifact run as it serves (its refinement key's
     scales must be 1, as ``main`` writes them first) over ``split`` of each root, the scales fitted on
     every pose the refinement answered. Returns ((rotation, translation) scales, the fit's record)."""
-    from export.calibrate import covariance_rows, fit_covariance_scales
+    from export.covariance import covariance_rows, fit_covariance_scales
     from flightpose.model import load_model
     from flightpose.pipeline import Estimator
 

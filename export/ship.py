@@ -961,7 +961,7 @@ def fit_no_target(args, paths: tuple[Path, Path]) -> dict:
 def fit_covariance(args, paths: tuple[Path, Path]) -> dict:
     """The calibrated pose covariance, fitted per artifact on validation poses: before the
     no-target rule, whose sigma features then see the covariance the runtime gives them."""
-    from export.calibrate import (
+    from export.covariance import (
         fit_covariance_calibration,
         format_covariance_report,
         set_covariance_calibration,

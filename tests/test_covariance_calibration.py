@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export.calibrate import (
+from export.covariance import (
     CHI2_3_MEDIAN,
     CHI2_6_95,
     CHI2_6_MEDIAN,
@@ -310,7 +310,7 @@ def test_calibrated_oracle_poses_are_consistent_when_the_noise_is_what_fusion_as
 
 @pytest.mark.skipif(not MODEL.is_file(), reason="models/cube.onnx is not in this checkout")
 def test_fit_on_the_shipped_model_end_to_end(tmp_path):
-    from export.calibrate import fit_covariance_calibration
+    from export.covariance import fit_covariance_calibration
     from flightpose.model import load_model
     from sim_link.synth import generate
 

@@ -183,9 +183,9 @@ def _black_frames(n: int, seed: int = 11):
 def test_the_refined_covariance_is_the_posterior_and_calibrates_to_a_consistent_nees(refiner):
     """The refined pose fuses the start's Gaussian with the edges: its covariance is below the start's.
     Starts drawn from a stated covariance (2° per axis, 1 % of range per axis), scales fitted on half
-    of the frames (``export.calibrate.fit_covariance_scales``, as ``export.refine_spec --calibrate``
+    of the frames (``export.covariance.fit_covariance_scales``, as ``export.refine_spec --calibrate``
     does): on the other half the 6-DoF NEES median is χ²(6)'s (5.35) within a factor of 3."""
-    from export.calibrate import fit_covariance_scales
+    from export.covariance import fit_covariance_scales
     from flightpose.track import nees, pose_error
 
     rng = np.random.default_rng(4)
