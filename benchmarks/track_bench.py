@@ -17,7 +17,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from flightpose.track import Measurement, Tracker  # noqa: E402
-from tests.test_track import _flip, _stream  # noqa: E402
+from sim_link.synthetic import flip as _flip  # noqa: E402
+from sim_link.synthetic import measurement_stream as _stream  # noqa: E402
 
 
 def _report(name: str, seconds: list[float]) -> None:

@@ -8,45 +8,8 @@ import pytest
 from flightpose.camera import SWISSCUBE_K_INT, project
 from flightpose.fusion import FusionConfig, LevelPrediction, fuse, pose_covariance, select_cells, to_sensor
 from flightpose.geometry import bbox_corners, random_rotation, rotation_angle_deg
-from flightpose.quotas import level_quotas, object_size
-
-STRIDES = (8, 16, 32, 64, 128)
-REFS = tuple(4 * s for s in STRIDES)
-SIZE = 512
-DIAMETER = 178.46
-CORNERS = bbox_corners(np.array([[-50, -50, -56.75], [50, 50, 56.75]]))
-
-
-def simulate(rng, depth_d, noise_px, outlier_frac=0.3, truncated=False):
-    """Per-level predictions of a network that is right up to noise, with outlier cells."""
-    R = random_rotation(rng)
-    z = depth_d * DIAMETER
-    half = (SIZE / 2) / SWISSCUBE_K_INT[0, 0] * z  # half field of view at that depth, mm
-    reach = 0.9 if truncated else 0.5
-    t = np.array([rng.uniform(-reach, reach) * half, rng.uniform(-reach, reach) * half, z])
-    true_px = project(CORNERS, R, t, SWISSCUBE_K_INT)
-    centre = true_px.mean(axis=0)
-    extent = object_size(true_px)
-    quotas = level_quotas(extent, REFS)
-    levels = []
-    for k, s in enumerate(STRIDES):
-        n = (SIZE // s) ** 2
-        scores = rng.uniform(0.0, 0.1, n).astype(np.float32)
-        corners = rng.uniform(0, SIZE, (n, 8, 2)).astype(np.float32)
-        g = SIZE // s
-        jj, ii = np.meshgrid(np.arange(g), np.arange(g))
-        cx, cy = jj.ravel() * s + s / 2, ii.ravel() * s + s / 2
-        inside = np.flatnonzero((np.abs(cx - centre[0]) < extent / 2) & (np.abs(cy - centre[1]) < extent / 2))
-        if inside.size == 0:
-            inside = np.array([np.argmin((cx - centre[0]) ** 2 + (cy - centre[1]) ** 2)])
-        # a trained network is confident on the level that suits the size and less elsewhere
-        conf = 0.35 + 0.6 * quotas[k] / max(quotas.max(), 1)
-        scores[inside] = np.clip(conf + rng.normal(0, 0.05, inside.size), 0.31, 0.999)
-        corners[inside] = true_px + rng.normal(0, noise_px, (inside.size, 8, 2))
-        bad = inside[rng.random(inside.size) < outlier_frac]
-        corners[bad] += rng.normal(0, 40, (bad.size, 8, 2))
-        levels.append(LevelPrediction(scores, corners))
-    return levels, R, t
+from flightpose.quotas import level_quotas
+from sim_link.synthetic import CORNERS, REFS, STRIDES, simulate
 
 
 def _cases(n, noise_px, depths, seed):

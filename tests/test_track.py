@@ -30,59 +30,10 @@ from flightpose.track import (
     so3_log,
     temporal_sums,
 )
-
-RATE_HZ = 5.0
-DT = 1.0 / RATE_HZ
-TUMBLE = math.radians(5.0)  # rad/s
-
-
-def _correlation(rng: np.random.Generator) -> np.ndarray:
-    A = rng.normal(size=(6, 6))
-    S = A @ A.T + 6.0 * np.eye(6)
-    d = np.sqrt(np.diag(S))
-    return S / np.outer(d, d)
-
-
-def _covariance(z: float, corr: np.ndarray) -> np.ndarray:
-    """A PnP-like covariance at depth z (m): ~1–2° of rotation, lateral mm, depth ∝ z²."""
-    s = np.array([math.radians(1.0 + z / 1.78)] * 3 + [0.001 + 0.003 * z] * 2 + [0.002 + 0.02 * z * z])
-    return corr * np.outer(s, s)
-
-
-def _truth(stamps, rng, process_noise: TrackConfig | None = None):
-    """The tumble + approach at `stamps`; with `process_noise`, plus a realisation of that config's
-    white-acceleration noise (the motion the filter's model describes exactly)."""
-    axis = rng.normal(size=3)
-    w = TUMBLE * axis / np.linalg.norm(axis)
-    R, t, v = so3_exp(rng.normal(size=3)), np.array([0.05, -0.03, 1.78]), np.array([0.002, 0.001, -0.02])
-    Rs, ts = [R], [t]
-    for dt in np.diff(stamps):
-        if process_noise is None:
-            R, t = so3_exp(w * dt) @ R, t + v * dt
-        else:
-            L = np.linalg.cholesky(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]))
-            ew = L @ rng.normal(size=(2, 3)) * math.sqrt(process_noise.angular_accel_psd)
-            ev = L @ rng.normal(size=(2, 3)) * math.sqrt(process_noise.linear_accel_psd)
-            R, w = so3_exp(w * dt + ew[0]) @ R, w + ew[1]
-            t, v = t + v * dt + ev[0], v + ev[1]
-        Rs.append(R)
-        ts.append(t)
-    return Rs, ts
-
-
-def _measure(R, t, corr, rng, noise_scale: float = 1.0) -> Measurement:
-    S = _covariance(float(t[2]), corr)
-    e = noise_scale * (np.linalg.cholesky(S) @ rng.normal(size=6))
-    return Measurement(so3_exp(e[:3]) @ R, t + e[3:], S)
-
-
-def _stream(seed: int, n: int = 300, process_noise=None, stamps=None):
-    rng = np.random.default_rng(seed)
-    corr = _correlation(rng)
-    stamps = np.arange(n) * DT if stamps is None else stamps
-    Rs, ts = _truth(stamps, rng, process_noise)
-    meas = [_measure(R, t, corr, rng) for R, t in zip(Rs, ts, strict=True)]
-    return stamps, Rs, ts, meas, corr, rng
+from sim_link.synthetic import DT, RATE_HZ, TUMBLE
+from sim_link.synthetic import flip as _flip
+from sim_link.synthetic import measure as _measure
+from sim_link.synthetic import measurement_stream as _stream
 
 
 def _run(stamps, meas, config: TrackConfig | None = None):
@@ -226,14 +177,6 @@ def test_jitter_three_times_lower_and_no_lag_on_a_5_deg_per_s_tumble():
 
 
 # -------------------------------------------------------------------------------- outliers and gaps
-
-
-def _flip(R: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A 90° or 180° turn about one of the body's axes: the CubeSat's near-symmetries."""
-    axis = np.zeros(3)
-    axis[rng.integers(3)] = 1.0
-    angle = math.pi / 2 * rng.choice([-1, 1]) if rng.random() < 0.5 else math.pi
-    return R @ so3_exp(angle * axis)
 
 
 def test_injected_flips_are_gated_out():
