@@ -179,6 +179,8 @@ def fovea_spec(cfg) -> dict | None:
         "fill": cfg.fovea_fill,
         "centre_jitter": cfg.fovea_centre_jitter,
         "zoom_jitter": cfg.fovea_zoom_jitter,
+        # the training views' perspective rule, which the runtime's fovea must follow (0: constant fill)
+        "perspective_depth_d": float(getattr(cfg, "fovea_perspective_depth_d", None) or 0.0),
     }
 
 

@@ -88,6 +88,19 @@ class FoveaSpec(BaseModel):
     iterations: int = Field(2, ge=1, le=4)
     # quarter-turn views of the final fovea pass fused in one PnP (flightpose.pipeline.FoveaConfig)
     rotations: Literal[1, 2, 4] = 1
+    # nearer than this many diameters the fovea's fill shrinks for perspective, as the network's training
+    # views did (flightpose.camera.perspective_fill); 0: a constant fill. An artifact written before the
+    # key was trained and served at 4.0.
+    perspective_depth_d: float = 4.0
+
+    @model_validator(mode="after")
+    def _check_perspective(self):
+        d = self.perspective_depth_d
+        if not (d == 0.0 or (math.isfinite(d) and d > 0.5)):
+            raise ValueError(
+                f"perspective_depth_d: expected 0 (constant fill) or a distance above 0.5 d, found {d}"
+            )
+        return self
 
 
 InputMode = Literal["colour", "mono"]

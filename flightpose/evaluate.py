@@ -826,7 +826,7 @@ def plot_accuracy_vs_depth(result: dict[str, Any], path: str | Path, n_bins: int
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flightpose.pipeline import ROTATION_VIEWS, FoveaConfig
+    from flightpose.pipeline import ROTATION_VIEWS
 
     p = argparse.ArgumentParser(
         prog="flightpose eval",
@@ -869,9 +869,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--fovea-perspective-depth",
         type=float,
         metavar="D",
-        default=FoveaConfig().perspective_depth_d,
         help="nearer than D diameters the fovea fill shrinks so the box's nearest corners keep their size "
-        "there; 0: a constant fill (default: %(default)s)",
+        "there; 0: a constant fill (default: the artifact's, flightpose.fovea.perspective_depth_d)",
     )
     p.add_argument(
         "--no-cell-fallback",
@@ -986,7 +985,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 iterations=args.fovea_passes,
                 rotations=args.fovea_rotations,
                 cell_fallback=not args.no_cell_fallback,
-                perspective_depth_d=args.fovea_perspective_depth or None,
+                perspective_depth_d=args.fovea_perspective_depth,
             ),
             track=args.track,
             track_rate_hz=args.track_rate_hz,

@@ -132,10 +132,11 @@ class FoveaConfig:
     # only false poses the no-target rule let through (2 of 1,000 target-free frames in a ship run)
     cell_fallback_min_score: float = 0.85
     # Nearer than this many diameters the fill shrinks for perspective (flightpose.camera.perspective_fill:
-    # a near box's nearest corners keep the size they have there). None: constant fill.
-    # Measured on validation (trackval, shipped weights, 1–2.5 d): ADD-0.1d 30 % at a constant 0.5,
-    # 39 % with the rule at 4 d (detected 81 → 96 %), 64.0 → 66.4 % at 2.5–4.5 d.
-    perspective_depth_d: float | None = 4.0
+    # a near box's nearest corners keep the size they have there), as the network's training views did:
+    # None follows the artifact (flightpose.fovea.perspective_depth_d; 4.0 for artifacts written before
+    # the key), 0 a constant fill. Measured on validation (trackval, shipped weights, 1–2.5 d): ADD-0.1d
+    # 30 % at a constant 0.5, 39 % with the rule at 4 d (detected 81 → 96 %), 64.0 → 66.4 % at 2.5–4.5 d.
+    perspective_depth_d: float | None = None
 
     def __post_init__(self):
         if self.iterations is not None and self.iterations < 1:
@@ -146,10 +147,11 @@ class FoveaConfig:
             raise ValueError(
                 f"cell_fallback_min_score: expected [0, 1), found {self.cell_fallback_min_score}"
             )
-        if self.perspective_depth_d is not None and not self.perspective_depth_d > 0.5:
+        d = self.perspective_depth_d
+        if d is not None and not (d == 0.0 or d > 0.5):
             raise ValueError(
-                f"perspective_depth_d: expected a distance above 0.5 diameters or None, found "
-                f"{self.perspective_depth_d}"
+                f"perspective_depth_d: expected a distance above 0.5 diameters, 0 (constant fill) or None "
+                f"(the artifact's), found {d}"
             )
         if not 0.0 < self.min_distance_d <= self.max_distance_d:
             raise ValueError(
@@ -225,7 +227,10 @@ class Estimator:
         w, h = model.input_size
         if rot == 4 and w != h:
             raise ValueError(f"rotations: 4 quarter-turn views need a square input, found {w}x{h}")
-        self.fovea_config = replace(fc, fill=fill, iterations=its, rotations=rot)
+        depth = fc.perspective_depth_d
+        if depth is None:
+            depth = m.fovea.perspective_depth_d if m.fovea else 0.0
+        self.fovea_config = replace(fc, fill=fill, iterations=its, rotations=rot, perspective_depth_d=depth)
         if rot > 1:  # the views run side by side (FlightModel.run_many)
             model.prepare_lanes()
         self.fovea_cost = _RunningCost()
@@ -279,7 +284,7 @@ class Estimator:
         ``perspective_depth_d`` (FoveaConfig)."""
         fc = self.fovea_config
         z = float(np.linalg.norm(t_mm)) / self.diameter
-        return perspective_fill(fc.fill, z, fc.perspective_depth_d, fc.min_distance_d)
+        return perspective_fill(fc.fill, z, fc.perspective_depth_d or None, fc.min_distance_d)
 
     def placement(self, t_mm: np.ndarray) -> np.ndarray:
         """Where the first fovea looks: the estimate's direction, its distance clamped to the range."""

@@ -410,7 +410,7 @@ def test_the_best_cell_position_is_its_bearing_and_apparent_size():
 def test_a_near_fovea_shrinks_its_fill_so_the_nearest_corners_keep_their_size():
     est = Estimator(OracleModel(np.eye(3), np.array([0.0, 0.0, 1000.0])))
     fc, d = est.fovea_config, DIAMETER
-    assert fc.perspective_depth_d == 4.0
+    assert fc.perspective_depth_d == 4.0  # the artifact's (an artifact without the key: 4.0)
     # beyond the reference distance: the artifact's fill
     for z in (4.0, 6.5, 10.0, 30.0):
         assert est.fovea_fill(np.array([0.0, 0.0, z * d])) == pytest.approx(fc.fill)
@@ -428,11 +428,29 @@ def test_a_near_fovea_shrinks_its_fill_so_the_nearest_corners_keep_their_size():
     )
     flat = Estimator(
         OracleModel(np.eye(3), np.array([0.0, 0.0, 1000.0])),
-        fovea_config=FoveaConfig(perspective_depth_d=None),
+        fovea_config=FoveaConfig(perspective_depth_d=0.0),
     )
     assert flat.fovea_fill(np.array([0.0, 0.0, d])) == flat.fovea_config.fill
     with pytest.raises(ValueError, match="perspective_depth_d"):
         FoveaConfig(perspective_depth_d=0.4)
+
+
+def test_the_fovea_follows_the_perspective_rule_its_artifact_was_trained_with():
+    """flightpose.fovea.perspective_depth_d is the training's rule, and the runtime's default follows it."""
+    from flightpose.artifact import FoveaSpec
+
+    assert FoveaSpec(fill=0.6).perspective_depth_d == 4.0  # written before the key: served at 4 d
+    assert FoveaSpec(fill=0.6, perspective_depth_d=0.0).perspective_depth_d == 0.0
+    with pytest.raises(ValueError, match="perspective_depth_d"):
+        FoveaSpec(fill=0.6, perspective_depth_d=0.3)
+    model = OracleModel(np.eye(3), np.array([0.0, 0.0, 1000.0]))
+    spec = model.metadata.fovea.model_copy(update={"perspective_depth_d": 2.5})
+    model.metadata = model.metadata.model_copy(update={"fovea": spec})
+    assert Estimator(model).fovea_config.perspective_depth_d == 2.5
+    assert (
+        Estimator(model, fovea_config=FoveaConfig(perspective_depth_d=0.0)).fovea_config.perspective_depth_d
+        == 0.0
+    )
 
 
 def test_a_fovea_pose_beside_or_behind_the_sensor_is_no_pose_and_places_nothing():
