@@ -377,20 +377,11 @@ def target_rows(estimator, root: str | Path, split: str, limit: int | None = Non
                 "image": rec.image_path.as_posix(),
                 "gt_depth_mm": rec.depth_mm,
                 "status": est.status,
-                "edge_score": edge_score(times),
+                "edge_score": times.edge_score,
                 **features(est),
             }
         )
     return rows, ds.diameter(1)
-
-
-def edge_score(times) -> float:
-    """The refinement's edge score of a frame (``StageTimes.refine_score``), NaN where it did not run
-    (no mesh in the artifact, no pose to refine, skipped for the deadline or a target too small):
-    what ``NoTargetRule.confirm`` judges, as the pipeline does."""
-    if not times.refine_start or times.refine_skipped in ("deadline", "too_small"):
-        return math.nan
-    return float(times.refine_score)
 
 
 def fit_edge_confirmation(
@@ -463,7 +454,7 @@ def empty_rows(estimator, root: str | Path, split: str, limit: int | None = None
                 "image": im.image_path.as_posix(),
                 "kind": kinds.get(im.scene_id, im.scene_id),
                 "status": est.status,
-                "edge_score": edge_score(times),
+                "edge_score": times.edge_score,
                 **features(est),
             }
         )

@@ -315,9 +315,20 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def system_info(threads: int, thread_info: dict[str, Any]) -> dict[str, Any]:
+def library_versions() -> dict[str, str]:
+    """The versions of what computes a pose (a bench's or an evaluation's numbers are theirs)."""
     import cv2
     import onnxruntime as ort
+
+    return {
+        "python": platform.python_version(),
+        "onnxruntime": ort.__version__,
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+    }
+
+
+def system_info(threads: int, thread_info: dict[str, Any]) -> dict[str, Any]:
 
     from flightpose.model import available_cores
 
@@ -334,12 +345,7 @@ def system_info(threads: int, thread_info: dict[str, Any]) -> dict[str, Any]:
             "execution_mode": "sequential",
             "graph_optimization": "all",
         },
-        "versions": {
-            "python": platform.python_version(),
-            "onnxruntime": ort.__version__,
-            "numpy": np.__version__,
-            "opencv": cv2.__version__,
-        },
+        "versions": library_versions(),
     }
 
 

@@ -384,6 +384,7 @@ def evaluate(
     frames each path answered, the refinement's score distribution, the frames it made worse or better
     than the network's pose, and each path's NEES.
     """
+    from flightpose.bench import library_versions
     from flightpose.model import load_model
     from flightpose.pipeline import Estimator
 
@@ -484,20 +485,6 @@ def data_fingerprint(records: Sequence) -> str:
         for a in (rec.R, rec.t_mm, rec.K):
             h.update(np.ascontiguousarray(a, np.float64).tobytes())
     return h.hexdigest()
-
-
-def library_versions() -> dict[str, str]:
-    """The versions of what computes a pose (an evaluation's numbers are theirs)."""
-    import platform
-
-    import onnxruntime
-
-    return {
-        "python": platform.python_version(),
-        "onnxruntime": onnxruntime.__version__,
-        "numpy": np.__version__,
-        "opencv": cv2.__version__,
-    }
 
 
 def _split_records(dataset: BopDataset, split: str, obj_id: int, limit: int | None) -> list:

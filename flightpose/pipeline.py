@@ -79,6 +79,14 @@ class StageTimes:
     def total(self) -> float:
         return sum(getattr(self, n) for n in STAGES)
 
+    @property
+    def edge_score(self) -> float:
+        """The refinement's score as evidence about the pose (what ``NoTargetRule.confirm`` judges): NaN
+        where it did not run (no refinement, skipped for the deadline or a target too small)."""
+        if not self.refine_start or self.refine_skipped in ("deadline", "too_small"):
+            return float("nan")
+        return float(self.refine_score)
+
     def as_ms(self) -> dict[str, float]:
         return {n: getattr(self, n) * 1e3 for n in STAGES}
 
@@ -357,8 +365,7 @@ class Estimator:
             left = None if budget_s is None else budget_s - (time.perf_counter() - started)
             est = self.refined(image, K_sensor, est, times, left)
             if self.no_target_rule is not None and self.no_target_rule.confirms:
-                ran = times.refine_skipped not in ("deadline", "too_small")
-                est = self.no_target_rule.confirm(est, times.refine_score if ran else None)
+                est = self.no_target_rule.confirm(est, times.edge_score)
         return est, times
 
     def _refine_from_track(self, image, K_sensor, prior_pose, budget_s):

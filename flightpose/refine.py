@@ -94,6 +94,22 @@ class RefineSpec(BaseModel):
     fitted_on: dict = Field(default_factory=dict)
 
 
+def _components(n: int, pairs) -> np.ndarray:
+    """Labels 0..k−1 of the connected components of ``n`` nodes joined by ``pairs`` (union-find; each
+    pair (x, y) hangs x's tree under y's root), numbered in the order of their roots."""
+    parent = np.arange(n)
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for x, y in pairs:
+        parent[root(x)] = root(y)
+    return np.unique([root(i) for i in range(n)], return_inverse=True)[1].reshape(-1)
+
+
 @dataclass(frozen=True)
 class EdgeModel:
     """The welded mesh and its contour-candidate edges (see the module docstring, step 1)."""
@@ -143,35 +159,12 @@ class EdgeModel:
         cos = np.einsum("ij,ij->i", nrm[f0], nrm[f1])
         keep = (count == 1) | (cos < math.cos(math.radians(crease_deg)))
         # flat regions (a box side and its panel grid): faces joined across the edges that are no crease
-        region = np.arange(len(f))
-
-        def find(i):
-            while region[i] != i:
-                region[i] = region[region[i]]
-                i = region[i]
-            return i
-
-        for a, b in zip(f0[~keep], f1[~keep], strict=True):
-            region[find(a)] = find(b)
-        _, face_region = np.unique([find(i) for i in range(len(f))], return_inverse=True)
+        face_region = _components(len(f), zip(f0[~keep], f1[~keep], strict=True))
         edges = np.stack([lo[start], hi[start]], 1)[keep]
         edge_faces = np.stack([f0, f1], 1)[keep]
         edge_opposite = np.stack([third[start], third[second]], 1)[keep]
         # connected parts (union-find over faces sharing a vertex) and their widths
-        parent = np.arange(len(v))
-
-        def root(i):
-            while parent[i] != i:
-                parent[i] = parent[parent[i]]
-                i = parent[i]
-            return i
-
-        for a, b, c in f:
-            ra, rb, rc = root(a), root(b), root(c)
-            parent[rb] = ra
-            parent[root(rc)] = ra
-        _, part = np.unique([root(i) for i in range(len(v))], return_inverse=True)
-        part = part.reshape(-1)
+        part = _components(len(v), ((x, a) for a, b, c in f for x in (b, c)))
         width = np.zeros(len(v))
         convex = np.zeros(part.max() + 1, bool)
         for p in range(part.max() + 1):
@@ -192,7 +185,7 @@ class EdgeModel:
             width[edges[:, 0]],
             part,
             convex,
-            face_region.reshape(-1),
+            face_region,
             float(response_gamma),
         )
 

@@ -528,7 +528,8 @@ def test_the_pipeline_judges_by_the_edges_only_where_the_refinement_ran():
         def _estimate(self, image, K, levels, passes, budget_s, prior_t_mm):
             return estimate(score=0.95), StageTimes(pose_from="fovea")
 
-        def refined(self, image, K, est, times, left_s=None):
+        def refined(self, image, K, est, times, left_s=None):  # as Estimator.refined records a run
+            times.refine_start = times.pose_from
             times.refine_skipped = self._skip or "not_converged"
             times.refine_score = 0.12 if not self._skip else float("nan")
             return est
