@@ -17,6 +17,9 @@ import re
 import sys
 from pathlib import Path
 
+from export.card import BENCH_KEYS
+from flightpose.tables import markdown_table
+
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 EVAL_JSON = ROOT / "models" / "cube_eval.json"
@@ -47,16 +50,18 @@ def accuracy_block(doc: dict, name: str = "cube") -> str:
                 held["int8"],
             )
         )
-    lines = [
-        "| set | network alone | served: refined (FP32) | INT8 | made worse |",
-        "|---|---|---|---|---|",
+    header = ("set", "network alone", "served: refined (FP32)", "INT8", "made worse")
+    table = [
+        [
+            label,
+            _bins(net["add_0.1d"]) if net else "–",
+            f"**{_bins(res['add_0.1d'])}**",
+            _bins(int8["add_0.1d"]),
+            _worse(res),
+        ]
+        for label, res, net, int8 in rows
     ]
-    for label, res, net, int8 in rows:
-        lines.append(
-            f"| {label} | {_bins(net['add_0.1d']) if net else '–'} | **{_bins(res['add_0.1d'])}** | "
-            f"{_bins(int8['add_0.1d'])} | {_worse(res)} |"
-        )
-    return "\n".join(lines)
+    return markdown_table(header, table)
 
 
 def _p(stage: dict | None) -> str:
@@ -68,18 +73,13 @@ def _p(stage: dict | None) -> str:
 def latency_block(doc: dict) -> str:
     """The card's benches: per path the wide session, fovea sessions, refinement and total (p50 / p99
     ms), FPS, and p99 in the session's p50 (the flight budget's ratio, 5 at most)."""
-    from export.ship import BENCH_KEYS
-
     labels = {
         "bench": "serve (JPEG)",
         "bench_track": "serve --track (JPEG)",
         "bench_track_raw": "serve --track (raw bgr8)",
         "bench_track_raw_int8": "serve --track (raw bgr8), INT8",
     }
-    lines = [
-        "| path | session (wide) | fovea sessions | refine | total | FPS | p99 / session p50 |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    rows = []
     for key in BENCH_KEYS:
         bench = doc.get(key)
         if not bench:
@@ -88,11 +88,12 @@ def latency_block(doc: dict) -> str:
         lat = r["latency_ms"]
         total, session = lat.get("total") or {}, lat.get("session") or {}
         ratio = total["p99"] / session["p50"] if total.get("p99") and session.get("p50") else None
-        lines.append(
-            f"| {labels[key]} | {_p(session)} | {_p(lat.get('fovea_session'))} | {_p(lat.get('refine'))} | "
-            f"{_p(total)} | {r['fps']:.1f} | {'–' if ratio is None else f'{ratio:.1f}'} |"
+        rows.append(
+            [labels[key], _p(session), _p(lat.get("fovea_session")), _p(lat.get("refine")), _p(total)]
+            + [f"{r['fps']:.1f}", "–" if ratio is None else f"{ratio:.1f}"]
         )
-    return "\n".join(lines)
+    header = ("path", "session (wide)", "fovea sessions", "refine", "total", "FPS", "p99 / session p50")
+    return markdown_table(header, rows)
 
 
 BLOCKS = {"accuracy": accuracy_block, "latency": latency_block}

@@ -493,7 +493,7 @@ def _conv_outputs_to_heads(model):
 
 
 def test_model_card_names_the_sensitive_modules_and_the_float_ones():
-    from export.ship import _int8_choice_line
+    from export.card import _int8_choice_line
 
     choice = {
         "scores": {
@@ -565,7 +565,8 @@ def test_ship_evaluates_a_second_heldout_set_and_the_card_shows_it(tmp_path):
     """`export.ship --heldout`: both artifacts on another set's testing split, its table in the card."""
     import argparse
 
-    from export.ship import _heldout_section, evaluate_heldout
+    from export.card import _heldout_section
+    from export.ship import evaluate_heldout
 
     root = tmp_path / "heldout"
     write_bop_tree(root, n_scenes=3, frames_per_scene=2, size_wh=(96, 96), splits=("testing",) * 3)
@@ -589,7 +590,7 @@ def test_ship_evaluates_a_second_heldout_set_and_the_card_shows_it(tmp_path):
 
 def test_ship_pools_the_selection_roots_frame_weighted(monkeypatch):
     """`export.ship --select-data A B`: one score over both validation splits, each root's frames counted."""
-    from export import ship
+    from export import card, ship
 
     tables = {  # root -> (frames, ADD-0.1d, ADD-0.5d, detected), as evaluate() reports them
         "a": (600, 70.0, 96.0, 99.0),
@@ -610,13 +611,13 @@ def test_ship_pools_the_selection_roots_frame_weighted(monkeypatch):
         ("b", "validation", 600, {"fovea_config": "cfg"}),
     ]
     assert ship.pooled_validation("m.onnx", "b", threads=1, limit=None)["add_0.1d"] == pytest.approx(30.0)
-    assert ship.data_names("a") == "`a`" and ship.data_names(["a", "b"]) == "each of `a` + `b`"
+    assert card.data_names("a") == "`a`" and card.data_names(["a", "b"]) == "each of `a` + `b`"
 
 
 def test_card_shows_what_the_refinement_adds_and_the_goal_verdict():
     """The card's served-vs-network table per set, the paths line, the goal table's verdict per set and
     the reproducibility lines, all from the eval JSON's entries."""
-    from export.ship import _goal_section, _refine_section, _reproducibility_section
+    from export.card import _goal_section, _refine_section, _reproducibility_section
 
     def res(near, medium, far, all_, **extra):
         table = {"near": near, "medium": medium, "far": far, "all": all_}

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.skipif(not FLOOR.exists(), reason="no shipped model yet
 
 @pytest.fixture(scope="module")
 def floor_set(tmp_path_factory):
-    from export.ship import FLOOR_SET, render_floor_set
+    from export.floor import FLOOR_SET, render_floor_set
 
     floor = json.loads(FLOOR.read_text())
     assert floor["set"] == FLOOR_SET, "models/cube_floor.json was made for another set: re-run export.ship"
@@ -28,14 +28,14 @@ def test_shipped_model_keeps_its_accuracy(floor_set, name, key):
 
     root, floor = floor_set
     result = evaluate(MODELS / name, root, "testing", threads=2)
-    from export.ship import floor_tolerance
+    from export.floor import floor_tolerance
 
     assert result["n_frames"] == floor["n_frames"]
     for metric, card in (("add_0.1d", floor[key]), ("add_0.5d", floor[f"{key}_add_0.5d"])):
         got, tol = result[metric]["all"], floor_tolerance(card)
         assert got >= card - tol, f"{name}: {metric} all {got:.1f} < card {card:.1f} - {tol:.1f}"
     # the median errors may not grow by more than half of the card's (nor detection drop 5 points)
-    from export.ship import floor_errors
+    from export.floor import floor_errors
 
     now, then = floor_errors(result), floor[f"{key}_errors"]
     assert now["rot_deg_median"] <= 1.5 * then["rot_deg_median"] + 0.5, (now, then)

@@ -1,0 +1,40 @@
+"""The model card is a function of its JSON: models/cube.md regenerates byte-identical from
+models/cube_eval.json and the shipped artifact's metadata (what ``python -m export.ship --recard`` does)."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+pytestmark = pytest.mark.skipif(
+    not (MODELS / "cube_eval.json").is_file(), reason="no shipped model yet (models/cube_eval.json)"
+)
+
+
+def test_committed_card_regenerates_byte_identical_from_its_json():
+    from export.card import render_card
+    from flightpose.model import load_model
+
+    doc = json.loads((MODELS / "cube_eval.json").read_text())
+    meta = load_model(MODELS / "cube.onnx", threads=1, warmup=0).metadata.model_dump(mode="json")
+    text = render_card(doc, meta, "cube")
+    committed = (MODELS / "cube.md").read_text()
+    assert text == committed, (
+        "models/cube.md differs from its JSON: run python -m export.ship --recard --out models"
+    )
+
+
+def test_card_lists_the_benches_in_order_and_skips_missing_ones():
+    from export.card import BENCH_KEYS, render_card
+    from flightpose.model import load_model
+
+    doc = json.loads((MODELS / "cube_eval.json").read_text())
+    meta = load_model(MODELS / "cube.onnx", threads=1, warmup=0).metadata.model_dump(mode="json")
+    present = [k for k in BENCH_KEYS if doc.get(k)]
+    assert len(present) >= 2
+    full = render_card(doc, meta)
+    fewer = render_card({**doc, present[-1]: None}, meta)
+    assert full.count("## End-to-end latency per stage") == len(present)
+    assert fewer.count("## End-to-end latency per stage") == len(present) - 1
