@@ -26,6 +26,7 @@ from pathlib import Path
 
 from export.curve import detected_percent, read_log
 from flightpose.metrics import DEPTH_BIN_NAMES as BINS
+from flightpose.tables import markdown_table
 
 
 def final_eval(log: Path, iters: int) -> dict | None:
@@ -105,26 +106,24 @@ def format_ab(doc: dict) -> str:
         return "–" if v is None else format(v, fmt)
 
     def corners(p):
-        return " | ".join(f"{num(p['corner_px'][b])} ({num(p['collapsed_px'][b])})" for b in BINS)
+        return [f"{num(p['corner_px'][b])} ({num(p['collapsed_px'][b])})" for b in BINS]
 
-    lines = [
-        f"A/B on `{doc['config']}`, {doc['iterations']:,} iterations each, seed {doc['seed']}, same data; "
-        "validation corner error in network-input px (collapsed reference in brackets) and ADD in %.",
-        "",
-        "| candidate | overrides | pass | "
-        + " | ".join(f"{b} px" for b in BINS)
-        + " | ADD-0.1d | ADD-0.5d | ms/step |",
-        "|---|---|---|" + "---|" * (len(BINS) + 3),
+    header = ("candidate", "overrides", "pass", *(f"{b} px" for b in BINS), "ADD-0.1d", "ADD-0.5d", "ms/step")
+    rows = [
+        [name, f"`{' '.join(c['overrides']) or '(config)'}`", kind, *corners(c[kind])]
+        + [num(c[kind]["add_0.1d"]), num(c[kind]["add_0.5d"]), num(c["step_ms"], ".0f")]
+        for name, c in doc["candidates"].items()
+        for kind in ("wide", "fovea")
+        if kind in c
     ]
-    for name, c in doc["candidates"].items():
-        for kind in ("wide", "fovea"):
-            if kind in c:
-                p = c[kind]
-                lines.append(
-                    f"| {name} | `{' '.join(c['overrides']) or '(config)'}` | {kind} | {corners(p)} | "
-                    f"{num(p['add_0.1d'])} | {num(p['add_0.5d'])} | {num(c['step_ms'], '.0f')} |"
-                )
-    return "\n".join(lines)
+    return "\n".join(
+        [
+            f"A/B on `{doc['config']}`, {doc['iterations']:,} iterations each, seed {doc['seed']}, same data; "
+            "validation corner error in network-input px (collapsed reference in brackets) and ADD in %.",
+            "",
+            markdown_table(header, rows),
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from flightpose.metrics import DEPTH_BIN_NAMES as BINS
+from flightpose.tables import markdown_table
 
 
 def read_log(paths: list[str | Path]) -> tuple[list[tuple[int, dict]], list[tuple[int, float]]]:
@@ -68,12 +69,13 @@ def format_rows(rows: list[dict]) -> str:
     def cell(v):
         return "-" if v is None else f"{v:.1f}"
 
-    head = "| iteration | " + " | ".join(f"{b} px (collapsed)" for b in BINS) + " | ADD-0.1d | ADD-0.5d |"
-    lines = [head, "|" + "---|" * (len(BINS) + 3)]
-    for r in rows:
-        pairs = " | ".join(f"{cell(r[f'corner_{b}'])} ({cell(r[f'collapsed_{b}'])})" for b in BINS)
-        lines.append(f"| {r['iter']} | {pairs} | {cell(r['add_0.1d'])} | {cell(r['add_0.5d'])} |")
-    return "\n".join(lines)
+    header = ("iteration", *(f"{b} px (collapsed)" for b in BINS), "ADD-0.1d", "ADD-0.5d")
+    table = [
+        [r["iter"], *(f"{cell(r[f'corner_{b}'])} ({cell(r[f'collapsed_{b}'])})" for b in BINS)]
+        + [cell(r["add_0.1d"]), cell(r["add_0.5d"])]
+        for r in rows
+    ]
+    return markdown_table(header, table)
 
 
 def plot_learning_curve(rows: list[dict], lrs: list[tuple[int, float]], path: str | Path) -> Path:
