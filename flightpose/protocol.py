@@ -17,7 +17,8 @@ each with a per-topic ``seq`` (0, 1, 2, … from start-up: a gap is a lost messa
 Versions: :data:`PROTOCOL_VERSION` changes whenever a field is added, removed or changes its type or
 meaning; a frame must carry exactly the service's version.
 
-docs/protocol.md is generated from this module and :mod:`flightpose.telemetry`; do not edit it by hand.
+docs/protocol.md is generated from this module and :mod:`flightpose.telemetry` (by
+:mod:`flightpose.protocol_doc`); do not edit it by hand.
 """
 
 from __future__ import annotations

@@ -43,3 +43,16 @@ def test_runtime_module_imports_no_ground_side(path):
 def test_the_checker_sees_function_local_and_dynamic_imports():
     code = "def f():\n    import torch.nn\n    from sim_link import x\n    importlib.import_module('export.train')\n"
     assert imported_roots(ast.parse(code)) >= {"torch", "sim_link", "export"}
+
+
+def test_the_dictionary_is_a_leaf_the_service_imports():
+    """flightpose/telemetry.py (events, counters, stages) imports no module of flightpose, so the service
+    imports it without a circle; docs/protocol.md is written above both (flightpose/protocol_doc.py)."""
+    tree = ast.parse((RUNTIME / "telemetry.py").read_text())
+    modules = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    modules |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    assert not {m for m in modules if m.split(".")[0] == "flightpose"}, sorted(modules)
+    service = ast.parse((RUNTIME / "service.py").read_text())
+    assert "flightpose.protocol_doc" not in {
+        n.module for n in ast.walk(service) if isinstance(n, ast.ImportFrom) and n.module
+    }

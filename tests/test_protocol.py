@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flightpose import protocol as P
+from flightpose import protocol_doc
 from flightpose import telemetry as T
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -680,12 +681,12 @@ def test_the_doc_limits_are_the_service_defaults(monkeypatch):
     from flightpose import service
 
     cfg = service.ServiceConfig()
-    doc = T.render_docs()
+    doc = protocol_doc.render()
     assert f"`RCVHWM` {cfg.rcvhwm} messages" in doc and f"`SNDHWM` ({cfg.sndhwm})" in doc
     assert f"`MAXMSGSIZE` = {cfg.max_transport_bytes} bytes" in doc and f"`--frames {cfg.frames}`" in doc
     changed = functools.partial(service.ServiceConfig, rcvhwm=7, sndhwm=99, out="tcp://*:6000")
     monkeypatch.setattr(service, "ServiceConfig", changed)
-    doc = T.render_docs()
+    doc = protocol_doc.render()
     assert "`RCVHWM` 7 messages" in doc and "`SNDHWM` (99)" in doc and "`--out tcp://*:6000`" in doc
     assert "RCVHWM` 4" not in doc
 
@@ -702,8 +703,8 @@ def test_event_throttle_suppresses_and_reports_the_count():
 
 def test_protocol_doc_is_current_and_lists_every_declaration():
     doc = (ROOT / "docs" / "protocol.md").read_text(encoding="utf-8")
-    assert doc == T.render_docs(), "run: python -m flightpose.telemetry --write-docs docs/protocol.md"
-    assert T.main(["--check-docs", str(ROOT / "docs" / "protocol.md")]) == 0
+    assert doc == protocol_doc.render(), "run: python -m flightpose.protocol_doc --write docs/protocol.md"
+    assert protocol_doc.main(["--check", str(ROOT / "docs" / "protocol.md")]) == 0
     for name in [e.name for e in T.EVENTS] + [c.name for c in T.COUNTERS] + list(P.REJECT_REASONS):
         assert f"`{name}`" in doc
     for model in (P.FrameHeader, P.PoseMessage, P.EventMessage, P.HealthMessage):
@@ -717,9 +718,10 @@ def test_protocol_doc_is_current_and_lists_every_declaration():
 
 def test_doc_check_fails_on_a_stale_file(tmp_path):
     stale = tmp_path / "protocol.md"
-    stale.write_text(T.render_docs().replace("metres", "feet"))
-    assert T.main(["--check-docs", str(stale)]) == 1
-    assert T.main(["--write-docs", str(stale)]) == 0 and T.main(["--check-docs", str(stale)]) == 0
+    stale.write_text(protocol_doc.render().replace("metres", "feet"))
+    assert protocol_doc.main(["--check", str(stale)]) == 1
+    assert protocol_doc.main(["--write", str(stale)]) == 0 and protocol_doc.main(["--check", str(stale)]) == 0
+    assert protocol_doc.main(["--check", str(tmp_path / "absent.md")]) == 1
 
 
 def test_pose_statuses_are_the_estimators_one_list_and_each_is_counted():
