@@ -185,12 +185,12 @@ def fovea_spec(cfg) -> dict | None:
 
 
 def load_checkpoint(path: str | Path):
-    """(net in eval mode, TrainConfig, checkpoint dict) from a training checkpoint."""
-    from export import checkpoint
+    """(net in eval mode, TrainConfig, export.checkpoint.Checkpoint) from a training checkpoint."""
+    from export.checkpoint import Checkpoint
     from export.train import TrainConfig, build_model, load_config
 
-    ckpt = checkpoint.load(path)
-    raw = dict(ckpt["config"])
+    ckpt = Checkpoint.load(path)
+    raw = dict(ckpt.config)
     cfg = load_config(None, [])
     cfg = dataclasses.replace(
         cfg,
@@ -201,8 +201,8 @@ def load_checkpoint(path: str | Path):
         },
     )
     # the checkpoint holds every weight: no ImageNet initialisation to load first
-    net = build_model(dataclasses.replace(cfg, pretrained=False), ckpt["num_classes"])
-    net.load_state_dict(ckpt["model"])
+    net = build_model(dataclasses.replace(cfg, pretrained=False), ckpt.num_classes)
+    net.load_state_dict(ckpt.model)
     return net.eval(), cfg, ckpt
 
 
@@ -299,16 +299,16 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     net, cfg, ckpt = load_checkpoint(args.checkpoint)
-    objects = ckpt["objects"]
-    class_names = [f"obj_{o['obj_id']:06d}" for o in objects]
+    objects = ckpt.objects
+    class_names = [f"obj_{o.obj_id:06d}" for o in objects]
     summary = json.loads(Path(args.eval_summary).read_text()) if args.eval_summary else {}
-    dataset = {**ckpt.get("dataset", {}), "iterations": int(ckpt["iter"])}
+    dataset = {**ckpt.dataset, "iterations": ckpt.iteration}
     meta = make_metadata(
         net,
         cfg.input_size,
         cfg.K_int(),
-        objects[0]["keypoints_mm"],
-        objects[0]["diameter_mm"],
+        objects[0].keypoints_mm,
+        objects[0].diameter_mm,
         args.object_name or class_names[0],
         class_names,
         cfg.backbone,

@@ -463,10 +463,14 @@ def restore(args, run: Run, net, optimizer, objects) -> int:
         path = run.out / "ckpt.pt"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: --resume needs a checkpoint here; found none")
-        state = checkpoint.load(path, run.device)
-        net.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        return int(state["iter"])
+        state = checkpoint.Checkpoint.load(path, run.device)
+        if state.optimizer is None:
+            raise checkpoint.CheckpointError(
+                path, "optimizer", "the optimiser state --resume continues with", "none (a shipped copy?)"
+            )
+        net.load_state_dict(state.model)
+        optimizer.load_state_dict(state.optimizer)
+        return state.iteration
     if args.init:
         checkpoint.warm_start(net, args.init, run.device, [o.keypoints for o in objects])
     return 0
@@ -489,25 +493,8 @@ def make_loader(cfg: TrainConfig, run: Run, batches: TrainBatches, start: int):
     )
 
 
-def checkpoint_state(cfg, model, optimizer, it: int, objects, train_split) -> dict:
-    return {
-        "model": model.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "iter": it,
-        "config": dataclasses.asdict(cfg),
-        "num_classes": len(objects),
-        "objects": [
-            {"obj_id": o.obj_id, "keypoints_mm": o.keypoints.tolist(), "diameter_mm": o.diameter}
-            for o in objects
-        ],
-        "dataset": {
-            "root": str(Path(cfg.data).resolve()),
-            "extra_roots": [str(Path(r).resolve()) for r in cfg.extra_data],
-            "train_split": cfg.train_split,
-            "train_images": len(train_split),
-            "val_split": cfg.val_split,
-        },
-    }
+def checkpoint_state(cfg, model, optimizer, it: int, objects, train_split) -> checkpoint.Checkpoint:
+    return checkpoint.Checkpoint.of_training(cfg, model, optimizer, it, objects, len(train_split))
 
 
 def time_is_up(cfg: TrainConfig, run: Run, elapsed_s: float, done: int) -> bool:
@@ -583,9 +570,7 @@ def main(argv: list[str] | None = None) -> int:
         if run.master:
             log.step(it, loss, cls, reg, lr, grad_norm, t_data - t_last, t_step - t_data)
             if done % cfg.checkpoint_interval == 0 or done == cfg.max_iters:
-                checkpoint.save(
-                    ckpt_path, checkpoint_state(cfg, model, optimizer, done, objects, train_split)
-                )
+                checkpoint_state(cfg, model, optimizer, done, objects, train_split).save(ckpt_path)
             if val_split is not None and (done % cfg.eval_interval == 0 or done == cfg.max_iters):
                 log.validation(
                     done, evaluate(model, val_split, objects, cfg, run.device, cfg.eval_max_images)
@@ -593,9 +578,7 @@ def main(argv: list[str] | None = None) -> int:
         t_last = time.perf_counter()
         if time_is_up(cfg, run, t_last - t_begin, done):
             if run.master:
-                checkpoint.save(
-                    ckpt_path, checkpoint_state(cfg, model, optimizer, done, objects, train_split)
-                )
+                checkpoint_state(cfg, model, optimizer, done, objects, train_split).save(ckpt_path)
                 log.event("time_limit", iter=done, minutes=cfg.time_limit_min)
                 log.say(
                     f"time limit of {cfg.time_limit_min:g} min reached at iteration {done}; "

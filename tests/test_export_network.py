@@ -141,9 +141,8 @@ def test_warm_start_re_expresses_the_head_for_rescaled_keypoints_and_refuses_oth
 
     kp = bbox_corners(np.array([[-118.7, -86.7, -56.75], [118.7, 86.7, 62.75]]))
     old = _small_net()
-    path = checkpoint.save(
-        tmp_path / "w.pt", {"model": old.state_dict(), "objects": [{"keypoints_mm": kp.tolist()}] * 2}
-    )
+    path = tmp_path / "w.pt"  # weights alone (read_weights), with the keypoints they were trained for
+    torch.save({"model": old.state_dict(), "objects": [{"keypoints_mm": kp.tolist()}] * 2}, path)
     x = torch.randn(1, 3, 64, 64)
     new = _small_net(reference_scale=0.6, seed=1)
     checkpoint.warm_start(new, path, keypoints=[scaled_keypoints(kp, 0.6)] * 2)
