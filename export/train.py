@@ -282,12 +282,12 @@ def evaluate(
     batch_size: int = 8,
 ) -> dict:
     """Validation on a cached split through the runtime's own path: the fusion (flightpose.fusion.fuse)
-    makes each pose, flightpose.evaluate scores it (``frame_errors`` per frame, ``summarize`` per
+    makes each pose, flightpose.scoring scores it (``frame_errors`` per frame, ``summarize`` per
     object and view: the same tables `flightpose eval` prints), plus the collapse diagnostic."""
     from flightpose.camera import project
-    from flightpose.evaluate import frame_errors, summarize
     from flightpose.fusion import LevelPrediction, fuse
     from flightpose.metrics import depth_bins_equal_thirds, sample_vertices
+    from flightpose.scoring import frame_errors, summarize
 
     was_training = net.training
     net.eval()

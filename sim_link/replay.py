@@ -11,7 +11,7 @@ shifts t_0 by the recording's length. Every send gets its own ``frame_id`` (the 
 number) and keeps the recorded capture stamp.
 
 Report: ADD-0.1d (and the rest of the `flightpose eval` table) per near / medium / far / all against
-the recorded ground truth, scored by ``flightpose.evaluate.summarize`` on the recording's target mesh,
+the recorded ground truth, scored by ``flightpose.scoring.summarize`` on the recording's target mesh,
 so the numbers are those of `flightpose eval` on the same frames; latency from each frame's scheduled
 send time to its pose (so a stalled service shows in the tail, no coordinated omission) p50 / p90 /
 p99 / max; frames sent, poses received, rejected, dropped (sent and never answered), late (the
@@ -19,7 +19,7 @@ service's deadline verdict), and the send jitter of the replayer itself.
 
 With ``flightpose serve --track`` the pose messages carry the filter's pose (``mode``,
 ``filtered_quaternion``, ...) and the report gains a ``tracked`` section scored by the code of
-`flightpose eval --track` (``flightpose.evaluate.summarize`` / ``frame_errors``, ``flightpose.track``'s
+`flightpose eval --track` (``flightpose.scoring.summarize`` / ``frame_errors``, ``flightpose.track``'s
 ``temporal_sums``, ``nees``, ``nees_band``): the same accuracy table for the filtered poses, jitter and
 lag of the raw and the filtered poses (``tracked["raw"]`` holds the raw ones), NEES of each against
 the truth under its own covariance, measurements gated out and the share of pose messages in tracking
@@ -188,7 +188,7 @@ def build_report(
     """Counters, latency and (with a target and ground truth) the `flightpose eval` accuracy tables;
     with a ``serve --track`` service also the ``tracked`` section (``tracked_report``)."""
     from flightpose import metrics
-    from flightpose.evaluate import summarize
+    from flightpose.scoring import summarize
 
     per_frame, latencies, jitter = [], [], []
     pts = metrics.sample_vertices(target.vertices_mm, n_points, seed) if target is not None else None
@@ -246,8 +246,8 @@ def build_report(
 
 
 def _errors(pose: P.Pose | None, frame: Frame, pts: np.ndarray) -> dict[str, float | None]:
-    """`flightpose.evaluate.frame_errors` of a pose (mm; None: no pose) against the frame's truth."""
-    from flightpose.evaluate import frame_errors
+    """`flightpose.scoring.frame_errors` of a pose (mm; None: no pose) against the frame's truth."""
+    from flightpose.scoring import frame_errors
 
     R, t_mm = (pose.R, pose.t) if pose is not None else (None, None)
     return frame_errors(R, t_mm, frame.truth.R, frame.truth.t_mm, frame.intrinsics, pts)
@@ -255,7 +255,7 @@ def _errors(pose: P.Pose | None, frame: Frame, pts: np.ndarray) -> dict[str, flo
 
 def _temporal(sums, values: list[float]) -> dict[str, Any]:
     """Jitter, lag and NEES of one pose stream, the keys and units of `flightpose eval --track`."""
-    from flightpose.evaluate import temporal_scores
+    from flightpose.scoring import temporal_scores
 
     return {**temporal_scores(sums, values), "nees_n": int(np.isfinite(np.asarray(values, np.float64)).sum())}
 
@@ -270,7 +270,7 @@ def tracked_report(
     the table has the raw table's frames and depth bins), ``temporal_sums`` per sequence for jitter
     and lag, ``nees(pose_error(truth, pose), covariance)`` for each pose under its own covariance
     (the measured one's for ``raw``); ``gated_out`` and ``tracking_pct`` count the pose messages."""
-    from flightpose.evaluate import summarize
+    from flightpose.scoring import summarize
     from flightpose.track import TemporalSums, nees, pose_error, temporal_sums
 
     raw_sums, trk_sums = TemporalSums(), TemporalSums()
@@ -358,7 +358,7 @@ def tracked_report(
 def format_report(report: dict[str, Any], source: str | None = None) -> str:
     """The report as text; ``source`` names where the frames came from when they were not replayed
     from a recording (the demo's live-rendered camera)."""
-    from flightpose.evaluate import format_table
+    from flightpose.eval_report import format_table
 
     lines = []
     if report.get("accuracy"):
@@ -390,7 +390,7 @@ def format_report(report: dict[str, Any], source: str | None = None) -> str:
 def format_tracked(tracked: dict[str, Any]) -> str:
     """The ``tracked`` section as text: the filtered poses' accuracy table (as `eval --track` prints
     it), then raw against tracked jitter, lag and NEES, gated-out measurements and tracking share."""
-    from flightpose.evaluate import format_table, temporal_rows
+    from flightpose.eval_report import format_table, temporal_rows
 
     lines = ["tracked (the service's pose filter, serve --track):"]
     if "n_per_bin" in tracked:

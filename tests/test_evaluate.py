@@ -143,7 +143,8 @@ def test_cli_errors_name_the_file(tiny, capsys):
 
 
 def test_summary_gives_the_range_error_along_the_line_of_sight():
-    from flightpose.evaluate import format_table, summarize
+    from flightpose.eval_report import format_table
+    from flightpose.scoring import summarize
 
     rng = np.random.default_rng(1)
     frames = []
@@ -173,7 +174,8 @@ def test_summary_gives_the_range_error_along_the_line_of_sight():
 
 
 def test_path_report_counts_paths_scores_nees_and_frames_made_worse():
-    from flightpose.evaluate import format_paths, path_report
+    from flightpose.eval_report import format_paths
+    from flightpose.scoring import path_report
 
     def frame(path, add, net=None, score=None, nees=5.0, skipped="", status="ok"):
         return dict(status=status, pose_from=path, add_mm=add, network_add_mm=net, refine_score=score,

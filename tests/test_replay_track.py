@@ -154,8 +154,8 @@ def running_service(model_path, track: bool):
 def _eval_track(frames, target, report):
     """`flightpose eval --track`'s scoring (score_tracked, its own filter) of the raw poses the
     service published: the service's filter saw the same measurements at the same stamps."""
-    from flightpose.evaluate import score_tracked
     from flightpose.fusion import PoseEstimate
+    from flightpose.scoring import score_tracked
 
     records, estimates = [], []
     order = [3, 4, 5, 0, 1, 2]

@@ -370,7 +370,8 @@ def test_eval_track_runs_the_closed_loop_of_serve_track(tmp_path):
         from tests.bop_fixture import write_bop_tree, write_two_pass_model
     except ImportError:
         from bop_fixture import write_bop_tree, write_two_pass_model
-    from flightpose.evaluate import evaluate, format_temporal
+    from flightpose.eval_report import format_temporal
+    from flightpose.evaluate import evaluate
 
     tree = write_bop_tree(tmp_path / "bop", n_scenes=2, frames_per_scene=6)
     two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
