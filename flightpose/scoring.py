@@ -11,12 +11,14 @@ ground-truth depth range of the evaluated frames; a frame without a pose fails e
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from flightpose import metrics
 from flightpose.geometry import matrix_to_quaternion
+from flightpose.track import TemporalSums, nees, pose_error, temporal_sums
 
 BIN_KEYS = (*metrics.DEPTH_BIN_NAMES, "all")
 PER_LEVEL_KEY = "add_0.1d"
@@ -156,6 +158,70 @@ def temporal_scores(sums, nees_values) -> dict[str, Any]:
     }
 
 
+class StreamPose(NamedTuple):
+    """A pose of a stream as the pose filter keeps it: ``R`` model → camera, ``t`` in m, ``covariance``
+    6×6 over (δθ rad, δt m) or None. ``track.Measurement``, ``track.TrackResult`` and a
+    ``protocol.Pose`` read with ``unit="m"`` have the same three fields and serve as well."""
+
+    R: np.ndarray
+    t: np.ndarray
+    covariance: np.ndarray | None = None
+
+
+@dataclass
+class TrackedScores:
+    """The temporal scores of a raw pose stream and of the pose filter's, pooled over sequences: the
+    one scorer behind ``flightpose eval --track`` (its own filter over the measurements,
+    `score_tracked`) and a replay of ``serve --track`` (the poses the service's filter published,
+    ``sim_link.replay.tracked_report``), so both measure jitter, lag and NEES alike.
+
+    Frames come through `add` in time order; `end_sequence` closes a sequence (jitter and lag pairs
+    never straddle two; ``flightpose.track.temporal_sums`` per sequence, pooled). NEES is each pose's
+    error under its own covariance, ``nees(pose_error(truth, pose), covariance)``, wherever the pose has
+    one. Poses are `StreamPose`-like (R, t in m, covariance or None)."""
+
+    raw_sums: TemporalSums = field(default_factory=TemporalSums)  # of the closed sequences
+    tracked_sums: TemporalSums = field(default_factory=TemporalSums)
+    raw_nees: list[float] = field(default_factory=list)
+    tracked_nees: list[float] = field(default_factory=list)
+    _open: list[tuple] = field(default_factory=list, repr=False)  # (R_true, t_true, raw, tracked)
+
+    def add(self, R_true: np.ndarray, t_true_m: np.ndarray, raw, tracked, measured) -> float | None:
+        """One frame of the open sequence against its truth (R, t in m): the raw pose (jitter and lag;
+        None: none), the filtered pose (None: no track), and what the filter measured, whose NEES is
+        the raw stream's (None: nothing; a replay's raw pose is its measurement). Returns the filtered
+        pose's NEES (None where it has no pose or no covariance; not finite for a far-off pose)."""
+        self._open.append((R_true, t_true_m, raw, tracked))
+        if measured is not None and measured.covariance is not None:
+            error = pose_error(R_true, t_true_m, measured.R, measured.t)
+            self.raw_nees.append(nees(error, measured.covariance))
+        if tracked is None or tracked.covariance is None:
+            return None
+        value = nees(pose_error(R_true, t_true_m, tracked.R, tracked.t), tracked.covariance)
+        self.tracked_nees.append(value)
+        return value
+
+    def end_sequence(self) -> None:
+        """Close the open sequence (none open: nothing to do)."""
+        if not self._open:
+            return
+        R_true, t_true = [f[0] for f in self._open], [f[1] for f in self._open]
+        for k, name in ((2, "raw_sums"), (3, "tracked_sums")):
+            poses = [f[k] for f in self._open]
+            R = [p.R if p is not None else None for p in poses]
+            t = [p.t if p is not None else None for p in poses]
+            setattr(self, name, getattr(self, name) + temporal_sums(R, t, R_true, t_true))
+        self._open = []
+
+    def raw(self) -> dict[str, Any]:
+        """The raw stream's `temporal_scores` (closed sequences)."""
+        return temporal_scores(self.raw_sums, self.raw_nees)
+
+    def tracked(self) -> dict[str, Any]:
+        """The filtered stream's `temporal_scores` (closed sequences)."""
+        return temporal_scores(self.tracked_sums, self.tracked_nees)
+
+
 def frame_stamp(rec, rate_hz: float) -> float:
     """A frame's time (s): the reader's stamp where it gives one, else image_id / rate_hz."""
     s = getattr(rec, "stamp", None)
@@ -227,48 +293,32 @@ def score_tracked(
     `images` names them as the raw frames do). `measurements[i]`: what the filter fuses of frame i where
     it is not the estimate itself (``StageTimes.filter_measurement``; None: the estimate).
     """
-    from flightpose.track import TemporalSums, TrackConfig, nees, pose_error, temporal_sums
+    from flightpose.track import TrackConfig
 
     if not (rate_hz > 0 and np.isfinite(rate_hz)):
         raise ValueError(f"rate_hz: expected a finite number > 0, found {rate_hz}")
     config = config or TrackConfig()
     sequences = split_sequences(records, rate_hz)
     tracked: list[dict | None] = [None] * len(records)
-    raw_sums, trk_sums = TemporalSums(), TemporalSums()
-    raw_nees, trk_nees = [], []
+    scores = TrackedScores()
     gated = reacquired = tracking = 0
     for idx in sequences:
         recs, ests = [records[i] for i in idx], [estimates[i] for i in idx]
         given = [measurements[i] for i in idx] if measurements is not None else None
         steps = _filter_sequence(recs, ests, config, rate_hz, given)
-        truth = [(rec.R, rec.t_mm * 1e-3) for rec in recs]
-        R_true, t_true = [Rt for Rt, _ in truth], [tt for _, tt in truth]
-        raw_nees += [
-            nees(pose_error(Rt, tt, m.R, m.t), m.covariance)
-            for (m, _), (Rt, tt) in zip(steps, truth, strict=True)
-            if m is not None
-        ]
-        trk_nees += [
-            nees(pose_error(Rt, tt, r.R, r.t), r.covariance)
-            for (_, r), (Rt, tt) in zip(steps, truth, strict=True)
-            if r.has_track
-        ]
-        raw_R = [e.R if e.ok else None for e in ests]
-        raw_t = [e.t * 1e-3 if e.ok else None for e in ests]
-        trk_R = [r.R if r.has_track else None for _, r in steps]
-        trk_t = [r.t if r.has_track else None for _, r in steps]
-        raw_sums = raw_sums + temporal_sums(raw_R, raw_t, R_true, t_true)
-        trk_sums = trk_sums + temporal_sums(trk_R, trk_t, R_true, t_true)
-        gated += sum(r.gated_out for _, r in steps)
-        reacquired += sum(r.reacquired for _, r in steps)
-        tracking += sum(r.mode == "tracking" for _, r in steps)
-        for i, rec, est, (_, r) in zip(idx, recs, ests, steps, strict=True):
+        for i, rec, est, (m, r) in zip(idx, recs, ests, steps, strict=True):
+            raw = StreamPose(est.R, est.t * 1e-3) if est.ok else None
+            scores.add(rec.R, rec.t_mm * 1e-3, raw, r if r.has_track else None, m)
+            gated += r.gated_out
+            reacquired += r.reacquired
+            tracking += r.mode == "tracking"
             image = images[i] if images is not None else str(rec.image_path)
             tracked[i] = _tracked_frame(rec, est, r, pts, image)
+        scores.end_sequence()
 
     frames = [f for f in tracked if f is not None]
     table = summarize(frames, diameter, depth_bins)
-    table.update(temporal_scores(trk_sums, trk_nees))
+    table.update(scores.tracked())
     table.update(
         gated_out=int(gated),
         reacquisitions=int(reacquired),
@@ -277,7 +327,7 @@ def score_tracked(
         rate_hz=float(rate_hz),
         diameter_mm=diameter,
     )
-    return temporal_scores(raw_sums, raw_nees), table, frames
+    return scores.raw(), table, frames
 
 
 def path_report(frames: list[dict], diameter: float) -> dict[str, Any]:

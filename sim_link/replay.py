@@ -19,8 +19,8 @@ service's deadline verdict), and the send jitter of the replayer itself.
 
 With ``flightpose serve --track`` the pose messages carry the filter's pose (``mode``,
 ``filtered_quaternion``, ...) and the report gains a ``tracked`` section scored by the code of
-`flightpose eval --track` (``flightpose.scoring.summarize`` / ``frame_errors``, ``flightpose.track``'s
-``temporal_sums``, ``nees``, ``nees_band``): the same accuracy table for the filtered poses, jitter and
+`flightpose eval --track` (``flightpose.scoring``: ``summarize`` / ``frame_errors``, ``TrackedScores``
+over ``flightpose.track``'s ``temporal_sums`` and ``nees``): the same accuracy table for the filtered poses, jitter and
 lag of the raw and the filtered poses (``tracked["raw"]`` holds the raw ones), NEES of each against
 the truth under its own covariance, measurements gated out and the share of pose messages in tracking
 mode; ``tracked_frames`` holds the filtered poses' per-frame errors. A sequence (what jitter and lag
@@ -253,11 +253,10 @@ def _errors(pose: P.Pose | None, frame: Frame, pts: np.ndarray) -> dict[str, flo
     return frame_errors(R, t_mm, frame.truth.R, frame.truth.t_mm, frame.intrinsics, pts)
 
 
-def _temporal(sums, values: list[float]) -> dict[str, Any]:
-    """Jitter, lag and NEES of one pose stream, the keys and units of `flightpose eval --track`."""
-    from flightpose.scoring import temporal_scores
-
-    return {**temporal_scores(sums, values), "nees_n": int(np.isfinite(np.asarray(values, np.float64)).sum())}
+def _with_count(table: dict[str, Any], values: list[float]) -> dict[str, Any]:
+    """A stream's temporal scores (``TrackedScores.raw`` / ``tracked``) with the number of its finite
+    NEES values, which the replay report adds to `flightpose eval --track`'s keys."""
+    return {**table, "nees_n": int(np.isfinite(np.asarray(values, np.float64)).sum())}
 
 
 def tracked_report(
@@ -265,29 +264,18 @@ def tracked_report(
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The ``tracked`` section of a replay against a ``serve --track`` service, and its per-frame rows.
 
-    The filtered pose of each answer is scored as `flightpose eval --track` scores its own filter's:
-    ``summarize`` over ``frame_errors`` (a frame without a filtered pose fails every threshold, so
-    the table has the raw table's frames and depth bins), ``temporal_sums`` per sequence for jitter
-    and lag, ``nees(pose_error(truth, pose), covariance)`` for each pose under its own covariance
-    (the measured one's for ``raw``); ``gated_out`` and ``tracking_pct`` count the pose messages."""
-    from flightpose.scoring import summarize
-    from flightpose.track import TemporalSums, nees, pose_error, temporal_sums
+    The filtered pose of each answer is scored by the scorer of `flightpose eval --track`
+    (``flightpose.scoring``): ``summarize`` over ``frame_errors`` (a frame without a filtered pose
+    fails every threshold, so the table has the raw table's frames and depth bins), and
+    ``TrackedScores`` for jitter, lag and NEES (each pose under its own covariance, the published raw
+    pose standing for the measurement); a sequence is a run of consecutive recording frames of one
+    scene and instance. ``gated_out`` and ``tracking_pct`` count the pose messages."""
+    from flightpose.scoring import TrackedScores, summarize
 
-    raw_sums, trk_sums = TemporalSums(), TemporalSums()
-    raw_nees: list[float] = []
-    trk_nees: list[float] = []
+    scores = TrackedScores()
     rows: list[dict[str, Any]] = []
     gated = tracking = messages = n_sequences = 0
-    stream: dict[str, list] = {k: [] for k in ("raw_R", "raw_t", "trk_R", "trk_t", "R", "t")}
     last: tuple | None = None  # (recording index, sequence key) of the previous frame with truth
-
-    def close_sequence() -> None:
-        nonlocal raw_sums, trk_sums
-        if stream["R"]:
-            raw_sums = raw_sums + temporal_sums(stream["raw_R"], stream["raw_t"], stream["R"], stream["t"])
-            trk_sums = trk_sums + temporal_sums(stream["trk_R"], stream["trk_t"], stream["R"], stream["t"])
-        for v in stream.values():
-            v.clear()
 
     for s in run.sends:
         frame = run.frames[s.index]
@@ -298,30 +286,19 @@ def tracked_report(
             gated += bool(msg.get("gated_out"))
             tracking += msg.get("mode") == "tracking"
         if frame.truth is None:  # no truth: nothing to score, and the sequence is broken
-            close_sequence()
+            scores.end_sequence()
             last = None
             continue
         truth = frame.truth
         key = (truth.source.rsplit("/", 1)[0] if "/" in truth.source else "", truth.gt_index)
         if last is None or s.index != last[0] + 1 or key != last[1]:
-            close_sequence()
+            scores.end_sequence()
             n_sequences += 1
         last = (s.index, key)
         R_true, t_true = np.asarray(truth.R, np.float64), np.asarray(truth.t_mm, np.float64) * 1e-3
         raw = pose_from_message(msg, unit="m")  # the filter's units, as its temporal scores and NEES take
         trk = pose_from_message(msg, unit="m", filtered=True)
-        stream["R"].append(R_true)
-        stream["t"].append(t_true)
-        stream["raw_R"].append(raw.R if raw else None)
-        stream["raw_t"].append(raw.t if raw else None)
-        stream["trk_R"].append(trk.R if trk else None)
-        stream["trk_t"].append(trk.t if trk else None)
-        if raw is not None and raw.covariance is not None:
-            raw_nees.append(nees(pose_error(R_true, t_true, raw.R, raw.t), raw.covariance))
-        e_trk = None
-        if trk is not None and trk.covariance is not None:
-            e_trk = nees(pose_error(R_true, t_true, trk.R, trk.t), trk.covariance)
-            trk_nees.append(e_trk)
+        e_trk = scores.add(R_true, t_true, raw, trk, raw)
         mahalanobis = msg.get("mahalanobis")
         row: dict[str, Any] = {
             "seq": s.seq,
@@ -338,19 +315,19 @@ def tracked_report(
         if pts is not None:
             row.update(_errors(pose_from_message(msg, filtered=True), frame, pts))
         rows.append(row)
-    close_sequence()
+    scores.end_sequence()
 
     out: dict[str, Any] = {}
     if target is not None and pts is not None and rows:
         out.update(summarize(rows, target.diameter_mm))
         out.update(split="replay", diameter_mm=target.diameter_mm, target=target.name)
-    out.update(_temporal(trk_sums, trk_nees))
+    out.update(_with_count(scores.tracked(), scores.tracked_nees))
     out.update(
         gated_out=int(gated),
         tracking_pct=100.0 * tracking / max(1, messages),
         n_messages=int(messages),
         n_sequences=int(n_sequences),
-        raw=_temporal(raw_sums, raw_nees),
+        raw=_with_count(scores.raw(), scores.raw_nees),
     )
     return out, rows
 
