@@ -22,8 +22,9 @@ object, so none here). The kinds, ``KINDS``, evenly over each split:
 - ``earth_full``: the Earth filling the whole view (camera near nadir);
 - ``sun_glare``: the Sun in or near the view (its glare), the Earth in view in a third of the frames.
 
-The backdrop and the sensor are sim_link.scene's (``render_backdrop``, ``apply_sensor``), with the
-sensor statistics of ``sample_sequence``. Deterministic: frame i of kind k of a split is a pure
+The backdrop is sim_link.scene's (``render_backdrop``) and the sensor sim_link.sensor's
+(``apply_sensor``, ``encode_jpeg``), with the sensor statistics of ``sample_sequence``
+(``SensorConfig.draw``). Deterministic: frame i of kind k of a split is a pure
 function of (seed, split, k, i, size); the same arguments give the same files byte for byte.
 Resumable: a kind's marker (``OUT/.empty/done/``) is written after its last file, and a rerun renders
 only the kinds without one.
@@ -50,10 +51,10 @@ from .scene import (
     SceneConfig,
     _direction_at_angle,
     _random_unit,
-    apply_sensor,
     in_earth_shadow,
     render_backdrop,
 )
+from .sensor import SensorConfig, apply_sensor, encode_jpeg
 from .synth import run_tasks
 from .target import write_atomic, write_models
 
@@ -75,7 +76,6 @@ FAMILIES = {"fitted": KINDS, "novel": NOVEL_KINDS}
 ALL_KINDS = KINDS + NOVEL_KINDS  # a kind's index here keys its frames and its sequence folder
 SPLITS = ("validation", "testing")  # of flightpose.bop.SPLITS; the index here keys frame_rng
 KINDS_FILE = "empty_kinds.json"
-JPEG_QUALITY = 95
 FORMAT_VERSION = 1
 
 
@@ -95,13 +95,7 @@ def frame_rng(seed: int, split: str, kind: str, index: int) -> np.random.Generat
 
 def _sensor(rng: np.random.Generator) -> dict:
     """Exposure, blur and noise drawn as sim_link.scene.sample_sequence draws them."""
-    return dict(
-        exposure=0.9 * 2.0 ** rng.uniform(-1.0, 0.6),
-        blur_sigma_px=rng.uniform(0.0, 0.9) if rng.random() < 0.7 else 0.0,
-        read_noise=rng.uniform(0.0004, 0.002),
-        shot_noise=rng.uniform(0.0002, 0.0015),
-        noise_offset=(int(rng.integers(0, 64)), int(rng.integers(0, 64))),
-    )
+    return SensorConfig().draw(rng)._asdict()
 
 
 def _state(
@@ -343,10 +337,7 @@ def render_kind(out_dir: str, split: str, kind: str, n: int, size: int, seed: in
     K = [float(x) for x in cfg.K.ravel()]
     for i in range(n):
         image = render_empty(kind, frame_rng(seed, split, kind, i), i, cfg)
-        ok, jpg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        if not ok:
-            raise RuntimeError(f"{scene}: OpenCV could not encode frame {i}")
-        write_atomic(bop.rgb_path(scene, i), jpg.tobytes())
+        write_atomic(bop.rgb_path(scene, i), encode_jpeg(image, cfg.sensor.jpeg_quality))
     ids = [str(i) for i in range(n)]
     write_atomic(bop.scene_gt_path(scene), _json_bytes({i: [] for i in ids}))
     write_atomic(

@@ -11,8 +11,8 @@ sequence). Across a set, by construction:
 The world frame of a sequence is the camera frame of its first frame. The Earth (radius 6371 km, the
 camera 400–800 km above it) is in view in about half of the sequences; the Sun is a directional light
 (irradiance 1), the Earth lights the target by reflection (albedo 0.3, phase and solid angle), and
-frames where the target is in the Earth's shadow are dropped. The sensor applies an exposure gain,
-optics blur, shot and read noise, clipping (over-exposure) and a gamma-2 tone curve.
+frames where the target is in the Earth's shadow are dropped. The sensor (``sim_link.sensor``) applies
+an exposure gain, optics blur, shot and read noise, a gamma-2 tone curve and clipping (over-exposure).
 
 ``render_frame(state)`` returns ``(bgr_image, visib_mask, R, t_mm, K)``; ``SceneSampler`` draws
 sequences; ``approach_sequence`` is a scripted approach from 10 d to 1 d for live camera links.
@@ -32,6 +32,7 @@ from flightpose.camera import SWISSCUBE_SENSOR, intrinsics_from_fov, project_cam
 from flightpose.geometry import random_rotation, rodrigues_to_matrix
 
 from .render import Lights, render_target
+from .sensor import SensorConfig, apply_sensor
 from .target import TargetModel, build_swisscube
 
 EARTH_RADIUS_KM = 6371.0
@@ -56,9 +57,8 @@ class SceneConfig:
     rotation_rate_deg: tuple[float, float] = (0.5, 3.0)  # per frame
     depth_phase_rate: tuple[float, float] = (0.0015, 0.006)  # of the depth period per frame
     n_stars: int = 2500
-    # the sensor's read and shot noise as a multiple of what the scenes draw (0: noise-free frames, 2:
-    # twice the noise); scaled after the draw, so the same seed gives the same poses at every level
-    noise_scale: float = 1.0
+    # the sensor's statistics (exposure, blur, noise, JPEG quality): sim_link.sensor
+    sensor: SensorConfig = SensorConfig()
 
     @property
     def K(self) -> np.ndarray:
@@ -229,10 +229,7 @@ def sample_sequence(
     orbit_rate = math.radians(0.06)
     earth_spin_axis = _random_unit(rng)
     # Sensor, per sequence (with a small per-frame exposure flicker).
-    exposure = 0.9 * 2.0 ** rng.uniform(-1.0, 0.6)
-    blur = rng.uniform(0.0, 0.9) if rng.random() < 0.7 else 0.0
-    read = rng.uniform(0.0004, 0.002) * cfg.noise_scale
-    shot = rng.uniform(0.0002, 0.0015) * cfg.noise_scale
+    exposure, blur, read, shot = cfg.sensor.draw_sequence(rng)
 
     frames: list[FrameState] = []
     k = 0
@@ -277,7 +274,7 @@ def sample_sequence(
                 blur_sigma_px=blur,
                 read_noise=read,
                 shot_noise=shot,
-                noise_offset=(int(rng.integers(0, 64)), int(rng.integers(0, 64))),
+                noise_offset=cfg.sensor.draw_offset(rng),
             )
         )
         k += 1
@@ -455,70 +452,51 @@ def _add_stars(img: np.ndarray, state: FrameState, K: np.ndarray, E: np.ndarray,
         np.add.at(flat, (iv + dv) * w + iu + du, (wgt * flux)[:, None] * tint)
 
 
-# -------------------------------------------------------------------------------------------- sensor
-
-
-@lru_cache(maxsize=2)
-def _noise_bank(height: int, width: int) -> np.ndarray:
-    """Standard normal noise, fixed for a size; each frame reads it at its own offset."""
-    rng = np.random.default_rng(0x5E75)
-    return rng.standard_normal((height + 64, width + 64, 3), dtype=np.float32)
-
-
-def apply_sensor(
-    radiance: np.ndarray, state: FrameState, blur_box: tuple[int, int, int, int] | None = None
-) -> np.ndarray:
-    """Exposure, blur, shot + read noise, clipping and a gamma-2 tone curve: float32 radiance → uint8 BGR.
-
-    The backdrop is already smooth (rendered at half resolution), so the optics blur is applied to
-    ``blur_box`` (the target's crop, grown by a margin) only; ``None`` blurs the whole image.
-    """
-    h, w = radiance.shape[:2]
-    s = radiance
-    s *= np.float32(state.exposure)
-    if state.blur_sigma_px > 0.05:
-        if blur_box is None:
-            s = cv2.GaussianBlur(s, (0, 0), state.blur_sigma_px)
-        else:
-            m = int(math.ceil(3 * state.blur_sigma_px)) + 1
-            x0, y0, x1, y1 = blur_box
-            x0, y0, x1, y1 = max(x0 - m, 0), max(y0 - m, 0), min(x1 + m, w), min(y1 + m, h)
-            if x1 > x0 and y1 > y0:
-                s[y0:y1, x0:x1] = cv2.GaussianBlur(s[y0:y1, x0:x1], (0, 0), state.blur_sigma_px)
-    sigma = cv2.sqrt(cv2.addWeighted(s, float(state.shot_noise), s, 0.0, float(state.read_noise) ** 2))
-    oy, ox = state.noise_offset
-    s = cv2.add(s, cv2.multiply(sigma, _noise_bank(h, w)[oy : oy + h, ox : ox + w]))
-    s = cv2.sqrt(cv2.max(s, 0.0))
-    return cv2.convertScaleAbs(s, alpha=255.0)
-
-
 # ------------------------------------------------------------------------------------------- a frame
 
 
-def render_frame(
-    state: FrameState, config: SceneConfig = SceneConfig(), model: TargetModel | None = None
-) -> RenderedFrame:
-    """Render one frame: ``(bgr_image, visib_mask, R, t_mm, K)``."""
-    model = model or build_swisscube()
-    K = config.K
-    w, h = config.width, config.height
-    radiance = render_backdrop(state, K, w, h)
+def frame_lights(state: FrameState) -> Lights:
+    """The target's lighting in a frame: the Sun, the Earth's reflected light and a faint ambient term."""
     earth_dir = np.asarray(state.earth_center_cam_km, float)
     earth_dir = earth_dir / np.linalg.norm(earth_dir)
-    lights = Lights(
+    return Lights(
         sun_dir=np.asarray(state.sun_dir_cam, float),
         sun_irradiance=SUN_IRRADIANCE_BGR,
         earth_dir=earth_dir,
         earth_irradiance=earthshine(state.earth_center_cam_km, state.sun_dir_cam),
         ambient=np.full(3, 0.004, np.float32),
     )
+
+
+def render_frame(
+    state: FrameState,
+    config: SceneConfig = SceneConfig(),
+    model: TargetModel | None = None,
+    shader=None,
+    shader_seed: int = 0,
+) -> RenderedFrame:
+    """Render one frame: ``(bgr_image, visib_mask, R, t_mm, K)``.
+
+    The numpy rasterizer always gives the visible mask and the target's crop (the ground truth).
+    ``shader`` (e.g. ``sim_link.render_mitsuba.MitsubaRenderer``; ``None``: the numpy shading) shades
+    the target in that crop instead, as ``shader.shade(model, R, t, K, w, h, lights, box, seed)`` →
+    ``TargetLayer``; either layer is composited over the same backdrop and goes through the same sensor.
+    """
+    model = model or build_swisscube()
+    K = config.K
+    w, h = config.width, config.height
+    radiance = render_backdrop(state, K, w, h)
+    lights = frame_lights(state)
     layer = render_target(model, state.R, state.t_mm, K, w, h, lights)
+    shaded = layer
+    if shader is not None:
+        shaded = shader.shade(model, state.R, state.t_mm, K, w, h, lights, layer.box, shader_seed)
     x0, y0, x1, y1 = layer.box
     mask = np.zeros((h, w), bool)
     if x1 > x0 and y1 > y0:
         crop = radiance[y0:y1, x0:x1]
-        crop *= (1.0 - layer.alpha)[..., None]
-        crop += layer.color
+        crop *= (1.0 - shaded.alpha)[..., None]
+        crop += shaded.color
         mask[y0:y1, x0:x1] = layer.mask
     image = apply_sensor(radiance, state, layer.box)
     return RenderedFrame(image, mask, np.asarray(state.R), np.asarray(state.t_mm), K)

@@ -46,10 +46,10 @@ from flightpose.camera import project_camera_points
 
 from .render import NEAR_MM
 from .scene import SceneConfig, SceneSampler, render_frame
+from .sensor import SensorConfig, encode_jpeg
 from .target import OBJ_ID, build_swisscube, write_atomic, write_models
 
 FORMAT_VERSION = 1
-JPEG_QUALITY = 95
 STATE_DIR = ".synth"
 
 
@@ -96,15 +96,15 @@ def _marker(out: Path, split: str, index: int) -> Path:
 
 
 def scene_config(
-    size: int, depth_range_d: tuple[float, float] | None = None, noise_scale: float | None = None
+    size: int, depth_range_d: tuple[float, float] | None = None, sensor: SensorConfig | None = None
 ) -> SceneConfig:
     """The scene set-up of a set: SwissCube's camera at ``size``², the depth range (in target diameters)
-    SwissCube's 1–10 d unless given, the sensor noise the scenes draw unless scaled."""
+    SwissCube's 1–10 d unless given, the default sensor unless given."""
     cfg = SceneConfig().with_size(size)
     if depth_range_d is not None:
         cfg = replace(cfg, depth_range_d=tuple(float(z) for z in depth_range_d))
-    if noise_scale is not None:
-        cfg = replace(cfg, noise_scale=float(noise_scale))
+    if sensor is not None:
+        cfg = replace(cfg, sensor=sensor)
     return cfg
 
 
@@ -116,22 +116,22 @@ def render_sequence(
     size: int,
     seed: int,
     depth_range_d: tuple[float, float] | None = None,
-    noise_scale: float | None = None,
+    sensor: SensorConfig | None = None,
 ) -> int:
     """Render and write one sequence; returns the number of frames written."""
     out = Path(out_dir)
-    cfg = scene_config(size, depth_range_d, noise_scale)
+    cfg = scene_config(size, depth_range_d, sensor)
     sampler = SceneSampler(cfg, seed)
     scene = bop.sequence_dir(out, split, index)
     states = sampler.sequence(frames, bop.SPLITS.index(split), index)
     scene_gt, scene_camera, scene_info = {}, {}, {}
     for i, state in enumerate(states):
         image, mask, R, t, K = render_frame(state, cfg)
-        ok, jpg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        ok2, png = cv2.imencode(".png", mask.astype(np.uint8) * 255)
-        if not (ok and ok2):
-            raise RuntimeError(f"{scene}: OpenCV could not encode frame {i}")
-        write_atomic(bop.rgb_path(scene, i), jpg.tobytes())
+        jpg = encode_jpeg(image, cfg.sensor.jpeg_quality)
+        ok, png = cv2.imencode(".png", mask.astype(np.uint8) * 255)
+        if not ok:
+            raise RuntimeError(f"{scene}: OpenCV could not encode the mask of frame {i}")
+        write_atomic(bop.rgb_path(scene, i), jpg)
         write_atomic(bop.mask_visib_path(scene, i, 0), png.tobytes())
         scene_gt[str(i)] = [
             {
@@ -264,7 +264,8 @@ def generate(
     ``depth_range_d`` (near, far, in target diameters) renders another depth range than SwissCube's
     1–10 d (e.g. a near-range supplement to train on, with the same camera and world); it is part of
     the set's config.json, so a folder never mixes two ranges. ``noise_scale`` scales the sensor's
-    read and shot noise (0: none; the same seed draws the same poses at every scale), also in config.json.
+    read and shot noise (0: none; the same seed draws the same poses at every scale), also in config.json
+    (with any other sensor field off its default: ``SensorConfig.config_entries``).
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
@@ -286,20 +287,19 @@ def generate(
             depth_range_d = (lo, hi)
         else:
             depth_range_d = None
+    sensor = SensorConfig()
     if noise_scale is not None:
         if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
             raise ValueError(f"noise_scale: expected a finite number >= 0, found {noise_scale}")
-        if float(noise_scale) != 1.0:  # the default keeps the sets made before the key
-            config["noise_scale"] = float(noise_scale)
-        else:
-            noise_scale = None
+        sensor = replace(sensor, noise_scale=float(noise_scale))
+    config.update(sensor.config_entries())  # the defaults write nothing: the sets made before the keys
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, config, (k, n))
     _write_models(out, (k, n))
     plan = [(split, i) for split in bop.SPLITS for i in range(counts[split])]
     mine = plan[k::n]
     tasks = [
-        (str(out), split, i, int(frames), int(size), int(seed), depth_range_d, noise_scale)
+        (str(out), split, i, int(frames), int(size), int(seed), depth_range_d, sensor)
         for split, i in mine
         if not _marker(out, split, i).is_file()
     ]
