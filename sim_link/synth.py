@@ -23,7 +23,14 @@ config.json, the list files) are the same bytes whichever shard writes them, eac
 through temporary files of that shard's own; the list files come from the full plan and are written by
 whichever shard finds its split complete. Shards rendered into separate folders and merged afterwards:
 run the command once more without ``--shard`` on the merged folder; it renders nothing and writes
-the list files.
+the list files. A shard is a set of whole sequences because a sequence's ground-truth files (scene_gt,
+scene_camera, scene_gt_info) and its completion marker are written by the one process that renders it.
+
+Renderers: ``renderer="mitsuba"`` (``--renderer mitsuba --spp N``) shades the target with Mitsuba 3
+(``sim_link.render_mitsuba``) inside the numpy rasterizer's crop; the masks, poses and every ground-truth
+file are the rasterizer's, byte for byte, and the sensor (``sim_link.sensor``) is the same. The path tracer's
+seed of a frame is a pure function of (seed, split, sequence, frame), so a Mitsuba set is deterministic
+too. config.json records renderer and spp (the numpy default records neither, as before the keys).
 """
 
 from __future__ import annotations
@@ -51,6 +58,8 @@ from .target import OBJ_ID, build_swisscube, write_atomic, write_models
 
 FORMAT_VERSION = 1
 STATE_DIR = ".synth"
+RENDERERS = ("numpy", "mitsuba")
+DEFAULT_SPP = 64
 
 
 class SynthConfigError(ValueError):
@@ -108,6 +117,24 @@ def scene_config(
     return cfg
 
 
+def make_shader(renderer: str = "numpy", spp: int = DEFAULT_SPP):
+    """The target's shader for ``render_frame``: None (the numpy rasterizer's) or a MitsubaRenderer
+    (imported here only, so the numpy backend never loads mitsuba)."""
+    if renderer == "numpy":
+        return None
+    if renderer == "mitsuba":
+        from .render_mitsuba import MitsubaRenderer
+
+        return MitsubaRenderer(spp=int(spp), threads=1 if _ONE_THREAD else None)
+    raise ValueError(f"renderer: expected one of {list(RENDERERS)}, found {renderer!r}")
+
+
+def shader_seed(seed: int, split: str, index: int, frame: int) -> int:
+    """The path tracer's seed of a frame: a pure function of (seed, split, sequence, frame)."""
+    key = [int(seed), 0x3175, bop.SPLITS.index(split), int(index), int(frame)]
+    return int(np.random.SeedSequence(key).generate_state(1)[0])
+
+
 def render_sequence(
     out_dir: str,
     split: str,
@@ -117,6 +144,8 @@ def render_sequence(
     seed: int,
     depth_range_d: tuple[float, float] | None = None,
     sensor: SensorConfig | None = None,
+    renderer: str = "numpy",
+    spp: int = DEFAULT_SPP,
 ) -> int:
     """Render and write one sequence; returns the number of frames written."""
     out = Path(out_dir)
@@ -124,9 +153,12 @@ def render_sequence(
     sampler = SceneSampler(cfg, seed)
     scene = bop.sequence_dir(out, split, index)
     states = sampler.sequence(frames, bop.SPLITS.index(split), index)
+    shader = make_shader(renderer, spp)
     scene_gt, scene_camera, scene_info = {}, {}, {}
     for i, state in enumerate(states):
-        image, mask, R, t, K = render_frame(state, cfg)
+        image, mask, R, t, K = render_frame(
+            state, cfg, shader=shader, shader_seed=shader_seed(seed, split, index, i)
+        )
         jpg = encode_jpeg(image, cfg.sensor.jpeg_quality)
         ok, png = cv2.imencode(".png", mask.astype(np.uint8) * 255)
         if not ok:
@@ -153,7 +185,12 @@ def _render_task(task) -> int:
     return render_sequence(*task)
 
 
+_ONE_THREAD = False  # set in pool workers: one process per core, so one render thread each
+
+
 def _worker_init() -> None:
+    global _ONE_THREAD
+    _ONE_THREAD = True
     cv2.setNumThreads(1)  # one process per core
 
 
@@ -253,6 +290,8 @@ def generate(
     shard: tuple[int, int] = (0, 1),
     depth_range_d: tuple[float, float] | None = None,
     noise_scale: float | None = None,
+    renderer: str = "numpy",
+    spp: int = DEFAULT_SPP,
 ) -> dict:
     """Write (or complete) a BOP tree under out_dir; with ``shard=(K, N)`` only sequences K, K + N, ...
     of the plan (the dataset-level files and the complete splits' list files too, as every shard does).
@@ -266,6 +305,10 @@ def generate(
     the set's config.json, so a folder never mixes two ranges. ``noise_scale`` scales the sensor's
     read and shot noise (0: none; the same seed draws the same poses at every scale), also in config.json
     (with any other sensor field off its default: ``SensorConfig.config_entries``).
+
+    ``renderer`` "mitsuba" shades the target with Mitsuba 3 at ``spp`` samples per pixel
+    (``sim_link.render_mitsuba``) over the same backdrop, through the same sensor, with the same poses,
+    masks and ground truth files; both are in config.json (the numpy default writes neither).
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
@@ -293,13 +336,20 @@ def generate(
             raise ValueError(f"noise_scale: expected a finite number >= 0, found {noise_scale}")
         sensor = replace(sensor, noise_scale=float(noise_scale))
     config.update(sensor.config_entries())  # the defaults write nothing: the sets made before the keys
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer: expected one of {list(RENDERERS)}, found {renderer!r}")
+    if renderer != "numpy":  # the numpy backend keeps the sets made before the key
+        if int(spp) < 1:
+            raise ValueError(f"spp: expected an integer >= 1, found {spp}")
+        config["renderer"] = renderer
+        config["spp"] = int(spp)
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, config, (k, n))
     _write_models(out, (k, n))
     plan = [(split, i) for split in bop.SPLITS for i in range(counts[split])]
     mine = plan[k::n]
     tasks = [
-        (str(out), split, i, int(frames), int(size), int(seed), depth_range_d, sensor)
+        (str(out), split, i, int(frames), int(size), int(seed), depth_range_d, sensor, renderer, int(spp))
         for split, i in mine
         if not _marker(out, split, i).is_file()
     ]
@@ -361,28 +411,40 @@ def write_preview(path, seed: int = 0, size: int = 1024, tile: int = 256, n: int
     return path
 
 
-def bench(frames: int = 60, size: int = 1024, seed: int = 0, repeats: int = 3) -> dict:
-    """Single-core render speed: ``frames`` frames spread over the depth range (one per sequence), each
-    rendered ``repeats`` times; returns the median frame time (ms) and frames/s (encoding excluded)."""
+def bench(
+    frames: int = 60,
+    size: int = 1024,
+    seed: int = 0,
+    repeats: int = 3,
+    renderer: str = "numpy",
+    spp: int = DEFAULT_SPP,
+    depth_range_d: tuple[float, float] | None = None,
+) -> dict:
+    """Render speed (OpenCV on one core; Mitsuba on all): ``frames`` frames spread over the depth range
+    (one per sequence), each rendered ``repeats`` times; returns the median frame time (ms) and
+    frames/s (encoding excluded)."""
     import time
 
     cv2.setNumThreads(1)
-    cfg = SceneConfig().with_size(size)
+    cfg = scene_config(size, depth_range_d)
     sampler = SceneSampler(cfg, seed)
+    shader = make_shader(renderer, spp)
     states = [sampler.sequence(1, 0, i)[0] for i in range(frames)]
-    render_frame(states[0], cfg)  # caches: texture, noise bank, rays
+    render_frame(states[0], cfg, shader=shader)  # caches: texture, noise bank, rays, BSDFs
     per_frame = []
     for s in states:
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            render_frame(s, cfg)
+            render_frame(s, cfg, shader=shader)
             times.append(time.perf_counter() - t0)
         per_frame.append(min(times))
     ms = np.array(per_frame) * 1e3
     return {
         "size": size,
         "frames": frames,
+        "renderer": renderer if shader is None else f"{renderer} {spp} spp",
+        "depth_range_d": list(cfg.depth_range_d),
         "median_ms": float(np.median(ms)),
         "mean_ms": float(ms.mean()),
         "p90_ms": float(np.percentile(ms, 90)),
@@ -445,18 +507,39 @@ def build_parser() -> argparse.ArgumentParser:
         help="the sensor's read and shot noise times S (default: 1, the scenes' own; 0: noise-free); the "
         "same --seed gives the same poses at every S, so sets at several S measure what noise does",
     )
+    p.add_argument(
+        "--renderer",
+        choices=RENDERERS,
+        default="numpy",
+        help="the target's renderer: numpy (the rasterizer) or mitsuba (Mitsuba 3 path tracing, scalar_rgb, "
+        "pip extra 'render'); the poses, masks and ground truth are the same (default: %(default)s)",
+    )
+    p.add_argument(
+        "--spp",
+        type=int,
+        default=DEFAULT_SPP,
+        help="samples per pixel of --renderer mitsuba (default: %(default)s)",
+    )
     p.add_argument("--preview", type=Path, help="also write a 16-frame near-to-far contact sheet PNG here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--bench", type=int, metavar="N", help="measure the single-core render speed on N frames")
+    p.add_argument(
+        "--bench",
+        type=int,
+        metavar="N",
+        help="measure the render speed on N frames (numpy: one core; with --renderer, --spp, --depth-range)",
+    )
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.bench:
-        r = bench(args.bench, args.size, args.seed)
+        repeats = 3 if args.renderer == "numpy" else 1
+        r = bench(args.bench, args.size, args.seed, repeats, args.renderer, args.spp, args.depth_range)
+        near, far = r["depth_range_d"]
         print(
-            f"flightpose synth: render {r['size']}x{r['size']}, 1 core, {r['frames']} frames over 1-10 d: "
+            f"flightpose synth: render {r['size']}x{r['size']} ({r['renderer']}), {r['frames']} frames over "
+            f"{near:g}-{far:g} d: "
             f"median {r['median_ms']:.1f} ms, mean {r['mean_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "
             f"{r['frames_per_s']:.1f} frames/s"
         )
@@ -478,6 +561,8 @@ def main(argv: list[str] | None = None) -> int:
                 shard=args.shard,
                 depth_range_d=args.depth_range,
                 noise_scale=args.noise_scale,
+                renderer=args.renderer,
+                spp=args.spp,
             )
         except SynthConfigError as exc:
             print(f"flightpose synth: {exc}", file=sys.stderr)

@@ -1,6 +1,7 @@
 """The onboard runtime never imports the ground side (docs/design.md, "Layout and the direction of imports"):
 every module of flightpose/ but cli.py (the top floor, which dispatches lazily) is parsed, and no
-import of torch, export or sim_link may appear anywhere in it, function-local imports included."""
+import of torch, export, sim_link or the renderer (mitsuba, drjit) may appear anywhere in it,
+function-local imports included."""
 
 import ast
 from pathlib import Path
@@ -8,7 +9,7 @@ from pathlib import Path
 import pytest
 
 RUNTIME = Path(__file__).resolve().parents[1] / "flightpose"
-FORBIDDEN = ("torch", "export", "sim_link")
+FORBIDDEN = ("torch", "export", "sim_link", "mitsuba", "drjit")
 
 
 def imported_roots(tree: ast.AST) -> set[str]:
