@@ -271,7 +271,8 @@ def _check_config(out: Path, config: dict, shard: tuple[int, int]) -> None:
         if found != config:
             raise SynthConfigError(
                 f"{path}: this folder holds a set made with {found}; expected {config}. "
-                "Use another --out, or the same --seed/--frames/--size to resume."
+                "Use another --out, or the same --seed/--frames/--size/--depth-range/--noise-scale/--renderer/--spp "
+                "to resume."
             )
     else:
         _write_shared(path, _json_bytes(config), shard)
