@@ -56,7 +56,7 @@ class StageTimes:
     fovea_session: float = 0.0
     fovea_fusion: float = 0.0
     refine: float = 0.0
-    pose_from: str = "wide"  # "wide", "fovea" or "refined"
+    pose_from: str = "wide"  # "wide", "fovea", "refined" or "tracked" (the pose filter's prediction)
     fovea_skipped: str = ""
     placed_by: str = ""  # what placed the fovea: "wide" (this frame's wide pass) or "track" (a prior)
     # the wide pass's own outcome (fusion status): "ok", or why its levels gave no pose (then a fovea
@@ -74,6 +74,9 @@ class StageTimes:
     # what a pose filter fuses of this frame when it differs from the pose (a refinement started from
     # the filter's own prediction: a flightpose.track.EdgeInformation, the edges alone); None: the pose
     filter_measurement: object | None = None
+    # the pose filter's step on this frame (a flightpose.track.TrackResult) when the tracking loop
+    # (flightpose.flight_loop) ran it; None otherwise
+    track_result: object | None = None
 
     @property
     def total(self) -> float:
@@ -353,7 +356,7 @@ class Estimator:
         """
         started = time.perf_counter()
         if prior_pose is not None and self.refiner is not None and levels is None:
-            tracked = self._refine_from_track(image, K_sensor, prior_pose, budget_s)
+            tracked = self.refine_from_prior(image, K_sensor, prior_pose, budget_s)
             if tracked is not None:
                 return tracked
             prior_t_mm = np.asarray(prior_pose[1], np.float64)
@@ -368,9 +371,11 @@ class Estimator:
                 est = self.no_target_rule.confirm(est, times.edge_score)
         return est, times
 
-    def _refine_from_track(self, image, K_sensor, prior_pose, budget_s):
-        """(estimate, times) of the refinement started from the track's prediction, or None when it
-        did not hold the target (the caller then runs the network)."""
+    def refine_from_prior(self, image, K_sensor, prior_pose, budget_s=None, min_score=None, failed=None):
+        """(estimate, times) of the refinement started from a track's prediction ``prior_pose`` =
+        (R, t mm, 6×6 covariance over (rad, mm)), or None when it did not hold the target: not
+        converged, or a score under ``min_score`` (default ``RefineConfig.track_min_score``). ``failed``:
+        a StageTimes that receives the attempt's time and score when it returns None."""
         from flightpose.track import edge_information_mm
 
         R0, t0, cov0 = (np.asarray(v, np.float64) for v in prior_pose)
@@ -387,7 +392,11 @@ class Estimator:
         times.refine = time.perf_counter() - t_start
         times.refine_score = res.score
         self.refine_cost.add(times.refine)
-        if not (res.converged and res.score >= self.refiner.config.track_min_score):
+        bar = self.refiner.config.track_min_score if min_score is None else min_score
+        if not (res.converged and res.score >= bar):
+            if failed is not None:
+                failed.refine, failed.refine_score = times.refine, res.score
+                failed.refine_start, failed.refine_skipped = "track", res.skipped or "not_converged"
             return None
         m = edge_information_mm(res.R, res.t, res.information, cov0)
         if m is None:

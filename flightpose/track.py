@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -108,6 +108,10 @@ class TrackConfig:
     # refine → update; the network runs when the refinement loses the target). False: the track only
     # places the fovea pass.
     refine_from_prediction: bool = True
+    # Frames a late measurement may reach back (Tracker.update_late: the network's pose of a frame that
+    # was answered from the track before the network finished it). A detector on its own core lags the
+    # frames by its run time: ~60–100 ms on 2 cores, 4–6 frames at 60 Hz; 16 leaves room for a stall.
+    history: int = 16
 
     def __post_init__(self):
         for name in (
@@ -121,7 +125,7 @@ class TrackConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise TrackError(name, "a finite number > 0", value)
-        for name in ("confirm_updates", "max_consecutive_rejections"):
+        for name in ("confirm_updates", "max_consecutive_rejections", "history"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise TrackError(name, "an integer ≥ 1", value)
@@ -270,12 +274,29 @@ class TrackStats:
     dropped_gaps: int = 0  # tracks dropped after a gap longer than T
     confirmed: int = 0  # tentative tracks that reached "tracking"
     max_gated_mahalanobis: float = 0.0
+    late_fused: int = 0  # measurements fused at an earlier frame's stamp (update_late)
+    late_restarts: int = 0  # ... that restarted the track from themselves (restart_if_gated)
+    late_too_old: int = 0  # ... that came for a stamp older than the history: not fused
     gated_mahalanobis: deque[float] = field(
         default_factory=lambda: deque(maxlen=64), repr=False
     )  # the last 64
 
     def snapshot(self) -> dict[str, float | int]:
         return {k: v for k, v in self.__dict__.items() if k != "gated_mahalanobis"}
+
+    def copy(self) -> TrackStats:
+        return replace(self, gated_mahalanobis=deque(self.gated_mahalanobis, maxlen=64))
+
+
+@dataclass(frozen=True)
+class _Entry:
+    """One logged update: its stamp, the filter's state before it, its measurement, and whether a
+    gated-out measurement there restarts the track (``Tracker.update_late``)."""
+
+    stamp: float
+    state: tuple
+    measurement: Measurement | EdgeInformation | None
+    restart_if_gated: bool = False
 
 
 # ---------------------------------------------------------------------------------- SO(3) helpers
@@ -478,7 +499,12 @@ class Tracker:
 
     # -- state --
     def reset(self) -> None:
-        """Forget the track (the counters stay)."""
+        """Forget the track and its history (the counters stay): a new stream."""
+        self._drop()
+        self._log: deque[_Entry] = deque(maxlen=self.config.history)
+
+    def _drop(self) -> None:
+        """Forget the track (a gap, N rejections): the history stays, a late measurement may replay it."""
         self._stamp: float | None = None  # stamp of the last accepted measurement
         self._R = _NAN33
         self._t = _NAN3
@@ -496,6 +522,11 @@ class Tracker:
     @property
     def has_track(self) -> bool:
         return self._stamp is not None
+
+    @property
+    def last_stamp(self) -> float | None:
+        """The stamp of the last accepted measurement (None without a track)."""
+        return self._stamp
 
     def _propagate(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Predicted (R, t, P) after ``dt`` from the last accepted state; ω and v are unchanged."""
@@ -590,18 +621,91 @@ class Tracker:
         form: ``P⁺ = P̄ − P̄Hᵀ(I + IₑP̄ₚₚ)⁻¹IₑHP̄``, ``δx = P⁺Hᵀ(Iₑ + P̄ₚₚ⁻¹)(x̂ ⊖ x̄)``, whose pose part is
         the refined pose itself; it is gated by how far that pose lies from the prediction.
 
-        A stamp earlier than the last accepted measurement's is an input error (a filter cannot fuse
-        the past into the present without retrodiction): :class:`TrackError`.
+        A stamp earlier than the last accepted measurement's is an input error (the past is fused
+        into the present by :meth:`update_late`, not here): :class:`TrackError`.
         """
         stamp = _check_stamp(stamp)
+        if self._stamp is not None and stamp < self._stamp:
+            raise TrackError("stamp", f"≥ {self._stamp!r} (the last accepted measurement's)", stamp)
+        if self._log and stamp < self._log[-1].stamp:  # out of order: nothing before it can be replayed
+            self._log.clear()
+        self._log.append(_Entry(stamp, self._state(), measurement))
+        return self._update(stamp, measurement)
+
+    def update_late(
+        self, stamp: float, measurement: Measurement | EdgeInformation, restart_if_gated: bool = False
+    ) -> TrackResult | None:
+        """Fuse a measurement of an earlier frame (``stamp`` at or before the last update's) as if it
+        had come in time: the filter goes back to its state before the first update at or after
+        ``stamp`` (kept for the last ``TrackConfig.history`` updates), fuses it, and replays the later
+        updates with their own measurements — exact retrodiction by re-filtering, which costs one
+        update per replayed frame. ``restart_if_gated``: a measurement the gate rejects there starts a
+        new track from itself instead (the caller trusts it over the track: a refined network pose
+        where the track's own refinement scored lower or lost the target), and the updates the old
+        track made from that stamp on are not replayed (they were refined from its predictions). Returns the late measurement's own result, or
+        None when ``stamp`` is older than the history (counted in ``stats.late_too_old``). A stamp
+        newer than every update is an ordinary :meth:`update`."""
+        stamp = _check_stamp(stamp)
+        entries = list(self._log)
+        j = next((k for k, e in enumerate(entries) if e.stamp >= stamp), None)
+        if j is None:
+            return self.update(stamp, measurement)
+        if j == 0 and entries[0].stamp > stamp:
+            self.stats.late_too_old += 1
+            return None
+        self._restore(entries[j].state)
+        self._log = deque(entries[:j], maxlen=self.config.history)
+        late = _Entry(stamp, self._state(), measurement, restart_if_gated)
+        self._log.append(late)
+        result = self._apply(late)
+        self.stats.late_fused += 1
+        restarted = result.reacquired and restart_if_gated
+        if restarted:  # the later updates were refinements from the old track's predictions
+            return result
+        for e in entries[j:]:
+            self._log.append(replace(e, state=self._state()))
+            self._apply(e)
+        return result
+
+    def _apply(self, entry: _Entry) -> TrackResult:
+        m = entry.measurement
+        if (
+            entry.restart_if_gated
+            and m is not None
+            and self._stamp is not None
+            and self._gated(entry.stamp, m)
+        ):
+            self.stats.late_restarts += 1
+            self._drop()
+        return self._update(entry.stamp, m)
+
+    def _gated(self, stamp: float, m: Measurement | EdgeInformation) -> bool:
+        """Whether the gate would reject ``m`` at ``stamp`` (no state change)."""
+        R_bar, t_bar, P_bar = self._propagate(max(stamp - self._stamp, 0.0))
+        y = np.concatenate([so3_log(m.R @ R_bar.T), m.t - t_bar])
+        S = P_bar[:6, :6] + (0.0 if isinstance(m, EdgeInformation) else m.covariance)
+        try:
+            nis = float(y @ np.linalg.solve(S, y))
+        except np.linalg.LinAlgError:
+            return True
+        return not nis <= self.config.gate_chi2
+
+    def _state(self) -> tuple:
+        return (self._stamp, self._R, self._t, self._w, self._v, self._P, self._mode, self._hits,
+                self._misses, self.stats.copy())  # fmt: skip
+
+    def _restore(self, state: tuple) -> None:
+        (self._stamp, self._R, self._t, self._w, self._v, self._P, self._mode, self._hits,
+         self._misses, stats) = state  # fmt: skip
+        self.stats.__dict__.update(stats.copy().__dict__)  # the same object: holders keep seeing it
+
+    def _update(self, stamp: float, measurement: Measurement | EdgeInformation | None) -> TrackResult:
         cfg = self.config
         if self._stamp is not None:
             dt = stamp - self._stamp
-            if dt < 0.0:
-                raise TrackError("stamp", f"≥ {self._stamp!r} (the last accepted measurement's)", stamp)
             if dt > cfg.max_gap_s:  # coasting this long on a constant-rate guess is not a track
                 self.stats.dropped_gaps += 1
-                self.reset()
+                self._drop()
         if measurement is None:
             if self._stamp is None:
                 return self._result(stamp, None, measured=False)
@@ -646,7 +750,7 @@ class Tracker:
             rates = (self._w, self._v)
             if self._misses >= cfg.max_consecutive_rejections:
                 st.dropped_rejections += 1
-                self.reset()  # the next measurement starts a new track; this frame keeps the prediction
+                self._drop()  # the next measurement starts a new track; this frame keeps the prediction
             return self._result(
                 stamp, (R_bar, t_bar, P_bar), measured=True, gated_out=True, nis=nis, dt=dt, rates=rates
             )

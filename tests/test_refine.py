@@ -316,7 +316,7 @@ def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back
     R0, t0 = _perturbed(frame.R, frame.t_mm, deg=1.0, range_frac=0.005, lateral_frac=0.002)
     cov0 = np.diag([math.radians(1.0) ** 2] * 3 + [(0.005 * np.linalg.norm(t0)) ** 2] * 3)
     stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost())
-    est, times = Estimator._refine_from_track(stub, frame.image, frame.K, (R0, t0, cov0), None)
+    est, times = Estimator.refine_from_prior(stub, frame.image, frame.K, (R0, t0, cov0), None)
     assert (
         est.ok
         and times.pose_from == "refined"
@@ -328,7 +328,7 @@ def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back
     assert times.filter_measurement is not None
     # a frame where the refinement loses the target: the caller runs the network
     assert (
-        Estimator._refine_from_track(stub, np.zeros_like(frame.image), frame.K, (R0, t0, cov0), None) is None
+        Estimator.refine_from_prior(stub, np.zeros_like(frame.image), frame.K, (R0, t0, cov0), None) is None
     )
 
 

@@ -1,0 +1,196 @@
+"""Acquisition and tracking (flightpose.flight_loop) with the detector beside it (flightpose.detector),
+and the filter's retrodiction of late measurements (Tracker.update_late)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from flightpose.detector import InlineDetector
+from flightpose.flight_loop import FlightLoop
+from flightpose.fusion import PoseEstimate
+from flightpose.geometry import rodrigues_to_matrix
+from flightpose.metrics import add
+from flightpose.pipeline import Estimator, StageTimes, _RunningCost
+from flightpose.refine import EdgeModel, Refiner
+from flightpose.track import Measurement, TrackConfig, Tracker
+from sim_link.scene import render_frame
+from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
+from tests.test_refine import _perturbed, _state
+
+D = build_swisscube().diameter
+MODEL = Path(__file__).resolve().parents[1] / "models" / "cube.onnx"
+
+
+# ---- the filter's retrodiction -----------------------------------------------------------------
+
+
+def _meas(k: int, rng: np.random.Generator, sigma_deg=0.5, sigma_m=0.002) -> Measurement:
+    R = rodrigues_to_matrix(np.array([0.0, 0.02 * k, 0.0]) + rng.normal(0, math.radians(sigma_deg), 3))
+    t = np.array([0.0, 0.0, 1.0 + 0.01 * k]) + rng.normal(0, sigma_m, 3)
+    cov = np.diag([math.radians(sigma_deg) ** 2] * 3 + [sigma_m**2] * 3)
+    return Measurement(R, t, cov)
+
+
+def test_a_late_measurement_is_fused_as_if_it_had_come_in_time():
+    rng = np.random.default_rng(3)
+    ms = [_meas(k, rng) for k in range(8)]
+    late = _meas(5, rng)
+    in_time, retro = Tracker(), Tracker()
+    for k, m in enumerate(ms):
+        if k == 5:  # a late measurement goes before the frame's own at its stamp
+            in_time.update(0.2 * k, late)
+        in_time.update(0.2 * k, m)
+    for k, m in enumerate(ms):
+        retro.update(0.2 * k, m)
+    r = retro.update_late(0.2 * 5, late)
+    assert r is not None and r.accepted
+    a, b = in_time.predict(1.6), retro.predict(1.6)
+    np.testing.assert_allclose(a.R, b.R, atol=1e-12)
+    np.testing.assert_allclose(a.t, b.t, atol=1e-12)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9, atol=1e-18)
+    assert retro.stats.accepted == in_time.stats.accepted and retro.stats.late_fused == 1
+
+
+def test_a_measurement_older_than_the_history_is_not_fused():
+    rng = np.random.default_rng(4)
+    tracker = Tracker(TrackConfig(history=4))
+    for k in range(10):
+        tracker.update(0.2 * k, _meas(k, rng))
+    before = tracker.predict(2.0)
+    assert tracker.update_late(0.2, _meas(1, rng)) is None
+    assert tracker.stats.late_too_old == 1
+    np.testing.assert_array_equal(tracker.predict(2.0).t, before.t)
+
+
+def test_a_trusted_late_measurement_the_gate_rejects_restarts_the_track_from_itself():
+    rng = np.random.default_rng(5)
+    ms = [_meas(k, rng) for k in range(6)]
+    flip = rodrigues_to_matrix(np.array([0.0, 0.0, math.pi / 2]))
+    flipped = Measurement(flip @ ms[4].R, ms[4].t, ms[4].covariance)
+    kept, restarted = Tracker(), Tracker()
+    for tracker in (kept, restarted):
+        for k, m in enumerate(ms):
+            tracker.update(0.2 * k, m)
+        assert tracker.mode == "tracking"
+    r = kept.update_late(0.8, flipped)  # untrusted: gated out, the track goes on
+    assert r.gated_out and kept.mode == "tracking" and kept.stats.late_restarts == 0
+    r = restarted.update_late(0.8, flipped, restart_if_gated=True)
+    assert r.reacquired and restarted.stats.late_restarts == 1 and restarted.mode == "acquisition"
+    for tracker, R_ref in ((kept, ms[5].R), (restarted, flipped.R)):
+        R = tracker.predict(1.0).R
+        angle = math.degrees(math.acos(np.clip((np.trace(R @ R_ref.T) - 1) / 2, -1, 1)))
+        assert angle < 5.0, angle
+
+
+# ---- the loop on rendered frames ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def refiner() -> Refiner:
+    mesh = build_swisscube(PLY_SUBDIVISIONS)
+    return Refiner(EdgeModel.from_mesh(mesh.vertices, mesh.faces))
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """Five frames of a target turning 0.5° and closing 0.3 % per frame at 3 d, on black."""
+    base = _state(False, 3.0)
+    out = []
+    for k in range(5):
+        R = rodrigues_to_matrix(np.array([0.0, math.radians(0.5 * k), 0.0])) @ np.asarray(base.R)
+        out.append(render_frame(base._replace(R=R, t_mm=np.asarray(base.t_mm) * (1.0 - 0.003 * k))))
+    return out
+
+
+class _Network:
+    """The single-frame path's stand-in: the truth 2° and 1 % off, with a covariance that says so."""
+
+    def __init__(self, frames):
+        self.truth = {f.image.tobytes()[:4096] + f.image.tobytes()[-4096:]: f for f in frames}
+        self.calls = 0
+
+    def estimate(self, image, K, budget_s=None):
+        self.calls += 1
+        f = self.truth.get(image.tobytes()[:4096] + image.tobytes()[-4096:])
+        if f is None:
+            return PoseEstimate("no_target"), StageTimes()
+        R, t = _perturbed(f.R, f.t_mm, deg=2.0, range_frac=0.01, lateral_frac=0.002)
+        cov = np.diag([math.radians(2.0) ** 2] * 3 + [(0.01 * np.linalg.norm(t)) ** 2] * 3)
+        return PoseEstimate("ok", R, t, score=0.99, covariance=cov), StageTimes(pose_from="fovea")
+
+
+def _stub(refiner, network):
+    stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost(), estimate=network.estimate)
+    stub.refine_from_prior = lambda *a, **k: Estimator.refine_from_prior(stub, *a, **k)
+    return stub
+
+
+def test_the_loop_acquires_once_then_tracks_with_the_network_off_the_frame_path(refiner, frames):
+    on_path, beside = _Network(frames), _Network(frames)
+    loop = FlightLoop(_stub(refiner, on_path), detector=InlineDetector(beside))
+    answers = [loop.step(f.image, f.K, 0.2 * k) for k, f in enumerate(frames)]
+    assert on_path.calls == 1 and answers[0][1].pose_from == "fovea"  # acquisition: the network's pose
+    for (est, times), f in zip(answers[1:], frames[1:], strict=True):
+        assert times.pose_from == "refined" and times.refine_start == "track"
+        assert times.session == 0.0 and times.fovea_session == 0.0  # no network on the frame's path
+        assert add(est.R, est.t, f.R, f.t_mm, refiner.model.vertices) / D < 0.02
+        assert times.track_result is not None and times.track_result.has_track
+    # every tracked frame was offered to the detector; its results came back a frame later
+    assert beside.calls == 4 and loop.stats.offered == 4 and loop.stats.detections == 3
+    assert loop.tracker.stats.late_fused == 3
+
+
+def test_a_frame_the_refinement_loses_is_answered_by_the_prediction_and_marked(refiner, frames):
+    network = _Network(frames)
+    loop = FlightLoop(_stub(refiner, network))  # no detector: the network acquires only
+    loop.step(frames[0].image, frames[0].K, 0.0)
+    loop.step(frames[1].image, frames[1].K, 0.2)
+    est, times = loop.step(np.zeros_like(frames[2].image), frames[2].K, 0.4)
+    assert times.pose_from == "tracked" and est.ok and times.refine_skipped
+    assert np.all(np.isfinite(est.covariance)) and np.all(np.linalg.eigvalsh(est.covariance) > 0)
+    assert add(est.R, est.t, frames[2].R, frames[2].t_mm, refiner.model.vertices) / D < 0.1
+    est, times = loop.step(frames[3].image, frames[3].K, 0.6)
+    assert times.pose_from == "refined" and times.refine_start == "track"
+    assert network.calls == 1 and loop.stats.snapshot()["tracked"] == 1
+
+
+def test_a_clock_that_goes_back_starts_a_new_stream(refiner, frames):
+    network = _Network(frames)
+    loop = FlightLoop(_stub(refiner, network), detector=InlineDetector(_Network(frames)))
+    for k, f in enumerate(frames[:3]):
+        loop.step(f.image, f.K, 10.0 + 0.2 * k)
+    est, times = loop.step(frames[3].image, frames[3].K, 0.0)
+    assert network.calls == 2 and times.pose_from == "fovea"  # acquired again
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason="models/cube.onnx is not in this checkout")
+def test_the_process_detector_gives_the_single_frame_path_s_answer(frames):
+    import time
+
+    from flightpose.detector import ProcessDetector
+    from flightpose.model import load_model
+
+    f = frames[0]
+    det = ProcessDetector(MODEL, threads=1)
+    try:
+        assert det.wait_ready(120.0), det.stats.last_error
+        assert det.submit(1.5, f.image, f.K) and not det.idle()
+        got, end = [], time.monotonic() + 60.0
+        while not got and time.monotonic() < end:
+            got = det.poll()
+            time.sleep(0.01)
+        assert len(got) == 1 and got[0].key == 1.5
+        here, _ = Estimator(load_model(MODEL, threads=1)).estimate(f.image, f.K)
+        there = got[0].estimate
+        assert there.status == here.status
+        if here.ok:
+            assert add(there.R, there.t, here.R, here.t, build_swisscube().vertices) / D < 1e-3
+        assert det.idle()
+    finally:
+        det.close()
+    assert not det.alive()
