@@ -221,23 +221,49 @@ class Runner:
         self.closed_loop = closed_loop and self.estimator.trained_for_fovea
         self.tracker = Tracker()
         self.track_stamp = 0.0
+        # with a refinement mesh, the loop of serve --track: acquisition, then tracking with the network
+        # beside it in its own process (flightpose.detector), as the service runs it
+        self.loop = self.detector = None
+        if self.closed_loop and self.estimator.refiner is not None:
+            from flightpose.detector import ProcessDetector
+            from flightpose.flight_loop import FlightLoop
+
+            self.detector = ProcessDetector(
+                path,
+                threads=1,
+                estimator_kwargs={"fovea_config": FoveaConfig(rotations=fovea_rotations), "refine": refine},
+            )
+            if not self.detector.wait_ready(120.0):
+                raise RuntimeError(f"the detector process did not start: {self.detector.stats.last_error}")
+            self.loop = FlightLoop(self.estimator, self.tracker, self.detector)
         self.input_modes = tuple(self.model.metadata.input_modes)
 
     def new_stream(self) -> None:
         """The frames start over (a cycle of ``--images``): the track of the last stream ends."""
-        self.tracker.reset()
+        if self.loop is not None:
+            self.loop.reset()
+        else:
+            self.tracker.reset()
+
+    def close(self) -> None:
+        if self.detector is not None:
+            self.detector.close()
 
     def step(self, frame: Frame, K: np.ndarray, record: bool = True) -> float:
         t0 = time.perf_counter()
         image = P.decode_pixels(frame.header, frame.payload, self.input_modes)
         t1 = time.perf_counter()
         self.track_stamp += 0.2  # 5 Hz
-        prior = self.tracker.fovea_prior_mm(self.track_stamp) if self.closed_loop else None
-        pose = self.tracker.refine_prior_mm(self.track_stamp) if self.closed_loop else None
-        estimate, st = self.estimator.estimate(image, K, prior_t_mm=prior, prior_pose=pose)
-        t2 = time.perf_counter()
-        self.tracker.update(self.track_stamp, filter_measurement(estimate, st))
-        t3 = time.perf_counter()
+        if self.loop is not None:  # the loop steps the filter itself (its time is in the frame's stages)
+            estimate, st = self.loop.step(image, K, self.track_stamp)
+            t2 = t3 = time.perf_counter()
+        else:
+            prior = self.tracker.fovea_prior_mm(self.track_stamp) if self.closed_loop else None
+            pose = self.tracker.refine_prior_mm(self.track_stamp) if self.closed_loop else None
+            estimate, st = self.estimator.estimate(image, K, prior_t_mm=prior, prior_pose=pose)
+            t2 = time.perf_counter()
+            self.tracker.update(self.track_stamp, filter_measurement(estimate, st))
+            t3 = time.perf_counter()
         total = (t3 - t0) * 1e3
         if self.first_ms is None:
             self.first_ms = total
@@ -284,6 +310,14 @@ class Runner:
             if self.estimator.passes != "wide"
             else None,
             "pose_from": self.pose_from,
+            # the tracking loop: frames per path and the detector beside it (its runs' seconds)
+            "loop": None
+            if self.loop is None
+            else {
+                **self.loop.stats.snapshot(),
+                "detector_runs": self.detector.stats.finished,
+                "detector_s": stats(self.detector.stats.seconds),
+            },
         }
 
 
@@ -375,9 +409,11 @@ def bench(
     runners = [Runner(m, threads, track, fovea_rotations, refine) for m in (model, vs) if m]
     if track:
         frames_list = sequence_frames(data, split, n_images)
-        source = (
-            f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt in time order, 5 Hz, "
-            "closed loop (the track places the fovea pass)"
+        source = f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt in time order, 5 Hz, " + (
+            "closed loop (acquisition, then tracking: each frame refined from the filter's prediction, "
+            "the network beside it in a detector process)"
+            if runners[0].loop is not None
+            else "closed loop (the track places the fovea pass)"
         )
     elif data:
         frames_list = dataset_frames(data, split, n_images)
@@ -409,6 +445,8 @@ def bench(
             walls[j] += r.step(*frames_list[i % len(frames_list)]) / 1e3
         i += 1
     elapsed = time.perf_counter() - start
+    for r in runners:
+        r.close()
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     results = [r.summary(w) for r, w in zip(runners, walls, strict=True)]
     doc: dict[str, Any] = {

@@ -212,10 +212,18 @@ def _tracked_sections(records, runs, pts, diameter, split, **tracking) -> dict[s
     and the split), "tracked_frames" and "track_placed_frames" (the frames whose fovea the track
     placed); `tracking` are score_tracked's keyword arguments but the measurements, which are the
     runs' own (``StageTimes.filter_measurement``)."""
+    from flightpose.track import filter_measurement
+
     estimates = [estimate for estimate, _, _ in runs]
-    given = [getattr(times, "filter_measurement", None) for _, _, times in runs]
+    results = [getattr(times, "track_result", None) for _, _, times in runs]
+    if all(r is not None for r in results):  # the tracking loop ran the filter (flightpose.flight_loop)
+        given = [
+            None if times.pose_from == "tracked" else filter_measurement(est, times) for est, _, times in runs
+        ]
+    else:
+        given, results = [getattr(times, "filter_measurement", None) for _, _, times in runs], None
     raw_temporal, tracked, tracked_frames = score_tracked(
-        records, estimates, pts, diameter, measurements=given, **tracking
+        records, estimates, pts, diameter, measurements=given, results=results, **tracking
     )
     return {
         **raw_temporal,
@@ -260,33 +268,50 @@ def _run_pipeline(
     pipeline run per image, whatever its number of instances. With `n_levels`, each level also alone
     (all α cells of the quota go to it, one reference size: the paper's single-level rows).
 
-    `loop` = (rate_hz, TrackConfig or None): the closed loop of ``serve --track``. Each sequence runs
-    in time order beside its own pose filter, and a frame that finds the track confirmed has the
-    fovea placed by the track's prediction (no wide pass; ``placed_by`` "track"). The filter sees
-    the same stamps, sequences and poses as `score_tracked`, which then reproduces it exactly."""
+    `loop` = (rate_hz, TrackConfig or None): the loop of ``serve --track``. Each sequence runs in
+    time order. With the artifact's refinement, through ``flightpose.flight_loop.FlightLoop``:
+    acquisition, then tracking (each frame refined from the filter's prediction) with the network
+    beside it as an ``InlineDetector`` (its pose of a frame is fused at the next frame: the lag of a
+    detector that finishes within a frame period, deterministic); the filter's steps are the loop's
+    (``StageTimes.track_result``). Without a refinement, beside a pose filter that places the fovea
+    (no wide pass; ``placed_by`` "track"), which `score_tracked` then reproduces exactly."""
     from flightpose.track import TrackConfig, Tracker, filter_measurement
 
     cache: dict[Path, tuple] = {}
     order = [i for seq in split_sequences(records, loop[0]) for i in seq] if loop else range(len(records))
-    tracker, sequence = None, None
+    tracker, flight, sequence = None, None, None
     for i in _progress(order, len(records), progress):
         rec = records[i]
         if loop and (rec.scene_id, rec.gt_index) != sequence:
             tracker, sequence = Tracker(loop[1] or TrackConfig()), (rec.scene_id, rec.gt_index)
+            flight = _flight_loop(estimator, tracker)
         if rec.image_path in cache:
             continue
         image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
         if image is None:
             raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
         stamp = frame_stamp(rec, loop[0]) if tracker else None
-        prior = tracker.fovea_prior_mm(stamp) if tracker else None
-        pose = tracker.refine_prior_mm(stamp) if tracker else None
-        estimate, times = estimator.estimate(image, rec.K, prior_t_mm=prior, prior_pose=pose)
-        if tracker:
-            tracker.update(stamp, filter_measurement(estimate, times))
+        if flight is not None:
+            estimate, times = flight.step(image, rec.K, stamp)
+        else:
+            prior = tracker.fovea_prior_mm(stamp) if tracker else None
+            pose = tracker.refine_prior_mm(stamp) if tracker else None
+            estimate, times = estimator.estimate(image, rec.K, prior_t_mm=prior, prior_pose=pose)
+            if tracker:
+                tracker.update(stamp, filter_measurement(estimate, times))
         singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(n_levels)]
         cache[rec.image_path] = (estimate, singles, times)
     return [cache[rec.image_path] for rec in records], len(cache)
+
+
+def _flight_loop(estimator, tracker):
+    """The tracking loop of one sequence (None for an artifact without a refinement mesh)."""
+    if estimator.refiner is None:
+        return None
+    from flightpose.detector import InlineDetector
+    from flightpose.flight_loop import FlightLoop
+
+    return FlightLoop(estimator, tracker, detector=InlineDetector(estimator))
 
 
 def _image_name(rec, root: Path) -> str:

@@ -356,7 +356,7 @@ class FrameHeader(_Inbound):
 
 #: the estimator's outcomes (flightpose.fusion.Status, one list) and the service's own ``rejected``
 PoseStatus = Literal[EstimateStatus, "rejected"]
-PoseFrom = Literal["wide", "fovea", "refined"]
+PoseFrom = Literal["wide", "fovea", "refined", "tracked"]
 Verdict = Literal["met", "late", "n/a"]
 
 
@@ -407,16 +407,20 @@ class PoseMessage(_Message):
         "reason)"
     )
     pose_from: PoseFrom | None = _f(
-        "which path gave the pose: refined (the network's pose aligned to the full frame by the target's "
-        "mesh, when the artifact carries one and the refinement converged), fovea (the close pass on a "
-        "virtual camera pointed at the target) or wide (the whole frame; a model without a fovea pass, or "
-        "a frame whose fovea pass was skipped); each with its own covariance; null on rejections",
+        "which path gave the pose: refined (the network's pose — or, with serve --track in tracking mode, the "
+        "pose filter's prediction — aligned to the full frame by the target's mesh, when the artifact carries "
+        "one and the refinement converged), fovea (the close pass on a virtual camera pointed at the target), "
+        "wide (the whole frame; a model without a fovea pass, or a frame whose fovea pass was skipped) or "
+        "tracked (serve --track: the refinement from the prediction did not hold the target on this frame; "
+        "the pose is the filter's prediction, its covariance the filter's); each with its own covariance; "
+        "null on rejections",
         default=None,
     )
     refine_start: Literal["wide", "fovea", "track"] | None = _f(
         "the pose the refinement started from: the wide or the fovea pass's, or the pose filter's "
-        "prediction (serve --track in tracking mode: no network pass ran, score is 0); null when the frame "
-        "was not refined",
+        "prediction (serve --track in tracking mode: no network pass ran on the frame's path, score is 0; "
+        "the network runs beside it on a detector process and its poses are fused when they arrive); null "
+        "when the frame was not refined",
         default=None,
     )
     refine_skipped: str = _f(

@@ -280,6 +280,7 @@ def score_tracked(
     config=None,
     images: Sequence[str] | None = None,
     measurements: Sequence | None = None,
+    results: Sequence | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any], list[dict]]:
     """`eval --track`: the pose filter (flightpose.track) over each sequence in time order.
 
@@ -292,6 +293,9 @@ def score_tracked(
     and the tracked per-frame errors, in the order of `records` so both tables share depth bins;
     `images` names them as the raw frames do). `measurements[i]`: what the filter fuses of frame i where
     it is not the estimate itself (``StageTimes.filter_measurement``; None: the estimate).
+    `results[i]`: the filter's own step on frame i where a loop already ran it (``StageTimes.track_result``
+    of ``flightpose.flight_loop``, whose filter also fused late detections): scored as they are, with
+    `measurements[i]` (None: the frame fused nothing) as the raw measurement, instead of re-filtering.
     """
     from flightpose.track import TrackConfig
 
@@ -305,7 +309,10 @@ def score_tracked(
     for idx in sequences:
         recs, ests = [records[i] for i in idx], [estimates[i] for i in idx]
         given = [measurements[i] for i in idx] if measurements is not None else None
-        steps = _filter_sequence(recs, ests, config, rate_hz, given)
+        if results is not None:
+            steps = list(zip(given or [None] * len(idx), [results[i] for i in idx], strict=True))
+        else:
+            steps = _filter_sequence(recs, ests, config, rate_hz, given)
         for i, rec, est, (m, r) in zip(idx, recs, ests, steps, strict=True):
             raw = StreamPose(est.R, est.t * 1e-3) if est.ok else None
             scores.add(rec.R, rec.t_mm * 1e-3, raw, r if r.has_track else None, m)

@@ -300,7 +300,12 @@ class Receiver(threading.Thread):
 class Service:
     """Owns the sockets, the receiver thread and the estimator loop."""
 
-    def __init__(self, model, estimator, config: ServiceConfig, context: zmq.Context | None = None):
+    def __init__(
+        self, model, estimator, config: ServiceConfig, context: zmq.Context | None = None, detector=None
+    ):
+        """``detector``: with ``config.track``, the network beside the tracking loop
+        (``flightpose.detector.ProcessDetector``; None: the network runs only to acquire); the service
+        closes it when it stops."""
         self.model, self.estimator, self.config = model, estimator, config
         self.ctx = context or zmq.Context.instance()
         self.counters = T.Counters()
@@ -322,6 +327,15 @@ class Service:
         self.thread_info: dict[str, Any] = {}
         self._superseded_seen = 0
         self.tracker = Tracker() if config.track else None
+        # with a refinement mesh, --track is the acquisition/tracking loop (flightpose.flight_loop);
+        # without one, the filter places the fovea pass
+        self.loop = None
+        self.detector = detector
+        if config.track and getattr(estimator, "refiner", None) is not None:
+            from flightpose.flight_loop import FlightLoop
+
+            self.loop = FlightLoop(estimator, self.tracker, detector)
+        self._loop_seen = {"offered": 0, "detections": 0, "restarts": 0}
         self._rss_peak = 0
 
         self.curve = None
@@ -533,10 +547,15 @@ class Service:
         raised (the frame is answered internal_error)."""
         try:
             left_s = (deadline - (time.monotonic_ns() - t_recv) / NS_PER_MS) / 1e3
-            prior_t, prior_pose = self._track_prior(header, t_recv)
-            estimate, stage = self.estimator.estimate(
-                image, header.intrinsics, budget_s=left_s, prior_t_mm=prior_t, prior_pose=prior_pose
-            )
+            if self.loop is not None:
+                stamp = self._track_seconds(header, t_recv)
+                estimate, stage = self.loop.step(image, header.intrinsics, stamp, budget_s=left_s)
+                self._count_loop()
+            else:
+                prior_t, prior_pose = self._track_prior(header, t_recv)
+                estimate, stage = self.estimator.estimate(
+                    image, header.intrinsics, budget_s=left_s, prior_t_mm=prior_t, prior_pose=prior_pose
+                )
         except Exception as exc:  # one bad frame must not stop the service; it is answered and logged
             self.counters.inc("estimator_errors")
             self.event("ESTIMATOR_ERROR", frame_id=header.frame_id, error=type(exc).__name__, detail=str(exc))
@@ -588,6 +607,18 @@ class Service:
             model_sha256=self.sha256,
         )
 
+    def _count_loop(self) -> None:
+        """The tracking loop's detector counts since the last frame, as the service's counters."""
+        now = self.loop.stats.snapshot()
+        for key, counter in (
+            ("offered", "detector_offered"),
+            ("detections", "detector_fused"),
+            ("restarts", "detector_restarts"),
+        ):
+            if now[key] > self._loop_seen[key]:
+                self.counters.inc(counter, now[key] - self._loop_seen[key])
+            self._loop_seen[key] = now[key]
+
     @staticmethod
     def _track_seconds(header: P.FrameHeader, t_recv_ns: int) -> float:
         # A stamp on no meaningful clock cannot time the filter's steps; the receipt time can.
@@ -614,6 +645,9 @@ class Service:
         estimator's record of the frame (what the filter fuses: ``flightpose.track.filter_measurement``)."""
         if self.tracker is None:
             return {}
+        given = getattr(stage, "track_result", None)
+        if given is not None:  # the tracking loop stepped the filter on this frame itself
+            return self._filtered(given)
         seconds = self._track_seconds(header, t_recv_ns)
         m = filter_measurement(estimate, stage)  # None: no pose, or none the filter can weigh (coast)
         try:
@@ -626,6 +660,11 @@ class Service:
             self.tracker.reset()
             self.event("TRACKER_ERROR", frame_id=header.frame_id, error=type(exc).__name__, detail=str(exc))
             return {}
+        return self._filtered(r)
+
+    @staticmethod
+    def _filtered(r) -> dict[str, Any]:
+        """A pose message's filter fields from the filter's step ``r`` (a TrackResult)."""
         out: dict[str, Any] = {
             "mode": r.mode,
             "gated_out": bool(r.gated_out),
@@ -724,6 +763,8 @@ class Service:
         self.health(final=True)
         self.event("SERVICE_STOPPED", counters=self.counters.snapshot())
         self.pub.close(linger=1000)
+        if self.detector is not None:
+            self.detector.close()
         if self.authenticator is not None:
             self.authenticator.stop()
 
@@ -865,14 +906,28 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from flightpose.auth import AuthError
 
+    detector = None
+    if config.track and estimator.refiner is not None:
+        from flightpose.detector import ProcessDetector
+
+        # the network beside the tracking loop: its own process, session and one thread, at a lower
+        # priority than the frames' thread
+        detector = ProcessDetector(
+            args.model,
+            threads=1,
+            estimator_kwargs={
+                "fovea_config": FoveaConfig(rotations=args.fovea_rotations),
+                "refine": {"on": True, "off": False}.get(args.refine),
+            },
+        )
     try:
-        service = Service(model, estimator, config)
+        service = Service(model, estimator, config, detector=detector)
     except AuthError as exc:
         log_event("AUTH_SETUP_FAILED", detail=str(exc))
-        return 2
+        return _closing(detector, 2)
     except zmq.ZMQError as exc:
         log_event("ENDPOINT_FAILED", frames=config.frames, out=config.out, detail=str(exc))
-        return 2
+        return _closing(detector, 2)
     service.thread_info = thread_info
     log_event(
         "ENDPOINTS",
@@ -893,6 +948,12 @@ def main(argv: list[str] | None = None) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
     return 0
+
+
+def _closing(detector, code: int) -> int:
+    if detector is not None:
+        detector.close()
+    return code
 
 
 if __name__ == "__main__":

@@ -333,6 +333,14 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef("poses_from_wide", "frames", "answered from the wide pass (no fovea pass, or it was skipped)"),
     CounterDef("poses_from_fovea", "frames", "answered from the fovea pass (not refined)"),
     CounterDef("poses_from_refined", "frames", "answered from the model-based refinement"),
+    CounterDef(
+        "poses_from_tracked",
+        "frames",
+        "answered from the pose filter's prediction (serve --track: the refinement lost the target)",
+    ),
+    CounterDef("detector_offered", "frames", "tracked frames the detector process took (serve --track)"),
+    CounterDef("detector_fused", "poses", "detector poses fused at their frame's stamp (serve --track)"),
+    CounterDef("detector_restarts", "tracks", "tracks restarted from a detector pose the gate rejected"),
     CounterDef("refine_skipped_deadline", "frames", "refinement skipped: the budget could not afford it"),
     CounterDef("refine_skipped_not_converged", "frames", "refinement ran but did not converge: network pose"),
     CounterDef(

@@ -327,10 +327,11 @@ def test_record_a_live_stream(tmp_path):
     assert [f.pixels for f in back] == [f.pixels for f in frames]
     assert [f.header["frame_id"] for f in back] == list(range(8))
     assert all(np.allclose(b.truth.t_mm, a.truth.t_mm) for a, b in zip(frames, back, strict=True))
-    gaps = np.diff([f.t_ns for f in back]) / 1e6  # log_time is the receipt time
-    assert (
-        np.median(np.abs(gaps - 15.0)) < 7.5
-    )  # half the gap: load delays receipt; no pacing would be 15 off
+    # paced: the receipts (log_time) span the 7 gaps of 15 ms. Load only delays a receipt, which can
+    # shorten the gaps after it but not the time the sender took, so the bound is on the span, with
+    # room for a first receipt delayed by 45 ms; unpaced, 8 small frames arrive within a few ms.
+    span_ms = (back[-1].t_ns - back[0].t_ns) / 1e6
+    assert span_ms > 60.0, span_ms
 
 
 def _null_sub(ctx):
