@@ -8,7 +8,9 @@ The classical modes of model-based rendezvous navigation, with the network as th
   the filter's prediction at its stamp (predict → refine → update, ``Estimator.refine_from_prior``):
   no network on the frame's path. A refinement that does not hold the target (not converged, or
   scoring under ``hold_score``) answers the frame with the filter's prediction (``pose_from``
-  "tracked", its covariance: the filter's own) and fuses nothing.
+  "tracked", its covariance: the filter's own) and fuses nothing; after ``max_lost`` such frames in a
+  row the target counts as lost and the next frame acquires again on the frame's path (a prediction
+  coasts on a constant-rate guess: a few frames, not a track).
 - **The detector beside** (``flightpose.detector``): each tracked frame is offered to the detector,
   which takes it when free and runs the single-frame path on it off the frame's thread. Its pose comes
   back at a later frame and is fused at the stamp of the frame it saw (``Tracker.update_late``: the
@@ -61,7 +63,8 @@ class FlightLoop:
     ``detector``: ``flightpose.detector.ProcessDetector`` in flight, ``InlineDetector`` in evaluation,
     None for tracking without it (the network then runs only to acquire). ``hold_score``: the
     refinement's score from which a tracked frame's refinement holds the target (default: the
-    refinement's convergence bar, ``RefineConfig.min_score``)."""
+    refinement's convergence bar, ``RefineConfig.min_score``). ``max_lost``: consecutive frames the
+    prediction may answer before the loop acquires again."""
 
     def __init__(
         self,
@@ -69,6 +72,7 @@ class FlightLoop:
         tracker: Tracker | None = None,
         detector=None,
         hold_score: float | None = None,
+        max_lost: int = 3,
     ):
         if estimator.refiner is None:
             raise ValueError("estimator: the tracking loop needs an artifact with a refinement mesh")
@@ -76,6 +80,10 @@ class FlightLoop:
         self.tracker = tracker or Tracker()
         self.detector = detector
         self.hold_score = estimator.refiner.config.min_score if hold_score is None else float(hold_score)
+        if isinstance(max_lost, bool) or not isinstance(max_lost, int) or max_lost < 0:
+            raise ValueError(f"max_lost: expected an integer ≥ 0, found {max_lost!r}")
+        self.max_lost = max_lost
+        self._lost = 0  # frames in a row the refinement did not hold the target
         self.stats = LoopStats()
         if detector is not None:
             detector.clear()  # whatever it holds belongs to another stream
@@ -87,6 +95,7 @@ class FlightLoop:
         """A new stream: the track, its history and the detector's results of the old one go."""
         self.tracker.reset()
         self._scores.clear()
+        self._lost = 0
         if self.detector is not None:
             self.detector.clear()
 
@@ -104,6 +113,10 @@ class FlightLoop:
         self._fuse_detections(stamp)
         self.stats.frames += 1
         prediction = self.tracker.predict(stamp)  # None without a track
+        if prediction is not None and self._lost >= self.max_lost:
+            self.tracker.reset()  # lost: the track's guess is not evidence against a new acquisition
+            self._scores.clear()
+            prediction = None
         if prediction is None:
             return self._acquire(image, K, stamp, budget_s)
         return self._track(image, K, stamp, prediction, budget_s)
@@ -111,6 +124,7 @@ class FlightLoop:
     # -- the modes --
     def _acquire(self, image, K, stamp, budget_s):
         self.stats.acquisition += 1
+        self._lost = 0
         estimate, times = self.estimator.estimate(image, K, budget_s=budget_s)
         times.track_result = self.tracker.update(stamp, measurement_from_estimate(estimate))
         return estimate, times
@@ -124,6 +138,7 @@ class FlightLoop:
         if got is not None:
             estimate, times = got
             self.stats.refined += 1
+            self._lost = 0
             score = float(times.refine_score)
             times.track_result = self.tracker.update(stamp, filter_measurement(estimate, times))
         else:
@@ -134,6 +149,7 @@ class FlightLoop:
                 self.stats.frames -= 1
                 return self._acquire(image, K, stamp, budget_s)
             self.stats.tracked += 1
+            self._lost += 1
             times.pose_from = "tracked"
             estimate = PoseEstimate("ok", r.R, r.t * 1e3, covariance=r.covariance / np.outer(_MM, _MM))
         self._remember(stamp, score)

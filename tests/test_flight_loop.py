@@ -194,3 +194,15 @@ def test_the_process_detector_gives_the_single_frame_path_s_answer(frames):
     finally:
         det.close()
     assert not det.alive()
+
+
+def test_a_target_lost_for_max_lost_frames_is_acquired_again_on_the_frame_path(refiner, frames):
+    network = _Network(frames)
+    loop = FlightLoop(_stub(refiner, network), max_lost=2)
+    loop.step(frames[0].image, frames[0].K, 0.0)
+    black = np.zeros_like(frames[1].image)
+    paths = [loop.step(black, frames[1].K, 0.2 * k)[1].pose_from for k in (1, 2)]
+    assert paths == ["tracked", "tracked"] and network.calls == 1
+    est, times = loop.step(frames[3].image, frames[3].K, 0.6)
+    assert network.calls == 2 and times.pose_from == "fovea"  # acquired again, from a fresh track
+    assert times.track_result.reacquired and loop.stats.acquisition == 2
