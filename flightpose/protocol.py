@@ -17,20 +17,24 @@ each with a per-topic ``seq`` (0, 1, 2, … from start-up: a gap is a lost messa
 Versions: :data:`PROTOCOL_VERSION` changes whenever a field is added, removed or changes its type or
 meaning; a frame must carry exactly the service's version.
 
+This module holds the declarations: the version, topics and limits, the encodings and clocks, the
+reject reasons, the known cameras and the message models, with their msgpack codec. The code that
+turns bytes into them lives beside it, each in its own module: :mod:`flightpose.wire` (a frame's
+parts and its header), :mod:`flightpose.pixels` (its payload) and :mod:`flightpose.pose_wire` (pose
+fields in the runtime's units). Their public names are reachable from here too (``P.decode_header``,
+``P.decode_pixels``, ``P.pose_message``; ``__all__`` lists them).
+
 docs/protocol.md is generated from this module and :mod:`flightpose.telemetry` (by
 :mod:`flightpose.protocol_doc`); do not edit it by hand.
 """
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
-import re
-import struct
-import threading
-from collections.abc import Callable, Collection
 from enum import StrEnum
-from typing import Any, Literal, NamedTuple
+from typing import TYPE_CHECKING, Any, Literal
 
 import msgpack
 import numpy as np
@@ -38,7 +42,6 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
-    ValidationError,
     ValidationInfo,
     field_validator,
     model_validator,
@@ -47,7 +50,25 @@ from pydantic_core import PydanticCustomError
 
 from flightpose.camera import SWISSCUBE_SENSOR, validate_intrinsics
 from flightpose.fusion import Status as EstimateStatus
-from flightpose.geometry import matrix_to_quaternion, quaternion_to_matrix
+from flightpose.pose_wire import (
+    LengthUnit,
+    Pose,
+    covariance_from_wire,
+    covariance_to_wire,
+    pose_from_message,
+    pose_message,
+)
+
+if TYPE_CHECKING:  # loaded on first use, see _DECODERS at the end
+    from flightpose.pixels import (
+        COLOUR_ONLY,
+        JPEG_MAX_SEGMENTS,
+        RAW_MODE,
+        decode_pixels,
+        imdecode_quiet,
+        stream_geometry,
+    )
+    from flightpose.wire import decode_header, encode_frame, split_frame
 
 #: 2: strict header types; ``seq`` on every message; the ``message_too_large`` and ``mode_not_supported``
 #: reasons; a compressed stream's own size checked before decoding. Also 2: the pose filter's fields on
@@ -565,470 +586,91 @@ def unpack(body: bytes | memoryview) -> dict[str, Any]:
     return msgpack.unpackb(body, raw=False)
 
 
-def encode_frame(
-    header: FrameHeader, pixels: bytes | memoryview | np.ndarray, single_part: bool = False
-) -> list[bytes | memoryview]:
-    """The parts of a frame message; numpy pixels are sent without a copy."""
-    if isinstance(pixels, np.ndarray):
-        pixels = memoryview(np.ascontiguousarray(pixels)).cast("B")
-    head = pack(header)
-    if single_part:
-        return [head + bytes(pixels)]
-    return [FRAME_TOPIC, head, pixels]
-
-
-def split_frame(parts: list) -> tuple[memoryview, memoryview]:
-    """(header bytes, pixel bytes) of a received frame message, either form, without copying pixels."""
-    views = [memoryview(p.buffer if hasattr(p, "buffer") else p) for p in parts]
-    if len(views) == 3 and bytes(views[0]) == FRAME_TOPIC:
-        return views[1], views[2]
-    if len(views) == 1:
-        blob = views[0]
-        unpacker = msgpack.Unpacker(raw=False, max_buffer_size=len(blob) or 1)
-        fed = min(len(blob), MAX_HEADER_BYTES + 16)  # a header just over the limit is measured, then refused
-        unpacker.feed(blob[:fed])
-        try:
-            unpacker.skip()
-        except msgpack.OutOfData:
-            if fed < len(blob):  # the map goes on past what any valid header may take
-                raise ProtocolError(
-                    RejectReason.header_too_large,
-                    f"header: expected at most {MAX_HEADER_BYTES} bytes, found a msgpack map that does not "
-                    f"end within the first {fed} bytes of the {len(blob)}-byte single-part frame",
-                ) from None
-            raise ProtocolError(
-                RejectReason.header_not_msgpack,
-                f"header: expected a msgpack map followed by the pixels, found one truncated at {fed} bytes",
-            ) from None
-        except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
-            raise ProtocolError(
-                RejectReason.header_not_msgpack,
-                f"header: expected a msgpack map followed by the pixels, found {type(exc).__name__}: {exc}",
-            ) from None
-        n = unpacker.tell()
-        return blob[:n], blob[n:]
-    topic = bytes(views[0][:16]) if views else b""
-    raise ProtocolError(
-        RejectReason.multipart,
-        f"expected [b'frame', header, pixels] or one part, found {len(views)} parts (first {topic!r})",
-    )
-
-
-_REASON_BY_PREFIX = {r.value + ":": r for r in RejectReason}
-_RANGE_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal"}
-
-
-def _reason_of(err: dict[str, Any]) -> tuple[RejectReason, str]:
-    """The reject reason of pydantic's first error and its message: a validator's own ``reason: …``
-    prefix, else by field and kind (out-of-range sides, an unknown encoding, bad K), else header_invalid
-    (missing, unknown, wrongly typed or out-of-range fields)."""
-    msg = err["msg"].removeprefix("Value error, ")
-    for prefix, reason in _REASON_BY_PREFIX.items():
-        if msg.startswith(prefix):
-            return reason, msg[len(prefix) :].strip()
-    field = str(err["loc"][0]) if err["loc"] else ""
-    kind = err["type"]
-    if field in ("width", "height") and kind in _RANGE_ERRORS:
-        return RejectReason.absurd_size, msg
-    if field == "encoding" and kind == "enum":
-        return RejectReason.unknown_encoding, msg
-    if field == "K" and kind == "value_error":
-        return RejectReason.bad_intrinsics, msg.removeprefix("intrinsics: ")
-    return RejectReason.header_invalid, msg
-
-
-def _readable_stamp(data: dict[str, Any]) -> Stamp | None:
-    """The header's stamp if it is valid on its own (echoed in a rejection), else None."""
-    stamp = data.get("stamp")
-    if not isinstance(stamp, dict):
-        return None
-    try:
-        return Stamp.model_validate(stamp)
-    except ValidationError:
-        return None
-
-
-_NAMED = re.compile(r"[\w.]+(?: × [\w.]+)?: expected ")
-
-
-def _detail(err: dict[str, Any], msg: str) -> str:
-    """A pydantic error as the detail "field: expected X, found Y" (``msg``: its message, less any reason
-    prefix); a validator's own message already says "expected …, found …"."""
-    if not err["loc"] and _NAMED.match(msg):  # a model validator's message names its own field(s)
-        return msg
-    loc = ".".join(str(p) for p in err["loc"]) or "header"
-    kind, value = err["type"], err.get("input")
-    if kind == "missing":
-        return f"{loc}: expected a value (a required field), found absent"
-    found = f"{repr(value)[:60]} ({type(value).__name__})"
-    if kind == "extra_forbidden":
-        return f"{loc}: expected only the fields of the protocol, found an unknown field = {found}"
-    if ", found " in msg or msg.startswith("found "):
-        return f"{loc}: {msg}"
-    for lead in ("Input should be ", "String should have ", "List should have ", "Input should have "):
-        if msg.startswith(lead):
-            msg = msg[len(lead) :]
-            if msg.startswith(("less", "greater")):
-                msg = "a value " + msg
-            break
-    else:
-        msg = msg[:1].lower() + msg[1:]
-    return f"{loc}: expected {msg}, found {found}"
-
-
-def _unpack_header(raw: bytes | memoryview) -> tuple[Any, tuple[str, int] | None]:
-    """(the unpacked header, None) or, when a map in it names a key twice, (the header with the last of
-    each, (the key as a path, "stamp.sec" in the stamp, and how often it occurs))."""
-    twice: list[tuple[dict, str, int]] = []
-
-    def pairs_hook(pairs: list[tuple[Any, Any]]) -> dict:
-        d = dict(pairs)
-        if len(d) != len(pairs) and not twice:  # linear: a 64 KiB header may hold ~20,000 keys
-            seen: set = set()
-            key = next(k for k, _ in pairs if k in seen or seen.add(k))
-            twice.append((d, key, sum(k == key for k, _ in pairs)))
-        return d
-
-    data = msgpack.unpackb(raw, raw=False, strict_map_key=True, object_pairs_hook=pairs_hook)
-    if not twice:
-        return data, None
-    inner, key, n = twice[0]
-    if isinstance(data, dict) and inner is not data:
-        key = next((f"{k}.{key}" for k, v in data.items() if v is inner), key)
-    return data, (str(key), n)
-
-
-def decode_header(raw: bytes | memoryview) -> FrameHeader:
-    """Validate a header; raise :class:`ProtocolError` naming the reason, and the frame id and stamp if
-    they are readable. A key given twice in a map is refused (header_invalid), not silently last-wins."""
-    if len(raw) > MAX_HEADER_BYTES:
-        raise ProtocolError(
-            RejectReason.header_too_large,
-            f"header: expected at most {MAX_HEADER_BYTES} bytes, found {len(raw)}",
-        )
-    try:
-        data, twice = _unpack_header(raw)
-    except Exception as exc:  # msgpack raises several types (ExtraData, ValueError, UnpackValueError…)
-        raise ProtocolError(
-            RejectReason.header_not_msgpack,
-            f"header: expected a msgpack map, found {type(exc).__name__}: {exc or 'unreadable bytes'}",
-        ) from None
-    if not isinstance(data, dict):
-        raise ProtocolError(
-            RejectReason.header_not_msgpack, f"header: expected a msgpack map, found a {type(data).__name__}"
-        )
-    fid = data.get("frame_id")
-    frame_id = fid if type(fid) is int and 0 <= fid < 2**63 else None
-    version = data.get("protocol")
-    if type(version) is not int or version != PROTOCOL_VERSION:  # 2.0 == 2 and True == 1 in Python
-        found = "absent" if "protocol" not in data else f"{version!r} ({type(version).__name__})"
-        raise ProtocolError(
-            RejectReason.protocol_version,
-            f"protocol: expected the int {PROTOCOL_VERSION}, found {found}",
-            frame_id,
-            _readable_stamp(data),
-        )
-    if twice is not None:  # after the version: another version's header is that first
-        key, n = twice
-        raise ProtocolError(
-            RejectReason.header_invalid,
-            f"{key}: expected each key once in a map, found it {n} times",
-            None if key == "frame_id" else frame_id,
-            None if key == "stamp" or key.startswith("stamp.") else _readable_stamp(data),
-        )
-    try:
-        return FrameHeader.model_validate(data)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        reason, msg = _reason_of(err)
-        raise ProtocolError(reason, _detail(err, msg), frame_id, _readable_stamp(data)) from None
-
-
-# ---- pixels -------------------------------------------------------------------------------------
-
-#: Camera modes (artifact ``input_modes``) and the encodings of each; a JPEG/PNG is mono or colour by
-#: the channels its own header declares.
-RAW_MODE = {Encoding.mono8: "mono", Encoding.rgb8: "colour", Encoding.bgr8: "colour"}
-COLOUR_ONLY = ("colour",)
-
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 1, 6: 3}  # colour type → channels decoded (alpha dropped)
-#: JPEG markers with a length but no SOF before it (APPn, DQT, DHT, COM, DRI …) that are looked at; a
-#: stream whose SOF comes later is refused (real encoders write it within the first ten).
-JPEG_MAX_SEGMENTS = 64
-_JPEG_SOF = {m for m in range(0xC0, 0xD0) if m not in (0xC4, 0xC8, 0xCC)}
-_JPEG_STANDALONE = {0x01, *range(0xD0, 0xD8)}
-
-
-def stream_geometry(encoding: Encoding, payload: memoryview | bytes) -> tuple[int, int, int]:
-    """(width, height, channels) a JPEG or PNG stream declares in its own header (the SOF segment, the
-    IHDR chunk): a few bytes read, nothing decoded. Raises :class:`ProtocolError` (decode_failed)."""
-    b = memoryview(payload).cast("B") if not isinstance(payload, bytes) else payload
-    n = len(b)
-
-    def fail(text: str) -> ProtocolError:
-        return ProtocolError(RejectReason.decode_failed, f"{encoding.value}: {text}")
-
-    if encoding is Encoding.png:
-        if n < 8 or bytes(b[:8]) != _PNG_MAGIC:
-            raise fail(f"not a PNG stream (starts with {bytes(b[:8])!r})")
-        if n < 26:
-            raise fail(f"truncated before the IHDR chunk ({n} bytes)")
-        length, kind, w, h, _depth, colour = struct.unpack_from(">I4sIIBB", b, 8)
-        if kind != b"IHDR" or length != 13:
-            raise fail(f"expected the IHDR chunk first, found {kind!r} of {length} bytes")
-        if colour not in _PNG_CHANNELS:
-            raise fail(f"IHDR colour type {colour} is not one of {sorted(_PNG_CHANNELS)}")
-        return w, h, _PNG_CHANNELS[colour]
-    if n < 4 or b[0] != 0xFF or b[1] != 0xD8:
-        raise fail(f"not a JPEG stream (starts with {bytes(b[:4])!r})")
-    i = 2
-    for _ in range(JPEG_MAX_SEGMENTS):
-        if i + 1 >= n:
-            break
-        if b[i] != 0xFF:
-            raise fail(f"expected a marker at byte {i}, found 0x{b[i]:02x}")
-        fill = i
-        while i < n and b[i] == 0xFF and i - fill < 16:  # fill bytes before a marker
-            i += 1
-        if i >= n:
-            break
-        marker = b[i]
-        i += 1
-        if marker in _JPEG_STANDALONE:
-            continue
-        if marker in (0xD9, 0xDA, 0xFF):
-            raise fail(f"no SOF segment before marker 0x{marker:02x} at byte {i - 1}")
-        if i + 2 > n:
-            break
-        (length,) = struct.unpack_from(">H", b, i)
-        if length < 2:
-            raise fail(f"segment 0x{marker:02x} at byte {i - 2} has length {length}")
-        if marker in _JPEG_SOF:
-            if i + 8 > n or length < 8:
-                break
-            _precision, h, w, components = struct.unpack_from(">BHHB", b, i + 2)
-            if w == 0 or h == 0:
-                raise fail(f"SOF declares {w}x{h} (a height defined later by DNL is not supported)")
-            if components not in (1, 3, 4):
-                raise fail(f"SOF declares {components} components, expected 1, 3 or 4")
-            return w, h, 1 if components == 1 else 3
-        i += length
-    raise fail(f"no SOF segment within the first {JPEG_MAX_SEGMENTS} segments and {min(i, n)} bytes")
-
-
-_quiet_lock = threading.Lock()
-_quiet_pipe: tuple[int, int] | None = None
-
-
-def imdecode_quiet(buf: np.ndarray, flags: int) -> tuple[np.ndarray | None, str]:
-    """cv2.imdecode with what libjpeg, libpng and OpenCV print on stderr during the call captured and
-    returned (they write to file descriptor 2 directly, bypassing any logging): (image or None, text).
-
-    File descriptor 2 points at a non-blocking pipe for the duration of the call (microseconds), so a
-    decoder that prints a lot loses the excess instead of blocking; nothing else of the service writes
-    to stderr from another thread meanwhile (the receiver thread never logs)."""
-    import cv2
-
-    global _quiet_pipe
-    with _quiet_lock:
-        if _quiet_pipe is None:
-            r, w = os.pipe()
-            os.set_blocking(r, False)
-            os.set_blocking(w, False)
-            _quiet_pipe = (r, w)
-        r, w = _quiet_pipe
-        try:
-            saved = os.dup(2)
-        except OSError:  # no stderr at all (a daemon with fd 2 closed): nothing to keep clean
-            return cv2.imdecode(buf, flags), ""
-        try:
-            os.dup2(w, 2)
-            image = cv2.imdecode(buf, flags)
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-        chunks = []
-        while True:
-            try:
-                chunk = os.read(r, 65536)
-            except BlockingIOError:
-                break
-            if not chunk:
-                break
-            chunks.append(chunk)
-    return image, b"".join(chunks).decode("utf-8", "replace").strip()
-
-
-def decode_pixels(
-    header: FrameHeader,
-    payload: memoryview | bytes,
-    modes: Collection[str] = COLOUR_ONLY,
-    on_message: Callable[[str], None] | None = None,
-) -> np.ndarray:
-    """The image as uint8, H×W (mono) or H×W×3 (BGR). Raw payloads are a read-only view, no copy except
-    rgb8 → BGR. A JPEG/PNG is checked against the header by its own SOF / IHDR before it is decoded (so a
-    small file that declares a huge image costs microseconds, not a decode), then goes through
-    cv2.imdecode; what the decoder prints on stderr goes to ``on_message`` instead. ``modes``: the camera
-    modes the model accepts (artifact ``input_modes``). Raises :class:`ProtocolError`."""
-    import cv2
-
-    w, h, enc = header.width, header.height, header.encoding
-    if enc in RAW_CHANNELS:
-        if RAW_MODE[enc] not in modes:
-            raise ProtocolError(
-                RejectReason.mode_not_supported,
-                f"encoding: {enc.value} is {RAW_MODE[enc]}, the model takes {', '.join(modes)}",
-                header.frame_id,
-            )
-        c = RAW_CHANNELS[enc]
-        expected = w * h * c
-        if len(payload) != expected:
-            raise ProtocolError(
-                RejectReason.payload_size,
-                f"{enc.value} {w}x{h}x{c} needs {expected} bytes, found {len(payload)}",
-                header.frame_id,
-            )
-        image = np.frombuffer(payload, dtype=np.uint8)
-        if c == 1:
-            return image.reshape(h, w)
-        image = image.reshape(h, w, 3)
-        return cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if enc is Encoding.rgb8 else image
-    if len(payload) == 0:
-        raise ProtocolError(RejectReason.decode_failed, f"empty {enc.value} payload", header.frame_id)
-    try:
-        sw, sh, channels = stream_geometry(enc, payload)
-    except ProtocolError as err:
-        raise ProtocolError(err.reason, err.text, header.frame_id) from None
-    if (sw, sh) != (w, h):
-        over = (
-            f", over the limit of {MAX_SIDE} px a side and {MAX_PIXELS} pixels"
-            if max(sw, sh) > MAX_SIDE or sw * sh > MAX_PIXELS
-            else ""
-        )
-        own = "IHDR" if enc is Encoding.png else "SOF"
-        raise ProtocolError(
-            RejectReason.size_mismatch,
-            f"header says {w}x{h}, the {enc.value} stream's {own} says {sw}x{sh}{over}; not decoded",
-            header.frame_id,
-        )
-    mode = "mono" if channels == 1 else "colour"
-    if mode not in modes:
-        raise ProtocolError(
-            RejectReason.mode_not_supported,
-            f"the {enc.value} stream has {channels} channel(s), {mode}; the model takes {', '.join(modes)}",
-            header.frame_id,
-        )
-    flags = cv2.IMREAD_GRAYSCALE if channels == 1 else cv2.IMREAD_COLOR
-    image, chatter = imdecode_quiet(np.frombuffer(payload, dtype=np.uint8), flags)
-    if chatter and on_message is not None:
-        on_message(chatter)
-    if image is None:
-        raise ProtocolError(
-            RejectReason.decode_failed,
-            f"cv2.imdecode could not read {len(payload)} bytes as {enc.value}"
-            + (f" ({chatter.splitlines()[-1][:120]})" if chatter else ""),
-            header.frame_id,
-        )
-    if image.shape[:2] != (h, w):
-        raise ProtocolError(
-            RejectReason.size_mismatch,
-            f"header says {w}x{h}, {enc.value} is {image.shape[1]}x{image.shape[0]}",
-            header.frame_id,
-        )
-    return image
-
-
-# ---- poses: the runtime's units <-> the wire's ---------------------------------------------------
-
-#: The translation units a pose may be given or read in: "mm" (fusion's ``PoseEstimate``, the metrics)
-#: or "m" (the wire, the pose filter). A covariance is over (δθ rad, δt in the same unit), rotation first.
-LengthUnit = Literal["mm", "m"]
-_WIRE_ORDER = [3, 4, 5, 0, 1, 2]  # (rot, trans) <-> the wire's (trans, rot), either way
-_MM_PER_M = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])  # scales a (rot, trans) vector from m to mm
-
-
-class Pose(NamedTuple):
-    """A pose read off the wire: ``R`` model → camera (3×3), ``t`` in the unit asked for, ``covariance``
-    6×6 over (δθ rad, δt in that unit), rotation first, or None where the message had none."""
-
-    R: np.ndarray
-    t: np.ndarray
-    covariance: np.ndarray | None
-
-
-def _check_unit(unit: str) -> None:
-    if unit not in ("mm", "m"):
-        raise ValueError(f"unit: expected 'mm' or 'm', found {unit!r}")
-
-
-def covariance_to_wire(cov_rot_trans_mm: np.ndarray) -> list[float] | None:
-    """Fusion's 6×6 (rot rad, trans mm) → the wire's row-major (x, y, z [m], rot x, y, z [rad])."""
-    cov = np.asarray(cov_rot_trans_mm, dtype=np.float64)
-    scale = np.array([1e-3, 1e-3, 1e-3, 1.0, 1.0, 1.0])
-    out = cov[np.ix_(_WIRE_ORDER, _WIRE_ORDER)] * np.outer(scale, scale)
-    if not np.all(np.isfinite(out)):
-        return None
-    return out.ravel().tolist()
-
-
-def covariance_from_wire(values: list[float] | None, unit: LengthUnit = "mm") -> np.ndarray | None:
-    """The wire's row-major 6×6 (x, y, z [m], rot x, y, z [rad]) → (rot rad, trans ``unit``), or None."""
-    _check_unit(unit)
-    if values is None:
-        return None
-    cov = np.asarray(values, np.float64).reshape(6, 6)[np.ix_(_WIRE_ORDER, _WIRE_ORDER)]
-    return cov * np.outer(_MM_PER_M, _MM_PER_M) if unit == "mm" else cov
-
-
-def pose_message(
-    R: np.ndarray | None,
-    t: np.ndarray | None,
-    covariance: np.ndarray | None = None,
-    *,
-    unit: LengthUnit = "mm",
-    filtered: bool = False,
-) -> dict[str, Any]:
-    """The pose fields of a :class:`PoseMessage` from a pose in the runtime's units: ``R`` model →
-    camera, ``t`` in ``unit`` ("mm": a ``PoseEstimate``; "m": the pose filter's), ``covariance`` 6×6 over
-    (δθ rad, δt ``unit``). ``quaternion``, ``translation_m``, ``covariance`` (or with ``filtered`` the
-    ``filtered_*`` three); all null when ``R`` is None (no pose), the covariance null when absent or
-    not finite. :func:`pose_from_message` reads them back."""
-    _check_unit(unit)
-    prefix = "filtered_" if filtered else ""
-    fields: dict[str, Any] = dict.fromkeys(
-        (f"{prefix}quaternion", f"{prefix}translation_m", f"{prefix}covariance")
-    )
-    if R is None:
-        return fields
-    fields[f"{prefix}quaternion"] = [float(v) for v in matrix_to_quaternion(R)]
-    if unit == "mm":
-        fields[f"{prefix}translation_m"] = [float(v) * 1e-3 for v in t]
-        cov_mm = covariance
-    else:
-        fields[f"{prefix}translation_m"] = [float(v) for v in t]
-        # through mm, so the wire values are those covariance_to_wire gives a fusion covariance
-        cov_mm = None if covariance is None else covariance * np.outer(_MM_PER_M, _MM_PER_M)
-    fields[f"{prefix}covariance"] = None if cov_mm is None else covariance_to_wire(cov_mm)
-    return fields
-
-
-def pose_from_message(msg: dict[str, Any], *, unit: LengthUnit = "mm", filtered: bool = False) -> Pose | None:
-    """The pose of an unpacked pose message in the runtime's units (``pose_message``'s inverse): the
-    measured pose of an ``ok`` message, or with ``filtered`` the filter's pose (``serve --track``,
-    whatever the status); None where the message has none."""
-    _check_unit(unit)
-    prefix = "filtered_" if filtered else ""
-    q, t = msg.get(f"{prefix}quaternion"), msg.get(f"{prefix}translation_m")
-    if q is None or t is None or (not filtered and msg.get("status") != "ok"):
-        return None
-    t_m = np.asarray(t, np.float64)
-    return Pose(
-        quaternion_to_matrix(np.asarray(q, np.float64)),
-        t_m * 1e3 if unit == "mm" else t_m,
-        covariance_from_wire(msg.get(f"{prefix}covariance"), unit),
-    )
-
-
 def finite_or_none(x: float) -> float | None:
+    """``x`` as a float for an optional message field, or None (null) where it is None, NaN or infinite."""
     return float(x) if x is not None and math.isfinite(x) else None
+
+
+# ---- the decoders, in their own modules ---------------------------------------------------------
+
+#: Names of flightpose.wire and flightpose.pixels reachable as ``P.<name>``. Those modules import the
+#: models above, so they are loaded on first use (module ``__getattr__``) rather than imported here,
+#: which would make an import circle. flightpose.pose_wire needs nothing of this module: its names are
+#: imported above.
+_DECODERS = {
+    **dict.fromkeys(("encode_frame", "split_frame", "decode_header"), "flightpose.wire"),
+    **dict.fromkeys(
+        (
+            "RAW_MODE",
+            "COLOUR_ONLY",
+            "JPEG_MAX_SEGMENTS",
+            "stream_geometry",
+            "imdecode_quiet",
+            "decode_pixels",
+        ),
+        "flightpose.pixels",
+    ),
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _DECODERS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # once: later lookups find it in the module's namespace
+    return value
+
+
+__all__ = [
+    "COLOUR_ONLY",
+    "EVENT_TOPIC",
+    "FRAME_TOPIC",
+    "HEALTH_TOPIC",
+    "JPEG_MAX_SEGMENTS",
+    "KNOWN_CAMERAS",
+    "K_CONVENTION_SHIFT",
+    "LATENCY_WINDOW",
+    "MAX_HEADER_BYTES",
+    "MAX_MESSAGE_BYTES",
+    "MAX_PIXELS",
+    "MAX_SIDE",
+    "MAX_TRANSPORT_BYTES",
+    "OUT_TOPICS",
+    "POSE_TOPIC",
+    "PROTOCOL_VERSION",
+    "RAW_CHANNELS",
+    "RAW_MODE",
+    "REJECT_REASONS",
+    "Encoding",
+    "EventMessage",
+    "FrameHeader",
+    "HealthMessage",
+    "KConvention",
+    "LatencyStats",
+    "LengthUnit",
+    "Pose",
+    "PoseFrom",
+    "PoseMessage",
+    "PoseStatus",
+    "ProtocolError",
+    "RejectReason",
+    "Severity",
+    "StageTimes",
+    "Stamp",
+    "TimeBase",
+    "Verdict",
+    "covariance_from_wire",
+    "covariance_to_wire",
+    "decode_header",
+    "decode_pixels",
+    "encode_frame",
+    "finite_or_none",
+    "imdecode_quiet",
+    "pack",
+    "pose_from_message",
+    "pose_message",
+    "split_frame",
+    "stream_geometry",
+    "unpack",
+]
