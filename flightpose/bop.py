@@ -1,15 +1,13 @@
-"""The BOP format, as SwissCube ships it (docs/method.md, "SwissCube data layout"): its names and its reader.
+"""The BOP format's reader, as SwissCube ships it (docs/method.md, "SwissCube data layout").
 
-    root/
-      models/obj_000001.ply, models_info.json, swisscube_bbox.json (optional)
-      training.txt, validation.txt, testing.txt   image paths relative to the list file
-      <split>/seq_XXXXXX/000000/rgb/NNNNNN.jpg
-                               mask_visib/NNNNNN_GGGGGG.png   (255 = visible, G = index in scene_gt)
-                               scene_gt.json, scene_camera.json, scene_gt_info.json
+:class:`BopDataset` reads a dataset root: the split list files, the scene files they point into
+(scene_gt.json, scene_camera.json, scene_gt_info.json: the loaders below), the masks, models_info.json
+and the mesh. The reader follows the list files, so a tree that places its scenes elsewhere reads the
+same.
 
-The layout is defined once, here ("layout": SPLITS and the path functions); the reader below and the
-writers in sim_link (synth, empty) all go through it. The reader follows the list files, so a tree that
-places its scenes elsewhere reads the same.
+The layout itself (the file names) is :mod:`flightpose.bop_layout`, the PLY mesh reader
+:mod:`flightpose.ply`; this module re-exports their names (``bop.rgb_path``, ``bop.load_ply``;
+``__all__`` lists them), so ``flightpose.bop`` stays the one import of the format.
 
 Every malformed file raises BopFormatError (a ValueError) naming the file, the entry and what was
 expected against what was found. numpy + OpenCV only (the flight image has nothing else).
@@ -26,100 +24,27 @@ from typing import Any
 
 import numpy as np
 
+from flightpose.bop_layout import (
+    IMAGE_DIRS,
+    SPLITS,
+    BopFormatError,
+    BopMissingFileError,
+    bbox_corners_path,
+    list_file_bytes,
+    list_file_path,
+    mask_visib_path,
+    model_ply_path,
+    models_dir,
+    models_info_path,
+    rgb_path,
+    scene_camera_path,
+    scene_dir_of,
+    scene_gt_info_path,
+    scene_gt_path,
+    sequence_dir,
+)
 from flightpose.geometry import NUM_KEYPOINTS
-
-# ------------------------------------------------------------------------------------------- layout
-
-# The split list files. sim_link.synth seeds sequence i of a split by the split's index here, so the
-# order is part of every generated set's content.
-SPLITS = ("training", "validation", "testing")
-_IMAGE_DIRS = ("rgb", "gray")  # BOP's colour and greyscale image folders; SwissCube has rgb
-
-
-def list_file_path(root: str | Path, split: str) -> Path:
-    """root/<split>.txt: one image path a line, relative to root."""
-    return Path(root) / f"{split}.txt"
-
-
-def list_file_bytes(root: str | Path, image_paths) -> bytes:
-    """The text of a list file at ``root`` naming ``image_paths`` (in order): POSIX paths relative to
-    root, one a line, a final newline; no bytes at all for no image."""
-    lines = [Path(p).relative_to(root).as_posix() for p in image_paths]
-    return ("\n".join(lines) + "\n" if lines else "").encode()
-
-
-def sequence_dir(root: str | Path, split: str, sequence: int) -> Path:
-    """root/<split>/seq_XXXXXX/000000: the one BOP scene of SwissCube sequence ``sequence``."""
-    return Path(root) / split / f"seq_{int(sequence):06d}" / "000000"
-
-
-def scene_dir_of(image_path: str | Path) -> Path:
-    """The scene directory an image lies in (SCENE/rgb/NNNNNN.jpg -> SCENE)."""
-    return Path(image_path).parent.parent
-
-
-def rgb_path(scene_dir: str | Path, image_id: int) -> Path:
-    return Path(scene_dir) / "rgb" / f"{int(image_id):06d}.jpg"
-
-
-def mask_visib_path(scene_dir: str | Path, image_id: int, gt_index: int) -> Path:
-    """The visible-part mask of object ``gt_index`` (its index in scene_gt.json) in image ``image_id``."""
-    return Path(scene_dir) / "mask_visib" / f"{int(image_id):06d}_{int(gt_index):06d}.png"
-
-
-def scene_gt_path(scene_dir: str | Path) -> Path:
-    return Path(scene_dir) / "scene_gt.json"
-
-
-def scene_camera_path(scene_dir: str | Path) -> Path:
-    return Path(scene_dir) / "scene_camera.json"
-
-
-def scene_gt_info_path(scene_dir: str | Path) -> Path:
-    return Path(scene_dir) / "scene_gt_info.json"
-
-
-def models_dir(root: str | Path) -> Path:
-    return Path(root) / "models"
-
-
-def model_ply_path(root: str | Path, obj_id: int) -> Path:
-    return models_dir(root) / f"obj_{int(obj_id):06d}.ply"
-
-
-def models_info_path(root: str | Path) -> Path:
-    return models_dir(root) / "models_info.json"
-
-
-def bbox_corners_path(root: str | Path) -> Path:
-    """root/swisscube_bbox.json: SwissCube's own file of the 8 box corners (optional in the reader)."""
-    return Path(root) / "swisscube_bbox.json"
-
-
-class BopFormatError(ValueError):
-    """A dataset file is missing or malformed: `path`, `entry` (key / line / element), expected, found."""
-
-    def __init__(self, path: str | Path, entry: str, expected: str, found: Any):
-        self.path = Path(path)
-        self.entry = entry
-        self.expected = expected
-        self.found = found
-        found_text = found if isinstance(found, str) else repr(found)
-        if len(found_text) > 120:
-            found_text = found_text[:117] + "..."
-        super().__init__(f"{self.path}: {entry}: expected {expected}, found {found_text}")
-
-
-class BopMissingFileError(BopFormatError, FileNotFoundError):
-    """A file the layout requires does not exist."""
-
-    def __init__(self, path: str | Path, entry: str = "file"):
-        super().__init__(path, entry, "an existing file", "no such file")
-
-
-class PlyFormatError(BopFormatError):
-    """A PLY mesh cannot be parsed."""
-
+from flightpose.ply import PlyFormatError, PlyMesh, load_ply
 
 # --------------------------------------------------------------------------------------------- JSON
 
@@ -357,241 +282,6 @@ def load_bbox_corners(path: str | Path) -> list[np.ndarray]:
     return [a for a in arr]
 
 
-# ---------------------------------------------------------------------------------------------- PLY
-
-_PLY_TYPES = {
-    "char": "i1",
-    "int8": "i1",
-    "uchar": "u1",
-    "uint8": "u1",
-    "short": "i2",
-    "int16": "i2",
-    "ushort": "u2",
-    "uint16": "u2",
-    "int": "i4",
-    "int32": "i4",
-    "uint": "u4",
-    "uint32": "u4",
-    "float": "f4",
-    "float32": "f4",
-    "double": "f8",
-    "float64": "f8",
-}
-
-
-@dataclass(frozen=True)
-class PlyMesh:
-    """A triangle mesh: vertices (N, 3) float64 mm; faces (M, 3) int64, colors (N, 3) uint8 RGB, or None."""
-
-    vertices: np.ndarray
-    faces: np.ndarray | None = None
-    colors: np.ndarray | None = None
-    normals: np.ndarray | None = None
-
-
-@dataclass
-class _Element:
-    name: str
-    count: int
-    props: list[tuple[str, str, str | None]] = field(default_factory=list)  # (name, dtype, list count dtype)
-
-
-def _parse_ply_header(path: Path, raw: bytes) -> tuple[str, list[_Element], int]:
-    end = raw.find(b"end_header")
-    if not raw.startswith(b"ply") or end < 0:
-        raise PlyFormatError(path, "header", "'ply' magic ... 'end_header'", raw[:20])
-    nl = raw.find(b"\n", end)
-    body_start = len(raw) if nl < 0 else nl + 1
-    fmt = None
-    elements: list[_Element] = []
-    for n, line in enumerate(raw[:end].decode("ascii", "replace").splitlines()[1:], start=2):
-        tok = line.split()
-        if not tok or tok[0] in ("comment", "obj_info"):
-            continue
-        where = f"header line {n}"
-        if tok[0] == "format":
-            if len(tok) < 2 or tok[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
-                raise PlyFormatError(
-                    path, where, "format ascii | binary_little_endian | binary_big_endian", line
-                )
-            fmt = tok[1]
-        elif tok[0] == "element":
-            if len(tok) != 3 or not tok[2].isdigit():
-                raise PlyFormatError(path, where, "'element NAME COUNT'", line)
-            elements.append(_Element(tok[1], int(tok[2])))
-        elif tok[0] == "property":
-            if not elements:
-                raise PlyFormatError(path, where, "a property after an element", line)
-            if len(tok) == 5 and tok[1] == "list" and tok[2] in _PLY_TYPES and tok[3] in _PLY_TYPES:
-                elements[-1].props.append((tok[4], _PLY_TYPES[tok[3]], _PLY_TYPES[tok[2]]))
-            elif len(tok) == 3 and tok[1] in _PLY_TYPES:
-                elements[-1].props.append((tok[2], _PLY_TYPES[tok[1]], None))
-            else:
-                raise PlyFormatError(
-                    path, where, "'property TYPE NAME' or 'property list TYPE TYPE NAME'", line
-                )
-        else:
-            raise PlyFormatError(path, where, "format / element / property / comment", line)
-    if fmt is None:
-        raise PlyFormatError(path, "header", "a 'format' line", "none")
-    return fmt, elements, body_start
-
-
-def _read_binary_element(path: Path, el: _Element, buf: bytes, pos: int, order: str) -> tuple[dict, int]:
-    if all(c is None for _, _, c in el.props):
-        dtype = np.dtype([(name, order + dt) for name, dt, _ in el.props])
-        need = dtype.itemsize * el.count
-        if pos + need > len(buf):
-            raise PlyFormatError(
-                path, f"element {el.name}", f"{el.count} rows ({need} bytes)", f"{len(buf) - pos} bytes left"
-            )
-        arr = np.frombuffer(buf, dtype=dtype, count=el.count, offset=pos)
-        return {name: arr[name] for name, _, _ in el.props}, pos + need
-    if len(el.props) == 1 and el.count > 0:
-        # The common face layout: one list property. Try the fixed-length fast path first.
-        name, dt, cdt = el.props[0]
-        csize = np.dtype(cdt).itemsize
-        if pos + csize > len(buf):
-            raise PlyFormatError(path, f"element {el.name}", f"{el.count} rows", "end of file")
-        k = int(np.frombuffer(buf, order + cdt, 1, pos)[0])
-        row = np.dtype([("n", order + cdt), ("v", order + dt, (k,))])
-        if pos + row.itemsize * el.count <= len(buf):
-            arr = np.frombuffer(buf, row, el.count, pos)
-            if np.all(arr["n"] == k):
-                return {name: arr["v"].astype(np.int64)}, pos + row.itemsize * el.count
-    out: dict[str, list] = {name: [] for name, _, _ in el.props}
-    for r in range(el.count):
-        for name, dt, cdt in el.props:
-            try:
-                if cdt is None:
-                    out[name].append(np.frombuffer(buf, order + dt, 1, pos)[0])
-                    pos += np.dtype(dt).itemsize
-                else:
-                    k = int(np.frombuffer(buf, order + cdt, 1, pos)[0])
-                    pos += np.dtype(cdt).itemsize
-                    out[name].append(np.frombuffer(buf, order + dt, k, pos).astype(np.int64))
-                    pos += k * np.dtype(dt).itemsize
-            except ValueError:
-                raise PlyFormatError(
-                    path, f"element {el.name} row {r}", "a complete row", "end of file"
-                ) from None
-    return {
-        name: (out[name] if cdt is not None else np.asarray(out[name], dt)) for name, dt, cdt in el.props
-    }, pos
-
-
-def _read_ascii_elements(path: Path, elements: list[_Element], text: str) -> dict[str, dict]:
-    lines = [ln for ln in text.splitlines() if ln.strip()]
-    data: dict[str, dict] = {}
-    i = 0
-    for el in elements:
-        if i + el.count > len(lines):
-            raise PlyFormatError(
-                path, f"element {el.name}", f"{el.count} rows", f"{len(lines) - i} rows left"
-            )
-        rows = lines[i : i + el.count]
-        i += el.count
-        if all(c is None for _, _, c in el.props):
-            try:
-                arr = np.array([r.split() for r in rows], dtype=np.float64).reshape(el.count, len(el.props))
-            except ValueError:
-                bad = next((j for j, r in enumerate(rows) if len(r.split()) != len(el.props)), 0)
-                raise PlyFormatError(
-                    path, f"element {el.name} row {bad}", f"{len(el.props)} numbers", rows[bad]
-                ) from None
-            data[el.name] = {name: arr[:, j].astype(dt) for j, (name, dt, _) in enumerate(el.props)}
-            continue
-        cols: dict[str, list] = {name: [] for name, _, _ in el.props}
-        for r, row in enumerate(rows):
-            tok = row.split()
-            p = 0
-            try:
-                for name, _dt, cdt in el.props:
-                    if cdt is None:
-                        cols[name].append(float(tok[p]))
-                        p += 1
-                    else:
-                        k = int(tok[p])
-                        vals = tok[p + 1 : p + 1 + k]
-                        if len(vals) != k:
-                            raise IndexError
-                        cols[name].append(np.array(vals, dtype=np.int64))
-                        p += 1 + k
-            except (IndexError, ValueError):
-                raise PlyFormatError(
-                    path, f"element {el.name} row {r}", "values matching the header", row
-                ) from None
-        data[el.name] = {
-            name: (cols[name] if cdt is not None else np.asarray(cols[name], dt))
-            for name, dt, cdt in el.props
-        }
-    return data
-
-
-def _triangles(path: Path, polygons) -> np.ndarray:
-    if isinstance(polygons, np.ndarray) and polygons.ndim == 2:
-        if polygons.shape[1] == 3:
-            return polygons.astype(np.int64)
-        polygons = list(polygons)
-    tris = []
-    for f, poly in enumerate(polygons):
-        if len(poly) < 3:
-            raise PlyFormatError(path, f"face {f}", "at least 3 vertex indices", len(poly))
-        tris.extend((poly[0], poly[j], poly[j + 1]) for j in range(1, len(poly) - 1))  # fan
-    return np.asarray(tris, np.int64).reshape(-1, 3)
-
-
-def load_ply(path: str | Path) -> PlyMesh:
-    """Read a PLY mesh (ASCII, binary little- or big-endian) with numpy.
-
-    Returns vertices (x, y, z), faces as triangles (polygons fan-triangulated), optional vertex colours
-    (red, green, blue) and normals (nx, ny, nz). Units are the file's (BOP: mm).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise BopMissingFileError(path)
-    raw = path.read_bytes()
-    fmt, elements, body = _parse_ply_header(path, raw)
-    if fmt == "ascii":
-        data = _read_ascii_elements(path, elements, raw[body:].decode("ascii", "replace"))
-    else:
-        order = "<" if fmt == "binary_little_endian" else ">"
-        data, pos = {}, body
-        for el in elements:
-            data[el.name], pos = _read_binary_element(path, el, raw, pos, order)
-    vertex = data.get("vertex")
-    if vertex is None or not all(k in vertex for k in "xyz"):
-        raise PlyFormatError(path, "element vertex", "properties x, y, z", sorted(vertex or {}))
-    vertices = np.stack([np.asarray(vertex[k], np.float64) for k in "xyz"], axis=1)
-    if not np.all(np.isfinite(vertices)):
-        raise PlyFormatError(path, "element vertex", "finite coordinates", "NaN or infinity")
-    colors = normals = faces = None
-    if all(k in vertex for k in ("red", "green", "blue")):
-        colors = np.stack([np.asarray(vertex[k]) for k in ("red", "green", "blue")], axis=1)
-        colors = colors * 255 if colors.dtype.kind == "f" and colors.max(initial=0) <= 1.0 else colors
-        colors = np.clip(colors, 0, 255).astype(np.uint8)
-    if all(k in vertex for k in ("nx", "ny", "nz")):
-        normals = np.stack([np.asarray(vertex[k], np.float64) for k in ("nx", "ny", "nz")], axis=1)
-    face = data.get("face")
-    if face:
-        key = (
-            "vertex_indices"
-            if "vertex_indices" in face
-            else ("vertex_index" if "vertex_index" in face else None)
-        )
-        if key is None:
-            raise PlyFormatError(path, "element face", "a list property vertex_indices", sorted(face))
-        faces = _triangles(path, face[key])
-        if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
-            raise PlyFormatError(
-                path,
-                "element face",
-                f"vertex indices in [0, {len(vertices) - 1}]",
-                f"[{faces.min()}, {faces.max()}]",
-            )
-    return PlyMesh(vertices, faces, colors, normals)
-
-
 # ------------------------------------------------------------------------------------------ dataset
 
 
@@ -710,7 +400,7 @@ class BopDataset:
         """A list file's entry checked against the scene files: (scene_dir, scene_id, image_id,
         (scene_gt, scene_camera, scene_gt_info)); a malformed or dangling entry raises, naming it."""
         where = f"line {line_no}"
-        if not re.fullmatch(r"\d+", image_path.stem) or image_path.parent.name not in _IMAGE_DIRS:
+        if not re.fullmatch(r"\d+", image_path.stem) or image_path.parent.name not in IMAGE_DIRS:
             raise BopFormatError(list_path, where, "a path like SCENE/rgb/NNNNNN.jpg", str(image_path))
         if not image_path.is_file():
             raise BopFormatError(list_path, where, "an existing image file", f"missing {image_path}")
@@ -772,3 +462,39 @@ class BopDataset:
             _scene_dir, scene_id, image_id, (gt, cam, _info) = self._listed(list_path, image_path, line_no)
             out.append(ImageRecord(image_path, cam[image_id].K, scene_id, image_id, tuple(gt[image_id])))
         return out
+
+
+__all__ = [
+    "SPLITS",
+    "BopDataset",
+    "BopFormatError",
+    "BopMissingFileError",
+    "CameraInfo",
+    "FrameRecord",
+    "GtInstance",
+    "ImageRecord",
+    "ModelInfo",
+    "PlyFormatError",
+    "PlyMesh",
+    "VisibInfo",
+    "bbox_corners_path",
+    "list_file_bytes",
+    "list_file_path",
+    "load_bbox_corners",
+    "load_mask",
+    "load_models_info",
+    "load_ply",
+    "load_scene_camera",
+    "load_scene_gt",
+    "load_scene_gt_info",
+    "mask_visib_path",
+    "model_ply_path",
+    "models_dir",
+    "models_info_path",
+    "rgb_path",
+    "scene_camera_path",
+    "scene_dir_of",
+    "scene_gt_info_path",
+    "scene_gt_path",
+    "sequence_dir",
+]
