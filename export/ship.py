@@ -353,7 +353,8 @@ def export_artifacts(args, fp32_path: Path, int8_path: Path) -> None:
 
 def fit_no_target(args, paths: tuple[Path, Path]) -> dict:
     """The calibrated no-target decision, fitted per artifact on validation data."""
-    from export.calibrate import fit_no_target_rule, format_report, render_empty_set, set_no_target_rule
+    from export.calibrate import fit_no_target_rule, render_empty_set, set_no_target_rule
+    from export.no_target_report import format_report
 
     with tempfile.TemporaryDirectory() as tmp:
         empty_root = Path(args.empty) if args.empty else render_empty_set(Path(tmp) / "empty", 1000)
@@ -550,7 +551,7 @@ def read_ab(paths: list[str]) -> list[dict]:
 def read_no_target(paths: list[str], name: str) -> dict:
     """The card's no-target entries from ``python -m export.calibrate --json`` reports of the FP32 and
     the INT8 artifact (in that order), e.g. after a refit with ``--edges-only --embed``."""
-    from export.calibrate import format_report
+    from export.no_target_report import format_report
 
     if len(paths) != 2:
         raise ValueError(f"--no-target-json: expected two reports (FP32, INT8), found {len(paths)}")

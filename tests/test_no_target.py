@@ -12,16 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export.calibrate import (
-    FitConfig,
-    detection_table,
-    false_pose_table,
-    fit_no_target_rule,
-    fit_rule,
-    report,
-    set_no_target_rule,
-)
+from export.calibrate import fit_no_target_rule, set_no_target_rule
 from export.calibrate import main as calibrate_main
+from export.no_target_fit import FitConfig, fit_rule
+from export.no_target_report import detection_table, false_pose_table, report
 from flightpose.artifact import ArtifactMetadata, MetadataError
 from flightpose.bop import BopDataset
 from flightpose.detection import (
@@ -564,7 +558,7 @@ def test_edge_bar_keeps_the_share_of_good_detections_it_is_fitted_for():
     """``fit_edge_confirmation``: on target frames only, the network-score bar for poses the edges do
     not confirm loses at most (1 − retain) of the good detections, halfway between the scores it
     separates; confirmed poses, bad-depth poses and frames without a refinement take no part."""
-    from export.calibrate import fit_edge_confirmation
+    from export.no_target_fit import fit_edge_confirmation
 
     def row(score, edge, depth=1000.0):
         return {
