@@ -90,8 +90,10 @@ def format_temporal(result: dict[str, Any]) -> str:
         f"{t['tracking_pct']:.1f} % of {t['n_frames']} frames over {t['n_sequences']} sequences"
     )
     by_track = result.get("track_placed_frames")
-    if by_track:  # the closed loop: those frames ran the fovea pass alone, placed by the track
-        lines.append(f"fovea placed by the track (no wide pass) in {by_track} of {result['n_frames']} frames")
+    if by_track:  # the closed loop: those frames were placed (or refined) from the track's prediction
+        lines.append(
+            f"started from the track's prediction (no wide pass) in {by_track} of {result['n_frames']} frames"
+        )
     return "\n".join(lines)
 
 
