@@ -8,7 +8,7 @@ The classical modes of model-based rendezvous navigation, with the network as th
   the filter's prediction at its stamp (predict → refine → update, ``Estimator.refine_from_prior``):
   no network on the frame's path. A refinement that does not hold the target (not converged, or
   scoring under ``hold_score``) answers the frame with the filter's prediction (``pose_from``
-  "tracked", its covariance: the filter's own) and fuses nothing; after ``max_lost`` such frames in a
+  "tracked", its covariance: the filter's own) and fuses nothing; after ``max_lost`` (10) such frames in a
   row the target counts as lost and the next frame acquires again on the frame's path (a prediction
   coasts on a constant-rate guess: a few frames, not a track).
 - **The detector beside** (``flightpose.detector``): each tracked frame is offered to the detector,
@@ -72,7 +72,7 @@ class FlightLoop:
         tracker: Tracker | None = None,
         detector=None,
         hold_score: float | None = None,
-        max_lost: int = 3,
+        max_lost: int = 10,
     ):
         if estimator.refiner is None:
             raise ValueError("estimator: the tracking loop needs an artifact with a refinement mesh")
