@@ -1,5 +1,7 @@
 """Train a WDR model: ``flightpose train --config FILE [--resume] [--out DIR] [--set KEY=VALUE ...]``
-(or ``python -m export.train``; ``torchrun --nproc-per-node N -m export.train ...`` for many GPUs).
+(or ``python -m export.train``; ``torchrun --nproc-per-node N -m export.train ...`` for many GPUs);
+``flightpose train --recipe FILE [--out DIR] [--from-stage NAME] [--dry-run]`` runs a chain of such runs,
+each from the one before (export/recipe.py; configs/recipes/cube.toml is the shipped weights' chain).
 
 One loop, top to bottom: config → data cache → model → optimiser → (resume) → iterate: batch,
 loss, backward, clip, step, log, validate, checkpoint. The config is a TOML file of the keys of
@@ -142,6 +144,10 @@ class TrainConfig:
     # Stop cleanly (checkpoint, exit 0, resumable with --resume) once this process has trained this many
     # minutes; 0 = no limit. The lr schedule still follows max_iters.
     time_limit_min: float = 0.0
+    # Stop cleanly (checkpoint, exit 0, resumable with --resume) once this many iterations are done;
+    # 0 = max_iters. The lr schedule still follows max_iters, so a run split in two at a config change
+    # (a recipe's stage that changes the fovea jitter mid-schedule) trains as the one run it was.
+    stop_iter: int = 0
 
     def __post_init__(self):
         if isinstance(self.extra_data, str):  # `--set extra_data=ROOT`: one root
@@ -154,6 +160,8 @@ class TrainConfig:
             raise ValueError(f"near_weight: expected a sampling weight > 0, found {self.near_weight}")
         if not self.near_depth_d > 0.0:
             raise ValueError(f"near_depth_d: expected a depth > 0 diameters, found {self.near_depth_d}")
+        if not 0 <= self.stop_iter <= self.max_iters:
+            raise ValueError(f"stop_iter: expected 0 to max_iters ({self.max_iters}), found {self.stop_iter}")
 
     def K_int(self) -> np.ndarray:
         if self.internal_K is not None:
@@ -375,6 +383,16 @@ class Run:
 
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, TrainConfig]:
     ap = argparse.ArgumentParser(prog="flightpose train", description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--recipe",
+        metavar="TOML",
+        help="run a chain of stages (configs/recipes/*.toml: each stage's config, overrides, data and "
+        "init) instead of one run; with --out DIR, --from-stage NAME, --dry-run",
+    )
+    ap.add_argument("--from-stage", metavar="NAME", help="with --recipe: start at this stage")
+    ap.add_argument(
+        "--dry-run", action="store_true", help="with --recipe: print each stage's command line, run nothing"
+    )
     ap.add_argument("--config", help="TOML file of TrainConfig keys (defaults: the paper's)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt")
     ap.add_argument(
@@ -388,6 +406,12 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, TrainConfig]
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (repeatable)"
     )
     args = ap.parse_args(argv)
+    if args.recipe:
+        alone = [f for f in ("config", "init", "set", "resume") if getattr(args, f)]
+        if alone:
+            ap.error(f"--recipe: the stages give config, init, overrides; found also --{alone[0]}")
+    elif args.from_stage or args.dry_run:
+        ap.error("--from-stage and --dry-run go with --recipe")
     cfg = load_config(args.config, args.set + ([f"out_dir={json.dumps(args.out)}"] if args.out else []))
     return args, cfg
 
@@ -509,6 +533,10 @@ def time_is_up(cfg: TrainConfig, run: Run, elapsed_s: float, done: int) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     args, cfg = parse_args(argv)
+    if args.recipe:
+        from export import recipe
+
+        return recipe.main(args.recipe, args.out, args.from_stage, args.dry_run)
     run = setup_run(cfg)
     train_split, val_split, objects = prepare_data(cfg, run)
     model = build_model(cfg, len(objects)).to(run.device)
@@ -543,6 +571,7 @@ def main(argv: list[str] | None = None) -> int:
     log.event(
         "start",
         iter=start,
+        init=args.init,  # the weights a warm start began from (None: resumed, or the config's backbone)
         config=dataclasses.asdict(cfg),
         world=run.world,
         device=str(run.device),
@@ -584,6 +613,13 @@ def main(argv: list[str] | None = None) -> int:
                     f"time limit of {cfg.time_limit_min:g} min reached at iteration {done}; "
                     f"checkpoint {ckpt_path} (continue with --resume)"
                 )
+            break
+        if cfg.stop_iter and done >= cfg.stop_iter and done < cfg.max_iters:
+            if run.master:
+                if done % cfg.checkpoint_interval:
+                    checkpoint_state(cfg, model, optimizer, done, objects, train_split).save(ckpt_path)
+                log.event("stop_iter", iter=done)
+                log.say(f"stopped at iteration {done} of {cfg.max_iters}; checkpoint {ckpt_path} (--resume)")
             break
     log.close()
     if run.world > 1:
