@@ -85,7 +85,21 @@ def _head_section(meta: dict, fp32: dict, training: dict) -> list[str]:
         f"iterations at batch {meta['train_config'].get('batch_size')}, {training['wall_time']} on the 2 CPU cores of "
         "the development machine.",
         f"- Command: `{training['train_command']}`",
+        *_chain_lines(training),
         "",
+    ]
+
+
+def _chain_lines(training: dict) -> list[str]:
+    """The recipe of the whole chain, where the training facts name one: the command above is the last
+    stage alone (fine-tuned from the weights before), which cannot reproduce the weights from a clone."""
+    chain = training.get("chain_recipe")
+    if not chain:
+        return []
+    return [
+        f"- The whole chain, from the ImageNet weights to these (each stage's config, overrides, data, iterations "
+        f"and seed, and where each value was recovered from): `{chain}`; `flightpose train --recipe {chain}` runs it "
+        "(`--dry-run` prints each stage's command line)."
     ]
 
 

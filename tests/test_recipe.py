@@ -250,3 +250,15 @@ def test_recipe_on_the_command_line_refuses_single_run_flags(tmp_path, capsys):
         train.main(["--recipe", str(CUBE), "--config", "configs/fovea.toml"])
     with pytest.raises(SystemExit):
         train.main(["--dry-run"])
+
+
+def test_the_card_names_the_recipe_of_its_chain():
+    """The card's training facts name the chain's recipe (the last stage's command alone cannot reproduce
+    the weights); a card whose facts name none has no such line."""
+    from export.card import _chain_lines
+
+    training = json.loads((ROOT / "models" / "cube_eval.json").read_text())["training"]
+    assert (ROOT / training["chain_recipe"]) == CUBE
+    card = (ROOT / "models" / "cube.md").read_text()
+    assert "`flightpose train --recipe configs/recipes/cube.toml`" in card
+    assert _chain_lines({}) == []
