@@ -8,9 +8,11 @@ The classical modes of model-based rendezvous navigation, with the network as th
   the filter's prediction at its stamp (predict → refine → update, ``Estimator.refine_from_prior``):
   no network on the frame's path. A refinement that does not hold the target (not converged, or
   scoring under ``hold_score``) answers the frame with the filter's prediction (``pose_from``
-  "tracked", its covariance: the filter's own) and fuses nothing; after ``max_lost`` (10) such frames in a
-  row the target counts as lost and the next frame acquires again on the frame's path (a prediction
-  coasts on a constant-rate guess: a few frames, not a track).
+  "tracked", its covariance: the filter's own) and fuses nothing. Without a detector, after
+  ``max_lost`` (10) such frames in a row the next frame acquires again on the frame's path (a prediction
+  coasts on a constant-rate guess: a few frames, not a track); with one, the detector's next pose
+  restarts the track (the filter trusts it over a track that lost the target), and only a track the
+  filter itself dropped (its gap rule) makes a frame acquire on the frame's path.
 - **The detector beside** (``flightpose.detector``): each tracked frame is offered to the detector,
   which takes it when free and runs the single-frame path on it off the frame's thread. Its pose comes
   back at a later frame and is fused at the stamp of the frame it saw (``Tracker.update_late``: the
@@ -63,8 +65,8 @@ class FlightLoop:
     ``detector``: ``flightpose.detector.ProcessDetector`` in flight, ``InlineDetector`` in evaluation,
     None for tracking without it (the network then runs only to acquire). ``hold_score``: the
     refinement's score from which a tracked frame's refinement holds the target (default: the
-    refinement's convergence bar, ``RefineConfig.min_score``). ``max_lost``: consecutive frames the
-    prediction may answer before the loop acquires again."""
+    refinement's convergence bar, ``RefineConfig.min_score``). ``max_lost``: without a detector, the
+    consecutive frames the prediction may answer before the loop acquires again."""
 
     def __init__(
         self,
@@ -113,7 +115,7 @@ class FlightLoop:
         self._fuse_detections(stamp)
         self.stats.frames += 1
         prediction = self.tracker.predict(stamp)  # None without a track
-        if prediction is not None and self._lost >= self.max_lost:
+        if prediction is not None and self.detector is None and self._lost >= self.max_lost:
             self.tracker.reset()  # lost: the track's guess is not evidence against a new acquisition
             self._scores.clear()
             prediction = None
