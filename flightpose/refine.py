@@ -5,10 +5,11 @@ hold far more. This module moves the pose until the mesh's projected outer silho
 image's edges — *moving edges* (RAPiD; Harris 1992; Drummond & Cipolla 2002; Comport et al. 2006,
 ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
 
-1. **Model** (``EdgeModel``, built at export from the mesh and carried by the artifact): the welded
-   mesh, its edges whose two faces meet at an angle (contour candidates), the face normals and, per
-   edge, the connected part it belongs to and that part's width (a thin part — a tape antenna — is
-   used only where it is wide enough on the image to have two separable edges).
+1. **Model** (``EdgeModel`` in ``flightpose.edge_model``, built at export from the mesh and carried
+   by the artifact as its ``RefineSpec``; both re-exported here): the welded mesh, its edges whose two
+   faces meet at an angle (contour candidates), the face normals and, per edge, the connected part it
+   belongs to and that part's width (a thin part — a tape antenna — is used only where it is wide
+   enough on the image to have two separable edges).
 2. **Visibility** (per iteration): an edge is on the *contour generator* when one of its faces
    faces the camera and the other does not; a point sampled on it is on the *outer silhouette* when
    the filled projection of the whole mesh (``cv2.fillPoly``: the union of a closed mesh's triangles
@@ -60,149 +61,19 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
+from flightpose.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
 from flightpose.geometry import matrix_to_rodrigues, rodrigues_to_matrix, rotation_angle_deg
+from flightpose.roi_pyramid import Level, roi_pyramid
 
-REFINE_VERSION = 2
-
-
-class RefineSpec(BaseModel):
-    """The artifact's ``flightpose.refine`` key: the target's mesh for model-based refinement, and
-    what the shipping step measured of it. Absent: the runtime does not refine."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    version: int = REFINE_VERSION
-    vertices_mm: list[tuple[float, float, float]]
-    faces: list[tuple[int, int, int]]
-    #: two faces meeting at more than this angle make a contour-candidate edge
-    crease_deg: float = Field(20.0, gt=0.0, lt=180.0)
-    #: the camera's response: stored value = 255·(linear)^(1/gamma); 1.0 for a linear camera
-    response_gamma: float = Field(2.0, gt=0.0)
-    #: the factors (rotation block, translation block) on the refined pose's covariance that make its
-    #: NEES consistent, Σ_cal = D Σ D with D = diag(√a ×3, √b ×3) (fitted on validation poses)
-    covariance_scales: tuple[float, float] = (1.0, 1.0)
-    #: how the scales were fitted: data, poses, NEES before and after (documentation)
-    covariance_fit: dict = Field(default_factory=dict)
-    #: the image edge's offset outward of the silhouette at the pose (pixels of the level) against the
-    #: target's apparent diameter (pixels of the level), measured on validation frames at their true
-    #: poses: a narrow bright band at the edge (the frame's rails) under the optics blur moves the
-    #: derivative's peak outward; empty: none
-    edge_bias: list[tuple[float, float]] = Field(default_factory=list)
-    #: whether the runtime refines by default (the shipping step's measured choice)
-    enabled: bool = True
-    fitted_on: dict = Field(default_factory=dict)
-
-
-def _components(n: int, pairs) -> np.ndarray:
-    """Labels 0..k−1 of the connected components of ``n`` nodes joined by ``pairs`` (union-find; each
-    pair (x, y) hangs x's tree under y's root), numbered in the order of their roots."""
-    parent = np.arange(n)
-
-    def root(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for x, y in pairs:
-        parent[root(x)] = root(y)
-    return np.unique([root(i) for i in range(n)], return_inverse=True)[1].reshape(-1)
-
-
-@dataclass(frozen=True)
-class EdgeModel:
-    """The welded mesh and its contour-candidate edges (see the module docstring, step 1)."""
-
-    vertices: np.ndarray  # (V, 3) mm
-    faces: np.ndarray  # (F, 3)
-    face_normals: np.ndarray  # (F, 3) unit, outward
-    edges: np.ndarray  # (E, 2) vertex indices
-    edge_faces: np.ndarray  # (E, 2) the two faces of each edge
-    edge_opposite: np.ndarray  # (E, 2) per face of the edge, its vertex off the edge
-    edge_width_mm: np.ndarray  # (E,) the width of the edge's connected part (second-smallest extent)
-    vertex_part: np.ndarray  # (V,) connected part of each vertex, 0..P-1
-    part_convex: np.ndarray  # (P,) bool: the part is convex (its silhouette is its vertices' hull)
-    face_region: np.ndarray  # (F,) the flat region of each face: faces joined across non-crease edges
-    response_gamma: float = 2.0
-
-    @classmethod
-    def from_mesh(
-        cls,
-        vertices: np.ndarray,
-        faces: np.ndarray,
-        crease_deg: float = 20.0,
-        weld_mm: float = 1e-3,
-        response_gamma: float = 2.0,
-    ) -> EdgeModel:
-        v = np.asarray(vertices, np.float64)
-        f = np.asarray(faces, np.int64).reshape(-1, 3)
-        # weld: vertices within weld_mm become one (the body's panels are separate grids)
-        keys = np.round(v / weld_mm).astype(np.int64)
-        _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-        v, f = v[first], inverse.reshape(-1)[f]
-        nrm = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        area2 = np.linalg.norm(nrm, axis=1)
-        f, nrm = f[area2 > 1e-9], nrm[area2 > 1e-9] / area2[area2 > 1e-9, None]
-        # every directed half-edge (a, b) of face k, with the face's third vertex
-        he = np.concatenate([f[:, [0, 1, 2]], f[:, [1, 2, 0]], f[:, [2, 0, 1]]])
-        face_of = np.tile(np.arange(len(f)), 3)
-        lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
-        order = np.lexsort((face_of, hi, lo))
-        lo, hi, face_of, third = lo[order], hi[order], face_of[order], he[order, 2]
-        start = np.flatnonzero(np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])])
-        count = np.diff(np.r_[start, len(lo)])
-        # an edge of one face (an open border) pairs the face with itself: a contour candidate whenever
-        # that face is seen; an edge of more than two faces (parts touching) keeps its first two
-        second = np.where(count >= 2, start + 1, start)
-        f0, f1 = face_of[start], face_of[second]
-        cos = np.einsum("ij,ij->i", nrm[f0], nrm[f1])
-        keep = (count == 1) | (cos < math.cos(math.radians(crease_deg)))
-        # flat regions (a box side and its panel grid): faces joined across the edges that are no crease
-        face_region = _components(len(f), zip(f0[~keep], f1[~keep], strict=True))
-        edges = np.stack([lo[start], hi[start]], 1)[keep]
-        edge_faces = np.stack([f0, f1], 1)[keep]
-        edge_opposite = np.stack([third[start], third[second]], 1)[keep]
-        # connected parts (union-find over faces sharing a vertex) and their widths
-        part = _components(len(v), ((x, a) for a, b, c in f for x in (b, c)))
-        width = np.zeros(len(v))
-        convex = np.zeros(part.max() + 1, bool)
-        for p in range(part.max() + 1):
-            ext = np.sort(np.ptp(v[part == p], axis=0))
-            width[part == p] = ext[1]
-            # convex: every vertex of the part on the inner side of each of its face planes
-            pf = f[part[f[:, 0]] == p]
-            pn = nrm[part[f[:, 0]] == p]
-            off = np.einsum("fvk,fk->fv", v[part == p][None, :, :] - v[pf[:, 0]][:, None, :], pn)
-            convex[p] = bool(np.all(off <= 1e-6 * max(ext[-1], 1.0)))
-        return cls(
-            v,
-            f,
-            nrm,
-            edges,
-            edge_faces,
-            edge_opposite,
-            width[edges[:, 0]],
-            part,
-            convex,
-            face_region,
-            float(response_gamma),
-        )
-
-    @classmethod
-    def from_spec(cls, spec: RefineSpec) -> EdgeModel:
-        return cls.from_mesh(
-            np.asarray(spec.vertices_mm), np.asarray(spec.faces), spec.crease_deg, 1e-3, spec.response_gamma
-        )
-
-    def to_spec(self, **kwargs) -> RefineSpec:
-        """This model as the artifact's refinement key (vertices to 1 µm)."""
-        return RefineSpec(
-            vertices_mm=np.round(self.vertices, 4).tolist(),
-            faces=self.faces.tolist(),
-            response_gamma=self.response_gamma,
-            **kwargs,
-        )
+__all__ = [
+    "REFINE_VERSION",
+    "EdgeModel",
+    "RefineConfig",
+    "RefineResult",
+    "RefineSpec",
+    "Refiner",
+]
 
 
 @dataclass(frozen=True)
@@ -288,46 +159,6 @@ class RefineResult:
 
 def _exp_so3(w: np.ndarray) -> np.ndarray:
     return rodrigues_to_matrix(np.asarray(w, np.float64))
-
-
-class _Level:
-    """One pyramid level of the region of interest: linearised grey; its K."""
-
-    def __init__(self, image: np.ndarray, K: np.ndarray, scale: int):
-        self.image = image
-        self.K = K
-        self.scale = scale  # full-resolution pixels per level pixel
-
-
-def _roi_pyramid(
-    image: np.ndarray, K: np.ndarray, box, levels: list[int], lut: np.ndarray
-) -> dict[int, _Level]:
-    """The ROI ``box`` (x0, y0, x1, y1, full-resolution pixels, multiples of the coarsest scale) at each
-    level: area-averaged (exact 2^l × 2^l blocks), grey, linearised. (The three channels searched apart,
-    each profile's derivative projected on its edge's contrast direction, measured worse on validation
-    and against the Earth: a blue ocean moved the grey rail's edge more than it separated it.)"""
-    x0, y0, x1, y1 = box
-    crop = image[y0:y1, x0:x1]
-    out: dict[int, _Level] = {}
-    finest = min(levels)
-    s = 1 << finest
-    if s > 1:
-        crop = cv2.resize(crop, ((x1 - x0) // s, (y1 - y0) // s), interpolation=cv2.INTER_AREA)
-    grey = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
-    lin = cv2.LUT(grey, lut)
-    current, level = lin, finest
-    for lv in sorted(levels):
-        while level < lv:
-            current = cv2.resize(
-                current, (current.shape[1] // 2, current.shape[0] // 2), interpolation=cv2.INTER_AREA
-            )
-            level += 1
-        sc = 1 << lv
-        Kl = np.array(
-            [[K[0, 0] / sc, 0.0, (K[0, 2] - x0) / sc], [0.0, K[1, 1] / sc, (K[1, 2] - y0) / sc], [0, 0, 1.0]]
-        )
-        out[lv] = _Level(current, Kl, sc)
-    return out
 
 
 class Refiner:
@@ -440,6 +271,19 @@ class Refiner:
         ``cache`` dict keeps that judgement for the next calls (one level of the refinement: the
         pose moves by a pixel or two between them, the regions' brightness does not; measured on
         validation: the refinement 2.6× faster, 3 of 550 frames fewer within ADD-0.1d)."""
+        Xc, uv, mask, e, seen_face, outline = self._sampled_edges(R, t, K, shape_hw, image, cache)
+        z3 = np.zeros((0, 3))
+        empty = (z3, z3, z3, z3, np.zeros(0, np.int64))
+        if len(e) == 0:
+            return empty
+        found = self._edge_samples(R, t, K, Xc, uv, mask, e, seen_face, outline, step_px)
+        return empty if found is None else found
+
+    def _sampled_edges(self, R, t, K, shape_hw, image, cache):
+        """The edges to sample at pose (R, t): the contour generator's (less an unseen region's outer
+        edges) and the outline creases of what the image shows, without parts too narrow on the image;
+        with the camera-frame vertices ``Xc``, their pixels ``uv``, the mesh's filled projection, per
+        edge the face whose far vertex is inward, and which edges are outline creases."""
         m, c = self.model, self.config
         Xc = m.vertices @ R.T + t
         z = Xc[:, 2]
@@ -473,10 +317,14 @@ class Refiner:
         if len(e):  # parts too narrow on the image to show two separable edges
             zmid = 0.5 * (z[m.edges[e, 0]] + z[m.edges[e, 1]])
             e = e[m.edge_width_mm[e] * K[0, 0] / zmid >= c.min_width_px]
-        z3 = np.zeros((0, 3))
-        empty = (z3, z3, z3, z3, np.zeros(0, np.int64))
-        if len(e) == 0:
-            return empty
+        return Xc, uv, mask, e, seen_face, outline
+
+    def _edge_samples(self, R, t, K, Xc, uv, mask, e, seen_face, outline, step_px):
+        """Points spaced along the edges ``e`` (``_sampled_edges``) that lie on the outer silhouette, in
+        the model frame (the ``samples`` tuple); None when the edges are too short to hold one."""
+        m, c = self.model, self.config
+        f0 = m.edge_faces[:, 0]
+        h, w = mask.shape
         a, b = m.edges[e, 0], m.edges[e, 1]
         pa, pb = uv[a], uv[b]
         length = np.linalg.norm(pb - pa, axis=1)
@@ -485,7 +333,7 @@ class Refiner:
         n_per = np.floor(length / step).astype(np.int64)
         n_per = np.where(length >= 0.5 * step, np.maximum(n_per, 1), 0)
         if n_per.sum() == 0:
-            return empty
+            return None
         idx = np.repeat(np.arange(len(e)), n_per)
         first = np.repeat(np.cumsum(n_per) - n_per, n_per)
         u = (np.arange(len(idx)) - first + 0.5) / n_per[idx]
@@ -640,7 +488,7 @@ class Refiner:
         box = self._roi(R, t, K, image.shape, levels)
         if box is None:
             return None
-        L = _roi_pyramid(image, K, box, levels, self.lut)[levels[-1]]
+        L = roi_pyramid(image, K, box, levels, self.lut)[levels[-1]]
         X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape[:2], self.config.step_px, L.image)
         if len(p) < self.config.min_points:
             return None
@@ -702,7 +550,6 @@ class Refiner:
 
     def _refine_one(self, image, K, R0, t0, info=None, prior_t=None) -> RefineResult:
         """One start. ``info``: the prior's information matrix about (R0, ``prior_t`` or t0)."""
-        c = self.config
         tp = t0 if prior_t is None else prior_t
         failed = RefineResult(R0, t0, 0.0, 0, False, np.full((6, 6), np.inf), float("nan"), 0)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and t0[2] > 0):
@@ -711,47 +558,62 @@ class Refiner:
         box = self._roi(R0, t0, K, image.shape, levels)
         if box is None:
             return failed
-        pyramid = _roi_pyramid(image, K, box, levels, self.lut)
+        pyramid = roi_pyramid(image, K, box, levels, self.lut)
         R, t = R0.copy(), t0.copy()
         its = 0
         for lv in levels:
-            L = pyramid[lv]
-            samples, moved, cache = None, 0.0, {}
-            for _ in range(c.iterations):
-                if samples is None or moved > c.resample_px:  # visibility re-drawn when the pose moved
-                    samples = self.samples(R, t, L.K, L.image.shape[:2], c.step_px, L.image, cache)
-                    moved = 0.0
-                X, p, n = self.project_samples(samples, R, t, L.K)
-                eid = samples[-1]
-                if len(p) < c.min_points:
-                    break
-                d, found, _ = self.search(L.image, p, n, eid)
-                d = d - self.bias_px(L.K, t)
-                w, sigma = self._weights(d, found)
-                J = self.jacobian(X, t, n, L.K)
-                H = J.T @ (J * w[:, None])
-                g = J.T @ (w * d)
-                if info is not None and np.isfinite(sigma):
-                    # MAP: edges as σ²·correlation px² each, plus the start's Gaussian prior
-                    s2 = sigma**2 * c.correlation
-                    e = np.concatenate([matrix_to_rodrigues(R @ R0.T), t - tp])
-                    H, g = H / s2 + info, g / s2 - info @ e
-                H[np.diag_indices(6)] *= 1.0 + c.damping
-                try:
-                    delta = np.linalg.solve(H + 1e-9 * np.eye(6), g)
-                except np.linalg.LinAlgError:
-                    break
-                if not np.all(np.isfinite(delta)):
-                    break
-                R = _exp_so3(delta[:3]) @ R
-                t = t + delta[3:]
-                its += 1
-                step = float(np.max(np.abs(J @ delta)))
-                moved += step
-                if step < c.stop_px:
-                    break
-        # the final score and covariance, at the finest level
-        L = pyramid[levels[-1]]
+            cache = {}
+            R, t, n = self._fit_level(pyramid[lv], R, t, R0, tp, info, cache)
+            its += n
+        return self._final(pyramid[levels[-1]], R, t, R0, t0, info, cache, its, levels, failed)
+
+    def _fit_level(self, L: Level, R, t, R0, tp, info, cache: dict):
+        """The iterations at one pyramid level from pose (R, t): robust Gauss-Newton (Levenberg-Marquardt
+        damped; the MAP with the start's prior about (R0, ``tp``) when ``info``), the silhouette
+        re-sampled once the pose has moved ``resample_px``, until a step moves no point ``stop_px``.
+        Returns the pose and the iterations taken; ``cache`` keeps the level's shading judgement."""
+        c = self.config
+        its = 0
+        samples, moved = None, 0.0
+        for _ in range(c.iterations):
+            if samples is None or moved > c.resample_px:  # visibility re-drawn when the pose moved
+                samples = self.samples(R, t, L.K, L.image.shape[:2], c.step_px, L.image, cache)
+                moved = 0.0
+            X, p, n = self.project_samples(samples, R, t, L.K)
+            eid = samples[-1]
+            if len(p) < c.min_points:
+                break
+            d, found, _ = self.search(L.image, p, n, eid)
+            d = d - self.bias_px(L.K, t)
+            w, sigma = self._weights(d, found)
+            J = self.jacobian(X, t, n, L.K)
+            H = J.T @ (J * w[:, None])
+            g = J.T @ (w * d)
+            if info is not None and np.isfinite(sigma):
+                # MAP: edges as σ²·correlation px² each, plus the start's Gaussian prior
+                s2 = sigma**2 * c.correlation
+                e = np.concatenate([matrix_to_rodrigues(R @ R0.T), t - tp])
+                H, g = H / s2 + info, g / s2 - info @ e
+            H[np.diag_indices(6)] *= 1.0 + c.damping
+            try:
+                delta = np.linalg.solve(H + 1e-9 * np.eye(6), g)
+            except np.linalg.LinAlgError:
+                break
+            if not np.all(np.isfinite(delta)):
+                break
+            R = _exp_so3(delta[:3]) @ R
+            t = t + delta[3:]
+            its += 1
+            step = float(np.max(np.abs(J @ delta)))
+            moved += step
+            if step < c.stop_px:
+                break
+        return R, t, its
+
+    def _final(self, L: Level, R, t, R0, t0, info, cache, its, levels, failed) -> RefineResult:
+        """The result at pose (R, t) from the start (R0, t0): its score and posterior covariance at the
+        finest level ``L``, and whether it converged."""
+        c = self.config
         X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape[:2], c.step_px, L.image, cache)
         if len(p) < c.min_points:
             return replace(failed, iterations=its, levels=tuple(levels))
@@ -762,24 +624,7 @@ class Refiner:
         score = float(inlier.mean())
         J = self.jacobian(X, t, n, L.K)
         H = J.T @ (J * w[:, None])
-        wsum = float(w.sum())
-        cov = np.full((6, 6), np.inf)
-        information = np.zeros((6, 6))
-        rms = float("nan")
-        if wsum > 6:
-            s2 = float(np.sum(w * d**2)) / max(wsum - 6.0, 1.0)
-            rms = math.sqrt(s2) * L.scale
-            # the posterior's information: the edges' (each sample 1/correlation of an independent one)
-            # and, with the prior, the start's
-            edges = H / (s2 * c.correlation)
-            info_post = edges + (info if info is not None else 0.0)
-            try:
-                ev, V = np.linalg.eigh(0.5 * (info_post + info_post.T))
-                if ev[0] > 1e-12 * ev[-1] > 0:
-                    cov = self.covariance_factor * ((V / ev) @ V.T)
-                    information = 0.5 * (edges + edges.T) / self.covariance_factor
-            except np.linalg.LinAlgError:
-                pass
+        cov, information, rms = self._posterior(H, w, d, info, L.scale)
         moved_deg = rotation_angle_deg(R, R0)
         range_change = abs(float(np.linalg.norm(t)) / float(np.linalg.norm(t0)) - 1.0)
         converged = (
@@ -792,3 +637,29 @@ class Refiner:
         return RefineResult(
             R, t, score, len(p), converged, cov, rms, its, levels=tuple(levels), information=information
         )
+
+    def _posterior(self, H, w, d, info, scale) -> tuple[np.ndarray, np.ndarray, float]:
+        """The refined pose's covariance (calibrated), the edges' own information and the weighted RMS
+        residual (full-resolution pixels) from the Gauss-Newton matrix ``H = JᵀWJ`` of the final samples
+        (weights ``w``, residuals ``d``) and the prior's information ``info``; (∞, 0, NaN) when the
+        samples do not determine the pose."""
+        c = self.config
+        wsum = float(w.sum())
+        cov = np.full((6, 6), np.inf)
+        information = np.zeros((6, 6))
+        rms = float("nan")
+        if wsum > 6:
+            s2 = float(np.sum(w * d**2)) / max(wsum - 6.0, 1.0)
+            rms = math.sqrt(s2) * scale
+            # the posterior's information: the edges' (each sample 1/correlation of an independent one)
+            # and, with the prior, the start's
+            edges = H / (s2 * c.correlation)
+            info_post = edges + (info if info is not None else 0.0)
+            try:
+                ev, V = np.linalg.eigh(0.5 * (info_post + info_post.T))
+                if ev[0] > 1e-12 * ev[-1] > 0:
+                    cov = self.covariance_factor * ((V / ev) @ V.T)
+                    information = 0.5 * (edges + edges.T) / self.covariance_factor
+            except np.linalg.LinAlgError:
+                pass
+        return cov, information, rms
