@@ -30,34 +30,68 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
 
+# the consistency measures, the SO(3) helpers and the filter's inputs live in their own modules; they
+# are re-exported here, where the filter's users find them
+from flightpose.consistency import (
+    CHI2_6DOF_95,
+    CHI2_6DOF_999,
+    TemporalSums,
+    chi2_quantile,
+    jitter,
+    lag_frames,
+    nees,
+    nees_band,
+    pose_error,
+    temporal_sums,
+)
+from flightpose.so3 import left_jacobian, so3_exp, so3_log
+from flightpose.track_inputs import MM_TO_M as _MM_TO_M
+from flightpose.track_inputs import (
+    EdgeInformation,
+    Measurement,
+    TrackError,
+    edge_information_mm,
+    filter_measurement,
+    measurement_from_estimate,
+    measurement_from_mm,
+)
+
+__all__ = [
+    "CHI2_6DOF_95",
+    "CHI2_6DOF_999",
+    "EdgeInformation",
+    "Measurement",
+    "Mode",
+    "Prediction",
+    "TemporalSums",
+    "TrackConfig",
+    "TrackError",
+    "TrackResult",
+    "TrackStats",
+    "Tracker",
+    "chi2_quantile",
+    "edge_information_mm",
+    "filter_measurement",
+    "jitter",
+    "lag_frames",
+    "measurement_from_estimate",
+    "measurement_from_mm",
+    "nees",
+    "nees_band",
+    "pose_error",
+    "so3_exp",
+    "so3_log",
+    "temporal_sums",
+]
+
 Mode = Literal["acquisition", "tracking"]
 
-#: χ²(6) quantiles. 99.9 %: the default gate. A 90° flip at 1° of rotation noise is at ~8,000.
-CHI2_6DOF_999 = 22.4577
-#: χ²(6) at 95 %: a consistent covariance has 95 % of its poses' NEES below it
-CHI2_6DOF_95 = 12.591587
-#: (rad, mm) → (rad, m) per component of a 6-vector (δθ, δt): the fusion's units → the filter's
-_MM_TO_M = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3])
-#: Normal quantile of 97.5 %, for the two-sided 95 % NEES band.
-_Z_975 = 1.959964
-
 _I3 = np.eye(3)
-
-
-class TrackError(ValueError):
-    """A tracker input is malformed: names the field, the expected and the found value."""
-
-    def __init__(self, field_name: str, expected: str, found: object):
-        self.field = field_name
-        self.expected = expected
-        self.found = found
-        super().__init__(f"{field_name}: expected {expected}, found {found!r}")
 
 
 @dataclass(frozen=True)
@@ -129,99 +163,6 @@ class TrackConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise TrackError(name, "an integer ≥ 1", value)
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """One fused pose: ``R`` model → camera, ``t`` in m, ``covariance`` 6×6 over (δθ rad, δt m)."""
-
-    R: np.ndarray
-    t: np.ndarray
-    covariance: np.ndarray
-
-    def __post_init__(self):
-        R = np.asarray(self.R, dtype=np.float64)
-        t = np.asarray(self.t, dtype=np.float64).reshape(-1)
-        cov = np.asarray(self.covariance, dtype=np.float64)
-        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
-            raise TrackError("R", "a finite 3×3 rotation", R.shape if R.shape != (3, 3) else "non-finite")
-        if t.shape != (3,) or not np.all(np.isfinite(t)):
-            raise TrackError("t", "3 finite numbers (m)", t.tolist())
-        if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
-            raise TrackError(
-                "covariance", "a finite 6×6 matrix", cov.shape if cov.shape != (6, 6) else "non-finite"
-            )
-        cov = 0.5 * (cov + cov.T)
-        eig = np.linalg.eigvalsh(cov)
-        if eig[0] < -1e-9 * abs(eig[-1]):  # a negative variance (beyond rounding) would corrupt the track
-            raise TrackError(
-                "covariance", "a positive semi-definite matrix", f"eigenvalues {eig[0]:.3g} … {eig[-1]:.3g}"
-            )
-        object.__setattr__(self, "R", R)
-        object.__setattr__(self, "t", t)
-        object.__setattr__(self, "covariance", cov)
-
-
-def measurement_from_mm(R: np.ndarray, t_mm: np.ndarray, covariance_mm: np.ndarray) -> Measurement:
-    """A fusion result (``PoseEstimate``: t in mm, covariance over (rad, mm)) as a filter measurement."""
-    cov = np.asarray(covariance_mm, dtype=np.float64) * np.outer(_MM_TO_M, _MM_TO_M)
-    return Measurement(R, np.asarray(t_mm, dtype=np.float64) * 1e-3, cov)
-
-
-def measurement_from_estimate(estimate) -> Measurement | None:
-    """A fused pose (``PoseEstimate``) as a filter measurement; None when it has no pose, or no
-    covariance the filter can weigh it by (the frame then coasts on the prediction)."""
-    if not estimate.ok:
-        return None
-    try:
-        return measurement_from_mm(estimate.R, estimate.t, estimate.covariance)
-    except TrackError:
-        return None
-
-
-@dataclass(frozen=True)
-class EdgeInformation:
-    """What the filter fuses of a refinement started from its own prediction (``refine_prior_mm``).
-
-    The refined pose (``R``, ``t`` m) is the maximum a posteriori of that prediction (the refinement's
-    prior, ``prior_covariance``, 6×6 over (rad, m)) and the image's edges, whose own information about
-    the pose is ``information`` (6×6, linearised at the result). Fusing the pose again with the
-    prediction would count the prediction twice; the filter fuses the edges alone, in information
-    form (the iterated EKF's update: ``Tracker.update``), so it lands on the refined pose with the
-    posterior covariance. Directions the edges leave free (a box's silhouette in some rotations) need
-    no variance: they carry no information."""
-
-    R: np.ndarray
-    t: np.ndarray
-    information: np.ndarray
-    prior_covariance: np.ndarray
-
-    @property
-    def covariance(self) -> np.ndarray:
-        """The refined pose's covariance: the prediction's and the edges' information together."""
-        return np.linalg.inv(np.linalg.inv(self.prior_covariance) + self.information)
-
-
-def edge_information_mm(
-    R: np.ndarray, t_mm: np.ndarray, information_mm: np.ndarray, prior_covariance_mm
-) -> EdgeInformation | None:
-    """``EdgeInformation`` from the refinement's units (t mm, information and covariance over (rad, mm));
-    None when any of it is not finite."""
-    to_m = np.outer(_MM_TO_M, _MM_TO_M)
-    info = np.asarray(information_mm, np.float64) / to_m
-    prior = np.asarray(prior_covariance_mm, np.float64) * to_m
-    R, t = np.asarray(R, np.float64), np.asarray(t_mm, np.float64).reshape(3) * 1e-3
-    if not all(np.all(np.isfinite(x)) for x in (R, t, info, prior)):
-        return None
-    return EdgeInformation(R, t, 0.5 * (info + info.T), 0.5 * (prior + prior.T))
-
-
-def filter_measurement(estimate, times=None) -> Measurement | EdgeInformation | None:
-    """What the filter fuses of one frame: the estimator's own filter measurement where it gives one
-    (``StageTimes.filter_measurement``: a refinement started from this filter's prediction), else the
-    pose (``measurement_from_estimate``)."""
-    given = getattr(times, "filter_measurement", None)
-    return given if given is not None else measurement_from_estimate(estimate)
 
 
 @dataclass(frozen=True)
@@ -299,176 +240,6 @@ class _Entry:
     restart_if_gated: bool = False
 
 
-# ---------------------------------------------------------------------------------- SO(3) helpers
-
-
-def _skew(w: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-
-
-def so3_exp(phi: np.ndarray) -> np.ndarray:
-    """``exp([φ]×)``: axis-angle vector (rad) → rotation matrix (Rodrigues)."""
-    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
-    th2 = x * x + y * y + z * z
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    if th2 < 1e-12:  # second order is exact to 1e-18 here
-        return _I3 + K + 0.5 * (K @ K)
-    th = math.sqrt(th2)
-    return _I3 + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / th2) * (K @ K)
-
-
-def so3_log(R: np.ndarray) -> np.ndarray:
-    """``log(R)``: rotation matrix → axis-angle vector (rad), |φ| ≤ π, stable near 0 and near π."""
-    c = max(-1.0, min(1.0, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)))
-    s_vec = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # sin θ · axis
-    if c > 0.999999:  # θ < 0.08°: sin θ ≈ θ
-        return s_vec
-    th = math.acos(c)
-    if c > -0.99:
-        return (th / math.sin(th)) * s_vec
-    # Near π the antisymmetric part vanishes; the axis is in the symmetric part: (R + Rᵀ)/2 − c I = (1 − c) a aᵀ.
-    B = 0.5 * (R + R.T) - c * _I3
-    i = int(np.argmax(np.diag(B)))
-    a = B[:, i] / math.sqrt(max(B[i, i] * (1.0 - c), 1e-300))
-    a /= np.linalg.norm(a)
-    if float(a @ s_vec) < 0.0:
-        a = -a
-    return th * a
-
-
-def _left_jacobian(phi: np.ndarray) -> np.ndarray:
-    """J_l(φ): exp(φ + δ) ≈ exp(J_l(φ) δ) exp(φ)."""
-    th2 = float(phi @ phi)
-    K = _skew(phi)
-    if th2 < 1e-8:
-        return _I3 + 0.5 * K + (K @ K) / 6.0
-    th = math.sqrt(th2)
-    return _I3 + ((1.0 - math.cos(th)) / th2) * K + ((th - math.sin(th)) / (th2 * th)) * (K @ K)
-
-
-def pose_error(R_ref: np.ndarray, t_ref: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """The 6-vector (δθ, δt) with ``R_ref = exp([δθ]×) R`` and ``t_ref = t + δt`` (the covariance's
-    convention): the error of an estimate (R, t) against a reference (truth)."""
-    return np.concatenate([so3_log(np.asarray(R_ref) @ np.asarray(R).T), np.asarray(t_ref) - np.asarray(t)])
-
-
-def nees(error: np.ndarray, covariance: np.ndarray) -> float:
-    """Normalised estimation error squared ``eᵀ P⁻¹ e`` (χ² with len(e) dof for a consistent filter)."""
-    try:
-        return float(error @ np.linalg.solve(covariance, error))
-    except np.linalg.LinAlgError:
-        return float("nan")
-
-
-def chi2_quantile(dof: float, z: float) -> float:
-    """χ²(dof) quantile at the normal quantile ``z`` (Wilson–Hilferty; < 0.5 % off from 6 dof up)."""
-    k = float(dof)
-    return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
-
-
-def nees_band(dof: int, n: int) -> tuple[float, float]:
-    """The two-sided 95 % band of the mean of ``n`` independent NEES values of ``dof`` dof each
-    (Bar-Shalom: ``[χ²_{n·dof}(2.5 %), χ²_{n·dof}(97.5 %)] / n``). Samples of one track are correlated
-    in time, so for a single sequence the band is indicative; use independent runs to test."""
-    k = dof * max(int(n), 1)
-    return chi2_quantile(k, -_Z_975) / max(int(n), 1), chi2_quantile(k, _Z_975) / max(int(n), 1)
-
-
-# ------------------------------------------------------------------------------ temporal measures
-
-
-@dataclass(frozen=True)
-class TemporalSums:
-    """Sums behind :func:`jitter` and :func:`lag_frames` for one sequence; ``+`` pools sequences
-    (pairs never straddle two sequences)."""
-
-    pairs: int = 0  # consecutive pairs with both estimates (jitter)
-    rot_sq: float = 0.0  # Σ ‖Δ̂ − Δ‖² over pairs, rad²
-    trans_sq: float = 0.0  # Σ ‖Δt̂ − Δt‖² over pairs, t's unit²
-    lag_num_rot: float = 0.0  # −Σ e·Δ (rotation)
-    lag_den_rot: float = 0.0  # Σ ‖Δ‖²
-    lag_num_trans: float = 0.0
-    lag_den_trans: float = 0.0
-
-    def __add__(self, other: TemporalSums) -> TemporalSums:
-        return TemporalSums(
-            *(a + b for a, b in zip(self.__dict__.values(), other.__dict__.values(), strict=True))
-        )
-
-    @property
-    def jitter_deg(self) -> float:
-        return math.degrees(math.sqrt(self.rot_sq / self.pairs)) if self.pairs else float("nan")
-
-    @property
-    def jitter_trans(self) -> float:
-        return math.sqrt(self.trans_sq / self.pairs) if self.pairs else float("nan")
-
-    @property
-    def lag_frames_rot(self) -> float:
-        return self.lag_num_rot / self.lag_den_rot if self.lag_den_rot > 0 else float("nan")
-
-    @property
-    def lag_frames_trans(self) -> float:
-        return self.lag_num_trans / self.lag_den_trans if self.lag_den_trans > 0 else float("nan")
-
-
-def temporal_sums(
-    R_est: Sequence[np.ndarray | None],
-    t_est: Sequence[np.ndarray | None],
-    R_true: Sequence[np.ndarray],
-    t_true: Sequence[np.ndarray],
-) -> TemporalSums:
-    """One time-ordered sequence of estimates (None: no pose at that frame) against its truth."""
-    pairs, rot2, tr2 = 0, 0.0, 0.0
-    num_r = den_r = num_t = den_t = 0.0
-    for k in range(1, len(R_true)):
-        if R_est[k] is None:
-            continue
-        d_true = so3_log(R_true[k] @ R_true[k - 1].T)
-        dt_true = np.asarray(t_true[k]) - np.asarray(t_true[k - 1])
-        if R_est[k - 1] is not None:
-            rot2 += float(np.sum((so3_log(R_est[k] @ R_est[k - 1].T) - d_true) ** 2))
-            tr2 += float(np.sum((np.asarray(t_est[k]) - np.asarray(t_est[k - 1]) - dt_true) ** 2))
-            pairs += 1
-        e_r = so3_log(R_est[k] @ R_true[k].T)  # estimate relative to truth: −Δ when one frame late
-        e_t = np.asarray(t_est[k]) - np.asarray(t_true[k])
-        num_r -= float(e_r @ d_true)
-        den_r += float(d_true @ d_true)
-        num_t -= float(e_t @ dt_true)
-        den_t += float(dt_true @ dt_true)
-    return TemporalSums(pairs, rot2, tr2, num_r, den_r, num_t, den_t)
-
-
-def jitter(
-    R_est: Sequence[np.ndarray | None],
-    t_est: Sequence[np.ndarray | None],
-    R_true: Sequence[np.ndarray],
-    t_true: Sequence[np.ndarray],
-) -> tuple[float, float, int]:
-    """Jitter of a pose sequence: RMS over consecutive pairs of the frame-to-frame change minus the
-    truth's, ``‖log(R̂ₖ₊₁ R̂ₖᵀ) − log(Rₖ₊₁ Rₖᵀ)‖`` (deg) and ``‖(t̂ₖ₊₁ − t̂ₖ) − (tₖ₊₁ − tₖ)‖`` (t's unit).
-
-    Pairs where either estimate is None are skipped. Returns (rotation deg, translation, pairs)."""
-    s = temporal_sums(R_est, t_est, R_true, t_true)
-    return s.jitter_deg, s.jitter_trans, s.pairs
-
-
-def lag_frames(
-    R_est: Sequence[np.ndarray | None],
-    t_est: Sequence[np.ndarray | None],
-    R_true: Sequence[np.ndarray],
-    t_true: Sequence[np.ndarray],
-) -> tuple[float, float]:
-    """How many frames an estimate trails the truth, least squares along the truth's motion:
-    ``−Σ eₖ·Δₖ / Σ ‖Δₖ‖²`` with eₖ the estimate's error against the truth at frame k and Δₖ the
-    truth's change from frame k−1 to k. An estimate equal to the truth m frames earlier gives ≈ m
-    (exactly m for constant velocity); noise averages out, slowly where the motion per frame is small
-    against the noise (translation at long range). Returns (rotation, translation); NaN when the truth
-    does not move or no frame has an estimate."""
-    s = temporal_sums(R_est, t_est, R_true, t_true)
-    return s.lag_frames_rot, s.lag_frames_trans
-
-
 # ----------------------------------------------------------------------------------- the filter
 
 _NAN3 = np.full(3, np.nan)
@@ -534,7 +305,7 @@ class Tracker:
         Phi = so3_exp(phi)
         F = np.eye(12)
         F[0:3, 0:3] = Phi  # a left perturbation is carried by the rotation applied after it
-        F[0:3, 6:9] = _left_jacobian(phi) * dt
+        F[0:3, 6:9] = left_jacobian(phi) * dt
         F[3:6, 9:12] = _I3 * dt
         Q = (dt**3 / 3.0) * self._q3 + (dt**2 / 2.0) * self._q2 + dt * self._q1
         P = F @ self._P @ F.T + Q
@@ -723,6 +494,22 @@ class Tracker:
 
         dt = stamp - self._stamp
         R_bar, t_bar, P_bar = self._propagate(dt)
+        y, S_inv, nis = self._innovation(measurement, R_bar, t_bar, P_bar)
+        if not nis <= cfg.gate_chi2:  # NaN is out too
+            return self._reject(stamp, measurement, (R_bar, t_bar, P_bar), nis, dt)
+        if isinstance(measurement, EdgeInformation):
+            P, dx = self._fuse_edges(measurement, P_bar, y)
+        else:
+            P, dx = self._fuse_pose(measurement, P_bar, S_inv, y)
+        return self._accept(stamp, R_bar, t_bar, P, dx, nis, dt)
+
+    @staticmethod
+    def _innovation(
+        measurement: Measurement | EdgeInformation, R_bar: np.ndarray, t_bar: np.ndarray, P_bar: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """The innovation ``y = x̂ ⊖ x̄`` against the prediction (R̄, t̄, P̄), ``S⁻¹`` and the NIS
+        ``yᵀ S⁻¹ y``, with ``S = P̄ₚₚ`` (+ the measurement's covariance for a pose; the edges' pose is
+        gated by the prediction's alone); (y, None, ∞) when S is singular."""
         y = np.concatenate([so3_log(measurement.R @ R_bar.T), measurement.t - t_bar])
         edges = isinstance(measurement, EdgeInformation)
         try:
@@ -730,42 +517,68 @@ class Tracker:
             nis = float(y @ S_inv @ y)
         except np.linalg.LinAlgError:
             S_inv, nis = None, float("inf")
-        if not nis <= cfg.gate_chi2:  # NaN is out too
-            if self._mode == "acquisition":
-                # A tentative track that disagrees with a new pose has no claim to be the right
-                # one: restart from the newest.
-                if edges:
-                    measurement = Measurement(measurement.R, measurement.t, measurement.covariance)
-                self._start(stamp, measurement)
-                pose = (self._R, self._t, self._P)
-                return self._result(
-                    stamp, pose, measured=True, accepted=True, reacquired=True, nis=nis, dt=dt
-                )
-            self._misses += 1
-            self._hits = 0
-            st = self.stats
-            st.gated_out += 1
-            st.max_gated_mahalanobis = max(st.max_gated_mahalanobis, math.sqrt(nis))
-            st.gated_mahalanobis.append(math.sqrt(nis))
-            rates = (self._w, self._v)
-            if self._misses >= cfg.max_consecutive_rejections:
-                st.dropped_rejections += 1
-                self._drop()  # the next measurement starts a new track; this frame keeps the prediction
-            return self._result(
-                stamp, (R_bar, t_bar, P_bar), measured=True, gated_out=True, nis=nis, dt=dt, rates=rates
-            )
+        return y, S_inv, nis
 
-        if edges:  # information form (see the docstring): no inverse of the edges' information needed
-            Ie, Ppp = measurement.information, P_bar[:6, :6]
-            P = P_bar - P_bar[:, :6] @ np.linalg.solve(np.eye(6) + Ie @ Ppp, Ie @ P_bar[:6, :])
-            dx = P[:, :6] @ ((Ie + np.linalg.inv(Ppp)) @ y)
-        else:
-            # Kalman update with H = [I₆ 0]: K = P̄ Hᵀ S⁻¹; Joseph form keeps P symmetric positive.
-            K = P_bar[:, :6] @ S_inv
-            dx = K @ y
-            IKH = np.eye(12)
-            IKH[:, :6] -= K
-            P = IKH @ P_bar @ IKH.T + K @ measurement.covariance @ K.T
+    def _reject(
+        self,
+        stamp: float,
+        measurement: Measurement | EdgeInformation,
+        predicted: tuple[np.ndarray, np.ndarray, np.ndarray],
+        nis: float,
+        dt: float,
+    ) -> TrackResult:
+        """A measurement the gate rejects: a tentative track restarts from it; a confirmed one counts
+        the miss, keeps the prediction (``predicted``: R̄, t̄, P̄) as this frame's pose, and is dropped
+        after ``max_consecutive_rejections`` misses in a row."""
+        if self._mode == "acquisition":
+            # A tentative track that disagrees with a new pose has no claim to be the right
+            # one: restart from the newest.
+            if isinstance(measurement, EdgeInformation):
+                measurement = Measurement(measurement.R, measurement.t, measurement.covariance)
+            self._start(stamp, measurement)
+            pose = (self._R, self._t, self._P)
+            return self._result(stamp, pose, measured=True, accepted=True, reacquired=True, nis=nis, dt=dt)
+        self._misses += 1
+        self._hits = 0
+        st = self.stats
+        st.gated_out += 1
+        st.max_gated_mahalanobis = max(st.max_gated_mahalanobis, math.sqrt(nis))
+        st.gated_mahalanobis.append(math.sqrt(nis))
+        rates = (self._w, self._v)
+        if self._misses >= self.config.max_consecutive_rejections:
+            st.dropped_rejections += 1
+            self._drop()  # the next measurement starts a new track; this frame keeps the prediction
+        return self._result(stamp, predicted, measured=True, gated_out=True, nis=nis, dt=dt, rates=rates)
+
+    @staticmethod
+    def _fuse_edges(
+        measurement: EdgeInformation, P_bar: np.ndarray, y: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The update in information form (see ``update``'s docstring): (P⁺, δx), no inverse of the
+        edges' information needed."""
+        Ie, Ppp = measurement.information, P_bar[:6, :6]
+        P = P_bar - P_bar[:, :6] @ np.linalg.solve(np.eye(6) + Ie @ Ppp, Ie @ P_bar[:6, :])
+        dx = P[:, :6] @ ((Ie + np.linalg.inv(Ppp)) @ y)
+        return P, dx
+
+    @staticmethod
+    def _fuse_pose(
+        measurement: Measurement, P_bar: np.ndarray, S_inv: np.ndarray, y: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The Kalman update with H = [I₆ 0]: K = P̄ Hᵀ S⁻¹; the Joseph form keeps P symmetric
+        positive. Returns (P⁺, δx)."""
+        K = P_bar[:, :6] @ S_inv
+        dx = K @ y
+        IKH = np.eye(12)
+        IKH[:, :6] -= K
+        P = IKH @ P_bar @ IKH.T + K @ measurement.covariance @ K.T
+        return P, dx
+
+    def _accept(
+        self, stamp: float, R_bar: np.ndarray, t_bar: np.ndarray, P: np.ndarray, dx: np.ndarray, nis, dt
+    ) -> TrackResult:
+        """Apply the error state ``dx`` to the prediction (R̄, t̄) with the updated covariance ``P``; a
+        tentative track is confirmed after ``confirm_updates`` accepted measurements in a row."""
         # The reset of the error state to zero after exp(δθ) R̄ would transport P by
         # (I − ½[δθ]×); δθ is a fraction of the noise, so that term is dropped (standard ESKF).
         self._R = so3_exp(dx[0:3]) @ R_bar
@@ -777,7 +590,7 @@ class Tracker:
         self._misses = 0
         self._hits += 1
         self.stats.accepted += 1
-        if self._mode == "acquisition" and self._hits >= cfg.confirm_updates:
+        if self._mode == "acquisition" and self._hits >= self.config.confirm_updates:
             self._confirm()
         return self._result(stamp, (self._R, self._t, self._P), measured=True, accepted=True, nis=nis, dt=dt)
 
