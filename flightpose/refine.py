@@ -248,7 +248,7 @@ class Refiner:
     def project_samples(self, samples, R: np.ndarray, t: np.ndarray, K: np.ndarray):
         """Model-frame samples (``samples``) at pose (R, t): camera points, pixels, outward normals. The
         samples stay on the outer silhouette while the pose moves a little, so an iteration re-projects
-        them and re-draws visibility only when the pose has moved (``Refiner._refine_one``)."""
+        them and re-draws visibility only when the pose has moved (``Refiner._fit_level``)."""
         Xm, Am, Bm, Om, _ = samples
         f, c = np.diag(K)[:2], K[:2, 2]
         X = Xm @ R.T + t
