@@ -12,7 +12,6 @@ from types import SimpleNamespace
 import numpy as np
 
 from flightpose import metrics, track
-from flightpose import protocol as P
 from flightpose.fusion import PoseEstimate
 from flightpose.geometry import quaternion_to_matrix
 from flightpose.scoring import TrackedScores, score_tracked
@@ -38,7 +37,8 @@ def _spd(rng, scale: np.ndarray) -> np.ndarray:
 
 def _wire(cov_m: np.ndarray) -> list[float]:
     """The wire's row-major (trans, rot) order of a (rot, trans) covariance in m: a permutation only."""
-    order = P._WIRE_ORDER
+    from flightpose.pose_wire import _WIRE_ORDER as order
+
     return np.asarray(cov_m, np.float64)[np.ix_(order, order)].ravel().tolist()
 
 

@@ -383,7 +383,7 @@ def test_eval_track_runs_the_closed_loop_of_serve_track(tmp_path):
     assert result["track_placed_frames"] == placed.count("track")
     # per sequence of 6: frames 1–3 acquire (wide pass), then the confirmed track places the fovea
     assert 2 <= placed.count("track") <= 6 and placed.count("wide") >= 6, placed
-    assert "placed by the track" in format_temporal(result)
+    assert "started from the track's prediction" in format_temporal(result)
     # the default: a tentative track places it too, so only each sequence's first frame runs the wide pass
     default = evaluate(two_pass, tree.root, "testing", track=True, threads=1)
     placed = [f["placed_by"] for f in default["frames"]]
