@@ -253,11 +253,13 @@ class Runner:
         t0 = time.perf_counter()
         image = P.decode_pixels(frame.header, frame.payload, self.input_modes)
         t1 = time.perf_counter()
-        self.track_stamp += 0.2  # 5 Hz
         if self.loop is not None:  # the loop steps the filter itself (its time is in the frame's stages)
-            estimate, st = self.loop.step(image, K, self.track_stamp)
+            # stamps on the wall clock, as a camera streaming at the loop's own rate stamps them: the
+            # detector's lag is then the frames that really pass while it runs
+            estimate, st = self.loop.step(image, K, t0)
             t2 = t3 = time.perf_counter()
         else:
+            self.track_stamp += 0.2  # 5 Hz
             prior = self.tracker.fovea_prior_mm(self.track_stamp) if self.closed_loop else None
             pose = self.tracker.refine_prior_mm(self.track_stamp) if self.closed_loop else None
             estimate, st = self.estimator.estimate(image, K, prior_t_mm=prior, prior_pose=pose)

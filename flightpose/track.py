@@ -144,8 +144,9 @@ class TrackConfig:
     refine_from_prediction: bool = True
     # Frames a late measurement may reach back (Tracker.update_late: the network's pose of a frame that
     # was answered from the track before the network finished it). A detector on its own core lags the
-    # frames by its run time: ~60–100 ms on 2 cores, 4–6 frames at 60 Hz; 16 leaves room for a stall.
-    history: int = 16
+    # frames by its run time: 60–100 ms on 2 idle cores, ~0.5 s measured beside a tracking loop at its
+    # full rate on a loaded machine (25 frames at 50 Hz); re-filtering costs ~0.2 ms a frame.
+    history: int = 32
 
     def __post_init__(self):
         for name in (
