@@ -245,6 +245,12 @@ def _renderers_section(renderers: dict | None) -> list[str]:
     n_frames = sorted({str(s["served"].get("n_frames")) for s in sets})
     spp = sorted({str(s["spp"]) for s in sets if s.get("spp")})
     network = [s for s in sets if s.get("network")]
+    counts = {
+        " / ".join(str((s["served"].get("n_per_bin") or {}).get(b, "?")) for b in BINS[:3])
+        for s in sets
+        if s["served"].get("n_per_bin")
+    }
+    per_bin = ", ".join(sorted(counts))
     lines = [
         "## Two renderers, three noise levels (served FP32)",
         f"The same {' / '.join(n_frames)} held-out poses (seed {', '.join(seeds)}, depths 1–10 d, never trained "
@@ -252,7 +258,9 @@ def _renderers_section(renderers: dict | None) -> list[str]:
         + (f" ({', '.join(spp)} spp)" if spp else "")
         + ", each through the same sensor model with its read and shot noise times the noise scale "
         "(`flightpose synth --renderer … --noise-scale …`); ADD in % of frames below k·d, range bias = "
-        "median signed range error in % of the range.",
+        "median signed range error in % of the range"
+        + (f"; frames near / medium / far: {per_bin}" if per_bin else "")
+        + ".",
         "",
         markdown_table(header, rows),
         "",

@@ -19,6 +19,10 @@ import os
 import sys
 from pathlib import Path
 
+#: what a set's config.json leaves out when the flag was at its default (flightpose synth writes only
+#: the entries that differ, so that the sets made before an entry existed keep their config)
+CONFIG_DEFAULTS = {"renderer": "numpy", "noise_scale": 1.0}
+
 #: the per-bin figures kept of each eval report (the card's table and its network-alone line)
 BIN_KEYS = ("add_0.1d", "add_0.5d", "detected", "rotation_error_deg_median")
 
@@ -35,6 +39,7 @@ def compact(report: dict) -> dict:
     out = {k: report[k] for k in BIN_KEYS if report.get(k) is not None}
     out["range_bias_pct"] = (report.get("range_error_pct") or {}).get("median")
     out["n_frames"] = report.get("n_frames")
+    out["n_per_bin"] = report.get("n_per_bin")
     out["refined"] = bool(report.get("refined"))
     return out
 
@@ -44,7 +49,7 @@ def synth_config(data: Path) -> dict:
     cfg_path = data / ".synth" / "config.json"
     if not cfg_path.is_file():
         raise ValueError(f"{data}: no .synth/config.json: not a set written by flightpose synth")
-    cfg = json.loads(cfg_path.read_text())
+    cfg = CONFIG_DEFAULTS | json.loads(cfg_path.read_text())
     cfg["test_scenes"] = len([p for p in (data / "testing").glob("seq_*") if p.is_dir()])
     return cfg
 
@@ -56,6 +61,8 @@ def synth_command(data: str, cfg: dict) -> str:
         f"--frames {cfg['frames']} --size {cfg['size']} --seed {cfg['seed']} --renderer {cfg['renderer']} "
         f"--noise-scale {cfg['noise_scale']:g}"
     )
+    if cfg.get("depth_range_d"):
+        cmd += " --depth-range {:g} {:g}".format(*cfg["depth_range_d"])
     return cmd + (f" --spp {cfg['spp']}" if cfg["renderer"] == "mitsuba" else "")
 
 

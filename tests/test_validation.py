@@ -23,6 +23,7 @@ def _report(data: str, sha: str, refined: bool, far_bias: float, add_far: float 
         "data_sha256": sha,
         "refined": refined,
         "n_frames": 6,
+        "n_per_bin": {"near": 2, "medium": 2, "far": 2},
         "seconds_per_frame": 0.1,
         "add_0.1d": _bins(90.0, 80.0, add_far, 80.0),
         "add_0.5d": _bins(100.0, 100.0, 90.0, 96.7),
@@ -41,8 +42,11 @@ def _dataset(root: Path, name: str, renderer: str, noise: float) -> str:
     (d / ".synth").mkdir(parents=True)
     for k in range(2):
         (d / "testing" / f"seq_{k:06d}").mkdir(parents=True)
-    cfg = {"format_version": 1, "seed": 123, "frames": 3, "size": 1024, "noise_scale": noise}
-    cfg |= {"renderer": renderer, "spp": 64}
+    cfg = {"format_version": 1, "seed": 123, "frames": 3, "size": 1024}
+    if renderer != "numpy":  # as flightpose synth writes it: the numpy backend and noise 1 write no entry
+        cfg |= {"renderer": renderer, "spp": 64}
+    if noise != 1.0:
+        cfg["noise_scale"] = noise
     (d / ".synth" / "config.json").write_text(json.dumps(cfg))
     return f"data/{name}"
 
@@ -76,7 +80,7 @@ def test_section_holds_relative_paths_hashes_and_commands(reports):
         "flightpose synth --out data/mitsuba123_n1 --train-scenes 0 --val-scenes 0 --test-scenes 2 "
         "--frames 3 --size 1024 --seed 123 --renderer mitsuba --noise-scale 1 --spp 64"
     )
-    assert "--spp" not in num["synth_command"]
+    assert num["synth_command"].endswith("--renderer numpy --noise-scale 1") and num["spp"] is None
     assert mit["eval_command"] == (
         "flightpose eval --model models/cube.onnx --data data/mitsuba123_n1 --json mitsuba.json"
     )
@@ -121,6 +125,7 @@ def _set(renderer, noise, far_bias, network=None):
         "range_bias_pct": {"far": far_bias},
         "rotation_error_deg_median": {"all": 0.71},
         "n_frames": 6,
+        "n_per_bin": {"near": 2, "medium": 3, "far": 1},
     }
     return {
         "renderer": renderer,
@@ -149,9 +154,19 @@ def test_renderers_section_renders_rows_and_the_far_bias_verdict():
     assert f"far bias < {FAR_RANGE_BIAS_GOAL_PCT:g} %" in text
     assert "mitsuba at noise 1: 60.0 / 50.0 / 40.0 / 50.0 (served: 90.0 / 80.0 / 70.0 / 80.0)" in text
     assert "not met for mitsuba at noise 1, numpy at noise 2." in text
-    assert "(64 spp)" in text and "seed 123" in text
+    assert "(64 spp)" in text and "seed 123" in text and "frames near / medium / far: 2 / 3 / 1." in text
     assert "`data/numpy123_n2`: `flightpose synth --renderer numpy`" in text
 
 
 def test_renderers_section_is_absent_without_sets():
     assert _renderers_section(None) == [] and _renderers_section({"sets": []}) == []
+
+
+def test_synth_command_names_the_flags_config_json_records():
+    from export.validation import synth_command
+
+    cfg = {"seed": 5, "frames": 2, "size": 512, "test_scenes": 4, "renderer": "numpy", "noise_scale": 0.0}
+    assert synth_command("data/x", cfg | {"depth_range_d": [1.0, 2.5]}) == (
+        "flightpose synth --out data/x --train-scenes 0 --val-scenes 0 --test-scenes 4 --frames 2 --size 512 "
+        "--seed 5 --renderer numpy --noise-scale 0 --depth-range 1 2.5"
+    )
