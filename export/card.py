@@ -324,12 +324,22 @@ def _goal_section(fp32: dict, int8: dict, heldout: dict | None, test_name: str) 
             (f"served FP32, `{heldout['name']}`", heldout["fp32"]["add_0.1d"]),
             (f"served INT8, `{heldout['name']}`", heldout["int8"]["add_0.1d"]),
         ]
-    sets = [(test_name, fp32)] + ([(heldout["name"], heldout["fp32"])] if heldout else [])
+    sets = [(f"`{test_name}` FP32", fp32)] + (
+        [(f"`{heldout['name']}` FP32", heldout["fp32"])] if heldout else []
+    )
+    # serve --track's loop (acquisition, then tracking), the default on a camera stream: its published poses
+    loops = [(test_name, fp32.get("closed_loop"))] + (
+        [(heldout["name"], heldout.get("fp32_loop"))] if heldout else []
+    )
+    for name, res in loops:
+        if res:
+            rows.append((f"serve --track FP32, `{name}`", res["add_0.1d"]))
+            sets.append((f"`{name}` serve --track", res))
     return [
         "## Against the accuracy goal (ADD-0.1d %)",
         markdown_table(("", *BINS), [[label, *_bins(res)] for label, res in rows]),
         "",
-        "Goal " + "; ".join(f"`{name}` FP32: {_goal_verdict(res)}" for name, res in sets) + ".",
+        "Goal " + "; ".join(f"{label}: {_goal_verdict(res)}" for label, res in sets) + ".",
         "",
     ]
 
@@ -487,7 +497,7 @@ def _tracking_section(fp32: dict, covariance: dict | None = None) -> list[str]:
         "",
         *(
             [
-                f"serve --track placed the fovea by the track (no wide pass) in {placed} of {tr.get('n_frames')} frames.",
+                f"Started from the track's prediction (no wide pass) in {placed} of {tr.get('n_frames')} frames.",
                 "",
             ]
             if placed is not None
@@ -578,7 +588,8 @@ def _bench_lines(doc: dict) -> list[str]:
     from flightpose.bench import STAGES
 
     r = doc["results"][0]
-    flags = " --track" if "closed loop" in doc["frames_source"] else ""
+    loop = "closed loop" in doc["frames_source"]
+    flags = " --track" if loop else " --no-track"
     flags += f" --encoding {doc['encoding']}" if doc.get("encoding", "jpeg") != "jpeg" else ""
     model = Path(str(r.get("model", {}).get("path", "?"))).name
     order = {name: i for i, name in enumerate(STAGES)}  # the pipeline's order (the JSON sorts keys)

@@ -74,10 +74,10 @@ def latency_block(doc: dict) -> str:
     """The card's benches: per path the wide session, fovea sessions, refinement and total (p50 / p99
     ms), FPS, and p99 in the session's p50 (the flight budget's ratio, 5 at most)."""
     labels = {
-        "bench": "serve (JPEG)",
-        "bench_track": "serve --track (JPEG)",
-        "bench_track_raw": "serve --track (raw bgr8)",
-        "bench_track_raw_int8": "serve --track (raw bgr8), INT8",
+        "bench": "serve --no-track (JPEG): single frames",
+        "bench_track": "serve (JPEG): the stream loop",
+        "bench_track_raw": "serve (raw bgr8): the stream loop",
+        "bench_track_raw_int8": "serve (raw bgr8), INT8: the stream loop",
     }
     rows = []
     for key in BENCH_KEYS:

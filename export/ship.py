@@ -417,7 +417,7 @@ def evaluate_artifacts(args, fp32_path: Path, int8_path: Path) -> tuple[dict, di
         print(path.name, "\n" + format_table(res))
     common = dict(threads=args.threads, progress=True, limit=args.limit)
     if args.limit is None:  # --limit breaks the sequences apart
-        # serve --track's loop (the track places the fovea pass): its measurements and poses
+        # serve's stream loop (acquisition, then tracking with the detector beside): its poses, filtered
         loop = evaluate(fp32_path, args.data, "testing", track=True, **common)
         print("closed loop (serve --track)\n" + format_table(loop) + "\n" + format_temporal(loop))
         results[fp32_path.name]["closed_loop"] = {k: v for k, v in loop.items() if k not in PER_FRAME_KEYS}
@@ -463,6 +463,10 @@ def evaluate_heldout(args, fp32_path: Path, int8_path: Path) -> dict | None:
         )
         print(f"{fp32_path.name} on {root.name}, network alone\n" + format_table(res))
         doc["fp32_network"] = {k: v for k, v in res.items() if k not in PER_FRAME_KEYS}
+        if args.limit is None:  # serve's default on a stream: the acquisition/tracking loop
+            res = evaluate(fp32_path, root, "testing", threads=args.threads, progress=True, track=True)
+            print(f"{fp32_path.name} on {root.name}, the stream loop\n" + format_table(res))
+            doc["fp32_loop"] = {k: v for k, v in res.items() if k not in PER_FRAME_KEYS}
     return doc
 
 
@@ -519,7 +523,8 @@ def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> d
 
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
     print(format_bench(bench_doc))
-    # serve --track's loop (the track places the fovea pass); then on raw frames, as a camera link delivers
+    # serve's stream loop on one stream (the test split's first 300 frames: three approaches in a row);
+    # then on raw frames, as a camera link delivers
     # them (decode: the service's zero-copy view); then that with the INT8 artifact, the flight budget's
     # other option (its accuracy: the card's INT8 rows)
     tracked = {}
@@ -528,7 +533,7 @@ def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> d
             BENCH_KEYS[1:], (fp32_path, fp32_path, int8_path), ("jpeg", "bgr8", "bgr8"), strict=True
         ):
             tracked[key] = bench(
-                str(path), threads=args.threads, frames=300, data=args.data, n_images=100, track=True,
+                str(path), threads=args.threads, frames=300, data=args.data, n_images=300, track=True,
                 encoding=encoding,
             )  # fmt: skip
             print(format_bench(tracked[key]))

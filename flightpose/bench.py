@@ -218,7 +218,7 @@ class Runner:
         # Without closed_loop the frames are independent poses, so most updates take the gate's
         # rejection path; with it (``--track``: a stream in time order) the track places the
         # fovea pass without a wide pass, as ``serve --track`` does.
-        self.closed_loop = closed_loop and self.estimator.trained_for_fovea
+        self.closed_loop = (closed_loop is None or closed_loop) and self.estimator.trained_for_fovea
         self.tracker = Tracker()
         self.track_stamp = 0.0
         # with a refinement mesh, the loop of serve --track: acquisition, then tracking with the network
@@ -396,7 +396,7 @@ def bench(
     seed: int = 0,
     data: str | None = None,
     split: str = "testing",
-    track: bool = False,
+    track: bool | None = False,
     fovea_rotations: int | None = None,
     encoding: str = "jpeg",
     refine: bool | None = None,
@@ -408,7 +408,16 @@ def bench(
     if track and not data:
         raise ValueError("track: expected --data (a BOP split's frames in time order), found none")
     thread_info = limit_threads(threads)
+    # None: serve's default, the stream loop where the frames form sequences (--data) and the artifact
+    # carries a refinement mesh
     runners = [Runner(m, threads, track, fovea_rotations, refine) for m in (model, vs) if m]
+    if track is None:
+        track = bool(data) and all(r.estimator.refiner is not None for r in runners)
+        for r in runners:
+            r.closed_loop = r.closed_loop and track
+            if not track and r.loop is not None:
+                r.close()
+                r.loop = r.detector = None
     if track:
         frames_list = sequence_frames(data, split, n_images)
         source = f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt in time order, 5 Hz, " + (
@@ -550,9 +559,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--images", type=int, help="distinct frames cycled through (default: 8; 100 with --track)")
     p.add_argument(
         "--track",
-        action="store_true",
-        help="the flight loop of serve --track: --data's frames as a stream in time order, and a confirmed "
-        "track places the fovea pass without a wide pass",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="serve's stream loop (its default): --data's frames as a stream in time order, the first "
+        "acquired, the rest refined from the pose filter's prediction with the network beside them in a "
+        "detector process; --no-track: each frame through the single-frame path (default: --track with "
+        "--data, whose frames form sequences; without --data the synthetic frames are independent)",
     )
     p.add_argument(
         "--fovea-rotations",
@@ -593,7 +605,7 @@ def main(argv: list[str] | None = None) -> int:
             n_images=args.images or (100 if args.track else 8),
             data=args.data,
             split=args.split,
-            track=args.track,
+            track=(None if args.data else False) if args.track is None else args.track,
             fovea_rotations=args.fovea_rotations,
             refine={"on": True, "off": False}.get(args.refine),
             encoding=args.encoding,

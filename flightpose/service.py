@@ -110,7 +110,17 @@ class ServiceConfig:
     max_message_bytes: int = P.MAX_MESSAGE_BYTES
     curve_key: str | None = None  # the service's secret key file: CURVE on both sockets
     curve_clients: str | None = None  # directory of the allowed clients' public keys (*.key)
-    track: bool = False  # run the pose filter (flightpose.track) on each pose: mode and filtered fields
+    # a camera stream's loop (flightpose.flight_loop: acquisition, then tracking from the pose filter's
+    # prediction with the network beside it); each pose message gains the filter's fields. False: every
+    # frame through the single-frame path on its own (frames that do not form a stream). None: the loop
+    # when the artifact carries a refinement mesh (what tracking refines with), else False
+    track: bool | None = None
+
+    def tracks(self, estimator) -> bool:
+        """Whether this service runs the pose filter with ``estimator``'s artifact."""
+        if self.track is None:
+            return getattr(estimator, "refiner", None) is not None
+        return bool(self.track)
 
     def __post_init__(self):
         if not self.budget_ms > 0:
@@ -326,12 +336,12 @@ class Service:
         self.input_modes = tuple(getattr(meta, "input_modes", P.COLOUR_ONLY))
         self.thread_info: dict[str, Any] = {}
         self._superseded_seen = 0
-        self.tracker = Tracker() if config.track else None
+        self.tracker = Tracker() if config.tracks(estimator) else None
         # with a refinement mesh, --track is the acquisition/tracking loop (flightpose.flight_loop);
         # without one, the filter places the fovea pass
         self.loop = None
         self.detector = detector
-        if config.track and getattr(estimator, "refiner", None) is not None:
+        if self.tracker is not None and getattr(estimator, "refiner", None) is not None:
             from flightpose.flight_loop import FlightLoop
 
             self.loop = FlightLoop(estimator, self.tracker, detector)
@@ -865,9 +875,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--track",
-        action="store_true",
-        help="filter the poses (flightpose.track): each pose message gains mode, filtered pose and "
-        "covariance, gated_out",
+        action=argparse.BooleanOptionalAction,
+        default=DEFAULTS.track,
+        help="a camera stream's loop: the first frame acquires (network → refinement), then each frame is "
+        "refined from the pose filter's prediction while the network runs beside it in a detector process; "
+        "each pose message gains mode, filtered pose and covariance, gated_out. --no-track: every frame "
+        "through the single-frame path on its own, for frames that do not form a stream (default: --track "
+        "when the artifact carries a refinement mesh, as models/cube.onnx does)",
     )
     p.add_argument("--max-seconds", type=float, default=None, help=argparse.SUPPRESS)  # tests and benches
     return p
@@ -907,7 +921,7 @@ def main(argv: list[str] | None = None) -> int:
     from flightpose.auth import AuthError
 
     detector = None
-    if config.track and estimator.refiner is not None:
+    if config.tracks(estimator) and estimator.refiner is not None:
         from flightpose.detector import ProcessDetector
 
         # the network beside the tracking loop: its own process, session and one thread, at a lower
