@@ -262,13 +262,16 @@ def _event_row(e: EventDef) -> list:
 _PATH_STEPS = (
     (
         "refinement from the track (`refine_start: track`)",
-        "`serve --track`, the track confirmed (`mode: tracking`), the artifact carries a mesh: the prediction "
-        "starts the refinement, no network pass runs (`score` 0)",
-        "its score is under 0.9 (lost): the network runs, as the rows below",
+        "`serve`'s stream loop (the default, `--track`, on an artifact with a mesh) with a track (tentative or "
+        "confirmed): the prediction starts the refinement, no network pass runs on the frame's path (`score` "
+        "0); the network runs beside it in a detector process, its poses fused at their frames' stamps",
+        "its score is under the convergence bar (0.55): the frame is answered `tracked` (the prediction, the "
+        "filter's covariance); a detector pose the gate rejects restarts the track",
     ),
     (
         "wide pass",
-        "every frame not answered above, unless the track places the fovea",
+        "every frame not answered above (acquisition: no track; `--no-track`: every frame), unless the track "
+        "places the fovea (an artifact without a mesh under `--track`)",
         "no confident cell: `no_target` (`fovea_skipped: no_wide_pose`)",
     ),
     (
