@@ -403,7 +403,7 @@ def bench(
 ) -> dict[str, Any]:
     """Run the benchmark and return the JSON document (see ``main``); ``fovea_rotations`` overrides
     the artifacts' quarter-turn views of the final fovea pass (both models with ``vs``)."""
-    from flightpose.service import limit_threads
+    from flightpose.threads import limit_threads
 
     if track and not data:
         raise ValueError("track: expected --data (a BOP split's frames in time order), found none")
