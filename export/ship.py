@@ -642,7 +642,8 @@ def write_measured(out: Path, name: str, doc: dict) -> int:
     """OUT/NAME_eval.json, OUT/NAME_floor.json and the card from ``doc``."""
     (out / f"{name}_eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     (out / f"{name}_floor.json").write_text(json.dumps(doc["floor"], indent=1, sort_keys=True))
-    write_card(out, name, doc)
+    # the card from the JSON as written (sorted keys), so that --recard regenerates it byte for byte
+    write_card(out, name, json.loads((out / f"{name}_eval.json").read_text()))
     from export import readme
 
     if (out / f"{name}_eval.json").resolve() == readme.EVAL_JSON:  # the shipped card: the README follows
