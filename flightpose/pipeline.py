@@ -396,7 +396,8 @@ class Estimator:
         if not (res.converged and res.score >= bar):
             if failed is not None:
                 failed.refine, failed.refine_score = times.refine, res.score
-                failed.refine_start, failed.refine_skipped = "track", res.skipped or "not_converged"
+                failed.refine_start = "track"
+                failed.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
             return None
         m = edge_information_mm(res.R, res.t, res.information, cov0)
         if m is None:
@@ -422,8 +423,8 @@ class Estimator:
         times.refine = time.perf_counter() - t0
         self.refine_cost.add(times.refine)
         times.refine_score = res.score
-        if not res.converged:
-            times.refine_skipped = res.skipped or "not_converged"
+        if not res.converged:  # a fit the deadline stopped is the deadline's, not the fit's, verdict
+            times.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
             return est
         times.pose_from = "refined"
         return replace(est, R=res.R, t=res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)

@@ -147,7 +147,7 @@ class RefineResult:
     rms_px: float  # weighted RMS of the inliers' residuals, full-resolution pixels
     iterations: int
     hypothesis: float = 1.0  # the range factor of the start that won
-    out_of_time: bool = False  # the deadline stopped the restarts before every hypothesis was tried
+    out_of_time: bool = False  # the deadline stopped the fit or its restarts before they were done
     # why it did not run: "too_small" (the target smaller on the image than the edge bias was measured
     # for: RefineConfig.min_size_ratio); empty when it ran
     skipped: str = ""
@@ -534,8 +534,8 @@ class Refiner:
             return RefineResult(R0, t0, 0.0, 0, False, nan6, float("nan"), 0, skipped="too_small")
         info = self.prior_information(t0, covariance) if self.config.prior else None
         started = time.perf_counter()
-        best = self._refine_one(image, K, R0, t0, info)
-        if best.converged or not (self.config.restarts if restarts is None else restarts):
+        best = self._refine_one(image, K, R0, t0, info, deadline=deadline)
+        if best.converged or best.out_of_time or not (self.config.restarts if restarts is None else restarts):
             return best
         one = time.perf_counter() - started
         for factor in self.config.range_hypotheses:
@@ -548,8 +548,11 @@ class Refiner:
                 best = res
         return best
 
-    def _refine_one(self, image, K, R0, t0, info=None, prior_t=None) -> RefineResult:
-        """One start. ``info``: the prior's information matrix about (R0, ``prior_t`` or t0)."""
+    def _refine_one(self, image, K, R0, t0, info=None, prior_t=None, deadline=None) -> RefineResult:
+        """One start. ``info``: the prior's information matrix about (R0, ``prior_t`` or t0). Past
+        ``deadline`` (``time.perf_counter`` seconds) no further iteration runs: the result is scored where
+        the fit stands, marked ``out_of_time`` (a frame's budget bounds the refinement, not only its
+        restarts)."""
         tp = t0 if prior_t is None else prior_t
         failed = RefineResult(R0, t0, 0.0, 0, False, np.full((6, 6), np.inf), float("nan"), 0)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and t0[2] > 0):
@@ -561,21 +564,28 @@ class Refiner:
         pyramid = roi_pyramid(image, K, box, levels, self.lut)
         R, t = R0.copy(), t0.copy()
         its = 0
+        late = False
         for lv in levels:
             cache = {}
-            R, t, n = self._fit_level(pyramid[lv], R, t, R0, tp, info, cache)
+            R, t, n, late = self._fit_level(pyramid[lv], R, t, R0, tp, info, cache, deadline)
             its += n
-        return self._final(pyramid[levels[-1]], R, t, R0, t0, info, cache, its, levels, failed)
+            if late:
+                break
+        res = self._final(pyramid[levels[-1]], R, t, R0, t0, info, cache, its, levels, failed)
+        return replace(res, out_of_time=True) if late else res
 
-    def _fit_level(self, L: Level, R, t, R0, tp, info, cache: dict):
+    def _fit_level(self, L: Level, R, t, R0, tp, info, cache: dict, deadline: float | None = None):
         """The iterations at one pyramid level from pose (R, t): robust Gauss-Newton (Levenberg-Marquardt
         damped; the MAP with the start's prior about (R0, ``tp``) when ``info``), the silhouette
         re-sampled once the pose has moved ``resample_px``, until a step moves no point ``stop_px``.
-        Returns the pose and the iterations taken; ``cache`` keeps the level's shading judgement."""
+        Returns the pose, the iterations taken and whether ``deadline`` stopped them; ``cache`` keeps the
+        level's shading judgement."""
         c = self.config
         its = 0
         samples, moved = None, 0.0
         for _ in range(c.iterations):
+            if deadline is not None and time.perf_counter() > deadline:
+                return R, t, its, True
             if samples is None or moved > c.resample_px:  # visibility re-drawn when the pose moved
                 samples = self.samples(R, t, L.K, L.image.shape[:2], c.step_px, L.image, cache)
                 moved = 0.0
@@ -608,7 +618,7 @@ class Refiner:
             moved += step
             if step < c.stop_px:
                 break
-        return R, t, its
+        return R, t, its, False
 
     def _final(self, L: Level, R, t, R0, t0, info, cache, its, levels, failed) -> RefineResult:
         """The result at pose (R, t) from the start (R0, t0): its score and posterior covariance at the

@@ -223,6 +223,18 @@ def test_restarts_stop_at_the_deadline(refiner):
     assert not res.out_of_time
 
 
+def test_the_deadline_bounds_the_fit_itself(refiner):
+    """Past its deadline a start runs no further iteration: scored where it stands, marked out of time."""
+    import time
+
+    frame = render_frame(_state(False, 3.0))
+    R0, t0 = _perturbed(frame.R, frame.t_mm)
+    res = refiner.refine(frame.image, frame.K, R0, t0, deadline=time.perf_counter() - 1.0)
+    assert res.out_of_time and res.iterations == 0 and res.hypothesis == 1.0
+    free = refiner.refine(frame.image, frame.K, R0, t0)
+    assert not free.out_of_time and free.iterations > 0 and free.converged
+
+
 def test_the_spec_refuses_another_version_and_bad_scales(refiner):
     spec = refiner.model.to_spec(edge_bias=[])
     with pytest.raises(ValueError, match="version"):
