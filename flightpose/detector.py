@@ -189,11 +189,17 @@ class ProcessDetector:
             self._shm = None
 
     def close(self) -> None:
-        try:
-            self._conn.send(("stop",))
-        except (BrokenPipeError, OSError):
-            pass
-        self._proc.join(timeout=5.0)
+        """Stop the worker: asked to when it is serving (it ends after its frame), ended when it is
+        still loading (it reads no message until loaded). Closing twice is closing once."""
+        if self._conn.closed:
+            return
+        self._pump()
+        if self.ready:
+            try:
+                self._conn.send(("stop",))
+            except (BrokenPipeError, OSError):
+                pass
+            self._proc.join(timeout=5.0)
         if self._proc.is_alive():
             self._proc.terminate()
             self._proc.join(timeout=2.0)
