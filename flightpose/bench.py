@@ -418,6 +418,31 @@ def bench(
             if not track and r.loop is not None:
                 r.close()
                 r.loop = r.detector = None
+    frames_list, source = _timed_frames(runners, track, data, split, n_images, seed, encoding)
+    walls, i, elapsed = _timed_run(runners, frames_list, frames, duration_s, warmup)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    results = [r.summary(w) for r, w in zip(runners, walls, strict=True)]
+    doc: dict[str, Any] = {
+        "scenario": "SingleStream",
+        "warmup_frames": warmup,
+        "timed_frames": i,
+        "wall_s": elapsed,
+        "frames_source": source,
+        "encoding": encoding,
+        "rss_peak_bytes": peak,
+        "system": system_info(threads, thread_info),
+        "results": results,
+    }
+    if vs:
+        doc["ratios"] = _ratios(*results)
+    return doc
+
+
+def _timed_frames(
+    runners: list[Runner], track: bool, data: str | None, split: str, n_images: int, seed: int, encoding: str
+) -> tuple[list, str]:
+    """The frames ``bench`` cycles through, encoded as ``encoding``, and the sentence that says where
+    they come from."""
     if track:
         frames_list = sequence_frames(data, split, n_images)
         source = f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt in time order, 5 Hz, " + (
@@ -439,6 +464,14 @@ def bench(
     frames_list = encode_frames(frames_list, encoding)
     if encoding != "jpeg":
         source = source.replace("JPEG frames", f"frames (JPEG files sent as raw {encoding})", 1)
+    return frames_list, source
+
+
+def _timed_run(
+    runners: list[Runner], frames_list: list, frames: int | None, duration_s: float | None, warmup: int
+) -> tuple[list[float], int, float]:
+    """Warm up, then time the runners frame by frame until ``frames`` or ``duration_s``; closes them.
+    Returns each runner's wall seconds, the timed frame count and the elapsed seconds."""
     for k in range(warmup):  # outside the clock (MLPerf: the SUT signals readiness after warm-up)
         for r in runners:
             r.step(*frames_list[k % len(frames_list)], record=False)
@@ -458,32 +491,21 @@ def bench(
     elapsed = time.perf_counter() - start
     for r in runners:
         r.close()
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    results = [r.summary(w) for r, w in zip(runners, walls, strict=True)]
-    doc: dict[str, Any] = {
-        "scenario": "SingleStream",
-        "warmup_frames": warmup,
-        "timed_frames": i,
-        "wall_s": elapsed,
-        "frames_source": source,
-        "encoding": encoding,
-        "rss_peak_bytes": peak,
-        "system": system_info(threads, thread_info),
-        "results": results,
-    }
-    if vs:
-        a, b = results
-        doc["ratios"] = {
-            "vs_over_model": {
-                **{
-                    f"{s}_{q}": _ratio(b["latency_ms"][s][q], a["latency_ms"][s][q])
-                    for s in (TOTAL, "session", "fovea_session")
-                    for q in ("p50", "p90", "p99", "mean")
-                },
-                "fps": _ratio(b["fps"], a["fps"]),
-            }
+    return walls, i, elapsed
+
+
+def _ratios(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """The ``--vs`` model's figures over the ``--model``'s: latency quantiles of the main stages, FPS."""
+    return {
+        "vs_over_model": {
+            **{
+                f"{s}_{q}": _ratio(b["latency_ms"][s][q], a["latency_ms"][s][q])
+                for s in (TOTAL, "session", "fovea_session")
+                for q in ("p50", "p90", "p99", "mean")
+            },
+            "fps": _ratio(b["fps"], a["fps"]),
         }
-    return doc
+    }
 
 
 def _ratio(x, y):
@@ -534,7 +556,8 @@ def format_bench(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """``flightpose bench``'s options."""
     from flightpose.pipeline import ROTATION_VIEWS
 
     p = argparse.ArgumentParser(prog="flightpose bench", description=__doc__.split("\n\n")[0])
@@ -585,7 +608,11 @@ def main(argv: list[str] | None = None) -> int:
         "camera link sends them; decode is then the service's zero-copy view (default: %(default)s)",
     )
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.threads < 1 or (args.frames is not None and args.frames < 1) or args.warmup < 0:
         print("flightpose bench: error: --threads and --frames must be ≥ 1, --warmup ≥ 0", file=sys.stderr)
         return 2
