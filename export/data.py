@@ -153,13 +153,7 @@ def build_cache(
     out = Path(cache_dir) / f"{Path(root).name}-{split}-{size_wh[0]}x{size_wh[1]}-{key}"
     if (out / "meta.json").is_file():
         return out
-    records = BopDataset(root).split(split)
-    by_image: dict[Path, list] = defaultdict(list)
-    for r in records:
-        by_image[r.image_path].append(r)
-    images = sorted(by_image)[:limit]
-    if not images:
-        raise ValueError(f"{root}/{split}.txt: expected at least one image, found none")
+    by_image, images = _split_images(root, split, limit)
     per = 1 + (fovea.count if fovea else 0)  # entries per image
     n, slots = len(images) * per, max(len(by_image[p]) for p in images)
     w, h = size_wh
@@ -204,11 +198,6 @@ def build_cache(
         list(tqdm(pool.map(load, range(n_img)), total=n_img, desc=f"cache {split} {w}x{h}", leave=False))
     img_mm.flush()
     mask_mm.flush()
-    np.save(tmp / "R.npy", R)
-    np.save(tmp / "t.npy", t)
-    np.save(tmp / "obj_id.npy", obj)
-    np.save(tmp / "K.npy", Ks)
-    np.save(tmp / "view.npy", view)
     meta = {
         "version": CACHE_VERSION,
         "root": str(Path(root).resolve()),
@@ -221,6 +210,26 @@ def build_cache(
         "fovea": dataclasses.asdict(fovea) if fovea else None,
         "obj_ids": sorted({int(o) for o in obj.ravel() if o >= 0}),
     }
+    return _publish(tmp, out, {"R": R, "t": t, "obj_id": obj, "K": Ks, "view": view}, meta)
+
+
+def _split_images(root: str | Path, split: str, limit: int | None) -> tuple[dict[Path, list], list[Path]]:
+    """A split's records grouped by image, and its first ``limit`` images in sorted order."""
+    records = BopDataset(root).split(split)
+    by_image: dict[Path, list] = defaultdict(list)
+    for r in records:
+        by_image[r.image_path].append(r)
+    images = sorted(by_image)[:limit]
+    if not images:
+        raise ValueError(f"{root}/{split}.txt: expected at least one image, found none")
+    return by_image, images
+
+
+def _publish(tmp: Path, out: Path, arrays: dict[str, np.ndarray], meta: dict) -> Path:
+    """Write the label arrays and ``meta.json`` (last: it marks the cache complete) into ``tmp``, then
+    rename it to ``out``; returns ``out``."""
+    for name, array in arrays.items():
+        np.save(tmp / f"{name}.npy", array)
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
     try:
         tmp.rename(out)
