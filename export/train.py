@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import importlib
 import json
 import os
@@ -26,10 +27,10 @@ import torch
 
 from export import checkpoint
 from export.augment import AugmentConfig
-from export.curve import detected_percent
 from export.data import CachedSplit, FoveaViews, JoinedSplit, TrainBatches, build_cache, load_objects
 from export.losses import pixel_loss, range_loss, ray_projection_loss, sigmoid_focal_loss
 from export.network import WDRNet, normalize_bgr_uint8
+from export.train_log import TrainLog, format_eval  # noqa: F401 (format_eval: export.train's name too)
 from flightpose.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
 from flightpose.fusion import FusionConfig
 from flightpose.metrics import DEPTH_BIN_NAMES
@@ -347,25 +348,6 @@ def evaluate(
     return result
 
 
-def format_eval(result: dict) -> str:
-    lines = []
-    for name, table in result.items():
-        row = table.get("add_0.1d", {})
-        cells = " ".join(
-            f"{k} {'-' if row.get(k) is None else f'{row[k]:.1f}'}" for k in (*DEPTH_BIN_NAMES, "all")
-        )
-        line = f"{name} ADD-0.1d {cells}  (detected {detected_percent(table):.1f} %)"
-        if "corner_error_px" in table:  # best cell's corners vs the collapsed (all-at-centre) prediction
-            pairs = " ".join(
-                f"{k} {table['corner_error_px'][k]:.1f}/{table['collapsed_error_px'][k]:.1f}"
-                for k in (*DEPTH_BIN_NAMES, "all")
-                if table["corner_error_px"].get(k) is not None
-            )
-            line += f"; corner error / collapsed px: {pairs}"
-        lines.append(line)
-    return "\n".join(lines)
-
-
 @dataclass
 class Run:
     """Where this process trains: rank, world, device, and the run folder."""
@@ -531,6 +513,65 @@ def time_is_up(cfg: TrainConfig, run: Run, elapsed_s: float, done: int) -> bool:
     return bool(stop.item())
 
 
+def train_batches(cfg: TrainConfig, run: Run, model, train_split, objects) -> TrainBatches:
+    """This rank's share of the training batches, with the config's augmentation and quotas."""
+    return TrainBatches(
+        train_split,
+        objects,
+        cfg.batch_size // run.world,
+        model.strides,
+        model.reference_sizes,
+        cfg.augment(),
+        cfg.seed,
+        run.rank,
+        cfg.quota_alpha,
+        cfg.quota_lam,
+        curriculum_iters=cfg.curriculum_iters,
+        curriculum_max_depth_mm=cfg.curriculum_max_depth_d * objects[0].diameter,
+        fovea_fraction=cfg.fovea_fraction,
+        near_weight=cfg.near_weight,
+        near_depth_mm=cfg.near_depth_d * objects[0].diameter,
+    )
+
+
+def train_step(cfg: TrainConfig, run: Run, net, optimizer, batch, diameters, it: int):
+    """One optimiser step at iteration ``it``; returns the learning rate, the losses and the gradient norm."""
+    lr = learning_rate(cfg, it)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    loss, cls, reg = compute_loss(net, batch, cfg, diameters)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip_grad_norm)
+    optimizer.step()
+    if run.use_cuda:
+        torch.cuda.synchronize()
+    return lr, loss, cls, reg, grad_norm
+
+
+def stop_early(cfg: TrainConfig, run: Run, log: TrainLog, done: int, elapsed_s: float, state) -> bool:
+    """Whether training ends at iteration ``done`` (time_limit_min, stop_iter); rank 0 then saves the
+    checkpoint (``state()``, built only when it is saved) and says where it is."""
+    ckpt_path = run.out / "ckpt.pt"
+    if time_is_up(cfg, run, elapsed_s, done):
+        if run.master:
+            state().save(ckpt_path)
+            log.event("time_limit", iter=done, minutes=cfg.time_limit_min)
+            log.say(
+                f"time limit of {cfg.time_limit_min:g} min reached at iteration {done}; "
+                f"checkpoint {ckpt_path} (continue with --resume)"
+            )
+        return True
+    if cfg.stop_iter and done >= cfg.stop_iter and done < cfg.max_iters:
+        if run.master:
+            if done % cfg.checkpoint_interval:
+                state().save(ckpt_path)
+            log.event("stop_iter", iter=done)
+            log.say(f"stopped at iteration {done} of {cfg.max_iters}; checkpoint {ckpt_path} (--resume)")
+        return True
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
     args, cfg = parse_args(argv)
     if args.recipe:
@@ -548,23 +589,7 @@ def main(argv: list[str] | None = None) -> int:
             model, device_ids=[run.device.index] if run.use_cuda else None
         )
     diameters = torch.tensor([o.diameter for o in objects], dtype=torch.float32, device=run.device)
-    batches = TrainBatches(
-        train_split,
-        objects,
-        cfg.batch_size // run.world,
-        model.strides,
-        model.reference_sizes,
-        cfg.augment(),
-        cfg.seed,
-        run.rank,
-        cfg.quota_alpha,
-        cfg.quota_lam,
-        curriculum_iters=cfg.curriculum_iters,
-        curriculum_max_depth_mm=cfg.curriculum_max_depth_d * objects[0].diameter,
-        fovea_fraction=cfg.fovea_fraction,
-        near_weight=cfg.near_weight,
-        near_depth_mm=cfg.near_depth_d * objects[0].diameter,
-    )
+    batches = train_batches(cfg, run, model, train_split, objects)
     loader = make_loader(cfg, run, batches, start)
     ckpt_path = run.out / "ckpt.pt"
     log = TrainLog(run, cfg, start)
@@ -584,16 +609,7 @@ def main(argv: list[str] | None = None) -> int:
     for it in range(start, cfg.max_iters):
         batch = {k: v.to(run.device, non_blocking=True) for k, v in next(loader).items()}
         t_data = time.perf_counter()
-        lr = learning_rate(cfg, it)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        loss, cls, reg = compute_loss(net, batch, cfg, diameters)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip_grad_norm)
-        optimizer.step()
-        if run.use_cuda:
-            torch.cuda.synchronize()
+        lr, loss, cls, reg, grad_norm = train_step(cfg, run, net, optimizer, batch, diameters, it)
         t_step = time.perf_counter()
         done = it + 1
         if run.master:
@@ -605,21 +621,8 @@ def main(argv: list[str] | None = None) -> int:
                     done, evaluate(model, val_split, objects, cfg, run.device, cfg.eval_max_images)
                 )
         t_last = time.perf_counter()
-        if time_is_up(cfg, run, t_last - t_begin, done):
-            if run.master:
-                checkpoint_state(cfg, model, optimizer, done, objects, train_split).save(ckpt_path)
-                log.event("time_limit", iter=done, minutes=cfg.time_limit_min)
-                log.say(
-                    f"time limit of {cfg.time_limit_min:g} min reached at iteration {done}; "
-                    f"checkpoint {ckpt_path} (continue with --resume)"
-                )
-            break
-        if cfg.stop_iter and done >= cfg.stop_iter and done < cfg.max_iters:
-            if run.master:
-                if done % cfg.checkpoint_interval:
-                    checkpoint_state(cfg, model, optimizer, done, objects, train_split).save(ckpt_path)
-                log.event("stop_iter", iter=done)
-                log.say(f"stopped at iteration {done} of {cfg.max_iters}; checkpoint {ckpt_path} (--resume)")
+        state = functools.partial(checkpoint_state, cfg, model, optimizer, done, objects, train_split)
+        if stop_early(cfg, run, log, done, t_last - t_begin, state):
             break
     log.close()
     if run.world > 1:
@@ -630,61 +633,6 @@ def main(argv: list[str] | None = None) -> int:
         del net
         torch.distributed.destroy_process_group()
     return 0
-
-
-class TrainLog:
-    """Rank 0's JSON-lines log (OUT/log.jsonl) and progress bar; silent on the other ranks."""
-
-    def __init__(self, run: Run, cfg: TrainConfig, start: int):
-        self.cfg, self.master = cfg, run.master
-        self.file = (run.out / "log.jsonl").open("a") if run.master else None
-        self.bar = None
-        if run.master:
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=cfg.max_iters, initial=start, desc="train", dynamic_ncols=True)
-
-    def write(self, record: dict) -> None:
-        if self.file is not None:
-            self.file.write(json.dumps(record) + "\n")
-            self.file.flush()
-
-    def event(self, name: str, **fields) -> None:
-        self.write({"event": name, **fields})
-
-    def say(self, text: str) -> None:
-        if self.bar is not None:
-            self.bar.write(text)
-
-    def step(self, it, loss, cls, reg, lr, grad_norm, data_s, step_s) -> None:
-        self.bar.update(1)
-        if it % self.cfg.log_interval and it != self.cfg.max_iters - 1:
-            return
-        rec = {
-            "iter": it,
-            "loss": loss.item(),
-            "cls": cls.item(),
-            "reg": reg.item(),
-            "lr": lr,
-            "grad_norm": float(grad_norm),
-            "data_ms": 1e3 * data_s,
-            "step_ms": 1e3 * step_s,
-            "time": time.time(),
-        }
-        self.write(rec)
-        self.bar.set_postfix(
-            loss=f"{rec['loss']:.4f}", data_ms=f"{rec['data_ms']:.0f}", step_ms=f"{rec['step_ms']:.0f}"
-        )
-
-    def validation(self, done: int, result: dict) -> None:
-        self.write({"iter": done, "eval": result})
-        self.say(f"[iter {done}] {self.cfg.val_split}: " + format_eval(result))
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-        if self.file is not None:
-            self.file.close()
 
 
 if __name__ == "__main__":
