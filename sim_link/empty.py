@@ -247,31 +247,9 @@ def _render_novel(kind: str, rng: np.random.Generator, cfg: SceneConfig) -> np.n
         if sun[2] > 0:
             c = _pixel_of(sun, K)
             if kind == "glare_streak":  # smear: a saturated column (frame transfer) and a diagonal streak
-                x0 = int(np.clip(round(c[0]), 0, w - 1))
-                band = max(1, int(rng.integers(1, 6)))
-                radiance[:, max(0, x0 - band) : x0 + band] += np.float32(rng.uniform(0.3, 3.0))
-                angle = rng.uniform(0.0, math.pi)
-                streak = np.zeros((h, w), np.float32)
-                d = np.array([math.cos(angle), math.sin(angle)]) * 2 * max(w, h)
-                p0, p1 = (c - d).astype(int), (c + d).astype(int)
-                cv2.line(
-                    streak,
-                    tuple(int(v) for v in p0),
-                    tuple(int(v) for v in p1),
-                    1.0,
-                    int(rng.integers(2, 12)),
-                )
-                radiance += cv2.GaussianBlur(streak, (0, 0), rng.uniform(1.0, 6.0))[..., None] * np.float32(
-                    rng.uniform(0.2, 1.5)
-                )
+                _add_glare_streak(radiance, c, rng)
             if kind == "lens_flare":  # ghosts along the line from the source through the image centre
-                centre = np.array([w / 2, h / 2])
-                for _ in range(int(rng.integers(3, 8))):
-                    at = centre + (centre - c) * rng.uniform(-1.2, 1.6)
-                    r = rng.uniform(6.0, 0.12 * w)
-                    ghost = _disc(w, h, at, r, soft=rng.uniform(1.0, 0.3 * r))
-                    tint = np.array(rng.uniform(0.5, 1.0, 3), np.float32)
-                    radiance += ghost[..., None] * tint * np.float32(rng.uniform(0.02, 0.3))
+                _add_lens_flare(radiance, c, rng)
         return _through_sensor(radiance, state)
     state = _state(rng, cfg, None, None)
     radiance = render_backdrop(state, K, w, h)
@@ -307,6 +285,42 @@ def _render_novel(kind: str, rng: np.random.Generator, cfg: SceneConfig) -> np.n
     colour = np.array(rng.uniform(0.4, 1.0, 3), np.float32) * np.float32(rng.uniform(0.05, 1.5))
     radiance += cv2.GaussianBlur(layer, (0, 0), 0.7)[..., None] * colour
     return _through_sensor(radiance, state)
+
+
+def _add_glare_streak(radiance: np.ndarray, c: np.ndarray, rng: np.random.Generator) -> None:
+    """Add the Sun's smear at pixel ``c`` to ``radiance`` (H, W, 3), in place: a saturated column
+    (frame transfer) and a diagonal streak."""
+    h, w = radiance.shape[:2]
+    x0 = int(np.clip(round(c[0]), 0, w - 1))
+    band = max(1, int(rng.integers(1, 6)))
+    radiance[:, max(0, x0 - band) : x0 + band] += np.float32(rng.uniform(0.3, 3.0))
+    angle = rng.uniform(0.0, math.pi)
+    streak = np.zeros((h, w), np.float32)
+    d = np.array([math.cos(angle), math.sin(angle)]) * 2 * max(w, h)
+    p0, p1 = (c - d).astype(int), (c + d).astype(int)
+    cv2.line(
+        streak,
+        tuple(int(v) for v in p0),
+        tuple(int(v) for v in p1),
+        1.0,
+        int(rng.integers(2, 12)),
+    )
+    radiance += cv2.GaussianBlur(streak, (0, 0), rng.uniform(1.0, 6.0))[..., None] * np.float32(
+        rng.uniform(0.2, 1.5)
+    )
+
+
+def _add_lens_flare(radiance: np.ndarray, c: np.ndarray, rng: np.random.Generator) -> None:
+    """Add lens-flare ghosts to ``radiance`` (H, W, 3), in place, along the line from the source at
+    pixel ``c`` through the image centre."""
+    h, w = radiance.shape[:2]
+    centre = np.array([w / 2, h / 2])
+    for _ in range(int(rng.integers(3, 8))):
+        at = centre + (centre - c) * rng.uniform(-1.2, 1.6)
+        r = rng.uniform(6.0, 0.12 * w)
+        ghost = _disc(w, h, at, r, soft=rng.uniform(1.0, 0.3 * r))
+        tint = np.array(rng.uniform(0.5, 1.0, 3), np.float32)
+        radiance += ghost[..., None] * tint * np.float32(rng.uniform(0.02, 0.3))
 
 
 def _halo(sun: np.ndarray, K: np.ndarray, w: int, h: int, gain: float, width_rad: float) -> np.ndarray:
