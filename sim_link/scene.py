@@ -192,6 +192,64 @@ def _sample_world(rng: np.random.Generator, cfg: SceneConfig, earth_in_view: boo
     )
 
 
+class _Motion(NamedTuple):
+    """A sequence's relative motion as ``sample_sequence`` draws it: a spin about a fixed axis, and
+    triangle waves in depth (with a wobble) and across the image."""
+
+    R0: np.ndarray
+    w_axis: np.ndarray
+    w_rate: float
+    phase_z: float
+    rate_z: float
+    wobble: tuple[float, float, float]
+    phase_xy: np.ndarray
+    rate_xy: np.ndarray
+    keep_inside: float
+
+
+def _draw_motion(rng: np.random.Generator, cfg: SceneConfig, depth_phase: float | None) -> _Motion:
+    """Draw a sequence's relative motion (``depth_phase``: the depth wave's starting phase, or drawn)."""
+    R0 = random_rotation(rng)
+    w_axis = _random_unit(rng)
+    w_rate = math.radians(rng.uniform(*cfg.rotation_rate_deg))
+    phase_z = rng.uniform(0, 2) if depth_phase is None else float(depth_phase)
+    rate_z = rng.uniform(*cfg.depth_phase_rate) * rng.choice([-1.0, 1.0])
+    wobble = (rng.uniform(0, 0.04), rng.uniform(0.02, 0.1), rng.uniform(0, 2 * np.pi))
+    phase_xy = rng.uniform(0, 2, 2)
+    rate_xy = rng.uniform(0.001, 0.008, 2) * rng.choice([-1.0, 1.0], 2)
+    truncated = rng.random() < cfg.p_truncated_sequence
+    keep_inside = rng.uniform(0.0, 0.6) if truncated else 1.0
+    return _Motion(R0, w_axis, w_rate, phase_z, rate_z, wobble, phase_xy, rate_xy, keep_inside)
+
+
+def _target_pose(
+    motion: _Motion, i: int, cfg: SceneConfig, depth_path=None, center_path=None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The target's rotation and translation (mm) in the camera at frame ``i`` of ``motion``, or along
+    the scripted ``depth_path`` / ``center_path`` where given."""
+    K = cfg.K
+    d = cfg.diameter_mm
+    z_lo, z_hi = cfg.depth_range_d[0] * d, cfg.depth_range_d[1] * d
+    if depth_path is not None:
+        z = float(depth_path(i))
+    else:
+        wobble = motion.wobble
+        phase = motion.phase_z + motion.rate_z * i + wobble[0] * math.sin(wobble[1] * i + wobble[2])
+        z = z_lo + (z_hi - z_lo) * float(_tri(phase))
+    r_px = K[0, 0] * 0.5 * d / z
+    if center_path is not None:
+        u, v = center_path(i)
+    else:
+        keep_inside = motion.keep_inside
+        m = min(keep_inside * r_px, 0.5 * cfg.width - 1), min(keep_inside * r_px, 0.5 * cfg.height - 1)
+        px, py = _tri(motion.phase_xy + motion.rate_xy * i)
+        u = m[0] + px * (cfg.width - 2 * m[0])
+        v = m[1] + py * (cfg.height - 2 * m[1])
+    t = z * np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0])
+    R = _rotation_about(motion.w_axis, motion.w_rate * i) @ motion.R0
+    return R, t
+
+
 def sample_sequence(
     rng: np.random.Generator,
     n_frames: int,
@@ -206,23 +264,10 @@ def sample_sequence(
     ``depth_path(i) -> mm`` and ``center_path(i) -> (u, v)`` script the motion instead (approaches);
     ``depth_phase`` in [0, 2) fixes the starting phase of the depth triangle wave.
     """
-    K = cfg.K
-    d = cfg.diameter_mm
-    z_lo, z_hi = cfg.depth_range_d[0] * d, cfg.depth_range_d[1] * d
     if earth_in_view is None:
         earth_in_view = bool(rng.random() < cfg.p_earth_in_view)
     world = _sample_world(rng, cfg, earth_in_view)
-    # Relative motion.
-    R0 = random_rotation(rng)
-    w_axis = _random_unit(rng)
-    w_rate = math.radians(rng.uniform(*cfg.rotation_rate_deg))
-    phase_z = rng.uniform(0, 2) if depth_phase is None else float(depth_phase)
-    rate_z = rng.uniform(*cfg.depth_phase_rate) * rng.choice([-1.0, 1.0])
-    wobble = (rng.uniform(0, 0.04), rng.uniform(0.02, 0.1), rng.uniform(0, 2 * np.pi))
-    phase_xy = rng.uniform(0, 2, 2)
-    rate_xy = rng.uniform(0.001, 0.008, 2) * rng.choice([-1.0, 1.0], 2)
-    truncated = rng.random() < cfg.p_truncated_sequence
-    keep_inside = rng.uniform(0.0, 0.6) if truncated else 1.0
+    motion = _draw_motion(rng, cfg, depth_phase)
     # Camera slew and orbit motion (slow).
     cam_axis = _random_unit(rng)
     cam_rate = math.radians(rng.uniform(0.0, 0.15))
@@ -245,21 +290,7 @@ def sample_sequence(
             k += 1
             continue
         i = len(frames)
-        if depth_path is not None:
-            z = float(depth_path(i))
-        else:
-            phase = phase_z + rate_z * i + wobble[0] * math.sin(wobble[1] * i + wobble[2])
-            z = z_lo + (z_hi - z_lo) * float(_tri(phase))
-        r_px = K[0, 0] * 0.5 * d / z
-        if center_path is not None:
-            u, v = center_path(i)
-        else:
-            m = min(keep_inside * r_px, 0.5 * cfg.width - 1), min(keep_inside * r_px, 0.5 * cfg.height - 1)
-            px, py = _tri(phase_xy + rate_xy * i)
-            u = m[0] + px * (cfg.width - 2 * m[0])
-            v = m[1] + py * (cfg.height - 2 * m[1])
-        t = z * np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0])
-        R = _rotation_about(w_axis, w_rate * i) @ R0
+        R, t = _target_pose(motion, i, cfg, depth_path, center_path)
         flicker = 2.0 ** (0.05 * math.sin(0.3 * i))
         frames.append(
             FrameState(
