@@ -278,6 +278,61 @@ def _check_config(out: Path, config: dict, shard: tuple[int, int]) -> None:
         _write_shared(path, _json_bytes(config), shard)
 
 
+def _set_config(
+    frames: int,
+    size: int,
+    seed: int,
+    depth_range_d: tuple[float, float] | None,
+    noise_scale: float | None,
+    renderer: str,
+    spp: int,
+) -> tuple[dict, tuple[float, float] | None, SensorConfig]:
+    """``generate``'s arguments checked: the set's config.json entries, the depth range to render (None:
+    SwissCube's default) and the sensor."""
+    config = {"format_version": FORMAT_VERSION, "seed": int(seed), "frames": int(frames), "size": int(size)}
+    if depth_range_d is not None:
+        lo, hi = (float(z) for z in depth_range_d)
+        if not 0.0 < lo < hi:
+            raise ValueError(f"depth_range_d: expected 0 < near < far (diameters), found {lo}, {hi}")
+        if (lo, hi) != SceneConfig().depth_range_d:  # the default range keeps the sets made before the key
+            config["depth_range_d"] = [lo, hi]
+            depth_range_d = (lo, hi)
+        else:
+            depth_range_d = None
+    sensor = SensorConfig()
+    if noise_scale is not None:
+        if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
+            raise ValueError(f"noise_scale: expected a finite number >= 0, found {noise_scale}")
+        sensor = replace(sensor, noise_scale=float(noise_scale))
+    config.update(sensor.config_entries())  # the defaults write nothing: the sets made before the keys
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer: expected one of {list(RENDERERS)}, found {renderer!r}")
+    if renderer != "numpy":  # the numpy backend keeps the sets made before the key
+        if int(spp) < 1:
+            raise ValueError(f"spp: expected an integer >= 1, found {spp}")
+        config["renderer"] = renderer
+        config["spp"] = int(spp)
+    return config, depth_range_d, sensor
+
+
+def _list_complete_splits(
+    out: Path, counts: dict[str, int], frames: int, shard: tuple[int, int]
+) -> list[str]:
+    """Write the list file of every split whose sequences are all complete (the other shards' count
+    too: the last shard to finish lists a split); returns those splits."""
+    listed = []
+    for split in bop.SPLITS:
+        if all(_marker(out, split, i).is_file() for i in range(counts[split])):
+            images = [
+                bop.rgb_path(bop.sequence_dir(out, split, i), f)
+                for i in range(counts[split])
+                for f in range(frames)
+            ]
+            _write_shared(bop.list_file_path(out, split), bop.list_file_bytes(out, images), shard)
+            listed.append(split)
+    return listed
+
+
 def generate(
     out_dir,
     train_scenes: int,
@@ -321,29 +376,7 @@ def generate(
     k, n = (int(x) for x in shard)
     if not 0 <= k < n:
         raise ValueError(f"shard: expected (K, N) with 0 <= K < N, found {tuple(shard)}")
-    config = {"format_version": FORMAT_VERSION, "seed": int(seed), "frames": int(frames), "size": int(size)}
-    if depth_range_d is not None:
-        lo, hi = (float(z) for z in depth_range_d)
-        if not 0.0 < lo < hi:
-            raise ValueError(f"depth_range_d: expected 0 < near < far (diameters), found {lo}, {hi}")
-        if (lo, hi) != SceneConfig().depth_range_d:  # the default range keeps the sets made before the key
-            config["depth_range_d"] = [lo, hi]
-            depth_range_d = (lo, hi)
-        else:
-            depth_range_d = None
-    sensor = SensorConfig()
-    if noise_scale is not None:
-        if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
-            raise ValueError(f"noise_scale: expected a finite number >= 0, found {noise_scale}")
-        sensor = replace(sensor, noise_scale=float(noise_scale))
-    config.update(sensor.config_entries())  # the defaults write nothing: the sets made before the keys
-    if renderer not in RENDERERS:
-        raise ValueError(f"renderer: expected one of {list(RENDERERS)}, found {renderer!r}")
-    if renderer != "numpy":  # the numpy backend keeps the sets made before the key
-        if int(spp) < 1:
-            raise ValueError(f"spp: expected an integer >= 1, found {spp}")
-        config["renderer"] = renderer
-        config["spp"] = int(spp)
+    config, depth_range_d, sensor = _set_config(frames, size, seed, depth_range_d, noise_scale, renderer, spp)
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, config, (k, n))
     _write_models(out, (k, n))
@@ -366,16 +399,7 @@ def generate(
             dynamic_ncols=True,
         )
     run_tasks(_render_task, tasks, workers, bar)
-    listed = []
-    for split in bop.SPLITS:  # the other shards' sequences count: the last shard to finish lists a split
-        if all(_marker(out, split, i).is_file() for i in range(counts[split])):
-            images = [
-                bop.rgb_path(bop.sequence_dir(out, split, i), f)
-                for i in range(counts[split])
-                for f in range(frames)
-            ]
-            _write_shared(bop.list_file_path(out, split), bop.list_file_bytes(out, images), (k, n))
-            listed.append(split)
+    listed = _list_complete_splits(out, counts, frames, (k, n))
     return {
         "rendered": len(tasks),
         "skipped": len(mine) - len(tasks),
