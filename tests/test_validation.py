@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from export.card import FAR_RANGE_BIAS_GOAL_PCT, _renderers_section
+from export.card_renderers import FAR_RANGE_BIAS_GOAL_PCT, _renderers_section
 from export.validation import build_section, main
 
 
