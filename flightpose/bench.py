@@ -216,27 +216,27 @@ class Runner:
         self.statuses: dict[str, int] = {}
         self.pose_from: dict[str, int] = {}
         # Without closed_loop the frames are independent poses, so most updates take the gate's
-        # rejection path; with it (``--track``: a stream in time order) the track places the
-        # fovea pass without a wide pass, as ``serve --track`` does.
-        self.closed_loop = (closed_loop is None or closed_loop) and self.estimator.trained_for_fovea
+        # rejection path; with it (``--track``: a stream in time order) the frames run serve's stream
+        # loop (start_loop), or, for an artifact without a mesh, the track places the fovea pass.
+        self.closed_loop = bool(closed_loop) and self.estimator.trained_for_fovea
         self.tracker = Tracker()
         self.track_stamp = 0.0
-        # with a refinement mesh, the loop of serve --track: acquisition, then tracking with the network
-        # beside it in its own process (flightpose.detector), as the service runs it
         self.loop = self.detector = None
-        if self.closed_loop and self.estimator.refiner is not None:
-            from flightpose.detector import ProcessDetector
-            from flightpose.flight_loop import FlightLoop
-
-            self.detector = ProcessDetector(
-                path,
-                threads=1,
-                estimator_kwargs={"fovea_config": FoveaConfig(rotations=fovea_rotations), "refine": refine},
-            )
-            if not self.detector.wait_ready(120.0):
-                raise RuntimeError(f"the detector process did not start: {self.detector.stats.last_error}")
-            self.loop = FlightLoop(self.estimator, self.tracker, self.detector)
+        self._loop_options = {"fovea_config": FoveaConfig(rotations=fovea_rotations), "refine": refine}
         self.input_modes = tuple(self.model.metadata.input_modes)
+
+    def start_loop(self) -> None:
+        """With a refinement mesh, the loop of serve --track: acquisition, then tracking with the
+        network beside it in its own process (flightpose.detector), as the service runs it."""
+        if not self.closed_loop or self.estimator.refiner is None:
+            return
+        from flightpose.detector import ProcessDetector
+        from flightpose.flight_loop import FlightLoop
+
+        self.detector = ProcessDetector(self.path, threads=1, estimator_kwargs=self._loop_options)
+        if not self.detector.wait_ready(120.0):
+            raise RuntimeError(f"the detector process did not start: {self.detector.stats.last_error}")
+        self.loop = FlightLoop(self.estimator, self.tracker, self.detector)
 
     def new_stream(self) -> None:
         """The frames start over (a cycle of ``--images``): the track of the last stream ends."""
@@ -410,14 +410,12 @@ def bench(
     thread_info = limit_threads(threads)
     # None: serve's default, the stream loop where the frames form sequences (--data) and the artifact
     # carries a refinement mesh
-    runners = [Runner(m, threads, track, fovea_rotations, refine) for m in (model, vs) if m]
+    runners = [Runner(m, threads, track is not False, fovea_rotations, refine) for m in (model, vs) if m]
     if track is None:
         track = bool(data) and all(r.estimator.refiner is not None for r in runners)
-        for r in runners:
-            r.closed_loop = r.closed_loop and track
-            if not track and r.loop is not None:
-                r.close()
-                r.loop = r.detector = None
+    for r in runners:
+        r.closed_loop = r.closed_loop and bool(track)
+        r.start_loop()
     frames_list, source = _timed_frames(runners, track, data, split, n_images, seed, encoding)
     walls, i, elapsed = _timed_run(runners, frames_list, frames, duration_s, warmup)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
@@ -445,11 +443,11 @@ def _timed_frames(
     they come from."""
     if track:
         frames_list = sequence_frames(data, split, n_images)
-        source = f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt in time order, 5 Hz, " + (
-            "closed loop (acquisition, then tracking: each frame refined from the filter's prediction, "
-            "the network beside it in a detector process)"
+        source = f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt in time order, " + (
+            "stamped on the wall clock, closed loop (acquisition, then tracking: each frame refined from "
+            "the filter's prediction, the network beside it in a detector process)"
             if runners[0].loop is not None
-            else "closed loop (the track places the fovea pass)"
+            else "5 Hz, closed loop (the track places the fovea pass)"
         )
     elif data:
         frames_list = dataset_frames(data, split, n_images)
@@ -621,6 +619,7 @@ def main(argv: list[str] | None = None) -> int:
     from flightpose.model import ModelError
 
     frames = args.frames if args.frames is not None or args.duration is not None else 200
+    track = (None if args.data else False) if args.track is None else args.track  # None: serve's default
     try:
         doc = bench(
             args.model,
@@ -629,10 +628,10 @@ def main(argv: list[str] | None = None) -> int:
             args.duration,
             args.warmup,
             args.vs,
-            n_images=args.images or (100 if args.track else 8),
+            n_images=args.images or (8 if track is False else 100),  # a stream is a sequence's frames
             data=args.data,
             split=args.split,
-            track=(None if args.data else False) if args.track is None else args.track,
+            track=track,
             fovea_rotations=args.fovea_rotations,
             refine={"on": True, "off": False}.get(args.refine),
             encoding=args.encoding,

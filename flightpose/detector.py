@@ -23,6 +23,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from multiprocessing import shared_memory
 from typing import Any, NamedTuple
@@ -46,11 +47,11 @@ class DetectorStats:
     finished: int = 0
     errors: int = 0
     last_error: str = ""
-    seconds: list[float] = field(default_factory=list, repr=False)  # the last 64 runs
+    seconds: deque[float] = field(default_factory=lambda: deque(maxlen=64), repr=False)  # the last 64 runs
 
     def add(self, seconds: float) -> None:
         self.finished += 1
-        self.seconds = [*self.seconds[-63:], seconds]
+        self.seconds.append(seconds)
 
 
 class InlineDetector:

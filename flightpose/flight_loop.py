@@ -37,9 +37,10 @@ import numpy as np
 from flightpose.fusion import PoseEstimate
 from flightpose.pipeline import Estimator, StageTimes
 from flightpose.track import Tracker, TrackError, filter_measurement, measurement_from_estimate
+from flightpose.track_inputs import MM_TO_M
 
-#: (rad, mm) → (rad, m) per component of (δθ, δt)
-_MM = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3])
+#: a 6×6 covariance over (rad, m) → over (rad, mm): divide by this
+_TO_MM = np.outer(MM_TO_M, MM_TO_M)
 
 
 @dataclass
@@ -132,7 +133,7 @@ class FlightLoop:
         return estimate, times
 
     def _track(self, image, K, stamp, prediction, budget_s):
-        prior = (prediction.R, prediction.t * 1e3, prediction.covariance / np.outer(_MM, _MM))
+        prior = (prediction.R, prediction.t * 1e3, prediction.covariance / _TO_MM)
         failed = StageTimes(placed_by="track")
         got = self.estimator.refine_from_prior(
             image, K, prior, budget_s, min_score=self.hold_score, failed=failed
@@ -153,7 +154,7 @@ class FlightLoop:
             self.stats.tracked += 1
             self._lost += 1
             times.pose_from = "tracked"
-            estimate = PoseEstimate("ok", r.R, r.t * 1e3, covariance=r.covariance / np.outer(_MM, _MM))
+            estimate = PoseEstimate("ok", r.R, r.t * 1e3, covariance=r.covariance / _TO_MM)
         self._remember(stamp, score)
         if self.detector is not None and self.detector.submit(stamp, image, K):
             self.stats.offered += 1

@@ -454,12 +454,7 @@ class Tracker:
     def _gated(self, stamp: float, m: Measurement | EdgeInformation) -> bool:
         """Whether the gate would reject ``m`` at ``stamp`` (no state change)."""
         R_bar, t_bar, P_bar = self._propagate(max(stamp - self._stamp, 0.0))
-        y = np.concatenate([so3_log(m.R @ R_bar.T), m.t - t_bar])
-        S = P_bar[:6, :6] + (0.0 if isinstance(m, EdgeInformation) else m.covariance)
-        try:
-            nis = float(y @ np.linalg.solve(S, y))
-        except np.linalg.LinAlgError:
-            return True
+        _, _, nis = self._innovation(m, R_bar, t_bar, P_bar)  # the update's own gate
         return not nis <= self.config.gate_chi2
 
     def _state(self) -> tuple:
