@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from export import validation
 from export.card import BENCH_KEYS, render_card
 from export.curve import curve_rows, format_rows, plot_learning_curve, read_log
 from export.floor import measure_floor
@@ -30,6 +31,10 @@ from flightpose.pipeline import ROTATION_VIEWS
 
 #: Training images the INT8 artifact is calibrated on (both calibration methods see the same ones).
 INT8_CALIB_IMAGES = 128
+#: The sections of NAME_eval.json that ``--reevaluate`` keeps as stored: what the shipping fitted or
+#: recorded (training, learning curve, A/B, no-target rule, covariance calibration) and what other
+#: commands measure into it (``renderers``: ``python -m export.validation``).
+KEPT_SECTIONS = ("no_target", "ab", "training", "curve", "covariance", validation.SECTION)
 #: evaluate()'s per-frame lists: the card's JSON keeps the tables, not these.
 PER_FRAME_KEYS = ("frames", "level_frames", "tracked_frames")
 
@@ -668,7 +673,7 @@ def reevaluate(args) -> int:
         raise ValueError(f"{path}: no 'training' entry (written by an older export.ship): run a full ship")
     fp32_path, int8_path = out / f"{args.name}.onnx", out / f"{args.name}_int8.onnx"
     two_pass = load_model(fp32_path, threads=1, warmup=0).metadata.fovea is not None
-    keep = {k: doc.get(k) for k in ("no_target", "ab", "training", "curve", "covariance")}
+    keep = {k: doc[k] for k in KEPT_SECTIONS if k in doc}
     stored = doc.get("heldout") or {}
     if args.heldout and not args.heldout_command and stored.get("name") == Path(args.heldout).name:
         args.heldout_command = stored.get("command")  # the same set: the command that rendered it

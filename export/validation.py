@@ -27,6 +27,10 @@ CONFIG_DEFAULTS = {"renderer": "numpy", "noise_scale": 1.0}
 BIN_KEYS = ("add_0.1d", "add_0.5d", "detected", "rotation_error_deg_median")
 
 
+#: its section of NAME_eval.json (kept as stored by ``export.ship --reevaluate``)
+SECTION = "renderers"
+
+
 def relative(path: str | Path) -> str:
     """``path`` relative to the working directory: the JSON names no machine's absolute paths."""
     p = Path(path)
@@ -131,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out)
     doc = json.loads(out.read_text())
-    doc["renderers"] = section
+    doc[SECTION] = section
     out.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     print(
         f"wrote {len(section['sets'])} sets into {out}['renderers']; python -m export.ship --recard renders them"
