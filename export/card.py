@@ -13,6 +13,7 @@ from pathlib import Path
 from export.ab import format_ab
 from export.card_renderers import _renderers_section
 from export.floor import FLOOR_SET, FLOOR_TOLERANCE_POINTS
+from flightpose.bench import BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS, budget_verdict
 from flightpose.tables import markdown_table
 
 #: the depth bins of every per-bin row, in the card's column order
@@ -27,10 +28,6 @@ BENCH_KEYS = ("bench", "bench_track", "bench_track_raw", "bench_track_raw_int8")
 GOAL_ADD_01D = {"near": 92.0, "medium": 86.0, "far": 75.0, "all": 84.0}
 AUTHORS_ADD_01D = {"near": 92.4, "medium": 84.2, "far": 61.3, "all": 78.8}
 PAPER_ADD_01D = {"near": 65.2, "medium": 48.7, "far": 31.9, "all": 47.9}
-
-#: the flight budget of the default path: frames per second, p99 end to end (ms), and p99 as a multiple
-#: of the network session's own p50 (machines differ ~3× in network speed; the ratio does not)
-BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS = 60.0, 30.0, 5.0
 
 
 def data_names(data: str | list[str]) -> str:
@@ -525,18 +522,17 @@ def _bench_lines(doc: dict) -> list[str]:
 
 
 def _budget_line(r: dict) -> list[str]:
-    """One bench result against the flight budget (``BUDGET_*``)."""
-    total, session = r["latency_ms"].get("total") or {}, r["latency_ms"].get("session") or {}
-    if total.get("p99") is None or not session.get("p50"):
+    """One bench result against the flight budget (``flightpose.bench.budget_verdict``)."""
+    v = budget_verdict(r)
+    if v is None:
         return []
-    ratio = total["p99"] / session["p50"]
-    met = r["fps"] >= BUDGET_FPS and total["p99"] <= BUDGET_P99_MS
+    session = f"{v['session_p50_ms']:.2f} ms"
+    if v["session_source"] != "the frames' session stage":
+        session += f" ({v['session_source']})"
     return [
         f"Flight budget (≥ {BUDGET_FPS:g} FPS and p99 ≤ {BUDGET_P99_MS:g} ms, or p99 ≤ {BUDGET_P99_SESSIONS:g}× "
-        f"the session's p50): {r['fps']:.1f} FPS, p99 {total['p99']:.1f} ms = {ratio:.1f}× the session's p50 "
-        f"{session['p50']:.2f} ms — "
-        + ("**met**" if met or ratio <= BUDGET_P99_SESSIONS else "**not met**")
-        + "."
+        f"the session's p50): {v['fps']:.1f} FPS, p99 {v['p99_ms']:.1f} ms = {v['ratio']:.1f}× the session's p50 "
+        f"{session} — " + ("**met**" if v["met"] else "**not met**") + "."
     ]
 
 

@@ -57,6 +57,13 @@ STAGES = (*(s.name for s in T.STAGES if s.name not in ("queue", "parse", TOTAL))
 #: The fovea pass (two-pass artifacts): statistics over the frames it ran on.
 FOVEA_STAGES = tuple(s for s in STAGES if s.startswith("fovea_"))
 CAMERA_ID = SWISSCUBE_SENSOR.name
+#: Every this many timed frames of the stream loop, the network's session runs once alone between two
+#: frames (outside both clocks): ``session_reference_ms``, the in-run reference of the flight budget's
+#: ratio (the loop's frames rarely run the session; the other paths' frames run it every frame).
+SESSION_REFERENCE_EVERY = 4
+#: The flight budget of the default path: frames per second and p99 end to end (ms), or p99 as a
+#: multiple of the network session's own p50 (machines differ ~3× in network speed; the ratio does not).
+BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS = 60.0, 30.0, 5.0
 
 
 # ---- frames -------------------------------------------------------------------------------------
@@ -221,9 +228,15 @@ class Runner:
         self.closed_loop = bool(closed_loop) and self.estimator.trained_for_fovea
         self.tracker = Tracker()
         self.track_stamp = 0.0
+        self.frame_period_s = 0.2  # the stream's camera rate, for the filter without a loop (5 Hz)
         self.loop = self.detector = None
         self._loop_options = {"fovea_config": FoveaConfig(rotations=fovea_rotations), "refine": refine}
         self.input_modes = tuple(self.model.metadata.input_modes)
+        # the network's session alone, timed between frames (outside their clock) in the same run: the
+        # reference the flight budget's ratio divides by, for the loop, whose frames rarely run it
+        self.session_reference: list[float] = []
+        w, h = self.model.input_size
+        self._reference_input = np.full((h, w, 3), 128, np.uint8)
 
     def start_loop(self) -> None:
         """With a refinement mesh, the loop of serve --track: acquisition, then tracking with the
@@ -259,7 +272,7 @@ class Runner:
             estimate, st = self.loop.step(image, K, t0)
             t2 = t3 = time.perf_counter()
         else:
-            self.track_stamp += 0.2  # 5 Hz
+            self.track_stamp += self.frame_period_s
             prior = self.tracker.fovea_prior_mm(self.track_stamp) if self.closed_loop else None
             pose = self.tracker.refine_prior_mm(self.track_stamp) if self.closed_loop else None
             estimate, st = self.estimator.estimate(image, K, prior_t_mm=prior, prior_pose=pose)
@@ -286,6 +299,12 @@ class Runner:
             self.pose_from[key] = self.pose_from.get(key, 0) + 1
         return total
 
+    def time_session(self) -> None:
+        """One run of the network's session on a blank internal image, outside any frame's clock."""
+        t0 = time.perf_counter()
+        self.model.run(self._reference_input)
+        self.session_reference.append((time.perf_counter() - t0) * 1e3)
+
     def summary(self, wall_s: float) -> dict[str, Any]:
         m = self.model
         n = len(self.samples[TOTAL])
@@ -305,6 +324,7 @@ class Runner:
             "fps": n / wall_s if wall_s > 0 else None,
             "fps_from_mean_latency": 1000.0 / float(np.mean(self.samples[TOTAL])) if n else None,
             "latency_ms": {s: stats(v) for s, v in self.samples.items()},
+            "session_reference_ms": stats(self.session_reference),
             "statuses": self.statuses,
             "passes": self.estimator.passes,
             # the fovea settings the frames ran at (passes per frame, fill, final-pass views)
@@ -442,12 +462,20 @@ def _timed_frames(
     """The frames ``bench`` cycles through, encoded as ``encoding``, and the sentence that says where
     they come from."""
     if track:
+        from flightpose.bop_layout import recorded_frame_rate_hz
+
         frames_list = sequence_frames(data, split, n_images)
-        source = f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt in time order, " + (
-            "stamped on the wall clock, closed loop (acquisition, then tracking: each frame refined from "
-            "the filter's prediction, the network beside it in a detector process)"
-            if runners[0].loop is not None
-            else "5 Hz, closed loop (the track places the fovea pass)"
+        for r in runners:
+            r.frame_period_s = 1.0 / recorded_frame_rate_hz(data)
+        rate = f"{recorded_frame_rate_hz(data):g} Hz"
+        source = (
+            f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt ({rate}) in time order, "
+            + (
+                "stamped on the wall clock, closed loop (acquisition, then tracking: each frame refined from "
+                "the filter's prediction, the network beside it in a detector process)"
+                if runners[0].loop is not None
+                else f"stamped at {rate}, closed loop (the track places the fovea pass)"
+            )
         )
     elif data:
         frames_list = dataset_frames(data, split, n_images)
@@ -485,6 +513,10 @@ def _timed_run(
             if i % len(frames_list) == 0:
                 r.new_stream()
             walls[j] += r.step(*frames_list[i % len(frames_list)]) / 1e3
+        if i % SESSION_REFERENCE_EVERY == 0:  # outside the frames' clock and their wall time
+            for r in runners:
+                if r.loop is not None:  # the other paths run the session in every frame
+                    r.time_session()
         i += 1
     elapsed = time.perf_counter() - start
     for r in runners:
@@ -511,6 +543,37 @@ def _ratio(x, y):
 
 
 # ---- output -------------------------------------------------------------------------------------
+
+
+def budget_verdict(result: dict[str, Any]) -> dict[str, Any] | None:
+    """One bench result against the flight budget: FPS, p99 (ms), the reference session p50 (the
+    session alone timed between frames, ``session_reference_ms``; a document from before it: the
+    frames' own session stage), their ratio and whether the budget is met (None: nothing to judge)."""
+    total = result["latency_ms"].get("total") or {}
+    ref = result.get("session_reference_ms") or {}
+    source = "the session alone, between frames"
+    if not ref.get("p50"):
+        ref, source = result["latency_ms"].get("session") or {}, "the frames' session stage"
+    if total.get("p99") is None or not ref.get("p50") or result.get("fps") is None:
+        return None
+    ratio = total["p99"] / ref["p50"]
+    absolute = result["fps"] >= BUDGET_FPS and total["p99"] <= BUDGET_P99_MS
+    return {
+        "fps": result["fps"],
+        "p99_ms": total["p99"],
+        "session_p50_ms": ref["p50"],
+        "session_source": source,
+        "ratio": ratio,
+        "met": bool(absolute or ratio <= BUDGET_P99_SESSIONS),
+    }
+
+
+def format_budget(v: dict[str, Any]) -> str:
+    return (
+        f"flight budget (≥ {BUDGET_FPS:g} FPS and p99 ≤ {BUDGET_P99_MS:g} ms, or p99 ≤ {BUDGET_P99_SESSIONS:g}× "
+        f"the session's p50): {v['fps']:.1f} FPS, p99 {v['p99_ms']:.1f} ms = {v['ratio']:.1f}× the session's "
+        f"p50 {v['session_p50_ms']:.2f} ms ({v['session_source']}) — " + ("met" if v["met"] else "not met")
+    )
 
 
 def format_bench(doc: dict[str, Any]) -> str:
@@ -544,6 +607,9 @@ def format_bench(doc: dict[str, Any]) -> str:
         lines.append(f"  FPS {r['fps']:.2f}   poses: {status}")
         src = ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items()))
         lines.append(f"  passes {r.get('passes', 'wide')}; pose from: {src}")
+        verdict = budget_verdict(r)
+        if verdict:
+            lines.append("  " + format_budget(verdict))
     lines.append(f"peak RSS {doc['rss_peak_bytes'] / 2**20:.0f} MiB (process, all models)")
     if "ratios" in doc:
         rt = doc["ratios"]["vs_over_model"]

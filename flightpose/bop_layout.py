@@ -104,3 +104,28 @@ class BopMissingFileError(BopFormatError, FileNotFoundError):
 
     def __init__(self, path: str | Path, entry: str = "file"):
         super().__init__(path, entry, "an existing file", "no such file")
+
+
+#: Where ``flightpose synth`` records the arguments that fixed a set's content (BOP itself has no
+#: stamps and no frame rate; a set the project renders says its camera's rate here when it is not 5 Hz).
+SYNTH_CONFIG = Path(".synth") / "config.json"
+#: The rate the project's sets are read at when they record none (SwissCube's sequences, read as 5 Hz).
+DEFAULT_FRAME_RATE_HZ = 5.0
+
+
+def recorded_frame_rate_hz(root: str | Path) -> float:
+    """The camera's frame rate a set under ``root`` was rendered at (its synth config's
+    ``frame_rate_hz``), or ``DEFAULT_FRAME_RATE_HZ`` for a set that records none (BOP sets, and the
+    project's sets at the default rate)."""
+    import json
+
+    path = Path(root) / SYNTH_CONFIG
+    if not path.is_file():
+        return DEFAULT_FRAME_RATE_HZ
+    try:
+        hz = json.loads(path.read_text()).get("frame_rate_hz", DEFAULT_FRAME_RATE_HZ)
+    except (ValueError, AttributeError) as exc:
+        raise BopFormatError(path, "frame_rate_hz", "a JSON object", f"unreadable ({exc})") from exc
+    if isinstance(hz, bool) or not isinstance(hz, (int, float)) or not hz > 0:
+        raise BopFormatError(path, "frame_rate_hz", "a frame rate > 0 (Hz)", repr(hz))
+    return float(hz)

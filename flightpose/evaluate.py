@@ -26,6 +26,7 @@ import numpy as np
 
 from flightpose import metrics
 from flightpose.bop import BopDataset, BopFormatError
+from flightpose.bop_layout import recorded_frame_rate_hz
 from flightpose.eval_report import format_paths, format_table, format_temporal, plot_accuracy_vs_depth
 from flightpose.fusion import FusionConfig
 from flightpose.scoring import (
@@ -102,7 +103,7 @@ def evaluate(
     progress: bool = False,
     passes: str | None = None,
     track: bool = False,
-    track_rate_hz: float = 5.0,
+    track_rate_hz: float | None = None,
     track_config=None,
     fovea_config=None,
     mono: bool = False,
@@ -121,7 +122,8 @@ def evaluate(
     passes, with fusion restricted to that level), "n_frames", "frames" (per-frame errors), ...}.
     Accuracies are percentages; an empty bin is None. `passes`: "wide", "fovea" or "both" (default:
     what the artifact serves). `track`: the loop of ``serve --track``: each sequence in time order
-    beside a pose filter (at `track_rate_hz` where the dataset has no stamps, `track_config` a
+    beside a pose filter (at `track_rate_hz` where the dataset has no stamps — None: the rate the set
+    records, ``bop_layout.recorded_frame_rate_hz``, 5 Hz where it records none —, `track_config` a
     flightpose.track.TrackConfig), the track placing the fovea pass of a two-pass artifact
     (the frame skips the wide pass; "track_placed_frames" counts them); the raw table, now of the
     poses the filter was fed, gains the temporal scores, "tracked" holds the filtered poses' table
@@ -136,6 +138,8 @@ def evaluate(
     options.update(fovea_config=fovea_config, refine=refine, refine_config=refine_config)
     model, model_path, estimator = _estimator(model, threads, options)
     dataset = BopDataset(dataset_root)
+    if track_rate_hz is None:
+        track_rate_hz = recorded_frame_rate_hz(dataset_root)
     records = _split_records(dataset, split, obj_id, limit)
     diameter = dataset.diameter(obj_id)
     pts = metrics.sample_vertices(dataset.load_mesh(obj_id).vertices, n_points, seed)
@@ -445,8 +449,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--track-rate-hz",
         type=float,
-        default=5.0,
-        help="frame rate that turns image ids into stamps when the dataset has none (default: %(default)s)",
+        help="frame rate that turns image ids into stamps when the dataset has none (default: the rate "
+        "the set records in .synth/config.json, 5 Hz where it records none)",
     )
     from flightpose import overlay
 

@@ -36,6 +36,9 @@ from .sensor import SensorConfig, apply_sensor
 from .target import TargetModel, build_swisscube
 
 EARTH_RADIUS_KM = 6371.0
+#: The frame rate the motion's per-frame rates (``SceneConfig``) are stated at: the rate the project's
+#: sets are read at (``flightpose eval --track``: image id / 5 Hz) unless their config says otherwise.
+REFERENCE_FRAME_RATE_HZ = 5.0
 EARTH_ALBEDO = 0.3
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 SUN_IRRADIANCE_BGR = np.array([0.93, 0.97, 1.0], np.float32)
@@ -54,8 +57,11 @@ class SceneConfig:
     p_earth_in_view: float = 0.5
     p_truncated_sequence: float = 0.15
     altitude_km: tuple[float, float] = (400.0, 800.0)
-    rotation_rate_deg: tuple[float, float] = (0.5, 3.0)  # per frame
-    depth_phase_rate: tuple[float, float] = (0.0015, 0.006)  # of the depth period per frame
+    # the motion's rates are per frame at REFERENCE_FRAME_RATE_HZ (SwissCube's sequences); a camera at
+    # another frame_rate_hz samples the same motion more or less often
+    rotation_rate_deg: tuple[float, float] = (0.5, 3.0)  # per reference frame
+    depth_phase_rate: tuple[float, float] = (0.0015, 0.006)  # of the depth period per reference frame
+    frame_rate_hz: float = 5.0
     n_stars: int = 2500
     # the sensor's statistics (exposure, blur, noise, JPEG quality): sim_link.sensor
     sensor: SensorConfig = SensorConfig()
@@ -223,10 +229,12 @@ def _draw_motion(rng: np.random.Generator, cfg: SceneConfig, depth_phase: float 
 
 
 def _target_pose(
-    motion: _Motion, i: int, cfg: SceneConfig, depth_path=None, center_path=None
+    motion: _Motion, i: int, cfg: SceneConfig, depth_path=None, center_path=None, s: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The target's rotation and translation (mm) in the camera at frame ``i`` of ``motion``, or along
-    the scripted ``depth_path`` / ``center_path`` where given."""
+    """The target's rotation and translation (mm) in the camera at frame ``i`` of ``motion`` (at time
+    ``s`` in reference frames, ``i`` unless given), or along the scripted ``depth_path`` / ``center_path``
+    (of the frame index) where given."""
+    s = float(i) if s is None else s
     K = cfg.K
     d = cfg.diameter_mm
     z_lo, z_hi = cfg.depth_range_d[0] * d, cfg.depth_range_d[1] * d
@@ -234,7 +242,7 @@ def _target_pose(
         z = float(depth_path(i))
     else:
         wobble = motion.wobble
-        phase = motion.phase_z + motion.rate_z * i + wobble[0] * math.sin(wobble[1] * i + wobble[2])
+        phase = motion.phase_z + motion.rate_z * s + wobble[0] * math.sin(wobble[1] * s + wobble[2])
         z = z_lo + (z_hi - z_lo) * float(_tri(phase))
     r_px = K[0, 0] * 0.5 * d / z
     if center_path is not None:
@@ -242,11 +250,11 @@ def _target_pose(
     else:
         keep_inside = motion.keep_inside
         m = min(keep_inside * r_px, 0.5 * cfg.width - 1), min(keep_inside * r_px, 0.5 * cfg.height - 1)
-        px, py = _tri(motion.phase_xy + motion.rate_xy * i)
+        px, py = _tri(motion.phase_xy + motion.rate_xy * s)
         u = m[0] + px * (cfg.width - 2 * m[0])
         v = m[1] + py * (cfg.height - 2 * m[1])
     t = z * np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0])
-    R = _rotation_about(motion.w_axis, motion.w_rate * i) @ motion.R0
+    R = _rotation_about(motion.w_axis, motion.w_rate * s) @ motion.R0
     return R, t
 
 
@@ -275,6 +283,7 @@ def sample_sequence(
     earth_spin_axis = _random_unit(rng)
     # Sensor, per sequence (with a small per-frame exposure flicker).
     exposure, blur, read, shot = cfg.sensor.draw_sequence(rng)
+    step = REFERENCE_FRAME_RATE_HZ / _frame_rate(cfg)  # reference frames per frame (1 at 5 Hz)
 
     frames: list[FrameState] = []
     k = 0
@@ -282,22 +291,25 @@ def sample_sequence(
         if k > 4 * n_frames:  # an orbit arc spent in eclipse: start a fresh world, same motion
             world = _sample_world(rng, cfg, earth_in_view)
             k = 0
-        Rc = _rotation_about(cam_axis, cam_rate * k)  # camera → world
-        Ro = _rotation_about(world["orbit_axis"], orbit_rate * k)
+        Rc = _rotation_about(cam_axis, cam_rate * k * step)  # camera → world
+        Ro = _rotation_about(world["orbit_axis"], orbit_rate * k * step)
         earth_cam = Rc.T @ (Ro @ world["earth_dir"]) * world["dist"]
         sun_cam = Rc.T @ world["sun"]
         if in_earth_shadow(earth_cam, sun_cam):
             k += 1
             continue
         i = len(frames)
-        R, t = _target_pose(motion, i, cfg, depth_path, center_path)
-        flicker = 2.0 ** (0.05 * math.sin(0.3 * i))
+        R, t = _target_pose(motion, i, cfg, depth_path, center_path, s=i * step)
+        flicker = 2.0 ** (0.05 * math.sin(0.3 * i * step))
         frames.append(
             FrameState(
                 R=R,
                 t_mm=t,
                 earth_center_cam_km=earth_cam,
-                earth_rotation=world["earth_rot0"] @ _rotation_about(earth_spin_axis, 0.0005 * k) @ Ro.T @ Rc,
+                earth_rotation=world["earth_rot0"]
+                @ _rotation_about(earth_spin_axis, 0.0005 * k * step)
+                @ Ro.T
+                @ Rc,
                 sun_dir_cam=sun_cam,
                 stars_cam=world["stars"] @ Rc,
                 star_flux=world["flux"],
@@ -310,6 +322,13 @@ def sample_sequence(
         )
         k += 1
     return frames
+
+
+def _frame_rate(cfg: SceneConfig) -> float:
+    hz = cfg.frame_rate_hz
+    if isinstance(hz, bool) or not (isinstance(hz, (int, float)) and math.isfinite(hz) and hz > 0):
+        raise ValueError(f"SceneConfig.frame_rate_hz: expected a frame rate > 0 (Hz), found {hz!r}")
+    return float(hz)
 
 
 def approach_sequence(n_frames: int, seed: int = 0, config: SceneConfig = SceneConfig()) -> list[FrameState]:

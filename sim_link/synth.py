@@ -52,7 +52,7 @@ from flightpose import bop
 from flightpose.camera import project_camera_points
 
 from .render import NEAR_MM
-from .scene import SceneConfig, SceneSampler, render_frame
+from .scene import REFERENCE_FRAME_RATE_HZ, SceneConfig, SceneSampler, render_frame
 from .sensor import SensorConfig, encode_jpeg
 from .target import OBJ_ID, build_swisscube, write_atomic, write_models
 
@@ -105,11 +105,16 @@ def _marker(out: Path, split: str, index: int) -> Path:
 
 
 def scene_config(
-    size: int, depth_range_d: tuple[float, float] | None = None, sensor: SensorConfig | None = None
+    size: int,
+    depth_range_d: tuple[float, float] | None = None,
+    sensor: SensorConfig | None = None,
+    frame_rate_hz: float | None = None,
 ) -> SceneConfig:
     """The scene set-up of a set: SwissCube's camera at ``size``², the depth range (in target diameters)
-    SwissCube's 1–10 d unless given, the default sensor unless given."""
+    SwissCube's 1–10 d unless given, the default sensor and the reference frame rate unless given."""
     cfg = SceneConfig().with_size(size)
+    if frame_rate_hz is not None:
+        cfg = replace(cfg, frame_rate_hz=float(frame_rate_hz))
     if depth_range_d is not None:
         cfg = replace(cfg, depth_range_d=tuple(float(z) for z in depth_range_d))
     if sensor is not None:
@@ -146,10 +151,11 @@ def render_sequence(
     sensor: SensorConfig | None = None,
     renderer: str = "numpy",
     spp: int = DEFAULT_SPP,
+    frame_rate_hz: float | None = None,
 ) -> int:
     """Render and write one sequence; returns the number of frames written."""
     out = Path(out_dir)
-    cfg = scene_config(size, depth_range_d, sensor)
+    cfg = scene_config(size, depth_range_d, sensor, frame_rate_hz)
     sampler = SceneSampler(cfg, seed)
     scene = bop.sequence_dir(out, split, index)
     states = sampler.sequence(frames, bop.SPLITS.index(split), index)
@@ -271,8 +277,8 @@ def _check_config(out: Path, config: dict, shard: tuple[int, int]) -> None:
         if found != config:
             raise SynthConfigError(
                 f"{path}: this folder holds a set made with {found}; expected {config}. "
-                "Use another --out, or the same --seed/--frames/--size/--depth-range/--noise-scale/--renderer/--spp "
-                "to resume."
+                "Use another --out, or the same --seed/--frames/--size/--depth-range/--noise-scale/--renderer/--spp/"
+                "--frame-rate to resume."
             )
     else:
         _write_shared(path, _json_bytes(config), shard)
@@ -286,6 +292,7 @@ def _set_config(
     noise_scale: float | None,
     renderer: str,
     spp: int,
+    frame_rate_hz: float | None = None,
 ) -> tuple[dict, tuple[float, float] | None, SensorConfig]:
     """``generate``'s arguments checked: the set's config.json entries, the depth range to render (None:
     SwissCube's default) and the sensor."""
@@ -312,6 +319,11 @@ def _set_config(
             raise ValueError(f"spp: expected an integer >= 1, found {spp}")
         config["renderer"] = renderer
         config["spp"] = int(spp)
+    if frame_rate_hz is not None and float(frame_rate_hz) != REFERENCE_FRAME_RATE_HZ:
+        hz = float(frame_rate_hz)
+        if not (math.isfinite(hz) and hz > 0.0):
+            raise ValueError(f"frame_rate_hz: expected a frame rate > 0 (Hz), found {frame_rate_hz}")
+        config["frame_rate_hz"] = hz  # the reference rate keeps the sets made before the key
     return config, depth_range_d, sensor
 
 
@@ -348,6 +360,7 @@ def generate(
     noise_scale: float | None = None,
     renderer: str = "numpy",
     spp: int = DEFAULT_SPP,
+    frame_rate_hz: float | None = None,
 ) -> dict:
     """Write (or complete) a BOP tree under out_dir; with ``shard=(K, N)`` only sequences K, K + N, ...
     of the plan (the dataset-level files and the complete splits' list files too, as every shard does).
@@ -365,6 +378,10 @@ def generate(
     ``renderer`` "mitsuba" shades the target with Mitsuba 3 at ``spp`` samples per pixel
     (``sim_link.render_mitsuba``) over the same backdrop, through the same sensor, with the same poses,
     masks and ground truth files; both are in config.json (the numpy default writes neither).
+
+    ``frame_rate_hz`` samples the same kind of motion at another camera rate (the scene's rates are per
+    frame at ``REFERENCE_FRAME_RATE_HZ``, 5 Hz): 60 renders a 60 Hz camera's stream, 12× less motion
+    per frame; in config.json when it is not 5, where ``flightpose eval --track`` and ``bench`` read it.
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
@@ -376,14 +393,29 @@ def generate(
     k, n = (int(x) for x in shard)
     if not 0 <= k < n:
         raise ValueError(f"shard: expected (K, N) with 0 <= K < N, found {tuple(shard)}")
-    config, depth_range_d, sensor = _set_config(frames, size, seed, depth_range_d, noise_scale, renderer, spp)
+    config, depth_range_d, sensor = _set_config(
+        frames, size, seed, depth_range_d, noise_scale, renderer, spp, frame_rate_hz
+    )
+    rate = config.get("frame_rate_hz")
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, config, (k, n))
     _write_models(out, (k, n))
     plan = [(split, i) for split in bop.SPLITS for i in range(counts[split])]
     mine = plan[k::n]
     tasks = [
-        (str(out), split, i, int(frames), int(size), int(seed), depth_range_d, sensor, renderer, int(spp))
+        (
+            str(out),
+            split,
+            i,
+            int(frames),
+            int(size),
+            int(seed),
+            depth_range_d,
+            sensor,
+            renderer,
+            int(spp),
+            rate,
+        )
         for split, i in mine
         if not _marker(out, split, i).is_file()
     ]
@@ -545,6 +577,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_SPP,
         help="samples per pixel of --renderer mitsuba (default: %(default)s)",
     )
+    p.add_argument(
+        "--frame-rate",
+        type=float,
+        metavar="HZ",
+        help="the camera's frame rate: the same kinds of motion sampled HZ times a second (default: 5, the "
+        "rate the sets are read at); e.g. 60 renders a 60 Hz camera's stream for the tracking loop's bench",
+    )
     p.add_argument("--preview", type=Path, help="also write a 16-frame near-to-far contact sheet PNG here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
@@ -588,6 +627,7 @@ def main(argv: list[str] | None = None) -> int:
                 noise_scale=args.noise_scale,
                 renderer=args.renderer,
                 spp=args.spp,
+                frame_rate_hz=args.frame_rate,
             )
         except SynthConfigError as exc:
             print(f"flightpose synth: {exc}", file=sys.stderr)

@@ -230,3 +230,27 @@ def test_raw_encodings_go_through_the_services_decode(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert code == 2 and "mono8" in err and "colour" in err
+
+
+def test_the_budget_verdict_divides_by_the_session_alone_where_the_bench_timed_it():
+    """The flight budget: met by ≥ 60 FPS with p99 ≤ 30 ms, or by p99 ≤ 5× the session's p50 — the
+    session timed alone between the loop's frames where the document has it, else the frames' own
+    session stage (the single-frame path runs it every frame)."""
+    from flightpose.bench import budget_verdict, format_budget
+
+    single = {"fps": 20.0, "latency_ms": {"total": {"p99": 45.0}, "session": {"p50": 10.0}}}
+    v = budget_verdict(single)
+    assert v["ratio"] == 4.5 and v["met"] and v["session_source"] == "the frames' session stage"
+    loop = {
+        "fps": 50.0,
+        "latency_ms": {"total": {"p99": 33.0}, "session": {"p50": 3.0}},  # one acquisition's session
+        "session_reference_ms": {"p50": 11.0},
+    }
+    v = budget_verdict(loop)
+    assert v["session_p50_ms"] == 11.0 and v["ratio"] == 3.0 and v["met"]
+    assert "3.0× the session's p50 11.00 ms (the session alone, between frames) — met" in format_budget(v)
+    loop["session_reference_ms"] = {"p50": 6.0}
+    assert not budget_verdict(loop)["met"]  # 5.5×, and 50 FPS / 33 ms misses the absolute budget
+    loop["fps"], loop["latency_ms"]["total"]["p99"] = 61.0, 29.0
+    assert budget_verdict(loop)["met"]
+    assert budget_verdict({"fps": None, "latency_ms": {}}) is None

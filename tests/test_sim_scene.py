@@ -58,3 +58,25 @@ def test_the_scene_uses_the_swisscube_sensor_and_target():
     assert cfg.K.tolist() == SWISSCUBE_SENSOR.K.tolist() == intrinsics_from_fov(1024, 1024, 100.0).tolist()
     assert cfg.with_size(256).K.tolist() == intrinsics_from_fov(256, 256, 100.0).tolist()
     assert D == build_swisscube().diameter == float(np.linalg.norm(BODY_SIZE_MM))
+
+
+def test_a_faster_camera_samples_the_same_motion_more_often():
+    """frame_rate_hz 60: the same seed draws the same motion, sampled 12× as often (the scene's rates are
+    per 5 Hz frame), so frame 12·k at 60 Hz is frame k at 5 Hz; the default rate is the reference."""
+    from dataclasses import replace
+
+    cfg5 = SceneConfig(width=160, height=160)
+    cfg60 = replace(cfg5, frame_rate_hz=60.0)
+    slow = SceneSampler(cfg5, seed=3).sequence(4, 0, 1)
+    fast = SceneSampler(cfg60, seed=3).sequence(37, 0, 1)
+    for k in range(4):
+        np.testing.assert_allclose(fast[12 * k].R, slow[k].R, atol=1e-9)
+        np.testing.assert_allclose(fast[12 * k].t_mm, slow[k].t_mm, atol=1e-6)
+    step = np.degrees(np.arccos(np.clip((np.trace(fast[1].R.T @ fast[0].R) - 1) / 2, -1, 1)))
+    assert 0.5 / 12 - 1e-6 <= step <= 3.0 / 12 + 1e-6  # SceneConfig.rotation_rate_deg per 5 Hz frame
+    try:
+        SceneSampler(replace(cfg5, frame_rate_hz=0.0), seed=3).sequence(2, 0, 0)
+    except ValueError as exc:
+        assert "frame_rate_hz" in str(exc) and "0.0" in str(exc)
+    else:
+        raise AssertionError("a frame rate of 0 was accepted")

@@ -237,3 +237,24 @@ def test_noise_scale_keeps_the_poses_and_scales_the_sensor_noise(tree, tmp_path)
     assert "noise_scale" not in json.loads((sets[1.0] / ".synth/config.json").read_text())
     with pytest.raises(ValueError, match="noise_scale"):
         generate(tmp_path / "bad", 0, 1, frames=1, size=96, noise_scale=-1.0, progress=False)
+
+
+def test_the_frame_rate_is_recorded_where_eval_and_bench_read_it(tmp_path):
+    """--frame-rate 60 goes into the set's config.json (the default 5 Hz writes nothing, so the sets made
+    before the key keep their config) and ``bop_layout.recorded_frame_rate_hz`` reads it back: eval
+    --track stamps the frames at it."""
+    from flightpose.bop_layout import BopFormatError, recorded_frame_rate_hz
+    from sim_link.synth import generate
+
+    generate(tmp_path / "fast", 0, 1, frames=2, size=64, seed=5, progress=False, frame_rate_hz=60)
+    assert json.loads((tmp_path / "fast" / ".synth" / "config.json").read_text())["frame_rate_hz"] == 60.0
+    assert recorded_frame_rate_hz(tmp_path / "fast") == 60.0
+    generate(tmp_path / "ref", 0, 1, frames=1, size=64, seed=5, progress=False, frame_rate_hz=5)
+    assert "frame_rate_hz" not in json.loads((tmp_path / "ref" / ".synth" / "config.json").read_text())
+    assert recorded_frame_rate_hz(tmp_path / "ref") == 5.0
+    assert recorded_frame_rate_hz(tmp_path / "nothing") == 5.0  # a BOP set of its own: no config
+    bad = tmp_path / "bad" / ".synth"
+    bad.mkdir(parents=True)
+    (bad / "config.json").write_text('{"frame_rate_hz": -1}')
+    with pytest.raises(BopFormatError, match="frame_rate_hz"):
+        recorded_frame_rate_hz(tmp_path / "bad")
