@@ -317,6 +317,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--heldout-command", help="the flightpose synth command that rendered --heldout (printed in the card)"
     )
+    ap.add_argument(
+        "--stream",
+        help="the stream loop's benches play this set's testing split in time order: a camera at the flight "
+        "rate, e.g. `flightpose synth --out data/stream60 --test-scenes 3 --frames 300 --frame-rate 60 "
+        "--seed 61` (default: --data, a 5 Hz set played at full rate: a time-lapse)",
+    )
     _add_mode_args(ap)
     args = ap.parse_args(argv)
     if args.bench_only and not args.reevaluate:
@@ -528,17 +534,19 @@ def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> d
 
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
     print(format_bench(bench_doc))
-    # serve's stream loop on one stream (the test split's first 300 frames: three approaches in a row);
-    # then on raw frames, as a camera link delivers
-    # them (decode: the service's zero-copy view); then that with the INT8 artifact, the flight budget's
-    # other option (its accuracy: the card's INT8 rows)
+    # serve's stream loop on --stream's testing split in time order (a 60 Hz set: three 300-frame
+    # streams in a row, one acquisition each), or on --data's first 300 frames; then on raw frames, as a
+    # camera link delivers them (decode: the service's zero-copy view); then that with the INT8
+    # artifact, the flight budget's other option (its accuracy: the card's INT8 rows)
     tracked = {}
+    stream = getattr(args, "stream", None) or args.data
+    n = 900 if getattr(args, "stream", None) else 300
     if two_pass:
         for key, path, encoding in zip(
             BENCH_KEYS[1:], (fp32_path, fp32_path, int8_path), ("jpeg", "bgr8", "bgr8"), strict=True
         ):
             tracked[key] = bench(
-                str(path), threads=args.threads, frames=300, data=args.data, n_images=300, track=True,
+                str(path), threads=args.threads, frames=n, data=stream, n_images=n, track=True,
                 encoding=encoding,
             )  # fmt: skip
             print(format_bench(tracked[key]))

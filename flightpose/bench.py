@@ -100,17 +100,29 @@ def dataset_frames(root: str, split: str, n: int) -> list[tuple[bytes, np.ndarra
 def sequence_frames(root: str, split: str, n: int) -> list[tuple[bytes, np.ndarray]]:
     """The first ``n`` frames of a BOP split in time order (scene by scene, image id within one): the
     stream a camera sends, for ``--track``. A split with fewer frames gives what it has."""
+    return [(Path(path).read_bytes(), K) for path, K, _ in _stream_records(root, split, n)]
+
+
+def sequence_starts(root: str, split: str, n: int) -> list[int]:
+    """The indices in ``sequence_frames(root, split, n)`` where a sequence (a scene) begins: a new
+    camera stream, where the loop starts over (a target does not jump from one approach to the next)."""
+    scenes = [scene for _, _, scene in _stream_records(root, split, n)]
+    return [i for i, scene in enumerate(scenes) if i == 0 or scene != scenes[i - 1]]
+
+
+def _stream_records(root: str, split: str, n: int) -> list[tuple[Path, np.ndarray, object]]:
+    """(image path, K, scene) of the first ``n`` images of a split in time order."""
     from flightpose.bop import BopDataset, BopFormatError
 
     records = sorted(BopDataset(root).split(split), key=lambda r: (r.scene_id, r.image_id, r.gt_index))
     if not records:
         raise BopFormatError(Path(root) / f"{split}.txt", "images", "at least one image", "none")
-    seen: dict[Path, np.ndarray] = {}  # one frame per image, whatever its number of instances
+    seen: dict[Path, tuple[np.ndarray, object]] = {}  # one frame per image, whatever its instances
     for rec in records:
-        seen.setdefault(rec.image_path, np.asarray(rec.K))
+        seen.setdefault(rec.image_path, (np.asarray(rec.K), rec.scene_id))
         if len(seen) == n:
             break
-    return [(Path(path).read_bytes(), K) for path, K in seen.items()]
+    return [(Path(path), K, scene) for path, (K, scene) in seen.items()]
 
 
 def synthetic_frames(
@@ -264,12 +276,16 @@ class Runner:
 
     def step(self, frame: Frame, K: np.ndarray, record: bool = True) -> float:
         t0 = time.perf_counter()
-        image = P.decode_pixels(frame.header, frame.payload, self.input_modes)
+        # as the service decodes: a JPEG frame the loop will track straight to grey
+        grey = (
+            self.loop is not None and frame.header.encoding not in P.RAW_CHANNELS and self.loop.wants_grey()
+        )
+        image = P.decode_pixels(frame.header, frame.payload, self.input_modes, grey=grey)
         t1 = time.perf_counter()
         if self.loop is not None:  # the loop steps the filter itself (its time is in the frame's stages)
             # stamps on the wall clock, as a camera streaming at the loop's own rate stamps them: the
             # detector's lag is then the frames that really pass while it runs
-            estimate, st = self.loop.step(image, K, t0)
+            estimate, st = self.loop.step(image, K, t0, encoded=frame.payload if grey else None)
             t2 = t3 = time.perf_counter()
         else:
             self.track_stamp += self.frame_period_s
@@ -437,7 +453,11 @@ def bench(
         r.closed_loop = r.closed_loop and bool(track)
         r.start_loop()
     frames_list, source = _timed_frames(runners, track, data, split, n_images, seed, encoding)
-    walls, i, elapsed = _timed_run(runners, frames_list, frames, duration_s, warmup)
+    # a stream starts over where the frames do, and where the data's next sequence begins
+    starts = set(sequence_starts(data, split, n_images)) if track else {0}
+    if track and len(starts) > 1:
+        source += f"; {len(starts)} streams, the loop starting over at each sequence"
+    walls, i, elapsed = _timed_run(runners, frames_list, frames, duration_s, warmup, starts)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     results = [r.summary(w) for r, w in zip(runners, walls, strict=True)]
     doc: dict[str, Any] = {
@@ -494,10 +514,16 @@ def _timed_frames(
 
 
 def _timed_run(
-    runners: list[Runner], frames_list: list, frames: int | None, duration_s: float | None, warmup: int
+    runners: list[Runner],
+    frames_list: list,
+    frames: int | None,
+    duration_s: float | None,
+    warmup: int,
+    starts: set[int] = frozenset({0}),
 ) -> tuple[list[float], int, float]:
     """Warm up, then time the runners frame by frame until ``frames`` or ``duration_s``; closes them.
-    Returns each runner's wall seconds, the timed frame count and the elapsed seconds."""
+    A new stream begins at each index of ``starts`` in the cycle of ``frames_list``. Returns each
+    runner's wall seconds, the timed frame count and the elapsed seconds."""
     for k in range(warmup):  # outside the clock (MLPerf: the SUT signals readiness after warm-up)
         for r in runners:
             r.step(*frames_list[k % len(frames_list)], record=False)
@@ -510,7 +536,7 @@ def _timed_run(
         if duration_s is not None and time.perf_counter() - start >= duration_s and i > 0:
             break
         for j, r in enumerate(runners):  # interleaved frame by frame: both see the same machine state
-            if i % len(frames_list) == 0:
+            if i % len(frames_list) in starts:
                 r.new_stream()
             walls[j] += r.step(*frames_list[i % len(frames_list)]) / 1e3
         if i % SESSION_REFERENCE_EVERY == 0:  # outside the frames' clock and their wall time

@@ -9,7 +9,11 @@ constrains some rotations weakly) and restarts a track the edges lost, without e
 frame's critical path. This is how rendezvous navigation is flown: a detector at its own rate for
 acquisition and integrity, a model-based tracker at frame rate for precision.
 
-Two detectors with one interface (``submit`` when ``idle``, ``poll`` for finished results):
+Two detectors with one interface (``submit`` when ``idle``, ``poll`` for finished results). A frame
+goes in as its pixels, or — where the loop decoded it to grey for the refinement — as the colour
+JPEG/PNG the camera sent (``encoded``), which the detector decodes itself, off the frame's path.
+
+
 
 - :class:`ProcessDetector`: the flight one. A worker process (its own ONNX session and thread pools,
   by default one thread at a lower priority, so the frame's thread keeps its core and the GIL is never
@@ -66,11 +70,11 @@ class InlineDetector:
     def idle(self) -> bool:
         return not self._done
 
-    def submit(self, key: float, image: np.ndarray, K: np.ndarray) -> bool:
+    def submit(self, key: float, image: np.ndarray, K: np.ndarray, encoded=None) -> bool:
         if self._done:
             return False
         t0 = time.perf_counter()
-        estimate, times = self.estimator.estimate(image, K)
+        estimate, times = self.estimator.estimate(image if encoded is None else decode_colour(encoded), K)
         seconds = time.perf_counter() - t0
         self.stats.submitted += 1
         self.stats.add(seconds)
@@ -150,16 +154,19 @@ class ProcessDetector:
         self._pump()
         return self.ready and not self._busy and self._proc.is_alive()
 
-    def submit(self, key: float, image: np.ndarray, K: np.ndarray) -> bool:
+    def submit(self, key: float, image: np.ndarray, K: np.ndarray, encoded=None) -> bool:
+        """Offer a frame (False: busy or not ready). ``encoded``: the frame's colour JPEG/PNG bytes,
+        sent instead of ``image`` and decoded in the worker."""
         if not self.idle():
             return False
-        image = np.ascontiguousarray(image)
+        compressed = encoded is not None
+        image = np.frombuffer(encoded, np.uint8) if compressed else np.ascontiguousarray(image)
         if self._shm is None or self._shm.size < image.nbytes:
             self._release()
             self._shm = shared_memory.SharedMemory(create=True, size=max(image.nbytes, 1))
         np.ndarray(image.shape, image.dtype, buffer=self._shm.buf)[...] = image
         K = np.asarray(K, np.float64).reshape(3, 3)
-        self._conn.send(("frame", float(key), self._shm.name, image.shape, image.dtype.str, K))
+        self._conn.send(("frame", float(key), self._shm.name, image.shape, image.dtype.str, K, compressed))
         self._busy = True
         self.stats.submitted += 1
         return True
@@ -208,6 +215,16 @@ class ProcessDetector:
         self._release()
 
 
+def decode_colour(encoded) -> np.ndarray:
+    """A colour JPEG/PNG's BGR pixels (its header was checked when the frame was received)."""
+    import cv2
+
+    image = cv2.imdecode(np.frombuffer(encoded, np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"encoded: cv2.imdecode could not read {len(encoded)} bytes as a colour image")
+    return image
+
+
 def _worker(conn, model_path: str, threads: int, nice: int, estimator_kwargs: dict[str, Any]) -> None:
     """The detector process: load, announce, then one frame at a time until told to stop."""
     from flightpose.model import load_model
@@ -230,7 +247,7 @@ def _worker(conn, model_path: str, threads: int, nice: int, estimator_kwargs: di
             break
         if msg[0] == "stop":
             break
-        _, key, shm_name, shape, dtype, K = msg
+        _, key, shm_name, shape, dtype, K, compressed = msg
         if shm_name != name:
             if shm is not None:
                 shm.close()
@@ -240,7 +257,7 @@ def _worker(conn, model_path: str, threads: int, nice: int, estimator_kwargs: di
         image = np.ndarray(shape, np.dtype(dtype), buffer=shm.buf)
         t0 = time.perf_counter()
         try:
-            estimate, times = estimator.estimate(image, K)
+            estimate, times = estimator.estimate(decode_colour(image) if compressed else image, K)
             times.filter_measurement = None
             conn.send(("result", key, estimate, times, time.perf_counter() - t0))
         except Exception as exc:  # one bad frame must not end the detector

@@ -291,12 +291,19 @@ def _run_pipeline(
             flight = _flight_loop(estimator, tracker)
         if rec.image_path in cache:
             continue
-        image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
+        # as the service decodes: a colour frame the loop will track straight to grey, its file's bytes
+        # to the detector
+        grey = flight is not None and not mono and flight.wants_grey()
+        encoded = Path(rec.image_path).read_bytes() if grey else None
+        if grey:
+            image = cv2.imdecode(np.frombuffer(encoded, np.uint8), cv2.IMREAD_GRAYSCALE)
+        else:
+            image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
         if image is None:
             raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
         stamp = frame_stamp(rec, loop[0]) if tracker else None
         if flight is not None:
-            estimate, times = flight.step(image, rec.K, stamp)
+            estimate, times = flight.step(image, rec.K, stamp, encoded=encoded)
         else:
             prior = tracker.fovea_prior_mm(stamp) if tracker else None
             pose = tracker.refine_prior_mm(stamp) if tracker else None

@@ -21,6 +21,11 @@ The classical modes of model-based rendezvous navigation, with the network as th
   track restarts from its pose. The network so keeps anchoring what the silhouette leaves free and
   re-acquires a lost target, at its own rate, while every frame costs decode + refinement + filter.
 
+**Grey frames in tracking.** The refinement reads luminance only, so a frame that will be tracked
+(:meth:`FlightLoop.wants_grey`) can be decoded straight to grey — for a JPEG about half the decode, the
+largest cost of a tracked frame — and handed over with its ``encoded`` colour bytes: the detector
+decodes those itself, in its process, and a frame that turns out to acquire is decoded in colour here.
+
 Every answer says its path (``StageTimes.pose_from``: "wide", "fovea" or "refined" in acquisition,
 "refined" with ``refine_start`` "track" or "tracked" in tracking) and carries the filter's step
 (``StageTimes.track_result``). numpy only: this is the runtime wing.
@@ -34,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flightpose.detector import decode_colour
 from flightpose.fusion import PoseEstimate
 from flightpose.pipeline import Estimator, StageTimes
 from flightpose.track import Tracker, TrackError, filter_measurement, measurement_from_estimate
@@ -102,11 +108,26 @@ class FlightLoop:
         if self.detector is not None:
             self.detector.clear()
 
+    def wants_grey(self) -> bool:
+        """Whether the next frame will most likely be tracked, so it may be decoded to grey (with its
+        colour bytes passed as ``step``'s ``encoded``): a track is held and the loop will not drop it
+        for lost frames first."""
+        if not self.tracker.has_track:
+            return False
+        return self.detector is not None or self._lost < self.max_lost
+
     def step(
-        self, image: np.ndarray, K: np.ndarray, stamp: float, budget_s: float | None = None
+        self,
+        image: np.ndarray,
+        K: np.ndarray,
+        stamp: float,
+        budget_s: float | None = None,
+        encoded=None,
     ) -> tuple[PoseEstimate, StageTimes]:
         """The answer to one frame captured at ``stamp`` (s, non-decreasing within a stream; a stamp
-        before the track's is a new stream: :meth:`reset`)."""
+        before the track's is a new stream: :meth:`reset`). ``encoded``: the frame's colour JPEG/PNG
+        bytes where ``image`` is its grey decode (see :meth:`wants_grey`); the detector gets those, and
+        a frame that acquires is decoded from them in colour."""
         stamp = float(stamp)
         if not math.isfinite(stamp):
             raise TrackError("stamp", "a finite number of seconds", stamp)
@@ -121,18 +142,20 @@ class FlightLoop:
             self._scores.clear()
             prediction = None
         if prediction is None:
-            return self._acquire(image, K, stamp, budget_s)
-        return self._track(image, K, stamp, prediction, budget_s)
+            return self._acquire(image, K, stamp, budget_s, encoded)
+        return self._track(image, K, stamp, prediction, budget_s, encoded)
 
     # -- the modes --
-    def _acquire(self, image, K, stamp, budget_s):
+    def _acquire(self, image, K, stamp, budget_s, encoded=None):
+        if encoded is not None and image.ndim == 2:  # the network reads colour
+            image = decode_colour(encoded)
         self.stats.acquisition += 1
         self._lost = 0
         estimate, times = self.estimator.estimate(image, K, budget_s=budget_s)
         times.track_result = self.tracker.update(stamp, measurement_from_estimate(estimate))
         return estimate, times
 
-    def _track(self, image, K, stamp, prediction, budget_s):
+    def _track(self, image, K, stamp, prediction, budget_s, encoded=None):
         prior = (prediction.R, prediction.t * 1e3, prediction.covariance / _TO_MM)
         failed = StageTimes(placed_by="track")
         got = self.estimator.refine_from_prior(
@@ -150,13 +173,14 @@ class FlightLoop:
             times.track_result = r
             if not r.has_track:  # the gap dropped the track: this frame acquires
                 self.stats.frames -= 1
-                return self._acquire(image, K, stamp, budget_s)
+                return self._acquire(image, K, stamp, budget_s, encoded)
             self.stats.tracked += 1
             self._lost += 1
             times.pose_from = "tracked"
             estimate = PoseEstimate("ok", r.R, r.t * 1e3, covariance=r.covariance / _TO_MM)
         self._remember(stamp, score)
-        if self.detector is not None and self.detector.submit(stamp, image, K):
+        colour = encoded if image.ndim == 2 else None  # the detector decodes it in its process
+        if self.detector is not None and self.detector.submit(stamp, image, K, encoded=colour):
             self.stats.offered += 1
         return estimate, times
 

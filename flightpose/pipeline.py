@@ -381,7 +381,8 @@ class Estimator:
         R0, t0, cov0 = (np.asarray(v, np.float64) for v in prior_pose)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and in_front(t0)):
             return None
-        image = _bgr(image)
+        # the refinement reads luminance only: a grey frame (the loop decodes tracked JPEGs to grey) is
+        # refined as it is
         K = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
         times = StageTimes(refine_start="track", placed_by="track", refine_from=(R0, t0))
         t_start = time.perf_counter()

@@ -149,12 +149,16 @@ def decode_pixels(
     payload: memoryview | bytes,
     modes: Collection[str] = COLOUR_ONLY,
     on_message: Callable[[str], None] | None = None,
+    grey: bool = False,
 ) -> np.ndarray:
     """The image as uint8, H×W (mono) or H×W×3 (BGR). Raw payloads are a read-only view, no copy except
     rgb8 → BGR. A JPEG/PNG is checked against the header by its own SOF / IHDR before it is decoded (so a
     small file that declares a huge image costs microseconds, not a decode), then goes through
     cv2.imdecode; what the decoder prints on stderr goes to ``on_message`` instead. ``modes``: the camera
-    modes the model accepts (artifact ``input_modes``). Raises :class:`ProtocolError`."""
+    modes the model accepts (artifact ``input_modes``). ``grey``: a colour JPEG/PNG is decoded straight
+    to one grey channel (the JPEG decoder then skips the chroma: ~2× faster at 1024²) for a consumer
+    that needs only luminance (the tracking loop's refinement); raw payloads are unaffected. Raises
+    :class:`ProtocolError`."""
     import cv2
 
     w, h, enc = header.width, header.height, header.encoding
@@ -203,7 +207,7 @@ def decode_pixels(
             f"the {enc.value} stream has {channels} channel(s), {mode}; the model takes {', '.join(modes)}",
             header.frame_id,
         )
-    flags = cv2.IMREAD_GRAYSCALE if channels == 1 else cv2.IMREAD_COLOR
+    flags = cv2.IMREAD_GRAYSCALE if channels == 1 or grey else cv2.IMREAD_COLOR
     image, chatter = imdecode_quiet(np.frombuffer(payload, dtype=np.uint8), flags)
     if chatter and on_message is not None:
         on_message(chatter)

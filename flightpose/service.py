@@ -339,11 +339,14 @@ class Service:
         self.counters.inc("frames_accepted")
         t1 = time.monotonic_ns()
         times["parse"] = (t1 - t0) / NS_PER_MS
-        image = self._decode(header, pixels, times, t1, t_recv)
+        # a JPEG/PNG frame the loop will track is decoded to grey (the refinement reads luminance; the
+        # detector decodes the colour bytes in its own process)
+        grey = self.loop is not None and header.encoding not in P.RAW_CHANNELS and self.loop.wants_grey()
+        image = self._decode(header, pixels, times, t1, t_recv, grey)
         if image is None:
             return
         times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
-        estimated = self._estimate(header, image, deadline, times, t_recv)
+        estimated = self._estimate(header, image, deadline, times, t_recv, pixels if grey else None)
         if estimated is None:
             return
         estimate, stage = estimated
@@ -380,11 +383,18 @@ class Service:
             return None
         return header, pixels
 
-    def _decode(self, header: P.FrameHeader, pixels, times: dict[str, float], t1: int, t_recv: int):
-        """The frame's image; None when its payload was rejected (and answered)."""
+    def _decode(
+        self, header: P.FrameHeader, pixels, times: dict[str, float], t1: int, t_recv: int, grey: bool = False
+    ):
+        """The frame's image (``grey``: a colour JPEG/PNG decoded to grey); None when its payload was
+        rejected (and answered)."""
         try:
             return P.decode_pixels(
-                header, pixels, self.input_modes, lambda text: self._decoder_message(header.frame_id, text)
+                header,
+                pixels,
+                self.input_modes,
+                lambda text: self._decoder_message(header.frame_id, text),
+                grey=grey,
             )
         except P.ProtocolError as err:
             times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
@@ -397,14 +407,25 @@ class Service:
             self._reject(err, header, times, t_recv)
         return None
 
-    def _estimate(self, header: P.FrameHeader, image, deadline: float, times: dict[str, float], t_recv: int):
+    def _estimate(
+        self,
+        header: P.FrameHeader,
+        image,
+        deadline: float,
+        times: dict[str, float],
+        t_recv: int,
+        encoded=None,
+    ):
         """(estimate, stage times) with the estimator's stages in ``times``; None when the estimator
-        raised (the frame is answered internal_error)."""
+        raised (the frame is answered internal_error). ``encoded``: the colour bytes of a frame decoded
+        to grey for the loop."""
         try:
             left_s = (deadline - (time.monotonic_ns() - t_recv) / NS_PER_MS) / 1e3
             if self.loop is not None:
                 stamp = self._track_seconds(header, t_recv)
-                estimate, stage = self.loop.step(image, header.intrinsics, stamp, budget_s=left_s)
+                estimate, stage = self.loop.step(
+                    image, header.intrinsics, stamp, budget_s=left_s, encoded=encoded
+                )
                 self._count_loop()
             else:
                 prior_t, prior_pose = self._track_prior(header, t_recv)

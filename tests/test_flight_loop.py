@@ -145,6 +145,36 @@ def test_the_loop_acquires_once_then_tracks_with_the_network_off_the_frame_path(
     assert loop.tracker.stats.late_fused == 3
 
 
+def test_tracked_frames_decoded_to_grey_refine_as_well_and_the_detector_gets_the_colour_bytes(
+    refiner, frames
+):
+    """What serve does with a JPEG/PNG stream: a frame the loop will track (``wants_grey``) is decoded to
+    grey and stepped with its encoded bytes; the refinement reads the grey frame, the detector (and an
+    acquisition) the colour decode of the bytes — here lossless PNG, so the stand-in network sees the
+    very frames it knows."""
+    import cv2
+
+    on_path, beside = _Network(frames), _Network(frames)
+    loop = FlightLoop(_stub(refiner, on_path), detector=InlineDetector(beside))
+    assert not loop.wants_grey()  # no track yet: the first frame acquires, in colour
+    for k, f in enumerate(frames):
+        png = cv2.imencode(".png", f.image)[1].tobytes()
+        grey = loop.wants_grey()
+        assert grey == (k > 0)
+        image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE) if grey else f.image
+        est, times = loop.step(image, f.K, 0.2 * k, encoded=png if grey else None)
+        if k:
+            assert times.pose_from == "refined" and times.refine_start == "track"
+            assert add(est.R, est.t, f.R, f.t_mm, refiner.model.vertices) / D < 0.02
+    assert on_path.calls == 1 and beside.calls == 4 and loop.stats.detections == 3
+    assert loop.stats.detections_without_pose == 0  # the detector saw colour frames it recognised
+    # a grey frame that has to acquire (a new stream: the clock went back) is decoded in colour
+    png = cv2.imencode(".png", frames[0].image)[1].tobytes()
+    grey = cv2.cvtColor(frames[0].image, cv2.COLOR_BGR2GRAY)
+    est, times = loop.step(grey, frames[0].K, 0.0, encoded=png)
+    assert on_path.calls == 2 and times.pose_from == "fovea" and est.ok
+
+
 def test_a_frame_the_refinement_loses_is_answered_by_the_prediction_and_marked(refiner, frames):
     network = _Network(frames)
     loop = FlightLoop(_stub(refiner, network))  # no detector: the network acquires only

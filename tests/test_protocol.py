@@ -735,3 +735,19 @@ def test_pose_statuses_are_the_estimators_one_list_and_each_is_counted():
     assert typing.get_args(P.PoseStatus) == (*typing.get_args(Status), "rejected")
     counted = {c.name for c in COUNTERS}
     assert {f"poses_{s}" for s in typing.get_args(Status)} <= counted
+
+
+def test_a_colour_jpeg_decodes_straight_to_grey_when_asked_and_raw_frames_are_untouched():
+    """decode_pixels(grey=True): the tracking loop's decode of a colour JPEG — one channel, the colour
+    decode's luminance to within JPEG rounding; raw frames stay the zero-copy colour view."""
+
+    rng = np.random.default_rng(0)
+    bgr = cv2.GaussianBlur(rng.integers(0, 255, (64, 80, 3), dtype=np.uint8), (5, 5), 2.0)
+    jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    header = P.FrameHeader.model_validate(hdr(width=80, height=64, encoding="jpeg"))
+    colour = P.decode_pixels(header, jpeg)
+    grey = P.decode_pixels(header, jpeg, grey=True)
+    assert colour.shape == (64, 80, 3) and grey.shape == (64, 80) and grey.dtype == np.uint8
+    assert np.abs(grey.astype(int) - cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY).astype(int)).max() <= 2
+    raw = P.FrameHeader.model_validate(hdr(width=80, height=64, encoding="bgr8"))
+    assert P.decode_pixels(raw, bgr.tobytes(), grey=True).shape == (64, 80, 3)
