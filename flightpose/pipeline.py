@@ -389,7 +389,10 @@ class Estimator:
         deadline = None if budget_s is None else t_start + budget_s
         # one start: a track the refinement does not hold at once is handed to the network (the
         # range hypotheses would cost up to 5 starts on the frames that then run the network too)
-        res = self.refiner.refine(image, K, R0, t0, cov0, deadline=deadline, restarts=False)
+        # its pyramid only as coarse as the prediction's covariance needs (at 60 Hz: full resolution)
+        res = self.refiner.refine(
+            image, K, R0, t0, cov0, deadline=deadline, restarts=False, sized_by_prior=True
+        )
         times.refine = time.perf_counter() - t_start
         times.refine_score = res.score
         self.refine_cost.add(times.refine)

@@ -36,7 +36,11 @@ ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
    ``σ = 1.4826·MAD``, and a Levenberg-Marquardt step ``(JᵀWJ + μ·diag(JᵀWJ)) δ = JᵀW d``.
 5. **Coarse to fine**: the image pyramid (2×2 area averages, exact in pixel-edge coordinates) from
    a level where the target spans ~``coarse_px`` down to the finest level at which it spans at most
-   ``fine_px``; each level iterates until the pose moves less than ``stop_px``.
+   ``fine_px``; each level iterates until the pose moves less than ``stop_px``. A start whose
+   uncertainty is known (a pose filter's prediction: ``prior_extent_px``, the 3σ image displacement
+   of the contour its covariance allows) starts no coarser than the level whose search lines
+   (``search_px`` of the level) still cover it: at a camera's 60 Hz the prediction is good to a pixel or
+   two and the fit runs at full resolution only.
 6. **Score**: the fraction of the sampled silhouette found within ``inlier_px`` of its predicted
    place (full-resolution pixels) with an edge above the noise. A low score means "not converged"
    (a wrong basin, an unseen edge); the caller then tries hypotheses along range (the network's
@@ -210,11 +214,32 @@ class Refiner:
         return size < self.config.min_size_ratio * float(self.edge_bias[0, 0])
 
     # ---- the schedule ------------------------------------------------------------------------------
-    def _levels(self, K: np.ndarray, t: np.ndarray) -> list[int]:
+    def prior_extent_px(self, K: np.ndarray, t: np.ndarray, covariance: np.ndarray | None) -> float | None:
+        """The 3σ displacement (full-resolution pixels) of the contour that a start's ``covariance``
+        (6×6 over (rad, mm), fusion's convention) allows at ``t``: the rotation's over the target's
+        radius, the lateral translation's and the range's (the image scales by δz / z), added in
+        quadrature. None without a finite covariance."""
+        if covariance is None:
+            return None
+        C = np.asarray(covariance, np.float64)
+        z = float(t[2])
+        if C.shape != (6, 6) or not np.all(np.isfinite(C)) or not z > 0:
+            return None
+        f = float(K[0, 0])
+        radius_px = 0.5 * f * self.diameter / z
+        rot = radius_px * math.sqrt(max(float(np.trace(C[:3, :3])), 0.0))
+        lateral = f * math.sqrt(max(float(C[3, 3] + C[4, 4]), 0.0)) / z
+        depth = radius_px * math.sqrt(max(float(C[5, 5]), 0.0)) / z
+        return 3.0 * math.sqrt(rot**2 + lateral**2 + depth**2)
+
+    def _levels(self, K: np.ndarray, t: np.ndarray, extent_px: float | None = None) -> list[int]:
         size = float(K[0, 0]) * self.diameter / max(float(t[2]), 1e-6)  # apparent diameter, px
         c = self.config
         fine = max(0, math.ceil(math.log2(max(size / c.fine_px, 1.0))))
         coarse = max(fine, int(math.floor(math.log2(max(size / c.coarse_px, 1.0)))))
+        if extent_px is not None and math.isfinite(extent_px):  # no coarser than the start needs
+            need = math.ceil(math.log2(max(extent_px / c.search_px, 1.0)))
+            coarse = max(fine, min(coarse, need))
         return list(range(coarse, fine - 1, -1))
 
     def _roi(self, R, t, K, shape, levels) -> tuple[int, int, int, int] | None:
@@ -522,11 +547,14 @@ class Refiner:
         covariance: np.ndarray | None = None,
         deadline: float | None = None,
         restarts: bool | None = None,
+        sized_by_prior: bool = False,
     ) -> RefineResult:
         """Refine the pose (R0, t0) (model → camera, mm; ``covariance`` its 6×6, fusion's convention)
         against ``image`` (BGR or grey, uint8, the full frame of camera ``K``); with restarts along range
         when the first start does not converge, each only while ``deadline`` (``time.perf_counter``
-        seconds) leaves the time the first start took (``restarts`` False: none; None: the config's)."""
+        seconds) leaves the time the first start took (``restarts`` False: none; None: the config's).
+        ``sized_by_prior``: the coarsest level only as coarse as ``covariance`` needs
+        (``prior_extent_px``; for a pose filter's prediction, whose covariance is its own)."""
         K = np.asarray(K, np.float64).reshape(3, 3)
         R0, t0 = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
         if self.too_small(K, t0):
@@ -534,7 +562,8 @@ class Refiner:
             return RefineResult(R0, t0, 0.0, 0, False, nan6, float("nan"), 0, skipped="too_small")
         info = self.prior_information(t0, covariance) if self.config.prior else None
         started = time.perf_counter()
-        best = self._refine_one(image, K, R0, t0, info, deadline=deadline)
+        extent = self.prior_extent_px(K, t0, covariance) if sized_by_prior else None
+        best = self._refine_one(image, K, R0, t0, info, deadline=deadline, extent_px=extent)
         if best.converged or best.out_of_time or not (self.config.restarts if restarts is None else restarts):
             return best
         one = time.perf_counter() - started
@@ -548,7 +577,9 @@ class Refiner:
                 best = res
         return best
 
-    def _refine_one(self, image, K, R0, t0, info=None, prior_t=None, deadline=None) -> RefineResult:
+    def _refine_one(
+        self, image, K, R0, t0, info=None, prior_t=None, deadline=None, extent_px=None
+    ) -> RefineResult:
         """One start. ``info``: the prior's information matrix about (R0, ``prior_t`` or t0). Past
         ``deadline`` (``time.perf_counter`` seconds) no further iteration runs: the result is scored where
         the fit stands, marked ``out_of_time`` (a frame's budget bounds the refinement, not only its
@@ -557,7 +588,7 @@ class Refiner:
         failed = RefineResult(R0, t0, 0.0, 0, False, np.full((6, 6), np.inf), float("nan"), 0)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and t0[2] > 0):
             return failed
-        levels = self._levels(K, t0)
+        levels = self._levels(K, t0, extent_px)
         box = self._roi(R0, t0, K, image.shape, levels)
         if box is None:
             return failed

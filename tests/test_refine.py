@@ -354,3 +354,25 @@ def test_a_target_smaller_than_the_calibration_is_not_refined(refiner):
     assert not res.converged and res.skipped == "too_small" and res.iterations == 0
     fits = Refiner(refiner.model, edge_bias=[(size, 0.0), (2.0 * size, 0.0)])
     assert fits.refine(frame.image, frame.K, frame.R, frame.t_mm).converged
+
+
+def test_a_start_of_known_small_uncertainty_is_fitted_at_full_resolution_only(refiner):
+    """sized_by_prior: the pyramid starts no coarser than the start's covariance needs. A prediction
+    good to a tenth of a degree and half a millimetre (a 60 Hz track) fits on the finest level alone
+    and still reaches the truth; a start as uncertain as the network's keeps the coarse levels."""
+    frame = render_frame(_state(False, 3.0))
+    pts = build_swisscube(PLY_SUBDIVISIONS).vertices
+    R0, t0 = _perturbed(frame.R, frame.t_mm, deg=0.3, range_frac=0.001, lateral_frac=0.0005)
+    r = float(np.linalg.norm(t0))
+    tight = np.diag([math.radians(0.15) ** 2] * 3 + [(0.0008 * r) ** 2] * 3)
+    loose = np.diag([math.radians(4.0) ** 2] * 3 + [(0.02 * r) ** 2] * 3)
+    assert refiner.prior_extent_px(frame.K, t0, tight) < refiner.config.search_px
+    assert refiner.prior_extent_px(frame.K, t0, None) is None
+    full = refiner._levels(frame.K, t0)
+    assert len(full) > 1  # at 3 d the size-based schedule has coarse levels
+    ext = refiner.prior_extent_px(frame.K, t0, tight)
+    assert refiner._levels(frame.K, t0, ext) == full[-1:]
+    assert refiner._levels(frame.K, t0, refiner.prior_extent_px(frame.K, t0, loose)) == full
+    res = refiner.refine(frame.image, frame.K, R0, t0, tight, restarts=False, sized_by_prior=True)
+    assert res.converged and res.levels == tuple(full[-1:]), res
+    assert add(res.R, res.t, frame.R, frame.t_mm, pts) / D < 0.02
