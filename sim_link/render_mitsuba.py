@@ -12,10 +12,14 @@ The scene, in the project's camera frame (x right, y down, z forward, mm):
   (``sim_link.target.Panel``, 0.5 mm texels) becomes geometry: each run of equal texels along a row (and
   equal rows stacked) is a quad of that material, cut exactly at the texel edges the numpy lookup uses,
   so every texel keeps its material and colour;
-- materials: metals (aluminium rails, silver busbars, steel tape, gold connector) are rough conductors
-  tinted by their albedo; the rest (solar cells under cover glass, solder mask, markings, kapton, lens
-  glass, anodised barrel) are rough plastics (a diffuse base under a dielectric coating, IOR 1.5). The
-  Beckmann roughness comes from the Blinn-Phong exponent s as α = sqrt(2 / (s + 2)) (Walter et al. 2007);
+- materials: the numpy model's (``sim_link.render``), each a Lambert term of the material's albedo plus
+  its white Blinn-Phong lobe, as a ``blendbsdf`` of ``diffuse`` and a rough mirror (a ``roughconductor``
+  without Fresnel) of Beckmann roughness α = sqrt(2 / (s + 2)) for the Blinn-Phong exponent s (Walter
+  et al. 2007), the lobe's reflectance from the specular coefficient (:func:`lobe_reflectance`). Off the
+  lobes a face has the numpy radiance; at a glint the lobes agree where the mirror incidence θ has
+  cos²θ = :data:`LOBE_COS2` (a Blinn-Phong lobe times cos θ_i has no microfacet equivalent). What
+  differs is the light transport: the path tracer casts shadows and interreflects, and the Earth's
+  light and the ambient term reach the lobe too (the numpy model gives them a Lambert term only);
 - lights: the Sun and the Earth's reflected light as directional emitters from the scene plan's
   directions, and the ambient term as a constant environment hidden from the camera. Irradiances are
   multiplied by π: ``Lights``' units make a white Lambertian face under irradiance 1 have radiance 1,
@@ -43,9 +47,8 @@ from .render import NEAR_MM, Lights, TargetLayer
 from .target import PANEL_TEXEL_MM, TargetModel
 
 VARIANT = "scalar_rgb"
-#: Materials rendered as rough conductors (sim_link.target.MATERIALS names); the others are rough plastics.
-METALS = frozenset({"aluminium_frame", "busbar", "tape_antenna", "connector_gold"})
-COATING_IOR = 1.5
+#: cos²θ of the mirror incidence at which the Mitsuba lobe matches the numpy one (:func:`lobe_reflectance`)
+LOBE_COS2 = 0.65
 
 
 def mitsuba():
@@ -147,27 +150,41 @@ def _rgb(bgr) -> list[float]:
     return [float(x) for x in np.asarray(bgr, float).reshape(3)[::-1]]
 
 
+def lobe_reflectance(material) -> float:
+    """The reflectance of the microfacet lobe that stands for the numpy model's Blinn-Phong term.
+
+    The numpy term is the BRDF ``k_s (s + 8) / (8π²) · (n·h)^s`` (in Mitsuba's units, where a Lambertian
+    face is ``albedo / π``); a Beckmann lobe of α = sqrt(2 / (s + 2)) and reflectance ``ρ`` is
+    ``ρ (s + 2) / (8π) · (n·h)^s / (cos θ_i cos θ_o)`` near its peak. The two agree at the mirror
+    incidence θ where ``ρ = k_s (s + 8) / (π (s + 2)) · cos²θ``; :data:`LOBE_COS2` is the geometric mean
+    of cos²θ over the scene plan's glints (the Sun mostly behind the camera, ``sim_link.scene``), so a
+    glint is within a factor cos²θ / LOBE_COS2 of the numpy one (×0.65 head-on, ×1.9 at 60°)."""
+    s = float(material.shininess)
+    return LOBE_COS2 * float(material.specular) * (s + 8.0) / (math.pi * (s + 2.0))
+
+
 def bsdf_dict(material) -> dict:
-    """The Mitsuba BSDF of a sim_link.target.Material (module docstring)."""
-    alpha = beckmann_alpha(material.shininess)
-    if material.name in METALS:
-        return {
+    """The Mitsuba BSDF of a sim_link.target.Material (module docstring): the numpy model's Lambert
+    term plus its specular lobe (white), as a blend of ``diffuse`` and a rough mirror whose weight is
+    the lobe's share, each component scaled by the inverse of its weight so the blend is their sum."""
+    albedo = np.asarray(material.albedo, float)
+    rho = lobe_reflectance(material)
+    w = rho / (rho + float(albedo.max()))
+    return {
+        "type": "blendbsdf",
+        "weight": w,
+        "lambert": {"type": "diffuse", "reflectance": {"type": "rgb", "value": _rgb(albedo / (1.0 - w))}},
+        "lobe": {
             "type": "roughconductor",
             "material": "none",
             "distribution": "beckmann",
-            "alpha": alpha,
-            "specular_reflectance": {"type": "rgb", "value": _rgb(material.albedo)},
-        }
-    return {
-        "type": "roughplastic",
-        "distribution": "beckmann",
-        "alpha": alpha,
-        "int_ior": COATING_IOR,
-        "diffuse_reflectance": {"type": "rgb", "value": _rgb(material.albedo)},
+            "alpha": beckmann_alpha(material.shininess),
+            "specular_reflectance": {"type": "rgb", "value": [rho / w] * 3},
+        },
     }
 
 
-_BSDFS: dict = {}  # Material → Mitsuba BSDF: loading a rough plastic precomputes tables (~0.1 s)
+_BSDFS: dict = {}  # Material → Mitsuba BSDF, loaded once
 
 
 def _bsdf(material):

@@ -11,9 +11,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim_link.render import render_target
+from sim_link.render import Lights, render_target
 from sim_link.scene import SceneConfig, SceneSampler, frame_lights, render_frame
-from sim_link.target import build_swisscube
+from sim_link.target import MATERIALS, TargetModel, build_swisscube
 
 mi = pytest.importorskip("mitsuba", reason="the mitsuba package is not installed (pip extra 'render')")
 
@@ -83,6 +83,62 @@ def test_panels_keep_every_texel_material():
     np.add.at(want, model.face_material[loose], areas(model.vertices, model.faces[loose]))
     assert sorted(found) == list(np.flatnonzero(want > 0))
     np.testing.assert_allclose([found[m] for m in sorted(found)], want[want > 0], rtol=1e-9)
+
+
+def _material_tiles(side=30.0, gap=6.0, cols=4):
+    """One flat square tile per material (a grid in the model's z = 0 plane, normal +z)."""
+    V, F = [], []
+    for m in range(len(MATERIALS)):
+        x, y = (m % cols - (cols - 1) / 2) * (side + gap), (m // cols - 1) * (side + gap)
+        V.append([[x, y, 0], [x + side, y, 0], [x + side, y + side, 0], [x, y + side, 0]])
+        F.append(4 * m + np.array([[0, 1, 2], [0, 2, 3]]))
+    n = len(MATERIALS)
+    mats = np.repeat(np.arange(n), 2)
+    V, F = np.concatenate(V, dtype=float), np.concatenate(F)
+    return TargetModel(V - [side / 2, side / 2, 0], F, mats, np.full(2 * n, -1), (), MATERIALS, 100.0)
+
+
+def _rot_y(deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+@pytest.mark.parametrize(
+    "view_deg, light_deg, tol",
+    [(0.0, 60.0, 0.03), (30.0, 30.0, 0.08), (36.0, -36.0, 0.03)],
+    ids=["lambert-60", "backscatter-30", "glint-36"],
+)
+def test_each_material_has_the_numpy_radiance(view_deg, light_deg, tol):
+    """A tile of each material, seen from far (every pixel sees it at the same angles), lit by the Sun
+    alone: the Mitsuba radiance over each tile is the numpy one within 3 % where the Lambert term
+    dominates (light at 60° from the normal, seen head-on) and at a glint at 36° mirror incidence,
+    where the lobes are matched (sim_link.render_mitsuba); within 8 % with light and view together
+    at 30° from the normal, where the Beckmann lobe's tail is below the Blinn-Phong one (anodised
+    black, whose lobe outshines its albedo there: -7 %)."""
+    model = _material_tiles()
+    W, f = 112, 3000.0
+    K = np.array([[f, 0, W / 2], [0, f, W / 2], [0, 0, 1]])
+    R = _rot_y(view_deg) @ np.diag([1.0, -1.0, -1.0])  # the tiles' normal towards the camera, tilted
+    n = R[:, 2]
+    sun = _rot_y(-light_deg) @ n
+    z = np.zeros(3)
+    lights = Lights(sun, np.array([0.93, 0.97, 1.0]), sun, z, z)
+    t = np.array([0.0, 0.0, 4000.0])
+    a = render_target(model, R, t, K, W, W, lights)
+    b = MitsubaRenderer(spp=4, max_depth=2).shade(model, R, t, K, W, W, lights, a.box, seed=1)
+    # the material under each pixel: the tiles' mask from a render with one colour per material
+    ids = replace(
+        model, materials=tuple(replace(m, albedo=(i + 1, 0, 0), specular=0) for i, m in enumerate(MATERIALS))
+    )
+    lab = render_target(ids, R, t, K, W, W, Lights(n, np.ones(3), n, z, z))
+    inner = a.alpha >= 0.999
+    label = np.rint(lab.color[..., 0] / max(float(n @ n), 1e-9)).astype(int) - 1
+    ratios = {}
+    for m, mat in enumerate(MATERIALS):
+        sel = inner & (label == m)
+        assert sel.sum() > 50, mat.name
+        ratios[mat.name] = float(b.color[sel].sum() / a.color[sel].sum())
+    assert all(abs(r - 1) < tol for r in ratios.values()), ratios
 
 
 def test_mitsuba_sets_shard_into_the_files_of_one_run(tmp_path):
