@@ -169,11 +169,15 @@ def bsdf_dict(material) -> dict:
     the lobe's share, each component scaled by the inverse of its weight so the blend is their sum."""
     albedo = np.asarray(material.albedo, float)
     rho = lobe_reflectance(material)
+    lambert = {"type": "diffuse", "reflectance": {"type": "rgb", "value": _rgb(albedo)}}
+    if rho <= 0.0:
+        return lambert
     w = rho / (rho + float(albedo.max()))
+    lambert["reflectance"]["value"] = _rgb(albedo / (1.0 - w))
     return {
         "type": "blendbsdf",
         "weight": w,
-        "lambert": {"type": "diffuse", "reflectance": {"type": "rgb", "value": _rgb(albedo / (1.0 - w))}},
+        "lambert": lambert,
         "lobe": {
             "type": "roughconductor",
             "material": "none",

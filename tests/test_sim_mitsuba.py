@@ -17,7 +17,7 @@ from sim_link.target import MATERIALS, TargetModel, build_swisscube
 
 mi = pytest.importorskip("mitsuba", reason="the mitsuba package is not installed (pip extra 'render')")
 
-from sim_link.render_mitsuba import MitsubaRenderer, material_meshes  # noqa: E402
+from sim_link.render_mitsuba import MitsubaRenderer, bsdf_dict, material_meshes  # noqa: E402
 from sim_link.synth import generate  # noqa: E402
 
 
@@ -139,6 +139,12 @@ def test_each_material_has_the_numpy_radiance(view_deg, light_deg, tol):
         assert sel.sum() > 50, mat.name
         ratios[mat.name] = float(b.color[sel].sum() / a.color[sel].sum())
     assert all(abs(r - 1) < tol for r in ratios.values()), ratios
+
+
+def test_a_material_without_a_lobe_is_lambertian():
+    m = replace(MATERIALS[0], specular=0.0)
+    assert bsdf_dict(m) == {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(m.albedo[::-1])}}
+    assert bsdf_dict(MATERIALS[0])["type"] == "blendbsdf"
 
 
 def test_mitsuba_sets_shard_into_the_files_of_one_run(tmp_path):
