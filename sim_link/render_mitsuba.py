@@ -158,7 +158,8 @@ def lobe_reflectance(material) -> float:
     ``ρ (s + 2) / (8π) · (n·h)^s / (cos θ_i cos θ_o)`` near its peak. The two agree at the mirror
     incidence θ where ``ρ = k_s (s + 8) / (π (s + 2)) · cos²θ``; :data:`LOBE_COS2` is the geometric mean
     of cos²θ over the scene plan's glints (the Sun mostly behind the camera, ``sim_link.scene``), so a
-    glint is within a factor cos²θ / LOBE_COS2 of the numpy one (×0.65 head-on, ×1.9 at 60°)."""
+    glint's lobe is LOBE_COS2 / cos²θ times the numpy one (×0.65 head-on, ×2.6 at 60°; with the Lambert
+    term, a face at its glint measured 0.65–0.8× head-on and 2–2.6× at 60°)."""
     s = float(material.shininess)
     return LOBE_COS2 * float(material.specular) * (s + 8.0) / (math.pi * (s + 2.0))
 
