@@ -147,6 +147,15 @@ class TrackConfig:
     # frames by its run time: 60–100 ms on 2 idle cores, ~0.5 s measured beside a tracking loop at its
     # full rate on a loaded machine (25 frames at 50 Hz); re-filtering costs ~0.2 ms a frame.
     history: int = 32
+    # τ (s): the edges' errors are correlated over this long (the same blur, noise pattern and edge
+    # bias along a stretch of the approach), so the frames of one τ carry about one frame's
+    # information: a refinement's edges (``EdgeInformation``) are fused with their information times
+    # min(1, dt / τ), dt the time since the last accepted measurement. At 5 Hz (dt = 0.2 s, where the
+    # process noise above was chosen) nothing changes; at 60 Hz each frame counts 1/12, so the filter
+    # does not grow 12× as confident on errors that repeat frame to frame and keeps weighing the
+    # detector's independent poses. Measured on validation, eval --track on a 60 Hz stream
+    # (data/stream60val): see docs/history.md.
+    edge_correlation_s: float = 0.2
 
     def __post_init__(self):
         for name in (
@@ -156,6 +165,7 @@ class TrackConfig:
             "initial_velocity_sigma",
             "gate_chi2",
             "max_gap_s",
+            "edge_correlation_s",
         ):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -494,7 +504,8 @@ class Tracker:
         if not nis <= cfg.gate_chi2:  # NaN is out too
             return self._reject(stamp, measurement, (R_bar, t_bar, P_bar), nis, dt)
         if isinstance(measurement, EdgeInformation):
-            P, dx = self._fuse_edges(measurement, P_bar, y)
+            share = min(1.0, dt / cfg.edge_correlation_s)  # correlated frames: information per τ
+            P, dx = self._fuse_edges(measurement, P_bar, y, share)
         else:
             P, dx = self._fuse_pose(measurement, P_bar, S_inv, y)
         return self._accept(stamp, R_bar, t_bar, P, dx, nis, dt)
@@ -548,13 +559,18 @@ class Tracker:
 
     @staticmethod
     def _fuse_edges(
-        measurement: EdgeInformation, P_bar: np.ndarray, y: np.ndarray
+        measurement: EdgeInformation, P_bar: np.ndarray, y: np.ndarray, share: float = 1.0
     ) -> tuple[np.ndarray, np.ndarray]:
         """The update in information form (see ``update``'s docstring): (P⁺, δx), no inverse of the
-        edges' information needed."""
+        edges' information needed. The edges' information vector is ``Iₑ(ẑ − x̄) = (Iₑ + P̄ₚₚ⁻¹) y``
+        (the refined pose is the MAP of the prediction and the edges); ``share`` < 1 fuses that
+        fraction of the edges' information matrix and vector (``TrackConfig.edge_correlation_s``)."""
         Ie, Ppp = measurement.information, P_bar[:6, :6]
+        b = (Ie + np.linalg.inv(Ppp)) @ y
+        if share < 1.0:
+            Ie, b = Ie * share, b * share
         P = P_bar - P_bar[:, :6] @ np.linalg.solve(np.eye(6) + Ie @ Ppp, Ie @ P_bar[:6, :])
-        dx = P[:, :6] @ ((Ie + np.linalg.inv(Ppp)) @ y)
+        dx = P[:, :6] @ b
         return P, dx
 
     @staticmethod

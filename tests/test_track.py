@@ -443,3 +443,33 @@ def test_serve_track_fields_on_a_stream(tmp_path):
         msg.mode == "tracking"
         and P.unpack(P.pack(msg))["filtered_translation_m"] == coast["filtered_translation_m"]
     )
+
+
+def test_edges_fused_at_60_hz_count_per_correlation_time_not_per_frame():
+    """TrackConfig.edge_correlation_s: a refinement's edges repeat their errors frame to frame, so
+    twelve 60 Hz frames of the same edges inform the filter about as much as one 5 Hz frame (the
+    information is fused × dt / τ), where counted per frame they would make it √12 too confident;
+    at 5 Hz nothing changes."""
+    from flightpose.track import EdgeInformation, Measurement, TrackConfig, Tracker
+
+    # no process noise and known (zero) rates: the pose alone is estimated, from the edges
+    still = dict(angular_accel_psd=1e-12, linear_accel_psd=1e-12, initial_angular_rate_sigma=1e-9)
+    still["initial_velocity_sigma"] = 1e-9
+    quiet = TrackConfig(**still)
+    start = Measurement(np.eye(3), np.array([0.0, 0.0, 2.0]), np.diag([1e-4] * 3 + [1e-4] * 3))
+    info = np.diag([1e6] * 3 + [1e6] * 3)
+
+    def after(rate_hz: float, frames: int, config: TrackConfig) -> np.ndarray:
+        tr = Tracker(config)
+        tr.update(0.0, start)
+        for k in range(1, frames + 1):
+            pred = tr.predict(k / rate_hz)
+            tr.update(k / rate_hz, EdgeInformation(pred.R, pred.t, info, pred.covariance))
+        return tr.predict(frames / rate_hz).covariance[:6, :6]
+
+    five_hz, sixty_hz = after(5.0, 1, quiet), after(60.0, 12, quiet)
+    np.testing.assert_allclose(np.diag(sixty_hz), np.diag(five_hz), rtol=0.05)
+    per_frame = after(60.0, 12, TrackConfig(**still, edge_correlation_s=1e-9))
+    assert np.all(np.diag(per_frame) < np.diag(five_hz) / 10)  # each frame whole: ~12× the information
+    with pytest.raises(TrackError, match="edge_correlation_s"):
+        TrackConfig(edge_correlation_s=0.0)
