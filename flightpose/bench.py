@@ -15,16 +15,20 @@ Frames: synthetic SwissCube-camera images (1024², the known camera ``swisscube`
 keypoint box drawn at ranges from 1.5 to 9 diameters and encoded as JPEG, made here with OpenCV, so
 bench needs nothing but the artifact. Never imports torch, export/ or sim_link/.
 
-``--track --data DIR``: the frames are a split's first ``--images`` frames in time order (a camera's
-stream at 5 Hz), and the loop is ``serve --track``'s: once the pose filter holds a track (from its first
-pose, ``TrackConfig.place_fovea_when_tentative``), its prediction places the fovea pass and the frame
-skips the wide pass (stage statistics are over the frames that ran each stage; ``pose from`` counts the
-track-placed frames).
+``--data DIR`` (``--track``, the default there): the frames are a split's first ``--images`` frames in
+time order, a camera's stream at the rate the set records (``flightpose synth --frame-rate``: a 60 Hz
+set is a 60 Hz camera; the project's 5 Hz sets played at full rate are a time-lapse, 12× the motion per
+frame), a new stream at each sequence, through ``serve``'s loop (``flightpose.flight_loop``): the first
+frame of a stream acquires, the rest are refined from the pose filter's prediction (decoded to grey)
+with the network beside them in a detector process; stamps on the wall clock. The network's session is
+timed alone between frames (``session_reference_ms``, outside the frames' clock), and the result is
+judged against the flight budget (``budget_verdict``: ≥ 60 FPS and p99 ≤ 30 ms, or p99 ≤ 5× that
+session's p50). An artifact without a refinement mesh: the track places the fovea pass instead.
 
     flightpose bench --model models/cube.onnx --threads 2 --json out.json
     flightpose bench --model models/cube.onnx --vs models/cube_int8.onnx --frames 300
-    flightpose bench --model models/cube.onnx --data data/cube1024 --track
-    flightpose bench --model models/cube.onnx --data data/cube1024 --track --encoding bgr8
+    flightpose bench --model models/cube.onnx --data data/stream60 --images 900 --frames 900
+    flightpose bench --model models/cube.onnx --data data/stream60 --encoding bgr8
 """
 
 from __future__ import annotations
