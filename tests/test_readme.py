@@ -28,3 +28,12 @@ def test_blocks_are_checked():
     with pytest.raises(ValueError, match="opened"):
         readme.render("<!-- generated: accuracy -->\nno end", {})
     assert readme.render("plain prose", {}) == "plain prose"
+
+
+def test_readme_runs_the_tests_as_ci_does():
+    """The README's test command is the one .ci/run runs: in parallel processes (pytest-xdist,
+    ``-n auto``), which keeps the suite within minutes on a loaded two-core machine."""
+    ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines() if "pytest" in line]
+    assert len(ci) == 1 and ci[0].startswith("python -m pytest ") and " -n auto" in ci[0], ci
+    readme_text = (ROOT / "README.md").read_text()
+    assert f"&& {ci[0]}\n" in readme_text, f"README.md does not run the tests as .ci/run does: {ci[0]}"
