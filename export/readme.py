@@ -39,12 +39,12 @@ def accuracy_block(doc: dict, name: str = "cube") -> str:
     """ADD-0.1d per bin, network alone vs served, on the test split and the held-out set."""
     ev = doc["eval"]
     served, network = ev[f"{name}.onnx"], ev.get("network")
-    rows = [(f"test split `{served.get('dataset', '?')}`", served, network, ev[f"{name}_int8.onnx"])]
+    rows = [(f"`{served.get('dataset', '?')}`", served, network, ev[f"{name}_int8.onnx"])]  # the test split's
     held = doc.get("heldout")
     if held:
         rows.append(
             (
-                f"`data/{held['name']}` ({held['n_sequences']} sequences)",
+                f"`data/{held['name']}`",  # rows of at most 120 characters: the prose says what each set is
                 held["fp32"],
                 held.get("fp32_network"),
                 held["int8"],
