@@ -37,3 +37,13 @@ def test_readme_runs_the_tests_as_ci_does():
     assert len(ci) == 1 and ci[0].startswith("python -m pytest ") and " -n auto" in ci[0], ci
     readme_text = (ROOT / "README.md").read_text()
     assert f"&& {ci[0]}\n" in readme_text, f"README.md does not run the tests as .ci/run does: {ci[0]}"
+
+
+def test_readme_stays_a_short_read():
+    """At most 250 lines of at most 120 characters: the measurements in full live in docs/results.md, every
+    command with its options in docs/commands.md."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    long = [i for i, line in enumerate(lines, 1) if len(line) > 120]
+    assert len(lines) <= 250 and not long, (len(lines), long)
+    for doc in ("docs/results.md", "docs/commands.md", "docs/design.md", "models/cube.md"):
+        assert (ROOT / doc).is_file() and doc in "\n".join(lines), doc
