@@ -71,8 +71,11 @@ def _p(stage: dict | None) -> str:
 
 
 def latency_block(doc: dict) -> str:
-    """The card's benches: per path the wide session, fovea sessions, refinement and total (p50 / p99
-    ms), FPS, and p99 in the session's p50 (the flight budget's ratio, 5 at most)."""
+    """The card's benches: per path the decode, the refinement and the total (p50 / p99 ms), FPS, p99 in
+    the network session's p50 (the session alone between the loop's frames where the bench timed it:
+    ``flightpose.bench.budget_verdict``) and the flight budget's verdict."""
+    from flightpose.bench import budget_verdict
+
     labels = {
         "bench": "serve --no-track (JPEG): single frames",
         "bench_track": "serve (JPEG): the stream loop",
@@ -86,17 +89,38 @@ def latency_block(doc: dict) -> str:
             continue
         r = bench["results"][0]
         lat = r["latency_ms"]
-        total, session = lat.get("total") or {}, lat.get("session") or {}
-        ratio = total["p99"] / session["p50"] if total.get("p99") and session.get("p50") else None
+        v = budget_verdict(r)
         rows.append(
-            [labels[key], _p(session), _p(lat.get("fovea_session")), _p(lat.get("refine")), _p(total)]
-            + [f"{r['fps']:.1f}", "–" if ratio is None else f"{ratio:.1f}"]
+            [
+                labels[key],
+                _p(lat.get("decode")),
+                _p(lat.get("refine")),
+                _p(lat.get("total")),
+                f"{r['fps']:.1f}",
+            ]
+            + (["–", "–"] if v is None else [f"{v['ratio']:.1f}", "met" if v["met"] else "not met"])
         )
-    header = ("path", "session (wide)", "fovea sessions", "refine", "total", "FPS", "p99 / session p50")
+    header = ("path", "decode", "refine", "total", "FPS", "p99 / session p50", "budget")
     return markdown_table(header, rows)
 
 
-BLOCKS = {"accuracy": accuracy_block, "latency": latency_block}
+def loop_block(doc: dict, name: str = "cube") -> str:
+    """``serve``'s stream loop (``eval --track``) on the test split and the held-out set, ADD-0.1d per bin,
+    beside the single-frame path's."""
+    ev, held = doc["eval"], doc.get("heldout") or {}
+    served = ev[f"{name}.onnx"]
+    rows = [(f"`{served.get('dataset', '?')}`", served.get("closed_loop"), served)]
+    if held:
+        rows.append((f"`data/{held['name']}`", held.get("fp32_loop"), held.get("fp32")))
+    table = [
+        [label, f"**{_bins(loop['add_0.1d'])}**", _bins(single["add_0.1d"]), _worse(loop)]
+        for label, loop, single in rows
+        if loop and single
+    ]
+    return markdown_table(("set", "the stream loop (eval --track)", "single frames", "made worse"), table)
+
+
+BLOCKS = {"accuracy": accuracy_block, "loop": loop_block, "latency": latency_block}
 
 
 def render(text: str, doc: dict) -> str:
