@@ -296,6 +296,7 @@ class Tracker:
         self._mode: Mode = "acquisition"
         self._hits = 0  # consecutive accepted measurements of the current track
         self._misses = 0  # consecutive gated-out measurements
+        self._edge_stamp: float | None = None  # stamp of the last edges fused (edge_correlation_s)
 
     @property
     def mode(self) -> Mode:
@@ -352,6 +353,7 @@ class Tracker:
 
     def _start(self, stamp: float, m: Measurement) -> None:
         self._stamp = stamp
+        self._edge_stamp = None
         self._R, self._t = m.R.copy(), m.t.copy()
         self._w, self._v = np.zeros(3), np.zeros(3)
         P = np.zeros((12, 12))
@@ -469,11 +471,11 @@ class Tracker:
 
     def _state(self) -> tuple:
         return (self._stamp, self._R, self._t, self._w, self._v, self._P, self._mode, self._hits,
-                self._misses, self.stats.copy())  # fmt: skip
+                self._misses, self._edge_stamp, self.stats.copy())  # fmt: skip
 
     def _restore(self, state: tuple) -> None:
         (self._stamp, self._R, self._t, self._w, self._v, self._P, self._mode, self._hits,
-         self._misses, stats) = state  # fmt: skip
+         self._misses, self._edge_stamp, stats) = state  # fmt: skip
         self.stats.__dict__.update(stats.copy().__dict__)  # the same object: holders keep seeing it
 
     def _update(self, stamp: float, measurement: Measurement | EdgeInformation | None) -> TrackResult:
@@ -504,8 +506,12 @@ class Tracker:
         if not nis <= cfg.gate_chi2:  # NaN is out too
             return self._reject(stamp, measurement, (R_bar, t_bar, P_bar), nis, dt)
         if isinstance(measurement, EdgeInformation):
-            share = min(1.0, dt / cfg.edge_correlation_s)  # correlated frames: information per τ
+            # correlated frames: information per τ since the last edges fused (a detector's pose in
+            # between is independent of them and does not count)
+            since = dt if self._edge_stamp is None else stamp - self._edge_stamp
+            share = min(1.0, since / cfg.edge_correlation_s)
             P, dx = self._fuse_edges(measurement, P_bar, y, share)
+            self._edge_stamp = stamp
         else:
             P, dx = self._fuse_pose(measurement, P_bar, S_inv, y)
         return self._accept(stamp, R_bar, t_bar, P, dx, nis, dt)
