@@ -150,11 +150,12 @@ class TrackConfig:
     # τ (s): the edges' errors are correlated over this long (the same blur, noise pattern and edge
     # bias along a stretch of the approach), so the frames of one τ carry about one frame's
     # information: a refinement's edges (``EdgeInformation``) are fused with their information times
-    # min(1, dt / τ), dt the time since the last accepted measurement. At 5 Hz (dt = 0.2 s, where the
-    # process noise above was chosen) nothing changes; at 60 Hz each frame counts 1/12, so the filter
-    # does not grow 12× as confident on errors that repeat frame to frame and keeps weighing the
-    # detector's independent poses. Measured on validation, eval --track on a 60 Hz stream
-    # (data/stream60val): see docs/history.md.
+    # min(1, dt / τ), dt the time since the last edges fused (a detector's pose in between is independent
+    # of them). At 5 Hz (dt = 0.2 s, where the process noise above was chosen) each frame counts whole;
+    # at 60 Hz a twelfth, so the filter does not grow 12× as confident on errors that repeat frame to
+    # frame and keeps weighing the detector's independent poses. Measured on validation, eval --track
+    # ADD-0.1d: data/stream60val (60 Hz) 85.1 → 91.7, trackval (5 Hz) 83.0 → 82.7; dt counted from any
+    # accepted measurement instead: 94.8 and 79.3; τ = 0.5 s: trackval 80.7.
     edge_correlation_s: float = 0.2
 
     def __post_init__(self):
