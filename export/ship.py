@@ -31,9 +31,8 @@ from flightpose.pipeline import ROTATION_VIEWS
 
 #: Training images the INT8 artifact is calibrated on (both calibration methods see the same ones).
 INT8_CALIB_IMAGES = 128
-#: The sections of NAME_eval.json that ``--reevaluate`` keeps as stored: what the shipping fitted or
-#: recorded (training, learning curve, A/B, no-target rule, covariance calibration) and what other
-#: commands measure into it (``renderers``: ``python -m export.validation``).
+#: The sections of NAME_eval.json ``--reevaluate`` keeps: what the shipping fitted or recorded, and what
+#: other commands measure into it (``renderers``: ``python -m export.validation``).
 KEPT_SECTIONS = ("no_target", "ab", "training", "curve", "covariance", validation.SECTION)
 #: evaluate()'s per-frame lists: the card's JSON keeps the tables, not these.
 PER_FRAME_KEYS = ("frames", "level_frames", "tracked_frames")

@@ -113,19 +113,17 @@ def evaluate(
     """Run the flight pipeline over a BOP split and score it with flightpose.metrics.
 
     `model`: an artifact path or a loaded `flightpose.model.FlightModel`. Each listed image is read
-    with cv2.imread and passed to `pipeline.Estimator(model, fusion_config).estimate(image, K)`; the
-    sensor-camera pose is compared with scene_gt.json on `n_points` vertices of
-    models/obj_{obj_id:06d}.ply (drawn with replacement, `seed`), ADD divided by the diameter of
-    models_info.json. Returns {"add_0.1d": {"near", "medium", "far", "all"}, ..., "rep_5px", ...,
+    with cv2.imread through `pipeline.Estimator(model, fusion_config).estimate(image, K)`; the pose is
+    compared with scene_gt.json on `n_points` vertices of models/obj_{obj_id:06d}.ply (with replacement,
+    `seed`), ADD divided by the diameter of models_info.json. Returns {"add_0.1d": {"near", "medium", "far", "all"}, ..., "rep_5px", ...,
     "adi_0.1d" (true ADI), "speed" (mean e_q + e_t over frames with a pose), "detected" (% frames with
     a pose), "per_level" ({level: {"add_0.1d": {...}}}, with per_level: the whole pipeline, both
     passes, with fusion restricted to that level), "n_frames", "frames" (per-frame errors), ...}.
     Accuracies are percentages; an empty bin is None. `passes`: "wide", "fovea" or "both" (default:
     what the artifact serves). `track`: the loop of ``serve --track``: each sequence in time order
-    beside a pose filter (at `track_rate_hz` where the dataset has no stamps — None: the rate the set
-    records, ``bop_layout.recorded_frame_rate_hz``, 5 Hz where it records none —, `track_config` a
-    flightpose.track.TrackConfig), the track placing the fovea pass of a two-pass artifact
-    (the frame skips the wide pass; "track_placed_frames" counts them); the raw table, now of the
+    beside a pose filter (at `track_rate_hz`, None: the set's recorded rate or 5 Hz; `track_config` a
+    TrackConfig), the track placing the fovea pass of a two-pass artifact (no wide pass;
+    "track_placed_frames" counts them); the raw table, now of the
     poses the filter was fed, gains the temporal scores, "tracked" holds the filtered poses' table
     (`score_tracked`) and "tracked_frames" their per-frame errors. `mono`: each frame is read as
     one grey channel (cv2.IMREAD_GRAYSCALE), as a monochrome camera delivers it, so the same frames
@@ -138,8 +136,7 @@ def evaluate(
     options.update(fovea_config=fovea_config, refine=refine, refine_config=refine_config)
     model, model_path, estimator = _estimator(model, threads, options)
     dataset = BopDataset(dataset_root)
-    if track_rate_hz is None:
-        track_rate_hz = recorded_frame_rate_hz(dataset_root)
+    track_rate_hz = recorded_frame_rate_hz(dataset_root) if track_rate_hz is None else track_rate_hz
     records = _split_records(dataset, split, obj_id, limit)
     diameter = dataset.diameter(obj_id)
     pts = metrics.sample_vertices(dataset.load_mesh(obj_id).vertices, n_points, seed)

@@ -155,10 +155,9 @@ def decode_pixels(
     rgb8 → BGR. A JPEG/PNG is checked against the header by its own SOF / IHDR before it is decoded (so a
     small file that declares a huge image costs microseconds, not a decode), then goes through
     cv2.imdecode; what the decoder prints on stderr goes to ``on_message`` instead. ``modes``: the camera
-    modes the model accepts (artifact ``input_modes``). ``grey``: a colour JPEG/PNG is decoded straight
-    to one grey channel (the JPEG decoder then skips the chroma: ~2× faster at 1024²) for a consumer
-    that needs only luminance (the tracking loop's refinement); raw payloads are unaffected. Raises
-    :class:`ProtocolError`."""
+    modes the model accepts (artifact ``input_modes``). ``grey``: a colour JPEG/PNG decoded straight to
+    grey (no chroma: ~2× faster at 1024²) for the tracking loop's refinement; raw payloads unaffected.
+    Raises :class:`ProtocolError`."""
     import cv2
 
     w, h, enc = header.width, header.height, header.encoding

@@ -36,11 +36,9 @@ ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
    ``σ = 1.4826·MAD``, and a Levenberg-Marquardt step ``(JᵀWJ + μ·diag(JᵀWJ)) δ = JᵀW d``.
 5. **Coarse to fine**: the image pyramid (2×2 area averages, exact in pixel-edge coordinates) from
    a level where the target spans ~``coarse_px`` down to the finest level at which it spans at most
-   ``fine_px``; each level iterates until the pose moves less than ``stop_px``. A start whose
-   uncertainty is known (a pose filter's prediction: ``prior_extent_px``, the 3σ image displacement
-   of the contour its covariance allows) starts no coarser than the level whose search lines
-   (``search_px`` of the level) still cover it: at a camera's 60 Hz the prediction is good to a pixel or
-   two and the fit runs at full resolution only.
+   ``fine_px``; each level iterates until the pose moves less than ``stop_px``. A pose filter's
+   prediction starts no coarser than the level whose search lines still cover the 3σ contour
+   displacement its covariance allows (``prior_extent_px``; at 60 Hz: full resolution only).
 6. **Score**: the fraction of the sampled silhouette found within ``inlier_px`` of its predicted
    place (full-resolution pixels) with an edge above the noise. A low score means "not converged"
    (a wrong basin, an unseen edge); the caller then tries hypotheses along range (the network's
@@ -215,22 +213,17 @@ class Refiner:
 
     # ---- the schedule ------------------------------------------------------------------------------
     def prior_extent_px(self, K: np.ndarray, t: np.ndarray, covariance: np.ndarray | None) -> float | None:
-        """The 3σ displacement (full-resolution pixels) of the contour that a start's ``covariance``
-        (6×6 over (rad, mm), fusion's convention) allows at ``t``: the rotation's over the target's
-        radius, the lateral translation's and the range's (the image scales by δz / z), added in
-        quadrature. None without a finite covariance."""
-        if covariance is None:
-            return None
-        C = np.asarray(covariance, np.float64)
-        z = float(t[2])
+        """The 3σ contour displacement (full-resolution px) a start's ``covariance`` (6×6 over (rad, mm))
+        allows at ``t``: rotation × radius, lateral, and range (scale δz / z) in quadrature; None without
+        a finite covariance."""
+        C, z = np.asarray(covariance if covariance is not None else np.nan, np.float64), float(t[2])
         if C.shape != (6, 6) or not np.all(np.isfinite(C)) or not z > 0:
             return None
         f = float(K[0, 0])
         radius_px = 0.5 * f * self.diameter / z
-        rot = radius_px * math.sqrt(max(float(np.trace(C[:3, :3])), 0.0))
-        lateral = f * math.sqrt(max(float(C[3, 3] + C[4, 4]), 0.0)) / z
-        depth = radius_px * math.sqrt(max(float(C[5, 5]), 0.0)) / z
-        return 3.0 * math.sqrt(rot**2 + lateral**2 + depth**2)
+        rot2 = radius_px**2 * float(np.trace(C[:3, :3]))
+        lateral2, depth2 = f**2 * float(C[3, 3] + C[4, 4]) / z**2, radius_px**2 * float(C[5, 5]) / z**2
+        return 3.0 * math.sqrt(max(rot2 + lateral2 + depth2, 0.0))
 
     def _levels(self, K: np.ndarray, t: np.ndarray, extent_px: float | None = None) -> list[int]:
         size = float(K[0, 0]) * self.diameter / max(float(t[2]), 1e-6)  # apparent diameter, px
@@ -553,8 +546,7 @@ class Refiner:
         against ``image`` (BGR or grey, uint8, the full frame of camera ``K``); with restarts along range
         when the first start does not converge, each only while ``deadline`` (``time.perf_counter``
         seconds) leaves the time the first start took (``restarts`` False: none; None: the config's).
-        ``sized_by_prior``: the coarsest level only as coarse as ``covariance`` needs
-        (``prior_extent_px``; for a pose filter's prediction, whose covariance is its own)."""
+        ``sized_by_prior``: the coarsest level only as coarse as ``covariance`` needs (a filter's prediction)."""
         K = np.asarray(K, np.float64).reshape(3, 3)
         R0, t0 = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
         if self.too_small(K, t0):

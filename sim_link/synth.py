@@ -369,19 +369,13 @@ def generate(
     "frames": in the whole set, "shard_frames": in this shard, "listed": splits whose list file is
     written (all once every shard is complete)}.
 
-    ``depth_range_d`` (near, far, in target diameters) renders another depth range than SwissCube's
-    1–10 d (e.g. a near-range supplement to train on, with the same camera and world); it is part of
-    the set's config.json, so a folder never mixes two ranges. ``noise_scale`` scales the sensor's
-    read and shot noise (0: none; the same seed draws the same poses at every scale), also in config.json
-    (with any other sensor field off its default: ``SensorConfig.config_entries``).
-
-    ``renderer`` "mitsuba" shades the target with Mitsuba 3 at ``spp`` samples per pixel
-    (``sim_link.render_mitsuba``) over the same backdrop, through the same sensor, with the same poses,
-    masks and ground truth files; both are in config.json (the numpy default writes neither).
-
-    ``frame_rate_hz`` samples the same kind of motion at another camera rate (the scene's rates are per
-    frame at ``REFERENCE_FRAME_RATE_HZ``, 5 Hz): 60 renders a 60 Hz camera's stream, 12× less motion
-    per frame; in config.json when it is not 5, where ``flightpose eval --track`` and ``bench`` read it.
+    In config.json, so a folder never mixes two sets (the defaults write nothing): ``depth_range_d``
+    (near, far, diameters: e.g. a near-range supplement, same camera and world); ``noise_scale``, the
+    sensor's read and shot noise × S (0: none; the same seed draws the same poses at every scale);
+    ``renderer`` "mitsuba", Mitsuba 3 at ``spp`` samples per pixel (``sim_link.render_mitsuba``) over
+    the same backdrop and sensor, same poses, masks and ground truth; ``frame_rate_hz``, the same kind
+    of motion at another camera rate (the scene's rates are per 5 Hz frame), read by ``eval --track``
+    and ``bench``.
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
@@ -419,17 +413,7 @@ def generate(
         for split, i in mine
         if not _marker(out, split, i).is_file()
     ]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=len(mine) * frames,
-            initial=(len(mine) - len(tasks)) * frames,
-            unit="frame",
-            desc="synth" if n == 1 else f"synth {k}/{n}",
-            dynamic_ncols=True,
-        )
+    bar = _progress_bar(len(mine) * frames, (len(mine) - len(tasks)) * frames, (k, n)) if progress else None
     run_tasks(_render_task, tasks, workers, bar)
     listed = _list_complete_splits(out, counts, frames, (k, n))
     return {
@@ -439,6 +423,14 @@ def generate(
         "shard_frames": len(mine) * frames,
         "listed": listed,
     }
+
+
+def _progress_bar(total: int, done: int, shard: tuple[int, int]):
+    from tqdm import tqdm
+
+    k, n = shard
+    desc = "synth" if n == 1 else f"synth {k}/{n}"
+    return tqdm(total=total, initial=done, unit="frame", desc=desc, dynamic_ncols=True)
 
 
 def write_preview(path, seed: int = 0, size: int = 1024, tile: int = 256, n: int = 16) -> Path:
