@@ -54,7 +54,7 @@ from flightpose.bench_frames import (  # noqa: F401  (re-exported: bench's frame
     dataset_frames,
     encode_frames,
     sequence_frames,
-    sequence_starts,
+    stream_frames,
     synthetic_frames,
 )
 from flightpose.protocol import KNOWN_CAMERAS
@@ -149,9 +149,7 @@ class Runner:
     def step(self, frame: Frame, K: np.ndarray, record: bool = True) -> float:
         t0 = time.perf_counter()
         # as the service decodes: a JPEG frame the loop will track straight to grey
-        grey = (
-            self.loop is not None and frame.header.encoding not in P.RAW_CHANNELS and self.loop.wants_grey()
-        )
+        grey = self.loop is not None and self.loop.wants_grey(frame.header.encoding)
         image = P.decode_pixels(frame.header, frame.payload, self.input_modes, grey=grey)
         t1 = time.perf_counter()
         if self.loop is not None:  # the loop steps the filter itself (its time is in the frame's stages)
@@ -324,11 +322,8 @@ def bench(
     for r in runners:
         r.closed_loop = r.closed_loop and bool(track)
         r.start_loop()
-    frames_list, source = _timed_frames(runners, track, data, split, n_images, seed, encoding)
     # a stream starts over where the frames do, and where the data's next sequence begins
-    starts = set(sequence_starts(data, split, n_images)) if track else {0}
-    if track and len(starts) > 1:
-        source += f"; {len(starts)} streams, the loop starting over at each sequence"
+    frames_list, source, starts = _timed_frames(runners, track, data, split, n_images, seed, encoding)
     walls, i, elapsed = _timed_run(runners, frames_list, frames, duration_s, warmup, starts)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     results = [r.summary(w) for r, w in zip(runners, walls, strict=True)]
@@ -350,16 +345,19 @@ def bench(
 
 def _timed_frames(
     runners: list[Runner], track: bool, data: str | None, split: str, n_images: int, seed: int, encoding: str
-) -> tuple[list, str]:
-    """The frames ``bench`` cycles through, encoded as ``encoding``, and the sentence that says where
-    they come from."""
+) -> tuple[list, str, set[int]]:
+    """The frames ``bench`` cycles through, encoded as ``encoding``, the sentence that says where they
+    come from, and the indices where a new stream begins (each sequence of a ``track`` stream)."""
+    starts = {0}
     if track:
         from flightpose.bop_layout import recorded_frame_rate_hz
 
-        frames_list = sequence_frames(data, split, n_images)
+        frames_list, first = stream_frames(data, split, n_images)
+        starts = set(first)
+        hz = recorded_frame_rate_hz(data)
         for r in runners:
-            r.frame_period_s = 1.0 / recorded_frame_rate_hz(data)
-        rate = f"{recorded_frame_rate_hz(data):g} Hz"
+            r.frame_period_s = 1.0 / hz
+        rate = f"{hz:g} Hz"
         source = (
             f"{len(frames_list)} consecutive JPEG frames of {data}/{split}.txt ({rate}) in time order, "
             + (
@@ -379,10 +377,12 @@ def _timed_frames(
             f"synthetic: {n_images} JPEG frames of camera '{CAMERA_ID}' "
             f"({KNOWN_CAMERAS[CAMERA_ID][1]}x{KNOWN_CAMERAS[CAMERA_ID][2]}), seed {seed}"
         )
+    if len(starts) > 1:
+        source += f"; {len(starts)} streams, the loop starting over at each sequence"
     frames_list = encode_frames(frames_list, encoding)
     if encoding != "jpeg":
         source = source.replace("JPEG frames", f"frames (JPEG files sent as raw {encoding})", 1)
-    return frames_list, source
+    return frames_list, source, starts
 
 
 def _timed_run(

@@ -48,14 +48,16 @@ def dataset_frames(root: str, split: str, n: int) -> list[tuple[bytes, np.ndarra
 def sequence_frames(root: str, split: str, n: int) -> list[tuple[bytes, np.ndarray]]:
     """The first ``n`` frames of a BOP split in time order (scene by scene, image id within one): the
     stream a camera sends, for ``--track``. A split with fewer frames gives what it has."""
-    return [(Path(path).read_bytes(), K) for path, K, _ in _stream_records(root, split, n)]
+    return stream_frames(root, split, n)[0]
 
 
-def sequence_starts(root: str, split: str, n: int) -> list[int]:
-    """The indices in ``sequence_frames(root, split, n)`` where a sequence (a scene) begins: a new
-    camera stream, where the loop starts over (a target does not jump from one approach to the next)."""
-    scenes = [scene for _, _, scene in _stream_records(root, split, n)]
-    return [i for i, scene in enumerate(scenes) if i == 0 or scene != scenes[i - 1]]
+def stream_frames(root: str, split: str, n: int) -> tuple[list[tuple[bytes, np.ndarray]], list[int]]:
+    """``sequence_frames`` and the indices among them where a sequence (a scene) begins: a new camera
+    stream, where the loop starts over (a target does not jump from one approach to the next)."""
+    records = _stream_records(root, split, n)
+    scenes = [scene for _, _, scene in records]
+    starts = [i for i, scene in enumerate(scenes) if i == 0 or scene != scenes[i - 1]]
+    return [(Path(path).read_bytes(), K) for path, K, _ in records], starts
 
 
 def _stream_records(root: str, split: str, n: int) -> list[tuple[Path, np.ndarray, object]]:

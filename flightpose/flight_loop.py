@@ -42,6 +42,7 @@ import numpy as np
 from flightpose.detector import decode_colour
 from flightpose.fusion import PoseEstimate
 from flightpose.pipeline import Estimator, StageTimes
+from flightpose.protocol import RAW_CHANNELS
 from flightpose.track import Tracker, TrackError, filter_measurement, measurement_from_estimate
 from flightpose.track_inputs import MM_TO_M
 
@@ -108,11 +109,12 @@ class FlightLoop:
         if self.detector is not None:
             self.detector.clear()
 
-    def wants_grey(self) -> bool:
-        """Whether the next frame will most likely be tracked, so it may be decoded to grey (with its
-        colour bytes passed as ``step``'s ``encoded``): a track is held and the loop will not drop it
-        for lost frames first."""
-        if not self.tracker.has_track:
+    def wants_grey(self, encoding=None) -> bool:
+        """Whether the next frame, of wire ``encoding`` (None: an image file), may be decoded to grey
+        with its colour bytes passed as ``step``'s ``encoded``: a JPEG/PNG (a raw frame is a view, its
+        decode costs nothing) that will most likely be tracked — a track is held and the loop will not
+        drop it for lost frames first."""
+        if encoding in RAW_CHANNELS or not self.tracker.has_track:
             return False
         return self.detector is not None or self._lost < self.max_lost
 

@@ -341,7 +341,7 @@ class Service:
         times["parse"] = (t1 - t0) / NS_PER_MS
         # a JPEG/PNG frame the loop will track is decoded to grey (the refinement reads luminance; the
         # detector decodes the colour bytes in its own process)
-        grey = self.loop is not None and header.encoding not in P.RAW_CHANNELS and self.loop.wants_grey()
+        grey = self.loop is not None and self.loop.wants_grey(header.encoding)
         image = self._decode(header, pixels, times, t1, t_recv, grey)
         if image is None:
             return
