@@ -30,6 +30,8 @@ from flightpose.refine import EdgeModel, Refiner
 #: apparent-extent bin edges (pixels of the finest level; ``Refiner.diameter``, the mesh's box diagonal)
 #: of the edge-bias table: steps of 7 %
 BIAS_BINS_PX = tuple(round(40.0 * 1.07**k, 1) for k in range(45))
+#: the profile model's band widths (mm) ``main`` chooses from (0: the bare gradient peak)
+BAND_CANDIDATES_MM = (0.0, 3.0, 4.5, 5.5, 7.0)
 
 
 def edge_model_from_dataset(root: str | Path, obj_id: int = 1) -> EdgeModel:
@@ -37,18 +39,45 @@ def edge_model_from_dataset(root: str | Path, obj_id: int = 1) -> EdgeModel:
     return EdgeModel.from_mesh(mesh.vertices, mesh.faces)
 
 
-def edge_offsets_at_truth(refiner: Refiner, records) -> np.ndarray:
+def edge_offsets_at_truth(refiner: Refiner, records, bands_mm: Sequence[float] | None = None):
     """Per frame, (apparent diameter in pixels of the finest level, median outward offset of the found
-    edges at the true pose, pixels of that level): rows of frames with at least ``min_points`` samples."""
-    rows = []
-    for rec in records:
-        image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
-        if image is None:
-            continue
-        seen = refiner.offsets_at(image, rec.K, rec.R, rec.t_mm)
-        if seen is not None and len(seen[1]) >= refiner.config.min_points:
-            rows.append((seen[0], float(np.median(seen[1]))))
-    return np.asarray(rows, np.float64).reshape(-1, 2)
+    edges at the true pose, pixels of that level): rows of frames with at least ``min_points`` samples.
+    With ``bands_mm``, a dict {band: rows} of the profile model with each band (each image read once)."""
+    bands = [refiner.band_mm] if bands_mm is None else [float(b) for b in bands_mm]
+    rows: dict[float, list] = {b: [] for b in bands}
+    kept = refiner.band_mm
+    try:
+        for rec in records:
+            image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
+            if image is None:
+                continue
+            for b in bands:
+                refiner.band_mm = b
+                seen = refiner.offsets_at(image, rec.K, rec.R, rec.t_mm)
+                if seen is not None and len(seen[1]) >= refiner.config.min_points:
+                    rows[b].append((seen[0], float(np.median(seen[1]))))
+    finally:
+        refiner.band_mm = kept
+    out = {b: np.asarray(r, np.float64).reshape(-1, 2) for b, r in rows.items()}
+    return out[bands[0]] if bands_mm is None else out
+
+
+def table_spread(offsets: np.ndarray, bins: Sequence[float] | None = None) -> float:
+    """The per-frame offsets' spread about their size bin's median (1.4826·MAD, pixels): what a bias
+    table cannot remove."""
+    bins = BIAS_BINS_PX if bins is None else bins
+    which = np.digitize(offsets[:, 0], bins)
+    left = np.concatenate(
+        [offsets[which == k, 1] - np.median(offsets[which == k, 1]) for k in np.unique(which)]
+    )
+    return float(1.4826 * np.median(np.abs(left)))
+
+
+def choose_band(offsets_by_band: dict) -> tuple[float, dict]:
+    """The profile model's band (mm) whose per-frame offsets spread least about the table, and each
+    candidate's spread (pixels)."""
+    spread = {b: table_spread(o) for b, o in offsets_by_band.items() if len(o)}
+    return min(spread, key=spread.get), spread
 
 
 def fit_edge_bias(offsets: np.ndarray, bins: Sequence[float] = BIAS_BINS_PX, min_frames: int = 8) -> list:
@@ -114,6 +143,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--threads", type=int, default=2, help="onnxruntime threads for --calibrate (default: %(default)s)"
     )
+    p.add_argument(
+        "--band-mm",
+        type=float,
+        nargs="+",
+        default=list(BAND_CANDIDATES_MM),
+        help="the edge profile model's band widths to choose from on the frames, mm (0: the bare peak; "
+        "default: %(default)s)",
+    )
     p.add_argument("--disabled", action="store_true", help="carry the key but do not refine by default")
     p.add_argument("--json", metavar="OUT", help="also write the measured offsets and the table as JSON")
     return p
@@ -125,22 +162,36 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     model = edge_model_from_dataset(args.data[0])
     refiner = Refiner(model)
-    offsets = []
+    by_band: dict[float, list] = {float(b): [] for b in args.band_mm}
     for root in args.data:
         records = BopDataset(root).split(args.split, obj_id=1)
         records = [records[i] for i in evenly_spaced(len(records), args.limit)]
-        offsets.append(edge_offsets_at_truth(refiner, records))
-    offsets = np.concatenate(offsets)
+        for b, rows in edge_offsets_at_truth(refiner, records, args.band_mm).items():
+            by_band[b].append(rows)
+    by_band = {b: np.concatenate(r) for b, r in by_band.items()}
+    band, spread = choose_band(by_band)
+    offsets = by_band[band]
     table = fit_edge_bias(offsets)
     roots = [Path(r).as_posix() for r in args.data]
     spec = model.to_spec(
         edge_bias=table,
+        edge_band_mm=band,
         enabled=not args.disabled,
-        fitted_on={"data": roots, "split": args.split, "frames": int(len(offsets))},
+        fitted_on={
+            "data": roots,
+            "split": args.split,
+            "frames": int(len(offsets)),
+            "band_spread_px": {f"{b:g}": round(v, 4) for b, v in spread.items()},
+        },
     )
     set_metadata(args.model, "refine", spec.model_dump(mode="json"))
     print(
         f"{args.model}: flightpose.refine written ({len(spec.vertices_mm)} vertices, {len(spec.faces)} faces)"
+    )
+    print(
+        f"edge profile band: {band:g} mm (per-frame offset spread about the table, px: "
+        + ", ".join(f"{b:g} mm {v:.4f}" for b, v in spread.items())
+        + ")"
     )
     print(
         "edge bias (apparent diameter px -> outward offset px): "
@@ -157,7 +208,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"(chi2(6) median 5.35), inside 95 %: {b['inside_95_pct']:.1f} -> {a['inside_95_pct']:.1f} %"
         )
     if args.json:
-        Path(args.json).write_text(json.dumps({"offsets": offsets.tolist(), "edge_bias": table}, indent=1))
+        out = {"offsets": offsets.tolist(), "edge_bias": table, "edge_band_mm": band}
+        Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
 
 

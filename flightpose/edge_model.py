@@ -43,6 +43,10 @@ class RefineSpec(BaseModel):
     #: poses: a narrow bright band at the edge (the frame's rails) under the optics blur moves the
     #: derivative's peak outward; empty: none
     edge_bias: list[tuple[float, float]] = Field(default_factory=list)
+    #: the band of another material along the faces' edges (the frame's rails), mm, for the edge's
+    #: profile model (``flightpose.edge_search``; fitted on validation by ``export.refine_spec``); 0:
+    #: the bare gradient peak
+    edge_band_mm: float = Field(0.0, ge=0.0)
     #: whether the runtime refines by default (the shipping step's measured choice)
     enabled: bool = True
     fitted_on: dict = Field(default_factory=dict)

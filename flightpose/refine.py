@@ -23,13 +23,14 @@ ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
    lies there, and the fit would otherwise pull them onto the lit side's edge, turning and shrinking
    the box — and its creases with seen regions are sampled instead, as the outline of the lit part.
 3. **Search** along each point's outward normal ``n`` on a 1-D profile of the linearised grey image
-   (the camera's response curve undone, so the optics blur is a symmetric kernel and a blurred step
-   peaks at the edge): the profile's derivative ``g(s)``, its local maxima of ``|g|`` weighted by a
-   prior ``exp(−s²/2r²)``, parabolic sub-pixel offset. Each model edge's *polarity* (the sign of
-   ``g``: target brighter or darker than what lies behind it) is voted by its points' peaks, and the
-   search is repeated keeping only peaks of that sign — a bright Earth behind one edge and black
-   space behind the next each get their own sign, and an edge of the other sign (a cloud, the rail's
-   inner edge) cannot capture the point.
+   (the camera's response curve undone, so the optics blur is a symmetric kernel): the derivative's
+   peak of the model edge's voted polarity (``flightpose.edge_search``; a bright Earth behind one edge
+   and black space behind the next each get their own sign). Where the artifact knows the band of
+   another material framing the faces (``RefineSpec.edge_band_mm``: the rails), the *profile model*
+   places the silhouette step itself — two blurred steps, background → band → panel, fitted per point
+   — instead of the bare peak, which the band's inner step pulls off the silhouette by a frame's
+   lighting; the model is fitted once per sampling of the silhouette and its offsets reused while
+   the pose moves less than ``resample_px``.
 4. **Update**: residual ``d_i`` (the found edge's offset along ``n_i``), Jacobian
    ``J_i = n_iᵀ · ∂π/∂X · [−[X − t]× | I]`` for the perturbation ``R ← exp([δθ]×) R``, ``t ← t + δt``
    (the convention of ``flightpose.fusion``'s covariance), Tukey IRLS weights on ``d/σ`` with
@@ -65,6 +66,7 @@ import cv2
 import numpy as np
 
 from flightpose.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
+from flightpose.edge_search import band_widths_px, search_edges
 from flightpose.geometry import matrix_to_rodrigues, rodrigues_to_matrix, rotation_angle_deg
 from flightpose.roi_pyramid import Level, roi_pyramid
 
@@ -172,9 +174,11 @@ class Refiner:
         config: RefineConfig | None = None,
         covariance_scales: tuple[float, float] = (1.0, 1.0),
         edge_bias: list[tuple[float, float]] | tuple = (),
+        band_mm: float = 0.0,
     ):
         self.model = model
         self.config = config or RefineConfig()
+        self.band_mm = float(band_mm)  # the profile model's band (RefineSpec.edge_band_mm); 0: the bare peak
         a, b = (float(v) for v in covariance_scales)
         if not (a > 0.0 and b > 0.0 and math.isfinite(a) and math.isfinite(b)):
             raise ValueError(f"covariance_scales: expected two finite numbers > 0, found {covariance_scales}")
@@ -194,7 +198,9 @@ class Refiner:
     def from_spec(cls, spec: RefineSpec, config: RefineConfig | None = None) -> Refiner:
         if spec.version != REFINE_VERSION:
             raise ValueError(f"flightpose.refine version: expected {REFINE_VERSION}, found {spec.version}")
-        return cls(EdgeModel.from_spec(spec), config, spec.covariance_scales, spec.edge_bias)
+        return cls(
+            EdgeModel.from_spec(spec), config, spec.covariance_scales, spec.edge_bias, spec.edge_band_mm
+        )
 
     def bias_px(self, K: np.ndarray, t: np.ndarray) -> float:
         """The expected outward offset of the image edge (pixels of the level whose camera is ``K``)."""
@@ -433,47 +439,19 @@ class Refiner:
                     cv2.fillConvexPoly(mask, tri, 1, lineType=cv2.LINE_8, shift=4)
         return mask
 
-    def search(self, image: np.ndarray, p: np.ndarray, n: np.ndarray, edge_ids: np.ndarray):
+    def search(self, image, p: np.ndarray, n: np.ndarray, edge_ids: np.ndarray, band_px=None, bias=None):
         """Per point, the signed offset along ``n`` of the image edge of its model edge's polarity,
-        and whether one stands above the noise: (d (N,), found (N,) bool, strength (N,))."""
-        s = self.offsets
-        pos = p[:, None, :] + s[None, :, None] * n[:, None, :] - 0.5
-        prof = cv2.remap(
-            image,
-            np.ascontiguousarray(pos[..., 0], np.float32),
-            np.ascontiguousarray(pos[..., 1], np.float32),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
-        )
-        g = 0.5 * (prof[:, 2:] - prof[:, :-2])  # at offsets s[1:-1], positive: brighter outward
-        r = float(self.config.search_px)
-        prior = np.exp(-0.5 * (s[1:-1] / r) ** 2)[None, :]
-        rows = np.arange(len(p))
-        _, edge_of = np.unique(edge_ids, return_inverse=True)
-        edge_of = edge_of.reshape(-1)
-        mag = np.abs(g)
-        # the noise of the derivative, from the lines' outer ends (mostly what lies behind the target:
-        # black space, or the Earth, whose texture then raises the bar as it should)
-        noise = 1.4826 * float(np.median(mag[:, -3:])) + 1e-6
-        peak = np.zeros_like(mag, bool)
-        peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] >= mag[:, 2:])
-        resp = np.where(peak, mag, 0.0) * prior
-        j = np.argmax(resp, axis=1)
-        # each model edge's polarity: the strength-weighted vote of its points' peaks
-        sign_at = np.sign(g[rows, j]) * mag[rows, j]
-        vote = np.bincount(edge_of, weights=sign_at)
-        polarity = np.where(vote >= 0, 1.0, -1.0)[edge_of]
-        resp = np.where(peak & (np.sign(g) == polarity[:, None]), mag, 0.0) * prior
-        j = np.argmax(resp, axis=1)
-        jj = np.clip(j, 1, g.shape[1] - 2)
-        a, b, c = mag[rows, jj - 1], mag[rows, jj], mag[rows, jj + 1]
-        den = a - 2.0 * b + c
-        frac = np.where(np.abs(den) > 1e-12, 0.5 * (a - c) / np.where(den == 0, 1, den), 0.0)
-        frac = np.where(j == jj, np.clip(frac, -0.5, 0.5), 0.0)
-        d = s[1:-1][j] + frac * self.config.sample_px
-        strength = mag[rows, j]
-        found = (resp[rows, j] > 0) & (strength > self.config.noise_k * noise)
-        return d.astype(np.float64), found, strength
+        and whether one stands above the noise: (d (N,), found (N,) bool, strength (N,), bias (N,));
+        with the points' band widths ``band_px``, the silhouette step under the profile model, or a
+        ``bias`` already fitted for these samples (``flightpose.edge_search.search_edges``)."""
+        c = self.config
+        return search_edges(image, p, n, edge_ids, self.offsets, c.search_px, c.noise_k, band_px, bias)
+
+    def band_px(self, samples, R: np.ndarray, t: np.ndarray, K: np.ndarray, n: np.ndarray):
+        """The samples' band widths for the profile model (pixels of camera ``K``); None without a band."""
+        if not self.band_mm > 0.0:
+            return None
+        return band_widths_px(samples, R, t, K, n, self.band_mm)
 
     @staticmethod
     def jacobian(X: np.ndarray, t: np.ndarray, n: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -507,10 +485,11 @@ class Refiner:
         if box is None:
             return None
         L = roi_pyramid(image, K, box, levels, self.lut)[levels[-1]]
-        X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape[:2], self.config.step_px, L.image)
+        samples = self.samples(R, t, L.K, L.image.shape[:2], self.config.step_px, L.image)
+        X, p, n = self.project_samples(samples, R, t, L.K)
         if len(p) < self.config.min_points:
             return None
-        d, found, _ = self.search(L.image, p, n, eid)
+        d, found, _, _ = self.search(L.image, p, n, samples[-1], self.band_px(samples, R, t, L.K, n))
         return float(L.K[0, 0]) * self.diameter / float(t[2]), d[found]
 
     # ---- the refinement ------------------------------------------------------------------------------
@@ -590,33 +569,36 @@ class Refiner:
         late = False
         for lv in levels:
             cache = {}
-            R, t, n, late = self._fit_level(pyramid[lv], R, t, R0, tp, info, cache, deadline)
+            finest = lv == levels[-1]  # the profile model where it decides the pose
+            R, t, n, late = self._fit_level(pyramid[lv], R, t, R0, tp, info, cache, deadline, finest)
             its += n
             if late:
                 break
         res = self._final(pyramid[levels[-1]], R, t, R0, t0, info, cache, its, levels, failed)
         return replace(res, out_of_time=True) if late else res
 
-    def _fit_level(self, L: Level, R, t, R0, tp, info, cache: dict, deadline: float | None = None):
+    def _fit_level(self, L: Level, R, t, R0, tp, info, cache: dict, deadline=None, profile: bool = True):
         """The iterations at one pyramid level from pose (R, t): robust Gauss-Newton (Levenberg-Marquardt
         damped; the MAP with the start's prior about (R0, ``tp``) when ``info``), the silhouette
         re-sampled once the pose has moved ``resample_px``, until a step moves no point ``stop_px``.
         Returns the pose, the iterations taken and whether ``deadline`` stopped them; ``cache`` keeps the
-        level's shading judgement."""
+        level's shading judgement; ``profile`` False: the bare peak (a coarse level)."""
         c = self.config
-        its = 0
-        samples, moved = None, 0.0
+        its, late = 0, False
+        samples, moved, bias = None, 0.0, None
         for _ in range(c.iterations):
             if deadline is not None and time.perf_counter() > deadline:
-                return R, t, its, True
+                late = True
+                break
             if samples is None or moved > c.resample_px:  # visibility re-drawn when the pose moved
                 samples = self.samples(R, t, L.K, L.image.shape[:2], c.step_px, L.image, cache)
-                moved = 0.0
+                moved, bias = 0.0, None  # the profile model fitted once per sampling
             X, p, n = self.project_samples(samples, R, t, L.K)
             eid = samples[-1]
             if len(p) < c.min_points:
                 break
-            d, found, _ = self.search(L.image, p, n, eid)
+            band = self.band_px(samples, R, t, L.K, n) if bias is None and profile else None
+            d, found, _, bias = self.search(L.image, p, n, eid, band, bias)
             d = d - self.bias_px(L.K, t)
             w, sigma = self._weights(d, found)
             J = self.jacobian(X, t, n, L.K)
@@ -641,16 +623,22 @@ class Refiner:
             moved += step
             if step < c.stop_px:
                 break
-        return R, t, its, False
+        if samples is not None:  # what the final scoring re-uses while the pose stayed within resample_px
+            cache["sampled"] = (samples, bias, moved, profile)
+        return R, t, its, late
 
     def _final(self, L: Level, R, t, R0, t0, info, cache, its, levels, failed) -> RefineResult:
         """The result at pose (R, t) from the start (R0, t0): its score and posterior covariance at the
         finest level ``L``, and whether it converged."""
         c = self.config
-        X, p, n, eid = self.silhouette(R, t, L.K, L.image.shape[:2], c.step_px, L.image, cache)
+        samples, bias, moved, profile = cache.get("sampled", (None, None, math.inf, False))
+        if moved > c.resample_px or not profile:  # the last iterations' samples, while still valid
+            samples, bias = self.samples(R, t, L.K, L.image.shape[:2], c.step_px, L.image, cache), None
+        X, p, n = self.project_samples(samples, R, t, L.K)
         if len(p) < c.min_points:
             return replace(failed, iterations=its, levels=tuple(levels))
-        d, found, _ = self.search(L.image, p, n, eid)
+        band = self.band_px(samples, R, t, L.K, n) if bias is None else None
+        d, found, _, _ = self.search(L.image, p, n, samples[-1], band, bias)
         d = d - self.bias_px(L.K, t)
         w, sigma = self._weights(d, found)
         inlier = found & (np.abs(d) * L.scale <= c.inlier_px)

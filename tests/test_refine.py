@@ -16,12 +16,13 @@ from sim_link.scene import SceneSampler, render_frame
 from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
 
 D = build_swisscube().diameter
+BAND_MM = 5.5  # the rails framing each face (sim_link.target), what the artifact's profile model carries
 
 
 @pytest.fixture(scope="module")
 def refiner() -> Refiner:
     mesh = build_swisscube(PLY_SUBDIVISIONS)  # the mesh a dataset's PLY holds
-    return Refiner(EdgeModel.from_mesh(mesh.vertices, mesh.faces))
+    return Refiner(EdgeModel.from_mesh(mesh.vertices, mesh.faces), band_mm=BAND_MM)
 
 
 def _state(earth_behind: bool, depth_d: float):
@@ -48,16 +49,7 @@ def _perturbed(R, t, deg=3.0, range_frac=0.01, lateral_frac=0.005):
     return R1, t1
 
 
-EARTH_LIMIT = pytest.mark.xfail(
-    strict=True,
-    reason="known limit: the grey edge search loses the grey rails against a blue-grey ocean (from the "
-    "truth it drifts to ~0.04 d, score ~0.5); a colour or region term is the open work",
-)
-
-
-@pytest.mark.parametrize(
-    "earth_behind", [False, pytest.param(True, marks=EARTH_LIMIT)], ids=["black", "earth"]
-)
+@pytest.mark.parametrize("earth_behind", [False, True], ids=["black", "earth"])
 def test_converges_from_a_perturbed_pose_to_the_truth(refiner, earth_behind):
     """From the true pose turned by 3°, 1 % further and 0.5 % to the side, to < 0.02 d (ADD)."""
     frame = render_frame(_state(earth_behind, 3.0))
@@ -68,6 +60,22 @@ def test_converges_from_a_perturbed_pose_to_the_truth(refiner, earth_behind):
     assert res.converged, res
     assert add(res.R, res.t, frame.R, frame.t_mm, pts) / D < 0.02
     assert np.all(np.isfinite(res.covariance)) and np.all(np.linalg.eigvalsh(res.covariance) > 0)
+
+
+def test_the_profile_model_holds_the_range_of_a_far_target(refiner):
+    """At 9 d (the rails ~2 px wide) the bare gradient peak follows the band's inner step; the profile
+    model (``RefineSpec.edge_band_mm``) keeps the range to < 0.3 % under either blur."""
+    bare = Refiner(refiner.model)
+    errors = {"bare": [], "band": []}
+    for blur in (0.3, 0.7):
+        frame = render_frame(_state(False, 9.0)._replace(blur_sigma_px=blur))
+        R0, t0 = _perturbed(frame.R, frame.t_mm)
+        for name, r in (("bare", bare), ("band", refiner)):
+            res = r.refine(frame.image, frame.K, R0, t0)
+            assert res.converged, (name, blur, res)
+            errors[name].append(abs(float(np.linalg.norm(res.t) / np.linalg.norm(frame.t_mm)) - 1.0))
+    assert max(errors["band"]) < 0.003, errors
+    assert sum(errors["band"]) < 0.6 * sum(errors["bare"]), errors
 
 
 def test_the_jacobian_is_the_derivative_of_the_normal_offsets(refiner):

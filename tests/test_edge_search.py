@@ -1,0 +1,106 @@
+"""The edge search and the edge's profile model (``flightpose.edge_search``)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from export.refine_spec import choose_band, table_spread
+from flightpose.edge_search import band_widths_px, normal_cdf, search_edges
+
+OFFSETS = np.arange(-6, 7, dtype=np.float32)
+
+
+def _banded_edge(x0: float, band_px: float, levels, sigma: float, size: int = 64) -> np.ndarray:
+    """A vertical silhouette at x = ``x0`` (pixel-edge coordinates; the target on the left): background
+    → band ``band_px`` wide → panel, the given (background, band, panel) levels, under a Gaussian blur
+    of ``sigma``, integrated over each pixel (a fine grid averaged)."""
+    background, band, panel = levels
+    sub = 16
+    x = (np.arange(size * sub) + 0.5) / sub
+    prof = background + (band - background) * normal_cdf((x0 - x) / sigma)
+    prof += (panel - band) * normal_cdf((x0 - band_px - x) / sigma)
+    row = prof.reshape(size, sub).mean(1).astype(np.float32)
+    return np.repeat(row[None, :], size, axis=0)
+
+
+def _search(image, x0: float, band):
+    ys = np.arange(12, 52, 2.0) + 0.5
+    p = np.stack([np.full_like(ys, x0 + 0.3), ys], 1)  # started 0.3 px off the edge
+    n = np.tile([1.0, 0.0], (len(ys), 1))
+    band_px = None if band is None else np.full(len(ys), band)
+    d, found, _, _ = search_edges(image, p, n, np.zeros(len(ys), np.int64), OFFSETS, 6.0, 3.0, band_px)
+    assert found.all()
+    return float(np.median(d)) + 0.3  # the edge's offset from x0
+
+
+def test_normal_cdf_matches_the_error_function():
+    x = np.linspace(-5, 5, 201)
+    exact = np.array([0.5 * (1.0 + math.erf(v / math.sqrt(2.0))) for v in x])
+    assert np.max(np.abs(normal_cdf(x) - exact)) < 2e-7
+
+
+PHASES = np.arange(30.0, 31.0, 0.1)  # the silhouette at every tenth of a pixel
+
+
+def _errors(levels, sigma, band_px, modelled_band):
+    return np.array([_search(_banded_edge(x0, band_px, levels, sigma), x0, modelled_band) for x0 in PHASES])
+
+
+def test_the_profile_model_removes_the_bias_of_a_dark_panel_behind_a_bright_band():
+    bare = _errors((0.0, 0.8, 0.15), 0.8, 2.4, None)
+    modelled = _errors((0.0, 0.8, 0.15), 0.8, 2.4, 2.4)
+    assert bare.mean() > 0.15  # the band's inner step pulls the bare peak outward
+    assert abs(modelled.mean()) < 0.03 and np.abs(modelled).max() < 0.06
+
+
+def test_the_profile_model_finds_the_silhouette_outside_a_brighter_panel():
+    bare = _errors((0.0, 0.3, 0.7), 0.4, 2.4, None)
+    modelled = _errors((0.0, 0.3, 0.7), 0.4, 2.4, 2.4)
+    assert bare.mean() < -1.5  # the bare peak is the panel's stronger step, a band inside
+    assert abs(modelled.mean()) < 0.06 and np.abs(modelled).max() < 0.15
+
+
+@pytest.mark.parametrize(
+    "levels, band_px",
+    [((0.6, 0.15, 0.05), 2.4), ((0.0, 0.7, 0.7), 30.0)],
+    ids=["bright background", "no band contrast"],
+)
+def test_the_profile_model_leaves_a_step_where_it_is(levels, band_px):
+    bare = _errors(levels, 0.8, band_px, None)
+    modelled = _errors(levels, 0.8, band_px, 2.4)
+    assert abs(bare.mean()) < 0.07
+    assert abs(modelled.mean()) < 0.04 and np.abs(modelled).max() < 0.08
+
+
+def test_the_band_width_is_its_projection_across_the_edge():
+    # a face of the plane z = 1000 mm facing the camera: its edge along y at x = 0, the face at x < 0
+    f = 800.0
+    K = np.array([[f, 0, 512.0], [0, f, 512.0], [0, 0, 1.0]])
+    R, t = np.eye(3), np.array([0.0, 0.0, 1000.0])
+    X = np.array([[0.0, 0.0, 0.0]])
+    A, B, O = np.array([[0.0, -50.0, 0.0]]), np.array([[0.0, 50.0, 0.0]]), np.array([[-100.0, 0.0, 0.0]])
+    n = np.array([[1.0, 0.0]])  # outward: +x
+    w = band_widths_px((X, A, B, O), R, t, K, n, 5.5)
+    assert w[0] == pytest.approx(5.5 * f / 1000.0, rel=1e-3)
+    # the face turned 60° about the edge: foreshortened by cos 60°
+    c, s = math.cos(math.radians(60)), math.sin(math.radians(60))
+    Ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    w60 = band_widths_px((X, A, B, O), Ry, t, K, n, 5.5)
+    assert w60[0] == pytest.approx(5.5 * f / 1000.0 * c, rel=0.02)
+
+
+def test_the_band_is_chosen_by_the_spread_it_leaves():
+    rng = np.random.default_rng(3)
+    size = rng.uniform(100, 400, 400)
+    lighting = rng.normal(0, 0.15, 400)  # a per-frame bias the bare peak follows
+    by_band = {
+        0.0: np.stack([size, 0.1 + lighting], 1),
+        5.5: np.stack([size, 0.02 * lighting + rng.normal(0, 0.02, 400)], 1),
+    }
+    band, spread = choose_band(by_band)
+    assert band == 5.5
+    assert spread[0.0] == pytest.approx(table_spread(by_band[0.0]))
+    assert spread[5.5] < 0.3 * spread[0.0]
