@@ -221,7 +221,9 @@ def fit_no_target_rule(
     if base_rule is None:
         rule, fit = fit_rule(targets, empties[empty_split], config)
     else:
-        rule = base_rule.model_copy(update={"min_edge_score": None, "unconfirmed_min_score": None})
+        rule = base_rule.model_copy(
+            update={"min_edge_score": None, "unconfirmed_min_score": None, "edge_floor": None}
+        )
         fit = {"kept_thresholds": rule.thresholds, "thresholds_fit": base_rule.fit}
     edge_fit = None
     if edges:

@@ -289,6 +289,10 @@ def fit_edge_confirmation(
     network score of at least the bar that keeps ``retain`` of the good detections (depth within
     ``GOOD_DEPTH_ERROR``) the rule lets through; the cut sits halfway between the scores it separates.
 
+    Below the bar, ``edge_floor``: half the lowest edge score of any good detection whose refinement
+    sampled the silhouette — a pose whose edges are almost all missing is no target whatever its score
+    (every good detection keeps it).
+
     The target-free fit frames take no part: the thresholds already hold them (no false pose), so they
     cannot say how far to go. The bar is set by what the targets can spare, and how it does on kinds
     of target-free frames it never saw is measured apart (``--heldout-empty``)."""
@@ -303,8 +307,15 @@ def fit_edge_confirmation(
         bar = 1.0
     else:
         bar = _midpoint(weak[spare - 1], weak[spare]) if spare > 0 else weak[0]
+    # the floor: half the lowest edge score of a good detection, so that every one of them keeps it
+    sampled = [r["edge_score"] for r in good if math.isfinite(r.get("edge_score", math.nan))]
+    floor = 0.5 * min(sampled) if sampled else None
     fitted = rule.model_copy(
-        update={"min_edge_score": float(min_edge_score), "unconfirmed_min_score": float(bar)}
+        update={
+            "min_edge_score": float(min_edge_score),
+            "unconfirmed_min_score": float(bar),
+            "edge_floor": None if floor is None else float(min(floor, min_edge_score)),
+        }
     )
     fitted = NoTargetRule.from_dict(fitted.to_dict())  # validated
     lost = sum(1 for r in good if fitted.unconfirmed(r["score"], r.get("edge_score")))
@@ -316,4 +327,5 @@ def fit_edge_confirmation(
         "retained_pct": 100.0 * (len(good) - lost) / len(good) if good else None,
         "min_edge_score": float(min_edge_score),
         "unconfirmed_min_score": float(bar),
+        "edge_floor": fitted.edge_floor,
     }

@@ -140,6 +140,11 @@ def format_report(rep: dict, targets_label: str = "target frames") -> str:
             f"{e['unconfirmed_good']} unconfirmed by their edges (edge score < {e['min_edge_score']:.2f}); "
             f"a score of {e['unconfirmed_min_score']:.4f} keeps all but {e['lost_good']} "
             f"({_pct(e['retained_pct']).strip()} retained)"
+            + (
+                f"; under an edge score of {e['edge_floor']:.4f} (half the lowest of a good detection) no score keeps a pose"
+                if e.get("edge_floor") is not None
+                else ""
+            )
         )
     g = rep["goal"]
     if g["false_pct_worst_split"] is not None:

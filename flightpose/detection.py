@@ -198,6 +198,10 @@ class NoTargetRule(BaseModel):
     # has no such evidence and is not judged by it. None: not applied.
     min_edge_score: float | None = None
     unconfirmed_min_score: float | None = None
+    # ... and a pose whose edges scored under ``edge_floor`` is no target whatever the network's score:
+    # the refinement sampled the silhouette the pose predicts and found almost none of it (fitted on
+    # target frames to keep every good detection). None: not applied.
+    edge_floor: float | None = None
     fit: dict[str, Any] = Field(default_factory=dict)
 
     @model_validator(mode="after")
@@ -208,7 +212,7 @@ class NoTargetRule(BaseModel):
             v = getattr(self, name)
             if v is not None and not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number or null, found {v}")
-        for name in ("min_edge_score", "unconfirmed_min_score"):
+        for name in ("min_edge_score", "unconfirmed_min_score", "edge_floor"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"{name}: expected a number in [0, 1] or null, found {v}")
@@ -216,6 +220,10 @@ class NoTargetRule(BaseModel):
             raise ValueError(
                 "min_edge_score, unconfirmed_min_score: expected both or neither, found "
                 f"{self.min_edge_score}, {self.unconfirmed_min_score}"
+            )
+        if self.edge_floor is not None and not (self.confirms and self.edge_floor <= self.min_edge_score):
+            raise ValueError(
+                f"edge_floor: expected null or at most min_edge_score ({self.min_edge_score}), found {self.edge_floor}"
             )
         if self.min_depth_mm is not None and self.max_depth_mm is not None:
             if self.min_depth_mm >= self.max_depth_mm:
@@ -254,8 +262,9 @@ class NoTargetRule(BaseModel):
             )
             parts.append(f"{terms} >= {self.linear.min:.4g}")
         if self.confirms:
+            floor = "" if self.edge_floor is None else f", edge score >= {self.edge_floor:.4g}"
             parts.append(
-                f"edge score >= {self.min_edge_score:.4g} or score >= {self.unconfirmed_min_score:.4g} "
+                f"edge score >= {self.min_edge_score:.4g} or score >= {self.unconfirmed_min_score:.4g}{floor} "
                 "(after the refinement)"
             )
         return ", ".join(parts) if parts else "none (every pose passes)"
@@ -275,6 +284,8 @@ class NoTargetRule(BaseModel):
         refinement ran) fails the edge evidence."""
         if not self.confirms or edge_score is None or not math.isfinite(edge_score):
             return False
+        if self.edge_floor is not None and edge_score < self.edge_floor:
+            return True
         return edge_score < self.min_edge_score and not score >= self.unconfirmed_min_score
 
     def confirm(self, estimate: PoseEstimate, edge_score: float | None) -> PoseEstimate:

@@ -68,6 +68,7 @@ class StageTimes:
     refine_start: str = ""
     refine_skipped: str = ""
     refine_score: float = float("nan")
+    refine_points: int = 0  # the silhouette samples it scored (0: it sampled none: no evidence either way)
     # the network's pose (R, t mm) the refinement started from (None when it did not run): what
     # evaluation compares the refined pose with ("made worse")
     refine_from: tuple | None = None
@@ -85,8 +86,13 @@ class StageTimes:
     @property
     def edge_score(self) -> float:
         """The refinement's score as evidence about the pose (what ``NoTargetRule.confirm`` judges): NaN
-        where it did not run (no refinement, skipped for the deadline or a target too small)."""
-        if not self.refine_start or self.refine_skipped in ("deadline", "too_small"):
+        where it did not run (no refinement, skipped for the deadline or a target too small) or sampled
+        none of the silhouette the pose predicts (the target's outline beyond the frame)."""
+        if (
+            not self.refine_start
+            or self.refine_skipped in ("deadline", "too_small")
+            or not self.refine_points
+        ):
             return float("nan")
         return float(self.refine_score)
 
@@ -394,12 +400,12 @@ class Estimator:
             image, K, R0, t0, cov0, deadline=deadline, restarts=False, sized_by_prior=True
         )
         times.refine = time.perf_counter() - t_start
-        times.refine_score = res.score
+        times.refine_score, times.refine_points = res.score, res.points
         self.refine_cost.add(times.refine)
         bar = self.refiner.config.track_min_score if min_score is None else min_score
         if not (res.converged and res.score >= bar):
             if failed is not None:
-                failed.refine, failed.refine_score = times.refine, res.score
+                failed.refine, failed.refine_score, failed.refine_points = times.refine, res.score, res.points
                 failed.refine_start = "track"
                 failed.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
             return None
@@ -426,7 +432,7 @@ class Estimator:
         res = self.refiner.refine(image, K_sensor, est.R, est.t, est.covariance, deadline=deadline)
         times.refine = time.perf_counter() - t0
         self.refine_cost.add(times.refine)
-        times.refine_score = res.score
+        times.refine_score, times.refine_points = res.score, res.points
         if not res.converged:  # a fit the deadline stopped is the deadline's, not the fit's, verdict
             times.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
             return est

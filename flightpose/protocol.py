@@ -422,7 +422,8 @@ class PoseMessage(_Message):
     status: PoseStatus = _f(
         "ok, no_target (the artifact's no-target rule: the network's score, and where the rule asks for "
         "it the refinement's edge score — a pose the target's edges did not confirm, refine_score under "
-        "the rule's min_edge_score with a score under its unconfirmed_min_score), too_few_inliers, "
+        "the rule's min_edge_score with a score under its unconfirmed_min_score, or under its edge_floor "
+        "whatever the score), too_few_inliers, "
         "pnp_failed, passes_disagree (the wide and fovea passes put the target at positions their "
         "covariances cannot reconcile: no pose) — the estimator's outcome — or rejected (bad input, see "
         "reason)"

@@ -526,6 +526,7 @@ def test_the_pipeline_judges_by_the_edges_only_where_the_refinement_ran():
             times.refine_start = times.pose_from
             times.refine_skipped = self._skip or "not_converged"
             times.refine_score = 0.12 if not self._skip else float("nan")
+            times.refine_points = 0 if self._skip else 80
             return est
 
     rule = NoTargetRule(min_score=0.9, min_edge_score=0.55, unconfirmed_min_score=0.97)
@@ -582,3 +583,47 @@ def test_edge_bar_keeps_the_share_of_good_detections_it_is_fitted_for():
     assert not rule.unconfirmed(0.94, float("nan")) and rule.unconfirmed(s[0], 0.2)
     everything, info = fit_edge_confirmation(base, confirmed + unconfirmed[:1], retain=0.99)
     assert everything.unconfirmed_min_score == 1.0 and info["lost_good"] == 1  # all unconfirmed can go
+
+
+def test_the_edge_floor_rejects_a_pose_whose_edges_are_missing_whatever_its_score():
+    """``edge_floor``: a sure network (score 0.99, above the unconfirmed bar) whose refinement found almost
+    none of the predicted silhouette is no target; a frame with no silhouette sampled has no evidence."""
+    from flightpose.pipeline import StageTimes
+
+    rule = NoTargetRule(min_score=0.5, min_edge_score=0.55, unconfirmed_min_score=0.97, edge_floor=0.06)
+    sure = estimate(score=0.99)
+    assert rule.confirm(sure, 0.1).status == "ok"  # above the floor: the network's score decides
+    assert rule.confirm(sure, 0.02).status == "no_target"
+    assert rule.confirm(sure, float("nan")).status == "ok"
+    assert "edge score >= 0.06" in rule.describe()
+    assert NoTargetRule.from_dict(json.loads(json.dumps(rule.to_dict()))) == rule
+    with pytest.raises(NoTargetRuleError, match="edge_floor"):
+        NoTargetRule.from_dict({"min_edge_score": 0.5, "unconfirmed_min_score": 0.9, "edge_floor": 0.6})
+    with pytest.raises(NoTargetRuleError, match="edge_floor"):
+        NoTargetRule.from_dict({"edge_floor": 0.05})  # a floor needs the edge evidence
+    ran = StageTimes(
+        pose_from="fovea", refine_start="fovea", refine_skipped="not_converged", refine_score=0.0
+    )
+    assert np.isnan(ran.edge_score)  # nothing sampled (the outline beyond the frame): no evidence
+    ran.refine_points = 80
+    assert ran.edge_score == 0.0
+
+
+def test_the_edge_floor_is_half_the_lowest_good_detection_edge_score():
+    from export.no_target_fit import fit_edge_confirmation
+
+    def row(score, edge, depth=1000.0):
+        return {
+            "status": "ok",
+            "score": score,
+            "edge_score": edge,
+            "depth_mm": depth,
+            "gt_depth_mm": 1000.0,
+            **{k: v for k, v in features(estimate(score=score)).items() if k not in ("score", "depth_mm")},
+        }
+
+    rows = [row(0.95, e) for e in np.linspace(0.2, 1.0, 200)] + [row(0.99, float("nan"))]
+    rows += [row(0.99, 0.01, depth=3000.0)]  # a wrong depth is no good detection: it sets nothing
+    rule, info = fit_edge_confirmation(NoTargetRule(min_score=0.9), rows, retain=0.995)
+    assert rule.edge_floor == pytest.approx(0.1) and info["edge_floor"] == rule.edge_floor
+    assert not any(rule.unconfirmed(r["score"], r["edge_score"]) for r in rows[:150] if r["edge_score"] > 0.5)
