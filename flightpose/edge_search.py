@@ -19,14 +19,18 @@ under the optics blur, a Gaussian of σ:
 
 When ``w`` is a few pixels (a far target: 2–3 px) the second step's lobe pulls the derivative's peak
 off ``s₀`` — outward when the panel is darker than the band, inward when brighter — by an amount that
-depends on the lighting of each frame, which a size-only bias table cannot follow. Per point, with
-``s₀`` at the found peak, the levels (c, a, b) are the linear least-squares fit of the profile over
-``[s₀ − w − 2, s₀ + 2.5]``, σ is the one of ``SIGMAS_PX`` that fits the call's profiles best (the
-blur is the camera's, shared), and the same peak search run on the fitted model's profile says where
-a bare peak lands for a step at ``s₀``: that offset β is taken off the found peak (``s₀ = d − β``,
-twice: β depends on ``s₀`` only through the sampling grid). Measured on validation frames at their
-true poses (targets 108–160 px across): the per-frame median edge offset, +0.14 / +0.06 px with the
-bare peak (spread 0.087 / 0.087 px, MAD), is +0.01 / −0.02 px with the model (0.068 / 0.047 px).
+depends on the lighting of each frame, which a size-only bias table cannot follow. Per point, from the
+bare peak ``d``, the model is fitted over ``[s₀ − w − 2, s₀ + 2.5]`` (and ``w`` further out where the
+peak may be the band's inner step): the levels (c, a, b) by linear least squares at each ``s₀`` (their
+3×3 normal equations in closed form), ``s₀`` by Gauss-Newton on the residual with the levels re-solved
+(variable projection), σ the one of ``SIGMAS_PX`` that fits best (the blur is the camera's: one per
+call, judged on ``SIGMA_POINTS`` of the points) after two steps, then two more. Where the peak may be
+the inner step (a panel brighter than the band, of the same sign), that reading is taken when it fits
+with under half the residual and shows an outer step of its own. Measured on validation frames at their
+true poses (1,600 frames, ``export.refine_spec``): the per-frame median edge offset spreads 0.040 px
+about its size table with the model (the table within ±0.025 px), 0.063 px with the bare peak (whose
+table runs to +0.21 px at 110 px across). The refinement fits the model once per sampling of the
+silhouette and re-uses each point's offset from its bare peak while the pose moves less than a pixel.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ import cv2
 import numpy as np
 
 #: the optics blur (Gaussian σ, pixels of the level, the profile's linear interpolation included) the
-#: profile model chooses from per call
+#: profile model chooses from per call, judging it on at most SIGMA_POINTS evenly spread points
 SIGMAS_PX = (0.45, 0.55, 0.65, 0.75, 0.85, 0.95, 1.05, 1.2, 1.35, 1.5)
 SIGMA_POINTS = 64
 
@@ -149,19 +153,6 @@ def search_edges(
     return d - np.where(found, bias, 0.0), found, strength, bias
 
 
-def _nearest_peak(g: np.ndarray, s_mid: np.ndarray, d: np.ndarray, polarity: np.ndarray, reach: float):
-    """Per row, the sub-pixel offset of the local maximum of |g| of sign ``polarity`` nearest to ``d``
-    (within ``reach``), and whether there is one."""
-    mag = np.abs(g)
-    peak = np.zeros_like(mag, bool)
-    peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] >= mag[:, 2:])
-    dist = np.abs(s_mid[None, :] - d[:, None])
-    cost = np.where(peak & (np.sign(g) == polarity[:, None]) & (dist <= reach), dist, np.inf)
-    j = np.argmin(cost, axis=1)
-    has = np.isfinite(cost[np.arange(len(d)), j])
-    return s_mid[j] + _subpixel(mag, j) * float(s_mid[1] - s_mid[0]), has
-
-
 def _fit_levels(prof, s, s0, w, window, sigma):
     """The two-step model's least-squares levels with the silhouette step at ``s₀`` (…, N) under a blur
     ``sigma`` (a number, or (…, 1, 1) to fit several at once): (coefficients (…, N, 3), the model's
@@ -206,7 +197,7 @@ def step_positions(prof: np.ndarray, s: np.ndarray, d: np.ndarray, w: np.ndarray
     """The silhouette step's offsets ``s₀`` (N,) under the two-step profile model, from the profiles
     ``prof`` (N, M) sampled at ``s`` (M,), their bare peaks ``d`` (N,) and the band widths ``w`` (N,)
     (module docstring): the least-squares ``s₀`` from the bare peak (Gauss-Newton, the blur chosen
-    from ``SIGMAS_PX`` midway). A bare peak may also be the band's inner step (a panel brighter than
+    from ``SIGMAS_PX`` after two steps). A bare peak may also be the band's inner step (a panel brighter than
     the band, of the same sign): where that reading fits with less than half the residual and shows
     an outer step of its own, the fit starts a band further out."""
     inner = w < float(s[-1]) - 1.0  # the peak may be the inner step only where the band fits the line
