@@ -301,7 +301,7 @@ def test_record_a_live_stream(tmp_path):
     """The camera link binds; `flightpose record` listens in; what it wrote is what was sent."""
     from sim_link.recording import record_stream
 
-    frames = _frames(8, [15.0])
+    frames = _frames(8, [40.0])
     ctx = zmq.Context()
     out = tmp_path / "live.mcap"
     try:
@@ -327,11 +327,12 @@ def test_record_a_live_stream(tmp_path):
     assert [f.pixels for f in back] == [f.pixels for f in frames]
     assert [f.header["frame_id"] for f in back] == list(range(8))
     assert all(np.allclose(b.truth.t_mm, a.truth.t_mm) for a, b in zip(frames, back, strict=True))
-    # paced: the receipts (log_time) span the 7 gaps of 15 ms. Load only delays a receipt, which can
+    # paced: the receipts (log_time) span the 7 gaps of 40 ms. Load only delays a receipt, which can
     # shorten the gaps after it but not the time the sender took, so the bound is on the span, with
-    # room for a first receipt delayed by 45 ms; unpaced, 8 small frames arrive within a few ms.
+    # room for a first receipt delayed by 180 ms (under two busy loops on 2 cores a 45 ms allowance
+    # failed once in ten suite runs); unpaced, 8 small frames arrive within a few ms.
     span_ms = (back[-1].t_ns - back[0].t_ns) / 1e6
-    assert span_ms > 60.0, span_ms
+    assert span_ms > 100.0, span_ms
 
 
 def _null_sub(ctx):
