@@ -39,27 +39,21 @@ def edge_model_from_dataset(root: str | Path, obj_id: int = 1) -> EdgeModel:
     return EdgeModel.from_mesh(mesh.vertices, mesh.faces)
 
 
-def edge_offsets_at_truth(refiner: Refiner, records, bands_mm: Sequence[float] | None = None):
-    """Per frame, (apparent diameter in pixels of the finest level, median outward offset of the found
-    edges at the true pose, pixels of that level): rows of frames with at least ``min_points`` samples.
-    With ``bands_mm``, a dict {band: rows} of the profile model with each band (each image read once)."""
-    bands = [refiner.band_mm] if bands_mm is None else [float(b) for b in bands_mm]
-    rows: dict[float, list] = {b: [] for b in bands}
-    kept = refiner.band_mm
-    try:
-        for rec in records:
-            image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
-            if image is None:
-                continue
-            for b in bands:
-                refiner.band_mm = b
-                seen = refiner.offsets_at(image, rec.K, rec.R, rec.t_mm)
-                if seen is not None and len(seen[1]) >= refiner.config.min_points:
-                    rows[b].append((seen[0], float(np.median(seen[1]))))
-    finally:
-        refiner.band_mm = kept
-    out = {b: np.asarray(r, np.float64).reshape(-1, 2) for b, r in rows.items()}
-    return out[bands[0]] if bands_mm is None else out
+def edge_offsets_at_truth(model: EdgeModel, records, bands_mm: Sequence[float]) -> dict[float, np.ndarray]:
+    """Per band of the profile model (mm; 0: the bare peak), per frame: (apparent diameter in pixels of the
+    finest level, median outward offset of the found edges at the true pose, pixels of that level), rows
+    of frames with at least ``min_points`` samples; each image read once."""
+    refiners = {float(b): Refiner(model, band_mm=float(b)) for b in bands_mm}
+    rows: dict[float, list] = {b: [] for b in refiners}
+    for rec in records:
+        image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
+        if image is None:
+            continue
+        for b, refiner in refiners.items():
+            seen = refiner.offsets_at(image, rec.K, rec.R, rec.t_mm)
+            if seen is not None and len(seen[1]) >= refiner.config.min_points:
+                rows[b].append((seen[0], float(np.median(seen[1]))))
+    return {b: np.asarray(r, np.float64).reshape(-1, 2) for b, r in rows.items()}
 
 
 def table_spread(offsets: np.ndarray, bins: Sequence[float] | None = None) -> float:
@@ -161,12 +155,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from export.metadata import set_metadata
 
     model = edge_model_from_dataset(args.data[0])
-    refiner = Refiner(model)
     by_band: dict[float, list] = {float(b): [] for b in args.band_mm}
     for root in args.data:
         records = BopDataset(root).split(args.split, obj_id=1)
         records = [records[i] for i in evenly_spaced(len(records), args.limit)]
-        for b, rows in edge_offsets_at_truth(refiner, records, args.band_mm).items():
+        for b, rows in edge_offsets_at_truth(model, records, args.band_mm).items():
             by_band[b].append(rows)
     by_band = {b: np.concatenate(r) for b, r in by_band.items()}
     band, spread = choose_band(by_band)

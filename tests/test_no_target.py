@@ -555,22 +555,25 @@ def test_novel_kinds_render_apart_from_the_fitted_ones(tmp_path):
         generate_empty(tmp_path / "x", frames=4, size=64, family="other", progress=False)
 
 
+def _fit_row(score, edge, depth=1000.0):
+    """A target frame's row as ``export.calibrate`` measures it: status, score, edge score, depths, features."""
+    return {
+        "status": "ok",
+        "score": score,
+        "edge_score": edge,
+        "depth_mm": depth,
+        "gt_depth_mm": 1000.0,
+        **{k: v for k, v in features(estimate(score=score)).items() if k not in ("score", "depth_mm")},
+    }
+
+
 def test_edge_bar_keeps_the_share_of_good_detections_it_is_fitted_for():
     """``fit_edge_confirmation``: on target frames only, the network-score bar for poses the edges do
     not confirm loses at most (1 − retain) of the good detections, halfway between the scores it
     separates; confirmed poses, bad-depth poses and frames without a refinement take no part."""
     from export.no_target_fit import fit_edge_confirmation
 
-    def row(score, edge, depth=1000.0):
-        return {
-            "status": "ok",
-            "score": score,
-            "edge_score": edge,
-            "depth_mm": depth,
-            "gt_depth_mm": 1000.0,
-            **{k: v for k, v in features(estimate(score=score)).items() if k not in ("score", "depth_mm")},
-        }
-
+    row = _fit_row
     confirmed = [row(0.95, 0.9) for _ in range(380)]
     unconfirmed = [row(s, 0.2) for s in np.linspace(0.935, 0.995, 20)]
     other = [row(0.94, float("nan")), row(0.94, 0.1, depth=3000.0)]  # no refinement; a wrong depth
@@ -612,16 +615,7 @@ def test_the_edge_floor_rejects_a_pose_whose_edges_are_missing_whatever_its_scor
 def test_the_edge_floor_is_half_the_lowest_good_detection_edge_score():
     from export.no_target_fit import fit_edge_confirmation
 
-    def row(score, edge, depth=1000.0):
-        return {
-            "status": "ok",
-            "score": score,
-            "edge_score": edge,
-            "depth_mm": depth,
-            "gt_depth_mm": 1000.0,
-            **{k: v for k, v in features(estimate(score=score)).items() if k not in ("score", "depth_mm")},
-        }
-
+    row = _fit_row
     rows = [row(0.95, e) for e in np.linspace(0.2, 1.0, 200)] + [row(0.99, float("nan"))]
     rows += [row(0.99, 0.01, depth=3000.0)]  # a wrong depth is no good detection: it sets nothing
     rule, info = fit_edge_confirmation(NoTargetRule(min_score=0.9), rows, retain=0.995)
