@@ -43,7 +43,16 @@ ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
 6. **Score**: the fraction of the sampled silhouette found within ``inlier_px`` of its predicted
    place (full-resolution pixels) with an edge above the noise. A low score means "not converged"
    (a wrong basin, an unseen edge); the caller then tries hypotheses along range (the network's
-   largest error) and keeps the network's pose when none converges.
+   largest error) and keeps the network's pose when none converges. A fit that converged with a
+   middling score may still be the wrong one of several self-consistent fits: a box seen nearly
+   face-on with unlit sides shows the outline of its lit side, which a fit matches either with the
+   dark sides where they are (their creases sampled) or with the box turned a few degrees so other
+   sides show, at a longer range (which sides show flips with a few degrees of tilt, less than the
+   network's error at far). Such a fit is tried again from *alternative starts* — the start tilted
+   about the image axes, nearer in range — and the best-scoring converged fit is kept
+   (``RefineConfig.alternative_starts``); its score, not the prior, tells them apart (measured on
+   validation: of 98 frames the fit lost from the network's pose but held from the true one, the true
+   basin scored higher in 79, the prior favoured it in 15).
 7. **Covariance** — the refined pose *fuses* the network's measurement with the edges', it does not
    replace it: the estimate is the maximum a posteriori of the start's Gaussian (the network's pose
    and calibrated covariance) and the edges, so its covariance is the posterior's,
@@ -129,6 +138,23 @@ class RefineConfig:
     # these 4 hold 3 frames more than (0.94, 1.06), at 5 starts instead of 3 in the worst case)
     range_hypotheses: tuple[float, ...] = (0.94, 1.06, 0.88, 1.12)
     restarts: bool = True
+    # A converged fit scoring under ``alternatives_below`` is tried again from each alternative start
+    # (rotation about the camera's x, y, z axes through the target, degrees; range factor) in turn, with
+    # the prior still about the first start; an alternative replaces it when it converges with a score
+    # ``alternative_margin`` higher, and the search ends once one scores ``alternatives_below`` (module
+    # docstring, 6). Only with restarts (not from a track's prediction), and only while the deadline
+    # leaves the time the first start took.
+    # Measured on validation, ADD-0.1d: valwide single frames 84.4 → 86.7 (made worse 1.9 → 1.3 %),
+    # trackval the loop 84.0 → 85.8; tilts of 6° instead of 4°, or no early end, no better.
+    alternatives_below: float = 0.95
+    alternative_margin: float = 0.03
+    alternative_starts: tuple[tuple[float, float, float, float], ...] = (
+        (0.0, 0.0, 0.0, 0.96),
+        (4.0, 0.0, 0.0, 0.98),
+        (-4.0, 0.0, 0.0, 0.98),
+        (0.0, 4.0, 0.0, 0.98),
+        (0.0, -4.0, 0.0, 0.98),
+    )
     # The start's covariance as a Gaussian prior (maximum a posteriori): a box's silhouette leaves some
     # rotations nearly free (measured on validation: silhouette-only fits 8–18° off with good scores
     # where the network was 2–4° off), and the prior holds those while the edges fix range and bearing.
@@ -151,6 +177,7 @@ class RefineResult:
     rms_px: float  # weighted RMS of the inliers' residuals, full-resolution pixels
     iterations: int
     hypothesis: float = 1.0  # the range factor of the start that won
+    alternative: bool = False  # won by an alternative start (RefineConfig.alternative_starts)
     out_of_time: bool = False  # the deadline stopped the fit or its restarts before they were done
     # why it did not run: "too_small" (the target smaller on the image than the edge bias was measured
     # for: RefineConfig.min_size_ratio); empty when it ran
@@ -535,9 +562,11 @@ class Refiner:
         started = time.perf_counter()
         extent = self.prior_extent_px(K, t0, covariance) if sized_by_prior else None
         best = self._refine_one(image, K, R0, t0, info, deadline=deadline, extent_px=extent)
-        if best.converged or best.out_of_time or not (self.config.restarts if restarts is None else restarts):
+        if best.out_of_time or not (self.config.restarts if restarts is None else restarts):
             return best
         one = time.perf_counter() - started
+        if best.converged:
+            return self._alternatives(image, K, R0, t0, info, best, one, deadline)
         for factor in self.config.range_hypotheses:
             if deadline is not None and time.perf_counter() + one > deadline:
                 return replace(best, out_of_time=True)
@@ -546,6 +575,22 @@ class Refiner:
                 return res
             if res.score > best.score:
                 best = res
+        return best
+
+    def _alternatives(self, image, K, R0, t0, info, best: RefineResult, one: float, deadline) -> RefineResult:
+        """A converged fit ``best`` (from (R0, t0); ``one`` the seconds it took) tried again from the
+        alternative starts while its score is under ``alternatives_below`` (``RefineConfig``): the
+        best-scoring converged fit, by ``alternative_margin``."""
+        c = self.config
+        for rx, ry, rz, factor in c.alternative_starts:
+            if best.score >= c.alternatives_below:
+                break
+            if deadline is not None and time.perf_counter() + one > deadline:
+                return replace(best, out_of_time=True)
+            R = _exp_so3(np.radians([rx, ry, rz])) @ R0
+            res = self._refine_one(image, K, R, t0 * factor, info, prior_t=t0)
+            if res.converged and res.score >= best.score + c.alternative_margin:
+                best = replace(res, hypothesis=factor, alternative=True)
         return best
 
     def _refine_one(

@@ -300,6 +300,48 @@ def test_an_unlit_side_is_outlined_by_its_creases_and_the_fit_still_converges(re
     assert res.converged and add(res.R, res.t, frame.R, frame.t_mm, m.vertices) / D < 0.02
 
 
+def _face_on_with_dark_sides(depth_d: float = 6.0, tilt_deg=(3.0, -2.0)):
+    """A frame of the body seen nearly face-on, lit from behind the camera, so its sides are dark
+    against black space; with the start a network might give: the tilt mirrored (other sides show)
+    and 2 % further."""
+    Rx = lambda a: rodrigues_to_matrix(np.array([math.radians(a), 0.0, 0.0]))  # noqa: E731
+    Ry = lambda a: rodrigues_to_matrix(np.array([0.0, math.radians(a), 0.0]))  # noqa: E731
+    face_on = Rx(180.0)
+    t = np.array([0.05, -0.03, 1.0]) * depth_d * D
+    R = Rx(tilt_deg[0]) @ Ry(tilt_deg[1]) @ face_on
+    state = _state(False, depth_d)._replace(R=R, t_mm=t, sun_dir_cam=-t / np.linalg.norm(t))
+    return render_frame(state), Rx(-tilt_deg[0]) @ Ry(-tilt_deg[1]) @ face_on, t * 1.02
+
+
+def test_a_face_on_box_with_dark_sides_is_held_in_its_true_basin_by_the_alternative_starts(refiner):
+    """Seen face-on with unlit sides, the box has two self-consistent fits: the dark sides where they
+    are, or turned so that other sides show, at a longer range (the lit side's outline matched by the
+    silhouette). From a start tilted the wrong way the first fit lands in the second (range + 4 % or
+    more); the alternative starts find the first, which scores higher, and keep it."""
+    frame, R0, t0 = _face_on_with_dark_sides()
+    pts = build_swisscube(PLY_SUBDIVISIONS).vertices
+    single = Refiner(refiner.model, RefineConfig(alternative_starts=()), band_mm=BAND_MM)
+    wrong = single.refine(frame.image, frame.K, R0, t0)
+    assert wrong.converged and wrong.score < single.config.alternatives_below
+    assert np.linalg.norm(wrong.t) / np.linalg.norm(frame.t_mm) - 1.0 > 0.04
+    assert add(wrong.R, wrong.t, frame.R, frame.t_mm, pts) / D > 0.1
+    res = refiner.refine(frame.image, frame.K, R0, t0)
+    assert res.converged and res.alternative and res.score >= wrong.score + refiner.config.alternative_margin
+    assert add(res.R, res.t, frame.R, frame.t_mm, pts) / D < 0.05
+    # from a track's prediction (no restarts) the first fit is the answer
+    assert not refiner.refine(frame.image, frame.K, R0, t0, restarts=False).alternative
+
+
+def test_a_fit_that_scores_well_tries_no_alternative_start(refiner, monkeypatch):
+    frame = render_frame(_state(False, 3.0))
+    R0, t0 = _perturbed(frame.R, frame.t_mm)
+    starts = []
+    one = Refiner._refine_one
+    monkeypatch.setattr(Refiner, "_refine_one", lambda self, *a, **k: starts.append(1) or one(self, *a, **k))
+    res = refiner.refine(frame.image, frame.K, R0, t0)
+    assert res.converged and res.score >= refiner.config.alternatives_below and len(starts) == 1
+
+
 def test_a_refinement_from_the_track_is_fused_as_the_edges_alone():
     """The refinement started from the filter's prediction is the MAP of prediction and edges; the
     filter fuses the edges' information alone (``EdgeInformation``), so its update lands on that MAP
