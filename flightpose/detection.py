@@ -293,7 +293,7 @@ class NoTargetRule(BaseModel):
         turned into ``no_target``, its pose cleared as ``apply`` clears it; others unchanged."""
         if estimate.status != "ok" or not self.unconfirmed(float(estimate.score), edge_score):
             return estimate
-        return _no_target(estimate)
+        return no_target(estimate)
 
     def verdict(self, estimate: PoseEstimate) -> tuple[Verdict, dict[str, float]]:
         """("ok" | "no_target", the features). Only an ``ok`` estimate can be ``ok``; any other
@@ -312,7 +312,7 @@ class NoTargetRule(BaseModel):
         """
         if estimate.status != "ok" or not self.failed(features(estimate)):
             return estimate
-        return _no_target(estimate)
+        return no_target(estimate)
 
     # ---- data -------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -342,7 +342,7 @@ class NoTargetRule(BaseModel):
         return cls.from_dict(value, source="model metadata 'flightpose.no_target'")
 
 
-def _no_target(estimate: PoseEstimate) -> PoseEstimate:
+def no_target(estimate: PoseEstimate) -> PoseEstimate:
     """``estimate`` as a ``no_target`` answer: its pose (R, t, covariance) cleared, as fusion's own
     no-target answer has none; the scalar diagnostics (score, inliers, RMS, cells) kept for telemetry."""
     return replace(

@@ -35,7 +35,7 @@ from flightpose.camera import (
     virtual_camera,
     warp_image,
 )
-from flightpose.detection import NoTargetRule, apply_rule
+from flightpose.detection import NoTargetRule, apply_rule, no_target
 from flightpose.fusion import FusionConfig, LevelPrediction, PoseEstimate, fuse, to_sensor
 from flightpose.model import FlightModel
 from flightpose.refine import RefineConfig, Refiner
@@ -62,6 +62,9 @@ class StageTimes:
     # the wide pass's own outcome (fusion status): "ok", or why its levels gave no pose (then a fovea
     # with placed_by "wide" was placed by its most confident cell, FoveaConfig.cell_fallback)
     wide_status: str = ""
+    # the fovea was placed by the faint-cell search (no wide cell reached the objectness threshold:
+    # FoveaConfig.faint_cell_min_score); its pose stands only where the refinement converged on it
+    faint_cell: bool = False
     # the refinement: the pass whose pose started it ("wide" or "fovea"; empty when it did not run),
     # why its pose was not taken ("deadline", "not_converged"; empty when it was, or nothing was
     # refined), its convergence score (the inlier fraction of the silhouette, NaN when it did not run)
@@ -148,6 +151,15 @@ class FoveaConfig:
     # 0.98–0.99, while on target-free frames (Earth limb and disc) a fallback at 0.41 and 0.54 produced the
     # only false poses the no-target rule let through (2 of 1,000 target-free frames in a ship run)
     cell_fallback_min_score: float = 0.85
+    # When no cell of the wide pass reaches the objectness threshold at all (fusion's "no_target"), a
+    # far target may still be there: at 9–10 d it spans ~8 px of the 128² wide input, and its cells
+    # score 0.2–0.4 (measured on validation: 27 of 269 frames beyond 7 d, their best cell's bearing
+    # within 0.1–1.5° of the target's). The fovea is then placed by the most confident cell at least
+    # this confident (at the range the cell's spread gives, clamped to the operating range); the fovea
+    # pose must agree with its bearing, pass the no-target rule, and the refinement must converge on it
+    # (on target-free validation frames, Sun glare, the search's only poses the rule let through had
+    # fovea scores of 0.94–0.95 and targets too small to refine). None: off.
+    faint_cell_min_score: float | None = 0.15
     # Nearer than this many diameters the fill shrinks for perspective (flightpose.camera.perspective_fill:
     # a near box's nearest corners keep the size they have there), as the network's training views did:
     # None follows the artifact (flightpose.fovea.perspective_depth_d; 4.0 for artifacts written before
@@ -160,6 +172,10 @@ class FoveaConfig:
             raise ValueError(f"iterations: expected at least 1 fovea pass, found {self.iterations}")
         if self.rotations is not None and self.rotations not in ROTATION_VIEWS:
             raise ValueError(f"rotations: expected one of {sorted(ROTATION_VIEWS)}, found {self.rotations}")
+        if self.faint_cell_min_score is not None and not 0.0 < self.faint_cell_min_score < 1.0:
+            raise ValueError(
+                f"faint_cell_min_score: expected (0, 1) or None, found {self.faint_cell_min_score}"
+            )
         if not 0.0 <= self.cell_fallback_min_score < 1.0:
             raise ValueError(
                 f"cell_fallback_min_score: expected [0, 1), found {self.cell_fallback_min_score}"
@@ -375,6 +391,10 @@ class Estimator:
             est = self.refined(image, K_sensor, est, times, left)
             if self.no_target_rule is not None and self.no_target_rule.confirms:
                 est = self.no_target_rule.confirm(est, times.edge_score)
+        if est.ok and times.faint_cell and times.pose_from != "refined":
+            # a pose the faint-cell search found stands on its edges alone: no converged refinement
+            # (none, skipped, or not converged), no pose (FoveaConfig.faint_cell_min_score)
+            est = no_target(est)
         return est, times
 
     def refine_from_prior(self, image, K_sensor, prior_pose, budget_s=None, min_score=None, failed=None):
@@ -479,6 +499,10 @@ class Estimator:
             cells = preds if levels is None else [preds[k] for k in levels]
             floor = max(self.config.objectness_threshold, self.fovea_config.cell_fallback_min_score)
             cue = best_cell_position(cells, self.keypoints, self.K_int, floor)
+        elif cue is None and self.fovea_config.faint_cell_min_score is not None and wide.status == "no_target":
+            cells = preds if levels is None else [preds[k] for k in levels]
+            cue = best_cell_position(cells, self.keypoints, self.K_int, self.fovea_config.faint_cell_min_score)
+            times.faint_cell = cue is not None
         if cue is None:
             times.fovea_skipped = "no_wide_pose"
             return wide, times

@@ -458,8 +458,9 @@ class PoseMessage(_Message):
         default=None,
     )
     fovea_placed_by: Literal["wide", "track"] | None = _f(
-        "what pointed the fovea pass: this frame's wide pass (its pose; or, when its levels gave no pose, its "
-        "most confident cell's bearing and apparent size), or the pose filter's prediction "
+        "what pointed the fovea pass: this frame's wide pass (its pose; or, when its levels gave no pose or no "
+        "cell reached the objectness threshold, its most confident cell's bearing and apparent size), or the "
+        "pose filter's prediction "
         "(serve --track in tracking mode: the wide pass is skipped); null when the pose came from the wide pass",
         default=None,
     )

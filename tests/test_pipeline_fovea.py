@@ -5,6 +5,8 @@ The network is an oracle (duck-typed FlightModel) that predicts the true corners
 whichever camera produced the image it is given: the internal camera for the wide pass, the virtual
 camera the Estimator chose for the fovea pass (recorded by wrapping ``Estimator.fovea_camera``)."""
 
+from types import SimpleNamespace
+
 import cv2
 import numpy as np
 import pytest
@@ -49,8 +51,9 @@ class OracleModel:
     """Predicts the corners of pose (R, t) in the camera of the current pass, plus pixel noise σ
     (the fovea pass's pose may be replaced by ``fovea_pose`` to make the passes disagree)."""
 
-    def __init__(self, R, t, sigma_wide=0.6, sigma_fovea=0.3, seed=0, fovea=True):
+    def __init__(self, R, t, sigma_wide=0.6, sigma_fovea=0.3, seed=0, fovea=True, wide_score=0.9):
         self.metadata = metadata(fovea)
+        self.wide_score = wide_score  # the target's cells' objectness in the wide pass (the fovea's: 0.9)
         self.path = "oracle.onnx"
         self.input_size = SIZE
         self.R, self.t = R, t
@@ -83,7 +86,7 @@ class OracleModel:
             ]
             visible = 0 <= c[0] < SIZE[0] and 0 <= c[1] < SIZE[1] and np.all(np.asarray(t)[2:] > 0)
             for a, b in near if visible else []:  # a target outside the view is not detected
-                scores[a * cols + b, 0] = 0.9
+                scores[a * cols + b, 0] = 0.9 if self.camera is not None else self.wide_score
             corners = uv[None, None] + self.rng.normal(0, sigma, (rows * cols, 1, 8, 2))
             outs.append(LevelOutput(f"P{3 + k}", scores, corners.astype(np.float32)))
         self.camera = None
@@ -377,6 +380,45 @@ def test_a_wide_pass_without_a_pose_places_the_fovea_by_its_most_confident_cell(
     )
     pose, times = unsure.estimate(frame(), K_SENSOR)
     assert pose.status == "too_few_inliers" and times.fovea_skipped == "no_wide_pose"
+
+
+def test_a_far_target_the_wide_pass_scores_under_the_threshold_is_looked_for_by_its_faint_cell():
+    """A far target whose wide cells all score under the objectness threshold (fusion: no_target) is
+    looked for by the fovea at its most confident cell's bearing, when that cell reaches
+    ``faint_cell_min_score``; the pose stands only where the refinement converged on it. A wide pass
+    with nothing that confident, or with the search off, places nothing."""
+    from flightpose.refine import RefineResult
+
+    R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
+    t = np.array([250.0, -180.0, 8.5 * DIAMETER])
+    est = estimator_for(OracleModel(R, t, wide_score=0.25))
+    wide, _ = est.estimate(frame(), K_SENSOR, passes="wide")
+    assert wide.status == "no_target"
+    pose, times = est._estimate(frame(), K_SENSOR, None, None, None, None)  # the network's answer
+    assert pose.ok and times.faint_cell and times.pose_from == "fovea" and times.placed_by == "wide"
+    assert errors(pose, R, t)[1] < 0.02
+    # no refinement to confirm it (this oracle's artifact has no mesh): no pose
+    pose, times = est.estimate(frame(), K_SENSOR)
+    assert pose.status == "no_target" and times.faint_cell
+
+    class Converges:  # a refinement that confirms the pose it is given
+        config = SimpleNamespace(track_min_score=0.9)
+
+        def refine(self, image, K, R0, t0, covariance=None, deadline=None):
+            return RefineResult(R0, t0, 0.9, 100, True, np.eye(6), 0.3, 4)
+
+    est.refiner = Converges()
+    pose, times = est.estimate(frame(), K_SENSOR)
+    assert pose.ok and times.faint_cell and times.pose_from == "refined"
+    for config in (FoveaConfig(faint_cell_min_score=None), FoveaConfig(faint_cell_min_score=0.3)):
+        pose, times = estimator_for(OracleModel(R, t, wide_score=0.25), fovea_config=config).estimate(
+            frame(), K_SENSOR
+        )
+        assert pose.status == "no_target" and times.fovea_skipped == "no_wide_pose"
+    pose, times = estimator_for(OracleModel(R, t, wide_score=0.01)).estimate(frame(), K_SENSOR)
+    assert pose.status == "no_target" and times.fovea_skipped == "no_wide_pose" and not times.faint_cell
+    with pytest.raises(ValueError, match="faint_cell_min_score"):
+        FoveaConfig(faint_cell_min_score=1.5)
 
 
 def test_the_best_cell_position_is_its_bearing_and_apparent_size():
