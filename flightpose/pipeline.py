@@ -499,9 +499,13 @@ class Estimator:
             cells = preds if levels is None else [preds[k] for k in levels]
             floor = max(self.config.objectness_threshold, self.fovea_config.cell_fallback_min_score)
             cue = best_cell_position(cells, self.keypoints, self.K_int, floor)
-        elif cue is None and self.fovea_config.faint_cell_min_score is not None and wide.status == "no_target":
+        elif (
+            cue is None and self.fovea_config.faint_cell_min_score is not None and wide.status == "no_target"
+        ):
             cells = preds if levels is None else [preds[k] for k in levels]
-            cue = best_cell_position(cells, self.keypoints, self.K_int, self.fovea_config.faint_cell_min_score)
+            cue = best_cell_position(
+                cells, self.keypoints, self.K_int, self.fovea_config.faint_cell_min_score
+            )
             times.faint_cell = cue is not None
         if cue is None:
             times.fovea_skipped = "no_wide_pose"
