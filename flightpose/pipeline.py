@@ -65,6 +65,8 @@ class StageTimes:
     # the fovea was placed by the faint-cell search (no wide cell reached the objectness threshold:
     # FoveaConfig.faint_cell_min_score); its pose stands only where the refinement converged on it
     faint_cell: bool = False
+    # the refined pose came from one of the refinement's alternative starts (RefineConfig.alternative_starts)
+    refine_alternative: bool = False
     # the refinement: the pass whose pose started it ("wide" or "fovea"; empty when it did not run),
     # why its pose was not taken ("deadline", "not_converged"; empty when it was, or nothing was
     # refined), its convergence score (the inlier fraction of the silhouette, NaN when it did not run)
@@ -457,6 +459,7 @@ class Estimator:
             times.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
             return est
         times.pose_from = "refined"
+        times.refine_alternative = res.alternative
         return replace(est, R=res.R, t=res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)
 
     def _estimate(self, image, K_sensor, levels, passes, budget_s, prior_t_mm):

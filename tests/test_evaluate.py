@@ -199,6 +199,13 @@ def test_path_report_counts_paths_scores_nees_and_frames_made_worse():
     assert rep["refine_score"]["p50"] == pytest.approx(0.85)
     text = format_paths(rep)
     assert "made worse 1" in text and "NEES (refined" in text
+    assert rep["alternative"] == 0 and rep["faint_cell"] == 0 and "alternative starts" not in text
+    frames[0]["refine_alternative"] = True  # an alternative start won it
+    frames[1]["faint_cell"] = True  # the faint-cell search placed it
+    frames[4]["faint_cell"] = True  # ... and found nothing the refinement confirmed: not a pose
+    rep = path_report(frames, 100.0)
+    assert rep["alternative"] == 1 and rep["faint_cell"] == 1
+    assert "alternative starts won 1 refined poses; the faint-cell search found 1 poses" in format_paths(rep)
 
 
 def test_data_fingerprint_changes_with_an_image_or_a_pose(tiny, tmp_path):
