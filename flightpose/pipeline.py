@@ -494,22 +494,11 @@ class Estimator:
         if passes == "wide":
             return wide, times
         cue = wide.t if wide.ok else None
-        if (
-            cue is None
-            and self.fovea_config.cell_fallback
-            and wide.status in ("too_few_inliers", "pnp_failed")
-        ):
+        floor = None if cue is not None else self._cell_floor(wide.status)
+        if floor is not None:  # no wide pose: the most confident cell places the fovea
             cells = preds if levels is None else [preds[k] for k in levels]
-            floor = max(self.config.objectness_threshold, self.fovea_config.cell_fallback_min_score)
             cue = best_cell_position(cells, self.keypoints, self.K_int, floor)
-        elif (
-            cue is None and self.fovea_config.faint_cell_min_score is not None and wide.status == "no_target"
-        ):
-            cells = preds if levels is None else [preds[k] for k in levels]
-            cue = best_cell_position(
-                cells, self.keypoints, self.K_int, self.fovea_config.faint_cell_min_score
-            )
-            times.faint_cell = cue is not None
+            times.faint_cell = cue is not None and wide.status == "no_target"
         if cue is None:
             times.fovea_skipped = "no_wide_pose"
             return wide, times
@@ -535,6 +524,18 @@ class Estimator:
         if not self.same_target(cue, close):
             return replace(close, status="passes_disagree"), times
         return close, times
+
+    def _cell_floor(self, wide_status: str) -> float | None:
+        """The objectness the wide pass's most confident cell needs to place the fovea when the pass gave
+        no pose of status ``wide_status``: the cell fallback's where its levels gave none (too_few_inliers,
+        pnp_failed), the faint-cell search's where no cell reached the threshold (no_target); None where
+        no cell places it."""
+        fc = self.fovea_config
+        if fc.cell_fallback and wide_status in ("too_few_inliers", "pnp_failed"):
+            return max(self.config.objectness_threshold, fc.cell_fallback_min_score)
+        if fc.faint_cell_min_score is not None and wide_status == "no_target":
+            return fc.faint_cell_min_score
+        return None
 
     def same_target(self, wide: PoseEstimate | np.ndarray, close: PoseEstimate) -> bool:
         """Whether the fovea pose is the target the wide pass saw (its pose, or the position its most
