@@ -419,7 +419,15 @@ class Estimator:
         # range hypotheses would cost up to 5 starts on the frames that then run the network too)
         # its pyramid only as coarse as the prediction's covariance needs (at 60 Hz: full resolution)
         res = self.refiner.refine(
-            image, K, R0, t0, cov0, deadline=deadline, restarts=False, sized_by_prior=True
+            image,
+            K,
+            R0,
+            t0,
+            cov0,
+            deadline=deadline,
+            restarts=False,
+            sized_by_prior=True,
+            prior_rotation_scale=self.refiner.config.track_prior_rotation_scale,
         )
         times.refine = time.perf_counter() - t_start
         times.refine_score, times.refine_points = res.score, res.points

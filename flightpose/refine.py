@@ -55,7 +55,10 @@ ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
    basin scored higher in 79, the prior favoured it in 15).
 7. **Covariance** — the refined pose *fuses* the network's measurement with the edges', it does not
    replace it: the estimate is the maximum a posteriori of the start's Gaussian (the network's pose
-   and calibrated covariance) and the edges, so its covariance is the posterior's,
+   and calibrated covariance, its rotation block at a tenth of its information: the network's rotation
+   errors are heavy-tailed and go with its range error, and at full weight the prior held the network's
+   turn of the box while the range traded against it; ``RefineConfig.prior_rotation_scale``) and the
+   edges, so its covariance is the posterior's,
    ``Σ = (JᵀWJ / (c·σ²) + Σ₀⁻¹)⁻¹`` (``σ²`` the weighted residual variance, ``c`` the correlation of
    neighbouring samples, which share blur and noise; ``Σ₀`` the start's covariance). The artifact's
    refinement spec scales its rotation and translation blocks to what validation measured
@@ -161,6 +164,19 @@ class RefineConfig:
     # Neighbouring samples share blur and noise: each counts as 1/correlation of an independent one.
     prior: bool = True
     correlation: float = 4.0
+    # ... its rotation block's information scaled by this (σ × 1/√scale) where a network pose starts the
+    # fit: the network's covariance is calibrated for the filter (its NEES consistent on average), but
+    # its rotation errors are heavy-tailed and follow its range error, and at that weight the prior held
+    # the fit where the network turned the box, the range then trading against the rotation (far: the
+    # refined range within a point of the network's, however wrong). Measured on validation, single
+    # frames, ADD-0.1d near / medium / far / all: valwide 94.4 / 92.5 / 69.3 / 86.8 (scale 1) →
+    # 95.7 / 94.6 / 72.2 / 88.9 (0.1; made worse 12 → 3 of 1,000); 0.05: 87.9, 0.18: 88.9, 0.25: 87.8;
+    # trackval 84.0 → 86.5 (far 65.5 → 73.6). The translation block as it is (× 0.5: 88.9, × 2: 87.0).
+    prior_rotation_scale: float = 0.1
+    # ... and where a pose filter's prediction starts it (its covariance is the filter's own). Measured on
+    # validation, eval --track: valwide 85.6 (before) → 91.0 at 1 (the network's starts at 0.1), 87.8 at 0.1;
+    # trackval, whose far bin is one sequence: 84.8 and 87.8; stream60val 99.1 and 99.9.
+    track_prior_rotation_scale: float = 1.0
     # the prior when the start has no finite covariance: rotation (deg) and translation (fraction of range)
     default_prior_deg: float = 4.0
     default_prior_range: float = 0.02
@@ -520,9 +536,19 @@ class Refiner:
         return float(L.K[0, 0]) * self.diameter / float(t[2]), d[found]
 
     # ---- the refinement ------------------------------------------------------------------------------
-    def prior_information(self, t0: np.ndarray, covariance: np.ndarray | None) -> np.ndarray:
+    def prior_information(
+        self, t0: np.ndarray, covariance: np.ndarray | None, rotation_scale: float = 1.0
+    ) -> np.ndarray:
         """The 6×6 information matrix of the start (the inverse of its covariance; a default one where
-        it has none)."""
+        it has none), its rotation block scaled by ``rotation_scale`` (``RefineConfig.prior_rotation_scale``
+        for a network start)."""
+        info = self._start_information(t0, covariance)
+        if rotation_scale != 1.0:
+            d = np.array([math.sqrt(rotation_scale)] * 3 + [1.0] * 3)
+            info = info * np.outer(d, d)
+        return info
+
+    def _start_information(self, t0: np.ndarray, covariance: np.ndarray | None) -> np.ndarray:
         c = self.config
         if covariance is not None:
             cov = np.asarray(covariance, np.float64)
@@ -547,18 +573,23 @@ class Refiner:
         deadline: float | None = None,
         restarts: bool | None = None,
         sized_by_prior: bool = False,
+        prior_rotation_scale: float | None = None,
     ) -> RefineResult:
         """Refine the pose (R0, t0) (model → camera, mm; ``covariance`` its 6×6, fusion's convention)
         against ``image`` (BGR or grey, uint8, the full frame of camera ``K``); with restarts along range
         when the first start does not converge, each only while ``deadline`` (``time.perf_counter``
         seconds) leaves the time the first start took (``restarts`` False: none; None: the config's).
-        ``sized_by_prior``: the coarsest level only as coarse as ``covariance`` needs (a filter's prediction)."""
+        ``sized_by_prior``: the coarsest level only as coarse as ``covariance`` needs (a filter's prediction).
+        ``prior_rotation_scale``: the prior's rotation information scaled by this (None: the config's, for
+        a network start)."""
         K = np.asarray(K, np.float64).reshape(3, 3)
         R0, t0 = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
         if self.too_small(K, t0):
             nan6 = np.full((6, 6), np.inf)
             return RefineResult(R0, t0, 0.0, 0, False, nan6, float("nan"), 0, skipped="too_small")
-        info = self.prior_information(t0, covariance) if self.config.prior else None
+        c = self.config
+        scale = c.prior_rotation_scale if prior_rotation_scale is None else prior_rotation_scale
+        info = self.prior_information(t0, covariance, scale) if c.prior else None
         started = time.perf_counter()
         extent = self.prior_extent_px(K, t0, covariance) if sized_by_prior else None
         best = self._refine_one(image, K, R0, t0, info, deadline=deadline, extent_px=extent)

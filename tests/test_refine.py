@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -316,20 +317,44 @@ def _face_on_with_dark_sides(depth_d: float = 6.0, tilt_deg=(3.0, -2.0)):
 def test_a_face_on_box_with_dark_sides_is_held_in_its_true_basin_by_the_alternative_starts(refiner):
     """Seen face-on with unlit sides, the box has two self-consistent fits: the dark sides where they
     are, or turned so that other sides show, at a longer range (the lit side's outline matched by the
-    silhouette). From a start tilted the wrong way the first fit lands in the second (range + 4 % or
-    more); the alternative starts find the first, which scores higher, and keep it."""
+    silhouette). From a start tilted the wrong way, held there by a prior on its rotation at the start's
+    full weight, the first fit lands in the second (range + 4 % or more); the alternative starts find the
+    first, which scores higher, and keep it. At a network start's prior weight
+    (``prior_rotation_scale``) the first fit alone already keeps the range and lands within 0.1 d."""
     frame, R0, t0 = _face_on_with_dark_sides()
     pts = build_swisscube(PLY_SUBDIVISIONS).vertices
-    single = Refiner(refiner.model, RefineConfig(alternative_starts=()), band_mm=BAND_MM)
+    full = RefineConfig(prior_rotation_scale=1.0)
+    single = Refiner(refiner.model, replace(full, alternative_starts=()), band_mm=BAND_MM)
     wrong = single.refine(frame.image, frame.K, R0, t0)
     assert wrong.converged and wrong.score < single.config.alternatives_below
     assert np.linalg.norm(wrong.t) / np.linalg.norm(frame.t_mm) - 1.0 > 0.04
     assert add(wrong.R, wrong.t, frame.R, frame.t_mm, pts) / D > 0.1
-    res = refiner.refine(frame.image, frame.K, R0, t0)
-    assert res.converged and res.alternative and res.score >= wrong.score + refiner.config.alternative_margin
+    alternatives = Refiner(refiner.model, full, band_mm=BAND_MM)
+    res = alternatives.refine(frame.image, frame.K, R0, t0)
+    assert res.converged and res.alternative and res.score >= wrong.score + full.alternative_margin
     assert add(res.R, res.t, frame.R, frame.t_mm, pts) / D < 0.05
     # from a track's prediction (no restarts) the first fit is the answer
-    assert not refiner.refine(frame.image, frame.K, R0, t0, restarts=False).alternative
+    assert not alternatives.refine(frame.image, frame.K, R0, t0, restarts=False).alternative
+    # the network start's weaker rotation prior: the first fit alone
+    first = Refiner(refiner.model, RefineConfig(alternative_starts=()), band_mm=BAND_MM)
+    held = first.refine(frame.image, frame.K, R0, t0)
+    assert held.converged and abs(np.linalg.norm(held.t) / np.linalg.norm(frame.t_mm) - 1.0) < 0.01
+    assert add(held.R, held.t, frame.R, frame.t_mm, pts) / D < 0.1
+
+
+def test_a_network_start_prior_weighs_its_rotation_less(refiner):
+    """``prior_rotation_scale`` scales the rotation block of the start's information (σ × 1/√scale); the
+    translation block and the cross terms' translation side keep their weight."""
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T + 6.0 * np.eye(6)
+    t0 = np.array([0.0, 0.0, 1000.0])
+    full = refiner.prior_information(t0, cov)
+    scaled = refiner.prior_information(t0, cov, 0.1)
+    np.testing.assert_allclose(full, np.linalg.inv(cov), rtol=1e-9)
+    np.testing.assert_allclose(scaled[:3, :3], 0.1 * full[:3, :3], rtol=1e-12)
+    np.testing.assert_allclose(scaled[3:, 3:], full[3:, 3:], rtol=1e-12)
+    np.testing.assert_allclose(scaled[:3, 3:], math.sqrt(0.1) * full[:3, 3:], rtol=1e-12)
 
 
 def test_a_fit_that_scores_well_tries_no_alternative_start(refiner, monkeypatch):
