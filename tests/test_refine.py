@@ -419,6 +419,39 @@ def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back
     )
 
 
+def test_the_track_path_keeps_the_filter_prior_at_its_own_weight(refiner, monkeypatch):
+    """A refinement from a track's prediction weighs the prediction's rotation by
+    ``track_prior_rotation_scale`` (the filter's own covariance), one from a network pose by
+    ``prior_rotation_scale``: the prior information each start's fit receives says which."""
+    from flightpose.pipeline import Estimator, _RunningCost
+
+    frame = render_frame(_state(False, 3.0))
+    R0, t0 = _perturbed(frame.R, frame.t_mm, deg=1.0, range_frac=0.005, lateral_frac=0.002)
+    cov0 = np.diag([math.radians(1.0) ** 2] * 3 + [(0.005 * np.linalg.norm(t0)) ** 2] * 3)
+    seen = []
+    one = Refiner._refine_one
+    monkeypatch.setattr(
+        Refiner,
+        "_refine_one",
+        lambda self, im, K, R, t, info=None, **k: seen.append(info) or one(self, im, K, R, t, info, **k),
+    )
+    c = refiner.config
+    assert c.prior_rotation_scale < 1.0 and c.track_prior_rotation_scale == 1.0
+    stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost())
+    Estimator.refine_from_prior(stub, frame.image, frame.K, (R0, t0, cov0), None)
+    full = np.linalg.inv(cov0)
+    np.testing.assert_allclose(seen[0], full * _rotation_scale_factor(1.0), rtol=1e-9)
+    seen.clear()
+    refiner.refine(frame.image, frame.K, R0, t0, cov0)
+    np.testing.assert_allclose(seen[0], full * _rotation_scale_factor(c.prior_rotation_scale), rtol=1e-9)
+
+
+def _rotation_scale_factor(s: float) -> np.ndarray:
+    """The 6×6 factor a rotation scale ``s`` puts on a prior's information."""
+    d = np.array([math.sqrt(s)] * 3 + [1.0] * 3)
+    return np.outer(d, d)
+
+
 def test_a_target_smaller_than_the_calibration_is_not_refined(refiner):
     """The edge bias holds for the apparent sizes it was measured on: a target smaller than the table's
     smallest (by more than one step) is not refined, and says why."""
