@@ -593,12 +593,12 @@ class Refiner:
         started = time.perf_counter()
         extent = self.prior_extent_px(K, t0, covariance) if sized_by_prior else None
         best = self._refine_one(image, K, R0, t0, info, deadline=deadline, extent_px=extent)
-        if best.out_of_time or not (self.config.restarts if restarts is None else restarts):
+        if best.out_of_time or not (c.restarts if restarts is None else restarts):
             return best
         one = time.perf_counter() - started
         if best.converged:
             return self._alternatives(image, K, R0, t0, info, best, one, deadline)
-        for factor in self.config.range_hypotheses:
+        for factor in c.range_hypotheses:
             if deadline is not None and time.perf_counter() + one > deadline:
                 return replace(best, out_of_time=True)
             res = replace(self._refine_one(image, K, R0, t0 * factor, info, prior_t=t0), hypothesis=factor)

@@ -439,17 +439,12 @@ def test_the_track_path_keeps_the_filter_prior_at_its_own_weight(refiner, monkey
     assert c.prior_rotation_scale < 1.0 and c.track_prior_rotation_scale == 1.0
     stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost())
     Estimator.refine_from_prior(stub, frame.image, frame.K, (R0, t0, cov0), None)
-    full = np.linalg.inv(cov0)
-    np.testing.assert_allclose(seen[0], full * _rotation_scale_factor(1.0), rtol=1e-9)
+    np.testing.assert_allclose(seen[0], refiner.prior_information(t0, cov0, 1.0), rtol=1e-9)
     seen.clear()
     refiner.refine(frame.image, frame.K, R0, t0, cov0)
-    np.testing.assert_allclose(seen[0], full * _rotation_scale_factor(c.prior_rotation_scale), rtol=1e-9)
-
-
-def _rotation_scale_factor(s: float) -> np.ndarray:
-    """The 6×6 factor a rotation scale ``s`` puts on a prior's information."""
-    d = np.array([math.sqrt(s)] * 3 + [1.0] * 3)
-    return np.outer(d, d)
+    np.testing.assert_allclose(
+        seen[0], refiner.prior_information(t0, cov0, c.prior_rotation_scale), rtol=1e-9
+    )
 
 
 def test_a_target_smaller_than_the_calibration_is_not_refined(refiner):
