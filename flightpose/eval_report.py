@@ -111,10 +111,10 @@ def format_paths(rep: dict[str, Any]) -> str:
             f"({rep['made_better']['pct']:.1f} %), made worse {rep['made_worse']['frames']} "
             f"({rep['made_worse']['pct']:.1f} %) of the frames it answered"
         )
-    if rep.get("alternative") or rep.get("faint_cell"):
+    if rep.get("alternative") or rep.get("turned") or rep.get("faint_cell"):
         lines.append(
-            f"alternative starts won {rep.get('alternative', 0)} refined poses; "
-            f"the faint-cell search found {rep.get('faint_cell', 0)} poses"
+            f"alternative starts won {rep.get('alternative', 0)} refined poses, turned starts "
+            f"{rep.get('turned', 0)}; the faint-cell search found {rep.get('faint_cell', 0)} poses"
         )
     for path, v in rep["nees"].items():
         lines.append(

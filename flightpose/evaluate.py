@@ -346,6 +346,7 @@ def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
         "wide_status": times.wide_status,
         "faint_cell": bool(times.faint_cell),
         "refine_alternative": bool(times.refine_alternative),
+        "refine_turned": bool(times.refine_turned),
         "t_mm": [float(v) for v in estimate.t] if ok else None,
         "R": [float(v) for v in np.asarray(estimate.R).reshape(9)] if ok else None,
         "t_true_mm": [float(v) for v in rec.t_mm],

@@ -67,6 +67,8 @@ class StageTimes:
     faint_cell: bool = False
     # the refined pose came from one of the refinement's alternative starts (RefineConfig.alternative_starts)
     refine_alternative: bool = False
+    # ... or from a turned start, none nearer having converged (RefineConfig.rotation_hypotheses)
+    refine_turned: bool = False
     # the refinement: the pass whose pose started it ("wide" or "fovea"; empty when it did not run),
     # why its pose was not taken ("deadline", "not_converged"; empty when it was, or nothing was
     # refined), its convergence score (the inlier fraction of the silhouette, NaN when it did not run)
@@ -468,6 +470,7 @@ class Estimator:
             return est
         times.pose_from = "refined"
         times.refine_alternative = res.alternative
+        times.refine_turned = res.turned
         return replace(est, R=res.R, t=res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)
 
     def _estimate(self, image, K_sensor, levels, passes, budget_s, prior_t_mm):

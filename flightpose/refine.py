@@ -43,7 +43,8 @@ ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
 6. **Score**: the fraction of the sampled silhouette found within ``inlier_px`` of its predicted
    place (full-resolution pixels) with an edge above the noise. A low score means "not converged"
    (a wrong basin, an unseen edge); the caller then tries hypotheses along range (the network's
-   largest error) and keeps the network's pose when none converges. A fit that converged with a
+   largest error), then the start turned 15° and 30° about each camera axis (a network pose 15–35°
+   off lies outside the basin), and keeps the network's pose when none converges. A fit that converged with a
    middling score may still be the wrong one of several self-consistent fits: a box seen nearly
    face-on with unlit sides shows the outline of its lit side, which a fit matches either with the
    dark sides where they are (their creases sampled) or with the box turned a few degrees so other
@@ -140,6 +141,28 @@ class RefineConfig:
     # tried in turn when not converged (measured on validation, 550 frames of valwide and trackval:
     # these 4 hold 3 frames more than (0.94, 1.06), at 5 starts instead of 3 in the worst case)
     range_hypotheses: tuple[float, ...] = (0.94, 1.06, 0.88, 1.12)
+    # ... then, when none converges either, the start turned about the camera's x, y, z axes through
+    # the target (degrees; the prior about the turned start), the first that converges winning: a
+    # network pose 15–35° off (a backlit box near face-on, the antenna face seen square-on at 1 d)
+    # lies outside the fit's basin. Measured on validation from cached network poses, ADD-0.1d near /
+    # medium / far / all: valwide 95.7 / 94.6 / 72.2 / 88.9 → 96.7 / 94.6 / 73.7 / 89.6 (21 of the 31
+    # frames no start held now converge), trackval 94.7 / 83.3 / 73.6 / 86.5 → 95.8 / 84.6 / 73.6 / 87.5;
+    # the best-scoring of all twelve instead of the first: 89.8 / 87.7 at 1.6× the starts; 10 / 20 / 30°:
+    # 89.9; 20 / 40°: 89.4.
+    rotation_hypotheses: tuple[tuple[float, float, float], ...] = (
+        (15.0, 0.0, 0.0),
+        (-15.0, 0.0, 0.0),
+        (0.0, 15.0, 0.0),
+        (0.0, -15.0, 0.0),
+        (0.0, 0.0, 15.0),
+        (0.0, 0.0, -15.0),
+        (30.0, 0.0, 0.0),
+        (-30.0, 0.0, 0.0),
+        (0.0, 30.0, 0.0),
+        (0.0, -30.0, 0.0),
+        (0.0, 0.0, 30.0),
+        (0.0, 0.0, -30.0),
+    )
     restarts: bool = True
     # A converged fit scoring under ``alternatives_below`` is tried again from each alternative start
     # (rotation about the camera's x, y, z axes through the target, degrees; range factor) in turn, with
@@ -194,6 +217,7 @@ class RefineResult:
     iterations: int
     hypothesis: float = 1.0  # the range factor of the start that won
     alternative: bool = False  # won by an alternative start (RefineConfig.alternative_starts)
+    turned: bool = False  # won by a turned start (RefineConfig.rotation_hypotheses)
     out_of_time: bool = False  # the deadline stopped the fit or its restarts before they were done
     # why it did not run: "too_small" (the target smaller on the image than the edge bias was measured
     # for: RefineConfig.min_size_ratio); empty when it ran
@@ -576,8 +600,8 @@ class Refiner:
         prior_rotation_scale: float | None = None,
     ) -> RefineResult:
         """Refine the pose (R0, t0) (model → camera, mm; ``covariance`` its 6×6, fusion's convention)
-        against ``image`` (BGR or grey, uint8, the full frame of camera ``K``); with restarts along range
-        when the first start does not converge, each only while ``deadline`` (``time.perf_counter``
+        against ``image`` (BGR or grey, uint8, the full frame of camera ``K``); with restarts along range,
+        then turned (``RefineConfig.rotation_hypotheses``), when the first start does not converge, each only while ``deadline`` (``time.perf_counter``
         seconds) leaves the time the first start took (``restarts`` False: none; None: the config's).
         ``sized_by_prior``: the coarsest level only as coarse as ``covariance`` needs (a filter's prediction).
         ``prior_rotation_scale``: the prior's rotation information scaled by this (None: the config's, for
@@ -604,6 +628,14 @@ class Refiner:
             res = replace(self._refine_one(image, K, R0, t0 * factor, info, prior_t=t0), hypothesis=factor)
             if res.converged:
                 return res
+            if res.score > best.score:
+                best = res
+        for angles in c.rotation_hypotheses:
+            if deadline is not None and time.perf_counter() + one > deadline:
+                return replace(best, out_of_time=True)
+            res = self._refine_one(image, K, _exp_so3(np.radians(angles)) @ R0, t0, info)
+            if res.converged:
+                return replace(res, turned=True)
             if res.score > best.score:
                 best = res
         return best

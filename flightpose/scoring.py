@@ -343,7 +343,7 @@ def path_report(frames: list[dict], diameter: float) -> dict[str, Any]:
     quantiles of the refinement's score where it ran, "nees": {path: {n, median, mean, inside_95_pct}},
     "made_worse" / "made_better": frames the refinement moved across ADD-0.1d from the network's pose
     (and their % of the frames it answered), "alternative": refined poses an alternative start won,
-    "faint_cell": poses the faint-cell search found}."""
+    "turned": refined poses a turned start won, "faint_cell": poses the faint-cell search found}."""
     from flightpose.track import CHI2_6DOF_95
 
     ok = [f for f in frames if f["status"] == "ok"]
@@ -378,5 +378,6 @@ def path_report(frames: list[dict], diameter: float) -> dict[str, Any]:
     out["made_better"] = {"frames": better, "pct": 100.0 * better / n}
     # the refined poses an alternative start won, and the poses the faint-cell search found
     out["alternative"] = sum(bool(f.get("refine_alternative")) for f in ok if f["pose_from"] == "refined")
+    out["turned"] = sum(bool(f.get("refine_turned")) for f in ok if f["pose_from"] == "refined")
     out["faint_cell"] = sum(bool(f.get("faint_cell")) for f in ok)
     return out

@@ -203,9 +203,13 @@ def test_path_report_counts_paths_scores_nees_and_frames_made_worse():
     frames[0]["refine_alternative"] = True  # an alternative start won it
     frames[1]["faint_cell"] = True  # the faint-cell search placed it
     frames[4]["faint_cell"] = True  # ... and found nothing the refinement confirmed: not a pose
+    frames[2]["refine_turned"] = True  # a turned start won it
     rep = path_report(frames, 100.0)
-    assert rep["alternative"] == 1 and rep["faint_cell"] == 1
-    assert "alternative starts won 1 refined poses; the faint-cell search found 1 poses" in format_paths(rep)
+    assert rep["alternative"] == 1 and rep["turned"] == 1 and rep["faint_cell"] == 1
+    assert (
+        "alternative starts won 1 refined poses, turned starts 1; the faint-cell search found 1 poses"
+        in format_paths(rep)
+    )
 
 
 def test_data_fingerprint_changes_with_an_image_or_a_pose(tiny, tmp_path):

@@ -342,6 +342,23 @@ def test_a_face_on_box_with_dark_sides_is_held_in_its_true_basin_by_the_alternat
     assert add(held.R, held.t, frame.R, frame.t_mm, pts) / D < 0.1
 
 
+def test_a_start_turned_out_of_the_basin_is_found_by_a_turned_start(refiner):
+    """A start 28° off in the image plane lies outside the fit's basin (no range hypothesis converges
+    from it); the turned starts (``rotation_hypotheses``) reach the truth, marked ``turned``."""
+    frame = render_frame(_state(False, 2.0))
+    pts = build_swisscube(PLY_SUBDIVISIONS).vertices
+    R0 = _exp_so3(np.radians([0.0, 0.0, 28.0])) @ frame.R
+    t0 = frame.t_mm * 1.01
+    none = Refiner(refiner.model, RefineConfig(rotation_hypotheses=()), band_mm=BAND_MM)
+    lost = none.refine(frame.image, frame.K, R0, t0)
+    assert not lost.converged and not lost.turned
+    res = refiner.refine(frame.image, frame.K, R0, t0)
+    assert res.converged and res.turned, res
+    assert add(res.R, res.t, frame.R, frame.t_mm, pts) / D < 0.05
+    # from a track's prediction (no restarts) nothing is turned
+    assert not refiner.refine(frame.image, frame.K, R0, t0, restarts=False).turned
+
+
 def test_a_network_start_prior_weighs_its_rotation_less(refiner):
     """``prior_rotation_scale`` scales the rotation block of the start's information (σ × 1/√scale); the
     translation block and the cross terms' translation side keep their weight."""
