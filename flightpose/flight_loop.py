@@ -18,7 +18,10 @@ The classical modes of model-based rendezvous navigation, with the network as th
   back at a later frame and is fused at the stamp of the frame it saw (``Tracker.update_late``: the
   filter re-filters the frames since). Where the gate rejects it and the track's own refinement of
   that frame scored lower than the detector's (or lost the target), the detector is trusted and the
-  track restarts from its pose. The network so keeps anchoring what the silhouette leaves free and
+  track restarts from its pose — if its own refinement converged on that pose (``pose_from``
+  "refined"). A network pose the refinement did not confirm is fused only where the gate accepts it:
+  it restarts no track, not even a tentative one (a dark target's fovea poses flipped 100–150° frame
+  after frame, each restarting the tentative track, lost a whole approach of trackval). The network so keeps anchoring what the silhouette leaves free and
   re-acquires a lost target, at its own rate, while every frame costs decode + refinement + filter.
 
 **Grey frames in tracking.** The refinement reads luminance only, so a frame that will be tracked
@@ -205,7 +208,9 @@ class FlightLoop:
             own = self._scores.get(det.key, float("nan"))
             theirs = float(getattr(det.times, "refine_score", float("nan")))
             trust = not (own >= theirs)  # NaN on either side: the track has nothing better to offer
+            confirmed = getattr(det.times, "pose_from", "") == "refined"  # its refinement converged on it
             before = self.tracker.stats.late_restarts
-            if self.tracker.update_late(det.key, m, restart_if_gated=trust) is not None:
+            got = self.tracker.update_late(det.key, m, restart_if_gated=trust, may_restart=confirmed)
+            if got is not None:
                 self.stats.detections += 1
                 self.stats.restarts += self.tracker.stats.late_restarts - before

@@ -266,7 +266,8 @@ _PATH_STEPS = (
         "confirmed): the prediction starts the refinement, no network pass runs on the frame's path (`score` "
         "0); the network runs beside it in a detector process, its poses fused at their frames' stamps",
         "its score is under the convergence bar (0.55): the frame is answered `tracked` (the prediction, the "
-        "filter's covariance); a detector pose the gate rejects restarts the track",
+        "filter's covariance); a detector pose the gate rejects restarts the track where its own refinement "
+        "converged on it",
     ),
     (
         "wide pass",

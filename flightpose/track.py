@@ -243,13 +243,15 @@ class TrackStats:
 
 @dataclass(frozen=True)
 class _Entry:
-    """One logged update: its stamp, the filter's state before it, its measurement, and whether a
-    gated-out measurement there restarts the track (``Tracker.update_late``)."""
+    """One logged update: its stamp, the filter's state before it, its measurement, whether a
+    gated-out measurement there restarts the track, and whether it may restart a tentative one
+    (``Tracker.update_late``)."""
 
     stamp: float
     state: tuple
     measurement: Measurement | EdgeInformation | None
     restart_if_gated: bool = False
+    may_restart: bool = True
 
 
 # ----------------------------------------------------------------------------------- the filter
@@ -418,7 +420,11 @@ class Tracker:
         return self._update(stamp, measurement)
 
     def update_late(
-        self, stamp: float, measurement: Measurement | EdgeInformation, restart_if_gated: bool = False
+        self,
+        stamp: float,
+        measurement: Measurement | EdgeInformation,
+        restart_if_gated: bool = False,
+        may_restart: bool = True,
     ) -> TrackResult | None:
         """Fuse a measurement of an earlier frame (``stamp`` at or before the last update's) as if it
         had come in time: the filter goes back to its state before the first update at or after
@@ -427,7 +433,10 @@ class Tracker:
         update per replayed frame. ``restart_if_gated``: a measurement the gate rejects there starts a
         new track from itself instead (the caller trusts it over the track: a refined network pose
         where the track's own refinement scored lower or lost the target), and the updates the old
-        track made from that stamp on are not replayed (they were refined from its predictions). Returns the late measurement's own result, or
+        track made from that stamp on are not replayed (they were refined from its predictions).
+        ``may_restart`` False: a pose nothing confirmed (a network pose its refinement did not converge
+        on) — where the gate rejects it, even a tentative track keeps its prediction and counts the miss
+        instead of restarting from it. Returns the late measurement's own result, or
         None when ``stamp`` is older than the history (counted in ``stats.late_too_old``). A stamp
         newer than every update is an ordinary :meth:`update`."""
         stamp = _check_stamp(stamp)
@@ -440,7 +449,7 @@ class Tracker:
             return None
         self._restore(entries[j].state)
         self._log = deque(entries[:j], maxlen=self.config.history)
-        late = _Entry(stamp, self._state(), measurement, restart_if_gated)
+        late = _Entry(stamp, self._state(), measurement, restart_if_gated and may_restart, may_restart)
         self._log.append(late)
         result = self._apply(late)
         self.stats.late_fused += 1
@@ -462,7 +471,7 @@ class Tracker:
         ):
             self.stats.late_restarts += 1
             self._drop()
-        return self._update(entry.stamp, m)
+        return self._update(entry.stamp, m, entry.may_restart)
 
     def _gated(self, stamp: float, m: Measurement | EdgeInformation) -> bool:
         """Whether the gate would reject ``m`` at ``stamp`` (no state change)."""
@@ -479,7 +488,9 @@ class Tracker:
          self._misses, self._edge_stamp, stats) = state  # fmt: skip
         self.stats.__dict__.update(stats.copy().__dict__)  # the same object: holders keep seeing it
 
-    def _update(self, stamp: float, measurement: Measurement | EdgeInformation | None) -> TrackResult:
+    def _update(
+        self, stamp: float, measurement: Measurement | EdgeInformation | None, may_restart: bool = True
+    ) -> TrackResult:
         cfg = self.config
         if self._stamp is not None:
             dt = stamp - self._stamp
@@ -505,7 +516,7 @@ class Tracker:
         R_bar, t_bar, P_bar = self._propagate(dt)
         y, S_inv, nis = self._innovation(measurement, R_bar, t_bar, P_bar)
         if not nis <= cfg.gate_chi2:  # NaN is out too
-            return self._reject(stamp, measurement, (R_bar, t_bar, P_bar), nis, dt)
+            return self._reject(stamp, measurement, (R_bar, t_bar, P_bar), nis, dt, may_restart)
         if isinstance(measurement, EdgeInformation):
             # correlated frames: information per τ since the last edges fused (a detector's pose in
             # between is independent of them and does not count)
@@ -540,11 +551,13 @@ class Tracker:
         predicted: tuple[np.ndarray, np.ndarray, np.ndarray],
         nis: float,
         dt: float,
+        may_restart: bool = True,
     ) -> TrackResult:
-        """A measurement the gate rejects: a tentative track restarts from it; a confirmed one counts
-        the miss, keeps the prediction (``predicted``: R̄, t̄, P̄) as this frame's pose, and is dropped
-        after ``max_consecutive_rejections`` misses in a row."""
-        if self._mode == "acquisition":
+        """A measurement the gate rejects: a tentative track restarts from it (unless ``may_restart`` is
+        False: an unconfirmed pose); a confirmed one counts the miss, keeps the prediction
+        (``predicted``: R̄, t̄, P̄) as this frame's pose, and is dropped after
+        ``max_consecutive_rejections`` misses in a row."""
+        if self._mode == "acquisition" and may_restart:
             # A tentative track that disagrees with a new pose has no claim to be the right
             # one: restart from the newest.
             if isinstance(measurement, EdgeInformation):

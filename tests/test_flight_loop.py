@@ -87,6 +87,24 @@ def test_a_trusted_late_measurement_the_gate_rejects_restarts_the_track_from_its
         assert angle < 5.0, angle
 
 
+def test_an_unconfirmed_late_pose_the_gate_rejects_does_not_restart_even_a_tentative_track():
+    rng = np.random.default_rng(6)
+    ms = [_meas(k, rng) for k in range(2)]
+    flip = rodrigues_to_matrix(np.array([0.0, 0.0, math.radians(120.0)]))
+    flipped = Measurement(flip @ ms[1].R, ms[1].t, ms[1].covariance)
+    kept, restarted = Tracker(), Tracker()
+    for tracker in (kept, restarted):
+        tracker.update(0.0, ms[0])
+        tracker.update(0.2, ms[1])
+        assert tracker.mode == "acquisition"  # tentative: not yet confirmed
+    r = restarted.update_late(0.2, flipped)  # a tentative track restarts from a pose that disagrees
+    assert r.reacquired
+    r = kept.update_late(0.2, flipped, may_restart=False)  # ... unless nothing confirmed that pose
+    assert r.gated_out and not r.reacquired and kept.stats.gated_out == 1
+    R = kept.predict(0.4).R
+    assert math.degrees(math.acos(np.clip((np.trace(R @ ms[1].R.T) - 1) / 2, -1, 1))) < 5.0
+
+
 # ---- the loop on rendered frames ---------------------------------------------------------------
 
 
@@ -143,6 +161,28 @@ def test_the_loop_acquires_once_then_tracks_with_the_network_off_the_frame_path(
     # every tracked frame was offered to the detector; its results came back a frame later
     assert beside.calls == 4 and loop.stats.offered == 4 and loop.stats.detections == 3
     assert loop.tracker.stats.late_fused == 3
+
+
+class _FlippingNetwork(_Network):
+    """A detector whose network turns the box 120° (a near-symmetric flip) and whose refinement did not
+    confirm it (``pose_from`` "fovea")."""
+
+    def estimate(self, image, K, budget_s=None):
+        est, times = super().estimate(image, K, budget_s)
+        flip = rodrigues_to_matrix(np.array([0.0, 0.0, math.radians(120.0)]))
+        return PoseEstimate("ok", flip @ est.R, est.t, score=0.99, covariance=est.covariance), times
+
+
+def test_an_unconfirmed_detector_pose_does_not_restart_the_tentative_track(refiner, frames):
+    """The tentative track (not yet confirmed) and its refined frames hold the target while the detector
+    beside answers flipped poses its refinement did not confirm: those are gated out, not restarted from."""
+    loop = FlightLoop(_stub(refiner, _Network(frames)), detector=InlineDetector(_FlippingNetwork(frames)))
+    for k, f in enumerate(frames):
+        est, times = loop.step(f.image, f.K, 0.2 * k)
+        assert add(est.R, est.t, f.R, f.t_mm, refiner.model.vertices) / D < 0.02, k
+        if k:
+            assert times.pose_from == "refined" and times.refine_start == "track"
+    assert loop.tracker.stats.gated_out >= 2 and loop.stats.restarts == 0
 
 
 def test_tracked_frames_decoded_to_grey_refine_as_well_and_the_detector_gets_the_colour_bytes(
