@@ -93,6 +93,17 @@ __all__ = [
 ]
 
 
+def _axis_turns(degrees: tuple[float, ...]) -> tuple[tuple[float, float, float], ...]:
+    """Turns about the camera's x, y, z axes, (angle, 0, 0), (−angle, 0, 0), (0, angle, 0), … for each angle
+    in ``degrees`` in turn (``RefineConfig.rotation_hypotheses``)."""
+    return tuple(
+        tuple(sign * a if k == axis else 0.0 for k in range(3))
+        for a in degrees
+        for axis in range(3)
+        for sign in (1.0, -1.0)
+    )
+
+
 @dataclass(frozen=True)
 class RefineConfig:
     """Refinement settings (defaults measured on validation; see models/cube.md)."""
@@ -149,20 +160,7 @@ class RefineConfig:
     # frames no start held now converge), trackval 94.7 / 83.3 / 73.6 / 86.5 → 95.8 / 84.6 / 73.6 / 87.5;
     # the best-scoring of all twelve instead of the first: 89.8 / 87.7 at 1.6× the starts; 10 / 20 / 30°:
     # 89.9; 20 / 40°: 89.4.
-    rotation_hypotheses: tuple[tuple[float, float, float], ...] = (
-        (15.0, 0.0, 0.0),
-        (-15.0, 0.0, 0.0),
-        (0.0, 15.0, 0.0),
-        (0.0, -15.0, 0.0),
-        (0.0, 0.0, 15.0),
-        (0.0, 0.0, -15.0),
-        (30.0, 0.0, 0.0),
-        (-30.0, 0.0, 0.0),
-        (0.0, 30.0, 0.0),
-        (0.0, -30.0, 0.0),
-        (0.0, 0.0, 30.0),
-        (0.0, 0.0, -30.0),
-    )
+    rotation_hypotheses: tuple[tuple[float, float, float], ...] = _axis_turns((15.0, 30.0))
     restarts: bool = True
     # A converged fit scoring under ``alternatives_below`` is tried again from each alternative start
     # (rotation about the camera's x, y, z axes through the target, degrees; range factor) in turn, with
