@@ -21,8 +21,9 @@ The classical modes of model-based rendezvous navigation, with the network as th
   track restarts from its pose — if its own refinement converged on that pose (``pose_from``
   "refined"). A network pose the refinement did not confirm is fused only where the gate accepts it:
   it restarts no track, not even a tentative one (a dark target's fovea poses flipped 100–150° frame
-  after frame, each restarting the tentative track, lost a whole approach of trackval). The network so keeps anchoring what the silhouette leaves free and
-  re-acquires a lost target, at its own rate, while every frame costs decode + refinement + filter.
+  after frame, each restarting the tentative track). The network so keeps anchoring what the
+  silhouette leaves free and re-acquires a lost target, at its own rate, while every frame costs
+  decode + refinement + filter.
 
 **Grey frames in tracking.** The refinement reads luminance only, so a frame that will be tracked
 (:meth:`FlightLoop.wants_grey`) can be decoded straight to grey — for a JPEG about half the decode, the

@@ -44,8 +44,8 @@ ViSP's MBT) with robust Gauss-Newton over SE(3), coarse to fine:
    place (full-resolution pixels) with an edge above the noise. A low score means "not converged"
    (a wrong basin, an unseen edge); the caller then tries hypotheses along range (the network's
    largest error), then the start turned 15° and 30° about each camera axis (a network pose 15–35°
-   off lies outside the basin), and keeps the network's pose when none converges. A fit that converged with a
-   middling score may still be the wrong one of several self-consistent fits: a box seen nearly
+   off lies outside the basin), and keeps the network's pose when none converges. A fit that
+   converged with a middling score may still be the wrong one of several self-consistent fits: a box seen nearly
    face-on with unlit sides shows the outline of its lit side, which a fit matches either with the
    dark sides where they are (their creases sampled) or with the box turned a few degrees so other
    sides show, at a longer range (which sides show flips with a few degrees of tilt, less than the
@@ -599,8 +599,8 @@ class Refiner:
     ) -> RefineResult:
         """Refine the pose (R0, t0) (model → camera, mm; ``covariance`` its 6×6, fusion's convention)
         against ``image`` (BGR or grey, uint8, the full frame of camera ``K``); with restarts along range,
-        then turned (``RefineConfig.rotation_hypotheses``), when the first start does not converge, each only while ``deadline`` (``time.perf_counter``
-        seconds) leaves the time the first start took (``restarts`` False: none; None: the config's).
+        then turned (``RefineConfig.rotation_hypotheses``), when the first start does not converge, each
+        only while ``deadline`` (``time.perf_counter`` seconds) leaves the time the first start took (``restarts`` False: none; None: the config's).
         ``sized_by_prior``: the coarsest level only as coarse as ``covariance`` needs (a filter's prediction).
         ``prior_rotation_scale``: the prior's rotation information scaled by this (None: the config's, for
         a network start)."""
@@ -620,20 +620,16 @@ class Refiner:
         one = time.perf_counter() - started
         if best.converged:
             return self._alternatives(image, K, R0, t0, info, best, one, deadline)
-        for factor in c.range_hypotheses:
+        # the restarts in turn: along range (the prior about the start), then turned (the prior about the
+        # turned start); the first that converges wins
+        starts = [(R0, factor, False) for factor in c.range_hypotheses]
+        starts += [(_exp_so3(np.radians(angles)) @ R0, 1.0, True) for angles in c.rotation_hypotheses]
+        for R, factor, turned in starts:
             if deadline is not None and time.perf_counter() + one > deadline:
                 return replace(best, out_of_time=True)
-            res = replace(self._refine_one(image, K, R0, t0 * factor, info, prior_t=t0), hypothesis=factor)
+            res = replace(self._refine_one(image, K, R, t0 * factor, info, prior_t=t0), hypothesis=factor)
             if res.converged:
-                return res
-            if res.score > best.score:
-                best = res
-        for angles in c.rotation_hypotheses:
-            if deadline is not None and time.perf_counter() + one > deadline:
-                return replace(best, out_of_time=True)
-            res = self._refine_one(image, K, _exp_so3(np.radians(angles)) @ R0, t0, info)
-            if res.converged:
-                return replace(res, turned=True)
+                return replace(res, turned=turned)
             if res.score > best.score:
                 best = res
         return best
