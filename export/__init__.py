@@ -3,7 +3,7 @@ ONNX artifact (docs/design.md). Imports flightpose; flightpose never imports thi
 
     export.backbones   create_backbone(name, width) -> C3, C4, C5 (darknet53, darknet_lite, mobilenetv2)
     export.network     WDRNet (FPN P3–P7 + shared head), decode, DeployModel (the exported graph)
-    export.targets     assign_targets: ensemble-aware sampling through flightpose.quotas.level_quotas
+    export.targets     assign_targets: ensemble-aware sampling through flightpose.estimate.quotas.level_quotas
     export.losses      sigmoid_focal_loss, ray_projection_loss (3D), pixel_loss (2D ablation)
     export.augment     one affine warp with the pose re-fitted by EPnP; photometric augmentation
     export.data        build_cache (one-time decode + warp to the internal camera), TrainBatches

@@ -25,8 +25,8 @@ import time
 from pathlib import Path
 
 from export.curve import detected_percent, read_log
-from flightpose.metrics import DEPTH_BIN_NAMES as BINS
-from flightpose.tables import markdown_table
+from flightpose.core.tables import markdown_table
+from flightpose.measure.metrics import DEPTH_BIN_NAMES as BINS
 
 
 def final_eval(log: Path, iters: int) -> dict | None:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from flightpose.camera import project, warp_image, warp_points
+from flightpose.core.camera import project, warp_image, warp_points
 
 
 @dataclass(frozen=True)

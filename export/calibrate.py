@@ -1,4 +1,4 @@
-"""Fit a model's no-target decision (flightpose.detection.NoTargetRule) on its own outputs.
+"""Fit a model's no-target decision (flightpose.estimate.detection.NoTargetRule) on its own outputs.
 
     python -m export.calibrate --model M.onnx --targets DIR [--split validation] [--limit N] \
         --empty DIR [--empty-split validation] [--holdout-split testing] --out rule.json \
@@ -6,7 +6,7 @@
     python -m export.calibrate --model M.onnx --targets DIR --split testing --empty DIR \
         --empty-split testing --rule rule.json                  # measure a fitted rule, no fit
 
-The model runs through ``flightpose.pipeline.Estimator(model).estimate(image, K)`` (every pass the
+The model runs through ``flightpose.estimate.pipeline.Estimator(model).estimate(image, K)`` (every pass the
 artifact serves, no rule applied) on frames with the target (a BOP split) and without it (a
 ``sim_link.empty`` set); the rule's features come from the public estimate alone. This module holds
 those runs (the rows: ``target_rows``, ``empty_rows``), the entry points and the CLI; the search is
@@ -32,8 +32,8 @@ import numpy as np
 
 from export.no_target_fit import FitConfig, fit_edge_confirmation, fit_rule
 from export.no_target_report import format_report, report
-from flightpose.bop import BopDataset, BopFormatError
-from flightpose.detection import NoTargetRule, features
+from flightpose.bop.reader import BopDataset, BopFormatError
+from flightpose.estimate.detection import NoTargetRule, features
 
 KINDS_FILE = "empty_kinds.json"  # sim_link.empty.KINDS_FILE (export does not import sim_link here)
 
@@ -45,7 +45,7 @@ def _raw_estimator(model):
     """The flight Estimator with no no-target rule of its own: the fit must see fusion's answers."""
     import inspect
 
-    from flightpose.pipeline import Estimator
+    from flightpose.estimate.pipeline import Estimator
 
     if "no_target_rule" in inspect.signature(Estimator).parameters:
         est = Estimator(model, no_target_rule=None)
@@ -173,7 +173,7 @@ def measure_rule(
 ) -> dict:
     """The report of a given rule (None: fusion alone) on a target split and target-free splits (and
     the testing split of ``heldout_empty``, a set of other kinds)."""
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
 
     rule = NoTargetRule() if rule is None else NoTargetRule.from_dict(rule)
     est = _raw_estimator(load_model(model_path, threads=threads))
@@ -213,7 +213,7 @@ def fit_no_target_rule(
     never fitted on: its testing split is reported beside the others. ``base_rule``: keep its
     thresholds (an artifact's shipped rule) and fit the edge evidence alone (with ``edges``).
     """
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
 
     est = _raw_estimator(load_model(model_path, threads=threads))
     targets, diameter = target_rows(est, target_root, target_split, limit, progress)
@@ -281,7 +281,7 @@ def _set_metadata(model_path: str | Path, field: str, doc: dict) -> None:
 
 def _shipped_rule(model_path) -> NoTargetRule:
     """The rule an artifact carries (``--edges-only``); an artifact without one is an error."""
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
 
     rule = NoTargetRule.from_metadata(load_model(model_path, threads=1, warmup=0).metadata)
     if rule is None:

@@ -13,8 +13,8 @@ from pathlib import Path
 from export.ab import format_ab
 from export.card_renderers import _renderers_section
 from export.floor import FLOOR_SET, FLOOR_TOLERANCE_POINTS
-from flightpose.bench import BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS, budget_verdict
-from flightpose.tables import markdown_table
+from flightpose.core.tables import markdown_table
+from flightpose.measure.bench import BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS, budget_verdict
 
 #: the depth bins of every per-bin row, in the card's column order
 BINS = ("near", "medium", "far", "all")
@@ -204,7 +204,7 @@ def _refine_section(fp32: dict, network: dict | None, heldout: dict | None, test
     return [
         "## What the refinement adds (FP32; the network alone: `flightpose eval --refine off`)",
         "The served path aligns the target's mesh to the full-resolution frame after the network "
-        "(`flightpose/refine.py`); where its score says it did not converge, the network's pose is answered.",
+        "(`flightpose/refine/refiner.py`); where its score says it did not converge, the network's pose is answered.",
         "",
         markdown_table(header, rows),
         "",
@@ -265,7 +265,7 @@ def _reproducibility_section(fp32: dict, heldout: dict | None) -> list[str]:
         + ", ".join(f"{k} {v}" for k, v in versions.items())
         + " (`constraints.txt` pins them).",
         f"- `{Path(str(fp32.get('dataset', '?'))).name}` testing split: sha256 `{fp32.get('data_sha256')}` "
-        "(the images, their ground truth and cameras, in order: `flightpose.evaluate.data_fingerprint`).",
+        "(the images, their ground truth and cameras, in order: `flightpose.measure.evaluate.data_fingerprint`).",
     ]
     if heldout and heldout["fp32"].get("data_sha256"):
         lines.append(f"- `{heldout['name']}` testing split: sha256 `{heldout['fp32']['data_sha256']}`.")
@@ -402,7 +402,7 @@ def _tracking_section(fp32: dict, covariance: dict | None = None) -> list[str]:
     ]
     header = ("poses", "ADD-0.1d near", "medium", "far", "all", "ADD-0.5d all", "jitter °", "jitter mm")
     return [
-        f"## Raw vs tracked poses (flightpose.track over each test sequence at {tr.get('rate_hz', 5):g} Hz)",
+        f"## Raw vs tracked poses (flightpose.track.filter over each test sequence at {tr.get('rate_hz', 5):g} Hz)",
         markdown_table((*header, "NEES mean", "gated out"), rows),
         "",
         *(
@@ -495,7 +495,7 @@ def _latency_section(lat: dict, bench_docs: list[dict]) -> list[str]:
 
 def _bench_lines(doc: dict) -> list[str]:
     """One bench document: its stages' latency in the pipeline's order, FPS and the flight budget."""
-    from flightpose.bench import STAGES
+    from flightpose.measure.bench import STAGES
 
     r = doc["results"][0]
     loop = "closed loop" in doc["frames_source"]
@@ -522,7 +522,7 @@ def _bench_lines(doc: dict) -> list[str]:
 
 
 def _budget_line(r: dict) -> list[str]:
-    """One bench result against the flight budget (``flightpose.bench.budget_verdict``)."""
+    """One bench result against the flight budget (``flightpose.measure.bench.budget_verdict``)."""
     v = budget_verdict(r)
     if v is None:
         return []

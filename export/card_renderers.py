@@ -6,7 +6,7 @@ card's renderer stays one reading of one JSON per section.
 
 from __future__ import annotations
 
-from flightpose.tables import markdown_table
+from flightpose.core.tables import markdown_table
 
 BINS = ("near", "medium", "far", "all")
 

@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 
 from export.calibrate import _progress, _read, _set_metadata, _subset
-from flightpose.artifact import CovarianceCalibration
-from flightpose.bop import BopDataset, BopFormatError
-from flightpose.track import CHI2_6DOF_95, nees, pose_error
+from flightpose.bop.reader import BopDataset, BopFormatError
+from flightpose.estimate.artifact import CovarianceCalibration
+from flightpose.track.filter import CHI2_6DOF_95, nees, pose_error
 
 #: χ² quantiles (exact to 6 digits: the closed-form CDFs of 3 and 6 dof, ``chi2_cdf``)
 CHI2_3_MEDIAN = 2.365974
@@ -47,7 +47,7 @@ def chi2_cdf(x: np.ndarray, dof: int) -> np.ndarray:
 
 def pose_error_mm(R_true: np.ndarray, t_true_mm: np.ndarray, R: np.ndarray, t_mm: np.ndarray) -> np.ndarray:
     """The 6-vector error of an estimate (R, t mm) in its covariance's parametrisation
-    (``PoseEstimate.covariance``, ``flightpose.track``): δθ with ``R_true = exp([δθ]×) R`` (a left
+    (``PoseEstimate.covariance``, ``flightpose.track.filter``): δθ with ``R_true = exp([δθ]×) R`` (a left
     perturbation about the camera axes, rad) and ``δt = t_true − t`` (mm)."""
     return pose_error(R_true, np.asarray(t_true_mm, np.float64), R, np.asarray(t_mm, np.float64))
 
@@ -156,8 +156,8 @@ def fit_covariance_calibration(
     sees fusion's covariance) on ``split`` of ``root`` (``limit`` images spread evenly; validation,
     never the test split), and fits the scales on every ``ok`` pose (``fit_covariance_scales``).
     """
-    from flightpose.model import load_model
-    from flightpose.pipeline import Estimator
+    from flightpose.estimate.model import load_model
+    from flightpose.estimate.pipeline import Estimator
 
     est = Estimator(load_model(model_path, threads=threads), no_target_rule=None, covariance_calibration=None)
     rows = covariance_rows(est, root, split, limit, progress)

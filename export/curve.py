@@ -15,8 +15,8 @@ import json
 import sys
 from pathlib import Path
 
-from flightpose.metrics import DEPTH_BIN_NAMES as BINS
-from flightpose.tables import markdown_table
+from flightpose.core.tables import markdown_table
+from flightpose.measure.metrics import DEPTH_BIN_NAMES as BINS
 
 
 def read_log(paths: list[str | Path]) -> tuple[list[tuple[int, dict]], list[tuple[int, float]]]:

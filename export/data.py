@@ -26,8 +26,8 @@ from tqdm import tqdm
 
 from export.augment import AugmentConfig, geometric, photometric
 from export.targets import Instance, assign_targets
-from flightpose.bop import BopDataset
-from flightpose.camera import (
+from flightpose.bop.reader import BopDataset
+from flightpose.core.camera import (
     VirtualCamera,
     internal_warp,
     perspective_fill,
@@ -35,8 +35,8 @@ from flightpose.camera import (
     virtual_camera,
     warp_image,
 )
-from flightpose.fusion import FusionConfig
-from flightpose.geometry import bbox_corners
+from flightpose.core.geometry import bbox_corners
+from flightpose.estimate.fusion import FusionConfig
 
 CACHE_VERSION = 2  # 2: per-entry camera K and view kind (wide / fovea)
 
@@ -71,7 +71,7 @@ def load_objects(root: str | Path, obj_ids, keypoint_scale: float = 1.0) -> list
 class FoveaViews:
     """How the cache makes fovea views (the close pass of "detect wide, estimate close").
 
-    Per image, ``count`` virtual cameras (``flightpose.camera.virtual_camera``) pointed at the target
+    Per image, ``count`` virtual cameras (``flightpose.core.camera.virtual_camera``) pointed at the target
     with the errors a wide pass makes: the centre off by a normal offset of ``centre_jitter`` × the
     fovea width (each axis) and the zoom off by a log-normal factor of σ ``zoom_jitter``. Either may be
     a sequence, one value per view (cycled): e.g. zoom (0.15, 0.5) gives each image one view as a
@@ -83,7 +83,7 @@ class FoveaViews:
     centre_jitter: float | tuple[float, ...] = 0.06
     zoom_jitter: float | tuple[float, ...] = 0.15
     seed: int = 0
-    # the runtime's perspective rule (flightpose.camera.perspective_fill, FoveaConfig.perspective_depth_d):
+    # the runtime's perspective rule (flightpose.core.camera.perspective_fill, FoveaConfig.perspective_depth_d):
     # nearer than this many diameters a view's fill shrinks as the runtime's does; None: constant fill
     perspective_depth_d: float | None = None
 

@@ -21,7 +21,7 @@ from export.data import CachedSplit, build_cache, load_objects
 from export.network import normalize_bgr_uint8
 from export.onnx_export import load_checkpoint
 from export.train import best_cell_corner_errors
-from flightpose.camera import project
+from flightpose.core.camera import project
 
 
 def corner_diagnosis(net, cfg, split: CachedSplit, keypoints: np.ndarray, diameter: float, every: int = 10):

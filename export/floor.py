@@ -56,7 +56,7 @@ def floor_errors(result: dict) -> dict[str, float]:
 
 def measure_floor(fp32_path: Path, int8_path: Path, threads: int) -> dict:
     """Both artifacts on the floor set, rendered into a temporary folder: OUT/NAME_floor.json's entries."""
-    from flightpose.evaluate import evaluate
+    from flightpose.measure.evaluate import evaluate
 
     with tempfile.TemporaryDirectory() as tmp:
         floor_root = render_floor_set(tmp)

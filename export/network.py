@@ -15,8 +15,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from export.backbones import create_backbone
-from flightpose.geometry import NUM_KEYPOINTS
-from flightpose.grid import level_grid
+from flightpose.core.geometry import NUM_KEYPOINTS
+from flightpose.core.grid import level_grid
 
 ALL_LEVELS = ("P3", "P4", "P5", "P6", "P7")
 LEVEL_STRIDES = {"P3": 8, "P4": 16, "P5": 32, "P6": 64, "P7": 128}

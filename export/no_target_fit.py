@@ -1,4 +1,4 @@
-"""The search for a no-target rule (flightpose.detection.NoTargetRule) on rows of features.
+"""The search for a no-target rule (flightpose.estimate.detection.NoTargetRule) on rows of features.
 
 The fit (``fit_rule``): a frame of either set can only be a pose when fusion says ``ok``. With k the
 false poses allowed on the fit frames, ``floor(max_false_rate · n_empty)`` (default 0), three
@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from export.no_target_report import depth_good, passes
-from flightpose.detection import (
+from flightpose.estimate.detection import (
     FEATURES,
     LOG_FEATURES,
     THRESHOLDS,
@@ -34,7 +34,7 @@ from flightpose.detection import (
 )
 
 #: The edge evidence: good target detections it must keep, and the edge score under which a pose is
-#: unconfirmed (flightpose.refine.RefineConfig.min_score, the refinement's convergence bar)
+#: unconfirmed (flightpose.refine.refiner.RefineConfig.min_score, the refinement's convergence bar)
 EDGE_RETAIN = 0.995
 EDGE_CONVERGED = 0.55
 #: Features a linear 2-feature term may combine (correspondences: the same as cells).

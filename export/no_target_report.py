@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import math
 
-from flightpose import metrics
-from flightpose.detection import NoTargetRule
+from flightpose.estimate.detection import NoTargetRule
+from flightpose.measure import metrics
 
 DEFAULT_MAX_FALSE_RATE = 0.001
 #: A target-frame pose counts as good when its depth is within this fraction of the true depth.

@@ -3,7 +3,7 @@
 
 The graph takes the internal-camera image as uint8 [1, H, W, 3] BGR (static shape) and does the
 normalisation, the network, the sigmoid and the affine corner decoding itself; it outputs
-``scores_L`` / ``corners_L`` per level. The metadata (flightpose.artifact.ArtifactMetadata) goes into
+``scores_L`` / ``corners_L`` per level. The metadata (flightpose.estimate.artifact.ArtifactMetadata) goes into
 metadata_props. Before the file is kept, onnx.checker must pass and onnxruntime must agree with torch
 on real images (corners within 0.01 px, probabilities within 1e-4); otherwise the export fails.
 """
@@ -21,8 +21,14 @@ import numpy as np
 import torch
 
 from export.network import IMAGENET_MEAN, IMAGENET_STD, DeployModel, WDRNet
-from flightpose.artifact import FORMAT_VERSION, INPUT_NAME, ArtifactMetadata, corner_output, score_output
-from flightpose.fusion import FusionConfig
+from flightpose.estimate.artifact import (
+    FORMAT_VERSION,
+    INPUT_NAME,
+    ArtifactMetadata,
+    corner_output,
+    score_output,
+)
+from flightpose.estimate.fusion import FusionConfig
 
 CORNER_TOLERANCE_PX = 0.01
 SCORE_TOLERANCE = 1e-4
@@ -221,8 +227,8 @@ def build_test_model(
     Keypoints default to a 100 mm cube's corners (diameter 173.2 mm); K_int is SwissCube's scaled
     to ``input_size``. The weights are random: the outputs are valid in form, not in content.
     """
-    from flightpose.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
-    from flightpose.geometry import bbox_corners
+    from flightpose.core.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
+    from flightpose.core.geometry import bbox_corners
 
     torch.manual_seed(seed)
     net = WDRNet(
@@ -274,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         prog="flightpose export",
         description="Freeze a training checkpoint into the flight ONNX artifact: the graph (uint8 BGR "
         "input, normalisation, network, decoding) and the metadata the runtime needs "
-        "(flightpose/artifact.py; see it with `flightpose info`). onnxruntime must agree with torch on "
+        "(flightpose/estimate/artifact.py; see it with `flightpose info`). onnxruntime must agree with torch on "
         "real images, or nothing is written.",
     )
     ap.add_argument("checkpoint", help="training checkpoint (OUT/ckpt.pt)")

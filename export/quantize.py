@@ -184,7 +184,7 @@ def corner_shift(fp32: str | Path, other: str | Path, images: np.ndarray, score:
     (objectness > ``score``; a level with none contributes its most confident cell): per level and over
     all, the median and the 90th percentile of the mean corner shift (px of the network input), and the
     cell counts."""
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
 
     a, b = load_model(fp32, threads=1), load_model(other, threads=1)
     shifts: dict[str, list[float]] = {}

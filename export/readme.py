@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from export.card import BENCH_KEYS
-from flightpose.tables import markdown_table
+from flightpose.core.tables import markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -73,8 +73,8 @@ def _p(stage: dict | None) -> str:
 def latency_block(doc: dict) -> str:
     """The card's benches: per path the decode, the refinement and the total (p50 / p99 ms), FPS, p99 in
     the network session's p50 (the session alone between the loop's frames where the bench timed it:
-    ``flightpose.bench.budget_verdict``) and the flight budget's verdict."""
-    from flightpose.bench import budget_verdict
+    ``flightpose.measure.bench.budget_verdict``) and the flight budget's verdict."""
+    from flightpose.measure.bench import budget_verdict
 
     labels = {
         "bench": "serve --no-track (JPEG): single frames",

@@ -1,11 +1,11 @@
-"""The artifact's refinement key: the target's mesh for ``flightpose.refine``, with what validation
+"""The artifact's refinement key: the target's mesh for ``flightpose.refine.refiner``, with what validation
 measured of it (the edge-profile bias per apparent size, the covariance scales).
 
     python -m export.refine_spec --model models/cube.onnx --data data/valwide [data/trackval] [--calibrate]
 
 reads the mesh from the first root's ``models/obj_000001.ply``, measures the image edge's offset from
 the true silhouette on the roots' validation frames at their true poses (``fit_edge_bias``), and
-writes ``flightpose.refine`` into the artifact. With ``--calibrate`` it then runs the artifact as it
+writes ``flightpose.refine.refiner`` into the artifact. With ``--calibrate`` it then runs the artifact as it
 serves (network, its calibrated covariance, refinement) on the same frames and fits the refined poses'
 covariance scales (rotation block, translation block) so that their NEES is consistent
 (``export.covariance.fit_covariance_scales``), and writes them too. Only validation splits: the test
@@ -23,9 +23,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flightpose.bop import BopDataset
-from flightpose.evaluate import evenly_spaced
-from flightpose.refine import EdgeModel, Refiner
+from flightpose.bop.reader import BopDataset
+from flightpose.measure.evaluate import evenly_spaced
+from flightpose.refine.refiner import EdgeModel, Refiner
 
 #: apparent-extent bin edges (pixels of the finest level; ``Refiner.diameter``, the mesh's box diagonal)
 #: of the edge-bias table: steps of 7 %
@@ -93,8 +93,8 @@ def calibrate_covariance(
     scales must be 1, as ``main`` writes them first) over ``split`` of each root, the scales fitted on
     every pose the refinement answered. Returns ((rotation, translation) scales, the fit's record)."""
     from export.covariance import covariance_rows, fit_covariance_scales
-    from flightpose.model import load_model
-    from flightpose.pipeline import Estimator
+    from flightpose.estimate.model import load_model
+    from flightpose.estimate.pipeline import Estimator
 
     estimator = Estimator(load_model(model_path, threads=threads), refine=True)
     rows = [row for root in roots for row in covariance_rows(estimator, root, split, limit)]
@@ -120,7 +120,7 @@ def calibrate_covariance(
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m export.refine_spec", description=__doc__.splitlines()[0])
     p.add_argument(
-        "--model", required=True, help="the ONNX artifact to write flightpose.refine into (required)"
+        "--model", required=True, help="the ONNX artifact to write flightpose.refine.refiner into (required)"
     )
     p.add_argument(
         "--data", nargs="+", required=True, help="BOP roots whose --split frames measure it (required)"
@@ -179,7 +179,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     set_metadata(args.model, "refine", spec.model_dump(mode="json"))
     print(
-        f"{args.model}: flightpose.refine written ({len(spec.vertices_mm)} vertices, {len(spec.faces)} faces)"
+        f"{args.model}: flightpose.refine.refiner written ({len(spec.vertices_mm)} vertices, {len(spec.faces)} faces)"
     )
     print(
         f"edge profile band: {band:g} mm (per-frame offset spread about the table, px: "

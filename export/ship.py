@@ -25,9 +25,9 @@ from export import validation
 from export.card import BENCH_KEYS, render_card
 from export.curve import curve_rows, format_rows, plot_learning_curve, read_log
 from export.floor import measure_floor
-from flightpose.evaluate import evaluate, format_table, format_temporal, plot_accuracy_vs_depth
-from flightpose.model import load_model
-from flightpose.pipeline import ROTATION_VIEWS
+from flightpose.estimate.model import load_model
+from flightpose.estimate.pipeline import ROTATION_VIEWS
+from flightpose.measure.evaluate import evaluate, format_table, format_temporal, plot_accuracy_vs_depth
 
 #: Training images the INT8 artifact is calibrated on (both calibration methods see the same ones).
 INT8_CALIB_IMAGES = 128
@@ -98,7 +98,7 @@ def choose_fovea_settings(model_path: Path, roots, threads: int = 2, limit: int 
     ADD-0.1d at fill 0.6, 36.5 at 0.5, while one view preferred 0.5) — and the setting with the fewest session
     runs per frame within one point of the best, then the best total; over the validation splits of
     ``roots`` (each at most ``limit`` frames), pooled frame-weighted."""
-    from flightpose.pipeline import FoveaConfig
+    from flightpose.estimate.pipeline import FoveaConfig
 
     model = load_model(model_path, threads=threads)  # one session for the whole grid
 
@@ -443,7 +443,7 @@ def evaluate_artifacts(args, fp32_path: Path, int8_path: Path) -> tuple[dict, di
         return results, None, mono
     wide = evaluate(fp32_path, args.data, "testing", passes="wide", **common)
     print("wide pass alone\n" + format_table(wide))
-    from flightpose.evaluate import fovea_placement_errors
+    from flightpose.measure.evaluate import fovea_placement_errors
 
     wide["fovea_placement"] = fovea_placement_errors(wide["frames"], fovea_meta.fill, wide["diameter_mm"])
     print("fovea placement errors of the wide pass:", wide["fovea_placement"])
@@ -454,7 +454,7 @@ def evaluate_heldout(args, fp32_path: Path, int8_path: Path) -> dict | None:
     """Both artifacts on ``--heldout``'s testing split (the tables, not the per-frame lists)."""
     if not args.heldout:
         return None
-    from flightpose.bop import BopDataset
+    from flightpose.bop.reader import BopDataset
 
     root = Path(args.heldout)
     records = BopDataset(root).split("testing")  # a missing or malformed split raises, naming the file
@@ -529,7 +529,7 @@ def measure(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> dict:
 def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> dict:
     """The card's benches, keyed as BENCH_KEYS: serve's path on --data's JPEG frames; with a fovea pass
     also serve --track's loop on them, on their raw pixels, and that with the INT8 artifact."""
-    from flightpose.bench import bench, format_bench
+    from flightpose.measure.bench import bench, format_bench
 
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
     print(format_bench(bench_doc))

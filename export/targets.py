@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightpose.fusion import FusionConfig
-from flightpose.geometry import NUM_KEYPOINTS
-from flightpose.grid import level_grid
-from flightpose.quotas import level_quotas, object_size
+from flightpose.core.geometry import NUM_KEYPOINTS
+from flightpose.core.grid import level_grid
+from flightpose.estimate.fusion import FusionConfig
+from flightpose.estimate.quotas import level_quotas, object_size
 
 IGNORE = -1
 BACKGROUND = 0

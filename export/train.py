@@ -31,9 +31,9 @@ from export.data import CachedSplit, FoveaViews, JoinedSplit, TrainBatches, buil
 from export.losses import pixel_loss, range_loss, ray_projection_loss, sigmoid_focal_loss
 from export.network import WDRNet, normalize_bgr_uint8
 from export.train_log import TrainLog, format_eval  # noqa: F401 (format_eval: export.train's name too)
-from flightpose.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
-from flightpose.fusion import FusionConfig
-from flightpose.metrics import DEPTH_BIN_NAMES
+from flightpose.core.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
+from flightpose.estimate.fusion import FusionConfig
+from flightpose.measure.metrics import DEPTH_BIN_NAMES
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class TrainConfig:
     fovea_zoom_jitter: float | tuple[float, ...] = 0.15
     fovea_fraction: float | None = None
     # the runtime's perspective rule for the views' fill nearer than this many diameters
-    # (flightpose.camera.perspective_fill; the runtime's default is 4.0); None: a constant fill
+    # (flightpose.core.camera.perspective_fill; the runtime's default is 4.0); None: a constant fill
     fovea_perspective_depth_d: float | None = None
     # model
     backbone: str = "darknet53"
@@ -290,13 +290,13 @@ def evaluate(
     max_images: int = 200,
     batch_size: int = 8,
 ) -> dict:
-    """Validation on a cached split through the runtime's own path: the fusion (flightpose.fusion.fuse)
-    makes each pose, flightpose.scoring scores it (``frame_errors`` per frame, ``summarize`` per
+    """Validation on a cached split through the runtime's own path: the fusion (flightpose.estimate.fusion.fuse)
+    makes each pose, flightpose.measure.scoring scores it (``frame_errors`` per frame, ``summarize`` per
     object and view: the same tables `flightpose eval` prints), plus the collapse diagnostic."""
-    from flightpose.camera import project
-    from flightpose.fusion import LevelPrediction, fuse
-    from flightpose.metrics import depth_bins_equal_thirds, sample_vertices
-    from flightpose.scoring import frame_errors, summarize
+    from flightpose.core.camera import project
+    from flightpose.estimate.fusion import LevelPrediction, fuse
+    from flightpose.measure.metrics import depth_bins_equal_thirds, sample_vertices
+    from flightpose.measure.scoring import frame_errors, summarize
 
     was_training = net.training
     net.eval()

@@ -12,7 +12,7 @@ import time
 from typing import TYPE_CHECKING
 
 from export.curve import detected_percent
-from flightpose.metrics import DEPTH_BIN_NAMES
+from flightpose.measure.metrics import DEPTH_BIN_NAMES
 
 if TYPE_CHECKING:
     from export.train import Run, TrainConfig

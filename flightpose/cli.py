@@ -10,11 +10,16 @@ import sys
 # verb: (module, function, extra it needs or None, one-line help)
 VERBS: dict[str, tuple[str, str, str | None, str]] = {
     "demo": ("sim_link.demo", "main", "hil", "the whole system on an approach sequence, no argument needed"),
-    "serve": ("flightpose.service", "main", None, "the onboard pose service over ZeroMQ"),
-    "health": ("flightpose.health", "main", None, "print the service's latest health message"),
-    "bench": ("flightpose.bench", "main", None, "FPS and latency of the flight pipeline"),
-    "info": ("flightpose.model", "info_main", None, "print a model's card from its metadata"),
-    "eval": ("flightpose.evaluate", "main", None, "accuracy of a model on a BOP split (flight pipeline)"),
+    "serve": ("flightpose.service.service", "main", None, "the onboard pose service over ZeroMQ"),
+    "health": ("flightpose.service.health", "main", None, "print the service's latest health message"),
+    "bench": ("flightpose.measure.bench", "main", None, "FPS and latency of the flight pipeline"),
+    "info": ("flightpose.estimate.model", "info_main", None, "print a model's card from its metadata"),
+    "eval": (
+        "flightpose.measure.evaluate",
+        "main",
+        None,
+        "accuracy of a model on a BOP split (flight pipeline)",
+    ),
     "synth": ("sim_link.synth", "main", None, "render a SwissCube-like dataset in BOP layout"),
     "train": ("export.train", "main", "train", "train the WDR network"),
     "export": ("export.onnx_export", "main", "train", "freeze a checkpoint into the ONNX artifact"),
@@ -27,7 +32,7 @@ VERBS: dict[str, tuple[str, str, str | None, str]] = {
         None,
         "publish frames as a flight camera (live render or recording)",
     ),
-    "keys": ("flightpose.auth", "keys_main", None, "make a CURVE key pair for authenticated links"),
+    "keys": ("flightpose.wire.auth", "keys_main", None, "make a CURVE key pair for authenticated links"),
 }
 
 _EXTRA_PACKAGES = {"train": ("torch", "tqdm"), "hil": ("mcap", "mcap_protobuf", "foxglove_schemas_protobuf")}

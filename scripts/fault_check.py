@@ -32,7 +32,7 @@ import msgpack
 import numpy as np
 import zmq
 
-from flightpose.protocol import PROTOCOL_VERSION
+from flightpose.wire.protocol import PROTOCOL_VERSION
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 512

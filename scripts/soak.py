@@ -7,7 +7,7 @@ Starts ``flightpose serve`` as a subprocess on ephemeral loopback ports (the hel
 ``scripts/fault_check.py``), then sends ``--frames`` JPEG frames, the next as soon as the previous
 answer arrived (one frame in flight: the service's maximum rate, never a queue), each with a bounded
 wait (``--timeout``). Frames: 1024² JPEGs of the known camera ``swisscube`` (the model's box drawn at
-1.5 … 9 diameters, ``flightpose.bench.synthetic_frames``), or the JPEGs of a BOP split (``--data``,
+1.5 … 9 diameters, ``flightpose.measure.bench.synthetic_frames``), or the JPEGs of a BOP split (``--data``,
 as ``flightpose bench --data``), ``--images`` distinct ones cycled through. Then SIGTERM.
 
 Checks (exit 0 when all hold, 1 when one fails, 2 when the service cannot be started):
@@ -48,8 +48,8 @@ import zmq
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fault_check import consecutive, start_service  # noqa: E402  (scripts/ is not a package)
 
-from flightpose.bench import CAMERA_ID, dataset_frames, stats, synthetic_frames  # noqa: E402
-from flightpose.protocol import KNOWN_CAMERAS, PROTOCOL_VERSION  # noqa: E402
+from flightpose.measure.bench import CAMERA_ID, dataset_frames, stats, synthetic_frames  # noqa: E402
+from flightpose.wire.protocol import KNOWN_CAMERAS, PROTOCOL_VERSION  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -80,7 +80,7 @@ def make_frames(model: str, data: str | None, split: str, n_images: int) -> tupl
                 }
             )
         return frames, f"{len(frames)} frames of {data}/{split}.txt, evenly spread"
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
 
     keypoints = load_model(model, threads=1, warmup=0).metadata.keypoints  # the model's own box
     images, _ = synthetic_frames(keypoints, n_images, seed=0)
@@ -546,9 +546,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.frames < 1 or args.images < 1 or args.timeout <= 0:
         p.error("--frames and --images must be ≥ 1, --timeout > 0")
-    from flightpose.artifact import MetadataError
-    from flightpose.bop import BopFormatError
-    from flightpose.model import ModelError
+    from flightpose.bop.reader import BopFormatError
+    from flightpose.estimate.artifact import MetadataError
+    from flightpose.estimate.model import ModelError
 
     try:
         report = run(args)

@@ -26,7 +26,7 @@ from collections.abc import Iterable, Iterator
 import numpy as np
 import zmq
 
-from flightpose import protocol as P
+from flightpose.wire import protocol as P
 from sim_link.recording import Frame, Target, Truth, header_map
 
 NS = 1_000_000_000

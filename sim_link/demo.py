@@ -104,7 +104,7 @@ class LiveLine:
     """One status line a second: frame, true range, pose error, latency, drops so far."""
 
     def __init__(self, n_frames: int, target, period_s: float = 1.0):
-        from flightpose import metrics
+        from flightpose.measure import metrics
 
         self.n, self.target, self.period = n_frames, target, period_s
         self.pts = metrics.sample_vertices(target.vertices_mm, 1000, 0)
@@ -112,7 +112,7 @@ class LiveLine:
         self.answered = 0
 
     def __call__(self, send, frame, msg, recv_ns) -> None:
-        from flightpose import metrics
+        from flightpose.measure import metrics
         from sim_link.replay import pose_from_message
 
         self.answered += 1

@@ -8,7 +8,7 @@
                                   scene_gt_info.json       {"N": []}
     OUT/empty_kinds.json   {"kinds": [...], "scenes": {"<split>/seq_KKKKKK/000000": kind}}
 
-``flightpose.bop.BopDataset.images(split)`` reads the frames (``split()`` yields one record per
+``flightpose.bop.reader.BopDataset.images(split)`` reads the frames (``split()`` yields one record per
 object, so none here). The kinds, ``KINDS``, evenly over each split:
 
 - ``black``: even frames exactly 0 (the independent client's frame), odd ones a dark sensor frame
@@ -42,8 +42,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flightpose import bop
-from flightpose.geometry import random_rotation
+from flightpose.bop import reader as bop
+from flightpose.core.geometry import random_rotation
 
 from .scene import (
     EARTH_RADIUS_KM,
@@ -74,7 +74,7 @@ NOVEL_KINDS = (
 )
 FAMILIES = {"fitted": KINDS, "novel": NOVEL_KINDS}
 ALL_KINDS = KINDS + NOVEL_KINDS  # a kind's index here keys its frames and its sequence folder
-SPLITS = ("validation", "testing")  # of flightpose.bop.SPLITS; the index here keys frame_rng
+SPLITS = ("validation", "testing")  # of flightpose.bop.reader.SPLITS; the index here keys frame_rng
 KINDS_FILE = "empty_kinds.json"
 FORMAT_VERSION = 1
 

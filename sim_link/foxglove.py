@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from flightpose.geometry import matrix_to_quaternion
+from flightpose.core.geometry import matrix_to_quaternion
 
 IMAGE_TOPIC = "/camera/image"
 CALIBRATION_TOPIC = "/camera/calibration"
@@ -165,7 +165,7 @@ class FoxgloveView:
         from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
         from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
-        from flightpose.protocol import pose_from_message
+        from flightpose.wire.protocol import pose_from_message
 
         pose = pose_from_message(msg)
         if pose is None:
@@ -195,7 +195,7 @@ class FoxgloveView:
         from foxglove_schemas_protobuf.Point2_pb2 import Point2
         from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 
-        from flightpose.overlay import box_edges, project
+        from flightpose.measure.overlay import box_edges, project
 
         uv = project(self.corners, K, R, t_mm)
         if uv is None:

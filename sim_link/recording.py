@@ -40,7 +40,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from flightpose import protocol as P
+from flightpose.wire import protocol as P
 
 PROFILE = "flightpose"
 FRAMES_TOPIC = "/camera/frames"
@@ -253,7 +253,7 @@ class RecordingWriter:
 
     def set_target(self, target: Target) -> None:
         if self.view is not None:
-            from flightpose.overlay import box_corners
+            from flightpose.measure.overlay import box_corners
 
             self.view.corners = box_corners(target.vertices_mm)
         now = time.time_ns()
@@ -339,8 +339,8 @@ def bop_frames(
     the target. ``limit`` picks the same evenly spread frames as ``flightpose eval --limit``."""
     import cv2
 
-    from flightpose.bop import BopDataset
-    from flightpose.evaluate import evenly_spaced
+    from flightpose.bop.reader import BopDataset
+    from flightpose.measure.evaluate import evenly_spaced
 
     if not rate_hz > 0:
         raise ValueError(f"rate: expected > 0, found {rate_hz}")
@@ -427,7 +427,7 @@ def bop_main(argv: list[str] | None = None) -> int:
         "schemas), which double a recording's size; replay needs only the msgpack channels",
     )
     args = p.parse_args(argv)
-    from flightpose.bop import BopFormatError
+    from flightpose.bop.reader import BopFormatError
 
     try:
         frames, target = bop_frames(args.data, args.split, args.rate, args.limit, args.obj_id)

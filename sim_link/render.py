@@ -1,6 +1,6 @@
 """A z-buffered triangle rasterizer in numpy: exact visibility, Blinn-Phong shading, anti-aliased edges.
 
-Pixel convention (the same as ``flightpose.camera.scale_intrinsics``): pixel (row i, column k) covers
+Pixel convention (the same as ``flightpose.core.camera.scale_intrinsics``): pixel (row i, column k) covers
 [k, k+1) × [i, i+1) and its centre is (k + 0.5, i + 0.5). The visible mask is the z-buffer sampled at
 pixel centres, so "pixel centre inside a front triangle of the projected mesh" reproduces it exactly.
 
@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from flightpose.camera import project_camera_points
+from flightpose.core.camera import project_camera_points
 
 from .target import PANEL_TEXEL_MM, TargetModel
 

@@ -11,7 +11,7 @@ shifts t_0 by the recording's length. Every send gets its own ``frame_id`` (the 
 number) and keeps the recorded capture stamp.
 
 Report: ADD-0.1d (and the rest of the `flightpose eval` table) per near / medium / far / all against
-the recorded ground truth, scored by ``flightpose.scoring.summarize`` on the recording's target mesh,
+the recorded ground truth, scored by ``flightpose.measure.scoring.summarize`` on the recording's target mesh,
 so the numbers are those of `flightpose eval` on the same frames; latency from each frame's scheduled
 send time to its pose (so a stalled service shows in the tail, no coordinated omission) p50 / p90 /
 p99 / max; frames sent, poses received, rejected, dropped (sent and never answered), late (the
@@ -19,8 +19,8 @@ service's deadline verdict), and the send jitter of the replayer itself.
 
 With ``flightpose serve --track`` the pose messages carry the filter's pose (``mode``,
 ``filtered_quaternion``, ...) and the report gains a ``tracked`` section scored by the code of
-`flightpose eval --track` (``flightpose.scoring``: ``summarize`` / ``frame_errors``, ``TrackedScores``
-over ``flightpose.track``'s ``temporal_sums`` and ``nees``): the same accuracy table for the filtered poses, jitter and
+`flightpose eval --track` (``flightpose.measure.scoring``: ``summarize`` / ``frame_errors``, ``TrackedScores``
+over ``flightpose.track.filter``'s ``temporal_sums`` and ``nees``): the same accuracy table for the filtered poses, jitter and
 lag of the raw and the filtered poses (``tracked["raw"]`` holds the raw ones), NEES of each against
 the truth under its own covariance, measurements gated out and the share of pose messages in tracking
 mode; ``tracked_frames`` holds the filtered poses' per-frame errors. A sequence (what jitter and lag
@@ -47,8 +47,8 @@ import msgpack
 import numpy as np
 import zmq
 
-from flightpose import protocol as P
-from flightpose.protocol import pose_from_message
+from flightpose.wire import protocol as P
+from flightpose.wire.protocol import pose_from_message
 from sim_link.camera_link import NS, CameraLink, schedule
 from sim_link.recording import Frame, Recording, RecordingError, Target
 
@@ -187,8 +187,8 @@ def build_report(
 ) -> dict[str, Any]:
     """Counters, latency and (with a target and ground truth) the `flightpose eval` accuracy tables;
     with a ``serve --track`` service also the ``tracked`` section (``tracked_report``)."""
-    from flightpose import metrics
-    from flightpose.scoring import summarize
+    from flightpose.measure import metrics
+    from flightpose.measure.scoring import summarize
 
     per_frame, latencies, jitter = [], [], []
     pts = metrics.sample_vertices(target.vertices_mm, n_points, seed) if target is not None else None
@@ -246,8 +246,8 @@ def build_report(
 
 
 def _errors(pose: P.Pose | None, frame: Frame, pts: np.ndarray) -> dict[str, float | None]:
-    """`flightpose.scoring.frame_errors` of a pose (mm; None: no pose) against the frame's truth."""
-    from flightpose.scoring import frame_errors
+    """`flightpose.measure.scoring.frame_errors` of a pose (mm; None: no pose) against the frame's truth."""
+    from flightpose.measure.scoring import frame_errors
 
     R, t_mm = (pose.R, pose.t) if pose is not None else (None, None)
     return frame_errors(R, t_mm, frame.truth.R, frame.truth.t_mm, frame.intrinsics, pts)
@@ -265,12 +265,12 @@ def tracked_report(
     """The ``tracked`` section of a replay against a ``serve --track`` service, and its per-frame rows.
 
     The filtered pose of each answer is scored by the scorer of `flightpose eval --track`
-    (``flightpose.scoring``): ``summarize`` over ``frame_errors`` (a frame without a filtered pose
+    (``flightpose.measure.scoring``): ``summarize`` over ``frame_errors`` (a frame without a filtered pose
     fails every threshold, so the table has the raw table's frames and depth bins), and
     ``TrackedScores`` for jitter, lag and NEES (each pose under its own covariance, the published raw
     pose standing for the measurement); a sequence is a run of consecutive recording frames of one
     scene and instance. ``gated_out`` and ``tracking_pct`` count the pose messages."""
-    from flightpose.scoring import TrackedScores, summarize
+    from flightpose.measure.scoring import TrackedScores, summarize
 
     scores = TrackedScores()
     rows: list[dict[str, Any]] = []
@@ -335,7 +335,7 @@ def tracked_report(
 def format_report(report: dict[str, Any], source: str | None = None) -> str:
     """The report as text; ``source`` names where the frames came from when they were not replayed
     from a recording (the demo's live-rendered camera)."""
-    from flightpose.eval_report import format_table
+    from flightpose.measure.eval_report import format_table
 
     lines = []
     if report.get("accuracy"):
@@ -367,7 +367,7 @@ def format_report(report: dict[str, Any], source: str | None = None) -> str:
 def format_tracked(tracked: dict[str, Any]) -> str:
     """The ``tracked`` section as text: the filtered poses' accuracy table (as `eval --track` prints
     it), then raw against tracked jitter, lag and NEES, gated-out measurements and tracking share."""
-    from flightpose.eval_report import format_table, temporal_rows
+    from flightpose.measure.eval_report import format_table, temporal_rows
 
     lines = ["tracked (the service's pose filter, serve --track):"]
     if "n_per_bin" in tracked:
@@ -487,8 +487,8 @@ def write_overlays(
 ) -> list[Path]:
     """``replay --overlay`` / ``demo --overlay``: ``count`` answered frames (spread over the true
     depths, or the estimated ones without truth) pictured with the service's box and the true one
-    (``flightpose.overlay``); the paths written. Needs the target's mesh (a recording with a target)."""
-    from flightpose import metrics, overlay
+    (``flightpose.measure.overlay``); the paths written. Needs the target's mesh (a recording with a target)."""
+    from flightpose.measure import metrics, overlay
 
     if target is None:
         raise ValueError("--overlay: the recording carries no target mesh to draw")
@@ -534,7 +534,7 @@ def write_overlays(
 
 def add_overlay_arguments(p: argparse.ArgumentParser) -> None:
     """``--overlay DIR`` and ``--overlay-count N``, as replay and demo take them."""
-    from flightpose import overlay
+    from flightpose.measure import overlay
 
     overlay.add_arguments(p, "the service's box")
 

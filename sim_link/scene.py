@@ -28,8 +28,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from flightpose.camera import SWISSCUBE_SENSOR, intrinsics_from_fov, project_camera_points
-from flightpose.geometry import random_rotation, rodrigues_to_matrix
+from flightpose.core.camera import SWISSCUBE_SENSOR, intrinsics_from_fov, project_camera_points
+from flightpose.core.geometry import random_rotation, rodrigues_to_matrix
 
 from .render import Lights, render_target
 from .sensor import SensorConfig, apply_sensor
@@ -47,7 +47,7 @@ SUN_IRRADIANCE_BGR = np.array([0.93, 0.97, 1.0], np.float32)
 @dataclass(frozen=True)
 class SceneConfig:
     """Camera, depth range and world statistics. Defaults reproduce SwissCube's set-up: its sensor
-    (``flightpose.camera.SWISSCUBE_SENSOR``, rendered with the unrounded K) and its target."""
+    (``flightpose.core.camera.SWISSCUBE_SENSOR``, rendered with the unrounded K) and its target."""
 
     width: int = SWISSCUBE_SENSOR.width
     height: int = SWISSCUBE_SENSOR.height

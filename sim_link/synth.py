@@ -6,7 +6,7 @@
                                   mask_visib/NNNNNN_000000.png     (255 = visible)
                                   scene_gt.json, scene_camera.json, scene_gt_info.json
 
-Every path is flightpose.bop's (its layout functions), the reader's own definition.
+Every path is flightpose.bop.reader's (its layout functions), the reader's own definition.
 
 Deterministic: sequence i of a split is a pure function of (seed, split, i, frames, size), whichever
 worker renders it, so the same arguments give the same files byte for byte. Resumable: every file is
@@ -48,8 +48,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flightpose import bop
-from flightpose.camera import project_camera_points
+from flightpose.bop import reader as bop
+from flightpose.core.camera import project_camera_points
 
 from .render import NEAR_MM
 from .scene import REFERENCE_FRAME_RATE_HZ, SceneConfig, SceneSampler, render_frame

@@ -16,11 +16,11 @@ import math
 
 import numpy as np
 
-from flightpose.camera import SWISSCUBE_K_INT, project
-from flightpose.fusion import LevelPrediction
-from flightpose.geometry import bbox_corners, random_rotation
-from flightpose.quotas import level_quotas, object_size
-from flightpose.track import Measurement, TrackConfig, so3_exp
+from flightpose.core.camera import SWISSCUBE_K_INT, project
+from flightpose.core.geometry import bbox_corners, random_rotation
+from flightpose.estimate.fusion import LevelPrediction
+from flightpose.estimate.quotas import level_quotas, object_size
+from flightpose.track.filter import Measurement, TrackConfig, so3_exp
 
 # ---- fusion's inputs -------------------------------------------------------------------------------
 

@@ -9,7 +9,7 @@ unequal antenna lengths make the object asymmetric, so a pose is recoverable fro
 
 ``write_models`` writes the BOP model files: ``models/obj_000001.ply`` (mm, binary little-endian,
 vertex colours), ``models/models_info.json`` and ``swisscube_bbox.json`` (the 8 corners of the mesh's
-axis-aligned box, in the order of ``flightpose.geometry.bbox_corners``).
+axis-aligned box, in the order of ``flightpose.core.geometry.bbox_corners``).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightpose.geometry import bbox_corners
+from flightpose.core.geometry import bbox_corners
 
 #: Body size (mm). 97.4 × 97.4 × 113.5: body diagonal 178.48 mm, SwissCube's published d = 178.46 (docs/method.md).
 BODY_SIZE_MM = (97.4, 97.4, 113.5)

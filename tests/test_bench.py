@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightpose.bench import FOVEA_STAGES, STAGES, TOTAL, bench, main, synthetic_frames
+from flightpose.measure.bench import FOVEA_STAGES, STAGES, TOTAL, bench, main, synthetic_frames
 
 try:
     from tests.bop_fixture import write_bop_tree, write_constant_model, write_two_pass_model
@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+    from flightpose.core.camera import SWISSCUBE_K_INT, scale_intrinsics
 
     K_int = scale_intrinsics(np.asarray(SWISSCUBE_K_INT), 0.25)  # 128² internal camera
     return write_constant_model(
@@ -37,9 +37,9 @@ def model(tmp_path_factory):
 def test_stages_are_the_services_by_their_wire_names():
     """The bench's columns come from telemetry.STAGES (less queue and parse, which a frame from memory
     skips, plus the pose filter's update), and the end-to-end one is the wire's timings_ms.total."""
-    from flightpose import protocol as P
-    from flightpose import telemetry as T
-    from flightpose.pipeline import StageTimes
+    from flightpose.estimate.pipeline import StageTimes
+    from flightpose.wire import protocol as P
+    from flightpose.wire import telemetry as T
 
     assert TOTAL == "total" == list(P.StageTimes.model_fields)[-1]
     wire = ("decode", "warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion", "refine")
@@ -108,7 +108,7 @@ def test_frames_are_jpeg_of_the_known_camera():
 
 def test_bench_is_runtime_only(model):
     code = (
-        "import sys; from flightpose.bench import bench; bench(sys.argv[1], threads=1, frames=2, warmup=0); "
+        "import sys; from flightpose.measure.bench import bench; bench(sys.argv[1], threads=1, frames=2, warmup=0); "
         "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'export', 'sim_link')]; "
         "assert not bad, bad"
     )
@@ -148,7 +148,7 @@ def test_two_pass_model_on_dataset_frames_times_the_fovea_stages(tmp_path):
     assert r["fovea"]["rotations"] == 1  # the artifact's (no override)
     # an override of the final pass's quarter-turn views: each view is one more session run
     calls = []
-    from flightpose import model as model_module
+    from flightpose.estimate import model as model_module
 
     original = model_module.FlightModel.run
 
@@ -198,7 +198,7 @@ def test_raw_encodings_go_through_the_services_decode(tmp_path, capsys):
     """--encoding bgr8 / mono8: the same frames sent as raw pixels, decoded by protocol.decode_pixels
     (the service's path) — the same poses as their JPEG files; a mono8 stream to a colour-only model is
     refused as the service refuses it (mode_not_supported), naming the modes."""
-    from flightpose.bench import encode_frames
+    from flightpose.measure.bench import encode_frames
 
     root = write_bop_tree(tmp_path / "bop", n_scenes=1, frames_per_scene=4).root
     two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
@@ -236,7 +236,7 @@ def test_the_budget_verdict_divides_by_the_session_alone_where_the_bench_timed_i
     """The flight budget: met by ≥ 60 FPS with p99 ≤ 30 ms, or by p99 ≤ 5× the session's p50 — the
     session timed alone between the loop's frames where the document has it, else the frames' own
     session stage (the single-frame path runs it every frame)."""
-    from flightpose.bench import budget_verdict, format_budget
+    from flightpose.measure.bench import budget_verdict, format_budget
 
     single = {"fps": 20.0, "latency_ms": {"total": {"p99": 45.0}, "session": {"p50": 10.0}}}
     v = budget_verdict(single)

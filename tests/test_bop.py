@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from flightpose.bop import (
+from flightpose.bop.reader import (
     SPLITS,
     BopDataset,
     BopFormatError,

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.skipif(
 
 def test_committed_card_regenerates_byte_identical_from_its_json():
     from export.card import render_card
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
 
     doc = json.loads((MODELS / "cube_eval.json").read_text())
     meta = load_model(MODELS / "cube.onnx", threads=1, warmup=0).metadata.model_dump(mode="json")
@@ -28,7 +28,7 @@ def test_committed_card_regenerates_byte_identical_from_its_json():
 
 def test_card_lists_the_benches_in_order_and_skips_missing_ones():
     from export.card import BENCH_KEYS, render_card
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
 
     doc = json.loads((MODELS / "cube_eval.json").read_text())
     meta = load_model(MODELS / "cube.onnx", threads=1, warmup=0).metadata.model_dump(mode="json")

@@ -22,12 +22,12 @@ from export.covariance import (
     pose_error_mm,
     set_covariance_calibration,
 )
-from flightpose.artifact import ArtifactMetadata, CovarianceCalibration, MetadataError
-from flightpose.camera import SWISSCUBE_K_INT, project, scale_intrinsics, virtual_camera
-from flightpose.fusion import pose_covariance
-from flightpose.geometry import rodrigues_to_matrix
-from flightpose.pipeline import Estimator
-from flightpose.track import CHI2_6DOF_999, nees, so3_exp
+from flightpose.core.camera import SWISSCUBE_K_INT, project, scale_intrinsics, virtual_camera
+from flightpose.core.geometry import rodrigues_to_matrix
+from flightpose.estimate.artifact import ArtifactMetadata, CovarianceCalibration, MetadataError
+from flightpose.estimate.fusion import pose_covariance
+from flightpose.estimate.pipeline import Estimator
+from flightpose.track.filter import CHI2_6DOF_999, nees, so3_exp
 from tests.test_pipeline_fovea import K_SENSOR, OracleModel, estimator_for, frame, metadata
 
 MODEL = Path(__file__).resolve().parents[1] / "models" / "cube.onnx"
@@ -233,7 +233,7 @@ def test_metadata_round_trip_and_errors_that_name_key_expected_and_found():
 
 @pytest.mark.skipif(not MODEL.is_file(), reason="models/cube.onnx is not in this checkout")
 def test_set_covariance_calibration_writes_the_artifact(tmp_path):
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
 
     path = tmp_path / "m.onnx"
     shutil.copy(MODEL, path)
@@ -311,7 +311,7 @@ def test_calibrated_oracle_poses_are_consistent_when_the_noise_is_what_fusion_as
 @pytest.mark.skipif(not MODEL.is_file(), reason="models/cube.onnx is not in this checkout")
 def test_fit_on_the_shipped_model_end_to_end(tmp_path):
     from export.covariance import fit_covariance_calibration
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
     from sim_link.synth import generate
 
     root = tmp_path / "targets"

@@ -1,4 +1,4 @@
-"""The edge search and the edge's profile model (``flightpose.edge_search``)."""
+"""The edge search and the edge's profile model (``flightpose.refine.edge_search``)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from export.refine_spec import choose_band, table_spread
-from flightpose.edge_search import band_widths_px, normal_cdf, search_edges
+from flightpose.refine.edge_search import band_widths_px, normal_cdf, search_edges
 
 OFFSETS = np.arange(-6, 7, dtype=np.float32)
 

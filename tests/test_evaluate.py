@@ -2,7 +2,7 @@
 
 The artifact is a real ONNX file (tests/bop_fixture.write_constant_model) that predicts one fixed pose:
 the pose of frame 0. So frame 0 is right, every other frame is wrong, and the expected table is known
-by hand as well as through flightpose.metrics.
+by hand as well as through flightpose.measure.metrics.
 """
 
 import json
@@ -11,12 +11,12 @@ import cv2
 import numpy as np
 import pytest
 
-from flightpose import metrics
-from flightpose.bop import BopDataset
-from flightpose.evaluate import evaluate, main
-from flightpose.geometry import matrix_to_quaternion
-from flightpose.model import load_model
-from flightpose.pipeline import Estimator
+from flightpose.bop.reader import BopDataset
+from flightpose.core.geometry import matrix_to_quaternion
+from flightpose.estimate.model import load_model
+from flightpose.estimate.pipeline import Estimator
+from flightpose.measure import metrics
+from flightpose.measure.evaluate import evaluate, main
 
 try:
     from tests.bop_fixture import tiny_tree_and_model, write_constant_model
@@ -143,8 +143,8 @@ def test_cli_errors_name_the_file(tiny, capsys):
 
 
 def test_summary_gives_the_range_error_along_the_line_of_sight():
-    from flightpose.eval_report import format_table
-    from flightpose.scoring import summarize
+    from flightpose.measure.eval_report import format_table
+    from flightpose.measure.scoring import summarize
 
     rng = np.random.default_rng(1)
     frames = []
@@ -174,8 +174,8 @@ def test_summary_gives_the_range_error_along_the_line_of_sight():
 
 
 def test_path_report_counts_paths_scores_nees_and_frames_made_worse():
-    from flightpose.eval_report import format_paths
-    from flightpose.scoring import path_report
+    from flightpose.measure.eval_report import format_paths
+    from flightpose.measure.scoring import path_report
 
     def frame(path, add, net=None, score=None, nees=5.0, skipped="", status="ok"):
         return dict(status=status, pose_from=path, add_mm=add, network_add_mm=net, refine_score=score,
@@ -217,8 +217,8 @@ def test_data_fingerprint_changes_with_an_image_or_a_pose(tiny, tmp_path):
     byte or ground-truth pose another."""
     import shutil
 
-    from flightpose.bop import BopDataset
-    from flightpose.evaluate import data_fingerprint
+    from flightpose.bop.reader import BopDataset
+    from flightpose.measure.evaluate import data_fingerprint
 
     tree, _ = tiny
     copy = tmp_path / "copy"

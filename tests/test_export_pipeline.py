@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from export import onnx_export, train
-from flightpose.artifact import MetadataError
-from flightpose.bop import BopMissingFileError
-from flightpose.camera import project
-from flightpose.geometry import bbox_corners
-from flightpose.grid import level_grid
-from flightpose.model import ModelError, load_model
+from flightpose.bop.reader import BopMissingFileError
+from flightpose.core.camera import project
+from flightpose.core.geometry import bbox_corners
+from flightpose.core.grid import level_grid
+from flightpose.estimate.artifact import MetadataError
+from flightpose.estimate.model import ModelError, load_model
 from tests.bop_fixture import write_bop_tree
 
 TINY = [
@@ -215,7 +215,7 @@ def test_build_test_model_is_a_valid_artifact(tmp_path):
 def _training_split(tree, tmp_path):
     """The fixture's training split cached at 64², its objects, each entry's target depth and the median depth."""
     from export.data import CachedSplit, build_cache, load_objects
-    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+    from flightpose.core.camera import SWISSCUBE_K_INT, scale_intrinsics
 
     split = CachedSplit(
         build_cache(tree, "training", (64, 64), scale_intrinsics(SWISSCUBE_K_INT, 0.125), tmp_path)
@@ -523,7 +523,7 @@ def test_extra_data_joins_the_training_splits_of_several_roots(tree, tmp_path):
     """`extra_data`: a second root's training split joins data's, entry for entry (image, mask, camera,
     pose), and a run trains on both and records the roots in its checkpoint."""
     from export.data import CachedSplit, JoinedSplit, build_cache
-    from flightpose.camera import SWISSCUBE_K_INT, scale_intrinsics
+    from flightpose.core.camera import SWISSCUBE_K_INT, scale_intrinsics
 
     near = tmp_path / "near"
     write_bop_tree(

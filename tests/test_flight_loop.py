@@ -1,4 +1,4 @@
-"""Acquisition and tracking (flightpose.flight_loop) with the detector beside it (flightpose.detector),
+"""Acquisition and tracking (flightpose.loop.flight_loop) with the detector beside it (flightpose.loop.detector),
 and the filter's retrodiction of late measurements (Tracker.update_late)."""
 
 from __future__ import annotations
@@ -10,14 +10,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flightpose.detector import InlineDetector
-from flightpose.flight_loop import FlightLoop
-from flightpose.fusion import PoseEstimate
-from flightpose.geometry import rodrigues_to_matrix
-from flightpose.metrics import add
-from flightpose.pipeline import Estimator, StageTimes, _RunningCost
-from flightpose.refine import EdgeModel, Refiner
-from flightpose.track import Measurement, TrackConfig, Tracker
+from flightpose.core.geometry import rodrigues_to_matrix
+from flightpose.estimate.fusion import PoseEstimate
+from flightpose.estimate.pipeline import Estimator, StageTimes, _RunningCost
+from flightpose.loop.detector import InlineDetector
+from flightpose.loop.flight_loop import FlightLoop
+from flightpose.measure.metrics import add
+from flightpose.refine.refiner import EdgeModel, Refiner
+from flightpose.track.filter import Measurement, TrackConfig, Tracker
 from sim_link.scene import render_frame
 from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
 from tests.test_refine import _perturbed, _state
@@ -242,8 +242,8 @@ def test_a_clock_that_goes_back_starts_a_new_stream(refiner, frames):
 def test_the_process_detector_gives_the_single_frame_path_s_answer(frames):
     import time
 
-    from flightpose.detector import ProcessDetector
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
+    from flightpose.loop.detector import ProcessDetector
 
     f = frames[0]
     det = ProcessDetector(MODEL, threads=1)

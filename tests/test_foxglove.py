@@ -8,8 +8,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from flightpose import overlay
-from flightpose import protocol as P
+from flightpose.measure import overlay
+from flightpose.wire import protocol as P
 from sim_link import foxglove as F
 from sim_link.recording import POSES_TOPIC, Recording, RecordingWriter, bop_frames
 
@@ -112,7 +112,7 @@ def test_boxes_lie_on_their_image_and_the_calibration_is_in_pixel_centres(record
     (p,) = [p for p in poses if p.timestamp.ToNanoseconds() == stamps[f.header["frame_id"]]]
     assert p.pose.position.x == pytest.approx((f.truth.t_mm[0] + 5.0) * 1e-3)
     q = np.array([p.pose.orientation.w, p.pose.orientation.x, p.pose.orientation.y, p.pose.orientation.z])
-    from flightpose.geometry import quaternion_to_matrix
+    from flightpose.core.geometry import quaternion_to_matrix
 
     assert np.allclose(quaternion_to_matrix(q), f.truth.R, atol=1e-9)
 

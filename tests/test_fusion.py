@@ -5,10 +5,17 @@ import time
 import numpy as np
 import pytest
 
-from flightpose.camera import SWISSCUBE_K_INT, project
-from flightpose.fusion import FusionConfig, LevelPrediction, fuse, pose_covariance, select_cells, to_sensor
-from flightpose.geometry import bbox_corners, random_rotation, rotation_angle_deg
-from flightpose.quotas import level_quotas
+from flightpose.core.camera import SWISSCUBE_K_INT, project
+from flightpose.core.geometry import bbox_corners, random_rotation, rotation_angle_deg
+from flightpose.estimate.fusion import (
+    FusionConfig,
+    LevelPrediction,
+    fuse,
+    pose_covariance,
+    select_cells,
+    to_sensor,
+)
+from flightpose.estimate.quotas import level_quotas
 from sim_link.synthetic import CORNERS, REFS, STRIDES, simulate
 
 
@@ -28,7 +35,7 @@ def test_fusion_recovers_known_poses_to_their_covariance_on_1000_seeded_cases():
     within the 99.9 % ellipsoid of its own covariance (χ²₆ < 22.46), i.e. no gross failure, and a
     covariance a filter can trust.
     """
-    from flightpose.geometry import matrix_to_rodrigues
+    from flightpose.core.geometry import matrix_to_rodrigues
 
     consistent, n = 0, 1000
     for levels, R, t in _cases(n, (1.0, 2.0), (1.0, 10.0), seed=0):
@@ -130,7 +137,7 @@ def test_covariance_matches_the_scatter_of_the_estimates():
 
 
 def test_pose_is_the_same_in_the_sensor_camera_after_the_internal_warp():
-    from flightpose.camera import internal_warp, intrinsics_from_fov
+    from flightpose.core.camera import internal_warp, intrinsics_from_fov
 
     K = intrinsics_from_fov(1024, 1024, 100.0)
     rng = np.random.default_rng(6)

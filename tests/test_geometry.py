@@ -7,7 +7,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from flightpose.camera import (
+from flightpose.core.camera import (
     SWISSCUBE_INTERNAL_SIZE,
     SWISSCUBE_K_INT,
     SWISSCUBE_SENSOR,
@@ -20,7 +20,7 @@ from flightpose.camera import (
     warp_points,
     warp_to_internal,
 )
-from flightpose.geometry import (
+from flightpose.core.geometry import (
     bbox_corners,
     compose,
     invert,
@@ -31,7 +31,7 @@ from flightpose.geometry import (
     rodrigues_to_matrix,
     rotation_angle_deg,
 )
-from flightpose.quotas import level_quotas, object_size
+from flightpose.estimate.quotas import level_quotas, object_size
 
 REFS = (32, 64, 128, 256, 512)
 
@@ -71,7 +71,7 @@ def test_swisscube_camera():
 def test_one_swisscube_sensor_gives_the_numbers_each_part_had():
     """K_int, the wire's known camera and the simulator's K all come from SWISSCUBE_SENSOR, and each is
     the value it was written as before there was one definition."""
-    from flightpose.protocol import KNOWN_CAMERAS
+    from flightpose.wire.protocol import KNOWN_CAMERAS
 
     k_int_before = [[303.7865, 0.0, 256.0], [0.0, 303.7865, 256.0], [0.0, 0.0, 1.0]]
     wire_before = [[607.573, 0.0, 512.0], [0.0, 607.573, 512.0], [0.0, 0.0, 1.0]]
@@ -157,7 +157,7 @@ def test_object_size():
 
 def test_importing_flightpose_loads_no_torch_nor_ground_side():
     code = (
-        "import sys, flightpose, flightpose.fusion, flightpose.model, flightpose.pipeline, flightpose.cli;"
+        "import sys, flightpose, flightpose.estimate.fusion, flightpose.estimate.model, flightpose.estimate.pipeline, flightpose.cli;"
         "bad = [m for m in ('torch', 'export', 'sim_link') if m in sys.modules]; print(bad); sys.exit(bool(bad))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import zmq
 
-from flightpose import protocol as P
-from flightpose.geometry import random_rotation
+from flightpose.core.geometry import random_rotation
+from flightpose.wire import protocol as P
 from sim_link.camera_link import CameraLink, schedule
 from sim_link.recording import Frame, Recording, RecordingWriter, Target, Truth, bop_frames, header_map
 from sim_link.replay import build_report, connect_poses, replay, run_replay
@@ -198,9 +198,9 @@ def bop_and_model(tmp_path_factory):
 
 @pytest.fixture()
 def service(bop_and_model):
-    from flightpose.model import load_model
-    from flightpose.pipeline import Estimator
-    from flightpose.service import Service, ServiceConfig
+    from flightpose.estimate.model import load_model
+    from flightpose.estimate.pipeline import Estimator
+    from flightpose.service.service import Service, ServiceConfig
 
     _, model_path = bop_and_model
     model = load_model(model_path, threads=2)
@@ -232,7 +232,7 @@ def test_lockstep_loses_no_frame(bop_and_model, service):
 
 
 def test_replay_accuracy_matches_eval(bop_and_model, service, tmp_path):
-    from flightpose.evaluate import evaluate
+    from flightpose.measure.evaluate import evaluate
 
     tree, model_path = bop_and_model
     svc, ctx = service

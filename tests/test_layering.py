@@ -28,17 +28,17 @@ def imported_roots(tree: ast.AST) -> set[str]:
     return roots
 
 
-MODULES = sorted(p for p in RUNTIME.glob("*.py") if p.name != "cli.py")
+MODULES = sorted(p for p in RUNTIME.rglob("*.py") if p.relative_to(RUNTIME).as_posix() != "cli.py")
 
 
 def test_every_runtime_module_is_checked():
-    assert len(MODULES) >= 19 and RUNTIME / "pipeline.py" in MODULES, [p.name for p in MODULES]
+    assert len(MODULES) >= 19 and RUNTIME / "estimate" / "pipeline.py" in MODULES, [p.name for p in MODULES]
 
 
-@pytest.mark.parametrize("path", MODULES, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: p.relative_to(RUNTIME).as_posix())
 def test_runtime_module_imports_no_ground_side(path):
     bad = imported_roots(ast.parse(path.read_text(), str(path))) & set(FORBIDDEN)
-    assert not bad, f"{path.name} imports {sorted(bad)}"
+    assert not bad, f"{path.relative_to(RUNTIME)} imports {sorted(bad)}"
 
 
 def test_the_checker_sees_function_local_and_dynamic_imports():
@@ -47,13 +47,13 @@ def test_the_checker_sees_function_local_and_dynamic_imports():
 
 
 def test_the_dictionary_is_a_leaf_the_service_imports():
-    """flightpose/telemetry.py (events, counters, stages) imports no module of flightpose, so the service
-    imports it without a circle; docs/protocol.md is written above both (flightpose/protocol_doc.py)."""
-    tree = ast.parse((RUNTIME / "telemetry.py").read_text())
+    """flightpose/wire/telemetry.py (events, counters, stages) imports no module of flightpose, so the service
+    imports it without a circle; docs/protocol.md is written above both (flightpose/wire/protocol_doc.py)."""
+    tree = ast.parse((RUNTIME / "wire" / "telemetry.py").read_text())
     modules = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     modules |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     assert not {m for m in modules if m.split(".")[0] == "flightpose"}, sorted(modules)
-    service = ast.parse((RUNTIME / "service.py").read_text())
-    assert "flightpose.protocol_doc" not in {
+    service = ast.parse((RUNTIME / "service" / "service.py").read_text())
+    assert "flightpose.wire.protocol_doc" not in {
         n.module for n in ast.walk(service) if isinstance(n, ast.ImportFrom) and n.module
     }

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flightpose import metrics as m
+from flightpose.measure import metrics as m
 
 I = np.eye(3)
 Z = np.zeros(3)

@@ -24,7 +24,7 @@ def floor_set(tmp_path_factory):
 
 @pytest.mark.parametrize("name,key", [("cube.onnx", "fp32"), ("cube_int8.onnx", "int8")])
 def test_shipped_model_keeps_its_accuracy(floor_set, name, key):
-    from flightpose.evaluate import evaluate
+    from flightpose.measure.evaluate import evaluate
 
     root, floor = floor_set
     result = evaluate(MODELS / name, root, "testing", threads=2)

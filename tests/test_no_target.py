@@ -16,9 +16,9 @@ from export.calibrate import fit_no_target_rule, set_no_target_rule
 from export.calibrate import main as calibrate_main
 from export.no_target_fit import FitConfig, fit_rule
 from export.no_target_report import detection_table, false_pose_table, report
-from flightpose.artifact import ArtifactMetadata, MetadataError
-from flightpose.bop import BopDataset
-from flightpose.detection import (
+from flightpose.bop.reader import BopDataset
+from flightpose.estimate.artifact import ArtifactMetadata, MetadataError
+from flightpose.estimate.detection import (
     FEATURES,
     LinearTerm,
     NoTargetRule,
@@ -26,7 +26,7 @@ from flightpose.detection import (
     apply_rule,
     features,
 )
-from flightpose.fusion import PoseEstimate
+from flightpose.estimate.fusion import PoseEstimate
 from sim_link.empty import KINDS, EmptySetError, generate_empty, load_kinds
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -175,7 +175,7 @@ def test_artifact_without_the_key_has_no_rule(props):
 
 
 def test_set_no_target_rule_writes_the_artifact(tmp_path):
-    from flightpose.model import load_model
+    from flightpose.estimate.model import load_model
 
     path = tmp_path / "m.onnx"
     shutil.copy(MODEL, path)
@@ -451,9 +451,9 @@ SHIPPED_RULES = {
 @pytest.mark.skipif(not MODEL.is_file(), reason="models/cube.onnx is not in this checkout")
 def test_the_clients_noise_frames_get_no_target_and_a_target_stays_ok():
     """Uniform noise, which once came back `ok` (score 0.60, 16 of 80 inliers), gets no target."""
-    from flightpose.camera import intrinsics_from_fov
-    from flightpose.model import load_model
-    from flightpose.pipeline import Estimator
+    from flightpose.core.camera import intrinsics_from_fov
+    from flightpose.estimate.model import load_model
+    from flightpose.estimate.pipeline import Estimator
     from sim_link.scene import SceneConfig, SceneSampler, render_frame
 
     model = load_model(MODEL, threads=1, warmup=0)
@@ -513,7 +513,7 @@ def test_the_pipeline_judges_by_the_edges_only_where_the_refinement_ran():
     """A pose the network finds (score 0.95 against a rule of 0.9) on a frame of noise: the refinement
     scores its edges low and the edge evidence turns it into no_target; with the refinement skipped
     for the deadline the same pose stays ok."""
-    from flightpose.pipeline import Estimator, StageTimes
+    from flightpose.estimate.pipeline import Estimator, StageTimes
 
     class Stub(Estimator):
         def __init__(self, rule, refine_skipped=""):
@@ -591,7 +591,7 @@ def test_edge_bar_keeps_the_share_of_good_detections_it_is_fitted_for():
 def test_the_edge_floor_rejects_a_pose_whose_edges_are_missing_whatever_its_score():
     """``edge_floor``: a sure network (score 0.99, above the unconfirmed bar) whose refinement found almost
     none of the predicted silhouette is no target; a frame with no silhouette sampled has no evidence."""
-    from flightpose.pipeline import StageTimes
+    from flightpose.estimate.pipeline import StageTimes
 
     rule = NoTargetRule(min_score=0.5, min_edge_score=0.55, unconfirmed_min_score=0.97, edge_floor=0.06)
     sure = estimate(score=0.99)

@@ -1,12 +1,12 @@
-"""Pictures of poses (flightpose.overlay): the box's geometry, where its lines land on the frame (the
+"""Pictures of poses (flightpose.measure.overlay): the box's geometry, where its lines land on the frame (the
 protocol's pixel-edge K convention), the files a run writes, and ``flightpose eval --overlay``."""
 
 import cv2
 import numpy as np
 import pytest
 
-from flightpose import overlay
-from flightpose.evaluate import main as eval_main
+from flightpose.measure import overlay
+from flightpose.measure.evaluate import main as eval_main
 
 try:
     from tests.bop_fixture import tiny_tree_and_model

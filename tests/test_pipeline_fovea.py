@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
-from flightpose.artifact import FORMAT_VERSION, ArtifactMetadata
-from flightpose.camera import SWISSCUBE_K_INT, intrinsics_from_fov, project, scale_intrinsics
-from flightpose.geometry import random_rotation, rodrigues_to_matrix
-from flightpose.model import LevelOutput
-from flightpose.pipeline import Estimator, FoveaConfig, bearing_offset_px
+from flightpose.core.camera import SWISSCUBE_K_INT, intrinsics_from_fov, project, scale_intrinsics
+from flightpose.core.geometry import random_rotation, rodrigues_to_matrix
+from flightpose.estimate.artifact import FORMAT_VERSION, ArtifactMetadata
+from flightpose.estimate.model import LevelOutput
+from flightpose.estimate.pipeline import Estimator, FoveaConfig, bearing_offset_px
 
 SIZE = (128, 128)
 STRIDES = (8, 16, 32)
@@ -100,7 +100,7 @@ class OracleModel:
 
     @staticmethod
     def levels_for_class(outputs, c=0):
-        from flightpose.fusion import LevelPrediction
+        from flightpose.estimate.fusion import LevelPrediction
 
         return [LevelPrediction(o.scores[:, c], o.corners[:, c]) for o in outputs]
 
@@ -387,7 +387,7 @@ def test_a_far_target_the_wide_pass_scores_under_the_threshold_is_looked_for_by_
     looked for by the fovea at its most confident cell's bearing, when that cell reaches
     ``faint_cell_min_score``; the pose stands only where the refinement converged on it. A wide pass
     with nothing that confident, or with the search off, places nothing."""
-    from flightpose.refine import RefineResult
+    from flightpose.refine.refiner import RefineResult
 
     R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
     t = np.array([250.0, -180.0, 8.5 * DIAMETER])
@@ -422,8 +422,8 @@ def test_a_far_target_the_wide_pass_scores_under_the_threshold_is_looked_for_by_
 
 
 def test_the_best_cell_position_is_its_bearing_and_apparent_size():
-    from flightpose.fusion import LevelPrediction
-    from flightpose.pipeline import best_cell_position
+    from flightpose.estimate.fusion import LevelPrediction
+    from flightpose.estimate.pipeline import best_cell_position
 
     rng = np.random.default_rng(5)
     ratios = []
@@ -479,7 +479,7 @@ def test_a_near_fovea_shrinks_its_fill_so_the_nearest_corners_keep_their_size():
 
 def test_the_fovea_follows_the_perspective_rule_its_artifact_was_trained_with():
     """flightpose.fovea.perspective_depth_d is the training's rule, and the runtime's default follows it."""
-    from flightpose.artifact import FoveaSpec
+    from flightpose.estimate.artifact import FoveaSpec
 
     assert FoveaSpec(fill=0.6).perspective_depth_d == 4.0  # written before the key: served at 4 d
     assert FoveaSpec(fill=0.6, perspective_depth_d=0.0).perspective_depth_d == 0.0
@@ -499,8 +499,8 @@ def test_a_fovea_pose_beside_or_behind_the_sensor_is_no_pose_and_places_nothing(
     """A virtual camera turned far off the axis can fit a box in front of itself but behind the sensor
     (found on validation: t_z = −2 mm); that is no pose — not a place for the next fovea (which would
     raise) — and a track predicted behind the sensor leaves the frame to the wide pass."""
-    from flightpose.camera import virtual_camera
-    from flightpose.fusion import PoseEstimate
+    from flightpose.core.camera import virtual_camera
+    from flightpose.estimate.fusion import PoseEstimate
 
     R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
     t = np.array([400.0, -250.0, 1500.0])

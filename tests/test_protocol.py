@@ -13,9 +13,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flightpose import protocol as P
-from flightpose import protocol_doc
-from flightpose import telemetry as T
+from flightpose.wire import protocol as P
+from flightpose.wire import protocol_doc
+from flightpose.wire import telemetry as T
 
 ROOT = Path(__file__).resolve().parents[1]
 K = [[152.0, 0.0, 64.0], [0.0, 152.0, 48.0], [0.0, 0.0, 1.0]]
@@ -461,7 +461,7 @@ def test_covariance_goes_to_ros_order_and_metres():
 
 def _pose_case(seed: int = 0):
     """A fused pose (R, t mm, covariance over (rad, mm)) and a filtered one (R, t m, covariance (rad, m))."""
-    from flightpose.geometry import random_rotation
+    from flightpose.core.geometry import random_rotation
 
     rng = np.random.default_rng(seed)
     A, B = rng.normal(size=(6, 6)), rng.normal(size=(6, 6))
@@ -476,7 +476,7 @@ def _pose_case(seed: int = 0):
 def test_pose_message_puts_the_bytes_the_service_put_on_the_wire(seed):
     """pose_message replaces the service's own conversions: the packed message is byte-identical to one
     built as service.py built it (estimate quaternion and t·1e-3; the filter's t and mm-scaled covariance)."""
-    from flightpose.geometry import matrix_to_quaternion
+    from flightpose.core.geometry import matrix_to_quaternion
 
     (R, t_mm, cov_mm), (Rf, t_m, cov_m) = _pose_case(seed)
     to_mm = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])
@@ -678,7 +678,7 @@ def test_severity_carries_its_log_level():
 def test_the_doc_limits_are_the_service_defaults(monkeypatch):
     import functools
 
-    from flightpose import service
+    from flightpose.service import service
 
     cfg = service.ServiceConfig()
     doc = protocol_doc.render()
@@ -703,7 +703,9 @@ def test_event_throttle_suppresses_and_reports_the_count():
 
 def test_protocol_doc_is_current_and_lists_every_declaration():
     doc = (ROOT / "docs" / "protocol.md").read_text(encoding="utf-8")
-    assert doc == protocol_doc.render(), "run: python -m flightpose.protocol_doc --write docs/protocol.md"
+    assert doc == protocol_doc.render(), (
+        "run: python -m flightpose.wire.protocol_doc --write docs/protocol.md"
+    )
     assert protocol_doc.main(["--check", str(ROOT / "docs" / "protocol.md")]) == 0
     for name in [e.name for e in T.EVENTS] + [c.name for c in T.COUNTERS] + list(P.REJECT_REASONS):
         assert f"`{name}`" in doc
@@ -725,12 +727,12 @@ def test_doc_check_fails_on_a_stale_file(tmp_path):
 
 
 def test_pose_statuses_are_the_estimators_one_list_and_each_is_counted():
-    """One list of outcomes (flightpose.fusion.Status): the wire's status adds the service's own
+    """One list of outcomes (flightpose.estimate.fusion.Status): the wire's status adds the service's own
     ``rejected`` to it, and the health message counts every outcome (``poses_<status>``)."""
     import typing
 
-    from flightpose.fusion import Status
-    from flightpose.telemetry import COUNTERS
+    from flightpose.estimate.fusion import Status
+    from flightpose.wire.telemetry import COUNTERS
 
     assert typing.get_args(P.PoseStatus) == (*typing.get_args(Status), "rejected")
     counted = {c.name for c in COUNTERS}

@@ -8,8 +8,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from flightpose import protocol as P
-from flightpose.camera import SWISSCUBE_SENSOR, intrinsics_from_fov, project
+from flightpose.core.camera import SWISSCUBE_SENSOR, intrinsics_from_fov, project
+from flightpose.wire import protocol as P
 
 ROOT = Path(__file__).resolve().parents[1]
 #: a centred 1024² sensor, as this project writes K (pixel-edge: cx = W/2) and as OpenCV does (W/2 − 0.5)

@@ -1,4 +1,4 @@
-"""Model-based refinement (flightpose.refine) on frames the simulator renders."""
+"""Model-based refinement (flightpose.refine.refiner) on frames the simulator renders."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flightpose.fusion import PoseEstimate
-from flightpose.geometry import rodrigues_to_matrix
-from flightpose.metrics import add
-from flightpose.refine import EdgeModel, RefineConfig, Refiner, RefineSpec, _exp_so3
+from flightpose.core.geometry import rodrigues_to_matrix
+from flightpose.estimate.fusion import PoseEstimate
+from flightpose.measure.metrics import add
+from flightpose.refine.refiner import EdgeModel, RefineConfig, Refiner, RefineSpec, _exp_so3
 from sim_link.scene import SceneSampler, render_frame
 from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
 
@@ -127,7 +127,7 @@ def test_a_frame_without_the_target_does_not_converge(refiner):
 def test_the_pipeline_keeps_the_network_pose_when_the_refinement_does_not_converge(refiner):
     """No harm: a refinement that does not converge leaves the network's pose and covariance as they
     were, marked; one that converges replaces them, marked."""
-    from flightpose.pipeline import Estimator, StageTimes, _RunningCost
+    from flightpose.estimate.pipeline import Estimator, StageTimes, _RunningCost
 
     frame = render_frame(_state(False, 3.0))
     R0, t0 = _perturbed(frame.R, frame.t_mm)
@@ -195,7 +195,7 @@ def test_the_refined_covariance_is_the_posterior_and_calibrates_to_a_consistent_
     of the frames (``export.covariance.fit_covariance_scales``, as ``export.refine_spec --calibrate``
     does): on the other half the 6-DoF NEES median is χ²(6)'s (5.35) within a factor of 3."""
     from export.covariance import fit_covariance_scales
-    from flightpose.track import nees, pose_error
+    from flightpose.track.filter import nees, pose_error
 
     rng = np.random.default_rng(4)
     errors, covs = [], []
@@ -389,7 +389,7 @@ def test_a_refinement_from_the_track_is_fused_as_the_edges_alone():
     filter fuses the edges' information alone (``EdgeInformation``), so its update lands on that MAP
     with the posterior covariance — the prediction is not counted twice — even where the edges leave a
     direction free."""
-    from flightpose.track import Measurement, Tracker, edge_information_mm, pose_error, so3_exp
+    from flightpose.track.filter import Measurement, Tracker, edge_information_mm, pose_error, so3_exp
 
     rng = np.random.default_rng(2)
     tracker = Tracker()
@@ -414,7 +414,7 @@ def test_a_refinement_from_the_track_is_fused_as_the_edges_alone():
 
 
 def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back_when_lost(refiner):
-    from flightpose.pipeline import Estimator, _RunningCost
+    from flightpose.estimate.pipeline import Estimator, _RunningCost
 
     frame = render_frame(_state(False, 3.0))
     R0, t0 = _perturbed(frame.R, frame.t_mm, deg=1.0, range_frac=0.005, lateral_frac=0.002)
@@ -440,7 +440,7 @@ def test_the_track_path_keeps_the_filter_prior_at_its_own_weight(refiner, monkey
     """A refinement from a track's prediction weighs the prediction's rotation by
     ``track_prior_rotation_scale`` (the filter's own covariance), one from a network pose by
     ``prior_rotation_scale``: the prior information each start's fit receives says which."""
-    from flightpose.pipeline import Estimator, _RunningCost
+    from flightpose.estimate.pipeline import Estimator, _RunningCost
 
     frame = render_frame(_state(False, 3.0))
     R0, t0 = _perturbed(frame.R, frame.t_mm, deg=1.0, range_frac=0.005, lateral_frac=0.002)

@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 import zmq
 
-from flightpose import metrics
-from flightpose import protocol as P
-from flightpose.geometry import quaternion_to_matrix
+from flightpose.core.geometry import quaternion_to_matrix
+from flightpose.measure import metrics
+from flightpose.wire import protocol as P
 from sim_link.recording import Frame, RecordingWriter, Target, Truth, header_map
 from sim_link.replay import format_report, main, replay
 
@@ -126,9 +126,9 @@ def at_rest(tmp_path_factory):
 
 @contextlib.contextmanager
 def running_service(model_path, track: bool):
-    from flightpose.model import load_model
-    from flightpose.pipeline import Estimator
-    from flightpose.service import Service, ServiceConfig
+    from flightpose.estimate.model import load_model
+    from flightpose.estimate.pipeline import Estimator
+    from flightpose.service.service import Service, ServiceConfig
 
     model = load_model(model_path, threads=1)
     ctx = zmq.Context()
@@ -154,8 +154,8 @@ def running_service(model_path, track: bool):
 def _eval_track(frames, target, report):
     """`flightpose eval --track`'s scoring (score_tracked, its own filter) of the raw poses the
     service published: the service's filter saw the same measurements at the same stamps."""
-    from flightpose.fusion import PoseEstimate
-    from flightpose.scoring import score_tracked
+    from flightpose.estimate.fusion import PoseEstimate
+    from flightpose.measure.scoring import score_tracked
 
     records, estimates = [], []
     order = [3, 4, 5, 0, 1, 2]
@@ -231,7 +231,7 @@ def test_replay_with_track_reports_the_tracked_section(at_rest):
     assert raw["jitter_pairs"] == tracked["jitter_pairs"] == N - 1
     assert raw["nees_n"] == tracked["nees_n"] == N and len(tracked["nees_band"]) == 2
     assert raw["jitter_deg"] > 1.0 and raw["jitter_mm"] > 2.0  # the corner noise shows
-    # rotation halved; translation by less since linear_accel_psd is 2.5e-3 (flightpose/track.py: measured ranges
+    # rotation halved; translation by less since linear_accel_psd is 2.5e-3 (flightpose/track/filter.py: measured ranges
     # err in runs of frames, so the filter follows them more closely than independent noise would need)
     assert tracked["jitter_deg"] < raw["jitter_deg"] / 2 and tracked["jitter_mm"] < raw["jitter_mm"] / 1.5
     assert tracked["lag_frames"] is None and raw["lag_frames"] is None  # the truth does not move

@@ -1,4 +1,4 @@
-"""One tracked scorer (flightpose.scoring.TrackedScores) behind both tracked reports: `flightpose eval
+"""One tracked scorer (flightpose.measure.scoring.TrackedScores) behind both tracked reports: `flightpose eval
 --track` (score_tracked, its own filter over the measurements) and a replay of ``serve --track``
 (sim_link.replay.tracked_report, the poses the service published) give identical scores when the
 filter's poses are the same. The filter here is a stand-in that returns fixed poses, and the pose
@@ -11,10 +11,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from flightpose import metrics, track
-from flightpose.fusion import PoseEstimate
-from flightpose.geometry import quaternion_to_matrix
-from flightpose.scoring import TrackedScores, score_tracked
+from flightpose.core.geometry import quaternion_to_matrix
+from flightpose.estimate.fusion import PoseEstimate
+from flightpose.measure import metrics
+from flightpose.measure.scoring import TrackedScores, score_tracked
+from flightpose.track import filter as track
 from sim_link.recording import Frame, Target, Truth
 from sim_link.replay import ReplayRun, Send, tracked_report
 
@@ -37,7 +38,7 @@ def _spd(rng, scale: np.ndarray) -> np.ndarray:
 
 def _wire(cov_m: np.ndarray) -> list[float]:
     """The wire's row-major (trans, rot) order of a (rot, trans) covariance in m: a permutation only."""
-    from flightpose.pose_wire import _WIRE_ORDER as order
+    from flightpose.wire.pose import _WIRE_ORDER as order
 
     return np.asarray(cov_m, np.float64)[np.ix_(order, order)].ravel().tolist()
 

@@ -22,13 +22,13 @@ import numpy as np
 import pytest
 import zmq
 
-from flightpose import protocol as P
-from flightpose.artifact import ArtifactMetadata
-from flightpose.camera import project, scale_intrinsics
-from flightpose.geometry import matrix_to_quaternion, rodrigues_to_matrix
-from flightpose.model import load_model
-from flightpose.pipeline import Estimator
-from flightpose.service import Service, ServiceConfig
+from flightpose.core.camera import project, scale_intrinsics
+from flightpose.core.geometry import matrix_to_quaternion, rodrigues_to_matrix
+from flightpose.estimate.artifact import ArtifactMetadata
+from flightpose.estimate.model import load_model
+from flightpose.estimate.pipeline import Estimator
+from flightpose.service.service import Service, ServiceConfig
+from flightpose.wire import protocol as P
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 128
@@ -137,7 +137,7 @@ class Client:
     def __init__(self, frames: str, out: str, tx: zmq.Socket | None = None, curve: tuple | None = None):
         """``tx``: a camera socket already bound (the service connects to it); ``curve``: (the service's
         public key file, this client's secret key file)."""
-        from flightpose.auth import curve_client
+        from flightpose.wire.auth import curve_client
 
         self.ctx = zmq.Context()
         self.pending: list[tuple[bytes, dict]] = []
@@ -271,8 +271,8 @@ def test_events_are_filled_from_the_table_and_a_wrong_call_raises_before_anythin
     stderr-only event is logged and never published."""
     from types import SimpleNamespace
 
-    from flightpose import telemetry as T
-    from flightpose.service import log_event
+    from flightpose.service.service import log_event
+    from flightpose.wire import telemetry as T
 
     ctx = zmq.Context()
     try:
@@ -333,7 +333,7 @@ def test_events_are_filled_from_the_table_and_a_wrong_call_raises_before_anythin
 
 
 def test_resident_bytes_peak_is_never_below_current():
-    from flightpose.service import resident_bytes
+    from flightpose.service.service import resident_bytes
 
     block = np.ones(40_000_000 // 8)  # fresh pages: the kernel's high-water mark lags /proc/self/statm
     rss, peak = resident_bytes()
@@ -689,7 +689,7 @@ def test_late_results_are_published_marked_and_stale_frames_dropped(target_model
 def _serve(args: list[str]) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     return subprocess.Popen(
-        [sys.executable, "-m", "flightpose.service", *args],
+        [sys.executable, "-m", "flightpose.service.service", *args],
         stderr=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
@@ -740,7 +740,7 @@ def test_sigterm_drains_sends_final_health_and_exits_0(target_model):
 
 @pytest.mark.parametrize("kind", ["missing", "garbage"])
 def test_missing_or_invalid_model_fails_at_start_up_with_one_line(tmp_path, kind, capsys):
-    from flightpose.service import main
+    from flightpose.service.service import main
 
     path = tmp_path / "cube.onnx"
     if kind == "garbage":
@@ -753,7 +753,7 @@ def test_missing_or_invalid_model_fails_at_start_up_with_one_line(tmp_path, kind
 
 
 def test_health_command_prints_latest_health_or_fails_on_timeout(target_model, capsys):
-    from flightpose.health import main
+    from flightpose.service.health import main
 
     with Running(target_model) as r:
         assert main(["--connect", r.service.out_endpoint, "--timeout", "5"]) == 0
@@ -858,7 +858,7 @@ def light_model(tmp_path_factory) -> Path:
 
 def _latency_run(model_path):
     """One measured run: (own overhead, bare session + fusion, end to end) medians in ms."""
-    from flightpose.fusion import fuse
+    from flightpose.estimate.fusion import fuse
 
     n, warm = 70, 10
     with Running(model_path, threads=2) as r:
@@ -956,7 +956,7 @@ def test_oversized_parts_are_answered_or_counted_and_the_link_survives(target_mo
 
 
 def _keys(tmp_path: Path) -> dict[str, Path]:
-    from flightpose.auth import keys_main
+    from flightpose.wire.auth import keys_main
 
     assert keys_main(["--out", str(tmp_path / "service"), "service"]) == 0
     assert keys_main(["--out", str(tmp_path / "clients"), "camera"]) == 0
@@ -971,7 +971,7 @@ def _keys(tmp_path: Path) -> dict[str, Path]:
 
 
 def test_curve_lets_allowed_clients_in_and_refuses_and_counts_the_others(target_model, tmp_path):
-    from flightpose.auth import curve_client
+    from flightpose.wire.auth import curve_client
 
     k = _keys(tmp_path)
     curve = {"curve_key": str(k["server_secret"]), "curve_clients": str(k["clients"])}
@@ -1005,7 +1005,7 @@ def test_curve_lets_allowed_clients_in_and_refuses_and_counts_the_others(target_
             assert ev["severity"] == "WARNING_HI" and "socket" in ev["text"]
         finally:
             ctx.destroy(linger=0)
-        from flightpose.health import main as health_main
+        from flightpose.service.health import main as health_main
 
         keys = ["--curve-server-key", str(k["server_public"]), "--curve-key", str(k["camera"])]
         assert health_main(["--connect", r.service.out_endpoint, "--timeout", "5", *keys]) == 0
@@ -1013,7 +1013,7 @@ def test_curve_lets_allowed_clients_in_and_refuses_and_counts_the_others(target_
 
 
 def test_curve_setup_errors_name_the_file_and_exit_2(target_model, tmp_path, capsys):
-    from flightpose.service import main
+    from flightpose.service.service import main
 
     k = _keys(tmp_path)
     base = ["--model", str(target_model), "--frames", "tcp://127.0.0.1:*", "--out", "tcp://127.0.0.1:*"]

@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from flightpose.bop import BopDataset
-from flightpose.camera import intrinsics_from_fov, project
+from flightpose.bop.reader import BopDataset
+from flightpose.core.camera import intrinsics_from_fov, project
 from sim_link.synth import SynthConfigError, generate, main, parse_shard, write_preview
 from tests.test_sim_render import projected_silhouette
 
@@ -243,7 +243,7 @@ def test_the_frame_rate_is_recorded_where_eval_and_bench_read_it(tmp_path):
     """--frame-rate 60 goes into the set's config.json (the default 5 Hz writes nothing, so the sets made
     before the key keep their config) and ``bop_layout.recorded_frame_rate_hz`` reads it back: eval
     --track stamps the frames at it."""
-    from flightpose.bop_layout import BopFormatError, recorded_frame_rate_hz
+    from flightpose.bop.layout import BopFormatError, recorded_frame_rate_hz
     from sim_link.synth import generate
 
     generate(tmp_path / "fast", 0, 1, frames=2, size=64, seed=5, progress=False, frame_rate_hz=60)

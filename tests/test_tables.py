@@ -1,8 +1,8 @@
-"""flightpose.tables: the one markdown-table builder of the generated documents."""
+"""flightpose.core.tables: the one markdown-table builder of the generated documents."""
 
 import pytest
 
-from flightpose.tables import markdown_row, markdown_table
+from flightpose.core.tables import markdown_row, markdown_table
 
 
 def test_markdown_table_lines():

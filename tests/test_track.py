@@ -1,4 +1,4 @@
-"""The pose filter (flightpose/track.py) on synthetic measurement streams.
+"""The pose filter (flightpose/track/filter.py) on synthetic measurement streams.
 
 The truth is a known smooth trajectory: a 5°/s tumble about a fixed axis while the range closes from
 10 d (1.78 m) at 2 cm/s, sampled at 5 Hz. Each measurement is the truth perturbed by noise drawn from
@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from flightpose.track import (
+from flightpose.track.filter import (
     CHI2_6DOF_999,
     Measurement,
     TrackConfig,
@@ -319,7 +319,7 @@ def tiny_bop(tmp_path_factory):
 
 def test_eval_track_writes_tracked_tables(tiny_bop, tmp_path):
     """The constant model predicts frame 0's pose everywhere: the filter sees a target at rest."""
-    from flightpose.evaluate import evaluate, main
+    from flightpose.measure.evaluate import evaluate, main
 
     tree, model = tiny_bop
     result = evaluate(model, tree.root, "testing", track=True, threads=1)
@@ -370,12 +370,12 @@ def test_eval_track_runs_the_closed_loop_of_serve_track(tmp_path):
         from tests.bop_fixture import write_bop_tree, write_two_pass_model
     except ImportError:
         from bop_fixture import write_bop_tree, write_two_pass_model
-    from flightpose.eval_report import format_temporal
-    from flightpose.evaluate import evaluate
+    from flightpose.measure.eval_report import format_temporal
+    from flightpose.measure.evaluate import evaluate
 
     tree = write_bop_tree(tmp_path / "bop", n_scenes=2, frames_per_scene=6)
     two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
-    from flightpose.track import TrackConfig
+    from flightpose.track.filter import TrackConfig
 
     confirmed_only = TrackConfig(place_fovea_when_tentative=False)
     result = evaluate(two_pass, tree.root, "testing", track=True, threads=1, track_config=confirmed_only)
@@ -401,9 +401,9 @@ def test_serve_track_fields_on_a_stream(tmp_path):
     """The service's pose filter over a 5 Hz stream with one flipped pose: the pose message fields."""
     from types import SimpleNamespace
 
-    from flightpose import protocol as P
-    from flightpose.fusion import PoseEstimate
-    from flightpose.service import Service, ServiceConfig
+    from flightpose.estimate.fusion import PoseEstimate
+    from flightpose.service.service import Service, ServiceConfig
+    from flightpose.wire import protocol as P
 
     config = ServiceConfig(frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*", track=True)
     service = Service(SimpleNamespace(sha256="", metadata=None), None, config)  # real sockets, unused here
@@ -450,7 +450,7 @@ def test_edges_fused_at_60_hz_count_per_correlation_time_not_per_frame():
     twelve 60 Hz frames of the same edges inform the filter about as much as one 5 Hz frame (the
     information is fused × dt / τ), where counted per frame they would make it √12 too confident;
     at 5 Hz nothing changes."""
-    from flightpose.track import EdgeInformation, Measurement, TrackConfig, Tracker
+    from flightpose.track.filter import EdgeInformation, Measurement, TrackConfig, Tracker
 
     # no process noise and known (zero) rates: the pose alone is estimated, from the edges
     still = dict(angular_accel_psd=1e-12, linear_accel_psd=1e-12, initial_angular_rate_sigma=1e-9)

@@ -1,4 +1,4 @@
-"""flightpose.camera's virtual camera (the fovea pass): exact pose round trips, the fovea view of a
+"""flightpose.core.camera's virtual camera (the fovea pass): exact pose round trips, the fovea view of a
 rendered frame against a direct render of the virtual camera, covariance rotation."""
 
 import dataclasses
@@ -6,14 +6,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from flightpose.camera import (
+from flightpose.core.camera import (
     intrinsics_from_fov,
     look_at_rotation,
     project,
     virtual_camera,
     warp_image,
 )
-from flightpose.geometry import random_rotation
+from flightpose.core.geometry import random_rotation
 from sim_link.render import Lights, render_target
 from sim_link.target import build_swisscube
 
@@ -68,7 +68,7 @@ def test_covariance_turns_with_the_camera():
     # sampling check: perturb in the virtual frame, map to the sensor, compare second moments
     R_c, t_c = np.eye(3), np.array([0, 0, 900.0])
     d = rng.multivariate_normal(np.zeros(6), cov_c * 1e-8, 20000)
-    from flightpose.geometry import rodrigues_to_matrix
+    from flightpose.core.geometry import rodrigues_to_matrix
 
     R0, t0 = cam.pose_to_sensor(R_c, t_c)
     out = []
@@ -144,10 +144,10 @@ def test_warp_image_keeps_the_pixel_edge_convention():
 
 def test_training_views_shrink_their_fill_as_the_runtime_fovea_does():
     """export.data.FoveaViews with the runtime's perspective rule: each view's focal length is the one
-    flightpose.camera.perspective_fill gives at the view's own (jittered) distance; without it the fill
+    flightpose.core.camera.perspective_fill gives at the view's own (jittered) distance; without it the fill
     is constant and the cache key is the one caches had before the rule."""
     from export.data import FoveaViews, cache_key
-    from flightpose.camera import perspective_fill
+    from flightpose.core.camera import perspective_fill
 
     d, size = 180.0, (128, 128)
     t = np.array([40.0, -30.0, 1.3 * d])

@@ -1,0 +1,1 @@
+"""The BOP dataset reader: the layout, the PLY meshes and the scenes."""

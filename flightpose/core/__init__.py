@@ -1,0 +1,1 @@
+"""The small core: geometry, SO(3), cameras, tables, thread limits."""

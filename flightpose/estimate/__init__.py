@@ -1,0 +1,1 @@
+"""The estimate: the artifact, the network session, level fusion, quotas, detection, the single-frame pipeline."""

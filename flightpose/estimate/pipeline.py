@@ -1,0 +1,682 @@
+"""One frame through the flight pipeline: detect wide, estimate close.
+
+The wide pass warps the whole sensor frame to the network's internal camera, runs the network and
+fuses its levels into a first pose. When the artifact was trained for it (``metadata.fovea``), the
+fovea pass points a virtual camera at that pose (``flightpose.core.camera.virtual_camera``), resamples the
+raw frame so the target fills the same-size input, runs the *same* network again, fuses in the virtual
+camera and turns the pose back to the sensor frame exactly. The fovea pose is the answer; the passes
+must see the target in the same direction (``FoveaConfig.max_bearing_px`` / ``max_bearing_diameters``),
+or the frame gets the explicit ``passes_disagree`` result. A frame whose deadline leaves no room for
+the fovea pass gets the wide pose, marked.
+
+Then, when the artifact carries the target's mesh (``metadata.refine``), the answer is refined against
+the full-resolution frame (``flightpose.refine.refiner``: the mesh's silhouette aligned to the image's edges).
+A refinement that converges gives the pose (``pose_from`` "refined", its own covariance); one that
+does not keeps the network's pose (``refine_skipped`` "not_converged"), and a deadline that cannot
+afford it skips it (``refine_skipped`` "deadline"); its restarts along range run only while the
+frame's deadline leaves the time its first start took. Every pose says which path produced it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from flightpose.core.camera import (
+    VirtualCamera,
+    internal_warp,
+    perspective_fill,
+    validate_intrinsics,
+    virtual_camera,
+    warp_image,
+)
+from flightpose.estimate.artifact import CovarianceCalibration
+from flightpose.estimate.detection import NoTargetRule, apply_rule, no_target
+from flightpose.estimate.fusion import FusionConfig, LevelPrediction, PoseEstimate, fuse, to_sensor
+from flightpose.estimate.model import FlightModel
+from flightpose.refine.refiner import RefineConfig, Refiner
+
+Passes = Literal["wide", "fovea", "both"]
+PASSES: tuple[str, ...] = ("wide", "fovea", "both")
+
+
+@dataclass
+class StageTimes:
+    """Seconds spent in each stage of one frame; ``pose_from`` says which pass gave the answer and
+    ``fovea_skipped`` why the fovea pass did not run (empty when it ran or was not asked for)."""
+
+    warp: float = 0.0
+    session: float = 0.0
+    fusion: float = 0.0
+    fovea_warp: float = 0.0
+    fovea_session: float = 0.0
+    fovea_fusion: float = 0.0
+    refine: float = 0.0
+    pose_from: str = "wide"  # "wide", "fovea", "refined" or "tracked" (the pose filter's prediction)
+    fovea_skipped: str = ""
+    placed_by: str = ""  # what placed the fovea: "wide" (this frame's wide pass) or "track" (a prior)
+    # the wide pass's own outcome (fusion status): "ok", or why its levels gave no pose (then a fovea
+    # with placed_by "wide" was placed by its most confident cell, FoveaConfig.cell_fallback)
+    wide_status: str = ""
+    # the fovea was placed by the faint-cell search (no wide cell reached the objectness threshold:
+    # FoveaConfig.faint_cell_min_score); its pose stands only where the refinement converged on it
+    faint_cell: bool = False
+    # the refined pose came from one of the refinement's alternative starts (RefineConfig.alternative_starts)
+    refine_alternative: bool = False
+    # ... or from a turned start, none nearer having converged (RefineConfig.rotation_hypotheses)
+    refine_turned: bool = False
+    # the refinement: the pass whose pose started it ("wide" or "fovea"; empty when it did not run),
+    # why its pose was not taken ("deadline", "not_converged"; empty when it was, or nothing was
+    # refined), its convergence score (the inlier fraction of the silhouette, NaN when it did not run)
+    refine_start: str = ""
+    refine_skipped: str = ""
+    refine_score: float = float("nan")
+    refine_points: int = 0  # the silhouette samples it scored (0: it sampled none: no evidence either way)
+    # the network's pose (R, t mm) the refinement started from (None when it did not run): what
+    # evaluation compares the refined pose with ("made worse")
+    refine_from: tuple | None = None
+    # what a pose filter fuses of this frame when it differs from the pose (a refinement started from
+    # the filter's own prediction: a flightpose.track.filter.EdgeInformation, the edges alone); None: the pose
+    filter_measurement: object | None = None
+    # the pose filter's step on this frame (a flightpose.track.filter.TrackResult) when the tracking loop
+    # (flightpose.loop.flight_loop) ran it; None otherwise
+    track_result: object | None = None
+
+    @property
+    def total(self) -> float:
+        return sum(getattr(self, n) for n in STAGES)
+
+    @property
+    def edge_score(self) -> float:
+        """The refinement's score as evidence about the pose (what ``NoTargetRule.confirm`` judges): NaN
+        where it did not run (no refinement, skipped for the deadline or a target too small) or sampled
+        none of the silhouette the pose predicts (the target's outline beyond the frame)."""
+        if (
+            not self.refine_start
+            or self.refine_skipped in ("deadline", "too_small")
+            or not self.refine_points
+        ):
+            return float("nan")
+        return float(self.refine_score)
+
+    def as_ms(self) -> dict[str, float]:
+        return {n: getattr(self, n) * 1e3 for n in STAGES}
+
+
+#: the per-frame stages of the estimator, in order (StageTimes' timed fields)
+STAGES = ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion", "refine")
+
+
+@dataclass(frozen=True)
+class FoveaConfig:
+    """The fovea pass. ``fill`` defaults to what the artifact was trained for."""
+
+    fill: float | None = None
+    # The passes disagree when the fovea pass finds the target more than this many wide-input pixels
+    # away from where the wide pass saw it (the bearing of its origin). Only the bearing is compared:
+    # the wide pass resolves where a small target is long before its distance or attitude (measured:
+    # its position errors of 0.5–3 px at 128², its distance 10–30× off while its corners collapse), so a
+    # distance or attitude the fovea pass corrects is no disagreement; a fovea pose elsewhere is.
+    max_bearing_px: float = 6.0
+    # ... or, for a near target, more than this many of its apparent diameters (seen from the fovea
+    # pose's distance): the wide pass's centre errs in proportion to the target's size on the image
+    # (measured on validation, models/cube.md: correct fovea poses up to 0.56 apparent diameters
+    # from the wide bearing at 1 d, i.e. 38 px, while every wrong pose was within 0.4 of it). The
+    # gate asks "the same object?", so a fovea pose inside the wide target's silhouette passes.
+    max_bearing_diameters: float = 0.75
+    # a frame whose remaining budget is below this many times the fovea pass's running mean cost
+    # skips it (the wide pose is answered, marked)
+    deadline_margin: float = 1.2
+    # fovea passes per frame: a second one re-centres and re-zooms on the first one's pose (for a
+    # wide pass whose depth is too far off for the zoom the network was trained on), at one more
+    # session's cost
+    iterations: int | None = None  # None: what the artifact says (flightpose.fovea.iterations)
+    # Quarter-turn views of the final fovea pass: its image is also run turned by 180° (2) or by each
+    # quarter turn (4) — exact pixel permutations, inside the ±180° in-plane rotations the network was
+    # trained on — and every view's cells are mapped back and fused in ONE PnP (α per view). The
+    # views' corner errors are partly independent, so the fused pose is steadier than any one view's.
+    rotations: int | None = None  # None: what the artifact says (flightpose.fovea.rotations)
+    # The wide pass finds the target's direction well before it resolves its scale: a small target's
+    # predicted corners collapse towards their centre and PnP puts it 10–30× too far (measured on the
+    # 128² wide pass, models/cube.md). The distance that places the first fovea is therefore clamped to
+    # the operating range, in target diameters; the later passes re-zoom on the fovea's own pose.
+    min_distance_d: float = 1.0
+    max_distance_d: float = 10.0
+    # When the wide pass's levels give no pose although a cell is confident (too_few_inliers /
+    # pnp_failed: measured on validation, mostly targets nearer than 1.7 d, many truncated by the frame
+    # edge, whose confident cells' corners disagree), the fovea is placed by the most confident cell
+    # (best_cell_position: its corners' bearing and spread), and the fovea pose must agree with that bearing.
+    cell_fallback: bool = True
+    # ... only for a cell at least this confident: on validation the frames it recovered had objectness
+    # 0.98–0.99, while on target-free frames (Earth limb and disc) a fallback at 0.41 and 0.54 produced the
+    # only false poses the no-target rule let through (2 of 1,000 target-free frames in a ship run)
+    cell_fallback_min_score: float = 0.85
+    # When no cell of the wide pass reaches the objectness threshold at all (fusion's "no_target"), a
+    # far target may still be there: at 9–10 d it spans ~8 px of the 128² wide input, and its cells
+    # score 0.2–0.4 (measured on validation: 27 of 269 frames beyond 7 d, their best cell's bearing
+    # within 0.1–1.5° of the target's). The fovea is then placed by the most confident cell at least
+    # this confident (at the range the cell's spread gives, clamped to the operating range); the fovea
+    # pose must agree with its bearing, pass the no-target rule, and the refinement must converge on it
+    # (on target-free validation frames, Sun glare, the search's only poses the rule let through had
+    # fovea scores of 0.94–0.95 and targets too small to refine). None: off.
+    faint_cell_min_score: float | None = 0.15
+    # Nearer than this many diameters the fill shrinks for perspective (flightpose.core.camera.perspective_fill:
+    # a near box's nearest corners keep the size they have there), as the network's training views did:
+    # None follows the artifact (flightpose.fovea.perspective_depth_d; 4.0 for artifacts written before
+    # the key), 0 a constant fill. Measured on validation (trackval, shipped weights, 1–2.5 d): ADD-0.1d
+    # 30 % at a constant 0.5, 39 % with the rule at 4 d (detected 81 → 96 %), 64.0 → 66.4 % at 2.5–4.5 d.
+    perspective_depth_d: float | None = None
+
+    def __post_init__(self):
+        if self.iterations is not None and self.iterations < 1:
+            raise ValueError(f"iterations: expected at least 1 fovea pass, found {self.iterations}")
+        if self.rotations is not None and self.rotations not in ROTATION_VIEWS:
+            raise ValueError(f"rotations: expected one of {sorted(ROTATION_VIEWS)}, found {self.rotations}")
+        if self.faint_cell_min_score is not None and not 0.0 < self.faint_cell_min_score < 1.0:
+            raise ValueError(
+                f"faint_cell_min_score: expected (0, 1) or None, found {self.faint_cell_min_score}"
+            )
+        if not 0.0 <= self.cell_fallback_min_score < 1.0:
+            raise ValueError(
+                f"cell_fallback_min_score: expected [0, 1), found {self.cell_fallback_min_score}"
+            )
+        d = self.perspective_depth_d
+        if d is not None and not (d == 0.0 or d > 0.5):
+            raise ValueError(
+                f"perspective_depth_d: expected a distance above 0.5 diameters, 0 (constant fill) or None "
+                f"(the artifact's), found {d}"
+            )
+        if not 0.0 < self.min_distance_d <= self.max_distance_d:
+            raise ValueError(
+                f"min_distance_d, max_distance_d: expected 0 < min <= max, found "
+                f"{self.min_distance_d}, {self.max_distance_d}"
+            )
+
+
+@dataclass
+class _RunningCost:
+    """A stage's running mean cost (~20-frame exponential memory). A stage skipped for the deadline
+    is not measured, so its estimate also decays on every skip (``skipped``): a cost learnt while the
+    computer was loaded does not keep the stage off for ever once the load is gone — after ~7 skips
+    in a row the estimate has halved, the stage runs again and is measured anew."""
+
+    mean: float = 0.0
+    n: int = 0
+    decay: float = 0.9
+
+    def add(self, seconds: float) -> None:
+        self.n += 1
+        self.mean += (seconds - self.mean) / min(self.n, 20)
+
+    def skipped(self) -> None:
+        self.mean *= self.decay
+
+    def affordable(self, left_s: float | None, margin: float) -> bool:
+        """Whether ``left_s`` seconds afford the stage (always without a budget); counts a skip."""
+        if left_s is None or left_s >= margin * self.mean:
+            return True
+        self.skipped()
+        return False
+
+
+class Estimator:
+    """The per-frame path shared by `serve`, `eval`, `bench` and `replay`."""
+
+    def __init__(
+        self,
+        model: FlightModel,
+        fusion_config: FusionConfig | None = None,
+        class_index: int = 0,
+        passes: Passes | None = None,
+        fovea_config: FoveaConfig | None = None,
+        no_target_rule: NoTargetRule | None | str = "artifact",
+        covariance_calibration: CovarianceCalibration | None | str = "artifact",
+        refine: bool | None = None,
+        refine_config: RefineConfig | None = None,
+    ):
+        self.model = model
+        m = model.metadata
+        self.config = fusion_config or FusionConfig(
+            objectness_threshold=m.fusion.objectness_threshold, alpha=m.fusion.alpha, lam=m.fusion.lam
+        )
+        self.K_int = m.K_int
+        self.keypoints = m.keypoints
+        self.diameter = float(m.diameter_mm)
+        self.reference_sizes = tuple(m.reference_sizes)
+        self.class_index = class_index
+        self.trained_for_fovea = m.fovea is not None
+        self.passes: str = passes or ("both" if self.trained_for_fovea else "wide")
+        if self.passes not in PASSES:
+            raise ValueError(f"passes: expected one of {list(PASSES)}, found {self.passes!r}")
+        if self.passes != "wide" and not self.trained_for_fovea:
+            raise ValueError(
+                f"passes: {self.passes!r} needs a model trained for the fovea pass; "
+                f"{model.path} has no 'flightpose.fovea' metadata (use passes='wide')"
+            )
+        fc = fovea_config or FoveaConfig()
+        fill = fc.fill if fc.fill is not None else (m.fovea.fill if m.fovea else 0.6)
+        its = fc.iterations if fc.iterations is not None else (m.fovea.iterations if m.fovea else 1)
+        rot = fc.rotations if fc.rotations is not None else (m.fovea.rotations if m.fovea else 1)
+        w, h = model.input_size
+        if rot == 4 and w != h:
+            raise ValueError(f"rotations: 4 quarter-turn views need a square input, found {w}x{h}")
+        depth = fc.perspective_depth_d
+        if depth is None:
+            depth = m.fovea.perspective_depth_d if m.fovea else 0.0
+        self.fovea_config = replace(fc, fill=fill, iterations=its, rotations=rot, perspective_depth_d=depth)
+        if rot > 1:  # the views run side by side (FlightModel.run_many)
+            model.prepare_lanes()
+        self.fovea_cost = _RunningCost()
+        # the calibrated no-target decision the shipping step fitted (flightpose.estimate.detection); None: off
+        self.no_target_rule = (
+            NoTargetRule.from_metadata(m) if no_target_rule == "artifact" else no_target_rule
+        )
+        # the calibrated covariance the shipping step fitted (flightpose.estimate.artifact); None: fusion's own
+        self.covariance_calibration = (
+            m.covariance if covariance_calibration == "artifact" else covariance_calibration
+        )
+        self._warp_cache: tuple[bytes, np.ndarray] | None = None
+        # model-based refinement (flightpose.refine.refiner): None follows the artifact (its mesh, and whether
+        # the shipping step enabled it); True needs the artifact's mesh
+        spec = m.refine
+        if refine and spec is None:
+            raise ValueError(
+                f"refine: {model.path} carries no 'flightpose.refine.refiner' mesh to refine with"
+            )
+        self.refiner = (
+            Refiner.from_spec(spec, refine_config)
+            if spec is not None and (refine if refine is not None else spec.enabled)
+            else None
+        )
+        self.refine_cost = _RunningCost()
+
+    # ---- the wide pass ---------------------------------------------------------------------------
+    def warp(self, image: np.ndarray, K_sensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = np.asarray(K_sensor, dtype=np.float64).tobytes()
+        if self._warp_cache is None or self._warp_cache[0] != key:  # one camera: check and compute M once
+            self._warp_cache = (key, internal_warp(validate_intrinsics(K_sensor), self.K_int))
+        M = self._warp_cache[1]
+        return warp_image(_bgr(image), M, self.model.input_size), M
+
+    def _fuse(
+        self, preds: list[LevelPrediction], K: np.ndarray, levels: list[int] | None, views: int = 1
+    ) -> PoseEstimate:
+        """Fuse a pass's per-level predictions (merged over ``views`` turned views: each view keeps
+        its own α cells)."""
+        refs = self.reference_sizes
+        if levels is not None:
+            preds, refs = [preds[k] for k in levels], [refs[k] for k in levels]
+        config = self.config if views == 1 else replace(self.config, alpha=self.config.alpha * views)
+        return fuse(preds, self.keypoints, K, refs, config)
+
+    # ---- the fovea pass --------------------------------------------------------------------------
+    def fovea_camera(self, t_mm: np.ndarray) -> VirtualCamera:
+        """The virtual camera pointed at a target estimated at ``t_mm`` (sensor frame)."""
+        return virtual_camera(t_mm, self.diameter, self.model.input_size, self.fovea_fill(t_mm))
+
+    def fovea_fill(self, t_mm: np.ndarray) -> float:
+        """The fill of a fovea placed at ``t_mm``: the configured one, shrunk for perspective nearer than
+        ``perspective_depth_d`` (FoveaConfig)."""
+        fc = self.fovea_config
+        z = float(np.linalg.norm(t_mm)) / self.diameter
+        return perspective_fill(fc.fill, z, fc.perspective_depth_d or None, fc.min_distance_d)
+
+    def placement(self, t_mm: np.ndarray) -> np.ndarray:
+        """Where the first fovea looks: the estimate's direction, its distance clamped to the range."""
+        t = np.asarray(t_mm, np.float64)
+        fc, d = self.fovea_config, self.diameter
+        dist = float(np.linalg.norm(t))
+        return t * (np.clip(dist, fc.min_distance_d * d, fc.max_distance_d * d) / dist)
+
+    def fovea_to_sensor(self, est: PoseEstimate, cam: VirtualCamera, K_sensor: np.ndarray) -> PoseEstimate:
+        """A pose fused in the virtual camera, in the sensor camera (exact: only the camera turned)."""
+        if not est.ok:
+            return est
+        R, t = cam.pose_to_sensor(est.R, est.t)
+        if not in_front(t):
+            # in front of the virtual camera but not of the sensor: a virtual camera turned far off the
+            # axis (placed by a wrong cue) let PnP fit a box beside or behind the sensor — no pose, and
+            # no place to put the next fovea (measured on a validation frame: t_z = −2 mm)
+            return replace(est, status="pnp_failed")
+        return replace(
+            est,
+            R=R,
+            t=t,
+            covariance=cam.covariance_to_sensor(est.covariance),
+            reprojection_rms_px=est.reprojection_rms_px * float(K_sensor[0, 0]) / float(cam.K_v[0, 0]),
+        )
+
+    def calibrated(self, est: PoseEstimate) -> PoseEstimate:
+        """A sensor-frame pose with the artifact's covariance calibration applied (once, where each pass
+        produces its pose, so before the no-target rule); unchanged without one or without a pose."""
+        if self.covariance_calibration is None or not est.ok:
+            return est
+        return replace(est, covariance=self.covariance_calibration.apply(est.covariance))
+
+    def estimate(
+        self,
+        image: np.ndarray,
+        K_sensor: np.ndarray,
+        levels: list[int] | None = None,
+        passes: Passes | None = None,
+        budget_s: float | None = None,
+        prior_t_mm: np.ndarray | None = None,
+        prior_pose: tuple | None = None,
+    ) -> tuple[PoseEstimate, StageTimes]:
+        """Pose of the target in the sensor camera for one BGR (or mono) image and its intrinsics.
+
+        ``levels`` restricts fusion to those pyramid levels (the paper's per-level ablation): the
+        quotas are then shared among those levels alone, so one level gets all α cells. ``passes``
+        overrides the estimator's default; ``budget_s`` is the time left for this call: the fovea pass
+        is skipped (``times.fovea_skipped = "deadline"``) when the wide pass leaves too little of it.
+        ``prior_t_mm`` (a confident track's predicted position, sensor frame) places the fovea without
+        a wide pass; if the fovea pass then finds no pose, the frame falls back to the wide pass.
+        ``prior_pose`` = (R, t mm, 6×6 covariance over (rad, mm)), a confirmed track's prediction:
+        the refinement starts from it with no network pass at all (``refine_start`` "track"); when it
+        does not converge to a score of ``RefineConfig.track_min_score``, the fovea pass placed by the
+        prediction runs, then the wide pass, as without it. The filter's measurement of such a pose is
+        ``times.filter_measurement`` (the edges alone: ``flightpose.track.filter.EdgeInformation``).
+        The artifact's no-target rule decides the network's answers (not applied to per-level ablations).
+        """
+        started = time.perf_counter()
+        if prior_pose is not None and self.refiner is not None and levels is None:
+            tracked = self.refine_from_prior(image, K_sensor, prior_pose, budget_s)
+            if tracked is not None:
+                return tracked
+            prior_t_mm = np.asarray(prior_pose[1], np.float64)
+        est, times = self._estimate(image, K_sensor, levels, passes, budget_s, prior_t_mm)
+        if levels is not None:  # a per-level ablation is the network's alone
+            return est, times
+        est = apply_rule(self.no_target_rule, est)
+        if self.refiner is not None and est.ok:
+            left = None if budget_s is None else budget_s - (time.perf_counter() - started)
+            est = self.refined(image, K_sensor, est, times, left)
+            if self.no_target_rule is not None and self.no_target_rule.confirms:
+                est = self.no_target_rule.confirm(est, times.edge_score)
+        if est.ok and times.faint_cell and times.pose_from != "refined":
+            # a pose the faint-cell search found stands on its edges alone: no converged refinement
+            # (none, skipped, or not converged), no pose (FoveaConfig.faint_cell_min_score)
+            est = no_target(est)
+        return est, times
+
+    def refine_from_prior(self, image, K_sensor, prior_pose, budget_s=None, min_score=None, failed=None):
+        """(estimate, times) of the refinement started from a track's prediction ``prior_pose`` =
+        (R, t mm, 6×6 covariance over (rad, mm)), or None when it did not hold the target: not
+        converged, or a score under ``min_score`` (default ``RefineConfig.track_min_score``). ``failed``:
+        a StageTimes that receives the attempt's time and score when it returns None."""
+        from flightpose.track.filter import edge_information_mm
+
+        R0, t0, cov0 = (np.asarray(v, np.float64) for v in prior_pose)
+        if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and in_front(t0)):
+            return None
+        # the refinement reads luminance only: a grey frame (the loop decodes tracked JPEGs to grey) is
+        # refined as it is
+        K = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
+        times = StageTimes(refine_start="track", placed_by="track", refine_from=(R0, t0))
+        t_start = time.perf_counter()
+        deadline = None if budget_s is None else t_start + budget_s
+        # one start: a track the refinement does not hold at once is handed to the network (the
+        # range hypotheses would cost up to 5 starts on the frames that then run the network too)
+        # its pyramid only as coarse as the prediction's covariance needs (at 60 Hz: full resolution)
+        res = self.refiner.refine(
+            image,
+            K,
+            R0,
+            t0,
+            cov0,
+            deadline=deadline,
+            restarts=False,
+            sized_by_prior=True,
+            prior_rotation_scale=self.refiner.config.track_prior_rotation_scale,
+        )
+        times.refine = time.perf_counter() - t_start
+        times.refine_score, times.refine_points = res.score, res.points
+        self.refine_cost.add(times.refine)
+        bar = self.refiner.config.track_min_score if min_score is None else min_score
+        if not (res.converged and res.score >= bar):
+            if failed is not None:
+                failed.refine, failed.refine_score, failed.refine_points = times.refine, res.score, res.points
+                failed.refine_start = "track"
+                failed.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
+            return None
+        m = edge_information_mm(res.R, res.t, res.information, cov0)
+        if m is None:
+            return None
+        times.pose_from = "refined"
+        times.filter_measurement = m
+        est = PoseEstimate("ok", res.R, res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)
+        return est, times
+
+    def refined(
+        self, image: np.ndarray, K_sensor: np.ndarray, est: PoseEstimate, times: StageTimes, left_s=None
+    ) -> PoseEstimate:
+        """The network's pose ``est`` refined against the full frame (``times`` records the stage): the
+        refined pose with its covariance when the refinement converged, else ``est`` unchanged."""
+        times.refine_start = times.pose_from
+        if not self.refine_cost.affordable(left_s, self.fovea_config.deadline_margin):
+            times.refine_skipped = "deadline"
+            return est
+        times.refine_from = (est.R, est.t)
+        t0 = time.perf_counter()
+        deadline = None if left_s is None else t0 + left_s
+        res = self.refiner.refine(image, K_sensor, est.R, est.t, est.covariance, deadline=deadline)
+        times.refine = time.perf_counter() - t0
+        self.refine_cost.add(times.refine)
+        times.refine_score, times.refine_points = res.score, res.points
+        if not res.converged:  # a fit the deadline stopped is the deadline's, not the fit's, verdict
+            times.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
+            return est
+        times.pose_from = "refined"
+        times.refine_alternative = res.alternative
+        times.refine_turned = res.turned
+        return replace(est, R=res.R, t=res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)
+
+    def _estimate(self, image, K_sensor, levels, passes, budget_s, prior_t_mm):
+        passes = passes or self.passes
+        image = _bgr(image)  # once: a mono frame is then not converted again by every pass
+        K_sensor = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
+        times = StageTimes()
+        if prior_t_mm is not None and not in_front(prior_t_mm):
+            prior_t_mm = None  # a track predicted behind the sensor places nothing: the wide pass looks
+        if prior_t_mm is not None and passes != "wide":
+            close, ft = self.estimate_fovea(
+                image, K_sensor, np.asarray(prior_t_mm, np.float64), levels, final=True
+            )
+            if levels is None:  # a track-placed fovea pose the rule rejects falls back to the wide pass
+                close = apply_rule(self.no_target_rule, close)
+            if close.ok:
+                times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
+                times.pose_from, times.placed_by = "fovea", "track"
+                self.fovea_cost.add(sum(ft))
+                return close, times
+        t0 = time.perf_counter()
+        internal, M = self.warp(image, K_sensor)
+        t1 = time.perf_counter()
+        outputs = self.model.run(internal)
+        t2 = time.perf_counter()
+        preds = self.model.levels_for_class(outputs, self.class_index)
+        wide = to_sensor(self._fuse(preds, self.K_int, levels), M, self.K_int, K_sensor, self.keypoints)
+        wide = self.calibrated(wide)
+        t3 = time.perf_counter()
+        times.warp, times.session, times.fusion = t1 - t0, t2 - t1, t3 - t2
+        times.wide_status = wide.status
+        if passes == "wide":
+            return wide, times
+        cue = wide.t if wide.ok else None
+        floor = None if cue is not None else self._cell_floor(wide.status)
+        if floor is not None:  # no wide pose: the most confident cell places the fovea
+            cells = preds if levels is None else [preds[k] for k in levels]
+            cue = best_cell_position(cells, self.keypoints, self.K_int, floor)
+            times.faint_cell = cue is not None and wide.status == "no_target"
+        if cue is None:
+            times.fovea_skipped = "no_wide_pose"
+            return wide, times
+        left = None if budget_s is None else budget_s - (t3 - t0)
+        if not self.fovea_cost.affordable(left, self.fovea_config.deadline_margin):
+            times.fovea_skipped = "deadline"
+            return wide, times
+        n_passes = self.fovea_config.iterations
+        close, ft = self.estimate_fovea(image, K_sensor, self.placement(cue), levels, final=n_passes == 1)
+        for i in range(n_passes - 1):
+            if not close.ok:
+                break
+            again, more = self.estimate_fovea(image, K_sensor, close.t, levels, final=i == n_passes - 2)
+            ft = tuple(a + b for a, b in zip(ft, more, strict=True))
+            if not again.ok:  # a re-zoom that loses the target keeps the pass that found it
+                break
+            close = again
+        times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
+        self.fovea_cost.add(sum(ft))
+        times.pose_from, times.placed_by = "fovea", "wide"
+        if passes == "fovea" or not close.ok:
+            return close, times
+        if not self.same_target(cue, close):
+            return replace(close, status="passes_disagree"), times
+        return close, times
+
+    def _cell_floor(self, wide_status: str) -> float | None:
+        """The objectness the wide pass's most confident cell needs to place the fovea when the pass gave
+        no pose of status ``wide_status``: the cell fallback's where its levels gave none (too_few_inliers,
+        pnp_failed), the faint-cell search's where no cell reached the threshold (no_target); None where
+        no cell places it."""
+        fc = self.fovea_config
+        if fc.cell_fallback and wide_status in ("too_few_inliers", "pnp_failed"):
+            return max(self.config.objectness_threshold, fc.cell_fallback_min_score)
+        if fc.faint_cell_min_score is not None and wide_status == "no_target":
+            return fc.faint_cell_min_score
+        return None
+
+    def same_target(self, wide: PoseEstimate | np.ndarray, close: PoseEstimate) -> bool:
+        """Whether the fovea pose is the target the wide pass saw (its pose, or the position its most
+        confident cell gave): their bearings within the larger of ``max_bearing_px`` and
+        ``max_bearing_diameters`` of the target's apparent size (wide input px)."""
+        off = bearing_offset_px(wide, close, self.K_int)
+        if not np.isfinite(off):
+            return False
+        fc = self.fovea_config
+        apparent_px = float(self.K_int[0, 0]) * self.diameter / float(np.linalg.norm(close.t))
+        return off <= max(fc.max_bearing_px, fc.max_bearing_diameters * apparent_px)
+
+    def estimate_fovea(
+        self,
+        image: np.ndarray,
+        K_sensor: np.ndarray,
+        t_mm: np.ndarray,
+        levels: list[int] | None = None,
+        final: bool = True,
+    ) -> tuple[PoseEstimate, tuple[float, float, float]]:
+        """The fovea pass alone around a target estimate (the wide pose, or a tracker's prediction);
+        the ``final`` pass of a frame runs its ``rotations`` quarter-turn views."""
+        t0 = time.perf_counter()
+        cam = self.fovea_camera(t_mm)
+        view = cam.view(_bgr(image), K_sensor)
+        t1 = time.perf_counter()
+        views = self.fovea_config.rotations if final else 1
+        if views == 1:
+            preds = self.model.levels_for_class(self.model.run(view), self.class_index)
+        else:
+            preds = self._turned_levels(view, views)
+        t2 = time.perf_counter()
+        fused = self._fuse(preds, cam.K_v, levels, views)
+        est = self.calibrated(self.fovea_to_sensor(fused, cam, K_sensor))
+        t3 = time.perf_counter()
+        return est, (t1 - t0, t2 - t1, t3 - t2)
+
+    def _turned_levels(self, view: np.ndarray, views: int) -> list[LevelPrediction]:
+        """Per level, the cells of ``view`` run turned by each of ``views`` evenly spaced quarter
+        turns, their corners mapped back to ``view``'s pixels (scores and corners concatenated)."""
+        size = self.model.input_size
+        turns = range(0, 4, 4 // views)
+        images = [np.ascontiguousarray(np.rot90(view, k)) if k else view for k in turns]
+        outputs = self.model.run_many(images)
+        per_view = []
+        for k, out in zip(turns, outputs, strict=True):
+            preds = self.model.levels_for_class(out, self.class_index)
+            per_view.append(
+                [LevelPrediction(p.scores, unrotate_quarter_turns(p.corners, k, size)) for p in preds]
+            )
+        return [
+            LevelPrediction(
+                np.concatenate([p.scores for p in level]), np.concatenate([p.corners for p in level])
+            )
+            for level in zip(*per_view, strict=True)
+        ]
+
+    def estimate_outputs(self, image: np.ndarray, K_sensor: np.ndarray):
+        """The raw network outputs and the warp, for callers that fuse several ways (per-level eval)."""
+        internal, M = self.warp(image, K_sensor)
+        return self.model.run(internal), M
+
+
+#: the quarter-turn view counts of the fovea pass (FoveaConfig.rotations)
+ROTATION_VIEWS = (1, 2, 4)
+
+
+def unrotate_quarter_turns(points: np.ndarray, k: int, size_wh: tuple[int, int]) -> np.ndarray:
+    """Pixel-edge points (..., 2) of an image turned by ``np.rot90(image, k)`` (k quarter turns
+    counter-clockwise), in the unturned image of ``size_wh``. One turn takes the unturned (x, y) to
+    (y, w − x); so back: x = w − y', y = x'."""
+    w, h = size_wh
+    p = np.array(points, dtype=np.float64, copy=True)
+    for i in range(k % 4):
+        # undo the last remaining turn: it turned an image of width w (an even number of turns in) or h
+        width = w if (k - i) % 2 == 1 else h
+        x, y = p[..., 0].copy(), p[..., 1].copy()
+        p[..., 0], p[..., 1] = width - y, x
+    return p
+
+
+def best_cell_position(
+    preds: list[LevelPrediction], keypoints: np.ndarray, K_int: np.ndarray, threshold: float
+) -> np.ndarray | None:
+    """Where the most confident cell of a pass puts the target, in the pass's camera, or None when no
+    cell is above ``threshold`` (or its corners are not numbers). The wide pass's fallback placement
+    of the fovea when its levels give no pose: the bearing of the cell's corner centroid and the
+    distance at which the keypoints' RMS spread about their centroid (s, mm) would project to the
+    corners' (s_px) — seen from a random direction a point set's projected RMS spread is √(2/3) of
+    its 3D one, so Z = f·√(2/3)·s / s_px. Not a pose: a cell's corners need not make one rigid box
+    (that is why fusion found none), but their centre and size place a view that the fovea re-zooms."""
+    best, corners = threshold, None
+    for p in preds:
+        if len(p.scores):
+            j = int(np.argmax(p.scores))
+            if float(p.scores[j]) > best:
+                best, corners = float(p.scores[j]), np.asarray(p.corners[j], np.float64).reshape(-1, 2)
+    if corners is None or not np.all(np.isfinite(corners)):
+        return None
+    kp = np.asarray(keypoints, np.float64)
+    s_mm = float(np.sqrt(np.mean(np.sum((kp - kp.mean(0)) ** 2, axis=1))))
+    centre = corners.mean(0)
+    s_px = float(np.sqrt(np.mean(np.sum((corners - centre) ** 2, axis=1))))
+    if s_px <= 0.0:
+        return None
+    K = np.asarray(K_int, np.float64)
+    z = float(K[0, 0]) * np.sqrt(2.0 / 3.0) * s_mm / s_px
+    ray = np.linalg.solve(K, np.array([centre[0], centre[1], 1.0]))
+    return ray * z
+
+
+def bearing_offset_px(a: PoseEstimate | np.ndarray, b: PoseEstimate | np.ndarray, K_int: np.ndarray) -> float:
+    """How far apart two estimates (poses, or positions) put the target's origin, as seen by the wide
+    pass: the distance between its projections in the internal camera, in pixels (both in the sensor
+    frame, whose rays the internal camera keeps)."""
+    ta = np.asarray(a.t if isinstance(a, PoseEstimate) else a, np.float64)
+    tb = np.asarray(b.t if isinstance(b, PoseEstimate) else b, np.float64)
+    if not (in_front(ta) and in_front(tb)):
+        return float("nan")
+    f = float(K_int[0, 0])
+    return float(np.hypot(*(f * (ta[:2] / ta[2] - tb[:2] / tb[2]))))
+
+
+def in_front(t_mm) -> bool:
+    """Whether a position is a finite point in front of the sensor camera (where a fovea can look)."""
+    t = np.asarray(t_mm, np.float64).reshape(-1)
+    return t.size == 3 and bool(np.all(np.isfinite(t))) and t[2] > 0.0
+
+
+def _bgr(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image

@@ -1,0 +1,1 @@
+"""The stream loop (acquisition and tracking) and the detector beside it."""

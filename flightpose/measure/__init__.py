@@ -1,0 +1,1 @@
+"""The measuring: metrics, scoring, evaluation, the bench, overlays and reports."""

@@ -1,0 +1,614 @@
+"""`flightpose eval`: the flight pipeline (ONNX artifact + runtime fusion) over a BOP split.
+
+Prints the docs/method.md table (ADD at 0.05/0.1/0.2/0.5 d and REP at 2/5/10/20 px per near / medium /
+far / all), the true ADI and the SPEED score; `--per-level` adds the paper's single-level table
+(L1..L5: each level fused alone) next to the fusion; `--plot` draws accuracy against depth; `--json`
+writes the same numbers. `evaluate()` is the reusable entry point (training validation, CI floors);
+the scores are `flightpose.measure.scoring`'s, the tables and the plot `flightpose.measure.eval_report`'s.
+
+Protocol (metrics.wdr_accuracy): ADD over 1,000 mesh vertices drawn with replacement (seed fixed),
+divided by the diameter from models_info.json; near / medium / far are equal thirds of the
+ground-truth depth range of the evaluated frames; a frame without a pose fails every threshold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from flightpose.bop.layout import recorded_frame_rate_hz
+from flightpose.bop.reader import BopDataset, BopFormatError
+from flightpose.estimate.fusion import FusionConfig
+from flightpose.measure import metrics
+from flightpose.measure.eval_report import format_paths, format_table, format_temporal, plot_accuracy_vs_depth
+from flightpose.measure.scoring import (
+    PER_LEVEL_KEY,
+    frame_stamp,
+    path_report,
+    record_errors,
+    score_tracked,
+    split_sequences,
+    summarize,
+)
+
+
+def evenly_spaced(n: int, limit: int | None) -> np.ndarray:
+    """`limit` indices spread evenly over range(n) (covers every sequence and depth), or all: the frames
+    of `flightpose eval --limit` (and of `bop2mcap --limit`, so a replay scores the same ones)."""
+    if limit is None or limit >= n:
+        return np.arange(n)
+    if limit <= 0:
+        return np.arange(0)
+    return np.unique(np.round(np.linspace(0, n - 1, limit)).astype(np.int64))
+
+
+def _progress(iterable, total: int, enabled: bool):
+    if not enabled:
+        return iterable
+    try:
+        from tqdm import tqdm  # optional: not a runtime dependency
+    except ImportError:
+        return iterable
+    return tqdm(iterable, total=total, desc="eval", file=sys.stderr, leave=False)
+
+
+def fovea_placement_errors(frames: list[dict], fill: float, diameter: float) -> dict[str, Any]:
+    """How far off a pass's poses would place the fovea (``virtual_camera(t, d, size, fill)``), in the
+    units the training views are jittered in: the target's centre offset as a fraction of the fovea
+    width (each axis; the angle between the estimated and the true direction × f_v / w) and the zoom
+    error log(‖t̂‖ / ‖t‖). ``frames`` are evaluate()'s per-frame records (with ``t_mm``)."""
+    off, zoom = [], []
+    for f in frames:
+        if f.get("t_mm") is None or f.get("t_true_mm") is None:
+            continue
+        t, g = np.asarray(f["t_mm"], np.float64), np.asarray(f["t_true_mm"], np.float64)
+        angle = float(np.arccos(np.clip(t @ g / (np.linalg.norm(t) * np.linalg.norm(g)), -1.0, 1.0)))
+        off.append(angle * fill * np.linalg.norm(t) / diameter / np.sqrt(2.0))  # per axis
+        zoom.append(float(np.log(np.linalg.norm(t) / np.linalg.norm(g))))
+    if not off:
+        return {"n": 0}
+    off_a, zoom_a = np.asarray(off), np.asarray(zoom)
+    return {
+        "n": len(off),
+        "centre_rms": float(np.sqrt(np.mean(off_a**2))),
+        "centre_p95": float(np.percentile(off_a, 95)),
+        "zoom_log_std": float(zoom_a.std()),
+        "zoom_log_mean": float(zoom_a.mean()),
+        "zoom_log_p95_abs": float(np.percentile(np.abs(zoom_a), 95)),
+    }
+
+
+def evaluate(
+    model,
+    dataset_root: str | Path,
+    split: str = "testing",
+    *,
+    per_level: bool = False,
+    limit: int | None = None,
+    threads: int = 2,
+    fusion_config: FusionConfig | None = None,
+    obj_id: int = 1,
+    class_index: int = 0,
+    n_points: int = 1000,
+    seed: int = 0,
+    depth_bins: str = "thirds",
+    progress: bool = False,
+    passes: str | None = None,
+    track: bool = False,
+    track_rate_hz: float | None = None,
+    track_config=None,
+    fovea_config=None,
+    mono: bool = False,
+    refine: bool | None = None,
+    refine_config=None,
+) -> dict[str, Any]:
+    """Run the flight pipeline over a BOP split and score it with flightpose.measure.metrics.
+
+    `model`: an artifact path or a loaded `flightpose.estimate.model.FlightModel`. Each listed image is read
+    with cv2.imread through `pipeline.Estimator(model, fusion_config).estimate(image, K)`; the pose is
+    compared with scene_gt.json on `n_points` vertices of models/obj_{obj_id:06d}.ply (with replacement,
+    `seed`), ADD divided by the diameter of models_info.json. Returns {"add_0.1d": {"near", "medium", "far", "all"}, ..., "rep_5px", ...,
+    "adi_0.1d" (true ADI), "speed" (mean e_q + e_t over frames with a pose), "detected" (% frames with
+    a pose), "per_level" ({level: {"add_0.1d": {...}}}, with per_level: the whole pipeline, both
+    passes, with fusion restricted to that level), "n_frames", "frames" (per-frame errors), ...}.
+    Accuracies are percentages; an empty bin is None. `passes`: "wide", "fovea" or "both" (default:
+    what the artifact serves). `track`: the loop of ``serve --track``: each sequence in time order
+    beside a pose filter (at `track_rate_hz`, None: the set's recorded rate or 5 Hz; `track_config` a
+    TrackConfig), the track placing the fovea pass of a two-pass artifact (no wide pass;
+    "track_placed_frames" counts them); the raw table, now of the
+    poses the filter was fed, gains the temporal scores, "tracked" holds the filtered poses' table
+    (`score_tracked`) and "tracked_frames" their per-frame errors. `mono`: each frame is read as
+    one grey channel (cv2.IMREAD_GRAYSCALE), as a monochrome camera delivers it, so the same frames
+    score colour and mono. `refine`: model-based refinement against the full frame on (True) or off
+    (False); None: what the artifact says (`refine_config`: a flightpose.refine.refiner.RefineConfig). The
+    result's "paths" section (``path_report``) counts the frames each path answered, the refinement's
+    score distribution, the frames it made worse or better than the network's pose, each path's NEES.
+    """
+    options = dict(fusion_config=fusion_config, class_index=class_index, passes=passes)
+    options.update(fovea_config=fovea_config, refine=refine, refine_config=refine_config)
+    model, model_path, estimator = _estimator(model, threads, options)
+    dataset = BopDataset(dataset_root)
+    track_rate_hz = recorded_frame_rate_hz(dataset_root) if track_rate_hz is None else track_rate_hz
+    records = _split_records(dataset, split, obj_id, limit)
+    diameter = dataset.diameter(obj_id)
+    pts = metrics.sample_vertices(dataset.load_mesh(obj_id).vertices, n_points, seed)
+    levels, started = model.metadata.levels, time.perf_counter()
+    # with track, the track places the fovea pass as it does in `serve --track` (closed loop)
+    loop = (track_rate_hz, track_config) if track and estimator.trained_for_fovea else None
+    runs, n_images = _run_pipeline(estimator, records, len(levels) if per_level else 0, mono, progress, loop)
+    images = [_image_name(rec, dataset.root) for rec in records]
+    frames = [
+        _frame(rec, image, estimate, times, pts)
+        for rec, image, (estimate, _, times) in zip(records, images, runs, strict=True)
+    ]
+    level_frames = _level_frames(records, images, runs, levels, pts) if per_level else {}
+    elapsed = time.perf_counter() - started
+
+    result = summarize(frames, diameter, depth_bins)
+    result["paths"] = path_report(frames, diameter)
+    result["cell_placed_frames"] = _cell_placed_frames(runs)
+    if per_level:
+        result["per_level"] = _per_level_table(level_frames, result, diameter, depth_bins)
+        result["level_frames"] = level_frames
+    if track:
+        tracking = dict(depth_bins=depth_bins, rate_hz=track_rate_hz, config=track_config, images=images)
+        result.update(_tracked_sections(records, runs, pts, diameter, split, **tracking))
+    result.update(split=split, dataset=str(Path(dataset_root)), model=model_path)
+    run = dict(mono=mono, diameter_mm=diameter, n_points=n_points, seed=seed)
+    result.update(_provenance(model, estimator, records, run, elapsed / max(1, n_images)))
+    result["frames"] = frames
+    return result
+
+
+def _estimator(model, threads: int, options: dict[str, Any]) -> tuple[Any, str | None, Any]:
+    """(the loaded model, the path it was loaded from, its pipeline.Estimator with ``options``):
+    `model` is an artifact path or a loaded FlightModel."""
+    from flightpose.estimate.model import load_model
+    from flightpose.estimate.pipeline import Estimator
+
+    if isinstance(model, (str, Path)):
+        model_path, model = str(model), load_model(model, threads=threads)
+    else:
+        model_path = getattr(model, "path", None)
+    return model, model_path, Estimator(model, **options)
+
+
+def _cell_placed_frames(runs) -> int:
+    """The frames whose fovea the wide pass's most confident cell placed (its levels gave no pose)."""
+    return sum(
+        times.pose_from == "fovea" and times.placed_by == "wide" and times.wide_status not in ("", "ok")
+        for _, _, times in runs
+    )
+
+
+def _provenance(model, estimator, records, run: dict[str, Any], seconds_per_frame: float) -> dict[str, Any]:
+    """What a result needs to be reproduced and compared: the artifact, the path it served, the run's
+    settings (``run``: mono, diameter, ADD points and seed), the fusion's, the speed, the data's
+    fingerprint, the library versions."""
+    from flightpose.measure.bench import library_versions
+
+    config = estimator.config  # the artifact's fusion defaults unless overridden
+    return dict(
+        model_sha256=getattr(model, "sha256", None),
+        passes=estimator.passes,
+        refined=estimator.refiner is not None,
+        **run,
+        fusion={k: getattr(config, k) for k in ("objectness_threshold", "alpha", "lam")},
+        seconds_per_frame=seconds_per_frame,
+        data_sha256=data_fingerprint(records),
+        versions=library_versions(),
+    )
+
+
+def _tracked_sections(records, runs, pts, diameter, split, **tracking) -> dict[str, Any]:
+    """`evaluate(track=True)`'s additions: the raw temporal scores, "tracked" (`score_tracked`'s table
+    and the split), "tracked_frames" and "track_placed_frames" (the frames whose fovea the track
+    placed); `tracking` are score_tracked's keyword arguments but the measurements, which are the
+    runs' own (``StageTimes.filter_measurement``)."""
+    from flightpose.track.filter import filter_measurement
+
+    estimates = [estimate for estimate, _, _ in runs]
+    results = [getattr(times, "track_result", None) for _, _, times in runs]
+    if all(r is not None for r in results):  # the tracking loop ran the filter (flightpose.loop.flight_loop)
+        given = [
+            None if times.pose_from == "tracked" else filter_measurement(est, times) for est, _, times in runs
+        ]
+    else:
+        given, results = [getattr(times, "filter_measurement", None) for _, _, times in runs], None
+    raw_temporal, tracked, tracked_frames = score_tracked(
+        records, estimates, pts, diameter, measurements=given, results=results, **tracking
+    )
+    return {
+        **raw_temporal,
+        "tracked": {**tracked, "split": split},
+        "tracked_frames": tracked_frames,
+        "track_placed_frames": sum(times.placed_by == "track" for _, _, times in runs),
+    }
+
+
+def data_fingerprint(records: Sequence) -> str:
+    """SHA-256 over what an evaluation read: each record's image bytes, in order, with its ground truth
+    (R, t) and camera K. Two runs with the same fingerprint scored the same frames against the same
+    truth (a re-render that moved a pixel or a pose changes it)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    seen: set[Path] = set()
+    for rec in records:
+        if rec.image_path not in seen:
+            seen.add(rec.image_path)
+            h.update(Path(rec.image_path).read_bytes())
+        for a in (rec.R, rec.t_mm, rec.K):
+            h.update(np.ascontiguousarray(a, np.float64).tobytes())
+    return h.hexdigest()
+
+
+def _split_records(dataset: BopDataset, split: str, obj_id: int, limit: int | None) -> list:
+    """The split's records of `obj_id`, `limit` of them spread evenly (`evenly_spaced`); at least one."""
+    records = dataset.split(split, obj_id=obj_id)
+    records = [records[i] for i in evenly_spaced(len(records), limit)]
+    if not records:
+        raise BopFormatError(
+            dataset.list_file(split), "images", f"at least one image of obj_id {obj_id}", "none"
+        )
+    return records
+
+
+def _run_pipeline(
+    estimator, records: Sequence, n_levels: int, mono: bool, progress: bool, loop: tuple | None = None
+) -> tuple[list[tuple], int]:
+    """(estimate, single-level estimates, stage times) per record, and the number of images run: one
+    pipeline run per image, whatever its number of instances. With `n_levels`, each level also alone
+    (all α cells of the quota go to it, one reference size: the paper's single-level rows).
+
+    `loop` = (rate_hz, TrackConfig or None): the loop of ``serve --track``. Each sequence runs in
+    time order. With the artifact's refinement, through ``flightpose.loop.flight_loop.FlightLoop``:
+    acquisition, then tracking (each frame refined from the filter's prediction) with the network
+    beside it as an ``InlineDetector`` (its pose of a frame is fused at the next frame: the lag of a
+    detector that finishes within a frame period, deterministic); the filter's steps are the loop's
+    (``StageTimes.track_result``). Without a refinement, beside a pose filter that places the fovea
+    (no wide pass; ``placed_by`` "track"), which `score_tracked` then reproduces exactly."""
+    from flightpose.track.filter import TrackConfig, Tracker, filter_measurement
+
+    cache: dict[Path, tuple] = {}
+    order = [i for seq in split_sequences(records, loop[0]) for i in seq] if loop else range(len(records))
+    tracker, flight, sequence = None, None, None
+    for i in _progress(order, len(records), progress):
+        rec = records[i]
+        if loop and (rec.scene_id, rec.gt_index) != sequence:
+            tracker, sequence = Tracker(loop[1] or TrackConfig()), (rec.scene_id, rec.gt_index)
+            flight = _flight_loop(estimator, tracker)
+        if rec.image_path in cache:
+            continue
+        # as the service decodes: a colour frame the loop will track straight to grey, its file's bytes
+        # to the detector
+        grey = flight is not None and not mono and flight.wants_grey()
+        encoded = Path(rec.image_path).read_bytes() if grey else None
+        if grey:
+            image = cv2.imdecode(np.frombuffer(encoded, np.uint8), cv2.IMREAD_GRAYSCALE)
+        else:
+            image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
+        if image is None:
+            raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
+        stamp = frame_stamp(rec, loop[0]) if tracker else None
+        if flight is not None:
+            estimate, times = flight.step(image, rec.K, stamp, encoded=encoded)
+        else:
+            prior = tracker.fovea_prior_mm(stamp) if tracker else None
+            pose = tracker.refine_prior_mm(stamp) if tracker else None
+            estimate, times = estimator.estimate(image, rec.K, prior_t_mm=prior, prior_pose=pose)
+            if tracker:
+                tracker.update(stamp, filter_measurement(estimate, times))
+        singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(n_levels)]
+        cache[rec.image_path] = (estimate, singles, times)
+    return [cache[rec.image_path] for rec in records], len(cache)
+
+
+def _flight_loop(estimator, tracker):
+    """The tracking loop of one sequence (None for an artifact without a refinement mesh)."""
+    if estimator.refiner is None:
+        return None
+    from flightpose.loop.detector import InlineDetector
+    from flightpose.loop.flight_loop import FlightLoop
+
+    return FlightLoop(estimator, tracker, detector=InlineDetector(estimator))
+
+
+def _image_name(rec, root: Path) -> str:
+    """The record's image as the per-frame errors name it: relative to the dataset root where it can be."""
+    path = rec.image_path
+    return path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
+
+
+def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
+    """The per-frame record of the pipeline's pose: status, score, pass, translations, errors."""
+    ok = estimate.ok
+    return {
+        "image": image,
+        "gt_index": rec.gt_index,
+        "depth_mm": rec.depth_mm,
+        "status": estimate.status,
+        "score": float(estimate.score),
+        "pose_from": times.pose_from,
+        "placed_by": times.placed_by,
+        "refine_start": times.refine_start,
+        "refine_skipped": times.refine_skipped,
+        "refine_score": float(times.refine_score) if np.isfinite(times.refine_score) else None,
+        "refine_ms": times.refine * 1e3,
+        "wide_status": times.wide_status,
+        "faint_cell": bool(times.faint_cell),
+        "refine_alternative": bool(times.refine_alternative),
+        "refine_turned": bool(times.refine_turned),
+        "t_mm": [float(v) for v in estimate.t] if ok else None,
+        "R": [float(v) for v in np.asarray(estimate.R).reshape(9)] if ok else None,
+        "t_true_mm": [float(v) for v in rec.t_mm],
+        # the pose's error against its covariance (6-DoF NEES: χ²(6) for a consistent covariance)
+        "nees": _nees(rec, estimate) if ok else None,
+        # the network's pose the refinement started from, scored the same way (None: not refined)
+        "network_add_mm": (
+            metrics.add(*times.refine_from, rec.R, rec.t_mm, pts) if times.refine_from is not None else None
+        ),
+        **record_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
+    }
+
+
+def _nees(rec, estimate) -> float | None:
+    from flightpose.track.filter import nees, pose_error
+
+    cov = np.asarray(estimate.covariance, np.float64)
+    if not np.all(np.isfinite(cov)):
+        return None
+    v = nees(pose_error(rec.R, rec.t_mm, estimate.R, estimate.t), cov)
+    return float(v) if np.isfinite(v) else None
+
+
+def _level_frames(
+    records: Sequence, images: Sequence[str], runs: Sequence[tuple], levels: Sequence[str], pts: np.ndarray
+) -> dict[str, list[dict]]:
+    """The per-frame records of each level fused alone, by level name."""
+    out: dict[str, list[dict]] = {name: [] for name in levels}
+    for rec, image, (_, singles, _) in zip(records, images, runs, strict=True):
+        for name, est in zip(levels, singles, strict=False):
+            out[name].append(
+                {
+                    "image": image,
+                    "gt_index": rec.gt_index,
+                    "depth_mm": rec.depth_mm,
+                    "status": est.status,
+                    **record_errors(est.R if est.ok else None, est.t if est.ok else None, rec, pts),
+                }
+            )
+    return out
+
+
+def _per_level_table(
+    level_frames: dict[str, list[dict]], fused: dict[str, Any], diameter: float, depth_bins: str
+) -> dict[str, dict]:
+    """ADD-0.1d and detection of each level alone, and of the fusion (`fused`, the summarized table)."""
+    per = {}
+    for name, frames in level_frames.items():
+        s = summarize(frames, diameter, depth_bins)  # same frames, so the same depth bins
+        per[name] = {PER_LEVEL_KEY: s[PER_LEVEL_KEY], "detected": s["detected"]}
+    per["fusion"] = {PER_LEVEL_KEY: fused[PER_LEVEL_KEY], "detected": fused["detected"]}
+    return per
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="flightpose eval",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--model", required=True, help="the ONNX artifact, e.g. models/cube.onnx (required)")
+    p.add_argument(
+        "--data", required=True, help="BOP dataset root, holding testing.txt, models/, seq_*/ (required)"
+    )
+    p.add_argument("--split", default="testing", help="list file name without .txt (default: %(default)s)")
+    p.add_argument("--json", metavar="OUT", help="write the numbers (and per-frame errors) as JSON")
+    p.add_argument("--plot", metavar="PNG", help="plot accuracy against depth (needs matplotlib)")
+    p.add_argument("--per-level", action="store_true", help="also fuse each level alone (paper's L1..L5)")
+    _add_pass_arguments(p)
+    p.add_argument(
+        "--mono",
+        action="store_true",
+        help="read every frame as one grey channel, as a monochrome camera sends it",
+    )
+    p.add_argument(
+        "--refine",
+        choices=("on", "off"),
+        help="model-based refinement against the full frame: on, off (default: what the artifact says)",
+    )
+    p.add_argument(
+        "--threads", type=int, default=2, help="onnxruntime intra-op threads (default: %(default)s)"
+    )
+    p.add_argument(
+        "--limit", type=int, metavar="N", help="N frames spread evenly over the split (default: all)"
+    )
+    p.add_argument(
+        "--bins",
+        choices=("thirds", "fixed"),
+        default="thirds",
+        help="near/medium/far: equal thirds of the depth range (published) or 1-4-7-10 d (default: %(default)s)",
+    )
+    p.add_argument("--obj-id", type=int, default=1, help="BOP obj_id of the target (default: %(default)s)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the 1,000 ADD vertices (default: %(default)s)"
+    )
+    p.add_argument("--no-frames", action="store_true", help="leave the per-frame errors out of the JSON")
+    p.add_argument(
+        "--track",
+        action="store_true",
+        help="run serve --track's loop: each sequence in time order through the pose filter "
+        "(flightpose.track.filter), the track placing the fovea pass (no wide pass); a 'tracked' table, "
+        "jitter, lag, NEES, gated-out poses (use without --limit: a subset is not a sequence)",
+    )
+    p.add_argument(
+        "--track-rate-hz",
+        type=float,
+        help="frame rate that turns image ids into stamps when the dataset has none (default: the rate "
+        "the set records in .synth/config.json, 5 Hz where it records none)",
+    )
+    from flightpose.measure import overlay
+
+    overlay.add_arguments(p)
+    return p
+
+
+def _add_pass_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of the pipeline's passes (which ones; the fovea's fill, passes, rotations,
+    perspective rule and cell fallback), each defaulting to what the artifact says."""
+    from flightpose.estimate.pipeline import ROTATION_VIEWS
+
+    p.add_argument(
+        "--passes",
+        choices=("wide", "fovea", "both"),
+        help="wide pass only, fovea pass (placed by the wide pose) alone, or both with the agreement "
+        "check (default: what the artifact serves: both when it was trained for the fovea pass)",
+    )
+    p.add_argument(
+        "--fovea-fill",
+        type=float,
+        metavar="F",
+        help="fraction of the fovea width the target's diameter spans (default: the artifact's)",
+    )
+    p.add_argument(
+        "--fovea-passes",
+        type=int,
+        metavar="N",
+        help="fovea passes per frame, each re-zoomed on the last (default: the artifact's)",
+    )
+    p.add_argument(
+        "--fovea-rotations",
+        type=int,
+        choices=ROTATION_VIEWS,
+        help="quarter-turn views of the final fovea pass fused in one PnP (default: the artifact's)",
+    )
+    p.add_argument(
+        "--fovea-perspective-depth",
+        type=float,
+        metavar="D",
+        help="nearer than D diameters the fovea fill shrinks so the box's nearest corners keep their size "
+        "there; 0: a constant fill (default: the artifact's, flightpose.fovea.perspective_depth_d)",
+    )
+    p.add_argument(
+        "--no-cell-fallback",
+        action="store_true",
+        help="when the wide pass's levels give no pose, skip the fovea pass instead of placing it by the "
+        "wide pass's most confident cell (the default places it)",
+    )
+
+
+def write_overlays(
+    result: dict[str, Any], dataset_root, split, obj_id, limit, directory, count
+) -> list[Path]:
+    """`flightpose eval --overlay`: ``count`` of the evaluated frames (spread over the ranges) pictured
+    with their estimated and true boxes (``flightpose.measure.overlay``); the paths written."""
+    from flightpose.measure import overlay
+
+    dataset = BopDataset(dataset_root)
+    records = _split_records(dataset, split, obj_id, limit)
+    frames = result["frames"]
+    if len(frames) != len(records):
+        raise ValueError(f"--overlay: expected {len(records)} per-frame rows, found {len(frames)}")
+    diameter = dataset.diameter(obj_id)
+    corners = overlay.box_corners(dataset.load_mesh(obj_id).vertices)
+    mono = bool(result.get("mono"))
+    shots = []
+    for i in overlay.pick([rec.depth_mm for rec in records], count):
+        rec, row = records[i], frames[i]
+        image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
+        R = np.asarray(row["R"], np.float64).reshape(3, 3) if row.get("R") is not None else None
+        t = np.asarray(row["t_mm"], np.float64) if row.get("t_mm") is not None else None
+        errors = {**row, "range_err": overlay.range_error(t, rec.t_mm)}
+        shots.append(
+            overlay.Shot(
+                image=image,
+                K=rec.K,
+                estimate=(R, t) if R is not None else None,
+                truth=(rec.R, rec.t_mm),
+                lines=overlay.error_lines(row["status"], row.get("pose_from", ""), errors, diameter),
+                depth_mm=float(rec.depth_mm),
+                name=row["image"],
+                good=None if row.get("add_mm") is None else row["add_mm"] < 0.1 * diameter,
+            )
+        )
+    return overlay.write(directory, shots, corners, diameter)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from flightpose.estimate.artifact import MetadataError
+    from flightpose.estimate.model import ModelError
+    from flightpose.estimate.pipeline import FoveaConfig
+
+    try:
+        result = evaluate(
+            args.model,
+            args.data,
+            args.split,
+            per_level=args.per_level,
+            limit=args.limit,
+            threads=args.threads,
+            obj_id=args.obj_id,
+            seed=args.seed,
+            depth_bins=args.bins,
+            progress=sys.stderr.isatty(),
+            passes=args.passes,
+            fovea_config=FoveaConfig(
+                fill=args.fovea_fill,
+                iterations=args.fovea_passes,
+                rotations=args.fovea_rotations,
+                cell_fallback=not args.no_cell_fallback,
+                perspective_depth_d=args.fovea_perspective_depth,
+            ),
+            track=args.track,
+            track_rate_hz=args.track_rate_hz,
+            mono=args.mono,
+            refine={"on": True, "off": False}.get(args.refine),
+        )
+    except (BopFormatError, MetadataError, ModelError, FileNotFoundError, ValueError) as exc:
+        print(f"flightpose eval: error: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(result))
+    print(format_paths(result["paths"]))
+    if result.get("cell_placed_frames"):
+        print(
+            f"fovea placed by the wide pass's most confident cell (its levels gave no pose) in "
+            f"{result['cell_placed_frames']} of {result['n_frames']} frames"
+        )
+    if "tracked" in result:
+        print(f"\ntracked (pose filter, {result['tracked']['rate_hz']:g} Hz nominal):")
+        print(format_table(result["tracked"]))
+        print(format_temporal(result))
+    if args.plot:
+        try:
+            print(f"plot: {plot_accuracy_vs_depth(result, args.plot)}")
+        except ImportError:
+            print("flightpose eval: --plot needs matplotlib (pip install matplotlib)", file=sys.stderr)
+            return 2
+    if args.overlay:
+        written = write_overlays(
+            result, args.data, args.split, args.obj_id, args.limit, args.overlay, args.overlay_count
+        )
+        print(f"overlay: {len(written) - 1} frames and {written[-1]}" if written else "overlay: no frames")
+    if args.json:
+        per_frame = ("frames", "level_frames", "tracked_frames")
+        out = {k: v for k, v in result.items() if not (args.no_frames and k in per_frame)}
+        Path(args.json).write_text(json.dumps(out, indent=1))
+        print(f"json: {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""The service: the ZeroMQ server, its command line, the receiver and the health probe."""

@@ -1,0 +1,199 @@
+"""``flightpose serve``'s command line: the options, their defaults and the start-up that builds the
+model, the estimator, the detector process and the :class:`~flightpose.service.service.Service` from them.
+
+Held apart from ``flightpose.service.service`` so that the service module holds the running loop alone; the
+service module keeps ``main``, ``build_parser`` and ``DEFAULTS`` as names that call into this one
+(``python -m flightpose.service.service`` and ``flightpose serve`` run the same command).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+
+import zmq
+
+from flightpose.core.threads import limit_threads
+from flightpose.service.service import Service, ServiceConfig, log_event
+
+
+def parse_stage_budgets(text: str) -> dict[str, float]:
+    out = {}
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        name, _, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected STAGE=MS, found {item!r}") from None
+    return out
+
+
+DEFAULTS = ServiceConfig()  # the command's defaults are the configuration's
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from flightpose.estimate.pipeline import ROTATION_VIEWS
+
+    p = argparse.ArgumentParser(
+        prog="flightpose serve",
+        description="Serve poses over ZeroMQ: frames in on a SUB socket, pose/event/health "
+        "out on one PUB socket (docs/protocol.md).",
+    )
+    p.add_argument("--model", required=True, help="the ONNX artifact, e.g. models/cube.onnx (required)")
+    p.add_argument(
+        "--frames",
+        default=DEFAULTS.frames,
+        help="frame endpoint, bound; prefix '>' to connect instead, '@' to bind explicitly (default: %(default)s)",
+    )
+    p.add_argument(
+        "--out",
+        default=DEFAULTS.out,
+        help="pose/event/health PUB endpoint, bound; '>' and '@' as for --frames (default: %(default)s)",
+    )
+    p.add_argument(
+        "--refine",
+        choices=("on", "off"),
+        help="refine the network's pose against the full frame with the target's mesh (default: what "
+        "the artifact says; 'on' needs an artifact that carries the mesh)",
+    )
+    p.add_argument(
+        "--fovea-rotations",
+        type=int,
+        choices=ROTATION_VIEWS,
+        help="quarter-turn views of the final fovea pass, one session each: fewer for a tighter frame "
+        "budget (default: the artifact's, chosen on validation)",
+    )
+    p.add_argument(
+        "--budget-ms",
+        type=float,
+        default=DEFAULTS.budget_ms,
+        help="end-to-end deadline per frame from receipt, unless the header sets one (default: %(default)s)",
+    )
+    p.add_argument(
+        "--stage-budgets",
+        type=parse_stage_budgets,
+        default={},
+        help="per-stage budgets, e.g. session=120,fusion=40 (default: shares of --budget-ms)",
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=DEFAULTS.threads,
+        help="compute threads for ORT, OpenCV and BLAS (default: %(default)s)",
+    )
+    p.add_argument(
+        "--health-period",
+        type=float,
+        default=DEFAULTS.health_period_s,
+        help="seconds between health messages (default: %(default)s)",
+    )
+    p.add_argument(
+        "--curve-key",
+        metavar="SECRET",
+        help="CURVE on both sockets: the service's secret key file, from flightpose keys (default: no CURVE)",
+    )
+    p.add_argument(
+        "--curve-clients",
+        metavar="DIR",
+        help="with --curve-key: the directory of the client public keys (*.key) allowed to connect",
+    )
+    p.add_argument(
+        "--track",
+        action=argparse.BooleanOptionalAction,
+        default=DEFAULTS.track,
+        help="a camera stream's loop: the first frame acquires (network → refinement), then each frame is "
+        "refined from the pose filter's prediction while the network runs beside it in a detector process; "
+        "each pose message gains mode, filtered pose and covariance, gated_out. --no-track: every frame "
+        "through the single-frame path on its own, for frames that do not form a stream (default: --track "
+        "when the artifact carries a refinement mesh, as models/cube.onnx does)",
+    )
+    p.add_argument("--max-seconds", type=float, default=None, help=argparse.SUPPRESS)  # tests and benches
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        config = ServiceConfig(
+            frames=args.frames,
+            out=args.out,
+            budget_ms=args.budget_ms,
+            threads=args.threads,
+            health_period_s=args.health_period,
+            stage_budget_ms=args.stage_budgets,
+            curve_key=args.curve_key,
+            curve_clients=args.curve_clients,
+            track=args.track,
+        )
+    except ValueError as exc:
+        print(f"flightpose serve: error: {exc}", file=sys.stderr)
+        return 2
+    thread_info = limit_threads(config.threads)
+    try:
+        from flightpose.estimate.model import load_model
+        from flightpose.estimate.pipeline import Estimator, FoveaConfig
+
+        model = load_model(args.model, threads=config.threads)
+        estimator = Estimator(
+            model,
+            fovea_config=FoveaConfig(rotations=args.fovea_rotations),
+            refine={"on": True, "off": False}.get(args.refine),
+        )
+    except Exception as exc:  # one line naming the file and the problem; no service without a model
+        log_event("MODEL_LOAD_FAILED", path=args.model, detail=str(exc), error=type(exc).__name__)
+        return 2
+    from flightpose.wire.auth import AuthError
+
+    detector = None
+    if config.tracks(estimator) and estimator.refiner is not None:
+        from flightpose.loop.detector import ProcessDetector
+
+        # the network beside the tracking loop: its own process, session and one thread, at a lower
+        # priority than the frames' thread
+        detector = ProcessDetector(
+            args.model,
+            threads=1,
+            estimator_kwargs={
+                "fovea_config": FoveaConfig(rotations=args.fovea_rotations),
+                "refine": {"on": True, "off": False}.get(args.refine),
+            },
+        )
+    try:
+        service = Service(model, estimator, config, detector=detector)
+    except AuthError as exc:
+        log_event("AUTH_SETUP_FAILED", detail=str(exc))
+        return _closing(detector, 2)
+    except zmq.ZMQError as exc:
+        log_event("ENDPOINT_FAILED", frames=config.frames, out=config.out, detail=str(exc))
+        return _closing(detector, 2)
+    service.thread_info = thread_info
+    log_event(
+        "ENDPOINTS",
+        frames=service.frames_endpoint,
+        out=service.out_endpoint,
+        threads=thread_info,
+        sha256=service.sha256,
+    )
+
+    def on_signal(signum, _frame):
+        log_event("SIGNAL", signal=signal.Signals(signum).name)
+        service.request_stop()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        service.run(max_seconds=args.max_seconds)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return 0
+
+
+def _closing(detector, code: int) -> int:
+    if detector is not None:
+        detector.close()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,686 @@
+"""``flightpose serve``: the onboard pose service (docs/design.md, "The runtime path of one frame").
+
+Two threads. The receiver drains the frame socket into a one-slot buffer (newest frame wins, the
+replaced ones are counted); the estimator, in the main thread, takes the newest frame and runs
+validate → decode → warp → ONNX session → fusion → sensor camera, then publishes one message on the
+PUB socket. Only the estimator thread touches the PUB socket (ZeroMQ sockets are not thread-safe).
+
+Times: every deadline and stage time is measured on ``time.monotonic_ns`` from the moment the
+receiver took the frame off the socket; the pose carries the frame's own capture stamp, untouched.
+
+Loss: every published message carries its topic's ``seq``; what libzmq drops without a message (a
+connection that failed its handshake, a part over MAXMSGSIZE, which takes the connection with it) is
+seen on the sockets' monitors by the receiver thread and counted (``peers_refused``,
+``frame_link_drops``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zmq
+
+from flightpose.service.receiver import MONITORED, LatestFrame, LinkWatch, Receiver, attach
+from flightpose.track.filter import Tracker, TrackError, filter_measurement
+from flightpose.wire import protocol as P
+from flightpose.wire import telemetry as T
+
+NS_PER_MS = 1_000_000
+
+
+# ---- structured logs ----------------------------------------------------------------------------
+
+
+def log(level: str, event: str, text: str = "", **fields: Any) -> None:
+    """One JSON object per line on stderr."""
+    record = {"ts": round(time.time(), 6), "level": level, "component": "serve", "event": event, "text": text}
+    record.update(fields)
+    try:
+        sys.stderr.write(json.dumps(record, default=str) + "\n")
+        sys.stderr.flush()
+    except (OSError, ValueError):  # stderr closed: logging must never take the service down
+        pass
+
+
+def _log_event(ev: T.EventDef, text: str, fields: dict[str, Any], throttled: int = 0) -> None:
+    """An event's JSON line: its text, id, severity and throttle count, and its ``data`` fields."""
+    data = {name: fields[name] for name in ev.data}
+    log(
+        ev.severity.log_name,
+        ev.name,
+        text,
+        event_id=ev.id,
+        severity=ev.severity.value,
+        throttled=throttled,
+        **data,
+    )
+
+
+def log_event(name: str, /, **fields: Any) -> None:
+    """Log a declared stderr-only event (telemetry.EVENTS, ``published`` False) where there is no
+    service to raise it: start-up failures, the signal handler. EventError for an undeclared name,
+    fields that do not match, or a published event (raise that with :meth:`Service.event`)."""
+    ev = T.event_def(name)
+    if ev.published:
+        raise T.EventError(f"event {name} is published on topic event: raise it with Service.event")
+    _log_event(ev, ev.text(fields), fields)
+
+
+# ---- thread budget: flightpose.core.threads.limit_threads ------------------------------------------
+
+
+def resident_bytes() -> tuple[int, int]:
+    """(current RSS, peak RSS) in bytes, peak ≥ current: the kernel's high-water mark (ru_maxrss) is
+    updated lazily and counts a little less than /proc/self/statm, so it can lag the current value."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    try:
+        with open("/proc/self/statm") as f:
+            rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        rss = peak
+    return rss, max(peak, rss)
+
+
+# ---- configuration ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    frames: str = "tcp://*:5555"
+    out: str = "tcp://*:5556"
+    budget_ms: float = 200.0
+    threads: int = 2
+    health_period_s: float = 1.0
+    rcvhwm: int = 4
+    sndhwm: int = 1000
+    stage_budget_ms: dict[str, float] = field(default_factory=dict)  # overrides of budget_share × budget
+    #: a part over it is answered message_too_large; ZMQ_MAXMSGSIZE is twice it (beyond, libzmq drops)
+    max_message_bytes: int = P.MAX_MESSAGE_BYTES
+    curve_key: str | None = None  # the service's secret key file: CURVE on both sockets
+    curve_clients: str | None = None  # directory of the allowed clients' public keys (*.key)
+    # a camera stream's loop (flightpose.loop.flight_loop: acquisition, then tracking from the pose filter's
+    # prediction with the network beside it); each pose message gains the filter's fields. False: every
+    # frame through the single-frame path on its own (frames that do not form a stream). None: the loop
+    # when the artifact carries a refinement mesh (what tracking refines with), else False
+    track: bool | None = None
+
+    def tracks(self, estimator) -> bool:
+        """Whether this service runs the pose filter with ``estimator``'s artifact."""
+        if self.track is None:
+            return getattr(estimator, "refiner", None) is not None
+        return bool(self.track)
+
+    def __post_init__(self):
+        if not self.budget_ms > 0:
+            raise ValueError(f"budget_ms: expected > 0, found {self.budget_ms}")
+        if self.threads < 1:
+            raise ValueError(f"threads: expected ≥ 1, found {self.threads}")
+        if not self.health_period_s > 0:
+            raise ValueError(f"health_period_s: expected > 0, found {self.health_period_s}")
+        unknown = set(self.stage_budget_ms) - set(T.STAGE_NAMES)
+        if unknown:
+            raise ValueError(f"stage_budget_ms: unknown stages {sorted(unknown)}, expected {T.STAGE_NAMES}")
+        if self.max_message_bytes < 1:
+            raise ValueError(f"max_message_bytes: expected ≥ 1, found {self.max_message_bytes}")
+        if (self.curve_key is None) != (self.curve_clients is None):
+            raise ValueError(
+                "curve_key, curve_clients: expected both (CURVE on) or neither (off), found "
+                f"{self.curve_key!r} and {self.curve_clients!r}"
+            )
+
+    @property
+    def max_transport_bytes(self) -> int:
+        """ZMQ_MAXMSGSIZE: a part over it is dropped by libzmq with the sender's connection."""
+        return 2 * self.max_message_bytes
+
+    def stage_budgets(self) -> dict[str, float]:
+        return {
+            s.name: float(self.stage_budget_ms.get(s.name, s.budget_share * self.budget_ms)) for s in T.STAGES
+        }
+
+
+# ---- the service --------------------------------------------------------------------------------
+
+
+class Service:
+    """Owns the sockets, the receiver thread and the estimator loop."""
+
+    def __init__(
+        self, model, estimator, config: ServiceConfig, context: zmq.Context | None = None, detector=None
+    ):
+        """``detector``: with ``config.track``, the network beside the tracking loop
+        (``flightpose.loop.detector.ProcessDetector``; None: the network runs only to acquire); the service
+        closes it when it stops."""
+        self.model, self.estimator, self.config = model, estimator, config
+        self.ctx = context or zmq.Context.instance()
+        self.counters = T.Counters()
+        self.throttle = T.EventThrottle()
+        self.rejections: dict[str, int] = {}
+        self.stage_budget = config.stage_budgets()
+        self.stage_max = dict.fromkeys(T.STAGE_NAMES, 0.0)
+        self.stage_misses = dict.fromkeys(T.STAGE_NAMES, 0)
+        self.latencies: deque[float] = deque(maxlen=P.LATENCY_WINDOW)
+        self.stop_event = threading.Event()
+        self.slot = LatestFrame()
+        self.started_ns = time.monotonic_ns()
+        self.seq = dict.fromkeys(P.OUT_TOPICS, 0)  # the next seq of each output topic
+        self.state = "running"
+        self.sha256 = str(getattr(model, "sha256", ""))
+        meta = getattr(model, "metadata", None)
+        self.model_name = str(getattr(meta, "object_name", ""))
+        self.input_modes = tuple(getattr(meta, "input_modes", P.COLOUR_ONLY))
+        self.thread_info: dict[str, Any] = {}
+        self._superseded_seen = 0
+        self.tracker = Tracker() if config.tracks(estimator) else None
+        # with a refinement mesh, --track is the acquisition/tracking loop (flightpose.loop.flight_loop);
+        # without one, the filter places the fovea pass
+        self.loop = None
+        self.detector = detector
+        if self.tracker is not None and getattr(estimator, "refiner", None) is not None:
+            from flightpose.loop.flight_loop import FlightLoop
+
+            self.loop = FlightLoop(estimator, self.tracker, detector)
+        self._loop_seen = {"offered": 0, "detections": 0, "restarts": 0}
+        self._rss_peak = 0
+
+        self.curve = None
+        self.authenticator = None
+        if config.curve_key is not None:
+            from flightpose.wire.auth import load_curve_keys, start_authenticator
+
+            self.curve = load_curve_keys(config.curve_key, config.curve_clients)  # AuthError names the file
+        frames = self.ctx.socket(zmq.SUB)
+        frames.setsockopt(zmq.RCVHWM, config.rcvhwm)
+        frames.setsockopt(zmq.MAXMSGSIZE, config.max_transport_bytes)
+        frames.setsockopt(zmq.LINGER, 0)
+        frames.setsockopt(zmq.SUBSCRIBE, b"")
+        out = self.ctx.socket(zmq.PUB)
+        out.setsockopt(zmq.SNDHWM, config.sndhwm)
+        out.setsockopt(zmq.LINGER, 1000)
+        monitors = [frames.get_monitor_socket(MONITORED), out.get_monitor_socket(MONITORED)]
+        try:
+            if self.curve is not None:
+                from flightpose.wire.auth import curve_server
+
+                self.authenticator = start_authenticator(self.ctx, self.curve)
+                curve_server(frames, self.curve)
+                curve_server(out, self.curve)
+            self.frames_endpoint = attach(frames, config.frames)
+            self.out_endpoint = attach(out, config.out)
+        except zmq.ZMQError:
+            for sock in (*monitors, frames, out):
+                sock.close(linger=0)
+            if self.authenticator is not None:
+                self.authenticator.stop()
+            raise
+        self.pub = out
+        watches = (
+            LinkWatch("frame", monitors[0], self.frames_endpoint if config.frames.startswith(">") else None),
+            LinkWatch("output", monitors[1]),
+        )
+        self.receiver = Receiver(frames, self.slot, self.counters, self.stop_event, watches)
+
+    # -- publishing (estimator thread only) --
+    def _publish(self, topic: bytes, message) -> None:
+        """Send and advance the topic's seq (each message is built with ``seq=self.seq[topic]``). Never
+        blocks: PUB drops a message for a subscriber more than SNDHWM behind, who sees the gap in seq."""
+        self.pub.send_multipart([topic, P.pack(message)], zmq.NOBLOCK)
+        self.seq[topic] += 1
+
+    def event(self, name: str, /, **fields: Any) -> None:
+        """Raise the declared event ``name`` with its named fields (telemetry.EVENTS): its text filled
+        in, logged, and published on topic event unless it is stderr-only; subject to its throttle.
+        EventError for an undeclared name or fields that do not match its format."""
+        ev = T.event_def(name)
+        text = ev.text(fields)  # before the throttle: a wrong call fails every time, not when admitted
+        send, suppressed = self.throttle.admit(name)
+        if not send:
+            self.counters.inc("events_throttled")
+            return
+        _log_event(ev, text, fields, throttled=suppressed)
+        if not ev.published:
+            return
+        msg = P.EventMessage(
+            seq=self.seq[P.EVENT_TOPIC],
+            id=ev.id,
+            name=ev.name,
+            severity=ev.severity.value,
+            text=text,
+            throttled=suppressed,
+            stamp=P.Stamp.from_ns(time.time_ns()),
+        )
+        self._publish(P.EVENT_TOPIC, msg)
+        self.counters.inc("event_messages")
+
+    def health(self, final: bool = False) -> P.HealthMessage:
+        lat = np.asarray(self.latencies, dtype=np.float64)
+        if lat.size:
+            p50, p90, p99 = (float(v) for v in np.percentile(lat, [50, 90, 99]))
+            stats = P.LatencyStats(count=int(lat.size), p50=p50, p90=p90, p99=p99, max=float(lat.max()))
+        else:
+            stats = P.LatencyStats()
+        rss, peak = resident_bytes()
+        self._rss_peak = max(self._rss_peak, peak)
+        counters = self.counters.snapshot()
+        msg = P.HealthMessage(
+            seq=self.seq[P.HEALTH_TOPIC],
+            stamp=P.Stamp.from_ns(time.time_ns()),
+            uptime_s=(time.monotonic_ns() - self.started_ns) / 1e9,
+            final=final,
+            state=self.state,
+            counters=counters,
+            rejections=dict(self.rejections),
+            latency_ms=stats,
+            deadline_misses=counters["deadline_misses"],
+            stage_max_ms=dict(self.stage_max),
+            stage_budget_ms=dict(self.stage_budget),
+            stage_misses=dict(self.stage_misses),
+            budget_ms=self.config.budget_ms,
+            threads=self.config.threads,
+            rss_bytes=rss,
+            rss_peak_bytes=self._rss_peak,
+            model_sha256=self.sha256,
+            model_name=self.model_name,
+        )
+        self._publish(P.HEALTH_TOPIC, msg)
+        self.counters.inc("health_messages")
+        return msg
+
+    # -- one frame --
+    def _answer(self, msg: P.PoseMessage) -> None:
+        self._publish(P.POSE_TOPIC, msg)
+        self.counters.inc("pose_messages")
+
+    def _reject(
+        self, err: P.ProtocolError, header: P.FrameHeader | None, times: dict[str, float], t_recv: int
+    ) -> None:
+        self.counters.inc("frames_rejected")
+        self.rejections[err.reason.value] = self.rejections.get(err.reason.value, 0) + 1
+        frame_id = header.frame_id if header is not None else err.frame_id
+        times["total"] = (time.monotonic_ns() - t_recv) / NS_PER_MS
+        self._answer(
+            P.PoseMessage(
+                seq=self.seq[P.POSE_TOPIC],
+                frame_id=frame_id,
+                stamp=header.stamp if header is not None else err.stamp,
+                status="rejected",
+                reason=err.reason,
+                detail=err.text,
+                timings_ms=P.StageTimes(**times),
+                model_sha256=self.sha256,
+            )
+        )
+        self.event("FRAME_REJECTED", frame_id=frame_id, reason=err.reason.value, detail=err.text)
+
+    def handle(self, item) -> None:
+        """Answer one frame taken from the slot (exactly one pose message, or a stale drop)."""
+        t_recv, parts = item
+        t0 = time.monotonic_ns()
+        times = {"queue": (t0 - t_recv) / NS_PER_MS}
+        framed = self._parse(parts, times, t0, t_recv)
+        if framed is None:
+            return
+        header, pixels = framed
+        deadline = float(header.deadline_ms or self.config.budget_ms)
+        if times["queue"] > deadline:
+            self.counters.inc("frames_stale")
+            self.event("FRAME_STALE", frame_id=header.frame_id, age_ms=times["queue"], deadline_ms=deadline)
+            return
+        self.counters.inc("frames_accepted")
+        t1 = time.monotonic_ns()
+        times["parse"] = (t1 - t0) / NS_PER_MS
+        # a JPEG/PNG frame the loop will track is decoded to grey (the refinement reads luminance; the
+        # detector decodes the colour bytes in its own process)
+        grey = self.loop is not None and self.loop.wants_grey(header.encoding)
+        image = self._decode(header, pixels, times, t1, t_recv, grey)
+        if image is None:
+            return
+        times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
+        estimated = self._estimate(header, image, deadline, times, t_recv, pixels if grey else None)
+        if estimated is None:
+            return
+        estimate, stage = estimated
+        if getattr(stage, "fovea_skipped", "") == "deadline":
+            self.counters.inc("fovea_skipped_deadline")
+        self.counters.inc(f"poses_from_{getattr(stage, 'pose_from', 'wide')}")
+        if getattr(stage, "refine_skipped", ""):
+            self.counters.inc(f"refine_skipped_{stage.refine_skipped}")
+        times["total"] = (time.monotonic_ns() - t_recv) / NS_PER_MS
+        late = times["total"] > deadline
+        self._answer(self._pose_message(header, estimate, stage, times, deadline, late, t_recv))
+        self.latencies.append((time.monotonic_ns() - t_recv) / NS_PER_MS)
+        self.counters.inc(f"poses_{estimate.status}")
+        self._account(header.frame_id, times, deadline, late)
+
+    def _parse(self, parts, times: dict[str, float], t0: int, t_recv: int):
+        """(header, pixels) of a frame's parts; None when the frame was rejected (and answered)."""
+        try:
+            head, pixels = P.split_frame(parts)
+            header = P.decode_header(head)
+            largest = max(len(p) for p in parts)
+            if largest > self.config.max_message_bytes:
+                raise P.ProtocolError(
+                    P.RejectReason.message_too_large,
+                    f"message: expected parts of at most {self.config.max_message_bytes} bytes, found one of "
+                    f"{largest}",
+                    header.frame_id,
+                    header.stamp,
+                )
+        except P.ProtocolError as err:
+            self.counters.inc("frames_accepted")
+            times["parse"] = (time.monotonic_ns() - t0) / NS_PER_MS
+            self._reject(err, None, times, t_recv)
+            return None
+        return header, pixels
+
+    def _decode(
+        self, header: P.FrameHeader, pixels, times: dict[str, float], t1: int, t_recv: int, grey: bool = False
+    ):
+        """The frame's image (``grey``: a colour JPEG/PNG decoded to grey); None when its payload was
+        rejected (and answered)."""
+        try:
+            return P.decode_pixels(
+                header,
+                pixels,
+                self.input_modes,
+                lambda text: self._decoder_message(header.frame_id, text),
+                grey=grey,
+            )
+        except P.ProtocolError as err:
+            times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
+            self._reject(err, header, times, t_recv)
+        except Exception as exc:  # a decoder that raises (cv2.error) is a payload it cannot read
+            times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
+            err = P.ProtocolError(
+                P.RejectReason.decode_failed, f"{type(exc).__name__}: {exc}", header.frame_id
+            )
+            self._reject(err, header, times, t_recv)
+        return None
+
+    def _estimate(
+        self,
+        header: P.FrameHeader,
+        image,
+        deadline: float,
+        times: dict[str, float],
+        t_recv: int,
+        encoded=None,
+    ):
+        """(estimate, stage times) with the estimator's stages in ``times``; None when the estimator
+        raised (the frame is answered internal_error). ``encoded``: the colour bytes of a frame decoded
+        to grey for the loop."""
+        try:
+            left_s = (deadline - (time.monotonic_ns() - t_recv) / NS_PER_MS) / 1e3
+            if self.loop is not None:
+                stamp = self._track_seconds(header, t_recv)
+                estimate, stage = self.loop.step(
+                    image, header.intrinsics, stamp, budget_s=left_s, encoded=encoded
+                )
+                self._count_loop()
+            else:
+                prior_t, prior_pose = self._track_prior(header, t_recv)
+                estimate, stage = self.estimator.estimate(
+                    image, header.intrinsics, budget_s=left_s, prior_t_mm=prior_t, prior_pose=prior_pose
+                )
+        except Exception as exc:  # one bad frame must not stop the service; it is answered and logged
+            self.counters.inc("estimator_errors")
+            self.event("ESTIMATOR_ERROR", frame_id=header.frame_id, error=type(exc).__name__, detail=str(exc))
+            err = P.ProtocolError(
+                P.RejectReason.internal_error, f"{type(exc).__name__}: {exc}", header.frame_id
+            )
+            self._reject(err, header, times, t_recv)
+            return None
+        for name in ESTIMATOR_STAGES:
+            times[name] = _stage_ms(stage, name)
+        return estimate, stage
+
+    def _pose_message(
+        self,
+        header: P.FrameHeader,
+        estimate,
+        stage,
+        times: dict[str, float],
+        deadline: float,
+        late: bool,
+        t_recv: int,
+    ) -> P.PoseMessage:
+        """The answer to an estimated frame (the pose filter, with --track, steps on it here)."""
+        pose_from = getattr(stage, "pose_from", "wide")
+        ok = estimate.status == "ok"
+        return P.PoseMessage(
+            seq=self.seq[P.POSE_TOPIC],
+            frame_id=header.frame_id,
+            stamp=header.stamp,
+            status=estimate.status,
+            pose_from=pose_from,
+            fovea_placed_by=(getattr(stage, "placed_by", "") or None)
+            if "fovea" in (pose_from, getattr(stage, "refine_start", ""))
+            else None,
+            fovea_skipped=getattr(stage, "fovea_skipped", ""),
+            refine_start=getattr(stage, "refine_start", "") or None,
+            refine_skipped=getattr(stage, "refine_skipped", ""),
+            refine_score=P.finite_or_none(float(getattr(stage, "refine_score", float("nan")))),
+            **P.pose_message(estimate.R if ok else None, estimate.t, estimate.covariance),
+            **self._track_fields(header, estimate, t_recv, stage),
+            score=float(estimate.score),
+            inliers=int(estimate.inliers),
+            correspondences=int(estimate.correspondences),
+            reprojection_rms_px=P.finite_or_none(float(estimate.reprojection_rms_px)),
+            timings_ms=P.StageTimes(**times),
+            deadline_ms=deadline,
+            late=late,
+            verdict="late" if late else "met",
+            model_sha256=self.sha256,
+        )
+
+    def _count_loop(self) -> None:
+        """The tracking loop's detector counts since the last frame, as the service's counters."""
+        now = self.loop.stats.snapshot()
+        for key, counter in (
+            ("offered", "detector_offered"),
+            ("detections", "detector_fused"),
+            ("restarts", "detector_restarts"),
+        ):
+            if now[key] > self._loop_seen[key]:
+                self.counters.inc(counter, now[key] - self._loop_seen[key])
+            self._loop_seen[key] = now[key]
+
+    @staticmethod
+    def _track_seconds(header: P.FrameHeader, t_recv_ns: int) -> float:
+        # A stamp on no meaningful clock cannot time the filter's steps; the receipt time can.
+        stamp = header.stamp
+        return t_recv_ns * 1e-9 if stamp.base == P.TimeBase.none else stamp.sec + stamp.nanosec * 1e-9
+
+    def _track_prior(self, header: P.FrameHeader, t_recv_ns: int):
+        """(the track's predicted position (mm) for the fovea pass, so the frame can skip the wide pass;
+        its predicted pose (R, t mm, covariance) for the refinement to start from, so the frame can skip
+        the network): each None without --track, outside the mode that allows it (fovea_prior_mm,
+        refine_prior_mm), or for a model without a fovea pass (position) or a mesh (pose)."""
+        if self.tracker is None:
+            return None, None
+        try:
+            stamp = self._track_seconds(header, t_recv_ns)
+            position = self.tracker.fovea_prior_mm(stamp) if self.estimator.trained_for_fovea else None
+            pose = self.tracker.refine_prior_mm(stamp) if self.estimator.refiner is not None else None
+            return position, pose
+        except Exception:  # a clock that went back: the update below resets the track
+            return None, None
+
+    def _track_fields(self, header: P.FrameHeader, estimate, t_recv_ns: int, stage=None) -> dict[str, Any]:
+        """The pose filter's fields of a pose message (none without ``--track``); ``stage``: the
+        estimator's record of the frame (what the filter fuses: ``flightpose.track.filter.filter_measurement``)."""
+        if self.tracker is None:
+            return {}
+        given = getattr(stage, "track_result", None)
+        if given is not None:  # the tracking loop stepped the filter on this frame itself
+            return self._filtered(given)
+        seconds = self._track_seconds(header, t_recv_ns)
+        m = filter_measurement(estimate, stage)  # None: no pose, or none the filter can weigh (coast)
+        try:
+            try:
+                r = self.tracker.update(seconds, m)
+            except TrackError:  # the camera's clock went back (a restart, a replay loop): a new stream
+                self.tracker.reset()
+                r = self.tracker.update(seconds, m)
+        except Exception as exc:  # the filter must not cost the frame its answer: publish it unfiltered
+            self.tracker.reset()
+            self.event("TRACKER_ERROR", frame_id=header.frame_id, error=type(exc).__name__, detail=str(exc))
+            return {}
+        return self._filtered(r)
+
+    @staticmethod
+    def _filtered(r) -> dict[str, Any]:
+        """A pose message's filter fields from the filter's step ``r`` (a TrackResult)."""
+        out: dict[str, Any] = {
+            "mode": r.mode,
+            "gated_out": bool(r.gated_out),
+            "mahalanobis": P.finite_or_none(float(r.mahalanobis)),
+        }
+        if r.has_track:
+            out.update(P.pose_message(r.R, r.t, r.covariance, unit="m", filtered=True))  # the filter: m
+        return out
+
+    def _decoder_message(self, frame_id: int, text: str) -> None:
+        self.counters.inc("decoder_messages")
+        self.event("DECODER_MESSAGE", frame_id=frame_id, lines=text.splitlines())
+
+    def _raise_link_notes(self) -> None:
+        """Events for what the receiver saw on the socket monitors (it must not publish itself)."""
+        notes = self.receiver.notes
+        while notes:
+            name, fields = notes.popleft()
+            self.event(name, **fields)
+
+    def _account(self, frame_id: int, times: dict[str, float], deadline: float, late: bool) -> None:
+        over = []
+        for name, value in times.items():
+            self.stage_max[name] = max(self.stage_max[name], value)
+            budget = deadline if name == "total" else self.stage_budget[name]
+            if value > budget:
+                self.stage_misses[name] += 1
+                if name != "total":
+                    over.append({"stage": name, "took_ms": value, "budget_ms": budget})
+        if over:
+            self.counters.inc("stage_overruns", len(over))
+            self.event("STAGE_OVERRUN", frame_id=frame_id, stages=over)
+        if late:
+            self.counters.inc("deadline_misses")
+            self.event(
+                "DEADLINE_MISS",
+                frame_id=frame_id,
+                total_ms=times["total"],
+                deadline_ms=deadline,
+                session_ms=times.get("session", 0),
+            )
+        superseded = self.counters["frames_superseded"]
+        if superseded > self._superseded_seen:
+            self.event("FRAMES_SUPERSEDED", replaced=superseded - self._superseded_seen, total=superseded)
+            self._superseded_seen = superseded
+
+    # -- lifecycle --
+    def request_stop(self) -> None:
+        self.stop_event.set()
+
+    def run(self, max_seconds: float | None = None) -> None:
+        """Serve until :meth:`request_stop` (or ``max_seconds``); then drain and send the final health."""
+        self.event(
+            "SERVICE_STARTED",
+            model=self.model_name,
+            sha256=self.sha256,
+            frames=self.frames_endpoint,
+            out=self.out_endpoint,
+            budget_ms=self.config.budget_ms,
+            threads=self.config.threads,
+            modes=self.input_modes,
+            **({"curve_clients": len(self.curve.clients)} if self.curve else {}),
+        )
+        self.receiver.start()
+        period_ns = int(self.config.health_period_s * 1e9)
+        next_health = time.monotonic_ns() + period_ns
+        end = None if max_seconds is None else time.monotonic_ns() + int(max_seconds * 1e9)
+        try:
+            while not self.stop_event.is_set():
+                if self.receiver.error is not None:
+                    raise RuntimeError(f"receiver thread failed: {self.receiver.error!r}")
+                now = time.monotonic_ns()
+                item = self.slot.take(timeout=min(0.05, max(0.0, (next_health - now) / 1e9)))
+                if item is not None:
+                    self.handle(item)
+                if self.receiver.notes:
+                    self._raise_link_notes()
+                now = time.monotonic_ns()
+                if now >= next_health:
+                    self.health()
+                    next_health = max(next_health + period_ns, now)
+                if end is not None and now >= end:
+                    self.stop_event.set()
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        self.stop_event.set()
+        self.state = "draining"
+        self.event("SERVICE_STOPPING")
+        self.receiver.join(timeout=2.0)
+        item = self.slot.take(timeout=0)
+        if item is not None:
+            self.handle(item)
+        self._raise_link_notes()
+        self.health(final=True)
+        self.event("SERVICE_STOPPED", counters=self.counters.snapshot())
+        self.pub.close(linger=1000)
+        if self.detector is not None:
+            self.detector.close()
+        if self.authenticator is not None:
+            self.authenticator.stop()
+
+
+#: the estimator's timed stages (flightpose.estimate.pipeline.STAGES, which the service does not import at start)
+ESTIMATOR_STAGES = ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion", "refine")
+
+
+def _stage_ms(stage, name: str) -> float:
+    """A stage time from the Estimator's StageTimes (seconds; ``as_ms()`` where it has one), in ms."""
+    if hasattr(stage, "as_ms"):
+        return float(stage.as_ms().get(name, 0.0))
+    return float(getattr(stage, name, 0.0)) * 1e3
+
+
+# ---- the command (flightpose.service.cli, imported when called: it imports this module) ------------
+
+
+def __getattr__(name: str) -> Any:
+    """``DEFAULTS`` and ``parse_stage_budgets``, which live in :mod:`flightpose.service.cli`."""
+    if name in ("DEFAULTS", "parse_stage_budgets"):
+        from flightpose.service import cli as serve_cli
+
+        return getattr(serve_cli, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """``flightpose serve``'s parser (:func:`flightpose.service.cli.build_parser`)."""
+    from flightpose.service.cli import build_parser as build
+
+    return build()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``flightpose serve`` (:func:`flightpose.service.cli.main`)."""
+    from flightpose.service.cli import main as serve
+
+    return serve(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The track: the pose filter, its inputs and the consistency checks."""

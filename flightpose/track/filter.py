@@ -1,0 +1,638 @@
+"""Pose tracking: an error-state Kalman filter over the stream of fused poses.
+
+State: the target's attitude ``R`` (model → camera), its position ``t`` (m, camera optical frame),
+its angular velocity ``ω`` (rad/s, camera axes) and its linear velocity ``v`` (m/s). Constant-velocity
+motion model::
+
+    R(s + dt) = exp([ω dt]×) · R(s)        t(s + dt) = t(s) + v dt
+
+driven by white angular and linear acceleration (spectral densities in :class:`TrackConfig`). The
+state lives on SO(3) × R³ × R³ × R³ rather than on SE(3) with a coupled twist: the model origin is the
+target's centre, so a tumbling target spins about ``t`` and the two motions are independent.
+
+Errors follow :class:`flightpose.estimate.fusion.PoseEstimate`'s covariance: a *left* rotation perturbation
+about the camera axes, ``R = exp([δθ]×) · R̄``, ordered (rotation, translation), so the fused pose's
+6×6 covariance is the measurement noise without any reordering — only its unit changes (fusion
+works in mm, the filter in m: :func:`measurement_from_mm`). The error state is (δθ, δt, δω, δv).
+
+Every measurement is gated by its Mahalanobis distance to the prediction (χ² with 6 dof). A gated-out
+measurement is counted and reported with its distance; after ``max_consecutive_rejections`` of them,
+or a gap longer than ``max_gap_s`` without an accepted one, the track is dropped and the filter
+re-acquires from the next measurement. A new track is *tentative* (mode ``acquisition``) until
+``confirm_updates`` consecutive measurements agree with it (mode ``tracking``): a single flipped pose
+can start a track but cannot confirm one. Time steps come from the capture stamps, so irregular rates
+and dropped frames are handled by ``dt``, not by frame counts.
+
+numpy only: this is the runtime wing (no torch, no export/, no sim_link/).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+
+from flightpose.core.so3 import left_jacobian, so3_exp, so3_log
+
+# the consistency measures, the SO(3) helpers and the filter's inputs live in their own modules; they
+# are re-exported here, where the filter's users find them
+from flightpose.track.consistency import (
+    CHI2_6DOF_95,
+    CHI2_6DOF_999,
+    TemporalSums,
+    chi2_quantile,
+    jitter,
+    lag_frames,
+    nees,
+    nees_band,
+    pose_error,
+    temporal_sums,
+)
+from flightpose.track.inputs import MM_TO_M as _MM_TO_M
+from flightpose.track.inputs import (
+    EdgeInformation,
+    Measurement,
+    TrackError,
+    edge_information_mm,
+    filter_measurement,
+    measurement_from_estimate,
+    measurement_from_mm,
+)
+
+__all__ = [
+    "CHI2_6DOF_95",
+    "CHI2_6DOF_999",
+    "EdgeInformation",
+    "Measurement",
+    "Mode",
+    "Prediction",
+    "TemporalSums",
+    "TrackConfig",
+    "TrackError",
+    "TrackResult",
+    "TrackStats",
+    "Tracker",
+    "chi2_quantile",
+    "edge_information_mm",
+    "filter_measurement",
+    "jitter",
+    "lag_frames",
+    "measurement_from_estimate",
+    "measurement_from_mm",
+    "nees",
+    "nees_band",
+    "pose_error",
+    "so3_exp",
+    "so3_log",
+    "temporal_sums",
+]
+
+Mode = Literal["acquisition", "tracking"]
+
+_I3 = np.eye(3)
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Filter parameters. Units: s, m, rad.
+
+    The process noise is white acceleration; over ``dt`` it adds, per axis, the covariance
+    ``q · [[dt³/3, dt²/2], [dt²/2, dt]]`` to (angle, rate) and to (position, velocity).
+    """
+
+    # q_ω, rad²/s³: the angular rate may wander by √(q_ω · 1 s) ≈ 0.6°/s in a second. A tumbling
+    # target is torque-free (ω nearly constant); what moves ω in the camera frame is the chaser's own
+    # attitude control, slow at these rates.
+    angular_accel_psd: float = 1e-4
+    # q_v, m²/s³: the relative velocity may wander by √(q_v · 1 s) = 5 cm/s in a second. The target's
+    # own motion needs less (proximity-operations thrusting is cm/s over minutes; the simulated
+    # approaches accelerate ~5 mm/s²), but the measured translations err in runs of frames (a range
+    # bias held over a stretch of the approach: lag-1 autocorrelation 0.6–0.7 on trackval and
+    # valwide) where this filter assumes independent errors: with 2.5e-5 (5 mm/s in a second) it grew
+    # confident on those runs and gated out, dropped and re-acquired the track, and the tracked poses
+    # fell below the measurements they filter. Chosen
+    # on validation, serve --track's loop over the shipped artifact's poses, q_v swept 2.5e-5 … 2.5e-1
+    # (models/candidates/README.md, "The pose filter's process noise"): tracked ADD-0.1d pooled over
+    # trackval + valwide 59.8 (2.5e-5), 61.6, 64.1 (2.5e-3), 64.8 (2.5e-2), 62.7 (2.5e-1). 2.5e-3 rather
+    # than the 0.7 more of 2.5e-2 (within the sweep's noise): it still cuts independent translation noise
+    # 3× (tests/test_track).
+    linear_accel_psd: float = 2.5e-3
+    # 1σ of the unknown rates when a track starts from one pose: covers 20°/s tumbles, 0.2 m/s closing.
+    initial_angular_rate_sigma: float = 0.35
+    initial_velocity_sigma: float = 0.2
+    # Gate on the squared Mahalanobis distance (χ², 6 dof); at 99.9 % one good pose in 1,000 is rejected.
+    gate_chi2: float = CHI2_6DOF_999
+    # Consecutive accepted measurements before a new track is confirmed (acquisition → tracking).
+    confirm_updates: int = 3
+    # N: consecutive gated-out measurements after which the track is dropped (the track is wrong,
+    # or the target moved in a way the model does not cover) and re-acquired.
+    max_consecutive_rejections: int = 5
+    # T: longest time without an accepted measurement before the track is dropped (s): 7 frames at
+    # 5 Hz, longer than N rejections take there, so each rule has its own case. Coasting longer on a
+    # constant-rate guess is not a track.
+    max_gap_s: float = 1.5
+    # Whether a tentative track (acquisition: started, not yet confirmed) places the fovea pass too
+    # (fovea_prior_mm), from its last accepted pose. Only the position is used, and a fovea that finds no
+    # target falls back to the wide pass, so a wrong tentative track costs one fovea pass, not a pose;
+    # a right one saves the wide pass on the frames that confirm it (the frames that set the p99).
+    place_fovea_when_tentative: bool = True
+    # In tracking mode the refinement starts from the prediction with no network pass (predict →
+    # refine → update; the network runs when the refinement loses the target). False: the track only
+    # places the fovea pass.
+    refine_from_prediction: bool = True
+    # Frames a late measurement may reach back (Tracker.update_late: the network's pose of a frame that
+    # was answered from the track before the network finished it). A detector on its own core lags the
+    # frames by its run time: 60–100 ms on 2 idle cores, ~0.5 s measured beside a tracking loop at its
+    # full rate on a loaded machine (25 frames at 50 Hz); re-filtering costs ~0.2 ms a frame.
+    history: int = 32
+    # τ (s): the edges' errors are correlated over this long (the same blur, noise pattern and edge
+    # bias along a stretch of the approach), so the frames of one τ carry about one frame's
+    # information: a refinement's edges (``EdgeInformation``) are fused with their information times
+    # min(1, dt / τ), dt the time since the last edges fused (a detector's pose in between is independent
+    # of them). At 5 Hz (dt = 0.2 s, where the process noise above was chosen) each frame counts whole;
+    # at 60 Hz a twelfth, so the filter does not grow 12× as confident on errors that repeat frame to
+    # frame and keeps weighing the detector's independent poses. Measured on validation, eval --track
+    # ADD-0.1d: data/stream60val (60 Hz) 85.1 → 91.7, trackval (5 Hz) 83.0 → 82.7; dt counted from any
+    # accepted measurement instead: 94.8 and 79.3; τ = 0.5 s: trackval 80.7.
+    edge_correlation_s: float = 0.2
+
+    def __post_init__(self):
+        for name in (
+            "angular_accel_psd",
+            "linear_accel_psd",
+            "initial_angular_rate_sigma",
+            "initial_velocity_sigma",
+            "gate_chi2",
+            "max_gap_s",
+            "edge_correlation_s",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise TrackError(name, "a finite number > 0", value)
+        for name in ("confirm_updates", "max_consecutive_rejections", "history"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise TrackError(name, "an integer ≥ 1", value)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The track's pose at a stamp, without a measurement: the window the foveated pass can use."""
+
+    stamp: float
+    mode: Mode
+    R: np.ndarray
+    t: np.ndarray  # m
+    covariance: np.ndarray  # 6×6 over (δθ rad, δt m), left perturbation as fusion's
+    angular_velocity: np.ndarray  # rad/s, camera axes
+    velocity: np.ndarray  # m/s
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """What one :meth:`Tracker.update` did. Pose fields are NaN when there is no track; the frame whose
+    rejection dropped the track keeps the prediction as its pose (mode already ``acquisition``)."""
+
+    stamp: float
+    mode: Mode
+    R: np.ndarray
+    t: np.ndarray  # m
+    covariance: np.ndarray  # 6×6 over (δθ rad, δt m)
+    angular_velocity: np.ndarray
+    velocity: np.ndarray
+    measured: bool  # a measurement came with this step
+    accepted: bool  # it was fused (or started a track)
+    gated_out: bool  # it was rejected by the gate (the pose is the prediction)
+    reacquired: bool  # a new track started from this measurement
+    mahalanobis: float  # √(yᵀ S⁻¹ y) of the measurement against the prediction; NaN when not gated
+    nis: float  # yᵀ S⁻¹ y, the normalised innovation squared (χ², 6 dof, when consistent)
+    dt: float  # s since the last accepted measurement; NaN when there was no track
+
+    @property
+    def has_track(self) -> bool:
+        return bool(np.isfinite(self.R[0, 0]))
+
+
+@dataclass
+class TrackStats:
+    """Counters over the tracker's lifetime."""
+
+    measurements: int = 0
+    accepted: int = 0
+    gated_out: int = 0
+    reacquisitions: int = 0  # tracks started (the first one included)
+    dropped_rejections: int = 0  # tracks dropped after N consecutive rejections
+    dropped_gaps: int = 0  # tracks dropped after a gap longer than T
+    confirmed: int = 0  # tentative tracks that reached "tracking"
+    max_gated_mahalanobis: float = 0.0
+    late_fused: int = 0  # measurements fused at an earlier frame's stamp (update_late)
+    late_restarts: int = 0  # ... that restarted the track from themselves (restart_if_gated)
+    late_too_old: int = 0  # ... that came for a stamp older than the history: not fused
+    gated_mahalanobis: deque[float] = field(
+        default_factory=lambda: deque(maxlen=64), repr=False
+    )  # the last 64
+
+    def snapshot(self) -> dict[str, float | int]:
+        return {k: v for k, v in self.__dict__.items() if k != "gated_mahalanobis"}
+
+    def copy(self) -> TrackStats:
+        return replace(self, gated_mahalanobis=deque(self.gated_mahalanobis, maxlen=64))
+
+
+@dataclass(frozen=True)
+class _Entry:
+    """One logged update: its stamp, the filter's state before it, its measurement, whether a
+    gated-out measurement there restarts the track, and whether it may restart a tentative one
+    (``Tracker.update_late``)."""
+
+    stamp: float
+    state: tuple
+    measurement: Measurement | EdgeInformation | None
+    restart_if_gated: bool = False
+    may_restart: bool = True
+
+
+# ----------------------------------------------------------------------------------- the filter
+
+_NAN3 = np.full(3, np.nan)
+_NAN33 = np.full((3, 3), np.nan)
+_NAN66 = np.full((6, 6), np.nan)
+
+
+class Tracker:
+    """The filter with its lifetime (one target, one camera stream). Not thread-safe."""
+
+    def __init__(self, config: TrackConfig = TrackConfig()):
+        self.config = config
+        self.stats = TrackStats()
+        q_w, q_v = config.angular_accel_psd, config.linear_accel_psd
+        # Q(dt) = dt³/3 · _q3 + dt²/2 · _q2 + dt · _q1 over (δθ, δt, δω, δv)
+        self._q3 = np.zeros((12, 12))
+        self._q2 = np.zeros((12, 12))
+        self._q1 = np.zeros((12, 12))
+        for pos, vel, q in ((0, 6, q_w), (3, 9, q_v)):
+            for a in range(3):
+                self._q3[pos + a, pos + a] = q
+                self._q2[pos + a, vel + a] = self._q2[vel + a, pos + a] = q
+                self._q1[vel + a, vel + a] = q
+        self._P0_rates = np.diag(
+            [config.initial_angular_rate_sigma**2] * 3 + [config.initial_velocity_sigma**2] * 3
+        )
+        self.reset()
+
+    # -- state --
+    def reset(self) -> None:
+        """Forget the track and its history (the counters stay): a new stream."""
+        self._drop()
+        self._log: deque[_Entry] = deque(maxlen=self.config.history)
+
+    def _drop(self) -> None:
+        """Forget the track (a gap, N rejections): the history stays, a late measurement may replay it."""
+        self._stamp: float | None = None  # stamp of the last accepted measurement
+        self._R = _NAN33
+        self._t = _NAN3
+        self._w = _NAN3
+        self._v = _NAN3
+        self._P = np.full((12, 12), np.nan)
+        self._mode: Mode = "acquisition"
+        self._hits = 0  # consecutive accepted measurements of the current track
+        self._misses = 0  # consecutive gated-out measurements
+        self._edge_stamp: float | None = None  # stamp of the last edges fused (edge_correlation_s)
+
+    @property
+    def mode(self) -> Mode:
+        return self._mode
+
+    @property
+    def has_track(self) -> bool:
+        return self._stamp is not None
+
+    @property
+    def last_stamp(self) -> float | None:
+        """The stamp of the last accepted measurement (None without a track)."""
+        return self._stamp
+
+    def _propagate(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Predicted (R, t, P) after ``dt`` from the last accepted state; ω and v are unchanged."""
+        phi = self._w * dt
+        Phi = so3_exp(phi)
+        F = np.eye(12)
+        F[0:3, 0:3] = Phi  # a left perturbation is carried by the rotation applied after it
+        F[0:3, 6:9] = left_jacobian(phi) * dt
+        F[3:6, 9:12] = _I3 * dt
+        Q = (dt**3 / 3.0) * self._q3 + (dt**2 / 2.0) * self._q2 + dt * self._q1
+        P = F @ self._P @ F.T + Q
+        return Phi @ self._R, self._t + self._v * dt, 0.5 * (P + P.T)
+
+    def predict(self, stamp: float) -> Prediction | None:
+        """The track's pose and covariance at ``stamp`` (no update, no state change); None without a track."""
+        if self._stamp is None:
+            return None
+        stamp = _check_stamp(stamp)
+        R, t, P = self._propagate(max(stamp - self._stamp, 0.0))
+        return Prediction(stamp, self._mode, R, t, P[:6, :6].copy(), self._w.copy(), self._v.copy())
+
+    def fovea_prior_mm(self, stamp: float) -> np.ndarray | None:
+        """Where the track predicts the target at ``stamp``: its position in mm, sensor frame, to place
+        the fovea pass without a wide pass (``Estimator.estimate(..., prior_t_mm=...)``); None without a
+        track, and for a tentative one unless ``TrackConfig.place_fovea_when_tentative``."""
+        if self._mode != "tracking" and not self.config.place_fovea_when_tentative:
+            return None
+        pred = self.predict(stamp)
+        return None if pred is None else np.asarray(pred.t, np.float64) * 1e3
+
+    def refine_prior_mm(self, stamp: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The prediction at ``stamp`` as the refinement's start and prior, (R, t mm, 6×6 covariance
+        over (rad, mm)) — ``Estimator.estimate(..., prior_pose=...)`` — in tracking mode when
+        ``TrackConfig.refine_from_prediction``; else None."""
+        if self._mode != "tracking" or not self.config.refine_from_prediction:
+            return None
+        pred = self.predict(stamp)
+        if pred is None:
+            return None
+        return pred.R, np.asarray(pred.t, np.float64) * 1e3, pred.covariance / np.outer(_MM_TO_M, _MM_TO_M)
+
+    def _start(self, stamp: float, m: Measurement) -> None:
+        self._stamp = stamp
+        self._edge_stamp = None
+        self._R, self._t = m.R.copy(), m.t.copy()
+        self._w, self._v = np.zeros(3), np.zeros(3)
+        P = np.zeros((12, 12))
+        P[:6, :6] = m.covariance
+        P[6:, 6:] = self._P0_rates
+        self._P = P
+        self._mode = "acquisition"
+        self._hits, self._misses = 1, 0
+        self.stats.accepted += 1
+        self.stats.reacquisitions += 1
+        if self.config.confirm_updates <= 1:
+            self._confirm()
+
+    def _confirm(self) -> None:
+        self._mode = "tracking"
+        self.stats.confirmed += 1
+
+    def _result(
+        self,
+        stamp: float,
+        pose: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+        *,
+        measured: bool,
+        accepted: bool = False,
+        gated_out: bool = False,
+        reacquired: bool = False,
+        nis: float = float("nan"),
+        dt: float = float("nan"),
+        rates: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> TrackResult:
+        """The result of a step: ``pose`` = (R, t, P) or None (no track); the mode is the tracker's now."""
+        d = math.sqrt(nis) if nis >= 0.0 else float("nan")  # NaN ≥ 0 is False
+        if pose is None:
+            return TrackResult(
+                stamp, "acquisition", _NAN33, _NAN3, _NAN66, _NAN3, _NAN3,
+                measured, accepted, gated_out, reacquired, d, nis, dt,
+            )  # fmt: skip
+        R, t, P = pose
+        w, v = rates if rates is not None else (self._w, self._v)
+        return TrackResult(
+            stamp, self._mode, R, t, P[:6, :6].copy(), w.copy(), v.copy(),
+            measured, accepted, gated_out, reacquired, d, nis, dt,
+        )  # fmt: skip
+
+    def update(self, stamp: float, measurement: Measurement | EdgeInformation | None) -> TrackResult:
+        """One frame: predict to ``stamp`` (s, the frame's capture time) and fuse ``measurement``
+        (None: the frame gave no pose; the result is the prediction). An ``EdgeInformation`` (a
+        refinement that started from this filter's prediction at ``stamp``) is fused in information
+        form: ``P⁺ = P̄ − P̄Hᵀ(I + IₑP̄ₚₚ)⁻¹IₑHP̄``, ``δx = P⁺Hᵀ(Iₑ + P̄ₚₚ⁻¹)(x̂ ⊖ x̄)``, whose pose part is
+        the refined pose itself; it is gated by how far that pose lies from the prediction.
+
+        A stamp earlier than the last accepted measurement's is an input error (the past is fused
+        into the present by :meth:`update_late`, not here): :class:`TrackError`.
+        """
+        stamp = _check_stamp(stamp)
+        if self._stamp is not None and stamp < self._stamp:
+            raise TrackError("stamp", f"≥ {self._stamp!r} (the last accepted measurement's)", stamp)
+        if self._log and stamp < self._log[-1].stamp:  # out of order: nothing before it can be replayed
+            self._log.clear()
+        self._log.append(_Entry(stamp, self._state(), measurement))
+        return self._update(stamp, measurement)
+
+    def update_late(
+        self,
+        stamp: float,
+        measurement: Measurement | EdgeInformation,
+        restart_if_gated: bool = False,
+        may_restart: bool = True,
+    ) -> TrackResult | None:
+        """Fuse a measurement of an earlier frame (``stamp`` at or before the last update's) as if it
+        had come in time: the filter goes back to its state before the first update at or after
+        ``stamp`` (kept for the last ``TrackConfig.history`` updates), fuses it, and replays the later
+        updates with their own measurements — exact retrodiction by re-filtering, which costs one
+        update per replayed frame. ``restart_if_gated``: a measurement the gate rejects there starts a
+        new track from itself instead (the caller trusts it over the track: a refined network pose
+        where the track's own refinement scored lower or lost the target), and the updates the old
+        track made from that stamp on are not replayed (they were refined from its predictions).
+        ``may_restart`` False: a pose nothing confirmed (a network pose its refinement did not converge
+        on) — where the gate rejects it, even a tentative track keeps its prediction and counts the miss
+        instead of restarting from it. Returns the late measurement's own result, or
+        None when ``stamp`` is older than the history (counted in ``stats.late_too_old``). A stamp
+        newer than every update is an ordinary :meth:`update`."""
+        stamp = _check_stamp(stamp)
+        entries = list(self._log)
+        j = next((k for k, e in enumerate(entries) if e.stamp >= stamp), None)
+        if j is None:
+            return self.update(stamp, measurement)
+        if j == 0 and entries[0].stamp > stamp:
+            self.stats.late_too_old += 1
+            return None
+        self._restore(entries[j].state)
+        self._log = deque(entries[:j], maxlen=self.config.history)
+        late = _Entry(stamp, self._state(), measurement, restart_if_gated and may_restart, may_restart)
+        self._log.append(late)
+        result = self._apply(late)
+        self.stats.late_fused += 1
+        restarted = result.reacquired and restart_if_gated
+        if restarted:  # the later updates were refinements from the old track's predictions
+            return result
+        for e in entries[j:]:
+            self._log.append(replace(e, state=self._state()))
+            self._apply(e)
+        return result
+
+    def _apply(self, entry: _Entry) -> TrackResult:
+        m = entry.measurement
+        if (
+            entry.restart_if_gated
+            and m is not None
+            and self._stamp is not None
+            and self._gated(entry.stamp, m)
+        ):
+            self.stats.late_restarts += 1
+            self._drop()
+        return self._update(entry.stamp, m, entry.may_restart)
+
+    def _gated(self, stamp: float, m: Measurement | EdgeInformation) -> bool:
+        """Whether the gate would reject ``m`` at ``stamp`` (no state change)."""
+        R_bar, t_bar, P_bar = self._propagate(max(stamp - self._stamp, 0.0))
+        _, _, nis = self._innovation(m, R_bar, t_bar, P_bar)  # the update's own gate
+        return not nis <= self.config.gate_chi2
+
+    def _state(self) -> tuple:
+        return (self._stamp, self._R, self._t, self._w, self._v, self._P, self._mode, self._hits,
+                self._misses, self._edge_stamp, self.stats.copy())  # fmt: skip
+
+    def _restore(self, state: tuple) -> None:
+        (self._stamp, self._R, self._t, self._w, self._v, self._P, self._mode, self._hits,
+         self._misses, self._edge_stamp, stats) = state  # fmt: skip
+        self.stats.__dict__.update(stats.copy().__dict__)  # the same object: holders keep seeing it
+
+    def _update(
+        self, stamp: float, measurement: Measurement | EdgeInformation | None, may_restart: bool = True
+    ) -> TrackResult:
+        cfg = self.config
+        if self._stamp is not None:
+            dt = stamp - self._stamp
+            if dt > cfg.max_gap_s:  # coasting this long on a constant-rate guess is not a track
+                self.stats.dropped_gaps += 1
+                self._drop()
+        if measurement is None:
+            if self._stamp is None:
+                return self._result(stamp, None, measured=False)
+            dt = stamp - self._stamp
+            return self._result(stamp, self._propagate(dt), measured=False, dt=dt)
+
+        self.stats.measurements += 1
+        if isinstance(measurement, EdgeInformation) and self._stamp is None:
+            measurement = Measurement(measurement.R, measurement.t, measurement.covariance)
+        if self._stamp is None:
+            self._start(stamp, measurement)
+            return self._result(
+                stamp, (self._R, self._t, self._P), measured=True, accepted=True, reacquired=True
+            )
+
+        dt = stamp - self._stamp
+        R_bar, t_bar, P_bar = self._propagate(dt)
+        y, S_inv, nis = self._innovation(measurement, R_bar, t_bar, P_bar)
+        if not nis <= cfg.gate_chi2:  # NaN is out too
+            return self._reject(stamp, measurement, (R_bar, t_bar, P_bar), nis, dt, may_restart)
+        if isinstance(measurement, EdgeInformation):
+            # correlated frames: information per τ since the last edges fused (a detector's pose in
+            # between is independent of them and does not count)
+            since = dt if self._edge_stamp is None else stamp - self._edge_stamp
+            share = min(1.0, since / cfg.edge_correlation_s)
+            P, dx = self._fuse_edges(measurement, P_bar, y, share)
+            self._edge_stamp = stamp
+        else:
+            P, dx = self._fuse_pose(measurement, P_bar, S_inv, y)
+        return self._accept(stamp, R_bar, t_bar, P, dx, nis, dt)
+
+    @staticmethod
+    def _innovation(
+        measurement: Measurement | EdgeInformation, R_bar: np.ndarray, t_bar: np.ndarray, P_bar: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """The innovation ``y = x̂ ⊖ x̄`` against the prediction (R̄, t̄, P̄), ``S⁻¹`` and the NIS
+        ``yᵀ S⁻¹ y``, with ``S = P̄ₚₚ`` (+ the measurement's covariance for a pose; the edges' pose is
+        gated by the prediction's alone); (y, None, ∞) when S is singular."""
+        y = np.concatenate([so3_log(measurement.R @ R_bar.T), measurement.t - t_bar])
+        edges = isinstance(measurement, EdgeInformation)
+        try:
+            S_inv = np.linalg.inv(P_bar[:6, :6] + (0.0 if edges else measurement.covariance))
+            nis = float(y @ S_inv @ y)
+        except np.linalg.LinAlgError:
+            S_inv, nis = None, float("inf")
+        return y, S_inv, nis
+
+    def _reject(
+        self,
+        stamp: float,
+        measurement: Measurement | EdgeInformation,
+        predicted: tuple[np.ndarray, np.ndarray, np.ndarray],
+        nis: float,
+        dt: float,
+        may_restart: bool = True,
+    ) -> TrackResult:
+        """A measurement the gate rejects: a tentative track restarts from it (unless ``may_restart`` is
+        False: an unconfirmed pose); a confirmed one counts the miss, keeps the prediction
+        (``predicted``: R̄, t̄, P̄) as this frame's pose, and is dropped after
+        ``max_consecutive_rejections`` misses in a row."""
+        if self._mode == "acquisition" and may_restart:
+            # A tentative track that disagrees with a new pose has no claim to be the right
+            # one: restart from the newest.
+            if isinstance(measurement, EdgeInformation):
+                measurement = Measurement(measurement.R, measurement.t, measurement.covariance)
+            self._start(stamp, measurement)
+            pose = (self._R, self._t, self._P)
+            return self._result(stamp, pose, measured=True, accepted=True, reacquired=True, nis=nis, dt=dt)
+        self._misses += 1
+        self._hits = 0
+        st = self.stats
+        st.gated_out += 1
+        st.max_gated_mahalanobis = max(st.max_gated_mahalanobis, math.sqrt(nis))
+        st.gated_mahalanobis.append(math.sqrt(nis))
+        rates = (self._w, self._v)
+        if self._misses >= self.config.max_consecutive_rejections:
+            st.dropped_rejections += 1
+            self._drop()  # the next measurement starts a new track; this frame keeps the prediction
+        return self._result(stamp, predicted, measured=True, gated_out=True, nis=nis, dt=dt, rates=rates)
+
+    @staticmethod
+    def _fuse_edges(
+        measurement: EdgeInformation, P_bar: np.ndarray, y: np.ndarray, share: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The update in information form (see ``update``'s docstring): (P⁺, δx), no inverse of the
+        edges' information needed. The edges' information vector is ``Iₑ(ẑ − x̄) = (Iₑ + P̄ₚₚ⁻¹) y``
+        (the refined pose is the MAP of the prediction and the edges); ``share`` < 1 fuses that
+        fraction of the edges' information matrix and vector (``TrackConfig.edge_correlation_s``)."""
+        Ie, Ppp = measurement.information, P_bar[:6, :6]
+        b = (Ie + np.linalg.inv(Ppp)) @ y
+        if share < 1.0:
+            Ie, b = Ie * share, b * share
+        P = P_bar - P_bar[:, :6] @ np.linalg.solve(np.eye(6) + Ie @ Ppp, Ie @ P_bar[:6, :])
+        dx = P[:, :6] @ b
+        return P, dx
+
+    @staticmethod
+    def _fuse_pose(
+        measurement: Measurement, P_bar: np.ndarray, S_inv: np.ndarray, y: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The Kalman update with H = [I₆ 0]: K = P̄ Hᵀ S⁻¹; the Joseph form keeps P symmetric
+        positive. Returns (P⁺, δx)."""
+        K = P_bar[:, :6] @ S_inv
+        dx = K @ y
+        IKH = np.eye(12)
+        IKH[:, :6] -= K
+        P = IKH @ P_bar @ IKH.T + K @ measurement.covariance @ K.T
+        return P, dx
+
+    def _accept(
+        self, stamp: float, R_bar: np.ndarray, t_bar: np.ndarray, P: np.ndarray, dx: np.ndarray, nis, dt
+    ) -> TrackResult:
+        """Apply the error state ``dx`` to the prediction (R̄, t̄) with the updated covariance ``P``; a
+        tentative track is confirmed after ``confirm_updates`` accepted measurements in a row."""
+        # The reset of the error state to zero after exp(δθ) R̄ would transport P by
+        # (I − ½[δθ]×); δθ is a fraction of the noise, so that term is dropped (standard ESKF).
+        self._R = so3_exp(dx[0:3]) @ R_bar
+        self._t = t_bar + dx[3:6]
+        self._w = self._w + dx[6:9]
+        self._v = self._v + dx[9:12]
+        self._P = 0.5 * (P + P.T)
+        self._stamp = stamp
+        self._misses = 0
+        self._hits += 1
+        self.stats.accepted += 1
+        if self._mode == "acquisition" and self._hits >= self.config.confirm_updates:
+            self._confirm()
+        return self._result(stamp, (self._R, self._t, self._P), measured=True, accepted=True, nis=nis, dt=dt)
+
+
+def _check_stamp(stamp: float) -> float:
+    try:
+        s = float(stamp)
+    except (TypeError, ValueError):
+        raise TrackError("stamp", "a finite number of seconds", stamp) from None
+    if not math.isfinite(s):
+        raise TrackError("stamp", "a finite number of seconds", stamp)
+    return s

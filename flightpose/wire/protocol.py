@@ -1,0 +1,682 @@
+"""The wire protocol of ``flightpose serve`` (docs/design.md, "The wire protocol").
+
+ZeroMQ carries the bytes, msgpack encodes them, the pydantic models below define them. Every
+message carries ``protocol`` (:data:`PROTOCOL_VERSION`); a frame of another version is rejected.
+
+Frames in (to the service's SUB socket), either of:
+
+- multipart ``[b"frame", header, pixels]``: ``header`` a msgpack map (:class:`FrameHeader`),
+  ``pixels`` the raw or compressed image bytes;
+- one part ``header ‖ pixels``: the msgpack map immediately followed by the pixel bytes (for
+  ``ZMQ_CONFLATE`` links, which keep only one part of a message).
+
+Out (from the service's one PUB socket): multipart ``[topic, body]`` with topic ``pose``, ``event`` or
+``health`` and body a msgpack map (:class:`PoseMessage`, :class:`EventMessage`, :class:`HealthMessage`),
+each with a per-topic ``seq`` (0, 1, 2, … from start-up: a gap is a lost message).
+
+Versions: :data:`PROTOCOL_VERSION` changes whenever a field is added, removed or changes its type or
+meaning; a frame must carry exactly the service's version.
+
+This module holds the declarations: the version, topics and limits, the encodings and clocks, the
+reject reasons, the known cameras and the message models, with their msgpack codec. The code that
+turns bytes into them lives beside it, each in its own module: :mod:`flightpose.wire.codec` (a frame's
+parts and its header), :mod:`flightpose.wire.pixels` (its payload) and :mod:`flightpose.wire.pose` (pose
+fields in the runtime's units). Their public names are reachable from here too (``P.decode_header``,
+``P.decode_pixels``, ``P.pose_message``; ``__all__`` lists them).
+
+docs/protocol.md is generated from this module and :mod:`flightpose.wire.telemetry` (by
+:mod:`flightpose.wire.protocol_doc`); do not edit it by hand.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import os
+from enum import StrEnum
+from typing import TYPE_CHECKING, Any, Literal
+
+import msgpack
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from flightpose.core.camera import SWISSCUBE_SENSOR, validate_intrinsics
+from flightpose.estimate.fusion import Status as EstimateStatus
+from flightpose.wire.pose import (
+    LengthUnit,
+    Pose,
+    covariance_from_wire,
+    covariance_to_wire,
+    pose_from_message,
+    pose_message,
+)
+
+if TYPE_CHECKING:  # loaded on first use, see _DECODERS at the end
+    from flightpose.wire.codec import decode_header, encode_frame, split_frame
+    from flightpose.wire.pixels import (
+        COLOUR_ONLY,
+        JPEG_MAX_SEGMENTS,
+        RAW_MODE,
+        decode_pixels,
+        imdecode_quiet,
+        stream_geometry,
+    )
+
+#: 2: strict header types; ``seq`` on every message; the ``message_too_large`` and ``mode_not_supported``
+#: reasons; a compressed stream's own size checked before decoding. Also 2: the pose filter's fields on
+#: pose messages (``mode``, ``gated_out``, ``mahalanobis``, ``filtered_*``; null unless ``serve --track``).
+#: Also 2: the fovea pass (``pose_from``, ``fovea_skipped``, ``timings_ms.fovea_*``, ``passes_disagree``).
+#: Also 2: the optional ``k_convention`` of a frame header (absent: ``pixel_edge``, the meaning K always had).
+PROTOCOL_VERSION = 2
+#: served frames the health message's latency percentiles are taken over (the service keeps this many)
+LATENCY_WINDOW = 1024
+
+FRAME_TOPIC = b"frame"
+POSE_TOPIC = b"pose"
+EVENT_TOPIC = b"event"
+HEALTH_TOPIC = b"health"
+OUT_TOPICS = (POSE_TOPIC, EVENT_TOPIC, HEALTH_TOPIC)
+
+#: Largest accepted image side and pixel count; anything larger is an "absurd size".
+MAX_SIDE = 8192
+MAX_PIXELS = 4096 * 4096
+#: Largest header (bytes), and the largest message part a valid frame needs (the largest raw image and
+#: header): a part over it is answered ``message_too_large``.
+MAX_HEADER_BYTES = 64 * 1024
+MAX_MESSAGE_BYTES = MAX_PIXELS * 3 + MAX_HEADER_BYTES
+#: ZMQ_MAXMSGSIZE of the frame socket: libzmq drops a part over it *and the connection* (no message
+#: reaches the service). Twice the application limit, so that a merely oversized frame is still answered.
+MAX_TRANSPORT_BYTES = 2 * MAX_MESSAGE_BYTES
+
+# OpenCV's own decompression-bomb guard reads this on its first decode; keep it at our limit.
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(MAX_PIXELS))
+
+
+class Encoding(StrEnum):
+    """Pixel encodings of a frame payload."""
+
+    mono8 = "mono8"  # H×W bytes, one channel
+    rgb8 = "rgb8"  # H×W×3 bytes, R, G, B
+    bgr8 = "bgr8"  # H×W×3 bytes, B, G, R (OpenCV order)
+    jpeg = "jpeg"  # a JPEG file, decoded with cv2.imdecode
+    png = "png"  # a PNG file, decoded with cv2.imdecode
+
+
+RAW_CHANNELS = {Encoding.mono8: 1, Encoding.rgb8: 3, Encoding.bgr8: 3}
+
+
+class TimeBase(StrEnum):
+    """The clock a capture time is read from (F´ time bases; times of different bases never mix)."""
+
+    unix = "unix"  # UTC wall clock, seconds since 1970-01-01 (CLOCK_REALTIME)
+    spacecraft = "spacecraft"  # the spacecraft clock (MET), mission epoch
+    monotonic = "monotonic"  # the sender's monotonic clock, arbitrary epoch
+    sim = "sim"  # simulation time (sim_link, replay)
+    none = "none"  # no meaningful time
+
+
+class KConvention(StrEnum):
+    """The pixel coordinates a frame's K is written in (docs/protocol.md, "Conventions")."""
+
+    pixel_edge = "pixel_edge"  # this project's: pixel k covers [k, k+1), a W-px sensor's centre at W/2
+    pixel_centre = "pixel_centre"  # OpenCV's: pixel k's centre at k, the centre at (W - 1)/2
+
+
+#: What a K written in each convention needs to become pixel-edge K (added to cx and cy): a point at
+#: integer k in pixel-centre coordinates is the centre of pixel k, k + 0.5 in pixel-edge coordinates
+#: (flightpose.core.camera.pixel_centre_matrix: T = +0.5).
+K_CONVENTION_SHIFT = {KConvention.pixel_edge: 0.0, KConvention.pixel_centre: 0.5}
+
+
+#: Why a frame was answered with ``status = rejected`` (the ``reason`` field), with the meaning: the one
+#: table of reasons (``RejectReason``, the ``reason`` field's type and docs/protocol.md are made from it).
+REJECT_REASONS: dict[str, str] = {
+    "multipart": "the message is neither [b'frame', header, pixels] nor one header‖pixels part",
+    "message_too_large": (
+        f"a message part is over {MAX_MESSAGE_BYTES} bytes (the largest raw frame and header); parts over "
+        f"{MAX_TRANSPORT_BYTES} bytes never reach the service (see Transport)"
+    ),
+    "header_not_msgpack": "the header is truncated, not msgpack, or not a map",
+    "header_too_large": (
+        f"the header is over {MAX_HEADER_BYTES} bytes (in a one-part frame: its msgpack map does not end "
+        f"within the part's first {MAX_HEADER_BYTES} bytes)"
+    ),
+    "protocol_version": f"`protocol` is absent or not the integer {PROTOCOL_VERSION}",
+    "header_invalid": (
+        'a header field is missing, unknown, given twice, of the wrong type (no conversions: `1024.0` or `"1024"` '
+        "is not an int) or outside its limits, or `k_convention` is `pixel_centre` without K"
+    ),
+    "unknown_encoding": "`encoding` is a string but not one of mono8, rgb8, bgr8, jpeg, png",
+    "absurd_size": f"width or height outside 1..{MAX_SIDE}, or more than {MAX_PIXELS} pixels",
+    "bad_intrinsics": (
+        "K is not 3×3, holds NaN/inf, has a non-positive focal length or a last row ≠ [0, 0, 1], "
+        "or neither K nor camera_id is given"
+    ),
+    "unknown_camera": "`camera_id` is not a known camera",
+    "payload_size": "a raw payload's size is not width × height × channels",
+    "mode_not_supported": (
+        "the frame's camera mode (mono: mono8 or a 1-channel JPEG/PNG; colour: rgb8, bgr8 or a 3-channel "
+        "JPEG/PNG) is not one the model was trained for (its `input_modes`, `flightpose info`)"
+    ),
+    "decode_failed": (
+        "a JPEG/PNG payload that is empty, of the other format, has no readable SOF / IHDR, or that "
+        "cv2.imdecode cannot read (corrupt, truncated)"
+    ),
+    "size_mismatch": (
+        "a JPEG/PNG whose own dimensions (its SOF / IHDR, read before decoding) differ from the header's "
+        "width × height; it is not decoded"
+    ),
+    "internal_error": "the estimator raised an exception on this frame (logged); the service goes on",
+}
+RejectReason = StrEnum("RejectReason", {name: name for name in REJECT_REASONS})
+
+
+#: Cameras a frame may name by ``camera_id`` instead of sending K: id → (K, width, height).
+KNOWN_CAMERAS: dict[str, tuple[list[list[float]], int, int]] = {
+    # flightpose.core.camera's sensor definitions, K as published (SwissCube: fx = fy = 607.573 px)
+    c.name: (c.published_K.tolist(), c.width, c.height)
+    for c in (SWISSCUBE_SENSOR,)
+}
+
+
+class ProtocolError(ValueError):
+    """A frame that cannot be served; ``reason`` is a :class:`RejectReason`; ``frame_id`` and ``stamp``
+    when the header held readable ones (echoed in the rejection)."""
+
+    def __init__(
+        self, reason: RejectReason, text: str, frame_id: int | None = None, stamp: Stamp | None = None
+    ):
+        self.reason, self.text, self.frame_id, self.stamp = reason, text, frame_id, stamp
+        super().__init__(f"{reason.value}: {text}")
+
+
+def _f(description: str, unit: str = "", **kwargs: Any) -> Any:
+    """A documented field: the description and unit go into docs/protocol.md."""
+    return Field(description=description, json_schema_extra={"unit": unit}, **kwargs)
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class _Inbound(_Message):
+    """What a client sends: strict types, as the doc writes them (an int is never a float or a string)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+
+def _string_enum(v: Any) -> Any:
+    """Enums are checked by value (strict mode would want the Python enum); only a string may be one."""
+    if not isinstance(v, str):
+        raise PydanticCustomError("string_type", "Input should be a valid string")
+    return v
+
+
+class Stamp(_Inbound):
+    """A point in time on a named clock (ROS builtin_interfaces/Time plus an F´ time base)."""
+
+    sec: int = _f("whole seconds since the epoch of `base`", "s")
+    nanosec: int = _f("nanoseconds within the second", "ns", ge=0, lt=1_000_000_000)
+    base: TimeBase = _f("the clock: " + ", ".join(b.value for b in TimeBase), strict=False)
+
+    _base_is_a_string = field_validator("base", mode="before")(_string_enum)
+
+    @classmethod
+    def from_ns(cls, ns: int, base: TimeBase = TimeBase.unix) -> Stamp:
+        return cls(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000, base=base)
+
+    def to_ns(self) -> int:
+        return self.sec * 1_000_000_000 + self.nanosec
+
+
+class FrameHeader(_Inbound):
+    """The header of one camera frame (msgpack map, in)."""
+
+    protocol: int = _f(f"protocol version, must be {PROTOCOL_VERSION}")
+    frame_id: int = _f("the sender's frame counter, echoed in the answer", ge=0, lt=2**63)
+    stamp: Stamp = _f("capture time of the image (mid-exposure), echoed in the pose")
+    width: int = _f("image width", "px", ge=1, le=MAX_SIDE)
+    height: int = _f("image height", "px", ge=1, le=MAX_SIDE)
+    encoding: Encoding = _f("pixel encoding: " + ", ".join(e.value for e in Encoding), strict=False)
+    K: list[list[float]] | None = _f(
+        "3×3 row-major intrinsics of the sensor image (fx, 0, cx; 0, fy, cy; 0, 0, 1) in the pixel "
+        "convention `k_convention` names (pixel-edge unless it says otherwise, see Conventions); "
+        "required unless camera_id is given",
+        "px",
+        default=None,
+    )
+    camera_id: str | None = _f(
+        "a known camera (" + ", ".join(KNOWN_CAMERAS) + ") instead of K", default=None, max_length=64
+    )
+    k_convention: KConvention = _f(
+        "the pixel convention of K: pixel_edge (absent or null: pixel k covers [k, k+1), a centred "
+        "1024-px sensor's cx is 512.0) or pixel_centre (OpenCV's calibration: pixel centres at integers, "
+        "cx 511.5; the service adds 0.5 to cx and cy on receipt). Applies to an explicit K only: a known "
+        "camera's K is pixel-edge, and pixel_centre without K is rejected (header_invalid)",
+        default=KConvention.pixel_edge,
+        strict=False,
+    )
+    gt_R: list[list[float]] | None = _f(
+        "ground-truth rotation model→camera (3×3 row-major, 9 finite numbers), simulation and replay only",
+        default=None,
+    )
+    gt_t_m: list[float] | None = _f(
+        "ground-truth translation model→camera (x, y, z: 3 finite numbers), simulation and replay only",
+        "m",
+        default=None,
+    )
+    deadline_ms: float | None = _f(
+        "this frame's end-to-end budget from receipt (overrides --budget-ms)",
+        "ms",
+        default=None,
+        gt=0.0,
+        le=60_000.0,
+        allow_inf_nan=False,
+    )
+
+    _encoding_is_a_string = field_validator("encoding", mode="before")(_string_enum)
+
+    @field_validator("k_convention", mode="before")
+    @classmethod
+    def _k_convention_is_a_string(cls, v):
+        return KConvention.pixel_edge.value if v is None else _string_enum(v)
+
+    @field_validator("k_convention")
+    @classmethod
+    def _k_convention_needs_K(cls, v, info: ValidationInfo):
+        # a convention for a K that is not there: the known camera's K is pixel-edge, so a client that
+        # says pixel_centre believes something about K that is not so (camera_id and no K at all is left
+        # to the bad_intrinsics check below)
+        data = info.data
+        if v is KConvention.pixel_centre and data.get("K") is None and data.get("camera_id") is not None:
+            if "K" not in data:  # K itself failed: its own error comes first
+                return v
+            raise ValueError(
+                "expected pixel_edge or absent when K is not sent (it describes an explicit K; a known "
+                f"camera's K is pixel-edge already), found 'pixel_centre' with camera_id {data['camera_id']!r} "
+                "and no K"
+            )
+        return v
+
+    @field_validator("gt_R")
+    @classmethod
+    def _valid_gt_R(cls, v):
+        if v is None:
+            return v
+        shaped = len(v) == 3 and all(len(r) == 3 for r in v)
+        if shaped and all(math.isfinite(x) for r in v for x in r):
+            return v
+        found = (
+            f"non-finite values in {v}" if shaped else f"{len(v)} rows of {[len(r) for r in v][:8]} numbers"
+        )
+        raise ValueError(f"expected a 3×3 matrix of finite numbers, found {found[:120]}")
+
+    @field_validator("gt_t_m")
+    @classmethod
+    def _valid_gt_t_m(cls, v):
+        if v is None or (len(v) == 3 and all(math.isfinite(x) for x in v)):
+            return v
+        found = f"non-finite values in {v}" if len(v) == 3 else f"{len(v)} numbers {v}"
+        raise ValueError(f"expected 3 finite numbers (x, y, z), found {found[:120]}")
+
+    @field_validator("K")
+    @classmethod
+    def _valid_K(cls, v):
+        if v is None:
+            return v
+        # the common case checked in plain Python (this runs per frame); camera.validate_intrinsics words
+        # the error when something is wrong
+        if (
+            len(v) == 3
+            and all(len(r) == 3 for r in v)
+            and all(math.isfinite(x) for r in v for x in r)
+            and v[0][0] > 0
+            and v[1][1] > 0
+            and v[2] == [0.0, 0.0, 1.0]
+            and v[1][0] == 0.0
+        ):
+            return v
+        validate_intrinsics(np.asarray(v, dtype=np.float64) if len({len(r) for r in v}) == 1 else np.zeros(0))
+        return v
+
+    @model_validator(mode="after")
+    def _intrinsics_given(self):
+        if self.width * self.height > MAX_PIXELS:
+            raise ValueError(
+                f"absurd_size: width × height: expected at most {MAX_PIXELS} pixels, found "
+                f"{self.width}x{self.height} = {self.width * self.height}"
+            )
+        if self.K is None and self.camera_id is None:
+            raise ValueError("bad_intrinsics: K: expected K or camera_id, found neither")
+        if self.K is None and self.camera_id not in KNOWN_CAMERAS:
+            raise ValueError(
+                f"unknown_camera: camera_id: expected one of {sorted(KNOWN_CAMERAS)}, found {self.camera_id!r}"
+            )
+        return self
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """K as a float64 3×3 array in the pixel-edge convention, the estimator's (from K, converted from
+        ``k_convention``: cx, cy + 0.5 for pixel_centre; or the known camera's, pixel-edge already)."""
+        if self.K is None:
+            return np.asarray(KNOWN_CAMERAS[self.camera_id][0], dtype=np.float64)
+        K = np.asarray(self.K, dtype=np.float64)
+        shift = K_CONVENTION_SHIFT[self.k_convention]
+        if shift:
+            K = np.array([[1.0, 0.0, shift], [0.0, 1.0, shift], [0.0, 0.0, 1.0]]) @ K  # T · K (skew kept)
+        return K
+
+
+#: the estimator's outcomes (flightpose.estimate.fusion.Status, one list) and the service's own ``rejected``
+PoseStatus = Literal[EstimateStatus, "rejected"]
+PoseFrom = Literal["wide", "fovea", "refined", "tracked"]
+Verdict = Literal["met", "late", "n/a"]
+
+
+class StageTimes(_Message):
+    """Per-stage processing times of one frame (service monotonic clock)."""
+
+    queue: float = _f("receipt → taken by the estimator (time in the one-slot buffer)", "ms", default=0.0)
+    parse: float = _f("header parse and validation", "ms", default=0.0)
+    decode: float = _f("pixel decode (zero-copy view for raw, cv2.imdecode for JPEG/PNG)", "ms", default=0.0)
+    warp: float = _f("warp to the internal camera", "ms", default=0.0)
+    session: float = _f("ONNX Runtime session run", "ms", default=0.0)
+    fusion: float = _f("multi-scale fusion + RANSAC-PnP + map back to the sensor camera", "ms", default=0.0)
+    fovea_warp: float = _f(
+        "the fovea pass: the virtual camera's resampling of the raw frame (0 when it did not run)",
+        "ms",
+        default=0.0,
+    )
+    fovea_session: float = _f(
+        "the fovea pass: ONNX Runtime session run (the same network)", "ms", default=0.0
+    )
+    fovea_fusion: float = _f(
+        "the fovea pass: fusion in the virtual camera, back to the sensor", "ms", default=0.0
+    )
+    refine: float = _f(
+        "model-based refinement: the mesh's silhouette aligned to the full frame (0 when it did not run)",
+        "ms",
+        default=0.0,
+    )
+    total: float = _f("receipt → message ready to publish (the budgeted time)", "ms", default=0.0)
+
+
+class PoseMessage(_Message):
+    """One answer per accepted frame (topic ``pose``). Pose of the target in the camera optical frame
+    (x right, y down, z forward): X_cam = R · X_model + t."""
+
+    protocol: int = _f("protocol version", default=PROTOCOL_VERSION)
+    seq: int = _f("pose message counter, from 0 at start-up, +1 per message: a gap is a lost message")
+    frame_id: int | None = _f("the frame's id; null only when the header could not be read", default=None)
+    stamp: Stamp | None = _f(
+        "the frame's capture time, unchanged (null only when the header held no valid stamp)", default=None
+    )
+    status: PoseStatus = _f(
+        "ok, no_target (the artifact's no-target rule: the network's score, and where the rule asks for "
+        "it the refinement's edge score — a pose the target's edges did not confirm, refine_score under "
+        "the rule's min_edge_score with a score under its unconfirmed_min_score, or under its edge_floor "
+        "whatever the score), too_few_inliers, "
+        "pnp_failed, passes_disagree (the wide and fovea passes put the target at positions their "
+        "covariances cannot reconcile: no pose) — the estimator's outcome — or rejected (bad input, see "
+        "reason)"
+    )
+    pose_from: PoseFrom | None = _f(
+        "which path gave the pose: refined (the network's pose — or, with serve --track in tracking mode, the "
+        "pose filter's prediction — aligned to the full frame by the target's mesh, when the artifact carries "
+        "one and the refinement converged), fovea (the close pass on a virtual camera pointed at the target), "
+        "wide (the whole frame; a model without a fovea pass, or a frame whose fovea pass was skipped) or "
+        "tracked (serve --track: the refinement from the prediction did not hold the target on this frame; "
+        "the pose is the filter's prediction, its covariance the filter's); each with its own covariance; "
+        "null on rejections",
+        default=None,
+    )
+    refine_start: Literal["wide", "fovea", "track"] | None = _f(
+        "the pose the refinement started from: the wide or the fovea pass's, or the pose filter's "
+        "prediction (serve --track in tracking mode: no network pass ran on the frame's path, score is 0; "
+        "the network runs beside it on a detector process and its poses are fused when they arrive); null "
+        "when the frame was not refined",
+        default=None,
+    )
+    refine_skipped: str = _f(
+        "why the refinement's pose was not taken: deadline (the budget left could not afford it), "
+        "not_converged (its score said it did not converge: the network's pose is answered), too_small (the "
+        "target smaller on the image than the refinement was calibrated for); empty when "
+        "it was taken or the model carries no mesh",
+        default="",
+    )
+    refine_score: float | None = _f(
+        "the refinement's convergence score: the fraction of the silhouette found on image edges within "
+        "1 px (0–1); null when it did not run",
+        default=None,
+    )
+    fovea_placed_by: Literal["wide", "track"] | None = _f(
+        "what pointed the fovea pass: this frame's wide pass (its pose; or, when its levels gave no pose or no "
+        "cell reached the objectness threshold, its most confident cell's bearing and apparent size), or the "
+        "pose filter's prediction "
+        "(serve --track in tracking mode: the wide pass is skipped); null when the pose came from the wide pass",
+        default=None,
+    )
+    fovea_skipped: str = _f(
+        "why the fovea pass did not run: deadline (the budget left after the wide pass could not "
+        "afford it), no_wide_pose (the wide pass found no confident cell); empty when it ran or the model has none",
+        default="",
+    )
+    reason: RejectReason | None = _f("why the frame was rejected (rejected only)", default=None)
+    detail: str = _f("a human-readable explanation (rejected only)", default="")
+    quaternion: list[float] | None = _f("rotation model→camera, (w, x, y, z), w ≥ 0; ok only", default=None)
+    translation_m: list[float] | None = _f("translation model→camera (x, y, z); ok only", "m", default=None)
+    covariance: list[float] | None = _f(
+        "6×6 row-major covariance over (x, y, z, rot_x, rot_y, rot_z) as in ROS PoseWithCovariance: "
+        "translation in m², rotation a small-angle left perturbation exp([δθ]×)·R about the camera "
+        "axes in rad²; ok only",
+        "m², rad²",
+        default=None,
+    )
+    score: float = _f("objectness probability of the most confident cell", default=0.0)
+    inliers: int = _f("RANSAC-PnP inlier correspondences", default=0)
+    correspondences: int = _f("2D-3D correspondences given to PnP", default=0)
+    reprojection_rms_px: float | None = _f(
+        "RMS reprojection error of the inliers in the sensor image", "px", default=None
+    )
+    timings_ms: StageTimes = _f(
+        "per-stage times (a rejection too: the stages it went through, and its total)",
+        "ms",
+        default_factory=StageTimes,
+    )
+    deadline_ms: float | None = _f(
+        "the budget this frame was held to (end to end, from receipt)", "ms", default=None
+    )
+    late: bool = _f("true when timings_ms.total exceeded deadline_ms (published anyway)", default=False)
+    verdict: Verdict = _f(
+        "budget verdict: met, late, or n/a (rejected before the budget applied)", default="n/a"
+    )
+    model_sha256: str = _f("sha256 of the ONNX file that produced the pose", default="")
+    # The pose filter (flightpose.track.filter; `serve --track`, else all null). Filtered fields are present
+    # whenever a track exists, also when this frame gave no pose or was gated out (then: the prediction).
+    mode: Literal["acquisition", "tracking"] | None = _f(
+        "tracker mode after this frame: acquisition (no confirmed track) or tracking", default=None
+    )
+    gated_out: bool | None = _f(
+        "true when the measured pose was rejected by the filter's χ² gate (an outlier, e.g. a symmetry flip)",
+        default=None,
+    )
+    mahalanobis: float | None = _f(
+        "Mahalanobis distance of the measured pose from the filter's prediction (default gate 4.74: χ²₆ 99.9 %)",
+        default=None,
+    )
+    filtered_quaternion: list[float] | None = _f(
+        "filtered rotation model→camera at the frame's stamp, (w, x, y, z), w ≥ 0", default=None
+    )
+    filtered_translation_m: list[float] | None = _f(
+        "filtered translation model→camera (x, y, z) at the frame's stamp", "m", default=None
+    )
+    filtered_covariance: list[float] | None = _f(
+        "6×6 row-major covariance of the filtered pose, the same layout and units as covariance",
+        "m², rad²",
+        default=None,
+    )
+
+
+Severity = Literal["DIAGNOSTIC", "ACTIVITY_LO", "ACTIVITY_HI", "WARNING_LO", "WARNING_HI", "FATAL"]
+
+
+class EventMessage(_Message):
+    """A declared event (topic ``event``); ids and severities are in the events table below."""
+
+    protocol: int = _f("protocol version", default=PROTOCOL_VERSION)
+    seq: int = _f(
+        "event message counter, from 0 at start-up, +1 per message: tells occurrences apart, a gap is a "
+        "lost message"
+    )
+    id: int = _f("the event's type id (events table; every FRAME_REJECTED has the same id)")
+    name: str = _f("event name")
+    severity: Severity = _f("F´ severity")
+    text: str = _f("what happened, with the values")
+    throttled: int = _f(
+        "occurrences of this event suppressed by its throttle since the last one sent", default=0
+    )
+    stamp: Stamp = _f("when the service raised it (unix base)")
+
+
+class LatencyStats(_Message):
+    """Percentiles of end-to-end latency (receipt → publication) over the last frames."""
+
+    count: int = _f(f"frames in the window (last {LATENCY_WINDOW} served frames)", default=0)
+    p50: float | None = _f("median", "ms", default=None)
+    p90: float | None = _f("90th percentile", "ms", default=None)
+    p99: float | None = _f("99th percentile", "ms", default=None)
+    max: float | None = _f("largest in the window", "ms", default=None)
+
+
+class HealthMessage(_Message):
+    """Periodic housekeeping (topic ``health``), every --health-period seconds and once at shutdown."""
+
+    protocol: int = _f("protocol version", default=PROTOCOL_VERSION)
+    seq: int = _f("health message counter, from 0 at start-up, +1 per message: a gap is a lost message")
+    stamp: Stamp = _f("when it was sent (unix base)")
+    uptime_s: float = _f("time since the service started (monotonic)", "s")
+    final: bool = _f("true for the last message, sent while shutting down", default=False)
+    state: Literal["running", "draining"] = _f("service state")
+    counters: dict[str, int] = _f("every counter of the counters table, by name")
+    rejections: dict[str, int] = _f("rejected frames by reason")
+    latency_ms: LatencyStats = _f("end-to-end latency, receipt → publication", "ms")
+    deadline_misses: int = _f("frames whose result was late (same as counters.deadline_misses)")
+    stage_max_ms: dict[str, float] = _f("high-water mark of each stage since start-up, by stage", "ms")
+    stage_budget_ms: dict[str, float] = _f("budget of each stage, by stage", "ms")
+    stage_misses: dict[str, int] = _f("frames in which a stage exceeded its own budget, by stage")
+    budget_ms: float = _f("the default end-to-end budget (--budget-ms)", "ms")
+    threads: int = _f("compute threads (ORT intra-op, OpenCV, BLAS), --threads")
+    rss_bytes: int = _f("resident set size of the process", "B")
+    rss_peak_bytes: int = _f("peak resident set size since start-up (≥ rss_bytes)", "B")
+    model_sha256: str = _f("sha256 of the ONNX file in use")
+    model_name: str = _f("the object the model was trained for")
+
+
+# ---- codec --------------------------------------------------------------------------------------
+
+
+def pack(message: BaseModel) -> bytes:
+    """msgpack bytes of a message (field names as in the docs, enums as strings)."""
+    return msgpack.packb(message.model_dump(mode="json", by_alias=True), use_bin_type=True)
+
+
+def unpack(body: bytes | memoryview) -> dict[str, Any]:
+    return msgpack.unpackb(body, raw=False)
+
+
+def finite_or_none(x: float) -> float | None:
+    """``x`` as a float for an optional message field, or None (null) where it is None, NaN or infinite."""
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+# ---- the decoders, in their own modules ---------------------------------------------------------
+
+#: Names of flightpose.wire.codec and flightpose.wire.pixels reachable as ``P.<name>``. Those modules import the
+#: models above, so they are loaded on first use (module ``__getattr__``) rather than imported here,
+#: which would make an import circle. flightpose.wire.pose needs nothing of this module: its names are
+#: imported above.
+_DECODERS = {
+    **dict.fromkeys(("encode_frame", "split_frame", "decode_header"), "flightpose.wire.codec"),
+    **dict.fromkeys(
+        (
+            "RAW_MODE",
+            "COLOUR_ONLY",
+            "JPEG_MAX_SEGMENTS",
+            "stream_geometry",
+            "imdecode_quiet",
+            "decode_pixels",
+        ),
+        "flightpose.wire.pixels",
+    ),
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _DECODERS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # once: later lookups find it in the module's namespace
+    return value
+
+
+__all__ = [
+    "COLOUR_ONLY",
+    "EVENT_TOPIC",
+    "FRAME_TOPIC",
+    "HEALTH_TOPIC",
+    "JPEG_MAX_SEGMENTS",
+    "KNOWN_CAMERAS",
+    "K_CONVENTION_SHIFT",
+    "LATENCY_WINDOW",
+    "MAX_HEADER_BYTES",
+    "MAX_MESSAGE_BYTES",
+    "MAX_PIXELS",
+    "MAX_SIDE",
+    "MAX_TRANSPORT_BYTES",
+    "OUT_TOPICS",
+    "POSE_TOPIC",
+    "PROTOCOL_VERSION",
+    "RAW_CHANNELS",
+    "RAW_MODE",
+    "REJECT_REASONS",
+    "Encoding",
+    "EventMessage",
+    "FrameHeader",
+    "HealthMessage",
+    "KConvention",
+    "LatencyStats",
+    "LengthUnit",
+    "Pose",
+    "PoseFrom",
+    "PoseMessage",
+    "PoseStatus",
+    "ProtocolError",
+    "RejectReason",
+    "Severity",
+    "StageTimes",
+    "Stamp",
+    "TimeBase",
+    "Verdict",
+    "covariance_from_wire",
+    "covariance_to_wire",
+    "decode_header",
+    "decode_pixels",
+    "encode_frame",
+    "finite_or_none",
+    "imdecode_quiet",
+    "pack",
+    "pose_from_message",
+    "pose_message",
+    "split_frame",
+    "stream_geometry",
+    "unpack",
+]
