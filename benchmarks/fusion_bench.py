@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from flightpose.core.camera import SWISSCUBE_K_INT  # noqa: E402
+from flightpose.core.intrinsics import SWISSCUBE_K_INT  # noqa: E402
 from flightpose.estimate.fusion import FusionConfig, fuse  # noqa: E402
 from sim_link.synthetic import CORNERS, REFS, simulate  # noqa: E402
 

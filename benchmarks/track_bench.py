@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from flightpose.track.filter import Measurement, Tracker  # noqa: E402
+from flightpose.track.filter import Tracker  # noqa: E402
+from flightpose.track.inputs import Measurement
 from sim_link.synthetic import flip as _flip  # noqa: E402
 from sim_link.synthetic import measurement_stream as _stream  # noqa: E402
 

@@ -7,6 +7,7 @@ ONNX artifact (docs/design.md). Imports flightpose; flightpose never imports thi
     export.losses      sigmoid_focal_loss, ray_projection_loss (3D), pixel_loss (2D ablation)
     export.augment     one affine warp with the pose re-fitted by EPnP; photometric augmentation
     export.data        build_cache (one-time decode + warp to the internal camera), TrainBatches
+    export.train_config TrainConfig (the training TOML's keys), load_config, Run
     export.train       main(argv): `flightpose train --config FILE [--resume] [--out DIR]`
     export.onnx_export main(argv): `flightpose export CKPT --out M.onnx [--int8 --calib DIR]`;
                        build_test_model(path, input_size, seed) for other components' tests

@@ -32,7 +32,8 @@ import numpy as np
 
 from export.no_target_fit import FitConfig, fit_edge_confirmation, fit_rule
 from export.no_target_report import format_report, report
-from flightpose.bop.reader import BopDataset, BopFormatError
+from flightpose.bop.layout import BopFormatError
+from flightpose.bop.reader import BopDataset
 from flightpose.estimate.detection import NoTargetRule, features
 
 KINDS_FILE = "empty_kinds.json"  # sim_link.empty.KINDS_FILE (export does not import sim_link here)
@@ -218,13 +219,7 @@ def fit_no_target_rule(
     est = _raw_estimator(load_model(model_path, threads=threads))
     targets, diameter = target_rows(est, target_root, target_split, limit, progress)
     empties = {empty_split: empty_rows(est, empty_root, empty_split, progress=progress)}
-    if base_rule is None:
-        rule, fit = fit_rule(targets, empties[empty_split], config)
-    else:
-        rule = base_rule.model_copy(
-            update={"min_edge_score": None, "unconfirmed_min_score": None, "edge_floor": None}
-        )
-        fit = {"kept_thresholds": rule.thresholds, "thresholds_fit": base_rule.fit}
+    rule, fit = _thresholds(targets, empties[empty_split], config, base_rule)
     edge_fit = None
     if edges:
         rule, edge_fit = fit_edge_confirmation(rule, targets)
@@ -239,11 +234,37 @@ def fit_no_target_rule(
     if edge_fit is not None:
         rep["edge_fit"] = edge_fit
     rep["config"] = asdict(config)
-    provenance = {
-        **({"thresholds_fit": base_rule.fit} if base_rule is not None else {}),
-        "max_false_rate": config.max_false_rate,
+    fitted_on = {
         "targets": {"root": Path(target_root).name, "split": target_split, "frames": len(targets)},
         "empty": {"root": Path(empty_root).name, "split": empty_split, "frames": len(empties[empty_split])},
+    }
+    rule = rule.model_copy(update={"fit": _provenance(rep, config, base_rule, edge_fit, fitted_on)})
+    rep["rule_document"] = rule.to_dict()
+    return rule.to_dict(), rep
+
+
+def _thresholds(
+    targets: list[dict], empties: list[dict], config: FitConfig, base_rule: NoTargetRule | None
+) -> tuple[NoTargetRule, dict]:
+    """The rule's thresholds and how they were set: fitted on the target and target-free rows
+    (``fit_rule``), or kept from ``base_rule`` (its edge evidence dropped, to be fitted anew)."""
+    if base_rule is None:
+        return fit_rule(targets, empties, config)
+    rule = base_rule.model_copy(
+        update={"min_edge_score": None, "unconfirmed_min_score": None, "edge_floor": None}
+    )
+    return rule, {"kept_thresholds": rule.thresholds, "thresholds_fit": base_rule.fit}
+
+
+def _provenance(
+    rep: dict, config: FitConfig, base_rule: NoTargetRule | None, edge_fit: dict | None, fitted_on: dict
+) -> dict:
+    """The rule's ``fit`` field: the data it was fitted on (``fitted_on``: its targets and empty entries)
+    and the rates the report measured with it."""
+    return {
+        **({"thresholds_fit": base_rule.fit} if base_rule is not None else {}),
+        "max_false_rate": config.max_false_rate,
+        **fitted_on,
         "false_pct": {s: t["all"]["after_pct"] for s, t in rep["empty"].items()},
         **({"edges": edge_fit} if edge_fit is not None else {}),
         "detected_pct": {
@@ -251,9 +272,6 @@ def fit_no_target_rule(
             "after": rep["targets"]["all"]["after_pct"],
         },
     }
-    rule = rule.model_copy(update={"fit": provenance})
-    rep["rule_document"] = rule.to_dict()
-    return rule.to_dict(), rep
 
 
 def render_empty_set(

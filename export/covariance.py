@@ -21,9 +21,10 @@ from typing import Any
 import numpy as np
 
 from export.calibrate import _progress, _read, _set_metadata, _subset
-from flightpose.bop.reader import BopDataset, BopFormatError
+from flightpose.bop.layout import BopFormatError
+from flightpose.bop.reader import BopDataset
 from flightpose.estimate.artifact import CovarianceCalibration
-from flightpose.track.filter import CHI2_6DOF_95, nees, pose_error
+from flightpose.track.consistency import CHI2_6DOF_95, nees, pose_error
 
 #: χ² quantiles (exact to 6 digits: the closed-form CDFs of 3 and 6 dof, ``chi2_cdf``)
 CHI2_3_MEDIAN = 2.365974

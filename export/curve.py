@@ -5,7 +5,8 @@ iterations (``{"iter": N, "eval": {obj: table}}``) and shows, per depth bin, the
 corner error against the collapsed (all-corners-at-the-centroid) reference — the line a network must
 get under before it estimates attitude at all — with ADD-0.1d / ADD-0.5d (all) and the learning rate.
 Several logs (a run and its ``--resume`` continuations) are read in order; where two hold the same
-iteration, the later log wins.
+iteration, the later log wins. ``--start N``: the log begins part way through a chain of runs, at the
+chain's iteration N (its iteration 0 is N), and the curve counts the chain's iterations.
 """
 
 from __future__ import annotations
@@ -19,8 +20,11 @@ from flightpose.core.tables import markdown_table
 from flightpose.measure.metrics import DEPTH_BIN_NAMES as BINS
 
 
-def read_log(paths: list[str | Path]) -> tuple[list[tuple[int, dict]], list[tuple[int, float]]]:
-    """(validation points sorted by iteration: (iter, {obj: table})), (learning rate: (iter, lr)))."""
+def read_log(
+    paths: list[str | Path], start: int = 0
+) -> tuple[list[tuple[int, dict]], list[tuple[int, float]]]:
+    """(validation points sorted by iteration: (iter, {obj: table})), (learning rate: (iter, lr))), the
+    iterations counted from ``start`` (the chain's iteration at the log's iteration 0)."""
     evals: dict[int, dict] = {}
     lrs: dict[int, float] = {}
     for path in paths:
@@ -33,9 +37,9 @@ def read_log(paths: list[str | Path]) -> tuple[list[tuple[int, dict]], list[tupl
             except json.JSONDecodeError as e:
                 raise ValueError(f"{path}:{n}: not a JSON line ({e.msg}); found {line[:60]!r}") from None
             if "eval" in rec:
-                evals[int(rec["iter"])] = rec["eval"]
+                evals[start + int(rec["iter"])] = rec["eval"]
             elif "lr" in rec and "iter" in rec:
-                lrs[int(rec["iter"])] = float(rec["lr"])
+                lrs[start + int(rec["iter"])] = float(rec["lr"])
     return sorted(evals.items()), sorted(lrs.items())
 
 
@@ -123,8 +127,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("logs", nargs="+", help="log.jsonl files of one run, oldest first")
     ap.add_argument("--out", help="write the plot here (PNG)")
     ap.add_argument("--object", help="object table to read (default: the first one, e.g. obj_000001)")
+    ap.add_argument(
+        "--start",
+        type=int,
+        default=0,
+        help="the chain's iteration at the log's iteration 0, for a log that begins part way through a "
+        "chain of runs (default: %(default)s)",
+    )
     args = ap.parse_args(argv)
-    evals, lrs = read_log(args.logs)
+    evals, lrs = read_log(args.logs, start=args.start)
     rows = curve_rows(evals, args.object)
     if not rows:
         print(f"{', '.join(args.logs)}: no validation events ('eval') in the log", file=sys.stderr)

@@ -132,6 +132,68 @@ def cache_key(root: str | Path, split: str, size_wh, K_int, fovea: FoveaViews | 
     return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
 
 
+@dataclass
+class _CacheArrays:
+    """A cache's per-entry arrays while they are filled: images and masks memory-mapped in its folder."""
+
+    images: np.ndarray  # (n, h, w, 3) uint8
+    masks: np.ndarray  # (n, h, w) uint8: 0 none, g+1 instance slot g
+    R: np.ndarray  # (n, slots, 3, 3)
+    t: np.ndarray  # (n, slots, 3)
+    obj_id: np.ndarray  # (n, slots), -1 where the slot is empty
+    K: np.ndarray  # (n, 3, 3)
+    view: np.ndarray  # (n,): 0 wide, 1 fovea
+
+
+def _open_cache_arrays(folder: Path, n: int, slots: int, size_wh: tuple[int, int]) -> _CacheArrays:
+    w, h = size_wh
+    mm = np.lib.format.open_memmap
+    return _CacheArrays(
+        mm(folder / "images.npy", "w+", np.uint8, (n, h, w, 3)),
+        mm(folder / "masks.npy", "w+", np.uint8, (n, h, w)),
+        np.zeros((n, slots, 3, 3)),
+        np.zeros((n, slots, 3)),
+        np.full((n, slots), -1, np.int64),
+        np.zeros((n, 3, 3)),
+        np.zeros(n, np.int64),
+    )
+
+
+def _image_entries(
+    i: int, recs: list, K: np.ndarray, K_int: np.ndarray, per: int, fovea, bop: BopDataset, size_wh
+) -> list[tuple]:
+    """Image ``i``'s entries: (entry index, 3×3 map sensor → entry pixels, entry K, rotation sensor →
+    entry frame, view), the wide one first, then its fovea views."""
+    entries = [(i * per, np.vstack([internal_warp(K, K_int), [0, 0, 1]]), K_int, np.eye(3), 0)]
+    if fovea:
+        main = recs[0]
+        for v, cam in enumerate(fovea.cameras(i, main.t_mm, bop.diameter(main.obj_id), size_wh)):
+            entries.append((i * per + 1 + v, cam.homography(K), cam.K_v, cam.R_v, 1))
+    return entries
+
+
+def _cache_image(
+    arrays: _CacheArrays, i: int, path: Path, recs: list, per: int, K_int: np.ndarray, fovea, bop, size_wh
+) -> None:
+    """Decode image ``i`` (at ``path``, its records ``recs``) and write each of its entries: the image and
+    instance masks warped into the entry's camera, and every instance's pose in that camera."""
+    w, h = size_wh
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"{path}: expected an image OpenCV can decode, found undecodable data")
+    raw_masks = [r.load_mask().astype(np.uint8) for r in recs]
+    K = np.asarray(recs[0].K, np.float64)
+    for e, H, K_e, R_v, kind in _image_entries(i, recs, K, K_int, per, fovea, bop, size_wh):
+        arrays.images[e] = warp_image(image, H, size_wh)
+        labels = np.zeros((h, w), np.uint8)
+        for g, (r, raw) in enumerate(zip(recs, raw_masks, strict=True)):
+            m = warp_image(raw, H, size_wh, border_value=0, interpolation=cv2.INTER_NEAREST)
+            labels[m > 0] = g + 1
+            arrays.R[e, g], arrays.t[e, g], arrays.obj_id[e, g] = R_v @ r.R, R_v @ r.t_mm, r.obj_id
+        arrays.masks[e] = labels
+        arrays.K[e], arrays.view[e] = K_e, kind
+
+
 def build_cache(
     root: str | Path,
     split: str,
@@ -161,43 +223,16 @@ def build_cache(
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    mm = np.lib.format.open_memmap
-    img_mm = mm(tmp / "images.npy", "w+", np.uint8, (n, h, w, 3))
-    mask_mm = mm(tmp / "masks.npy", "w+", np.uint8, (n, h, w))  # 0 none, g+1 instance slot g
-    R = np.zeros((n, slots, 3, 3))
-    t = np.zeros((n, slots, 3))
-    obj = np.full((n, slots), -1, np.int64)
-    Ks = np.zeros((n, 3, 3))
-    view = np.zeros(n, np.int64)
+    arrays = _open_cache_arrays(tmp, n, slots, size_wh)
 
     def load(i: int):
-        recs = by_image[images[i]]
-        image = cv2.imread(str(images[i]), cv2.IMREAD_COLOR)
-        if image is None:
-            raise ValueError(f"{images[i]}: expected an image OpenCV can decode, found undecodable data")
-        raw_masks = [r.load_mask().astype(np.uint8) for r in recs]
-        K = np.asarray(recs[0].K, np.float64)
-        # (entry index, 3×3 map sensor → entry pixels, entry K, rotation sensor → entry frame)
-        entries = [(i * per, np.vstack([internal_warp(K, K_int), [0, 0, 1]]), K_int, np.eye(3), 0)]
-        if fovea:
-            main = recs[0]
-            for v, cam in enumerate(fovea.cameras(i, main.t_mm, bop.diameter(main.obj_id), size_wh)):
-                entries.append((i * per + 1 + v, cam.homography(K), cam.K_v, cam.R_v, 1))
-        for e, H, K_e, R_v, kind in entries:
-            img_mm[e] = warp_image(image, H, size_wh)
-            labels = np.zeros((h, w), np.uint8)
-            for g, (r, raw) in enumerate(zip(recs, raw_masks, strict=True)):
-                m = warp_image(raw, H, size_wh, border_value=0, interpolation=cv2.INTER_NEAREST)
-                labels[m > 0] = g + 1
-                R[e, g], t[e, g], obj[e, g] = R_v @ r.R, R_v @ r.t_mm, r.obj_id
-            mask_mm[e] = labels
-            Ks[e], view[e] = K_e, kind
+        _cache_image(arrays, i, images[i], by_image[images[i]], per, K_int, fovea, bop, size_wh)
 
     with ThreadPoolExecutor(max(1, workers)) as pool:  # cv2 releases the GIL
         n_img = len(images)
         list(tqdm(pool.map(load, range(n_img)), total=n_img, desc=f"cache {split} {w}x{h}", leave=False))
-    img_mm.flush()
-    mask_mm.flush()
+    arrays.images.flush()
+    arrays.masks.flush()
     meta = {
         "version": CACHE_VERSION,
         "root": str(Path(root).resolve()),
@@ -208,9 +243,10 @@ def build_cache(
         "images": [str(p) for p in images],
         "entries_per_image": per,
         "fovea": dataclasses.asdict(fovea) if fovea else None,
-        "obj_ids": sorted({int(o) for o in obj.ravel() if o >= 0}),
+        "obj_ids": sorted({int(o) for o in arrays.obj_id.ravel() if o >= 0}),
     }
-    return _publish(tmp, out, {"R": R, "t": t, "obj_id": obj, "K": Ks, "view": view}, meta)
+    arrays_out = {"R": arrays.R, "t": arrays.t, "obj_id": arrays.obj_id, "K": arrays.K, "view": arrays.view}
+    return _publish(tmp, out, arrays_out, meta)
 
 
 def _split_images(root: str | Path, split: str, limit: int | None) -> tuple[dict[Path, list], list[Path]]:

@@ -34,7 +34,7 @@ from flightpose.estimate.detection import (
 )
 
 #: The edge evidence: good target detections it must keep, and the edge score under which a pose is
-#: unconfirmed (flightpose.refine.refiner.RefineConfig.min_score, the refinement's convergence bar)
+#: unconfirmed (flightpose.refine.config.RefineConfig.min_score, the refinement's convergence bar)
 EDGE_RETAIN = 0.995
 EDGE_CONVERGED = 0.55
 #: Features a linear 2-feature term may combine (correspondences: the same as cells).

@@ -193,7 +193,8 @@ def fovea_spec(cfg) -> dict | None:
 def load_checkpoint(path: str | Path):
     """(net in eval mode, TrainConfig, export.checkpoint.Checkpoint) from a training checkpoint."""
     from export.checkpoint import Checkpoint
-    from export.train import TrainConfig, build_model, load_config
+    from export.train import build_model
+    from export.train_config import TrainConfig, load_config
 
     ckpt = Checkpoint.load(path)
     raw = dict(ckpt.config)
@@ -227,8 +228,8 @@ def build_test_model(
     Keypoints default to a 100 mm cube's corners (diameter 173.2 mm); K_int is SwissCube's scaled
     to ``input_size``. The weights are random: the outputs are valid in form, not in content.
     """
-    from flightpose.core.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
     from flightpose.core.geometry import bbox_corners
+    from flightpose.core.intrinsics import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
 
     torch.manual_seed(seed)
     net = WDRNet(
@@ -275,7 +276,7 @@ def parity_images(cfg, data: str | None, count: int, seed: int = 0) -> tuple[np.
     )
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="flightpose export",
         description="Freeze a training checkpoint into the flight ONNX artifact: the graph (uint8 BGR "
@@ -302,20 +303,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--calib-images", type=int, default=64, help="INT8 calibration images (default: %(default)s)"
     )
-    args = ap.parse_args(argv)
+    return ap
 
-    net, cfg, ckpt = load_checkpoint(args.checkpoint)
+
+def checkpoint_metadata(net, cfg, ckpt, object_name: str | None, eval_summary: str | None):
+    """The artifact's metadata from a training checkpoint: its config, data, classes (the first one's
+    keypoints and diameter), and the eval summary file's content."""
     objects = ckpt.objects
     class_names = [f"obj_{o.obj_id:06d}" for o in objects]
-    summary = json.loads(Path(args.eval_summary).read_text()) if args.eval_summary else {}
+    summary = json.loads(Path(eval_summary).read_text()) if eval_summary else {}
     dataset = {**ckpt.dataset, "iterations": ckpt.iteration}
-    meta = make_metadata(
+    return make_metadata(
         net,
         cfg.input_size,
         cfg.K_int(),
         objects[0].keypoints_mm,
         objects[0].diameter_mm,
-        args.object_name or class_names[0],
+        object_name or class_names[0],
         class_names,
         cfg.backbone,
         dataclasses.asdict(cfg),
@@ -325,6 +329,26 @@ def main(argv: list[str] | None = None) -> int:
         cfg.quota_lam,
         fovea_spec(cfg),
     )
+
+
+def _write_int8(args: argparse.Namespace, cfg, out: Path) -> None:
+    """``--int8``: OUT_int8.onnx, static QDQ calibrated on --calib (else --data, else the config's)."""
+    from export.quantize import quantize_artifact
+
+    calib = args.calib or args.data or cfg.data
+    q = quantize_artifact(
+        out, out.with_name(out.stem + "_int8.onnx"), calib, args.calib_split, cfg, args.calib_images
+    )
+    print(
+        f"wrote {q} ({q.stat().st_size / 1e6:.2f} MB), INT8 QDQ calibrated on "
+        f"{args.calib_images} images of {calib}/{args.calib_split}.txt"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    net, cfg, ckpt = load_checkpoint(args.checkpoint)
+    meta = checkpoint_metadata(net, cfg, ckpt, args.object_name, args.eval_summary)
     out = export_graph(net, cfg.input_size, meta, args.out)
     images, source = parity_images(cfg, args.data, args.parity_images)
     try:
@@ -337,16 +361,7 @@ def main(argv: list[str] | None = None) -> int:
         f"corners {worst['corners_px']:.2e} px, probabilities {worst['scores']:.2e}"
     )
     if args.int8:
-        from export.quantize import quantize_artifact
-
-        calib = args.calib or args.data or cfg.data
-        q = quantize_artifact(
-            out, out.with_name(out.stem + "_int8.onnx"), calib, args.calib_split, cfg, args.calib_images
-        )
-        print(
-            f"wrote {q} ({q.stat().st_size / 1e6:.2f} MB), INT8 QDQ calibrated on "
-            f"{args.calib_images} images of {calib}/{args.calib_split}.txt"
-        )
+        _write_int8(args, cfg, out)
     return 0
 
 

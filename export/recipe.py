@@ -6,7 +6,8 @@ card's one command line ("fine-tuned from models/cube.pt") cannot reproduce them
 recipe lists every stage — its base config, ``--set`` overrides, init (an earlier stage, or the
 backbone's own start), the rendered data it trains on (with the ``flightpose synth`` flags that render
 it, since datasets are rendered, not downloaded), iterations, seed and threads — and this module turns
-each stage into the ``flightpose train`` command line it is, run through ``export.train.main`` itself,
+each stage into the ``flightpose train`` command line it is, run through ``export.train.main`` itself
+(which hands itself to ``main`` here, so this module imports the trainer's config, never the trainer),
 so a recipe cannot drift from what the trainer accepts.
 
 A recipe file::
@@ -43,9 +44,12 @@ import shlex
 import shutil
 import sys
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
+
+from export import checkpoint
+from export.train_config import load_config
 
 INITS = ("imagenet", "scratch")  # the config's own start: the backbone's ImageNet weights, or random
 STAGE_FIELDS = {
@@ -251,7 +255,7 @@ def _stage(path: Path, index: int, table: Any, datasets, earlier: list[Stage]) -
 
 def load(path: str | Path) -> Recipe:
     """Read and check a recipe: fields, datasets, inits; then every stage's effective config through
-    ``export.train.load_config`` (so an unknown key or bad value is refused now, not hours in)."""
+    ``export.train_config.load_config`` (so an unknown key or bad value is refused now, not hours in)."""
     path = Path(path)
     try:
         doc = tomllib.loads(path.read_text())
@@ -287,8 +291,6 @@ def load(path: str | Path) -> Recipe:
 
 
 def _config(recipe: Recipe, stage: Stage, settings: list[str]):
-    from export.train import load_config
-
     where = f"stage {stage.name!r}"
     if not Path(stage.config).is_file():
         raise RecipeError(
@@ -369,10 +371,9 @@ def describe(recipe: Recipe, steps: list[Step]) -> str:
     return "\n".join(lines)
 
 
-def run_step(recipe: Recipe, step: Step) -> None:
-    """Render the stage's data when missing, then train it; check it ran all its iterations."""
-    from export import checkpoint, train
-
+def run_step(recipe: Recipe, step: Step, train: Callable[[list[str]], int]) -> None:
+    """Render the stage's data when missing, then train it (``train``: ``export.train.main``); check it
+    ran all its iterations."""
     dataset = recipe.datasets[step.stage.data]
     if not dataset.rendered():
         from sim_link import synth
@@ -390,7 +391,7 @@ def run_step(recipe: Recipe, step: Step) -> None:
         step.out.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(step.copy_from, step.out / "ckpt.pt")
     print(f"recipe: stage {step.stage.name}: {step.command()}", flush=True)
-    if train.main(list(step.argv)):
+    if train(list(step.argv)):
         raise RuntimeError(f"{recipe.path}: stage {step.stage.name!r}: training failed")
     done = checkpoint.Checkpoint.load(step.out / "ckpt.pt").iteration
     expected = (
@@ -404,9 +405,15 @@ def run_step(recipe: Recipe, step: Step) -> None:
 
 
 def main(
-    path: str | Path, out: str | None = None, from_stage: str | None = None, dry_run: bool = False
+    path: str | Path,
+    out: str | None = None,
+    from_stage: str | None = None,
+    dry_run: bool = False,
+    *,
+    train: Callable[[list[str]], int],
 ) -> int:
-    """``flightpose train --recipe``: the plan, then (unless ``dry_run``) every stage in order."""
+    """``flightpose train --recipe``: the plan, then (unless ``dry_run``) every stage in order, each
+    trained by ``train`` (``export.train.main``, which calls this with itself)."""
     try:
         recipe = load(path)
         steps = plan(recipe, out, from_stage)
@@ -417,6 +424,6 @@ def main(
     if dry_run:
         return 0
     for step in steps:
-        run_step(recipe, step)
+        run_step(recipe, step, train)
     print(f"recipe {recipe.name}: done; the chain's weights are {steps[-1].out / 'ckpt.pt'}")
     return 0

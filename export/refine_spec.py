@@ -5,7 +5,7 @@ measured of it (the edge-profile bias per apparent size, the covariance scales).
 
 reads the mesh from the first root's ``models/obj_000001.ply``, measures the image edge's offset from
 the true silhouette on the roots' validation frames at their true poses (``fit_edge_bias``), and
-writes ``flightpose.refine.refiner`` into the artifact. With ``--calibrate`` it then runs the artifact as it
+writes ``flightpose.refine`` into the artifact. With ``--calibrate`` it then runs the artifact as it
 serves (network, its calibrated covariance, refinement) on the same frames and fits the refined poses'
 covariance scales (rotation block, translation block) so that their NEES is consistent
 (``export.covariance.fit_covariance_scales``), and writes them too. Only validation splits: the test
@@ -25,7 +25,8 @@ import numpy as np
 
 from flightpose.bop.reader import BopDataset
 from flightpose.measure.evaluate import evenly_spaced
-from flightpose.refine.refiner import EdgeModel, Refiner
+from flightpose.refine.edge_model import EdgeModel
+from flightpose.refine.refiner import Refiner
 
 #: apparent-extent bin edges (pixels of the finest level; ``Refiner.diameter``, the mesh's box diagonal)
 #: of the edge-bias table: steps of 7 %
@@ -120,7 +121,7 @@ def calibrate_covariance(
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m export.refine_spec", description=__doc__.splitlines()[0])
     p.add_argument(
-        "--model", required=True, help="the ONNX artifact to write flightpose.refine.refiner into (required)"
+        "--model", required=True, help="the ONNX artifact to write flightpose.refine into (required)"
     )
     p.add_argument(
         "--data", nargs="+", required=True, help="BOP roots whose --split frames measure it (required)"
@@ -179,7 +180,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     set_metadata(args.model, "refine", spec.model_dump(mode="json"))
     print(
-        f"{args.model}: flightpose.refine.refiner written ({len(spec.vertices_mm)} vertices, {len(spec.faces)} faces)"
+        f"{args.model}: flightpose.refine written ({len(spec.vertices_mm)} vertices, {len(spec.faces)} faces)"
     )
     print(
         f"edge profile band: {band:g} mm (per-frame offset spread about the table, px: "

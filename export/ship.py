@@ -27,7 +27,8 @@ from export.curve import curve_rows, format_rows, plot_learning_curve, read_log
 from export.floor import measure_floor
 from flightpose.estimate.model import load_model
 from flightpose.estimate.pipeline import ROTATION_VIEWS
-from flightpose.measure.evaluate import evaluate, format_table, format_temporal, plot_accuracy_vs_depth
+from flightpose.measure.eval_report import format_table, format_temporal, plot_accuracy_vs_depth
+from flightpose.measure.evaluate import evaluate
 
 #: Training images the INT8 artifact is calibrated on (both calibration methods see the same ones).
 INT8_CALIB_IMAGES = 128
@@ -257,8 +258,8 @@ def _add_mode_args(ap: argparse.ArgumentParser) -> None:
     )
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m export.ship", description=__doc__.splitlines()[0])
+def _add_input_args(ap: argparse.ArgumentParser) -> None:
+    """What is shipped and where: the checkpoint, its data, the output names, the training's record."""
     ap.add_argument("--checkpoint", help="the trained checkpoint (required unless --recard)")
     ap.add_argument(
         "--data", help="the BOP tree trained on (its testing split is held out; required unless --recard)"
@@ -276,12 +277,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--training-log",
         nargs="+",
         default=[],
-        help="the run's log.jsonl files, oldest first: adds the learning curve (table and PNG) to the card",
+        help="the run's log.jsonl files, oldest first: adds the learning curve (table and PNG) to the card "
+        "(with --recard: rewrites it)",
+    )
+    ap.add_argument(
+        "--training-log-start",
+        type=int,
+        default=0,
+        help="the iteration of the whole chain of runs at the log's iteration 0, where the log begins part way "
+        "through it (models/candidates/cube_chain_log.jsonl: 44000); the curve counts the chain's iterations "
+        "(default: %(default)s)",
     )
     ap.add_argument(
         "--calib",
         help="BOP root whose training split calibrates INT8 (default: --data; the training set's root)",
     )
+
+
+def _add_set_args(ap: argparse.ArgumentParser) -> None:
+    """The further sets the artifacts are fitted, chosen and measured on, and the A/B tables."""
     ap.add_argument(
         "--empty",
         help="target-free BOP set (python -m sim_link.empty) whose validation split fits the no-target "
@@ -322,8 +336,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "rate, e.g. `flightpose synth --out data/stream60 --test-scenes 3 --frames 300 --frame-rate 60 "
         "--seed 61` (default: --data, a 5 Hz set played at full rate: a time-lapse)",
     )
-    _add_mode_args(ap)
-    args = ap.parse_args(argv)
+
+
+def _check_args(ap: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse the combinations the modes do not take; default --select-data to the calibration root."""
     if args.bench_only and not args.reevaluate:
         ap.error("--bench-only goes with --reevaluate")
     if args.reevaluate and not args.data:
@@ -332,13 +348,23 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         if not (args.checkpoint and args.data):
             ap.error("--checkpoint and --data are required (unless --recard or --reevaluate)")
         args.select_data = args.select_data or [args.calib or args.data]  # the fovea grid's and INT8's roots
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m export.ship", description=__doc__.splitlines()[0])
+    _add_input_args(ap)
+    _add_set_args(ap)
+    _add_mode_args(ap)
+    args = ap.parse_args(argv)
+    _check_args(ap, args)
     return args
 
 
-def read_curve(logs: list[str]) -> tuple[list[dict], list, str]:
+def read_curve(logs: list[str], start: int = 0) -> tuple[list[dict], list, str]:
     """The learning curve's rows (the pass the artifact serves: the fovea table when it was logged),
-    the learning rates and the card's table (wide and fovea); read before minutes of export."""
-    evals, lrs = read_log(logs) if logs else ([], [])
+    the learning rates and the card's table (wide and fovea); read before minutes of export. ``start``:
+    the chain's iteration at the log's iteration 0 (``read_log``), said above the table when not 0."""
+    evals, lrs = read_log(logs, start=start) if logs else ([], [])
     rows = curve_rows(evals)
     if logs and not rows:
         raise ValueError(f"{', '.join(logs)}: no validation events ('eval') to plot")
@@ -346,6 +372,11 @@ def read_curve(logs: list[str]) -> tuple[list[dict], list, str]:
         return [], [], ""
     fovea_obj = f"{rows[0]['object']}/fovea"
     table = f"Wide pass (`{rows[0]['object']}`):\n\n{format_rows(rows)}"
+    if start:  # the card's training line counts the whole chain: so does the curve
+        table = (
+            f"Iterations of the whole chain of training runs; the log begins at its iteration {start:,}."
+            f"\n\n{table}"
+        )
     if all(fovea_obj in tables for _, tables in evals):
         rows = curve_rows(evals, fovea_obj)
         table += f"\n\nFovea pass, what the artifact serves (`{fovea_obj}`):\n\n{format_rows(rows)}"
@@ -601,6 +632,9 @@ def recard(args) -> int:
         doc["no_target"] = read_no_target(args.no_target_json, args.name)
     if args.heldout:
         doc["heldout"] = evaluate_heldout(args, out / f"{args.name}.onnx", out / f"{args.name}_int8.onnx")
+    if args.training_log:  # the learning curve again, from the logs alone
+        rows, lrs, doc["curve"] = read_curve(args.training_log, args.training_log_start)
+        plot_learning_curve(rows, lrs, out / f"{args.name}_learning.png")
     path.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
     print(f"wrote {write_card(out, args.name, doc)} from {path}")
     return 0
@@ -612,7 +646,7 @@ def main(argv: list[str] | None = None) -> int:
         return recard(args)
     if args.reevaluate:
         return reevaluate(args)
-    rows, lrs, curve = read_curve(args.training_log)  # a bad log fails here, not after the export
+    rows, lrs, curve = read_curve(args.training_log, args.training_log_start)  # a bad log fails here
     ab = read_ab(args.ab) if args.ab else None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,7 @@ each from the one before (export/recipe.py; configs/recipes/cube.toml is the shi
 
 One loop, top to bottom: config → data cache → model → optimiser → (resume) → iterate: batch,
 loss, backward, clip, step, log, validate, checkpoint. The config is a TOML file of the keys of
-``TrainConfig``; every default is the paper's (docs/method.md, "Training").
+``TrainConfig`` (export/train_config.py); every default is the paper's (docs/method.md, "Training").
 """
 
 from __future__ import annotations
@@ -18,197 +18,21 @@ import json
 import os
 import sys
 import time
-import tomllib
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from export import checkpoint
-from export.augment import AugmentConfig
-from export.data import CachedSplit, FoveaViews, JoinedSplit, TrainBatches, build_cache, load_objects
+from export import checkpoint, recipe
+from export.data import CachedSplit, JoinedSplit, TrainBatches, build_cache, load_objects
 from export.losses import pixel_loss, range_loss, ray_projection_loss, sigmoid_focal_loss
 from export.network import WDRNet, normalize_bgr_uint8
-from export.train_log import TrainLog, format_eval  # noqa: F401 (format_eval: export.train's name too)
-from flightpose.core.camera import SWISSCUBE_INTERNAL_SIZE, SWISSCUBE_K_INT, scale_intrinsics
-from flightpose.estimate.fusion import FusionConfig
-from flightpose.measure.metrics import DEPTH_BIN_NAMES
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    # data
-    data: str = "data/swisscube"  # BOP root
-    # further BOP roots whose training split joins data's (e.g. a near-range supplement rendered with
-    # `flightpose synth --depth-range 1 2.5`); data's validation split stays the one validated on
-    extra_data: tuple[str, ...] = ()
-    train_split: str = "training"
-    val_split: str = "validation"
-    cache_dir: str = "cache"
-    input_size: tuple[int, int] = SWISSCUBE_INTERNAL_SIZE  # (w, h) of the internal camera
-    internal_K: tuple | None = None  # default: SwissCube's K_int scaled to input_size
-    # fovea views ("detect wide, estimate close"): per training image, this many virtual-camera views
-    # that make the target's diameter span `fovea_fill` of the input width, centred and zoomed with the
-    # errors of a wide pass (normal centre offset × width, log-normal zoom); `fovea_fraction` of each
-    # batch is drawn from them (None: uniformly over all entries). 0 views: the single wide pass.
-    fovea_views: int = 0
-    fovea_fill: float = 0.6
-    fovea_centre_jitter: float | tuple[float, ...] = 0.06  # a list: one value per view (cycled)
-    fovea_zoom_jitter: float | tuple[float, ...] = 0.15
-    fovea_fraction: float | None = None
-    # the runtime's perspective rule for the views' fill nearer than this many diameters
-    # (flightpose.core.camera.perspective_fill; the runtime's default is 4.0); None: a constant fill
-    fovea_perspective_depth_d: float | None = None
-    # model
-    backbone: str = "darknet53"
-    pretrained: bool = False  # ImageNet weights shipped in a package (efficientnet_lite0)
-    backbone_width: float = 1.0
-    levels: tuple[str, ...] = ("P3", "P4", "P5", "P6", "P7")
-    fpn_channels: int = 256
-    head_channels: int = 256
-    head_depth: int = 4
-    gn_groups: int = 32
-    # The keypoints: the mesh's box corners moved towards the box centre, c + keypoint_scale·(p − c);
-    # 1 = the paper's corners. The reference sizes scale with them, so the ensemble-aware quotas see the
-    # same corner spread. Why: SwissCube's panels make the box corners lie 0.89 d from the centre, in
-    # empty space; at 1–1.5 d the nearest ones are 0.1–0.6 d from the camera (magnified 2–10×), and
-    # there the shipped weights fail (ADD-0.1d 9–16 %, rotation error 17–23°). A warm start from weights
-    # of another scale re-expresses the head (export.network.rescale_keypoint_offsets).
-    keypoint_scale: float = 1.0
-    # targets and losses
-    quota_alpha: float = FusionConfig().alpha
-    quota_lam: float = FusionConfig().lam
-    pose_loss: str = "3d"  # "3d" (paper) or "2d" (ablation)
-    focal_alpha: float = 0.25
-    focal_gamma: float = 2.0
-    cls_weight: float = 0.01
-    reg_weight: float = 0.1
-    smooth_l1_beta: float = 0.02
-    # weight of `losses.range_loss` (the range each positive cell's corners imply, in diameters) added
-    # to the 3D pose loss; 0 = the paper's loss. The ray loss is nearly blind to range at far depths.
-    range_loss_weight: float = 0.0
-    # which entries it applies to: "fovea" views only, or "all" (the wide images too). Measured
-    # (models/candidates/README.md, "a range term in the loss"): on "all" the wide pass lost far targets
-    # (too few inliers in 29 of 112 far validation frames, vs 2-3): a far target spans ~8 px of the 128²
-    # wide image, where the log of the corners' spread is noise times the depth in diameters. The wide
-    # pass only has to find and bound the target; the fovea pass measures the range.
-    range_loss_views: str = "fovea"
-    # optimiser and schedule
-    optimizer: str = "sgd"  # "sgd" (paper: Nesterov) or "adamw" (from-scratch training on a small budget)
-    lr: float = 0.01  # for a batch of 8; scaled linearly with batch_size
-    momentum: float = 0.9
-    nesterov: bool = True
-    weight_decay: float = 1e-4
-    warmup_iters: int = 1000
-    warmup_factor: float = 1.0 / 3.0
-    lr_steps: tuple[float, ...] = (2.0 / 3.0, 0.9)  # fractions of max_iters
-    lr_gamma: float = 0.1
-    clip_grad_norm: float = 5.0
-    max_iters: int = 300_000
-    batch_size: int = 8  # global (split over ranks)
-    # augmentation
-    # Curriculum: for the first `curriculum_iters` iterations train only on images whose target is
-    # nearer than `curriculum_max_depth_d` diameters, without augmentation. Measured here (models/cube.md):
-    # from scratch, on the full 1–10 d range, the corner regression stays collapsed on the object
-    # centre for thousands of iterations; on near targets alone the loss falls within ~100 iterations,
-    # but by fitting the training images: held-out sequences stay at (or above) the collapsed error.
-    curriculum_iters: int = 0
-    curriculum_max_depth_d: float = 4.0
-    # Near weighting: entries whose target is nearer than `near_depth_d` diameters are drawn
-    # `near_weight` times as often (within the wide and the fovea pool alike; 1 = uniform). On validation
-    # the fovea pass fails most below 2 d, where the target overflows the frame (600 trackval frames:
-    # ADD-0.1d 6 % at 1-1.5 d, 36 % at 1.5-2 d, against 50-90 % at 2-4 d), and such entries are ~11 % of
-    # the data.
-    near_weight: float = 1.0
-    near_depth_d: float = 2.0
-    augment_geometric: bool = True
-    shift: float = 0.1
-    scale: float = 0.1
-    rotation_deg: float = 180.0
-    augment_photometric: bool = True
-    exposure: bool = True
-    gamma: bool = True
-    noise: bool = True
-    blur: bool = True
-    grayscale_probability: float = 0.0  # share of samples converted to grey (mono cameras)
-    # run
-    out_dir: str = "runs/paper"
-    seed: int = 0
-    device: str = "auto"  # auto | cpu | cuda
-    threads: int = 0  # torch intra-op threads; 0 = all cores
-    workers: int = 0  # loader processes; 0 = in the training process
-    log_interval: int = 20
-    eval_interval: int = 5000
-    eval_max_images: int = 200
-    checkpoint_interval: int = 1000
-    # Stop cleanly (checkpoint, exit 0, resumable with --resume) once this process has trained this many
-    # minutes; 0 = no limit. The lr schedule still follows max_iters.
-    time_limit_min: float = 0.0
-    # Stop cleanly (checkpoint, exit 0, resumable with --resume) once this many iterations are done;
-    # 0 = max_iters. The lr schedule still follows max_iters, so a run split in two at a config change
-    # (a recipe's stage that changes the fovea jitter mid-schedule) trains as the one run it was.
-    stop_iter: int = 0
-
-    def __post_init__(self):
-        if isinstance(self.extra_data, str):  # `--set extra_data=ROOT`: one root
-            object.__setattr__(self, "extra_data", (self.extra_data,))
-        if self.range_loss_views not in ("fovea", "all"):
-            raise ValueError(f"range_loss_views: expected 'fovea' or 'all', found {self.range_loss_views!r}")
-        if not 0.1 <= self.keypoint_scale <= 1.5:
-            raise ValueError(f"keypoint_scale: expected a factor in [0.1, 1.5], found {self.keypoint_scale}")
-        if not self.near_weight > 0.0:
-            raise ValueError(f"near_weight: expected a sampling weight > 0, found {self.near_weight}")
-        if not self.near_depth_d > 0.0:
-            raise ValueError(f"near_depth_d: expected a depth > 0 diameters, found {self.near_depth_d}")
-        if not 0 <= self.stop_iter <= self.max_iters:
-            raise ValueError(f"stop_iter: expected 0 to max_iters ({self.max_iters}), found {self.stop_iter}")
-
-    def K_int(self) -> np.ndarray:
-        if self.internal_K is not None:
-            return np.asarray(self.internal_K, np.float64).reshape(3, 3)
-        return scale_intrinsics(SWISSCUBE_K_INT, self.input_size[0] / SWISSCUBE_INTERNAL_SIZE[0])
-
-    def fovea(self) -> FoveaViews:
-        return FoveaViews(
-            self.fovea_views,
-            self.fovea_fill,
-            self.fovea_centre_jitter,
-            self.fovea_zoom_jitter,
-            self.seed,
-            self.fovea_perspective_depth_d,
-        )
-
-    def augment(self) -> AugmentConfig:
-        return AugmentConfig(
-            geometric=self.augment_geometric,
-            shift=self.shift,
-            scale=self.scale,
-            rotation_deg=self.rotation_deg,
-            exposure=self.exposure and self.augment_photometric,
-            gamma=self.gamma and self.augment_photometric,
-            noise=self.noise and self.augment_photometric,
-            blur=self.blur and self.augment_photometric,
-            grayscale_probability=self.grayscale_probability if self.augment_photometric else 0.0,
-        )
-
-
-def load_config(path: str | Path | None, overrides: list[str] = ()) -> TrainConfig:
-    """TOML file (flat keys of TrainConfig) plus ``KEY=VALUE`` overrides (VALUE in TOML syntax)."""
-    values = tomllib.loads(Path(path).read_text()) if path else {}
-    for item in overrides:
-        key, _, text = item.partition("=")
-        try:
-            values[key.strip()] = tomllib.loads(f"v = {text}")["v"]
-        except tomllib.TOMLDecodeError:
-            values[key.strip()] = text  # a bare string
-    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    for key, value in values.items():
-        if key not in fields:
-            raise ValueError(f"{path}: unknown key {key!r}; expected one of {sorted(fields)}")
-        if isinstance(value, list):
-            values[key] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
-    return TrainConfig(**values)
+from export.train_config import Run, TrainConfig, load_config
+from export.train_log import TrainLog
+from flightpose.core.camera import project
+from flightpose.estimate.fusion import LevelPrediction, fuse
+from flightpose.measure.metrics import DEPTH_BIN_NAMES, depth_bins_equal_thirds, sample_vertices
+from flightpose.measure.scoring import frame_errors, summarize
 
 
 def build_model(cfg: TrainConfig, num_classes: int) -> WDRNet:
@@ -280,6 +104,36 @@ def best_cell_corner_errors(
     )
 
 
+def _instance_record(
+    levels: list[LevelPrediction], obj, R_true, t_true, K_e: np.ndarray, points: np.ndarray, reference_sizes
+) -> dict:
+    """One instance of one entry: the fused pose's ``frame_errors`` (``levels``: the network's scores and
+    corners of the instance's class per level), with its status, true depth and the collapse diagnostic."""
+    _, corner_err, collapsed = best_cell_corner_errors(
+        np.concatenate([lv.scores for lv in levels]),
+        np.concatenate([lv.corners for lv in levels]),
+        project(obj.keypoints, R_true, t_true, K_e),
+    )
+    est = fuse(levels, obj.keypoints, K_e, reference_sizes)
+    record = frame_errors(est.R if est.ok else None, est.t if est.ok else None, R_true, t_true, K_e, points)
+    record.update(status=est.status, depth_mm=float(t_true[2]), corner_px=corner_err, collapsed_px=collapsed)
+    return record
+
+
+def _view_table(recs: list[dict], diameter: float) -> dict:
+    """``summarize`` of one object's records in one view, plus the best cell's corner error and the
+    collapsed prediction's, per depth bin and over all."""
+    table = summarize(recs, diameter)
+    labels, _ = depth_bins_equal_thirds(np.array([r["depth_mm"] for r in recs]))
+    for key, col in (("corner_error_px", "corner_px"), ("collapsed_error_px", "collapsed_px")):
+        values = np.array([r[col] for r in recs], np.float64)
+        table[key] = {
+            name: (float(values[labels == b].mean()) if (labels == b).any() else None)
+            for b, name in enumerate(DEPTH_BIN_NAMES)
+        } | {"all": float(values.mean())}
+    return table
+
+
 @torch.no_grad()
 def evaluate(
     net: WDRNet,
@@ -293,11 +147,6 @@ def evaluate(
     """Validation on a cached split through the runtime's own path: the fusion (flightpose.estimate.fusion.fuse)
     makes each pose, flightpose.measure.scoring scores it (``frame_errors`` per frame, ``summarize`` per
     object and view: the same tables `flightpose eval` prints), plus the collapse diagnostic."""
-    from flightpose.core.camera import project
-    from flightpose.estimate.fusion import LevelPrediction, fuse
-    from flightpose.measure.metrics import depth_bins_equal_thirds, sample_vertices
-    from flightpose.measure.scoring import frame_errors, summarize
-
     was_training = net.training
     net.eval()
     n = min(len(split), max_images) if max_images else len(split)
@@ -317,50 +166,19 @@ def evaluate(
                 c = class_of.get(int(split.obj_id[e, g]))
                 if c is None:
                     continue
-                R_true, t_true = split.R[e, g], split.t[e, g]
                 levels = [LevelPrediction(p[i, :, c], k[i, :, c]) for p, k in probs]
-                _, corner_err, collapsed = best_cell_corner_errors(
-                    np.concatenate([lv.scores for lv in levels]),
-                    np.concatenate([lv.corners for lv in levels]),
-                    project(objects[c].keypoints, R_true, t_true, K_e),
-                )
-                est = fuse(levels, objects[c].keypoints, K_e, net.reference_sizes)
-                record = frame_errors(
-                    est.R if est.ok else None, est.t if est.ok else None, R_true, t_true, K_e, points[c]
-                )
-                record.update(
-                    status=est.status, depth_mm=float(t_true[2]), corner_px=corner_err, collapsed_px=collapsed
+                record = _instance_record(
+                    levels, objects[c], split.R[e, g], split.t[e, g], K_e, points[c], net.reference_sizes
                 )
                 frames.setdefault((c, view), []).append(record)
     net.train(was_training)
     result = {}
     for (c, view), recs in sorted(frames.items()):
-        table = summarize(recs, objects[c].diameter)
-        labels, _ = depth_bins_equal_thirds(np.array([r["depth_mm"] for r in recs]))
-        for key, col in (("corner_error_px", "corner_px"), ("collapsed_error_px", "collapsed_px")):
-            values = np.array([r[col] for r in recs], np.float64)
-            table[key] = {
-                name: (float(values[labels == b].mean()) if (labels == b).any() else None)
-                for b, name in enumerate(DEPTH_BIN_NAMES)
-            } | {"all": float(values.mean())}
         # wide entries under the object's name (as before fovea views existed), fovea views beside them
-        result[f"obj_{objects[c].obj_id:06d}" + ("" if view == 0 else "/fovea")] = table
+        result[f"obj_{objects[c].obj_id:06d}" + ("" if view == 0 else "/fovea")] = _view_table(
+            recs, objects[c].diameter
+        )
     return result
-
-
-@dataclass
-class Run:
-    """Where this process trains: rank, world, device, and the run folder."""
-
-    world: int
-    rank: int
-    device: torch.device
-    use_cuda: bool
-    out: Path
-
-    @property
-    def master(self) -> bool:
-        return self.rank == 0
 
 
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, TrainConfig]:
@@ -572,12 +390,24 @@ def stop_early(cfg: TrainConfig, run: Run, log: TrainLog, done: int, elapsed_s: 
     return False
 
 
+def log_start(log: TrainLog, args, cfg: TrainConfig, run: Run, model, start: int, train_images: int) -> None:
+    """The run's first record: where it starts, from which weights, its config, world and size."""
+    log.event(
+        "start",
+        iter=start,
+        init=args.init,  # the weights a warm start began from (None: resumed, or the config's backbone)
+        config=dataclasses.asdict(cfg),
+        world=run.world,
+        device=str(run.device),
+        params=sum(p.numel() for p in model.parameters()),
+        train_images=train_images,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     args, cfg = parse_args(argv)
     if args.recipe:
-        from export import recipe
-
-        return recipe.main(args.recipe, args.out, args.from_stage, args.dry_run)
+        return recipe.main(args.recipe, args.out, args.from_stage, args.dry_run, train=main)
     run = setup_run(cfg)
     train_split, val_split, objects = prepare_data(cfg, run)
     model = build_model(cfg, len(objects)).to(run.device)
@@ -593,16 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     loader = make_loader(cfg, run, batches, start)
     ckpt_path = run.out / "ckpt.pt"
     log = TrainLog(run, cfg, start)
-    log.event(
-        "start",
-        iter=start,
-        init=args.init,  # the weights a warm start began from (None: resumed, or the config's backbone)
-        config=dataclasses.asdict(cfg),
-        world=run.world,
-        device=str(run.device),
-        params=sum(p.numel() for p in model.parameters()),
-        train_images=len(train_split),
-    )
+    log_start(log, args, cfg, run, model, start, len(train_split))
 
     net.train()
     t_last = t_begin = time.perf_counter()

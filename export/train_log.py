@@ -2,20 +2,17 @@
 line per object that summarises a validation pass.
 
 A module of its own so that ``export.train`` holds the run (data, model, loss, loop) and stays a file
-one can read through; ``export.train`` imports both names back.
+one can read through; both stand on ``export.train_config`` (the config and the run's place).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from typing import TYPE_CHECKING
 
 from export.curve import detected_percent
+from export.train_config import Run, TrainConfig
 from flightpose.measure.metrics import DEPTH_BIN_NAMES
-
-if TYPE_CHECKING:
-    from export.train import Run, TrainConfig
 
 
 def format_eval(result: dict) -> str:

@@ -10,7 +10,7 @@ import sys
 # verb: (module, function, extra it needs or None, one-line help)
 VERBS: dict[str, tuple[str, str, str | None, str]] = {
     "demo": ("sim_link.demo", "main", "hil", "the whole system on an approach sequence, no argument needed"),
-    "serve": ("flightpose.service.service", "main", None, "the onboard pose service over ZeroMQ"),
+    "serve": ("flightpose.service.cli", "main", None, "the onboard pose service over ZeroMQ"),
     "health": ("flightpose.service.health", "main", None, "print the service's latest health message"),
     "bench": ("flightpose.measure.bench", "main", None, "FPS and latency of the flight pipeline"),
     "info": ("flightpose.estimate.model", "info_main", None, "print a model's card from its metadata"),

@@ -48,7 +48,8 @@ import zmq
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fault_check import consecutive, start_service  # noqa: E402  (scripts/ is not a package)
 
-from flightpose.measure.bench import CAMERA_ID, dataset_frames, stats, synthetic_frames  # noqa: E402
+from flightpose.measure.bench import stats  # noqa: E402
+from flightpose.measure.bench_frames import CAMERA_ID, dataset_frames, synthetic_frames
 from flightpose.wire.protocol import KNOWN_CAMERAS, PROTOCOL_VERSION  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -380,17 +381,52 @@ def _answers(soak: Soak, sent: int) -> dict:
     }
 
 
+def _service_args(args: argparse.Namespace) -> list[str]:
+    """The `flightpose serve` flags the soak sets beyond the model: threads, health period, budget."""
+    extra = ["--threads", str(args.threads), "--health-period", str(args.health_period)]
+    if args.budget_ms is not None:
+        extra += ["--budget-ms", str(args.budget_ms)]
+    return extra
+
+
+def _pose_seq(soak: Soak) -> dict:
+    """The pose messages' sequence numbers: first, last, how many, and whether they run 0, 1, 2, ..."""
+    return {
+        "first": soak.seqs[0] if soak.seqs else None,
+        "last": soak.seqs[-1] if soak.seqs else None,
+        "messages": len(soak.seqs),
+        "consecutive_from_0": bool(soak.seqs) and soak.seqs[0] == 0 and consecutive(soak.seqs),
+    }
+
+
+def _checks(args: argparse.Namespace, report: dict, soak: Soak, sent: int, growth, code) -> dict:
+    """The soak's verdicts: every frame sent, each answered once (the unanswered ones the service says
+    it dropped), consecutive pose numbers, bounded RSS growth, a final health report, exit 0 on SIGTERM."""
+    answers = report["answers"]
+    c = (soak.final_health or {}).get("counters", {})
+    svc_dropped = c.get("frames_stale", 0) + c.get("frames_superseded", 0)
+    return {
+        "completed": sent == args.frames,
+        "answered_exactly_once": answers["duplicates"] == 0
+        and soak.unknown == 0
+        and answers["unanswered"] == svc_dropped
+        and c.get("frames_received") == sent
+        and c.get("frames_accepted") == answers["answered"],
+        "pose_seq_consecutive": report["pose_seq"]["consecutive_from_0"],
+        "rss_growth": growth is not None and growth <= args.rss_growth,
+        "final_health": soak.final_health is not None,
+        "sigterm_exit_0": code == 0,
+    }
+
+
 def run(args: argparse.Namespace) -> dict:
     frames, source = make_frames(args.model, args.data, args.split, args.images)
     n = args.frames
     rss_from = args.rss_from if n >= 2 * args.rss_from else max(1, n // 2)
     every = max(1, n // 1000)
-    extra = ["--threads", str(args.threads), "--health-period", str(args.health_period)]
-    if args.budget_ms is not None:
-        extra += ["--budget-ms", str(args.budget_ms)]
     t_start = time.monotonic()
     try:
-        proc, frames_ep, out_ep = start_service(args.model, extra)
+        proc, frames_ep, out_ep = start_service(args.model, _service_args(args))
     except (RuntimeError, json.JSONDecodeError) as exc:
         raise SystemExit(f"cannot start the service: {exc}") from exc
     report = _base_report(args, frames, source, time.monotonic() - t_start)
@@ -406,7 +442,6 @@ def run(args: argparse.Namespace) -> dict:
 
     answers = _answers(soak, sent)
     fh = soak.final_health or {}
-    c = fh.get("counters", {})
     rss = _rss_summary(drive["rss"], rss_from, every, sent, drive["hwm"])
     growth = rss.pop("_growth")
     wall = drive["wall"]
@@ -420,12 +455,7 @@ def run(args: argparse.Namespace) -> dict:
             "fps": round(answers["answered"] / wall, 2) if wall > 0 else None,
             "service_cpu_s": drive["cpu_s"],
             "answers": answers,
-            "pose_seq": {
-                "first": soak.seqs[0] if soak.seqs else None,
-                "last": soak.seqs[-1] if soak.seqs else None,
-                "messages": len(soak.seqs),
-                "consecutive_from_0": bool(soak.seqs) and soak.seqs[0] == 0 and consecutive(soak.seqs),
-            },
+            "pose_seq": _pose_seq(soak),
             "statuses": dict(sorted(soak.statuses.items())),
             "late_answers": soak.late,
             "latency_ms": {
@@ -439,19 +469,7 @@ def run(args: argparse.Namespace) -> dict:
             "sigterm": {"exit": code, "seconds": round(exit_s, 2)},
         }
     )
-    svc_dropped = c.get("frames_stale", 0) + c.get("frames_superseded", 0)
-    report["checks"] = {
-        "completed": sent == n,
-        "answered_exactly_once": answers["duplicates"] == 0
-        and soak.unknown == 0
-        and answers["unanswered"] == svc_dropped
-        and c.get("frames_received") == sent
-        and c.get("frames_accepted") == answers["answered"],
-        "pose_seq_consecutive": report["pose_seq"]["consecutive_from_0"],
-        "rss_growth": growth is not None and growth <= args.rss_growth,
-        "final_health": soak.final_health is not None,
-        "sigterm_exit_0": code == 0,
-    }
+    report["checks"] = _checks(args, report, soak, sent, growth, code)
     report["ok"] = all(report["checks"].values())
     return report
 
@@ -546,7 +564,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.frames < 1 or args.images < 1 or args.timeout <= 0:
         p.error("--frames and --images must be ≥ 1, --timeout > 0")
-    from flightpose.bop.reader import BopFormatError
+    from flightpose.bop.layout import BopFormatError
     from flightpose.estimate.artifact import MetadataError
     from flightpose.estimate.model import ModelError
 

@@ -27,12 +27,9 @@ from pathlib import Path
 DEFAULT_MODEL = "models/cube.onnx"
 
 
-def start_service(
-    model: str, threads: int, log_path: Path, timeout_s: float = 60.0
-) -> tuple[subprocess.Popen, str, str]:
-    """`flightpose serve` on ephemeral loopback ports; returns (process, frames endpoint, out endpoint)
-    once it logs its ENDPOINTS line. Its structured log goes to ``log_path``."""
-    cmd = [
+def _serve_command(model: str, threads: int) -> list[str]:
+    """`flightpose serve` on ephemeral loopback ports, reporting its health every second."""
+    return [
         sys.executable,
         "-m",
         "flightpose.cli",
@@ -48,8 +45,36 @@ def start_service(
         "--health-period",
         "1",
     ]
+
+
+def _pump_log(proc: subprocess.Popen, log, endpoints: list[str], ready: threading.Event) -> None:
+    """The service's stderr, into the log file; the ENDPOINTS line tells where it listens (``endpoints``
+    becomes [frames, out], or ["error", text] on a critical record; ``ready`` is set then, or at EOF)."""
+    for line in proc.stderr:
+        log.write(line)
+        log.flush()
+        if not ready.is_set():
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if rec.get("event") == "ENDPOINTS":
+                endpoints[:] = [rec["frames"], rec["out"]]
+                ready.set()
+            elif rec.get("level") == "critical":
+                endpoints[:] = ["error", rec.get("text", "")]
+                ready.set()
+    log.close()
+    ready.set()
+
+
+def start_service(
+    model: str, threads: int, log_path: Path, timeout_s: float = 60.0
+) -> tuple[subprocess.Popen, str, str]:
+    """`flightpose serve` on ephemeral loopback ports; returns (process, frames endpoint, out endpoint)
+    once it logs its ENDPOINTS line. Its structured log goes to ``log_path``."""
     proc = subprocess.Popen(
-        cmd,
+        _serve_command(model, threads),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
@@ -59,26 +84,9 @@ def start_service(
     log = open(log_path, "w")
     endpoints: list[str] = []
     ready = threading.Event()
-
-    def pump():  # the service's stderr, into the log file; the ENDPOINTS line tells where it listens
-        for line in proc.stderr:
-            log.write(line)
-            log.flush()
-            if not ready.is_set():
-                try:
-                    rec = json.loads(line)
-                except ValueError:
-                    continue
-                if rec.get("event") == "ENDPOINTS":
-                    endpoints[:] = [rec["frames"], rec["out"]]
-                    ready.set()
-                elif rec.get("level") == "critical":
-                    endpoints[:] = ["error", rec.get("text", "")]
-                    ready.set()
-        log.close()
-        ready.set()
-
-    threading.Thread(target=pump, name="serve-log", daemon=True).start()
+    threading.Thread(
+        target=_pump_log, args=(proc, log, endpoints, ready), name="serve-log", daemon=True
+    ).start()
     deadline = time.monotonic() + timeout_s
     while not ready.wait(0.1):
         if proc.poll() is not None or time.monotonic() > deadline:

@@ -42,7 +42,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flightpose.bop import reader as bop
+from flightpose.bop import layout
 from flightpose.core.geometry import random_rotation
 
 from .scene import (
@@ -218,54 +218,52 @@ def _disc(w: int, h: int, centre, radius: float, soft: float = 1.0) -> np.ndarra
     return np.clip((np.float32(radius) - r) / np.float32(max(soft, 1e-3)) + 0.5, 0.0, 1.0)
 
 
-def _render_novel(kind: str, rng: np.random.Generator, cfg: SceneConfig) -> np.ndarray:
-    """One frame of a kind of ``NOVEL_KINDS`` (the module's ``render_empty`` dispatches here)."""
+def _render_sun_kind(
+    kind: str, rng: np.random.Generator, cfg: SceneConfig, half_diag: float, half_side: float, rho_min: float
+) -> np.ndarray:
+    """One frame of "sun_disc", "sun_edge", "glare_streak" or "lens_flare": the Sun in (or at the edge
+    of) the frame, its disc as the optics spread it, and the kind's artefact."""
     w, h, K = cfg.width, cfg.height, cfg.K
-    half_diag = math.radians(cfg.diagonal_fov_deg) / 2
-    half_side = math.atan(0.5 * w / float(K[0, 0]))  # the half-FOV across a side
-    dist_hint = EARTH_RADIUS_KM + cfg.altitude_km[1]
-    rho_min = math.asin(EARTH_RADIUS_KM / dist_hint)
-    if kind == "earth_bright_clouds":  # the limb in view, over-exposed 2-6x: clouds saturate
-        angle = rng.uniform(rho_min - 0.8 * half_diag, rho_min + 0.8 * half_diag)
-        state = _state(rng, cfg, angle, None)
-        state = state._replace(exposure=state.exposure * rng.uniform(2.0, 6.0))
-        return _through_sensor(render_backdrop(state, K, w, h), state)
-    if kind in ("sun_disc", "sun_edge", "glare_streak", "lens_flare"):
-        if kind == "sun_edge":  # the Sun's centre within ±4° of a side of the frame
-            sun_angle = half_side + math.radians(rng.uniform(-4.0, 4.0))
-        else:
-            sun_angle = rng.uniform(0.0, 0.9 * half_side)
-        earth_angle = rng.uniform(0.0, rho_min + 0.8 * half_diag) if rng.random() < 0.25 else None
-        state = _state(rng, cfg, earth_angle, sun_angle)
-        radiance = render_backdrop(state, K, w, h)
-        sun = state.sun_dir_cam
-        # the Sun's disc as the optics spread it: a core of many sizes and a halo
-        core = rng.uniform(0.004, 0.08)  # rad: ~3 to ~70 px at 1024²
-        radiance += _halo(sun, K, w, h, rng.uniform(0.5, 8.0), core)
-        if kind != "sun_edge" or rng.random() < 0.5:
-            radiance += _halo(sun, K, w, h, rng.uniform(0.01, 0.2), rng.uniform(0.1, 0.5))
-        if sun[2] > 0:
-            c = _pixel_of(sun, K)
-            if kind == "glare_streak":  # smear: a saturated column (frame transfer) and a diagonal streak
-                _add_glare_streak(radiance, c, rng)
-            if kind == "lens_flare":  # ghosts along the line from the source through the image centre
-                _add_lens_flare(radiance, c, rng)
-        return _through_sensor(radiance, state)
-    state = _state(rng, cfg, None, None)
+    if kind == "sun_edge":  # the Sun's centre within ±4° of a side of the frame
+        sun_angle = half_side + math.radians(rng.uniform(-4.0, 4.0))
+    else:
+        sun_angle = rng.uniform(0.0, 0.9 * half_side)
+    earth_angle = rng.uniform(0.0, rho_min + 0.8 * half_diag) if rng.random() < 0.25 else None
+    state = _state(rng, cfg, earth_angle, sun_angle)
     radiance = render_backdrop(state, K, w, h)
-    centre = np.array([rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h])
-    if kind == "moon":  # a textured, half-lit grey disc
-        r = rng.uniform(12.0, 0.25 * w)
-        disc = _disc(w, h, centre, r, soft=1.0)
-        texture = cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), max(1.0, r / 12))
-        light = np.array([math.cos(a := rng.uniform(0, 2 * math.pi)), math.sin(a)])
-        x = (np.arange(w, dtype=np.float32) + 0.5 - np.float32(centre[0])) / np.float32(r)
-        y = (np.arange(h, dtype=np.float32) + 0.5 - np.float32(centre[1])) / np.float32(r)
-        shade = np.clip(0.5 + 0.9 * (x[None, :] * light[0] + y[:, None] * light[1]), 0.0, 1.0)
-        albedo = np.float32(rng.uniform(0.08, 0.5)) * (1.0 + 0.6 * texture / (np.abs(texture).max() + 1e-6))
-        radiance += (disc * shade * albedo)[..., None] * np.array([0.95, 0.97, 1.0], np.float32)
-        return _through_sensor(radiance, state)
-    # bright_object: a lit convex polygon (a panel, a piece of debris) or a rod, flat-shaded faces
+    sun = state.sun_dir_cam
+    # the Sun's disc as the optics spread it: a core of many sizes and a halo
+    core = rng.uniform(0.004, 0.08)  # rad: ~3 to ~70 px at 1024²
+    radiance += _halo(sun, K, w, h, rng.uniform(0.5, 8.0), core)
+    if kind != "sun_edge" or rng.random() < 0.5:
+        radiance += _halo(sun, K, w, h, rng.uniform(0.01, 0.2), rng.uniform(0.1, 0.5))
+    if sun[2] > 0:
+        c = _pixel_of(sun, K)
+        if kind == "glare_streak":  # smear: a saturated column (frame transfer) and a diagonal streak
+            _add_glare_streak(radiance, c, rng)
+        if kind == "lens_flare":  # ghosts along the line from the source through the image centre
+            _add_lens_flare(radiance, c, rng)
+    return _through_sensor(radiance, state)
+
+
+def _add_moon(radiance: np.ndarray, centre: np.ndarray, rng: np.random.Generator) -> None:
+    """Add a textured, half-lit grey disc at pixel ``centre`` to ``radiance`` (H, W, 3), in place."""
+    h, w = radiance.shape[:2]
+    r = rng.uniform(12.0, 0.25 * w)
+    disc = _disc(w, h, centre, r, soft=1.0)
+    texture = cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), max(1.0, r / 12))
+    light = np.array([math.cos(a := rng.uniform(0, 2 * math.pi)), math.sin(a)])
+    x = (np.arange(w, dtype=np.float32) + 0.5 - np.float32(centre[0])) / np.float32(r)
+    y = (np.arange(h, dtype=np.float32) + 0.5 - np.float32(centre[1])) / np.float32(r)
+    shade = np.clip(0.5 + 0.9 * (x[None, :] * light[0] + y[:, None] * light[1]), 0.0, 1.0)
+    albedo = np.float32(rng.uniform(0.08, 0.5)) * (1.0 + 0.6 * texture / (np.abs(texture).max() + 1e-6))
+    radiance += (disc * shade * albedo)[..., None] * np.array([0.95, 0.97, 1.0], np.float32)
+
+
+def _add_bright_object(radiance: np.ndarray, centre: np.ndarray, rng: np.random.Generator) -> None:
+    """Add a lit convex polygon (a panel, a piece of debris) or a rod at pixel ``centre``, its faces
+    flat-shaded, to ``radiance`` (H, W, 3), in place."""
+    h, w = radiance.shape[:2]
     size = rng.uniform(8.0, 0.15 * w)
     n = int(rng.integers(3, 9))
     angles = np.sort(rng.uniform(0, 2 * math.pi, n))
@@ -284,6 +282,29 @@ def _render_novel(kind: str, rng: np.random.Generator, cfg: SceneConfig) -> np.n
         layer = np.maximum(layer * 0.55, half)
     colour = np.array(rng.uniform(0.4, 1.0, 3), np.float32) * np.float32(rng.uniform(0.05, 1.5))
     radiance += cv2.GaussianBlur(layer, (0, 0), 0.7)[..., None] * colour
+
+
+def _render_novel(kind: str, rng: np.random.Generator, cfg: SceneConfig) -> np.ndarray:
+    """One frame of a kind of ``NOVEL_KINDS`` (the module's ``render_empty`` dispatches here)."""
+    w, h, K = cfg.width, cfg.height, cfg.K
+    half_diag = math.radians(cfg.diagonal_fov_deg) / 2
+    half_side = math.atan(0.5 * w / float(K[0, 0]))  # the half-FOV across a side
+    dist_hint = EARTH_RADIUS_KM + cfg.altitude_km[1]
+    rho_min = math.asin(EARTH_RADIUS_KM / dist_hint)
+    if kind == "earth_bright_clouds":  # the limb in view, over-exposed 2-6x: clouds saturate
+        angle = rng.uniform(rho_min - 0.8 * half_diag, rho_min + 0.8 * half_diag)
+        state = _state(rng, cfg, angle, None)
+        state = state._replace(exposure=state.exposure * rng.uniform(2.0, 6.0))
+        return _through_sensor(render_backdrop(state, K, w, h), state)
+    if kind in ("sun_disc", "sun_edge", "glare_streak", "lens_flare"):
+        return _render_sun_kind(kind, rng, cfg, half_diag, half_side, rho_min)
+    state = _state(rng, cfg, None, None)
+    radiance = render_backdrop(state, K, w, h)
+    centre = np.array([rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h])
+    if kind == "moon":
+        _add_moon(radiance, centre, rng)
+    else:  # bright_object
+        _add_bright_object(radiance, centre, rng)
     return _through_sensor(radiance, state)
 
 
@@ -340,7 +361,7 @@ def frames_per_kind(frames: int, kinds: tuple[str, ...] = KINDS) -> int:
 
 
 def scene_dir(out: Path, split: str, kind: str) -> Path:
-    return bop.sequence_dir(out, split, ALL_KINDS.index(kind))
+    return layout.sequence_dir(out, split, ALL_KINDS.index(kind))
 
 
 def render_kind(out_dir: str, split: str, kind: str, n: int, size: int, seed: int) -> int:
@@ -351,13 +372,13 @@ def render_kind(out_dir: str, split: str, kind: str, n: int, size: int, seed: in
     K = [float(x) for x in cfg.K.ravel()]
     for i in range(n):
         image = render_empty(kind, frame_rng(seed, split, kind, i), i, cfg)
-        write_atomic(bop.rgb_path(scene, i), encode_jpeg(image, cfg.sensor.jpeg_quality))
+        write_atomic(layout.rgb_path(scene, i), encode_jpeg(image, cfg.sensor.jpeg_quality))
     ids = [str(i) for i in range(n)]
-    write_atomic(bop.scene_gt_path(scene), _json_bytes({i: [] for i in ids}))
+    write_atomic(layout.scene_gt_path(scene), _json_bytes({i: [] for i in ids}))
     write_atomic(
-        bop.scene_camera_path(scene), _json_bytes({i: {"cam_K": K, "depth_scale": 1.0} for i in ids})
+        layout.scene_camera_path(scene), _json_bytes({i: {"cam_K": K, "depth_scale": 1.0} for i in ids})
     )
-    write_atomic(bop.scene_gt_info_path(scene), _json_bytes({i: [] for i in ids}))
+    write_atomic(layout.scene_gt_info_path(scene), _json_bytes({i: [] for i in ids}))
     write_atomic(_marker(out, split, kind), b"")
     return n
 
@@ -368,6 +389,44 @@ def _marker(out: Path, split: str, kind: str) -> Path:
 
 def _task(task) -> int:
     return render_kind(*task)
+
+
+def _checked_config(out: Path, frames: int, size: int, seed: int, splits, family: str) -> tuple[dict, int]:
+    """The set's config ({format_version, seed, per_kind, size[, family]}) and its frames per kind,
+    after checking the arguments and that ``out`` holds no set made with another config."""
+    if frames < 1 or size < 16 or not splits or any(s not in SPLITS for s in splits):
+        raise EmptySetError(
+            f"expected frames >= 1, size >= 16, splits among {list(SPLITS)}; "
+            f"found frames {frames}, size {size}, splits {list(splits)}"
+        )
+    if family not in FAMILIES:
+        raise EmptySetError(f"family: expected one of {list(FAMILIES)}, found {family!r}")
+    n = frames_per_kind(frames, FAMILIES[family])
+    config = {"format_version": FORMAT_VERSION, "seed": int(seed), "per_kind": n, "size": int(size)}
+    if family != "fitted":
+        config["family"] = family
+    cfg_path = out / ".empty" / "config.json"
+    if cfg_path.is_file() and json.loads(cfg_path.read_text()) != config:
+        raise EmptySetError(
+            f"{cfg_path}: this folder holds a set made with {json.loads(cfg_path.read_text())}; "
+            f"expected {config}. Use another --out."
+        )
+    return config, n
+
+
+def _write_lists(out: Path, kinds: tuple[str, ...], n: int) -> None:
+    """Each split's image list (a split is listed once all its kinds are written, this run or an earlier
+    one) and OUT/empty_kinds.json, the kind of every listed scene."""
+    scenes = {}
+    for split in SPLITS:
+        images = []
+        if all(_marker(out, split, kind).is_file() for kind in kinds):
+            for kind in kinds:
+                scene = scene_dir(out, split, kind)
+                scenes[scene.relative_to(out).as_posix()] = kind
+                images += [layout.rgb_path(scene, i) for i in range(n)]
+        write_atomic(layout.list_file_path(out, split), layout.list_file_bytes(out, images))
+    write_atomic(out / KINDS_FILE, _json_bytes({"kinds": list(kinds), "scenes": scenes}))
 
 
 def generate_empty(
@@ -387,26 +446,10 @@ def generate_empty(
     A folder made with other (frames, size, seed) is refused (EmptySetError) rather than mixed.
     """
     out = Path(out_dir)
-    if frames < 1 or size < 16 or not splits or any(s not in SPLITS for s in splits):
-        raise EmptySetError(
-            f"expected frames >= 1, size >= 16, splits among {list(SPLITS)}; "
-            f"found frames {frames}, size {size}, splits {list(splits)}"
-        )
-    if family not in FAMILIES:
-        raise EmptySetError(f"family: expected one of {list(FAMILIES)}, found {family!r}")
+    config, n = _checked_config(out, frames, size, seed, splits, family)
     kinds = FAMILIES[family]
-    n = frames_per_kind(frames, kinds)
-    config = {"format_version": FORMAT_VERSION, "seed": int(seed), "per_kind": n, "size": int(size)}
-    if family != "fitted":
-        config["family"] = family
-    cfg_path = out / ".empty" / "config.json"
-    if cfg_path.is_file() and json.loads(cfg_path.read_text()) != config:
-        raise EmptySetError(
-            f"{cfg_path}: this folder holds a set made with {json.loads(cfg_path.read_text())}; "
-            f"expected {config}. Use another --out."
-        )
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(cfg_path, _json_bytes(config))
+    write_atomic(out / ".empty" / "config.json", _json_bytes(config))
     write_models(out)
     tasks = [
         (str(out), split, kind, n, int(size), int(seed))
@@ -420,16 +463,7 @@ def generate_empty(
 
         bar = tqdm(total=len(tasks) * n, unit="frame", desc="empty", dynamic_ncols=True)
     run_tasks(_task, tasks, workers, bar)
-    scenes = {}
-    for split in SPLITS:  # a split is listed once all its kinds are written (this run or an earlier one)
-        images = []
-        if all(_marker(out, split, kind).is_file() for kind in kinds):
-            for kind in kinds:
-                scene = scene_dir(out, split, kind)
-                scenes[scene.relative_to(out).as_posix()] = kind
-                images += [bop.rgb_path(scene, i) for i in range(n)]
-        write_atomic(bop.list_file_path(out, split), bop.list_file_bytes(out, images))
-    write_atomic(out / KINDS_FILE, _json_bytes({"kinds": list(kinds), "scenes": scenes}))
+    _write_lists(out, kinds, n)
     return {"frames": n * len(kinds), "per_kind": n, "splits": list(splits), "rendered": len(tasks)}
 
 

@@ -165,7 +165,7 @@ class FoxgloveView:
         from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
         from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
-        from flightpose.wire.protocol import pose_from_message
+        from flightpose.wire.pose import pose_from_message
 
         pose = pose_from_message(msg)
         if pose is None:

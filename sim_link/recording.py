@@ -41,6 +41,7 @@ import msgpack
 import numpy as np
 
 from flightpose.wire import protocol as P
+from flightpose.wire.codec import encode_frame, split_frame
 
 PROFILE = "flightpose"
 FRAMES_TOPIC = "/camera/frames"
@@ -108,7 +109,7 @@ class Frame:
         """The multipart frame message, optionally renumbered (replay gives every send its own id)."""
         header = self.header if frame_id is None else {**self.header, "frame_id": int(frame_id)}
         try:
-            return P.encode_frame(P.FrameHeader.model_validate(header), self.pixels)
+            return encode_frame(P.FrameHeader.model_validate(header), self.pixels)
         except ValueError:  # a recorded bad frame is replayed as it was recorded (bad-input HIL runs)
             return [P.FRAME_TOPIC, msgpack.packb(header, use_bin_type=True), self.pixels]
 
@@ -427,7 +428,7 @@ def bop_main(argv: list[str] | None = None) -> int:
         "schemas), which double a recording's size; replay needs only the msgpack channels",
     )
     args = p.parse_args(argv)
-    from flightpose.bop.reader import BopFormatError
+    from flightpose.bop.layout import BopFormatError
 
     try:
         frames, target = bop_frames(args.data, args.split, args.rate, args.limit, args.obj_id)
@@ -451,6 +452,45 @@ def bop_main(argv: list[str] | None = None) -> int:
 # ---- live stream → recording --------------------------------------------------------------------
 
 
+def _subscribe(ctx, connect: str, poses: str | None) -> list:
+    """The SUB sockets: the frame stream's (all topics) and, when ``poses`` is given, the service's pose
+    topic's, in that order."""
+    import zmq
+
+    fs = ctx.socket(zmq.SUB)
+    fs.setsockopt(zmq.LINGER, 0)
+    fs.setsockopt(zmq.MAXMSGSIZE, P.MAX_MESSAGE_BYTES)
+    fs.setsockopt(zmq.SUBSCRIBE, b"")
+    fs.connect(connect)
+    socks = [fs]
+    if poses:
+        ps = ctx.socket(zmq.SUB)
+        ps.setsockopt(zmq.LINGER, 0)
+        ps.setsockopt(zmq.SUBSCRIBE, P.POSE_TOPIC)
+        ps.connect(poses)
+        socks.append(ps)
+    return socks
+
+
+def _stream_frame(parts: list, now: int) -> Frame | None:
+    """The recordable frame in a stream message received at ``now`` (ns), with its ground truth when the
+    header carries one; None when the message cannot be split or its header is not a msgpack map."""
+    try:
+        head, pixels = split_frame(parts)
+        header = msgpack.unpackb(head, raw=False)
+    except Exception:  # not a frame of the protocol: nothing to record
+        return None
+    if not isinstance(header, dict):
+        return None
+    truth = None
+    if header.get("gt_R") is not None and header.get("gt_t_m") is not None:
+        truth = Truth(
+            np.asarray(header["gt_R"], np.float64),
+            np.asarray(header["gt_t_m"], np.float64) * 1e3,
+        )
+    return Frame(now, header, bytes(pixels), truth)
+
+
 def record_stream(
     connect: str,
     out: str | Path,
@@ -467,20 +507,8 @@ def record_stream(
     import zmq
 
     ctx = context or zmq.Context.instance()
-    socks = []
-    fs = ctx.socket(zmq.SUB)
-    fs.setsockopt(zmq.LINGER, 0)
-    fs.setsockopt(zmq.MAXMSGSIZE, P.MAX_MESSAGE_BYTES)
-    fs.setsockopt(zmq.SUBSCRIBE, b"")
-    fs.connect(connect)
-    socks.append(fs)
-    ps = None
-    if poses:
-        ps = ctx.socket(zmq.SUB)
-        ps.setsockopt(zmq.LINGER, 0)
-        ps.setsockopt(zmq.SUBSCRIBE, P.POSE_TOPIC)
-        ps.connect(poses)
-        socks.append(ps)
+    socks = _subscribe(ctx, connect, poses)
+    ps = socks[1] if poses else None
     poller = zmq.Poller()
     for s in socks:
         poller.register(s, zmq.POLLIN)
@@ -497,20 +525,9 @@ def record_stream(
                         if len(parts) == 2 and parts[0] == P.POSE_TOPIC:
                             w.add_pose(parts[1], now)
                         continue
-                    try:
-                        head, pixels = P.split_frame(parts)
-                        header = msgpack.unpackb(head, raw=False)
-                    except Exception:  # not a frame of the protocol: nothing to record
-                        continue
-                    if not isinstance(header, dict):
-                        continue
-                    truth = None
-                    if header.get("gt_R") is not None and header.get("gt_t_m") is not None:
-                        truth = Truth(
-                            np.asarray(header["gt_R"], np.float64),
-                            np.asarray(header["gt_t_m"], np.float64) * 1e3,
-                        )
-                    w.add_frame(Frame(now, header, bytes(pixels), truth))
+                    frame = _stream_frame(parts, now)
+                    if frame is not None:
+                        w.add_frame(frame)
             return w.n_frames, w.n_poses
     finally:
         for s in socks:

@@ -1,6 +1,6 @@
 """A z-buffered triangle rasterizer in numpy: exact visibility, Blinn-Phong shading, anti-aliased edges.
 
-Pixel convention (the same as ``flightpose.core.camera.scale_intrinsics``): pixel (row i, column k) covers
+Pixel convention (the same as ``flightpose.core.intrinsics.scale_intrinsics``): pixel (row i, column k) covers
 [k, k+1) × [i, i+1) and its centre is (k + 0.5, i + 0.5). The visible mask is the z-buffer sampled at
 pixel centres, so "pixel centre inside a front triangle of the projected mesh" reproduces it exactly.
 
@@ -64,16 +64,10 @@ def _empty_raster() -> Raster:
     return Raster((0, 0, 0, 0), np.full((1, 1), -1, np.int32), np.zeros((1, 1), np.float32))
 
 
-def rasterize(
-    vertices_cam: np.ndarray,
-    faces: np.ndarray,
-    K: np.ndarray,
-    width: int,
-    height: int,
-    face_normals_cam: np.ndarray | None = None,
-) -> Raster:
-    """Z-buffer the front-facing triangles of a mesh given in camera coordinates (mm)."""
-    V = np.asarray(vertices_cam, np.float64)
+def _front_faces(
+    V: np.ndarray, faces: np.ndarray, K: np.ndarray, face_normals_cam: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The drawn faces (indices: beyond the near plane and front-facing) and every vertex's (u, v)."""
     z = V[:, 2]
     tri = V[faces]  # (M, 3, 3)
     ok = (z[faces] > NEAR_MM).all(axis=1)
@@ -84,27 +78,24 @@ def rasterize(
     ok &= np.einsum("ij,ij->i", n, tri.mean(axis=1)) < 0  # front-facing (towards the camera)
     zs = np.where(z > NEAR_MM, z, 1.0)  # behind the near plane: any finite value (those faces are culled)
     u, v = project_camera_points(np.column_stack([V[:, 0], V[:, 1], zs]), K).T
-    keep = np.flatnonzero(ok)
-    if len(keep) == 0:
-        return _empty_raster()
-    fu, fv = u[faces[keep]], v[faces[keep]]
+    return np.flatnonzero(ok), u, v
+
+
+def _crop_box(fu: np.ndarray, fv: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] | None:
+    """The pixel box (x0, y0, x1, y1) around the drawn faces' vertices, one pixel of margin; None if empty."""
     x0 = int(np.clip(np.floor(fu.min()) - 1, 0, width))
     x1 = int(np.clip(np.ceil(fu.max()) + 1, 0, width))
     y0 = int(np.clip(np.floor(fv.min()) - 1, 0, height))
     y1 = int(np.clip(np.ceil(fv.max()) + 1, 0, height))
     if x1 <= x0 or y1 <= y0:
-        return _empty_raster()
-    gw, gh = 2 * (x1 - x0) + 1, 2 * (y1 - y0) + 1
-    zbuf = np.zeros((gh, gw), np.float32)
-    fid = np.full((gh, gw), -1, np.int32)
-    # Half-pixel grid coordinates of the vertices.
-    GX, GY = 2.0 * (fu - x0), 2.0 * (fv - y0)
-    IZ = 1.0 / z[faces[keep]]
-    jlo = np.clip(np.ceil(GX.min(1)), 0, gw).astype(int)
-    jhi = np.clip(np.floor(GX.max(1)) + 1, 0, gw).astype(int)
-    ilo = np.clip(np.ceil(GY.min(1)), 0, gh).astype(int)
-    ihi = np.clip(np.floor(GY.max(1)) + 1, 0, gh).astype(int)
-    # Per triangle: barycentric coordinates as affine functions lambda_k = A_k x + B_k y + C_k.
+        return None
+    return x0, y0, x1, y1
+
+
+def _barycentric_planes(GX: np.ndarray, GY: np.ndarray, IZ: np.ndarray):
+    """Per triangle (half-pixel grid vertices GX, GY; 1/z per vertex IZ): the barycentric coordinates as
+    affine functions lambda_k = A_k x + B_k y + C_k, and 1/z = sum_k lambda_k / z_k = Az x + Bz y + Cz.
+    Returns (good: non-degenerate, A, B, C, Az, Bz, Cz)."""
     x_0, x_1, x_2 = GX.T
     y_0, y_1, y_2 = GY.T
     area = (x_1 - x_0) * (y_2 - y_0) - (x_2 - x_0) * (y_1 - y_0)
@@ -113,8 +104,39 @@ def rasterize(
     A = np.stack([y_1 - y_2, y_2 - y_0, y_0 - y_1], 1) / area[:, None]
     B = np.stack([x_2 - x_1, x_0 - x_2, x_1 - x_0], 1) / area[:, None]
     C = np.stack([x_1 * y_2 - x_2 * y_1, x_2 * y_0 - x_0 * y_2, x_0 * y_1 - x_1 * y_0], 1) / area[:, None]
-    # 1/z = sum_k lambda_k / z_k, also affine.
     Az, Bz, Cz = (A * IZ).sum(1), (B * IZ).sum(1), (C * IZ).sum(1)
+    return good, A, B, C, Az, Bz, Cz
+
+
+def rasterize(
+    vertices_cam: np.ndarray,
+    faces: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    face_normals_cam: np.ndarray | None = None,
+) -> Raster:
+    """Z-buffer the front-facing triangles of a mesh given in camera coordinates (mm)."""
+    V = np.asarray(vertices_cam, np.float64)
+    keep, u, v = _front_faces(V, faces, K, face_normals_cam)
+    if len(keep) == 0:
+        return _empty_raster()
+    fu, fv = u[faces[keep]], v[faces[keep]]
+    box = _crop_box(fu, fv, width, height)
+    if box is None:
+        return _empty_raster()
+    x0, y0, x1, y1 = box
+    gw, gh = 2 * (x1 - x0) + 1, 2 * (y1 - y0) + 1
+    zbuf = np.zeros((gh, gw), np.float32)
+    fid = np.full((gh, gw), -1, np.int32)
+    # Half-pixel grid coordinates of the vertices.
+    GX, GY = 2.0 * (fu - x0), 2.0 * (fv - y0)
+    IZ = 1.0 / V[:, 2][faces[keep]]
+    jlo = np.clip(np.ceil(GX.min(1)), 0, gw).astype(int)
+    jhi = np.clip(np.floor(GX.max(1)) + 1, 0, gw).astype(int)
+    ilo = np.clip(np.ceil(GY.min(1)), 0, gh).astype(int)
+    ihi = np.clip(np.floor(GY.max(1)) + 1, 0, gh).astype(int)
+    good, A, B, C, Az, Bz, Cz = _barycentric_planes(GX, GY, IZ)
     xs_all = np.arange(gw, dtype=np.float32)
     ys_all = np.arange(gh, dtype=np.float32)
     for k in np.flatnonzero(good & (jhi > jlo) & (ihi > ilo)):
@@ -164,6 +186,64 @@ def surface_materials(model: TargetModel, face: np.ndarray, X_model: np.ndarray)
 _NEIGHBOURS = ((0, -1), (0, 1), (-1, 0), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1))
 
 
+def _representative_samples(covered: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Per pixel of the (h, w) crop, the flat index into the half-pixel grid of the sample it is shaded
+    at: its centre, or on the silhouette its first covered neighbour (``_NEIGHBOURS``); -1 where none."""
+    gw = covered.shape[1]
+    ci, cj = np.mgrid[1 : 2 * h : 2, 1 : 2 * w : 2]
+    rep = np.where(covered[1::2, 1::2], ci * gw + cj, -1)
+    for di, dj in _NEIGHBOURS:
+        todo = (rep < 0) & covered[1 + di :: 2, 1 + dj :: 2][:h, :w]
+        rep[todo] = ((ci + di) * gw + cj + dj)[todo]
+    return rep
+
+
+def _sample_points(ras: Raster, idx: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame point of each half-pixel sample (flat indices ``idx``): X = ray / (1/z), with
+    ray = ((u - cx)/fx, (v - cy)/fy, 1)."""
+    x0, y0 = ras.box[:2]
+    gi, gj = np.divmod(idx, ras.face_id.shape[1])
+    z = 1.0 / ras.inv_z.ravel()[idx]
+    X = np.empty((len(idx), 3), np.float32)
+    X[:, 0] = (x0 + 0.5 * gj - K[0, 2]) / K[0, 0] * z
+    X[:, 1] = (y0 + 0.5 * gi - K[1, 2]) / K[1, 1] * z
+    X[:, 2] = z
+    return X
+
+
+def _shade(
+    model: TargetModel,
+    lights: Lights,
+    normals_cam: np.ndarray,
+    face: np.ndarray,
+    X: np.ndarray,
+    mat: np.ndarray,
+) -> np.ndarray:
+    """Linear radiance (n, 3) of samples at camera points X on faces ``face`` of materials ``mat``: Lambert
+    terms per (flat) face, Blinn-Phong per sample."""
+    albedo = np.array([m.albedo for m in model.materials], np.float32)[mat]
+    ks = np.array([m.specular for m in model.materials], np.float32)[mat]
+    shin = np.array([m.shininess for m in model.materials], np.float32)[mat]
+    Ls = np.asarray(lights.sun_dir, np.float32)
+    Le = np.asarray(lights.earth_dir, np.float32)
+    E_sun = np.asarray(lights.sun_irradiance, np.float32)
+    # Per face (flat): Lambert terms.
+    nf = normals_cam.astype(np.float32)
+    ndl_f = np.maximum(nf @ Ls, 0.0)
+    E_earth = np.asarray(lights.earth_irradiance, np.float32)
+    irr_f = (
+        ndl_f[:, None] * E_sun
+        + np.maximum(nf @ Le, 0.0)[:, None] * E_earth
+        + np.asarray(lights.ambient, np.float32)
+    )
+    # Per pixel: Blinn-Phong, normalised by (s + 8) / 8π so that shiny surfaces give small bright glints.
+    half = Ls - X / np.linalg.norm(X, axis=1, keepdims=True)
+    half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-6)
+    ndh = np.maximum(np.einsum("ij,ij->i", nf[face], half), 0.0)
+    spec = ks * (shin + 8.0) / np.float32(8.0 * np.pi) * np.power(ndh, shin) * ndl_f[face]
+    return albedo * irr_f[face] + spec[:, None] * E_sun
+
+
 def render_target(
     model: TargetModel,
     R: np.ndarray,
@@ -189,49 +269,16 @@ def render_target(
     if h <= 0 or w <= 0:
         z = np.zeros((0, 0), np.float32)
         return TargetLayer(ras.box, np.zeros((0, 0, 3), np.float32), z, z.astype(bool))
-    fid = ras.face_id
-    covered = fid >= 0
+    covered = ras.face_id >= 0
     alpha = _tent_downsample(covered.astype(np.float32))
     mask = covered[1::2, 1::2]
-    # Representative sample per pixel (flat index into the half-pixel grid), -1 where none.
-    gw = fid.shape[1]
-    ci, cj = np.mgrid[1 : 2 * h : 2, 1 : 2 * w : 2]
-    rep = np.where(mask, ci * gw + cj, -1)
-    for di, dj in _NEIGHBOURS:
-        todo = (rep < 0) & covered[1 + di :: 2, 1 + dj :: 2][:h, :w]
-        rep[todo] = ((ci + di) * gw + cj + dj)[todo]
+    rep = _representative_samples(covered, h, w)
     pix = np.flatnonzero(rep >= 0)
     idx = rep.ravel()[pix]
-    face = fid.ravel()[idx]
-    gi, gj = np.divmod(idx, gw)
-    # Camera-frame point of each sample: X = ray / (1/z), ray = ((u - cx)/fx, (v - cy)/fy, 1).
-    z = 1.0 / ras.inv_z.ravel()[idx]
-    X = np.empty((len(idx), 3), np.float32)
-    X[:, 0] = (x0 + 0.5 * gj - K[0, 2]) / K[0, 0] * z
-    X[:, 1] = (y0 + 0.5 * gi - K[1, 2]) / K[1, 1] * z
-    X[:, 2] = z
+    face = ras.face_id.ravel()[idx]
+    X = _sample_points(ras, idx, K)
     mat = surface_materials(model, face, (X - t.astype(np.float32)) @ R.astype(np.float32))
-    albedo = np.array([m.albedo for m in model.materials], np.float32)[mat]
-    ks = np.array([m.specular for m in model.materials], np.float32)[mat]
-    shin = np.array([m.shininess for m in model.materials], np.float32)[mat]
-    Ls = np.asarray(lights.sun_dir, np.float32)
-    Le = np.asarray(lights.earth_dir, np.float32)
-    E_sun = np.asarray(lights.sun_irradiance, np.float32)
-    # Per face (flat): Lambert terms.
-    nf = normals_cam.astype(np.float32)
-    ndl_f = np.maximum(nf @ Ls, 0.0)
-    E_earth = np.asarray(lights.earth_irradiance, np.float32)
-    irr_f = (
-        ndl_f[:, None] * E_sun
-        + np.maximum(nf @ Le, 0.0)[:, None] * E_earth
-        + np.asarray(lights.ambient, np.float32)
-    )
-    # Per pixel: Blinn-Phong, normalised by (s + 8) / 8π so that shiny surfaces give small bright glints.
-    half = Ls - X / np.linalg.norm(X, axis=1, keepdims=True)
-    half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-6)
-    ndh = np.maximum(np.einsum("ij,ij->i", nf[face], half), 0.0)
-    spec = ks * (shin + 8.0) / np.float32(8.0 * np.pi) * np.power(ndh, shin) * ndl_f[face]
-    radiance = albedo * irr_f[face] + spec[:, None] * E_sun
+    radiance = _shade(model, lights, normals_cam, face, X, mat)
     color = np.zeros((h * w, 3), np.float32)
     color[pix] = radiance * alpha.ravel()[pix, None]
     return TargetLayer(ras.box, color.reshape(h, w, 3), np.ascontiguousarray(alpha), mask)

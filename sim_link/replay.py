@@ -34,6 +34,7 @@ restart or another scene starts a new one, as `eval --track` scores each BOP seq
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import signal
 import sys
@@ -48,7 +49,8 @@ import numpy as np
 import zmq
 
 from flightpose.wire import protocol as P
-from flightpose.wire.protocol import pose_from_message
+from flightpose.wire.pixels import decode_pixels
+from flightpose.wire.pose import Pose, pose_from_message
 from sim_link.camera_link import NS, CameraLink, schedule
 from sim_link.recording import Frame, Recording, RecordingError, Target
 
@@ -94,6 +96,53 @@ class ReplayRun:
     duration_s: float = 0.0
 
 
+def _take_answers(
+    poses: zmq.Socket,
+    run: ReplayRun,
+    by_seq: dict[int, Send],
+    on_answer: Callable[[Send, Frame, dict[str, Any], int], None] | None,
+    timeout_ms: int,
+) -> None:
+    """Take every pose message waiting on ``poses`` (waiting up to ``timeout_ms`` for the first) into
+    ``run.answers`` by frame_id, counting those for frames this replay did not send (or answered twice)
+    as foreign; ``on_answer`` sees each new answer."""
+    while poses.poll(timeout_ms, zmq.POLLIN):
+        parts = poses.recv_multipart()
+        now = time.monotonic_ns()
+        timeout_ms = 0
+        if len(parts) != 2 or parts[0] != P.POSE_TOPIC:
+            continue
+        msg = msgpack.unpackb(parts[1], raw=False)
+        fid = msg.get("frame_id")
+        send = by_seq.get(fid)
+        if send is None or fid in run.answers:
+            run.foreign += 1
+            continue
+        run.answers[fid] = (now, msg)
+        if on_answer is not None:
+            on_answer(send, run.frames[send.index], msg, now)
+
+
+def _sleep_until(target_ns: int, take: Callable[[int], None]) -> None:
+    """Wait for a frame's scheduled send time, collecting answers (``take``) while waiting."""
+    while (left := target_ns - time.monotonic_ns()) > 2_000_000:
+        take(left // 1_000_000 - 1)  # collect answers while waiting; poll wakes up ±1 ms
+    if left > 0:
+        time.sleep(left / NS)
+
+
+def _await_answers(
+    take: Callable[[int], None], run: ReplayRun, deadline_ns: int, seq: int | None = None
+) -> None:
+    """Collect answers until the one to send ``seq`` (None: to every send) is in, or ``deadline_ns``."""
+
+    def done() -> bool:
+        return seq in run.answers if seq is not None else len(run.answers) >= len(run.sends)
+
+    while not done() and (left := deadline_ns - time.monotonic_ns()) > 0:
+        take(max(1, left // 1_000_000))
+
+
 def run_replay(
     frames: Iterable[Frame],
     link,
@@ -114,24 +163,7 @@ def run_replay(
     by_seq: dict[int, Send] = {}
     started = time.monotonic_ns()
     index: dict[int, int] = {}  # id(frame) -> position in run.frames (frames may come from a live renderer)
-
-    def take(timeout_ms: int) -> None:
-        while poses.poll(timeout_ms, zmq.POLLIN):
-            parts = poses.recv_multipart()
-            now = time.monotonic_ns()
-            timeout_ms = 0
-            if len(parts) != 2 or parts[0] != P.POSE_TOPIC:
-                continue
-            msg = msgpack.unpackb(parts[1], raw=False)
-            fid = msg.get("frame_id")
-            send = by_seq.get(fid)
-            if send is None or fid in run.answers:
-                run.foreign += 1
-                continue
-            run.answers[fid] = (now, msg)
-            if on_answer is not None:
-                on_answer(send, run.frames[send.index], msg, now)
-
+    take = functools.partial(_take_answers, poses, run, by_seq, on_answer)
     end = None if duration_s is None else started + int(duration_s * NS)
     for seq, frame, target in schedule(frames, rate, loop, start_ns=started):
         if (max_sends is not None and seq >= max_sends) or (stop and stop()):
@@ -139,10 +171,7 @@ def run_replay(
         if lockstep:
             target = time.monotonic_ns()
         else:
-            while (left := target - time.monotonic_ns()) > 2_000_000:
-                take(left // 1_000_000 - 1)  # collect answers while waiting; poll wakes up ±1 ms
-            if left > 0:
-                time.sleep(left / NS)
+            _sleep_until(target, take)
         if end is not None and time.monotonic_ns() >= end:
             break
         if id(frame) not in index:
@@ -153,14 +182,10 @@ def run_replay(
         by_seq[seq] = send
         run.sends.append(send)
         if lockstep:
-            deadline = time.monotonic_ns() + int(answer_timeout_s * NS)
-            while seq not in run.answers and (left := deadline - time.monotonic_ns()) > 0:
-                take(max(1, left // 1_000_000))
+            _await_answers(take, run, time.monotonic_ns() + int(answer_timeout_s * NS), seq)
         else:
             take(0)
-    deadline = time.monotonic_ns() + int(drain_s * NS)
-    while len(run.answers) < len(run.sends) and (left := deadline - time.monotonic_ns()) > 0:
-        take(max(1, left // 1_000_000))
+    _await_answers(take, run, time.monotonic_ns() + int(drain_s * NS))
     run.duration_s = (time.monotonic_ns() - started) / NS
     return run
 
@@ -182,43 +207,63 @@ def _pct(values: list[float]) -> dict[str, float | None]:
     }
 
 
+def _send_row(
+    s: Send, frame: Frame, answer: tuple[int, dict[str, Any]] | None, pts: np.ndarray | None
+) -> dict[str, Any]:
+    """The report's row for one send: its status and latency (from the scheduled send time), and with
+    the frame's truth its depth and score, and with a target's points the pose's errors."""
+    row: dict[str, Any] = {"seq": s.seq, "index": s.index, "status": "dropped", "latency_ms": None}
+    if answer is not None:
+        recv_ns, msg = answer
+        row["status"] = msg.get("status")
+        row["latency_ms"] = (recv_ns - s.scheduled_ns) / 1e6
+        row["service_total_ms"] = (msg.get("timings_ms") or {}).get("total")
+        row["late"] = bool(msg.get("late"))
+    if frame.truth is not None:
+        t = frame.truth
+        row.update(
+            image=t.source,
+            gt_index=t.gt_index,
+            depth_mm=float(t.t_mm[2]),
+            score=float(answer[1].get("score", 0.0)) if answer else 0.0,
+        )
+        if pts is not None:
+            row.update(_errors(pose_from_message(answer[1]) if answer else None, frame, pts))
+    return row
+
+
+def _accuracy(per_frame: list[dict[str, Any]], target: Target | None) -> dict[str, Any] | None:
+    """The `flightpose eval` accuracy table of the scored rows (None: no target, or nothing scored)."""
+    from flightpose.measure.scoring import summarize
+
+    scored = [r for r in per_frame if "add_mm" in r]
+    if target is None or not scored:
+        return None
+    acc = summarize(scored, target.diameter_mm)
+    acc.update(split="replay", diameter_mm=target.diameter_mm, target=target.name)
+    return acc
+
+
 def build_report(
     run: ReplayRun, target: Target | None, n_points: int = 1000, seed: int = 0
 ) -> dict[str, Any]:
     """Counters, latency and (with a target and ground truth) the `flightpose eval` accuracy tables;
     with a ``serve --track`` service also the ``tracked`` section (``tracked_report``)."""
     from flightpose.measure import metrics
-    from flightpose.measure.scoring import summarize
 
     per_frame, latencies, jitter = [], [], []
     pts = metrics.sample_vertices(target.vertices_mm, n_points, seed) if target is not None else None
     counts = {"sent": len(run.sends), "received": len(run.answers), "rejected": 0, "dropped": 0, "late": 0}
     for s in run.sends:
-        frame = run.frames[s.index]
         jitter.append((s.sent_ns - s.scheduled_ns) / 1e6)
         answer = run.answers.get(s.seq)
-        row: dict[str, Any] = {"seq": s.seq, "index": s.index, "status": "dropped", "latency_ms": None}
+        row = _send_row(s, run.frames[s.index], answer, pts)
         if answer is None:
             counts["dropped"] += 1
         else:
-            recv_ns, msg = answer
-            row["status"] = msg.get("status")
-            row["latency_ms"] = (recv_ns - s.scheduled_ns) / 1e6
-            row["service_total_ms"] = (msg.get("timings_ms") or {}).get("total")
-            row["late"] = bool(msg.get("late"))
             latencies.append(row["latency_ms"])
             counts["rejected"] += row["status"] == "rejected"
             counts["late"] += row["late"]
-        if frame.truth is not None:
-            t = frame.truth
-            row.update(
-                image=t.source,
-                gt_index=t.gt_index,
-                depth_mm=float(t.t_mm[2]),
-                score=float(answer[1].get("score", 0.0)) if answer else 0.0,
-            )
-            if pts is not None:
-                row.update(_errors(pose_from_message(answer[1]) if answer else None, frame, pts))
         per_frame.append(row)
     report: dict[str, Any] = {
         "mode": run.mode,
@@ -232,20 +277,14 @@ def build_report(
             k: sum(1 for r in per_frame if r["status"] == k) for k in sorted({r["status"] for r in per_frame})
         },
     }
-    scored = [r for r in per_frame if "add_mm" in r]
-    if target is not None and scored:
-        acc = summarize(scored, target.diameter_mm)
-        acc.update(split="replay", diameter_mm=target.diameter_mm, target=target.name)
-        report["accuracy"] = acc
-    else:
-        report["accuracy"] = None
+    report["accuracy"] = _accuracy(per_frame, target)
     if any(msg.get("mode") is not None for _, msg in run.answers.values()):  # serve --track
         report["tracked"], report["tracked_frames"] = tracked_report(run, target, pts)
     report["frames"] = per_frame
     return report
 
 
-def _errors(pose: P.Pose | None, frame: Frame, pts: np.ndarray) -> dict[str, float | None]:
+def _errors(pose: Pose | None, frame: Frame, pts: np.ndarray) -> dict[str, float | None]:
     """`flightpose.measure.scoring.frame_errors` of a pose (mm; None: no pose) against the frame's truth."""
     from flightpose.measure.scoring import frame_errors
 
@@ -257,6 +296,34 @@ def _with_count(table: dict[str, Any], values: list[float]) -> dict[str, Any]:
     """A stream's temporal scores (``TrackedScores.raw`` / ``tracked``) with the number of its finite
     NEES values, which the replay report adds to `flightpose eval --track`'s keys."""
     return {**table, "nees_n": int(np.isfinite(np.asarray(values, np.float64)).sum())}
+
+
+def _tracked_row(
+    scores, s: Send, frame: Frame, msg: dict[str, Any], pts: np.ndarray | None
+) -> dict[str, Any]:
+    """The ``tracked_frames`` row of one send with truth (``msg``: its answer, {} when none), after adding
+    its raw and filtered poses to ``scores`` (a ``TrackedScores``)."""
+    truth = frame.truth
+    R_true, t_true = np.asarray(truth.R, np.float64), np.asarray(truth.t_mm, np.float64)
+    raw = pose_from_message(msg)  # mm, the runtime's units (the filter's), as the scores take them
+    trk = pose_from_message(msg, filtered=True)
+    e_trk = scores.add(R_true, t_true, raw, trk, raw)
+    mahalanobis = msg.get("mahalanobis")
+    row: dict[str, Any] = {
+        "seq": s.seq,
+        "index": s.index,
+        "image": truth.source,
+        "gt_index": truth.gt_index,
+        "depth_mm": float(truth.t_mm[2]),
+        "status": "ok" if trk is not None else (msg.get("status") or "dropped"),
+        "mode": msg.get("mode"),
+        "gated_out": bool(msg.get("gated_out")),
+        "mahalanobis": mahalanobis,
+        "nees": e_trk if e_trk is not None and np.isfinite(e_trk) else None,
+    }
+    if pts is not None:
+        row.update(_errors(trk, frame, pts))
+    return row
 
 
 def tracked_report(
@@ -295,26 +362,7 @@ def tracked_report(
             scores.end_sequence()
             n_sequences += 1
         last = (s.index, key)
-        R_true, t_true = np.asarray(truth.R, np.float64), np.asarray(truth.t_mm, np.float64) * 1e-3
-        raw = pose_from_message(msg, unit="m")  # the filter's units, as its temporal scores and NEES take
-        trk = pose_from_message(msg, unit="m", filtered=True)
-        e_trk = scores.add(R_true, t_true, raw, trk, raw)
-        mahalanobis = msg.get("mahalanobis")
-        row: dict[str, Any] = {
-            "seq": s.seq,
-            "index": s.index,
-            "image": truth.source,
-            "gt_index": truth.gt_index,
-            "depth_mm": float(truth.t_mm[2]),
-            "status": "ok" if trk is not None else (msg.get("status") or "dropped"),
-            "mode": msg.get("mode"),
-            "gated_out": bool(msg.get("gated_out")),
-            "mahalanobis": mahalanobis,
-            "nees": e_trk if e_trk is not None and np.isfinite(e_trk) else None,
-        }
-        if pts is not None:
-            row.update(_errors(pose_from_message(msg, filtered=True), frame, pts))
-        rows.append(row)
+        rows.append(_tracked_row(scores, s, frame, msg, pts))
     scores.end_sequence()
 
     out: dict[str, Any] = {}
@@ -499,7 +547,7 @@ def write_overlays(
     for frame, msg in answered:
         try:
             header = P.FrameHeader.model_validate(frame.header)
-            image = np.array(P.decode_pixels(header, frame.pixels, modes=("colour", "mono")))
+            image = np.array(decode_pixels(header, frame.pixels, modes=("colour", "mono")))
         except (ValueError, P.ProtocolError):
             continue  # a bad-input frame has no picture
         pose = pose_from_message(msg)
@@ -545,7 +593,7 @@ def print_overlays(answered, target, directory, count) -> None:
     print(f"overlay: {len(written) - 1} frames and {written[-1]}" if written else "overlay: no frames")
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="flightpose replay",
         description="Replay a recording into `flightpose serve` and report accuracy and latency.",
@@ -577,26 +625,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", metavar="OUT", help="write the report (with per-frame rows) as JSON")
     p.add_argument("--plot", metavar="PNG", help="plot latency per frame and ADD against range")
     add_overlay_arguments(p)
-    args = p.parse_args(argv)
+    return p
+
+
+def _open_recording(args: argparse.Namespace) -> tuple[Recording, list[Frame]] | None:
+    """The recording and its frames; None (having said why on stderr) when it cannot be replayed."""
     try:
         rec = Recording(args.recording)
         frames = list(rec.frames())
     except RecordingError as exc:
         print(f"flightpose replay: error: {exc}", file=sys.stderr)
-        return 2
+        return None
     if not frames:
         print(f"flightpose replay: error: {args.recording}: no frames on /camera/frames", file=sys.stderr)
-        return 2
+        return None
     if args.overlay and rec.target is None:
         print(
             f"flightpose replay: error: --overlay: {args.recording} carries no target mesh", file=sys.stderr
         )
-        return 2
-    collector = OverlayCollector() if args.overlay else None
+        return None
+    return rec, frames
+
+
+def _replay_until_signalled(args: argparse.Namespace, rec: Recording, frames: list[Frame], collector):
+    """``replay`` with the arguments, stopping cleanly on SIGINT / SIGTERM; the report."""
     stopping: list[int] = []
     previous = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        report = replay(
+        return replay(
             frames,
             rec.target,
             args.to,
@@ -609,12 +665,23 @@ def main(argv: list[str] | None = None) -> int:
             on_answer=collector,
             stop=lambda: bool(stopping),
         )
-    except (ConnectionError, ValueError) as exc:
-        print(f"flightpose replay: error: {exc}", file=sys.stderr)
-        return 2
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    opened = _open_recording(args)
+    if opened is None:
+        return 2
+    rec, frames = opened
+    collector = OverlayCollector() if args.overlay else None
+    try:
+        report = _replay_until_signalled(args, rec, frames, collector)
+    except (ConnectionError, ValueError) as exc:
+        print(f"flightpose replay: error: {exc}", file=sys.stderr)
+        return 2
     print(format_report(report))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1, default=float))

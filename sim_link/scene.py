@@ -28,8 +28,9 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from flightpose.core.camera import SWISSCUBE_SENSOR, intrinsics_from_fov, project_camera_points
+from flightpose.core.camera import project_camera_points
 from flightpose.core.geometry import random_rotation, rodrigues_to_matrix
+from flightpose.core.intrinsics import SWISSCUBE_SENSOR, intrinsics_from_fov
 
 from .render import Lights, render_target
 from .sensor import SensorConfig, apply_sensor
@@ -47,7 +48,7 @@ SUN_IRRADIANCE_BGR = np.array([0.93, 0.97, 1.0], np.float32)
 @dataclass(frozen=True)
 class SceneConfig:
     """Camera, depth range and world statistics. Defaults reproduce SwissCube's set-up: its sensor
-    (``flightpose.core.camera.SWISSCUBE_SENSOR``, rendered with the unrounded K) and its target."""
+    (``flightpose.core.intrinsics.SWISSCUBE_SENSOR``, rendered with the unrounded K) and its target."""
 
     width: int = SWISSCUBE_SENSOR.width
     height: int = SWISSCUBE_SENSOR.height
@@ -258,6 +259,77 @@ def _target_pose(
     return R, t
 
 
+class _Drift(NamedTuple):
+    """A sequence's slow camera slew and orbit motion (radians per reference frame), and the axis the
+    Earth spins about."""
+
+    cam_axis: np.ndarray
+    cam_rate: float
+    orbit_rate: float
+    earth_spin_axis: np.ndarray
+
+
+def _draw_drift(rng: np.random.Generator) -> _Drift:
+    cam_axis = _random_unit(rng)
+    cam_rate = math.radians(rng.uniform(0.0, 0.15))
+    orbit_rate = math.radians(0.06)
+    earth_spin_axis = _random_unit(rng)
+    return _Drift(cam_axis, cam_rate, orbit_rate, earth_spin_axis)
+
+
+class _Sky(NamedTuple):
+    """The world seen from the camera at one instant."""
+
+    Rc: np.ndarray  # camera → world
+    Ro: np.ndarray  # the orbit's rotation since the sequence began
+    earth_cam: np.ndarray  # the Earth's centre in the camera frame, km
+    sun_cam: np.ndarray  # the direction to the Sun in the camera frame
+
+
+def _sky_at(world: dict, drift: _Drift, k: int, step: float) -> _Sky:
+    """The sky after ``k`` frames of ``step`` reference frames each."""
+    Rc = _rotation_about(drift.cam_axis, drift.cam_rate * k * step)  # camera → world
+    Ro = _rotation_about(world["orbit_axis"], drift.orbit_rate * k * step)
+    earth_cam = Rc.T @ (Ro @ world["earth_dir"]) * world["dist"]
+    sun_cam = Rc.T @ world["sun"]
+    return _Sky(Rc, Ro, earth_cam, sun_cam)
+
+
+def _frame_state(
+    rng: np.random.Generator,
+    cfg: SceneConfig,
+    world: dict,
+    drift: _Drift,
+    sensor: tuple,
+    sky: _Sky,
+    pose: tuple[np.ndarray, np.ndarray],
+    i: int,
+    k: int,
+    step: float,
+) -> FrameState:
+    """Frame ``i`` (the ``k``-th instant of the sky): the target at ``pose``, the sequence's sensor
+    (exposure, blur, read, shot) with a small per-frame exposure flicker, and this frame's noise offset."""
+    exposure, blur, read, shot = sensor
+    flicker = 2.0 ** (0.05 * math.sin(0.3 * i * step))
+    return FrameState(
+        R=pose[0],
+        t_mm=pose[1],
+        earth_center_cam_km=sky.earth_cam,
+        earth_rotation=world["earth_rot0"]
+        @ _rotation_about(drift.earth_spin_axis, 0.0005 * k * step)
+        @ sky.Ro.T
+        @ sky.Rc,
+        sun_dir_cam=sky.sun_cam,
+        stars_cam=world["stars"] @ sky.Rc,
+        star_flux=world["flux"],
+        exposure=exposure * flicker,
+        blur_sigma_px=blur,
+        read_noise=read,
+        shot_noise=shot,
+        noise_offset=cfg.sensor.draw_offset(rng),
+    )
+
+
 def sample_sequence(
     rng: np.random.Generator,
     n_frames: int,
@@ -276,13 +348,8 @@ def sample_sequence(
         earth_in_view = bool(rng.random() < cfg.p_earth_in_view)
     world = _sample_world(rng, cfg, earth_in_view)
     motion = _draw_motion(rng, cfg, depth_phase)
-    # Camera slew and orbit motion (slow).
-    cam_axis = _random_unit(rng)
-    cam_rate = math.radians(rng.uniform(0.0, 0.15))
-    orbit_rate = math.radians(0.06)
-    earth_spin_axis = _random_unit(rng)
-    # Sensor, per sequence (with a small per-frame exposure flicker).
-    exposure, blur, read, shot = cfg.sensor.draw_sequence(rng)
+    drift = _draw_drift(rng)  # camera slew and orbit motion (slow)
+    sensor = cfg.sensor.draw_sequence(rng)  # per sequence (with a small per-frame exposure flicker)
     step = REFERENCE_FRAME_RATE_HZ / _frame_rate(cfg)  # reference frames per frame (1 at 5 Hz)
 
     frames: list[FrameState] = []
@@ -291,35 +358,13 @@ def sample_sequence(
         if k > 4 * n_frames:  # an orbit arc spent in eclipse: start a fresh world, same motion
             world = _sample_world(rng, cfg, earth_in_view)
             k = 0
-        Rc = _rotation_about(cam_axis, cam_rate * k * step)  # camera → world
-        Ro = _rotation_about(world["orbit_axis"], orbit_rate * k * step)
-        earth_cam = Rc.T @ (Ro @ world["earth_dir"]) * world["dist"]
-        sun_cam = Rc.T @ world["sun"]
-        if in_earth_shadow(earth_cam, sun_cam):
+        sky = _sky_at(world, drift, k, step)
+        if in_earth_shadow(sky.earth_cam, sky.sun_cam):
             k += 1
             continue
         i = len(frames)
-        R, t = _target_pose(motion, i, cfg, depth_path, center_path, s=i * step)
-        flicker = 2.0 ** (0.05 * math.sin(0.3 * i * step))
-        frames.append(
-            FrameState(
-                R=R,
-                t_mm=t,
-                earth_center_cam_km=earth_cam,
-                earth_rotation=world["earth_rot0"]
-                @ _rotation_about(earth_spin_axis, 0.0005 * k * step)
-                @ Ro.T
-                @ Rc,
-                sun_dir_cam=sun_cam,
-                stars_cam=world["stars"] @ Rc,
-                star_flux=world["flux"],
-                exposure=exposure * flicker,
-                blur_sigma_px=blur,
-                read_noise=read,
-                shot_noise=shot,
-                noise_offset=cfg.sensor.draw_offset(rng),
-            )
-        )
+        pose = _target_pose(motion, i, cfg, depth_path, center_path, s=i * step)
+        frames.append(_frame_state(rng, cfg, world, drift, sensor, sky, pose, i, k, step))
         k += 1
     return frames
 
@@ -413,6 +458,67 @@ def backdrop_step(width: int, height: int) -> int:
     return 4 if size >= 512 else (2 if size >= 256 else 1)
 
 
+def _earth_surface(
+    state: FrameState, rays: np.ndarray, b: np.ndarray, closest2: np.ndarray, ii: np.ndarray, E, sun
+) -> np.ndarray:
+    """Radiance (len(ii), 3) of the Earth's surface where the backdrop's rays ``ii`` (flat indices) hit
+    it: the texture's albedo lit by the Sun past the terminator, plus a haze brighter at grazing angles.
+    ``b`` is each ray's distance to its closest approach, ``closest2`` that approach's squared distance."""
+    hs, ws = rays.shape[1:]
+    rr = rays.reshape(3, -1)[:, ii].T
+    tt = b.ravel()[ii] - np.sqrt(np.float32(EARTH_RADIUS_KM**2) - closest2.ravel()[ii])
+    n = (rr * tt[:, None] - E.astype(np.float32)) / np.float32(EARTH_RADIUS_KM)
+    mu = n @ sun.astype(np.float32)
+    lit = np.clip((mu + 0.03) / 0.25, 0, 1) * np.clip(mu, 0.0, 1.0) ** 0.8
+    ne = n @ np.asarray(state.earth_rotation, np.float32).T
+    tex = earth_texture()
+    th, tw = tex.shape[:2]
+    lat = np.arcsin(np.clip(ne[:, 2], -1, 1))
+    lon = np.arctan2(ne[:, 1], ne[:, 0])
+    map_x = np.full(hs * ws, -1.0, np.float32)
+    map_y = np.full(hs * ws, -1.0, np.float32)
+    map_x[ii] = (lon / (2 * np.pi) + 0.5) * tw - 0.5
+    map_y[ii] = np.clip((0.5 - lat / np.pi) * th - 0.5, 0, th - 1)
+    albedo = cv2.remap(
+        tex,
+        map_x.reshape(hs, ws),
+        map_y.reshape(hs, ws),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_WRAP,
+    ).reshape(-1, 3)[ii]
+    grazing = 1.0 - np.clip(-(rr * n).sum(1), 0, 1)
+    haze = (0.03 + 0.5 * grazing**4) * np.clip(mu + 0.15, 0, 1)
+    return albedo * (lit * SUN_IRRADIANCE_BGR[0])[:, None] + haze[:, None] * np.array(
+        [0.45, 0.3, 0.16], np.float32
+    )
+
+
+def _add_earth(img: np.ndarray, state: FrameState, rays: np.ndarray, E, sun, dist: float) -> None:
+    """Add the atmosphere's glow to the backdrop ``img`` (on the rays' grid), then paint the Earth's
+    disk over it (its surface plus 0.3 of the glow behind)."""
+    b = _dot(rays, E)  # distance along the ray to the closest point
+    closest2 = np.maximum(np.float32(dist * dist) - b * b, np.float32(1.0))
+    closest = np.sqrt(closest2)
+    # Atmosphere: glow by the altitude of the ray's closest approach, lit by the Sun there.
+    alt = np.where(b > 0, closest - np.float32(EARTH_RADIUS_KM), np.float32(1e4))
+    glow = np.exp(-np.clip(alt, 0.0, 1e3) / np.float32(14.0)) * (alt > -5.0)
+    limb_lit = np.clip((b * _dot(rays, sun) - np.float32(E @ sun)) / closest + np.float32(0.25), 0, 1)
+    img += (glow * limb_lit)[..., None] * np.array([0.55, 0.32, 0.14], np.float32)
+    hit = (alt < 0) & (b > 0)
+    if hit.any():
+        ii = np.flatnonzero(hit)
+        surface = _earth_surface(state, rays, b, closest2, ii, E, sun)
+        flat = img.reshape(-1, 3)
+        flat[ii] = surface + flat[ii] * 0.3
+
+
+def _add_sun_glare(img: np.ndarray, rays: np.ndarray, sun) -> None:
+    """The disk itself saturates; the glare falls off as a power law."""
+    ang = np.arccos(np.clip(_dot(rays, sun), -1, 1))
+    glare = 0.02 / (1.0 + (ang / 0.03) ** 2) ** 1.2 + 50.0 * (ang < 0.0047)
+    img += glare[..., None] * SUN_IRRADIANCE_BGR
+
+
 def render_backdrop(state: FrameState, K: np.ndarray, width: int, height: int) -> np.ndarray:
     """Earth (texture, clouds, terminator, atmosphere rim), Sun glare and stars: (H, W, 3) float32."""
     step = backdrop_step(width, height)
@@ -428,50 +534,9 @@ def render_backdrop(state: FrameState, K: np.ndarray, width: int, height: int) -
     )
     # Earth disk + 2° of atmosphere: only if it can reach the image.
     if math.acos(float(E[2]) / dist) < rho + half_diag + math.radians(2):
-        b = _dot(rays, E)  # distance along the ray to the closest point
-        closest2 = np.maximum(np.float32(dist * dist) - b * b, np.float32(1.0))
-        closest = np.sqrt(closest2)
-        # Atmosphere: glow by the altitude of the ray's closest approach, lit by the Sun there.
-        alt = np.where(b > 0, closest - np.float32(EARTH_RADIUS_KM), np.float32(1e4))
-        glow = np.exp(-np.clip(alt, 0.0, 1e3) / np.float32(14.0)) * (alt > -5.0)
-        limb_lit = np.clip((b * _dot(rays, sun) - np.float32(E @ sun)) / closest + np.float32(0.25), 0, 1)
-        img += (glow * limb_lit)[..., None] * np.array([0.55, 0.32, 0.14], np.float32)
-        hit = (alt < 0) & (b > 0)
-        if hit.any():
-            ii = np.flatnonzero(hit)
-            rr = rays.reshape(3, -1)[:, ii].T
-            tt = b.ravel()[ii] - np.sqrt(np.float32(EARTH_RADIUS_KM**2) - closest2.ravel()[ii])
-            n = (rr * tt[:, None] - E.astype(np.float32)) / np.float32(EARTH_RADIUS_KM)
-            mu = n @ sun.astype(np.float32)
-            lit = np.clip((mu + 0.03) / 0.25, 0, 1) * np.clip(mu, 0.0, 1.0) ** 0.8
-            ne = n @ np.asarray(state.earth_rotation, np.float32).T
-            tex = earth_texture()
-            th, tw = tex.shape[:2]
-            lat = np.arcsin(np.clip(ne[:, 2], -1, 1))
-            lon = np.arctan2(ne[:, 1], ne[:, 0])
-            map_x = np.full(hs * ws, -1.0, np.float32)
-            map_y = np.full(hs * ws, -1.0, np.float32)
-            map_x[ii] = (lon / (2 * np.pi) + 0.5) * tw - 0.5
-            map_y[ii] = np.clip((0.5 - lat / np.pi) * th - 0.5, 0, th - 1)
-            albedo = cv2.remap(
-                tex,
-                map_x.reshape(hs, ws),
-                map_y.reshape(hs, ws),
-                cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_WRAP,
-            ).reshape(-1, 3)[ii]
-            grazing = 1.0 - np.clip(-(rr * n).sum(1), 0, 1)
-            haze = (0.03 + 0.5 * grazing**4) * np.clip(mu + 0.15, 0, 1)
-            surface = albedo * (lit * SUN_IRRADIANCE_BGR[0])[:, None] + haze[:, None] * np.array(
-                [0.45, 0.3, 0.16], np.float32
-            )
-            flat = img.reshape(-1, 3)
-            flat[ii] = surface + flat[ii] * 0.3
-    # Sun glare (the disk itself saturates; the glare falls off as a power law).
+        _add_earth(img, state, rays, E, sun, dist)
     if sun[2] > math.cos(half_diag + math.radians(25)):
-        ang = np.arccos(np.clip(_dot(rays, sun), -1, 1))
-        glare = 0.02 / (1.0 + (ang / 0.03) ** 2) ** 1.2 + 50.0 * (ang < 0.0047)
-        img += glare[..., None] * SUN_IRRADIANCE_BGR
+        _add_sun_glare(img, rays, sun)
     if step > 1:
         img = cv2.resize(img, (width, height), interpolation=cv2.INTER_LINEAR)
     _add_stars(img, state, K, E, dist)

@@ -48,7 +48,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flightpose.bop import reader as bop
+from flightpose.bop import layout
 from flightpose.core.camera import project_camera_points
 
 from .render import NEAR_MM
@@ -136,7 +136,7 @@ def make_shader(renderer: str = "numpy", spp: int = DEFAULT_SPP):
 
 def shader_seed(seed: int, split: str, index: int, frame: int) -> int:
     """The path tracer's seed of a frame: a pure function of (seed, split, sequence, frame)."""
-    key = [int(seed), 0x3175, bop.SPLITS.index(split), int(index), int(frame)]
+    key = [int(seed), 0x3175, layout.SPLITS.index(split), int(index), int(frame)]
     return int(np.random.SeedSequence(key).generate_state(1)[0])
 
 
@@ -157,8 +157,8 @@ def render_sequence(
     out = Path(out_dir)
     cfg = scene_config(size, depth_range_d, sensor, frame_rate_hz)
     sampler = SceneSampler(cfg, seed)
-    scene = bop.sequence_dir(out, split, index)
-    states = sampler.sequence(frames, bop.SPLITS.index(split), index)
+    scene = layout.sequence_dir(out, split, index)
+    states = sampler.sequence(frames, layout.SPLITS.index(split), index)
     shader = make_shader(renderer, spp)
     scene_gt, scene_camera, scene_info = {}, {}, {}
     for i, state in enumerate(states):
@@ -169,8 +169,8 @@ def render_sequence(
         ok, png = cv2.imencode(".png", mask.astype(np.uint8) * 255)
         if not ok:
             raise RuntimeError(f"{scene}: OpenCV could not encode the mask of frame {i}")
-        write_atomic(bop.rgb_path(scene, i), jpg)
-        write_atomic(bop.mask_visib_path(scene, i, 0), png.tobytes())
+        write_atomic(layout.rgb_path(scene, i), jpg)
+        write_atomic(layout.mask_visib_path(scene, i, 0), png.tobytes())
         scene_gt[str(i)] = [
             {
                 "cam_R_m2c": [float(x) for x in R.ravel()],
@@ -180,9 +180,9 @@ def render_sequence(
         ]
         scene_camera[str(i)] = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": 1.0}
         scene_info[str(i)] = [gt_info(mask, R, t, K)]
-    write_atomic(bop.scene_gt_path(scene), _json_bytes(scene_gt))
-    write_atomic(bop.scene_camera_path(scene), _json_bytes(scene_camera))
-    write_atomic(bop.scene_gt_info_path(scene), _json_bytes(scene_info))
+    write_atomic(layout.scene_gt_path(scene), _json_bytes(scene_gt))
+    write_atomic(layout.scene_camera_path(scene), _json_bytes(scene_camera))
+    write_atomic(layout.scene_gt_info_path(scene), _json_bytes(scene_info))
     write_atomic(_marker(out, split, index), b"")
     return len(states)
 
@@ -258,9 +258,9 @@ def _write_models(out: Path, shard: tuple[int, int]) -> None:
     stage = out / STATE_DIR / _shard_tag(shard)
     write_models(stage)
     for rel in (
-        bop.model_ply_path(Path(), OBJ_ID),
-        bop.models_info_path(Path()),
-        bop.bbox_corners_path(Path()),
+        layout.model_ply_path(Path(), OBJ_ID),
+        layout.models_info_path(Path()),
+        layout.bbox_corners_path(Path()),
     ):
         (out / rel).parent.mkdir(parents=True, exist_ok=True)
         os.replace(stage / rel, out / rel)
@@ -333,16 +333,29 @@ def _list_complete_splits(
     """Write the list file of every split whose sequences are all complete (the other shards' count
     too: the last shard to finish lists a split); returns those splits."""
     listed = []
-    for split in bop.SPLITS:
+    for split in layout.SPLITS:
         if all(_marker(out, split, i).is_file() for i in range(counts[split])):
             images = [
-                bop.rgb_path(bop.sequence_dir(out, split, i), f)
+                layout.rgb_path(layout.sequence_dir(out, split, i), f)
                 for i in range(counts[split])
                 for f in range(frames)
             ]
-            _write_shared(bop.list_file_path(out, split), bop.list_file_bytes(out, images), shard)
+            _write_shared(layout.list_file_path(out, split), layout.list_file_bytes(out, images), shard)
             listed.append(split)
     return listed
+
+
+def _checked_shard(counts: dict[str, int], frames: int, size: int, shard: tuple[int, int]) -> tuple[int, int]:
+    """The shard (K, N), after checking it and the plan's sizes (scene counts, frames, size)."""
+    if min(counts.values()) < 0 or frames < 1 or size < 16:
+        raise ValueError(
+            "expected scene counts >= 0, frames >= 1, size >= 16; "
+            f"found {counts}, frames {frames}, size {size}"
+        )
+    k, n = (int(x) for x in shard)
+    if not 0 <= k < n:
+        raise ValueError(f"shard: expected (K, N) with 0 <= K < N, found {tuple(shard)}")
+    return k, n
 
 
 def generate(
@@ -379,14 +392,7 @@ def generate(
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
-    if min(counts.values()) < 0 or frames < 1 or size < 16:
-        raise ValueError(
-            "expected scene counts >= 0, frames >= 1, size >= 16; "
-            f"found {counts}, frames {frames}, size {size}"
-        )
-    k, n = (int(x) for x in shard)
-    if not 0 <= k < n:
-        raise ValueError(f"shard: expected (K, N) with 0 <= K < N, found {tuple(shard)}")
+    k, n = _checked_shard(counts, frames, size, shard)
     config, depth_range_d, sensor = _set_config(
         frames, size, seed, depth_range_d, noise_scale, renderer, spp, frame_rate_hz
     )
@@ -394,25 +400,10 @@ def generate(
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, config, (k, n))
     _write_models(out, (k, n))
-    plan = [(split, i) for split in bop.SPLITS for i in range(counts[split])]
+    plan = [(split, i) for split in layout.SPLITS for i in range(counts[split])]
     mine = plan[k::n]
-    tasks = [
-        (
-            str(out),
-            split,
-            i,
-            int(frames),
-            int(size),
-            int(seed),
-            depth_range_d,
-            sensor,
-            renderer,
-            int(spp),
-            rate,
-        )
-        for split, i in mine
-        if not _marker(out, split, i).is_file()
-    ]
+    settings = (int(frames), int(size), int(seed), depth_range_d, sensor, renderer, int(spp), rate)
+    tasks = [(str(out), split, i, *settings) for split, i in mine if not _marker(out, split, i).is_file()]
     bar = _progress_bar(len(mine) * frames, (len(mine) - len(tasks)) * frames, (k, n)) if progress else None
     run_tasks(_render_task, tasks, workers, bar)
     listed = _list_complete_splits(out, counts, frames, (k, n))
@@ -508,14 +499,8 @@ def _shard_arg(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(str(exc).removeprefix("--shard: ")) from None
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="flightpose synth",
-        description=(
-            "Render a SwissCube-like wide-depth-range dataset (1 d to 10 d) in the BOP layout. "
-            "Deterministic for a seed; rerun the same command to resume an interrupted run."
-        ),
-    )
+def _add_set_arguments(p: argparse.ArgumentParser) -> None:
+    """Where the set goes, its size, seed, and how its rendering is split."""
     p.add_argument("--out", type=Path, help="dataset root to write (created; resumed if it exists)")
     p.add_argument("--train-scenes", type=int, default=0, help="training sequences (default: %(default)s)")
     p.add_argument("--val-scenes", type=int, default=0, help="validation sequences (default: %(default)s)")
@@ -541,6 +526,10 @@ def build_parser() -> argparse.ArgumentParser:
             "write the same files as one run (default: 0/1, everything)"
         ),
     )
+
+
+def _add_world_arguments(p: argparse.ArgumentParser) -> None:
+    """What the scenes hold: depth range, sensor noise, renderer, camera rate."""
     p.add_argument(
         "--depth-range",
         type=float,
@@ -576,6 +565,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="the camera's frame rate: the same kinds of motion sampled HZ times a second (default: 5, the "
         "rate the sets are read at); e.g. 60 renders a 60 Hz camera's stream for the tracking loop's bench",
     )
+
+
+def _add_output_arguments(p: argparse.ArgumentParser) -> None:
+    """What else a run writes or measures: the contact sheet, the progress bar, the render bench."""
     p.add_argument("--preview", type=Path, help="also write a 16-frame near-to-far contact sheet PNG here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
@@ -584,6 +577,19 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="measure the render speed on N frames (numpy: one core; with --renderer, --spp, --depth-range)",
     )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="flightpose synth",
+        description=(
+            "Render a SwissCube-like wide-depth-range dataset (1 d to 10 d) in the BOP layout. "
+            "Deterministic for a seed; rerun the same command to resume an interrupted run."
+        ),
+    )
+    _add_set_arguments(p)
+    _add_world_arguments(p)
+    _add_output_arguments(p)
     return p
 
 
@@ -631,7 +637,7 @@ def main(argv: list[str] | None = None) -> int:
             f"({summary['rendered']} sequences rendered, {summary['skipped']} already complete)"
         )
         if n > 1:
-            waiting = [s for s in bop.SPLITS if s not in summary["listed"]]
+            waiting = [s for s in layout.SPLITS if s not in summary["listed"]]
             print(
                 "flightpose synth: list files written: "
                 + (", ".join(summary["listed"]) or "none")

@@ -7,7 +7,8 @@ pose measurements along a known trajectory (the pose filter's). Seeded; numpy an
 - ``measurement_stream`` — a 5°/s tumble about a fixed axis while the range closes from 10 d (1.78 m) at
   2 cm/s, sampled at 5 Hz; each measurement the truth perturbed by noise drawn from the covariance it
   states (left rotation perturbation, (rotation, translation), correlated, growing with depth like a PnP
-  covariance). ``flip`` turns a pose by one of the CubeSat's near-symmetries (an outlier).
+  covariance). In the runtime's units: t in mm, covariances over (rad, mm). ``flip`` turns a pose by one
+  of the CubeSat's near-symmetries (an outlier).
 """
 
 from __future__ import annotations
@@ -16,11 +17,14 @@ import math
 
 import numpy as np
 
-from flightpose.core.camera import SWISSCUBE_K_INT, project
+from flightpose.core.camera import project
 from flightpose.core.geometry import bbox_corners, random_rotation
+from flightpose.core.intrinsics import SWISSCUBE_K_INT
+from flightpose.core.so3 import so3_exp
 from flightpose.estimate.fusion import LevelPrediction
 from flightpose.estimate.quotas import level_quotas, object_size
-from flightpose.track.filter import Measurement, TrackConfig, so3_exp
+from flightpose.track.filter import TrackConfig
+from flightpose.track.inputs import Measurement
 
 # ---- fusion's inputs -------------------------------------------------------------------------------
 
@@ -78,8 +82,9 @@ def correlation(rng: np.random.Generator) -> np.ndarray:
 
 
 def covariance(z: float, corr: np.ndarray) -> np.ndarray:
-    """A PnP-like covariance at depth z (m): ~1–2° of rotation, lateral mm, depth ∝ z²."""
-    s = np.array([math.radians(1.0 + z / 1.78)] * 3 + [0.001 + 0.003 * z] * 2 + [0.002 + 0.02 * z * z])
+    """A PnP-like covariance over (rad, mm) at depth z (mm): ~1–2° of rotation, lateral mm, depth ∝ z²."""
+    m = z * 1e-3  # the depth in m, the unit the shape below was written in
+    s = np.array([math.radians(1.0 + m / 1.78)] * 3 + [1.0 + 3.0 * m] * 2 + [2.0 + 20.0 * m * m])
     return corr * np.outer(s, s)
 
 
@@ -88,7 +93,8 @@ def truth(stamps, rng, process_noise: TrackConfig | None = None):
     white-acceleration noise (the motion the filter's model describes exactly)."""
     axis = rng.normal(size=3)
     w = TUMBLE * axis / np.linalg.norm(axis)
-    R, t, v = so3_exp(rng.normal(size=3)), np.array([0.05, -0.03, 1.78]), np.array([0.002, 0.001, -0.02])
+    # mm and mm/s: 10 d away, closing at 2 cm/s
+    R, t, v = so3_exp(rng.normal(size=3)), np.array([50.0, -30.0, 1780.0]), np.array([2.0, 1.0, -20.0])
     Rs, ts = [R], [t]
     for dt in np.diff(stamps):
         if process_noise is None:
@@ -96,7 +102,7 @@ def truth(stamps, rng, process_noise: TrackConfig | None = None):
         else:
             L = np.linalg.cholesky(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]))
             ew = L @ rng.normal(size=(2, 3)) * math.sqrt(process_noise.angular_accel_psd)
-            ev = L @ rng.normal(size=(2, 3)) * math.sqrt(process_noise.linear_accel_psd)
+            ev = L @ rng.normal(size=(2, 3)) * math.sqrt(process_noise.linear_accel_psd_mm2)
             R, w = so3_exp(w * dt + ew[0]) @ R, w + ew[1]
             t, v = t + v * dt + ev[0], v + ev[1]
         Rs.append(R)

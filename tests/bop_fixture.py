@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flightpose.core.camera import intrinsics_from_fov
+from flightpose.core.intrinsics import intrinsics_from_fov
 
 BOX_SIZE_MM = (100.0, 100.0, 100.0)
 
@@ -347,7 +347,7 @@ def write_constant_model(
 def write_two_pass_model(path) -> Path:
     """A constant artifact trained for the fovea pass (fill 0.6): 128² internal camera of the SwissCube
     sensor, the target 900 mm straight ahead. The wide pass always finds it, so every frame runs both."""
-    from flightpose.core.camera import SWISSCUBE_K_INT, scale_intrinsics
+    from flightpose.core.intrinsics import SWISSCUBE_K_INT, scale_intrinsics
 
     K_int = scale_intrinsics(np.asarray(SWISSCUBE_K_INT), 0.25)
     return write_constant_model(

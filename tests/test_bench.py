@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightpose.measure.bench import FOVEA_STAGES, STAGES, TOTAL, bench, main, synthetic_frames
+from flightpose.measure.bench import FOVEA_STAGES, STAGES, TOTAL, bench, main
+from flightpose.measure.bench_frames import synthetic_frames
 
 try:
     from tests.bop_fixture import write_bop_tree, write_constant_model, write_two_pass_model
@@ -22,7 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    from flightpose.core.camera import SWISSCUBE_K_INT, scale_intrinsics
+    from flightpose.core.intrinsics import SWISSCUBE_K_INT, scale_intrinsics
 
     K_int = scale_intrinsics(np.asarray(SWISSCUBE_K_INT), 0.25)  # 128² internal camera
     return write_constant_model(
@@ -198,7 +199,7 @@ def test_raw_encodings_go_through_the_services_decode(tmp_path, capsys):
     """--encoding bgr8 / mono8: the same frames sent as raw pixels, decoded by protocol.decode_pixels
     (the service's path) — the same poses as their JPEG files; a mono8 stream to a colour-only model is
     refused as the service refuses it (mode_not_supported), naming the modes."""
-    from flightpose.measure.bench import encode_frames
+    from flightpose.measure.bench_frames import encode_frames
 
     root = write_bop_tree(tmp_path / "bop", n_scenes=1, frames_per_scene=4).root
     two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")

@@ -5,21 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from flightpose.bop.reader import (
+from flightpose.bop.layout import (
     SPLITS,
-    BopDataset,
     BopFormatError,
     BopMissingFileError,
-    PlyFormatError,
     bbox_corners_path,
     list_file_bytes,
     list_file_path,
-    load_bbox_corners,
-    load_models_info,
-    load_ply,
-    load_scene_camera,
-    load_scene_gt,
-    load_scene_gt_info,
     mask_visib_path,
     model_ply_path,
     models_info_path,
@@ -28,6 +20,15 @@ from flightpose.bop.reader import (
     scene_dir_of,
     scene_gt_path,
     sequence_dir,
+)
+from flightpose.bop.ply import PlyFormatError, load_ply
+from flightpose.bop.reader import (
+    BopDataset,
+    load_bbox_corners,
+    load_models_info,
+    load_scene_camera,
+    load_scene_gt,
+    load_scene_gt_info,
 )
 
 try:

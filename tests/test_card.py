@@ -38,3 +38,20 @@ def test_card_lists_the_benches_in_order_and_skips_missing_ones():
     fewer = render_card({**doc, present[-1]: None}, meta)
     assert full.count("## End-to-end latency per stage") == len(present)
     assert fewer.count("## End-to-end latency per stage") == len(present) - 1
+
+
+def test_learning_curve_counts_the_iterations_the_card_states():
+    """The curve counts the whole chain's iterations, as the card's training line does (a log that begins part
+    way through the chain: ``export.ship --training-log-start``), so its last validation is the last iteration."""
+    doc = json.loads((MODELS / "cube_eval.json").read_text())
+    if not doc.get("curve"):
+        pytest.skip("the card has no learning curve")
+    iterations = [
+        int(line.split("|")[1])
+        for line in doc["curve"].splitlines()
+        if line.startswith("| ") and line[2].isdigit()
+    ]
+    assert iterations and iterations[-1] == doc["training"]["iterations"], (
+        f"the learning curve ends at iteration {iterations[-1] if iterations else None}, the card states "
+        f"{doc['training']['iterations']}: python -m export.ship --recard --training-log ... --training-log-start N"
+    )

@@ -27,7 +27,7 @@ MODULE_TOOLS = {
     "export.refine_spec": "build_parser",
     "export.ship": "parse_args",
     "sim_link.empty": "build_parser",
-    "flightpose.wire.protocol_doc": "main",
+    "flightpose.service.protocol_doc": "main",
 }
 SCRIPTS = [
     "scripts/fault_check.py",

@@ -22,12 +22,14 @@ from export.covariance import (
     pose_error_mm,
     set_covariance_calibration,
 )
-from flightpose.core.camera import SWISSCUBE_K_INT, project, scale_intrinsics, virtual_camera
+from flightpose.core.camera import project, virtual_camera
 from flightpose.core.geometry import rodrigues_to_matrix
+from flightpose.core.intrinsics import SWISSCUBE_K_INT, scale_intrinsics
+from flightpose.core.so3 import so3_exp
 from flightpose.estimate.artifact import ArtifactMetadata, CovarianceCalibration, MetadataError
 from flightpose.estimate.fusion import pose_covariance
 from flightpose.estimate.pipeline import Estimator
-from flightpose.track.filter import CHI2_6DOF_999, nees, so3_exp
+from flightpose.track.consistency import CHI2_6DOF_999, nees
 from tests.test_pipeline_fovea import K_SENSOR, OracleModel, estimator_for, frame, metadata
 
 MODEL = Path(__file__).resolve().parents[1] / "models" / "cube.onnx"

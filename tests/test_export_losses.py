@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from export.losses import pixel_loss, range_loss, ray_projection_loss, sigmoid_focal_loss
-from flightpose.core.camera import SWISSCUBE_K_INT
 from flightpose.core.geometry import bbox_corners, random_rotation
+from flightpose.core.intrinsics import SWISSCUBE_K_INT
 
 K = torch.tensor(SWISSCUBE_K_INT, dtype=torch.float64)
 KEYPOINTS = bbox_corners(np.array([[-50.0, -40.0, -30.0], [50.0, 40.0, 30.0]]))

@@ -9,8 +9,9 @@ import torch
 from export.augment import AugmentConfig, photometric, random_affine, refit_pose
 from export.backbones import create_backbone, list_backbones
 from export.network import WDRNet, cell_centres, decode
-from flightpose.core.camera import SWISSCUBE_K_INT, project, warp_points
+from flightpose.core.camera import project, warp_points
 from flightpose.core.geometry import bbox_corners, random_rotation
+from flightpose.core.intrinsics import SWISSCUBE_K_INT
 
 
 @pytest.mark.parametrize("name", ["darknet_lite", "mobilenetv2"])

@@ -9,8 +9,8 @@ import onnx
 import pytest
 import torch
 
-from export import onnx_export, train
-from flightpose.bop.reader import BopMissingFileError
+from export import onnx_export, train, train_config, train_log
+from flightpose.bop.layout import BopMissingFileError
 from flightpose.core.camera import project
 from flightpose.core.geometry import bbox_corners
 from flightpose.core.grid import level_grid
@@ -105,7 +105,7 @@ def test_validation_reports_add_by_depth(run):
         set(table["corner_error_px"]) == set(table["collapsed_error_px"]) == {"near", "medium", "far", "all"}
     )
     assert table["collapsed_error_px"]["all"] > 1.0 and np.isfinite(table["corner_error_px"]["all"])
-    assert "corner error / collapsed px" in train.format_eval(evals[-1])
+    assert "corner error / collapsed px" in train_log.format_eval(evals[-1])
 
 
 @pytest.fixture(scope="module")
@@ -215,7 +215,7 @@ def test_build_test_model_is_a_valid_artifact(tmp_path):
 def _training_split(tree, tmp_path):
     """The fixture's training split cached at 64², its objects, each entry's target depth and the median depth."""
     from export.data import CachedSplit, build_cache, load_objects
-    from flightpose.core.camera import SWISSCUBE_K_INT, scale_intrinsics
+    from flightpose.core.intrinsics import SWISSCUBE_K_INT, scale_intrinsics
 
     split = CachedSplit(
         build_cache(tree, "training", (64, 64), scale_intrinsics(SWISSCUBE_K_INT, 0.125), tmp_path)
@@ -265,7 +265,7 @@ def test_near_weighting_draws_near_entries_that_many_times_as_often(tree, tmp_pa
         c = counts[group]
         assert c.min() > 0.8 * c.mean() and c.max() < 1.2 * c.mean()
     with pytest.raises(ValueError, match="near_weight"):
-        train.TrainConfig(near_weight=0.0)
+        train_config.TrainConfig(near_weight=0.0)
 
 
 def test_diagnose_reports_spread_and_collapsed_reference(run, capsys):
@@ -390,7 +390,7 @@ def test_init_starts_from_shipped_weights_with_a_fresh_schedule(run, tree, tmp_p
 def test_range_term_applies_to_the_views_it_is_configured_for():
     """compute_loss: with range_loss_views="fovea" a batch of wide images costs exactly the ray loss;
     with "all" (or a fovea batch) the range term adds to it; an unknown choice is refused by name."""
-    cfg = train.load_config(None, TINY + ["levels=['P3', 'P4', 'P5']"])
+    cfg = train_config.load_config(None, TINY + ["levels=['P3', 'P4', 'P5']"])
     torch.manual_seed(0)
     net = train.build_model(cfg, 1)
     w, h = cfg.input_size
@@ -424,7 +424,7 @@ def test_range_term_applies_to_the_views_it_is_configured_for():
     batch["fovea"][0] = 1
     assert plain < reg(range_loss_weight=0.1) < reg(range_loss_weight=0.1, range_loss_views="all")
     with pytest.raises(ValueError, match="range_loss_views"):
-        train.load_config(None, ['range_loss_views="wide"'])
+        train_config.load_config(None, ['range_loss_views="wide"'])
 
 
 def test_mixed_precision_keeps_the_sensitive_modules_float(run, artifact, tree):
@@ -523,7 +523,7 @@ def test_extra_data_joins_the_training_splits_of_several_roots(tree, tmp_path):
     """`extra_data`: a second root's training split joins data's, entry for entry (image, mask, camera,
     pose), and a run trains on both and records the roots in its checkpoint."""
     from export.data import CachedSplit, JoinedSplit, build_cache
-    from flightpose.core.camera import SWISSCUBE_K_INT, scale_intrinsics
+    from flightpose.core.intrinsics import SWISSCUBE_K_INT, scale_intrinsics
 
     near = tmp_path / "near"
     write_bop_tree(
@@ -558,7 +558,7 @@ def test_extra_data_joins_the_training_splits_of_several_roots(tree, tmp_path):
     ckpt = torch.load(out / "ckpt.pt", weights_only=False)
     assert ckpt["dataset"]["train_images"] == len(joined)
     assert ckpt["dataset"]["extra_roots"] == [str(near.resolve())]
-    assert train.TrainConfig(extra_data=str(near)).extra_data == (str(near),)
+    assert train_config.TrainConfig(extra_data=str(near)).extra_data == (str(near),)
 
 
 def test_ship_evaluates_a_second_heldout_set_and_the_card_shows_it(tmp_path):

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from export.targets import Instance, assign_targets, centre_pixels, positives_per_level
-from flightpose.core.camera import SWISSCUBE_K_INT, project
+from flightpose.core.camera import project
 from flightpose.core.geometry import bbox_corners
+from flightpose.core.intrinsics import SWISSCUBE_K_INT
 
 STRIDES = (8, 16, 32, 64, 128)
 REFS = (32, 64, 128, 256, 512)

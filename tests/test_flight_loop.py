@@ -16,8 +16,10 @@ from flightpose.estimate.pipeline import Estimator, StageTimes, _RunningCost
 from flightpose.loop.detector import InlineDetector
 from flightpose.loop.flight_loop import FlightLoop
 from flightpose.measure.metrics import add
-from flightpose.refine.refiner import EdgeModel, Refiner
-from flightpose.track.filter import Measurement, TrackConfig, Tracker
+from flightpose.refine.edge_model import EdgeModel
+from flightpose.refine.refiner import Refiner
+from flightpose.track.filter import TrackConfig, Tracker
+from flightpose.track.inputs import Measurement
 from sim_link.scene import render_frame
 from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
 from tests.test_refine import _perturbed, _state
@@ -29,10 +31,11 @@ MODEL = Path(__file__).resolve().parents[1] / "models" / "cube.onnx"
 # ---- the filter's retrodiction -----------------------------------------------------------------
 
 
-def _meas(k: int, rng: np.random.Generator, sigma_deg=0.5, sigma_m=0.002) -> Measurement:
+def _meas(k: int, rng: np.random.Generator, sigma_deg=0.5, sigma_mm=2.0) -> Measurement:
+    """A pose of a target turning 0.02 rad and receding 10 mm a frame at 1 m (mm, rad)."""
     R = rodrigues_to_matrix(np.array([0.0, 0.02 * k, 0.0]) + rng.normal(0, math.radians(sigma_deg), 3))
-    t = np.array([0.0, 0.0, 1.0 + 0.01 * k]) + rng.normal(0, sigma_m, 3)
-    cov = np.diag([math.radians(sigma_deg) ** 2] * 3 + [sigma_m**2] * 3)
+    t = np.array([0.0, 0.0, 1000.0 + 10.0 * k]) + rng.normal(0, sigma_mm, 3)
+    cov = np.diag([math.radians(sigma_deg) ** 2] * 3 + [sigma_mm**2] * 3)
     return Measurement(R, t, cov)
 
 
@@ -51,8 +54,8 @@ def test_a_late_measurement_is_fused_as_if_it_had_come_in_time():
     assert r is not None and r.accepted
     a, b = in_time.predict(1.6), retro.predict(1.6)
     np.testing.assert_allclose(a.R, b.R, atol=1e-12)
-    np.testing.assert_allclose(a.t, b.t, atol=1e-12)
-    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9, atol=1e-18)
+    np.testing.assert_allclose(a.t, b.t, atol=1e-9)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9, atol=1e-12)
     assert retro.stats.accepted == in_time.stats.accepted and retro.stats.late_fused == 1
 
 
@@ -132,7 +135,7 @@ class _Network:
         self.truth = {f.image.tobytes()[:4096] + f.image.tobytes()[-4096:]: f for f in frames}
         self.calls = 0
 
-    def estimate(self, image, K, budget_s=None):
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
         self.calls += 1
         f = self.truth.get(image.tobytes()[:4096] + image.tobytes()[-4096:])
         if f is None:
@@ -167,7 +170,7 @@ class _FlippingNetwork(_Network):
     """A detector whose network turns the box 120° (a near-symmetric flip) and whose refinement did not
     confirm it (``pose_from`` "fovea")."""
 
-    def estimate(self, image, K, budget_s=None):
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
         est, times = super().estimate(image, K, budget_s)
         flip = rodrigues_to_matrix(np.array([0.0, 0.0, math.radians(120.0)]))
         return PoseEstimate("ok", flip @ est.R, est.t, score=0.99, covariance=est.covariance), times
@@ -276,3 +279,120 @@ def test_a_target_lost_for_max_lost_frames_is_acquired_again_on_the_frame_path(r
     est, times = loop.step(frames[3].image, frames[3].K, 0.6)
     assert network.calls == 2 and times.pose_from == "fovea"  # acquired again, from a fresh track
     assert times.track_result.reacquired and loop.stats.acquisition == 2
+
+
+# ---- without a refinement mesh -------------------------------------------------------------------
+
+
+class _SingleFrame:
+    """The single-frame path of an artifact without a refinement mesh: the poses of ``_meas`` one
+    frame after another, and where each frame's fovea pass was placed (``prior_t_mm``)."""
+
+    refiner = None
+
+    def __init__(self, trained_for_fovea: bool = True):
+        self.trained_for_fovea = trained_for_fovea
+        self.rng = np.random.default_rng(7)
+        self.priors: list = []
+
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
+        m = _meas(len(self.priors), self.rng)
+        self.priors.append(prior_t_mm)
+        times = StageTimes(pose_from="fovea", placed_by="wide" if prior_t_mm is None else "track")
+        return PoseEstimate("ok", m.R, m.t, score=0.99, covariance=m.covariance), times
+
+
+def test_without_a_refiner_every_frame_runs_the_single_frame_path_its_fovea_placed_by_the_track():
+    """An estimator without a refiner is a mode of the loop: each frame runs the single-frame path on
+    the frame's thread with the filter's predicted position (mm) as its fovea's prior, and its pose is
+    the filter's next measurement — the same steps as a filter driven by hand. No grey decode, no
+    detector; a clock that goes back starts a new stream; a wide-only artifact gets no prior."""
+    network = _SingleFrame()
+    loop = FlightLoop(network)
+    twin = Tracker()  # the same filter by hand: predict the fovea's place, then fuse the frame's pose
+    image, K = np.zeros((8, 8, 3), np.uint8), np.eye(3)
+    for k in range(6):
+        expected = twin.fovea_prior_mm(0.2 * k)
+        est, times = loop.step(image, K, 0.2 * k)
+        assert (network.priors[-1] is None) == (expected is None) == (k == 0)
+        if k:
+            np.testing.assert_array_equal(network.priors[-1], expected)
+        r = twin.update(0.2 * k, Measurement(est.R, est.t, est.covariance))
+        np.testing.assert_array_equal(times.track_result.t, r.t)
+        np.testing.assert_array_equal(times.track_result.covariance, r.covariance)
+        assert not loop.wants_grey("jpeg")  # the network reads colour
+    assert times.track_result.mode == "tracking" and times.placed_by == "track"
+    s = loop.stats
+    assert s.frames == s.acquisition == 6 and s.refined == s.tracked == s.offered == 0
+    loop.step(image, K, 0.0)  # the camera's clock went back: a new stream, its first frame placed by nothing
+    assert network.priors[-1] is None and loop.tracker.stats.reacquisitions == 2
+    wide = _SingleFrame(trained_for_fovea=False)
+    wide_loop = FlightLoop(wide)
+    for k in range(4):
+        wide_loop.step(image, K, 0.2 * k)
+    assert wide.priors == [None] * 4 and wide_loop.tracker.mode == "tracking"
+    with pytest.raises(ValueError, match="detector"):
+        FlightLoop(_SingleFrame(), detector=InlineDetector(_SingleFrame()))
+
+
+def test_a_filter_error_resets_the_track_and_the_single_frame_pose_goes_out_unfiltered(monkeypatch, capsys):
+    """The single-frame path's pose does not need the filter: where the filter raises, the loop resets
+    the track and answers the pose with the error (``track_error``); serve publishes it without the
+    filter's fields and raises TRACKER_ERROR; the next frame starts a new track."""
+    from flightpose.service.service import Service, ServiceConfig
+
+    network = _SingleFrame()
+    config = ServiceConfig(frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*", track=True)
+    service = Service(SimpleNamespace(sha256="", metadata=None), network, config)  # real sockets, unused
+    try:
+        loop, image, K = service.loop, np.zeros((8, 8, 3), np.uint8), np.eye(3)
+        loop.step(image, K, 0.0)
+        loop.step(image, K, 0.2)
+
+        def broken(stamp, measurement):
+            raise FloatingPointError("the filter's state is not a number")
+
+        monkeypatch.setattr(loop.tracker, "update", broken)
+        est, times = loop.step(image, K, 0.4)
+        assert est.ok and times.track_result is None and isinstance(times.track_error, FloatingPointError)
+        assert not loop.tracker.has_track
+        assert service._track_fields(SimpleNamespace(frame_id=7), times) == {}
+        assert "TRACKER_ERROR" in capsys.readouterr().err
+        monkeypatch.undo()
+        est, times = loop.step(image, K, 0.6)
+        assert times.track_result.reacquired and service._track_fields(SimpleNamespace(frame_id=8), times)
+    finally:
+        service.pub.close(linger=0)
+        service.receiver.sock.close(linger=0)
+
+
+# ---- serve, bench and eval run this loop -----------------------------------------------------------
+
+
+def test_serve_bench_and_eval_run_the_flight_loop(monkeypatch, tmp_path):
+    """``serve --track``, ``eval --track`` and ``bench --track`` answer every frame through
+    ``FlightLoop.step`` (here with artifacts without a refinement mesh: the loop's prediction places
+    the fovea pass), not a loop of their own."""
+    from flightpose.measure.bench import bench
+    from flightpose.measure.evaluate import evaluate
+    from tests.bop_fixture import write_bop_tree, write_two_pass_model
+    from tests.test_service import Running, build_target_model, header
+
+    stepped = []
+    step = FlightLoop.step
+    monkeypatch.setattr(FlightLoop, "step", lambda self, *a, **k: stepped.append(self) or step(self, *a, **k))
+    with Running(build_target_model(tmp_path / "target.onnx"), track=True) as r:
+        for fid in range(3):
+            r.client.send(header(fid))
+            msg = r.client.next(b"pose")
+            assert msg["status"] == "ok" and msg["mode"] in ("acquisition", "tracking"), msg
+    assert len(stepped) == 3 and stepped[0] is stepped[2]  # the service's one loop
+    tree = write_bop_tree(tmp_path / "bop", n_scenes=1, frames_per_scene=4)
+    two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
+    stepped.clear()
+    result = evaluate(two_pass, tree.root, "testing", track=True, threads=1)
+    assert len(stepped) == 4 and result["tracked"]["n_frames"] == 4
+    stepped.clear()
+    doc = bench(str(two_pass), threads=1, frames=4, warmup=0, data=str(tree.root), n_images=4, track=True)
+    (res,) = doc["results"]
+    assert len(stepped) == 4 and res["loop"]["frames"] == res["loop"]["acquisition"] == 4

@@ -10,6 +10,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from flightpose.measure import overlay
 from flightpose.wire import protocol as P
+from flightpose.wire.pose import pose_message
 from sim_link import foxglove as F
 from sim_link.recording import POSES_TOPIC, Recording, RecordingWriter, bop_frames
 
@@ -34,7 +35,7 @@ def recording(tmp_path_factory):
             if k == 0:
                 body = P.PoseMessage(seq=k, frame_id=f.header["frame_id"], stamp=stamp, status="no_target")
             else:
-                pose = P.pose_message(f.truth.R, f.truth.t_mm + [5.0, 0.0, 0.0])
+                pose = pose_message(f.truth.R, f.truth.t_mm + [5.0, 0.0, 0.0])
                 body = P.PoseMessage(seq=k, frame_id=f.header["frame_id"], stamp=stamp, status="ok", **pose)
             w.add_pose(P.pack(body), f.t_ns + 1_000_000)
     return path, frames, target

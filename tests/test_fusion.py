@@ -5,8 +5,9 @@ import time
 import numpy as np
 import pytest
 
-from flightpose.core.camera import SWISSCUBE_K_INT, project
+from flightpose.core.camera import project
 from flightpose.core.geometry import bbox_corners, random_rotation, rotation_angle_deg
+from flightpose.core.intrinsics import SWISSCUBE_K_INT
 from flightpose.estimate.fusion import (
     FusionConfig,
     LevelPrediction,
@@ -137,7 +138,8 @@ def test_covariance_matches_the_scatter_of_the_estimates():
 
 
 def test_pose_is_the_same_in_the_sensor_camera_after_the_internal_warp():
-    from flightpose.core.camera import internal_warp, intrinsics_from_fov
+    from flightpose.core.camera import internal_warp
+    from flightpose.core.intrinsics import intrinsics_from_fov
 
     K = intrinsics_from_fov(1024, 1024, 100.0)
     rng = np.random.default_rng(6)

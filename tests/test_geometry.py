@@ -7,19 +7,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from flightpose.core.camera import (
-    SWISSCUBE_INTERNAL_SIZE,
-    SWISSCUBE_K_INT,
-    SWISSCUBE_SENSOR,
-    internal_warp,
-    intrinsics_from_fov,
-    invert_affine,
-    project,
-    scale_intrinsics,
-    validate_intrinsics,
-    warp_points,
-    warp_to_internal,
-)
+from flightpose.core.camera import internal_warp, invert_affine, project, warp_points, warp_to_internal
 from flightpose.core.geometry import (
     bbox_corners,
     compose,
@@ -30,6 +18,14 @@ from flightpose.core.geometry import (
     random_rotation,
     rodrigues_to_matrix,
     rotation_angle_deg,
+)
+from flightpose.core.intrinsics import (
+    SWISSCUBE_INTERNAL_SIZE,
+    SWISSCUBE_K_INT,
+    SWISSCUBE_SENSOR,
+    intrinsics_from_fov,
+    scale_intrinsics,
+    validate_intrinsics,
 )
 from flightpose.estimate.quotas import level_quotas, object_size
 

@@ -18,6 +18,7 @@ import zmq
 
 from flightpose.core.geometry import random_rotation
 from flightpose.wire import protocol as P
+from flightpose.wire.codec import decode_header, split_frame
 from sim_link.camera_link import CameraLink, schedule
 from sim_link.recording import Frame, Recording, RecordingWriter, Target, Truth, bop_frames, header_map
 from sim_link.replay import build_report, connect_poses, replay, run_replay
@@ -71,8 +72,8 @@ def test_recording_round_trip_is_identical(tmp_path):
         assert np.array_equal(a.truth.R, b.truth.R) and np.array_equal(a.truth.t_mm, b.truth.t_mm)
         assert a.truth.source == b.truth.source
         # and what goes on the wire is what the protocol decodes
-        head, pix = P.split_frame(b.wire())
-        assert P.decode_header(head).frame_id == a.header["frame_id"] and bytes(pix) == a.pixels
+        head, pix = split_frame(b.wire())
+        assert decode_header(head).frame_id == a.header["frame_id"] and bytes(pix) == a.pixels
     assert rec.target.name == "box" and np.array_equal(rec.target.vertices_mm, target.vertices_mm)
     assert rec.metadata == {"source": "test"}
     ((t_pose, pose),) = rec.poses()
@@ -146,7 +147,7 @@ def _subscriber(ctx, endpoint, stop, got):
     while not stop.is_set():
         if sock.poll(20):
             parts = sock.recv_multipart()
-            got.append((time.monotonic_ns(), P.decode_header(P.split_frame(parts)[0]).frame_id))
+            got.append((time.monotonic_ns(), decode_header(split_frame(parts)[0]).frame_id))
     sock.close(linger=0)
 
 
@@ -345,7 +346,7 @@ def test_approach_frames_carry_truth():
     from sim_link.camera_link import approach_frames
 
     frames = list(approach_frames(3, rate_hz=10.0, size=128, t0_ns=0))
-    h = P.decode_header(P.split_frame(frames[0].wire())[0])
+    h = decode_header(split_frame(frames[0].wire())[0])
     assert h.encoding == "bgr8" and (h.width, h.height) == (128, 128)
     assert len(frames[0].pixels) == 128 * 128 * 3
     assert [f.t_ns for f in frames] == [0, 100_000_000, 200_000_000]

@@ -451,7 +451,7 @@ SHIPPED_RULES = {
 @pytest.mark.skipif(not MODEL.is_file(), reason="models/cube.onnx is not in this checkout")
 def test_the_clients_noise_frames_get_no_target_and_a_target_stays_ok():
     """Uniform noise, which once came back `ok` (score 0.60, 16 of 80 inliers), gets no target."""
-    from flightpose.core.camera import intrinsics_from_fov
+    from flightpose.core.intrinsics import intrinsics_from_fov
     from flightpose.estimate.model import load_model
     from flightpose.estimate.pipeline import Estimator
     from sim_link.scene import SceneConfig, SceneSampler, render_frame

@@ -5,14 +5,13 @@ The network is an oracle (duck-typed FlightModel) that predicts the true corners
 whichever camera produced the image it is given: the internal camera for the wide pass, the virtual
 camera the Estimator chose for the fovea pass (recorded by wrapping ``Estimator.fovea_camera``)."""
 
-from types import SimpleNamespace
-
 import cv2
 import numpy as np
 import pytest
 
-from flightpose.core.camera import SWISSCUBE_K_INT, intrinsics_from_fov, project, scale_intrinsics
+from flightpose.core.camera import project
 from flightpose.core.geometry import random_rotation, rodrigues_to_matrix
+from flightpose.core.intrinsics import SWISSCUBE_K_INT, intrinsics_from_fov, scale_intrinsics
 from flightpose.estimate.artifact import FORMAT_VERSION, ArtifactMetadata
 from flightpose.estimate.model import LevelOutput
 from flightpose.estimate.pipeline import Estimator, FoveaConfig, bearing_offset_px
@@ -387,7 +386,7 @@ def test_a_far_target_the_wide_pass_scores_under_the_threshold_is_looked_for_by_
     looked for by the fovea at its most confident cell's bearing, when that cell reaches
     ``faint_cell_min_score``; the pose stands only where the refinement converged on it. A wide pass
     with nothing that confident, or with the search off, places nothing."""
-    from flightpose.refine.refiner import RefineResult
+    from flightpose.refine.config import RefineResult
 
     R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
     t = np.array([250.0, -180.0, 8.5 * DIAMETER])
@@ -402,8 +401,6 @@ def test_a_far_target_the_wide_pass_scores_under_the_threshold_is_looked_for_by_
     assert pose.status == "no_target" and times.faint_cell
 
     class Converges:  # a refinement that confirms the pose it is given
-        config = SimpleNamespace(track_min_score=0.9)
-
         def refine(self, image, K, R0, t0, covariance=None, deadline=None):
             return RefineResult(R0, t0, 0.9, 100, True, np.eye(6), 0.3, 4)
 

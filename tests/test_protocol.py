@@ -13,9 +13,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from flightpose.service import protocol_doc
 from flightpose.wire import protocol as P
-from flightpose.wire import protocol_doc
 from flightpose.wire import telemetry as T
+from flightpose.wire.codec import decode_header, encode_frame, split_frame
+from flightpose.wire.pixels import decode_pixels, stream_geometry
+from flightpose.wire.pose import covariance_to_wire, pose_from_message, pose_message
 
 ROOT = Path(__file__).resolve().parents[1]
 K = [[152.0, 0.0, 64.0], [0.0, 152.0, 48.0], [0.0, 0.0, 1.0]]
@@ -37,19 +40,19 @@ def hdr(**changes) -> dict:
 
 def reason_of(raw: bytes) -> tuple[str, int | None]:
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_header(raw)
+        decode_header(raw)
     return info.value.reason.value, info.value.frame_id
 
 
 def test_header_round_trip_keeps_every_field():
     h = P.FrameHeader.model_validate(hdr(gt_R=np.eye(3).tolist(), gt_t_m=[0.0, 0.1, 2.0], deadline_ms=50.0))
-    back = P.decode_header(P.pack(h))
+    back = decode_header(P.pack(h))
     assert back == h and back.stamp.to_ns() == 1_700_000_000 * 10**9 + 5 and back.stamp.base == "spacecraft"
     np.testing.assert_array_equal(back.intrinsics, np.asarray(K))
 
 
 def test_known_camera_replaces_K():
-    h = P.decode_header(msgpack.packb(hdr(K=None, camera_id="swisscube")))
+    h = decode_header(msgpack.packb(hdr(K=None, camera_id="swisscube")))
     assert h.intrinsics[0, 0] == pytest.approx(607.573)
     assert reason_of(msgpack.packb(hdr(K=None, camera_id="hubble"))) == ("unknown_camera", 9)
     assert reason_of(msgpack.packb(hdr(K=None))) == ("bad_intrinsics", 9)
@@ -98,7 +101,7 @@ def test_bad_headers_name_their_reason_and_frame_id(raw, reason, frame_id):
 
 def _detail_of(raw: bytes) -> str:
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_header(raw)
+        decode_header(raw)
     return info.value.text
 
 
@@ -138,7 +141,7 @@ def test_a_nan_deadline_is_told_a_finite_number_is_expected():
 
 
 def test_ground_truth_translation_is_checked_like_the_rotation():
-    ok = P.decode_header(msgpack.packb(hdr(gt_R=np.eye(3).tolist(), gt_t_m=[0.0, 0.1, 2])))
+    ok = decode_header(msgpack.packb(hdr(gt_R=np.eye(3).tolist(), gt_t_m=[0.0, 0.1, 2])))
     assert ok.gt_t_m == [0.0, 0.1, 2.0] and ok.gt_R == np.eye(3).tolist()
     for bad in ([0.0, 2.0], [], [0.0, 0.1, float("nan")]):
         text = _detail_of(msgpack.packb(hdr(gt_t_m=bad)))
@@ -166,23 +169,23 @@ def _with_key_twice(header: dict, key: str, value, inner: str | None = None) -> 
 def test_a_key_given_twice_is_rejected_naming_it():
     assert msgpack.unpackb(_with_key_twice(hdr(), "width", 64))["width"] == 64  # msgpack: the last wins
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_header(_with_key_twice(hdr(), "width", 64))
+        decode_header(_with_key_twice(hdr(), "width", 64))
     err = info.value
     assert err.reason is P.RejectReason.header_invalid and err.frame_id == 9 and err.stamp is not None
     assert err.text == "width: expected each key once in a map, found it 2 times"
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_header(_with_key_twice(hdr(), "width", 128))  # the same value twice: still ambiguous
+        decode_header(_with_key_twice(hdr(), "width", 128))  # the same value twice: still ambiguous
     assert info.value.reason is P.RejectReason.header_invalid
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_header(_with_key_twice(hdr(), "frame_id", 10))
+        decode_header(_with_key_twice(hdr(), "frame_id", 10))
     assert info.value.frame_id is None and info.value.text.startswith("frame_id: expected each key once")
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_header(_with_key_twice(hdr(), "sec", 5, inner="stamp"))
+        decode_header(_with_key_twice(hdr(), "sec", 5, inner="stamp"))
     err = info.value
     assert err.reason is P.RejectReason.header_invalid and err.frame_id == 9 and err.stamp is None
     assert err.text == "stamp.sec: expected each key once in a map, found it 2 times"
     assert reason_of(_with_key_twice(hdr(protocol=1), "width", 64))[0] == "protocol_version"  # that first
-    assert P.decode_header(msgpack.packb(hdr())).width == 128  # one of each: served
+    assert decode_header(msgpack.packb(hdr())).width == 128  # one of each: served
 
 
 def _without(field: str) -> dict:
@@ -215,23 +218,23 @@ def test_header_types_are_strict_and_missing_fields_are_header_invalid(header, r
 
 
 def test_header_types_accepted_as_the_doc_says():
-    h = P.decode_header(msgpack.packb(hdr(K=[[152, 0, 64], [0, 152, 48], [0, 0, 1]], deadline_ms=60_000)))
+    h = decode_header(msgpack.packb(hdr(K=[[152, 0, 64], [0, 152, 48], [0, 0, 1]], deadline_ms=60_000)))
     assert h.K[0][0] == 152.0 and h.deadline_ms == 60_000.0  # a msgpack integer is a valid float
-    assert P.decode_header(msgpack.packb(hdr(frame_id=2**63 - 1))).frame_id == 2**63 - 1
+    assert decode_header(msgpack.packb(hdr(frame_id=2**63 - 1))).frame_id == 2**63 - 1
 
 
 def test_a_rejection_echoes_the_stamp_and_frame_id_when_readable():
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_header(msgpack.packb(hdr(protocol=1)))
+        decode_header(msgpack.packb(hdr(protocol=1)))
     err = info.value
     assert err.reason is P.RejectReason.protocol_version and err.frame_id == 9
     assert err.stamp is not None and err.stamp.to_ns() == 1_700_000_000 * 10**9 + 5
     assert "expected the int" in err.text and "found 1 (int)" in err.text
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_header(msgpack.packb(hdr(width=128.0)))
+        decode_header(msgpack.packb(hdr(width=128.0)))
     assert info.value.stamp is not None and "width" in info.value.text and "float" in info.value.text
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_header(msgpack.packb(hdr(protocol=1, stamp={"sec": "x"})))
+        decode_header(msgpack.packb(hdr(protocol=1, stamp={"sec": "x"})))
     assert info.value.stamp is None
 
 
@@ -239,7 +242,7 @@ def test_a_rejection_echoes_the_stamp_and_frame_id_when_readable():
 @given(st.binary(max_size=300))
 def test_arbitrary_bytes_only_ever_raise_protocol_error(raw):
     try:
-        P.decode_header(raw)
+        decode_header(raw)
     except P.ProtocolError as err:
         assert err.reason in P.RejectReason and err.text
 
@@ -260,42 +263,42 @@ def test_arbitrary_bytes_only_ever_raise_protocol_error(raw):
 )
 def test_arbitrary_maps_only_ever_raise_protocol_error(fields):
     try:
-        P.decode_header(msgpack.packb({**hdr(), **fields}))
+        decode_header(msgpack.packb({**hdr(), **fields}))
     except P.ProtocolError as err:
         assert err.reason in P.RejectReason
 
 
 def test_raw_payloads_decode_without_copy_and_check_their_size():
-    h = P.decode_header(msgpack.packb(hdr()))
+    h = decode_header(msgpack.packb(hdr()))
     img = np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8)
-    parts = P.encode_frame(h, img)
-    head, pixels = P.split_frame(parts)
-    out = P.decode_pixels(P.decode_header(head), pixels)
+    parts = encode_frame(h, img)
+    head, pixels = split_frame(parts)
+    out = decode_pixels(decode_header(head), pixels)
     assert np.shares_memory(out, img)  # a view of the received buffer, not a copy
     np.testing.assert_array_equal(out, img)
-    mono = P.decode_pixels(
-        P.decode_header(msgpack.packb(hdr(encoding="mono8"))), img[..., 0].tobytes(), ("colour", "mono")
+    mono = decode_pixels(
+        decode_header(msgpack.packb(hdr(encoding="mono8"))), img[..., 0].tobytes(), ("colour", "mono")
     )
     np.testing.assert_array_equal(mono, img[..., 0])
-    rgb = P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="rgb8"))), img[..., ::-1].tobytes())
+    rgb = decode_pixels(decode_header(msgpack.packb(hdr(encoding="rgb8"))), img[..., ::-1].tobytes())
     np.testing.assert_array_equal(rgb, img)
     for n in (0, img.size - 1, img.size + 1, img.size // 3):
         with pytest.raises(P.ProtocolError) as info:
-            P.decode_pixels(h, img.tobytes()[:n] if n <= img.size else img.tobytes() + b"\0")
+            decode_pixels(h, img.tobytes()[:n] if n <= img.size else img.tobytes() + b"\0")
         assert info.value.reason is P.RejectReason.payload_size and info.value.frame_id == 9
 
 
 def test_single_part_frames_split_after_the_header():
-    h = P.decode_header(msgpack.packb(hdr(encoding="mono8")))
+    h = decode_header(msgpack.packb(hdr(encoding="mono8")))
     img = np.arange(96 * 128, dtype=np.uint32).astype(np.uint8).reshape(96, 128)
-    (blob,) = P.encode_frame(h, img, single_part=True)
-    head, pixels = P.split_frame([blob])
-    np.testing.assert_array_equal(P.decode_pixels(P.decode_header(head), pixels, ("mono",)), img)
+    (blob,) = encode_frame(h, img, single_part=True)
+    head, pixels = split_frame([blob])
+    np.testing.assert_array_equal(decode_pixels(decode_header(head), pixels, ("mono",)), img)
     with pytest.raises(P.ProtocolError) as info:
-        P.split_frame([b"\xdc\xff"])  # a truncated array header
+        split_frame([b"\xdc\xff"])  # a truncated array header
     assert info.value.reason is P.RejectReason.header_not_msgpack
     with pytest.raises(P.ProtocolError) as info:
-        P.split_frame([b"frame", b"x"])
+        split_frame([b"frame", b"x"])
     assert info.value.reason is P.RejectReason.multipart
 
 
@@ -316,8 +319,8 @@ def test_a_header_over_the_limit_is_header_too_large_in_either_form(over):
     pixels = bytes(128 * 96 * 3)
     assert reason_of(raw)[0] == "header_too_large"  # multipart: the header part's own size
     try:
-        head, _ = P.split_frame([raw + pixels])
-        P.decode_header(head)  # just over: split after the header, then measured
+        head, _ = split_frame([raw + pixels])
+        decode_header(head)  # just over: split after the header, then measured
     except P.ProtocolError as err:
         assert err.reason is P.RejectReason.header_too_large, err
         assert err.text.startswith(f"header: expected at most {P.MAX_HEADER_BYTES} bytes, found "), err.text
@@ -327,11 +330,11 @@ def test_a_header_over_the_limit_is_header_too_large_in_either_form(over):
 
 def test_a_header_at_the_limit_splits_and_a_short_truncated_one_is_not_msgpack():
     raw = _header_of_size(P.MAX_HEADER_BYTES)
-    head, pixels = P.split_frame([raw + b"\x01\x02"])
+    head, pixels = split_frame([raw + b"\x01\x02"])
     assert bytes(head) == raw and bytes(pixels) == b"\x01\x02"
     assert reason_of(bytes(head))[0] == "header_invalid"  # camera_id over 64 characters: read, not too large
     with pytest.raises(P.ProtocolError) as info:
-        P.split_frame([msgpack.packb(hdr())[:-3]])  # ends before the map does, within the limit
+        split_frame([msgpack.packb(hdr())[:-3]])  # ends before the map does, within the limit
     assert info.value.reason is P.RejectReason.header_not_msgpack
     assert info.value.text.startswith("header: expected a msgpack map"), info.value.text
 
@@ -340,21 +343,19 @@ def test_compressed_payloads_decode_and_corrupt_ones_are_rejected():
     img = np.random.default_rng(1).integers(0, 255, (96, 128, 3), dtype=np.uint8)
     png = cv2.imencode(".png", img)[1].tobytes()
     jpg = cv2.imencode(".jpg", img)[1].tobytes()
-    np.testing.assert_array_equal(
-        P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="png"))), png), img
-    )
-    h = P.decode_header(msgpack.packb(hdr(encoding="jpeg")))
-    assert P.decode_pixels(h, jpg).shape == (96, 128, 3)
+    np.testing.assert_array_equal(decode_pixels(decode_header(msgpack.packb(hdr(encoding="png"))), png), img)
+    h = decode_header(msgpack.packb(hdr(encoding="jpeg")))
+    assert decode_pixels(h, jpg).shape == (96, 128, 3)
     for bad in (b"", jpg[:40], b"\xff\xd8\xff" + bytes(200), bytes(1000)):
         with pytest.raises(P.ProtocolError) as info:
-            P.decode_pixels(h, bad)
+            decode_pixels(h, bad)
         assert info.value.reason is P.RejectReason.decode_failed
-    small = P.decode_header(msgpack.packb(hdr(encoding="jpeg", width=64)))
+    small = decode_header(msgpack.packb(hdr(encoding="jpeg", width=64)))
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_pixels(small, jpg)
+        decode_pixels(small, jpg)
     assert info.value.reason is P.RejectReason.size_mismatch
     with pytest.raises(P.ProtocolError) as info:  # a PNG sent as jpeg is not decoded as whatever it is
-        P.decode_pixels(h, png)
+        decode_pixels(h, png)
     assert info.value.reason is P.RejectReason.decode_failed and "not a JPEG" in info.value.text
 
 
@@ -374,12 +375,12 @@ def test_a_jpeg_declaring_a_huge_image_is_rejected_before_decoding():
     it took 300–700 ms and 190 MB; read from its SOF it is refused in microseconds."""
     img = np.random.default_rng(0).integers(0, 255, (1024, 1024, 3), dtype=np.uint8)
     bomb = _set_jpeg_size(cv2.imencode(".jpg", img)[1].tobytes(), 8000, 8000)
-    h = P.decode_header(msgpack.packb(hdr(encoding="jpeg", width=1024, height=1024)))
+    h = decode_header(msgpack.packb(hdr(encoding="jpeg", width=1024, height=1024)))
     best = float("inf")
     for _ in range(5):  # the best of five: a shared machine's scheduling is not the code's cost
         t0 = time.perf_counter()
         with pytest.raises(P.ProtocolError) as info:
-            P.decode_pixels(h, bomb)
+            decode_pixels(h, bomb)
         best = min(best, time.perf_counter() - t0)
     assert info.value.reason is P.RejectReason.size_mismatch and info.value.frame_id == 9
     assert "8000x8000" in info.value.text and "over the limit" in info.value.text
@@ -387,7 +388,7 @@ def test_a_jpeg_declaring_a_huge_image_is_rejected_before_decoding():
     png = bytearray(cv2.imencode(".png", img[:96, :128])[1].tobytes())
     png[16:24] = struct.pack(">II", 30000, 30000)  # IHDR width, height (its CRC no longer matches)
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="png"))), bytes(png))
+        decode_pixels(decode_header(msgpack.packb(hdr(encoding="png"))), bytes(png))
     assert info.value.reason is P.RejectReason.size_mismatch and "IHDR says 30000x30000" in info.value.text
 
 
@@ -395,19 +396,19 @@ def test_stream_geometry_reads_sof_and_ihdr():
     colour = np.random.default_rng(2).integers(0, 255, (40, 60, 3), dtype=np.uint8)
     grey = colour[..., 0].copy()
     jpeg, png = P.Encoding.jpeg, P.Encoding.png
-    assert P.stream_geometry(jpeg, cv2.imencode(".jpg", colour)[1].tobytes()) == (60, 40, 3)
-    assert P.stream_geometry(jpeg, cv2.imencode(".jpg", grey)[1].tobytes()) == (60, 40, 1)
+    assert stream_geometry(jpeg, cv2.imencode(".jpg", colour)[1].tobytes()) == (60, 40, 3)
+    assert stream_geometry(jpeg, cv2.imencode(".jpg", grey)[1].tobytes()) == (60, 40, 1)
     progressive = cv2.imencode(".jpg", colour, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
-    assert P.stream_geometry(jpeg, progressive) == (60, 40, 3)
-    assert P.stream_geometry(png, cv2.imencode(".png", colour)[1].tobytes()) == (60, 40, 3)
-    assert P.stream_geometry(png, cv2.imencode(".png", grey)[1].tobytes()) == (60, 40, 1)
+    assert stream_geometry(jpeg, progressive) == (60, 40, 3)
+    assert stream_geometry(png, cv2.imencode(".png", colour)[1].tobytes()) == (60, 40, 3)
+    assert stream_geometry(png, cv2.imencode(".png", grey)[1].tobytes()) == (60, 40, 1)
     rgba = cv2.cvtColor(colour, cv2.COLOR_BGR2BGRA)
-    assert P.stream_geometry(png, cv2.imencode(".png", rgba)[1].tobytes()) == (60, 40, 3)
+    assert stream_geometry(png, cv2.imencode(".png", rgba)[1].tobytes()) == (60, 40, 3)
     # an endless run of segments without a SOF is given up on after JPEG_MAX_SEGMENTS, quickly
     com = b"\xff\xfe\x00\x04ab"
     t0 = time.perf_counter()
     with pytest.raises(P.ProtocolError) as info:
-        P.stream_geometry(jpeg, b"\xff\xd8" + com * 1_000_000)
+        stream_geometry(jpeg, b"\xff\xd8" + com * 1_000_000)
     assert (
         info.value.reason is P.RejectReason.decode_failed and time.perf_counter() - t0 < 0.5
     )  # a full scan would take seconds
@@ -421,15 +422,15 @@ def test_mono_frames_are_rejected_unless_the_model_takes_mono():
         ("png", cv2.imencode(".png", grey)[1].tobytes()),
     ]
     for enc, payload in cases:
-        h = P.decode_header(msgpack.packb(hdr(encoding=enc)))
+        h = decode_header(msgpack.packb(hdr(encoding=enc)))
         with pytest.raises(P.ProtocolError) as info:
-            P.decode_pixels(h, payload)  # the default: colour only, as an artifact without input_modes
+            decode_pixels(h, payload)  # the default: colour only, as an artifact without input_modes
         assert info.value.reason is P.RejectReason.mode_not_supported and "mono" in info.value.text, enc
-        image = P.decode_pixels(h, payload, ("colour", "mono"))
+        image = decode_pixels(h, payload, ("colour", "mono"))
         assert image.shape == (96, 128), enc
     colour = np.random.default_rng(4).integers(0, 255, (96, 128, 3), dtype=np.uint8)
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_pixels(P.decode_header(msgpack.packb(hdr())), colour.tobytes(), ("mono",))
+        decode_pixels(decode_header(msgpack.packb(hdr())), colour.tobytes(), ("mono",))
     assert info.value.reason is P.RejectReason.mode_not_supported
 
 
@@ -439,10 +440,10 @@ def test_decoder_messages_are_captured_not_printed(capfd):
     jpg[-300:-2] = bytes(298)  # zeroed entropy data: libjpeg warns "Corrupt JPEG data…" on stderr
     png = cv2.imencode(".png", img)[1].tobytes()
     got: list[str] = []
-    P.decode_pixels(P.decode_header(msgpack.packb(hdr(encoding="jpeg"))), bytes(jpg), on_message=got.append)
+    decode_pixels(decode_header(msgpack.packb(hdr(encoding="jpeg"))), bytes(jpg), on_message=got.append)
     with pytest.raises(P.ProtocolError) as info:
-        P.decode_pixels(
-            P.decode_header(msgpack.packb(hdr(encoding="png"))), png[: len(png) // 2], on_message=got.append
+        decode_pixels(
+            decode_header(msgpack.packb(hdr(encoding="png"))), png[: len(png) // 2], on_message=got.append
         )
     assert info.value.reason is P.RejectReason.decode_failed
     out, err = capfd.readouterr()
@@ -452,11 +453,11 @@ def test_decoder_messages_are_captured_not_printed(capfd):
 
 def test_covariance_goes_to_ros_order_and_metres():
     cov = np.diag([1.0, 2.0, 3.0, 1e6, 4e6, 9e6])  # rot rad², trans mm²
-    wire = np.asarray(P.covariance_to_wire(cov)).reshape(6, 6)
+    wire = np.asarray(covariance_to_wire(cov)).reshape(6, 6)
     np.testing.assert_allclose(np.diag(wire), [1.0, 4.0, 9.0, 1.0, 2.0, 3.0])
     cov[0, 3] = cov[3, 0] = 1e3  # rot_x–t_x, rad·mm
-    assert np.asarray(P.covariance_to_wire(cov)).reshape(6, 6)[3, 0] == pytest.approx(1.0)
-    assert P.covariance_to_wire(np.full((6, 6), np.nan)) is None
+    assert np.asarray(covariance_to_wire(cov)).reshape(6, 6)[3, 0] == pytest.approx(1.0)
+    assert covariance_to_wire(np.full((6, 6), np.nan)) is None
 
 
 def _pose_case(seed: int = 0):
@@ -485,37 +486,37 @@ def test_pose_message_puts_the_bytes_the_service_put_on_the_wire(seed):
         **common,
         quaternion=[float(v) for v in matrix_to_quaternion(R)],
         translation_m=[float(v) * 1e-3 for v in t_mm],
-        covariance=P.covariance_to_wire(cov_mm),
+        covariance=covariance_to_wire(cov_mm),
         filtered_quaternion=[float(v) for v in matrix_to_quaternion(Rf)],
         filtered_translation_m=[float(v) for v in t_m],
-        filtered_covariance=P.covariance_to_wire(cov_m * np.outer(to_mm, to_mm)),
+        filtered_covariance=covariance_to_wire(cov_m * np.outer(to_mm, to_mm)),
     )
     by_protocol = P.PoseMessage(
         **common,
-        **P.pose_message(R, t_mm, cov_mm),
-        **P.pose_message(Rf, t_m, cov_m, unit="m", filtered=True),
+        **pose_message(R, t_mm, cov_mm),
+        **pose_message(Rf, t_m, cov_m, unit="m", filtered=True),
     )
     assert P.pack(by_protocol) == P.pack(by_hand)
     # the same pose in metres puts the same quaternion and (to rounding) the same numbers on the wire
-    in_m = P.pose_message(R, t_mm * 1e-3, cov_mm * np.outer(1 / to_mm, 1 / to_mm), unit="m")
+    in_m = pose_message(R, t_mm * 1e-3, cov_mm * np.outer(1 / to_mm, 1 / to_mm), unit="m")
     assert in_m["quaternion"] == by_hand.quaternion
     np.testing.assert_allclose(in_m["translation_m"], by_hand.translation_m, rtol=1e-14)
     np.testing.assert_allclose(in_m["covariance"], by_hand.covariance, rtol=1e-12)
 
 
 def test_pose_message_without_pose_or_finite_covariance_is_null():
-    assert P.pose_message(None, None) == {"quaternion": None, "translation_m": None, "covariance": None}
-    assert set(P.pose_message(None, None, filtered=True)) == {
+    assert pose_message(None, None) == {"quaternion": None, "translation_m": None, "covariance": None}
+    assert set(pose_message(None, None, filtered=True)) == {
         "filtered_quaternion",
         "filtered_translation_m",
         "filtered_covariance",
     }
     (R, t_mm, _), _ = _pose_case()
-    fields = P.pose_message(R, t_mm, np.full((6, 6), np.nan))
+    fields = pose_message(R, t_mm, np.full((6, 6), np.nan))
     assert fields["covariance"] is None and len(fields["quaternion"]) == 4 and fields["quaternion"][0] >= 0
-    assert P.pose_message(R, t_mm)["covariance"] is None
+    assert pose_message(R, t_mm)["covariance"] is None
     with pytest.raises(ValueError, match="unit"):
-        P.pose_message(R, t_mm, unit="km")
+        pose_message(R, t_mm, unit="km")
 
 
 @pytest.mark.parametrize("unit", ["mm", "m"])
@@ -527,13 +528,13 @@ def test_pose_from_message_reads_back_what_pose_message_wrote(unit):
             P.PoseMessage(
                 seq=0,
                 status="ok",
-                **P.pose_message(R, t_mm, cov_mm),
-                **P.pose_message(Rf, t_m, cov_m, unit="m", filtered=True),
+                **pose_message(R, t_mm, cov_mm),
+                **pose_message(Rf, t_m, cov_m, unit="m", filtered=True),
             )
         )
     )
     mm_to_unit = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0]) if unit == "mm" else 1 / to_mm  # (rot, trans)
-    pose, filtered = P.pose_from_message(msg, unit=unit), P.pose_from_message(msg, unit=unit, filtered=True)
+    pose, filtered = pose_from_message(msg, unit=unit), pose_from_message(msg, unit=unit, filtered=True)
     np.testing.assert_allclose(pose.R, R, atol=1e-12)
     np.testing.assert_allclose(pose.t, t_mm * mm_to_unit[3:], rtol=1e-14)
     np.testing.assert_allclose(pose.covariance, cov_mm * np.outer(mm_to_unit, mm_to_unit), rtol=1e-12)
@@ -542,10 +543,10 @@ def test_pose_from_message_reads_back_what_pose_message_wrote(unit):
     np.testing.assert_allclose(filtered.t, t_m * 1e3 * mm_to_unit[3:], rtol=1e-14)
     np.testing.assert_allclose(filtered.covariance, cov_f_mm * np.outer(mm_to_unit, mm_to_unit), rtol=1e-12)
     # the measured pose is an ok message's only; the filter's is there whatever the status
-    assert P.pose_from_message({**msg, "status": "no_target"}) is None
-    assert P.pose_from_message({**msg, "status": "no_target"}, filtered=True) is not None
-    assert P.pose_from_message({**msg, "covariance": None}).covariance is None
-    assert P.pose_from_message({}) is None and P.pose_from_message({}, filtered=True) is None
+    assert pose_from_message({**msg, "status": "no_target"}) is None
+    assert pose_from_message({**msg, "status": "no_target"}, filtered=True) is not None
+    assert pose_from_message({**msg, "covariance": None}).covariance is None
+    assert pose_from_message({}) is None and pose_from_message({}, filtered=True) is None
 
 
 def test_output_messages_pack_to_plain_msgpack():
@@ -704,7 +705,7 @@ def test_event_throttle_suppresses_and_reports_the_count():
 def test_protocol_doc_is_current_and_lists_every_declaration():
     doc = (ROOT / "docs" / "protocol.md").read_text(encoding="utf-8")
     assert doc == protocol_doc.render(), (
-        "run: python -m flightpose.wire.protocol_doc --write docs/protocol.md"
+        "run: python -m flightpose.service.protocol_doc --write docs/protocol.md"
     )
     assert protocol_doc.main(["--check", str(ROOT / "docs" / "protocol.md")]) == 0
     for name in [e.name for e in T.EVENTS] + [c.name for c in T.COUNTERS] + list(P.REJECT_REASONS):
@@ -731,7 +732,7 @@ def test_pose_statuses_are_the_estimators_one_list_and_each_is_counted():
     ``rejected`` to it, and the health message counts every outcome (``poses_<status>``)."""
     import typing
 
-    from flightpose.estimate.fusion import Status
+    from flightpose.core.status import Status
     from flightpose.wire.telemetry import COUNTERS
 
     assert typing.get_args(P.PoseStatus) == (*typing.get_args(Status), "rejected")
@@ -747,9 +748,9 @@ def test_a_colour_jpeg_decodes_straight_to_grey_when_asked_and_raw_frames_are_un
     bgr = cv2.GaussianBlur(rng.integers(0, 255, (64, 80, 3), dtype=np.uint8), (5, 5), 2.0)
     jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
     header = P.FrameHeader.model_validate(hdr(width=80, height=64, encoding="jpeg"))
-    colour = P.decode_pixels(header, jpeg)
-    grey = P.decode_pixels(header, jpeg, grey=True)
+    colour = decode_pixels(header, jpeg)
+    grey = decode_pixels(header, jpeg, grey=True)
     assert colour.shape == (64, 80, 3) and grey.shape == (64, 80) and grey.dtype == np.uint8
     assert np.abs(grey.astype(int) - cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY).astype(int)).max() <= 2
     raw = P.FrameHeader.model_validate(hdr(width=80, height=64, encoding="bgr8"))
-    assert P.decode_pixels(raw, bgr.tobytes(), grey=True).shape == (64, 80, 3)
+    assert decode_pixels(raw, bgr.tobytes(), grey=True).shape == (64, 80, 3)

@@ -8,8 +8,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from flightpose.core.camera import SWISSCUBE_SENSOR, intrinsics_from_fov, project
+from flightpose.core.camera import project
+from flightpose.core.intrinsics import SWISSCUBE_SENSOR, intrinsics_from_fov
 from flightpose.wire import protocol as P
+from flightpose.wire.codec import decode_header
 
 ROOT = Path(__file__).resolve().parents[1]
 #: a centred 1024² sensor, as this project writes K (pixel-edge: cx = W/2) and as OpenCV does (W/2 − 0.5)
@@ -32,7 +34,7 @@ def hdr(**changes) -> dict:
 
 
 def decode(**changes) -> P.FrameHeader:
-    return P.decode_header(msgpack.packb(hdr(**changes)))
+    return decode_header(msgpack.packb(hdr(**changes)))
 
 
 def rejection(**changes) -> P.ProtocolError:
@@ -68,7 +70,7 @@ def test_the_shift_is_the_sign_of_the_pixel_centre_convention():
     vs [k, k+1)): projecting through either header's K and reading it in its own convention lands in
     the same pixel, and the converted K projects exactly where the pixel-edge one does."""
     K = [[800.0, 0.3, 300.25], [0.0, 790.0, 200.75], [0.0, 0.0, 1.0]]  # with skew: only cx, cy move
-    centre = P.decode_header(msgpack.packb(hdr(width=640, height=480, K=K, k_convention="pixel_centre")))
+    centre = decode_header(msgpack.packb(hdr(width=640, height=480, K=K, k_convention="pixel_centre")))
     points = np.array([[0.1, -0.05, 2.0], [-0.3, 0.2, 3.0], [0.0, 0.0, 1.0]])
     R, t = np.eye(3), np.zeros(3)
     uv_centre = project(points, R, t, np.asarray(K))
@@ -113,7 +115,7 @@ def test_k_convention_applies_to_an_explicit_K_only():
 
 def test_k_convention_survives_the_round_trip_and_bad_K_is_still_bad_intrinsics():
     h = decode(K=K_CENTRE.tolist(), k_convention="pixel_centre")
-    back = P.decode_header(P.pack(h))
+    back = decode_header(P.pack(h))
     assert back == h and back.k_convention is P.KConvention.pixel_centre
     assert msgpack.unpackb(P.pack(decode()))["k_convention"] == "pixel_edge"
     nan_k = K_CENTRE.tolist()

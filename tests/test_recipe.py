@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from export import recipe, train
+from export import recipe, train, train_config
 from export.checkpoint import Checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,7 +28,7 @@ def _repo_root(monkeypatch):
 
 
 def _effective(stage, rec):
-    return train.load_config(stage.config, stage.settings(rec.datasets[stage.data]))
+    return train_config.load_config(stage.config, stage.settings(rec.datasets[stage.data]))
 
 
 def _comparable(config: dict) -> dict:

@@ -12,7 +12,10 @@ import pytest
 from flightpose.core.geometry import rodrigues_to_matrix
 from flightpose.estimate.fusion import PoseEstimate
 from flightpose.measure.metrics import add
-from flightpose.refine.refiner import EdgeModel, RefineConfig, Refiner, RefineSpec, _exp_so3
+from flightpose.refine.config import RefineConfig
+from flightpose.refine.edge_model import EdgeModel, RefineSpec
+from flightpose.refine.refiner import Refiner
+from flightpose.refine.solver import exp_so3 as _exp_so3
 from sim_link.scene import SceneSampler, render_frame
 from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
 
@@ -195,7 +198,7 @@ def test_the_refined_covariance_is_the_posterior_and_calibrates_to_a_consistent_
     of the frames (``export.covariance.fit_covariance_scales``, as ``export.refine_spec --calibrate``
     does): on the other half the 6-DoF NEES median is χ²(6)'s (5.35) within a factor of 3."""
     from export.covariance import fit_covariance_scales
-    from flightpose.track.filter import nees, pose_error
+    from flightpose.track.consistency import nees, pose_error
 
     rng = np.random.default_rng(4)
     errors, covs = [], []
@@ -389,28 +392,33 @@ def test_a_refinement_from_the_track_is_fused_as_the_edges_alone():
     filter fuses the edges' information alone (``EdgeInformation``), so its update lands on that MAP
     with the posterior covariance — the prediction is not counted twice — even where the edges leave a
     direction free."""
-    from flightpose.track.filter import Measurement, Tracker, edge_information_mm, pose_error, so3_exp
+    from flightpose.core.so3 import so3_exp
+    from flightpose.track.consistency import pose_error
+    from flightpose.track.filter import Tracker
+    from flightpose.track.inputs import Measurement, edge_information
 
     rng = np.random.default_rng(2)
     tracker = Tracker()
-    tracker.update(
+    tracker.update(  # mm and (rad, mm), as everything the filter takes
         0.0,
-        Measurement(so3_exp([0.3, -0.2, 0.1]), np.array([0.1, -0.05, 1.2]), np.diag([1e-4] * 3 + [1e-6] * 3)),
+        Measurement(
+            so3_exp([0.3, -0.2, 0.1]), np.array([100.0, -50.0, 1200.0]), np.diag([1e-4] * 3 + [1.0] * 3)
+        ),
     )
     pred = tracker.predict(0.2)
+    P0 = pred.covariance
     mm = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])
-    P0 = pred.covariance * np.outer(mm, mm)
     A = rng.normal(size=(6, 5))  # rank 5: one direction the edges leave free
-    info = A @ A.T / np.outer(mm, mm) * 1e5
+    info = A @ A.T / np.outer(mm, mm) * 1e5  # over (rad, mm)
     z = np.array([4e-3, -2e-3, 3e-3, 0.8, -0.6, 1.6])  # where the edges alone put the pose
     delta = np.linalg.solve(np.linalg.inv(P0) + info, info @ z)  # the MAP's step from the prediction
-    R_map, t_map = so3_exp(delta[:3]) @ pred.R, pred.t * 1e3 + delta[3:]
-    r = tracker.update(0.2, edge_information_mm(R_map, t_map, info, P0))
+    R_map, t_map = so3_exp(delta[:3]) @ pred.R, pred.t + delta[3:]
+    r = tracker.update(0.2, edge_information(R_map, t_map, info, P0))
     assert r.accepted and not r.gated_out
-    err = pose_error(R_map, t_map * 1e-3, r.R, r.t)
-    assert np.all(np.abs(err[:3]) < 1e-6) and np.all(np.abs(err[3:]) < 1e-7), err
-    posterior = np.linalg.inv(np.linalg.inv(P0) + info) / np.outer(mm, mm)
-    np.testing.assert_allclose(r.covariance, posterior, rtol=1e-6, atol=1e-15)
+    err = pose_error(R_map, t_map, r.R, r.t)
+    assert np.all(np.abs(err[:3]) < 1e-6) and np.all(np.abs(err[3:]) < 1e-4), err
+    posterior = np.linalg.inv(np.linalg.inv(P0) + info)
+    np.testing.assert_allclose(r.covariance, posterior, rtol=1e-6, atol=1e-9)
 
 
 def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back_when_lost(refiner):
@@ -420,7 +428,10 @@ def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back
     R0, t0 = _perturbed(frame.R, frame.t_mm, deg=1.0, range_frac=0.005, lateral_frac=0.002)
     cov0 = np.diag([math.radians(1.0) ** 2] * 3 + [(0.005 * np.linalg.norm(t0)) ** 2] * 3)
     stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost())
-    est, times = Estimator.refine_from_prior(stub, frame.image, frame.K, (R0, t0, cov0), None)
+    bar = refiner.config.min_score  # the loop's (FlightLoop.hold_score's default)
+    est, times, result = Estimator.refine_from_prior(
+        stub, frame.image, frame.K, (R0, t0, cov0), min_score=bar
+    )
     assert (
         est.ok
         and times.pose_from == "refined"
@@ -429,11 +440,14 @@ def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back
     )
     assert times.session == 0.0 and times.fovea_session == 0.0  # no network pass
     assert add(est.R, est.t, frame.R, frame.t_mm, refiner.model.vertices) / D < 0.02
-    assert times.filter_measurement is not None
+    # the refinement's result: what the loop's filter fuses of it (its edges alone)
+    from flightpose.track.inputs import edge_information
+
+    np.testing.assert_array_equal(result.t, est.t)
+    assert edge_information(result.R, result.t, result.information, cov0) is not None
     # a frame where the refinement loses the target: the caller runs the network
-    assert (
-        Estimator.refine_from_prior(stub, np.zeros_like(frame.image), frame.K, (R0, t0, cov0), None) is None
-    )
+    black = np.zeros_like(frame.image)
+    assert Estimator.refine_from_prior(stub, black, frame.K, (R0, t0, cov0), min_score=bar) is None
 
 
 def test_the_track_path_keeps_the_filter_prior_at_its_own_weight(refiner, monkeypatch):
@@ -455,7 +469,7 @@ def test_the_track_path_keeps_the_filter_prior_at_its_own_weight(refiner, monkey
     c = refiner.config
     assert c.prior_rotation_scale < 1.0 and c.track_prior_rotation_scale == 1.0
     stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost())
-    Estimator.refine_from_prior(stub, frame.image, frame.K, (R0, t0, cov0), None)
+    Estimator.refine_from_prior(stub, frame.image, frame.K, (R0, t0, cov0), min_score=c.min_score)
     np.testing.assert_allclose(seen[0], refiner.prior_information(t0, cov0, 1.0), rtol=1e-9)
     seen.clear()
     refiner.refine(frame.image, frame.K, R0, t0, cov0)

@@ -231,8 +231,9 @@ def test_replay_with_track_reports_the_tracked_section(at_rest):
     assert raw["jitter_pairs"] == tracked["jitter_pairs"] == N - 1
     assert raw["nees_n"] == tracked["nees_n"] == N and len(tracked["nees_band"]) == 2
     assert raw["jitter_deg"] > 1.0 and raw["jitter_mm"] > 2.0  # the corner noise shows
-    # rotation halved; translation by less since linear_accel_psd is 2.5e-3 (flightpose/track/filter.py: measured ranges
-    # err in runs of frames, so the filter follows them more closely than independent noise would need)
+    # rotation halved; translation by less since linear_accel_psd_mm2 is 2.5e3 (flightpose/track/filter.py:
+    # measured ranges err in runs of frames, so the filter follows them more closely than independent noise
+    # would need)
     assert tracked["jitter_deg"] < raw["jitter_deg"] / 2 and tracked["jitter_mm"] < raw["jitter_mm"] / 1.5
     assert tracked["lag_frames"] is None and raw["lag_frames"] is None  # the truth does not move
     for table in (raw, tracked):  # NEES under each pose's own covariance: finite, of the order of 6 dof

@@ -2,8 +2,9 @@
 --track` (score_tracked, its own filter over the measurements) and a replay of ``serve --track``
 (sim_link.replay.tracked_report, the poses the service published) give identical scores when the
 filter's poses are the same. The filter here is a stand-in that returns fixed poses, and the pose
-messages carry exactly those poses (quaternions the rotations were made from, translations in m and
-covariances permuted to the wire's order, no rounding), so any difference is a difference of scoring."""
+messages carry exactly those poses (quaternions the rotations were made from; translations in m and
+covariances in the wire's order and units, from which the runtime's mm values are what the wire's reader
+gives), so any difference is a difference of scoring."""
 
 from __future__ import annotations
 
@@ -43,33 +44,48 @@ def _wire(cov_m: np.ndarray) -> list[float]:
     return np.asarray(cov_m, np.float64)[np.ix_(order, order)].ravel().tolist()
 
 
+def _on_the_wire(rng, t_true_mm: np.ndarray, noise_mm: float, scale_m: np.ndarray):
+    """A pose's translation and covariance as a message carries them (t in m, the wire's covariance over
+    (m, rad)), and in the runtime's units (mm) exactly as the wire's reader gives them back."""
+    from flightpose.wire.pose import covariance_from_wire
+
+    t_m = ((t_true_mm + rng.normal(scale=noise_mm, size=3)) * 1e-3).tolist()
+    cov = _spd(rng, scale_m)
+    wire = _wire(0.5 * (cov + cov.T))
+    return (t_m, wire), np.asarray(t_m, np.float64) * 1e3, covariance_from_wire(wire)
+
+
 def _world(seed: int = 3):
     """Two sequences of a tumbling, approaching target: truth, raw estimates, the filter's poses."""
     rng = np.random.default_rng(seed)
-    frames = []  # (sequence, k, truth R, truth t mm, estimate, q raw, the filter's result, q filtered)
+    frames = []  # (sequence, k, truth R, truth t mm, estimate, q raw, the filter's result, q filtered, wire)
     for seq in range(2):
         for k in range(N):
             R_true = quaternion_to_matrix(np.asarray(_quaternion(rng, 3.0 * k + 40 * seq), np.float64))
             t_true = np.array([20.0 * seq, -10.0, 600.0 + 90.0 * k + 30.0 * seq])
             q_raw = _quaternion(rng, 2.0 * k + 40 * seq + 1.5)
+            raw_wire = None
             if k == 4 and seq == 0:
                 est = PoseEstimate(status="no_pose")
             else:
+                raw_wire, t_mm, cov_mm = _on_the_wire(
+                    rng, t_true, 5.0, np.array([0.02] * 3 + [4e-3, 4e-3, 12e-3])
+                )
                 est = PoseEstimate(
                     status="ok",
                     R=quaternion_to_matrix(np.asarray(q_raw, np.float64)),
-                    t=t_true + rng.normal(scale=5.0, size=3),
-                    covariance=_spd(rng, np.array([0.02, 0.02, 0.02, 4.0, 4.0, 12.0])),
+                    t=t_mm,
+                    covariance=cov_mm,
                 )
             q_trk = _quaternion(rng, 3.0 * k + 40 * seq + 0.5)
             has = not (k == 0 and seq == 1)
-            nan3 = np.full((3, 3), np.nan)
+            trk_wire, t_mm, cov_mm = _on_the_wire(rng, t_true, 2.0, np.array([0.01] * 3 + [2e-3, 2e-3, 6e-3]))
             result = track.TrackResult(
                 stamp=0.0,
                 mode="tracking" if k >= 3 else "acquisition",
-                R=quaternion_to_matrix(np.asarray(q_trk, np.float64)) if has else nan3,
-                t=np.asarray((t_true + rng.normal(scale=2.0, size=3)) * 1e-3) if has else np.full(3, np.nan),
-                covariance=_spd(rng, np.array([0.01, 0.01, 0.01, 2e-3, 2e-3, 6e-3])),
+                R=quaternion_to_matrix(np.asarray(q_trk, np.float64)) if has else np.full((3, 3), np.nan),
+                t=t_mm if has else np.full(3, np.nan),
+                covariance=cov_mm,
                 angular_velocity=np.zeros(3),
                 velocity=np.zeros(3),
                 measured=est.ok,
@@ -80,14 +96,14 @@ def _world(seed: int = 3):
                 nis=float("nan"),
                 dt=0.1,
             )
-            frames.append((seq, k, R_true, t_true, est, q_raw, result, q_trk if has else None))
+            wire = (raw_wire, trk_wire if has else None)
+            frames.append((seq, k, R_true, t_true, est, q_raw, result, q_trk if has else None, wire))
     return frames
 
 
 def _messages(frames) -> list[dict]:
     out = []
-    for _, _, _, _, est, q_raw, r, q_trk in frames:
-        m = track.measurement_from_estimate(est)
+    for _, _, _, _, est, q_raw, r, q_trk, (raw, trk) in frames:
         out.append(
             {
                 "status": est.status,
@@ -95,11 +111,11 @@ def _messages(frames) -> list[dict]:
                 "gated_out": r.gated_out,
                 "mahalanobis": float(r.mahalanobis) if np.isfinite(r.mahalanobis) else None,
                 "quaternion": q_raw if est.ok else None,
-                "translation_m": (est.t * 1e-3).tolist() if est.ok else None,
-                "covariance": _wire(m.covariance) if m is not None else None,
+                "translation_m": raw[0] if raw is not None else None,
+                "covariance": raw[1] if raw is not None else None,
                 "filtered_quaternion": q_trk,
-                "filtered_translation_m": r.t.tolist() if q_trk is not None else None,
-                "filtered_covariance": _wire(r.covariance) if q_trk is not None else None,
+                "filtered_translation_m": trk[0] if trk is not None else None,
+                "filtered_covariance": trk[1] if trk is not None else None,
             }
         )
     return out

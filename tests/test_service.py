@@ -22,8 +22,9 @@ import numpy as np
 import pytest
 import zmq
 
-from flightpose.core.camera import project, scale_intrinsics
+from flightpose.core.camera import project
 from flightpose.core.geometry import matrix_to_quaternion, rodrigues_to_matrix
+from flightpose.core.intrinsics import scale_intrinsics
 from flightpose.estimate.artifact import ArtifactMetadata
 from flightpose.estimate.model import load_model
 from flightpose.estimate.pipeline import Estimator
@@ -689,7 +690,7 @@ def test_late_results_are_published_marked_and_stale_frames_dropped(target_model
 def _serve(args: list[str]) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     return subprocess.Popen(
-        [sys.executable, "-m", "flightpose.service.service", *args],
+        [sys.executable, "-m", "flightpose.service.cli", *args],
         stderr=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
@@ -740,7 +741,7 @@ def test_sigterm_drains_sends_final_health_and_exits_0(target_model):
 
 @pytest.mark.parametrize("kind", ["missing", "garbage"])
 def test_missing_or_invalid_model_fails_at_start_up_with_one_line(tmp_path, kind, capsys):
-    from flightpose.service.service import main
+    from flightpose.service.cli import main
 
     path = tmp_path / "cube.onnx"
     if kind == "garbage":
@@ -1013,7 +1014,7 @@ def test_curve_lets_allowed_clients_in_and_refuses_and_counts_the_others(target_
 
 
 def test_curve_setup_errors_name_the_file_and_exit_2(target_model, tmp_path, capsys):
-    from flightpose.service.service import main
+    from flightpose.service.cli import main
 
     k = _keys(tmp_path)
     base = ["--model", str(target_model), "--frames", "tcp://127.0.0.1:*", "--out", "tcp://127.0.0.1:*"]

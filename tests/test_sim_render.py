@@ -2,8 +2,9 @@
 
 import numpy as np
 
-from flightpose.core.camera import intrinsics_from_fov, project
+from flightpose.core.camera import project
 from flightpose.core.geometry import bbox_corners, random_rotation
+from flightpose.core.intrinsics import intrinsics_from_fov
 from sim_link.render import Lights, rasterize, render_target
 from sim_link.target import build_swisscube
 

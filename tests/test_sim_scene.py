@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from flightpose.core.camera import SWISSCUBE_SENSOR, intrinsics_from_fov
+from flightpose.core.intrinsics import SWISSCUBE_SENSOR, intrinsics_from_fov
 from sim_link.scene import SceneConfig, SceneSampler, approach_sequence, in_earth_shadow, render_frame
 from sim_link.target import BODY_SIZE_MM, build_swisscube
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from flightpose.bop.reader import BopDataset
-from flightpose.core.camera import intrinsics_from_fov, project
+from flightpose.core.camera import project
+from flightpose.core.intrinsics import intrinsics_from_fov
 from sim_link.synth import SynthConfigError, generate, main, parse_shard, write_preview
 from tests.test_sim_render import projected_silhouette
 

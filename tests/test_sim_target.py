@@ -4,7 +4,8 @@ import json
 
 import numpy as np
 
-from flightpose.bop.reader import load_models_info, load_ply
+from flightpose.bop.ply import load_ply
+from flightpose.bop.reader import load_models_info
 from flightpose.core.geometry import bbox_corners
 from sim_link.target import BODY_SIZE_MM, build_swisscube, write_models
 

@@ -3,7 +3,8 @@
 The truth is a known smooth trajectory: a 5°/s tumble about a fixed axis while the range closes from
 10 d (1.78 m) at 2 cm/s, sampled at 5 Hz. Each measurement is the truth perturbed by noise drawn from
 the covariance the measurement states (left rotation perturbation, order (rotation, translation),
-correlated, growing with depth like a PnP covariance). Everything is seeded; nothing depends on a model.
+correlated, growing with depth like a PnP covariance). Units are the runtime's: mm and rad. Everything
+is seeded; nothing depends on a model.
 """
 
 import json
@@ -13,23 +14,19 @@ import time
 import numpy as np
 import pytest
 
-from flightpose.track.filter import (
+from flightpose.core.so3 import so3_exp, so3_log
+from flightpose.track.consistency import (
     CHI2_6DOF_999,
-    Measurement,
-    TrackConfig,
-    Tracker,
-    TrackError,
     chi2_quantile,
     jitter,
     lag_frames,
-    measurement_from_mm,
     nees,
     nees_band,
     pose_error,
-    so3_exp,
-    so3_log,
     temporal_sums,
 )
+from flightpose.track.filter import TrackConfig, Tracker
+from flightpose.track.inputs import Measurement, TrackError, measurement_from_estimate
 from sim_link.synthetic import DT, RATE_HZ, TUMBLE
 from sim_link.synthetic import flip as _flip
 from sim_link.synthetic import measure as _measure
@@ -58,13 +55,23 @@ def test_so3_exp_log_round_trip_including_near_pi():
     assert np.linalg.norm(so3_log(np.diag([1.0, -1.0, -1.0]))) == pytest.approx(math.pi)
 
 
-def test_measurement_from_mm_converts_units_and_keeps_order():
+def test_a_fused_pose_is_measured_in_its_own_units_and_order():
+    """The filter works in fusion's units: a PoseEstimate's t (mm) and covariance over (rad, mm),
+    rotation first, are its measurement as they are; a pose without a usable covariance is none."""
+    from flightpose.estimate.fusion import PoseEstimate
+
     cov_mm = np.diag([1e-4, 2e-4, 3e-4, 4.0, 9.0, 16.0])  # (rad², mm²) as PoseEstimate.covariance
     cov_mm[0, 3] = cov_mm[3, 0] = 0.01  # rad·mm
-    m = measurement_from_mm(np.eye(3), [10.0, 20.0, 1780.0], cov_mm)
-    assert np.allclose(m.t, [0.01, 0.02, 1.78])
-    assert np.allclose(np.diag(m.covariance), [1e-4, 2e-4, 3e-4, 4e-6, 9e-6, 16e-6])
-    assert m.covariance[0, 3] == pytest.approx(1e-5)
+    m = measurement_from_estimate(
+        PoseEstimate("ok", np.eye(3), np.array([10.0, 20.0, 1780.0]), covariance=cov_mm)
+    )
+    np.testing.assert_array_equal(m.t, [10.0, 20.0, 1780.0])
+    np.testing.assert_array_equal(m.covariance, cov_mm)
+    nan = PoseEstimate("ok", np.eye(3), np.array([10.0, 20.0, 1780.0]), covariance=np.full((6, 6), np.nan))
+    assert (
+        measurement_from_estimate(nan) is None
+        and measurement_from_estimate(PoseEstimate("no_target")) is None
+    )
 
 
 def test_errors_name_the_field():
@@ -398,32 +405,45 @@ def test_eval_track_runs_the_closed_loop_of_serve_track(tmp_path):
 
 
 def test_serve_track_fields_on_a_stream(tmp_path):
-    """The service's pose filter over a 5 Hz stream with one flipped pose: the pose message fields."""
+    """The service's stream loop (an artifact without a refinement mesh: every frame through the
+    single-frame path, here a stand-in answering a 5 Hz stream with one flipped pose, then the filter)
+    and the filter's fields of its pose messages."""
+    import time
     from types import SimpleNamespace
 
     from flightpose.estimate.fusion import PoseEstimate
+    from flightpose.estimate.pipeline import StageTimes
     from flightpose.service.service import Service, ServiceConfig
     from flightpose.wire import protocol as P
 
+    stamps, Rs, ts, meas, _, rng = _stream(13, n=12)
+    answers = [
+        PoseEstimate(status="ok", R=_flip(m.R, rng) if k == 8 else m.R, t=m.t, covariance=m.covariance)
+        for k, m in enumerate(meas)
+    ] + [PoseEstimate(status="no_target")]
+    single_frame = SimpleNamespace(
+        refiner=None,
+        trained_for_fovea=False,
+        estimate=lambda image, K, budget_s=None, prior_t_mm=None: (answers.pop(0), StageTimes()),
+    )
     config = ServiceConfig(frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*", track=True)
-    service = Service(SimpleNamespace(sha256="", metadata=None), None, config)  # real sockets, unused here
-    try:
-        stamps, Rs, ts, meas, _, rng = _stream(13, n=12)
-        fields = []
-        for k, (s, m) in enumerate(zip(stamps, meas, strict=True)):
-            R = _flip(m.R, rng) if k == 8 else m.R
-            cov_mm = m.covariance * np.outer([1, 1, 1, 1e3, 1e3, 1e3], [1, 1, 1, 1e3, 1e3, 1e3])
-            est = PoseEstimate(status="ok", R=R, t=m.t * 1e3, covariance=cov_mm)
-            ns = 1_700_000_000_000_000_000 + int(round(s * 1e9))
-            stamp = P.Stamp(sec=ns // 10**9, nanosec=ns % 10**9, base="sim")
-            fields.append(service._track_fields(SimpleNamespace(stamp=stamp, frame_id=k), est, 0))
-        no_pose = PoseEstimate(status="no_target")
-        ns = 1_700_000_000_000_000_000 + int(round((stamps[-1] + DT) * 1e9))
+    service = Service(SimpleNamespace(sha256="", metadata=None), single_frame, config)  # real sockets, unused
+    assert service.loop is not None and not service.loop.refines
+
+    def answer(k: int, s: float) -> dict:
+        ns = 1_700_000_000_000_000_000 + int(round(s * 1e9))
         stamp = P.Stamp(sec=ns // 10**9, nanosec=ns % 10**9, base="sim")
-        coast = service._track_fields(SimpleNamespace(stamp=stamp, frame_id=99), no_pose, 0)
+        header = SimpleNamespace(stamp=stamp, frame_id=k, intrinsics=np.eye(3))
+        _, stage = service._estimate(header, np.zeros((8, 8, 3), np.uint8), 1e6, {}, time.monotonic_ns())
+        return service._track_fields(header, stage)
+
+    try:
+        fields = [answer(k, s) for k, s in enumerate(stamps)]
+        coast = answer(99, stamps[-1] + DT)
     finally:
         service.pub.close(linger=0)
         service.receiver.sock.close(linger=0)
+    assert service.loop.stats.frames == 13 and not answers
     assert [f["mode"] for f in fields[:4]] == ["acquisition", "acquisition", "tracking", "tracking"]
     assert [f["gated_out"] for f in fields] == [k == 8 for k in range(12)]
     assert fields[8]["mahalanobis"] > 30 and fields[0]["mahalanobis"] is None
@@ -431,10 +451,10 @@ def test_serve_track_fields_on_a_stream(tmp_path):
     assert len(last["filtered_quaternion"]) == 4 and len(last["filtered_covariance"]) == 36
     # the wire's units and order: translation m (x, y, z first), rotation rad
     cov = np.array(last["filtered_covariance"]).reshape(6, 6)
-    stated = np.diag(meas[-1].covariance)  # (rad², m²): the filtered variances are below, same units
+    stated = np.diag(meas[-1].covariance) * np.array([1, 1, 1, 1e-6, 1e-6, 1e-6])  # (rad², mm²) → (rad², m²)
     assert np.all(np.diag(cov)[:3] < stated[3:]) and np.all(np.diag(cov)[:3] > 0.01 * stated[3:])
     assert np.all(np.diag(cov)[3:] < stated[:3]) and np.all(np.diag(cov)[3:] > 0.01 * stated[:3])
-    assert np.allclose(last["filtered_translation_m"], ts[-1], atol=0.03)
+    assert np.allclose(last["filtered_translation_m"], ts[-1] * 1e-3, atol=0.03)
     # a frame without a pose is still answered by the track (its prediction), not gated
     assert coast["mode"] == "tracking" and not coast["gated_out"] and coast["filtered_quaternion"]
     # and the fields are the pose message's own
@@ -450,14 +470,15 @@ def test_edges_fused_at_60_hz_count_per_correlation_time_not_per_frame():
     twelve 60 Hz frames of the same edges inform the filter about as much as one 5 Hz frame (the
     information is fused × dt / τ), where counted per frame they would make it √12 too confident;
     at 5 Hz nothing changes."""
-    from flightpose.track.filter import EdgeInformation, Measurement, TrackConfig, Tracker
+    from flightpose.track.filter import TrackConfig, Tracker
+    from flightpose.track.inputs import EdgeInformation, Measurement
 
     # no process noise and known (zero) rates: the pose alone is estimated, from the edges
-    still = dict(angular_accel_psd=1e-12, linear_accel_psd=1e-12, initial_angular_rate_sigma=1e-9)
-    still["initial_velocity_sigma"] = 1e-9
+    still = dict(angular_accel_psd=1e-12, linear_accel_psd_mm2=1e-6, initial_angular_rate_sigma=1e-9)
+    still["initial_velocity_sigma_mm"] = 1e-6
     quiet = TrackConfig(**still)
-    start = Measurement(np.eye(3), np.array([0.0, 0.0, 2.0]), np.diag([1e-4] * 3 + [1e-4] * 3))
-    info = np.diag([1e6] * 3 + [1e6] * 3)
+    start = Measurement(np.eye(3), np.array([0.0, 0.0, 2000.0]), np.diag([1e-4] * 3 + [100.0] * 3))  # mm
+    info = np.diag([1e6] * 3 + [1.0] * 3)  # over (rad, mm)
 
     def after(rate_hz: float, frames: int, config: TrackConfig) -> np.ndarray:
         tr = Tracker(config)

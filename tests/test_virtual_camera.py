@@ -6,14 +6,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from flightpose.core.camera import (
-    intrinsics_from_fov,
-    look_at_rotation,
-    project,
-    virtual_camera,
-    warp_image,
-)
+from flightpose.core.camera import look_at_rotation, project, virtual_camera, warp_image
 from flightpose.core.geometry import random_rotation
+from flightpose.core.intrinsics import intrinsics_from_fov
 from sim_link.render import Lights, render_target
 from sim_link.target import build_swisscube
 

@@ -10,8 +10,7 @@
 The layout is defined once, here (SPLITS and the path functions): the reader (:mod:`flightpose.bop.reader`,
 :mod:`flightpose.bop.ply`) and the writers in sim_link (synth, empty) all go through it. Every missing or
 malformed file raises :class:`BopFormatError` (defined here, with the layout it checks) naming the
-file, the entry and what was expected against what was found. :mod:`flightpose.bop.reader` re-exports these
-names (``bop.rgb_path``).
+file, the entry and what was expected against what was found.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 :func:`load_ply` returns a :class:`PlyMesh` (vertices, triangles, optional colours and normals); a file
 it cannot parse raises :class:`PlyFormatError`, a :class:`~flightpose.bop.layout.BopFormatError` naming
-the header line, element or row. :mod:`flightpose.bop.reader` re-exports these names.
+the header line, element or row.
 """
 
 from __future__ import annotations

@@ -5,9 +5,8 @@
 and the mesh. The reader follows the list files, so a tree that places its scenes elsewhere reads the
 same.
 
-The layout itself (the file names) is :mod:`flightpose.bop.layout`, the PLY mesh reader
-:mod:`flightpose.bop.ply`; this module re-exports their names (``bop.rgb_path``, ``bop.load_ply``;
-``__all__`` lists them), so ``flightpose.bop.reader`` stays the one import of the format.
+The layout itself (the file names, BopFormatError) is :mod:`flightpose.bop.layout`, the PLY mesh reader
+:mod:`flightpose.bop.ply`; a user of those names imports them from there.
 
 Every malformed file raises BopFormatError (a ValueError) naming the file, the entry and what was
 expected against what was found. numpy + OpenCV only (the flight image has nothing else).
@@ -26,24 +25,20 @@ import numpy as np
 
 from flightpose.bop.layout import (
     IMAGE_DIRS,
-    SPLITS,
     BopFormatError,
     BopMissingFileError,
     bbox_corners_path,
-    list_file_bytes,
     list_file_path,
     mask_visib_path,
     model_ply_path,
     models_dir,
     models_info_path,
-    rgb_path,
     scene_camera_path,
     scene_dir_of,
     scene_gt_info_path,
     scene_gt_path,
-    sequence_dir,
 )
-from flightpose.bop.ply import PlyFormatError, PlyMesh, load_ply
+from flightpose.bop.ply import PlyMesh, load_ply
 from flightpose.core.geometry import NUM_KEYPOINTS
 
 # --------------------------------------------------------------------------------------------- JSON
@@ -462,39 +457,3 @@ class BopDataset:
             _scene_dir, scene_id, image_id, (gt, cam, _info) = self._listed(list_path, image_path, line_no)
             out.append(ImageRecord(image_path, cam[image_id].K, scene_id, image_id, tuple(gt[image_id])))
         return out
-
-
-__all__ = [
-    "SPLITS",
-    "BopDataset",
-    "BopFormatError",
-    "BopMissingFileError",
-    "CameraInfo",
-    "FrameRecord",
-    "GtInstance",
-    "ImageRecord",
-    "ModelInfo",
-    "PlyFormatError",
-    "PlyMesh",
-    "VisibInfo",
-    "bbox_corners_path",
-    "list_file_bytes",
-    "list_file_path",
-    "load_bbox_corners",
-    "load_mask",
-    "load_models_info",
-    "load_ply",
-    "load_scene_camera",
-    "load_scene_gt",
-    "load_scene_gt_info",
-    "mask_visib_path",
-    "model_ply_path",
-    "models_dir",
-    "models_info_path",
-    "rgb_path",
-    "scene_camera_path",
-    "scene_dir_of",
-    "scene_gt_info_path",
-    "scene_gt_path",
-    "sequence_dir",
-]

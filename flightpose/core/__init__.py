@@ -1,1 +1,1 @@
-"""The small core: geometry, SO(3), cameras, tables, thread limits."""
+"""The small core: geometry, SO(3), intrinsics and cameras, the estimator's status, tables, thread limits."""

@@ -6,7 +6,6 @@ are (w, x, y, z), Hamilton, scalar first, with w ≥ 0 (one representative of ±
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 #: The keypoints are the corners of the object's 3D bounding box (the paper's), or those corners moved towards the
@@ -62,11 +61,15 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
 
 def rodrigues_to_matrix(rvec: np.ndarray) -> np.ndarray:
     """Axis-angle vector (radians) → rotation matrix."""
+    import cv2  # on first use: the wire's pose fields import this module, and a wire client loads no OpenCV
+
     return cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
 
 
 def matrix_to_rodrigues(R: np.ndarray) -> np.ndarray:
     """Rotation matrix → axis-angle vector (3,), radians."""
+    import cv2
+
     return cv2.Rodrigues(np.asarray(R, dtype=np.float64))[0].ravel()
 
 

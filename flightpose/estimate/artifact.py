@@ -34,7 +34,7 @@ from flightpose.core.geometry import NUM_KEYPOINTS
 from flightpose.core.grid import level_grid
 from flightpose.estimate.detection import NoTargetRule
 from flightpose.estimate.fusion import FusionConfig
-from flightpose.refine.refiner import RefineSpec
+from flightpose.refine.edge_model import RefineSpec
 
 FORMAT_VERSION = 1
 PREFIX = "flightpose."

@@ -20,9 +20,8 @@ import numpy as np
 
 from flightpose.core.camera import internal_warp, invert_affine, project, project_camera_points, warp_points
 from flightpose.core.geometry import NUM_KEYPOINTS, matrix_to_quaternion, rodrigues_to_matrix
-from flightpose.estimate.quotas import level_quotas, object_size
-
-Status = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "passes_disagree"]
+from flightpose.core.status import Status
+from flightpose.estimate.quotas import ALPHA, LAMBDA, level_quotas, object_size
 
 _PNP_FLAGS = {"epnp": cv2.SOLVEPNP_EPNP, "sqpnp": cv2.SOLVEPNP_SQPNP}
 
@@ -39,8 +38,8 @@ class FusionConfig:
     """Fusion parameters; the defaults are the paper's and its authors' code's."""
 
     objectness_threshold: float = 0.3  # τ
-    alpha: float = 10.0  # α, total cells kept
-    lam: float = 1.0  # λ, sharpness of the level assignment
+    alpha: float = ALPHA  # α, total cells kept
+    lam: float = LAMBDA  # λ, sharpness of the level assignment
     pnp_method: Literal["epnp", "sqpnp"] = "epnp"
     ransac_threshold_px: float = 5.0
     ransac_iterations: int = 100

@@ -26,19 +26,14 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from flightpose.core.camera import (
-    VirtualCamera,
-    internal_warp,
-    perspective_fill,
-    validate_intrinsics,
-    virtual_camera,
-    warp_image,
-)
+from flightpose.core.camera import VirtualCamera, internal_warp, perspective_fill, virtual_camera, warp_image
+from flightpose.core.intrinsics import validate_intrinsics
 from flightpose.estimate.artifact import CovarianceCalibration
 from flightpose.estimate.detection import NoTargetRule, apply_rule, no_target
 from flightpose.estimate.fusion import FusionConfig, LevelPrediction, PoseEstimate, fuse, to_sensor
 from flightpose.estimate.model import FlightModel
-from flightpose.refine.refiner import RefineConfig, Refiner
+from flightpose.refine.config import RefineConfig
+from flightpose.refine.refiner import Refiner
 
 Passes = Literal["wide", "fovea", "both"]
 PASSES: tuple[str, ...] = ("wide", "fovea", "both")
@@ -79,12 +74,12 @@ class StageTimes:
     # the network's pose (R, t mm) the refinement started from (None when it did not run): what
     # evaluation compares the refined pose with ("made worse")
     refine_from: tuple | None = None
-    # what a pose filter fuses of this frame when it differs from the pose (a refinement started from
-    # the filter's own prediction: a flightpose.track.filter.EdgeInformation, the edges alone); None: the pose
-    filter_measurement: object | None = None
     # the pose filter's step on this frame (a flightpose.track.filter.TrackResult) when the tracking loop
     # (flightpose.loop.flight_loop) ran it; None otherwise
     track_result: object | None = None
+    # what the pose filter raised on this frame instead (the loop reset the track; the single-frame
+    # path's pose goes out unfiltered); None otherwise
+    track_error: Exception | None = None
 
     @property
     def total(self) -> float:
@@ -257,18 +252,8 @@ class Estimator:
                 f"passes: {self.passes!r} needs a model trained for the fovea pass; "
                 f"{model.path} has no 'flightpose.fovea' metadata (use passes='wide')"
             )
-        fc = fovea_config or FoveaConfig()
-        fill = fc.fill if fc.fill is not None else (m.fovea.fill if m.fovea else 0.6)
-        its = fc.iterations if fc.iterations is not None else (m.fovea.iterations if m.fovea else 1)
-        rot = fc.rotations if fc.rotations is not None else (m.fovea.rotations if m.fovea else 1)
-        w, h = model.input_size
-        if rot == 4 and w != h:
-            raise ValueError(f"rotations: 4 quarter-turn views need a square input, found {w}x{h}")
-        depth = fc.perspective_depth_d
-        if depth is None:
-            depth = m.fovea.perspective_depth_d if m.fovea else 0.0
-        self.fovea_config = replace(fc, fill=fill, iterations=its, rotations=rot, perspective_depth_d=depth)
-        if rot > 1:  # the views run side by side (FlightModel.run_many)
+        self.fovea_config = self._resolved_fovea(fovea_config or FoveaConfig())
+        if self.fovea_config.rotations > 1:  # the views run side by side (FlightModel.run_many)
             model.prepare_lanes()
         self.fovea_cost = _RunningCost()
         # the calibrated no-target decision the shipping step fitted (flightpose.estimate.detection); None: off
@@ -280,19 +265,33 @@ class Estimator:
             m.covariance if covariance_calibration == "artifact" else covariance_calibration
         )
         self._warp_cache: tuple[bytes, np.ndarray] | None = None
-        # model-based refinement (flightpose.refine.refiner): None follows the artifact (its mesh, and whether
-        # the shipping step enabled it); True needs the artifact's mesh
-        spec = m.refine
-        if refine and spec is None:
-            raise ValueError(
-                f"refine: {model.path} carries no 'flightpose.refine.refiner' mesh to refine with"
-            )
-        self.refiner = (
-            Refiner.from_spec(spec, refine_config)
-            if spec is not None and (refine if refine is not None else spec.enabled)
-            else None
-        )
+        self.refiner = self._make_refiner(refine, refine_config)
         self.refine_cost = _RunningCost()
+
+    def _resolved_fovea(self, fc: FoveaConfig) -> FoveaConfig:
+        """``fc`` with what it leaves open (None) taken from the artifact's ``fovea`` metadata (the
+        defaults of an artifact without one), its quarter-turn views checked against the input size."""
+        model, m = self.model, self.model.metadata
+        fill = fc.fill if fc.fill is not None else (m.fovea.fill if m.fovea else 0.6)
+        its = fc.iterations if fc.iterations is not None else (m.fovea.iterations if m.fovea else 1)
+        rot = fc.rotations if fc.rotations is not None else (m.fovea.rotations if m.fovea else 1)
+        w, h = model.input_size
+        if rot == 4 and w != h:
+            raise ValueError(f"rotations: 4 quarter-turn views need a square input, found {w}x{h}")
+        depth = fc.perspective_depth_d
+        if depth is None:
+            depth = m.fovea.perspective_depth_d if m.fovea else 0.0
+        return replace(fc, fill=fill, iterations=its, rotations=rot, perspective_depth_d=depth)
+
+    def _make_refiner(self, refine: bool | None, refine_config: RefineConfig | None) -> Refiner | None:
+        """Model-based refinement (flightpose.refine.refiner): None follows the artifact (its mesh, and
+        whether the shipping step enabled it); True needs the artifact's mesh."""
+        spec = self.model.metadata.refine
+        if refine and spec is None:
+            raise ValueError(f"refine: {self.model.path} carries no 'flightpose.refine' mesh to refine with")
+        if spec is None or not (refine if refine is not None else spec.enabled):
+            return None
+        return Refiner.from_spec(spec, refine_config)
 
     # ---- the wide pass ---------------------------------------------------------------------------
     def warp(self, image: np.ndarray, K_sensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -365,7 +364,6 @@ class Estimator:
         passes: Passes | None = None,
         budget_s: float | None = None,
         prior_t_mm: np.ndarray | None = None,
-        prior_pose: tuple | None = None,
     ) -> tuple[PoseEstimate, StageTimes]:
         """Pose of the target in the sensor camera for one BGR (or mono) image and its intrinsics.
 
@@ -375,19 +373,9 @@ class Estimator:
         is skipped (``times.fovea_skipped = "deadline"``) when the wide pass leaves too little of it.
         ``prior_t_mm`` (a confident track's predicted position, sensor frame) places the fovea without
         a wide pass; if the fovea pass then finds no pose, the frame falls back to the wide pass.
-        ``prior_pose`` = (R, t mm, 6×6 covariance over (rad, mm)), a confirmed track's prediction:
-        the refinement starts from it with no network pass at all (``refine_start`` "track"); when it
-        does not converge to a score of ``RefineConfig.track_min_score``, the fovea pass placed by the
-        prediction runs, then the wide pass, as without it. The filter's measurement of such a pose is
-        ``times.filter_measurement`` (the edges alone: ``flightpose.track.filter.EdgeInformation``).
         The artifact's no-target rule decides the network's answers (not applied to per-level ablations).
         """
         started = time.perf_counter()
-        if prior_pose is not None and self.refiner is not None and levels is None:
-            tracked = self.refine_from_prior(image, K_sensor, prior_pose, budget_s)
-            if tracked is not None:
-                return tracked
-            prior_t_mm = np.asarray(prior_pose[1], np.float64)
         est, times = self._estimate(image, K_sensor, levels, passes, budget_s, prior_t_mm)
         if levels is not None:  # a per-level ablation is the network's alone
             return est, times
@@ -403,13 +391,13 @@ class Estimator:
             est = no_target(est)
         return est, times
 
-    def refine_from_prior(self, image, K_sensor, prior_pose, budget_s=None, min_score=None, failed=None):
-        """(estimate, times) of the refinement started from a track's prediction ``prior_pose`` =
-        (R, t mm, 6×6 covariance over (rad, mm)), or None when it did not hold the target: not
-        converged, or a score under ``min_score`` (default ``RefineConfig.track_min_score``). ``failed``:
-        a StageTimes that receives the attempt's time and score when it returns None."""
-        from flightpose.track.filter import edge_information_mm
-
+    def refine_from_prior(self, image, K_sensor, prior_pose, budget_s=None, *, min_score: float, failed=None):
+        """(estimate, times, the refinement's result) of the refinement started from a track's
+        prediction ``prior_pose`` = (R, t mm, 6×6 covariance over (rad, mm)) with no network pass
+        (``refine_start`` "track"; what the filter fuses of it is the result's edges alone:
+        ``flightpose.loop.flight_loop``), or None when it did not hold the target: not converged, or a
+        score under ``min_score``. ``failed``: a StageTimes that receives the attempt's time and score
+        when it returns None."""
         R0, t0, cov0 = (np.asarray(v, np.float64) for v in prior_pose)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and in_front(t0)):
             return None
@@ -436,20 +424,15 @@ class Estimator:
         times.refine = time.perf_counter() - t_start
         times.refine_score, times.refine_points = res.score, res.points
         self.refine_cost.add(times.refine)
-        bar = self.refiner.config.track_min_score if min_score is None else min_score
-        if not (res.converged and res.score >= bar):
+        if not (res.converged and res.score >= min_score):
             if failed is not None:
                 failed.refine, failed.refine_score, failed.refine_points = times.refine, res.score, res.points
                 failed.refine_start = "track"
                 failed.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
             return None
-        m = edge_information_mm(res.R, res.t, res.information, cov0)
-        if m is None:
-            return None
         times.pose_from = "refined"
-        times.filter_measurement = m
         est = PoseEstimate("ok", res.R, res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)
-        return est, times
+        return est, times, res
 
     def refined(
         self, image: np.ndarray, K_sensor: np.ndarray, est: PoseEstimate, times: StageTimes, left_s=None
@@ -480,18 +463,10 @@ class Estimator:
         image = _bgr(image)  # once: a mono frame is then not converted again by every pass
         K_sensor = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
         times = StageTimes()
-        if prior_t_mm is not None and not in_front(prior_t_mm):
-            prior_t_mm = None  # a track predicted behind the sensor places nothing: the wide pass looks
-        if prior_t_mm is not None and passes != "wide":
-            close, ft = self.estimate_fovea(
-                image, K_sensor, np.asarray(prior_t_mm, np.float64), levels, final=True
-            )
-            if levels is None:  # a track-placed fovea pose the rule rejects falls back to the wide pass
-                close = apply_rule(self.no_target_rule, close)
-            if close.ok:
-                times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
-                times.pose_from, times.placed_by = "fovea", "track"
-                self.fovea_cost.add(sum(ft))
+        # a track predicted behind the sensor places nothing: the wide pass looks
+        if prior_t_mm is not None and in_front(prior_t_mm) and passes != "wide":
+            close = self._track_placed(image, K_sensor, prior_t_mm, levels, times)
+            if close is not None:
                 return close, times
         t0 = time.perf_counter()
         internal, M = self.warp(image, K_sensor)
@@ -537,6 +512,22 @@ class Estimator:
         if not self.same_target(cue, close):
             return replace(close, status="passes_disagree"), times
         return close, times
+
+    def _track_placed(self, image, K_sensor, prior_t_mm, levels, times: StageTimes) -> PoseEstimate | None:
+        """The fovea pass placed at a track's predicted position, without a wide pass (its stages in
+        ``times``), or None where it found no pose the no-target rule lets through: the frame then
+        falls back to the wide pass."""
+        close, ft = self.estimate_fovea(
+            image, K_sensor, np.asarray(prior_t_mm, np.float64), levels, final=True
+        )
+        if levels is None:  # a track-placed fovea pose the rule rejects falls back to the wide pass
+            close = apply_rule(self.no_target_rule, close)
+        if not close.ok:
+            return None
+        times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
+        times.pose_from, times.placed_by = "fovea", "track"
+        self.fovea_cost.add(sum(ft))
+        return close
 
     def _cell_floor(self, wide_status: str) -> float | None:
         """The objectness the wide pass's most confident cell needs to place the fovea when the pass gave

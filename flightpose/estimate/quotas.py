@@ -6,22 +6,20 @@ from collections.abc import Sequence
 
 import numpy as np
 
+#: The paper's α (cells kept in all) and λ (sharpness of the level assignment); FusionConfig's defaults.
+ALPHA = 10.0
+LAMBDA = 1.0
+
 
 def level_quotas(
-    size: float, reference_sizes: Sequence[float], alpha: float | None = None, lam: float | None = None
+    size: float, reference_sizes: Sequence[float], alpha: float = ALPHA, lam: float = LAMBDA
 ) -> np.ndarray:
     """Cells per pyramid level for an object of 2D size ``size`` (pixels): paper eq. 1–2.
 
     ``Δ_k = |log2(S / s_k)|``, ``N_k = round(α · exp(−λ Δ_k²) / Σ_j exp(−λ Δ_j²))``. With α = 10,
     λ = 1 and s = (32, 64, 128, 256, 512): S = 64 → [2, 6, 2, 0, 0]. λ = 0 spreads evenly; λ → ∞
-    is the hard assignment to the nearest level. ``alpha``/``lam`` left out are FusionConfig's.
+    is the hard assignment to the nearest level.
     """
-    if alpha is None or lam is None:
-        from flightpose.estimate.fusion import FusionConfig  # local: fusion imports this module
-
-        defaults = FusionConfig()
-        alpha = defaults.alpha if alpha is None else alpha
-        lam = defaults.lam if lam is None else lam
     s = np.asarray(reference_sizes, dtype=np.float64)
     if s.ndim != 1 or s.size == 0 or np.any(s <= 0):
         raise ValueError(f"reference_sizes: expected positive sizes, found {list(reference_sizes)}")

@@ -258,7 +258,6 @@ def _worker(conn, model_path: str, threads: int, nice: int, estimator_kwargs: di
         t0 = time.perf_counter()
         try:
             estimate, times = estimator.estimate(decode_colour(image) if compressed else image, K)
-            times.filter_measurement = None
             conn.send(("result", key, estimate, times, time.perf_counter() - t0))
         except Exception as exc:  # one bad frame must not end the detector
             conn.send(("error", key, f"{type(exc).__name__}: {exc}"))

@@ -25,6 +25,12 @@ The classical modes of model-based rendezvous navigation, with the network as th
   silhouette leaves free and re-acquires a lost target, at its own rate, while every frame costs
   decode + refinement + filter.
 
+**Without a refinement mesh** (an artifact without ``refine``, or the refinement off) there is nothing
+to track with: every frame runs the single-frame path on the frame's thread (counted as acquisition),
+the filter's prediction placing its fovea pass (``Tracker.fovea_prior_mm``: the predicted position, no
+wide pass; a fovea pass that finds no pose falls back to the wide pass), and its pose updates the
+filter. No detector runs beside it: the network is on every frame's path already.
+
 **Grey frames in tracking.** The refinement reads luminance only, so a frame that will be tracked
 (:meth:`FlightLoop.wants_grey`) can be decoded straight to grey — for a JPEG about half the decode, the
 largest cost of a tracked frame — and handed over with its ``encoded`` colour bytes: the detector
@@ -32,7 +38,8 @@ decodes those itself, in its process, and a frame that turns out to acquire is d
 
 Every answer says its path (``StageTimes.pose_from``: "wide", "fovea" or "refined" in acquisition,
 "refined" with ``refine_start`` "track" or "tracked" in tracking) and carries the filter's step
-(``StageTimes.track_result``). numpy only: this is the runtime wing.
+(``StageTimes.track_result``). Poses, the prediction and the filter are all in mm (t) and rad: nothing
+converts between them. numpy only: this is the runtime wing.
 """
 
 from __future__ import annotations
@@ -46,12 +53,9 @@ import numpy as np
 from flightpose.estimate.fusion import PoseEstimate
 from flightpose.estimate.pipeline import Estimator, StageTimes
 from flightpose.loop.detector import decode_colour
-from flightpose.track.filter import Tracker, TrackError, filter_measurement, measurement_from_estimate
-from flightpose.track.inputs import MM_TO_M
+from flightpose.track.filter import Prediction, Tracker
+from flightpose.track.inputs import EdgeInformation, TrackError, edge_information, measurement_from_estimate
 from flightpose.wire.protocol import RAW_CHANNELS
-
-#: a 6×6 covariance over (rad, m) → over (rad, mm): divide by this
-_TO_MM = np.outer(MM_TO_M, MM_TO_M)
 
 
 @dataclass
@@ -75,10 +79,11 @@ class FlightLoop:
     """One camera stream through acquisition and tracking (one target). Not thread-safe: one caller.
 
     ``detector``: ``flightpose.loop.detector.ProcessDetector`` in flight, ``InlineDetector`` in evaluation,
-    None for tracking without it (the network then runs only to acquire). ``hold_score``: the
-    refinement's score from which a tracked frame's refinement holds the target (default: the
-    refinement's convergence bar, ``RefineConfig.min_score``). ``max_lost``: without a detector, the
-    consecutive frames the prediction may answer before the loop acquires again."""
+    None for tracking without it (the network then runs only to acquire); an estimator without a
+    refiner (no mesh: every frame runs the network) takes none. ``hold_score``: the refinement's score
+    from which a tracked frame's refinement holds the target (default: the refinement's convergence
+    bar, ``RefineConfig.min_score``). ``max_lost``: without a detector, the consecutive frames the
+    prediction may answer before the loop acquires again."""
 
     def __init__(
         self,
@@ -88,12 +93,20 @@ class FlightLoop:
         hold_score: float | None = None,
         max_lost: int = 10,
     ):
-        if estimator.refiner is None:
-            raise ValueError("estimator: the tracking loop needs an artifact with a refinement mesh")
         self.estimator = estimator
+        # whether a tracked frame is refined from the prediction; False (no mesh): the prediction
+        # places the single-frame path's fovea pass
+        self.refines = estimator.refiner is not None
+        if detector is not None and not self.refines:
+            raise ValueError(
+                "detector: expected None for an estimator without a refiner (its network runs on every "
+                "frame), found a detector"
+            )
         self.tracker = tracker or Tracker()
         self.detector = detector
-        self.hold_score = estimator.refiner.config.min_score if hold_score is None else float(hold_score)
+        if hold_score is None and self.refines:
+            hold_score = estimator.refiner.config.min_score
+        self.hold_score = None if hold_score is None else float(hold_score)
         if isinstance(max_lost, bool) or not isinstance(max_lost, int) or max_lost < 0:
             raise ValueError(f"max_lost: expected an integer ≥ 0, found {max_lost!r}")
         self.max_lost = max_lost
@@ -117,8 +130,8 @@ class FlightLoop:
         """Whether the next frame, of wire ``encoding`` (None: an image file), may be decoded to grey
         with its colour bytes passed as ``step``'s ``encoded``: a JPEG/PNG (a raw frame is a view, its
         decode costs nothing) that will most likely be tracked — a track is held and the loop will not
-        drop it for lost frames first."""
-        if encoding in RAW_CHANNELS or not self.tracker.has_track:
+        drop it for lost frames first (never without a refiner: the network reads colour)."""
+        if not self.refines or encoding in RAW_CHANNELS or not self.tracker.has_track:
             return False
         return self.detector is not None or self._lost < self.max_lost
 
@@ -134,14 +147,9 @@ class FlightLoop:
         before the track's is a new stream: :meth:`reset`). ``encoded``: the frame's colour JPEG/PNG
         bytes where ``image`` is its grey decode (see :meth:`wants_grey`); the detector gets those, and
         a frame that acquires is decoded from them in colour."""
-        stamp = float(stamp)
-        if not math.isfinite(stamp):
-            raise TrackError("stamp", "a finite number of seconds", stamp)
-        last = self.tracker.last_stamp
-        if last is not None and stamp < last:  # the camera's clock went back: a new stream
-            self.reset()
-        self._fuse_detections(stamp)
-        self.stats.frames += 1
+        stamp = self._begin(stamp)
+        if not self.refines:  # nothing to track with: the prediction places the fovea pass
+            return self._acquire(image, K, stamp, budget_s, encoded, self._fovea_prior(stamp))
         prediction = self.tracker.predict(stamp)  # None without a track
         if prediction is not None and self.detector is None and self._lost >= self.max_lost:
             self.tracker.reset()  # lost: the track's guess is not evidence against a new acquisition
@@ -151,30 +159,52 @@ class FlightLoop:
             return self._acquire(image, K, stamp, budget_s, encoded)
         return self._track(image, K, stamp, prediction, budget_s, encoded)
 
+    def _begin(self, stamp) -> float:
+        """A frame's ``stamp`` (s) checked: one before the track's starts a new stream; the detector's
+        results that came in since the last frame are fused first."""
+        stamp = float(stamp)
+        if not math.isfinite(stamp):
+            raise TrackError("stamp", "a finite number of seconds", stamp)
+        last = self.tracker.last_stamp
+        if last is not None and stamp < last:  # the camera's clock went back: a new stream
+            self.reset()
+        self._fuse_detections(stamp)
+        self.stats.frames += 1
+        return stamp
+
+    def _fovea_prior(self, stamp: float):
+        """Where the track places the fovea pass at ``stamp`` (mm; ``Tracker.fovea_prior_mm``), for an
+        artifact trained for one; None otherwise."""
+        return self.tracker.fovea_prior_mm(stamp) if self.estimator.trained_for_fovea else None
+
     # -- the modes --
-    def _acquire(self, image, K, stamp, budget_s, encoded=None):
+    def _acquire(self, image, K, stamp, budget_s, encoded=None, prior_t_mm=None):
+        """The single-frame path on the frame's thread (``prior_t_mm``: where the track places its
+        fovea pass), its pose fused by the filter."""
         if encoded is not None and image.ndim == 2:  # the network reads colour
             image = decode_colour(encoded)
         self.stats.acquisition += 1
         self._lost = 0
-        estimate, times = self.estimator.estimate(image, K, budget_s=budget_s)
-        times.track_result = self.tracker.update(stamp, measurement_from_estimate(estimate))
+        estimate, times = self.estimator.estimate(image, K, budget_s=budget_s, prior_t_mm=prior_t_mm)
+        try:
+            times.track_result = self.tracker.update(stamp, measurement_from_estimate(estimate))
+        except Exception as exc:  # the pose does not need the filter: it goes out unfiltered
+            self.reset()
+            times.track_error = exc
         return estimate, times
 
-    def _track(self, image, K, stamp, prediction, budget_s, encoded=None):
-        prior = (prediction.R, prediction.t * 1e3, prediction.covariance / _TO_MM)
-        failed = StageTimes(placed_by="track")
-        got = self.estimator.refine_from_prior(
-            image, K, prior, budget_s, min_score=self.hold_score, failed=failed
-        )
-        if got is not None:
-            estimate, times = got
+    def _track(self, image, K, stamp, prediction: Prediction, budget_s, encoded=None):
+        """A frame with a track: refined from the prediction, or answered by it where the refinement
+        does not hold the target (an acquisition where that gap dropped the track); offered to the
+        detector."""
+        estimate, times, edges = self._refine(image, K, prediction, budget_s)
+        if edges is not None:
             self.stats.refined += 1
             self._lost = 0
             score = float(times.refine_score)
-            times.track_result = self.tracker.update(stamp, filter_measurement(estimate, times))
+            times.track_result = self.tracker.update(stamp, edges)
         else:
-            times, score = failed, float("nan")
+            score = float("nan")
             r = self.tracker.update(stamp, None)
             times.track_result = r
             if not r.has_track:  # the gap dropped the track: this frame acquires
@@ -183,12 +213,30 @@ class FlightLoop:
             self.stats.tracked += 1
             self._lost += 1
             times.pose_from = "tracked"
-            estimate = PoseEstimate("ok", r.R, r.t * 1e3, covariance=r.covariance / _TO_MM)
+            estimate = PoseEstimate("ok", r.R, r.t, covariance=r.covariance)
         self._remember(stamp, score)
         colour = encoded if image.ndim == 2 else None  # the detector decodes it in its process
         if self.detector is not None and self.detector.submit(stamp, image, K, encoded=colour):
             self.stats.offered += 1
         return estimate, times
+
+    def _refine(
+        self, image, K, prediction: Prediction, budget_s
+    ) -> tuple[PoseEstimate | None, StageTimes, EdgeInformation | None]:
+        """(estimate, times, the edges the filter fuses) of the refinement started from ``prediction``
+        (one start, its covariance the prior); (None, the attempt's times, None) where it did not hold
+        the target (not converged, a score under ``hold_score``, or edges that are not numbers)."""
+        failed = StageTimes(placed_by="track")
+        prior = (prediction.R, prediction.t, prediction.covariance)
+        got = self.estimator.refine_from_prior(
+            image, K, prior, budget_s, min_score=self.hold_score, failed=failed
+        )
+        if got is not None:
+            estimate, times, result = got
+            edges = edge_information(result.R, result.t, result.information, prediction.covariance)
+            if edges is not None:
+                return estimate, times, edges
+        return None, failed, None
 
     # -- the detector's results --
     def _remember(self, stamp: float, score: float) -> None:

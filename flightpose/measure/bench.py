@@ -23,7 +23,8 @@ frame of a stream acquires, the rest are refined from the pose filter's predicti
 with the network beside them in a detector process; stamps on the wall clock. The network's session is
 timed alone between frames (``session_reference_ms``, outside the frames' clock), and the result is
 judged against the flight budget (``budget_verdict``: ≥ 60 FPS and p99 ≤ 30 ms, or p99 ≤ 5× that
-session's p50). An artifact without a refinement mesh: the track places the fovea pass instead.
+session's p50). An artifact without a refinement mesh runs the same loop with nothing to track with:
+every frame runs the single-frame path, the track placing its fovea pass, stamped at the set's rate.
 
     flightpose bench --model models/cube.onnx --threads 2 --json out.json
     flightpose bench --model models/cube.onnx --vs models/cube_int8.onnx --frames 300
@@ -45,19 +46,19 @@ from typing import Any
 
 import numpy as np
 
-from flightpose.measure.bench_frames import (  # noqa: F401  (re-exported: bench's frames)
+from flightpose.measure.bench_frames import (
     CAMERA_ID,
     ENCODINGS,
     Frame,
     dataset_frames,
     encode_frames,
-    sequence_frames,
     stream_frames,
     synthetic_frames,
 )
-from flightpose.track.filter import Tracker, filter_measurement
-from flightpose.wire import protocol as P
+from flightpose.track.filter import Tracker
+from flightpose.track.inputs import measurement_from_estimate
 from flightpose.wire import telemetry as T
+from flightpose.wire.pixels import decode_pixels
 from flightpose.wire.protocol import KNOWN_CAMERAS
 
 #: The end-to-end stage, by its wire name (``timings_ms.total``, the last of ``telemetry.STAGES``).
@@ -65,7 +66,8 @@ TOTAL = T.STAGES[-1].name
 #: The bench's columns: the service's stages (``telemetry.STAGES``) less the two a frame from memory
 #: skips (queue: no socket buffer; parse: no header), plus ``track``, the pose filter's update on the
 #: frame's pose (flightpose.track.filter, stamps at 5 Hz), which the service runs after it stamps ``total``.
-#: Here ``total`` covers decode → track.
+#: Here ``total`` covers decode → track. Through the stream loop (``--track``) the loop's own update is
+#: inside its step, so ``track`` is 0 and ``total`` covers it.
 STAGES = (*(s.name for s in T.STAGES if s.name not in ("queue", "parse", TOTAL)), "track", TOTAL)
 #: The fovea pass (two-pass artifacts): statistics over the frames it ran on.
 FOVEA_STAGES = tuple(s for s in STAGES if s.startswith("fovea_"))
@@ -106,13 +108,14 @@ class Runner:
         self.first_ms: float | None = None
         self.statuses: dict[str, int] = {}
         self.pose_from: dict[str, int] = {}
-        # Without closed_loop the frames are independent poses, so most updates take the gate's
-        # rejection path; with it (``--track``: a stream in time order) the frames run serve's stream
-        # loop (start_loop), or, for an artifact without a mesh, the track places the fovea pass.
-        self.closed_loop = bool(closed_loop) and self.estimator.trained_for_fovea
+        # Without closed_loop the frames are independent poses through the single-frame path and the
+        # filter's update, most of which take the gate's rejection path; with it (``--track``: a stream
+        # in time order) the frames run serve's stream loop (start_loop).
+        self.closed_loop = bool(closed_loop)
         self.tracker = Tracker()
         self.track_stamp = 0.0
-        self.frame_period_s = 0.2  # the stream's camera rate, for the filter without a loop (5 Hz)
+        # the stream's camera rate (5 Hz): the stamps of the frames no detector runs beside
+        self.frame_period_s = 0.2
         self.loop = self.detector = None
         self._loop_options = {"fovea_config": FoveaConfig(rotations=fovea_rotations), "refine": refine}
         self.input_modes = tuple(self.model.metadata.input_modes)
@@ -123,16 +126,19 @@ class Runner:
         self._reference_input = np.full((h, w, 3), 128, np.uint8)
 
     def start_loop(self) -> None:
-        """With a refinement mesh, the loop of serve --track: acquisition, then tracking with the
-        network beside it in its own process (flightpose.loop.detector), as the service runs it."""
-        if not self.closed_loop or self.estimator.refiner is None:
+        """The loop of serve --track (flightpose.loop.flight_loop), as the service runs it: with a
+        refinement mesh, acquisition then tracking with the network beside it in its own process
+        (flightpose.loop.detector); without one, the track placing each frame's fovea pass."""
+        if not self.closed_loop:
             return
-        from flightpose.loop.detector import ProcessDetector
         from flightpose.loop.flight_loop import FlightLoop
 
-        self.detector = ProcessDetector(self.path, threads=1, estimator_kwargs=self._loop_options)
-        if not self.detector.wait_ready(120.0):
-            raise RuntimeError(f"the detector process did not start: {self.detector.stats.last_error}")
+        if self.estimator.refiner is not None:
+            from flightpose.loop.detector import ProcessDetector
+
+            self.detector = ProcessDetector(self.path, threads=1, estimator_kwargs=self._loop_options)
+            if not self.detector.wait_ready(120.0):
+                raise RuntimeError(f"the detector process did not start: {self.detector.stats.last_error}")
         self.loop = FlightLoop(self.estimator, self.tracker, self.detector)
 
     def new_stream(self) -> None:
@@ -142,6 +148,16 @@ class Runner:
         else:
             self.tracker.reset()
 
+    def _stamp(self, wall_s: float) -> float:
+        """A frame's capture stamp (s): the wall clock where a detector runs beside the loop, as a
+        camera streaming at the loop's own rate stamps them (the detector's lag is then the frames that
+        really pass while it runs); else the stream's rate (``frame_period_s``), the recorded motion
+        per frame."""
+        if self.detector is not None:
+            return wall_s
+        self.track_stamp += self.frame_period_s
+        return self.track_stamp
+
     def close(self) -> None:
         if self.detector is not None:
             self.detector.close()
@@ -150,20 +166,15 @@ class Runner:
         t0 = time.perf_counter()
         # as the service decodes: a JPEG frame the loop will track straight to grey
         grey = self.loop is not None and self.loop.wants_grey(frame.header.encoding)
-        image = P.decode_pixels(frame.header, frame.payload, self.input_modes, grey=grey)
+        image = decode_pixels(frame.header, frame.payload, self.input_modes, grey=grey)
         t1 = time.perf_counter()
-        if self.loop is not None:  # the loop steps the filter itself (its time is in the frame's stages)
-            # stamps on the wall clock, as a camera streaming at the loop's own rate stamps them: the
-            # detector's lag is then the frames that really pass while it runs
-            estimate, st = self.loop.step(image, K, t0, encoded=frame.payload if grey else None)
+        if self.loop is not None:  # the loop steps the filter itself (its time is in the frame's total)
+            estimate, st = self.loop.step(image, K, self._stamp(t0), encoded=frame.payload if grey else None)
             t2 = t3 = time.perf_counter()
         else:
-            self.track_stamp += self.frame_period_s
-            prior = self.tracker.fovea_prior_mm(self.track_stamp) if self.closed_loop else None
-            pose = self.tracker.refine_prior_mm(self.track_stamp) if self.closed_loop else None
-            estimate, st = self.estimator.estimate(image, K, prior_t_mm=prior, prior_pose=pose)
+            estimate, st = self.estimator.estimate(image, K)
             t2 = time.perf_counter()
-            self.tracker.update(self.track_stamp, filter_measurement(estimate, st))
+            self.tracker.update(self._stamp(t0), measurement_from_estimate(estimate))
             t3 = time.perf_counter()
         total = (t3 - t0) * 1e3
         if self.first_ms is None:
@@ -218,15 +229,20 @@ class Runner:
             if self.estimator.passes != "wide"
             else None,
             "pose_from": self.pose_from,
-            # the tracking loop: frames per path and the detector beside it (its runs' seconds)
-            "loop": None
-            if self.loop is None
-            else {
-                **self.loop.stats.snapshot(),
-                "detector_runs": self.detector.stats.finished,
-                "detector_s": stats(self.detector.stats.seconds),
-            },
+            "loop": self._loop_summary(),
         }
+
+    def _loop_summary(self) -> dict[str, Any] | None:
+        """The stream loop's frames per path and the detector beside it (its runs' seconds) where one
+        ran; None without the loop."""
+        if self.loop is None:
+            return None
+        out: dict[str, Any] = self.loop.stats.snapshot()
+        if self.detector is not None:
+            out.update(
+                detector_runs=self.detector.stats.finished, detector_s=stats(self.detector.stats.seconds)
+            )
+        return out
 
 
 def stats(values: list[float]) -> dict[str, float | None]:
@@ -363,7 +379,7 @@ def _timed_frames(
             + (
                 "stamped on the wall clock, closed loop (acquisition, then tracking: each frame refined from "
                 "the filter's prediction, the network beside it in a detector process)"
-                if runners[0].loop is not None
+                if runners[0].detector is not None
                 else f"stamped at {rate}, closed loop (the track places the fovea pass)"
             )
         )
@@ -412,8 +428,8 @@ def _timed_run(
                 r.new_stream()
             walls[j] += r.step(*frames_list[i % len(frames_list)]) / 1e3
         if i % SESSION_REFERENCE_EVERY == 0:  # outside the frames' clock and their wall time
-            for r in runners:
-                if r.loop is not None:  # the other paths run the session in every frame
+            for r in runners:  # the tracking loop's; the other paths run the session in every frame
+                if r.detector is not None:
                     r.time_session()
         i += 1
     elapsed = time.perf_counter() - start
@@ -578,7 +594,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads < 1 or (args.frames is not None and args.frames < 1) or args.warmup < 0:
         print("flightpose bench: error: --threads and --frames must be ≥ 1, --warmup ≥ 0", file=sys.stderr)
         return 2
-    from flightpose.bop.reader import BopFormatError
+    from flightpose.bop.layout import BopFormatError
     from flightpose.estimate.artifact import MetadataError
     from flightpose.estimate.model import ModelError
 

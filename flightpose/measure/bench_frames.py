@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightpose.core.camera import SWISSCUBE_SENSOR
+from flightpose.core.intrinsics import SWISSCUBE_SENSOR
 from flightpose.wire import protocol as P
 from flightpose.wire.protocol import KNOWN_CAMERAS
 
@@ -38,7 +38,7 @@ def dataset_frames(root: str, split: str, n: int) -> list[tuple[bytes, np.ndarra
 
     records = BopDataset(root).split(split)
     if not records:
-        from flightpose.bop.reader import BopFormatError
+        from flightpose.bop.layout import BopFormatError
 
         raise BopFormatError(Path(root) / f"{split}.txt", "images", "at least one image", "none")
     idx = np.unique(np.linspace(0, len(records) - 1, min(n, len(records))).round().astype(int))
@@ -62,7 +62,8 @@ def stream_frames(root: str, split: str, n: int) -> tuple[list[tuple[bytes, np.n
 
 def _stream_records(root: str, split: str, n: int) -> list[tuple[Path, np.ndarray, object]]:
     """(image path, K, scene) of the first ``n`` images of a split in time order."""
-    from flightpose.bop.reader import BopDataset, BopFormatError
+    from flightpose.bop.layout import BopFormatError
+    from flightpose.bop.reader import BopDataset
 
     records = sorted(BopDataset(root).split(split), key=lambda r: (r.scene_id, r.image_id, r.gt_index))
     if not records:

@@ -24,8 +24,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from flightpose.bop.layout import recorded_frame_rate_hz
-from flightpose.bop.reader import BopDataset, BopFormatError
+from flightpose.bop.layout import BopFormatError, recorded_frame_rate_hz
+from flightpose.bop.reader import BopDataset
 from flightpose.estimate.fusion import FusionConfig
 from flightpose.measure import metrics
 from flightpose.measure.eval_report import format_paths, format_table, format_temporal, plot_accuracy_vs_depth
@@ -120,15 +120,14 @@ def evaluate(
     a pose), "per_level" ({level: {"add_0.1d": {...}}}, with per_level: the whole pipeline, both
     passes, with fusion restricted to that level), "n_frames", "frames" (per-frame errors), ...}.
     Accuracies are percentages; an empty bin is None. `passes`: "wide", "fovea" or "both" (default:
-    what the artifact serves). `track`: the loop of ``serve --track``: each sequence in time order
-    beside a pose filter (at `track_rate_hz`, None: the set's recorded rate or 5 Hz; `track_config` a
-    TrackConfig), the track placing the fovea pass of a two-pass artifact (no wide pass;
-    "track_placed_frames" counts them); the raw table, now of the
-    poses the filter was fed, gains the temporal scores, "tracked" holds the filtered poses' table
+    what the artifact serves). `track`: the loop of ``serve --track`` (flightpose.loop.flight_loop)
+    over each sequence in time order (stamps at `track_rate_hz`, None: the set's recorded rate or 5 Hz;
+    `track_config` a TrackConfig; "track_placed_frames" counts the frames whose fovea the track placed);
+    the raw table gains the temporal scores, "tracked" holds the filtered poses' table
     (`score_tracked`) and "tracked_frames" their per-frame errors. `mono`: each frame is read as
     one grey channel (cv2.IMREAD_GRAYSCALE), as a monochrome camera delivers it, so the same frames
     score colour and mono. `refine`: model-based refinement against the full frame on (True) or off
-    (False); None: what the artifact says (`refine_config`: a flightpose.refine.refiner.RefineConfig). The
+    (False); None: what the artifact says (`refine_config`: a flightpose.refine.config.RefineConfig). The
     result's "paths" section (``path_report``) counts the frames each path answered, the refinement's
     score distribution, the frames it made worse or better than the network's pose, each path's NEES.
     """
@@ -136,13 +135,27 @@ def evaluate(
     options.update(fovea_config=fovea_config, refine=refine, refine_config=refine_config)
     model, model_path, estimator = _estimator(model, threads, options)
     dataset = BopDataset(dataset_root)
-    track_rate_hz = recorded_frame_rate_hz(dataset_root) if track_rate_hz is None else track_rate_hz
-    records = _split_records(dataset, split, obj_id, limit)
-    diameter = dataset.diameter(obj_id)
+    records, diameter = _split_records(dataset, split, obj_id, limit), dataset.diameter(obj_id)
     pts = metrics.sample_vertices(dataset.load_mesh(obj_id).vertices, n_points, seed)
-    levels, started = model.metadata.levels, time.perf_counter()
-    # with track, the track places the fovea pass as it does in `serve --track` (closed loop)
-    loop = (track_rate_hz, track_config) if track and estimator.trained_for_fovea else None
+    rate_hz = recorded_frame_rate_hz(dataset_root) if track_rate_hz is None else track_rate_hz
+    tracking = dict(rate_hz=rate_hz, config=track_config) if track else None
+    result, frames, seconds = _scored_run(
+        estimator, dataset, records, pts, per_level, mono, progress, tracking, diameter, split, depth_bins
+    )
+    result.update(split=split, dataset=str(Path(dataset_root)), model=model_path)
+    run = dict(mono=mono, diameter_mm=diameter, n_points=n_points, seed=seed)
+    result.update(_provenance(model, estimator, records, run, seconds), frames=frames)
+    return result
+
+
+def _scored_run(
+    estimator, dataset, records, pts, per_level, mono, progress, tracking, diameter, split, depth_bins
+) -> tuple[dict[str, Any], list[dict], float]:
+    """The pipeline over `records` (with `tracking` = {"rate_hz", "config"}: the loop of `serve --track`,
+    flightpose.loop.flight_loop, over each sequence) and its tables: (the result: `_tables` and the
+    tracked sections, the per-frame records, the seconds per image run)."""
+    levels, started = estimator.model.metadata.levels, time.perf_counter()
+    loop = (tracking["rate_hz"], tracking["config"]) if tracking else None
     runs, n_images = _run_pipeline(estimator, records, len(levels) if per_level else 0, mono, progress, loop)
     images = [_image_name(rec, dataset.root) for rec in records]
     frames = [
@@ -151,20 +164,24 @@ def evaluate(
     ]
     level_frames = _level_frames(records, images, runs, levels, pts) if per_level else {}
     elapsed = time.perf_counter() - started
+    result = _tables(frames, level_frames, runs, diameter, depth_bins)
+    if tracking:
+        sections = _tracked_sections(
+            records, runs, pts, diameter, split, depth_bins=depth_bins, images=images, **tracking
+        )
+        result.update(sections)
+    return result, frames, elapsed / max(1, n_images)
 
+
+def _tables(frames: list[dict], level_frames: dict, runs, diameter: float, depth_bins: str) -> dict[str, Any]:
+    """The raw frames' tables: `summarize`'s, "paths", "cell_placed_frames", and where `level_frames`
+    holds them (per_level) the per-level table with those frames."""
     result = summarize(frames, diameter, depth_bins)
     result["paths"] = path_report(frames, diameter)
     result["cell_placed_frames"] = _cell_placed_frames(runs)
-    if per_level:
+    if level_frames:
         result["per_level"] = _per_level_table(level_frames, result, diameter, depth_bins)
         result["level_frames"] = level_frames
-    if track:
-        tracking = dict(depth_bins=depth_bins, rate_hz=track_rate_hz, config=track_config, images=images)
-        result.update(_tracked_sections(records, runs, pts, diameter, split, **tracking))
-    result.update(split=split, dataset=str(Path(dataset_root)), model=model_path)
-    run = dict(mono=mono, diameter_mm=diameter, n_points=n_points, seed=seed)
-    result.update(_provenance(model, estimator, records, run, elapsed / max(1, n_images)))
-    result["frames"] = frames
     return result
 
 
@@ -211,18 +228,14 @@ def _provenance(model, estimator, records, run: dict[str, Any], seconds_per_fram
 def _tracked_sections(records, runs, pts, diameter, split, **tracking) -> dict[str, Any]:
     """`evaluate(track=True)`'s additions: the raw temporal scores, "tracked" (`score_tracked`'s table
     and the split), "tracked_frames" and "track_placed_frames" (the frames whose fovea the track
-    placed); `tracking` are score_tracked's keyword arguments but the measurements, which are the
-    runs' own (``StageTimes.filter_measurement``)."""
-    from flightpose.track.filter import filter_measurement
-
+    placed); `tracking` are score_tracked's keyword arguments but the filter's steps and measurements,
+    which are the loop's own (``StageTimes.track_result``, each with the measurement it was given)."""
     estimates = [estimate for estimate, _, _ in runs]
     results = [getattr(times, "track_result", None) for _, _, times in runs]
-    if all(r is not None for r in results):  # the tracking loop ran the filter (flightpose.loop.flight_loop)
-        given = [
-            None if times.pose_from == "tracked" else filter_measurement(est, times) for est, _, times in runs
-        ]
-    else:
-        given, results = [getattr(times, "filter_measurement", None) for _, _, times in runs], None
+    if all(r is not None for r in results):  # the loop's filter (flightpose.loop.flight_loop)
+        given = [r.measurement for r in results]
+    else:  # a filter error reset the loop's track on some frame: score_tracked filters the poses anew
+        given, results = None, None
     raw_temporal, tracked, tracked_frames = score_tracked(
         records, estimates, pts, diameter, measurements=given, results=results, **tracking
     )
@@ -269,57 +282,57 @@ def _run_pipeline(
     pipeline run per image, whatever its number of instances. With `n_levels`, each level also alone
     (all α cells of the quota go to it, one reference size: the paper's single-level rows).
 
-    `loop` = (rate_hz, TrackConfig or None): the loop of ``serve --track``. Each sequence runs in
-    time order. With the artifact's refinement, through ``flightpose.loop.flight_loop.FlightLoop``:
-    acquisition, then tracking (each frame refined from the filter's prediction) with the network
-    beside it as an ``InlineDetector`` (its pose of a frame is fused at the next frame: the lag of a
-    detector that finishes within a frame period, deterministic); the filter's steps are the loop's
-    (``StageTimes.track_result``). Without a refinement, beside a pose filter that places the fovea
-    (no wide pass; ``placed_by`` "track"), which `score_tracked` then reproduces exactly."""
-    from flightpose.track.filter import TrackConfig, Tracker, filter_measurement
-
+    `loop` = (rate_hz, TrackConfig or None): the loop of ``serve --track``
+    (``flightpose.loop.flight_loop.FlightLoop``), a new one for each sequence, which runs in time order.
+    With the artifact's refinement: acquisition, then tracking (each frame refined from the filter's
+    prediction) with the network beside it as an ``InlineDetector`` (its pose of a frame is fused at
+    the next frame: the lag of a detector that finishes within a frame period, deterministic); without
+    one, every frame through the single-frame path, the track placing its fovea pass (no wide pass;
+    ``placed_by`` "track"). The filter's steps are the loop's (``StageTimes.track_result``)."""
     cache: dict[Path, tuple] = {}
     order = [i for seq in split_sequences(records, loop[0]) for i in seq] if loop else range(len(records))
-    tracker, flight, sequence = None, None, None
+    flight, sequence = None, None
     for i in _progress(order, len(records), progress):
         rec = records[i]
         if loop and (rec.scene_id, rec.gt_index) != sequence:
-            tracker, sequence = Tracker(loop[1] or TrackConfig()), (rec.scene_id, rec.gt_index)
-            flight = _flight_loop(estimator, tracker)
+            flight, sequence = _flight_loop(estimator, loop[1]), (rec.scene_id, rec.gt_index)
         if rec.image_path in cache:
             continue
         # as the service decodes: a colour frame the loop will track straight to grey, its file's bytes
         # to the detector
-        grey = flight is not None and not mono and flight.wants_grey()
-        encoded = Path(rec.image_path).read_bytes() if grey else None
-        if grey:
-            image = cv2.imdecode(np.frombuffer(encoded, np.uint8), cv2.IMREAD_GRAYSCALE)
-        else:
-            image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
-        if image is None:
-            raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
-        stamp = frame_stamp(rec, loop[0]) if tracker else None
+        image, encoded = _read_frame(rec, mono, grey=flight is not None and not mono and flight.wants_grey())
         if flight is not None:
-            estimate, times = flight.step(image, rec.K, stamp, encoded=encoded)
+            estimate, times = flight.step(image, rec.K, frame_stamp(rec, loop[0]), encoded=encoded)
         else:
-            prior = tracker.fovea_prior_mm(stamp) if tracker else None
-            pose = tracker.refine_prior_mm(stamp) if tracker else None
-            estimate, times = estimator.estimate(image, rec.K, prior_t_mm=prior, prior_pose=pose)
-            if tracker:
-                tracker.update(stamp, filter_measurement(estimate, times))
+            estimate, times = estimator.estimate(image, rec.K)
         singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(n_levels)]
         cache[rec.image_path] = (estimate, singles, times)
     return [cache[rec.image_path] for rec in records], len(cache)
 
 
-def _flight_loop(estimator, tracker):
-    """The tracking loop of one sequence (None for an artifact without a refinement mesh)."""
-    if estimator.refiner is None:
-        return None
+def _read_frame(rec, mono: bool, grey: bool) -> tuple[np.ndarray, bytes | None]:
+    """A record's image (``mono``: one grey channel, as a monochrome camera delivers it; ``grey``: a
+    colour file decoded straight to grey) and, with ``grey``, its file's bytes (what the detector
+    decodes in colour)."""
+    encoded = Path(rec.image_path).read_bytes() if grey else None
+    if grey:
+        image = cv2.imdecode(np.frombuffer(encoded, np.uint8), cv2.IMREAD_GRAYSCALE)
+    else:
+        image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
+    if image is None:
+        raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
+    return image, encoded
+
+
+def _flight_loop(estimator, config):
+    """The loop of one sequence, its filter a new ``Tracker(config)`` (None: the defaults); with the
+    artifact's refinement, the network beside it as an ``InlineDetector``."""
     from flightpose.loop.detector import InlineDetector
     from flightpose.loop.flight_loop import FlightLoop
+    from flightpose.track.filter import TrackConfig, Tracker
 
-    return FlightLoop(estimator, tracker, detector=InlineDetector(estimator))
+    detector = InlineDetector(estimator) if estimator.refiner is not None else None
+    return FlightLoop(estimator, Tracker(config or TrackConfig()), detector=detector)
 
 
 def _image_name(rec, root: Path) -> str:
@@ -361,7 +374,7 @@ def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
 
 
 def _nees(rec, estimate) -> float | None:
-    from flightpose.track.filter import nees, pose_error
+    from flightpose.track.consistency import nees, pose_error
 
     cov = np.asarray(estimate.covariance, np.float64)
     if not np.all(np.isfinite(cov)):
@@ -449,8 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--track",
         action="store_true",
-        help="run serve --track's loop: each sequence in time order through the pose filter "
-        "(flightpose.track.filter), the track placing the fovea pass (no wide pass); a 'tracked' table, "
+        help="run serve --track's loop (flightpose.loop.flight_loop): each sequence in time order through "
+        "the pose filter, tracked by refinement (an artifact with a mesh) or the track placing the fovea "
+        "pass (without one); a 'tracked' table, "
         "jitter, lag, NEES, gated-out poses (use without --limit: a subset is not a sequence)",
     )
     p.add_argument(
@@ -546,6 +560,21 @@ def write_overlays(
     return overlay.write(directory, shots, corners, diameter)
 
 
+def _print_result(result: dict[str, Any]) -> None:
+    """The tables `flightpose eval` prints: the raw one, the paths, and the tracked one with --track."""
+    print(format_table(result))
+    print(format_paths(result["paths"]))
+    if result.get("cell_placed_frames"):
+        print(
+            f"fovea placed by the wide pass's most confident cell (its levels gave no pose) in "
+            f"{result['cell_placed_frames']} of {result['n_frames']} frames"
+        )
+    if "tracked" in result:
+        print(f"\ntracked (pose filter, {result['tracked']['rate_hz']:g} Hz nominal):")
+        print(format_table(result["tracked"]))
+        print(format_temporal(result))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from flightpose.estimate.artifact import MetadataError
@@ -580,17 +609,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (BopFormatError, MetadataError, ModelError, FileNotFoundError, ValueError) as exc:
         print(f"flightpose eval: error: {exc}", file=sys.stderr)
         return 2
-    print(format_table(result))
-    print(format_paths(result["paths"]))
-    if result.get("cell_placed_frames"):
-        print(
-            f"fovea placed by the wide pass's most confident cell (its levels gave no pose) in "
-            f"{result['cell_placed_frames']} of {result['n_frames']} frames"
-        )
-    if "tracked" in result:
-        print(f"\ntracked (pose filter, {result['tracked']['rate_hz']:g} Hz nominal):")
-        print(format_table(result["tracked"]))
-        print(format_temporal(result))
+    _print_result(result)
     if args.plot:
         try:
             print(f"plot: {plot_accuracy_vs_depth(result, args.plot)}")

@@ -18,7 +18,7 @@ import numpy as np
 
 from flightpose.core.geometry import matrix_to_quaternion
 from flightpose.measure import metrics
-from flightpose.track.filter import TemporalSums, nees, pose_error, temporal_sums
+from flightpose.track.consistency import TemporalSums, nees, pose_error, temporal_sums
 
 BIN_KEYS = (*metrics.DEPTH_BIN_NAMES, "all")
 PER_LEVEL_KEY = "add_0.1d"
@@ -138,7 +138,7 @@ def summarize(frames: list[dict], diameter: float, depth_bins: str = "thirds") -
 def temporal_scores(sums, nees_values) -> dict[str, Any]:
     """Jitter, lag and NEES of one pose stream (``flightpose.track.filter.temporal_sums`` over its sequences and
     the per-frame NEES values), the keys and units of ``flightpose eval --track``."""
-    from flightpose.track.filter import nees_band
+    from flightpose.track.consistency import nees_band
 
     v = np.asarray([x for x in nees_values if np.isfinite(x)], np.float64)
 
@@ -147,7 +147,7 @@ def temporal_scores(sums, nees_values) -> dict[str, Any]:
 
     return {
         "jitter_deg": num(sums.jitter_deg),
-        "jitter_mm": num(sums.jitter_trans * 1e3),
+        "jitter_mm": num(sums.jitter_trans),
         "jitter_pairs": sums.pairs,
         "lag_frames": num(sums.lag_frames_rot),
         "lag_frames_trans": num(sums.lag_frames_trans),
@@ -159,9 +159,9 @@ def temporal_scores(sums, nees_values) -> dict[str, Any]:
 
 
 class StreamPose(NamedTuple):
-    """A pose of a stream as the pose filter keeps it: ``R`` model → camera, ``t`` in m, ``covariance``
-    6×6 over (δθ rad, δt m) or None. ``track.Measurement``, ``track.TrackResult`` and a
-    ``protocol.Pose`` read with ``unit="m"`` have the same three fields and serve as well."""
+    """A pose of a stream as the pose filter keeps it: ``R`` model → camera, ``t`` in mm, ``covariance``
+    6×6 over (δθ rad, δt mm) or None. ``track.Measurement``, ``track.TrackResult`` and a
+    ``protocol.Pose`` (read in mm, its default) have the same three fields and serve as well."""
 
     R: np.ndarray
     t: np.ndarray
@@ -178,7 +178,7 @@ class TrackedScores:
     Frames come through `add` in time order; `end_sequence` closes a sequence (jitter and lag pairs
     never straddle two; ``flightpose.track.filter.temporal_sums`` per sequence, pooled). NEES is each pose's
     error under its own covariance, ``nees(pose_error(truth, pose), covariance)``, wherever the pose has
-    one. Poses are `StreamPose`-like (R, t in m, covariance or None)."""
+    one. Poses are `StreamPose`-like (R, t in mm, covariance or None)."""
 
     raw_sums: TemporalSums = field(default_factory=TemporalSums)  # of the closed sequences
     tracked_sums: TemporalSums = field(default_factory=TemporalSums)
@@ -186,18 +186,18 @@ class TrackedScores:
     tracked_nees: list[float] = field(default_factory=list)
     _open: list[tuple] = field(default_factory=list, repr=False)  # (R_true, t_true, raw, tracked)
 
-    def add(self, R_true: np.ndarray, t_true_m: np.ndarray, raw, tracked, measured) -> float | None:
-        """One frame of the open sequence against its truth (R, t in m): the raw pose (jitter and lag;
+    def add(self, R_true: np.ndarray, t_true_mm: np.ndarray, raw, tracked, measured) -> float | None:
+        """One frame of the open sequence against its truth (R, t in mm): the raw pose (jitter and lag;
         None: none), the filtered pose (None: no track), and what the filter measured, whose NEES is
         the raw stream's (None: nothing; a replay's raw pose is its measurement). Returns the filtered
         pose's NEES (None where it has no pose or no covariance; not finite for a far-off pose)."""
-        self._open.append((R_true, t_true_m, raw, tracked))
+        self._open.append((R_true, t_true_mm, raw, tracked))
         if measured is not None and measured.covariance is not None:
-            error = pose_error(R_true, t_true_m, measured.R, measured.t)
+            error = pose_error(R_true, t_true_mm, measured.R, measured.t)
             self.raw_nees.append(nees(error, measured.covariance))
         if tracked is None or tracked.covariance is None:
             return None
-        value = nees(pose_error(R_true, t_true_m, tracked.R, tracked.t), tracked.covariance)
+        value = nees(pose_error(R_true, t_true_mm, tracked.R, tracked.t), tracked.covariance)
         self.tracked_nees.append(value)
         return value
 
@@ -243,7 +243,8 @@ def _filter_sequence(
     records: Sequence, estimates: Sequence, config, rate_hz: float, measurements: Sequence | None = None
 ) -> list[tuple]:
     """One sequence through a fresh pose filter: (measurement or None, tracker result) per frame."""
-    from flightpose.track.filter import Tracker, measurement_from_estimate
+    from flightpose.track.filter import Tracker
+    from flightpose.track.inputs import measurement_from_estimate
 
     tracker = Tracker(config)
     steps = []
@@ -265,7 +266,7 @@ def _tracked_frame(rec, est, r, pts: np.ndarray, image: str) -> dict[str, Any]:
         "mode": r.mode,
         "gated_out": bool(r.gated_out),
         "mahalanobis": float(r.mahalanobis) if np.isfinite(r.mahalanobis) else None,
-        **record_errors(r.R if has else None, r.t * 1e3 if has else None, rec, pts),
+        **record_errors(r.R if has else None, r.t if has else None, rec, pts),
     }
 
 
@@ -292,7 +293,7 @@ def score_tracked(
     plus jitter_deg, jitter_mm, lag_frames, lag_frames_trans, nees_mean, nees_band, gated_out, ...,
     and the tracked per-frame errors, in the order of `records` so both tables share depth bins;
     `images` names them as the raw frames do). `measurements[i]`: what the filter fuses of frame i where
-    it is not the estimate itself (``StageTimes.filter_measurement``; None: the estimate).
+    it is not the estimate itself (a refinement's edges: ``TrackResult.measurement``; None: the estimate).
     `results[i]`: the filter's own step on frame i where a loop already ran it (``StageTimes.track_result``
     of ``flightpose.loop.flight_loop``, whose filter also fused late detections): scored as they are, with
     `measurements[i]` (None: the frame fused nothing) as the raw measurement, instead of re-filtering.
@@ -314,8 +315,8 @@ def score_tracked(
         else:
             steps = _filter_sequence(recs, ests, config, rate_hz, given)
         for i, rec, est, (m, r) in zip(idx, recs, ests, steps, strict=True):
-            raw = StreamPose(est.R, est.t * 1e-3) if est.ok else None
-            scores.add(rec.R, rec.t_mm * 1e-3, raw, r if r.has_track else None, m)
+            raw = StreamPose(est.R, est.t) if est.ok else None
+            scores.add(rec.R, rec.t_mm, raw, r if r.has_track else None, m)
             gated += r.gated_out
             reacquired += r.reacquired
             tracking += r.mode == "tracking"
@@ -344,7 +345,7 @@ def path_report(frames: list[dict], diameter: float) -> dict[str, Any]:
     "made_worse" / "made_better": frames the refinement moved across ADD-0.1d from the network's pose
     (and their % of the frames it answered), "alternative": refined poses an alternative start won,
     "turned": refined poses a turned start won, "faint_cell": poses the faint-cell search found}."""
-    from flightpose.track.filter import CHI2_6DOF_95
+    from flightpose.track.consistency import CHI2_6DOF_95
 
     ok = [f for f in frames if f["status"] == "ok"]
 

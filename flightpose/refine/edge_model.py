@@ -1,13 +1,14 @@
 """The target's edge model: its mesh as model-based refinement (``flightpose.refine.refiner``) sees it.
 
 ``EdgeModel`` is built once from the target's mesh — at export, where ``RefineSpec`` (the artifact's
-``flightpose.refine.refiner`` key) carries the mesh, and again at load from that key: the welded mesh, its
+``refine`` key) carries the mesh, and again at load from that key: the welded mesh, its
 edges whose two faces meet at an angle (contour candidates), the face normals, per face the flat
 region it belongs to (faces joined across non-crease edges: a box side and its panel grid, what the
 shading test judges) and, per edge, the connected part it belongs to and that part's width (a thin
 part — a tape antenna — is used only where it is wide enough on the image to have two separable
-edges). It holds what does not change from frame to frame; the per-frame refinement (visibility,
-the edge search, the fit) lives in ``flightpose.refine.refiner``, which re-exports these names.
+edges). It holds what does not change from frame to frame; the per-frame refinement lives beside it:
+the samples, visibility and edge search in ``flightpose.refine.features``, the fit in
+``flightpose.refine.solver``, their composition in ``flightpose.refine.refiner``.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ REFINE_VERSION = 2
 
 
 class RefineSpec(BaseModel):
-    """The artifact's ``flightpose.refine.refiner`` key: the target's mesh for model-based refinement, and
+    """The artifact's ``refine`` key: the target's mesh for model-based refinement, and
     what the shipping step measured of it. Absent: the runtime does not refine."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")

@@ -1,1 +1,1 @@
-"""The service: the ZeroMQ server, its command line, the receiver and the health probe."""
+"""The service: the ZeroMQ server, its command line, the receiver, the health probe and docs/protocol.md's writer."""

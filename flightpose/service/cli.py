@@ -1,9 +1,9 @@
 """``flightpose serve``'s command line: the options, their defaults and the start-up that builds the
 model, the estimator, the detector process and the :class:`~flightpose.service.service.Service` from them.
 
-Held apart from ``flightpose.service.service`` so that the service module holds the running loop alone; the
-service module keeps ``main``, ``build_parser`` and ``DEFAULTS`` as names that call into this one
-(``python -m flightpose.service.service`` and ``flightpose serve`` run the same command).
+Held apart from ``flightpose.service.service`` so that the service module holds the running loop alone: this
+module imports it, never the other way (``python -m flightpose.service.cli`` and ``flightpose serve`` run
+the same command).
 """
 
 from __future__ import annotations

@@ -16,7 +16,6 @@ seen on the sockets' monitors by the receiver thread and counted (``peers_refuse
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import resource
@@ -31,9 +30,12 @@ import numpy as np
 import zmq
 
 from flightpose.service.receiver import MONITORED, LatestFrame, LinkWatch, Receiver, attach
-from flightpose.track.filter import Tracker, TrackError, filter_measurement
+from flightpose.track.filter import Tracker
 from flightpose.wire import protocol as P
 from flightpose.wire import telemetry as T
+from flightpose.wire.codec import decode_header, split_frame
+from flightpose.wire.pixels import COLOUR_ONLY, decode_pixels
+from flightpose.wire.pose import pose_message
 
 NS_PER_MS = 1_000_000
 
@@ -109,7 +111,8 @@ class ServiceConfig:
     curve_key: str | None = None  # the service's secret key file: CURVE on both sockets
     curve_clients: str | None = None  # directory of the allowed clients' public keys (*.key)
     # a camera stream's loop (flightpose.loop.flight_loop: acquisition, then tracking from the pose filter's
-    # prediction with the network beside it); each pose message gains the filter's fields. False: every
+    # prediction with the network beside it; without a mesh, the prediction places each frame's fovea
+    # pass); each pose message gains the filter's fields. False: every
     # frame through the single-frame path on its own (frames that do not form a stream). None: the loop
     # when the artifact carries a refinement mesh (what tracking refines with), else False
     track: bool | None = None
@@ -178,21 +181,25 @@ class Service:
         self.sha256 = str(getattr(model, "sha256", ""))
         meta = getattr(model, "metadata", None)
         self.model_name = str(getattr(meta, "object_name", ""))
-        self.input_modes = tuple(getattr(meta, "input_modes", P.COLOUR_ONLY))
+        self.input_modes = tuple(getattr(meta, "input_modes", COLOUR_ONLY))
         self.thread_info: dict[str, Any] = {}
         self._superseded_seen = 0
+        # --track is the stream loop (flightpose.loop.flight_loop): acquisition and tracking with a
+        # refinement mesh, the filter's prediction placing the fovea pass without one
         self.tracker = Tracker() if config.tracks(estimator) else None
-        # with a refinement mesh, --track is the acquisition/tracking loop (flightpose.loop.flight_loop);
-        # without one, the filter places the fovea pass
         self.loop = None
         self.detector = detector
-        if self.tracker is not None and getattr(estimator, "refiner", None) is not None:
+        if self.tracker is not None:
             from flightpose.loop.flight_loop import FlightLoop
 
             self.loop = FlightLoop(estimator, self.tracker, detector)
         self._loop_seen = {"offered": 0, "detections": 0, "restarts": 0}
         self._rss_peak = 0
+        self._open_sockets(config)
 
+    def _open_sockets(self, config: ServiceConfig) -> None:
+        """The frame SUB and the output PUB sockets (CURVE and the ZAP allow-list where configured),
+        bound or connected, with their monitors and the receiver thread's watch of them."""
         self.curve = None
         self.authenticator = None
         if config.curve_key is not None:
@@ -365,8 +372,8 @@ class Service:
     def _parse(self, parts, times: dict[str, float], t0: int, t_recv: int):
         """(header, pixels) of a frame's parts; None when the frame was rejected (and answered)."""
         try:
-            head, pixels = P.split_frame(parts)
-            header = P.decode_header(head)
+            head, pixels = split_frame(parts)
+            header = decode_header(head)
             largest = max(len(p) for p in parts)
             if largest > self.config.max_message_bytes:
                 raise P.ProtocolError(
@@ -389,7 +396,7 @@ class Service:
         """The frame's image (``grey``: a colour JPEG/PNG decoded to grey); None when its payload was
         rejected (and answered)."""
         try:
-            return P.decode_pixels(
+            return decode_pixels(
                 header,
                 pixels,
                 self.input_modes,
@@ -428,10 +435,7 @@ class Service:
                 )
                 self._count_loop()
             else:
-                prior_t, prior_pose = self._track_prior(header, t_recv)
-                estimate, stage = self.estimator.estimate(
-                    image, header.intrinsics, budget_s=left_s, prior_t_mm=prior_t, prior_pose=prior_pose
-                )
+                estimate, stage = self.estimator.estimate(image, header.intrinsics, budget_s=left_s)
         except Exception as exc:  # one bad frame must not stop the service; it is answered and logged
             self.counters.inc("estimator_errors")
             self.event("ESTIMATOR_ERROR", frame_id=header.frame_id, error=type(exc).__name__, detail=str(exc))
@@ -470,8 +474,8 @@ class Service:
             refine_start=getattr(stage, "refine_start", "") or None,
             refine_skipped=getattr(stage, "refine_skipped", ""),
             refine_score=P.finite_or_none(float(getattr(stage, "refine_score", float("nan")))),
-            **P.pose_message(estimate.R if ok else None, estimate.t, estimate.covariance),
-            **self._track_fields(header, estimate, t_recv, stage),
+            **pose_message(estimate.R if ok else None, estimate.t, estimate.covariance),
+            **self._track_fields(header, stage),
             score=float(estimate.score),
             inliers=int(estimate.inliers),
             correspondences=int(estimate.correspondences),
@@ -501,42 +505,20 @@ class Service:
         stamp = header.stamp
         return t_recv_ns * 1e-9 if stamp.base == P.TimeBase.none else stamp.sec + stamp.nanosec * 1e-9
 
-    def _track_prior(self, header: P.FrameHeader, t_recv_ns: int):
-        """(the track's predicted position (mm) for the fovea pass, so the frame can skip the wide pass;
-        its predicted pose (R, t mm, covariance) for the refinement to start from, so the frame can skip
-        the network): each None without --track, outside the mode that allows it (fovea_prior_mm,
-        refine_prior_mm), or for a model without a fovea pass (position) or a mesh (pose)."""
-        if self.tracker is None:
-            return None, None
-        try:
-            stamp = self._track_seconds(header, t_recv_ns)
-            position = self.tracker.fovea_prior_mm(stamp) if self.estimator.trained_for_fovea else None
-            pose = self.tracker.refine_prior_mm(stamp) if self.estimator.refiner is not None else None
-            return position, pose
-        except Exception:  # a clock that went back: the update below resets the track
-            return None, None
-
-    def _track_fields(self, header: P.FrameHeader, estimate, t_recv_ns: int, stage=None) -> dict[str, Any]:
-        """The pose filter's fields of a pose message (none without ``--track``); ``stage``: the
-        estimator's record of the frame (what the filter fuses: ``flightpose.track.filter.filter_measurement``)."""
-        if self.tracker is None:
+    def _track_fields(self, header: P.FrameHeader, stage) -> dict[str, Any]:
+        """The pose filter's fields of a pose message: the loop's step on the frame (``stage``, its
+        StageTimes: ``track_result``); none without ``--track``, and none where the filter raised (the
+        loop reset the track; the pose goes out unfiltered and TRACKER_ERROR says why)."""
+        if self.loop is None:
             return {}
-        given = getattr(stage, "track_result", None)
-        if given is not None:  # the tracking loop stepped the filter on this frame itself
-            return self._filtered(given)
-        seconds = self._track_seconds(header, t_recv_ns)
-        m = filter_measurement(estimate, stage)  # None: no pose, or none the filter can weigh (coast)
-        try:
-            try:
-                r = self.tracker.update(seconds, m)
-            except TrackError:  # the camera's clock went back (a restart, a replay loop): a new stream
-                self.tracker.reset()
-                r = self.tracker.update(seconds, m)
-        except Exception as exc:  # the filter must not cost the frame its answer: publish it unfiltered
-            self.tracker.reset()
-            self.event("TRACKER_ERROR", frame_id=header.frame_id, error=type(exc).__name__, detail=str(exc))
+        error = getattr(stage, "track_error", None)
+        if error is not None:
+            self.event(
+                "TRACKER_ERROR", frame_id=header.frame_id, error=type(error).__name__, detail=str(error)
+            )
             return {}
-        return self._filtered(r)
+        result = getattr(stage, "track_result", None)
+        return {} if result is None else self._filtered(result)
 
     @staticmethod
     def _filtered(r) -> dict[str, Any]:
@@ -547,7 +529,7 @@ class Service:
             "mahalanobis": P.finite_or_none(float(r.mahalanobis)),
         }
         if r.has_track:
-            out.update(P.pose_message(r.R, r.t, r.covariance, unit="m", filtered=True))  # the filter: m
+            out.update(pose_message(r.R, r.t, r.covariance, filtered=True))  # the filter: mm, as the pose
         return out
 
     def _decoder_message(self, frame_id: int, text: str) -> None:
@@ -654,33 +636,3 @@ def _stage_ms(stage, name: str) -> float:
     if hasattr(stage, "as_ms"):
         return float(stage.as_ms().get(name, 0.0))
     return float(getattr(stage, name, 0.0)) * 1e3
-
-
-# ---- the command (flightpose.service.cli, imported when called: it imports this module) ------------
-
-
-def __getattr__(name: str) -> Any:
-    """``DEFAULTS`` and ``parse_stage_budgets``, which live in :mod:`flightpose.service.cli`."""
-    if name in ("DEFAULTS", "parse_stage_budgets"):
-        from flightpose.service import cli as serve_cli
-
-        return getattr(serve_cli, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """``flightpose serve``'s parser (:func:`flightpose.service.cli.build_parser`)."""
-    from flightpose.service.cli import build_parser as build
-
-    return build()
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``flightpose serve`` (:func:`flightpose.service.cli.main`)."""
-    from flightpose.service.cli import main as serve
-
-    return serve(argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,7 +1,7 @@
 """Pose tracking: an error-state Kalman filter over the stream of fused poses.
 
-State: the target's attitude ``R`` (model → camera), its position ``t`` (m, camera optical frame),
-its angular velocity ``ω`` (rad/s, camera axes) and its linear velocity ``v`` (m/s). Constant-velocity
+State: the target's attitude ``R`` (model → camera), its position ``t`` (mm, camera optical frame),
+its angular velocity ``ω`` (rad/s, camera axes) and its linear velocity ``v`` (mm/s). Constant-velocity
 motion model::
 
     R(s + dt) = exp([ω dt]×) · R(s)        t(s + dt) = t(s) + v dt
@@ -12,8 +12,8 @@ target's centre, so a tumbling target spins about ``t`` and the two motions are 
 
 Errors follow :class:`flightpose.estimate.fusion.PoseEstimate`'s covariance: a *left* rotation perturbation
 about the camera axes, ``R = exp([δθ]×) · R̄``, ordered (rotation, translation), so the fused pose's
-6×6 covariance is the measurement noise without any reordering — only its unit changes (fusion
-works in mm, the filter in m: :func:`measurement_from_mm`). The error state is (δθ, δt, δω, δv).
+6×6 covariance is the measurement noise as it is: no reordering, and no change of unit (fusion, the
+refinement and the filter all work in mm). The error state is (δθ, δt, δω, δv).
 
 Every measurement is gated by its Mahalanobis distance to the prediction (χ² with 6 dof). A gated-out
 measurement is counted and reported with its distance; after ``max_consecutive_rejections`` of them,
@@ -36,59 +36,8 @@ from typing import Literal
 import numpy as np
 
 from flightpose.core.so3 import left_jacobian, so3_exp, so3_log
-
-# the consistency measures, the SO(3) helpers and the filter's inputs live in their own modules; they
-# are re-exported here, where the filter's users find them
-from flightpose.track.consistency import (
-    CHI2_6DOF_95,
-    CHI2_6DOF_999,
-    TemporalSums,
-    chi2_quantile,
-    jitter,
-    lag_frames,
-    nees,
-    nees_band,
-    pose_error,
-    temporal_sums,
-)
-from flightpose.track.inputs import MM_TO_M as _MM_TO_M
-from flightpose.track.inputs import (
-    EdgeInformation,
-    Measurement,
-    TrackError,
-    edge_information_mm,
-    filter_measurement,
-    measurement_from_estimate,
-    measurement_from_mm,
-)
-
-__all__ = [
-    "CHI2_6DOF_95",
-    "CHI2_6DOF_999",
-    "EdgeInformation",
-    "Measurement",
-    "Mode",
-    "Prediction",
-    "TemporalSums",
-    "TrackConfig",
-    "TrackError",
-    "TrackResult",
-    "TrackStats",
-    "Tracker",
-    "chi2_quantile",
-    "edge_information_mm",
-    "filter_measurement",
-    "jitter",
-    "lag_frames",
-    "measurement_from_estimate",
-    "measurement_from_mm",
-    "nees",
-    "nees_band",
-    "pose_error",
-    "so3_exp",
-    "so3_log",
-    "temporal_sums",
-]
+from flightpose.track.consistency import CHI2_6DOF_999
+from flightpose.track.inputs import EdgeInformation, Measurement, TrackError
 
 Mode = Literal["acquisition", "tracking"]
 
@@ -97,7 +46,7 @@ _I3 = np.eye(3)
 
 @dataclass(frozen=True)
 class TrackConfig:
-    """Filter parameters. Units: s, m, rad.
+    """Filter parameters. Units: s, mm, rad (the runtime's: fusion, the refinement, ``PoseEstimate``).
 
     The process noise is white acceleration; over ``dt`` it adds, per axis, the covariance
     ``q · [[dt³/3, dt²/2], [dt²/2, dt]]`` to (angle, rate) and to (position, velocity).
@@ -107,22 +56,23 @@ class TrackConfig:
     # target is torque-free (ω nearly constant); what moves ω in the camera frame is the chaser's own
     # attitude control, slow at these rates.
     angular_accel_psd: float = 1e-4
-    # q_v, m²/s³: the relative velocity may wander by √(q_v · 1 s) = 5 cm/s in a second. The target's
+    # q_v, mm²/s³: the relative velocity may wander by √(q_v · 1 s) = 5 cm/s in a second. The target's
     # own motion needs less (proximity-operations thrusting is cm/s over minutes; the simulated
     # approaches accelerate ~5 mm/s²), but the measured translations err in runs of frames (a range
     # bias held over a stretch of the approach: lag-1 autocorrelation 0.6–0.7 on trackval and
-    # valwide) where this filter assumes independent errors: with 2.5e-5 (5 mm/s in a second) it grew
+    # valwide) where this filter assumes independent errors: with 25 (5 mm/s in a second) it grew
     # confident on those runs and gated out, dropped and re-acquired the track, and the tracked poses
     # fell below the measurements they filter. Chosen
-    # on validation, serve --track's loop over the shipped artifact's poses, q_v swept 2.5e-5 … 2.5e-1
-    # (models/candidates/README.md, "The pose filter's process noise"): tracked ADD-0.1d pooled over
-    # trackval + valwide 59.8 (2.5e-5), 61.6, 64.1 (2.5e-3), 64.8 (2.5e-2), 62.7 (2.5e-1). 2.5e-3 rather
-    # than the 0.7 more of 2.5e-2 (within the sweep's noise): it still cuts independent translation noise
-    # 3× (tests/test_track).
-    linear_accel_psd: float = 2.5e-3
-    # 1σ of the unknown rates when a track starts from one pose: covers 20°/s tumbles, 0.2 m/s closing.
+    # on validation, serve --track's loop over the shipped artifact's poses, q_v swept 25 … 2.5e5 mm²/s³
+    # (models/candidates/README.md, "The pose filter's process noise", there in m²/s³: 2.5e-5 … 2.5e-1):
+    # tracked ADD-0.1d pooled over trackval + valwide 59.8 (25), 61.6, 64.1 (2.5e3), 64.8 (2.5e4), 62.7
+    # (2.5e5). 2.5e3 rather than the 0.7 more of 2.5e4 (within the sweep's noise): it still cuts
+    # independent translation noise 3× (tests/test_track).
+    linear_accel_psd_mm2: float = 2.5e3
+    # 1σ of the unknown rates when a track starts from one pose: covers 20°/s tumbles (rad/s) and
+    # 0.2 m/s closing (mm/s).
     initial_angular_rate_sigma: float = 0.35
-    initial_velocity_sigma: float = 0.2
+    initial_velocity_sigma_mm: float = 200.0
     # Gate on the squared Mahalanobis distance (χ², 6 dof); at 99.9 % one good pose in 1,000 is rejected.
     gate_chi2: float = CHI2_6DOF_999
     # Consecutive accepted measurements before a new track is confirmed (acquisition → tracking).
@@ -139,10 +89,6 @@ class TrackConfig:
     # target falls back to the wide pass, so a wrong tentative track costs one fovea pass, not a pose;
     # a right one saves the wide pass on the frames that confirm it (the frames that set the p99).
     place_fovea_when_tentative: bool = True
-    # In tracking mode the refinement starts from the prediction with no network pass (predict →
-    # refine → update; the network runs when the refinement loses the target). False: the track only
-    # places the fovea pass.
-    refine_from_prediction: bool = True
     # Frames a late measurement may reach back (Tracker.update_late: the network's pose of a frame that
     # was answered from the track before the network finished it). A detector on its own core lags the
     # frames by its run time: 60–100 ms on 2 idle cores, ~0.5 s measured beside a tracking loop at its
@@ -162,9 +108,9 @@ class TrackConfig:
     def __post_init__(self):
         for name in (
             "angular_accel_psd",
-            "linear_accel_psd",
+            "linear_accel_psd_mm2",
             "initial_angular_rate_sigma",
-            "initial_velocity_sigma",
+            "initial_velocity_sigma_mm",
             "gate_chi2",
             "max_gap_s",
             "edge_correlation_s",
@@ -185,10 +131,10 @@ class Prediction:
     stamp: float
     mode: Mode
     R: np.ndarray
-    t: np.ndarray  # m
-    covariance: np.ndarray  # 6×6 over (δθ rad, δt m), left perturbation as fusion's
+    t: np.ndarray  # mm
+    covariance: np.ndarray  # 6×6 over (δθ rad, δt mm), left perturbation as fusion's
     angular_velocity: np.ndarray  # rad/s, camera axes
-    velocity: np.ndarray  # m/s
+    velocity: np.ndarray  # mm/s
 
 
 @dataclass(frozen=True)
@@ -199,10 +145,10 @@ class TrackResult:
     stamp: float
     mode: Mode
     R: np.ndarray
-    t: np.ndarray  # m
-    covariance: np.ndarray  # 6×6 over (δθ rad, δt m)
-    angular_velocity: np.ndarray
-    velocity: np.ndarray
+    t: np.ndarray  # mm
+    covariance: np.ndarray  # 6×6 over (δθ rad, δt mm)
+    angular_velocity: np.ndarray  # rad/s
+    velocity: np.ndarray  # mm/s
     measured: bool  # a measurement came with this step
     accepted: bool  # it was fused (or started a track)
     gated_out: bool  # it was rejected by the gate (the pose is the prediction)
@@ -210,6 +156,8 @@ class TrackResult:
     mahalanobis: float  # √(yᵀ S⁻¹ y) of the measurement against the prediction; NaN when not gated
     nis: float  # yᵀ S⁻¹ y, the normalised innovation squared (χ², 6 dof, when consistent)
     dt: float  # s since the last accepted measurement; NaN when there was no track
+    # the measurement this step was given (None: none): what eval --track scores the raw stream's NEES by
+    measurement: Measurement | EdgeInformation | None = None
 
     @property
     def has_track(self) -> bool:
@@ -268,7 +216,7 @@ class Tracker:
     def __init__(self, config: TrackConfig = TrackConfig()):
         self.config = config
         self.stats = TrackStats()
-        q_w, q_v = config.angular_accel_psd, config.linear_accel_psd
+        q_w, q_v = config.angular_accel_psd, config.linear_accel_psd_mm2
         # Q(dt) = dt³/3 · _q3 + dt²/2 · _q2 + dt · _q1 over (δθ, δt, δω, δv)
         self._q3 = np.zeros((12, 12))
         self._q2 = np.zeros((12, 12))
@@ -279,7 +227,7 @@ class Tracker:
                 self._q2[pos + a, vel + a] = self._q2[vel + a, pos + a] = q
                 self._q1[vel + a, vel + a] = q
         self._P0_rates = np.diag(
-            [config.initial_angular_rate_sigma**2] * 3 + [config.initial_velocity_sigma**2] * 3
+            [config.initial_angular_rate_sigma**2] * 3 + [config.initial_velocity_sigma_mm**2] * 3
         )
         self.reset()
 
@@ -337,23 +285,13 @@ class Tracker:
 
     def fovea_prior_mm(self, stamp: float) -> np.ndarray | None:
         """Where the track predicts the target at ``stamp``: its position in mm, sensor frame, to place
-        the fovea pass without a wide pass (``Estimator.estimate(..., prior_t_mm=...)``); None without a
-        track, and for a tentative one unless ``TrackConfig.place_fovea_when_tentative``."""
+        the fovea pass without a wide pass (``Estimator.estimate(..., prior_t_mm=...)``, the loop of an
+        artifact without a refinement mesh); None without a track, and for a tentative one unless
+        ``TrackConfig.place_fovea_when_tentative``."""
         if self._mode != "tracking" and not self.config.place_fovea_when_tentative:
             return None
         pred = self.predict(stamp)
-        return None if pred is None else np.asarray(pred.t, np.float64) * 1e3
-
-    def refine_prior_mm(self, stamp: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """The prediction at ``stamp`` as the refinement's start and prior, (R, t mm, 6×6 covariance
-        over (rad, mm)) — ``Estimator.estimate(..., prior_pose=...)`` — in tracking mode when
-        ``TrackConfig.refine_from_prediction``; else None."""
-        if self._mode != "tracking" or not self.config.refine_from_prediction:
-            return None
-        pred = self.predict(stamp)
-        if pred is None:
-            return None
-        return pred.R, np.asarray(pred.t, np.float64) * 1e3, pred.covariance / np.outer(_MM_TO_M, _MM_TO_M)
+        return None if pred is None else pred.t
 
     def _start(self, stamp: float, m: Measurement) -> None:
         self._stamp = stamp
@@ -418,7 +356,7 @@ class Tracker:
         if self._log and stamp < self._log[-1].stamp:  # out of order: nothing before it can be replayed
             self._log.clear()
         self._log.append(_Entry(stamp, self._state(), measurement))
-        return self._update(stamp, measurement)
+        return replace(self._update(stamp, measurement), measurement=measurement)
 
     def update_late(
         self,
@@ -452,7 +390,7 @@ class Tracker:
         self._log = deque(entries[:j], maxlen=self.config.history)
         late = _Entry(stamp, self._state(), measurement, restart_if_gated and may_restart, may_restart)
         self._log.append(late)
-        result = self._apply(late)
+        result = replace(self._apply(late), measurement=measurement)
         self.stats.late_fused += 1
         restarted = result.reacquired and restart_if_gated
         if restarted:  # the later updates were refinements from the old track's predictions

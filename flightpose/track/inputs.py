@@ -1,11 +1,11 @@
 """What the pose filter (``flightpose.track.filter``) fuses, checked at its door.
 
-A fused pose (``Measurement``: R, t in m, 6×6 covariance over (δθ rad, δt m), the left perturbation
-of ``flightpose.estimate.fusion``'s covariance), or the image's edges alone (``EdgeInformation``: a refinement
-started from the filter's own prediction, fused in information form so the prediction is not counted
-twice); the conversions from the fusion's and the refinement's units (t and covariance in mm); and
-``TrackError``, which names the malformed field of any tracker input. Kept apart from the filter so
-its inputs can be read without its state machine; ``flightpose.track.filter`` re-exports every name.
+A fused pose (``Measurement``: R, t in mm, 6×6 covariance over (δθ rad, δt mm): a
+``flightpose.estimate.fusion.PoseEstimate`` as it is), or the image's edges alone (``EdgeInformation``:
+a refinement started from the filter's own prediction, fused in information form so the prediction
+is not counted twice); and ``TrackError``, which names the malformed field of any tracker input. The
+filter works in the runtime's units (mm, rad, s), so nothing here converts. Kept apart from the filter
+so its inputs can be read without its state machine.
 """
 
 from __future__ import annotations
@@ -15,18 +15,12 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "MM_TO_M",
     "EdgeInformation",
     "Measurement",
     "TrackError",
-    "edge_information_mm",
-    "filter_measurement",
+    "edge_information",
     "measurement_from_estimate",
-    "measurement_from_mm",
 ]
-
-#: (rad, mm) → (rad, m) per component of a 6-vector (δθ, δt): the fusion's units → the filter's
-MM_TO_M = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3])
 
 
 class TrackError(ValueError):
@@ -41,7 +35,7 @@ class TrackError(ValueError):
 
 @dataclass(frozen=True)
 class Measurement:
-    """One fused pose: ``R`` model → camera, ``t`` in m, ``covariance`` 6×6 over (δθ rad, δt m)."""
+    """One fused pose: ``R`` model → camera, ``t`` in mm, ``covariance`` 6×6 over (δθ rad, δt mm)."""
 
     R: np.ndarray
     t: np.ndarray
@@ -54,7 +48,7 @@ class Measurement:
         if R.shape != (3, 3) or not np.all(np.isfinite(R)):
             raise TrackError("R", "a finite 3×3 rotation", R.shape if R.shape != (3, 3) else "non-finite")
         if t.shape != (3,) or not np.all(np.isfinite(t)):
-            raise TrackError("t", "3 finite numbers (m)", t.tolist())
+            raise TrackError("t", "3 finite numbers (mm)", t.tolist())
         if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
             raise TrackError(
                 "covariance", "a finite 6×6 matrix", cov.shape if cov.shape != (6, 6) else "non-finite"
@@ -70,34 +64,29 @@ class Measurement:
         object.__setattr__(self, "covariance", cov)
 
 
-def measurement_from_mm(R: np.ndarray, t_mm: np.ndarray, covariance_mm: np.ndarray) -> Measurement:
-    """A fusion result (``PoseEstimate``: t in mm, covariance over (rad, mm)) as a filter measurement."""
-    cov = np.asarray(covariance_mm, dtype=np.float64) * np.outer(MM_TO_M, MM_TO_M)
-    return Measurement(R, np.asarray(t_mm, dtype=np.float64) * 1e-3, cov)
-
-
 def measurement_from_estimate(estimate) -> Measurement | None:
     """A fused pose (``PoseEstimate``) as a filter measurement; None when it has no pose, or no
     covariance the filter can weigh it by (the frame then coasts on the prediction)."""
     if not estimate.ok:
         return None
     try:
-        return measurement_from_mm(estimate.R, estimate.t, estimate.covariance)
+        return Measurement(estimate.R, estimate.t, estimate.covariance)
     except TrackError:
         return None
 
 
 @dataclass(frozen=True)
 class EdgeInformation:
-    """What the filter fuses of a refinement started from its own prediction (``refine_prior_mm``).
+    """What the filter fuses of a refinement started from its own prediction (``FlightLoop``'s tracked
+    frames).
 
-    The refined pose (``R``, ``t`` m) is the maximum a posteriori of that prediction (the refinement's
-    prior, ``prior_covariance``, 6×6 over (rad, m)) and the image's edges, whose own information about
-    the pose is ``information`` (6×6, linearised at the result). Fusing the pose again with the
-    prediction would count the prediction twice; the filter fuses the edges alone, in information
-    form (the iterated EKF's update: ``Tracker.update``), so it lands on the refined pose with the
-    posterior covariance. Directions the edges leave free (a box's silhouette in some rotations) need
-    no variance: they carry no information."""
+    The refined pose (``R``, ``t`` mm) is the maximum a posteriori of that prediction (the refinement's
+    prior, ``prior_covariance``, 6×6 over (rad, mm)) and the image's edges, whose own information about
+    the pose is ``information`` (6×6 over (rad, mm), linearised at the result). Fusing the pose again
+    with the prediction would count the prediction twice; the filter fuses the edges alone, in
+    information form (the iterated EKF's update: ``Tracker.update``), so it lands on the refined pose
+    with the posterior covariance. Directions the edges leave free (a box's silhouette in some
+    rotations) need no variance: they carry no information."""
 
     R: np.ndarray
     t: np.ndarray
@@ -110,23 +99,14 @@ class EdgeInformation:
         return np.linalg.inv(np.linalg.inv(self.prior_covariance) + self.information)
 
 
-def edge_information_mm(
-    R: np.ndarray, t_mm: np.ndarray, information_mm: np.ndarray, prior_covariance_mm
+def edge_information(
+    R: np.ndarray, t: np.ndarray, information: np.ndarray, prior_covariance: np.ndarray
 ) -> EdgeInformation | None:
-    """``EdgeInformation`` from the refinement's units (t mm, information and covariance over (rad, mm));
-    None when any of it is not finite."""
-    to_m = np.outer(MM_TO_M, MM_TO_M)
-    info = np.asarray(information_mm, np.float64) / to_m
-    prior = np.asarray(prior_covariance_mm, np.float64) * to_m
-    R, t = np.asarray(R, np.float64), np.asarray(t_mm, np.float64).reshape(3) * 1e-3
+    """``EdgeInformation`` of a refinement's result (``RefineResult``: R, t mm, ``information``) and the
+    prior it started from (6×6 over (rad, mm)), both symmetrised; None when any of it is not finite."""
+    info = np.asarray(information, np.float64)
+    prior = np.asarray(prior_covariance, np.float64)
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3)
     if not all(np.all(np.isfinite(x)) for x in (R, t, info, prior)):
         return None
     return EdgeInformation(R, t, 0.5 * (info + info.T), 0.5 * (prior + prior.T))
-
-
-def filter_measurement(estimate, times=None) -> Measurement | EdgeInformation | None:
-    """What the filter fuses of one frame: the estimator's own filter measurement where it gives one
-    (``StageTimes.filter_measurement``: a refinement started from this filter's prediction), else the
-    pose (``measurement_from_estimate``)."""
-    given = getattr(times, "filter_measurement", None)
-    return given if given is not None else measurement_from_estimate(estimate)

@@ -6,7 +6,7 @@ and :func:`decode_header` validates a header into a :class:`~flightpose.wire.pro
 the reject reason when it cannot (a pydantic error turned into "field: expected X, found Y").
 
 The pixels themselves are :mod:`flightpose.wire.pixels`' business. Both build on the models of
-:mod:`flightpose.wire.protocol`, which re-exports their functions (``P.decode_header``).
+:mod:`flightpose.wire.protocol`.
 """
 
 from __future__ import annotations

@@ -4,8 +4,7 @@
 camera modes the model accepts, and returns the image (raw payloads as a zero-copy view).
 A JPEG/PNG is measured by its own SOF / IHDR first (:func:`stream_geometry`, a few bytes read), so a
 small file that declares a huge image is refused before any decode; :func:`imdecode_quiet` keeps what
-the decoders print on stderr out of the service's log. :mod:`flightpose.wire.protocol` re-exports these
-names (``P.decode_pixels``).
+the decoders print on stderr out of the service's log.
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
 """Poses on the wire: the pose fields of a pose message <-> a pose in the runtime's units.
 
 The runtime holds a pose as ``R`` (model → camera) and ``t`` in mm (fusion's ``PoseEstimate``, the
-metrics) or m (the pose filter), with a 6×6 covariance over (δθ rad, δt), rotation first; the wire
-carries ``quaternion``, ``translation_m`` and a row-major covariance over (x, y, z [m], rot x, y, z
-[rad]) as in ROS PoseWithCovariance. :func:`pose_message` writes those fields, :func:`pose_from_message`
-reads them back. This module needs nothing of :mod:`flightpose.wire.protocol`, which re-exports its names
-(``P.pose_message``).
+refinement, the pose filter, the metrics), with a 6×6 covariance over (δθ rad, δt mm), rotation first;
+the wire carries ``quaternion``, ``translation_m`` and a row-major covariance over (x, y, z [m], rot x,
+y, z [rad]) as in ROS PoseWithCovariance: here, and only here, mm and m meet. :func:`pose_message`
+writes those fields, :func:`pose_from_message` reads them back. This module needs nothing of
+:mod:`flightpose.wire.protocol`.
 """
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ import numpy as np
 
 from flightpose.core.geometry import matrix_to_quaternion, quaternion_to_matrix
 
-#: The translation units a pose may be given or read in: "mm" (fusion's ``PoseEstimate``, the metrics)
-#: or "m" (the wire, the pose filter). A covariance is over (δθ rad, δt in the same unit), rotation first.
+#: The translation units a pose may be given or read in: "mm" (the runtime's: ``PoseEstimate``, the pose
+#: filter, the metrics) or "m" (the wire's own). A covariance is over (δθ rad, δt in the same unit),
+#: rotation first.
 LengthUnit = Literal["mm", "m"]
 _WIRE_ORDER = [3, 4, 5, 0, 1, 2]  # (rot, trans) <-> the wire's (trans, rot), either way
 _MM_PER_M = np.array([1.0, 1.0, 1.0, 1e3, 1e3, 1e3])  # scales a (rot, trans) vector from m to mm
@@ -65,10 +66,10 @@ def pose_message(
     filtered: bool = False,
 ) -> dict[str, Any]:
     """The pose fields of a :class:`PoseMessage` from a pose in the runtime's units: ``R`` model →
-    camera, ``t`` in ``unit`` ("mm": a ``PoseEstimate``; "m": the pose filter's), ``covariance`` 6×6 over
-    (δθ rad, δt ``unit``). ``quaternion``, ``translation_m``, ``covariance`` (or with ``filtered`` the
-    ``filtered_*`` three); all null when ``R`` is None (no pose), the covariance null when absent or
-    not finite. :func:`pose_from_message` reads them back."""
+    camera, ``t`` in ``unit`` ("mm": a ``PoseEstimate``, the pose filter's; "m": as the wire has it),
+    ``covariance`` 6×6 over (δθ rad, δt ``unit``). ``quaternion``, ``translation_m``, ``covariance`` (or
+    with ``filtered`` the ``filtered_*`` three); all null when ``R`` is None (no pose), the covariance
+    null when absent or not finite. :func:`pose_from_message` reads them back."""
     _check_unit(unit)
     prefix = "filtered_" if filtered else ""
     fields: dict[str, Any] = dict.fromkeys(

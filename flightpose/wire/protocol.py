@@ -19,22 +19,20 @@ meaning; a frame must carry exactly the service's version.
 
 This module holds the declarations: the version, topics and limits, the encodings and clocks, the
 reject reasons, the known cameras and the message models, with their msgpack codec. The code that
-turns bytes into them lives beside it, each in its own module: :mod:`flightpose.wire.codec` (a frame's
-parts and its header), :mod:`flightpose.wire.pixels` (its payload) and :mod:`flightpose.wire.pose` (pose
-fields in the runtime's units). Their public names are reachable from here too (``P.decode_header``,
-``P.decode_pixels``, ``P.pose_message``; ``__all__`` lists them).
+turns bytes into them lives beside it, each in its own module, which builds on this one:
+:mod:`flightpose.wire.codec` (a frame's parts and its header), :mod:`flightpose.wire.pixels` (its payload)
+and :mod:`flightpose.wire.pose` (pose fields in the runtime's units).
 
 docs/protocol.md is generated from this module and :mod:`flightpose.wire.telemetry` (by
-:mod:`flightpose.wire.protocol_doc`); do not edit it by hand.
+:mod:`flightpose.service.protocol_doc`); do not edit it by hand.
 """
 
 from __future__ import annotations
 
-import importlib
 import math
 import os
 from enum import StrEnum
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import msgpack
 import numpy as np
@@ -48,27 +46,8 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from flightpose.core.camera import SWISSCUBE_SENSOR, validate_intrinsics
-from flightpose.estimate.fusion import Status as EstimateStatus
-from flightpose.wire.pose import (
-    LengthUnit,
-    Pose,
-    covariance_from_wire,
-    covariance_to_wire,
-    pose_from_message,
-    pose_message,
-)
-
-if TYPE_CHECKING:  # loaded on first use, see _DECODERS at the end
-    from flightpose.wire.codec import decode_header, encode_frame, split_frame
-    from flightpose.wire.pixels import (
-        COLOUR_ONLY,
-        JPEG_MAX_SEGMENTS,
-        RAW_MODE,
-        decode_pixels,
-        imdecode_quiet,
-        stream_geometry,
-    )
+from flightpose.core.intrinsics import SWISSCUBE_SENSOR, validate_intrinsics
+from flightpose.core.status import Status as EstimateStatus
 
 #: 2: strict header types; ``seq`` on every message; the ``message_too_large`` and ``mode_not_supported``
 #: reasons; a compressed stream's own size checked before decoding. Also 2: the pose filter's fields on
@@ -181,7 +160,7 @@ RejectReason = StrEnum("RejectReason", {name: name for name in REJECT_REASONS})
 
 #: Cameras a frame may name by ``camera_id`` instead of sending K: id → (K, width, height).
 KNOWN_CAMERAS: dict[str, tuple[list[list[float]], int, int]] = {
-    # flightpose.core.camera's sensor definitions, K as published (SwissCube: fx = fy = 607.573 px)
+    # flightpose.core.intrinsics' sensor definitions, K as published (SwissCube: fx = fy = 607.573 px)
     c.name: (c.published_K.tolist(), c.width, c.height)
     for c in (SWISSCUBE_SENSOR,)
 }
@@ -332,7 +311,7 @@ class FrameHeader(_Inbound):
     def _valid_K(cls, v):
         if v is None:
             return v
-        # the common case checked in plain Python (this runs per frame); camera.validate_intrinsics words
+        # the common case checked in plain Python (this runs per frame); intrinsics.validate_intrinsics words
         # the error when something is wrong
         if (
             len(v) == 3
@@ -375,7 +354,7 @@ class FrameHeader(_Inbound):
         return K
 
 
-#: the estimator's outcomes (flightpose.estimate.fusion.Status, one list) and the service's own ``rejected``
+#: the estimator's outcomes (flightpose.core.status.Status, one list) and the service's own ``rejected``
 PoseStatus = Literal[EstimateStatus, "rejected"]
 PoseFrom = Literal["wide", "fovea", "refined", "tracked"]
 Verdict = Literal["met", "late", "n/a"]
@@ -595,88 +574,3 @@ def unpack(body: bytes | memoryview) -> dict[str, Any]:
 def finite_or_none(x: float) -> float | None:
     """``x`` as a float for an optional message field, or None (null) where it is None, NaN or infinite."""
     return float(x) if x is not None and math.isfinite(x) else None
-
-
-# ---- the decoders, in their own modules ---------------------------------------------------------
-
-#: Names of flightpose.wire.codec and flightpose.wire.pixels reachable as ``P.<name>``. Those modules import the
-#: models above, so they are loaded on first use (module ``__getattr__``) rather than imported here,
-#: which would make an import circle. flightpose.wire.pose needs nothing of this module: its names are
-#: imported above.
-_DECODERS = {
-    **dict.fromkeys(("encode_frame", "split_frame", "decode_header"), "flightpose.wire.codec"),
-    **dict.fromkeys(
-        (
-            "RAW_MODE",
-            "COLOUR_ONLY",
-            "JPEG_MAX_SEGMENTS",
-            "stream_geometry",
-            "imdecode_quiet",
-            "decode_pixels",
-        ),
-        "flightpose.wire.pixels",
-    ),
-}
-
-
-def __getattr__(name: str) -> Any:
-    module = _DECODERS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value  # once: later lookups find it in the module's namespace
-    return value
-
-
-__all__ = [
-    "COLOUR_ONLY",
-    "EVENT_TOPIC",
-    "FRAME_TOPIC",
-    "HEALTH_TOPIC",
-    "JPEG_MAX_SEGMENTS",
-    "KNOWN_CAMERAS",
-    "K_CONVENTION_SHIFT",
-    "LATENCY_WINDOW",
-    "MAX_HEADER_BYTES",
-    "MAX_MESSAGE_BYTES",
-    "MAX_PIXELS",
-    "MAX_SIDE",
-    "MAX_TRANSPORT_BYTES",
-    "OUT_TOPICS",
-    "POSE_TOPIC",
-    "PROTOCOL_VERSION",
-    "RAW_CHANNELS",
-    "RAW_MODE",
-    "REJECT_REASONS",
-    "Encoding",
-    "EventMessage",
-    "FrameHeader",
-    "HealthMessage",
-    "KConvention",
-    "LatencyStats",
-    "LengthUnit",
-    "Pose",
-    "PoseFrom",
-    "PoseMessage",
-    "PoseStatus",
-    "ProtocolError",
-    "RejectReason",
-    "Severity",
-    "StageTimes",
-    "Stamp",
-    "TimeBase",
-    "Verdict",
-    "covariance_from_wire",
-    "covariance_to_wire",
-    "decode_header",
-    "decode_pixels",
-    "encode_frame",
-    "finite_or_none",
-    "imdecode_quiet",
-    "pack",
-    "pose_from_message",
-    "pose_message",
-    "split_frame",
-    "stream_geometry",
-    "unpack",
-]

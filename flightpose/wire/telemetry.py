@@ -5,8 +5,8 @@ the named fields of its format (``Service.event("FRAME_STALE", frame_id=…, age
 an undeclared name, a missing or an extra field is an EventError), a counter by its name (an
 undeclared one is a KeyError). docs/protocol.md is written from these tables, the message models of
 :mod:`flightpose.wire.protocol` and the defaults of ``flightpose.service.service.ServiceConfig`` by
-:mod:`flightpose.wire.protocol_doc`; this module imports neither the service nor the document, so that the
-service can import it.
+:mod:`flightpose.service.protocol_doc`; this module imports neither the service nor the document, so
+that the service can import it.
 """
 
 from __future__ import annotations

@@ -1,0 +1,11 @@
+"""The estimator's outcome for one frame: a pose (``ok``) or the reason there is none.
+
+A leaf: the estimator (:mod:`flightpose.estimate.fusion`) returns these and the wire's pose message
+(:mod:`flightpose.wire.protocol`) carries them, so a wire client reads the list without loading the estimator.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+Status = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "passes_disagree"]

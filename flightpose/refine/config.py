@@ -1,0 +1,145 @@
+"""The refinement's settings and result: ``RefineConfig`` (defaults measured on validation) and
+``RefineResult``, what one refinement answers.
+
+Plain values only, so that what reads them (the pipeline, the evaluation) loads no image code; the
+artifact's refinement key, ``RefineSpec``, lives with the edge model it describes
+(``flightpose.refine.edge_model``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["RefineConfig", "RefineResult"]
+
+
+def _axis_turns(degrees: tuple[float, ...]) -> tuple[tuple[float, float, float], ...]:
+    """Turns about the camera's x, y, z axes, (angle, 0, 0), (−angle, 0, 0), (0, angle, 0), … for each angle
+    in ``degrees`` in turn (``RefineConfig.rotation_hypotheses``)."""
+    return tuple(
+        tuple(sign * a if k == axis else 0.0 for k in range(3))
+        for a in degrees
+        for axis in range(3)
+        for sign in (1.0, -1.0)
+    )
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Refinement settings (defaults measured on validation; see models/cube.md)."""
+
+    search_px: int = 6  # half-length of each search line, pixels of the level
+    sample_px: float = 1.0  # spacing of the samples along each search line, pixels of the level
+    step_px: float = 2.0  # sample spacing along the contour, pixels of the level (at most max_points)
+    max_points: int = 320
+    coarse_px: float = 80.0  # the coarsest level shows the target about this wide
+    fine_px: float = 400.0  # the finest level used shows it at most this wide (a near target: level 1+)
+    iterations: int = 8  # per level
+    resample_px: float = 1.0  # the silhouette is re-sampled once the pose has moved this far
+    stop_px: float = 0.05  # a step that moves no contour point more than this ends the level
+    outer_px: float = 1.5  # visibility test: mask probed this far outside / inside the point
+    min_width_px: float = 4.0  # a part narrower than this on the image gives no contour points
+    tukey_c: float = 4.685
+    min_sigma_px: float = 0.35
+    damping: float = 1e-3
+    noise_k: float = 3.0  # an edge is found when |g| exceeds this many noise deviations
+    # Shading: a flat region (a box side) whose mean brightness differs from the background's by less
+    # than this fraction of the most contrasted seen region's is *unseen* (an unlit side against black
+    # space): its outer edges give no image edge, so they are not sampled; its creases with seen regions
+    # are, as the outline of what the image shows. None: geometry alone.
+    # Measured on validation (valwide, 200 frames from the network's poses): from the true pose, the
+    # frames beyond 4 d that the fit loses fall from 10 to 2 of 134; from the network's pose 107 → 109
+    # of 134 within ADD-0.1d at 5 → 8 iterations, on a second valwide subset 160 → 165 of 193 and on
+    # trackval 122 → 124 of 150.
+    unseen_contrast: float | None = 0.15
+    region_min_px: int = 6  # a region covering fewer pixels of the level is not judged
+    crease_min_cos: float = 0.1  # ... and a crease is sampled only where both faces are seen this well
+    inlier_px: float = 1.0  # a final point within this many full-resolution pixels is an inlier
+    min_score: float = 0.55  # converged: at least this inlier fraction ...
+    # The edge bias is measured on validation for the apparent sizes validation holds; a target smaller
+    # than this fraction of the smallest (one table step: 7 %) is not refined. Measured on the demo's
+    # 512² camera, whose far and medium targets lie below the table: ADD-0.1d 46.7 (network) → 35.0
+    # refined without this rule (medium 50 → 10, far ADD-0.5d 80 → 45).
+    min_size_ratio: float = 0.93
+    min_points: int = 24  # ... of at least this many silhouette points
+    max_rotation_deg: float = 20.0  # ... and the pose moved at most this far from its start
+    max_range_change: float = 0.2  # ... (fraction of range)
+    # tried in turn when not converged (measured on validation, 550 frames of valwide and trackval:
+    # these 4 hold 3 frames more than (0.94, 1.06), at 5 starts instead of 3 in the worst case)
+    range_hypotheses: tuple[float, ...] = (0.94, 1.06, 0.88, 1.12)
+    # ... then, when none converges either, the start turned about the camera's x, y, z axes through
+    # the target (degrees; the prior about the turned start), the first that converges winning: a
+    # network pose 15–35° off (a backlit box near face-on, the antenna face seen square-on at 1 d)
+    # lies outside the fit's basin. Measured on validation from cached network poses, ADD-0.1d near /
+    # medium / far / all: valwide 95.7 / 94.6 / 72.2 / 88.9 → 96.7 / 94.6 / 73.7 / 89.6 (21 of the 31
+    # frames no start held now converge), trackval 94.7 / 83.3 / 73.6 / 86.5 → 95.8 / 84.6 / 73.6 / 87.5;
+    # the best-scoring of all twelve instead of the first: 89.8 / 87.7 at 1.6× the starts; 10 / 20 / 30°:
+    # 89.9; 20 / 40°: 89.4.
+    rotation_hypotheses: tuple[tuple[float, float, float], ...] = _axis_turns((15.0, 30.0))
+    restarts: bool = True
+    # A converged fit scoring under ``alternatives_below`` is tried again from each alternative start
+    # (rotation about the camera's x, y, z axes through the target, degrees; range factor) in turn, with
+    # the prior still about the first start; an alternative replaces it when it converges with a score
+    # ``alternative_margin`` higher, and the search ends once one scores ``alternatives_below``
+    # (``flightpose.refine.starts``). Only with restarts (not from a track's prediction), and only while the deadline
+    # leaves the time the first start took.
+    # Measured on validation, ADD-0.1d: valwide single frames 84.4 → 86.7 (made worse 1.9 → 1.3 %),
+    # trackval the loop 84.0 → 85.8; tilts of 6° instead of 4°, or no early end, no better.
+    alternatives_below: float = 0.95
+    alternative_margin: float = 0.03
+    alternative_starts: tuple[tuple[float, float, float, float], ...] = (
+        (0.0, 0.0, 0.0, 0.96),
+        (4.0, 0.0, 0.0, 0.98),
+        (-4.0, 0.0, 0.0, 0.98),
+        (0.0, 4.0, 0.0, 0.98),
+        (0.0, -4.0, 0.0, 0.98),
+    )
+    # The start's covariance as a Gaussian prior (maximum a posteriori): a box's silhouette leaves some
+    # rotations nearly free (measured on validation: silhouette-only fits 8–18° off with good scores
+    # where the network was 2–4° off), and the prior holds those while the edges fix range and bearing.
+    # Neighbouring samples share blur and noise: each counts as 1/correlation of an independent one.
+    prior: bool = True
+    correlation: float = 4.0
+    # ... its rotation block's information scaled by this (σ × 1/√scale) where a network pose starts the
+    # fit: the network's covariance is calibrated for the filter (its NEES consistent on average), but
+    # its rotation errors are heavy-tailed and follow its range error, and at that weight the prior held
+    # the fit where the network turned the box, the range then trading against the rotation (far: the
+    # refined range within a point of the network's, however wrong). Measured on validation, single
+    # frames, ADD-0.1d near / medium / far / all: valwide 94.4 / 92.5 / 69.3 / 86.8 (scale 1) →
+    # 95.7 / 94.6 / 72.2 / 88.9 (0.1; made worse 12 → 3 of 1,000); 0.05: 87.9, 0.18: 88.9, 0.25: 87.8;
+    # trackval 84.0 → 86.5 (far 65.5 → 73.6). The translation block as it is (× 0.5: 88.9, × 2: 87.0).
+    prior_rotation_scale: float = 0.1
+    # ... and where a pose filter's prediction starts it (its covariance is the filter's own). Measured on
+    # validation, eval --track: valwide 85.6 (before) → 91.0 at 1 (the network's starts at 0.1), 87.8 at 0.1;
+    # trackval, whose far bin is one sequence: 84.8 and 87.8; stream60val 99.1 and 99.9.
+    track_prior_rotation_scale: float = 1.0
+    # the prior when the start has no finite covariance: rotation (deg) and translation (fraction of range)
+    default_prior_deg: float = 4.0
+    default_prior_range: float = 0.02
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """What one refinement answers: the pose, its score and posterior covariance, and how it got there."""
+
+    R: np.ndarray
+    t: np.ndarray
+    score: float  # inlier fraction of the final silhouette samples
+    points: int  # silhouette samples at the finest level
+    converged: bool
+    covariance: np.ndarray  # 6×6 (δθ rad, δt mm), fusion's convention
+    rms_px: float  # weighted RMS of the inliers' residuals, full-resolution pixels
+    iterations: int
+    hypothesis: float = 1.0  # the range factor of the start that won
+    alternative: bool = False  # won by an alternative start (RefineConfig.alternative_starts)
+    turned: bool = False  # won by a turned start (RefineConfig.rotation_hypotheses)
+    out_of_time: bool = False  # the deadline stopped the fit or its restarts before they were done
+    # why it did not run: "too_small" (the target smaller on the image than the edge bias was measured
+    # for: RefineConfig.min_size_ratio); empty when it ran
+    skipped: str = ""
+    # the edges' own information about the pose (6×6, the covariance's convention and calibration),
+    # without the start's prior: what a filter whose prediction was the prior fuses (flightpose.track.filter)
+    information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+    levels: tuple[int, ...] = field(default=())

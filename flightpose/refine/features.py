@@ -1,0 +1,269 @@
+"""The features the refinement measures: the outer silhouette's moving edges of one target.
+
+``SilhouetteFeatures`` samples the mesh of an ``EdgeModel`` (``flightpose.refine.edge_model``: the welded
+mesh, its contour-candidate edges, the face normals and regions, per edge its part and that part's width)
+at a pose, and finds each sample's image edge; the estimator (``flightpose.refine.solver``) moves the pose
+until they agree.
+
+- **Visibility** (per sampling): an edge is on the *contour generator* when one of its faces faces the
+  camera and the other does not; a point sampled on it is on the *outer silhouette* when the filled
+  projection of the whole mesh (``cv2.fillPoly``: the union of a closed mesh's triangles is its
+  silhouette) is empty just outside it and full just inside. Occluded contour points and points where
+  another part sticks out are dropped, so a hidden edge is never sampled. A part too narrow on the image
+  to show two separable edges (a tape antenna far away) gives no samples.
+- **Shading**: the image shows the outline of what is lit, not always the mesh's silhouette. Per flat
+  region (a box side: faces joined across non-crease edges) seen at the pose, its mean brightness on the
+  level's image (regions drawn far to near, ``cv2.fillConvexPoly``) against the background's median: a
+  region whose contrast is under ``unseen_contrast`` of the most contrasted region's is *unseen* (an
+  unlit side against black space). Its outer edges are not sampled — no image edge lies there, and the
+  fit would otherwise pull them onto the lit side's edge, turning and shrinking the box — and its creases
+  with seen regions are sampled instead, as the outline of the lit part.
+- **Search** along each point's outward normal ``n`` on a 1-D profile of the linearised grey image (the
+  camera's response curve undone, so the optics blur is a symmetric kernel): the derivative's peak of the
+  model edge's voted polarity (``flightpose.refine.edge_search``; a bright Earth behind one edge and black
+  space behind the next each get their own sign). Where the artifact knows the band of another material
+  framing the faces (``RefineSpec.edge_band_mm``: the rails), the *profile model* places the silhouette
+  step itself — two blurred steps, background → band → panel, fitted per point — instead of the bare
+  peak, which the band's inner step pulls off the silhouette by a frame's lighting; the model is fitted
+  once per sampling of the silhouette and its offsets reused while the pose moves less than
+  ``resample_px``. What remains of the image edge's outward offset against apparent size
+  (``RefineSpec.edge_bias``, measured at true poses) is the edge bias the residuals are taken against.
+
+Pixel convention: pixel-edge coordinates, pixel k covers [k, k+1) (``flightpose.core.camera``); OpenCV's
+samplers take pixel centres at integers, so positions are shifted by ½ where they are sampled.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from flightpose.refine.config import RefineConfig
+from flightpose.refine.edge_model import EdgeModel
+from flightpose.refine.edge_search import band_widths_px, search_edges
+
+__all__ = ["SilhouetteFeatures", "project_samples"]
+
+
+def project_samples(samples, R: np.ndarray, t: np.ndarray, K: np.ndarray):
+    """Model-frame samples (``samples``) at pose (R, t): camera points, pixels, outward normals. The
+    samples stay on the outer silhouette while the pose moves a little, so an iteration re-projects
+    them and re-draws visibility only when the pose has moved (``flightpose.refine.solver.fit_level``)."""
+    Xm, Am, Bm, Om, _ = samples
+    f, c = np.diag(K)[:2], K[:2, 2]
+    X = Xm @ R.T + t
+    P = np.stack([X, Am @ R.T + t, Bm @ R.T + t, Om @ R.T + t])
+    uv = P[..., :2] / P[..., 2:3] * f + c
+    p, pa, pb, po = uv
+    d = pb - pa
+    d /= np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
+    n = np.stack([-d[:, 1], d[:, 0]], 1)
+    n[np.einsum("ij,ij->i", po - pa, n) > 0] *= -1.0  # outward: away from the seen face's far vertex
+    return X, p, n
+
+
+class SilhouetteFeatures:
+    """The outer-silhouette samples of one target (an ``EdgeModel``) and their image edges: what the
+    refinement measures at a pose."""
+
+    def __init__(
+        self,
+        model: EdgeModel,
+        config: RefineConfig,
+        edge_bias: list[tuple[float, float]] | tuple = (),
+        band_mm: float = 0.0,
+    ):
+        self.model = model
+        self.config = config
+        self.band_mm = float(band_mm)  # the profile model's band (RefineSpec.edge_band_mm); 0: the bare peak
+        table = np.asarray(edge_bias, np.float64).reshape(-1, 2)
+        self.edge_bias = table[np.argsort(table[:, 0])] if len(table) else table
+        # the mesh's box diagonal (antennas included): the apparent extent that schedules the levels
+        self.diameter = float(np.linalg.norm(np.ptp(model.vertices, axis=0)))
+        c = self.config
+        n_half = int(round(c.search_px / c.sample_px))
+        self.offsets = (np.arange(-n_half, n_half + 1) * c.sample_px).astype(np.float32)
+
+    def bias_px(self, K: np.ndarray, t: np.ndarray) -> float:
+        """The expected outward offset of the image edge (pixels of the level whose camera is ``K``)."""
+        if not len(self.edge_bias):
+            return 0.0
+        size = float(K[0, 0]) * self.diameter / max(float(t[2]), 1e-6)
+        return float(np.interp(size, self.edge_bias[:, 0], self.edge_bias[:, 1]))
+
+    def silhouette(
+        self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float, image=None, cache=None
+    ):
+        """Outer-silhouette samples at pose (R, t) in a camera K over an image of ``shape_hw``:
+        (X camera-frame points (N, 3), p pixels (N, 2), n outward unit normals (N, 2), edge ids (N,)).
+        """
+        samples = self.samples(R, t, K, shape_hw, step_px, image, cache)
+        return (*project_samples(samples, R, t, K), samples[-1])
+
+    def samples(
+        self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw, step_px: float, image=None, cache=None
+    ):
+        """The outer-silhouette samples at pose (R, t), in the model frame: (points (N, 3), their edges'
+        end points (N, 3) × 2, the seen face's vertex off the edge (N, 3), edge ids (N,)). With the
+        level's ``image`` and ``RefineConfig.unseen_contrast``, the outline of what the image shows:
+        an unseen region's outer edges are left out and its creases with seen regions sampled; a
+        ``cache`` dict keeps that judgement for the next calls (one level of the refinement: the
+        pose moves by a pixel or two between them, the regions' brightness does not; measured on
+        validation: the refinement 2.6× faster, 3 of 550 frames fewer within ADD-0.1d)."""
+        Xc, uv, mask, e, seen_face, outline = self._sampled_edges(R, t, K, shape_hw, image, cache)
+        z3 = np.zeros((0, 3))
+        empty = (z3, z3, z3, z3, np.zeros(0, np.int64))
+        if len(e) == 0:
+            return empty
+        found = self._edge_samples(R, t, K, Xc, uv, mask, e, seen_face, outline, step_px)
+        return empty if found is None else found
+
+    def _sampled_edges(self, R, t, K, shape_hw, image, cache):
+        """The edges to sample at pose (R, t): the contour generator's (less an unseen region's outer
+        edges) and the outline creases of what the image shows, without parts too narrow on the image;
+        with the camera-frame vertices ``Xc``, their pixels ``uv``, the mesh's filled projection, per
+        edge the face whose far vertex is inward, and which edges are outline creases."""
+        m, c = self.model, self.config
+        Xc = m.vertices @ R.T + t
+        z = Xc[:, 2]
+        uv = Xc[:, :2] / z[:, None] * np.diag(K)[:2] + K[:2, 2]
+        nc = m.face_normals @ R.T
+        centroid = Xc[m.faces].mean(1)
+        front = np.einsum("ij,ij->i", nc, centroid) < 0.0
+        f0, f1 = m.edge_faces[:, 0], m.edge_faces[:, 1]
+        contour = front[f0] != front[f1]
+        contour |= (f0 == f1) & front[f0]
+        seen_face = np.where(front[f0], f0, f1)
+        h, w = shape_hw
+        mask = self.mask(uv, (h, w))
+        outline = np.zeros(len(f0), bool)
+        if image is not None and c.unseen_contrast is not None:
+            if cache is not None and "unseen" in cache:
+                unseen = cache["unseen"]
+            else:
+                unseen = self.unseen_regions(image, uv, Xc, front, mask)
+                if cache is not None:
+                    cache["unseen"] = unseen
+            if unseen is not None:
+                r0, r1 = m.face_region[f0], m.face_region[f1]
+                contour &= ~unseen[m.face_region[seen_face]]
+                facing = -np.einsum("ij,ij->i", nc, centroid) / np.linalg.norm(centroid, axis=1)
+                outline = (r0 != r1) & front[f0] & front[f1] & (unseen[r0] != unseen[r1])
+                outline &= (facing[f0] > c.crease_min_cos) & (facing[f1] > c.crease_min_cos)
+                seen_face = np.where(outline & unseen[r0], f1, seen_face)
+                seen_face = np.where(outline & unseen[r1], f0, seen_face)
+        e = np.flatnonzero(contour | outline)
+        if len(e):  # parts too narrow on the image to show two separable edges
+            zmid = 0.5 * (z[m.edges[e, 0]] + z[m.edges[e, 1]])
+            e = e[m.edge_width_mm[e] * K[0, 0] / zmid >= c.min_width_px]
+        return Xc, uv, mask, e, seen_face, outline
+
+    def _edge_samples(self, R, t, K, Xc, uv, mask, e, seen_face, outline, step_px):
+        """Points spaced along the edges ``e`` (``_sampled_edges``) that lie on the outer silhouette, in
+        the model frame (the ``samples`` tuple); None when the edges are too short to hold one."""
+        m, c = self.model, self.config
+        f0 = m.edge_faces[:, 0]
+        h, w = mask.shape
+        a, b = m.edges[e, 0], m.edges[e, 1]
+        pa, pb = uv[a], uv[b]
+        length = np.linalg.norm(pb - pa, axis=1)
+        total = float(length.sum())
+        step = max(step_px, total / c.max_points)
+        n_per = np.floor(length / step).astype(np.int64)
+        n_per = np.where(length >= 0.5 * step, np.maximum(n_per, 1), 0)
+        if n_per.sum() == 0:
+            return None
+        idx = np.repeat(np.arange(len(e)), n_per)
+        first = np.repeat(np.cumsum(n_per) - n_per, n_per)
+        u = (np.arange(len(idx)) - first + 0.5) / n_per[idx]
+        X = Xc[a[idx]] + u[:, None] * (Xc[b[idx]] - Xc[a[idx]])
+        p = X[:, :2] / X[:, 2:3] * np.diag(K)[:2] + K[:2, 2]
+        d = (pb - pa)[idx] / np.maximum(length[idx], 1e-9)[:, None]
+        n = np.stack([-d[:, 1], d[:, 0]], 1)
+        # outward: away from the seen face's vertex off the edge
+        seen = np.where(seen_face[e] == f0[e], 0, 1)
+        opp = uv[m.edge_opposite[e, seen]][idx]
+        flip = np.einsum("ij,ij->i", opp - pa[idx], n) > 0
+        n[flip] *= -1.0
+        # the outer silhouette: the mesh's filled projection empty just outside, full just inside (an
+        # unseen region's crease: full inside, the unseen region outside)
+        out = p + c.outer_px * n
+        inn = p - c.outer_px * n
+        oi, ii = np.floor(out).astype(np.int64), np.floor(inn).astype(np.int64)
+        inside = (oi[:, 0] >= 0) & (oi[:, 0] < w) & (oi[:, 1] >= 0) & (oi[:, 1] < h)
+        inside &= (ii[:, 0] >= 0) & (ii[:, 0] < w) & (ii[:, 1] >= 0) & (ii[:, 1] < h)
+        keep = np.zeros(len(p), bool)
+        k = np.flatnonzero(inside)
+        keep[k] = ((mask[oi[k, 1], oi[k, 0]] == 0) | outline[e][idx[k]]) & (mask[ii[k, 1], ii[k, 0]] == 1)
+        ka = idx[keep]
+        to_model = lambda Y: (Y - t) @ R  # noqa: E731
+        return (
+            to_model(X[keep]),
+            m.vertices[a[ka]],
+            m.vertices[b[ka]],
+            m.vertices[m.edge_opposite[e, seen][ka]],
+            e[ka],
+        )
+
+    def unseen_regions(self, image, uv, Xc, front, mask) -> np.ndarray | None:
+        """Per flat region, whether it is unseen at this pose: seen from the camera but as bright as
+        the background (``RefineConfig.unseen_contrast``); None when nothing can be judged."""
+        m, c = self.model, self.config
+        h, w = mask.shape
+        labels = np.zeros((h, w), np.uint8)
+        q = np.round(uv * 16.0 - 8.0).astype(np.int32)
+        faces = np.flatnonzero(front)
+        for fi in faces[np.argsort(-Xc[m.faces[faces]].mean(1)[:, 2])]:  # far to near: nearer on top
+            cv2.fillConvexPoly(labels, q[m.faces[fi]], int(m.face_region[fi]) + 1, cv2.LINE_8, 4)
+        n_regions = int(m.face_region.max()) + 1
+        lab = labels.reshape(-1)
+        px = np.bincount(lab, minlength=n_regions + 1)[1:]
+        pixels = image.reshape(h * w, -1)
+        mean = (
+            np.stack(
+                [
+                    np.bincount(lab, weights=pixels[:, k], minlength=n_regions + 1)[1:]
+                    for k in range(pixels.shape[1])
+                ],
+                1,
+            )
+            / np.maximum(px, 1)[:, None]
+        )
+        background = pixels[mask.reshape(-1) == 0]
+        if len(background) < 16:
+            return None
+        judged = px >= c.region_min_px
+        if not judged.any():
+            return None
+        contrast = np.linalg.norm(mean - np.median(background, axis=0), axis=1)
+        unseen = judged & (contrast < c.unseen_contrast * float(contrast[judged].max()))
+        return unseen
+
+    def mask(self, uv: np.ndarray, shape_hw) -> np.ndarray:
+        """The filled projection of the mesh (vertices projected to ``uv``, pixel-edge coordinates): a
+        convex part's silhouette is its vertices' hull, any other part is filled triangle by triangle."""
+        m = self.model
+        mask = np.zeros(shape_hw, np.uint8)
+        q = np.round(uv * 16.0 - 8.0).astype(np.int32)  # 4 sub-pixel bits, pixel-centre convention
+        for p, convex in enumerate(m.part_convex):
+            if convex:
+                hull = cv2.convexHull(q[m.vertex_part == p])
+                cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+            else:
+                for tri in q[m.faces[m.vertex_part[m.faces[:, 0]] == p]]:
+                    cv2.fillConvexPoly(mask, tri, 1, lineType=cv2.LINE_8, shift=4)
+        return mask
+
+    def search(self, image, p: np.ndarray, n: np.ndarray, edge_ids: np.ndarray, band_px=None, bias=None):
+        """Per point, the signed offset along ``n`` of the image edge of its model edge's polarity,
+        and whether one stands above the noise: (d (N,), found (N,) bool, strength (N,), bias (N,));
+        with the points' band widths ``band_px``, the silhouette step under the profile model, or a
+        ``bias`` already fitted for these samples (``flightpose.refine.edge_search.search_edges``)."""
+        c = self.config
+        return search_edges(image, p, n, edge_ids, self.offsets, c.search_px, c.noise_k, band_px, bias)
+
+    def band_px(self, samples, R: np.ndarray, t: np.ndarray, K: np.ndarray, n: np.ndarray):
+        """The samples' band widths for the profile model (pixels of camera ``K``); None without a band."""
+        if not self.band_mm > 0.0:
+            return None
+        return band_widths_px(samples, R, t, K, n, self.band_mm)
