@@ -107,13 +107,13 @@ def target_rows(estimator, root: str | Path, split: str, limit: int | None = Non
     records = [records[i] for i in _subset(len(records), limit)]
     rows = []
     for rec in _progress(records, progress, f"targets {split}"):
-        est, times = estimator.estimate(_read(rec.image_path), rec.K)
+        est, frame_record = estimator.estimate(_read(rec.image_path), rec.K)
         rows.append(
             {
                 "image": rec.image_path.as_posix(),
                 "gt_depth_mm": rec.depth_mm,
                 "status": est.status,
-                "edge_score": times.edge_score,
+                "edge_score": frame_record.edge_score,
                 **features(est),
             }
         )
@@ -143,13 +143,13 @@ def empty_rows(estimator, root: str | Path, split: str, limit: int | None = None
     images = [images[i] for i in _subset(len(images), limit)]
     rows = []
     for im in _progress(images, progress, f"empty {split}"):
-        est, times = estimator.estimate(_read(im.image_path), im.K)
+        est, frame_record = estimator.estimate(_read(im.image_path), im.K)
         rows.append(
             {
                 "image": im.image_path.as_posix(),
                 "kind": kinds.get(im.scene_id, im.scene_id),
                 "status": est.status,
-                "edge_score": times.edge_score,
+                "edge_score": frame_record.edge_score,
                 **features(est),
             }
         )

@@ -101,7 +101,7 @@ class Dataset:
         return shlex.join(["flightpose", "synth", *self.argv()])
 
     def rendered(self, split: str = "training") -> bool:
-        from flightpose.bop.reader import list_file_path
+        from flightpose.bop.layout import list_file_path
 
         return list_file_path(self.out, split).is_file()
 

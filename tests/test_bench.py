@@ -38,7 +38,7 @@ def model(tmp_path_factory):
 def test_stages_are_the_services_by_their_wire_names():
     """The bench's columns come from telemetry.STAGES (less queue and parse, which a frame from memory
     skips, plus the pose filter's update), and the end-to-end one is the wire's timings_ms.total."""
-    from flightpose.estimate.pipeline import StageTimes
+    from flightpose.estimate.record import FrameRecord
     from flightpose.wire import protocol as P
     from flightpose.wire import telemetry as T
 
@@ -47,7 +47,7 @@ def test_stages_are_the_services_by_their_wire_names():
     assert STAGES == (*wire, "track", "total")  # the JSON's latency_ms keys
     assert set(STAGES) - {"track"} == set(T.STAGE_NAMES) - {"queue", "parse"}
     assert FOVEA_STAGES == ("fovea_warp", "fovea_session", "fovea_fusion")
-    assert set(StageTimes().as_ms()) <= set(STAGES)  # every stage the estimator times has a column
+    assert set(FrameRecord().times_ms()) <= set(STAGES)  # every stage the estimator times has a column
 
 
 def test_json_has_the_figures(model, tmp_path, capsys):

@@ -12,7 +12,8 @@ import pytest
 
 from flightpose.core.geometry import rodrigues_to_matrix
 from flightpose.estimate.fusion import PoseEstimate
-from flightpose.estimate.pipeline import Estimator, StageTimes, _RunningCost
+from flightpose.estimate.pipeline import Estimator, _RunningCost
+from flightpose.estimate.record import FrameRecord
 from flightpose.loop.detector import InlineDetector
 from flightpose.loop.flight_loop import FlightLoop
 from flightpose.measure.metrics import add
@@ -139,10 +140,10 @@ class _Network:
         self.calls += 1
         f = self.truth.get(image.tobytes()[:4096] + image.tobytes()[-4096:])
         if f is None:
-            return PoseEstimate("no_target"), StageTimes()
+            return PoseEstimate("no_target"), FrameRecord()
         R, t = _perturbed(f.R, f.t_mm, deg=2.0, range_frac=0.01, lateral_frac=0.002)
         cov = np.diag([math.radians(2.0) ** 2] * 3 + [(0.01 * np.linalg.norm(t)) ** 2] * 3)
-        return PoseEstimate("ok", R, t, score=0.99, covariance=cov), StageTimes(pose_from="fovea")
+        return PoseEstimate("ok", R, t, score=0.99, covariance=cov), FrameRecord(pose_from="fovea")
 
 
 def _stub(refiner, network):
@@ -156,11 +157,13 @@ def test_the_loop_acquires_once_then_tracks_with_the_network_off_the_frame_path(
     loop = FlightLoop(_stub(refiner, on_path), detector=InlineDetector(beside))
     answers = [loop.step(f.image, f.K, 0.2 * k) for k, f in enumerate(frames)]
     assert on_path.calls == 1 and answers[0][1].pose_from == "fovea"  # acquisition: the network's pose
-    for (est, times), f in zip(answers[1:], frames[1:], strict=True):
-        assert times.pose_from == "refined" and times.refine_start == "track"
-        assert times.session == 0.0 and times.fovea_session == 0.0  # no network on the frame's path
+    for (est, record), f in zip(answers[1:], frames[1:], strict=True):
+        assert record.pose_from == "refined" and record.refine_start == "track"
+        assert (
+            record.times["session"] == 0.0 and record.times["fovea_session"] == 0.0
+        )  # no network on the frame's path
         assert add(est.R, est.t, f.R, f.t_mm, refiner.model.vertices) / D < 0.02
-        assert times.track_result is not None and times.track_result.has_track
+        assert record.track_result is not None and record.track_result.has_track
     # every tracked frame was offered to the detector; its results came back a frame later
     assert beside.calls == 4 and loop.stats.offered == 4 and loop.stats.detections == 3
     assert loop.tracker.stats.late_fused == 3
@@ -171,9 +174,9 @@ class _FlippingNetwork(_Network):
     confirm it (``pose_from`` "fovea")."""
 
     def estimate(self, image, K, budget_s=None, prior_t_mm=None):
-        est, times = super().estimate(image, K, budget_s)
+        est, record = super().estimate(image, K, budget_s)
         flip = rodrigues_to_matrix(np.array([0.0, 0.0, math.radians(120.0)]))
-        return PoseEstimate("ok", flip @ est.R, est.t, score=0.99, covariance=est.covariance), times
+        return PoseEstimate("ok", flip @ est.R, est.t, score=0.99, covariance=est.covariance), record
 
 
 def test_an_unconfirmed_detector_pose_does_not_restart_the_tentative_track(refiner, frames):
@@ -181,10 +184,10 @@ def test_an_unconfirmed_detector_pose_does_not_restart_the_tentative_track(refin
     beside answers flipped poses its refinement did not confirm: those are gated out, not restarted from."""
     loop = FlightLoop(_stub(refiner, _Network(frames)), detector=InlineDetector(_FlippingNetwork(frames)))
     for k, f in enumerate(frames):
-        est, times = loop.step(f.image, f.K, 0.2 * k)
+        est, record = loop.step(f.image, f.K, 0.2 * k)
         assert add(est.R, est.t, f.R, f.t_mm, refiner.model.vertices) / D < 0.02, k
         if k:
-            assert times.pose_from == "refined" and times.refine_start == "track"
+            assert record.pose_from == "refined" and record.refine_start == "track"
     assert loop.tracker.stats.gated_out >= 2 and loop.stats.restarts == 0
 
 
@@ -205,17 +208,17 @@ def test_tracked_frames_decoded_to_grey_refine_as_well_and_the_detector_gets_the
         grey = loop.wants_grey()
         assert grey == (k > 0)
         image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE) if grey else f.image
-        est, times = loop.step(image, f.K, 0.2 * k, encoded=png if grey else None)
+        est, record = loop.step(image, f.K, 0.2 * k, encoded=png if grey else None)
         if k:
-            assert times.pose_from == "refined" and times.refine_start == "track"
+            assert record.pose_from == "refined" and record.refine_start == "track"
             assert add(est.R, est.t, f.R, f.t_mm, refiner.model.vertices) / D < 0.02
     assert on_path.calls == 1 and beside.calls == 4 and loop.stats.detections == 3
     assert loop.stats.detections_without_pose == 0  # the detector saw colour frames it recognised
     # a grey frame that has to acquire (a new stream: the clock went back) is decoded in colour
     png = cv2.imencode(".png", frames[0].image)[1].tobytes()
     grey = cv2.cvtColor(frames[0].image, cv2.COLOR_BGR2GRAY)
-    est, times = loop.step(grey, frames[0].K, 0.0, encoded=png)
-    assert on_path.calls == 2 and times.pose_from == "fovea" and est.ok
+    est, record = loop.step(grey, frames[0].K, 0.0, encoded=png)
+    assert on_path.calls == 2 and record.pose_from == "fovea" and est.ok
 
 
 def test_a_frame_the_refinement_loses_is_answered_by_the_prediction_and_marked(refiner, frames):
@@ -223,12 +226,12 @@ def test_a_frame_the_refinement_loses_is_answered_by_the_prediction_and_marked(r
     loop = FlightLoop(_stub(refiner, network))  # no detector: the network acquires only
     loop.step(frames[0].image, frames[0].K, 0.0)
     loop.step(frames[1].image, frames[1].K, 0.2)
-    est, times = loop.step(np.zeros_like(frames[2].image), frames[2].K, 0.4)
-    assert times.pose_from == "tracked" and est.ok and times.refine_skipped
+    est, record = loop.step(np.zeros_like(frames[2].image), frames[2].K, 0.4)
+    assert record.pose_from == "tracked" and est.ok and record.refine_skipped
     assert np.all(np.isfinite(est.covariance)) and np.all(np.linalg.eigvalsh(est.covariance) > 0)
     assert add(est.R, est.t, frames[2].R, frames[2].t_mm, refiner.model.vertices) / D < 0.1
-    est, times = loop.step(frames[3].image, frames[3].K, 0.6)
-    assert times.pose_from == "refined" and times.refine_start == "track"
+    est, record = loop.step(frames[3].image, frames[3].K, 0.6)
+    assert record.pose_from == "refined" and record.refine_start == "track"
     assert network.calls == 1 and loop.stats.snapshot()["tracked"] == 1
 
 
@@ -237,8 +240,8 @@ def test_a_clock_that_goes_back_starts_a_new_stream(refiner, frames):
     loop = FlightLoop(_stub(refiner, network), detector=InlineDetector(_Network(frames)))
     for k, f in enumerate(frames[:3]):
         loop.step(f.image, f.K, 10.0 + 0.2 * k)
-    est, times = loop.step(frames[3].image, frames[3].K, 0.0)
-    assert network.calls == 2 and times.pose_from == "fovea"  # acquired again
+    est, record = loop.step(frames[3].image, frames[3].K, 0.0)
+    assert network.calls == 2 and record.pose_from == "fovea"  # acquired again
 
 
 @pytest.mark.skipif(not MODEL.is_file(), reason="models/cube.onnx is not in this checkout")
@@ -276,9 +279,9 @@ def test_a_target_lost_for_max_lost_frames_is_acquired_again_on_the_frame_path(r
     black = np.zeros_like(frames[1].image)
     paths = [loop.step(black, frames[1].K, 0.2 * k)[1].pose_from for k in (1, 2)]
     assert paths == ["tracked", "tracked"] and network.calls == 1
-    est, times = loop.step(frames[3].image, frames[3].K, 0.6)
-    assert network.calls == 2 and times.pose_from == "fovea"  # acquired again, from a fresh track
-    assert times.track_result.reacquired and loop.stats.acquisition == 2
+    est, record = loop.step(frames[3].image, frames[3].K, 0.6)
+    assert network.calls == 2 and record.pose_from == "fovea"  # acquired again, from a fresh track
+    assert record.track_result.reacquired and loop.stats.acquisition == 2
 
 
 # ---- without a refinement mesh -------------------------------------------------------------------
@@ -298,8 +301,8 @@ class _SingleFrame:
     def estimate(self, image, K, budget_s=None, prior_t_mm=None):
         m = _meas(len(self.priors), self.rng)
         self.priors.append(prior_t_mm)
-        times = StageTimes(pose_from="fovea", placed_by="wide" if prior_t_mm is None else "track")
-        return PoseEstimate("ok", m.R, m.t, score=0.99, covariance=m.covariance), times
+        record = FrameRecord(pose_from="fovea", placed_by="wide" if prior_t_mm is None else "track")
+        return PoseEstimate("ok", m.R, m.t, score=0.99, covariance=m.covariance), record
 
 
 def test_without_a_refiner_every_frame_runs_the_single_frame_path_its_fovea_placed_by_the_track():
@@ -313,15 +316,15 @@ def test_without_a_refiner_every_frame_runs_the_single_frame_path_its_fovea_plac
     image, K = np.zeros((8, 8, 3), np.uint8), np.eye(3)
     for k in range(6):
         expected = twin.fovea_prior_mm(0.2 * k)
-        est, times = loop.step(image, K, 0.2 * k)
+        est, record = loop.step(image, K, 0.2 * k)
         assert (network.priors[-1] is None) == (expected is None) == (k == 0)
         if k:
             np.testing.assert_array_equal(network.priors[-1], expected)
         r = twin.update(0.2 * k, Measurement(est.R, est.t, est.covariance))
-        np.testing.assert_array_equal(times.track_result.t, r.t)
-        np.testing.assert_array_equal(times.track_result.covariance, r.covariance)
+        np.testing.assert_array_equal(record.track_result.t, r.t)
+        np.testing.assert_array_equal(record.track_result.covariance, r.covariance)
         assert not loop.wants_grey("jpeg")  # the network reads colour
-    assert times.track_result.mode == "tracking" and times.placed_by == "track"
+    assert record.track_result.mode == "tracking" and record.placed_by == "track"
     s = loop.stats
     assert s.frames == s.acquisition == 6 and s.refined == s.tracked == s.offered == 0
     loop.step(image, K, 0.0)  # the camera's clock went back: a new stream, its first frame placed by nothing
@@ -353,14 +356,14 @@ def test_a_filter_error_resets_the_track_and_the_single_frame_pose_goes_out_unfi
             raise FloatingPointError("the filter's state is not a number")
 
         monkeypatch.setattr(loop.tracker, "update", broken)
-        est, times = loop.step(image, K, 0.4)
-        assert est.ok and times.track_result is None and isinstance(times.track_error, FloatingPointError)
+        est, record = loop.step(image, K, 0.4)
+        assert est.ok and record.track_result is None and isinstance(record.track_error, FloatingPointError)
         assert not loop.tracker.has_track
-        assert service._track_fields(SimpleNamespace(frame_id=7), times) == {}
+        assert service._track_fields(SimpleNamespace(frame_id=7), record) == {}
         assert "TRACKER_ERROR" in capsys.readouterr().err
         monkeypatch.undo()
-        est, times = loop.step(image, K, 0.6)
-        assert times.track_result.reacquired and service._track_fields(SimpleNamespace(frame_id=8), times)
+        est, record = loop.step(image, K, 0.6)
+        assert record.track_result.reacquired and service._track_fields(SimpleNamespace(frame_id=8), record)
     finally:
         service.pub.close(linger=0)
         service.receiver.sock.close(linger=0)

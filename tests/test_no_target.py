@@ -513,20 +513,21 @@ def test_the_pipeline_judges_by_the_edges_only_where_the_refinement_ran():
     """A pose the network finds (score 0.95 against a rule of 0.9) on a frame of noise: the refinement
     scores its edges low and the edge evidence turns it into no_target; with the refinement skipped
     for the deadline the same pose stays ok."""
-    from flightpose.estimate.pipeline import Estimator, StageTimes
+    from flightpose.estimate.pipeline import Estimator
+    from flightpose.estimate.record import FrameRecord
 
     class Stub(Estimator):
         def __init__(self, rule, refine_skipped=""):
             self.no_target_rule, self.refiner, self._skip = rule, object(), refine_skipped
 
         def _estimate(self, image, K, levels, passes, budget_s, prior_t_mm):
-            return estimate(score=0.95), StageTimes(pose_from="fovea")
+            return estimate(score=0.95), FrameRecord(pose_from="fovea")
 
-        def refined(self, image, K, est, times, left_s=None):  # as Estimator.refined records a run
-            times.refine_start = times.pose_from
-            times.refine_skipped = self._skip or "not_converged"
-            times.refine_score = 0.12 if not self._skip else float("nan")
-            times.refine_points = 0 if self._skip else 80
+        def refined(self, image, K, est, record, left_s=None):  # as Estimator.refined records a run
+            record.refine_start = record.pose_from
+            record.refine_skipped = self._skip or "not_converged"
+            record.refine_score = 0.12 if not self._skip else float("nan")
+            record.refine_points = 0 if self._skip else 80
             return est
 
     rule = NoTargetRule(min_score=0.9, min_edge_score=0.55, unconfirmed_min_score=0.97)
@@ -591,7 +592,7 @@ def test_edge_bar_keeps_the_share_of_good_detections_it_is_fitted_for():
 def test_the_edge_floor_rejects_a_pose_whose_edges_are_missing_whatever_its_score():
     """``edge_floor``: a sure network (score 0.99, above the unconfirmed bar) whose refinement found almost
     none of the predicted silhouette is no target; a frame with no silhouette sampled has no evidence."""
-    from flightpose.estimate.pipeline import StageTimes
+    from flightpose.estimate.record import FrameRecord
 
     rule = NoTargetRule(min_score=0.5, min_edge_score=0.55, unconfirmed_min_score=0.97, edge_floor=0.06)
     sure = estimate(score=0.99)
@@ -604,7 +605,7 @@ def test_the_edge_floor_rejects_a_pose_whose_edges_are_missing_whatever_its_scor
         NoTargetRule.from_dict({"min_edge_score": 0.5, "unconfirmed_min_score": 0.9, "edge_floor": 0.6})
     with pytest.raises(NoTargetRuleError, match="edge_floor"):
         NoTargetRule.from_dict({"edge_floor": 0.05})  # a floor needs the edge evidence
-    ran = StageTimes(
+    ran = FrameRecord(
         pose_from="fovea", refine_start="fovea", refine_skipped="not_converged", refine_score=0.0
     )
     assert np.isnan(ran.edge_score)  # nothing sampled (the outline beyond the frame): no evidence

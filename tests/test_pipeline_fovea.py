@@ -136,11 +136,11 @@ def test_fovea_pass_returns_an_exact_sensor_pose_and_beats_the_wide_pass():
         model = OracleModel(R, t, seed=n)
         est = estimator_for(model)
         assert est.passes == "both"
-        pose, times = est.estimate(frame(), K_SENSOR)
+        pose, record = est.estimate(frame(), K_SENSOR)
         assert model.calls == ["wide"] + ["fovea"] * est.fovea_config.iterations
-        assert times.pose_from == "fovea"
+        assert record.pose_from == "fovea"
         assert pose.ok, pose.status
-        assert times.fovea_session > 0 and times.fovea_warp > 0
+        assert record.times["fovea_session"] > 0 and record.times["fovea_warp"] > 0
         wide, _ = estimator_for(OracleModel(R, t, seed=n)).estimate(frame(), K_SENSOR, passes="wide")
         wide_err.append(errors(wide, R, t)[1])
         fovea_err.append(errors(pose, R, t)[1])
@@ -163,8 +163,8 @@ def test_disagreeing_passes_give_the_explicit_no_pose_result():
     model = OracleModel(R, t)
     # "the target" 0.8 d aside (8.7 wide px): in view of the fovea (±0.83 d) but beyond 0.75 of its size
     model.fovea_pose = (R, t + np.array([0.8 * DIAMETER, 0.0, 0.0]))
-    pose, times = estimator_for(model).estimate(frame(), K_SENSOR)
-    assert pose.status == "passes_disagree" and times.pose_from == "fovea"
+    pose, record = estimator_for(model).estimate(frame(), K_SENSOR)
+    assert pose.status == "passes_disagree" and record.pose_from == "fovea"
     # and agreeing passes stay well under the threshold
     # an attitude the wide pass could not resolve (a 90° flip) is the fovea pass's to correct
     flipped = OracleModel(R, t)
@@ -185,11 +185,11 @@ def test_deadline_skips_the_fovea_pass_and_marks_the_wide_pose():
     est = estimator_for(model)
     est.estimate(frame(), K_SENSOR, budget_s=10.0)  # learns what the fovea pass costs
     model.calls.clear()
-    pose, times = est.estimate(frame(), K_SENSOR, budget_s=1e-6)
-    assert model.calls == ["wide"] and times.fovea_skipped == "deadline" and times.pose_from == "wide"
+    pose, record = est.estimate(frame(), K_SENSOR, budget_s=1e-6)
+    assert model.calls == ["wide"] and record.fovea_skipped == "deadline" and record.pose_from == "wide"
     assert pose.ok  # the wide pose is answered
-    pose, times = est.estimate(frame(), K_SENSOR, budget_s=10.0)
-    assert times.pose_from == "fovea" and times.fovea_skipped == ""
+    pose, record = est.estimate(frame(), K_SENSOR, budget_s=10.0)
+    assert record.pose_from == "fovea" and record.fovea_skipped == ""
 
 
 def test_wide_only_artifact_refuses_the_fovea_pass():
@@ -204,7 +204,7 @@ def test_a_second_fovea_pass_recentres_on_the_first():
     t = np.array([400.0, -250.0, 1500.0])
     model = OracleModel(R, t, sigma_wide=1.0, sigma_fovea=0.0)
     est = estimator_for(model, fovea_config=FoveaConfig(iterations=2))
-    pose, times = est.estimate(frame(), K_SENSOR)
+    pose, record = est.estimate(frame(), K_SENSOR)
     assert model.calls == ["wide", "fovea", "fovea"] and pose.ok
     assert errors(pose, R, t)[1] < 1e-7
     with pytest.raises(ValueError, match="iterations"):
@@ -216,13 +216,13 @@ def test_a_track_prior_places_the_fovea_without_a_wide_pass():
     t = np.array([400.0, -250.0, 1500.0])
     model = OracleModel(R, t)
     est = estimator_for(model)
-    pose, times = est.estimate(frame(), K_SENSOR, prior_t_mm=t + np.array([20.0, -10.0, 60.0]))
+    pose, record = est.estimate(frame(), K_SENSOR, prior_t_mm=t + np.array([20.0, -10.0, 60.0]))
     assert model.calls == ["fovea"] and pose.ok
-    assert times.pose_from == "fovea" and times.placed_by == "track" and times.session == 0.0
+    assert record.pose_from == "fovea" and record.placed_by == "track" and record.times["session"] == 0.0
     # a prior that points the fovea away from the target finds nothing there: back to the wide pass
     model.calls.clear()
-    pose, times = est.estimate(frame(), K_SENSOR, prior_t_mm=np.array([-1500.0, 1500.0, 1500.0]))
-    assert model.calls[:2] == ["fovea", "wide"] and times.placed_by == "wide" and pose.ok
+    pose, record = est.estimate(frame(), K_SENSOR, prior_t_mm=np.array([-1500.0, 1500.0, 1500.0]))
+    assert model.calls[:2] == ["fovea", "wide"] and record.placed_by == "wide" and pose.ok
 
 
 def test_the_first_fovea_is_placed_within_the_operating_range():
@@ -273,9 +273,9 @@ def test_a_second_fovea_pass_that_loses_the_target_keeps_the_first():
     R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
     t = np.array([400.0, -250.0, 1500.0])
     model = LosesItOnTheSecondFovea(R, t, sigma_wide=1.0, sigma_fovea=0.0)
-    pose, times = estimator_for(model, fovea_config=FoveaConfig(iterations=2)).estimate(frame(), K_SENSOR)
+    pose, record = estimator_for(model, fovea_config=FoveaConfig(iterations=2)).estimate(frame(), K_SENSOR)
     assert model.calls == ["wide", "fovea", "fovea"]
-    assert pose.ok and times.pose_from == "fovea" and errors(pose, R, t)[1] < 1e-7
+    assert pose.ok and record.pose_from == "fovea" and errors(pose, R, t)[1] < 1e-7
 
 
 class TurnedViewOracle(OracleModel):
@@ -363,22 +363,22 @@ def test_a_wide_pass_without_a_pose_places_the_fovea_by_its_most_confident_cell(
         est = estimator_for(model)
         wide, _ = est.estimate(frame(), K_SENSOR, passes="wide")
         assert wide.status == "too_few_inliers", wide.status
-        pose, times = est.estimate(frame(), K_SENSOR)
+        pose, record = est.estimate(frame(), K_SENSOR)
         assert pose.ok, pose.status
-        assert times.wide_status == "too_few_inliers" and times.pose_from == "fovea"
-        assert times.placed_by == "wide" and times.fovea_skipped == ""
+        assert record.wide_status == "too_few_inliers" and record.pose_from == "fovea"
+        assert record.placed_by == "wide" and record.fovea_skipped == ""
         assert errors(pose, R, t)[1] < 0.02
         off = estimator_for(
             OracleModel(R, t, sigma_wide=25.0, seed=seed), fovea_config=FoveaConfig(cell_fallback=False)
         )
-        pose, times = off.estimate(frame(), K_SENSOR)
-        assert pose.status == "too_few_inliers" and times.fovea_skipped == "no_wide_pose"
+        pose, record = off.estimate(frame(), K_SENSOR)
+        assert pose.status == "too_few_inliers" and record.fovea_skipped == "no_wide_pose"
     # a cell below the fallback's confidence (the oracle's cells score 0.9) places nothing
     unsure = estimator_for(
         OracleModel(R, t, sigma_wide=25.0), fovea_config=FoveaConfig(cell_fallback_min_score=0.95)
     )
-    pose, times = unsure.estimate(frame(), K_SENSOR)
-    assert pose.status == "too_few_inliers" and times.fovea_skipped == "no_wide_pose"
+    pose, record = unsure.estimate(frame(), K_SENSOR)
+    assert pose.status == "too_few_inliers" and record.fovea_skipped == "no_wide_pose"
 
 
 def test_a_far_target_the_wide_pass_scores_under_the_threshold_is_looked_for_by_its_faint_cell():
@@ -393,27 +393,27 @@ def test_a_far_target_the_wide_pass_scores_under_the_threshold_is_looked_for_by_
     est = estimator_for(OracleModel(R, t, wide_score=0.25))
     wide, _ = est.estimate(frame(), K_SENSOR, passes="wide")
     assert wide.status == "no_target"
-    pose, times = est._estimate(frame(), K_SENSOR, None, None, None, None)  # the network's answer
-    assert pose.ok and times.faint_cell and times.pose_from == "fovea" and times.placed_by == "wide"
+    pose, record = est._estimate(frame(), K_SENSOR, None, None, None, None)  # the network's answer
+    assert pose.ok and record.faint_cell and record.pose_from == "fovea" and record.placed_by == "wide"
     assert errors(pose, R, t)[1] < 0.02
     # no refinement to confirm it (this oracle's artifact has no mesh): no pose
-    pose, times = est.estimate(frame(), K_SENSOR)
-    assert pose.status == "no_target" and times.faint_cell
+    pose, record = est.estimate(frame(), K_SENSOR)
+    assert pose.status == "no_target" and record.faint_cell
 
     class Converges:  # a refinement that confirms the pose it is given
         def refine(self, image, K, R0, t0, covariance=None, deadline=None):
             return RefineResult(R0, t0, 0.9, 100, True, np.eye(6), 0.3, 4)
 
     est.refiner = Converges()
-    pose, times = est.estimate(frame(), K_SENSOR)
-    assert pose.ok and times.faint_cell and times.pose_from == "refined"
+    pose, record = est.estimate(frame(), K_SENSOR)
+    assert pose.ok and record.faint_cell and record.pose_from == "refined"
     for config in (FoveaConfig(faint_cell_min_score=None), FoveaConfig(faint_cell_min_score=0.3)):
-        pose, times = estimator_for(OracleModel(R, t, wide_score=0.25), fovea_config=config).estimate(
+        pose, record = estimator_for(OracleModel(R, t, wide_score=0.25), fovea_config=config).estimate(
             frame(), K_SENSOR
         )
-        assert pose.status == "no_target" and times.fovea_skipped == "no_wide_pose"
-    pose, times = estimator_for(OracleModel(R, t, wide_score=0.01)).estimate(frame(), K_SENSOR)
-    assert pose.status == "no_target" and times.fovea_skipped == "no_wide_pose" and not times.faint_cell
+        assert pose.status == "no_target" and record.fovea_skipped == "no_wide_pose"
+    pose, record = estimator_for(OracleModel(R, t, wide_score=0.01)).estimate(frame(), K_SENSOR)
+    assert pose.status == "no_target" and record.fovea_skipped == "no_wide_pose" and not record.faint_cell
     with pytest.raises(ValueError, match="faint_cell_min_score"):
         FoveaConfig(faint_cell_min_score=1.5)
 
@@ -511,5 +511,5 @@ def test_a_fovea_pose_beside_or_behind_the_sensor_is_no_pose_and_places_nothing(
     ahead = cam.R_v @ np.array([900.0, 50.0, 200.0])
     assert est.fovea_to_sensor(PoseEstimate("ok", R, ahead, covariance=np.eye(6)), cam, K_SENSOR).ok
     model.calls.clear()
-    pose, times = est.estimate(frame(), K_SENSOR, prior_t_mm=np.array([100.0, 100.0, -5.0]))
-    assert model.calls[0] == "wide" and times.placed_by == "wide" and pose.ok
+    pose, record = est.estimate(frame(), K_SENSOR, prior_t_mm=np.array([100.0, 100.0, -5.0]))
+    assert model.calls[0] == "wide" and record.placed_by == "wide" and pose.ok

@@ -569,7 +569,7 @@ def test_every_declaration_is_unique_and_complete():
     assert len({e.id for e in T.EVENTS}) == len(T.EVENTS) and len({e.name for e in T.EVENTS}) == len(T.EVENTS)
     assert set(P.Severity.__args__) == {s.value for s in T.Severity}  # the wire's and the table's
     assert len({c.name for c in T.COUNTERS}) == len(T.COUNTERS)
-    assert set(T.STAGE_NAMES) == set(P.StageTimes.model_fields)
+    assert list(P.StageTimes.model_fields) == list(T.STAGE_NAMES)  # the pose message's timings_ms, in order
     assert all(c.unit and c.meaning for c in T.COUNTERS) and all(P.REJECT_REASONS.values())
     counters = T.Counters()
     counters.inc("frames_received", 3)

@@ -130,7 +130,8 @@ def test_a_frame_without_the_target_does_not_converge(refiner):
 def test_the_pipeline_keeps_the_network_pose_when_the_refinement_does_not_converge(refiner):
     """No harm: a refinement that does not converge leaves the network's pose and covariance as they
     were, marked; one that converges replaces them, marked."""
-    from flightpose.estimate.pipeline import Estimator, StageTimes, _RunningCost
+    from flightpose.estimate.pipeline import Estimator, _RunningCost
+    from flightpose.estimate.record import FrameRecord
 
     frame = render_frame(_state(False, 3.0))
     R0, t0 = _perturbed(frame.R, frame.t_mm)
@@ -138,18 +139,18 @@ def test_the_pipeline_keeps_the_network_pose_when_the_refinement_does_not_conver
     stub = SimpleNamespace(
         refiner=refiner, refine_cost=_RunningCost(), fovea_config=SimpleNamespace(deadline_margin=1.2)
     )
-    times = StageTimes(pose_from="fovea")
-    kept = Estimator.refined(stub, np.zeros_like(frame.image), frame.K, est, times)
-    assert kept is est and times.refine_skipped == "not_converged" and times.pose_from == "fovea"
-    times = StageTimes(pose_from="fovea")
-    better = Estimator.refined(stub, frame.image, frame.K, est, times)
-    assert times.pose_from == "refined" and times.refine_start == "fovea" and not times.refine_skipped
+    record = FrameRecord(pose_from="fovea")
+    kept = Estimator.refined(stub, np.zeros_like(frame.image), frame.K, est, record)
+    assert kept is est and record.refine_skipped == "not_converged" and record.pose_from == "fovea"
+    record = FrameRecord(pose_from="fovea")
+    better = Estimator.refined(stub, frame.image, frame.K, est, record)
+    assert record.pose_from == "refined" and record.refine_start == "fovea" and not record.refine_skipped
     assert not np.allclose(better.covariance, est.covariance)
     # a deadline that cannot afford it skips it, marked, and the cost estimate decays meanwhile
     stub.refine_cost.mean = 1.0
-    times = StageTimes(pose_from="fovea")
-    assert Estimator.refined(stub, frame.image, frame.K, est, times, left_s=0.5) is est
-    assert times.refine_skipped == "deadline" and stub.refine_cost.mean == pytest.approx(0.9)
+    record = FrameRecord(pose_from="fovea")
+    assert Estimator.refined(stub, frame.image, frame.K, est, record, left_s=0.5) is est
+    assert record.refine_skipped == "deadline" and stub.refine_cost.mean == pytest.approx(0.9)
 
 
 def test_the_spec_round_trips_through_the_artifact_metadata(refiner):
@@ -429,16 +430,16 @@ def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back
     cov0 = np.diag([math.radians(1.0) ** 2] * 3 + [(0.005 * np.linalg.norm(t0)) ** 2] * 3)
     stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost())
     bar = refiner.config.min_score  # the loop's (FlightLoop.hold_score's default)
-    est, times, result = Estimator.refine_from_prior(
+    est, record, result = Estimator.refine_from_prior(
         stub, frame.image, frame.K, (R0, t0, cov0), min_score=bar
     )
     assert (
         est.ok
-        and times.pose_from == "refined"
-        and times.refine_start == "track"
-        and times.placed_by == "track"
+        and record.pose_from == "refined"
+        and record.refine_start == "track"
+        and record.placed_by == "track"
     )
-    assert times.session == 0.0 and times.fovea_session == 0.0  # no network pass
+    assert record.times["session"] == 0.0 and record.times["fovea_session"] == 0.0  # no network pass
     assert add(est.R, est.t, frame.R, frame.t_mm, refiner.model.vertices) / D < 0.02
     # the refinement's result: what the loop's filter fuses of it (its edges alone)
     from flightpose.track.inputs import edge_information

@@ -412,7 +412,7 @@ def test_serve_track_fields_on_a_stream(tmp_path):
     from types import SimpleNamespace
 
     from flightpose.estimate.fusion import PoseEstimate
-    from flightpose.estimate.pipeline import StageTimes
+    from flightpose.estimate.record import FrameRecord
     from flightpose.service.service import Service, ServiceConfig
     from flightpose.wire import protocol as P
 
@@ -424,7 +424,7 @@ def test_serve_track_fields_on_a_stream(tmp_path):
     single_frame = SimpleNamespace(
         refiner=None,
         trained_for_fovea=False,
-        estimate=lambda image, K, budget_s=None, prior_t_mm=None: (answers.pop(0), StageTimes()),
+        estimate=lambda image, K, budget_s=None, prior_t_mm=None: (answers.pop(0), FrameRecord()),
     )
     config = ServiceConfig(frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*", track=True)
     service = Service(SimpleNamespace(sha256="", metadata=None), single_frame, config)  # real sockets, unused

@@ -1,4 +1,4 @@
-"""The estimator's outcome for one frame: a pose (``ok``) or the reason there is none.
+"""The estimator's outcome for one frame: a pose (``ok``) or why there is none, and the path that gave it.
 
 A leaf: the estimator (:mod:`flightpose.estimate.fusion`) returns these and the wire's pose message
 (:mod:`flightpose.wire.protocol`) carries them, so a wire client reads the list without loading the estimator.
@@ -9,3 +9,7 @@ from __future__ import annotations
 from typing import Literal
 
 Status = Literal["ok", "no_target", "too_few_inliers", "pnp_failed", "passes_disagree"]
+
+#: the path that gave a frame's pose: the wide pass, the fovea pass, the model-based refinement, or the pose
+#: filter's prediction (the refinement from it lost the target)
+PoseFrom = Literal["wide", "fovea", "refined", "tracked"]

@@ -32,78 +32,12 @@ from flightpose.estimate.artifact import CovarianceCalibration
 from flightpose.estimate.detection import NoTargetRule, apply_rule, no_target
 from flightpose.estimate.fusion import FusionConfig, LevelPrediction, PoseEstimate, fuse, to_sensor
 from flightpose.estimate.model import FlightModel
+from flightpose.estimate.record import FOVEA_STAGES, FrameRecord
 from flightpose.refine.config import RefineConfig
 from flightpose.refine.refiner import Refiner
 
 Passes = Literal["wide", "fovea", "both"]
 PASSES: tuple[str, ...] = ("wide", "fovea", "both")
-
-
-@dataclass
-class StageTimes:
-    """Seconds spent in each stage of one frame; ``pose_from`` says which pass gave the answer and
-    ``fovea_skipped`` why the fovea pass did not run (empty when it ran or was not asked for)."""
-
-    warp: float = 0.0
-    session: float = 0.0
-    fusion: float = 0.0
-    fovea_warp: float = 0.0
-    fovea_session: float = 0.0
-    fovea_fusion: float = 0.0
-    refine: float = 0.0
-    pose_from: str = "wide"  # "wide", "fovea", "refined" or "tracked" (the pose filter's prediction)
-    fovea_skipped: str = ""
-    placed_by: str = ""  # what placed the fovea: "wide" (this frame's wide pass) or "track" (a prior)
-    # the wide pass's own outcome (fusion status): "ok", or why its levels gave no pose (then a fovea
-    # with placed_by "wide" was placed by its most confident cell, FoveaConfig.cell_fallback)
-    wide_status: str = ""
-    # the fovea was placed by the faint-cell search (no wide cell reached the objectness threshold:
-    # FoveaConfig.faint_cell_min_score); its pose stands only where the refinement converged on it
-    faint_cell: bool = False
-    # the refined pose came from one of the refinement's alternative starts (RefineConfig.alternative_starts)
-    refine_alternative: bool = False
-    # ... or from a turned start, none nearer having converged (RefineConfig.rotation_hypotheses)
-    refine_turned: bool = False
-    # the refinement: the pass whose pose started it ("wide" or "fovea"; empty when it did not run),
-    # why its pose was not taken ("deadline", "not_converged"; empty when it was, or nothing was
-    # refined), its convergence score (the inlier fraction of the silhouette, NaN when it did not run)
-    refine_start: str = ""
-    refine_skipped: str = ""
-    refine_score: float = float("nan")
-    refine_points: int = 0  # the silhouette samples it scored (0: it sampled none: no evidence either way)
-    # the network's pose (R, t mm) the refinement started from (None when it did not run): what
-    # evaluation compares the refined pose with ("made worse")
-    refine_from: tuple | None = None
-    # the pose filter's step on this frame (a flightpose.track.filter.TrackResult) when the tracking loop
-    # (flightpose.loop.flight_loop) ran it; None otherwise
-    track_result: object | None = None
-    # what the pose filter raised on this frame instead (the loop reset the track; the single-frame
-    # path's pose goes out unfiltered); None otherwise
-    track_error: Exception | None = None
-
-    @property
-    def total(self) -> float:
-        return sum(getattr(self, n) for n in STAGES)
-
-    @property
-    def edge_score(self) -> float:
-        """The refinement's score as evidence about the pose (what ``NoTargetRule.confirm`` judges): NaN
-        where it did not run (no refinement, skipped for the deadline or a target too small) or sampled
-        none of the silhouette the pose predicts (the target's outline beyond the frame)."""
-        if (
-            not self.refine_start
-            or self.refine_skipped in ("deadline", "too_small")
-            or not self.refine_points
-        ):
-            return float("nan")
-        return float(self.refine_score)
-
-    def as_ms(self) -> dict[str, float]:
-        return {n: getattr(self, n) * 1e3 for n in STAGES}
-
-
-#: the per-frame stages of the estimator, in order (StageTimes' timed fields)
-STAGES = ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion", "refine")
 
 
 @dataclass(frozen=True)
@@ -364,39 +298,40 @@ class Estimator:
         passes: Passes | None = None,
         budget_s: float | None = None,
         prior_t_mm: np.ndarray | None = None,
-    ) -> tuple[PoseEstimate, StageTimes]:
-        """Pose of the target in the sensor camera for one BGR (or mono) image and its intrinsics.
+    ) -> tuple[PoseEstimate, FrameRecord]:
+        """Pose of the target in the sensor camera for one BGR (or mono) image and its intrinsics, and
+        the frame's record (its path and stage times).
 
         ``levels`` restricts fusion to those pyramid levels (the paper's per-level ablation): the
         quotas are then shared among those levels alone, so one level gets all α cells. ``passes``
         overrides the estimator's default; ``budget_s`` is the time left for this call: the fovea pass
-        is skipped (``times.fovea_skipped = "deadline"``) when the wide pass leaves too little of it.
+        is skipped (``record.fovea_skipped = "deadline"``) when the wide pass leaves too little of it.
         ``prior_t_mm`` (a confident track's predicted position, sensor frame) places the fovea without
         a wide pass; if the fovea pass then finds no pose, the frame falls back to the wide pass.
         The artifact's no-target rule decides the network's answers (not applied to per-level ablations).
         """
         started = time.perf_counter()
-        est, times = self._estimate(image, K_sensor, levels, passes, budget_s, prior_t_mm)
+        est, record = self._estimate(image, K_sensor, levels, passes, budget_s, prior_t_mm)
         if levels is not None:  # a per-level ablation is the network's alone
-            return est, times
+            return est, record
         est = apply_rule(self.no_target_rule, est)
         if self.refiner is not None and est.ok:
             left = None if budget_s is None else budget_s - (time.perf_counter() - started)
-            est = self.refined(image, K_sensor, est, times, left)
+            est = self.refined(image, K_sensor, est, record, left)
             if self.no_target_rule is not None and self.no_target_rule.confirms:
-                est = self.no_target_rule.confirm(est, times.edge_score)
-        if est.ok and times.faint_cell and times.pose_from != "refined":
+                est = self.no_target_rule.confirm(est, record.edge_score)
+        if est.ok and record.faint_cell and record.pose_from != "refined":
             # a pose the faint-cell search found stands on its edges alone: no converged refinement
             # (none, skipped, or not converged), no pose (FoveaConfig.faint_cell_min_score)
             est = no_target(est)
-        return est, times
+        return est, record
 
     def refine_from_prior(self, image, K_sensor, prior_pose, budget_s=None, *, min_score: float, failed=None):
-        """(estimate, times, the refinement's result) of the refinement started from a track's
+        """(estimate, record, the refinement's result) of the refinement started from a track's
         prediction ``prior_pose`` = (R, t mm, 6×6 covariance over (rad, mm)) with no network pass
         (``refine_start`` "track"; what the filter fuses of it is the result's edges alone:
         ``flightpose.loop.flight_loop``), or None when it did not hold the target: not converged, or a
-        score under ``min_score``. ``failed``: a StageTimes that receives the attempt's time and score
+        score under ``min_score``. ``failed``: a FrameRecord that receives the attempt's time and score
         when it returns None."""
         R0, t0, cov0 = (np.asarray(v, np.float64) for v in prior_pose)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and in_front(t0)):
@@ -404,7 +339,7 @@ class Estimator:
         # the refinement reads luminance only: a grey frame (the loop decodes tracked JPEGs to grey) is
         # refined as it is
         K = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
-        times = StageTimes(refine_start="track", placed_by="track", refine_from=(R0, t0))
+        record = FrameRecord(refine_start="track", placed_by="track", refine_from=(R0, t0))
         t_start = time.perf_counter()
         deadline = None if budget_s is None else t_start + budget_s
         # one start: a track the refinement does not hold at once is handed to the network (the
@@ -421,53 +356,54 @@ class Estimator:
             sized_by_prior=True,
             prior_rotation_scale=self.refiner.config.track_prior_rotation_scale,
         )
-        times.refine = time.perf_counter() - t_start
-        times.refine_score, times.refine_points = res.score, res.points
-        self.refine_cost.add(times.refine)
+        record.times["refine"] = time.perf_counter() - t_start
+        record.refine_score, record.refine_points = res.score, res.points
+        self.refine_cost.add(record.times["refine"])
         if not (res.converged and res.score >= min_score):
             if failed is not None:
-                failed.refine, failed.refine_score, failed.refine_points = times.refine, res.score, res.points
+                failed.times["refine"] = record.times["refine"]
+                failed.refine_score, failed.refine_points = res.score, res.points
                 failed.refine_start = "track"
                 failed.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
             return None
-        times.pose_from = "refined"
+        record.pose_from = "refined"
         est = PoseEstimate("ok", res.R, res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)
-        return est, times, res
+        return est, record, res
 
     def refined(
-        self, image: np.ndarray, K_sensor: np.ndarray, est: PoseEstimate, times: StageTimes, left_s=None
+        self, image: np.ndarray, K_sensor: np.ndarray, est: PoseEstimate, record: FrameRecord, left_s=None
     ) -> PoseEstimate:
-        """The network's pose ``est`` refined against the full frame (``times`` records the stage): the
+        """The network's pose ``est`` refined against the full frame (``record`` records the stage): the
         refined pose with its covariance when the refinement converged, else ``est`` unchanged."""
-        times.refine_start = times.pose_from
+        record.refine_start = record.pose_from
         if not self.refine_cost.affordable(left_s, self.fovea_config.deadline_margin):
-            times.refine_skipped = "deadline"
+            record.refine_skipped = "deadline"
             return est
-        times.refine_from = (est.R, est.t)
+        record.refine_from = (est.R, est.t)
         t0 = time.perf_counter()
         deadline = None if left_s is None else t0 + left_s
         res = self.refiner.refine(image, K_sensor, est.R, est.t, est.covariance, deadline=deadline)
-        times.refine = time.perf_counter() - t0
-        self.refine_cost.add(times.refine)
-        times.refine_score, times.refine_points = res.score, res.points
+        record.times["refine"] = time.perf_counter() - t0
+        self.refine_cost.add(record.times["refine"])
+        record.refine_score, record.refine_points = res.score, res.points
         if not res.converged:  # a fit the deadline stopped is the deadline's, not the fit's, verdict
-            times.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
+            record.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
             return est
-        times.pose_from = "refined"
-        times.refine_alternative = res.alternative
-        times.refine_turned = res.turned
+        record.pose_from = "refined"
+        record.refine_alternative = res.alternative
+        record.refine_turned = res.turned
         return replace(est, R=res.R, t=res.t, covariance=res.covariance, reprojection_rms_px=res.rms_px)
 
     def _estimate(self, image, K_sensor, levels, passes, budget_s, prior_t_mm):
         passes = passes or self.passes
         image = _bgr(image)  # once: a mono frame is then not converted again by every pass
         K_sensor = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
-        times = StageTimes()
+        record = FrameRecord()
         # a track predicted behind the sensor places nothing: the wide pass looks
         if prior_t_mm is not None and in_front(prior_t_mm) and passes != "wide":
-            close = self._track_placed(image, K_sensor, prior_t_mm, levels, times)
+            close = self._track_placed(image, K_sensor, prior_t_mm, levels, record)
             if close is not None:
-                return close, times
+                return close, record
         t0 = time.perf_counter()
         internal, M = self.warp(image, K_sensor)
         t1 = time.perf_counter()
@@ -477,23 +413,23 @@ class Estimator:
         wide = to_sensor(self._fuse(preds, self.K_int, levels), M, self.K_int, K_sensor, self.keypoints)
         wide = self.calibrated(wide)
         t3 = time.perf_counter()
-        times.warp, times.session, times.fusion = t1 - t0, t2 - t1, t3 - t2
-        times.wide_status = wide.status
+        record.times.update(warp=t1 - t0, session=t2 - t1, fusion=t3 - t2)
+        record.wide_status = wide.status
         if passes == "wide":
-            return wide, times
+            return wide, record
         cue = wide.t if wide.ok else None
         floor = None if cue is not None else self._cell_floor(wide.status)
         if floor is not None:  # no wide pose: the most confident cell places the fovea
             cells = preds if levels is None else [preds[k] for k in levels]
             cue = best_cell_position(cells, self.keypoints, self.K_int, floor)
-            times.faint_cell = cue is not None and wide.status == "no_target"
+            record.faint_cell = cue is not None and wide.status == "no_target"
         if cue is None:
-            times.fovea_skipped = "no_wide_pose"
-            return wide, times
+            record.fovea_skipped = "no_wide_pose"
+            return wide, record
         left = None if budget_s is None else budget_s - (t3 - t0)
         if not self.fovea_cost.affordable(left, self.fovea_config.deadline_margin):
-            times.fovea_skipped = "deadline"
-            return wide, times
+            record.fovea_skipped = "deadline"
+            return wide, record
         n_passes = self.fovea_config.iterations
         close, ft = self.estimate_fovea(image, K_sensor, self.placement(cue), levels, final=n_passes == 1)
         for i in range(n_passes - 1):
@@ -504,18 +440,18 @@ class Estimator:
             if not again.ok:  # a re-zoom that loses the target keeps the pass that found it
                 break
             close = again
-        times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
+        record.times.update(zip(FOVEA_STAGES, ft, strict=True))
         self.fovea_cost.add(sum(ft))
-        times.pose_from, times.placed_by = "fovea", "wide"
+        record.pose_from, record.placed_by = "fovea", "wide"
         if passes == "fovea" or not close.ok:
-            return close, times
+            return close, record
         if not self.same_target(cue, close):
-            return replace(close, status="passes_disagree"), times
-        return close, times
+            return replace(close, status="passes_disagree"), record
+        return close, record
 
-    def _track_placed(self, image, K_sensor, prior_t_mm, levels, times: StageTimes) -> PoseEstimate | None:
+    def _track_placed(self, image, K_sensor, prior_t_mm, levels, record: FrameRecord) -> PoseEstimate | None:
         """The fovea pass placed at a track's predicted position, without a wide pass (its stages in
-        ``times``), or None where it found no pose the no-target rule lets through: the frame then
+        ``record``), or None where it found no pose the no-target rule lets through: the frame then
         falls back to the wide pass."""
         close, ft = self.estimate_fovea(
             image, K_sensor, np.asarray(prior_t_mm, np.float64), levels, final=True
@@ -524,8 +460,8 @@ class Estimator:
             close = apply_rule(self.no_target_rule, close)
         if not close.ok:
             return None
-        times.fovea_warp, times.fovea_session, times.fovea_fusion = ft
-        times.pose_from, times.placed_by = "fovea", "track"
+        record.times.update(zip(FOVEA_STAGES, ft, strict=True))
+        record.pose_from, record.placed_by = "fovea", "track"
         self.fovea_cost.add(sum(ft))
         return close
 

@@ -34,14 +34,16 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from flightpose.estimate.record import FrameRecord
+
 
 class Detection(NamedTuple):
-    """A finished detector run: the frame's key (its stamp), the single-frame path's pose and stages,
+    """A finished detector run: the frame's key (its stamp), the single-frame path's pose and record,
     and the seconds it took in the detector."""
 
     key: float
     estimate: Any  # flightpose.estimate.fusion.PoseEstimate
-    times: Any  # flightpose.estimate.pipeline.StageTimes
+    record: FrameRecord
     seconds: float
 
 
@@ -74,11 +76,11 @@ class InlineDetector:
         if self._done:
             return False
         t0 = time.perf_counter()
-        estimate, times = self.estimator.estimate(image if encoded is None else decode_colour(encoded), K)
+        estimate, record = self.estimator.estimate(image if encoded is None else decode_colour(encoded), K)
         seconds = time.perf_counter() - t0
         self.stats.submitted += 1
         self.stats.add(seconds)
-        self._done.append(Detection(float(key), estimate, times, seconds))
+        self._done.append(Detection(float(key), estimate, record, seconds))
         return True
 
     def poll(self) -> list[Detection]:
@@ -140,12 +142,12 @@ class ProcessDetector:
                 self.stats.errors += 1
                 self.stats.last_error = msg[2]
                 continue
-            _, key, estimate, times, seconds = msg
+            _, key, estimate, record, seconds = msg
             self.stats.add(seconds)
             if self._stale:
                 self._stale -= 1
                 continue
-            self._pending.append(Detection(key, estimate, times, seconds))
+            self._pending.append(Detection(key, estimate, record, seconds))
 
     def alive(self) -> bool:
         return self._proc.is_alive()
@@ -257,8 +259,8 @@ def _worker(conn, model_path: str, threads: int, nice: int, estimator_kwargs: di
         image = np.ndarray(shape, np.dtype(dtype), buffer=shm.buf)
         t0 = time.perf_counter()
         try:
-            estimate, times = estimator.estimate(decode_colour(image) if compressed else image, K)
-            conn.send(("result", key, estimate, times, time.perf_counter() - t0))
+            estimate, record = estimator.estimate(decode_colour(image) if compressed else image, K)
+            conn.send(("result", key, estimate, record, time.perf_counter() - t0))
         except Exception as exc:  # one bad frame must not end the detector
             conn.send(("error", key, f"{type(exc).__name__}: {exc}"))
         del image

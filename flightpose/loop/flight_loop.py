@@ -36,9 +36,9 @@ filter. No detector runs beside it: the network is on every frame's path already
 largest cost of a tracked frame — and handed over with its ``encoded`` colour bytes: the detector
 decodes those itself, in its process, and a frame that turns out to acquire is decoded in colour here.
 
-Every answer says its path (``StageTimes.pose_from``: "wide", "fovea" or "refined" in acquisition,
+Every answer says its path (``FrameRecord.pose_from``: "wide", "fovea" or "refined" in acquisition,
 "refined" with ``refine_start`` "track" or "tracked" in tracking) and carries the filter's step
-(``StageTimes.track_result``). Poses, the prediction and the filter are all in mm (t) and rad: nothing
+(``FrameRecord.track_result``). Poses, the prediction and the filter are all in mm (t) and rad: nothing
 converts between them. numpy only: this is the runtime wing.
 """
 
@@ -51,7 +51,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightpose.estimate.fusion import PoseEstimate
-from flightpose.estimate.pipeline import Estimator, StageTimes
+from flightpose.estimate.pipeline import Estimator
+from flightpose.estimate.record import FrameRecord
 from flightpose.loop.detector import decode_colour
 from flightpose.track.filter import Prediction, Tracker
 from flightpose.track.inputs import EdgeInformation, TrackError, edge_information, measurement_from_estimate
@@ -142,7 +143,7 @@ class FlightLoop:
         stamp: float,
         budget_s: float | None = None,
         encoded=None,
-    ) -> tuple[PoseEstimate, StageTimes]:
+    ) -> tuple[PoseEstimate, FrameRecord]:
         """The answer to one frame captured at ``stamp`` (s, non-decreasing within a stream; a stamp
         before the track's is a new stream: :meth:`reset`). ``encoded``: the frame's colour JPEG/PNG
         bytes where ``image`` is its grey decode (see :meth:`wants_grey`); the detector gets those, and
@@ -185,57 +186,57 @@ class FlightLoop:
             image = decode_colour(encoded)
         self.stats.acquisition += 1
         self._lost = 0
-        estimate, times = self.estimator.estimate(image, K, budget_s=budget_s, prior_t_mm=prior_t_mm)
+        estimate, record = self.estimator.estimate(image, K, budget_s=budget_s, prior_t_mm=prior_t_mm)
         try:
-            times.track_result = self.tracker.update(stamp, measurement_from_estimate(estimate))
+            record.track_result = self.tracker.update(stamp, measurement_from_estimate(estimate))
         except Exception as exc:  # the pose does not need the filter: it goes out unfiltered
             self.reset()
-            times.track_error = exc
-        return estimate, times
+            record.track_error = exc
+        return estimate, record
 
     def _track(self, image, K, stamp, prediction: Prediction, budget_s, encoded=None):
         """A frame with a track: refined from the prediction, or answered by it where the refinement
         does not hold the target (an acquisition where that gap dropped the track); offered to the
         detector."""
-        estimate, times, edges = self._refine(image, K, prediction, budget_s)
+        estimate, record, edges = self._refine(image, K, prediction, budget_s)
         if edges is not None:
             self.stats.refined += 1
             self._lost = 0
-            score = float(times.refine_score)
-            times.track_result = self.tracker.update(stamp, edges)
+            score = float(record.refine_score)
+            record.track_result = self.tracker.update(stamp, edges)
         else:
             score = float("nan")
             r = self.tracker.update(stamp, None)
-            times.track_result = r
+            record.track_result = r
             if not r.has_track:  # the gap dropped the track: this frame acquires
                 self.stats.frames -= 1
                 return self._acquire(image, K, stamp, budget_s, encoded)
             self.stats.tracked += 1
             self._lost += 1
-            times.pose_from = "tracked"
+            record.pose_from = "tracked"
             estimate = PoseEstimate("ok", r.R, r.t, covariance=r.covariance)
         self._remember(stamp, score)
         colour = encoded if image.ndim == 2 else None  # the detector decodes it in its process
         if self.detector is not None and self.detector.submit(stamp, image, K, encoded=colour):
             self.stats.offered += 1
-        return estimate, times
+        return estimate, record
 
     def _refine(
         self, image, K, prediction: Prediction, budget_s
-    ) -> tuple[PoseEstimate | None, StageTimes, EdgeInformation | None]:
-        """(estimate, times, the edges the filter fuses) of the refinement started from ``prediction``
-        (one start, its covariance the prior); (None, the attempt's times, None) where it did not hold
+    ) -> tuple[PoseEstimate | None, FrameRecord, EdgeInformation | None]:
+        """(estimate, record, the edges the filter fuses) of the refinement started from ``prediction``
+        (one start, its covariance the prior); (None, the attempt's record, None) where it did not hold
         the target (not converged, a score under ``hold_score``, or edges that are not numbers)."""
-        failed = StageTimes(placed_by="track")
+        failed = FrameRecord(placed_by="track")
         prior = (prediction.R, prediction.t, prediction.covariance)
         got = self.estimator.refine_from_prior(
             image, K, prior, budget_s, min_score=self.hold_score, failed=failed
         )
         if got is not None:
-            estimate, times, result = got
+            estimate, record, result = got
             edges = edge_information(result.R, result.t, result.information, prediction.covariance)
             if edges is not None:
-                return estimate, times, edges
+                return estimate, record, edges
         return None, failed, None
 
     # -- the detector's results --
@@ -255,9 +256,9 @@ class FlightLoop:
                 self.stats.detections_without_pose += 1
                 continue
             own = self._scores.get(det.key, float("nan"))
-            theirs = float(getattr(det.times, "refine_score", float("nan")))
+            theirs = float(det.record.refine_score)
             trust = not (own >= theirs)  # NaN on either side: the track has nothing better to offer
-            confirmed = getattr(det.times, "pose_from", "") == "refined"  # its refinement converged on it
+            confirmed = det.record.pose_from == "refined"  # its refinement converged on it
             before = self.tracker.stats.late_restarts
             got = self.tracker.update_late(det.key, m, restart_if_gated=trust, may_restart=confirmed)
             if got is not None:

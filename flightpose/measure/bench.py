@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from flightpose.estimate.record import FrameRecord
 from flightpose.measure.bench_frames import (
     CAMERA_ID,
     ENCODINGS,
@@ -169,10 +170,12 @@ class Runner:
         image = decode_pixels(frame.header, frame.payload, self.input_modes, grey=grey)
         t1 = time.perf_counter()
         if self.loop is not None:  # the loop steps the filter itself (its time is in the frame's total)
-            estimate, st = self.loop.step(image, K, self._stamp(t0), encoded=frame.payload if grey else None)
+            estimate, frame_record = self.loop.step(
+                image, K, self._stamp(t0), encoded=frame.payload if grey else None
+            )
             t2 = t3 = time.perf_counter()
         else:
-            estimate, st = self.estimator.estimate(image, K)
+            estimate, frame_record = self.estimator.estimate(image, K)
             t2 = time.perf_counter()
             self.tracker.update(self._stamp(t0), measurement_from_estimate(estimate))
             t3 = time.perf_counter()
@@ -181,20 +184,25 @@ class Runner:
             self.first_ms = total
         if record:
             self.samples["decode"].append((t1 - t0) * 1e3)
-            for name, v in st.as_ms().items():  # the estimator's stages, over the frames that ran them
-                # the fovea and refinement stages over the frames that ran them; the wide pass's over
-                # the frames the track did not place
-                ran = v > 0.0 if name in (*FOVEA_STAGES, "refine") else st.placed_by != "track"
+            # the estimator's stages: the fovea and refinement stages over the frames that ran them, the
+            # wide pass's over the frames the track did not place
+            for name, v in frame_record.times_ms().items():
+                ran = v > 0.0 if name in (*FOVEA_STAGES, "refine") else frame_record.placed_by != "track"
                 if ran:
                     self.samples[name].append(v)
             self.samples["track"].append((t3 - t2) * 1e3)
             self.samples[TOTAL].append(total)
             self.statuses[estimate.status] = self.statuses.get(estimate.status, 0) + 1
-            key = st.pose_from + (f" (fovea skipped: {st.fovea_skipped})" if st.fovea_skipped else "")
-            key += " (placed by the track)" if st.placed_by == "track" else ""
-            key += f" (refine: {st.refine_skipped})" if st.refine_skipped else ""
-            self.pose_from[key] = self.pose_from.get(key, 0) + 1
+            self._count_path(frame_record)
         return total
+
+    def _count_path(self, frame_record: FrameRecord) -> None:
+        """One more frame answered by ``frame_record``'s path: its pass, the skips, what placed the fovea."""
+        fovea, refine = frame_record.fovea_skipped, frame_record.refine_skipped
+        key = frame_record.pose_from + (f" (fovea skipped: {fovea})" if fovea else "")
+        key += " (placed by the track)" if frame_record.placed_by == "track" else ""
+        key += f" (refine: {refine})" if refine else ""
+        self.pose_from[key] = self.pose_from.get(key, 0) + 1
 
     def time_session(self) -> None:
         """One run of the network's session on a blank internal image, outside any frame's clock."""

@@ -159,8 +159,8 @@ def _scored_run(
     runs, n_images = _run_pipeline(estimator, records, len(levels) if per_level else 0, mono, progress, loop)
     images = [_image_name(rec, dataset.root) for rec in records]
     frames = [
-        _frame(rec, image, estimate, times, pts)
-        for rec, image, (estimate, _, times) in zip(records, images, runs, strict=True)
+        _frame(rec, image, estimate, frame_record, pts)
+        for rec, image, (estimate, _, frame_record) in zip(records, images, runs, strict=True)
     ]
     level_frames = _level_frames(records, images, runs, levels, pts) if per_level else {}
     elapsed = time.perf_counter() - started
@@ -201,8 +201,10 @@ def _estimator(model, threads: int, options: dict[str, Any]) -> tuple[Any, str |
 def _cell_placed_frames(runs) -> int:
     """The frames whose fovea the wide pass's most confident cell placed (its levels gave no pose)."""
     return sum(
-        times.pose_from == "fovea" and times.placed_by == "wide" and times.wide_status not in ("", "ok")
-        for _, _, times in runs
+        frame_record.pose_from == "fovea"
+        and frame_record.placed_by == "wide"
+        and frame_record.wide_status not in ("", "ok")
+        for _, _, frame_record in runs
     )
 
 
@@ -229,9 +231,9 @@ def _tracked_sections(records, runs, pts, diameter, split, **tracking) -> dict[s
     """`evaluate(track=True)`'s additions: the raw temporal scores, "tracked" (`score_tracked`'s table
     and the split), "tracked_frames" and "track_placed_frames" (the frames whose fovea the track
     placed); `tracking` are score_tracked's keyword arguments but the filter's steps and measurements,
-    which are the loop's own (``StageTimes.track_result``, each with the measurement it was given)."""
+    which are the loop's own (``FrameRecord.track_result``, each with the measurement it was given)."""
     estimates = [estimate for estimate, _, _ in runs]
-    results = [getattr(times, "track_result", None) for _, _, times in runs]
+    results = [frame_record.track_result for _, _, frame_record in runs]
     if all(r is not None for r in results):  # the loop's filter (flightpose.loop.flight_loop)
         given = [r.measurement for r in results]
     else:  # a filter error reset the loop's track on some frame: score_tracked filters the poses anew
@@ -243,7 +245,7 @@ def _tracked_sections(records, runs, pts, diameter, split, **tracking) -> dict[s
         **raw_temporal,
         "tracked": {**tracked, "split": split},
         "tracked_frames": tracked_frames,
-        "track_placed_frames": sum(times.placed_by == "track" for _, _, times in runs),
+        "track_placed_frames": sum(frame_record.placed_by == "track" for _, _, frame_record in runs),
     }
 
 
@@ -278,9 +280,9 @@ def _split_records(dataset: BopDataset, split: str, obj_id: int, limit: int | No
 def _run_pipeline(
     estimator, records: Sequence, n_levels: int, mono: bool, progress: bool, loop: tuple | None = None
 ) -> tuple[list[tuple], int]:
-    """(estimate, single-level estimates, stage times) per record, and the number of images run: one
-    pipeline run per image, whatever its number of instances. With `n_levels`, each level also alone
-    (all α cells of the quota go to it, one reference size: the paper's single-level rows).
+    """(estimate, single-level estimates, the frame's FrameRecord) per record, and the number of images
+    run: one pipeline run per image, whatever its number of instances. With `n_levels`, each level also
+    alone (all α cells of the quota go to it, one reference size: the paper's single-level rows).
 
     `loop` = (rate_hz, TrackConfig or None): the loop of ``serve --track``
     (``flightpose.loop.flight_loop.FlightLoop``), a new one for each sequence, which runs in time order.
@@ -288,7 +290,7 @@ def _run_pipeline(
     prediction) with the network beside it as an ``InlineDetector`` (its pose of a frame is fused at
     the next frame: the lag of a detector that finishes within a frame period, deterministic); without
     one, every frame through the single-frame path, the track placing its fovea pass (no wide pass;
-    ``placed_by`` "track"). The filter's steps are the loop's (``StageTimes.track_result``)."""
+    ``placed_by`` "track"). The filter's steps are the loop's (``FrameRecord.track_result``)."""
     cache: dict[Path, tuple] = {}
     order = [i for seq in split_sequences(records, loop[0]) for i in seq] if loop else range(len(records))
     flight, sequence = None, None
@@ -302,11 +304,11 @@ def _run_pipeline(
         # to the detector
         image, encoded = _read_frame(rec, mono, grey=flight is not None and not mono and flight.wants_grey())
         if flight is not None:
-            estimate, times = flight.step(image, rec.K, frame_stamp(rec, loop[0]), encoded=encoded)
+            estimate, frame_record = flight.step(image, rec.K, frame_stamp(rec, loop[0]), encoded=encoded)
         else:
-            estimate, times = estimator.estimate(image, rec.K)
+            estimate, frame_record = estimator.estimate(image, rec.K)
         singles = [estimator.estimate(image, rec.K, levels=[k])[0] for k in range(n_levels)]
-        cache[rec.image_path] = (estimate, singles, times)
+        cache[rec.image_path] = (estimate, singles, frame_record)
     return [cache[rec.image_path] for rec in records], len(cache)
 
 
@@ -341,7 +343,7 @@ def _image_name(rec, root: Path) -> str:
     return path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
 
 
-def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
+def _frame(rec, image: str, estimate, frame_record, pts: np.ndarray) -> dict[str, Any]:
     """The per-frame record of the pipeline's pose: status, score, pass, translations, errors."""
     ok = estimate.ok
     return {
@@ -350,16 +352,16 @@ def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
         "depth_mm": rec.depth_mm,
         "status": estimate.status,
         "score": float(estimate.score),
-        "pose_from": times.pose_from,
-        "placed_by": times.placed_by,
-        "refine_start": times.refine_start,
-        "refine_skipped": times.refine_skipped,
-        "refine_score": float(times.refine_score) if np.isfinite(times.refine_score) else None,
-        "refine_ms": times.refine * 1e3,
-        "wide_status": times.wide_status,
-        "faint_cell": bool(times.faint_cell),
-        "refine_alternative": bool(times.refine_alternative),
-        "refine_turned": bool(times.refine_turned),
+        "pose_from": frame_record.pose_from,
+        "placed_by": frame_record.placed_by,
+        "refine_start": frame_record.refine_start,
+        "refine_skipped": frame_record.refine_skipped,
+        "refine_score": float(frame_record.refine_score) if np.isfinite(frame_record.refine_score) else None,
+        "refine_ms": frame_record.times["refine"] * 1e3,
+        "wide_status": frame_record.wide_status,
+        "faint_cell": bool(frame_record.faint_cell),
+        "refine_alternative": bool(frame_record.refine_alternative),
+        "refine_turned": bool(frame_record.refine_turned),
         "t_mm": [float(v) for v in estimate.t] if ok else None,
         "R": [float(v) for v in np.asarray(estimate.R).reshape(9)] if ok else None,
         "t_true_mm": [float(v) for v in rec.t_mm],
@@ -367,7 +369,9 @@ def _frame(rec, image: str, estimate, times, pts: np.ndarray) -> dict[str, Any]:
         "nees": _nees(rec, estimate) if ok else None,
         # the network's pose the refinement started from, scored the same way (None: not refined)
         "network_add_mm": (
-            metrics.add(*times.refine_from, rec.R, rec.t_mm, pts) if times.refine_from is not None else None
+            metrics.add(*frame_record.refine_from, rec.R, rec.t_mm, pts)
+            if frame_record.refine_from is not None
+            else None
         ),
         **record_errors(estimate.R if ok else None, estimate.t if ok else None, rec, pts),
     }

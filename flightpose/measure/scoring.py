@@ -270,6 +270,37 @@ def _tracked_frame(rec, est, r, pts: np.ndarray, image: str) -> dict[str, Any]:
     }
 
 
+def _sequence_steps(
+    idx: list[int],
+    records: Sequence,
+    estimates: Sequence,
+    config,
+    rate_hz: float,
+    measurements: Sequence | None,
+    results: Sequence | None,
+) -> list[tuple]:
+    """The (measurement or None, tracker result) per frame of the sequence `idx`: the loop's own steps
+    where `results` holds them, else a fresh filter's over the estimates (`_filter_sequence`)."""
+    given = [measurements[i] for i in idx] if measurements is not None else None
+    if results is not None:
+        return list(zip(given or [None] * len(idx), [results[i] for i in idx], strict=True))
+    return _filter_sequence([records[i] for i in idx], [estimates[i] for i in idx], config, rate_hz, given)
+
+
+def _loop_counts(track_results: Sequence, n_frames: int) -> dict[str, Any]:
+    """What the filter did over the scored frames: gated_out and reacquisitions (frames), tracking_pct."""
+    gated = reacquired = tracking = 0
+    for r in track_results:
+        gated += r.gated_out
+        reacquired += r.reacquired
+        tracking += r.mode == "tracking"
+    return dict(
+        gated_out=int(gated),
+        reacquisitions=int(reacquired),
+        tracking_pct=100.0 * tracking / max(1, n_frames),
+    )
+
+
 def score_tracked(
     records: Sequence,
     estimates: Sequence,
@@ -294,7 +325,7 @@ def score_tracked(
     and the tracked per-frame errors, in the order of `records` so both tables share depth bins;
     `images` names them as the raw frames do). `measurements[i]`: what the filter fuses of frame i where
     it is not the estimate itself (a refinement's edges: ``TrackResult.measurement``; None: the estimate).
-    `results[i]`: the filter's own step on frame i where a loop already ran it (``StageTimes.track_result``
+    `results[i]`: the filter's own step on frame i where a loop already ran it (``FrameRecord.track_result``
     of ``flightpose.loop.flight_loop``, whose filter also fused late detections): scored as they are, with
     `measurements[i]` (None: the frame fused nothing) as the raw measurement, instead of re-filtering.
     """
@@ -306,20 +337,14 @@ def score_tracked(
     sequences = split_sequences(records, rate_hz)
     tracked: list[dict | None] = [None] * len(records)
     scores = TrackedScores()
-    gated = reacquired = tracking = 0
+    track_results = []
     for idx in sequences:
-        recs, ests = [records[i] for i in idx], [estimates[i] for i in idx]
-        given = [measurements[i] for i in idx] if measurements is not None else None
-        if results is not None:
-            steps = list(zip(given or [None] * len(idx), [results[i] for i in idx], strict=True))
-        else:
-            steps = _filter_sequence(recs, ests, config, rate_hz, given)
-        for i, rec, est, (m, r) in zip(idx, recs, ests, steps, strict=True):
+        steps = _sequence_steps(idx, records, estimates, config, rate_hz, measurements, results)
+        for i, (m, r) in zip(idx, steps, strict=True):
+            rec, est = records[i], estimates[i]
             raw = StreamPose(est.R, est.t) if est.ok else None
             scores.add(rec.R, rec.t_mm, raw, r if r.has_track else None, m)
-            gated += r.gated_out
-            reacquired += r.reacquired
-            tracking += r.mode == "tracking"
+            track_results.append(r)
             image = images[i] if images is not None else str(rec.image_path)
             tracked[i] = _tracked_frame(rec, est, r, pts, image)
         scores.end_sequence()
@@ -328,9 +353,7 @@ def score_tracked(
     table = summarize(frames, diameter, depth_bins)
     table.update(scores.tracked())
     table.update(
-        gated_out=int(gated),
-        reacquisitions=int(reacquired),
-        tracking_pct=100.0 * tracking / max(1, len(frames)),
+        _loop_counts(track_results, len(frames)),
         n_sequences=len(sequences),
         rate_hz=float(rate_hz),
         diameter_mm=diameter,

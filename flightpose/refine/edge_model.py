@@ -69,6 +69,65 @@ def _components(n: int, pairs) -> np.ndarray:
     return np.unique([root(i) for i in range(n)], return_inverse=True)[1].reshape(-1)
 
 
+def _weld(v: np.ndarray, f: np.ndarray, weld_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices within ``weld_mm`` made one (the body's panels are separate grids), faces re-indexed."""
+    keys = np.round(v / weld_mm).astype(np.int64)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    return v[first], inverse.reshape(-1)[f]
+
+
+def _drop_degenerate(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The faces of non-zero area and their unit normals (outward by the winding)."""
+    nrm = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    area2 = np.linalg.norm(nrm, axis=1)
+    return f[area2 > 1e-9], nrm[area2 > 1e-9] / area2[area2 > 1e-9, None]
+
+
+def _crease_edges(
+    f: np.ndarray, nrm: np.ndarray, crease_deg: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The contour-candidate edges — (edges, edge_faces, edge_opposite) — and the faces' flat regions.
+
+    An edge is a candidate where its two faces meet at more than ``crease_deg`` or it borders one face."""
+    # every directed half-edge (a, b) of face k, with the face's third vertex
+    he = np.concatenate([f[:, [0, 1, 2]], f[:, [1, 2, 0]], f[:, [2, 0, 1]]])
+    face_of = np.tile(np.arange(len(f)), 3)
+    lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
+    order = np.lexsort((face_of, hi, lo))
+    lo, hi, face_of, third = lo[order], hi[order], face_of[order], he[order, 2]
+    start = np.flatnonzero(np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])])
+    count = np.diff(np.r_[start, len(lo)])
+    # an edge of one face (an open border) pairs the face with itself: a contour candidate whenever
+    # that face is seen; an edge of more than two faces (parts touching) keeps its first two
+    second = np.where(count >= 2, start + 1, start)
+    f0, f1 = face_of[start], face_of[second]
+    cos = np.einsum("ij,ij->i", nrm[f0], nrm[f1])
+    keep = (count == 1) | (cos < math.cos(math.radians(crease_deg)))
+    # flat regions (a box side and its panel grid): faces joined across the edges that are no crease
+    face_region = _components(len(f), zip(f0[~keep], f1[~keep], strict=True))
+    edges = np.stack([lo[start], hi[start]], 1)[keep]
+    edge_faces = np.stack([f0, f1], 1)[keep]
+    edge_opposite = np.stack([third[start], third[second]], 1)[keep]
+    return edges, edge_faces, edge_opposite, face_region
+
+
+def _parts(v: np.ndarray, f: np.ndarray, nrm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The connected part of each vertex (faces sharing a vertex), each vertex's part width (the
+    part's second-smallest extent) and, per part, whether it is convex."""
+    part = _components(len(v), ((x, a) for a, b, c in f for x in (b, c)))
+    width = np.zeros(len(v))
+    convex = np.zeros(part.max() + 1, bool)
+    for p in range(part.max() + 1):
+        ext = np.sort(np.ptp(v[part == p], axis=0))
+        width[part == p] = ext[1]
+        # convex: every vertex of the part on the inner side of each of its face planes
+        pf = f[part[f[:, 0]] == p]
+        pn = nrm[part[f[:, 0]] == p]
+        off = np.einsum("fvk,fk->fv", v[part == p][None, :, :] - v[pf[:, 0]][:, None, :], pn)
+        convex[p] = bool(np.all(off <= 1e-6 * max(ext[-1], 1.0)))
+    return part, width, convex
+
+
 @dataclass(frozen=True)
 class EdgeModel:
     """The welded mesh and its contour-candidate edges (see the module docstring)."""
@@ -94,46 +153,12 @@ class EdgeModel:
         weld_mm: float = 1e-3,
         response_gamma: float = 2.0,
     ) -> EdgeModel:
-        v = np.asarray(vertices, np.float64)
-        f = np.asarray(faces, np.int64).reshape(-1, 3)
-        # weld: vertices within weld_mm become one (the body's panels are separate grids)
-        keys = np.round(v / weld_mm).astype(np.int64)
-        _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-        v, f = v[first], inverse.reshape(-1)[f]
-        nrm = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        area2 = np.linalg.norm(nrm, axis=1)
-        f, nrm = f[area2 > 1e-9], nrm[area2 > 1e-9] / area2[area2 > 1e-9, None]
-        # every directed half-edge (a, b) of face k, with the face's third vertex
-        he = np.concatenate([f[:, [0, 1, 2]], f[:, [1, 2, 0]], f[:, [2, 0, 1]]])
-        face_of = np.tile(np.arange(len(f)), 3)
-        lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
-        order = np.lexsort((face_of, hi, lo))
-        lo, hi, face_of, third = lo[order], hi[order], face_of[order], he[order, 2]
-        start = np.flatnonzero(np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])])
-        count = np.diff(np.r_[start, len(lo)])
-        # an edge of one face (an open border) pairs the face with itself: a contour candidate whenever
-        # that face is seen; an edge of more than two faces (parts touching) keeps its first two
-        second = np.where(count >= 2, start + 1, start)
-        f0, f1 = face_of[start], face_of[second]
-        cos = np.einsum("ij,ij->i", nrm[f0], nrm[f1])
-        keep = (count == 1) | (cos < math.cos(math.radians(crease_deg)))
-        # flat regions (a box side and its panel grid): faces joined across the edges that are no crease
-        face_region = _components(len(f), zip(f0[~keep], f1[~keep], strict=True))
-        edges = np.stack([lo[start], hi[start]], 1)[keep]
-        edge_faces = np.stack([f0, f1], 1)[keep]
-        edge_opposite = np.stack([third[start], third[second]], 1)[keep]
-        # connected parts (union-find over faces sharing a vertex) and their widths
-        part = _components(len(v), ((x, a) for a, b, c in f for x in (b, c)))
-        width = np.zeros(len(v))
-        convex = np.zeros(part.max() + 1, bool)
-        for p in range(part.max() + 1):
-            ext = np.sort(np.ptp(v[part == p], axis=0))
-            width[part == p] = ext[1]
-            # convex: every vertex of the part on the inner side of each of its face planes
-            pf = f[part[f[:, 0]] == p]
-            pn = nrm[part[f[:, 0]] == p]
-            off = np.einsum("fvk,fk->fv", v[part == p][None, :, :] - v[pf[:, 0]][:, None, :], pn)
-            convex[p] = bool(np.all(off <= 1e-6 * max(ext[-1], 1.0)))
+        """The edge model of a triangle mesh (mm): welded, its zero-area faces dropped, its crease and
+        border edges, flat regions and connected parts found."""
+        v, f = _weld(np.asarray(vertices, np.float64), np.asarray(faces, np.int64).reshape(-1, 3), weld_mm)
+        f, nrm = _drop_degenerate(v, f)
+        edges, edge_faces, edge_opposite, face_region = _crease_edges(f, nrm, crease_deg)
+        part, width, convex = _parts(v, f, nrm)
         return cls(
             v,
             f,

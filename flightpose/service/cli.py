@@ -33,13 +33,21 @@ DEFAULTS = ServiceConfig()  # the command's defaults are the configuration's
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flightpose.estimate.pipeline import ROTATION_VIEWS
-
     p = argparse.ArgumentParser(
         prog="flightpose serve",
         description="Serve poses over ZeroMQ: frames in on a SUB socket, pose/event/health "
         "out on one PUB socket (docs/protocol.md).",
     )
+    _add_endpoint_options(p)
+    _add_estimator_options(p)
+    _add_budget_options(p)
+    _add_curve_options(p)
+    _add_loop_options(p)
+    return p
+
+
+def _add_endpoint_options(p: argparse.ArgumentParser) -> None:
+    """The model the service runs and the two sockets it binds or connects."""
     p.add_argument("--model", required=True, help="the ONNX artifact, e.g. models/cube.onnx (required)")
     p.add_argument(
         "--frames",
@@ -51,6 +59,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULTS.out,
         help="pose/event/health PUB endpoint, bound; '>' and '@' as for --frames (default: %(default)s)",
     )
+
+
+def _add_estimator_options(p: argparse.ArgumentParser) -> None:
+    """What the estimator does per frame: refinement and the final fovea pass's views."""
+    from flightpose.estimate.pipeline import ROTATION_VIEWS
+
     p.add_argument(
         "--refine",
         choices=("on", "off"),
@@ -64,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="quarter-turn views of the final fovea pass, one session each: fewer for a tighter frame "
         "budget (default: the artifact's, chosen on validation)",
     )
+
+
+def _add_budget_options(p: argparse.ArgumentParser) -> None:
+    """The frame's deadline and per-stage budgets, the compute threads and the health period."""
     p.add_argument(
         "--budget-ms",
         type=float,
@@ -88,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULTS.health_period_s,
         help="seconds between health messages (default: %(default)s)",
     )
+
+
+def _add_curve_options(p: argparse.ArgumentParser) -> None:
+    """CURVE authentication on both sockets."""
     p.add_argument(
         "--curve-key",
         metavar="SECRET",
@@ -98,6 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="with --curve-key: the directory of the client public keys (*.key) allowed to connect",
     )
+
+
+def _add_loop_options(p: argparse.ArgumentParser) -> None:
+    """The tracking loop or the single-frame path, and the hidden run limit."""
     p.add_argument(
         "--track",
         action=argparse.BooleanOptionalAction,
@@ -109,63 +135,24 @@ def build_parser() -> argparse.ArgumentParser:
         "when the artifact carries a refinement mesh, as models/cube.onnx does)",
     )
     p.add_argument("--max-seconds", type=float, default=None, help=argparse.SUPPRESS)  # tests and benches
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        config = ServiceConfig(
-            frames=args.frames,
-            out=args.out,
-            budget_ms=args.budget_ms,
-            threads=args.threads,
-            health_period_s=args.health_period,
-            stage_budget_ms=args.stage_budgets,
-            curve_key=args.curve_key,
-            curve_clients=args.curve_clients,
-            track=args.track,
-        )
+        config = _service_config(args)
     except ValueError as exc:
         print(f"flightpose serve: error: {exc}", file=sys.stderr)
         return 2
     thread_info = limit_threads(config.threads)
     try:
-        from flightpose.estimate.model import load_model
-        from flightpose.estimate.pipeline import Estimator, FoveaConfig
-
-        model = load_model(args.model, threads=config.threads)
-        estimator = Estimator(
-            model,
-            fovea_config=FoveaConfig(rotations=args.fovea_rotations),
-            refine={"on": True, "off": False}.get(args.refine),
-        )
+        model, estimator = _load_estimator(args, config.threads)
     except Exception as exc:  # one line naming the file and the problem; no service without a model
         log_event("MODEL_LOAD_FAILED", path=args.model, detail=str(exc), error=type(exc).__name__)
         return 2
-    from flightpose.wire.auth import AuthError
-
-    detector = None
-    if config.tracks(estimator) and estimator.refiner is not None:
-        from flightpose.loop.detector import ProcessDetector
-
-        # the network beside the tracking loop: its own process, session and one thread, at a lower
-        # priority than the frames' thread
-        detector = ProcessDetector(
-            args.model,
-            threads=1,
-            estimator_kwargs={
-                "fovea_config": FoveaConfig(rotations=args.fovea_rotations),
-                "refine": {"on": True, "off": False}.get(args.refine),
-            },
-        )
-    try:
-        service = Service(model, estimator, config, detector=detector)
-    except AuthError as exc:
-        log_event("AUTH_SETUP_FAILED", detail=str(exc))
-        return _closing(detector, 2)
-    except zmq.ZMQError as exc:
-        log_event("ENDPOINT_FAILED", frames=config.frames, out=config.out, detail=str(exc))
+    detector = _start_detector(args, config, estimator)
+    service = _open_service(model, estimator, config, detector)
+    if service is None:
         return _closing(detector, 2)
     service.thread_info = thread_info
     log_event(
@@ -175,6 +162,70 @@ def main(argv: list[str] | None = None) -> int:
         threads=thread_info,
         sha256=service.sha256,
     )
+    _run_until_stopped(service, args.max_seconds)
+    return 0
+
+
+def _service_config(args: argparse.Namespace) -> ServiceConfig:
+    """The service's configuration from the command line; raises ValueError on a bad combination."""
+    return ServiceConfig(
+        frames=args.frames,
+        out=args.out,
+        budget_ms=args.budget_ms,
+        threads=args.threads,
+        health_period_s=args.health_period,
+        stage_budget_ms=args.stage_budgets,
+        curve_key=args.curve_key,
+        curve_clients=args.curve_clients,
+        track=args.track,
+    )
+
+
+def _estimator_options(args: argparse.Namespace) -> dict:
+    """The Estimator's keyword arguments from --fovea-rotations and --refine (unset: the artifact's)."""
+    from flightpose.estimate.pipeline import FoveaConfig
+
+    return {
+        "fovea_config": FoveaConfig(rotations=args.fovea_rotations),
+        "refine": {"on": True, "off": False}.get(args.refine),
+    }
+
+
+def _load_estimator(args: argparse.Namespace, threads: int):
+    """The model from --model and the estimator over it; raises whatever loading raises."""
+    from flightpose.estimate.model import load_model
+    from flightpose.estimate.pipeline import Estimator
+
+    model = load_model(args.model, threads=threads)
+    return model, Estimator(model, **_estimator_options(args))
+
+
+def _start_detector(args: argparse.Namespace, config: ServiceConfig, estimator):
+    """The detector process beside the tracking loop, or None where the service does not track."""
+    if not (config.tracks(estimator) and estimator.refiner is not None):
+        return None
+    from flightpose.loop.detector import ProcessDetector
+
+    # the network beside the tracking loop: its own process, session and one thread, at a lower
+    # priority than the frames' thread
+    return ProcessDetector(args.model, threads=1, estimator_kwargs=_estimator_options(args))
+
+
+def _open_service(model, estimator, config: ServiceConfig, detector) -> Service | None:
+    """The service with its sockets bound; None, with the failure logged, where they cannot be."""
+    from flightpose.wire.auth import AuthError
+
+    try:
+        return Service(model, estimator, config, detector=detector)
+    except AuthError as exc:
+        log_event("AUTH_SETUP_FAILED", detail=str(exc))
+    except zmq.ZMQError as exc:
+        log_event("ENDPOINT_FAILED", frames=config.frames, out=config.out, detail=str(exc))
+    return None
+
+
+def _run_until_stopped(service: Service, max_seconds: float | None) -> None:
+    """Run the service until SIGINT/SIGTERM (or max_seconds), then restore the previous handlers."""
 
     def on_signal(signum, _frame):
         log_event("SIGNAL", signal=signal.Signals(signum).name)
@@ -182,11 +233,10 @@ def main(argv: list[str] | None = None) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        service.run(max_seconds=args.max_seconds)
+        service.run(max_seconds=max_seconds)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-    return 0
 
 
 def _closing(detector, code: int) -> int:

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import zmq
 
+from flightpose.estimate.record import FrameRecord
 from flightpose.service.receiver import MONITORED, LatestFrame, LinkWatch, Receiver, attach
 from flightpose.track.filter import Tracker
 from flightpose.wire import protocol as P
@@ -356,15 +357,15 @@ class Service:
         estimated = self._estimate(header, image, deadline, times, t_recv, pixels if grey else None)
         if estimated is None:
             return
-        estimate, stage = estimated
-        if getattr(stage, "fovea_skipped", "") == "deadline":
+        estimate, record = estimated
+        if record.fovea_skipped == "deadline":
             self.counters.inc("fovea_skipped_deadline")
-        self.counters.inc(f"poses_from_{getattr(stage, 'pose_from', 'wide')}")
-        if getattr(stage, "refine_skipped", ""):
-            self.counters.inc(f"refine_skipped_{stage.refine_skipped}")
+        self.counters.inc(f"poses_from_{record.pose_from}")
+        if record.refine_skipped:
+            self.counters.inc(f"refine_skipped_{record.refine_skipped}")
         times["total"] = (time.monotonic_ns() - t_recv) / NS_PER_MS
         late = times["total"] > deadline
-        self._answer(self._pose_message(header, estimate, stage, times, deadline, late, t_recv))
+        self._answer(self._pose_message(header, estimate, record, times, deadline, late, t_recv))
         self.latencies.append((time.monotonic_ns() - t_recv) / NS_PER_MS)
         self.counters.inc(f"poses_{estimate.status}")
         self._account(header.frame_id, times, deadline, late)
@@ -422,20 +423,20 @@ class Service:
         times: dict[str, float],
         t_recv: int,
         encoded=None,
-    ):
-        """(estimate, stage times) with the estimator's stages in ``times``; None when the estimator
-        raised (the frame is answered internal_error). ``encoded``: the colour bytes of a frame decoded
+    ) -> tuple[Any, FrameRecord] | None:
+        """(estimate, the frame's record) with the estimator's stages in ``times`` (ms); None when the
+        estimator raised (the frame is answered internal_error). ``encoded``: the colour bytes of a frame decoded
         to grey for the loop."""
         try:
             left_s = (deadline - (time.monotonic_ns() - t_recv) / NS_PER_MS) / 1e3
             if self.loop is not None:
                 stamp = self._track_seconds(header, t_recv)
-                estimate, stage = self.loop.step(
+                estimate, record = self.loop.step(
                     image, header.intrinsics, stamp, budget_s=left_s, encoded=encoded
                 )
                 self._count_loop()
             else:
-                estimate, stage = self.estimator.estimate(image, header.intrinsics, budget_s=left_s)
+                estimate, record = self.estimator.estimate(image, header.intrinsics, budget_s=left_s)
         except Exception as exc:  # one bad frame must not stop the service; it is answered and logged
             self.counters.inc("estimator_errors")
             self.event("ESTIMATOR_ERROR", frame_id=header.frame_id, error=type(exc).__name__, detail=str(exc))
@@ -444,22 +445,22 @@ class Service:
             )
             self._reject(err, header, times, t_recv)
             return None
-        for name in ESTIMATOR_STAGES:
-            times[name] = _stage_ms(stage, name)
-        return estimate, stage
+        times.update(record.times_ms())
+        return estimate, record
 
     def _pose_message(
         self,
         header: P.FrameHeader,
         estimate,
-        stage,
+        record: FrameRecord,
         times: dict[str, float],
         deadline: float,
         late: bool,
         t_recv: int,
     ) -> P.PoseMessage:
         """The answer to an estimated frame (the pose filter, with --track, steps on it here)."""
-        pose_from = getattr(stage, "pose_from", "wide")
+        pose_from = record.pose_from
+        placed_by = (record.placed_by or None) if "fovea" in (pose_from, record.refine_start) else None
         ok = estimate.status == "ok"
         return P.PoseMessage(
             seq=self.seq[P.POSE_TOPIC],
@@ -467,15 +468,13 @@ class Service:
             stamp=header.stamp,
             status=estimate.status,
             pose_from=pose_from,
-            fovea_placed_by=(getattr(stage, "placed_by", "") or None)
-            if "fovea" in (pose_from, getattr(stage, "refine_start", ""))
-            else None,
-            fovea_skipped=getattr(stage, "fovea_skipped", ""),
-            refine_start=getattr(stage, "refine_start", "") or None,
-            refine_skipped=getattr(stage, "refine_skipped", ""),
-            refine_score=P.finite_or_none(float(getattr(stage, "refine_score", float("nan")))),
+            fovea_placed_by=placed_by,
+            fovea_skipped=record.fovea_skipped,
+            refine_start=record.refine_start or None,
+            refine_skipped=record.refine_skipped,
+            refine_score=P.finite_or_none(float(record.refine_score)),
             **pose_message(estimate.R if ok else None, estimate.t, estimate.covariance),
-            **self._track_fields(header, stage),
+            **self._track_fields(header, record),
             score=float(estimate.score),
             inliers=int(estimate.inliers),
             correspondences=int(estimate.correspondences),
@@ -505,19 +504,19 @@ class Service:
         stamp = header.stamp
         return t_recv_ns * 1e-9 if stamp.base == P.TimeBase.none else stamp.sec + stamp.nanosec * 1e-9
 
-    def _track_fields(self, header: P.FrameHeader, stage) -> dict[str, Any]:
-        """The pose filter's fields of a pose message: the loop's step on the frame (``stage``, its
-        StageTimes: ``track_result``); none without ``--track``, and none where the filter raised (the
-        loop reset the track; the pose goes out unfiltered and TRACKER_ERROR says why)."""
+    def _track_fields(self, header: P.FrameHeader, record: FrameRecord) -> dict[str, Any]:
+        """The pose filter's fields of a pose message: the loop's step on the frame (``record.track_result``);
+        none without ``--track``, and none where the filter raised (``record.track_error``: the loop reset
+        the track; the pose goes out unfiltered and TRACKER_ERROR says why)."""
         if self.loop is None:
             return {}
-        error = getattr(stage, "track_error", None)
+        error = record.track_error
         if error is not None:
             self.event(
                 "TRACKER_ERROR", frame_id=header.frame_id, error=type(error).__name__, detail=str(error)
             )
             return {}
-        result = getattr(stage, "track_result", None)
+        result = record.track_result
         return {} if result is None else self._filtered(result)
 
     @staticmethod
@@ -625,14 +624,3 @@ class Service:
             self.detector.close()
         if self.authenticator is not None:
             self.authenticator.stop()
-
-
-#: the estimator's timed stages (flightpose.estimate.pipeline.STAGES, which the service does not import at start)
-ESTIMATOR_STAGES = ("warp", "session", "fusion", "fovea_warp", "fovea_session", "fovea_fusion", "refine")
-
-
-def _stage_ms(stage, name: str) -> float:
-    """A stage time from the Estimator's StageTimes (seconds; ``as_ms()`` where it has one), in ms."""
-    if hasattr(stage, "as_ms"):
-        return float(stage.as_ms().get(name, 0.0))
-    return float(getattr(stage, name, 0.0)) * 1e3

@@ -157,29 +157,63 @@ def decode_pixels(
     modes the model accepts (artifact ``input_modes``). ``grey``: a colour JPEG/PNG decoded straight to
     grey (no chroma: ~2× faster at 1024²) for the tracking loop's refinement; raw payloads unaffected.
     Raises :class:`ProtocolError`."""
+    if header.encoding in RAW_CHANNELS:
+        return _decode_raw(header, payload, modes)
+    return _decode_stream(header, payload, modes, on_message, grey)
+
+
+def _decode_raw(header: FrameHeader, payload: memoryview | bytes, modes: Collection[str]) -> np.ndarray:
+    """A mono8/rgb8/bgr8 payload: its camera mode and size checked, a read-only view (rgb8: to BGR)."""
     import cv2
 
     w, h, enc = header.width, header.height, header.encoding
-    if enc in RAW_CHANNELS:
-        if RAW_MODE[enc] not in modes:
-            raise ProtocolError(
-                RejectReason.mode_not_supported,
-                f"encoding: {enc.value} is {RAW_MODE[enc]}, the model takes {', '.join(modes)}",
-                header.frame_id,
-            )
-        c = RAW_CHANNELS[enc]
-        expected = w * h * c
-        if len(payload) != expected:
-            raise ProtocolError(
-                RejectReason.payload_size,
-                f"{enc.value} {w}x{h}x{c} needs {expected} bytes, found {len(payload)}",
-                header.frame_id,
-            )
-        image = np.frombuffer(payload, dtype=np.uint8)
-        if c == 1:
-            return image.reshape(h, w)
-        image = image.reshape(h, w, 3)
-        return cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if enc is Encoding.rgb8 else image
+    if RAW_MODE[enc] not in modes:
+        raise ProtocolError(
+            RejectReason.mode_not_supported,
+            f"encoding: {enc.value} is {RAW_MODE[enc]}, the model takes {', '.join(modes)}",
+            header.frame_id,
+        )
+    c = RAW_CHANNELS[enc]
+    expected = w * h * c
+    if len(payload) != expected:
+        raise ProtocolError(
+            RejectReason.payload_size,
+            f"{enc.value} {w}x{h}x{c} needs {expected} bytes, found {len(payload)}",
+            header.frame_id,
+        )
+    image = np.frombuffer(payload, dtype=np.uint8)
+    if c == 1:
+        return image.reshape(h, w)
+    image = image.reshape(h, w, 3)
+    return cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if enc is Encoding.rgb8 else image
+
+
+def _decode_stream(
+    header: FrameHeader,
+    payload: memoryview | bytes,
+    modes: Collection[str],
+    on_message: Callable[[str], None] | None,
+    grey: bool,
+) -> np.ndarray:
+    """A JPEG/PNG payload: its own geometry checked against the header, then its camera mode, then
+    decoded."""
+    import cv2
+
+    channels = _stream_channels(header, payload)
+    enc, mode = header.encoding, "mono" if channels == 1 else "colour"
+    if mode not in modes:
+        raise ProtocolError(
+            RejectReason.mode_not_supported,
+            f"the {enc.value} stream has {channels} channel(s), {mode}; the model takes {', '.join(modes)}",
+            header.frame_id,
+        )
+    flags = cv2.IMREAD_GRAYSCALE if channels == 1 or grey else cv2.IMREAD_COLOR
+    return _imdecode_checked(header, payload, flags, on_message)
+
+
+def _stream_channels(header: FrameHeader, payload: memoryview | bytes) -> int:
+    """The channels a JPEG/PNG stream declares, once its SOF / IHDR size is the header's."""
+    w, h, enc = header.width, header.height, header.encoding
     if len(payload) == 0:
         raise ProtocolError(RejectReason.decode_failed, f"empty {enc.value} payload", header.frame_id)
     try:
@@ -198,14 +232,14 @@ def decode_pixels(
             f"header says {w}x{h}, the {enc.value} stream's {own} says {sw}x{sh}{over}; not decoded",
             header.frame_id,
         )
-    mode = "mono" if channels == 1 else "colour"
-    if mode not in modes:
-        raise ProtocolError(
-            RejectReason.mode_not_supported,
-            f"the {enc.value} stream has {channels} channel(s), {mode}; the model takes {', '.join(modes)}",
-            header.frame_id,
-        )
-    flags = cv2.IMREAD_GRAYSCALE if channels == 1 or grey else cv2.IMREAD_COLOR
+    return channels
+
+
+def _imdecode_checked(
+    header: FrameHeader, payload: memoryview | bytes, flags: int, on_message: Callable[[str], None] | None
+) -> np.ndarray:
+    """cv2.imdecode of the stream, its chatter to ``on_message``, the decoded size checked again."""
+    w, h, enc = header.width, header.height, header.encoding
     image, chatter = imdecode_quiet(np.frombuffer(payload, dtype=np.uint8), flags)
     if chatter and on_message is not None:
         on_message(chatter)

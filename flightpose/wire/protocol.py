@@ -41,13 +41,16 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationInfo,
+    create_model,
     field_validator,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
 
 from flightpose.core.intrinsics import SWISSCUBE_SENSOR, validate_intrinsics
+from flightpose.core.status import PoseFrom
 from flightpose.core.status import Status as EstimateStatus
+from flightpose.wire.telemetry import STAGES
 
 #: 2: strict header types; ``seq`` on every message; the ``message_too_large`` and ``mode_not_supported``
 #: reasons; a compressed stream's own size checked before decoding. Also 2: the pose filter's fields on
@@ -356,36 +359,17 @@ class FrameHeader(_Inbound):
 
 #: the estimator's outcomes (flightpose.core.status.Status, one list) and the service's own ``rejected``
 PoseStatus = Literal[EstimateStatus, "rejected"]
-PoseFrom = Literal["wide", "fovea", "refined", "tracked"]
 Verdict = Literal["met", "late", "n/a"]
 
 
-class StageTimes(_Message):
-    """Per-stage processing times of one frame (service monotonic clock)."""
-
-    queue: float = _f("receipt → taken by the estimator (time in the one-slot buffer)", "ms", default=0.0)
-    parse: float = _f("header parse and validation", "ms", default=0.0)
-    decode: float = _f("pixel decode (zero-copy view for raw, cv2.imdecode for JPEG/PNG)", "ms", default=0.0)
-    warp: float = _f("warp to the internal camera", "ms", default=0.0)
-    session: float = _f("ONNX Runtime session run", "ms", default=0.0)
-    fusion: float = _f("multi-scale fusion + RANSAC-PnP + map back to the sensor camera", "ms", default=0.0)
-    fovea_warp: float = _f(
-        "the fovea pass: the virtual camera's resampling of the raw frame (0 when it did not run)",
-        "ms",
-        default=0.0,
-    )
-    fovea_session: float = _f(
-        "the fovea pass: ONNX Runtime session run (the same network)", "ms", default=0.0
-    )
-    fovea_fusion: float = _f(
-        "the fovea pass: fusion in the virtual camera, back to the sensor", "ms", default=0.0
-    )
-    refine: float = _f(
-        "model-based refinement: the mesh's silhouette aligned to the full frame (0 when it did not run)",
-        "ms",
-        default=0.0,
-    )
-    total: float = _f("receipt → message ready to publish (the budgeted time)", "ms", default=0.0)
+#: Per-stage processing times of one frame: a field per stage of ``telemetry.STAGES``, in its order, in ms
+StageTimes = create_model(
+    "StageTimes",
+    __base__=_Message,
+    __module__=__name__,
+    __doc__="Per-stage processing times of one frame (service monotonic clock).",
+    **{s.name: (float, _f(s.meaning, "ms", default=0.0)) for s in STAGES},
+)
 
 
 class PoseMessage(_Message):

@@ -3,7 +3,9 @@
 The service raises events and bumps counters only by the names declared here: an event by its name and
 the named fields of its format (``Service.event("FRAME_STALE", frame_id=…, age_ms=…, deadline_ms=…)``;
 an undeclared name, a missing or an extra field is an EventError), a counter by its name (an
-undeclared one is a KeyError). docs/protocol.md is written from these tables, the message models of
+undeclared one is a KeyError). The wire's stage times (``protocol.StageTimes``, a pose message's
+``timings_ms``) and the estimator's (``flightpose.estimate.record.FrameRecord.times``) are built from
+``STAGES``. docs/protocol.md is written from these tables, the message models of
 :mod:`flightpose.wire.protocol` and the defaults of ``flightpose.service.service.ServiceConfig`` by
 :mod:`flightpose.service.protocol_doc`; this module imports neither the service nor the document, so
 that the service can import it.
@@ -139,9 +141,15 @@ class CounterDef:
 
 @dataclass(frozen=True)
 class StageDef:
+    """One stage of a frame, declared once: its name (the key of the pose message's ``timings_ms``, the
+    wire's ``StageTimes`` field), what it spans (that field's description), its default budget, and who
+    times it: the estimator (``estimator``: ``flightpose.estimate.record.FrameRecord.times``, seconds)
+    or the service around it (ms)."""
+
     name: str
     meaning: str
     budget_share: float  # default stage budget as a share of the end-to-end budget
+    estimator: bool = False
 
 
 _STARTED = (
@@ -370,17 +378,36 @@ COUNTERS: tuple[CounterDef, ...] = (
 )
 
 STAGES: tuple[StageDef, ...] = (
-    StageDef("queue", "receipt → taken by the estimator (one-slot buffer)", 0.10),
+    StageDef("queue", "receipt → taken by the estimator (time in the one-slot buffer)", 0.10),
     StageDef("parse", "header parse and validation", 0.05),
-    StageDef("decode", "pixel decode (raw view or cv2.imdecode)", 0.15),
-    StageDef("warp", "warp to the internal camera", 0.10),
-    StageDef("session", "ONNX Runtime session run", 0.60),
-    StageDef("fusion", "fusion, RANSAC-PnP, back to the sensor camera", 0.25),
-    StageDef("fovea_warp", "the fovea pass: virtual-camera resampling of the raw frame", 0.10),
-    StageDef("fovea_session", "the fovea pass: ONNX Runtime session run", 0.60),
-    StageDef("fovea_fusion", "the fovea pass: fusion in the virtual camera, back to the sensor", 0.25),
-    StageDef("refine", "model-based refinement: the mesh's silhouette aligned to the full frame", 0.40),
-    StageDef("total", "receipt → ready to publish: the end-to-end budget", 1.00),
+    StageDef("decode", "pixel decode (zero-copy view for raw, cv2.imdecode for JPEG/PNG)", 0.15),
+    StageDef("warp", "warp to the internal camera", 0.10, estimator=True),
+    StageDef("session", "ONNX Runtime session run", 0.60, estimator=True),
+    StageDef(
+        "fusion", "multi-scale fusion + RANSAC-PnP + map back to the sensor camera", 0.25, estimator=True
+    ),
+    StageDef(
+        "fovea_warp",
+        "the fovea pass: the virtual camera's resampling of the raw frame (0 when it did not run)",
+        0.10,
+        estimator=True,
+    ),
+    StageDef(
+        "fovea_session", "the fovea pass: ONNX Runtime session run (the same network)", 0.60, estimator=True
+    ),
+    StageDef(
+        "fovea_fusion",
+        "the fovea pass: fusion in the virtual camera, back to the sensor",
+        0.25,
+        estimator=True,
+    ),
+    StageDef(
+        "refine",
+        "model-based refinement: the mesh's silhouette aligned to the full frame (0 when it did not run)",
+        0.40,
+        estimator=True,
+    ),
+    StageDef("total", "receipt → message ready to publish: the end-to-end budget", 1.00),
 )
 
 EVENT_BY_NAME = {e.name: e for e in EVENTS}
@@ -395,6 +422,8 @@ def event_def(name: str) -> EventDef:
 
 
 STAGE_NAMES = tuple(s.name for s in STAGES)
+#: the stages the estimator times (``flightpose.estimate.record.FrameRecord.times``), in order
+ESTIMATOR_STAGES = tuple(s.name for s in STAGES if s.estimator)
 
 
 class Counters:
