@@ -14,7 +14,7 @@ from export.ab import format_ab
 from export.card_renderers import _renderers_section
 from export.floor import FLOOR_SET, FLOOR_TOLERANCE_POINTS
 from flightpose.core.tables import markdown_table
-from flightpose.measure.bench import BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS, budget_verdict
+from flightpose.measure.bench_report import BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS, budget_verdict
 
 #: the depth bins of every per-bin row, in the card's column order
 BINS = ("near", "medium", "far", "all")
@@ -495,7 +495,7 @@ def _latency_section(lat: dict, bench_docs: list[dict]) -> list[str]:
 
 def _bench_lines(doc: dict) -> list[str]:
     """One bench document: its stages' latency in the pipeline's order, FPS and the flight budget."""
-    from flightpose.measure.bench import STAGES
+    from flightpose.measure.bench_report import STAGES
 
     r = doc["results"][0]
     loop = "closed loop" in doc["frames_source"]
@@ -522,7 +522,7 @@ def _bench_lines(doc: dict) -> list[str]:
 
 
 def _budget_line(r: dict) -> list[str]:
-    """One bench result against the flight budget (``flightpose.measure.bench.budget_verdict``)."""
+    """One bench result against the flight budget (``flightpose.measure.bench_report.budget_verdict``)."""
     v = budget_verdict(r)
     if v is None:
         return []

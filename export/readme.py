@@ -73,8 +73,8 @@ def _p(stage: dict | None) -> str:
 def latency_block(doc: dict) -> str:
     """The card's benches: per path the decode, the refinement and the total (p50 / p99 ms), FPS, p99 in
     the network session's p50 (the session alone between the loop's frames where the bench timed it:
-    ``flightpose.measure.bench.budget_verdict``) and the flight budget's verdict."""
-    from flightpose.measure.bench import budget_verdict
+    ``flightpose.measure.bench_report.budget_verdict``) and the flight budget's verdict."""
+    from flightpose.measure.bench_report import budget_verdict
 
     labels = {
         "bench": "serve --no-track (JPEG): single frames",

@@ -25,8 +25,8 @@ from export import validation
 from export.card import BENCH_KEYS, render_card
 from export.curve import curve_rows, format_rows, plot_learning_curve, read_log
 from export.floor import measure_floor
+from flightpose.estimate.fovea import ROTATION_VIEWS
 from flightpose.estimate.model import load_model
-from flightpose.estimate.pipeline import ROTATION_VIEWS
 from flightpose.measure.eval_report import format_table, format_temporal, plot_accuracy_vs_depth
 from flightpose.measure.evaluate import evaluate
 
@@ -68,7 +68,7 @@ def network_latency_ms(
 
 
 #: The fovea settings ship tries on validation, as one grid with the final pass's quarter-turn views
-#: (pipeline.ROTATION_VIEWS): the fill of the view (the network was trained around the config's
+#: (fovea.ROTATION_VIEWS): the fill of the view (the network was trained around the config's
 #: fovea_fill, zoom-jittered) and the passes per frame.
 FOVEA_FILLS = (0.5, 0.6, 0.7)
 FOVEA_PASSES = (1, 2)
@@ -99,7 +99,7 @@ def choose_fovea_settings(model_path: Path, roots, threads: int = 2, limit: int 
     ADD-0.1d at fill 0.6, 36.5 at 0.5, while one view preferred 0.5) — and the setting with the fewest session
     runs per frame within one point of the best, then the best total; over the validation splits of
     ``roots`` (each at most ``limit`` frames), pooled frame-weighted."""
-    from flightpose.estimate.pipeline import FoveaConfig
+    from flightpose.estimate.fovea import FoveaConfig
 
     model = load_model(model_path, threads=threads)  # one session for the whole grid
 
@@ -560,7 +560,8 @@ def measure(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> dict:
 def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> dict:
     """The card's benches, keyed as BENCH_KEYS: serve's path on --data's JPEG frames; with a fovea pass
     also serve --track's loop on them, on their raw pixels, and that with the INT8 artifact."""
-    from flightpose.measure.bench import bench, format_bench
+    from flightpose.measure.bench import bench
+    from flightpose.measure.bench_report import format_bench
 
     bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
     print(format_bench(bench_doc))

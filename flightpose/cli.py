@@ -15,7 +15,7 @@ VERBS: dict[str, tuple[str, str, str | None, str]] = {
     "bench": ("flightpose.measure.bench", "main", None, "FPS and latency of the flight pipeline"),
     "info": ("flightpose.estimate.model", "info_main", None, "print a model's card from its metadata"),
     "eval": (
-        "flightpose.measure.evaluate",
+        "flightpose.measure.eval_cli",
         "main",
         None,
         "accuracy of a model on a BOP split (flight pipeline)",

@@ -7,7 +7,7 @@ Starts ``flightpose serve`` as a subprocess on ephemeral loopback ports (the hel
 ``scripts/fault_check.py``), then sends ``--frames`` JPEG frames, the next as soon as the previous
 answer arrived (one frame in flight: the service's maximum rate, never a queue), each with a bounded
 wait (``--timeout``). Frames: 1024² JPEGs of the known camera ``swisscube`` (the model's box drawn at
-1.5 … 9 diameters, ``flightpose.measure.bench.synthetic_frames``), or the JPEGs of a BOP split (``--data``,
+1.5 … 9 diameters, ``flightpose.measure.bench_frames.synthetic_frames``), or the JPEGs of a BOP split (``--data``,
 as ``flightpose bench --data``), ``--images`` distinct ones cycled through. Then SIGTERM.
 
 Checks (exit 0 when all hold, 1 when one fails, 2 when the service cannot be started):
@@ -48,8 +48,8 @@ import zmq
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fault_check import consecutive, start_service  # noqa: E402  (scripts/ is not a package)
 
-from flightpose.measure.bench import stats  # noqa: E402
 from flightpose.measure.bench_frames import CAMERA_ID, dataset_frames, synthetic_frames
+from flightpose.measure.bench_report import stats  # noqa: E402
 from flightpose.wire.protocol import KNOWN_CAMERAS, PROTOCOL_VERSION  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightpose.measure.bench import FOVEA_STAGES, STAGES, TOTAL, bench, main
+from flightpose.measure.bench import bench, main
 from flightpose.measure.bench_frames import synthetic_frames
+from flightpose.measure.bench_report import FOVEA_STAGES, STAGES, TOTAL
 
 try:
     from tests.bop_fixture import write_bop_tree, write_constant_model, write_two_pass_model
@@ -237,7 +238,7 @@ def test_the_budget_verdict_divides_by_the_session_alone_where_the_bench_timed_i
     """The flight budget: met by ≥ 60 FPS with p99 ≤ 30 ms, or by p99 ≤ 5× the session's p50 — the
     session timed alone between the loop's frames where the document has it, else the frames' own
     session stage (the single-frame path runs it every frame)."""
-    from flightpose.measure.bench import budget_verdict, format_budget
+    from flightpose.measure.bench_report import budget_verdict, format_budget
 
     single = {"fps": 20.0, "latency_ms": {"total": {"p99": 45.0}, "session": {"p50": 10.0}}}
     v = budget_verdict(single)

@@ -16,7 +16,8 @@ from flightpose.core.geometry import matrix_to_quaternion
 from flightpose.estimate.model import load_model
 from flightpose.estimate.pipeline import Estimator
 from flightpose.measure import metrics
-from flightpose.measure.evaluate import evaluate, main
+from flightpose.measure.eval_cli import main
+from flightpose.measure.evaluate import evaluate
 
 try:
     from tests.bop_fixture import tiny_tree_and_model, write_constant_model

@@ -227,12 +227,37 @@ def test_a_frame_the_refinement_loses_is_answered_by_the_prediction_and_marked(r
     loop.step(frames[0].image, frames[0].K, 0.0)
     loop.step(frames[1].image, frames[1].K, 0.2)
     est, record = loop.step(np.zeros_like(frames[2].image), frames[2].K, 0.4)
-    assert record.pose_from == "tracked" and est.ok and record.refine_skipped
+    assert record.pose_from == "tracked" and est.status == "predicted" and record.refine_skipped
     assert np.all(np.isfinite(est.covariance)) and np.all(np.linalg.eigvalsh(est.covariance) > 0)
     assert add(est.R, est.t, frames[2].R, frames[2].t_mm, refiner.model.vertices) / D < 0.1
     est, record = loop.step(frames[3].image, frames[3].K, 0.6)
     assert record.pose_from == "refined" and record.refine_start == "track"
     assert network.calls == 1 and loop.stats.snapshot()["tracked"] == 1
+
+
+def test_a_blind_camera_is_never_answered_ok_and_coasts_then_is_lost(refiner, frames):
+    """A dead camera during a track: the prediction answers `predicted` within the coast time after the
+    last supported frame, `lost` (no pose) past it — never `ok`, which means the frame supports the pose;
+    the detector's pose of a seen target supports the track again."""
+    network = _Network(frames)
+    detector = InlineDetector(_Network(frames))
+    loop = FlightLoop(_stub(refiner, network), detector=detector, coast_s=0.25)
+    loop.step(frames[0].image, frames[0].K, 0.0)
+    statuses = []
+    for k in range(1, 7):  # 0.1 s apart: 0.1, 0.2 within the coast time, 0.3 … 0.6 past it
+        detector.clear()
+        est, record = loop.step(np.zeros_like(frames[1].image), frames[1].K, 0.1 * k)
+        assert record.pose_from == "tracked"
+        assert (est.status == "predicted") == np.all(np.isfinite(est.t))
+        statuses.append(est.status)
+    assert statuses == ["predicted"] * 2 + ["lost"] * 4, statuses
+    stats = loop.stats.snapshot()
+    assert stats["predicted"] == 2 and stats["lost"] == 4 and stats["tracked"] == 6
+
+
+def test_the_coast_time_is_checked():
+    with pytest.raises(ValueError, match="coast_s"):
+        FlightLoop(SimpleNamespace(refiner=None, trained_for_fovea=False), coast_s=float("nan"))
 
 
 def test_a_clock_that_goes_back_starts_a_new_stream(refiner, frames):
@@ -342,7 +367,8 @@ def test_a_filter_error_resets_the_track_and_the_single_frame_pose_goes_out_unfi
     """The single-frame path's pose does not need the filter: where the filter raises, the loop resets
     the track and answers the pose with the error (``track_error``); serve publishes it without the
     filter's fields and raises TRACKER_ERROR; the next frame starts a new track."""
-    from flightpose.service.service import Service, ServiceConfig
+    from flightpose.service.config import ServiceConfig
+    from flightpose.service.service import Service
 
     network = _SingleFrame()
     config = ServiceConfig(frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*", track=True)

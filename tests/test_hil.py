@@ -201,7 +201,8 @@ def bop_and_model(tmp_path_factory):
 def service(bop_and_model):
     from flightpose.estimate.model import load_model
     from flightpose.estimate.pipeline import Estimator
-    from flightpose.service.service import Service, ServiceConfig
+    from flightpose.service.config import ServiceConfig
+    from flightpose.service.service import Service
 
     _, model_path = bop_and_model
     model = load_model(model_path, threads=2)

@@ -304,4 +304,5 @@ def test_the_dictionary_is_a_leaf_the_service_imports():
     imports it without a circle; docs/protocol.md is written above both (flightpose/service/protocol_doc.py)."""
     assert not GRAPH["flightpose.wire.telemetry"], GRAPH["flightpose.wire.telemetry"]
     assert "flightpose.service.protocol_doc" not in GRAPH["flightpose.service.service"]
-    assert "flightpose.service.service" in GRAPH["flightpose.service.protocol_doc"]
+    assert "flightpose.service.protocol_doc" not in GRAPH["flightpose.service.config"]
+    assert "flightpose.service.config" in GRAPH["flightpose.service.protocol_doc"]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from flightpose.measure import overlay
-from flightpose.measure.evaluate import main as eval_main
+from flightpose.measure.eval_cli import main as eval_main
 
 try:
     from tests.bop_fixture import tiny_tree_and_model

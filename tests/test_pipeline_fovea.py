@@ -13,8 +13,9 @@ from flightpose.core.camera import project
 from flightpose.core.geometry import random_rotation, rodrigues_to_matrix
 from flightpose.core.intrinsics import SWISSCUBE_K_INT, intrinsics_from_fov, scale_intrinsics
 from flightpose.estimate.artifact import FORMAT_VERSION, ArtifactMetadata
+from flightpose.estimate.fovea import FoveaConfig, bearing_offset_px
 from flightpose.estimate.model import LevelOutput
-from flightpose.estimate.pipeline import Estimator, FoveaConfig, bearing_offset_px
+from flightpose.estimate.pipeline import Estimator
 
 SIZE = (128, 128)
 STRIDES = (8, 16, 32)
@@ -419,8 +420,8 @@ def test_a_far_target_the_wide_pass_scores_under_the_threshold_is_looked_for_by_
 
 
 def test_the_best_cell_position_is_its_bearing_and_apparent_size():
+    from flightpose.estimate.fovea import best_cell_position
     from flightpose.estimate.fusion import LevelPrediction
-    from flightpose.estimate.pipeline import best_cell_position
 
     rng = np.random.default_rng(5)
     ratios = []

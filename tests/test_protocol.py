@@ -17,7 +17,7 @@ from flightpose.service import protocol_doc
 from flightpose.wire import protocol as P
 from flightpose.wire import telemetry as T
 from flightpose.wire.codec import decode_header, encode_frame, split_frame
-from flightpose.wire.pixels import decode_pixels, stream_geometry
+from flightpose.wire.pixels import corruption_report, decode_pixels, stream_geometry
 from flightpose.wire.pose import covariance_to_wire, pose_from_message, pose_message
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -359,6 +359,23 @@ def test_compressed_payloads_decode_and_corrupt_ones_are_rejected():
     assert info.value.reason is P.RejectReason.decode_failed and "not a JPEG" in info.value.text
 
 
+def test_a_jpeg_its_decoder_reports_damaged_is_rejected_and_its_report_kept():
+    """libjpeg fills in what a bit flip cost it and returns an image; the frame is rejected (decode_failed),
+    never posed, and the decoder's own line goes to on_message as before."""
+    img = np.random.default_rng(2).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    jpg = bytearray(cv2.imencode(".jpg", img)[1].tobytes())
+    for i in range(len(jpg) // 2, len(jpg) - 8, 97):
+        jpg[i] ^= 0x10
+    h = decode_header(msgpack.packb(hdr(encoding="jpeg")))
+    said = []
+    with pytest.raises(P.ProtocolError) as info:
+        decode_pixels(h, bytes(jpg), on_message=said.append)
+    assert info.value.reason is P.RejectReason.decode_failed and "corrupt" in info.value.text, info.value.text
+    assert said and "Corrupt JPEG data" in said[0]
+    assert corruption_report("libpng warning: iCCP: known incorrect sRGB profile") == ""
+    assert corruption_report("x\nPremature end of JPEG file\n") == "Premature end of JPEG file"
+
+
 def _set_jpeg_size(jpg: bytes, width: int, height: int) -> bytes:
     """The JPEG with its SOF's dimensions replaced (the entropy-coded data left as it is)."""
     out, i = bytearray(jpg), 2
@@ -440,7 +457,9 @@ def test_decoder_messages_are_captured_not_printed(capfd):
     jpg[-300:-2] = bytes(298)  # zeroed entropy data: libjpeg warns "Corrupt JPEG data…" on stderr
     png = cv2.imencode(".png", img)[1].tobytes()
     got: list[str] = []
-    decode_pixels(decode_header(msgpack.packb(hdr(encoding="jpeg"))), bytes(jpg), on_message=got.append)
+    with pytest.raises(P.ProtocolError) as info:  # the damage it reports rejects the frame (never posed)
+        decode_pixels(decode_header(msgpack.packb(hdr(encoding="jpeg"))), bytes(jpg), on_message=got.append)
+    assert info.value.reason is P.RejectReason.decode_failed
     with pytest.raises(P.ProtocolError) as info:
         decode_pixels(
             decode_header(msgpack.packb(hdr(encoding="png"))), png[: len(png) // 2], on_message=got.append
@@ -679,14 +698,14 @@ def test_severity_carries_its_log_level():
 def test_the_doc_limits_are_the_service_defaults(monkeypatch):
     import functools
 
-    from flightpose.service import service
+    from flightpose.service import config
 
-    cfg = service.ServiceConfig()
+    cfg = config.ServiceConfig()
     doc = protocol_doc.render()
     assert f"`RCVHWM` {cfg.rcvhwm} messages" in doc and f"`SNDHWM` ({cfg.sndhwm})" in doc
     assert f"`MAXMSGSIZE` = {cfg.max_transport_bytes} bytes" in doc and f"`--frames {cfg.frames}`" in doc
-    changed = functools.partial(service.ServiceConfig, rcvhwm=7, sndhwm=99, out="tcp://*:6000")
-    monkeypatch.setattr(service, "ServiceConfig", changed)
+    changed = functools.partial(config.ServiceConfig, rcvhwm=7, sndhwm=99, out="tcp://*:6000")
+    monkeypatch.setattr(config, "ServiceConfig", changed)
     doc = protocol_doc.render()
     assert "`RCVHWM` 7 messages" in doc and "`SNDHWM` (99)" in doc and "`--out tcp://*:6000`" in doc
     assert "RCVHWM` 4" not in doc

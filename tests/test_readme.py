@@ -72,7 +72,7 @@ def test_readme_stays_a_short_read():
 def test_readme_summary_quotes_the_cards_numbers():
     """The opening table's accuracy (ADD-0.1d, all, on the card's two held-out test sets: single frames and
     the stream loop) and the default path's p99 in the network session's p50 are the card's JSON's."""
-    from flightpose.measure.bench import BUDGET_P99_SESSIONS, budget_verdict
+    from flightpose.measure.bench_report import BUDGET_P99_SESSIONS, budget_verdict
 
     text = (ROOT / "README.md").read_text()
     doc = json.loads(readme.EVAL_JSON.read_text())

@@ -128,7 +128,8 @@ def at_rest(tmp_path_factory):
 def running_service(model_path, track: bool):
     from flightpose.estimate.model import load_model
     from flightpose.estimate.pipeline import Estimator
-    from flightpose.service.service import Service, ServiceConfig
+    from flightpose.service.config import ServiceConfig
+    from flightpose.service.service import Service
 
     model = load_model(model_path, threads=1)
     ctx = zmq.Context()

@@ -28,7 +28,8 @@ from flightpose.core.intrinsics import scale_intrinsics
 from flightpose.estimate.artifact import ArtifactMetadata
 from flightpose.estimate.model import load_model
 from flightpose.estimate.pipeline import Estimator
-from flightpose.service.service import Service, ServiceConfig
+from flightpose.service.config import ServiceConfig
+from flightpose.service.service import Service
 from flightpose.wire import protocol as P
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -272,7 +273,7 @@ def test_events_are_filled_from_the_table_and_a_wrong_call_raises_before_anythin
     stderr-only event is logged and never published."""
     from types import SimpleNamespace
 
-    from flightpose.service.service import log_event
+    from flightpose.service.messages import log_event
     from flightpose.wire import telemetry as T
 
     ctx = zmq.Context()
@@ -334,7 +335,7 @@ def test_events_are_filled_from_the_table_and_a_wrong_call_raises_before_anythin
 
 
 def test_resident_bytes_peak_is_never_below_current():
-    from flightpose.service.service import resident_bytes
+    from flightpose.service.messages import resident_bytes
 
     block = np.ones(40_000_000 // 8)  # fresh pages: the kernel's high-water mark lags /proc/self/statm
     rss, peak = resident_bytes()

@@ -326,7 +326,8 @@ def tiny_bop(tmp_path_factory):
 
 def test_eval_track_writes_tracked_tables(tiny_bop, tmp_path):
     """The constant model predicts frame 0's pose everywhere: the filter sees a target at rest."""
-    from flightpose.measure.evaluate import evaluate, main
+    from flightpose.measure.eval_cli import main
+    from flightpose.measure.evaluate import evaluate
 
     tree, model = tiny_bop
     result = evaluate(model, tree.root, "testing", track=True, threads=1)
@@ -413,7 +414,8 @@ def test_serve_track_fields_on_a_stream(tmp_path):
 
     from flightpose.estimate.fusion import PoseEstimate
     from flightpose.estimate.record import FrameRecord
-    from flightpose.service.service import Service, ServiceConfig
+    from flightpose.service.config import ServiceConfig
+    from flightpose.service.service import Service
     from flightpose.wire import protocol as P
 
     stamps, Rs, ts, meas, _, rng = _stream(13, n=12)

@@ -1,1 +1,2 @@
-"""The estimate: the artifact, the network session, level fusion, quotas, detection, the single-frame pipeline."""
+"""The estimate: the artifact, the network session, level fusion, quotas, detection, the single-frame pipeline
+and its fovea pass."""

@@ -86,7 +86,7 @@ class FoveaSpec(BaseModel):
     zoom_jitter: NonNegativeFloat | tuple[NonNegativeFloat, ...] = 0.0
     # fovea passes per frame the shipping step measured best (the later ones re-centre on the former)
     iterations: int = Field(2, ge=1, le=4)
-    # quarter-turn views of the final fovea pass fused in one PnP (flightpose.estimate.pipeline.FoveaConfig)
+    # quarter-turn views of the final fovea pass fused in one PnP (flightpose.estimate.fovea.FoveaConfig)
     rotations: Literal[1, 2, 4] = 1
     # nearer than this many diameters the fovea's fill shrinks for perspective, as the network's training
     # views did (flightpose.core.camera.perspective_fill); 0: a constant fill. An artifact written before the

@@ -7,8 +7,9 @@ The classical modes of model-based rendezvous navigation, with the network as th
 - **Tracking** (a track, tentative or confirmed): the frame is answered by the refinement started from
   the filter's prediction at its stamp (predict → refine → update, ``Estimator.refine_from_prior``):
   no network on the frame's path. A refinement that does not hold the target (not converged, or
-  scoring under ``hold_score``) answers the frame with the filter's prediction (``pose_from``
-  "tracked", its covariance: the filter's own) and fuses nothing. Without a detector, after
+  scoring under ``hold_score``) fuses nothing, and the frame — which supports no pose — is answered
+  ``predicted`` (the filter's prediction, its grown covariance, ``pose_from`` "tracked") for at most
+  ``coast_s`` after the last frame that supported the track, ``lost`` (no pose) after it. Without a detector, after
   ``max_lost`` (10) such frames in a row the next frame acquires again on the frame's path (a prediction
   coasts on a constant-rate guess: a few frames, not a track); with one, the detector's next pose
   restarts the track (the filter trusts it over a track that lost the target), and only a track the
@@ -66,7 +67,9 @@ class LoopStats:
     frames: int = 0
     acquisition: int = 0  # frames that ran the single-frame path on the frame's thread
     refined: int = 0  # frames answered by the refinement from the prediction
-    tracked: int = 0  # frames answered by the prediction (the refinement did not hold the target)
+    tracked: int = 0  # frames the refinement did not hold the target on (answered predicted or lost)
+    predicted: int = 0  # ... answered with the prediction (status predicted: within the coast time)
+    lost: int = 0  # ... answered lost (past the coast time, the track held for the detector)
     offered: int = 0  # tracked frames the detector took
     detections: int = 0  # detector results fused (or used to restart)
     detections_without_pose: int = 0
@@ -84,7 +87,11 @@ class FlightLoop:
     refiner (no mesh: every frame runs the network) takes none. ``hold_score``: the refinement's score
     from which a tracked frame's refinement holds the target (default: the refinement's convergence
     bar, ``RefineConfig.min_score``). ``max_lost``: without a detector, the consecutive frames the
-    prediction may answer before the loop acquires again."""
+    prediction may answer before the loop acquires again. ``coast_s``: how long after the last frame
+    that supported the track's pose (an acquisition, a refinement that held the target, a detection
+    fused) a frame the refinement lost is answered ``predicted`` (the filter's prediction and its grown
+    covariance); past it such a frame is answered ``lost`` (no pose) while the track waits for the
+    detector or the gap rule. Never ``ok``: an ``ok`` pose is one the frame itself supports."""
 
     def __init__(
         self,
@@ -93,6 +100,7 @@ class FlightLoop:
         detector=None,
         hold_score: float | None = None,
         max_lost: int = 10,
+        coast_s: float = 0.5,
     ):
         self.estimator = estimator
         # whether a tracked frame is refined from the prediction; False (no mesh): the prediction
@@ -111,6 +119,11 @@ class FlightLoop:
         if isinstance(max_lost, bool) or not isinstance(max_lost, int) or max_lost < 0:
             raise ValueError(f"max_lost: expected an integer ≥ 0, found {max_lost!r}")
         self.max_lost = max_lost
+        coast_s = float(coast_s)
+        if not math.isfinite(coast_s) or coast_s < 0:
+            raise ValueError(f"coast_s: expected a finite number of seconds ≥ 0, found {coast_s!r}")
+        self.coast_s = coast_s
+        self._supported_at = -math.inf  # the stamp of the last frame that supported the track's pose
         self._lost = 0  # frames in a row the refinement did not hold the target
         self.stats = LoopStats()
         if detector is not None:
@@ -124,6 +137,7 @@ class FlightLoop:
         self.tracker.reset()
         self._scores.clear()
         self._lost = 0
+        self._supported_at = -math.inf
         if self.detector is not None:
             self.detector.clear()
 
@@ -187,6 +201,8 @@ class FlightLoop:
         self.stats.acquisition += 1
         self._lost = 0
         estimate, record = self.estimator.estimate(image, K, budget_s=budget_s, prior_t_mm=prior_t_mm)
+        if estimate.ok:
+            self._supported_at = stamp
         try:
             record.track_result = self.tracker.update(stamp, measurement_from_estimate(estimate))
         except Exception as exc:  # the pose does not need the filter: it goes out unfiltered
@@ -202,6 +218,7 @@ class FlightLoop:
         if edges is not None:
             self.stats.refined += 1
             self._lost = 0
+            self._supported_at = stamp
             score = float(record.refine_score)
             record.track_result = self.tracker.update(stamp, edges)
         else:
@@ -211,10 +228,8 @@ class FlightLoop:
             if not r.has_track:  # the gap dropped the track: this frame acquires
                 self.stats.frames -= 1
                 return self._acquire(image, K, stamp, budget_s, encoded)
-            self.stats.tracked += 1
             self._lost += 1
-            record.pose_from = "tracked"
-            estimate = PoseEstimate("ok", r.R, r.t, covariance=r.covariance)
+            estimate = self._unsupported(stamp, r, record)
         self._remember(stamp, score)
         colour = encoded if image.ndim == 2 else None  # the detector decodes it in its process
         if self.detector is not None and self.detector.submit(stamp, image, K, encoded=colour):
@@ -238,6 +253,17 @@ class FlightLoop:
             if edges is not None:
                 return estimate, record, edges
         return None, failed, None
+
+    def _unsupported(self, stamp: float, r, record: FrameRecord) -> PoseEstimate:
+        """The answer to a tracked frame that supports no pose: the filter's step ``r`` as
+        ``predicted`` within the coast time, ``lost`` (no pose) past it."""
+        self.stats.tracked += 1
+        record.pose_from = "tracked"
+        if stamp - self._supported_at <= self.coast_s:
+            self.stats.predicted += 1
+            return PoseEstimate("predicted", r.R, r.t, covariance=r.covariance)
+        self.stats.lost += 1
+        return PoseEstimate("lost")
 
     # -- the detector's results --
     def _remember(self, stamp: float, score: float) -> None:
@@ -263,4 +289,5 @@ class FlightLoop:
             got = self.tracker.update_late(det.key, m, restart_if_gated=trust, may_restart=confirmed)
             if got is not None:
                 self.stats.detections += 1
+                self._supported_at = max(self._supported_at, det.key)
                 self.stats.restarts += self.tracker.stats.late_restarts - before

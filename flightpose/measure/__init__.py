@@ -1,1 +1,2 @@
-"""The measuring: metrics, scoring, evaluation, the bench, overlays and reports."""
+"""The measuring: metrics, scoring, evaluation and its command, the bench and its report, the machine a run
+measured, overlays and reports."""

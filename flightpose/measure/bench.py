@@ -26,6 +26,9 @@ judged against the flight budget (``budget_verdict``: ≥ 60 FPS and p99 ≤ 30 
 session's p50). An artifact without a refinement mesh runs the same loop with nothing to track with:
 every frame runs the single-frame path, the track placing its fovea pass, stamped at the set's rate.
 
+The measurement is this module's; the document's columns, statistics, budget verdict and printed report
+are ``flightpose.measure.bench_report``'s, its machine description ``flightpose.measure.system``'s.
+
     flightpose bench --model models/cube.onnx --threads 2 --json out.json
     flightpose bench --model models/cube.onnx --vs models/cube_int8.onnx --frames 300
     flightpose bench --model models/cube.onnx --data data/stream60 --images 900 --frames 900
@@ -36,8 +39,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import resource
 import sys
 import time
@@ -56,29 +57,17 @@ from flightpose.measure.bench_frames import (
     stream_frames,
     synthetic_frames,
 )
+from flightpose.measure.bench_report import FOVEA_STAGES, STAGES, TOTAL, format_bench, stats
+from flightpose.measure.system import system_info
 from flightpose.track.filter import Tracker
 from flightpose.track.inputs import measurement_from_estimate
-from flightpose.wire import telemetry as T
 from flightpose.wire.pixels import decode_pixels
 from flightpose.wire.protocol import KNOWN_CAMERAS
 
-#: The end-to-end stage, by its wire name (``timings_ms.total``, the last of ``telemetry.STAGES``).
-TOTAL = T.STAGES[-1].name
-#: The bench's columns: the service's stages (``telemetry.STAGES``) less the two a frame from memory
-#: skips (queue: no socket buffer; parse: no header), plus ``track``, the pose filter's update on the
-#: frame's pose (flightpose.track.filter, stamps at 5 Hz), which the service runs after it stamps ``total``.
-#: Here ``total`` covers decode → track. Through the stream loop (``--track``) the loop's own update is
-#: inside its step, so ``track`` is 0 and ``total`` covers it.
-STAGES = (*(s.name for s in T.STAGES if s.name not in ("queue", "parse", TOTAL)), "track", TOTAL)
-#: The fovea pass (two-pass artifacts): statistics over the frames it ran on.
-FOVEA_STAGES = tuple(s for s in STAGES if s.startswith("fovea_"))
 #: Every this many timed frames of the stream loop, the network's session runs once alone between two
 #: frames (outside both clocks): ``session_reference_ms``, the in-run reference of the flight budget's
 #: ratio (the loop's frames rarely run the session; the other paths' frames run it every frame).
 SESSION_REFERENCE_EVERY = 4
-#: The flight budget of the default path: frames per second and p99 end to end (ms), or p99 as a
-#: multiple of the network session's own p50 (machines differ ~3× in network speed; the ratio does not).
-BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS = 60.0, 30.0, 5.0
 
 
 # ---- measurement --------------------------------------------------------------------------------
@@ -95,8 +84,9 @@ class Runner:
         fovea_rotations: int | None = None,
         refine: bool | None = None,
     ):
+        from flightpose.estimate.fovea import FoveaConfig
         from flightpose.estimate.model import load_model
-        from flightpose.estimate.pipeline import Estimator, FoveaConfig
+        from flightpose.estimate.pipeline import Estimator
 
         t0 = time.perf_counter()
         self.model = load_model(path, threads=threads)  # includes the session's own blank warm-up runs
@@ -253,68 +243,6 @@ class Runner:
         return out
 
 
-def stats(values: list[float]) -> dict[str, float | None]:
-    a = np.asarray(values, np.float64)
-    if a.size == 0:
-        return dict.fromkeys(("p50", "p90", "p95", "p99", "max", "mean", "std")) | {"n": 0}
-    p50, p90, p95, p99 = np.percentile(a, [50, 90, 95, 99])
-    return {
-        "n": int(a.size),  # frames that ran the stage
-        "p50": float(p50),
-        "p90": float(p90),
-        "p95": float(p95),
-        "p99": float(p99),
-        "max": float(a.max()),
-        "mean": float(a.mean()),
-        "std": float(a.std()),
-    }
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.lower().startswith(("model name", "hardware", "cpu model")):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def library_versions() -> dict[str, str]:
-    """The versions of what computes a pose (a bench's or an evaluation's numbers are theirs)."""
-    import cv2
-    import onnxruntime as ort
-
-    return {
-        "python": platform.python_version(),
-        "onnxruntime": ort.__version__,
-        "numpy": np.__version__,
-        "opencv": cv2.__version__,
-    }
-
-
-def system_info(threads: int, thread_info: dict[str, Any]) -> dict[str, Any]:
-
-    from flightpose.estimate.model import available_cores
-
-    return {
-        "cpu": cpu_model(),
-        "machine": platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "cores_usable": available_cores(),
-        "threads": {
-            "requested": threads,
-            **thread_info,
-            "onnxruntime_inter_op": 1,
-            "spinning": False,
-            "execution_mode": "sequential",
-            "graph_optimization": "all",
-        },
-        "versions": library_versions(),
-    }
-
-
 def bench(
     model: str,
     threads: int = 2,
@@ -464,87 +392,12 @@ def _ratio(x, y):
     return None if x is None or not y else float(x) / float(y)
 
 
-# ---- output -------------------------------------------------------------------------------------
-
-
-def budget_verdict(result: dict[str, Any]) -> dict[str, Any] | None:
-    """One bench result against the flight budget: FPS, p99 (ms), the reference session p50 (the
-    session alone timed between frames, ``session_reference_ms``; a document from before it: the
-    frames' own session stage), their ratio and whether the budget is met (None: nothing to judge)."""
-    total = result["latency_ms"].get("total") or {}
-    ref = result.get("session_reference_ms") or {}
-    source = "the session alone, between frames"
-    if not ref.get("p50"):
-        ref, source = result["latency_ms"].get("session") or {}, "the frames' session stage"
-    if total.get("p99") is None or not ref.get("p50") or result.get("fps") is None:
-        return None
-    ratio = total["p99"] / ref["p50"]
-    absolute = result["fps"] >= BUDGET_FPS and total["p99"] <= BUDGET_P99_MS
-    return {
-        "fps": result["fps"],
-        "p99_ms": total["p99"],
-        "session_p50_ms": ref["p50"],
-        "session_source": source,
-        "ratio": ratio,
-        "met": bool(absolute or ratio <= BUDGET_P99_SESSIONS),
-    }
-
-
-def format_budget(v: dict[str, Any]) -> str:
-    return (
-        f"flight budget (≥ {BUDGET_FPS:g} FPS and p99 ≤ {BUDGET_P99_MS:g} ms, or p99 ≤ {BUDGET_P99_SESSIONS:g}× "
-        f"the session's p50): {v['fps']:.1f} FPS, p99 {v['p99_ms']:.1f} ms = {v['ratio']:.1f}× the session's "
-        f"p50 {v['session_p50_ms']:.2f} ms ({v['session_source']}) — " + ("met" if v["met"] else "not met")
-    )
-
-
-def format_bench(doc: dict[str, Any]) -> str:
-    s = doc["system"]
-    th = s["threads"]
-    lines = [
-        f"flightpose bench: {doc['scenario']}, {doc['timed_frames']} timed frames after "
-        f"{doc['warmup_frames']} warm-up, {doc['wall_s']:.1f} s",
-        f"cpu {s['cpu']} ({s['cores_usable']} of {s['cpu_count']} cores usable); threads: onnxruntime intra "
-        f"{th['onnxruntime_intra_op']} inter 1, spinning off; opencv {th['opencv']}; blas {th['blas']}",
-        f"frames {doc['frames_source']}",
-    ]
-    for r in doc["results"]:
-        m = r["model"]
-        lines += [
-            "",
-            f"model {m['path']}  sha256 {m['sha256'][:16]}…  {m['backbone']}  input "
-            f"{m['input_size'][0]}x{m['input_size'][1]}  loaded in {r['load_s']:.2f} s, first frame "
-            f"{r['first_frame_ms']:.1f} ms",
-            f"  {'stage (ms)':<14}" + "".join(f"{q:>8}" for q in ("p50", "p90", "p95", "p99", "max", "mean")),
-        ]
-        for stage in STAGES:
-            v = r["latency_ms"][stage]
-            if v["p50"] is None:  # a stage that never ran (the fovea pass of a wide-only model)
-                continue
-            lines.append(
-                f"  {stage:<14}"
-                + "".join(f"{v[q]:8.2f}" for q in ("p50", "p90", "p95", "p99", "max", "mean"))
-            )
-        status = ", ".join(f"{k} {v}" for k, v in sorted(r["statuses"].items()))
-        lines.append(f"  FPS {r['fps']:.2f}   poses: {status}")
-        src = ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items()))
-        lines.append(f"  passes {r.get('passes', 'wide')}; pose from: {src}")
-        verdict = budget_verdict(r)
-        if verdict:
-            lines.append("  " + format_budget(verdict))
-    lines.append(f"peak RSS {doc['rss_peak_bytes'] / 2**20:.0f} MiB (process, all models)")
-    if "ratios" in doc:
-        rt = doc["ratios"]["vs_over_model"]
-        lines += [
-            "",
-            "ratios (--vs / --model): " + "  ".join(f"{k} {v:.3f}" for k, v in rt.items() if v is not None),
-        ]
-    return "\n".join(lines)
+# ---- command line -------------------------------------------------------------------------------
 
 
 def build_parser() -> argparse.ArgumentParser:
     """``flightpose bench``'s options."""
-    from flightpose.estimate.pipeline import ROTATION_VIEWS
+    from flightpose.estimate.fovea import ROTATION_VIEWS
 
     p = argparse.ArgumentParser(prog="flightpose bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="models/cube.onnx", help="the ONNX artifact (default: %(default)s)")

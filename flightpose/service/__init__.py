@@ -1,1 +1,2 @@
-"""The service: the ZeroMQ server, its command line, the receiver, the health probe and docs/protocol.md's writer."""
+"""The service: the ZeroMQ server, its settings and the messages it builds, its command line, the receiver, the
+health probe and docs/protocol.md's writer."""

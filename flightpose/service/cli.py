@@ -15,7 +15,9 @@ import sys
 import zmq
 
 from flightpose.core.threads import limit_threads
-from flightpose.service.service import Service, ServiceConfig, log_event
+from flightpose.service.config import ServiceConfig
+from flightpose.service.messages import log_event
+from flightpose.service.service import Service
 
 
 def parse_stage_budgets(text: str) -> dict[str, float]:
@@ -63,7 +65,7 @@ def _add_endpoint_options(p: argparse.ArgumentParser) -> None:
 
 def _add_estimator_options(p: argparse.ArgumentParser) -> None:
     """What the estimator does per frame: refinement and the final fovea pass's views."""
-    from flightpose.estimate.pipeline import ROTATION_VIEWS
+    from flightpose.estimate.fovea import ROTATION_VIEWS
 
     p.add_argument(
         "--refine",
@@ -183,7 +185,7 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
 
 def _estimator_options(args: argparse.Namespace) -> dict:
     """The Estimator's keyword arguments from --fovea-rotations and --refine (unset: the artifact's)."""
-    from flightpose.estimate.pipeline import FoveaConfig
+    from flightpose.estimate.fovea import FoveaConfig
 
     return {
         "fovea_config": FoveaConfig(rotations=args.fovea_rotations),

@@ -12,145 +12,39 @@ Loss: every published message carries its topic's ``seq``; what libzmq drops wit
 connection that failed its handshake, a part over MAXMSGSIZE, which takes the connection with it) is
 seen on the sockets' monitors by the receiver thread and counted (``peers_refused``,
 ``frame_link_drops``).
+
+Its settings are ``flightpose.service.config.ServiceConfig``; the messages it publishes and the JSON
+lines it logs are built by ``flightpose.service.messages``.
 """
 
 from __future__ import annotations
 
-import json
-import os
-import resource
-import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import zmq
 
 from flightpose.estimate.record import FrameRecord
+from flightpose.service.config import ServiceConfig
+from flightpose.service.messages import (
+    answer_message,
+    event_message,
+    filter_fields,
+    latency_stats,
+    log_event_line,
+    rejection_message,
+    resident_bytes,
+)
 from flightpose.service.receiver import MONITORED, LatestFrame, LinkWatch, Receiver, attach
 from flightpose.track.filter import Tracker
 from flightpose.wire import protocol as P
 from flightpose.wire import telemetry as T
 from flightpose.wire.codec import decode_header, split_frame
 from flightpose.wire.pixels import COLOUR_ONLY, decode_pixels
-from flightpose.wire.pose import pose_message
 
 NS_PER_MS = 1_000_000
-
-
-# ---- structured logs ----------------------------------------------------------------------------
-
-
-def log(level: str, event: str, text: str = "", **fields: Any) -> None:
-    """One JSON object per line on stderr."""
-    record = {"ts": round(time.time(), 6), "level": level, "component": "serve", "event": event, "text": text}
-    record.update(fields)
-    try:
-        sys.stderr.write(json.dumps(record, default=str) + "\n")
-        sys.stderr.flush()
-    except (OSError, ValueError):  # stderr closed: logging must never take the service down
-        pass
-
-
-def _log_event(ev: T.EventDef, text: str, fields: dict[str, Any], throttled: int = 0) -> None:
-    """An event's JSON line: its text, id, severity and throttle count, and its ``data`` fields."""
-    data = {name: fields[name] for name in ev.data}
-    log(
-        ev.severity.log_name,
-        ev.name,
-        text,
-        event_id=ev.id,
-        severity=ev.severity.value,
-        throttled=throttled,
-        **data,
-    )
-
-
-def log_event(name: str, /, **fields: Any) -> None:
-    """Log a declared stderr-only event (telemetry.EVENTS, ``published`` False) where there is no
-    service to raise it: start-up failures, the signal handler. EventError for an undeclared name,
-    fields that do not match, or a published event (raise that with :meth:`Service.event`)."""
-    ev = T.event_def(name)
-    if ev.published:
-        raise T.EventError(f"event {name} is published on topic event: raise it with Service.event")
-    _log_event(ev, ev.text(fields), fields)
-
-
-# ---- thread budget: flightpose.core.threads.limit_threads ------------------------------------------
-
-
-def resident_bytes() -> tuple[int, int]:
-    """(current RSS, peak RSS) in bytes, peak ≥ current: the kernel's high-water mark (ru_maxrss) is
-    updated lazily and counts a little less than /proc/self/statm, so it can lag the current value."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    try:
-        with open("/proc/self/statm") as f:
-            rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError):
-        rss = peak
-    return rss, max(peak, rss)
-
-
-# ---- configuration ------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ServiceConfig:
-    frames: str = "tcp://*:5555"
-    out: str = "tcp://*:5556"
-    budget_ms: float = 200.0
-    threads: int = 2
-    health_period_s: float = 1.0
-    rcvhwm: int = 4
-    sndhwm: int = 1000
-    stage_budget_ms: dict[str, float] = field(default_factory=dict)  # overrides of budget_share × budget
-    #: a part over it is answered message_too_large; ZMQ_MAXMSGSIZE is twice it (beyond, libzmq drops)
-    max_message_bytes: int = P.MAX_MESSAGE_BYTES
-    curve_key: str | None = None  # the service's secret key file: CURVE on both sockets
-    curve_clients: str | None = None  # directory of the allowed clients' public keys (*.key)
-    # a camera stream's loop (flightpose.loop.flight_loop: acquisition, then tracking from the pose filter's
-    # prediction with the network beside it; without a mesh, the prediction places each frame's fovea
-    # pass); each pose message gains the filter's fields. False: every
-    # frame through the single-frame path on its own (frames that do not form a stream). None: the loop
-    # when the artifact carries a refinement mesh (what tracking refines with), else False
-    track: bool | None = None
-
-    def tracks(self, estimator) -> bool:
-        """Whether this service runs the pose filter with ``estimator``'s artifact."""
-        if self.track is None:
-            return getattr(estimator, "refiner", None) is not None
-        return bool(self.track)
-
-    def __post_init__(self):
-        if not self.budget_ms > 0:
-            raise ValueError(f"budget_ms: expected > 0, found {self.budget_ms}")
-        if self.threads < 1:
-            raise ValueError(f"threads: expected ≥ 1, found {self.threads}")
-        if not self.health_period_s > 0:
-            raise ValueError(f"health_period_s: expected > 0, found {self.health_period_s}")
-        unknown = set(self.stage_budget_ms) - set(T.STAGE_NAMES)
-        if unknown:
-            raise ValueError(f"stage_budget_ms: unknown stages {sorted(unknown)}, expected {T.STAGE_NAMES}")
-        if self.max_message_bytes < 1:
-            raise ValueError(f"max_message_bytes: expected ≥ 1, found {self.max_message_bytes}")
-        if (self.curve_key is None) != (self.curve_clients is None):
-            raise ValueError(
-                "curve_key, curve_clients: expected both (CURVE on) or neither (off), found "
-                f"{self.curve_key!r} and {self.curve_clients!r}"
-            )
-
-    @property
-    def max_transport_bytes(self) -> int:
-        """ZMQ_MAXMSGSIZE: a part over it is dropped by libzmq with the sender's connection."""
-        return 2 * self.max_message_bytes
-
-    def stage_budgets(self) -> dict[str, float]:
-        return {
-            s.name: float(self.stage_budget_ms.get(s.name, s.budget_share * self.budget_ms)) for s in T.STAGES
-        }
 
 
 # ---- the service --------------------------------------------------------------------------------
@@ -255,28 +149,14 @@ class Service:
         if not send:
             self.counters.inc("events_throttled")
             return
-        _log_event(ev, text, fields, throttled=suppressed)
+        log_event_line(ev, text, fields, throttled=suppressed)
         if not ev.published:
             return
-        msg = P.EventMessage(
-            seq=self.seq[P.EVENT_TOPIC],
-            id=ev.id,
-            name=ev.name,
-            severity=ev.severity.value,
-            text=text,
-            throttled=suppressed,
-            stamp=P.Stamp.from_ns(time.time_ns()),
-        )
-        self._publish(P.EVENT_TOPIC, msg)
+        self._publish(P.EVENT_TOPIC, event_message(self.seq[P.EVENT_TOPIC], ev, text, suppressed))
         self.counters.inc("event_messages")
 
     def health(self, final: bool = False) -> P.HealthMessage:
-        lat = np.asarray(self.latencies, dtype=np.float64)
-        if lat.size:
-            p50, p90, p99 = (float(v) for v in np.percentile(lat, [50, 90, 99]))
-            stats = P.LatencyStats(count=int(lat.size), p50=p50, p90=p90, p99=p99, max=float(lat.max()))
-        else:
-            stats = P.LatencyStats()
+        """Publish the health report (``final``: the last one, as the service stops) and return it."""
         rss, peak = resident_bytes()
         self._rss_peak = max(self._rss_peak, peak)
         counters = self.counters.snapshot()
@@ -288,7 +168,7 @@ class Service:
             state=self.state,
             counters=counters,
             rejections=dict(self.rejections),
-            latency_ms=stats,
+            latency_ms=latency_stats(self.latencies),
             deadline_misses=counters["deadline_misses"],
             stage_max_ms=dict(self.stage_max),
             stage_budget_ms=dict(self.stage_budget),
@@ -317,16 +197,7 @@ class Service:
         frame_id = header.frame_id if header is not None else err.frame_id
         times["total"] = (time.monotonic_ns() - t_recv) / NS_PER_MS
         self._answer(
-            P.PoseMessage(
-                seq=self.seq[P.POSE_TOPIC],
-                frame_id=frame_id,
-                stamp=header.stamp if header is not None else err.stamp,
-                status="rejected",
-                reason=err.reason,
-                detail=err.text,
-                timings_ms=P.StageTimes(**times),
-                model_sha256=self.sha256,
-            )
+            rejection_message(err, header, seq=self.seq[P.POSE_TOPIC], times=times, sha256=self.sha256)
         )
         self.event("FRAME_REJECTED", frame_id=frame_id, reason=err.reason.value, detail=err.text)
 
@@ -458,32 +329,20 @@ class Service:
         late: bool,
         t_recv: int,
     ) -> P.PoseMessage:
-        """The answer to an estimated frame (the pose filter, with --track, steps on it here)."""
-        pose_from = record.pose_from
-        placed_by = (record.placed_by or None) if "fovea" in (pose_from, record.refine_start) else None
-        ok = estimate.status == "ok"
-        return P.PoseMessage(
-            seq=self.seq[P.POSE_TOPIC],
-            frame_id=header.frame_id,
-            stamp=header.stamp,
-            status=estimate.status,
-            pose_from=pose_from,
-            fovea_placed_by=placed_by,
-            fovea_skipped=record.fovea_skipped,
-            refine_start=record.refine_start or None,
-            refine_skipped=record.refine_skipped,
-            refine_score=P.finite_or_none(float(record.refine_score)),
-            **pose_message(estimate.R if ok else None, estimate.t, estimate.covariance),
-            **self._track_fields(header, record),
-            score=float(estimate.score),
-            inliers=int(estimate.inliers),
-            correspondences=int(estimate.correspondences),
-            reprojection_rms_px=P.finite_or_none(float(estimate.reprojection_rms_px)),
-            timings_ms=P.StageTimes(**times),
-            deadline_ms=deadline,
+        """The answer to an estimated frame (``flightpose.service.messages.answer_message``) with the
+        pose filter's fields."""
+        seq = self.seq[P.POSE_TOPIC]
+        track = self._track_fields(header, record)
+        return answer_message(
+            header,
+            estimate,
+            record,
+            seq=seq,
+            times=times,
+            deadline=deadline,
             late=late,
-            verdict="late" if late else "met",
-            model_sha256=self.sha256,
+            sha256=self.sha256,
+            track_fields=track,
         )
 
     def _count_loop(self) -> None:
@@ -517,19 +376,7 @@ class Service:
             )
             return {}
         result = record.track_result
-        return {} if result is None else self._filtered(result)
-
-    @staticmethod
-    def _filtered(r) -> dict[str, Any]:
-        """A pose message's filter fields from the filter's step ``r`` (a TrackResult)."""
-        out: dict[str, Any] = {
-            "mode": r.mode,
-            "gated_out": bool(r.gated_out),
-            "mahalanobis": P.finite_or_none(float(r.mahalanobis)),
-        }
-        if r.has_track:
-            out.update(pose_message(r.R, r.t, r.covariance, filtered=True))  # the filter: mm, as the pose
-        return out
+        return {} if result is None else filter_fields(result)
 
     def _decoder_message(self, frame_id: int, text: str) -> None:
         self.counters.inc("decoder_messages")

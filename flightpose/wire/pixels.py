@@ -143,6 +143,31 @@ def imdecode_quiet(buf: np.ndarray, flags: int) -> tuple[np.ndarray | None, str]
     return image, b"".join(chunks).decode("utf-8", "replace").strip()
 
 
+#: what libjpeg and libpng print when a stream's data is damaged (they still return an image, its damaged
+#: part filled in); a warning outside these (an sRGB profile note, say) leaves the frame decoded
+CORRUPTION_MARKERS = (
+    "Corrupt JPEG data",
+    "Premature end of JPEG file",
+    "Invalid SOS parameters",
+    "Invalid JPEG file structure",
+    "Bogus",
+    "Huffman",
+    "libpng error",
+    "CRC error",
+    "Read Error",
+    "Not enough image data",
+    "IDAT",
+)
+
+
+def corruption_report(chatter: str) -> str:
+    """The first line of the decoder's ``chatter`` that reports damaged data; "" when none does."""
+    for line in chatter.splitlines():
+        if any(m in line for m in CORRUPTION_MARKERS):
+            return line.strip()
+    return ""
+
+
 def decode_pixels(
     header: FrameHeader,
     payload: memoryview | bytes,
@@ -248,6 +273,13 @@ def _imdecode_checked(
             RejectReason.decode_failed,
             f"cv2.imdecode could not read {len(payload)} bytes as {enc.value}"
             + (f" ({chatter.splitlines()[-1][:120]})" if chatter else ""),
+            header.frame_id,
+        )
+    corrupt = corruption_report(chatter)
+    if corrupt:  # the decoder filled in what it could not read: pixels no pose may stand on
+        raise ProtocolError(
+            RejectReason.decode_failed,
+            f"the decoder reports the {enc.value} stream corrupt ({corrupt[:120]}); not posed",
             header.frame_id,
         )
     if image.shape[:2] != (h, w):

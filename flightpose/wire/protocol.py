@@ -150,7 +150,8 @@ REJECT_REASONS: dict[str, str] = {
     ),
     "decode_failed": (
         "a JPEG/PNG payload that is empty, of the other format, has no readable SOF / IHDR, or that "
-        "cv2.imdecode cannot read (corrupt, truncated)"
+        "cv2.imdecode cannot read (corrupt, truncated), or whose decoder reports damaged data (a partly "
+        "filled-in image: never posed)"
     ),
     "size_mismatch": (
         "a JPEG/PNG whose own dimensions (its SOF / IHDR, read before decoding) differ from the header's "
@@ -383,7 +384,11 @@ class PoseMessage(_Message):
         "the frame's capture time, unchanged (null only when the header held no valid stamp)", default=None
     )
     status: PoseStatus = _f(
-        "ok, no_target (the artifact's no-target rule: the network's score, and where the rule asks for "
+        "ok (this frame supports this pose: the network's, or the refinement's that converged on the frame), "
+        "predicted (serve --track, a held track: the refinement from the filter's prediction lost the target "
+        "on this frame, which supports no pose; the prediction and its grown covariance, pose_from tracked, "
+        "for at most the loop's coast time after the last frame that supported the track), lost (serve "
+        "--track: such a frame past the coast time; no pose), no_target (the artifact's no-target rule: the network's score, and where the rule asks for "
         "it the refinement's edge score — a pose the target's edges did not confirm, refine_score under "
         "the rule's min_edge_score with a score under its unconfirmed_min_score, or under its edge_floor "
         "whatever the score), too_few_inliers, "
@@ -397,7 +402,8 @@ class PoseMessage(_Message):
         "one and the refinement converged), fovea (the close pass on a virtual camera pointed at the target), "
         "wide (the whole frame; a model without a fovea pass, or a frame whose fovea pass was skipped) or "
         "tracked (serve --track: the refinement from the prediction did not hold the target on this frame; "
-        "the pose is the filter's prediction, its covariance the filter's); each with its own covariance; "
+        "status predicted with the filter's prediction and its covariance, or lost with none); each with "
+        "its own covariance; "
         "null on rejections",
         default=None,
     )
@@ -434,12 +440,16 @@ class PoseMessage(_Message):
     )
     reason: RejectReason | None = _f("why the frame was rejected (rejected only)", default=None)
     detail: str = _f("a human-readable explanation (rejected only)", default="")
-    quaternion: list[float] | None = _f("rotation model→camera, (w, x, y, z), w ≥ 0; ok only", default=None)
-    translation_m: list[float] | None = _f("translation model→camera (x, y, z); ok only", "m", default=None)
+    quaternion: list[float] | None = _f(
+        "rotation model→camera, (w, x, y, z), w ≥ 0; ok and predicted only", default=None
+    )
+    translation_m: list[float] | None = _f(
+        "translation model→camera (x, y, z); ok and predicted only", "m", default=None
+    )
     covariance: list[float] | None = _f(
         "6×6 row-major covariance over (x, y, z, rot_x, rot_y, rot_z) as in ROS PoseWithCovariance: "
         "translation in m², rotation a small-angle left perturbation exp([δθ]×)·R about the camera "
-        "axes in rad²; ok only",
+        "axes in rad²; ok and predicted only",
         "m², rad²",
         default=None,
     )

@@ -6,7 +6,7 @@ an undeclared name, a missing or an extra field is an EventError), a counter by 
 undeclared one is a KeyError). The wire's stage times (``protocol.StageTimes``, a pose message's
 ``timings_ms``) and the estimator's (``flightpose.estimate.record.FrameRecord.times``) are built from
 ``STAGES``. docs/protocol.md is written from these tables, the message models of
-:mod:`flightpose.wire.protocol` and the defaults of ``flightpose.service.service.ServiceConfig`` by
+:mod:`flightpose.wire.protocol` and the defaults of ``flightpose.service.config.ServiceConfig`` by
 :mod:`flightpose.service.protocol_doc`; this module imports neither the service nor the document, so
 that the service can import it.
 """
@@ -46,7 +46,7 @@ class Severity(enum.Enum):
         return logging.getLevelName(self.log_level).lower()
 
 
-#: keys of every event's JSON log line (flightpose.service.service.log); no event field may take one
+#: keys of every event's JSON log line (flightpose.service.messages.log); no event field may take one
 LOG_KEYS = ("ts", "level", "component", "event", "text", "event_id", "severity", "throttled")
 
 
@@ -333,6 +333,12 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef("frames_accepted", "frames", "taken by the estimator and answered (one pose message each)"),
     CounterDef("frames_rejected", "frames", "accepted frames answered with status rejected"),
     CounterDef("poses_ok", "frames", "answered with status ok"),
+    CounterDef(
+        "poses_predicted",
+        "frames",
+        "answered with status predicted (a track's prediction, the frame no support)",
+    ),
+    CounterDef("poses_lost", "frames", "answered with status lost (a track past its coast time)"),
     CounterDef("poses_no_target", "frames", "answered with status no_target"),
     CounterDef("poses_too_few_inliers", "frames", "answered with status too_few_inliers"),
     CounterDef("poses_pnp_failed", "frames", "answered with status pnp_failed"),

@@ -1,0 +1,121 @@
+"""The ``flightpose bench`` document as a person reads it: its columns (the stages a frame from memory goes
+through), each column's latency statistics, the flight budget and the verdict against it, and the text report
+``flightpose bench`` prints. Read by the bench (``flightpose.measure.bench``), the model card and the README
+tables (``export.card``, ``export.readme``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from flightpose.wire import telemetry as T
+
+#: The end-to-end stage, by its wire name (``timings_ms.total``, the last of ``telemetry.STAGES``).
+TOTAL = T.STAGES[-1].name
+#: The bench's columns: the service's stages (``telemetry.STAGES``) less the two a frame from memory
+#: skips (queue: no socket buffer; parse: no header), plus ``track``, the pose filter's update on the
+#: frame's pose (flightpose.track.filter, stamps at 5 Hz), which the service runs after it stamps ``total``.
+#: Here ``total`` covers decode → track. Through the stream loop (``--track``) the loop's own update is
+#: inside its step, so ``track`` is 0 and ``total`` covers it.
+STAGES = (*(s.name for s in T.STAGES if s.name not in ("queue", "parse", TOTAL)), "track", TOTAL)
+#: The fovea pass (two-pass artifacts): statistics over the frames it ran on.
+FOVEA_STAGES = tuple(s for s in STAGES if s.startswith("fovea_"))
+#: The flight budget of the default path: frames per second and p99 end to end (ms), or p99 as a
+#: multiple of the network session's own p50 (machines differ ~3× in network speed; the ratio does not).
+BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS = 60.0, 30.0, 5.0
+
+
+def stats(values: list[float]) -> dict[str, float | None]:
+    """One column's latency statistics (ms): the frames that ran it, p50 / p90 / p95 / p99, max, mean and std
+    (each None where none ran it)."""
+    a = np.asarray(values, np.float64)
+    if a.size == 0:
+        return dict.fromkeys(("p50", "p90", "p95", "p99", "max", "mean", "std")) | {"n": 0}
+    p50, p90, p95, p99 = np.percentile(a, [50, 90, 95, 99])
+    return {
+        "n": int(a.size),  # frames that ran the stage
+        "p50": float(p50),
+        "p90": float(p90),
+        "p95": float(p95),
+        "p99": float(p99),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+        "std": float(a.std()),
+    }
+
+
+def budget_verdict(result: dict[str, Any]) -> dict[str, Any] | None:
+    """One bench result against the flight budget: FPS, p99 (ms), the reference session p50 (the
+    session alone timed between frames, ``session_reference_ms``; a document from before it: the
+    frames' own session stage), their ratio and whether the budget is met (None: nothing to judge)."""
+    total = result["latency_ms"].get("total") or {}
+    ref = result.get("session_reference_ms") or {}
+    source = "the session alone, between frames"
+    if not ref.get("p50"):
+        ref, source = result["latency_ms"].get("session") or {}, "the frames' session stage"
+    if total.get("p99") is None or not ref.get("p50") or result.get("fps") is None:
+        return None
+    ratio = total["p99"] / ref["p50"]
+    absolute = result["fps"] >= BUDGET_FPS and total["p99"] <= BUDGET_P99_MS
+    return {
+        "fps": result["fps"],
+        "p99_ms": total["p99"],
+        "session_p50_ms": ref["p50"],
+        "session_source": source,
+        "ratio": ratio,
+        "met": bool(absolute or ratio <= BUDGET_P99_SESSIONS),
+    }
+
+
+def format_budget(v: dict[str, Any]) -> str:
+    return (
+        f"flight budget (≥ {BUDGET_FPS:g} FPS and p99 ≤ {BUDGET_P99_MS:g} ms, or p99 ≤ {BUDGET_P99_SESSIONS:g}× "
+        f"the session's p50): {v['fps']:.1f} FPS, p99 {v['p99_ms']:.1f} ms = {v['ratio']:.1f}× the session's "
+        f"p50 {v['session_p50_ms']:.2f} ms ({v['session_source']}) — " + ("met" if v["met"] else "not met")
+    )
+
+
+def format_bench(doc: dict[str, Any]) -> str:
+    s = doc["system"]
+    th = s["threads"]
+    lines = [
+        f"flightpose bench: {doc['scenario']}, {doc['timed_frames']} timed frames after "
+        f"{doc['warmup_frames']} warm-up, {doc['wall_s']:.1f} s",
+        f"cpu {s['cpu']} ({s['cores_usable']} of {s['cpu_count']} cores usable); threads: onnxruntime intra "
+        f"{th['onnxruntime_intra_op']} inter 1, spinning off; opencv {th['opencv']}; blas {th['blas']}",
+        f"frames {doc['frames_source']}",
+    ]
+    for r in doc["results"]:
+        m = r["model"]
+        lines += [
+            "",
+            f"model {m['path']}  sha256 {m['sha256'][:16]}…  {m['backbone']}  input "
+            f"{m['input_size'][0]}x{m['input_size'][1]}  loaded in {r['load_s']:.2f} s, first frame "
+            f"{r['first_frame_ms']:.1f} ms",
+            f"  {'stage (ms)':<14}" + "".join(f"{q:>8}" for q in ("p50", "p90", "p95", "p99", "max", "mean")),
+        ]
+        for stage in STAGES:
+            v = r["latency_ms"][stage]
+            if v["p50"] is None:  # a stage that never ran (the fovea pass of a wide-only model)
+                continue
+            lines.append(
+                f"  {stage:<14}"
+                + "".join(f"{v[q]:8.2f}" for q in ("p50", "p90", "p95", "p99", "max", "mean"))
+            )
+        status = ", ".join(f"{k} {v}" for k, v in sorted(r["statuses"].items()))
+        lines.append(f"  FPS {r['fps']:.2f}   poses: {status}")
+        src = ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items()))
+        lines.append(f"  passes {r.get('passes', 'wide')}; pose from: {src}")
+        verdict = budget_verdict(r)
+        if verdict:
+            lines.append("  " + format_budget(verdict))
+    lines.append(f"peak RSS {doc['rss_peak_bytes'] / 2**20:.0f} MiB (process, all models)")
+    if "ratios" in doc:
+        rt = doc["ratios"]["vs_over_model"]
+        lines += [
+            "",
+            "ratios (--vs / --model): " + "  ".join(f"{k} {v:.3f}" for k, v in rt.items() if v is not None),
+        ]
+    return "\n".join(lines)
