@@ -136,6 +136,14 @@ def _add_loop_options(p: argparse.ArgumentParser) -> None:
         "through the single-frame path on its own, for frames that do not form a stream (default: --track "
         "when the artifact carries a refinement mesh, as models/cube.onnx does)",
     )
+    p.add_argument(
+        "--coast-s",
+        type=float,
+        default=DEFAULTS.coast_s,
+        help="--track: how long (s) after the last frame that supported the track a frame that supports no "
+        "pose is answered status predicted (the pose filter's prediction and its grown covariance); past "
+        "it, status lost (no pose). Never ok: ok means the frame supports the pose (default: %(default)s)",
+    )
     p.add_argument("--max-seconds", type=float, default=None, help=argparse.SUPPRESS)  # tests and benches
 
 
@@ -180,6 +188,7 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
         curve_key=args.curve_key,
         curve_clients=args.curve_clients,
         track=args.track,
+        coast_s=args.coast_s,
     )
 
 

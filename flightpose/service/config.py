@@ -5,6 +5,7 @@ CURVE, and whether frames form a tracked stream. One frozen dataclass whose defa
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from flightpose.wire import protocol as P
@@ -31,6 +32,9 @@ class ServiceConfig:
     # frame through the single-frame path on its own (frames that do not form a stream). None: the loop
     # when the artifact carries a refinement mesh (what tracking refines with), else False
     track: bool | None = None
+    #: the loop's coast time (s): how long after the last frame that supported the track a frame that
+    #: supports no pose is answered ``predicted`` (the filter's prediction); past it, ``lost``
+    coast_s: float = 0.5
 
     def tracks(self, estimator) -> bool:
         """Whether this service runs the pose filter with ``estimator``'s artifact."""
@@ -48,6 +52,8 @@ class ServiceConfig:
         unknown = set(self.stage_budget_ms) - set(T.STAGE_NAMES)
         if unknown:
             raise ValueError(f"stage_budget_ms: unknown stages {sorted(unknown)}, expected {T.STAGE_NAMES}")
+        if not (math.isfinite(self.coast_s) and self.coast_s >= 0):
+            raise ValueError(f"coast_s: expected a finite number of seconds ≥ 0, found {self.coast_s}")
         if self.max_message_bytes < 1:
             raise ValueError(f"max_message_bytes: expected ≥ 1, found {self.max_message_bytes}")
         if (self.curve_key is None) != (self.curve_clients is None):

@@ -87,7 +87,7 @@ class Service:
         if self.tracker is not None:
             from flightpose.loop.flight_loop import FlightLoop
 
-            self.loop = FlightLoop(estimator, self.tracker, detector)
+            self.loop = FlightLoop(estimator, self.tracker, detector, coast_s=config.coast_s)
         self._loop_seen = {"offered": 0, "detections": 0, "restarts": 0}
         self._rss_peak = 0
         self._open_sockets(config)
