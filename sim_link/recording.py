@@ -365,6 +365,7 @@ def bop_frames(
             height=image.shape[0],
             encoding=encoding,
             K=np.asarray(rec.K, np.float64).tolist(),
+            distortion=None if rec.distortion.is_pinhole else rec.distortion.as_dict(),
             gt_R=np.asarray(rec.R).tolist(),
             gt_t_m=(np.asarray(rec.t_mm, np.float64) * 1e-3).tolist(),
         )

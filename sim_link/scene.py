@@ -29,9 +29,11 @@ import cv2
 import numpy as np
 
 from flightpose.core.camera import project_camera_points
+from flightpose.core.distortion import PINHOLE, Distortion
 from flightpose.core.geometry import random_rotation, rodrigues_to_matrix
 from flightpose.core.intrinsics import SWISSCUBE_SENSOR, intrinsics_from_fov
 
+from .lens import lens_canvas
 from .render import Lights, render_target
 from .sensor import SensorConfig, apply_sensor
 from .target import TargetModel, build_swisscube
@@ -66,6 +68,8 @@ class SceneConfig:
     n_stars: int = 2500
     # the sensor's statistics (exposure, blur, noise, JPEG quality): sim_link.sensor
     sensor: SensorConfig = SensorConfig()
+    # the lens (flightpose.core.distortion; sim_link.lens renders through it): K is its pinhole part
+    distortion: Distortion = PINHOLE
 
     @property
     def K(self) -> np.ndarray:
@@ -596,10 +600,25 @@ def render_frame(
     ``shader`` (e.g. ``sim_link.render_mitsuba.MitsubaRenderer``; ``None``: the numpy shading) shades
     the target in that crop instead, as ``shader.shade(model, R, t, K, w, h, lights, box, seed)`` →
     ``TargetLayer``; either layer is composited over the same backdrop and goes through the same sensor.
+    With ``config.distortion`` the scene is rendered on the lens's pinhole canvas and sampled through the
+    lens (``sim_link.lens``) before the sensor; R, t and K are the pinhole scene's.
     """
     model = model or build_swisscube()
     K = config.K
     w, h = config.width, config.height
+    if config.distortion.is_pinhole:
+        radiance, mask, box = _scene_radiance(state, model, K, (w, h), shader, shader_seed)
+    else:
+        canvas = lens_canvas(K, (w, h), config.distortion)
+        radiance, mask, _ = _scene_radiance(state, model, canvas.K, canvas.size, shader, shader_seed)
+        radiance, mask, box = canvas.sample(radiance, mask)
+    image = apply_sensor(radiance, state, box)
+    return RenderedFrame(image, mask, np.asarray(state.R), np.asarray(state.t_mm), K)
+
+
+def _scene_radiance(state: FrameState, model: TargetModel, K: np.ndarray, size_wh, shader, shader_seed: int):
+    """(radiance (H, W, 3) float32, the target's visible mask, its box) of a pinhole camera ``K``."""
+    w, h = size_wh
     radiance = render_backdrop(state, K, w, h)
     lights = frame_lights(state)
     layer = render_target(model, state.R, state.t_mm, K, w, h, lights)
@@ -613,5 +632,4 @@ def render_frame(
         crop *= (1.0 - shaded.alpha)[..., None]
         crop += shaded.color
         mask[y0:y1, x0:x1] = layer.mask
-    image = apply_sensor(radiance, state, layer.box)
-    return RenderedFrame(image, mask, np.asarray(state.R), np.asarray(state.t_mm), K)
+    return radiance, mask, layer.box

@@ -50,6 +50,8 @@ import numpy as np
 
 from flightpose.bop import layout
 from flightpose.core.camera import project_camera_points
+from flightpose.core.distortion import MODELS, PINHOLE, Distortion
+from flightpose.core.undistort import distort_pixels
 
 from .render import NEAR_MM
 from .scene import REFERENCE_FRAME_RATE_HZ, SceneConfig, SceneSampler, render_frame
@@ -77,14 +79,17 @@ def _bbox_xywh(xs: np.ndarray, ys: np.ndarray) -> list[int]:
     return [x0, y0, x1 - x0 + 1, y1 - y0 + 1]
 
 
-def gt_info(mask: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> dict:
+def gt_info(
+    mask: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, distortion: Distortion = PINHOLE
+) -> dict:
     """scene_gt_info entry. bbox_obj is the silhouette's box, out of the image where truncated (from the
-    projected vertices); px_count_all / _visib count in-image pixels (BOP's definitions: with one
-    object and nothing in front of it they are equal, so visib_fract is 1 unless it is out of view)."""
+    projected vertices, through the lens ``distortion``); px_count_all / _visib count in-image pixels
+    (BOP's definitions: with one object and nothing in front of it they are equal, so visib_fract is 1
+    unless it is out of view)."""
     model = build_swisscube()
     X = model.vertices @ R.T + t
     X = X[X[:, 2] > NEAR_MM]
-    u, v = project_camera_points(X, K).T
+    u, v = distort_pixels(project_camera_points(X, K), K, distortion).T
     # Pixel k (centre k + 0.5) is inside [u_min, u_max] for k in [ceil(u_min - .5), floor(u_max - .5)].
     bx0, bx1 = int(np.ceil(u.min() - 0.5)), int(np.floor(u.max() - 0.5))
     by0, by1 = int(np.ceil(v.min() - 0.5)), int(np.floor(v.max() - 0.5))
@@ -109,10 +114,12 @@ def scene_config(
     depth_range_d: tuple[float, float] | None = None,
     sensor: SensorConfig | None = None,
     frame_rate_hz: float | None = None,
+    distortion: Distortion = PINHOLE,
 ) -> SceneConfig:
     """The scene set-up of a set: SwissCube's camera at ``size``², the depth range (in target diameters)
-    SwissCube's 1–10 d unless given, the default sensor and the reference frame rate unless given."""
-    cfg = SceneConfig().with_size(size)
+    SwissCube's 1–10 d unless given, the default sensor and the reference frame rate unless given, the
+    lens ``distortion`` (pinhole unless given)."""
+    cfg = replace(SceneConfig().with_size(size), distortion=distortion)
     if frame_rate_hz is not None:
         cfg = replace(cfg, frame_rate_hz=float(frame_rate_hz))
     if depth_range_d is not None:
@@ -152,10 +159,17 @@ def render_sequence(
     renderer: str = "numpy",
     spp: int = DEFAULT_SPP,
     frame_rate_hz: float | None = None,
+    distortion: Distortion = PINHOLE,
 ) -> int:
-    """Render and write one sequence; returns the number of frames written."""
+    """Render and write one sequence; returns the number of frames written. With ``distortion`` the
+    frames are the lens's (``sim_link.lens``) and scene_camera.json says so (cam_model, cam_dist)."""
     out = Path(out_dir)
-    cfg = scene_config(size, depth_range_d, sensor, frame_rate_hz)
+    cfg = scene_config(size, depth_range_d, sensor, frame_rate_hz, distortion)
+    lens = (
+        {}
+        if distortion.is_pinhole
+        else {"cam_model": distortion.model, "cam_dist": list(distortion.coefficients)}
+    )
     sampler = SceneSampler(cfg, seed)
     scene = layout.sequence_dir(out, split, index)
     states = sampler.sequence(frames, layout.SPLITS.index(split), index)
@@ -178,8 +192,8 @@ def render_sequence(
                 "obj_id": OBJ_ID,
             }
         ]
-        scene_camera[str(i)] = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": 1.0}
-        scene_info[str(i)] = [gt_info(mask, R, t, K)]
+        scene_camera[str(i)] = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": 1.0, **lens}
+        scene_info[str(i)] = [gt_info(mask, R, t, K, distortion)]
     write_atomic(layout.scene_gt_path(scene), _json_bytes(scene_gt))
     write_atomic(layout.scene_camera_path(scene), _json_bytes(scene_camera))
     write_atomic(layout.scene_gt_info_path(scene), _json_bytes(scene_info))
@@ -278,7 +292,7 @@ def _check_config(out: Path, config: dict, shard: tuple[int, int]) -> None:
             raise SynthConfigError(
                 f"{path}: this folder holds a set made with {found}; expected {config}. "
                 "Use another --out, or the same --seed/--frames/--size/--depth-range/--noise-scale/--renderer/--spp/"
-                "--frame-rate to resume."
+                "--frame-rate/--distortion to resume."
             )
     else:
         _write_shared(path, _json_bytes(config), shard)
@@ -293,6 +307,7 @@ def _set_config(
     renderer: str,
     spp: int,
     frame_rate_hz: float | None = None,
+    distortion: Distortion = PINHOLE,
 ) -> tuple[dict, tuple[float, float] | None, SensorConfig]:
     """``generate``'s arguments checked: the set's config.json entries, the depth range to render (None:
     SwissCube's default) and the sensor."""
@@ -324,6 +339,8 @@ def _set_config(
         if not (math.isfinite(hz) and hz > 0.0):
             raise ValueError(f"frame_rate_hz: expected a frame rate > 0 (Hz), found {frame_rate_hz}")
         config["frame_rate_hz"] = hz  # the reference rate keeps the sets made before the key
+    if not distortion.is_pinhole:  # a pinhole lens keeps the sets made before the key
+        config["distortion"] = distortion.as_dict()
     return config, depth_range_d, sensor
 
 
@@ -374,6 +391,7 @@ def generate(
     renderer: str = "numpy",
     spp: int = DEFAULT_SPP,
     frame_rate_hz: float | None = None,
+    distortion: Distortion = PINHOLE,
 ) -> dict:
     """Write (or complete) a BOP tree under out_dir; with ``shard=(K, N)`` only sequences K, K + N, ...
     of the plan (the dataset-level files and the complete splits' list files too, as every shard does).
@@ -388,13 +406,14 @@ def generate(
     ``renderer`` "mitsuba", Mitsuba 3 at ``spp`` samples per pixel (``sim_link.render_mitsuba``) over
     the same backdrop and sensor, same poses, masks and ground truth; ``frame_rate_hz``, the same kind
     of motion at another camera rate (the scene's rates are per 5 Hz frame), read by ``eval --track``
-    and ``bench``.
+    and ``bench``; ``distortion``, a lens (``sim_link.lens``: the same poses and K, the frames through it,
+    cam_model and cam_dist in scene_camera.json).
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
     k, n = _checked_shard(counts, frames, size, shard)
     config, depth_range_d, sensor = _set_config(
-        frames, size, seed, depth_range_d, noise_scale, renderer, spp, frame_rate_hz
+        frames, size, seed, depth_range_d, noise_scale, renderer, spp, frame_rate_hz, distortion
     )
     rate = config.get("frame_rate_hz")
     out.mkdir(parents=True, exist_ok=True)
@@ -403,6 +422,7 @@ def generate(
     plan = [(split, i) for split in layout.SPLITS for i in range(counts[split])]
     mine = plan[k::n]
     settings = (int(frames), int(size), int(seed), depth_range_d, sensor, renderer, int(spp), rate)
+    settings += (distortion,)  # render_sequence's arguments after (out, split, index)
     tasks = [(str(out), split, i, *settings) for split, i in mine if not _marker(out, split, i).is_file()]
     bar = _progress_bar(len(mine) * frames, (len(mine) - len(tasks)) * frames, (k, n)) if progress else None
     run_tasks(_render_task, tasks, workers, bar)
@@ -424,11 +444,14 @@ def _progress_bar(total: int, done: int, shard: tuple[int, int]):
     return tqdm(total=total, initial=done, unit="frame", desc=desc, dynamic_ncols=True)
 
 
-def write_preview(path, seed: int = 0, size: int = 1024, tile: int = 256, n: int = 16) -> Path:
-    """A contact sheet of ``n`` frames from near (1 d) to far (10 d), each labelled with its depth."""
+def write_preview(
+    path, seed: int = 0, size: int = 1024, tile: int = 256, n: int = 16, distortion: Distortion = PINHOLE
+) -> Path:
+    """A contact sheet of ``n`` frames from near (1 d) to far (10 d), each labelled with its depth (through
+    the lens ``distortion``)."""
     from .scene import sample_sequence
 
-    cfg = SceneConfig().with_size(size)
+    cfg = replace(SceneConfig().with_size(size), distortion=distortion)
     d = cfg.diameter_mm
     depths = np.linspace(cfg.depth_range_d[0], cfg.depth_range_d[1], n) * d
     tiles = []
@@ -565,6 +588,27 @@ def _add_world_arguments(p: argparse.ArgumentParser) -> None:
         help="the camera's frame rate: the same kinds of motion sampled HZ times a second (default: 5, the "
         "rate the sets are read at); e.g. 60 renders a 60 Hz camera's stream for the tracking loop's bench",
     )
+    p.add_argument(
+        "--distortion",
+        nargs="+",
+        metavar=("MODEL", "C"),
+        help="render through a lens: MODEL " + ", ".join(MODELS) + " and its coefficients in OpenCV's order "
+        "(plumb_bob: k1 k2 p1 p2 k3 [k4 k5 k6]; fisheye: k1 k2 k3 k4), e.g. plumb_bob -0.25 0 0 0 0; the "
+        "same --seed gives the same poses and K, scene_camera.json gains cam_model and cam_dist (default: pinhole)",
+    )
+
+
+def parse_distortion(values: list[str]) -> Distortion:
+    """``--distortion MODEL C1 C2 …`` → the lens; ValueError naming the flag, the expected and the found."""
+    model, *numbers = values
+    try:
+        coefficients = tuple(float(v) for v in numbers)
+    except ValueError:
+        raise ValueError(f"--distortion: expected MODEL and numbers, found {' '.join(values)!r}") from None
+    try:
+        return Distortion(model, coefficients)
+    except ValueError as exc:
+        raise ValueError(f"--distortion: {exc}") from None
 
 
 def _add_output_arguments(p: argparse.ArgumentParser) -> None:
@@ -595,6 +639,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        lens = PINHOLE if args.distortion is None else parse_distortion(args.distortion)
+    except ValueError as exc:
+        build_parser().error(str(exc))
     if args.bench:
         repeats = 3 if args.renderer == "numpy" else 1
         r = bench(args.bench, args.size, args.seed, repeats, args.renderer, args.spp, args.depth_range)
@@ -626,6 +674,7 @@ def main(argv: list[str] | None = None) -> int:
                 renderer=args.renderer,
                 spp=args.spp,
                 frame_rate_hz=args.frame_rate,
+                distortion=lens,
             )
         except SynthConfigError as exc:
             print(f"flightpose synth: {exc}", file=sys.stderr)
@@ -644,7 +693,7 @@ def main(argv: list[str] | None = None) -> int:
                 + (f"; {', '.join(waiting)} wait for the other shards" if waiting else "")
             )
     if args.preview is not None:
-        sheet = write_preview(args.preview, seed=args.seed, size=args.size)
+        sheet = write_preview(args.preview, seed=args.seed, size=args.size, distortion=lens)
         print(f"flightpose synth: contact sheet {sheet}")
     return 0
 

@@ -1,4 +1,6 @@
-"""`flightpose bench`: its JSON figures, `--vs` ratios, and a runtime-only import set."""
+"""`flightpose bench`: its JSON figures, `--vs` ratios, a runtime-only import set, the flight scene it
+plays without `--data`, and a stream paced at the camera's rate taking `flightpose eval --track`'s paths.
+Structure and paths only: the timing checks are `benchmarks/`'s."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ import pytest
 
 from flightpose.measure.bench import bench, main
 from flightpose.measure.bench_frames import synthetic_frames
-from flightpose.measure.bench_report import FOVEA_STAGES, STAGES, TOTAL
+from flightpose.measure.bench_report import FOVEA_STAGES, STAGES, TOTAL, format_bench
 
 try:
     from tests.bop_fixture import write_bop_tree, write_constant_model, write_two_pass_model
@@ -20,6 +22,8 @@ except ImportError:  # tests/ is not a package: pytest puts it on sys.path itsel
     from bop_fixture import write_bop_tree, write_constant_model, write_two_pass_model
 
 REPO = Path(__file__).resolve().parents[1]
+MODEL = REPO / "models" / "cube.onnx"
+needs_model = pytest.mark.skipif(not MODEL.is_file(), reason="models/cube.onnx is not in this checkout")
 
 
 @pytest.fixture(scope="module")
@@ -178,22 +182,31 @@ def test_two_pass_model_on_dataset_frames_times_the_fovea_stages(tmp_path):
     assert len(calls) == 7 * (1 + passes - 1 + 4), (len(calls), passes)
 
 
-def test_track_runs_the_closed_loop_of_serve_track(tmp_path, capsys):
+def test_track_runs_serve_s_loop_paced_and_closed_loop_is_labelled_time_compressed(tmp_path):
     """--track: the split's frames as a stream in time order; once the filter holds a track (from the
     first pose), its prediction places the fovea pass and those frames skip the wide pass, so the wide
-    stages are timed over fewer frames than end to end; --track without --data is refused."""
+    stages are timed over fewer frames than end to end. Paced by default (the set's 5 Hz, the stream's
+    own stamps); --closed-loop takes the same paths here (no detector) and says it compressed time."""
     root = write_bop_tree(tmp_path / "bop", n_scenes=1, frames_per_scene=8).root
     two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
-    doc = bench(str(two_pass), frames=8, warmup=1, data=str(root), n_images=8, track=True)
-    (r,) = doc["results"]
-    placed = r["pose_from"].get("fovea (placed by the track)", 0)
-    # frames 2…8 of the stream: a tentative track (TrackConfig.place_fovea_when_tentative) places it too
-    assert placed == 7, r["pose_from"]
-    assert r["latency_ms"]["session"]["n"] == 8 - placed and r["latency_ms"]["total"]["n"] == 8
-    assert r["latency_ms"]["fovea_session"]["n"] == 8
-    assert "closed loop" in doc["frames_source"]
-    assert main(["--model", str(two_pass), "--track", "--frames", "2"]) == 2
-    assert "--data" in capsys.readouterr().err
+    for closed in (False, True):
+        doc = bench(
+            str(two_pass), frames=8, warmup=1, data=str(root), n_images=8, track=True, closed_loop=closed
+        )
+        (r,) = doc["results"]
+        placed = r["pose_from"].get("fovea (placed by the track)", 0)
+        # frames 2…8 of the stream: a tentative track (TrackConfig.place_fovea_when_tentative) places it too
+        assert placed == 7, r["pose_from"]
+        assert r["latency_ms"]["session"]["n"] == 8 - placed and r["latency_ms"]["total"]["n"] == 8
+        assert r["latency_ms"]["fovea_session"]["n"] == 8
+        assert r["loop"]["frames"] == 8  # the warm-up frame is not counted
+        if closed:
+            assert "TIME-COMPRESSED" in doc["frames_source"] and r["pacing"]["time_compression"] > 0
+            assert "TIME-COMPRESSED" in format_bench(doc)
+        else:
+            assert doc["scenario"] == "paced stream" and "paced at the camera's 5 Hz" in doc["frames_source"]
+            assert r["pacing"]["paced"] and r["pacing"]["frames"] == 8 and r["fps"] <= 5.0 + 1e-9
+            assert doc["wall_s"] >= 8 / 5.0 - 1e-9  # eight frame periods of the camera, at least
 
 
 def test_raw_encodings_go_through_the_services_decode(tmp_path, capsys):
@@ -256,3 +269,148 @@ def test_the_budget_verdict_divides_by_the_session_alone_where_the_bench_timed_i
     loop["fps"], loop["latency_ms"]["total"]["p99"] = 61.0, 29.0
     assert budget_verdict(loop)["met"]
     assert budget_verdict({"fps": None, "latency_ms": {}}) is None
+
+
+def test_a_paced_run_s_verdict_judges_the_camera_s_rate():
+    """A paced run's FPS is the rate it answered the camera at: a 10 Hz stream cannot meet the 60 FPS
+    half of the budget, only the ratio one; the verdict says it was paced."""
+    from flightpose.measure.bench_report import budget_verdict, format_budget
+
+    paced = {
+        "fps": 10.0,
+        "latency_ms": {"total": {"p99": 25.0}, "session": {"p50": 3.0}},
+        "session_reference_ms": {"p50": 10.0},
+        "pacing": {"paced": True, "rate_hz": 10.0},
+    }
+    v = budget_verdict(paced)
+    assert v["paced_hz"] == 10.0 and v["met"] and "paced: the camera's 10 Hz" in format_budget(v)
+    paced["latency_ms"]["total"]["p99"] = 55.0
+    assert not budget_verdict(paced)["met"]
+
+
+def test_release_offsets_follow_the_stamps_and_chain_the_sequences():
+    from flightpose.measure.bench_frames import release_offsets
+
+    offsets, span = release_offsets([0.0, 0.1, 0.3, 0.0, 0.1], [0, 3], 0.1)
+    assert offsets == pytest.approx([0.0, 0.1, 0.3, 0.4, 0.5]) and span == pytest.approx(0.6)
+
+
+def test_the_flight_scene_plays_forth_and_back_as_one_stream(tmp_path):
+    """Cycled, the flight scene goes on as one stream (forwards, then backwards: a closed path) with
+    the camera's stamps running on, where a BOP split's stream starts over at each pass."""
+    from flightpose.measure.bench_frames import Stream, Truth, forth_and_back
+
+    poses = [(np.eye(3), np.array([0.0, 0.0, z])) for z in (1.0, 2.0, 3.0, 4.0)]
+    s = forth_and_back(
+        Stream(list("abcd"), [0], [5.0, 5.1, 5.2, 5.3], 10.0, Truth(poses, np.zeros((1, 3)), 1.0))
+    )
+    assert s.frames == list("abcdcb") and s.periodic and s.starts == [0]
+    assert s.stamps == pytest.approx([5.0, 5.1, 5.2, 5.3, 5.4, 5.5])
+    assert [t[2] for _, t in s.truth.poses] == [1.0, 2.0, 3.0, 4.0, 3.0, 2.0]
+    with pytest.raises(ValueError, match="one sequence"):
+        forth_and_back(s._replace(starts=[0, 2]))
+    two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")  # no mesh: no detector, cheap frames
+    doc = bench(str(two_pass), frames=9, warmup=0, n_images=3, track=True, per_frame=True)
+    (r,) = doc["results"]
+    log = r["frames_log"]
+    assert [f["index"] for f in log] == [0, 1, 2, 3, 0, 1, 2, 3, 0]  # a pass: frames 0, 1, 2, 1
+    assert [f["stamp"] for f in log] == pytest.approx([k / 10.0 for k in range(9)])  # on, not over
+    assert "played forwards then backwards (4 frames a pass" in doc["frames_source"]
+
+
+def test_the_flight_scene_is_a_shipped_bop_approach_with_ground_truth():
+    """The scene bench plays without --data: one sequence of 40 JPEG frames of the 1024² SwissCube camera,
+    10 Hz, 10 → 2 diameters, its true poses and mesh; small enough to ship (package data)."""
+    from flightpose.bop.layout import recorded_frame_rate_hz
+    from flightpose.bop.reader import BopDataset
+    from flightpose.measure.bench_frames import SCENE, SCENE_SPLIT, stream
+
+    got = stream(str(SCENE), SCENE_SPLIT, 1000)
+    assert (
+        len(got.frames) == 40 and got.starts == [0] and got.rate_hz == recorded_frame_rate_hz(SCENE) == 10.0
+    )
+    assert got.stamps == pytest.approx([k / 10.0 for k in range(40)])
+    assert all(jpeg[:2] == b"\xff\xd8" for jpeg, _ in got.frames)
+    d = BopDataset(SCENE).diameter(1)
+    depths = [t[2] / d for _, t in got.truth.poses]
+    assert depths[0] == pytest.approx(10.0, abs=0.05) and depths[-1] == pytest.approx(2.0, abs=0.05)
+    assert got.truth.points.shape == (1000, 3) and got.truth.diameter_mm == d
+    assert sum(p.stat().st_size for p in SCENE.rglob("*") if p.is_file()) < 4 * 2**20
+    # pyproject ships every file of it
+    import tomllib
+
+    globs = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    shipped = {p for g in globs["flightpose.measure"] for p in SCENE.parent.glob(g)}
+    assert shipped == {p for p in SCENE.rglob("*") if p.is_file()}
+
+
+def test_the_scene_generator_writes_the_shipped_scene(tmp_path):
+    """python -m sim_link.bench_scene at its defaults renders the shipped scene: the same ground truth and
+    camera, the same frames (up to the JPEG codec's rounding)."""
+    import cv2
+
+    from flightpose.measure.bench_frames import SCENE
+    from sim_link.bench_scene import main as scene_main
+
+    assert scene_main(["--out", str(tmp_path / "scene")]) == 0
+    for rel in ("testing.txt", ".synth/config.json", "testing/seq_000000/000000/scene_gt.json"):
+        assert (tmp_path / "scene" / rel).read_text() == (SCENE / rel).read_text(), rel
+    for k in (0, 39):
+        rel = f"testing/seq_000000/000000/rgb/{k:06d}.jpg"
+        a, b = (cv2.imread(str(root / rel)).astype(np.int16) for root in (tmp_path / "scene", SCENE))
+        assert np.abs(a - b).mean() < 0.5, rel
+
+
+@needs_model
+def test_bench_without_data_runs_serve_s_default_path_on_the_flight_scene(tmp_path, capsys):
+    """No --data: the shipped artifact through serve's default path (the stream loop, its detector process
+    beside it) on the flight scene, paced at its 10 Hz: the loop is given the stream's own stamps, each
+    frame's latency counts from its scheduled capture, the answers are scored (ADD-0.1d) and the report
+    opens with the path, the latency and the budget's verdict."""
+    out = tmp_path / "b.json"
+    assert main(["--model", str(MODEL), "--frames", "12", "--warmup", "2", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    head = printed.splitlines()[:5]
+    assert "the flight scene" in head[1] and "paced at the camera's 10 Hz" in head[1]
+    assert head[2].startswith("path: serve's default: the stream loop") and "detector process" in head[2]
+    assert head[3].startswith("latency from capture: p50")
+    assert head[4].startswith("flight budget") and head[4].endswith(("— met", "— not met"))
+    doc = json.loads(out.read_text())
+    (r,) = doc["results"]
+    assert doc["data"] is None and doc["scenario"] == "paced stream" and doc["timed_frames"] == 12
+    assert r["pacing"]["paced"] and r["pacing"]["rate_hz"] == 10.0 and r["fps"] <= 10.0 + 1e-9
+    log = r["frames_log"]
+    assert [f["index"] for f in log] == list(range(12))
+    assert [f["stamp"] for f in log] == pytest.approx([k / 10.0 for k in range(12)])  # not the wall clock
+    assert all(f["total_ms"] >= f["service_ms"] for f in log)  # from the scheduled capture
+    assert r["loop"]["frames"] == 12 and r["loop"]["acquisition"] >= 1 and r["loop"]["detector_runs"] >= 1
+    assert sum(r["statuses"].values()) == sum(r["pose_from"].values()) == 12
+    assert r["accuracy"]["frames"] == 12 and 0.0 <= r["accuracy"]["add_0.1d_pct"] <= 100.0
+    assert r["session_reference_ms"]["n"] >= 8
+
+
+@needs_model
+def test_the_stream_at_the_camera_s_time_takes_eval_s_paths(tmp_path):
+    """bench's stream in lock-step at the camera's simulated time (each frame with its own stamp, once
+    the detector process is free: its pose of a frame fused at the next) answers the flight scene's first
+    12 frames by the paths ``evaluate(track=True)`` takes on them (its InlineDetector: the same lag),
+    within one frame, and scores the same ADD-0.1d within one frame."""
+    import shutil
+
+    from flightpose.measure.bench_frames import SCENE
+    from flightpose.measure.evaluate import evaluate
+
+    doc = bench(str(MODEL), frames=12, warmup=2, n_images=12, track=None, lockstep=True, per_frame=True)
+    (r,) = doc["results"]
+    assert doc["scenario"] == "lock-step stream" and r["fps"] is None  # paths only: no timing
+    # the same 12 frames as a split of their own
+    root = tmp_path / "scene"
+    shutil.copytree(SCENE, root)
+    lines = (root / "testing.txt").read_text().splitlines()[:12]
+    (root / "first.txt").write_text("\n".join(lines) + "\n")
+    ev = evaluate(MODEL, root, "first", track=True, threads=2)
+    theirs = [(f["status"], f["pose_from"]) for f in ev["frames"]]
+    ours = [(f["status"], f["pose_from"]) for f in r["frames_log"]]
+    assert len(theirs) == len(ours) == 12
+    assert sum(a != b for a, b in zip(theirs, ours, strict=True)) <= 1, (theirs, ours)
+    assert abs(r["accuracy"]["add_0.1d_pct"] - ev["add_0.1d"]["all"]) <= 100 / 12 + 1e-9

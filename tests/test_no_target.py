@@ -501,6 +501,10 @@ def test_edges_that_do_not_confirm_a_weak_pose_make_it_no_target():
         assert rule.confirm(weak, no_evidence).status == "ok"
     assert NoTargetRule(min_score=0.5).confirm(weak, 0.0).status == "ok"  # a rule without the fields
     assert rule.confirm(estimate(status="pnp_failed"), 0.0).status == "pnp_failed"
+    # the deadline skipped the refinement: no edges looked at, the network's score alone must carry it
+    assert rule.confirm(weak, float("nan"), unchecked=True).status == "no_target"
+    assert rule.confirm(estimate(score=0.98), float("nan"), unchecked=True).status == "ok"
+    assert NoTargetRule(min_score=0.5).confirm(weak, float("nan"), unchecked=True).status == "ok"
     back = NoTargetRule.from_dict(json.loads(json.dumps(rule.to_dict())))
     assert back == rule
     with pytest.raises(NoTargetRuleError, match="both or neither"):
@@ -512,7 +516,8 @@ def test_edges_that_do_not_confirm_a_weak_pose_make_it_no_target():
 def test_the_pipeline_judges_by_the_edges_only_where_the_refinement_ran():
     """A pose the network finds (score 0.95 against a rule of 0.9) on a frame of noise: the refinement
     scores its edges low and the edge evidence turns it into no_target; with the refinement skipped
-    for the deadline the same pose stays ok."""
+    for the deadline no edges were looked at, and the network's 0.95 alone is under the unconfirmed bar
+    (0.97): no_target too — an ok stands on evidence; a target too small to refine keeps its pose."""
     from flightpose.estimate.pipeline import Estimator
     from flightpose.estimate.record import FrameRecord
 
@@ -533,7 +538,8 @@ def test_the_pipeline_judges_by_the_edges_only_where_the_refinement_ran():
     rule = NoTargetRule(min_score=0.9, min_edge_score=0.55, unconfirmed_min_score=0.97)
     image, K = np.zeros((64, 64, 3), np.uint8), np.eye(3)
     assert Stub(rule).estimate(image, K)[0].status == "no_target"
-    assert Stub(rule, "deadline").estimate(image, K)[0].status == "ok"
+    assert Stub(rule, "deadline").estimate(image, K)[0].status == "no_target"
+    assert Stub(rule, "too_small").estimate(image, K)[0].status == "ok"
     assert Stub(NoTargetRule(min_score=0.9)).estimate(image, K)[0].status == "ok"
 
 

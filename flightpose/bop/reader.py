@@ -39,6 +39,7 @@ from flightpose.bop.layout import (
     scene_gt_path,
 )
 from flightpose.bop.ply import PlyMesh, load_ply
+from flightpose.core.distortion import PINHOLE, Distortion
 from flightpose.core.geometry import NUM_KEYPOINTS
 
 # --------------------------------------------------------------------------------------------- JSON
@@ -133,10 +134,29 @@ def load_scene_gt(path: str | Path) -> dict[int, list[GtInstance]]:
 class CameraInfo:
     K: np.ndarray
     depth_scale: float | None = None
+    distortion: Distortion = PINHOLE  # the lens's; K is its pinhole part
+
+
+def _distortion(path: Path, image_id: int, e: dict) -> Distortion:
+    """An entry's lens: ``cam_model`` (pinhole, plumb_bob, fisheye) and ``cam_dist`` (its coefficients in
+    OpenCV's order); neither: pinhole; ``cam_dist`` alone: plumb_bob, the model of OpenCV's calibration."""
+    model, dist = e.get("cam_model"), e.get("cam_dist")
+    if model is None and dist is None:
+        return PINHOLE
+    if dist is not None and not isinstance(dist, list):
+        raise BopFormatError(path, f"image {image_id} cam_dist", "a list of numbers", dist)
+    try:
+        return Distortion("plumb_bob" if model is None else model, tuple(dist or ()))
+    except ValueError as exc:  # "field: expected …, found …"
+        field, _, text = str(exc).partition(": expected ")
+        expected, _, found = text.partition(", found ")
+        key = "cam_model" if field == "model" else "cam_dist"
+        raise BopFormatError(path, f"image {image_id} {key}", expected, found) from None
 
 
 def load_scene_camera(path: str | Path) -> dict[int, CameraInfo]:
-    """scene_camera.json: {image_id: {cam_K: 9 floats row-major, depth_scale?}}."""
+    """scene_camera.json: {image_id: {cam_K: 9 floats row-major, depth_scale?, cam_model?, cam_dist?}}
+    (the lens: :func:`_distortion`)."""
     path = Path(path)
     out: dict[int, CameraInfo] = {}
     for image_id, e in _image_keyed(path, _load_json(path)).items():
@@ -153,7 +173,7 @@ def load_scene_camera(path: str | Path) -> dict[int, CameraInfo]:
                 path, f"image {image_id} cam_K", "fx, fy > 0 and last row (0, 0, 1)", K.ravel().tolist()
             )
         ds = e.get("depth_scale")
-        out[image_id] = CameraInfo(K, None if ds is None else float(ds))
+        out[image_id] = CameraInfo(K, None if ds is None else float(ds), _distortion(path, image_id, e))
     return out
 
 
@@ -309,6 +329,7 @@ class FrameRecord:
     image_id: int  # frame number in the scene (key of scene_gt.json)
     gt_index: int  # index of the object in scene_gt.json[image_id]
     visib: VisibInfo | None = None
+    distortion: Distortion = PINHOLE  # the lens the image was taken through (K is its pinhole part)
 
     @property
     def depth_mm(self) -> float:
@@ -328,6 +349,7 @@ class ImageRecord:
     scene_id: str
     image_id: int
     objects: tuple[GtInstance, ...] = ()
+    distortion: Distortion = PINHOLE  # the lens the image was taken through (K is its pinhole part)
 
 
 class BopDataset:
@@ -445,6 +467,7 @@ class BopDataset:
                         image_id=image_id,
                         gt_index=g,
                         visib=None if infos is None else infos[g],
+                        distortion=cam[image_id].distortion,
                     )
                 )
         return records
@@ -455,5 +478,6 @@ class BopDataset:
         out: list[ImageRecord] = []
         for image_path, line_no in self._list_entries(name):
             _scene_dir, scene_id, image_id, (gt, cam, _info) = self._listed(list_path, image_path, line_no)
-            out.append(ImageRecord(image_path, cam[image_id].K, scene_id, image_id, tuple(gt[image_id])))
+            camera, objects = cam[image_id], tuple(gt[image_id])
+            out.append(ImageRecord(image_path, camera.K, scene_id, image_id, objects, camera.distortion))
         return out

@@ -279,19 +279,28 @@ class NoTargetRule(BaseModel):
         """Whether the rule judges poses by the refinement's edge score too (``confirm``)."""
         return self.min_edge_score is not None
 
-    def unconfirmed(self, score: float, edge_score: float | None) -> bool:
+    def unconfirmed(self, score: float, edge_score: float | None, unchecked: bool = False) -> bool:
         """Whether a pose of network ``score`` whose refinement scored ``edge_score`` (None or NaN: no
-        refinement ran) fails the edge evidence."""
-        if not self.confirms or edge_score is None or not math.isfinite(edge_score):
+        refinement ran) fails the edge evidence. ``unchecked``: the refinement that would have judged the
+        edges did not run for want of time — no evidence either way, so the pose stands on the network's
+        score alone, as one its edges did not confirm."""
+        if not self.confirms:
+            return False
+        if unchecked:
+            return not score >= self.unconfirmed_min_score
+        if edge_score is None or not math.isfinite(edge_score):
             return False
         if self.edge_floor is not None and edge_score < self.edge_floor:
             return True
         return edge_score < self.min_edge_score and not score >= self.unconfirmed_min_score
 
-    def confirm(self, estimate: PoseEstimate, edge_score: float | None) -> PoseEstimate:
-        """After the refinement: an ``ok`` estimate whose edges did not confirm it (``unconfirmed``)
-        turned into ``no_target``, its pose cleared as ``apply`` clears it; others unchanged."""
-        if estimate.status != "ok" or not self.unconfirmed(float(estimate.score), edge_score):
+    def confirm(
+        self, estimate: PoseEstimate, edge_score: float | None, unchecked: bool = False
+    ) -> PoseEstimate:
+        """After the refinement: an ``ok`` estimate whose edges did not confirm it (``unconfirmed``;
+        ``unchecked``: the deadline skipped the refinement) turned into ``no_target``, its pose cleared as
+        ``apply`` clears it; others unchanged."""
+        if estimate.status != "ok" or not self.unconfirmed(float(estimate.score), edge_score, unchecked):
             return estimate
         return no_target(estimate)
 

@@ -241,7 +241,8 @@ class Estimator:
             left = None if budget_s is None else budget_s - (time.perf_counter() - started)
             est = self.refined(image, K_sensor, est, record, left)
             if self.no_target_rule is not None and self.no_target_rule.confirms:
-                est = self.no_target_rule.confirm(est, record.edge_score)
+                unchecked = record.refine_skipped == "deadline"  # no time to look at the edges
+                est = self.no_target_rule.confirm(est, record.edge_score, unchecked)
         if est.ok and record.faint_cell and record.pose_from != "refined":
             # a pose the faint-cell search found stands on its edges alone: no converged refinement
             # (none, skipped, or not converged), no pose (FoveaConfig.faint_cell_min_score)

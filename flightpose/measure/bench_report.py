@@ -16,9 +16,10 @@ from flightpose.wire import telemetry as T
 TOTAL = T.STAGES[-1].name
 #: The bench's columns: the service's stages (``telemetry.STAGES``) less the two a frame from memory
 #: skips (queue: no socket buffer; parse: no header), plus ``track``, the pose filter's update on the
-#: frame's pose (flightpose.track.filter, stamps at 5 Hz), which the service runs after it stamps ``total``.
-#: Here ``total`` covers decode → track. Through the stream loop (``--track``) the loop's own update is
-#: inside its step, so ``track`` is 0 and ``total`` covers it.
+#: frame's pose (flightpose.track.filter), which the service runs after it stamps ``total``. Here
+#: ``total`` covers decode → track, and in a paced run the frame's wait from its scheduled capture as
+#: well. Through the stream loop the loop's own update is inside its step, so ``track`` is 0 and
+#: ``total`` covers it.
 STAGES = (*(s.name for s in T.STAGES if s.name not in ("queue", "parse", TOTAL)), "track", TOTAL)
 #: The fovea pass (two-pass artifacts): statistics over the frames it ran on.
 FOVEA_STAGES = tuple(s for s in STAGES if s.startswith("fovea_"))
@@ -49,7 +50,10 @@ def stats(values: list[float]) -> dict[str, float | None]:
 def budget_verdict(result: dict[str, Any]) -> dict[str, Any] | None:
     """One bench result against the flight budget: FPS, p99 (ms), the reference session p50 (the
     session alone timed between frames, ``session_reference_ms``; a document from before it: the
-    frames' own session stage), their ratio and whether the budget is met (None: nothing to judge)."""
+    frames' own session stage), their ratio and whether the budget is met (None: nothing to judge).
+    A paced run's FPS is the rate it answered the camera at (at most the camera's, ``paced_hz``) and
+    its p99 counts from the scheduled capture; a closed stream run's is ``time_compression`` × the
+    camera's rate, which no camera sent."""
     total = result["latency_ms"].get("total") or {}
     ref = result.get("session_reference_ms") or {}
     source = "the session alone, between frames"
@@ -58,7 +62,9 @@ def budget_verdict(result: dict[str, Any]) -> dict[str, Any] | None:
     if total.get("p99") is None or not ref.get("p50") or result.get("fps") is None:
         return None
     ratio = total["p99"] / ref["p50"]
-    absolute = result["fps"] >= BUDGET_FPS and total["p99"] <= BUDGET_P99_MS
+    # a paced run that keeps up with a 60 Hz camera answers at 60 FPS, up to the clock's rounding
+    absolute = result["fps"] >= BUDGET_FPS * (1.0 - 1e-9) and total["p99"] <= BUDGET_P99_MS
+    pacing = result.get("pacing") or {}
     return {
         "fps": result["fps"],
         "p99_ms": total["p99"],
@@ -66,26 +72,91 @@ def budget_verdict(result: dict[str, Any]) -> dict[str, Any] | None:
         "session_source": source,
         "ratio": ratio,
         "met": bool(absolute or ratio <= BUDGET_P99_SESSIONS),
+        "paced_hz": pacing.get("rate_hz") if pacing.get("paced") else None,
+        "time_compression": pacing.get("time_compression"),
     }
 
 
 def format_budget(v: dict[str, Any]) -> str:
+    how = ""
+    if v.get("paced_hz"):
+        how = f" (paced: the camera's {v['paced_hz']:g} Hz)"
+    elif v.get("time_compression"):
+        how = f" (closed loop: time compressed {v['time_compression']:.1f}×)"
     return (
         f"flight budget (≥ {BUDGET_FPS:g} FPS and p99 ≤ {BUDGET_P99_MS:g} ms, or p99 ≤ {BUDGET_P99_SESSIONS:g}× "
-        f"the session's p50): {v['fps']:.1f} FPS, p99 {v['p99_ms']:.1f} ms = {v['ratio']:.1f}× the session's "
-        f"p50 {v['session_p50_ms']:.2f} ms ({v['session_source']}) — " + ("met" if v["met"] else "not met")
+        f"the session's p50): {v['fps']:.1f} FPS{how}, p99 {v['p99_ms']:.1f} ms = {v['ratio']:.1f}× the "
+        f"session's p50 {v['session_p50_ms']:.2f} ms ({v['session_source']}) — "
+        + ("met" if v["met"] else "not met")
     )
+
+
+def format_headline(result: dict[str, Any]) -> list[str]:
+    """What a newcomer reads first: the path, its latency end to end and the budget's verdict."""
+    total = result["latency_ms"]["total"]
+    since = "from capture" if (result.get("pacing") or {}).get("paced") else "per frame"
+    lines = [f"path: {result.get('path', 'the flight pipeline')}"]
+    if total["p50"] is not None:
+        lines.append(
+            f"latency {since}: p50 {total['p50']:.1f} ms, p99 {total['p99']:.1f} ms, max {total['max']:.1f} ms"
+        )
+    verdict = budget_verdict(result)
+    why = (
+        "a lock-step run is not timed" if (result.get("pacing") or {}).get("lockstep") else "no session timed"
+    )
+    lines.append(format_budget(verdict) if verdict else f"flight budget: not judged ({why})")
+    return lines
+
+
+def format_paths(result: dict[str, Any]) -> list[str]:
+    """The paths the frames took: statuses, ``pose_from``, the loop's stats, the pacing, ADD-0.1d."""
+    status = ", ".join(f"{k} {v}" for k, v in sorted(result["statuses"].items()))
+    src = ", ".join(f"{k} {v}" for k, v in sorted(result.get("pose_from", {}).items()))
+    lines = [f"  poses: {status}", f"  passes {result.get('passes', 'wide')}; pose from: {src}"]
+    loop = result.get("loop")
+    if loop:
+        keys = ("acquisition", "refined", "predicted", "lost", "offered", "detections", "restarts")
+        lines.append("  loop: " + ", ".join(f"{k} {loop[k]}" for k in keys if k in loop))
+    pacing = result.get("pacing") or {}
+    if pacing.get("paced"):
+        wait = pacing["wait_ms"]
+        lines.append(
+            f"  paced at {pacing['rate_hz']:g} Hz: {pacing['queued_frames']} of {pacing['frames']} frames "
+            f"released while the loop was busy; wait p50 {wait['p50'] or 0:.2f} / max {wait['max'] or 0:.2f} "
+            f"ms; back to back the path would answer {result['fps_from_mean_latency']:.1f} FPS"
+        )
+    elif pacing.get("time_compression"):
+        lines.append(
+            f"  TIME-COMPRESSED: closed loop at {result['fps']:.1f} FPS on a {pacing['rate_hz']:g} Hz "
+            f"stream ({pacing['time_compression']:.1f}× its time): the detector's poses arrive more frames late "
+            "than in flight"
+        )
+    acc = result.get("accuracy")
+    if acc and acc["frames"]:
+        line = (
+            f"  ADD-0.1d {acc['add_0.1d_pct']:.1f} % of {acc['frames']} answers ({acc['ok_frames']} ok poses)"
+        )
+        if acc["predicted_frames"]:
+            line += f"; the {acc['predicted_frames']} predicted: {acc['predicted_add_0.1d_pct']:.1f} % within 0.1 d"
+        lines.append(line)
+    return lines
 
 
 def format_bench(doc: dict[str, Any]) -> str:
     s = doc["system"]
     th = s["threads"]
-    lines = [
-        f"flightpose bench: {doc['scenario']}, {doc['timed_frames']} timed frames after "
-        f"{doc['warmup_frames']} warm-up, {doc['wall_s']:.1f} s",
+    lines = [f"flightpose bench: {r['model']['path']}" for r in doc["results"][:1]]
+    lines += [f"frames {doc['frames_source']}"]
+    for r in doc["results"]:
+        if len(doc["results"]) > 1:
+            lines.append(f"{r['model']['path']}:")
+        lines += format_headline(r)
+    lines += [
+        "",
+        f"{doc['scenario']}, {doc['timed_frames']} timed frames after {doc['warmup_frames']} warm-up, "
+        f"{doc['wall_s']:.1f} s",
         f"cpu {s['cpu']} ({s['cores_usable']} of {s['cpu_count']} cores usable); threads: onnxruntime intra "
         f"{th['onnxruntime_intra_op']} inter 1, spinning off; opencv {th['opencv']}; blas {th['blas']}",
-        f"frames {doc['frames_source']}",
     ]
     for r in doc["results"]:
         m = r["model"]
@@ -104,13 +175,8 @@ def format_bench(doc: dict[str, Any]) -> str:
                 f"  {stage:<14}"
                 + "".join(f"{v[q]:8.2f}" for q in ("p50", "p90", "p95", "p99", "max", "mean"))
             )
-        status = ", ".join(f"{k} {v}" for k, v in sorted(r["statuses"].items()))
-        lines.append(f"  FPS {r['fps']:.2f}   poses: {status}")
-        src = ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items()))
-        lines.append(f"  passes {r.get('passes', 'wide')}; pose from: {src}")
-        verdict = budget_verdict(r)
-        if verdict:
-            lines.append("  " + format_budget(verdict))
+        lines.append(f"  FPS {r['fps']:.2f}" if r["fps"] is not None else "  FPS — (lock-step: not timed)")
+        lines += format_paths(r)
     lines.append(f"peak RSS {doc['rss_peak_bytes'] / 2**20:.0f} MiB (process, all models)")
     if "ratios" in doc:
         rt = doc["ratios"]["vs_over_model"]

@@ -25,6 +25,7 @@ import numpy as np
 
 from flightpose.bop.layout import BopFormatError, recorded_frame_rate_hz
 from flightpose.bop.reader import BopDataset
+from flightpose.core.undistort import undistort_image
 from flightpose.estimate.fusion import FusionConfig
 from flightpose.measure import metrics
 from flightpose.measure.scoring import (
@@ -249,8 +250,8 @@ def _tracked_sections(records, runs, pts, diameter, split, **tracking) -> dict[s
 
 def data_fingerprint(records: Sequence) -> str:
     """SHA-256 over what an evaluation read: each record's image bytes, in order, with its ground truth
-    (R, t) and camera K. Two runs with the same fingerprint scored the same frames against the same
-    truth (a re-render that moved a pixel or a pose changes it)."""
+    (R, t) and camera K (and lens, where it has distortion). Two runs with the same fingerprint scored
+    the same frames against the same truth (a re-render that moved a pixel or a pose changes it)."""
     import hashlib
 
     h = hashlib.sha256()
@@ -261,6 +262,9 @@ def data_fingerprint(records: Sequence) -> str:
             h.update(Path(rec.image_path).read_bytes())
         for a in (rec.R, rec.t_mm, rec.K):
             h.update(np.ascontiguousarray(a, np.float64).tobytes())
+        lens = rec.distortion
+        if not lens.is_pinhole:  # a pinhole record hashes as before the lens existed
+            h.update(str(lens.as_dict()).encode())
     return h.hexdigest()
 
 
@@ -313,7 +317,11 @@ def _run_pipeline(
 def _read_frame(rec, mono: bool, grey: bool) -> tuple[np.ndarray, bytes | None]:
     """A record's image (``mono``: one grey channel, as a monochrome camera delivers it; ``grey``: a
     colour file decoded straight to grey) and, with ``grey``, its file's bytes (what the detector
-    decodes in colour)."""
+    decodes in colour). An image through a lens with distortion is remapped to the pinhole camera with
+    its K, as the service does (read in colour, not grey: its file's bytes would reach the detector
+    unremapped)."""
+    lens = rec.distortion
+    grey = grey and lens.is_pinhole
     encoded = Path(rec.image_path).read_bytes() if grey else None
     if grey:
         image = cv2.imdecode(np.frombuffer(encoded, np.uint8), cv2.IMREAD_GRAYSCALE)
@@ -321,7 +329,7 @@ def _read_frame(rec, mono: bool, grey: bool) -> tuple[np.ndarray, bytes | None]:
         image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
     if image is None:
         raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
-    return image, encoded
+    return undistort_image(image, rec.K, lens), encoded
 
 
 def _flight_loop(estimator, config):

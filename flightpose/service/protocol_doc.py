@@ -161,6 +161,14 @@ def _conventions(cfg) -> str:
   on receipt, or add 0.5 to `K[0][2]` and `K[1][2]` yourself and send it as it is (`pixel_edge`, the
   default). `k_convention` applies to an explicit K only; with `camera_id` and no K it may be absent
   or `pixel_edge`, and `pixel_centre` is rejected (`header_invalid`).
+- Lens distortion: a frame from a lens with distortion says so in `distortion` (`model` and
+  `coefficients`, OpenCV's models and order: `plumb_bob` as `cv2.calibrateCamera` writes it, 5 or 8
+  numbers; `fisheye` as `cv2.fisheye.calibrate`, 4); K is then the lens's pinhole part (in the
+  convention `k_convention` names). The service remaps the frame, right after decoding it, to the
+  pinhole camera with the same K and size (tables built once per camera; bilinear; gray where no
+  pixel of the frame reaches), so the pose and its covariance are those of a pinhole frame. A header
+  without `distortion` (or with `null`) is a pinhole frame. A model it does not know, a count of
+  coefficients the model does not take or a NaN/inf among them is rejected (`bad_distortion`).
 - Header maps: a key given twice in a map (the header, or `stamp`) is rejected (`header_invalid`),
   never resolved silently.
 - Covariance: 6×6 row-major over (x, y, z, rot_x, rot_y, rot_z) as ROS `PoseWithCovariance`;
@@ -365,6 +373,7 @@ def _health_sections() -> list[str]:
 MESSAGES = (
     (P.FrameHeader, True),
     (P.Stamp, True),
+    (P.LensDistortion, True),
     (P.PoseMessage, False),
     (P.StageTimes, False),
     (P.EventMessage, False),

@@ -26,6 +26,7 @@ from typing import Any
 
 import zmq
 
+from flightpose.core.undistort import undistort_image
 from flightpose.estimate.record import FrameRecord
 from flightpose.service.config import ServiceConfig
 from flightpose.service.messages import (
@@ -219,8 +220,9 @@ class Service:
         t1 = time.monotonic_ns()
         times["parse"] = (t1 - t0) / NS_PER_MS
         # a JPEG/PNG frame the loop will track is decoded to grey (the refinement reads luminance; the
-        # detector decodes the colour bytes in its own process)
-        grey = self.loop is not None and self.loop.wants_grey(header.encoding)
+        # detector decodes the colour bytes in its own process); a frame through a lens with distortion is
+        # decoded in colour and remapped here, as its bytes would reach the detector unremapped
+        grey = self.loop is not None and header.lens.is_pinhole and self.loop.wants_grey(header.encoding)
         image = self._decode(header, pixels, times, t1, t_recv, grey)
         if image is None:
             return
@@ -265,16 +267,17 @@ class Service:
     def _decode(
         self, header: P.FrameHeader, pixels, times: dict[str, float], t1: int, t_recv: int, grey: bool = False
     ):
-        """The frame's image (``grey``: a colour JPEG/PNG decoded to grey); None when its payload was
-        rejected (and answered)."""
+        """The frame's image (``grey``: a colour JPEG/PNG decoded to grey), remapped to the pinhole camera
+        with its K where its lens has distortion; None when its payload was rejected (and answered)."""
         try:
-            return decode_pixels(
+            image = decode_pixels(
                 header,
                 pixels,
                 self.input_modes,
                 lambda text: self._decoder_message(header.frame_id, text),
                 grey=grey,
             )
+            return undistort_image(image, header.intrinsics, header.lens)
         except P.ProtocolError as err:
             times["decode"] = (time.monotonic_ns() - t1) / NS_PER_MS
             self._reject(err, header, times, t_recv)

@@ -85,8 +85,8 @@ _RANGE_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_e
 
 def _reason_of(err: dict[str, Any]) -> tuple[RejectReason, str]:
     """The reject reason of pydantic's first error and its message: a validator's own ``reason: …``
-    prefix, else by field and kind (out-of-range sides, an unknown encoding, bad K), else header_invalid
-    (missing, unknown, wrongly typed or out-of-range fields)."""
+    prefix, else by field and kind (out-of-range sides, an unknown encoding, bad K or distortion), else
+    header_invalid (missing, unknown, wrongly typed or out-of-range fields)."""
     msg = err["msg"].removeprefix("Value error, ")
     for prefix, reason in _REASON_BY_PREFIX.items():
         if msg.startswith(prefix):
@@ -99,6 +99,8 @@ def _reason_of(err: dict[str, Any]) -> tuple[RejectReason, str]:
         return RejectReason.unknown_encoding, msg
     if field == "K" and kind == "value_error":
         return RejectReason.bad_intrinsics, msg.removeprefix("intrinsics: ")
+    if field == "distortion" and kind == "value_error":
+        return RejectReason.bad_distortion, msg
     return RejectReason.header_invalid, msg
 
 

@@ -47,6 +47,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from flightpose.core.distortion import COEFFICIENT_NAMES, PINHOLE, Distortion
 from flightpose.core.intrinsics import SWISSCUBE_SENSOR, validate_intrinsics
 from flightpose.core.status import PoseFrom
 from flightpose.core.status import Status as EstimateStatus
@@ -57,6 +58,7 @@ from flightpose.wire.telemetry import STAGES
 #: pose messages (``mode``, ``gated_out``, ``mahalanobis``, ``filtered_*``; null unless ``serve --track``).
 #: Also 2: the fovea pass (``pose_from``, ``fovea_skipped``, ``timings_ms.fovea_*``, ``passes_disagree``).
 #: Also 2: the optional ``k_convention`` of a frame header (absent: ``pixel_edge``, the meaning K always had).
+#: Also 2: the optional ``distortion`` of a frame header (absent: pinhole) and the ``bad_distortion`` reason.
 PROTOCOL_VERSION = 2
 #: served frames the health message's latency percentiles are taken over (the service keeps this many)
 LATENCY_WINDOW = 1024
@@ -142,6 +144,7 @@ REJECT_REASONS: dict[str, str] = {
         "K is not 3×3, holds NaN/inf, has a non-positive focal length or a last row ≠ [0, 0, 1], "
         "or neither K nor camera_id is given"
     ),
+    "bad_distortion": "`distortion`'s model is unknown, or its coefficients are not the model's count or hold NaN/inf",
     "unknown_camera": "`camera_id` is not a known camera",
     "payload_size": "a raw payload's size is not width × height × channels",
     "mode_not_supported": (
@@ -220,6 +223,20 @@ class Stamp(_Inbound):
         return self.sec * 1_000_000_000 + self.nanosec
 
 
+class LensDistortion(_Inbound):
+    """The lens distortion of a frame's pixels, OpenCV's models (K is the lens's pinhole part)."""
+
+    model: str = _f("the camera model: " + ", ".join(COEFFICIENT_NAMES) + " (fisheye: Kannala–Brandt)")
+    coefficients: list[float] = _f(
+        "finite, in OpenCV's order: none (pinhole), k1 k2 p1 p2 k3 [k4 k5 k6] (plumb_bob), k1 k2 k3 k4 (fisheye)"
+    )
+
+    @model_validator(mode="after")
+    def _a_valid_lens(self):
+        Distortion(self.model, self.coefficients)  # its ValueError names the field, expected and found
+        return self
+
+
 class FrameHeader(_Inbound):
     """The header of one camera frame (msgpack map, in)."""
 
@@ -246,6 +263,11 @@ class FrameHeader(_Inbound):
         "camera's K is pixel-edge, and pixel_centre without K is rejected (header_invalid)",
         default=KConvention.pixel_edge,
         strict=False,
+    )
+    distortion: LensDistortion | None = _f(
+        "the lens's distortion (absent or null: pinhole); the service remaps the frame to K's pinhole camera",
+        default=None,
+        exclude_if=lambda v: v is None,  # a frame without it packs as before the field
     )
     gt_R: list[list[float]] | None = _f(
         "ground-truth rotation model→camera (3×3 row-major, 9 finite numbers), simulation and replay only",
@@ -356,6 +378,11 @@ class FrameHeader(_Inbound):
         if shift:
             K = np.array([[1.0, 0.0, shift], [0.0, 1.0, shift], [0.0, 0.0, 1.0]]) @ K  # T · K (skew kept)
         return K
+
+    @property
+    def lens(self) -> Distortion:
+        """The frame's lens distortion (pinhole when the header has none)."""
+        return PINHOLE if self.distortion is None else Distortion(**self.distortion.model_dump())
 
 
 #: the estimator's outcomes (flightpose.core.status.Status, one list) and the service's own ``rejected``
