@@ -34,6 +34,7 @@ from export.no_target_fit import FitConfig, fit_edge_confirmation, fit_rule
 from export.no_target_report import format_report, report
 from flightpose.bop.layout import BopFormatError
 from flightpose.bop.reader import BopDataset
+from flightpose.core.undistort import undistort_image
 from flightpose.estimate.detection import NoTargetRule, features
 
 KINDS_FILE = "empty_kinds.json"  # sim_link.empty.KINDS_FILE (export does not import sim_link here)
@@ -73,11 +74,13 @@ def _progress(items, enabled: bool, desc: str):
     return tqdm(items, desc=desc, file=sys.stderr, leave=False)
 
 
-def _read(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+def _read(rec) -> np.ndarray:
+    """A record's image (colour), remapped to the pinhole camera with its K where its lens has
+    distortion, as the service does before the pipeline sees it."""
+    image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
     if image is None:
-        raise BopFormatError(path, "image", "an image OpenCV can decode", "undecodable data")
-    return image
+        raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
+    return undistort_image(image, rec.K, rec.distortion)
 
 
 def load_kinds(root: str | Path) -> dict[str, str]:
@@ -107,7 +110,7 @@ def target_rows(estimator, root: str | Path, split: str, limit: int | None = Non
     records = [records[i] for i in _subset(len(records), limit)]
     rows = []
     for rec in _progress(records, progress, f"targets {split}"):
-        est, frame_record = estimator.estimate(_read(rec.image_path), rec.K)
+        est, frame_record = estimator.estimate(_read(rec), rec.K)
         rows.append(
             {
                 "image": rec.image_path.as_posix(),
@@ -143,7 +146,7 @@ def empty_rows(estimator, root: str | Path, split: str, limit: int | None = None
     images = [images[i] for i in _subset(len(images), limit)]
     rows = []
     for im in _progress(images, progress, f"empty {split}"):
-        est, frame_record = estimator.estimate(_read(im.image_path), im.K)
+        est, frame_record = estimator.estimate(_read(im), im.K)
         rows.append(
             {
                 "image": im.image_path.as_posix(),

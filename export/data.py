@@ -3,7 +3,8 @@
 The 2 cores must run the network, not JPEG decoding. ``build_cache`` decodes every image of a split
 once, warps it (and its visible masks) to the internal camera and writes uint8 ``.npy`` memmaps under
 a cache folder keyed by the dataset path, split, size and K_int. The warp ``K_int·K⁻¹`` keeps every
-pixel's viewing ray, so the poses are unchanged. A training batch is then a few affine warps and
+pixel's viewing ray, so the poses are unchanged (a lens's frames and masks are remapped to the pinhole
+camera with its K first, ``flightpose.core.undistort``). A training batch is then a few affine warps and
 lookup tables per image (``TrainBatches``).
 """
 
@@ -36,6 +37,7 @@ from flightpose.core.camera import (
     warp_image,
 )
 from flightpose.core.geometry import bbox_corners
+from flightpose.core.undistort import undistort_image, undistort_mask
 from flightpose.estimate.fusion import FusionConfig
 
 CACHE_VERSION = 2  # 2: per-entry camera K and view kind (wide / fovea)
@@ -181,8 +183,11 @@ def _cache_image(
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise ValueError(f"{path}: expected an image OpenCV can decode, found undecodable data")
-    raw_masks = [r.load_mask().astype(np.uint8) for r in recs]
-    K = np.asarray(recs[0].K, np.float64)
+    K, lens = np.asarray(recs[0].K, np.float64), recs[0].distortion
+    # a lens's frame and masks in the pinhole camera with its K, where the poses project (as the service
+    # remaps before the pipeline)
+    image = undistort_image(image, K, lens)
+    raw_masks = [undistort_mask(r.load_mask().astype(np.uint8), K, lens) for r in recs]
     for e, H, K_e, R_v, kind in _image_entries(i, recs, K, K_int, per, fovea, bop, size_wh):
         arrays.images[e] = warp_image(image, H, size_wh)
         labels = np.zeros((h, w), np.uint8)

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from flightpose.bop.reader import BopDataset
+from flightpose.core.undistort import undistort_image
 from flightpose.measure.evaluate import evenly_spaced
 from flightpose.refine.edge_model import EdgeModel
 from flightpose.refine.refiner import Refiner
@@ -50,6 +51,7 @@ def edge_offsets_at_truth(model: EdgeModel, records, bands_mm: Sequence[float]) 
         image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
         if image is None:
             continue
+        image = undistort_image(image, rec.K, rec.distortion)  # to the pinhole camera of rec.K
         for b, refiner in refiners.items():
             seen = refiner.offsets_at(image, rec.K, rec.R, rec.t_mm)
             if seen is not None and len(seen[1]) >= refiner.config.min_points:

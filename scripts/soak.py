@@ -65,7 +65,7 @@ def make_frames(model: str, data: str | None, split: str, n_images: int) -> tupl
 
     frames = []
     if data:
-        for blob, K in dataset_frames(data, split, n_images):
+        for blob, K, lens in dataset_frames(data, split, n_images):
             img = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED)
             if img is None:
                 raise ValueError(f"{data}/{split}: an image that OpenCV cannot read")
@@ -78,6 +78,7 @@ def make_frames(model: str, data: str | None, split: str, n_images: int) -> tupl
                     "height": img.shape[0],
                     "encoding": enc,
                     "K": K.tolist(),
+                    **({} if lens.is_pinhole else {"distortion": lens.as_dict()}),  # the service remaps
                 }
             )
         return frames, f"{len(frames)} frames of {data}/{split}.txt, evenly spread"

@@ -9,10 +9,12 @@ sequence). Across a set, by construction:
 - the target's centre moves smoothly over the image; some sequences let it leave the frame partly.
 
 The world frame of a sequence is the camera frame of its first frame. The Earth (radius 6371 km, the
-camera 400–800 km above it) is in view in about half of the sequences; the Sun is a directional light
-(irradiance 1), the Earth lights the target by reflection (albedo 0.3, phase and solid angle), and
-frames where the target is in the Earth's shadow are dropped. The sensor (``sim_link.sensor``) applies
-an exposure gain, optics blur, shot and read noise, a gamma-2 tone curve and clipping (over-exposure).
+camera 400–800 km above it) is in view in a fraction ``SceneConfig.p_earth_in_view`` of the sequences
+(half by default; the draw leaves the target's motion as it is, ``_draw_world``); the Sun is a
+directional light (irradiance 1), the Earth lights the target by reflection (albedo 0.3, phase and
+solid angle), and frames where the target is in the Earth's shadow are dropped. The sensor
+(``sim_link.sensor``) applies an exposure gain, optics blur, shot and read noise, a gamma-2 tone curve
+and clipping (over-exposure).
 
 ``render_frame(state)`` returns ``(bgr_image, visib_mask, R, t_mm, K)``; ``SceneSampler`` draws
 sequences; ``approach_sequence`` is a scripted approach from 10 d to 1 d for live camera links.
@@ -45,6 +47,9 @@ REFERENCE_FRAME_RATE_HZ = 5.0
 EARTH_ALBEDO = 0.3
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 SUN_IRRADIANCE_BGR = np.array([0.93, 0.97, 1.0], np.float32)
+#: The Earth's probability the sequences' random streams are laid out at: a sequence's coin and world are
+#: drawn as at this probability whatever ``p_earth_in_view``, so its motion and sensor never depend on it.
+REFERENCE_P_EARTH_IN_VIEW = 0.5
 
 
 @dataclass(frozen=True)
@@ -57,7 +62,7 @@ class SceneConfig:
     diagonal_fov_deg: float = SWISSCUBE_SENSOR.diagonal_fov_deg
     diameter_mm: float = build_swisscube().diameter  # body diagonal, the unit of depth_range_d
     depth_range_d: tuple[float, float] = (1.0, 10.0)
-    p_earth_in_view: float = 0.5
+    p_earth_in_view: float = REFERENCE_P_EARTH_IN_VIEW  # the fraction of sequences with the Earth in view
     p_truncated_sequence: float = 0.15
     altitude_km: tuple[float, float] = (400.0, 800.0)
     # the motion's rates are per frame at REFERENCE_FRAME_RATE_HZ (SwissCube's sequences); a camera at
@@ -349,8 +354,9 @@ def sample_sequence(
     ``depth_phase`` in [0, 2) fixes the starting phase of the depth triangle wave.
     """
     if earth_in_view is None:
-        earth_in_view = bool(rng.random() < cfg.p_earth_in_view)
-    world = _sample_world(rng, cfg, earth_in_view)
+        world, earth_in_view, world_rng = _draw_world(rng, cfg)
+    else:
+        world, world_rng = _sample_world(rng, cfg, earth_in_view), rng
     motion = _draw_motion(rng, cfg, depth_phase)
     drift = _draw_drift(rng)  # camera slew and orbit motion (slow)
     sensor = cfg.sensor.draw_sequence(rng)  # per sequence (with a small per-frame exposure flicker)
@@ -360,7 +366,7 @@ def sample_sequence(
     k = 0
     while len(frames) < n_frames:
         if k > 4 * n_frames:  # an orbit arc spent in eclipse: start a fresh world, same motion
-            world = _sample_world(rng, cfg, earth_in_view)
+            world = _sample_world(world_rng, cfg, earth_in_view)
             k = 0
         sky = _sky_at(world, drift, k, step)
         if in_earth_shadow(sky.earth_cam, sky.sun_cam):
@@ -371,6 +377,26 @@ def sample_sequence(
         frames.append(_frame_state(rng, cfg, world, drift, sensor, sky, pose, i, k, step))
         k += 1
     return frames
+
+
+def _draw_world(rng: np.random.Generator, cfg: SceneConfig) -> tuple[dict, bool, np.random.Generator]:
+    """A sequence's world with the Earth in view with probability ``cfg.p_earth_in_view``: (the world,
+    whether the Earth is in view, the stream the world's later redraws come from).
+
+    The coin u and a world are drawn from ``rng`` as at ``REFERENCE_P_EARTH_IN_VIEW``, Earth in view where
+    u < 0.5: so ``rng`` goes on to the same motion, drift and sensor at every probability (the Sun's
+    draws, which avoid the Earth's shadow, vary in number with the Earth). Where u < p_earth_in_view
+    disagrees, that world is set aside and the sequence's comes from a stream of its own (``rng``'s
+    jumped state); at the reference probability every world is ``rng``'s.
+    """
+    u = rng.random()
+    reference = bool(u < REFERENCE_P_EARTH_IN_VIEW)
+    in_view = bool(u < cfg.p_earth_in_view)
+    world = _sample_world(rng, cfg, reference)
+    if in_view == reference:
+        return world, in_view, rng
+    own = np.random.Generator(rng.bit_generator.jumped())
+    return _sample_world(own, cfg, in_view), in_view, own
 
 
 def _frame_rate(cfg: SceneConfig) -> float:

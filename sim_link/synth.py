@@ -31,6 +31,11 @@ Renderers: ``renderer="mitsuba"`` (``--renderer mitsuba --spp N``) shades the ta
 file are the rasterizer's, byte for byte, and the sensor (``sim_link.sensor``) is the same. The path tracer's
 seed of a frame is a pure function of (seed, split, sequence, frame), so a Mitsuba set is deterministic
 too. config.json records renderer and spp (the numpy default records neither, as before the keys).
+
+The sky: ``p_earth_in_view`` (``--earth always|never|mixed|P``) is the fraction of sequences with the
+Earth in view (``SceneConfig.p_earth_in_view``; mixed: the scenes' own 0.5, recorded nowhere, as before
+the key). The same seed draws the same poses, motion and sensor whatever the sky (``scene._draw_world``);
+at mixed the files are those of the sets made before the option, byte for byte.
 """
 
 from __future__ import annotations
@@ -115,11 +120,15 @@ def scene_config(
     sensor: SensorConfig | None = None,
     frame_rate_hz: float | None = None,
     distortion: Distortion = PINHOLE,
+    p_earth_in_view: float | None = None,
 ) -> SceneConfig:
     """The scene set-up of a set: SwissCube's camera at ``size``², the depth range (in target diameters)
     SwissCube's 1–10 d unless given, the default sensor and the reference frame rate unless given, the
-    lens ``distortion`` (pinhole unless given)."""
+    lens ``distortion`` (pinhole unless given), the fraction of sequences with the Earth in view (the
+    scenes' own unless given)."""
     cfg = replace(SceneConfig().with_size(size), distortion=distortion)
+    if p_earth_in_view is not None:
+        cfg = replace(cfg, p_earth_in_view=float(p_earth_in_view))
     if frame_rate_hz is not None:
         cfg = replace(cfg, frame_rate_hz=float(frame_rate_hz))
     if depth_range_d is not None:
@@ -160,11 +169,12 @@ def render_sequence(
     spp: int = DEFAULT_SPP,
     frame_rate_hz: float | None = None,
     distortion: Distortion = PINHOLE,
+    p_earth_in_view: float | None = None,
 ) -> int:
     """Render and write one sequence; returns the number of frames written. With ``distortion`` the
     frames are the lens's (``sim_link.lens``) and scene_camera.json says so (cam_model, cam_dist)."""
     out = Path(out_dir)
-    cfg = scene_config(size, depth_range_d, sensor, frame_rate_hz, distortion)
+    cfg = scene_config(size, depth_range_d, sensor, frame_rate_hz, distortion, p_earth_in_view)
     lens = (
         {}
         if distortion.is_pinhole
@@ -292,7 +302,7 @@ def _check_config(out: Path, config: dict, shard: tuple[int, int]) -> None:
             raise SynthConfigError(
                 f"{path}: this folder holds a set made with {found}; expected {config}. "
                 "Use another --out, or the same --seed/--frames/--size/--depth-range/--noise-scale/--renderer/--spp/"
-                "--frame-rate/--distortion to resume."
+                "--frame-rate/--distortion/--earth to resume."
             )
     else:
         _write_shared(path, _json_bytes(config), shard)
@@ -308,6 +318,7 @@ def _set_config(
     spp: int,
     frame_rate_hz: float | None = None,
     distortion: Distortion = PINHOLE,
+    p_earth_in_view: float | None = None,
 ) -> tuple[dict, tuple[float, float] | None, SensorConfig]:
     """``generate``'s arguments checked: the set's config.json entries, the depth range to render (None:
     SwissCube's default) and the sensor."""
@@ -341,6 +352,12 @@ def _set_config(
         config["frame_rate_hz"] = hz  # the reference rate keeps the sets made before the key
     if not distortion.is_pinhole:  # a pinhole lens keeps the sets made before the key
         config["distortion"] = distortion.as_dict()
+    if p_earth_in_view is not None:
+        p = float(p_earth_in_view)
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"p_earth_in_view: expected a probability in [0, 1], found {p_earth_in_view}")
+        if p != SceneConfig().p_earth_in_view:  # the scenes' own sky keeps the sets made before the key
+            config["p_earth_in_view"] = p
     return config, depth_range_d, sensor
 
 
@@ -392,6 +409,7 @@ def generate(
     spp: int = DEFAULT_SPP,
     frame_rate_hz: float | None = None,
     distortion: Distortion = PINHOLE,
+    p_earth_in_view: float | None = None,
 ) -> dict:
     """Write (or complete) a BOP tree under out_dir; with ``shard=(K, N)`` only sequences K, K + N, ...
     of the plan (the dataset-level files and the complete splits' list files too, as every shard does).
@@ -407,14 +425,14 @@ def generate(
     the same backdrop and sensor, same poses, masks and ground truth; ``frame_rate_hz``, the same kind
     of motion at another camera rate (the scene's rates are per 5 Hz frame), read by ``eval --track``
     and ``bench``; ``distortion``, a lens (``sim_link.lens``: the same poses and K, the frames through it,
-    cam_model and cam_dist in scene_camera.json).
+    cam_model and cam_dist in scene_camera.json); ``p_earth_in_view``, the fraction of sequences with
+    the Earth in view (1: always, 0: never; the same poses at every value).
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
     k, n = _checked_shard(counts, frames, size, shard)
-    config, depth_range_d, sensor = _set_config(
-        frames, size, seed, depth_range_d, noise_scale, renderer, spp, frame_rate_hz, distortion
-    )
+    world = (depth_range_d, noise_scale, renderer, spp, frame_rate_hz, distortion, p_earth_in_view)
+    config, depth_range_d, sensor = _set_config(frames, size, seed, *world)
     rate = config.get("frame_rate_hz")
     out.mkdir(parents=True, exist_ok=True)
     _check_config(out, config, (k, n))
@@ -422,7 +440,7 @@ def generate(
     plan = [(split, i) for split in layout.SPLITS for i in range(counts[split])]
     mine = plan[k::n]
     settings = (int(frames), int(size), int(seed), depth_range_d, sensor, renderer, int(spp), rate)
-    settings += (distortion,)  # render_sequence's arguments after (out, split, index)
+    settings += (distortion, config.get("p_earth_in_view"))  # render_sequence's, after (out, split, index)
     tasks = [(str(out), split, i, *settings) for split, i in mine if not _marker(out, split, i).is_file()]
     bar = _progress_bar(len(mine) * frames, (len(mine) - len(tasks)) * frames, (k, n)) if progress else None
     run_tasks(_render_task, tasks, workers, bar)
@@ -596,6 +614,38 @@ def _add_world_arguments(p: argparse.ArgumentParser) -> None:
         "(plumb_bob: k1 k2 p1 p2 k3 [k4 k5 k6]; fisheye: k1 k2 k3 k4), e.g. plumb_bob -0.25 0 0 0 0; the "
         "same --seed gives the same poses and K, scene_camera.json gains cam_model and cam_dist (default: pinhole)",
     )
+    p.add_argument(
+        "--earth",
+        type=_earth_arg,
+        metavar="always|never|mixed|P",
+        help="the sky behind the target: the Earth in view in every sequence, none, the scenes' own mix "
+        "(half), or a fraction P in [0, 1]; the same --seed gives the same poses, motion and sensor "
+        "whatever the sky (default: mixed)",
+    )
+
+
+EARTH_CHOICES = {"always": 1.0, "never": 0.0, "mixed": None}
+
+
+def parse_earth(text: str) -> float | None:
+    """``--earth`` → the fraction of sequences with the Earth in view (None: the scenes' own);
+    ValueError naming the flag, the expected and the found."""
+    if str(text) in EARTH_CHOICES:
+        return EARTH_CHOICES[str(text)]
+    try:
+        p = float(text)
+    except ValueError:
+        p = math.nan
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"--earth: expected always, never, mixed or a probability in [0, 1], found {text!r}")
+    return p
+
+
+def _earth_arg(text: str) -> float | None:
+    try:
+        return parse_earth(text)
+    except ValueError as exc:  # argparse prefixes "argument --earth: "
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--earth: ")) from None
 
 
 def parse_distortion(values: list[str]) -> Distortion:
@@ -675,6 +725,7 @@ def main(argv: list[str] | None = None) -> int:
                 spp=args.spp,
                 frame_rate_hz=args.frame_rate,
                 distortion=lens,
+                p_earth_in_view=args.earth,
             )
         except SynthConfigError as exc:
             print(f"flightpose synth: {exc}", file=sys.stderr)

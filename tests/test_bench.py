@@ -330,7 +330,7 @@ def test_the_flight_scene_is_a_shipped_bop_approach_with_ground_truth():
         len(got.frames) == 40 and got.starts == [0] and got.rate_hz == recorded_frame_rate_hz(SCENE) == 10.0
     )
     assert got.stamps == pytest.approx([k / 10.0 for k in range(40)])
-    assert all(jpeg[:2] == b"\xff\xd8" for jpeg, _ in got.frames)
+    assert all(jpeg[:2] == b"\xff\xd8" and lens.is_pinhole for jpeg, _, lens in got.frames)
     d = BopDataset(SCENE).diameter(1)
     depths = [t[2] / d for _, t in got.truth.poses]
     assert depths[0] == pytest.approx(10.0, abs=0.05) and depths[-1] == pytest.approx(2.0, abs=0.05)

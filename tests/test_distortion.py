@@ -285,7 +285,19 @@ def test_synth_distortion_writes_the_lens_and_keeps_the_poses_and_eval_remaps(tm
     from flightpose.measure.evaluate import _read_frame
     from sim_link.synth import main
 
-    args = ["--test-scenes", "1", "--frames", "2", "--size", "128", "--seed", "4", "--no-progress"]
+    args = [
+        "--test-scenes",
+        "1",
+        "--frames",
+        "2",
+        "--size",
+        "128",
+        "--seed",
+        "4",
+        "--workers",
+        "1",
+        "--no-progress",
+    ]
     assert main(["--out", str(tmp_path / "pin"), *args]) == 0
     assert (
         main(["--out", str(tmp_path / "lens"), *args, "--distortion", "fisheye", "-0.05", "0.01", "0", "0"])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from export.refine_spec import choose_band, table_spread
-from flightpose.refine.edge_search import band_widths_px, normal_cdf, search_edges
+from flightpose.refine.edge_search import _labels, band_widths_px, median, normal_cdf, search_edges
 
 OFFSETS = np.arange(-6, 7, dtype=np.float32)
 
@@ -47,6 +47,20 @@ PHASES = np.arange(30.0, 31.0, 0.1)  # the silhouette at every tenth of a pixel
 
 def _errors(levels, sigma, band_px, modelled_band):
     return np.array([_search(_banded_edge(x0, band_px, levels, sigma), x0, modelled_band) for x0 in PHASES])
+
+
+def test_the_median_is_numpys_bit_for_bit():
+    """The search's median takes np.median's value exactly (odd and even counts, both dtypes the
+    refinement reads, a strided view), NaN where the values hold one; the edges' labels are
+    np.unique's, sorted or not."""
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 8, 301, 1000):
+        for dtype in (np.float32, np.float64):
+            a = rng.normal(size=(n, 3)).astype(dtype)[:, 1:]
+            assert np.float64(median(a)).tobytes() == np.float64(np.median(a)).tobytes(), (n, dtype)
+    assert math.isnan(median(np.array([1.0, np.nan, 2.0, 3.0])))
+    for ids in (np.repeat([3, 5, 9], [4, 1, 7]), np.array([5, 3, 3, 9, 5]), np.array([7])):
+        np.testing.assert_array_equal(_labels(ids), np.unique(ids, return_inverse=True)[1])
 
 
 def test_the_profile_model_removes_the_bias_of_a_dark_panel_behind_a_bright_band():

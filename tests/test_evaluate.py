@@ -211,6 +211,14 @@ def test_path_report_counts_paths_scores_nees_and_frames_made_worse():
         "alternative starts won 1 refined poses, turned starts 1; the faint-cell search found 1 poses"
         in format_paths(rep)
     )
+    # the starts the refinement fitted per frame: counted by number, frames it did not run on left out
+    assert rep["refine_starts"] == {} and "starts per frame" not in format_paths(rep)
+    for f, n in zip(frames, (6, 1, 6, 17, 0), strict=True):
+        f["refine_starts"] = n
+    rep = path_report(frames, 100.0)
+    assert rep["refine_starts"] == {"1": 1, "6": 2, "17": 1}
+    line = "refinement starts per frame: 1: 1, 6: 2, 17: 1 (mean 7.50, max 17, of 4 frames)"
+    assert line in format_paths(rep)
 
 
 def test_data_fingerprint_changes_with_an_image_or_a_pose(tiny, tmp_path):

@@ -120,11 +120,18 @@ def test_a_hidden_edge_is_never_sampled(refiner):
     assert not both_hidden[eid].any()
 
 
-def test_a_frame_without_the_target_does_not_converge(refiner):
+def test_a_frame_without_the_target_does_not_converge(refiner, monkeypatch):
+    """... after every restart, each counted in ``starts``: the first, the range hypotheses, the turns."""
     frame = render_frame(_state(False, 3.0))
     black = np.zeros_like(frame.image)
+    fitted = []
+    one = Refiner._refine_one
+    monkeypatch.setattr(Refiner, "_refine_one", lambda self, *a, **k: fitted.append(1) or one(self, *a, **k))
     res = refiner.refine(black, frame.K, frame.R, frame.t_mm)
+    c = refiner.config
     assert not res.converged
+    assert res.starts == len(fitted) == 1 + len(c.range_hypotheses) + len(c.rotation_hypotheses)
+    assert refiner.refine(black, frame.K, frame.R, frame.t_mm, restarts=False).starts == 1
 
 
 def test_the_pipeline_keeps_the_network_pose_when_the_refinement_does_not_converge(refiner):
@@ -142,9 +149,11 @@ def test_the_pipeline_keeps_the_network_pose_when_the_refinement_does_not_conver
     record = FrameRecord(pose_from="fovea")
     kept = Estimator.refined(stub, np.zeros_like(frame.image), frame.K, est, record)
     assert kept is est and record.refine_skipped == "not_converged" and record.pose_from == "fovea"
+    assert record.refine_starts == 17  # the first, 4 range hypotheses, 12 turns: none converged
     record = FrameRecord(pose_from="fovea")
     better = Estimator.refined(stub, frame.image, frame.K, est, record)
     assert record.pose_from == "refined" and record.refine_start == "fovea" and not record.refine_skipped
+    assert record.refine_starts >= 1
     assert not np.allclose(better.covariance, est.covariance)
     # a deadline that cannot afford it skips it, marked, and the cost estimate decays meanwhile
     stub.refine_cost.mean = 1.0
@@ -386,6 +395,7 @@ def test_a_fit_that_scores_well_tries_no_alternative_start(refiner, monkeypatch)
     monkeypatch.setattr(Refiner, "_refine_one", lambda self, *a, **k: starts.append(1) or one(self, *a, **k))
     res = refiner.refine(frame.image, frame.K, R0, t0)
     assert res.converged and res.score >= refiner.config.alternatives_below and len(starts) == 1
+    assert res.starts == 1
 
 
 def test_a_refinement_from_the_track_is_fused_as_the_edges_alone():
@@ -486,7 +496,7 @@ def test_a_target_smaller_than_the_calibration_is_not_refined(refiner):
     size = float(frame.K[0, 0]) * refiner.diameter / float(frame.t_mm[2])
     small = Refiner(refiner.model, edge_bias=[(2.0 * size, 0.1), (3.0 * size, 0.0)])
     res = small.refine(frame.image, frame.K, frame.R, frame.t_mm)
-    assert not res.converged and res.skipped == "too_small" and res.iterations == 0
+    assert not res.converged and res.skipped == "too_small" and res.iterations == 0 and res.starts == 0
     fits = Refiner(refiner.model, edge_bias=[(size, 0.0), (2.0 * size, 0.0)])
     assert fits.refine(frame.image, frame.K, frame.R, frame.t_mm).converged
 

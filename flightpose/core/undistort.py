@@ -98,6 +98,17 @@ def undistort_image(
     return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=value)
 
 
+def undistort_mask(mask: np.ndarray, K: np.ndarray, distortion: Distortion) -> np.ndarray:
+    """A mask of the lens ``distortion`` (uint8 or bool) remapped to the pinhole camera with the same ``K``
+    (nearest: labels stay labels; 0 where no pixel of the frame reaches); a pinhole mask as it is."""
+    if distortion.is_pinhole:
+        return mask
+    h, w = mask.shape[:2]
+    map_x, map_y = remap_tables(K, distortion, (w, h))
+    out = cv2.remap(mask.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+    return out.astype(bool) if mask.dtype == bool else out
+
+
 def distort_pixels(uv: np.ndarray, K: np.ndarray, distortion: Distortion) -> np.ndarray:
     """Pinhole pixels (N, 2) of the camera ``K`` → where the lens puts them in the distorted image (both
     pixel-edge). Fisheye: ``cv2.fisheye.distortPoints``; plumb_bob: OpenCV's formula (``cv2.projectPoints``'

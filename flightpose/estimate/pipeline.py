@@ -280,12 +280,13 @@ class Estimator:
             prior_rotation_scale=self.refiner.config.track_prior_rotation_scale,
         )
         record.times["refine"] = time.perf_counter() - t_start
-        record.refine_score, record.refine_points = res.score, res.points
+        record.refine_score, record.refine_points, record.refine_starts = res.score, res.points, res.starts
         self.refine_cost.add(record.times["refine"])
         if not (res.converged and res.score >= min_score):
             if failed is not None:
                 failed.times["refine"] = record.times["refine"]
                 failed.refine_score, failed.refine_points = res.score, res.points
+                failed.refine_starts = res.starts
                 failed.refine_start = "track"
                 failed.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
             return None
@@ -308,7 +309,7 @@ class Estimator:
         res = self.refiner.refine(image, K_sensor, est.R, est.t, est.covariance, deadline=deadline)
         record.times["refine"] = time.perf_counter() - t0
         self.refine_cost.add(record.times["refine"])
-        record.refine_score, record.refine_points = res.score, res.points
+        record.refine_score, record.refine_points, record.refine_starts = res.score, res.points, res.starts
         if not res.converged:  # a fit the deadline stopped is the deadline's, not the fit's, verdict
             record.refine_skipped = res.skipped or ("deadline" if res.out_of_time else "not_converged")
             return est

@@ -61,6 +61,8 @@ class FrameRecord:
     # the refinement's convergence score: the inlier fraction of the silhouette (NaN: it did not run)
     refine_score: float = float("nan")
     refine_points: int = 0  # the silhouette samples it scored (0: it sampled none: no evidence either way)
+    # the starts it fitted: the first, then its restarts or alternatives (RefineResult.starts); 0: none ran
+    refine_starts: int = 0
     # the network's pose (R, t mm) the refinement started from (None when it did not run): what
     # evaluation compares the refined pose with ("made worse")
     refine_from: tuple[np.ndarray, np.ndarray] | None = None

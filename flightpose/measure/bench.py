@@ -23,8 +23,9 @@ one that flies.
 
 **Single frames** (``--no-track``, and an artifact without a refinement mesh by default): MLPerf
 SingleStream, one frame at a time, the next when the last pose is out — decode (the service's own
-``decode_pixels``: cv2.imdecode for JPEG, a zero-copy view for raw ``--encoding bgr8`` / ``mono8``) →
-warp to the internal camera → ONNX session → fusion (→ sensor camera) → the pose filter's update.
+``decode_pixels``: cv2.imdecode for JPEG, a zero-copy view for raw ``--encoding bgr8`` / ``mono8``; a
+lens's frame then remapped to its pinhole camera, ``flightpose.core.undistort``) → warp to the internal
+camera → ONNX session → fusion (→ sensor camera) → the pose filter's update.
 
 The model loads and runs ``--warmup`` frames outside the clock (the very first frame's latency is
 reported on its own). Reported per stage (those of ``telemetry.STAGES`` a frame from memory goes
@@ -70,6 +71,7 @@ from flightpose.measure.bench_frames import (
     add_accuracy,
     encode_frames,
     forth_and_back,
+    frame_image,
     scene_description,
     spread,
     stream,
@@ -78,7 +80,6 @@ from flightpose.measure.bench_report import FOVEA_STAGES, STAGES, TOTAL, format_
 from flightpose.measure.system import system_info
 from flightpose.track.filter import Tracker
 from flightpose.track.inputs import measurement_from_estimate
-from flightpose.wire.pixels import decode_pixels
 
 # ---- measurement --------------------------------------------------------------------------------
 
@@ -209,9 +210,14 @@ class Runner:
         time it was due (a paced run: its ``total`` counts from there, a wait for an earlier frame
         with it); ``index``: the frame's place in the stream (its ground truth)."""
         t0 = time.perf_counter()
-        # as the service decodes: a JPEG frame the loop will track straight to grey
-        grey = self.loop is not None and self.loop.wants_grey(frame.header.encoding)
-        image = decode_pixels(frame.header, frame.payload, self.input_modes, grey=grey)
+        # as the service decodes: a JPEG frame the loop will track straight to grey (a lens's in colour:
+        # its bytes would reach the detector unremapped), a lens's frame remapped to its pinhole camera
+        grey = (
+            self.loop is not None
+            and frame.header.lens.is_pinhole
+            and self.loop.wants_grey(frame.header.encoding)
+        )
+        image = frame_image(frame, self.input_modes, grey=grey)
         t1 = time.perf_counter()
         stamp = self._stamp(t0) if stamp is None else stamp
         if self.loop is not None:  # the loop steps the filter itself (its time is in the frame's total)

@@ -3,8 +3,10 @@ approach, a one-sequence BOP set) or a BOP split's JPEG files, spread over the s
 a camera's stream (``stream``: the indices where its sequences begin, each frame's capture stamp on the
 stream's own clock, the set's frame rate), with the ground truth the answers are scored against
 (``Truth``, ``add_accuracy``: ADD-0.1d); the synthetic keypoint-box frames of ``scripts/soak.py``; and
-the payloads as the service receives them (JPEG as they are, or the raw pixels a camera link sends).
-Runtime only: numpy, OpenCV, the BOP reader, the protocol."""
+the payloads as the service receives them (JPEG as they are, or the raw pixels a camera link sends), a
+lens's frames with its distortion in the header, and the image the service makes of one
+(``frame_image``: decoded, remapped to the pinhole camera with its K). Runtime only: numpy, OpenCV, the
+BOP reader, the protocol."""
 
 from __future__ import annotations
 
@@ -14,8 +16,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from flightpose.core.distortion import PINHOLE
 from flightpose.core.intrinsics import SWISSCUBE_SENSOR
+from flightpose.core.undistort import undistort_image
 from flightpose.wire import protocol as P
+from flightpose.wire.pixels import decode_pixels
 from flightpose.wire.protocol import KNOWN_CAMERAS
 
 CAMERA_ID = SWISSCUBE_SENSOR.name
@@ -36,8 +41,9 @@ class Truth(NamedTuple):
 
 
 class Stream(NamedTuple):
-    """Frames in the order bench sends them: (payload, K) pairs, the indices where a sequence (a new
-    camera stream) begins, each frame's capture stamp (s, the stream's own clock: ``image_id / rate``),
+    """Frames in the order bench sends them: (payload, K, lens) triples (after ``encode_frames``: (Frame,
+    K) pairs, the lens in the header), the indices where a sequence (a new camera stream) begins, each
+    frame's capture stamp (s, the stream's own clock: ``image_id / rate``),
     the camera's frame rate (Hz), and the ground truth (None where the set has no mesh). ``periodic``:
     the last frame's successor is the first (``forth_and_back``), so a cycled stream goes on — its
     stamps shifted by the span of a pass — rather than starting over."""
@@ -92,8 +98,8 @@ def _box_faces() -> list[list[int]]:
     return faces
 
 
-def dataset_frames(root: str, split: str, n: int) -> list[tuple[bytes, np.ndarray]]:
-    """``n`` frames spread evenly over a BOP split: (the image file's bytes, its K)."""
+def dataset_frames(root: str, split: str, n: int) -> list[tuple]:
+    """``n`` frames spread evenly over a BOP split: (the image file's bytes, its K, its lens)."""
     return spread(root, split, n).frames
 
 
@@ -111,25 +117,26 @@ def spread(root: str, split: str, n: int) -> Stream:
     idx = np.unique(np.linspace(0, len(records) - 1, min(n, len(records))).round().astype(int))
     picked = [records[i] for i in idx]
     hz = recorded_frame_rate_hz(root)
-    frames = [(Path(r.image_path).read_bytes(), np.asarray(r.K)) for r in picked]
+    frames = [_file_frame(r) for r in picked]
     return Stream(frames, [0], [k / hz for k in range(len(picked))], hz, _truth(dataset, picked))
 
 
-def sequence_frames(root: str, split: str, n: int) -> list[tuple[bytes, np.ndarray]]:
+def sequence_frames(root: str, split: str, n: int) -> list[tuple]:
     """The first ``n`` frames of a BOP split in time order (scene by scene, image id within one): the
-    stream a camera sends, for ``--track``. A split with fewer frames gives what it has."""
+    stream a camera sends, for ``--track``: (bytes, K, lens). A split with fewer frames gives what it
+    has."""
     return stream(root, split, n).frames
 
 
-def stream_frames(root: str, split: str, n: int) -> tuple[list[tuple[bytes, np.ndarray]], list[int]]:
+def stream_frames(root: str, split: str, n: int) -> tuple[list[tuple], list[int]]:
     """``sequence_frames`` and the indices among them where a sequence (a scene) begins."""
     s = stream(root, split, n)
     return s.frames, s.starts
 
 
 def stream(root: str, split: str, n: int) -> Stream:
-    """The first ``n`` frames of a BOP split in time order as a camera's stream: (JPEG bytes, K), the
-    indices where a sequence (a scene) begins — a new camera stream, where the loop starts over (a
+    """The first ``n`` frames of a BOP split in time order as a camera's stream: (JPEG bytes, K, lens),
+    the indices where a sequence (a scene) begins — a new camera stream, where the loop starts over (a
     target does not jump from one approach to the next) —, each frame's capture stamp (the reader's
     image id over the set's recorded frame rate, ``flightpose eval --track``'s stamps), the rate and
     the ground truth."""
@@ -142,9 +149,15 @@ def stream(root: str, split: str, n: int) -> Stream:
     scenes = [rec.scene_id for rec in records]
     starts = [i for i, scene in enumerate(scenes) if i == 0 or scene != scenes[i - 1]]
     hz = recorded_frame_rate_hz(root)
-    frames = [(Path(rec.image_path).read_bytes(), np.asarray(rec.K)) for rec in records]
+    frames = [_file_frame(rec) for rec in records]
     stamps = [frame_stamp(rec, hz) for rec in records]
     return Stream(frames, starts, stamps, hz, _truth(dataset, records))
+
+
+def _file_frame(rec) -> tuple:
+    """A record's frame as a camera sends it: its file's bytes, its K and its lens (the service remaps a
+    lens's frame to the pinhole camera with that K, as ``frame_image`` does)."""
+    return Path(rec.image_path).read_bytes(), np.asarray(rec.K), rec.distortion
 
 
 def _stream_records(dataset, split: str, n: int) -> list:
@@ -250,15 +263,17 @@ class Frame:
         self.header, self.payload = header, payload
 
 
-def encode_frames(jpegs: list[tuple[bytes, np.ndarray]], encoding: str) -> list[tuple[Frame, np.ndarray]]:
-    """The frames (JPEG bytes, K) as payloads of ``encoding``: JPEG as they are, raw bgr8 / mono8
-    decoded once here, before the clock (a camera link sends pixels, not files)."""
+def encode_frames(jpegs: list[tuple], encoding: str) -> list[tuple[Frame, np.ndarray]]:
+    """The frames (JPEG bytes, K[, lens]) as payloads of ``encoding``: JPEG as they are, raw bgr8 / mono8
+    decoded once here, before the clock (a camera link sends pixels, not files); a lens with distortion
+    goes in the header (``distortion``), its pixels as they are, for the service to remap."""
     import cv2
 
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding: expected one of {list(ENCODINGS)}, found {encoding!r}")
     out = []
-    for i, (jpeg, K) in enumerate(jpegs):
+    for i, (jpeg, K, *lens) in enumerate(jpegs):
+        lens = lens[0] if lens else PINHOLE
         image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
         if image is None:
             raise ValueError(f"frame {i}: expected a JPEG OpenCV can decode, found undecodable data")
@@ -277,9 +292,19 @@ def encode_frames(jpegs: list[tuple[bytes, np.ndarray]], encoding: str) -> list[
             height=h,
             encoding=encoding,
             K=np.asarray(K, np.float64).tolist(),
+            distortion=None if lens.is_pinhole else lens.as_dict(),
         )
         out.append((Frame(header, payload), np.asarray(K, np.float64)))
     return out
+
+
+def frame_image(frame: Frame, modes, grey: bool = False) -> np.ndarray:
+    """The image the service makes of ``frame`` (its decode stage): the payload decoded (``modes``: the
+    artifact's input modes; ``grey``: a colour JPEG straight to grey) and, where the header carries a lens
+    with distortion, remapped to the pinhole camera with its K (``flightpose.core.undistort``)."""
+    header = frame.header
+    image = decode_pixels(header, frame.payload, modes, grey=grey)
+    return undistort_image(image, header.intrinsics, header.lens)
 
 
 def release_offsets(stamps: list[float], starts: list[int], period_s: float) -> tuple[list[float], float]:

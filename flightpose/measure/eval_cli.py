@@ -18,7 +18,14 @@ import numpy as np
 
 from flightpose.bop.layout import BopFormatError
 from flightpose.bop.reader import BopDataset
-from flightpose.measure.eval_report import format_paths, format_table, format_temporal, plot_accuracy_vs_depth
+from flightpose.core.undistort import undistort_image
+from flightpose.measure.eval_report import (
+    format_background,
+    format_paths,
+    format_table,
+    format_temporal,
+    plot_accuracy_vs_depth,
+)
 from flightpose.measure.evaluate import evaluate, split_records
 
 
@@ -147,6 +154,7 @@ def write_overlays(
     for i in overlay.pick([rec.depth_mm for rec in records], count):
         rec, row = records[i], frames[i]
         image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
+        image = undistort_image(image, rec.K, rec.distortion)  # the boxes are the pinhole camera's
         R = np.asarray(row["R"], np.float64).reshape(3, 3) if row.get("R") is not None else None
         t = np.asarray(row["t_mm"], np.float64) if row.get("t_mm") is not None else None
         errors = {**row, "range_err": overlay.range_error(t, rec.t_mm)}
@@ -168,6 +176,7 @@ def write_overlays(
 def _print_result(result: dict[str, Any]) -> None:
     """The tables `flightpose eval` prints: the raw one, the paths, and the tracked one with --track."""
     print(format_table(result))
+    print(format_background(result["background"]))
     print(format_paths(result["paths"]))
     if result.get("cell_placed_frames"):
         print(
@@ -177,6 +186,7 @@ def _print_result(result: dict[str, Any]) -> None:
     if "tracked" in result:
         print(f"\ntracked (pose filter, {result['tracked']['rate_hz']:g} Hz nominal):")
         print(format_table(result["tracked"]))
+        print(format_background(result["tracked"]["background"]))
         print(format_temporal(result))
 
 

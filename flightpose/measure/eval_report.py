@@ -1,6 +1,7 @@
-"""`flightpose eval`'s tables and plot: the docs/method.md accuracy table, the raw-against-tracked
-temporal table (shared with the replay report), the refinement's paths, accuracy against depth. Text
-and pictures only: the numbers come from `flightpose.measure.scoring`.
+"""`flightpose eval`'s tables and plot: the docs/method.md accuracy table, ADD by the sky behind the
+target, the raw-against-tracked temporal table (shared with the replay report), the refinement's paths,
+accuracy against depth. Text and pictures only: the numbers come from `flightpose.measure.scoring` and
+`flightpose.measure.background`.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from flightpose.measure import metrics
+from flightpose.measure.background import BACKGROUNDS, UNKNOWN
 from flightpose.measure.scoring import BIN_KEYS, PER_LEVEL_KEY, column
 
 
@@ -55,6 +57,19 @@ def format_table(result: dict[str, Any]) -> str:
         for i, (name, v) in enumerate(result["per_level"].items()):
             label = name if name == "fusion" else f"L{i + 1} ({name})"
             row(label, v[PER_LEVEL_KEY])
+    return "\n".join(lines)
+
+
+def format_background(table: dict[str, Any], key: str = "add_0.1d") -> str:
+    """``background_table`` as text: ``key`` (ADD-0.1d) per class of the sky behind the target and depth
+    bin, and the frames of each class."""
+    head = f"{'background, ' + key.replace('add_', 'ADD-') + ' %':22s}"
+    lines = [head + "".join(f"{k:>8s}" for k in BIN_KEYS) + f"{'frames':>8s}"]
+    for name in BACKGROUNDS:
+        row = table[name]
+        lines.append(f"{name:22s}" + "".join(f"  {_fmt(row[key][k])}" for k in BIN_KEYS) + f"{row['n']:8d}")
+    if table.get(UNKNOWN):
+        lines.append(f"no class (no readable mask, or no ring in the image): {table[UNKNOWN]} frames")
     return "\n".join(lines)
 
 
@@ -116,12 +131,26 @@ def format_paths(rep: dict[str, Any]) -> str:
             f"alternative starts won {rep.get('alternative', 0)} refined poses, turned starts "
             f"{rep.get('turned', 0)}; the faint-cell search found {rep.get('faint_cell', 0)} poses"
         )
+    if rep.get("refine_starts"):
+        lines.append(format_starts(rep["refine_starts"]))
     for path, v in rep["nees"].items():
         lines.append(
             f"NEES ({path}, 6 DoF, chi2(6) median 5.35): median {v['median']:.2f}, mean {v['mean']:.2f}, "
             f"{v['inside_95_pct']:.1f} % <= 12.59 (of {v['n']})"
         )
     return "\n".join(lines)
+
+
+def format_starts(distribution: dict[str, int]) -> str:
+    """``starts_distribution`` as a text line: frames per number of starts, their mean and maximum."""
+    counts = {int(k): v for k, v in distribution.items()}
+    n = sum(counts.values())
+    mean = sum(k * v for k, v in counts.items()) / n
+    return (
+        "refinement starts per frame: "
+        + ", ".join(f"{k}: {v}" for k, v in counts.items())
+        + f" (mean {mean:.2f}, max {max(counts)}, of {n} frames)"
+    )
 
 
 def plot_accuracy_vs_depth(result: dict[str, Any], path: str | Path, n_bins: int = 10) -> Path:

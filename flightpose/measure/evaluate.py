@@ -1,7 +1,8 @@
 """`evaluate()`: the flight pipeline (ONNX artifact + runtime fusion) over a BOP split, scored.
 
 The numbers of the docs/method.md table (ADD at 0.05/0.1/0.2/0.5 d and REP at 2/5/10/20 px per near /
-medium / far / all), the true ADI and the SPEED score; with `per_level` the paper's single-level table
+medium / far / all), the true ADI and the SPEED score, ADD by the sky behind the target (black, limb,
+earth: `flightpose.measure.background`); with `per_level` the paper's single-level table
 (L1..L5: each level fused alone) next to the fusion; with `track` the loop of `serve --track` and its
 filtered poses. The reusable entry point (training validation, CI floors, `flightpose eval`, whose
 options, printed tables, plot and overlays are `flightpose.measure.eval_cli`'s); the scores are
@@ -28,6 +29,7 @@ from flightpose.bop.reader import BopDataset
 from flightpose.core.undistort import undistort_image
 from flightpose.estimate.fusion import FusionConfig
 from flightpose.measure import metrics
+from flightpose.measure.background import background_table, classify_record, label_frames
 from flightpose.measure.scoring import (
     PER_LEVEL_KEY,
     frame_stamp,
@@ -114,10 +116,10 @@ def evaluate(
     `model`: an artifact path or a loaded `flightpose.estimate.model.FlightModel`. Each listed image is read
     with cv2.imread through `pipeline.Estimator(model, fusion_config).estimate(image, K)`; the pose is
     compared with scene_gt.json on `n_points` vertices of models/obj_{obj_id:06d}.ply (with replacement,
-    `seed`), ADD divided by the diameter of models_info.json. Returns {"add_0.1d": {"near", "medium", "far", "all"}, ..., "rep_5px", ...,
-    "adi_0.1d" (true ADI), "speed" (mean e_q + e_t over frames with a pose), "detected" (% frames with
-    a pose), "per_level" ({level: {"add_0.1d": {...}}}, with per_level: the whole pipeline, both
-    passes, with fusion restricted to that level), "n_frames", "frames" (per-frame errors), ...}.
+    `seed`), ADD divided by the diameter of models_info.json. Returns {"add_0.1d": {"near", "medium",
+    "far", "all"}, ..., "rep_5px", ..., "adi_0.1d" (true ADI), "speed" (mean e_q + e_t where a pose),
+    "detected" (% frames with a pose), "background" (by the sky behind: `background.background_table`),
+    "per_level" ({level: {"add_0.1d": ...}}: fusion restricted to that level), "frames" (per-frame), ...}.
     Accuracies are percentages; an empty bin is None. `passes`: "wide", "fovea" or "both" (default:
     what the artifact serves). `track`: the loop of ``serve --track`` (flightpose.loop.flight_loop)
     over each sequence in time order (stamps at `track_rate_hz`, None: the set's recorded rate or 5 Hz;
@@ -163,11 +165,16 @@ def _scored_run(
     ]
     level_frames = _level_frames(records, images, runs, levels, pts) if per_level else {}
     elapsed = time.perf_counter() - started
+    backgrounds = [classify_record(rec) for rec in records]  # the sky behind the target, from the truth
+    label_frames(frames, backgrounds)
     result = _tables(frames, level_frames, runs, diameter, depth_bins)
+    result["background"] = background_table(frames, diameter, depth_bins)
     if tracking:
         sections = _tracked_sections(
             records, runs, pts, diameter, split, depth_bins=depth_bins, images=images, **tracking
         )
+        label_frames(sections["tracked_frames"], backgrounds)
+        sections["tracked"]["background"] = background_table(sections["tracked_frames"], diameter, depth_bins)
         result.update(sections)
     return result, frames, elapsed / max(1, n_images)
 
@@ -368,6 +375,7 @@ def _frame(rec, image: str, estimate, frame_record, pts: np.ndarray) -> dict[str
         "faint_cell": bool(frame_record.faint_cell),
         "refine_alternative": bool(frame_record.refine_alternative),
         "refine_turned": bool(frame_record.refine_turned),
+        "refine_starts": int(frame_record.refine_starts),
         "t_mm": [float(v) for v in estimate.t] if ok else None,
         "R": [float(v) for v in np.asarray(estimate.R).reshape(9)] if ok else None,
         "t_true_mm": [float(v) for v in rec.t_mm],

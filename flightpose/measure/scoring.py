@@ -107,15 +107,22 @@ def _median_by_bin(values: np.ndarray, labels: np.ndarray) -> dict[str, float | 
     return out
 
 
-def summarize(frames: list[dict], diameter: float, depth_bins: str = "thirds") -> dict[str, Any]:
-    """Accuracy tables from per-frame errors (the `frames` list that `evaluate` returns)."""
+def depth_labels(
+    frames: list[dict], diameter: float, depth_bins: str = "thirds"
+) -> tuple[np.ndarray, np.ndarray]:
+    """The near / medium / far label of each frame (0, 1, 2; -1 outside every fixed bin) and the bins'
+    edges (mm): equal thirds of the frames' depth range ("thirds") or 1-4-7-10 d ("fixed")."""
     depths = np.array([f["depth_mm"] for f in frames], np.float64)
     if depth_bins == "thirds":
-        labels, edges = metrics.depth_bins_equal_thirds(depths)
-    elif depth_bins == "fixed":
-        labels, edges = metrics.depth_bins_fixed(depths, diameter)
-    else:
-        raise ValueError(f"depth_bins: expected 'thirds' or 'fixed', found {depth_bins!r}")
+        return metrics.depth_bins_equal_thirds(depths)
+    if depth_bins == "fixed":
+        return metrics.depth_bins_fixed(depths, diameter)
+    raise ValueError(f"depth_bins: expected 'thirds' or 'fixed', found {depth_bins!r}")
+
+
+def summarize(frames: list[dict], diameter: float, depth_bins: str = "thirds") -> dict[str, Any]:
+    """Accuracy tables from per-frame errors (the `frames` list that `evaluate` returns)."""
+    labels, edges = depth_labels(frames, diameter, depth_bins)
     add_d, rep_px = column(frames, "add_mm", diameter), column(frames, "rep_px")
     out: dict[str, Any] = metrics.accuracy_table(add_d, rep_px, labels)
     out.update(
@@ -404,4 +411,12 @@ def path_report(frames: list[dict], diameter: float) -> dict[str, Any]:
     out["alternative"] = sum(bool(f.get("refine_alternative")) for f in ok if f["pose_from"] == "refined")
     out["turned"] = sum(bool(f.get("refine_turned")) for f in ok if f["pose_from"] == "refined")
     out["faint_cell"] = sum(bool(f.get("faint_cell")) for f in ok)
+    out["refine_starts"] = starts_distribution(frames)
     return out
+
+
+def starts_distribution(frames: list[dict]) -> dict[str, int]:
+    """How many frames the refinement fitted each number of starts on (``refine_starts``: the first, then
+    its restarts or alternatives), by that number in ascending order; frames it did not run on left out."""
+    starts = [int(f["refine_starts"]) for f in frames if f.get("refine_starts")]
+    return {str(k): starts.count(k) for k in sorted(set(starts))}

@@ -135,6 +135,8 @@ class RefineResult:
     hypothesis: float = 1.0  # the range factor of the start that won
     alternative: bool = False  # won by an alternative start (RefineConfig.alternative_starts)
     turned: bool = False  # won by a turned start (RefineConfig.rotation_hypotheses)
+    # the starts fitted: the first, then its restarts or alternatives (RefineConfig); 0 when it did not run
+    starts: int = 1
     out_of_time: bool = False  # the deadline stopped the fit or its restarts before they were done
     # why it did not run: "too_small" (the target smaller on the image than the edge bias was measured
     # for: RefineConfig.min_size_ratio); empty when it ran

@@ -64,18 +64,45 @@ _CDF_SLOPE = np.append(np.diff(_CDF_TABLE), 0.0)
 _PDF_SLOPE = np.append(np.diff(_PDF_TABLE), 0.0)
 
 
-def _lookup(x: np.ndarray, table: np.ndarray, slope: np.ndarray) -> np.ndarray:
-    t = np.clip((x + 8.0) * (1.0 / _TABLE_STEP), 0.0, len(table) - 1.0)
+def _table_at(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tables' index and fraction at ``x``: what ``_cdf`` and ``_pdf`` interpolate between, computed
+    once where both are read at the same points (a Gauss-Newton step)."""
+    t = (x + 8.0) * (1.0 / _TABLE_STEP)
+    np.clip(t, 0.0, len(_CDF_TABLE) - 1.0, out=t)
     i = t.astype(np.intp)
-    return table[i] + (t - i) * slope[i]
+    t -= i
+    return i, t
+
+
+def _read(table: np.ndarray, slope: np.ndarray, at: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    i, frac = at
+    return table.take(i) + frac * slope.take(i)
 
 
 def _cdf(x: np.ndarray) -> np.ndarray:
-    return _lookup(x, _CDF_TABLE, _CDF_SLOPE)
+    return _read(_CDF_TABLE, _CDF_SLOPE, _table_at(x))
 
 
 def _pdf(x: np.ndarray) -> np.ndarray:
-    return _lookup(x, _PDF_TABLE, _PDF_SLOPE)
+    return _read(_PDF_TABLE, _PDF_SLOPE, _table_at(x))
+
+
+def median(a: np.ndarray) -> float:
+    """``np.median`` of all of ``a``, the same value bit for bit (a partition at the middle, the mean of
+    the two middle values in ``a``'s dtype, NaN where ``a`` holds one), without its per-call overhead:
+    the refinement takes a few medians per iteration."""
+    a = np.ravel(a)
+    n = a.size
+    if n == 0:
+        return float(np.median(a))
+    k = n // 2
+    if n % 2:
+        part = np.partition(a, [k, n - 1])
+        mid = part[k]
+    else:
+        part = np.partition(a, [k - 1, k, n - 1])
+        mid = (part[k - 1] + part[k]) / 2
+    return float(part[-1]) if np.isnan(part[-1]) else float(mid)
 
 
 def profiles(image: np.ndarray, p: np.ndarray, n: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -98,6 +125,15 @@ def _subpixel(mag: np.ndarray, j: np.ndarray) -> np.ndarray:
     den = a - 2.0 * b + c
     frac = np.where(np.abs(den) > 1e-12, 0.5 * (a - c) / np.where(den == 0, 1, den), 0.0)
     return np.where(j == jj, np.clip(frac, -0.5, 0.5), 0.0)
+
+
+def _labels(ids: np.ndarray) -> np.ndarray:
+    """``np.unique(ids, return_inverse=True)``'s labels 0..k−1: by runs where ``ids`` is sorted (the
+    silhouette's samples come edge by edge), else by ``np.unique``."""
+    ids = np.asarray(ids).reshape(-1)
+    if len(ids) > 1 and np.all(ids[1:] >= ids[:-1]):
+        return np.concatenate([[0], np.cumsum(ids[1:] != ids[:-1])])
+    return np.unique(ids, return_inverse=True)[1].reshape(-1)
 
 
 def search_edges(
@@ -124,12 +160,11 @@ def search_edges(
     g = 0.5 * (prof[:, 2:] - prof[:, :-2])  # at offsets s[1:-1], positive: brighter outward
     prior = np.exp(-0.5 * (s[1:-1] / float(search_px)) ** 2)[None, :]
     rows = np.arange(len(p))
-    _, edge_of = np.unique(edge_ids, return_inverse=True)
-    edge_of = edge_of.reshape(-1)
+    edge_of = _labels(edge_ids)
     mag = np.abs(g)
     # the noise of the derivative, from the lines' outer ends (mostly what lies behind the target:
     # black space, or the Earth, whose texture then raises the bar as it should)
-    noise = 1.4826 * float(np.median(mag[:, -3:])) + 1e-6
+    noise = 1.4826 * median(mag[:, -3:]) + 1e-6
     peak = np.zeros_like(mag, bool)
     peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] >= mag[:, 2:])
     resp = np.where(peak, mag, 0.0) * prior
@@ -153,19 +188,29 @@ def search_edges(
     return d - np.where(found, bias, 0.0), found, strength, bias
 
 
-def _fit_levels(prof, s, s0, w, window, sigma):
-    """The two-step model's least-squares levels with the silhouette step at ``s₀`` (…, N) under a blur
-    ``sigma`` (a number, or (…, 1, 1) to fit several at once): (coefficients (…, N, 3), the model's
-    profile (…, N, M), the weighted squared residual per point (…, N)). The 3×3 normal equations are
-    solved in closed form (the adjugate), all points and variants at once."""
+def _steps_at(s: np.ndarray, s0: np.ndarray, w: np.ndarray, sigma) -> tuple[np.ndarray, np.ndarray]:
+    """Where the two steps' arguments ``(s₀ − s)/σ`` and ``(s₀ − w − s)/σ`` (stacked: (2, …, N, M)) fall in
+    the tables (``_table_at``): what the levels' fit reads Φ at, and a Gauss-Newton step φ."""
     u = (s0[..., None] - s) / sigma
-    c1, c2 = _cdf(np.stack([u, u - w[:, None] / sigma]))
-    wc1, wc2 = window * c1, window * c2
-    terms = np.broadcast_arrays(
-        window, wc1, wc2, wc1 * c1, wc1 * c2, wc2 * c2, window * prof, wc1 * prof, wc2 * prof
-    )
-    sums = np.stack(terms) @ np.ones(prof.shape[-1])  # (a matrix product sums a short last axis fastest)
-    a00, a01, a02, a11, a12, a22, b0, b1, b2 = sums
+    return _table_at(np.stack([u, u - w[:, None] / sigma]))
+
+
+def _fit_levels(prof, at, window, residual: bool = True):
+    """The two-step model's least-squares levels with the steps where ``at`` (``_steps_at``) puts them, the
+    silhouette step at ``s₀`` (…, N) under a blur ``σ`` (a number, or (…, 1, 1) to fit several at once):
+    (coefficients (…, N, 3), the model's profile (…, N, M), the weighted squared residual per point
+    (…, N); None without ``residual``). The 3×3 normal equations are solved in closed form (the
+    adjugate), all points and variants at once."""
+    c1, c2 = _read(_CDF_TABLE, _CDF_SLOPE, at)
+    # the normal equations' nine sums, their terms written in place (a matrix product sums a short
+    # last axis fastest)
+    terms = np.empty((9, *c1.shape))
+    terms[0] = window
+    wc1, wc2 = np.multiply(window, c1, out=terms[1]), np.multiply(window, c2, out=terms[2])
+    products = ((wc1, c1), (wc1, c2), (wc2, c2), (window, prof), (wc1, prof), (wc2, prof))
+    for k, (a, b) in enumerate(products, 3):
+        np.multiply(a, b, out=terms[k])
+    a00, a01, a02, a11, a12, a22, b0, b1, b2 = terms @ np.ones(prof.shape[-1])
     a00, a11, a22 = a00 + 1e-6, a11 + 1e-6, a22 + 1e-6
     # the adjugate of the symmetric [[a00 a01 a02] [a01 a11 a12] [a02 a12 a22]]
     m00, m01, m02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
@@ -176,6 +221,8 @@ def _fit_levels(prof, s, s0, w, window, sigma):
     k1 = (m01 * b0 + m11 * b1 + m12 * b2) * inv
     k2 = (m02 * b0 + m12 * b1 + m22 * b2) * inv
     model = k0[..., None] + k1[..., None] * c1 + k2[..., None] * c2
+    if not residual:
+        return np.stack([k0, k1, k2], -1), model, None
     r = prof - model
     return np.stack([k0, k1, k2], -1), model, (window * r * r) @ np.ones(prof.shape[-1])
 
@@ -184,9 +231,10 @@ def _gauss_newton(prof, s, s0, w, window, sigma, iterations: int):
     """``iterations`` Gauss-Newton steps on the steps' position ``s₀`` (N,), the levels re-solved at each
     (variable projection): ∂I/∂s₀ = (a·φ((s₀ − s)/σ) + b·φ((s₀ − w − s)/σ))/σ."""
     for _ in range(iterations):
-        coef, model, _ = _fit_levels(prof, s, s0, w, window, sigma)
-        u1 = (s0[:, None] - s[None, :]) / sigma
-        J = (coef[:, 1:2] * _pdf(u1) + coef[:, 2:3] * _pdf(u1 - w[:, None] / sigma)) / sigma
+        at = _steps_at(s, s0, w, sigma)
+        coef, model, _ = _fit_levels(prof, at, window, residual=False)
+        p1, p2 = _read(_PDF_TABLE, _PDF_SLOPE, at)
+        J = (coef[:, 1:2] * p1 + coef[:, 2:3] * p2) / sigma
         wJ = window * J
         num, den = np.stack([wJ * (prof - model), wJ * J]) @ np.ones(prof.shape[-1])
         s0 = s0 + np.clip(np.where(den > 1e-12, num / np.where(den > 1e-12, den, 1.0), 0.0), -0.5, 0.5)
@@ -204,14 +252,15 @@ def step_positions(prof: np.ndarray, s: np.ndarray, d: np.ndarray, w: np.ndarray
     hi = d + np.where(inner, w, 0.0) + 2.5
     window = ((s[None, :] >= (d - w - 2.0)[:, None]) & (s[None, :] <= hi[:, None])).astype(np.float64)
     sigma = SIGMAS_PX[len(SIGMAS_PX) // 2]
-    coef, _, cost = _fit_levels(prof, s, np.stack([d, d + w]), w, window, sigma)  # the two readings
+    # the two readings
+    coef, _, cost = _fit_levels(prof, _steps_at(s, np.stack([d, d + w]), w, sigma), window)
     other = inner & (cost[1] < 0.5 * cost[0]) & (np.abs(coef[1, :, 1]) > 0.25 * np.abs(coef[1, :, 2]))
     s0 = _gauss_newton(prof, s, np.where(other, d + w, d), w, window, sigma, 2)
     # the blur: the camera's, shared by the points; judged on at most SIGMA_POINTS of them
     k = np.unique(np.linspace(0, len(d) - 1, min(len(d), SIGMA_POINTS)).astype(np.int64))
     sigmas = np.asarray(SIGMAS_PX)[:, None, None]
     s0k = np.broadcast_to(s0[k], (len(SIGMAS_PX), len(k)))
-    cost = _fit_levels(prof[k], s, s0k, w[k], window[k], sigmas)[2]
+    cost = _fit_levels(prof[k], _steps_at(s, s0k, w[k], sigmas), window[k])[2]
     s0 = _gauss_newton(prof, s, s0, w, window, SIGMAS_PX[int(np.argmin(cost.sum(1)))], 2)
     # a step the fit could not place stays at its bare peak
     return np.where(np.isfinite(s0) & (np.abs(s0 - d) <= w + 1.5), s0, d)

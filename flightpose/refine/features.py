@@ -40,7 +40,7 @@ import numpy as np
 
 from flightpose.refine.config import RefineConfig
 from flightpose.refine.edge_model import EdgeModel
-from flightpose.refine.edge_search import band_widths_px, search_edges
+from flightpose.refine.edge_search import band_widths_px, median, search_edges
 
 __all__ = ["SilhouetteFeatures", "project_samples"]
 
@@ -213,29 +213,34 @@ class SilhouetteFeatures:
         labels = np.zeros((h, w), np.uint8)
         q = np.round(uv * 16.0 - 8.0).astype(np.int32)
         faces = np.flatnonzero(front)
-        for fi in faces[np.argsort(-Xc[m.faces[faces]].mean(1)[:, 2])]:  # far to near: nearer on top
-            cv2.fillConvexPoly(labels, q[m.faces[fi]], int(m.face_region[fi]) + 1, cv2.LINE_8, 4)
+        if not len(faces):  # no region seen: none to judge
+            return None
+        faces = faces[np.argsort(-Xc[m.faces[faces]].mean(1)[:, 2])]  # far to near: nearer on top
+        polygons = q[m.faces[faces]]
+        for polygon, label in zip(polygons, (m.face_region[faces] + 1).tolist(), strict=True):
+            cv2.fillConvexPoly(labels, polygon, label, cv2.LINE_8, 4)
+        # the regions' sums over the rectangle the faces were drawn in: the same pixels in the same order
+        x0, y0 = np.clip(polygons.reshape(-1, 2).min(0) // 16 - 1, 0, [w, h])
+        x1, y1 = np.clip(polygons.reshape(-1, 2).max(0) // 16 + 2, 0, [w, h])
         n_regions = int(m.face_region.max()) + 1
-        lab = labels.reshape(-1)
+        lab = labels[y0:y1, x0:x1].reshape(-1)
         px = np.bincount(lab, minlength=n_regions + 1)[1:]
-        pixels = image.reshape(h * w, -1)
-        mean = (
-            np.stack(
-                [
-                    np.bincount(lab, weights=pixels[:, k], minlength=n_regions + 1)[1:]
-                    for k in range(pixels.shape[1])
-                ],
-                1,
-            )
-            / np.maximum(px, 1)[:, None]
-        )
-        background = pixels[mask.reshape(-1) == 0]
-        if len(background) < 16:
+        channels = 1 if image.ndim == 2 else image.shape[2]  # explicit: the rectangle may be empty
+        inside = image[y0:y1, x0:x1].reshape(len(lab), channels)
+        sums = [
+            np.bincount(lab, weights=inside[:, k], minlength=n_regions + 1)[1:]
+            for k in range(inside.shape[1])
+        ]
+        mean = np.stack(sums, 1) / np.maximum(px, 1)[:, None]
+        background = mask.reshape(-1) == 0
+        if np.count_nonzero(background) < 16:
             return None
         judged = px >= c.region_min_px
         if not judged.any():
             return None
-        contrast = np.linalg.norm(mean - np.median(background, axis=0), axis=1)
+        pixels = image.reshape(h * w, -1)
+        level = np.array([median(pixels[:, k][background]) for k in range(pixels.shape[1])])
+        contrast = np.linalg.norm(mean - level, axis=1)
         unseen = judged & (contrast < c.unseen_contrast * float(contrast[judged].max()))
         return unseen
 

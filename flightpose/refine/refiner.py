@@ -209,7 +209,7 @@ class Refiner:
         R0, t0 = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
         if self.too_small(K, t0):
             nan6 = np.full((6, 6), np.inf)
-            return RefineResult(R0, t0, 0.0, 0, False, nan6, float("nan"), 0, skipped="too_small")
+            return RefineResult(R0, t0, 0.0, 0, False, nan6, float("nan"), 0, starts=0, skipped="too_small")
         c = self.config
         scale = c.prior_rotation_scale if prior_rotation_scale is None else prior_rotation_scale
         info = self.prior_information(t0, covariance, scale) if c.prior else None
@@ -219,13 +219,15 @@ class Refiner:
         if best.out_of_time or not (c.restarts if restarts is None else restarts):
             return best
         one = time.perf_counter() - started
+        starts = 1
 
         def fit(R: np.ndarray, t: np.ndarray) -> RefineResult:  # a further start, the prior's t still t0
+            nonlocal starts
+            starts += 1
             return self._refine_one(image, K, R, t, info, prior_t=t0)
 
-        if best.converged:
-            return alternatives(fit, c, R0, t0, best, one, deadline)
-        return restart(fit, c, R0, t0, best, one, deadline)
+        search = alternatives if best.converged else restart
+        return replace(search(fit, c, R0, t0, best, one, deadline), starts=starts)
 
     def _refine_one(
         self, image, K, R0, t0, info=None, prior_t=None, deadline=None, extent_px=None

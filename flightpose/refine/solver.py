@@ -33,6 +33,7 @@ import numpy as np
 
 from flightpose.core.geometry import matrix_to_rodrigues, rodrigues_to_matrix, rotation_angle_deg
 from flightpose.refine.config import RefineConfig, RefineResult
+from flightpose.refine.edge_search import median
 from flightpose.refine.features import SilhouetteFeatures, project_samples
 from flightpose.refine.roi_pyramid import Level
 
@@ -49,11 +50,15 @@ def jacobian(X: np.ndarray, t: np.ndarray, n: np.ndarray, K: np.ndarray) -> np.n
     ``R ← exp([δθ]×) R``, ``t ← t + δt`` (so ``∂X/∂δθ = −[X − t]×``, ``∂X/∂δt = I``)."""
     fx, fy = K[0, 0], K[1, 1]
     x, y, z = X[:, 0], X[:, 1], X[:, 2]
-    # n·∂π/∂X  (N, 3)
-    a = np.stack([n[:, 0] * fx / z, n[:, 1] * fy / z, -(n[:, 0] * fx * x + n[:, 1] * fy * y) / z**2], 1)
+    J = np.empty((len(X), 6))
+    # n·∂π/∂X  (N, 3), the last three columns
+    a0, a1, a2 = J[:, 3], J[:, 4], J[:, 5]
+    a0[:], a1[:], a2[:] = n[:, 0] * fx / z, n[:, 1] * fy / z, -(n[:, 0] * fx * x + n[:, 1] * fy * y) / z**2
+    # a·(−[P]× δθ) = a·(δθ × P) = δθ·(P × a), the first three
     P = X - t
-    # a·(−[P]× δθ) = a·(δθ × P) = δθ·(P × a)
-    return np.concatenate([np.cross(P, a), a], axis=1)
+    p0, p1, p2 = P[:, 0], P[:, 1], P[:, 2]
+    J[:, 0], J[:, 1], J[:, 2] = p1 * a2 - p2 * a1, p2 * a0 - p0 * a2, p0 * a1 - p1 * a0
+    return J
 
 
 def weights(d: np.ndarray, found: np.ndarray, c: RefineConfig) -> tuple[np.ndarray, float]:
@@ -62,7 +67,7 @@ def weights(d: np.ndarray, found: np.ndarray, c: RefineConfig) -> tuple[np.ndarr
     if found.sum() < 6:
         return np.zeros_like(d), float("nan")
     df = d[found]
-    sigma = max(1.4826 * float(np.median(np.abs(df - np.median(df)))), c.min_sigma_px)
+    sigma = max(1.4826 * median(np.abs(df - median(df))), c.min_sigma_px)
     u = d / (c.tukey_c * sigma)
     w = np.where(found & (np.abs(u) < 1.0), (1.0 - u**2) ** 2, 0.0)
     return w, sigma
