@@ -32,6 +32,7 @@ MODULE_TOOLS = {
 SCRIPTS = [
     "scripts/fault_check.py",
     "scripts/soak.py",
+    "scripts/integrity.py",
     "benchmarks/fusion_bench.py",
     "benchmarks/track_bench.py",
 ]
