@@ -272,10 +272,12 @@ _PATH_STEPS = (
         "refinement from the track (`refine_start: track`)",
         "`serve`'s stream loop (the default, `--track`, on an artifact with a mesh) with a track (tentative or "
         "confirmed): the prediction starts the refinement, no network pass runs on the frame's path (`score` "
-        "0); the network runs beside it in a detector process, its poses fused at their frames' stamps",
-        "its score is under the convergence bar (0.55): the frame is answered `tracked` (the prediction, the "
-        "filter's covariance); a detector pose the gate rejects restarts the track where its own refinement "
-        "converged on it",
+        "0); the network runs beside it in a detector process, its poses fused at their frames' stamps; a "
+        "frame stamped before the last one starts a new stream (the track and its history dropped)",
+        "its score is under the convergence bar (0.55): the frame supports no pose, `pose_from: tracked`, "
+        "status `predicted` (the prediction, the filter's covariance) within `--coast-s` (0.5 s) of the last "
+        "frame that supported the track, `lost` (no pose) past it; a detector pose the gate rejects restarts "
+        "the track where its own refinement converged on it",
     ),
     (
         "wide pass",
@@ -296,7 +298,8 @@ _PATH_STEPS = (
         "the artifact carries a mesh and the pose is `ok`",
         "the time left is under 1.2× its running cost: `refine_skipped: deadline`; its score says it did not "
         "converge: `refine_skipped: not_converged`; the target is smaller on the image than the refinement was "
-        "calibrated for: `refine_skipped: too_small`; each way the network's pose is answered",
+        "calibrated for: `refine_skipped: too_small`; each way the network's pose is answered — where the "
+        "deadline skipped it, only at a network score the no-target rule's `unconfirmed_min_score` reaches",
     ),
 )
 
