@@ -52,6 +52,8 @@ import zmq
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from flightpose.core.geometry import quaternion_to_matrix  # noqa: E402
+from flightpose.core.so3 import so3_log  # noqa: E402
 from sim_link.integrity import (  # noqa: E402  (the scenarios and the pose errors; nothing of the service)
     NEES_BOUND_6DOF,
     SCENARIOS,
@@ -61,8 +63,6 @@ from sim_link.integrity import (  # noqa: E402  (the scenarios and the pose erro
     add_d,
     build_scenarios,
     nees_wire,
-    quaternion_matrix,
-    rotation_log,
     stream_stamp,
 )
 from sim_link.target import build_swisscube  # noqa: E402
@@ -293,10 +293,10 @@ def frame_record(f, msg: dict | None, vertices: np.ndarray, d_mm: float) -> dict
     ):
         rec[key] = msg.get(key)
     if msg.get("quaternion") is not None and f.R is not None:
-        R = quaternion_matrix(msg["quaternion"])
+        R = quaternion_to_matrix(np.asarray(msg["quaternion"], float))
         t_m = np.asarray(msg["translation_m"], float)
         rec["add_d"] = round(add_d(R, t_m * 1e3, f.R, f.t_mm, vertices, d_mm), 5)
-        rec["rotation_error_deg"] = round(float(np.degrees(np.linalg.norm(rotation_log(f.R @ R.T)))), 3)
+        rec["rotation_error_deg"] = round(float(np.degrees(np.linalg.norm(so3_log(f.R @ R.T)))), 3)
         rec["range_error_pct"] = round(
             float((np.linalg.norm(t_m * 1e3) / np.linalg.norm(f.t_mm) - 1) * 100), 3
         )

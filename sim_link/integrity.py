@@ -39,6 +39,9 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from flightpose.core.so3 import so3_log
+from flightpose.measure.metrics import add
+
 from .empty import ALL_KINDS, render_empty
 from .scene import SceneConfig, render_frame, sample_sequence
 from .sensor import encode_jpeg
@@ -435,26 +438,8 @@ def build_scenarios(
 
 
 def add_d(R_est, t_est_mm, R_gt, t_gt_mm, vertices: np.ndarray, diameter_mm: float) -> float:
-    """ADD in diameters: mean over the model's vertices of ‖(R_est x + t_est) − (R_gt x + t_gt)‖ / d."""
-    x = np.asarray(vertices, float)
-    e = x @ (np.asarray(R_est, float) - np.asarray(R_gt, float)).T + (
-        np.asarray(t_est_mm) - np.asarray(t_gt_mm)
-    )
-    return float(np.linalg.norm(e, axis=1).mean() / diameter_mm)
-
-
-def rotation_log(R: np.ndarray) -> np.ndarray:
-    """The rotation vector ω of R = exp([ω]×) (rad)."""
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    angle = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-9:
-        return w / 2.0
-    if math.pi - angle < 1e-6:  # near π: the axis from the symmetric part
-        axis = np.sqrt(np.maximum((np.diag(R) + 1.0) / 2.0, 0.0))
-        axis *= np.where(np.sign(w) == 0, 1.0, np.sign(w))
-        return axis / np.linalg.norm(axis) * angle
-    return w * angle / (2.0 * math.sin(angle))
+    """ADD (``flightpose.measure.metrics.add``) in diameters."""
+    return add(R_est, t_est_mm, R_gt, t_gt_mm, vertices) / diameter_mm
 
 
 def pose_error_wire(R_est, t_est_m, R_gt, t_gt_m) -> np.ndarray:
@@ -463,7 +448,7 @@ def pose_error_wire(R_est, t_est_m, R_gt, t_gt_m) -> np.ndarray:
     return np.concatenate(
         [
             np.asarray(t_gt_m, float) - np.asarray(t_est_m, float),
-            rotation_log(np.asarray(R_gt) @ np.asarray(R_est).T),
+            so3_log(np.asarray(R_gt, float) @ np.asarray(R_est, float).T),
         ]
     )
 
@@ -490,15 +475,3 @@ def nees_wire(R_est, t_est_m, covariance_wire, R_gt, t_gt_m) -> dict[str, float]
         "translation": nees(e[:3], cov[:3, :3]),
         "rotation": nees(e[3:], cov[3:, 3:]),
     }
-
-
-def quaternion_matrix(q) -> np.ndarray:
-    """R of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )

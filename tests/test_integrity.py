@@ -16,7 +16,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flightpose.core.geometry import quaternion_to_matrix, rodrigues_to_matrix
+from flightpose.core.geometry import rodrigues_to_matrix
 from flightpose.core.so3 import so3_log
 from flightpose.estimate.fusion import PoseEstimate
 from flightpose.estimate.pipeline import Estimator, _RunningCost
@@ -50,8 +50,6 @@ from sim_link.integrity import (
     burst_start,
     flip_bit,
     nees_wire,
-    quaternion_matrix,
-    rotation_log,
     scan_span,
     stream_stamp,
     target_intact,
@@ -192,7 +190,6 @@ def test_the_pose_errors_follow_the_wire_s_conventions():
     delta = np.array([0.01, -0.02, 0.005])  # the truth = exp([δ]×) R_est: a left perturbation
     R_est = rodrigues_to_matrix(-delta) @ R_gt
     t_est = t_gt - np.array([0.001, 0.002, -0.003])
-    np.testing.assert_allclose(rotation_log(R_gt @ R_est.T), so3_log(R_gt @ R_est.T), atol=1e-12)
     # the wire's layout, through the service's own conversion of a runtime covariance (rad, mm)
     sig_r, sig_t_mm = np.array([0.01, 0.02, 0.01]), np.array([1.0, 2.0, 3.0])
     wire = covariance_to_wire(np.diag(np.concatenate([sig_r, sig_t_mm]) ** 2))
@@ -200,8 +197,6 @@ def test_the_pose_errors_follow_the_wire_s_conventions():
     assert n["translation"] == pytest.approx(1.0 + 1.0 + 1.0)
     assert n["rotation"] == pytest.approx(1.0 + 1.0 + 0.25, rel=1e-6)
     assert n["pose"] == pytest.approx(n["translation"] + n["rotation"], rel=1e-6)
-    q = np.array([0.9, 0.1, -0.3, 0.2])
-    np.testing.assert_allclose(quaternion_matrix(q), quaternion_to_matrix(q / np.linalg.norm(q)), atol=1e-12)
     assert add_d(R_gt, t_gt * 1e3, R_gt, t_gt * 1e3, VERTICES, D) == 0.0
     assert add_d(R_gt, t_gt * 1e3 + [D, 0, 0], R_gt, t_gt * 1e3, VERTICES, D) == pytest.approx(1.0)
     assert NEES_BOUND_6DOF == pytest.approx(27.856, abs=1e-3)  # χ²(6) 99.99 %
