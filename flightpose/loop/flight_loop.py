@@ -51,6 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flightpose.core.distortion import Distortion
 from flightpose.estimate.fusion import PoseEstimate
 from flightpose.estimate.pipeline import Estimator
 from flightpose.estimate.record import FrameRecord
@@ -141,12 +142,16 @@ class FlightLoop:
         if self.detector is not None:
             self.detector.clear()
 
-    def wants_grey(self, encoding=None) -> bool:
-        """Whether the next frame, of wire ``encoding`` (None: an image file), may be decoded to grey
-        with its colour bytes passed as ``step``'s ``encoded``: a JPEG/PNG (a raw frame is a view, its
-        decode costs nothing) that will most likely be tracked — a track is held and the loop will not
-        drop it for lost frames first (never without a refiner: the network reads colour)."""
+    def wants_grey(self, encoding=None, lens: Distortion | None = None) -> bool:
+        """Whether the next frame, of wire ``encoding`` (None: an image file) through ``lens`` (None:
+        pinhole), may be decoded to grey with its colour bytes passed as ``step``'s ``encoded``: a
+        JPEG/PNG (a raw frame is a view, its decode costs nothing) that will most likely be tracked — a
+        track is held and the loop will not drop it for lost frames first (never without a refiner: the
+        network reads colour; never through a lens with distortion: its bytes would reach the detector
+        unremapped, so it is decoded in colour and remapped before the loop)."""
         if not self.refines or encoding in RAW_CHANNELS or not self.tracker.has_track:
+            return False
+        if lens is not None and not lens.is_pinhole:
             return False
         return self.detector is not None or self._lost < self.max_lost
 

@@ -212,11 +212,7 @@ class Runner:
         t0 = time.perf_counter()
         # as the service decodes: a JPEG frame the loop will track straight to grey (a lens's in colour:
         # its bytes would reach the detector unremapped), a lens's frame remapped to its pinhole camera
-        grey = (
-            self.loop is not None
-            and frame.header.lens.is_pinhole
-            and self.loop.wants_grey(frame.header.encoding)
-        )
+        grey = self.loop is not None and self.loop.wants_grey(frame.header.encoding, frame.header.lens)
         image = frame_image(frame, self.input_modes, grey=grey)
         t1 = time.perf_counter()
         stamp = self._stamp(t0) if stamp is None else stamp

@@ -311,7 +311,8 @@ def _run_pipeline(
             continue
         # as the service decodes: a colour frame the loop will track straight to grey, its file's bytes
         # to the detector
-        image, encoded = _read_frame(rec, mono, grey=flight is not None and not mono and flight.wants_grey())
+        grey = flight is not None and not mono and flight.wants_grey(lens=rec.distortion)
+        image, encoded = _read_frame(rec, mono, grey=grey)
         if flight is not None:
             estimate, frame_record = flight.step(image, rec.K, frame_stamp(rec, loop[0]), encoded=encoded)
         else:
