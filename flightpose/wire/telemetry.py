@@ -336,7 +336,7 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef(
         "poses_predicted",
         "frames",
-        "answered with status predicted (a track's prediction, the frame no support)",
+        "answered with status predicted (a held track's prediction: the frame supports no pose)",
     ),
     CounterDef("poses_lost", "frames", "answered with status lost (a track past its coast time)"),
     CounterDef("poses_no_target", "frames", "answered with status no_target"),
