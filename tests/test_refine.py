@@ -333,10 +333,11 @@ def test_a_face_on_box_with_dark_sides_is_held_in_its_true_basin_by_the_alternat
     silhouette). From a start tilted the wrong way, held there by a prior on its rotation at the start's
     full weight, the first fit lands in the second (range + 4 % or more); the alternative starts find the
     first, which scores higher, and keep it. At a network start's prior weight
-    (``prior_rotation_scale``) the first fit alone already keeps the range and lands within 0.1 d."""
+    (``prior_rotation_scale``) the first fit alone already keeps the range and lands within 0.1 d. The edges alone: the region term tells
+    the dark sides from black space, and its first fit keeps the true basin (checked last)."""
     frame, R0, t0 = _face_on_with_dark_sides()
     pts = build_swisscube(PLY_SUBDIVISIONS).vertices
-    full = RefineConfig(prior_rotation_scale=1.0)
+    full = RefineConfig(prior_rotation_scale=1.0, region_temperature=None)
     single = Refiner(refiner.model, replace(full, alternative_starts=()), band_mm=BAND_MM)
     wrong = single.refine(frame.image, frame.K, R0, t0)
     assert wrong.converged and wrong.score < single.config.alternatives_below
@@ -349,10 +350,19 @@ def test_a_face_on_box_with_dark_sides_is_held_in_its_true_basin_by_the_alternat
     # from a track's prediction (no restarts) the first fit is the answer
     assert not alternatives.refine(frame.image, frame.K, R0, t0, restarts=False).alternative
     # the network start's weaker rotation prior: the first fit alone
-    first = Refiner(refiner.model, RefineConfig(alternative_starts=()), band_mm=BAND_MM)
+    first = Refiner(
+        refiner.model, replace(full, prior_rotation_scale=0.1, alternative_starts=()), band_mm=BAND_MM
+    )
     held = first.refine(frame.image, frame.K, R0, t0)
     assert held.converged and abs(np.linalg.norm(held.t) / np.linalg.norm(frame.t_mm) - 1.0) < 0.01
     assert add(held.R, held.t, frame.R, frame.t_mm, pts) / D < 0.1
+    # with the region term, the first fit at the full prior already keeps the true basin
+    region = Refiner(
+        refiner.model, replace(full, region_temperature=3.0, alternative_starts=()), band_mm=BAND_MM
+    )
+    kept = region.refine(frame.image, frame.K, R0, t0)
+    assert kept.converged and abs(np.linalg.norm(kept.t) / np.linalg.norm(frame.t_mm) - 1.0) < 0.01
+    assert add(kept.R, kept.t, frame.R, frame.t_mm, pts) / D < 0.05
 
 
 def test_a_start_turned_out_of_the_basin_is_found_by_a_turned_start(refiner):

@@ -56,6 +56,22 @@ class RefineConfig:
     unseen_contrast: float | None = 0.15
     region_min_px: int = 6  # a region covering fewer pixels of the level is not judged
     crease_min_cos: float = 0.1  # ... and a crease is sampled only where both faces are seen this well
+    # The region term (flightpose.refine.region): each candidate edge along a search line weighted by how
+    # well the frame's appearance agrees that the target lies inside it and the background outside it
+    # (colour histograms of the target and a ring region_ring_px wide around it, per level), tempered by
+    # region_temperature (None: the edges alone), × region_coarse_factor for each level above the finest
+    # (a coarse level's lines reach across faces: at the finest level's temperature the region pulled a
+    # fit from the true pose off by 0.02 d in a black-space frame); log-odds clipped at ±region_clip.
+    # Measured on validation, single frames from cached network poses, ADD-0.1d all: three fresh sets
+    # (40 approaches each, two with the Earth in view in every sequence) 76.9 / 85.9 / 93.8 (edges
+    # alone) → 80.0 / 88.1 / 95.4; the Earth-behind frames 80.6 → 83.3 and 66.1 → 76.8; temperature 2:
+    # −0.3 / — / −0.4, 4: +0.0 / — / −0.4; the coarse factor 1: +0.3 / +0.3 / 0.0 (and the black-space
+    # fit above lost), the region at the finest level only: −0.6 / +0.3 / 0.0 (and a face-on box's
+    # true basin lost).
+    region_temperature: float | None = 3.0
+    region_coarse_factor: float = 2.0
+    region_ring_px: int = 10
+    region_clip: float = 3.0
     inlier_px: float = 1.0  # a final point within this many full-resolution pixels is an inlier
     min_score: float = 0.55  # converged: at least this inlier fraction ...
     # The edge bias is measured on validation for the apparent sizes validation holds; a target smaller

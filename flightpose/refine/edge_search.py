@@ -146,6 +146,7 @@ def search_edges(
     noise_k: float,
     band_px: np.ndarray | None = None,
     bias: np.ndarray | None = None,
+    region: np.ndarray | None = None,
 ):
     """Per point, the signed offset along ``n`` of the image edge of its model edge's polarity and
     whether one stands above the noise: (d (N,), found (N,) bool, strength (N,), bias (N,)).
@@ -154,11 +155,15 @@ def search_edges(
     ``bias`` is the bare peak's offset from it (0 where not modelled: a band wider than the line),
     taken off ``d``; a ``bias`` passed in (an earlier call's, on the same samples a pixel or two
     away: the levels and the band do not change) is taken off instead of fitted again. Neither: the
-    bare peak, bias 0."""
+    bare peak, bias 0. ``region``: (N, M − 2) per derivative sample the weight of the silhouette lying
+    there by the frame's appearance (``flightpose.refine.region.contour_weights``), which scales each
+    peak's response before the polarity vote and the choice."""
     s = offsets
     prof = profiles(image, p, n, s)
     g = 0.5 * (prof[:, 2:] - prof[:, :-2])  # at offsets s[1:-1], positive: brighter outward
     prior = np.exp(-0.5 * (s[1:-1] / float(search_px)) ** 2)[None, :]
+    if region is not None:
+        prior = prior * region
     rows = np.arange(len(p))
     edge_of = _labels(edge_ids)
     mag = np.abs(g)

@@ -26,7 +26,11 @@ until they agree.
   step itself — two blurred steps, background → band → panel, fitted per point — instead of the bare
   peak, which the band's inner step pulls off the silhouette by a frame's lighting; the model is fitted
   once per sampling of the silhouette and its offsets reused while the pose moves less than
-  ``resample_px``. What remains of the image edge's outward offset against apparent size
+  ``resample_px``.
+- **Region** (``flightpose.refine.region``): each candidate edge along a line weighted by how well the
+  frame's colours agree that the target lies inside it and its background outside it (histograms of
+  the target and of a ring around it, per level), so that neither the rail's inner edge nor the
+  Earth's limb next to the silhouette captures a point where the appearance tells them apart. What remains of the image edge's outward offset against apparent size
   (``RefineSpec.edge_bias``, measured at true poses) is the edge bias the residuals are taken against.
 
 Pixel convention: pixel-edge coordinates, pixel k covers [k, k+1) (``flightpose.core.camera``); OpenCV's
@@ -41,6 +45,7 @@ import numpy as np
 from flightpose.refine.config import RefineConfig
 from flightpose.refine.edge_model import EdgeModel
 from flightpose.refine.edge_search import band_widths_px, median, search_edges
+from flightpose.refine.region import RegionModel, contour_weights
 
 __all__ = ["SilhouetteFeatures", "project_samples"]
 
@@ -259,13 +264,45 @@ class SilhouetteFeatures:
                     cv2.fillConvexPoly(mask, tri, 1, lineType=cv2.LINE_8, shift=4)
         return mask
 
-    def search(self, image, p: np.ndarray, n: np.ndarray, edge_ids: np.ndarray, band_px=None, bias=None):
+    def search(
+        self, image, p: np.ndarray, n: np.ndarray, edge_ids: np.ndarray, band_px=None, bias=None, region=None
+    ):
         """Per point, the signed offset along ``n`` of the image edge of its model edge's polarity,
         and whether one stands above the noise: (d (N,), found (N,) bool, strength (N,), bias (N,));
         with the points' band widths ``band_px``, the silhouette step under the profile model, or a
-        ``bias`` already fitted for these samples (``flightpose.refine.edge_search.search_edges``)."""
+        ``bias`` already fitted for these samples; ``region`` the region term's weights along the lines
+        (``region_weights``) (``flightpose.refine.edge_search.search_edges``)."""
         c = self.config
-        return search_edges(image, p, n, edge_ids, self.offsets, c.search_px, c.noise_k, band_px, bias)
+        return search_edges(
+            image, p, n, edge_ids, self.offsets, c.search_px, c.noise_k, band_px, bias, region
+        )
+
+    def region_model(self, L, R: np.ndarray, t: np.ndarray) -> RegionModel | None:
+        """The region term's statistics on level ``L`` (its colour image) at pose (R, t); None when the
+        region term is off (``RefineConfig.region_temperature`` None) or the level has no colour image."""
+        c = self.config
+        if c.region_temperature is None or L.colour is None:
+            return None
+        Xc = self.model.vertices @ R.T + t
+        if np.any(Xc[:, 2] <= 1e-6):
+            return None
+        uv = Xc[:, :2] / Xc[:, 2:3] * np.diag(L.K)[:2] + L.K[:2, 2]
+        return RegionModel.build(L.colour, self.mask(uv, L.colour.shape[:2]), c.region_ring_px, c.region_clip)
+
+    def region_weights(
+        self, region: RegionModel | None, L, p: np.ndarray, n: np.ndarray, coarseness: int = 0
+    ):
+        """The region term's weights along the search lines of points ``p`` (normals ``n``) on level ``L``,
+        ``coarseness`` levels above the finest (the temperature × ``region_coarse_factor`` a level); None
+        without a region model. An outline crease's line weighs as a silhouette's: where the side judged
+        unseen beyond it looks like the target after all, its candidates further out win, and the robust
+        weights then set the point aside (measured on validation: better than leaving the creases' lines
+        to the edges alone, and than dropping those points)."""
+        if region is None:
+            return None
+        c = self.config
+        lo = region.profiles(L.colour, p, n, self.offsets)
+        return contour_weights(lo, c.region_temperature * c.region_coarse_factor**coarseness)
 
     def band_px(self, samples, R: np.ndarray, t: np.ndarray, K: np.ndarray, n: np.ndarray):
         """The samples' band widths for the profile model (pixels of camera ``K``); None without a band."""

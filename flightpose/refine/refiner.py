@@ -11,7 +11,8 @@ a set of features and one estimator:
    and regions, per edge its part and that part's width.
 2. **Features** (``flightpose.refine.features``): the outer silhouette's samples at a pose — visibility,
    the shading test that leaves an unlit side's outer edges out, the 1-D edge search with the profile
-   model, the edge bias.
+   model and the region term (``flightpose.refine.region``: which side of each line looks like the
+   target), the edge bias.
 3. **Estimator** (``flightpose.refine.solver``): the Jacobian, Tukey IRLS weights and the
    Levenberg-Marquardt step of one level, the maximum a posteriori with the start's Gaussian prior, the
    score and the posterior covariance.
@@ -43,6 +44,11 @@ from flightpose.refine.solver import final_result, fit_level, jacobian, prior_in
 from flightpose.refine.starts import alternatives, restart
 
 __all__ = ["Refiner"]
+
+
+def _reads_colour(config: RefineConfig) -> bool:
+    """Whether the refinement reads the frame's colours too (the region term is on)."""
+    return config.region_temperature is not None
 
 
 class Refiner:
@@ -175,13 +181,14 @@ class Refiner:
         box = self._roi(R, t, K, image.shape, levels)
         if box is None:
             return None
-        L = roi_pyramid(image, K, box, levels, self.lut)[levels[-1]]
+        L = roi_pyramid(image, K, box, levels, self.lut, colour=_reads_colour(self.config))[levels[-1]]
         samples = self.features.samples(R, t, L.K, L.image.shape[:2], self.config.step_px, L.image)
         X, p, n = project_samples(samples, R, t, L.K)
         if len(p) < self.config.min_points:
             return None
+        region = self.features.region_weights(self.features.region_model(L, R, t), L, p, n)
         d, found, _, _ = self.features.search(
-            L.image, p, n, samples[-1], self.features.band_px(samples, R, t, L.K, n)
+            L.image, p, n, samples[-1], self.features.band_px(samples, R, t, L.K, n), region=region
         )
         return float(L.K[0, 0]) * self.diameter / float(t[2]), d[found]
 
@@ -244,14 +251,16 @@ class Refiner:
         box = self._roi(R0, t0, K, image.shape, levels)
         if box is None:
             return failed
-        pyramid = roi_pyramid(image, K, box, levels, self.lut)
+        pyramid = roi_pyramid(image, K, box, levels, self.lut, colour=_reads_colour(self.config))
         R, t = R0.copy(), t0.copy()
         its = 0
         late = False
         for lv in levels:
             cache = {}
             finest = lv == levels[-1]  # the profile model where it decides the pose
-            R, t, n, late = fit_level(self.features, pyramid[lv], R, t, R0, tp, info, cache, deadline, finest)
+            R, t, n, late = fit_level(
+                self.features, pyramid[lv], R, t, R0, tp, info, cache, deadline, finest, lv - levels[-1]
+            )
             its += n
             if late:
                 break

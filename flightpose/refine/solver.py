@@ -104,13 +104,24 @@ def _start_information(t0: np.ndarray, covariance: np.ndarray | None, c: RefineC
 
 
 def fit_level(
-    features: SilhouetteFeatures, L: Level, R, t, R0, tp, info, cache: dict, deadline=None, profile=True
+    features: SilhouetteFeatures,
+    L: Level,
+    R,
+    t,
+    R0,
+    tp,
+    info,
+    cache: dict,
+    deadline=None,
+    profile=True,
+    coarseness: int = 0,
 ):
     """The iterations at one pyramid level from pose (R, t): robust Gauss-Newton (Levenberg-Marquardt
     damped; the MAP with the start's prior about (R0, ``tp``) when ``info``), the silhouette
     re-sampled once the pose has moved ``resample_px``, until a step moves no point ``stop_px``.
     Returns the pose, the iterations taken and whether ``deadline`` stopped them; ``cache`` keeps the
-    level's shading judgement; ``profile`` False: the bare peak (a coarse level)."""
+    level's shading judgement and its region model; ``profile`` False: the bare peak (a coarse level);
+    ``coarseness``: the levels between this one and the finest (the region term's temperature)."""
     c = features.config
     its, late = 0, False
     samples, moved, bias = None, 0.0, None
@@ -126,7 +137,10 @@ def fit_level(
         if len(p) < c.min_points:
             break
         band = features.band_px(samples, R, t, L.K, n) if bias is None and profile else None
-        d, found, _, bias = features.search(L.image, p, n, eid, band, bias)
+        if "region" not in cache:  # the level's appearance, from the pose it starts at
+            cache["region"] = features.region_model(L, R, t)
+        region = features.region_weights(cache["region"], L, p, n, coarseness)
+        d, found, _, bias = features.search(L.image, p, n, eid, band, bias, region)
         d = d - features.bias_px(L.K, t)
         w, sigma = weights(d, found, c)
         J = jacobian(X, t, n, L.K)
@@ -169,7 +183,10 @@ def final_result(
     if len(p) < c.min_points:
         return replace(failed, iterations=its, levels=tuple(levels))
     band = features.band_px(samples, R, t, L.K, n) if bias is None else None
-    d, found, _, _ = features.search(L.image, p, n, samples[-1], band, bias)
+    if "region" not in cache:
+        cache["region"] = features.region_model(L, R, t)
+    region = features.region_weights(cache["region"], L, p, n)
+    d, found, _, _ = features.search(L.image, p, n, samples[-1], band, bias, region)
     d = d - features.bias_px(L.K, t)
     w, sigma = weights(d, found, c)
     inlier = found & (np.abs(d) * L.scale <= c.inlier_px)

@@ -1,0 +1,102 @@
+"""The region term of the refinement: which side of each search line looks like the target.
+
+The edge search (``flightpose.refine.edge_search``) finds steps of brightness; in front of the Earth a
+step is not always the silhouette. The target's aluminium rails frame every face, and where the Earth
+behind them is about as bright as the rail, the strongest step along a line is the rail's inner edge
+(rail → dark panel), a band's width inside the silhouette; where the Earth's limb runs just outside
+the target, it is the limb. Both pull the fit off by pixels — in range, at far, by several percent.
+
+The appearance of the frame tells them apart, as the region-based trackers do (PWP3D, RBOT, SRT3D's
+correspondence lines): per frame and pyramid level, a colour histogram of the target (the filled
+projection of the mesh at the current pose, eroded) and one of its local background (a ring around
+it) give each pixel's log-odds of being target, ``log p(c | target) − log p(c | background)``.
+Along a search line (inward to outward), the silhouette at offset ``s`` means target before ``s`` and
+background after it; its log-likelihood, up to a constant, is the cumulative log-odds of the samples
+before ``s``. A candidate edge's weight is that likelihood against the line's best, tempered for the
+correlation of neighbouring samples (``RefineConfig.region_temperature``): an edge with the rail
+still outside it, or the black space between the target and the limb inside it, weighs less than
+the silhouette, whatever their contrast. Where the histograms do not tell the target from its
+background (a grey rail on grey clouds), the log-odds are near zero and the weights flat: the edges
+decide alone, as before.
+
+The histograms use the level's colour image (8 levels a channel, 512 bins; a mono frame: 32 grey
+levels), are built once per level from the pose the level starts at, and are smoothed by one count a
+bin. The log-odds are clipped (``RefineConfig.region_clip``) so that no single odd pixel decides a
+line.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["RegionModel"]
+
+#: bins a channel: colour frames 8 (512 bins), grey frames 32
+COLOUR_SHIFT = 5
+GREY_SHIFT = 3
+
+
+def _bin_index(image: np.ndarray) -> np.ndarray:
+    """Each pixel's histogram bin (same shape as the image's first two axes), int64."""
+    if image.ndim == 2:
+        return (image >> GREY_SHIFT).astype(np.int64)
+    q = (image >> COLOUR_SHIFT).astype(np.int64)
+    bits = 8 - COLOUR_SHIFT
+    return (q[..., 0] << (2 * bits)) | (q[..., 1] << bits) | q[..., 2]
+
+
+def _n_bins(image: np.ndarray) -> int:
+    return (256 >> GREY_SHIFT) if image.ndim == 2 else (256 >> COLOUR_SHIFT) ** 3
+
+
+class RegionModel:
+    """The target's and its local background's colour statistics on one pyramid level: per bin, the
+    log-odds of a pixel being target."""
+
+    def __init__(self, log_odds: np.ndarray, fg_px: int, bg_px: int):
+        self.log_odds = log_odds.astype(np.float32)
+        self.fg_px, self.bg_px = fg_px, bg_px
+
+    @classmethod
+    def build(
+        cls, colour: np.ndarray, mask: np.ndarray, ring_px: int, clip: float, min_px: int = 32
+    ) -> RegionModel | None:
+        """From the level's ``colour`` image (uint8, BGR or grey) and the mesh's filled projection
+        ``mask`` at the level's start pose: the target's pixels (the mask eroded by 2 px, away from the
+        blurred silhouette) against the ring from 3 to ``ring_px`` px outside it; None when either
+        holds fewer than ``min_px`` pixels."""
+        k3 = np.ones((3, 3), np.uint8)
+        inner = cv2.erode(mask, k3, iterations=2)
+        near = cv2.dilate(mask, k3, iterations=3)
+        size = 2 * int(ring_px) + 1
+        far = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_RECT, (size, size)))
+        ring = far.astype(bool) & ~near.astype(bool)
+        fg = inner.astype(bool)
+        n_fg, n_bg = int(fg.sum()), int(ring.sum())
+        if n_fg < min_px or n_bg < min_px:
+            return None
+        bins = _bin_index(colour)
+        n = _n_bins(colour)
+        hf = np.bincount(bins[fg], minlength=n).astype(np.float64)
+        hb = np.bincount(bins[ring], minlength=n).astype(np.float64)
+        pf = (hf + 1.0) / (n_fg + n)
+        pb = (hb + 1.0) / (n_bg + n)
+        return cls(np.clip(np.log(pf) - np.log(pb), -clip, clip), n_fg, n_bg)
+
+    def profiles(self, colour: np.ndarray, p: np.ndarray, n: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """(N, M) the log-odds of the colour sampled (nearest pixel) at ``p + s·n`` for s in ``offsets``
+        (pixel-edge coordinates, as ``edge_search.profiles``)."""
+        pos = p[:, None, :] + offsets[None, :, None] * n[:, None, :]
+        h, w = colour.shape[:2]
+        x = np.clip(np.floor(pos[..., 0]).astype(np.int64), 0, w - 1)
+        y = np.clip(np.floor(pos[..., 1]).astype(np.int64), 0, h - 1)
+        return self.log_odds[_bin_index(colour[y, x])]
+
+
+def contour_weights(log_odds: np.ndarray, temperature: float) -> np.ndarray:
+    """(N, M − 2) per line and derivative sample (the edge search's offsets ``s[1:-1]``), the weight of
+    the silhouette lying there: ``exp((ℓ(s) − max ℓ) / temperature)``, ``ℓ(s)`` the cumulative
+    log-odds of the line's samples before ``s`` (target inside, background outside)."""
+    cum = np.cumsum(log_odds, axis=1, dtype=np.float64)[:, :-2]
+    return np.exp((cum - cum.max(axis=1, keepdims=True)) / float(temperature))
