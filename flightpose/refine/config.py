@@ -67,7 +67,9 @@ class RefineConfig:
     # alone) → 80.0 / 88.1 / 95.4; the Earth-behind frames 80.6 → 83.3 and 66.1 → 76.8; temperature 2:
     # −0.3 / — / −0.4, 4: +0.0 / — / −0.4; the coarse factor 1: +0.3 / +0.3 / 0.0 (and the black-space
     # fit above lost), the region at the finest level only: −0.6 / +0.3 / 0.0 (and a face-on box's
-    # true basin lost).
+    # true basin lost). Held out (80 approaches each, seeds nothing had used): 85.6 → 88.8 with the Earth in
+    # every sequence (its Earth-behind frames 72.0 → 87.9), 88.8 → 89.6 with the scenes' own sky
+    # (docs/method.md, "Region term").
     region_temperature: float | None = 3.0
     region_coarse_factor: float = 2.0
     region_ring_px: int = 10
