@@ -27,13 +27,12 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from export.no_target_fit import FitConfig, fit_edge_confirmation, fit_rule
 from export.no_target_report import format_report, report
 from flightpose.bop.layout import BopFormatError
-from flightpose.bop.reader import BopDataset
+from flightpose.bop.reader import BopDataset, read_image
 from flightpose.core.undistort import undistort_image
 from flightpose.estimate.detection import NoTargetRule, features
 
@@ -77,7 +76,7 @@ def _progress(items, enabled: bool, desc: str):
 def _read(rec) -> np.ndarray:
     """A record's image (colour), remapped to the pinhole camera with its K where its lens has
     distortion, as the service does before the pipeline sees it."""
-    image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
+    image = read_image(rec.image_path, rec.bit_depth)
     if image is None:
         raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
     return undistort_image(image, rec.K, rec.distortion)

@@ -20,10 +20,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from flightpose.bop.reader import BopDataset
+from flightpose.bop.reader import BopDataset, read_image
 from flightpose.core.undistort import undistort_image
 from flightpose.measure.evaluate import evenly_spaced
 from flightpose.refine.edge_model import EdgeModel
@@ -48,7 +47,7 @@ def edge_offsets_at_truth(model: EdgeModel, records, bands_mm: Sequence[float]) 
     refiners = {float(b): Refiner(model, band_mm=float(b)) for b in bands_mm}
     rows: dict[float, list] = {b: [] for b in refiners}
     for rec in records:
-        image = cv2.imread(str(rec.image_path), cv2.IMREAD_COLOR)
+        image = read_image(rec.image_path, rec.bit_depth)
         if image is None:
             continue
         image = undistort_image(image, rec.K, rec.distortion)  # to the pinhole camera of rec.K

@@ -6,8 +6,8 @@ the view.
 
 | topic | schema | from |
 |---|---|---|
-| ``/camera/image`` | ``foxglove.CompressedImage`` (jpeg, png) or ``foxglove.RawImage`` (bgr8, rgb8, mono8) | each frame's pixels, unchanged |
-| ``/camera/calibration`` | ``foxglove.CameraCalibration`` | each frame's K (see below), no distortion |
+| ``/camera/image`` | ``foxglove.CompressedImage`` (jpeg, png) or ``foxglove.RawImage`` (bgr8, rgb8, mono8, mono16) | each frame's pixels, unchanged |
+| ``/camera/calibration`` | ``foxglove.CameraCalibration`` | each frame's K (see below) and its lens's distortion (plumb_bob, rational_polynomial for 8 coefficients, kannala_brandt for fisheye) |
 | ``/camera/truth_box`` | ``foxglove.ImageAnnotations`` | the true pose's box (frames with truth) |
 | ``/flightpose/pose`` | ``foxglove.PoseInFrame`` | each ``ok`` pose, model → camera, metres |
 | ``/flightpose/box`` | ``foxglove.ImageAnnotations`` | the pose's box, projected with its frame's K |
@@ -47,7 +47,24 @@ VIEW_SCHEMAS = {
 }
 ESTIMATE_RGBA = (0.31, 0.86, 0.24, 1.0)
 TRUTH_RGBA = (1.0, 1.0, 1.0, 0.8)
-_RAW_CHANNELS = {"bgr8": 3, "rgb8": 3, "mono8": 1}
+_RAW_CHANNELS = {"bgr8": 3, "rgb8": 3, "mono8": 1, "mono16": 1}
+_SAMPLE_BYTES = {"mono16": 2}  # the others: one byte a sample
+
+
+def _calibration_distortion(header: dict[str, Any]) -> tuple[str, list[float]]:
+    """The header's lens as CameraCalibration's (distortion_model, D): none → plumb_bob with zeros,
+    plumb_bob of 5 → plumb_bob, of 8 → rational_polynomial, fisheye → kannala_brandt."""
+    lens = header.get("distortion")
+    if not isinstance(lens, dict):
+        return "plumb_bob", [0.0] * 5
+    model, coefficients = str(lens.get("model", "")), [float(c) for c in lens.get("coefficients", ())]
+    if model == "fisheye":
+        return "kannala_brandt", coefficients
+    if model == "plumb_bob" and len(coefficients) == 8:
+        return "rational_polynomial", coefficients
+    return "plumb_bob", coefficients if model == "plumb_bob" else [0.0] * 5
+
+
 _KEEP_FRAMES = 256  # frames whose K and stamp a later pose can still be drawn with
 
 
@@ -122,7 +139,7 @@ class FoxgloveView:
                 width=width,
                 height=height,
                 encoding=encoding,
-                step=width * _RAW_CHANNELS[encoding],
+                step=width * _RAW_CHANNELS[encoding] * _SAMPLE_BYTES.get(encoding, 1),
                 data=bytes(pixels),
             )
         else:
@@ -136,13 +153,14 @@ class FoxgloveView:
         Kc[1, 2] -= 0.5
         P = np.zeros((3, 4))
         P[:, :3] = Kc
+        distortion_model, D = _calibration_distortion(header)
         calibration = CameraCalibration(
             timestamp=ts,
             frame_id=CAMERA_FRAME,
             width=width,
             height=height,
-            distortion_model="plumb_bob",
-            D=[0.0] * 5,
+            distortion_model=distortion_model,
+            D=D,
             K=[float(v) for v in Kc.reshape(9)],
             R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
             P=[float(v) for v in P.reshape(12)],

@@ -638,7 +638,7 @@ def render_frame(
         canvas = lens_canvas(K, (w, h), config.distortion)
         radiance, mask, _ = _scene_radiance(state, model, canvas.K, canvas.size, shader, shader_seed)
         radiance, mask, box = canvas.sample(radiance, mask)
-    image = apply_sensor(radiance, state, box)
+    image = apply_sensor(radiance, state, box, config.sensor.bit_depth)
     return RenderedFrame(image, mask, np.asarray(state.R), np.asarray(state.t_mm), K)
 
 

@@ -10,6 +10,11 @@ Linear BGR radiance (float32, units of ``sim_link.render.Lights``) goes through,
 5. quantisation: ``round(255 · v)`` saturated to [0, 255] (over-exposure clips here), uint8;
 6. encoding: baseline JPEG at ``jpeg_quality``.
 
+A sensor of ``bit_depth`` over 8 is a mono raw sensor instead: after step 3 its linear luminance
+(OpenCV's BGR → grey weights on the linear values) is quantised to ``round((2^b − 1)·s)`` saturated
+(uint16, no response curve), and the frame is a 16-bit PNG (``flightpose.wire.pixels.wide_to_8bit`` puts
+it back on the tone curve above).
+
 The per-frame values (exposure, blur, noise levels, noise offset) are drawn per sequence by
 :meth:`SensorConfig.draw` and carried by ``sim_link.scene.FrameState``; the statistics they are drawn
 from are the fields of :class:`SensorConfig`, which a dataset's config.json records where they differ
@@ -47,6 +52,7 @@ class SensorConfig:
     shot_noise_range: tuple[float, float] = (0.0002, 0.0015)
     noise_scale: float = 1.0
     jpeg_quality: int = 95
+    bit_depth: int = 8  # 8: the colour 8-bit JPEG frame; 9–16: a mono raw sensor's linear counts, 16-bit PNG
 
     def draw(self, rng: np.random.Generator) -> SensorState:
         """One sequence's sensor values, in the generator's order: exposure, blur, read, shot, offset.
@@ -153,17 +159,39 @@ def quantise(v: np.ndarray) -> np.ndarray:
     return cv2.convertScaleAbs(v, alpha=255.0)
 
 
+def linear_counts(s: np.ndarray, bits: int) -> np.ndarray:
+    """A raw mono sensor's quantisation: the linear BGR signal's luminance as ``round((2^bits − 1)·s)``,
+    saturated to [0, 2^bits − 1], uint16."""
+    grey = cv2.cvtColor(s, cv2.COLOR_BGR2GRAY) if s.ndim == 3 else s
+    top = float((1 << int(bits)) - 1)
+    return np.round(np.clip(grey, 0.0, 1.0) * top).astype(np.uint16)
+
+
 def apply_sensor(
-    radiance: np.ndarray, state: HasSensorState, blur_box: tuple[int, int, int, int] | None = None
+    radiance: np.ndarray,
+    state: HasSensorState,
+    blur_box: tuple[int, int, int, int] | None = None,
+    bit_depth: int = 8,
 ) -> np.ndarray:
-    """Steps 1–5: float32 linear BGR radiance → uint8 BGR. ``radiance`` is consumed (scaled in place).
+    """Steps 1–5: float32 linear BGR radiance → uint8 BGR (``bit_depth`` over 8: a mono raw sensor's
+    uint16 linear counts, :func:`linear_counts`). ``radiance`` is consumed (scaled in place).
 
     ``blur_box`` is the target's crop: only it (with a margin) is blurred; ``None`` blurs everything.
     """
     s = expose(radiance, state.exposure)
     s = blur(s, state.blur_sigma_px, blur_box)
     s = add_noise(s, state.shot_noise, state.read_noise, state.noise_offset)
+    if bit_depth > 8:
+        return linear_counts(s, bit_depth)
     return quantise(respond(s))
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """A raw sensor's frame (uint16 counts, or uint8) as a lossless PNG of the same depth."""
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode a {image.shape} {image.dtype} frame as PNG")
+    return buf.tobytes()
 
 
 def encode_jpeg(image: np.ndarray, quality: int = SensorConfig.jpeg_quality) -> bytes:

@@ -60,7 +60,7 @@ from flightpose.core.undistort import distort_pixels
 
 from .render import NEAR_MM
 from .scene import REFERENCE_FRAME_RATE_HZ, SceneConfig, SceneSampler, render_frame
-from .sensor import SensorConfig, encode_jpeg
+from .sensor import SensorConfig, encode_jpeg, encode_png
 from .target import OBJ_ID, build_swisscube, write_atomic, write_models
 
 FORMAT_VERSION = 1
@@ -180,6 +180,9 @@ def render_sequence(
         if distortion.is_pinhole
         else {"cam_model": distortion.model, "cam_dist": list(distortion.coefficients)}
     )
+    bits = cfg.sensor.bit_depth
+    if bits > 8:  # a mono raw sensor: its frames say how many bits they hold
+        lens["cam_bit_depth"] = bits
     sampler = SceneSampler(cfg, seed)
     scene = layout.sequence_dir(out, split, index)
     states = sampler.sequence(frames, layout.SPLITS.index(split), index)
@@ -189,11 +192,11 @@ def render_sequence(
         image, mask, R, t, K = render_frame(
             state, cfg, shader=shader, shader_seed=shader_seed(seed, split, index, i)
         )
-        jpg = encode_jpeg(image, cfg.sensor.jpeg_quality)
+        frame = encode_jpeg(image, cfg.sensor.jpeg_quality) if bits <= 8 else encode_png(image)
         ok, png = cv2.imencode(".png", mask.astype(np.uint8) * 255)
         if not ok:
             raise RuntimeError(f"{scene}: OpenCV could not encode the mask of frame {i}")
-        write_atomic(layout.rgb_path(scene, i), jpg)
+        write_atomic(layout.image_path(scene, i, bits), frame)
         write_atomic(layout.mask_visib_path(scene, i, 0), png.tobytes())
         scene_gt[str(i)] = [
             {
@@ -319,6 +322,7 @@ def _set_config(
     frame_rate_hz: float | None = None,
     distortion: Distortion = PINHOLE,
     p_earth_in_view: float | None = None,
+    bit_depth: int = 8,
 ) -> tuple[dict, tuple[float, float] | None, SensorConfig]:
     """``generate``'s arguments checked: the set's config.json entries, the depth range to render (None:
     SwissCube's default) and the sensor."""
@@ -337,6 +341,9 @@ def _set_config(
         if not (math.isfinite(noise_scale) and noise_scale >= 0.0):
             raise ValueError(f"noise_scale: expected a finite number >= 0, found {noise_scale}")
         sensor = replace(sensor, noise_scale=float(noise_scale))
+    if not (isinstance(bit_depth, int) and 8 <= bit_depth <= 16):
+        raise ValueError(f"bit_depth: expected an integer from 8 to 16, found {bit_depth!r}")
+    sensor = replace(sensor, bit_depth=bit_depth)
     config.update(sensor.config_entries())  # the defaults write nothing: the sets made before the keys
     if renderer not in RENDERERS:
         raise ValueError(f"renderer: expected one of {list(RENDERERS)}, found {renderer!r}")
@@ -362,7 +369,7 @@ def _set_config(
 
 
 def _list_complete_splits(
-    out: Path, counts: dict[str, int], frames: int, shard: tuple[int, int]
+    out: Path, counts: dict[str, int], frames: int, shard: tuple[int, int], bit_depth: int = 8
 ) -> list[str]:
     """Write the list file of every split whose sequences are all complete (the other shards' count
     too: the last shard to finish lists a split); returns those splits."""
@@ -370,7 +377,7 @@ def _list_complete_splits(
     for split in layout.SPLITS:
         if all(_marker(out, split, i).is_file() for i in range(counts[split])):
             images = [
-                layout.rgb_path(layout.sequence_dir(out, split, i), f)
+                layout.image_path(layout.sequence_dir(out, split, i), f, bit_depth)
                 for i in range(counts[split])
                 for f in range(frames)
             ]
@@ -410,6 +417,7 @@ def generate(
     frame_rate_hz: float | None = None,
     distortion: Distortion = PINHOLE,
     p_earth_in_view: float | None = None,
+    bit_depth: int = 8,
 ) -> dict:
     """Write (or complete) a BOP tree under out_dir; with ``shard=(K, N)`` only sequences K, K + N, ...
     of the plan (the dataset-level files and the complete splits' list files too, as every shard does).
@@ -426,12 +434,14 @@ def generate(
     of motion at another camera rate (the scene's rates are per 5 Hz frame), read by ``eval --track``
     and ``bench``; ``distortion``, a lens (``sim_link.lens``: the same poses and K, the frames through it,
     cam_model and cam_dist in scene_camera.json); ``p_earth_in_view``, the fraction of sequences with
-    the Earth in view (1: always, 0: never; the same poses at every value).
+    the Earth in view (1: always, 0: never; the same poses at every value); ``bit_depth`` over 8, a mono
+    raw sensor's linear counts of that many bits as 16-bit PNG frames under gray/ (``cam_bit_depth`` in
+    scene_camera.json; the same poses).
     """
     out = Path(out_dir)
     counts = {"training": int(train_scenes), "validation": int(val_scenes), "testing": int(test_scenes)}
     k, n = _checked_shard(counts, frames, size, shard)
-    world = (depth_range_d, noise_scale, renderer, spp, frame_rate_hz, distortion, p_earth_in_view)
+    world = (depth_range_d, noise_scale, renderer, spp, frame_rate_hz, distortion, p_earth_in_view, bit_depth)
     config, depth_range_d, sensor = _set_config(frames, size, seed, *world)
     rate = config.get("frame_rate_hz")
     out.mkdir(parents=True, exist_ok=True)
@@ -444,7 +454,7 @@ def generate(
     tasks = [(str(out), split, i, *settings) for split, i in mine if not _marker(out, split, i).is_file()]
     bar = _progress_bar(len(mine) * frames, (len(mine) - len(tasks)) * frames, (k, n)) if progress else None
     run_tasks(_render_task, tasks, workers, bar)
-    listed = _list_complete_splits(out, counts, frames, (k, n))
+    listed = _list_complete_splits(out, counts, frames, (k, n), sensor.bit_depth)
     return {
         "rendered": len(tasks),
         "skipped": len(mine) - len(tasks),
@@ -622,6 +632,15 @@ def _add_world_arguments(p: argparse.ArgumentParser) -> None:
         "(half), or a fraction P in [0, 1]; the same --seed gives the same poses, motion and sensor "
         "whatever the sky (default: mixed)",
     )
+    p.add_argument(
+        "--bit-depth",
+        type=int,
+        default=8,
+        metavar="B",
+        help="the sensor: 8, the colour camera's 8-bit JPEG frames; 9 to 16, a mono raw sensor's linear counts "
+        "of B bits as 16-bit PNG frames under gray/ (scene_camera.json cam_bit_depth B, what `serve` takes as "
+        "mono16 with bit_depth B); the same --seed gives the same poses (default: %(default)s)",
+    )
 
 
 EARTH_CHOICES = {"always": 1.0, "never": 0.0, "mixed": None}
@@ -726,6 +745,7 @@ def main(argv: list[str] | None = None) -> int:
                 frame_rate_hz=args.frame_rate,
                 distortion=lens,
                 p_earth_in_view=args.earth,
+                bit_depth=args.bit_depth,
             )
         except SynthConfigError as exc:
             print(f"flightpose synth: {exc}", file=sys.stderr)

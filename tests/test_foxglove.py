@@ -130,3 +130,44 @@ def test_replay_reads_a_recording_with_or_without_the_view(recording, tmp_path):
     assert {c.topic for _, c, _, _ in _read(bare)} == {"/camera/frames"}
     assert [f.pixels for f in Recording(bare).frames()] == [f.pixels for f in frames]
     assert bare.stat().st_size < 0.75 * path.stat().st_size
+
+
+@pytest.mark.parametrize(
+    "lens, model, D",
+    [
+        (None, "plumb_bob", [0.0] * 5),
+        ({"model": "pinhole", "coefficients": []}, "plumb_bob", [0.0] * 5),
+        (
+            {"model": "plumb_bob", "coefficients": [-0.25, 0.1, 0.0, 0.0, 0.0]},
+            "plumb_bob",
+            [-0.25, 0.1, 0, 0, 0],
+        ),
+        ({"model": "plumb_bob", "coefficients": [0.1] * 8}, "rational_polynomial", [0.1] * 8),
+        (
+            {"model": "fisheye", "coefficients": [-0.05, 0.01, 0.0, 0.0]},
+            "kannala_brandt",
+            [-0.05, 0.01, 0, 0],
+        ),
+    ],
+)
+def test_the_calibration_carries_the_frames_lens(tmp_path, lens, model, D):
+    from mcap.writer import Writer
+
+    header = {
+        "width": 4,
+        "height": 2,
+        "encoding": "mono16",
+        "frame_id": 1,
+        **({"distortion": lens} if lens else {}),
+    }
+    path = tmp_path / "view.mcap"
+    with open(path, "wb") as fh:
+        writer = Writer(fh)
+        writer.start()
+        K = np.array([[100.0, 0, 2.0], [0, 100.0, 1.0], [0, 0, 1]])
+        F.FoxgloveView(writer).frame(header, np.arange(8, dtype="<u2").tobytes(), K, None, 1_000)
+        writer.finish()
+    rows = {c.topic: d for _, c, _, d in _read(path)}
+    image, calib = rows[F.IMAGE_TOPIC], rows[F.CALIBRATION_TOPIC]
+    assert image.step == 8 and image.encoding == "mono16"  # two bytes a sample
+    assert calib.distortion_model == model and list(calib.D) == pytest.approx(D)

@@ -344,18 +344,23 @@ def test_resident_bytes_peak_is_never_below_current():
 
 def test_mono_frames_are_rejected_by_a_colour_model_and_served_by_a_mono_one(target_model, mono_model):
     grey = IMAGE[..., 0].copy()
-    cases = [("mono8", grey), ("jpeg", cv2.imencode(".jpg", grey)[1].tobytes())]
+    raw12 = np.round(4095.0 * (grey / 255.0) ** 2).astype("<u2")  # a 12-bit sensor's linear counts
+    cases = [
+        ("mono8", grey, {}),
+        ("jpeg", cv2.imencode(".jpg", grey)[1].tobytes(), {}),
+        ("mono16", raw12, {"bit_depth": 12}),
+    ]
     with Running(target_model) as r:  # an artifact without input_modes: colour only
-        for fid, (enc, pixels) in enumerate(cases):
-            r.client.send(header(fid, enc), pixels)
+        for fid, (enc, pixels, extra) in enumerate(cases):
+            r.client.send(header(fid, enc, **extra), pixels)
             msg = r.client.next(b"pose")
             assert (msg["frame_id"], msg["status"], msg["reason"]) == (fid, "rejected", "mode_not_supported")
             assert "mono" in msg["detail"], msg["detail"]
         r.client.send(header(9))
         assert r.client.next(b"pose")["status"] == "ok"
     with Running(mono_model) as r:
-        for fid, (enc, pixels) in enumerate(cases):
-            r.client.send(header(fid, enc), pixels)
+        for fid, (enc, pixels, extra) in enumerate(cases):
+            r.client.send(header(fid, enc, **extra), pixels)
             msg = r.client.next(b"pose")
             assert (msg["frame_id"], msg["status"]) == (fid, "ok"), msg
 

@@ -3,7 +3,7 @@
     root/
       models/obj_000001.ply, models_info.json, swisscube_bbox.json (optional)
       training.txt, validation.txt, testing.txt   image paths relative to the list file
-      <split>/seq_XXXXXX/000000/rgb/NNNNNN.jpg
+      <split>/seq_XXXXXX/000000/rgb/NNNNNN.jpg   (a mono raw sensor's set: gray/NNNNNN.png, 16 bits)
                                mask_visib/NNNNNN_GGGGGG.png   (255 = visible, G = index in scene_gt)
                                scene_gt.json, scene_camera.json, scene_gt_info.json
 
@@ -48,6 +48,14 @@ def scene_dir_of(image_path: str | Path) -> Path:
 
 def rgb_path(scene_dir: str | Path, image_id: int) -> Path:
     return Path(scene_dir) / "rgb" / f"{int(image_id):06d}.jpg"
+
+
+def image_path(scene_dir: str | Path, image_id: int, bit_depth: int = 8) -> Path:
+    """A frame's file: the colour JPEG under rgb/ (8 bits), or a mono raw sensor's 16-bit PNG under gray/
+    (``bit_depth`` over 8; scene_camera.json's ``cam_bit_depth`` says how many bits)."""
+    if int(bit_depth) <= 8:
+        return rgb_path(scene_dir, image_id)
+    return Path(scene_dir) / "gray" / f"{int(image_id):06d}.png"
 
 
 def mask_visib_path(scene_dir: str | Path, image_id: int, gt_index: int) -> Path:

@@ -41,6 +41,7 @@ from flightpose.bop.layout import (
 from flightpose.bop.ply import PlyMesh, load_ply
 from flightpose.core.distortion import PINHOLE, Distortion
 from flightpose.core.geometry import NUM_KEYPOINTS
+from flightpose.core.tone import DEFAULT_RESPONSE_GAMMA, wide_to_8bit
 
 # --------------------------------------------------------------------------------------------- JSON
 
@@ -130,11 +131,36 @@ def load_scene_gt(path: str | Path) -> dict[int, list[GtInstance]]:
     return out
 
 
+def read_image(
+    path: str | Path, bit_depth: int = 8, grey: bool = False, response_gamma: float = DEFAULT_RESPONSE_GAMMA
+) -> np.ndarray | None:
+    """A frame file as the pipeline reads it: uint8, BGR (``grey``: one channel); a raw sensor's 16-bit PNG
+    (``bit_depth`` over 8: scene_camera.json's ``cam_bit_depth``) put on the camera response
+    (``flightpose.core.tone.wide_to_8bit``), as the service does with mono16; None when OpenCV cannot read
+    it (``cv2.imread``'s answer)."""
+    import cv2
+
+    if int(bit_depth) <= 8:
+        return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR)
+    samples = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if samples is None:
+        return None
+    if samples.dtype != np.uint16:
+        raise BopFormatError(path, "image", f"a 16-bit PNG (cam_bit_depth {bit_depth})", str(samples.dtype))
+    image = wide_to_8bit(samples, int(bit_depth), response_gamma)
+    if image.ndim == 3 and grey:
+        return cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2GRAY)
+    if image.ndim == 2 and not grey:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    return image
+
+
 @dataclass(frozen=True)
 class CameraInfo:
     K: np.ndarray
     depth_scale: float | None = None
     distortion: Distortion = PINHOLE  # the lens's; K is its pinhole part
+    bit_depth: int = 8  # a mono raw sensor's 16-bit PNG frames hold this many bits (cam_bit_depth)
 
 
 def _distortion(path: Path, image_id: int, e: dict) -> Distortion:
@@ -154,9 +180,18 @@ def _distortion(path: Path, image_id: int, e: dict) -> Distortion:
         raise BopFormatError(path, f"image {image_id} {key}", expected, found) from None
 
 
+def _bit_depth(path: Path, image_id: int, e: dict) -> int:
+    """An entry's ``cam_bit_depth``: the significant bits of a raw sensor's 16-bit frames (9–16; absent: 8,
+    an 8-bit frame)."""
+    bits = e.get("cam_bit_depth", 8)
+    if isinstance(bits, bool) or not isinstance(bits, int) or not 8 <= bits <= 16:
+        raise BopFormatError(path, f"image {image_id} cam_bit_depth", "an integer from 8 to 16", bits)
+    return bits
+
+
 def load_scene_camera(path: str | Path) -> dict[int, CameraInfo]:
-    """scene_camera.json: {image_id: {cam_K: 9 floats row-major, depth_scale?, cam_model?, cam_dist?}}
-    (the lens: :func:`_distortion`)."""
+    """scene_camera.json: {image_id: {cam_K: 9 floats row-major, depth_scale?, cam_model?, cam_dist?,
+    cam_bit_depth?}} (the lens: :func:`_distortion`; the sensor's bits: :func:`_bit_depth`)."""
     path = Path(path)
     out: dict[int, CameraInfo] = {}
     for image_id, e in _image_keyed(path, _load_json(path)).items():
@@ -173,7 +208,12 @@ def load_scene_camera(path: str | Path) -> dict[int, CameraInfo]:
                 path, f"image {image_id} cam_K", "fx, fy > 0 and last row (0, 0, 1)", K.ravel().tolist()
             )
         ds = e.get("depth_scale")
-        out[image_id] = CameraInfo(K, None if ds is None else float(ds), _distortion(path, image_id, e))
+        out[image_id] = CameraInfo(
+            K,
+            None if ds is None else float(ds),
+            _distortion(path, image_id, e),
+            _bit_depth(path, image_id, e),
+        )
     return out
 
 
@@ -330,6 +370,7 @@ class FrameRecord:
     gt_index: int  # index of the object in scene_gt.json[image_id]
     visib: VisibInfo | None = None
     distortion: Distortion = PINHOLE  # the lens the image was taken through (K is its pinhole part)
+    bit_depth: int = 8  # over 8: the image is a raw sensor's 16-bit PNG of this many bits
 
     @property
     def depth_mm(self) -> float:
@@ -350,6 +391,7 @@ class ImageRecord:
     image_id: int
     objects: tuple[GtInstance, ...] = ()
     distortion: Distortion = PINHOLE  # the lens the image was taken through (K is its pinhole part)
+    bit_depth: int = 8  # over 8: the image is a raw sensor's 16-bit PNG of this many bits
 
 
 class BopDataset:
@@ -468,6 +510,7 @@ class BopDataset:
                         gt_index=g,
                         visib=None if infos is None else infos[g],
                         distortion=cam[image_id].distortion,
+                        bit_depth=cam[image_id].bit_depth,
                     )
                 )
         return records
@@ -479,5 +522,9 @@ class BopDataset:
         for image_path, line_no in self._list_entries(name):
             _scene_dir, scene_id, image_id, (gt, cam, _info) = self._listed(list_path, image_path, line_no)
             camera, objects = cam[image_id], tuple(gt[image_id])
-            out.append(ImageRecord(image_path, camera.K, scene_id, image_id, objects, camera.distortion))
+            out.append(
+                ImageRecord(
+                    image_path, camera.K, scene_id, image_id, objects, camera.distortion, camera.bit_depth
+                )
+            )
         return out

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from flightpose.bop.layout import BopFormatError
+from flightpose.bop.reader import read_image
 from flightpose.measure import metrics
 from flightpose.measure.scoring import column, depth_labels
 
@@ -102,7 +103,7 @@ def classify_background(image: np.ndarray, mask: np.ndarray, config: RingConfig 
 def classify_record(rec, config: RingConfig = RingConfig()) -> Background:
     """``classify_background`` of a BOP record: its image file (read grey, as stored: a lens's frame
     and its mask are both the lens's) and its mask_visib; UNKNOWN where either cannot be read."""
-    image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE)
+    image = read_image(rec.image_path, getattr(rec, "bit_depth", 8), grey=True)
     try:
         mask = rec.load_mask()
     except BopFormatError:  # BopMissingFileError included: a set without masks

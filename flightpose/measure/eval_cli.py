@@ -13,11 +13,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from flightpose.bop.layout import BopFormatError
-from flightpose.bop.reader import BopDataset
+from flightpose.bop.reader import BopDataset, read_image
 from flightpose.core.undistort import undistort_image
 from flightpose.measure.eval_report import (
     format_background,
@@ -153,7 +152,7 @@ def write_overlays(
     shots = []
     for i in overlay.pick([rec.depth_mm for rec in records], count):
         rec, row = records[i], frames[i]
-        image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
+        image = read_image(rec.image_path, rec.bit_depth, grey=mono)
         image = undistort_image(image, rec.K, rec.distortion)  # the boxes are the pinhole camera's
         R = np.asarray(row["R"], np.float64).reshape(3, 3) if row.get("R") is not None else None
         t = np.asarray(row["t_mm"], np.float64) if row.get("t_mm") is not None else None

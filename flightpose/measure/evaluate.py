@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from flightpose.bop.layout import BopFormatError, recorded_frame_rate_hz
-from flightpose.bop.reader import BopDataset
+from flightpose.bop.reader import BopDataset, read_image
 from flightpose.core.undistort import undistort_image
 from flightpose.estimate.fusion import FusionConfig
 from flightpose.measure import metrics
@@ -329,12 +329,12 @@ def _read_frame(rec, mono: bool, grey: bool) -> tuple[np.ndarray, bytes | None]:
     its K, as the service does (read in colour, not grey: its file's bytes would reach the detector
     unremapped)."""
     lens = rec.distortion
-    grey = grey and lens.is_pinhole
+    grey = grey and lens.is_pinhole and rec.bit_depth <= 8  # a raw sensor's frame is mono already
     encoded = Path(rec.image_path).read_bytes() if grey else None
     if grey:
         image = cv2.imdecode(np.frombuffer(encoded, np.uint8), cv2.IMREAD_GRAYSCALE)
     else:
-        image = cv2.imread(str(rec.image_path), cv2.IMREAD_GRAYSCALE if mono else cv2.IMREAD_COLOR)
+        image = read_image(rec.image_path, rec.bit_depth, grey=mono or rec.bit_depth > 8)
     if image is None:
         raise BopFormatError(rec.image_path, "image", "an image OpenCV can decode", "undecodable data")
     return undistort_image(image, rec.K, lens), encoded

@@ -306,6 +306,12 @@ _PATH_STEPS = (
 #: the pixel encodings of a frame: payload and camera mode
 _ENCODINGS = (
     ("`mono8`", "`height × width` bytes, one channel", "mono"),
+    (
+        "`mono16`",
+        "`height × width` little-endian 16-bit words, one channel: a raw sensor's linear counts, `bit_depth` "
+        "significant bits (10, 12, 14 or 16; absent: 16); put on the model's camera response before the estimate",
+        "mono",
+    ),
     ("`rgb8`", "`height × width × 3` bytes, R, G, B", "colour"),
     ("`bgr8`", "`height × width × 3` bytes, B, G, R (OpenCV order)", "colour"),
     (
@@ -313,7 +319,11 @@ _ENCODINGS = (
         "a JPEG file of `width × height` (baseline, progressive; 1, 3 or 4 components)",
         "mono if 1 component, else colour",
     ),
-    ("`png`", "a PNG file of `width × height`", "mono if grey (colour type 0 or 4), else colour"),
+    (
+        "`png`",
+        "a PNG file of `width × height`; 16 bits a sample: a raw sensor's linear counts, as `mono16`",
+        "mono if grey (colour type 0 or 4), else colour",
+    ),
 )
 
 

@@ -26,6 +26,7 @@ from typing import Any
 
 import zmq
 
+from flightpose.core.tone import DEFAULT_RESPONSE_GAMMA
 from flightpose.core.undistort import undistort_image
 from flightpose.estimate.record import FrameRecord
 from flightpose.service.config import ServiceConfig
@@ -78,6 +79,9 @@ class Service:
         meta = getattr(model, "metadata", None)
         self.model_name = str(getattr(meta, "object_name", ""))
         self.input_modes = tuple(getattr(meta, "input_modes", COLOUR_ONLY))
+        # the camera response a raw sensor's 16-bit samples are put on (flightpose.wire.pixels.wide_to_8bit)
+        refine = getattr(meta, "refine", None)
+        self.response_gamma = float(getattr(refine, "response_gamma", DEFAULT_RESPONSE_GAMMA))
         self.thread_info: dict[str, Any] = {}
         self._superseded_seen = 0
         # --track is the stream loop (flightpose.loop.flight_loop): acquisition and tracking with a
@@ -276,6 +280,7 @@ class Service:
                 self.input_modes,
                 lambda text: self._decoder_message(header.frame_id, text),
                 grey=grey,
+                response_gamma=self.response_gamma,
             )
             return undistort_image(image, header.intrinsics, header.lens)
         except P.ProtocolError as err:

@@ -1,7 +1,11 @@
-"""Pixels on the wire: a frame payload (raw mono8/rgb8/bgr8, or a JPEG/PNG stream) -> an image.
+"""Pixels on the wire: a frame payload (raw mono8/mono16/rgb8/bgr8, or a JPEG/PNG stream) -> an image.
 
 :func:`decode_pixels` checks a payload against its :class:`~flightpose.wire.protocol.FrameHeader` and the
-camera modes the model accepts, and returns the image (raw payloads as a zero-copy view).
+camera modes the model accepts, and returns the image (raw 8-bit payloads as a zero-copy view).
+A raw sensor's linear samples (``mono16`` or a 16-bit PNG, ``bit_depth`` significant bits) are put on the
+tone curve of the frames the model was made for (:func:`wide_to_8bit`: ``round(255·(v / (2^b − 1))^(1/γ))``,
+γ the camera response the refinement undoes), so that the network and the refinement read them as they read
+an 8-bit camera's frame.
 A JPEG/PNG is measured by its own SOF / IHDR first (:func:`stream_geometry`, a few bytes read), so a
 small file that declares a huge image is refused before any decode; :func:`imdecode_quiet` keeps what
 the decoders print on stderr out of the service's log.
@@ -17,10 +21,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from flightpose.core.tone import DEFAULT_RESPONSE_GAMMA, wide_to_8bit
 from flightpose.wire.protocol import (
     MAX_PIXELS,
     MAX_SIDE,
     RAW_CHANNELS,
+    SAMPLE_BYTES,
     Encoding,
     ProtocolError,
     RejectReason,
@@ -31,7 +37,7 @@ if TYPE_CHECKING:
 
 #: Camera modes (artifact ``input_modes``) and the encodings of each; a JPEG/PNG is mono or colour by
 #: the channels its own header declares.
-RAW_MODE = {Encoding.mono8: "mono", Encoding.rgb8: "colour", Encoding.bgr8: "colour"}
+RAW_MODE = {Encoding.mono8: "mono", Encoding.mono16: "mono", Encoding.rgb8: "colour", Encoding.bgr8: "colour"}
 COLOUR_ONLY = ("colour",)
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -168,12 +174,30 @@ def corruption_report(chatter: str) -> str:
     return ""
 
 
+def png_bit_depth(payload: memoryview | bytes) -> int:
+    """The sample depth (bits) a PNG stream's IHDR declares (the stream checked by ``stream_geometry``)."""
+    return int(memoryview(payload).cast("B")[24])
+
+
+def _checked_range(header: FrameHeader, samples: np.ndarray) -> None:
+    """A ``ProtocolError`` (sample_range) when a 16-bit sample exceeds the header's bit depth."""
+    top = (1 << header.significant_bits) - 1
+    peak = int(samples.max()) if samples.size else 0
+    if peak > top:
+        raise ProtocolError(
+            RejectReason.sample_range,
+            f"bit_depth: {header.significant_bits} bits hold at most {top}, the frame holds {peak}",
+            header.frame_id,
+        )
+
+
 def decode_pixels(
     header: FrameHeader,
     payload: memoryview | bytes,
     modes: Collection[str] = COLOUR_ONLY,
     on_message: Callable[[str], None] | None = None,
     grey: bool = False,
+    response_gamma: float = DEFAULT_RESPONSE_GAMMA,
 ) -> np.ndarray:
     """The image as uint8, H×W (mono) or H×W×3 (BGR). Raw payloads are a read-only view, no copy except
     rgb8 → BGR. A JPEG/PNG is checked against the header by its own SOF / IHDR before it is decoded (so a
@@ -181,14 +205,18 @@ def decode_pixels(
     cv2.imdecode; what the decoder prints on stderr goes to ``on_message`` instead. ``modes``: the camera
     modes the model accepts (artifact ``input_modes``). ``grey``: a colour JPEG/PNG decoded straight to
     grey (no chroma: ~2× faster at 1024²) for the tracking loop's refinement; raw payloads unaffected.
-    Raises :class:`ProtocolError`."""
+    ``response_gamma``: the model's camera response, what 16-bit linear samples are put on
+    (:func:`wide_to_8bit`). Raises :class:`ProtocolError`."""
     if header.encoding in RAW_CHANNELS:
-        return _decode_raw(header, payload, modes)
-    return _decode_stream(header, payload, modes, on_message, grey)
+        return _decode_raw(header, payload, modes, response_gamma)
+    return _decode_stream(header, payload, modes, on_message, grey, response_gamma)
 
 
-def _decode_raw(header: FrameHeader, payload: memoryview | bytes, modes: Collection[str]) -> np.ndarray:
-    """A mono8/rgb8/bgr8 payload: its camera mode and size checked, a read-only view (rgb8: to BGR)."""
+def _decode_raw(
+    header: FrameHeader, payload: memoryview | bytes, modes: Collection[str], gamma: float
+) -> np.ndarray:
+    """A mono8/mono16/rgb8/bgr8 payload: its camera mode and size checked, a read-only view (rgb8: to BGR;
+    mono16: its samples' range checked, then on the 8-bit tone curve)."""
     import cv2
 
     w, h, enc = header.width, header.height, header.encoding
@@ -198,14 +226,20 @@ def _decode_raw(header: FrameHeader, payload: memoryview | bytes, modes: Collect
             f"encoding: {enc.value} is {RAW_MODE[enc]}, the model takes {', '.join(modes)}",
             header.frame_id,
         )
-    c = RAW_CHANNELS[enc]
-    expected = w * h * c
+    c, size = RAW_CHANNELS[enc], SAMPLE_BYTES[enc]
+    expected = w * h * c * size
     if len(payload) != expected:
         raise ProtocolError(
             RejectReason.payload_size,
-            f"{enc.value} {w}x{h}x{c} needs {expected} bytes, found {len(payload)}",
+            f"{enc.value} {w}x{h}x{c}"
+            + (f" of {size} bytes" if size > 1 else "")
+            + f" needs {expected} bytes, found {len(payload)}",
             header.frame_id,
         )
+    if enc is Encoding.mono16:
+        samples = np.frombuffer(payload, dtype="<u2").reshape(h, w)
+        _checked_range(header, samples)
+        return wide_to_8bit(samples, header.significant_bits, gamma)
     image = np.frombuffer(payload, dtype=np.uint8)
     if c == 1:
         return image.reshape(h, w)
@@ -219,9 +253,10 @@ def _decode_stream(
     modes: Collection[str],
     on_message: Callable[[str], None] | None,
     grey: bool,
+    gamma: float,
 ) -> np.ndarray:
     """A JPEG/PNG payload: its own geometry checked against the header, then its camera mode, then
-    decoded."""
+    decoded (a 16-bit PNG: its samples' range checked, then on the 8-bit tone curve)."""
     import cv2
 
     channels = _stream_channels(header, payload)
@@ -232,8 +267,21 @@ def _decode_stream(
             f"the {enc.value} stream has {channels} channel(s), {mode}; the model takes {', '.join(modes)}",
             header.frame_id,
         )
-    flags = cv2.IMREAD_GRAYSCALE if channels == 1 or grey else cv2.IMREAD_COLOR
-    return _imdecode_checked(header, payload, flags, on_message)
+    wide = enc is Encoding.png and png_bit_depth(payload) == 16
+    if enc is Encoding.png and not wide and header.significant_bits != 16 and header.bit_depth != 8:
+        raise ProtocolError(
+            RejectReason.sample_range,
+            f"bit_depth: {header.bit_depth} for a PNG whose IHDR declares {png_bit_depth(payload)} bits",
+            header.frame_id,
+        )
+    if not wide:
+        flags = cv2.IMREAD_GRAYSCALE if channels == 1 or grey else cv2.IMREAD_COLOR
+        return _imdecode_checked(header, payload, flags, on_message)
+    flags = cv2.IMREAD_UNCHANGED if channels == 1 else cv2.IMREAD_ANYDEPTH | cv2.IMREAD_COLOR
+    samples = _imdecode_checked(header, payload, flags, on_message)
+    _checked_range(header, samples)
+    image = wide_to_8bit(samples, header.significant_bits, gamma)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if grey and image.ndim == 3 else image
 
 
 def _stream_channels(header: FrameHeader, payload: memoryview | bytes) -> int:

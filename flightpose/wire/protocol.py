@@ -88,13 +88,21 @@ class Encoding(StrEnum):
     """Pixel encodings of a frame payload."""
 
     mono8 = "mono8"  # H×W bytes, one channel
+    mono16 = (
+        "mono16"  # H×W little-endian 16-bit words, one channel: a raw sensor's linear samples (bit_depth)
+    )
     rgb8 = "rgb8"  # H×W×3 bytes, R, G, B
     bgr8 = "bgr8"  # H×W×3 bytes, B, G, R (OpenCV order)
     jpeg = "jpeg"  # a JPEG file, decoded with cv2.imdecode
     png = "png"  # a PNG file, decoded with cv2.imdecode
 
 
-RAW_CHANNELS = {Encoding.mono8: 1, Encoding.rgb8: 3, Encoding.bgr8: 3}
+RAW_CHANNELS = {Encoding.mono8: 1, Encoding.mono16: 1, Encoding.rgb8: 3, Encoding.bgr8: 3}
+#: bytes of one sample of a raw encoding
+SAMPLE_BYTES = {Encoding.mono8: 1, Encoding.mono16: 2, Encoding.rgb8: 1, Encoding.bgr8: 1}
+#: encodings whose samples are 16-bit words: a header's ``bit_depth`` (9–16) applies to these (and to a PNG
+#: whose IHDR declares 16 bits)
+WIDE_ENCODINGS = (Encoding.mono16, Encoding.png)
 
 
 class TimeBase(StrEnum):
@@ -138,7 +146,7 @@ REJECT_REASONS: dict[str, str] = {
         'a header field is missing, unknown, given twice, of the wrong type (no conversions: `1024.0` or `"1024"` '
         "is not an int) or outside its limits, or `k_convention` is `pixel_centre` without K"
     ),
-    "unknown_encoding": "`encoding` is a string but not one of mono8, rgb8, bgr8, jpeg, png",
+    "unknown_encoding": "`encoding` is a string but not one of " + ", ".join(e.value for e in Encoding),
     "absurd_size": f"width or height outside 1..{MAX_SIDE}, or more than {MAX_PIXELS} pixels",
     "bad_intrinsics": (
         "K is not 3×3, holds NaN/inf, has a non-positive focal length or a last row ≠ [0, 0, 1], "
@@ -146,9 +154,13 @@ REJECT_REASONS: dict[str, str] = {
     ),
     "bad_distortion": "`distortion`'s model is unknown, or its coefficients are not the model's count or hold NaN/inf",
     "unknown_camera": "`camera_id` is not a known camera",
-    "payload_size": "a raw payload's size is not width × height × channels",
+    "payload_size": "a raw payload's size is not width × height × channels × bytes a sample (2 for mono16)",
+    "sample_range": (
+        "a mono16 sample or 16-bit PNG value above 2^bit_depth − 1 (the header's `bit_depth`, 16 when absent), "
+        "or a `bit_depth` over 8 for a PNG whose IHDR declares 8 bits"
+    ),
     "mode_not_supported": (
-        "the frame's camera mode (mono: mono8 or a 1-channel JPEG/PNG; colour: rgb8, bgr8 or a 3-channel "
+        "the frame's camera mode (mono: mono8, mono16 or a 1-channel JPEG/PNG; colour: rgb8, bgr8 or a 3-channel "
         "JPEG/PNG) is not one the model was trained for (its `input_modes`, `flightpose info`)"
     ),
     "decode_failed": (
@@ -269,6 +281,14 @@ class FrameHeader(_Inbound):
         default=None,
         exclude_if=lambda v: v is None,  # a frame without it packs as before the field
     )
+    bit_depth: int | None = _f(
+        "significant bits of each sample of a mono16 frame or a 16-bit PNG (a 10-, 12- or 14-bit sensor's linear "
+        "counts in the low bits of 16-bit words; absent or null: 16); with an 8-bit encoding absent, null or 8",
+        default=None,
+        ge=8,
+        le=16,
+        exclude_if=lambda v: v is None,  # a frame without it packs as before the field
+    )
     gt_R: list[list[float]] | None = _f(
         "ground-truth rotation model→camera (3×3 row-major, 9 finite numbers), simulation and replay only",
         default=None,
@@ -288,6 +308,19 @@ class FrameHeader(_Inbound):
     )
 
     _encoding_is_a_string = field_validator("encoding", mode="before")(_string_enum)
+
+    @field_validator("bit_depth")
+    @classmethod
+    def _bit_depth_of_the_encoding(cls, v, info: ValidationInfo):
+        enc = info.data.get("encoding")
+        if v is None or v == 8 or enc is None or enc in WIDE_ENCODINGS:
+            return v
+        raise ValueError(f"expected absent or 8 for the 8-bit encoding {enc.value}, found {v}")
+
+    @property
+    def significant_bits(self) -> int:
+        """The bits of a 16-bit sample that carry the image (``bit_depth``, 16 when absent)."""
+        return 16 if self.bit_depth is None else int(self.bit_depth)
 
     @field_validator("k_convention", mode="before")
     @classmethod
