@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from export.augment import AugmentConfig, geometric, photometric
 from export.targets import Instance, assign_targets
-from flightpose.bop.reader import BopDataset
+from flightpose.bop.reader import BopDataset, read_image
 from flightpose.core.camera import (
     VirtualCamera,
     internal_warp,
@@ -180,7 +180,7 @@ def _cache_image(
     """Decode image ``i`` (at ``path``, its records ``recs``) and write each of its entries: the image and
     instance masks warped into the entry's camera, and every instance's pose in that camera."""
     w, h = size_wh
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    image = read_image(path, recs[0].bit_depth)  # a raw sensor's 16-bit frame on the camera response
     if image is None:
         raise ValueError(f"{path}: expected an image OpenCV can decode, found undecodable data")
     K, lens = np.asarray(recs[0].K, np.float64), recs[0].distortion

@@ -366,6 +366,7 @@ def bop_frames(
             encoding=encoding,
             K=np.asarray(rec.K, np.float64).tolist(),
             distortion=None if rec.distortion.is_pinhole else rec.distortion.as_dict(),
+            bit_depth=rec.bit_depth if rec.bit_depth > 8 else None,  # a raw sensor's 16-bit PNG
             gt_R=np.asarray(rec.R).tolist(),
             gt_t_m=(np.asarray(rec.t_mm, np.float64) * 1e-3).tolist(),
         )
