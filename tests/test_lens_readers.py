@@ -16,6 +16,7 @@ from flightpose.bop.reader import BopDataset
 from flightpose.core.distortion import PINHOLE, Distortion
 from flightpose.core.undistort import undistort_image
 from flightpose.measure.bench_frames import encode_frames, frame_image, spread, stream
+from flightpose.wire.pixels import decode_pixels
 
 BARREL = Distortion("plumb_bob", (-0.25, 0.0, 0.0, 0.0, 0.0))
 MODES = ("colour", "mono")  # an artifact taking either camera mode
@@ -52,7 +53,7 @@ def _decoded(jpeg: bytes) -> np.ndarray:
     return cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
 
 
-@pytest.mark.parametrize("encoding", ["jpeg", "bgr8", "mono8"])
+@pytest.mark.parametrize("encoding", ["jpeg", "bgr8", "mono8", "mono16"])
 def test_bench_sends_a_lens_frame_with_its_lens_and_reads_it_remapped(twins, encoding):
     """bench's frames of a lens set carry the record's lens; sent in any encoding, its header says so and
     the image bench's runner gives the pipeline (``frame_image``, the service's decode) is the file
@@ -63,8 +64,13 @@ def test_bench_sends_a_lens_frame_with_its_lens_and_reads_it_remapped(twins, enc
     assert frame.header.lens == BARREL
     np.testing.assert_array_equal(K, got.frames[0][1])
     raw = _decoded(got.frames[0][0])
-    if encoding == "mono8":
+    if encoding in ("mono8", "mono16"):
         raw = cv2.cvtColor(raw, cv2.COLOR_BGR2GRAY)
+    if encoding == "mono16":  # 12 linear bits and back: the darkest levels move by a level or two
+        assert frame.header.bit_depth == 12
+        back = decode_pixels(frame.header.model_copy(update={"distortion": None}), frame.payload, MODES)
+        assert np.abs(back.astype(int) - raw).max() <= 2
+        raw = back
     image = frame_image(frame, MODES)
     np.testing.assert_array_equal(image, undistort_image(raw, K, BARREL))
     assert image.shape == raw.shape and np.abs(image.astype(int) - raw.astype(int)).max() > 50

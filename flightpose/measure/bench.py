@@ -23,7 +23,8 @@ one that flies.
 
 **Single frames** (``--no-track``, and an artifact without a refinement mesh by default): MLPerf
 SingleStream, one frame at a time, the next when the last pose is out — decode (the service's own
-``decode_pixels``: cv2.imdecode for JPEG, a zero-copy view for raw ``--encoding bgr8`` / ``mono8``; a
+``decode_pixels``: cv2.imdecode for JPEG, a zero-copy view for raw ``--encoding bgr8`` / ``mono8`` (``mono16``: a
+table read a pixel); a
 lens's frame then remapped to its pinhole camera, ``flightpose.core.undistort``) → warp to the internal
 camera → ONNX session → fusion (→ sensor camera) → the pose filter's update.
 
@@ -518,8 +519,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--encoding",
         choices=ENCODINGS,
         default="jpeg",
-        help="how the frames arrive: the JPEG files as they are, or their raw pixels (bgr8, mono8), as a "
-        "camera link sends them; decode is then the service's zero-copy view (default: %(default)s)",
+        help="how the frames arrive: the JPEG files as they are, or their raw pixels (bgr8, mono8; mono16: a "
+        "12-bit raw sensor's linear counts), as a camera link sends them; decode is then the service's "
+        "zero-copy view (mono16: its tone table) (default: %(default)s)",
     )
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     return p

@@ -18,6 +18,7 @@ import numpy as np
 
 from flightpose.core.distortion import PINHOLE
 from flightpose.core.intrinsics import SWISSCUBE_SENSOR
+from flightpose.core.tone import DEFAULT_RESPONSE_GAMMA
 from flightpose.core.undistort import undistort_image
 from flightpose.wire import protocol as P
 from flightpose.wire.pixels import decode_pixels
@@ -250,7 +251,9 @@ def synthetic_frames(
 
 
 #: Frame encodings bench can send: the file's own JPEG bytes, or the raw pixels a camera link delivers.
-ENCODINGS = ("jpeg", "bgr8", "mono8")
+ENCODINGS = ("jpeg", "bgr8", "mono8", "mono16")
+#: the bits of the raw sensor bench's mono16 frames stand for (its linear counts, from the 8-bit grey)
+MONO16_BITS = 12
 
 
 class Frame:
@@ -265,7 +268,8 @@ class Frame:
 
 def encode_frames(jpegs: list[tuple], encoding: str) -> list[tuple[Frame, np.ndarray]]:
     """The frames (JPEG bytes, K[, lens]) as payloads of ``encoding``: JPEG as they are, raw bgr8 / mono8
-    decoded once here, before the clock (a camera link sends pixels, not files); a lens with distortion
+    decoded once here, before the clock (a camera link sends pixels, not files); mono16 the grey frame's
+    linear counts of a 12-bit raw sensor (the camera response undone, ``bit_depth`` 12); a lens with distortion
     goes in the header (``distortion``), its pixels as they are, for the service to remap."""
     import cv2
 
@@ -282,8 +286,12 @@ def encode_frames(jpegs: list[tuple], encoding: str) -> list[tuple[Frame, np.nda
             payload = jpeg
         elif encoding == "bgr8":
             payload = image.tobytes()
-        else:
+        elif encoding == "mono8":
             payload = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).tobytes()
+        else:
+            grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype(np.float64) / 255.0
+            top = (1 << MONO16_BITS) - 1
+            payload = np.round(top * grey**DEFAULT_RESPONSE_GAMMA).astype("<u2").tobytes()
         header = P.FrameHeader(
             protocol=P.PROTOCOL_VERSION,
             frame_id=i,
@@ -293,6 +301,7 @@ def encode_frames(jpegs: list[tuple], encoding: str) -> list[tuple[Frame, np.nda
             encoding=encoding,
             K=np.asarray(K, np.float64).tolist(),
             distortion=None if lens.is_pinhole else lens.as_dict(),
+            bit_depth=MONO16_BITS if encoding == "mono16" else None,
         )
         out.append((Frame(header, payload), np.asarray(K, np.float64)))
     return out
