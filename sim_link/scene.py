@@ -80,9 +80,11 @@ class SceneConfig:
     def K(self) -> np.ndarray:
         return intrinsics_from_fov(self.width, self.height, self.diagonal_fov_deg)
 
-    def with_size(self, size: int) -> SceneConfig:
-        """The same camera (same field of view) at another square resolution."""
-        return replace(self, width=int(size), height=int(size))
+    def with_size(self, size: int | tuple[int, int]) -> SceneConfig:
+        """The same camera (same diagonal field of view) at another resolution: ``size`` square, or
+        (width, height)."""
+        w, h = (size, size) if isinstance(size, int) else size
+        return replace(self, width=int(w), height=int(h))
 
 
 class FrameState(NamedTuple):

@@ -114,15 +114,35 @@ def _marker(out: Path, split: str, index: int) -> Path:
     return out / STATE_DIR / "done" / f"{split}_seq_{index:06d}"
 
 
+#: an image size: square (one side) or (width, height)
+Size = int | tuple[int, int]
+
+
+def size_wh(size: Size) -> tuple[int, int]:
+    """(width, height) of a ``size``."""
+    if isinstance(size, int):
+        return int(size), int(size)
+    w, h = size
+    return int(w), int(h)
+
+
+def _size_json(size: Size) -> int | list[int]:
+    """config.json's ``size``: one number for a square set (as every set before non-square ones), else
+    [width, height]."""
+    w, h = size_wh(size)
+    return w if w == h else [w, h]
+
+
 def scene_config(
-    size: int,
+    size: Size,
     depth_range_d: tuple[float, float] | None = None,
     sensor: SensorConfig | None = None,
     frame_rate_hz: float | None = None,
     distortion: Distortion = PINHOLE,
     p_earth_in_view: float | None = None,
 ) -> SceneConfig:
-    """The scene set-up of a set: SwissCube's camera at ``size``², the depth range (in target diameters)
+    """The scene set-up of a set: SwissCube's camera (its diagonal field of view) at ``size`` (square, or
+    (width, height)), the depth range (in target diameters)
     SwissCube's 1–10 d unless given, the default sensor and the reference frame rate unless given, the
     lens ``distortion`` (pinhole unless given), the fraction of sequences with the Earth in view (the
     scenes' own unless given)."""
@@ -161,7 +181,7 @@ def render_sequence(
     split: str,
     index: int,
     frames: int,
-    size: int,
+    size: Size,
     seed: int,
     depth_range_d: tuple[float, float] | None = None,
     sensor: SensorConfig | None = None,
@@ -304,7 +324,7 @@ def _check_config(out: Path, config: dict, shard: tuple[int, int]) -> None:
         if found != config:
             raise SynthConfigError(
                 f"{path}: this folder holds a set made with {found}; expected {config}. "
-                "Use another --out, or the same --seed/--frames/--size/--depth-range/--noise-scale/--renderer/--spp/"
+                "Use another --out, or the same --seed/--frames/--size/--depth-range/--noise-scale/--renderer/--spp/--bit-depth/"
                 "--frame-rate/--distortion/--earth to resume."
             )
     else:
@@ -326,7 +346,12 @@ def _set_config(
 ) -> tuple[dict, tuple[float, float] | None, SensorConfig]:
     """``generate``'s arguments checked: the set's config.json entries, the depth range to render (None:
     SwissCube's default) and the sensor."""
-    config = {"format_version": FORMAT_VERSION, "seed": int(seed), "frames": int(frames), "size": int(size)}
+    config = {
+        "format_version": FORMAT_VERSION,
+        "seed": int(seed),
+        "frames": int(frames),
+        "size": _size_json(size),
+    }
     if depth_range_d is not None:
         lo, hi = (float(z) for z in depth_range_d)
         if not 0.0 < lo < hi:
@@ -386,9 +411,11 @@ def _list_complete_splits(
     return listed
 
 
-def _checked_shard(counts: dict[str, int], frames: int, size: int, shard: tuple[int, int]) -> tuple[int, int]:
+def _checked_shard(
+    counts: dict[str, int], frames: int, size: Size, shard: tuple[int, int]
+) -> tuple[int, int]:
     """The shard (K, N), after checking it and the plan's sizes (scene counts, frames, size)."""
-    if min(counts.values()) < 0 or frames < 1 or size < 16:
+    if min(counts.values()) < 0 or frames < 1 or min(size_wh(size)) < 16:
         raise ValueError(
             "expected scene counts >= 0, frames >= 1, size >= 16; "
             f"found {counts}, frames {frames}, size {size}"
@@ -449,7 +476,7 @@ def generate(
     _write_models(out, (k, n))
     plan = [(split, i) for split in layout.SPLITS for i in range(counts[split])]
     mine = plan[k::n]
-    settings = (int(frames), int(size), int(seed), depth_range_d, sensor, renderer, int(spp), rate)
+    settings = (int(frames), size_wh(size), int(seed), depth_range_d, sensor, renderer, int(spp), rate)
     settings += (distortion, config.get("p_earth_in_view"))  # render_sequence's, after (out, split, index)
     tasks = [(str(out), split, i, *settings) for split, i in mine if not _marker(out, split, i).is_file()]
     bar = _progress_bar(len(mine) * frames, (len(mine) - len(tasks)) * frames, (k, n)) if progress else None
@@ -473,7 +500,7 @@ def _progress_bar(total: int, done: int, shard: tuple[int, int]):
 
 
 def write_preview(
-    path, seed: int = 0, size: int = 1024, tile: int = 256, n: int = 16, distortion: Distortion = PINHOLE
+    path, seed: int = 0, size: Size = 1024, tile: int = 256, n: int = 16, distortion: Distortion = PINHOLE
 ) -> Path:
     """A contact sheet of ``n`` frames from near (1 d) to far (10 d), each labelled with its depth (through
     the lens ``distortion``)."""
@@ -504,7 +531,7 @@ def write_preview(
 
 def bench(
     frames: int = 60,
-    size: int = 1024,
+    size: Size = 1024,
     seed: int = 0,
     repeats: int = 3,
     renderer: str = "numpy",
@@ -532,7 +559,7 @@ def bench(
         per_frame.append(min(times))
     ms = np.array(per_frame) * 1e3
     return {
-        "size": size,
+        "size": list(size_wh(size)),
         "frames": frames,
         "renderer": renderer if shader is None else f"{renderer} {spp} spp",
         "depth_range_d": list(cfg.depth_range_d),
@@ -562,8 +589,11 @@ def _add_set_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--size",
         type=int,
-        default=1024,
-        help="square image size; K scales with it, 100° FOV (default: %(default)s)",
+        nargs="+",
+        default=[1024],
+        metavar=("W", "H"),
+        help="image size: W (square) or W H (e.g. 1920 1200); K scales with it, SwissCube's 100° diagonal field "
+        "of view, the principal point at the centre (default: 1024)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the scenes (default: %(default)s)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
@@ -708,6 +738,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if len(args.size) > 2:
+        build_parser().error(f"--size: expected W or W H, found {len(args.size)} numbers {args.size}")
+    args.size = args.size[0] if len(args.size) == 1 else tuple(args.size)
     try:
         lens = PINHOLE if args.distortion is None else parse_distortion(args.distortion)
     except ValueError as exc:
@@ -717,7 +750,7 @@ def main(argv: list[str] | None = None) -> int:
         r = bench(args.bench, args.size, args.seed, repeats, args.renderer, args.spp, args.depth_range)
         near, far = r["depth_range_d"]
         print(
-            f"flightpose synth: render {r['size']}x{r['size']} ({r['renderer']}), {r['frames']} frames over "
+            f"flightpose synth: render {r['size'][0]}x{r['size'][1]} ({r['renderer']}), {r['frames']} frames over "
             f"{near:g}-{far:g} d: "
             f"median {r['median_ms']:.1f} ms, mean {r['mean_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms, "
             f"{r['frames_per_s']:.1f} frames/s"
