@@ -8,7 +8,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from flightpose.core.geometry import rodrigues_to_matrix
 from flightpose.measure.metrics import add
 from flightpose.refine.edge_model import EdgeModel
 from flightpose.refine.edge_search import search_edges
@@ -17,6 +16,7 @@ from flightpose.refine.region import RegionModel, contour_weights
 from flightpose.refine.roi_pyramid import roi_pyramid
 from sim_link.scene import SceneSampler, render_frame
 from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
+from tests.test_refine import _perturbed
 
 D = build_swisscube().diameter
 BAND_MM = 5.5
@@ -97,14 +97,6 @@ def _limb_state(depth_d: float = 3.0, inside_deg: float = 2.0):
             e_new = (math.cos(limb) * u + math.sin(limb) * side) * np.linalg.norm(e)
             return s._replace(t_mm=u * depth_d * D, blur_sigma_px=0.5, earth_center_cam_km=e_new)
     raise AssertionError("no such frame in 200 sequences")
-
-
-def _perturbed(R, t, deg=3.0, range_frac=0.01, lateral_frac=0.005):
-    axis = np.array([0.6, -0.48, 0.64])
-    R1 = rodrigues_to_matrix(axis / np.linalg.norm(axis) * math.radians(deg)) @ R
-    r = float(np.linalg.norm(t))
-    side = np.cross(t, [0.0, 1.0, 0.0])
-    return R1, t * (1.0 + range_frac) + side / np.linalg.norm(side) * lateral_frac * r
 
 
 def test_converges_with_the_earth_limb_crossing_the_target(refiner):
