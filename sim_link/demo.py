@@ -25,6 +25,9 @@ import time
 from pathlib import Path
 
 DEFAULT_MODEL = "models/cube.onnx"
+#: the demo camera's side: the SwissCube sensor (100° diagonal field of view) at the resolution the artifact
+#: is made and calibrated for (``--size 512``: half of it, the far target in half the pixels)
+DEFAULT_SIZE = 1024
 
 
 def _serve_command(model: str, threads: int) -> list[str]:
@@ -153,6 +156,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=5.0, help="camera frame rate, Hz (default: %(default)s)")
     p.add_argument("--threads", type=int, default=2, help="service compute threads (default: %(default)s)")
     p.add_argument(
+        "--size",
+        type=int,
+        default=DEFAULT_SIZE,
+        help="the camera: SwissCube's optics (100° diagonal field of view) at SIZE² pixels; the artifact is made "
+        "for 1024², a smaller sensor sees the far target in fewer pixels (default: %(default)s)",
+    )
+    p.add_argument(
         "--encoding",
         choices=("bgr8", "jpeg"),
         default="bgr8",
@@ -190,7 +200,7 @@ def _log_tail(path: Path, n: int = 15) -> str:
 
 
 def _run(args, log_path: Path, keep_log: bool) -> int:
-    from sim_link.camera_link import DEMO_SIZE, approach_frames, approach_target
+    from sim_link.camera_link import approach_frames, approach_target
     from sim_link.replay import OverlayCollector, format_report, print_overlays, replay
 
     print(
@@ -209,10 +219,10 @@ def _run(args, log_path: Path, keep_log: bool) -> int:
         print(
             f"camera: {args.frames} frames rendered live, as the camera takes them, on a scripted approach "
             f"from 10 d to 1 d (d = the target's diameter, {target.diameter_mm:.1f} mm), "
-            f"{DEMO_SIZE}x{DEMO_SIZE} {args.encoding} at {args.rate:g} Hz; one line a second:",
+            f"the SwissCube camera at {args.size}x{args.size}, {args.encoding} at {args.rate:g} Hz; one line a second:",
             flush=True,
         )
-        frames = approach_frames(args.frames, args.rate, encoding=args.encoding)
+        frames = approach_frames(args.frames, args.rate, size=args.size, encoding=args.encoding)
         collector = OverlayCollector(LiveLine(args.frames, target))
         first = next(frames)  # the renderer's first frame builds its caches: not on the camera's clock
         report = replay(
