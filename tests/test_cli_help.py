@@ -35,6 +35,7 @@ SCRIPTS = [
     "scripts/integrity.py",
     "benchmarks/fusion_bench.py",
     "benchmarks/track_bench.py",
+    "benchmarks/service_overhead_bench.py",
 ]
 
 
