@@ -239,6 +239,10 @@ def test_replay_with_track_reports_the_tracked_section(at_rest):
     assert tracked["lag_frames"] is None and raw["lag_frames"] is None  # the truth does not move
     for table in (raw, tracked):  # NEES under each pose's own covariance: finite, of the order of 6 dof
         assert 1.0 < table["nees_mean"] < 100.0 and 1.0 < table["nees_median"] < 100.0
+    # each filtered frame carries its own NEES, the values the table's statistics are made of
+    per_frame = [f["nees"] for f in report["tracked_frames"]]
+    assert all(v is not None and v > 0 for v in per_frame)
+    assert np.median(per_frame) == pytest.approx(tracked["nees_median"], rel=1e-9)
     assert isinstance(tracked["gated_out"], int) and 0 <= tracked["gated_out"] < N // 2
     assert tracked["n_messages"] == N and tracked["n_sequences"] == 1
     assert tracked["tracking_pct"] > 50.0  # confirmed after 3 agreeing measurements

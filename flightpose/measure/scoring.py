@@ -262,8 +262,11 @@ def _filter_sequence(
     return steps
 
 
-def _tracked_frame(rec, est, r, pts: np.ndarray, image: str) -> dict[str, Any]:
-    """The per-frame record of a filtered pose (tracker result `r`), as `evaluate` writes a raw one."""
+def _tracked_frame(
+    rec, est, r, pts: np.ndarray, image: str, nees_value: float | None = None
+) -> dict[str, Any]:
+    """The per-frame record of a filtered pose (tracker result `r`; `nees_value` its NEES against the truth),
+    as `evaluate` writes a raw one."""
     has = r.has_track
     return {
         "image": image,
@@ -273,6 +276,7 @@ def _tracked_frame(rec, est, r, pts: np.ndarray, image: str) -> dict[str, Any]:
         "mode": r.mode,
         "gated_out": bool(r.gated_out),
         "mahalanobis": float(r.mahalanobis) if np.isfinite(r.mahalanobis) else None,
+        "nees": float(nees_value) if nees_value is not None and np.isfinite(nees_value) else None,
         **record_errors(r.R if has else None, r.t if has else None, rec, pts),
     }
 
@@ -350,10 +354,10 @@ def score_tracked(
         for i, (m, r) in zip(idx, steps, strict=True):
             rec, est = records[i], estimates[i]
             raw = StreamPose(est.R, est.t) if est.ok else None
-            scores.add(rec.R, rec.t_mm, raw, r if r.has_track else None, m)
+            value = scores.add(rec.R, rec.t_mm, raw, r if r.has_track else None, m)
             track_results.append(r)
             image = images[i] if images is not None else str(rec.image_path)
-            tracked[i] = _tracked_frame(rec, est, r, pts, image)
+            tracked[i] = _tracked_frame(rec, est, r, pts, image, value)
         scores.end_sequence()
 
     frames = [f for f in tracked if f is not None]
