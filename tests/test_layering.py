@@ -10,7 +10,7 @@ imports anywhere in it: at module level, inside a function, under ``TYPE_CHECKIN
   any module of A imports any module of B);
 - no re-export façade: no module-level ``__getattr__``, no imported name in an ``__all__``, and every name
   imported from a flightpose module is imported from the module that defines it;
-- a wire client (protocol, codec, pose, telemetry) loads neither OpenCV nor ONNX Runtime nor the estimator.
+- a wire client (protocol, housekeeping, codec, pose, telemetry) loads neither OpenCV nor ONNX Runtime nor the estimator.
 """
 
 import ast
@@ -274,6 +274,7 @@ def test_no_reexport_facade(path):
 
 WIRE_CLIENTS = (
     "flightpose.wire.protocol",
+    "flightpose.wire.housekeeping",
     "flightpose.wire.codec",
     "flightpose.wire.pose",
     "flightpose.wire.telemetry",

@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flightpose.service import protocol_doc
+from flightpose.wire import housekeeping as H
 from flightpose.wire import protocol as P
 from flightpose.wire import telemetry as T
 from flightpose.wire.codec import decode_header, encode_frame, split_frame
@@ -580,13 +581,13 @@ def test_output_messages_pack_to_plain_msgpack():
     back = msgpack.unpackb(P.pack(pose))
     assert back["reason"] == "payload_size" and back["stamp"] == {"sec": 1, "nanosec": 7, "base": "unix"}
     assert set(back) == set(P.PoseMessage.model_fields) and set(back["timings_ms"]) == set(T.STAGE_NAMES)
-    assert {"seq"} <= set(P.PoseMessage.model_fields) & set(P.EventMessage.model_fields)
-    assert "seq" in P.HealthMessage.model_fields and back["seq"] == 0
+    assert {"seq"} <= set(P.PoseMessage.model_fields) & set(H.EventMessage.model_fields)
+    assert "seq" in H.HealthMessage.model_fields and back["seq"] == 0
 
 
 def test_every_declaration_is_unique_and_complete():
     assert len({e.id for e in T.EVENTS}) == len(T.EVENTS) and len({e.name for e in T.EVENTS}) == len(T.EVENTS)
-    assert set(P.Severity.__args__) == {s.value for s in T.Severity}  # the wire's and the table's
+    assert set(H.Severity.__args__) == {s.value for s in T.Severity}  # the wire's and the table's
     assert len({c.name for c in T.COUNTERS}) == len(T.COUNTERS)
     assert list(P.StageTimes.model_fields) == list(T.STAGE_NAMES)  # the pose message's timings_ms, in order
     assert all(c.unit and c.meaning for c in T.COUNTERS) and all(P.REJECT_REASONS.values())
@@ -729,7 +730,7 @@ def test_protocol_doc_is_current_and_lists_every_declaration():
     assert protocol_doc.main(["--check", str(ROOT / "docs" / "protocol.md")]) == 0
     for name in [e.name for e in T.EVENTS] + [c.name for c in T.COUNTERS] + list(P.REJECT_REASONS):
         assert f"`{name}`" in doc
-    for model in (P.FrameHeader, P.PoseMessage, P.EventMessage, P.HealthMessage):
+    for model in (P.FrameHeader, P.PoseMessage, H.EventMessage, H.HealthMessage):
         for field in model.model_fields:
             assert f"| `{field}` |" in doc
     assert f"# flightpose wire protocol, version {P.PROTOCOL_VERSION}" in doc

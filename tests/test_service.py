@@ -30,6 +30,7 @@ from flightpose.estimate.model import load_model
 from flightpose.estimate.pipeline import Estimator
 from flightpose.service.config import ServiceConfig
 from flightpose.service.service import Service
+from flightpose.wire import housekeeping as H
 from flightpose.wire import protocol as P
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -303,7 +304,7 @@ def test_events_are_filled_from_the_table_and_a_wrong_call_raises_before_anythin
         service.event("FRAME_STALE", frame_id=5, age_ms=250.04, deadline_ms=200.0)
         topic, body = rx.recv_multipart()
         msg = msgpack.unpackb(body)
-        expected = P.EventMessage(
+        expected = H.EventMessage(
             seq=before[0][P.EVENT_TOPIC],
             id=6,
             name="FRAME_STALE",

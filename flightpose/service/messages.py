@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from flightpose.estimate.record import FrameRecord
+from flightpose.wire import housekeeping as H
 from flightpose.wire import protocol as P
 from flightpose.wire import telemetry as T
 from flightpose.wire.pose import pose_message
@@ -62,10 +63,10 @@ def log_event(name: str, /, **fields: Any) -> None:
 # ---- published messages -------------------------------------------------------------------------
 
 
-def event_message(seq: int, ev: T.EventDef, text: str, throttled: int) -> P.EventMessage:
+def event_message(seq: int, ev: T.EventDef, text: str, throttled: int) -> H.EventMessage:
     """Topic event's message for the declared event ``ev`` (its ``text`` filled in; ``throttled``: the
     occurrences its throttle suppressed since the last one sent), stamped now."""
-    return P.EventMessage(
+    return H.EventMessage(
         seq=seq,
         id=ev.id,
         name=ev.name,
@@ -76,13 +77,13 @@ def event_message(seq: int, ev: T.EventDef, text: str, throttled: int) -> P.Even
     )
 
 
-def latency_stats(latencies_ms: Iterable[float]) -> P.LatencyStats:
+def latency_stats(latencies_ms: Iterable[float]) -> H.LatencyStats:
     """A health message's end-to-end latency percentiles (ms) over the window of answered frames."""
     lat = np.asarray(latencies_ms, dtype=np.float64)
     if not lat.size:
-        return P.LatencyStats()
+        return H.LatencyStats()
     p50, p90, p99 = (float(v) for v in np.percentile(lat, [50, 90, 99]))
-    return P.LatencyStats(count=int(lat.size), p50=p50, p90=p90, p99=p99, max=float(lat.max()))
+    return H.LatencyStats(count=int(lat.size), p50=p50, p90=p90, p99=p99, max=float(lat.max()))
 
 
 def resident_bytes() -> tuple[int, int]:

@@ -41,6 +41,7 @@ from flightpose.service.messages import (
 )
 from flightpose.service.receiver import MONITORED, LatestFrame, LinkWatch, Receiver, attach
 from flightpose.track.filter import Tracker
+from flightpose.wire import housekeeping as H
 from flightpose.wire import protocol as P
 from flightpose.wire import telemetry as T
 from flightpose.wire.codec import decode_header, split_frame
@@ -160,12 +161,12 @@ class Service:
         self._publish(P.EVENT_TOPIC, event_message(self.seq[P.EVENT_TOPIC], ev, text, suppressed))
         self.counters.inc("event_messages")
 
-    def health(self, final: bool = False) -> P.HealthMessage:
+    def health(self, final: bool = False) -> H.HealthMessage:
         """Publish the health report (``final``: the last one, as the service stops) and return it."""
         rss, peak = resident_bytes()
         self._rss_peak = max(self._rss_peak, peak)
         counters = self.counters.snapshot()
-        msg = P.HealthMessage(
+        msg = H.HealthMessage(
             seq=self.seq[P.HEALTH_TOPIC],
             stamp=P.Stamp.from_ns(time.time_ns()),
             uptime_s=(time.monotonic_ns() - self.started_ns) / 1e9,

@@ -11,14 +11,16 @@ Frames in (to the service's SUB socket), either of:
   ``ZMQ_CONFLATE`` links, which keep only one part of a message).
 
 Out (from the service's one PUB socket): multipart ``[topic, body]`` with topic ``pose``, ``event`` or
-``health`` and body a msgpack map (:class:`PoseMessage`, :class:`EventMessage`, :class:`HealthMessage`),
+``health`` and body a msgpack map (:class:`PoseMessage`; the housekeeping ``EventMessage`` and ``HealthMessage``
+of :mod:`flightpose.wire.housekeeping`),
 each with a per-topic ``seq`` (0, 1, 2, … from start-up: a gap is a lost message).
 
 Versions: :data:`PROTOCOL_VERSION` changes whenever a field is added, removed or changes its type or
 meaning; a frame must carry exactly the service's version.
 
 This module holds the declarations: the version, topics and limits, the encodings and clocks, the
-reject reasons, the known cameras and the message models, with their msgpack codec. The code that
+reject reasons, the known cameras and the frame and pose models, with their msgpack codec (the event and
+health models: :mod:`flightpose.wire.housekeeping`). The code that
 turns bytes into them lives beside it, each in its own module, which builds on this one:
 :mod:`flightpose.wire.codec` (a frame's parts and its header), :mod:`flightpose.wire.pixels` (its payload)
 and :mod:`flightpose.wire.pose` (pose fields in the runtime's units).
@@ -196,16 +198,16 @@ class ProtocolError(ValueError):
         super().__init__(f"{reason.value}: {text}")
 
 
-def _f(description: str, unit: str = "", **kwargs: Any) -> Any:
+def described(description: str, unit: str = "", **kwargs: Any) -> Any:
     """A documented field: the description and unit go into docs/protocol.md."""
     return Field(description=description, json_schema_extra={"unit": unit}, **kwargs)
 
 
-class _Message(BaseModel):
+class WireMessage(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class _Inbound(_Message):
+class _Inbound(WireMessage):
     """What a client sends: strict types, as the doc writes them (an int is never a float or a string)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
@@ -221,9 +223,9 @@ def _string_enum(v: Any) -> Any:
 class Stamp(_Inbound):
     """A point in time on a named clock (ROS builtin_interfaces/Time plus an F´ time base)."""
 
-    sec: int = _f("whole seconds since the epoch of `base`", "s")
-    nanosec: int = _f("nanoseconds within the second", "ns", ge=0, lt=1_000_000_000)
-    base: TimeBase = _f("the clock: " + ", ".join(b.value for b in TimeBase), strict=False)
+    sec: int = described("whole seconds since the epoch of `base`", "s")
+    nanosec: int = described("nanoseconds within the second", "ns", ge=0, lt=1_000_000_000)
+    base: TimeBase = described("the clock: " + ", ".join(b.value for b in TimeBase), strict=False)
 
     _base_is_a_string = field_validator("base", mode="before")(_string_enum)
 
@@ -238,8 +240,8 @@ class Stamp(_Inbound):
 class LensDistortion(_Inbound):
     """The lens distortion of a frame's pixels, OpenCV's models (K is the lens's pinhole part)."""
 
-    model: str = _f("the camera model: " + ", ".join(COEFFICIENT_NAMES) + " (fisheye: Kannala–Brandt)")
-    coefficients: list[float] = _f(
+    model: str = described("the camera model: " + ", ".join(COEFFICIENT_NAMES) + " (fisheye: Kannala–Brandt)")
+    coefficients: list[float] = described(
         "finite, in OpenCV's order: none (pinhole), k1 k2 p1 p2 k3 [k4 k5 k6] (plumb_bob), k1 k2 k3 k4 (fisheye)"
     )
 
@@ -252,23 +254,23 @@ class LensDistortion(_Inbound):
 class FrameHeader(_Inbound):
     """The header of one camera frame (msgpack map, in)."""
 
-    protocol: int = _f(f"protocol version, must be {PROTOCOL_VERSION}")
-    frame_id: int = _f("the sender's frame counter, echoed in the answer", ge=0, lt=2**63)
-    stamp: Stamp = _f("capture time of the image (mid-exposure), echoed in the pose")
-    width: int = _f("image width", "px", ge=1, le=MAX_SIDE)
-    height: int = _f("image height", "px", ge=1, le=MAX_SIDE)
-    encoding: Encoding = _f("pixel encoding: " + ", ".join(e.value for e in Encoding), strict=False)
-    K: list[list[float]] | None = _f(
+    protocol: int = described(f"protocol version, must be {PROTOCOL_VERSION}")
+    frame_id: int = described("the sender's frame counter, echoed in the answer", ge=0, lt=2**63)
+    stamp: Stamp = described("capture time of the image (mid-exposure), echoed in the pose")
+    width: int = described("image width", "px", ge=1, le=MAX_SIDE)
+    height: int = described("image height", "px", ge=1, le=MAX_SIDE)
+    encoding: Encoding = described("pixel encoding: " + ", ".join(e.value for e in Encoding), strict=False)
+    K: list[list[float]] | None = described(
         "3×3 row-major intrinsics of the sensor image (fx, 0, cx; 0, fy, cy; 0, 0, 1) in the pixel "
         "convention `k_convention` names (pixel-edge unless it says otherwise, see Conventions); "
         "required unless camera_id is given",
         "px",
         default=None,
     )
-    camera_id: str | None = _f(
+    camera_id: str | None = described(
         "a known camera (" + ", ".join(KNOWN_CAMERAS) + ") instead of K", default=None, max_length=64
     )
-    k_convention: KConvention = _f(
+    k_convention: KConvention = described(
         "the pixel convention of K: pixel_edge (absent or null: pixel k covers [k, k+1), a centred "
         "1024-px sensor's cx is 512.0) or pixel_centre (OpenCV's calibration: pixel centres at integers, "
         "cx 511.5; the service adds 0.5 to cx and cy on receipt). Applies to an explicit K only: a known "
@@ -276,12 +278,12 @@ class FrameHeader(_Inbound):
         default=KConvention.pixel_edge,
         strict=False,
     )
-    distortion: LensDistortion | None = _f(
+    distortion: LensDistortion | None = described(
         "the lens's distortion (absent or null: pinhole); the service remaps the frame to K's pinhole camera",
         default=None,
         exclude_if=lambda v: v is None,  # a frame without it packs as before the field
     )
-    bit_depth: int | None = _f(
+    bit_depth: int | None = described(
         "significant bits of each sample of a mono16 frame or a 16-bit PNG (a 10-, 12- or 14-bit sensor's linear "
         "counts in the low bits of 16-bit words; absent or null: 16); with an 8-bit encoding absent, null or 8",
         default=None,
@@ -289,16 +291,16 @@ class FrameHeader(_Inbound):
         le=16,
         exclude_if=lambda v: v is None,  # a frame without it packs as before the field
     )
-    gt_R: list[list[float]] | None = _f(
+    gt_R: list[list[float]] | None = described(
         "ground-truth rotation model→camera (3×3 row-major, 9 finite numbers), simulation and replay only",
         default=None,
     )
-    gt_t_m: list[float] | None = _f(
+    gt_t_m: list[float] | None = described(
         "ground-truth translation model→camera (x, y, z: 3 finite numbers), simulation and replay only",
         "m",
         default=None,
     )
-    deadline_ms: float | None = _f(
+    deadline_ms: float | None = described(
         "this frame's end-to-end budget from receipt (overrides --budget-ms)",
         "ms",
         default=None,
@@ -426,24 +428,26 @@ Verdict = Literal["met", "late", "n/a"]
 #: Per-stage processing times of one frame: a field per stage of ``telemetry.STAGES``, in its order, in ms
 StageTimes = create_model(
     "StageTimes",
-    __base__=_Message,
+    __base__=WireMessage,
     __module__=__name__,
     __doc__="Per-stage processing times of one frame (service monotonic clock).",
-    **{s.name: (float, _f(s.meaning, "ms", default=0.0)) for s in STAGES},
+    **{s.name: (float, described(s.meaning, "ms", default=0.0)) for s in STAGES},
 )
 
 
-class PoseMessage(_Message):
+class PoseMessage(WireMessage):
     """One answer per accepted frame (topic ``pose``). Pose of the target in the camera optical frame
     (x right, y down, z forward): X_cam = R · X_model + t."""
 
-    protocol: int = _f("protocol version", default=PROTOCOL_VERSION)
-    seq: int = _f("pose message counter, from 0 at start-up, +1 per message: a gap is a lost message")
-    frame_id: int | None = _f("the frame's id; null only when the header could not be read", default=None)
-    stamp: Stamp | None = _f(
+    protocol: int = described("protocol version", default=PROTOCOL_VERSION)
+    seq: int = described("pose message counter, from 0 at start-up, +1 per message: a gap is a lost message")
+    frame_id: int | None = described(
+        "the frame's id; null only when the header could not be read", default=None
+    )
+    stamp: Stamp | None = described(
         "the frame's capture time, unchanged (null only when the header held no valid stamp)", default=None
     )
-    status: PoseStatus = _f(
+    status: PoseStatus = described(
         "ok (this frame supports this pose: the network's, or the refinement's that converged on the frame), "
         "predicted (serve --track, a held track: the refinement from the filter's prediction lost the target "
         "on this frame, which supports no pose; the prediction and its grown covariance, pose_from tracked, "
@@ -456,7 +460,7 @@ class PoseMessage(_Message):
         "covariances cannot reconcile: no pose) — the estimator's outcome — or rejected (bad input, see "
         "reason)"
     )
-    pose_from: PoseFrom | None = _f(
+    pose_from: PoseFrom | None = described(
         "which path gave the pose: refined (the network's pose — or, with serve --track in tracking mode, the "
         "pose filter's prediction — aligned to the full frame by the target's mesh, when the artifact carries "
         "one and the refinement converged), fovea (the close pass on a virtual camera pointed at the target), "
@@ -467,150 +471,97 @@ class PoseMessage(_Message):
         "null on rejections",
         default=None,
     )
-    refine_start: Literal["wide", "fovea", "track"] | None = _f(
+    refine_start: Literal["wide", "fovea", "track"] | None = described(
         "the pose the refinement started from: the wide or the fovea pass's, or the pose filter's "
         "prediction (serve --track in tracking mode: no network pass ran on the frame's path, score is 0; "
         "the network runs beside it on a detector process and its poses are fused when they arrive); null "
         "when the frame was not refined",
         default=None,
     )
-    refine_skipped: str = _f(
+    refine_skipped: str = described(
         "why the refinement's pose was not taken: deadline (the budget left could not afford it), "
         "not_converged (its score said it did not converge: the network's pose is answered), too_small (the "
         "target smaller on the image than the refinement was calibrated for); empty when "
         "it was taken or the model carries no mesh",
         default="",
     )
-    refine_score: float | None = _f(
+    refine_score: float | None = described(
         "the refinement's convergence score: the fraction of the silhouette found on image edges within "
         "1 px (0–1); null when it did not run",
         default=None,
     )
-    fovea_placed_by: Literal["wide", "track"] | None = _f(
+    fovea_placed_by: Literal["wide", "track"] | None = described(
         "what pointed the fovea pass: this frame's wide pass (its pose; or, when its levels gave no pose or no "
         "cell reached the objectness threshold, its most confident cell's bearing and apparent size), or the "
         "pose filter's prediction "
         "(serve --track in tracking mode: the wide pass is skipped); null when the pose came from the wide pass",
         default=None,
     )
-    fovea_skipped: str = _f(
+    fovea_skipped: str = described(
         "why the fovea pass did not run: deadline (the budget left after the wide pass could not "
         "afford it), no_wide_pose (the wide pass found no confident cell); empty when it ran or the model has none",
         default="",
     )
-    reason: RejectReason | None = _f("why the frame was rejected (rejected only)", default=None)
-    detail: str = _f("a human-readable explanation (rejected only)", default="")
-    quaternion: list[float] | None = _f(
+    reason: RejectReason | None = described("why the frame was rejected (rejected only)", default=None)
+    detail: str = described("a human-readable explanation (rejected only)", default="")
+    quaternion: list[float] | None = described(
         "rotation model→camera, (w, x, y, z), w ≥ 0; ok and predicted only", default=None
     )
-    translation_m: list[float] | None = _f(
+    translation_m: list[float] | None = described(
         "translation model→camera (x, y, z); ok and predicted only", "m", default=None
     )
-    covariance: list[float] | None = _f(
+    covariance: list[float] | None = described(
         "6×6 row-major covariance over (x, y, z, rot_x, rot_y, rot_z) as in ROS PoseWithCovariance: "
         "translation in m², rotation a small-angle left perturbation exp([δθ]×)·R about the camera "
         "axes in rad²; ok and predicted only",
         "m², rad²",
         default=None,
     )
-    score: float = _f("objectness probability of the most confident cell", default=0.0)
-    inliers: int = _f("RANSAC-PnP inlier correspondences", default=0)
-    correspondences: int = _f("2D-3D correspondences given to PnP", default=0)
-    reprojection_rms_px: float | None = _f(
+    score: float = described("objectness probability of the most confident cell", default=0.0)
+    inliers: int = described("RANSAC-PnP inlier correspondences", default=0)
+    correspondences: int = described("2D-3D correspondences given to PnP", default=0)
+    reprojection_rms_px: float | None = described(
         "RMS reprojection error of the inliers in the sensor image", "px", default=None
     )
-    timings_ms: StageTimes = _f(
+    timings_ms: StageTimes = described(
         "per-stage times (a rejection too: the stages it went through, and its total)",
         "ms",
         default_factory=StageTimes,
     )
-    deadline_ms: float | None = _f(
+    deadline_ms: float | None = described(
         "the budget this frame was held to (end to end, from receipt)", "ms", default=None
     )
-    late: bool = _f("true when timings_ms.total exceeded deadline_ms (published anyway)", default=False)
-    verdict: Verdict = _f(
+    late: bool = described(
+        "true when timings_ms.total exceeded deadline_ms (published anyway)", default=False
+    )
+    verdict: Verdict = described(
         "budget verdict: met, late, or n/a (rejected before the budget applied)", default="n/a"
     )
-    model_sha256: str = _f("sha256 of the ONNX file that produced the pose", default="")
+    model_sha256: str = described("sha256 of the ONNX file that produced the pose", default="")
     # The pose filter (flightpose.track.filter; `serve --track`, else all null). Filtered fields are present
     # whenever a track exists, also when this frame gave no pose or was gated out (then: the prediction).
-    mode: Literal["acquisition", "tracking"] | None = _f(
+    mode: Literal["acquisition", "tracking"] | None = described(
         "tracker mode after this frame: acquisition (no confirmed track) or tracking", default=None
     )
-    gated_out: bool | None = _f(
+    gated_out: bool | None = described(
         "true when the measured pose was rejected by the filter's χ² gate (an outlier, e.g. a symmetry flip)",
         default=None,
     )
-    mahalanobis: float | None = _f(
+    mahalanobis: float | None = described(
         "Mahalanobis distance of the measured pose from the filter's prediction (default gate 4.74: χ²₆ 99.9 %)",
         default=None,
     )
-    filtered_quaternion: list[float] | None = _f(
+    filtered_quaternion: list[float] | None = described(
         "filtered rotation model→camera at the frame's stamp, (w, x, y, z), w ≥ 0", default=None
     )
-    filtered_translation_m: list[float] | None = _f(
+    filtered_translation_m: list[float] | None = described(
         "filtered translation model→camera (x, y, z) at the frame's stamp", "m", default=None
     )
-    filtered_covariance: list[float] | None = _f(
+    filtered_covariance: list[float] | None = described(
         "6×6 row-major covariance of the filtered pose, the same layout and units as covariance",
         "m², rad²",
         default=None,
     )
-
-
-Severity = Literal["DIAGNOSTIC", "ACTIVITY_LO", "ACTIVITY_HI", "WARNING_LO", "WARNING_HI", "FATAL"]
-
-
-class EventMessage(_Message):
-    """A declared event (topic ``event``); ids and severities are in the events table below."""
-
-    protocol: int = _f("protocol version", default=PROTOCOL_VERSION)
-    seq: int = _f(
-        "event message counter, from 0 at start-up, +1 per message: tells occurrences apart, a gap is a "
-        "lost message"
-    )
-    id: int = _f("the event's type id (events table; every FRAME_REJECTED has the same id)")
-    name: str = _f("event name")
-    severity: Severity = _f("F´ severity")
-    text: str = _f("what happened, with the values")
-    throttled: int = _f(
-        "occurrences of this event suppressed by its throttle since the last one sent", default=0
-    )
-    stamp: Stamp = _f("when the service raised it (unix base)")
-
-
-class LatencyStats(_Message):
-    """Percentiles of end-to-end latency (receipt → publication) over the last frames."""
-
-    count: int = _f(f"frames in the window (last {LATENCY_WINDOW} served frames)", default=0)
-    p50: float | None = _f("median", "ms", default=None)
-    p90: float | None = _f("90th percentile", "ms", default=None)
-    p99: float | None = _f("99th percentile", "ms", default=None)
-    max: float | None = _f("largest in the window", "ms", default=None)
-
-
-class HealthMessage(_Message):
-    """Periodic housekeeping (topic ``health``), every --health-period seconds and once at shutdown."""
-
-    protocol: int = _f("protocol version", default=PROTOCOL_VERSION)
-    seq: int = _f("health message counter, from 0 at start-up, +1 per message: a gap is a lost message")
-    stamp: Stamp = _f("when it was sent (unix base)")
-    uptime_s: float = _f("time since the service started (monotonic)", "s")
-    final: bool = _f("true for the last message, sent while shutting down", default=False)
-    state: Literal["running", "draining"] = _f("service state")
-    counters: dict[str, int] = _f("every counter of the counters table, by name")
-    rejections: dict[str, int] = _f("rejected frames by reason")
-    latency_ms: LatencyStats = _f("end-to-end latency, receipt → publication", "ms")
-    deadline_misses: int = _f("frames whose result was late (same as counters.deadline_misses)")
-    stage_max_ms: dict[str, float] = _f("high-water mark of each stage since start-up, by stage", "ms")
-    stage_budget_ms: dict[str, float] = _f("budget of each stage, by stage", "ms")
-    stage_misses: dict[str, int] = _f("frames in which a stage exceeded its own budget, by stage")
-    budget_ms: float = _f("the default end-to-end budget (--budget-ms)", "ms")
-    threads: int = _f("compute threads (ORT intra-op, OpenCV, BLAS), --threads")
-    rss_bytes: int = _f("resident set size of the process", "B")
-    rss_peak_bytes: int = _f("peak resident set size since start-up (≥ rss_bytes)", "B")
-    model_sha256: str = _f("sha256 of the ONNX file in use")
-    model_name: str = _f("the object the model was trained for")
 
 
 # ---- codec --------------------------------------------------------------------------------------
