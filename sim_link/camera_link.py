@@ -31,9 +31,10 @@ from sim_link.recording import Frame, Target, Truth, header_map
 
 NS = 1_000_000_000
 
-#: The demo camera: the SwissCube sensor at half resolution (512², 100° diagonal FOV, fx 303.79 px),
-#: which is the WDR internal camera, so the service's warp is the identity.
-DEMO_SIZE = 512
+#: The demo camera's side: the SwissCube sensor (100° diagonal field of view) at the resolution the artifact is
+#: made and calibrated for (``flightpose demo --size 512``: half of it, the WDR internal camera at 4×, so the far
+#: target in half the pixels)
+DEMO_SIZE = 1024
 
 
 def approach_frames(

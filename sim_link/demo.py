@@ -2,8 +2,8 @@
 
 Starts ``flightpose serve`` (a subprocess, as on the flight computer) with models/cube.onnx on
 loopback ports, points the simulated camera at it on the scripted approach (10 d → 1 d, d the
-target's diameter, 178.5 mm for SwissCube; the Earth in view, 512² SwissCube optics, each frame
-rendered live as the camera takes it), prints one line a second (frame, true range, pose error,
+target's diameter, 178.5 mm for SwissCube; the Earth in view, the SwissCube camera at 1024², ``--size 512``
+half of it; each frame rendered live as the camera takes it), prints one line a second (frame, true range, pose error,
 latency), stops the service with SIGTERM, and ends with the report: the `flightpose eval` accuracy
 table for the frames served and the latency / drop counters. The service's log lives in a temporary
 directory removed at the end (its last lines are printed if the service fails); ``--log PATH`` keeps
@@ -25,9 +25,6 @@ import time
 from pathlib import Path
 
 DEFAULT_MODEL = "models/cube.onnx"
-#: the demo camera's side: the SwissCube sensor (100° diagonal field of view) at the resolution the artifact
-#: is made and calibrated for (``--size 512``: half of it, the far target in half the pixels)
-DEFAULT_SIZE = 1024
 
 
 def _serve_command(model: str, threads: int) -> list[str]:
@@ -150,6 +147,8 @@ class LiveLine:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from sim_link.camera_link import DEMO_SIZE
+
     p = argparse.ArgumentParser(prog="flightpose demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default=DEFAULT_MODEL, help="the ONNX artifact (default: %(default)s)")
     p.add_argument("--frames", type=int, default=60, help="frames of the approach (default: %(default)s)")
@@ -158,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--size",
         type=int,
-        default=DEFAULT_SIZE,
+        default=DEMO_SIZE,
         help="the camera: SwissCube's optics (100° diagonal field of view) at SIZE² pixels; the artifact is made "
         "for 1024², a smaller sensor sees the far target in fewer pixels (default: %(default)s)",
     )
