@@ -356,15 +356,11 @@ def test_the_ok_poses_of_a_track_are_within_half_a_diameter_of_the_truth(refiner
     assert check_rules(sc, play(_loop(refiner, sc), sc))["ADD > 0.5 d"] == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="Estimator.refine_from_prior: the tracked refinement's covariance (RefineResult.covariance, the "
-    "posterior of the prediction and the edges) is 3-25x too small for its error at 2-4 d: NEES in the "
-    "tens to thousands on poses within 0.01-0.09 d (scripts/integrity.py: every scenario)",
-)
 def test_the_ok_poses_of_a_track_are_no_further_from_the_truth_than_their_covariance_says(refiner, renderer):
     """The NEES rule: an ok pose's own covariance bounds its error (χ²(6) at 99.99 %: 27.86), here on a
-    stand-in network whose errors are draws from the covariance it states."""
+    stand-in network whose errors are draws from the covariance it states. It holds with the edges'
+    systematic-error floor (``RefineConfig.floor_*``); without it the tracked refinement's covariance was
+    3–25× too small for its error at 2–4 d."""
     sc = scenario("white", renderer)
     assert check_rules(sc, play(_loop(refiner, sc), sc))["NEES over the bound"] == []
 

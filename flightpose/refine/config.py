@@ -104,15 +104,17 @@ class RefineConfig:
     # (``flightpose.refine.starts``). Only with restarts (not from a track's prediction), and only while the deadline
     # leaves the time the first start took.
     # Measured on validation, ADD-0.1d: valwide single frames 84.4 → 86.7 (made worse 1.9 → 1.3 %),
-    # trackval the loop 84.0 → 85.8; tilts of 6° instead of 4°, or no early end, no better.
-    alternatives_below: float = 0.95
+    # trackval the loop 84.0 → 85.8; tilts of 6° instead of 4°, or no early end, no better. Three starts
+    # (nearer; tilted about the image x axis) and the end at 0.93 rather than five and 0.95: 786 converged
+    # frames of three validation sets, ADD-0.1d 714 → 713, starts per frame 3.68 → 2.35 on average and at
+    # most 4 instead of 6 (the acquisition's latency tail); of the wins, the five starts took 106 / 65 /
+    # 40 / 25 / 14 in their order.
+    alternatives_below: float = 0.93
     alternative_margin: float = 0.03
     alternative_starts: tuple[tuple[float, float, float, float], ...] = (
         (0.0, 0.0, 0.0, 0.96),
         (4.0, 0.0, 0.0, 0.98),
         (-4.0, 0.0, 0.0, 0.98),
-        (0.0, 4.0, 0.0, 0.98),
-        (0.0, -4.0, 0.0, 0.98),
     )
     # The start's covariance as a Gaussian prior (maximum a posteriori): a box's silhouette leaves some
     # rotations nearly free (measured on validation: silhouette-only fits 8–18° off with good scores
@@ -133,6 +135,19 @@ class RefineConfig:
     # validation, eval --track: valwide 85.6 (before) → 91.0 at 1 (the network's starts at 0.1), 87.8 at 0.1;
     # trackval, whose far bin is one sequence: 84.8 and 87.8; stream60val 99.1 and 99.9.
     track_prior_rotation_scale: float = 1.0
+    # The edges' systematic error: what no number of samples averages away (the mesh against the real
+    # outline, the edge bias left after its correction, a self-consistent neighbouring fit). The edges'
+    # information is bounded by a floor covariance added to their own: per axis ``floor_deg`` (degrees)
+    # of rotation, ``floor_lateral`` and ``floor_range`` (fractions of the range) across and along the
+    # line of sight, so that a large, sharp target (thousands of samples) claims no more than that, and a
+    # pose filter fusing frame after frame does not learn a velocity from errors the frames share.
+    # None: no floor. Chosen on validation (three sets, 880 frames, eval --track): the loop's filtered
+    # poses NEES inside the χ²(6) 95 % bound 57.0 → 82.0 %, beyond 99.99 % 26.5 → 11.6 %, ADD-0.1d 86.7 →
+    # 87.1 %; single frames inside 62.6 → 84.3 %, beyond 26 → 10 % (their poses unchanged). 0.25° / 0.05 % /
+    # 0.25 %: 80.5 % inside, ADD 86.9; 1° / 0.1 % / 1 %: 83.5 % inside (two sets), the body then 10× over.
+    floor_deg: float | None = 0.5
+    floor_lateral: float | None = 0.001
+    floor_range: float | None = 0.005
     # the prior when the start has no finite covariance: rotation (deg) and translation (fraction of range)
     default_prior_deg: float = 4.0
     default_prior_range: float = 0.02

@@ -37,7 +37,16 @@ from flightpose.refine.edge_search import median
 from flightpose.refine.features import SilhouetteFeatures, project_samples
 from flightpose.refine.roi_pyramid import Level
 
-__all__ = ["exp_so3", "final_result", "fit_level", "jacobian", "posterior", "prior_information", "weights"]
+__all__ = [
+    "exp_so3",
+    "final_result",
+    "fit_level",
+    "floor_covariance",
+    "jacobian",
+    "posterior",
+    "prior_information",
+    "weights",
+]
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
@@ -193,7 +202,7 @@ def final_result(
     score = float(inlier.mean())
     J = jacobian(X, t, n, L.K)
     H = J.T @ (J * w[:, None])
-    cov, information, rms = posterior(H, w, d, info, L.scale, c, covariance_factor)
+    cov, information, rms = posterior(H, w, d, info, L.scale, c, covariance_factor, t)
     moved_deg = rotation_angle_deg(R, R0)
     range_change = abs(float(np.linalg.norm(t)) / float(np.linalg.norm(t0)) - 1.0)
     converged = (
@@ -209,12 +218,14 @@ def final_result(
 
 
 def posterior(
-    H, w, d, info, scale, c: RefineConfig, covariance_factor: np.ndarray
+    H, w, d, info, scale, c: RefineConfig, covariance_factor: np.ndarray, t: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """The refined pose's covariance (calibrated), the edges' own information and the weighted RMS
     residual (full-resolution pixels) from the Gauss-Newton matrix ``H = JᵀWJ`` of the final samples
     (weights ``w``, residuals ``d``) and the prior's information ``info``; (∞, 0, NaN) when the
-    samples do not determine the pose."""
+    samples do not determine the pose. The edges' calibrated information ``Iₑ`` is bounded by the
+    floor ``F`` at pose ``t`` (``floor_covariance``): ``(Iₑ⁻¹ + F)⁻¹ = (I + IₑF)⁻¹Iₑ``, no inverse of
+    ``Iₑ`` needed (it may be singular)."""
     wsum = float(w.sum())
     cov = np.full((6, 6), np.inf)
     information = np.zeros((6, 6))
@@ -222,15 +233,38 @@ def posterior(
     if wsum > 6:
         s2 = float(np.sum(w * d**2)) / max(wsum - 6.0, 1.0)
         rms = math.sqrt(s2) * scale
-        # the posterior's information: the edges' (each sample 1/correlation of an independent one)
-        # and, with the prior, the start's
-        edges = H / (s2 * c.correlation)
-        info_post = edges + (info if info is not None else 0.0)
+        # the edges' information (each sample 1/correlation of an independent one), calibrated
+        edges = (H / (s2 * c.correlation)) / covariance_factor
+        edges = 0.5 * (edges + edges.T)
+        F = floor_covariance(c, t)
+        if F is not None:
+            edges = np.linalg.solve(np.eye(6) + edges @ F, edges)
+            edges = 0.5 * (edges + edges.T)
+        # with the prior, the start's (calibrated as the edges are)
+        info_post = edges + (info / covariance_factor if info is not None else 0.0)
         try:
             ev, V = np.linalg.eigh(0.5 * (info_post + info_post.T))
             if ev[0] > 1e-12 * ev[-1] > 0:
-                cov = covariance_factor * ((V / ev) @ V.T)
-                information = 0.5 * (edges + edges.T) / covariance_factor
+                cov = (V / ev) @ V.T
+                information = edges
         except np.linalg.LinAlgError:
             pass
     return cov, information, rms
+
+
+def floor_covariance(c: RefineConfig, t: np.ndarray | None) -> np.ndarray | None:
+    """The floor covariance (6×6 over (rad, mm)) of the edges at pose translation ``t`` (mm):
+    ``floor_deg`` on each rotation axis, ``floor_lateral``·|t| across the line of sight and
+    ``floor_range``·|t| along it (``RefineConfig``); None where the config sets none."""
+    if c.floor_deg is None and c.floor_lateral is None and c.floor_range is None:
+        return None
+    F = np.zeros((6, 6))
+    F[:3, :3] = np.eye(3) * math.radians(c.floor_deg or 0.0) ** 2
+    if t is not None:
+        z = float(np.linalg.norm(t))
+        u = np.asarray(t, np.float64) / z
+        along = np.outer(u, u)
+        F[3:, 3:] = (c.floor_lateral or 0.0) ** 2 * z * z * (np.eye(3) - along) + (
+            c.floor_range or 0.0
+        ) ** 2 * z * z * along
+    return F
