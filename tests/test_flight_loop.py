@@ -191,41 +191,6 @@ def test_an_unconfirmed_detector_pose_does_not_restart_the_tentative_track(refin
     assert loop.tracker.stats.gated_out >= 2 and loop.stats.restarts == 0
 
 
-class _ConfirmedElsewhere(_Network):
-    """A detector whose refinement converged (``pose_from`` "refined") on a pose 120° turned from the
-    track's, scoring lower than the track's own refinement of the same frame."""
-
-    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
-        est, _ = super().estimate(image, K, budget_s)
-        flip = rodrigues_to_matrix(np.array([0.0, 0.0, math.radians(120.0)]))
-        record = FrameRecord(pose_from="refined", refine_score=0.6)
-        return PoseEstimate("ok", flip @ est.R, est.t, score=0.99, covariance=est.covariance), record
-
-
-def test_confirmed_detections_that_outvote_the_track_restart_it_whatever_it_scores(refiner, frames):
-    """One confirmed detection the gate rejects is outscored by the track and leaves it; the
-    ``disagree_restart``-th in a row restarts the track from itself (a self-consistent wrong basin in
-    tracking scores as high as the truth, so the score cannot arbitrate two independent single-frame
-    fits that agree against it)."""
-    confirmed = frames[:3] * 2
-    loop = FlightLoop(
-        _stub(refiner, _Network(frames)),
-        detector=InlineDetector(_ConfirmedElsewhere(frames)),
-        disagree_restart=2,
-    )
-    loop.tracker = Tracker(TrackConfig(confirm_updates=1))  # confirmed from its first pose
-    restarts = []
-    for k, f in enumerate(confirmed):
-        loop.step(f.image, f.K, 0.2 * k)
-        restarts.append(loop.stats.restarts)
-    # frame 1's detection comes in at frame 2: gated out, outscored (no restart); frame 2's, the second
-    # in a row, at frame 3: the restart
-    assert restarts[:3] == [0, 0, 0] and restarts[3] == 1, restarts
-    assert loop.stats.disagreements >= 1
-    with pytest.raises(ValueError, match="disagree_restart"):
-        FlightLoop(_stub(refiner, _Network(frames)), disagree_restart=0)
-
-
 def test_tracked_frames_decoded_to_grey_refine_as_well_and_the_detector_gets_the_colour_bytes(
     refiner, frames
 ):

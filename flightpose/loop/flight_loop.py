@@ -18,11 +18,9 @@ The classical modes of model-based rendezvous navigation, with the network as th
   which takes it when free and runs the single-frame path on it off the frame's thread. Its pose comes
   back at a later frame and is fused at the stamp of the frame it saw (``Tracker.update_late``: the
   filter re-filters the frames since). Where the gate rejects it and the track's own refinement of
-  that frame scored lower than the detector's (or lost the target), or where it is the
-  ``disagree_restart``-th (2) confirmed detection in a row the gate rejects (independent single-frame
-  fits against the track: a tracked fit can hold a self-consistent wrong basin that scores as high as
-  the truth), the detector is trusted and the track restarts from its pose — if its own refinement
-  converged on that pose (``pose_from`` "refined"). A network pose the refinement did not confirm is fused only where the gate accepts it:
+  that frame scored lower than the detector's (or lost the target), the detector is trusted and the
+  track restarts from its pose — if its own refinement converged on that pose (``pose_from``
+  "refined"). A network pose the refinement did not confirm is fused only where the gate accepts it:
   it restarts no track, not even a tentative one (a dark target's fovea poses flipped 100–150° frame
   after frame, each restarting the tentative track). The network so keeps anchoring what the
   silhouette leaves free and re-acquires a lost target, at its own rate, while every frame costs
@@ -77,7 +75,6 @@ class LoopStats:
     detections: int = 0  # detector results fused (or used to restart)
     detections_without_pose: int = 0
     restarts: int = 0  # tracks restarted from a detection the gate rejected
-    disagreements: int = 0  # confirmed detections the gate rejected (the track did not restart from them)
 
     def snapshot(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -95,9 +92,7 @@ class FlightLoop:
     that supported the track's pose (an acquisition, a refinement that held the target, a detection
     fused) a frame the refinement lost is answered ``predicted`` (the filter's prediction and its grown
     covariance); past it such a frame is answered ``lost`` (no pose) while the track waits for the
-    detector or the gap rule. Never ``ok``: an ``ok`` pose is one the frame itself supports.
-    ``disagree_restart``: the confirmed detections in a row the gate rejects after which the next one
-    restarts the track whatever the scores."""
+    detector or the gap rule. Never ``ok``: an ``ok`` pose is one the frame itself supports."""
 
     def __init__(
         self,
@@ -107,7 +102,6 @@ class FlightLoop:
         hold_score: float | None = None,
         max_lost: int = 10,
         coast_s: float = 0.5,
-        disagree_restart: int = 2,
     ):
         self.estimator = estimator
         # whether a tracked frame is refined from the prediction; False (no mesh): the prediction
@@ -130,14 +124,6 @@ class FlightLoop:
         if not math.isfinite(coast_s) or coast_s < 0:
             raise ValueError(f"coast_s: expected a finite number of seconds ≥ 0, found {coast_s!r}")
         self.coast_s = coast_s
-        if (
-            isinstance(disagree_restart, bool)
-            or not isinstance(disagree_restart, int)
-            or disagree_restart < 1
-        ):
-            raise ValueError(f"disagree_restart: expected an integer ≥ 1, found {disagree_restart!r}")
-        self.disagree_restart = disagree_restart
-        self._disagreeing = 0  # confirmed detections in a row the gate rejected
         self._supported_at = -math.inf  # the stamp of the last frame that supported the track's pose
         self._lost = 0  # frames in a row the refinement did not hold the target
         self.stats = LoopStats()
@@ -152,7 +138,6 @@ class FlightLoop:
         self.tracker.reset()
         self._scores.clear()
         self._lost = 0
-        self._disagreeing = 0
         self._supported_at = -math.inf
         if self.detector is not None:
             self.detector.clear()
@@ -220,7 +205,6 @@ class FlightLoop:
             image = decode_colour(encoded)
         self.stats.acquisition += 1
         self._lost = 0
-        self._disagreeing = 0
         estimate, record = self.estimator.estimate(image, K, budget_s=budget_s, prior_t_mm=prior_t_mm)
         if estimate.ok:
             self._supported_at = stamp
@@ -304,16 +288,11 @@ class FlightLoop:
                 continue
             own = self._scores.get(det.key, float("nan"))
             theirs = float(det.record.refine_score)
+            trust = not (own >= theirs)  # NaN on either side: the track has nothing better to offer
             confirmed = det.record.pose_from == "refined"  # its refinement converged on it
-            # NaN on either side: the track has nothing better to offer; the track outvoted by
-            # ``disagree_restart`` confirmed detections in a row: it is the odd one out, whatever it scores
-            trust = not (own >= theirs) or self._disagreeing >= self.disagree_restart - 1
             before = self.tracker.stats.late_restarts
             got = self.tracker.update_late(det.key, m, restart_if_gated=trust, may_restart=confirmed)
             if got is not None:
                 self.stats.detections += 1
                 self._supported_at = max(self._supported_at, det.key)
                 self.stats.restarts += self.tracker.stats.late_restarts - before
-                if confirmed:
-                    self._disagreeing = self._disagreeing + 1 if got.gated_out else 0
-                    self.stats.disagreements += bool(got.gated_out)

@@ -145,6 +145,8 @@ class RefineConfig:
     # poses NEES inside the χ²(6) 95 % bound 57.0 → 82.0 %, beyond 99.99 % 26.5 → 11.6 %, ADD-0.1d 86.7 →
     # 87.1 %; single frames inside 62.6 → 84.3 %, beyond 26 → 10 % (their poses unchanged). 0.25° / 0.05 % /
     # 0.25 %: 80.5 % inside, ADD 86.9; 1° / 0.1 % / 1 %: 83.5 % inside (two sets), the body then 10× over.
+    # The long validation streams: trackval 51.8 → 88.3 % inside, ADD 87.7 → 89.0; valearth10 51.2 →
+    # 86.5 %, ADD 90.6 → 90.6 (docs/method.md, "The covariance floor").
     floor_deg: float | None = 0.5
     floor_lateral: float | None = 0.001
     floor_range: float | None = 0.005
