@@ -385,6 +385,10 @@ def test_bench_without_data_runs_serve_s_default_path_on_the_flight_scene(tmp_pa
     assert all(f["total_ms"] >= f["service_ms"] for f in log)  # from the scheduled capture
     assert r["loop"]["frames"] == 12 and r["loop"]["acquisition"] >= 1 and r["loop"]["detector_runs"] >= 1
     assert sum(r["statuses"].values()) == sum(r["pose_from"].values()) == 12
+    # the refinement's starts per frame: each frame's count, the distribution in the JSON and the text
+    starts = [f["refine_starts"] for f in log]
+    assert r["refine_starts"] == {str(k): starts.count(k) for k in sorted(set(starts) - {0})}
+    assert any(line.startswith("  refinement starts per frame: ") for line in printed.splitlines())
     assert r["accuracy"]["frames"] == 12 and 0.0 <= r["accuracy"]["add_0.1d_pct"] <= 100.0
     assert r["session_reference_ms"]["n"] >= 8
 

@@ -78,6 +78,7 @@ from flightpose.measure.bench_frames import (
     stream,
 )
 from flightpose.measure.bench_report import FOVEA_STAGES, STAGES, TOTAL, format_bench, stats
+from flightpose.measure.scoring import starts_distribution
 from flightpose.measure.system import system_info
 from flightpose.track.filter import Tracker
 from flightpose.track.inputs import measurement_from_estimate
@@ -250,7 +251,12 @@ class Runner:
         self.answers.append((index, estimate))
         self.frame_log.append(
             {"index": index, "stamp": stamp, "status": estimate.status, "pose_from": frame_record.pose_from}
-            | {"path": path, "total_ms": total, "service_ms": service}
+            | {
+                "path": path,
+                "total_ms": total,
+                "service_ms": service,
+                "refine_starts": frame_record.refine_starts,
+            }
         )
 
     def _count_path(self, frame_record: FrameRecord) -> str:
@@ -300,6 +306,7 @@ class Runner:
             if self.estimator.passes != "wide"
             else None,
             "pose_from": self.pose_from,
+            "refine_starts": starts_distribution(self.frame_log),  # frames per number of refinement starts
             "loop": self._loop_summary(),
             "accuracy": add_accuracy(self.answers, truth) if truth is not None else None,
         }

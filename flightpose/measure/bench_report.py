@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from flightpose.measure.eval_report import format_starts
 from flightpose.wire import telemetry as T
 
 #: The end-to-end stage, by its wire name (``timings_ms.total``, the last of ``telemetry.STAGES``).
@@ -113,6 +114,8 @@ def format_paths(result: dict[str, Any]) -> list[str]:
     status = ", ".join(f"{k} {v}" for k, v in sorted(result["statuses"].items()))
     src = ", ".join(f"{k} {v}" for k, v in sorted(result.get("pose_from", {}).items()))
     lines = [f"  poses: {status}", f"  passes {result.get('passes', 'wide')}; pose from: {src}"]
+    if result.get("refine_starts"):
+        lines.append("  " + format_starts(result["refine_starts"]))
     loop = result.get("loop")
     if loop:
         keys = ("acquisition", "refined", "predicted", "lost", "offered", "detections", "restarts")
