@@ -334,7 +334,9 @@ def _paths_section() -> list[str]:
         "",
         "Every pose says which path produced it and carries that path's covariance: the network's (fusion's, "
         "scaled by the artifact's calibration fitted on validation) or the refinement's (the posterior of the "
-        "network's pose and the image edges, scaled by its own calibration, `export.refine_spec --calibrate`).",
+        "network's pose and the image edges, scaled by its own calibration, `export.refine_spec --calibrate`; "
+        "the edges' information bounded by their systematic-error floor: 0.5° a rotation axis, 0.1 % of the "
+        "range across the line of sight and 0.5 % along it, what the edges of one frame can claim at best).",
         "",
         markdown_table(("step", "runs when", "if it cannot"), _PATH_STEPS),
         "",
