@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 from export.ab import format_ab
+from export.card_background import background_section
 from export.card_renderers import _renderers_section
 from export.floor import FLOOR_SET, FLOOR_TOLERANCE_POINTS
 from flightpose.core.tables import markdown_table
@@ -597,6 +598,7 @@ def render_card(doc: dict, meta: dict, name: str = "cube") -> str:
             *_head_section(meta, fp32, training),
             *_accuracy_section(fp32),
             *_heldout_section(heldout),
+            *background_section(fp32, heldout, test_name),
             *_refine_section(fp32, ev.get("network"), heldout, test_name),
             *_renderers_section(doc.get("renderers")),
             *_passes_section(fp32, ev.get("wide_pass"), training, meta),

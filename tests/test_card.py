@@ -55,3 +55,22 @@ def test_learning_curve_counts_the_iterations_the_card_states():
         f"the learning curve ends at iteration {iterations[-1] if iterations else None}, the card states "
         f"{doc['training']['iterations']}: python -m export.ship --recard --training-log ... --training-log-start N"
     )
+
+
+def test_the_card_splits_accuracy_by_the_sky_behind_the_target():
+    from export.card_background import background_section
+
+    def res(all_pct):
+        return {"background": {"black": {"n": 7, "add_0.1d": {"near": 100.0, "all": all_pct}}, "earth": {}}}
+
+    fp32 = res(90.0) | {"closed_loop": res(80.0)}
+    heldout = {"name": "held", "fp32": res(70.0), "fp32_loop": res(60.0)}
+    lines = background_section(fp32, heldout, "test")
+    rows = [line for line in "\n".join(lines).splitlines() if line.startswith(("| test", "| held"))]
+    assert rows == [
+        "| test | single frames | black | 100.0 | – | – | 90.0 | 7 |",
+        "| test | the loop | black | 100.0 | – | – | 80.0 | 7 |",
+        "| held | single frames | black | 100.0 | – | – | 70.0 | 7 |",
+        "| held | the loop | black | 100.0 | – | – | 60.0 | 7 |",
+    ]  # a sky without frames (earth here) has no row
+    assert background_section({}, None, "test") == []  # results from before the split: no section
