@@ -66,3 +66,23 @@ def test_however_many_samples_the_edges_claim_no_more_than_the_floor():
     np.testing.assert_allclose(np.diag(covs[-1]), np.diag(F), rtol=0.01)
     # and fewer samples: more covariance than the floor alone
     assert np.all(np.diag(covs[0]) > np.diag(F))
+
+
+def test_the_search_extent_of_a_prediction_leaves_the_floor_out():
+    """A filter's prediction whose covariance is the floor alone needs no coarser search than the finest
+    level's (the floor is the error the last fit shares with this frame); what it has beyond the floor
+    sets the extent."""
+    from flightpose.refine.edge_model import EdgeModel
+    from flightpose.refine.refiner import Refiner
+    from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
+
+    mesh = build_swisscube(PLY_SUBDIVISIONS)
+    c = RefineConfig(floor_deg=0.5, floor_lateral=0.001, floor_range=0.005)
+    refiner = Refiner(EdgeModel.from_mesh(mesh.vertices, mesh.faces), c)
+    K = np.array([[607.6, 0.0, 512.0], [0.0, 607.6, 512.0], [0.0, 0.0, 1.0]])
+    t = np.array([0.0, 0.0, 3.0 * mesh.diameter])
+    F = floor_covariance(c, t)
+    assert refiner.prior_extent_px(K, t, F) == 0.0
+    extra = np.diag([math.radians(1.0) ** 2] * 3 + [1.0] * 3)
+    plain = Refiner(refiner.model, RefineConfig(floor_deg=None, floor_lateral=None, floor_range=None))
+    np.testing.assert_allclose(refiner.prior_extent_px(K, t, F + extra), plain.prior_extent_px(K, t, extra))

@@ -40,7 +40,7 @@ from flightpose.refine.config import RefineConfig, RefineResult
 from flightpose.refine.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
 from flightpose.refine.features import SilhouetteFeatures, project_samples
 from flightpose.refine.roi_pyramid import roi_pyramid
-from flightpose.refine.solver import final_result, fit_level, jacobian, prior_information
+from flightpose.refine.solver import final_result, fit_level, floor_covariance, jacobian, prior_information
 from flightpose.refine.starts import alternatives, restart
 
 __all__ = ["Refiner"]
@@ -99,15 +99,20 @@ class Refiner:
     # ---- the schedule ------------------------------------------------------------------------------
     def prior_extent_px(self, K: np.ndarray, t: np.ndarray, covariance: np.ndarray | None) -> float | None:
         """The 3σ contour displacement (full-resolution px) a start's ``covariance`` (6×6 over (rad, mm))
-        allows at ``t``: rotation × radius, lateral, and range (scale δz / z) in quadrature; None without
-        a finite covariance."""
+        allows at ``t``: rotation × radius, lateral, and range (scale δz / z) in quadrature, less the edges'
+        systematic-error floor (``floor_covariance``: an error the last frame's fit shares with this one,
+        so this frame's contour lies where that fit put it); None without a finite covariance."""
         C, z = np.asarray(covariance if covariance is not None else np.nan, np.float64), float(t[2])
         if C.shape != (6, 6) or not np.all(np.isfinite(C)) or not z > 0:
             return None
+        F = floor_covariance(self.config, t)
+        if F is not None:
+            C = C - F
         f = float(K[0, 0])
         radius_px = 0.5 * f * self.diameter / z
-        rot2 = radius_px**2 * float(np.trace(C[:3, :3]))
-        lateral2, depth2 = f**2 * float(C[3, 3] + C[4, 4]) / z**2, radius_px**2 * float(C[5, 5]) / z**2
+        rot2 = radius_px**2 * max(float(np.trace(C[:3, :3])), 0.0)
+        lateral2 = f**2 * max(float(C[3, 3] + C[4, 4]), 0.0) / z**2
+        depth2 = radius_px**2 * max(float(C[5, 5]), 0.0) / z**2
         return 3.0 * math.sqrt(max(rot2 + lateral2 + depth2, 0.0))
 
     def _levels(self, K: np.ndarray, t: np.ndarray, extent_px: float | None = None) -> list[int]:
