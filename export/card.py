@@ -22,7 +22,7 @@ BINS = ("near", "medium", "far", "all")
 
 #: the eval JSON's bench documents, in the card's order: serve's path, serve --track's loop, the loop on
 #: raw frames, the same with the INT8 artifact
-BENCH_KEYS = ("bench", "bench_track", "bench_track_raw", "bench_track_raw_int8")
+BENCH_KEYS = ("bench", "bench_track", "bench_track_raw", "bench_track_raw_int8", "bench_one_core")
 
 #: the refinement's accuracy goal (ADD-0.1d near / medium / far / all) and the authors' released weights
 #: on the real SwissCube test split, for the card's "against the goal" table
@@ -499,8 +499,9 @@ def _bench_lines(doc: dict) -> list[str]:
     from flightpose.measure.bench_report import STAGES
 
     r = doc["results"][0]
-    loop = "closed loop" in doc["frames_source"]
-    flags = " --track" if loop else " --no-track"
+    # serve's default (the stream loop, paced at the camera's rate) needs no flag; single frames do
+    paced = (r.get("pacing") or {}).get("paced")
+    flags = (" --closed-loop" if not paced else "") if r.get("loop") else " --no-track"
     flags += f" --encoding {doc['encoding']}" if doc.get("encoding", "jpeg") != "jpeg" else ""
     model = Path(str(r.get("model", {}).get("path", "?"))).name
     order = {name: i for i, name in enumerate(STAGES)}  # the pipeline's order (the JSON sorts keys)
@@ -510,10 +511,15 @@ def _bench_lines(doc: dict) -> list[str]:
         if v["p50"] is not None
     ]
     pose_from = ", ".join(f"{k} {v}" for k, v in sorted(r.get("pose_from", {}).items()))
+    pinned = doc.get("pinned_cpus")
+    pin = f"taskset -c {','.join(map(str, pinned))} " if pinned else ""
+    cores = (
+        f", one core (CPU {', '.join(map(str, pinned))}, the detector process on it too)" if pinned else ""
+    )
     return [
-        f"## End-to-end latency per stage (`flightpose bench --model {model}{flags}`, "
+        f"## End-to-end latency per stage (`{pin}flightpose bench --model {model}{flags}`, "
         f"{doc['timed_frames']} frames of {doc['frames_source']}, "
-        f"{doc['system']['threads']['onnxruntime_intra_op']} threads)",
+        f"{doc['system']['threads']['onnxruntime_intra_op']} threads{cores})",
         markdown_table(("stage", "p50 ms", "p90 ms", "p99 ms", "frames"), rows),
         "",
         f"FPS {r['fps']:.1f}; pose from: {pose_from}",

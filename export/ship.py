@@ -581,7 +581,30 @@ def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> d
                 encoding=encoding,
             )  # fmt: skip
             print(format_bench(tracked[key]))
+        tracked["bench_one_core"] = one_core_bench(fp32_path)
+        if tracked["bench_one_core"] is not None:
+            print(format_bench(tracked["bench_one_core"]))
     return {"bench": bench_doc} | {key: tracked.get(key) for key in BENCH_KEYS[1:]}
+
+
+def one_core_bench(path: Path) -> dict | None:
+    """A flight computer's figure: serve's default path on the bundled 10 Hz flight scene with one
+    thread, this process and the detector process it starts pinned to one core (``sched_setaffinity``;
+    None where the platform has none). The document records the core (``pinned_cpus``)."""
+    import os
+
+    from flightpose.measure.bench import bench
+
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    cpus = os.sched_getaffinity(0)
+    cpu = min(cpus)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        doc = bench(str(path), threads=1, frames=200, n_images=100, track=None)
+    finally:
+        os.sched_setaffinity(0, cpus)
+    return doc | {"pinned_cpus": [cpu]}
 
 
 def write_card(out: Path, name: str, doc: dict) -> Path:
