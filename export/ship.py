@@ -574,7 +574,7 @@ def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> d
     n = 900 if getattr(args, "stream", None) else 300
     if two_pass:
         for key, path, encoding in zip(
-            BENCH_KEYS[1:], (fp32_path, fp32_path, int8_path), ("jpeg", "bgr8", "bgr8"), strict=True
+            BENCH_KEYS[1:4], (fp32_path, fp32_path, int8_path), ("jpeg", "bgr8", "bgr8"), strict=True
         ):
             tracked[key] = bench(
                 str(path), threads=args.threads, frames=n, data=stream, n_images=n, track=True,
