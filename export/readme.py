@@ -81,7 +81,7 @@ def latency_block(doc: dict) -> str:
         "bench_track": "serve (JPEG): the stream loop",
         "bench_track_raw": "serve (raw bgr8): the stream loop",
         "bench_track_raw_int8": "serve (raw bgr8), INT8: the stream loop",
-        "bench_one_core": "serve (JPEG), one core, the 10 Hz flight scene: the stream loop",
+        "bench_one_core": "serve (JPEG), one core, 10 Hz: the stream loop",
     }
     rows = []
     for key in BENCH_KEYS:
