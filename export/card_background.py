@@ -5,21 +5,17 @@ loop. Kept apart from ``export.card`` so each section stays one reading of one J
 
 from __future__ import annotations
 
+from export.card_renderers import _bins
 from flightpose.core.tables import markdown_table
 
-BINS = ("near", "medium", "far", "all")
 SKIES = ("black", "limb", "earth")
-
-
-def _cells(d: dict) -> list[str]:
-    return ["–" if d.get(b) is None else f"{d[b]:.1f}" for b in BINS]
 
 
 def _rows(label: str, path: str, res: dict | None) -> list[list[str]]:
     """One row a sky of ``res``'s ``background`` (eval's JSON), ADD-0.1d per bin and the frames."""
     bg = (res or {}).get("background") or {}
     return [
-        [label, path, sky, *_cells(bg[sky].get("add_0.1d") or {}), str(bg[sky].get("n", "–"))]
+        [label, path, sky, *_bins(bg[sky].get("add_0.1d") or {}), str(bg[sky].get("n", "–"))]
         for sky in SKIES
         if bg.get(sky)
     ]
