@@ -3,6 +3,7 @@ and the filter's retrodiction of late measurements (Tracker.update_late)."""
 
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
 from types import SimpleNamespace
@@ -129,16 +130,21 @@ def frames():
     return out
 
 
+def _key(image: np.ndarray) -> str:
+    """A frame's identity: the digest of all its pixels (its corners are black space in every frame)."""
+    return hashlib.blake2b(np.ascontiguousarray(image).tobytes(), digest_size=16).hexdigest()
+
+
 class _Network:
     """The single-frame path's stand-in: the truth 2° and 1 % off, with a covariance that says so."""
 
     def __init__(self, frames):
-        self.truth = {f.image.tobytes()[:4096] + f.image.tobytes()[-4096:]: f for f in frames}
+        self.truth = {_key(f.image): f for f in frames}
         self.calls = 0
 
     def estimate(self, image, K, budget_s=None, prior_t_mm=None):
         self.calls += 1
-        f = self.truth.get(image.tobytes()[:4096] + image.tobytes()[-4096:])
+        f = self.truth.get(_key(image))
         if f is None:
             return PoseEstimate("no_target"), FrameRecord()
         R, t = _perturbed(f.R, f.t_mm, deg=2.0, range_frac=0.01, lateral_frac=0.002)
@@ -185,7 +191,8 @@ def test_an_unconfirmed_detector_pose_does_not_restart_the_tentative_track(refin
     loop = FlightLoop(_stub(refiner, _Network(frames)), detector=InlineDetector(_FlippingNetwork(frames)))
     for k, f in enumerate(frames):
         est, record = loop.step(f.image, f.K, 0.2 * k)
-        assert add(est.R, est.t, f.R, f.t_mm, refiner.model.vertices) / D < 0.02, k
+        # the acquisition answers the stand-in network's pose (2° and 1 % off); the track, refined poses
+        assert add(est.R, est.t, f.R, f.t_mm, refiner.model.vertices) / D < (0.02 if k else 0.05), k
         if k:
             assert record.pose_from == "refined" and record.refine_start == "track"
     assert loop.tracker.stats.gated_out >= 2 and loop.stats.restarts == 0
@@ -232,7 +239,9 @@ def test_a_frame_the_refinement_loses_is_answered_by_the_prediction_and_marked(r
     assert add(est.R, est.t, frames[2].R, frames[2].t_mm, refiner.model.vertices) / D < 0.1
     est, record = loop.step(frames[3].image, frames[3].K, 0.6)
     assert record.pose_from == "refined" and record.refine_start == "track"
-    assert network.calls == 1 and loop.stats.snapshot()["tracked"] == 1
+    # the lost frame ran the single-frame path too (it found no target there): 2 network calls
+    assert network.calls == 2 and loop.stats.snapshot()["tracked"] == 1
+    assert loop.stats.reacquired == 0
 
 
 def test_a_blind_camera_is_never_answered_ok_and_coasts_then_is_lost(refiner, frames):
@@ -299,7 +308,7 @@ def test_the_process_detector_gives_the_single_frame_path_s_answer(frames):
 
 def test_a_target_lost_for_max_lost_frames_is_acquired_again_on_the_frame_path(refiner, frames):
     network = _Network(frames)
-    loop = FlightLoop(_stub(refiner, network), max_lost=2)
+    loop = FlightLoop(_stub(refiner, network), max_lost=2, reacquire_on_loss=False)
     loop.step(frames[0].image, frames[0].K, 0.0)
     black = np.zeros_like(frames[1].image)
     paths = [loop.step(black, frames[1].K, 0.2 * k)[1].pose_from for k in (1, 2)]
@@ -307,6 +316,49 @@ def test_a_target_lost_for_max_lost_frames_is_acquired_again_on_the_frame_path(r
     est, record = loop.step(frames[3].image, frames[3].K, 0.6)
     assert network.calls == 2 and record.pose_from == "fovea"  # acquired again, from a fresh track
     assert record.track_result.reacquired and loop.stats.acquisition == 2
+
+
+class _RefinedNetwork(_Network):
+    """The single-frame path whose refinement converged: the truth, ``pose_from`` "refined"."""
+
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
+        self.calls += 1
+        f = self.truth.get(_key(image))
+        if f is None:
+            return PoseEstimate("no_target"), FrameRecord()
+        cov = np.diag([math.radians(0.3) ** 2] * 3 + [(0.002 * np.linalg.norm(f.t_mm)) ** 2] * 3)
+        record = FrameRecord(pose_from="refined", refine_score=0.95)
+        return PoseEstimate("ok", f.R, f.t_mm, score=0.99, covariance=cov), record
+
+
+def test_a_frame_the_track_loses_is_answered_by_its_own_single_frame_path_and_the_track_restarts(
+    refiner, frames
+):
+    """A jump (the target elsewhere: a slew, a camera switch): the refinement from the prediction loses
+    the target; the single-frame path on that very frame finds and confirms it, answers it ``ok`` and
+    restarts the track there (the gate rejects it against the old track); the next frame is tracked from
+    the new track. Without ``reacquire_on_loss`` the frame is answered from the prediction."""
+    base = _state(False, 3.0)
+    jumped = render_frame(
+        base._replace(t_mm=np.asarray(base.t_mm) + np.array([0.25, -0.2, 0.0]) * base.t_mm[2])
+    )
+    moved = render_frame(base._replace(t_mm=np.asarray(jumped.t_mm) * 0.997, R=frames[1].R))
+    seq = [frames[0], frames[1], jumped, moved]
+    for reacquire in (True, False):
+        network = _RefinedNetwork(seq)
+        loop = FlightLoop(_stub(refiner, network), reacquire_on_loss=reacquire)
+        loop.step(frames[0].image, frames[0].K, 0.0)
+        assert loop.step(frames[1].image, frames[1].K, 0.2)[1].refine_start == "track"
+        est, record = loop.step(jumped.image, jumped.K, 0.4)
+        if not reacquire:
+            assert est.status == "predicted" and record.pose_from == "tracked" and network.calls == 1
+            continue
+        assert est.status == "ok" and record.pose_from == "refined" and network.calls == 2
+        assert add(est.R, est.t, jumped.R, jumped.t_mm, refiner.model.vertices) / D < 0.01
+        assert record.track_result.reacquired and loop.stats.reacquired == 1 and loop.stats.tracked == 0
+        est, record = loop.step(moved.image, moved.K, 0.6)  # tracked again, from the restarted track
+        assert record.refine_start == "track" and record.pose_from == "refined" and network.calls == 2
+        assert add(est.R, est.t, moved.R, moved.t_mm, refiner.model.vertices) / D < 0.02
 
 
 # ---- without a refinement mesh -------------------------------------------------------------------

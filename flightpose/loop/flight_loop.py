@@ -7,7 +7,12 @@ The classical modes of model-based rendezvous navigation, with the network as th
 - **Tracking** (a track, tentative or confirmed): the frame is answered by the refinement started from
   the filter's prediction at its stamp (predict → refine → update, ``Estimator.refine_from_prior``):
   no network on the frame's path. A refinement that does not hold the target (not converged, or
-  scoring under ``hold_score``) fuses nothing, and the frame — which supports no pose — is answered
+  scoring under ``hold_score``) fuses nothing; the frame then runs the single-frame path itself
+  (``reacquire_on_loss``), and a pose that path's refinement confirms answers it and is fused — the
+  track restarted from it where the gate rejects it (a jump: the frame shows the target elsewhere).
+  Measured on validation (``eval --track``, the loop's answers, ADD-0.1d all): three short sets 80.6 /
+  80.9 / 94.2 → 83.1 / 85.0 / 95.4, the long streams ``trackval`` 84.5 → 89.2 and ``valearth10`` 89.8 →
+  91.9 (filtered 88.0 → 90.0 and 92.5 → 92.5). Only a frame that supports no pose through either path is answered
   ``predicted`` (the filter's prediction, its grown covariance, ``pose_from`` "tracked") for at most
   ``coast_s`` after the last frame that supported the track, ``lost`` (no pose) after it. Without a detector, after
   ``max_lost`` (10) such frames in a row the next frame acquires again on the frame's path (a prediction
@@ -46,6 +51,7 @@ converts between them. numpy only: this is the runtime wing.
 from __future__ import annotations
 
 import math
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -68,6 +74,7 @@ class LoopStats:
     frames: int = 0
     acquisition: int = 0  # frames that ran the single-frame path on the frame's thread
     refined: int = 0  # frames answered by the refinement from the prediction
+    reacquired: int = 0  # tracked frames the refinement lost the target on, answered by the single-frame path
     tracked: int = 0  # frames the refinement did not hold the target on (answered predicted or lost)
     predicted: int = 0  # ... answered with the prediction (status predicted: within the coast time)
     lost: int = 0  # ... answered lost (past the coast time, the track held for the detector)
@@ -92,7 +99,11 @@ class FlightLoop:
     that supported the track's pose (an acquisition, a refinement that held the target, a detection
     fused) a frame the refinement lost is answered ``predicted`` (the filter's prediction and its grown
     covariance); past it such a frame is answered ``lost`` (no pose) while the track waits for the
-    detector or the gap rule. Never ``ok``: an ``ok`` pose is one the frame itself supports."""
+    detector or the gap rule. Never ``ok``: an ``ok`` pose is one the frame itself supports.
+    ``reacquire_on_loss``: a tracked frame whose refinement does not hold the target first runs the
+    single-frame path on itself; a pose that path's refinement confirms answers the frame and is fused
+    (restarting the track where the gate rejects it: the track had lost the target, the frame shows it
+    elsewhere), so only a frame that supports no pose at all is answered from the prediction."""
 
     def __init__(
         self,
@@ -102,6 +113,7 @@ class FlightLoop:
         hold_score: float | None = None,
         max_lost: int = 10,
         coast_s: float = 0.5,
+        reacquire_on_loss: bool = True,
     ):
         self.estimator = estimator
         # whether a tracked frame is refined from the prediction; False (no mesh): the prediction
@@ -124,6 +136,7 @@ class FlightLoop:
         if not math.isfinite(coast_s) or coast_s < 0:
             raise ValueError(f"coast_s: expected a finite number of seconds ≥ 0, found {coast_s!r}")
         self.coast_s = coast_s
+        self.reacquire_on_loss = bool(reacquire_on_loss)
         self._supported_at = -math.inf  # the stamp of the last frame that supported the track's pose
         self._lost = 0  # frames in a row the refinement did not hold the target
         self.stats = LoopStats()
@@ -219,7 +232,13 @@ class FlightLoop:
         """A frame with a track: refined from the prediction, or answered by it where the refinement
         does not hold the target (an acquisition where that gap dropped the track); offered to the
         detector."""
+        started = time.perf_counter()
         estimate, record, edges = self._refine(image, K, prediction, budget_s)
+        if edges is None and self.reacquire_on_loss:
+            left = None if budget_s is None else budget_s - (time.perf_counter() - started)
+            got = self._reacquire(image, K, stamp, left, encoded)
+            if got is not None:
+                return got
         if edges is not None:
             self.stats.refined += 1
             self._lost = 0
@@ -258,6 +277,34 @@ class FlightLoop:
             if edges is not None:
                 return estimate, record, edges
         return None, failed, None
+
+    def _reacquire(self, image, K, stamp, budget_s, encoded=None):
+        """A tracked frame the refinement lost the target on, through the single-frame path: (estimate,
+        record) where that path's refinement confirmed a pose (``pose_from`` "refined"), fused by the
+        filter — the track restarted from it where the gate rejects it; None otherwise (nothing fused,
+        the frame is then answered from the prediction)."""
+        if budget_s is not None and budget_s <= 0.0:
+            return None
+        colour = decode_colour(encoded) if encoded is not None and image.ndim == 2 else image
+        estimate, record = self.estimator.estimate(colour, K, budget_s=budget_s)
+        m = measurement_from_estimate(estimate) if estimate.ok and record.pose_from == "refined" else None
+        if m is None:
+            return None
+        self.stats.reacquired += 1
+        self._lost = 0
+        self._supported_at = stamp
+        try:
+            r = self.tracker.update(stamp, m)
+            if r.gated_out:  # the track had lost the target; the frame shows it elsewhere
+                self.tracker.reset()
+                self._scores.clear()
+                r = self.tracker.update(stamp, m)
+            record.track_result = r
+        except Exception as exc:  # the pose does not need the filter: it goes out unfiltered
+            self.reset()
+            record.track_error = exc
+        self._remember(stamp, float(record.refine_score))
+        return estimate, record
 
     def _unsupported(self, stamp: float, r, record: FrameRecord) -> PoseEstimate:
         """The answer to a tracked frame that supports no pose: the filter's step ``r`` as

@@ -361,6 +361,7 @@ class Service:
             ("offered", "detector_offered"),
             ("detections", "detector_fused"),
             ("restarts", "detector_restarts"),
+            ("reacquired", "loop_reacquired"),
         ):
             if now[key] > self._loop_seen[key]:
                 self.counters.inc(counter, now[key] - self._loop_seen[key])

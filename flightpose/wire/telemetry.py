@@ -355,6 +355,12 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef("detector_offered", "frames", "tracked frames the detector process took (serve --track)"),
     CounterDef("detector_fused", "poses", "detector poses fused at their frame's stamp (serve --track)"),
     CounterDef("detector_restarts", "tracks", "tracks restarted from a detector pose the gate rejected"),
+    CounterDef(
+        "loop_reacquired",
+        "frames",
+        "tracked frames the refinement lost the target on, answered by the single-frame path on the frame "
+        "itself (its refinement confirmed the pose)",
+    ),
     CounterDef("refine_skipped_deadline", "frames", "refinement skipped: the budget could not afford it"),
     CounterDef("refine_skipped_not_converged", "frames", "refinement ran but did not converge: network pose"),
     CounterDef(
