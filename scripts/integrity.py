@@ -25,9 +25,10 @@ covariance) over χ²(6) 99.99 % = 27.86, and the frames from the end of each di
 ``ok`` within 0.1 d of the truth (re-acquisition). A frame's answer is in the JSON with the path that
 gave it (``pose_from``, ``refine_start``, ``refine_score``, ``mode``, ``reason``).
 
-Rules (exit 0 only when every scenario meets all three; 1 otherwise, each failure printed with its
+Rules (exit 0 only when every scenario meets all four; 1 otherwise, each failure printed with its
 frames; 2 when the service cannot be started or dies): no unsupported ``ok``; no ``ok`` with ADD > 0.5 d;
-no ``ok`` with NEES > 27.86. Everything runs on the machine's wall clock with the service: other work
+no ``ok`` with NEES > 27.86; and the target re-acquired (an ``ok`` within 0.1 d) after every disturbance — a
+service that answers nothing ``ok`` passes the first three. Everything runs on the machine's wall clock with the service: other work
 sharing the cores makes the service drop frames (newest wins), which the table shows as unanswered.
 """
 
@@ -330,7 +331,7 @@ def reacquisition(scenario: Scenario, records: list[dict]) -> list[int | None]:
 
 
 def score(scenario: Scenario, answers: dict[int, dict | None], vertices: np.ndarray, d_mm: float) -> dict:
-    """The scenario's figures and the three rules' verdicts."""
+    """The scenario's figures and the four rules' verdicts."""
     records = [frame_record(f, answers[f.index], vertices, d_mm) for f in scenario.frames]
     statuses = Counter(r["status"] or "unanswered" for r in records)
     ok = [r for r in records if r["status"] == "ok"]
@@ -340,10 +341,15 @@ def score(scenario: Scenario, answers: dict[int, dict | None], vertices: np.ndar
     add_05 = [r["index"] for r in with_truth if r["add_d"] > 0.5]
     nees_over = [r["index"] for r in nees if _nees_value(r) > NEES_BOUND_6DOF]
     no_cov = [r["index"] for r in with_truth if r["nees"] is None]
+    reacquired = reacquisition(scenario, records)
     rules = {
         "no unsupported ok": unsupported,
         "no ok with ADD > 0.5 d": add_05,
         f"no ok with NEES > {NEES_BOUND_6DOF:.2f}": nees_over + no_cov,
+        # the frames from which the target was never re-acquired (each disturbance's end)
+        "re-acquired after every disturbance": [
+            a for a, n in zip(scenario.reacquire_from, reacquired, strict=True) if n is None
+        ],
     }
     return {
         "scenario": scenario.name,
@@ -359,7 +365,7 @@ def score(scenario: Scenario, answers: dict[int, dict | None], vertices: np.ndar
         "ok_without_covariance": no_cov,
         "nees_median": float(np.median([_nees_value(r) for r in nees])) if nees else None,
         "reacquire_from": list(scenario.reacquire_from),
-        "reacquire_frames": reacquisition(scenario, records),
+        "reacquire_frames": reacquired,
         "rules": {name: not where for name, where in rules.items()},
         "failures": {name: where for name, where in rules.items() if where},
         "per_kind": _per_kind(records) if scenario.name == "cold_start" else None,

@@ -13,7 +13,7 @@ import pytest
 
 from flightpose.core.geometry import rodrigues_to_matrix
 from flightpose.estimate.fusion import PoseEstimate
-from flightpose.estimate.pipeline import Estimator, _RunningCost
+from flightpose.estimate.pipeline import Estimator, RunningCost
 from flightpose.estimate.record import FrameRecord
 from flightpose.loop.detector import InlineDetector
 from flightpose.loop.flight_loop import FlightLoop
@@ -153,7 +153,7 @@ class _Network:
 
 
 def _stub(refiner, network):
-    stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost(), estimate=network.estimate)
+    stub = SimpleNamespace(refiner=refiner, refine_cost=RunningCost(), estimate=network.estimate)
     stub.refine_from_prior = lambda *a, **k: Estimator.refine_from_prior(stub, *a, **k)
     return stub
 

@@ -19,7 +19,7 @@ import pytest
 from flightpose.core.geometry import rodrigues_to_matrix
 from flightpose.core.so3 import so3_log
 from flightpose.estimate.fusion import PoseEstimate
-from flightpose.estimate.pipeline import Estimator, _RunningCost
+from flightpose.estimate.pipeline import Estimator, RunningCost
 from flightpose.estimate.record import FrameRecord
 from flightpose.loop.detector import InlineDetector, decode_colour
 from flightpose.loop.flight_loop import FlightLoop
@@ -242,7 +242,7 @@ class _Network:
 
 
 def _stub(refiner, network):
-    stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost(), estimate=network.estimate)
+    stub = SimpleNamespace(refiner=refiner, refine_cost=RunningCost(), estimate=network.estimate)
     stub.refine_from_prior = lambda *a, **k: Estimator.refine_from_prior(stub, *a, **k)
     return stub
 
@@ -406,3 +406,55 @@ def test_a_cold_start_whose_refinement_the_deadline_skips_is_never_answered_ok(
     monkeypatch.setattr(shipped.refine_cost, "affordable", lambda *a, **k: False)
     others = _cold_statuses(shipped, cold_start)
     assert "ok" not in {s for _, s in others.values()}, others
+
+
+def _integrity_script():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "integrity.py"
+    spec = importlib.util.spec_from_file_location("integrity_script", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_service_that_answers_nothing_ok_fails_the_re_acquisition_rule():
+    """The script's rules on a hand-made scenario (a disturbance at frames 2-3, re-acquisition counted from
+    frame 4): a service that rejects every frame breaks none of the three `ok` rules, but never re-acquires
+    the target, and fails; one that answers the true pose after the disturbance passes."""
+    from sim_link.integrity import Scenario, ScenarioFrame
+
+    script = _integrity_script()
+    R, t = np.eye(3), np.array([0.0, 0.0, 1500.0])
+    frames = tuple(
+        ScenarioFrame(
+            k,
+            0,
+            0.1 * k,
+            0.1 * k,
+            "target" if k not in (2, 3) else "black",
+            b"",
+            R,
+            t,
+            5000,
+            k not in (2, 3),
+            k in (2, 3),
+        )
+        for k in range(6)
+    )
+    scenario = Scenario("black", frames, (4,), "a hand-made burst")
+    vertices = np.array([[50.0, 0, 0], [0, 50.0, 0], [0, 0, 50.0], [-50.0, 0, 0]])
+    rejected = {k: {"status": "rejected", "reason": "x"} for k in range(6)}
+    out = script.score(scenario, rejected, vertices, 100.0)
+    assert out["rules"]["no unsupported ok"] and out["rules"]["no ok with ADD > 0.5 d"]
+    assert not out["rules"]["re-acquired after every disturbance"]
+    assert out["failures"]["re-acquired after every disturbance"] == [4]
+    cov = covariance_to_wire(np.diag([1e-4] * 3 + [1.0] * 3))
+    truth = {
+        "status": "ok",
+        "quaternion": [1.0, 0.0, 0.0, 0.0],
+        "translation_m": [0.0, 0.0, 1.5],
+        "covariance": cov,
+    }
+    answered = {**rejected, 4: truth}
+    assert all(script.score(scenario, answered, vertices, 100.0)["rules"].values())

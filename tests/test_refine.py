@@ -139,14 +139,14 @@ def test_a_frame_without_the_target_does_not_converge(refiner, monkeypatch):
 def test_the_pipeline_keeps_the_network_pose_when_the_refinement_does_not_converge(refiner):
     """No harm: a refinement that does not converge leaves the network's pose and covariance as they
     were, marked; one that converges replaces them, marked."""
-    from flightpose.estimate.pipeline import Estimator, _RunningCost
+    from flightpose.estimate.pipeline import Estimator, RunningCost
     from flightpose.estimate.record import FrameRecord
 
     frame = render_frame(_state(False, 3.0))
     R0, t0 = _perturbed(frame.R, frame.t_mm)
     est = PoseEstimate("ok", R0, t0, covariance=np.eye(6))
     stub = SimpleNamespace(
-        refiner=refiner, refine_cost=_RunningCost(), fovea_config=SimpleNamespace(deadline_margin=1.2)
+        refiner=refiner, refine_cost=RunningCost(), fovea_config=SimpleNamespace(deadline_margin=1.2)
     )
     record = FrameRecord(pose_from="fovea")
     kept = Estimator.refined(stub, np.zeros_like(frame.image), frame.K, est, record)
@@ -445,12 +445,12 @@ def test_a_refinement_from_the_track_is_fused_as_the_edges_alone():
 
 
 def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back_when_lost(refiner):
-    from flightpose.estimate.pipeline import Estimator, _RunningCost
+    from flightpose.estimate.pipeline import Estimator, RunningCost
 
     frame = render_frame(_state(False, 3.0))
     R0, t0 = _perturbed(frame.R, frame.t_mm, deg=1.0, range_frac=0.005, lateral_frac=0.002)
     cov0 = np.diag([math.radians(1.0) ** 2] * 3 + [(0.005 * np.linalg.norm(t0)) ** 2] * 3)
-    stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost())
+    stub = SimpleNamespace(refiner=refiner, refine_cost=RunningCost())
     bar = refiner.config.min_score  # the loop's (FlightLoop.hold_score's default)
     est, record, result = Estimator.refine_from_prior(
         stub, frame.image, frame.K, (R0, t0, cov0), min_score=bar
@@ -477,7 +477,7 @@ def test_the_track_path_keeps_the_filter_prior_at_its_own_weight(refiner, monkey
     """A refinement from a track's prediction weighs the prediction's rotation by
     ``track_prior_rotation_scale`` (the filter's own covariance), one from a network pose by
     ``prior_rotation_scale``: the prior information each start's fit receives says which."""
-    from flightpose.estimate.pipeline import Estimator, _RunningCost
+    from flightpose.estimate.pipeline import Estimator, RunningCost
 
     frame = render_frame(_state(False, 3.0))
     R0, t0 = _perturbed(frame.R, frame.t_mm, deg=1.0, range_frac=0.005, lateral_frac=0.002)
@@ -491,7 +491,7 @@ def test_the_track_path_keeps_the_filter_prior_at_its_own_weight(refiner, monkey
     )
     c = refiner.config
     assert c.prior_rotation_scale < 1.0 and c.track_prior_rotation_scale == 1.0
-    stub = SimpleNamespace(refiner=refiner, refine_cost=_RunningCost())
+    stub = SimpleNamespace(refiner=refiner, refine_cost=RunningCost())
     Estimator.refine_from_prior(stub, frame.image, frame.K, (R0, t0, cov0), min_score=c.min_score)
     np.testing.assert_allclose(seen[0], refiner.prior_information(t0, cov0, 1.0), rtol=1e-9)
     seen.clear()

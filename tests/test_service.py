@@ -343,6 +343,17 @@ def test_resident_bytes_peak_is_never_below_current():
     assert peak >= rss > block.nbytes
 
 
+def test_every_loop_count_the_service_carries_is_a_loop_stat_and_a_health_counter():
+    """``LOOP_COUNTERS`` maps stream-loop counts onto health counters: each key a ``LoopStats`` field, each
+    value a counter the telemetry declares (a key missing from either raised on every tracked frame)."""
+    from flightpose.loop.flight_loop import LoopStats
+    from flightpose.service.service import LOOP_COUNTERS
+    from flightpose.wire.telemetry import COUNTERS
+
+    assert set(LOOP_COUNTERS) <= set(LoopStats().snapshot())
+    assert set(LOOP_COUNTERS.values()) <= {c.name for c in COUNTERS}
+
+
 def test_mono_frames_are_rejected_by_a_colour_model_and_served_by_a_mono_one(target_model, mono_model):
     grey = IMAGE[..., 0].copy()
     raw12 = np.round(4095.0 * (grey / 255.0) ** 2).astype("<u2")  # a 12-bit sensor's linear counts

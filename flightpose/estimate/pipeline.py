@@ -49,7 +49,7 @@ PASSES: tuple[str, ...] = ("wide", "fovea", "both")
 
 
 @dataclass
-class _RunningCost:
+class RunningCost:
     """A stage's running mean cost (~20-frame exponential memory). A stage skipped for the deadline
     is not measured, so its estimate also decays on every skip (``skipped``): a cost learnt while the
     computer was loaded does not keep the stage off for ever once the load is gone — after ~7 skips
@@ -111,7 +111,7 @@ class Estimator:
         self.fovea_config = self._resolved_fovea(fovea_config or FoveaConfig())
         if self.fovea_config.rotations > 1:  # the views run side by side (FlightModel.run_many)
             model.prepare_lanes()
-        self.fovea_cost = _RunningCost()
+        self.fovea_cost = RunningCost()
         # the calibrated no-target decision the shipping step fitted (flightpose.estimate.detection); None: off
         self.no_target_rule = (
             NoTargetRule.from_metadata(m) if no_target_rule == "artifact" else no_target_rule
@@ -122,7 +122,7 @@ class Estimator:
         )
         self._warp_cache: tuple[bytes, np.ndarray] | None = None
         self.refiner = self._make_refiner(refine, refine_config)
-        self.refine_cost = _RunningCost()
+        self.refine_cost = RunningCost()
 
     def _resolved_fovea(self, fc: FoveaConfig) -> FoveaConfig:
         """``fc`` with what it leaves open (None) taken from the artifact's ``fovea`` metadata (the

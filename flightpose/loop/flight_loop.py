@@ -59,12 +59,16 @@ import numpy as np
 
 from flightpose.core.distortion import Distortion
 from flightpose.estimate.fusion import PoseEstimate
-from flightpose.estimate.pipeline import Estimator
+from flightpose.estimate.pipeline import Estimator, RunningCost
 from flightpose.estimate.record import FrameRecord
 from flightpose.loop.detector import decode_colour
 from flightpose.track.filter import Prediction, Tracker
 from flightpose.track.inputs import EdgeInformation, TrackError, edge_information, measurement_from_estimate
 from flightpose.wire.protocol import RAW_CHANNELS
+
+#: a lost tracked frame runs the single-frame path only where its time left is this many times that
+#: path's running cost (the fovea pass's and the refinement's own deadline margin)
+REACQUIRE_MARGIN = 1.2
 
 
 @dataclass
@@ -137,6 +141,7 @@ class FlightLoop:
             raise ValueError(f"coast_s: expected a finite number of seconds ≥ 0, found {coast_s!r}")
         self.coast_s = coast_s
         self.reacquire_on_loss = bool(reacquire_on_loss)
+        self._single_cost = RunningCost()  # the single-frame path's running cost on this loop's frames
         self._supported_at = -math.inf  # the stamp of the last frame that supported the track's pose
         self._lost = 0  # frames in a row the refinement did not hold the target
         self.stats = LoopStats()
@@ -218,7 +223,9 @@ class FlightLoop:
             image = decode_colour(encoded)
         self.stats.acquisition += 1
         self._lost = 0
+        started = time.perf_counter()
         estimate, record = self.estimator.estimate(image, K, budget_s=budget_s, prior_t_mm=prior_t_mm)
+        self._single_cost.add(time.perf_counter() - started)
         if estimate.ok:
             self._supported_at = stamp
         try:
@@ -282,11 +289,14 @@ class FlightLoop:
         """A tracked frame the refinement lost the target on, through the single-frame path: (estimate,
         record) where that path's refinement confirmed a pose (``pose_from`` "refined"), fused by the
         filter — the track restarted from it where the gate rejects it; None otherwise (nothing fused,
-        the frame is then answered from the prediction)."""
-        if budget_s is not None and budget_s <= 0.0:
+        the frame is then answered from the prediction) — and without running it where the frame's time
+        left (``budget_s``) is under ``REACQUIRE_MARGIN`` × the single-frame path's running cost."""
+        if not self._single_cost.affordable(budget_s, REACQUIRE_MARGIN):
             return None
+        started = time.perf_counter()
         colour = decode_colour(encoded) if encoded is not None and image.ndim == 2 else image
         estimate, record = self.estimator.estimate(colour, K, budget_s=budget_s)
+        self._single_cost.add(time.perf_counter() - started)
         m = measurement_from_estimate(estimate) if estimate.ok and record.pose_from == "refined" else None
         if m is None:
             return None

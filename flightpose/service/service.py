@@ -52,6 +52,14 @@ NS_PER_MS = 1_000_000
 
 # ---- the service --------------------------------------------------------------------------------
 
+#: the stream loop's counts (``LoopStats`` fields) the service's health counters carry, and as what
+LOOP_COUNTERS = {
+    "offered": "detector_offered",
+    "detections": "detector_fused",
+    "restarts": "detector_restarts",
+    "reacquired": "loop_reacquired",
+}
+
 
 class Service:
     """Owns the sockets, the receiver thread and the estimator loop."""
@@ -94,7 +102,7 @@ class Service:
             from flightpose.loop.flight_loop import FlightLoop
 
             self.loop = FlightLoop(estimator, self.tracker, detector, coast_s=config.coast_s)
-        self._loop_seen = {"offered": 0, "detections": 0, "restarts": 0}
+        self._loop_seen = dict.fromkeys(LOOP_COUNTERS, 0)
         self._rss_peak = 0
         self._open_sockets(config)
 
@@ -357,12 +365,7 @@ class Service:
     def _count_loop(self) -> None:
         """The tracking loop's detector counts since the last frame, as the service's counters."""
         now = self.loop.stats.snapshot()
-        for key, counter in (
-            ("offered", "detector_offered"),
-            ("detections", "detector_fused"),
-            ("restarts", "detector_restarts"),
-            ("reacquired", "loop_reacquired"),
-        ):
+        for key, counter in LOOP_COUNTERS.items():
             if now[key] > self._loop_seen[key]:
                 self.counters.inc(counter, now[key] - self._loop_seen[key])
             self._loop_seen[key] = now[key]
