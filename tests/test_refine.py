@@ -585,29 +585,3 @@ def test_a_coarse_level_stops_at_its_own_step_size(refiner, monkeypatch):
     coarse = {s: sum(n for finest, n in v if not finest) for s, v in counts.items()}
     assert coarse[0.6] < coarse[0.05], coarse
     assert all(finest for finest, _ in counts[0.6][-1:])  # the finest level ran last
-
-
-def test_the_first_alternative_that_wins_ends_the_search():
-    """``starts.alternatives`` with a stand-in fit: the starts run in order while the kept score is under
-    the bar; the first converged fit scoring the margin higher is kept and no further start runs."""
-    from flightpose.refine.config import RefineResult
-    from flightpose.refine.starts import alternatives
-
-    c = RefineConfig()
-    assert len(c.alternative_starts) >= 3
-
-    def result(score):
-        return RefineResult(np.eye(3), np.array([0.0, 0.0, 1e3]), score, 100, True, np.eye(6), 0.5, 3)
-
-    first = result(0.70)
-    for scores, runs, won in (([0.71, 0.80, 0.99], 2, 0.80), ([0.71, 0.72, 0.70], 3, None)):
-        called = []
-
-        def fit(R, t, kept, scores=scores, called=called):
-            assert kept is not None
-            called.append(1)
-            return result(scores[len(called) - 1])
-
-        best = alternatives(fit, c, np.eye(3), np.array([0.0, 0.0, 1e3]), first, 0.0, None)
-        assert len(called) == runs
-        assert (best.score, best.alternative) == ((won, True) if won else (first.score, False))

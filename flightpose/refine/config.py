@@ -104,7 +104,7 @@ class RefineConfig:
     # A converged fit scoring under ``alternatives_below`` is tried again from each alternative start
     # (rotation about the camera's x, y, z axes through the target, degrees; range factor) in turn, with
     # the prior still about the first start; an alternative replaces it when it converges with a score
-    # ``alternative_margin`` higher, and the search ends once one scores ``alternatives_below`` or one wins
+    # ``alternative_margin`` higher, and the search ends once one scores ``alternatives_below``
     # (``flightpose.refine.starts``). Only with restarts (not from a track's prediction), and only while the deadline
     # leaves the time the first start took.
     # Measured on validation, ADD-0.1d: valwide single frames 84.4 → 86.7 (made worse 1.9 → 1.3 %),
@@ -112,8 +112,7 @@ class RefineConfig:
     # (nearer; tilted about the image x axis) and the end at 0.93 rather than five and 0.95: 786 converged
     # frames of three validation sets, ADD-0.1d 714 → 713, starts per frame 3.68 → 2.35 on average and at
     # most 4 instead of 6 (the acquisition's latency tail); of the wins, the five starts took 106 / 65 /
-    # 40 / 25 / 14 in their order. Ending at the first win: the three sets' ADD-0.1d the same to the
-    # frame, starts per frame 2.36 / 2.91 / 3.42 → 2.24 / 2.68 / 3.22.
+    # 40 / 25 / 14 in their order.
     alternatives_below: float = 0.93
     alternative_margin: float = 0.03
     alternative_starts: tuple[tuple[float, float, float, float], ...] = (

@@ -77,7 +77,7 @@ def alternatives(
     alternative starts while its score is under ``alternatives_below`` (``RefineConfig``): the
     best-scoring converged fit, by ``alternative_margin``."""
     for rx, ry, rz, factor in c.alternative_starts:
-        if best.score >= c.alternatives_below or best.alternative:  # the first that wins ends the search
+        if best.score >= c.alternatives_below:
             break
         if _no_time_for(one, deadline):
             return replace(best, out_of_time=True)
