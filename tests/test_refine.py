@@ -9,11 +9,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flightpose.core.geometry import rodrigues_to_matrix, rotation_angle_deg
+from flightpose.core.geometry import rodrigues_to_matrix
 from flightpose.estimate.fusion import PoseEstimate
 from flightpose.measure.metrics import add
-from flightpose.refine import refiner as refiner_module
-from flightpose.refine import solver
 from flightpose.refine.config import RefineConfig
 from flightpose.refine.edge_model import EdgeModel, RefineSpec
 from flightpose.refine.refiner import Refiner
@@ -533,55 +531,3 @@ def test_a_start_of_known_small_uncertainty_is_fitted_at_full_resolution_only(re
     res = refiner.refine(frame.image, frame.K, R0, t0, tight, restarts=False, sized_by_prior=True)
     assert res.converged and res.levels == tuple(full[-1:]), res
     assert add(res.R, res.t, frame.R, frame.t_mm, pts) / D < 0.02
-
-
-def test_an_alternative_start_back_in_the_kept_basin_ends_at_a_coarse_level(refiner):
-    """An alternative start that a coarse level brings back to the kept fit is not fitted at the finest
-    level (``alternative_merge_px``): it ends there, not converged, so the kept fit stays; without the
-    rule the same start runs its finest level and finds the kept fit again."""
-    frame = render_frame(_state(False, 3.0))
-    R0, t0 = _perturbed(frame.R, frame.t_mm)
-    kept = refiner.refine(frame.image, frame.K, R0, t0, restarts=False)
-    assert kept.converged and len(kept.levels) >= 2
-    K = np.asarray(frame.K, np.float64)
-    # an alternative from a start 1° off the kept fit: its coarse level lands back on it
-    R1 = rodrigues_to_matrix(np.radians([1.0, 0.0, 0.0])) @ kept.R
-    merged = refiner._refine_one(frame.image, K, R1, kept.t.copy(), kept=kept)
-    assert merged.merged and not merged.converged and merged.levels == kept.levels
-    full = replace(refiner.config, alternative_merge_px=None)
-    alone = Refiner(refiner.model, full, band_mm=BAND_MM)._refine_one(
-        frame.image, K, R1, kept.t.copy(), kept=kept
-    )
-    assert not alone.merged and alone.converged
-    assert rotation_angle_deg(alone.R, kept.R) < 0.2
-    # the rule's test itself: within the tolerance at the level's camera, and not beyond it
-    assert refiner._merged(kept, kept.R, kept.t, K)
-    far = kept.t * 1.05
-    assert not refiner._merged(kept, kept.R, far, K)
-    assert not refiner._merged(replace(kept, converged=False), kept.R, kept.t, K)
-
-
-def test_a_coarse_level_stops_at_its_own_step_size(refiner, monkeypatch):
-    """Above the finest level the iterations stop once a step moves no point ``coarse_stop_px`` (that
-    level's pixels): a looser stop takes no more iterations there, and the finest level keeps ``stop_px``."""
-    frame = render_frame(_state(False, 3.0))
-    R0, t0 = _perturbed(frame.R, frame.t_mm)
-    counts = {}
-    fit = solver.fit_level
-
-    def counted(its):
-        def run(*a, **k):
-            out = fit(*a, **k)
-            its.append((k.get("profile", a[9] if len(a) > 9 else True), out[2]))
-            return out
-
-        return run
-
-    for stop in (0.05, 0.6):
-        counts[stop] = []
-        monkeypatch.setattr(refiner_module, "fit_level", counted(counts[stop]))
-        r = Refiner(refiner.model, replace(refiner.config, coarse_stop_px=stop), band_mm=BAND_MM)
-        assert r.refine(frame.image, frame.K, R0, t0, restarts=False).converged
-    coarse = {s: sum(n for finest, n in v if not finest) for s, v in counts.items()}
-    assert coarse[0.6] < coarse[0.05], coarse
-    assert all(finest for finest, _ in counts[0.6][-1:])  # the finest level ran last

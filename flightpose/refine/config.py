@@ -39,10 +39,6 @@ class RefineConfig:
     iterations: int = 8  # per level
     resample_px: float = 1.0  # the silhouette is re-sampled once the pose has moved this far
     stop_px: float = 0.05  # a step that moves no contour point more than this ends the level
-    # ... above the finest level (pixels of that level): a coarse level only places the next one.
-    # Measured on validation (three sets, 880 single frames from cached network poses): 0.05 → 0.3
-    # leaves ADD-0.1d 95.4 / 79.7 / 88.1 as it was at ~0.9× the refinement's time; 0.5: 95.0 / 79.4 / 87.8.
-    coarse_stop_px: float = 0.3
     outer_px: float = 1.5  # visibility test: mask probed this far outside / inside the point
     min_width_px: float = 4.0  # a part narrower than this on the image gives no contour points
     tukey_c: float = 4.685
@@ -120,12 +116,6 @@ class RefineConfig:
         (4.0, 0.0, 0.0, 0.98),
         (-4.0, 0.0, 0.0, 0.98),
     )
-    # An alternative start whose fit, after a level above the finest, lies within this many of that
-    # level's pixels of the kept fit (the mesh's vertices, the largest displacement) has come back to the
-    # kept fit's basin: it ends there, its finest level (the costliest) not fitted. None: every
-    # alternative runs to the finest level. Measured on validation (the three sets): ADD-0.1d 95.4 / 79.7
-    # / 88.1 → 95.4 / 79.7 / 87.8 (one frame) at 0.85–0.97× the refinement's mean time; 2 px the same.
-    alternative_merge_px: float | None = 1.0
     # The start's covariance as a Gaussian prior (maximum a posteriori): a box's silhouette leaves some
     # rotations nearly free (measured on validation: silhouette-only fits 8–18° off with good scores
     # where the network was 2–4° off), and the prior holds those while the edges fix range and bearing.
@@ -182,7 +172,6 @@ class RefineResult:
     turned: bool = False  # won by a turned start (RefineConfig.rotation_hypotheses)
     # the starts fitted: the first, then its restarts or alternatives (RefineConfig); 0 when it did not run
     starts: int = 1
-    merged: bool = False  # an alternative start that came back to the kept fit's basin (not fitted further)
     out_of_time: bool = False  # the deadline stopped the fit or its restarts before they were done
     # why it did not run: "too_small" (the target smaller on the image than the edge bias was measured
     # for: RefineConfig.min_size_ratio); empty when it ran

@@ -233,35 +233,21 @@ class Refiner:
         one = time.perf_counter() - started
         starts = 1
 
-        def fit(R: np.ndarray, t: np.ndarray, kept: RefineResult | None = None) -> RefineResult:
-            nonlocal starts  # a further start, the prior's t still t0
+        def fit(R: np.ndarray, t: np.ndarray) -> RefineResult:  # a further start, the prior's t still t0
+            nonlocal starts
             starts += 1
-            return self._refine_one(image, K, R, t, info, prior_t=t0, kept=kept)
+            return self._refine_one(image, K, R, t, info, prior_t=t0)
 
         search = alternatives if best.converged else restart
         return replace(search(fit, c, R0, t0, best, one, deadline), starts=starts)
 
-    def _merged(self, kept: RefineResult | None, R, t, Kl: np.ndarray) -> bool:
-        """Whether the fit at (R, t) lies within ``alternative_merge_px`` pixels of camera ``Kl`` (a
-        level's) of the ``kept`` fit, every mesh vertex: the same basin."""
-        tol = self.config.alternative_merge_px
-        if kept is None or tol is None or not kept.converged:
-            return False
-        V = self.model.vertices
-        A, B = V @ R.T + t, V @ kept.R.T + kept.t
-        if np.any(A[:, 2] <= 1.0) or np.any(B[:, 2] <= 1.0):
-            return False
-        f = np.diag(Kl)[:2]
-        return float(np.max(np.abs(A[:, :2] / A[:, 2:3] - B[:, :2] / B[:, 2:3]) * f)) <= tol
-
     def _refine_one(
-        self, image, K, R0, t0, info=None, prior_t=None, deadline=None, extent_px=None, kept=None
+        self, image, K, R0, t0, info=None, prior_t=None, deadline=None, extent_px=None
     ) -> RefineResult:
         """One start. ``info``: the prior's information matrix about (R0, ``prior_t`` or t0). Past
         ``deadline`` (``time.perf_counter`` seconds) no further iteration runs: the result is scored where
         the fit stands, marked ``out_of_time`` (a frame's budget bounds the refinement, not only its
-        restarts). ``kept``: an alternative start's kept fit; back in its basin above the finest level,
-        the start ends there, not converged (``_merged``)."""
+        restarts)."""
         tp = t0 if prior_t is None else prior_t
         failed = RefineResult(R0, t0, 0.0, 0, False, np.full((6, 6), np.inf), float("nan"), 0)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and t0[2] > 0):
@@ -283,8 +269,6 @@ class Refiner:
             its += n
             if late:
                 break
-            if lv != levels[-1] and self._merged(kept, R, t, pyramid[lv].K):
-                return replace(failed, R=R, t=t, iterations=its, levels=tuple(levels), merged=True)
         L, factor = pyramid[levels[-1]], self.covariance_factor
         res = final_result(self.features, factor, L, R, t, R0, t0, info, cache, its, levels, failed)
         return replace(res, out_of_time=True) if late else res

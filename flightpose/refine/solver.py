@@ -134,7 +134,6 @@ def fit_level(
     c = features.config
     its, late = 0, False
     samples, moved, bias = None, 0.0, None
-    stop = c.stop_px if profile else c.coarse_stop_px
     for _ in range(c.iterations):
         if deadline is not None and time.perf_counter() > deadline:
             late = True
@@ -173,7 +172,7 @@ def fit_level(
         its += 1
         step = float(np.max(np.abs(J @ delta)))
         moved += step
-        if step < stop:
+        if step < c.stop_px:
             break
     if samples is not None:  # what the final scoring re-uses while the pose stayed within resample_px
         cache["sampled"] = (samples, bias, moved, profile)

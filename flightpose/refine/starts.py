@@ -16,8 +16,7 @@ it, and a box's silhouette does not always single out one fit.
   about the image axes, nearer in range (``RefineConfig.alternative_starts``), and the best-scoring
   converged fit is kept: its score, not the prior, tells them apart (measured on validation: of 98 frames
   the fit lost from the network's pose but held from the true one, the true basin scored higher in 79,
-  the prior favoured it in 15). An alternative that comes back to the kept fit's basin at a coarse
-  level ends there (``RefineConfig.alternative_merge_px``): it would only find the kept fit again.
+  the prior favoured it in 15).
 
 Each further start runs only while the deadline leaves the time the first start took; ``fit`` is the
 refiner's one start from a pose, the prior's translation about the first start's.
@@ -36,9 +35,8 @@ from flightpose.refine.solver import exp_so3
 
 __all__ = ["alternatives", "restart", "restart_starts"]
 
-#: one further start: the fit from rotation R and translation t (and, for an alternative, the kept fit
-#: it ends at when it comes back to that fit's basin)
-Fit = Callable[..., RefineResult]
+#: one further start: the fit from rotation R and translation t
+Fit = Callable[[np.ndarray, np.ndarray], RefineResult]
 
 
 def _no_time_for(one: float, deadline: float | None) -> bool:
@@ -82,7 +80,7 @@ def alternatives(
         if _no_time_for(one, deadline):
             return replace(best, out_of_time=True)
         R = exp_so3(np.radians([rx, ry, rz])) @ R0
-        res = fit(R, t0 * factor, best)
+        res = fit(R, t0 * factor)
         if res.converged and res.score >= best.score + c.alternative_margin:
             best = replace(res, hypothesis=factor, alternative=True)
     return best
