@@ -477,3 +477,37 @@ def test_serve_bench_and_eval_run_the_flight_loop(monkeypatch, tmp_path):
     doc = bench(str(two_pass), threads=1, frames=4, warmup=0, data=str(tree.root), n_images=4, track=True)
     (res,) = doc["results"]
     assert len(stepped) == 4 and res["loop"]["frames"] == res["loop"]["acquisition"] == 4
+
+
+class _SlowNetwork(_Network):
+    """The stand-in single-frame path taking ``seconds`` a frame."""
+
+    def __init__(self, frames, seconds: float):
+        super().__init__(frames)
+        self.seconds = seconds
+
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
+        import time
+
+        time.sleep(self.seconds)
+        return super().estimate(image, K, budget_s, prior_t_mm)
+
+
+@pytest.mark.parametrize(
+    "rate_hz, budget_s, runs", [(60.0, 0.2, False), (5.0, 0.2, True), (60.0, None, True)]
+)
+def test_a_lost_frame_re_acquires_only_where_the_camera_s_period_affords_the_single_frame_path(
+    refiner, frames, rate_hz, budget_s, runs
+):
+    """The single-frame path (30 ms here) on a lost frame runs where the frame's budget and the camera's
+    frame period (from the stamps) leave 1.2× its running cost: at 5 Hz, not at 60 Hz (it would delay every
+    frame after it); with no budget (an offline caller) always."""
+    network = _SlowNetwork(frames, 0.03)
+    loop = FlightLoop(_stub(refiner, network))
+    dt = 1.0 / rate_hz
+    for k in range(4):  # acquisition, then tracked frames: the period is learnt from the stamps
+        loop.step(frames[k].image, frames[k].K, k * dt, budget_s=budget_s)
+    assert network.calls == 1 and loop._period_s == pytest.approx(dt)
+    est, record = loop.step(np.zeros_like(frames[4].image), frames[4].K, 4 * dt, budget_s=budget_s)
+    assert record.pose_from == "tracked" and est.status == "predicted"
+    assert network.calls == (2 if runs else 1)

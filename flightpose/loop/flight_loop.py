@@ -8,7 +8,8 @@ The classical modes of model-based rendezvous navigation, with the network as th
   the filter's prediction at its stamp (predict → refine → update, ``Estimator.refine_from_prior``):
   no network on the frame's path. A refinement that does not hold the target (not converged, or
   scoring under ``hold_score``) fuses nothing; the frame then runs the single-frame path itself
-  (``reacquire_on_loss``), and a pose that path's refinement confirms answers it and is fused — the
+  (``reacquire_on_loss``; where the frame's budget and the camera's frame period leave it the time), and a
+  pose that path's refinement confirms answers it and is fused — the
   track restarted from it where the gate rejects it (a jump: the frame shows the target elsewhere).
   Measured on validation (``eval --track``, the loop's answers, ADD-0.1d all): three short sets 80.6 /
   80.9 / 94.2 → 83.1 / 85.0 / 95.4, the long streams ``trackval`` 84.5 → 89.2 and ``valearth10`` 89.8 →
@@ -69,6 +70,8 @@ from flightpose.wire.protocol import RAW_CHANNELS
 #: a lost tracked frame runs the single-frame path only where its time left is this many times that
 #: path's running cost (the fovea pass's and the refinement's own deadline margin)
 REACQUIRE_MARGIN = 1.2
+#: frames further apart than this (s) are not a stream's period (a gap)
+MAX_PERIOD_S = 1.0
 
 
 @dataclass
@@ -142,6 +145,8 @@ class FlightLoop:
         self.coast_s = coast_s
         self.reacquire_on_loss = bool(reacquire_on_loss)
         self._single_cost = RunningCost()  # the single-frame path's running cost on this loop's frames
+        self._frame_stamp: float | None = None  # the last frame's stamp, and the stream's frame period
+        self._period_s: float | None = None
         self._supported_at = -math.inf  # the stamp of the last frame that supported the track's pose
         self._lost = 0  # frames in a row the refinement did not hold the target
         self.stats = LoopStats()
@@ -157,6 +162,7 @@ class FlightLoop:
         self._scores.clear()
         self._lost = 0
         self._supported_at = -math.inf
+        self._frame_stamp = self._period_s = None
         if self.detector is not None:
             self.detector.clear()
 
@@ -206,6 +212,10 @@ class FlightLoop:
         last = self.tracker.last_stamp
         if last is not None and stamp < last:  # the camera's clock went back: a new stream
             self.reset()
+        previous, self._frame_stamp = self._frame_stamp, stamp
+        if previous is not None and 0.0 < stamp - previous <= MAX_PERIOD_S:  # the camera's period, smoothed
+            dt = stamp - previous
+            self._period_s = dt if self._period_s is None else 0.8 * self._period_s + 0.2 * dt
         self._fuse_detections(stamp)
         self.stats.frames += 1
         return stamp
@@ -242,8 +252,7 @@ class FlightLoop:
         started = time.perf_counter()
         estimate, record, edges = self._refine(image, K, prediction, budget_s)
         if edges is None and self.reacquire_on_loss:
-            left = None if budget_s is None else budget_s - (time.perf_counter() - started)
-            got = self._reacquire(image, K, stamp, left, encoded)
+            got = self._reacquire(image, K, stamp, self._reacquire_time(budget_s, started), encoded)
             if got is not None:
                 return got
         if edges is not None:
@@ -284,6 +293,19 @@ class FlightLoop:
             if edges is not None:
                 return estimate, record, edges
         return None, failed, None
+
+    def _reacquire_time(self, budget_s, started: float) -> float | None:
+        """The time (s) a lost frame's single-frame path may take: the frame's budget left, and no more
+        than the camera's frame period left (a path longer than the period delays every frame after it:
+        at 60 Hz, or on one core at 10 Hz, the detector beside re-acquires instead); None without a
+        budget (an offline caller: no time limit)."""
+        if budget_s is None:
+            return None
+        spent = time.perf_counter() - started
+        left = budget_s - spent
+        if self._period_s is not None:
+            left = min(left, self._period_s - spent)
+        return left
 
     def _reacquire(self, image, K, stamp, budget_s, encoded=None):
         """A tracked frame the refinement lost the target on, through the single-frame path: (estimate,
