@@ -276,7 +276,8 @@ _PATH_STEPS = (
         "0); the network runs beside it in a detector process, its poses fused at their frames' stamps; a "
         "frame stamped before the last one starts a new stream (the track and its history dropped)",
         "its score is under the convergence bar (0.55): the frame runs the single-frame path (wide pass → "
-        "fovea → refinement) itself, and a pose that path's refinement confirms answers it (`pose_from: "
+        "fovea → refinement) itself where its time allows (1.2× that path's running cost within the frame's "
+        "budget and the camera's frame period), and a pose that path's refinement confirms answers it (`pose_from: "
         "refined`, `refine_start` `wide` or `fovea`), the track restarted from it where the gate rejects it "
         "(a jump); where that path confirms none either, the frame supports no pose: `pose_from: tracked`, "
         "status `predicted` (the prediction, the filter's covariance) within `--coast-s` (0.5 s) of the last "
