@@ -1036,3 +1036,13 @@ def test_a_two_pass_model_reports_the_fovea_pass_and_the_deadline_skips_it(two_p
         h = r.client.next(b"health", where=lambda m: m["counters"]["frames_accepted"] == 2)
         assert h["counters"]["fovea_skipped_deadline"] == 1
         assert h["stage_max_ms"]["fovea_session"] > 0
+
+
+def test_serve_reacquire_option_reaches_the_loop(target_model):
+    """``--no-reacquire`` (a computer too slow for a full acquisition inside a frame period) turns the
+    stream loop's re-acquisition on a lost frame off; the default keeps it on."""
+    from flightpose.service.cli import _service_config, build_parser
+
+    for argv, expected in (([], True), (["--no-reacquire"], False)):
+        args = build_parser().parse_args(["--model", str(target_model), *argv])
+        assert _service_config(args).reacquire is expected

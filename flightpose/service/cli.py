@@ -144,6 +144,16 @@ def _add_loop_options(p: argparse.ArgumentParser) -> None:
         "pose is answered status predicted (the pose filter's prediction and its grown covariance); past "
         "it, status lost (no pose). Never ok: ok means the frame supports the pose (default: %(default)s)",
     )
+    p.add_argument(
+        "--reacquire",
+        action=argparse.BooleanOptionalAction,
+        default=DEFAULTS.reacquire,
+        help="--track: a frame whose refinement from the prediction loses the target runs the single-frame "
+        "path on itself where the frame's budget and the camera's frame period afford it, and a pose its "
+        "refinement confirms answers the frame (restarting the track where it jumped); --no-reacquire: such "
+        "a frame is answered predicted / lost and the detector beside re-acquires, for a computer whose "
+        "latency tail cannot take a full acquisition inside a frame period (default: --reacquire)",
+    )
     p.add_argument("--max-seconds", type=float, default=None, help=argparse.SUPPRESS)  # tests and benches
 
 
@@ -189,6 +199,7 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
         curve_clients=args.curve_clients,
         track=args.track,
         coast_s=args.coast_s,
+        reacquire=args.reacquire,
     )
 
 

@@ -35,6 +35,10 @@ class ServiceConfig:
     #: the loop's coast time (s): how long after the last frame that supported the track a frame that
     #: supports no pose is answered ``predicted`` (the filter's prediction); past it, ``lost``
     coast_s: float = 0.5
+    #: the loop: a tracked frame whose refinement loses the target runs the single-frame path on itself
+    #: where the frame's budget and the camera's period afford it (flightpose.loop.flight_loop); False: it is
+    #: answered from the prediction and the detector beside re-acquires (a computer too slow for both)
+    reacquire: bool = True
 
     def tracks(self, estimator) -> bool:
         """Whether this service runs the pose filter with ``estimator``'s artifact."""

@@ -101,7 +101,9 @@ class Service:
         if self.tracker is not None:
             from flightpose.loop.flight_loop import FlightLoop
 
-            self.loop = FlightLoop(estimator, self.tracker, detector, coast_s=config.coast_s)
+            self.loop = FlightLoop(
+                estimator, self.tracker, detector, coast_s=config.coast_s, reacquire_on_loss=config.reacquire
+            )
         self._loop_seen = dict.fromkeys(LOOP_COUNTERS, 0)
         self._rss_peak = 0
         self._open_sockets(config)
