@@ -40,8 +40,7 @@ second model in the same process and prints M2 / M ratios.
 
 The measurement is this module's, its clocks (closed, paced, lock-step) ``flightpose.measure.bench_clock``'s;
 the frames, their stamps and ground truth ``flightpose.measure.bench_frames``'; the document's statistics,
-budget verdict and printed report ``flightpose.measure.bench_report``'s. Never imports torch, export/ or
-sim_link/.
+budget verdict and printed report ``flightpose.measure.bench_report``'s. Never imports torch, export/, sim_link/.
 
     flightpose bench                                   # serve's default path on the flight scene
     flightpose bench --model models/cube.onnx --vs models/cube_int8.onnx --json out.json
@@ -80,9 +79,11 @@ from flightpose.measure.bench_frames import (
 from flightpose.measure.bench_report import FOVEA_STAGES, STAGES, TOTAL, format_bench, stats
 from flightpose.measure.scoring import starts_distribution
 from flightpose.measure.system import system_info
+from flightpose.service.config import ServiceConfig
 from flightpose.track.filter import Tracker
 from flightpose.track.inputs import measurement_from_estimate
 
+BUDGET_S = ServiceConfig().budget_ms / 1e3  # each frame's time from its release, as serve's default gives it
 # ---- measurement --------------------------------------------------------------------------------
 
 
@@ -218,11 +219,13 @@ class Runner:
         image = frame_image(frame, self.input_modes, grey=grey)
         t1 = time.perf_counter()
         stamp = self._stamp(t0) if stamp is None else stamp
+        left = BUDGET_S - (t1 - (t0 if released is None else released))  # serve's default budget left
         if self.loop is not None:  # the loop steps the filter itself (its time is in the frame's total)
-            estimate, frame_record = self.loop.step(image, K, stamp, encoded=frame.payload if grey else None)
+            encoded = frame.payload if grey else None
+            estimate, frame_record = self.loop.step(image, K, stamp, budget_s=left, encoded=encoded)
             t2 = t3 = time.perf_counter()
         else:
-            estimate, frame_record = self.estimator.estimate(image, K)
+            estimate, frame_record = self.estimator.estimate(image, K, budget_s=left)
             t2 = time.perf_counter()
             self.tracker.update(stamp, measurement_from_estimate(estimate))
             t3 = time.perf_counter()
