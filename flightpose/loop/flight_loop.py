@@ -229,13 +229,9 @@ class FlightLoop:
     def _acquire(self, image, K, stamp, budget_s, encoded=None, prior_t_mm=None):
         """The single-frame path on the frame's thread (``prior_t_mm``: where the track places its
         fovea pass), its pose fused by the filter."""
-        if encoded is not None and image.ndim == 2:  # the network reads colour
-            image = decode_colour(encoded)
         self.stats.acquisition += 1
         self._lost = 0
-        started = time.perf_counter()
-        estimate, record = self.estimator.estimate(image, K, budget_s=budget_s, prior_t_mm=prior_t_mm)
-        self._single_cost.add(time.perf_counter() - started)
+        estimate, record = self._single_frame(image, K, budget_s, encoded, prior_t_mm)
         if estimate.ok:
             self._supported_at = stamp
         try:
@@ -244,6 +240,16 @@ class FlightLoop:
             self.reset()
             record.track_error = exc
         return estimate, record
+
+    def _single_frame(self, image, K, budget_s, encoded=None, prior_t_mm=None):
+        """The single-frame path on a frame (decoded in colour from ``encoded`` where ``image`` is its
+        grey decode: the network reads colour), its time kept as that path's running cost."""
+        if encoded is not None and image.ndim == 2:
+            image = decode_colour(encoded)
+        started = time.perf_counter()
+        got = self.estimator.estimate(image, K, budget_s=budget_s, prior_t_mm=prior_t_mm)
+        self._single_cost.add(time.perf_counter() - started)
+        return got
 
     def _track(self, image, K, stamp, prediction: Prediction, budget_s, encoded=None):
         """A frame with a track: refined from the prediction, or answered by it where the refinement
@@ -315,23 +321,15 @@ class FlightLoop:
         left (``budget_s``) is under ``REACQUIRE_MARGIN`` × the single-frame path's running cost."""
         if not self._single_cost.affordable(budget_s, REACQUIRE_MARGIN):
             return None
-        started = time.perf_counter()
-        colour = decode_colour(encoded) if encoded is not None and image.ndim == 2 else image
-        estimate, record = self.estimator.estimate(colour, K, budget_s=budget_s)
-        self._single_cost.add(time.perf_counter() - started)
+        estimate, record = self._single_frame(image, K, budget_s, encoded)
         m = measurement_from_estimate(estimate) if estimate.ok and record.pose_from == "refined" else None
         if m is None:
             return None
         self.stats.reacquired += 1
         self._lost = 0
         self._supported_at = stamp
-        try:
-            r = self.tracker.update(stamp, m)
-            if r.gated_out:  # the track had lost the target; the frame shows it elsewhere
-                self.tracker.reset()
-                self._scores.clear()
-                r = self.tracker.update(stamp, m)
-            record.track_result = r
+        try:  # the track had lost the target: where the frame shows it elsewhere, a new track from it
+            record.track_result = self.tracker.update(stamp, m, restart_if_gated=True)
         except Exception as exc:  # the pose does not need the filter: it goes out unfiltered
             self.reset()
             record.track_error = exc

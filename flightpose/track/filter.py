@@ -178,6 +178,7 @@ class TrackStats:
     max_gated_mahalanobis: float = 0.0
     late_fused: int = 0  # measurements fused at an earlier frame's stamp (update_late)
     late_restarts: int = 0  # ... that restarted the track from themselves (restart_if_gated)
+    restarts: int = 0  # measurements in time that restarted the track from themselves (restart_if_gated)
     late_too_old: int = 0  # ... that came for a stamp older than the history: not fused
     gated_mahalanobis: deque[float] = field(
         default_factory=lambda: deque(maxlen=64), repr=False
@@ -201,6 +202,7 @@ class _Entry:
     measurement: Measurement | EdgeInformation | None
     restart_if_gated: bool = False
     may_restart: bool = True
+    late: bool = False  # fused by update_late (its restart counted as a late one)
 
 
 # ----------------------------------------------------------------------------------- the filter
@@ -340,12 +342,21 @@ class Tracker:
             measured, accepted, gated_out, reacquired, d, nis, dt,
         )  # fmt: skip
 
-    def update(self, stamp: float, measurement: Measurement | EdgeInformation | None) -> TrackResult:
+    def update(
+        self,
+        stamp: float,
+        measurement: Measurement | EdgeInformation | None,
+        restart_if_gated: bool = False,
+    ) -> TrackResult:
         """One frame: predict to ``stamp`` (s, the frame's capture time) and fuse ``measurement``
         (None: the frame gave no pose; the result is the prediction). An ``EdgeInformation`` (a
         refinement that started from this filter's prediction at ``stamp``) is fused in information
         form: ``P⁺ = P̄ − P̄Hᵀ(I + IₑP̄ₚₚ)⁻¹IₑHP̄``, ``δx = P⁺Hᵀ(Iₑ + P̄ₚₚ⁻¹)(x̂ ⊖ x̄)``, whose pose part is
         the refined pose itself; it is gated by how far that pose lies from the prediction.
+
+        ``restart_if_gated``: a measurement the gate rejects starts a new track from itself instead (the
+        caller trusts it over the track: a pose the frame's own refinement confirmed where the track's lost
+        the target), as in :meth:`update_late`.
 
         A stamp earlier than the last accepted measurement's is an input error (the past is fused
         into the present by :meth:`update_late`, not here): :class:`TrackError`.
@@ -355,8 +366,9 @@ class Tracker:
             raise TrackError("stamp", f"≥ {self._stamp!r} (the last accepted measurement's)", stamp)
         if self._log and stamp < self._log[-1].stamp:  # out of order: nothing before it can be replayed
             self._log.clear()
-        self._log.append(_Entry(stamp, self._state(), measurement))
-        return replace(self._update(stamp, measurement), measurement=measurement)
+        entry = _Entry(stamp, self._state(), measurement, restart_if_gated)
+        self._log.append(entry)
+        return replace(self._apply(entry), measurement=measurement)
 
     def update_late(
         self,
@@ -388,7 +400,7 @@ class Tracker:
             return None
         self._restore(entries[j].state)
         self._log = deque(entries[:j], maxlen=self.config.history)
-        late = _Entry(stamp, self._state(), measurement, restart_if_gated and may_restart, may_restart)
+        late = _Entry(stamp, self._state(), measurement, restart_if_gated and may_restart, may_restart, True)
         self._log.append(late)
         result = replace(self._apply(late), measurement=measurement)
         self.stats.late_fused += 1
@@ -408,7 +420,10 @@ class Tracker:
             and self._stamp is not None
             and self._gated(entry.stamp, m)
         ):
-            self.stats.late_restarts += 1
+            if entry.late:
+                self.stats.late_restarts += 1
+            else:
+                self.stats.restarts += 1
             self._drop()
         return self._update(entry.stamp, m, entry.may_restart)
 
