@@ -314,6 +314,48 @@ def test_an_unlit_side_is_outlined_by_its_creases_and_the_fit_still_converges(re
     assert res.converged and add(res.R, res.t, frame.R, frame.t_mm, m.vertices) / D < 0.02
 
 
+def test_a_lit_side_the_colour_of_the_sky_behind_it_is_seen_by_its_rails(refiner):
+    """The Earth behind the target can have the colour of a side's panels: the side's mean is then the
+    background's, while its rails still outline it. Judged by the mean colour that side was unseen (its
+    outer edges left out, the fit pulled nearer); by its interior's 85th-percentile contrast it is seen,
+    and the fit from a perturbed pose lands within 0.02 d."""
+    import cv2
+
+    m = refiner.model
+    body = int(np.argmax(np.bincount(m.vertex_part)))
+    for frame in _black_frames(12, seed=3):
+        R, t, K = frame.R, frame.t_mm, frame.K
+        Xc = m.vertices @ R.T + t
+        uv = Xc[:, :2] / Xc[:, 2:3] * np.diag(K)[:2] + K[:2, 2]
+        front = np.einsum("ij,ij->i", m.face_normals @ R.T, Xc[m.faces].mean(1)) < 0
+        grey = refiner.lut[cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY)]
+        unseen = refiner._unseen_regions(grey, uv, Xc, front, refiner.mask(uv, grey.shape))
+        sides = [int(r) for r in np.unique(m.face_region[front & (m.vertex_part[m.faces[:, 0]] == body)])]
+        lit = [r for r in sides if not unseen[r]]
+        if len(lit) >= 2:
+            break
+    else:
+        raise AssertionError("no frame with two lit sides")
+
+    def pixels(region):
+        out = np.zeros(frame.image.shape[:2], np.uint8)
+        for tri in m.faces[front & (m.face_region == region)]:
+            cv2.fillConvexPoly(out, np.round(uv[tri] * 16 - 8).astype(np.int32), 1, cv2.LINE_8, 4)
+        return out.astype(bool)
+
+    side = max(lit, key=lambda r: int(pixels(r).sum()))  # the largest lit side: its colour is the sky's
+    image = frame.image.copy()
+    sky = refiner.mask(uv, grey.shape) == 0
+    image[sky] = np.round(frame.image[pixels(side)].reshape(-1, 3).mean(0)).astype(np.uint8)
+    grey = refiner.lut[cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)]
+    by_mean = Refiner(m, replace(refiner.config, unseen_percentile=None), band_mm=BAND_MM)
+    assert by_mean._unseen_regions(grey, uv, Xc, front, refiner.mask(uv, grey.shape))[side]
+    assert not refiner._unseen_regions(grey, uv, Xc, front, refiner.mask(uv, grey.shape))[side]
+    R0, t0 = _perturbed(frame.R, frame.t_mm)
+    res = refiner.refine(image, frame.K, R0, t0)
+    assert res.converged and add(res.R, res.t, frame.R, frame.t_mm, m.vertices) / D < 0.02
+
+
 def _face_on_with_dark_sides(depth_d: float = 6.0, tilt_deg=(3.0, -2.0)):
     """A frame of the body seen nearly face-on, lit from behind the camera, so its sides are dark
     against black space; with the start a network might give: the tilt mirrored (other sides show)

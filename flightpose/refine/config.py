@@ -45,7 +45,7 @@ class RefineConfig:
     min_sigma_px: float = 0.35
     damping: float = 1e-3
     noise_k: float = 3.0  # an edge is found when |g| exceeds this many noise deviations
-    # Shading: a flat region (a box side) whose mean brightness differs from the background's by less
+    # Shading: a flat region (a box side) whose contrast to the background (unseen_percentile) is less
     # than this fraction of the most contrasted seen region's is *unseen* (an unlit side against black
     # space): its outer edges give no image edge, so they are not sampled; its creases with seen regions
     # are, as the outline of what the image shows. None: geometry alone.
@@ -54,6 +54,15 @@ class RefineConfig:
     # of 134 within ADD-0.1d at 5 → 8 iterations, on a second valwide subset 160 → 165 of 193 and on
     # trackval 122 → 124 of 150.
     unseen_contrast: float | None = 0.15
+    # ... a region's contrast: this percentile of its interior pixels' contrast to the background (None,
+    # or fewer interior pixels than region_min_px: its mean colour's). A side whose panels are the colour
+    # of the Earth behind it has the background's mean while its rails outline it: judged by its mean it
+    # was unseen, its outer edges left out and the fit pulled 4-7 % nearer. Measured on validation (single
+    # frames from cached network poses, ADD-0.1d all), mean -> 85th percentile: seeds 7103 95.4 -> 95.0,
+    # 7101 79.7 -> 81.6, 7105 88.1 -> 89.7, the Earth in every sequence (7109) 82.9 -> 91.9 (its
+    # Earth-behind frames 45 -> 100); the 80th / 90th / 95th percentile and the larger of mean and
+    # percentile each lower on the four sets together.
+    unseen_percentile: float | None = 85.0
     region_min_px: int = 6  # a region covering fewer pixels of the level is not judged
     crease_min_cos: float = 0.1  # ... and a crease is sampled only where both faces are seen this well
     # The region term (flightpose.refine.region): each candidate edge along a search line weighted by how

@@ -12,10 +12,11 @@ until they agree.
   another part sticks out are dropped, so a hidden edge is never sampled. A part too narrow on the image
   to show two separable edges (a tape antenna far away) gives no samples.
 - **Shading**: the image shows the outline of what is lit, not always the mesh's silhouette. Per flat
-  region (a box side: faces joined across non-crease edges) seen at the pose, its mean brightness on the
-  level's image (regions drawn far to near, ``cv2.fillConvexPoly``) against the background's median: a
-  region whose contrast is under ``unseen_contrast`` of the most contrasted region's is *unseen* (an
-  unlit side against black space). Its outer edges are not sampled — no image edge lies there, and the
+  region (a box side: faces joined across non-crease edges) seen at the pose, its contrast on the
+  level's image (regions drawn far to near, ``cv2.fillConvexPoly``) to the background's median — the
+  ``unseen_percentile`` of its interior pixels' contrast, so that a side whose panels are the colour of
+  the Earth behind it still counts by its rails: a region whose contrast is under ``unseen_contrast`` of
+  the most contrasted region's is *unseen* (an unlit side against black space). Its outer edges are not sampled — no image edge lies there, and the
   fit would otherwise pull them onto the lit side's edge, turning and shrinking the box — and its creases
   with seen regions are sampled instead, as the outline of the lit part.
 - **Search** along each point's outward normal ``n`` on a 1-D profile of the linearised grey image (the
@@ -212,7 +213,9 @@ class SilhouetteFeatures:
 
     def unseen_regions(self, image, uv, Xc, front, mask) -> np.ndarray | None:
         """Per flat region, whether it is unseen at this pose: seen from the camera but as bright as
-        the background (``RefineConfig.unseen_contrast``); None when nothing can be judged."""
+        the background (``RefineConfig.unseen_contrast``): the ``unseen_percentile`` of its interior
+        pixels' contrast to the background (a lit side whose panels match the Earth behind it still
+        shows its rails), or its mean colour's; None when nothing can be judged."""
         m, c = self.model, self.config
         h, w = mask.shape
         labels = np.zeros((h, w), np.uint8)
@@ -245,7 +248,14 @@ class SilhouetteFeatures:
             return None
         pixels = image.reshape(h * w, -1)
         level = np.array([median(pixels[:, k][background]) for k in range(pixels.shape[1])])
-        contrast = np.linalg.norm(mean - level, axis=1)
+        contrast = np.linalg.norm(mean - level, axis=1)  # the mean colour's (a region without interior)
+        if c.unseen_percentile is not None:  # the interior's (border pixels mix the neighbours')
+            inner = _interior(labels[y0:y1, x0:x1]).reshape(-1)
+            counts = np.bincount(lab[inner], minlength=n_regions + 1)[1:]
+            got = _region_percentile(
+                lab[inner], np.linalg.norm(inside[inner] - level, axis=1), counts, c.unseen_percentile
+            )
+            contrast = np.where(counts >= c.region_min_px, got, contrast)
         unseen = judged & (contrast < c.unseen_contrast * float(contrast[judged].max()))
         return unseen
 
@@ -309,3 +319,30 @@ class SilhouetteFeatures:
         if not self.band_mm > 0.0:
             return None
         return band_widths_px(samples, R, t, K, n, self.band_mm)
+
+
+def _interior(labels: np.ndarray) -> np.ndarray:
+    """The pixels of a label image whose four neighbours carry the same label (a region's border
+    pixels mix its neighbours' colours, more so at a coarse level)."""
+    same = np.zeros(labels.shape, bool)
+    same[1:-1, 1:-1] = (
+        (labels[1:-1, 1:-1] == labels[:-2, 1:-1])
+        & (labels[1:-1, 1:-1] == labels[2:, 1:-1])
+        & (labels[1:-1, 1:-1] == labels[1:-1, :-2])
+        & (labels[1:-1, 1:-1] == labels[1:-1, 2:])
+    )
+    return same
+
+
+def _region_percentile(labels: np.ndarray, values: np.ndarray, counts: np.ndarray, q: float) -> np.ndarray:
+    """Per region (``labels`` 1…R, 0 unlabelled; ``counts`` its pixels) the ``q``-th percentile (0–100,
+    the nearest rank) of ``values``; 0 for a region without pixels."""
+    keep = labels > 0
+    lab, val = labels[keep], values[keep]
+    order = np.lexsort((val, lab))
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = start + np.floor((q / 100.0) * np.maximum(counts - 1, 0)).astype(np.int64)
+    out = np.zeros(len(counts))
+    has = counts > 0
+    out[has] = val[order][rank[has]]
+    return out
