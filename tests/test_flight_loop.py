@@ -198,6 +198,29 @@ def test_an_unconfirmed_detector_pose_does_not_restart_the_tentative_track(refin
     assert loop.tracker.stats.gated_out >= 2 and loop.stats.restarts == 0
 
 
+@pytest.mark.parametrize("alternatives", [True, False])
+def test_a_tracked_refinement_tries_the_alternative_starts_unless_told_not_to(refiner, frames, alternatives):
+    """A tracked frame's refinement from the prediction may run the alternative starts (a face-on box's
+    turned-and-further fit: ``test_a_face_on_box_with_dark_sides_is_held_in_its_true_basin_by_the_alternative_starts``);
+    the loop asks for them by default, and ``track_alternatives=False`` keeps one start."""
+    stub = _stub(refiner, _Network(frames))
+    seen = []
+    refine = refiner.refine
+
+    def spy(*a, **k):
+        if k.get("sized_by_prior"):
+            seen.append(k.get("try_alternatives"))
+        return refine(*a, **k)
+
+    stub.refiner = SimpleNamespace(**{n: getattr(refiner, n) for n in ("config", "model")}, refine=spy)
+    loop = FlightLoop(stub, track_alternatives=alternatives)
+    for k, f in enumerate(frames[:3]):
+        est, record = loop.step(f.image, f.K, 0.2 * k)
+        if k:
+            assert record.pose_from == "refined" and est.ok
+    assert seen == [alternatives, alternatives]
+
+
 def test_tracked_frames_decoded_to_grey_refine_as_well_and_the_detector_gets_the_colour_bytes(
     refiner, frames
 ):

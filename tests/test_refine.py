@@ -389,8 +389,12 @@ def test_a_face_on_box_with_dark_sides_is_held_in_its_true_basin_by_the_alternat
     res = alternatives.refine(frame.image, frame.K, R0, t0)
     assert res.converged and res.alternative and res.score >= wrong.score + full.alternative_margin
     assert add(res.R, res.t, frame.R, frame.t_mm, pts) / D < 0.05
-    # from a track's prediction (no restarts) the first fit is the answer
+    # from a track's prediction (no restarts) the first fit is the answer, unless the loop asks for the
+    # alternatives (FlightLoop's track_alternatives): then the track is brought back to the true basin
     assert not alternatives.refine(frame.image, frame.K, R0, t0, restarts=False).alternative
+    tracked = alternatives.refine(frame.image, frame.K, R0, t0, restarts=False, try_alternatives=True)
+    assert tracked.converged and tracked.alternative
+    assert add(tracked.R, tracked.t, frame.R, frame.t_mm, pts) / D < 0.05
     # the network start's weaker rotation prior: the first fit alone
     first = Refiner(
         refiner.model, replace(full, prior_rotation_scale=0.1, alternative_starts=()), band_mm=BAND_MM

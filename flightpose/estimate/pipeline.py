@@ -249,13 +249,26 @@ class Estimator:
             est = no_target(est)
         return est, record
 
-    def refine_from_prior(self, image, K_sensor, prior_pose, budget_s=None, *, min_score: float, failed=None):
+    def refine_from_prior(
+        self,
+        image,
+        K_sensor,
+        prior_pose,
+        budget_s=None,
+        *,
+        min_score: float,
+        failed=None,
+        alternatives=False,
+        alternatives_s: float | None = None,
+    ):
         """(estimate, record, the refinement's result) of the refinement started from a track's
         prediction ``prior_pose`` = (R, t mm, 6×6 covariance over (rad, mm)) with no network pass
         (``refine_start`` "track"; what the filter fuses of it is the result's edges alone:
         ``flightpose.loop.flight_loop``), or None when it did not hold the target: not converged, or a
         score under ``min_score``. ``failed``: a FrameRecord that receives the attempt's time and score
-        when it returns None."""
+        when it returns None. ``alternatives``: a fit that holds with a middling score is tried again
+        from the refinement's alternative starts (``flightpose.refine.starts``) while the budget allows,
+        and within ``alternatives_s`` of the refinement's start where given (the camera's period)."""
         R0, t0, cov0 = (np.asarray(v, np.float64) for v in prior_pose)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and in_front(t0)):
             return None
@@ -278,6 +291,8 @@ class Estimator:
             restarts=False,
             sized_by_prior=True,
             prior_rotation_scale=self.refiner.config.track_prior_rotation_scale,
+            try_alternatives=bool(alternatives),
+            further_by=None if alternatives_s is None else t_start + alternatives_s,
         )
         record.times["refine"] = time.perf_counter() - t_start
         record.refine_score, record.refine_points, record.refine_starts = res.score, res.points, res.starts

@@ -110,7 +110,13 @@ class FlightLoop:
     ``reacquire_on_loss``: a tracked frame whose refinement does not hold the target first runs the
     single-frame path on itself; a pose that path's refinement confirms answers the frame and is fused
     (restarting the track where the gate rejects it: the track had lost the target, the frame shows it
-    elsewhere), so only a frame that supports no pose at all is answered from the prediction."""
+    elsewhere), so only a frame that supports no pose at all is answered from the prediction.
+    ``track_alternatives``: a tracked frame's refinement that holds the target with a middling score is
+    tried again from the alternative starts (``RefineConfig.alternative_starts``, as a single frame's is,
+    while the frame's time allows): a box seen nearly face-on fits its outline equally turned a few
+    degrees at a longer range, and a track that follows that fit lets the filter learn a range rate
+    from it and run away. Where the frame has a budget, they run only within the camera's frame period
+    from the refinement's start (at 60 Hz rarely one)."""
 
     def __init__(
         self,
@@ -121,6 +127,7 @@ class FlightLoop:
         max_lost: int = 10,
         coast_s: float = 0.5,
         reacquire_on_loss: bool = True,
+        track_alternatives: bool = True,
     ):
         self.estimator = estimator
         # whether a tracked frame is refined from the prediction; False (no mesh): the prediction
@@ -144,6 +151,7 @@ class FlightLoop:
             raise ValueError(f"coast_s: expected a finite number of seconds ≥ 0, found {coast_s!r}")
         self.coast_s = coast_s
         self.reacquire_on_loss = bool(reacquire_on_loss)
+        self.track_alternatives = bool(track_alternatives)
         self._single_cost = RunningCost()  # the single-frame path's running cost on this loop's frames
         self._frame_stamp: float | None = None  # the last frame's stamp, and the stream's frame period
         self._period_s: float | None = None
@@ -291,7 +299,15 @@ class FlightLoop:
         failed = FrameRecord(placed_by="track")
         prior = (prediction.R, prediction.t, prediction.covariance)
         got = self.estimator.refine_from_prior(
-            image, K, prior, budget_s, min_score=self.hold_score, failed=failed
+            image,
+            K,
+            prior,
+            budget_s,
+            min_score=self.hold_score,
+            failed=failed,
+            alternatives=self.track_alternatives,
+            # within the camera's period (a longer refinement delays every frame after it); offline, no limit
+            alternatives_s=None if budget_s is None else self._period_s,
         )
         if got is not None:
             estimate, record, result = got

@@ -209,6 +209,8 @@ class Refiner:
         restarts: bool | None = None,
         sized_by_prior: bool = False,
         prior_rotation_scale: float | None = None,
+        try_alternatives: bool | None = None,
+        further_by: float | None = None,
     ) -> RefineResult:
         """Refine the pose (R0, t0) (model → camera, mm; ``covariance`` its 6×6, fusion's convention)
         against ``image`` (BGR or grey, uint8, the full frame of camera ``K``); with restarts along range,
@@ -216,7 +218,9 @@ class Refiner:
         only while ``deadline`` (``time.perf_counter`` seconds) leaves the time the first start took (``restarts`` False: none; None: the config's).
         ``sized_by_prior``: the coarsest level only as coarse as ``covariance`` needs (a filter's prediction).
         ``prior_rotation_scale``: the prior's rotation information scaled by this (None: the config's, for
-        a network start)."""
+        a network start). ``try_alternatives``: whether a converged first start is tried from the
+        alternative starts (None: as ``restarts``). ``further_by``: starts after the first only while
+        this (``time.perf_counter`` seconds) leaves the time the first took, as ``deadline`` does."""
         K = np.asarray(K, np.float64).reshape(3, 3)
         R0, t0 = np.asarray(R0, np.float64), np.asarray(t0, np.float64).reshape(3)
         if self.too_small(K, t0):
@@ -228,7 +232,10 @@ class Refiner:
         started = time.perf_counter()
         extent = self.prior_extent_px(K, t0, covariance) if sized_by_prior else None
         best = self._refine_one(image, K, R0, t0, info, deadline=deadline, extent_px=extent)
-        if best.out_of_time or not (c.restarts if restarts is None else restarts):
+        further = c.restarts if restarts is None else restarts
+        if best.converged and try_alternatives is not None:
+            further = try_alternatives
+        if best.out_of_time or not further:
             return best
         one = time.perf_counter() - started
         starts = 1
@@ -239,6 +246,8 @@ class Refiner:
             return self._refine_one(image, K, R, t, info, prior_t=t0)
 
         search = alternatives if best.converged else restart
+        if further_by is not None:
+            deadline = further_by if deadline is None else min(deadline, further_by)
         return replace(search(fit, c, R0, t0, best, one, deadline), starts=starts)
 
     def _refine_one(
