@@ -70,6 +70,10 @@ from flightpose.wire.protocol import RAW_CHANNELS
 #: a lost tracked frame runs the single-frame path only where its time left is this many times that
 #: path's running cost (the fovea pass's and the refinement's own deadline margin)
 REACQUIRE_MARGIN = 1.2
+#: a tracked frame's alternative starts end within this share of the camera's frame period from its
+#: refinement's start (the frame's decode and the rest need the remainder: at 60 Hz the loop runs near
+#: the period, and a frame over it starts a backlog that ends in acquisitions under deadline)
+ALTERNATIVES_SHARE = 0.5
 #: frames further apart than this (s) are not a stream's period (a gap)
 MAX_PERIOD_S = 1.0
 
@@ -115,8 +119,8 @@ class FlightLoop:
     tried again from the alternative starts (``RefineConfig.alternative_starts``, as a single frame's is,
     while the frame's time allows): a box seen nearly face-on fits its outline equally turned a few
     degrees at a longer range, and a track that follows that fit lets the filter learn a range rate
-    from it and run away. Where the frame has a budget, they run only within the camera's frame period
-    from the refinement's start (at 60 Hz rarely one)."""
+    from it and run away. Where the frame has a budget, they run only within ``ALTERNATIVES_SHARE`` of
+    the camera's frame period from the refinement's start (at 60 Hz none)."""
 
     def __init__(
         self,
@@ -306,8 +310,10 @@ class FlightLoop:
             min_score=self.hold_score,
             failed=failed,
             alternatives=self.track_alternatives,
-            # within the camera's period (a longer refinement delays every frame after it); offline, no limit
-            alternatives_s=None if budget_s is None else self._period_s,
+            # within half the camera's period (a longer frame delays every frame after it); offline, no limit
+            alternatives_s=None
+            if budget_s is None or self._period_s is None
+            else ALTERNATIVES_SHARE * self._period_s,
         )
         if got is not None:
             estimate, record, result = got

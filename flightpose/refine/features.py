@@ -334,15 +334,23 @@ def _interior(labels: np.ndarray) -> np.ndarray:
     return same
 
 
-def _region_percentile(labels: np.ndarray, values: np.ndarray, counts: np.ndarray, q: float) -> np.ndarray:
+def _region_percentile(
+    labels: np.ndarray, values: np.ndarray, counts: np.ndarray, q: float, bins: int = 256
+) -> np.ndarray:
     """Per region (``labels`` 1…R, 0 unlabelled; ``counts`` its pixels) the ``q``-th percentile (0–100,
-    the nearest rank) of ``values``; 0 for a region without pixels."""
-    keep = labels > 0
-    lab, val = labels[keep], values[keep]
-    order = np.lexsort((val, lab))
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    rank = start + np.floor((q / 100.0) * np.maximum(counts - 1, 0)).astype(np.int64)
+    the nearest rank) of ``values`` ≥ 0, to 1/``bins`` of their largest (one histogram per region, in
+    one pass: a near target's regions hold 10⁵ pixels and the judgement runs at every level); 0 for a
+    region without pixels."""
     out = np.zeros(len(counts))
+    keep = labels > 0
+    lab, val = labels[keep].astype(np.int64), values[keep]
+    top = float(val.max()) if len(val) else 0.0
+    if top <= 0.0:
+        return out
+    b = np.minimum((val * (bins / top)).astype(np.int64), bins - 1)
+    hist = np.bincount((lab - 1) * bins + b, minlength=len(counts) * bins).reshape(len(counts), bins)
+    rank = np.floor((q / 100.0) * np.maximum(counts - 1, 0)) + 1  # 1-based
+    reached = np.cumsum(hist, axis=1) >= rank[:, None]
     has = counts > 0
-    out[has] = val[order][rank[has]]
+    out[has] = (np.argmax(reached[has], axis=1) + 0.5) * (top / bins)
     return out
