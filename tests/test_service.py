@@ -1046,3 +1046,13 @@ def test_serve_reacquire_option_reaches_the_loop(target_model):
     for argv, expected in (([], True), (["--no-reacquire"], False)):
         args = build_parser().parse_args(["--model", str(target_model), *argv])
         assert _service_config(args).reacquire is expected
+
+
+def test_serve_track_alternatives_option_reaches_the_loop(target_model):
+    """``--no-track-alternatives`` keeps a tracked frame's refinement to one start; the default tries the
+    alternative starts (within half the camera's period)."""
+    from flightpose.service.cli import _service_config, build_parser
+
+    for argv, expected in (([], True), (["--no-track-alternatives"], False)):
+        args = build_parser().parse_args(["--model", str(target_model), *argv])
+        assert _service_config(args).track_alternatives is expected

@@ -154,6 +154,15 @@ def _add_loop_options(p: argparse.ArgumentParser) -> None:
         "a frame is answered predicted / lost and the detector beside re-acquires, for a computer whose "
         "latency tail cannot take a full acquisition inside a frame period (default: --reacquire)",
     )
+    p.add_argument(
+        "--track-alternatives",
+        action=argparse.BooleanOptionalAction,
+        default=DEFAULTS.track_alternatives,
+        help="--track: a tracked frame's refinement that holds with a middling score is tried again from the "
+        "refinement's alternative starts within half the camera's frame period (a box seen face-on fits "
+        "its outline turned a few degrees at a longer range, and a track following that fit runs away in "
+        "range); --no-track-alternatives: one start (default: --track-alternatives)",
+    )
     p.add_argument("--max-seconds", type=float, default=None, help=argparse.SUPPRESS)  # tests and benches
 
 
@@ -200,6 +209,7 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
         track=args.track,
         coast_s=args.coast_s,
         reacquire=args.reacquire,
+        track_alternatives=args.track_alternatives,
     )
 
 

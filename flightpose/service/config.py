@@ -39,6 +39,9 @@ class ServiceConfig:
     #: where the frame's budget and the camera's period afford it (flightpose.loop.flight_loop); False: it is
     #: answered from the prediction and the detector beside re-acquires (a computer too slow for both)
     reacquire: bool = True
+    #: the loop: a tracked frame's refinement that holds with a middling score tries the alternative starts
+    #: within half the camera's frame period (flightpose.loop.flight_loop); False: one start
+    track_alternatives: bool = True
 
     def tracks(self, estimator) -> bool:
         """Whether this service runs the pose filter with ``estimator``'s artifact."""

@@ -102,7 +102,12 @@ class Service:
             from flightpose.loop.flight_loop import FlightLoop
 
             self.loop = FlightLoop(
-                estimator, self.tracker, detector, coast_s=config.coast_s, reacquire_on_loss=config.reacquire
+                estimator,
+                self.tracker,
+                detector,
+                coast_s=config.coast_s,
+                reacquire_on_loss=config.reacquire,
+                track_alternatives=config.track_alternatives,
             )
         self._loop_seen = dict.fromkeys(LOOP_COUNTERS, 0)
         self._rss_peak = 0
