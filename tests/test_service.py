@@ -1050,7 +1050,7 @@ def test_serve_reacquire_option_reaches_the_loop(target_model):
 
 def test_serve_track_alternatives_option_reaches_the_loop(target_model):
     """``--no-track-alternatives`` keeps a tracked frame's refinement to one start; the default tries the
-    alternative starts (within half the camera's period)."""
+    alternative starts (within a quarter of the camera's period)."""
     from flightpose.service.cli import _service_config, build_parser
 
     for argv, expected in (([], True), (["--no-track-alternatives"], False)):

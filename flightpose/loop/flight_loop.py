@@ -71,9 +71,10 @@ from flightpose.wire.protocol import RAW_CHANNELS
 #: path's running cost (the fovea pass's and the refinement's own deadline margin)
 REACQUIRE_MARGIN = 1.2
 #: a tracked frame's alternative starts end within this share of the camera's frame period from its
-#: refinement's start (the frame's decode and the rest need the remainder: at 60 Hz the loop runs near
-#: the period, and a frame over it starts a backlog that ends in acquisitions under deadline)
-ALTERNATIVES_SHARE = 0.5
+#: refinement's start (the frame's decode, the detector beside it and the rest need the remainder: at 60
+#: Hz the loop runs near the period, and a frame over it starts a backlog that ends in acquisitions under
+#: deadline; on one core at 10 Hz half the period cost the p50 2.3x and answered more frames predicted)
+ALTERNATIVES_SHARE = 0.25
 #: frames further apart than this (s) are not a stream's period (a gap)
 MAX_PERIOD_S = 1.0
 
@@ -310,7 +311,7 @@ class FlightLoop:
             min_score=self.hold_score,
             failed=failed,
             alternatives=self.track_alternatives,
-            # within half the camera's period (a longer frame delays every frame after it); offline, no limit
+            # within a share of the camera's period (a longer frame delays every frame after it); offline, no limit
             alternatives_s=None
             if budget_s is None or self._period_s is None
             else ALTERNATIVES_SHARE * self._period_s,

@@ -159,7 +159,7 @@ def _add_loop_options(p: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         default=DEFAULTS.track_alternatives,
         help="--track: a tracked frame's refinement that holds with a middling score is tried again from the "
-        "refinement's alternative starts within half the camera's frame period (a box seen face-on fits "
+        "refinement's alternative starts within a quarter of the camera's frame period (a box seen face-on fits "
         "its outline turned a few degrees at a longer range, and a track following that fit runs away in "
         "range); --no-track-alternatives: one start (default: --track-alternatives)",
     )

@@ -40,7 +40,7 @@ class ServiceConfig:
     #: answered from the prediction and the detector beside re-acquires (a computer too slow for both)
     reacquire: bool = True
     #: the loop: a tracked frame's refinement that holds with a middling score tries the alternative starts
-    #: within half the camera's frame period (flightpose.loop.flight_loop); False: one start
+    #: within a quarter of the camera's frame period (flightpose.loop.flight_loop); False: one start
     track_alternatives: bool = True
 
     def tracks(self, estimator) -> bool:
