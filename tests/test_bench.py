@@ -288,6 +288,60 @@ def test_a_paced_run_s_verdict_judges_the_camera_s_rate():
     assert not budget_verdict(paced)["met"]
 
 
+class _SlowRunner:
+    """A loop that takes 25 ms a frame (a 100 Hz camera outruns it), the frames it ran in order."""
+
+    def __init__(self):
+        self.queued, self.waits, self.ran, self.streams, self.budgeted = 0, [], [], 0, True
+        self.detector, self.session_reference = None, []
+
+    def step(self, frame, K, record=True, stamp=None, released=None, index=0):
+        import time
+
+        time.sleep(0.025)
+        if record:
+            self.ran.append(index)
+        return 25.0
+
+    def new_stream(self):
+        self.streams += 1
+
+    def settle(self):
+        pass
+
+    def begin_timing(self):
+        pass
+
+    def time_session(self):
+        pass
+
+
+def test_a_paced_run_keeps_the_newest_frame_and_a_superseded_one_fails_the_budget():
+    """As serve's queue: a frame a newer one has followed by the time the loop is free is not run
+    (superseded), the stream's starts still begin a new stream; the verdict is not met with any."""
+    from flightpose.measure.bench_clock import paced_run
+    from flightpose.measure.bench_frames import Stream
+    from flightpose.measure.bench_report import budget_verdict, format_budget
+
+    runner = _SlowRunner()
+    stamps = [k / 100.0 for k in range(10)] * 2  # two sequences of 10 frames at 100 Hz
+    got = Stream([(None, None)] * 20, [0, 10], stamps, 100.0, None)
+    wall, pacing = paced_run(runner, got, frames=20, duration_s=None, warmup=0)
+    assert pacing["superseded_frames"] > 5 and len(runner.ran) + pacing["superseded_frames"] == 20
+    assert runner.ran == sorted(runner.ran) and runner.streams == 2 and runner.budgeted
+    result = {
+        "fps": 40.0,
+        "latency_ms": {"total": {"p99": 40.0}},
+        "session_reference_ms": {"p50": 10.0},
+        "pacing": pacing,
+    }
+    v = budget_verdict(result)
+    assert v["ratio"] == 4.0 and not v["met"] and "superseded (no answer)" in format_budget(v)
+    runner = _SlowRunner()
+    paced_run(runner, got, frames=20, duration_s=None, warmup=0, lockstep=True)
+    assert len(runner.ran) == 20 and not runner.budgeted  # simulated time: every frame, no wall budget
+
+
 def test_release_offsets_follow_the_stamps_and_chain_the_sequences():
     from flightpose.measure.bench_frames import release_offsets
 

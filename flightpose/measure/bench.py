@@ -12,11 +12,10 @@ order instead, a new stream at each sequence, at the rate the set records (``fli
 
 **Paced, open loop** (the stream loop's default): frame k is released at t0 + its offset in the stream
 (``replay --rate 1``: its capture stamp less the first; a cycled stream's next pass one frame period
-after the last frame), its latency is measured from that scheduled capture time (a frame that waits
-for an earlier one counts its wait: no coordinated omission), and the loop is given the stream's own
-capture stamps. The detector's poses so arrive as many frames late as they would in flight — at the
-camera's rate, which the loop's state (the filter's prediction, the detector's lag) depends on. Where
-two models are timed (``--vs``), each plays the stream on its own, one after the other.
+after the last), its latency measured from that scheduled capture (a frame that waits for an earlier one
+counts its wait; one a newer frame has followed by the time the loop is free is superseded, as serve's
+queue keeps the newest, and the budget is not met with any), the loop given the stream's own stamps:
+the detector's poses arrive as many frames late as in flight. ``--vs``: each model plays it in turn.
 ``--closed-loop`` sends the next frame as soon as the last pose is out, stamped on the wall clock: the
 stream's time compressed to the loop's own rate (its figures say by how much), another path than the
 one that flies.
@@ -113,6 +112,7 @@ class Runner:
         self.service: list[float] = []  # decode → answer (ms): ``total`` less a paced frame's wait
         self.waits: list[float] = []  # paced: release → the loop takes the frame (ms)
         self.queued = 0  # paced: frames released while the loop was still on an earlier one
+        self.budgeted = True  # serve's default budget per frame (False: lock-step, simulated time, as eval)
         self.first_ms: float | None = None
         self.statuses: dict[str, int] = {}
         self.pose_from: dict[str, int] = {}
@@ -208,10 +208,10 @@ class Runner:
         released: float | None = None,
         index: int = 0,
     ) -> float:
-        """One frame through the path; returns its service time (ms, decode → answer). ``stamp``: its
-        capture stamp on the stream's clock (None: ``_stamp``'s); ``released``: the ``perf_counter``
-        time it was due (a paced run: its ``total`` counts from there, a wait for an earlier frame
-        with it); ``index``: the frame's place in the stream (its ground truth)."""
+        """One frame through the path (serve's default budget left it, where ``budgeted``); returns its
+        service time (ms, decode → answer). ``stamp``: its capture stamp (None: ``_stamp``'s);
+        ``released``: the ``perf_counter`` time it was due (a paced run: its ``total`` counts from there,
+        a wait for an earlier frame with it); ``index``: the frame's place in the stream (its truth)."""
         t0 = time.perf_counter()
         # as the service decodes: a JPEG frame the loop will track straight to grey (a lens's in colour:
         # its bytes would reach the detector unremapped), a lens's frame remapped to its pinhole camera
@@ -219,7 +219,7 @@ class Runner:
         image = frame_image(frame, self.input_modes, grey=grey)
         t1 = time.perf_counter()
         stamp = self._stamp(t0) if stamp is None else stamp
-        left = BUDGET_S - (t1 - (t0 if released is None else released))  # serve's default budget left
+        left = BUDGET_S - (t1 - (t0 if released is None else released)) if self.budgeted else None
         if self.loop is not None:  # the loop steps the filter itself (its time is in the frame's total)
             encoded = frame.payload if grey else None
             estimate, frame_record = self.loop.step(image, K, stamp, budget_s=left, encoded=encoded)

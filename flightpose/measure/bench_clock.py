@@ -32,6 +32,8 @@ class Runner(Protocol):
     queued: int
     waits: list[float]
 
+    budgeted: bool  # serve's default budget per frame (False in lock-step: simulated time)
+
     def step(self, frame, K, record: bool = True, stamp=None, released=None, index: int = 0) -> float: ...
 
     def new_stream(self) -> None: ...
@@ -105,17 +107,28 @@ def paced_run(
     """Warm up, then play the stream at the camera's rate, open loop, until ``frames`` or
     ``duration_s``: each frame released at t0 + its offset (``release_offsets``), given its own
     capture stamp (a periodic stream's shifted by a pass's span each pass), its latency counted from
-    its release. Returns the run's wall seconds — from t0 to
+    its release; a frame that a later one has followed by the time the loop is free is superseded (not
+    run), as serve's frame queue keeps the newest. Returns the run's wall seconds — from t0 to
     the last answer, at least the frames' scheduled span (n frame periods for a loop that keeps up) —
     and the pacing figures. ``lockstep``: simulated time instead — each frame, with its own stamp, as
     soon as the detector is free (its pose of a frame fused at the next one: the lag of a detector that
     finishes within a frame period, ``flightpose eval --track``'s), no timing: the paths only."""
     _warm_up([runner], got.frames, warmup)
+    runner.budgeted = not lockstep  # simulated time: no wall-clock budget, as flightpose eval --track
     n, period = len(got.frames), 1.0 / got.rate_hz
     offsets, span = release_offsets(got.stamps, got.starts, period)
     starts = set(got.starts)
     start = time.perf_counter()
-    i, free_at, due = 0, start, start
+    i, free_at, due, superseded = 0, start, start, 0
+
+    def release_of(j: int) -> float:
+        cycle_j, k_j = divmod(j, n)
+        return start + cycle_j * span + offsets[k_j]
+
+    def begins_stream(j: int) -> bool:
+        cycle_j, k_j = divmod(j, n)
+        return k_j in starts and not (got.periodic and cycle_j)
+
     while frames is None or i < frames:
         cycle, k = divmod(i, n)
         release = start + cycle * span + offsets[k]
@@ -125,7 +138,19 @@ def paced_run(
             runner.settle()
         elif (delay := release - time.perf_counter()) > 0:
             time.sleep(delay)
-        if k in starts and not (got.periodic and cycle):
+        # newest wins, as serve's frame queue: a frame a later one has already followed is superseded
+        new_stream = begins_stream(i)
+        while (
+            not lockstep and (frames is None or i + 1 < frames) and release_of(i + 1) <= time.perf_counter()
+        ):
+            if duration_s is not None and release_of(i + 1) - start >= duration_s:
+                break
+            superseded += 1
+            i += 1
+            new_stream = new_stream or begins_stream(i)
+        cycle, k = divmod(i, n)
+        release = start + cycle * span + offsets[k]
+        if new_stream:
             runner.new_stream()
         runner.queued += free_at > release
         runner.waits.append(max(0.0, time.perf_counter() - release) * 1e3)
@@ -140,7 +165,11 @@ def paced_run(
     if lockstep:
         return 0.0, {"paced": False, "lockstep": True, "rate_hz": got.rate_hz, "frames": i, "wall_s": 0.0}
     pacing = {"paced": True, "rate_hz": got.rate_hz, "frames": i, "wall_s": wall}
-    pacing |= {"queued_frames": runner.queued, "wait_ms": stats(runner.waits)}
+    pacing |= {
+        "queued_frames": runner.queued,
+        "superseded_frames": superseded,
+        "wait_ms": stats(runner.waits),
+    }
     return wall, pacing
 
 

@@ -54,7 +54,8 @@ def budget_verdict(result: dict[str, Any]) -> dict[str, Any] | None:
     frames' own session stage), their ratio and whether the budget is met (None: nothing to judge).
     A paced run's FPS is the rate it answered the camera at (at most the camera's, ``paced_hz``) and
     its p99 counts from the scheduled capture; a closed stream run's is ``time_compression`` × the
-    camera's rate, which no camera sent."""
+    camera's rate, which no camera sent. A paced run that left frames unanswered (superseded by a newer
+    one while the loop was busy) does not meet it, whatever its p99: those frames have no pose."""
     total = result["latency_ms"].get("total") or {}
     ref = result.get("session_reference_ms") or {}
     source = "the session alone, between frames"
@@ -66,13 +67,15 @@ def budget_verdict(result: dict[str, Any]) -> dict[str, Any] | None:
     # a paced run that keeps up with a 60 Hz camera answers at 60 FPS, up to the clock's rounding
     absolute = result["fps"] >= BUDGET_FPS * (1.0 - 1e-9) and total["p99"] <= BUDGET_P99_MS
     pacing = result.get("pacing") or {}
+    superseded = int(pacing.get("superseded_frames") or 0)  # frames the camera sent that got no answer
     return {
         "fps": result["fps"],
         "p99_ms": total["p99"],
         "session_p50_ms": ref["p50"],
         "session_source": source,
         "ratio": ratio,
-        "met": bool(absolute or ratio <= BUDGET_P99_SESSIONS),
+        "met": bool((absolute or ratio <= BUDGET_P99_SESSIONS) and superseded == 0),
+        "superseded_frames": superseded,
         "paced_hz": pacing.get("rate_hz") if pacing.get("paced") else None,
         "time_compression": pacing.get("time_compression"),
     }
@@ -87,7 +90,9 @@ def format_budget(v: dict[str, Any]) -> str:
     return (
         f"flight budget (≥ {BUDGET_FPS:g} FPS and p99 ≤ {BUDGET_P99_MS:g} ms, or p99 ≤ {BUDGET_P99_SESSIONS:g}× "
         f"the session's p50): {v['fps']:.1f} FPS{how}, p99 {v['p99_ms']:.1f} ms = {v['ratio']:.1f}× the "
-        f"session's p50 {v['session_p50_ms']:.2f} ms ({v['session_source']}) — "
+        f"session's p50 {v['session_p50_ms']:.2f} ms ({v['session_source']})"
+        + (f", {v['superseded_frames']} frames superseded (no answer)" if v.get("superseded_frames") else "")
+        + " — "
         + ("met" if v["met"] else "not met")
     )
 
@@ -125,8 +130,9 @@ def format_paths(result: dict[str, Any]) -> list[str]:
         wait = pacing["wait_ms"]
         lines.append(
             f"  paced at {pacing['rate_hz']:g} Hz: {pacing['queued_frames']} of {pacing['frames']} frames "
-            f"released while the loop was busy; wait p50 {wait['p50'] or 0:.2f} / max {wait['max'] or 0:.2f} "
-            f"ms; back to back the path would answer {result['fps_from_mean_latency']:.1f} FPS"
+            f"released while the loop was busy, {pacing.get('superseded_frames', 0)} superseded by a newer "
+            f"one (not run: serve's queue keeps the newest); wait p50 {wait['p50'] or 0:.2f} / max "
+            f"{wait['max'] or 0:.2f} ms; back to back the path would answer {result['fps_from_mean_latency']:.1f} FPS"
         )
     elif pacing.get("time_compression"):
         lines.append(
