@@ -88,10 +88,11 @@ def test_readme_summary_quotes_the_cards_numbers():
         assert part in accuracy, f"README.md's summary says {accuracy!r}; the card gives {part!r}"
     default = budget_verdict(doc["bench_track"]["results"][0])  # serve's default: the loop on JPEG frames
     latency = _summary_row(text, "latency")
-    for part in (
-        f"p99 {default['ratio']:.1f}× the network session's p50",
-        f"(budget {BUDGET_P99_SESSIONS:g}×)",
-    ):
+    parts = [f"p99 {default['ratio']:.1f}× the network session's p50", f"(budget {BUDGET_P99_SESSIONS:g}×)"]
+    if default.get("superseded_frames"):  # frames left unanswered are said where the p99 is
+        frames = doc["bench_track"]["results"][0]["pacing"]["frames"]
+        parts.append(f"{default['superseded_frames']} / {frames} frames superseded")
+    for part in parts:
         assert part in latency, f"README.md's summary says {latency!r}; the card gives {part!r}"
 
 
