@@ -311,10 +311,7 @@ class FlightLoop:
             min_score=self.hold_score,
             failed=failed,
             alternatives=self.track_alternatives,
-            # within a share of the camera's period (a longer frame delays every frame after it); offline, no limit
-            alternatives_s=None
-            if budget_s is None or self._period_s is None
-            else ALTERNATIVES_SHARE * self._period_s,
+            alternatives_s=self._alternatives_time(budget_s),
         )
         if got is not None:
             estimate, record, result = got
@@ -322,6 +319,14 @@ class FlightLoop:
             if edges is not None:
                 return estimate, record, edges
         return None, failed, None
+
+    def _alternatives_time(self, budget_s) -> float | None:
+        """The time (s) from a tracked refinement's start its alternative starts must end in:
+        ``ALTERNATIVES_SHARE`` of the camera's frame period (a longer frame delays every frame after
+        it); None without a budget (an offline caller) or before the period is known: no limit."""
+        if budget_s is None or self._period_s is None:
+            return None
+        return ALTERNATIVES_SHARE * self._period_s
 
     def _reacquire_time(self, budget_s, started: float) -> float | None:
         """The time (s) a lost frame's single-frame path may take: the frame's budget left, and no more

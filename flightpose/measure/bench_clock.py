@@ -121,35 +121,30 @@ def paced_run(
     start = time.perf_counter()
     i, free_at, due, superseded = 0, start, start, 0
 
-    def release_of(j: int) -> float:
-        cycle_j, k_j = divmod(j, n)
-        return start + cycle_j * span + offsets[k_j]
+    def release_of(j: int) -> float:  # frame j's release (a cycled stream's pass j // n)
+        return start + (j // n) * span + offsets[j % n]
 
     def begins_stream(j: int) -> bool:
-        cycle_j, k_j = divmod(j, n)
-        return k_j in starts and not (got.periodic and cycle_j)
+        return j % n in starts and not (got.periodic and j // n)
 
-    while frames is None or i < frames:
-        cycle, k = divmod(i, n)
-        release = start + cycle * span + offsets[k]
-        if duration_s is not None and i > 0 and release - start >= duration_s:
-            break
+    def within(j: int) -> bool:  # frame j is one of the run's
+        return (frames is None or j < frames) and (
+            duration_s is None or j == 0 or release_of(j) - start < duration_s
+        )
+
+    while within(i):
         if lockstep:
             runner.settle()
-        elif (delay := release - time.perf_counter()) > 0:
+        elif (delay := release_of(i) - time.perf_counter()) > 0:
             time.sleep(delay)
         # newest wins, as serve's frame queue: a frame a later one has already followed is superseded
         new_stream = begins_stream(i)
-        while (
-            not lockstep and (frames is None or i + 1 < frames) and release_of(i + 1) <= time.perf_counter()
-        ):
-            if duration_s is not None and release_of(i + 1) - start >= duration_s:
-                break
+        while not lockstep and within(i + 1) and release_of(i + 1) <= time.perf_counter():
             superseded += 1
             i += 1
             new_stream = new_stream or begins_stream(i)
         cycle, k = divmod(i, n)
-        release = start + cycle * span + offsets[k]
+        release = release_of(i)
         if new_stream:
             runner.new_stream()
         runner.queued += free_at > release
@@ -157,8 +152,7 @@ def paced_run(
         stamp = got.stamps[k] + (cycle * span if got.periodic else 0.0)
         runner.step(*got.frames[k], stamp=stamp, released=None if lockstep else release, index=k)
         free_at, due = time.perf_counter(), release
-        cycle, k = divmod(i + 1, n)
-        _reference_in_slack(runner, i, start + cycle * span + offsets[k])
+        _reference_in_slack(runner, i, release_of(i + 1))
         i += 1
     wall = max(free_at - start, due - start + period)
     _top_up_reference(runner)

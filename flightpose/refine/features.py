@@ -16,9 +16,10 @@ until they agree.
   level's image (regions drawn far to near, ``cv2.fillConvexPoly``) to the background's median — the
   ``unseen_percentile`` of its interior pixels' contrast, so that a side whose panels are the colour of
   the Earth behind it still counts by its rails: a region whose contrast is under ``unseen_contrast`` of
-  the most contrasted region's is *unseen* (an unlit side against black space). Its outer edges are not sampled — no image edge lies there, and the
-  fit would otherwise pull them onto the lit side's edge, turning and shrinking the box — and its creases
-  with seen regions are sampled instead, as the outline of the lit part.
+  the most contrasted region's is *unseen* (an unlit side against black space). Its outer edges are not
+  sampled — no image edge lies there, and the fit would otherwise pull them onto the lit side's edge,
+  turning and shrinking the box — and its creases with seen regions are sampled instead, as the outline
+  of the lit part.
 - **Search** along each point's outward normal ``n`` on a 1-D profile of the linearised grey image (the
   camera's response curve undone, so the optics blur is a symmetric kernel): the derivative's peak of the
   model edge's voted polarity (``flightpose.refine.edge_search``; a bright Earth behind one edge and black
