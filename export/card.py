@@ -20,9 +20,19 @@ from flightpose.measure.bench_report import BUDGET_FPS, BUDGET_P99_MS, BUDGET_P9
 #: the depth bins of every per-bin row, in the card's column order
 BINS = ("near", "medium", "far", "all")
 
-#: the eval JSON's bench documents, in the card's order: serve's path, serve --track's loop, the loop on
-#: raw frames, the same with the INT8 artifact
-BENCH_KEYS = ("bench", "bench_track", "bench_track_raw", "bench_track_raw_int8", "bench_one_core")
+#: the eval JSON's bench documents, in the card's order: serve's single-frame path (acquisition), FP32 and
+#: INT8 side by side; serve --track's loop, the loop on raw frames, the same with the INT8 artifact; serve's
+#: default on the flight scene, FP32 and INT8 side by side; that on one core
+BENCH_KEYS = (
+    "bench",
+    "bench_int8",
+    "bench_track",
+    "bench_track_raw",
+    "bench_track_raw_int8",
+    "bench_flight",
+    "bench_flight_int8",
+    "bench_one_core",
+)
 
 #: the refinement's accuracy goal (ADD-0.1d near / medium / far / all) and the authors' released weights
 #: on the real SwissCube test split, for the card's "against the goal" table
@@ -491,7 +501,36 @@ def _latency_section(lat: dict, bench_docs: list[dict]) -> list[str]:
     ]
     for doc in bench_docs:  # serve's path, then serve --track's loop (bench --track), then raw frames
         lines += _bench_lines(doc)
-    return lines
+    return lines + _side_by_side_lines(bench_docs)
+
+
+def _side_by_side_lines(bench_docs: list[dict]) -> list[str]:
+    """FP32 against INT8 end to end: each pair of bench documents one ``bench --vs`` run measured (the
+    frames interleaved, or a paced stream played by each in turn; the FP32 document just before its INT8
+    one), the INT8 speed-up (FP32 time ÷ INT8 time) and both artifacts' ADD-0.1d."""
+
+    def add(doc: dict) -> str:
+        pct = (doc["results"][0].get("accuracy") or {}).get("add_0.1d_pct")
+        return "–" if pct is None else f"{pct:.1f}"
+
+    rows = []
+    for before, doc in zip(bench_docs, bench_docs[1:], strict=False):
+        q = (doc.get("side_by_side") or {}).get("vs_over_model")
+        r = doc["results"][0]
+        partner = (before.get("side_by_side") or {}).get("with")
+        if not q or partner != Path(str(r["model"]["path"])).name:
+            continue
+        path = "single frames (acquisition)" if not r.get("loop") else "serve's default, the flight scene"
+        times = [f"{1 / q[k]:.2f}×" for k in ("total_mean", "total_p50", "total_p99", "session_p50")]
+        rows.append([path, *times, f"{add(before)} / {add(doc)}"])
+    if not rows:
+        return []
+    header = ("path", "mean", "p50", "p99", "session p50", "ADD-0.1d % FP32 / INT8")
+    return [
+        "## FP32 vs INT8 end to end (`flightpose bench ... --vs cube_int8.onnx`: one run, FP32 time ÷ INT8 time)",
+        markdown_table(header, rows),
+        "",
+    ]
 
 
 def _bench_lines(doc: dict) -> list[str]:
@@ -516,6 +555,8 @@ def _bench_lines(doc: dict) -> list[str]:
     cores = (
         f", one core (CPU {', '.join(map(str, pinned))}, the detector process on it too)" if pinned else ""
     )
+    side = (doc.get("side_by_side") or {}).get("with")
+    cores += f"; one run with {side}: `--vs`" if side else ""
     return [
         f"## End-to-end latency per stage (`{pin}flightpose bench --model {model}{flags}`, "
         f"{doc['timed_frames']} frames of {doc['frames_source']}, "

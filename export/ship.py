@@ -558,33 +558,60 @@ def measure(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> dict:
 
 
 def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> dict:
-    """The card's benches, keyed as BENCH_KEYS: serve's path on --data's JPEG frames; with a fovea pass
-    also serve --track's loop on them, on their raw pixels, and that with the INT8 artifact."""
+    """The card's benches, keyed as BENCH_KEYS: serve's path on --data's JPEG frames, FP32 and INT8
+    interleaved frame by frame (acquisition); with a fovea pass also serve --track's loop on them, on
+    their raw pixels, and that with the INT8 artifact; serve's default on the bundled flight scene, FP32
+    then INT8 in one run; and that on one core."""
     from flightpose.measure.bench import bench
     from flightpose.measure.bench_report import format_bench
 
-    bench_doc = bench(str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16)
-    print(format_bench(bench_doc))
+    pair = bench(
+        str(fp32_path), threads=args.threads, frames=200, data=args.data, n_images=16, vs=str(int8_path)
+    )
+    print(format_bench(pair))
+    out = dict(zip(("bench", "bench_int8"), split_vs(pair), strict=True))
     # serve's stream loop on --stream's testing split in time order (a 60 Hz set: three 300-frame
     # streams in a row, one acquisition each), or on --data's first 300 frames; then on raw frames, as a
     # camera link delivers them (decode: the service's zero-copy view); then that with the INT8
     # artifact, the flight budget's other option (its accuracy: the card's INT8 rows)
-    tracked = {}
     stream = getattr(args, "stream", None) or args.data
     n = 900 if getattr(args, "stream", None) else 300
     if two_pass:
         for key, path, encoding in zip(
-            BENCH_KEYS[1:4], (fp32_path, fp32_path, int8_path), ("jpeg", "bgr8", "bgr8"), strict=True
+            ("bench_track", "bench_track_raw", "bench_track_raw_int8"),
+            (fp32_path, fp32_path, int8_path),
+            ("jpeg", "bgr8", "bgr8"),
+            strict=True,
         ):
-            tracked[key] = bench(
+            out[key] = bench(
                 str(path), threads=args.threads, frames=n, data=stream, n_images=n, track=True,
                 encoding=encoding,
             )  # fmt: skip
-            print(format_bench(tracked[key]))
-        tracked["bench_one_core"] = one_core_bench(fp32_path)
-        if tracked["bench_one_core"] is not None:
-            print(format_bench(tracked["bench_one_core"]))
-    return {"bench": bench_doc} | {key: tracked.get(key) for key in BENCH_KEYS[1:]}
+            print(format_bench(out[key]))
+        # serve's default on the flight scene the package ships (10 Hz), each artifact playing it in turn
+        flight = bench(
+            str(fp32_path), threads=args.threads, frames=200, n_images=100, track=None, vs=str(int8_path)
+        )
+        print(format_bench(flight))
+        out |= dict(zip(("bench_flight", "bench_flight_int8"), split_vs(flight), strict=True))
+        out["bench_one_core"] = one_core_bench(fp32_path)
+        if out["bench_one_core"] is not None:
+            print(format_bench(out["bench_one_core"]))
+    return {key: out.get(key) for key in BENCH_KEYS}
+
+
+def split_vs(doc: dict) -> tuple[dict, dict]:
+    """A ``bench --vs`` document as two one-model documents (the run's frames, system and source shared),
+    each carrying the pair's ratios (``vs_over_model``: the second model's figures over the first's) and
+    the other model's file name, so that the card can say they ran side by side."""
+    base = {k: v for k, v in doc.items() if k not in ("results", "ratios")}
+    a, b = doc["results"]
+    ratios = (doc.get("ratios") or {}).get("vs_over_model")
+    names = [Path(str(r["model"]["path"])).name for r in (a, b)]
+    return (
+        base | {"results": [a], "side_by_side": {"with": names[1], "vs_over_model": ratios}},
+        base | {"results": [b], "side_by_side": {"with": names[0], "vs_over_model": ratios}},
+    )
 
 
 def one_core_bench(path: Path) -> dict | None:

@@ -74,3 +74,36 @@ def test_the_card_splits_accuracy_by_the_sky_behind_the_target():
         "| held | the loop | black | 100.0 | – | – | 60.0 | 7 |",
     ]  # a sky without frames (earth here) has no row
     assert background_section({}, None, "test") == []  # results from before the split: no section
+
+
+def test_a_side_by_side_bench_splits_into_two_documents_and_the_card_states_int8_over_fp32():
+    """``bench --vs`` measures FP32 and INT8 in one run; the card keeps each as its own bench document and
+    states the INT8 speed-up (FP32 time ÷ INT8 time) from the pair's ratios, for acquisition and the loop."""
+    from export.card import _side_by_side_lines
+    from export.ship import split_vs
+
+    def result(path, total, loop=None):
+        lat = {s: {q: total for q in ("p50", "p90", "p99", "mean")} for s in ("total", "session")}
+        acc = {"add_0.1d_pct": 94.0 if "int8" not in path else 93.5}
+        return {"model": {"path": path}, "latency_ms": lat, "loop": loop, "accuracy": acc}
+
+    ratios = {"total_mean": 0.8, "total_p50": 0.9, "total_p99": 0.5, "session_p50": 0.7}
+    doc = {
+        "timed_frames": 200,
+        "results": [result("models/cube.onnx", 100.0), result("models/cube_int8.onnx", 80.0)],
+        "ratios": {"vs_over_model": ratios},
+    }
+    fp32, int8 = split_vs(doc)
+    assert [d["results"][0]["model"]["path"] for d in (fp32, int8)] == [
+        "models/cube.onnx",
+        "models/cube_int8.onnx",
+    ]
+    assert fp32["side_by_side"]["with"] == "cube_int8.onnx" and int8["side_by_side"]["with"] == "cube.onnx"
+    assert "ratios" not in fp32 and fp32["timed_frames"] == 200
+    rows = [
+        line
+        for line in "\n".join(_side_by_side_lines([fp32, int8])).splitlines()
+        if line.startswith("| single")
+    ]
+    assert rows == ["| single frames (acquisition) | 1.25× | 1.11× | 2.00× | 1.43× | 94.0 / 93.5 |"]
+    assert _side_by_side_lines([fp32]) == [] and _side_by_side_lines([int8]) == []  # one half: no ratio
