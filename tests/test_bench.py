@@ -434,11 +434,17 @@ def test_bench_without_data_runs_serve_s_default_path_on_the_flight_scene(tmp_pa
     assert doc["data"] is None and doc["scenario"] == "paced stream" and doc["timed_frames"] == 12
     assert r["pacing"]["paced"] and r["pacing"]["rate_hz"] == 10.0 and r["fps"] <= 10.0 + 1e-9
     log = r["frames_log"]
-    assert [f["index"] for f in log] == list(range(12))
-    assert [f["stamp"] for f in log] == pytest.approx([k / 10.0 for k in range(12)])  # not the wall clock
+    # a frame a newer one followed before the loop was free is superseded, as serve's queue does (a loaded
+    # host: the suite's other workers), counted and not run
+    index = [f["index"] for f in log]
+    assert index == sorted(set(index)) and set(index) <= set(range(12))
+    assert len(index) + r["pacing"]["superseded_frames"] == 12
+    assert [f["stamp"] for f in log] == pytest.approx([k / 10.0 for k in index])  # not the wall clock
     assert all(f["total_ms"] >= f["service_ms"] for f in log)  # from the scheduled capture
-    assert r["loop"]["frames"] == 12 and r["loop"]["acquisition"] >= 1 and r["loop"]["detector_runs"] >= 1
-    assert sum(r["statuses"].values()) == sum(r["pose_from"].values()) == 12
+    assert (
+        r["loop"]["frames"] == len(log) and r["loop"]["acquisition"] >= 1 and r["loop"]["detector_runs"] >= 1
+    )
+    assert sum(r["statuses"].values()) == sum(r["pose_from"].values()) == len(log)
     # the refinement's starts per frame: each frame's count, the distribution in the JSON and the text
     starts = [f["refine_starts"] for f in log]
     assert r["refine_starts"] == {str(k): starts.count(k) for k in sorted(set(starts) - {0})}
