@@ -565,7 +565,20 @@ def _bench_lines(doc: dict) -> list[str]:
         "",
         f"FPS {r['fps']:.1f}; pose from: {pose_from}",
         *_budget_line(r),
+        *_lockstep_line(doc.get("lockstep_paths")),
         "",
+    ]
+
+
+def _lockstep_line(agree: dict | None) -> list[str]:
+    """A paced bench against the same frames in lock-step (``export.ship.path_agreement``)."""
+    if not agree:
+        return []
+    ok, add = agree["ok"], agree["add_0.1d_pct"]
+    return [
+        f"Against the same frames in lock-step (simulated time, no wall-clock budget: the paths `eval --track` "
+        f"takes): {agree['same']} of {agree['frames']} frames answered alike (status and pose source); `ok` "
+        f"{ok['paced']} paced, {ok['lockstep']} lock-step; ADD-0.1d {add['paced']:.1f} / {add['lockstep']:.1f} %."
     ]
 
 

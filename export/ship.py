@@ -588,16 +588,44 @@ def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> d
                 encoding=encoding,
             )  # fmt: skip
             print(format_bench(out[key]))
-        # serve's default on the flight scene the package ships (10 Hz), each artifact playing it in turn
+        # serve's default on the flight scene the package ships (10 Hz), each artifact playing it in turn;
+        # then in lock-step (simulated time: the paths eval --track takes) to say where real time departs
         flight = bench(
-            str(fp32_path), threads=args.threads, frames=200, n_images=100, track=None, vs=str(int8_path)
-        )
+            str(fp32_path), threads=args.threads, frames=200, n_images=100, track=None, vs=str(int8_path),
+            per_frame=True,
+        )  # fmt: skip
         print(format_bench(flight))
+        lock = bench(str(fp32_path), threads=args.threads, frames=200, n_images=100, track=None, lockstep=True,
+                     per_frame=True)  # fmt: skip
         out |= dict(zip(("bench_flight", "bench_flight_int8"), split_vs(flight), strict=True))
+        out["bench_flight"]["lockstep_paths"] = path_agreement(out["bench_flight"], lock)
+        for key in ("bench_flight", "bench_flight_int8"):
+            out[key]["results"][0].pop("frames_log", None)
         out["bench_one_core"] = one_core_bench(fp32_path)
         if out["bench_one_core"] is not None:
             print(format_bench(out["bench_one_core"]))
     return {key: out.get(key) for key in BENCH_KEYS}
+
+
+def path_agreement(paced: dict, lockstep: dict) -> dict:
+    """How a paced bench's answers (``per_frame``) compare with the same frames in lock-step (simulated
+    time, no wall-clock budget: the paths ``eval --track`` takes), frame by frame by capture stamp: the
+    frames both answered, those with the same (status, pose_from), each run's ``ok`` count and ADD-0.1d."""
+
+    def answers(doc: dict) -> dict:
+        return {round(f["stamp"], 6): (f["status"], f["pose_from"]) for f in doc["results"][0]["frames_log"]}
+
+    a, b = answers(paced), answers(lockstep)
+    both = sorted(set(a) & set(b))
+    return {
+        "frames": len(both),
+        "same": sum(a[k] == b[k] for k in both),
+        "ok": {"paced": sum(a[k][0] == "ok" for k in both), "lockstep": sum(b[k][0] == "ok" for k in both)},
+        "add_0.1d_pct": {
+            "paced": paced["results"][0]["accuracy"]["add_0.1d_pct"],
+            "lockstep": lockstep["results"][0]["accuracy"]["add_0.1d_pct"],
+        },
+    }
 
 
 def split_vs(doc: dict) -> tuple[dict, dict]:

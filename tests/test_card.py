@@ -107,3 +107,29 @@ def test_a_side_by_side_bench_splits_into_two_documents_and_the_card_states_int8
     ]
     assert rows == ["| single frames (acquisition) | 1.25× | 1.11× | 2.00× | 1.43× | 94.0 / 93.5 |"]
     assert _side_by_side_lines([fp32]) == [] and _side_by_side_lines([int8]) == []  # one half: no ratio
+
+
+def test_the_paced_flight_scene_is_compared_with_lock_step_frame_by_frame():
+    """The card's flight-scene bench says how many frames real time answered as lock-step does (the paths
+    ``eval --track`` takes), matched by capture stamp (a superseded frame has no answer to compare)."""
+    from export.card import _lockstep_line
+    from export.ship import path_agreement
+
+    def doc(answers, add_pct):
+        log = [{"stamp": 0.1 * k, "status": s, "pose_from": p} for k, (s, p) in answers.items()]
+        return {"results": [{"frames_log": log, "accuracy": {"add_0.1d_pct": add_pct}}]}
+
+    paced = doc({0: ("ok", "refined"), 1: ("predicted", "tracked"), 3: ("ok", "refined")}, 66.7)
+    lock = doc(
+        {0: ("ok", "refined"), 1: ("ok", "refined"), 2: ("ok", "refined"), 3: ("ok", "refined")}, 100.0
+    )
+    agree = path_agreement(paced, lock)
+    assert agree == {
+        "frames": 3,
+        "same": 2,
+        "ok": {"paced": 2, "lockstep": 3},
+        "add_0.1d_pct": {"paced": 66.7, "lockstep": 100.0},
+    }
+    (line,) = _lockstep_line(agree)
+    assert "2 of 3 frames answered alike" in line and "ADD-0.1d 66.7 / 100.0 %" in line
+    assert _lockstep_line(None) == []
