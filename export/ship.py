@@ -590,13 +590,10 @@ def measure_benches(args, fp32_path: Path, int8_path: Path, two_pass: bool) -> d
             print(format_bench(out[key]))
         # serve's default on the flight scene the package ships (10 Hz), each artifact playing it in turn;
         # then in lock-step (simulated time: the paths eval --track takes) to say where real time departs
-        flight = bench(
-            str(fp32_path), threads=args.threads, frames=200, n_images=100, track=None, vs=str(int8_path),
-            per_frame=True,
-        )  # fmt: skip
+        scene = {"threads": args.threads, "frames": 200, "n_images": 100, "track": None, "per_frame": True}
+        flight = bench(str(fp32_path), vs=str(int8_path), **scene)
         print(format_bench(flight))
-        lock = bench(str(fp32_path), threads=args.threads, frames=200, n_images=100, track=None, lockstep=True,
-                     per_frame=True)  # fmt: skip
+        lock = bench(str(fp32_path), lockstep=True, **scene)
         out |= dict(zip(("bench_flight", "bench_flight_int8"), split_vs(flight), strict=True))
         out["bench_flight"]["lockstep_paths"] = path_agreement(out["bench_flight"], lock)
         for key in ("bench_flight", "bench_flight_int8"):
