@@ -12,6 +12,7 @@ from pathlib import Path
 
 from export.ab import format_ab
 from export.card_background import background_section
+from export.card_lenses import camera_models_section
 from export.card_renderers import _renderers_section
 from export.floor import FLOOR_SET, FLOOR_TOLERANCE_POINTS
 from flightpose.core.tables import markdown_table
@@ -661,6 +662,7 @@ def render_card(doc: dict, meta: dict, name: str = "cube") -> str:
             *background_section(fp32, heldout, test_name),
             *_refine_section(fp32, ev.get("network"), heldout, test_name),
             *_renderers_section(doc.get("renderers")),
+            *camera_models_section(doc.get("camera_models")),
             *_passes_section(fp32, ev.get("wide_pass"), training, meta),
             *_mono_section(fp32, ev.get("mono")),
             *_tracking_section(fp32, (doc.get("covariance") or {}).get(f"{name}.onnx")),
