@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from export.validation import compact, relative, synth_command, synth_config
+from export.validation import compact, relative, synth_command, synth_config, write_section
 
 #: its section of NAME_eval.json (kept as stored by ``export.ship --reevaluate``)
 SECTION = "camera_models"
@@ -73,19 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="the card's JSON to update, e.g. models/cube_eval.json")
     ap.add_argument("--sets", nargs="+", required=True, help="flightpose eval --json reports, one per twin")
     args = ap.parse_args(argv)
-    try:
-        section = build_section(args.sets)
-    except (ValueError, KeyError, OSError) as e:
-        print(f"export.lens_twins: {e}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    doc = json.loads(out.read_text())
-    doc[SECTION] = section
-    out.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
-    print(
-        f"wrote {len(section['sets'])} twins into {out}['{SECTION}']; python -m export.ship --recard renders them"
-    )
-    return 0
+    return write_section("export.lens_twins", lambda: build_section(args.sets), args.out, SECTION)
 
 
 if __name__ == "__main__":

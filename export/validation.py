@@ -120,6 +120,24 @@ def build_section(served_paths: list[str], network_paths: list[str]) -> dict:
     return {"model": relative(first["model"]), "model_sha256": model_sha.pop(), "sets": sets}
 
 
+def write_section(prog: str, build, out: str | Path, name: str) -> int:
+    """Build a card section (``build()``: a dict with its ``"sets"``) and put it into the card's JSON
+    ``out`` under ``name``, the rest kept: 0, or 2 with ``prog``'s message where a report does not fit."""
+    try:
+        section = build()
+    except (ValueError, KeyError, OSError) as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
+    out = Path(out)
+    doc = json.loads(out.read_text())
+    doc[name] = section
+    out.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
+    print(
+        f"wrote {len(section['sets'])} sets into {out}['{name}']; python -m export.ship --recard renders them"
+    )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m export.validation", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="the card's JSON to update, e.g. models/cube_eval.json")
@@ -128,19 +146,9 @@ def main(argv: list[str] | None = None) -> int:
         "--network", nargs="*", default=[], help="the same with --refine off, on some of the sets"
     )
     args = ap.parse_args(argv)
-    try:
-        section = build_section(args.sets, args.network)
-    except (ValueError, KeyError, OSError) as e:
-        print(f"export.validation: {e}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    doc = json.loads(out.read_text())
-    doc[SECTION] = section
-    out.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
-    print(
-        f"wrote {len(section['sets'])} sets into {out}['renderers']; python -m export.ship --recard renders them"
+    return write_section(
+        "export.validation", lambda: build_section(args.sets, args.network), args.out, SECTION
     )
-    return 0
 
 
 if __name__ == "__main__":
