@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from export.validation import compact, relative, synth_command, synth_config, write_section
+from export.validation import compact, relative, served_report, synth_command, write_section
 
 #: its section of NAME_eval.json (kept as stored by ``export.ship --reevaluate``)
 SECTION = "camera_models"
@@ -34,11 +34,7 @@ def build_section(served_paths: list[str]) -> dict:
     frame count and size, one of them is the pinhole camera, and one model evaluated them all."""
     sets, model_sha = [], set()
     for path in served_paths:
-        rep = json.loads(Path(path).read_text())
-        if not rep.get("refined"):
-            raise ValueError(f"{path}: a --refine off report (the table is the served path's)")
-        data = relative(rep["dataset"])
-        cfg = synth_config(Path(data))
+        rep, data, cfg = served_report(path, "(the table is the served path's)")
         camera, coefficients = _lens(cfg)
         flags = f" --distortion {camera} " + " ".join(f"{c:g}" for c in coefficients) if coefficients else ""
         sets.append(

@@ -75,16 +75,22 @@ def eval_command(report: dict, json_path: str) -> str:
     return f"flightpose eval --model {report['model']} --data {report['dataset']}{refine} --json {json_path}"
 
 
+def served_report(path: str | Path, hint: str) -> tuple[dict, str, dict]:
+    """A served-path eval report: (the report, its data's path relative to here, the data's synth config);
+    a ``--refine off`` report is refused with ``hint``."""
+    rep = json.loads(Path(path).read_text())
+    if not rep.get("refined"):
+        raise ValueError(f"{path}: a --refine off report {hint}")
+    data = relative(rep["dataset"])
+    return rep, data, synth_config(Path(data))
+
+
 def build_section(served_paths: list[str], network_paths: list[str]) -> dict:
     """The ``"renderers"`` section from the served-path reports (one per set) and the network-alone
     reports (each on one of those sets, matched by the data's sha256)."""
     sets, by_sha, model_sha = [], {}, set()
     for path in served_paths:
-        rep = json.loads(Path(path).read_text())
-        if not rep.get("refined"):
-            raise ValueError(f"{path}: a --refine off report among --sets (pass it with --network)")
-        data = relative(rep["dataset"])
-        cfg = synth_config(Path(data))
+        rep, data, cfg = served_report(path, "among --sets (pass it with --network)")
         entry = {
             "data": data,
             "data_sha256": rep["data_sha256"],
