@@ -2,10 +2,12 @@
 
 Starts ``flightpose serve`` (a subprocess, as on the flight computer) with models/cube.onnx on
 loopback ports, points the simulated camera at it on the scripted approach (10 d → 1 d, d the
-target's diameter, 178.5 mm for SwissCube; the Earth in view, the SwissCube camera at 1024², ``--size 512``
-half of it; each frame rendered live as the camera takes it), prints one line a second (frame, true range, pose error,
-latency), stops the service with SIGTERM, and ends with the report: the `flightpose eval` accuracy
-table for the frames served and the latency / drop counters. The service's log lives in a temporary
+target's diameter, 178.5 mm for SwissCube; the Earth in view, the SwissCube camera at 1024², ``--size
+512`` half of it; each frame rendered live as the camera takes it), prints one line a second (frame,
+true range, pose error, latency), stops the service with SIGTERM, and ends with the report: the
+`flightpose eval` accuracy table for the frames served and the latency / drop counters. A camera other
+than the one the artifact is made for (``--size``) is followed by the same approach at 1024² through a
+fresh service, and the two cameras' ADD-0.1d side by side. The service's log lives in a temporary
 directory removed at the end (its last lines are printed if the service fails); ``--log PATH`` keeps
 it.
 """
@@ -199,8 +201,55 @@ def _log_tail(path: Path, n: int = 15) -> str:
 
 
 def _run(args, log_path: Path, keep_log: bool) -> int:
+    from sim_link.camera_link import DEMO_SIZE, approach_target
+    from sim_link.replay import format_report, print_overlays
+
+    got = _served_approach(args, args.size, log_path, keep_log, live_lines=True)
+    if isinstance(got, int):
+        return got
+    report, code, collector = got
+    print()
+    print(format_report(report, source=f"live-rendered camera at {args.rate:g} Hz"))
+    print(f"service exit code {code}" + (f"; its log: {log_path}" if keep_log else ""))
+    if args.size != DEMO_SIZE and report.get("accuracy"):
+        # beside it, what the artifact's own camera makes of the same approach
+        print(
+            f"\nthe same approach through the camera the artifact is made for ({DEMO_SIZE}²), for comparison:"
+        )
+        ref_log = log_path.with_name(f"{log_path.stem}_{DEMO_SIZE}{log_path.suffix}")
+        ref = _served_approach(args, DEMO_SIZE, ref_log, keep_log, live_lines=False)
+        if isinstance(ref, int):
+            return ref
+        print(side_by_side(report["accuracy"], ref[0].get("accuracy") or {}, args.size, DEMO_SIZE))
+        report["native_camera"] = {"size": DEMO_SIZE, "accuracy": ref[0].get("accuracy")}
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1, default=float))
+        print(f"json: {args.json}")
+    if args.overlay:
+        print_overlays(collector.shots, approach_target(), args.overlay, args.overlay_count)
+    return 0
+
+
+def side_by_side(accuracy: dict, native: dict, size: int, native_size: int) -> str:
+    """ADD-0.1d per depth bin of the demo's camera beside the artifact's own, on the same approach."""
+    from flightpose.core.tables import markdown_table
+
+    bins = ("near", "medium", "far", "all")
+
+    def row(name: str, acc: dict) -> list[str]:
+        add = acc.get("add_0.1d") or {}
+        return [name, *("–" if add.get(b) is None else f"{add[b]:.1f}" for b in bins)]
+
+    rows = [row(f"{size}² (this run)", accuracy), row(f"{native_size}²", native)]
+    return markdown_table(("camera, ADD-0.1d %", *bins), rows)
+
+
+def _served_approach(args, size: int, log_path: Path, keep_log: bool, live_lines: bool):
+    """The scripted approach at ``size``² rendered live into a fresh ``flightpose serve``: (the replay's
+    report, the service's exit code, the answered frames) or 2 where the service or the link failed;
+    ``live_lines``: one line a second as the frames are answered."""
     from sim_link.camera_link import approach_frames, approach_target
-    from sim_link.replay import OverlayCollector, format_report, print_overlays, replay
+    from sim_link.replay import OverlayCollector, replay
 
     print(
         f"flightpose demo: starting `flightpose serve --model {args.model} --threads {args.threads}`"
@@ -218,11 +267,12 @@ def _run(args, log_path: Path, keep_log: bool) -> int:
         print(
             f"camera: {args.frames} frames rendered live, as the camera takes them, on a scripted approach "
             f"from 10 d to 1 d (d = the target's diameter, {target.diameter_mm:.1f} mm), "
-            f"the SwissCube camera at {args.size}x{args.size}, {args.encoding} at {args.rate:g} Hz; one line a second:",
+            f"the SwissCube camera at {size}x{size}, {args.encoding} at {args.rate:g} Hz"
+            + ("; one line a second:" if live_lines else ""),
             flush=True,
         )
-        frames = approach_frames(args.frames, args.rate, size=args.size, encoding=args.encoding)
-        collector = OverlayCollector(LiveLine(args.frames, target))
+        frames = approach_frames(args.frames, args.rate, size=size, encoding=args.encoding)
+        collector = OverlayCollector(LiveLine(args.frames, target) if live_lines else None)
         first = next(frames)  # the renderer's first frame builds its caches: not on the camera's clock
         report = replay(
             itertools.chain([first], frames),
@@ -240,15 +290,7 @@ def _run(args, log_path: Path, keep_log: bool) -> int:
         code = stop_service(proc)
     if report.get("accuracy"):
         report["accuracy"]["split"] = "the live-rendered approach"
-    print()
-    print(format_report(report, source=f"live-rendered camera at {args.rate:g} Hz"))
-    print(f"service exit code {code}" + (f"; its log: {log_path}" if keep_log else ""))
-    if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=1, default=float))
-        print(f"json: {args.json}")
-    if args.overlay:
-        print_overlays(collector.shots, target, args.overlay, args.overlay_count)
-    return 0
+    return report, code, collector
 
 
 if __name__ == "__main__":

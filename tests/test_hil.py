@@ -7,6 +7,7 @@ accuracy is neither 0 nor 100 and a mismatch between the two paths shows).
 
 from __future__ import annotations
 
+import json
 import tempfile
 import threading
 import time
@@ -395,6 +396,33 @@ def test_demo_runs_and_exits_0(bop_and_model, capsys, tmp_path):
     assert "frames rendered live" in out and "live-rendered camera at 10 Hz" in out
     assert "replay" not in out  # the frames were rendered live, not replayed from a recording
     assert _demo_temp_files() == before  # no log left behind
+
+
+def test_demo_on_another_camera_shows_the_artifact_s_own_camera_beside_it(bop_and_model, capsys, tmp_path):
+    """``--size`` other than the artifact's 1024²: the same approach follows at 1024² through a fresh
+    service, and the two cameras' ADD-0.1d stand side by side (and in the JSON)."""
+    from sim_link.demo import main
+
+    _, model_path = bop_and_model
+    out_json = tmp_path / "d.json"
+    argv = [
+        "--model",
+        str(model_path),
+        "--frames",
+        "4",
+        "--rate",
+        "10",
+        "--size",
+        "256",
+        "--json",
+        str(out_json),
+    ]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "the SwissCube camera at 256x256" in out and "the SwissCube camera at 1024x1024" in out
+    assert "for comparison" in out and "| 256² (this run) |" in out and "| 1024² |" in out
+    doc = json.loads(out_json.read_text())
+    assert doc["native_camera"]["size"] == 1024 and "add_0.1d" in doc["native_camera"]["accuracy"]
 
 
 def test_recorded_bad_frame_is_replayed_and_reported_rejected(bop_and_model, service):
