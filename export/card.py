@@ -499,10 +499,27 @@ def _latency_section(lat: dict, bench_docs: list[dict]) -> list[str]:
         f"## Network latency, onnxruntime, {first['threads']} threads, {first['runs']} interleaved runs",
         markdown_table(("model", "p50 ms", "p90 ms", "min ms"), rows),
         "",
+        *_machine_line(bench_docs),
     ]
     for doc in bench_docs:  # serve's path, then serve --track's loop (bench --track), then raw frames
         lines += _bench_lines(doc)
     return lines + _side_by_side_lines(bench_docs)
+
+
+def _machine_line(bench_docs: list[dict]) -> list[str]:
+    """The machine the benches ran on (the first bench document's ``system``): every latency below is a
+    ratio to the session measured in the same run on it."""
+    system = next((d.get("system") for d in bench_docs if d.get("system")), None)
+    if not system:
+        return []
+    v = system.get("versions") or {}
+    libs = ", ".join(f"{k} {v[k]}" for k in ("onnxruntime", "opencv", "numpy", "python") if k in v)
+    return [
+        f"The benches below ran on one machine: {system.get('cpu', '?')} ({system.get('machine', '?')}), "
+        f"{system.get('cores_usable', '?')} of {system.get('cpu_count', '?')} cores usable; {libs}. Each figure's "
+        "budget ratio is to the network session measured in the same run.",
+        "",
+    ]
 
 
 def _side_by_side_lines(bench_docs: list[dict]) -> list[str]:

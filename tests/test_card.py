@@ -133,3 +133,20 @@ def test_the_paced_flight_scene_is_compared_with_lock_step_frame_by_frame():
     (line,) = _lockstep_line(agree)
     assert "2 of 3 frames answered alike" in line and "ADD-0.1d 66.7 / 100.0 %" in line
     assert _lockstep_line(None) == []
+
+
+def test_the_latency_section_names_the_machine_its_benches_ran_on():
+    from export.card import _machine_line
+
+    system = {
+        "cpu": "AMD EPYC",
+        "machine": "x86_64",
+        "cores_usable": 1,
+        "cpu_count": 2,
+        "versions": {"numpy": "2"},
+    }
+    (line, blank) = _machine_line([{"results": []}, {"system": system}])
+    assert line.startswith(
+        "The benches below ran on one machine: AMD EPYC (x86_64), 1 of 2 cores usable; numpy 2."
+    )
+    assert blank == "" and _machine_line([]) == [] and _machine_line([{"results": []}]) == []
