@@ -12,6 +12,7 @@ from pathlib import Path
 
 from export.ab import format_ab
 from export.card_background import background_section
+from export.card_integrity import integrity_section
 from export.card_lenses import camera_models_section
 from export.card_renderers import _renderers_section
 from export.floor import FLOOR_SET, FLOOR_TOLERANCE_POINTS
@@ -683,6 +684,7 @@ def render_card(doc: dict, meta: dict, name: str = "cube") -> str:
             *_passes_section(fp32, ev.get("wide_pass"), training, meta),
             *_mono_section(fp32, ev.get("mono")),
             *_tracking_section(fp32, (doc.get("covariance") or {}).get(f"{name}.onnx")),
+            *integrity_section(doc.get("integrity")),
             *_levels_and_int8_section(fp32, int8, training.get("int8_calibration")),
             *_latency_section(doc["latency_ms"], bench_docs),
             *_no_target_section((doc.get("no_target") or {}).get(f"{name}.onnx")),

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export import lens_twins, validation
+from export import integrity_section, lens_twins, validation
 from export.card import BENCH_KEYS, render_card
 from export.curve import curve_rows, format_rows, plot_learning_curve, read_log
 from export.floor import measure_floor
@@ -34,7 +34,16 @@ from flightpose.measure.evaluate import evaluate
 INT8_CALIB_IMAGES = 128
 #: The sections of NAME_eval.json ``--reevaluate`` keeps: what the shipping fitted or recorded, and what
 #: other commands measure into it (``renderers``: ``python -m export.validation``).
-KEPT_SECTIONS = ("no_target", "ab", "training", "curve", "covariance", validation.SECTION, lens_twins.SECTION)
+KEPT_SECTIONS = (
+    "no_target",
+    "ab",
+    "training",
+    "curve",
+    "covariance",
+    validation.SECTION,
+    lens_twins.SECTION,
+    integrity_section.SECTION,
+)
 #: evaluate()'s per-frame lists: the card's JSON keeps the tables, not these.
 PER_FRAME_KEYS = ("frames", "level_frames", "tracked_frames")
 

@@ -127,8 +127,9 @@ def build_section(served_paths: list[str], network_paths: list[str]) -> dict:
 
 
 def write_section(prog: str, build, out: str | Path, name: str) -> int:
-    """Build a card section (``build()``: a dict with its ``"sets"``) and put it into the card's JSON
-    ``out`` under ``name``, the rest kept: 0, or 2 with ``prog``'s message where a report does not fit."""
+    """Build a card section (``build()``: a dict with its ``"sets"`` or ``"scenarios"``) and put it into
+    the card's JSON ``out`` under ``name``, the rest kept: 0, or 2 with ``prog``'s message where a report
+    does not fit."""
     try:
         section = build()
     except (ValueError, KeyError, OSError) as e:
@@ -138,9 +139,8 @@ def write_section(prog: str, build, out: str | Path, name: str) -> int:
     doc = json.loads(out.read_text())
     doc[name] = section
     out.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
-    print(
-        f"wrote {len(section['sets'])} sets into {out}['{name}']; python -m export.ship --recard renders them"
-    )
+    rows = len(section.get("sets") or section.get("scenarios") or [])
+    print(f"wrote {rows} rows into {out}['{name}']; python -m export.ship --recard renders them")
     return 0
 
 
