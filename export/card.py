@@ -15,6 +15,7 @@ from export.card_background import background_section
 from export.card_integrity import integrity_section
 from export.card_lenses import camera_models_section
 from export.card_renderers import _renderers_section
+from export.card_sizes import size_limit_section
 from export.floor import FLOOR_SET, FLOOR_TOLERANCE_POINTS
 from flightpose.core.tables import markdown_table
 from flightpose.measure.bench_report import BUDGET_FPS, BUDGET_P99_MS, BUDGET_P99_SESSIONS, budget_verdict
@@ -681,6 +682,7 @@ def render_card(doc: dict, meta: dict, name: str = "cube") -> str:
             *_refine_section(fp32, ev.get("network"), heldout, test_name),
             *_renderers_section(doc.get("renderers")),
             *camera_models_section(doc.get("camera_models")),
+            *size_limit_section(doc.get("size_limit")),
             *_passes_section(fp32, ev.get("wide_pass"), training, meta),
             *_mono_section(fp32, ev.get("mono")),
             *_tracking_section(fp32, (doc.get("covariance") or {}).get(f"{name}.onnx")),

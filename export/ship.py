@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export import integrity_section, lens_twins, validation
+from export import integrity_section, lens_twins, size_limit, validation
 from export.card import BENCH_KEYS, render_card
 from export.curve import curve_rows, format_rows, plot_learning_curve, read_log
 from export.floor import measure_floor
@@ -43,6 +43,7 @@ KEPT_SECTIONS = (
     validation.SECTION,
     lens_twins.SECTION,
     integrity_section.SECTION,
+    size_limit.SECTION,
 )
 #: evaluate()'s per-frame lists: the card's JSON keeps the tables, not these.
 PER_FRAME_KEYS = ("frames", "level_frames", "tracked_frames")

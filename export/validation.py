@@ -127,7 +127,7 @@ def build_section(served_paths: list[str], network_paths: list[str]) -> dict:
 
 
 def write_section(prog: str, build, out: str | Path, name: str) -> int:
-    """Build a card section (``build()``: a dict with its ``"sets"`` or ``"scenarios"``) and put it into
+    """Build a card section (``build()``: a dict of its rows, ``"sets"``, ``"scenarios"`` or ``"steps"``) and put it into
     the card's JSON ``out`` under ``name``, the rest kept: 0, or 2 with ``prog``'s message where a report
     does not fit."""
     try:
@@ -139,7 +139,7 @@ def write_section(prog: str, build, out: str | Path, name: str) -> int:
     doc = json.loads(out.read_text())
     doc[name] = section
     out.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str))
-    rows = len(section.get("sets") or section.get("scenarios") or [])
+    rows = next((len(section[k]) for k in ("sets", "scenarios", "steps") if k in section), 0)
     print(f"wrote {rows} rows into {out}['{name}']; python -m export.ship --recard renders them")
     return 0
 
