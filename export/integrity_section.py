@@ -11,13 +11,14 @@ renders it in the card (``export.card_integrity``). Nothing here runs the servic
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
-from export.validation import relative, write_section
+from export.validation import relative, report_main
 
+#: the command, and what its ``--report`` is
+PROG, REPORT_HELP = "export.integrity_section", "python scripts/integrity.py --json's report"
 #: its section of NAME_eval.json (kept as stored by ``export.ship --reevaluate``)
 SECTION = "integrity"
 
@@ -67,13 +68,7 @@ def build_section(report_path: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m export.integrity_section", description=__doc__.split("\n\n")[0]
-    )
-    ap.add_argument("--out", required=True, help="the card's JSON to update, e.g. models/cube_eval.json")
-    ap.add_argument("--report", required=True, help="python scripts/integrity.py --json's report")
-    args = ap.parse_args(argv)
-    return write_section("export.integrity_section", lambda: build_section(args.report), args.out, SECTION)
+    return report_main(PROG, __doc__, build_section, SECTION, argv, REPORT_HELP)
 
 
 if __name__ == "__main__":

@@ -11,13 +11,14 @@ section replaces the one in ``--out``; ``python -m export.ship --recard`` render
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
 
-from export.validation import served_report, synth_command, write_section
+from export.validation import report_main, served_report, synth_command
 
+#: the command, and what its ``--report`` is
+PROG, REPORT_HELP = "export.size_limit", "flightpose eval --json report on the other sensor's set"
 #: its section of NAME_eval.json (kept as stored by ``export.ship --reevaluate``)
 SECTION = "size_limit"
 
@@ -84,11 +85,7 @@ def build_section(report_path: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m export.size_limit", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", required=True, help="the card's JSON to update, e.g. models/cube_eval.json")
-    ap.add_argument("--report", required=True, help="flightpose eval --json report on the other sensor's set")
-    args = ap.parse_args(argv)
-    return write_section("export.size_limit", lambda: build_section(args.report), args.out, SECTION)
+    return report_main(PROG, __doc__, build_section, SECTION, argv, REPORT_HELP)
 
 
 if __name__ == "__main__":

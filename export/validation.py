@@ -144,6 +144,17 @@ def write_section(prog: str, build, out: str | Path, name: str) -> int:
     return 0
 
 
+def report_main(prog: str, doc: str, build, name: str, argv, report_help: str) -> int:
+    """The CLI of a card section built from one report (``--report``) into the card's JSON (``--out``):
+    ``build(report_path)`` gives the section, ``write_section`` puts it under ``name``; ``doc`` the
+    module's docstring (its first paragraph: the help's description)."""
+    ap = argparse.ArgumentParser(prog=f"python -m {prog}", description=doc.split("\n\n")[0])
+    ap.add_argument("--out", required=True, help="the card's JSON to update, e.g. models/cube_eval.json")
+    ap.add_argument("--report", required=True, help=report_help)
+    args = ap.parse_args(argv)
+    return write_section(prog, lambda: build(args.report), args.out, name)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m export.validation", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="the card's JSON to update, e.g. models/cube_eval.json")
