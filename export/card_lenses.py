@@ -6,16 +6,11 @@ renderer stays one reading of one JSON per section.
 
 from __future__ import annotations
 
+from export.card_renderers import BINS, _bins
 from flightpose.core.tables import markdown_table
-
-BINS = ("near", "medium", "far", "all")
 
 #: the issue's goal for a lens with distortion: within this many points of the pinhole twin in every bin
 LENS_GAP_GOAL_POINTS = 1.0
-
-
-def _cells(add: dict) -> list[str]:
-    return ["–" if add.get(b) is None else f"{add[b]:.1f}" for b in BINS]
 
 
 def _gap(add: dict, pinhole: dict) -> str:
@@ -37,7 +32,7 @@ def camera_models_section(section: dict | None) -> list[str]:
         worst = "–" if s["camera"] == "pinhole" else _gap(add, pinhole)
         verdict = "–" if worst == "–" else ("met" if float(worst) >= -LENS_GAP_GOAL_POINTS else "missed")
         rows.append(
-            [s["camera"], coefficients, *_cells(add), worst, verdict, s["served"].get("n_frames", "–")]
+            [s["camera"], coefficients, *_bins(add), worst, verdict, s["served"].get("n_frames", "–")]
         )
     header = (
         "camera",

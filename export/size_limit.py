@@ -40,6 +40,11 @@ def refine_limit_d(model_path: str, data: str, diameter_mm: float) -> tuple[floa
     return px, float(K[0][0]) * refiner.diameter / px / diameter_mm
 
 
+def _share(frames: list[dict], test) -> float:
+    """The percentage of ``frames`` that pass ``test``."""
+    return 100.0 * sum(1 for f in frames if test(f)) / len(frames)
+
+
 def build_section(report_path: str) -> dict:
     """The ``"size_limit"`` section: per 1-d range step the frames, ADD-0.1d, detection and the shares the
     refinement answered and skipped as too small, and the refinement's limit on this sensor."""
@@ -55,19 +60,14 @@ def build_section(report_path: str) -> dict:
         inside = [f for f in frames if lo <= f["depth_mm"] / D < lo + 1]
         if not inside:
             continue
-        n = len(inside)
-
-        def share(test) -> float:
-            return 100.0 * sum(1 for f in inside if test(f)) / n  # noqa: B023
-
         steps.append(
             {
                 "d": [lo, lo + 1],
-                "frames": n,
-                "add_0.1d": share(lambda f: f.get("add_mm") is not None and f["add_mm"] < 0.1 * D),
-                "detected": share(lambda f: f["status"] == "ok"),
-                "refined": share(lambda f: f.get("pose_from") == "refined"),
-                "too_small": share(lambda f: f.get("refine_skipped") == "too_small"),
+                "frames": len(inside),
+                "add_0.1d": _share(inside, lambda f: f.get("add_mm") is not None and f["add_mm"] < 0.1 * D),
+                "detected": _share(inside, lambda f: f["status"] == "ok"),
+                "refined": _share(inside, lambda f: f.get("pose_from") == "refined"),
+                "too_small": _share(inside, lambda f: f.get("refine_skipped") == "too_small"),
             }
         )
     limit = refine_limit_d(rep["model"], data, D)

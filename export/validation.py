@@ -127,9 +127,9 @@ def build_section(served_paths: list[str], network_paths: list[str]) -> dict:
 
 
 def write_section(prog: str, build, out: str | Path, name: str) -> int:
-    """Build a card section (``build()``: a dict of its rows, ``"sets"``, ``"scenarios"`` or ``"steps"``) and put it into
-    the card's JSON ``out`` under ``name``, the rest kept: 0, or 2 with ``prog``'s message where a report
-    does not fit."""
+    """Build a card section (``build()``: a dict whose rows are its ``"sets"``, ``"scenarios"`` or
+    ``"steps"``) and put it into the card's JSON ``out`` under ``name``, the rest kept: 0, or 2 with
+    ``prog``'s message where a report does not fit."""
     try:
         section = build()
     except (ValueError, KeyError, OSError) as e:
