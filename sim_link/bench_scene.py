@@ -13,7 +13,9 @@ flightpose/measure/scene --track`` scores the same frames the bench times:
 
 The camera is SwissCube's sensor at 1024² (``SceneConfig``'s default); the approach is the simulator's
 scripted one (``scene.approach_sequence``: the target near the image centre, the Earth behind it), the
-range closing from ``--far`` to ``--near`` diameters. The sensor's JPEG quality is 85, not the training
+range closing from ``--far`` to ``--near`` diameters to a hold (``hold=True``: range rate, drift and spin
+eased to rest at both ends, so the bench's forwards-then-backwards play is an approach, a hold and a
+retreat a chaser can fly, not a range rate reversed within one frame). The sensor's JPEG quality is 85, not the training
 sets' 95: the sensor noise makes a 1024² frame ~250 kB at 95 and ~85 kB at 85, and the scene ships in
 the wheel. Deterministic: the same arguments write the same bytes.
 """
@@ -37,9 +39,10 @@ from .synth import FORMAT_VERSION, STATE_DIR, gt_info
 from .target import OBJ_ID, build_swisscube, write_atomic, write_models
 
 #: The shipped scene's arguments (``flightpose/measure/scene``): 40 frames of a 10 Hz camera, 4 s of an
-#: approach from 10 to 2 diameters, JPEG quality 85 (about 3.4 MB in all). Seed 1: models/cube.onnx's
-#: single frames score ADD-0.1d 95 % on it, as on the test split (94.9 %); seed 0's approach shows
-#: a dim target against the lit Earth, which the model misses (20 %), seeds 2 and 3 score 97.5 and 92.5 %.
+#: approach from 10 to 2 diameters eased to a hold at both ends, JPEG quality 85 (about 3 MB in all).
+#: Seed 1 (chosen on the constant-rate approach, where seed 0 shows a dim target against the lit Earth
+#: that the model misses): models/cube.onnx's single frames score ADD-0.1d 85.0 % on it (far 64.7 %: the
+#: eased path holds six frames at 9.7–10 d, the refinement's far limit), the loop (`eval --track`) 90.0 %.
 FRAMES, RATE_HZ, NEAR_D, FAR_D, QUALITY, SEED = 40, 10.0, 2.0, 10.0, 85, 1
 SPLIT = "testing"
 
@@ -77,7 +80,7 @@ def write_scene(
     model = build_swisscube()
     scene = layout.sequence_dir(out, SPLIT, 0)
     scene_gt, scene_camera, scene_info, images = {}, {}, {}, []
-    for i, state in enumerate(approach_sequence(frames, seed=seed, config=cfg)):
+    for i, state in enumerate(approach_sequence(frames, seed=seed, config=cfg, hold=True)):
         image, mask, R, t, K = render_frame(state, cfg, model)
         path = layout.rgb_path(scene, i)
         write_atomic(path, encode_jpeg(image, cfg.sensor.jpeg_quality))
@@ -99,6 +102,7 @@ def write_scene(
         "format_version": FORMAT_VERSION,
         "generator": "python -m sim_link.bench_scene",
         "scenario": "approach",
+        "motion": "eased to a hold at both ends",
         "seed": int(seed),
         "frames": int(frames),
         "size": cfg.width,

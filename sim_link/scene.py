@@ -349,11 +349,13 @@ def sample_sequence(
     center_path=None,
     earth_in_view: bool | None = None,
     depth_phase: float | None = None,
+    pose_time=None,
 ) -> list[FrameState]:
     """One sequence of smooth relative motion (see the module docstring for the distributions).
 
     ``depth_path(i) -> mm`` and ``center_path(i) -> (u, v)`` script the motion instead (approaches);
-    ``depth_phase`` in [0, 2) fixes the starting phase of the depth triangle wave.
+    ``depth_phase`` in [0, 2) fixes the starting phase of the depth triangle wave; ``pose_time(i)``, the
+    target's motion time at frame ``i`` in frames (``i`` unless given: a scripted approach eases it).
     """
     if earth_in_view is None:
         world, earth_in_view, world_rng = _draw_world(rng, cfg)
@@ -375,7 +377,8 @@ def sample_sequence(
             k += 1
             continue
         i = len(frames)
-        pose = _target_pose(motion, i, cfg, depth_path, center_path, s=i * step)
+        when = i if pose_time is None else pose_time(i)
+        pose = _target_pose(motion, i, cfg, depth_path, center_path, s=when * step)
         frames.append(_frame_state(rng, cfg, world, drift, sensor, sky, pose, i, k, step))
         k += 1
     return frames
@@ -408,21 +411,35 @@ def _frame_rate(cfg: SceneConfig) -> float:
     return float(hz)
 
 
-def approach_sequence(n_frames: int, seed: int = 0, config: SceneConfig = SceneConfig()) -> list[FrameState]:
-    """A scripted approach: depth from 10 d down to 1 d, the target near the image centre, Earth in view."""
+def approach_sequence(
+    n_frames: int, seed: int = 0, config: SceneConfig = SceneConfig(), hold: bool = False
+) -> list[FrameState]:
+    """A scripted approach: depth from ``config.depth_range_d``'s far end to its near end, the target near
+    the image centre, the Earth in view. ``hold``: the motion eased in and out (time along the path
+    ``n·(1 − cos(π i/n))/2``), so range rate, drift and spin come to rest at both ends — an approach to a
+    hold point a chaser can fly, which played back from its end is one continuous approach–hold–retreat
+    (``flightpose.measure.bench_frames.forth_and_back``); else at constant rates."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xA770]))
     d = config.diameter_mm
     z_far, z_near = config.depth_range_d[1] * d, config.depth_range_d[0] * d
     n = max(n_frames - 1, 1)
     cx, cy = config.width / 2, config.height / 2
     amp = 0.12 * min(config.width, config.height)
+
+    def when(i: int) -> float:  # the path's time at frame i, frames
+        return 0.5 * n * (1.0 - math.cos(math.pi * i / n)) if hold else float(i)
+
     return sample_sequence(
         rng,
         n_frames,
         config,
-        depth_path=lambda i: z_far + (z_near - z_far) * i / n,
-        center_path=lambda i: (cx + amp * math.sin(0.05 * i), cy + 0.6 * amp * math.cos(0.037 * i)),
+        depth_path=lambda i: z_far + (z_near - z_far) * when(i) / n,
+        center_path=lambda i: (
+            cx + amp * math.sin(0.05 * when(i)),
+            cy + 0.6 * amp * math.cos(0.037 * when(i)),
+        ),
         earth_in_view=True,
+        pose_time=when,
     )
 
 

@@ -50,6 +50,30 @@ def test_approach_goes_from_10d_to_1d_and_renders():
     assert mask.sum() > 0 and image[mask].mean() > image[~mask].mean()
 
 
+def test_an_approach_to_a_hold_comes_to_rest_at_both_ends():
+    """``hold``: the same path from 10 d to 1 d, eased, so range rate, drift and spin vanish at both ends
+    (a forwards-then-backwards play of it reverses no velocity within a frame); the constant-rate
+    approach's first step is the path's mean step."""
+    cfg = SceneConfig().with_size(128)
+    held = approach_sequence(21, seed=3, config=cfg, hold=True)
+    steady = approach_sequence(21, seed=3, config=cfg)
+    z = np.array([s.t_mm[2] for s in held])
+    np.testing.assert_allclose([z[0], z[-1]], [10 * D, 1 * D])
+    assert np.all(np.diff(z) < 0)
+    dz, mean_step = np.abs(np.diff(z)), 9 * D / 20
+    assert dz[0] < 0.15 * mean_step and dz[-1] < 0.15 * mean_step and dz[10] > 1.5 * mean_step
+    np.testing.assert_allclose(abs(steady[1].t_mm[2] - steady[0].t_mm[2]), mean_step)
+
+    def turn_deg(a, b):  # the target's rotation between two frames
+        c = (np.trace(np.asarray(b.R) @ np.asarray(a.R).T) - 1.0) / 2.0
+        return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+    spin = [turn_deg(a, b) for a, b in zip(held[:-1], held[1:], strict=True)]
+    steady_spin = turn_deg(steady[0], steady[1])
+    assert spin[0] < 0.15 * steady_spin and spin[-1] < 0.15 * steady_spin and spin[10] > steady_spin
+    np.testing.assert_allclose(held[0].R, steady[0].R)
+
+
 def test_the_scene_uses_the_swisscube_sensor_and_target():
     """The default scene's camera is SWISSCUBE_SENSOR's unrounded lens, to the bit the 1024², 100° K
     it always rendered with; its depth unit is the target model's diameter, not a copy of it."""

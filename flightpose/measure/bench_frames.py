@@ -78,9 +78,10 @@ def scene_description(root: str | Path = SCENE) -> str:
     """One line on the shipped flight scene from its ``.synth/config.json`` (how it was rendered)."""
     config = json.loads((Path(root) / ".synth" / "config.json").read_text())
     near, far = config["depth_range_d"]
+    motion = f", {config['motion']}" if config.get("motion") else ""
     return (
         f"the flight scene (a {config['size']}² SwissCube camera at {config['frame_rate_hz']:g} Hz, the "
-        f"target approaching from {far:g} to {near:g} diameters; {config['generator']})"
+        f"target approaching from {far:g} to {near:g} diameters{motion}; {config['generator']})"
     )
 
 
