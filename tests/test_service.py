@@ -685,6 +685,9 @@ class _Slow:
         time.sleep(0.03)
         return self.est.estimate(image, K, **kw)
 
+    def close(self):
+        self.est.close()
+
 
 def test_late_results_are_published_marked_and_stale_frames_dropped(target_model):
     with Running(target_model, estimator_wrap=_Slow, budget_ms=10.0) as r:

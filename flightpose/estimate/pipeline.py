@@ -88,6 +88,7 @@ class Estimator:
         covariance_calibration: CovarianceCalibration | None | str = "artifact",
         refine: bool | None = None,
         refine_config: RefineConfig | None = None,
+        refine_pool: bool = False,
     ):
         self.model = model
         m = model.metadata
@@ -122,7 +123,15 @@ class Estimator:
         )
         self._warp_cache: tuple[bytes, np.ndarray] | None = None
         self.refiner = self._make_refiner(refine, refine_config)
+        if refine_pool and self.refiner is not None:  # a network start's alternatives on a second core
+            self.refiner.pool = _start_pool(self.refiner)
         self.refine_cost = RunningCost()
+
+    def close(self) -> None:
+        """Stop what the estimator started beside this process (the refinement's start pool)."""
+        if self.refiner is not None and self.refiner.pool is not None:
+            self.refiner.pool.close()
+            self.refiner.pool = None
 
     def _resolved_fovea(self, fc: FoveaConfig) -> FoveaConfig:
         """``fc`` with what it leaves open (None) taken from the artifact's ``fovea`` metadata (the
@@ -476,6 +485,18 @@ class Estimator:
         """The raw network outputs and the warp, for callers that fuse several ways (per-level eval)."""
         internal, M = self.warp(image, K_sensor)
         return self.model.run(internal), M
+
+
+def _start_pool(refiner: Refiner):
+    """The refiner's worker process (``flightpose.refine.pool.StartPool``), or None when it does not
+    come up (the refiner then fits every start itself)."""
+    from flightpose.refine.pool import StartPool
+
+    pool = StartPool(refiner)
+    if pool.alive:
+        return pool
+    pool.close()
+    return None
 
 
 def _bgr(image: np.ndarray) -> np.ndarray:

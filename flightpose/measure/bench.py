@@ -104,9 +104,8 @@ class Runner:
         t0 = time.perf_counter()
         self.model = load_model(path, threads=threads)  # includes the session's own blank warm-up runs
         self.load_s = time.perf_counter() - t0
-        self.estimator = Estimator(
-            self.model, fovea_config=FoveaConfig(rotations=fovea_rotations), refine=refine
-        )
+        fovea = FoveaConfig(rotations=fovea_rotations)  # as serve builds it: the start pool at ≥ 2 threads
+        self.estimator = Estimator(self.model, fovea_config=fovea, refine=refine, refine_pool=threads >= 2)
         self.path = path
         self.samples: dict[str, list[float]] = {s: [] for s in STAGES}
         self.service: list[float] = []  # decode → answer (ms): ``total`` less a paced frame's wait
@@ -198,6 +197,7 @@ class Runner:
     def close(self) -> None:
         if self.detector is not None:
             self.detector.close()
+        self.estimator.close()
 
     def step(
         self,

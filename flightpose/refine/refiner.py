@@ -41,7 +41,7 @@ from flightpose.refine.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
 from flightpose.refine.features import SilhouetteFeatures, project_samples
 from flightpose.refine.roi_pyramid import roi_pyramid
 from flightpose.refine.solver import final_result, fit_level, floor_covariance, jacobian, prior_information
-from flightpose.refine.starts import alternatives, restart
+from flightpose.refine.starts import alternative_poses, alternatives, alternatives_shared, restart
 
 __all__ = ["Refiner"]
 
@@ -73,6 +73,11 @@ class Refiner:
         g = model.response_gamma
         self.lut = ((np.arange(256, dtype=np.float32) / 255.0) ** np.float32(g)).astype(np.float32)
         self.diameter = self.features.diameter  # the mesh's box diagonal: what schedules the levels
+        # a worker process for a network start's alternative starts (flightpose.refine.pool); None: here
+        self.pool = None
+
+    def __getstate__(self) -> dict:  # a copy for a worker process: its own refiner has no pool
+        return {**self.__dict__, "pool": None}
 
     @classmethod
     def from_spec(cls, spec: RefineSpec, config: RefineConfig | None = None) -> Refiner:
@@ -231,6 +236,12 @@ class Refiner:
         info = self.prior_information(t0, covariance, scale) if c.prior else None
         started = time.perf_counter()
         extent = self.prior_extent_px(K, t0, covariance) if sized_by_prior else None
+        shared = self._shares(restarts, try_alternatives, further_by)
+        theirs = (
+            {0: self._submit(image, K, *alternative_poses(R0, t0, c)[0], info, t0, load=True)}
+            if shared
+            else {}
+        )
         best = self._refine_one(image, K, R0, t0, info, deadline=deadline, extent_px=extent)
         further = c.restarts if restarts is None else restarts
         if best.converged and try_alternatives is not None:
@@ -239,6 +250,8 @@ class Refiner:
             return best
         one = time.perf_counter() - started
         starts = 1
+        if shared and best.converged:
+            return self._alternatives_shared(image, K, R0, t0, info, best, one, deadline, theirs)
 
         def fit(R: np.ndarray, t: np.ndarray) -> RefineResult:  # a further start, the prior's t still t0
             nonlocal starts
@@ -249,6 +262,47 @@ class Refiner:
         if further_by is not None:
             deadline = further_by if deadline is None else min(deadline, further_by)
         return replace(search(fit, c, R0, t0, best, one, deadline), starts=starts)
+
+    # ---- the alternative starts shared with the worker process (flightpose.refine.pool) ----------
+    def _shares(self, restarts, try_alternatives, further_by) -> bool:
+        """Whether a refinement shares its alternative starts with the pool: a network start's (the
+        config's restarts and alternatives, no bound but the deadline) while the worker lives."""
+        c = self.config
+        plain = restarts is None and try_alternatives is None and further_by is None
+        return (
+            plain
+            and c.restarts
+            and len(c.alternative_starts) > 1
+            and self.pool is not None
+            and self.pool.alive
+        )
+
+    def _submit(self, image, K, R, t, info, prior_t, load: bool = False) -> int | None:
+        if load:
+            self.pool.load(image)
+        return self.pool.submit(K, R, t, info, prior_t, None)
+
+    def _alternatives_shared(self, image, K, R0, t0, info, best, one, deadline, theirs) -> RefineResult:
+        """The alternatives of a converged first start ``best``: the even-numbered ones in the worker (the
+        first already submitted before the first start ran), the others here (``starts.alternatives_shared``)."""
+        c = self.config
+        if best.score >= c.alternatives_below:
+            return best
+        poses = alternative_poses(R0, t0, c)
+        for k in range(2, len(poses), 2):
+            theirs[k] = self._submit(image, K, *poses[k], info, t0)
+
+        def fit(R: np.ndarray, t: np.ndarray) -> RefineResult:
+            return self._refine_one(image, K, R, t, info, prior_t=t0)
+
+        def fetch(k: int) -> RefineResult | None:
+            res = self.pool.result(theirs[k], deadline)
+            if res is None and not self.pool.alive:  # the worker died: its start fitted here
+                res = fit(*poses[k])
+            return res
+
+        res, examined = alternatives_shared(fit, fetch, set(theirs), c, R0, t0, best, one, deadline)
+        return replace(res, starts=1 + examined)
 
     def _refine_one(
         self, image, K, R0, t0, info=None, prior_t=None, deadline=None, extent_px=None

@@ -33,10 +33,12 @@ import numpy as np
 from flightpose.refine.config import RefineConfig, RefineResult
 from flightpose.refine.solver import exp_so3
 
-__all__ = ["alternatives", "restart", "restart_starts"]
+__all__ = ["alternative_poses", "alternatives", "alternatives_shared", "restart", "restart_starts"]
 
 #: one further start: the fit from rotation R and translation t
 Fit = Callable[[np.ndarray, np.ndarray], RefineResult]
+#: a further start's result fitted elsewhere (``flightpose.refine.pool``): the k-th alternative's, or None
+Fetch = Callable[[int], RefineResult | None]
 
 
 def _no_time_for(one: float, deadline: float | None) -> bool:
@@ -68,19 +70,59 @@ def restart(
     return best
 
 
+def alternative_poses(R0: np.ndarray, t0: np.ndarray, c: RefineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The alternative starts from the network's pose (R0, t0), in their order (``alternative_starts``)."""
+    return [
+        (exp_so3(np.radians([rx, ry, rz])) @ R0, t0 * factor) for rx, ry, rz, factor in c.alternative_starts
+    ]
+
+
+def alternatives_shared(
+    fit: Fit,
+    fetch: Fetch,
+    theirs: set[int],
+    c: RefineConfig,
+    R0: np.ndarray,
+    t0: np.ndarray,
+    best: RefineResult,
+    one: float,
+    deadline,
+) -> tuple[RefineResult, int]:
+    """``alternatives`` with the starts shared: those in ``theirs`` already fitting in a worker
+    (``fetch(k)`` waits for the k-th), the others fitted here first, each while ``deadline`` leaves the
+    time ``one`` the first start took; then ``alternatives``' rule over the results in their order, so
+    the answer is the sequential search's. Returns it and the starts that search examined (those it
+    would have fitted: a start fitted on speculation that the search ended before is not counted)."""
+    poses = alternative_poses(R0, t0, c)
+    mine = {}
+    for k, (R, t) in enumerate(poses):
+        if k not in theirs and not _no_time_for(one, deadline):
+            mine[k] = fit(R, t)
+    examined = 0
+    for k, (_, _, _, factor) in enumerate(c.alternative_starts):
+        if best.score >= c.alternatives_below:
+            break
+        res = fetch(k) if k in theirs else mine.get(k)
+        if res is None:
+            return replace(best, out_of_time=True), examined
+        examined += 1
+        if res.converged and res.score >= best.score + c.alternative_margin:
+            best = replace(res, hypothesis=factor, alternative=True)
+    return best, examined
+
+
 def alternatives(
     fit: Fit, c: RefineConfig, R0: np.ndarray, t0: np.ndarray, best: RefineResult, one: float, deadline
 ) -> RefineResult:
     """A converged fit ``best`` (from (R0, t0); ``one`` the seconds it took) tried again from the
     alternative starts while its score is under ``alternatives_below`` (``RefineConfig``): the
     best-scoring converged fit, by ``alternative_margin``."""
-    for rx, ry, rz, factor in c.alternative_starts:
+    for (R, t), (_, _, _, factor) in zip(alternative_poses(R0, t0, c), c.alternative_starts, strict=True):
         if best.score >= c.alternatives_below:
             break
         if _no_time_for(one, deadline):
             return replace(best, out_of_time=True)
-        R = exp_so3(np.radians([rx, ry, rz])) @ R0
-        res = fit(R, t0 * factor)
+        res = fit(R, t)
         if res.converged and res.score >= best.score + c.alternative_margin:
             best = replace(res, hypothesis=factor, alternative=True)
     return best

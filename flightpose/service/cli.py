@@ -229,7 +229,8 @@ def _load_estimator(args: argparse.Namespace, threads: int):
     from flightpose.estimate.pipeline import Estimator
 
     model = load_model(args.model, threads=threads)
-    return model, Estimator(model, **_estimator_options(args))
+    # with two threads or more, a worker process fits a network start's alternative starts beside this one
+    return model, Estimator(model, refine_pool=threads >= 2, **_estimator_options(args))
 
 
 def _start_detector(args: argparse.Namespace, config: ServiceConfig, estimator):

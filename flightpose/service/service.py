@@ -489,5 +489,6 @@ class Service:
         self.pub.close(linger=1000)
         if self.detector is not None:
             self.detector.close()
+        self.estimator.close()
         if self.authenticator is not None:
             self.authenticator.stop()

@@ -1,0 +1,168 @@
+"""A second process for the refinement's further starts (``StartPool``): acquisition on two cores.
+
+A single frame's refinement is its first start and, when that converges with a middling score, up to
+three alternative starts (``flightpose.refine.starts``) — four fits one after another on the frames
+that make the acquisition's latency tail. Every alternative start is a fit from the network's pose,
+independent of the first start's result: only the decision to use it waits for that. Python threads
+cannot share the fits (the many small numpy calls hold the GIL: two threads ran 0.8× as fast as one),
+so the pool is one worker *process* holding a copy of the refiner:
+
+- the frame is copied once into one of two shared-memory slots (alternating frame by frame, so the
+  worker may still finish the last frame's job on its slot while this frame is written to the other);
+- the first alternative is submitted *before* the first start runs (speculatively: dropped when the
+  first start scores above the bar or does not converge), the others shared between this process and
+  the worker; the starts' rule is then applied to their results in their order, so a frame's answer is
+  the sequential search's, bit for bit, wherever the deadline leaves every start its time;
+- a job carries the frame's deadline: the worker's fit stops at it as this process's would;
+- a worker that has died, or does not answer by the deadline, is not waited for: its starts count as
+  out of time (``RefineResult.out_of_time``), and a dead worker's pool answers ``alive`` False, after
+  which the refiner fits every start itself.
+
+The worker runs with one thread (OpenCV's and numpy's pools) and is a daemon: it ends with its parent.
+"""
+
+from __future__ import annotations
+
+import itertools
+import multiprocessing as mp
+import os
+import time
+from multiprocessing import shared_memory
+
+import numpy as np
+
+__all__ = ["StartPool"]
+
+#: How long ``StartPool`` waits for the worker to come up (s): it imports numpy and OpenCV.
+START_TIMEOUT_S = 60.0
+
+
+def _limit_threads() -> None:
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+
+
+def _work(refiner, conn) -> None:  # pragma: no cover - runs in the worker process
+    """The worker's loop: (job, slot name, shape, dtype, K, R, t, info, prior_t, deadline) → (job, result)."""
+    _limit_threads()
+    import cv2
+
+    cv2.setNumThreads(1)
+    slots: dict[str, shared_memory.SharedMemory] = {}
+    conn.send("ready")
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            break
+        if msg is None:
+            break
+        job, name, shape, dtype, K, R, t, info, prior_t, deadline = msg
+        if name not in slots:
+            slots[name] = shared_memory.SharedMemory(name=name)  # the parent's resource tracker: shared
+        image = np.ndarray(shape, dtype, buffer=slots[name].buf)
+        try:
+            res = refiner._refine_one(image, K, R, t, info, prior_t=prior_t, deadline=deadline)
+        except Exception as exc:  # a fit that raises answers as one that failed, the reason kept
+            res = exc
+        conn.send((job, res))
+    for shm in slots.values():
+        shm.close()
+
+
+class StartPool:
+    """One worker process that fits further starts of a ``Refiner`` (module docstring)."""
+
+    def __init__(self, refiner):
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_work, args=(refiner, child), daemon=True, name="flightpose-refine")
+        self._proc.start()
+        child.close()
+        self._slots: list[shared_memory.SharedMemory | None] = [None, None]
+        self._turn = 0
+        self._frame: tuple[str, tuple, str] | None = None
+        self._jobs = itertools.count()
+        self._done: dict[int, object] = {}
+        self._pending: set[int] = set()
+        self.alive = self._conn.poll(START_TIMEOUT_S) and self._recv() == "ready"
+
+    def _recv(self):
+        try:
+            return self._conn.recv()
+        except (EOFError, OSError):
+            self.alive = False
+            return None
+
+    def load(self, image: np.ndarray) -> None:
+        """Copy ``image`` (the frame the next jobs fit) into the next slot; the answers of jobs no one
+        waited for (the last frames' unused speculative starts) are read off the pipe first."""
+        while self.alive and self._pending and self._conn.poll(0):
+            got = self._recv()
+            if got is not None:
+                self._pending.discard(got[0])
+        self._done.clear()
+        self._turn = 1 - self._turn
+        shm = self._slots[self._turn]
+        if shm is None or shm.size < image.nbytes:
+            if shm is not None:
+                shm.close()
+                shm.unlink()
+            shm = shared_memory.SharedMemory(create=True, size=max(int(image.nbytes), 1))
+            self._slots[self._turn] = shm
+        np.ndarray(image.shape, image.dtype, buffer=shm.buf)[...] = image
+        self._frame = (shm.name, image.shape, image.dtype.str)
+
+    def submit(self, K, R, t, info, prior_t, deadline) -> int | None:
+        """Queue one start on the loaded frame; its job number, or None when the worker is gone."""
+        if not self.alive or self._frame is None:
+            return None
+        job = next(self._jobs)
+        name, shape, dtype = self._frame
+        try:
+            self._conn.send((job, name, shape, dtype, K, R, t, info, prior_t, deadline))
+        except (BrokenPipeError, OSError):
+            self.alive = False
+            return None
+        self._pending.add(job)
+        return job
+
+    def result(self, job: int | None, deadline: float | None):
+        """The ``RefineResult`` of ``job``, waiting no later than ``deadline`` (``time.perf_counter``
+        seconds; a little after it, for the worker's fit stops there too); None when it has none."""
+        if job is None:
+            return None
+        while job in self._pending:
+            wait = None if deadline is None else max(deadline - time.perf_counter(), 0.0) + 0.05
+            if not self.alive or not self._conn.poll(wait):
+                if not self._proc.is_alive():
+                    self.alive = False
+                return None
+            got = self._recv()
+            if got is None:
+                return None
+            done, res = got
+            self._pending.discard(done)
+            self._done[done] = res
+        res = self._done.pop(job, None)
+        # answers for jobs no one asked for again (a frame's speculative start it did not use) are dropped
+        self._done = {k: v for k, v in self._done.items() if k > job}
+        return None if isinstance(res, Exception) else res
+
+    def close(self) -> None:
+        """Stop the worker and free the slots."""
+        if self._proc.is_alive():
+            try:
+                self._conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+            self._proc.join(timeout=2.0)
+            if self._proc.is_alive():
+                self._proc.terminate()
+        self.alive = False
+        self._conn.close()
+        for shm in self._slots:
+            if shm is not None:
+                shm.close()
+                shm.unlink()
+        self._slots = [None, None]

@@ -1,0 +1,92 @@
+"""The refinement's start pool (flightpose.refine.pool): a network start's alternative starts fitted in a
+worker process answer exactly what the sequential search answers, and a worker that dies costs nothing
+but the time."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from multiprocessing import shared_memory
+
+import numpy as np
+import pytest
+
+from flightpose.measure.metrics import add
+from flightpose.refine.config import RefineConfig
+from flightpose.refine.pool import StartPool
+from flightpose.refine.refiner import Refiner
+from sim_link.scene import render_frame
+from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
+from tests.test_refine import BAND_MM, D, _face_on_with_dark_sides, _perturbed, _state
+from tests.test_refine import refiner as refiner  # noqa: F401 - the module's fixture
+
+FULL = RefineConfig(prior_rotation_scale=1.0, region_temperature=None)
+
+
+def _same(a, b) -> bool:
+    return (
+        np.array_equal(a.R, b.R)
+        and np.array_equal(a.t, b.t)
+        and a.score == b.score
+        and a.starts == b.starts
+        and a.alternative == b.alternative
+        and np.array_equal(a.covariance, b.covariance)
+    )
+
+
+@pytest.fixture
+def pooled(refiner):  # noqa: F811
+    """A refiner (the alternatives' scenario's settings) with a live start pool; closed after."""
+    r = Refiner(refiner.model, FULL, band_mm=BAND_MM)
+    r.pool = StartPool(r)
+    assert r.pool.alive
+    yield r
+    r.pool.close()
+
+
+def test_the_pool_answers_what_the_sequential_search_answers(pooled):
+    """The face-on box whose alternative start wins (tests/test_refine.py): with the pool the same
+    pose, score, covariance and start count to the bit; so too with every alternative tried (the bar
+    above any score), and on a frame whose first start clears the bar (the speculative start dropped)."""
+    frame, R0, t0 = _face_on_with_dark_sides()
+    sequential = Refiner(pooled.model, FULL, band_mm=BAND_MM)
+    res = pooled.refine(frame.image, frame.K, R0, t0)
+    assert res.converged and res.alternative and res.starts > 1
+    assert _same(res, sequential.refine(frame.image, frame.K, R0, t0))
+    assert add(res.R, res.t, frame.R, frame.t_mm, build_swisscube(PLY_SUBDIVISIONS).vertices) / D < 0.05
+    every = replace(FULL, alternatives_below=1.01)
+    pooled.config = pooled.features.config = sequential.config = sequential.features.config = every
+    res = pooled.refine(frame.image, frame.K, R0, t0)
+    assert res.starts == 1 + len(every.alternative_starts)
+    assert _same(res, sequential.refine(frame.image, frame.K, R0, t0))
+    pooled.config = pooled.features.config = sequential.config = sequential.features.config = FULL
+    plain = render_frame(_state(False, 3.0))
+    R1, t1 = _perturbed(plain.R, plain.t_mm)
+    a, b = pooled.refine(plain.image, plain.K, R1, t1), sequential.refine(plain.image, plain.K, R1, t1)
+    assert a.converged and a.starts == 1 and _same(a, b)
+    # a track's prediction (restarts off, or the loop's bounded alternatives) does not use the pool
+    assert not pooled._shares(False, None, None) and not pooled._shares(None, True, 1.0)
+
+
+def test_a_dead_worker_leaves_the_answer_to_this_process(pooled):
+    """The worker killed between frames: the refinement fits its starts itself, the same answer."""
+    frame, R0, t0 = _face_on_with_dark_sides()
+    before = pooled.refine(frame.image, frame.K, R0, t0)
+    pooled.pool._proc.kill()
+    pooled.pool._proc.join(timeout=5.0)
+    after = pooled.refine(frame.image, frame.K, R0, t0)
+    assert _same(before, after)
+    assert not pooled.pool.alive and not pooled._shares(None, None, None)
+
+
+def test_close_stops_the_worker_and_frees_the_frame_slots(pooled):
+    frame, R0, t0 = _face_on_with_dark_sides()
+    pooled.refine(frame.image, frame.K, R0, t0)
+    pool = pooled.pool
+    names = [s.name for s in pool._slots if s is not None]
+    assert names
+    pool.close()
+    assert not pool.alive and not pool._proc.is_alive()
+    for name in names:
+        with pytest.raises(FileNotFoundError):
+            shared_memory.SharedMemory(name=name)
+    pool.close()  # twice is harmless
