@@ -14,6 +14,7 @@ from flightpose.measure.metrics import add
 from flightpose.refine.config import RefineConfig
 from flightpose.refine.pool import StartPool
 from flightpose.refine.refiner import Refiner
+from flightpose.refine.solver import exp_so3 as _exp_so3
 from sim_link.scene import render_frame
 from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
 from tests.test_refine import BAND_MM, D, _face_on_with_dark_sides, _perturbed, _state
@@ -50,7 +51,7 @@ def test_the_pool_answers_what_the_sequential_search_answers(pooled):
     frame, R0, t0 = _face_on_with_dark_sides()
     sequential = Refiner(pooled.model, FULL, band_mm=BAND_MM)
     res = pooled.refine(frame.image, frame.K, R0, t0)
-    assert res.converged and res.alternative and res.starts > 1
+    assert res.converged and res.alternative and res.starts > 1 and pooled.pool.submitted >= 1
     assert _same(res, sequential.refine(frame.image, frame.K, R0, t0))
     assert add(res.R, res.t, frame.R, frame.t_mm, build_swisscube(PLY_SUBDIVISIONS).vertices) / D < 0.05
     every = replace(FULL, alternatives_below=1.01)
@@ -65,6 +66,24 @@ def test_the_pool_answers_what_the_sequential_search_answers(pooled):
     assert a.converged and a.starts == 1 and _same(a, b)
     # a track's prediction (restarts off, or the loop's bounded alternatives) does not use the pool
     assert not pooled._shares(False, None, None) and not pooled._shares(None, True, 1.0)
+
+
+def test_the_restarts_shared_in_waves_answer_what_the_sequential_search_answers(refiner):  # noqa: F811
+    """A start 28° off (tests/test_refine.py): no range hypothesis converges, a turned start does; in
+    waves of two (the worker's and this process's) the same turned fit and the same restart count."""
+    frame = render_frame(_state(False, 2.0))
+    R0 = _exp_so3(np.radians([0.0, 0.0, 28.0])) @ frame.R
+    t0 = frame.t_mm * 1.01
+    sequential = refiner.refine(frame.image, frame.K, R0, t0)
+    pooled = Refiner(refiner.model, refiner.config, band_mm=BAND_MM)
+    pooled.pool = StartPool(pooled)
+    try:
+        res = pooled.refine(frame.image, frame.K, R0, t0)
+        assert pooled.pool.alive and pooled.pool.submitted >= 1 + (sequential.starts - 1) // 2
+    finally:
+        pooled.pool.close()
+    assert sequential.converged and sequential.turned and sequential.starts > 3
+    assert _same(res, sequential) and res.turned and res.hypothesis == sequential.hypothesis
 
 
 def test_a_dead_worker_leaves_the_answer_to_this_process(pooled):

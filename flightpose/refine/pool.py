@@ -11,7 +11,8 @@ so the pool is one worker *process* holding a copy of the refiner:
   worker may still finish the last frame's job on its slot while this frame is written to the other);
 - the first alternative is submitted *before* the first start runs (speculatively: dropped when the
   first start scores above the bar or does not converge), the others shared between this process and
-  the worker; the starts' rule is then applied to their results in their order, so a frame's answer is
+  the worker; a first start that does not converge has its restarts fitted in waves of two, one here and
+  one there; the starts' rule is then applied to their results in their order, so a frame's answer is
   the sequential search's, bit for bit, wherever the deadline leaves every start its time;
 - a job carries the frame's deadline: the worker's fit stops at it as this process's would;
 - a worker that has died, or does not answer by the deadline, is not waited for: its starts count as
@@ -85,6 +86,7 @@ class StartPool:
         self._jobs = itertools.count()
         self._done: dict[int, object] = {}
         self._pending: set[int] = set()
+        self.submitted = 0  # the starts sent to the worker
         self.alive = self._conn.poll(START_TIMEOUT_S) and self._recv() == "ready"
 
     def _recv(self):
@@ -125,6 +127,7 @@ class StartPool:
             self.alive = False
             return None
         self._pending.add(job)
+        self.submitted += 1
         return job
 
     def result(self, job: int | None, deadline: float | None):

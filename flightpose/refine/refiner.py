@@ -41,7 +41,13 @@ from flightpose.refine.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
 from flightpose.refine.features import SilhouetteFeatures, project_samples
 from flightpose.refine.roi_pyramid import roi_pyramid
 from flightpose.refine.solver import final_result, fit_level, floor_covariance, jacobian, prior_information
-from flightpose.refine.starts import alternative_poses, alternatives, alternatives_shared, restart
+from flightpose.refine.starts import (
+    alternative_poses,
+    alternatives,
+    alternatives_shared,
+    restart,
+    restart_shared,
+)
 
 __all__ = ["Refiner"]
 
@@ -237,11 +243,7 @@ class Refiner:
         started = time.perf_counter()
         extent = self.prior_extent_px(K, t0, covariance) if sized_by_prior else None
         shared = self._shares(restarts, try_alternatives, further_by)
-        theirs = (
-            {0: self._submit(image, K, *alternative_poses(R0, t0, c)[0], info, t0, load=True)}
-            if shared
-            else {}
-        )
+        first_job = self._speculate(image, K, R0, t0, info) if shared else None
         best = self._refine_one(image, K, R0, t0, info, deadline=deadline, extent_px=extent)
         further = c.restarts if restarts is None else restarts
         if best.converged and try_alternatives is not None:
@@ -250,8 +252,8 @@ class Refiner:
             return best
         one = time.perf_counter() - started
         starts = 1
-        if shared and best.converged:
-            return self._alternatives_shared(image, K, R0, t0, info, best, one, deadline, theirs)
+        if shared:
+            return self._shared_search(image, K, R0, t0, info, best, one, deadline, first_job)
 
         def fit(R: np.ndarray, t: np.ndarray) -> RefineResult:  # a further start, the prior's t still t0
             nonlocal starts
@@ -263,46 +265,45 @@ class Refiner:
             deadline = further_by if deadline is None else min(deadline, further_by)
         return replace(search(fit, c, R0, t0, best, one, deadline), starts=starts)
 
-    # ---- the alternative starts shared with the worker process (flightpose.refine.pool) ----------
+    # ---- the further starts shared with the worker process (flightpose.refine.pool) ------------------
     def _shares(self, restarts, try_alternatives, further_by) -> bool:
-        """Whether a refinement shares its alternative starts with the pool: a network start's (the
-        config's restarts and alternatives, no bound but the deadline) while the worker lives."""
-        c = self.config
+        """Whether a refinement shares its further starts with the pool: a network start's (the config's
+        restarts and alternatives, no bound but the deadline) while the worker lives."""
         plain = restarts is None and try_alternatives is None and further_by is None
-        return (
-            plain
-            and c.restarts
-            and len(c.alternative_starts) > 1
-            and self.pool is not None
-            and self.pool.alive
-        )
+        return plain and self.config.restarts and self.pool is not None and self.pool.alive
 
-    def _submit(self, image, K, R, t, info, prior_t, load: bool = False) -> int | None:
-        if load:
-            self.pool.load(image)
-        return self.pool.submit(K, R, t, info, prior_t, None)
+    def _speculate(self, image, K, R0, t0, info) -> int | None:
+        """The frame into the pool and its first alternative start submitted, before the first start runs
+        (the job's number; None without alternatives)."""
+        self.pool.load(image)
+        poses = alternative_poses(R0, t0, self.config)
+        return self.pool.submit(K, *poses[0], info, t0, None) if poses else None
 
-    def _alternatives_shared(self, image, K, R0, t0, info, best, one, deadline, theirs) -> RefineResult:
-        """The alternatives of a converged first start ``best``: the even-numbered ones in the worker (the
-        first already submitted before the first start ran), the others here (``starts.alternatives_shared``)."""
+    def _shared_search(self, image, K, R0, t0, info, best, one, deadline, first_job) -> RefineResult:
+        """The further starts of the first start ``best`` shared with the worker: its alternatives when it
+        converged under the bar (``starts.alternatives_shared``; the first already submitted as
+        ``first_job``), its restarts in waves of two when it did not (``starts.restart_shared``)."""
         c = self.config
-        if best.score >= c.alternatives_below:
-            return best
-        poses = alternative_poses(R0, t0, c)
-        for k in range(2, len(poses), 2):
-            theirs[k] = self._submit(image, K, *poses[k], info, t0)
 
-        def fit(R: np.ndarray, t: np.ndarray) -> RefineResult:
+        def fit(R: np.ndarray, t: np.ndarray) -> RefineResult:  # a further start, the prior's t still t0
             return self._refine_one(image, K, R, t, info, prior_t=t0)
 
-        def fetch(k: int) -> RefineResult | None:
-            res = self.pool.result(theirs[k], deadline)
+        def submit(R: np.ndarray, t: np.ndarray) -> int | None:
+            return self.pool.submit(K, R, t, info, t0, None)
+
+        def fetch(job: int | None, R: np.ndarray, t: np.ndarray) -> RefineResult | None:
+            res = self.pool.result(job, deadline)
             if res is None and not self.pool.alive:  # the worker died: its start fitted here
-                res = fit(*poses[k])
+                res = fit(R, t)
             return res
 
-        res, examined = alternatives_shared(fit, fetch, set(theirs), c, R0, t0, best, one, deadline)
-        return replace(res, starts=1 + examined)
+        if not best.converged:
+            res, n = restart_shared(fit, submit, fetch, c, R0, t0, best, one, deadline)
+        elif best.score < c.alternatives_below and c.alternative_starts:
+            res, n = alternatives_shared(fit, submit, fetch, first_job, c, R0, t0, best, one, deadline)
+        else:
+            return best
+        return replace(res, starts=1 + n)
 
     def _refine_one(
         self, image, K, R0, t0, info=None, prior_t=None, deadline=None, extent_px=None

@@ -33,12 +33,21 @@ import numpy as np
 from flightpose.refine.config import RefineConfig, RefineResult
 from flightpose.refine.solver import exp_so3
 
-__all__ = ["alternative_poses", "alternatives", "alternatives_shared", "restart", "restart_starts"]
+__all__ = [
+    "alternative_poses",
+    "alternatives",
+    "alternatives_shared",
+    "restart",
+    "restart_shared",
+    "restart_starts",
+]
 
 #: one further start: the fit from rotation R and translation t
 Fit = Callable[[np.ndarray, np.ndarray], RefineResult]
-#: a further start's result fitted elsewhere (``flightpose.refine.pool``): the k-th alternative's, or None
-Fetch = Callable[[int], RefineResult | None]
+#: a further start sent to a worker (``flightpose.refine.pool``): its job number, or None
+Submit = Callable[[np.ndarray, np.ndarray], int | None]
+#: that job's result (its start's pose given, to fit here if the worker is gone), or None: out of time
+Fetch = Callable[[int | None, np.ndarray, np.ndarray], RefineResult | None]
 
 
 def _no_time_for(one: float, deadline: float | None) -> bool:
@@ -79,8 +88,9 @@ def alternative_poses(R0: np.ndarray, t0: np.ndarray, c: RefineConfig) -> list[t
 
 def alternatives_shared(
     fit: Fit,
+    submit: Submit,
     fetch: Fetch,
-    theirs: set[int],
+    first_job: int | None,
     c: RefineConfig,
     R0: np.ndarray,
     t0: np.ndarray,
@@ -88,27 +98,52 @@ def alternatives_shared(
     one: float,
     deadline,
 ) -> tuple[RefineResult, int]:
-    """``alternatives`` with the starts shared: those in ``theirs`` already fitting in a worker
-    (``fetch(k)`` waits for the k-th), the others fitted here first, each while ``deadline`` leaves the
-    time ``one`` the first start took; then ``alternatives``' rule over the results in their order, so
-    the answer is the sequential search's. Returns it and the starts that search examined (those it
-    would have fitted: a start fitted on speculation that the search ended before is not counted)."""
+    """``alternatives`` with the starts shared: the even-numbered ones fitted in a worker (the first
+    already submitted as ``first_job``, the others ``submit``-ted now), the odd ones here, each while
+    ``deadline`` leaves the time ``one`` the first start took; then ``alternatives``' rule over the
+    results in their order, so the answer is the sequential search's. Returns it and the starts that
+    search examined (a start fitted on speculation that the search ended before is not counted)."""
     poses = alternative_poses(R0, t0, c)
-    mine = {}
-    for k, (R, t) in enumerate(poses):
-        if k not in theirs and not _no_time_for(one, deadline):
-            mine[k] = fit(R, t)
+    jobs = {0: first_job} | {k: submit(*poses[k]) for k in range(2, len(poses), 2)}
+    mine = {k: fit(*poses[k]) for k in range(1, len(poses), 2) if not _no_time_for(one, deadline)}
     examined = 0
     for k, (_, _, _, factor) in enumerate(c.alternative_starts):
         if best.score >= c.alternatives_below:
             break
-        res = fetch(k) if k in theirs else mine.get(k)
+        res = fetch(jobs[k], *poses[k]) if k in jobs else mine.get(k)
         if res is None:
             return replace(best, out_of_time=True), examined
         examined += 1
         if res.converged and res.score >= best.score + c.alternative_margin:
             best = replace(res, hypothesis=factor, alternative=True)
     return best, examined
+
+
+def restart_shared(
+    fit: Fit, submit: Submit, fetch: Fetch, c: RefineConfig, R0, t0, best: RefineResult, one: float, deadline
+) -> tuple[RefineResult, int]:
+    """``restart`` with the restarts in waves of two, the first of each in a worker and the second here,
+    the rule read over each wave in order (the first that converges wins): the sequential answer, one
+    start's time a wave. Returns it and the restarts that search fitted."""
+    order = [(R, t0 * factor, factor, turned) for R, factor, turned in restart_starts(R0, c)]
+    fitted = 0
+    for w in range(0, len(order), 2):
+        if _no_time_for(one, deadline):
+            return replace(best, out_of_time=True), fitted
+        wave = order[w : w + 2]
+        job = submit(wave[0][0], wave[0][1])
+        mine = fit(wave[1][0], wave[1][1]) if len(wave) > 1 and not _no_time_for(one, deadline) else None
+        for i, (R, t, factor, turned) in enumerate(wave):
+            res = fetch(job, R, t) if i == 0 else mine
+            if res is None:
+                return replace(best, out_of_time=True), fitted
+            fitted += 1
+            res = replace(res, hypothesis=factor)
+            if res.converged:
+                return replace(res, turned=turned), fitted
+            if res.score > best.score:
+                best = res
+    return best, fitted
 
 
 def alternatives(
