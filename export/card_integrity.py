@@ -22,8 +22,9 @@ def integrity_section(section: dict | None) -> list[str]:
     for s in section["scenarios"]:
         st = s["statuses"]
         ok, truth = st.get("ok", 0), s["ok_with_truth"]
+        frames = s["reacquire_frames"]  # per disturbance; None where it was never re-acquired
         reacquire = (
-            "n/a" if s["reacquire_frames"] is None else ", ".join(map(str, s["reacquire_frames"])) or "–"
+            "n/a" if frames is None else ", ".join("never" if f is None else str(f) for f in frames) or "–"
         )
         rows.append(
             [

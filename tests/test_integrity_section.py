@@ -28,7 +28,7 @@ def _report(tmp_path) -> str:
         "ok_add_over_0.5d": [],
         "ok_nees_over_bound": [4, 5],
         "nees_median": 18.43,
-        "reacquire_frames": [11],
+        "reacquire_frames": [11, None],  # the second disturbance never re-acquired
         "rules": RULES_OK | {"no ok with NEES > 27.86": False},
         "records": [{"index": 0}],
     }
@@ -82,7 +82,7 @@ def test_the_card_states_each_scenario_against_the_rules(tmp_path, monkeypatch):
     assert "1 of 2 scenarios pass" in text and "load average 1.50 on 2 cores" in text
     rows = [line for line in text.splitlines() if line.startswith(("| black", "| cold_start"))]
     assert rows == [
-        "| black | 80 | 45 | 22 | 11 | 0 | 3 / 45 | 0 / 45 | 2 / 45 | 18.4 | 11 | FAIL |",
+        "| black | 80 | 45 | 22 | 11 | 0 | 3 / 45 | 0 / 45 | 2 / 45 | 18.4 | 11, never | FAIL |",
         "| cold_start | 75 | 0 | 0 | 0 | 0 | 0 / 0 | 0 / 0 | 0 / 0 | – | n/a | pass |",
     ]
     assert integrity_section(None) == [] and integrity_section({"scenarios": []}) == []
