@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import msgpack
@@ -272,8 +273,6 @@ def test_events_are_filled_from_the_table_and_a_wrong_call_raises_before_anythin
     """Service.event on real sockets: a declared event's message is byte for byte the EventMessage of
     its filled-in text; an undeclared name, a missing or an extra field raises and sends nothing; a
     stderr-only event is logged and never published."""
-    from types import SimpleNamespace
-
     from flightpose.service.messages import log_event
     from flightpose.wire import telemetry as T
 
@@ -1059,3 +1058,34 @@ def test_serve_track_alternatives_option_reaches_the_loop(target_model):
     for argv, expected in (([], True), (["--no-track-alternatives"], False)):
         args = build_parser().parse_args(["--model", str(target_model), *argv])
         assert _service_config(args).track_alternatives is expected
+
+
+class _Pooled:
+    """The real estimator, with a stand-in start pool whose worker dies after the first frame."""
+
+    def __init__(self, est):
+        self.est = est
+        self.refiner = SimpleNamespace(pool=SimpleNamespace(submitted=0, alive=True))
+
+    def estimate(self, image, K, **kw):
+        pool = self.refiner.pool
+        pool.submitted += 2
+        pool.alive = pool.submitted < 3  # alive for the first frame, gone from the second
+        return self.est.estimate(image, K, **kw)
+
+    def close(self):
+        self.est.close()
+
+
+def test_the_start_pool_s_starts_are_counted_and_its_loss_raised_once(target_model):
+    with Running(target_model, estimator_wrap=_Pooled, track=False) as r:
+        for fid in (1, 2, 3):
+            r.client.send(header(fid), IMAGE)
+            r.client.next(b"pose")
+        ev = r.client.next(b"event", where=lambda m: m["name"] == "REFINE_POOL_LOST", timeout=2.0)
+        assert "frame 2" in ev["text"]
+        h = r.client.next(b"health", where=lambda m: m["counters"]["frames_accepted"] == 3)
+        assert h["counters"]["refine_pool_starts"] == 6
+        assert r.service.counters.snapshot().get("refine_pool_starts") == 6
+        with pytest.raises(AssertionError, match="no b'event' message"):  # raised once: no second event
+            r.client.next(b"event", where=lambda m: m["name"] == "REFINE_POOL_LOST", timeout=0.5)

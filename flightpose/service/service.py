@@ -110,6 +110,7 @@ class Service:
                 track_alternatives=config.track_alternatives,
             )
         self._loop_seen = dict.fromkeys(LOOP_COUNTERS, 0)
+        self._pool_seen, self._pool_lost = 0, False  # the start pool's starts counted, its loss raised
         self._rss_peak = 0
         self._open_sockets(config)
 
@@ -341,7 +342,21 @@ class Service:
             self._reject(err, header, times, t_recv)
             return None
         times.update(record.times_ms())
+        self._watch_pool(header.frame_id)
         return estimate, record
+
+    def _watch_pool(self, frame_id: int) -> None:
+        """The start pool's starts since the last frame as a counter; its worker's loss as an event."""
+        refiner = getattr(self.estimator, "refiner", None)
+        pool = getattr(refiner, "pool", None)
+        if pool is None:
+            return
+        if pool.submitted > self._pool_seen:
+            self.counters.inc("refine_pool_starts", pool.submitted - self._pool_seen)
+        self._pool_seen = pool.submitted
+        if not pool.alive and not self._pool_lost:
+            self._pool_lost = True
+            self.event("REFINE_POOL_LOST", frame_id=frame_id)
 
     def _pose_message(
         self,

@@ -320,6 +320,14 @@ EVENTS: tuple[EventDef, ...] = (
         "the pose filter (--track) raised on a frame: the track is reset and the pose published unfiltered",
         published=False,
     ),
+    EventDef(
+        19,
+        "REFINE_POOL_LOST",
+        Severity.WARNING_HI,
+        "frame {frame_id}: the refinement's start pool worker is gone; its starts run in the service",
+        "the worker process that fits a network start's further starts (--threads 2 or more) died: the "
+        "answers stay the same, acquisition and re-acquisition take longer (raised once)",
+    ),
 )
 
 COUNTERS: tuple[CounterDef, ...] = (
@@ -355,6 +363,11 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef("detector_offered", "frames", "tracked frames the detector process took (serve --track)"),
     CounterDef("detector_fused", "poses", "detector poses fused at their frame's stamp (serve --track)"),
     CounterDef("detector_restarts", "tracks", "tracks restarted from a detector pose the gate rejected"),
+    CounterDef(
+        "refine_pool_starts",
+        "starts",
+        "refinement starts sent to the start pool's worker process (--threads 2 or more)",
+    ),
     CounterDef(
         "loop_reacquired",
         "frames",
