@@ -4,6 +4,8 @@ but the time."""
 
 from __future__ import annotations
 
+import os
+import signal
 from dataclasses import replace
 from multiprocessing import shared_memory
 
@@ -55,15 +57,21 @@ def test_the_pool_answers_what_the_sequential_search_answers(pooled):
     assert _same(res, sequential.refine(frame.image, frame.K, R0, t0))
     assert add(res.R, res.t, frame.R, frame.t_mm, build_swisscube(PLY_SUBDIVISIONS).vertices) / D < 0.05
     every = replace(FULL, alternatives_below=1.01)
-    pooled.config = pooled.features.config = sequential.config = sequential.features.config = every
+    pooled.config = pooled.features.config = every  # settings the worker's copy does not have: not shared
+    assert not pooled._shares(None, None, None)
+    pooled.pool.close()
+    pooled.pool = StartPool(pooled)
+    sequential.config = sequential.features.config = every
     res = pooled.refine(frame.image, frame.K, R0, t0)
-    assert res.starts == 1 + len(every.alternative_starts)
+    assert res.starts == 1 + len(every.alternative_starts) and pooled.pool.submitted == 2
     assert _same(res, sequential.refine(frame.image, frame.K, R0, t0))
     pooled.config = pooled.features.config = sequential.config = sequential.features.config = FULL
+    pooled.pool.close()
+    pooled.pool = StartPool(pooled)
     plain = render_frame(_state(False, 3.0))
     R1, t1 = _perturbed(plain.R, plain.t_mm)
     a, b = pooled.refine(plain.image, plain.K, R1, t1), sequential.refine(plain.image, plain.K, R1, t1)
-    assert a.converged and a.starts == 1 and _same(a, b)
+    assert a.converged and a.starts == 1 and _same(a, b) and pooled.pool.submitted == 1  # the speculative one
     # a track's prediction (restarts off, or the loop's bounded alternatives) does not use the pool
     assert not pooled._shares(False, None, None) and not pooled._shares(None, True, 1.0)
 
@@ -95,6 +103,48 @@ def test_a_dead_worker_leaves_the_answer_to_this_process(pooled):
     after = pooled.refine(frame.image, frame.K, R0, t0)
     assert _same(before, after)
     assert not pooled.pool.alive and not pooled._shares(None, None, None)
+
+
+def test_a_hung_worker_is_stopped_and_its_starts_fitted_here(pooled, monkeypatch):
+    """A job without a deadline that the worker does not answer within ``STALL_S``: the worker is
+    stopped, the pool no longer alive, the start fitted in this process — the same answer."""
+    import flightpose.refine.pool as pool_module
+
+    frame, R0, t0 = _face_on_with_dark_sides()
+    before = pooled.refine(frame.image, frame.K, R0, t0)
+    monkeypatch.setattr(pool_module, "STALL_S", 0.0)
+    os.kill(pooled.pool._proc.pid, signal.SIGSTOP)  # alive, answering nothing
+    try:
+        after = pooled.refine(frame.image, frame.K, R0, t0)
+    finally:
+        if pooled.pool._proc.is_alive():
+            os.kill(pooled.pool._proc.pid, signal.SIGCONT)
+    assert _same(before, after) and not pooled.pool.alive and not pooled.pool._proc.is_alive()
+
+
+def test_a_worker_that_misses_its_deadlines_is_stopped_after_a_few(pooled):
+    """Within a deadline a worker's unanswered start counts as out of time; the ``LATE_IN_A_ROW``-th
+    such wait in a row takes the worker for hung: killed at once, and every later frame's starts fitted
+    here."""
+    import time
+
+    from flightpose.refine.pool import LATE_IN_A_ROW
+
+    frame, R0, t0 = _face_on_with_dark_sides()
+    os.kill(pooled.pool._proc.pid, signal.SIGSTOP)
+    try:
+        for k in range(LATE_IN_A_ROW):
+            assert pooled.pool.alive
+            started = time.perf_counter()
+            res = pooled.refine(frame.image, frame.K, R0, t0, deadline=started + 0.5)
+            assert res.out_of_time and time.perf_counter() - started < 1.5, k
+        assert not pooled.pool.alive
+        res = pooled.refine(frame.image, frame.K, R0, t0, deadline=time.perf_counter() + 5.0)
+        assert res.converged and res.alternative and not res.out_of_time
+    finally:
+        if pooled.pool._proc.is_alive():
+            os.kill(pooled.pool._proc.pid, signal.SIGCONT)
+    assert not pooled.pool._proc.is_alive()
 
 
 def test_close_stops_the_worker_and_frees_the_frame_slots(pooled):

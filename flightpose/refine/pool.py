@@ -16,8 +16,9 @@ so the pool is one worker *process* holding a copy of the refiner:
   the sequential search's, bit for bit, wherever the deadline leaves every start its time;
 - a job carries the frame's deadline: the worker's fit stops at it as this process's would;
 - a worker that has died, or does not answer by the deadline, is not waited for: its starts count as
-  out of time (``RefineResult.out_of_time``), and a dead worker's pool answers ``alive`` False, after
-  which the refiner fits every start itself.
+  out of time (``RefineResult.out_of_time``); a dead worker's pool, or one whose job without a deadline
+  took over ``STALL_S``, or that ``LATE_IN_A_ROW`` deadlines in a row found unanswered, answers ``alive``
+  False (the worker stopped), after which the refiner fits every start itself.
 
 The worker runs with one thread (OpenCV's and numpy's pools) and is a daemon: it ends with its parent.
 """
@@ -36,6 +37,11 @@ __all__ = ["StartPool"]
 
 #: How long ``StartPool`` waits for the worker to come up (s): it imports numpy and OpenCV.
 START_TIMEOUT_S = 60.0
+#: How long a job without a deadline may take (s) before its worker is taken for hung and stopped: a
+#: start takes tens of milliseconds.
+STALL_S = 10.0
+#: Waits in a row that a deadline ended without an answer after which the worker is taken for hung.
+LATE_IN_A_ROW = 3
 
 
 def _limit_threads() -> None:
@@ -75,6 +81,9 @@ class StartPool:
     """One worker process that fits further starts of a ``Refiner`` (module docstring)."""
 
     def __init__(self, refiner):
+        # the settings the worker's copy fits with: a refiner whose config is replaced later does not
+        # share its starts (``Refiner._shares``)
+        self.config = refiner.config
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_work, args=(refiner, child), daemon=True, name="flightpose-refine")
@@ -87,6 +96,7 @@ class StartPool:
         self._done: dict[int, object] = {}
         self._pending: set[int] = set()
         self.submitted = 0  # the starts sent to the worker
+        self._late = 0  # waits in a row the deadline ended unanswered
         self.alive = self._conn.poll(START_TIMEOUT_S) and self._recv() == "ready"
 
     def _recv(self):
@@ -136,11 +146,14 @@ class StartPool:
         if job is None:
             return None
         while job in self._pending:
-            wait = None if deadline is None else max(deadline - time.perf_counter(), 0.0) + 0.05
+            wait = STALL_S if deadline is None else max(deadline - time.perf_counter(), 0.0) + 0.05
             if not self.alive or not self._conn.poll(wait):
-                if not self._proc.is_alive():
-                    self.alive = False
+                self._late += 1
+                hung = deadline is None or self._late >= LATE_IN_A_ROW
+                if hung or not self._proc.is_alive():  # hung or gone: every start fitted here from now on
+                    self._stop(polite=False)
                 return None
+            self._late = 0
             got = self._recv()
             if got is None:
                 return None
@@ -152,9 +165,10 @@ class StartPool:
         self._done = {k: v for k, v in self._done.items() if k > job}
         return None if isinstance(res, Exception) else res
 
-    def close(self) -> None:
-        """Stop the worker and free the slots."""
-        if self._proc.is_alive():
+    def _stop(self, polite: bool = True) -> None:
+        """The worker ended — ``polite``: asked to, then terminated if it does not; else killed at once
+        (a hung worker: a stopped or wedged process ignores SIGTERM); the pool no longer alive."""
+        if self._proc.is_alive() and polite:
             try:
                 self._conn.send(None)
             except (BrokenPipeError, OSError):
@@ -162,7 +176,15 @@ class StartPool:
             self._proc.join(timeout=2.0)
             if self._proc.is_alive():
                 self._proc.terminate()
+                self._proc.join(timeout=2.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout=2.0)
         self.alive = False
+
+    def close(self) -> None:
+        """Stop the worker and free the slots."""
+        self._stop()
         self._conn.close()
         for shm in self._slots:
             if shm is not None:

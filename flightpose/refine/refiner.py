@@ -270,7 +270,9 @@ class Refiner:
         """Whether a refinement shares its further starts with the pool: a network start's (the config's
         restarts and alternatives, no bound but the deadline) while the worker lives."""
         plain = restarts is None and try_alternatives is None and further_by is None
-        return plain and self.config.restarts and self.pool is not None and self.pool.alive
+        pool = self.pool
+        live = pool is not None and pool.alive and pool.config is self.config  # the worker's settings
+        return plain and self.config.restarts and live
 
     def _speculate(self, image, K, R0, t0, info) -> int | None:
         """The frame into the pool and its first alternative start submitted, before the first start runs
@@ -293,7 +295,8 @@ class Refiner:
 
         def fetch(job: int | None, R: np.ndarray, t: np.ndarray) -> RefineResult | None:
             res = self.pool.result(job, deadline)
-            if res is None and not self.pool.alive:  # the worker died: its start fitted here
+            in_time = deadline is None or time.perf_counter() < deadline
+            if res is None and not self.pool.alive and in_time:  # the worker died: its start fitted here
                 res = fit(R, t)
             return res
 
