@@ -34,6 +34,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from flightpose.core.workers import end_process
 from flightpose.estimate.record import FrameRecord
 
 
@@ -204,15 +205,7 @@ class ProcessDetector:
         if self._conn.closed:
             return
         self._pump()
-        if self.ready:
-            try:
-                self._conn.send(("stop",))
-            except (BrokenPipeError, OSError):
-                pass
-            self._proc.join(timeout=5.0)
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(timeout=2.0)
+        end_process(self._proc, self._conn, ("stop",), asked_s=5.0, polite=self.ready)
         self._conn.close()
         self._release()
 

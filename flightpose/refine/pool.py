@@ -27,11 +27,13 @@ from __future__ import annotations
 
 import itertools
 import multiprocessing as mp
-import os
 import time
 from multiprocessing import shared_memory
 
 import numpy as np
+
+from flightpose.core.threads import limit_threads
+from flightpose.core.workers import end_process
 
 __all__ = ["StartPool"]
 
@@ -44,17 +46,9 @@ STALL_S = 10.0
 LATE_IN_A_ROW = 3
 
 
-def _limit_threads() -> None:
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = "1"
-
-
 def _work(refiner, conn) -> None:  # pragma: no cover - runs in the worker process
     """The worker's loop: (job, slot name, shape, dtype, K, R, t, info, prior_t, deadline) → (job, result)."""
-    _limit_threads()
-    import cv2
-
-    cv2.setNumThreads(1)
+    limit_threads(1)
     slots: dict[str, shared_memory.SharedMemory] = {}
     conn.send("ready")
     while True:
@@ -166,20 +160,9 @@ class StartPool:
         return None if isinstance(res, Exception) else res
 
     def _stop(self, polite: bool = True) -> None:
-        """The worker ended — ``polite``: asked to, then terminated if it does not; else killed at once
-        (a hung worker: a stopped or wedged process ignores SIGTERM); the pool no longer alive."""
-        if self._proc.is_alive() and polite:
-            try:
-                self._conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
-            self._proc.join(timeout=2.0)
-            if self._proc.is_alive():
-                self._proc.terminate()
-                self._proc.join(timeout=2.0)
-        if self._proc.is_alive():
-            self._proc.kill()
-            self._proc.join(timeout=2.0)
+        """The worker ended (``core.workers.end_process``; ``polite`` False: killed at once, a hung
+        worker); the pool no longer alive."""
+        end_process(self._proc, self._conn, None, polite=polite)
         self.alive = False
 
     def close(self) -> None:
