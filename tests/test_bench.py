@@ -478,3 +478,15 @@ def test_the_stream_at_the_camera_s_time_takes_eval_s_paths(tmp_path):
     assert len(theirs) == len(ours) == 12
     assert sum(a != b for a, b in zip(theirs, ours, strict=True)) <= 1, (theirs, ours)
     assert abs(r["accuracy"]["add_0.1d_pct"] - ev["add_0.1d"]["all"]) <= 100 / 12 + 1e-9
+
+
+def test_the_bench_names_the_start_pool_where_it_runs():
+    """The path in words says where a network start's further starts are fitted (``refine.pool``)."""
+    from flightpose.measure.bench_report import path_words
+
+    assert path_words(False, False, True).endswith(
+        "the pose filter's update, a network start's further starts in a worker process"
+    )
+    assert path_words(False, False, False).endswith("the pose filter's update")
+    assert "detector process, a network start's further starts" in path_words(True, True, True)
+    assert "worker" not in path_words(True, False, True)  # no mesh: nothing refined

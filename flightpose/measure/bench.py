@@ -75,7 +75,7 @@ from flightpose.measure.bench_frames import (
     spread,
     stream,
 )
-from flightpose.measure.bench_report import FOVEA_STAGES, STAGES, TOTAL, format_bench, stats
+from flightpose.measure.bench_report import FOVEA_STAGES, STAGES, TOTAL, format_bench, path_words, stats
 from flightpose.measure.scoring import starts_distribution
 from flightpose.measure.system import system_info
 from flightpose.service.config import ServiceConfig
@@ -153,15 +153,9 @@ class Runner:
 
     @property
     def path_name(self) -> str:
-        """The path the frames take, in words."""
-        if self.loop is None:
-            return "single frames (serve --no-track): the single-frame path and the pose filter's update"
-        if self.detector is not None:
-            return (
-                "serve's default: the stream loop (acquire, then track by refinement from the filter's "
-                "prediction), the network beside it in a detector process"
-            )
-        return "the stream loop without a refinement mesh: the track places each frame's fovea pass"
+        """The path the frames take, in words (``bench_report.path_words``)."""
+        pool = getattr(self.estimator.refiner, "pool", None) is not None
+        return path_words(self.loop is not None, self.detector is not None, pool)
 
     def new_stream(self) -> None:
         """The frames start over (a cycle of ``--images``, a new sequence): the last stream's track ends."""

@@ -194,3 +194,17 @@ def format_bench(doc: dict[str, Any]) -> str:
             "ratios (--vs / --model): " + "  ".join(f"{k} {v:.3f}" for k, v in rt.items() if v is not None),
         ]
     return "\n".join(lines)
+
+
+def path_words(loop: bool, detector: bool, pool: bool) -> str:
+    """The path a bench's frames take, in words: the stream ``loop`` or single frames, the ``detector``
+    process beside the loop, the refinement's start ``pool`` (``flightpose.refine.pool``)."""
+    beside = ", a network start's further starts in a worker process" if pool else ""
+    if not loop:
+        return f"single frames (serve --no-track): the single-frame path and the pose filter's update{beside}"
+    if not detector:
+        return "the stream loop without a refinement mesh: the track places each frame's fovea pass"
+    return (
+        "serve's default: the stream loop (acquire, then track by refinement from the filter's "
+        f"prediction), the network beside it in a detector process{beside}"
+    )
