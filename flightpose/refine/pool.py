@@ -11,7 +11,8 @@ so the pool is one worker *process* holding a copy of the refiner:
   worker may still finish the last frame's job on its slot while this frame is written to the other);
 - the first alternative is submitted *before* the first start runs (speculatively: dropped when the
   first start scores above the bar or does not converge), the others shared between this process and
-  the worker; a first start that does not converge has its restarts fitted in waves of two, one here and
+  the worker (the worker's even-numbered ones submitted at once, this process's odd ones fitted when the
+  rule reaches them, so an alternative of the worker's that ends the search spares it a fit); a first start that does not converge has its restarts fitted in waves of two, one here and
   one there; the starts' rule is then applied to their results in their order, so a frame's answer is
   the sequential search's, bit for bit, wherever the deadline leaves every start its time;
 - a job carries the frame's deadline: the worker's fit stops at it as this process's would;

@@ -99,18 +99,21 @@ def alternatives_shared(
     deadline,
 ) -> tuple[RefineResult, int]:
     """``alternatives`` with the starts shared: the even-numbered ones fitted in a worker (the first
-    already submitted as ``first_job``, the others ``submit``-ted now), the odd ones here, each while
-    ``deadline`` leaves the time ``one`` the first start took; then ``alternatives``' rule over the
-    results in their order, so the answer is the sequential search's. Returns it and the starts that
-    search examined (a start fitted on speculation that the search ended before is not counted)."""
+    already submitted as ``first_job``, the others ``submit``-ted now), the odd ones here when the rule
+    reaches them — so a worker's alternative that ends the search spares this process its next fit — each
+    of those while ``deadline`` leaves the time ``one`` the first start took; ``alternatives``' rule in
+    their order, so the answer is the sequential search's. Returns it and the starts the rule examined
+    (a worker's start fitted on speculation that the search ended before is not counted)."""
     poses = alternative_poses(R0, t0, c)
     jobs = {0: first_job} | {k: submit(*poses[k]) for k in range(2, len(poses), 2)}
-    mine = {k: fit(*poses[k]) for k in range(1, len(poses), 2) if not _no_time_for(one, deadline)}
     examined = 0
     for k, (_, _, _, factor) in enumerate(c.alternative_starts):
         if best.score >= c.alternatives_below:
             break
-        res = fetch(jobs[k], *poses[k]) if k in jobs else mine.get(k)
+        if k in jobs:
+            res = fetch(jobs[k], *poses[k])
+        else:
+            res = None if _no_time_for(one, deadline) else fit(*poses[k])
         if res is None:
             return replace(best, out_of_time=True), examined
         examined += 1
