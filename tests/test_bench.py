@@ -467,6 +467,7 @@ def test_the_stream_at_the_camera_s_time_takes_eval_s_paths(tmp_path):
     doc = bench(str(MODEL), frames=12, warmup=2, n_images=12, track=None, lockstep=True, per_frame=True)
     (r,) = doc["results"]
     assert doc["scenario"] == "lock-step stream" and r["fps"] is None  # paths only: no timing
+    assert r["path"].endswith("a network start's further starts in a worker process")  # 2 threads: the pool
     # the same 12 frames as a split of their own
     root = tmp_path / "scene"
     shutil.copytree(SCENE, root)

@@ -106,6 +106,7 @@ class Runner:
         self.load_s = time.perf_counter() - t0
         fovea = FoveaConfig(rotations=fovea_rotations)  # as serve builds it: the start pool at ≥ 2 threads
         self.estimator = Estimator(self.model, fovea_config=fovea, refine=refine, refine_pool=threads >= 2)
+        self.pooled = getattr(self.estimator.refiner, "pool", None) is not None  # its worker came up
         self.path = path
         self.samples: dict[str, list[float]] = {s: [] for s in STAGES}
         self.service: list[float] = []  # decode → answer (ms): ``total`` less a paced frame's wait
@@ -154,8 +155,7 @@ class Runner:
     @property
     def path_name(self) -> str:
         """The path the frames take, in words (``bench_report.path_words``)."""
-        pool = getattr(self.estimator.refiner, "pool", None) is not None
-        return path_words(self.loop is not None, self.detector is not None, pool)
+        return path_words(self.loop is not None, self.detector is not None, self.pooled)
 
     def new_stream(self) -> None:
         """The frames start over (a cycle of ``--images``, a new sequence): the last stream's track ends."""
