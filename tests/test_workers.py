@@ -7,10 +7,12 @@ import os
 import signal
 import time
 
-from flightpose.core.workers import end_process
+from flightpose.core.workers import as_worker, end_process
 
 
 def _echo_until_goodbye(conn) -> None:
+    as_worker()
+    conn.send("ready")
     while conn.recv() is not None:
         pass
 
@@ -21,6 +23,7 @@ def _start():
     proc = ctx.Process(target=_echo_until_goodbye, args=(child,), daemon=True)
     proc.start()
     child.close()
+    assert parent.recv() == "ready"
     return proc, parent
 
 
@@ -31,9 +34,18 @@ def test_a_worker_asked_to_end_ends_by_itself():
     assert not proc.is_alive() and proc.exitcode == 0  # it returned: not terminated, not killed
 
 
+def test_a_worker_leaves_sigint_to_its_parent():
+    """A Ctrl-C reaches the whole process group: the worker goes on (no traceback), the parent ends it."""
+    proc, conn = _start()
+    os.kill(proc.pid, signal.SIGINT)
+    time.sleep(0.3)
+    assert proc.is_alive()
+    end_process(proc, conn, None, asked_s=30.0)
+    assert proc.exitcode == 0
+
+
 def test_a_stopped_worker_is_killed_without_waiting_for_ever():
     proc, conn = _start()
-    time.sleep(0.5)
     os.kill(proc.pid, signal.SIGSTOP)  # it reads nothing and ignores SIGTERM
     started = time.monotonic()
     end_process(proc, conn, None, asked_s=0.2)

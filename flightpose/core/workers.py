@@ -6,7 +6,15 @@ wedged in native code ignores SIGTERM, and nothing in the service may wait for e
 
 from __future__ import annotations
 
+import signal
 from typing import Any
+
+
+def as_worker() -> None:
+    """In a worker process: leave SIGINT to the parent. A Ctrl-C in a terminal reaches the whole process
+    group; the parent drains and then ends its workers (``end_process``), and a worker interrupted on its
+    own would print a traceback into the service's JSON-lines stderr."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def end_process(proc, conn, goodbye: Any, asked_s: float = 2.0, polite: bool = True) -> None:

@@ -34,7 +34,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from flightpose.core.workers import end_process
+from flightpose.core.workers import as_worker, end_process
 from flightpose.estimate.record import FrameRecord
 
 
@@ -226,6 +226,7 @@ def _worker(conn, model_path: str, threads: int, nice: int, estimator_kwargs: di
     from flightpose.estimate.model import load_model
     from flightpose.estimate.pipeline import Estimator
 
+    as_worker()
     if nice:
         try:
             os.nice(nice)

@@ -34,7 +34,7 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from flightpose.core.threads import limit_threads
-from flightpose.core.workers import end_process
+from flightpose.core.workers import as_worker, end_process
 
 __all__ = ["StartPool"]
 
@@ -49,6 +49,7 @@ LATE_IN_A_ROW = 3
 
 def _work(refiner, conn) -> None:  # pragma: no cover - runs in the worker process
     """The worker's loop: (job, slot name, shape, dtype, K, R, t, info, prior_t, deadline) → (job, result)."""
+    as_worker()
     limit_threads(1)
     slots: dict[str, shared_memory.SharedMemory] = {}
     conn.send("ready")
