@@ -23,7 +23,9 @@ a set of features and one estimator:
    cover the 3σ contour displacement its covariance allows (``prior_extent_px``; at 60 Hz: full
    resolution only). A target smaller on the image than the edge bias was measured for is not refined.
 5. **Starts** (``flightpose.refine.starts``): restarts along range, then turned, when the first start
-   does not converge; alternative starts when it converged with a middling score.
+   does not converge; alternative starts when it converged with a middling score. With a start pool
+   (``flightpose.refine.pool``, ``Refiner.pool``) a network start's further starts are shared with a
+   worker process, the answer the sequential search's.
 
 Settings and result: ``flightpose.refine.config``.
 """
@@ -79,7 +81,7 @@ class Refiner:
         g = model.response_gamma
         self.lut = ((np.arange(256, dtype=np.float32) / 255.0) ** np.float32(g)).astype(np.float32)
         self.diameter = self.features.diameter  # the mesh's box diagonal: what schedules the levels
-        # a worker process for a network start's alternative starts (flightpose.refine.pool); None: here
+        # a worker process for a network start's further starts (flightpose.refine.pool); None: all here
         self.pool = None
 
     def __getstate__(self) -> dict:  # a copy for a worker process: its own refiner has no pool
