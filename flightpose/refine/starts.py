@@ -19,7 +19,9 @@ it, and a box's silhouette does not always single out one fit.
   the prior favoured it in 15).
 
 Each further start runs only while the deadline leaves the time the first start took; ``fit`` is the
-refiner's one start from a pose, the prior's translation about the first start's.
+refiner's one start from a pose, the prior's translation about the first start's. ``alternatives_shared``
+and ``restart_shared`` apply the same rules to starts shared with a worker process
+(``flightpose.refine.pool``): the answer, and the starts counted, are the sequential search's.
 """
 
 from __future__ import annotations
