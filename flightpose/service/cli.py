@@ -100,7 +100,8 @@ def _add_budget_options(p: argparse.ArgumentParser) -> None:
         "--threads",
         type=int,
         default=DEFAULTS.threads,
-        help="compute threads for ORT, OpenCV and BLAS (default: %(default)s)",
+        help="compute threads for ORT, OpenCV and BLAS; with 2 or more, a worker process also fits the "
+        "refinement's further starts of a network pose (default: %(default)s)",
     )
     p.add_argument(
         "--health-period",
