@@ -43,13 +43,7 @@ from flightpose.refine.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
 from flightpose.refine.features import SilhouetteFeatures, project_samples
 from flightpose.refine.roi_pyramid import roi_pyramid
 from flightpose.refine.solver import final_result, fit_level, floor_covariance, jacobian, prior_information
-from flightpose.refine.starts import (
-    alternative_poses,
-    alternatives,
-    alternatives_shared,
-    restart,
-    restart_shared,
-)
+from flightpose.refine.starts import alternative_poses, alternatives, restart
 
 __all__ = ["Refiner"]
 
@@ -253,19 +247,17 @@ class Refiner:
         if best.out_of_time or not further:
             return best
         one = time.perf_counter() - started
-        starts = 1
         if shared:
             return self._shared_search(image, K, R0, t0, info, best, one, deadline, first_job)
 
         def fit(R: np.ndarray, t: np.ndarray) -> RefineResult:  # a further start, the prior's t still t0
-            nonlocal starts
-            starts += 1
             return self._refine_one(image, K, R, t, info, prior_t=t0)
 
         search = alternatives if best.converged else restart
         if further_by is not None:
             deadline = further_by if deadline is None else min(deadline, further_by)
-        return replace(search(fit, c, R0, t0, best, one, deadline), starts=starts)
+        res, n = search(fit, c, R0, t0, best, one, deadline)
+        return replace(res, starts=1 + n)
 
     # ---- the further starts shared with the worker process (flightpose.refine.pool) ------------------
     def _shares(self, restarts, try_alternatives, further_by) -> bool:
@@ -285,8 +277,9 @@ class Refiner:
 
     def _shared_search(self, image, K, R0, t0, info, best, one, deadline, first_job) -> RefineResult:
         """The further starts of the first start ``best`` shared with the worker: its alternatives when it
-        converged under the bar (``starts.alternatives_shared``; the first already submitted as
-        ``first_job``), its restarts in waves of two when it did not (``starts.restart_shared``)."""
+        converged under the bar (the even-numbered ones there, the first already submitted as
+        ``first_job``), its restarts in waves of two when it did not (``starts.alternatives``,
+        ``starts.restart``)."""
         c = self.config
 
         def fit(R: np.ndarray, t: np.ndarray) -> RefineResult:  # a further start, the prior's t still t0
@@ -303,9 +296,11 @@ class Refiner:
             return res
 
         if not best.converged:
-            res, n = restart_shared(fit, submit, fetch, c, R0, t0, best, one, deadline)
-        elif best.score < c.alternatives_below and c.alternative_starts:
-            res, n = alternatives_shared(fit, submit, fetch, first_job, c, R0, t0, best, one, deadline)
+            res, n = restart(fit, c, R0, t0, best, one, deadline, submit, fetch)
+        elif best.score < c.alternatives_below:
+            poses = alternative_poses(R0, t0, c)
+            jobs = {0: first_job} | {k: submit(*poses[k]) for k in range(2, len(poses), 2)}
+            res, n = alternatives(fit, c, R0, t0, best, one, deadline, jobs, fetch)
         else:
             return best
         return replace(res, starts=1 + n)

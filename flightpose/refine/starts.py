@@ -19,9 +19,9 @@ it, and a box's silhouette does not always single out one fit.
   the prior favoured it in 15).
 
 Each further start runs only while the deadline leaves the time the first start took; ``fit`` is the
-refiner's one start from a pose, the prior's translation about the first start's. ``alternatives_shared``
-and ``restart_shared`` apply the same rules to starts shared with a worker process
-(``flightpose.refine.pool``): the answer, and the starts counted, are the sequential search's.
+refiner's one start from a pose, the prior's translation about the first start's. Given a worker's
+``submit`` / ``fetch`` (``flightpose.refine.pool``), the same rules read starts fitted there too: the
+answer, and the starts counted, are the search's in one process.
 """
 
 from __future__ import annotations
@@ -35,14 +35,7 @@ import numpy as np
 from flightpose.refine.config import RefineConfig, RefineResult
 from flightpose.refine.solver import exp_so3
 
-__all__ = [
-    "alternative_poses",
-    "alternatives",
-    "alternatives_shared",
-    "restart",
-    "restart_shared",
-    "restart_starts",
-]
+__all__ = ["alternative_poses", "alternatives", "restart", "restart_starts"]
 
 #: one further start: the fit from rotation R and translation t
 Fit = Callable[[np.ndarray, np.ndarray], RefineResult]
@@ -66,80 +59,35 @@ def restart_starts(R0: np.ndarray, c: RefineConfig) -> list[tuple[np.ndarray, fl
 
 
 def restart(
-    fit: Fit, c: RefineConfig, R0: np.ndarray, t0: np.ndarray, best: RefineResult, one: float, deadline
-) -> RefineResult:
-    """A fit ``best`` from (R0, t0) that did not converge (``one`` the seconds it took) tried again from
-    the restarts (``restart_starts``): the first that converges, else the best-scoring."""
-    for R, factor, turned in restart_starts(R0, c):
-        if _no_time_for(one, deadline):
-            return replace(best, out_of_time=True)
-        res = replace(fit(R, t0 * factor), hypothesis=factor)
-        if res.converged:
-            return replace(res, turned=turned)
-        if res.score > best.score:
-            best = res
-    return best
-
-
-def alternative_poses(R0: np.ndarray, t0: np.ndarray, c: RefineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The alternative starts from the network's pose (R0, t0), in their order (``alternative_starts``)."""
-    return [
-        (exp_so3(np.radians([rx, ry, rz])) @ R0, t0 * factor) for rx, ry, rz, factor in c.alternative_starts
-    ]
-
-
-def alternatives_shared(
     fit: Fit,
-    submit: Submit,
-    fetch: Fetch,
-    first_job: int | None,
     c: RefineConfig,
     R0: np.ndarray,
     t0: np.ndarray,
     best: RefineResult,
     one: float,
     deadline,
+    submit: Submit | None = None,
+    fetch: Fetch | None = None,
 ) -> tuple[RefineResult, int]:
-    """``alternatives`` with the starts shared: the even-numbered ones fitted in a worker (the first
-    already submitted as ``first_job``, the others ``submit``-ted now), the odd ones here when the rule
-    reaches them — so a worker's alternative that ends the search spares this process its next fit — each
-    of those while ``deadline`` leaves the time ``one`` the first start took; ``alternatives``' rule in
-    their order, so the answer is the sequential search's. Returns it and the starts the rule examined
-    (a worker's start fitted on speculation that the search ended before is not counted)."""
-    poses = alternative_poses(R0, t0, c)
-    jobs = {0: first_job} | {k: submit(*poses[k]) for k in range(2, len(poses), 2)}
-    examined = 0
-    for k, (_, _, _, factor) in enumerate(c.alternative_starts):
-        if best.score >= c.alternatives_below:
-            break
-        if k in jobs:
-            res = fetch(jobs[k], *poses[k])
-        else:
-            res = None if _no_time_for(one, deadline) else fit(*poses[k])
-        if res is None:
-            return replace(best, out_of_time=True), examined
-        examined += 1
-        if res.converged and res.score >= best.score + c.alternative_margin:
-            best = replace(res, hypothesis=factor, alternative=True)
-    return best, examined
-
-
-def restart_shared(
-    fit: Fit, submit: Submit, fetch: Fetch, c: RefineConfig, R0, t0, best: RefineResult, one: float, deadline
-) -> tuple[RefineResult, int]:
-    """``restart`` with the restarts in waves of two, the first of each in a worker and the second here,
-    the rule read over each wave in order (the first that converges wins): the sequential answer, one
-    start's time a wave. Returns it and the restarts that search fitted."""
+    """A fit ``best`` from (R0, t0) that did not converge (``one`` the seconds it took) tried again from
+    the restarts (``restart_starts``): the first that converges, else the best-scoring; and the restarts
+    fitted. With a worker (``submit``, ``fetch``: ``flightpose.refine.pool``) in waves of two, the first of
+    each there and the second here, the rule read over each wave in order: the same answer, one start's
+    time a wave."""
     order = [(R, t0 * factor, factor, turned) for R, factor, turned in restart_starts(R0, c)]
+    width = 1 if submit is None else 2
     fitted = 0
-    for w in range(0, len(order), 2):
+    for w in range(0, len(order), width):
         if _no_time_for(one, deadline):
             return replace(best, out_of_time=True), fitted
-        wave = order[w : w + 2]
-        job = submit(wave[0][0], wave[0][1])
-        mine = fit(wave[1][0], wave[1][1]) if len(wave) > 1 and not _no_time_for(one, deadline) else None
-        for i, (R, t, factor, turned) in enumerate(wave):
-            res = fetch(job, R, t) if i == 0 else mine
+        wave = order[w : w + width]
+        if submit is None:
+            results = [fit(wave[0][0], wave[0][1])]
+        else:
+            job = submit(wave[0][0], wave[0][1])
+            mine = fit(wave[1][0], wave[1][1]) if len(wave) > 1 and not _no_time_for(one, deadline) else None
+            results = [fetch(job, wave[0][0], wave[0][1]), mine][: len(wave)]
+        for (_, _, factor, turned), res in zip(wave, results, strict=True):
             if res is None:
                 return replace(best, out_of_time=True), fitted
             fitted += 1
@@ -151,18 +99,43 @@ def restart_shared(
     return best, fitted
 
 
+def alternative_poses(R0: np.ndarray, t0: np.ndarray, c: RefineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The alternative starts from the network's pose (R0, t0), in their order (``alternative_starts``)."""
+    return [
+        (exp_so3(np.radians([rx, ry, rz])) @ R0, t0 * factor) for rx, ry, rz, factor in c.alternative_starts
+    ]
+
+
 def alternatives(
-    fit: Fit, c: RefineConfig, R0: np.ndarray, t0: np.ndarray, best: RefineResult, one: float, deadline
-) -> RefineResult:
+    fit: Fit,
+    c: RefineConfig,
+    R0: np.ndarray,
+    t0: np.ndarray,
+    best: RefineResult,
+    one: float,
+    deadline,
+    jobs: dict[int, int | None] | None = None,
+    fetch: Fetch | None = None,
+) -> tuple[RefineResult, int]:
     """A converged fit ``best`` (from (R0, t0); ``one`` the seconds it took) tried again from the
     alternative starts while its score is under ``alternatives_below`` (``RefineConfig``): the
-    best-scoring converged fit, by ``alternative_margin``."""
-    for (R, t), (_, _, _, factor) in zip(alternative_poses(R0, t0, c), c.alternative_starts, strict=True):
+    best-scoring converged fit, by ``alternative_margin``; and the starts the rule examined. ``jobs``: the
+    alternatives (by number) already fitting in a worker, ``fetch``-ed when the rule reaches them; the
+    others are fitted here then, each while ``deadline`` leaves the time the first start took — so a
+    worker's alternative that ends the search spares this process its next fit, and a worker's start
+    fitted on speculation that the search ended before is not counted."""
+    jobs = jobs or {}
+    examined = 0
+    for k, (R, t) in enumerate(alternative_poses(R0, t0, c)):
         if best.score >= c.alternatives_below:
             break
-        if _no_time_for(one, deadline):
-            return replace(best, out_of_time=True)
-        res = fit(R, t)
+        if k in jobs:
+            res = fetch(jobs[k], R, t)
+        else:
+            res = None if _no_time_for(one, deadline) else fit(R, t)
+        if res is None:
+            return replace(best, out_of_time=True), examined
+        examined += 1
         if res.converged and res.score >= best.score + c.alternative_margin:
-            best = replace(res, hypothesis=factor, alternative=True)
-    return best
+            best = replace(res, hypothesis=c.alternative_starts[k][3], alternative=True)
+    return best, examined
