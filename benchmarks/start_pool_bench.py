@@ -28,16 +28,6 @@ from flightpose.refine.pool import StartPool  # noqa: E402
 from flightpose.refine.refiner import Refiner  # noqa: E402
 
 
-def _alike(a, b) -> bool:
-    return (
-        np.array_equal(a.R, b.R)
-        and np.array_equal(a.t, b.t)
-        and a.score == b.score
-        and a.starts == b.starts
-        and np.array_equal(a.covariance, b.covariance)
-    )
-
-
 def _report(name: str, ms: np.ndarray, many: np.ndarray) -> None:
     p50, p90, p99 = np.percentile(ms, [50, 90, 99])
     tail = f"{ms[many].mean():.1f}" if many.any() else "-"
@@ -79,7 +69,7 @@ def main() -> None:
                 got[use] = refiner.refine(image, K, est.R, est.t, est.covariance)
                 times[use].append((time.perf_counter() - t0) * 1e3)
             starts.append(got[False].starts)
-            alike += _alike(got[False], got[True])
+            alike += got[False].same_answer(got[True])
     finally:
         pooled.pool.close()
     many = np.asarray(starts) >= 4

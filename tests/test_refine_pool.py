@@ -25,17 +25,6 @@ from tests.test_refine import refiner as refiner  # noqa: F401 - the module's fi
 FULL = RefineConfig(prior_rotation_scale=1.0, region_temperature=None)
 
 
-def _same(a, b) -> bool:
-    return (
-        np.array_equal(a.R, b.R)
-        and np.array_equal(a.t, b.t)
-        and a.score == b.score
-        and a.starts == b.starts
-        and a.alternative == b.alternative
-        and np.array_equal(a.covariance, b.covariance)
-    )
-
-
 @pytest.fixture
 def pooled(refiner):  # noqa: F811
     """A refiner (the alternatives' scenario's settings) with a live start pool; closed after."""
@@ -54,7 +43,7 @@ def test_the_pool_answers_what_the_sequential_search_answers(pooled):
     sequential = Refiner(pooled.model, FULL, band_mm=BAND_MM)
     res = pooled.refine(frame.image, frame.K, R0, t0)
     assert res.converged and res.alternative and res.starts > 1 and pooled.pool.submitted >= 1
-    assert _same(res, sequential.refine(frame.image, frame.K, R0, t0))
+    assert res.same_answer(sequential.refine(frame.image, frame.K, R0, t0))
     assert add(res.R, res.t, frame.R, frame.t_mm, build_swisscube(PLY_SUBDIVISIONS).vertices) / D < 0.05
     every = replace(FULL, alternatives_below=1.01)
     pooled.config = pooled.features.config = every  # settings the worker's copy does not have: not shared
@@ -64,14 +53,16 @@ def test_the_pool_answers_what_the_sequential_search_answers(pooled):
     sequential.config = sequential.features.config = every
     res = pooled.refine(frame.image, frame.K, R0, t0)
     assert res.starts == 1 + len(every.alternative_starts) and pooled.pool.submitted == 2
-    assert _same(res, sequential.refine(frame.image, frame.K, R0, t0))
+    assert res.same_answer(sequential.refine(frame.image, frame.K, R0, t0))
     pooled.config = pooled.features.config = sequential.config = sequential.features.config = FULL
     pooled.pool.close()
     pooled.pool = StartPool(pooled)
     plain = render_frame(_state(False, 3.0))
     R1, t1 = _perturbed(plain.R, plain.t_mm)
     a, b = pooled.refine(plain.image, plain.K, R1, t1), sequential.refine(plain.image, plain.K, R1, t1)
-    assert a.converged and a.starts == 1 and _same(a, b) and pooled.pool.submitted == 1  # the speculative one
+    assert (
+        a.converged and a.starts == 1 and a.same_answer(b) and pooled.pool.submitted == 1
+    )  # the speculative one
     # a track's prediction (restarts off, or the loop's bounded alternatives) does not use the pool
     assert not pooled._shares(False, None, None) and not pooled._shares(None, True, 1.0)
 
@@ -91,7 +82,7 @@ def test_the_restarts_shared_in_waves_answer_what_the_sequential_search_answers(
     finally:
         pooled.pool.close()
     assert sequential.converged and sequential.turned and sequential.starts > 3
-    assert _same(res, sequential) and res.turned and res.hypothesis == sequential.hypothesis
+    assert res.same_answer(sequential) and res.turned and res.hypothesis == sequential.hypothesis
 
 
 def test_a_dead_worker_leaves_the_answer_to_this_process(pooled):
@@ -101,7 +92,7 @@ def test_a_dead_worker_leaves_the_answer_to_this_process(pooled):
     pooled.pool._proc.kill()
     pooled.pool._proc.join(timeout=5.0)
     after = pooled.refine(frame.image, frame.K, R0, t0)
-    assert _same(before, after)
+    assert before.same_answer(after)
     assert not pooled.pool.alive and not pooled._shares(None, None, None)
 
 
@@ -119,7 +110,7 @@ def test_a_hung_worker_is_stopped_and_its_starts_fitted_here(pooled, monkeypatch
     finally:
         if pooled.pool._proc.is_alive():
             os.kill(pooled.pool._proc.pid, signal.SIGCONT)
-    assert _same(before, after) and not pooled.pool.alive and not pooled.pool._proc.is_alive()
+    assert before.same_answer(after) and not pooled.pool.alive and not pooled.pool._proc.is_alive()
 
 
 def test_a_worker_that_misses_its_deadlines_is_stopped_after_a_few(pooled):

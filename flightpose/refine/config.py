@@ -189,3 +189,16 @@ class RefineResult:
     # without the start's prior: what a filter whose prediction was the prior fuses (flightpose.track.filter)
     information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
     levels: tuple[int, ...] = field(default=())
+
+    def same_answer(self, other: RefineResult) -> bool:
+        """Whether ``other`` answers the same to the bit: pose, score, covariance, the starts fitted and
+        the start that won (what a start pool must not change: ``flightpose.refine.pool``)."""
+        return (
+            np.array_equal(self.R, other.R)
+            and np.array_equal(self.t, other.t)
+            and self.score == other.score
+            and self.starts == other.starts
+            and (self.alternative, self.turned, self.hypothesis)
+            == (other.alternative, other.turned, other.hypothesis)
+            and np.array_equal(self.covariance, other.covariance)
+        )
