@@ -23,7 +23,7 @@ from flightpose.core.intrinsics import SWISSCUBE_K_INT
 from flightpose.core.so3 import so3_exp
 from flightpose.estimate.fusion import LevelPrediction
 from flightpose.estimate.quotas import level_quotas, object_size
-from flightpose.track.filter import TrackConfig
+from flightpose.track.config import TrackConfig
 from flightpose.track.inputs import Measurement
 
 # ---- fusion's inputs -------------------------------------------------------------------------------

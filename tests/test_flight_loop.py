@@ -20,7 +20,8 @@ from flightpose.loop.flight_loop import FlightLoop
 from flightpose.measure.metrics import add
 from flightpose.refine.edge_model import EdgeModel
 from flightpose.refine.refiner import Refiner
-from flightpose.track.filter import TrackConfig, Tracker
+from flightpose.track.config import TrackConfig
+from flightpose.track.filter import Tracker
 from flightpose.track.inputs import Measurement
 from sim_link.scene import render_frame
 from sim_link.target import PLY_SUBDIVISIONS, build_swisscube

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from flightpose.core.so3 import so3_exp, so3_log
+from flightpose.track.config import TrackConfig
 from flightpose.track.consistency import (
     CHI2_6DOF_999,
     chi2_quantile,
@@ -25,7 +26,7 @@ from flightpose.track.consistency import (
     pose_error,
     temporal_sums,
 )
-from flightpose.track.filter import TrackConfig, Tracker
+from flightpose.track.filter import Tracker
 from flightpose.track.inputs import Measurement, TrackError, measurement_from_estimate
 from sim_link.synthetic import DT, RATE_HZ, TUMBLE
 from sim_link.synthetic import flip as _flip
@@ -383,7 +384,7 @@ def test_eval_track_runs_the_closed_loop_of_serve_track(tmp_path):
 
     tree = write_bop_tree(tmp_path / "bop", n_scenes=2, frames_per_scene=6)
     two_pass = write_two_pass_model(tmp_path / "two_pass.onnx")
-    from flightpose.track.filter import TrackConfig
+    from flightpose.track.config import TrackConfig
 
     confirmed_only = TrackConfig(place_fovea_when_tentative=False)
     result = evaluate(two_pass, tree.root, "testing", track=True, threads=1, track_config=confirmed_only)
@@ -472,7 +473,8 @@ def test_edges_fused_at_60_hz_count_per_correlation_time_not_per_frame():
     twelve 60 Hz frames of the same edges inform the filter about as much as one 5 Hz frame (the
     information is fused × dt / τ), where counted per frame they would make it √12 too confident;
     at 5 Hz nothing changes."""
-    from flightpose.track.filter import TrackConfig, Tracker
+    from flightpose.track.config import TrackConfig
+    from flightpose.track.filter import Tracker
     from flightpose.track.inputs import EdgeInformation, Measurement
 
     # no process noise and known (zero) rates: the pose alone is estimated, from the edges

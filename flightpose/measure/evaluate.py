@@ -345,7 +345,8 @@ def _flight_loop(estimator, config):
     artifact's refinement, the network beside it as an ``InlineDetector``."""
     from flightpose.loop.detector import InlineDetector
     from flightpose.loop.flight_loop import FlightLoop
-    from flightpose.track.filter import TrackConfig, Tracker
+    from flightpose.track.config import TrackConfig
+    from flightpose.track.filter import Tracker
 
     detector = InlineDetector(estimator) if estimator.refiner is not None else None
     return FlightLoop(estimator, Tracker(config or TrackConfig()), detector=detector)

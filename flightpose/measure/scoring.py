@@ -340,7 +340,7 @@ def score_tracked(
     of ``flightpose.loop.flight_loop``, whose filter also fused late detections): scored as they are, with
     `measurements[i]` (None: the frame fused nothing) as the raw measurement, instead of re-filtering.
     """
-    from flightpose.track.filter import TrackConfig
+    from flightpose.track.config import TrackConfig
 
     if not (rate_hz > 0 and np.isfinite(rate_hz)):
         raise ValueError(f"rate_hz: expected a finite number > 0, found {rate_hz}")
