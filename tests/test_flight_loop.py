@@ -213,7 +213,8 @@ def test_a_tracked_refinement_tries_the_alternative_starts_unless_told_not_to(re
             seen.append(k.get("try_alternatives"))
         return refine(*a, **k)
 
-    stub.refiner = SimpleNamespace(**{n: getattr(refiner, n) for n in ("config", "model")}, refine=spy)
+    kept = ("config", "model", "track_prior")
+    stub.refiner = SimpleNamespace(**{n: getattr(refiner, n) for n in kept}, refine=spy)
     loop = FlightLoop(stub, track_alternatives=alternatives)
     for k, f in enumerate(frames[:3]):
         est, record = loop.step(f.image, f.K, 0.2 * k)

@@ -486,6 +486,23 @@ def test_a_refinement_from_the_track_is_fused_as_the_edges_alone():
     assert np.all(np.abs(err[:3]) < 1e-6) and np.all(np.abs(err[3:]) < 1e-4), err
     posterior = np.linalg.inv(np.linalg.inv(P0) + info)
     np.testing.assert_allclose(r.covariance, posterior, rtol=1e-6, atol=1e-9)
+    # a refinement weighed against a wider prior than the filter's (``Refiner.track_prior``): its MAP
+    # lies nearer the edges, and the filter recovers the same edges' information from it
+    wide = P0 + np.diag([0.0] * 3 + [25.0] * 3)
+    delta_w = np.linalg.solve(np.linalg.inv(wide) + info, info @ z)
+    tracker_w = Tracker()
+    tracker_w.update(
+        0.0,
+        Measurement(
+            so3_exp([0.3, -0.2, 0.1]), np.array([100.0, -50.0, 1200.0]), np.diag([1e-4] * 3 + [1.0] * 3)
+        ),
+    )
+    r_w = tracker_w.update(
+        0.2, edge_information(so3_exp(delta_w[:3]) @ pred.R, pred.t + delta_w[3:], info, wide)
+    )
+    err = pose_error(R_map, t_map, r_w.R, r_w.t)  # the same update as from the filter's own prior
+    assert np.all(np.abs(err[:3]) < 1e-6) and np.all(np.abs(err[3:]) < 1e-4), err
+    np.testing.assert_allclose(r_w.covariance, posterior, rtol=1e-6, atol=1e-9)
 
 
 def test_the_estimator_refines_from_the_track_without_the_network_and_falls_back_when_lost(refiner):
@@ -537,7 +554,9 @@ def test_the_track_path_keeps_the_filter_prior_at_its_own_weight(refiner, monkey
     assert c.prior_rotation_scale < 1.0 and c.track_prior_rotation_scale == 1.0
     stub = SimpleNamespace(refiner=refiner, refine_cost=RunningCost())
     Estimator.refine_from_prior(stub, frame.image, frame.K, (R0, t0, cov0), min_score=c.min_score)
-    np.testing.assert_allclose(seen[0], refiner.prior_information(t0, cov0, 1.0), rtol=1e-9)
+    np.testing.assert_allclose(
+        seen[0], refiner.prior_information(t0, refiner.track_prior(t0, cov0), 1.0), rtol=1e-9
+    )
     seen.clear()
     refiner.refine(frame.image, frame.K, R0, t0, cov0)
     np.testing.assert_allclose(
@@ -577,3 +596,45 @@ def test_a_start_of_known_small_uncertainty_is_fitted_at_full_resolution_only(re
     res = refiner.refine(frame.image, frame.K, R0, t0, tight, restarts=False, sized_by_prior=True)
     assert res.converged and res.levels == tuple(full[-1:]), res
     assert add(res.R, res.t, frame.R, frame.t_mm, pts) / D < 0.02
+
+
+def test_a_track_prior_is_no_surer_of_the_range_than_the_floor():
+    """``Refiner.track_prior``: the prediction's covariance with its variance along the line of sight
+    raised to (``track_prior_range_floor`` · range)², the rest as it was; a wider one unchanged."""
+    from flightpose.refine.solver import range_floored
+
+    t = np.array([300.0, -200.0, 1500.0])
+    r, u = np.linalg.norm(t), t / np.linalg.norm(t)
+    cov = np.diag([1e-4] * 3 + [4.0, 9.0, 16.0])
+    out = range_floored(cov, t, 0.01)
+    assert math.isclose(float(u @ out[3:, 3:] @ u), (0.01 * r) ** 2, rel_tol=1e-9)
+    side = np.cross(u, [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    assert math.isclose(float(side @ out[3:, 3:] @ side), float(side @ cov[3:, 3:] @ side), rel_tol=1e-9)
+    np.testing.assert_array_equal(out[:3], cov[:3])
+    assert range_floored(cov, t, 1e-4) is cov and range_floored(cov, t, None) is cov
+    np.testing.assert_array_equal(cov, np.diag([1e-4] * 3 + [4.0, 9.0, 16.0]))  # not written
+
+
+def test_a_far_track_prior_too_sure_of_the_range_does_not_hold_the_fit_there(refiner):
+    """A filter that has tracked a while is surer of the range (~0.5 %) than a far frame's edges allow;
+    started 5 % too far at 9 d with that prior, the fit stays ~4.5 % too far, with the prior's range σ
+    floored at 1 % (the default) it comes a third of the way back in one frame."""
+    from flightpose.estimate.pipeline import Estimator, RunningCost
+
+    frame = render_frame(_state(False, 9.0))
+    r = float(np.linalg.norm(frame.t_mm))
+    t0 = frame.t_mm * 1.05
+    u = t0 / np.linalg.norm(t0)
+    cov0 = np.diag([math.radians(1.0) ** 2] * 3 + [(0.001 * r) ** 2] * 3)
+    cov0[3:, 3:] += np.outer(u, u) * (0.005 * r) ** 2
+    ranges = {}
+    for floor in (None, refiner.config.track_prior_range_floor):
+        floored = Refiner(
+            refiner.model, replace(refiner.config, track_prior_range_floor=floor), band_mm=BAND_MM
+        )
+        stub = SimpleNamespace(refiner=floored, refine_cost=RunningCost())
+        got = Estimator.refine_from_prior(stub, frame.image, frame.K, (frame.R, t0, cov0), min_score=0.55)
+        ranges[floor] = float(np.linalg.norm(got[0].t)) / r
+    assert ranges[None] > 1.04  # measured 1.0455
+    assert ranges[refiner.config.track_prior_range_floor] < 1.036  # measured 1.0337

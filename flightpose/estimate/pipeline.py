@@ -271,8 +271,8 @@ class Estimator:
         alternatives_s: float | None = None,
     ):
         """(estimate, record, the refinement's result) of the refinement started from a track's
-        prediction ``prior_pose`` = (R, t mm, 6×6 covariance over (rad, mm)) with no network pass
-        (``refine_start`` "track"; what the filter fuses of it is the result's edges alone:
+        prediction ``prior_pose`` = (R, t mm, 6×6 covariance over (rad, mm); weighed as ``Refiner.track_prior``)
+        with no network pass (``refine_start`` "track"; what the filter fuses of it is the result's edges alone:
         ``flightpose.loop.flight_loop``), or None when it did not hold the target: not converged, or a
         score under ``min_score``. ``failed``: a FrameRecord that receives the attempt's time and score
         when it returns None. ``alternatives``: a fit that holds with a middling score is tried again
@@ -281,6 +281,7 @@ class Estimator:
         R0, t0, cov0 = (np.asarray(v, np.float64) for v in prior_pose)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and in_front(t0)):
             return None
+        cov0 = self.refiner.track_prior(t0, cov0)  # the range no surer than the edges allow
         # the refinement reads luminance only: a grey frame (the loop decodes tracked JPEGs to grey) is
         # refined as it is
         K = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)

@@ -315,7 +315,8 @@ class FlightLoop:
         )
         if got is not None:
             estimate, record, result = got
-            edges = edge_information(result.R, result.t, result.information, prediction.covariance)
+            prior = self.estimator.refiner.track_prior(prediction.t, prediction.covariance)  # the fit's own
+            edges = edge_information(result.R, result.t, result.information, prior)
             if edges is not None:
                 return estimate, record, edges
         return None, failed, None

@@ -144,6 +144,17 @@ class RefineConfig:
     # validation, eval --track: valwide 85.6 (before) → 91.0 at 1 (the network's starts at 0.1), 87.8 at 0.1;
     # trackval, whose far bin is one sequence: 84.8 and 87.8; stream60val 99.1 and 99.9.
     track_prior_rotation_scale: float = 1.0
+    # ... its range σ at least this fraction of the range (None: the filter's own). A filter that has
+    # tracked for a while is surer of the range (~0.5 %) than the edges' shared errors allow, and at ~100 px
+    # a fit holds the prior's range wherever the prior is that tight: refined from frames at 9.6–10.1 d
+    # started 3 % and 5 % too far, a 0.5 % prior ends 2.6–4.7 % too far, 2 % ends 0.6–2.0 %, 5 % within 0.4 %.
+    # The filter fuses the edges alone (flightpose.track.inputs.EdgeInformation), weighed against this
+    # prior. Measured on validation, eval --track (the loop's answers, ADD-0.1d): trackval 91.2 → 91.7 (far
+    # 67.9 → 70.5), valearth10 98.8 → 99.6 at 0.01; 90.3 and 99.2 at 0.02; held out (seeds 7711 at 10 Hz,
+    # 7712 at 5 Hz) 97.5 → 98.1 and 92.5 → 92.8 at 0.01. The answers beyond the χ²(6) 99.99 % bound: 25 → 22,
+    # 9 → 12, held out 20 → 25 and 36 → 40. Flooring the filter's own predicted range σ instead (the
+    # prediction itself less sure): 91.0 and 99.0 at 0.01, 91.3 and 98.8 at 0.02 (docs/results.md).
+    track_prior_range_floor: float | None = 0.01
     # The edges' systematic error: what no number of samples averages away (the mesh against the real
     # outline, the edge bias left after its correction, a self-consistent neighbouring fit). The edges'
     # information is bounded by a floor covariance added to their own: per axis ``floor_deg`` (degrees)

@@ -42,7 +42,14 @@ from flightpose.refine.config import RefineConfig, RefineResult
 from flightpose.refine.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
 from flightpose.refine.features import SilhouetteFeatures, project_samples
 from flightpose.refine.roi_pyramid import roi_pyramid
-from flightpose.refine.solver import final_result, fit_level, floor_covariance, jacobian, prior_information
+from flightpose.refine.solver import (
+    final_result,
+    fit_level,
+    floor_covariance,
+    jacobian,
+    prior_information,
+    range_floored,
+)
 from flightpose.refine.starts import alternative_poses, alternatives, restart
 
 __all__ = ["Refiner"]
@@ -94,6 +101,11 @@ class Refiner:
     def bias_px(self, K: np.ndarray, t: np.ndarray) -> float:
         """The expected outward offset of the image edge (``SilhouetteFeatures.bias_px``)."""
         return self.features.bias_px(K, t)
+
+    def track_prior(self, t: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+        """The prior covariance a fit from a filter's prediction at ``t`` (mm) is weighed against: the
+        prediction's ``covariance``, its range σ at least ``RefineConfig.track_prior_range_floor``."""
+        return range_floored(np.asarray(covariance, np.float64), t, self.config.track_prior_range_floor)
 
     def too_small(self, K: np.ndarray, t: np.ndarray) -> bool:
         """Whether the target at ``t`` is smaller on the image of camera ``K`` than the edge bias was

@@ -252,6 +252,21 @@ def posterior(
     return cov, information, rms
 
 
+def range_floored(covariance: np.ndarray, t: np.ndarray, fraction: float | None) -> np.ndarray:
+    """``covariance`` (6×6 over (rad, mm)) with its variance along the line of sight ``t`` (mm) raised to at
+    least (``fraction``·|t|)² (a copy; the matrix itself where ``fraction`` is None or already met)."""
+    z = float(np.linalg.norm(t))
+    if fraction is None or not (z > 0 and np.all(np.isfinite(covariance))):
+        return covariance
+    u = np.asarray(t, np.float64) / z
+    short = (fraction * z) ** 2 - float(u @ covariance[3:, 3:] @ u)
+    if short <= 0:
+        return covariance
+    out = np.array(covariance, np.float64)
+    out[3:, 3:] += short * np.outer(u, u)
+    return out
+
+
 def floor_covariance(c: RefineConfig, t: np.ndarray | None) -> np.ndarray | None:
     """The floor covariance (6×6 over (rad, mm)) of the edges at pose translation ``t`` (mm):
     ``floor_deg`` on each rotation axis, ``floor_lateral``·|t| across the line of sight and

@@ -456,11 +456,12 @@ class Tracker:
         measurement: EdgeInformation, P_bar: np.ndarray, y: np.ndarray, share: float = 1.0
     ) -> tuple[np.ndarray, np.ndarray]:
         """The update in information form (see ``update``'s docstring): (P⁺, δx), no inverse of the
-        edges' information needed. The edges' information vector is ``Iₑ(ẑ − x̄) = (Iₑ + P̄ₚₚ⁻¹) y``
-        (the refined pose is the MAP of the prediction and the edges); ``share`` < 1 fuses that
+        edges' information needed. The edges' information vector is ``Iₑ(ẑ − x̄) = (Iₑ + P₀⁻¹) y``
+        (the refined pose is the MAP of the prediction and the edges, weighed against the prior ``P₀`` the
+        refinement used: ``EdgeInformation.prior_covariance``, at least as wide as P̄ₚₚ); ``share`` < 1 fuses that
         fraction of the edges' information matrix and vector (``TrackConfig.edge_correlation_s``)."""
         Ie, Ppp = measurement.information, P_bar[:6, :6]
-        b = (Ie + np.linalg.inv(Ppp)) @ y
+        b = (Ie + np.linalg.inv(measurement.prior_covariance)) @ y
         if share < 1.0:
             Ie, b = Ie * share, b * share
         P = P_bar - P_bar[:, :6] @ np.linalg.solve(np.eye(6) + Ie @ Ppp, Ie @ P_bar[:6, :])
