@@ -613,7 +613,11 @@ def _budget_line(r: dict) -> list[str]:
     return [
         f"Flight budget (≥ {BUDGET_FPS:g} FPS and p99 ≤ {BUDGET_P99_MS:g} ms, or p99 ≤ {BUDGET_P99_SESSIONS:g}× "
         f"the session's p50): {v['fps']:.1f} FPS, p99 {v['p99_ms']:.1f} ms = {v['ratio']:.1f}× the session's p50 "
-        f"{session} — " + ("**met**" if v["met"] else "**not met**") + "."
+        f"{session}"
+        + (f", {v['superseded_frames']} frames superseded (no answer)" if v.get("superseded_frames") else "")
+        + " — "
+        + ("**met**" if v["met"] else "**not met**")
+        + "."
     ]
 
 

@@ -102,10 +102,18 @@ def latency_block(doc: dict) -> str:
                 _p(lat.get("total")),
                 f"{r['fps']:.1f}",
             ]
-            + (["–", "–"] if v is None else [f"{v['ratio']:.1f}", "met" if v["met"] else "not met"])
+            + (["–", "–"] if v is None else [f"{v['ratio']:.1f}", _verdict(v)])
         )
     header = ("path", "decode", "refine", "total", "FPS", "p99 / session p50", "budget")
     return markdown_table(header, rows)
+
+
+def _verdict(v: dict) -> str:
+    """The budget column: met / not met, with the frames that got no answer where there were any."""
+    if v["met"]:
+        return "met"
+    n = v.get("superseded_frames") or 0
+    return f"not met ({n} unanswered)" if n else "not met"
 
 
 def loop_block(doc: dict, name: str = "cube") -> str:
