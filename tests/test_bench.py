@@ -337,6 +337,12 @@ def test_a_paced_run_keeps_the_newest_frame_and_a_superseded_one_fails_the_budge
     }
     v = budget_verdict(result)
     assert v["ratio"] == 4.0 and not v["met"] and "superseded (no answer)" in format_budget(v)
+    from export.card import _budget_line
+    from export.readme import _verdict
+
+    n = pacing["superseded_frames"]  # the card and the README say why, too
+    assert f"{n} frames superseded (no answer) — **not met**" in _budget_line(result)[0]
+    assert _verdict(v) == f"not met ({n} unanswered)"
     runner = _SlowRunner()
     paced_run(runner, got, frames=20, duration_s=None, warmup=0, lockstep=True)
     assert len(runner.ran) == 20 and not runner.budgeted  # simulated time: every frame, no wall budget
