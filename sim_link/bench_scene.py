@@ -17,7 +17,9 @@ range closing from ``--far`` to ``--near`` diameters to a hold (``hold=True``: r
 eased to rest at both ends, so the bench's forwards-then-backwards play is an approach, a hold and a
 retreat a chaser can fly, not a range rate reversed within one frame). The sensor's JPEG quality is 85, not the training
 sets' 95: the sensor noise makes a 1024² frame ~250 kB at 95 and ~85 kB at 85, and the scene ships in
-the wheel. Deterministic: the same arguments write the same bytes.
+the wheel. Deterministic: the same arguments write the same bytes. The frames are binary JPEG data:
+short letter runs a text search finds in them (``rgb/000032.jpg``, ``rgb/000036.jpg``) are compressed
+pixels, not names; they stay as rendered so that the shipped scene is what this command writes.
 """
 
 from __future__ import annotations

@@ -281,7 +281,7 @@ class Estimator:
         R0, t0, cov0 = (np.asarray(v, np.float64) for v in prior_pose)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and in_front(t0)):
             return None
-        cov0 = self.refiner.track_prior(t0, cov0)  # the range no surer than the edges allow
+        cov0 = self.refiner.track_prior(t0, cov0)  # the range no surer than the edges allow (idempotent)
         # the refinement reads luminance only: a grey frame (the loop decodes tracked JPEGs to grey) is
         # refined as it is
         K = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)

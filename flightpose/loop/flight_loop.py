@@ -299,14 +299,16 @@ class FlightLoop:
         self, image, K, prediction: Prediction, budget_s
     ) -> tuple[PoseEstimate | None, FrameRecord, EdgeInformation | None]:
         """(estimate, record, the edges the filter fuses) of the refinement started from ``prediction``
-        (one start, its covariance the prior); (None, the attempt's record, None) where it did not hold
-        the target (not converged, a score under ``hold_score``, or edges that are not numbers)."""
+        (one start, its covariance the prior, as ``Refiner.track_prior`` weighs it); (None, the attempt's
+        record, None) where it did not hold the target (not converged, a score under ``hold_score``, or
+        edges that are not numbers)."""
         failed = FrameRecord(placed_by="track")
-        prior = (prediction.R, prediction.t, prediction.covariance)
+        # the prior the fit is weighed against, once: the filter recovers the edges against the same one
+        prior = self.estimator.refiner.track_prior(prediction.t, prediction.covariance)
         got = self.estimator.refine_from_prior(
             image,
             K,
-            prior,
+            (prediction.R, prediction.t, prior),
             budget_s,
             min_score=self.hold_score,
             failed=failed,
@@ -315,7 +317,6 @@ class FlightLoop:
         )
         if got is not None:
             estimate, record, result = got
-            prior = self.estimator.refiner.track_prior(prediction.t, prediction.covariance)  # the fit's own
             edges = edge_information(result.R, result.t, result.information, prior)
             if edges is not None:
                 return estimate, record, edges

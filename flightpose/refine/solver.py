@@ -254,13 +254,15 @@ def posterior(
 
 def range_floored(covariance: np.ndarray, t: np.ndarray, fraction: float | None) -> np.ndarray:
     """``covariance`` (6×6 over (rad, mm)) with its variance along the line of sight ``t`` (mm) raised to at
-    least (``fraction``·|t|)² (a copy; the matrix itself where ``fraction`` is None or already met)."""
+    least (``fraction``·|t|)² (a copy; the matrix itself where ``fraction`` is None or already met, to
+    rounding: flooring twice is flooring once)."""
     z = float(np.linalg.norm(t))
     if fraction is None or not (z > 0 and np.all(np.isfinite(covariance))):
         return covariance
     u = np.asarray(t, np.float64) / z
-    short = (fraction * z) ** 2 - float(u @ covariance[3:, 3:] @ u)
-    if short <= 0:
+    want = (fraction * z) ** 2
+    short = want - float(u @ covariance[3:, 3:] @ u)
+    if short <= 1e-12 * want:
         return covariance
     out = np.array(covariance, np.float64)
     out[3:, 3:] += short * np.outer(u, u)
