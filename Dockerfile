@@ -10,16 +10,19 @@ COPY pyproject.toml README.md ./
 COPY flightpose/ flightpose/
 COPY export/ export/
 COPY sim_link/ sim_link/
-# The runtime dependencies only: onnxruntime numpy opencv-python-headless pyzmq pydantic msgpack.
+# The runtime dependencies only: onnxruntime numpy opencv-python-headless pyzmq pydantic msgpack numba.
 RUN pip wheel --no-cache-dir --wheel-dir /wheels .
 
 FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
-    OMP_NUM_THREADS=2 OPENBLAS_NUM_THREADS=2
+    OMP_NUM_THREADS=2 OPENBLAS_NUM_THREADS=2 \
+    NUMBA_CACHE_DIR=/opt/flightpose/.numba
 COPY --from=build /wheels /wheels
 RUN pip install --no-cache-dir --no-index --find-links /wheels flightpose \
     && rm -rf /wheels \
-    && useradd --system --uid 10001 --home-dir /opt/flightpose --shell /usr/sbin/nologin flightpose
+    && useradd --system --uid 10001 --home-dir /opt/flightpose --shell /usr/sbin/nologin flightpose \
+    && python -c "import flightpose.refine.edge_search as e; e.warm()" \
+    && chown -R flightpose "$NUMBA_CACHE_DIR"
 COPY --chown=root:root models/ /opt/flightpose/models/
 USER flightpose
 WORKDIR /opt/flightpose

@@ -8,7 +8,17 @@ import numpy as np
 import pytest
 
 from export.refine_spec import choose_band, table_spread
-from flightpose.refine.edge_search import _labels, band_widths_px, median, normal_cdf, search_edges
+from flightpose.refine.edge_kernels import peak_search
+from flightpose.refine.edge_search import (
+    _labels,
+    band_widths_px,
+    median,
+    normal_cdf,
+    peaks_numpy,
+    search_edges,
+    step_positions,
+    step_positions_numpy,
+)
 
 OFFSETS = np.arange(-6, 7, dtype=np.float32)
 
@@ -118,3 +128,58 @@ def test_the_band_is_chosen_by_the_spread_it_leaves():
     assert band == 5.5
     assert spread[0.0] == pytest.approx(table_spread(by_band[0.0]))
     assert spread[5.5] < 0.3 * spread[0.0]
+
+
+@pytest.mark.parametrize("n", [1, 2, 63, 64, 65, 320])
+def test_the_compiled_profile_model_is_the_array_one(n):
+    """The kernel (``flightpose.refine.edge_kernels``) against the numpy fit it replaces, on profiles
+    of two blurred steps with noise, bands from none to wider than the line, peaks across it."""
+    rng = np.random.default_rng(n)
+    s = OFFSETS.astype(np.float64)
+    d = rng.uniform(-5.0, 5.0, n)
+    w = rng.choice([0.0, 0.7, 2.5, 4.0, 9.0], n)
+    levels = rng.uniform(0.0, 1.0, (n, 3))
+    x = (d[:, None] - s[None, :]) / 0.8
+    prof = levels[:, :1] + levels[:, 1:2] * normal_cdf(x) + levels[:, 2:] * normal_cdf(x - w[:, None] / 0.8)
+    prof += rng.normal(0.0, 0.02, prof.shape)
+    got = step_positions(prof, s, d, w)
+    want = step_positions_numpy(prof, s, d, w)
+    assert got.shape == (n,)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_the_compiled_profile_model_keeps_a_peak_it_cannot_fit():
+    """A profile holding NaN or ±∞ leaves its bare peak where it was (no table read outside the table),
+    the other points fitted as ever; no points, no offsets."""
+    s = OFFSETS.astype(np.float64)
+    prof = np.tile(np.where(s < 0.5, 1.0, 0.0), (3, 1))
+    prof[0, 4], prof[1, 7] = np.nan, np.inf
+    d = np.array([0.2, 0.4, 0.3])
+    got = step_positions(prof, s, d, np.full(3, 2.0))
+    assert got[0] == d[0] and got[1] == d[1]
+    assert abs(got[2] - 0.5) < 0.2
+    assert step_positions(np.zeros((0, 13)), s, np.zeros(0), np.zeros(0)).shape == (0,)
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_the_compiled_peak_search_is_the_array_one(weighted):
+    """The kernel (``edge_kernels.peak_search``) against its numpy version, on noisy profiles of steps of
+    either sign on four model edges, flat lines without a peak among them, with and without region
+    weights: the same peaks, found flags and strengths."""
+    rng = np.random.default_rng(7 + weighted)
+    n, s = 200, OFFSETS
+    edge_of = np.repeat(np.arange(4), n // 4)
+    x0 = rng.uniform(-4.0, 4.0, n)
+    sign = np.where(rng.random(n) < 0.7, 1.0, -1.0) * np.where(edge_of % 2, 1.0, -1.0)
+    prof = (sign[:, None] * normal_cdf((x0[:, None] - s[None, :]) / 0.9)).astype(np.float32)
+    prof += rng.normal(0.0, 0.05, prof.shape).astype(np.float32)
+    prof[::17] = 0.25  # no peak at all
+    prior = np.exp(-0.5 * (s[1:-1] / 6.0) ** 2).astype(np.float64)
+    region = rng.uniform(0.0, 1.0, (n, len(s) - 2)) if weighted else None
+    kernel_region = np.ones((0, 0)) if region is None else region
+    got = peak_search(prof, s, prior, kernel_region, edge_of, 4, 0.1)
+    want = peaks_numpy(prof, s, prior, region, edge_of, 0.1)
+    np.testing.assert_allclose(got[0], want[0], atol=1e-5)
+    np.testing.assert_array_equal(got[1], want[1])
+    np.testing.assert_allclose(got[2], want[2], rtol=1e-6)
+    assert 0 < got[1].sum() < n

@@ -150,3 +150,24 @@ def test_close_stops_the_worker_and_frees_the_frame_slots(pooled):
         with pytest.raises(FileNotFoundError):
             shared_memory.SharedMemory(name=name)
     pool.close()  # twice is harmless
+
+
+def test_a_dropped_start_stops_in_the_worker_and_no_later_one_does(pooled):
+    """A frame's search that ended without its worker's starts drops them (``StartPool.drop``): the
+    worker stops each at its next iteration (out of time, no iteration run when dropped before it
+    began), and the next frame's start runs in full."""
+    frame, R0, t0 = _face_on_with_dark_sides()
+    pool = pooled.pool
+    pool.load(frame.image)
+    os.kill(pool._proc.pid, signal.SIGSTOP)  # the job queued, not yet begun
+    try:
+        dropped = pool.submit(frame.K, R0, t0, None, t0, None)
+        pool.drop()
+    finally:
+        os.kill(pool._proc.pid, signal.SIGCONT)
+    res = pool.result(dropped, None)
+    assert res.out_of_time and res.iterations == 0
+    pool.load(frame.image)
+    kept = pool.result(pool.submit(frame.K, R0, t0, None, t0, None), None)
+    alone = Refiner(pooled.model, FULL, band_mm=BAND_MM)._refine_one(frame.image, frame.K, R0, t0, prior_t=t0)
+    assert not kept.out_of_time and kept.iterations > 0 and kept.same_answer(alone)

@@ -40,10 +40,14 @@ import math
 import cv2
 import numpy as np
 
+from flightpose.refine.edge_kernels import peak_search, step_positions_kernel
+
 #: the optics blur (Gaussian σ, pixels of the level, the profile's linear interpolation included) the
 #: profile model chooses from per call, judging it on at most SIGMA_POINTS evenly spread points
 SIGMAS_PX = (0.45, 0.55, 0.65, 0.75, 0.85, 0.95, 1.05, 1.2, 1.35, 1.5)
 SIGMA_POINTS = 64
+_SIGMAS = np.asarray(SIGMAS_PX, np.float64)
+_NO_REGION = np.ones((0, 0))  # peak_search's region weights where there are none
 
 
 def normal_cdf(x: np.ndarray) -> np.ndarray:
@@ -160,29 +164,15 @@ def search_edges(
     peak's response before the polarity vote and the choice."""
     s = offsets
     prof = profiles(image, p, n, s)
-    g = 0.5 * (prof[:, 2:] - prof[:, :-2])  # at offsets s[1:-1], positive: brighter outward
-    prior = np.exp(-0.5 * (s[1:-1] / float(search_px)) ** 2)[None, :]
-    if region is not None:
-        prior = prior * region
-    rows = np.arange(len(p))
+    prior = np.exp(-0.5 * (s[1:-1] / float(search_px)) ** 2)
     edge_of = _labels(edge_ids)
-    mag = np.abs(g)
     # the noise of the derivative, from the lines' outer ends (mostly what lies behind the target:
     # black space, or the Earth, whose texture then raises the bar as it should)
-    noise = 1.4826 * median(mag[:, -3:]) + 1e-6
-    peak = np.zeros_like(mag, bool)
-    peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] >= mag[:, 2:])
-    resp = np.where(peak, mag, 0.0) * prior
-    j = np.argmax(resp, axis=1)
-    # each model edge's polarity: the strength-weighted vote of its points' peaks
-    vote = np.bincount(edge_of, weights=np.sign(g[rows, j]) * mag[rows, j])
-    polarity = np.where(vote >= 0, 1.0, -1.0)[edge_of]
-    resp = np.where(peak & (np.sign(g) == polarity[:, None]), mag, 0.0) * prior
-    j = np.argmax(resp, axis=1)
-    step = float(s[1] - s[0])
-    d = (s[1:-1][j] + _subpixel(mag, j) * step).astype(np.float64)
-    strength = mag[rows, j]
-    found = (resp[rows, j] > 0) & (strength > noise_k * noise)
+    noise = 1.4826 * median(np.abs(0.5 * (prof[:, -3:] - prof[:, -5:-2]))) + 1e-6
+    weights = _NO_REGION if region is None else np.ascontiguousarray(region, np.float64)
+    d, found, strength = peak_search(
+        prof, s, prior.astype(np.float64), weights, edge_of, int(edge_of.max(initial=0)) + 1, noise_k * noise
+    )
     if bias is None:
         bias = np.zeros(len(p))
         if band_px is not None:
@@ -191,6 +181,25 @@ def search_edges(
                 prof_k = prof[k].astype(np.float64)
                 bias[k] = d[k] - step_positions(prof_k, s.astype(np.float64), d[k], band_px[k])
     return d - np.where(found, bias, 0.0), found, strength, bias
+
+
+def peaks_numpy(prof, s, prior, region, edge_of, floor):
+    """``edge_kernels.peak_search`` written in numpy: the array version the kernel is tested against."""
+    g = 0.5 * (prof[:, 2:] - prof[:, :-2])  # at offsets s[1:-1], positive: brighter outward
+    prior = prior[None, :] if region is None else prior[None, :] * region
+    rows = np.arange(len(prof))
+    mag = np.abs(g)
+    peak = np.zeros_like(mag, bool)
+    peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] >= mag[:, 2:])
+    resp = np.where(peak, mag, 0.0) * prior
+    j = np.argmax(resp, axis=1)
+    vote = np.bincount(edge_of, weights=np.sign(g[rows, j]) * mag[rows, j])
+    polarity = np.where(vote >= 0, 1.0, -1.0)[edge_of]
+    resp = np.where(peak & (np.sign(g) == polarity[:, None]), mag, 0.0) * prior
+    j = np.argmax(resp, axis=1)
+    d = (s[1:-1][j] + _subpixel(mag, j) * float(s[1] - s[0])).astype(np.float64)
+    strength = mag[rows, j]
+    return d, (resp[rows, j] > 0) & (strength > floor), strength
 
 
 def _steps_at(s: np.ndarray, s0: np.ndarray, w: np.ndarray, sigma) -> tuple[np.ndarray, np.ndarray]:
@@ -247,6 +256,35 @@ def _gauss_newton(prof, s, s0, w, window, sigma, iterations: int):
 
 
 def step_positions(prof: np.ndarray, s: np.ndarray, d: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The silhouette step's offsets ``s₀`` (N,) under the two-step profile model
+    (``step_positions_numpy``), compiled: ``flightpose.refine.edge_kernels``."""
+    f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
+    if len(d) == 0:
+        return np.zeros(0)
+    return step_positions_kernel(
+        f64(prof),
+        f64(s),
+        f64(d),
+        f64(w),
+        _SIGMAS,
+        SIGMA_POINTS,
+        _CDF_TABLE,
+        _CDF_SLOPE,
+        _PDF_TABLE,
+        _PDF_SLOPE,
+    )
+
+
+def warm() -> None:
+    """Compile (or load from numba's cache) the search's kernels now, not at the first frame: for the
+    refinement's float32 profiles, with and without region weights, and the profile model's fit."""
+    prof, s = np.zeros((2, 13), np.float32), np.arange(-6.0, 7.0, dtype=np.float32)
+    for region in (_NO_REGION, np.ones((2, 11))):
+        peak_search(prof, s, np.ones(11), region, np.zeros(2, np.int64), 1, 0.0)
+    step_positions(np.zeros((2, 13)), np.arange(-6.0, 7.0), np.zeros(2), np.ones(2))
+
+
+def step_positions_numpy(prof: np.ndarray, s: np.ndarray, d: np.ndarray, w: np.ndarray) -> np.ndarray:
     """The silhouette step's offsets ``s₀`` (N,) under the two-step profile model, from the profiles
     ``prof`` (N, M) sampled at ``s`` (M,), their bare peaks ``d`` (N,) and the band widths ``w`` (N,)
     (module docstring): the least-squares ``s₀`` from the bare peak (Gauss-Newton, the blur chosen

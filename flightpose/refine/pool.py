@@ -15,7 +15,10 @@ so the pool is one worker *process* holding a copy of the refiner:
   rule reaches them, so an alternative of the worker's that ends the search spares it a fit); a first start that does not converge has its restarts fitted in waves of two, one here and
   one there; the starts' rule is then applied to their results in their order, so a frame's answer is
   the sequential search's, bit for bit, wherever the deadline leaves every start its time;
-- a job carries the frame's deadline: the worker's fit stops at it as this process's would;
+- a job carries the frame's deadline: the worker's fit stops at it as this process's would; the jobs a
+  frame's search ended without (its speculative start, when the first start settles the frame) are
+  dropped (``StartPool.drop``): the worker stops them at their next iteration rather than spend the
+  core on them while this process goes on to the next frame;
 - a worker that has died, or does not answer by the deadline, is not waited for: its starts count as
   out of time (``RefineResult.out_of_time``); a dead worker's pool, or one whose job without a deadline
   took over ``STALL_S``, or that ``LATE_IN_A_ROW`` deadlines in a row found unanswered, answers ``alive``
@@ -47,8 +50,9 @@ STALL_S = 10.0
 LATE_IN_A_ROW = 3
 
 
-def _work(refiner, conn) -> None:  # pragma: no cover - runs in the worker process
-    """The worker's loop: (job, slot name, shape, dtype, K, R, t, info, prior_t, deadline) → (job, result)."""
+def _work(refiner, conn, dropped) -> None:  # pragma: no cover - runs in the worker process
+    """The worker's loop: (job, slot name, shape, dtype, K, R, t, info, prior_t, deadline) → (job, result);
+    a job numbered at most ``dropped.value`` (shared with the parent) stops at its next iteration."""
     as_worker()
     limit_threads(1)
     slots: dict[str, shared_memory.SharedMemory] = {}
@@ -65,7 +69,16 @@ def _work(refiner, conn) -> None:  # pragma: no cover - runs in the worker proce
             slots[name] = shared_memory.SharedMemory(name=name)  # the parent's resource tracker: shared
         image = np.ndarray(shape, dtype, buffer=slots[name].buf)
         try:
-            res = refiner._refine_one(image, K, R, t, info, prior_t=prior_t, deadline=deadline)
+            res = refiner._refine_one(
+                image,
+                K,
+                R,
+                t,
+                info,
+                prior_t=prior_t,
+                deadline=deadline,
+                stop=lambda job=job: dropped.value >= job,
+            )
         except Exception as exc:  # a fit that raises answers as one that failed, the reason kept
             res = exc
         conn.send((job, res))
@@ -82,7 +95,11 @@ class StartPool:
         self.config = refiner.config
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_work, args=(refiner, child), daemon=True, name="flightpose-refine")
+        # the jobs numbered up to this one are no longer wanted (``drop``): the worker stops fitting them
+        self._dropped = ctx.RawValue("q", -1)
+        self._proc = ctx.Process(
+            target=_work, args=(refiner, child, self._dropped), daemon=True, name="flightpose-refine"
+        )
         self._proc.start()
         child.close()
         self._slots: list[shared_memory.SharedMemory | None] = [None, None]
@@ -120,6 +137,14 @@ class StartPool:
             self._slots[self._turn] = shm
         np.ndarray(image.shape, image.dtype, buffer=shm.buf)[...] = image
         self._frame = (shm.name, image.shape, image.dtype.str)
+
+    def drop(self) -> None:
+        """The jobs submitted so far are no longer wanted (a frame's search ended without them: its
+        speculative start): the worker stops each at its next iteration, so it does not spend the
+        core on them while this process goes on to the next frame. Their answers are read off the pipe
+        and dropped as ever; no later job is touched."""
+        if self._pending:
+            self._dropped.value = max(self._pending)
 
     def submit(self, K, R, t, info, prior_t, deadline) -> int | None:
         """Queue one start on the loaded frame; its job number, or None when the worker is gone."""

@@ -38,6 +38,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from flightpose.refine import edge_search
 from flightpose.refine.config import RefineConfig, RefineResult
 from flightpose.refine.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
 from flightpose.refine.features import SilhouetteFeatures, project_samples
@@ -79,6 +80,8 @@ class Refiner:
         d = np.sqrt(np.array([a, a, a, b, b, b]))
         self.covariance_factor = np.outer(d, d)
         self.features = SilhouetteFeatures(model, self.config, edge_bias, band_mm)
+        if self.features.band_mm > 0.0:  # the profile model's kernel compiled now, not at the first frame
+            edge_search.warm()
         g = model.response_gamma
         self.lut = ((np.arange(256, dtype=np.float32) / 255.0) ** np.float32(g)).astype(np.float32)
         self.diameter = self.features.diameter  # the mesh's box diagonal: what schedules the levels
@@ -257,10 +260,10 @@ class Refiner:
         if best.converged and try_alternatives is not None:
             further = try_alternatives
         if best.out_of_time or not further:
-            return best
+            return self._dropping(best, shared)
         one = time.perf_counter() - started
-        if shared:
-            return self._shared_search(image, K, R0, t0, info, best, one, deadline, first_job)
+        if shared:  # the worker's starts the search ended without are dropped
+            return self._dropping(self._shared_search(image, K, R0, t0, info, best, one, deadline, first_job))
 
         def fit(R: np.ndarray, t: np.ndarray) -> RefineResult:  # a further start, the prior's t still t0
             return self._refine_one(image, K, R, t, info, prior_t=t0)
@@ -279,6 +282,12 @@ class Refiner:
         pool = self.pool
         live = pool is not None and pool.alive and pool.config is self.config  # the worker's settings
         return plain and self.config.restarts and live
+
+    def _dropping(self, res: RefineResult, shared: bool = True) -> RefineResult:
+        """``res``, the pool's jobs that the search ended without dropped when it ``shared`` the frame."""
+        if shared and self.pool is not None:
+            self.pool.drop()
+        return res
 
     def _speculate(self, image, K, R0, t0, info) -> int | None:
         """The frame into the pool and its first alternative start submitted, before the first start runs
@@ -318,12 +327,12 @@ class Refiner:
         return replace(res, starts=1 + n)
 
     def _refine_one(
-        self, image, K, R0, t0, info=None, prior_t=None, deadline=None, extent_px=None
+        self, image, K, R0, t0, info=None, prior_t=None, deadline=None, extent_px=None, stop=None
     ) -> RefineResult:
         """One start. ``info``: the prior's information matrix about (R0, ``prior_t`` or t0). Past
-        ``deadline`` (``time.perf_counter`` seconds) no further iteration runs: the result is scored where
-        the fit stands, marked ``out_of_time`` (a frame's budget bounds the refinement, not only its
-        restarts)."""
+        ``deadline`` (``time.perf_counter`` seconds), or once ``stop()`` is true, no further iteration
+        runs: the result is scored where the fit stands, marked ``out_of_time`` (a frame's budget bounds
+        the refinement, not only its restarts)."""
         tp = t0 if prior_t is None else prior_t
         failed = RefineResult(R0, t0, 0.0, 0, False, np.full((6, 6), np.inf), float("nan"), 0)
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and t0[2] > 0):
@@ -340,7 +349,7 @@ class Refiner:
             cache = {}
             finest = lv == levels[-1]  # the profile model where it decides the pose
             R, t, n, late = fit_level(
-                self.features, pyramid[lv], R, t, R0, tp, info, cache, deadline, finest, lv - levels[-1]
+                self.features, pyramid[lv], R, t, R0, tp, info, cache, deadline, finest, lv - levels[-1], stop
             )
             its += n
             if late:

@@ -124,18 +124,20 @@ def fit_level(
     deadline=None,
     profile=True,
     coarseness: int = 0,
+    stop=None,
 ):
     """The iterations at one pyramid level from pose (R, t): robust Gauss-Newton (Levenberg-Marquardt
     damped; the MAP with the start's prior about (R0, ``tp``) when ``info``), the silhouette
     re-sampled once the pose has moved ``resample_px``, until a step moves no point ``stop_px``.
-    Returns the pose, the iterations taken and whether ``deadline`` stopped them; ``cache`` keeps the
+    Returns the pose, the iterations taken and whether ``deadline`` (or ``stop()``: a fit nobody waits
+    for any longer) stopped them; ``cache`` keeps the
     level's shading judgement and its region model; ``profile`` False: the bare peak (a coarse level);
     ``coarseness``: the levels between this one and the finest (the region term's temperature)."""
     c = features.config
     its, late = 0, False
     samples, moved, bias = None, 0.0, None
     for _ in range(c.iterations):
-        if deadline is not None and time.perf_counter() > deadline:
+        if (deadline is not None and time.perf_counter() > deadline) or (stop is not None and stop()):
             late = True
             break
         if samples is None or moved > c.resample_px:  # visibility re-drawn when the pose moved

@@ -1,0 +1,223 @@
+"""The edge's profile model compiled (numba): ``step_positions``, point by point in one pass.
+
+The model and its fit are ``flightpose.refine.edge_search``'s (its module docstring): per point the two
+steps' levels by linear least squares (their 3×3 normal equations in closed form), the silhouette step
+``s₀`` by Gauss-Newton with the levels re-solved, the blur chosen from ``SIGMAS_PX`` on at most
+``SIGMA_POINTS`` evenly spread points. Written in numpy the fit is a few hundred array operations on
+arrays of a few thousand numbers, run once per sampling of every start: their call overhead, not their
+arithmetic, was a fifth of a refinement's time. Here each point's profile is read once per step, in
+the same order of operations; ``edge_search.step_positions_numpy`` is the array version it is tested
+against (``tests/test_edge_search.py``). The functions compile at their first call (~2 s) into numba's
+cache (beside this file, or ``NUMBA_CACHE_DIR``), which later processes load (~0.1 s); where no cache
+location is writable they compile in every process.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["peak_search", "step_positions_kernel"]
+
+
+def njit(**options):
+    """``numba.njit`` with its on-disk cache where one can be written (numba refuses a cached function
+    whose file has no writable cache location: a read-only install without ``NUMBA_CACHE_DIR``)."""
+
+    def compiled(function):
+        try:
+            return numba.njit(cache=True, **options)(function)
+        except RuntimeError:
+            return numba.njit(**options)(function)
+
+    return compiled
+
+
+@njit(inline="always")
+def _read(table, slope, x):
+    """The tabulated function at ``x`` (index and fraction as ``edge_search._table_at``)."""
+    t = (x + 8.0) * 256.0
+    top = table.shape[0] - 1.0
+    if t > top:
+        t = top
+    elif not t >= 0.0:  # below the table, or NaN: its first entry (never an index outside it)
+        t = 0.0
+    i = int(t)
+    return table[i] + (t - i) * slope[i]
+
+
+@njit()
+def _levels(prof, s, lo, hi, s0, w, sigma, cdf, cdf_slope, c1, c2, with_cost):
+    """The two-step model's levels (k0, k1, k2) at ``s₀`` under ``σ`` over the window [lo, hi] of one
+    profile, and its squared residual there (0 without ``with_cost``); ``c1``, ``c2`` (M,) receive the
+    steps' Φ at each sample of the window."""
+    a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+    for j in range(s.shape[0]):
+        if s[j] < lo or s[j] > hi:
+            continue
+        u = (s0 - s[j]) / sigma
+        p = _read(cdf, cdf_slope, u)
+        q = _read(cdf, cdf_slope, u - w / sigma)
+        c1[j] = p
+        c2[j] = q
+        y = prof[j]
+        a00 += 1.0
+        a01 += p
+        a02 += q
+        a11 += p * p
+        a12 += p * q
+        a22 += q * q
+        b0 += y
+        b1 += p * y
+        b2 += q * y
+    a00 += 1e-6
+    a11 += 1e-6
+    a22 += 1e-6
+    m00, m01, m02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    m11, m12, m22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    det = a00 * m00 + a01 * m01 + a02 * m02
+    inv = 1.0 / (det if abs(det) > 1e-12 else 1e-12)
+    k0 = (m00 * b0 + m01 * b1 + m02 * b2) * inv
+    k1 = (m01 * b0 + m11 * b1 + m12 * b2) * inv
+    k2 = (m02 * b0 + m12 * b1 + m22 * b2) * inv
+    cost = 0.0
+    if with_cost:
+        for j in range(s.shape[0]):
+            if s[j] < lo or s[j] > hi:
+                continue
+            r = prof[j] - (k0 + k1 * c1[j] + k2 * c2[j])
+            cost += r * r
+    return k0, k1, k2, cost
+
+
+@njit()
+def _gauss_newton(prof, s, lo, hi, s0, w, sigma, iterations, cdf, cdf_slope, pdf, pdf_slope, c1, c2):
+    """``iterations`` Gauss-Newton steps on one profile's ``s₀``, the levels re-solved at each."""
+    for _ in range(iterations):
+        k0, k1, k2, _cost = _levels(prof, s, lo, hi, s0, w, sigma, cdf, cdf_slope, c1, c2, False)
+        num = den = 0.0
+        for j in range(s.shape[0]):
+            if s[j] < lo or s[j] > hi:
+                continue
+            u = (s0 - s[j]) / sigma
+            J = (k1 * _read(pdf, pdf_slope, u) + k2 * _read(pdf, pdf_slope, u - w / sigma)) / sigma
+            num += J * (prof[j] - (k0 + k1 * c1[j] + k2 * c2[j]))
+            den += J * J
+        step = num / den if den > 1e-12 else 0.0
+        if step > 0.5:  # clipped to half a sample; a NaN passes, as numpy's clip lets it
+            step = 0.5
+        elif step < -0.5:
+            step = -0.5
+        s0 += step
+    return s0
+
+
+@njit()
+def step_positions_kernel(prof, s, d, w, sigmas, sigma_points, cdf, cdf_slope, pdf, pdf_slope):
+    """``edge_search.step_positions`` (its docstring): ``prof`` (N, M) float64 profiles sampled at ``s``
+    (M,), their bare peaks ``d`` (N,) and band widths ``w`` (N,); ``sigmas`` the blurs to choose from,
+    judged on at most ``sigma_points`` points; the Φ and φ tables with their slopes."""
+    n = d.shape[0]
+    out = np.empty(n)
+    lo = np.empty(n)
+    hi = np.empty(n)
+    sigma = sigmas[sigmas.shape[0] // 2]
+    top = s[s.shape[0] - 1]
+    c1 = np.empty(s.shape[0])  # the steps' Φ along the profile being fitted
+    c2 = np.empty(s.shape[0])
+    for i in range(n):
+        inner = w[i] < top - 1.0
+        lo[i] = d[i] - w[i] - 2.0
+        hi[i] = d[i] + (w[i] if inner else 0.0) + 2.5
+        start = d[i]
+        if inner:  # the peak may be the band's inner step: that reading where it fits far better
+            cost0 = _levels(prof[i], s, lo[i], hi[i], d[i], w[i], sigma, cdf, cdf_slope, c1, c2, True)[3]
+            _, k1, k2, cost1 = _levels(
+                prof[i], s, lo[i], hi[i], d[i] + w[i], w[i], sigma, cdf, cdf_slope, c1, c2, True
+            )
+            if cost1 < 0.5 * cost0 and abs(k1) > 0.25 * abs(k2):
+                start = d[i] + w[i]
+        out[i] = _gauss_newton(
+            prof[i], s, lo[i], hi[i], start, w[i], sigma, 2, cdf, cdf_slope, pdf, pdf_slope, c1, c2
+        )
+    # the blur: the camera's, shared by the points; judged on at most sigma_points of them
+    m = min(n, sigma_points)
+    spacing = (n - 1) / (m - 1) if m > 1 else 0.0  # np.linspace(0, n − 1, m)'s, truncated, distinct
+    best, best_cost = 0, math.inf
+    for q in range(sigmas.shape[0]):
+        total = 0.0
+        last = -1
+        for r in range(m):
+            i = n - 1 if r == m - 1 else int(r * spacing)
+            if i == last:
+                continue
+            last = i
+            total += _levels(prof[i], s, lo[i], hi[i], out[i], w[i], sigmas[q], cdf, cdf_slope, c1, c2, True)[
+                3
+            ]
+        if total < best_cost:
+            best, best_cost = q, total
+    for i in range(n):
+        s0 = _gauss_newton(
+            prof[i], s, lo[i], hi[i], out[i], w[i], sigmas[best], 2, cdf, cdf_slope, pdf, pdf_slope, c1, c2
+        )
+        # a step the fit could not place stays at its bare peak
+        out[i] = s0 if (math.isfinite(s0) and abs(s0 - d[i]) <= w[i] + 1.5) else d[i]
+    return out
+
+
+@njit()
+def peak_search(prof, s, prior, region, edge_of, n_edges, floor):
+    """``edge_search.search_edges``'s peaks (its docstring): per point of ``prof`` (N, M), sampled at
+    ``s`` (M,), its central derivative's local maxima of |g| weighted by ``prior`` (M − 2,) and, where
+    ``region`` is (N, M − 2), by it; each model edge's polarity (``edge_of`` (N,) labels 0..``n_edges`` − 1)
+    the strength-weighted vote of its points' strongest peaks; then the strongest peak of that sign, its
+    parabola's sub-pixel offset. Returns (d (N,), found (N,): a peak of the sign above ``floor`` (the
+    noise bar), strength (N,): |g| there)."""
+    n, m = prof.shape
+    k = m - 2
+    weighted = region.shape[0] == n
+    mag = np.empty((n, k))
+    g = np.empty((n, k))
+    resp = np.empty((n, k))
+    vote = np.zeros(n_edges)
+    for i in range(n):
+        best, jb = -1.0, 0
+        for j in range(k):
+            gj = 0.5 * (prof[i, j + 2] - prof[i, j])
+            g[i, j] = gj
+            mag[i, j] = abs(gj)
+        for j in range(k):
+            r = 0.0
+            if 0 < j < k - 1 and mag[i, j] >= mag[i, j - 1] and mag[i, j] >= mag[i, j + 1]:
+                r = mag[i, j] * (prior[j] * region[i, j] if weighted else prior[j])
+            resp[i, j] = r
+            if r > best:
+                best, jb = r, j
+        if g[i, jb] > 0.0:
+            vote[edge_of[i]] += mag[i, jb]
+        elif g[i, jb] < 0.0:
+            vote[edge_of[i]] -= mag[i, jb]
+    d = np.empty(n)
+    found = np.empty(n, np.bool_)
+    strength = np.empty(n)
+    step = s[1] - s[0]
+    for i in range(n):
+        sign = 1.0 if vote[edge_of[i]] >= 0.0 else -1.0
+        best, jb = -1.0, 0
+        for j in range(k):
+            r = resp[i, j] if (g[i, j] > 0.0 if sign > 0.0 else g[i, j] < 0.0) else 0.0
+            if r > best:
+                best, jb = r, j
+        frac = 0.0
+        if 0 < jb < k - 1:
+            a, b, c = mag[i, jb - 1], mag[i, jb], mag[i, jb + 1]
+            den = a - 2.0 * b + c
+            if abs(den) > 1e-12:
+                frac = min(max(0.5 * (a - c) / den, -0.5), 0.5)
+        d[i] = s[jb + 1] + frac * step
+        strength[i] = mag[i, jb]
+        found[i] = best > 0.0 and mag[i, jb] > floor
+    return d, found, strength
