@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -125,3 +126,24 @@ def test_the_region_term_reads_colour_only_when_on(refiner):
     plain = roi_pyramid(frame.image, K, box, levels, off.lut, colour=False)[levels[-1]]
     assert plain.colour is None
     assert off.features.region_model(on, R, t) is None
+
+
+@pytest.mark.parametrize("grey", [False, True])
+def test_the_compiled_line_weights_are_the_array_ones(grey):
+    """``RegionModel.line_weights`` (the kernel the refinement reads) against ``contour_weights`` of
+    ``profiles``, on the limb scene's colour frame and its grey twin, lines at random points and
+    directions, some reaching past the frame (the nearest pixel clamped to it)."""
+    image, mask = _limb_image()
+    rng = np.random.default_rng(3)
+    image = np.clip(image + rng.normal(0.0, 20.0, image.shape), 0, 255).astype(np.uint8)
+    if grey:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    model = RegionModel.build(image, mask, ring_px=10, clip=3.0)
+    p = rng.uniform(-2.0, 50.0, (90, 2))
+    a = rng.uniform(0.0, 2.0 * np.pi, 90)
+    n = np.stack([np.cos(a), np.sin(a)], 1)
+    offsets = np.arange(-6.0, 7.0, dtype=np.float32)
+    got = model.line_weights(image, p, n, offsets, 2.5)
+    want = contour_weights(model.profiles(image, p, n, offsets), 2.5)
+    assert got.shape == (90, 11)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)

@@ -19,7 +19,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["peak_search", "step_positions_kernel"]
+__all__ = ["line_weights", "peak_search", "step_positions_kernel"]
 
 
 def njit(**options):
@@ -221,3 +221,39 @@ def peak_search(prof, s, prior, region, edge_of, n_edges, floor):
         strength[i] = mag[i, jb]
         found[i] = best > 0.0 and mag[i, jb] > floor
     return d, found, strength
+
+
+@njit()
+def line_weights(colour, grey, p, n, offsets, log_odds, shift, temperature):
+    """``region.contour_weights`` of ``RegionModel.profiles`` (their docstrings) in one pass: per line
+    of point ``p`` (N, 2) along normal ``n`` (N, 2), the log-odds of the colour (uint8 (H, W, 3) BGR, or
+    ``grey`` (H, W, 1); ``shift`` the bits a channel's bin drops) at the nearest pixel of each of ``offsets``
+    (M,), their running sum before each derivative sample, and its weight against the line's best,
+    ``exp((ℓ − max ℓ) / temperature)``: (N, M − 2)."""
+    h, w = colour.shape[0], colour.shape[1]
+    m = offsets.shape[0]
+    bits = 8 - shift
+    out = np.empty((p.shape[0], m - 2))
+    for i in range(p.shape[0]):
+        cum = 0.0
+        for j in range(m - 2):
+            x = int(math.floor(p[i, 0] + offsets[j] * n[i, 0]))
+            y = int(math.floor(p[i, 1] + offsets[j] * n[i, 1]))
+            x = min(max(x, 0), w - 1)
+            y = min(max(y, 0), h - 1)
+            if grey:
+                b = colour[y, x, 0] >> shift
+            else:
+                b = (
+                    ((colour[y, x, 0] >> shift) << (2 * bits))
+                    | ((colour[y, x, 1] >> shift) << bits)
+                    | (colour[y, x, 2] >> shift)
+                )
+            cum += log_odds[b]
+            out[i, j] = cum
+        top = out[i, 0]
+        for j in range(1, m - 2):
+            top = max(top, out[i, j])
+        for j in range(m - 2):
+            out[i, j] = math.exp((out[i, j] - top) / temperature)
+    return out

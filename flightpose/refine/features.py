@@ -47,7 +47,7 @@ import numpy as np
 from flightpose.refine.config import RefineConfig
 from flightpose.refine.edge_model import EdgeModel
 from flightpose.refine.edge_search import band_widths_px, median, search_edges
-from flightpose.refine.region import RegionModel, contour_weights
+from flightpose.refine.region import RegionModel
 
 __all__ = ["SilhouetteFeatures", "project_samples"]
 
@@ -312,8 +312,9 @@ class SilhouetteFeatures:
         if region is None:
             return None
         c = self.config
-        lo = region.profiles(L.colour, p, n, self.offsets)
-        return contour_weights(lo, c.region_temperature * c.region_coarse_factor**coarseness)
+        return region.line_weights(
+            L.colour, p, n, self.offsets, c.region_temperature * c.region_coarse_factor**coarseness
+        )
 
     def band_px(self, samples, R: np.ndarray, t: np.ndarray, K: np.ndarray, n: np.ndarray):
         """The samples' band widths for the profile model (pixels of camera ``K``); None without a band."""

@@ -30,6 +30,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from flightpose.refine.edge_kernels import line_weights
+
 __all__ = ["RegionModel"]
 
 #: bins a channel: colour frames 8 (512 bins), grey frames 32
@@ -92,6 +94,23 @@ class RegionModel:
         x = np.clip(np.floor(pos[..., 0]).astype(np.int64), 0, w - 1)
         y = np.clip(np.floor(pos[..., 1]).astype(np.int64), 0, h - 1)
         return self.log_odds[_bin_index(colour[y, x])]
+
+    def line_weights(
+        self, colour: np.ndarray, p: np.ndarray, n: np.ndarray, offsets: np.ndarray, temperature
+    ):
+        """``contour_weights(self.profiles(colour, p, n, offsets), temperature)``, compiled
+        (``flightpose.refine.edge_kernels.line_weights``): what the refinement reads every iteration."""
+        grey = colour.ndim == 2
+        return line_weights(
+            colour[..., None] if grey else colour,
+            grey,
+            np.ascontiguousarray(p, np.float64),
+            np.ascontiguousarray(n, np.float64),
+            offsets,
+            self.log_odds,
+            GREY_SHIFT if grey else COLOUR_SHIFT,
+            float(temperature),
+        )
 
 
 def contour_weights(log_odds: np.ndarray, temperature: float) -> np.ndarray:
