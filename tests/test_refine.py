@@ -98,6 +98,23 @@ def test_the_jacobian_is_the_derivative_of_the_normal_offsets(refiner):
         assert np.max(np.abs(numeric - J[:, k])) <= 1e-4 * np.max(np.abs(J[:, k]))
 
 
+def test_the_compiled_projection_is_the_array_one(refiner):
+    """``features.project_samples`` (compiled) against its numpy version: the silhouette samples of a
+    near and a far pose, projected at a pose turned and moved off the one they were drawn at."""
+    from flightpose.refine.features import project_samples, project_samples_numpy
+
+    for depth in (1.5, 6.0):
+        frame = render_frame(_state(False, depth))
+        samples = refiner.features.samples(frame.R, frame.t_mm, frame.K, frame.image.shape[:2], 2.0)
+        R = _exp_so3(np.radians([2.0, -1.0, 3.0])) @ frame.R
+        t = frame.t_mm * 1.02 + np.array([5.0, -3.0, 0.0])
+        got = project_samples(samples, R, t, frame.K)
+        want = project_samples_numpy(samples, R, t, frame.K)
+        assert len(got[1]) > 50
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
+
+
 def test_a_hidden_edge_is_never_sampled(refiner):
     """Every sample lies on the rendered silhouette: the renderer's own mask is empty just outside it and
     full just inside — a contour edge behind the body, or hidden by another part, gives no sample."""

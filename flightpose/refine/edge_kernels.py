@@ -19,7 +19,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["line_weights", "peak_search", "step_positions_kernel"]
+__all__ = ["line_weights", "peak_search", "project_lines", "step_positions_kernel"]
 
 
 def njit(**options):
@@ -257,3 +257,34 @@ def line_weights(colour, grey, p, n, offsets, log_odds, shift, temperature):
         for j in range(m - 2):
             out[i, j] = math.exp((out[i, j] - top) / temperature)
     return out
+
+
+@njit()
+def project_lines(Xm, Am, Bm, Om, R, t, fx, fy, cx, cy):
+    """``features.project_samples`` (its docstring) in one pass: the model-frame samples ``Xm`` (N, 3),
+    their edges' end points ``Am``, ``Bm`` and the seen face's vertex off the edge ``Om`` at pose (R, t)
+    in a pinhole (fx, fy, cx, cy): camera points (N, 3), pixels (N, 2), outward unit normals (N, 2)."""
+    n = Xm.shape[0]
+    X = np.empty((n, 3))
+    p = np.empty((n, 2))
+    normal = np.empty((n, 2))
+    uv = np.empty((3, 2))
+    for i in range(n):
+        for a in range(3):
+            X[i, a] = R[a, 0] * Xm[i, 0] + R[a, 1] * Xm[i, 1] + R[a, 2] * Xm[i, 2] + t[a]
+        p[i, 0] = X[i, 0] / X[i, 2] * fx + cx
+        p[i, 1] = X[i, 1] / X[i, 2] * fy + cy
+        for k in range(3):
+            Y = Am if k == 0 else (Bm if k == 1 else Om)
+            x = R[0, 0] * Y[i, 0] + R[0, 1] * Y[i, 1] + R[0, 2] * Y[i, 2] + t[0]
+            y = R[1, 0] * Y[i, 0] + R[1, 1] * Y[i, 1] + R[1, 2] * Y[i, 2] + t[1]
+            z = R[2, 0] * Y[i, 0] + R[2, 1] * Y[i, 1] + R[2, 2] * Y[i, 2] + t[2]
+            uv[k, 0] = x / z * fx + cx
+            uv[k, 1] = y / z * fy + cy
+        dx, dy = uv[1, 0] - uv[0, 0], uv[1, 1] - uv[0, 1]
+        length = max(math.sqrt(dx * dx + dy * dy), 1e-9)
+        nx, ny = -dy / length, dx / length
+        if (uv[2, 0] - uv[0, 0]) * nx + (uv[2, 1] - uv[0, 1]) * ny > 0.0:  # outward: away from the face
+            nx, ny = -nx, -ny
+        normal[i, 0], normal[i, 1] = nx, ny
+    return X, p, normal

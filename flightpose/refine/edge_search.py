@@ -40,7 +40,7 @@ import math
 import cv2
 import numpy as np
 
-from flightpose.refine.edge_kernels import line_weights, peak_search, step_positions_kernel
+from flightpose.refine.edge_kernels import line_weights, peak_search, project_lines, step_positions_kernel
 
 #: the optics blur (Gaussian σ, pixels of the level, the profile's linear interpolation included) the
 #: profile model chooses from per call, judging it on at most SIGMA_POINTS evenly spread points
@@ -277,8 +277,8 @@ def step_positions(prof: np.ndarray, s: np.ndarray, d: np.ndarray, w: np.ndarray
 
 def warm() -> None:
     """Compile (or load from numba's cache) the search's kernels now, not at the first frame: for the
-    refinement's float32 profiles, with and without region weights, the profile model's fit and the
-    region term's line weights."""
+    refinement's float32 profiles, with and without region weights, the profile model's fit, the
+    region term's line weights and the samples' projection."""
     prof, s = np.zeros((2, 13), np.float32), np.arange(-6.0, 7.0, dtype=np.float32)
     for region in (_NO_REGION, np.ones((2, 11))):
         peak_search(prof, s, np.ones(11), region, np.zeros(2, np.int64), 1, 0.0)
@@ -286,6 +286,8 @@ def warm() -> None:
     p, odds = np.full((2, 2), 1.5), np.zeros(512, np.float32)
     for grey in (False, True):  # the region term's line weights, colour and grey frames
         line_weights(np.zeros((4, 4, 1 if grey else 3), np.uint8), grey, p, p, s, odds, 5, 1.0)
+    X = np.ones((2, 3))
+    project_lines(X, X, X, X, np.eye(3), np.ones(3), 1.0, 1.0, 0.0, 0.0)
 
 
 def step_positions_numpy(prof: np.ndarray, s: np.ndarray, d: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 
 from flightpose.refine.config import RefineConfig
+from flightpose.refine.edge_kernels import project_lines
 from flightpose.refine.edge_model import EdgeModel
 from flightpose.refine.edge_search import band_widths_px, median, search_edges
 from flightpose.refine.region import RegionModel
@@ -56,6 +57,15 @@ def project_samples(samples, R: np.ndarray, t: np.ndarray, K: np.ndarray):
     """Model-frame samples (``samples``) at pose (R, t): camera points, pixels, outward normals. The
     samples stay on the outer silhouette while the pose moves a little, so an iteration re-projects
     them and re-draws visibility only when the pose has moved (``flightpose.refine.solver.fit_level``)."""
+    Xm, Am, Bm, Om, _ = samples
+    f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
+    return project_lines(
+        f64(Xm), f64(Am), f64(Bm), f64(Om), f64(R), f64(t).reshape(3), K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    )  # compiled (flightpose.refine.edge_kernels; project_samples_numpy the array version)
+
+
+def project_samples_numpy(samples, R: np.ndarray, t: np.ndarray, K: np.ndarray):
+    """``project_samples`` written in numpy: the array version the kernel is tested against."""
     Xm, Am, Bm, Om, _ = samples
     f, c = np.diag(K)[:2], K[:2, 2]
     X = Xm @ R.T + t
@@ -247,7 +257,12 @@ class SilhouetteFeatures:
         judged = px >= c.region_min_px
         if not judged.any():
             return None
-        pixels = image.reshape(h * w, -1)
+        # the background's level: its median over every other row and column (a near target's level
+        # holds 10⁴–10⁵ background pixels; measured on validation, the same answers as over all of them
+        # within a frame or two in 1,339, ADD-0.1d unchanged, at a quarter of the sort)
+        sub = mask[::2, ::2].reshape(-1) == 0
+        pixels, background = (image[::2, ::2], sub) if np.count_nonzero(sub) >= 16 else (image, background)
+        pixels = pixels.reshape(len(background), -1)
         level = np.array([median(pixels[:, k][background]) for k in range(pixels.shape[1])])
         contrast = np.linalg.norm(mean - level, axis=1)  # the mean colour's (a region without interior)
         if c.unseen_percentile is not None:  # the interior's (border pixels mix the neighbours')
