@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -143,6 +144,16 @@ class EdgeModel:
     part_convex: np.ndarray  # (P,) bool: the part is convex (its silhouette is its vertices' hull)
     face_region: np.ndarray  # (F,) the flat region of each face: faces joined across non-crease edges
     response_gamma: float = 2.0
+
+    @cached_property
+    def face_centroids(self) -> np.ndarray:
+        """(F, 3) each face's centroid (model frame): a pose moves them as it moves the vertices."""
+        return self.vertices[self.faces].mean(1)
+
+    @cached_property
+    def part_vertices(self) -> tuple[np.ndarray, ...]:
+        """Per connected part, its vertices' indices."""
+        return tuple(np.flatnonzero(self.vertex_part == p) for p in range(len(self.part_convex)))
 
     @classmethod
     def from_mesh(

@@ -145,7 +145,7 @@ class SilhouetteFeatures:
         z = Xc[:, 2]
         uv = Xc[:, :2] / z[:, None] * np.diag(K)[:2] + K[:2, 2]
         nc = m.face_normals @ R.T
-        centroid = Xc[m.faces].mean(1)
+        centroid = m.face_centroids @ R.T + t
         front = np.einsum("ij,ij->i", nc, centroid) < 0.0
         f0, f1 = m.edge_faces[:, 0], m.edge_faces[:, 1]
         contour = front[f0] != front[f1]
@@ -234,7 +234,7 @@ class SilhouetteFeatures:
         faces = np.flatnonzero(front)
         if not len(faces):  # no region seen: none to judge
             return None
-        faces = faces[np.argsort(-Xc[m.faces[faces]].mean(1)[:, 2])]  # far to near: nearer on top
+        faces = faces[np.argsort(-Xc[:, 2][m.faces[faces]].mean(1))]  # far to near: nearer on top
         polygons = q[m.faces[faces]]
         for polygon, label in zip(polygons, (m.face_region[faces] + 1).tolist(), strict=True):
             cv2.fillConvexPoly(labels, polygon, label, cv2.LINE_8, 4)
@@ -283,7 +283,7 @@ class SilhouetteFeatures:
         q = np.round(uv * 16.0 - 8.0).astype(np.int32)  # 4 sub-pixel bits, pixel-centre convention
         for p, convex in enumerate(m.part_convex):
             if convex:
-                hull = cv2.convexHull(q[m.vertex_part == p])
+                hull = cv2.convexHull(q[m.part_vertices[p]])
                 cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
             else:
                 for tri in q[m.faces[m.vertex_part[m.faces[:, 0]] == p]]:
