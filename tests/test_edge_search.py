@@ -159,6 +159,12 @@ def test_the_compiled_profile_model_keeps_a_peak_it_cannot_fit():
     assert got[0] == d[0] and got[1] == d[1]
     assert abs(got[2] - 0.5) < 0.2
     assert step_positions(np.zeros((0, 13)), s, np.zeros(0), np.zeros(0)).shape == (0,)
+    # a NaN peak or band (the tables read at NaN: their first entry, never outside them; the array
+    # version raises there) keeps its bare peak; the point beside them is fitted as ever
+    d, w = np.array([np.nan, 0.3, 0.3]), np.array([2.0, np.nan, 2.0])
+    got = step_positions(np.tile(prof[2], (3, 1)), s, d, w)
+    want = step_positions_numpy(prof[2:3], s, d[2:], w[2:])
+    assert math.isnan(got[0]) and got[1] == 0.3 and abs(got[2] - want[0]) < 1e-9
 
 
 @pytest.mark.parametrize("weighted", [False, True])
@@ -183,3 +189,18 @@ def test_the_compiled_peak_search_is_the_array_one(weighted):
     np.testing.assert_array_equal(got[1], want[1])
     np.testing.assert_allclose(got[2], want[2], rtol=1e-6)
     assert 0 < got[1].sum() < n
+
+
+def test_an_edge_whose_vote_is_even_takes_the_brighter_outward_polarity():
+    """Two points of one edge, a step up and the same step down: the vote is exactly 0, and both the
+    kernel and the array version read it as brighter outward (each point's peak of that sign only)."""
+    s = OFFSETS
+    up = (normal_cdf((0.3 - s) / 0.9) * -1.0 + 1.0).astype(np.float32)  # brighter outward
+    prof = np.stack([up, 1.0 - up]).astype(np.float32)
+    prior = np.exp(-0.5 * (s[1:-1] / 6.0) ** 2).astype(np.float64)
+    edge_of = np.zeros(2, np.int64)
+    got = peak_search(prof, s, prior, np.ones((0, 0)), edge_of, 1, 0.01)
+    want = peaks_numpy(prof, s, prior, None, edge_of, 0.01)
+    np.testing.assert_array_equal(got[1], want[1])
+    assert got[1].tolist() == [True, False]  # the step down has no peak of the edge's sign
+    np.testing.assert_allclose(got[0], want[0], atol=1e-6)

@@ -152,6 +152,16 @@ def test_close_stops_the_worker_and_frees_the_frame_slots(pooled):
     pool.close()  # twice is harmless
 
 
+def test_a_search_ended_by_its_first_start_drops_the_speculative_one(pooled):
+    """A first start that clears the bar ends the search: the alternative submitted on speculation is
+    dropped (``StartPool.drop``), so the worker does not go on fitting it."""
+    plain = render_frame(_state(False, 3.0))
+    R1, t1 = _perturbed(plain.R, plain.t_mm)
+    res = pooled.refine(plain.image, plain.K, R1, t1)
+    assert res.converged and res.starts == 1 and pooled.pool.submitted == 1
+    assert pooled.pool._dropped.value == 0  # job 0, the speculative start
+
+
 def test_a_dropped_start_stops_in_the_worker_and_no_later_one_does(pooled):
     """A frame's search that ended without its worker's starts drops them (``StartPool.drop``): the
     worker stops each at its next iteration (out of time, no iteration run when dropped before it

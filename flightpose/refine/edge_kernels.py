@@ -1,14 +1,21 @@
-"""The edge's profile model compiled (numba): ``step_positions``, point by point in one pass.
+"""The refinement's per-iteration inner loops compiled (numba), each one pass over its points.
 
-The model and its fit are ``flightpose.refine.edge_search``'s (its module docstring): per point the two
-steps' levels by linear least squares (their 3×3 normal equations in closed form), the silhouette step
-``s₀`` by Gauss-Newton with the levels re-solved, the blur chosen from ``SIGMAS_PX`` on at most
-``SIGMA_POINTS`` evenly spread points. Written in numpy the fit is a few hundred array operations on
-arrays of a few thousand numbers, run once per sampling of every start: their call overhead, not their
-arithmetic, was a fifth of a refinement's time. Here each point's profile is read once per step, in
-the same order of operations; ``edge_search.step_positions_numpy`` is the array version it is tested
-against (``tests/test_edge_search.py``). The functions compile at their first call (~2 s) into numba's
-cache (beside this file, or ``NUMBA_CACHE_DIR``), which later processes load (~0.1 s); where no cache
+- ``step_positions_kernel``: the edge's profile model (``flightpose.refine.edge_search``'s module docstring):
+  per point the two steps' levels by linear least squares (their 3×3 normal equations in closed form), the
+  silhouette step ``s₀`` by Gauss-Newton with the levels re-solved, the blur chosen from ``SIGMAS_PX`` on at
+  most ``SIGMA_POINTS`` evenly spread points;
+- ``peak_search``: the edge search's peaks, each model edge's polarity vote and the sub-pixel vertex;
+- ``line_weights``: the region term's weights along the search lines (``flightpose.refine.region``);
+- ``project_lines``: the silhouette samples' camera points, pixels and outward normals at a pose.
+
+Written in numpy each is tens to hundreds of array operations on arrays of a few thousand numbers, run at
+every iteration (the profile model at every sampling) of every start: their call overhead, not their
+arithmetic, was most of a refinement's time. Each kernel keeps the numpy version's order of operations and
+is tested against it (``edge_search.step_positions_numpy``, ``edge_search.peaks_numpy``,
+``region.contour_weights`` of ``RegionModel.profiles``, ``features.project_samples_numpy``). Arithmetic
+follows numpy's error model (a division by zero is ±∞ or NaN, not an exception). The kernels compile at their
+first call (~2–4 s) into numba's cache (beside this file, or ``NUMBA_CACHE_DIR``), keyed on the machine's CPU,
+which later processes load (~0.1–0.4 s; ``edge_search.warm`` does it before the first frame); where no cache
 location is writable they compile in every process.
 """
 
@@ -23,8 +30,10 @@ __all__ = ["line_weights", "peak_search", "project_lines", "step_positions_kerne
 
 
 def njit(**options):
-    """``numba.njit`` with its on-disk cache where one can be written (numba refuses a cached function
-    whose file has no writable cache location: a read-only install without ``NUMBA_CACHE_DIR``)."""
+    """``numba.njit`` with numpy's error model and its on-disk cache where one can be written (numba
+    refuses a cached function whose file has no writable cache location: a read-only install without
+    ``NUMBA_CACHE_DIR``)."""
+    options.setdefault("error_model", "numpy")
 
     def compiled(function):
         try:
@@ -55,7 +64,7 @@ def _levels(prof, s, lo, hi, s0, w, sigma, cdf, cdf_slope, c1, c2, with_cost):
     steps' Φ at each sample of the window."""
     a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
     for j in range(s.shape[0]):
-        if s[j] < lo or s[j] > hi:
+        if not (s[j] >= lo and s[j] <= hi):  # outside the window (a NaN bound: no window, as numpy's)
             continue
         u = (s0 - s[j]) / sigma
         p = _read(cdf, cdf_slope, u)
@@ -85,7 +94,7 @@ def _levels(prof, s, lo, hi, s0, w, sigma, cdf, cdf_slope, c1, c2, with_cost):
     cost = 0.0
     if with_cost:
         for j in range(s.shape[0]):
-            if s[j] < lo or s[j] > hi:
+            if not (s[j] >= lo and s[j] <= hi):
                 continue
             r = prof[j] - (k0 + k1 * c1[j] + k2 * c2[j])
             cost += r * r
@@ -99,7 +108,7 @@ def _gauss_newton(prof, s, lo, hi, s0, w, sigma, iterations, cdf, cdf_slope, pdf
         k0, k1, k2, _cost = _levels(prof, s, lo, hi, s0, w, sigma, cdf, cdf_slope, c1, c2, False)
         num = den = 0.0
         for j in range(s.shape[0]):
-            if s[j] < lo or s[j] > hi:
+            if not (s[j] >= lo and s[j] <= hi):
                 continue
             u = (s0 - s[j]) / sigma
             J = (k1 * _read(pdf, pdf_slope, u) + k2 * _read(pdf, pdf_slope, u - w / sigma)) / sigma
@@ -223,6 +232,16 @@ def peak_search(prof, s, prior, region, edge_of, n_edges, floor):
     return d, found, strength
 
 
+@njit(inline="always")
+def _pixel(v, top):
+    """``floor(v)`` clamped to [0, ``top``], compared as a float before it becomes an index (NaN: 0)."""
+    if v >= top:
+        return top
+    if not v >= 0.0:
+        return 0
+    return int(v)
+
+
 @njit()
 def line_weights(colour, grey, p, n, offsets, log_odds, shift, temperature):
     """``region.contour_weights`` of ``RegionModel.profiles`` (their docstrings) in one pass: per line
@@ -236,11 +255,9 @@ def line_weights(colour, grey, p, n, offsets, log_odds, shift, temperature):
     out = np.empty((p.shape[0], m - 2))
     for i in range(p.shape[0]):
         cum = 0.0
-        for j in range(m - 2):
-            x = int(math.floor(p[i, 0] + offsets[j] * n[i, 0]))
-            y = int(math.floor(p[i, 1] + offsets[j] * n[i, 1]))
-            x = min(max(x, 0), w - 1)
-            y = min(max(y, 0), h - 1)
+        for j in range(m - 2):  # the nearest pixel, clamped to the frame before it becomes an index
+            x = _pixel(p[i, 0] + offsets[j] * n[i, 0], w - 1)
+            y = _pixel(p[i, 1] + offsets[j] * n[i, 1], h - 1)
             if grey:
                 b = colour[y, x, 0] >> shift
             else:

@@ -170,6 +170,8 @@ def search_edges(
     # black space, or the Earth, whose texture then raises the bar as it should)
     noise = 1.4826 * median(np.abs(0.5 * (prof[:, -3:] - prof[:, -5:-2]))) + 1e-6
     weights = _NO_REGION if region is None else np.ascontiguousarray(region, np.float64)
+    if region is not None and weights.shape != (len(p), len(s) - 2):  # the kernel reads it unchecked
+        raise ValueError(f"region: expected shape {(len(p), len(s) - 2)}, found {weights.shape}")
     d, found, strength = peak_search(
         prof, s, prior.astype(np.float64), weights, edge_of, int(edge_of.max(initial=0)) + 1, noise_k * noise
     )
@@ -284,8 +286,13 @@ def warm() -> None:
         peak_search(prof, s, np.ones(11), region, np.zeros(2, np.int64), 1, 0.0)
     step_positions(np.zeros((2, 13)), np.arange(-6.0, 7.0), np.zeros(2), np.ones(2))
     p, odds = np.full((2, 2), 1.5), np.zeros(512, np.float32)
-    for grey in (False, True):  # the region term's line weights, colour and grey frames
-        line_weights(np.zeros((4, 4, 1 if grey else 3), np.uint8), grey, p, p, s, odds, 5, 1.0)
+    for grey in (
+        False,
+        True,
+    ):  # the line weights, colour and grey, a level's own image or a view of the frame
+        frame = np.zeros((6, 6, 1 if grey else 3), np.uint8)
+        for colour in (frame[1:5, 1:5].copy(), frame[1:5, 1:5]):
+            line_weights(colour, grey, p, p, s, odds, 5, 1.0)
     X = np.ones((2, 3))
     project_lines(X, X, X, X, np.eye(3), np.ones(3), 1.0, 1.0, 0.0, 0.0)
 

@@ -258,8 +258,8 @@ class SilhouetteFeatures:
         if not judged.any():
             return None
         # the background's level: its median over every other row and column (a near target's level
-        # holds 10⁴–10⁵ background pixels; measured on validation, the same answers as over all of them
-        # within a frame or two in 1,339, ADD-0.1d unchanged, at a quarter of the sort)
+        # holds 10⁴–10⁵ background pixels; measured on four validation sets, 5 of 1,339 answers other
+        # than over all of them, ADD-0.1d unchanged, at a quarter of the sort)
         sub = mask[::2, ::2].reshape(-1) == 0
         pixels, background = (image[::2, ::2], sub) if np.count_nonzero(sub) >= 16 else (image, background)
         pixels = pixels.reshape(len(background), -1)

@@ -38,6 +38,7 @@ import numpy as np
 
 from flightpose.core.threads import limit_threads
 from flightpose.core.workers import as_worker, end_process
+from flightpose.refine import edge_search
 
 __all__ = ["StartPool"]
 
@@ -55,6 +56,7 @@ def _work(refiner, conn, dropped) -> None:  # pragma: no cover - runs in the wor
     a job numbered at most ``dropped.value`` (shared with the parent) stops at its next iteration."""
     as_worker()
     limit_threads(1)
+    edge_search.warm()  # an unpickled refiner did not run its constructor: its kernels loaded here
     slots: dict[str, shared_memory.SharedMemory] = {}
     conn.send("ready")
     while True:
@@ -143,8 +145,8 @@ class StartPool:
         speculative start): the worker stops each at its next iteration, so it does not spend the
         core on them while this process goes on to the next frame. Their answers are read off the pipe
         and dropped as ever; no later job is touched."""
-        if self._pending:
-            self._dropped.value = max(self._pending)
+        if self._pending:  # never lowered: a job once dropped stays dropped
+            self._dropped.value = max(self._dropped.value, max(self._pending))
 
     def submit(self, K, R, t, info, prior_t, deadline) -> int | None:
         """Queue one start on the loaded frame; its job number, or None when the worker is gone."""

@@ -80,8 +80,7 @@ class Refiner:
         d = np.sqrt(np.array([a, a, a, b, b, b]))
         self.covariance_factor = np.outer(d, d)
         self.features = SilhouetteFeatures(model, self.config, edge_bias, band_mm)
-        if self.features.band_mm > 0.0:  # the profile model's kernel compiled now, not at the first frame
-            edge_search.warm()
+        edge_search.warm()  # the search's kernels compiled (or loaded) now, not at the first frame
         g = model.response_gamma
         self.lut = ((np.arange(256, dtype=np.float32) / 255.0) ** np.float32(g)).astype(np.float32)
         self.diameter = self.features.diameter  # the mesh's box diagonal: what schedules the levels

@@ -101,6 +101,14 @@ class RegionModel:
         """``contour_weights(self.profiles(colour, p, n, offsets), temperature)``, compiled
         (``flightpose.refine.edge_kernels.line_weights``): what the refinement reads every iteration."""
         grey = colour.ndim == 2
+        if colour.dtype != np.uint8 or not (grey or (colour.ndim == 3 and colour.shape[2] == 3)):
+            raise ValueError(
+                f"colour: expected uint8 (H, W) or (H, W, 3), found {colour.dtype} {colour.shape}"
+            )
+        if len(self.log_odds) != _n_bins(colour):  # the kernel indexes the table unchecked
+            raise ValueError(
+                f"colour: expected the {len(self.log_odds)}-bin model's kind of frame, found {colour.shape}"
+            )
         return line_weights(
             colour[..., None] if grey else colour,
             grey,
