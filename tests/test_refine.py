@@ -115,6 +115,25 @@ def test_the_compiled_projection_is_the_array_one(refiner):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
 
 
+def test_the_compiled_edge_samples_are_the_array_ones(refiner):
+    """``SilhouetteFeatures._edge_samples`` (compiled) against its numpy version: the samples drawn at a
+    near, a far and an unlit-side pose, the same points, edges and end points (shading judged or not)."""
+    f = refiner.features
+    for depth, unlit in ((1.5, False), (6.0, False), (2.5, True)):
+        frame = render_frame(_state(unlit, depth))
+        R = _exp_so3(np.radians([1.0, 2.0, -1.0])) @ frame.R
+        for image in (None, frame.image):
+            level = None if image is None else np.ascontiguousarray(image.mean(2).astype(np.float32) / 255.0)
+            Xc, uv, mask, e, seen_face, outline = f._sampled_edges(
+                R, frame.t_mm, frame.K, frame.mask.shape, level, {}
+            )
+            args = (R, frame.t_mm, frame.K, Xc, uv, mask, e, seen_face, outline, 2.0)
+            got, want = f._edge_samples(*args), f._edge_samples_numpy(*args)
+            assert len(got[0]) > 50
+            for a, b in zip(got, want, strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
+
+
 def test_a_hidden_edge_is_never_sampled(refiner):
     """Every sample lies on the rendered silhouette: the renderer's own mask is empty just outside it and
     full just inside — a contour edge behind the body, or hidden by another part, gives no sample."""

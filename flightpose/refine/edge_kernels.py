@@ -6,7 +6,9 @@
   most ``SIGMA_POINTS`` evenly spread points;
 - ``peak_search``: the edge search's peaks, each model edge's polarity vote and the sub-pixel vertex;
 - ``line_weights``: the region term's weights along the search lines (``flightpose.refine.region``);
-- ``project_lines``: the silhouette samples' camera points, pixels and outward normals at a pose.
+- ``project_lines``: the silhouette samples' camera points, pixels and outward normals at a pose;
+- ``edge_points``: the silhouette samples themselves, spaced along the edges and kept where the mesh's filled
+  projection says they lie on the outer silhouette.
 
 Written in numpy each is tens to hundreds of array operations on arrays of a few thousand numbers, run at
 every iteration (the profile model at every sampling) of every start: their call overhead, not their
@@ -26,7 +28,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["line_weights", "peak_search", "project_lines", "step_positions_kernel"]
+__all__ = ["edge_points", "line_weights", "peak_search", "project_lines", "step_positions_kernel"]
 
 
 def njit(**options):
@@ -305,3 +307,51 @@ def project_lines(Xm, Am, Bm, Om, R, t, fx, fy, cx, cy):
             nx, ny = -nx, -ny
         normal[i, 0], normal[i, 1] = nx, ny
     return X, p, normal
+
+
+@njit()
+def edge_points(Xc, uv, mask, a, b, o, outline, length, step, R, t, fx, fy, cx, cy, outer_px):
+    """``features.SilhouetteFeatures._edge_samples`` (its docstring) in one pass: along each edge (end
+    points ``a``, ``b``, the seen face's vertex off it ``o``: vertex indices; ``length`` its length on the
+    image, ``uv`` the vertices' pixels, ``Xc`` their camera points) points ``step`` apart (one on an edge
+    at least half a step long), each kept where the mesh's filled projection ``mask`` is empty
+    ``outer_px`` outside it (or the edge is an ``outline`` crease) and full as far inside. Returns the
+    kept points in the model frame (pose R, t), and per point its edge's position in ``a``."""
+    h, w = mask.shape
+    total = 0
+    for k in range(a.shape[0]):
+        m = int(math.floor(length[k] / step))
+        total += max(m, 1) if length[k] >= 0.5 * step else 0
+    Xm = np.empty((total, 3))
+    which = np.empty(total, np.int64)
+    kept = 0
+    for k in range(a.shape[0]):
+        m = int(math.floor(length[k] / step))
+        m = max(m, 1) if length[k] >= 0.5 * step else 0
+        if m == 0:
+            continue
+        ia, ib, io = a[k], b[k], o[k]
+        dx = (uv[ib, 0] - uv[ia, 0]) / max(length[k], 1e-9)
+        dy = (uv[ib, 1] - uv[ia, 1]) / max(length[k], 1e-9)
+        nx, ny = -dy, dx
+        if (uv[io, 0] - uv[ia, 0]) * nx + (uv[io, 1] - uv[ia, 1]) * ny > 0.0:  # outward: off the face
+            nx, ny = -nx, -ny
+        for j in range(m):
+            u = (j + 0.5) / m
+            X0 = Xc[ia, 0] + u * (Xc[ib, 0] - Xc[ia, 0])
+            X1 = Xc[ia, 1] + u * (Xc[ib, 1] - Xc[ia, 1])
+            X2 = Xc[ia, 2] + u * (Xc[ib, 2] - Xc[ia, 2])
+            px, py = X0 / X2 * fx + cx, X1 / X2 * fy + cy
+            ox, oy = px + outer_px * nx, py + outer_px * ny  # the probes, in the frame as floats (NaN: out)
+            qx, qy = px - outer_px * nx, py - outer_px * ny
+            if not (0.0 <= ox < w and 0.0 <= oy < h and 0.0 <= qx < w and 0.0 <= qy < h):
+                continue
+            if not ((mask[int(oy), int(ox)] == 0 or outline[k]) and mask[int(qy), int(qx)] == 1):
+                continue
+            d0, d1, d2 = X0 - t[0], X1 - t[1], X2 - t[2]  # to the model frame: Rᵀ(X − t)
+            Xm[kept, 0] = R[0, 0] * d0 + R[1, 0] * d1 + R[2, 0] * d2
+            Xm[kept, 1] = R[0, 1] * d0 + R[1, 1] * d1 + R[2, 1] * d2
+            Xm[kept, 2] = R[0, 2] * d0 + R[1, 2] * d1 + R[2, 2] * d2
+            which[kept] = k
+            kept += 1
+    return Xm[:kept], which[:kept]

@@ -40,7 +40,13 @@ import math
 import cv2
 import numpy as np
 
-from flightpose.refine.edge_kernels import line_weights, peak_search, project_lines, step_positions_kernel
+from flightpose.refine.edge_kernels import (
+    edge_points,
+    line_weights,
+    peak_search,
+    project_lines,
+    step_positions_kernel,
+)
 
 #: the optics blur (Gaussian σ, pixels of the level, the profile's linear interpolation included) the
 #: profile model chooses from per call, judging it on at most SIGMA_POINTS evenly spread points
@@ -280,7 +286,7 @@ def step_positions(prof: np.ndarray, s: np.ndarray, d: np.ndarray, w: np.ndarray
 def warm() -> None:
     """Compile (or load from numba's cache) the search's kernels now, not at the first frame: for the
     refinement's float32 profiles, with and without region weights, the profile model's fit, the
-    region term's line weights and the samples' projection."""
+    region term's line weights, the samples' projection and their drawing along the edges."""
     prof, s = np.zeros((2, 13), np.float32), np.arange(-6.0, 7.0, dtype=np.float32)
     for region in (_NO_REGION, np.ones((2, 11))):
         peak_search(prof, s, np.ones(11), region, np.zeros(2, np.int64), 1, 0.0)
@@ -295,6 +301,25 @@ def warm() -> None:
             line_weights(colour, grey, p, p, s, odds, 5, 1.0)
     X = np.ones((2, 3))
     project_lines(X, X, X, X, np.eye(3), np.ones(3), 1.0, 1.0, 0.0, 0.0)
+    i, mask = np.zeros(1, np.int64), np.zeros((4, 4), np.uint8)
+    edge_points(
+        X,
+        X[:, :2],
+        mask,
+        i,
+        i,
+        i,
+        np.zeros(1, bool),
+        np.ones(1),
+        1.0,
+        np.eye(3),
+        np.ones(3),
+        1.0,
+        1.0,
+        0.0,
+        0.0,
+        1.5,
+    )
 
 
 def step_positions_numpy(prof: np.ndarray, s: np.ndarray, d: np.ndarray, w: np.ndarray) -> np.ndarray:

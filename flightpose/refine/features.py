@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 
 from flightpose.refine.config import RefineConfig
-from flightpose.refine.edge_kernels import project_lines
+from flightpose.refine.edge_kernels import edge_points, project_lines
 from flightpose.refine.edge_model import EdgeModel
 from flightpose.refine.edge_search import band_widths_px, median, search_edges
 from flightpose.refine.region import RegionModel
@@ -177,7 +177,24 @@ class SilhouetteFeatures:
 
     def _edge_samples(self, R, t, K, Xc, uv, mask, e, seen_face, outline, step_px):
         """Points spaced along the edges ``e`` (``_sampled_edges``) that lie on the outer silhouette, in
-        the model frame (the ``samples`` tuple); None when the edges are too short to hold one."""
+        the model frame (the ``samples`` tuple); None when the edges are too short to hold one. Compiled
+        (``edge_kernels.edge_points``; ``_edge_samples_numpy`` the array version)."""
+        m, c = self.model, self.config
+        a, b = m.edges[e, 0], m.edges[e, 1]
+        length = np.linalg.norm(uv[b] - uv[a], axis=1)
+        step = max(step_px, float(length.sum()) / c.max_points)
+        if not np.any(length >= 0.5 * step):
+            return None
+        o = m.edge_opposite[e, np.where(seen_face[e] == m.edge_faces[e, 0], 0, 1)]
+        f64 = lambda v: np.ascontiguousarray(v, np.float64)  # noqa: E731
+        Xm, which = edge_points(
+            f64(Xc), f64(uv), np.ascontiguousarray(mask, np.uint8), a, b, o, np.ascontiguousarray(outline[e]),
+            length, step, f64(R), f64(t).reshape(3), K[0, 0], K[1, 1], K[0, 2], K[1, 2], c.outer_px,
+        )  # fmt: skip
+        return Xm, m.vertices[a[which]], m.vertices[b[which]], m.vertices[o[which]], e[which]
+
+    def _edge_samples_numpy(self, R, t, K, Xc, uv, mask, e, seen_face, outline, step_px):
+        """``_edge_samples`` written in numpy: the array version the kernel is tested against."""
         m, c = self.model, self.config
         f0 = m.edge_faces[:, 0]
         h, w = mask.shape
