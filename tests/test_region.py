@@ -147,3 +147,26 @@ def test_the_compiled_line_weights_are_the_array_ones(grey):
     want = contour_weights(model.profiles(image, p, n, offsets), 2.5)
     assert got.shape == (90, 11)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("grey", [False, True])
+def test_the_compiled_histograms_are_the_bincounts(grey):
+    """``edge_kernels.region_histograms`` (what ``RegionModel.build`` counts with) against np.bincount of
+    the bins under each mask, colour and grey, on a frame and on a view into one."""
+    from flightpose.refine.edge_kernels import region_histograms
+    from flightpose.refine.region import COLOUR_SHIFT, GREY_SHIFT, _bin_index, _n_bins
+
+    rng = np.random.default_rng(11)
+    frame = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    if grey:
+        frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    for image in (frame, frame[3:37, 5:45]):
+        fg = rng.random(image.shape[:2]) < 0.3
+        ring = ~fg & (rng.random(image.shape[:2]) < 0.5)
+        n = _n_bins(image)
+        hf, hb = region_histograms(
+            image[..., None] if grey else image, grey, fg, ring, GREY_SHIFT if grey else COLOUR_SHIFT, n
+        )
+        bins = _bin_index(image)
+        np.testing.assert_array_equal(hf, np.bincount(bins[fg], minlength=n))
+        np.testing.assert_array_equal(hb, np.bincount(bins[ring], minlength=n))

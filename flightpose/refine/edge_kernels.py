@@ -5,7 +5,8 @@
   silhouette step ``s₀`` by Gauss-Newton with the levels re-solved, the blur chosen from ``SIGMAS_PX`` on at
   most ``SIGMA_POINTS`` evenly spread points;
 - ``peak_search``: the edge search's peaks, each model edge's polarity vote and the sub-pixel vertex;
-- ``line_weights``: the region term's weights along the search lines (``flightpose.refine.region``);
+- ``line_weights``, ``region_histograms``: the region term's weights along the search lines and the colour
+  histograms they come from (``flightpose.refine.region``);
 - ``project_lines``: the silhouette samples' camera points, pixels and outward normals at a pose;
 - ``edge_points``: the silhouette samples themselves, spaced along the edges and kept where the mesh's filled
   projection says they lie on the outer silhouette.
@@ -28,7 +29,14 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["edge_points", "line_weights", "peak_search", "project_lines", "step_positions_kernel"]
+__all__ = [
+    "edge_points",
+    "line_weights",
+    "peak_search",
+    "project_lines",
+    "region_histograms",
+    "step_positions_kernel",
+]
 
 
 def njit(**options):
@@ -355,3 +363,31 @@ def edge_points(Xc, uv, mask, a, b, o, outline, length, step, R, t, fx, fy, cx, 
             which[kept] = k
             kept += 1
     return Xm[:kept], which[:kept]
+
+
+@njit()
+def region_histograms(colour, grey, fg, ring, shift, n_bins):
+    """The colour histograms of ``RegionModel.build``: per bin the pixels of ``colour`` (uint8 (H, W, 3)
+    BGR, or ``grey`` (H, W, 1); ``shift`` the bits a channel's bin drops) where ``fg`` is set, and where
+    ``ring`` is, in one pass over the level (float64 counts, ``n_bins`` each)."""
+    h, w = fg.shape
+    bits = 8 - shift
+    hf = np.zeros(n_bins)
+    hb = np.zeros(n_bins)
+    for y in range(h):
+        for x in range(w):
+            if not (fg[y, x] or ring[y, x]):
+                continue
+            if grey:
+                b = colour[y, x, 0] >> shift
+            else:
+                b = (
+                    ((colour[y, x, 0] >> shift) << (2 * bits))
+                    | ((colour[y, x, 1] >> shift) << bits)
+                    | (colour[y, x, 2] >> shift)
+                )
+            if fg[y, x]:
+                hf[b] += 1.0
+            else:
+                hb[b] += 1.0
+    return hf, hb

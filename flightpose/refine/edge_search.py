@@ -45,6 +45,7 @@ from flightpose.refine.edge_kernels import (
     line_weights,
     peak_search,
     project_lines,
+    region_histograms,
     step_positions_kernel,
 )
 
@@ -299,6 +300,7 @@ def warm() -> None:
         frame = np.zeros((6, 6, 1 if grey else 3), np.uint8)
         for colour in (frame[1:5, 1:5].copy(), frame[1:5, 1:5]):
             line_weights(colour, grey, p, p, s, odds, 5, 1.0)
+            region_histograms(colour, grey, np.ones((4, 4), bool), np.zeros((4, 4), bool), 5, 512)
     X = np.ones((2, 3))
     project_lines(X, X, X, X, np.eye(3), np.ones(3), 1.0, 1.0, 0.0, 0.0)
     i, mask = np.zeros(1, np.int64), np.zeros((4, 4), np.uint8)

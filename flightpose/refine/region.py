@@ -30,7 +30,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from flightpose.refine.edge_kernels import line_weights
+from flightpose.refine.edge_kernels import line_weights, region_histograms
 
 __all__ = ["RegionModel"]
 
@@ -78,10 +78,11 @@ class RegionModel:
         n_fg, n_bg = int(fg.sum()), int(ring.sum())
         if n_fg < min_px or n_bg < min_px:
             return None
-        bins = _bin_index(colour)
         n = _n_bins(colour)
-        hf = np.bincount(bins[fg], minlength=n).astype(np.float64)
-        hb = np.bincount(bins[ring], minlength=n).astype(np.float64)
+        grey = colour.ndim == 2
+        hf, hb = region_histograms(  # the bins' counts in one pass (edge_kernels; np.bincount's counts)
+            colour[..., None] if grey else colour, grey, fg, ring, GREY_SHIFT if grey else COLOUR_SHIFT, n
+        )
         pf = (hf + 1.0) / (n_fg + n)
         pb = (hb + 1.0) / (n_bg + n)
         return cls(np.clip(np.log(pf) - np.log(pb), -clip, clip), n_fg, n_bg)
