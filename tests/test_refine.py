@@ -674,3 +674,23 @@ def test_a_far_track_prior_too_sure_of_the_range_does_not_hold_the_fit_there(ref
         ranges[floor] = float(np.linalg.norm(got[0].t)) / r
     assert ranges[None] > 1.04  # measured 1.0455
     assert ranges[refiner.config.track_prior_range_floor] < 1.036  # measured 1.0337
+
+
+def test_a_warmed_refiner_compiles_nothing_at_its_first_frames(refiner):
+    """``edge_search.warm`` (run when a refiner is built) covers every kind of array a refinement hands the
+    kernels: colour and grey frames, writable and read-only (a raw frame is a view of its message), near
+    and far — no kernel gains a signature (a compilation, seconds, at a flight frame)."""
+    from flightpose.refine import edge_kernels
+
+    kernels = [getattr(edge_kernels, name) for name in edge_kernels.__all__]
+    before = [len(k.signatures) for k in kernels]
+    for depth in (1.5, 6.0):
+        frame = render_frame(_state(False, depth))
+        grey = np.ascontiguousarray(frame.image[..., 1])
+        for image in (frame.image, grey):
+            fixed = image.copy()
+            fixed.setflags(write=False)
+            for view in (image, fixed):
+                R0, t0 = _perturbed(frame.R, frame.t_mm)
+                refiner.refine(view, frame.K, R0, t0)
+    assert [len(k.signatures) for k in kernels] == before

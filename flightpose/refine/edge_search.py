@@ -285,43 +285,28 @@ def step_positions(prof: np.ndarray, s: np.ndarray, d: np.ndarray, w: np.ndarray
 
 
 def warm() -> None:
-    """Compile (or load from numba's cache) the search's kernels now, not at the first frame: for the
-    refinement's float32 profiles, with and without region weights, the profile model's fit, the
-    region term's line weights, the samples' projection and their drawing along the edges."""
+    """Compile (or load from numba's cache) the search's kernels now, not at the first frame, for every
+    kind of array the refinement hands them: float32 profiles with and without region weights, the profile
+    model's fit, the region term's kernels on colour and grey levels (a level's own image, a view of the
+    frame, and both of a read-only frame: a raw frame is a view of the message that carried it), the
+    samples' projection and their drawing along the edges (``tests/test_edge_search.py`` checks that a
+    refinement then compiles nothing)."""
     prof, s = np.zeros((2, 13), np.float32), np.arange(-6.0, 7.0, dtype=np.float32)
     for region in (_NO_REGION, np.ones((2, 11))):
         peak_search(prof, s, np.ones(11), region, np.zeros(2, np.int64), 1, 0.0)
     step_positions(np.zeros((2, 13)), np.arange(-6.0, 7.0), np.zeros(2), np.ones(2))
-    p, odds = np.full((2, 2), 1.5), np.zeros(512, np.float32)
-    for grey in (
-        False,
-        True,
-    ):  # the line weights, colour and grey, a level's own image or a view of the frame
+    p, odds, fg = np.full((2, 2), 1.5), np.zeros(512, np.float32), np.ones((4, 4), bool)
+    for grey in (False, True):
         frame = np.zeros((6, 6, 1 if grey else 3), np.uint8)
-        for colour in (frame[1:5, 1:5].copy(), frame[1:5, 1:5]):
+        fixed = frame.copy()
+        fixed.setflags(write=False)
+        for colour in (frame[1:5, 1:5].copy(), frame[1:5, 1:5], fixed, fixed[1:5, 1:5]):
             line_weights(colour, grey, p, p, s, odds, 5, 1.0)
-            region_histograms(colour, grey, np.ones((4, 4), bool), np.zeros((4, 4), bool), 5, 512)
-    X = np.ones((2, 3))
+            region_histograms(colour, grey, fg, ~fg, 5, 512)
+    X, one = np.ones((2, 3)), np.zeros(1, np.int64)
     project_lines(X, X, X, X, np.eye(3), np.ones(3), 1.0, 1.0, 0.0, 0.0)
-    i, mask = np.zeros(1, np.int64), np.zeros((4, 4), np.uint8)
-    edge_points(
-        X,
-        X[:, :2],
-        mask,
-        i,
-        i,
-        i,
-        np.zeros(1, bool),
-        np.ones(1),
-        1.0,
-        np.eye(3),
-        np.ones(3),
-        1.0,
-        1.0,
-        0.0,
-        0.0,
-        1.5,
-    )
+    flags = (np.zeros(1, bool), np.ones(1), 1.0, np.eye(3), np.ones(3), 1.0, 1.0, 0.0, 0.0, 1.5)
+    edge_points(X, np.ones((2, 2)), np.zeros((4, 4), np.uint8), one, one, one, *flags)
 
 
 def step_positions_numpy(prof: np.ndarray, s: np.ndarray, d: np.ndarray, w: np.ndarray) -> np.ndarray:
