@@ -36,6 +36,8 @@ SCRIPTS = [
     "benchmarks/fusion_bench.py",
     "benchmarks/track_bench.py",
     "benchmarks/service_overhead_bench.py",
+    "benchmarks/start_pool_bench.py",
+    "benchmarks/refine_kernels_bench.py",
 ]
 
 
