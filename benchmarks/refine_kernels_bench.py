@@ -21,13 +21,13 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from flightpose.estimate.model import load_model  # noqa: E402
-from flightpose.estimate.pipeline import Estimator  # noqa: E402
-from flightpose.measure.bench_frames import spread  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # refine_bench_common.py, beside this script
+
+from refine_bench_common import frame_options, network_starts, report_times  # noqa: E402
+
 from flightpose.refine import edge_search, features, refiner, region, solver  # noqa: E402
 from flightpose.refine.refiner import Refiner  # noqa: E402
 
@@ -67,15 +67,6 @@ def numpy_versions():
             setattr(owner, name, value)
 
 
-def _report(name: str, ms: np.ndarray, many: np.ndarray) -> None:
-    p50, p90, p99 = np.percentile(ms, [50, 90, 99])
-    tail = f"{ms[many].mean():.1f}" if many.any() else "-"
-    print(
-        f"{name:16s} median {p50:6.1f}  p90 {p90:6.1f}  p99 {p99:6.1f}  max {ms.max():6.1f}  mean {ms.mean():6.1f} ms"
-        f"  (4 starts: mean {tail} ms over {int(many.sum())} frames)"
-    )
-
-
 def _alike(a, b) -> bool:
     return bool(
         np.allclose(a.R, b.R, atol=1e-6)
@@ -87,27 +78,13 @@ def _alike(a, b) -> bool:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="models/cube.onnx", help="the artifact (default: %(default)s)")
-    ap.add_argument("--data", default="data/cube1024", help="a BOP set (default: %(default)s)")
-    ap.add_argument("--split", default="testing", help="its list file (default: %(default)s)")
-    ap.add_argument("--images", type=int, default=60, help="frames spread over it (default: %(default)s)")
+    frame_options(ap)
     ap.add_argument(
         "--rounds", type=int, default=2, help="alternations over the frames (default: %(default)s)"
     )
     args = ap.parse_args()
-    cv2.setNumThreads(1)
-    model = load_model(args.model, threads=1)
-    spec = model.metadata.refine
-    if spec is None:
-        sys.exit(f"refine_kernels_bench: {args.model} carries no refinement mesh")
-    network = Estimator(model, refine=False)
+    spec, jobs = network_starts(args, 1, "refine_kernels_bench")
     fitter = Refiner.from_spec(spec)
-    jobs = []
-    for payload, K, _lens in spread(args.data, args.split, args.images).frames:
-        image = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR)
-        est, _ = network.estimate(image, K)
-        if est.ok:
-            jobs.append((image, K, est.R, est.t, est.covariance))
     times = {True: [], False: []}
     starts, alike = [], 0
     for r in range(args.rounds):
@@ -128,8 +105,8 @@ def main() -> None:
         f"{len(jobs)} frames of {args.data}/{args.split}.txt × {args.rounds} rounds, one process, alternating"
     )
     numpy_ms, compiled_ms = np.asarray(times[False]), np.asarray(times[True])
-    _report("numpy versions", numpy_ms, many)
-    _report("compiled", compiled_ms, many)
+    report_times("numpy versions", numpy_ms, many, 16)
+    report_times("compiled", compiled_ms, many, 16)
     print(f"compiled ÷ numpy, mean: {compiled_ms.mean() / numpy_ms.mean():.2f}×")
     print(f"answered alike: {alike} of {len(starts)}")
 

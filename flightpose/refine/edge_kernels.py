@@ -243,6 +243,20 @@ def peak_search(prof, s, prior, region, edge_of, n_edges, floor):
 
 
 @njit(inline="always")
+def _bin(colour, y, x, grey, shift):
+    """The histogram bin of pixel (y, x) of ``colour`` (``region._bin_index``'s: each channel less its
+    ``shift`` low bits, B G R packed high to low; a ``grey`` frame's one channel)."""
+    if grey:
+        return colour[y, x, 0] >> shift
+    bits = 8 - shift
+    return (
+        ((colour[y, x, 0] >> shift) << (2 * bits))
+        | ((colour[y, x, 1] >> shift) << bits)
+        | (colour[y, x, 2] >> shift)
+    )
+
+
+@njit(inline="always")
 def _pixel(v, top):
     """``floor(v)`` clamped to [0, ``top``], compared as a float before it becomes an index (NaN: 0)."""
     if v >= top:
@@ -261,22 +275,13 @@ def line_weights(colour, grey, p, n, offsets, log_odds, shift, temperature):
     ``exp((ℓ − max ℓ) / temperature)``: (N, M − 2)."""
     h, w = colour.shape[0], colour.shape[1]
     m = offsets.shape[0]
-    bits = 8 - shift
     out = np.empty((p.shape[0], m - 2))
     for i in range(p.shape[0]):
         cum = 0.0
         for j in range(m - 2):  # the nearest pixel, clamped to the frame before it becomes an index
             x = _pixel(p[i, 0] + offsets[j] * n[i, 0], w - 1)
             y = _pixel(p[i, 1] + offsets[j] * n[i, 1], h - 1)
-            if grey:
-                b = colour[y, x, 0] >> shift
-            else:
-                b = (
-                    ((colour[y, x, 0] >> shift) << (2 * bits))
-                    | ((colour[y, x, 1] >> shift) << bits)
-                    | (colour[y, x, 2] >> shift)
-                )
-            cum += log_odds[b]
+            cum += log_odds[_bin(colour, y, x, grey, shift)]
             out[i, j] = cum
         top = out[i, 0]
         for j in range(1, m - 2):
@@ -371,21 +376,13 @@ def region_histograms(colour, grey, fg, ring, shift, n_bins):
     BGR, or ``grey`` (H, W, 1); ``shift`` the bits a channel's bin drops) where ``fg`` is set, and where
     ``ring`` is, in one pass over the level (float64 counts, ``n_bins`` each)."""
     h, w = fg.shape
-    bits = 8 - shift
     hf = np.zeros(n_bins)
     hb = np.zeros(n_bins)
     for y in range(h):
         for x in range(w):
             if not (fg[y, x] or ring[y, x]):
                 continue
-            if grey:
-                b = colour[y, x, 0] >> shift
-            else:
-                b = (
-                    ((colour[y, x, 0] >> shift) << (2 * bits))
-                    | ((colour[y, x, 1] >> shift) << bits)
-                    | (colour[y, x, 2] >> shift)
-                )
+            b = _bin(colour, y, x, grey, shift)
             if fg[y, x]:
                 hf[b] += 1.0
             else:
