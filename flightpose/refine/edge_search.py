@@ -289,7 +289,7 @@ def warm() -> None:
     kind of array the refinement hands them: float32 profiles with and without region weights, the profile
     model's fit, the region term's kernels on colour and grey levels (a level's own image, a view of the
     frame, and both of a read-only frame: a raw frame is a view of the message that carried it), the
-    samples' projection and their drawing along the edges (``tests/test_edge_search.py`` checks that a
+    samples' projection and their drawing along the edges (``tests/test_refine.py`` checks that a
     refinement then compiles nothing)."""
     prof, s = np.zeros((2, 13), np.float32), np.arange(-6.0, 7.0, dtype=np.float32)
     for region in (_NO_REGION, np.ones((2, 11))):

@@ -48,6 +48,14 @@ def _bin_index(image: np.ndarray) -> np.ndarray:
     return (q[..., 0] << (2 * bits)) | (q[..., 1] << bits) | q[..., 2]
 
 
+def _kernel_frame(colour: np.ndarray) -> tuple[np.ndarray, bool, int]:
+    """``colour`` as the region kernels read it (``edge_kernels``): (H, W, channels), whether grey, and
+    the bits a channel's bin drops."""
+    if colour.ndim == 2:
+        return colour[..., None], True, GREY_SHIFT
+    return colour, False, COLOUR_SHIFT
+
+
 def _n_bins(image: np.ndarray) -> int:
     return (256 >> GREY_SHIFT) if image.ndim == 2 else (256 >> COLOUR_SHIFT) ** 3
 
@@ -79,10 +87,9 @@ class RegionModel:
         if n_fg < min_px or n_bg < min_px:
             return None
         n = _n_bins(colour)
-        grey = colour.ndim == 2
-        hf, hb = region_histograms(  # the bins' counts in one pass (edge_kernels; np.bincount's counts)
-            colour[..., None] if grey else colour, grey, fg, ring, GREY_SHIFT if grey else COLOUR_SHIFT, n
-        )
+        # the bins' counts in one pass (edge_kernels; np.bincount's counts)
+        frame, grey, shift = _kernel_frame(colour)
+        hf, hb = region_histograms(frame, grey, fg, ring, shift, n)
         pf = (hf + 1.0) / (n_fg + n)
         pb = (hb + 1.0) / (n_bg + n)
         return cls(np.clip(np.log(pf) - np.log(pb), -clip, clip), n_fg, n_bg)
@@ -101,8 +108,7 @@ class RegionModel:
     ):
         """``contour_weights(self.profiles(colour, p, n, offsets), temperature)``, compiled
         (``flightpose.refine.edge_kernels.line_weights``): what the refinement reads every iteration."""
-        grey = colour.ndim == 2
-        if colour.dtype != np.uint8 or not (grey or (colour.ndim == 3 and colour.shape[2] == 3)):
+        if colour.dtype != np.uint8 or not (colour.ndim == 2 or (colour.ndim == 3 and colour.shape[2] == 3)):
             raise ValueError(
                 f"colour: expected uint8 (H, W) or (H, W, 3), found {colour.dtype} {colour.shape}"
             )
@@ -110,16 +116,9 @@ class RegionModel:
             raise ValueError(
                 f"colour: expected the {len(self.log_odds)}-bin model's kind of frame, found {colour.shape}"
             )
-        return line_weights(
-            colour[..., None] if grey else colour,
-            grey,
-            np.ascontiguousarray(p, np.float64),
-            np.ascontiguousarray(n, np.float64),
-            offsets,
-            self.log_odds,
-            GREY_SHIFT if grey else COLOUR_SHIFT,
-            float(temperature),
-        )
+        frame, grey, shift = _kernel_frame(colour)
+        f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
+        return line_weights(frame, grey, f64(p), f64(n), offsets, self.log_odds, shift, float(temperature))
 
 
 def contour_weights(log_odds: np.ndarray, temperature: float) -> np.ndarray:
