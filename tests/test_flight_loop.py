@@ -15,7 +15,7 @@ from flightpose.core.geometry import rodrigues_to_matrix
 from flightpose.estimate.fusion import PoseEstimate
 from flightpose.estimate.pipeline import Estimator, RunningCost
 from flightpose.estimate.record import FrameRecord
-from flightpose.loop.detector import InlineDetector
+from flightpose.loop.detector import Detection, InlineDetector
 from flightpose.loop.flight_loop import FlightLoop
 from flightpose.measure.metrics import add
 from flightpose.refine.edge_model import EdgeModel
@@ -536,3 +536,90 @@ def test_a_lost_frame_re_acquires_only_where_the_camera_s_period_affords_the_sin
     est, record = loop.step(np.zeros_like(frames[4].image), frames[4].K, 4 * dt, budget_s=budget_s)
     assert record.pose_from == "tracked" and est.status == "predicted"
     assert network.calls == (2 if runs else 1)
+
+
+# ---- a track in another basin, and the frame's vote ------------------------------------------------
+
+
+class _Answers:
+    """A detector whose answers are given: ``poll`` hands them over once."""
+
+    def __init__(self):
+        self.done = []
+
+    def submit(self, key, image, K, encoded=None):
+        return False
+
+    def poll(self):
+        out, self.done = self.done, []
+        return out
+
+    def clear(self):
+        self.done = []
+
+
+def _tracked_in(loop, seq, further: float) -> None:
+    """The loop's track built from fits of ``seq`` ``further`` along the line of sight (sure of them:
+    0.2°, 0.2 % of range), each frame kept with that fit as the detector's frame would be."""
+    for k, f in enumerate(seq):
+        t = np.asarray(f.t_mm) * further
+        cov = np.diag([math.radians(0.2) ** 2] * 3 + [(0.002 * np.linalg.norm(t)) ** 2] * 3)
+        loop.tracker.update(0.1 * k, Measurement(np.asarray(f.R), t, cov))
+        loop._offered[0.1 * k] = (f.image, f.K, np.asarray(f.R), t)
+        loop._scores[0.1 * k] = 0.97
+
+
+@pytest.mark.parametrize("track_right", [False, True], ids=["track-in-another-basin", "detection-in-it"])
+def test_the_frame_s_appearance_decides_between_a_gated_detection_and_the_track_s_own_fit(
+    refiner, track_right
+):
+    """A confirmed detection the gate rejects, scoring under the track's own fit of its frame (0.9 against
+    0.97): where the track's fits lie in another basin (6 % further: a box near face-on with a dark side
+    fits its edges as well there) and the detection is the truth, the silhouettes' disputed pixels look
+    like the target, the frame votes for the detection (``voted_in``) and the track restarts from it
+    keeping its rates; where the detection is the one 6 % further, the frame votes for the track
+    (``voted_out``) and nothing restarts."""
+    base = _state(True, 3.0)
+    seq = [render_frame(base._replace(t_mm=np.asarray(base.t_mm) * (1.0 - 0.005 * k))) for k in range(6)]
+    detector = _Answers()
+    loop = FlightLoop(_stub(refiner, _Network(seq)), detector=detector)
+    detector.clear = lambda: None
+    _tracked_in(loop, seq, 1.0 if track_right else 1.06)
+    f = seq[-1]
+    t = np.asarray(f.t_mm) * (1.06 if track_right else 1.0)
+    cov = np.diag([math.radians(1.0) ** 2] * 3 + [(0.005 * np.linalg.norm(t)) ** 2] * 3)
+    answer = PoseEstimate("ok", np.asarray(f.R), t, score=0.99, covariance=cov)
+    detector.done = [Detection(0.5, answer, FrameRecord(pose_from="refined", refine_score=0.9), 0.05)]
+    assert loop.tracker.gates_out(0.5, Measurement(answer.R, answer.t, cov))
+    loop._fuse_detections(0.6)
+    predicted = loop.tracker.predict(0.6).t
+    if track_right:
+        assert loop.stats.voted_out == 1 and loop.stats.voted_in == 0 and loop.stats.restarts == 0
+        assert abs(np.linalg.norm(predicted) / np.linalg.norm(f.t_mm) - 1.0) < 0.01
+    else:
+        assert loop.stats.voted_in == 1 and loop.stats.restarts == 1
+        # restarted from the detection, moving as the track did (0.5 % closer a frame)
+        assert abs(np.linalg.norm(predicted) / (0.995 * np.linalg.norm(f.t_mm)) - 1.0) < 0.01
+
+
+def test_a_restart_that_keeps_the_rates_starts_the_new_track_moving_and_the_gate_can_be_asked_first():
+    """A late measurement the gate rejects restarts the track from itself; with ``keep_rates`` the new
+    track moves as the old one did (10 mm a frame), without it it starts at rest. ``gates_out`` says
+    beforehand what the gate will do there and changes nothing."""
+    rng = np.random.default_rng(7)
+    ms = [_meas(k, rng, sigma_mm=0.5) for k in range(8)]
+    shifted = Measurement(ms[6].R, ms[6].t + np.array([0.0, 0.0, 60.0]), ms[6].covariance)
+    moving, resting = Tracker(), Tracker()
+    for tracker in (moving, resting):
+        for k, m in enumerate(ms):
+            tracker.update(0.2 * k, m)
+        before = tracker.predict(1.6)
+        assert tracker.gates_out(1.2, shifted) and not tracker.gates_out(1.2, ms[6])
+        after = tracker.predict(1.6)
+        np.testing.assert_array_equal(before.t, after.t)
+        np.testing.assert_array_equal(before.covariance, after.covariance)
+    assert moving.update_late(1.2, shifted, restart_if_gated=True, keep_rates=True).reacquired
+    assert resting.update_late(1.2, shifted, restart_if_gated=True).reacquired
+    ahead = 0.4  # s after the restart: two frames of 10 mm at 0.2 s
+    assert abs(moving.predict(1.2 + ahead).t[2] - (shifted.t[2] + 20.0)) < 5.0
+    assert abs(resting.predict(1.2 + ahead).t[2] - shifted.t[2]) < 1e-6

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from flightpose.measure.metrics import add
+from flightpose.refine.config import RefineConfig
 from flightpose.refine.edge_model import EdgeModel
 from flightpose.refine.edge_search import search_edges
 from flightpose.refine.refiner import Refiner
-from flightpose.refine.region import RegionModel, contour_weights
+from flightpose.refine.region import RegionModel, contour_weights, silhouette_vote
 from flightpose.refine.roi_pyramid import roi_pyramid
 from sim_link.scene import SceneSampler, render_frame
 from sim_link.target import PLY_SUBDIVISIONS, build_swisscube
@@ -170,3 +171,37 @@ def test_the_compiled_histograms_are_the_bincounts(grey):
         bins = _bin_index(image)
         np.testing.assert_array_equal(hf, np.bincount(bins[fg], minlength=n))
         np.testing.assert_array_equal(hb, np.bincount(bins[ring], minlength=n))
+
+
+@pytest.mark.parametrize("earth_behind", [False, True], ids=["black", "earth"])
+@pytest.mark.parametrize("range_factor", [1.08, 0.93], ids=["further", "nearer"])
+def test_the_silhouette_vote_favours_the_true_pose(refiner, earth_behind, range_factor):
+    """Between the true pose and the same box further (its silhouette inside the target) or nearer (over
+    the background), the frame's appearance favours the truth, by the same margin either way round; two
+    poses that dispute no pixel are not judged."""
+    from tests.test_refine import _state
+
+    frame = render_frame(_state(earth_behind, 5.0))
+    truth = (frame.R, frame.t_mm)
+    wrong = (frame.R, frame.t_mm * range_factor)
+    for image in (frame.image, cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY)):
+        towards_wrong, disputed = silhouette_vote(refiner.features, image, frame.K, truth, wrong)
+        towards_truth, _ = silhouette_vote(refiner.features, image, frame.K, wrong, truth)
+        assert disputed > 100
+        assert towards_truth > 0.5 and math.isclose(towards_truth, -towards_wrong)
+        assert silhouette_vote(refiner.features, image, frame.K, truth, truth) is None
+
+
+def test_the_silhouette_vote_tells_the_true_basin_of_a_face_on_box(refiner):
+    """A box seen nearly face-on with dark sides fits its edges as well turned the other way at a longer
+    range: the vote between that fit and the truth favours the truth."""
+    from tests.test_refine import _face_on_with_dark_sides
+
+    frame, R0, t0 = _face_on_with_dark_sides()
+    full = RefineConfig(prior_rotation_scale=1.0, region_temperature=None, alternative_starts=())
+    wrong = Refiner(refiner.model, full, band_mm=BAND_MM).refine(frame.image, frame.K, R0, t0)
+    assert np.linalg.norm(wrong.t) / np.linalg.norm(frame.t_mm) - 1.0 > 0.04  # the other basin
+    vote, disputed = silhouette_vote(
+        refiner.features, frame.image, frame.K, (wrong.R, wrong.t), (frame.R, frame.t_mm)
+    )
+    assert disputed > 50 and vote > 0.5

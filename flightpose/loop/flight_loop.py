@@ -23,12 +23,17 @@ The classical modes of model-based rendezvous navigation, with the network as th
 - **The detector beside** (``flightpose.loop.detector``): each tracked frame is offered to the detector,
   which takes it when free and runs the single-frame path on it off the frame's thread. Its pose comes
   back at a later frame and is fused at the stamp of the frame it saw (``Tracker.update_late``: the
-  filter re-filters the frames since). Where the gate rejects it and the track's own refinement of
-  that frame scored lower than the detector's (or lost the target), the detector is trusted and the
-  track restarts from its pose — if its own refinement converged on that pose (``pose_from``
-  "refined"). A network pose the refinement did not confirm is fused only where the gate accepts it:
-  it restarts no track, not even a tentative one (a dark target's fovea poses flipped 100–150° frame
-  after frame, each restarting the tentative track). The network so keeps anchoring what the
+  filter re-filters the frames since). Where the gate rejects a pose the detector's refinement
+  converged on (``pose_from`` "refined"), the frame it saw decides between it and the track's own fit
+  of that frame: the pixels their silhouettes dispute (``region.silhouette_vote``; the edges' scores
+  alone are blind to a fit in another basin that scores as well, and a track that follows it runs away in
+  range frame after frame: the integrity approach at 5–7 d, +2 → +12 % in ten frames), with the scores
+  deciding where the silhouettes dispute too few pixels or the track's fit scored much higher; the
+  track the frame favours the detection over restarts from it with the old track's rates (it lost the
+  pose, not the motion), one the scores favour it over without them (``FlightLoop._trusts``). A
+  network pose the refinement did not confirm is fused only where the gate accepts it: it restarts no
+  track, not even a tentative one (a dark target's fovea poses flipped 100–150° frame after frame, each
+  restarting the tentative track). The network so keeps anchoring what the
   silhouette leaves free and re-acquires a lost target, at its own rate, while every frame costs
   decode + refinement + filter.
 
@@ -63,6 +68,7 @@ from flightpose.estimate.fusion import PoseEstimate
 from flightpose.estimate.pipeline import Estimator, RunningCost
 from flightpose.estimate.record import FrameRecord
 from flightpose.loop.detector import decode_colour
+from flightpose.refine.region import silhouette_vote
 from flightpose.track.filter import Prediction, Tracker
 from flightpose.track.inputs import EdgeInformation, TrackError, edge_information, measurement_from_estimate
 from flightpose.wire.protocol import RAW_CHANNELS
@@ -77,6 +83,18 @@ REACQUIRE_MARGIN = 1.2
 ALTERNATIVES_SHARE = 0.25
 #: frames further apart than this (s) are not a stream's period (a gap)
 MAX_PERIOD_S = 1.0
+#: a confirmed detection the gate rejects is trusted over the track's own fit of its frame where the
+#: frame's appearance favours its silhouette by this mean log-odds per disputed pixel
+#: (``region.silhouette_vote``, over at least ``VOTE_MIN_PX`` disputed pixels; fewer: the scores decide),
+#: and its refinement scored no more than ``VOTE_SCORE_SLACK`` under the track's (two cues, each able to
+#: overrule the other only where it is not decisive). Chosen on validation (eval --track, the loop's
+#: answers, ADD-0.1d): trackval 91.7 -> 92.5, valearth10 99.6 -> 99.6; a margin of 0.5: 91.5 / 99.0, 1.5:
+#: 91.8 / 99.6; without the slack 92.5 / 99.2 (a far frame's wrong detection voted in at 1.1)
+VOTE_MARGIN = 1.0
+VOTE_SCORE_SLACK = 0.15
+VOTE_MIN_PX = 16
+#: the frames the detector took that are kept for its answer's vote (its answer comes a frame or a few later)
+VOTE_FRAMES = 8
 
 
 @dataclass
@@ -94,6 +112,8 @@ class LoopStats:
     detections: int = 0  # detector results fused (or used to restart)
     detections_without_pose: int = 0
     restarts: int = 0  # tracks restarted from a detection the gate rejected
+    voted_in: int = 0  # confirmed detections the frame's appearance favoured over the track's fit (trusted)
+    voted_out: int = 0  # ... and those it did not (the scores decide where the vote is undecided)
 
     def snapshot(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -168,11 +188,15 @@ class FlightLoop:
         # the refinement score of each recent tracked frame (NaN: lost), by stamp: what a late
         # detection is weighed against
         self._scores: OrderedDict[float, float] = OrderedDict()
+        # the frames the detector took, by stamp, with the track's own fit of them: what its answer is
+        # voted against (image, K, R, t)
+        self._offered: OrderedDict[float, tuple] = OrderedDict()
 
     def reset(self) -> None:
         """A new stream: the track, its history and the detector's results of the old one go."""
         self.tracker.reset()
         self._scores.clear()
+        self._offered.clear()
         self._lost = 0
         self._supported_at = -math.inf
         self._frame_stamp = self._period_s = None
@@ -293,6 +317,10 @@ class FlightLoop:
         colour = encoded if image.ndim == 2 else None  # the detector decodes it in its process
         if self.detector is not None and self.detector.submit(stamp, image, K, encoded=colour):
             self.stats.offered += 1
+            if edges is not None:  # the track's fit of the frame, for the detector's answer's vote
+                self._offered[stamp] = (image, K, estimate.R, estimate.t)
+                while len(self._offered) > VOTE_FRAMES:
+                    self._offered.popitem(last=False)
         return estimate, record
 
     def _refine(
@@ -383,6 +411,30 @@ class FlightLoop:
         while len(self._scores) > self.tracker.config.history:
             self._scores.popitem(last=False)
 
+    def _trusts(self, det, m, own: float, theirs: float, confirmed: bool) -> tuple[bool, bool]:
+        """Whether a detection (its measurement ``m``) is trusted over the track where the gate rejects
+        it, and whether the vote decided it (the restart then keeps the track's rates: it lost the pose,
+        not the motion): where the gate accepts it nothing is to decide; by the frame's
+        appearance where the track fitted the frame the detector saw (``region.silhouette_vote`` between
+        the two poses, ``VOTE_MARGIN``), by the refinement scores otherwise (NaN on either side: the track
+        has nothing better to offer). Two fits of one frame can score alike in another basin: a box
+        near face-on with its dark side against the Earth fits its edges as well turned a few degrees at
+        a longer range, and a track that follows that fit runs away in range frame after frame."""
+        seen = self._offered.pop(det.key, None)
+        if confirmed and seen is not None and self.tracker.gates_out(det.key, m):
+            image, K, R, t = seen
+            vote = silhouette_vote(
+                self.estimator.refiner.features, image, K, (R, t), (det.estimate.R, det.estimate.t)
+            )
+            if vote is not None and vote[1] >= VOTE_MIN_PX:
+                trusted = vote[0] > VOTE_MARGIN and not (own - theirs > VOTE_SCORE_SLACK)
+                if trusted:
+                    self.stats.voted_in += 1
+                else:
+                    self.stats.voted_out += 1
+                return trusted, True
+        return not (own >= theirs), False
+
     def _fuse_detections(self, now: float) -> None:
         if self.detector is None:
             return
@@ -395,10 +447,12 @@ class FlightLoop:
                 continue
             own = self._scores.get(det.key, float("nan"))
             theirs = float(det.record.refine_score)
-            trust = not (own >= theirs)  # NaN on either side: the track has nothing better to offer
             confirmed = det.record.pose_from == "refined"  # its refinement converged on it
+            trust, voted = self._trusts(det, m, own, theirs, confirmed)
             before = self.tracker.stats.late_restarts
-            got = self.tracker.update_late(det.key, m, restart_if_gated=trust, may_restart=confirmed)
+            got = self.tracker.update_late(
+                det.key, m, restart_if_gated=trust, may_restart=confirmed, keep_rates=voted and trust
+            )
             if got is not None:
                 self.stats.detections += 1
                 self._supported_at = max(self._supported_at, det.key)

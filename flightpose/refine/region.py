@@ -23,6 +23,13 @@ The histograms use the level's colour image (8 levels a channel, 512 bins; a mon
 levels), are built once per level from the pose the level starts at, and are smoothed by one count a
 bin. The log-odds are clipped (``RefineConfig.region_clip``) so that no single odd pixel decides a
 line.
+
+The same statistics judge between two fits of one frame (``silhouette_vote``): where two poses score
+alike on their edges — a box near face-on with a side as dark as the Earth behind it fits its edges as
+well turned a few degrees at a longer range, that side left out — the pixels the two silhouettes dispute
+tell which one the frame shows, the target's and the background's statistics taken where both poses
+agree. The stream loop asks it when a detection and the track's own fit of a frame disagree
+(``flightpose.loop.flight_loop``).
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ import numpy as np
 
 from flightpose.refine.edge_kernels import line_weights, region_histograms
 
-__all__ = ["RegionModel"]
+__all__ = ["RegionModel", "silhouette_vote"]
 
 #: bins a channel: colour frames 8 (512 bins), grey frames 32
 COLOUR_SHIFT = 5
@@ -127,3 +134,66 @@ def contour_weights(log_odds: np.ndarray, temperature: float) -> np.ndarray:
     log-odds of the line's samples before ``s`` (target inside, background outside)."""
     cum = np.cumsum(log_odds, axis=1, dtype=np.float64)[:, :-2]
     return np.exp((cum - cum.max(axis=1, keepdims=True)) / float(temperature))
+
+
+def silhouette_vote(
+    features,
+    image: np.ndarray,
+    K: np.ndarray,
+    pose_a,
+    pose_b,
+    ring_px: int = 12,
+    clip: float = 3.0,
+    min_px: int = 32,
+) -> tuple[float, int] | None:
+    """Which of two poses of the target the frame's appearance supports, as the region-based trackers'
+    energy judges a silhouette: (the mean log-odds advantage of ``pose_b`` over ``pose_a`` per pixel the two
+    silhouettes dispute, those pixels), positive where ``pose_b``'s silhouette explains the frame better.
+
+    The appearance is shared, so neither pose votes with statistics of its own making: the target's from the
+    pixels both silhouettes cover (eroded by 2 px), the background's from a ring 3 to ``ring_px`` px outside
+    both; each disputed pixel (inside one silhouette only) adds its log-odds of being target (clipped at
+    ``clip``) to the pose that covers it. A box seen nearly face-on fits its edges as well turned a few
+    degrees at a longer range, the side that shows it dark against the Earth left out: its edges score
+    alike, but that side's pixels look like the target, not the Earth. ``features``: the refinement's
+    ``SilhouetteFeatures``; poses (R, t) model → camera, mm; ``image`` the frame (BGR or grey uint8) of
+    camera ``K``. None where the silhouettes dispute no pixel, or either statistic holds fewer than
+    ``min_px`` pixels (nothing to judge)."""
+    K = np.asarray(K, np.float64).reshape(3, 3)
+    h, w = image.shape[:2]
+    uvs = []
+    for R, t in (pose_a, pose_b):
+        Xc = features.model.vertices @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)
+        if not np.all(Xc[:, 2] > 0):
+            return None
+        uvs.append(Xc[:, :2] / Xc[:, 2:3] * np.diag(K)[:2] + K[:2, 2])
+    pad = int(ring_px) + 4
+    lo = np.floor(np.minimum(uvs[0].min(0), uvs[1].min(0))).astype(int) - pad
+    hi = np.ceil(np.maximum(uvs[0].max(0), uvs[1].max(0))).astype(int) + pad
+    x0, y0 = np.clip(lo, 0, [w, h])
+    x1, y1 = np.clip(hi, 0, [w, h])
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return None
+    shape = (int(y1 - y0), int(x1 - x0))
+    a, b = (features.mask(uv - [x0, y0], shape).astype(bool) for uv in uvs)
+    disputed_a, disputed_b = a & ~b, b & ~a
+    n_disputed = int(disputed_a.sum() + disputed_b.sum())
+    if n_disputed == 0:
+        return None
+    k3 = np.ones((3, 3), np.uint8)
+    both = cv2.erode((a & b).astype(np.uint8), k3, iterations=2).astype(bool)
+    union = (a | b).astype(np.uint8)
+    size = 2 * int(ring_px) + 1
+    far = cv2.dilate(union, cv2.getStructuringElement(cv2.MORPH_RECT, (size, size))).astype(bool)
+    ring = far & ~cv2.dilate(union, k3, iterations=3).astype(bool)
+    if both.sum() < min_px or ring.sum() < min_px:
+        return None
+    crop = image[y0:y1, x0:x1]
+    bins = _bin_index(crop)
+    n = _n_bins(crop)
+    hf = np.bincount(bins[both], minlength=n)
+    hb = np.bincount(bins[ring], minlength=n)
+    log_odds = np.clip(np.log((hf + 1.0) / (hf.sum() + n)) - np.log((hb + 1.0) / (hb.sum() + n)), -clip, clip)
+    lo_px = log_odds[bins]
+    advantage = float(lo_px[disputed_b].sum() - lo_px[disputed_a].sum())
+    return advantage / n_disputed, n_disputed

@@ -282,7 +282,10 @@ _PATH_STEPS = (
         "(a jump); where that path confirms none either, the frame supports no pose: `pose_from: tracked`, "
         "status `predicted` (the prediction, the filter's covariance) within `--coast-s` (0.5 s) of the last "
         "frame that supported the track, `lost` (no pose) past it; a detector pose the gate rejects restarts "
-        "the track where its own refinement converged on it",
+        "the track (keeping its rates where the vote decided) where its own refinement converged on it and "
+        "the frame favours it over the track's own fit of that frame: by the appearance of the pixels the "
+        "two silhouettes dispute (`detector_voted_in` / `detector_voted_out`), by the refinement scores where "
+        "they dispute too few",
     ),
     (
         "wide pass",

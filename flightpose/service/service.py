@@ -58,6 +58,8 @@ LOOP_COUNTERS = {
     "detections": "detector_fused",
     "restarts": "detector_restarts",
     "reacquired": "loop_reacquired",
+    "voted_in": "detector_voted_in",
+    "voted_out": "detector_voted_out",
 }
 
 

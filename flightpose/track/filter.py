@@ -123,6 +123,7 @@ class _Entry:
     restart_if_gated: bool = False
     may_restart: bool = True
     late: bool = False  # fused by update_late (its restart counted as a late one)
+    keep_rates: bool = False  # its restart keeps the old track's rates (update_late)
 
 
 # ----------------------------------------------------------------------------------- the filter
@@ -171,6 +172,7 @@ class Tracker:
         self._hits = 0  # consecutive accepted measurements of the current track
         self._misses = 0  # consecutive gated-out measurements
         self._edge_stamp: float | None = None  # stamp of the last edges fused (edge_correlation_s)
+        self._carried = None  # a restart's rates (w, v, their covariance), while it starts the new track
 
     @property
     def mode(self) -> Mode:
@@ -223,6 +225,10 @@ class Tracker:
         P = np.zeros((12, 12))
         P[:6, :6] = m.covariance
         P[6:, 6:] = self._P0_rates
+        carried = self._carried
+        if carried is not None and np.all(np.isfinite(carried[0])) and np.all(np.isfinite(carried[1])):
+            self._w, self._v = carried[0], carried[1]
+            P[6:, 6:] = carried[2] if np.all(np.isfinite(carried[2])) else self._P0_rates
         self._P = P
         self._mode = "acquisition"
         self._hits, self._misses = 1, 0
@@ -296,6 +302,7 @@ class Tracker:
         measurement: Measurement | EdgeInformation,
         restart_if_gated: bool = False,
         may_restart: bool = True,
+        keep_rates: bool = False,
     ) -> TrackResult | None:
         """Fuse a measurement of an earlier frame (``stamp`` at or before the last update's) as if it
         had come in time: the filter goes back to its state before the first update at or after
@@ -307,7 +314,11 @@ class Tracker:
         track made from that stamp on are not replayed (they were refined from its predictions).
         ``may_restart`` False: a pose nothing confirmed (a network pose its refinement did not converge
         on) — where the gate rejects it, even a tentative track keeps its prediction and counts the miss
-        instead of restarting from it. Returns the late measurement's own result, or
+        instead of restarting from it. ``keep_rates``: a restart starts the new track with the old one's
+        rates (ω, v and their covariance) instead of none: the caller judged that the track lost the
+        target's pose, not its motion (a fit in another basin the frame's appearance rejects; a zero-rate
+        start on an approach predicts the next frame a few percent too far, where the fit meets that basin
+        again). Returns the late measurement's own result, or
         None when ``stamp`` is older than the history (counted in ``stats.late_too_old``). A stamp
         newer than every update is an ordinary :meth:`update`."""
         stamp = _check_stamp(stamp)
@@ -320,7 +331,9 @@ class Tracker:
             return None
         self._restore(entries[j].state)
         self._log = deque(entries[:j], maxlen=self.config.history)
-        late = _Entry(stamp, self._state(), measurement, restart_if_gated and may_restart, may_restart, True)
+        late = _Entry(
+            stamp, self._state(), measurement, restart_if_gated and may_restart, may_restart, True, keep_rates
+        )
         self._log.append(late)
         result = replace(self._apply(late), measurement=measurement)
         self.stats.late_fused += 1
@@ -331,6 +344,26 @@ class Tracker:
             self._log.append(replace(e, state=self._state()))
             self._apply(e)
         return result
+
+    def gates_out(self, stamp: float, measurement: Measurement | EdgeInformation) -> bool:
+        """Whether the gate rejects ``measurement`` of the frame at ``stamp`` (at or before the last
+        update's: against the state :meth:`update_late` would fuse it into), without changing anything;
+        False without a track or where the stamp is older than the history (nothing to reject it)."""
+        stamp = _check_stamp(stamp)
+        if self._stamp is None:
+            return False
+        entries = list(self._log)
+        j = next((k for k, e in enumerate(entries) if e.stamp >= stamp), None)
+        if j is None:
+            return self._gated(stamp, measurement)
+        if j == 0 and entries[0].stamp > stamp:
+            return False
+        now = self._state()
+        try:
+            self._restore(entries[j].state)
+            return self._stamp is not None and self._gated(stamp, measurement)
+        finally:
+            self._restore(now)
 
     def _apply(self, entry: _Entry) -> TrackResult:
         m = entry.measurement
@@ -344,8 +377,13 @@ class Tracker:
                 self.stats.late_restarts += 1
             else:
                 self.stats.restarts += 1
+            rates = (self._w.copy(), self._v.copy(), self._P[6:, 6:].copy()) if entry.keep_rates else None
             self._drop()
-        return self._update(entry.stamp, m, entry.may_restart)
+            self._carried = rates
+        try:
+            return self._update(entry.stamp, m, entry.may_restart)
+        finally:
+            self._carried = None
 
     def _gated(self, stamp: float, m: Measurement | EdgeInformation) -> bool:
         """Whether the gate would reject ``m`` at ``stamp`` (no state change)."""

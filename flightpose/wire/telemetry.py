@@ -364,6 +364,18 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef("detector_fused", "poses", "detector poses fused at their frame's stamp (serve --track)"),
     CounterDef("detector_restarts", "tracks", "tracks restarted from a detector pose the gate rejected"),
     CounterDef(
+        "detector_voted_in",
+        "poses",
+        "detector poses whose silhouette the frame's appearance favoured over the track's own fit (trusted "
+        "over the track where the gate rejected them)",
+    ),
+    CounterDef(
+        "detector_voted_out",
+        "poses",
+        "detector poses the track's own fit of their frame was kept against (the frame's appearance or the "
+        "scores favoured the track)",
+    ),
+    CounterDef(
         "refine_pool_starts",
         "starts",
         "refinement starts sent to the start pool's worker process (--threads 2 or more)",
