@@ -93,8 +93,9 @@ MAX_PERIOD_S = 1.0
 VOTE_MARGIN = 1.0
 VOTE_SCORE_SLACK = 0.15
 VOTE_MIN_PX = 16
-#: the frames the detector took that are kept for its answer's vote (its answer comes a frame or a few later)
-VOTE_FRAMES = 8
+#: the frames the detector took that are kept for its answer's vote: it takes a frame only when idle, so
+#: one is in flight at a time (one more kept for a detector that answers out of turn)
+VOTE_FRAMES = 2
 
 
 @dataclass
@@ -411,16 +412,16 @@ class FlightLoop:
         while len(self._scores) > self.tracker.config.history:
             self._scores.popitem(last=False)
 
-    def _trusts(self, det, m, own: float, theirs: float, confirmed: bool) -> tuple[bool, bool]:
+    def _trusts(self, det, m, seen, own: float, theirs: float, confirmed: bool) -> tuple[bool, bool]:
         """Whether a detection (its measurement ``m``) is trusted over the track where the gate rejects
         it, and whether the vote decided it (the restart then keeps the track's rates: it lost the pose,
-        not the motion): where the gate accepts it nothing is to decide; by the frame's
-        appearance where the track fitted the frame the detector saw (``region.silhouette_vote`` between
-        the two poses, ``VOTE_MARGIN``), by the refinement scores otherwise (NaN on either side: the track
-        has nothing better to offer). Two fits of one frame can score alike in another basin: a box
+        not the motion). ``seen``: the frame the detector saw and the track's own fit of it (image, K, R,
+        t), None where the track did not fit it. Where the gate accepts it nothing is to decide; by the
+        frame's appearance where the track fitted that frame (``region.silhouette_vote`` between the two
+        poses: ``VOTE_MARGIN``, ``VOTE_MIN_PX``, ``VOTE_SCORE_SLACK``), by the refinement scores otherwise
+        (NaN on either side: the track has nothing better to offer). Two fits of one frame can score alike in another basin: a box
         near face-on with its dark side against the Earth fits its edges as well turned a few degrees at
         a longer range, and a track that follows that fit runs away in range frame after frame."""
-        seen = self._offered.pop(det.key, None)
         if confirmed and seen is not None and self.tracker.gates_out(det.key, m):
             image, K, R, t = seen
             vote = silhouette_vote(
@@ -441,6 +442,7 @@ class FlightLoop:
         for det in self.detector.poll():
             if det.key > now:  # a frame of another stream (the clock went back since it was taken)
                 continue
+            seen = self._offered.pop(det.key, None)  # the frame it saw and the track's fit of it
             m = measurement_from_estimate(det.estimate)
             if m is None:
                 self.stats.detections_without_pose += 1
@@ -448,7 +450,7 @@ class FlightLoop:
             own = self._scores.get(det.key, float("nan"))
             theirs = float(det.record.refine_score)
             confirmed = det.record.pose_from == "refined"  # its refinement converged on it
-            trust, voted = self._trusts(det, m, own, theirs, confirmed)
+            trust, voted = self._trusts(det, m, seen, own, theirs, confirmed)
             before = self.tracker.stats.late_restarts
             got = self.tracker.update_late(
                 det.key, m, restart_if_gated=trust, may_restart=confirmed, keep_rates=voted and trust
