@@ -143,7 +143,7 @@ class _Network:
         self.truth = {_key(f.image): f for f in frames}
         self.calls = 0
 
-    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None, answer=True):
         self.calls += 1
         f = self.truth.get(_key(image))
         if f is None:
@@ -155,6 +155,7 @@ class _Network:
 
 def _stub(refiner, network):
     stub = SimpleNamespace(refiner=refiner, refine_cost=RunningCost(), estimate=network.estimate)
+    stub.answered = lambda est, record: Estimator.answered(stub, est, record)
     stub.refine_from_prior = lambda *a, **k: Estimator.refine_from_prior(stub, *a, **k)
     return stub
 
@@ -180,7 +181,7 @@ class _FlippingNetwork(_Network):
     """A detector whose network turns the box 120° (a near-symmetric flip) and whose refinement did not
     confirm it (``pose_from`` "fovea")."""
 
-    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None, answer=True):
         est, record = super().estimate(image, K, budget_s)
         flip = rodrigues_to_matrix(np.array([0.0, 0.0, math.radians(120.0)]))
         return PoseEstimate("ok", flip @ est.R, est.t, score=0.99, covariance=est.covariance), record
@@ -346,7 +347,7 @@ def test_a_target_lost_for_max_lost_frames_is_acquired_again_on_the_frame_path(r
 class _RefinedNetwork(_Network):
     """The single-frame path whose refinement converged: the truth, ``pose_from`` "refined"."""
 
-    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None, answer=True):
         self.calls += 1
         f = self.truth.get(_key(image))
         if f is None:
@@ -400,11 +401,14 @@ class _SingleFrame:
         self.rng = np.random.default_rng(7)
         self.priors: list = []
 
-    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None, answer=True):
         m = _meas(len(self.priors), self.rng)
         self.priors.append(prior_t_mm)
         record = FrameRecord(pose_from="fovea", placed_by="wide" if prior_t_mm is None else "track")
         return PoseEstimate("ok", m.R, m.t, score=0.99, covariance=m.covariance), record
+
+    def answered(self, est, record):
+        return est
 
 
 def test_without_a_refiner_every_frame_runs_the_single_frame_path_its_fovea_placed_by_the_track():
@@ -511,7 +515,7 @@ class _SlowNetwork(_Network):
         super().__init__(frames)
         self.seconds = seconds
 
-    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None, answer=True):
         import time
 
         time.sleep(self.seconds)
@@ -623,3 +627,23 @@ def test_a_restart_that_keeps_the_rates_starts_the_new_track_moving_and_the_gate
     ahead = 0.4  # s after the restart: two frames of 10 mm at 0.2 s
     assert abs(moving.predict(1.2 + ahead).t[2] - (shifted.t[2] + 20.0)) < 5.0
     assert abs(resting.predict(1.2 + ahead).t[2] - shifted.t[2]) < 1e-6
+
+
+def test_a_refined_answer_scoring_under_the_bar_carries_an_inflated_covariance_the_filter_does_not_fuse():
+    """``Estimator.answered``: a refined pose scoring 0.7 is answered with its covariance × ((1 − 0.7) / 0.1)²
+    = 9; one scoring 0.95, a network pose and a pose without a refinement as they are. The stream loop's
+    filter fuses the fit's own covariance: its track is the same whatever the answer says."""
+    mesh = build_swisscube(PLY_SUBDIVISIONS)
+    stub = SimpleNamespace(refiner=Refiner(EdgeModel.from_mesh(mesh.vertices, mesh.faces)))
+    cov = np.diag([1e-4] * 3 + [4.0] * 3)
+    est = PoseEstimate("ok", np.eye(3), np.array([0.0, 0.0, 1000.0]), covariance=cov)
+    low = Estimator.answered(stub, est, FrameRecord(pose_from="refined", refine_score=0.7))
+    np.testing.assert_allclose(low.covariance, cov * 9.0)
+    for record in (
+        FrameRecord(pose_from="refined", refine_score=0.95),
+        FrameRecord(pose_from="fovea", refine_score=0.7),
+    ):
+        assert Estimator.answered(stub, est, record) is est
+    assert Estimator.answered(SimpleNamespace(refiner=None), est, FrameRecord(pose_from="refined")) is est
+    lost = PoseEstimate("predicted", np.eye(3), np.array([0.0, 0.0, 1000.0]), covariance=cov)
+    assert Estimator.answered(stub, lost, FrameRecord(pose_from="refined", refine_score=0.7)) is lost

@@ -230,7 +230,7 @@ class _Network:
                     self.truth[decode_colour(f.jpeg).tobytes()] = f
         self.rng = np.random.default_rng(11)
 
-    def estimate(self, image, K, budget_s=None, prior_t_mm=None):
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None, answer=True):
         f = self.truth.get(np.ascontiguousarray(image).tobytes())
         if f is None:
             return PoseEstimate("no_target"), FrameRecord()
@@ -243,6 +243,7 @@ class _Network:
 
 def _stub(refiner, network):
     stub = SimpleNamespace(refiner=refiner, refine_cost=RunningCost(), estimate=network.estimate)
+    stub.answered = lambda est, record: Estimator.answered(stub, est, record)
     stub.refine_from_prior = lambda *a, **k: Estimator.refine_from_prior(stub, *a, **k)
     return stub
 

@@ -518,12 +518,16 @@ def test_the_pipeline_judges_by_the_edges_only_where_the_refinement_ran():
     scores its edges low and the edge evidence turns it into no_target; with the refinement skipped
     for the deadline no edges were looked at, and the network's 0.95 alone is under the unconfirmed bar
     (0.97): no_target too — an ok stands on evidence; a target too small to refine keeps its pose."""
+    from types import SimpleNamespace
+
     from flightpose.estimate.pipeline import Estimator
     from flightpose.estimate.record import FrameRecord
+    from flightpose.refine.config import RefineConfig
 
     class Stub(Estimator):
         def __init__(self, rule, refine_skipped=""):
-            self.no_target_rule, self.refiner, self._skip = rule, object(), refine_skipped
+            self.no_target_rule, self._skip = rule, refine_skipped
+            self.refiner = SimpleNamespace(config=RefineConfig())  # present: the pose is refined
 
         def _estimate(self, image, K, levels, passes, budget_s, prior_t_mm):
             return estimate(score=0.95), FrameRecord(pose_from="fovea")

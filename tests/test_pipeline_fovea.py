@@ -387,7 +387,7 @@ def test_a_far_target_the_wide_pass_scores_under_the_threshold_is_looked_for_by_
     looked for by the fovea at its most confident cell's bearing, when that cell reaches
     ``faint_cell_min_score``; the pose stands only where the refinement converged on it. A wide pass
     with nothing that confident, or with the search off, places nothing."""
-    from flightpose.refine.config import RefineResult
+    from flightpose.refine.config import RefineConfig, RefineResult
 
     R = rodrigues_to_matrix(np.array([0.3, -1.1, 0.4]))
     t = np.array([250.0, -180.0, 8.5 * DIAMETER])
@@ -402,6 +402,8 @@ def test_a_far_target_the_wide_pass_scores_under_the_threshold_is_looked_for_by_
     assert pose.status == "no_target" and record.faint_cell
 
     class Converges:  # a refinement that confirms the pose it is given
+        config = RefineConfig()
+
         def refine(self, image, K, R0, t0, covariance=None, deadline=None):
             return RefineResult(R0, t0, 0.9, 100, True, np.eye(6), 0.3, 4)
 

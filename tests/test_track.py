@@ -427,7 +427,11 @@ def test_serve_track_fields_on_a_stream(tmp_path):
     single_frame = SimpleNamespace(
         refiner=None,
         trained_for_fovea=False,
-        estimate=lambda image, K, budget_s=None, prior_t_mm=None: (answers.pop(0), FrameRecord()),
+        estimate=lambda image, K, budget_s=None, prior_t_mm=None, answer=True: (
+            answers.pop(0),
+            FrameRecord(),
+        ),
+        answered=lambda est, record: est,
     )
     config = ServiceConfig(frames="tcp://127.0.0.1:*", out="tcp://127.0.0.1:*", track=True)
     service = Service(SimpleNamespace(sha256="", metadata=None), single_frame, config)  # real sockets, unused

@@ -229,9 +229,12 @@ class Estimator:
         passes: Passes | None = None,
         budget_s: float | None = None,
         prior_t_mm: np.ndarray | None = None,
+        answer: bool = True,
     ) -> tuple[PoseEstimate, FrameRecord]:
         """Pose of the target in the sensor camera for one BGR (or mono) image and its intrinsics, and
-        the frame's record (its path and stage times).
+        the frame's record (its path and stage times). ``answer``: the pose as answered, its covariance
+        the answer's (:meth:`answered`); False: the fit's own, as a pose filter fuses it (the stream loop,
+        the detector beside it).
 
         ``levels`` restricts fusion to those pyramid levels (the paper's per-level ablation): the
         quotas are then shared among those levels alone, so one level gets all α cells. ``passes``
@@ -256,7 +259,22 @@ class Estimator:
             # a pose the faint-cell search found stands on its edges alone: no converged refinement
             # (none, skipped, or not converged), no pose (FoveaConfig.faint_cell_min_score)
             est = no_target(est)
-        return est, record
+        return (self.answered(est, record) if answer else est), record
+
+    def answered(self, est: PoseEstimate, record: FrameRecord) -> PoseEstimate:
+        """``est`` as it is answered: a refined pose (``record.pose_from`` "refined") scoring under
+        ``RefineConfig.answer_inflation_below`` with its covariance inflated by
+        ``((1 − score) / (1 − below)) ** answer_inflation_power`` (a fit meeting fewer of its edges is more
+        often a self-consistent wrong one than its residuals say); any other answer as it is. What a filter
+        fuses is the fit's own covariance: the stream loop calls this on its answers only."""
+        c = None if self.refiner is None else self.refiner.config
+        score = float(record.refine_score)
+        if c is None or c.answer_inflation_below is None or not est.ok or record.pose_from != "refined":
+            return est
+        if not (np.isfinite(score) and score < c.answer_inflation_below):
+            return est
+        factor = ((1.0 - score) / (1.0 - c.answer_inflation_below)) ** c.answer_inflation_power
+        return replace(est, covariance=np.asarray(est.covariance, np.float64) * factor)
 
     def refine_from_prior(
         self,

@@ -77,7 +77,9 @@ class InlineDetector:
         if self._done:
             return False
         t0 = time.perf_counter()
-        estimate, record = self.estimator.estimate(image if encoded is None else decode_colour(encoded), K)
+        estimate, record = self.estimator.estimate(
+            image if encoded is None else decode_colour(encoded), K, answer=False
+        )  # fused by the loop's filter: the fit's own covariance
         seconds = time.perf_counter() - t0
         self.stats.submitted += 1
         self.stats.add(seconds)
@@ -253,7 +255,9 @@ def _worker(conn, model_path: str, threads: int, nice: int, estimator_kwargs: di
         image = np.ndarray(shape, np.dtype(dtype), buffer=shm.buf)
         t0 = time.perf_counter()
         try:
-            estimate, record = estimator.estimate(decode_colour(image) if compressed else image, K)
+            estimate, record = estimator.estimate(
+                decode_colour(image) if compressed else image, K, answer=False
+            )
             conn.send(("result", key, estimate, record, time.perf_counter() - t0))
         except Exception as exc:  # one bad frame must not end the detector
             conn.send(("error", key, f"{type(exc).__name__}: {exc}"))

@@ -231,15 +231,19 @@ class FlightLoop:
         a frame that acquires is decoded from them in colour."""
         stamp = self._begin(stamp)
         if not self.refines:  # nothing to track with: the prediction places the fovea pass
-            return self._acquire(image, K, stamp, budget_s, encoded, self._fovea_prior(stamp))
+            estimate, record = self._acquire(image, K, stamp, budget_s, encoded, self._fovea_prior(stamp))
+            return self.estimator.answered(estimate, record), record
         prediction = self.tracker.predict(stamp)  # None without a track
         if prediction is not None and self.detector is None and self._lost >= self.max_lost:
             self.tracker.reset()  # lost: the track's guess is not evidence against a new acquisition
             self._scores.clear()
             prediction = None
         if prediction is None:
-            return self._acquire(image, K, stamp, budget_s, encoded)
-        return self._track(image, K, stamp, prediction, budget_s, encoded)
+            estimate, record = self._acquire(image, K, stamp, budget_s, encoded)
+        else:
+            estimate, record = self._track(image, K, stamp, prediction, budget_s, encoded)
+        # the answer's covariance (Estimator.answered); the filter fused the fit's own
+        return self.estimator.answered(estimate, record), record
 
     def _begin(self, stamp) -> float:
         """A frame's ``stamp`` (s) checked: one before the track's starts a new stream; the detector's
@@ -285,7 +289,7 @@ class FlightLoop:
         if encoded is not None and image.ndim == 2:
             image = decode_colour(encoded)
         started = time.perf_counter()
-        got = self.estimator.estimate(image, K, budget_s=budget_s, prior_t_mm=prior_t_mm)
+        got = self.estimator.estimate(image, K, budget_s=budget_s, prior_t_mm=prior_t_mm, answer=False)
         self._single_cost.add(time.perf_counter() - started)
         return got
 

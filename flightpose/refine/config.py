@@ -170,6 +170,18 @@ class RefineConfig:
     floor_deg: float | None = 0.5
     floor_lateral: float | None = 0.001
     floor_range: float | None = 0.005
+    # The answered pose's covariance: a refined pose scoring under ``answer_inflation_below`` is answered with
+    # its covariance × ((1 − score) / (1 − answer_inflation_below)) ** answer_inflation_power (None: as
+    # fitted). A fit that meets fewer of its edges is more often one of two self-consistent fits, or one
+    # held by edges that are not the silhouette's, than its residuals say: on validation the loop's answers
+    # scoring under 0.9 held 22 of the 27 beyond the χ²(6) 99.99 % bound (trackval) and 7 of 11 (valearth10).
+    # Only the answer: what the pose filter fuses and gates keeps the fit's own covariance (the loop's poses
+    # unchanged). Chosen on validation (eval --track, the loop's answers inside the χ²(6) 95 % bound / beyond
+    # 99.99 %): trackval 92.3 % / 27 -> 94.8 % / 14, valearth10 97.7 % / 11 -> 99.2 % / 4; power 1: 94.0 / 19,
+    # 98.8 / 4; power 3: 95.9 / 11, 99.2 / 4; from 0.85 (power 2): 94.2 / 19, 99.0 / 4. Held out (seeds 7711,
+    # 7712): 96.0 % / 25 -> 96.4 % / 19, 90.6 % / 43 -> 93.1 % / 28; ADD-0.1d unchanged on all four.
+    answer_inflation_below: float | None = 0.9
+    answer_inflation_power: float = 2.0
     # the prior when the start has no finite covariance: rotation (deg) and translation (fraction of range)
     default_prior_deg: float = 4.0
     default_prior_range: float = 0.02
