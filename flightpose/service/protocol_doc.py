@@ -343,7 +343,10 @@ def _paths_section() -> list[str]:
         "scaled by the artifact's calibration fitted on validation) or the refinement's (the posterior of the "
         "network's pose and the image edges, scaled by its own calibration, `export.refine_spec --calibrate`; "
         "the edges' information bounded by their systematic-error floor: 0.5° a rotation axis, 0.1 % of the "
-        "range across the line of sight and 0.5 % along it, what the edges of one frame can claim at best).",
+        "range across the line of sight and 0.5 % along it, what the edges of one frame can claim at best; a "
+        "refined pose scoring under 0.9 with its covariance × ((1 − score) / 0.1)², a fit meeting fewer of its "
+        "edges being more often a wrong one than its residuals say: the answer's covariance, not what the pose "
+        "filter fuses).",
         "",
         markdown_table(("step", "runs when", "if it cannot"), _PATH_STEPS),
         "",
