@@ -88,8 +88,9 @@ MAX_PERIOD_S = 1.0
 #: (``region.silhouette_vote``, over at least ``VOTE_MIN_PX`` disputed pixels; fewer: the scores decide),
 #: and its refinement scored no more than ``VOTE_SCORE_SLACK`` under the track's (two cues, each able to
 #: overrule the other only where it is not decisive). Chosen on validation (eval --track, the loop's
-#: answers, ADD-0.1d): trackval 91.7 -> 92.5, valearth10 99.6 -> 99.6; a margin of 0.5: 91.5 / 99.0, 1.5:
-#: 91.8 / 99.6; without the slack 92.5 / 99.2 (a far frame's wrong detection voted in at 1.1)
+#: answers, ADD-0.1d): trackval 91.7 -> 92.5, valearth10 99.6 -> 99.6; a margin of 1.5: 91.8 / 99.6; without
+#: the slack 92.5 / 99.2 (a far frame's wrong detection voted in at 1.1); a margin of 0.5 with zero-rate
+#: restarts: 91.5 / 99.0 (docs/results.md, "A detection against the track's own fit")
 VOTE_MARGIN = 1.0
 VOTE_SCORE_SLACK = 0.15
 VOTE_MIN_PX = 16
@@ -423,9 +424,10 @@ class FlightLoop:
         t), None where the track did not fit it. Where the gate accepts it nothing is to decide; by the
         frame's appearance where the track fitted that frame (``region.silhouette_vote`` between the two
         poses: ``VOTE_MARGIN``, ``VOTE_MIN_PX``, ``VOTE_SCORE_SLACK``), by the refinement scores otherwise
-        (NaN on either side: the track has nothing better to offer). Two fits of one frame can score alike in another basin: a box
-        near face-on with its dark side against the Earth fits its edges as well turned a few degrees at
-        a longer range, and a track that follows that fit runs away in range frame after frame."""
+        (NaN on either side: the track has nothing better to offer). Two fits of one frame can score
+        alike in two basins: a box near face-on with its dark side against the Earth fits its edges as well
+        turned a few degrees at a longer range, and a track that follows that fit runs away in range frame
+        after frame."""
         if confirmed and seen is not None and self.tracker.gates_out(det.key, m):
             image, K, R, t = seen
             vote = silhouette_vote(
