@@ -129,7 +129,8 @@ def covariance_rows(
         raise BopFormatError(ds.list_file(split), "images", "at least one image with a target", "none")
     rows = []
     for rec in _progress([records[i] for i in _subset(len(records), limit)], progress, f"covariance {split}"):
-        est, frame_record = estimator.estimate(_read(rec), rec.K)
+        # the fit's own covariance: what the calibration scales (the answer's is inflated after it)
+        est, frame_record = estimator.estimate(_read(rec), rec.K, answer=False)
         row = {"image": rec.image_path.as_posix(), "depth_mm": rec.depth_mm, "status": est.status}
         if est.ok:
             row.update(

@@ -602,8 +602,8 @@ def test_the_frame_s_appearance_decides_between_a_gated_detection_and_the_track_
         assert abs(np.linalg.norm(predicted) / np.linalg.norm(f.t_mm) - 1.0) < 0.01
     else:
         assert loop.stats.voted_in == 1 and loop.stats.restarts == 1
-        # restarted from the detection, moving as the track did (0.5 % closer a frame)
-        assert abs(np.linalg.norm(predicted) / (0.995 * np.linalg.norm(f.t_mm)) - 1.0) < 0.01
+        # restarted from the detection, moving as the track did (0.5 % closer a frame; at rest: 1.005)
+        assert abs(np.linalg.norm(predicted) / (0.995 * np.linalg.norm(f.t_mm)) - 1.0) < 0.002
 
 
 def test_a_restart_that_keeps_the_rates_starts_the_new_track_moving_and_the_gate_can_be_asked_first():
@@ -647,3 +647,34 @@ def test_a_refined_answer_scoring_under_the_bar_carries_an_inflated_covariance_t
     assert Estimator.answered(SimpleNamespace(refiner=None), est, FrameRecord(pose_from="refined")) is est
     lost = PoseEstimate("predicted", np.eye(3), np.array([0.0, 0.0, 1000.0]), covariance=cov)
     assert Estimator.answered(stub, lost, FrameRecord(pose_from="refined", refine_score=0.7)) is lost
+
+
+class _LowScoreNetwork(_RefinedNetwork):
+    """The single-frame path whose refinement converged on the truth with a score of 0.7, its answer
+    inflated as the estimator's is (``answer``)."""
+
+    def __init__(self, frames, stub_ref):
+        super().__init__(frames)
+        self.stub_ref = stub_ref
+
+    def estimate(self, image, K, budget_s=None, prior_t_mm=None, answer=True):
+        est, record = super().estimate(image, K, budget_s)
+        record.refine_score = 0.7
+        return (Estimator.answered(self.stub_ref[0], est, record) if answer else est), record
+
+
+def test_the_loop_answers_the_inflated_covariance_once_and_its_filter_fuses_the_fit_s_own(refiner, frames):
+    """A refined pose scoring 0.7 (× 9 answered): the loop's acquisition answers it × 9, once, and the track
+    starts from the fit's own covariance; without the loop the estimator answers it × 9 itself."""
+    stub_ref = []
+    network = _LowScoreNetwork(frames, stub_ref)
+    stub = _stub(refiner, network)
+    stub_ref.append(stub)
+    loop = FlightLoop(stub)
+    est, record = loop.step(frames[0].image, frames[0].K, 0.0)
+    fit, _ = network.estimate(frames[0].image, frames[0].K, answer=False)
+    assert record.pose_from == "refined" and loop.stats.acquisition == 1
+    np.testing.assert_allclose(est.covariance, 9.0 * fit.covariance)
+    np.testing.assert_allclose(loop.tracker.predict(0.0).covariance, fit.covariance)
+    single, _ = network.estimate(frames[0].image, frames[0].K)
+    np.testing.assert_allclose(single.covariance, 9.0 * fit.covariance)

@@ -83,11 +83,12 @@ REACQUIRE_MARGIN = 1.2
 ALTERNATIVES_SHARE = 0.25
 #: frames further apart than this (s) are not a stream's period (a gap)
 MAX_PERIOD_S = 1.0
-#: a confirmed detection the gate rejects is trusted over the track's own fit of its frame where the
-#: frame's appearance favours its silhouette by this mean log-odds per disputed pixel
-#: (``region.silhouette_vote``, over at least ``VOTE_MIN_PX`` disputed pixels; fewer: the scores decide),
-#: and its refinement scored no more than ``VOTE_SCORE_SLACK`` under the track's (two cues, each able to
-#: overrule the other only where it is not decisive). Chosen on validation (eval --track, the loop's
+#: a confirmed detection the track's gate rejects is trusted over the track's own fit of its frame
+#: where the frame's appearance favours its silhouette by more than this mean log-odds per disputed pixel
+#: (``region.silhouette_vote``, over at least ``VOTE_MIN_PX`` disputed pixels; fewer: the scores decide)
+#: and its refinement scored no more than ``VOTE_SCORE_SLACK`` under the track's; where the pixels are
+#: enough and either falls short, a confirmed track is kept, however the scores compare (a tentative one
+#: restarts from it either way, its rates kept only where the vote trusted it). Chosen on validation (eval --track, the loop's
 #: answers, ADD-0.1d): trackval 91.7 -> 92.5, valearth10 99.6 -> 99.6; a margin of 1.5: 91.8 / 99.6; without
 #: the slack 92.5 / 99.2 (a far frame's wrong detection voted in at 1.1); a margin of 0.5 with zero-rate
 #: restarts: 91.5 / 99.0 (docs/results.md, "A detection against the track's own fit")
@@ -114,8 +115,10 @@ class LoopStats:
     detections: int = 0  # detector results fused (or used to restart)
     detections_without_pose: int = 0
     restarts: int = 0  # tracks restarted from a detection the gate rejected
-    voted_in: int = 0  # confirmed detections the frame's appearance favoured over the track's fit (trusted)
-    voted_out: int = 0  # ... and those it did not (the scores decide where the vote is undecided)
+    voted_in: int = 0  # gated confirmed detections the frame's appearance favoured over the track's fit
+    voted_out: int = (
+        0  # ... and those it did not (a confirmed track kept; too few disputed pixels: uncounted)
+    )
 
     def snapshot(self) -> dict[str, int]:
         return dict(self.__dict__)

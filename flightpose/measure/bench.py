@@ -219,9 +219,10 @@ class Runner:
             estimate, frame_record = self.loop.step(image, K, stamp, budget_s=left, encoded=encoded)
             t2 = t3 = time.perf_counter()
         else:
-            estimate, frame_record = self.estimator.estimate(image, K, budget_s=left)
+            estimate, frame_record = self.estimator.estimate(image, K, budget_s=left, answer=False)
             t2 = time.perf_counter()
-            self.tracker.update(stamp, measurement_from_estimate(estimate))
+            self.tracker.update(stamp, measurement_from_estimate(estimate))  # the fit's own covariance
+            estimate = self.estimator.answered(estimate, frame_record)
             t3 = time.perf_counter()
         service = (t3 - t0) * 1e3
         total = service if released is None else (t3 - released) * 1e3

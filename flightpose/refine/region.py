@@ -157,14 +157,15 @@ def silhouette_vote(
     degrees at a longer range, the side that shows it dark against the Earth left out: its edges score
     alike, but that side's pixels look like the target, not the Earth. ``features``: the refinement's
     ``SilhouetteFeatures``; poses (R, t) model → camera, mm; ``image`` the frame (BGR or grey uint8) of
-    camera ``K``. None where the silhouettes dispute no pixel, or either statistic holds fewer than
-    ``min_px`` pixels (nothing to judge)."""
+    camera ``K``. None where either pose puts a vertex behind the camera (or is not finite), the two
+    silhouettes fall outside the frame or dispute no pixel, or either statistic holds fewer than ``min_px``
+    pixels (nothing to judge)."""
     K = np.asarray(K, np.float64).reshape(3, 3)
     h, w = image.shape[:2]
     uvs = []
     for R, t in (pose_a, pose_b):
         Xc = features.model.vertices @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)
-        if not np.all(Xc[:, 2] > 0):
+        if not np.all(Xc[:, 2] > 1e-6):  # a pose behind the camera (or NaN) projects no silhouette
             return None
         uvs.append(Xc[:, :2] / Xc[:, 2:3] * np.diag(K)[:2] + K[:2, 2])
     pad = int(ring_px) + 4

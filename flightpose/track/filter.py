@@ -346,24 +346,28 @@ class Tracker:
         return result
 
     def gates_out(self, stamp: float, measurement: Measurement | EdgeInformation) -> bool:
-        """Whether the gate rejects ``measurement`` of the frame at ``stamp`` (at or before the last
-        update's: against the state :meth:`update_late` would fuse it into), without changing anything;
-        False without a track or where the stamp is older than the history (nothing to reject it)."""
+        """Whether the gate rejects ``measurement`` of the frame at ``stamp`` (at or before the last update's:
+        against the state :meth:`update_late` would fuse it into), without changing anything: where the
+        caller's trust then matters (``restart_if_gated``, ``keep_rates``; a tentative track restarts from a
+        pose its gate rejects either way, the trust deciding only whether the rates go with it). False without a
+        track there and where the stamp is older than the history (nothing to reject it)."""
         stamp = _check_stamp(stamp)
-        if self._stamp is None:
-            return False
         entries = list(self._log)
         j = next((k for k, e in enumerate(entries) if e.stamp >= stamp), None)
         if j is None:
-            return self._gated(stamp, measurement)
+            return self._contested(stamp, measurement)
         if j == 0 and entries[0].stamp > stamp:
             return False
         now = self._state()
         try:
             self._restore(entries[j].state)
-            return self._stamp is not None and self._gated(stamp, measurement)
+            return self._contested(stamp, measurement)
         finally:
             self._restore(now)
+
+    def _contested(self, stamp: float, m: Measurement | EdgeInformation) -> bool:
+        """Whether the present state is a track whose gate rejects ``m`` at ``stamp``."""
+        return self._stamp is not None and self._gated(stamp, m)
 
     def _apply(self, entry: _Entry) -> TrackResult:
         m = entry.measurement

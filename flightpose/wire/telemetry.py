@@ -372,8 +372,8 @@ COUNTERS: tuple[CounterDef, ...] = (
     CounterDef(
         "detector_voted_out",
         "poses",
-        "detector poses the track's own fit of their frame was kept against (the frame's appearance or the "
-        "scores favoured the track)",
+        "detector poses the gate rejected whose silhouette the frame's appearance did not favour over the "
+        "track's own fit (a confirmed track kept; a tentative one restarts from them, without its rates)",
     ),
     CounterDef(
         "refine_pool_starts",
