@@ -322,11 +322,10 @@ class Tracker:
         None when ``stamp`` is older than the history (counted in ``stats.late_too_old``). A stamp
         newer than every update is an ordinary :meth:`update`."""
         stamp = _check_stamp(stamp)
-        entries = list(self._log)
-        j = next((k for k, e in enumerate(entries) if e.stamp >= stamp), None)
+        entries, j, too_old = self._replay_point(stamp)
         if j is None:
             return self.update(stamp, measurement)
-        if j == 0 and entries[0].stamp > stamp:
+        if too_old:
             self.stats.late_too_old += 1
             return None
         self._restore(entries[j].state)
@@ -352,11 +351,10 @@ class Tracker:
         pose its gate rejects either way, the trust deciding only whether the rates go with it). False without a
         track there and where the stamp is older than the history (nothing to reject it)."""
         stamp = _check_stamp(stamp)
-        entries = list(self._log)
-        j = next((k for k, e in enumerate(entries) if e.stamp >= stamp), None)
+        entries, j, too_old = self._replay_point(stamp)
         if j is None:
             return self._contested(stamp, measurement)
-        if j == 0 and entries[0].stamp > stamp:
+        if too_old:
             return False
         now = self._state()
         try:
@@ -364,6 +362,13 @@ class Tracker:
             return self._contested(stamp, measurement)
         finally:
             self._restore(now)
+
+    def _replay_point(self, stamp: float) -> tuple[list[_Entry], int | None, bool]:
+        """Where a measurement of ``stamp`` goes in the log: (its entries, the first at or after ``stamp`` —
+        None where the stamp is newer than every update — and whether it is older than the history)."""
+        entries = list(self._log)
+        j = next((k for k, e in enumerate(entries) if e.stamp >= stamp), None)
+        return entries, j, j == 0 and entries[0].stamp > stamp
 
     def _contested(self, stamp: float, m: Measurement | EdgeInformation) -> bool:
         """Whether the present state is a track whose gate rejects ``m`` at ``stamp``."""
