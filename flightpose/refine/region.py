@@ -77,17 +77,24 @@ class RegionModel:
 
     @classmethod
     def build(
-        cls, colour: np.ndarray, mask: np.ndarray, ring_px: int, clip: float, min_px: int = 32
+        cls,
+        colour: np.ndarray,
+        mask: np.ndarray,
+        ring_px: int,
+        clip: float,
+        min_px: int = 32,
+        around: np.ndarray | None = None,
     ) -> RegionModel | None:
         """From the level's ``colour`` image (uint8, BGR or grey) and the mesh's filled projection
         ``mask`` at the level's start pose: the target's pixels (the mask eroded by 2 px, away from the
-        blurred silhouette) against the ring from 3 to ``ring_px`` px outside it; None when either
-        holds fewer than ``min_px`` pixels."""
+        blurred silhouette) against the ring from 3 to ``ring_px`` px outside it (outside ``around``
+        where given: a mask holding ``mask``); None when either holds fewer than ``min_px`` pixels."""
         k3 = np.ones((3, 3), np.uint8)
         inner = cv2.erode(mask, k3, iterations=2)
-        near = cv2.dilate(mask, k3, iterations=3)
+        outer = mask if around is None else around
+        near = cv2.dilate(outer, k3, iterations=3)
         size = 2 * int(ring_px) + 1
-        far = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_RECT, (size, size)))
+        far = cv2.dilate(outer, cv2.getStructuringElement(cv2.MORPH_RECT, (size, size)))
         ring = far.astype(bool) & ~near.astype(bool)
         fg = inner.astype(bool)
         n_fg, n_bg = int(fg.sum()), int(ring.sum())
@@ -181,20 +188,11 @@ def silhouette_vote(
     n_disputed = int(disputed_a.sum() + disputed_b.sum())
     if n_disputed == 0:
         return None
-    k3 = np.ones((3, 3), np.uint8)
-    both = cv2.erode((a & b).astype(np.uint8), k3, iterations=2).astype(bool)
-    union = (a | b).astype(np.uint8)
-    size = 2 * int(ring_px) + 1
-    far = cv2.dilate(union, cv2.getStructuringElement(cv2.MORPH_RECT, (size, size))).astype(bool)
-    ring = far & ~cv2.dilate(union, k3, iterations=3).astype(bool)
-    if both.sum() < min_px or ring.sum() < min_px:
+    crop = np.ascontiguousarray(image[y0:y1, x0:x1])
+    both, union = (a & b).astype(np.uint8), (a | b).astype(np.uint8)
+    model = RegionModel.build(crop, both, ring_px, clip, min_px, around=union)
+    if model is None:
         return None
-    crop = image[y0:y1, x0:x1]
-    bins = _bin_index(crop)
-    n = _n_bins(crop)
-    hf = np.bincount(bins[both], minlength=n)
-    hb = np.bincount(bins[ring], minlength=n)
-    log_odds = np.clip(np.log((hf + 1.0) / (hf.sum() + n)) - np.log((hb + 1.0) / (hb.sum() + n)), -clip, clip)
-    lo_px = log_odds[bins]
+    lo_px = model.log_odds[_bin_index(crop)].astype(np.float64)
     advantage = float(lo_px[disputed_b].sum() - lo_px[disputed_a].sum())
     return advantage / n_disputed, n_disputed

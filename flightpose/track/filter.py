@@ -172,7 +172,6 @@ class Tracker:
         self._hits = 0  # consecutive accepted measurements of the current track
         self._misses = 0  # consecutive gated-out measurements
         self._edge_stamp: float | None = None  # stamp of the last edges fused (edge_correlation_s)
-        self._carried = None  # a restart's rates (w, v, their covariance), while it starts the new track
 
     @property
     def mode(self) -> Mode:
@@ -217,7 +216,9 @@ class Tracker:
         pred = self.predict(stamp)
         return None if pred is None else pred.t
 
-    def _start(self, stamp: float, m: Measurement) -> None:
+    def _start(self, stamp: float, m: Measurement, rates: tuple | None = None) -> None:
+        """A new track from ``m``, at rest (its rates' covariance the initial one), or moving at ``rates``
+        (ω, v and their 6×6 covariance: the old track's, where a restart keeps them)."""
         self._stamp = stamp
         self._edge_stamp = None
         self._R, self._t = m.R.copy(), m.t.copy()
@@ -225,10 +226,9 @@ class Tracker:
         P = np.zeros((12, 12))
         P[:6, :6] = m.covariance
         P[6:, 6:] = self._P0_rates
-        carried = self._carried
-        if carried is not None and np.all(np.isfinite(carried[0])) and np.all(np.isfinite(carried[1])):
-            self._w, self._v = carried[0], carried[1]
-            P[6:, 6:] = carried[2] if np.all(np.isfinite(carried[2])) else self._P0_rates
+        if rates is not None and np.all(np.isfinite(rates[0])) and np.all(np.isfinite(rates[1])):
+            self._w, self._v = rates[0], rates[1]
+            P[6:, 6:] = rates[2] if np.all(np.isfinite(rates[2])) else self._P0_rates
         self._P = P
         self._mode = "acquisition"
         self._hits, self._misses = 1, 0
@@ -376,6 +376,7 @@ class Tracker:
 
     def _apply(self, entry: _Entry) -> TrackResult:
         m = entry.measurement
+        rates = None
         if (
             entry.restart_if_gated
             and m is not None
@@ -388,11 +389,7 @@ class Tracker:
                 self.stats.restarts += 1
             rates = (self._w.copy(), self._v.copy(), self._P[6:, 6:].copy()) if entry.keep_rates else None
             self._drop()
-            self._carried = rates
-        try:
-            return self._update(entry.stamp, m, entry.may_restart)
-        finally:
-            self._carried = None
+        return self._update(entry.stamp, m, entry.may_restart, rates)
 
     def _gated(self, stamp: float, m: Measurement | EdgeInformation) -> bool:
         """Whether the gate would reject ``m`` at ``stamp`` (no state change)."""
@@ -410,8 +407,13 @@ class Tracker:
         self.stats.__dict__.update(stats.copy().__dict__)  # the same object: holders keep seeing it
 
     def _update(
-        self, stamp: float, measurement: Measurement | EdgeInformation | None, may_restart: bool = True
+        self,
+        stamp: float,
+        measurement: Measurement | EdgeInformation | None,
+        may_restart: bool = True,
+        rates: tuple | None = None,
     ) -> TrackResult:
+        """One update; ``rates``: what a track started here moves at (``_start``; a restart that keeps them)."""
         cfg = self.config
         if self._stamp is not None:
             dt = stamp - self._stamp
@@ -428,7 +430,7 @@ class Tracker:
         if isinstance(measurement, EdgeInformation) and self._stamp is None:
             measurement = Measurement(measurement.R, measurement.t, measurement.covariance)
         if self._stamp is None:
-            self._start(stamp, measurement)
+            self._start(stamp, measurement, rates)
             return self._result(
                 stamp, (self._R, self._t, self._P), measured=True, accepted=True, reacquired=True
             )
