@@ -652,6 +652,36 @@ def test_a_track_prior_is_no_surer_of_the_range_than_the_floor():
     np.testing.assert_array_equal(cov, np.diag([1e-4] * 3 + [4.0, 9.0, 16.0]))  # not written
 
 
+def test_a_track_prior_is_no_surer_of_the_rotation_than_the_floor(refiner):
+    """``solver.rotation_floored``: the rotation block's variance raised to ``floor_deg``² on every axis
+    it is surer on (its eigenvectors kept), wider axes and the translation block as they were; flooring
+    twice is flooring once; ``Refiner.track_prior`` applies it after the range floor."""
+    from flightpose.refine.solver import range_floored, rotation_floored
+
+    a = math.radians(1.0)
+    Q, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))
+    rot = Q @ np.diag([a**2, (2 * a) ** 2, (6 * a) ** 2]) @ Q.T
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = rot
+    cov[3:, 3:] = np.diag([4.0, 9.0, 16.0])
+    cov[:3, 3:] = 1e-4
+    cov[3:, :3] = 1e-4
+    out = rotation_floored(cov, 3.0)
+    lam, V = np.linalg.eigh(out[:3, :3])
+    np.testing.assert_allclose(lam, [(3 * a) ** 2, (3 * a) ** 2, (6 * a) ** 2], rtol=1e-9)
+    np.testing.assert_allclose(abs(V[:, 2] @ Q[:, 2]), 1.0, rtol=1e-9)  # the wide axis where it was
+    np.testing.assert_array_equal(out[3:], cov[3:])
+    np.testing.assert_array_equal(out[:3, 3:], cov[:3, 3:])
+    assert rotation_floored(out, 3.0) is out  # idempotent
+    assert rotation_floored(cov, None) is cov and rotation_floored(cov, 0.5) is cov
+    np.testing.assert_array_equal(cov[:3, :3], rot)  # not written
+
+    t = np.array([300.0, -200.0, 1500.0])
+    want = rotation_floored(range_floored(cov, t, refiner.config.track_prior_range_floor), 3.0)
+    assert refiner.config.track_prior_rotation_floor_deg == 3.0
+    np.testing.assert_allclose(refiner.track_prior(t, cov), want, rtol=1e-12)
+
+
 def test_a_far_track_prior_too_sure_of_the_range_does_not_hold_the_fit_there(refiner):
     """A filter that has tracked a while is surer of the range (~0.5 %) than a far frame's edges allow;
     started 5 % too far at 9 d with that prior, the fit stays ~4.5 % too far, with the prior's range σ

@@ -155,6 +155,14 @@ class RefineConfig:
     # 9 → 12, held out 20 → 25 and 36 → 40. Flooring the filter's own predicted range σ instead (the
     # prediction itself less sure): 91.0 and 99.0 at 0.01, 91.3 and 98.8 at 0.02 (docs/results.md).
     track_prior_range_floor: float | None = 0.01
+    # ... its rotation σ at least this on every axis (degrees; None: the filter's own). A filter that has
+    # tracked a turning target for seconds grows surer of the rotation (σ 5° → 1°) than its rate model
+    # earns (the error 2–9° on the demo's approach), and a fit from its prediction holds the prior's wrong
+    # rotation. Measured on validation, eval --track (the loop's answers, ADD-0.1d | NEES inside the 95 %
+    # bound, beyond 99.99 %): trackval 92.7 → 93.3 (far 81.2 → 82.1) | 94.9 → 97.3 %, 16 → 9 of 588;
+    # valearth10 98.3 → 98.8 | 99.2 → 100 %, 4 → 0; at 1°: 92.5 and 99.0, 2°: 92.7 and 98.8. The demo's
+    # approach replayed offline 76.7 → 83.3 at 1–3°, 80.0 at 4° (docs/results.md).
+    track_prior_rotation_floor_deg: float | None = 3.0
     # The edges' systematic error: what no number of samples averages away (the mesh against the real
     # outline, the edge bias left after its correction, a self-consistent neighbouring fit). The edges'
     # information is bounded by a floor covariance added to their own: per axis ``floor_deg`` (degrees)

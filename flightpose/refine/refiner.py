@@ -50,6 +50,7 @@ from flightpose.refine.solver import (
     jacobian,
     prior_information,
     range_floored,
+    rotation_floored,
 )
 from flightpose.refine.starts import alternative_poses, alternatives, restart
 
@@ -106,8 +107,11 @@ class Refiner:
 
     def track_prior(self, t: np.ndarray, covariance: np.ndarray) -> np.ndarray:
         """The prior covariance a fit from a filter's prediction at ``t`` (mm) is weighed against: the
-        prediction's ``covariance``, its range σ at least ``RefineConfig.track_prior_range_floor``."""
-        return range_floored(np.asarray(covariance, np.float64), t, self.config.track_prior_range_floor)
+        prediction's ``covariance``, its range σ at least ``RefineConfig.track_prior_range_floor``, its
+        rotation σ at least ``RefineConfig.track_prior_rotation_floor_deg`` on every axis."""
+        c = self.config
+        floored = range_floored(np.asarray(covariance, np.float64), t, c.track_prior_range_floor)
+        return rotation_floored(floored, c.track_prior_rotation_floor_deg)
 
     def too_small(self, K: np.ndarray, t: np.ndarray) -> bool:
         """Whether the target at ``t`` is smaller on the image of camera ``K`` than the edge bias was

@@ -271,6 +271,24 @@ def range_floored(covariance: np.ndarray, t: np.ndarray, fraction: float | None)
     return out
 
 
+def rotation_floored(covariance: np.ndarray, floor_deg: float | None) -> np.ndarray:
+    """``covariance`` (6×6 over (rad, mm)) with its rotation block's variance raised to at least
+    ``floor_deg``² on every axis: the block's eigenvalues below it lifted to it, their eigenvectors kept, the
+    rest as it was (a copy; the matrix itself where ``floor_deg`` is None or already met: flooring twice is
+    flooring once)."""
+    if floor_deg is None or not np.all(np.isfinite(covariance)):
+        return covariance
+    want = math.radians(floor_deg) ** 2
+    block = 0.5 * (covariance[:3, :3] + covariance[:3, :3].T)
+    lam, V = np.linalg.eigh(block)
+    short = np.maximum(want - lam, 0.0)
+    if not np.any(short > 1e-9 * want):
+        return covariance
+    out = np.array(covariance, np.float64)
+    out[:3, :3] = block + (V * short) @ V.T
+    return out
+
+
 def floor_covariance(c: RefineConfig, t: np.ndarray | None) -> np.ndarray | None:
     """The floor covariance (6×6 over (rad, mm)) of the edges at pose translation ``t`` (mm):
     ``floor_deg`` on each rotation axis, ``floor_lateral``·|t| across the line of sight and
