@@ -214,7 +214,7 @@ def test_a_tracked_refinement_tries_the_alternative_starts_unless_told_not_to(re
             seen.append(k.get("try_alternatives"))
         return refine(*a, **k)
 
-    kept = ("config", "model", "track_prior")
+    kept = ("config", "model", "track_prior", "wants_colour")
     stub.refiner = SimpleNamespace(**{n: getattr(refiner, n) for n in kept}, refine=spy)
     loop = FlightLoop(stub, track_alternatives=alternatives)
     for k, f in enumerate(frames[:3]):
@@ -252,6 +252,26 @@ def test_tracked_frames_decoded_to_grey_refine_as_well_and_the_detector_gets_the
     grey = cv2.cvtColor(frames[0].image, cv2.COLOR_BGR2GRAY)
     est, record = loop.step(grey, frames[0].K, 0.0, encoded=png)
     assert on_path.calls == 2 and record.pose_from == "fovea" and est.ok
+
+
+def test_a_frame_tracked_against_the_earth_is_decoded_in_colour(refiner, frames):
+    """Against a background as bright as the Earth's (``Refiner.wants_colour``) the refinement reads the
+    silhouette in colour, so the loop asks for the next frame in colour; against black space, grey."""
+    ocean = []
+    for f in frames:
+        image = f.image.copy()
+        image[image.max(axis=2) < 12] = (70, 47, 28)  # the black around the target: a blue ocean
+        ocean.append(f._replace(image=image))
+    for shown, grey_next in ((frames, True), (ocean, False)):
+        loop = FlightLoop(_stub(refiner, _Network(shown)))
+        for k, f in enumerate(shown[:3]):
+            est, record = loop.step(f.image, f.K, 0.2 * k)
+            assert est.ok
+            assert loop.wants_grey("jpeg") == grey_next
+            if k:
+                assert add(est.R, est.t, f.R, f.t_mm, refiner.model.vertices) / D < 0.02
+    loop.reset()
+    assert not loop._colour_next
 
 
 def test_a_frame_the_refinement_loses_is_answered_by_the_prediction_and_marked(refiner, frames):

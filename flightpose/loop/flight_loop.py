@@ -187,6 +187,7 @@ class FlightLoop:
         self._period_s: float | None = None
         self._supported_at = -math.inf  # the stamp of the last frame that supported the track's pose
         self._lost = 0  # frames in a row the refinement did not hold the target
+        self._colour_next = False  # whether the next frame is read in colour (Refiner.wants_colour)
         self.stats = LoopStats()
         if detector is not None:
             detector.clear()  # whatever it holds belongs to another stream
@@ -203,6 +204,7 @@ class FlightLoop:
         self._scores.clear()
         self._offered.clear()
         self._lost = 0
+        self._colour_next = False
         self._supported_at = -math.inf
         self._frame_stamp = self._period_s = None
         if self.detector is not None:
@@ -218,6 +220,8 @@ class FlightLoop:
         if not self.refines or encoding in RAW_CHANNELS or not self.tracker.has_track:
             return False
         if lens is not None and not lens.is_pinhole:
+            return False
+        if self._colour_next:  # the last frame's background as bright as the Earth's: read in colour
             return False
         return self.detector is not None or self._lost < self.max_lost
 
@@ -280,6 +284,8 @@ class FlightLoop:
         estimate, record = self._single_frame(image, K, budget_s, encoded, prior_t_mm)
         if estimate.ok:
             self._supported_at = stamp
+            if self.refines:
+                self._colour_next = self.estimator.refiner.wants_colour(image, K, estimate.R, estimate.t)
         try:
             record.track_result = self.tracker.update(stamp, measurement_from_estimate(estimate))
         except Exception as exc:  # the pose does not need the filter: it goes out unfiltered
@@ -308,6 +314,7 @@ class FlightLoop:
             if got is not None:
                 return got
         if edges is not None:
+            self._colour_next = self.estimator.refiner.wants_colour(image, K, estimate.R, estimate.t)
             self.stats.refined += 1
             self._lost = 0
             self._supported_at = stamp

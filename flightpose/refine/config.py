@@ -63,6 +63,18 @@ class RefineConfig:
     # Earth-behind frames 45 -> 100); the 80th / 90th / 95th percentile and the larger of mean and
     # percentile each lower on the four sets together.
     unseen_percentile: float | None = 85.0
+    # A colour frame whose background around the target is at least this bright (linear luminance; the
+    # ocean ~0.03, black space ~0) is read along the colour direction from the background to the target's
+    # band (``roi_pyramid.band_contrast``) instead of luminance: a grey rail on a blue ocean has no
+    # luminance step, its inner edge takes the silhouette's place and the range comes out long (the demo's
+    # approach at 6.6-7.1 d, from the true pose: +1.8 to +4.4 % -> +0.2 to +0.8 %). None: luminance always.
+    # Measured on validation (ADD-0.1d; black-space frames unchanged on every set): the loop (eval
+    # --track, the served answers) 7109 92.1 -> 92.9 (its Earth-behind frames 91.7 -> 95.8), 7105 94.2
+    # -> 94.2, 7101 87.9 -> 87.5; single frames 90.0 -> 90.4, 92.9 -> 92.5, 86.7 -> 86.7. The
+    # distance from the background's colour instead (every edge a step up: the panel's inner edge then
+    # captures the search) 91.7 / 91.2 / 87.5 single frames; the band's colour from the second inner
+    # ring (the blur mixes the panel in at far) 90.8 / 92.5 / 85.8 (docs/results.md).
+    colour_background_min: float | None = 0.01
     region_min_px: int = 6  # a region covering fewer pixels of the level is not judged
     crease_min_cos: float = 0.1  # ... and a crease is sampled only where both faces are seen this well
     # The region term (flightpose.refine.region): each candidate edge along a search line weighted by how

@@ -36,13 +36,14 @@ import math
 import time
 from dataclasses import replace
 
+import cv2
 import numpy as np
 
 from flightpose.refine import edge_search
 from flightpose.refine.config import RefineConfig, RefineResult
 from flightpose.refine.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
 from flightpose.refine.features import SilhouetteFeatures, project_samples
-from flightpose.refine.roi_pyramid import roi_pyramid
+from flightpose.refine.roi_pyramid import BORDER_PX, LUMA_BGR, background_colour, roi_pyramid
 from flightpose.refine.solver import (
     final_result,
     fit_level,
@@ -55,6 +56,9 @@ from flightpose.refine.solver import (
 from flightpose.refine.starts import alternative_poses, alternatives, restart
 
 __all__ = ["Refiner"]
+
+
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
 def _reads_colour(config: RefineConfig) -> bool:
@@ -113,6 +117,22 @@ class Refiner:
         floored = range_floored(np.asarray(covariance, np.float64), t, c.track_prior_range_floor)
         return rotation_floored(floored, c.track_prior_rotation_floor_deg)
 
+    def _pyramid(
+        self, image: np.ndarray, K: np.ndarray, box, levels: list[int], R: np.ndarray, t: np.ndarray
+    ):
+        """The region of interest's levels (``roi_pyramid``) as this refiner reads them, the band's colour
+        judged at pose (R, t)."""
+        c = self.config
+
+        def band(Kf: np.ndarray, shape_hw) -> np.ndarray | None:  # the silhouette's inner ring
+            Xc = self.model.vertices @ R.T + t
+            if np.any(Xc[:, 2] <= 1e-6):
+                return None
+            mask = self.features.mask(Xc[:, :2] / Xc[:, 2:] * np.diag(Kf)[:2] + Kf[:2, 2], shape_hw)
+            return (mask > 0) & (cv2.erode(mask, _CROSS) == 0)
+
+        return roi_pyramid(image, K, box, levels, self.lut, _reads_colour(c), c.colour_background_min, band)
+
     def too_small(self, K: np.ndarray, t: np.ndarray) -> bool:
         """Whether the target at ``t`` is smaller on the image of camera ``K`` than the edge bias was
         measured for (``RefineConfig.min_size_ratio``; never without a table)."""
@@ -149,6 +169,29 @@ class Refiner:
             need = math.ceil(math.log2(max(extent_px / c.search_px, 1.0)))
             coarse = max(fine, min(coarse, need))
         return list(range(coarse, fine - 1, -1))
+
+    def wants_colour(self, image: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> bool:
+        """Whether a frame like ``image`` (BGR or grey) of camera ``K`` with the target at (R, t) is read
+        in colour (``RefineConfig.colour_background_min``: its background as bright as the Earth's, the
+        silhouette then read along the band's colour contrast): what a loop decodes its next frame by."""
+        c = self.config
+        if c.colour_background_min is None:
+            return False
+        K = np.asarray(K, np.float64).reshape(3, 3)
+        box = self._roi(R, t, K, image.shape, self._levels(K, t))
+        if box is None:
+            return False
+        x0, y0, x1, y1 = box
+        crop = image[y0:y1, x0:x1]
+        if min(crop.shape[:2]) <= 2 * BORDER_PX:
+            return False
+        if crop.ndim == 3:
+            return float(self.lut[background_colour(crop)] @ LUMA_BGR) >= c.colour_background_min
+        b = BORDER_PX
+        ring = np.concatenate(
+            [crop[:b].ravel(), crop[-b:].ravel(), crop[:, :b].ravel(), crop[:, -b:].ravel()]
+        )
+        return float(self.lut[int(np.median(ring))]) >= c.colour_background_min
 
     def _roi(self, R, t, K, shape, levels) -> tuple[int, int, int, int] | None:
         X = self.model.vertices @ R.T + t
@@ -211,7 +254,7 @@ class Refiner:
         box = self._roi(R, t, K, image.shape, levels)
         if box is None:
             return None
-        L = roi_pyramid(image, K, box, levels, self.lut, colour=_reads_colour(self.config))[levels[-1]]
+        L = self._pyramid(image, K, box, levels, R, t)[levels[-1]]
         samples = self.features.samples(R, t, L.K, L.image.shape[:2], self.config.step_px, L.image)
         X, p, n = project_samples(samples, R, t, L.K)
         if len(p) < self.config.min_points:
@@ -344,7 +387,7 @@ class Refiner:
         box = self._roi(R0, t0, K, image.shape, levels)
         if box is None:
             return failed
-        pyramid = roi_pyramid(image, K, box, levels, self.lut, colour=_reads_colour(self.config))
+        pyramid = self._pyramid(image, K, box, levels, R0, t0)
         R, t = R0.copy(), t0.copy()
         its = 0
         late = False
