@@ -300,8 +300,8 @@ class Estimator:
         if not (np.all(np.isfinite(R0)) and np.all(np.isfinite(t0)) and in_front(t0)):
             return None
         cov0 = self.refiner.track_prior(t0, cov0)  # the range no surer than the edges allow (idempotent)
-        # the refinement reads luminance only: a grey frame (the loop decodes tracked JPEGs to grey) is
-        # refined as it is
+        # a grey frame (the loop decodes tracked JPEGs to grey against black space) is refined as it is;
+        # a colour frame against the Earth is read along its band's colour contrast (Refiner.wants_colour)
         K = np.asarray(K_sensor, dtype=np.float64).reshape(3, 3)
         record = FrameRecord(refine_start="track", placed_by="track", refine_from=(R0, t0))
         t_start = time.perf_counter()

@@ -43,10 +43,12 @@ the filter's prediction placing its fovea pass (``Tracker.fovea_prior_mm``: the 
 wide pass; a fovea pass that finds no pose falls back to the wide pass), and its pose updates the
 filter. No detector runs beside it: the network is on every frame's path already.
 
-**Grey frames in tracking.** The refinement reads luminance only, so a frame that will be tracked
-(:meth:`FlightLoop.wants_grey`) can be decoded straight to grey — for a JPEG about half the decode, the
+**Grey frames in tracking.** Against black space the refinement reads luminance only, so a frame that will be
+tracked (:meth:`FlightLoop.wants_grey`) can be decoded straight to grey — for a JPEG about half the decode, the
 largest cost of a tracked frame — and handed over with its ``encoded`` colour bytes: the detector
-decodes those itself, in its process, and a frame that turns out to acquire is decoded in colour here.
+decodes those itself, in its process, and a frame that turns out to acquire is decoded in colour here. Where the
+last frame's background around the target was as bright as the Earth's (``Refiner.wants_colour``) the next is
+decoded in colour: the refinement reads the silhouette along the band's colour contrast there.
 
 Every answer says its path (``FrameRecord.pose_from``: "wide", "fovea" or "refined" in acquisition,
 "refined" with ``refine_start`` "track" or "tracked" in tracking) and carries the filter's step

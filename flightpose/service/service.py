@@ -242,9 +242,10 @@ class Service:
         self.counters.inc("frames_accepted")
         t1 = time.monotonic_ns()
         times["parse"] = (t1 - t0) / NS_PER_MS
-        # a JPEG/PNG frame the loop will track is decoded to grey (the refinement reads luminance; the
-        # detector decodes the colour bytes in its own process); a frame through a lens with distortion is
-        # decoded in colour and remapped here, as its bytes would reach the detector unremapped
+        # a JPEG/PNG frame the loop will track against black space is decoded to grey (the refinement reads
+        # luminance there; the detector decodes the colour bytes in its own process); a frame through a
+        # lens with distortion is decoded in colour and remapped here, as its bytes would reach the
+        # detector unremapped
         grey = self.loop is not None and self.loop.wants_grey(header.encoding, header.lens)
         image = self._decode(header, pixels, times, t1, t_recv, grey)
         if image is None:
