@@ -330,6 +330,9 @@ class FlightLoop:
                 self.stats.frames -= 1
                 return self._acquire(image, K, stamp, budget_s, encoded)
             self._lost += 1
+            # the frame's background where the track put the target: a grey frame the refinement lost
+            # against the Earth is read in colour next
+            self._colour_next = self.estimator.refiner.wants_colour(image, K, prediction.R, prediction.t)
             estimate = self._unsupported(stamp, r, record)
         self._remember(stamp, score)
         colour = encoded if image.ndim == 2 else None  # the detector decodes it in its process
@@ -402,6 +405,7 @@ class FlightLoop:
         if m is None:
             return None
         self.stats.reacquired += 1
+        self._colour_next = self.estimator.refiner.wants_colour(image, K, estimate.R, estimate.t)
         self._lost = 0
         self._supported_at = stamp
         try:  # the track had lost the target: where the frame shows it elsewhere, a new track from it

@@ -20,8 +20,8 @@ a set of features and one estimator:
    exact in pixel-edge coordinates) from a level where the target spans ~``coarse_px`` down to the
    finest level at which it spans at most ``fine_px``; each level iterates until the pose moves less than
    ``stop_px``. A pose filter's prediction starts no coarser than the level whose search lines still
-   cover the 3σ contour displacement its covariance allows (``prior_extent_px``; at 60 Hz: full
-   resolution only). A target smaller on the image than the edge bias was measured for is not refined.
+   cover the 3σ contour displacement its covariance allows (``prior_extent_px``; at 60 Hz the finer
+   levels only: the prior's rotation floor keeps a near target's coarser ones). A target smaller on the image than the edge bias was measured for is not refined.
 5. **Starts** (``flightpose.refine.starts``): restarts along range, then turned, when the first start
    does not converge; alternative starts when it converged with a middling score. With a start pool
    (``flightpose.refine.pool``, ``Refiner.pool``) a network start's further starts are shared with a
@@ -36,14 +36,13 @@ import math
 import time
 from dataclasses import replace
 
-import cv2
 import numpy as np
 
 from flightpose.refine import edge_search
 from flightpose.refine.config import RefineConfig, RefineResult
 from flightpose.refine.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
 from flightpose.refine.features import SilhouetteFeatures, project_samples
-from flightpose.refine.roi_pyramid import BORDER_PX, LUMA_BGR, background_colour, roi_pyramid
+from flightpose.refine.roi_pyramid import background_colour, roi_pyramid
 from flightpose.refine.solver import (
     final_result,
     fit_level,
@@ -56,9 +55,6 @@ from flightpose.refine.solver import (
 from flightpose.refine.starts import alternative_poses, alternatives, restart
 
 __all__ = ["Refiner"]
-
-
-_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
 def _reads_colour(config: RefineConfig) -> bool:
@@ -124,14 +120,19 @@ class Refiner:
         judged at pose (R, t)."""
         c = self.config
 
-        def band(Kf: np.ndarray, shape_hw) -> np.ndarray | None:  # the silhouette's inner ring
-            Xc = self.model.vertices @ R.T + t
-            if np.any(Xc[:, 2] <= 1e-6):
-                return None
-            mask = self.features.mask(Xc[:, :2] / Xc[:, 2:] * np.diag(Kf)[:2] + Kf[:2, 2], shape_hw)
-            return (mask > 0) & (cv2.erode(mask, _CROSS) == 0)
+        def silhouette(Kf: np.ndarray, shape_hw) -> np.ndarray | None:
+            return self._silhouette(R, t, Kf, shape_hw)
 
-        return roi_pyramid(image, K, box, levels, self.lut, _reads_colour(c), c.colour_background_min, band)
+        return roi_pyramid(
+            image, K, box, levels, self.lut, _reads_colour(c), c.colour_background_min, silhouette
+        )
+
+    def _silhouette(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw) -> np.ndarray | None:
+        """The target's filled projection at pose (R, t) on an image of camera ``K`` (uint8); None behind."""
+        Xc = self.model.vertices @ R.T + t
+        if not np.all(np.isfinite(Xc)) or np.any(Xc[:, 2] <= 1e-6):
+            return None
+        return self.features.mask(Xc[:, :2] / Xc[:, 2:] * np.diag(K)[:2] + K[:2, 2], shape_hw)
 
     def too_small(self, K: np.ndarray, t: np.ndarray) -> bool:
         """Whether the target at ``t`` is smaller on the image of camera ``K`` than the edge bias was
@@ -172,26 +173,25 @@ class Refiner:
 
     def wants_colour(self, image: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> bool:
         """Whether a frame like ``image`` (BGR or grey) of camera ``K`` with the target at (R, t) is read
-        in colour (``RefineConfig.colour_background_min``: its background as bright as the Earth's, the
-        silhouette then read along the band's colour contrast): what a loop decodes its next frame by."""
+        in colour (``RefineConfig.colour_background_min``: its background around the target
+        as bright as the Earth's, ``roi_pyramid.background_colour``; the silhouette then read along the
+        band's colour contrast): what a loop decodes its next frame by."""
         c = self.config
-        if c.colour_background_min is None:
+        R, t = np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3)
+        if c.colour_background_min is None or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             return False
         K = np.asarray(K, np.float64).reshape(3, 3)
         box = self._roi(R, t, K, image.shape, self._levels(K, t))
         if box is None:
             return False
         x0, y0, x1, y1 = box
+        Kb = K.copy()
+        Kb[:2, 2] -= (x0, y0)
+        mask = self._silhouette(R, t, Kb, (y1 - y0, x1 - x0))
         crop = image[y0:y1, x0:x1]
-        if min(crop.shape[:2]) <= 2 * BORDER_PX:
-            return False
-        if crop.ndim == 3:
-            return float(self.lut[background_colour(crop)] @ LUMA_BGR) >= c.colour_background_min
-        b = BORDER_PX
-        ring = np.concatenate(
-            [crop[:b].ravel(), crop[-b:].ravel(), crop[:, :b].ravel(), crop[:, -b:].ravel()]
+        return (
+            mask is not None and background_colour(crop, mask, self.lut, c.colour_background_min) is not None
         )
-        return float(self.lut[int(np.median(ring))]) >= c.colour_background_min
 
     def _roi(self, R, t, K, shape, levels) -> tuple[int, int, int, int] | None:
         X = self.model.vertices @ R.T + t
