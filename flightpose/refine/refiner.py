@@ -42,7 +42,7 @@ from flightpose.refine import edge_search
 from flightpose.refine.config import RefineConfig, RefineResult
 from flightpose.refine.edge_model import REFINE_VERSION, EdgeModel, RefineSpec
 from flightpose.refine.features import SilhouetteFeatures, project_samples
-from flightpose.refine.roi_pyramid import background_colour, roi_pyramid
+from flightpose.refine.roi_pyramid import BORDER_PX, CLEAR_PX, background_colour, roi_pyramid
 from flightpose.refine.solver import (
     final_result,
     fit_level,
@@ -187,11 +187,17 @@ class Refiner:
         x0, y0, x1, y1 = box
         Kb = K.copy()
         Kb[:2, 2] -= (x0, y0)
-        mask = self._silhouette(R, t, Kb, (y1 - y0, x1 - x0))
+        Xc = self.model.vertices @ R.T + t
+        if np.any(Xc[:, 2] <= 1e-6):
+            return False
+        uv = Xc[:, :2] / Xc[:, 2:] * np.diag(Kb)[:2] + Kb[:2, 2]
+        # the silhouette is drawn only where it may reach the border ring (a box the frame's edge cut:
+        # the ROI's margin keeps it clear otherwise), as every tracked frame asks this
+        reach = BORDER_PX + CLEAR_PX + 2
+        clear = uv.min() >= reach and uv[:, 0].max() <= x1 - x0 - reach and uv[:, 1].max() <= y1 - y0 - reach
+        mask = None if clear else self.features.mask(uv, (y1 - y0, x1 - x0))
         crop = image[y0:y1, x0:x1]
-        return (
-            mask is not None and background_colour(crop, mask, self.lut, c.colour_background_min) is not None
-        )
+        return background_colour(crop, mask, self.lut, c.colour_background_min) is not None
 
     def _roi(self, R, t, K, shape, levels) -> tuple[int, int, int, int] | None:
         X = self.model.vertices @ R.T + t

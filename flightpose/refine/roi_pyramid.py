@@ -121,7 +121,7 @@ def background_colour(crop: np.ndarray, mask: np.ndarray, lut: np.ndarray, backg
     """The background's linear colour around the target (B, G, R; a grey crop: one channel), or None
     where it is not judged bright: the median of the crop's ``BORDER_PX`` border ring, less the pixels
     within ``CLEAR_PX`` of the target's filled projection ``mask`` (the crop's shape, uint8; a target cut
-    by the frame's edge reaches the border), through the camera's response ``lut``; None where fewer than
+    by the frame's edge reaches the border; None: the target lies clear of the border), through the camera's response ``lut``; None where fewer than
     ``BORDER_MIN_PX`` remain or the median is darker than ``background_min`` (linear luminance). (Asking
     the border to be one colour as well — 3/4 of it within half the median's luminance, against the
     Earth's limb across the crop — turned clouded ocean frames back to luminance: `trackval`'s Earth
@@ -131,8 +131,9 @@ def background_colour(crop: np.ndarray, mask: np.ndarray, lut: np.ndarray, backg
         return None
     border = np.ones((h, w), bool)
     border[BORDER_PX:-BORDER_PX, BORDER_PX:-BORDER_PX] = False
-    near = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * CLEAR_PX + 1,) * 2)) > 0
-    pixels = crop[border & ~near]
+    if mask is not None:
+        border &= cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * CLEAR_PX + 1,) * 2)) == 0
+    pixels = crop[border]
     if len(pixels) < BORDER_MIN_PX:
         return None
     linear = lut[pixels].astype(np.float32).reshape(len(pixels), -1)
