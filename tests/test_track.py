@@ -187,6 +187,27 @@ def test_jitter_three_times_lower_and_no_lag_on_a_5_deg_per_s_tumble():
 # -------------------------------------------------------------------------------- outliers and gaps
 
 
+def test_a_track_started_at_rest_learns_a_half_metre_a_second_closing_within_three_frames():
+    """A track starts from one pose at rest; the target closes at 0.52 m/s from 10.9 d (the integrity
+    approach at 10 Hz), each pose's range σ 1 %. The default rates' σ (0.4 m/s) lets the third frame's
+    prediction lag under 1 %; 0.2 m/s still lagged 1.75 % there (and the tracked fits at 10 d follow it)."""
+
+    def lags(config: TrackConfig) -> list[float]:
+        tracker, out = Tracker(config), []
+        for k in range(6):
+            z = 1940.0 - 52.0 * k
+            cov = np.diag([math.radians(1.0) ** 2] * 3 + [(0.002 * z) ** 2] * 2 + [(0.01 * z) ** 2])
+            if k:
+                out.append(tracker.predict(0.1 * k).t[2] / z - 1.0)
+            tracker.update(0.1 * k, Measurement(np.eye(3), np.array([0.0, 0.0, z]), cov))
+        return out
+
+    default, slow = lags(TrackConfig()), lags(TrackConfig(initial_velocity_sigma_mm=200.0))
+    assert default[0] == pytest.approx(52.0 / 1888.0)  # the first prediction knows no motion
+    assert default[2] < 0.01 < slow[2]
+    assert max(default[3:]) < 0.005
+
+
 def test_injected_flips_are_gated_out():
     stamps, Rs, ts, meas, _, rng = _stream(3, n=1500)
     flipped = set(int(k) for k in rng.choice(np.arange(5, 1500), size=150, replace=False))

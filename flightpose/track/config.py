@@ -41,9 +41,16 @@ class TrackConfig:
     # independent translation noise 3× (tests/test_track).
     linear_accel_psd_mm2: float = 2.5e3
     # 1σ of the unknown rates when a track starts from one pose: covers 20°/s tumbles (rad/s) and
-    # 0.2 m/s closing (mm/s).
+    # 0.4 m/s closing (mm/s). A track started at rest on a target closing faster than its rates' σ allows
+    # lags it, and at 10 d (~60 px) the tracked fits follow the lagging prediction: the integrity
+    # approach (0.52 m/s from 10.9 d at 10 Hz) ran +5 to +7 % long in range at its frames 4–5 (ADD
+    # 0.5–0.64 d, `ok`) with 200 mm/s. Measured (the loop's served answers, ADD-0.1d; python
+    # scripts/integrity.py in real time, two runs each): 200 → 400 mm/s, integrity `ok` with ADD > 0.5 d
+    # 6–7 → 0 a run, scenarios passing 4 → 6 / 4 of 9; validation trackval 95.2 → 95.2 and valearth10
+    # 98.8 → 98.8 (the filter's own estimate 95.2 → 94.8 and 99.4 → 99.4); held out (seeds 7711, 7712)
+    # 96.5 → 96.3 and 93.0 → 92.5; the demo's approach in lock-step 85.0 → 88.3 (docs/results.md).
     initial_angular_rate_sigma: float = 0.35
-    initial_velocity_sigma_mm: float = 200.0
+    initial_velocity_sigma_mm: float = 400.0
     # Gate on the squared Mahalanobis distance (χ², 6 dof); at 99.9 % one good pose in 1,000 is rejected.
     gate_chi2: float = CHI2_6DOF_999
     # Consecutive accepted measurements before a new track is confirmed (acquisition → tracking).
