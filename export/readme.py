@@ -78,13 +78,13 @@ def latency_block(doc: dict) -> str:
 
     labels = {
         "bench": "serve --no-track (JPEG): single frames",
-        "bench_track": "serve (JPEG): the stream loop",
-        "bench_track_raw": "serve (raw bgr8): the stream loop",
-        "bench_track_raw_int8": "serve (raw bgr8), INT8: the stream loop",
+        "bench_track": "serve (JPEG): the loop",
+        "bench_track_raw": "serve (raw bgr8): the loop",
+        "bench_track_raw_int8": "serve (raw bgr8), INT8: the loop",
         "bench_int8": "serve --no-track (JPEG), INT8: single frames",
         "bench_flight": "serve (JPEG), flight scene, 10 Hz: the loop",
         "bench_flight_int8": "serve (JPEG), INT8, flight scene, 10 Hz: the loop",
-        "bench_one_core": "serve (JPEG), one core, 10 Hz: the stream loop",
+        "bench_one_core": "serve (JPEG), one core, 10 Hz: the loop",
     }
     rows = []
     for key in BENCH_KEYS:
