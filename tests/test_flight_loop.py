@@ -669,6 +669,26 @@ def test_a_refined_answer_scoring_under_the_bar_carries_an_inflated_covariance_t
     assert Estimator.answered(stub, lost, FrameRecord(pose_from="refined", refine_score=0.7)) is lost
 
 
+def test_a_tracked_answer_its_prediction_did_not_expect_carries_a_covariance_inflated_by_its_innovation():
+    """``Estimator.answered``: a fit from the filter's prediction (``refine_start`` "track") whose NIS against
+    it is 24 is answered with its covariance × 24 / 6 (and × the score's factor too where it scored under the
+    bar); a NIS of 3, and a single-frame fit's gate NIS, leave it as it is."""
+    mesh = build_swisscube(PLY_SUBDIVISIONS)
+    stub = SimpleNamespace(refiner=Refiner(EdgeModel.from_mesh(mesh.vertices, mesh.faces)))
+    cov = np.diag([1e-4] * 3 + [4.0] * 3)
+    est = PoseEstimate("ok", np.eye(3), np.array([0.0, 0.0, 1000.0]), covariance=cov)
+
+    def record(nis: float, start="track", score=0.95) -> FrameRecord:
+        r = FrameRecord(pose_from="refined", refine_score=score, refine_start=start)
+        r.track_result = SimpleNamespace(nis=nis)
+        return r
+
+    np.testing.assert_allclose(Estimator.answered(stub, est, record(24.0)).covariance, cov * 4.0)
+    np.testing.assert_allclose(Estimator.answered(stub, est, record(24.0, score=0.7)).covariance, cov * 36.0)
+    for r in (record(3.0), record(24.0, start="fovea"), record(float("nan"))):
+        assert Estimator.answered(stub, est, r) is est
+
+
 class _LowScoreNetwork(_RefinedNetwork):
     """The single-frame path whose refinement converged on the truth with a score of 0.7, its answer
     inflated as the estimator's is (``answer``)."""

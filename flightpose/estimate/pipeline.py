@@ -265,15 +265,28 @@ class Estimator:
         """``est`` as it is answered: a refined pose (``record.pose_from`` "refined") scoring under
         ``RefineConfig.answer_inflation_below`` with its covariance inflated by
         ``((1 − score) / (1 − below)) ** answer_inflation_power`` (a fit meeting fewer of its edges is more
-        often a self-consistent wrong one than its residuals say); any other answer as it is. What a filter
+        often a self-consistent wrong one than its residuals say), and a fit from a filter's prediction
+        (``refine_start`` "track") whose innovation against it (``record.track_result.nis``) exceeds
+        ``RefineConfig.answer_inflation_nis`` inflated by NIS / that; any other answer as it is. What a filter
         fuses is the fit's own covariance: the stream loop calls this on its answers only."""
         c = None if self.refiner is None else self.refiner.config
         score = float(record.refine_score)
-        if c is None or c.answer_inflation_below is None or not est.ok or record.pose_from != "refined":
+        if c is None or not est.ok or record.pose_from != "refined":
             return est
-        if not (np.isfinite(score) and score < c.answer_inflation_below):
+        factor = 1.0
+        if c.answer_inflation_below is not None and np.isfinite(score) and score < c.answer_inflation_below:
+            factor = ((1.0 - score) / (1.0 - c.answer_inflation_below)) ** c.answer_inflation_power
+        dof, r = c.answer_inflation_nis, record.track_result
+        if (
+            dof is not None
+            and record.refine_start == "track"
+            and r is not None
+            and np.isfinite(r.nis)
+            and r.nis > dof
+        ):
+            factor *= r.nis / dof
+        if factor == 1.0:
             return est
-        factor = ((1.0 - score) / (1.0 - c.answer_inflation_below)) ** c.answer_inflation_power
         return replace(est, covariance=np.asarray(est.covariance, np.float64) * factor)
 
     def refine_from_prior(

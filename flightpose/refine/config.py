@@ -202,6 +202,14 @@ class RefineConfig:
     # 7712): 96.0 % / 25 -> 96.4 % / 19, 90.6 % / 43 -> 93.1 % / 28; ADD-0.1d unchanged on all four.
     answer_inflation_below: float | None = 0.9
     answer_inflation_power: float = 2.0
+    # ... and a fit from a filter's prediction that landed further from it than the prediction's covariance
+    # allows (its normalised innovation yᵀ P̄⁻¹ y, the gate's, over ``answer_inflation_nis`` degrees of
+    # freedom) with its covariance × NIS / answer_inflation_nis (None: as fitted): the answer fuses that
+    # prediction, and an innovation it did not expect says one of the two is wrong by more than either
+    # claims. On validation the loop's answers beyond the χ²(6) 99.99 % bound came 9 of 11 with a NIS over 6
+    # (trackval). Only the answer, as above. Measured (eval --track, inside the 95 % bound / beyond
+    # 99.99 %): trackval 97.2 % / 11 → 98.2 % / 7, valearth10 100 % / 0 → 100 % / 0 (docs/results.md).
+    answer_inflation_nis: float | None = 6.0
     # the prior when the start has no finite covariance: rotation (deg) and translation (fraction of range)
     default_prior_deg: float = 4.0
     default_prior_range: float = 0.02
