@@ -88,7 +88,8 @@ def test_the_pyramid_reads_colour_only_against_a_bright_background():
     plain = roi_pyramid(space, K, box, [0], LUT)[0].image
     got = roi_pyramid(space, K, box, [0], LUT, background_min=0.01, silhouette=silhouette)[0].image
     np.testing.assert_array_equal(got, plain)  # black space: luminance, as before
-    np.testing.assert_allclose(seen[0][0][:2, 2], [20.0, 24.0]) and seen[0][1] == (40, 40)
+    np.testing.assert_allclose(seen[0][0][:2, 2], [20.0, 24.0])
+    assert seen[0][1] == (40, 40)
     ocean, _ = _square(size=size)
     grey = roi_pyramid(ocean, K, box, [0], LUT)[0].image
     read = roi_pyramid(ocean, K, box, [0], LUT, background_min=0.01, silhouette=silhouette)[0].image

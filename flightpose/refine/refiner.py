@@ -129,10 +129,16 @@ class Refiner:
 
     def _silhouette(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, shape_hw) -> np.ndarray | None:
         """The target's filled projection at pose (R, t) on an image of camera ``K`` (uint8); None behind."""
+        uv = self._vertices_px(R, t, K)
+        return None if uv is None else self.features.mask(uv, shape_hw)
+
+    def _vertices_px(self, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+        """The mesh's vertices at pose (R, t) on the image of camera ``K`` (N × 2 px); None where any is
+        behind the camera or not a number."""
         Xc = self.model.vertices @ R.T + t
         if not np.all(np.isfinite(Xc)) or np.any(Xc[:, 2] <= 1e-6):
             return None
-        return self.features.mask(Xc[:, :2] / Xc[:, 2:] * np.diag(K)[:2] + K[:2, 2], shape_hw)
+        return Xc[:, :2] / Xc[:, 2:] * np.diag(K)[:2] + K[:2, 2]
 
     def too_small(self, K: np.ndarray, t: np.ndarray) -> bool:
         """Whether the target at ``t`` is smaller on the image of camera ``K`` than the edge bias was
@@ -187,10 +193,9 @@ class Refiner:
         x0, y0, x1, y1 = box
         Kb = K.copy()
         Kb[:2, 2] -= (x0, y0)
-        Xc = self.model.vertices @ R.T + t
-        if np.any(Xc[:, 2] <= 1e-6):
+        uv = self._vertices_px(R, t, Kb)
+        if uv is None:
             return False
-        uv = Xc[:, :2] / Xc[:, 2:] * np.diag(Kb)[:2] + Kb[:2, 2]
         # the silhouette is drawn only where it may reach the border ring (a box the frame's edge cut:
         # the ROI's margin keeps it clear otherwise), as every tracked frame asks this
         reach = BORDER_PX + CLEAR_PX + 2

@@ -39,6 +39,8 @@ BAND_MIN_PX = 12  # fewer band pixels than this: the band's colour is not judged
 #: true pose, 0.08 from a start 2 % too near; validation (`trackval`, the loop) 95.2 at 0.001 and 0.01,
 #: 94.5 at 0.05
 BAND_CONTRAST_MIN = 0.01
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))  # the inner ring's erosion
+_CLEAR = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * CLEAR_PX + 1,) * 2)  # the border's clearance
 
 
 def roi_pyramid(
@@ -108,13 +110,9 @@ def _read_in_colour(crop: np.ndarray, lut: np.ndarray, background_min: float, ma
         return None
     linear = cv2.LUT(crop, lut)
     band = np.median(linear[ring], axis=0).astype(np.float32)
-    delta = band - mu
-    if float(np.sqrt(np.dot(delta * LUMA_BGR, delta))) < BAND_CONTRAST_MIN * float(mu @ LUMA_BGR):
+    if _distance(band, mu) < BAND_CONTRAST_MIN * float(mu @ LUMA_BGR):
         return None
     return band_contrast(linear, mu, band)
-
-
-_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
 def background_colour(crop: np.ndarray, mask: np.ndarray, lut: np.ndarray, background_min: float):
@@ -132,7 +130,7 @@ def background_colour(crop: np.ndarray, mask: np.ndarray, lut: np.ndarray, backg
     border = np.ones((h, w), bool)
     border[BORDER_PX:-BORDER_PX, BORDER_PX:-BORDER_PX] = False
     if mask is not None:
-        border &= cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * CLEAR_PX + 1,) * 2)) == 0
+        border &= cv2.dilate(mask, _CLEAR) == 0
     pixels = crop[border]
     if len(pixels) < BORDER_MIN_PX:
         return None
@@ -152,7 +150,13 @@ def band_contrast(linear: np.ndarray, mu: np.ndarray, band: np.ndarray) -> np.nd
     its own sign (a distance from ``mu`` would make every edge a step up: the panel's inner edge then
     captures the silhouette's search)."""
     d = np.asarray(band, np.float32) - np.asarray(mu, np.float32)
-    norm = float(np.sqrt(np.dot(d * LUMA_BGR, d)))
+    norm = _distance(band, mu)
     if not norm > 0.0:
         raise ValueError(f"band_contrast: expected a band colour other than the background's, found {band}")
     return ((linear - mu) @ (d * LUMA_BGR / norm)).astype(np.float32)
+
+
+def _distance(a: np.ndarray, b: np.ndarray) -> float:
+    """The distance between two linear colours (B, G, R) in the luminance-weighted metric."""
+    d = np.asarray(a, np.float32) - np.asarray(b, np.float32)
+    return float(np.sqrt(np.dot(d * LUMA_BGR, d)))
